@@ -1,0 +1,2 @@
+from photostereo.errors import PhotostereoError
+__all__ = ["PhotostereoError"]

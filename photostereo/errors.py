@@ -1,0 +1,10 @@
+"""The one exception type for problems a user can cause and fix."""
+
+
+class PhotostereoError(ValueError):
+    """Bad input, named.
+
+    The message is one line that names the file or the parameter and says what is
+    wrong with it. The command-line interface prints it as ``photostereo: error: ...``
+    and exits with status 2, without a traceback.
+    """

@@ -1,0 +1,200 @@
+"""Normal estimation: from an :class:`~photostereo.stack.ImageStack` to normal maps.
+
+The pixel-level solvers (:func:`fit_lambertian`, :func:`fit_lambertian_robust`,
+and the Oren-Nayar solver) work on (K, P) observation arrays; this module maps
+a stack's masked pixels to them, tile by tile, and back to (H, W) maps.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from photostereo.errors import PhotostereoError
+from photostereo.estimate._result import NormalEstimate, PixelFit
+from photostereo.estimate.lambertian import fit_lambertian, fit_lambertian_robust, light_condition_number
+from photostereo.stack import ImageStack
+
+LAMBERTIAN_MODELS = ("lambertian", "lambertian-robust")
+ROUGH_MODELS = ("oren-nayar", "oren-nayar-full", "fujii", "eon")
+MODELS = LAMBERTIAN_MODELS + ROUGH_MODELS
+
+__all__ = [
+    "MODELS", "NormalEstimate", "PixelFit", "estimate_normals", "fit_lambertian",
+    "fit_lambertian_robust", "light_condition_number", "masked_observations", "channel_albedo",
+]
+
+
+def masked_observations(stack: ImageStack, clip: bool = True):
+    """The grey observations and their usability flags over the mask.
+
+    Returns
+    -------
+    intensities : (K, P) float32
+        Grey values (BT.601, clipped at 1 as the DiLiGenT baseline does).
+    usable : (K, P) bool
+        Neither dark nor saturated.
+    """
+    grey = stack.grey(clip=clip)
+    return grey[:, stack.mask], stack.valid_observations()[:, stack.mask]
+
+
+def channel_albedo(colour: np.ndarray, shading: np.ndarray, used: np.ndarray | None = None) -> np.ndarray:
+    """Least-squares per-channel albedo given the unit-albedo shading.
+
+    Parameters
+    ----------
+    colour : (K, P, C) float
+        Observations per channel.
+    shading : (K, P) float
+        Model radiance of each pixel with albedo 1.
+    used : (K, P) bool, optional
+
+    Returns
+    -------
+    albedo : (P, C) float64
+        ``sum_k I_c s / sum_k s^2`` over the used observations.
+    """
+    w = np.ones(shading.shape) if used is None else used.astype(np.float64)
+    s = shading * w
+    den = (s * shading).sum(axis=0)
+    num = np.einsum("kp,kpc->pc", s, colour.astype(np.float64))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(den[:, None] > 0, num / den[:, None], np.nan)
+
+
+def _unit_shading(model: str, normals: np.ndarray, lights: np.ndarray, roughness) -> np.ndarray:
+    """(K, P) radiance with albedo 1; NaN normals give 0."""
+    n = np.nan_to_num(normals)
+    if model in LAMBERTIAN_MODELS:
+        return np.maximum(lights @ n.T, 0.0)
+    from photostereo.reflectance import radiance
+
+    return radiance(model, n, lights, 1.0, np.nan_to_num(roughness))
+
+
+def estimate_normals(
+    stack: ImageStack,
+    model: str = "lambertian-robust",
+    *,
+    roughness_mode: str = "scene",
+    regions: np.ndarray | None = None,
+    max_iter: int | None = None,
+    tile_pixels: int | None = None,
+    progress=None,
+) -> NormalEstimate:
+    """Estimate normals, albedo (and roughness) over a stack's mask.
+
+    Parameters
+    ----------
+    stack : ImageStack
+    model : str
+        One of :data:`MODELS`. ``"lambertian"`` is the official DiLiGenT baseline
+        (all observations, ``N = I pinv(L)``); ``"lambertian-robust"`` leaves out
+        dark, saturated and self-shadowed observations; the rough models fit
+        Oren-Nayar-type shading by Levenberg-Marquardt from the robust estimate.
+    roughness_mode : {"scene", "region", "pixel"}
+        For the rough models: one roughness for the scene, one per region of
+        ``regions``, or one per pixel.
+    regions : (H, W) int, optional
+        Region labels for ``roughness_mode="region"``.
+    max_iter : int, optional
+        Iteration limit of the rough solvers.
+    tile_pixels : int, optional
+        Process the Lambertian stage in tiles of this many pixels (bounded memory).
+    progress : callable, optional
+        Called as ``progress(done, total)`` after each tile.
+
+    Returns
+    -------
+    estimate : NormalEstimate
+    """
+    if model not in MODELS:
+        raise PhotostereoError(f"model: unknown model {model!r} (choose from {', '.join(MODELS)})")
+    timings: dict[str, float] = {}
+    start = time.perf_counter()
+    intensities, usable = masked_observations(stack)
+    lights = stack.light_directions
+    colour = stack.images[:, stack.mask, :]
+    k, p = intensities.shape
+    if usable.sum(axis=0).max(initial=0) < 3 and model != "lambertian":
+        raise PhotostereoError("images: no pixel has three usable (neither dark nor saturated) observations")
+    tile = tile_pixels or p
+    parts = []
+    for first in range(0, p, tile):
+        sl = slice(first, min(p, first + tile))
+        if model == "lambertian":
+            parts.append(fit_lambertian(intensities[:, sl], lights))
+        else:
+            parts.append(fit_lambertian_robust(intensities[:, sl], lights, usable[:, sl]))
+        if progress is not None:
+            progress(sl.stop, p)
+    fit = _concatenate(parts)
+    timings["lambertian"] = time.perf_counter() - start
+    used = None if model == "lambertian" else usable
+    if model in ROUGH_MODELS:
+        from photostereo.estimate.oren_nayar import fit_oren_nayar
+
+        t0 = time.perf_counter()
+        region_labels = None
+        if roughness_mode == "region":
+            if regions is None:
+                raise PhotostereoError("regions: roughness_mode='region' needs a region map")
+            region_labels = np.asarray(regions)[stack.mask]
+        kwargs = {} if max_iter is None else {"max_iter": max_iter}
+        good = fit.valid
+        init = np.where(good[:, None], fit.normals, np.array([0.0, 0.0, 1.0]))
+        rough = fit_oren_nayar(intensities, lights, usable, init, np.nan_to_num(fit.albedo, nan=0.0),
+                               model=model, roughness_mode=roughness_mode, regions=region_labels, **kwargs)
+        rough.valid &= good
+        rough.info.setdefault("model", model)
+        fit = rough
+        timings["rough_fit"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    shading = _unit_shading(model, fit.normals, lights, fit.roughness)
+    albedo_c = channel_albedo(colour, shading, used)
+    albedo_c[~fit.valid] = np.nan
+    timings["albedo"] = time.perf_counter() - t0
+    timings["total"] = time.perf_counter() - start
+    return _to_maps(stack, fit, albedo_c, model, timings)
+
+
+def _concatenate(parts: list[PixelFit]) -> PixelFit:
+    if len(parts) == 1:
+        return parts[0]
+    return PixelFit(
+        normals=np.concatenate([f.normals for f in parts]),
+        albedo=np.concatenate([f.albedo for f in parts]),
+        valid=np.concatenate([f.valid for f in parts]),
+        residual=np.concatenate([f.residual for f in parts]),
+        info={**parts[0].info, "tiles": len(parts),
+              "invalid_pixels": int(sum(f.info.get("invalid_pixels", 0) for f in parts))},
+    )
+
+
+def _to_maps(stack: ImageStack, fit: PixelFit, albedo_c: np.ndarray, model: str, timings: dict) -> NormalEstimate:
+    h, w = stack.shape
+    mask = stack.mask
+
+    def scatter(values, fill, dtype, trailing=()):
+        out = np.full((h, w) + trailing, fill, dtype=dtype)
+        out[mask] = values
+        return out
+
+    valid = scatter(fit.valid, False, bool)
+    normals = scatter(np.where(fit.valid[:, None], fit.normals, np.nan), np.nan, np.float32, (3,))
+    info = dict(fit.info)
+    info.update(model=model, timings=timings, pixels=int(mask.sum()), lights=int(stack.num_lights),
+                invalid_pixels=int((mask & ~valid).sum()))
+    return NormalEstimate(
+        normals=normals,
+        albedo=scatter(albedo_c, np.nan, np.float32, (albedo_c.shape[1],)),
+        valid=valid,
+        residual=scatter(fit.residual, np.nan, np.float32),
+        roughness=None if fit.roughness is None else scatter(fit.roughness, np.nan, np.float32),
+        uncertainty=None if fit.uncertainty is None else scatter(fit.uncertainty, np.nan, np.float32),
+        iterations=None if fit.iterations is None else scatter(fit.iterations, 0, np.int32),
+        converged=None if fit.converged is None else scatter(fit.converged, False, bool),
+        info=info,
+    )

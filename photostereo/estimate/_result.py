@@ -1,0 +1,78 @@
+"""The result types that every normal-estimation solver returns."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class PixelFit:
+    """A solver's output over P pixels (the flattened masked pixels, or one tile).
+
+    Attributes
+    ----------
+    normals : (P, 3) float64
+        Unit normals in the camera frame; rows of NaN where ``valid`` is False.
+    albedo : (P,) float64
+        Albedo of the grey signal, in the units where a Lambertian pixel reads
+        ``albedo * max(0, n . l)``.
+    valid : (P,) bool
+        Pixels with enough usable observations for a trustworthy estimate.
+    residual : (P,) float64
+        RMS of (model - observed) over the observations used.
+    roughness : (P,) float64 or None
+        Fitted roughness (Oren-Nayar sigma in radians, Fujii/EON r in [0, 1]).
+    iterations : (P,) int32 or None
+    converged : (P,) bool or None
+    uncertainty : (P,) float64 or None
+        Angular standard deviation of the normal in degrees (Gauss-Newton covariance).
+    info : dict
+        Small summary: model, parameters, scene roughness, convergence counts, timings.
+    """
+
+    normals: np.ndarray
+    albedo: np.ndarray
+    valid: np.ndarray
+    residual: np.ndarray
+    roughness: np.ndarray | None = None
+    iterations: np.ndarray | None = None
+    converged: np.ndarray | None = None
+    uncertainty: np.ndarray | None = None
+    info: dict = field(default_factory=dict)
+
+
+@dataclass
+class NormalEstimate:
+    """A solver's output as (H, W) maps over a whole stack.
+
+    Attributes
+    ----------
+    normals : (H, W, 3) float32
+        Unit normals in the camera frame, NaN outside the mask and where invalid.
+    albedo : (H, W, C) float32
+        Per-channel albedo (``I_c = albedo_c * shading``), NaN where normals are.
+    valid : (H, W) bool
+        Pixels inside the mask whose estimate can be trusted.
+    residual : (H, W) float32
+        RMS residual of the grey fit, NaN outside.
+    roughness : (H, W) float32 or None
+        Oren-Nayar sigma (radians) or Fujii/EON r ([0, 1]); ``info["roughness_unit"]``.
+    uncertainty : (H, W) float32 or None
+        Angular standard deviation of the normal, degrees.
+    iterations : (H, W) int32 or None
+    converged : (H, W) bool or None
+    info : dict
+        Model, parameters, timings, convergence statistics.
+    """
+
+    normals: np.ndarray
+    albedo: np.ndarray
+    valid: np.ndarray
+    residual: np.ndarray
+    roughness: np.ndarray | None = None
+    uncertainty: np.ndarray | None = None
+    iterations: np.ndarray | None = None
+    converged: np.ndarray | None = None
+    info: dict = field(default_factory=dict)

@@ -1,0 +1,83 @@
+"""Accuracy figures: angular error of normal maps, with the DiLiGenT protocol."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from photostereo.conventions import check_array
+
+THRESHOLDS_DEG = (11.25, 30.0, 45.0)
+
+
+def angular_error(normals: np.ndarray, normals_gt: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Per-pixel angle between estimated and ground-truth normals.
+
+    Follows the DiLiGenT protocol: ``acos(clip(n_gt . n_est, -1, 1))`` over the
+    mask. Zero-length ground-truth normals and missing (NaN) estimates inside the
+    mask score 90 degrees, so invalid pixels are never silently dropped.
+
+    Parameters
+    ----------
+    normals : (H, W, 3) float
+    normals_gt : (H, W, 3) float
+    mask : (H, W) bool
+
+    Returns
+    -------
+    error : (H, W) float64
+        Degrees, NaN outside the mask.
+    """
+    dims: dict = {}
+    normals = check_array("normals", normals, ("H", "W", 3), dtype_kind="f", dims=dims)
+    normals_gt = check_array("normals_gt", normals_gt, ("H", "W", 3), dtype_kind="f", dims=dims)
+    mask = check_array("mask", mask, ("H", "W"), dtype_kind="b", dims=dims)
+    est = np.nan_to_num(normals.astype(np.float64), nan=0.0)
+    dot = np.clip(np.sum(est * normals_gt.astype(np.float64), axis=-1), -1.0, 1.0)
+    err = np.degrees(np.arccos(dot))
+    return np.where(mask, err, np.nan)
+
+
+def error_statistics(errors_deg: np.ndarray) -> dict:
+    """Mean, median and threshold fractions of angular errors (degrees, NaN ignored).
+
+    Returns
+    -------
+    stats : dict
+        ``mean``, ``median``, ``under_11.25``, ``under_30``, ``under_45``
+        (fractions in [0, 1]) and ``pixels``.
+    """
+    e = np.asarray(errors_deg, dtype=np.float64)
+    e = e[np.isfinite(e)]
+    stats = {"mean": float(e.mean()) if e.size else float("nan"),
+             "median": float(np.median(e)) if e.size else float("nan"), "pixels": int(e.size)}
+    for t in THRESHOLDS_DEG:
+        stats[f"under_{t:g}"] = float((e < t).mean()) if e.size else float("nan")
+    return stats
+
+
+def evaluate_normals(normals: np.ndarray, normals_gt: np.ndarray, mask: np.ndarray) -> dict:
+    """:func:`error_statistics` of :func:`angular_error`."""
+    return error_statistics(angular_error(normals, normals_gt, mask))
+
+
+def error_map_rgb(error_deg: np.ndarray, max_deg: float = 45.0) -> np.ndarray:
+    """Colour an angular-error map (viridis-like via OpenCV's colormap).
+
+    Parameters
+    ----------
+    error_deg : (H, W) float
+        NaN outside the mask (drawn black).
+    max_deg : float
+        The error mapped to the top of the scale.
+
+    Returns
+    -------
+    rgb : (H, W, 3) uint8
+    """
+    import cv2
+
+    e = np.asarray(error_deg, dtype=np.float64)
+    scaled = np.clip(np.nan_to_num(e, nan=0.0) / max_deg, 0, 1)
+    bgr = cv2.applyColorMap((scaled * 255).astype(np.uint8), cv2.COLORMAP_VIRIDIS)
+    bgr[~np.isfinite(e)] = 0
+    return bgr[:, :, ::-1].copy()

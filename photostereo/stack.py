@@ -1,0 +1,114 @@
+"""The :class:`ImageStack`: one object for everything photometric stereo reads."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from photostereo.conventions import check_array, to_grey
+from photostereo.errors import PhotostereoError
+
+
+@dataclass(frozen=True)
+class ImageStack:
+    """Images of a still object under K known lights, in the camera frame.
+
+    Attributes
+    ----------
+    images : (K, H, W, C) float32
+        Linear radiance scaled to [0, 1] of full scale (raw / 65535 or raw / 255),
+        with each light's per-channel intensity divided out. C is 1 or 3.
+    light_directions : (K, 3) float64
+        Unit vectors from the surface toward each light.
+    light_intensities : (K, C) float64
+        The per-light, per-channel intensities that were divided out of ``images``.
+    mask : (H, W) bool
+        The pixels to reconstruct.
+    saturated : (K, H, W) bool
+        Observations at the sensor's maximum in any channel (before division).
+    dark : (K, H, W) bool
+        Observations below the dark threshold (shadowed, or lost in noise).
+    normals_gt : (H, W, 3) float32 or None
+        Ground-truth normals where known.
+    bit_depth : int
+        8 or 16: the precision of the source images.
+    source : dict
+        Where each part came from (layout, paths), for the report.
+    """
+
+    images: np.ndarray
+    light_directions: np.ndarray
+    light_intensities: np.ndarray
+    mask: np.ndarray
+    saturated: np.ndarray
+    dark: np.ndarray
+    normals_gt: np.ndarray | None = None
+    bit_depth: int = 16
+    source: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        dims: dict = {}
+        check_array("images", self.images, ("K", "H", "W", "C"), dtype_kind="f", dims=dims)
+        check_array("light_directions", self.light_directions, ("K", 3), finite=True, dims=dims)
+        check_array("light_intensities", self.light_intensities, ("K", "C"), finite=True, dims=dims)
+        check_array("mask", self.mask, ("H", "W"), dtype_kind="b", dims=dims)
+        check_array("saturated", self.saturated, ("K", "H", "W"), dtype_kind="b", dims=dims)
+        check_array("dark", self.dark, ("K", "H", "W"), dtype_kind="b", dims=dims)
+        if self.normals_gt is not None:
+            check_array("normals_gt", self.normals_gt, ("H", "W", 3), dims=dims)
+        if dims["C"] not in (1, 3):
+            raise PhotostereoError(f"images: expected 1 or 3 channels, got {dims['C']}")
+
+    @property
+    def num_lights(self) -> int:
+        return self.images.shape[0]
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(H, W) of the images."""
+        return self.images.shape[1:3]
+
+    @property
+    def num_channels(self) -> int:
+        return self.images.shape[3]
+
+    def grey(self, clip: bool = True) -> np.ndarray:
+        """(K, H, W) float32 grey images by the BT.601 weights (see :func:`to_grey`)."""
+        return to_grey(self.images, clip=clip)
+
+    def valid_observations(self) -> np.ndarray:
+        """(K, H, W) bool: observations neither dark nor saturated."""
+        return ~(self.dark | self.saturated)
+
+    def with_lights(self, light_directions, light_intensities=None) -> "ImageStack":
+        """A copy with other lights (e.g. from a calibration).
+
+        The images are re-scaled so that the new intensities, not the old ones, are
+        divided out.
+        """
+        dirs = np.asarray(light_directions, dtype=np.float64)
+        check_array("light_directions", dirs, (self.num_lights, 3), finite=True)
+        images = self.images
+        intensities = self.light_intensities
+        if light_intensities is not None:
+            new = check_array(
+                "light_intensities", np.asarray(light_intensities, np.float64),
+                (self.num_lights, None), finite=True,
+            )
+            if new.shape[1] == 1 and self.num_channels == 3:
+                new = np.repeat(new, 3, axis=1)
+            if new.shape[1] != self.num_channels:
+                raise PhotostereoError(
+                    f"light_intensities: {new.shape[1]} channels for images with {self.num_channels}"
+                )
+            if np.any(new <= 0):
+                raise PhotostereoError("light_intensities: every intensity must be positive")
+            scale = (intensities / new).astype(np.float32)
+            images = images * scale[:, None, None, :]
+            intensities = new
+        return ImageStack(
+            images=images, light_directions=dirs, light_intensities=intensities,
+            mask=self.mask, saturated=self.saturated, dark=self.dark,
+            normals_gt=self.normals_gt, bit_depth=self.bit_depth, source=dict(self.source),
+        )
