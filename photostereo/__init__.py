@@ -1,2 +1,8 @@
+"""photostereo: photometric stereo for rough diffuse surfaces."""
+
+__version__ = "0.1.0"
+
 from photostereo.errors import PhotostereoError
-__all__ = ["PhotostereoError"]
+from photostereo.stack import ImageStack
+
+__all__ = ["PhotostereoError", "ImageStack", "__version__"]

@@ -12,8 +12,8 @@ THRESHOLDS_DEG = (11.25, 30.0, 45.0)
 def angular_error(normals: np.ndarray, normals_gt: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """Per-pixel angle between estimated and ground-truth normals.
 
-    Follows the DiLiGenT protocol: ``acos(clip(n_gt . n_est, -1, 1))`` over the
-    mask. Zero-length ground-truth normals and missing (NaN) estimates inside the
+    Follows the DiLiGenT protocol, the angle ``acos(n_gt . n_est)`` over the mask
+    (computed as ``atan2(|n_gt x n_est|, n_gt . n_est)``, equal for unit vectors). Zero-length ground-truth normals and missing (NaN) estimates inside the
     mask score 90 degrees, so invalid pixels are never silently dropped.
 
     Parameters
@@ -32,8 +32,13 @@ def angular_error(normals: np.ndarray, normals_gt: np.ndarray, mask: np.ndarray)
     normals_gt = check_array("normals_gt", normals_gt, ("H", "W", 3), dtype_kind="f", dims=dims)
     mask = check_array("mask", mask, ("H", "W"), dtype_kind="b", dims=dims)
     est = np.nan_to_num(normals.astype(np.float64), nan=0.0)
-    dot = np.clip(np.sum(est * normals_gt.astype(np.float64), axis=-1), -1.0, 1.0)
-    err = np.degrees(np.arccos(dot))
+    gt = normals_gt.astype(np.float64)
+    # atan2(|a x b|, a . b) is the same angle as acos(a . b) for unit vectors but
+    # stays accurate near 0 deg for float32 inputs, whose norms are off by ~1e-7.
+    cross = np.linalg.norm(np.cross(est, gt), axis=-1)
+    err = np.degrees(np.arctan2(cross, np.sum(est * gt, axis=-1)))
+    degenerate = (np.linalg.norm(est, axis=-1) < 1e-6) | (np.linalg.norm(gt, axis=-1) < 1e-6)
+    err[degenerate] = 90.0
     return np.where(mask, err, np.nan)
 
 

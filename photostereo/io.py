@@ -148,6 +148,11 @@ def _read_table(path, what: str) -> np.ndarray:
         else:
             text = Path(path).read_text().replace(",", " ")
             rows = [line.split() for line in text.splitlines() if line.strip() and not line.lstrip().startswith("#")]
+            # A lone count line first (the UW layout) is not a row of the table.
+            if len(rows) > 1 and len(rows[0]) == 1 and len(rows[1]) > 1 and rows[0][0].isdigit():
+                if int(rows[0][0]) != len(rows) - 1:
+                    raise ValueError(f"the count line says {rows[0][0]}, {len(rows) - 1} rows follow")
+                rows = rows[1:]
             table = np.asarray(rows, dtype=np.float64)
     except (ValueError, TypeError, json.JSONDecodeError) as exc:
         raise PhotostereoError(f"{path}: cannot parse {what} ({exc})") from None
@@ -181,11 +186,9 @@ def check_light_directions(directions: np.ndarray, name: str) -> np.ndarray:
 def read_light_directions(path) -> np.ndarray:
     """Read light directions (K, 3) float64 unit from txt, csv or json.
 
-    A first line holding just the count (the UW layout) is skipped.
+    A first line holding just the count (the UW ``lights.txt`` layout) is skipped.
     """
     table = _read_table(path, "light directions")
-    if table.shape[1] == 1 and table.shape[0] > 1:
-        raise PhotostereoError(f"{path}: expected x y z per row")
     if table.shape[1] != 3:
         raise PhotostereoError(f"{path}: expected 3 numbers per row, got {table.shape[1]}")
     return check_light_directions(table, str(path))
@@ -201,22 +204,6 @@ def read_light_intensities(path, num_lights: int) -> np.ndarray:
     if np.any(table <= 0):
         raise PhotostereoError(f"{path}: light intensities must be positive")
     return table
-
-
-def _read_uw_lights(path) -> np.ndarray:
-    """UW `lights.txt`: a count line, then one direction a row."""
-    path = Path(path)
-    if not path.is_file():
-        raise PhotostereoError(f"{path}: light directions file not found")
-    lines = [ln.split() for ln in path.read_text().splitlines() if ln.strip()]
-    try:
-        count = int(lines[0][0])
-        rows = np.asarray(lines[1 : 1 + count], dtype=np.float64)
-    except (ValueError, IndexError) as exc:
-        raise PhotostereoError(f"{path}: cannot parse UW lights file ({exc})") from None
-    if rows.shape != (count, 3):
-        raise PhotostereoError(f"{path}: expected {count} rows of x y z, got shape {rows.shape}")
-    return check_light_directions(rows, str(path))
 
 
 # --------------------------------------------------------------------------- stacks
@@ -380,7 +367,7 @@ def load_uw(listing, lights=None) -> ImageStack:
     paths = [base / p for p in lines[1 : 1 + count]]
     mask_path = base / lines[1 + count] if len(lines) > count + 1 else None
     lights_path = Path(lights) if lights else listing.parent / "lights.txt"
-    dirs = _read_uw_lights(lights_path)
+    dirs = read_light_directions(lights_path)
     if dirs.shape[0] != count:
         raise PhotostereoError(f"{lights_path}: {dirs.shape[0]} lights for {count} images in {listing}")
     raw = read_images(paths)
@@ -424,11 +411,7 @@ def load_folder(folder, lights=None, intensities=None, mask=None, srgb: bool = F
     lights_path = Path(lights) if lights else find(LIGHT_FILE_NAMES)
     if lights_path is None:
         raise PhotostereoError(f"{folder}: no lights file ({', '.join(LIGHT_FILE_NAMES[:2])}, ...) and no --lights given")
-    table = _read_table(lights_path, "light directions")
-    if table.shape[1] == 1 and table.shape[0] >= 1 and table[0, 0] == table.shape[0] - 1:
-        dirs = _read_uw_lights(lights_path)
-    else:
-        dirs = read_light_directions(lights_path)
+    dirs = read_light_directions(lights_path)
     if dirs.shape[0] != len(paths):
         raise PhotostereoError(f"{lights_path}: {dirs.shape[0]} lights for {len(paths)} images in {folder}")
     intens_path = Path(intensities) if intensities else find(INTENSITY_FILE_NAMES)

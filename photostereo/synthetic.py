@@ -1,0 +1,384 @@
+"""Synthetic stacks with known truth: surfaces, lights, albedo, reflectance, shadows, noise.
+
+Everything here is in the camera frame of :mod:`photostereo.conventions`.
+Rendering goes through :func:`photostereo.reflectance.radiance`, so every
+reflectance model can be rendered as well as fitted.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from photostereo.conventions import check_array, gradients_to_normals, normalize, pixel_to_camera_xy
+from photostereo.errors import PhotostereoError
+
+
+@dataclass
+class Surface:
+    """A height field with its exact normals.
+
+    Attributes
+    ----------
+    height : (H, W) float64
+        z in pixel units, NaN outside the mask.
+    normals : (H, W, 3) float64
+        Unit normals, NaN outside the mask.
+    mask : (H, W) bool
+    """
+
+    height: np.ndarray
+    normals: np.ndarray
+    mask: np.ndarray
+
+
+def _surface(height, p, q, mask) -> Surface:
+    normals = gradients_to_normals(np.where(mask, p, 0.0), np.where(mask, q, 0.0))
+    normals[~mask] = np.nan
+    return Surface(height=np.where(mask, height, np.nan), normals=normals, mask=mask)
+
+
+def _grid(shape):
+    h, w = shape
+    rows, cols = np.mgrid[0:h, 0:w]
+    x, y = pixel_to_camera_xy(rows, cols, h)
+    return x - (w - 1) / 2.0, y - (h - 1) / 2.0
+
+
+def sphere(shape=(128, 128), radius: float | None = None, center=(0.0, 0.0)) -> Surface:
+    """A hemisphere facing the camera.
+
+    Parameters
+    ----------
+    shape : (H, W)
+    radius : float, optional
+        In pixels; 45% of the smaller side by default.
+    center : (x, y)
+        Offset of the centre from the image centre, camera frame, pixels.
+    """
+    radius = radius or 0.45 * min(shape)
+    x, y = _grid(shape)
+    x, y = x - center[0], y - center[1]
+    r2 = x ** 2 + y ** 2
+    # Stay a little inside the limb, where the slope is finite.
+    mask = r2 < (0.995 * radius) ** 2
+    z = np.sqrt(np.maximum(radius ** 2 - r2, 1e-12))
+    return _surface(z, -x / z, -y / z, mask)
+
+
+def bumps(shape=(128, 128), count: int = 12, amplitude: float = 10.0, width: float = 12.0,
+          seed: int = 0, mask: np.ndarray | None = None) -> Surface:
+    """Smooth random Gaussian bumps and dents on a plane (exact gradients).
+
+    Parameters
+    ----------
+    shape : (H, W)
+    count : int
+        Number of bumps.
+    amplitude : float
+        Largest bump height, pixels (signs random).
+    width : float
+        Typical Gaussian standard deviation, pixels.
+    seed : int
+    mask : (H, W) bool, optional
+        All pixels by default.
+    """
+    rng = np.random.default_rng(seed)
+    x, y = _grid(shape)
+    h, w = shape
+    z = np.zeros(shape)
+    p = np.zeros(shape)
+    q = np.zeros(shape)
+    for _ in range(count):
+        cx, cy = rng.uniform(-0.4 * w, 0.4 * w), rng.uniform(-0.4 * h, 0.4 * h)
+        a = amplitude * rng.uniform(0.4, 1.0) * rng.choice([-1.0, 1.0])
+        s = width * rng.uniform(0.6, 1.4)
+        g = a * np.exp(-((x - cx) ** 2 + (y - cy) ** 2) / (2 * s ** 2))
+        z += g
+        p += -g * (x - cx) / s ** 2
+        q += -g * (y - cy) / s ** 2
+    mask = np.ones(shape, bool) if mask is None else check_array("mask", mask, tuple(shape), dtype_kind="b")
+    return _surface(z, p, q, mask)
+
+
+def revolution(shape=(160, 128), profile=None) -> Surface:
+    """A surface of revolution about the vertical (y) axis, like a vase.
+
+    Parameters
+    ----------
+    shape : (H, W)
+    profile : callable, optional
+        ``radius(t)`` for t in [-1, 1] from bottom to top, in units of half the
+        width, with its derivative as ``profile(t, derivative=True)``. A vase
+        ``0.55 + 0.25 sin(2.5 t)`` by default.
+    """
+    h, w = shape
+    half_w, half_h = (w - 1) / 2.0, (h - 1) / 2.0
+    x, y = _grid(shape)
+    t = y / half_h
+
+    def vase(t, derivative=False):
+        return 0.25 * 2.5 * np.cos(2.5 * t) if derivative else 0.55 + 0.25 * np.sin(2.5 * t)
+
+    profile = profile or vase
+    radius = profile(t) * half_w
+    dradius_dy = profile(t, derivative=True) * half_w / half_h
+    mask = (np.abs(x) < 0.99 * radius) & (np.abs(t) < 0.95)
+    z = np.sqrt(np.maximum(radius ** 2 - x ** 2, 1e-12))
+    return _surface(z, -x / z, radius * dradius_dy / z, mask)
+
+
+# --------------------------------------------------------------------------- lights
+
+
+def grid_lights(cols: int = 12, rows: int = 8, max_polar_deg: float = 42.0) -> np.ndarray:
+    """Lights on a planar grid facing the object, as in DiLiGenT (12 x 8 = 96).
+
+    Returns
+    -------
+    lights : (rows * cols, 3) float64 unit
+        Ordered column by column, as DiLiGenT's.
+    """
+    extent = np.tan(np.radians(max_polar_deg)) / np.sqrt(2)
+    xs = np.linspace(-extent, extent, cols)
+    ys = np.linspace(-extent * rows / cols * 1.2, extent * rows / cols * 1.2, rows)
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    return normalize(np.stack([gx.ravel(), gy.ravel(), np.ones(gx.size)], axis=1))
+
+
+def ring_lights(count: int = 12, polar_deg: float = 40.0, phase_deg: float = 0.0) -> np.ndarray:
+    """(count, 3) unit lights evenly around a cone of the given polar angle."""
+    phi = np.radians(phase_deg) + np.linspace(0, 2 * np.pi, count, endpoint=False)
+    th = np.radians(polar_deg)
+    return np.stack([np.sin(th) * np.cos(phi), np.sin(th) * np.sin(phi), np.full(count, np.cos(th))], axis=1)
+
+
+def cone_lights(count: int = 24, half_angle_deg: float = 45.0, seed: int = 0) -> np.ndarray:
+    """(count, 3) unit lights drawn uniformly (by solid angle) within a cone about +z."""
+    rng = np.random.default_rng(seed)
+    cos_max = np.cos(np.radians(half_angle_deg))
+    cz = rng.uniform(cos_max, 1.0, count)
+    phi = rng.uniform(0, 2 * np.pi, count)
+    sz = np.sqrt(1 - cz ** 2)
+    return np.stack([sz * np.cos(phi), sz * np.sin(phi), cz], axis=1)
+
+
+# -------------------------------------------------------------------------- shadows
+
+
+def cast_shadow_masks(height: np.ndarray, lights: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Which pixels the surface itself blocks from each light (orthographic).
+
+    A ray marches from each pixel toward the light in steps of one pixel; the
+    pixel is in cast shadow when the surface rises above the ray.
+
+    Parameters
+    ----------
+    height : (H, W) float
+        NaN outside the mask (treated as the floor, the mask's lowest height).
+    lights : (K, 3) float
+    mask : (H, W) bool
+
+    Returns
+    -------
+    shadowed : (K, H, W) bool
+    """
+    from scipy.ndimage import map_coordinates
+
+    z = np.where(mask, height, np.nanmin(height[mask]))
+    h, w = z.shape
+    rows, cols = np.mgrid[0:h, 0:w].astype(np.float64)
+    span = float(z.max() - z.min())
+    out = np.zeros((len(lights), h, w), dtype=bool)
+    for k, (lx, ly, lz) in enumerate(np.asarray(lights, float)):
+        horiz = np.hypot(lx, ly)
+        if horiz < 1e-9:
+            continue
+        rise = lz / horiz  # ray height gained per pixel travelled
+        steps = int(min(np.ceil(span / rise) + 1, max(h, w)))
+        dc, dr = lx / horiz, -ly / horiz  # +y is toward row 0
+        blocked = np.zeros((h, w), dtype=bool)
+        for s in range(1, steps + 1):
+            rr, cc = rows + dr * s, cols + dc * s
+            inside = (rr >= 0) & (rr <= h - 1) & (cc >= 0) & (cc <= w - 1)
+            if not inside.any():
+                break
+            zs = map_coordinates(z, [rr.ravel(), cc.ravel()], order=1, mode="nearest").reshape(h, w)
+            blocked |= inside & (zs > z + rise * s + 1e-6)
+        out[k] = blocked & mask
+    return out
+
+
+# ------------------------------------------------------------------------ rendering
+
+
+@dataclass
+class SyntheticScene:
+    """A rendered stack with its truth kept apart.
+
+    Attributes
+    ----------
+    raw_images : (K, H, W, C) uint8 or uint16
+        What a camera would save: light intensities applied, noise, quantised.
+    light_directions : (K, 3) float64
+    light_intensities : (K, C) float64
+    mask : (H, W) bool
+    normals : (H, W, 3) float64
+        Ground truth, NaN outside the mask.
+    albedo : (H, W, C) float64
+    roughness : (H, W) float64
+        sigma (radians) for the Oren-Nayar models, r in [0, 1] for Fujii/EON.
+    height : (H, W) float64
+    model : str
+    params : dict
+    """
+
+    raw_images: np.ndarray
+    light_directions: np.ndarray
+    light_intensities: np.ndarray
+    mask: np.ndarray
+    normals: np.ndarray
+    albedo: np.ndarray
+    roughness: np.ndarray
+    height: np.ndarray
+    model: str
+    params: dict = field(default_factory=dict)
+
+    def to_stack(self):
+        """The scene as an :class:`~photostereo.stack.ImageStack`, as the loader would build it."""
+        from photostereo.io import build_stack
+
+        return build_stack(list(self.raw_images), self.light_directions, self.light_intensities,
+                           self.mask, self.normals.astype(np.float32),
+                           source={"layout": "synthetic", **self.params})
+
+
+def textured_albedo(shape, channels: int = 3, seed: int = 0, low: float = 0.3, high: float = 0.9) -> np.ndarray:
+    """A smooth random albedo texture, (H, W, C) float64 in [low, high]."""
+    from scipy.ndimage import gaussian_filter
+
+    rng = np.random.default_rng(seed)
+    tex = gaussian_filter(rng.standard_normal((shape[0], shape[1], channels)), sigma=(4, 4, 0))
+    tex -= tex.min(axis=(0, 1))
+    tex /= np.maximum(tex.max(axis=(0, 1)), 1e-12)
+    return low + (high - low) * tex
+
+
+def render(
+    surface: Surface,
+    lights: np.ndarray,
+    *,
+    model: str = "lambertian",
+    albedo=0.7,
+    roughness=0.0,
+    intensities: np.ndarray | None = None,
+    channels: int = 1,
+    shadows: str = "attached",
+    specular: float = 0.0,
+    shininess: float = 50.0,
+    noise: float = 0.0,
+    bit_depth: int = 16,
+    seed: int = 0,
+) -> SyntheticScene:
+    """Render a stack of a surface under known lights.
+
+    Parameters
+    ----------
+    surface : Surface
+    lights : (K, 3) float
+        Unit directions toward the lights.
+    model : str
+        A reflectance model of :data:`photostereo.reflectance.MODELS`.
+    albedo : float or (H, W) or (H, W, C) float
+    roughness : float or (H, W) float
+        sigma in radians (Oren-Nayar models) or r in [0, 1] (Fujii, EON).
+    intensities : (K, C) float, optional
+        Per-light, per-channel intensities applied before quantisation.
+    channels : int
+        1 (grey) or 3 (RGB); taken from ``albedo`` or ``intensities`` when they say.
+    shadows : {"attached", "cast"}
+        Attached shadows always; "cast" adds shadows cast by the surface.
+    specular : float
+        Weight of a Blinn-Phong highlight added to the diffuse signal (0: none).
+    shininess : float
+        Blinn-Phong exponent.
+    noise : float
+        Standard deviation of additive Gaussian noise, as a fraction of full scale.
+    bit_depth : {8, 16}
+    seed : int
+
+    Returns
+    -------
+    scene : SyntheticScene
+        Saturated values clip at full scale.
+    """
+    from photostereo.reflectance import radiance
+
+    if bit_depth not in (8, 16):
+        raise PhotostereoError(f"bit_depth: must be 8 or 16, got {bit_depth}")
+    if shadows not in ("attached", "cast"):
+        raise PhotostereoError(f"shadows: must be 'attached' or 'cast', got {shadows!r}")
+    lights = normalize(check_array("lights", lights, (None, 3), dtype_kind="f", finite=True))
+    mask = surface.mask
+    h, w = mask.shape
+    albedo = np.asarray(albedo, dtype=np.float64)
+    if albedo.ndim == 3:
+        channels = albedo.shape[2]
+    if intensities is not None:
+        intensities = np.asarray(intensities, dtype=np.float64)
+        channels = intensities.shape[1]
+    if albedo.ndim < 3:
+        albedo = np.broadcast_to(albedo if albedo.ndim == 2 else np.full((h, w), float(albedo)), (h, w))
+        albedo = np.repeat(albedo[:, :, None], channels, axis=2)
+    if intensities is None:
+        intensities = np.ones((len(lights), channels))
+    rough = np.broadcast_to(np.asarray(roughness, dtype=np.float64), (h, w))
+    n = surface.normals[mask]
+    signal = np.zeros((len(lights), int(mask.sum()), channels))
+    for c in range(channels):
+        signal[:, :, c] = radiance(model, n, lights, albedo[mask][:, c], rough[mask])
+    if specular > 0:
+        half = normalize(lights + np.array([0.0, 0.0, 1.0]))
+        spec = np.maximum(half @ n.T, 0.0) ** shininess * (lights @ n.T > 0)
+        signal += specular * spec[:, :, None]
+    if shadows == "cast":
+        cast = cast_shadow_masks(surface.height, lights, mask)[:, mask]
+        signal[cast] = 0.0
+    signal *= intensities[:, None, :]
+    scale = 65535.0 if bit_depth == 16 else 255.0
+    rng = np.random.default_rng(seed)
+    values = signal * scale
+    if noise > 0:
+        values = values + rng.normal(0.0, noise * scale, values.shape)
+    raw = np.zeros((len(lights), h, w, channels), dtype=np.uint16 if bit_depth == 16 else np.uint8)
+    raw[:, mask, :] = np.clip(np.round(values), 0, scale).astype(raw.dtype)
+    albedo_gt = np.where(mask[:, :, None], albedo, np.nan)
+    return SyntheticScene(
+        raw_images=raw, light_directions=lights, light_intensities=intensities, mask=mask,
+        normals=surface.normals, albedo=albedo_gt, roughness=np.where(mask, rough, np.nan),
+        height=surface.height, model=model,
+        params={"model": model, "shadows": shadows, "noise": noise, "bit_depth": bit_depth,
+                "specular": specular, "seed": seed},
+    )
+
+
+def write_scene(scene: SyntheticScene, folder) -> Path:
+    """Write a scene in the DiLiGenT layout; the truth beyond normals goes to ``truth/``.
+
+    ``folder`` gets the images, ``filenames.txt``, ``light_directions.txt``,
+    ``light_intensities.txt``, ``mask.png`` and ``Normal_gt.mat``; ``folder/truth``
+    gets ``albedo.npy``, ``roughness.npy``, ``height.npy`` and ``scene.json``.
+    """
+    from photostereo.io import write_diligent, write_json, write_npy
+
+    folder = Path(folder)
+    write_diligent(folder, scene.raw_images, scene.light_directions, scene.light_intensities,
+                   scene.mask, np.nan_to_num(scene.normals))
+    truth = folder / "truth"
+    write_npy(truth / "albedo.npy", scene.albedo.astype(np.float32))
+    write_npy(truth / "roughness.npy", scene.roughness.astype(np.float32))
+    write_npy(truth / "height.npy", scene.height.astype(np.float32))
+    write_json(truth / "scene.json", scene.params)
+    return folder

@@ -1,0 +1,35 @@
+import numpy as np
+import pytest
+
+from photostereo.conventions import normalize
+from photostereo.errors import PhotostereoError
+from photostereo.evaluate import angular_error, error_map_rgb, error_statistics
+
+
+def test_known_angles_and_protocol_edge_cases():
+    gt = np.zeros((1, 4, 3))
+    gt[0, :, 2] = 1
+    gt[0, 3] = 0  # zero-length ground truth: 90 deg by the official protocol
+    est = normalize(np.array([[[0, 0, 1], [np.sin(0.1), 0, np.cos(0.1)], [np.nan] * 3, [0, 0, 1]]], float))
+    mask = np.array([[True, True, True, True]])
+    err = angular_error(est, gt, mask)
+    assert err[0, 0] == pytest.approx(0, abs=1e-9)
+    assert err[0, 1] == pytest.approx(np.degrees(0.1), rel=1e-9)
+    assert err[0, 2] == 90 and err[0, 3] == 90
+    mask[0, 0] = False
+    assert np.isnan(angular_error(est, gt, mask)[0, 0])
+
+
+def test_statistics():
+    s = error_statistics(np.array([5.0, 20.0, 40.0, 50.0, np.nan]))
+    assert s["mean"] == pytest.approx(28.75) and s["median"] == pytest.approx(30.0)
+    assert (s["under_11.25"], s["under_30"], s["under_45"]) == (0.25, 0.5, 0.75)
+    assert s["pixels"] == 4
+
+
+def test_bad_shapes_and_colour_map():
+    with pytest.raises(PhotostereoError, match="normals_gt"):
+        angular_error(np.zeros((2, 2, 3)), np.zeros((2, 3, 3)), np.ones((2, 2), bool))
+    rgb = error_map_rgb(np.array([[0.0, 45.0, np.nan]]))
+    assert rgb.shape == (1, 3, 3) and rgb.dtype == np.uint8
+    assert (rgb[0, 2] == 0).all() and not np.array_equal(rgb[0, 0], rgb[0, 1])

@@ -1,0 +1,159 @@
+"""Loaders for every layout, real data included, and the safe writers."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+from PIL import Image
+
+from photostereo import synthetic as sy
+from photostereo.errors import PhotostereoError
+from photostereo.io import (
+    atomic_directory, atomic_path, load_diligent, load_folder, load_stack, load_uw, read_image,
+    read_light_directions, write_diligent,
+)
+
+
+def small_scene(bit_depth=16, channels=3):
+    surf = sy.sphere((24, 20))
+    lights = sy.ring_lights(6, 35.0)
+    inten = np.linspace(0.5, 1.5, 6 * channels).reshape(6, channels)
+    return sy.render(surf, lights, albedo=0.6, intensities=inten, bit_depth=bit_depth, channels=channels)
+
+
+@pytest.mark.parametrize("bit_depth", [8, 16])
+def test_diligent_round_trip_divides_intensities(tmp_path, bit_depth):
+    scene = small_scene(bit_depth)
+    write_diligent(tmp_path, scene.raw_images, scene.light_directions, scene.light_intensities,
+                   scene.mask, np.nan_to_num(scene.normals))
+    stack = load_diligent(tmp_path)
+    assert stack.images.shape == (6, 24, 20, 3) and stack.images.dtype == np.float32
+    assert stack.bit_depth == bit_depth
+    assert np.array_equal(stack.mask, scene.mask)
+    # With the intensities divided out, every channel sees the same shading.
+    m = stack.mask & (stack.images[0, :, :, 0] > 0.2)
+    ratio = stack.images[0, m, 2] / stack.images[0, m, 0]
+    assert np.allclose(ratio, 1.0, atol=0.05 if bit_depth == 8 else 1e-3)
+    assert np.allclose(stack.light_directions, scene.light_directions, atol=1e-7)
+    assert stack.normals_gt is not None
+
+
+def test_sixteen_bit_precision_is_kept(tmp_path):
+    img = (np.arange(12 * 10 * 3, dtype=np.uint16).reshape(12, 10, 3) * 37 + 1).astype(np.uint16)
+    cv2.imwrite(str(tmp_path / "a.png"), img[:, :, ::-1])
+    back = read_image(tmp_path / "a.png")
+    assert back.dtype == np.uint16 and np.array_equal(back, img)
+
+
+def test_generic_folder_tga_json_and_grey(tmp_path):
+    scene = small_scene(8, channels=1)
+    for i, raw in enumerate(scene.raw_images):
+        Image.fromarray(raw[:, :, 0]).save(tmp_path / f"img_{i:02d}.tga")
+    Image.fromarray(np.where(scene.mask, 255, 0).astype(np.uint8)).save(tmp_path / "mask.tga")
+    (tmp_path / "lights.json").write_text(json.dumps({"directions": scene.light_directions.tolist()}))
+    stack = load_folder(tmp_path)
+    assert stack.images.shape == (6, 24, 20, 1) and stack.bit_depth == 8
+    assert np.array_equal(stack.mask, scene.mask)
+    assert np.allclose(stack.images[:, :, :, 0] * 255, scene.raw_images[:, :, :, 0])
+
+
+def test_generic_folder_csv_with_srgb(tmp_path):
+    scene = small_scene(8, channels=3)
+    for i, raw in enumerate(scene.raw_images):
+        cv2.imwrite(str(tmp_path / f"{i:02d}.png"), raw[:, :, ::-1])
+    np.savetxt(tmp_path / "lights.csv", scene.light_directions, delimiter=",")
+    linear = load_folder(tmp_path)
+    srgb = load_folder(tmp_path, srgb=True)
+    v = linear.images[linear.images > 0.2]
+    w = srgb.images[linear.images > 0.2]
+    assert np.all(w < v)  # the sRGB curve lifts mid-tones; undoing it lowers them
+
+
+def test_uw_listing_relative_paths(tmp_path):
+    scene = small_scene(8)
+    obj = tmp_path / "psmImages" / "ball"
+    obj.mkdir(parents=True)
+    names = []
+    for i, raw in enumerate(scene.raw_images):
+        Image.fromarray(raw).save(obj / f"ball.{i}.tga")
+        names.append(f"psmImages/ball/ball.{i}.tga")
+    Image.fromarray(np.where(scene.mask, 255, 0).astype(np.uint8)).convert("RGB").save(obj / "ball.mask.tga")
+    listing = tmp_path / "psmImages" / "ball.txt"
+    listing.write_text("6\n" + "\n".join(names) + "\npsmImages/ball/ball.mask.tga\n")
+    (tmp_path / "psmImages" / "lights.txt").write_text(
+        "6\n" + "\n".join(" ".join(f"{v:.6f}" for v in row) for row in scene.light_directions) + "\n")
+    stack = load_stack(listing)
+    assert stack.source["layout"] == "uw" and stack.num_lights == 6
+    assert np.array_equal(stack.mask, scene.mask)
+
+
+@pytest.mark.realdata
+def test_real_diligent_ball_16bit(data):
+    stack = load_stack(data / "DiLiGenT/pmsData/ballPNG")
+    assert stack.images.shape == (96, 512, 612, 3)
+    assert stack.bit_depth == 16
+    assert int(stack.mask.sum()) == 15791
+    assert stack.normals_gt.shape == (512, 612, 3)
+    # The light intensities were divided out: blue was 1.5-1.9x red before.
+    raw_ratio = stack.light_intensities[:, 2] / stack.light_intensities[:, 0]
+    assert raw_ratio.min() > 1.4
+
+
+EXPECTED_MASK = {"ballPNG": 15791, "catPNG": 45200, "pot1PNG": 57721, "bearPNG": 41512, "pot2PNG": 35278,
+                 "buddhaPNG": 44864, "gobletPNG": 26193, "readingPNG": 27654, "cowPNG": 26421, "harvestPNG": 57342}
+
+
+@pytest.mark.realdata
+@pytest.mark.parametrize("name", sorted(EXPECTED_MASK))
+def test_real_diligent_crops(data, name):
+    stack = load_stack(data / "DiLiGenT/pmsData_crop" / name)
+    assert stack.num_lights == 96 and stack.bit_depth == 8
+    assert int(stack.mask.sum()) == EXPECTED_MASK[name]
+
+
+@pytest.mark.realdata
+def test_real_uw_gray_and_lights_y_up(data):
+    listing = data / "UW_psmImages/psmImages/gray.txt"
+    stack = load_uw(listing)
+    assert stack.images.shape == (12, 340, 512, 3) and stack.bit_depth == 8
+    first = read_light_directions(data / "UW_psmImages/psmImages/lights.txt")
+    assert np.allclose(first[0], [0.403259, 0.480808, 0.778592], atol=1e-6)
+    # Light 1 comes from the upper right (+x, +y): the sphere is brightest up and right.
+    img = stack.grey()[0]
+    rows, cols = np.nonzero(stack.mask)
+    r0, c0 = rows.mean(), cols.mean()
+    peak = np.unravel_index(np.argmax(np.where(stack.mask, img, 0)), img.shape)
+    assert peak[0] < r0 and peak[1] > c0
+
+
+def test_bad_inputs_name_the_file(tmp_path):
+    scene = small_scene(16)
+    write_diligent(tmp_path, scene.raw_images, scene.light_directions, scene.light_intensities, scene.mask)
+    (tmp_path / "003.png").write_bytes(b"\x89PNG\r\n\x1a\n broken")
+    with pytest.raises(PhotostereoError, match="003.png: cannot decode"):
+        load_diligent(tmp_path)
+    with pytest.raises(PhotostereoError, match="nope: no such file"):
+        load_stack(tmp_path / "nope")
+
+
+def test_atomic_path_leaves_nothing_on_failure(tmp_path):
+    target = tmp_path / "x.npy"
+    with pytest.raises(RuntimeError):
+        with atomic_path(target) as tmp:
+            tmp.write_text("half")
+            raise RuntimeError("boom")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_atomic_directory_refuses_non_empty_without_force(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "keep.txt").write_text("mine")
+    with pytest.raises(PhotostereoError, match="not empty"):
+        with atomic_directory(out):
+            pass
+    with atomic_directory(out, force=True) as tmp:
+        (tmp / "new.txt").write_text("new")
+    assert sorted(p.name for p in out.iterdir()) == ["new.txt"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]

@@ -1,0 +1,94 @@
+"""Lambertian least squares: exactness, robustness, and the official DiLiGenT baseline."""
+
+import numpy as np
+import pytest
+from scipy.optimize import lsq_linear
+
+from photostereo import synthetic as sy
+from photostereo.errors import PhotostereoError
+from photostereo.estimate import estimate_normals, fit_lambertian, fit_lambertian_robust
+from photostereo.evaluate import evaluate_normals
+from photostereo.io import load_stack
+
+
+def lit_sphere_scene(**kw):
+    """A sphere cropped to normals within 40 deg of the view: every light sees every pixel."""
+    surf = sy.sphere((64, 64))
+    cut = np.degrees(np.arccos(np.clip(surf.normals[..., 2], -1, 1))) < 40
+    surf = sy.Surface(np.where(cut, surf.height, np.nan), np.where(cut[..., None], surf.normals, np.nan), cut)
+    return sy.render(surf, sy.grid_lights(), albedo=0.7, **kw)
+
+
+def test_exact_on_noise_free_renders_without_shadows():
+    stack = lit_sphere_scene().to_stack()
+    for model in ("lambertian", "lambertian-robust"):
+        est = estimate_normals(stack, model)
+        stats = evaluate_normals(est.normals, stack.normals_gt, stack.mask)
+        assert stats["mean"] < 0.01, model
+        assert np.allclose(est.albedo[stack.mask], 0.7, atol=1e-3)
+
+
+def test_conventions_bright_side_faces_the_light():
+    surf = sy.sphere((41, 41))
+    for light, (dr, dc) in (([1.0, 0, 1.0], (0, 1)), ([0, 1.0, 1.0], (-1, 0))):
+        scene = sy.render(surf, np.array([light]) / np.sqrt(2), albedo=1.0)
+        img = scene.raw_images[0, :, :, 0].astype(float)
+        r, c = np.unravel_index(np.argmax(img), img.shape)
+        # +x light: brightest right of centre; +y light: brightest above centre (smaller row).
+        assert (np.sign(r - 20), np.sign(c - 20)) == (dr, dc)
+
+
+def test_robust_rejects_shadows_where_plain_is_biased():
+    stack = sy.render(sy.sphere((64, 64)), sy.grid_lights(), albedo=0.7, shadows="cast").to_stack()
+    plain = evaluate_normals(estimate_normals(stack, "lambertian").normals, stack.normals_gt, stack.mask)
+    robust = evaluate_normals(estimate_normals(stack, "lambertian-robust").normals, stack.normals_gt, stack.mask)
+    assert plain["mean"] > 0.5
+    assert robust["mean"] < 0.05
+
+
+def test_weighted_fit_agrees_with_reference_per_pixel():
+    rng = np.random.default_rng(3)
+    lights = sy.cone_lights(20, 50, seed=1)
+    obs = rng.uniform(0, 1, (20, 30))
+    valid = rng.uniform(size=(20, 30)) > 0.3
+    fit = fit_lambertian(obs, lights, valid)
+    for p in range(30):
+        use = valid[:, p]
+        ref = lsq_linear(lights[use], obs[use, p]).x
+        assert np.allclose(fit.normals[p] * fit.albedo[p], ref, atol=1e-8)
+
+
+def test_cardinality_and_invalid_pixels():
+    lights = sy.ring_lights(5, 30)
+    obs = np.ones((5, 4))
+    valid = np.ones((5, 4), bool)
+    valid[:3, 1] = False  # two observations left: underdetermined
+    fit = fit_lambertian_robust(obs, lights, valid)
+    assert fit.normals.shape == (4, 3) and fit.albedo.shape == (4,)
+    assert list(fit.valid) == [True, False, True, True]
+    assert np.isnan(fit.normals[1]).all()
+    with pytest.raises(PhotostereoError, match="lights: dimension 0"):
+        fit_lambertian(obs, lights[:4])
+    with pytest.raises(PhotostereoError, match="rank-deficient"):
+        fit_lambertian(obs, np.repeat(lights[:1], 5, axis=0))
+
+
+@pytest.mark.realdata
+def test_official_baseline_16bit_ball(data):
+    stack = load_stack(data / "DiLiGenT/pmsData/ballPNG")
+    est = estimate_normals(stack, "lambertian")
+    assert evaluate_normals(est.normals, stack.normals_gt, stack.mask)["mean"] == pytest.approx(4.10, abs=0.01)
+
+
+CROPS = {"ballPNG": 4.41, "catPNG": 8.76, "pot1PNG": 9.83, "bearPNG": 8.53, "pot2PNG": 15.86,
+         "buddhaPNG": 14.90, "gobletPNG": 18.56, "readingPNG": 20.55, "cowPNG": 26.67, "harvestPNG": 31.61}
+
+
+@pytest.mark.realdata
+def test_official_baseline_on_the_ten_crops(data):
+    means = {}
+    for name, expected in CROPS.items():
+        stack = load_stack(data / "DiLiGenT/pmsData_crop" / name)
+        means[name] = evaluate_normals(estimate_normals(stack, "lambertian").normals, stack.normals_gt, stack.mask)["mean"]
+        assert means[name] == pytest.approx(expected, abs=0.02), name
+    assert np.mean(list(means.values())) == pytest.approx(15.97, abs=0.02)
