@@ -1,0 +1,120 @@
+"""The whole calibration on arrays: chrome sphere to directions, matte sphere to intensities."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from photostereo.conventions import check_array
+from photostereo.errors import PhotostereoError
+
+from .chrome import ChromeCalibration, HighlightOptions, chrome_directions
+from .matte import MatteFit, fit_matte
+from .sphere import Sphere, find_sphere, sphere_normals
+
+DARK_LEVEL = 1.0 / 255.0
+"""Matte observations at or below this fraction of full scale are left out (shadow, noise)."""
+
+MATTE_RADIUS_FRACTION = 0.9
+"""The matte fit uses the sphere's inner 90% of radius: normals near the rim are
+too sensitive to the circle, and rim pixels are part background."""
+
+
+@dataclass
+class Calibration:
+    """Lights from a chrome sphere and, optionally, a matte sphere.
+
+    Attributes
+    ----------
+    directions : (K, 3) float64
+        Unit light directions, camera frame (refined on the matte sphere when asked).
+    intensities : (K, C) float64 or None
+        Relative per-channel intensities (mean 1); None without a matte sphere.
+    chrome : ChromeCalibration
+    matte_sphere : Sphere or None
+    matte : MatteFit or None
+    """
+
+    directions: np.ndarray
+    intensities: np.ndarray | None
+    chrome: ChromeCalibration
+    matte_sphere: Sphere | None = None
+    matte: MatteFit | None = None
+
+
+def locate_sphere(images: np.ndarray, mask: np.ndarray | None) -> Sphere:
+    """A sphere's circle from its mask, or else from the maximum of its images.
+
+    Parameters
+    ----------
+    images : (K, H, W, C) float
+    mask : (H, W) bool or None
+    """
+    return find_sphere(images.max(axis=(0, 3)), mask)
+
+
+def calibrate(
+    chrome_images: np.ndarray,
+    chrome_saturated: np.ndarray,
+    chrome_mask: np.ndarray | None = None,
+    matte_images: np.ndarray | None = None,
+    matte_saturated: np.ndarray | None = None,
+    matte_mask: np.ndarray | None = None,
+    options: HighlightOptions = HighlightOptions(),
+    refine_directions: bool = False,
+    chrome_names: list[str] | None = None,
+    matte_names: list[str] | None = None,
+) -> Calibration:
+    """Calibrate K lights.
+
+    Parameters
+    ----------
+    chrome_images : (K, H, W, C) float
+        The chrome sphere under each light, fraction of full scale.
+    chrome_saturated : (K, H, W) bool
+    chrome_mask : (H, W) bool, optional
+        The chrome sphere's mask; the sphere is found in the images without it.
+    matte_images : (K, H2, W2, C2) float, optional
+        A matte sphere under the same lights, linear, fraction of full scale.
+    matte_saturated : (K, H2, W2) bool, optional
+        Required with ``matte_images``.
+    matte_mask : (H2, W2) bool, optional
+    options : HighlightOptions
+    refine_directions : bool
+        Refine the directions on the matte sphere as well.
+    chrome_names, matte_names : list of str, optional
+        Image names for error messages.
+
+    Returns
+    -------
+    calibration : Calibration
+    """
+    dims: dict = {}
+    chrome_images = check_array("chrome images", chrome_images, ("K", "H", "W", None), dtype_kind="f", dims=dims)
+    check_array("chrome saturated", chrome_saturated, ("K", "H", "W"), dtype_kind="b", dims=dims)
+    if refine_directions and matte_images is None:
+        raise PhotostereoError("refine_directions: needs a matte sphere")
+    if matte_images is not None:
+        if len(matte_images) != dims["K"]:
+            raise PhotostereoError(
+                f"matte images: {len(matte_images)} images, the chrome sphere has {dims['K']}; "
+                "both must be taken under the same lights"
+            )
+        if matte_saturated is None:
+            raise PhotostereoError("matte saturated: required with matte images")
+        check_array("matte images", matte_images, (dims["K"], None, None, None), dtype_kind="f")
+        check_array("matte saturated", matte_saturated, matte_images.shape[:3], dtype_kind="b")
+    sphere = locate_sphere(chrome_images, chrome_mask)
+    chrome = chrome_directions(chrome_images, chrome_saturated, sphere, options, chrome_names)
+    if matte_images is None:
+        return Calibration(directions=chrome.directions, intensities=None, chrome=chrome)
+    matte_sphere = locate_sphere(matte_images, matte_mask)
+    normals = sphere_normals(matte_sphere, matte_images.shape[1:3], MATTE_RADIUS_FRACTION)
+    if matte_mask is not None:
+        normals[~matte_mask] = np.nan
+    dark = (matte_images <= DARK_LEVEL).all(axis=3)
+    fit = fit_matte(matte_images, ~(matte_saturated | dark), normals, chrome.directions,
+                    refine_directions=refine_directions, names=matte_names)
+    return Calibration(directions=fit.directions, intensities=fit.intensities, chrome=chrome,
+                       matte_sphere=matte_sphere, matte=fit)

@@ -1,0 +1,261 @@
+"""Light directions from the highlights on a mirror (chrome) sphere.
+
+Under the orthographic view ``v = (0, 0, 1)`` a mirror sphere at normal ``n``
+reflects the direction ``l = 2 (n . v) n - v``. In each image the brightest blob
+on the sphere is found, and the light direction is the intensity-weighted mean
+of the reflected directions of its pixels, normalised. Because a unit of image
+area on an orthographic mirror sphere reflects the same solid angle everywhere
+(``4 / r^2`` steradians per square pixel), that mean is the centroid of the
+light's own radiance on the sky, so it is free of the radial squeeze of a
+highlight's image near the rim that biases an image-plane centroid.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from photostereo.conventions import VIEW, check_array
+from photostereo.errors import PhotostereoError
+
+from .sphere import Sphere, sphere_normals
+
+
+@dataclass(frozen=True)
+class HighlightOptions:
+    """Thresholds of highlight detection.
+
+    Attributes
+    ----------
+    min_contrast : float
+        The brightest sphere pixel must exceed the sphere's median by this
+        fraction of full scale.
+    level : float
+        The blob is the pixels above ``median + level * (peak - median)``.
+    min_second_area : int
+        Another blob above the level at least this large (and at least a tenth
+        of the main blob) counts as a second highlight.
+    max_saturated_fraction : float
+        More saturated blob pixels than this fraction of the sphere's area is
+        an error (an over-exposed or very large source: the centre is unsure).
+    rim_margin : float
+        A blob pixel within ``max(1.5 px, rim_margin * radius)`` of the rim is
+        an error (a light behind the sphere, or a reflection of the backdrop).
+    """
+
+    min_contrast: float = 0.1
+    level: float = 0.5
+    min_second_area: int = 3
+    max_saturated_fraction: float = 0.01
+    rim_margin: float = 0.02
+
+
+@dataclass(frozen=True)
+class Highlight:
+    """One image's highlight and the light direction it gives.
+
+    Attributes
+    ----------
+    direction : (3,) float64
+        Unit vector toward the light, camera frame.
+    position : (2,) float64
+        Intensity-weighted ``(row, col)`` centroid of the blob.
+    area : int
+        Blob pixels.
+    saturated : int
+        Saturated blob pixels.
+    peak : float
+        Brightest value of the blob, fraction of full scale.
+    contrast : float
+        Peak minus the sphere's median, fraction of full scale.
+    spread_deg : float
+        Weighted RMS angle between the blob pixels' reflected directions and
+        ``direction``: the light's apparent angular radius, roughly.
+    """
+
+    direction: np.ndarray
+    position: np.ndarray
+    area: int
+    saturated: int
+    peak: float
+    contrast: float
+    spread_deg: float
+
+    def as_dict(self) -> dict:
+        return {
+            "direction": [float(v) for v in self.direction],
+            "highlight_row": float(self.position[0]), "highlight_col": float(self.position[1]),
+            "blob_area": int(self.area), "saturated_pixels": int(self.saturated),
+            "peak": float(self.peak), "contrast": float(self.contrast),
+            "spread_deg": float(self.spread_deg),
+        }
+
+
+@dataclass
+class ChromeCalibration:
+    """Light directions from a chrome sphere.
+
+    Attributes
+    ----------
+    directions : (K, 3) float64
+    highlights : list of Highlight
+        One per image.
+    sphere : Sphere
+    info : dict
+        The options used.
+    """
+
+    directions: np.ndarray
+    highlights: list
+    sphere: Sphere
+    info: dict = field(default_factory=dict)
+
+
+def mirror_directions(normals: np.ndarray) -> np.ndarray:
+    """Directions a mirror reflects toward the orthographic camera.
+
+    Parameters
+    ----------
+    normals : (..., 3) float
+        Unit normals.
+
+    Returns
+    -------
+    directions : (..., 3) float64
+        ``2 (n . v) n - v`` with ``v = (0, 0, 1)``.
+    """
+    n = np.asarray(normals, dtype=np.float64)
+    return 2.0 * n[..., 2:3] * n - VIEW
+
+
+def _components(binary: np.ndarray):
+    import cv2
+
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(binary.astype(np.uint8), connectivity=8)
+    return count, labels, stats[:, cv2.CC_STAT_AREA]
+
+
+def find_highlight(
+    image: np.ndarray,
+    saturated: np.ndarray,
+    sphere: Sphere,
+    options: HighlightOptions = HighlightOptions(),
+    name: str = "image",
+) -> Highlight:
+    """The highlight of one image of a chrome sphere and its light direction.
+
+    Parameters
+    ----------
+    image : (H, W) float
+        Brightness (the maximum over channels), fraction of full scale.
+    saturated : (H, W) bool
+        Pixels at the sensor's maximum.
+    sphere : Sphere
+    options : HighlightOptions
+    name : str
+        The image's name in error messages.
+
+    Returns
+    -------
+    highlight : Highlight
+
+    Raises
+    ------
+    PhotostereoError
+        No highlight, two highlights, a highlight touching the rim, saturated
+        over a large area, or pointing behind the sphere.
+    """
+    dims: dict = {}
+    img = check_array("image", image, ("H", "W"), dtype_kind="f", finite=True, dims=dims)
+    check_array("saturated", saturated, ("H", "W"), dtype_kind="b", dims=dims)
+    normals = sphere_normals(sphere, img.shape)
+    disk = ~np.isnan(normals[..., 0])
+    if disk.sum() < 10:
+        raise PhotostereoError(f"{name}: the sphere has almost no pixels inside the image")
+    values = img[disk]
+    background = float(np.median(values))
+    peak = float(values.max())
+    contrast = peak - background
+    if contrast < options.min_contrast:
+        raise PhotostereoError(
+            f"{name}: no highlight on the sphere (brightest pixel only {contrast:.3f} of full "
+            f"scale above the sphere's median; at least {options.min_contrast} needed)"
+        )
+    threshold = background + options.level * contrast
+    count, labels, areas = _components((img >= threshold) & disk)
+    peak_label = labels[np.unravel_index(np.argmax(np.where(disk, img, -np.inf)), img.shape)]
+    blob = labels == peak_label
+    area = int(areas[peak_label])
+    others = [a for lab, a in enumerate(areas) if lab not in (0, peak_label)
+              and a >= max(options.min_second_area, 0.1 * area)]
+    if others:
+        raise PhotostereoError(
+            f"{name}: {len(others) + 1} highlights on the sphere (blobs of {area} and "
+            f"{max(others)} px); one light per image is needed"
+        )
+    rows, cols = np.nonzero(blob)
+    dist = np.hypot(rows - sphere.centre[0], cols - sphere.centre[1])
+    margin = max(1.5, options.rim_margin * sphere.radius)
+    if dist.max() > sphere.radius - margin:
+        raise PhotostereoError(
+            f"{name}: the highlight touches the sphere's rim (at row {rows[np.argmax(dist)]}, "
+            f"col {cols[np.argmax(dist)]}); the light is behind the sphere or it is a reflection "
+            f"of the background"
+        )
+    num_saturated = int(saturated[blob].sum())
+    if num_saturated > options.max_saturated_fraction * disk.sum():
+        raise PhotostereoError(
+            f"{name}: the highlight is saturated over {num_saturated} px "
+            f"({100 * num_saturated / disk.sum():.1f}% of the sphere, at most "
+            f"{100 * options.max_saturated_fraction:.1f}%); lower the exposure"
+        )
+    weights = img[blob] - threshold
+    weights = weights / weights.sum()
+    reflected = mirror_directions(normals[blob])
+    direction = weights @ reflected
+    direction /= np.linalg.norm(direction)
+    if direction[2] <= 0:
+        raise PhotostereoError(f"{name}: the highlight gives a light behind the sphere (z <= 0)")
+    position = np.array([weights @ rows, weights @ cols], dtype=np.float64)
+    cosines = np.clip(reflected @ direction, -1.0, 1.0)
+    spread = float(np.degrees(np.sqrt(weights @ np.arccos(cosines) ** 2)))
+    return Highlight(direction=direction, position=position, area=area, saturated=num_saturated,
+                     peak=peak, contrast=contrast, spread_deg=spread)
+
+
+def chrome_directions(
+    images: np.ndarray,
+    saturated: np.ndarray,
+    sphere: Sphere,
+    options: HighlightOptions = HighlightOptions(),
+    names: list[str] | None = None,
+) -> ChromeCalibration:
+    """Light directions from K images of a chrome sphere.
+
+    Parameters
+    ----------
+    images : (K, H, W, C) float
+        Fraction of full scale; C is 1 or 3 (the maximum over channels is used,
+        so that a coloured light is as clear as a white one).
+    saturated : (K, H, W) bool
+    sphere : Sphere
+    options : HighlightOptions
+    names : list of str, optional
+        Image names for error messages.
+
+    Returns
+    -------
+    calibration : ChromeCalibration
+    """
+    dims: dict = {}
+    imgs = check_array("images", images, ("K", "H", "W", None), dtype_kind="f", dims=dims)
+    check_array("saturated", saturated, ("K", "H", "W"), dtype_kind="b", dims=dims)
+    names = names or [f"image {k + 1}" for k in range(dims["K"])]
+    highlights = [
+        find_highlight(imgs[k].max(axis=-1), saturated[k], sphere, options, names[k])
+        for k in range(dims["K"])
+    ]
+    directions = np.stack([h.direction for h in highlights])
+    return ChromeCalibration(directions=directions, highlights=highlights, sphere=sphere,
+                             info={"options": options.__dict__.copy()})

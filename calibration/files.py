@@ -1,0 +1,260 @@
+"""The file side of calibration: reading sphere image sets, writing OUTDIR, drawing the overlay.
+
+Everything that touches files or draws lives here; the compute modules
+(:mod:`.sphere`, :mod:`.chrome`, :mod:`.matte`, :mod:`.calibrate`) take arrays.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from photostereo.errors import PhotostereoError
+from photostereo.io import (
+    IMAGE_SUFFIXES, MASK_FILE_NAMES, atomic_directory, full_scale, read_images, read_mask,
+    write_image, write_json,
+)
+
+from .calibrate import Calibration
+from .sphere import Sphere
+
+FORMAT_VERSION = 1
+
+
+@dataclass
+class SphereImages:
+    """A calibration sphere's images as read from disk.
+
+    Attributes
+    ----------
+    images : (K, H, W, C) float32
+        Raw values over full scale (255, 65535, or 1 for float files).
+    saturated : (K, H, W) bool
+        Any channel at full scale.
+    mask : (H, W) bool or None
+    names : list of str
+        The image paths.
+    source : str
+        The folder or listing given.
+    mask_path : str or None
+    dtype : str
+        The files' pixel type.
+    """
+
+    images: np.ndarray
+    saturated: np.ndarray
+    mask: np.ndarray | None
+    names: list
+    source: str
+    mask_path: str | None
+    dtype: str
+
+
+def _read_listing(listing: Path) -> tuple[list[Path], Path | None]:
+    """A UW listing: the count, the image paths, then optionally the mask path.
+
+    Paths are relative to the folder above the listing's folder.
+    """
+    lines = [ln.strip() for ln in listing.read_text().splitlines() if ln.strip()]
+    try:
+        count = int(lines[0])
+    except (ValueError, IndexError):
+        raise PhotostereoError(f"{listing}: first line must be the image count") from None
+    if len(lines) < count + 1:
+        raise PhotostereoError(f"{listing}: lists {len(lines) - 1} paths, the count line says {count}")
+    base = listing.parent.parent
+    paths = [base / p for p in lines[1 : 1 + count]]
+    mask = base / lines[1 + count] if len(lines) > count + 1 else None
+    return paths, mask
+
+
+def list_images(path) -> tuple[list[Path], Path | None]:
+    """The image paths and mask path of a folder or a UW listing.
+
+    A folder's images are those in ``filenames.txt`` order when it exists, else
+    every image file sorted by name except masks; its mask is the first of
+    ``mask.png``, ``mask.tif``, ... present.
+
+    Parameters
+    ----------
+    path : str or Path
+
+    Returns
+    -------
+    paths : list of Path
+    mask : Path or None
+    """
+    path = Path(path)
+    if not path.exists():
+        raise PhotostereoError(f"{path}: no such file or folder")
+    if path.is_file():
+        if path.suffix.lower() != ".txt":
+            raise PhotostereoError(f"{path}: expected a folder of images or a UW listing (.txt)")
+        paths, mask = _read_listing(path)
+    else:
+        mask = next((path / n for n in MASK_FILE_NAMES if (path / n).exists()), None)
+        listing = path / "filenames.txt"
+        if listing.exists():
+            paths = [path / ln.strip() for ln in listing.read_text().splitlines() if ln.strip()]
+        else:
+            paths = sorted(p for p in path.iterdir()
+                           if p.suffix.lower() in IMAGE_SUFFIXES and p != mask
+                           and not p.stem.lower().startswith(("mask", "normal")))
+    if not paths:
+        raise PhotostereoError(f"{path}: no images found")
+    return paths, mask
+
+
+def read_sphere_images(path) -> SphereImages:
+    """Read a calibration sphere's images (and mask) from a folder or UW listing."""
+    paths, mask_path = list_images(path)
+    raw = read_images(paths)
+    first = raw[0]
+    for p, img in zip(paths, raw):
+        if img.shape != first.shape:
+            raise PhotostereoError(f"{p}: shape {img.shape} differs from {paths[0]} ({first.shape})")
+        if img.dtype != first.dtype:
+            raise PhotostereoError(f"{p}: pixel type {img.dtype} differs from {paths[0]} ({first.dtype})")
+    stacked = np.stack(raw)
+    scale = full_scale(first.dtype)
+    saturated = (stacked >= scale).any(axis=3)
+    images = stacked.astype(np.float32) / np.float32(scale)
+    mask = read_mask(mask_path, first.shape[:2]) if mask_path is not None else None
+    return SphereImages(images=images, saturated=saturated, mask=mask, names=[str(p) for p in paths],
+                        source=str(path), mask_path=str(mask_path) if mask_path else None,
+                        dtype=str(first.dtype))
+
+
+# ------------------------------------------------------------------------ report
+
+
+def calibration_report(cal: Calibration, chrome: SphereImages, matte: SphereImages | None) -> dict:
+    """The content of ``calibration.json``."""
+    lights = []
+    for k, hl in enumerate(cal.chrome.highlights):
+        entry = {"index": k + 1, "image": chrome.names[k], **hl.as_dict()}
+        entry["chrome_direction"] = entry.pop("direction")
+        entry["direction"] = [float(v) for v in cal.directions[k]]
+        entry["residual_deg"] = entry.pop("spread_deg")
+        if cal.matte is not None:
+            entry["intensity"] = [float(v) for v in cal.intensities[k]]
+            entry["matte_image"] = matte.names[k]
+            entry["matte_residual"] = float(cal.matte.residual[k])
+            entry["matte_pixels"] = int(cal.matte.num_pixels[k])
+            if "direction_change_deg" in cal.matte.info:
+                entry["matte_direction_change_deg"] = cal.matte.info["direction_change_deg"][k]
+        lights.append(entry)
+    report = {
+        "format_version": FORMAT_VERSION,
+        "frame": "camera: x right, y up, z toward the camera; orthographic view (0, 0, 1); "
+                 "directions point from the surface toward the light",
+        "fields": {
+            "direction": "the light direction written to light_directions.txt",
+            "chrome_direction": "the direction from the chrome highlight alone",
+            "highlight_row/col": "intensity-weighted centroid of the highlight, pixels (row 0 at the top)",
+            "blob_area": "highlight pixels above the blob level",
+            "residual_deg": "weighted RMS angle of the highlight pixels' reflected directions "
+                            "about the light direction (the light's apparent size)",
+            "matte_residual": "RMS residual of the matte fit over its mean brightness",
+        },
+        "num_lights": int(len(cal.directions)),
+        "chrome": {"source": chrome.source, "mask": chrome.mask_path, "dtype": chrome.dtype,
+                   "sphere": cal.chrome.sphere.as_dict(), "options": cal.chrome.info.get("options")},
+        "matte": None,
+        "lights": lights,
+    }
+    if cal.matte is not None:
+        report["matte"] = {"source": matte.source, "mask": matte.mask_path, "dtype": matte.dtype,
+                           "sphere": cal.matte_sphere.as_dict(), **cal.matte.info}
+    return report
+
+
+# ----------------------------------------------------------------------- drawing
+
+
+def draw_overlay(maximum: np.ndarray, sphere: Sphere, positions: np.ndarray | None = None) -> np.ndarray:
+    """The fitted circle and numbered highlights over the images' maximum.
+
+    The maximum is shown with a 1/2.2 display gamma so that a dark chrome
+    sphere stays visible; small images are enlarged by a whole factor.
+
+    Parameters
+    ----------
+    maximum : (H, W, C) float
+        Fraction of full scale, C = 1 or 3.
+    sphere : Sphere
+    positions : (K, 2) float, optional
+        Highlight ``(row, col)`` positions, numbered 1..K.
+
+    Returns
+    -------
+    overlay : (H * s, W * s, 3) uint8
+        RGB.
+    """
+    import cv2
+
+    h, w = maximum.shape[:2]
+    factor = int(min(8, max(1, np.ceil(640 / max(h, w)))))
+    display = np.clip(np.asarray(maximum, dtype=np.float64), 0, 1) ** (1 / 2.2)
+    if display.shape[2] == 1:
+        display = np.repeat(display, 3, axis=2)
+    img = np.round(display * 255).astype(np.uint8)
+    img = np.ascontiguousarray(np.repeat(np.repeat(img, factor, axis=0), factor, axis=1))
+    shift = 4
+    one = 1 << shift
+
+    def point(row, col):
+        # Pixel centre (row, col) in the enlarged image, fixed point.
+        return (int(round((col * factor + (factor - 1) / 2) * one)),
+                int(round((row * factor + (factor - 1) / 2) * one)))
+
+    thick = max(1, factor // 2)
+    cv2.circle(img, point(*sphere.centre), int(round(sphere.radius * factor * one)), (0, 255, 0), thick,
+               cv2.LINE_AA, shift)
+    cv2.drawMarker(img, tuple(v >> shift for v in point(*sphere.centre)), (0, 255, 0), cv2.MARKER_CROSS,
+                   6 * factor, thick)
+    if positions is not None:
+        scale = 0.35 + 0.1 * factor
+        for k, (row, col) in enumerate(np.asarray(positions, dtype=np.float64)):
+            cv2.circle(img, point(row, col), 3 * factor * one, (255, 40, 40), thick, cv2.LINE_AA, shift)
+            x, y = (v >> shift for v in point(row, col))
+            org = (x + 4 * factor, y - 4 * factor)
+            cv2.putText(img, str(k + 1), org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), thick + 2, cv2.LINE_AA)
+            cv2.putText(img, str(k + 1), org, cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 80), thick, cv2.LINE_AA)
+    return img
+
+
+# ----------------------------------------------------------------------- writing
+
+
+def write_calibration(outdir, cal: Calibration, chrome: SphereImages, matte: SphereImages | None = None,
+                      force: bool = False) -> list[str]:
+    """Write a calibration folder atomically.
+
+    ``light_directions.txt`` (one ``x y z`` a row), ``light_intensities.txt``
+    (with a matte sphere: one ``r g b`` or ``v`` a row), ``calibration.json``,
+    ``calibration.png`` (chrome circle and highlights) and, with a matte
+    sphere, ``calibration_matte.png``.
+
+    Returns
+    -------
+    files : list of str
+        The names written.
+    """
+    files = []
+    with atomic_directory(outdir, force=force) as tmp:
+        np.savetxt(tmp / "light_directions.txt", cal.directions, fmt="%.8f")
+        files.append("light_directions.txt")
+        if cal.intensities is not None:
+            np.savetxt(tmp / "light_intensities.txt", cal.intensities, fmt="%.8f")
+            files.append("light_intensities.txt")
+        write_json(tmp / "calibration.json", calibration_report(cal, chrome, matte))
+        positions = np.array([hl.position for hl in cal.chrome.highlights])
+        write_image(tmp / "calibration.png", draw_overlay(chrome.images.max(axis=0), cal.chrome.sphere, positions))
+        files += ["calibration.json", "calibration.png"]
+        if matte is not None and cal.matte_sphere is not None:
+            write_image(tmp / "calibration_matte.png", draw_overlay(matte.images.max(axis=0), cal.matte_sphere))
+            files.append("calibration_matte.png")
+    return files

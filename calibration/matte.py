@@ -1,0 +1,214 @@
+"""Relative light intensities (and optionally directions) from a matte sphere.
+
+A matte (Lambertian) sphere of uniform albedo rho under light k reads
+``I = E_kc rho_c max(0, n . l_k)``. With the sphere's normals known from its
+circle and the directions from the chrome sphere, ``s_kc = E_kc rho_c`` is a
+one-parameter least squares per light and channel over the pixels the light
+clearly lights. Outliers (a gloss highlight, dust, the stand) are trimmed.
+The sphere's colour cannot be told from the lights' colour, so the sphere is
+taken to be neutral grey and the intensities are scaled to a mean of 1.
+
+Optionally each direction is refined as well: ``b_k = E_k l_k`` solves
+``I = n . b_k`` over the lit pixels (the classic Lambertian-sphere calibration),
+and the direction is ``b_k / |b_k|``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from photostereo.conventions import check_array, normalize, to_grey
+from photostereo.errors import PhotostereoError
+
+
+@dataclass
+class MatteFit:
+    """Per-light intensities fitted on a matte sphere.
+
+    Attributes
+    ----------
+    intensities : (K, C) float64
+        Relative intensities, mean 1 over all lights and channels.
+    directions : (K, 3) float64
+        The directions used: the input ones, or refined ones.
+    residual : (K,) float64
+        RMS residual of the fit over its inliers, relative to their mean
+        brightness (all channels).
+    num_pixels : (K,) int64
+        Inlier pixels per light.
+    info : dict
+        Settings and the change of direction when refined (degrees).
+    """
+
+    intensities: np.ndarray
+    directions: np.ndarray
+    residual: np.ndarray
+    num_pixels: np.ndarray
+    info: dict = field(default_factory=dict)
+
+
+def _trimmed_scale(values: np.ndarray, shading: np.ndarray, rounds: int = 3):
+    """Least-squares s of values ~ s * shading with residuals over 3 robust sigmas trimmed.
+
+    Parameters
+    ----------
+    values : (P, C) float64
+    shading : (P,) float64
+
+    Returns
+    -------
+    scale : (C,) float64
+    inliers : (P,) bool
+    """
+    inliers = np.ones(len(shading), dtype=bool)
+    for _ in range(rounds):
+        d = shading[inliers]
+        scale = d @ values[inliers] / (d @ d)
+        resid = np.abs(values - shading[:, None] * scale).max(axis=1)
+        sigma = 1.4826 * np.median(resid[inliers])
+        new = resid <= max(3.0 * sigma, 1e-9)
+        if np.array_equal(new, inliers) or new.sum() < 10:
+            break
+        inliers = new
+    d = shading[inliers]
+    return d @ values[inliers] / (d @ d), inliers
+
+
+def _trimmed_vector(values: np.ndarray, normals: np.ndarray, rounds: int = 3):
+    """Least-squares b of values ~ normals @ b with residuals over 3 robust sigmas trimmed.
+
+    Parameters
+    ----------
+    values : (P,) float64
+    normals : (P, 3) float64
+
+    Returns
+    -------
+    b : (3,) float64
+    inliers : (P,) bool
+    """
+    inliers = np.ones(len(values), dtype=bool)
+    for _ in range(rounds):
+        b, *_ = np.linalg.lstsq(normals[inliers], values[inliers], rcond=None)
+        resid = np.abs(values - normals @ b)
+        sigma = 1.4826 * np.median(resid[inliers])
+        new = resid <= max(3.0 * sigma, 1e-9)
+        if np.array_equal(new, inliers) or new.sum() < 10:
+            break
+        inliers = new
+    b, *_ = np.linalg.lstsq(normals[inliers], values[inliers], rcond=None)
+    return b, inliers
+
+
+def refine_direction(
+    values: np.ndarray, normals: np.ndarray, usable: np.ndarray, direction: np.ndarray,
+    min_shading: float = 0.2, iterations: int = 5,
+) -> np.ndarray:
+    """One light's direction from a Lambertian sphere's grey values.
+
+    The lit set (``n . l >= min_shading``, where the clamp at zero is surely
+    inactive) depends on the direction, so fit and lit set are alternated.
+
+    Parameters
+    ----------
+    values : (P,) float
+        Grey values of the sphere's pixels.
+    normals : (P, 3) float
+    usable : (P,) bool
+        Neither saturated nor dark.
+    direction : (3,) float
+        Starting direction.
+
+    Returns
+    -------
+    direction : (3,) float64
+        Unit.
+    """
+    direction = np.asarray(direction, dtype=np.float64)
+    for _ in range(iterations):
+        lit = usable & (normals @ direction >= min_shading)
+        if lit.sum() < 10:
+            break
+        b, _ = _trimmed_vector(values[lit], normals[lit])
+        new = b / np.linalg.norm(b)
+        if np.allclose(new, direction, atol=1e-9):
+            break
+        direction = new
+    return direction
+
+
+def fit_matte(
+    images: np.ndarray,
+    usable: np.ndarray,
+    normals: np.ndarray,
+    directions: np.ndarray,
+    min_shading: float = 0.2,
+    refine_directions: bool = False,
+    names: list[str] | None = None,
+) -> MatteFit:
+    """Fit per-light, per-channel intensities on a matte sphere.
+
+    Parameters
+    ----------
+    images : (K, H, W, C) float
+        Linear values, fraction of full scale.
+    usable : (K, H, W) bool
+        Observations neither saturated nor dark.
+    normals : (H, W, 3) float
+        The sphere's normals; NaN off the sphere (and off the part to use).
+    directions : (K, 3) float
+        Unit light directions (from the chrome sphere).
+    min_shading : float
+        Only pixels with ``n . l`` at least this are used: far from the
+        shadow line, where ambient light and the clamp matter most.
+    refine_directions : bool
+        Refine each direction on the matte sphere too.
+    names : list of str, optional
+        Image names for error messages.
+
+    Returns
+    -------
+    fit : MatteFit
+    """
+    dims: dict = {}
+    imgs = check_array("images", images, ("K", "H", "W", "C"), dtype_kind="f", dims=dims)
+    check_array("usable", usable, ("K", "H", "W"), dtype_kind="b", dims=dims)
+    check_array("normals", normals, ("H", "W", 3), dtype_kind="f", dims=dims)
+    dirs = normalize(check_array("directions", directions, ("K", 3), finite=True, dims=dims).astype(np.float64))
+    k_count, channels = dims["K"], dims["C"]
+    names = names or [f"image {k + 1}" for k in range(k_count)]
+    on_sphere = ~np.isnan(normals[..., 0])
+    n = normals[on_sphere].astype(np.float64)
+    scales = np.empty((k_count, channels))
+    residual = np.empty(k_count)
+    counts = np.empty(k_count, dtype=np.int64)
+    turned = np.zeros(k_count)
+    for k in range(k_count):
+        values = imgs[k][on_sphere].astype(np.float64)
+        ok = usable[k][on_sphere]
+        if refine_directions:
+            new = refine_direction(to_grey(values, clip=False).astype(np.float64), n, ok, dirs[k], min_shading)
+            turned[k] = np.degrees(np.arccos(np.clip(new @ dirs[k], -1, 1)))
+            dirs[k] = new
+        shading = n @ dirs[k]
+        lit = ok & (shading >= min_shading)
+        if lit.sum() < 10:
+            raise PhotostereoError(
+                f"{names[k]}: only {int(lit.sum())} usable lit pixels on the matte sphere "
+                f"(saturated, dark, or the light is not where the chrome sphere puts it)"
+            )
+        scale, inliers = _trimmed_scale(values[lit], shading[lit])
+        if np.any(scale <= 0):
+            raise PhotostereoError(f"{names[k]}: the matte sphere is not lit by this light")
+        model = shading[lit][inliers, None] * scale
+        obs = values[lit][inliers]
+        residual[k] = np.sqrt(np.mean((obs - model) ** 2)) / max(float(obs.mean()), 1e-12)
+        scales[k] = scale
+        counts[k] = int(inliers.sum())
+    intensities = scales / scales.mean()
+    info = {"min_shading": min_shading, "refine_directions": refine_directions}
+    if refine_directions:
+        info["direction_change_deg"] = turned.tolist()
+    return MatteFit(intensities=intensities, directions=dirs, residual=residual, num_pixels=counts, info=info)

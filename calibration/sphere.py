@@ -1,0 +1,388 @@
+"""Finding a calibration sphere's image circle with sub-pixel accuracy.
+
+The sphere's outline is found roughly (the largest blob of a mask, or of an
+Otsu-thresholded image, with OpenCV's Hough transform as a fallback), then
+refined: along rays from the rough centre the 50% crossing between the levels
+just inside and just outside the rough rim is located with sub-pixel
+interpolation, and a circle is fitted to those crossings by geometric least
+squares with outliers (a stand, a highlight on the rim) trimmed.
+
+Coordinates are pixel ``(row, col)`` with pixel centres at integers.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from photostereo.conventions import check_array
+from photostereo.errors import PhotostereoError
+
+MIN_RADIUS = 8.0
+"""Smallest sphere radius in pixels that can give useful directions."""
+
+
+@dataclass(frozen=True)
+class Sphere:
+    """A sphere's image circle.
+
+    Attributes
+    ----------
+    centre : (2,) float64
+        ``(row, col)`` of the centre, sub-pixel.
+    radius : float
+        In pixels.
+    residual : float
+        RMS distance in pixels of the inlier edge points from the circle.
+    num_edge_points : int
+        Edge points used in the final fit.
+    num_outliers : int
+        Edge points trimmed as outliers.
+    method : str
+        How the circle was first found: ``"mask"``, ``"threshold"`` or ``"hough"``.
+    """
+
+    centre: np.ndarray
+    radius: float
+    residual: float
+    num_edge_points: int
+    num_outliers: int
+    method: str
+
+    def as_dict(self) -> dict:
+        return {
+            "centre_row": float(self.centre[0]), "centre_col": float(self.centre[1]),
+            "radius": float(self.radius), "fit_residual_px": float(self.residual),
+            "num_edge_points": int(self.num_edge_points), "num_outliers": int(self.num_outliers),
+            "method": self.method,
+        }
+
+
+# ------------------------------------------------------------------ circle fitting
+
+
+def fit_circle(points: np.ndarray) -> tuple[np.ndarray, float]:
+    """Geometric least-squares circle through 2-D points.
+
+    An algebraic (Kasa) fit starts Gauss-Newton iterations on the true
+    point-to-circle distances, which are unbiased for points spread around the
+    whole circle and for arcs alike.
+
+    Parameters
+    ----------
+    points : (N, 2) float
+        ``(row, col)`` points, N >= 3, not all on a line.
+
+    Returns
+    -------
+    centre : (2,) float64
+    radius : float
+    """
+    pts = check_array("points", points, (None, 2), dtype_kind="fiu", finite=True).astype(np.float64)
+    if pts.shape[0] < 3:
+        raise PhotostereoError(f"points: a circle needs at least 3 points, got {pts.shape[0]}")
+    mean = pts.mean(axis=0)
+    p = pts - mean
+    # Kasa: x^2 + y^2 = 2 a x + 2 b y + c, linear in (a, b, c).
+    design = np.column_stack([2 * p, np.ones(len(p))])
+    rhs = (p**2).sum(axis=1)
+    (a, b, c), *_ = np.linalg.lstsq(design, rhs, rcond=None)
+    centre = np.array([a, b])
+    radius = float(np.sqrt(max(c + a * a + b * b, 1e-12)))
+    for _ in range(50):
+        diff = p - centre
+        dist = np.maximum(np.linalg.norm(diff, axis=1), 1e-12)
+        resid = dist - radius
+        # d(dist - r)/d(centre) = -diff/dist, d/dr = -1
+        jac = np.column_stack([-diff / dist[:, None], -np.ones(len(p))])
+        step, *_ = np.linalg.lstsq(jac, -resid, rcond=None)
+        centre = centre + step[:2]
+        radius += float(step[2])
+        if np.abs(step).max() < 1e-10 * max(radius, 1.0):
+            break
+    if not np.all(np.isfinite(centre)) or not np.isfinite(radius) or radius <= 0:
+        raise PhotostereoError("points: no circle fits these points (collinear?)")
+    return centre + mean, abs(radius)
+
+
+def fit_circle_robust(
+    points: np.ndarray, min_inlier_fraction: float = 0.5
+) -> tuple[np.ndarray, float, float, np.ndarray]:
+    """Circle fit with outliers trimmed iteratively.
+
+    Points farther from the circle than ``max(0.5 px, 3 robust sigmas)`` are
+    dropped and the circle refitted until the inlier set stops changing.
+
+    Parameters
+    ----------
+    points : (N, 2) float
+    min_inlier_fraction : float
+        Fewer inliers than this fraction of N is an error (not a circle).
+
+    Returns
+    -------
+    centre : (2,) float64
+    radius : float
+    rms : float
+        RMS distance of the inliers from the circle, pixels.
+    inliers : (N,) bool
+    """
+    pts = check_array("points", points, (None, 2), dtype_kind="fiu", finite=True).astype(np.float64)
+    inliers = np.ones(len(pts), dtype=bool)
+    for _ in range(10):
+        if inliers.sum() < 3:
+            break
+        centre, radius = fit_circle(pts[inliers])
+        dist = np.abs(np.linalg.norm(pts - centre, axis=1) - radius)
+        sigma = 1.4826 * np.median(dist[inliers])
+        new = dist <= max(0.5, 3.0 * sigma)
+        if np.array_equal(new, inliers):
+            break
+        inliers = new
+    if inliers.sum() < max(3, min_inlier_fraction * len(pts)):
+        raise PhotostereoError(
+            f"sphere: only {int(inliers.sum())} of {len(pts)} edge points lie on one circle"
+        )
+    centre, radius = fit_circle(pts[inliers])
+    dist = np.linalg.norm(pts[inliers] - centre, axis=1) - radius
+    return centre, radius, float(np.sqrt(np.mean(dist**2))), inliers
+
+
+# ---------------------------------------------------------------- edge points
+
+
+def radial_edge_points(
+    image: np.ndarray,
+    centre: np.ndarray,
+    radius: float,
+    num_rays: int = 720,
+    band: float | None = None,
+    min_contrast: float = 0.05,
+) -> np.ndarray:
+    """Sub-pixel rim crossings along rays from a rough circle's centre.
+
+    Along each ray the image is sampled bilinearly over ``radius ± band``; the
+    inside level (median of the inner third) and outside level (median of the
+    outer third) give a local threshold halfway between them, and the crossing
+    of that threshold nearest the rough rim is interpolated linearly. A local
+    threshold keeps the crossing on the rim even where the sphere's brightness
+    varies around it.
+
+    Parameters
+    ----------
+    image : (H, W) float
+        A mask as 0/1 or an image; brighter inside the sphere than outside.
+    centre : (2,) float
+        Rough ``(row, col)`` centre.
+    radius : float
+        Rough radius, pixels.
+    num_rays : int
+    band : float, optional
+        Half-width of the search band, pixels; ``max(4, 0.06 radius)`` by default.
+    min_contrast : float
+        Rays whose inside level exceeds the outside level by less than this
+        fraction of the image's range are skipped.
+
+    Returns
+    -------
+    points : (N, 2) float64
+        ``(row, col)`` crossings; N <= num_rays.
+    """
+    from scipy.ndimage import map_coordinates
+
+    img = check_array("image", image, (None, None), dtype_kind="fiub").astype(np.float64)
+    band = max(4.0, 0.06 * radius) if band is None else float(band)
+    steps = np.arange(-band, band + 1e-9, 0.25)
+    angles = np.linspace(0.0, 2 * np.pi, num_rays, endpoint=False)
+    dirs = np.column_stack([np.sin(angles), np.cos(angles)])
+    radii = radius + steps
+    rows = centre[0] + dirs[:, :1] * radii[None, :]
+    cols = centre[1] + dirs[:, 1:] * radii[None, :]
+    profiles = map_coordinates(img, [rows.ravel(), cols.ravel()], order=1, cval=np.nan)
+    profiles = profiles.reshape(num_rays, len(steps))
+    span = float(np.nanmax(img) - np.nanmin(img)) or 1.0
+    third = len(steps) // 3
+    inside = np.median(profiles[:, :third], axis=1)
+    outside = np.median(profiles[:, -third:], axis=1)
+    level = 0.5 * (inside + outside)
+    above = profiles >= level[:, None]
+    falls = above[:, :-1] & ~above[:, 1:]
+    # Of several falls along a ray (texture), take the one nearest the rough rim.
+    nearness = np.where(falls, -np.abs(steps[:-1]), -np.inf)
+    first = np.argmax(nearness, axis=1)
+    rays = np.arange(num_rays)
+    good = (falls.any(axis=1) & (inside - outside >= min_contrast * span)
+            & ~np.isnan(profiles).any(axis=1))  # rays leaving the image are dropped
+    hi = profiles[rays, first]
+    lo = profiles[rays, first + 1]
+    frac = np.divide(hi - level, hi - lo, out=np.zeros(num_rays), where=hi != lo)
+    r = radii[first] + frac * (radii[1] - radii[0])
+    points = centre[None, :] + dirs * r[:, None]
+    return points[good].astype(np.float64).reshape(-1, 2)
+
+
+def _refine(image: np.ndarray, centre, radius, method: str) -> Sphere:
+    """Two rounds of radial edge points and a robust circle fit."""
+    for band in (None, max(2.0, 0.03 * radius)):
+        points = radial_edge_points(image, np.asarray(centre, float), radius, band=band)
+        if len(points) < 20:
+            raise PhotostereoError(
+                f"sphere: no clear rim found around the circle at row {centre[0]:.0f}, "
+                f"col {centre[1]:.0f}, radius {radius:.0f} px"
+            )
+        centre, radius, rms, inliers = fit_circle_robust(points)
+    if radius < MIN_RADIUS:
+        raise PhotostereoError(f"sphere: radius {radius:.1f} px is too small (at least {MIN_RADIUS:.0f} px)")
+    return Sphere(centre=np.asarray(centre), radius=float(radius), residual=rms,
+                  num_edge_points=int(inliers.sum()), num_outliers=int((~inliers).sum()),
+                  method=method)
+
+
+# ------------------------------------------------------------------ finding
+
+
+def _largest_component(binary: np.ndarray) -> np.ndarray | None:
+    """The largest 8-connected blob of a binary image with its holes filled."""
+    import cv2
+
+    contours, _ = cv2.findContours(binary.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not contours:
+        return None
+    biggest = max(contours, key=cv2.contourArea)
+    filled = np.zeros(binary.shape, dtype=np.uint8)
+    cv2.drawContours(filled, [biggest], -1, 1, thickness=cv2.FILLED)
+    return filled.astype(bool)
+
+
+def _rough_circle(blob: np.ndarray) -> tuple[np.ndarray, float]:
+    """Centroid and the radius of a disk of the same area."""
+    rows, cols = np.nonzero(blob)
+    return np.array([rows.mean(), cols.mean()]), float(np.sqrt(blob.sum() / np.pi))
+
+
+def _is_disk(blob: np.ndarray, centre, radius) -> bool:
+    """True when the blob covers most of its equal-area disk and little outside it."""
+    h, w = blob.shape
+    rr, cc = np.ogrid[:h, :w]
+    disk = (rr - centre[0]) ** 2 + (cc - centre[1]) ** 2 <= radius**2
+    overlap = (disk & blob).sum() / max(disk.sum(), 1)
+    return overlap > 0.9
+
+
+def sphere_from_mask(mask: np.ndarray) -> Sphere:
+    """The circle of a sphere's mask (its largest blob).
+
+    Parameters
+    ----------
+    mask : (H, W) bool
+
+    Returns
+    -------
+    sphere : Sphere
+    """
+    mask = check_array("mask", mask, (None, None), dtype_kind="b")
+    blob = _largest_component(mask)
+    if blob is None or blob.sum() < np.pi * MIN_RADIUS**2:
+        raise PhotostereoError("mask: no sphere in the mask (empty or too small)")
+    centre, radius = _rough_circle(blob)
+    return _refine(blob.astype(np.float64), centre, radius, "mask")
+
+
+def _otsu_threshold(values: np.ndarray) -> float:
+    """Otsu's threshold of float values (256 bins over their range)."""
+    lo, hi = float(values.min()), float(values.max())
+    hist, edges = np.histogram(values, bins=256, range=(lo, hi))
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    w0 = np.cumsum(hist)
+    w1 = w0[-1] - w0
+    m0 = np.cumsum(hist * centres)
+    mean0 = m0 / np.maximum(w0, 1)
+    mean1 = (m0[-1] - m0) / np.maximum(w1, 1)
+    between = w0 * w1 * (mean0 - mean1) ** 2
+    return float(centres[int(np.argmax(between[:-1]))])
+
+
+def _hough_circle(image: np.ndarray) -> tuple[np.ndarray, float] | None:
+    """The strongest circle of OpenCV's Hough transform, or None."""
+    import cv2
+
+    lo, hi = float(image.min()), float(image.max())
+    img8 = np.round((image - lo) / max(hi - lo, 1e-12) * 255).astype(np.uint8)
+    img8 = cv2.GaussianBlur(img8, (5, 5), 1.5)
+    h, w = image.shape
+    circles = cv2.HoughCircles(
+        img8, cv2.HOUGH_GRADIENT, dp=1, minDist=max(h, w), param1=60, param2=25,
+        minRadius=int(MIN_RADIUS), maxRadius=int(min(h, w) // 2),
+    )
+    if circles is None:
+        return None
+    col, row, radius = circles[0, 0]
+    return np.array([row, col], dtype=np.float64), float(radius)
+
+
+def find_sphere(image: np.ndarray, mask: np.ndarray | None = None) -> Sphere:
+    """Find a sphere's circle in a mask, or else in an image of it.
+
+    Parameters
+    ----------
+    image : (H, W) float
+        The sphere's images combined (their maximum, say), brighter than the
+        background around it.
+    mask : (H, W) bool, optional
+        When given, the circle comes from the mask alone.
+
+    Returns
+    -------
+    sphere : Sphere
+
+    Raises
+    ------
+    PhotostereoError
+        When no circular bright blob or Hough circle is found.
+    """
+    img = check_array("image", image, (None, None), dtype_kind="fiu", finite=True).astype(np.float64)
+    if mask is not None:
+        check_array("mask", mask, img.shape, dtype_kind="b")
+        return sphere_from_mask(mask)
+    if float(img.max() - img.min()) <= 0:
+        raise PhotostereoError("sphere: the image is uniform, no sphere in it")
+    blob = _largest_component(img > _otsu_threshold(img))
+    if blob is not None and blob.sum() >= np.pi * MIN_RADIUS**2:
+        centre, radius = _rough_circle(blob)
+        if _is_disk(blob, centre, radius):
+            try:
+                return _refine(img, centre, radius, "threshold")
+            except PhotostereoError:
+                pass  # fall through to the Hough transform
+    found = _hough_circle(img)
+    if found is None:
+        raise PhotostereoError("sphere: no sphere found in the images (give a mask)")
+    return _refine(img, found[0], found[1], "hough")
+
+
+def sphere_normals(sphere: Sphere, shape: tuple[int, int], max_radius_fraction: float = 1.0) -> np.ndarray:
+    """Camera-frame normals of a sphere at each pixel centre.
+
+    Parameters
+    ----------
+    sphere : Sphere
+    shape : (H, W)
+    max_radius_fraction : float
+        Pixels farther than this fraction of the radius from the centre are NaN.
+
+    Returns
+    -------
+    normals : (H, W, 3) float64
+        Unit normals (x right, y up, z toward the camera); NaN off the sphere.
+    """
+    h, w = shape
+    rr, cc = np.mgrid[:h, :w].astype(np.float64)
+    x = (cc - sphere.centre[1]) / sphere.radius
+    y = -(rr - sphere.centre[0]) / sphere.radius
+    rho2 = x * x + y * y
+    inside = rho2 <= max_radius_fraction**2
+    z = np.sqrt(np.clip(1.0 - rho2, 0.0, None))
+    normals = np.stack([x, y, z], axis=-1)
+    normals[~inside] = np.nan
+    return normals

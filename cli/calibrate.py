@@ -1,0 +1,75 @@
+"""``photostereo calibrate --chrome CHROME [--matte MATTE] -o OUTDIR``: light files from spheres."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "calibrate", help="light directions from a chrome sphere, intensities from a matte sphere",
+        description="Calibrate the lights from images of a mirror (chrome) sphere and, optionally, a "
+                    "matte sphere taken under the same lights. CHROME and MATTE are a folder of images "
+                    "(filenames.txt order when present, else sorted by name; mask.png optional) or a "
+                    "UW-style listing <object>.txt. OUTDIR gets light_directions.txt, "
+                    "light_intensities.txt (with --matte), calibration.json and calibration.png; use it "
+                    "as `photostereo reconstruct STACK --lights OUTDIR`.")
+    p.add_argument("--chrome", required=True, metavar="CHROME", help="the chrome sphere's images")
+    p.add_argument("--matte", metavar="MATTE", help="a matte sphere's images (for relative intensities)")
+    p.add_argument("--object", metavar="STACK",
+                   help="the object's stack, to check that it has as many images as the spheres")
+    p.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="output folder (created)")
+    p.add_argument("--refine-directions", action="store_true",
+                   help="refine the directions on the matte sphere too (Lambertian fit)")
+    p.add_argument("--min-contrast", type=float, default=0.1, metavar="F",
+                   help="least highlight peak above the sphere's median, fraction of full scale (default: %(default)s)")
+    p.add_argument("--max-saturated", type=float, default=0.01, metavar="F",
+                   help="most saturated highlight pixels, fraction of the sphere's area (default: %(default)s)")
+    p.add_argument("--force", action="store_true", help="replace a non-empty OUTDIR")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from photostereo.calibration import HighlightOptions, calibrate
+    from photostereo.calibration.files import list_images, read_sphere_images, write_calibration
+    from photostereo.cli.progress import Progress
+    from photostereo.errors import PhotostereoError
+
+    if not 0 < args.min_contrast < 1:
+        raise PhotostereoError(f"--min-contrast: must be between 0 and 1, got {args.min_contrast}")
+    if not 0 < args.max_saturated <= 1:
+        raise PhotostereoError(f"--max-saturated: must be in (0, 1], got {args.max_saturated}")
+    if args.refine_directions and not args.matte:
+        raise PhotostereoError("--refine-directions: needs --matte")
+    out = Path(args.output)
+    if out.is_dir() and any(out.iterdir()) and not args.force:
+        raise PhotostereoError(f"{out}: output folder is not empty (use --force to overwrite)")
+    progress = Progress(quiet=args.quiet)
+    with progress.stage("read", f"reading {args.chrome}"):
+        chrome = read_sphere_images(args.chrome)
+        matte = read_sphere_images(args.matte) if args.matte else None
+    count = len(chrome.names)
+    if matte is not None and len(matte.names) != count:
+        raise PhotostereoError(f"{args.matte}: {len(matte.names)} images, {args.chrome} has {count}")
+    if args.object:
+        object_count = len(list_images(args.object)[0])
+        if object_count != count:
+            raise PhotostereoError(f"{args.object}: {object_count} images, {args.chrome} has {count}")
+    options = HighlightOptions(min_contrast=args.min_contrast, max_saturated_fraction=args.max_saturated)
+    with progress.stage("calibrate", f"calibrating {count} lights"):
+        cal = calibrate(chrome.images, chrome.saturated, chrome.mask,
+                        matte.images if matte else None, matte.saturated if matte else None,
+                        matte.mask if matte else None, options=options,
+                        refine_directions=args.refine_directions, chrome_names=chrome.names,
+                        matte_names=matte.names if matte else None)
+    s = cal.chrome.sphere
+    progress.say(f"chrome sphere ({s.method}): centre row {s.centre[0]:.2f}, col {s.centre[1]:.2f}, "
+                 f"radius {s.radius:.2f} px, fit residual {s.residual:.3f} px")
+    for k, d in enumerate(cal.directions):
+        extra = f", intensity {cal.intensities[k].mean():.3f}" if cal.intensities is not None else ""
+        progress.say(f"  light {k + 1:2d}: ({d[0]: .4f}, {d[1]: .4f}, {d[2]: .4f}){extra}")
+    with progress.stage("write", f"writing {out}"):
+        files = write_calibration(out, cal, chrome, matte, force=args.force)
+    progress.say(f"wrote {', '.join(files)}")
+    return 0
