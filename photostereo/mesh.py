@@ -10,12 +10,15 @@ counter-clockwise seen from +z so that their normals face the camera.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import trimesh
 
 from photostereo.conventions import check_array
 from photostereo.errors import PhotostereoError
+
+if TYPE_CHECKING:
+    import trimesh  # imported where used: it takes about a second, and every CLI command loads this module
 
 MESH_FORMATS = {".ply": "ply", ".obj": "obj", ".stl": "stl", ".glb": "glb"}
 """File suffix to trimesh file type, for :func:`export_mesh` and :func:`load_mesh`."""
@@ -126,6 +129,8 @@ def height_to_mesh(
         if dims["C"] not in (1, 3):
             raise PhotostereoError(f"vertex_colors: expected 1 or 3 channels, got {dims['C']}")
 
+    import trimesh
+
     vertex_pixels, faces = grid_triangles(mask)
     if len(faces) == 0:
         raise PhotostereoError("height: no 2x2 block of valid pixels to triangulate")
@@ -171,6 +176,8 @@ def export_mesh(mesh: trimesh.Trimesh, path) -> Path:
     -------
     path : Path
     """
+    import trimesh
+
     from photostereo.io import atomic_path
 
     path = Path(path)
@@ -200,6 +207,8 @@ def load_mesh(path) -> trimesh.Trimesh:
     flattened into a single mesh; an STL, which stores three corners per
     triangle, has its coincident corners merged back into shared vertices.
     """
+    import trimesh
+
     path = Path(path)
     file_type = mesh_format(path)
     if not path.is_file():

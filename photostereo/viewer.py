@@ -1,0 +1,710 @@
+"""Looking at a reconstruction: an interactive pyvista window and off-screen screenshots.
+
+A :class:`Scene` is a mesh in the camera frame plus per-vertex maps to colour it
+by (albedo, height, roughness, residual, uncertainty, angular error) and,
+optionally, the photometric normals to shade it with. :func:`load_scene` builds
+one from what ``photostereo reconstruct`` writes (an OUTDIR), from a mesh file, or
+from a ``normals.npy`` alone (shown as a flat, normal-mapped plane).
+
+:class:`MeshViewer` draws a scene under one directional light that the user can
+move, with the camera looking down -z (orthographic, as the photometric-stereo
+camera). Off screen it renders headless through EGL or OSMesa; :func:`check_opengl`
+turns a missing OpenGL library into a :class:`PhotostereoError` that names the
+system package to install, instead of the crash VTK would give.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from photostereo.conventions import check_array, normalize
+from photostereo.errors import PhotostereoError
+from photostereo.mesh import MESH_FORMATS, height_to_mesh, load_mesh
+
+if TYPE_CHECKING:
+    import trimesh
+
+COLORINGS = ("albedo", "height", "roughness", "residual", "uncertainty", "error")
+"""The colourings, in the order of their keys 1..6."""
+
+MAP_FILES = {name: f"{name}.npy" for name in COLORINGS}
+"""The OUTDIR file of each colouring."""
+
+TITLES = {
+    "albedo": "albedo",
+    "height": "height (px)",
+    "roughness": "roughness",
+    "residual": "RMS residual",
+    "uncertainty": "normal uncertainty (deg)",
+    "error": "angular error (deg)",
+}
+COLORMAPS = {"height": "viridis", "roughness": "magma", "residual": "inferno",
+             "uncertainty": "cividis", "error": "turbo"}
+SHADINGS = ("normals", "mesh")
+"""Shade with the photometric normals, or with the normals of the mesh geometry."""
+
+LIGHT_STEP_DEG = 10.0
+AMBIENT = 0.12
+BACKGROUND = (0.16, 0.16, 0.18)
+
+HELP_TEXT = """keys
+1-6  colour: albedo height roughness
+     residual uncertainty error
+j/l  light azimuth   i/k  light elevation
+o    light from the camera
+drag the yellow ball to move the light
+n    shade: photometric / mesh normals
+r    reset camera    s  screenshot
+h    hide this help  q  quit"""
+
+GL_PACKAGES = "libegl1 libgl1-mesa-dri"
+"""Debian/Ubuntu packages that give VTK a headless (EGL, Mesa llvmpipe) OpenGL."""
+
+
+# ------------------------------------------------------------------------- scene
+
+
+@dataclass
+class Scene:
+    """A mesh in the camera frame and what to colour and shade it with.
+
+    Attributes
+    ----------
+    mesh : trimesh.Trimesh
+        V vertices, F faces, camera frame (x right, y up, z toward the camera).
+    maps : dict of str to ndarray
+        ``"albedo"``: (V, 3) float64 display colours in [0, 1]; every other
+        colouring of :data:`COLORINGS`: (V,) float64, NaN where unknown.
+    normals : (V, 3) float64 or None
+        Photometric normals for shading; rows of NaN fall back to the mesh's.
+    source : str
+        Where the scene came from, for the window title.
+    titles : dict of str to str
+        Colour-bar titles (with units) that differ from :data:`TITLES`.
+    """
+
+    mesh: trimesh.Trimesh
+    maps: dict = field(default_factory=dict)
+    normals: np.ndarray | None = None
+    source: str = ""
+    titles: dict = field(default_factory=dict)
+
+    @property
+    def colorings(self) -> list[str]:
+        """The colourings this scene can show, in :data:`COLORINGS` order."""
+        return [name for name in COLORINGS if name in self.maps]
+
+    def title(self, coloring: str) -> str:
+        return self.titles.get(coloring, TITLES[coloring])
+
+
+def display_colors(albedo: np.ndarray, percentile: float = 99.0) -> np.ndarray:
+    """Scale albedo for display: one factor for all channels, the percentile to 1.
+
+    Parameters
+    ----------
+    albedo : (N, C) float
+        C = 1 or 3; NaN allowed.
+    percentile : float
+
+    Returns
+    -------
+    colors : (N, 3) float64 in [0, 1], NaN replaced by 0.
+    """
+    albedo = np.asarray(albedo, dtype=np.float64)
+    if albedo.shape[1] == 1:
+        albedo = np.repeat(albedo, 3, axis=1)
+    finite = albedo[np.all(np.isfinite(albedo), axis=1)]
+    top = np.percentile(finite.max(axis=1), percentile) if len(finite) else 1.0
+    scale = 1.0 / top if top > 0 else 1.0
+    return np.clip(np.nan_to_num(albedo * scale, nan=0.0), 0.0, 1.0)
+
+
+def scene_from_maps(
+    height: np.ndarray | None = None,
+    normals: np.ndarray | None = None,
+    maps: dict | None = None,
+    source: str = "",
+    titles: dict | None = None,
+) -> Scene:
+    """Build a scene from per-pixel maps.
+
+    The mesh is the height map's (:func:`photostereo.mesh.height_to_mesh`); with
+    no height it is a flat plane over the finite normals, shaded by them, so that
+    relighting shows the normal map itself.
+
+    Parameters
+    ----------
+    height : (H, W) float, optional
+        NaN outside the surface.
+    normals : (H, W, 3) float, optional
+        Unit normals, NaN outside. One of ``height`` and ``normals`` is required.
+    maps : dict, optional
+        ``"albedo"``: (H, W, C) or (H, W) float; other :data:`COLORINGS`: (H, W)
+        or (H, W, 1) float.
+    source : str
+    titles : dict, optional
+
+    Returns
+    -------
+    scene : Scene
+    """
+    dims: dict = {}
+    maps = dict(maps or {})
+    if normals is not None:
+        normals = check_array("normals", normals, ("H", "W", 3), dtype_kind="f", dims=dims)
+    if height is not None:
+        height = check_array("height", height, ("H", "W"), dtype_kind="fiu", dims=dims)
+        mesh = height_to_mesh(height)
+    elif normals is not None:
+        flat = np.where(np.all(np.isfinite(normals), axis=2), 0.0, np.nan)
+        mesh = height_to_mesh(flat)
+    else:
+        raise PhotostereoError("scene: needs a height map or a normal map")
+    rows, cols = mesh.metadata["vertex_pixels"].T
+    vertex_maps = {}
+    for name, value in maps.items():
+        if name not in COLORINGS:
+            raise PhotostereoError(f"maps: unknown colouring {name!r}; choose from {', '.join(COLORINGS)}")
+        value = np.asarray(value)
+        if value.ndim == 2:
+            value = value[:, :, None]
+        value = check_array(name, value, ("H", "W", None), dtype_kind="fiu", dims=dims)
+        if name == "albedo":
+            if value.shape[2] not in (1, 3):
+                raise PhotostereoError(f"albedo: expected 1 or 3 channels, got {value.shape[2]}")
+            vertex_maps[name] = display_colors(value[rows, cols])
+        else:
+            if value.shape[2] != 1:
+                raise PhotostereoError(f"{name}: expected an (H, W) map, got shape {value.shape}")
+            vertex_maps[name] = value[rows, cols, 0].astype(np.float64)
+    if height is not None:
+        vertex_maps["height"] = mesh.vertices[:, 2].copy()
+    else:
+        vertex_maps.pop("height", None)
+    vertex_normals = None if normals is None else normalize(normals[rows, cols].astype(np.float64))
+    return Scene(mesh=mesh, maps=vertex_maps, normals=vertex_normals, source=source, titles=titles or {})
+
+
+def scene_from_mesh(mesh: trimesh.Trimesh, source: str = "") -> Scene:
+    """A scene of a mesh alone: coloured by its vertex colours (if any) or height z."""
+    maps = {"height": np.asarray(mesh.vertices[:, 2], dtype=np.float64)}
+    visual = mesh.visual
+    if getattr(visual, "kind", None) == "vertex":
+        rgba = np.asarray(visual.vertex_colors)
+        if len(rgba) == len(mesh.vertices):
+            maps["albedo"] = rgba[:, :3].astype(np.float64) / 255.0
+    return Scene(mesh=mesh, maps=maps, source=source)
+
+
+def _read_npy(path: Path) -> np.ndarray:
+    try:
+        return np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise PhotostereoError(f"{path}: cannot read array ({exc})") from None
+
+
+def _find_key(data, key):
+    """The first value of ``key`` anywhere in nested dicts and lists, or None."""
+    if isinstance(data, dict):
+        if key in data:
+            return data[key]
+        data = list(data.values())
+    if isinstance(data, list):
+        for item in data:
+            found = _find_key(item, key)
+            if found is not None:
+                return found
+    return None
+
+
+def _roughness_title(report_path: Path) -> str | None:
+    if not report_path.is_file():
+        return None
+    try:
+        report = json.loads(report_path.read_text())
+    except (OSError, ValueError):
+        return None
+    unit = _find_key(report, "roughness_unit")
+    return f"roughness ({unit})" if isinstance(unit, str) and unit else None
+
+
+def load_outdir(folder, flat: bool = False) -> Scene:
+    """Load what ``photostereo reconstruct`` wrote into a folder.
+
+    Uses ``height.npy`` for the mesh (``mesh.ply`` when there is no height map),
+    ``normals.npy`` for shading, and ``albedo.npy``, ``roughness.npy``,
+    ``residual.npy``, ``uncertainty.npy``, ``error.npy`` for colourings where
+    present. ``flat`` ignores the height and shows the normal map on a plane.
+    """
+    folder = Path(folder)
+    normals_path, height_path = folder / "normals.npy", folder / "height.npy"
+    normals = _read_npy(normals_path) if normals_path.is_file() else None
+    height = _read_npy(height_path) if height_path.is_file() and not flat else None
+    if height is None and normals is None:
+        mesh_path = folder / "mesh.ply"
+        if mesh_path.is_file():
+            return scene_from_mesh(load_mesh(mesh_path), source=str(mesh_path))
+        raise PhotostereoError(f"{folder}: holds none of height.npy, normals.npy, mesh.ply")
+    maps = {name: _read_npy(folder / file) for name, file in MAP_FILES.items()
+            if name != "height" and (folder / file).is_file()}
+    titles = {}
+    roughness_title = _roughness_title(folder / "report.json")
+    if roughness_title:
+        titles["roughness"] = roughness_title
+    try:
+        return scene_from_maps(height, normals, maps, source=str(folder), titles=titles)
+    except PhotostereoError as exc:
+        raise PhotostereoError(f"{folder}: {exc}") from None
+
+
+def load_scene(path) -> Scene:
+    """A scene from an OUTDIR, a mesh file (PLY, OBJ, STL, GLB) or a ``normals.npy``.
+
+    A ``normals.npy`` is shown on a flat plane, with the albedo and other maps
+    beside it in its folder as colourings.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise PhotostereoError(f"{path}: no such file or folder")
+    if path.is_dir():
+        return load_outdir(path)
+    suffix = path.suffix.lower()
+    if suffix in MESH_FORMATS:
+        return scene_from_mesh(load_mesh(path), source=str(path))
+    if suffix == ".npy":
+        normals = _read_npy(path)
+        if normals.ndim != 3 or normals.shape[2] != 3:
+            raise PhotostereoError(f"{path}: expected an (H, W, 3) normal map, got shape {normals.shape}")
+        maps = {}
+        for name, file in MAP_FILES.items():
+            other = path.parent / file
+            if name != "height" and other.is_file() and other != path:
+                value = _read_npy(other)
+                if value.shape[:2] == normals.shape[:2]:
+                    maps[name] = value
+        return scene_from_maps(None, normals, maps, source=str(path))
+    raise PhotostereoError(f"{path}: expected an output folder, a mesh ({', '.join(MESH_FORMATS)}) or normals.npy")
+
+
+# ----------------------------------------------------------------------- OpenGL
+
+
+def _loadable(*names: str) -> bool:
+    for name in names:
+        try:
+            ctypes.CDLL(name)
+            return True
+        except OSError:
+            continue
+    return False
+
+
+_GL_CHECKED: dict = {}
+
+
+def check_opengl(interactive: bool = False) -> str:
+    """Make sure VTK can get an OpenGL context; return the render-window class.
+
+    Without a display (or off screen) VTK is pointed at EGL. VTK itself falls
+    back from a failing EGL to OSMesa and then crashes when OSMesa is absent, so
+    that case is caught here and reported with the packages that fix it.
+
+    Parameters
+    ----------
+    interactive : bool
+        An on-screen window is wanted: needs a display (``$DISPLAY``).
+
+    Returns
+    -------
+    window_class : str
+        E.g. ``"vtkEGLRenderWindow"``, ``"vtkXOpenGLRenderWindow"``.
+
+    Raises
+    ------
+    PhotostereoError
+        Naming the missing system package, or the missing display.
+    """
+    key = bool(interactive)
+    if key in _GL_CHECKED:
+        return _GL_CHECKED[key]
+    has_display = bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+    if interactive and not has_display:
+        raise PhotostereoError("view: no display ($DISPLAY is unset) for an interactive window; use --screenshot FILE.png")
+    if not interactive and "VTK_DEFAULT_OPENGL_WINDOW" not in os.environ:
+        # Off screen needs no X server; asking for EGL avoids VTK's X warning.
+        os.environ["VTK_DEFAULT_OPENGL_WINDOW"] = "vtkEGLRenderWindow"
+    egl = _loadable("libEGL.so.1", "libEGL.so")
+    osmesa = _loadable("libOSMesa.so.8", "libOSMesa.so.6", "libOSMesa.so")
+    glx = _loadable("libGL.so.1", "libGL.so")
+    if not (egl or osmesa or (has_display and glx)):
+        raise PhotostereoError(
+            f"view: no OpenGL library found (libEGL, libOSMesa); install the system packages "
+            f"{GL_PACKAGES} (apt-get install -y {GL_PACKAGES})"
+        )
+    from vtkmodules.vtkCommonCore import vtkLogger
+    from vtkmodules.vtkRenderingCore import vtkRenderWindow
+    import vtkmodules.vtkRenderingOpenGL2  # noqa: F401  (registers the OpenGL window classes)
+
+    verbosity = vtkLogger.GetCurrentVerbosityCutoff()
+    vtkLogger.SetStderrVerbosity(vtkLogger.VERBOSITY_ERROR)
+    try:
+        window = vtkRenderWindow()
+        window_class = window.GetClassName()
+    finally:
+        vtkLogger.SetStderrVerbosity(verbosity)
+    if window_class == "vtkOSOpenGLRenderWindow" and not osmesa:
+        missing = "libgl1-mesa-dri (Mesa's EGL driver)" if egl else "libegl1"
+        raise PhotostereoError(
+            f"view: cannot create an OpenGL context: EGL failed (install {missing}, e.g. "
+            f"apt-get install -y {GL_PACKAGES}) and OSMesa is absent (libosmesa6)"
+        )
+    if interactive and window_class in ("vtkEGLRenderWindow", "vtkOSOpenGLRenderWindow"):
+        raise PhotostereoError(f"view: cannot open a window on display {os.environ.get('DISPLAY')!r}; use --screenshot FILE.png")
+    _GL_CHECKED[key] = window_class
+    return window_class
+
+
+# ------------------------------------------------------------------------ viewer
+
+
+def light_from_angles(azimuth_deg: float, elevation_deg: float) -> np.ndarray:
+    """(3,) float64 unit direction toward the light; elevation 90 is the view axis."""
+    az, el = np.radians(azimuth_deg), np.radians(elevation_deg)
+    return np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+
+
+def angles_from_light(direction) -> tuple[float, float]:
+    """(azimuth, elevation) in degrees of a direction (normalised here)."""
+    x, y, z = normalize(np.asarray(direction, dtype=np.float64))
+    return float(np.degrees(np.arctan2(y, x))), float(np.degrees(np.arcsin(np.clip(z, -1.0, 1.0))))
+
+
+def _check_light(direction) -> np.ndarray:
+    direction = check_array("light_direction", direction, (3,), dtype_kind="fiu", finite=True).astype(np.float64)
+    if np.linalg.norm(direction) < 1e-12:
+        raise PhotostereoError("light_direction: has zero length")
+    return normalize(direction)
+
+
+class MeshViewer:
+    """A pyvista plotter on a :class:`Scene`: colourings, a movable light, keys.
+
+    Parameters
+    ----------
+    scene : Scene
+    color : str, optional
+        Initial colouring; default albedo where present, else height.
+    light_direction : (3,) float
+        Toward the light, camera frame; default (0, 0, 1), from the camera.
+    shading : {"normals", "mesh"}, optional
+        Default: the photometric normals where the scene has them.
+    off_screen : bool
+        Render without a window (headless).
+    size : (int, int)
+        Window or image size, width and height in pixels.
+    show_help : bool
+        Draw the key list in the window.
+    screenshot_dir : str or Path
+        Where the ``s`` key saves numbered screenshots.
+    """
+
+    def __init__(self, scene: Scene, color: str | None = None, light_direction=(0.0, 0.0, 1.0),
+                 shading: str | None = None, off_screen: bool = False, size=(1024, 768),
+                 show_help: bool = True, screenshot_dir=".") -> None:
+        if not scene.colorings:
+            raise PhotostereoError(f"{scene.source or 'scene'}: nothing to colour the mesh by")
+        width, height = (int(v) for v in size)
+        if width < 16 or height < 16 or width > 8192 or height > 8192:
+            raise PhotostereoError(f"size: {width}x{height} is outside 16..8192 pixels")
+        check_opengl(interactive=not off_screen)
+        import pyvista as pv
+
+        self.scene = scene
+        self.off_screen = off_screen
+        self.screenshot_dir = Path(screenshot_dir)
+        self.plotter = pv.Plotter(off_screen=off_screen, window_size=(width, height), lighting="none")
+        self.plotter.set_background(BACKGROUND)
+        self.polydata = self._polydata()
+        self.coloring = None
+        self.shading = None
+        self.light = pv.Light(light_type="scene light", intensity=1.0)
+        self.light.positional = False
+        self.plotter.add_light(self.light)
+        self.light_direction = np.array([0.0, 0.0, 1.0])
+        self._light_widget = None
+        self._help_actor = None
+        self._status_actor = None
+        self.set_shading(shading or ("normals" if scene.normals is not None else "mesh"))
+        self.set_coloring(color or ("albedo" if "albedo" in scene.maps else scene.colorings[0]))
+        self.set_light(light_direction)
+        if show_help:
+            self._help_actor = self.plotter.add_text(HELP_TEXT, position="upper_left", font_size=9,
+                                                     color="white", name="help")
+        self.reset_camera()
+        self.keys = {
+            **{str(i + 1): (lambda name=name: self.set_coloring(name)) for i, name in enumerate(COLORINGS)},
+            "j": lambda: self.nudge_light(-LIGHT_STEP_DEG, 0.0),
+            "l": lambda: self.nudge_light(LIGHT_STEP_DEG, 0.0),
+            "i": lambda: self.nudge_light(0.0, LIGHT_STEP_DEG),
+            "k": lambda: self.nudge_light(0.0, -LIGHT_STEP_DEG),
+            "o": lambda: self.set_light((0.0, 0.0, 1.0)),
+            "n": self.toggle_shading,
+            "r": self.reset_camera,
+            "s": self.save_numbered_screenshot,
+            "h": self.toggle_help,
+        }
+
+    # -- geometry
+
+    def _polydata(self):
+        import pyvista as pv
+
+        mesh = self.scene.mesh
+        faces = np.hstack([np.full((len(mesh.faces), 1), 3, np.int64), mesh.faces]).ravel()
+        poly = pv.PolyData(np.asarray(mesh.vertices, dtype=np.float64), faces)
+        for name, values in self.scene.maps.items():
+            poly.point_data[name] = values
+        return poly
+
+    def _geometry_normals(self) -> np.ndarray:
+        return np.asarray(self.scene.mesh.vertex_normals, dtype=np.float64)
+
+    def set_shading(self, mode: str) -> None:
+        """Shade with the photometric ``"normals"`` or the ``"mesh"`` geometry."""
+        if mode not in SHADINGS:
+            raise PhotostereoError(f"shading: {mode!r} is not one of {', '.join(SHADINGS)}")
+        if mode == "normals" and self.scene.normals is None:
+            raise PhotostereoError(f"shading: {self.scene.source or 'this scene'} has no normal map")
+        normals = self._geometry_normals()
+        if mode == "normals":
+            photometric = self.scene.normals
+            known = np.all(np.isfinite(photometric), axis=1)
+            normals = np.where(known[:, None], photometric, normals)
+        self.polydata.point_data.active_normals = normals.astype(np.float32)
+        self.shading = mode
+        self._update_status()
+
+    def toggle_shading(self) -> None:
+        if self.scene.normals is not None:
+            self.set_shading("mesh" if self.shading == "normals" else "normals")
+
+    # -- colour
+
+    def set_coloring(self, name: str) -> None:
+        """Colour the mesh by one of :attr:`Scene.colorings`."""
+        if name not in COLORINGS:
+            raise PhotostereoError(f"color: {name!r} is not one of {', '.join(COLORINGS)}")
+        if name not in self.scene.maps:
+            hint = " (angular error needs ground truth)" if name == "error" else ""
+            raise PhotostereoError(
+                f"color: {self.scene.source or 'this scene'} has no {name} map{hint}; "
+                f"available: {', '.join(self.scene.colorings)}"
+            )
+        for title in list(self.plotter.scalar_bars.keys()):
+            self.plotter.remove_scalar_bar(title)
+        kwargs = dict(name="surface", ambient=AMBIENT, diffuse=1.0 - AMBIENT, specular=0.0,
+                      interpolation="phong", smooth_shading=False, show_scalar_bar=False,
+                      nan_color=(0.35, 0.35, 0.35), reset_camera=False)
+        if name == "albedo":
+            self.plotter.add_mesh(self.polydata, scalars=name, rgb=True, **kwargs)
+        else:
+            values = self.scene.maps[name]
+            finite = values[np.isfinite(values)]
+            low, high = (np.percentile(finite, [1.0, 99.0]) if len(finite) else (0.0, 1.0))
+            if name in ("error", "uncertainty", "residual"):
+                low = 0.0
+            if high <= low:
+                high = low + 1e-6
+            self.plotter.add_mesh(self.polydata, scalars=name, cmap=COLORMAPS[name], clim=(low, high), **kwargs)
+            self.plotter.add_scalar_bar(title=self.scene.title(name), n_labels=5, fmt="%.3g",
+                                        vertical=False, position_x=0.55, position_y=0.06,
+                                        height=0.07, width=0.42, color="white",
+                                        title_font_size=14, label_font_size=12)
+        self.coloring = name
+        self._update_status()
+
+    # -- light
+
+    def set_light(self, direction) -> None:
+        """Point the light along ``direction`` (toward the light, camera frame)."""
+        self.light_direction = _check_light(direction)
+        center = np.asarray(self.polydata.center)
+        reach = max(self.polydata.length, 1.0)
+        self.light.focal_point = tuple(center)
+        self.light.position = tuple(center + self.light_direction * reach)
+        if self._light_widget is not None:
+            self._light_widget.SetCenter(*(center + self.light_direction * 0.6 * reach))
+        self._update_status()
+
+    def nudge_light(self, d_azimuth_deg: float, d_elevation_deg: float) -> None:
+        """Turn the light by the given degrees; the elevation stays in [0, 90]."""
+        azimuth, elevation = angles_from_light(self.light_direction)
+        elevation = float(np.clip(elevation + d_elevation_deg, 0.0, 90.0))
+        if elevation >= 90.0 - 1e-9 and d_azimuth_deg:
+            elevation = 90.0 - LIGHT_STEP_DEG  # from the zenith an azimuth turn would do nothing
+        self.set_light(light_from_angles(azimuth + d_azimuth_deg, elevation))
+
+    def _on_light_widget(self, position) -> None:
+        offset = np.asarray(position, dtype=np.float64) - np.asarray(self.polydata.center)
+        if np.linalg.norm(offset) > 1e-9:
+            self.light_direction = normalize(offset)
+            self.light.position = tuple(np.asarray(self.polydata.center) + self.light_direction * self.polydata.length)
+            self._update_status()
+
+    # -- camera, text, files
+
+    def reset_camera(self) -> None:
+        """Look down -z at the whole mesh, y up, orthographic."""
+        center = np.asarray(self.polydata.center)
+        distance = 3.0 * max(self.polydata.length, 1.0)
+        camera = self.plotter.camera
+        camera.focal_point = tuple(center)
+        camera.position = tuple(center + np.array([0.0, 0.0, distance]))
+        camera.up = (0.0, 1.0, 0.0)
+        self.plotter.enable_parallel_projection()
+        self.plotter.reset_camera()
+        # Fit the x-y extent (reset_camera fits the bounding sphere, which leaves margins).
+        xmin, xmax, ymin, ymax = self.polydata.bounds[:4]
+        width, height = self.plotter.window_size
+        camera.parallel_scale = 0.6 * max(ymax - ymin, (xmax - xmin) * height / width, 1.0)
+
+    def toggle_help(self) -> None:
+        if self._help_actor is not None:
+            self._help_actor.SetVisibility(not self._help_actor.GetVisibility())
+
+    def _update_status(self) -> None:
+        if self.coloring is None or self.shading is None:
+            return
+        azimuth, elevation = angles_from_light(self.light_direction)
+        shading = "photometric normals" if self.shading == "normals" else "mesh normals"
+        text = (f"{self.scene.title(self.coloring)} | shading: {shading} | "
+                f"light az {azimuth:.0f} el {elevation:.0f} deg")
+        self._status_actor = self.plotter.add_text(text, position="lower_left", font_size=9,
+                                                   color="white", name="status")
+
+    def press(self, key: str) -> bool:
+        """Run the action bound to ``key``; False when the key is not bound.
+
+        A colouring the scene does not have is ignored (the window stays open).
+        """
+        action = self.keys.get(key)
+        if action is None:
+            return False
+        try:
+            action()
+        except PhotostereoError:
+            return False
+        self.plotter.render()
+        return True
+
+    def image(self) -> np.ndarray:
+        """Render and return the frame, (H, W, 3) uint8 RGB."""
+        self.plotter.render()  # pyvista's screenshot re-renders only the first frame
+        return np.asarray(self.plotter.screenshot(None, return_img=True))[:, :, :3].copy()
+
+    def screenshot(self, path) -> np.ndarray:
+        """Render, write a PNG atomically, and return the frame (H, W, 3) uint8."""
+        from photostereo.io import write_image
+
+        path = Path(path)
+        if path.suffix.lower() != ".png":
+            raise PhotostereoError(f"{path}: screenshots are written as PNG (.png)")
+        frame = self.image()
+        try:
+            write_image(path, frame)
+        except OSError as exc:
+            raise PhotostereoError(f"{path}: cannot write screenshot ({exc.strerror})") from None
+        return frame
+
+    def save_numbered_screenshot(self) -> Path:
+        """Write ``photostereo_view_NNN.png`` (the next free number) in :attr:`screenshot_dir`."""
+        number = 1
+        while (self.screenshot_dir / f"photostereo_view_{number:03d}.png").exists():
+            number += 1
+        path = self.screenshot_dir / f"photostereo_view_{number:03d}.png"
+        self.screenshot(path)
+        self.plotter.add_text(f"saved {path}", position="upper_right", font_size=9, color="white", name="saved")
+        return path
+
+    def show(self) -> None:
+        """Open the interactive window (blocks until it is closed)."""
+        if self.off_screen:
+            raise PhotostereoError("view: this viewer renders off screen; use screenshot()")
+        for key in self.keys:
+            self.plotter.add_key_event(key, lambda key=key: self.press(key))
+        self._silence_vtk_keys()
+        reach = max(self.polydata.length, 1.0)
+        center = np.asarray(self.polydata.center)
+        self._light_widget = self.plotter.add_sphere_widget(
+            self._on_light_widget, center=center + self.light_direction * 0.6 * reach,
+            radius=0.03 * reach, color="yellow", test_callback=False,
+        )
+        title = f"photostereo view: {self.scene.source}" if self.scene.source else "photostereo view"
+        self.plotter.show(title=title)
+
+    def _silence_vtk_keys(self) -> None:
+        """Stop VTK's built-in character actions ('3' stereo, 's' surface, 'r' reset...) on our keys."""
+        from vtkmodules.vtkCommonCore import vtkCommand
+
+        interactor = self.plotter.iren.interactor
+        ours = set(self.keys)
+
+        def swallow(caller, _event):
+            if caller.GetKeySym() in ours:
+                command.SetAbortFlag(1)
+
+        tag = interactor.AddObserver(vtkCommand.CharEvent, swallow, 10.0)
+        command = interactor.GetCommand(tag)
+
+    def close(self) -> None:
+        self.plotter.close()
+
+
+def render_screenshot(source, path=None, size=(800, 600), color: str | None = None,
+                      light_direction=(0.0, 0.0, 1.0), shading: str | None = None,
+                      show_help: bool = False) -> np.ndarray:
+    """Render a scene off screen (headless) and optionally write it as a PNG.
+
+    Parameters
+    ----------
+    source : Scene, trimesh.Trimesh, str or Path
+        A scene, a mesh, or a path for :func:`load_scene`.
+    path : str or Path, optional
+        The PNG to write (atomically).
+    size : (int, int)
+        Width and height in pixels.
+    color : str, optional
+        One of :data:`COLORINGS`; default albedo where present.
+    light_direction : (3,) float
+        Toward the light, camera frame.
+    shading : {"normals", "mesh"}, optional
+    show_help : bool
+        Draw the key list (off by default in screenshots).
+
+    Returns
+    -------
+    image : (H, W, 3) uint8
+        RGB, H = size[1], W = size[0].
+    """
+    import trimesh
+
+    if isinstance(source, Scene):
+        scene = source
+    elif isinstance(source, trimesh.Trimesh):
+        scene = scene_from_mesh(source)
+    else:
+        scene = load_scene(source)
+    viewer = MeshViewer(scene, color=color, light_direction=light_direction, shading=shading,
+                        off_screen=True, size=size, show_help=show_help)
+    try:
+        return viewer.screenshot(path) if path is not None else viewer.image()
+    finally:
+        viewer.close()

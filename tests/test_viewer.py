@@ -1,0 +1,232 @@
+"""The viewer: scenes from OUTDIR / mesh / normals.npy, headless screenshots, keys, and the CLI."""
+
+import argparse
+
+import numpy as np
+import pytest
+
+from photostereo.errors import PhotostereoError
+from photostereo.mesh import export_mesh, height_to_mesh
+from photostereo import viewer
+from photostereo.viewer import (
+    MeshViewer,
+    angles_from_light,
+    light_from_angles,
+    load_scene,
+    render_screenshot,
+)
+
+H, W = 40, 50
+SIZE = (160, 120)
+
+
+def sphere_maps():
+    """A hemisphere of radius 16 px filling most of an (H, W) image: height, normals, mask."""
+    rows, cols = np.mgrid[0:H, 0:W].astype(np.float64)
+    x = (cols - (W - 1) / 2) / 16.0
+    y = ((H - 1 - rows) - (H - 1) / 2) / 16.0
+    inside = x**2 + y**2 < 0.95
+    nz = np.sqrt(np.clip(1 - x**2 - y**2, 0, 1))
+    normals = np.where(inside[..., None], np.stack([x, y, nz], axis=-1), np.nan).astype(np.float32)
+    height = np.where(inside, 16.0 * nz, np.nan).astype(np.float32)
+    return height, normals, inside
+
+
+@pytest.fixture(scope="module")
+def outdir(tmp_path_factory):
+    """What `photostereo reconstruct` writes, for a textured hemisphere (no error map)."""
+    folder = tmp_path_factory.mktemp("outdir")
+    height, normals, inside = sphere_maps()
+    rows, cols = np.mgrid[0:H, 0:W]
+    albedo = np.stack([0.4 + 0.3 * (cols % 10 < 5), np.full((H, W), 0.5), 0.3 + 0.4 * (rows % 8 < 4)], axis=-1)
+    albedo = np.where(inside[..., None], albedo, np.nan).astype(np.float32)
+    np.save(folder / "normals.npy", normals)
+    np.save(folder / "height.npy", height)
+    np.save(folder / "albedo.npy", albedo)
+    np.save(folder / "roughness.npy", np.where(inside, 0.1 + 0.01 * cols, np.nan).astype(np.float32))
+    (folder / "report.json").write_text('{"model": "oren-nayar", "info": {"roughness_unit": "sigma, rad"}}')
+    return folder
+
+
+def lit_halves(image, background):
+    """Mean brightness of the left and right halves, top and bottom halves, over non-background pixels."""
+    grey = image.astype(np.float64).mean(axis=2)
+    fg = np.any(np.abs(image.astype(int) - np.asarray(background)) > 3, axis=2)
+    h, w = grey.shape
+    cols = np.arange(w)[None, :].repeat(h, 0)
+    rows = np.arange(h)[:, None].repeat(w, 1)
+    pick = lambda sel: grey[fg & sel].mean()
+    return pick(cols < w / 2), pick(cols >= w / 2), pick(rows < h / 2), pick(rows >= h / 2)
+
+
+def background_rgb():
+    return np.round(np.asarray(viewer.BACKGROUND) * 255).astype(int)
+
+
+def test_screenshot_is_a_nonblank_png_of_the_requested_size(outdir, tmp_path):
+    import cv2
+
+    path = tmp_path / "shot.png"
+    image = render_screenshot(outdir, path, size=SIZE)
+    assert image.shape == (SIZE[1], SIZE[0], 3) and image.dtype == np.uint8
+    read = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)[:, :, ::-1]
+    np.testing.assert_array_equal(read, image)
+    # Not blank: the surface covers a good part of the frame and has texture.
+    fg = np.any(np.abs(image.astype(int) - background_rgb()) > 3, axis=2)
+    assert 0.2 < fg.mean() < 0.95
+    assert image[fg].std() > 5
+
+
+def test_moving_the_light_relights_the_surface(outdir):
+    scene = load_scene(outdir)
+    bg = background_rgb()
+    from_right = render_screenshot(scene, size=SIZE, color="height", light_direction=(1, 0, 0.3))
+    from_left = render_screenshot(scene, size=SIZE, color="height", light_direction=(-1, 0, 0.3))
+    from_top = render_screenshot(scene, size=SIZE, color="height", light_direction=(0, 1, 0.3))
+    assert np.abs(from_right.astype(int) - from_left.astype(int)).mean() > 5
+    left, right, top, bottom = lit_halves(from_right, bg)
+    assert right > left + 20          # camera frame: +x is to the right of the image
+    left, right, top, bottom = lit_halves(from_left, bg)
+    assert left > right + 20
+    left, right, top, bottom = lit_halves(from_top, bg)
+    assert top > bottom + 20          # y up: +y is the top of the image
+
+
+def test_flat_normal_map_is_shaded_by_its_normals(outdir):
+    """A normals.npy alone is a flat plane; relighting it must still show the hemisphere."""
+    scene = load_scene(outdir / "normals.npy")
+    assert np.ptp(scene.mesh.vertices[:, 2]) == 0
+    assert "height" not in scene.colorings and "albedo" in scene.colorings
+    image = render_screenshot(scene, size=SIZE, light_direction=(1, 0, 0.3))
+    left, right, _, _ = lit_halves(image, background_rgb())
+    assert right > left + 20
+    flat = render_screenshot(scene, size=SIZE, light_direction=(1, 0, 0.3), shading="mesh")
+    left, right, _, _ = lit_halves(flat, background_rgb())
+    assert abs(right - left) < 0.3 * abs(lit_halves(image, background_rgb())[1] - lit_halves(image, background_rgb())[0])
+
+
+def test_keys_switch_colouring_light_and_save_screenshots(outdir, tmp_path):
+    view = MeshViewer(load_scene(outdir), off_screen=True, size=SIZE, screenshot_dir=tmp_path)
+    try:
+        assert view.coloring == "albedo" and view.shading == "normals"
+        albedo_image = view.image()
+        assert view.press("2") and view.coloring == "height"
+        height_image = view.image()
+        assert np.abs(albedo_image.astype(int) - height_image.astype(int)).mean() > 3
+        assert view.press("3") and view.coloring == "roughness"
+        assert view.scene.title("roughness") == "roughness (sigma, rad)"
+        assert not view.press("6") and view.coloring == "roughness"   # no error map: ignored
+        assert not view.press("F12")
+        before = view.light_direction.copy()
+        assert view.press("l")
+        azimuth, elevation = angles_from_light(view.light_direction)
+        assert elevation == pytest.approx(90 - viewer.LIGHT_STEP_DEG, abs=1e-6)
+        assert not np.allclose(before, view.light_direction)
+        assert view.press("k")
+        assert angles_from_light(view.light_direction)[1] == pytest.approx(90 - 2 * viewer.LIGHT_STEP_DEG, abs=1e-6)
+        assert view.press("o")
+        np.testing.assert_allclose(view.light_direction, [0, 0, 1])
+        assert view.press("n") and view.shading == "mesh"
+        assert view.press("s") and view.press("s")
+        saved = sorted(p.name for p in tmp_path.iterdir())
+        assert saved == ["photostereo_view_001.png", "photostereo_view_002.png"]
+        view.plotter.camera.zoom(3.0)
+        zoomed = view.image()
+        assert view.press("r")
+        np.testing.assert_array_equal(view.image().shape, zoomed.shape)
+        assert np.abs(view.image().astype(int) - zoomed.astype(int)).mean() > 3
+    finally:
+        view.close()
+
+
+def test_light_angles_round_trip():
+    for azimuth, elevation in [(0, 90), (30, 45), (-120, 10), (180, 0)]:
+        direction = light_from_angles(azimuth, elevation)
+        assert np.linalg.norm(direction) == pytest.approx(1.0)
+        back = angles_from_light(direction)
+        assert back[1] == pytest.approx(elevation)
+        if elevation < 90:
+            assert np.cos(np.radians(back[0] - azimuth)) == pytest.approx(1.0)
+
+
+def test_mesh_file_scene_has_its_vertex_colours(tmp_path):
+    height, _, inside = sphere_maps()
+    colors = np.zeros((H, W, 3))
+    colors[..., 0] = 1.0
+    path = export_mesh(height_to_mesh(height, inside, vertex_colors=colors), tmp_path / "m.glb")
+    scene = load_scene(path)
+    assert scene.colorings == ["albedo", "height"]
+    np.testing.assert_allclose(scene.maps["albedo"][:, 0], 1.0)
+    image = render_screenshot(scene, size=SIZE)
+    fg = np.any(np.abs(image.astype(int) - background_rgb()) > 3, axis=2)
+    assert image[fg][:, 0].mean() > 3 * image[fg][:, 1].mean()   # red surface
+
+
+def test_outdir_with_only_a_mesh(tmp_path):
+    height, _, inside = sphere_maps()
+    export_mesh(height_to_mesh(height, inside), tmp_path / "mesh.ply")
+    scene = load_scene(tmp_path)
+    assert scene.colorings == ["height"] and scene.normals is None
+
+
+def test_bad_input_is_named(outdir, tmp_path):
+    with pytest.raises(PhotostereoError, match="no error map.*ground truth"):
+        render_screenshot(outdir, size=SIZE, color="error")
+    with pytest.raises(PhotostereoError, match="nowhere"):
+        load_scene(tmp_path / "nowhere")
+    (tmp_path / "notes.txt").write_text("x")
+    with pytest.raises(PhotostereoError, match="notes.txt"):
+        load_scene(tmp_path / "notes.txt")
+    with pytest.raises(PhotostereoError, match="holds none of"):
+        load_scene(tmp_path)
+    np.save(tmp_path / "normals.npy", np.zeros((4, 5)))
+    with pytest.raises(PhotostereoError, match=r"normals.npy.*\(H, W, 3\)"):
+        load_scene(tmp_path / "normals.npy")
+    with pytest.raises(PhotostereoError, match="size"):
+        render_screenshot(outdir, size=(4, 4))
+    with pytest.raises(PhotostereoError, match="light_direction"):
+        render_screenshot(outdir, size=SIZE, light_direction=(0, 0, 0))
+    with pytest.raises(PhotostereoError, match=r"shot.jpg.*PNG"):
+        render_screenshot(outdir, tmp_path / "shot.jpg", size=SIZE)
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    np.save(bad / "height.npy", np.zeros((6, 6), np.float32))
+    np.save(bad / "residual.npy", np.zeros((5, 6), np.float32))
+    with pytest.raises(PhotostereoError, match="residual"):
+        load_scene(bad)
+
+
+def test_missing_opengl_names_the_system_package(monkeypatch):
+    monkeypatch.setattr(viewer, "_GL_CHECKED", {})
+    monkeypatch.setattr(viewer, "_loadable", lambda *names: False)
+    with pytest.raises(PhotostereoError, match="apt-get install -y libegl1 libgl1-mesa-dri"):
+        viewer.check_opengl()
+
+
+def test_interactive_window_needs_a_display(monkeypatch):
+    monkeypatch.setattr(viewer, "_GL_CHECKED", {})
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    with pytest.raises(PhotostereoError, match="--screenshot"):
+        viewer.check_opengl(interactive=True)
+
+
+def cli(argv):
+    from photostereo.cli import view
+
+    parser = argparse.ArgumentParser(prog="photostereo")
+    view.register(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+def test_cli_screenshot(outdir, tmp_path):
+    import cv2
+
+    path = tmp_path / "cli.png"
+    assert cli(["view", str(outdir), "--color", "roughness", "--light", "0", "1", "1",
+                "--screenshot", str(path), "--size", "96", "64"]) == 0
+    image = cv2.imread(str(path))
+    assert image.shape == (64, 96, 3)
+    with pytest.raises(SystemExit):
+        cli(["view", str(outdir), "--color", "shininess"])
