@@ -1,0 +1,97 @@
+"""The command line: outputs of `reconstruct`, `evaluate`, and one-line errors."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from photostereo import synthetic as sy
+from photostereo.cli.main import main
+from photostereo.io import read_image
+
+
+@pytest.fixture(scope="module")
+def stack_dir(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("stack")
+    scene = sy.render(sy.sphere((40, 36)), sy.grid_lights(6, 4), albedo=0.6, channels=3, shadows="cast")
+    sy.write_scene(scene, folder)
+    return folder
+
+
+def test_reconstruct_writes_every_file(stack_dir, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(stack_dir), "-o", str(out), "--model", "lambertian-robust"]) == 0
+    names = {p.name for p in out.iterdir()}
+    assert {"normals.npy", "normals.png", "albedo.npy", "albedo.png", "height.npy", "mesh.ply",
+            "report.json", "valid.npy", "error.npy"} <= names
+    normals = np.load(out / "normals.npy")
+    assert normals.shape == (40, 36, 3) and normals.dtype == np.float32
+    inside = np.isfinite(normals[..., 0])
+    assert np.allclose(np.linalg.norm(normals[inside], axis=1), 1, atol=1e-5)
+    height = np.load(out / "height.npy")
+    assert height.dtype == np.float32 and np.array_equal(np.isfinite(height), inside)
+    png = read_image(out / "normals.png")
+    assert png.dtype == np.uint16 and png.shape == (40, 36, 3)
+    report = json.loads((out / "report.json").read_text())
+    assert report["model"] == "lambertian-robust"
+    assert set(report["timings_s"]) >= {"load", "normals", "integrate", "mesh", "total"}
+    assert report["pixels"]["mask"] == int(inside.sum()) and report["stack"]["lights"] == 24
+    assert report["errors_deg"]["mean"] < 0.1
+    assert "estimating normals" in capsys.readouterr().err
+
+
+def test_quiet_and_non_empty_outdir(stack_dir, tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "precious.txt").write_text("keep")
+    assert main(["reconstruct", str(stack_dir), "-o", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "not empty" in err and str(out) in err
+    assert [p.name for p in out.iterdir()] == ["precious.txt"]
+    assert main(["reconstruct", str(stack_dir), "-o", str(out), "--quiet", "--force"]) == 0
+    assert capsys.readouterr().err == ""
+    assert not (out / "precious.txt").exists()
+
+
+def test_evaluate_prints_figures(stack_dir, tmp_path, capsys):
+    out = tmp_path / "o"
+    main(["reconstruct", str(stack_dir), "-o", str(out), "--quiet"])
+    capsys.readouterr()
+    assert main(["evaluate", str(out / "normals.npy"), str(stack_dir), "--json"]) == 0
+    stats = json.loads(capsys.readouterr().out)
+    assert stats["mean"] < 0.1 and stats["pixels"] > 500
+
+
+def test_bad_input_is_one_line_exit_2_no_traceback(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "photostereo.cli.main", "reconstruct",
+                           str(tmp_path / "missing"), "-o", str(tmp_path / "o"), "--quiet"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().count("\n") == 0 and "Traceback" not in proc.stderr
+    assert "missing: no such file or folder" in proc.stderr
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.realdata
+def test_ball_16bit_baseline_through_the_cli(data, tmp_path):
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(data / "DiLiGenT/pmsData/ballPNG"), "-o", str(out),
+                 "--model", "lambertian", "--quiet"]) == 0
+    from photostereo.evaluate import evaluate_normals
+    from photostereo.io import read_mask, read_normals_mat
+
+    gt = read_normals_mat(data / "DiLiGenT/pmsData/ballPNG/Normal_gt.mat")
+    mask = read_mask(data / "DiLiGenT/pmsData/ballPNG/mask.png")
+    assert evaluate_normals(np.load(out / "normals.npy"), gt, mask)["mean"] == pytest.approx(4.10, abs=0.01)
+    report = json.loads((out / "report.json").read_text())
+    assert report["errors_deg"]["mean"] == pytest.approx(4.10, abs=0.01)
+
+
+@pytest.mark.realdata
+def test_uw_gray_listing_reconstructs(data, tmp_path):
+    out = tmp_path / "gray"
+    assert main(["reconstruct", str(data / "UW_psmImages/psmImages/gray.txt"), "-o", str(out), "--quiet"]) == 0
+    n = np.load(out / "normals.npy")
+    assert n.shape == (340, 512, 3) and np.isfinite(n[..., 2]).sum() > 30000
