@@ -1,0 +1,1 @@
+"""The photostereo command line (installed as photostereo.cli)."""
