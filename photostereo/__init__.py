@@ -1,8 +1,38 @@
-"""photostereo: photometric stereo for rough diffuse surfaces."""
+"""photostereo: photometric stereo for rough diffuse surfaces.
 
-__version__ = "0.1.0"
+The curated public API; everything else lives in its module (see the README's
+layout). Heavy modules load on first use, so ``import photostereo`` stays quick.
+"""
+
+from importlib import import_module
 
 from photostereo.errors import PhotostereoError
 from photostereo.stack import ImageStack
 
-__all__ = ["PhotostereoError", "ImageStack", "__version__"]
+__version__ = "0.1.0"
+
+_PUBLIC = {
+    "load_stack": "photostereo.io",
+    "estimate_normals": "photostereo.estimate",
+    "NormalEstimate": "photostereo.estimate",
+    "reconstruct": "photostereo.pipeline",
+    "Reconstruction": "photostereo.pipeline",
+    "integrate": "photostereo.integrate",
+    "height_to_mesh": "photostereo.mesh",
+    "export_mesh": "photostereo.mesh",
+    "angular_error": "photostereo.evaluate",
+    "evaluate_normals": "photostereo.evaluate",
+    "radiance": "photostereo.reflectance",
+}
+
+__all__ = ["PhotostereoError", "ImageStack", "__version__", *_PUBLIC]
+
+
+def __getattr__(name):
+    if name in _PUBLIC:
+        return getattr(import_module(_PUBLIC[name]), name)
+    raise AttributeError(f"module 'photostereo' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(__all__)

@@ -24,3 +24,10 @@ def test_every_package_is_under_photostereo():
 def test_console_script_points_into_the_namespace():
     scripts = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["scripts"]
     assert scripts == {"photostereo": "photostereo.cli.main:main"}
+
+
+def test_public_api_resolves():
+    import photostereo
+
+    for name in photostereo.__all__:
+        assert getattr(photostereo, name) is not None, name
