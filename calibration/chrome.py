@@ -49,6 +49,7 @@ class HighlightOptions:
     min_second_area: int = 3
     max_saturated_fraction: float = 0.01
     rim_margin: float = 0.02
+    skirt: int = 2
 
 
 @dataclass(frozen=True)
@@ -136,6 +137,16 @@ def _components(binary: np.ndarray):
     return count, labels, stats[:, cv2.CC_STAT_AREA]
 
 
+def _grow(binary: np.ndarray, pixels: int) -> np.ndarray:
+    """Dilate a binary image by a (2 pixels + 1) square."""
+    import cv2
+
+    if pixels <= 0:
+        return binary
+    kernel = np.ones((2 * pixels + 1, 2 * pixels + 1), np.uint8)
+    return cv2.dilate(binary.astype(np.uint8), kernel).astype(bool)
+
+
 def find_highlight(
     image: np.ndarray,
     saturated: np.ndarray,
@@ -187,13 +198,6 @@ def find_highlight(
     peak_label = labels[np.unravel_index(np.argmax(np.where(disk, img, -np.inf)), img.shape)]
     blob = labels == peak_label
     area = int(areas[peak_label])
-    others = [a for lab, a in enumerate(areas) if lab not in (0, peak_label)
-              and a >= max(options.min_second_area, 0.1 * area)]
-    if others:
-        raise PhotostereoError(
-            f"{name}: {len(others) + 1} highlights on the sphere (blobs of {area} and "
-            f"{max(others)} px); one light per image is needed"
-        )
     rows, cols = np.nonzero(blob)
     dist = np.hypot(rows - sphere.centre[0], cols - sphere.centre[1])
     margin = max(1.5, options.rim_margin * sphere.radius)
@@ -203,6 +207,13 @@ def find_highlight(
             f"col {cols[np.argmax(dist)]}); the light is behind the sphere or it is a reflection "
             f"of the background"
         )
+    others = [a for lab, a in enumerate(areas) if lab not in (0, peak_label)
+              and a >= max(options.min_second_area, 0.1 * area)]
+    if others:
+        raise PhotostereoError(
+            f"{name}: {len(others) + 1} highlights on the sphere (blobs of {area} and "
+            f"{max(others)} px); one light per image is needed"
+        )
     num_saturated = int(saturated[blob].sum())
     if num_saturated > options.max_saturated_fraction * disk.sum():
         raise PhotostereoError(
@@ -210,9 +221,15 @@ def find_highlight(
             f"({100 * num_saturated / disk.sum():.1f}% of the sphere, at most "
             f"{100 * options.max_saturated_fraction:.1f}%); lower the exposure"
         )
-    weights = img[blob] - threshold
+    # Weigh the blob and its skirt (a few pixels around it) above the local
+    # background: the skirt carries the sub-pixel position of a small highlight.
+    region = _grow(blob, options.skirt) & disk
+    ring = _grow(blob, options.skirt + 3) & disk & ~region
+    local = float(np.median(img[ring])) if ring.any() else background
+    rows, cols = np.nonzero(region)
+    weights = np.clip(img[region] - local, 0.0, None)
     weights = weights / weights.sum()
-    reflected = mirror_directions(normals[blob])
+    reflected = mirror_directions(normals[region])
     direction = weights @ reflected
     direction /= np.linalg.norm(direction)
     if direction[2] <= 0:

@@ -182,7 +182,8 @@ def radial_edge_points(
         Half-width of the search band, pixels; ``max(4, 0.06 radius)`` by default.
     min_contrast : float
         Rays whose inside level exceeds the outside level by less than this
-        fraction of the image's range are skipped.
+        fraction of the image's range, or by less than five robust standard
+        deviations of the values on either side, are skipped.
 
     Returns
     -------
@@ -212,7 +213,11 @@ def radial_edge_points(
     nearness = np.where(falls, -np.abs(steps[:-1]), -np.inf)
     first = np.argmax(nearness, axis=1)
     rays = np.arange(num_rays)
-    good = (falls.any(axis=1) & (inside - outside >= min_contrast * span)
+    # The step must stand clear of the spread on either side of it (not noise).
+    spread = 1.4826 * np.maximum(
+        np.median(np.abs(profiles[:, :third] - inside[:, None]), axis=1),
+        np.median(np.abs(profiles[:, -third:] - outside[:, None]), axis=1))
+    good = (falls.any(axis=1) & (inside - outside >= np.maximum(min_contrast * span, 5.0 * spread))
             & ~np.isnan(profiles).any(axis=1))  # rays leaving the image are dropped
     hi = profiles[rays, first]
     lo = profiles[rays, first + 1]
@@ -222,11 +227,15 @@ def radial_edge_points(
     return points[good].astype(np.float64).reshape(-1, 2)
 
 
-def _refine(image: np.ndarray, centre, radius, method: str) -> Sphere:
+MIN_RIM_FRACTION = 0.4
+"""At least this fraction of the rays from the centre must find the rim."""
+
+
+def _refine(image: np.ndarray, centre, radius, method: str, num_rays: int = 720) -> Sphere:
     """Two rounds of radial edge points and a robust circle fit."""
     for band in (None, max(2.0, 0.03 * radius)):
-        points = radial_edge_points(image, np.asarray(centre, float), radius, band=band)
-        if len(points) < 20:
+        points = radial_edge_points(image, np.asarray(centre, float), radius, num_rays=num_rays, band=band)
+        if len(points) < MIN_RIM_FRACTION * num_rays:
             raise PhotostereoError(
                 f"sphere: no clear rim found around the circle at row {centre[0]:.0f}, "
                 f"col {centre[1]:.0f}, radius {radius:.0f} px"
@@ -243,31 +252,33 @@ def _refine(image: np.ndarray, centre, radius, method: str) -> Sphere:
 
 
 def _largest_component(binary: np.ndarray) -> np.ndarray | None:
-    """The largest 8-connected blob of a binary image with its holes filled."""
+    """The outline (K, 2) ``(row, col)`` of the largest 8-connected blob, or None."""
     import cv2
 
     contours, _ = cv2.findContours(binary.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     if not contours:
         return None
     biggest = max(contours, key=cv2.contourArea)
-    filled = np.zeros(binary.shape, dtype=np.uint8)
-    cv2.drawContours(filled, [biggest], -1, 1, thickness=cv2.FILLED)
-    return filled.astype(bool)
+    if cv2.contourArea(biggest) < np.pi * MIN_RADIUS**2:
+        return None
+    return biggest[:, 0, ::-1].astype(np.float64)
 
 
-def _rough_circle(blob: np.ndarray) -> tuple[np.ndarray, float]:
-    """Centroid and the radius of a disk of the same area."""
-    rows, cols = np.nonzero(blob)
-    return np.array([rows.mean(), cols.mean()]), float(np.sqrt(blob.sum() / np.pi))
+def _rough_circle(outline: np.ndarray, shape) -> tuple[np.ndarray, float] | None:
+    """A circle through most of a blob's outline (a stand or a border cut trimmed), or None.
 
-
-def _is_disk(blob: np.ndarray, centre, radius) -> bool:
-    """True when the blob covers most of its equal-area disk and little outside it."""
-    h, w = blob.shape
-    rr, cc = np.ogrid[:h, :w]
-    disk = (rr - centre[0]) ** 2 + (cc - centre[1]) ** 2 <= radius**2
-    overlap = (disk & blob).sum() / max(disk.sum(), 1)
-    return overlap > 0.9
+    The outline runs through the blob's edge pixels, half a pixel inside its rim;
+    where it runs along the image border it is not the sphere's.
+    """
+    on_border = (outline.min(axis=1) <= 0) | np.any(outline >= np.array(shape) - 1, axis=1)
+    points = outline[~on_border] if (~on_border).sum() >= 10 else outline
+    try:
+        centre, radius, rms, _ = fit_circle_robust(points)
+    except PhotostereoError:
+        return None
+    if rms > max(1.5, 0.03 * radius):
+        return None
+    return centre, radius + 0.5
 
 
 def sphere_from_mask(mask: np.ndarray) -> Sphere:
@@ -282,11 +293,13 @@ def sphere_from_mask(mask: np.ndarray) -> Sphere:
     sphere : Sphere
     """
     mask = check_array("mask", mask, (None, None), dtype_kind="b")
-    blob = _largest_component(mask)
-    if blob is None or blob.sum() < np.pi * MIN_RADIUS**2:
+    outline = _largest_component(mask)
+    if outline is None:
         raise PhotostereoError("mask: no sphere in the mask (empty or too small)")
-    centre, radius = _rough_circle(blob)
-    return _refine(blob.astype(np.float64), centre, radius, "mask")
+    rough = _rough_circle(outline, mask.shape)
+    if rough is None:
+        raise PhotostereoError("mask: the mask's largest blob is not round")
+    return _refine(mask.astype(np.float64), *rough, "mask")
 
 
 def _otsu_threshold(values: np.ndarray) -> float:
@@ -347,18 +360,22 @@ def find_sphere(image: np.ndarray, mask: np.ndarray | None = None) -> Sphere:
         return sphere_from_mask(mask)
     if float(img.max() - img.min()) <= 0:
         raise PhotostereoError("sphere: the image is uniform, no sphere in it")
-    blob = _largest_component(img > _otsu_threshold(img))
-    if blob is not None and blob.sum() >= np.pi * MIN_RADIUS**2:
-        centre, radius = _rough_circle(blob)
-        if _is_disk(blob, centre, radius):
-            try:
-                return _refine(img, centre, radius, "threshold")
-            except PhotostereoError:
-                pass  # fall through to the Hough transform
+    # Clip the brightest 2% (a chrome sphere's highlights) so that Otsu's split is
+    # between sphere and background, not between highlights and the rest.
+    outline = _largest_component(img > _otsu_threshold(np.minimum(img, np.percentile(img, 98))))
+    rough = _rough_circle(outline, img.shape) if outline is not None else None
+    if rough is not None:
+        try:
+            return _refine(img, *rough, "threshold")
+        except PhotostereoError:
+            pass  # fall through to the Hough transform
     found = _hough_circle(img)
-    if found is None:
-        raise PhotostereoError("sphere: no sphere found in the images (give a mask)")
-    return _refine(img, found[0], found[1], "hough")
+    if found is not None:
+        try:
+            return _refine(img, found[0], found[1], "hough")
+        except PhotostereoError:
+            pass
+    raise PhotostereoError("sphere: no sphere found in the images (no bright circular blob; give a mask)")
 
 
 def sphere_normals(sphere: Sphere, shape: tuple[int, int], max_radius_fraction: float = 1.0) -> np.ndarray:
