@@ -600,7 +600,10 @@ class MeshViewer:
             return False
         try:
             action()
-        except PhotostereoError:
+        except PhotostereoError as exc:
+            self.plotter.add_text(str(exc).split(";")[0], position="upper_right", font_size=9,
+                                  color="white", name="saved")
+            self.plotter.render()
             return False
         self.plotter.render()
         return True

@@ -1,0 +1,366 @@
+"""Several reflectance models run on one stack, measured the same way.
+
+For each model: the normal estimate, its angular error where the stack has
+ground truth, the RMS residual of its prediction over one common set of
+observations (so that models with different rejection rules are compared on
+equal terms), the fitted roughness, and wall times. Optionally one light is
+held out: each model is fitted without it and asked to predict its image; and
+the rough models are re-run under a series of iteration budgets for a
+speed-accuracy curve.
+
+No files, no printing: :mod:`photostereo.cli.compare` and
+:mod:`photostereo.figures` turn the result into files and pictures.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from photostereo.conventions import BT601_WEIGHTS
+from photostereo.errors import PhotostereoError
+from photostereo.stack import ImageStack
+
+DEFAULT_MODELS = ("lambertian", "lambertian-robust", "oren-nayar")
+DEFAULT_BUDGETS = (1, 2, 5, 10)
+
+
+@dataclass
+class ModelRun:
+    """One model's result on the whole stack.
+
+    Attributes
+    ----------
+    model : str
+    estimate : photostereo.estimate.NormalEstimate
+    error : (H, W) float64 or None
+        Angular error, degrees, NaN outside the mask.
+    error_stats : dict or None
+        :func:`photostereo.evaluate.error_statistics` of ``error``.
+    rms_residual : float
+        RMS of (prediction - grey observation) over the common observations.
+    roughness : float or None
+        Median fitted roughness over valid pixels.
+    roughness_unit : str or None
+        ``"sigma_rad"`` or ``"r"``.
+    timings : dict
+        Seconds of each estimation stage (``total`` included).
+    """
+
+    model: str
+    estimate: object
+    error: np.ndarray | None
+    error_stats: dict | None
+    rms_residual: float
+    roughness: float | None
+    roughness_unit: str | None
+    timings: dict
+
+
+@dataclass
+class HeldOutLight:
+    """Each model's prediction of an image it was not fitted on.
+
+    Attributes
+    ----------
+    index : int
+        0-based index of the held-out light in the stack.
+    light_direction : (3,) float64
+    real : (H, W) float64
+        The observed grey image, NaN outside the mask.
+    renders : dict of str to (H, W) float64
+        Per model, the prediction from a fit on the other lights.
+    rms : dict of str to float
+        RMS prediction error over the mask pixels whose observation is usable.
+    """
+
+    index: int
+    light_direction: np.ndarray
+    real: np.ndarray
+    renders: dict
+    rms: dict
+
+
+@dataclass
+class Comparison:
+    """What :func:`compare_models` found.
+
+    Attributes
+    ----------
+    runs : list of ModelRun
+    held_out : HeldOutLight or None
+    speed_accuracy : list of dict
+        ``model``, ``max_iter`` (None: the solver's default), ``seconds``,
+        ``value`` (the ranking metric).
+    metric : str
+        ``"mean_angular_error_deg"`` with ground truth, else ``"rms_residual"``.
+    common_pixels : int
+        Pixels valid in every model (where the residual is measured).
+    """
+
+    runs: list
+    held_out: HeldOutLight | None
+    speed_accuracy: list = field(default_factory=list)
+    metric: str = "rms_residual"
+    common_pixels: int = 0
+
+    def score(self, run: ModelRun) -> float:
+        """The ranking metric of a run (lower is better)."""
+        if self.metric == "mean_angular_error_deg":
+            return float(run.error_stats["mean"])
+        return float(run.rms_residual)
+
+    def ranking(self) -> list[str]:
+        """Model names, best first."""
+        return [run.model for run in sorted(self.runs, key=self.score)]
+
+    def rows(self) -> list[dict]:
+        """One JSON-ready row per model, in the order run."""
+        rows = []
+        for run in self.runs:
+            row = {"model": run.model, "rank": self.ranking().index(run.model) + 1,
+                   "rms_residual": run.rms_residual,
+                   "roughness": run.roughness, "roughness_unit": run.roughness_unit,
+                   "valid_pixels": int(run.estimate.valid.sum()),
+                   "timings_s": {k: float(v) for k, v in run.timings.items()}}
+            if run.error_stats is not None:
+                row.update({f"angular_error_{k}": v for k, v in run.error_stats.items() if k != "pixels"})
+            if self.held_out is not None:
+                row["held_out_rms"] = self.held_out.rms.get(run.model)
+            rows.append(row)
+        return rows
+
+
+def reflectance_model(model: str) -> str:
+    """The forward model of an estimation model (both Lambertian variants predict Lambert)."""
+    return "lambertian" if model.startswith("lambertian") else model
+
+
+def grey_albedo(albedo: np.ndarray) -> np.ndarray:
+    """(..., C) per-channel albedo to the albedo of the grey signal (BT.601, unclipped)."""
+    albedo = np.asarray(albedo, dtype=np.float64)
+    if albedo.shape[-1] == 1:
+        return albedo[..., 0]
+    return albedo @ BT601_WEIGHTS
+
+
+def predict(model: str, normals: np.ndarray, albedo: np.ndarray, roughness, lights: np.ndarray) -> np.ndarray:
+    """A model's grey prediction of P pixels under K lights.
+
+    Parameters
+    ----------
+    model : str
+        An estimation model (``lambertian-robust`` predicts like ``lambertian``).
+    normals : (P, 3) float
+        Unit normals (finite).
+    albedo : (P,) float
+        Grey albedo.
+    roughness : (P,) float, scalar or None
+    lights : (K, 3) float
+
+    Returns
+    -------
+    prediction : (K, P) float64
+    """
+    from photostereo.reflectance import radiance
+
+    forward = reflectance_model(model)
+    rough = 0.0 if roughness is None or forward == "lambertian" else np.nan_to_num(roughness)
+    return radiance(forward, normals, lights, albedo, rough)
+
+
+def _pixel_values(estimate, mask: np.ndarray, pixels: np.ndarray):
+    """Normals (P, 3), grey albedo (P,), roughness (P,) or None at mask-relative ``pixels``."""
+    normals = estimate.normals[mask][pixels].astype(np.float64)
+    albedo = grey_albedo(estimate.albedo[mask][pixels])
+    rough = None if estimate.roughness is None else estimate.roughness[mask][pixels].astype(np.float64)
+    return normals, albedo, rough
+
+
+def rms_prediction_error(model: str, estimate, mask: np.ndarray, grey: np.ndarray, usable: np.ndarray,
+                         lights: np.ndarray, pixels: np.ndarray) -> float:
+    """RMS of prediction minus grey observation over the usable observations of ``pixels``.
+
+    Parameters
+    ----------
+    model : str
+    estimate : NormalEstimate
+    mask : (H, W) bool
+        The stack's mask; ``grey``, ``usable`` and ``pixels`` index its pixels.
+    grey : (K, P) float
+        Grey observations of the masked pixels.
+    usable : (K, P) bool
+        Observations neither dark nor saturated.
+    lights : (K, 3) float
+    pixels : (N,) int
+        Indices into the masked pixels, valid in ``estimate``.
+
+    Returns
+    -------
+    rms : float
+        NaN when no observation is usable.
+    """
+    normals, albedo, rough = _pixel_values(estimate, mask, pixels)
+    prediction = predict(model, normals, albedo, rough, lights)
+    used = usable[:, pixels]
+    if not used.any():
+        return float("nan")
+    return float(np.sqrt(np.mean((prediction - grey[:, pixels])[used] ** 2)))
+
+
+def drop_light(stack: ImageStack, index: int) -> ImageStack:
+    """The stack without light ``index`` (0-based)."""
+    keep = np.arange(stack.num_lights) != index
+    return ImageStack(
+        images=stack.images[keep], light_directions=stack.light_directions[keep],
+        light_intensities=stack.light_intensities[keep], mask=stack.mask,
+        saturated=stack.saturated[keep], dark=stack.dark[keep], normals_gt=stack.normals_gt,
+        bit_depth=stack.bit_depth, source={**stack.source, "held_out_light": int(index)},
+    )
+
+
+def default_held_out_light(light_directions: np.ndarray) -> int:
+    """The most oblique light: where rough and Lambertian shading differ most."""
+    return int(np.argmin(np.asarray(light_directions)[:, 2]))
+
+
+def _median_roughness(estimate) -> float | None:
+    if estimate.roughness is None:
+        return None
+    values = estimate.roughness[estimate.valid]
+    values = values[np.isfinite(values)]
+    return float(np.median(values)) if values.size else None
+
+
+def compare_models(
+    stack: ImageStack,
+    models=DEFAULT_MODELS,
+    *,
+    held_out: int | None | str = "auto",
+    budgets=DEFAULT_BUDGETS,
+    estimate_options: dict | None = None,
+    progress=None,
+) -> Comparison:
+    """Run several models on one stack and measure them alike.
+
+    Parameters
+    ----------
+    stack : ImageStack
+    models : sequence of str
+        Models of :data:`photostereo.estimate.MODELS`, each once.
+    held_out : int, "auto" or None
+        0-based light to leave out and predict; "auto": the most oblique light;
+        None: no held-out test. Needs at least 4 lights.
+    budgets : sequence of int
+        Iteration limits at which the rough models are re-run for the
+        speed-accuracy curve (empty: only the default run of each model).
+    estimate_options : dict, optional
+        Passed to :func:`photostereo.estimate.estimate_normals` (e.g.
+        ``roughness_mode``, ``max_iter``).
+    progress : callable, optional
+        Called with a short text before each fit.
+
+    Returns
+    -------
+    comparison : Comparison
+    """
+    from photostereo.estimate import LAMBERTIAN_MODELS, MODELS, estimate_normals, masked_observations
+    from photostereo.evaluate import angular_error, error_statistics
+
+    models = list(models)
+    if not models:
+        raise PhotostereoError("models: name at least one model")
+    unknown = [m for m in models if m not in MODELS]
+    if unknown:
+        raise PhotostereoError(f"models: unknown model {unknown[0]!r} (choose from {', '.join(MODELS)})")
+    if len(set(models)) != len(models):
+        raise PhotostereoError("models: each model may be named once")
+    budgets = sorted({int(b) for b in budgets})
+    if budgets and budgets[0] < 1:
+        raise PhotostereoError(f"budgets: iteration budgets must be at least 1, got {budgets[0]}")
+    if held_out == "auto":
+        held_out = default_held_out_light(stack.light_directions)
+    if held_out is not None:
+        if not 0 <= int(held_out) < stack.num_lights:
+            raise PhotostereoError(f"held_out: light {held_out} is not in 0..{stack.num_lights - 1}")
+        if stack.num_lights < 4:
+            raise PhotostereoError(f"held_out: needs at least 4 lights, the stack has {stack.num_lights}")
+    options = dict(estimate_options or {})
+    say = progress or (lambda text: None)
+    grey, usable = masked_observations(stack)
+    grey = grey.astype(np.float64)
+    lights = stack.light_directions
+
+    def fit(target: ImageStack, model: str, **extra):
+        start = time.perf_counter()
+        est = estimate_normals(target, model, **{**options, **extra})
+        return est, time.perf_counter() - start
+
+    estimates, seconds = {}, {}
+    for model in models:
+        say(f"fitting {model}")
+        estimates[model], seconds[model] = fit(stack, model)
+
+    valid_everywhere = np.logical_and.reduce([est.valid[stack.mask] for est in estimates.values()])
+    common = np.flatnonzero(valid_everywhere)
+    if common.size == 0:
+        raise PhotostereoError("models: no pixel is valid in every model's estimate")
+    has_truth = stack.normals_gt is not None
+    runs = []
+    for model, est in estimates.items():
+        error = stats = None
+        if has_truth:
+            error = angular_error(est.normals, stack.normals_gt, stack.mask)
+            stats = error_statistics(error[stack.mask])
+        timings = dict(est.info.get("timings", {}))
+        timings["wall"] = seconds[model]
+        runs.append(ModelRun(
+            model=model, estimate=est, error=error, error_stats=stats,
+            rms_residual=rms_prediction_error(model, est, stack.mask, grey, usable, lights, common),
+            roughness=_median_roughness(est),
+            roughness_unit=est.info.get("roughness_unit") if model not in LAMBERTIAN_MODELS else None,
+            timings=timings,
+        ))
+    comparison = Comparison(runs=runs, held_out=None, common_pixels=int(common.size),
+                            metric="mean_angular_error_deg" if has_truth else "rms_residual")
+
+    for run in runs:
+        comparison.speed_accuracy.append({"model": run.model, "max_iter": None,
+                                          "seconds": run.timings["wall"], "value": comparison.score(run)})
+        if run.model in LAMBERTIAN_MODELS:
+            continue
+        for budget in budgets:
+            say(f"fitting {run.model} with at most {budget} iterations")
+            est, wall = fit(stack, run.model, max_iter=budget)
+            if has_truth:
+                value = error_statistics(angular_error(est.normals, stack.normals_gt, stack.mask)[stack.mask])["mean"]
+            else:
+                pixels = np.flatnonzero(valid_everywhere & est.valid[stack.mask])
+                value = rms_prediction_error(run.model, est, stack.mask, grey, usable, lights, pixels)
+            comparison.speed_accuracy.append({"model": run.model, "max_iter": budget, "seconds": wall,
+                                              "value": float(value)})
+
+    if held_out is not None:
+        index = int(held_out)
+        reduced = drop_light(stack, index)
+        real = np.full(stack.shape, np.nan)
+        real[stack.mask] = grey[index]
+        renders, rms = {}, {}
+        for model in models:
+            say(f"fitting {model} without light {index + 1}")
+            est, _ = fit(reduced, model)
+            pixels = np.flatnonzero(est.valid[stack.mask])
+            normals, albedo, rough = _pixel_values(est, stack.mask, pixels)
+            image = np.full(stack.shape, np.nan)
+            predicted = predict(model, normals, albedo, rough, stack.light_directions[index : index + 1])[0]
+            flat = np.full(int(stack.mask.sum()), np.nan)
+            flat[pixels] = predicted
+            image[stack.mask] = flat
+            renders[model] = image
+            scored = usable[index] & np.isfinite(flat)
+            rms[model] = float(np.sqrt(np.mean((flat - grey[index])[scored] ** 2))) if scored.any() else float("nan")
+        comparison.held_out = HeldOutLight(index=index, light_direction=stack.light_directions[index].copy(),
+                                           real=real, renders=renders, rms=rms)
+    return comparison

@@ -1,0 +1,180 @@
+"""Comparing models on one stack: the ranking on rough and smooth scenes, the residual, the CLI's files."""
+
+import argparse
+import json
+
+import numpy as np
+import pytest
+
+from photostereo import synthetic
+from photostereo.comparison import (
+    compare_models,
+    default_held_out_light,
+    drop_light,
+    grey_albedo,
+    rms_prediction_error,
+)
+from photostereo.errors import PhotostereoError
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+SIGMA = 0.5
+
+
+def rough_scene(roughness=SIGMA, model="oren-nayar", size=36, seed=0):
+    surface = synthetic.sphere((size, size))
+    return synthetic.render(surface, synthetic.grid_lights(4, 3), model=model, roughness=roughness,
+                            albedo=synthetic.textured_albedo((size, size), 3, seed=seed), noise=0.001, seed=seed)
+
+
+@pytest.fixture(scope="module")
+def rough_stack():
+    return rough_scene().to_stack()
+
+
+@pytest.fixture(scope="module")
+def rough_comparison(rough_stack):
+    return compare_models(rough_stack, ["lambertian", "oren-nayar"], budgets=(2,))
+
+
+def test_rough_scene_ranks_oren_nayar_ahead_of_lambertian(rough_comparison):
+    c = rough_comparison
+    assert c.metric == "mean_angular_error_deg"
+    assert c.ranking() == ["oren-nayar", "lambertian"]
+    lam, on = c.runs
+    assert on.error_stats["mean"] < 0.5 < 3.0 < lam.error_stats["mean"]
+    assert on.rms_residual < 0.25 * lam.rms_residual
+    assert on.roughness == pytest.approx(SIGMA, abs=0.05) and on.roughness_unit == "sigma_rad"
+    assert lam.roughness is None and lam.roughness_unit is None
+    held = c.held_out
+    assert held.rms["oren-nayar"] < 0.5 * held.rms["lambertian"]
+    rows = {row["model"]: row for row in c.rows()}
+    assert rows["oren-nayar"]["rank"] == 1 and rows["lambertian"]["rank"] == 2
+    assert rows["oren-nayar"]["angular_error_mean"] == on.error_stats["mean"]
+    assert rows["oren-nayar"]["timings_s"]["wall"] > 0
+
+
+def test_speed_accuracy_has_a_point_per_model_and_budget(rough_comparison):
+    points = rough_comparison.speed_accuracy
+    assert [(p["model"], p["max_iter"]) for p in points] == [("lambertian", None), ("oren-nayar", None), ("oren-nayar", 2)]
+    assert all(p["seconds"] > 0 and np.isfinite(p["value"]) for p in points)
+    # The default run is the main run: same metric value.
+    assert points[1]["value"] == rough_comparison.runs[1].error_stats["mean"]
+
+
+def test_held_out_light_is_predicted_not_fitted(rough_stack, rough_comparison):
+    held = rough_comparison.held_out
+    assert held.index == default_held_out_light(rough_stack.light_directions)
+    assert held.light_direction[2] == rough_stack.light_directions[:, 2].min()
+    np.testing.assert_allclose(held.real[rough_stack.mask], rough_stack.grey()[held.index][rough_stack.mask],
+                               rtol=1e-6)
+    assert set(held.renders) == {"lambertian", "oren-nayar"}
+    assert np.isnan(held.real[~rough_stack.mask]).all()
+
+
+def test_lambertian_scene_is_no_worse_for_oren_nayar():
+    """On a Lambertian surface (attached shadows excluded) the rough model finds sigma near 0 and keeps the normals."""
+    stack = rough_scene(roughness=0.0, model="lambertian", size=28).to_stack()
+    c = compare_models(stack, ["lambertian-robust", "oren-nayar"], budgets=(), held_out=None)
+    lam, on = c.runs
+    assert lam.error_stats["mean"] < 0.3 and on.error_stats["mean"] < 0.3
+    assert on.roughness < 0.1
+    assert c.held_out is None and len(c.speed_accuracy) == 2
+
+
+def test_without_ground_truth_the_residual_ranks(rough_stack):
+    import dataclasses
+
+    blind = dataclasses.replace(rough_stack, normals_gt=None)
+    c = compare_models(blind, ["lambertian-robust", "oren-nayar"], budgets=(), held_out=None)
+    assert c.metric == "rms_residual"
+    assert c.ranking() == ["oren-nayar", "lambertian-robust"]
+    assert all(run.error is None for run in c.runs)
+    assert "angular_error_mean" not in c.rows()[0]
+
+
+def test_residual_of_the_true_surface_is_the_noise_level():
+    """Reference: prediction from the ground truth itself misses only by the added noise."""
+    from photostereo.estimate import NormalEstimate, masked_observations
+
+    scene = rough_scene()
+    stack = scene.to_stack()
+    truth = NormalEstimate(normals=scene.normals.astype(np.float32), albedo=scene.albedo.astype(np.float32),
+                           valid=stack.mask, residual=np.zeros(stack.shape, np.float32),
+                           roughness=scene.roughness.astype(np.float32))
+    grey, usable = masked_observations(stack)
+    pixels = np.arange(int(stack.mask.sum()))
+    rms = rms_prediction_error("oren-nayar", truth, stack.mask, grey.astype(np.float64), usable,
+                               stack.light_directions, pixels)
+    # noise 0.001 per channel; grey is a weighted sum of three channels, plus 16-bit rounding.
+    assert 0.0003 < rms < 0.0012
+    wrong = rms_prediction_error("lambertian", truth, stack.mask, grey.astype(np.float64), usable,
+                                 stack.light_directions, pixels)
+    assert wrong > 10 * rms
+
+
+def test_grey_albedo_uses_bt601():
+    np.testing.assert_allclose(grey_albedo(np.array([[1.0, 0.0, 0.0], [0.5, 0.5, 0.5]])), [0.2989, 0.49995])
+    np.testing.assert_allclose(grey_albedo(np.array([[0.3]])), [0.3])
+
+
+def test_drop_light(rough_stack):
+    reduced = drop_light(rough_stack, 3)
+    assert reduced.num_lights == rough_stack.num_lights - 1
+    np.testing.assert_array_equal(np.delete(rough_stack.light_directions, 3, axis=0), reduced.light_directions)
+    np.testing.assert_array_equal(np.delete(rough_stack.images, 3, axis=0), reduced.images)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"models": []}, "at least one model"),
+        ({"models": ["lambertian", "phong"]}, "'phong'"),
+        ({"models": ["lambertian", "lambertian"]}, "once"),
+        ({"models": ["oren-nayar"], "budgets": (0,)}, "budgets"),
+        ({"models": ["lambertian"], "held_out": 99}, "held_out"),
+    ],
+)
+def test_bad_input_is_named(rough_stack, kwargs, match):
+    with pytest.raises(PhotostereoError, match=match):
+        compare_models(rough_stack, **kwargs)
+
+
+def cli(argv):
+    from photostereo.cli import compare
+
+    parser = argparse.ArgumentParser(prog="photostereo")
+    compare.register(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+def test_cli_writes_tables_and_valid_figures(tmp_path):
+    import cv2
+
+    stack_dir = synthetic.write_scene(rough_scene(size=28), tmp_path / "stack")
+    out = tmp_path / "out"
+    assert cli(["compare", str(stack_dir), "-o", str(out), "--models", "lambertian,oren-nayar",
+                "--budgets", "2", "--quiet"]) == 0
+    expected = {"comparison.json", "comparison.md", "normals.png", "angular_error.png", "residual.png",
+                "roughness.png", "held_out_light.png", "speed_accuracy.png"}
+    assert {p.name for p in out.iterdir()} == expected
+    for png in out.glob("*.png"):
+        data = png.read_bytes()
+        assert data[:8] == PNG_SIGNATURE, png.name
+        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+        assert image is not None and image.std() > 10, png.name
+    report = json.loads((out / "comparison.json").read_text())
+    assert report["ranking"] == ["oren-nayar", "lambertian"]
+    assert report["ranking_metric"] == "mean_angular_error_deg"
+    assert [row["model"] for row in report["models"]] == ["lambertian", "oren-nayar"]
+    assert len(report["speed_accuracy"]) == 3
+    markdown = (out / "comparison.md").read_text()
+    assert "| 1 | oren-nayar |" in markdown and "| 2 | lambertian |" in markdown
+    assert "![speed_accuracy.png](speed_accuracy.png)" in markdown
+
+    with pytest.raises(PhotostereoError, match="not empty"):
+        cli(["compare", str(stack_dir), "-o", str(out), "--models", "lambertian", "--quiet"])
+    with pytest.raises(PhotostereoError, match="--held-out"):
+        cli(["compare", str(stack_dir), "-o", str(tmp_path / "o2"), "--held-out", "13", "--quiet"])
+    with pytest.raises(PhotostereoError, match="--budgets"):
+        cli(["compare", str(stack_dir), "-o", str(tmp_path / "o3"), "--budgets", "two", "--quiet"])
