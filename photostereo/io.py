@@ -10,14 +10,18 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import shutil
+import sys
 import tempfile
+import warnings
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from photostereo.conventions import normalize, to_grey
+from photostereo.conventions import BT601_WEIGHTS, to_grey
 from photostereo.errors import PhotostereoError
 from photostereo.stack import ImageStack
 
@@ -29,30 +33,79 @@ DARK_FRACTION = 1.0 / 255.0
 # --------------------------------------------------------------------------- images
 
 
-def read_image(path) -> np.ndarray:
-    """Read one image at its native bit depth, channels in RGB order.
+class PhotostereoWarning(UserWarning):
+    """Input that photostereo repaired (e.g. light vectors normalised); the CLI prints one line."""
 
-    OpenCV decodes everything but TGA (8- and 16-bit kept as they are); Pillow
-    decodes TGA, which is 8-bit only (Pillow truncates 16-bit RGB PNG, so it is
-    never used for anything else).
 
-    Parameters
-    ----------
-    path : str or Path
+DECODER_TRUNCATION_HINT = "premature end"
+"""libjpeg's words for a truncated file; it still returns an image, padded with grey."""
+
+
+@contextlib.contextmanager
+def decoder_messages():
+    """Capture what C decoders (libpng, libtiff, libjpeg) print on file descriptor 2.
+
+    They write errors and warnings straight to the process's stderr, which would
+    break the one-line error of the command line; the captured text goes into
+    photostereo's own message instead. Yields a list that holds the text
+    afterwards (empty when there is no stderr to protect).
+    """
+    captured: list[str] = []
+    try:
+        saved = os.dup(2)
+    except OSError:
+        yield captured
+        return
+    with tempfile.TemporaryFile() as sink:
+        sys.stderr.flush()
+        os.dup2(sink.fileno(), 2)
+        try:
+            yield captured
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+            sink.seek(0)
+            captured.append(sink.read().decode("utf-8", "replace"))
+
+
+def _first_line(text: str) -> str:
+    """The first non-empty line of decoder output, without OpenCV's log prefix."""
+    for line in text.splitlines():
+        line = re.sub(r"^\[[^\]]*\]\s*(global\s+\S+\s+)?", "", line.strip())
+        if line:
+            return line
+    return ""
+
+
+def decode_image(path) -> np.ndarray:
+    """Decode one image at its native bit depth, without touching stderr.
+
+    Use :func:`read_image` (or :func:`iter_images`) unless you capture the
+    decoders' messages yourself (:func:`decoder_messages`).
 
     Returns
     -------
     image : (H, W, C) uint8, uint16 or float32
-        C is 1 (grey) or 3 (RGB); an alpha channel is dropped.
     """
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise PhotostereoError(f"{path}: image file not found")
+    if not path.is_file():
+        raise PhotostereoError(f"{path}: not a regular file")
+    try:
+        data = np.fromfile(path, dtype=np.uint8)
+    except OSError as exc:
+        raise PhotostereoError(f"{path}: cannot read image ({exc.strerror or exc})") from None
+    if data.size == 0:
+        raise PhotostereoError(f"{path}: image file is empty")
     if path.suffix.lower() == ".tga":
+        from io import BytesIO
+
         from PIL import Image
 
         try:
-            with Image.open(path) as im:
+            with Image.open(BytesIO(data.tobytes())) as im:
                 im.load()
                 mode = im.mode
                 if mode in ("I;16", "I;16B", "I"):
@@ -65,8 +118,7 @@ def read_image(path) -> np.ndarray:
     else:
         import cv2
 
-        data = np.fromfile(path, dtype=np.uint8)
-        arr = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+        arr = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
         if arr is None:
             raise PhotostereoError(f"{path}: cannot decode image (truncated, corrupt or unsupported)")
         if arr.ndim == 3:
@@ -75,9 +127,46 @@ def read_image(path) -> np.ndarray:
             arr = arr[:, :, ::-1]  # OpenCV's BGR to RGB
     if arr.ndim == 2:
         arr = arr[:, :, None]
+    if arr.ndim != 3 or arr.shape[2] not in (1, 3):
+        raise PhotostereoError(f"{path}: expected a grey or RGB image, got shape {arr.shape}")
     if arr.dtype not in (np.uint8, np.uint16, np.float32):
         raise PhotostereoError(f"{path}: unsupported pixel type {arr.dtype}")
+    if arr.dtype == np.float32 and not np.all(np.isfinite(arr)):
+        raise PhotostereoError(f"{path}: image contains NaN or infinite values")
     return np.ascontiguousarray(arr)
+
+
+def read_image(path) -> np.ndarray:
+    """Read one image at its native bit depth, channels in RGB order.
+
+    OpenCV decodes everything but TGA (8- and 16-bit kept as they are); Pillow
+    decodes TGA, which is 8-bit only (Pillow truncates 16-bit RGB PNG, so it is
+    never used for anything else). The decoders' own complaints are caught and
+    put into the error message; a truncated JPEG (which libjpeg pads) is an error.
+
+    Parameters
+    ----------
+    path : str or Path
+
+    Returns
+    -------
+    image : (H, W, C) uint8, uint16 or float32
+        C is 1 (grey) or 3 (RGB); an alpha channel is dropped.
+    """
+    path = Path(path)
+    error = None
+    with decoder_messages() as messages:
+        try:
+            arr = decode_image(path)
+        except PhotostereoError as exc:
+            error = exc
+    text = messages[0] if messages else ""
+    said = _first_line(text)
+    if error is not None:
+        raise PhotostereoError(f"{error} [{said}]" if said else str(error)) from None
+    if DECODER_TRUNCATION_HINT in text.lower():
+        raise PhotostereoError(f"{path}: image is truncated [{said}]")
+    return arr
 
 
 def full_scale(dtype) -> float:
@@ -91,12 +180,67 @@ def srgb_to_linear(values: np.ndarray) -> np.ndarray:
     return np.where(v <= 0.04045, v / 12.92, ((v + 0.055) / 1.055) ** 2.4).astype(np.float32)
 
 
-def read_images(paths, threads: int | None = None) -> list[np.ndarray]:
-    """Decode many images in parallel threads (OpenCV releases the GIL)."""
+def default_threads() -> int:
+    """Decoder threads: OpenCV releases the GIL, so twice the cores, at most 8."""
+    return min(8, (os.cpu_count() or 2) * 2)
+
+
+def _try_decode(path: Path):
+    try:
+        return decode_image(path)
+    except PhotostereoError as exc:
+        return exc
+
+
+def iter_images(paths, threads: int | None = None):
+    """Decode images in parallel threads and yield them in order, a few at a time.
+
+    At most ``threads`` decoded images are held at once beyond the one the
+    caller holds, so a long stack of large images streams in bounded memory.
+    Decoder chatter is captured per batch (stderr stays clean between batches,
+    e.g. for progress lines); a failing file is decoded again alone so that its
+    error carries the decoder's own message.
+
+    Yields
+    ------
+    image : (H, W, C) uint8, uint16 or float32
+    """
     paths = [Path(p) for p in paths]
-    workers = threads or min(8, (os.cpu_count() or 2) * 2)
+    workers = threads or default_threads()
     with ThreadPoolExecutor(max_workers=workers) as pool:
-        return list(pool.map(read_image, paths))
+        for first in range(0, len(paths), workers):
+            batch = paths[first : first + workers]
+            with decoder_messages() as messages:
+                results = list(pool.map(_try_decode, batch))
+            suspicious = bool(messages) and DECODER_TRUNCATION_HINT in messages[0].lower()
+            for path, result in zip(batch, results):
+                if isinstance(result, PhotostereoError) or (
+                        suspicious and path.suffix.lower() in (".jpg", ".jpeg")):
+                    read_image(path)  # alone, to raise with the decoder's message
+                    if isinstance(result, PhotostereoError):
+                        raise result
+            yield from results
+
+
+def read_images(paths, threads: int | None = None) -> list[np.ndarray]:
+    """Decode many images in parallel threads (see :func:`iter_images`)."""
+    return list(iter_images(paths, threads))
+
+
+def check_same_format(name: str, image: np.ndarray, first_name: str, first: np.ndarray) -> None:
+    """Raise unless ``image`` has the size, channel count and pixel type of ``first``."""
+    if image.shape[:2] != first.shape[:2]:
+        raise PhotostereoError(f"{name}: size {image.shape[1]}x{image.shape[0]} differs from {first_name} "
+                               f"({first.shape[1]}x{first.shape[0]})")
+    if image.shape[2] != first.shape[2]:
+        raise PhotostereoError(f"{name}: {image.shape[2]} channel(s), {first_name} has {first.shape[2]}")
+    if image.dtype != first.dtype:
+        raise PhotostereoError(f"{name}: pixel type {image.dtype} ({_depth_words(image.dtype)}) differs from "
+                               f"{first_name} ({first.dtype}, {_depth_words(first.dtype)})")
+
+
+def _depth_words(dtype) -> str:
+    return {np.dtype(np.uint8): "8-bit", np.dtype(np.uint16): "16-bit"}.get(np.dtype(dtype), "float")
 
 
 def read_mask(path, shape: tuple[int, int] | None = None) -> np.ndarray:
@@ -132,6 +276,26 @@ def read_mask(path, shape: tuple[int, int] | None = None) -> np.ndarray:
 
 # ---------------------------------------------------------------------- light files
 
+MIN_LIGHTS = 3
+"""A normal has three unknowns: fewer lights cannot determine it."""
+MAX_LIGHT_CONDITION = 100.0
+"""Light matrices worse conditioned than this are rank-deficient or nearly coplanar:
+the normals' error would be amplified that many times (a ring of lights 1 degree off
+the view axis scores 81; DiLiGenT 3.2, UW 6.4)."""
+UNIT_TOLERANCE = 1e-3
+"""Light vectors whose length is off 1 by more than this are normalised with a warning."""
+
+
+def _read_text_lines(path, what: str) -> list[str]:
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise PhotostereoError(f"{path}: {what} not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise PhotostereoError(f"{path}: cannot read {what} ({getattr(exc, 'strerror', None) or exc})") from None
+    return [line.strip() for line in text.splitlines() if line.strip()]
+
 
 def _read_table(path, what: str) -> np.ndarray:
     path = Path(path)
@@ -154,10 +318,14 @@ def _read_table(path, what: str) -> np.ndarray:
                     raise ValueError(f"the count line says {rows[0][0]}, {len(rows) - 1} rows follow")
                 rows = rows[1:]
             table = np.asarray(rows, dtype=np.float64)
-    except (ValueError, TypeError, json.JSONDecodeError) as exc:
+    except (ValueError, TypeError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise PhotostereoError(f"{path}: cannot parse {what} ({exc})") from None
+    except OSError as exc:
+        raise PhotostereoError(f"{path}: cannot read {what} ({exc.strerror or exc})") from None
     if table.ndim == 1:
         table = table[:, None]
+    if table.ndim != 2 or table.size == 0:
+        raise PhotostereoError(f"{path}: {what} file holds no table of numbers")
     if not np.all(np.isfinite(table)):
         raise PhotostereoError(f"{path}: {what} contain NaN or infinite values")
     return table
@@ -166,16 +334,24 @@ def _read_table(path, what: str) -> np.ndarray:
 def check_light_directions(directions: np.ndarray, name: str) -> np.ndarray:
     """Validate (K, 3) light directions; return them normalised to unit length.
 
-    Zero-length vectors and lights at or below the horizon (z <= 0) are errors.
+    Zero-length vectors and lights at or below the horizon (z <= 0) are errors;
+    vectors that are not unit length are normalised with a :class:`PhotostereoWarning`.
     """
     directions = np.asarray(directions, dtype=np.float64)
     if directions.ndim != 2 or directions.shape[1] != 3:
         raise PhotostereoError(f"{name}: expected one x y z direction per row, got shape {directions.shape}")
     if not np.all(np.isfinite(directions)):
-        raise PhotostereoError(f"{name}: light directions contain NaN or infinite values")
+        bad = int(np.flatnonzero(~np.isfinite(directions).all(axis=1))[0])
+        raise PhotostereoError(f"{name}: light {bad + 1} has NaN or infinite components")
     length = np.linalg.norm(directions, axis=1)
     if np.any(length < 1e-8):
         raise PhotostereoError(f"{name}: light {int(np.argmin(length)) + 1} has zero length")
+    off = np.abs(length - 1.0)
+    if np.any(off > UNIT_TOLERANCE):
+        worst = int(np.argmax(off))
+        warnings.warn(f"{name}: {int((off > UNIT_TOLERANCE).sum())} light vector(s) are not unit length "
+                      f"(light {worst + 1} has length {length[worst]:.4g}); normalised",
+                      PhotostereoWarning, stacklevel=2)
     unit = directions / length[:, None]
     below = np.flatnonzero(unit[:, 2] <= 0)
     if below.size:
@@ -183,15 +359,29 @@ def check_light_directions(directions: np.ndarray, name: str) -> np.ndarray:
     return unit
 
 
+def check_light_set(unit: np.ndarray, name: str) -> None:
+    """Raise unless (K, 3) unit lights can determine a normal: K >= 3, well conditioned."""
+    if unit.shape[0] < MIN_LIGHTS:
+        raise PhotostereoError(f"{name}: {unit.shape[0]} light(s); photometric stereo needs at least {MIN_LIGHTS}")
+    s = np.linalg.svd(unit, compute_uv=False)
+    condition = float(s[0] / s[-1]) if s[-1] > 1e-300 else float("inf")
+    if not condition <= MAX_LIGHT_CONDITION:
+        raise PhotostereoError(f"{name}: the light set is rank-deficient or nearly coplanar "
+                               f"(condition number {condition:.3g}, at most {MAX_LIGHT_CONDITION:g} usable)")
+
+
 def read_light_directions(path) -> np.ndarray:
     """Read light directions (K, 3) float64 unit from txt, csv or json.
 
     A first line holding just the count (the UW ``lights.txt`` layout) is skipped.
+    The set must hold at least 3 lights and be well conditioned (:func:`check_light_set`).
     """
     table = _read_table(path, "light directions")
     if table.shape[1] != 3:
         raise PhotostereoError(f"{path}: expected 3 numbers per row, got {table.shape[1]}")
-    return check_light_directions(table, str(path))
+    unit = check_light_directions(table, str(path))
+    check_light_set(unit, str(path))
+    return unit
 
 
 def read_light_intensities(path, num_lights: int) -> np.ndarray:
@@ -207,6 +397,84 @@ def read_light_intensities(path, num_lights: int) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- stacks
+
+MIN_USABLE = 3
+"""Observations a pixel needs that are neither dark nor saturated."""
+
+
+def expand_intensities(light_intensities, num_lights: int, channels: int, name: str = "light intensities") -> np.ndarray:
+    """(K, C) float64 intensities from (K, 1), (K, 3) or None (ones)."""
+    if light_intensities is None:
+        return np.ones((num_lights, channels))
+    intensities = np.asarray(light_intensities, dtype=np.float64)
+    if intensities.ndim == 1:
+        intensities = intensities[:, None]
+    if intensities.shape[1] == 1 and channels == 3:
+        intensities = np.repeat(intensities, 3, axis=1)
+    if intensities.shape[1] == 3 and channels == 1:
+        intensities = intensities @ BT601_WEIGHTS[:, None]
+    if intensities.shape != (num_lights, channels):
+        raise PhotostereoError(f"{name}: shape {intensities.shape}, expected ({num_lights}, {channels})")
+    if not np.all(np.isfinite(intensities)) or np.any(intensities <= 0):
+        raise PhotostereoError(f"{name}: every intensity must be positive and finite")
+    return intensities
+
+
+def convert_raw(raw: np.ndarray, intensities: np.ndarray, srgb: bool = False):
+    """Raw values to linear radiance with the intensities divided out, plus the flags.
+
+    Elementwise, so converting a whole frame or a band of rows gives the same bits.
+
+    Parameters
+    ----------
+    raw : (..., C) uint8, uint16 or float32
+    intensities : (..., C) float
+        Broadcast against ``raw`` (e.g. (C,) for one frame, (K, 1, 1, C) for a band).
+    srgb : bool
+        Linearise sRGB-encoded values.
+
+    Returns
+    -------
+    images : (..., C) float32
+        ``max(raw / full_scale, 0) / intensity``.
+    saturated : (...) bool
+        Any channel at full scale.
+    dark : (...) bool
+        Every channel at or below :data:`DARK_FRACTION` of full scale.
+    """
+    scale = full_scale(raw.dtype)
+    saturated = (raw >= scale).any(axis=-1)
+    dark = (raw <= scale * DARK_FRACTION).all(axis=-1)
+    frame = raw.astype(np.float32) / np.float32(scale)
+    if srgb:
+        frame = srgb_to_linear(frame)
+    # Clip at 0 as the DiLiGenT baseline does (float inputs may carry negative noise).
+    np.maximum(frame, 0.0, out=frame)
+    frame /= np.asarray(intensities).astype(np.float32)
+    return frame, saturated, dark
+
+
+def check_observations(usable_counts: np.ndarray, dark: int, saturated: int, total: int, name: str) -> None:
+    """Raise when no pixel has :data:`MIN_USABLE` usable observations.
+
+    Parameters
+    ----------
+    usable_counts : (P,) int
+        Per mask pixel, the observations neither dark nor saturated.
+    dark, saturated, total : int
+        Observation counts inside the mask.
+    name : str
+        The stack, for the message.
+    """
+    if usable_counts.size and int(usable_counts.max()) >= MIN_USABLE:
+        return
+    if total and dark == total:
+        raise PhotostereoError(f"{name}: every observation inside the mask is dark "
+                               f"(at most {DARK_FRACTION:.3g} of full scale): under-exposed stack?")
+    if total and saturated == total:
+        raise PhotostereoError(f"{name}: every observation inside the mask is saturated: over-exposed stack?")
+    raise PhotostereoError(f"{name}: no pixel inside the mask has {MIN_USABLE} observations that are neither "
+                           f"dark nor saturated ({dark / max(total, 1):.0%} dark, {saturated / max(total, 1):.0%} saturated)")
 
 
 def build_stack(
@@ -226,6 +494,7 @@ def build_stack(
     raw_images : list of (H, W, C) uint8, uint16 or float32
         All of one size, channel count and bit depth.
     light_directions : (K, 3) float
+        Normalised (with a warning) when not unit; at least 3, well conditioned.
     light_intensities : (K, 1) or (K, C) float, optional
         Divided out per light and channel; ones when absent.
     mask : (H, W) bool, optional
@@ -240,65 +509,60 @@ def build_stack(
     Returns
     -------
     stack : ImageStack
+
+    Raises
+    ------
+    PhotostereoError
+        Mismatched images, bad lights, a mask of another size or empty, or a
+        stack in which no pixel has 3 usable (neither dark nor saturated) observations.
     """
     k = len(raw_images)
     names = names or [f"image {i + 1}" for i in range(k)]
+    info = dict(source or {})
+    stack_name = str(info.get("folder") or info.get("listing") or "images")
     if k == 0:
-        raise PhotostereoError("images: the stack has no images")
+        raise PhotostereoError(f"{stack_name}: the stack has no images")
     first = raw_images[0]
     for name, img in zip(names, raw_images):
-        if img.shape[:2] != first.shape[:2]:
-            raise PhotostereoError(f"{name}: size {img.shape[1]}x{img.shape[0]} differs from {names[0]} ({first.shape[1]}x{first.shape[0]})")
-        if img.shape[2] != first.shape[2]:
-            raise PhotostereoError(f"{name}: {img.shape[2]} channels, {names[0]} has {first.shape[2]}")
-        if img.dtype != first.dtype:
-            raise PhotostereoError(f"{name}: pixel type {img.dtype} differs from {names[0]} ({first.dtype})")
-    dirs = check_light_directions(light_directions, "light directions")
+        check_same_format(name, img, names[0], first)
+    lights_name = str(info.get("light_directions") or "light directions")
+    dirs = check_light_directions(light_directions, lights_name)
     if dirs.shape[0] != k:
-        raise PhotostereoError(f"light directions: {dirs.shape[0]} lights for {k} images")
+        raise PhotostereoError(f"{lights_name}: {dirs.shape[0]} lights for {k} images")
+    check_light_set(dirs, lights_name)
     h, w, c = first.shape
-    if light_intensities is None:
-        intensities = np.ones((k, c))
-    else:
-        intensities = np.asarray(light_intensities, dtype=np.float64)
-        if intensities.shape[1] == 1 and c == 3:
-            intensities = np.repeat(intensities, 3, axis=1)
-        if intensities.shape[1] == 3 and c == 1:
-            intensities = intensities @ np.array([[0.2989], [0.5870], [0.1140]])
-        if intensities.shape != (k, c):
-            raise PhotostereoError(f"light intensities: shape {intensities.shape}, expected ({k}, {c})")
-    scale = full_scale(first.dtype)
+    intensities = expand_intensities(light_intensities, k, c, str(info.get("light_intensities") or "light intensities"))
+    if mask is None:
+        mask = np.ones((h, w), dtype=bool)
+    elif mask.shape != (h, w):
+        raise PhotostereoError(f"{info.get('mask') or 'mask'}: size {mask.shape[1]}x{mask.shape[0]}, images are {w}x{h}")
+    if not mask.any():
+        raise PhotostereoError(f"{info.get('mask') or 'mask'}: no pixel is inside the mask")
+    if normals_gt is not None:
+        normals_gt = np.asarray(normals_gt, dtype=np.float32)
+        if normals_gt.shape != (h, w, 3):
+            raise PhotostereoError(f"{info.get('normals_gt') or 'ground-truth normals'}: shape {normals_gt.shape}, "
+                                   f"expected ({h}, {w}, 3)")
     images = np.empty((k, h, w, c), dtype=np.float32)
     saturated = np.empty((k, h, w), dtype=bool)
     dark = np.empty((k, h, w), dtype=bool)
     for i, img in enumerate(raw_images):
-        saturated[i] = (img >= scale).any(axis=2) if scale > 1 else (img >= 1.0).any(axis=2)
-        dark[i] = (img <= scale * DARK_FRACTION).all(axis=2)
-        frame = img.astype(np.float32) / np.float32(scale)
-        if srgb:
-            frame = srgb_to_linear(frame)
-        # Clip at 0 as the DiLiGenT baseline does (float inputs may carry negative noise).
-        np.maximum(frame, 0.0, out=frame)
-        images[i] = frame / intensities[i].astype(np.float32)
-    if mask is None:
-        mask = np.ones((h, w), dtype=bool)
-    elif mask.shape != (h, w):
-        raise PhotostereoError(f"mask: size {mask.shape[1]}x{mask.shape[0]}, images are {w}x{h}")
-    if not mask.any():
-        raise PhotostereoError("mask: no pixel is inside the mask")
-    if normals_gt is not None:
-        normals_gt = np.asarray(normals_gt, dtype=np.float32)
-        if normals_gt.shape != (h, w, 3):
-            raise PhotostereoError(f"ground-truth normals: shape {normals_gt.shape}, expected ({h}, {w}, 3)")
-    info = dict(source or {})
+        images[i], saturated[i], dark[i] = convert_raw(img, intensities[i], srgb)
+    sat_in, dark_in = saturated[:, mask], dark[:, mask]
+    check_observations((~(sat_in | dark_in)).sum(axis=0), int(dark_in.sum()), int(sat_in.sum()), sat_in.size,
+                       stack_name)
     info.setdefault("images", names)
     info["dtype"] = str(first.dtype)
     return ImageStack(
         images=images, light_directions=dirs, light_intensities=intensities, mask=mask,
         saturated=saturated, dark=dark, normals_gt=normals_gt,
-        bit_depth=16 if first.dtype == np.uint16 else (8 if first.dtype == np.uint8 else 32),
-        source=info,
+        bit_depth=bit_depth_of(first.dtype), source=info,
     )
+
+
+def bit_depth_of(dtype) -> int:
+    """16 for uint16, 8 for uint8, 32 for float images."""
+    return {np.dtype(np.uint16): 16, np.dtype(np.uint8): 8}.get(np.dtype(dtype), 32)
 
 
 def read_normals_mat(path, key: str = "Normal_gt") -> np.ndarray:
@@ -311,57 +575,82 @@ def read_normals_mat(path, key: str = "Normal_gt") -> np.ndarray:
         raise PhotostereoError(f"{path}: cannot read MATLAB file ({exc})") from None
     if key not in data:
         keys = sorted(k for k in data if not k.startswith("__"))
-        raise PhotostereoError(f"{path}: no key {key!r} (keys: {', '.join(keys)})")
-    normals = np.asarray(data[key], dtype=np.float32)
+        raise PhotostereoError(f"{path}: no key {key!r} (keys: {', '.join(keys) or 'none'})")
+    try:
+        normals = np.asarray(data[key], dtype=np.float32)
+    except (TypeError, ValueError):
+        raise PhotostereoError(f"{path}: {key!r} is not a numeric array") from None
     if normals.ndim != 3 or normals.shape[2] != 3:
         raise PhotostereoError(f"{path}: {key!r} has shape {normals.shape}, expected (H, W, 3)")
     return normals
 
 
-def load_diligent(folder, srgb: bool = False) -> ImageStack:
-    """Load a stack in the DiLiGenT layout.
+@dataclass(frozen=True)
+class StackFiles:
+    """The files of a stack, found and checked before any image is decoded.
 
-    ``filenames.txt``, ``light_directions.txt``, ``light_intensities.txt``,
-    ``mask.png`` and optionally ``Normal_gt.mat`` (key ``Normal_gt``).
+    Attributes
+    ----------
+    image_paths : list of Path
+        One image per light, in light order.
+    light_directions : (K, 3) float64
+        Unit, checked (:func:`check_light_set`).
+    light_intensities : (K, 1) or (K, 3) float64 or None
+    mask_path, normals_gt_path : Path or None
+    srgb : bool
+        Linearise sRGB-encoded images.
+    source : dict
+        Layout and paths, for the report.
     """
-    folder = Path(folder)
+
+    image_paths: list
+    light_directions: np.ndarray
+    light_intensities: np.ndarray | None
+    mask_path: Path | None
+    normals_gt_path: Path | None
+    srgb: bool = False
+    source: dict = field(default_factory=dict)
+
+    @property
+    def num_lights(self) -> int:
+        return len(self.image_paths)
+
+    @property
+    def name(self) -> str:
+        """The stack's folder or listing, for messages."""
+        return str(self.source.get("folder") or self.source.get("listing"))
+
+
+def _diligent_files(folder: Path, srgb: bool) -> StackFiles:
     listing = folder / "filenames.txt"
-    names = [ln.strip() for ln in listing.read_text().splitlines() if ln.strip()]
-    paths = [folder / n for n in names]
-    dirs = read_light_directions(folder / "light_directions.txt")
+    paths = [folder / n for n in _read_text_lines(listing, "image listing")]
+    if not paths:
+        raise PhotostereoError(f"{listing}: lists no images")
+    lights_path = folder / "light_directions.txt"
+    dirs = read_light_directions(lights_path)
     if dirs.shape[0] != len(paths):
-        raise PhotostereoError(f"{folder / 'light_directions.txt'}: {dirs.shape[0]} lights for {len(paths)} images in {listing}")
+        raise PhotostereoError(f"{lights_path}: {dirs.shape[0]} lights for {len(paths)} images in {listing}")
     intens_path = folder / "light_intensities.txt"
     intensities = read_light_intensities(intens_path, len(paths)) if intens_path.exists() else None
-    raw = read_images(paths)
     mask_path = folder / "mask.png"
-    mask = read_mask(mask_path, raw[0].shape[:2]) if mask_path.exists() else None
     gt_path = folder / "Normal_gt.mat"
-    normals_gt = read_normals_mat(gt_path) if gt_path.exists() else None
-    return build_stack(
-        raw, dirs, intensities, mask, normals_gt, names=[str(p) for p in paths], srgb=srgb,
-        source={"layout": "diligent", "folder": str(folder),
-                "light_directions": str(folder / "light_directions.txt"),
-                "light_intensities": str(intens_path) if intensities is not None else None,
-                "mask": str(mask_path) if mask is not None else None,
-                "normals_gt": str(gt_path) if normals_gt is not None else None},
+    return StackFiles(
+        paths, dirs, intensities, mask_path if mask_path.exists() else None,
+        gt_path if gt_path.exists() else None, srgb,
+        {"layout": "diligent", "folder": str(folder), "light_directions": str(lights_path),
+         "light_intensities": str(intens_path) if intensities is not None else None,
+         "mask": str(mask_path) if mask_path.exists() else None,
+         "normals_gt": str(gt_path) if gt_path.exists() else None},
     )
 
 
-def load_uw(listing, lights=None) -> ImageStack:
-    """Load a UW psmImages stack from its listing ``<object>.txt``.
-
-    The listing holds a count line, the image paths, then the mask path; the paths
-    are relative to the folder above the listing's folder. The lights come from
-    ``lights.txt`` beside the listing unless ``lights`` names another file.
-    """
-    listing = Path(listing)
-    lines = [ln.strip() for ln in listing.read_text().splitlines() if ln.strip()]
+def _uw_files(listing: Path, lights=None) -> StackFiles:
+    lines = _read_text_lines(listing, "UW listing")
     try:
         count = int(lines[0])
     except (ValueError, IndexError):
         raise PhotostereoError(f"{listing}: first line must be the image count") from None
-    if len(lines) < count + 1:
+    if count < 1 or len(lines) < count + 1:
         raise PhotostereoError(f"{listing}: lists {len(lines) - 1} paths, the count line says {count}")
     base = listing.parent.parent
     paths = [base / p for p in lines[1 : 1 + count]]
@@ -370,12 +659,10 @@ def load_uw(listing, lights=None) -> ImageStack:
     dirs = read_light_directions(lights_path)
     if dirs.shape[0] != count:
         raise PhotostereoError(f"{lights_path}: {dirs.shape[0]} lights for {count} images in {listing}")
-    raw = read_images(paths)
-    mask = read_mask(mask_path, raw[0].shape[:2]) if mask_path is not None else None
-    return build_stack(
-        raw, dirs, None, mask, None, names=[str(p) for p in paths],
-        source={"layout": "uw", "listing": str(listing), "light_directions": str(lights_path),
-                "mask": str(mask_path) if mask_path else None},
+    return StackFiles(
+        paths, dirs, None, mask_path, None, False,
+        {"layout": "uw", "listing": str(listing), "light_directions": str(lights_path),
+         "mask": str(mask_path) if mask_path else None},
     )
 
 
@@ -385,15 +672,7 @@ INTENSITY_FILE_NAMES = ("light_intensities.txt", "light_intensities.csv", "light
 MASK_FILE_NAMES = ("mask.png", "mask.tif", "mask.tiff", "mask.tga", "mask.bmp")
 
 
-def load_folder(folder, lights=None, intensities=None, mask=None, srgb: bool = False) -> ImageStack:
-    """Load a generic folder: images sorted by name plus a lights file.
-
-    Images are every PNG, TIFF, TGA, JPEG or BMP in the folder except the mask (in
-    ``filenames.txt`` order when that exists). The lights file is ``lights`` or the
-    first of :data:`LIGHT_FILE_NAMES` present (txt/csv: one ``x y z`` per row, a
-    lone count line allowed; json: a list of triples or ``{"directions": ...}``).
-    """
-    folder = Path(folder)
+def _folder_files(folder: Path, lights=None, intensities=None, mask=None, srgb: bool = False) -> StackFiles:
     listing = folder / "filenames.txt"
 
     def find(names):
@@ -401,7 +680,7 @@ def load_folder(folder, lights=None, intensities=None, mask=None, srgb: bool = F
 
     mask_path = Path(mask) if mask else find(MASK_FILE_NAMES)
     if listing.exists():
-        paths = [folder / ln.strip() for ln in listing.read_text().splitlines() if ln.strip()]
+        paths = [folder / n for n in _read_text_lines(listing, "image listing")]
     else:
         paths = sorted(p for p in folder.iterdir()
                        if p.suffix.lower() in IMAGE_SUFFIXES and p != mask_path
@@ -411,32 +690,55 @@ def load_folder(folder, lights=None, intensities=None, mask=None, srgb: bool = F
     lights_path = Path(lights) if lights else find(LIGHT_FILE_NAMES)
     if lights_path is None:
         raise PhotostereoError(f"{folder}: no lights file ({', '.join(LIGHT_FILE_NAMES[:2])}, ...) and no --lights given")
+    if lights_path.is_dir():
+        calib_intensities = lights_path / "light_intensities.txt"
+        intensities = intensities or (calib_intensities if calib_intensities.exists() else None)
+        lights_path = lights_path / "light_directions.txt"
     dirs = read_light_directions(lights_path)
     if dirs.shape[0] != len(paths):
         raise PhotostereoError(f"{lights_path}: {dirs.shape[0]} lights for {len(paths)} images in {folder}")
     intens_path = Path(intensities) if intensities else find(INTENSITY_FILE_NAMES)
     intens = read_light_intensities(intens_path, len(paths)) if intens_path else None
-    raw = read_images(paths)
-    mask_arr = read_mask(mask_path, raw[0].shape[:2]) if mask_path else None
     gt_path = folder / "Normal_gt.mat"
-    gt = read_normals_mat(gt_path) if gt_path.exists() else None
-    return build_stack(
-        raw, dirs, intens, mask_arr, gt, names=[str(p) for p in paths], srgb=srgb,
-        source={"layout": "folder", "folder": str(folder), "light_directions": str(lights_path),
-                "light_intensities": str(intens_path) if intens_path else None,
-                "mask": str(mask_path) if mask_path else None},
+    return StackFiles(
+        paths, dirs, intens, mask_path, gt_path if gt_path.exists() else None, srgb,
+        {"layout": "folder", "folder": str(folder), "light_directions": str(lights_path),
+         "light_intensities": str(intens_path) if intens_path else None,
+         "mask": str(mask_path) if mask_path else None,
+         "normals_gt": str(gt_path) if gt_path.exists() else None},
     )
 
 
-def load_stack(path, lights=None, intensities=None, mask=None, srgb: bool = False) -> ImageStack:
-    """Load a stack from any supported layout, chosen by what ``path`` is.
+def _with_light_files(files: StackFiles, lights=None, intensities=None) -> StackFiles:
+    """Replace a stack's lights with a file's or a calibration folder's."""
+    dirs, intens, source = files.light_directions, files.light_intensities, dict(files.source)
+    if lights is not None:
+        lights = Path(lights)
+        if lights.is_dir():
+            calib_intensities = lights / "light_intensities.txt"
+            intensities = intensities or (calib_intensities if calib_intensities.exists() else None)
+            lights = lights / "light_directions.txt"
+        dirs = read_light_directions(lights)
+        if dirs.shape[0] != files.num_lights:
+            raise PhotostereoError(f"{lights}: {dirs.shape[0]} lights for {files.num_lights} images in {files.name}")
+        source["light_directions"] = str(lights)
+    if intensities is not None:
+        intens = read_light_intensities(intensities, files.num_lights)
+        source["light_intensities"] = str(intensities)
+    return replace(files, light_directions=dirs, light_intensities=intens, source=source)
+
+
+def find_stack_files(path, lights=None, intensities=None, mask=None, srgb: bool = False) -> StackFiles:
+    """Find a stack's files in any supported layout, chosen by what ``path`` is.
 
     * a ``.txt`` file: a UW psmImages listing;
     * a folder with ``filenames.txt`` and ``light_directions.txt``: DiLiGenT;
     * any other folder: a generic folder of images plus a lights file.
 
     ``lights`` (a file, or a calibration folder holding ``light_directions.txt``
-    and optionally ``light_intensities.txt``) replaces the stack's own lights.
+    and optionally ``light_intensities.txt``), ``intensities`` and ``mask``
+    replace the stack's own. Light files are read and checked; images are not
+    decoded.
     """
     path = Path(path)
     if not path.exists():
@@ -444,38 +746,61 @@ def load_stack(path, lights=None, intensities=None, mask=None, srgb: bool = Fals
     if path.is_file():
         if path.suffix.lower() != ".txt":
             raise PhotostereoError(f"{path}: expected a folder or a UW listing (.txt)")
-        stack = load_uw(path)
+        files = _with_light_files(_uw_files(path), lights, intensities)
     elif (path / "filenames.txt").exists() and (path / "light_directions.txt").exists():
-        stack = load_diligent(path, srgb=srgb)
+        files = _with_light_files(_diligent_files(path, srgb), lights, intensities)
     else:
-        stack = load_folder(path, lights=lights if lights and Path(lights).is_file() else None,
-                            intensities=intensities, mask=mask, srgb=srgb)
-        lights = None if lights and Path(lights).is_file() else lights
-    if mask is not None and stack.source.get("mask") != str(mask):
-        m = read_mask(mask, stack.shape)
-        stack = ImageStack(**{**stack.__dict__, "mask": m})
-    if lights is not None:
-        stack = apply_light_files(stack, lights, intensities)
-    return stack
+        files = _folder_files(path, lights, intensities, mask, srgb)
+    if mask is not None and files.mask_path != Path(mask):
+        files = replace(files, mask_path=Path(mask), source={**files.source, "mask": str(mask)})
+    return files
 
 
-def apply_light_files(stack: ImageStack, lights, intensities=None) -> ImageStack:
-    """Replace a stack's lights with those of a file or calibration folder."""
-    lights = Path(lights)
-    if lights.is_dir():
-        dirs = read_light_directions(lights / "light_directions.txt")
-        ipath = lights / "light_intensities.txt"
-        intensities = intensities or (ipath if ipath.exists() else None)
-    else:
-        dirs = read_light_directions(lights)
-    if dirs.shape[0] != stack.num_lights:
-        raise PhotostereoError(f"{lights}: {dirs.shape[0]} lights for {stack.num_lights} images")
-    intens = read_light_intensities(intensities, stack.num_lights) if intensities else None
-    out = stack.with_lights(dirs, intens)
-    out.source["light_directions"] = str(lights)
-    if intensities:
-        out.source["light_intensities"] = str(intensities)
-    return out
+def load_files(files: StackFiles, threads: int | None = None) -> ImageStack:
+    """Decode a stack's images (in parallel threads) into an :class:`ImageStack`."""
+    raw = read_images(files.image_paths, threads)
+    for path, img in zip(files.image_paths, raw):
+        check_same_format(str(path), img, str(files.image_paths[0]), raw[0])
+    mask = read_mask(files.mask_path, raw[0].shape[:2]) if files.mask_path is not None else None
+    normals_gt = read_normals_mat(files.normals_gt_path) if files.normals_gt_path is not None else None
+    return build_stack(raw, files.light_directions, files.light_intensities, mask, normals_gt,
+                       names=[str(p) for p in files.image_paths], srgb=files.srgb, source=files.source)
+
+
+def load_diligent(folder, srgb: bool = False) -> ImageStack:
+    """Load a stack in the DiLiGenT layout.
+
+    ``filenames.txt``, ``light_directions.txt``, ``light_intensities.txt``,
+    ``mask.png`` and optionally ``Normal_gt.mat`` (key ``Normal_gt``).
+    """
+    return load_files(_diligent_files(Path(folder), srgb))
+
+
+def load_uw(listing, lights=None) -> ImageStack:
+    """Load a UW psmImages stack from its listing ``<object>.txt``.
+
+    The listing holds a count line, the image paths, then the mask path; the paths
+    are relative to the folder above the listing's folder. The lights come from
+    ``lights.txt`` beside the listing unless ``lights`` names another file.
+    """
+    return load_files(_uw_files(Path(listing), lights))
+
+
+def load_folder(folder, lights=None, intensities=None, mask=None, srgb: bool = False) -> ImageStack:
+    """Load a generic folder: images sorted by name plus a lights file.
+
+    Images are every PNG, TIFF, TGA, JPEG or BMP in the folder except the mask (in
+    ``filenames.txt`` order when that exists). The lights file is ``lights`` (a
+    file or a calibration folder) or the first of :data:`LIGHT_FILE_NAMES`
+    present (txt/csv: one ``x y z`` per row, a lone count line allowed; json: a
+    list of triples or ``{"directions": ...}``).
+    """
+    return load_files(_folder_files(Path(folder), lights, intensities, mask, srgb))
+
+
+def load_stack(path, lights=None, intensities=None, mask=None, srgb: bool = False) -> ImageStack:
+    """Load a stack from any supported layout (see :func:`find_stack_files`)."""
+    return load_files(find_stack_files(path, lights, intensities, mask, srgb))
 
 
 # -------------------------------------------------------------------------- writing

@@ -13,7 +13,12 @@ import numpy as np
 
 from photostereo.errors import PhotostereoError
 from photostereo.estimate._result import NormalEstimate, PixelFit
-from photostereo.estimate.lambertian import fit_lambertian, fit_lambertian_robust, light_condition_number
+from photostereo.estimate.lambertian import (
+    MIN_OBSERVATIONS,
+    fit_lambertian,
+    fit_lambertian_robust,
+    light_condition_number,
+)
 from photostereo.stack import ImageStack
 
 LAMBERTIAN_MODELS = ("lambertian", "lambertian-robust")
@@ -22,7 +27,8 @@ MODELS = LAMBERTIAN_MODELS + ROUGH_MODELS
 
 __all__ = [
     "MODELS", "NormalEstimate", "PixelFit", "estimate_normals", "fit_lambertian",
-    "fit_lambertian_robust", "light_condition_number", "masked_observations", "channel_albedo",
+    "fit_lambertian_robust", "fit_observations", "light_condition_number", "masked_observations",
+    "channel_albedo", "to_maps",
 ]
 
 
@@ -112,15 +118,74 @@ def estimate_normals(
     """
     if model not in MODELS:
         raise PhotostereoError(f"model: unknown model {model!r} (choose from {', '.join(MODELS)})")
-    timings: dict[str, float] = {}
     start = time.perf_counter()
     intensities, usable = masked_observations(stack)
-    lights = stack.light_directions
     colour = stack.images[:, stack.mask, :]
-    k, p = intensities.shape
     if usable.sum(axis=0).max(initial=0) < 3 and model != "lambertian":
         raise PhotostereoError("images: no pixel has three usable (neither dark nor saturated) observations")
-    tile = tile_pixels or p
+    region_labels = None
+    if model in ROUGH_MODELS and roughness_mode == "region":
+        if regions is None:
+            raise PhotostereoError("regions: roughness_mode='region' needs a region map")
+        region_labels = np.asarray(regions)[stack.mask]
+    fit, albedo_c, timings = fit_observations(
+        intensities, usable, colour, stack.light_directions, model, roughness_mode=roughness_mode,
+        region_labels=region_labels, max_iter=max_iter, tile_pixels=tile_pixels, progress=progress)
+    timings["total"] = time.perf_counter() - start
+    return to_maps(stack.mask, stack.num_lights, fit, albedo_c, model, timings)
+
+
+def fit_observations(
+    intensities: np.ndarray,
+    usable: np.ndarray,
+    colour: np.ndarray,
+    lights: np.ndarray,
+    model: str = "lambertian-robust",
+    *,
+    roughness_mode: str = "scene",
+    region_labels: np.ndarray | None = None,
+    max_iter: int | None = None,
+    tile_pixels: int | None = None,
+    progress=None,
+    scene_roughness: float | None = None,
+):
+    """The pixel-level core of :func:`estimate_normals`, on P pixels' observations.
+
+    Each pixel is fitted on its own (the rough models share one roughness, fitted
+    here on a subsample unless ``scene_roughness`` gives it), so tiles of an image
+    can be fitted apart (:mod:`photostereo.tiles`).
+
+    Parameters
+    ----------
+    intensities : (K, P) float32
+        Grey observations (:func:`masked_observations`).
+    usable : (K, P) bool
+        Observations neither dark nor saturated.
+    colour : (K, P, C) float32
+        Per-channel observations, for the albedo.
+    lights : (K, 3) float64
+        Unit light directions.
+    model, roughness_mode, max_iter, tile_pixels, progress :
+        As :func:`estimate_normals`.
+    region_labels : (P,) int, optional
+        For ``roughness_mode="region"``.
+    scene_roughness : float, optional
+        Rough models: the shared roughness, fitted beforehand (scene mode: used as
+        it is; pixel mode: the prior centre), instead of fitting it here.
+
+    Returns
+    -------
+    fit : PixelFit
+        ``info["invalid_reasons"]`` counts the invalid pixels by cause.
+    albedo : (P, C) float64
+        Per-channel albedo, NaN where invalid.
+    timings : dict
+        Seconds of each stage.
+    """
+    timings: dict[str, float] = {}
+    start = time.perf_counter()
+    p = intensities.shape[1]
+    tile = tile_pixels or max(p, 1)
     parts = []
     for first in range(0, p, tile):
         sl = slice(first, min(p, first + tile))
@@ -130,19 +195,16 @@ def estimate_normals(
             parts.append(fit_lambertian_robust(intensities[:, sl], lights, usable[:, sl]))
         if progress is not None:
             progress(sl.stop, p)
-    fit = _concatenate(parts)
+    fit = _concatenate(parts) if parts else fit_lambertian(intensities, lights, usable)
     timings["lambertian"] = time.perf_counter() - start
     used = None if model == "lambertian" else usable
     if model in ROUGH_MODELS:
         from photostereo.estimate.oren_nayar import fit_oren_nayar
 
         t0 = time.perf_counter()
-        region_labels = None
-        if roughness_mode == "region":
-            if regions is None:
-                raise PhotostereoError("regions: roughness_mode='region' needs a region map")
-            region_labels = np.asarray(regions)[stack.mask]
         kwargs = {} if max_iter is None else {"max_iter": max_iter}
+        if scene_roughness is not None:
+            kwargs.update(roughness_init=scene_roughness, roughness_fixed=True)
         good = fit.valid
         init = np.where(good[:, None], fit.normals, np.array([0.0, 0.0, 1.0]))
         rough = fit_oren_nayar(intensities, lights, usable, init, np.nan_to_num(fit.albedo, nan=0.0),
@@ -155,9 +217,13 @@ def estimate_normals(
     shading = _unit_shading(model, fit.normals, lights, fit.roughness)
     albedo_c = channel_albedo(colour, shading, used)
     albedo_c[~fit.valid] = np.nan
+    few = (usable.sum(axis=0) < MIN_OBSERVATIONS) if model != "lambertian" else np.zeros(p, dtype=bool)
+    fit.info["invalid_reasons"] = {
+        "fewer_than_3_usable_observations": int((~fit.valid & few).sum()),
+        "degenerate_or_ill_conditioned": int((~fit.valid & ~few).sum()),
+    }
     timings["albedo"] = time.perf_counter() - t0
-    timings["total"] = time.perf_counter() - start
-    return _to_maps(stack, fit, albedo_c, model, timings)
+    return fit, albedo_c, timings
 
 
 def _concatenate(parts: list[PixelFit]) -> PixelFit:
@@ -173,9 +239,10 @@ def _concatenate(parts: list[PixelFit]) -> PixelFit:
     )
 
 
-def _to_maps(stack: ImageStack, fit: PixelFit, albedo_c: np.ndarray, model: str, timings: dict) -> NormalEstimate:
-    h, w = stack.shape
-    mask = stack.mask
+def to_maps(mask: np.ndarray, num_lights: int, fit: PixelFit, albedo_c: np.ndarray, model: str,
+            timings: dict) -> NormalEstimate:
+    """Scatter P pixels' fit over the True pixels of an (H, W) bool ``mask``."""
+    h, w = mask.shape
 
     def scatter(values, fill, dtype, trailing=()):
         out = np.full((h, w) + trailing, fill, dtype=dtype)
@@ -185,7 +252,7 @@ def _to_maps(stack: ImageStack, fit: PixelFit, albedo_c: np.ndarray, model: str,
     valid = scatter(fit.valid, False, bool)
     normals = scatter(np.where(fit.valid[:, None], fit.normals, np.nan), np.nan, np.float32, (3,))
     info = dict(fit.info)
-    info.update(model=model, timings=timings, pixels=int(mask.sum()), lights=int(stack.num_lights),
+    info.update(model=model, timings=timings, pixels=int(mask.sum()), lights=int(num_lights),
                 invalid_pixels=int((mask & ~valid).sum()))
     return NormalEstimate(
         normals=normals,
