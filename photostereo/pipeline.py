@@ -41,7 +41,10 @@ class Reconstruction:
 
 
 def albedo_colours(albedo: np.ndarray) -> np.ndarray:
-    """(H, W, C) albedo scaled to [0, 1] by its 99.5th percentile, for display."""
+    """(H, W, C) albedo scaled to [0, 1] by its 99.5th percentile, for display.
+
+    One factor for all channels, so the colour balance is kept.
+    """
     finite = albedo[np.isfinite(albedo)]
     top = float(np.percentile(finite, 99.5)) if finite.size else 1.0
     return np.clip(np.nan_to_num(albedo / max(top, 1e-12)), 0.0, 1.0)
