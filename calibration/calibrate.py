@@ -11,7 +11,7 @@ from photostereo.errors import PhotostereoError
 
 from .chrome import ChromeCalibration, HighlightOptions, chrome_directions
 from .matte import MatteFit, fit_matte
-from .sphere import Sphere, find_sphere, sphere_normals
+from .sphere import Sphere, check_camera, find_sphere, sphere_normals
 
 DARK_LEVEL = 1.0 / 255.0
 """Matte observations at or below this fraction of full scale are left out (shadow, noise)."""
@@ -65,6 +65,7 @@ def calibrate(
     refine_directions: bool = False,
     chrome_names: list[str] | None = None,
     matte_names: list[str] | None = None,
+    camera: np.ndarray | None = None,
 ) -> Calibration:
     """Calibrate K lights.
 
@@ -85,6 +86,9 @@ def calibrate(
         Refine the directions on the matte sphere as well.
     chrome_names, matte_names : list of str, optional
         Image names for error messages.
+    camera : (3, 3) float, optional
+        A pinhole camera matrix (:func:`~.sphere.check_camera`) for a
+        perspective calibration; orthographic without it.
 
     Returns
     -------
@@ -106,11 +110,13 @@ def calibrate(
         check_array("matte images", matte_images, (dims["K"], None, None, None), dtype_kind="f")
         check_array("matte saturated", matte_saturated, matte_images.shape[:3], dtype_kind="b")
     sphere = locate_sphere(chrome_images, chrome_mask)
-    chrome = chrome_directions(chrome_images, chrome_saturated, sphere, options, chrome_names)
+    if camera is not None:
+        camera = check_camera(camera)
+    chrome = chrome_directions(chrome_images, chrome_saturated, sphere, options, chrome_names, camera)
     if matte_images is None:
         return Calibration(directions=chrome.directions, intensities=None, chrome=chrome)
     matte_sphere = locate_sphere(matte_images, matte_mask)
-    normals = sphere_normals(matte_sphere, matte_images.shape[1:3], MATTE_RADIUS_FRACTION)
+    normals = sphere_normals(matte_sphere, matte_images.shape[1:3], MATTE_RADIUS_FRACTION, camera)
     if matte_mask is not None:
         normals[~matte_mask] = np.nan
     dark = (matte_images <= DARK_LEVEL).all(axis=3)

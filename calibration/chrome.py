@@ -8,6 +8,10 @@ area on an orthographic mirror sphere reflects the same solid angle everywhere
 (``4 / r^2`` steradians per square pixel), that mean is the centroid of the
 light's own radiance on the sky, so it is free of the radial squeeze of a
 highlight's image near the rim that biases an image-plane centroid.
+
+With a pinhole camera matrix the sphere is placed in front of the camera from
+its image circle, and each pixel's normal and view vector come from its ray
+(:func:`~.sphere.sphere_normals`, :func:`~.sphere.view_directions`).
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ import numpy as np
 from photostereo.conventions import VIEW, check_array
 from photostereo.errors import PhotostereoError
 
-from .sphere import Sphere, sphere_normals
+from .sphere import Sphere, sphere_normals, view_directions
 
 
 @dataclass(frozen=True)
@@ -113,21 +117,24 @@ class ChromeCalibration:
     info: dict = field(default_factory=dict)
 
 
-def mirror_directions(normals: np.ndarray) -> np.ndarray:
-    """Directions a mirror reflects toward the orthographic camera.
+def mirror_directions(normals: np.ndarray, views: np.ndarray | None = None) -> np.ndarray:
+    """Directions a mirror reflects toward the camera.
 
     Parameters
     ----------
     normals : (..., 3) float
         Unit normals.
+    views : (..., 3) float, optional
+        Unit vectors toward the camera; ``v = (0, 0, 1)`` (orthographic) without them.
 
     Returns
     -------
     directions : (..., 3) float64
-        ``2 (n . v) n - v`` with ``v = (0, 0, 1)``.
+        ``2 (n . v) n - v``.
     """
     n = np.asarray(normals, dtype=np.float64)
-    return 2.0 * n[..., 2:3] * n - VIEW
+    v = VIEW if views is None else np.asarray(views, dtype=np.float64)
+    return 2.0 * np.sum(n * v, axis=-1, keepdims=True) * n - v
 
 
 def _components(binary: np.ndarray):
@@ -153,6 +160,7 @@ def find_highlight(
     sphere: Sphere,
     options: HighlightOptions = HighlightOptions(),
     name: str = "image",
+    camera: np.ndarray | None = None,
 ) -> Highlight:
     """The highlight of one image of a chrome sphere and its light direction.
 
@@ -166,6 +174,8 @@ def find_highlight(
     options : HighlightOptions
     name : str
         The image's name in error messages.
+    camera : (3, 3) float, optional
+        A pinhole camera matrix; orthographic without it.
 
     Returns
     -------
@@ -180,7 +190,7 @@ def find_highlight(
     dims: dict = {}
     img = check_array("image", image, ("H", "W"), dtype_kind="f", finite=True, dims=dims)
     check_array("saturated", saturated, ("H", "W"), dtype_kind="b", dims=dims)
-    normals = sphere_normals(sphere, img.shape)
+    normals = sphere_normals(sphere, img.shape, camera=camera)
     disk = ~np.isnan(normals[..., 0])
     if disk.sum() < 10:
         raise PhotostereoError(f"{name}: the sphere has almost no pixels inside the image")
@@ -229,7 +239,7 @@ def find_highlight(
     rows, cols = np.nonzero(region)
     weights = np.clip(img[region] - local, 0.0, None)
     weights = weights / weights.sum()
-    reflected = mirror_directions(normals[region])
+    reflected = mirror_directions(normals[region], view_directions(img.shape, camera)[region])
     direction = weights @ reflected
     direction /= np.linalg.norm(direction)
     if direction[2] <= 0:
@@ -247,6 +257,7 @@ def chrome_directions(
     sphere: Sphere,
     options: HighlightOptions = HighlightOptions(),
     names: list[str] | None = None,
+    camera: np.ndarray | None = None,
 ) -> ChromeCalibration:
     """Light directions from K images of a chrome sphere.
 
@@ -260,6 +271,8 @@ def chrome_directions(
     options : HighlightOptions
     names : list of str, optional
         Image names for error messages.
+    camera : (3, 3) float, optional
+        A pinhole camera matrix; orthographic without it.
 
     Returns
     -------
@@ -270,9 +283,10 @@ def chrome_directions(
     check_array("saturated", saturated, ("K", "H", "W"), dtype_kind="b", dims=dims)
     names = names or [f"image {k + 1}" for k in range(dims["K"])]
     highlights = [
-        find_highlight(imgs[k].max(axis=-1), saturated[k], sphere, options, names[k])
+        find_highlight(imgs[k].max(axis=-1), saturated[k], sphere, options, names[k], camera)
         for k in range(dims["K"])
     ]
     directions = np.stack([h.direction for h in highlights])
     return ChromeCalibration(directions=directions, highlights=highlights, sphere=sphere,
-                             info={"options": options.__dict__.copy()})
+                             info={"options": options.__dict__.copy(),
+                                   "camera": None if camera is None else np.asarray(camera).tolist()})

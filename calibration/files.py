@@ -13,7 +13,7 @@ import numpy as np
 
 from photostereo.errors import PhotostereoError
 from photostereo.io import (
-    IMAGE_SUFFIXES, MASK_FILE_NAMES, atomic_directory, full_scale, read_images, read_mask,
+    IMAGE_SUFFIXES, MASK_FILE_NAMES, atomic_directory, check_same_format, full_scale, read_images, read_mask,
     write_image, write_json,
 )
 
@@ -113,10 +113,7 @@ def read_sphere_images(path) -> SphereImages:
     raw = read_images(paths)
     first = raw[0]
     for p, img in zip(paths, raw):
-        if img.shape != first.shape:
-            raise PhotostereoError(f"{p}: shape {img.shape} differs from {paths[0]} ({first.shape})")
-        if img.dtype != first.dtype:
-            raise PhotostereoError(f"{p}: pixel type {img.dtype} differs from {paths[0]} ({first.dtype})")
+        check_same_format(str(p), img, str(paths[0]), first)
     stacked = np.stack(raw)
     scale = full_scale(first.dtype)
     saturated = (stacked >= scale).any(axis=3)
@@ -125,6 +122,27 @@ def read_sphere_images(path) -> SphereImages:
     return SphereImages(images=images, saturated=saturated, mask=mask, names=[str(p) for p in paths],
                         source=str(path), mask_path=str(mask_path) if mask_path else None,
                         dtype=str(first.dtype))
+
+
+def read_camera(path) -> np.ndarray:
+    """A 3x3 camera matrix from a text file (one row a line, spaces or commas)."""
+    from .sphere import check_camera
+
+    path = Path(path)
+    if not path.is_file():
+        raise PhotostereoError(f"{path}: camera matrix file not found")
+    try:
+        rows = [ln.replace(",", " ").split() for ln in path.read_text().splitlines()
+                if ln.strip() and not ln.lstrip().startswith("#")]
+        matrix = np.asarray(rows, dtype=np.float64)
+    except ValueError as exc:
+        raise PhotostereoError(f"{path}: cannot parse the camera matrix ({exc})") from None
+    if matrix.shape != (3, 3):
+        raise PhotostereoError(f"{path}: expected 3 rows of 3 numbers, got shape {matrix.shape}")
+    try:
+        return check_camera(matrix)
+    except PhotostereoError as exc:
+        raise PhotostereoError(f"{path}: {exc}") from None
 
 
 # ------------------------------------------------------------------------ report
@@ -148,8 +166,11 @@ def calibration_report(cal: Calibration, chrome: SphereImages, matte: SphereImag
         lights.append(entry)
     report = {
         "format_version": FORMAT_VERSION,
-        "frame": "camera: x right, y up, z toward the camera; orthographic view (0, 0, 1); "
-                 "directions point from the surface toward the light",
+        "frame": "camera: x right, y up, z toward the camera; directions point from the surface "
+                 "toward the light",
+        "projection": "orthographic, view (0, 0, 1)" if cal.chrome.info.get("camera") is None
+                      else "perspective",
+        "camera": cal.chrome.info.get("camera"),
         "fields": {
             "direction": "the light direction written to light_directions.txt",
             "chrome_direction": "the direction from the chrome highlight alone",

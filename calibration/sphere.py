@@ -41,6 +41,9 @@ class Sphere:
         Edge points trimmed as outliers.
     method : str
         How the circle was first found: ``"mask"``, ``"threshold"`` or ``"hough"``.
+    edge_points : (N, 2) float64 or None
+        The inlier rim points ``(row, col)``; a perspective camera fits the
+        sphere's cone of sight to them (its image is an ellipse off the axis).
     """
 
     centre: np.ndarray
@@ -49,6 +52,7 @@ class Sphere:
     num_edge_points: int
     num_outliers: int
     method: str
+    edge_points: np.ndarray | None = None
 
     def as_dict(self) -> dict:
         return {
@@ -245,7 +249,7 @@ def _refine(image: np.ndarray, centre, radius, method: str, num_rays: int = 720)
         raise PhotostereoError(f"sphere: radius {radius:.1f} px is too small (at least {MIN_RADIUS:.0f} px)")
     return Sphere(centre=np.asarray(centre), radius=float(radius), residual=rms,
                   num_edge_points=int(inliers.sum()), num_outliers=int((~inliers).sum()),
-                  method=method)
+                  method=method, edge_points=points[inliers])
 
 
 # ------------------------------------------------------------------ finding
@@ -378,7 +382,68 @@ def find_sphere(image: np.ndarray, mask: np.ndarray | None = None) -> Sphere:
     raise PhotostereoError("sphere: no sphere found in the images (no bright circular blob; give a mask)")
 
 
-def sphere_normals(sphere: Sphere, shape: tuple[int, int], max_radius_fraction: float = 1.0) -> np.ndarray:
+def check_camera(camera) -> np.ndarray:
+    """Validate a 3x3 pinhole camera matrix (OpenCV layout); return it as float64.
+
+    ``[[fx, skew, cx], [0, fy, cy], [0, 0, 1]]`` with ``u = col`` and ``v = row``
+    (pixel centres at whole numbers), focal lengths in pixels.
+    """
+    k = check_array("camera", camera, (3, 3), dtype_kind="fiu", finite=True).astype(np.float64)
+    if not np.allclose(k[2], [0, 0, 1]) or k[1, 0] != 0 or k[0, 0] <= 0 or k[1, 1] <= 0:
+        raise PhotostereoError("camera: expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0")
+    return k
+
+
+def pixel_rays(rows, cols, camera: np.ndarray) -> np.ndarray:
+    """Unit rays from a pinhole camera through pixels, in the camera frame.
+
+    Parameters
+    ----------
+    rows, cols : array_like float, same shape S
+    camera : (3, 3) float
+        See :func:`check_camera`.
+
+    Returns
+    -------
+    rays : (*S, 3) float64
+        From the camera into the scene: x right, y up, z toward the camera, so
+        a ray's z is negative.
+    """
+    k_inv = np.linalg.inv(check_camera(camera))
+    pix = np.stack([np.asarray(cols, float), np.asarray(rows, float), np.ones(np.shape(rows))], axis=-1)
+    cv = pix @ k_inv.T  # OpenCV frame: x right, y down, z forward
+    rays = cv * np.array([1.0, -1.0, -1.0])
+    return rays / np.linalg.norm(rays, axis=-1, keepdims=True)
+
+
+def sphere_centre_in_camera(sphere: Sphere, camera: np.ndarray) -> np.ndarray:
+    """Where a sphere of radius 1 sits for a perspective camera, from its rim.
+
+    The rays through the rim form a cone around the ray to the sphere's centre:
+    ``r . a = cos(h)`` for every rim ray ``r``, axis ``a`` and half-angle ``h``,
+    which is linear in ``w = a / cos(h)``. Its distance is ``1 / sin(h)``. The
+    rim points are the sphere's edge points (points on its circle when it has
+    none).
+
+    Returns
+    -------
+    centre : (3,) float64
+        In units of the sphere's radius, camera frame.
+    """
+    points = sphere.edge_points
+    if points is None or len(points) < 10:
+        angles = np.linspace(0, 2 * np.pi, 360, endpoint=False)
+        points = np.column_stack([sphere.centre[0] + sphere.radius * np.sin(angles),
+                                  sphere.centre[1] + sphere.radius * np.cos(angles)])
+    rim = pixel_rays(points[:, 0], points[:, 1], camera)
+    w, *_ = np.linalg.lstsq(rim, np.ones(len(rim)), rcond=None)
+    cos_half = 1.0 / np.linalg.norm(w)
+    return w * cos_half / np.sqrt(max(1.0 - cos_half**2, 1e-300))
+
+
+def sphere_normals(
+    sphere: Sphere, shape: tuple[int, int], max_radius_fraction: float = 1.0, camera: np.ndarray | None = None,
+) -> np.ndarray:
     """Camera-frame normals of a sphere at each pixel centre.
 
     Parameters
@@ -386,7 +451,10 @@ def sphere_normals(sphere: Sphere, shape: tuple[int, int], max_radius_fraction: 
     sphere : Sphere
     shape : (H, W)
     max_radius_fraction : float
-        Pixels farther than this fraction of the radius from the centre are NaN.
+        Pixels farther than this fraction of the radius from the image centre
+        of the circle are NaN.
+    camera : (3, 3) float, optional
+        A pinhole camera matrix (:func:`check_camera`); orthographic without it.
 
     Returns
     -------
@@ -399,7 +467,32 @@ def sphere_normals(sphere: Sphere, shape: tuple[int, int], max_radius_fraction: 
     y = -(rr - sphere.centre[0]) / sphere.radius
     rho2 = x * x + y * y
     inside = rho2 <= max_radius_fraction**2
-    z = np.sqrt(np.clip(1.0 - rho2, 0.0, None))
-    normals = np.stack([x, y, z], axis=-1)
+    if camera is None:
+        z = np.sqrt(np.clip(1.0 - rho2, 0.0, None))
+        normals = np.stack([x, y, z], axis=-1)
+    else:
+        centre = sphere_centre_in_camera(sphere, camera)
+        rays = pixel_rays(rr, cc, camera)
+        along = rays @ centre
+        disc = along**2 - (centre @ centre - 1.0)
+        inside &= disc >= 0
+        depth = along - np.sqrt(np.clip(disc, 0.0, None))  # the nearer of the two hits
+        normals = depth[..., None] * rays - centre
+        normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
     normals[~inside] = np.nan
     return normals
+
+
+def view_directions(shape: tuple[int, int], camera: np.ndarray | None = None) -> np.ndarray:
+    """Unit vectors from each pixel's surface point toward the camera.
+
+    Returns
+    -------
+    views : (H, W, 3) float64
+        ``(0, 0, 1)`` everywhere without a camera; the reversed pixel rays with one.
+    """
+    h, w = shape
+    if camera is None:
+        return np.broadcast_to(np.array([0.0, 0.0, 1.0]), (h, w, 3))
+    rr, cc = np.mgrid[:h, :w].astype(np.float64)
+    return -pixel_rays(rr, cc, camera)

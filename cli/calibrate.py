@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
@@ -19,6 +21,13 @@ def register(subparsers) -> None:
     p.add_argument("--object", metavar="STACK",
                    help="the object's stack, to check that it has as many images as the spheres")
     p.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="output folder (created)")
+    camera = p.add_mutually_exclusive_group()
+    camera.add_argument("--camera", metavar="FILE",
+                        help="perspective calibration: a 3x3 camera matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] "
+                             "in pixels (text, one row a line; OpenCV layout)")
+    camera.add_argument("--focal-length", type=float, metavar="PX",
+                        help="perspective calibration with this focal length in pixels and the principal "
+                             "point at the image centre")
     p.add_argument("--refine-directions", action="store_true",
                    help="refine the directions on the matte sphere too (Lambertian fit)")
     p.add_argument("--min-contrast", type=float, default=0.1, metavar="F",
@@ -32,7 +41,7 @@ def register(subparsers) -> None:
 
 def run(args) -> int:
     from photostereo.calibration import HighlightOptions, calibrate
-    from photostereo.calibration.files import list_images, read_sphere_images, write_calibration
+    from photostereo.calibration.files import list_images, read_camera, read_sphere_images, write_calibration
     from photostereo.cli.progress import Progress
     from photostereo.errors import PhotostereoError
 
@@ -56,14 +65,28 @@ def run(args) -> int:
         object_count = len(list_images(args.object)[0])
         if object_count != count:
             raise PhotostereoError(f"{args.object}: {object_count} images, {args.chrome} has {count}")
+    camera = None
+    if args.camera:
+        camera = read_camera(args.camera)
+    elif args.focal_length is not None:
+        if not args.focal_length > 0:
+            raise PhotostereoError(f"--focal-length: must be positive, got {args.focal_length}")
+        h, w = chrome.images.shape[1:3]
+        camera = np.array([[args.focal_length, 0, (w - 1) / 2], [0, args.focal_length, (h - 1) / 2], [0, 0, 1]])
+    if camera is not None and matte is not None and matte.images.shape[1:3] != chrome.images.shape[1:3]:
+        raise PhotostereoError(f"{args.matte}: the images' size differs from {args.chrome}'s; one camera "
+                               "matrix cannot serve both")
     options = HighlightOptions(min_contrast=args.min_contrast, max_saturated_fraction=args.max_saturated)
     with progress.stage("calibrate", f"calibrating {count} lights"):
         cal = calibrate(chrome.images, chrome.saturated, chrome.mask,
                         matte.images if matte else None, matte.saturated if matte else None,
                         matte.mask if matte else None, options=options,
                         refine_directions=args.refine_directions, chrome_names=chrome.names,
-                        matte_names=matte.names if matte else None)
+                        matte_names=matte.names if matte else None, camera=camera)
     s = cal.chrome.sphere
+    if camera is not None:
+        progress.say(f"perspective camera: fx {camera[0, 0]:g}, fy {camera[1, 1]:g}, "
+                     f"principal point col {camera[0, 2]:g}, row {camera[1, 2]:g}")
     progress.say(f"chrome sphere ({s.method}): centre row {s.centre[0]:.2f}, col {s.centre[1]:.2f}, "
                  f"radius {s.radius:.2f} px, fit residual {s.residual:.3f} px")
     for k, d in enumerate(cal.directions):

@@ -166,3 +166,54 @@ def to_float(raw: np.ndarray):
 def angular_errors_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(K,) angles in degrees between rows of two (K, 3) unit-vector arrays."""
     return np.degrees(np.arccos(np.clip(np.sum(a * b, axis=1), -1.0, 1.0)))
+
+
+def render_chrome_perspective(
+    lights: np.ndarray,
+    camera: np.ndarray,
+    centre: np.ndarray,
+    shape=(200, 240),
+    light_radius_deg: float = 3.0,
+    peak: float = 0.7,
+    room: float = 0.2,
+    background: float = 0.02,
+    supersample: int = 3,
+    noise: float = 0.001,
+    seed: int = 0,
+):
+    """A chrome sphere of radius 1 at ``centre`` (camera frame) seen by a pinhole camera; 16-bit.
+
+    Returns
+    -------
+    images : (K, H, W, 3) uint16
+    mask : (H, W) bool
+        Pixels whose central ray hits the sphere.
+    """
+    rng = np.random.default_rng(seed)
+    k_inv = np.linalg.inv(np.asarray(camera, float))
+
+    def hits(rows, cols):
+        pix = np.stack([cols, rows, np.ones_like(rows)], axis=-1) @ k_inv.T
+        rays = pix * np.array([1.0, -1.0, -1.0])
+        rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+        along = rays @ centre
+        disc = along**2 - (centre @ centre - 1.0)
+        depth = along - np.sqrt(np.clip(disc, 0, None))
+        normals = depth[..., None] * rays - centre
+        normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
+        return rays, normals, disc >= 0
+
+    rows, cols = _subsamples(shape, supersample)
+    rays, normals, inside = hits(rows, cols)
+    reflected = rays - 2.0 * np.sum(rays * normals, axis=-1, keepdims=True) * normals
+    room_radiance = room * (0.8 + 0.2 * reflected[..., 1])
+    alpha = np.radians(light_radius_deg)
+    images = []
+    for light in np.asarray(lights, dtype=np.float64):
+        angle = np.arccos(np.clip(reflected @ light, -1.0, 1.0))
+        radiance = room_radiance + peak * np.clip((1.2 * alpha - angle) / (0.4 * alpha), 0.0, 1.0)
+        pixel = _box(np.where(inside, radiance, background), shape, supersample)
+        images.append(_quantise(np.repeat(pixel[..., None], 3, axis=2), 16, rng, noise))
+    h, w = shape
+    rr, cc = np.mgrid[:h, :w].astype(np.float64)
+    return np.stack(images), hits(rr, cc)[2]

@@ -12,7 +12,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from calibration_scenes import (  # noqa: E402
-    angular_errors_deg, random_lights, render_chrome, render_matte, to_float,
+    angular_errors_deg, random_lights, render_chrome, render_chrome_perspective, render_matte, to_float,
 )
 from conftest import data_root  # noqa: E402
 
@@ -20,11 +20,11 @@ from photostereo.calibration import (  # noqa: E402
     HighlightOptions, Sphere, calibrate, chrome_directions, find_highlight, find_sphere, fit_circle,
     fit_circle_robust, fit_matte, mirror_directions, sphere_from_mask, sphere_normals,
 )
+from photostereo.calibration.sphere import check_camera, pixel_rays, sphere_centre_in_camera  # noqa: E402
 from photostereo.cli.main import main  # noqa: E402
 from photostereo.errors import PhotostereoError  # noqa: E402
 from photostereo.io import (  # noqa: E402
-    apply_light_files, build_stack, read_image, read_light_directions, read_light_intensities,
-    write_image,
+    find_stack_files, load_stack, read_image, read_light_directions, read_light_intensities, write_image,
 )
 
 LIGHTS = random_lights(12, seed=5)
@@ -274,6 +274,52 @@ def test_chrome_bad_shapes():
         chrome_directions(np.zeros((3, 60, 60), np.float32), np.zeros((3, 60, 60), bool), sphere)
 
 
+# ------------------------------------------------------------------ perspective
+
+CAMERA = np.array([[500.0, 0.0, 129.5], [0.0, 500.0, 109.5], [0.0, 0.0, 1.0]])
+
+
+def test_pixel_rays_and_camera_checks():
+    rays = pixel_rays(np.array([109.5, 109.5, 9.5]), np.array([129.5, 629.5, 129.5]), CAMERA)
+    assert np.allclose(rays[0], [0, 0, -1])
+    assert np.allclose(rays[1], [np.sqrt(0.5), 0, -np.sqrt(0.5)])  # 500 px right: 45 deg, x right
+    assert rays[2, 1] > 0  # a row above the centre looks up (y up)
+    for bad in (np.eye(2), [[500, 0, 1], [0, -5, 1], [0, 0, 1]], [[500, 0, 1], [0, 500, 1], [0, 1, 1]]):
+        with pytest.raises(PhotostereoError, match="camera"):
+            check_camera(bad)
+
+
+def test_sphere_centre_from_an_off_axis_rim():
+    centre = np.array([1.1, -0.6, -6.0])
+    # Rim rays make the angle asin(1 / |C|) with the ray to the centre; project them.
+    axis = centre / np.linalg.norm(centre)
+    half = np.arcsin(1 / np.linalg.norm(centre))
+    u = np.cross(axis, [0, 0, 1.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(axis, u)
+    t = np.linspace(0, 2 * np.pi, 200, endpoint=False)
+    rays = np.cos(half) * axis + np.sin(half) * (np.cos(t)[:, None] * u + np.sin(t)[:, None] * v)
+    cv = rays * np.array([1.0, -1.0, -1.0])
+    pix = cv @ CAMERA.T
+    points = np.column_stack([pix[:, 1] / pix[:, 2], pix[:, 0] / pix[:, 2]])
+    sphere = Sphere(centre=points.mean(axis=0), radius=1.0, residual=0.0, num_edge_points=200,
+                    num_outliers=0, method="given", edge_points=points)
+    assert np.allclose(sphere_centre_in_camera(sphere, CAMERA), centre, atol=1e-9)
+
+
+@pytest.mark.parametrize("centre,use_mask", [((0.0, 0.0, -7.0), True), ((0.5, 0.35, -7.0), False)])
+def test_perspective_chrome_accuracy(centre, use_mask):
+    lights = LIGHTS[:6]
+    raw, mask = render_chrome_perspective(lights, CAMERA, np.array(centre), shape=(220, 260), supersample=2)
+    images, saturated = to_float(raw)
+    cal = calibrate(images, saturated, mask if use_mask else None, camera=CAMERA)
+    errors = angular_errors_deg(cal.directions, lights)
+    assert errors.mean() <= 0.2 and errors.max() <= 0.5, errors
+    # The orthographic model is far off for a sphere this close (radius / distance = 1/7).
+    ortho = angular_errors_deg(calibrate(images, saturated, mask if use_mask else None).directions, lights)
+    assert ortho.mean() > 1.0
+
+
 # ----------------------------------------------------------------------- matte
 
 
@@ -406,11 +452,34 @@ def test_calibrate_command_end_to_end(sphere_folders, tmp_path, capsys):
             "matte_residual"} <= set(first)
     png = read_image(out / "calibration.png")
     assert png.shape[2] == 3 and png.shape[0] >= 160 and png.dtype == np.uint8
-    # The reconstruct side reads the folder as it is.
-    stack = build_stack(list(np.zeros((len(lights), 8, 8, 3), np.uint16)), np.tile([0, 0, 1.0], (len(lights), 1)))
-    calibrated = apply_light_files(stack, out)
-    assert np.allclose(calibrated.light_directions, directions)
-    assert np.allclose(calibrated.light_intensities, read)
+    # The reconstruct side (`--lights OUTDIR`) reads the folder as it is.
+    files = find_stack_files(root / "matte", lights=out)
+    assert np.allclose(files.light_directions, directions)
+    assert np.allclose(files.light_intensities, read)
+
+
+def test_calibrate_command_perspective(tmp_path):
+    lights = LIGHTS[:4]
+    raw, mask = render_chrome_perspective(lights, CAMERA, np.array([0.3, 0.2, -7.0]), shape=(220, 260),
+                                          supersample=2)
+    write_folder(tmp_path / "chrome", raw, mask, listing=False)
+    camera_file = tmp_path / "K.txt"
+    np.savetxt(camera_file, CAMERA)
+    out = tmp_path / "cal"
+    assert main(["calibrate", "--chrome", str(tmp_path / "chrome"), "--camera", str(camera_file),
+                 "-o", str(out), "--quiet"]) == 0
+    assert angular_errors_deg(read_light_directions(out / "light_directions.txt"), lights).max() < 0.5
+    report = json.loads((out / "calibration.json").read_text())
+    assert report["projection"] == "perspective" and np.allclose(report["camera"], CAMERA)
+    # The principal point of this camera is the image centre: --focal-length says the same.
+    out2 = tmp_path / "cal2"
+    assert main(["calibrate", "--chrome", str(tmp_path / "chrome"), "--focal-length", "500",
+                 "-o", str(out2), "--quiet"]) == 0
+    assert np.allclose(read_light_directions(out2 / "light_directions.txt"),
+                       read_light_directions(out / "light_directions.txt"), atol=1e-7)
+    camera_file.write_text("500 0 1\n0 500 1\n")
+    assert main(["calibrate", "--chrome", str(tmp_path / "chrome"), "--camera", str(camera_file),
+                 "-o", str(tmp_path / "cal3"), "--quiet"]) == 2
 
 
 def test_calibrate_command_chrome_only_without_mask(sphere_folders, tmp_path):
@@ -479,8 +548,6 @@ def uw_gray_errors(stack, sphere):
 
 @pytest.mark.realdata
 def test_uw_chrome_and_gray(tmp_path):
-    from photostereo.io import load_uw
-
     uw = data_root() / "UW_psmImages" / "psmImages"
     if not (uw / "chrome.txt").exists():
         pytest.skip(f"UW psmImages not found under {uw}")
@@ -492,9 +559,9 @@ def test_uw_chrome_and_gray(tmp_path):
     diff = angular_errors_deg(calibrated, reference)
     # lights.txt was made with another (larger) sphere circle: a reference, not the truth.
     assert 2.0 < diff.mean() < 4.0 and diff.max() < 10.0
-    gray = load_uw(uw / "gray.txt")
+    gray = load_stack(uw / "gray.txt")
     sphere = sphere_from_mask(gray.mask)
     with_reference = uw_gray_errors(gray, sphere)
-    with_calibration = uw_gray_errors(apply_light_files(gray, out), sphere)
+    with_calibration = uw_gray_errors(load_stack(uw / "gray.txt", lights=out), sphere)
     assert 4.0 < with_reference < 5.2
     assert with_calibration <= with_reference
