@@ -5,7 +5,9 @@ UW's ``lights.txt`` (a reference made with another sphere circle, not the
 truth), and the Lambertian least-squares error on the matte ``gray`` sphere
 against its analytic normals (mask circle, inner 80% of the radius) with each
 light set. The calibrations are written with the ``calibrate`` command and
-read back as ``reconstruct --lights OUTDIR`` reads them.
+read back as ``reconstruct --lights OUTDIR`` reads them. The camera's focal
+length is unknown, so the perspective option is shown for a few assumed ones
+(the gray normals stay orthographic, so those rows are indicative only).
 
 Usage: ``python benchmarks/bench_calibration.py [--output FILE]``
 """
@@ -47,10 +49,16 @@ def sphere_errors(stack, truth: np.ndarray, inner: np.ndarray) -> dict:
     return out
 
 
-def calibrate_to(folder: Path, uw: Path, matte: bool, refine: bool = False) -> Path:
+PERSPECTIVE_FOCALS_PX = (800, 1000, 1500, 2500)
+"""Focal lengths tried for UW (512 x 340 images): about 35 to 12 degrees across."""
+
+
+def calibrate_to(folder: Path, uw: Path, matte: bool, refine: bool = False, focal: float | None = None) -> Path:
     from photostereo.cli.main import main
 
     args = ["calibrate", "--chrome", str(uw / "chrome.txt"), "-o", str(folder), "--quiet"]
+    if focal is not None:
+        args += ["--focal-length", str(focal)]
     if matte:
         args += ["--matte", str(uw / "gray.txt")]
     if refine:
@@ -95,6 +103,18 @@ def run() -> dict:
             "chrome + matte, directions refined on gray (circular)": load_stack(uw / "gray.txt", lights=refined),
         }
         gray_errors = {name: sphere_errors(stack, truth, inner) for name, stack in sets.items()}
+        # The UW camera's focal length is not known: a sweep shows what perspective changes.
+        perspective = {}
+        for focal in PERSPECTIVE_FOCALS_PX:
+            chrome_p = calibrate_to(tmp / f"chrome_f{focal}", uw, matte=False, focal=focal)
+            matte_p = calibrate_to(tmp / f"matte_f{focal}", uw, matte=True, focal=focal)
+            dirs = read_light_directions(chrome_p / "light_directions.txt")
+            perspective[str(focal)] = {
+                "mean_angle_from_lights_txt_deg": round(float(angles_deg(dirs, reference).mean()), 3),
+                "chrome": sphere_errors(load_stack(uw / "gray.txt", lights=chrome_p), truth, inner)["lambertian"],
+                "chrome + matte intensities": sphere_errors(
+                    load_stack(uw / "gray.txt", lights=matte_p), truth, inner)["lambertian"],
+            }
     return {
         "dataset": "UW psmImages (Steven Seitz, University of Washington), 12 lights, 8-bit",
         "chrome": {
@@ -112,6 +132,7 @@ def run() -> dict:
             "fit_residual": [round(light["matte_residual"], 4) for light in report["lights"]],
         },
         "gray_sphere_normals_inner_80pct": gray_errors,
+        "perspective_assumed_focal_px": perspective,
     }
 
 

@@ -7,12 +7,16 @@ Compute on arrays (:mod:`.sphere`, :mod:`.chrome`, :mod:`.matte`,
 from .calibrate import Calibration, calibrate
 from .chrome import ChromeCalibration, Highlight, HighlightOptions, chrome_directions, find_highlight, mirror_directions
 from .matte import MatteFit, fit_matte, refine_direction
-from .sphere import Sphere, find_sphere, fit_circle, fit_circle_robust, sphere_from_mask, sphere_normals
+from .sphere import (
+    Sphere, check_camera, find_sphere, fit_circle, fit_circle_robust, pixel_rays, sphere_from_mask,
+    sphere_normals, view_directions,
+)
 
 __all__ = [
     "Calibration", "calibrate",
     "ChromeCalibration", "Highlight", "HighlightOptions", "chrome_directions", "find_highlight",
     "mirror_directions",
     "MatteFit", "fit_matte", "refine_direction",
-    "Sphere", "find_sphere", "fit_circle", "fit_circle_robust", "sphere_from_mask", "sphere_normals",
+    "Sphere", "check_camera", "find_sphere", "fit_circle", "fit_circle_robust", "pixel_rays",
+    "sphere_from_mask", "sphere_normals", "view_directions",
 ]

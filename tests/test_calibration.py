@@ -227,11 +227,9 @@ def test_coloured_light_is_found():
     assert angular_errors_deg(cal.directions, LIGHTS[:3]).max() < 0.3
 
 
-def chrome_error(match, **render):
-    kwargs = dict(shape=(120, 120), centre=(60.0, 60.0), radius=50.0, supersample=2)
-    kwargs.update(render)
-    lights = render.pop("lights", LIGHTS[:2])
-    kwargs.pop("lights", None)
+def chrome_error(match, lights=LIGHTS[:2], **render):
+    """Render two chrome images and expect calibrating them to fail with ``match``."""
+    kwargs = dict(shape=(120, 120), centre=(60.0, 60.0), radius=50.0, supersample=2, **render)
     raw, mask = render_chrome(lights, **kwargs)
     images, saturated = to_float(raw)
     with pytest.raises(PhotostereoError, match=match):
