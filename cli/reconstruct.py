@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
+import sys
 import time
+import warnings
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +38,7 @@ def add_stack_arguments(parser) -> None:
 
 def register(subparsers) -> None:
     from photostereo.estimate import MODELS
+    from photostereo.tiles import default_memory_budget, format_bytes
 
     p = subparsers.add_parser("reconstruct", help="normals, albedo, height and mesh from an image stack",
                               description="Reconstruct normals, albedo (roughness), a height map and a mesh.")
@@ -48,6 +52,17 @@ def register(subparsers) -> None:
     p.add_argument("--max-iter", type=int, metavar="N", help="iteration limit of the rough solvers")
     p.add_argument("--mesh-format", default="ply", choices=("ply", "obj", "stl", "glb"), help="mesh file type")
     p.add_argument("--tile-pixels", type=int, metavar="N", help="estimate in tiles of N pixels (bounds memory)")
+    p.add_argument("--memory", metavar="SIZE",
+                   help="peak memory of the estimation, e.g. 8G; a stack that does not fit is kept on disk "
+                        f"and estimated in bands of rows (default: half the machine's memory, {format_bytes(default_memory_budget())})")
+    p.add_argument("--tile-rows", type=int, metavar="N",
+                   help="keep the images on disk and estimate in bands of N rows (default: chosen from --memory)")
+    p.add_argument("--cache-dir", metavar="DIR",
+                   help="where the on-disk image cache of the banded estimation goes (default: inside the "
+                        "temporary output folder); with --dask the workers must see it")
+    p.add_argument("--dask", metavar="ADDRESS",
+                   help="run the banded estimation on a Dask cluster (scheduler address, e.g. tcp://host:8786; "
+                        "needs photostereo[dask])")
     p.add_argument("--force", action="store_true", help="replace a non-empty OUTDIR")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     p.set_defaults(func=run)
@@ -59,40 +74,122 @@ def load_from_args(args, progress: Progress):
     with progress.stage("load", f"loading {args.stack}"):
         stack = load_stack(args.stack, lights=args.lights, intensities=args.intensities, mask=args.mask,
                            srgb=args.srgb)
-    progress.say(f"{stack.num_lights} lights, {stack.shape[1]}x{stack.shape[0]} px, "
-                 f"{int(stack.mask.sum())} in the mask, {stack.bit_depth}-bit, {stack.num_channels} channel(s)")
+    _describe(stack, progress)
     return stack
 
 
-def run(args) -> int:
+def _describe(stack, progress: Progress) -> None:
+    progress.say(f"{stack.num_lights} lights, {stack.shape[1]}x{stack.shape[0]} px, "
+                 f"{int(stack.mask.sum())} in the mask, {stack.bit_depth}-bit, {stack.num_channels} channel(s)")
+
+
+@contextmanager
+def one_line_warnings():
+    """Print each warning raised inside as one line, ``photostereo: warning: ...``, on stderr."""
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        print(f"photostereo: warning: {message}", file=sys.stderr, flush=True)
+
+    with warnings.catch_warnings():
+        warnings.showwarning = show
+        yield
+
+
+def _check_options(args) -> int:
+    """Validate the numeric options; returns the memory budget in bytes."""
     from photostereo.errors import PhotostereoError
-    from photostereo.io import atomic_directory
+    from photostereo.tiles import default_memory_budget, parse_memory
+
+    for name in ("max_iter", "tile_pixels", "tile_rows"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            raise PhotostereoError(f"--{name.replace('_', '-')}: must be at least 1, got {value}")
+    if args.cache_dir is not None and not Path(args.cache_dir).is_dir():
+        raise PhotostereoError(f"{args.cache_dir}: --cache-dir is not a folder")
+    return parse_memory(args.memory) if args.memory is not None else default_memory_budget()
+
+
+def plan_rows_for(args, files, first, budget: int) -> int | None:
+    """Rows per band for the banded path, or None when the whole stack fits in ``budget``."""
+    from photostereo.tiles import in_memory_bytes, plan_rows
+
+    h, w, c = first.shape
+    if args.tile_rows is not None:
+        return min(args.tile_rows, h)
+    k, itemsize = files.num_lights, first.dtype.itemsize
+    if args.dask is None and in_memory_bytes(k, (h, w), c, itemsize, h * w, args.model) <= budget:
+        return None
+    return plan_rows((h, w), k, c, itemsize, args.model, budget, with_truth=files.normals_gt_path is not None)
+
+
+def run(args) -> int:
+    from photostereo.io import atomic_directory, find_stack_files, load_files, read_image
     from photostereo.pipeline import reconstruct
 
-    if args.max_iter is not None and args.max_iter < 1:
-        raise PhotostereoError(f"--max-iter: must be at least 1, got {args.max_iter}")
-    if args.tile_pixels is not None and args.tile_pixels < 1:
-        raise PhotostereoError(f"--tile-pixels: must be at least 1, got {args.tile_pixels}")
+    budget = _check_options(args)
     out = Path(args.output)
-    # Refuse a non-empty OUTDIR before any work is done.
-    if out.is_dir() and any(out.iterdir()) and not args.force:
-        raise PhotostereoError(f"{out}: output folder is not empty (use --force to overwrite)")
     progress = Progress(quiet=args.quiet)
     start = time.perf_counter()
-    stack = load_from_args(args, progress)
-    options = {"roughness_mode": args.roughness_mode, "max_iter": args.max_iter,
-               "tile_pixels": args.tile_pixels}
-    result = reconstruct(stack, args.model, args.integrator, estimate_options=options, progress=progress)
-    with progress.stage("write", f"writing {out}"):
-        with atomic_directory(out, force=args.force) as tmp:
-            write_outputs(tmp, stack, result, args, progress.timings, time.perf_counter() - start)
+    with ExitStack() as context:
+        context.enter_context(one_line_warnings())
+        client = None
+        if args.dask is not None:
+            from photostereo.distributed import connect
+
+            client = context.enter_context(connect(args.dask))
+        # The temporary folder beside OUTDIR is made first: a folder that cannot be
+        # written fails before any work, and an interruption removes it.
+        tmp = context.enter_context(atomic_directory(out, force=args.force))
+        files = find_stack_files(args.stack, lights=args.lights, intensities=args.intensities, mask=args.mask,
+                                 srgb=args.srgb)
+        rows = plan_rows_for(args, files, read_image(files.image_paths[0]), budget)
+        options = {"roughness_mode": args.roughness_mode, "max_iter": args.max_iter}
+        if rows is None:
+            with progress.stage("load", f"loading {args.stack}"):
+                stack = load_files(files)
+            _describe(stack, progress)
+            result = reconstruct(stack, args.model, args.integrator, progress=progress,
+                                 estimate_options={**options, "tile_pixels": args.tile_pixels})
+        else:
+            stack, result = _reconstruct_in_bands(args, files, rows, options, client, progress,
+                                                  Path(args.cache_dir) if args.cache_dir else tmp)
+        with progress.stage("write", f"writing {out}"):
+            write_outputs(tmp, stack, result, args, progress.timings, time.perf_counter() - start,
+                          {"memory_budget": budget, "tile_rows": rows})
     if result.error_stats is not None:
         s = result.error_stats
         progress.say(f"angular error: mean {s['mean']:.2f} deg, median {s['median']:.2f} deg")
     return 0
 
 
-def write_outputs(folder: Path, stack, result, args, timings: dict, seconds: float) -> None:
+def _reconstruct_in_bands(args, files, rows: int, options: dict, client, progress: Progress, cache_root: Path):
+    """Decode the images into an on-disk cache, estimate band by band (locally or on Dask), integrate."""
+    import functools
+    import tempfile
+
+    from photostereo.pipeline import reconstruct
+    from photostereo.tiles import estimate_in_tiles, format_bytes, open_lazy_stack
+
+    with tempfile.TemporaryDirectory(prefix=".photostereo-cache-", dir=cache_root) as cache:
+        with progress.stage("load", f"decoding {args.stack} into an image cache"):
+            stack = open_lazy_stack(files, cache, progress=progress.fraction("images decoded"))
+        _describe(stack, progress)
+        where = f"on Dask at {args.dask}" if client is not None else "locally"
+        progress.say(f"estimating in bands of {rows} rows {where} (image cache "
+                     f"{format_bytes(stack.cache.nbytes)} in {cache_root})")
+        bands = {**options, "rows": rows, "progress": progress.fraction("bands")}
+        if client is not None:
+            from photostereo.distributed import estimate_on_dask
+
+            estimator = functools.partial(estimate_on_dask, client=client)
+        else:
+            estimator = estimate_in_tiles
+        result = reconstruct(stack, args.model, args.integrator, estimate_options=bands, progress=progress,
+                             estimator=estimator)
+    return stack, result
+
+
+def write_outputs(folder: Path, stack, result, args, timings: dict, seconds: float, plan: dict | None = None) -> None:
     """Write every output file of a reconstruction into ``folder``."""
     from photostereo.conventions import normals_to_rgb16
     from photostereo.evaluate import error_map_rgb
@@ -120,7 +217,7 @@ def write_outputs(folder: Path, stack, result, args, timings: dict, seconds: flo
         write_npy(folder / "error.npy", result.error.astype(np.float32))
         write_image(folder / "error.png", error_map_rgb(result.error))
     export_mesh(result.mesh, folder / f"mesh.{args.mesh_format}")
-    write_json(folder / "report.json", build_report(stack, result, args, timings, seconds))
+    write_json(folder / "report.json", build_report(stack, result, args, timings, seconds, plan))
 
 
 def _jsonable(value):
@@ -140,7 +237,16 @@ def _jsonable(value):
     return value
 
 
-def build_report(stack, result, args, timings: dict, seconds: float) -> dict:
+def observation_counts(stack) -> dict:
+    """Saturated and dark observations inside the mask (kept by a LazyStack, counted on an ImageStack)."""
+    counts = getattr(stack, "counts", None)
+    if counts is not None:
+        return dict(counts)
+    return {"saturated_observations": int(stack.saturated[:, stack.mask].sum()),
+            "dark_observations": int(stack.dark[:, stack.mask].sum())}
+
+
+def build_report(stack, result, args, timings: dict, seconds: float, plan: dict | None = None) -> dict:
     """The ``report.json`` contents."""
     from photostereo import __version__, conventions
 
@@ -151,16 +257,15 @@ def build_report(stack, result, args, timings: dict, seconds: float) -> dict:
         "model": args.model,
         "integrator": args.integrator,
         "parameters": {"roughness_mode": args.roughness_mode, "max_iter": args.max_iter,
-                       "tile_pixels": args.tile_pixels, "srgb": args.srgb},
+                       "tile_pixels": args.tile_pixels, "srgb": args.srgb, "dask": args.dask, **(plan or {})},
         "frame": conventions.__doc__.split("\n\n")[1].strip().splitlines()[0],
         "stack": {**stack.source, "images": len(stack.source.get("images", [])),
                   "lights": stack.num_lights, "height": stack.shape[0], "width": stack.shape[1],
                   "channels": stack.num_channels, "bit_depth": stack.bit_depth,
-                  "mask_pixels": int(stack.mask.sum()),
-                  "saturated_observations": int(stack.saturated[:, stack.mask].sum()),
-                  "dark_observations": int(stack.dark[:, stack.mask].sum())},
+                  "mask_pixels": int(stack.mask.sum()), **observation_counts(stack)},
         "pixels": {"mask": int(stack.mask.sum()), "valid": int(est.valid.sum()),
-                   "invalid": int((stack.mask & ~est.valid).sum())},
+                   "invalid": int((stack.mask & ~est.valid).sum()),
+                   "invalid_reasons": est.info.get("invalid_reasons")},
         "estimation": est.info,
         "integration": result.integration,
         "timings_s": {**timings, "total": seconds},

@@ -346,16 +346,16 @@ def check_light_directions(directions: np.ndarray, name: str) -> np.ndarray:
     length = np.linalg.norm(directions, axis=1)
     if np.any(length < 1e-8):
         raise PhotostereoError(f"{name}: light {int(np.argmin(length)) + 1} has zero length")
+    unit = directions / length[:, None]
+    below = np.flatnonzero(unit[:, 2] <= 0)
+    if below.size:
+        raise PhotostereoError(f"{name}: light {below[0] + 1} points below the horizon (z <= 0)")
     off = np.abs(length - 1.0)
     if np.any(off > UNIT_TOLERANCE):
         worst = int(np.argmax(off))
         warnings.warn(f"{name}: {int((off > UNIT_TOLERANCE).sum())} light vector(s) are not unit length "
                       f"(light {worst + 1} has length {length[worst]:.4g}); normalised",
                       PhotostereoWarning, stacklevel=2)
-    unit = directions / length[:, None]
-    below = np.flatnonzero(unit[:, 2] <= 0)
-    if below.size:
-        raise PhotostereoError(f"{name}: light {below[0] + 1} points below the horizon (z <= 0)")
     return unit
 
 
@@ -420,6 +420,13 @@ def expand_intensities(light_intensities, num_lights: int, channels: int, name: 
     return intensities
 
 
+def raw_flags(raw: np.ndarray):
+    """Saturated (any channel at full scale) and dark (every channel at most
+    :data:`DARK_FRACTION` of full scale) flags of raw values (..., C); two (...) bool."""
+    scale = full_scale(raw.dtype)
+    return (raw >= scale).any(axis=-1), (raw <= scale * DARK_FRACTION).all(axis=-1)
+
+
 def convert_raw(raw: np.ndarray, intensities: np.ndarray, srgb: bool = False):
     """Raw values to linear radiance with the intensities divided out, plus the flags.
 
@@ -442,10 +449,8 @@ def convert_raw(raw: np.ndarray, intensities: np.ndarray, srgb: bool = False):
     dark : (...) bool
         Every channel at or below :data:`DARK_FRACTION` of full scale.
     """
-    scale = full_scale(raw.dtype)
-    saturated = (raw >= scale).any(axis=-1)
-    dark = (raw <= scale * DARK_FRACTION).all(axis=-1)
-    frame = raw.astype(np.float32) / np.float32(scale)
+    saturated, dark = raw_flags(raw)
+    frame = raw.astype(np.float32) / np.float32(full_scale(raw.dtype))
     if srgb:
         frame = srgb_to_linear(frame)
     # Clip at 0 as the DiLiGenT baseline does (float inputs may carry negative noise).
@@ -806,6 +811,12 @@ def load_stack(path, lights=None, intensities=None, mask=None, srgb: bool = Fals
 # -------------------------------------------------------------------------- writing
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 @contextlib.contextmanager
 def atomic_path(target):
     """Yield a temporary path beside ``target``; rename it onto ``target`` on success.
@@ -817,6 +828,7 @@ def atomic_path(target):
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=target.suffix + ".part", dir=target.parent)
     os.close(fd)
+    os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; outputs get the usual permissions
     try:
         yield Path(tmp)
         os.replace(tmp, target)
@@ -839,9 +851,13 @@ def atomic_directory(target, force: bool = False):
     if target.is_dir() and any(target.iterdir()) and not force:
         raise PhotostereoError(f"{target}: output folder is not empty (use --force to overwrite)")
     parent = target.parent if str(target.parent) else Path(".")
+    blocking = next((p for p in (parent, *parent.parents) if p.exists()), None)
+    if blocking is not None and not blocking.is_dir():
+        raise PhotostereoError(f"{target}: cannot write output folder ({blocking} is not a folder)")
     try:
         parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".part", dir=parent))
+        os.chmod(tmp, 0o777 & ~_umask())
     except OSError as exc:
         raise PhotostereoError(f"{target}: cannot write output folder ({exc.strerror})") from None
     try:

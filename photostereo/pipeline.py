@@ -59,6 +59,7 @@ def reconstruct(
     integrate_options: dict | None = None,
     make_mesh: bool = True,
     progress=None,
+    estimator=None,
 ) -> Reconstruction:
     """Run estimation, integration and meshing on a stack.
 
@@ -75,6 +76,10 @@ def reconstruct(
     progress : object, optional
         Something with a ``stage(name, what)`` context manager (the CLI's
         progress reporter); stages are timed either way.
+    estimator : callable, optional
+        ``estimator(stack, model, **estimate_options) -> NormalEstimate`` in place of
+        :func:`~photostereo.estimate.estimate_normals` (e.g. the tiled estimation of
+        :mod:`photostereo.tiles`, whose stack only needs ``mask`` and ``normals_gt``).
 
     Returns
     -------
@@ -92,7 +97,7 @@ def reconstruct(
 
     t0 = time.perf_counter()
     with stage("normals", f"estimating normals ({model})"):
-        est = estimate_normals(stack, model, **(estimate_options or {}))
+        est = (estimator or estimate_normals)(stack, model, **(estimate_options or {}))
     timings["normals"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()

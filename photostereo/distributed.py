@@ -1,0 +1,151 @@
+"""The tile API of :mod:`photostereo.tiles` on a Dask cluster (``photostereo[dask]``).
+
+The raw image cache becomes a ``dask.array`` of row bands, (K, rows, W, C) chunks,
+and ``dask.array.map_blocks`` runs :func:`photostereo.tiles.solve_tile` on each
+band; the blocks come back as the same (H, W, F) array that the local loop fills,
+so the results are identical to a single-process run with the same bands.
+
+Workers read the bands from the cache file themselves: they must see the same
+file system as the client (a local cluster, or ``--cache-dir`` on a shared
+folder), and have photostereo installed.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from photostereo.errors import PhotostereoError
+from photostereo.estimate import NormalEstimate, ROUGH_MODELS
+from photostereo.tiles import (
+    LazyStack,
+    band_stack,
+    check_tiled_model,
+    fit_scene_roughness,
+    solve_tile,
+    tile_fields,
+    unpack_tiles,
+)
+
+CONNECT_TIMEOUT_S = 20
+
+
+def _require_dask():
+    try:
+        import dask.array  # noqa: F401
+        import distributed  # noqa: F401
+    except ImportError:
+        raise PhotostereoError("--dask: needs the optional extra: pip install 'photostereo[dask]'") from None
+
+
+def connect(address: str):
+    """A ``distributed.Client`` for a scheduler address (``tcp://host:8786``, ``inproc://...``)."""
+    _require_dask()
+    from distributed import Client
+
+    try:
+        return Client(address, timeout=CONNECT_TIMEOUT_S)
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise PhotostereoError(f"--dask {address}: cannot reach the scheduler ({exc})") from None
+
+
+def _tile_of_block(raw, mask, *, light_directions, light_intensities, srgb, model, roughness_mode, max_iter,
+                   scene_roughness):
+    """map_blocks function: a raw (K, h, W, C) block and its (1, h, W, 1) mask to an (h, W, F) block."""
+    band = band_stack(raw, mask[0, :, :, 0], light_directions, light_intensities, srgb)
+    return solve_tile(band, model, roughness_mode=roughness_mode, max_iter=max_iter,
+                      scene_roughness=scene_roughness)
+
+
+def tile_array(stack: LazyStack, model: str, *, rows: int, roughness_mode: str = "scene",
+               max_iter: int | None = None, scene_roughness: float | None = None):
+    """The lazy (H, W, F) float32 dask array of every tile's block.
+
+    Parameters
+    ----------
+    stack : LazyStack
+    model, roughness_mode, max_iter :
+        As :func:`photostereo.tiles.estimate_in_tiles`.
+    rows : int
+        Rows per band (one chunk, one task).
+    scene_roughness : float, optional
+        The shared roughness of a rough model.
+    """
+    _require_dask()
+    import dask.array as da
+
+    k, h, w, c = stack.cache.shape
+    raw = da.from_array(stack.cache, chunks=(k, rows, w, c), meta=np.empty((0, 0, 0, 0), stack.cache.dtype),
+                        name=f"photostereo-raw-{stack.cache.path.name}-{abs(hash(str(stack.cache.path)))}")
+    mask = da.from_array(stack.mask[None, :, :, None], chunks=(1, rows, w, 1))
+    width = sum(n for _, n in tile_fields(model, c))
+    return da.map_blocks(
+        _tile_of_block, raw, mask, dtype=np.float32, drop_axis=[0, 3], new_axis=[2],
+        chunks=(raw.chunks[1], (w,), (width,)), meta=np.empty((0, 0, 0), np.float32),
+        light_directions=stack.light_directions, light_intensities=stack.light_intensities, srgb=stack.srgb,
+        model=model, roughness_mode=roughness_mode, max_iter=max_iter, scene_roughness=scene_roughness,
+    )
+
+
+def estimate_on_dask(
+    stack: LazyStack,
+    model: str = "lambertian-robust",
+    *,
+    client,
+    rows: int,
+    roughness_mode: str = "scene",
+    max_iter: int | None = None,
+    progress=None,
+) -> NormalEstimate:
+    """:func:`photostereo.tiles.estimate_in_tiles` with the bands computed on a Dask cluster.
+
+    Parameters
+    ----------
+    stack : LazyStack
+    model, rows, roughness_mode, max_iter, progress :
+        As :func:`photostereo.tiles.estimate_in_tiles`.
+    client : distributed.Client or str
+        A client, or a scheduler address for :func:`connect`.
+
+    Returns
+    -------
+    estimate : NormalEstimate
+        ``info["dask"]`` holds the scheduler address and the worker count.
+    """
+    check_tiled_model(model)
+    if rows < 1:
+        raise PhotostereoError(f"rows: must be at least 1, got {rows}")
+    own = isinstance(client, str)
+    client = connect(client) if own else client
+    try:
+        from distributed import as_completed
+
+        start = time.perf_counter()
+        timings: dict[str, float] = {}
+        scene_roughness = None
+        if model in ROUGH_MODELS:
+            scene_roughness = fit_scene_roughness(stack, model, max_iter=max_iter)
+            timings["roughness"] = time.perf_counter() - start
+        blocks_lazy = tile_array(stack, model, rows=rows, roughness_mode=roughness_mode, max_iter=max_iter,
+                                 scene_roughness=scene_roughness)
+        pieces = blocks_lazy.to_delayed().ravel()
+        starts = np.concatenate([[0], np.cumsum(blocks_lazy.chunks[0])])
+        futures = client.compute(list(pieces))
+        where = {f.key: i for i, f in enumerate(futures)}
+        blocks = np.empty(blocks_lazy.shape, dtype=np.float32)
+        for done, (future, block) in enumerate(as_completed(futures, with_results=True), start=1):
+            i = where[future.key]
+            blocks[starts[i]:starts[i + 1]] = block
+            if progress is not None:
+                progress(done, len(futures))
+        timings["total"] = time.perf_counter() - start
+        info = {"tiles": len(futures), "rows_per_tile": int(rows), "timings": timings,
+                "dask": {"scheduler": client.scheduler.address,
+                         "workers": len(client.scheduler_info().get("workers", {}))}}
+        if scene_roughness is not None:
+            info.update(roughness=scene_roughness, roughness_mode=roughness_mode)
+        return unpack_tiles(blocks, stack.mask, model, stack.num_channels, stack.num_lights, info)
+    finally:
+        if own:
+            client.close()

@@ -1,0 +1,605 @@
+"""Estimation in row bands, so that memory stays bounded whatever the stack size.
+
+A stack too large for memory (96 lights of 4000x3000 16-bit RGB is 6.9 GB raw,
+13.8 GB as float32) is decoded once, image by image, into a :class:`RawCache`:
+one file of the raw values, (K, H, W, C), written and read with plain file I/O
+(not ``np.memmap``, whose touched pages would count as resident memory). A
+:class:`LazyStack` then hands out bands of rows across all K images as small
+:class:`~photostereo.stack.ImageStack` objects, converted by the same elementwise
+code as the in-memory loader.
+
+The tile API is three functions that :mod:`photostereo.distributed` maps onto
+``dask.array.map_blocks`` unchanged:
+
+* :func:`band_stack` turns a raw band (K, h, W, C) and its mask into an ImageStack;
+* :func:`solve_tile` fits a band and packs the result into an (h, W, F) float32 block
+  (fields: :func:`tile_fields`);
+* :func:`unpack_tiles` turns the (H, W, F) array of all blocks into a NormalEstimate.
+
+Pixels are fitted independently; the rough models share one roughness, fitted
+first on a subsample of rows (:func:`fit_scene_roughness`) and then held fixed in
+every tile. The bands depend only on the stack and the memory budget, so a run
+is reproducible bit for bit, and a Dask run gives the same bits as a local one.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from photostereo.errors import PhotostereoError
+from photostereo.estimate import (
+    LAMBERTIAN_MODELS,
+    MODELS,
+    ROUGH_MODELS,
+    NormalEstimate,
+    fit_observations,
+    masked_observations,
+)
+from photostereo.estimate.lambertian import MIN_OBSERVATIONS
+from photostereo.io import (
+    StackFiles,
+    bit_depth_of,
+    check_observations,
+    check_same_format,
+    convert_raw,
+    expand_intensities,
+    iter_images,
+    raw_flags,
+    read_mask,
+    read_normals_mat,
+)
+from photostereo.stack import ImageStack
+
+# ----------------------------------------------------------------------- memory
+
+DEFAULT_MEMORY_FRACTION = 0.5
+"""The default budget is this fraction of the machine's physical memory (a fixed
+number per machine, so the bands, and the results, do not vary between runs)."""
+
+BASELINE_BYTES = 400 * 2**20
+"""Python, NumPy, SciPy, OpenCV and numba once imported (measured: ~330 MB RSS)."""
+
+SOLVER_BYTES = {"lambertian": 56, "lambertian-robust": 96}
+"""Peak working bytes per observation (light x pixel) of the solvers, beyond the
+converted band (measured by benchmarks/bench_memory.py); rough models: ROUGH_SOLVER_BYTES."""
+ROUGH_SOLVER_BYTES = 160
+
+UNITS = {"": 1, "b": 1, "k": 2**10, "kb": 2**10, "kib": 2**10, "m": 2**20, "mb": 2**20, "mib": 2**20,
+         "g": 2**30, "gb": 2**30, "gib": 2**30, "t": 2**40, "tb": 2**40, "tib": 2**40}
+
+
+def parse_memory(text: str, name: str = "--memory") -> int:
+    """Bytes from a size such as ``"8G"``, ``"512MiB"`` or ``"1.5g"`` (binary units)."""
+    s = str(text).strip().lower().replace(" ", "")
+    number = s.rstrip("abcdefghijklmnopqrstuvwxyz")
+    unit = s[len(number):]
+    try:
+        value = float(number)
+    except ValueError:
+        raise PhotostereoError(f"{name}: cannot read {text!r} as a size (e.g. 8G, 512M)") from None
+    if unit not in UNITS or not np.isfinite(value) or value <= 0:
+        raise PhotostereoError(f"{name}: cannot read {text!r} as a positive size (e.g. 8G, 512M)")
+    return int(value * UNITS[unit])
+
+
+def format_bytes(n: float) -> str:
+    """``"6.9 GiB"`` style."""
+    for unit, size in (("TiB", 2**40), ("GiB", 2**30), ("MiB", 2**20), ("KiB", 2**10)):
+        if n >= size:
+            return f"{n / size:.1f} {unit}"
+    return f"{int(n)} B"
+
+
+def physical_memory() -> int:
+    """The machine's physical memory in bytes."""
+    return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+
+
+def default_memory_budget() -> int:
+    """:data:`DEFAULT_MEMORY_FRACTION` of the physical memory."""
+    return int(DEFAULT_MEMORY_FRACTION * physical_memory())
+
+
+def solver_bytes(model: str) -> int:
+    return SOLVER_BYTES.get(model, ROUGH_SOLVER_BYTES)
+
+
+def bytes_per_band_pixel(num_lights: int, channels: int, itemsize: int, model: str) -> int:
+    """Working bytes per pixel of a band: raw, converted, grey, flags, masked copies, solver."""
+    per_observation = (channels * (itemsize + 4 + 4)  # raw, float32 frame, masked colour
+                       + 4 + 4 + 3                      # grey (and its product), dark/saturated/usable
+                       + 4 + 1 + solver_bytes(model))   # masked grey, masked usable, solver
+    return num_lights * per_observation
+
+
+def bytes_per_image_pixel(channels: int, model: str, with_truth: bool) -> int:
+    """Bytes per pixel of the whole-image arrays kept while tiling (blocks, maps, mask)."""
+    fields = sum(width for _, width in tile_fields(model, channels))
+    return 2 * 4 * fields + 2 + 2 + (12 if with_truth else 0)
+
+
+def in_memory_bytes(num_lights: int, shape, channels: int, itemsize: int, mask_pixels: int, model: str) -> int:
+    """Peak bytes of the in-memory path: every image decoded, converted and fitted at once."""
+    h, w = shape
+    frames = num_lights * h * w * (channels * (itemsize + 4) + 2 + 4)  # raw list, images, flags, grey
+    fitted = num_lights * mask_pixels * (4 + 1 + 4 * channels + solver_bytes(model))
+    return BASELINE_BYTES + frames + fitted + h * w * bytes_per_image_pixel(channels, model, True)
+
+
+def plan_rows(shape, num_lights: int, channels: int, itemsize: int, model: str, budget: int,
+              with_truth: bool = False) -> int:
+    """Rows per band so that the estimation stays within ``budget`` bytes.
+
+    Raises
+    ------
+    PhotostereoError
+        When not even one row fits (naming ``--memory`` and what is needed).
+    """
+    h, w = shape
+    fixed = BASELINE_BYTES + h * w * bytes_per_image_pixel(channels, model, with_truth)
+    per_row = w * bytes_per_band_pixel(num_lights, channels, itemsize, model)
+    rows = (budget - fixed) // per_row
+    if rows < 1:
+        raise PhotostereoError(f"--memory: {format_bytes(budget)} is too little for a {w}x{h} stack of "
+                               f"{num_lights} lights; it needs at least {format_bytes(fixed + per_row)}")
+    return int(min(h, rows))
+
+
+# ------------------------------------------------------------------- raw cache
+
+
+class RawCache:
+    """The raw images of a stack in one file, (K, H, W, C), read back in row bands.
+
+    Picklable (a path and a shape), so that Dask workers that see the same file
+    system can read bands themselves; ``__getitem__`` lets ``dask.array.from_array``
+    wrap it.
+
+    Parameters
+    ----------
+    path : Path
+        The cache file.
+    shape : (K, H, W, C)
+    dtype : uint8, uint16 or float32
+    """
+
+    def __init__(self, path, shape, dtype):
+        self.path = Path(path)
+        self.shape = tuple(int(s) for s in shape)
+        self.dtype = np.dtype(dtype)
+        self.ndim = 4
+
+    @classmethod
+    def create(cls, folder, shape, dtype) -> "RawCache":
+        """An empty (sparse) cache file ``raw.bin`` in ``folder``, after checking the free space."""
+        folder = Path(folder)
+        cache = cls(folder / "raw.bin", shape, dtype)
+        free = shutil.disk_usage(folder).free
+        if free < cache.nbytes:
+            raise PhotostereoError(f"{folder}: the image cache needs {format_bytes(cache.nbytes)}, only "
+                                   f"{format_bytes(free)} free (choose another place with --cache-dir)")
+        with open(cache.path, "wb") as fh:
+            fh.truncate(cache.nbytes)
+        return cache
+
+    @property
+    def frame_bytes(self) -> int:
+        return int(np.prod(self.shape[1:])) * self.dtype.itemsize
+
+    @property
+    def row_bytes(self) -> int:
+        return self.shape[2] * self.shape[3] * self.dtype.itemsize
+
+    @property
+    def nbytes(self) -> int:
+        return self.shape[0] * self.frame_bytes
+
+    def write_image(self, index: int, image: np.ndarray) -> None:
+        """Store image ``index``, (H, W, C) of the cache's dtype."""
+        image = np.ascontiguousarray(image, dtype=self.dtype)
+        with open(self.path, "r+b") as fh:
+            fh.seek(index * self.frame_bytes)
+            fh.write(memoryview(image).cast("B"))
+
+    def read_band(self, first: int, stop: int) -> np.ndarray:
+        """Rows ``first:stop`` of every image: (K, stop - first, W, C)."""
+        k, h, w, c = self.shape
+        first, stop = max(0, first), min(h, stop)
+        out = np.empty((k, max(0, stop - first), w, c), dtype=self.dtype)
+        if out.size == 0:
+            return out
+        with open(self.path, "rb", buffering=0) as fh:
+            for i in range(k):
+                view = memoryview(out[i]).cast("B")
+                offset = i * self.frame_bytes + first * self.row_bytes
+                done = 0
+                while done < len(view):
+                    got = os.preadv(fh.fileno(), [view[done:]], offset + done)
+                    if got <= 0:
+                        raise PhotostereoError(f"{self.path}: image cache is truncated")
+                    done += got
+        return out
+
+    def __getitem__(self, key) -> np.ndarray:
+        key = key if isinstance(key, tuple) else (key,)
+        key = key + (slice(None),) * (4 - len(key))
+        rows = key[1] if isinstance(key[1], slice) else slice(key[1], key[1] + 1)
+        start, stop, step = rows.indices(self.shape[1])
+        band = self.read_band(start, stop) if stop > start else np.empty((self.shape[0], 0) + self.shape[2:], self.dtype)
+        out = band[(key[0], slice(None, None, step), key[2], key[3])]
+        return out if isinstance(key[1], slice) else out[:, 0]
+
+    def __repr__(self) -> str:
+        return f"RawCache({str(self.path)!r}, shape={self.shape}, dtype={self.dtype})"
+
+
+@dataclass(frozen=True)
+class LazyStack:
+    """A stack whose images stay on disk; an :class:`ImageStack` band by band.
+
+    Attributes
+    ----------
+    cache : RawCache
+        (K, H, W, C) raw values.
+    light_directions : (K, 3) float64
+    light_intensities : (K, C) float64
+    mask : (H, W) bool
+    normals_gt : (H, W, 3) float32 or None
+    srgb : bool
+    source : dict
+    counts : dict
+        ``saturated_observations``, ``dark_observations`` inside the mask.
+    """
+
+    cache: RawCache
+    light_directions: np.ndarray
+    light_intensities: np.ndarray
+    mask: np.ndarray
+    normals_gt: np.ndarray | None = None
+    srgb: bool = False
+    source: dict = field(default_factory=dict)
+    counts: dict = field(default_factory=dict)
+
+    @property
+    def num_lights(self) -> int:
+        return self.cache.shape[0]
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.cache.shape[1:3]
+
+    @property
+    def num_channels(self) -> int:
+        return self.cache.shape[3]
+
+    @property
+    def bit_depth(self) -> int:
+        return bit_depth_of(self.cache.dtype)
+
+    def band(self, first: int, stop: int) -> ImageStack:
+        """Rows ``first:stop`` as an ImageStack (converted as the in-memory loader does)."""
+        return band_stack(self.cache.read_band(first, stop), self.mask[first:stop], self.light_directions,
+                          self.light_intensities, self.srgb)
+
+
+def open_lazy_stack(files: StackFiles, cache_folder, threads: int | None = None, progress=None) -> LazyStack:
+    """Decode a stack's images, once each, into a :class:`RawCache` in ``cache_folder``.
+
+    Checks what :func:`photostereo.io.load_files` checks (one size, channel count
+    and bit depth; mask size; usable observations) while holding only a few
+    decoded images at a time.
+
+    Parameters
+    ----------
+    files : StackFiles
+    cache_folder : Path
+        Where the cache file goes (removed by the caller).
+    threads : int, optional
+        Decoder threads.
+    progress : callable, optional
+        ``progress(done, total)`` after each image.
+    """
+    paths = [str(p) for p in files.image_paths]
+    k = len(paths)
+    cache = mask = intensities = usable = None
+    dark = saturated = 0
+    for i, image in enumerate(iter_images(files.image_paths, threads)):
+        if cache is None:
+            first = image
+            h, w, c = image.shape
+            cache = RawCache.create(cache_folder, (k, h, w, c), image.dtype)
+            if files.mask_path is not None:
+                mask = read_mask(files.mask_path, (h, w))
+            else:
+                mask = np.ones((h, w), dtype=bool)
+            intensities = expand_intensities(files.light_intensities, k, c,
+                                             str(files.source.get("light_intensities") or "light intensities"))
+            usable = np.zeros(int(mask.sum()), dtype=np.int32)
+        check_same_format(paths[i], image, paths[0], first)
+        cache.write_image(i, image)
+        sat_i, dark_i = raw_flags(image)
+        sat_i, dark_i = sat_i[mask], dark_i[mask]
+        usable += ~(sat_i | dark_i)
+        saturated += int(sat_i.sum())
+        dark += int(dark_i.sum())
+        del image
+        if progress is not None:
+            progress(i + 1, k)
+    check_observations(usable, dark, saturated, k * usable.size, files.name)
+    normals_gt = None
+    if files.normals_gt_path is not None:
+        normals_gt = read_normals_mat(files.normals_gt_path)
+        if normals_gt.shape != (h, w, 3):
+            raise PhotostereoError(f"{files.normals_gt_path}: shape {normals_gt.shape}, expected ({h}, {w}, 3)")
+    source = {**files.source, "images": paths, "dtype": str(cache.dtype), "cache": str(cache.path)}
+    return LazyStack(cache=cache, light_directions=files.light_directions, light_intensities=intensities,
+                     mask=mask, normals_gt=normals_gt, srgb=files.srgb, source=source,
+                     counts={"saturated_observations": saturated, "dark_observations": dark})
+
+
+# ---------------------------------------------------------------------- tile API
+
+
+def band_stack(raw: np.ndarray, mask: np.ndarray, light_directions: np.ndarray, light_intensities: np.ndarray,
+               srgb: bool = False) -> ImageStack:
+    """An ImageStack of one band of raw rows.
+
+    Parameters
+    ----------
+    raw : (K, h, W, C) uint8, uint16 or float32
+    mask : (h, W) bool
+    light_directions : (K, 3) float64
+    light_intensities : (K, C) float64
+    srgb : bool
+    """
+    images, saturated, dark = convert_raw(raw, light_intensities[:, None, None, :], srgb)
+    return ImageStack(images=images, light_directions=light_directions, light_intensities=light_intensities,
+                      mask=np.ascontiguousarray(mask), saturated=saturated, dark=dark,
+                      bit_depth=bit_depth_of(raw.dtype))
+
+
+def stack_band(stack: ImageStack, first: int, stop: int) -> ImageStack:
+    """Rows ``first:stop`` of an in-memory ImageStack (views)."""
+    rows = slice(first, stop)
+    return ImageStack(images=stack.images[:, rows], light_directions=stack.light_directions,
+                      light_intensities=stack.light_intensities, mask=stack.mask[rows],
+                      saturated=stack.saturated[:, rows], dark=stack.dark[:, rows], bit_depth=stack.bit_depth)
+
+
+STATE_OUTSIDE, STATE_VALID, STATE_FEW, STATE_DEGENERATE = 0, 1, 2, 3
+"""The ``state`` field of a tile: outside the mask, valid, too few usable observations, degenerate."""
+
+INVALID_REASONS = {STATE_FEW: "fewer_than_3_usable_observations", STATE_DEGENERATE: "degenerate_or_ill_conditioned"}
+
+
+def tile_fields(model: str, channels: int) -> list[tuple[str, int]]:
+    """The (name, width) fields packed in a tile block, in order."""
+    fields = [("normals", 3), ("albedo", channels), ("residual", 1), ("state", 1)]
+    if model in ROUGH_MODELS:
+        fields += [("roughness", 1), ("uncertainty", 1), ("iterations", 1), ("converged", 1)]
+    return fields
+
+
+def solve_tile(band: ImageStack, model: str, *, roughness_mode: str = "scene", max_iter: int | None = None,
+               scene_roughness: float | None = None) -> np.ndarray:
+    """Fit one band and pack the result.
+
+    Parameters
+    ----------
+    band : ImageStack
+        (K, h, W, C) images of the band and its (h, W) mask.
+    model, roughness_mode, max_iter :
+        As :func:`photostereo.estimate.estimate_normals`.
+    scene_roughness : float, optional
+        The shared roughness of the rough models (required for them).
+
+    Returns
+    -------
+    block : (h, W, F) float32
+        The fields of :func:`tile_fields`; NaN outside the mask (``state`` 0 there).
+    """
+    fields = tile_fields(model, band.num_channels)
+    h, w = band.shape
+    block = np.full((h, w, sum(width for _, width in fields)), np.nan, dtype=np.float32)
+    columns = _field_columns(fields)
+    block[:, :, columns["state"]] = STATE_OUTSIDE
+    if not band.mask.any():
+        return block
+    if model in ROUGH_MODELS and scene_roughness is None:
+        raise PhotostereoError("scene_roughness: tiles of a rough model need the shared roughness")
+    intensities, usable = masked_observations(band)
+    colour = band.images[:, band.mask, :]
+    fit, albedo, _ = fit_observations(intensities, usable, colour, band.light_directions, model,
+                                      roughness_mode=roughness_mode, max_iter=max_iter,
+                                      scene_roughness=scene_roughness)
+    few = usable.sum(axis=0) < MIN_OBSERVATIONS if model != "lambertian" else np.zeros(fit.valid.shape, bool)
+    state = np.where(fit.valid, STATE_VALID, np.where(few, STATE_FEW, STATE_DEGENERATE))
+    values = {
+        "normals": np.where(fit.valid[:, None], fit.normals, np.nan),
+        "albedo": albedo,
+        "residual": fit.residual,
+        "state": state,
+    }
+    if model in ROUGH_MODELS:
+        values.update(roughness=fit.roughness, uncertainty=fit.uncertainty, iterations=fit.iterations,
+                      converged=fit.converged)
+    pixels = block[band.mask]
+    for name, _ in fields:
+        column = values[name]
+        pixels[:, columns[name]] = column if np.ndim(column) == 2 else np.asarray(column)[:, None]
+    block[band.mask] = pixels
+    return block
+
+
+def _field_columns(fields) -> dict[str, slice]:
+    columns, start = {}, 0
+    for name, width in fields:
+        columns[name] = slice(start, start + width)
+        start += width
+    return columns
+
+
+def unpack_tiles(blocks: np.ndarray, mask: np.ndarray, model: str, channels: int, num_lights: int,
+                 info: dict | None = None) -> NormalEstimate:
+    """The NormalEstimate of all tiles.
+
+    Parameters
+    ----------
+    blocks : (H, W, F) float32
+        Every tile's block (:func:`solve_tile`) in place.
+    mask : (H, W) bool
+    model : str
+    channels, num_lights : int
+    info : dict, optional
+        Merged into the estimate's ``info``.
+
+    Returns
+    -------
+    estimate : NormalEstimate
+        ``info`` holds ``invalid_pixels`` and ``invalid_reasons`` counted from the tiles.
+    """
+    fields = tile_fields(model, channels)
+    columns = _field_columns(fields)
+
+    def take(name, dtype=np.float32):
+        return np.ascontiguousarray(blocks[:, :, columns[name]].squeeze(axis=2) if columns[name].stop
+                                    - columns[name].start == 1 else blocks[:, :, columns[name]], dtype=dtype)
+
+    state = take("state", np.int8)
+    valid = state == STATE_VALID
+    reasons = {word: int((state == code).sum()) for code, word in INVALID_REASONS.items()}
+    estimate_info = {"model": model, "pixels": int(mask.sum()), "lights": int(num_lights),
+                     "invalid_pixels": int((mask & ~valid).sum()), "invalid_reasons": reasons, **(info or {})}
+    rough = model in ROUGH_MODELS
+    if rough:
+        converged = take("converged") == 1
+        estimate_info["converged_pixels"] = int(converged.sum())
+    return NormalEstimate(
+        normals=take("normals"),
+        albedo=take("albedo") if channels > 1 else take("albedo")[:, :, None],
+        valid=valid,
+        residual=take("residual"),
+        roughness=take("roughness") if rough else None,
+        uncertainty=take("uncertainty") if rough else None,
+        iterations=np.nan_to_num(take("iterations")).astype(np.int32) if rough else None,
+        converged=converged if rough else None,
+        info=estimate_info,
+    )
+
+
+# ------------------------------------------------------------------ the driver
+
+
+def bands_of(height: int, rows: int) -> list[tuple[int, int]]:
+    """Row ranges ``(first, stop)`` of height/rows bands."""
+    return [(first, min(height, first + rows)) for first in range(0, height, rows)]
+
+
+def get_band(source, first: int, stop: int) -> ImageStack:
+    """A band of an ImageStack or a LazyStack."""
+    return stack_band(source, first, stop) if isinstance(source, ImageStack) else source.band(first, stop)
+
+
+def fit_scene_roughness(source, model: str, *, roughness_mode: str = "scene", max_iter: int | None = None,
+                        sample_rows: int = 64) -> float:
+    """The shared roughness of a rough model, fitted on evenly spaced rows of the mask.
+
+    Parameters
+    ----------
+    source : ImageStack or LazyStack
+    model : str
+        One of the rough models.
+    sample_rows : int
+        Rows read (one band each) for the fit.
+
+    Returns
+    -------
+    roughness : float
+        Oren-Nayar sigma (radians) or Fujii/EON r.
+    """
+    rows_with_mask = np.flatnonzero(source.mask.any(axis=1))
+    picks = rows_with_mask[np.linspace(0, rows_with_mask.size - 1, min(sample_rows, rows_with_mask.size)).astype(int)]
+    picks = np.unique(picks)
+    grey, usable, colour = [], [], []
+    for row in picks:
+        band = get_band(source, int(row), int(row) + 1)
+        g, u = masked_observations(band)
+        grey.append(g)
+        usable.append(u)
+        colour.append(band.images[:, band.mask, :])
+    fit, _, _ = fit_observations(np.concatenate(grey, axis=1), np.concatenate(usable, axis=1),
+                                 np.concatenate(colour, axis=1), source.light_directions, model,
+                                 roughness_mode="scene", max_iter=max_iter)
+    return float(fit.info["roughness"])
+
+
+def check_tiled_model(model: str) -> None:
+    """Raise for a model the tiled path cannot fit yet."""
+    if model not in MODELS:
+        raise PhotostereoError(f"model: unknown model {model!r} (choose from {', '.join(MODELS)})")
+    if model in LAMBERTIAN_MODELS:
+        return
+    import inspect
+
+    from photostereo.estimate.oren_nayar import fit_oren_nayar
+
+    if "roughness_fixed" not in inspect.signature(fit_oren_nayar).parameters:
+        raise PhotostereoError(f"--model {model}: tiled estimation needs a fixed shared roughness, which this "
+                               "version of the Oren-Nayar solver cannot take; use more --memory or a Lambertian model")
+
+
+def estimate_in_tiles(
+    source,
+    model: str = "lambertian-robust",
+    *,
+    rows: int,
+    roughness_mode: str = "scene",
+    max_iter: int | None = None,
+    progress=None,
+) -> NormalEstimate:
+    """Estimate normals band by band; peak memory is one band plus the output maps.
+
+    Parameters
+    ----------
+    source : ImageStack or LazyStack
+    model, roughness_mode, max_iter :
+        As :func:`photostereo.estimate.estimate_normals` (roughness_mode "scene" or "pixel").
+    rows : int
+        Rows per band (:func:`plan_rows`).
+    progress : callable, optional
+        ``progress(done, total)`` after each band.
+
+    Returns
+    -------
+    estimate : NormalEstimate
+        ``info`` adds ``tiles``, ``rows_per_tile`` and, for rough models, ``roughness``.
+    """
+    check_tiled_model(model)
+    if rows < 1:
+        raise PhotostereoError(f"rows: must be at least 1, got {rows}")
+    start = time.perf_counter()
+    timings: dict[str, float] = {}
+    scene_roughness = None
+    if model in ROUGH_MODELS:
+        scene_roughness = fit_scene_roughness(source, model, max_iter=max_iter)
+        timings["roughness"] = time.perf_counter() - start
+    h, w = source.shape
+    fields = tile_fields(model, source.num_channels)
+    blocks = np.empty((h, w, sum(width for _, width in fields)), dtype=np.float32)
+    bands = bands_of(h, rows)
+    for i, (first, stop) in enumerate(bands):
+        blocks[first:stop] = solve_tile(get_band(source, first, stop), model, roughness_mode=roughness_mode,
+                                        max_iter=max_iter, scene_roughness=scene_roughness)
+        if progress is not None:
+            progress(i + 1, len(bands))
+    timings["total"] = time.perf_counter() - start
+    info = {"tiles": len(bands), "rows_per_tile": int(rows), "timings": timings}
+    if scene_roughness is not None:
+        info.update(roughness=scene_roughness, roughness_mode=roughness_mode)
+    return unpack_tiles(blocks, source.mask, model, source.num_channels, source.num_lights, info)
