@@ -545,6 +545,9 @@ def check_tiled_model(model: str) -> None:
         raise PhotostereoError(f"model: unknown model {model!r} (choose from {', '.join(MODELS)})")
     if model in LAMBERTIAN_MODELS:
         return
+    if model not in ROUGH_MODELS:
+        raise PhotostereoError(f"--model {model}: banded estimation needs a named model (lambertian, "
+                               "lambertian-robust or a rough one); use more --memory for this one")
     import inspect
 
     from photostereo.estimate.oren_nayar import fit_oren_nayar

@@ -1,0 +1,207 @@
+"""Banded estimation: the raw cache, the lazy stack, the tile API and the memory plan."""
+
+import json
+import tracemalloc
+
+import numpy as np
+import pytest
+
+from photostereo import synthetic as sy
+from photostereo.cli.main import main
+from photostereo.errors import PhotostereoError
+from photostereo.estimate import estimate_normals
+from photostereo.io import find_stack_files, load_files
+from photostereo.tiles import (
+    BASELINE_BYTES,
+    RawCache,
+    bytes_per_band_pixel,
+    bytes_per_image_pixel,
+    check_tiled_model,
+    estimate_in_tiles,
+    in_memory_bytes,
+    open_lazy_stack,
+    parse_memory,
+    plan_rows,
+    solve_tile,
+    stack_band,
+    tile_fields,
+    unpack_tiles,
+)
+
+MODELS = ["lambertian", "lambertian-robust"]
+
+
+@pytest.fixture(scope="module")
+def scene_dir(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("scene")
+    scene = sy.render(sy.bumps((45, 38), count=5, amplitude=8.0, width=6.0), sy.grid_lights(5, 3, max_polar_deg=65),
+                      channels=3, albedo=sy.textured_albedo((45, 38)), shadows="cast", noise=0.002)
+    sy.write_scene(scene, folder)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def stacks(scene_dir, tmp_path_factory):
+    """The same stack in memory and on disk."""
+    files = find_stack_files(scene_dir)
+    return load_files(files), open_lazy_stack(files, tmp_path_factory.mktemp("cache"))
+
+
+def test_raw_cache_round_trip_and_slicing(tmp_path):
+    rng = np.random.default_rng(0)
+    images = rng.integers(0, 65535, (5, 9, 7, 3), dtype=np.uint16)
+    cache = RawCache.create(tmp_path, images.shape, np.uint16)
+    for i, image in enumerate(images):
+        cache.write_image(i, image)
+    assert (tmp_path / "raw.bin").stat().st_size == images.nbytes
+    assert np.array_equal(cache.read_band(2, 6), images[:, 2:6])
+    assert np.array_equal(cache.read_band(7, 99), images[:, 7:])
+    assert cache.read_band(4, 4).shape == (5, 0, 7, 3)
+    assert np.array_equal(cache[:, 1:8:3, 2:5, 1:], images[:, 1:8:3, 2:5, 1:])
+    assert np.array_equal(cache[1:3, 4], images[1:3, 4])
+
+
+def test_raw_cache_refuses_a_disk_that_is_too_full(tmp_path, monkeypatch):
+    import shutil
+
+    monkeypatch.setattr(shutil, "disk_usage", lambda path: shutil._ntuple_diskusage(10**6, 10**6 - 10, 10))
+    with pytest.raises(PhotostereoError, match="image cache needs 6.4 GiB, only 10 B free.*--cache-dir"):
+        RawCache.create(tmp_path, (96, 4000, 3000, 3), np.uint16)
+
+
+def test_lazy_bands_equal_the_in_memory_stack_bit_for_bit(stacks):
+    stack, lazy = stacks
+    assert lazy.shape == stack.shape and lazy.num_lights == stack.num_lights and lazy.bit_depth == 16
+    assert np.array_equal(lazy.mask, stack.mask) and np.array_equal(lazy.normals_gt, stack.normals_gt)
+    band, ref = lazy.band(11, 23), stack_band(stack, 11, 23)
+    for name in ("images", "saturated", "dark", "mask"):
+        assert np.array_equal(getattr(band, name), getattr(ref, name)), name
+    assert lazy.counts == {"saturated_observations": int(stack.saturated[:, stack.mask].sum()),
+                           "dark_observations": int(stack.dark[:, stack.mask].sum())}
+    assert lazy.counts["dark_observations"] > 0  # the cast shadows are counted
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_one_band_is_exactly_the_whole_image_estimate(stacks, model):
+    stack, lazy = stacks
+    whole = estimate_normals(stack, model)
+    tiled = estimate_in_tiles(lazy, model, rows=stack.shape[0])
+    for name in ("normals", "albedo", "valid", "residual"):
+        assert np.array_equal(getattr(tiled, name), getattr(whole, name), equal_nan=True), name
+    assert tiled.info["tiles"] == 1
+
+
+@pytest.mark.parametrize("model", MODELS)
+@pytest.mark.parametrize("rows", [1, 4, 13])
+def test_bands_agree_with_the_whole_image(stacks, model, rows):
+    stack, lazy = stacks
+    whole = estimate_normals(stack, model)
+    tiled = estimate_in_tiles(lazy, model, rows=rows)
+    in_memory = estimate_in_tiles(stack, model, rows=rows)
+    # Same bands, same bits, whether the images are in memory or on disk.
+    assert np.array_equal(tiled.normals, in_memory.normals, equal_nan=True)
+    assert np.array_equal(tiled.albedo, in_memory.albedo, equal_nan=True)
+    # Other bands differ at most in the last bits (vectorised sums see other lengths).
+    assert np.array_equal(tiled.valid, whole.valid)
+    assert np.allclose(tiled.normals, whole.normals, atol=1e-6, equal_nan=True)
+    assert np.allclose(tiled.albedo, whole.albedo, rtol=1e-5, equal_nan=True)
+    assert tiled.info["tiles"] == -(-stack.shape[0] // rows)
+    assert tiled.info["invalid_pixels"] == whole.info["invalid_pixels"]
+
+
+def test_tile_blocks_pack_and_unpack(stacks):
+    stack, _ = stacks
+    band = stack_band(stack, 5, 17)
+    block = solve_tile(band, "lambertian-robust")
+    width = sum(n for _, n in tile_fields("lambertian-robust", 3))
+    assert block.shape == (12, 38, width) and block.dtype == np.float32
+    est = unpack_tiles(block, band.mask, "lambertian-robust", 3, stack.num_lights)
+    ref = estimate_normals(band, "lambertian-robust")
+    assert np.array_equal(est.normals, ref.normals, equal_nan=True)
+    assert np.array_equal(est.valid, ref.valid)
+    assert np.isnan(block[~band.mask, :3]).all() and (block[~band.mask, width - 1] == 0).all()
+
+
+def test_bands_outside_the_mask_are_skipped(stacks):
+    stack, _ = stacks
+    mask = stack.mask.copy()
+    mask[:9] = False
+    cropped = type(stack)(**{**stack.__dict__, "mask": mask})
+    block = solve_tile(stack_band(cropped, 0, 9), "lambertian")
+    assert block.shape == (9, 38, 8) and np.isnan(block[:, :, :7]).all() and (block[:, :, 7] == 0).all()
+    est = estimate_in_tiles(cropped, "lambertian", rows=9)
+    assert not est.valid[:9].any() and est.valid[9:].all()
+    assert solve_tile(stack_band(stack, 0, 0), "lambertian").shape == (0, 38, 8)
+
+
+def test_pixels_with_too_few_observations_have_a_reason(stacks):
+    stack, _ = stacks
+    dark = stack.dark.copy()
+    dark[2:, 20:22, 10:14] = True  # only two usable lights left there
+    spoiled = type(stack)(**{**stack.__dict__, "dark": dark})
+    est = estimate_in_tiles(spoiled, "lambertian-robust", rows=7)
+    assert not est.valid[20:22, 10:14].any()
+    assert est.info["invalid_reasons"]["fewer_than_3_usable_observations"] == 8
+    assert np.isnan(est.normals[20:22, 10:14]).all()
+
+
+def test_memory_sizes_parse():
+    assert parse_memory("8G") == 8 * 2**30
+    assert parse_memory("512MiB") == 512 * 2**20
+    assert parse_memory("1.5g") == int(1.5 * 2**30)
+    assert parse_memory("4096") == 4096
+    for bad in ("", "G", "8X", "-1G", "0", "nan"):
+        with pytest.raises(PhotostereoError, match="--memory"):
+            parse_memory(bad)
+
+
+def test_the_plan_fits_the_budget_and_says_when_nothing_fits():
+    shape, k, c = (4000, 3000), 96, 3
+    budget = 8 * 2**30
+    rows = plan_rows(shape, k, c, 2, "lambertian-robust", budget, with_truth=True)
+    used = BASELINE_BYTES + shape[0] * shape[1] * bytes_per_image_pixel(c, "lambertian-robust", True) \
+        + rows * shape[1] * bytes_per_band_pixel(k, c, 2, "lambertian-robust")
+    assert 1 <= rows < shape[0] and used <= budget
+    assert in_memory_bytes(k, shape, c, 2, shape[0] * shape[1], "lambertian-robust") > 4 * budget
+    with pytest.raises(PhotostereoError, match="--memory: 512.0 MiB is too little for a 3000x4000 stack"):
+        plan_rows(shape, k, c, 2, "lambertian-robust", 512 * 2**20)
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_band_memory_stays_within_the_model(stacks, model):
+    """tracemalloc sees NumPy's allocations: one band's peak is within what the plan assumes."""
+    _, lazy = stacks
+    h, w = lazy.shape
+    peaks = {}
+    for rows in (3, h):
+        tracemalloc.start()
+        estimate_in_tiles(lazy, model, rows=rows)
+        peaks[rows] = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        planned = h * w * bytes_per_image_pixel(3, model, False) + rows * w * bytes_per_band_pixel(
+            lazy.num_lights, 3, 2, model)
+        assert peaks[rows] <= planned, (rows, peaks[rows], planned)
+    assert peaks[3] < peaks[h] / 4
+
+
+def test_models_the_bands_cannot_fit_are_refused_clearly():
+    with pytest.raises(PhotostereoError, match="--model auto: banded estimation needs a named model"):
+        check_tiled_model("auto")
+    with pytest.raises(PhotostereoError, match="unknown model"):
+        check_tiled_model("phong")
+
+
+def test_cli_bands_match_the_in_memory_run(scene_dir, tmp_path, capsys):
+    whole, banded = tmp_path / "whole", tmp_path / "banded"
+    assert main(["reconstruct", str(scene_dir), "-o", str(whole), "--quiet"]) == 0
+    assert main(["reconstruct", str(scene_dir), "-o", str(banded), "--tile-rows", "6"]) == 0
+    err = capsys.readouterr().err
+    assert "estimating in bands of 6 rows locally" in err and "bands 100%" in err and "images decoded 100%" in err
+    a, b = np.load(whole / "normals.npy"), np.load(banded / "normals.npy")
+    assert np.allclose(a, b, atol=1e-6, equal_nan=True)
+    report = json.loads((banded / "report.json").read_text())
+    assert report["parameters"]["tile_rows"] == 6 and report["estimation"]["tiles"] == 8
+    assert report["stack"]["dark_observations"] == json.loads((whole / "report.json").read_text())["stack"][
+        "dark_observations"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["banded", "whole"]  # no cache left
+    assert not [p for p in banded.iterdir() if p.name.startswith(".")]
