@@ -1,0 +1,556 @@
+"""Rough-diffuse photometric stereo: normals, albedo and roughness by Levenberg-Marquardt.
+
+Per pixel the solver fits a reflectance model of :mod:`photostereo.reflectance`
+to the observations marked usable, starting from a (robust Lambertian) estimate:
+
+* The normal has two degrees of freedom, a step ``delta`` in its tangent plane
+  (:func:`photostereo.reflectance.retract`).
+* Where the model is linear in albedo (``oren-nayar``, ``fujii``) the albedo is
+  eliminated in closed form (variable projection with Kaufman's Jacobian), so each
+  pixel solves a 2x2 system (3x3 with a per-pixel roughness). Otherwise albedo is
+  a third unknown.
+* Roughness is one value for the scene (the default), one per region, or one per
+  pixel. A shared roughness is fitted jointly with the normals of a subsample of
+  pixels (block-arrow normal equations, the roughness by Schur complement); the
+  normals of all pixels are then fitted at that roughness. Near the view axis the
+  roughness term vanishes (``tan(beta) -> 0``) and albedo and roughness cannot be
+  told apart; a shared roughness is decided by the pixels that can tell, and a
+  per-pixel roughness is held to the scene value by a weak prior there. The
+  conditioning of each pixel's (normal, albedo, roughness) problem is reported.
+
+Everything is vectorised over pixels: batched small solves, no Python loop over
+pixels.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from photostereo.conventions import check_array
+from photostereo.errors import PhotostereoError
+from photostereo.estimate._result import PixelFit
+from photostereo.reflectance import (
+    LINEAR_IN_ALBEDO,
+    ROUGHNESS_BOUNDS,
+    ROUGHNESS_UNITS,
+    check_model,
+    local_shading,
+    retract,
+    tangent_basis,
+)
+
+ROUGHNESS_MODES = ("scene", "region", "pixel")
+MIN_OBSERVATIONS = 3
+DEFAULT_ROUGHNESS_INIT = 0.3
+"""Start value of sigma (radians) or r when none is given."""
+ILL_CONDITIONED = 1e4
+"""Scaled condition number above which a pixel's roughness is called unidentifiable."""
+
+_SHARED_PRIOR = 1e-8
+"""Weight of the prior on a shared roughness (toward its start), relative to the sum of
+squared observations of its pixels: enough to keep a label whose pixels all face the
+camera well-posed, far too weak to bias one that has information."""
+
+_LAMBDA_START = 1e-3
+_LAMBDA_MIN, _LAMBDA_MAX = 1e-9, 1e9
+
+
+@dataclass
+class _Equations:
+    """Gauss-Newton normal equations of P pixels at one state.
+
+    Column order of ``hessian`` and ``gradient``: the normal's two tangent steps,
+    then the albedo (only when it is a free unknown), then the roughness (only
+    when it is fitted).
+    """
+
+    cost: np.ndarray  # (P,) sum of squared residuals over the used observations
+    hessian: np.ndarray  # (P, M, M)
+    gradient: np.ndarray  # (P, M), J^T r
+    albedo: np.ndarray  # (P,) the albedo the residuals were taken at
+
+
+try:  # the compiled kernel; the NumPy twin below is its reference and fallback
+    from photostereo.estimate import _kernels
+except ImportError:  # numba missing
+    _kernels = None
+
+
+def _equations(model, obs, used, lights, normals, albedo, rough, with_roughness, project_albedo):
+    """Residuals and normal equations of every pixel (compiled when numba is present).
+
+    Arguments as :func:`_equations_numpy`.
+    """
+    if _kernels is None:
+        return _equations_numpy(model, obs, used, lights, normals, albedo, rough, with_roughness,
+                                project_albedo)
+    num_pixels = normals.shape[0]
+    m = 2 + (0 if project_albedo else 1) + (1 if with_roughness else 0)
+    eq = _Equations(np.empty(num_pixels), np.empty((num_pixels, m, m)), np.empty((num_pixels, m)),
+                    np.empty(num_pixels))
+    _kernels.normal_equations(
+        _kernels.MODEL_CODES[model], np.ascontiguousarray(obs), np.ascontiguousarray(used, dtype=bool), lights,
+        np.ascontiguousarray(normals), np.ascontiguousarray(albedo, dtype=np.float64),
+        np.ascontiguousarray(rough, dtype=np.float64), with_roughness, project_albedo,
+        eq.cost, eq.hessian, eq.gradient, eq.albedo)
+    return eq
+
+
+def _equations_numpy(model, obs, used, lights, normals, albedo, rough, with_roughness, project_albedo):
+    """Residuals and normal equations of every pixel at (normals, albedo, rough).
+
+    Parameters
+    ----------
+    obs : (P, K) float64
+        Observations, pixel-major, zero where not used.
+    used : (P, K) bool
+        The observations used.
+    lights : (K, 3) float64
+    normals : (P, 3), albedo : (P,), rough : (P,) float64
+    with_roughness : bool
+        Add the roughness column.
+    project_albedo : bool
+        Eliminate albedo in closed form (needs a model linear in albedo); else
+        albedo is a column.
+    """
+    obs = obs.T
+    used = used.T.astype(np.float64)
+    ci = lights @ normals.T
+    cr = normals[:, 2][None, :]
+    lv = lights[:, 2][:, None]
+    basis = tangent_basis(normals)
+    loc = local_shading(model, ci, cr, lv, 1.0 if project_albedo else albedo, rough)
+    columns = []
+    for j in range(2):
+        lt = lights @ basis[:, j, :].T
+        columns.append((loc.d_ci * lt + loc.d_cr * basis[:, j, 2][None, :]) * used)
+    if not project_albedo:
+        columns.append(loc.d_albedo * used)
+    if with_roughness:
+        columns.append(loc.d_roughness * used)
+    value = loc.value * used
+
+    def dot(a, b):
+        return np.einsum("kp,kp->p", a, b)
+
+    m = len(columns)
+    num_pixels = normals.shape[0]
+    gram = np.empty((num_pixels, m, m))
+    for i in range(m):
+        for j in range(i, m):
+            gram[:, i, j] = gram[:, j, i] = dot(columns[i], columns[j])
+    if project_albedo:
+        gg = dot(value, value)
+        safe_gg = np.where(gg > 0, gg, 1.0)
+        rho = np.where(gg > 0, np.maximum(dot(value, obs) / safe_gg, 0.0), 0.0)
+        resid = rho * value - obs
+        gc = np.stack([dot(value, c) for c in columns], axis=1)
+        hessian = rho[:, None, None] ** 2 * (gram - gc[:, :, None] * gc[:, None, :] / safe_gg[:, None, None])
+        gradient = rho[:, None] * np.stack([dot(c, resid) for c in columns], axis=1)
+    else:
+        rho = albedo
+        resid = value - obs
+        hessian = gram
+        gradient = np.stack([dot(c, resid) for c in columns], axis=1)
+    return _Equations(dot(resid, resid), hessian, gradient, rho)
+
+
+def _damped_solve(hessian, rhs, lam):
+    """Solve (H + lam diag(H)) x = rhs per pixel; rhs (P, M) or (P, M, R)."""
+    m = hessian.shape[-1]
+    diag = np.diagonal(hessian, axis1=1, axis2=2)
+    floor = 1e-12 * np.maximum(diag.max(axis=1, initial=0.0), 1e-300)
+    damped = hessian + (lam[:, None] * diag + floor[:, None])[:, :, None] * np.eye(m)
+    vector = rhs.ndim == 2
+    x = np.linalg.solve(damped, rhs[..., None] if vector else rhs)
+    return x[..., 0] if vector else x
+
+
+def _apply_step(normals, albedo, rough, step, free_albedo, free_rough, bounds):
+    """The state after a step; the normal stays in the visible hemisphere."""
+    moved = retract(normals, step[:, :2])
+    moved[:, 2] = np.maximum(moved[:, 2], 1e-3)
+    moved /= np.linalg.norm(moved, axis=1, keepdims=True)
+    col = 2
+    if free_albedo:
+        albedo = np.maximum(albedo + step[:, col], 0.0)
+        col += 1
+    if free_rough:
+        rough = np.clip(rough + step[:, col], *bounds)
+    return moved, albedo, rough
+
+
+def _take(eq: _Equations, index) -> _Equations:
+    return _Equations(eq.cost[index], eq.hessian[index], eq.gradient[index], eq.albedo[index])
+
+
+def _put(eq: _Equations, index, part: _Equations) -> None:
+    eq.cost[index] = part.cost
+    eq.hessian[index] = part.hessian
+    eq.gradient[index] = part.gradient
+    eq.albedo[index] = part.albedo
+
+
+def _fit_shared_roughness(model, obs, used, lights, normals, albedo, labels, num_labels, rough0,
+                          prior_weight, max_iter, tol):
+    """Joint LM over the normals (and albedo) of P pixels and one roughness per label.
+
+    The normal equations are block-arrow: each pixel's block couples only to its
+    label's roughness. The roughness step is solved by Schur complement, one LM
+    damping per label, and a label's step is kept only if its total cost fell.
+
+    Returns
+    -------
+    rough : (R,) float64, normals : (P, 3), albedo : (P,), iterations : int,
+    converged : (R,) bool
+    """
+    project = LINEAR_IN_ALBEDO[model]
+    bounds = ROUGHNESS_BOUNDS[model]
+    rough = np.full(num_labels, rough0, dtype=np.float64)
+    eq = _equations(model, obs, used, lights, normals, albedo, rough[labels], True, project)
+    lam = np.full(num_labels, _LAMBDA_START)
+    converged = np.zeros(num_labels, dtype=bool)
+    iterations = 0
+
+    def label_cost(costs, r):
+        return np.bincount(labels, costs, num_labels) + prior_weight * (r - rough0) ** 2
+
+    for iterations in range(1, max_iter + 1):
+        local = eq.hessian[:, :-1, :-1]
+        coupling = eq.hessian[:, :-1, -1]
+        lam_p = lam[labels]
+        solved = _damped_solve(local, np.stack([eq.gradient[:, :-1], coupling], axis=2), lam_p)
+        x_grad, x_coup = solved[..., 0], solved[..., 1]
+        schur = np.bincount(labels, eq.hessian[:, -1, -1] - np.sum(coupling * x_coup, axis=1), num_labels)
+        rhs = np.bincount(labels, eq.gradient[:, -1] - np.sum(coupling * x_grad, axis=1), num_labels)
+        schur = schur * (1.0 + lam) + prior_weight
+        rhs = rhs + prior_weight * (rough - rough0)
+        d_rough = -rhs / np.maximum(schur, 1e-300)
+        d_rough = np.clip(rough + d_rough, *bounds) - rough
+        step_local = -(x_grad + x_coup * d_rough[labels][:, None])
+        step = np.concatenate([step_local, np.zeros((len(labels), 1))], axis=1)
+        t_normals, t_albedo, _ = _apply_step(normals, albedo, rough[labels], step, not project, False, bounds)
+        t_rough = rough + d_rough
+        t_eq = _equations(model, obs, used, lights, t_normals, t_albedo, t_rough[labels], True, project)
+        before, after = label_cost(eq.cost, rough), label_cost(t_eq.cost, t_rough)
+        accept = after <= before
+        take = accept[labels]
+        normals = np.where(take[:, None], t_normals, normals)
+        albedo = np.where(take, t_albedo, albedo)
+        rough = np.where(accept, t_rough, rough)
+        _put(eq, take, _take(t_eq, take))
+        # The Schur step is the Newton step of the cost with the normals re-fitted; it
+        # means that only once the normals have (nearly all) settled too. They are
+        # refined afterwards, so 1e-4 rad is close enough here.
+        moving = np.bincount(labels, np.max(np.abs(step_local[:, :2]), axis=1) > 1e-4, num_labels)
+        converged = (np.abs(d_rough) < tol) & (moving <= 0.01 * np.bincount(labels, None, num_labels))
+        lam = np.clip(np.where(accept, lam / 3.0, lam * 4.0), _LAMBDA_MIN, _LAMBDA_MAX)
+        if np.all(converged | (lam >= _LAMBDA_MAX)):
+            break
+    return rough, normals, albedo, iterations, converged
+
+
+def _fit_pixels(model, obs, used, lights, normals, albedo, rough, free_rough, prior_center, prior_weight,
+                max_iter, tol):
+    """Independent per-pixel LM at a fixed roughness, or with a per-pixel roughness.
+
+    A per-pixel roughness carries the prior ``prior_weight (r - prior_center)^2``.
+    Converged pixels drop out of the active set.
+
+    Returns
+    -------
+    normals, albedo, rough, iterations (P,) int32, converged (P,) bool, eq (final _Equations)
+    """
+    project = LINEAR_IN_ALBEDO[model]
+    bounds = ROUGHNESS_BOUNDS[model]
+    num_pixels = normals.shape[0]
+
+    def evaluate(idx, n, a, r):
+        eq = _equations(model, obs[idx], used[idx], lights, n, a, r, free_rough, project)
+        if free_rough:
+            offset = r - prior_center[idx]
+            eq.cost += prior_weight[idx] * offset**2
+            eq.hessian[:, -1, -1] += prior_weight[idx]
+            eq.gradient[:, -1] += prior_weight[idx] * offset
+        return eq
+
+    everyone = np.arange(num_pixels)
+    eq = evaluate(everyone, normals, albedo, rough)
+    albedo = eq.albedo.copy()
+    lam = np.full(num_pixels, _LAMBDA_START)
+    iterations = np.zeros(num_pixels, dtype=np.int32)
+    converged = np.zeros(num_pixels, dtype=bool)
+    active = everyone
+    for _ in range(max_iter):
+        if active.size == 0:
+            break
+        cur = _take(eq, active)
+        step = -_damped_solve(cur.hessian, cur.gradient, lam[active])
+        # a step below tol changes nothing that matters: take it and stop, unevaluated
+        tiny = np.max(np.abs(step), axis=1) < tol
+        if tiny.any():
+            done = active[tiny]
+            normals[done], albedo[done], rough[done] = _apply_step(
+                normals[done], albedo[done], rough[done], step[tiny], not project, free_rough, bounds)
+            converged[done] = True
+            active, cur, step = active[~tiny], _take(cur, ~tiny), step[~tiny]
+            if active.size == 0:
+                break
+        t_n, t_a, t_r = _apply_step(normals[active], albedo[active], rough[active], step, not project,
+                                    free_rough, bounds)
+        t_eq = evaluate(active, t_n, t_a, t_r)
+        iterations[active] += 1
+        accept = t_eq.cost <= cur.cost
+        moved = active[accept]
+        normals[moved], albedo[moved], rough[moved] = t_n[accept], t_eq.albedo[accept], t_r[accept]
+        _put(eq, moved, _take(t_eq, accept))
+        lam[active] = np.clip(np.where(accept, lam[active] / 3.0, lam[active] * 4.0), _LAMBDA_MIN, _LAMBDA_MAX)
+        active = active[lam[active] < _LAMBDA_MAX]  # the rest are stuck
+    return normals, albedo, rough, iterations, converged, eq
+
+
+def _uncertainty_deg(eq: _Equations, counts, num_params):
+    """Angular standard deviation (degrees) of the normal from the GN covariance.
+
+    ``cov = s^2 H^-1`` with ``s^2 = cost / (n - params)``; the normal's block
+    gives ``sqrt(trace)`` radians, since a tangent step of length d turns it by d.
+    """
+    dof = np.maximum(counts - num_params, 1)
+    s2 = eq.cost / dof
+    m = eq.hessian.shape[-1]
+    diag = np.diagonal(eq.hessian, axis1=1, axis2=2)
+    floor = 1e-12 * np.maximum(diag.max(axis=1, initial=0.0), 1e-300)
+    inv = np.linalg.inv(eq.hessian + floor[:, None, None] * np.eye(m))
+    trace = np.maximum(inv[:, 0, 0] + inv[:, 1, 1], 0.0)
+    return np.degrees(np.sqrt(s2 * trace))
+
+
+def _condition_numbers(model, obs, used, lights, normals, albedo, rough):
+    """Scaled condition number of each pixel's full (normal, albedo, roughness) GN Hessian."""
+    eq = _equations(model, obs, used, lights, normals, albedo, rough, True, False)
+    diag = np.diagonal(eq.hessian, axis1=1, axis2=2)
+    scale = 1.0 / np.sqrt(np.maximum(diag, 1e-300))
+    scaled = eq.hessian * scale[:, :, None] * scale[:, None, :]
+    eig = np.linalg.eigvalsh(scaled)
+    return eig[:, -1] / np.maximum(eig[:, 0], 1e-300 * eig[:, -1] + 1e-300)
+
+
+def _subsample(labels, num_labels, per_label):
+    """Up to ``per_label`` indices of each label, evenly strided; all when None."""
+    if per_label is None:
+        return np.arange(labels.size)
+    picks = []
+    for label in range(num_labels):
+        members = np.flatnonzero(labels == label)
+        stride = max(1, members.size // per_label)
+        picks.append(members[::stride][:per_label])
+    return np.sort(np.concatenate(picks)) if picks else np.zeros(0, dtype=np.int64)
+
+
+def fit_oren_nayar(
+    intensities,
+    lights,
+    valid,
+    init_normals,
+    init_albedo=None,
+    *,
+    model: str = "oren-nayar",
+    roughness_mode: str = "scene",
+    regions=None,
+    roughness_init=None,
+    roughness_prior: float = 1e-4,
+    sample_pixels: int | None = 4096,
+    max_iter: int = 50,
+    tol: float = 1e-7,
+) -> PixelFit:
+    """Fit normals, albedo and roughness of a rough-diffuse model, pixel by pixel.
+
+    Parameters
+    ----------
+    intensities : (K, P) float
+        Grey observations (light intensities divided out).
+    lights : (K, 3) float
+        Unit light directions.
+    valid : (K, P) bool or None
+        Usable observations (neither shadowed nor saturated); None uses every
+        finite one. Non-finite observations are never used.
+    init_normals : (P, 3) float
+        Starting normals, e.g. robust Lambertian; NaN or zero rows start at the
+        view axis.
+    init_albedo : (P,) float, optional
+        Starting albedo for the models not linear in albedo (ignored by the
+        others, which eliminate it); a projection of the data when absent.
+    model : str
+        ``"oren-nayar"`` (qualitative), ``"oren-nayar-full"``, ``"fujii"``,
+        ``"eon"`` (or ``"lambertian"``, a shadow-aware Lambertian refinement).
+    roughness_mode : {"scene", "region", "pixel"}
+        One roughness for the scene, one per label of ``regions``, or one per
+        pixel (held to the scene value by ``roughness_prior`` where unidentifiable).
+    regions : (P,) int, optional
+        Non-negative region labels, for ``roughness_mode="region"``.
+    roughness_init : float, optional
+        Start of the roughness (sigma radians or r); 0.3 when absent.
+    roughness_prior : float
+        Weight of the per-pixel prior (``roughness_mode="pixel"``) pulling the
+        roughness to the scene value, relative to the sum of the pixel's squared
+        observations. (A shared roughness carries a far weaker prior toward
+        ``roughness_init``, only to stay well-posed.)
+    sample_pixels : int or None
+        Pixels per label used to fit a shared roughness (None: all); the normals
+        of all pixels are fitted afterwards at that roughness.
+    max_iter : int
+        Iteration limit of each LM stage.
+    tol : float
+        Convergence threshold on the step (radians of normal, units of albedo
+        and roughness).
+
+    Returns
+    -------
+    fit : PixelFit
+        ``normals`` (P, 3) (NaN rows where invalid), ``albedo``, ``roughness``,
+        ``residual`` (RMS), ``iterations``, ``converged``, ``uncertainty``
+        (degrees), ``valid`` (at least 3 used observations). ``info`` holds
+        ``model``, ``roughness_mode``, ``roughness`` (scene value or per label),
+        ``roughness_unit``, ``converged_pixels``, ``iterations_mean``/``max``,
+        ``condition`` (median, p95, fraction above 1e4), ``timings``.
+
+    Raises
+    ------
+    PhotostereoError
+        Bad shapes, unknown model or mode, or bad region labels.
+    """
+    start = time.perf_counter()
+    check_model(model)
+    if roughness_mode not in ROUGHNESS_MODES:
+        raise PhotostereoError(f"roughness_mode: {roughness_mode!r} is not one of {', '.join(ROUGHNESS_MODES)}")
+    dims: dict = {}
+    y = check_array("intensities", intensities, ("K", "P"), dtype_kind="fiu", dims=dims)
+    lights = np.asarray(check_array("lights", lights, ("K", 3), dtype_kind="fiu", finite=True, dims=dims),
+                        dtype=np.float64)
+    init_normals = check_array("init_normals", init_normals, ("P", 3), dtype_kind="fiu", dims=dims)
+    num_pixels = dims["P"]
+    finite = np.isfinite(y)
+    if valid is None:
+        used_b = finite
+    else:
+        used_b = check_array("valid", valid, ("K", "P"), dtype_kind="b", dims=dims) & finite
+    if init_albedo is not None:
+        init_albedo = check_array("init_albedo", init_albedo, ("P",), dtype_kind="fiu", dims=dims)
+    has_rough = ROUGHNESS_UNITS[model] is not None
+    bounds = ROUGHNESS_BOUNDS[model]
+    rough0 = DEFAULT_ROUGHNESS_INIT if roughness_init is None else float(roughness_init)
+    if has_rough and not bounds[0] <= rough0 <= bounds[1]:
+        raise PhotostereoError(f"roughness_init: {rough0} is outside {bounds} for {model}")
+    if not has_rough:
+        rough0 = 0.0
+    if roughness_mode == "region":
+        if regions is None:
+            raise PhotostereoError("regions: roughness_mode='region' needs (P,) region labels")
+        labels_all = check_array("regions", regions, ("P",), dtype_kind="iu", dims=dims).astype(np.int64)
+        if labels_all.size and labels_all.min() < 0:
+            raise PhotostereoError("regions: labels must be non-negative integers")
+    else:
+        labels_all = np.zeros(num_pixels, dtype=np.int64)
+
+    counts = used_b.sum(axis=0)
+    ok = counts >= MIN_OBSERVATIONS
+    idx = np.flatnonzero(ok)
+    used = np.ascontiguousarray(used_b[:, idx].T)  # (P, K): each pixel's observations contiguous
+    obs = np.where(used, y[:, idx].T, 0.0).astype(np.float64)
+    normals = np.nan_to_num(np.asarray(init_normals, dtype=np.float64)[idx])
+    length = np.linalg.norm(normals, axis=1)
+    normals = np.where(length[:, None] > 0, normals / np.where(length > 0, length, 1.0)[:, None], [0.0, 0.0, 1.0])
+    normals[:, 2] = np.maximum(normals[:, 2], 1e-3)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    if init_albedo is not None and not LINEAR_IN_ALBEDO[model]:
+        albedo = np.nan_to_num(np.asarray(init_albedo, dtype=np.float64)[idx])
+    else:  # the Lambertian projection of the data on the start normals
+        shade = np.maximum(normals @ lights.T, 0.0) * used
+        albedo = np.einsum("pk,pk->p", shade, obs) / np.maximum(np.einsum("pk,pk->p", shade, shade), 1e-300)
+    timings = {}
+
+    # 1. the shared roughness (scene or region; the prior centre in pixel mode)
+    t0 = time.perf_counter()
+    uniq, labels = np.unique(labels_all[idx], return_inverse=True)
+    num_labels = uniq.size
+    shared_iterations = 0
+    label_rough = np.full(num_labels, rough0)
+    label_converged = np.ones(num_labels, dtype=bool)
+    energy = np.einsum("pk,pk->p", obs, obs)
+    if has_rough and idx.size:
+        fit_labels = labels if roughness_mode == "region" else np.zeros_like(labels)
+        fit_count = num_labels if roughness_mode == "region" else 1
+        sample = _subsample(fit_labels, fit_count, sample_pixels)
+        prior_label = _SHARED_PRIOR * np.bincount(fit_labels[sample], energy[sample], fit_count)
+        label_rough, normals[sample], albedo[sample], shared_iterations, label_converged = _fit_shared_roughness(
+            model, obs[sample], used[sample], lights, normals[sample], albedo[sample],
+            fit_labels[sample], fit_count, rough0, prior_label, max_iter, tol)
+        rough = label_rough[fit_labels]
+    else:
+        rough = np.full(idx.size, rough0)
+    scene_rough = float(np.median(rough)) if rough.size else rough0
+    timings["roughness"] = time.perf_counter() - t0
+
+    # 2. every pixel's normal (and albedo, and roughness in pixel mode)
+    t0 = time.perf_counter()
+    free_rough = has_rough and roughness_mode == "pixel"
+    prior_center = rough.copy()
+    prior_weight = roughness_prior * energy
+    normals, albedo, rough, iterations, converged, eq = _fit_pixels(
+        model, obs, used, lights, normals, albedo, rough.copy(), free_rough, prior_center, prior_weight,
+        max_iter, tol)
+    timings["normals"] = time.perf_counter() - t0
+
+    # 3. uncertainty, residual and conditioning
+    t0 = time.perf_counter()
+    num_params = 3 + (1 if free_rough else 0)  # normal (2), albedo (free or eliminated), roughness
+    uncertainty = _uncertainty_deg(eq, counts[idx], num_params) if idx.size else np.zeros(0)
+    data_cost = eq.cost - (prior_weight * (rough - prior_center) ** 2 if free_rough else 0.0)
+    rms = np.sqrt(np.maximum(data_cost, 0.0) / np.maximum(counts[idx], 1))
+    if has_rough and idx.size:
+        cond = _condition_numbers(model, obs, used, lights, normals, albedo, rough)
+        condition = {
+            "median": float(np.median(cond)),
+            "p95": float(np.percentile(cond, 95)),
+            "fraction_above_1e4": float(np.mean(cond > ILL_CONDITIONED)),
+        }
+    else:
+        condition = {}
+    timings["diagnostics"] = time.perf_counter() - t0
+    timings["total"] = time.perf_counter() - start
+
+    def scatter(values, fill, dtype=np.float64):
+        out = np.full((num_pixels,) + values.shape[1:], fill, dtype=dtype)
+        out[idx] = values
+        return out
+
+    info = {
+        "model": model,
+        "roughness_mode": roughness_mode,
+        "roughness_unit": ROUGHNESS_UNITS[model],
+        "roughness": scene_rough if roughness_mode != "region" else dict(zip(uniq.tolist(), label_rough.tolist())),
+        "roughness_converged": bool(np.all(label_converged)),
+        "roughness_iterations": int(shared_iterations),
+        "sample_pixels": sample_pixels,
+        "valid_pixels": int(idx.size),
+        "invalid_pixels": int(num_pixels - idx.size),
+        "converged_pixels": int(converged.sum()),
+        "iterations_mean": float(iterations.mean()) if idx.size else 0.0,
+        "iterations_max": int(iterations.max(initial=0)),
+        "condition": condition,
+        "timings": timings,
+    }
+    return PixelFit(
+        normals=scatter(normals, np.nan),
+        albedo=scatter(albedo, np.nan),
+        valid=ok.copy(),
+        residual=scatter(rms, np.nan),
+        roughness=scatter(rough, np.nan) if has_rough else None,
+        iterations=scatter(iterations, 0, np.int32),
+        converged=scatter(converged, False, bool),
+        uncertainty=scatter(uncertainty, np.nan),
+        info=info,
+    )

@@ -1,0 +1,322 @@
+"""Tests of the rough-diffuse solver: accuracy on synthetic renders, agreement with a
+per-pixel scipy reference, roughness modes, conditioning, uncertainty and bad input."""
+
+import numpy as np
+import pytest
+from scipy.optimize import least_squares
+
+from photostereo.errors import PhotostereoError
+from photostereo.estimate import oren_nayar as on
+from photostereo.estimate.lambertian import fit_lambertian, fit_lambertian_robust
+from photostereo.estimate.oren_nayar import fit_oren_nayar
+from photostereo.reflectance import LINEAR_IN_ALBEDO, MODELS, radiance
+from photostereo.synthetic import bumps, cast_shadow_masks, grid_lights, textured_albedo
+
+LIGHTS = grid_lights()  # 96 DiLiGenT-like lights, 12 x 8 in a 42 degree cone
+NOISE = 0.001  # 0.1 % of full scale
+DARK = 0.002  # observations below this are "dark" (as a loader would flag them)
+
+
+def sphere_normals(count, max_polar_deg=84.0, seed=0):
+    """Normals of a sphere seen by an orthographic camera, sampled evenly over the disc."""
+    rng = np.random.default_rng(seed)
+    radius = np.sin(np.radians(max_polar_deg))
+    xy = rng.uniform(-radius, radius, (4 * count, 2))
+    xy = xy[np.hypot(xy[:, 0], xy[:, 1]) < radius][:count]
+    return np.column_stack([xy, np.sqrt(1.0 - (xy**2).sum(axis=1))])
+
+
+def observe(model, normals, albedo, roughness, lights=LIGHTS, noise=NOISE, seed=1):
+    """Render, add noise, quantise to 16 bits; return (intensities, usable)."""
+    signal = radiance(model, normals, lights, albedo, roughness)
+    rng = np.random.default_rng(seed)
+    values = np.clip(np.round((signal + rng.normal(0.0, noise, signal.shape)) * 65535), 0, 65535) / 65535
+    return values.astype(np.float32), values > DARK
+
+
+def angular_error_deg(a, b):
+    return np.degrees(np.arccos(np.clip(np.sum(a * b, axis=1), -1.0, 1.0)))
+
+
+def fit(model, intensities, usable, **kwargs):
+    start = fit_lambertian_robust(intensities, LIGHTS, usable)
+    init = np.where(start.valid[:, None], start.normals, [0.0, 0.0, 1.0])
+    return start, fit_oren_nayar(intensities, LIGHTS, usable, init, start.albedo, model=model, **kwargs)
+
+
+# ------------------------------------------------------------------ accuracy targets
+
+
+@pytest.mark.parametrize("sigma", [0.2, 0.4, 0.6, 0.8])
+def test_qualitative_fit_meets_the_accuracy_target(sigma):
+    normals = sphere_normals(1500)
+    intensities, usable = observe("oren-nayar", normals, 0.75, sigma)
+    start, result = fit("oren-nayar", intensities, usable)
+    lambert_error = angular_error_deg(start.normals, normals).mean()
+    error = angular_error_deg(result.normals, normals)
+    assert lambert_error > 1.5  # Lambertian least squares is off by degrees
+    assert error.mean() <= 0.1
+    assert abs(result.info["roughness"] - sigma) <= 0.01
+    assert result.valid.all() and result.converged.mean() > 0.99
+    np.testing.assert_allclose(result.roughness, result.info["roughness"])
+    assert result.info["roughness_unit"] == "sigma_rad"
+
+
+def test_cast_shadows_and_textured_albedo():
+    surface = bumps((72, 72), count=6, amplitude=40.0, width=10.0)
+    mask = surface.mask
+    normals = surface.normals[mask]
+    albedo = textured_albedo(mask.shape, channels=1, seed=2)[..., 0][mask]
+    signal = radiance("oren-nayar", normals, LIGHTS, albedo, 0.5)
+    cast = cast_shadow_masks(surface.height, LIGHTS, mask)[:, mask]
+    assert cast.mean() > 0.01  # the scene does cast shadows
+    signal[cast] = 0.0
+    rng = np.random.default_rng(4)
+    values = np.clip(np.round((signal + rng.normal(0, NOISE, signal.shape)) * 65535), 0, 65535) / 65535
+    usable = values > DARK
+    start, result = fit("oren-nayar", values, usable)
+    error = angular_error_deg(result.normals, normals)
+    ok = result.valid
+    assert error[ok].mean() <= 0.3
+    assert angular_error_deg(start.normals, normals)[ok].mean() > 1.0
+    assert abs(result.info["roughness"] - 0.5) <= 0.01
+    # albedo is recovered where the texture varies
+    assert np.median(np.abs(result.albedo[ok] - albedo[ok])) < 0.01
+
+
+@pytest.mark.parametrize("model, roughness", [("oren-nayar-full", 0.5), ("fujii", 0.6), ("eon", 0.7)])
+def test_each_model_fitted_to_its_own_renders(model, roughness):
+    normals = sphere_normals(1200, seed=3)
+    intensities, usable = observe(model, normals, 0.6, roughness)
+    start, result = fit(model, intensities, usable)
+    assert angular_error_deg(result.normals, normals).mean() <= 0.1
+    assert abs(result.info["roughness"] - roughness) <= 0.01
+    assert angular_error_deg(start.normals, normals).mean() > 0.5
+
+
+def test_a_model_fitted_to_another_models_renders_still_beats_lambertian():
+    normals = sphere_normals(1200, seed=5)
+    intensities, usable = observe("oren-nayar-full", normals, 0.6, 0.5)
+    start, result = fit("oren-nayar", intensities, usable)
+    lambert = angular_error_deg(start.normals, normals).mean()
+    rough = angular_error_deg(result.normals, normals).mean()
+    assert rough < 0.5 * lambert
+
+
+# ------------------------------------------------------------------ roughness modes
+
+
+def test_region_mode_recovers_one_roughness_per_region():
+    normals = sphere_normals(2000, seed=6)
+    regions = (normals[:, 0] > 0).astype(np.int64) * 3  # labels 0 and 3
+    sigma = np.where(regions == 0, 0.3, 0.7)
+    intensities, usable = observe("oren-nayar", normals, 0.7, sigma)
+    _, result = fit("oren-nayar", intensities, usable, roughness_mode="region", regions=regions)
+    assert set(result.info["roughness"]) == {0, 3}
+    assert abs(result.info["roughness"][0] - 0.3) <= 0.01
+    assert abs(result.info["roughness"][3] - 0.7) <= 0.01
+    np.testing.assert_allclose(result.roughness[regions == 3], result.info["roughness"][3])
+    assert angular_error_deg(result.normals, normals).mean() <= 0.1
+
+
+def test_pixel_mode_maps_roughness_and_holds_it_near_the_view_axis():
+    normals = sphere_normals(1500, seed=7)
+    normals = np.vstack([normals, [[0.0, 0.0, 1.0]], [[0.02, 0.0, np.sqrt(1 - 0.02**2)]]])
+    sigma = np.where(normals[:, 1] > 0, 0.35, 0.55)
+    intensities, usable = observe("oren-nayar", normals, 0.7, sigma)
+    _, result = fit("oren-nayar", intensities, usable, roughness_mode="pixel")
+    polar = np.degrees(np.arccos(normals[:, 2]))
+    tilted = polar > 30
+    assert np.median(np.abs(result.roughness[tilted] - sigma[tilted])) < 0.02  # one pixel's worth
+    for value in (0.35, 0.55):
+        assert abs(np.mean(result.roughness[tilted & (sigma == value)]) - value) < 0.005
+    assert angular_error_deg(result.normals, normals).mean() <= 0.15
+    # near the view axis sigma is unidentifiable: the prior holds it at the scene value
+    near = polar < 3
+    assert near.sum() >= 2
+    assert np.all(np.abs(result.roughness[near] - result.info["roughness"]) < 0.05)
+    assert result.info["condition"]["fraction_above_1e4"] > 0
+
+
+def test_conditioning_is_poor_only_near_the_view_axis():
+    normals = np.array([[0.0, 0.0, 1.0], [np.sin(0.03), 0.0, np.cos(0.03)], [0.6, 0.0, 0.8], [0.0, -0.7, 0.714]])
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    intensities, usable = observe("oren-nayar", normals, 0.7, 0.5, noise=0.0)
+    obs = np.where(usable, intensities, 0.0).T.astype(np.float64)
+    cond = on._condition_numbers("oren-nayar", obs, usable.T.copy(), LIGHTS, normals, np.full(4, 0.7),
+                                 np.full(4, 0.5))
+    assert cond[0] > 1e4 and cond[1] > 1e4  # on the axis and 1.7 degrees off it
+    assert cond[2] < 1e3 and cond[3] < 1e3
+
+
+# ------------------------------------------------------------------ the slow reference
+
+
+def gradient_normal(p, q):
+    n = np.array([-p, -q, 1.0])
+    return n / np.linalg.norm(n)
+
+
+def reference_pixel(model, y, used, sigma, start, albedo0, prior=None):
+    """One pixel by scipy least_squares over (p, q, albedo[, sigma]) with a numeric Jacobian."""
+    lights = LIGHTS[used]
+    obs = y[used].astype(np.float64)
+
+    def residuals(x):
+        n = gradient_normal(x[0], x[1])[None]
+        s = x[3] if prior is not None else sigma
+        res = radiance(model, n, lights, x[2], s)[:, 0] - obs
+        if prior is not None:
+            res = np.append(res, np.sqrt(prior[1]) * (x[3] - prior[0]))
+        return res
+
+    x0 = [-start[0] / start[2], -start[1] / start[2], albedo0] + ([sigma] if prior is not None else [])
+    lower = [-np.inf, -np.inf, 0.0] + ([0.0] if prior is not None else [])
+    upper = [np.inf, np.inf, np.inf] + ([np.pi / 2] if prior is not None else [])
+    sol = least_squares(residuals, x0, bounds=(lower, upper), xtol=1e-14, ftol=1e-14, gtol=1e-14)
+    return gradient_normal(sol.x[0], sol.x[1]), sol.x[2], (sol.x[3] if prior is not None else sigma)
+
+
+@pytest.mark.parametrize("model", ["oren-nayar", "eon"])
+def test_fast_solver_agrees_with_the_per_pixel_reference(model):
+    normals = sphere_normals(60, max_polar_deg=70, seed=8)
+    intensities, usable = observe(model, normals, 0.6, 0.5)
+    _, result = fit(model, intensities, usable, sample_pixels=None)
+    sigma = result.info["roughness"]
+    for p in range(0, 60, 6):
+        n_ref, a_ref, _ = reference_pixel(model, intensities[:, p], usable[:, p], sigma, normals[p], 0.6)
+        assert angular_error_deg(result.normals[p:p + 1], n_ref[None])[0] < 1e-4
+        assert result.albedo[p] == pytest.approx(a_ref, rel=1e-6)
+
+
+def test_pixel_mode_agrees_with_the_per_pixel_reference_with_its_prior():
+    normals = sphere_normals(40, max_polar_deg=70, seed=9)
+    intensities, usable = observe("oren-nayar", normals, 0.6, 0.45)
+    _, result = fit("oren-nayar", intensities, usable, roughness_mode="pixel", roughness_prior=1e-3,
+                    sample_pixels=None)
+    center = result.info["roughness"]
+    for p in range(0, 40, 5):
+        y = intensities[:, p].astype(np.float64)
+        weight = 1e-3 * np.sum(y[usable[:, p]] ** 2)
+        n_ref, _, s_ref = reference_pixel("oren-nayar", intensities[:, p], usable[:, p], center, normals[p],
+                                          0.6, prior=(center, weight))
+        assert angular_error_deg(result.normals[p:p + 1], n_ref[None])[0] < 1e-3
+        assert result.roughness[p] == pytest.approx(s_ref, abs=1e-5)
+
+
+def test_scene_roughness_agrees_with_a_joint_reference():
+    """The shared sigma against scipy on all parameters of 12 pixels at once."""
+    normals = sphere_normals(12, max_polar_deg=70, seed=10)
+    intensities, usable = observe("oren-nayar", normals, 0.6, 0.4)
+    start, result = fit("oren-nayar", intensities, usable, sample_pixels=None)
+    w = usable.astype(np.float64)
+    y = np.where(usable, intensities, 0.0)
+
+    def residuals(x):
+        n = np.array([gradient_normal(x[1 + 3 * i], x[2 + 3 * i]) for i in range(12)])
+        model = radiance("oren-nayar", n, LIGHTS, x[3::3], x[0])
+        return ((model - y) * w).ravel()
+
+    x0 = [0.3]
+    for i in range(12):
+        x0 += [-start.normals[i, 0] / start.normals[i, 2], -start.normals[i, 1] / start.normals[i, 2],
+               start.albedo[i]]
+    sol = least_squares(residuals, x0, jac="3-point", xtol=1e-12, ftol=1e-12, gtol=1e-12)
+    assert result.info["roughness"] == pytest.approx(sol.x[0], abs=1e-5)
+
+
+@pytest.mark.parametrize("model", MODELS)
+@pytest.mark.parametrize("with_roughness", [False, True])
+def test_compiled_normal_equations_match_the_numpy_twin(model, with_roughness):
+    if on._kernels is None:
+        pytest.skip("numba is not installed: the NumPy path is the only one")
+    rng = np.random.default_rng(11)
+    normals = sphere_normals(80, seed=11)
+    intensities, usable = observe(model, normals, 0.6, 0.4)
+    obs = np.where(usable, intensities, 0.0).T.astype(np.float64)
+    used = np.ascontiguousarray(usable.T)
+    moved = normals + rng.normal(0, 0.03, normals.shape)
+    moved /= np.linalg.norm(moved, axis=1, keepdims=True)
+    albedo = rng.uniform(0.4, 0.8, 80)
+    rough = rng.uniform(0.2, 0.6, 80)
+    for project in ([True, False] if LINEAR_IN_ALBEDO[model] else [False]):
+        args = (model, obs, used, LIGHTS, moved, albedo, rough, with_roughness, project)
+        fast, slow = on._equations(*args), on._equations_numpy(*args)
+        scale = np.abs(slow.hessian).max()
+        np.testing.assert_allclose(fast.hessian, slow.hessian, rtol=1e-9, atol=1e-11 * scale)
+        np.testing.assert_allclose(fast.gradient, slow.gradient, rtol=1e-8, atol=1e-11 * scale)
+        np.testing.assert_allclose(fast.cost, slow.cost, rtol=1e-8, atol=1e-12)
+        np.testing.assert_allclose(fast.albedo, slow.albedo, rtol=1e-12)
+
+
+# ------------------------------------------------------------------ uncertainty, validity, input
+
+
+def test_uncertainty_matches_the_observed_error():
+    normals = sphere_normals(1500, max_polar_deg=60, seed=12)
+    intensities, usable = observe("oren-nayar", normals, 0.7, 0.5, noise=0.004)
+    _, result = fit("oren-nayar", intensities, usable)
+    error = angular_error_deg(result.normals, normals)
+    # the angular error of a 2-D Gaussian with per-axis s.d. u/sqrt(2) has RMS u
+    ratio = np.sqrt(np.mean(error**2)) / np.sqrt(np.mean(result.uncertainty**2))
+    assert 0.7 < ratio < 1.4
+
+
+def test_pixels_with_too_few_observations_are_invalid_not_nan():
+    normals = sphere_normals(50, seed=13)
+    intensities, usable = observe("oren-nayar", normals, 0.7, 0.4)
+    usable[:, :3] = False
+    usable[:94, 3] = False  # two usable observations
+    usable[:93, 4] = False  # three
+    init = np.tile([0.0, 0.0, 1.0], (50, 1))
+    init[5] = np.nan  # a NaN start is replaced, not propagated
+    result = fit_oren_nayar(intensities, LIGHTS, usable, init)
+    assert not result.valid[:4].any() and result.valid[4:].all()
+    assert np.isnan(result.normals[:4]).all()
+    assert np.isfinite(result.normals[4:]).all() and np.isfinite(result.uncertainty[4:]).all()
+    assert angular_error_deg(result.normals[5:6], normals[5:6])[0] < 0.5
+    assert result.info["invalid_pixels"] == 4
+
+
+def test_one_pixel_and_lambertian_model():
+    normal = np.array([[0.3, -0.2, np.sqrt(1 - 0.13)]])
+    intensities, usable = observe("lambertian", normal, 0.7, 0.0, noise=0.0)
+    result = fit_oren_nayar(intensities, LIGHTS, usable, np.array([[0.0, 0.0, 1.0]]), model="lambertian")
+    assert result.roughness is None and result.info["roughness_unit"] is None
+    assert angular_error_deg(result.normals, normal)[0] < 0.01
+    assert result.albedo[0] == pytest.approx(0.7, abs=1e-4)
+
+
+def test_no_valid_pixel_at_all():
+    result = fit_oren_nayar(np.zeros((96, 3)), LIGHTS, np.zeros((96, 3), bool), np.tile([0.0, 0, 1], (3, 1)))
+    assert not result.valid.any() and np.isnan(result.normals).all()
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(model="phong"), "model"),
+        (dict(roughness_mode="tile"), "roughness_mode"),
+        (dict(roughness_mode="region"), "regions"),
+        (dict(roughness_mode="region", regions=np.array([0, -1, 0, 0])), "regions"),
+        (dict(roughness_mode="region", regions=np.zeros(3, int)), "regions"),
+        (dict(model="fujii", roughness_init=2.0), "roughness_init"),
+        (dict(init_normals=np.zeros((4, 2))), "init_normals"),
+        (dict(valid=np.ones((95, 4), bool)), "valid"),
+        (dict(lights=LIGHTS[:, :2]), "lights"),
+    ],
+)
+def test_bad_input_raises_a_named_error(kwargs, message):
+    args = dict(intensities=np.full((96, 4), 0.5), lights=LIGHTS, valid=np.ones((96, 4), bool),
+                init_normals=np.tile([0.0, 0.0, 1.0], (4, 1)))
+    args.update(kwargs)
+    with pytest.raises(PhotostereoError, match=message):
+        fit_oren_nayar(**args)
+
+
+def test_lambertian_least_squares_is_biased_on_rough_renders():
+    """The premise of the issue: noise-free QON renders bias Lambertian least squares by degrees."""
+    normals = sphere_normals(2000, max_polar_deg=80, seed=14)
+    for sigma, low in ((0.2, 1.5), (0.4, 4.0), (0.6, 5.5)):
+        intensities = radiance("oren-nayar", normals, LIGHTS, 0.7, sigma)
+        assert angular_error_deg(fit_lambertian(intensities, LIGHTS).normals, normals).mean() > low
