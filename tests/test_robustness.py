@@ -338,10 +338,20 @@ def test_pixels_without_enough_observations_are_flagged_not_nan_in_silence(stack
     assert report["pixels"]["valid"] == int(valid.sum())
 
 
-@pytest.mark.parametrize("extra", [[], ["--tile-rows", "5"]])
-def test_same_input_same_output_bit_for_bit(good_stack, tmp_path, capfd, extra):
+@pytest.fixture(scope="module")
+def larger_stack(tmp_path_factory):
+    """Big enough (1600 mask pixels) for the integrator's multigrid hierarchy to have levels."""
+    folder = tmp_path_factory.mktemp("larger")
+    sy.write_scene(sy.render(sy.sphere((50, 44)), sy.grid_lights(4, 3), albedo=0.5, channels=3, noise=0.002), folder)
+    return folder
+
+
+@pytest.mark.parametrize("extra", [[], ["--tile-rows", "9"]])
+def test_same_input_same_output_bit_for_bit(larger_stack, tmp_path, capfd, extra):
     first, second = tmp_path / "a", tmp_path / "b"
-    assert reconstruct(capfd, good_stack, first, *extra)[0] == 0
-    assert reconstruct(capfd, good_stack, second, *extra)[0] == 0
-    for name in ("normals.npy", "albedo.npy", "height.npy", "valid.npy", "normals.png"):
+    np.random.seed(1)  # as if in two processes: the global random state differs
+    assert reconstruct(capfd, larger_stack, first, *extra)[0] == 0
+    np.random.seed(2)
+    assert reconstruct(capfd, larger_stack, second, *extra)[0] == 0
+    for name in ("normals.npy", "albedo.npy", "height.npy", "valid.npy", "normals.png", "mesh.ply"):
         assert (first / name).read_bytes() == (second / name).read_bytes(), name

@@ -1,0 +1,109 @@
+"""The tile API on Dask: map_blocks over row bands on a local cluster gives the local bits."""
+
+import sys
+
+import numpy as np
+import pytest
+
+pytest.importorskip("dask.array", reason="dask is not installed (the optional extra: pip install 'photostereo[dask]')")
+distributed = pytest.importorskip("distributed", reason="dask.distributed is not installed "
+                                  "(the optional extra: pip install 'photostereo[dask]')")
+
+from photostereo import synthetic as sy  # noqa: E402
+from photostereo.cli.main import main  # noqa: E402
+from photostereo.errors import PhotostereoError  # noqa: E402
+from photostereo.io import find_stack_files  # noqa: E402
+from photostereo.tiles import estimate_in_tiles, open_lazy_stack  # noqa: E402
+
+ROWS = 7
+
+
+@pytest.fixture(scope="module")
+def scene_dir(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("scene")
+    scene = sy.render(sy.sphere((40, 33)), sy.grid_lights(4, 3, max_polar_deg=60), channels=3,
+                      albedo=sy.textured_albedo((40, 33)), shadows="cast", noise=0.003)
+    sy.write_scene(scene, folder)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def lazy(scene_dir, tmp_path_factory):
+    return open_lazy_stack(find_stack_files(scene_dir), tmp_path_factory.mktemp("cache"))
+
+
+@pytest.fixture(scope="module")
+def client():
+    with distributed.LocalCluster(processes=False, n_workers=1, threads_per_worker=2,
+                                  dashboard_address=None) as cluster, distributed.Client(cluster) as c:
+        yield c
+
+
+def assert_same_bits(a, b):
+    for name in ("normals", "albedo", "valid", "residual"):
+        assert np.array_equal(getattr(a, name), getattr(b, name), equal_nan=True), name
+    assert a.info["invalid_reasons"] == b.info["invalid_reasons"]
+
+
+@pytest.mark.parametrize("model", ["lambertian", "lambertian-robust"])
+def test_dask_gives_the_single_process_bits(lazy, client, model):
+    from photostereo.distributed import estimate_on_dask
+
+    seen = []
+    local = estimate_in_tiles(lazy, model, rows=ROWS)
+    remote = estimate_on_dask(lazy, model, client=client, rows=ROWS, progress=lambda done, total: seen.append(done))
+    assert_same_bits(remote, local)
+    assert remote.info["tiles"] == 6 and remote.info["dask"]["workers"] == 1
+    assert seen == list(range(1, 7))
+    assert np.isfinite(remote.normals[lazy.mask]).mean() > 0.99
+
+
+def test_the_tiles_are_a_map_blocks_array(lazy):
+    from photostereo.distributed import tile_array
+
+    blocks = tile_array(lazy, "lambertian-robust", rows=ROWS)
+    assert blocks.shape == (40, 33, 8) and blocks.chunks[0] == (7, 7, 7, 7, 7, 5)
+    local = estimate_in_tiles(lazy, "lambertian-robust", rows=ROWS)
+    values = blocks.compute(scheduler="sync")
+    assert np.array_equal(values[:, :, :3], local.normals, equal_nan=True)
+
+
+def test_worker_processes_read_the_cache_themselves(lazy):
+    from photostereo.distributed import estimate_on_dask
+
+    with distributed.LocalCluster(processes=True, n_workers=1, threads_per_worker=1,
+                                  dashboard_address=None) as cluster:
+        remote = estimate_on_dask(lazy, "lambertian-robust", client=cluster.scheduler_address, rows=ROWS)
+    assert_same_bits(remote, estimate_in_tiles(lazy, "lambertian-robust", rows=ROWS))
+
+
+def test_cli_dask_output_is_identical(scene_dir, client, tmp_path, capsys):
+    local, remote = tmp_path / "local", tmp_path / "remote"
+    address = client.scheduler.address
+    assert main(["reconstruct", str(scene_dir), "-o", str(local), "--tile-rows", str(ROWS), "--quiet"]) == 0
+    assert main(["reconstruct", str(scene_dir), "-o", str(remote), "--tile-rows", str(ROWS),
+                 "--dask", address]) == 0
+    assert f"on Dask at {address}" in capsys.readouterr().err
+    for name in ("normals.npy", "albedo.npy", "valid.npy", "height.npy"):
+        assert (local / name).read_bytes() == (remote / name).read_bytes(), name
+
+
+@pytest.mark.parametrize("address, words", [("nonsense://x", "cannot reach the scheduler"),
+                                            ("tcp://127.0.0.1:9", "cannot reach the scheduler")])
+def test_an_unreachable_scheduler_is_one_line(scene_dir, tmp_path, capsys, monkeypatch, address, words):
+    import photostereo.distributed
+
+    monkeypatch.setattr(photostereo.distributed, "CONNECT_TIMEOUT_S", 1)
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(scene_dir), "-o", str(out), "--dask", address, "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"--dask {address}: {words}" in err
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_without_dask_the_error_names_the_extra(monkeypatch):
+    from photostereo.distributed import connect
+
+    monkeypatch.setitem(sys.modules, "distributed", None)
+    with pytest.raises(PhotostereoError, match=r"--dask: needs the optional extra: pip install 'photostereo\[dask\]'"):
+        connect("tcp://127.0.0.1:8786")
