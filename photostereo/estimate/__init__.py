@@ -23,7 +23,9 @@ from photostereo.stack import ImageStack
 
 LAMBERTIAN_MODELS = ("lambertian", "lambertian-robust")
 ROUGH_MODELS = ("oren-nayar", "oren-nayar-full", "fujii", "eon")
-MODELS = LAMBERTIAN_MODELS + ROUGH_MODELS
+AUTO = "auto"
+"""Choose the model and the roughness granularity from the data (:mod:`photostereo.estimate.select`)."""
+MODELS = LAMBERTIAN_MODELS + ROUGH_MODELS + (AUTO,)
 
 __all__ = [
     "MODELS", "NormalEstimate", "PixelFit", "estimate_normals", "fit_lambertian",
@@ -99,10 +101,13 @@ def estimate_normals(
         One of :data:`MODELS`. ``"lambertian"`` is the official DiLiGenT baseline
         (all observations, ``N = I pinv(L)``); ``"lambertian-robust"`` leaves out
         dark, saturated and self-shadowed observations; the rough models fit
-        Oren-Nayar-type shading by Levenberg-Marquardt from the robust estimate.
+        Oren-Nayar-type shading by Levenberg-Marquardt from the robust estimate;
+        ``"auto"`` decides from the data which model, and which roughness mode,
+        the scene needs (:func:`photostereo.estimate.select.select_model`; the
+        evidence is ``info["selection"]``).
     roughness_mode : {"scene", "region", "pixel"}
         For the rough models: one roughness for the scene, one per region of
-        ``regions``, or one per pixel.
+        ``regions``, or one per pixel (``"auto"`` chooses its own).
     regions : (H, W) int, optional
         Region labels for ``roughness_mode="region"``.
     max_iter : int, optional
@@ -128,9 +133,15 @@ def estimate_normals(
         if regions is None:
             raise PhotostereoError("regions: roughness_mode='region' needs a region map")
         region_labels = np.asarray(regions)[stack.mask]
-    fit, albedo_c, timings = fit_observations(
-        intensities, usable, colour, stack.light_directions, model, roughness_mode=roughness_mode,
-        region_labels=region_labels, max_iter=max_iter, tile_pixels=tile_pixels, progress=progress)
+    if model == AUTO:  # decides the model and the roughness mode itself
+        from photostereo.estimate.select import fit_auto
+
+        fit, albedo_c, timings, model = fit_auto(intensities, usable, colour, stack.light_directions, stack.mask,
+                                                 max_iter=max_iter, tile_pixels=tile_pixels, progress=progress)
+    else:
+        fit, albedo_c, timings = fit_observations(
+            intensities, usable, colour, stack.light_directions, model, roughness_mode=roughness_mode,
+            region_labels=region_labels, max_iter=max_iter, tile_pixels=tile_pixels, progress=progress)
     timings["total"] = time.perf_counter() - start
     return to_maps(stack.mask, stack.num_lights, fit, albedo_c, model, timings)
 

@@ -1,0 +1,832 @@
+"""Automatic model selection: no more reflectance model than the data can support.
+
+After the robust Lambertian estimate, the candidates are fitted to a decision
+subset of pixels (every ``stride``-th row and column of the mask, so that the
+subset keeps the image's layout) and scored by the Bayesian information
+criterion:
+
+* ``lambertian``: the shadow-aware Lambertian fit (no roughness parameter);
+* a rough model with one roughness for the scene (1 parameter);
+* the same model with one roughness per region (R parameters), the regions
+  segmented from its per-pixel roughness map (:func:`segment_roughness`);
+* the same model with one roughness per pixel (P parameters).
+
+Every candidate has the same three parameters per pixel (normal and albedo) and
+the same noise parameters. The noise level is not assumed but estimated from the
+data, one variance per pixel (pixels differ in albedo, shading and specular
+contamination): the maximised Gaussian log-likelihood of a pixel with ``n``
+used observations and residual sum of squares ``RSS`` is
+``-n/2 (ln(2 pi RSS/n) + 1)``, so
+
+``BIC = sum_p n_p (ln(2 pi RSS_p / n_p) + 1) + k ln N``
+
+with ``N`` the number of used observations and ``k`` the number of parameters.
+Among the candidates whose BIC is within ``margin`` (10: "very strong" evidence
+on the Kass-Raftery scale) of the best, the one with the fewest parameters wins
+(ties go to the earlier candidate): a richer model is adopted only when the data
+tell it apart from every simpler one. The rough reflectance models (qualitative
+and full Oren-Nayar, Fujii, EON) are compared the same way, on a smaller subset
+at the granularity that won, and the first of ``models`` (the qualitative model)
+keeps its place unless another beats it by the margin.
+
+The chosen candidate is then fitted to all pixels (reusing the decision fit when
+the grid is every pixel).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from photostereo.conventions import check_array
+from photostereo.errors import PhotostereoError
+from photostereo.estimate._result import PixelFit
+from photostereo.reflectance import ROUGHNESS_BOUNDS, ROUGHNESS_UNITS, radiance, radiance_and_jacobian
+
+ROUGH_CANDIDATES = ("oren-nayar", "fujii", "oren-nayar-full", "eon")
+"""Rough models compared by default; the first is the reference the others must beat."""
+
+DEFAULT_MARGIN = 10.0
+"""BIC lead a richer candidate needs over a simpler one (Kass-Raftery: > 10 is very strong)."""
+
+DEFAULT_DECISION_PIXELS = 1024
+"""Most pixels in the decision grid; more only sharpens evidence that is already decisive."""
+
+DEFAULT_COMPARE_PIXELS = 256
+"""Most pixels on which the rough reflectance models are compared with each other."""
+
+REFERENCE_ROUGHNESS = 0.3
+"""Least roughness at which a pixel's ability to tell roughness is judged (the qualitative
+models' derivative vanishes at 0)."""
+
+PIXEL_PRIOR = 1e-8
+"""Weight of the solver's per-pixel roughness prior in the decision's per-pixel fit (nearly none)."""
+
+GRANULARITY_WORDS = {
+    "none": "no roughness term",
+    "scene": "one roughness for the scene",
+    "region": "one roughness per region",
+    "pixel": "one roughness per pixel",
+}
+
+
+@dataclass
+class Selection:
+    """The outcome of :func:`select_model`.
+
+    Attributes
+    ----------
+    model : str
+        ``"lambertian-robust"`` or the chosen rough model.
+    roughness_mode : str or None
+        ``"scene"``, ``"region"`` or ``"pixel"``; None for the Lambertian choice.
+    fit : PixelFit or None
+        The chosen model fitted to all P pixels; ``fit.info["selection"]`` is
+        ``info``. None when only the decision was asked for.
+    regions : (H, W) int32 or None
+        Region labels (-1 outside the mask) when regions were chosen.
+    info : dict
+        ``decision``, ``criterion``, ``candidates`` (each with ``model``,
+        ``granularity``, ``roughness_parameters``, ``parameters``, ``rss``,
+        ``bic``, ``delta_bic``, ``roughness``, ``seconds``), ``margin``,
+        ``decision_pixels``, ``stride``, ``observations``, ``noise_level``,
+        ``regions`` (count and sizes), ``summary`` (one line) and ``timings``.
+    """
+
+    model: str
+    roughness_mode: str | None
+    fit: PixelFit
+    regions: np.ndarray | None
+    info: dict
+
+
+# ------------------------------------------------------------------ criterion
+
+
+def pixel_rss(model, intensities, used, lights, normals, albedo, roughness) -> np.ndarray:
+    """Residual sum of squares of each pixel over its used observations.
+
+    Parameters
+    ----------
+    model : str
+        A reflectance model of :mod:`photostereo.reflectance`.
+    intensities : (K, P) float
+    used : (K, P) bool
+    lights : (K, 3) float
+    normals : (P, 3) float
+        Finite unit normals.
+    albedo : (P,) float
+    roughness : (P,) float or scalar
+
+    Returns
+    -------
+    rss : (P,) float64
+    """
+    dims: dict = {}
+    y = check_array("intensities", intensities, ("K", "P"), dtype_kind="fiu", dims=dims)
+    w = check_array("used", used, ("K", "P"), dtype_kind="b", dims=dims)
+    pred = radiance(model, normals, lights, albedo, roughness)
+    resid = np.where(w, pred - np.nan_to_num(y.astype(np.float64)), 0.0)
+    return np.einsum("kp,kp->p", resid, resid)
+
+
+def information_criterion(rss, counts, parameters: int, noise_floor: float = 1e-6) -> float:
+    """BIC with one noise variance per pixel estimated from the data.
+
+    Parameters
+    ----------
+    rss : (P,) float
+        Residual sum of squares of each pixel.
+    counts : (P,) int
+        Used observations of each pixel (n_p).
+    parameters : int
+        Model parameters, noise variances excluded (they are the same for every
+        candidate: P of them).
+    noise_floor : float
+        Smallest noise standard deviation believed (keeps an exact fit finite).
+
+    Returns
+    -------
+    bic : float
+        ``sum_p n_p (ln(2 pi max(RSS_p / n_p, floor^2)) + 1) + (parameters + P) ln(sum_p n_p)``.
+    """
+    dims: dict = {}
+    rss = np.asarray(check_array("rss", rss, ("P",), dtype_kind="fiu", dims=dims), dtype=np.float64)
+    n = np.asarray(check_array("counts", counts, ("P",), dtype_kind="iu", dims=dims), dtype=np.float64)
+    if np.any(n < 1):
+        raise PhotostereoError("counts: every pixel needs at least one used observation")
+    variance = np.maximum(rss / n, noise_floor ** 2)
+    total = n.sum()
+    return float(np.sum(n * (np.log(2.0 * np.pi * variance) + 1.0)) + (parameters + rss.size) * np.log(total))
+
+
+def choose(candidates: list[dict], margin: float = DEFAULT_MARGIN) -> int:
+    """Index of the simplest candidate whose ``bic`` is within ``margin`` of the lowest.
+
+    Candidates are ranked by ``parameters``, then by their order in the list
+    (earlier is preferred: put the reference model first).
+    """
+    if not candidates:
+        raise PhotostereoError("candidates: nothing to choose from")
+    best = min(c["bic"] for c in candidates)
+    order = sorted(range(len(candidates)), key=lambda i: (candidates[i]["parameters"], i))
+    return next(i for i in order if candidates[i]["bic"] <= best + margin)
+
+
+# ------------------------------------------------------- roughness uncertainty
+
+
+def roughness_std(model, used, lights, normals, albedo, roughness, noise_variance) -> np.ndarray:
+    """Standard deviation of each pixel's roughness from the Gauss-Newton covariance.
+
+    The pixel's parameters are the normal (two tangent steps), the albedo and the
+    roughness; ``cov = s^2 (J^T J)^-1``. Evaluated at a roughness of at least a
+    reference value, it says how well each pixel's geometry and lights can tell
+    roughness (near the view axis they cannot: tan(beta) -> 0), also where the
+    fitted roughness is 0 and the derivative of the qualitative models vanishes.
+
+    Parameters
+    ----------
+    model : str
+    used : (K, P) bool
+    lights : (K, 3) float
+    normals : (P, 3) float
+    albedo : (P,) float
+    roughness : (P,) float or scalar
+        Where the Jacobian is taken.
+    noise_variance : (P,) float
+        ``s^2`` of each pixel, e.g. ``RSS / (n - 4)`` of its fit.
+
+    Returns
+    -------
+    std : (P,) float64
+        In the model's roughness unit; inf where the roughness is not identifiable.
+    """
+    dims: dict = {}
+    w = check_array("used", used, ("K", "P"), dtype_kind="b", dims=dims).astype(np.float64)
+    s2 = np.asarray(check_array("noise_variance", noise_variance, ("P",), dtype_kind="fiu", dims=dims), np.float64)
+    shade = radiance_and_jacobian(model, normals, lights, albedo, roughness)
+    jac = np.concatenate([shade.d_normal, shade.d_albedo[..., None], shade.d_roughness[..., None]], axis=2)
+    jac = jac * w[..., None]  # (K, P, 4)
+    hessian = np.einsum("kpi,kpj->pij", jac, jac)
+    # Scale to unit diagonal so that the conditioning test is unit-free.
+    diag = np.diagonal(hessian, axis1=1, axis2=2)
+    scale = 1.0 / np.sqrt(np.where(diag > 0, diag, 1.0))
+    scaled = hessian * scale[:, :, None] * scale[:, None, :]
+    eig, vec = np.linalg.eigh(scaled)
+    ok = (eig[:, 0] > 1e-12 * eig[:, -1]) & (diag[:, 3] > 0)
+    inv_rr = np.einsum("pk,pk->p", vec[:, 3, :] ** 2, 1.0 / np.where(ok[:, None], eig, 1.0)) * scale[:, 3] ** 2
+    return np.where(ok, np.sqrt(s2 * inv_rr), np.inf)
+
+
+# ------------------------------------------------------------------- regions
+
+
+def _kmeans_1d(values: np.ndarray, k: int, iterations: int = 50):
+    """Lloyd's k-means on sorted 1-D values from quantile starts: (centres, labels)."""
+    centres = np.quantile(values, (np.arange(k) + 0.5) / k)
+    labels = np.zeros(values.size, dtype=np.int64)
+    for _ in range(iterations):
+        cuts = 0.5 * (centres[1:] + centres[:-1])
+        labels = np.searchsorted(cuts, values)
+        new = np.array([values[labels == j].mean() if np.any(labels == j) else centres[j] for j in range(k)])
+        if np.allclose(new, centres):
+            break
+        centres = np.sort(new)
+    return centres, labels
+
+
+def roughness_levels(values: np.ndarray, *, min_step: float, min_count: int, max_levels: int):
+    """Quantise roughness values into the most levels that stay distinct.
+
+    Tries ``max_levels`` down to 1 levels (1-D k-means) and keeps the first
+    where neighbouring levels are at least ``min_step`` apart and every level
+    holds ``min_count`` values.
+
+    Parameters
+    ----------
+    values : (M,) float
+    min_step : float
+    min_count : int
+    max_levels : int
+
+    Returns
+    -------
+    centres : (L,) float64 sorted, labels : (M,) int64 in [0, L)
+    """
+    values = np.asarray(values, dtype=np.float64)
+    if values.size == 0:
+        return np.zeros(0), np.zeros(0, dtype=np.int64)
+    for k in range(min(max_levels, values.size), 1, -1):
+        centres, labels = _kmeans_1d(values, k)
+        sizes = np.bincount(labels, minlength=k)
+        if np.all(np.diff(centres) >= min_step) and sizes.min() >= min_count:
+            return centres, labels
+    return np.array([values.mean()]), np.zeros(values.size, dtype=np.int64)
+
+
+def _nan_median_filter(values: np.ndarray, radius: int) -> np.ndarray:
+    """Median of the finite values in each (2 radius + 1)^2 window (NaN where none)."""
+    h, w = values.shape
+    padded = np.pad(values, radius, constant_values=np.nan)
+    windows = [padded[dr:dr + h, dc:dc + w] for dr in range(2 * radius + 1) for dc in range(2 * radius + 1)]
+    stack = np.stack(windows)
+    out = np.full(values.shape, np.nan)
+    have = np.isfinite(stack).any(axis=0)
+    out[have] = np.nanmedian(stack[:, have], axis=0)
+    return out
+
+
+def segment_roughness(roughness, std, mask, *, min_pixels: int, min_step: float = 0.05,
+                      max_std: float | None = None, max_levels: int = 4, radius: int = 1) -> np.ndarray:
+    """Connected regions of similar roughness, each at least ``min_pixels`` large.
+
+    1. Pixels whose roughness is known to ``max_std`` are reliable; their map is
+       smoothed by a median over (2 ``radius`` + 1)^2 windows of reliable pixels
+       (a median keeps the steps between regions where they are).
+    2. The smoothed values are quantised into levels (:func:`roughness_levels`).
+    3. Connected components (8-neighbour) of each level are the regions; those
+       under ``min_pixels`` are dropped.
+    4. Every other mask pixel joins the nearest region.
+
+    Parameters
+    ----------
+    roughness : (H, W) float
+        Per-pixel roughness (NaN outside the mask).
+    std : (H, W) float
+        Its standard deviation (inf where unidentifiable).
+    mask : (H, W) bool
+    min_pixels : int
+        Smallest region.
+    min_step : float
+        Smallest roughness difference between neighbouring levels.
+    max_std : float, optional
+        Reliability threshold; ``min_step`` by default.
+    max_levels : int
+    radius : int
+        Half-width of the median window, pixels (0: no smoothing).
+
+    Returns
+    -------
+    labels : (H, W) int32
+        0 .. R-1 inside the mask (R >= 1 when the mask is not empty), -1 outside.
+    """
+    from scipy import ndimage
+
+    dims: dict = {}
+    mask = check_array("mask", mask, ("H", "W"), dtype_kind="b", dims=dims)
+    rough = np.asarray(check_array("roughness", roughness, ("H", "W"), dtype_kind="f", dims=dims), np.float64)
+    std = np.asarray(check_array("std", std, ("H", "W"), dtype_kind="f", dims=dims), np.float64)
+    if min_pixels < 1:
+        raise PhotostereoError(f"min_pixels: must be at least 1, got {min_pixels}")
+    if not min_step > 0:
+        raise PhotostereoError(f"min_step: must be positive, got {min_step}")
+    max_std = min_step if max_std is None else max_std
+    labels = np.full(mask.shape, -1, dtype=np.int32)
+    if not mask.any():
+        return labels
+    reliable = mask & np.isfinite(rough) & np.isfinite(std) & (std <= max_std)
+    smooth = _nan_median_filter(np.where(reliable, rough, np.nan), radius) if radius > 0 else rough
+    kept = np.zeros(mask.shape, dtype=bool)
+    if reliable.sum() >= min_pixels:
+        _, level = roughness_levels(smooth[reliable], min_step=min_step, min_count=min_pixels,
+                                    max_levels=max_levels)
+        level_map = np.full(mask.shape, -1)
+        level_map[reliable] = level
+        count = 0
+        for value in np.unique(level):
+            components, num_components = ndimage.label(level_map == value, structure=np.ones((3, 3)))
+            sizes = np.bincount(components.ravel(), minlength=num_components + 1)
+            for c in np.flatnonzero(sizes >= min_pixels):
+                if c == 0:
+                    continue
+                labels[components == c] = count
+                kept |= components == c
+                count += 1
+    if not kept.any():
+        labels[mask] = 0
+        return labels
+    _, (rows, cols) = ndimage.distance_transform_edt(~kept, return_indices=True)
+    filled = labels[rows, cols]
+    labels[mask] = filled[mask]
+    return labels
+
+
+def upsample_labels(labels_grid: np.ndarray, stride: int, mask: np.ndarray) -> np.ndarray:
+    """Labels of a ``[::stride, ::stride]`` grid spread to every mask pixel (nearest grid pixel).
+
+    Parameters
+    ----------
+    labels_grid : (ceil(H/stride), ceil(W/stride)) int
+        -1 where unlabelled.
+    stride : int
+    mask : (H, W) bool
+
+    Returns
+    -------
+    labels : (H, W) int32, -1 outside the mask
+    """
+    from scipy import ndimage
+
+    seeds = np.full(mask.shape, -1, dtype=np.int32)
+    seeds[::stride, ::stride] = labels_grid
+    have = seeds >= 0
+    out = np.full(mask.shape, -1, dtype=np.int32)
+    if not have.any():
+        return out
+    _, (rows, cols) = ndimage.distance_transform_edt(~have, return_indices=True)
+    out[mask] = seeds[rows, cols][mask]
+    return out
+
+
+def decision_grid(eligible: np.ndarray, max_pixels: int) -> int:
+    """The smallest stride whose ``[::stride, ::stride]`` grid holds at most ``max_pixels`` eligible pixels."""
+    total = int(eligible.sum())
+    stride = max(1, int(np.floor(np.sqrt(total / max(max_pixels, 1)))))
+    while int(eligible[::stride, ::stride].sum()) > max_pixels:
+        stride += 1
+    return stride
+
+
+# -------------------------------------------------------------------- selection
+
+
+@dataclass
+class _Subset:
+    """Observations of the pixels a decision is made on, and what every fit of them shares."""
+
+    obs: np.ndarray  # (K, D)
+    used: np.ndarray  # (K, D) bool
+    lights: np.ndarray  # (K, 3)
+    normals: np.ndarray  # (D, 3) robust Lambertian start
+    albedo: np.ndarray  # (D,)
+    noise_floor: float
+    solver_options: dict
+
+    @property
+    def counts(self) -> np.ndarray:
+        return self.used.sum(axis=0)
+
+    def take(self, cols: np.ndarray) -> "_Subset":
+        return _Subset(self.obs[:, cols], self.used[:, cols], self.lights, self.normals[cols], self.albedo[cols],
+                       self.noise_floor, self.solver_options)
+
+
+def _fit_candidate(sub: _Subset, model: str, granularity: str, regions=None, roughness_init=None):
+    """Fit one candidate to a subset and score it.
+
+    Returns
+    -------
+    fit : PixelFit
+        Over the subset's D pixels.
+    candidate : dict
+        ``model``, ``granularity``, ``roughness_parameters``, ``parameters``,
+        ``rss``, ``bic``, ``roughness`` (summary), ``seconds``.
+    """
+    from photostereo.estimate.oren_nayar import fit_oren_nayar
+
+    t0 = time.perf_counter()
+    fitted = "lambertian" if granularity == "none" else model
+    mode = "scene" if granularity == "none" else granularity
+    # A per-pixel roughness free of the solver's pull to the scene value: the
+    # criterion wants the likelihood's maximum and the segmentation an unbiased
+    # map (pixels that cannot tell roughness are left out by their std instead).
+    prior = {"roughness_prior": PIXEL_PRIOR} if granularity == "pixel" else {}
+    fit = fit_oren_nayar(sub.obs, sub.lights, sub.used, sub.normals, sub.albedo, model=fitted, roughness_mode=mode,
+                         regions=regions, roughness_init=roughness_init, sample_pixels=None, **prior,
+                         **sub.solver_options)
+    seconds = time.perf_counter() - t0
+    ok = fit.valid & np.all(np.isfinite(fit.normals), axis=1)
+    rss = np.empty(ok.size)
+    rough = 0.0 if fit.roughness is None else fit.roughness[ok]
+    rss[ok] = pixel_rss(fitted, sub.obs[:, ok], sub.used[:, ok], sub.lights, fit.normals[ok], fit.albedo[ok], rough)
+    if not ok.all():  # pixels the fit left out are scored at their Lambertian start
+        rss[~ok] = pixel_rss("lambertian", sub.obs[:, ~ok], sub.used[:, ~ok], sub.lights,
+                             np.nan_to_num(sub.normals[~ok]), sub.albedo[~ok], 0.0)
+    extra = {"none": 0, "scene": 1, "pixel": ok.size}.get(granularity)
+    if granularity == "region":
+        extra = int(np.unique(regions).size)
+    params = 3 * ok.size + extra
+    candidate = {
+        "model": "lambertian" if granularity == "none" else model, "granularity": granularity,
+        "roughness_parameters": extra, "parameters": params, "rss": float(rss.sum()),
+        "bic": information_criterion(rss, sub.counts, params, sub.noise_floor),
+        "roughness": _roughness_summary(fit, granularity), "seconds": seconds,
+    }
+    return fit, candidate
+
+
+def _pixel_roughness_std(sub: _Subset, model: str, fit: PixelFit) -> np.ndarray:
+    """(D,) std of a per-pixel fit's roughness (inf where the fit failed)."""
+    ok = fit.valid & np.all(np.isfinite(fit.normals), axis=1)
+    counts = sub.counts[ok]
+    at = np.clip(np.maximum(fit.roughness[ok], REFERENCE_ROUGHNESS), 0.0, ROUGHNESS_BOUNDS[model][1])
+    s2 = np.maximum(fit.residual[ok] ** 2 * counts / np.maximum(counts - 4, 1), sub.noise_floor ** 2)
+    std = np.full(ok.size, np.inf)
+    std[ok] = roughness_std(model, sub.used[:, ok], sub.lights, fit.normals[ok], fit.albedo[ok], at, s2)
+    return std
+
+
+def _scatter_fit(fit: PixelFit, index: np.ndarray, num_pixels: int) -> PixelFit:
+    """A fit over a subset of pixels spread back to all P (NaN, 0 or False elsewhere)."""
+
+    def spread(values, fill):
+        if values is None:
+            return None
+        out = np.full((num_pixels,) + values.shape[1:], fill, dtype=values.dtype)
+        out[index] = values
+        return out
+
+    return PixelFit(
+        normals=spread(fit.normals, np.nan), albedo=spread(fit.albedo, np.nan),
+        valid=spread(fit.valid, False), residual=spread(fit.residual, np.nan),
+        roughness=spread(fit.roughness, np.nan), iterations=spread(fit.iterations, 0),
+        converged=spread(fit.converged, False), uncertainty=spread(fit.uncertainty, np.nan),
+        info={**fit.info, "invalid_pixels": int(num_pixels - fit.valid.sum())},
+    )
+
+
+def _scene_roughness(fit: PixelFit) -> float:
+    value = fit.info.get("roughness")
+    if isinstance(value, dict):
+        return float(np.median(list(value.values()))) if value else 0.0
+    return float(value) if value is not None else 0.0
+
+
+def _roughness_summary(fit: PixelFit, granularity: str):
+    if granularity == "none":
+        return None
+    if granularity == "pixel":
+        r = fit.roughness[fit.valid]
+        return {"median": float(np.median(r)), "p10": float(np.percentile(r, 10)),
+                "p90": float(np.percentile(r, 90))} if r.size else None
+    value = fit.info.get("roughness")
+    return {int(k): float(v) for k, v in value.items()} if isinstance(value, dict) else float(value)
+
+
+def _check_options(models, granularities, margin, decision_pixels, compare_pixels):
+    unknown = [m for m in models if ROUGHNESS_UNITS.get(m) is None]
+    if not models or unknown:
+        raise PhotostereoError(f"models: {unknown[0] if unknown else 'none'!r} is not a rough model "
+                               f"(choose from {', '.join(ROUGH_CANDIDATES)})")
+    bad = [g for g in granularities if g not in ("scene", "region", "pixel")]
+    if bad or not granularities:
+        raise PhotostereoError(f"granularities: {bad[0] if bad else 'none'!r} is not scene, region or pixel")
+    for name, value in (("decision_pixels", decision_pixels), ("compare_pixels", compare_pixels)):
+        if value < 16:
+            raise PhotostereoError(f"{name}: must be at least 16, got {value}")
+    if not margin >= 0:
+        raise PhotostereoError(f"margin: must be non-negative, got {margin}")
+
+
+def select_model(
+    intensities,
+    lights,
+    usable,
+    mask,
+    lambertian: PixelFit,
+    *,
+    models=ROUGH_CANDIDATES,
+    granularities=("scene", "region", "pixel"),
+    margin: float = DEFAULT_MARGIN,
+    decision_pixels: int = DEFAULT_DECISION_PIXELS,
+    compare_pixels: int = DEFAULT_COMPARE_PIXELS,
+    min_region_pixels: int | None = None,
+    min_step: float = 0.05,
+    max_levels: int = 4,
+    noise_floor: float = 1e-6,
+    max_iter: int | None = None,
+    final_fit: bool = True,
+) -> Selection:
+    """Decide from the data how much reflectance model a scene needs, and fit it.
+
+    1. On the decision grid (at most ``decision_pixels``): Lambertian, the
+       reference model (``models[0]``) with one roughness for the scene, per
+       pixel, and per region (segmented from the per-pixel map).
+    2. If a rough candidate wins, the other ``models`` are compared with the
+       reference at the granularity it won with, on at most ``compare_pixels``
+       of the grid; one that beats the reference by ``margin`` gets its own
+       scene, pixel and region candidates on the grid.
+    3. The winner (:func:`choose`) is fitted to all pixels.
+
+    Parameters
+    ----------
+    intensities : (K, P) float
+        Grey observations of the P mask pixels (light intensities divided out).
+    lights : (K, 3) float
+        Unit light directions.
+    usable : (K, P) bool
+        Observations neither dark nor saturated.
+    mask : (H, W) bool
+        The P pixels, in ``mask``'s row-major order.
+    lambertian : PixelFit
+        The robust Lambertian estimate of the P pixels (start of every fit, and
+        the result when no roughness term is needed).
+    models : sequence of str
+        Rough models to compare; the first is the reference.
+    granularities : sequence of str
+        Which of ``"scene"``, ``"region"``, ``"pixel"`` to consider beyond
+        ``"none"`` (the regions come from a per-pixel fit either way).
+    margin : float
+        BIC lead a richer candidate needs (see :func:`choose`).
+    decision_pixels : int
+        Most pixels in the decision grid.
+    compare_pixels : int
+        Most pixels on which the rough models are compared.
+    min_region_pixels : int, optional
+        Smallest region, in image pixels; ``max(64, 2%`` of the mask) by default.
+    min_step : float
+        Smallest roughness difference between regions (radians or r).
+    max_levels : int
+        Most roughness levels in the segmentation.
+    noise_floor : float
+        Smallest noise standard deviation believed (:func:`information_criterion`).
+    max_iter : int, optional
+        Iteration limit of the rough solvers.
+    final_fit : bool
+        Fit the chosen candidate to all P pixels; when False only decide
+        (``Selection.fit`` is None, or the Lambertian estimate), e.g. to fit the
+        choice elsewhere in tiles.
+
+    Returns
+    -------
+    selection : Selection
+
+    Raises
+    ------
+    PhotostereoError
+        Bad shapes, unknown models or granularities, bad limits.
+    """
+    from photostereo.estimate.oren_nayar import fit_oren_nayar
+
+    start = time.perf_counter()
+    dims: dict = {}
+    y = check_array("intensities", intensities, ("K", "P"), dtype_kind="fiu", dims=dims)
+    lights = np.asarray(check_array("lights", lights, ("K", 3), dtype_kind="f", finite=True, dims=dims), np.float64)
+    usable = check_array("usable", usable, ("K", "P"), dtype_kind="b", dims=dims)
+    mask = check_array("mask", mask, (None, None), dtype_kind="b")
+    if int(mask.sum()) != dims["P"]:
+        raise PhotostereoError(f"mask: holds {int(mask.sum())} pixels, the observations {dims['P']}")
+    check_array("lambertian.normals", lambertian.normals, (dims["P"], 3))
+    models = tuple(models)
+    _check_options(models, granularities, margin, decision_pixels, compare_pixels)
+    num_pixels = dims["P"]
+    used_all = usable & np.isfinite(y)
+
+    # The decision grid: every stride-th row and column of the eligible pixels.
+    eligible_p = lambertian.valid & (used_all.sum(axis=0) >= 3)
+    eligible = np.zeros(mask.shape, dtype=bool)
+    eligible[mask] = eligible_p
+    if not eligible.any():
+        raise PhotostereoError("images: no pixel has three usable observations to select a model on")
+    stride = decision_grid(eligible, decision_pixels)
+    pixel_index = np.full(mask.shape, -1, dtype=np.int64)
+    pixel_index[mask] = np.arange(num_pixels)
+    grid_mask = eligible[::stride, ::stride]
+    subset = pixel_index[::stride, ::stride][grid_mask]  # row-major, as the grid
+    solver_options = {} if max_iter is None else {"max_iter": max_iter}
+    sub = _Subset(y[:, subset], used_all[:, subset], lights, lambertian.normals[subset],
+                  np.nan_to_num(lambertian.albedo[subset]), noise_floor, solver_options)
+    if min_region_pixels is None:
+        min_region_pixels = max(64, int(0.02 * eligible_p.sum()))
+    min_cells = max(4, int(np.ceil(min_region_pixels / stride ** 2)))
+
+    candidates: list[dict] = []
+    fits: list[PixelFit] = []
+    region_grid = None
+
+    def add(model, granularity, **kw):
+        fit, candidate = _fit_candidate(sub, model, granularity, **kw)
+        candidates.append(candidate)
+        fits.append(fit)
+        return fit
+
+    def ladder(model, scene_fit):
+        """The per-pixel and per-region candidates of a model whose scene fit is known."""
+        nonlocal region_grid
+        scene_rough = _scene_roughness(scene_fit)
+        if granularities == ("scene",):
+            return
+        pixel_fit, candidate = _fit_candidate(sub, model, "pixel", roughness_init=scene_rough)
+        if "pixel" in granularities:
+            candidates.append(candidate)
+            fits.append(pixel_fit)
+        if "region" not in granularities:
+            return
+        if region_grid is None:
+            rough_map = np.full(grid_mask.shape, np.nan)
+            std_map = np.full(grid_mask.shape, np.inf)
+            rough_map[grid_mask] = np.where(pixel_fit.valid, pixel_fit.roughness, np.nan)
+            std_map[grid_mask] = _pixel_roughness_std(sub, model, pixel_fit)
+            region_grid = segment_roughness(rough_map, std_map, grid_mask, min_pixels=min_cells,
+                                            min_step=min_step, max_levels=max_levels)
+        labels = region_grid[grid_mask]
+        if np.unique(labels).size > 1:
+            add(model, "region", regions=labels, roughness_init=scene_rough)
+
+    reference = models[0]
+    add(reference, "none")
+    ladder(reference, add(reference, "scene"))
+    chosen = choose(candidates, margin)
+    comparison = None
+    if candidates[chosen]["granularity"] != "none" and len(models) > 1:
+        # At the granularity the reference won with: a model that does not
+        # fit that structure would lose by its misfit, and fit it slowly.
+        step = int(np.ceil(subset.size / compare_pixels))
+        cols = np.arange(0, subset.size, step)
+        level = candidates[chosen]["granularity"]
+        regions = region_grid[grid_mask][cols] if level == "region" else None
+        comparison = [_fit_candidate(sub.take(cols), model, level, regions=regions)[1] for model in models]
+        winner = comparison[choose(comparison, margin)]["model"]
+        best = min(c["bic"] for c in comparison)
+        for c in comparison:
+            c["delta_bic"] = c["bic"] - best
+        if winner != reference:  # it beats the reference decisively: its own ladder on the grid
+            ladder(winner, add(winner, "scene"))
+            chosen = choose(candidates, margin)
+    decision_seconds = time.perf_counter() - start
+
+    best = min(c["bic"] for c in candidates)
+    for c in candidates:
+        c["delta_bic"] = c["bic"] - best
+    pick = candidates[chosen]
+    granularity = pick["granularity"]
+    t0 = time.perf_counter()
+    regions_full = None
+    if granularity == "none":
+        final = lambertian
+        model_name, mode = "lambertian-robust", None
+    else:
+        model_name, mode = pick["model"], granularity
+        if granularity == "region":
+            regions_full = upsample_labels(region_grid, stride, mask)
+        if not final_fit:
+            final = None
+        elif subset.size == num_pixels:
+            final = _scatter_fit(fits[chosen], subset, num_pixels)
+        else:
+            scene_rough = next(_scene_roughness(f) for c, f in zip(candidates, fits)
+                               if c["model"] == model_name and c["granularity"] == "scene")
+            labels = None if regions_full is None else np.maximum(regions_full[mask], 0)
+            init = np.where(lambertian.valid[:, None], np.nan_to_num(lambertian.normals), [0.0, 0.0, 1.0])
+            final = fit_oren_nayar(y, lights, usable, init, np.nan_to_num(lambertian.albedo), model=model_name,
+                                   roughness_mode=mode, regions=labels, roughness_init=scene_rough,
+                                   **solver_options)
+            final.valid &= lambertian.valid
+    final_seconds = time.perf_counter() - t0
+
+    chosen_fit = fits[chosen]
+    ok = chosen_fit.valid & np.all(np.isfinite(chosen_fit.normals), axis=1)
+    dof = np.maximum(sub.counts[ok] - 3 - (granularity == "pixel"), 1)
+    noise = float(np.median(chosen_fit.residual[ok] * np.sqrt(sub.counts[ok] / dof))) if ok.any() else None
+    info = {
+        "requested": "auto",
+        "decision": {"model": model_name, "granularity": granularity,
+                     "roughness_mode": mode, "roughness": pick["roughness"]},
+        "criterion": "BIC with one noise variance per pixel estimated from the residuals; the candidate "
+                     f"with the fewest parameters within {margin:g} of the lowest BIC",
+        "margin": margin,
+        "candidates": candidates,
+        "reflectance_models": comparison,
+        "compare_pixels": None if comparison is None else int(np.ceil(subset.size / step)),
+        "decision_pixels": int(subset.size),
+        "pixels": int(num_pixels),
+        "stride": int(stride),
+        "observations": int(sub.counts.sum()),
+        "noise_level": noise,
+        "regions": None if regions_full is None else {
+            "count": int(regions_full.max() + 1),
+            "pixels": np.bincount(regions_full[mask], minlength=int(regions_full.max() + 1)).tolist(),
+            "min_pixels": int(min_region_pixels)},
+        "timings": {"decision": decision_seconds, "final_fit": final_seconds},
+    }
+    info["summary"] = summary_line(info)
+    if regions_full is not None:
+        info["region_map"] = regions_full
+    if final is not None:
+        final.info = {**final.info, "selection": info}
+    return Selection(model=model_name, roughness_mode=mode, fit=final, regions=regions_full, info=info)
+
+
+def summary_line(info: dict) -> str:
+    """One line for people: what was chosen and by how much it won.
+
+    Parameters
+    ----------
+    info : dict
+        A :class:`Selection`'s ``info``.
+    """
+    decision = info["decision"]
+    granularity = decision["granularity"]
+    candidates = info["candidates"]
+    name = "lambertian" if granularity == "none" else decision["model"]
+    pick = next(c for c in candidates if c["model"] == name and c["granularity"] == granularity)
+    what = "lambertian" if granularity == "none" else f"{name}, {GRANULARITY_WORDS[granularity]}"
+    rough = pick["roughness"]
+    if isinstance(rough, float):
+        what += f" ({rough:.3f})"
+    elif isinstance(rough, dict) and granularity == "region":
+        what += f" ({', '.join(f'{v:.3f}' for v in rough.values())})"
+    others = []
+    for other in GRANULARITY_WORDS:
+        rows = [c for c in candidates if c["granularity"] == other and c is not pick]
+        if rows:
+            best = min(rows, key=lambda c: c["bic"])
+            label = "lambertian" if other == "none" else f"{best['model']} {other}"
+            others.append(f"{label} {best['bic'] - pick['bic']:+.4g}")
+    return (f"model selection: {what}; BIC of the others relative to it: {', '.join(others)} "
+            f"({info['decision_pixels']} of {info['pixels']} pixels)")
+
+
+def fit_auto(intensities, usable, colour, lights, mask, *, max_iter: int | None = None,
+             tile_pixels: int | None = None, progress=None, **options):
+    """``estimate_normals(stack, "auto")`` on P pixels: robust Lambertian, selection, the chosen fit.
+
+    Parameters
+    ----------
+    intensities : (K, P) float32
+    usable : (K, P) bool
+    colour : (K, P, C) float32
+        Per-channel observations, for the albedo.
+    lights : (K, 3) float64
+    mask : (H, W) bool
+        Where the P pixels are.
+    max_iter, tile_pixels, progress :
+        As :func:`photostereo.estimate.estimate_normals`.
+    **options
+        Passed to :func:`select_model`.
+
+    Returns
+    -------
+    fit : PixelFit
+        ``info["selection"]`` holds the decision and the evidence.
+    albedo : (P, C) float64
+    timings : dict
+    model : str
+        The model chosen (``"lambertian-robust"`` or a rough model).
+    """
+    from photostereo.estimate import channel_albedo, fit_observations
+
+    base, albedo_c, timings = fit_observations(intensities, usable, colour, lights, "lambertian-robust",
+                                               tile_pixels=tile_pixels, progress=progress)
+    t0 = time.perf_counter()
+    selection = select_model(intensities, lights, usable, mask, base, max_iter=max_iter, **options)
+    timings["selection"] = time.perf_counter() - t0
+    fit = selection.fit
+    if selection.roughness_mode is None:
+        return fit, albedo_c, timings, selection.model
+    t0 = time.perf_counter()
+    ok = fit.valid & np.all(np.isfinite(fit.normals), axis=1)
+    shading = np.zeros(usable.shape)
+    shading[:, ok] = radiance(selection.model, fit.normals[ok], lights, 1.0, fit.roughness[ok])
+    albedo_c = channel_albedo(colour, shading, usable)
+    albedo_c[~ok] = np.nan
+    reasons = dict(base.info.get("invalid_reasons", {}))
+    if np.any(base.valid & ~ok):
+        reasons["rough_fit_invalid"] = int((base.valid & ~ok).sum())
+    fit.valid = ok
+    fit.info["invalid_reasons"] = reasons
+    timings["albedo"] = time.perf_counter() - t0
+    return fit, albedo_c, timings, selection.model

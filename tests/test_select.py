@@ -1,0 +1,268 @@
+"""Automatic model selection: the criterion, the segmentation and the decisions on renders."""
+
+import numpy as np
+import pytest
+from scipy.optimize import approx_fprime
+from scipy.stats import norm
+
+from photostereo import synthetic as sy
+from photostereo.errors import PhotostereoError
+from photostereo.estimate import estimate_normals, fit_lambertian_robust, masked_observations
+from photostereo.estimate.select import (
+    choose,
+    decision_grid,
+    information_criterion,
+    pixel_rss,
+    roughness_levels,
+    roughness_std,
+    segment_roughness,
+    select_model,
+    upsample_labels,
+)
+from photostereo.evaluate import evaluate_normals
+from photostereo.reflectance import radiance, retract
+
+SIZE = 40
+LIGHTS = sy.cone_lights(50, 45, seed=1)
+
+
+def render(**kw):
+    kw.setdefault("noise", 0.001)
+    return sy.render(sy.sphere((SIZE, SIZE)), LIGHTS, **kw).to_stack()
+
+
+def halves(left=0.2, right=0.6):
+    """(H, W) roughness map: ``left`` on the left half of the image, ``right`` on the right."""
+    cols = np.arange(SIZE)[None, :] * np.ones((SIZE, 1))
+    return np.where(cols < SIZE // 2, left, right)
+
+
+def select(stack, **kw):
+    intensities, usable = masked_observations(stack)
+    base = fit_lambertian_robust(intensities, stack.light_directions, usable)
+    return select_model(intensities, stack.light_directions, usable, stack.mask, base, **kw)
+
+
+def roughness_params(selection):
+    pick = selection.info["decision"]
+    name = "lambertian" if pick["granularity"] == "none" else pick["model"]
+    return next(c["roughness_parameters"] for c in selection.info["candidates"]
+                if c["model"] == name and c["granularity"] == pick["granularity"])
+
+
+# ----------------------------------------------------------------- criterion
+
+
+def test_criterion_matches_the_gaussian_likelihood_reference():
+    rng = np.random.default_rng(0)
+    counts = rng.integers(5, 40, 30)
+    residuals = [rng.normal(0, rng.uniform(0.001, 0.01), n) for n in counts]
+    rss = np.array([np.sum(r ** 2) for r in residuals])
+    loglik = 0.0
+    for r in residuals:  # each pixel at its own maximum-likelihood noise level
+        loglik += norm.logpdf(r, scale=np.sqrt(np.mean(r ** 2))).sum()
+    params = 3 * counts.size + 1
+    expected = -2 * loglik + (params + counts.size) * np.log(counts.sum())
+    assert information_criterion(rss, counts, params, noise_floor=1e-9) == pytest.approx(expected, rel=1e-10)
+
+
+def test_criterion_penalises_parameters_and_floors_exact_fits():
+    counts = np.full(10, 20)
+    rss = np.full(10, 1e-4)
+    a = information_criterion(rss, counts, 30)
+    assert information_criterion(rss, counts, 31) - a == pytest.approx(np.log(200))
+    assert np.isfinite(information_criterion(np.zeros(10), counts, 30))
+
+
+def test_criterion_rejects_bad_input():
+    with pytest.raises(PhotostereoError, match="counts"):
+        information_criterion(np.ones(3), np.array([1, 0, 2]), 3)
+    with pytest.raises(PhotostereoError, match="counts"):
+        information_criterion(np.ones(3), np.ones(4, dtype=int), 3)
+
+
+def test_choose_takes_the_simplest_within_the_margin():
+    rows = [{"parameters": 0, "bic": 100.0}, {"parameters": 1, "bic": 95.0},
+            {"parameters": 1, "bic": 80.0}, {"parameters": 50, "bic": 75.0}]
+    assert choose(rows, margin=10.0) == 2  # 80 is within 10 of 75 and has fewer parameters
+    assert choose(rows, margin=30.0) == 0
+    assert choose(rows, margin=0.0) == 3
+    tie = [{"parameters": 1, "bic": 10.0}, {"parameters": 1, "bic": 5.0}]
+    assert choose(tie, margin=10.0) == 0  # equal cost: the earlier (reference) model
+    with pytest.raises(PhotostereoError):
+        choose([])
+
+
+def test_pixel_rss_is_the_sum_over_used_observations():
+    normals = np.array([[0.2, -0.1, 1.0], [0.0, 0.3, 1.0]])
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    obs = radiance("oren-nayar", normals, LIGHTS, 0.5, 0.4)
+    used = np.ones(obs.shape, bool)
+    used[:5, 0] = False
+    obs[:5, 0] += 1.0  # unused: must not count
+    obs[7, 1] += 0.01
+    assert np.allclose(pixel_rss("oren-nayar", obs, used, LIGHTS, normals, 0.5, 0.4), [0.0, 1e-4])
+
+
+# --------------------------------------------------- roughness uncertainty
+
+
+def test_roughness_std_agrees_with_a_finite_difference_reference():
+    rng = np.random.default_rng(1)
+    normals = np.array([[0.3, 0.2, 1.0], [-0.5, 0.1, 1.0], [0.01, 0.0, 1.0]])
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    albedo, sigma = np.array([0.6, 0.8, 0.7]), 0.4
+    used = rng.uniform(size=(len(LIGHTS), 3)) > 0.2
+    s2 = np.array([1e-6, 4e-6, 1e-6])
+    std = roughness_std("oren-nayar", used, LIGHTS, normals, albedo, sigma, s2)
+    for p in range(3):
+        def model(theta, p=p):
+            n = retract(normals[p:p + 1], theta[None, :2])
+            return radiance("oren-nayar", n, LIGHTS, theta[2], theta[3])[used[:, p], 0]
+
+        theta = np.array([0.0, 0.0, albedo[p], sigma])
+        jac = np.stack([approx_fprime(theta, lambda t, i=i: model(t)[i], 1e-7) for i in range(used[:, p].sum())])
+        ref = np.sqrt(s2[p] * np.linalg.inv(jac.T @ jac)[3, 3])
+        assert std[p] == pytest.approx(ref, rel=1e-3)
+    # Facing the camera the roughness term vanishes: far less certain there.
+    assert std[2] > 10 * max(std[0], std[1])
+
+
+# -------------------------------------------------------------- segmentation
+
+
+def test_roughness_levels_keep_only_distinct_levels():
+    rng = np.random.default_rng(2)
+    two = np.concatenate([rng.normal(0.2, 0.01, 300), rng.normal(0.6, 0.01, 200)])
+    centres, labels = roughness_levels(two, min_step=0.05, min_count=20, max_levels=4)
+    assert np.allclose(centres, [0.2, 0.6], atol=0.01)
+    assert np.bincount(labels).tolist() == [300, 200]
+    one = rng.normal(0.4, 0.01, 500)
+    assert roughness_levels(one, min_step=0.05, min_count=20, max_levels=4)[0].size == 1
+
+
+def test_segment_roughness_finds_a_step_and_ignores_unreliable_pixels():
+    rng = np.random.default_rng(3)
+    mask = np.ones((30, 30), bool)
+    mask[:, :2] = False
+    rough = np.where(np.arange(30)[None, :] < 17, 0.1, 0.5) + rng.normal(0, 0.01, (30, 30))
+    std = np.full((30, 30), 0.01)
+    std[10:20, 10:20] = np.inf  # unidentifiable: the values there say nothing
+    rough[10:20, 10:20] = 0.3
+    rough[0, 25] = 0.9  # a speck smaller than a region
+    labels = segment_roughness(np.where(mask, rough, np.nan), std, mask, min_pixels=20)
+    assert (labels[~mask] == -1).all()
+    assert set(np.unique(labels[mask])) == {0, 1}
+    left, right = labels[5, 5], labels[5, 28]
+    assert left != right
+    cols = np.arange(30)[None, :] * np.ones((30, 1), int)
+    truth = np.where(cols < 17, left, right)
+    assert np.mean(labels[mask] == truth[mask]) > 0.97
+
+
+def test_segment_roughness_cardinality_and_bad_input():
+    mask = np.zeros((5, 5), bool)
+    assert (segment_roughness(np.zeros((5, 5)), np.zeros((5, 5)), mask, min_pixels=1) == -1).all()
+    mask[1:4, 1:4] = True
+    flat = segment_roughness(np.full((5, 5), 0.3), np.full((5, 5), np.inf), mask, min_pixels=2)
+    assert (flat[mask] == 0).all()  # nothing reliable: one region
+    with pytest.raises(PhotostereoError, match="min_pixels"):
+        segment_roughness(np.zeros((5, 5)), np.zeros((5, 5)), mask, min_pixels=0)
+    with pytest.raises(PhotostereoError, match="std"):
+        segment_roughness(np.zeros((5, 5)), np.zeros((4, 5)), mask, min_pixels=1)
+
+
+def test_decision_grid_and_upsampling():
+    eligible = np.ones((50, 40), bool)
+    stride = decision_grid(eligible, 500)
+    assert eligible[::stride, ::stride].sum() <= 500 < eligible[::stride - 1, ::stride - 1].sum()
+    assert decision_grid(eligible, 10**6) == 1
+    grid = np.where(np.arange(0, 40, 3)[None, :] < 20, 0, 1) * np.ones((17, 1), int)
+    full = upsample_labels(grid, 3, eligible)
+    assert full.shape == (50, 40)
+    assert (full[:, :19] == 0).all() and (full[:, 22:] == 1).all()
+
+
+# ------------------------------------------------------------------ decisions
+
+
+@pytest.mark.parametrize("noise", [0.001, 0.002])
+def test_lambertian_renders_choose_lambertian_and_more_noise_adds_nothing(noise):
+    stack = render(model="lambertian", noise=noise)
+    selection = select(stack)
+    assert selection.model == "lambertian-robust" and selection.roughness_mode is None
+    assert roughness_params(selection) == 0
+    assert selection.fit.roughness is None
+    assert selection.info["noise_level"] == pytest.approx(noise, rel=0.25)
+
+
+@pytest.mark.parametrize("sigma", [0.3, 0.6])
+def test_rough_renders_choose_one_sigma(sigma):
+    stack = render(model="oren-nayar", roughness=sigma)
+    selection = select(stack, models=("oren-nayar",) if sigma > 0.5 else ("oren-nayar", "fujii", "eon"))
+    assert (selection.model, selection.roughness_mode) == ("oren-nayar", "scene")
+    assert selection.info["decision"]["roughness"] == pytest.approx(sigma, abs=0.02)
+    assert np.nanmedian(selection.fit.roughness) == pytest.approx(sigma, abs=0.02)
+    lambertian = next(c for c in selection.info["candidates"] if c["granularity"] == "none")
+    assert lambertian["delta_bic"] > 1000
+
+
+def test_other_reflectance_models_lose_to_the_one_that_rendered():
+    stack = render(model="fujii", roughness=0.6)
+    selection = select(stack, models=("oren-nayar", "fujii"), granularities=("scene",))
+    assert selection.model == "fujii"
+    assert selection.info["decision"]["roughness"] == pytest.approx(0.6, abs=0.03)
+    compared = {c["model"]: c["delta_bic"] for c in selection.info["reflectance_models"]}
+    assert compared["fujii"] == 0 and compared["oren-nayar"] > 10
+
+
+def test_halves_of_different_roughness_choose_regions_with_the_boundary():
+    stack = render(model="oren-nayar", roughness=halves(0.2, 0.6))
+    selection = select(stack, models=("oren-nayar",))
+    assert (selection.model, selection.roughness_mode) == ("oren-nayar", "region")
+    labels = selection.regions
+    mask = stack.mask
+    assert (labels[~mask] == -1).all() and labels.max() == 1
+    right = (np.arange(SIZE)[None, :] >= SIZE // 2) & mask
+    right_label = np.bincount(labels[right]).argmax()
+    truth = np.where(right, right_label, 1 - right_label)
+    assert np.mean(labels[mask] == truth[mask]) >= 0.9
+    sigmas = selection.info["decision"]["roughness"]
+    assert sigmas[int(right_label)] == pytest.approx(0.6, abs=0.02)
+    assert sigmas[int(1 - right_label)] == pytest.approx(0.2, abs=0.02)
+    by = {c["granularity"]: c["delta_bic"] for c in selection.info["candidates"]}
+    assert by["region"] == 0 and by["pixel"] > 10 and by["scene"] > 1000
+
+
+def test_decision_on_a_grid_then_the_fit_on_every_pixel():
+    stack = render(model="oren-nayar", roughness=0.4)
+    selection = select(stack, models=("oren-nayar",), decision_pixels=200)
+    assert selection.info["stride"] >= 2 and selection.info["decision_pixels"] <= 200
+    assert selection.fit.valid.sum() > 0.95 * stack.mask.sum()
+    assert np.nanmedian(selection.fit.roughness) == pytest.approx(0.4, abs=0.02)
+
+
+def test_select_model_rejects_bad_options():
+    stack = render(model="lambertian")
+    with pytest.raises(PhotostereoError, match="models"):
+        select(stack, models=("lambertian",))
+    with pytest.raises(PhotostereoError, match="granularities"):
+        select(stack, granularities=("tile",))
+    with pytest.raises(PhotostereoError, match="decision_pixels"):
+        select(stack, decision_pixels=3)
+    intensities, usable = masked_observations(stack)
+    base = fit_lambertian_robust(intensities, stack.light_directions, usable)
+    with pytest.raises(PhotostereoError, match="mask"):
+        select_model(intensities, stack.light_directions, usable, np.zeros_like(stack.mask), base)
+
+
+def test_estimate_normals_auto_reports_the_decision():
+    stack = render(model="oren-nayar", roughness=0.4)
+    est = estimate_normals(stack, "auto")
+    assert est.info["model"] == "oren-nayar"
+    selection = est.info["selection"]
+    assert selection["decision"]["granularity"] == "scene"
+    assert selection["summary"].startswith("model selection: oren-nayar, one roughness for the scene")
+    assert {c["granularity"] for c in selection["candidates"]} >= {"none", "scene", "pixel"}
+    assert evaluate_normals(est.normals, stack.normals_gt, stack.mask)["mean"] < 0.2
+    assert np.isfinite(est.albedo[est.valid]).all()
