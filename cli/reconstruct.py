@@ -44,7 +44,10 @@ def register(subparsers) -> None:
                               description="Reconstruct normals, albedo (roughness), a height map and a mesh.")
     add_stack_arguments(p)
     p.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="output folder (created)")
-    p.add_argument("--model", default="lambertian-robust", choices=MODELS, help="reflectance model (default: %(default)s)")
+    p.add_argument("--model", default="auto", choices=MODELS,
+                   help="reflectance model; 'auto' decides from the data whether a roughness term is needed and "
+                        "at which granularity (none, scene, region, pixel), a named model overrides it "
+                        "(default: %(default)s)")
     p.add_argument("--integrator", default="lsq", choices=("lsq", "dct", "fc", "bilateral"),
                    help="normal integration method (default: %(default)s)")
     p.add_argument("--roughness-mode", default="scene", choices=("scene", "pixel"),
@@ -153,6 +156,8 @@ def run(args) -> int:
         else:
             stack, result = _reconstruct_in_bands(args, files, rows, options, client, progress,
                                                   Path(args.cache_dir) if args.cache_dir else tmp)
+        if "selection" in result.estimate.info:
+            progress.say(result.estimate.info["selection"]["summary"])
         with progress.stage("write", f"writing {out}"):
             write_outputs(tmp, stack, result, args, progress.timings, time.perf_counter() - start,
                           {"memory_budget": budget, "tile_rows": rows})
