@@ -227,6 +227,9 @@ def normal_equations(code, obs, used, lights, normals, albedo, rough, with_rough
             lx, ly, lz = lights[k, 0], lights[k, 1], lights[k, 2]
             y = obs[p, k]
             ci = lx * nx + ly * ny + lz * nz
+            if ci <= 0.0:  # attached shadow: the model is 0 with no derivatives
+                yy += y * y
+                continue
             val, d_ci, d_cr, c2, c3 = _shade(code, ci, nz, lz, a, consts)
             c0 = d_ci * (lx * t1x + ly * t1y + lz * t1z) + d_cr * t1z
             c1 = d_ci * (lx * t2x + ly * t2y + lz * t2z) + d_cr * t2z

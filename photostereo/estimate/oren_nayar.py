@@ -258,7 +258,10 @@ def _fit_pixels(model, obs, used, lights, normals, albedo, rough, free_rough, pr
     """Independent per-pixel LM at a fixed roughness, or with a per-pixel roughness.
 
     A per-pixel roughness carries the prior ``prior_weight (r - prior_center)^2``.
-    Converged pixels drop out of the active set.
+    A pixel has converged when every component of its step is below ``tol`` or
+    below 1% of that parameter's noise-limited standard deviation
+    ``sqrt(s^2 / H_jj)`` (at the models' kinks GN otherwise zig-zags on at that
+    scale); converged pixels drop out of the active set.
 
     Returns
     -------
@@ -269,7 +272,9 @@ def _fit_pixels(model, obs, used, lights, normals, albedo, rough, free_rough, pr
     num_pixels = normals.shape[0]
 
     def evaluate(idx, n, a, r):
-        eq = _equations(model, obs[idx], used[idx], lights, n, a, r, free_rough, project)
+        whole = idx.size == num_pixels  # active sets only shrink, so this is every pixel in order
+        eq = _equations(model, obs if whole else obs[idx], used if whole else used[idx], lights, n, a, r,
+                        free_rough, project)
         if free_rough:
             offset = r - prior_center[idx]
             eq.cost += prior_weight[idx] * offset**2
@@ -278,6 +283,8 @@ def _fit_pixels(model, obs, used, lights, normals, albedo, rough, free_rough, pr
         return eq
 
     everyone = np.arange(num_pixels)
+    num_params = 3 + (1 if free_rough else 0)
+    dof = np.maximum(used.sum(axis=1) - num_params, 1)
     eq = evaluate(everyone, normals, albedo, rough)
     albedo = eq.albedo.copy()
     lam = np.full(num_pixels, _LAMBDA_START)
@@ -289,8 +296,11 @@ def _fit_pixels(model, obs, used, lights, normals, albedo, rough, free_rough, pr
             break
         cur = _take(eq, active)
         step = -_damped_solve(cur.hessian, cur.gradient, lam[active])
-        # a step below tol changes nothing that matters: take it and stop, unevaluated
-        tiny = np.max(np.abs(step), axis=1) < tol
+        # a step below tol (or far below the noise) changes nothing that matters:
+        # take it and stop, unevaluated
+        diag = np.maximum(np.diagonal(cur.hessian, axis1=1, axis2=2), 1e-300)
+        noise_sd = np.sqrt(cur.cost / dof[active])[:, None] / np.sqrt(diag)
+        tiny = np.all(np.abs(step) < np.maximum(tol, 0.01 * noise_sd), axis=1)
         if tiny.any():
             done = active[tiny]
             normals[done], albedo[done], rough[done] = _apply_step(
@@ -415,7 +425,9 @@ def fit_oren_nayar(
         (degrees), ``valid`` (at least 3 used observations). ``info`` holds
         ``model``, ``roughness_mode``, ``roughness`` (scene value or per label),
         ``roughness_unit``, ``converged_pixels``, ``iterations_mean``/``max``,
-        ``condition`` (median, p95, fraction above 1e4), ``timings``.
+        ``condition`` (median, p95 and fraction above 1e4 of the scaled condition
+        number of the (normal, albedo, roughness) problem, over the roughness
+        sample), ``timings``.
 
     Raises
     ------
@@ -511,7 +523,10 @@ def fit_oren_nayar(
     data_cost = eq.cost - (prior_weight * (rough - prior_center) ** 2 if free_rough else 0.0)
     rms = np.sqrt(np.maximum(data_cost, 0.0) / np.maximum(counts[idx], 1))
     if has_rough and idx.size:
-        cond = _condition_numbers(model, obs, used, lights, normals, albedo, rough)
+        # summary statistics: the shared-roughness sample (every label) is plenty
+        probe = _subsample(labels, num_labels, sample_pixels)
+        cond = _condition_numbers(model, obs[probe], used[probe], lights, normals[probe], albedo[probe],
+                                  rough[probe])
         condition = {
             "median": float(np.median(cond)),
             "p95": float(np.percentile(cond, 95)),
