@@ -266,3 +266,11 @@ def test_estimate_normals_auto_reports_the_decision():
     assert {c["granularity"] for c in selection["candidates"]} >= {"none", "scene", "pixel"}
     assert evaluate_normals(est.normals, stack.normals_gt, stack.mask)["mean"] < 0.2
     assert np.isfinite(est.albedo[est.valid]).all()
+
+
+def test_decide_only_leaves_the_fit_to_the_caller():
+    stack = render(model="oren-nayar", roughness=0.4)
+    selection = select(stack, models=("oren-nayar",), granularities=("scene",), final_fit=False)
+    assert selection.fit is None
+    assert (selection.model, selection.roughness_mode) == ("oren-nayar", "scene")
+    assert [c["granularity"] for c in selection.info["candidates"]] == ["none", "scene"]

@@ -21,6 +21,9 @@ used observations and residual sum of squares ``RSS`` is
 ``BIC = sum_p n_p (ln(2 pi RSS_p / n_p) + 1) + k ln N``
 
 with ``N`` the number of used observations and ``k`` the number of parameters.
+Every parameter pays ``ln N``, also a per-pixel roughness that only its pixel's
+``n_p`` observations inform: conservative toward the per-pixel map, which the
+regions are meant to replace where they suffice.
 Among the candidates whose BIC is within ``margin`` (10: "very strong" evidence
 on the Kass-Raftery scale) of the best, the one with the fewest parameters wins
 (ties go to the earlier candidate): a richer model is adopted only when the data
@@ -84,20 +87,26 @@ class Selection:
         ``"scene"``, ``"region"`` or ``"pixel"``; None for the Lambertian choice.
     fit : PixelFit or None
         The chosen model fitted to all P pixels; ``fit.info["selection"]`` is
-        ``info``. None when only the decision was asked for.
+        ``info``. None when a rough model was chosen but only the decision was
+        asked for.
     regions : (H, W) int32 or None
         Region labels (-1 outside the mask) when regions were chosen.
     info : dict
-        ``decision``, ``criterion``, ``candidates`` (each with ``model``,
-        ``granularity``, ``roughness_parameters``, ``parameters``, ``rss``,
-        ``bic``, ``delta_bic``, ``roughness``, ``seconds``), ``margin``,
-        ``decision_pixels``, ``stride``, ``observations``, ``noise_level``,
-        ``regions`` (count and sizes), ``summary`` (one line) and ``timings``.
+        ``decision`` (``model``, ``granularity``, ``roughness_mode``,
+        ``roughness``), ``criterion``, ``margin``, ``candidates`` (each with
+        ``model``, ``granularity``, ``roughness_parameters``, ``parameters``,
+        ``rss``, ``bic``, ``delta_bic``, ``roughness``, ``seconds``),
+        ``reflectance_models`` (the rough models compared on ``compare_pixels``
+        pixels, or None), ``decision_pixels``, ``pixels``, ``stride``,
+        ``observations``, ``noise_level`` (median per-pixel noise standard
+        deviation of the chosen fit), ``regions`` (count and sizes),
+        ``summary`` (one line), ``timings``, and ``region_map`` (the (H, W)
+        labels) when regions were chosen.
     """
 
     model: str
     roughness_mode: str | None
-    fit: PixelFit
+    fit: PixelFit | None
     regions: np.ndarray | None
     info: dict
 
