@@ -424,7 +424,10 @@ def raw_flags(raw: np.ndarray):
     """Saturated (any channel at full scale) and dark (every channel at most
     :data:`DARK_FRACTION` of full scale) flags of raw values (..., C); two (...) bool."""
     scale = full_scale(raw.dtype)
-    return (raw >= scale).any(axis=-1), (raw <= scale * DARK_FRACTION).all(axis=-1)
+    brightest = raw[..., 0]
+    for c in range(1, raw.shape[-1]):  # faster than a reduction over a short last axis
+        brightest = np.maximum(brightest, raw[..., c])
+    return brightest >= scale, brightest <= scale * DARK_FRACTION
 
 
 def convert_raw(raw: np.ndarray, intensities: np.ndarray, srgb: bool = False):
