@@ -11,6 +11,7 @@ from photostereo.estimate import estimate_normals, fit_lambertian_robust, masked
 from photostereo.estimate.select import (
     choose,
     decision_grid,
+    gain_spread,
     information_criterion,
     pixel_rss,
     roughness_levels,
@@ -274,3 +275,23 @@ def test_decide_only_leaves_the_fit_to_the_caller():
     assert selection.fit is None
     assert (selection.model, selection.roughness_mode) == ("oren-nayar", "scene")
     assert [c["granularity"] for c in selection.info["candidates"]] == ["none", "scene"]
+
+
+def test_too_few_observations_per_pixel_keep_lambertian():
+    stack = sy.render(sy.sphere((16, 16)), sy.cone_lights(6, 45, seed=2), model="oren-nayar", roughness=0.5,
+                      noise=0.001).to_stack()
+    selection = select(stack)
+    assert selection.model == "lambertian-robust" and selection.info["candidates"] == []
+    assert "too few" in selection.info["summary"]
+
+
+def test_gain_spread_tells_a_shared_gain_from_a_few_pixels():
+    counts = np.full(100, 20)
+    simple = np.full(100, 2e-5)
+    shared = gain_spread(simple, np.full(100, 1e-5), counts)
+    assert shared["pixels_improved"] == 1.0 and shared["gain_share_top10"] == pytest.approx(0.1)
+    few = simple.copy()
+    few[:5] = 1e-7
+    local = gain_spread(simple, few, counts)
+    assert local["pixels_improved"] == 0.05 and local["gain_share_top10"] == pytest.approx(1.0)
+    assert gain_spread(simple, simple, counts)["gain_share_top10"] is None

@@ -64,6 +64,13 @@ REFERENCE_ROUGHNESS = 0.3
 """Least roughness at which a pixel's ability to tell roughness is judged (the qualitative
 models' derivative vanishes at 0)."""
 
+MIN_DECISION_OBSERVATIONS = 8
+"""Usable observations a pixel needs to take part in the decision: its noise is estimated
+from its own residuals, which a per-pixel roughness (4 parameters) must leave enough of."""
+
+MIN_DECISION_PIXELS = 16
+"""Fewer eligible pixels than this and nothing is decided: the Lambertian estimate stays."""
+
 PIXEL_PRIOR = 1e-8
 """Weight of the solver's per-pixel roughness prior in the decision's per-pixel fit (nearly none)."""
 
@@ -95,7 +102,8 @@ class Selection:
         ``decision`` (``model``, ``granularity``, ``roughness_mode``,
         ``roughness``), ``criterion``, ``margin``, ``candidates`` (each with
         ``model``, ``granularity``, ``roughness_parameters``, ``parameters``,
-        ``rss``, ``bic``, ``delta_bic``, ``roughness``, ``seconds``),
+        ``rss``, ``bic``, ``delta_bic``, ``roughness``, ``seconds``, and for
+        the rough ones :func:`gain_spread` over Lambertian),
         ``reflectance_models`` (the rough models compared on ``compare_pixels``
         pixels, or None), ``decision_pixels``, ``pixels``, ``stride``,
         ``observations``, ``noise_level`` (median per-pixel noise standard
@@ -169,6 +177,37 @@ def information_criterion(rss, counts, parameters: int, noise_floor: float = 1e-
     variance = np.maximum(rss / n, noise_floor ** 2)
     total = n.sum()
     return float(np.sum(n * (np.log(2.0 * np.pi * variance) + 1.0)) + (parameters + rss.size) * np.log(total))
+
+
+def gain_spread(rss_simple, rss_rich, counts, noise_floor: float = 1e-6) -> dict:
+    """How a richer candidate's likelihood gain over a simpler one is spread over the pixels.
+
+    A gain that a few pixels carry (highlights, edges) is weaker evidence of a
+    different reflectance than one that most pixels share.
+
+    Parameters
+    ----------
+    rss_simple, rss_rich : (P,) float
+        Each pixel's residual sum of squares under the two candidates.
+    counts : (P,) int
+        Used observations of each pixel.
+    noise_floor : float
+        As :func:`information_criterion`.
+
+    Returns
+    -------
+    spread : dict
+        ``pixels_improved`` (fraction whose likelihood rose) and
+        ``gain_share_top10`` (share of the total gain from the best 10% of the
+        pixels; None when there is no gain).
+    """
+    n = np.asarray(counts, dtype=np.float64)
+    floor = noise_floor ** 2
+    gain = n * (np.log(np.maximum(np.asarray(rss_simple) / n, floor))
+                - np.log(np.maximum(np.asarray(rss_rich) / n, floor)))
+    total = float(gain.sum())
+    top = float(np.sort(gain)[::-1][:max(1, gain.size // 10)].sum())
+    return {"pixels_improved": float(np.mean(gain > 0)), "gain_share_top10": top / total if total > 0 else None}
 
 
 def choose(candidates: list[dict], margin: float = DEFAULT_MARGIN) -> int:
@@ -433,6 +472,8 @@ def _fit_candidate(sub: _Subset, model: str, granularity: str, regions=None, rou
     candidate : dict
         ``model``, ``granularity``, ``roughness_parameters``, ``parameters``,
         ``rss``, ``bic``, ``roughness`` (summary), ``seconds``.
+    rss : (D,) float64
+        Each pixel's residual sum of squares.
     """
     from photostereo.estimate.oren_nayar import fit_oren_nayar
 
@@ -464,7 +505,7 @@ def _fit_candidate(sub: _Subset, model: str, granularity: str, regions=None, rou
         "bic": information_criterion(rss, sub.counts, params, sub.noise_floor),
         "roughness": _roughness_summary(fit, granularity), "seconds": seconds,
     }
-    return fit, candidate
+    return fit, candidate, rss
 
 
 def _pixel_roughness_std(sub: _Subset, model: str, fit: PixelFit) -> np.ndarray:
@@ -625,11 +666,11 @@ def select_model(
     used_all = usable & np.isfinite(y)
 
     # The decision grid: every stride-th row and column of the eligible pixels.
-    eligible_p = lambertian.valid & (used_all.sum(axis=0) >= 3)
+    eligible_p = lambertian.valid & (used_all.sum(axis=0) >= MIN_DECISION_OBSERVATIONS)
+    if eligible_p.sum() < MIN_DECISION_PIXELS:
+        return _undecided(lambertian, num_pixels, int(eligible_p.sum()), margin, time.perf_counter() - start)
     eligible = np.zeros(mask.shape, dtype=bool)
     eligible[mask] = eligible_p
-    if not eligible.any():
-        raise PhotostereoError("images: no pixel has three usable observations to select a model on")
     stride = decision_grid(eligible, decision_pixels)
     pixel_index = np.full(mask.shape, -1, dtype=np.int64)
     pixel_index[mask] = np.arange(num_pixels)
@@ -644,12 +685,14 @@ def select_model(
 
     candidates: list[dict] = []
     fits: list[PixelFit] = []
+    residuals: list[np.ndarray] = []  # (D,) RSS of each candidate's pixels
     region_grid = None
 
     def add(model, granularity, **kw):
-        fit, candidate = _fit_candidate(sub, model, granularity, **kw)
+        fit, candidate, rss = _fit_candidate(sub, model, granularity, **kw)
         candidates.append(candidate)
         fits.append(fit)
+        residuals.append(rss)
         return fit
 
     def ladder(model, scene_fit):
@@ -658,10 +701,11 @@ def select_model(
         scene_rough = _scene_roughness(scene_fit)
         if granularities == ("scene",):
             return
-        pixel_fit, candidate = _fit_candidate(sub, model, "pixel", roughness_init=scene_rough)
+        pixel_fit, candidate, rss = _fit_candidate(sub, model, "pixel", roughness_init=scene_rough)
         if "pixel" in granularities:
             candidates.append(candidate)
             fits.append(pixel_fit)
+            residuals.append(rss)
         if "region" not in granularities:
             return
         if region_grid is None:
@@ -698,8 +742,10 @@ def select_model(
     decision_seconds = time.perf_counter() - start
 
     best = min(c["bic"] for c in candidates)
-    for c in candidates:
+    for c, rss in zip(candidates, residuals):
         c["delta_bic"] = c["bic"] - best
+        if c["granularity"] != "none":  # residuals[0] is the Lambertian candidate's
+            c.update(gain_spread(residuals[0], rss, sub.counts, noise_floor))
     pick = candidates[chosen]
     granularity = pick["granularity"]
     t0 = time.perf_counter()
@@ -759,6 +805,22 @@ def select_model(
     return Selection(model=model_name, roughness_mode=mode, fit=final, regions=regions_full, info=info)
 
 
+def _undecided(lambertian: PixelFit, num_pixels: int, eligible: int, margin: float, seconds: float) -> Selection:
+    """The Lambertian estimate kept because too few pixels can take part in a decision."""
+    info = {
+        "requested": "auto",
+        "decision": {"model": "lambertian-robust", "granularity": "none", "roughness_mode": None,
+                     "roughness": None},
+        "reason": f"only {eligible} pixels have {MIN_DECISION_OBSERVATIONS} usable observations, too few "
+                  "to tell the models apart",
+        "margin": margin, "candidates": [], "reflectance_models": None, "decision_pixels": 0,
+        "pixels": int(num_pixels), "regions": None, "timings": {"decision": seconds, "final_fit": 0.0},
+    }
+    info["summary"] = summary_line(info)
+    lambertian.info = {**lambertian.info, "selection": info}
+    return Selection(model="lambertian-robust", roughness_mode=None, fit=lambertian, regions=None, info=info)
+
+
 def summary_line(info: dict) -> str:
     """One line for people: what was chosen and by how much it won.
 
@@ -767,6 +829,8 @@ def summary_line(info: dict) -> str:
     info : dict
         A :class:`Selection`'s ``info``.
     """
+    if info.get("reason"):
+        return f"model selection: lambertian kept ({info['reason']})"
     decision = info["decision"]
     granularity = decision["granularity"]
     candidates = info["candidates"]
