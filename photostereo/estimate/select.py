@@ -199,7 +199,7 @@ def gain_spread(rss_simple, rss_rich, counts, noise_floor: float = 1e-6) -> dict
     spread : dict
         ``pixels_improved`` (fraction whose likelihood rose) and
         ``gain_share_top10`` (share of the total gain from the best 10% of the
-        pixels; None when there is no gain).
+        pixels, above 1 when other pixels lose; None when there is no gain).
     """
     n = np.asarray(counts, dtype=np.float64)
     floor = noise_floor ** 2
