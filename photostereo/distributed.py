@@ -17,16 +17,8 @@ import time
 import numpy as np
 
 from photostereo.errors import PhotostereoError
-from photostereo.estimate import NormalEstimate, ROUGH_MODELS
-from photostereo.tiles import (
-    LazyStack,
-    band_stack,
-    check_tiled_model,
-    fit_scene_roughness,
-    solve_tile,
-    tile_fields,
-    unpack_tiles,
-)
+from photostereo.estimate import NormalEstimate
+from photostereo.tiles import LazyStack, band_stack, resolve_model, solve_tile, tile_fields, unpack_tiles
 
 CONNECT_TIMEOUT_S = 20
 
@@ -113,7 +105,6 @@ def estimate_on_dask(
     estimate : NormalEstimate
         ``info["dask"]`` holds the scheduler address and the worker count.
     """
-    check_tiled_model(model)
     if rows < 1:
         raise PhotostereoError(f"rows: must be at least 1, got {rows}")
     own = isinstance(client, str)
@@ -122,11 +113,8 @@ def estimate_on_dask(
         from distributed import as_completed
 
         start = time.perf_counter()
-        timings: dict[str, float] = {}
-        scene_roughness = None
-        if model in ROUGH_MODELS:
-            scene_roughness = fit_scene_roughness(stack, model, max_iter=max_iter)
-            timings["roughness"] = time.perf_counter() - start
+        model, roughness_mode, scene_roughness, info = resolve_model(stack, model, roughness_mode, max_iter)
+        timings = {"decision": time.perf_counter() - start}
         blocks_lazy = tile_array(stack, model, rows=rows, roughness_mode=roughness_mode, max_iter=max_iter,
                                  scene_roughness=scene_roughness)
         pieces = blocks_lazy.to_delayed().ravel()
@@ -140,11 +128,9 @@ def estimate_on_dask(
             if progress is not None:
                 progress(done, len(futures))
         timings["total"] = time.perf_counter() - start
-        info = {"tiles": len(futures), "rows_per_tile": int(rows), "timings": timings,
-                "dask": {"scheduler": client.scheduler.address,
-                         "workers": len(client.scheduler_info().get("workers", {}))}}
-        if scene_roughness is not None:
-            info.update(roughness=scene_roughness, roughness_mode=roughness_mode)
+        info.update(tiles=len(futures), rows_per_tile=int(rows), timings=timings,
+                    dask={"scheduler": client.scheduler.address,
+                          "workers": len(client.scheduler_info().get("workers", {}))})
         return unpack_tiles(blocks, stack.mask, model, stack.num_channels, stack.num_lights, info)
     finally:
         if own:

@@ -34,6 +34,7 @@ import numpy as np
 
 from photostereo.errors import PhotostereoError
 from photostereo.estimate import (
+    AUTO,
     LAMBERTIAN_MODELS,
     MODELS,
     ROUGH_MODELS,
@@ -539,6 +540,88 @@ def fit_scene_roughness(source, model: str, *, roughness_mode: str = "scene", ma
     return float(fit.info["roughness"])
 
 
+def strided_substack(source, stride: int) -> ImageStack:
+    """Every ``stride``-th row and column of a stack, read one row at a time.
+
+    Keeps the image's layout (for decisions that look at neighbours) at a
+    ``stride**2``-th of the pixels.
+    """
+    rows = np.arange(stride // 2, source.shape[0], stride)
+    bands = [get_band(source, int(r), int(r) + 1) for r in rows]
+    cols = slice(stride // 2, None, stride)
+    return ImageStack(
+        images=np.concatenate([b.images[:, :, cols] for b in bands], axis=1),
+        light_directions=source.light_directions, light_intensities=source.light_intensities,
+        mask=np.concatenate([b.mask[:, cols] for b in bands], axis=0),
+        saturated=np.concatenate([b.saturated[:, :, cols] for b in bands], axis=1),
+        dark=np.concatenate([b.dark[:, :, cols] for b in bands], axis=1),
+    )
+
+
+DECISION_SUBIMAGE_PIXELS = 16384
+"""Mask pixels of the strided sub-image on which ``--model auto`` decides in bands
+(the selection thins it further to its own decision grid)."""
+
+
+def decide_model(source, *, max_iter: int | None = None):
+    """``--model auto`` for bands: :func:`photostereo.estimate.select.select_model` on a strided sub-image.
+
+    Returns
+    -------
+    selection : photostereo.estimate.select.Selection
+        The decision only (``final_fit=False``).
+    """
+    from photostereo.estimate.select import select_model
+
+    stride = max(1, int(np.sqrt(source.mask.sum() / DECISION_SUBIMAGE_PIXELS)))
+    sub = strided_substack(source, stride)
+    intensities, usable = masked_observations(sub)
+    base, _, _ = fit_observations(intensities, usable, sub.images[:, sub.mask, :], sub.light_directions,
+                                  "lambertian-robust")
+    selection = select_model(intensities, sub.light_directions, usable, sub.mask, base, max_iter=max_iter,
+                             final_fit=False)
+    selection.info["decision_stride"] = stride
+    return selection
+
+
+def resolve_model(source, model: str, roughness_mode: str, max_iter: int | None):
+    """What the bands fit: the model, its roughness mode and the shared roughness.
+
+    ``"auto"`` is decided on a strided sub-image (:func:`decide_model`); a decision
+    for one roughness per region is fitted per pixel in bands (the regions live on
+    the decision grid), with the regions' median as the prior centre. A rough
+    model's shared roughness is fitted on sample rows (:func:`fit_scene_roughness`).
+
+    Returns
+    -------
+    model : str
+    roughness_mode : str
+    scene_roughness : float or None
+    info : dict
+        ``selection`` (the evidence) for ``"auto"``.
+    """
+    info: dict = {}
+    scene_roughness = None
+    if model == AUTO:
+        selection = decide_model(source, max_iter=max_iter)
+        decision = selection.info["decision"]
+        info["selection"] = {k: v for k, v in selection.info.items() if k != "region_map"}
+        model = selection.model
+        if selection.roughness_mode is not None:
+            value = decision["roughness"]
+            if isinstance(value, dict):
+                value = value.get("median", np.median(list(value.values())))
+            scene_roughness = float(value)
+            roughness_mode = "scene" if selection.roughness_mode == "scene" else "pixel"
+            info["selection"]["banded_roughness_mode"] = roughness_mode
+    check_tiled_model(model)
+    if model in ROUGH_MODELS and scene_roughness is None:
+        scene_roughness = fit_scene_roughness(source, model, max_iter=max_iter)
+    if scene_roughness is not None:
+        info.update(roughness=scene_roughness, roughness_mode=roughness_mode)
+    return model, roughness_mode, scene_roughness, info
+
+
 def check_tiled_model(model: str) -> None:
     """Raise for a model the tiled path cannot fit yet."""
     if model not in MODELS:
@@ -546,8 +629,7 @@ def check_tiled_model(model: str) -> None:
     if model in LAMBERTIAN_MODELS:
         return
     if model not in ROUGH_MODELS:
-        raise PhotostereoError(f"--model {model}: banded estimation needs a named model (lambertian, "
-                               "lambertian-robust or a rough one); use more --memory for this one")
+        raise PhotostereoError(f"--model {model}: banded estimation needs a model fitted pixel by pixel")
     import inspect
 
     from photostereo.estimate.oren_nayar import fit_oren_nayar
@@ -572,7 +654,8 @@ def estimate_in_tiles(
     ----------
     source : ImageStack or LazyStack
     model, roughness_mode, max_iter :
-        As :func:`photostereo.estimate.estimate_normals` (roughness_mode "scene" or "pixel").
+        As :func:`photostereo.estimate.estimate_normals` (roughness_mode "scene" or "pixel";
+        ``"auto"`` is decided first, :func:`resolve_model`).
     rows : int
         Rows per band (:func:`plan_rows`).
     progress : callable, optional
@@ -581,17 +664,14 @@ def estimate_in_tiles(
     Returns
     -------
     estimate : NormalEstimate
-        ``info`` adds ``tiles``, ``rows_per_tile`` and, for rough models, ``roughness``.
+        ``info`` adds ``tiles``, ``rows_per_tile``, for rough models ``roughness``, and
+        for ``"auto"`` the ``selection``; ``info["model"]`` is the model fitted.
     """
-    check_tiled_model(model)
     if rows < 1:
         raise PhotostereoError(f"rows: must be at least 1, got {rows}")
     start = time.perf_counter()
-    timings: dict[str, float] = {}
-    scene_roughness = None
-    if model in ROUGH_MODELS:
-        scene_roughness = fit_scene_roughness(source, model, max_iter=max_iter)
-        timings["roughness"] = time.perf_counter() - start
+    model, roughness_mode, scene_roughness, info = resolve_model(source, model, roughness_mode, max_iter)
+    timings = {"decision": time.perf_counter() - start}
     h, w = source.shape
     fields = tile_fields(model, source.num_channels)
     blocks = np.empty((h, w, sum(width for _, width in fields)), dtype=np.float32)
@@ -602,7 +682,5 @@ def estimate_in_tiles(
         if progress is not None:
             progress(i + 1, len(bands))
     timings["total"] = time.perf_counter() - start
-    info = {"tiles": len(bands), "rows_per_tile": int(rows), "timings": timings}
-    if scene_roughness is not None:
-        info.update(roughness=scene_roughness, roughness_mode=roughness_mode)
+    info.update(tiles=len(bands), rows_per_tile=int(rows), timings=timings)
     return unpack_tiles(blocks, source.mask, model, source.num_channels, source.num_lights, info)

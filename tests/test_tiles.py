@@ -24,6 +24,7 @@ from photostereo.tiles import (
     plan_rows,
     solve_tile,
     stack_band,
+    strided_substack,
     tile_fields,
     unpack_tiles,
 )
@@ -184,9 +185,24 @@ def test_band_memory_stays_within_the_model(stacks, model):
     assert peaks[3] < peaks[h] / 4
 
 
+def test_auto_decides_on_a_strided_subimage_then_fits_the_bands(stacks):
+    stack, lazy = stacks
+    est = estimate_in_tiles(lazy, "auto", rows=10)
+    selection = est.info["selection"]
+    assert selection["decision"]["model"] == "lambertian-robust"  # a Lambertian render needs no roughness
+    assert est.info["model"] == "lambertian-robust" and selection["decision_stride"] == 1
+    same = estimate_in_tiles(lazy, "lambertian-robust", rows=10)
+    assert np.array_equal(est.normals, same.normals, equal_nan=True)
+
+
+def test_strided_subimage_keeps_the_layout(stacks):
+    stack, lazy = stacks
+    sub = strided_substack(lazy, 3)
+    assert np.array_equal(sub.images, stack.images[:, 1::3, 1::3])
+    assert np.array_equal(sub.mask, stack.mask[1::3, 1::3]) and np.array_equal(sub.dark, stack.dark[:, 1::3, 1::3])
+
+
 def test_models_the_bands_cannot_fit_are_refused_clearly():
-    with pytest.raises(PhotostereoError, match="--model auto: banded estimation needs a named model"):
-        check_tiled_model("auto")
     with pytest.raises(PhotostereoError, match="unknown model"):
         check_tiled_model("phong")
 
@@ -205,3 +221,40 @@ def test_cli_bands_match_the_in_memory_run(scene_dir, tmp_path, capsys):
         "dark_observations"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["banded", "whole"]  # no cache left
     assert not [p for p in banded.iterdir() if p.name.startswith(".")]
+
+
+def _rough_bands_supported() -> bool:
+    try:
+        check_tiled_model("oren-nayar")
+    except PhotostereoError:
+        return False
+    return True
+
+
+@pytest.mark.skipif(_rough_bands_supported(), reason="the Oren-Nayar solver takes a fixed roughness")
+def test_rough_models_in_bands_need_a_fixed_roughness_and_say_so(scene_dir, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(scene_dir), "-o", str(out), "--model", "oren-nayar", "--tile-rows", "5",
+                 "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--model oren-nayar: tiled estimation needs a fixed shared roughness" in err
+    assert not out.exists()
+
+
+@pytest.mark.skipif(not _rough_bands_supported(),
+                    reason="fit_oren_nayar has no roughness_fixed option yet: rough models cannot share a "
+                           "roughness across bands")
+def test_rough_models_in_bands_share_one_roughness(tmp_path):
+    from photostereo.evaluate import angular_error
+
+    scene = sy.render(sy.sphere((48, 40)), sy.grid_lights(5, 4, max_polar_deg=60), model="oren-nayar",
+                      roughness=0.4, albedo=0.6, channels=3)
+    sy.write_scene(scene, tmp_path / "rough")
+    files = find_stack_files(tmp_path / "rough")
+    lazy = open_lazy_stack(files, tmp_path)
+    est = estimate_in_tiles(lazy, "oren-nayar", rows=9)
+    assert est.info["roughness"] == pytest.approx(0.4, abs=0.03)
+    error = angular_error(est.normals, scene.normals, lazy.mask)[est.valid]
+    assert np.mean(error) < 1.0
+    whole = estimate_normals(load_files(files), "oren-nayar")
+    assert np.nanmean(np.abs(est.normals - whole.normals)) < 1e-3
