@@ -1,0 +1,151 @@
+"""The benchmark suite: its measuring pieces, and a tiny run end to end into a report."""
+
+from __future__ import annotations
+
+import importlib
+import json
+import time
+
+import numpy as np
+import pytest
+
+from benchmarks import common, realdata, report, run, scaling, scenes, speed_accuracy, stability
+from benchmarks.common import Method, Timeout, loglog_slope, pareto_front, score, time_limit
+from photostereo.estimate import NormalEstimate
+
+
+def test_pareto_front_keeps_only_undominated_points():
+    seconds = [1.0, 2.0, 3.0, 0.5, 2.0, float("nan")]
+    errors = [5.0, 1.0, 0.5, 9.0, 2.0, 0.1]
+    # (2, 2) is beaten by (2, 1); the NaN time is not a point.
+    assert pareto_front(seconds, errors) == [True, True, True, True, False, False]
+
+
+def test_loglog_slope_recovers_the_exponent():
+    x = np.array([10.0, 100.0, 1000.0, 10000.0])
+    assert loglog_slope(x, 3.0 * x ** 1.5) == pytest.approx(1.5)
+    assert loglog_slope([10.0], [1.0]) is None
+
+
+def test_time_limit_turns_a_hang_into_a_timeout():
+    start = time.perf_counter()
+    with pytest.raises(Timeout):
+        with time_limit(0.2):
+            while True:
+                time.sleep(0.01)
+    assert time.perf_counter() - start < 2.0
+
+
+def _estimate(normals, valid, converged=None):
+    h, w = valid.shape
+    return NormalEstimate(normals=normals.astype(np.float32), albedo=np.ones((h, w, 1), np.float32), valid=valid,
+                          residual=np.zeros((h, w), np.float32), converged=converged, info={})
+
+
+def test_score_counts_silent_nan_flagged_and_bad_pixels():
+    gt = np.zeros((2, 3, 3))
+    gt[..., 2] = 1.0
+    est = gt.copy()
+    est[0, 0] = np.nan  # marked valid below: a silent NaN
+    est[0, 1] = np.nan  # flagged invalid
+    tilt = np.radians(20.0)
+    est[0, 2] = [np.sin(tilt), 0.0, np.cos(tilt)]  # valid but 20 degrees off
+    valid = np.ones((2, 3), bool)
+    valid[0, 1] = False
+    converged = np.ones((2, 3), bool)
+    converged[1, 0] = False
+    fig = score(_estimate(est, valid, converged), np.ones((2, 3), bool), gt)
+    assert fig["nan_unflagged"] == 1
+    assert fig["invalid"] == pytest.approx(1 / 6)
+    assert fig["unconverged"] == pytest.approx(1 / 5)
+    assert fig["bad_unflagged"] == pytest.approx(2 / 6)  # the silent NaN scores 90 degrees too
+    assert fig["failure"] == pytest.approx(4 / 6)
+    # DiLiGenT protocol: the two NaN pixels score 90 degrees each.
+    assert fig["mean_deg"] == pytest.approx((90 + 90 + 20) / 6)
+
+
+def test_run_method_records_errors_instead_of_raising():
+    built = scenes.build_scene(scenes.SceneSpec(size=16, light_layout="coplanar", coplanar_deg=0.0))
+    assert built.refused and "coplanar" in built.refused
+    record = common.run_method(Method("lambertian"), built.stack, built.stack.normals_gt, limit_s=30)
+    assert record["status"] == "error" and "PhotostereoError" in record["message"]
+    robust = common.run_method(Method("lambertian-robust"), built.stack, built.stack.normals_gt, limit_s=30)
+    assert robust["status"] == "ok" and robust["invalid"] == 1.0 and robust["nan_unflagged"] == 0
+    assert stability.is_broken(record) and stability.is_broken(robust)
+
+
+def test_perturbed_lights_are_off_by_exactly_the_angle():
+    lights = scenes.synthetic.cone_lights(20, 45.0)
+    moved = scenes.perturb_directions(lights, 3.0, seed=1)
+    angles = np.degrees(np.arccos(np.clip(np.sum(lights * moved, axis=1), -1, 1)))
+    np.testing.assert_allclose(angles, 3.0, atol=1e-9)
+
+
+def test_scene_factors_do_what_they_say():
+    base = scenes.SceneSpec(size=24, lights=16)
+    clean = scenes.build_scene(base)
+    occluded = scenes.build_scene(base.with_(occluded=0.4))
+    saturated = scenes.build_scene(base.with_(saturated=0.3))
+    lit = 1 - clean.shadowed
+    assert occluded.shadowed == pytest.approx(clean.shadowed + 0.4 * lit, abs=0.05)
+    assert saturated.saturated == pytest.approx(0.3 * lit, abs=0.05)
+    cap = scenes.build_scene(base.with_(cap_deg=10.0)).stack
+    nz = cap.normals_gt[cap.mask][:, 2]
+    assert nz.min() >= np.cos(np.radians(10.0)) - 1e-6 and cap.mask.sum() > 300
+
+
+@pytest.fixture
+def tiny(monkeypatch):
+    """Benchmark configurations small enough for a unit test."""
+    monkeypatch.setitem(speed_accuracy.QUICK, "size", 14)
+    monkeypatch.setitem(speed_accuracy.QUICK, "sigmas", [0.0, 0.6])
+    monkeypatch.setitem(speed_accuracy.QUICK, "budgets", [2])
+    monkeypatch.setitem(stability.QUICK, "size", 14)
+    monkeypatch.setattr(stability, "SWEEPS", stability.SWEEPS[:1] + stability.SWEEPS[7:8])
+    monkeypatch.setattr(scaling, "QUICK", {"sides": [16, 24, 32], "lights": [6, 12], "fixed_lights": 8,
+                                           "fixed_side": 16, "samples": 1, "limit_s": 20.0,
+                                           "integration_sides": [16, 24], "budget_s": 60.0})
+    few = [Method("lambertian"), Method("lambertian-robust"), Method("oren-nayar", "scene", 2), Method("oren-nayar")]
+    monkeypatch.setattr(speed_accuracy, "methods", lambda **kwargs: few)
+    monkeypatch.setattr(stability, "methods", lambda **kwargs: few[:2] + few[3:])
+    monkeypatch.setattr(importlib.import_module("photostereo.integrate"), "METHODS", ("lsq", "dct"))
+    monkeypatch.setattr(realdata, "data_root", lambda: None)
+    monkeypatch.setattr(speed_accuracy, "warm_up", lambda methods: None)
+    monkeypatch.setattr(stability, "warm_up", lambda methods: None)
+
+
+def test_quick_run_writes_json_charts_and_a_report_from_them(tiny, tmp_path):
+    assert run.main(["--quick", "--only", "speed_accuracy", "realdata", "stability", "scaling",
+                     "--out", str(tmp_path)]) == 0
+    text = (tmp_path / "BENCHMARKS.md").read_text()
+    run_info = json.loads((tmp_path / "run.json").read_text())
+    sa = json.loads((tmp_path / "speed_accuracy.json").read_text())
+    st = json.loads((tmp_path / "stability.json").read_text())
+    sc = json.loads((tmp_path / "scaling.json").read_text())
+
+    assert run_info["machine_start"]["cpu"] in text and "python -m benchmarks.run --quick" in text
+    for section in ("## Machine", "## Speed against accuracy", "## Stability", "## Scaling",
+                    "## Real data: Lambertian against Oren–Nayar", "Skipped: real data not found"):
+        assert section in text
+    # The tables hold the JSON's numbers.
+    rough = next(s for s in sa["scenes"] if s["sigma"] == 0.6)
+    lam = next(r for r in rough["records"] if r["method"] == "lambertian")
+    assert f"| lambertian | {report.fmt(sa['scenes'][0]['records'][0]['mean_deg'])}" in text
+    assert report.fmt(lam["mean_deg"]) in text
+    assert lam["mean_deg"] > 3.0  # Lambertian least squares is biased on a rough sphere
+    assert any(r["pareto"] for r in rough["records"])
+    # Every run is accounted for: no NaN normals hide behind a valid flag.
+    nan_total, runs = report.silent_nan_count({"speed_accuracy": sa, "stability": st})
+    assert runs > 0 and f"{nan_total} in {runs} runs" in text
+    coplanar = next(s for s in st["sweeps"] if s["name"] == "coplanar")
+    assert coplanar["points"][-1]["loader_refused"] and "The loader refuses the lights at 0" in text
+    lsq = next(c for c in sc["curves"]["estimation"] if c["label"] == "lambertian" and c["x_name"] == "pixels")
+    assert lsq["time_exponent"] is not None and all(p["peak_mib"] > 0 for p in lsq["points"])
+    for png in ("speed_accuracy_synthetic.png", "stability_lights.png", "stability_coplanar.png", "scaling.png"):
+        assert (tmp_path / png).stat().st_size > 10_000 and f"({png})" in text
+
+
+def test_report_renders_json_it_has_no_renderer_for():
+    lines = report.render_generic({"seconds": {"a": 1.23456}, "cases": [{"size": 64, "peak": 0.5}], "ok": True})
+    text = "\n".join(lines)
+    assert "| seconds.a | 1.235 |" in text and "| 64 | 0.500 |" in text and "| ok | True |" in text
