@@ -48,8 +48,14 @@ from photostereo.errors import PhotostereoError
 from photostereo.estimate._result import PixelFit
 from photostereo.reflectance import ROUGHNESS_BOUNDS, ROUGHNESS_UNITS, radiance, radiance_and_jacobian
 
-ROUGH_CANDIDATES = ("oren-nayar", "fujii", "oren-nayar-full", "eon")
-"""Rough models compared by default; the first is the reference the others must beat."""
+ROUGH_CANDIDATES = ("oren-nayar", "fujii")
+"""Rough models compared by default; the first is the reference the others must beat.
+
+Only the models linear in albedo: the full model's interreflection term and
+EON's multiple-scattering lobe depend on the absolute albedo, which images with
+lights of unknown absolute intensity do not determine (on DiLiGenT bear and pot1
+they won on fit and lost on normals). They stay available by name (``--model``).
+"""
 
 DEFAULT_MARGIN = 10.0
 """BIC lead a richer candidate needs over a simpler one (Kass-Raftery: > 10 is very strong)."""
