@@ -320,3 +320,26 @@ def test_lambertian_least_squares_is_biased_on_rough_renders():
     for sigma, low in ((0.2, 1.5), (0.4, 4.0), (0.6, 5.5)):
         intensities = radiance("oren-nayar", normals, LIGHTS, 0.7, sigma)
         assert angular_error_deg(fit_lambertian(intensities, LIGHTS).normals, normals).mean() > low
+
+
+def test_fixed_roughness_is_used_as_given_and_matches_the_fitted_fit():
+    from photostereo import synthetic as sy
+    from photostereo.estimate import estimate_normals
+
+    stack = sy.render(sy.sphere((40, 40)), sy.grid_lights(8, 6), model="oren-nayar", roughness=0.45,
+                      albedo=0.6, noise=0.0005, seed=2).to_stack()
+    est = estimate_normals(stack, "lambertian-robust")
+    obs = stack.grey()[:, stack.mask]
+    usable = stack.valid_observations()[:, stack.mask]
+    init = np.nan_to_num(est.normals[stack.mask], nan=0.0)
+    fitted = fit_oren_nayar(obs, stack.light_directions, usable, init, model="oren-nayar")
+    fixed = fit_oren_nayar(obs, stack.light_directions, usable, init, model="oren-nayar",
+                           roughness_init=fitted.info["roughness"], roughness_fixed=True)
+    assert fixed.info["roughness"] == fitted.info["roughness"]
+    assert fixed.info["roughness_iterations"] == 0
+    assert np.nanmax(np.abs(fixed.normals - fitted.normals)) < 1e-4  # the sample started elsewhere
+    other = fit_oren_nayar(obs, stack.light_directions, usable, init, model="oren-nayar",
+                           roughness_init=0.1, roughness_fixed=True)
+    assert np.all(other.roughness[other.valid] == 0.1)
+    with pytest.raises(PhotostereoError, match="roughness_fixed"):
+        fit_oren_nayar(obs, stack.light_directions, usable, init, roughness_fixed=True)

@@ -371,6 +371,7 @@ def fit_oren_nayar(
     roughness_mode: str = "scene",
     regions=None,
     roughness_init=None,
+    roughness_fixed: bool = False,
     roughness_prior: float = 1e-4,
     sample_pixels: int | None = 4096,
     max_iter: int = 50,
@@ -403,6 +404,10 @@ def fit_oren_nayar(
         Non-negative region labels, for ``roughness_mode="region"``.
     roughness_init : float, optional
         Start of the roughness (sigma radians or r); 0.3 when absent.
+    roughness_fixed : bool
+        Take ``roughness_init`` as the shared roughness instead of fitting it
+        (scene mode: every pixel's roughness; pixel mode: the prior's centre).
+        Lets tiles and bands share one roughness fitted once.
     roughness_prior : float
         Weight of the per-pixel prior (``roughness_mode="pixel"``) pulling the
         roughness to the scene value, relative to the sum of the pixel's squared
@@ -458,6 +463,8 @@ def fit_oren_nayar(
         raise PhotostereoError(f"roughness_init: {rough0} is outside {bounds} for {model}")
     if not has_rough:
         rough0 = 0.0
+    if roughness_fixed and (roughness_init is None or roughness_mode == "region"):
+        raise PhotostereoError("roughness_fixed: needs roughness_init, in scene or pixel mode")
     if roughness_mode == "region":
         if regions is None:
             raise PhotostereoError("regions: roughness_mode='region' needs (P,) region labels")
@@ -492,7 +499,7 @@ def fit_oren_nayar(
     label_rough = np.full(num_labels, rough0)
     label_converged = np.ones(num_labels, dtype=bool)
     energy = np.einsum("pk,pk->p", obs, obs)
-    if has_rough and idx.size:
+    if has_rough and idx.size and not roughness_fixed:
         fit_labels = labels if roughness_mode == "region" else np.zeros_like(labels)
         fit_count = num_labels if roughness_mode == "region" else 1
         sample = _subsample(fit_labels, fit_count, sample_pixels)
