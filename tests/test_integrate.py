@@ -8,10 +8,20 @@ import pytest
 from photostereo.conventions import gradients_to_normals, pixel_to_camera_xy
 from photostereo.errors import PhotostereoError
 from photostereo.integrate import (
+    METHODS,
     IntegrationResult,
+    backproject,
+    check_camera_matrix,
+    frankot_chellappa,
     integrate,
+    integrate_bilateral,
+    integrate_dct,
+    integrate_fc,
     integrate_gradients_lsq,
     integrate_lsq,
+    integrate_perspective,
+    log_depth_gradients,
+    poisson_dct,
 )
 
 # ----------------------------------------------------------------------------- helpers
@@ -97,7 +107,7 @@ def irregular_mask(h, w, seed=0):
 # ------------------------------------------------------------------------------ signs
 
 
-@pytest.mark.parametrize("method", ["lsq"])
+@pytest.mark.parametrize("method", METHODS)
 class TestSigns:
     def test_plane_with_positive_p_rises_to_the_right(self, method):
         n = np.broadcast_to(gradients_to_normals(np.array(0.3), np.array(0.0)), (20, 30, 3))
@@ -263,3 +273,338 @@ class TestBadInput:
         with pytest.raises(PhotostereoError, match="rtol"):
             integrate_gradients_lsq(np.zeros((3, 3)), np.zeros((3, 3)), np.ones((3, 3), bool),
                                     rtol=0.0)
+
+
+# --------------------------------------------------------------- analytic accuracy
+
+SURFACE_SHAPE = (64, 80)
+
+
+def _centred_grid():
+    h, w = SURFACE_SHAPE
+    x, y = grid_xy(h, w)
+    return x, y, x - (w - 1) / 2, y - (h - 1) / 2
+
+
+def sphere_cap(rectangle):
+    """Cap of a sphere (R 30 px) over a disc of radius 21 px; on a rectangle, set in a plane."""
+    _, _, X, Y = _centred_grid()
+    radius, rim = 30.0, 21.0
+    r2 = X**2 + Y**2
+    inside = r2 < rim**2
+    dome = np.sqrt(np.maximum(radius**2 - r2, 1e-9))
+    z = np.where(inside, dome - np.sqrt(radius**2 - rim**2), 0.0)
+    p = np.where(inside, -X / dome, 0.0)
+    q = np.where(inside, -Y / dome, 0.0)
+    return z, p, q, np.ones(SURFACE_SHAPE, bool) if rectangle else inside
+
+
+def gaussian_bumps(rectangle):
+    """Three Gaussian bumps and dips; on an ellipse, or the whole (nearly periodic) box."""
+    _, _, X, Y = _centred_grid()
+    z, p, q = (np.zeros(SURFACE_SHAPE) for _ in range(3))
+    for bx, by, s, amplitude in [(-12, 5, 7, 8.0), (15, -8, 9, -6.0), (5, 14, 5, 4.0)]:
+        g = amplitude * np.exp(-((X - bx) ** 2 + (Y - by) ** 2) / (2 * s * s))
+        z, p, q = z + g, p - g * (X - bx) / s**2, q - g * (Y - by) / s**2
+    mask = np.ones(SURFACE_SHAPE, bool) if rectangle else (X / 38) ** 2 + (Y / 30) ** 2 < 1
+    return z, p, q, mask
+
+
+def tilted_plane(rectangle):
+    x, y, X, Y = _centred_grid()
+    mask = np.ones(SURFACE_SHAPE, bool) if rectangle else X**2 + Y**2 < 28**2
+    return 0.4 * x - 0.25 * y, np.full(SURFACE_SHAPE, 0.4), np.full(SURFACE_SHAPE, -0.25), mask
+
+
+def vase(rectangle):
+    """A surface of revolution about the y axis, radius 18 + 5 sin(y / 9) px.
+
+    The mask stops at 90% of the radius (the slope there is about 2); on a rectangle
+    it is a box inside the narrowest part.
+    """
+    _, _, X, Y = _centred_grid()
+    radius = 18 + 5 * np.sin(Y / 9.0)
+    slope = 5 / 9.0 * np.cos(Y / 9.0)
+    inside = np.abs(X) < 0.9 * radius
+    body = np.sqrt(np.maximum(radius**2 - X**2, 1e-9))
+    z = np.where(inside, body, 0.0)
+    p = np.where(inside, -X / body, 0.0)
+    q = np.where(inside, radius * slope / body, 0.0)
+    mask = (np.abs(X) < 11) & (np.abs(Y) < 28) if rectangle else inside
+    return z, p, q, mask
+
+
+SURFACES = {"sphere cap": sphere_cap, "gaussian bumps": gaussian_bumps,
+            "tilted plane": tilted_plane, "vase": vase}
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("surface", SURFACES)
+def test_analytic_surface_within_half_a_percent_of_its_range(surface, method):
+    # FC and DCT work on rectangles; lsq and bilateral on the surface's own mask.
+    z, p, q, mask = SURFACES[surface](rectangle=method in ("dct", "fc"))
+    height, result = integrate(gradients_to_normals(p, q), mask, method=method)
+    assert result.method == method
+    assert rmse_best_offset(height, z, mask) <= 0.005 * np.ptp(z[mask])
+
+
+# ------------------------------------------------------------------ DCT and FC
+
+
+class TestRectangles:
+    def test_dct_equals_masked_least_squares_on_a_full_rectangle(self):
+        rng = np.random.default_rng(5)
+        p, q = rng.normal(size=(2, 30, 41))
+        expected, _ = integrate_gradients_lsq(p, q, np.ones((30, 41), bool), rtol=1e-12)
+        np.testing.assert_allclose(poisson_dct(p, q), expected, atol=1e-5)
+
+    def test_dct_agrees_with_the_dense_reference(self):
+        rng = np.random.default_rng(6)
+        p, q = rng.normal(size=(2, 9, 13))
+        expected = reference_lsq(p, q, np.ones((9, 13), bool))
+        np.testing.assert_allclose(poisson_dct(p, q), expected - expected.mean(), atol=1e-9)
+
+    def test_fc_is_exact_on_a_periodic_surface_plus_a_plane(self):
+        h, w = 32, 48
+        x, y = grid_xy(h, w)
+        ax, ay = 2 * np.pi * 3 / w, 2 * np.pi * 2 / h
+        z = np.sin(ax * x) * np.cos(ay * y) + 0.1 * x - 0.2 * y
+        p = ax * np.cos(ax * x) * np.cos(ay * y) + 0.1
+        q = -ay * np.sin(ax * x) * np.sin(ay * y) - 0.2
+        np.testing.assert_allclose(frankot_chellappa(p, q), z - z.mean(), atol=1e-10)
+
+    @pytest.mark.parametrize("shape", [(8, 10), (7, 9)])
+    def test_fc_agrees_with_explicit_fourier_sums(self, shape):
+        # Reference: the same least-squares projection written with explicit DFT matrices.
+        rng = np.random.default_rng(7)
+        p, q = rng.normal(size=(2, *shape))
+        h, w = shape
+        fh = np.exp(-2j * np.pi * np.outer(np.arange(h), np.arange(h)) / h)
+        fw = np.exp(-2j * np.pi * np.outer(np.arange(w), np.arange(w)) / w)
+        P, R = fh @ p @ fw.T, fh @ (-q) @ fw.T
+        z_spectrum = np.zeros((h, w), complex)
+        for kr in range(h):
+            for kc in range(w):
+                if (kr, kc) == (0, 0) or 2 * kr == h or 2 * kc == w:
+                    continue  # the mean and the Nyquist modes carry no slope
+                wr = 2 * np.pi * (kr if kr < h / 2 else kr - h) / h
+                wc = 2 * np.pi * (kc if kc < w / 2 else kc - w) / w
+                z_spectrum[kr, kc] = -1j * (wc * P[kr, kc] + wr * R[kr, kc]) / (wc**2 + wr**2)
+        periodic = (np.conj(fh) @ z_spectrum @ np.conj(fw).T).real / (h * w)
+        rows, cols = np.mgrid[0:h, 0:w]
+        plane = p.mean() * cols - q.mean() * rows
+        np.testing.assert_allclose(frankot_chellappa(p, q), periodic + plane - plane.mean(), atol=1e-10)
+
+    @pytest.mark.parametrize("function", [integrate_dct, integrate_fc])
+    def test_masked_input_uses_the_bounding_box(self, function):
+        mask = np.zeros((20, 30), bool)
+        mask[4:15, 6:25] = True
+        n = np.broadcast_to(gradients_to_normals(np.array(0.3), np.array(0.1)), (20, 30, 3)).copy()
+        n[~mask] = np.nan  # outside the mask nothing is read
+        height, result = function(n, mask)
+        assert np.all(np.isnan(height[~mask]))
+        np.testing.assert_allclose(np.diff(height[4:15, 6:25], axis=1), 0.3, atol=1e-6)
+        assert result.residual < 1e-6 and result.iterations == 0
+
+
+# ------------------------------------------------------------------------ bilateral
+
+
+def step_scene():
+    """Three planes side by side, each edge a jump whose size varies along it.
+
+    Returns the height, the normals, the mask and the (H, W) int segment of each pixel.
+    """
+    h, w = 48, 72
+    x, y = grid_xy(h, w)
+    segment = np.digitize(x, [24, 48])
+    planes = [(0.3, 0.1, 0.0), (-0.3, 1.1, 30.0), (0.2, -0.4, -10.0)]
+    z, p, q = (np.zeros((h, w)) for _ in range(3))
+    for k, (pk, qk, offset) in enumerate(planes):
+        part = segment == k
+        z[part] = (pk * x + qk * y + offset)[part]
+        p[part], q[part] = pk, qk
+    return z, gradients_to_normals(p, q), np.ones((h, w), bool), segment, planes
+
+
+def per_segment_rmse(height, z, segment):
+    out = []
+    for k in np.unique(segment):
+        d = (height - z)[segment == k]
+        out.append(float(np.sqrt(np.mean((d - d.mean()) ** 2))))
+    return np.array(out)
+
+
+def reference_bilateral(p, q, mask, k, steps):
+    """Slow, obviously correct IRLS of the one-sided equations: dense weighted lstsq."""
+    h, w = mask.shape
+    index = -np.ones((h, w), int)
+    index[mask] = np.arange(mask.sum())
+    n = int(mask.sum())
+    # (pixel, neighbour, target, side) for the right, left, up and down equations.
+    sides = {"x+": (0, 1), "x-": (0, -1), "y+": (-1, 0), "y-": (1, 0)}
+    equations = []
+    for r, c in zip(*np.nonzero(mask)):
+        for side, (dr, dc) in sides.items():
+            rr, cc = r + dr, c + dc
+            if 0 <= rr < h and 0 <= cc < w and mask[rr, cc]:
+                # "+" sides: z[nb] - z[i] = g; "-" sides: z[i] - z[nb] = g.
+                sign = 1.0 if side.endswith("+") else -1.0
+                target = p[r, c] if side.startswith("x") else q[r, c]
+                equations.append((index[r, c], index[rr, cc], sign, target, side))
+
+    def residuals(z):
+        res = {s: np.zeros(n) for s in sides}
+        for i, j, sign, target, side in equations:
+            res[side][i] = sign * (z[j] - z[i]) - target
+        return res
+
+    w_plus = {"x": np.full(n, 0.5), "y": np.full(n, 0.5)}
+    z = np.zeros(n)
+    for _ in range(steps + 1):
+        rows, rhs = [], []
+        for i, j, sign, target, side in equations:
+            weight = w_plus[side[0]][i] if side.endswith("+") else 1 - w_plus[side[0]][i]
+            row = np.zeros(n)
+            row[j], row[i] = sign, -sign
+            rows.append(np.sqrt(weight) * row)
+            rhs.append(np.sqrt(weight) * target)
+        z = np.linalg.lstsq(np.array(rows), np.array(rhs), rcond=None)[0]
+        res = residuals(z)
+        w_plus = {"x": 1 / (1 + np.exp(-k * (res["x-"] ** 2 - res["x+"] ** 2))),
+                  "y": 1 / (1 + np.exp(-k * (res["y-"] ** 2 - res["y+"] ** 2)))}
+    out = np.full((h, w), np.nan)
+    out[mask] = z - z.mean()
+    return out, w_plus
+
+
+class TestBilateral:
+    def test_agrees_with_the_dense_reference(self):
+        rng = np.random.default_rng(8)
+        mask = irregular_mask(11, 13)
+        mask[:, -3:] = False  # one component keeps the comparison offset-free
+        x, y = grid_xy(11, 13)
+        p = 0.3 * np.sin(x / 3) + 0.05 * rng.normal(size=x.shape)
+        q = 0.2 * np.cos(y / 4) + 0.05 * rng.normal(size=x.shape)
+        expected, w_plus = reference_bilateral(p, q, mask, k=2.0, steps=3)
+        height, result = integrate_bilateral(gradients_to_normals(p, q), mask, k=2.0, max_iter=3,
+                                             tol=1e-30, cg_rtol=1e-12, cg_maxiter=None)
+        assert result.iterations == 3
+        np.testing.assert_allclose(height[mask], expected[mask], atol=1e-5)
+        np.testing.assert_allclose(result.weights["x+"][mask], w_plus["x"], atol=1e-5)
+        np.testing.assert_allclose(result.weights["y+"][mask], w_plus["y"], atol=1e-5)
+
+    def test_steps_beat_least_squares_three_times_on_every_segment(self):
+        z, n, mask, segment, _ = step_scene()
+        lsq_height, _ = integrate_lsq(n, mask)
+        height, result = integrate_bilateral(n, mask)
+        lsq_error = per_segment_rmse(lsq_height, z, segment)
+        error = per_segment_rmse(height, z, segment)
+        assert np.all(error <= lsq_error / 3), (error, lsq_error)
+        assert result.converged
+
+    def test_the_varying_part_of_each_jump_is_reproduced(self):
+        z, n, mask, segment, planes = step_scene()
+        height, _ = integrate_bilateral(n, mask)
+        x, y = grid_xy(*mask.shape)
+        for edge, (left, right) in zip((24, 48), zip(planes, planes[1:])):
+            jump = height[:, edge] - height[:, edge - 1]
+            slope = np.polyfit(y[:, edge], jump, 1)[0]
+            true_slope = right[1] - left[1]
+            assert slope == pytest.approx(true_slope, rel=0.05)
+
+    def test_weight_maps_mark_the_edges(self):
+        z, n, mask, segment, _ = step_scene()
+        _, result = integrate_bilateral(n, mask)
+        w = result.weights
+        assert set(w) == {"x+", "x-", "y+", "y-"}
+        np.testing.assert_allclose(w["x+"] + w["x-"], 1.0, atol=1e-6)
+        # Left of each edge the right-hand equation is dropped, right of it the left one.
+        for edge in (24, 48):
+            assert np.median(w["x+"][:, edge - 1]) < 0.05
+            assert np.median(w["x-"][:, edge]) < 0.05
+        assert np.median(w["x+"][:, 10]) == pytest.approx(0.5, abs=0.05)
+
+    def test_warm_start_from_its_own_result_stops_at_once(self):
+        z, n, mask, segment, _ = step_scene()
+        height, first = integrate_bilateral(n, mask)
+        again, second = integrate_bilateral(n, mask, x0=height)
+        assert second.iterations < first.iterations / 3
+        # Only the unobservable constant parts of the jumps may move.
+        assert np.all(per_segment_rmse(again, height, segment) < 0.01)
+
+    @pytest.mark.parametrize("option", [{"k": 0.0}, {"tol": -1.0}, {"max_iter": 0},
+                                        {"cg_maxiter": 0}, {"cg_rtol": np.nan}])
+    def test_bad_options(self, option):
+        n = np.dstack([np.zeros((4, 4, 2)), np.ones((4, 4))])
+        with pytest.raises(PhotostereoError, match=next(iter(option))):
+            integrate_bilateral(n, np.ones((4, 4), bool), **option)
+
+
+# ---------------------------------------------------------------------- perspective
+
+
+def sphere_in_front_of_a_camera(h=96, w=128, f=160.0, distance=10.0, radius=2.0):
+    """Depth, normals and points of a sphere on the optical axis, seen by a pinhole camera."""
+    K = np.array([[f, 0.0, (w - 1) / 2], [0.0, f, (h - 1) / 2], [0.0, 0.0, 1.0]])
+    cols, rows = np.meshgrid(np.arange(w), np.arange(h))
+    rays = np.stack([cols, rows, np.ones((h, w))], axis=-1) @ np.linalg.inv(K).T
+    centre = np.array([0.0, 0.0, distance])
+    a, b = np.sum(rays**2, axis=-1), -2 * rays @ centre
+    disc = b * b - 4 * a * (centre @ centre - radius**2)
+    t = (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a)
+    points_cv = rays * t[..., None]
+    normals = (points_cv - centre) / radius * np.array([1.0, -1.0, -1.0])
+    mask = (disc > 0) & (normals[..., 2] > 0.5)
+    return K, points_cv[..., 2], normals, mask, points_cv * np.array([1.0, -1.0, -1.0])
+
+
+class TestPerspective:
+    def test_sphere_depth(self):
+        K, depth_true, normals, mask, _ = sphere_in_front_of_a_camera()
+        depth, result = integrate_perspective(normals, mask, K, mean_depth=depth_true[mask].mean())
+        assert result.method == "perspective"
+        error = (depth - depth_true)[mask]
+        assert np.sqrt(np.mean(error**2)) <= 0.005 * np.ptp(depth_true[mask])
+        assert np.all(np.isnan(depth[~mask]))
+
+    def test_log_depth_gradients_match_finite_differences(self):
+        K, depth_true, normals, mask, _ = sphere_in_front_of_a_camera()
+        g_col, g_row = log_depth_gradients(normals, K)
+        log_depth = np.log(np.where(mask, depth_true, np.nan))
+        fd_col = (log_depth[:, 2:] - log_depth[:, :-2]) / 2
+        fd_row = (log_depth[2:] - log_depth[:-2]) / 2
+        # Central differences are second order: compare where the curvature is mild.
+        inner = (mask & (normals[..., 2] > 0.8))[1:-1, 1:-1]
+        assert np.abs(g_col).max() > 0.01
+        np.testing.assert_allclose(fd_col[1:-1][inner], g_col[1:-1, 1:-1][inner], atol=5e-5)
+        np.testing.assert_allclose(fd_row[:, 1:-1][inner], g_row[1:-1, 1:-1][inner], atol=5e-5)
+
+    def test_fronto_parallel_normals_give_constant_depth_fx_by_default(self):
+        K = np.array([[300.0, 0, 20], [0, 300.0, 15], [0, 0, 1]])
+        n = np.dstack([np.zeros((30, 40, 2)), np.ones((30, 40))])
+        depth, _ = integrate_perspective(n, np.ones((30, 40), bool), K)
+        np.testing.assert_allclose(depth, 300.0, rtol=1e-5)
+
+    def test_backprojection_of_the_sphere(self):
+        K, depth_true, _, mask, points_true = sphere_in_front_of_a_camera()
+        points = backproject(depth_true, K)
+        np.testing.assert_allclose(points[mask], points_true[mask], rtol=1e-5, atol=1e-5)
+        # Camera frame: right of the centre x > 0, above it (smaller row) y > 0, z = -depth.
+        centre_row, centre_col = 48, 64
+        assert points[centre_row, centre_col + 5, 0] > 0
+        assert points[centre_row - 5, centre_col, 1] > 0
+        np.testing.assert_allclose(points[..., 2][mask], -depth_true[mask], rtol=1e-6)
+
+    @pytest.mark.parametrize(
+        "K, message",
+        [
+            (np.eye(2), "K"),
+            (np.array([[100.0, 0, 10], [0, 100, 10], [0, 0, 2]]), "K: expected"),
+            (np.array([[-100.0, 0, 10], [0, 100, 10], [0, 0, 1]]), "K: focal"),
+            (np.array([[100.0, 0, 306], [0, 100, 256], [0, 0, 1]]), "principal point"),
+        ],
+    )
+    def test_bad_camera_matrix(self, K, message):
+        with pytest.raises(PhotostereoError, match=message):
+            check_camera_matrix(K, (20, 30))
