@@ -608,3 +608,82 @@ class TestPerspective:
     def test_bad_camera_matrix(self, K, message):
         with pytest.raises(PhotostereoError, match=message):
             check_camera_matrix(K, (20, 30))
+
+
+# ------------------------------------------------------------------------------ CLI
+
+
+def cap_normals_files(folder):
+    """normals.npy (NaN outside) and mask.png of a sphere cap; returns their paths and the height."""
+    import cv2
+
+    z, p, q, mask = sphere_cap(rectangle=False)
+    normals = gradients_to_normals(p, q).astype(np.float32)
+    normals[~mask] = np.nan
+    np.save(folder / "normals.npy", normals)
+    cv2.imwrite(str(folder / "mask.png"), (mask * 255).astype(np.uint8))
+    return folder / "normals.npy", folder / "mask.png", z, mask
+
+
+class TestCli:
+    def run(self, *argv):
+        from photostereo.cli.main import main
+
+        return main([str(a) for a in argv])
+
+    @pytest.mark.parametrize("method", METHODS)
+    def test_writes_height_mesh_and_report(self, tmp_path, method):
+        import json
+
+        from photostereo.mesh import load_mesh
+
+        normals, mask_path, z, mask = cap_normals_files(tmp_path)
+        out = tmp_path / "out"
+        assert self.run("integrate", normals, "--mask", mask_path, "--method", method, "-o", out, "--quiet") == 0
+        height = np.load(out / "height.npy")
+        assert height.dtype == np.float32 and np.all(np.isnan(height[~mask]))
+        assert rmse_best_offset(height, z, mask) <= 0.005 * np.ptp(z[mask])
+        mesh = load_mesh(out / "mesh.ply")
+        assert len(mesh.vertices) == mask.sum()
+        report = json.loads((out / "report.json").read_text())
+        assert report["method"] == method and report["pixels"] == int(mask.sum())
+        assert (out / "weights.npy").exists() == (method == "bilateral")
+
+    def test_mask_defaults_to_the_finite_normals(self, tmp_path):
+        normals, _, z, mask = cap_normals_files(tmp_path)
+        assert self.run("integrate", normals, "-o", tmp_path / "out", "--quiet") == 0
+        height = np.load(tmp_path / "out" / "height.npy")
+        np.testing.assert_array_equal(np.isfinite(height), mask)
+
+    def test_perspective_camera(self, tmp_path):
+        K, depth_true, normals, mask, _ = sphere_in_front_of_a_camera()
+        normals = np.where(mask[..., None], normals, np.nan)
+        np.save(tmp_path / "normals.npy", normals)
+        np.save(tmp_path / "mask.npy", mask)
+        np.savetxt(tmp_path / "K.txt", K)
+        out = tmp_path / "out"
+        assert self.run("integrate", tmp_path / "normals.npy", "--mask", tmp_path / "mask.npy",
+                        "--K", tmp_path / "K.txt", "--mean-depth", depth_true[mask].mean(),
+                        "-o", out, "--quiet") == 0
+        depth = np.load(out / "depth.npy")
+        assert np.sqrt(np.nanmean((depth - depth_true)[mask] ** 2)) <= 0.005 * np.ptp(depth_true[mask])
+        np.testing.assert_allclose(np.load(out / "height.npy")[mask], -depth[mask], rtol=1e-6)
+
+    @pytest.mark.parametrize("case", ["missing normals", "bad K", "K with fc", "mask size", "not empty"])
+    def test_bad_input_exits_2_naming_the_problem(self, tmp_path, capsys, case):
+        normals, mask_path, _, _ = cap_normals_files(tmp_path)
+        np.savetxt(tmp_path / "K.txt", [[100.0, 0, 500], [0, 100, 30], [0, 0, 1]])
+        np.save(tmp_path / "small.npy", np.ones((3, 3), bool))
+        (tmp_path / "full").mkdir()
+        (tmp_path / "full" / "x").write_text("x")
+        argv, expected = {
+            "missing normals": ((tmp_path / "none.npy",), "none.npy"),
+            "bad K": ((normals, "--K", tmp_path / "K.txt"), "K.txt: principal point"),
+            "K with fc": ((normals, "--K", tmp_path / "K.txt", "--method", "fc"), "--method fc"),
+            "mask size": ((normals, "--mask", tmp_path / "small.npy"), "small.npy"),
+            "not empty": ((normals,), "not empty"),
+        }[case]
+        out = tmp_path / "full" if case == "not empty" else tmp_path / "out"
+        assert self.run("integrate", *argv, "-o", out, "--quiet") == 2
+        assert expected in capsys.readouterr().err
+        assert not (tmp_path / "out").exists()

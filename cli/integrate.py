@@ -1,0 +1,172 @@
+"""``photostereo integrate NORMALS -o OUTDIR``: a height map and a mesh from a normal map."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from photostereo.errors import PhotostereoError
+
+OUTPUT_FILES = {
+    "height.npy": "(H, W) float32 height in pixel units along +z (camera frame z with --K), NaN outside",
+    "depth.npy": "with --K only: (H, W) float32 depth along the optical axis, NaN outside",
+    "weights.npy": "bilateral only: (4, H, W) float32 weights of the right, left, up and down equations",
+    "mesh.ply": "the surface over the mask (mesh.<format> with --mesh-format)",
+    "report.json": "method, options, iterations, residual, timings, pixel count",
+}
+
+
+def register(subparsers) -> None:
+    from photostereo.integrate import METHODS
+
+    p = subparsers.add_parser(
+        "integrate", help="height map and mesh from a normal map",
+        description="Integrate a normal map (camera frame: x right, y up, z toward the camera) into a "
+                    "height map, or a depth map under a pinhole camera with --K, and mesh it.",
+    )
+    p.add_argument("normals", metavar="NORMALS",
+                   help="(H, W, 3) normals: a .npy file (e.g. normals.npy of `reconstruct`) or a .mat file")
+    p.add_argument("--mask", metavar="FILE",
+                   help="mask image (white = object) or (H, W) bool .npy (default: where the normals are finite "
+                        "and non-zero)")
+    p.add_argument("--method", default="lsq", choices=METHODS,
+                   help="lsq: masked least squares, free boundary; dct / fc: Poisson by DCT / Frankot-Chellappa "
+                        "on the mask's bounding box (milliseconds); bilateral: keeps depth discontinuities "
+                        "(default: %(default)s)")
+    p.add_argument("--K", metavar="FILE",
+                   help="3x3 camera matrix (OpenCV layout, text or .npy) for a perspective camera: depth by "
+                        "least squares on log-depth, mesh vertices back-projected")
+    p.add_argument("--mean-depth", type=float, metavar="D",
+                   help="with --K: the mean depth over the mask, which the normals cannot tell (default: fx)")
+    p.add_argument("--k", type=float, default=2.0, metavar="K",
+                   help="bilateral: sigmoid sharpness in 1/pixel^2; larger finds smaller jumps (default: %(default)s)")
+    p.add_argument("--key", default="Normal_gt", help="variable name in a .mat file (default: %(default)s)")
+    p.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="output folder (created)")
+    p.add_argument("--mesh-format", default="ply", choices=("ply", "obj", "stl", "glb"), help="mesh file type")
+    p.add_argument("--force", action="store_true", help="replace a non-empty OUTDIR")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    p.set_defaults(func=run)
+
+
+def read_normals_file(path, key: str = "Normal_gt") -> np.ndarray:
+    """(H, W, 3) float64 normals from a .npy or .mat file; raises PhotostereoError naming it."""
+    path = Path(path)
+    if not path.is_file():
+        raise PhotostereoError(f"{path}: normals file not found")
+    if path.suffix.lower() == ".mat":
+        from photostereo.io import read_normals_mat
+
+        normals = read_normals_mat(path, key)
+    else:
+        try:
+            normals = np.load(path, allow_pickle=False)
+        except (ValueError, OSError) as exc:
+            raise PhotostereoError(f"{path}: not a NumPy .npy file ({exc})") from None
+    if normals.ndim != 3 or normals.shape[2] != 3 or normals.dtype.kind not in "fiu":
+        raise PhotostereoError(f"{path}: expected (H, W, 3) numeric normals, got {normals.dtype} {normals.shape}")
+    return normals.astype(np.float64)
+
+
+def read_mask_file(path, shape: tuple[int, int]) -> np.ndarray:
+    """(H, W) bool mask from an image (white = object) or a .npy file of that shape."""
+    path = Path(path)
+    if path.suffix.lower() != ".npy":
+        from photostereo.io import read_mask
+
+        return read_mask(path, shape)
+    if not path.is_file():
+        raise PhotostereoError(f"{path}: mask file not found")
+    try:
+        mask = np.load(path, allow_pickle=False)
+    except (ValueError, OSError) as exc:
+        raise PhotostereoError(f"{path}: not a NumPy .npy file ({exc})") from None
+    if mask.shape != tuple(shape):
+        raise PhotostereoError(f"{path}: mask shape {mask.shape} differs from the normals' {tuple(shape)}")
+    if not mask.any():
+        raise PhotostereoError(f"{path}: mask is empty")
+    return mask.astype(bool)
+
+
+def read_camera_matrix(path) -> np.ndarray:
+    """(3, 3) float64 from a text file (3 rows of 3 numbers) or a .npy file."""
+    path = Path(path)
+    if not path.is_file():
+        raise PhotostereoError(f"{path}: camera matrix file not found")
+    try:
+        K = np.load(path, allow_pickle=False) if path.suffix.lower() == ".npy" else np.loadtxt(path, ndmin=2)
+    except (ValueError, OSError) as exc:
+        raise PhotostereoError(f"{path}: cannot read a 3x3 camera matrix ({exc})") from None
+    if K.shape != (3, 3):
+        raise PhotostereoError(f"{path}: expected a 3x3 camera matrix, got shape {K.shape}")
+    return K.astype(np.float64)
+
+
+def _checked_camera_matrix(path, shape) -> np.ndarray:
+    from photostereo.integrate import check_camera_matrix
+
+    try:
+        return check_camera_matrix(read_camera_matrix(path), shape)
+    except PhotostereoError as exc:
+        raise PhotostereoError(f"{path}: {str(exc).removeprefix('K: ')}") from None
+
+
+def run(args) -> int:
+    from photostereo.cli.progress import Progress
+    from photostereo.integrate import backproject, integrate, integrate_perspective
+    from photostereo.io import atomic_directory, write_json, write_npy
+    from photostereo.mesh import export_mesh, height_to_mesh
+
+    progress = Progress(quiet=args.quiet)
+    start = time.perf_counter()
+    out = Path(args.output)
+    if args.K is not None and args.method != "lsq":
+        raise PhotostereoError(f"--method {args.method}: a perspective camera (--K) is integrated with lsq only")
+    with atomic_directory(out, force=args.force) as tmp:
+        with progress.stage("load", f"loading {args.normals}"):
+            normals = read_normals_file(args.normals, args.key)
+            if args.mask is not None:
+                mask = read_mask_file(args.mask, normals.shape[:2])
+            else:
+                mask = np.all(np.isfinite(normals), axis=2) & (np.linalg.norm(np.nan_to_num(normals), axis=2) > 0)
+                if not mask.any():
+                    raise PhotostereoError(f"{args.normals}: no finite non-zero normal to integrate")
+            K = None if args.K is None else _checked_camera_matrix(args.K, mask.shape)
+        with progress.stage("integrate", f"integrating {int(mask.sum())} pixels ({args.method})"):
+            if K is None:
+                options = {"k": args.k} if args.method == "bilateral" else {}
+                height, result = integrate(normals, mask, method=args.method, **options)
+                points = None
+            else:
+                options = {"mean_depth": args.mean_depth}
+                depth, result = integrate_perspective(normals, mask, K, **options)
+                points = backproject(depth, K)
+                height = points[..., 2]
+        with progress.stage("mesh", "meshing"):
+            mesh = height_to_mesh(height, mask, points=points)
+        with progress.stage("write", f"writing {out}"):
+            write_npy(tmp / "height.npy", height.astype(np.float32))
+            if K is not None:
+                write_npy(tmp / "depth.npy", depth)
+            if result.weights is not None:
+                write_npy(tmp / "weights.npy", np.stack([result.weights[s] for s in ("x+", "x-", "y+", "y-")]))
+            export_mesh(mesh, tmp / f"mesh.{args.mesh_format}")
+            write_json(tmp / "report.json", {
+                "normals": str(args.normals),
+                "mask": None if args.mask is None else str(args.mask),
+                "method": result.method,
+                "options": {key: value for key, value in options.items() if value is not None},
+                "K": None if K is None else K.tolist(),
+                "pixels": int(mask.sum()),
+                "iterations": result.iterations,
+                "converged": result.converged,
+                "residual": result.residual,
+                "tolerance": result.tolerance,
+                "seconds": {**progress.timings, "total": time.perf_counter() - start},
+                "files": {path.name: OUTPUT_FILES.get(path.name, OUTPUT_FILES["mesh.ply"])
+                          for path in sorted(tmp.iterdir())},
+            })
+    progress.say(f"{result.method}: {result.iterations} iterations, residual {result.residual:.3g}, "
+                 f"{result.seconds:.2f} s")
+    return 0
