@@ -178,6 +178,22 @@ def machine() -> dict:
             "platform": platform.platform()}
 
 
+def markdown(result: dict) -> str:
+    """A BENCHMARKS.md table of the cases: size, path, bands, peak RSS overall and per stage, seconds."""
+    lines = ["| image | lights | raw stack | path (rows/band) | integrator | peak RSS | estimation | integration "
+             "| mesh | total s |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for c in result["cases"]:
+        if "error" in c:
+            lines.append(f"| {c['width']}x{c['height']} | {c['lights']} | | failed | | | | | | |")
+            continue
+        stages = c["stage_peak_rss_gib"]
+        path = f"bands ({c['rows_per_band']})" if c["banded"] else "in memory"
+        lines.append(f"| {c['width']}x{c['height']} | {c['lights']} | {c['raw_stack_bytes'] / 2**30:.2f} GiB | {path} "
+                     f"| {c.get('integrator', 'lsq')} | **{c['peak_rss_gib']:.2f} GiB** | {stages.get('normals', 0):.2f} "
+                     f"| {stages.get('integrate', 0):.2f} | {stages.get('mesh', 0):.2f} | {c['stage_seconds'].get('total', 0):.0f} |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--sizes", default=DEFAULT_SIZES, help="WxH list (default: %(default)s)")
@@ -186,7 +202,11 @@ def main(argv=None) -> int:
     parser.add_argument("--integrator", default="lsq")
     parser.add_argument("--tmp", default=tempfile.gettempdir(), help="where the stacks are rendered")
     parser.add_argument("--out", default=str(DEFAULT_OUT), help="JSON file (cases are merged by size)")
+    parser.add_argument("--markdown", action="store_true", help="print the table of --out and exit")
     args = parser.parse_args(argv)
+    if args.markdown:
+        print(markdown(json.loads(Path(args.out).read_text())))
+        return 0
     sizes = [tuple(int(v) for v in s.lower().split("x")) for s in args.sizes.split(",")]
     out = Path(args.out)
     previous = json.loads(out.read_text()) if out.exists() else {}

@@ -86,6 +86,23 @@ def _describe(stack, progress: Progress) -> None:
                  f"{int(stack.mask.sum())} in the mask, {stack.bit_depth}-bit, {stack.num_channels} channel(s)")
 
 
+INTEGRATION_BYTES_PER_PIXEL = {"lsq": 700, "bilateral": 1000, "dct": 240, "fc": 240}
+"""Peak bytes per mask pixel of each integrator (benchmarks/bench_memory.py, 0.75-3 Mpx)."""
+
+
+def warn_integration_memory(mask_pixels: int, integrator: str, budget: int) -> None:
+    """Warn before the work when the integrator alone would need more than the memory budget."""
+    from photostereo.io import PhotostereoWarning
+    from photostereo.tiles import format_bytes
+
+    need = INTEGRATION_BYTES_PER_PIXEL.get(integrator, 0) * mask_pixels
+    if need > budget:
+        lighter = min(INTEGRATION_BYTES_PER_PIXEL, key=INTEGRATION_BYTES_PER_PIXEL.get)
+        warnings.warn(f"--integrator {integrator}: {mask_pixels} pixels need about {format_bytes(need)}, more than "
+                      f"the {format_bytes(budget)} of --memory (--integrator {lighter} needs about "
+                      f"{format_bytes(INTEGRATION_BYTES_PER_PIXEL[lighter] * mask_pixels)})", PhotostereoWarning)
+
+
 @contextmanager
 def one_line_warnings():
     """Print each warning raised inside as one line, ``photostereo: warning: ...``, on stderr."""
@@ -151,11 +168,12 @@ def run(args) -> int:
             with progress.stage("load", f"loading {args.stack}"):
                 stack = load_files(files)
             _describe(stack, progress)
+            warn_integration_memory(int(stack.mask.sum()), args.integrator, budget)
             result = reconstruct(stack, args.model, args.integrator, progress=progress,
                                  estimate_options={**options, "tile_pixels": args.tile_pixels})
         else:
             stack, result = _reconstruct_in_bands(args, files, rows, options, client, progress,
-                                                  Path(args.cache_dir) if args.cache_dir else tmp)
+                                                  Path(args.cache_dir) if args.cache_dir else tmp, budget)
         if "selection" in result.estimate.info:
             progress.say(result.estimate.info["selection"]["summary"])
         with progress.stage("write", f"writing {out}"):
@@ -167,7 +185,8 @@ def run(args) -> int:
     return 0
 
 
-def _reconstruct_in_bands(args, files, rows: int, options: dict, client, progress: Progress, cache_root: Path):
+def _reconstruct_in_bands(args, files, rows: int, options: dict, client, progress: Progress, cache_root: Path,
+                          budget: int):
     """Decode the images into an on-disk cache, estimate band by band (locally or on Dask), integrate."""
     import functools
     import tempfile
@@ -179,6 +198,7 @@ def _reconstruct_in_bands(args, files, rows: int, options: dict, client, progres
         with progress.stage("load", f"decoding {args.stack} into an image cache"):
             stack = open_lazy_stack(files, cache, progress=progress.fraction("images decoded"))
         _describe(stack, progress)
+        warn_integration_memory(int(stack.mask.sum()), args.integrator, budget)
         where = f"on Dask at {args.dask}" if client is not None else "locally"
         progress.say(f"estimating in bands of {rows} rows {where} (image cache "
                      f"{format_bytes(stack.cache.nbytes)} in {cache_root})")

@@ -355,3 +355,15 @@ def test_same_input_same_output_bit_for_bit(larger_stack, tmp_path, capfd, extra
     assert reconstruct(capfd, larger_stack, second, *extra)[0] == 0
     for name in ("normals.npy", "albedo.npy", "height.npy", "valid.npy", "normals.png", "mesh.ply"):
         assert (first / name).read_bytes() == (second / name).read_bytes(), name
+
+
+def test_an_integrator_too_heavy_for_the_budget_is_announced_before_the_work(good_stack, tmp_path, capfd,
+                                                                            monkeypatch):
+    import photostereo.cli.reconstruct as cli
+
+    monkeypatch.setitem(cli.INTEGRATION_BYTES_PER_PIXEL, "lsq", 10**7)  # as if the stack had 10^4 times more pixels
+    out = tmp_path / "out"
+    code, err = reconstruct(capfd, good_stack, out, "--memory", "2G")
+    lines = err.splitlines()
+    assert code == 0 and len(lines) == 1
+    assert lines[0].startswith("photostereo: warning: --integrator lsq:") and "--integrator dct needs about" in lines[0]
