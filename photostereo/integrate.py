@@ -27,7 +27,6 @@ import numpy as np
 import pyamg
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
-from scipy.sparse.linalg import cg
 
 from photostereo.conventions import check_array, normals_to_gradients
 from photostereo.errors import PhotostereoError
@@ -38,8 +37,9 @@ METHODS = ("lsq", "dct", "fc", "bilateral")
 LSQ_RTOL = 1e-8
 """Default relative residual ``||b - A z|| / ||b||`` at which conjugate gradients stops.
 
-On a 612 x 512 full mask this gives height errors near 1e-7 of the height range,
-well below what any normal map resolves, for about 15 AMG-preconditioned iterations."""
+On a 612 x 512 full mask this gives height errors near 3e-8 of the height range (the
+float32 output's resolution), well below what any normal map resolves, for about
+10 AMG-preconditioned iterations."""
 
 
 @dataclass(frozen=True)
@@ -228,26 +228,70 @@ def _amg_hierarchy(A):
     )
 
 
+def _dot(a: np.ndarray, b: np.ndarray) -> float:
+    # einsum, not np.dot: on a busy machine a threaded BLAS dot of 1e5 numbers
+    # can cost milliseconds (thread hand-off), more than the whole V-cycle.
+    return float(np.einsum("i,i->", a, b))
+
+
+def _v_cycle(hierarchy, b: np.ndarray, level: int = 0) -> np.ndarray:
+    """One V-cycle of a pyamg hierarchy from zero, as a preconditioner.
+
+    pyamg's own ``aspreconditioner`` computes two vector norms per cycle with BLAS,
+    which is what costs most on a busy machine (see :func:`_dot`).
+    """
+    levels = hierarchy.levels
+    if level == len(levels) - 1:
+        return hierarchy.coarse_solver(levels[level].A, b)
+    here = levels[level]
+    x = np.zeros_like(b)
+    here.presmoother(here.A, x, b)
+    x += here.P @ _v_cycle(hierarchy, here.R @ (b - here.A @ x), level + 1)
+    here.postsmoother(here.A, x, b)
+    return x
+
+
+def _pcg(A, b, x0, preconditioner, rtol: float, maxiter: int):
+    """Preconditioned conjugate gradients; stops at ``||b - A x|| <= rtol ||b||``.
+
+    Returns ``(x, iterations, converged)``.
+    """
+    x = np.zeros_like(b) if x0 is None else np.array(x0, dtype=np.float64)
+    r = b - A @ x
+    limit = rtol * np.sqrt(_dot(b, b))
+    if np.sqrt(_dot(r, r)) <= limit:
+        return x, 0, True
+    z = preconditioner(r)
+    direction = z.copy()
+    rz = _dot(r, z)
+    for iteration in range(1, maxiter + 1):
+        a_direction = A @ direction
+        step = rz / _dot(direction, a_direction)
+        x += step * direction
+        r -= step * a_direction
+        if np.sqrt(_dot(r, r)) <= limit:
+            return x, iteration, True
+        z = preconditioner(r)
+        rz, rz_old = _dot(r, z), rz
+        direction *= rz / rz_old
+        direction += z
+    return x, maxiter, False
+
+
 def _amg_cg(A, b, x0, rtol: float, maxiter: int | None, hierarchy=None):
     """Solve SPD ``A x = b`` by CG preconditioned with an AMG V-cycle.
 
-    Returns ``(x, iterations, converged, hierarchy)``; pass ``hierarchy`` back to
-    reuse the AMG set-up for a matrix with the same graph and similar values.
+    ``maxiter`` defaults to ``10 N``. Returns ``(x, iterations, converged,
+    hierarchy)``; pass ``hierarchy`` back to reuse the AMG set-up for a matrix with
+    the same graph and similar values.
     """
     if hierarchy is None:
         hierarchy = _amg_hierarchy(A)
     if not np.any(b):
         return np.zeros_like(b), 0, True, hierarchy
-    count = [0]
-
-    def tick(_):
-        count[0] += 1
-
-    x, info = cg(
-        A, b, x0=x0, rtol=rtol, maxiter=maxiter, M=hierarchy.aspreconditioner(cycle="V"),
-        callback=tick,
-    )
-    return x, count[0], info == 0, hierarchy
+    x, iterations, converged = _pcg(A, b, x0, lambda r: _v_cycle(hierarchy, r), rtol,
+                                    10 * len(b) if maxiter is None else int(maxiter))
+    return x, iterations, converged, hierarchy
 
 
 def _to_image(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -580,16 +624,17 @@ def _one_sided_residuals(z: np.ndarray, edges: _Edges, p: np.ndarray, q: np.ndar
     return right, left, up, down
 
 
-def _bilateral_weights(z, edges, p, q, k: float):
+def _bilateral_weights(residuals, k: float):
     """Weights of the right and the upper equation, ``sigmoid(k (r_-^2 - r_+^2))``, (N,) float64.
 
-    The side whose one-sided equation fits worse is taken as the discontinuous one;
-    the left and the lower equation get ``1 -`` these.
+    ``residuals`` are those of :func:`_one_sided_residuals`. The side whose one-sided
+    equation fits worse is taken as the discontinuous one; the left and the lower
+    equation get ``1 -`` these.
     """
-    from scipy.special import expit
-
-    right, left, up, down = _one_sided_residuals(z, edges, p, q)
-    return expit(k * (left**2 - right**2)), expit(k * (down**2 - up**2))
+    right, left, up, down = residuals
+    # sigmoid(t) = (1 + tanh(t / 2)) / 2, three times faster than scipy's expit here.
+    return (0.5 + 0.5 * np.tanh(0.5 * k * (left**2 - right**2)),
+            0.5 + 0.5 * np.tanh(0.5 * k * (down**2 - up**2)))
 
 
 def _bilateral_pairs(edges: _Edges, w_right, w_up, p, q):
@@ -617,9 +662,9 @@ def _bilateral_pairs(edges: _Edges, w_right, w_up, p, q):
     return np.maximum(weights, BILATERAL_WEIGHT_FLOOR), targets
 
 
-def _bilateral_energy(z, edges, w_right, w_up, p, q) -> float:
-    """The weighted sum of squared one-sided misfits at ``z``."""
-    right, left, up, down = _one_sided_residuals(z, edges, p, q)
+def _bilateral_energy(residuals, w_right, w_up) -> float:
+    """The weighted sum of squared one-sided misfits (``residuals`` of :func:`_one_sided_residuals`)."""
+    right, left, up, down = residuals
     return float(
         np.sum(w_right * right**2 + (1.0 - w_right) * left**2)
         + np.sum(w_up * up**2 + (1.0 - w_up) * down**2)
@@ -634,7 +679,7 @@ def integrate_bilateral(
     max_iter: int = 150,
     tol: float = 1e-4,
     cg_rtol: float = 1e-6,
-    cg_maxiter: int | None = 3,
+    cg_maxiter: int | None = 5,
     x0: np.ndarray | None = None,
     min_nz: float = 1e-3,
 ) -> tuple[np.ndarray, IntegrationResult]:
@@ -718,16 +763,18 @@ def integrate_bilateral(
         x0 = check_array("x0", x0, mask.shape, dtype_kind="fiu")
         z = np.nan_to_num(x0[mask].astype(np.float64))
         z = z - z[np.flatnonzero(pinned)][labels]
-    w_right, w_up = _bilateral_weights(z, edges, p, q, k)
-    energies = [_bilateral_energy(z, edges, w_right, w_up, p, q)]
+    residuals = _one_sided_residuals(z, edges, p, q)
+    w_right, w_up = _bilateral_weights(residuals, k)
+    energies = [_bilateral_energy(residuals, w_right, w_up)]
     converged = False
     steps = 0
     for steps in range(1, int(max_iter) + 1):
         A, b = system.assemble(*_bilateral_pairs(edges, w_right, w_up, p, q))
         z, its, _, hierarchy = _amg_cg(A, b, z, cg_rtol, cg_maxiter, hierarchy)
         cg_iterations.append(its)
-        w_right, w_up = _bilateral_weights(z, edges, p, q, k)
-        energies.append(_bilateral_energy(z, edges, w_right, w_up, p, q))
+        residuals = _one_sided_residuals(z, edges, p, q)
+        w_right, w_up = _bilateral_weights(residuals, k)
+        energies.append(_bilateral_energy(residuals, w_right, w_up))
         if abs(energies[-2] - energies[-1]) <= tol * max(energies[-2], 1e-300):
             converged = True
             break
@@ -735,7 +782,7 @@ def integrate_bilateral(
         A, b = system.assemble(*_bilateral_pairs(edges, w_right, w_up, p, q))
         z, its, _, _ = _amg_cg(A, b, z, cg_rtol, None)
         cg_iterations.append(its)
-        energies.append(_bilateral_energy(z, edges, w_right, w_up, p, q))
+        energies.append(_bilateral_energy(_one_sided_residuals(z, edges, p, q), w_right, w_up))
 
     z = _zero_mean_per_component(z, labels, count)
     weight_maps = {

@@ -1,0 +1,222 @@
+"""Normal integration: time against pixel count per method, and per method on DiLiGenT.
+
+Three sections, all in one process, one method after another:
+
+* ``scaling``: Gaussian bumps on full square masks from 64^2 to 2048^2 pixels,
+  every method (``lsq``, ``dct``, ``fc``, ``bilateral``); wall time (median of
+  repeats for runs under a second) and CPU time. A method stops growing once one
+  run passes ``--max-seconds``. Log-log chart in ``integration_scaling.png``.
+* ``lsq_612x512``: masked least squares on a full 612 x 512 mask (the issue's
+  0.5 s goal).
+* ``diligent``: the ground-truth normals of the ten DiLiGenT crops under
+  $PHOTOSTEREO_DATA (``Normal_gt.mat``, ``mask.png``), every method; totals over
+  the nine crops other than goblet, the set of the issue's reference figures
+  (Cao et al.'s implementation, k = 2: 15.8 s; AMG-CG least squares: 1.43 s,
+  both on one core of this machine).
+* ``steps``: three planes with jumps between them (the test scene, 2x larger);
+  per-segment RMSE of ``lsq`` and ``bilateral`` after removing each segment's offset.
+
+Usage: ``python -m benchmarks.bench_integration [--quick] [--output FILE]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.common import QUICK_RESULTS, RESULTS, data_root, loglog_slope, machine_info, write_json
+from photostereo.conventions import gradients_to_normals, pixel_to_camera_xy
+from photostereo.integrate import METHODS, integrate
+
+DILIGENT_OBJECTS = ("ball", "cat", "pot1", "bear", "pot2", "buddha", "goblet", "reading", "cow", "harvest")
+REFERENCE = {
+    "bilateral_total_s": 15.8,
+    "bilateral_per_object_s": {"cat": 1.38, "harvest": 5.73, "pot1": 2.54},
+    "lsq_total_s": 1.43,
+    "source": "issue 5: Cao et al.'s bilateral_normal_integration (k = 2, defaults) and a plain "
+              "AMG-CG least squares, ground-truth normals of nine DiLiGenT crops, one core",
+}
+
+
+def measure(fn, repeat_below: float = 1.0, repeats: int = 3):
+    """Run ``fn`` once, and ``repeats`` times in all if it took under ``repeat_below`` s.
+
+    Returns ``(result, wall_median_s, cpu_median_s)`` (CPU time of this process, all threads).
+    """
+    walls, cpus, out = [], [], None
+    for i in range(repeats):
+        w0, c0 = time.perf_counter(), time.process_time()
+        out = fn()
+        walls.append(time.perf_counter() - w0)
+        cpus.append(time.process_time() - c0)
+        if i == 0 and walls[0] >= repeat_below:
+            break
+    return out, statistics.median(walls), statistics.median(cpus)
+
+
+def bumps(size: int):
+    """(size, size, 3) normals of smooth Gaussian bumps whose widths scale with the grid."""
+    rows, cols = np.mgrid[0:size, 0:size]
+    x, y = pixel_to_camera_xy(rows, cols, size)
+    u, v = x / size - 0.5, y / size - 0.5
+    p = np.zeros((size, size))
+    q = np.zeros((size, size))
+    for bx, by, s, amplitude in [(-0.2, 0.1, 0.1, 0.15), (0.2, -0.15, 0.14, -0.1), (0.05, 0.25, 0.07, 0.06)]:
+        g = amplitude * size * np.exp(-((u - bx) ** 2 + (v - by) ** 2) / (2 * s * s))
+        p -= g * (u - bx) / (s * s) / size
+        q -= g * (v - by) / (s * s) / size
+    return gradients_to_normals(p, q)
+
+
+def scaling(sizes, methods, max_seconds: float, progress=print) -> dict:
+    records = []
+    stopped: set[str] = set()
+    for size in sizes:
+        normals = bumps(size)
+        mask = np.ones((size, size), bool)
+        for method in methods:
+            if method in stopped:
+                records.append({"method": method, "side": size, "pixels": size * size,
+                                "skipped": f"a smaller size took over {max_seconds:g} s"})
+                continue
+            (height, result), wall, cpu = measure(lambda: integrate(normals, mask, method=method))
+            records.append({"method": method, "side": size, "pixels": size * size, "wall_s": wall,
+                            "cpu_s": cpu, "iterations": result.iterations, "converged": result.converged})
+            progress(f"  scaling {method:9s} {size:5d}^2: {wall:8.3f} s wall, {cpu:8.3f} s cpu, "
+                     f"{result.iterations} iterations")
+            if wall > max_seconds:
+                stopped.add(method)
+    slopes = {}
+    for method in methods:
+        done = [r for r in records if r["method"] == method and "wall_s" in r and r["pixels"] >= 256**2]
+        slopes[method] = loglog_slope([r["pixels"] for r in done], [r["wall_s"] for r in done])
+    return {"records": records, "loglog_slope_from_256": slopes}
+
+
+def lsq_612x512(progress=print) -> dict:
+    normals = bumps(612)[:512]
+    mask = np.ones((512, 612), bool)
+    (_, result), wall, cpu = measure(lambda: integrate(normals, mask, method="lsq"), repeat_below=1e9, repeats=5)
+    progress(f"  lsq 612x512 full mask: {wall:.3f} s wall (median of 5), {cpu:.3f} s cpu, "
+             f"{result.iterations} CG iterations")
+    return {"pixels": 512 * 612, "wall_s": wall, "cpu_s": cpu, "iterations": result.iterations,
+            "tolerance": result.tolerance, "goal_s": 0.5}
+
+
+def load_diligent(root: Path, name: str):
+    import cv2
+    import scipy.io
+
+    folder = root / "DiLiGenT" / "pmsData_crop" / f"{name}PNG"
+    normals = scipy.io.loadmat(folder / "Normal_gt.mat")["Normal_gt"].astype(np.float64)
+    mask = cv2.imread(str(folder / "mask.png"), cv2.IMREAD_GRAYSCALE) > 127
+    # pot2 has zero-length normals inside its mask; they integrate as flat.
+    normals[mask & (np.linalg.norm(normals, axis=2) == 0)] = (0.0, 0.0, 1.0)
+    return np.where(mask[..., None], normals, 0.0), mask
+
+
+def diligent(root: Path | None, methods, progress=print) -> dict:
+    if root is None or not (root / "DiLiGenT" / "pmsData_crop").is_dir():
+        return {"skipped": "DiLiGenT crops not found (set PHOTOSTEREO_DATA)"}
+    objects = []
+    for name in DILIGENT_OBJECTS:
+        normals, mask = load_diligent(root, name)
+        entry = {"object": name, "size": list(mask.shape), "pixels": int(mask.sum())}
+        for method in methods:
+            (_, result), wall, cpu = measure(lambda: integrate(normals, mask, method=method), repeats=1)
+            entry[method] = {"wall_s": wall, "cpu_s": cpu, "iterations": result.iterations,
+                             "converged": result.converged, "residual": result.residual}
+        objects.append(entry)
+        progress(f"  diligent {name:8s} " + "  ".join(
+            f"{m} {entry[m]['wall_s']:.2f} s ({entry[m]['iterations']} it)" for m in methods))
+    nine = [o for o in objects if o["object"] != "goblet"]
+    totals = {m: {"wall_s": sum(o[m]["wall_s"] for o in nine), "cpu_s": sum(o[m]["cpu_s"] for o in nine)}
+              for m in methods}
+    return {"objects": objects, "totals_nine_without_goblet": totals, "reference": REFERENCE}
+
+
+def steps(progress=print) -> dict:
+    h, w = 96, 144
+    rows, cols = np.mgrid[0:h, 0:w]
+    x, y = pixel_to_camera_xy(rows, cols, h)
+    segment = np.digitize(x, [48, 96])
+    planes = [(0.3, 0.1, 0.0), (-0.3, 1.1, 30.0), (0.2, -0.4, -10.0)]
+    z, p, q = (np.zeros((h, w)) for _ in range(3))
+    for k, (pk, qk, offset) in enumerate(planes):
+        part = segment == k
+        z[part], p[part], q[part] = (pk * x + qk * y + offset)[part], pk, qk
+    normals, mask = gradients_to_normals(p, q), np.ones((h, w), bool)
+    out = {"shape": [h, w], "planes_p_q_offset": planes}
+    for method in ("lsq", "bilateral"):
+        (height, result), wall, _ = measure(lambda: integrate(normals, mask, method=method), repeats=1)
+        rmse = []
+        for k in range(3):
+            d = (height - z)[segment == k]
+            rmse.append(float(np.sqrt(np.mean((d - d.mean()) ** 2))))
+        out[method] = {"segment_rmse_px": rmse, "wall_s": wall, "iterations": result.iterations}
+        progress(f"  steps {method:9s}: per-segment RMSE {np.round(rmse, 3).tolist()} px")
+    return out
+
+
+def chart(scaling_results: dict, path: Path) -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    for method in METHODS:
+        done = [r for r in scaling_results["records"] if r["method"] == method and "wall_s" in r]
+        if done:
+            ax.loglog([r["pixels"] for r in done], [r["wall_s"] for r in done], "o-", label=method)
+    ax.set_xlabel("pixels (full square mask)")
+    ax.set_ylabel("wall time [s]")
+    ax.set_title("Normal integration: time against size")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return str(path)
+
+
+def run(quick: bool = False, progress=print, chart_path: Path | None = None) -> dict:
+    sizes = (64, 128, 256) if quick else (64, 128, 256, 512, 1024, 2048)
+    max_seconds = 20.0 if quick else 300.0
+    results = {"machine": machine_info(), "quick": quick}
+    progress("scaling")
+    results["scaling"] = scaling(sizes, METHODS, max_seconds, progress)
+    progress("lsq at 612 x 512")
+    results["lsq_612x512"] = lsq_612x512(progress)
+    progress("steps")
+    results["steps"] = steps(progress)
+    if not quick:
+        progress("DiLiGenT")
+        results["diligent"] = diligent(data_root(), METHODS, progress)
+    if chart_path is not None:
+        results["chart"] = chart(results["scaling"], chart_path)
+    return results
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="sizes up to 256^2, no DiLiGenT (seconds)")
+    parser.add_argument("--output", type=Path, help="JSON file (default: benchmarks/results/integration.json)")
+    args = parser.parse_args(argv)
+    folder = QUICK_RESULTS if args.quick else RESULTS
+    output = args.output or folder / "integration.json"
+    results = run(args.quick, progress=lambda s: print(s, file=sys.stderr, flush=True),
+                  chart_path=output.with_name("integration_scaling.png"))
+    write_json(output, results)
+    print(output)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
