@@ -5,7 +5,9 @@ Three sections, all in one process, one method after another:
 * ``scaling``: Gaussian bumps on full square masks from 64^2 to 2048^2 pixels,
   every method (``lsq``, ``dct``, ``fc``, ``bilateral``); wall time (median of
   repeats for runs under a second) and CPU time. A method stops growing once one
-  run passes ``--max-seconds``. Log-log chart in ``integration_scaling.png``.
+  run passes 300 s. Log-log chart in ``integration_scaling.png``. The bumps
+  are smooth, so ``bilateral`` stops after one reweighting step there: its curve is
+  the cost of its set-up and three solves, not of a scene with discontinuities.
 * ``lsq_612x512``: masked least squares on a full 612 x 512 mask (the issue's
   0.5 s goal).
 * ``diligent``: the ground-truth normals of the ten DiLiGenT crops under

@@ -56,7 +56,7 @@ class IntegrationResult:
     residual : float
         Root mean square misfit of the gradient equations of the solution, in
         height units per pixel (for ``bilateral``: of its weighted one-sided
-        equations, scaled by ``n_z``; for ``perspective``: of log-depth).
+        equations; for ``perspective``: of log-depth per pixel).
     seconds : float
         Wall time of the call.
     tolerance : float or None
