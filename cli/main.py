@@ -8,7 +8,7 @@ import sys
 
 from photostereo.errors import PhotostereoError
 
-SUBCOMMANDS = ("reconstruct", "evaluate", "calibrate", "view", "compare")
+SUBCOMMANDS = ("reconstruct", "evaluate", "calibrate", "view", "compare", "integrate")
 """Modules of photostereo.cli, each with ``register(subparsers)`` setting ``func``."""
 
 EXIT_BAD_INPUT = 2
