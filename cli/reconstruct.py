@@ -86,8 +86,9 @@ def _describe(stack, progress: Progress) -> None:
                  f"{int(stack.mask.sum())} in the mask, {stack.bit_depth}-bit, {stack.num_channels} channel(s)")
 
 
-INTEGRATION_BYTES_PER_PIXEL = {"lsq": 700, "bilateral": 1000, "dct": 240, "fc": 240}
-"""Peak bytes per mask pixel of each integrator (benchmarks/bench_memory.py, 0.75-3 Mpx)."""
+INTEGRATION_BYTES_PER_PIXEL = {"lsq": 550, "bilateral": 950, "dct": 200, "fc": 200}
+"""Peak bytes per mask pixel of each integrator, rounded up from measurements at 3 Mpx
+(lsq 520, bilateral 914, dct 179) and 12 Mpx (lsq about 450, benchmarks/bench_memory.py)."""
 
 
 def warn_integration_memory(mask_pixels: int, integrator: str, budget: int) -> None:

@@ -67,8 +67,10 @@ BASELINE_BYTES = 400 * 2**20
 """Python, NumPy, SciPy, OpenCV and numba once imported (measured: ~330 MB RSS)."""
 
 SOLVER_BYTES = {"lambertian": 56, "lambertian-robust": 96}
-"""Peak working bytes per observation (light x pixel) of the solvers, beyond the
-converted band (measured by benchmarks/bench_memory.py); rough models: ROUGH_SOLVER_BYTES."""
+"""Working bytes per observation (light x pixel) of the solvers beyond the converted
+band, rough models (and ``auto``, which may choose one) :data:`ROUGH_SOLVER_BYTES`.
+Upper bounds: with them a 4000x3000, 96-light band plan for 8 GiB peaked at 4.5 GiB
+(benchmarks/bench_memory.py); tests/test_tiles.py checks them with tracemalloc."""
 ROUGH_SOLVER_BYTES = 160
 
 UNITS = {"": 1, "b": 1, "k": 2**10, "kb": 2**10, "kib": 2**10, "m": 2**20, "mb": 2**20, "mib": 2**20,
