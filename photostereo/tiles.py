@@ -625,20 +625,11 @@ def resolve_model(source, model: str, roughness_mode: str, max_iter: int | None)
 
 
 def check_tiled_model(model: str) -> None:
-    """Raise for a model the tiled path cannot fit yet."""
+    """Raise for a model that is not fitted pixel by pixel (``auto`` is resolved before)."""
     if model not in MODELS:
         raise PhotostereoError(f"model: unknown model {model!r} (choose from {', '.join(MODELS)})")
-    if model in LAMBERTIAN_MODELS:
-        return
-    if model not in ROUGH_MODELS:
+    if model not in LAMBERTIAN_MODELS + ROUGH_MODELS:
         raise PhotostereoError(f"--model {model}: banded estimation needs a model fitted pixel by pixel")
-    import inspect
-
-    from photostereo.estimate.oren_nayar import fit_oren_nayar
-
-    if "roughness_fixed" not in inspect.signature(fit_oren_nayar).parameters:
-        raise PhotostereoError(f"--model {model}: tiled estimation needs a fixed shared roughness, which this "
-                               "version of the Oren-Nayar solver cannot take; use more --memory or a Lambertian model")
 
 
 def estimate_in_tiles(

@@ -107,3 +107,17 @@ def test_without_dask_the_error_names_the_extra(monkeypatch):
     monkeypatch.setitem(sys.modules, "distributed", None)
     with pytest.raises(PhotostereoError, match=r"--dask: needs the optional extra: pip install 'photostereo\[dask\]'"):
         connect("tcp://127.0.0.1:8786")
+
+
+def test_rough_model_bands_on_dask_give_the_single_process_bits(tmp_path, client):
+    from photostereo.distributed import estimate_on_dask
+
+    scene = sy.render(sy.sphere((30, 26)), sy.grid_lights(4, 3, max_polar_deg=60), model="oren-nayar",
+                      roughness=0.35, albedo=0.6, channels=3)
+    sy.write_scene(scene, tmp_path / "rough")
+    lazy = open_lazy_stack(find_stack_files(tmp_path / "rough"), tmp_path)
+    local = estimate_in_tiles(lazy, "oren-nayar", rows=ROWS)
+    remote = estimate_on_dask(lazy, "oren-nayar", client=client, rows=ROWS)
+    assert_same_bits(remote, local)
+    assert np.array_equal(remote.roughness, local.roughness, equal_nan=True)
+    assert remote.info["roughness"] == local.info["roughness"]

@@ -223,27 +223,6 @@ def test_cli_bands_match_the_in_memory_run(scene_dir, tmp_path, capsys):
     assert not [p for p in banded.iterdir() if p.name.startswith(".")]
 
 
-def _rough_bands_supported() -> bool:
-    try:
-        check_tiled_model("oren-nayar")
-    except PhotostereoError:
-        return False
-    return True
-
-
-@pytest.mark.skipif(_rough_bands_supported(), reason="the Oren-Nayar solver takes a fixed roughness")
-def test_rough_models_in_bands_need_a_fixed_roughness_and_say_so(scene_dir, tmp_path, capsys):
-    out = tmp_path / "out"
-    assert main(["reconstruct", str(scene_dir), "-o", str(out), "--model", "oren-nayar", "--tile-rows", "5",
-                 "--quiet"]) == 2
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "--model oren-nayar: tiled estimation needs a fixed shared roughness" in err
-    assert not out.exists()
-
-
-@pytest.mark.skipif(not _rough_bands_supported(),
-                    reason="fit_oren_nayar has no roughness_fixed option yet: rough models cannot share a "
-                           "roughness across bands")
 def test_rough_models_in_bands_share_one_roughness(tmp_path):
     from photostereo.evaluate import angular_error
 
@@ -258,3 +237,16 @@ def test_rough_models_in_bands_share_one_roughness(tmp_path):
     assert np.mean(error) < 1.0
     whole = estimate_normals(load_files(files), "oren-nayar")
     assert np.nanmean(np.abs(est.normals - whole.normals)) < 1e-3
+
+
+def test_auto_in_bands_picks_a_rough_model_for_a_rough_scene(tmp_path):
+    from photostereo.evaluate import angular_error
+
+    scene = sy.render(sy.sphere((48, 40)), sy.grid_lights(5, 4, max_polar_deg=60), model="oren-nayar",
+                      roughness=0.5, albedo=0.6, channels=3, noise=0.001)
+    sy.write_scene(scene, tmp_path / "rough")
+    lazy = open_lazy_stack(find_stack_files(tmp_path / "rough"), tmp_path)
+    est = estimate_in_tiles(lazy, "auto", rows=9)
+    assert est.info["selection"]["decision"]["model"] != "lambertian-robust"
+    assert est.info["model"] == est.info["selection"]["decision"]["model"] and est.roughness is not None
+    assert np.mean(angular_error(est.normals, scene.normals, lazy.mask)[est.valid]) < 1.5
