@@ -25,6 +25,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pyamg
+from pyamg import amg_core
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
@@ -215,40 +216,61 @@ def _zero_mean_per_component(z: np.ndarray, labels: np.ndarray, count: int) -> n
     return z - (sums / sizes)[labels]
 
 
-def _amg_hierarchy(A):
-    """Classical (Ruge-Stuben) AMG set-up with a symmetric Gauss-Seidel V-cycle.
+class _Multigrid:
+    """Algebraic multigrid V-cycle (a preconditioner) whose values can be refreshed.
 
-    On these graph Laplacians it needed fewer iterations and half the set-up time
-    of smoothed aggregation, and it stays good when pair weights span 1e-4 to 2.
+    The interpolation comes from a classical (Ruge-Stuben) AMG set-up; on these
+    graph Laplacians it needed fewer iterations and half the set-up time of
+    smoothed aggregation, and it stays good when pair weights span 1e-4 to 2.
+    :meth:`refresh` keeps that interpolation but recomputes the coarse operators
+    (``R A P``) and the coarsest pseudo-inverse for a matrix with the same graph
+    and new values: a fraction of a new set-up, and, for the reweighted matrices
+    of :func:`integrate_bilateral`, a far better preconditioner than the old
+    operators. Smoothing is one forward and one backward Gauss-Seidel sweep.
     """
-    return pyamg.ruge_stuben_solver(
-        A,
-        presmoother=("gauss_seidel", {"sweep": "forward"}),
-        postsmoother=("gauss_seidel", {"sweep": "backward"}),
-    )
+
+    def __init__(self, A):
+        hierarchy = pyamg.ruge_stuben_solver(A, interpolation="direct", max_coarse=_COARSEST)
+        self.P = [level.P for level in hierarchy.levels[:-1]]
+        self.R = [level.R for level in hierarchy.levels[:-1]]
+        self._use([level.A for level in hierarchy.levels])
+
+    def refresh(self, A) -> "_Multigrid":
+        """Use the matrix ``A`` (same graph as the set-up's) and its Galerkin coarse operators."""
+        operators = [A]
+        for P, R in zip(self.P, self.R):
+            operators.append((R @ operators[-1] @ P).tocsr())
+        return self._use(operators)
+
+    def _use(self, operators) -> "_Multigrid":
+        self.A = operators
+        self.coarsest = np.linalg.pinv(operators[-1].toarray(), hermitian=True)
+        return self
+
+    def __call__(self, b: np.ndarray, level: int = 0) -> np.ndarray:
+        """One V-cycle from zero for ``A x = b``: (N,) float64."""
+        # pyamg's own aspreconditioner computes two vector norms per cycle with BLAS,
+        # which is what costs most on a busy machine (see _dot); its relaxation
+        # wrappers re-check their arguments on every call.
+        if level == len(self.A) - 1:
+            return self.coarsest @ b
+        A = self.A[level]
+        x = np.zeros_like(b)
+        n = len(b)
+        amg_core.gauss_seidel(A.indptr, A.indices, A.data, x, b, 0, n, 1)
+        x += self.P[level] @ self(self.R[level] @ (b - A @ x), level + 1)
+        amg_core.gauss_seidel(A.indptr, A.indices, A.data, x, b, n - 1, -1, -1)
+        return x
+
+
+_COARSEST = 100
+"""Size at which the multigrid hierarchy stops coarsening (solved by a pseudo-inverse)."""
 
 
 def _dot(a: np.ndarray, b: np.ndarray) -> float:
     # einsum, not np.dot: on a busy machine a threaded BLAS dot of 1e5 numbers
     # can cost milliseconds (thread hand-off), more than the whole V-cycle.
     return float(np.einsum("i,i->", a, b))
-
-
-def _v_cycle(hierarchy, b: np.ndarray, level: int = 0) -> np.ndarray:
-    """One V-cycle of a pyamg hierarchy from zero, as a preconditioner.
-
-    pyamg's own ``aspreconditioner`` computes two vector norms per cycle with BLAS,
-    which is what costs most on a busy machine (see :func:`_dot`).
-    """
-    levels = hierarchy.levels
-    if level == len(levels) - 1:
-        return hierarchy.coarse_solver(levels[level].A, b)
-    here = levels[level]
-    x = np.zeros_like(b)
-    here.presmoother(here.A, x, b)
-    x += here.P @ _v_cycle(hierarchy, here.R @ (b - here.A @ x), level + 1)
-    here.postsmoother(here.A, x, b)
-    return x
 
 
 def _pcg(A, b, x0, preconditioner, rtol: float, maxiter: int):
@@ -278,20 +300,20 @@ def _pcg(A, b, x0, preconditioner, rtol: float, maxiter: int):
     return x, maxiter, False
 
 
-def _amg_cg(A, b, x0, rtol: float, maxiter: int | None, hierarchy=None):
+def _amg_cg(A, b, x0, rtol: float, maxiter: int | None, multigrid=None):
     """Solve SPD ``A x = b`` by CG preconditioned with an AMG V-cycle.
 
     ``maxiter`` defaults to ``10 N``. Returns ``(x, iterations, converged,
-    hierarchy)``; pass ``hierarchy`` back to reuse the AMG set-up for a matrix with
-    the same graph and similar values.
+    multigrid)``; pass ``multigrid`` (a :class:`_Multigrid`) back to reuse its
+    set-up for a matrix with the same graph (refresh it first for new values).
     """
-    if hierarchy is None:
-        hierarchy = _amg_hierarchy(A)
+    if multigrid is None:
+        multigrid = _Multigrid(A)
     if not np.any(b):
-        return np.zeros_like(b), 0, True, hierarchy
-    x, iterations, converged = _pcg(A, b, x0, lambda r: _v_cycle(hierarchy, r), rtol,
+        return np.zeros_like(b), 0, True, multigrid
+    x, iterations, converged = _pcg(A, b, x0, multigrid, rtol,
                                     10 * len(b) if maxiter is None else int(maxiter))
-    return x, iterations, converged, hierarchy
+    return x, iterations, converged, multigrid
 
 
 def _to_image(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -594,6 +616,15 @@ def integrate_fc(
 
 # ------------------------------------------------------ bilateral normal integration
 
+BILATERAL_TOL = 3e-4
+"""Default stopping rule of :func:`integrate_bilateral`: the reweighting stops once a
+step moves the height by less than this RMS fraction of its range.
+
+The height, not the energy: the energy is dominated by the few grazing pixels of
+a silhouette, whose weights flip from step to step, so its relative change
+stopped the iteration after anything from 16 to 150 steps. On the DiLiGenT
+crops this rule takes 3 to 15 steps."""
+
 BILATERAL_WEIGHT_FLOOR = 1e-4
 """Smallest weight of a neighbour pair in :func:`integrate_bilateral`.
 
@@ -677,9 +708,10 @@ def integrate_bilateral(
     *,
     k: float = 2.0,
     max_iter: int = 150,
-    tol: float = 1e-4,
+    tol: float = BILATERAL_TOL,
     cg_rtol: float = 1e-6,
-    cg_maxiter: int | None = 5,
+    cg_maxiter: int | None = 20,
+    cg_step_reduction: float = 0.1,
     x0: np.ndarray | None = None,
     min_nz: float = 1e-3,
 ) -> tuple[np.ndarray, IntegrationResult]:
@@ -692,11 +724,14 @@ def integrate_bilateral(
     r_right^2))`` from the misfits ``r`` of the two equations at the current height,
     so that the side across which the height jumps stops constraining the pixel.
     Iteratively reweighted least squares from equal weights (plain least squares).
-    Each step is a weighted graph Laplacian; it is solved only roughly (at most
-    ``cg_maxiter`` CG iterations, warm started, preconditioned by the AMG set-up of
-    the first step), since the weights move on anyway. The loop stops when the
-    energy changes by less than ``tol`` relatively, or after ``max_iter`` steps; a
-    last solve to ``cg_rtol`` with the final weights gives the returned height.
+    Each step is a weighted graph Laplacian; it is solved only roughly, since the
+    weights move on anyway: CG warm started from the previous height, until its
+    residual has fallen by ``cg_step_reduction`` (at most ``cg_maxiter``
+    iterations), preconditioned by the first step's AMG interpolation with coarse
+    operators recomputed for the step's weights (:class:`_Multigrid`). The loop
+    stops when a step moves the height by less than ``tol`` (RMS, relative to the
+    height range), or after ``max_iter`` steps; a last solve to ``cg_rtol`` with
+    the final weights and a new AMG set-up gives the returned height.
 
     Two choices differ from the paper, both because on planes meeting at a step
     the paper's form glued the boundary column of the steeper plane to the other
@@ -716,13 +751,16 @@ def integrate_bilateral(
     max_iter : int
         Most reweighting steps.
     tol : float
-        Relative change of the energy below which the iteration stops.
+        RMS change of the height in one step, relative to the height range, below
+        which the iteration stops (default :data:`BILATERAL_TOL`).
     cg_rtol : float
         Relative residual tolerance of the first and the last linear solve (and of
         every step when ``cg_maxiter`` is None).
     cg_maxiter : int or None
-        CG iterations per reweighting step; None solves every step to ``cg_rtol``
-        (exact IRLS, several times slower, same result on the tests).
+        Most CG iterations per reweighting step; None solves every step to
+        ``cg_rtol`` (exact IRLS, several times slower, same result on the tests).
+    cg_step_reduction : float
+        Factor by which each step's CG cuts the residual of its warm start.
     x0 : (H, W) float, optional
         Start height (e.g. from ``lsq``), replacing the first, equal-weight solve.
     min_nz : float
@@ -734,11 +772,12 @@ def integrate_bilateral(
         NaN outside the mask, zero mean per connected component.
     result : IntegrationResult
         ``weights`` holds the maps ``"x+", "x-", "y+", "y-"`` (right, left, up,
-        down); ``extras`` the CG iterations and the energy of each step.
+        down); ``extras`` the CG iterations, the energy and the relative height
+        change of each step.
     """
     start = time.perf_counter()
     normals, mask = _check_inputs(normals, mask)
-    for name, value in (("k", k), ("tol", tol), ("cg_rtol", cg_rtol)):
+    for name, value in (("k", k), ("tol", tol), ("cg_rtol", cg_rtol), ("cg_step_reduction", cg_step_reduction)):
         if not (np.isfinite(value) and value > 0):
             raise PhotostereoError(f"{name}: must be a positive number, got {value}")
     if int(max_iter) < 1:
@@ -752,12 +791,12 @@ def integrate_bilateral(
     if cg_maxiter is not None and int(cg_maxiter) < 1:
         raise PhotostereoError(f"cg_maxiter: must be at least 1 or None, got {cg_maxiter}")
     system = _PinnedLaplacian(edges, pinned)
-    hierarchy = None
+    multigrid = None
     cg_iterations = []
     if x0 is None:
         half = np.full(edges.n_unknowns, 0.5)
         A, b = system.assemble(*_bilateral_pairs(edges, half, half, p, q))
-        z, its, _, hierarchy = _amg_cg(A, b, None, cg_rtol, None)
+        z, its, _, multigrid = _amg_cg(A, b, None, cg_rtol, None)
         cg_iterations.append(its)
     else:
         x0 = check_array("x0", x0, mask.shape, dtype_kind="fiu")
@@ -766,20 +805,35 @@ def integrate_bilateral(
     residuals = _one_sided_residuals(z, edges, p, q)
     w_right, w_up = _bilateral_weights(residuals, k)
     energies = [_bilateral_energy(residuals, w_right, w_up)]
+    changes = []
     converged = False
     steps = 0
     for steps in range(1, int(max_iter) + 1):
         A, b = system.assemble(*_bilateral_pairs(edges, w_right, w_up, p, q))
-        z, its, _, hierarchy = _amg_cg(A, b, z, cg_rtol, cg_maxiter, hierarchy)
+        multigrid = _Multigrid(A) if multigrid is None else multigrid.refresh(A)
+        if cg_maxiter is None:
+            step_rtol, step_maxiter = cg_rtol, None
+        else:
+            # Solve each step only as far as the weights are right: cut the
+            # residual of the warm start by the factor cg_step_reduction.
+            misfit = b - A @ z
+            step_rtol = max(cg_step_reduction * np.sqrt(_dot(misfit, misfit) / max(_dot(b, b), 1e-300)),
+                            cg_rtol)
+            step_maxiter = cg_maxiter
+        previous = z
+        z, its, _, _ = _amg_cg(A, b, z, step_rtol, step_maxiter, multigrid)
         cg_iterations.append(its)
+        changes.append(_rms(z - previous) / max(float(np.ptp(z)), 1e-300))
         residuals = _one_sided_residuals(z, edges, p, q)
         w_right, w_up = _bilateral_weights(residuals, k)
         energies.append(_bilateral_energy(residuals, w_right, w_up))
-        if abs(energies[-2] - energies[-1]) <= tol * max(energies[-2], 1e-300):
+        if changes[-1] <= tol:
             converged = True
             break
     if cg_maxiter is not None:
         A, b = system.assemble(*_bilateral_pairs(edges, w_right, w_up, p, q))
+        # A new set-up: the interpolation of the first step's equal weights does not
+        # know the found discontinuities, and CG to cg_rtol needed 5x the iterations.
         z, its, _, _ = _amg_cg(A, b, z, cg_rtol, None)
         cg_iterations.append(its)
         energies.append(_bilateral_energy(_one_sided_residuals(z, edges, p, q), w_right, w_up))
@@ -799,7 +853,8 @@ def integrate_bilateral(
         tolerance=cg_rtol,
         converged=converged,
         weights=weight_maps,
-        extras={"k": k, "tol": tol, "cg_maxiter": cg_maxiter, "cg_iterations": cg_iterations, "energies": energies},
+        extras={"k": k, "tol": tol, "cg_maxiter": cg_maxiter, "cg_iterations": cg_iterations,
+                "energies": energies, "height_changes": changes},
     )
 
 # ------------------------------------------------------------------ perspective camera
