@@ -136,14 +136,14 @@ def child(argv: list[str]) -> None:
                       "stage_peak_rss_bytes": stage_peaks}))
 
 
-def run_case(width: int, height: int, lights: int, memory: str, integrator: str, tmp_root: Path) -> dict:
+def run_case(width: int, height: int, lights: int, memory: str, integrator: str, model: str, tmp_root: Path) -> dict:
     work = Path(tempfile.mkdtemp(prefix="bench-memory-", dir=tmp_root))
     try:
         stack = work / "stack"
         made = write_stack(stack, width, height, lights)
         out = work / "out"
         argv = ["reconstruct", str(stack), "-o", str(out), "--memory", memory, "--integrator", integrator,
-                "--model", "lambertian-robust"]
+                "--model", model]
         start = time.perf_counter()
         proc = subprocess.run([sys.executable, "-m", "benchmarks.bench_memory", "--child", *argv],
                               cwd=REPO, capture_output=True, text=True)
@@ -157,6 +157,7 @@ def run_case(width: int, height: int, lights: int, memory: str, integrator: str,
             "width": width, "height": height, "lights": lights, "pixels": width * height,
             "raw_stack_bytes": lights * width * height * 3 * 2, "png_bytes": made["disk_bytes"],
             "render_seconds": round(made["seconds"], 1), "memory_option": memory, "integrator": integrator,
+            "model": model, "fitted_model": estimation.get("model"),
             "exit": measured["exit"], "peak_rss_bytes": measured["peak_rss_bytes"],
             "peak_rss_gib": round(measured["peak_rss_bytes"] / 2**30, 3),
             "stage_peak_rss_gib": {k: round(v / 2**30, 3) for k, v in measured["stage_peak_rss_bytes"].items()},
@@ -180,15 +181,16 @@ def machine() -> dict:
 
 def markdown(result: dict) -> str:
     """A BENCHMARKS.md table of the cases: size, path, bands, peak RSS overall and per stage, seconds."""
-    lines = ["| image | lights | raw stack | path (rows/band) | integrator | peak RSS | estimation | integration "
-             "| mesh | total s |", "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| image | lights | model | raw stack | path (rows/band) | integrator | peak RSS | estimation "
+             "| integration | mesh | total s |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for c in result["cases"]:
         if "error" in c:
-            lines.append(f"| {c['width']}x{c['height']} | {c['lights']} | | failed | | | | | | |")
+            lines.append(f"| {c['width']}x{c['height']} | {c['lights']} | {c.get('model', '')} | | failed | | | | | | |")
             continue
         stages = c["stage_peak_rss_gib"]
         path = f"bands ({c['rows_per_band']})" if c["banded"] else "in memory"
-        lines.append(f"| {c['width']}x{c['height']} | {c['lights']} | {c['raw_stack_bytes'] / 2**30:.2f} GiB | {path} "
+        lines.append(f"| {c['width']}x{c['height']} | {c['lights']} | {c.get('model', 'lambertian-robust')} "
+                     f"| {c['raw_stack_bytes'] / 2**30:.2f} GiB | {path} "
                      f"| {c.get('integrator', 'lsq')} | **{c['peak_rss_gib']:.2f} GiB** | {stages.get('normals', 0):.2f} "
                      f"| {stages.get('integrate', 0):.2f} | {stages.get('mesh', 0):.2f} | {c['stage_seconds'].get('total', 0):.0f} |")
     return "\n".join(lines)
@@ -200,6 +202,7 @@ def main(argv=None) -> int:
     parser.add_argument("--lights", type=int, default=96)
     parser.add_argument("--memory", default="8G", help="the --memory budget given to reconstruct")
     parser.add_argument("--integrator", default="lsq")
+    parser.add_argument("--model", default="lambertian-robust", help="the --model given to reconstruct")
     parser.add_argument("--tmp", default=tempfile.gettempdir(), help="where the stacks are rendered")
     parser.add_argument("--out", default=str(DEFAULT_OUT), help="JSON file (cases are merged by size)")
     parser.add_argument("--markdown", action="store_true", help="print the table of --out and exit")
@@ -210,7 +213,8 @@ def main(argv=None) -> int:
     sizes = [tuple(int(v) for v in s.lower().split("x")) for s in args.sizes.split(",")]
     out = Path(args.out)
     previous = json.loads(out.read_text()) if out.exists() else {}
-    cases = {(c["width"], c["height"], c["lights"]): c for c in previous.get("cases", [])}
+    cases = {(c["width"], c["height"], c["lights"], c.get("model", "lambertian-robust")): c
+             for c in previous.get("cases", [])}
     for width, height in sizes:
         need = 2.3 * args.lights * width * height * 3 * 2  # PNGs, raw cache, outputs
         free = shutil.disk_usage(args.tmp).free
@@ -218,14 +222,14 @@ def main(argv=None) -> int:
             print(f"skipping {width}x{height}: needs ~{need / 2**30:.1f} GiB in {args.tmp}, {free / 2**30:.1f} free")
             continue
         print(f"{width}x{height}x{args.lights} ...", flush=True)
-        case = run_case(width, height, args.lights, args.memory, args.integrator, Path(args.tmp))
-        cases[(width, height, args.lights)] = case
+        case = run_case(width, height, args.lights, args.memory, args.integrator, args.model, Path(args.tmp))
+        cases[(width, height, args.lights, args.model)] = case
         print(json.dumps({k: case.get(k) for k in ("peak_rss_gib", "stage_peak_rss_gib", "banded",
                                                    "rows_per_band", "stage_seconds", "error")}), flush=True)
     out.parent.mkdir(parents=True, exist_ok=True)
     result = {"benchmark": "peak resident memory of photostereo reconstruct against image size",
               "machine": machine(),
-              "cases": sorted(cases.values(), key=lambda c: (c["lights"], c["width"] * c["height"]))}
+              "cases": sorted(cases.values(), key=lambda c: (c.get("model", ""), c["lights"], c["width"] * c["height"]))}
     out.write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {out}")
     return 0
