@@ -35,7 +35,7 @@ def lazy(scene_dir, tmp_path_factory):
 @pytest.fixture(scope="module")
 def client():
     with distributed.LocalCluster(processes=False, n_workers=1, threads_per_worker=2,
-                                  dashboard_address=None) as cluster, distributed.Client(cluster) as c:
+                                  dashboard_address=":0") as cluster, distributed.Client(cluster) as c:
         yield c
 
 
@@ -72,7 +72,7 @@ def test_worker_processes_read_the_cache_themselves(lazy):
     from photostereo.distributed import estimate_on_dask
 
     with distributed.LocalCluster(processes=True, n_workers=1, threads_per_worker=1,
-                                  dashboard_address=None) as cluster:
+                                  dashboard_address=":0") as cluster:
         remote = estimate_on_dask(lazy, "lambertian-robust", client=cluster.scheduler_address, rows=ROWS)
     assert_same_bits(remote, estimate_in_tiles(lazy, "lambertian-robust", rows=ROWS))
 
