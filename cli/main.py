@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+import warnings
+from contextlib import contextmanager
 
 from photostereo.errors import PhotostereoError
 
@@ -29,11 +31,24 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+@contextmanager
+def one_line_warnings():
+    """Print each warning raised inside as one line, ``photostereo: warning: ...``, on stderr."""
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        print(f"photostereo: warning: {message}", file=sys.stderr, flush=True)
+
+    with warnings.catch_warnings():
+        warnings.showwarning = show
+        yield
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return int(args.func(args) or 0)
+        with one_line_warnings():
+            return int(args.func(args) or 0)
     except PhotostereoError as exc:
         print(f"photostereo: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
-import sys
 import time
 import warnings
-from contextlib import ExitStack, contextmanager
+from contextlib import ExitStack
 from pathlib import Path
 
 import numpy as np
@@ -54,7 +53,6 @@ def register(subparsers) -> None:
                    help="rough models: one roughness for the scene or one per pixel (default: %(default)s)")
     p.add_argument("--max-iter", type=int, metavar="N", help="iteration limit of the rough solvers")
     p.add_argument("--mesh-format", default="ply", choices=("ply", "obj", "stl", "glb"), help="mesh file type")
-    p.add_argument("--tile-pixels", type=int, metavar="N", help="estimate in tiles of N pixels (bounds memory)")
     p.add_argument("--memory", metavar="SIZE",
                    help="peak memory of the estimation, e.g. 8G; a stack that does not fit is kept on disk "
                         f"and estimated in bands of rows (default: half the machine's memory, {format_bytes(default_memory_budget())})")
@@ -93,7 +91,7 @@ INTEGRATION_BYTES_PER_PIXEL = {"lsq": 550, "bilateral": 950, "dct": 200, "fc": 2
 
 def warn_integration_memory(mask_pixels: int, integrator: str, budget: int) -> None:
     """Warn before the work when the integrator alone would need more than the memory budget."""
-    from photostereo.io import PhotostereoWarning
+    from photostereo.errors import PhotostereoWarning
     from photostereo.tiles import format_bytes
 
     need = INTEGRATION_BYTES_PER_PIXEL.get(integrator, 0) * mask_pixels
@@ -104,24 +102,12 @@ def warn_integration_memory(mask_pixels: int, integrator: str, budget: int) -> N
                       f"{format_bytes(INTEGRATION_BYTES_PER_PIXEL[lighter] * mask_pixels)})", PhotostereoWarning)
 
 
-@contextmanager
-def one_line_warnings():
-    """Print each warning raised inside as one line, ``photostereo: warning: ...``, on stderr."""
-
-    def show(message, category, filename, lineno, file=None, line=None):
-        print(f"photostereo: warning: {message}", file=sys.stderr, flush=True)
-
-    with warnings.catch_warnings():
-        warnings.showwarning = show
-        yield
-
-
 def _check_options(args) -> int:
     """Validate the numeric options; returns the memory budget in bytes."""
     from photostereo.errors import PhotostereoError
     from photostereo.tiles import default_memory_budget, parse_memory
 
-    for name in ("max_iter", "tile_pixels", "tile_rows"):
+    for name in ("max_iter", "tile_rows"):
         value = getattr(args, name)
         if value is not None and value < 1:
             raise PhotostereoError(f"--{name.replace('_', '-')}: must be at least 1, got {value}")
@@ -152,7 +138,6 @@ def run(args) -> int:
     progress = Progress(quiet=args.quiet)
     start = time.perf_counter()
     with ExitStack() as context:
-        context.enter_context(one_line_warnings())
         client = None
         if args.dask is not None:
             from photostereo.distributed import connect
@@ -171,7 +156,7 @@ def run(args) -> int:
             _describe(stack, progress)
             warn_integration_memory(int(stack.mask.sum()), args.integrator, budget)
             result = reconstruct(stack, args.model, args.integrator, progress=progress,
-                                 estimate_options={**options, "tile_pixels": args.tile_pixels})
+                                 estimate_options=options)
         else:
             stack, result = _reconstruct_in_bands(args, files, rows, options, client, progress,
                                                   Path(args.cache_dir) if args.cache_dir else tmp, budget)
@@ -283,7 +268,7 @@ def build_report(stack, result, args, timings: dict, seconds: float, plan: dict 
         "model": args.model,
         "integrator": args.integrator,
         "parameters": {"roughness_mode": args.roughness_mode, "max_iter": args.max_iter,
-                       "tile_pixels": args.tile_pixels, "srgb": args.srgb, "dask": args.dask, **(plan or {})},
+                       "srgb": args.srgb, "dask": args.dask, **(plan or {})},
         "frame": conventions.__doc__.split("\n\n")[1].strip().splitlines()[0],
         "stack": {**stack.source, "images": len(stack.source.get("images", [])),
                   "lights": stack.num_lights, "height": stack.shape[0], "width": stack.shape[1],

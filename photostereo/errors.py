@@ -8,3 +8,7 @@ class PhotostereoError(ValueError):
     wrong with it. The command-line interface prints it as ``photostereo: error: ...``
     and exits with status 2, without a traceback.
     """
+
+
+class PhotostereoWarning(UserWarning):
+    """Input that photostereo repaired (e.g. light vectors normalised); the CLI prints one line."""

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from photostereo.conventions import BT601_WEIGHTS, to_grey
-from photostereo.errors import PhotostereoError
+from photostereo.errors import PhotostereoError, PhotostereoWarning
 from photostereo.stack import ImageStack
 
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".tga", ".jpg", ".jpeg", ".bmp", ".exr")
@@ -31,10 +31,6 @@ DARK_FRACTION = 1.0 / 255.0
 
 
 # --------------------------------------------------------------------------- images
-
-
-class PhotostereoWarning(UserWarning):
-    """Input that photostereo repaired (e.g. light vectors normalised); the CLI prints one line."""
 
 
 DECODER_TRUNCATION_HINT = "premature end"
