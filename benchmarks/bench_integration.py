@@ -14,7 +14,16 @@ Three sections, all in one process, one method after another:
   $PHOTOSTEREO_DATA (``Normal_gt.mat``, ``mask.png``), every method; totals over
   the nine crops other than goblet, the set of the issue's reference figures
   (Cao et al.'s implementation, k = 2: 15.8 s; AMG-CG least squares: 1.43 s,
-  both on one core of this machine).
+  both on one core of this machine), beside ours. Accuracy of ``bilateral``, so
+  that its speed is compared at a known accuracy: the RMS difference (offset
+  removed, relative to the height range) from a fully converged run of the same
+  method (stopping tolerance 1e-6, each step solved to 1e-3 of its residual).
+* ``ball_truth``: the one crop whose true height is known, a sphere (radius fitted
+  to the normals, centre at the mask's centroid): RMSE of ``lsq``, ``bilateral``
+  and its converged run, relative to the height range.
+
+Run it with ``OPENBLAS_NUM_THREADS=1`` for the one-core figures the references
+were measured with (the JSON records the setting under ``machine.blas_threads``).
 * ``steps``: three planes with jumps between them (the test scene, 2x larger);
   per-segment RMSE of ``lsq`` and ``bilateral`` after removing each segment's offset.
 
@@ -36,6 +45,8 @@ from photostereo.conventions import gradients_to_normals, pixel_to_camera_xy
 from photostereo.integrate import METHODS, integrate
 
 DILIGENT_OBJECTS = ("ball", "cat", "pot1", "bear", "pot2", "buddha", "goblet", "reading", "cow", "harvest")
+CONVERGED = {"tol": 1e-6, "max_iter": 200, "cg_step_reduction": 1e-3, "cg_maxiter": 200}
+"""Options of the fully converged ``bilateral`` runs that its accuracy is measured against."""
 REFERENCE = {
     "bilateral_total_s": 15.8,
     "bilateral_per_object_s": {"cat": 1.38, "harvest": 5.73, "pot1": 2.54},
@@ -107,7 +118,7 @@ def lsq_612x512(progress=print) -> dict:
     progress(f"  lsq 612x512 full mask: {wall:.3f} s wall (median of 5), {cpu:.3f} s cpu, "
              f"{result.iterations} CG iterations")
     return {"pixels": 512 * 612, "wall_s": wall, "cpu_s": cpu, "iterations": result.iterations,
-            "tolerance": result.tolerance, "goal_s": 0.5}
+            "tolerance": result.tolerance, "goal_s": 0.5, "repeats": 5}
 
 
 def load_diligent(root: Path, name: str):
@@ -122,7 +133,13 @@ def load_diligent(root: Path, name: str):
     return np.where(mask[..., None], normals, 0.0), mask
 
 
-def diligent(root: Path | None, methods, progress=print) -> dict:
+def relative_rms(height, other, mask) -> float:
+    """RMS of ``height - other`` on the mask after removing its mean, over the range of ``other``."""
+    d = height[mask].astype(np.float64) - other[mask]
+    return float(np.sqrt(np.mean((d - d.mean()) ** 2)) / np.ptp(other[mask]))
+
+
+def diligent(root: Path | None, methods, progress=print, converged_runs: bool = True) -> dict:
     if root is None or not (root / "DiLiGenT" / "pmsData_crop").is_dir():
         return {"skipped": "DiLiGenT crops not found (set PHOTOSTEREO_DATA)"}
     objects = []
@@ -130,16 +147,58 @@ def diligent(root: Path | None, methods, progress=print) -> dict:
         normals, mask = load_diligent(root, name)
         entry = {"object": name, "size": list(mask.shape), "pixels": int(mask.sum())}
         for method in methods:
-            (_, result), wall, cpu = measure(lambda: integrate(normals, mask, method=method), repeats=1)
+            (height, result), wall, cpu = measure(lambda: integrate(normals, mask, method=method), repeats=1)
             entry[method] = {"wall_s": wall, "cpu_s": cpu, "iterations": result.iterations,
                              "converged": result.converged, "residual": result.residual}
+            if method == "bilateral":
+                entry[method]["reference_s"] = REFERENCE["bilateral_per_object_s"].get(name)
+                if converged_runs:
+                    converged, _ = integrate(normals, mask, method="bilateral", **CONVERGED)
+                    entry[method]["vs_converged_rms_rel"] = relative_rms(height, converged, mask)
         objects.append(entry)
         progress(f"  diligent {name:8s} " + "  ".join(
-            f"{m} {entry[m]['wall_s']:.2f} s ({entry[m]['iterations']} it)" for m in methods))
+            f"{m} {entry[m]['wall_s']:.2f} s ({entry[m]['iterations']} it)" for m in methods)
+            + (f"  bilateral vs converged {entry['bilateral']['vs_converged_rms_rel']:.2%}"
+               if "vs_converged_rms_rel" in entry.get("bilateral", {}) else ""))
     nine = [o for o in objects if o["object"] != "goblet"]
     totals = {m: {"wall_s": sum(o[m]["wall_s"] for o in nine), "cpu_s": sum(o[m]["cpu_s"] for o in nine)}
               for m in methods}
-    return {"objects": objects, "totals_nine_without_goblet": totals, "reference": REFERENCE}
+    for m in methods:
+        totals[m]["objects"] = len(nine)
+    ours = totals.get("bilateral", {})
+    summary = {}
+    if ours:
+        summary = {"bilateral_cpu_s": ours["cpu_s"], "bilateral_wall_s": ours["wall_s"],
+                   "reference_bilateral_s": REFERENCE["bilateral_total_s"],
+                   "speedup_cpu": REFERENCE["bilateral_total_s"] / ours["cpu_s"],
+                   "speedup_wall": REFERENCE["bilateral_total_s"] / ours["wall_s"], "goal_speedup": 3.0}
+        errors = [o["bilateral"].get("vs_converged_rms_rel") for o in nine]
+        if all(e is not None for e in errors):
+            summary["vs_converged_rms_rel_max"] = max(errors)
+            summary["vs_converged_rms_rel_median"] = statistics.median(errors)
+    return {"objects": objects, "totals_nine_without_goblet": totals, "bilateral_summary": summary,
+            "reference": REFERENCE}
+
+
+def ball_truth(root: Path | None, progress=print) -> dict:
+    if root is None or not (root / "DiLiGenT" / "pmsData_crop").is_dir():
+        return {"skipped": "DiLiGenT crops not found (set PHOTOSTEREO_DATA)"}
+    normals, mask = load_diligent(root, "ball")
+    rows, cols = np.nonzero(mask)
+    x, y = cols - cols.mean(), rows.mean() - rows
+    n = normals[rows, cols]
+    inner = n[:, 2] > 0.3
+    # On a sphere n_xy = (x, y) / radius: fit the radius by least squares.
+    radius = float(np.sum(x[inner] * n[inner, 0] + y[inner] * n[inner, 1]) / np.sum(n[inner, :2] ** 2))
+    truth = np.full(mask.shape, np.nan)
+    truth[rows, cols] = np.sqrt(np.maximum(radius**2 - x**2 - y**2, 0.0))
+    out = {"radius_px": radius}
+    for label, options in (("lsq", {"method": "lsq"}), ("bilateral", {"method": "bilateral"}),
+                           ("bilateral_converged", {"method": "bilateral", **CONVERGED})):
+        height, _ = integrate(normals, mask, **options)
+        out[f"{label}_rmse_rel"] = relative_rms(height, truth, mask)
+    progress("  ball against its sphere: " + ", ".join(f"{k} {v:.2%}" for k, v in out.items() if k != "radius_px"))
+    return out
 
 
 def steps(progress=print) -> dict:
@@ -201,9 +260,61 @@ def run(quick: bool = False, progress=print, chart_path: Path | None = None) -> 
     if not quick:
         progress("DiLiGenT")
         results["diligent"] = diligent(data_root(), METHODS, progress)
+        progress("ball against the true sphere")
+        results["ball_truth"] = ball_truth(data_root(), progress)
     if chart_path is not None:
         results["chart"] = chart(results["scaling"], chart_path)
     return results
+
+
+def markdown(result: dict) -> str:
+    """The report's section for this script's JSON (read by benchmarks/report.py)."""
+    lines = []
+    machine = result.get("machine", {})
+    lines.append(f"BLAS threads: {machine.get('blas_threads')}, load average {machine.get('load_average')}.")
+    lsq = result.get("lsq_612x512")
+    if lsq:
+        lines.append(f"\nMasked least squares, 612 x 512 full mask: {lsq['wall_s']:.3f} s wall (median of "
+                     f"{lsq.get('repeats', 5)}), {lsq['cpu_s']:.3f} s CPU, {lsq['iterations']} CG iterations; goal "
+                     f"{lsq['goal_s']} s.")
+    dil = result.get("diligent", {})
+    if dil.get("objects"):
+        methods = [m for m in METHODS if m in dil["objects"][0]]
+        lines.append("\n| object | pixels | " + " | ".join(f"{m} s (CPU)" for m in methods)
+                     + " | bilateral steps | bilateral vs converged | Cao et al. s |")
+        lines.append("|" + "---|" * (len(methods) + 5))
+        for o in dil["objects"]:
+            b = o.get("bilateral", {})
+            vs = b.get("vs_converged_rms_rel")
+            ref = b.get("reference_s")
+            lines.append(f"| {o['object']} | {o['pixels']} | " + " | ".join(f"{o[m]['cpu_s']:.2f}" for m in methods)
+                         + f" | {b.get('iterations', '–')} | {'–' if vs is None else f'{vs:.2%}'} | "
+                         + ("–" if ref is None else f"{ref:.2f}") + " |")
+        totals = dil["totals_nine_without_goblet"]
+        lines.append("| **nine (no goblet)** | | " + " | ".join(f"{totals[m]['cpu_s']:.2f}" for m in methods)
+                     + f" | | | {dil['reference']['bilateral_total_s']:.1f} |")
+        summary = dil.get("bilateral_summary", {})
+        if summary:
+            lines.append(f"\nBilateral over the nine: {summary['bilateral_cpu_s']:.2f} s CPU "
+                         f"({summary['bilateral_wall_s']:.2f} s wall) against 15.8 s: "
+                         f"{summary['speedup_cpu']:.2f}x (goal 3x); RMS difference from fully converged runs, "
+                         f"relative to the height range: median {summary.get('vs_converged_rms_rel_median', float('nan')):.2%}, "
+                         f"worst {summary.get('vs_converged_rms_rel_max', float('nan')):.2%}.")
+    ball = result.get("ball_truth", {})
+    if "lsq_rmse_rel" in ball:
+        lines.append(f"\nBall against its true sphere (RMSE / height range): lsq {ball['lsq_rmse_rel']:.2%}, "
+                     f"bilateral {ball['bilateral_rmse_rel']:.2%}, bilateral converged "
+                     f"{ball['bilateral_converged_rmse_rel']:.2%}.")
+    st = result.get("steps")
+    if st:
+        lines.append("\nSteps scene, per-segment RMSE (px): lsq "
+                     + ", ".join(f"{v:.3f}" for v in st["lsq"]["segment_rmse_px"]) + "; bilateral "
+                     + ", ".join(f"{v:.3f}" for v in st["bilateral"]["segment_rmse_px"]) + ".")
+    if result.get("chart"):
+        lines.append(f"\nTime against pixel count: `{Path(result['chart']).name}`; log-log slopes from 256^2: "
+                     + ", ".join(f"{m} {v:.2f}" for m, v in result["scaling"]["loglog_slope_from_256"].items()
+                                 if v is not None) + ".")
+    return "\n".join(lines) + "\n"
 
 
 def main(argv=None) -> int:
