@@ -60,11 +60,24 @@ def _pareto_panel(ax, title: str, records: list[dict]) -> None:
         xs, ys = zip(*front)
         ax.step(xs, ys, where="post", color="k", linewidth=0.9, zorder=2, label="Pareto front")
     ax.set_xscale("log")
-    ax.set_yscale("log")
+    errors = [max(r["mean_deg"], MIN_ERROR_DEG) for r in ok]
+    if errors and max(errors) / min(errors) > 20:  # log only where the errors span decades
+        ax.set_yscale("log")
+    _plain_ticks(ax)
     ax.set_title(title, fontsize=10)
     ax.set_xlabel("wall time, s")
     ax.set_ylabel("mean angular error, deg")
     ax.grid(True, which="both", alpha=0.25)
+
+
+def _plain_ticks(ax) -> None:
+    """Plain numbers on the major ticks, none on the minor ones (log axes read badly otherwise)."""
+    from matplotlib.ticker import FuncFormatter, NullFormatter
+
+    plain = FuncFormatter(lambda v, _: f"{v:g}")
+    for axis in (ax.xaxis, ax.yaxis):
+        axis.set_major_formatter(plain)
+        axis.set_minor_formatter(NullFormatter())
 
 
 def _legend_handles(records: list[dict]):
@@ -120,6 +133,7 @@ def stability_chart(sweep: dict, path: Path) -> str:
     ax_e.axhline(BREAK_MEAN_DEG, color="k", linewidth=0.8, linestyle="--")
     ax_f.axhline(BREAK_FAILURE, color="k", linewidth=0.8, linestyle="--")
     ax_e.set_yscale("log")
+    _plain_ticks(ax_e)
     ax_e.set_ylabel("mean angular error of valid pixels, deg")
     ax_f.set_ylabel("failed pixels (flagged, unconverged or > 10 deg)")
     ax_f.set_ylim(-0.03, 1.05)
@@ -127,9 +141,14 @@ def stability_chart(sweep: dict, path: Path) -> str:
         ax.set_xlabel(sweep["axis"])
         if sweep.get("log_x"):
             ax.set_xscale("log")
+            _plain_ticks(ax)
+        ax.set_xticks(xs)
+        if len(xs) > 1 and xs[-1] < xs[0]:
+            ax.invert_xaxis()  # the benign end always on the left, the hard end on the right
         ax.grid(True, which="both", alpha=0.25)
     ax_f.legend(fontsize=7, loc="best")
-    fig.suptitle(f"{sweep['title']} (dashed: break thresholds; x: the run raised or timed out)", fontsize=11)
+    fig.suptitle(f"{sweep['title']}: benign end left, hard end right (dashed: break thresholds; "
+                 "x: the run raised or timed out)", fontsize=11)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

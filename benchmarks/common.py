@@ -336,6 +336,10 @@ def score(estimate, mask: np.ndarray, normals_gt=None) -> dict:
     for key in ("iterations_mean", "iterations_max", "condition"):
         if key in estimate.info:
             out[key] = estimate.info[key]
+    decision = (estimate.info.get("selection") or {}).get("decision")
+    if isinstance(decision, dict):  # what automatic model selection chose
+        out["chosen"] = ("lambertian" if decision.get("granularity") == "none"
+                         else f"{decision.get('model')} {decision.get('granularity')}")
     if normals_gt is not None:
         err = angular_error(estimate.normals, np.asarray(normals_gt, np.float64), mask)[mask]
         err_valid = err[valid[mask] & finite[mask]]

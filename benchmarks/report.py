@@ -18,6 +18,8 @@ from benchmarks.common import BAD_PIXEL_DEG, BREAK_FAILURE, BREAK_MEAN_DEG, REPO
 SECTIONS = ("speed_accuracy", "realdata", "stability", "scaling", "external")
 DEFAULT_METHOD = "oren-nayar scene"
 """The product's default rough method (qualitative model, one sigma), quoted in the headlines."""
+ROUGH_SIGMA = 0.05
+"""A fitted sigma (rad) above this counts as a rough surface in the headlines."""
 
 
 # ----------------------------------------------------------------------- formatting
@@ -100,7 +102,7 @@ def header(run: dict, output: Path) -> list[str]:
         f"`{_rel(Path(run['results_dir']), output.parent)}/`; no number here is typed by hand. "
         "Rerun, do not edit: ",
         "",
-        f"    {run['command']}",
+        f"    {run['command']}" + ("    # make bench" if run["command"] == "python -m benchmarks.run" else ""),
         "",
         f"Mode: **{mode}**. Started {m['date']}, revision `{m['git']}`, "
         f"total wall time {fmt(run.get('elapsed_s', {}).get('total', 0) / 60, 1)} min "
@@ -158,11 +160,19 @@ def headlines(data: dict) -> list[str]:
                 out.append(f"- DiLiGenT, mean over {len(crops)} 8-bit crop(s): "
                            + ", ".join(f"{k} {fmt(v)}°" for k, v in means.items()) + ".")
         for s in real["stacks"]:
-            if s["kind"] == "diligent-16bit":
+            if s["kind"] == "diligent-16bit" or s["name"] == "UW gray":
                 recs = _by_method(s["records"])
-                out.append(f"- 16-bit ball: " + ", ".join(
+                out.append(f"- {s['name']}: " + ", ".join(
                     f"{k} {fmt(recs[k].get('mean_deg'))}°" for k in ("lambertian", "lambertian-robust", DEFAULT_METHOD)
                     if k in recs) + ".")
+        fitted = [(s["name"], _by_method(s["records"]).get(DEFAULT_METHOD, {}).get("roughness_scene"))
+                  for s in real["stacks"]]
+        fitted = [(n, v) for n, v in fitted if v is not None]
+        if fitted:
+            rough = [f"{n} {v:.2f}" for n, v in fitted if v > ROUGH_SIGMA]
+            out.append(f"- Fitted scene σ above {ROUGH_SIGMA:g} rad on {len(rough)} of {len(fitted)} real stacks"
+                       + (f" ({', '.join(rough)})" if rough else "")
+                       + "; elsewhere the Oren–Nayar fit settles at σ ≈ 0, the robust Lambertian answer.")
     ext = (data.get("external") or {}).get("modules", {})
     on_speed = (ext.get("bench_oren_nayar") or {}).get("result")
     if on_speed and "ratios" in on_speed:
@@ -172,6 +182,14 @@ def headlines(data: dict) -> list[str]:
                    f"{fmt(r.get('oren_nayar_over_fit_lambertian_pinv'), 1)}× the Lambertian least-squares solve "
                    f"(target ≤ 10×) and is {fmt(r.get('reference_over_oren_nayar'), 0)}× faster than the "
                    f"per-pixel reference (target ≥ 100×).")
+    sc = data.get("scaling")
+    if sc:
+        exps = [(f"{stage} {c['label']}", _large_exponent(c)) for stage in ("estimation", "integration")
+                for c in sc["curves"].get(stage, []) if c["x_name"] == "pixels"]
+        exps = [(label, b) for label, b in exps if b is not None]
+        if exps:
+            out.append("- Time against pixel count n, as n^b over the three largest sizes: b = "
+                       + ", ".join(f"{fmt(b)} ({label})" for label, b in exps) + ".")
     st = data.get("stability")
     if st and st.get("sweeps"):
         broken = []
@@ -247,6 +265,7 @@ def real_speed_accuracy(real: dict, charts_dir: Path, output: Path) -> list[str]
     methods = _methods_in(groups)
     crops = [i for i, s in enumerate(with_truth) if s["kind"] == "diligent-crop"]
     heads = ["method"] + [s["name"] for s in with_truth] + ([f"mean of {len(crops)} crops"] if len(crops) > 1 else [])
+    time_heads = heads[:-1] + [f"all {len(crops)} crops"] if len(crops) > 1 else heads
 
     def crop_mean(m, key):
         vals = [_by_method(groups[i]).get(m, {}).get(key) for i in crops]
@@ -269,7 +288,7 @@ def real_speed_accuracy(real: dict, charts_dir: Path, output: Path) -> list[str]
             row.append(fmt_time(sum(total)) + " total" if all(t is not None for t in total) else "–")
         rows.append(row)
     rows.append(["*load_stack*"] + [fmt_time(s["load_s"]) for s in with_truth] + ([""] if len(crops) > 1 else []))
-    out += table(heads, rows)
+    out += table(time_heads, rows)
     return out
 
 
@@ -351,6 +370,27 @@ def describe(record: dict) -> str:
     return ", ".join(parts)
 
 
+ROUGHNESS_TABLE_SWEEPS = ("lights", "noise", "roughness", "view")
+"""Sweeps whose report also tabulates the fitted sigma (where it is hardest to identify)."""
+
+
+def roughness_table(sweep: dict) -> list[str]:
+    """Fitted sigma (median over valid pixels) of the Oren-Nayar methods at each sweep value."""
+    field = sweep["field"]
+    methods = [m for m in _methods_in([p["records"] for p in sweep["points"]])
+               if m.startswith("oren-nayar") or m == "auto"]
+    if not methods:
+        return []
+    rows = []
+    for p in sweep["points"]:
+        truth = p["value"] if field == "sigma" else sweep["base"]["sigma"]
+        recs = _by_method(p["records"])
+        rows.append([f"{p['value'] * sweep.get('display_scale', 1.0):g}", fmt(truth, 2)]
+                    + [fmt(recs.get(m, {}).get("roughness_median"), 3) for m in methods])
+    return ["Fitted σ (rad, median over valid pixels) against the rendered σ:", ""] + table(
+        [sweep["axis"], "true σ"] + methods, rows)
+
+
 def stability_section(st: dict, charts_dir: Path, output: Path) -> list[str]:
     from benchmarks.charts import stability_chart
 
@@ -407,6 +447,8 @@ def stability_section(st: dict, charts_dir: Path, output: Path) -> list[str]:
                          pct(p["shadowed"]), pct(p["saturated"])] + cells)
         out += ["Mean error over valid pixels / failed pixels:", ""]
         out += table(heads, rows)
+        if sweep["name"] in ROUGHNESS_TABLE_SWEEPS:
+            out += roughness_table(sweep)
         refused = [p for p in sweep["points"] if p.get("loader_refused")]
         if refused:
             values = ", ".join(f"{p['value'] * sweep.get('display_scale', 1.0):g}" for p in refused)
@@ -427,6 +469,14 @@ def stability_section(st: dict, charts_dir: Path, output: Path) -> list[str]:
         if notes:
             out += ["What the solvers do where they break:", ""] + notes + [""]
     return out
+
+
+def _large_exponent(curve: dict):
+    """The time exponent over a curve's three largest sizes (computed when older JSON lacks it)."""
+    if "time_exponent_large" in curve:
+        return curve["time_exponent_large"]
+    pts = [(x, p) for x, p in zip(curve["x"], curve["points"]) if p.get("status") == "ok"][-3:]
+    return loglog_slope([x for x, _ in pts], [p["time_s"] for _, p in pts]) if len(pts) == 3 else None
 
 
 def scaling_section(sc: dict, charts_dir: Path, output: Path) -> list[str]:
@@ -451,7 +501,7 @@ def scaling_section(sc: dict, charts_dir: Path, output: Path) -> list[str]:
             pts = [(x, p) for x, p in zip(c["x"], c["points"]) if p.get("status") == "ok"]
             bad = [f"{x}: {p['status']}" for x, p in zip(c["x"], c["points"]) if p.get("status") != "ok"]
             big = pts[-1] if pts else None
-            large = loglog_slope([x for x, _ in pts[-3:]], [p["time_s"] for _, p in pts[-3:]]) if len(pts) >= 3 else None
+            large = _large_exponent(c)
             rows.append([stage, c["label"], c["x_name"], fmt(c.get("time_exponent")), fmt(large),
                          fmt(c.get("memory_exponent")),
                          f"{fmt_time(big[1]['time_s'])} at {big[0]}" if big else "–",
@@ -563,7 +613,24 @@ def render_generic(result, prefix: str = "", limit: int = 80) -> list[str]:
     return out
 
 
-RENDERERS = {"bench_oren_nayar": render_oren_nayar_speed, "bench_calibration": render_calibration}
+def render_memory(r: dict) -> list[str]:
+    out = [f"{r.get('benchmark', 'peak memory')}: each case a full `photostereo reconstruct` in a fresh process "
+           "(peak resident set size, and the peak within each stage).", ""]
+    stages = list(dict.fromkeys(k for c in r["cases"] for k in (c.get("stage_peak_rss_gib") or {})))
+    rows = []
+    for c in r["cases"]:
+        peaks = c.get("stage_peak_rss_gib") or {}
+        seconds = c.get("stage_seconds") or {}
+        rows.append([f"{c['width']}×{c['height']}", c["lights"], fmt(c["raw_stack_bytes"] / 2**30, 2),
+                     fmt(c["peak_rss_gib"], 2)] + [fmt(peaks.get(k), 2) for k in stages]
+                    + [f"{c['bands']} bands" if c.get("banded") else "in memory", fmt(seconds.get("total"), 1),
+                       str(c.get("exit"))])
+    return out + table(["image", "lights", "raw stack GiB", "peak RSS GiB"] + [f"{k} GiB" for k in stages]
+                       + ["estimation", "total s", "exit"], rows)
+
+
+RENDERERS = {"bench_oren_nayar": render_oren_nayar_speed, "bench_calibration": render_calibration,
+             "bench_memory": render_memory}
 
 
 def render_external(name: str, result: dict) -> list[str]:
@@ -597,7 +664,7 @@ def auto_section(sa: dict | None, real: dict | None) -> list[str]:
         if not auto or not richest or auto["status"] != "ok" or richest["status"] != "ok":
             continue
         saved = 1 - auto["time_s"] / richest["time_s"] if richest["time_s"] else None
-        rows.append([name, fmt(auto.get("mean_deg")), fmt_time(auto["time_s"]), richest["method"],
+        rows.append([name, auto.get("chosen", "–"), fmt(auto.get("mean_deg")), fmt_time(auto["time_s"]), richest["method"],
                      fmt(richest.get("mean_deg")), fmt_time(richest["time_s"]),
                      f"{saved:.0%}" if saved is not None else "–",
                      fmt(auto.get("mean_deg", 0) - richest.get("mean_deg", 0), 3)])
@@ -606,7 +673,7 @@ def auto_section(sa: dict | None, real: dict | None) -> list[str]:
     return ["## Automatic model selection", "",
             "`--model auto` against always fitting the richest model on the same stacks (time saved: 1 − "
             "auto time / richest time; accuracy lost: auto error − richest error, degrees).", ""] + table(
-        ["scene", "auto error", "auto time", "richest", "richest error", "richest time", "time saved",
+        ["scene", "auto chose", "auto error", "auto time", "richest", "richest error", "richest time", "time saved",
          "accuracy lost"], rows)
 
 

@@ -73,6 +73,8 @@ def _curve(label: str, xs, figures: list[dict], x_name: str) -> dict:
     ok = [(x, f) for x, f in zip(xs, figures) if f["status"] == "ok"]
     return {"label": label, "x_name": x_name, "x": list(xs), "points": figures,
             "time_exponent": loglog_slope([x for x, _ in ok], [f["time_s"] for _, f in ok]),
+            "time_exponent_large": loglog_slope([x for x, _ in ok[-3:]], [f["time_s"] for _, f in ok[-3:]])
+            if len(ok) >= 3 else None,
             "memory_exponent": loglog_slope([x for x, _ in ok], [f.get("peak_mib") for _, f in ok])}
 
 

@@ -17,7 +17,7 @@ from benchmarks.common import BREAK_FAILURE, BREAK_MEAN_DEG, ROUGH_MODELS, Deadl
 from benchmarks.scenes import SceneSpec, build_scene
 from benchmarks.speed_accuracy import warm_up
 
-BASE = SceneSpec(size=64, sigma=0.4, lights=32, spread_deg=45.0, noise=0.002)
+BASE = SceneSpec(size=48, sigma=0.4, lights=32, spread_deg=45.0, noise=0.002)
 
 SIGMA_MODELS = ("oren-nayar", "oren-nayar-full")
 """Models whose roughness is the render's sigma in radians (Fujii/EON's r is another scale)."""
