@@ -25,7 +25,7 @@ GRAY_RADIUS_FRACTION = 0.8
 
 FULL = {"crops": "all", "ball16": True, "uw": ["gray", "rock"], "budgets": [2],
         "budget_models": ["oren-nayar"], "models": ["oren-nayar", "oren-nayar-full", "fujii", "eon"],
-        "pixel_mode": True, "samples": 3, "limit_s": 300.0, "budget_s": 1500.0}
+        "pixel_mode": True, "samples": 3, "limit_s": 300.0, "budget_s": 1200.0}
 QUICK = {"crops": ["ball"], "ball16": False, "uw": [], "budgets": [], "budget_models": [],
          "models": ["oren-nayar"], "pixel_mode": False, "samples": 1, "limit_s": 60.0, "budget_s": 120.0}
 

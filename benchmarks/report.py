@@ -117,6 +117,8 @@ def header(run: dict, output: Path) -> list[str]:
           m["numpy"], m["scipy"], f"{m['blas']} (threads: {m['blas_threads']})",
           f"{m.get('load_average')} → {end.get('load_average')}"]])
     lines += [
+        "Each section runs under a time budget (anything it leaves out is listed where it would be) and "
+        "every solver call under a time limit, so a run is bounded and a hang shows up as a timeout. "
         "The machine is shared with other work, so every time is a median of repeated runs where a run is "
         "cheap (under 2 s), methods compared with each other were measured one after another in the same "
         "process, and ratios to the Lambertian baseline measured beside them are given with the seconds.",
@@ -230,6 +232,9 @@ def speed_accuracy_section(sa: dict, real: dict | None, charts_dir: Path, output
             "`pixel` one per pixel. Error: mean angular error over the mask, DiLiGenT protocol (a pixel the "
             "solver leaves invalid scores 90°). ★: on the Pareto front (no other method both faster and more "
             "accurate on that scene).", ""]
+    if sa.get("skipped_for_time"):
+        out += [f"Left out, the section's time budget ({cfg.get('budget_s'):g} s) spent: σ = "
+                + ", ".join(f"{v:g}" for v in sa["skipped_for_time"]) + ".", ""]
     panels = [(f"synthetic σ = {s['sigma']:.1f} rad ({s['pixels']} px)", s["records"]) for s in sa["scenes"]]
     name = speed_accuracy_chart(panels, charts_dir / "speed_accuracy_synthetic.png",
                                 "Speed against accuracy, synthetic rough spheres")
@@ -256,6 +261,9 @@ def real_speed_accuracy(real: dict, charts_dir: Path, output: Path) -> list[str]
 
     with_truth = [s for s in real["stacks"] if s.get("truth")]
     out = ["### Real data", ""]
+    if real.get("skipped_for_time"):
+        out += [f"Left out, the section's time budget ({real['config'].get('budget_s'):g} s) spent: "
+                + ", ".join(real["skipped_for_time"]) + ".", ""]
     if not with_truth:
         return out + ["No real stack with ground truth was found.", ""]
     panels = [(f"{s['name']} ({s['pixels']} px × {s['lights']})", s["records"]) for s in with_truth]

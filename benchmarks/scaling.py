@@ -25,7 +25,7 @@ from benchmarks.scenes import SceneSpec, build_scene
 
 FULL = {"sides": [64, 128, 256, 512, 1024], "lights": [8, 16, 32, 64, 96], "fixed_lights": 32,
         "fixed_side": 256, "samples": 3, "limit_s": 120.0, "integration_sides": [64, 128, 256, 512, 1024],
-        "budget_s": 600.0}
+        "budget_s": 450.0}
 QUICK = {"sides": [32, 64, 96], "lights": [8, 32, 96], "fixed_lights": 16, "fixed_side": 48,
          "samples": 1, "limit_s": 20.0, "integration_sides": [32, 48, 64], "budget_s": 120.0}
 CHEAP_S = 2.0

@@ -14,7 +14,7 @@ from benchmarks.common import (Deadline, Method, add_timing_samples, finish_timi
 from benchmarks.scenes import SceneSpec, build_scene
 
 FULL = {"size": 96, "sigmas": [0.0, 0.2, 0.4, 0.6, 0.8, 1.0], "budgets": [2, 5, 10], "samples": 3,
-        "limit_s": 300.0, "budget_s": 900.0}
+        "limit_s": 300.0, "budget_s": 600.0}
 QUICK = {"size": 24, "sigmas": [0.0, 0.5, 1.0], "budgets": [3], "samples": 1, "limit_s": 60.0, "budget_s": 120.0}
 CHEAP_S = 2.0
 """Methods faster than this are re-timed (interleaved) for a median; slower ones keep one timing."""

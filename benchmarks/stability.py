@@ -62,7 +62,7 @@ SWEEPS = (
 )
 
 FULL = {"size": BASE.size, "limit_s": 120.0, "pixel_mode": True, "models": ROUGH_MODELS, "auto": True,
-        "budget_s": 900.0}
+        "budget_s": 600.0}
 QUICK = {"size": 20, "limit_s": 30.0, "pixel_mode": False, "models": ("oren-nayar",), "auto": False,
          "budget_s": 120.0}
 
