@@ -13,8 +13,8 @@ import numpy as np
 
 from photostereo.errors import PhotostereoError
 from photostereo.io import (
-    IMAGE_SUFFIXES, MASK_FILE_NAMES, atomic_directory, check_same_format, full_scale, read_images, read_mask,
-    write_image, write_json,
+    MASK_FILE_NAMES, atomic_directory, check_same_format, full_scale, list_folder_images, read_images, read_mask,
+    read_uw_listing, write_image, write_json,
 )
 
 from .calibrate import Calibration
@@ -52,24 +52,6 @@ class SphereImages:
     dtype: str
 
 
-def _read_listing(listing: Path) -> tuple[list[Path], Path | None]:
-    """A UW listing: the count, the image paths, then optionally the mask path.
-
-    Paths are relative to the folder above the listing's folder.
-    """
-    lines = [ln.strip() for ln in listing.read_text().splitlines() if ln.strip()]
-    try:
-        count = int(lines[0])
-    except (ValueError, IndexError):
-        raise PhotostereoError(f"{listing}: first line must be the image count") from None
-    if len(lines) < count + 1:
-        raise PhotostereoError(f"{listing}: lists {len(lines) - 1} paths, the count line says {count}")
-    base = listing.parent.parent
-    paths = [base / p for p in lines[1 : 1 + count]]
-    mask = base / lines[1 + count] if len(lines) > count + 1 else None
-    return paths, mask
-
-
 def list_images(path) -> tuple[list[Path], Path | None]:
     """The image paths and mask path of a folder or a UW listing.
 
@@ -92,19 +74,9 @@ def list_images(path) -> tuple[list[Path], Path | None]:
     if path.is_file():
         if path.suffix.lower() != ".txt":
             raise PhotostereoError(f"{path}: expected a folder of images or a UW listing (.txt)")
-        paths, mask = _read_listing(path)
-    else:
-        mask = next((path / n for n in MASK_FILE_NAMES if (path / n).exists()), None)
-        listing = path / "filenames.txt"
-        if listing.exists():
-            paths = [path / ln.strip() for ln in listing.read_text().splitlines() if ln.strip()]
-        else:
-            paths = sorted(p for p in path.iterdir()
-                           if p.suffix.lower() in IMAGE_SUFFIXES and p != mask
-                           and not p.stem.lower().startswith(("mask", "normal")))
-    if not paths:
-        raise PhotostereoError(f"{path}: no images found")
-    return paths, mask
+        return read_uw_listing(path)
+    mask = next((path / n for n in MASK_FILE_NAMES if (path / n).exists()), None)
+    return list_folder_images(path, mask), mask
 
 
 def read_sphere_images(path) -> SphereImages:

@@ -648,7 +648,13 @@ def _diligent_files(folder: Path, srgb: bool) -> StackFiles:
     )
 
 
-def _uw_files(listing: Path, lights=None) -> StackFiles:
+def read_uw_listing(listing) -> tuple[list[Path], Path | None]:
+    """The image paths and mask path of a UW listing ``<object>.txt``.
+
+    A count line, the image paths, then optionally the mask path, all relative to
+    the folder above the listing's folder.
+    """
+    listing = Path(listing)
     lines = _read_text_lines(listing, "UW listing")
     try:
         count = int(lines[0])
@@ -658,7 +664,28 @@ def _uw_files(listing: Path, lights=None) -> StackFiles:
         raise PhotostereoError(f"{listing}: lists {len(lines) - 1} paths, the count line says {count}")
     base = listing.parent.parent
     paths = [base / p for p in lines[1 : 1 + count]]
-    mask_path = base / lines[1 + count] if len(lines) > count + 1 else None
+    return paths, (base / lines[1 + count] if len(lines) > count + 1 else None)
+
+
+def list_folder_images(folder, mask_path: Path | None = None) -> list[Path]:
+    """A folder's images: in ``filenames.txt`` order when present, else every image
+    file sorted by name except the mask and files named ``mask*`` or ``normal*``."""
+    folder = Path(folder)
+    listing = folder / "filenames.txt"
+    if listing.exists():
+        paths = [folder / n for n in _read_text_lines(listing, "image listing")]
+    else:
+        paths = sorted(p for p in folder.iterdir()
+                       if p.suffix.lower() in IMAGE_SUFFIXES and p != mask_path
+                       and not p.stem.lower().startswith(("mask", "normal")))
+    if not paths:
+        raise PhotostereoError(f"{folder}: no images found")
+    return paths
+
+
+def _uw_files(listing: Path, lights=None) -> StackFiles:
+    paths, mask_path = read_uw_listing(listing)
+    count = len(paths)
     lights_path = Path(lights) if lights else listing.parent / "lights.txt"
     dirs = read_light_directions(lights_path)
     if dirs.shape[0] != count:
@@ -677,20 +704,11 @@ MASK_FILE_NAMES = ("mask.png", "mask.tif", "mask.tiff", "mask.tga", "mask.bmp")
 
 
 def _folder_files(folder: Path, lights=None, intensities=None, mask=None, srgb: bool = False) -> StackFiles:
-    listing = folder / "filenames.txt"
-
     def find(names):
         return next((folder / n for n in names if (folder / n).exists()), None)
 
     mask_path = Path(mask) if mask else find(MASK_FILE_NAMES)
-    if listing.exists():
-        paths = [folder / n for n in _read_text_lines(listing, "image listing")]
-    else:
-        paths = sorted(p for p in folder.iterdir()
-                       if p.suffix.lower() in IMAGE_SUFFIXES and p != mask_path
-                       and not p.stem.lower().startswith(("mask", "normal")))
-    if not paths:
-        raise PhotostereoError(f"{folder}: no images found")
+    paths = list_folder_images(folder, mask_path)
     lights_path = Path(lights) if lights else find(LIGHT_FILE_NAMES)
     if lights_path is None:
         raise PhotostereoError(f"{folder}: no lights file ({', '.join(LIGHT_FILE_NAMES[:2])}, ...) and no --lights given")
