@@ -24,11 +24,9 @@ import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-import pyamg
-from pyamg import amg_core
-import scipy.sparse as sp
-from scipy.sparse.csgraph import connected_components
+from scipy import ndimage
 
+from photostereo._multigrid import GridLaplacian, PairwiseLaplacian
 from photostereo.conventions import check_array, normals_to_gradients
 from photostereo.errors import PhotostereoError
 
@@ -40,7 +38,7 @@ LSQ_RTOL = 1e-8
 
 On a 612 x 512 full mask this gives height errors near 3e-8 of the height range (the
 float32 output's resolution), well below what any normal map resolves, for about
-10 AMG-preconditioned iterations."""
+12 multigrid-preconditioned iterations."""
 
 
 @dataclass(frozen=True)
@@ -103,217 +101,103 @@ def _check_inputs(normals, mask) -> tuple[np.ndarray, np.ndarray]:
     return normals, mask
 
 
-def _pixel_index(mask: np.ndarray) -> np.ndarray:
-    """(H, W) int64: the unknown's number of each mask pixel in raster order, -1 elsewhere."""
-    index = np.full(mask.shape, -1, dtype=np.int64)
-    index[mask] = np.arange(int(mask.sum()))
-    return index
-
-
 @dataclass(frozen=True)
-class _Edges:
-    """The neighbour pairs of a mask: ``z[head] - z[tail]`` is one equation each.
+class _Grid:
+    """A mask cropped to its bounding box, with its neighbour pairs and components.
 
-    ``tail``, ``head``: (E,) int64 unknown numbers; the first ``n_horizontal`` pairs
-    are ``(r, c) -> (r, c+1)``, the rest ``(r, c) -> (r+1, c)``. ``rows``, ``cols``:
-    (E,) the tail pixel of each pair.
+    ``box``: the crop, a pair of slices into the (H, W) image. On the crop (h, w):
+    ``inside`` bool, the mask; ``right`` bool, the pair ``(r, c), (r, c+1)`` is in
+    the mask (False in the last column); ``down`` bool, the pair ``(r, c), (r+1, c)``
+    (False in the last row); ``labels`` int64, the 4-connected component of each
+    mask pixel (0 to ``count - 1``), -1 outside.
     """
 
-    tail: np.ndarray
-    head: np.ndarray
-    rows: np.ndarray
-    cols: np.ndarray
-    n_horizontal: int
-    n_unknowns: int
+    box: tuple[slice, slice]
+    inside: np.ndarray
+    right: np.ndarray
+    down: np.ndarray
+    labels: np.ndarray
+    count: int
+
+    @property
+    def pairs(self) -> int:
+        return int(self.right.sum() + self.down.sum())
 
 
-def _mask_edges(mask: np.ndarray) -> _Edges:
-    index = _pixel_index(mask)
-    hr, hc = np.nonzero(mask[:, :-1] & mask[:, 1:])
-    vr, vc = np.nonzero(mask[:-1, :] & mask[1:, :])
-    tail = np.concatenate([index[hr, hc], index[vr, vc]])
-    head = np.concatenate([index[hr, hc + 1], index[vr + 1, vc]])
-    return _Edges(
-        tail=tail,
-        head=head,
-        rows=np.concatenate([hr, vr]),
-        cols=np.concatenate([hc, vc]),
-        n_horizontal=len(hr),
-        n_unknowns=int(mask.sum()),
-    )
+def _grid(mask: np.ndarray) -> _Grid:
+    box = _bounding_box(mask)
+    inside = np.ascontiguousarray(mask[box])
+    right = np.zeros_like(inside)
+    right[:, :-1] = inside[:, :-1] & inside[:, 1:]
+    down = np.zeros_like(inside)
+    down[:-1] = inside[:-1] & inside[1:]
+    labels, count = ndimage.label(inside)  # the default structure is 4-connectivity
+    return _Grid(box=box, inside=inside, right=right, down=down,
+                 labels=labels.astype(np.int64) - 1, count=int(count))
 
 
-def _edge_targets(edges: _Edges, p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """(E,) float64: the trapezoid-rule height difference ``z[head] - z[tail]`` of each pair."""
-    nh = edges.n_horizontal
-    r, c = edges.rows, edges.cols
-    horizontal = 0.5 * (p[r[:nh], c[:nh]] + p[r[:nh], c[:nh] + 1])
-    vertical = -0.5 * (q[r[nh:], c[nh:]] + q[r[nh:] + 1, c[nh:]])
+def _bounding_box(mask: np.ndarray) -> tuple[slice, slice]:
+    rows = np.flatnonzero(mask.any(axis=1))
+    cols = np.flatnonzero(mask.any(axis=0))
+    return slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1)
+
+
+def _pair_targets(grid: _Grid, p: np.ndarray, q: np.ndarray):
+    """Trapezoid-rule height differences of every pair (module docstring).
+
+    ``p``, ``q``: (h, w) float64 on the crop. Returns ``gx`` (``z[r, c+1] - z[r, c]``)
+    and ``gy`` (``z[r+1, c] - z[r, c]``), (h, w) float64, 0 off the pairs.
+    """
+    gx = np.zeros(grid.inside.shape)
+    gy = np.zeros(grid.inside.shape)
+    gx[:, :-1] = np.where(grid.right[:, :-1], 0.5 * (p[:, :-1] + p[:, 1:]), 0.0)
+    gy[:-1] = np.where(grid.down[:-1], -0.5 * (q[:-1] + q[1:]), 0.0)
+    return gx, gy
+
+
+def _pair_misfits(z: np.ndarray, grid: _Grid, gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
+    """(E,) float64: ``z[head] - z[tail] - g`` of every pair, horizontal ones first."""
+    horizontal = (z[:, 1:] - z[:, :-1] - gx[:, :-1])[grid.right[:, :-1]]
+    vertical = (z[1:] - z[:-1] - gy[:-1])[grid.down[:-1]]
     return np.concatenate([horizontal, vertical])
 
 
-def _components(edges: _Edges) -> tuple[int, np.ndarray]:
-    """Connected components of the pair graph: (count, (N,) int labels)."""
-    n = edges.n_unknowns
-    graph = sp.coo_matrix((np.ones(len(edges.tail)), (edges.tail, edges.head)), shape=(n, n))
-    return connected_components(graph, directed=False)
+def _normal_equations_rhs(wx, wy, gx, gy) -> np.ndarray:
+    """(h, w) float64: ``D^T W g`` of ``sum_e w_e (z[head] - z[tail] - g_e)^2``."""
+    fx, fy = wx * gx, wy * gy
+    b = -fx - fy
+    b[:, 1:] += fx[:, :-1]
+    b[1:] += fy[:-1]
+    return b
 
 
-class _PinnedLaplacian:
-    """Normal equations of ``min sum_e w_e (z[head_e] - z[tail_e] - g_e)^2`` with pins.
+def _solve_pairs(wx, wy, gx, gy, rtol: float, maxiter: int, x0=None, solver=GridLaplacian):
+    """Minimise ``sum w (z[head] - z[tail] - g)^2`` on the crop: (z (h, w), iterations, converged).
 
-    The weighted graph Laplacian ``A = D^T W D`` and ``b = D^T W g``, where the
-    unknowns marked in ``pinned`` ((N,) bool, one per connected component) are held
-    at zero: their rows and columns become the identity, which makes ``A``
-    symmetric positive definite without changing the minimisers' shape. The
-    sparsity pattern is built once; :meth:`assemble` only fills in values, so that
-    reweighting loops do not re-sort the matrix.
+    ``wx``, ``wy``: (h, w) pair weights, 0 off the pairs; ``gx``, ``gy``: targets;
+    ``solver``: a class of :mod:`photostereo._multigrid`. ``z`` is 0 off the mask
+    and has an arbitrary offset per component.
     """
-
-    def __init__(self, edges: _Edges, pinned: np.ndarray):
-        n = edges.n_unknowns
-        self.edges, self.pinned = edges, pinned
-        self.free = ~(pinned[edges.tail] | pinned[edges.head])
-        tail, head = edges.tail[self.free], edges.head[self.free]
-        rows = np.concatenate([np.arange(n), tail, head])
-        cols = np.concatenate([np.arange(n), head, tail])
-        # Entries are distinct, so CSR conversion only permutes them; remember how.
-        order = sp.csr_matrix((np.arange(1, len(rows) + 1, dtype=np.float64), (rows, cols)),
-                              shape=(n, n))
-        self.pattern = order
-        self.permutation = order.data.astype(np.int64) - 1
-
-    def assemble(self, weights: np.ndarray, targets: np.ndarray):
-        """Return ``(A, b)``: (N, N) csr_matrix float64 and (N,) float64 for these pairs."""
-        edges, n = self.edges, self.edges.n_unknowns
-        tail, head = edges.tail, edges.head
-        diag = np.bincount(tail, weights, n) + np.bincount(head, weights, n)
-        wg = weights * targets
-        b = np.bincount(head, wg, n) - np.bincount(tail, wg, n)
-        diag[self.pinned] = 1.0
-        b[self.pinned] = 0.0
-        off = -weights[self.free]
-        values = np.concatenate([diag, off, off])
-        A = self.pattern.copy()
-        A.data = values[self.permutation]
-        return A, b
+    return solver(wx, wy).solve_grid(_normal_equations_rhs(wx, wy, gx, gy), x0, rtol, maxiter)
 
 
-def _first_of_each(labels: np.ndarray, count: int) -> np.ndarray:
-    """(N,) bool marking the first unknown (raster order) of each component."""
-    first = np.full(count, -1, dtype=np.int64)
-    # Reverse order so the smallest index of each label is written last and kept.
-    order = np.arange(len(labels))[::-1]
-    first[labels[order]] = order
-    pinned = np.zeros(len(labels), dtype=bool)
-    pinned[first] = True
-    return pinned
+def _zero_mean(z: np.ndarray, grid: _Grid) -> np.ndarray:
+    """(N,) float64: the mask's values of ``z`` (raster order), zero mean per component."""
+    values = z[grid.inside]
+    labels = grid.labels[grid.inside]
+    sums = np.bincount(labels, values, grid.count)
+    sizes = np.bincount(labels, minlength=grid.count)
+    return values - (sums / sizes)[labels]
 
 
-def _zero_mean_per_component(z: np.ndarray, labels: np.ndarray, count: int) -> np.ndarray:
-    sums = np.bincount(labels, z, count)
-    sizes = np.bincount(labels, minlength=count)
-    return z - (sums / sizes)[labels]
+def _crop_start(x0, mask: np.ndarray, grid: _Grid) -> np.ndarray:
+    """A warm start (H, W), checked and cropped; NaN and pixels off the mask become 0."""
+    x0 = check_array("x0", x0, mask.shape, dtype_kind="fiu")
+    return np.where(grid.inside, np.nan_to_num(x0[grid.box].astype(np.float64)), 0.0)
 
 
-class _Multigrid:
-    """Algebraic multigrid V-cycle (a preconditioner) whose values can be refreshed.
-
-    The interpolation comes from a classical (Ruge-Stuben) AMG set-up; on these
-    graph Laplacians it needed fewer iterations and half the set-up time of
-    smoothed aggregation, and it stays good when pair weights span 1e-4 to 2.
-    :meth:`refresh` keeps that interpolation but recomputes the coarse operators
-    (``R A P``) and the coarsest pseudo-inverse for a matrix with the same graph
-    and new values: a fraction of a new set-up, and, for the reweighted matrices
-    of :func:`integrate_bilateral`, a far better preconditioner than the old
-    operators. Smoothing is one forward and one backward Gauss-Seidel sweep.
-    """
-
-    def __init__(self, A):
-        hierarchy = pyamg.ruge_stuben_solver(A, interpolation="direct", max_coarse=_COARSEST)
-        self.P = [level.P for level in hierarchy.levels[:-1]]
-        self.R = [level.R for level in hierarchy.levels[:-1]]
-        self._use([level.A for level in hierarchy.levels])
-
-    def refresh(self, A) -> "_Multigrid":
-        """Use the matrix ``A`` (same graph as the set-up's) and its Galerkin coarse operators."""
-        operators = [A]
-        for P, R in zip(self.P, self.R):
-            operators.append((R @ operators[-1] @ P).tocsr())
-        return self._use(operators)
-
-    def _use(self, operators) -> "_Multigrid":
-        self.A = operators
-        self.coarsest = np.linalg.pinv(operators[-1].toarray(), hermitian=True)
-        return self
-
-    def __call__(self, b: np.ndarray, level: int = 0) -> np.ndarray:
-        """One V-cycle from zero for ``A x = b``: (N,) float64."""
-        # pyamg's own aspreconditioner computes two vector norms per cycle with BLAS,
-        # which is what costs most on a busy machine (see _dot); its relaxation
-        # wrappers re-check their arguments on every call.
-        if level == len(self.A) - 1:
-            return self.coarsest @ b
-        A = self.A[level]
-        x = np.zeros_like(b)
-        n = len(b)
-        amg_core.gauss_seidel(A.indptr, A.indices, A.data, x, b, 0, n, 1)
-        x += self.P[level] @ self(self.R[level] @ (b - A @ x), level + 1)
-        amg_core.gauss_seidel(A.indptr, A.indices, A.data, x, b, n - 1, -1, -1)
-        return x
-
-
-_COARSEST = 100
-"""Size at which the multigrid hierarchy stops coarsening (solved by a pseudo-inverse)."""
-
-
-def _dot(a: np.ndarray, b: np.ndarray) -> float:
-    # einsum, not np.dot: on a busy machine a threaded BLAS dot of 1e5 numbers
-    # can cost milliseconds (thread hand-off), more than the whole V-cycle.
-    return float(np.einsum("i,i->", a, b))
-
-
-def _pcg(A, b, x0, preconditioner, rtol: float, maxiter: int):
-    """Preconditioned conjugate gradients; stops at ``||b - A x|| <= rtol ||b||``.
-
-    Returns ``(x, iterations, converged)``.
-    """
-    x = np.zeros_like(b) if x0 is None else np.array(x0, dtype=np.float64)
-    r = b - A @ x
-    limit = rtol * np.sqrt(_dot(b, b))
-    if np.sqrt(_dot(r, r)) <= limit:
-        return x, 0, True
-    z = preconditioner(r)
-    direction = z.copy()
-    rz = _dot(r, z)
-    for iteration in range(1, maxiter + 1):
-        a_direction = A @ direction
-        step = rz / _dot(direction, a_direction)
-        x += step * direction
-        r -= step * a_direction
-        if np.sqrt(_dot(r, r)) <= limit:
-            return x, iteration, True
-        z = preconditioner(r)
-        rz, rz_old = _dot(r, z), rz
-        direction *= rz / rz_old
-        direction += z
-    return x, maxiter, False
-
-
-def _amg_cg(A, b, x0, rtol: float, maxiter: int | None, multigrid=None):
-    """Solve SPD ``A x = b`` by CG preconditioned with an AMG V-cycle.
-
-    ``maxiter`` defaults to ``10 N``. Returns ``(x, iterations, converged,
-    multigrid)``; pass ``multigrid`` (a :class:`_Multigrid`) back to reuse its
-    set-up for a matrix with the same graph (refresh it first for new values).
-    """
-    if multigrid is None:
-        multigrid = _Multigrid(A)
-    if not np.any(b):
-        return np.zeros_like(b), 0, True, multigrid
-    x, iterations, converged = _pcg(A, b, x0, multigrid, rtol,
-                                    10 * len(b) if maxiter is None else int(maxiter))
-    return x, iterations, converged, multigrid
+def _default_maxiter(maxiter, grid: _Grid) -> int:
+    return 10 * int(grid.inside.sum()) if maxiter is None else int(maxiter)
 
 
 def _to_image(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -343,10 +227,11 @@ def integrate_gradients_lsq(
 
     Minimises the squared misfit of the trapezoid-rule equations (module docstring)
     over every pair of neighbouring mask pixels; nothing is assumed at the mask's
-    boundary. The normal equations (a graph Laplacian, one pixel per connected
-    component held at zero) are solved by conjugate gradients preconditioned with a
-    smoothed-aggregation algebraic multigrid V-cycle (pyamg), stopping when
-    ``||b - A z|| <= rtol * ||b||``.
+    boundary. The normal equations (a graph Laplacian on the mask's bounding box,
+    singular by one constant per connected component) are solved by flexible
+    conjugate gradients preconditioned with aggregation multigrid on 2 x 2 blocks
+    of pixels (:class:`photostereo._multigrid.GridLaplacian`), stopping when
+    ``||b - A z|| <= rtol * ||b||``; each component is then shifted to zero mean.
 
     Parameters
     ----------
@@ -377,12 +262,15 @@ def integrate_gradients_lsq(
         raise PhotostereoError("p, q: NaN or infinite values inside the mask")
     if not rtol > 0:
         raise PhotostereoError(f"rtol: must be positive, got {rtol}")
-    edges = _mask_edges(mask)
-    targets = _edge_targets(edges, p, q)
-    z, iterations, converged = _solve_weighted(edges, np.ones(len(targets)), targets, mask,
-                                               rtol, maxiter, x0)
-    residual = _rms(z[edges.head] - z[edges.tail] - targets)
-    return _to_image(z, mask), IntegrationResult(
+    grid = _grid(mask)
+    p, q = p[grid.box], q[grid.box]
+    gx, gy = _pair_targets(grid, p, q)
+    start_height = None if x0 is None else _crop_start(x0, mask, grid)
+    z, iterations, converged = _solve_pairs(
+        grid.right.astype(np.float64), grid.down.astype(np.float64), gx, gy,
+        rtol, _default_maxiter(maxiter, grid), start_height)
+    residual = _rms(_pair_misfits(z, grid, gx, gy))
+    return _to_image(_zero_mean(z, grid), mask), IntegrationResult(
         method="lsq",
         iterations=iterations,
         residual=residual,
@@ -390,21 +278,6 @@ def integrate_gradients_lsq(
         tolerance=rtol,
         converged=converged,
     )
-
-
-def _solve_weighted(edges, weights, targets, mask, rtol, maxiter, x0):
-    """Weighted pair least squares on the mask; returns (z (N,), iterations, converged)."""
-    count, labels = _components(edges)
-    pinned = _first_of_each(labels, count)
-    A, b = _PinnedLaplacian(edges, pinned).assemble(weights, targets)
-    start = None
-    if x0 is not None:
-        x0 = check_array("x0", x0, mask.shape, dtype_kind="fiu")
-        start = np.nan_to_num(x0[mask].astype(np.float64))
-        # The pins are at zero: shift each component of the warm start to match.
-        start = start - start[np.flatnonzero(pinned)][labels]
-    z, iterations, converged, _ = _amg_cg(A, b, start, rtol, maxiter)
-    return _zero_mean_per_component(z, labels, count), iterations, converged
 
 
 def integrate_lsq(
@@ -416,7 +289,7 @@ def integrate_lsq(
     x0: np.ndarray | None = None,
     min_nz: float = 1e-3,
 ) -> tuple[np.ndarray, IntegrationResult]:
-    """Masked least-squares integration of a normal map (free boundary, AMG-CG).
+    """Masked least-squares integration of a normal map (free boundary, multigrid CG).
 
     Parameters
     ----------
@@ -449,12 +322,6 @@ def _retimed(result: IntegrationResult, start: float, **changes) -> IntegrationR
 # ------------------------------------------------------------- rectangular domains
 
 
-def _bounding_box(mask: np.ndarray) -> tuple[slice, slice]:
-    rows = np.flatnonzero(mask.any(axis=1))
-    cols = np.flatnonzero(mask.any(axis=0))
-    return slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1)
-
-
 def _box_gradients(normals, mask, min_nz):
     """Gradients on the mask's bounding box, zero on box pixels outside the mask."""
     box = _bounding_box(mask)
@@ -465,17 +332,17 @@ def _box_gradients(normals, mask, min_nz):
 
 def _finish_box(z_box, box, mask, p, q, method, start, iterations=0):
     """Zero mean on the mask, NaN elsewhere; the residual of the mask's pair equations."""
+    grid = _grid(mask)
     z = np.zeros(mask.shape)
     z[box] = z_box
-    values = z[mask]
-    values = values - values.mean()
-    edges = _mask_edges(mask)
-    full_p = np.zeros(mask.shape)
-    full_q = np.zeros(mask.shape)
-    full_p[box], full_q[box] = p, q
-    targets = _edge_targets(edges, full_p, full_q)
-    residual = _rms(values[edges.head] - values[edges.tail] - targets)
-    return _to_image(values, mask), IntegrationResult(
+    p_full = np.zeros(mask.shape)
+    q_full = np.zeros(mask.shape)
+    p_full[box], q_full[box] = p, q
+    z, p_full, q_full = z[grid.box], p_full[grid.box], q_full[grid.box]
+    values = z[grid.inside]
+    z = z - values.mean()
+    residual = _rms(_pair_misfits(z, grid, *_pair_targets(grid, p_full, q_full)))
+    return _to_image(values - values.mean(), mask), IntegrationResult(
         method=method, iterations=iterations, residual=residual,
         seconds=time.perf_counter() - start,
     )
@@ -628,35 +495,32 @@ crops this rule takes 3 to 15 steps."""
 BILATERAL_WEIGHT_FLOOR = 1e-4
 """Smallest weight of a neighbour pair in :func:`integrate_bilateral`.
 
-Keeps every pair of the mask in the system, so the graph (and its pins) never
-changes; across a found discontinuity it only settles the constant part of the
+Keeps every pair of the mask in the system, so the graph never changes; across a found discontinuity it only settles the constant part of the
 jump, which the normals cannot tell."""
 
 
-def _one_sided_residuals(z: np.ndarray, edges: _Edges, p: np.ndarray, q: np.ndarray):
+def _one_sided_residuals(z: np.ndarray, grid: _Grid, p: np.ndarray, q: np.ndarray):
     """Misfit of each pixel's four one-sided equations at ``z``; 0 where the neighbour is missing.
 
-    Returns ``right, left, up, down``: (N,) float64, e.g. ``right = z[r, c+1] - z[r, c] - p``,
-    ``left = z[r, c] - z[r, c-1] - p``, ``up = z[r-1, c] - z[r, c] - q`` and
-    ``down = z[r, c] - z[r+1, c] - q``.
+    Returns ``right, left, up, down``: (h, w) float64 on the crop, e.g. ``right =
+    z[r, c+1] - z[r, c] - p``, ``left = z[r, c] - z[r, c-1] - p``, ``up = z[r-1, c] -
+    z[r, c] - q`` and ``down = z[r, c] - z[r+1, c] - q``.
     """
-    n, nh = edges.n_unknowns, edges.n_horizontal
-    t, h = edges.tail, edges.head
-    d = z[h] - z[t]
-    right = np.zeros(n)
-    left = np.zeros(n)
-    up = np.zeros(n)
-    down = np.zeros(n)
-    right[t[:nh]] = d[:nh] - p[t[:nh]]
-    left[h[:nh]] = d[:nh] - p[h[:nh]]
-    # Vertical pairs run down a column (head below tail), so z[tail] - z[head] = -d.
-    down[t[nh:]] = -d[nh:] - q[t[nh:]]
-    up[h[nh:]] = -d[nh:] - q[h[nh:]]
+    shape = grid.inside.shape
+    right, left, up, down = (np.zeros(shape) for _ in range(4))
+    across = z[:, 1:] - z[:, :-1]
+    pairs = grid.right[:, :-1]
+    right[:, :-1] = np.where(pairs, across - p[:, :-1], 0.0)
+    left[:, 1:] = np.where(pairs, across - p[:, 1:], 0.0)
+    rise = z[:-1] - z[1:]  # row r - 1 is above row r: y is up
+    pairs = grid.down[:-1]
+    down[:-1] = np.where(pairs, rise - q[:-1], 0.0)
+    up[1:] = np.where(pairs, rise - q[1:], 0.0)
     return right, left, up, down
 
 
 def _bilateral_weights(residuals, k: float):
-    """Weights of the right and the upper equation, ``sigmoid(k (r_-^2 - r_+^2))``, (N,) float64.
+    """Weights of the right and the upper equation, ``sigmoid(k (r_-^2 - r_+^2))``, (h, w) float64.
 
     ``residuals`` are those of :func:`_one_sided_residuals`. The side whose one-sided
     equation fits worse is taken as the discontinuous one; the left and the lower
@@ -668,29 +532,33 @@ def _bilateral_weights(residuals, k: float):
             0.5 + 0.5 * np.tanh(0.5 * k * (down**2 - up**2)))
 
 
-def _bilateral_pairs(edges: _Edges, w_right, w_up, p, q):
+def _bilateral_pairs(grid: _Grid, w_right, w_up, p, q):
     """Pair weights and targets of the weighted one-sided equations, merged per pair.
 
-    A horizontal pair collects the tail's right equation ``z[h] - z[t] = p[t]``
-    (weight ``w_right[t]``) and the head's left one ``z[h] - z[t] = p[h]`` (weight
-    ``1 - w_right[h]``); a vertical pair (head below) the tail's lower equation
-    ``z[h] - z[t] = -q[t]`` and the head's upper one ``z[h] - z[t] = -q[h]``.
+    A horizontal pair collects the left pixel's right equation ``z[r, c+1] - z[r, c]
+    = p[r, c]`` (weight ``w_right[r, c]``) and the right pixel's left one, ``= p[r,
+    c+1]`` (weight ``1 - w_right[r, c+1]``); a vertical pair (``z[r+1, c] - z[r, c]``)
+    the upper pixel's lower equation ``= -q[r, c]`` (weight ``1 - w_up[r, c]``) and
+    the lower pixel's upper one ``= -q[r+1, c]`` (weight ``w_up[r+1, c]``).
 
     Returns
     -------
-    weights, targets : (E,) float64
-        ``sum_e weights_e (z[head] - z[tail] - targets_e)^2`` is the energy up to a
-        constant; weights are floored at :data:`BILATERAL_WEIGHT_FLOOR`.
+    wx, wy, gx, gy : (h, w) float64
+        ``sum wx (z[r, c+1] - z[r, c] - gx)^2 + sum wy (z[r+1, c] - z[r, c] - gy)^2``
+        is the energy up to a constant; weights are floored at
+        :data:`BILATERAL_WEIGHT_FLOOR` on the pairs and 0 elsewhere.
     """
-    nh = edges.n_horizontal
-    t, h = edges.tail, edges.head
-    w_tail = np.concatenate([w_right[t[:nh]], 1.0 - w_up[t[nh:]]])
-    w_head = np.concatenate([1.0 - w_right[h[:nh]], w_up[h[nh:]]])
-    g_tail = np.concatenate([p[t[:nh]], -q[t[nh:]]])
-    g_head = np.concatenate([p[h[:nh]], -q[h[nh:]]])
-    weights = w_tail + w_head
-    targets = (w_tail * g_tail + w_head * g_head) / np.maximum(weights, 1e-300)
-    return np.maximum(weights, BILATERAL_WEIGHT_FLOOR), targets
+    shape = grid.inside.shape
+    wx, wy, gx, gy = (np.zeros(shape) for _ in range(4))
+    first, second = w_right[:, :-1], 1.0 - w_right[:, 1:]
+    total = first + second
+    gx[:, :-1] = (first * p[:, :-1] + second * p[:, 1:]) / np.maximum(total, 1e-300)
+    wx[:, :-1] = np.where(grid.right[:, :-1], np.maximum(total, BILATERAL_WEIGHT_FLOOR), 0.0)
+    first, second = 1.0 - w_up[:-1], w_up[1:]
+    total = first + second
+    gy[:-1] = -(first * q[:-1] + second * q[1:]) / np.maximum(total, 1e-300)
+    wy[:-1] = np.where(grid.down[:-1], np.maximum(total, BILATERAL_WEIGHT_FLOOR), 0.0)
+    return wx, wy, gx, gy
 
 
 def _bilateral_energy(residuals, w_right, w_up) -> float:
@@ -727,11 +595,13 @@ def integrate_bilateral(
     Each step is a weighted graph Laplacian; it is solved only roughly, since the
     weights move on anyway: CG warm started from the previous height, until its
     residual has fallen by ``cg_step_reduction`` (at most ``cg_maxiter``
-    iterations), preconditioned by the first step's AMG interpolation with coarse
-    operators recomputed for the step's weights (:class:`_Multigrid`). The loop
-    stops when a step moves the height by less than ``tol`` (RMS, relative to the
-    height range), or after ``max_iter`` steps; a last solve to ``cg_rtol`` with
-    the final weights and a new AMG set-up gives the returned height.
+    iterations), preconditioned by aggregation multigrid whose aggregates follow
+    the step's strong pairs, so that they never straddle a found discontinuity
+    (:class:`photostereo._multigrid.PairwiseLaplacian`, rebuilt each step: it costs
+    about as much as three CG iterations). The loop stops when a step moves the
+    height by less than ``tol`` (RMS, relative to the height range), or after
+    ``max_iter`` steps; a last solve to ``cg_rtol`` with the final weights gives
+    the returned height.
 
     Two choices differ from the paper, both because on planes meeting at a step
     the paper's form glued the boundary column of the steeper plane to the other
@@ -782,63 +652,58 @@ def integrate_bilateral(
             raise PhotostereoError(f"{name}: must be a positive number, got {value}")
     if int(max_iter) < 1:
         raise PhotostereoError(f"max_iter: must be at least 1, got {max_iter}")
-    p_map, q_map = normals_to_gradients(normals, min_nz=min_nz)
-    p, q = p_map[mask], q_map[mask]
-    edges = _mask_edges(mask)
-    count, labels = _components(edges)
-    pinned = _first_of_each(labels, count)
-
     if cg_maxiter is not None and int(cg_maxiter) < 1:
         raise PhotostereoError(f"cg_maxiter: must be at least 1 or None, got {cg_maxiter}")
-    system = _PinnedLaplacian(edges, pinned)
-    multigrid = None
+    p_map, q_map = normals_to_gradients(normals, min_nz=min_nz)
+    grid = _grid(mask)
+    p = np.where(grid.inside, p_map[grid.box], 0.0)
+    q = np.where(grid.inside, q_map[grid.box], 0.0)
+    most = _default_maxiter(None, grid)
+
     cg_iterations = []
     if x0 is None:
-        half = np.full(edges.n_unknowns, 0.5)
-        A, b = system.assemble(*_bilateral_pairs(edges, half, half, p, q))
-        z, its, _, multigrid = _amg_cg(A, b, None, cg_rtol, None)
+        half = np.full(grid.inside.shape, 0.5)
+        z, its, _ = _solve_pairs(*_bilateral_pairs(grid, half, half, p, q), cg_rtol, most)
         cg_iterations.append(its)
     else:
-        x0 = check_array("x0", x0, mask.shape, dtype_kind="fiu")
-        z = np.nan_to_num(x0[mask].astype(np.float64))
-        z = z - z[np.flatnonzero(pinned)][labels]
-    residuals = _one_sided_residuals(z, edges, p, q)
+        z = _crop_start(x0, mask, grid)
+    residuals = _one_sided_residuals(z, grid, p, q)
     w_right, w_up = _bilateral_weights(residuals, k)
     energies = [_bilateral_energy(residuals, w_right, w_up)]
     changes = []
     converged = False
     steps = 0
     for steps in range(1, int(max_iter) + 1):
-        A, b = system.assemble(*_bilateral_pairs(edges, w_right, w_up, p, q))
-        multigrid = _Multigrid(A) if multigrid is None else multigrid.refresh(A)
+        wx, wy, gx, gy = _bilateral_pairs(grid, w_right, w_up, p, q)
+        laplacian = PairwiseLaplacian(wx, wy)
+        b = _normal_equations_rhs(wx, wy, gx, gy)
         if cg_maxiter is None:
-            step_rtol, step_maxiter = cg_rtol, None
+            step_rtol, step_maxiter = cg_rtol, most
         else:
             # Solve each step only as far as the weights are right: cut the
             # residual of the warm start by the factor cg_step_reduction.
-            misfit = b - A @ z
-            step_rtol = max(cg_step_reduction * np.sqrt(_dot(misfit, misfit) / max(_dot(b, b), 1e-300)),
-                            cg_rtol)
-            step_maxiter = cg_maxiter
+            step_rtol = max(cg_step_reduction * laplacian.relative_residual(z, b), cg_rtol)
+            step_maxiter = int(cg_maxiter)
         previous = z
-        z, its, _, _ = _amg_cg(A, b, z, step_rtol, step_maxiter, multigrid)
+        z, its, _ = laplacian.solve_grid(b, z, step_rtol, step_maxiter)
         cg_iterations.append(its)
-        changes.append(_rms(z - previous) / max(float(np.ptp(z)), 1e-300))
-        residuals = _one_sided_residuals(z, edges, p, q)
+        # Per-component means are not fixed by the system: compare shapes, not offsets.
+        moved = _zero_mean(z - previous, grid)
+        changes.append(_rms(moved) / max(float(np.ptp(z[grid.inside])), 1e-300))
+        residuals = _one_sided_residuals(z, grid, p, q)
         w_right, w_up = _bilateral_weights(residuals, k)
         energies.append(_bilateral_energy(residuals, w_right, w_up))
         if changes[-1] <= tol:
             converged = True
             break
     if cg_maxiter is not None:
-        A, b = system.assemble(*_bilateral_pairs(edges, w_right, w_up, p, q))
-        # A new set-up: the interpolation of the first step's equal weights does not
-        # know the found discontinuities, and CG to cg_rtol needed 5x the iterations.
-        z, its, _, _ = _amg_cg(A, b, z, cg_rtol, None)
+        wx, wy, gx, gy = _bilateral_pairs(grid, w_right, w_up, p, q)
+        z, its, _ = _solve_pairs(wx, wy, gx, gy, cg_rtol, most, z, solver=PairwiseLaplacian)
         cg_iterations.append(its)
-        energies.append(_bilateral_energy(_one_sided_residuals(z, edges, p, q), w_right, w_up))
+        energies.append(_bilateral_energy(_one_sided_residuals(z, grid, p, q), w_right, w_up))
 
-    z = _zero_mean_per_component(z, labels, count)
+    z = _zero_mean(z, grid)
+    w_right, w_up = w_right[grid.inside], w_up[grid.inside]
     weight_maps = {
         "x+": _to_image(w_right, mask),
         "x-": _to_image(1.0 - w_right, mask),
@@ -848,7 +713,7 @@ def integrate_bilateral(
     return _to_image(z, mask), IntegrationResult(
         method="bilateral",
         iterations=steps,
-        residual=float(np.sqrt(energies[-1] / max(2 * len(edges.tail), 1))),
+        residual=float(np.sqrt(energies[-1] / max(2 * grid.pairs, 1))),
         seconds=time.perf_counter() - start,
         tolerance=cg_rtol,
         converged=converged,
@@ -950,7 +815,7 @@ def integrate_perspective(
     """Depth under a pinhole camera: masked least squares on log-depth.
 
     Integrates the log-depth gradients of :func:`log_depth_gradients` with
-    :func:`integrate_gradients_lsq` (free boundary, AMG-CG) and exponentiates.
+    :func:`integrate_gradients_lsq` (free boundary, multigrid CG) and exponentiates.
     Normals fix the shape only up to scale, which ``mean_depth`` sets.
 
     Parameters
@@ -988,9 +853,10 @@ def integrate_perspective(
     # integrate_gradients_lsq takes d/dx (x = +col) and d/dy (y = -row).
     log_depth, lsq = integrate_gradients_lsq(g_col, -g_row, mask, rtol=rtol, maxiter=maxiter)
     depth = np.exp(log_depth.astype(np.float64))
-    count, labels = _components(_mask_edges(mask))
+    grid = _grid(mask)
+    labels = grid.labels[grid.inside]
     values = depth[mask]
-    values *= mean_depth / (np.bincount(labels, values, count) / np.bincount(labels))[labels]
+    values *= mean_depth / (np.bincount(labels, values, grid.count) / np.bincount(labels))[labels]
     return _to_image(values, mask), _retimed(lsq, start, method="perspective")
 
 

@@ -1,0 +1,941 @@
+"""Multigrid solvers for the weighted graph Laplacians of a masked pixel grid.
+
+The systems of :mod:`photostereo.integrate` are all of one kind: minimise
+``sum_e w_e (z[head_e] - z[tail_e] - g_e)^2`` over the pairs of 4-neighbouring
+pixels of a mask. Their normal equations ``A z = b`` are a weighted graph
+Laplacian, given here by two (H, W) arrays of pair weights,
+
+* ``wx[r, c]``: the pair ``(r, c), (r, c+1)`` (0 in the last column, or where
+  either pixel is outside the mask),
+* ``wy[r, c]``: the pair ``(r, c), (r+1, c)`` (0 in the last row, likewise).
+
+``A`` is singular (constant on each connected component) and ``b`` sums to zero on
+each component, so the system is consistent and conjugate gradients solves it as
+it stands; the caller fixes each component's offset.
+
+Both solvers are aggregation multigrid after Notay's AGMG: piecewise-constant
+interpolation from aggregates of cells, and Galerkin coarse operators ``P^T A P``
+(sums of the fine entries between two aggregates, no sparse-matrix products),
+inside flexible conjugate gradients. One Gauss-Seidel sweep smooths before and
+one, in reverse order, after each coarse correction. Levels of at most
+:data:`COARSEST` unknowns are solved by a dense Cholesky factorisation (one unknown
+per component held at zero). They differ in their aggregates and cycle:
+
+* :class:`GridLaplacian`: the 2 x 2 blocks of the grid, so that every level is
+  again a grid and its kernels need no index arrays (red-black Gauss-Seidel).
+  Piecewise-constant interpolation needs Krylov acceleration on every level to
+  converge independently of the number of levels: the K-cycle (two flexible-CG
+  steps per coarse level, Notay and Vassilevski 2008). Right for equal weights
+  (least squares): about 12 iterations to 1e-8 at 612 x 512.
+* :class:`PairwiseLaplacian`: two passes of pairwise matching along each cell's
+  strongest coupling, never across a weak one, on compressed sparse rows, with
+  a V-cycle compiled whole. Right for weights that vary by orders of magnitude
+  (the discontinuities of bilateral integration): fixed blocks glue the two sides
+  of a jump together (pot1's last system: 265 iterations against 14); the K-cycle, here,
+  stalled near a relative residual of 1e-6 on some DiLiGenT systems, where the
+  V-cycle inside CG does not (the compiled K-cycle is kept, ``krylov = True``,
+  and tested against the Python one).
+
+Everything that touches pixels is compiled with numba; the cycle itself is Python.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+COARSEST = 200
+"""A level with at most this many unknowns (grid cells) is solved directly."""
+
+K_CYCLE_RESIDUAL_RATIO = 0.25
+"""The K-cycle skips its second coarse step when the first cut the residual this much."""
+
+K_CYCLE_CANCELLATION = 1e-8
+"""The K-cycle drops its second step when that step adds less than this fraction of
+new energy (``rho2 / (c2' A c2)``), below which ``rho2`` is mostly rounding error."""
+
+STRONG_COUPLING = 0.25
+"""Pairwise matching joins cells ``i, j`` only if ``-a_ij >= STRONG_COUPLING * max_k -a_ik``
+and likewise for row ``j``."""
+
+DENSE_AT_MOST = 1000
+"""A stalled last level of more unknowns is smoothed rather than factorised."""
+
+STALLED = 0.9
+"""Coarsening stops when a level would keep this fraction of its unknowns."""
+
+_JIT = {"nopython": True, "cache": True, "nogil": True}
+
+
+# ------------------------------------------------------------- vector kernels (1-D)
+
+
+@numba.jit(**_JIT)
+def _dot(a, b):
+    s = 0.0
+    for i in range(a.size):
+        s += a[i] * b[i]
+    return s
+
+
+@numba.jit(**_JIT)
+def _axpy(alpha, x, y):
+    """y += alpha x."""
+    for i in range(x.size):
+        y[i] += alpha * x[i]
+
+
+@numba.jit(**_JIT)
+def _combine(a, x, b, y, out):
+    """out = a x + b y (``out`` may be ``x`` or ``y``)."""
+    for i in range(x.size):
+        out[i] = a * x[i] + b * y[i]
+
+
+DEPENDENT_PIVOT = 1e-10
+"""A Cholesky pivot below this fraction of its diagonal marks a dependent row."""
+
+
+@numba.jit(**_JIT)
+def _pinned_cholesky(dense):
+    """Lower Cholesky factor of a graph Laplacian with one unknown per component held at 0.
+
+    ``A`` is singular, constant on each connected component; factorising in order,
+    the pivot of the last row of each component vanishes (below
+    :data:`DEPENDENT_PIVOT` of its diagonal). That unknown is held at zero: its
+    row and column leave the factor and its pivot is set to infinity, so
+    :func:`_cholesky_solve` returns 0 there and, for a consistent right-hand side,
+    an exact solution elsewhere. (A small diagonal shift instead would turn the
+    rounding error of ``b``'s constant part into a huge constant, which spoils the
+    K-cycle's products.) Written out rather than LAPACK's, whose threads cost more
+    to wake on a busy machine than these few hundred rows take.
+    """
+    m = dense.shape[0]
+    factor = np.zeros((m, m))
+    for j in range(m):
+        s = dense[j, j]
+        for k in range(j):
+            s -= factor[j, k] * factor[j, k]
+        if s <= DEPENDENT_PIVOT * dense[j, j] or s <= 0.0:
+            factor[j, :j] = 0.0
+            factor[j, j] = np.inf
+            continue
+        pivot = np.sqrt(s)
+        factor[j, j] = pivot
+        for i in range(j + 1, m):
+            t = dense[i, j]
+            for k in range(j):
+                t -= factor[i, k] * factor[j, k]
+            factor[i, j] = t / pivot
+    return factor
+
+
+@numba.jit(**_JIT)
+def _cholesky_solve(factor, b, x):
+    """x = (L L^T)^-1 b for the lower factor L of :func:`_pinned_cholesky`."""
+    m = factor.shape[0]
+    for i in range(m):
+        s = b[i]
+        for k in range(i):
+            s -= factor[i, k] * x[k]
+        x[i] = s / factor[i, i]
+    for i in range(m - 1, -1, -1):
+        s = x[i]
+        for k in range(i + 1, m):
+            s -= factor[k, i] * x[k]
+        x[i] = s / factor[i, i]
+
+
+# --------------------------------------------------------------- the K-cycle solver
+
+
+class _KCycleSolver:
+    """Flexible CG preconditioned by the K-cycle, over levels that subclasses define.
+
+    Subclasses set ``self.sizes`` (unknowns per level, finest first) and
+    ``self.coarsest`` (the :func:`_pinned_cholesky` factor of the last level) and implement the
+    per-level kernels below, all on 1-D float64 vectors.
+    """
+
+    sizes: list
+    coarsest: np.ndarray
+
+    def _smooth(self, level, x, b, backward):
+        raise NotImplementedError
+
+    def _residual(self, level, x, b, out):
+        raise NotImplementedError
+
+    def _apply(self, level, x, out):
+        raise NotImplementedError
+
+    def _restrict(self, level, fine, coarse):
+        raise NotImplementedError
+
+    def _prolong_add(self, level, coarse, x):
+        raise NotImplementedError
+
+    def _to_coarsest(self, b):
+        """The last level's right-hand side as a vector of the dense matrix."""
+        return b
+
+    def _from_coarsest(self, x, shape_like):
+        return x
+
+    def _solve_coarsest(self, b):
+        x = np.zeros(self.coarsest.shape[0])
+        _cholesky_solve(self.coarsest, np.ascontiguousarray(self._to_coarsest(b)), x)
+        return self._from_coarsest(x, b)
+
+    def cycle(self, b: np.ndarray, level: int = 0) -> np.ndarray:
+        """One K-cycle from zero for ``A_level x = b``."""
+        if level == len(self.sizes) - 1:
+            return self._solve_coarsest(b)
+        x = np.zeros_like(b)
+        self._smooth(level, x, b, False)
+        r = np.empty_like(b)
+        self._residual(level, x, b, r)
+        rc = np.empty(self.sizes[level + 1])
+        self._restrict(level, r, rc)
+        self._prolong_add(level, self._coarse_correction(rc, level + 1), x)
+        self._smooth(level, x, b, True)
+        return x
+
+    def _coarse_correction(self, rc: np.ndarray, level: int) -> np.ndarray:
+        """Approximate ``A_level^-1 rc`` by at most two flexible CG steps on the next cycle."""
+        if level == len(self.sizes) - 1:
+            return self._solve_coarsest(rc)
+        c1 = self.cycle(rc, level)
+        v1 = np.empty_like(rc)
+        self._apply(level, c1, v1)
+        rho1 = _dot(c1, v1)
+        if rho1 <= 0.0:
+            return c1
+        step = _dot(c1, rc) / rho1
+        rt = rc.copy()
+        _axpy(-step, v1, rt)
+        if _dot(rt, rt) <= K_CYCLE_RESIDUAL_RATIO**2 * _dot(rc, rc):
+            c1 *= step
+            return c1
+        c2 = self.cycle(rt, level)
+        v2 = np.empty_like(rc)
+        self._apply(level, c2, v2)
+        gamma = _dot(c2, v1)
+        alpha2 = _dot(c2, rt)
+        beta = _dot(c2, v2)
+        rho2 = beta - gamma * gamma / rho1
+        # rho2 is a difference of near-equal numbers when c2 repeats c1: then skip c2.
+        if rho2 <= K_CYCLE_CANCELLATION * beta:
+            c1 *= step
+            return c1
+        _combine(step - gamma * alpha2 / (rho1 * rho2), c1, alpha2 / rho2, c2, c1)
+        return c1
+
+    def _gather(self, grid_vector: np.ndarray) -> np.ndarray:
+        """(N,) float64 unknowns of an (H, W) grid array."""
+        raise NotImplementedError
+
+    def _scatter(self, x: np.ndarray, shape) -> np.ndarray:
+        """(H, W) float64 grid array of the unknowns ``x``, 0 on cells without pairs."""
+        raise NotImplementedError
+
+    def solve_grid(self, b: np.ndarray, x0, rtol: float, maxiter: int):
+        """:meth:`solve` for (H, W) float64 arrays ``b``, ``x0``; returns (x (H, W), iterations, converged)."""
+        x, iterations, converged = self.solve(
+            self._gather(b), None if x0 is None else self._gather(x0), rtol, maxiter)
+        return self._scatter(x, b.shape), iterations, converged
+
+    def relative_residual(self, x: np.ndarray, b: np.ndarray) -> float:
+        """``||b - A x|| / ||b||`` for (H, W) float64 arrays."""
+        b = self._gather(b)
+        r = self.residual(self._gather(x), b)
+        return float(np.sqrt(_dot(r, r) / max(_dot(b, b), 1e-300)))
+
+    def residual(self, x: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """``b - A x`` on the finest level."""
+        out = np.empty_like(b)
+        self._residual(0, x, b, out)
+        return out
+
+    def solve(self, b: np.ndarray, x0, rtol: float, maxiter: int):
+        """Flexible CG for ``A x = b`` until ``||b - A x|| <= rtol ||b||``.
+
+        Parameters
+        ----------
+        b : (N,) float64
+            Sums to zero on each component.
+        x0 : (N,) float64 or None
+            Start (zero if None).
+        rtol : float
+        maxiter : int
+
+        Returns
+        -------
+        x : (N,) float64
+        iterations : int
+        converged : bool
+        """
+        if not np.any(b):
+            return np.zeros_like(b), 0, True
+        x = np.zeros_like(b) if x0 is None else np.array(x0, dtype=np.float64)
+        r = self.residual(x, b)
+        limit = rtol * np.sqrt(_dot(b, b))
+        if np.sqrt(_dot(r, r)) <= limit:
+            return x, 0, True
+        d = self.cycle(r)
+        q = np.empty_like(b)
+        for iteration in range(1, maxiter + 1):
+            self._apply(0, d, q)
+            dq = _dot(d, q)
+            if dq <= 0.0:
+                return x, iteration, False
+            alpha = _dot(d, r) / dq
+            _axpy(alpha, d, x)
+            _axpy(-alpha, q, r)
+            if np.sqrt(_dot(r, r)) <= limit:
+                return x, iteration, True
+            z = self.cycle(r)
+            # Flexible CG: A-orthogonalise the new direction against the last one.
+            _combine(1.0, z, -_dot(z, q) / dq, d, d)
+        return x, maxiter, False
+
+
+# ------------------------------------------------------------------ grid kernels
+
+
+@numba.jit(**_JIT)
+def _grid_diagonal(wx, wy):
+    h, w = wx.shape
+    diag = np.zeros((h, w))
+    for r in range(h):
+        for c in range(w):
+            s = wx[r, c] + wy[r, c]
+            if c > 0:
+                s += wx[r, c - 1]
+            if r > 0:
+                s += wy[r - 1, c]
+            diag[r, c] = s
+    return diag
+
+
+@numba.jit(**_JIT)
+def _grid_residual(wx, wy, diag, x_flat, b_flat, out_flat, sign):
+    """out = b - A x (``sign`` 1), or out = A x (``sign`` -1, b unused)."""
+    h, w = wx.shape
+    x = x_flat.reshape(h, w)
+    b = b_flat.reshape(h, w)
+    out = out_flat.reshape(h, w)
+    for r in range(h):
+        for c in range(w):
+            if diag[r, c] == 0.0:
+                out[r, c] = 0.0
+                continue
+            s = -diag[r, c] * x[r, c]
+            if c + 1 < w:
+                s += wx[r, c] * x[r, c + 1]
+            if c > 0:
+                s += wx[r, c - 1] * x[r, c - 1]
+            if r + 1 < h:
+                s += wy[r, c] * x[r + 1, c]
+            if r > 0:
+                s += wy[r - 1, c] * x[r - 1, c]
+            out[r, c] = b[r, c] + s if sign > 0 else -s
+
+
+@numba.jit(**_JIT)
+def _grid_gauss_seidel(wx, wy, diag, x_flat, b_flat, backward):
+    """One red-black Gauss-Seidel sweep for A x = b, in place.
+
+    Cells with even ``r + c`` first, then the odd ones (reversed if ``backward``, so
+    a forward and a backward sweep make a symmetric smoother). Within one colour no
+    cell depends on another, which avoids the serial dependency that makes a
+    lexicographic sweep about three times slower.
+    """
+    h, w = wx.shape
+    x = x_flat.reshape(h, w)
+    b = b_flat.reshape(h, w)
+    for k in range(2):
+        colour = 1 - k if backward else k
+        for r in range(h):
+            for c in range((r + colour) % 2, w, 2):
+                d = diag[r, c]
+                if d == 0.0:
+                    continue
+                s = b[r, c]
+                if c + 1 < w:
+                    s += wx[r, c] * x[r, c + 1]
+                if c > 0:
+                    s += wx[r, c - 1] * x[r, c - 1]
+                if r + 1 < h:
+                    s += wy[r, c] * x[r + 1, c]
+                if r > 0:
+                    s += wy[r - 1, c] * x[r - 1, c]
+                x[r, c] = s / d
+
+
+@numba.jit(**_JIT)
+def _grid_coarsen(wx, wy):
+    """Pair weights of the 2 x 2-block Galerkin operator: (wx, wy) of shape (ceil(H/2), ceil(W/2))."""
+    h, w = wx.shape
+    cx = np.zeros(((h + 1) // 2, (w + 1) // 2))
+    cy = np.zeros(((h + 1) // 2, (w + 1) // 2))
+    for r in range(h):
+        for c in range(w):
+            # A pair crosses between blocks when it leaves an odd column (row).
+            if c % 2 == 1 and c + 1 < w:
+                cx[r // 2, c // 2] += wx[r, c]
+            if r % 2 == 1 and r + 1 < h:
+                cy[r // 2, c // 2] += wy[r, c]
+    return cx, cy
+
+
+@numba.jit(**_JIT)
+def _grid_restrict(fine_flat, w, coarse_flat, wc):
+    """coarse = P^T fine: the sum over each 2 x 2 block."""
+    coarse_flat[:] = 0.0
+    for i in range(fine_flat.size):
+        r = i // w
+        c = i - r * w
+        coarse_flat[(r // 2) * wc + c // 2] += fine_flat[i]
+
+
+@numba.jit(**_JIT)
+def _grid_prolong_add(coarse_flat, wc, diag, x_flat):
+    """x += P coarse on the cells that are in the system."""
+    h, w = diag.shape
+    x = x_flat.reshape(h, w)
+    for r in range(h):
+        for c in range(w):
+            if diag[r, c] != 0.0:
+                x[r, c] += coarse_flat[(r // 2) * wc + c // 2]
+
+
+@numba.jit(**_JIT)
+def _grid_dense(wx, wy, diag):
+    """(M, M) dense A on the cells with a nonzero diagonal, and their flat indices (M,)."""
+    h, w = wx.shape
+    cells = np.flatnonzero(diag.ravel() != 0.0)
+    m = len(cells)
+    where = -np.ones(h * w, np.int64)
+    for k in range(m):
+        where[cells[k]] = k
+    dense = np.zeros((m, m))
+    for k in range(m):
+        i = cells[k]
+        r = i // w
+        c = i - r * w
+        dense[k, k] = diag[r, c]
+        if c + 1 < w and wx[r, c] != 0.0:
+            j = where[i + 1]
+            dense[k, j] -= wx[r, c]
+            dense[j, k] -= wx[r, c]
+        if r + 1 < h and wy[r, c] != 0.0:
+            j = where[i + w]
+            dense[k, j] -= wy[r, c]
+            dense[j, k] -= wy[r, c]
+    return dense, cells
+
+
+class GridLaplacian(_KCycleSolver):
+    """The grid Laplacian of pair weights ``wx, wy`` ((H, W) float64), 2 x 2-block aggregates.
+
+    Vectors are (H * W,) float64 in raster order, zero on cells without pairs.
+    """
+
+    def __init__(self, wx: np.ndarray, wy: np.ndarray):
+        wx = np.ascontiguousarray(wx, dtype=np.float64)
+        wy = np.ascontiguousarray(wy, dtype=np.float64)
+        self.levels = [(wx, wy, _grid_diagonal(wx, wy))]
+        while wx.size > COARSEST:
+            wx, wy = _grid_coarsen(wx, wy)
+            self.levels.append((wx, wy, _grid_diagonal(wx, wy)))
+        self.sizes = [level[0].size for level in self.levels]
+        dense, self._cells = _grid_dense(*self.levels[-1])
+        self.coarsest = _pinned_cholesky(dense)
+
+    def _smooth(self, level, x, b, backward):
+        _grid_gauss_seidel(*self.levels[level], x, b, backward)
+
+    def _residual(self, level, x, b, out):
+        _grid_residual(*self.levels[level], x, b, out, 1)
+
+    def _apply(self, level, x, out):
+        _grid_residual(*self.levels[level], x, x, out, -1)
+
+    def _restrict(self, level, fine, coarse):
+        _grid_restrict(fine, self.levels[level][0].shape[1], coarse, self.levels[level + 1][0].shape[1])
+
+    def _prolong_add(self, level, coarse, x):
+        _grid_prolong_add(coarse, self.levels[level + 1][0].shape[1], self.levels[level][2], x)
+
+    def _to_coarsest(self, b):
+        return b[self._cells]
+
+    def _from_coarsest(self, x, shape_like):
+        out = np.zeros_like(shape_like)
+        out[self._cells] = x
+        return out
+
+    def _gather(self, grid_vector):
+        return np.ascontiguousarray(grid_vector, dtype=np.float64).ravel()
+
+    def _scatter(self, x, shape):
+        return x.reshape(shape)
+
+
+# -------------------------------------------------------------------- CSR kernels
+
+
+@numba.jit(**_JIT)
+def _grid_to_csr(wx, wy):
+    """CSR Laplacian of the pair weights on the cells that have a pair.
+
+    Returns ``indptr, indices, data`` (off-diagonal entries only), ``diag`` (N,)
+    and ``cells`` (N,), the flat grid index of each unknown. The unknowns are
+    numbered red-black: the cells with even ``r + c`` first (raster order), then
+    the odd ones. No two cells of one colour are neighbours, so a Gauss-Seidel
+    sweep in this order (:func:`_csr_gauss_seidel`) has no serial dependency
+    within a colour, which makes it about twice as fast as in raster order.
+    """
+    h, w = wx.shape
+    cells_list = np.zeros(h * w, np.int64)
+    number = -np.ones(h * w, np.int64)
+    n = 0
+    for colour in range(2):
+        for r in range(h):
+            for c in range((r + colour) % 2, w, 2):
+                s = wx[r, c] + wy[r, c]
+                if c > 0:
+                    s += wx[r, c - 1]
+                if r > 0:
+                    s += wy[r - 1, c]
+                if s > 0.0:
+                    number[r * w + c] = n
+                    cells_list[n] = r * w + c
+                    n += 1
+    cells = cells_list[:n].copy()
+    indptr = np.zeros(n + 1, np.int64)
+    indices = np.zeros(4 * n, np.int64)
+    data = np.zeros(4 * n)
+    diag = np.zeros(n)
+    k = 0
+    for i in range(n):
+        r = cells[i] // w
+        c = cells[i] - r * w
+        if r > 0 and wy[r - 1, c] > 0.0:
+            indices[k], data[k] = number[cells[i] - w], -wy[r - 1, c]
+            k += 1
+        if c > 0 and wx[r, c - 1] > 0.0:
+            indices[k], data[k] = number[cells[i] - 1], -wx[r, c - 1]
+            k += 1
+        if c + 1 < w and wx[r, c] > 0.0:
+            indices[k], data[k] = number[cells[i] + 1], -wx[r, c]
+            k += 1
+        if r + 1 < h and wy[r, c] > 0.0:
+            indices[k], data[k] = number[cells[i] + w], -wy[r, c]
+            k += 1
+        indptr[i + 1] = k
+        s = 0.0
+        for m in range(indptr[i], k):
+            s -= data[m]
+        diag[i] = s
+    return indptr, indices[:k].copy(), data[:k].copy(), diag, cells
+
+
+@numba.jit(**_JIT)
+def _pairwise_aggregates(indptr, indices, data, beta):
+    """Greedy pairwise matching: (N,) int64 aggregate of each unknown, and their count.
+
+    Each unmatched unknown, in order, is paired with its unmatched neighbour of the
+    strongest coupling, if that coupling is strong for both (``-a_ij >= beta
+    max_k -a_ik`` and ``>= beta max_k -a_jk``); otherwise it stays alone. Both
+    sides matter: a pixel tied to all its neighbours only weakly (across
+    discontinuities) must not be glued to one whose other ties are strong.
+    """
+    n = len(indptr) - 1
+    strongest = np.zeros(n)
+    for i in range(n):
+        for k in range(indptr[i], indptr[i + 1]):
+            strongest[i] = max(strongest[i], -data[k])
+    aggregate = -np.ones(n, np.int64)
+    count = 0
+    for i in range(n):
+        if aggregate[i] >= 0:
+            continue
+        best, best_value = -1, 0.0
+        for k in range(indptr[i], indptr[i + 1]):
+            j = indices[k]
+            value = -data[k]
+            if (aggregate[j] < 0 and value > best_value and value >= beta * strongest[i]
+                    and value >= beta * strongest[j]):
+                best, best_value = j, value
+        aggregate[i] = count
+        if best >= 0:
+            aggregate[best] = count
+        count += 1
+    return aggregate, count
+
+
+@numba.jit(**_JIT)
+def _galerkin(indptr, indices, data, diag, aggregate, count):
+    """``P^T A P`` for piecewise-constant ``P``: sums of entries between aggregates.
+
+    Returns the coarse ``indptr, indices, data`` (off-diagonal) and ``diag``.
+    """
+    n = len(indptr) - 1
+    # Members of each aggregate, grouped (a counting sort).
+    starts = np.zeros(count + 1, np.int64)
+    for i in range(n):
+        starts[aggregate[i] + 1] += 1
+    for a in range(count):
+        starts[a + 1] += starts[a]
+    members = np.zeros(n, np.int64)
+    fill = starts[:-1].copy()
+    for i in range(n):
+        members[fill[aggregate[i]]] = i
+        fill[aggregate[i]] += 1
+    position = -np.ones(count, np.int64)
+    c_indptr = np.zeros(count + 1, np.int64)
+    c_indices = np.zeros(len(indices), np.int64)
+    c_data = np.zeros(len(indices))
+    c_diag = np.zeros(count)
+    k = 0
+    for a in range(count):
+        row_start = k
+        d = 0.0
+        for m in range(starts[a], starts[a + 1]):
+            i = members[m]
+            d += diag[i]
+            for e in range(indptr[i], indptr[i + 1]):
+                b = aggregate[indices[e]]
+                if b == a:
+                    d += data[e]  # a pair inside the aggregate
+                elif position[b] < row_start:
+                    position[b] = k
+                    c_indices[k] = b
+                    c_data[k] = data[e]
+                    k += 1
+                else:
+                    c_data[position[b]] += data[e]
+        c_diag[a] = d
+        c_indptr[a + 1] = k
+    return c_indptr, c_indices[:k].copy(), c_data[:k].copy(), c_diag
+
+
+@numba.jit(**_JIT)
+def _csr_residual(indptr, indices, data, diag, x, b, out, sign):
+    """out = b - A x (``sign`` 1), or out = A x (``sign`` -1, b unused)."""
+    n = len(diag)
+    for i in range(n):
+        s = -diag[i] * x[i]
+        for k in range(indptr[i], indptr[i + 1]):
+            s -= data[k] * x[indices[k]]
+        out[i] = b[i] + s if sign > 0 else -s
+
+
+@numba.jit(**_JIT)
+def _csr_gauss_seidel(indptr, indices, data, diag, x, b, backward):
+    n = len(diag)
+    for step in range(n):
+        i = n - 1 - step if backward else step
+        if diag[i] == 0.0:
+            continue
+        s = b[i]
+        for k in range(indptr[i], indptr[i + 1]):
+            s -= data[k] * x[indices[k]]
+        x[i] = s / diag[i]
+
+
+@numba.jit(**_JIT)
+def _aggregate_sum(fine, aggregate, coarse):
+    coarse[:] = 0.0
+    for i in range(fine.size):
+        coarse[aggregate[i]] += fine[i]
+
+
+@numba.jit(**_JIT)
+def _aggregate_add(coarse, aggregate, x):
+    for i in range(x.size):
+        x[i] += coarse[aggregate[i]]
+
+
+@numba.jit(**_JIT)
+def _csr_dense(indptr, indices, data, diag):
+    n = len(diag)
+    dense = np.zeros((n, n))
+    for i in range(n):
+        dense[i, i] = diag[i]
+        for k in range(indptr[i], indptr[i + 1]):
+            dense[i, indices[k]] += data[k]
+    return dense
+
+
+class PairwiseLaplacian(_KCycleSolver):
+    """The grid Laplacian of pair weights ``wx, wy`` ((H, W) float64), pairwise aggregates.
+
+    Each level's aggregates come from two passes of :func:`_pairwise_aggregates`
+    (about four unknowns each). Vectors are (N,) float64 over :attr:`cells`, the
+    flat grid indices of the cells with at least one pair (raster order).
+    """
+
+    krylov = False
+    """Use the K-cycle instead of the V-cycle (see the module docstring)."""
+
+    def __init__(self, wx: np.ndarray, wy: np.ndarray):
+        indptr, indices, data, diag, self.cells = _grid_to_csr(
+            np.ascontiguousarray(wx, dtype=np.float64), np.ascontiguousarray(wy, dtype=np.float64))
+        self.operator = (indptr, indices, data, diag)
+        self.levels = [(indptr, indices, data, diag)]
+        self.aggregates = []
+        while len(diag) > COARSEST:
+            first, count = _pairwise_aggregates(indptr, indices, data, STRONG_COUPLING)
+            middle = _galerkin(indptr, indices, data, diag, first, count)
+            second, count = _pairwise_aggregates(*middle[:3], STRONG_COUPLING)
+            if count >= STALLED * len(diag):
+                # Few strong ties left (cells cut off by discontinuities): stop here.
+                # Matching across weak ties instead made every step's CG slower.
+                break
+            aggregate = second[first]
+            indptr, indices, data, diag = _galerkin(indptr, indices, data, diag, aggregate, count)
+            self.levels.append((indptr, indices, data, diag))
+            self.aggregates.append(aggregate)
+        self.sizes = [len(level[3]) for level in self.levels]
+        # A stalled hierarchy (say, thousands of separate pixel pairs) can leave a
+        # last level too large for a dense solve: smooth there instead.
+        self._dense_last = self.sizes[-1] <= DENSE_AT_MOST
+        self.coarsest = _pinned_cholesky(_csr_dense(*self.levels[-1])) if self._dense_last else None
+        self._flat = None
+
+    def flattened(self) -> tuple:
+        """The hierarchy as the flat arrays of the compiled cycle (:func:`_flat_kcycle`)."""
+        if self._flat is None:
+            n_start = np.cumsum([0] + self.sizes).astype(np.int64)
+            nnz_start = np.cumsum([0] + [len(level[1]) for level in self.levels]).astype(np.int64)
+            aggregates = self.aggregates + [np.zeros(self.sizes[-1], np.int64)]
+            self._flat = (
+                n_start, nnz_start,
+                np.concatenate([level[0] for level in self.levels]),
+                np.concatenate([level[1] for level in self.levels]),
+                np.concatenate([level[2] for level in self.levels]),
+                np.concatenate([level[3] for level in self.levels]),
+                np.concatenate(aggregates),
+                self.coarsest if self._dense_last else np.zeros((0, 0)),
+                self._dense_last,
+                self.krylov,
+            )
+        return self._flat
+
+    def solve(self, b, x0, rtol, maxiter):
+        """As :meth:`_KCycleSolver.solve`, compiled whole (the Python cycle's calls
+        from level to level cost more than their arithmetic)."""
+        if not np.any(b):
+            return np.zeros_like(b), 0, True
+        x = np.zeros_like(b) if x0 is None else np.array(x0, dtype=np.float64)
+        iterations, converged = _flat_fcg(np.ascontiguousarray(b, dtype=np.float64), x, float(rtol),
+                                          int(maxiter), self.flattened(), self.operator)
+        return x, iterations, converged
+
+    def residual(self, x, b):
+        """``b - A x`` for this matrix (which may differ from the hierarchy's finest level)."""
+        out = np.empty_like(b)
+        _csr_residual(*self.operator, x, b, out, 1)
+        return out
+
+    def solve_reference(self, b, x0, rtol, maxiter):
+        """The same solve through the Python cycle of :class:`_KCycleSolver` (for tests)."""
+        return super().solve(b, x0, rtol, maxiter)
+
+    def _solve_coarsest(self, b):
+        if self._dense_last:
+            return super()._solve_coarsest(b)
+        x = np.zeros_like(b)
+        level = len(self.levels) - 1
+        self._smooth(level, x, b, False)
+        self._smooth(level, x, b, True)
+        return x
+
+    def _gather(self, grid_vector):
+        return np.ascontiguousarray(grid_vector, dtype=np.float64).ravel()[self.cells]
+
+    def _scatter(self, x, shape):
+        out = np.zeros(shape)
+        out.ravel()[self.cells] = x
+        return out
+
+    def _smooth(self, level, x, b, backward):
+        _csr_gauss_seidel(*self.levels[level], x, b, backward)
+
+    def _residual(self, level, x, b, out):
+        _csr_residual(*self.levels[level], x, b, out, 1)
+
+    def _apply(self, level, x, out):
+        _csr_residual(*self.levels[level], x, x, out, -1)
+
+    def _restrict(self, level, fine, coarse):
+        _aggregate_sum(fine, self.aggregates[level], coarse)
+
+    def _prolong_add(self, level, coarse, x):
+        _aggregate_add(coarse, self.aggregates[level], x)
+
+
+# ------------------------------------------- the compiled K-cycle of PairwiseLaplacian
+
+
+@numba.jit(**_JIT)
+def _flat_level(level, hierarchy):
+    """The CSR arrays (indptr, indices, data, diag) of one level of a flattened hierarchy."""
+    n_start, nnz_start = hierarchy[0], hierarchy[1]
+    indptr_all, indices_all, data_all, diag_all = hierarchy[2], hierarchy[3], hierarchy[4], hierarchy[5]
+    n0, n1 = n_start[level], n_start[level + 1]
+    indptr = indptr_all[n0 + level:n1 + level + 1]
+    z0, z1 = nnz_start[level], nnz_start[level + 1]
+    return indptr, indices_all[z0:z1], data_all[z0:z1], diag_all[n0:n1]
+
+
+@numba.jit(**_JIT)
+def _flat_coarsest(b, hierarchy):
+    dense, last_is_dense = hierarchy[7], hierarchy[8]
+    x = np.zeros(b.size)
+    if last_is_dense:
+        _cholesky_solve(dense, b, x)
+    else:
+        indptr, indices, data, diag = _flat_level(len(hierarchy[0]) - 2, hierarchy)
+        _csr_gauss_seidel(indptr, indices, data, diag, x, b, False)
+        _csr_gauss_seidel(indptr, indices, data, diag, x, b, True)
+    return x
+
+
+@numba.jit(**_JIT)
+def _segment(values, n_start, level):
+    return values[n_start[level]:n_start[level + 1]]
+
+
+@numba.jit(**_JIT)
+def _flat_finish(parent, correction, hierarchy, x_all, rhs_all):
+    """End the cycle of ``parent``: add the interpolated coarse correction, smooth back."""
+    n_start = hierarchy[0]
+    indptr, indices, data, diag = _flat_level(parent, hierarchy)
+    x = _segment(x_all, n_start, parent)
+    _aggregate_add(correction, _segment(hierarchy[6], n_start, parent), x)
+    _csr_gauss_seidel(indptr, indices, data, diag, x, _segment(rhs_all, n_start, parent), True)
+
+
+@numba.jit(**_JIT)
+def _flat_workspace(hierarchy):
+    """The per-level vectors of :func:`_flat_kcycle`, allocated once per solve."""
+    total = hierarchy[0][-1]
+    return np.zeros((7, total))
+
+
+@numba.jit(**_JIT)
+def _flat_kcycle(b, hierarchy, work):
+    """One K-cycle from zero for the finest level of a flattened hierarchy.
+
+    The compiled twin of :meth:`_KCycleSolver.cycle` (the same operations in the same
+    order), written as a loop over an explicit stack of levels rather than as
+    recursion, which numba cannot cache. Per level: ``rhs`` (the level's right-hand
+    side), ``x`` (its cycle's result), ``rc`` (the right-hand side its coarse
+    correction started from), ``c1``, ``v1``, ``rt`` (the first flexible-CG step)
+    and ``phase`` (0: waiting for the first cycle, 1: for the second).
+    """
+    n_start = hierarchy[0]
+    last = len(n_start) - 2
+    rhs_all, x_all, temp_all, rc_all, c1_all, v1_all, rt_all = (
+        work[0], work[1], work[2], work[3], work[4], work[5], work[6])
+    phase = np.zeros(last + 1, np.int64)
+    step = np.zeros(last + 1)
+    rho1 = np.zeros(last + 1)
+    _segment(rhs_all, n_start, 0)[:] = b
+    level = 0
+    while True:
+        # Start a cycle at `level` from zero.
+        x = _segment(x_all, n_start, level)
+        x[:] = 0.0
+        rhs = _segment(rhs_all, n_start, level)
+        if level == last:
+            x[:] = _flat_coarsest(rhs, hierarchy)
+        else:
+            indptr, indices, data, diag = _flat_level(level, hierarchy)
+            _csr_gauss_seidel(indptr, indices, data, diag, x, rhs, False)
+            r = _segment(temp_all, n_start, level)
+            _csr_residual(indptr, indices, data, diag, x, rhs, r, 1)
+            coarse = level + 1
+            rc = _segment(rc_all, n_start, coarse)
+            _aggregate_sum(r, _segment(hierarchy[6], n_start, level), rc)
+            if coarse < last:
+                _segment(rhs_all, n_start, coarse)[:] = rc
+                phase[coarse] = 0
+                level = coarse
+                continue
+            _flat_finish(level, _flat_coarsest(rc, hierarchy), hierarchy, x_all, rhs_all)
+        # The cycle at `level` is done: hand its result to the coarse correction above.
+        restart = False
+        while level > 0 and not restart:
+            indptr, indices, data, diag = _flat_level(level, hierarchy)
+            x = _segment(x_all, n_start, level)
+            rc = _segment(rc_all, n_start, level)
+            c1 = _segment(c1_all, n_start, level)
+            v1 = _segment(v1_all, n_start, level)
+            rt = _segment(rt_all, n_start, level)
+            if phase[level] == 0 and not hierarchy[9]:
+                c1[:] = x  # a V-cycle: the coarse cycle's result as it stands
+            elif phase[level] == 0:
+                c1[:] = x
+                _csr_residual(indptr, indices, data, diag, c1, c1, v1, -1)
+                rho1[level] = _dot(c1, v1)
+                if rho1[level] > 0.0:
+                    step[level] = _dot(c1, rc) / rho1[level]
+                    rt[:] = rc
+                    _axpy(-step[level], v1, rt)
+                    if _dot(rt, rt) > K_CYCLE_RESIDUAL_RATIO**2 * _dot(rc, rc):
+                        phase[level] = 1
+                        _segment(rhs_all, n_start, level)[:] = rt
+                        restart = True
+                        continue
+                    c1 *= step[level]
+            else:
+                c2 = x
+                v2 = _segment(temp_all, n_start, level)
+                _csr_residual(indptr, indices, data, diag, c2, c2, v2, -1)
+                gamma = _dot(c2, v1)
+                alpha2 = _dot(c2, rt)
+                beta = _dot(c2, v2)
+                rho2 = beta - gamma * gamma / rho1[level]
+                if rho2 <= K_CYCLE_CANCELLATION * beta:
+                    c1 *= step[level]
+                else:
+                    _combine(step[level] - gamma * alpha2 / (rho1[level] * rho2), c1,
+                             alpha2 / rho2, c2, c1)
+            _flat_finish(level - 1, c1, hierarchy, x_all, rhs_all)
+            level -= 1
+        if not restart:
+            return _segment(x_all, n_start, 0).copy()
+
+
+@numba.jit(**_JIT)
+def _flat_fcg(b, x, rtol, maxiter, hierarchy, operator):
+    """Flexible CG for ``operator`` (CSR arrays) preconditioned by a flattened
+    hierarchy, in place on ``x``; the compiled twin of :meth:`_KCycleSolver.solve`.
+    Returns (iterations, converged)."""
+    indptr, indices, data, diag = operator
+    r = np.empty(b.size)
+    _csr_residual(indptr, indices, data, diag, x, b, r, 1)
+    limit = rtol * np.sqrt(_dot(b, b))
+    if np.sqrt(_dot(r, r)) <= limit:
+        return 0, True
+    work = _flat_workspace(hierarchy)
+    d = _flat_kcycle(r, hierarchy, work)
+    q = np.empty(b.size)
+    for iteration in range(1, maxiter + 1):
+        _csr_residual(indptr, indices, data, diag, d, d, q, -1)
+        dq = _dot(d, q)
+        if dq <= 0.0:
+            return iteration, False
+        alpha = _dot(d, r) / dq
+        _axpy(alpha, d, x)
+        _axpy(-alpha, q, r)
+        if np.sqrt(_dot(r, r)) <= limit:
+            return iteration, True
+        z = _flat_kcycle(r, hierarchy, work)
+        _combine(1.0, z, -_dot(z, q) / dq, d, d)
+    return maxiter, False
