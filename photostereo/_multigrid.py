@@ -97,7 +97,20 @@ DEPENDENT_PIVOT = 1e-10
 
 
 @numba.jit(**_JIT)
-def _pinned_cholesky(dense):
+def _envelope(dense):
+    """(M,) int64: the column of the first nonzero of each row of a symmetric matrix (<= the row)."""
+    m = dense.shape[0]
+    first = np.arange(m)
+    for i in range(m):
+        for k in range(i):
+            if dense[i, k] != 0.0:
+                first[i] = k
+                break
+    return first
+
+
+@numba.jit(**_JIT)
+def _pinned_cholesky(dense, first):
     """Lower Cholesky factor of a graph Laplacian with one unknown per component held at 0.
 
     ``A`` is singular, constant on each connected component; factorising in order,
@@ -107,14 +120,16 @@ def _pinned_cholesky(dense):
     :func:`_cholesky_solve` returns 0 there and, for a consistent right-hand side,
     an exact solution elsewhere. (A small diagonal shift instead would turn the
     rounding error of ``b``'s constant part into a huge constant, which spoils the
-    K-cycle's products.) Written out rather than LAPACK's, whose threads cost more
-    to wake on a busy machine than these few hundred rows take.
+    K-cycle's products.) ``first`` is the envelope of :func:`_envelope`, within
+    which the factor's fill stays, so the work is the sum of squared envelope
+    widths rather than ``M^3 / 3``. Written out rather than LAPACK's, whose threads
+    cost more to wake on a busy machine than these few hundred rows take.
     """
     m = dense.shape[0]
     factor = np.zeros((m, m))
     for j in range(m):
         s = dense[j, j]
-        for k in range(j):
+        for k in range(first[j], j):
             s -= factor[j, k] * factor[j, k]
         if s <= DEPENDENT_PIVOT * dense[j, j] or s <= 0.0:
             factor[j, :j] = 0.0
@@ -123,27 +138,62 @@ def _pinned_cholesky(dense):
         pivot = np.sqrt(s)
         factor[j, j] = pivot
         for i in range(j + 1, m):
+            if first[i] > j:
+                continue
             t = dense[i, j]
-            for k in range(j):
+            for k in range(max(first[i], first[j]), j):
                 t -= factor[i, k] * factor[j, k]
             factor[i, j] = t / pivot
     return factor
 
 
 @numba.jit(**_JIT)
-def _cholesky_solve(factor, b, x):
-    """x = (L L^T)^-1 b for the lower factor L of :func:`_pinned_cholesky`."""
+def _cholesky_solve(factor, first, b, x):
+    """x = (L L^T)^-1 b for the lower factor L of :func:`_pinned_cholesky` and its envelope."""
     m = factor.shape[0]
     for i in range(m):
         s = b[i]
-        for k in range(i):
+        for k in range(first[i], i):
             s -= factor[i, k] * x[k]
         x[i] = s / factor[i, i]
     for i in range(m - 1, -1, -1):
-        s = x[i]
-        for k in range(i + 1, m):
-            s -= factor[k, i] * x[k]
-        x[i] = s / factor[i, i]
+        x[i] /= factor[i, i]
+        for k in range(first[i], i):
+            x[k] -= factor[i, k] * x[i]
+
+
+@numba.jit(**_JIT)
+def _coarsest_solve(factor, first, order, b, x):
+    """x = A^-1 b (one unknown per component at 0) for a factor of ``A[order][:, order]``."""
+    m = len(order)
+    permuted = np.empty(m)
+    for k in range(m):
+        permuted[k] = b[order[k]]
+    y = np.zeros(m)
+    _cholesky_solve(factor, first, permuted, y)
+    for k in range(m):
+        x[order[k]] = y[k]
+
+
+def _factorise_coarsest(indptr, indices, data, diag) -> tuple:
+    """``(factor, first, order)`` of a singular CSR Laplacian for :func:`_coarsest_solve`.
+
+    ``indptr, indices, data`` hold the off-diagonal entries, ``diag`` the diagonal.
+    ``order`` is the reverse Cuthill-McKee ordering, which keeps the envelope (and
+    the factor's work) narrow: a stalled last level of 700 unknowns factorises in
+    a few milliseconds instead of 60.
+    """
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+    m = len(diag)
+    if m == 0:
+        return np.zeros((0, 0)), np.zeros(0, np.int64), np.zeros(0, np.int64)
+    order = reverse_cuthill_mckee(csr_matrix((data, indices, indptr), shape=(m, m)),
+                                  symmetric_mode=True).astype(np.int64)
+    permuted = _csr_dense_permuted(indptr, indices, data, diag, order)
+    first = _envelope(permuted)
+    return _pinned_cholesky(permuted, first), first, order
 
 
 # --------------------------------------------------------------- the K-cycle solver
@@ -153,7 +203,7 @@ class _KCycleSolver:
     """Flexible CG preconditioned by the K-cycle, over levels that subclasses define.
 
     Subclasses set ``self.sizes`` (unknowns per level, finest first) and
-    ``self.coarsest`` (the :func:`_pinned_cholesky` factor of the last level) and implement the
+    ``self.coarsest`` (the :func:`_factorise_coarsest` of the last level) and implement the
     per-level kernels below, all on 1-D float64 vectors.
     """
 
@@ -183,8 +233,9 @@ class _KCycleSolver:
         return x
 
     def _solve_coarsest(self, b):
-        x = np.zeros(self.coarsest.shape[0])
-        _cholesky_solve(self.coarsest, np.ascontiguousarray(self._to_coarsest(b)), x)
+        factor, first, order = self.coarsest
+        x = np.zeros(len(order))
+        _coarsest_solve(factor, first, order, np.ascontiguousarray(self._to_coarsest(b)), x)
         return self._from_coarsest(x, b)
 
     def cycle(self, b: np.ndarray, level: int = 0) -> np.ndarray:
@@ -451,7 +502,10 @@ class GridLaplacian(_KCycleSolver):
             self.levels.append((wx, wy, _grid_diagonal(wx, wy)))
         self.sizes = [level[0].size for level in self.levels]
         dense, self._cells = _grid_dense(*self.levels[-1])
-        self.coarsest = _pinned_cholesky(dense)
+        # The grid's raster order already has a narrow envelope (one coarse row).
+        order = np.arange(len(dense), dtype=np.int64)
+        first = _envelope(dense)
+        self.coarsest = (_pinned_cholesky(dense, first), first, order)
 
     def _smooth(self, level, x, b, backward):
         _grid_gauss_seidel(*self.levels[level], x, b, backward)
@@ -660,13 +714,18 @@ def _aggregate_add(coarse, aggregate, x):
 
 
 @numba.jit(**_JIT)
-def _csr_dense(indptr, indices, data, diag):
+def _csr_dense_permuted(indptr, indices, data, diag, order):
+    """Dense ``A[order][:, order]`` of a CSR matrix (off-diagonal entries) and its diagonal."""
     n = len(diag)
+    position = np.empty(n, np.int64)
+    for k in range(n):
+        position[order[k]] = k
     dense = np.zeros((n, n))
     for i in range(n):
-        dense[i, i] = diag[i]
+        p = position[i]
+        dense[p, p] += diag[i]
         for k in range(indptr[i], indptr[i + 1]):
-            dense[i, indices[k]] += data[k]
+            dense[p, position[indices[k]]] += data[k]
     return dense
 
 
@@ -703,7 +762,7 @@ class PairwiseLaplacian(_KCycleSolver):
         # A stalled hierarchy (say, thousands of separate pixel pairs) can leave a
         # last level too large for a dense solve: smooth there instead.
         self._dense_last = self.sizes[-1] <= DENSE_AT_MOST
-        self.coarsest = _pinned_cholesky(_csr_dense(*self.levels[-1])) if self._dense_last else None
+        self.coarsest = _factorise_coarsest(*self.levels[-1]) if self._dense_last else None
         self._flat = None
 
     def flattened(self) -> tuple:
@@ -719,7 +778,8 @@ class PairwiseLaplacian(_KCycleSolver):
                 np.concatenate([level[2] for level in self.levels]),
                 np.concatenate([level[3] for level in self.levels]),
                 np.concatenate(aggregates),
-                self.coarsest if self._dense_last else np.zeros((0, 0)),
+                *(self.coarsest if self._dense_last
+                  else (np.zeros((0, 0)), np.zeros(0, np.int64), np.zeros(0, np.int64))),
                 self._dense_last,
                 self.krylov,
             )
@@ -794,10 +854,10 @@ def _flat_level(level, hierarchy):
 
 @numba.jit(**_JIT)
 def _flat_coarsest(b, hierarchy):
-    dense, last_is_dense = hierarchy[7], hierarchy[8]
+    last_is_dense = hierarchy[10]
     x = np.zeros(b.size)
     if last_is_dense:
-        _cholesky_solve(dense, b, x)
+        _coarsest_solve(hierarchy[7], hierarchy[8], hierarchy[9], b, x)
     else:
         indptr, indices, data, diag = _flat_level(len(hierarchy[0]) - 2, hierarchy)
         _csr_gauss_seidel(indptr, indices, data, diag, x, b, False)
@@ -877,7 +937,7 @@ def _flat_kcycle(b, hierarchy, work):
             c1 = _segment(c1_all, n_start, level)
             v1 = _segment(v1_all, n_start, level)
             rt = _segment(rt_all, n_start, level)
-            if phase[level] == 0 and not hierarchy[9]:
+            if phase[level] == 0 and not hierarchy[11]:
                 c1[:] = x  # a V-cycle: the coarse cycle's result as it stands
             elif phase[level] == 0:
                 c1[:] = x

@@ -128,11 +128,18 @@ def test_pinned_cholesky_solves_a_singular_laplacian_with_two_components():
     wx[:, 3] = 0.0  # two components: columns 0-3 and 4-8
     A = dense_laplacian(wx, wy).toarray()
     b = A @ np.random.default_rng(10).normal(size=len(A))
-    factor = mg._pinned_cholesky(A)
+    off = sp.csr_matrix(A - np.diag(np.diag(A)))
+    factor, first, order = mg._factorise_coarsest(off.indptr.astype(np.int64), off.indices.astype(np.int64),
+                                                   off.data, np.diag(A).copy())
     assert np.isinf(np.diag(factor)).sum() == 2  # one unknown held per component
+    assert sorted(order) == list(range(len(A)))
     x = np.zeros(len(A))
-    mg._cholesky_solve(factor, b, x)
+    mg._coarsest_solve(factor, first, order, b, x)
     np.testing.assert_allclose(A @ x, b, atol=1e-10)
+    # The envelope version is the plain one: the same factor as a full-width one.
+    permuted = A[np.ix_(order, order)]
+    np.testing.assert_allclose(factor, mg._pinned_cholesky(permuted, np.zeros(len(A), np.int64)),
+                               atol=1e-12)
 
 
 def test_red_black_gauss_seidel_sweep_is_a_gauss_seidel_sweep():
