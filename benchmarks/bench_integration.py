@@ -17,7 +17,8 @@ Three sections, all in one process, one method after another:
   both on one core of this machine), beside ours. Accuracy of ``bilateral``, so
   that its speed is compared at a known accuracy: the RMS difference (offset
   removed, relative to the height range) from a fully converged run of the same
-  method (stopping tolerance 1e-6, each step solved to 1e-3 of its residual).
+  method (stopping tolerance 1e-6, each step solved to 1e-3 of its residual, the
+  last solve to 1e-6).
 * ``ball_truth``: the one crop whose true height is known, a sphere (radius fitted
   to the normals, centre at the mask's centroid): RMSE of ``lsq``, ``bilateral``
   and its converged run, relative to the height range.
@@ -45,7 +46,7 @@ from photostereo.conventions import gradients_to_normals, pixel_to_camera_xy
 from photostereo.integrate import METHODS, integrate
 
 DILIGENT_OBJECTS = ("ball", "cat", "pot1", "bear", "pot2", "buddha", "goblet", "reading", "cow", "harvest")
-CONVERGED = {"tol": 1e-6, "max_iter": 200, "cg_step_reduction": 1e-3, "cg_maxiter": 200}
+CONVERGED = {"tol": 1e-6, "max_iter": 200, "cg_step_reduction": 1e-3, "cg_maxiter": 200, "final_rtol": 1e-6}
 """Options of the fully converged ``bilateral`` runs that its accuracy is measured against."""
 REFERENCE = {
     "bilateral_total_s": 15.8,

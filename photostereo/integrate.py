@@ -578,6 +578,7 @@ def integrate_bilateral(
     max_iter: int = 150,
     tol: float = BILATERAL_TOL,
     cg_rtol: float = 1e-6,
+    final_rtol: float = 1e-5,
     cg_maxiter: int | None = 20,
     cg_step_reduction: float = 0.1,
     x0: np.ndarray | None = None,
@@ -600,7 +601,7 @@ def integrate_bilateral(
     (:class:`photostereo._multigrid.PairwiseLaplacian`, rebuilt each step: it costs
     about as much as three CG iterations). The loop stops when a step moves the
     height by less than ``tol`` (RMS, relative to the height range), or after
-    ``max_iter`` steps; a last solve to ``cg_rtol`` with the final weights gives
+    ``max_iter`` steps; a last solve to ``final_rtol`` with the final weights gives
     the returned height.
 
     Two choices differ from the paper, both because on planes meeting at a step
@@ -624,8 +625,12 @@ def integrate_bilateral(
         RMS change of the height in one step, relative to the height range, below
         which the iteration stops (default :data:`BILATERAL_TOL`).
     cg_rtol : float
-        Relative residual tolerance of the first and the last linear solve (and of
-        every step when ``cg_maxiter`` is None).
+        Relative residual tolerance of the first linear solve (and of every step
+        when ``cg_maxiter`` is None).
+    final_rtol : float
+        Relative residual tolerance of the last solve, with the final weights. On
+        the ten DiLiGenT crops 1e-5 moved the heights by at most 0.011% of their
+        range from 1e-6, for about half the iterations of that solve.
     cg_maxiter : int or None
         Most CG iterations per reweighting step; None solves every step to
         ``cg_rtol`` (exact IRLS, several times slower, same result on the tests).
@@ -647,7 +652,8 @@ def integrate_bilateral(
     """
     start = time.perf_counter()
     normals, mask = _check_inputs(normals, mask)
-    for name, value in (("k", k), ("tol", tol), ("cg_rtol", cg_rtol), ("cg_step_reduction", cg_step_reduction)):
+    for name, value in (("k", k), ("tol", tol), ("cg_rtol", cg_rtol), ("final_rtol", final_rtol),
+                        ("cg_step_reduction", cg_step_reduction)):
         if not (np.isfinite(value) and value > 0):
             raise PhotostereoError(f"{name}: must be a positive number, got {value}")
     if int(max_iter) < 1:
@@ -698,7 +704,7 @@ def integrate_bilateral(
             break
     if cg_maxiter is not None:
         wx, wy, gx, gy = _bilateral_pairs(grid, w_right, w_up, p, q)
-        z, its, _ = _solve_pairs(wx, wy, gx, gy, cg_rtol, most, z, solver=PairwiseLaplacian)
+        z, its, _ = _solve_pairs(wx, wy, gx, gy, final_rtol, most, z, solver=PairwiseLaplacian)
         cg_iterations.append(its)
         energies.append(_bilateral_energy(_one_sided_residuals(z, grid, p, q), w_right, w_up))
 

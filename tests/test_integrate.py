@@ -536,7 +536,8 @@ class TestBilateral:
         assert np.all(per_segment_rmse(again, height, segment) < 0.01)
 
     @pytest.mark.parametrize("option", [{"k": 0.0}, {"tol": -1.0}, {"max_iter": 0},
-                                        {"cg_maxiter": 0}, {"cg_rtol": np.nan}])
+                                        {"cg_maxiter": 0}, {"cg_rtol": np.nan},
+                                        {"final_rtol": 0.0}])
     def test_bad_options(self, option):
         n = np.dstack([np.zeros((4, 4, 2)), np.ones((4, 4))])
         with pytest.raises(PhotostereoError, match=next(iter(option))):
