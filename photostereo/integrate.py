@@ -23,6 +23,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field, replace
 
+import numba
 import numpy as np
 from scipy import ndimage
 
@@ -499,40 +500,39 @@ Keeps every pair of the mask in the system, so the graph never changes; across a
 jump, which the normals cannot tell."""
 
 
-def _one_sided_residuals(z: np.ndarray, grid: _Grid, p: np.ndarray, q: np.ndarray):
-    """Misfit of each pixel's four one-sided equations at ``z``; 0 where the neighbour is missing.
+@numba.jit(nopython=True, cache=True, nogil=True)
+def _reweight(z, p, q, right, down, k, w_right, w_up, update):
+    """The one-sided misfits at ``z``, new weights from them, and the energy.
 
-    Returns ``right, left, up, down``: (h, w) float64 on the crop, e.g. ``right =
-    z[r, c+1] - z[r, c] - p``, ``left = z[r, c] - z[r, c-1] - p``, ``up = z[r-1, c] -
-    z[r, c] - q`` and ``down = z[r, c] - z[r+1, c] - q``.
+    Each pixel has four one-sided equations: ``right = z[r, c+1] - z[r, c] - p``,
+    ``left = z[r, c] - z[r, c-1] - p``, ``up = z[r-1, c] - z[r, c] - q`` and ``down
+    = z[r, c] - z[r+1, c] - q`` (0 where the neighbour is missing). If ``update``,
+    the weights of the right and the upper equation become ``sigmoid(k (left^2 -
+    right^2))`` and ``sigmoid(k (down^2 - up^2))`` (in place, (h, w) float64): the
+    side whose equation fits worse is taken as the discontinuous one; the left and
+    the lower equation get ``1 -`` these. Returns the weighted sum of squared
+    misfits under the (new) weights. One pass, compiled: the same in NumPy took a
+    tenth of a bilateral run.
     """
-    shape = grid.inside.shape
-    right, left, up, down = (np.zeros(shape) for _ in range(4))
-    across = z[:, 1:] - z[:, :-1]
-    pairs = grid.right[:, :-1]
-    right[:, :-1] = np.where(pairs, across - p[:, :-1], 0.0)
-    left[:, 1:] = np.where(pairs, across - p[:, 1:], 0.0)
-    rise = z[:-1] - z[1:]  # row r - 1 is above row r: y is up
-    pairs = grid.down[:-1]
-    down[:-1] = np.where(pairs, rise - q[:-1], 0.0)
-    up[1:] = np.where(pairs, rise - q[1:], 0.0)
-    return right, left, up, down
+    h, w = z.shape
+    energy = 0.0
+    for r in range(h):
+        for c in range(w):
+            right_misfit = z[r, c + 1] - z[r, c] - p[r, c] if c + 1 < w and right[r, c] else 0.0
+            left_misfit = z[r, c] - z[r, c - 1] - p[r, c] if c > 0 and right[r, c - 1] else 0.0
+            down_misfit = z[r, c] - z[r + 1, c] - q[r, c] if r + 1 < h and down[r, c] else 0.0
+            up_misfit = z[r - 1, c] - z[r, c] - q[r, c] if r > 0 and down[r - 1, c] else 0.0
+            if update:
+                # sigmoid(t) = (1 + tanh(t / 2)) / 2
+                w_right[r, c] = 0.5 + 0.5 * np.tanh(0.5 * k * (left_misfit**2 - right_misfit**2))
+                w_up[r, c] = 0.5 + 0.5 * np.tanh(0.5 * k * (down_misfit**2 - up_misfit**2))
+            energy += (w_right[r, c] * right_misfit**2 + (1.0 - w_right[r, c]) * left_misfit**2
+                       + w_up[r, c] * up_misfit**2 + (1.0 - w_up[r, c]) * down_misfit**2)
+    return energy
 
 
-def _bilateral_weights(residuals, k: float):
-    """Weights of the right and the upper equation, ``sigmoid(k (r_-^2 - r_+^2))``, (h, w) float64.
-
-    ``residuals`` are those of :func:`_one_sided_residuals`. The side whose one-sided
-    equation fits worse is taken as the discontinuous one; the left and the lower
-    equation get ``1 -`` these.
-    """
-    right, left, up, down = residuals
-    # sigmoid(t) = (1 + tanh(t / 2)) / 2, three times faster than scipy's expit here.
-    return (0.5 + 0.5 * np.tanh(0.5 * k * (left**2 - right**2)),
-            0.5 + 0.5 * np.tanh(0.5 * k * (down**2 - up**2)))
-
-
-def _bilateral_pairs(grid: _Grid, w_right, w_up, p, q):
+@numba.jit(nopython=True, cache=True, nogil=True)
+def _merged_pairs(w_right, w_up, p, q, right, down, floor):
     """Pair weights and targets of the weighted one-sided equations, merged per pair.
 
     A horizontal pair collects the left pixel's right equation ``z[r, c+1] - z[r, c]
@@ -545,29 +545,30 @@ def _bilateral_pairs(grid: _Grid, w_right, w_up, p, q):
     -------
     wx, wy, gx, gy : (h, w) float64
         ``sum wx (z[r, c+1] - z[r, c] - gx)^2 + sum wy (z[r+1, c] - z[r, c] - gy)^2``
-        is the energy up to a constant; weights are floored at
-        :data:`BILATERAL_WEIGHT_FLOOR` on the pairs and 0 elsewhere.
+        is the energy up to a constant; weights are floored at ``floor`` on the
+        pairs and 0 elsewhere.
     """
-    shape = grid.inside.shape
-    wx, wy, gx, gy = (np.zeros(shape) for _ in range(4))
-    first, second = w_right[:, :-1], 1.0 - w_right[:, 1:]
-    total = first + second
-    gx[:, :-1] = (first * p[:, :-1] + second * p[:, 1:]) / np.maximum(total, 1e-300)
-    wx[:, :-1] = np.where(grid.right[:, :-1], np.maximum(total, BILATERAL_WEIGHT_FLOOR), 0.0)
-    first, second = 1.0 - w_up[:-1], w_up[1:]
-    total = first + second
-    gy[:-1] = -(first * q[:-1] + second * q[1:]) / np.maximum(total, 1e-300)
-    wy[:-1] = np.where(grid.down[:-1], np.maximum(total, BILATERAL_WEIGHT_FLOOR), 0.0)
+    h, w = p.shape
+    wx, wy = np.zeros((h, w)), np.zeros((h, w))
+    gx, gy = np.zeros((h, w)), np.zeros((h, w))
+    for r in range(h):
+        for c in range(w):
+            if c + 1 < w and right[r, c]:
+                first, second = w_right[r, c], 1.0 - w_right[r, c + 1]
+                total = first + second
+                gx[r, c] = (first * p[r, c] + second * p[r, c + 1]) / max(total, 1e-300)
+                wx[r, c] = max(total, floor)
+            if r + 1 < h and down[r, c]:
+                first, second = 1.0 - w_up[r, c], w_up[r + 1, c]
+                total = first + second
+                gy[r, c] = -(first * q[r, c] + second * q[r + 1, c]) / max(total, 1e-300)
+                wy[r, c] = max(total, floor)
     return wx, wy, gx, gy
 
 
-def _bilateral_energy(residuals, w_right, w_up) -> float:
-    """The weighted sum of squared one-sided misfits (``residuals`` of :func:`_one_sided_residuals`)."""
-    right, left, up, down = residuals
-    return float(
-        np.sum(w_right * right**2 + (1.0 - w_right) * left**2)
-        + np.sum(w_up * up**2 + (1.0 - w_up) * down**2)
-    )
+def _bilateral_pairs(grid: _Grid, w_right, w_up, p, q):
+    """:func:`_merged_pairs` on the crop's pairs, floored at :data:`BILATERAL_WEIGHT_FLOOR`."""
+    return _merged_pairs(w_right, w_up, p, q, grid.right, grid.down, BILATERAL_WEIGHT_FLOOR)
 
 
 def integrate_bilateral(
@@ -673,9 +674,8 @@ def integrate_bilateral(
         cg_iterations.append(its)
     else:
         z = _crop_start(x0, mask, grid)
-    residuals = _one_sided_residuals(z, grid, p, q)
-    w_right, w_up = _bilateral_weights(residuals, k)
-    energies = [_bilateral_energy(residuals, w_right, w_up)]
+    w_right, w_up = np.zeros_like(p), np.zeros_like(p)
+    energies = [_reweight(z, p, q, grid.right, grid.down, float(k), w_right, w_up, True)]
     changes = []
     converged = False
     steps = 0
@@ -696,9 +696,7 @@ def integrate_bilateral(
         # Per-component means are not fixed by the system: compare shapes, not offsets.
         moved = _zero_mean(z - previous, grid)
         changes.append(_rms(moved) / max(float(np.ptp(z[grid.inside])), 1e-300))
-        residuals = _one_sided_residuals(z, grid, p, q)
-        w_right, w_up = _bilateral_weights(residuals, k)
-        energies.append(_bilateral_energy(residuals, w_right, w_up))
+        energies.append(_reweight(z, p, q, grid.right, grid.down, float(k), w_right, w_up, True))
         if changes[-1] <= tol:
             converged = True
             break
@@ -706,7 +704,7 @@ def integrate_bilateral(
         wx, wy, gx, gy = _bilateral_pairs(grid, w_right, w_up, p, q)
         z, its, _ = _solve_pairs(wx, wy, gx, gy, final_rtol, most, z, solver=PairwiseLaplacian)
         cg_iterations.append(its)
-        energies.append(_bilateral_energy(_one_sided_residuals(z, grid, p, q), w_right, w_up))
+        energies.append(_reweight(z, p, q, grid.right, grid.down, float(k), w_right, w_up, False))
 
     z = _zero_mean(z, grid)
     w_right, w_up = w_right[grid.inside], w_up[grid.inside]
