@@ -743,7 +743,6 @@ class PairwiseLaplacian(_KCycleSolver):
     def __init__(self, wx: np.ndarray, wy: np.ndarray):
         indptr, indices, data, diag, self.cells = _grid_to_csr(
             np.ascontiguousarray(wx, dtype=np.float64), np.ascontiguousarray(wy, dtype=np.float64))
-        self.operator = (indptr, indices, data, diag)
         self.levels = [(indptr, indices, data, diag)]
         self.aggregates = []
         while len(diag) > COARSEST:
@@ -792,14 +791,8 @@ class PairwiseLaplacian(_KCycleSolver):
             return np.zeros_like(b), 0, True
         x = np.zeros_like(b) if x0 is None else np.array(x0, dtype=np.float64)
         iterations, converged = _flat_fcg(np.ascontiguousarray(b, dtype=np.float64), x, float(rtol),
-                                          int(maxiter), self.flattened(), self.operator)
+                                          int(maxiter), self.flattened())
         return x, iterations, converged
-
-    def residual(self, x, b):
-        """``b - A x`` for this matrix (which may differ from the hierarchy's finest level)."""
-        out = np.empty_like(b)
-        _csr_residual(*self.operator, x, b, out, 1)
-        return out
 
     def solve_reference(self, b, x0, rtol, maxiter):
         """The same solve through the Python cycle of :class:`_KCycleSolver` (for tests)."""
@@ -973,11 +966,11 @@ def _flat_kcycle(b, hierarchy, work):
 
 
 @numba.jit(**_JIT)
-def _flat_fcg(b, x, rtol, maxiter, hierarchy, operator):
-    """Flexible CG for ``operator`` (CSR arrays) preconditioned by a flattened
-    hierarchy, in place on ``x``; the compiled twin of :meth:`_KCycleSolver.solve`.
+def _flat_fcg(b, x, rtol, maxiter, hierarchy):
+    """Flexible CG for the finest level of a flattened hierarchy, preconditioned by
+    its cycle, in place on ``x``; the compiled twin of :meth:`_KCycleSolver.solve`.
     Returns (iterations, converged)."""
-    indptr, indices, data, diag = operator
+    indptr, indices, data, diag = _flat_level(0, hierarchy)
     r = np.empty(b.size)
     _csr_residual(indptr, indices, data, diag, x, b, r, 1)
     limit = rtol * np.sqrt(_dot(b, b))
