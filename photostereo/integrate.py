@@ -324,25 +324,16 @@ def _retimed(result: IntegrationResult, start: float, **changes) -> IntegrationR
 
 
 def _box_gradients(normals, mask, min_nz):
-    """Gradients on the mask's bounding box, zero on box pixels outside the mask."""
-    box = _bounding_box(mask)
-    p, q = normals_to_gradients(np.where(mask[..., None], normals, 0.0)[box], min_nz=min_nz)
-    inside = mask[box]
-    return box, np.where(inside, p, 0.0), np.where(inside, q, 0.0)
-
-
-def _finish_box(z_box, box, mask, p, q, method, start, iterations=0):
-    """Zero mean on the mask, NaN elsewhere; the residual of the mask's pair equations."""
+    """The mask's :class:`_Grid`, and gradients on its crop, zero on crop pixels outside the mask."""
     grid = _grid(mask)
-    z = np.zeros(mask.shape)
-    z[box] = z_box
-    p_full = np.zeros(mask.shape)
-    q_full = np.zeros(mask.shape)
-    p_full[box], q_full[box] = p, q
-    z, p_full, q_full = z[grid.box], p_full[grid.box], q_full[grid.box]
-    values = z[grid.inside]
-    z = z - values.mean()
-    residual = _rms(_pair_misfits(z, grid, *_pair_targets(grid, p_full, q_full)))
+    p, q = normals_to_gradients(np.where(mask[..., None], normals, 0.0)[grid.box], min_nz=min_nz)
+    return grid, np.where(grid.inside, p, 0.0), np.where(grid.inside, q, 0.0)
+
+
+def _finish_box(z_box, grid, mask, p, q, method, start, iterations=0):
+    """Zero mean on the mask, NaN elsewhere; the residual of the mask's pair equations."""
+    values = z_box[grid.inside]
+    residual = _rms(_pair_misfits(z_box, grid, *_pair_targets(grid, p, q)))
     return _to_image(values - values.mean(), mask), IntegrationResult(
         method=method, iterations=iterations, residual=residual,
         seconds=time.perf_counter() - start,
@@ -412,8 +403,8 @@ def integrate_dct(
     """
     start = time.perf_counter()
     normals, mask = _check_inputs(normals, mask)
-    box, p, q = _box_gradients(normals, mask, min_nz)
-    return _finish_box(poisson_dct(p, q), box, mask, p, q, "dct", start)
+    grid, p, q = _box_gradients(normals, mask, min_nz)
+    return _finish_box(poisson_dct(p, q), grid, mask, p, q, "dct", start)
 
 
 def frankot_chellappa(p: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -478,8 +469,8 @@ def integrate_fc(
     """
     start = time.perf_counter()
     normals, mask = _check_inputs(normals, mask)
-    box, p, q = _box_gradients(normals, mask, min_nz)
-    return _finish_box(frankot_chellappa(p, q), box, mask, p, q, "fc", start)
+    grid, p, q = _box_gradients(normals, mask, min_nz)
+    return _finish_box(frankot_chellappa(p, q), grid, mask, p, q, "fc", start)
 
 
 # ------------------------------------------------------ bilateral normal integration
