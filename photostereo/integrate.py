@@ -475,24 +475,51 @@ def integrate_fc(
 
 # ------------------------------------------------------ bilateral normal integration
 
-BILATERAL_TOL = 3e-4
+BILATERAL_TOL = 6e-4
 """Default stopping rule of :func:`integrate_bilateral`: the reweighting stops once a
 step moves the height by less than this RMS fraction of its range.
 
 The height, not the energy: the energy is dominated by the few grazing pixels of
 a silhouette, whose weights flip from step to step, so its relative change
 stopped the iteration after anything from 16 to 150 steps. On the DiLiGenT
-crops this rule takes 3 to 15 steps."""
+crops this rule takes 4 to 12 steps; 3e-4 took up to 14 and changed the slope
+error of the heights (``benchmarks/bench_integration.py``) by at most 0.08 degrees."""
+
+BILATERAL_GRAZING_NZ = 0.3
+"""Default ``grazing_nz`` of :func:`integrate_bilateral`: pixels whose normal has
+``n_z`` below it (more than 72.5 degrees from the view) weigh ``(n_z /
+grazing_nz)^2`` in the energy.
+
+The slope ``-n_x / n_z`` is ill-conditioned there (its error grows as ``1 /
+n_z^2`` for a given error of the normal) and, at a silhouette, a pixel's normal
+is not the slope between its centre and its neighbour's. Cao et al. multiply
+every equation by ``n_z``, which weighs all pixels ``n_z^2``; on planes of
+different steepness meeting at a step that glued the steeper plane's boundary
+column to its neighbour, so only grazing pixels are down-weighted here. On the
+ground-truth normals of nine DiLiGenT crops it lowered the mean slope error of
+the heights on every object (e.g. harvest 4.33 -> 3.71 degrees, bear 1.87 ->
+1.36) and left the step scenes unchanged."""
 
 BILATERAL_WEIGHT_FLOOR = 1e-4
 """Smallest weight of a neighbour pair in :func:`integrate_bilateral`.
 
-Keeps every pair of the mask in the system, so the graph never changes; across a found discontinuity it only settles the constant part of the
-jump, which the normals cannot tell."""
+Keeps every pair of the mask in the system, so the graph never changes; across a
+found discontinuity it only settles the constant part of the jump, which the
+normals cannot tell."""
+
+
+def _grazing_scale(nz: np.ndarray, inside: np.ndarray, grazing_nz: float, min_nz: float) -> np.ndarray:
+    """(h, w) float64 weight of each pixel's equations: ``min(1, n_z / grazing_nz)^2``, 0 outside.
+
+    See :data:`BILATERAL_GRAZING_NZ`; ``grazing_nz = 0`` weighs every pixel 1.
+    """
+    if grazing_nz == 0:
+        return inside.astype(np.float64)
+    return np.where(inside, np.minimum(np.maximum(nz, min_nz) / grazing_nz, 1.0) ** 2, 0.0)
 
 
 @numba.jit(nopython=True, cache=True, nogil=True)
-def _reweight(z, p, q, right, down, k, w_right, w_up, update):
+def _reweight(z, p, q, right, down, k, w_right, w_up, update, scale):
     """The one-sided misfits at ``z``, new weights from them, and the energy.
 
     Each pixel has four one-sided equations: ``right = z[r, c+1] - z[r, c] - p``,
@@ -502,7 +529,8 @@ def _reweight(z, p, q, right, down, k, w_right, w_up, update):
     right^2))`` and ``sigmoid(k (down^2 - up^2))`` (in place, (h, w) float64): the
     side whose equation fits worse is taken as the discontinuous one; the left and
     the lower equation get ``1 -`` these. Returns the weighted sum of squared
-    misfits under the (new) weights. One pass, compiled: the same in NumPy took a
+    misfits under the (new) weights, each pixel's four scaled by ``scale[r, c]``
+    (:func:`_grazing_scale`). One pass, compiled: the same in NumPy took a
     tenth of a bilateral run.
     """
     h, w = z.shape
@@ -517,20 +545,21 @@ def _reweight(z, p, q, right, down, k, w_right, w_up, update):
                 # sigmoid(t) = (1 + tanh(t / 2)) / 2
                 w_right[r, c] = 0.5 + 0.5 * np.tanh(0.5 * k * (left_misfit**2 - right_misfit**2))
                 w_up[r, c] = 0.5 + 0.5 * np.tanh(0.5 * k * (down_misfit**2 - up_misfit**2))
-            energy += (w_right[r, c] * right_misfit**2 + (1.0 - w_right[r, c]) * left_misfit**2
-                       + w_up[r, c] * up_misfit**2 + (1.0 - w_up[r, c]) * down_misfit**2)
+            energy += scale[r, c] * (w_right[r, c] * right_misfit**2 + (1.0 - w_right[r, c]) * left_misfit**2
+                                     + w_up[r, c] * up_misfit**2 + (1.0 - w_up[r, c]) * down_misfit**2)
     return energy
 
 
 @numba.jit(nopython=True, cache=True, nogil=True)
-def _merged_pairs(w_right, w_up, p, q, right, down, floor):
+def _merged_pairs(w_right, w_up, p, q, right, down, floor, scale):
     """Pair weights and targets of the weighted one-sided equations, merged per pair.
 
     A horizontal pair collects the left pixel's right equation ``z[r, c+1] - z[r, c]
     = p[r, c]`` (weight ``w_right[r, c]``) and the right pixel's left one, ``= p[r,
     c+1]`` (weight ``1 - w_right[r, c+1]``); a vertical pair (``z[r+1, c] - z[r, c]``)
     the upper pixel's lower equation ``= -q[r, c]`` (weight ``1 - w_up[r, c]``) and
-    the lower pixel's upper one ``= -q[r+1, c]`` (weight ``w_up[r+1, c]``).
+    the lower pixel's upper one ``= -q[r+1, c]`` (weight ``w_up[r+1, c]``). Each
+    equation's weight is further multiplied by its pixel's ``scale``.
 
     Returns
     -------
@@ -545,21 +574,21 @@ def _merged_pairs(w_right, w_up, p, q, right, down, floor):
     for r in range(h):
         for c in range(w):
             if c + 1 < w and right[r, c]:
-                first, second = w_right[r, c], 1.0 - w_right[r, c + 1]
+                first, second = scale[r, c] * w_right[r, c], scale[r, c + 1] * (1.0 - w_right[r, c + 1])
                 total = first + second
                 gx[r, c] = (first * p[r, c] + second * p[r, c + 1]) / max(total, 1e-300)
                 wx[r, c] = max(total, floor)
             if r + 1 < h and down[r, c]:
-                first, second = 1.0 - w_up[r, c], w_up[r + 1, c]
+                first, second = scale[r, c] * (1.0 - w_up[r, c]), scale[r + 1, c] * w_up[r + 1, c]
                 total = first + second
                 gy[r, c] = -(first * q[r, c] + second * q[r + 1, c]) / max(total, 1e-300)
                 wy[r, c] = max(total, floor)
     return wx, wy, gx, gy
 
 
-def _bilateral_pairs(grid: _Grid, w_right, w_up, p, q):
+def _bilateral_pairs(grid: _Grid, w_right, w_up, p, q, scale):
     """:func:`_merged_pairs` on the crop's pairs, floored at :data:`BILATERAL_WEIGHT_FLOOR`."""
-    return _merged_pairs(w_right, w_up, p, q, grid.right, grid.down, BILATERAL_WEIGHT_FLOOR)
+    return _merged_pairs(w_right, w_up, p, q, grid.right, grid.down, BILATERAL_WEIGHT_FLOOR, scale)
 
 
 def integrate_bilateral(
@@ -575,6 +604,7 @@ def integrate_bilateral(
     cg_step_reduction: float = 0.1,
     x0: np.ndarray | None = None,
     min_nz: float = 1e-3,
+    grazing_nz: float = BILATERAL_GRAZING_NZ,
 ) -> tuple[np.ndarray, IntegrationResult]:
     """Discontinuity-preserving integration after bilateral normal integration (Cao et al. 2022).
 
@@ -601,7 +631,10 @@ def integrate_bilateral(
     side: the sigmoid compares the squared misfits of the two one-sided equations,
     not the squared height differences (which makes a steep but smooth surface look
     discontinuous), and the equations are in gradient form rather than multiplied
-    by ``n_z`` (which under-weights steep surfaces).
+    by ``n_z`` (which under-weights steep surfaces); only grazing pixels, whose
+    slopes are ill-conditioned, are down-weighted (``grazing_nz``). Against ground
+    truth on DiLiGenT the two forms are compared side by side in
+    ``benchmarks/bench_integration.py``.
 
     Parameters
     ----------
@@ -632,6 +665,9 @@ def integrate_bilateral(
         Start height (e.g. from ``lsq``), replacing the first, equal-weight solve.
     min_nz : float
         ``n_z`` is clipped below at this value for the slopes ``-n_x / n_z``.
+    grazing_nz : float
+        In [0, 1]: a pixel whose ``n_z`` is below it weighs ``(n_z / grazing_nz)^2``
+        (default :data:`BILATERAL_GRAZING_NZ`); 0 weighs every pixel alike.
 
     Returns
     -------
@@ -650,6 +686,8 @@ def integrate_bilateral(
             raise PhotostereoError(f"{name}: must be a positive number, got {value}")
     if int(max_iter) < 1:
         raise PhotostereoError(f"max_iter: must be at least 1, got {max_iter}")
+    if not (np.isfinite(grazing_nz) and 0 <= grazing_nz <= 1):
+        raise PhotostereoError(f"grazing_nz: must be a number in [0, 1], got {grazing_nz}")
     if cg_maxiter is not None and int(cg_maxiter) < 1:
         raise PhotostereoError(f"cg_maxiter: must be at least 1 or None, got {cg_maxiter}")
     p_map, q_map = normals_to_gradients(normals, min_nz=min_nz)
@@ -657,21 +695,22 @@ def integrate_bilateral(
     p = np.where(grid.inside, p_map[grid.box], 0.0)
     q = np.where(grid.inside, q_map[grid.box], 0.0)
     most = _default_maxiter(None, grid)
+    scale = _grazing_scale(normals[..., 2][grid.box], grid.inside, float(grazing_nz), min_nz)
 
     cg_iterations = []
     if x0 is None:
         half = np.full(grid.inside.shape, 0.5)
-        z, its, _ = _solve_pairs(*_bilateral_pairs(grid, half, half, p, q), cg_rtol, most)
+        z, its, _ = _solve_pairs(*_bilateral_pairs(grid, half, half, p, q, scale), cg_rtol, most)
         cg_iterations.append(its)
     else:
         z = _crop_start(x0, mask, grid)
     w_right, w_up = np.zeros_like(p), np.zeros_like(p)
-    energies = [_reweight(z, p, q, grid.right, grid.down, float(k), w_right, w_up, True)]
+    energies = [_reweight(z, p, q, grid.right, grid.down, float(k), w_right, w_up, True, scale)]
     changes = []
     converged = False
     steps = 0
     for steps in range(1, int(max_iter) + 1):
-        wx, wy, gx, gy = _bilateral_pairs(grid, w_right, w_up, p, q)
+        wx, wy, gx, gy = _bilateral_pairs(grid, w_right, w_up, p, q, scale)
         laplacian = PairwiseLaplacian(wx, wy)
         b = _normal_equations_rhs(wx, wy, gx, gy)
         if cg_maxiter is None:
@@ -687,15 +726,15 @@ def integrate_bilateral(
         # Per-component means are not fixed by the system: compare shapes, not offsets.
         moved = _zero_mean(z - previous, grid)
         changes.append(_rms(moved) / max(float(np.ptp(z[grid.inside])), 1e-300))
-        energies.append(_reweight(z, p, q, grid.right, grid.down, float(k), w_right, w_up, True))
+        energies.append(_reweight(z, p, q, grid.right, grid.down, float(k), w_right, w_up, True, scale))
         if changes[-1] <= tol:
             converged = True
             break
     if cg_maxiter is not None:
-        wx, wy, gx, gy = _bilateral_pairs(grid, w_right, w_up, p, q)
+        wx, wy, gx, gy = _bilateral_pairs(grid, w_right, w_up, p, q, scale)
         z, its, _ = _solve_pairs(wx, wy, gx, gy, final_rtol, most, z, solver=PairwiseLaplacian)
         cg_iterations.append(its)
-        energies.append(_reweight(z, p, q, grid.right, grid.down, float(k), w_right, w_up, False))
+        energies.append(_reweight(z, p, q, grid.right, grid.down, float(k), w_right, w_up, False, scale))
 
     z = _zero_mean(z, grid)
     w_right, w_up = w_right[grid.inside], w_up[grid.inside]
@@ -713,7 +752,7 @@ def integrate_bilateral(
         tolerance=cg_rtol,
         converged=converged,
         weights=weight_maps,
-        extras={"k": k, "tol": tol, "cg_maxiter": cg_maxiter, "cg_iterations": cg_iterations,
+        extras={"k": k, "tol": tol, "grazing_nz": grazing_nz, "cg_maxiter": cg_maxiter, "cg_iterations": cg_iterations,
                 "energies": energies, "height_changes": changes},
     )
 

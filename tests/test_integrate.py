@@ -435,8 +435,11 @@ def per_segment_rmse(height, z, segment):
     return np.array(out)
 
 
-def reference_bilateral(p, q, mask, k, steps):
-    """Slow, obviously correct IRLS of the one-sided equations: dense weighted lstsq."""
+def reference_bilateral(p, q, mask, k, steps, scale=None):
+    """Slow, obviously correct IRLS of the one-sided equations: dense weighted lstsq.
+
+    ``scale``: (H, W) extra weight of each pixel's four equations (default 1).
+    """
     h, w = mask.shape
     index = -np.ones((h, w), int)
     index[mask] = np.arange(mask.sum())
@@ -459,12 +462,14 @@ def reference_bilateral(p, q, mask, k, steps):
             res[side][i] = sign * (z[j] - z[i]) - target
         return res
 
+    pixel_scale = np.ones(n) if scale is None else scale[mask]
     w_plus = {"x": np.full(n, 0.5), "y": np.full(n, 0.5)}
     z = np.zeros(n)
     for _ in range(steps + 1):
         rows, rhs = [], []
         for i, j, sign, target, side in equations:
             weight = w_plus[side[0]][i] if side.endswith("+") else 1 - w_plus[side[0]][i]
+            weight *= pixel_scale[i]
             row = np.zeros(n)
             row[j], row[i] = sign, -sign
             rows.append(np.sqrt(weight) * row)
@@ -488,11 +493,32 @@ class TestBilateral:
         q = 0.2 * np.cos(y / 4) + 0.05 * rng.normal(size=x.shape)
         expected, w_plus = reference_bilateral(p, q, mask, k=2.0, steps=3)
         height, result = integrate_bilateral(gradients_to_normals(p, q), mask, k=2.0, max_iter=3,
-                                             tol=1e-30, cg_rtol=1e-12, cg_maxiter=None)
+                                             tol=1e-30, cg_rtol=1e-12, cg_maxiter=None, grazing_nz=0.0)
         assert result.iterations == 3
         np.testing.assert_allclose(height[mask], expected[mask], atol=1e-5)
         np.testing.assert_allclose(result.weights["x+"][mask], w_plus["x"], atol=1e-5)
         np.testing.assert_allclose(result.weights["y+"][mask], w_plus["y"], atol=1e-5)
+
+    def test_grazing_pixels_weigh_as_the_dense_reference_says(self):
+        # Steep slopes, so that many pixels have n_z below grazing_nz = 0.6.
+        rng = np.random.default_rng(9)
+        mask = irregular_mask(11, 13, seed=2)
+        mask[:, -3:] = False
+        x, y = grid_xy(11, 13)
+        p = 2.5 * np.sin(x / 3) + 0.05 * rng.normal(size=x.shape)
+        q = 1.5 * np.cos(y / 4) + 0.05 * rng.normal(size=x.shape)
+        normals = gradients_to_normals(p, q)
+        nz = normals[..., 2]
+        assert 0.2 < np.mean(nz[mask] < 0.6) < 0.9
+        scale = np.minimum(nz / 0.6, 1.0) ** 2
+        expected, w_plus = reference_bilateral(p, q, mask, k=2.0, steps=3, scale=scale)
+        unscaled, _ = reference_bilateral(p, q, mask, k=2.0, steps=3)
+        height, result = integrate_bilateral(normals, mask, k=2.0, max_iter=3, tol=1e-30,
+                                             cg_rtol=1e-12, cg_maxiter=None, grazing_nz=0.6)
+        np.testing.assert_allclose(height[mask], expected[mask], atol=1e-5)
+        np.testing.assert_allclose(result.weights["x+"][mask], w_plus["x"], atol=1e-5)
+        # The weighting matters here: the unscaled solution is measurably different.
+        assert np.max(np.abs(unscaled[mask] - expected[mask])) > 1e-2
 
     def test_steps_beat_least_squares_three_times_on_every_segment(self):
         z, n, mask, segment, _ = step_scene()
@@ -537,7 +563,8 @@ class TestBilateral:
 
     @pytest.mark.parametrize("option", [{"k": 0.0}, {"tol": -1.0}, {"max_iter": 0},
                                         {"cg_maxiter": 0}, {"cg_rtol": np.nan},
-                                        {"final_rtol": 0.0}])
+                                        {"final_rtol": 0.0}, {"grazing_nz": 1.5},
+                                        {"grazing_nz": -0.1}])
     def test_bad_options(self, option):
         n = np.dstack([np.zeros((4, 4, 2)), np.ones((4, 4))])
         with pytest.raises(PhotostereoError, match=next(iter(option))):
