@@ -18,7 +18,14 @@ Three sections, all in one process, one method after another:
   that its speed is compared at a known accuracy: the RMS difference (offset
   removed, relative to the height range) from a fully converged run of the same
   method (stopping tolerance 1e-6, each step solved to 1e-3 of its residual, the
-  last solve to 1e-6).
+  last solve to 1e-6). Accuracy against ground truth, for every method: the
+  angle between the true normal and the normal of the height's one-sided slopes
+  (per pixel and axis the one-sided difference nearer the true slope, so that a
+  height that keeps a discontinuity is not charged for it), mean and median in
+  degrees. Beside ours, in the same run, :mod:`benchmarks.bini_paper`: the
+  method in the paper's own form (equations times ``n_z``, weights from height
+  differences, SciPy CG with a Jacobi preconditioner), our stand-in for the
+  authors' code, which we may not read and cannot install.
 * ``ball_truth``: the one crop whose true height is known, a sphere (radius fitted
   to the normals, centre at the mask's centroid): RMSE of ``lsq``, ``bilateral``
   and its converged run, relative to the height range.
@@ -41,8 +48,9 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.bini_paper import bini_paper
 from benchmarks.common import QUICK_RESULTS, RESULTS, data_root, loglog_slope, machine_info, write_json
-from photostereo.conventions import gradients_to_normals, pixel_to_camera_xy
+from photostereo.conventions import gradients_to_normals, normals_to_gradients, pixel_to_camera_xy
 from photostereo.integrate import METHODS, integrate
 
 DILIGENT_OBJECTS = ("ball", "cat", "pot1", "bear", "pot2", "buddha", "goblet", "reading", "cow", "harvest")
@@ -140,7 +148,38 @@ def relative_rms(height, other, mask) -> float:
     return float(np.sqrt(np.mean((d - d.mean()) ** 2)) / np.ptp(other[mask]))
 
 
-def diligent(root: Path | None, methods, progress=print, converged_runs: bool = True) -> dict:
+def slope_error_deg(height, normals, mask) -> dict:
+    """Angle between ``normals`` and the normals of ``height``'s one-sided slopes, degrees.
+
+    Per pixel and axis, of the two one-sided differences (toward each neighbour
+    in the mask) the one nearer the true slope: a kept discontinuity costs
+    nothing, a smoothed one costs on both sides. Pixels lacking a neighbour on
+    both sides of an axis are left out. ``height`` (H, W) float, NaN outside;
+    ``normals`` (H, W, 3) float unit; ``mask`` (H, W) bool.
+    """
+    p, q = normals_to_gradients(normals, min_nz=1e-3)
+    z = np.where(mask, height.astype(np.float64), np.nan)
+    along_x = z[:, 1:] - z[:, :-1]  # toward +x (right)
+    along_y = z[:-1, :] - z[1:, :]  # toward +y (up, row 0)
+    nan_col = np.full((z.shape[0], 1), np.nan)
+    nan_row = np.full((1, z.shape[1]), np.nan)
+
+    def nearer(a, b, truth):
+        da = np.where(np.isnan(a), np.inf, np.abs(a - truth))
+        db = np.where(np.isnan(b), np.inf, np.abs(b - truth))
+        return np.where(da <= db, a, b)
+
+    sx = nearer(np.hstack([along_x, nan_col]), np.hstack([nan_col, along_x]), p)
+    sy = nearer(np.vstack([along_y, nan_row]), np.vstack([nan_row, along_y]), q)
+    valid = mask & np.isfinite(sx) & np.isfinite(sy)
+    n = np.stack([-sx[valid], -sy[valid], np.ones(int(valid.sum()))], axis=-1)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    angles = np.degrees(np.arccos(np.clip(np.sum(n * normals[valid], axis=-1), -1.0, 1.0)))
+    return {"mean": float(angles.mean()), "median": float(np.median(angles))}
+
+
+def diligent(root: Path | None, methods, progress=print, converged_runs: bool = True,
+             paper_form: bool = True) -> dict:
     if root is None or not (root / "DiLiGenT" / "pmsData_crop").is_dir():
         return {"skipped": "DiLiGenT crops not found (set PHOTOSTEREO_DATA)"}
     objects = []
@@ -150,22 +189,31 @@ def diligent(root: Path | None, methods, progress=print, converged_runs: bool = 
         for method in methods:
             (height, result), wall, cpu = measure(lambda: integrate(normals, mask, method=method), repeats=1)
             entry[method] = {"wall_s": wall, "cpu_s": cpu, "iterations": result.iterations,
-                             "converged": result.converged, "residual": result.residual}
+                             "converged": result.converged, "residual": result.residual,
+                             "slope_error_deg": slope_error_deg(height, normals, mask)}
             if method == "bilateral":
                 entry[method]["reference_s"] = REFERENCE["bilateral_per_object_s"].get(name)
                 if converged_runs:
                     converged, _ = integrate(normals, mask, method="bilateral", **CONVERGED)
                     entry[method]["vs_converged_rms_rel"] = relative_rms(height, converged, mask)
+        if paper_form:
+            (height, info), wall, cpu = measure(lambda: bini_paper(normals, mask), repeats=1)
+            entry["paper_form"] = {"wall_s": wall, "cpu_s": cpu, "iterations": info["steps"],
+                                   "cg_iterations": info["cg_iterations"],
+                                   "slope_error_deg": slope_error_deg(height, normals, mask)}
         objects.append(entry)
         progress(f"  diligent {name:8s} " + "  ".join(
-            f"{m} {entry[m]['wall_s']:.2f} s ({entry[m]['iterations']} it)" for m in methods)
+            f"{m} {entry[m]['wall_s']:.2f} s ({entry[m]['iterations']} it, {entry[m]['slope_error_deg']['mean']:.2f} deg)"
+            for m in (*methods, "paper_form") if m in entry)
             + (f"  bilateral vs converged {entry['bilateral']['vs_converged_rms_rel']:.2%}"
                if "vs_converged_rms_rel" in entry.get("bilateral", {}) else ""))
     nine = [o for o in objects if o["object"] != "goblet"]
-    totals = {m: {"wall_s": sum(o[m]["wall_s"] for o in nine), "cpu_s": sum(o[m]["cpu_s"] for o in nine)}
-              for m in methods}
-    for m in methods:
-        totals[m]["objects"] = len(nine)
+    timed = list(methods) + (["paper_form"] if paper_form else [])
+    totals = {m: {"wall_s": sum(o[m]["wall_s"] for o in nine), "cpu_s": sum(o[m]["cpu_s"] for o in nine),
+                  "objects": len(nine),
+                  "slope_error_mean_deg": statistics.mean(o[m]["slope_error_deg"]["mean"] for o in nine),
+                  "slope_error_median_deg": statistics.mean(o[m]["slope_error_deg"]["median"] for o in nine)}
+              for m in timed}
     ours = totals.get("bilateral", {})
     summary = {}
     if ours:
@@ -173,6 +221,14 @@ def diligent(root: Path | None, methods, progress=print, converged_runs: bool = 
                    "reference_bilateral_s": REFERENCE["bilateral_total_s"],
                    "speedup_cpu": REFERENCE["bilateral_total_s"] / ours["cpu_s"],
                    "speedup_wall": REFERENCE["bilateral_total_s"] / ours["wall_s"], "goal_speedup": 3.0}
+        if paper_form:
+            paper = totals["paper_form"]
+            summary.update({
+                "paper_form_cpu_s": paper["cpu_s"], "speedup_cpu_vs_paper_form": paper["cpu_s"] / ours["cpu_s"],
+                "speedup_wall_vs_paper_form": paper["wall_s"] / ours["wall_s"],
+                "objects_as_accurate_as_paper_form": sum(
+                    o["bilateral"]["slope_error_deg"]["mean"] <= o["paper_form"]["slope_error_deg"]["mean"]
+                    for o in nine)})
         errors = [o["bilateral"].get("vs_converged_rms_rel") for o in nine]
         if all(e is not None for e in errors):
             summary["vs_converged_rms_rel_max"] = max(errors)
@@ -198,6 +254,7 @@ def ball_truth(root: Path | None, progress=print) -> dict:
                            ("bilateral_converged", {"method": "bilateral", **CONVERGED})):
         height, _ = integrate(normals, mask, **options)
         out[f"{label}_rmse_rel"] = relative_rms(height, truth, mask)
+    out["paper_form_rmse_rel"] = relative_rms(bini_paper(normals, mask)[0], truth, mask)
     progress("  ball against its sphere: " + ", ".join(f"{k} {v:.2%}" for k, v in out.items() if k != "radius_px"))
     return out
 
@@ -280,19 +337,24 @@ def markdown(result: dict) -> str:
                      f"{lsq['goal_s']} s.")
     dil = result.get("diligent", {})
     if dil.get("objects"):
-        methods = [m for m in METHODS if m in dil["objects"][0]]
-        lines.append("\n| object | pixels | " + " | ".join(f"{m} s (CPU)" for m in methods)
+        methods = [m for m in (*METHODS, "paper_form") if m in dil["objects"][0]]
+        lines.append("\nSeconds of CPU time, and in brackets the mean slope error against the true normals "
+                     "(degrees; see the module docstring). `paper_form`: the paper's form of bilateral "
+                     "integration, our SciPy stand-in for the authors' code.")
+        lines.append("\n| object | pixels | " + " | ".join(f"{m} s (deg)" for m in methods)
                      + " | bilateral steps | bilateral vs converged | Cao et al. s |")
         lines.append("|" + "---|" * (len(methods) + 5))
         for o in dil["objects"]:
             b = o.get("bilateral", {})
             vs = b.get("vs_converged_rms_rel")
             ref = b.get("reference_s")
-            lines.append(f"| {o['object']} | {o['pixels']} | " + " | ".join(f"{o[m]['cpu_s']:.2f}" for m in methods)
+            lines.append(f"| {o['object']} | {o['pixels']} | "
+                         + " | ".join(f"{o[m]['cpu_s']:.2f} ({o[m]['slope_error_deg']['mean']:.2f})" for m in methods)
                          + f" | {b.get('iterations', '–')} | {'–' if vs is None else f'{vs:.2%}'} | "
                          + ("–" if ref is None else f"{ref:.2f}") + " |")
         totals = dil["totals_nine_without_goblet"]
-        lines.append("| **nine (no goblet)** | | " + " | ".join(f"{totals[m]['cpu_s']:.2f}" for m in methods)
+        lines.append("| **nine (no goblet)** | | "
+                     + " | ".join(f"{totals[m]['cpu_s']:.2f} ({totals[m]['slope_error_mean_deg']:.2f})" for m in methods)
                      + f" | | | {dil['reference']['bilateral_total_s']:.1f} |")
         summary = dil.get("bilateral_summary", {})
         if summary:
@@ -301,11 +363,24 @@ def markdown(result: dict) -> str:
                          f"{summary['speedup_cpu']:.2f}x (goal 3x); RMS difference from fully converged runs, "
                          f"relative to the height range: median {summary.get('vs_converged_rms_rel_median', float('nan')):.2%}, "
                          f"worst {summary.get('vs_converged_rms_rel_max', float('nan')):.2%}.")
+            if "paper_form_cpu_s" in summary:
+                paper = totals["paper_form"]
+                ours = totals["bilateral"]
+                lines.append(f"\nSide by side with the paper's form in this run: {summary['paper_form_cpu_s']:.2f} s CPU, "
+                             f"{summary['speedup_cpu_vs_paper_form']:.2f}x ours on CPU time, "
+                             f"{summary['speedup_wall_vs_paper_form']:.2f}x on wall time. Slope error against "
+                             f"the true normals, averaged over the nine: ours mean {ours['slope_error_mean_deg']:.2f}, "
+                             f"median {ours['slope_error_median_deg']:.2f} degrees; paper's form mean "
+                             f"{paper['slope_error_mean_deg']:.2f}, median {paper['slope_error_median_deg']:.2f}; "
+                             f"ours at least as accurate (mean) on {summary['objects_as_accurate_as_paper_form']} "
+                             f"of the nine.")
     ball = result.get("ball_truth", {})
     if "lsq_rmse_rel" in ball:
         lines.append(f"\nBall against its true sphere (RMSE / height range): lsq {ball['lsq_rmse_rel']:.2%}, "
                      f"bilateral {ball['bilateral_rmse_rel']:.2%}, bilateral converged "
-                     f"{ball['bilateral_converged_rmse_rel']:.2%}.")
+                     f"{ball['bilateral_converged_rmse_rel']:.2%}"
+                     + (f", paper's form {ball['paper_form_rmse_rel']:.2%}" if "paper_form_rmse_rel" in ball else "")
+                     + ".")
     st = result.get("steps")
     if st:
         lines.append("\nSteps scene, per-segment RMSE (px): lsq "

@@ -149,3 +149,68 @@ def test_report_renders_json_it_has_no_renderer_for():
     lines = report.render_generic({"seconds": {"a": 1.23456}, "cases": [{"size": 64, "peak": 0.5}], "ok": True})
     text = "\n".join(lines)
     assert "| seconds.a | 1.235 |" in text and "| 64 | 0.500 |" in text and "| ok | True |" in text
+
+
+# ------------------------------------------------ bench_integration and the paper's form
+
+
+def _three_planes(h=32, w=48):
+    """Three planes side by side with jumps between them: (height, normals, mask, segment)."""
+    from photostereo.conventions import gradients_to_normals, pixel_to_camera_xy
+
+    rows, cols = np.mgrid[0:h, 0:w]
+    x, y = pixel_to_camera_xy(rows, cols, h)
+    segment = np.digitize(x, [w // 3, 2 * w // 3])
+    z, p, q = (np.zeros((h, w)) for _ in range(3))
+    for k, (pk, qk, offset) in enumerate([(0.3, 0.1, 0.0), (-0.3, 0.6, 15.0), (0.2, -0.4, -5.0)]):
+        part = segment == k
+        z[part], p[part], q[part] = (pk * x + qk * y + offset)[part], pk, qk
+    return z, gradients_to_normals(p, q), np.ones((h, w), bool), segment
+
+
+def test_slope_error_is_zero_for_the_true_height_and_charges_a_smoothed_jump():
+    from benchmarks.bench_integration import slope_error_deg
+    from photostereo.integrate import integrate
+
+    z, normals, mask, _ = _three_planes()
+    exact = slope_error_deg(z, normals, mask)
+    assert exact["mean"] < 1e-6 and exact["median"] < 1e-6
+    # Least squares bends the planes toward each other across the jumps.
+    smoothed = slope_error_deg(integrate(normals, mask, method="lsq")[0], normals, mask)
+    assert smoothed["mean"] > 1.0
+    # A height outside the mask is never looked at.
+    masked = mask.copy()
+    masked[:, :4] = False
+    garbage = np.where(masked, z, 1e9)
+    assert slope_error_deg(garbage, normals, masked)["mean"] < 1e-6
+
+
+def test_paper_form_keeps_the_jumps_and_agrees_with_ours_on_a_smooth_surface():
+    from benchmarks.bini_paper import bini_paper
+    from photostereo.conventions import gradients_to_normals
+    from photostereo.integrate import integrate
+
+    z, normals, mask, segment = _three_planes()
+    height, info = bini_paper(normals, mask)
+    assert np.isnan(height).sum() == 0 and info["steps"] >= 2
+    lsq, _ = integrate(normals, mask, method="lsq")
+    ours, _ = integrate(normals, mask, method="bilateral")
+
+    def segment_errors(h):
+        return np.array([np.std((h - z)[segment == k]) for k in range(3)])
+
+    # The paper's form beats least squares on every segment, but glues the
+    # steeper middle plane's boundary to its neighbour, which ours does not
+    # (the reason for our departures, photostereo.integrate.integrate_bilateral).
+    paper_errors, lsq_errors, our_errors = (segment_errors(h) for h in (height, lsq, ours))
+    assert np.all(paper_errors < lsq_errors)
+    assert our_errors[1] < paper_errors[1] / 3
+    # A smooth bump, no discontinuity: both forms give the least-squares surface.
+    rows, cols = np.mgrid[0:24, 0:30]
+    bump = 4.0 * np.exp(-((rows - 12.0) ** 2 + (cols - 15.0) ** 2) / 40.0)
+    gy, gx = np.gradient(bump)
+    bump_normals = gradients_to_normals(gx, -gy)
+    square = np.ones(bump.shape, bool)
+    paper, _ = bini_paper(bump_normals, square, tol=1e-8, cg_rtol=1e-10)
+    smooth_ours, _ = integrate(bump_normals, square, method="bilateral")
+    assert np.sqrt(np.mean((paper - smooth_ours) ** 2)) < 0.02 * np.ptp(smooth_ours)
