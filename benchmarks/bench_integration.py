@@ -32,6 +32,9 @@ Three sections, all in one process, one method after another:
 
 Run it with ``OPENBLAS_NUM_THREADS=1`` for the one-core figures the references
 were measured with (the JSON records the setting under ``machine.blas_threads``).
+* ``bilateral_sweep``: ``bilateral`` over the nine crops under a few settings
+  (:data:`BILATERAL_SETTINGS`): total CPU time against the slope errors, charted
+  in ``integration_bilateral_sweep.png`` with the paper's form beside them.
 * ``steps``: three planes with jumps between them (the test scene, 2x larger);
   per-segment RMSE of ``lsq`` and ``bilateral`` after removing each segment's offset.
 
@@ -149,13 +152,18 @@ def relative_rms(height, other, mask) -> float:
 
 
 def slope_error_deg(height, normals, mask) -> dict:
-    """Angle between ``normals`` and the normals of ``height``'s one-sided slopes, degrees.
+    """Angle between ``normals`` and the normals of ``height``'s slopes, in degrees, two ways.
 
-    Per pixel and axis, of the two one-sided differences (toward each neighbour
-    in the mask) the one nearer the true slope: a kept discontinuity costs
-    nothing, a smoothed one costs on both sides. Pixels lacking a neighbour on
-    both sides of an axis are left out. ``height`` (H, W) float, NaN outside;
-    ``normals`` (H, W, 3) float unit; ``mask`` (H, W) bool.
+    ``one_sided_*``: per pixel and axis, of the two one-sided differences (toward
+    each neighbour in the mask) the one nearer the true slope, so that a kept
+    discontinuity costs nothing and a smoothed one costs on both sides; it favours
+    a height that fits one side exactly over one that splits a curvature between
+    both. ``central_*``: central differences where both neighbours are in the mask;
+    a kept discontinuity costs here, which the median mostly ignores. Pixels
+    without the neighbours a measure needs are left out of it.
+
+    ``height`` (H, W) float, NaN outside; ``normals`` (H, W, 3) float unit;
+    ``mask`` (H, W) bool. Returns means and medians over the pixels.
     """
     p, q = normals_to_gradients(normals, min_nz=1e-3)
     z = np.where(mask, height.astype(np.float64), np.nan)
@@ -163,19 +171,27 @@ def slope_error_deg(height, normals, mask) -> dict:
     along_y = z[:-1, :] - z[1:, :]  # toward +y (up, row 0)
     nan_col = np.full((z.shape[0], 1), np.nan)
     nan_row = np.full((1, z.shape[1]), np.nan)
+    right, left = np.hstack([along_x, nan_col]), np.hstack([nan_col, along_x])
+    up, down = np.vstack([along_y, nan_row]), np.vstack([nan_row, along_y])
 
     def nearer(a, b, truth):
         da = np.where(np.isnan(a), np.inf, np.abs(a - truth))
         db = np.where(np.isnan(b), np.inf, np.abs(b - truth))
         return np.where(da <= db, a, b)
 
-    sx = nearer(np.hstack([along_x, nan_col]), np.hstack([nan_col, along_x]), p)
-    sy = nearer(np.vstack([along_y, nan_row]), np.vstack([nan_row, along_y]), q)
-    valid = mask & np.isfinite(sx) & np.isfinite(sy)
-    n = np.stack([-sx[valid], -sy[valid], np.ones(int(valid.sum()))], axis=-1)
-    n /= np.linalg.norm(n, axis=-1, keepdims=True)
-    angles = np.degrees(np.arccos(np.clip(np.sum(n * normals[valid], axis=-1), -1.0, 1.0)))
-    return {"mean": float(angles.mean()), "median": float(np.median(angles))}
+    def angles(sx, sy):
+        valid = mask & np.isfinite(sx) & np.isfinite(sy)
+        n = np.stack([-sx[valid], -sy[valid], np.ones(int(valid.sum()))], axis=-1)
+        n /= np.linalg.norm(n, axis=-1, keepdims=True)
+        return np.degrees(np.arccos(np.clip(np.sum(n * normals[valid], axis=-1), -1.0, 1.0)))
+
+    one_sided = angles(nearer(right, left, p), nearer(up, down, q))
+    central = angles(0.5 * (right + left), 0.5 * (up + down))
+    return {"one_sided_mean": float(one_sided.mean()), "one_sided_median": float(np.median(one_sided)),
+            "central_mean": float(central.mean()), "central_median": float(np.median(central))}
+
+
+ACCURACY_KEYS = ("one_sided_mean", "one_sided_median", "central_mean", "central_median")
 
 
 def diligent(root: Path | None, methods, progress=print, converged_runs: bool = True,
@@ -203,7 +219,8 @@ def diligent(root: Path | None, methods, progress=print, converged_runs: bool = 
                                    "slope_error_deg": slope_error_deg(height, normals, mask)}
         objects.append(entry)
         progress(f"  diligent {name:8s} " + "  ".join(
-            f"{m} {entry[m]['wall_s']:.2f} s ({entry[m]['iterations']} it, {entry[m]['slope_error_deg']['mean']:.2f} deg)"
+            f"{m} {entry[m]['wall_s']:.2f} s ({entry[m]['iterations']} it, "
+            f"{entry[m]['slope_error_deg']['one_sided_mean']:.2f}/{entry[m]['slope_error_deg']['central_median']:.2f} deg)"
             for m in (*methods, "paper_form") if m in entry)
             + (f"  bilateral vs converged {entry['bilateral']['vs_converged_rms_rel']:.2%}"
                if "vs_converged_rms_rel" in entry.get("bilateral", {}) else ""))
@@ -211,8 +228,8 @@ def diligent(root: Path | None, methods, progress=print, converged_runs: bool = 
     timed = list(methods) + (["paper_form"] if paper_form else [])
     totals = {m: {"wall_s": sum(o[m]["wall_s"] for o in nine), "cpu_s": sum(o[m]["cpu_s"] for o in nine),
                   "objects": len(nine),
-                  "slope_error_mean_deg": statistics.mean(o[m]["slope_error_deg"]["mean"] for o in nine),
-                  "slope_error_median_deg": statistics.mean(o[m]["slope_error_deg"]["median"] for o in nine)}
+                  "slope_error_deg_mean_over_objects": {
+                      key: statistics.mean(o[m]["slope_error_deg"][key] for o in nine) for key in ACCURACY_KEYS}}
               for m in timed}
     ours = totals.get("bilateral", {})
     summary = {}
@@ -226,9 +243,9 @@ def diligent(root: Path | None, methods, progress=print, converged_runs: bool = 
             summary.update({
                 "paper_form_cpu_s": paper["cpu_s"], "speedup_cpu_vs_paper_form": paper["cpu_s"] / ours["cpu_s"],
                 "speedup_wall_vs_paper_form": paper["wall_s"] / ours["wall_s"],
-                "objects_as_accurate_as_paper_form": sum(
-                    o["bilateral"]["slope_error_deg"]["mean"] <= o["paper_form"]["slope_error_deg"]["mean"]
-                    for o in nine)})
+                "objects_as_accurate_as_paper_form": {
+                    key: sum(o["bilateral"]["slope_error_deg"][key] <= o["paper_form"]["slope_error_deg"][key]
+                             for o in nine) for key in ACCURACY_KEYS}})
         errors = [o["bilateral"].get("vs_converged_rms_rel") for o in nine]
         if all(e is not None for e in errors):
             summary["vs_converged_rms_rel_max"] = max(errors)
@@ -282,6 +299,67 @@ def steps(progress=print) -> dict:
     return out
 
 
+BILATERAL_SETTINGS = {
+    "default": {},
+    "step reduction 0.1": {"cg_step_reduction": 0.1},
+    "step reduction 0.3": {"cg_step_reduction": 0.3},
+    "tol 3e-4": {"tol": 3e-4},
+    "tol 1e-3": {"tol": 1e-3},
+    "no grazing weights": {"grazing_nz": 0.0},
+    "previous defaults": {"grazing_nz": 0.0, "tol": 3e-4, "cg_step_reduction": 0.1, "final_rtol": 1e-5},
+}
+"""Settings of ``bilateral`` in the speed-accuracy sweep (changes from the defaults).
+``previous defaults``: the defaults before grazing pixels were down-weighted."""
+
+
+def bilateral_sweep(root: Path | None, progress=print) -> dict:
+    """Total CPU time over the nine crops against the slope error, per setting."""
+    if root is None or not (root / "DiLiGenT" / "pmsData_crop").is_dir():
+        return {"skipped": "DiLiGenT crops not found (set PHOTOSTEREO_DATA)"}
+    crops = [(name, *load_diligent(root, name)) for name in DILIGENT_OBJECTS if name != "goblet"]
+    out = {}
+    for label, options in BILATERAL_SETTINGS.items():
+        cpu, errors = 0.0, []
+        for _, normals, mask in crops:
+            c0 = time.process_time()
+            height, _ = integrate(normals, mask, method="bilateral", **options)
+            cpu += time.process_time() - c0
+            errors.append(slope_error_deg(height, normals, mask))
+        out[label] = {"options": options, "cpu_s": cpu,
+                      **{key: statistics.mean(e[key] for e in errors) for key in ACCURACY_KEYS}}
+        progress(f"  sweep {label:20s} {cpu:6.2f} s CPU, one-sided mean {out[label]['one_sided_mean']:.3f}, "
+                 f"central median {out[label]['central_median']:.3f} deg")
+    return out
+
+
+def sweep_chart(sweep: dict, paper: dict | None, path: Path) -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.2))
+    for ax, key in zip(axes, ("one_sided_mean", "central_median")):
+        for label, entry in sweep.items():
+            ax.plot(entry["cpu_s"], entry[key], "o", color="C3" if label == "default" else "C0")
+            ax.annotate(label, (entry["cpu_s"], entry[key]), fontsize=7, xytext=(4, 2), textcoords="offset points")
+        if paper:
+            ax.plot(paper["cpu_s"], paper[key], "s", color="C2")
+            ax.annotate("paper's form (SciPy)", (paper["cpu_s"], paper[key]), fontsize=7, xytext=(4, 2),
+                        textcoords="offset points")
+        ax.axvline(REFERENCE["bilateral_total_s"], color="grey", ls="--", lw=0.8)
+        ax.set_xscale("log")
+        ax.set_xlabel("CPU time over nine DiLiGenT crops [s] (dashed: Cao et al.'s code, issue 5)")
+        ax.set_ylabel(f"slope error, {key.replace('_', ' ')}, mean over crops [deg]")
+        ax.grid(True, which="both", alpha=0.3)
+    fig.suptitle("Bilateral integration: speed against accuracy")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return str(path)
+
+
 def chart(scaling_results: dict, path: Path) -> str:
     import matplotlib
 
@@ -320,8 +398,16 @@ def run(quick: bool = False, progress=print, chart_path: Path | None = None) -> 
         results["diligent"] = diligent(data_root(), METHODS, progress)
         progress("ball against the true sphere")
         results["ball_truth"] = ball_truth(data_root(), progress)
+        progress("bilateral: speed against accuracy")
+        results["bilateral_sweep"] = bilateral_sweep(data_root(), progress)
     if chart_path is not None:
         results["chart"] = chart(results["scaling"], chart_path)
+        sweep = results.get("bilateral_sweep", {})
+        if sweep and "skipped" not in sweep:
+            paper = results["diligent"].get("totals_nine_without_goblet", {}).get("paper_form")
+            paper_point = None if paper is None else {"cpu_s": paper["cpu_s"], **paper["slope_error_deg_mean_over_objects"]}
+            results["sweep_chart"] = sweep_chart(sweep, paper_point,
+                                                 chart_path.with_name("integration_bilateral_sweep.png"))
     return results
 
 
@@ -338,9 +424,9 @@ def markdown(result: dict) -> str:
     dil = result.get("diligent", {})
     if dil.get("objects"):
         methods = [m for m in (*METHODS, "paper_form") if m in dil["objects"][0]]
-        lines.append("\nSeconds of CPU time, and in brackets the mean slope error against the true normals "
-                     "(degrees; see the module docstring). `paper_form`: the paper's form of bilateral "
-                     "integration, our SciPy stand-in for the authors' code.")
+        lines.append("\nSeconds of CPU time, and in brackets the slope error against the true normals in "
+                     "degrees, one-sided mean / central median (`slope_error_deg` in the script). `paper_form`: the "
+                     "paper's form of bilateral integration, our SciPy stand-in for the authors' code.")
         lines.append("\n| object | pixels | " + " | ".join(f"{m} s (deg)" for m in methods)
                      + " | bilateral steps | bilateral vs converged | Cao et al. s |")
         lines.append("|" + "---|" * (len(methods) + 5))
@@ -349,12 +435,15 @@ def markdown(result: dict) -> str:
             vs = b.get("vs_converged_rms_rel")
             ref = b.get("reference_s")
             lines.append(f"| {o['object']} | {o['pixels']} | "
-                         + " | ".join(f"{o[m]['cpu_s']:.2f} ({o[m]['slope_error_deg']['mean']:.2f})" for m in methods)
+                         + " | ".join(f"{o[m]['cpu_s']:.2f} ({o[m]['slope_error_deg']['one_sided_mean']:.2f} / "
+                                      f"{o[m]['slope_error_deg']['central_median']:.2f})" for m in methods)
                          + f" | {b.get('iterations', '–')} | {'–' if vs is None else f'{vs:.2%}'} | "
                          + ("–" if ref is None else f"{ref:.2f}") + " |")
         totals = dil["totals_nine_without_goblet"]
         lines.append("| **nine (no goblet)** | | "
-                     + " | ".join(f"{totals[m]['cpu_s']:.2f} ({totals[m]['slope_error_mean_deg']:.2f})" for m in methods)
+                     + " | ".join(f"{totals[m]['cpu_s']:.2f} ({totals[m]['slope_error_deg_mean_over_objects']['one_sided_mean']:.2f}"
+                                  f" / {totals[m]['slope_error_deg_mean_over_objects']['central_median']:.2f})"
+                                  for m in methods)
                      + f" | | | {dil['reference']['bilateral_total_s']:.1f} |")
         summary = dil.get("bilateral_summary", {})
         if summary:
@@ -368,12 +457,13 @@ def markdown(result: dict) -> str:
                 ours = totals["bilateral"]
                 lines.append(f"\nSide by side with the paper's form in this run: {summary['paper_form_cpu_s']:.2f} s CPU, "
                              f"{summary['speedup_cpu_vs_paper_form']:.2f}x ours on CPU time, "
-                             f"{summary['speedup_wall_vs_paper_form']:.2f}x on wall time. Slope error against "
-                             f"the true normals, averaged over the nine: ours mean {ours['slope_error_mean_deg']:.2f}, "
-                             f"median {ours['slope_error_median_deg']:.2f} degrees; paper's form mean "
-                             f"{paper['slope_error_mean_deg']:.2f}, median {paper['slope_error_median_deg']:.2f}; "
-                             f"ours at least as accurate (mean) on {summary['objects_as_accurate_as_paper_form']} "
-                             f"of the nine.")
+                             f"{summary['speedup_wall_vs_paper_form']:.2f}x on wall time. Slope error against the true "
+                             "normals, degrees, averaged over the nine (ours / paper's form; objects where ours is "
+                             "at least as accurate): " + "; ".join(
+                                 f"{key.replace('_', ' ')} {ours['slope_error_deg_mean_over_objects'][key]:.2f} / "
+                                 f"{paper['slope_error_deg_mean_over_objects'][key]:.2f} "
+                                 f"({summary['objects_as_accurate_as_paper_form'][key]} of 9)"
+                                 for key in ACCURACY_KEYS) + ".")
     ball = result.get("ball_truth", {})
     if "lsq_rmse_rel" in ball:
         lines.append(f"\nBall against its true sphere (RMSE / height range): lsq {ball['lsq_rmse_rel']:.2%}, "
@@ -386,6 +476,15 @@ def markdown(result: dict) -> str:
         lines.append("\nSteps scene, per-segment RMSE (px): lsq "
                      + ", ".join(f"{v:.3f}" for v in st["lsq"]["segment_rmse_px"]) + "; bilateral "
                      + ", ".join(f"{v:.3f}" for v in st["bilateral"]["segment_rmse_px"]) + ".")
+    sweep = result.get("bilateral_sweep", {})
+    if sweep and "skipped" not in sweep:
+        lines.append("\nBilateral, speed against accuracy over the nine crops (CPU time; slope error against the true "
+                     "normals, mean over the crops, degrees)"
+                     + (f", chart `{Path(result['sweep_chart']).name}`" if result.get("sweep_chart") else "") + ":")
+        lines.append("\n| setting | CPU s | one-sided mean | one-sided median | central mean | central median |")
+        lines.append("|---|---|---|---|---|---|")
+        for label, e in sweep.items():
+            lines.append(f"| {label} | {e['cpu_s']:.2f} | " + " | ".join(f"{e[k]:.3f}" for k in ACCURACY_KEYS) + " |")
     if result.get("chart"):
         lines.append(f"\nTime against pixel count: `{Path(result['chart']).name}`; log-log slopes from 256^2: "
                      + ", ".join(f"{m} {v:.2f}" for m, v in result["scaling"]["loglog_slope_from_256"].items()

@@ -599,9 +599,9 @@ def integrate_bilateral(
     max_iter: int = 150,
     tol: float = BILATERAL_TOL,
     cg_rtol: float = 1e-6,
-    final_rtol: float = 1e-5,
+    final_rtol: float = 1e-4,
     cg_maxiter: int | None = 20,
-    cg_step_reduction: float = 0.1,
+    cg_step_reduction: float = 0.2,
     x0: np.ndarray | None = None,
     min_nz: float = 1e-3,
     grazing_nz: float = BILATERAL_GRAZING_NZ,
@@ -654,13 +654,15 @@ def integrate_bilateral(
         when ``cg_maxiter`` is None).
     final_rtol : float
         Relative residual tolerance of the last solve, with the final weights. On
-        the ten DiLiGenT crops 1e-5 moved the heights by at most 0.011% of their
+        the ten DiLiGenT crops 1e-4 moved the heights by at most 0.004% of their
         range from 1e-6, for about half the iterations of that solve.
     cg_maxiter : int or None
         Most CG iterations per reweighting step; None solves every step to
         ``cg_rtol`` (exact IRLS, several times slower, same result on the tests).
     cg_step_reduction : float
         Factor by which each step's CG cuts the residual of its warm start.
+        Smaller is slower and nearer exact IRLS; the trade-off on DiLiGenT is
+        charted in BENCHMARKS.md (``benchmarks/bench_integration.py``).
     x0 : (H, W) float, optional
         Start height (e.g. from ``lsq``), replacing the first, equal-weight solve.
     min_nz : float

@@ -174,15 +174,17 @@ def test_slope_error_is_zero_for_the_true_height_and_charges_a_smoothed_jump():
 
     z, normals, mask, _ = _three_planes()
     exact = slope_error_deg(z, normals, mask)
-    assert exact["mean"] < 1e-6 and exact["median"] < 1e-6
+    assert exact["one_sided_mean"] < 1e-6 and exact["one_sided_median"] < 1e-6
+    # Central differences are exact on the planes and charge only the two jump lines.
+    assert exact["central_median"] < 1e-6 and exact["central_mean"] > 0.1
     # Least squares bends the planes toward each other across the jumps.
     smoothed = slope_error_deg(integrate(normals, mask, method="lsq")[0], normals, mask)
-    assert smoothed["mean"] > 1.0
+    assert smoothed["one_sided_mean"] > 1.0 and smoothed["central_median"] > 1.0
     # A height outside the mask is never looked at.
     masked = mask.copy()
     masked[:, :4] = False
     garbage = np.where(masked, z, 1e9)
-    assert slope_error_deg(garbage, normals, masked)["mean"] < 1e-6
+    assert slope_error_deg(garbage, normals, masked)["one_sided_mean"] < 1e-6
 
 
 def test_paper_form_keeps_the_jumps_and_agrees_with_ours_on_a_smooth_surface():
