@@ -334,6 +334,7 @@ def bilateral_sweep(root: Path | None, progress=print) -> dict:
 
 def sweep_chart(sweep: dict, paper: dict | None, path: Path) -> str:
     import matplotlib
+    import matplotlib.ticker
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -347,12 +348,17 @@ def sweep_chart(sweep: dict, paper: dict | None, path: Path) -> str:
             ax.plot(paper["cpu_s"], paper[key], "s", color="C2")
             ax.annotate("paper's form (SciPy)", (paper["cpu_s"], paper[key]), fontsize=7, xytext=(4, 2),
                         textcoords="offset points")
-        ax.axvline(REFERENCE["bilateral_total_s"], color="grey", ls="--", lw=0.8)
+        ax.axvline(REFERENCE["bilateral_total_s"], color="grey", ls="--", lw=0.8,
+                   label=f"Cao et al.'s code, {REFERENCE['bilateral_total_s']} s (issue 5)")
         ax.set_xscale("log")
-        ax.set_xlabel("CPU time over nine DiLiGenT crops [s] (dashed: Cao et al.'s code, issue 5)")
-        ax.set_ylabel(f"slope error, {key.replace('_', ' ')}, mean over crops [deg]")
+        ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+        ax.set_xticks([3, 5, 10, 20, 50])
+        ax.set_xlabel("CPU time over nine DiLiGenT crops [s]")
+        ax.set_ylabel(f"slope error, {key.replace('_', ' ')} [deg]")
         ax.grid(True, which="both", alpha=0.3)
-    fig.suptitle("Bilateral integration: speed against accuracy")
+        ax.legend(loc="center right", fontsize=7)
+    fig.suptitle("Bilateral integration: speed against accuracy (errors: mean over the crops)")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
