@@ -482,8 +482,9 @@ step moves the height by less than this RMS fraction of its range.
 The height, not the energy: the energy is dominated by the few grazing pixels of
 a silhouette, whose weights flip from step to step, so its relative change
 stopped the iteration after anything from 16 to 150 steps. On the DiLiGenT
-crops this rule takes 4 to 12 steps; 3e-4 took up to 14 and changed the slope
-error of the heights (``benchmarks/bench_integration.py``) by at most 0.08 degrees."""
+crops this rule takes 3 to 13 steps; 3e-4 lowered the slope errors of the heights
+by 0.02-0.03 degrees (averaged over nine crops) for 6% more time (the sweep of
+``benchmarks/bench_integration.py``)."""
 
 BILATERAL_GRAZING_NZ = 0.3
 """Default ``grazing_nz`` of :func:`integrate_bilateral`: pixels whose normal has
@@ -496,9 +497,11 @@ is not the slope between its centre and its neighbour's. Cao et al. multiply
 every equation by ``n_z``, which weighs all pixels ``n_z^2``; on planes of
 different steepness meeting at a step that glued the steeper plane's boundary
 column to its neighbour, so only grazing pixels are down-weighted here. On the
-ground-truth normals of nine DiLiGenT crops it lowered the mean slope error of
-the heights on every object (e.g. harvest 4.33 -> 3.71 degrees, bear 1.87 ->
-1.36) and left the step scenes unchanged."""
+ground-truth normals of nine DiLiGenT crops it lowered the slope error of the
+heights, averaged over the crops, from 2.69 to 2.33 degrees (one-sided mean) and
+from 1.49 to 1.09 (central median), and the ball's height error against its
+true sphere from 2.6% to 0.7% of the range (``benchmarks/bench_integration.py``);
+the step scenes have no grazing pixels."""
 
 BILATERAL_WEIGHT_FLOOR = 1e-4
 """Smallest weight of a neighbour pair in :func:`integrate_bilateral`.
