@@ -33,8 +33,12 @@ per component held at zero). They differ in their aggregates and cycle:
   (the discontinuities of bilateral integration): fixed blocks glue the two sides
   of a jump together (pot1's last system: 265 iterations against 14); the K-cycle, here,
   stalled near a relative residual of 1e-6 on some DiLiGenT systems, where the
-  V-cycle inside CG does not (the compiled K-cycle is kept, ``krylov = True``,
-  and tested against the Python one).
+  V-cycle inside CG does not. Each coarse correction of the V-cycle is scaled by
+  the factor that minimises the energy along it (one coarse product per level;
+  the first step of the K-cycle without its second): over the bilateral runs of
+  nine DiLiGenT crops 25% fewer iterations and 10% less time than the plain
+  V-cycle, the same heights. ``compiled_cycle`` selects the plain V-cycle (0) or
+  the K-cycle (2), which is tested against the Python one.
 
 Everything that touches pixels is compiled with numba; the cycle itself is Python.
 """
@@ -737,8 +741,9 @@ class PairwiseLaplacian(_KCycleSolver):
     flat grid indices of the cells with at least one pair (raster order).
     """
 
-    krylov = False
-    """Use the K-cycle instead of the V-cycle (see the module docstring)."""
+    compiled_cycle = 1
+    """The compiled cycle: 0, the V-cycle; 1, the V-cycle with each coarse correction
+    scaled by its energy-minimising factor; 2, the K-cycle (module docstring)."""
 
     def __init__(self, wx: np.ndarray, wy: np.ndarray):
         indptr, indices, data, diag, self.cells = _grid_to_csr(
@@ -780,7 +785,7 @@ class PairwiseLaplacian(_KCycleSolver):
                 *(self.coarsest if self._dense_last
                   else (np.zeros((0, 0)), np.zeros(0, np.int64), np.zeros(0, np.int64))),
                 self._dense_last,
-                self.krylov,
+                np.int64(self.compiled_cycle),
             )
         return self._flat
 
@@ -930,7 +935,7 @@ def _flat_kcycle(b, hierarchy, work):
             c1 = _segment(c1_all, n_start, level)
             v1 = _segment(v1_all, n_start, level)
             rt = _segment(rt_all, n_start, level)
-            if phase[level] == 0 and not hierarchy[11]:
+            if phase[level] == 0 and hierarchy[11] == 0:
                 c1[:] = x  # a V-cycle: the coarse cycle's result as it stands
             elif phase[level] == 0:
                 c1[:] = x
@@ -940,7 +945,7 @@ def _flat_kcycle(b, hierarchy, work):
                     step[level] = _dot(c1, rc) / rho1[level]
                     rt[:] = rc
                     _axpy(-step[level], v1, rt)
-                    if _dot(rt, rt) > K_CYCLE_RESIDUAL_RATIO**2 * _dot(rc, rc):
+                    if hierarchy[11] == 2 and _dot(rt, rt) > K_CYCLE_RESIDUAL_RATIO**2 * _dot(rc, rc):
                         phase[level] = 1
                         _segment(rhs_all, n_start, level)[:] = rt
                         restart = True

@@ -90,7 +90,7 @@ def test_compiled_k_cycle_matches_the_python_cycle():
     wx, wy = random_weights(50, 61, seed=5, floor_fraction=0.05)
     b, _ = consistent_rhs(wx, wy, seed=6)
     solver = mg.PairwiseLaplacian(wx, wy)
-    solver.krylov = True  # the compiled K-cycle, against its Python twin
+    solver.compiled_cycle = 2  # the compiled K-cycle, against its Python twin
     bb = b.ravel()[solver.cells]
     x, iterations, converged = solver.solve(bb, None, 1e-9, 500)
     x_ref, iterations_ref, converged_ref = solver.solve_reference(bb, None, 1e-9, 500)
@@ -196,3 +196,20 @@ def test_zero_right_hand_side_returns_zero_at_once():
     for solver in (mg.GridLaplacian, mg.PairwiseLaplacian):
         x, iterations, converged = solver(wx, wy).solve_grid(np.zeros((10, 10)), None, 1e-8, 10)
         assert iterations == 0 and converged and not np.any(x)
+
+
+def test_scaled_v_cycle_solves_the_same_system_in_fewer_iterations():
+    wx, wy = random_weights(60, 70, seed=11, floor_fraction=0.05)
+    b, _ = consistent_rhs(wx, wy, seed=12)
+    solver = mg.PairwiseLaplacian(wx, wy)
+    bb = b.ravel()[solver.cells]
+    results = {}
+    for cycle in (0, 1):
+        solver.compiled_cycle = cycle
+        solver._flat = None  # the flag is part of the flattened hierarchy
+        results[cycle] = solver.solve(bb, None, 1e-8, 500)
+    (x_plain, it_plain, ok_plain), (x_scaled, it_scaled, ok_scaled) = results[0], results[1]
+    assert ok_plain and ok_scaled
+    assert it_scaled < it_plain
+    np.testing.assert_allclose(x_scaled - x_scaled.mean(), x_plain - x_plain.mean(),
+                               atol=1e-6 * np.abs(x_plain).max())
