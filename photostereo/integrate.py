@@ -482,9 +482,9 @@ step moves the height by less than this RMS fraction of its range.
 The height, not the energy: the energy is dominated by the few grazing pixels of
 a silhouette, whose weights flip from step to step, so its relative change
 stopped the iteration after anything from 16 to 150 steps. On the DiLiGenT
-crops this rule takes 3 to 13 steps; 3e-4 lowered the slope errors of the heights
-by 0.02-0.03 degrees (averaged over nine crops) for 6% more time (the sweep of
-``benchmarks/bench_integration.py``)."""
+crops this rule takes 3 to 15 steps; 3e-4 lowered the slope errors of the heights
+by 0.02-0.04 degrees (averaged over nine crops) for 6% and 37% more time in two
+runs (the sweep of ``benchmarks/bench_integration.py``)."""
 
 BILATERAL_GRAZING_NZ = 0.3
 """Default ``grazing_nz`` of :func:`integrate_bilateral`: pixels whose normal has
