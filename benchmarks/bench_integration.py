@@ -55,6 +55,7 @@ from benchmarks.bini_paper import bini_paper
 from benchmarks.common import QUICK_RESULTS, RESULTS, data_root, loglog_slope, machine_info, write_json
 from photostereo.conventions import gradients_to_normals, normals_to_gradients, pixel_to_camera_xy
 from photostereo.integrate import METHODS, integrate
+from photostereo.synthetic import stepped_planes
 
 DILIGENT_OBJECTS = ("ball", "cat", "pot1", "bear", "pot2", "buddha", "goblet", "reading", "cow", "harvest")
 CONVERGED = {"tol": 1e-6, "max_iter": 200, "cg_step_reduction": 1e-3, "cg_maxiter": 200, "final_rtol": 1e-6}
@@ -278,15 +279,9 @@ def ball_truth(root: Path | None, progress=print) -> dict:
 
 def steps(progress=print) -> dict:
     h, w = 96, 144
-    rows, cols = np.mgrid[0:h, 0:w]
-    x, y = pixel_to_camera_xy(rows, cols, h)
-    segment = np.digitize(x, [48, 96])
     planes = [(0.3, 0.1, 0.0), (-0.3, 1.1, 30.0), (0.2, -0.4, -10.0)]
-    z, p, q = (np.zeros((h, w)) for _ in range(3))
-    for k, (pk, qk, offset) in enumerate(planes):
-        part = segment == k
-        z[part], p[part], q[part] = (pk * x + qk * y + offset)[part], pk, qk
-    normals, mask = gradients_to_normals(p, q), np.ones((h, w), bool)
+    surface, segment = stepped_planes((h, w), planes, [48, 96])
+    z, normals, mask = surface.height, surface.normals, surface.mask
     out = {"shape": [h, w], "planes_p_q_offset": planes}
     for method in ("lsq", "bilateral"):
         (height, result), wall, _ = measure(lambda: integrate(normals, mask, method=method), repeats=1)

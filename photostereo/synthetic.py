@@ -130,6 +130,37 @@ def revolution(shape=(160, 128), profile=None) -> Surface:
     return _surface(z, -x / z, radius * dradius_dy / z, mask)
 
 
+def stepped_planes(shape, planes, edges) -> tuple[Surface, np.ndarray]:
+    """Planes side by side along x, with a height jump at each edge between them.
+
+    Parameters
+    ----------
+    shape : (H, W)
+    planes : sequence of (p, q, offset)
+        Plane k is ``z = p x + q y + offset`` in camera-frame pixel coordinates
+        (``x`` = column, ``y = H - 1 - row``, not centred).
+    edges : sequence of float
+        Increasing x at which the next plane starts (``len(planes) - 1`` values).
+
+    Returns
+    -------
+    surface : Surface
+        Full mask.
+    segment : (H, W) int64
+        The plane of each pixel.
+    """
+    h, w = shape
+    rows, cols = np.mgrid[0:h, 0:w]
+    x, y = pixel_to_camera_xy(rows, cols, h)
+    segment = np.digitize(x, edges)
+    z, p, q = (np.zeros((h, w)) for _ in range(3))
+    for k, (pk, qk, offset) in enumerate(planes):
+        part = segment == k
+        z[part] = (pk * x + qk * y + offset)[part]
+        p[part], q[part] = pk, qk
+    return _surface(z, p, q, np.ones((h, w), bool)), segment
+
+
 # --------------------------------------------------------------------------- lights
 
 

@@ -156,16 +156,11 @@ def test_report_renders_json_it_has_no_renderer_for():
 
 def _three_planes(h=32, w=48):
     """Three planes side by side with jumps between them: (height, normals, mask, segment)."""
-    from photostereo.conventions import gradients_to_normals, pixel_to_camera_xy
+    from photostereo.synthetic import stepped_planes
 
-    rows, cols = np.mgrid[0:h, 0:w]
-    x, y = pixel_to_camera_xy(rows, cols, h)
-    segment = np.digitize(x, [w // 3, 2 * w // 3])
-    z, p, q = (np.zeros((h, w)) for _ in range(3))
-    for k, (pk, qk, offset) in enumerate([(0.3, 0.1, 0.0), (-0.3, 0.6, 15.0), (0.2, -0.4, -5.0)]):
-        part = segment == k
-        z[part], p[part], q[part] = (pk * x + qk * y + offset)[part], pk, qk
-    return z, gradients_to_normals(p, q), np.ones((h, w), bool), segment
+    planes = [(0.3, 0.1, 0.0), (-0.3, 0.6, 15.0), (0.2, -0.4, -5.0)]
+    surface, segment = stepped_planes((h, w), planes, [w // 3, 2 * w // 3])
+    return surface.height, surface.normals, surface.mask, segment
 
 
 def test_slope_error_is_zero_for_the_true_height_and_charges_a_smoothed_jump():

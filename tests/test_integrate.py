@@ -23,6 +23,7 @@ from photostereo.integrate import (
     log_depth_gradients,
     poisson_dct,
 )
+from photostereo.synthetic import stepped_planes
 
 # ----------------------------------------------------------------------------- helpers
 
@@ -415,16 +416,9 @@ def step_scene():
 
     Returns the height, the normals, the mask and the (H, W) int segment of each pixel.
     """
-    h, w = 48, 72
-    x, y = grid_xy(h, w)
-    segment = np.digitize(x, [24, 48])
     planes = [(0.3, 0.1, 0.0), (-0.3, 1.1, 30.0), (0.2, -0.4, -10.0)]
-    z, p, q = (np.zeros((h, w)) for _ in range(3))
-    for k, (pk, qk, offset) in enumerate(planes):
-        part = segment == k
-        z[part] = (pk * x + qk * y + offset)[part]
-        p[part], q[part] = pk, qk
-    return z, gradients_to_normals(p, q), np.ones((h, w), bool), segment, planes
+    surface, segment = stepped_planes((48, 72), planes, [24, 48])
+    return surface.height, surface.normals, surface.mask, segment, planes
 
 
 def per_segment_rmse(height, z, segment):
