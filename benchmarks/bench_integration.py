@@ -54,6 +54,7 @@ import numpy as np
 from benchmarks.bini_paper import bini_paper
 from benchmarks.common import QUICK_RESULTS, RESULTS, data_root, loglog_slope, machine_info, write_json
 from photostereo.conventions import gradients_to_normals, normals_to_gradients, pixel_to_camera_xy
+from photostereo.evaluate import angular_error
 from photostereo.integrate import METHODS, integrate
 from photostereo.synthetic import stepped_planes
 
@@ -182,9 +183,7 @@ def slope_error_deg(height, normals, mask) -> dict:
 
     def angles(sx, sy):
         valid = mask & np.isfinite(sx) & np.isfinite(sy)
-        n = np.stack([-sx[valid], -sy[valid], np.ones(int(valid.sum()))], axis=-1)
-        n /= np.linalg.norm(n, axis=-1, keepdims=True)
-        return np.degrees(np.arccos(np.clip(np.sum(n * normals[valid], axis=-1), -1.0, 1.0)))
+        return angular_error(gradients_to_normals(sx, sy), normals, valid)[valid]
 
     one_sided = angles(nearer(right, left, p), nearer(up, down, q))
     central = angles(0.5 * (right + left), 0.5 * (up + down))
