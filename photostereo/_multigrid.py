@@ -836,7 +836,7 @@ class PairwiseLaplacian(_KCycleSolver):
         _aggregate_add(coarse, self.aggregates[level], x)
 
 
-# ------------------------------------------- the compiled K-cycle of PairwiseLaplacian
+# --------------------------------------------- the compiled cycles of PairwiseLaplacian
 
 
 @numba.jit(**_JIT)
@@ -887,11 +887,13 @@ def _flat_workspace(hierarchy):
 
 @numba.jit(**_JIT)
 def _flat_kcycle(b, hierarchy, work):
-    """One K-cycle from zero for the finest level of a flattened hierarchy.
+    """One cycle from zero for the finest level of a flattened hierarchy.
 
-    The compiled twin of :meth:`_KCycleSolver.cycle` (the same operations in the same
-    order), written as a loop over an explicit stack of levels rather than as
-    recursion, which numba cannot cache. Per level: ``rhs`` (the level's right-hand
+    ``hierarchy[11]`` picks it (:attr:`PairwiseLaplacian.compiled_cycle`): 0 the
+    V-cycle, 1 the V-cycle with energy-minimising coarse corrections, 2 the
+    K-cycle, the compiled twin of :meth:`_KCycleSolver.cycle` (the same operations
+    in the same order). Written as a loop over an explicit stack of levels rather
+    than as recursion, which numba cannot cache. Per level: ``rhs`` (the level's right-hand
     side), ``x`` (its cycle's result), ``rc`` (the right-hand side its coarse
     correction started from), ``c1``, ``v1``, ``rt`` (the first flexible-CG step)
     and ``phase`` (0: waiting for the first cycle, 1: for the second).

@@ -182,13 +182,18 @@ def _solve_pairs(wx, wy, gx, gy, rtol: float, maxiter: int, x0=None, solver=Grid
     return solver(wx, wy).solve_grid(_normal_equations_rhs(wx, wy, gx, gy), x0, rtol, maxiter)
 
 
-def _zero_mean(z: np.ndarray, grid: _Grid) -> np.ndarray:
-    """(N,) float64: the mask's values of ``z`` (raster order), zero mean per component."""
-    values = z[grid.inside]
+def _component_means(values: np.ndarray, grid: _Grid) -> np.ndarray:
+    """(N,) float64: for each mask pixel (raster order), the mean of ``values`` ((N,)) over its component."""
     labels = grid.labels[grid.inside]
     sums = np.bincount(labels, values, grid.count)
     sizes = np.bincount(labels, minlength=grid.count)
-    return values - (sums / sizes)[labels]
+    return (sums / sizes)[labels]
+
+
+def _zero_mean(z: np.ndarray, grid: _Grid) -> np.ndarray:
+    """(N,) float64: the mask's values of ``z`` (raster order), zero mean per component."""
+    values = z[grid.inside]
+    return values - _component_means(values, grid)
 
 
 def _crop_start(x0, mask: np.ndarray, grid: _Grid) -> np.ndarray:
@@ -892,10 +897,8 @@ def integrate_perspective(
     # integrate_gradients_lsq takes d/dx (x = +col) and d/dy (y = -row).
     log_depth, lsq = integrate_gradients_lsq(g_col, -g_row, mask, rtol=rtol, maxiter=maxiter)
     depth = np.exp(log_depth.astype(np.float64))
-    grid = _grid(mask)
-    labels = grid.labels[grid.inside]
     values = depth[mask]
-    values *= mean_depth / (np.bincount(labels, values, grid.count) / np.bincount(labels))[labels]
+    values *= mean_depth / _component_means(values, _grid(mask))
     return _to_image(values, mask), _retimed(lsq, start, method="perspective")
 
 
