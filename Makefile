@@ -14,6 +14,8 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e ".[test,dask]"
+	# Compile the numba kernels now, so that the first reconstruction is as fast as the next.
+	$(PY) -m photostereo.precompile
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -1,0 +1,69 @@
+"""Compile photostereo's numba kernels ahead of the first real run.
+
+The solvers' kernels are compiled by numba on first use and cached on disk
+(``cache=True``), which costs about 11 s of CPU on the first run of a fresh
+install and nothing afterwards. ``make install`` runs this module once, so the
+first reconstruction is as fast as later ones::
+
+    python -m photostereo.precompile
+
+It reconstructs a small synthetic stack of the same kind as real input (16-bit
+RGB, cast shadows) with every compiled path a run can take: the rough models'
+normal equations, model selection, and the lsq and bilateral integrators'
+multigrid. Numba compiles per argument type, so the stack goes through the
+same loading conversions as a stack read from disk.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+PATHS = (
+    ("auto", "lsq"),
+    ("oren-nayar", "bilateral"),
+    ("fujii", "dct"),
+    ("eon", "fc"),
+    ("oren-nayar-full", "lsq"),
+)
+"""(model, integrator) pairs reconstructed; together they reach every compiled kernel."""
+
+
+def warm_up(shape: tuple[int, int] = (40, 40)) -> float:
+    """Run every compiled path once on a small synthetic stack; return the seconds taken.
+
+    Parameters
+    ----------
+    shape : (H, W)
+        Size of the synthetic stack; small, since only the compilation matters.
+
+    Returns
+    -------
+    seconds : float
+        Wall time of the whole warm-up (compilation included on a cold cache).
+    """
+    from photostereo import synthetic
+    from photostereo.pipeline import reconstruct
+
+    start = time.perf_counter()
+    surface = synthetic.sphere(shape)
+    lights = synthetic.grid_lights(cols=4, rows=3, max_polar_deg=45.0)
+    scene = synthetic.render(surface, lights, model="oren-nayar", roughness=0.4, channels=3,
+                             albedo=synthetic.textured_albedo(shape, 3, seed=1), shadows="cast",
+                             noise=0.001, bit_depth=16, seed=1)
+    stack = scene.to_stack()
+    for model, integrator in PATHS:
+        for roughness_mode in ("scene", "pixel") if model != "auto" else ("scene",):
+            reconstruct(stack, model, integrator, estimate_options={"roughness_mode": roughness_mode},
+                        make_mesh=False)
+    return time.perf_counter() - start
+
+
+def main() -> int:
+    seconds = warm_up()
+    print(f"photostereo: compiled kernels ready ({seconds:.1f} s)", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
