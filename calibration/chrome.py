@@ -16,12 +16,13 @@ its image circle, and each pixel's normal and view vector come from its ray
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from photostereo.conventions import VIEW, check_array
-from photostereo.errors import PhotostereoError
+from photostereo.errors import PhotostereoError, PhotostereoWarning
 
 from .sphere import Sphere, sphere_normals, view_directions
 
@@ -251,6 +252,24 @@ def find_highlight(
                      peak=peak, contrast=contrast, spread_deg=spread)
 
 
+WEAK_HIGHLIGHT_FRACTION = 0.25
+"""A highlight whose contrast is under this fraction of the median highlight's is
+weak: its light was dim, far off, or partly hidden, and its direction is less sure."""
+
+
+def _warn_weak_highlights(highlights: list, names: list[str]) -> None:
+    """Warn, naming them, about highlights much fainter than the set's median."""
+    contrasts = np.array([h.contrast for h in highlights])
+    floor = WEAK_HIGHLIGHT_FRACTION * float(np.median(contrasts))
+    weak = np.flatnonzero(contrasts < floor)
+    if weak.size:
+        listed = ", ".join(f"{names[k]} ({contrasts[k]:.3f})" for k in weak[:5])
+        more = f" and {weak.size - 5} more" if weak.size > 5 else ""
+        warnings.warn(f"chrome sphere: {weak.size} weak highlight(s), contrast under "
+                      f"{WEAK_HIGHLIGHT_FRACTION:g} of the median {np.median(contrasts):.3f}: {listed}{more}",
+                      PhotostereoWarning, stacklevel=3)
+
+
 def chrome_directions(
     images: np.ndarray,
     saturated: np.ndarray,
@@ -286,6 +305,7 @@ def chrome_directions(
         find_highlight(imgs[k].max(axis=-1), saturated[k], sphere, options, names[k], camera)
         for k in range(dims["K"])
     ]
+    _warn_weak_highlights(highlights, names)
     directions = np.stack([h.direction for h in highlights])
     return ChromeCalibration(directions=directions, highlights=highlights, sphere=sphere,
                              info={"options": options.__dict__.copy(),

@@ -210,13 +210,40 @@ def draw_overlay(maximum: np.ndarray, sphere: Sphere, positions: np.ndarray | No
                    6 * factor, thick)
     if positions is not None:
         scale = 0.35 + 0.1 * factor
-        for k, (row, col) in enumerate(np.asarray(positions, dtype=np.float64)):
-            cv2.circle(img, point(row, col), 3 * factor * one, (255, 40, 40), thick, cv2.LINE_AA, shift)
-            x, y = (v >> shift for v in point(row, col))
-            org = (x + 4 * factor, y - 4 * factor)
-            cv2.putText(img, str(k + 1), org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), thick + 2, cv2.LINE_AA)
-            cv2.putText(img, str(k + 1), org, cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 80), thick, cv2.LINE_AA)
+        centres = [tuple(v >> shift for v in point(row, col)) for row, col in np.asarray(positions, np.float64)]
+        for (x, y) in centres:
+            cv2.circle(img, (x << shift, y << shift), 3 * factor * one, (255, 40, 40), thick, cv2.LINE_AA, shift)
+        boxes = [(x - 3 * factor, y - 3 * factor, x + 3 * factor, y + 3 * factor) for x, y in centres]
+        for k, (x, y) in enumerate(centres):
+            label = str(k + 1)
+            (tw, th), _ = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, scale, thick + 2)
+            org = _label_origin(x, y, tw, th, 4 * factor, boxes, img.shape)
+            boxes.append((org[0], org[1] - th, org[0] + tw, org[1]))
+            cv2.putText(img, label, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), thick + 2, cv2.LINE_AA)
+            cv2.putText(img, label, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 80), thick, cv2.LINE_AA)
     return img
+
+
+def _label_origin(x: int, y: int, width: int, height: int, gap: int, taken: list, shape) -> tuple[int, int]:
+    """Where a label of this size goes beside the marker at (x, y): the first of eight
+    places around it whose box overlaps no box in ``taken`` (else the least-overlapping)."""
+
+    def overlap(box):
+        return sum(max(0, min(box[2], t[2]) - max(box[0], t[0])) * max(0, min(box[3], t[3]) - max(box[1], t[1]))
+                   for t in taken)
+
+    best, best_overlap = None, None
+    for dx, dy in ((1, -1), (1, 1), (-1, -1), (-1, 1), (1, 0), (-1, 0), (0, -1), (0, 1)):
+        left = x + gap if dx > 0 else (x - gap - width if dx < 0 else x - width // 2)
+        bottom = y - gap if dy < 0 else (y + gap + height if dy > 0 else y + height // 2)
+        left = int(np.clip(left, 0, shape[1] - width))
+        bottom = int(np.clip(bottom, height, shape[0] - 1))
+        score = overlap((left, bottom - height, left + width, bottom))
+        if best is None or score < best_overlap:
+            best, best_overlap = (left, bottom), score
+        if score == 0:
+            break
+    return best
 
 
 # ----------------------------------------------------------------------- writing

@@ -12,12 +12,13 @@ Coordinates are pixel ``(row, col)`` with pixel centres at integers.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
 
 from photostereo.conventions import check_array
-from photostereo.errors import PhotostereoError
+from photostereo.errors import PhotostereoError, PhotostereoWarning
 
 MIN_RADIUS = 8.0
 """Smallest sphere radius in pixels that can give useful directions."""
@@ -255,17 +256,36 @@ def _refine(image: np.ndarray, centre, radius, method: str, num_rays: int = 720)
 # ------------------------------------------------------------------ finding
 
 
+SECOND_SPHERE_AREA = 0.25
+"""A second round blob at least this fraction of the largest's area is another
+sphere in view; the largest is used, with a warning that names both."""
+
+
 def _largest_component(binary: np.ndarray) -> np.ndarray | None:
-    """The outline (K, 2) ``(row, col)`` of the largest 8-connected blob, or None."""
+    """The outline (K, 2) ``(row, col)`` of the largest 8-connected blob, or None.
+
+    Warns (:class:`PhotostereoWarning`) when a second round blob of at least
+    :data:`SECOND_SPHERE_AREA` of its area is in view too, naming which was used.
+    """
     import cv2
 
     contours, _ = cv2.findContours(binary.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     if not contours:
         return None
-    biggest = max(contours, key=cv2.contourArea)
+    contours = sorted(contours, key=cv2.contourArea, reverse=True)
+    biggest = contours[0]
     if cv2.contourArea(biggest) < np.pi * MIN_RADIUS**2:
         return None
-    return biggest[:, 0, ::-1].astype(np.float64)
+    outline = biggest[:, 0, ::-1].astype(np.float64)
+    if len(contours) > 1 and cv2.contourArea(contours[1]) >= SECOND_SPHERE_AREA * cv2.contourArea(biggest):
+        other = _rough_circle(contours[1][:, 0, ::-1].astype(np.float64), binary.shape)
+        used = _rough_circle(outline, binary.shape)
+        if other is not None and used is not None:
+            warnings.warn(f"sphere: two spheres in view; used the larger at row {used[0][0]:.0f}, col "
+                          f"{used[0][1]:.0f} (radius {used[1]:.0f} px), not the one at row {other[0][0]:.0f}, "
+                          f"col {other[0][1]:.0f} (radius {other[1]:.0f} px); give a mask to choose",
+                          PhotostereoWarning, stacklevel=3)
+    return outline
 
 
 def _rough_circle(outline: np.ndarray, shape) -> tuple[np.ndarray, float] | None:
@@ -366,13 +386,17 @@ def find_sphere(image: np.ndarray, mask: np.ndarray | None = None) -> Sphere:
         raise PhotostereoError("sphere: the image is uniform, no sphere in it")
     # Clip the brightest 2% (a chrome sphere's highlights) so that Otsu's split is
     # between sphere and background, not between highlights and the rest.
-    outline = _largest_component(img > _otsu_threshold(np.minimum(img, np.percentile(img, 98))))
+    clipped = np.minimum(img, np.percentile(img, 98))
+    outline = _largest_component(img > _otsu_threshold(clipped))
     rough = _rough_circle(outline, img.shape) if outline is not None else None
     if rough is not None:
-        try:
-            return _refine(img, *rough, "threshold")
-        except PhotostereoError:
-            pass  # fall through to the Hough transform
+        # In a dark room the body is a few percent of the highlights' level, below
+        # the rim finder's contrast floor; the clipped image's rim stands out.
+        for source in (img, clipped):
+            try:
+                return _refine(source, *rough, "threshold")
+            except PhotostereoError:
+                pass  # next, then the Hough transform
     found = _hough_circle(img)
     if found is not None:
         try:
