@@ -91,6 +91,7 @@ def estimate_normals(
     max_iter: int | None = None,
     tile_pixels: int | None = None,
     progress=None,
+    trim=None,
 ) -> NormalEstimate:
     """Estimate normals, albedo (and roughness) over a stack's mask.
 
@@ -116,6 +117,12 @@ def estimate_normals(
         Process the Lambertian stage in tiles of this many pixels (bounded memory).
     progress : callable, optional
         Called as ``progress(done, total)`` after each tile.
+    trim : (float, float), optional
+        Fit only the middle of each pixel's usable observations: drop these
+        fractions of its darkest and brightest (specular highlights, cast
+        shadows; :func:`photostereo.estimate.observations.rank_trim`,
+        e.g. :data:`~photostereo.estimate.observations.DEFAULT_TRIM`). Not for
+        the official ``"lambertian"`` baseline, which uses every observation.
 
     Returns
     -------
@@ -125,6 +132,13 @@ def estimate_normals(
         raise PhotostereoError(f"model: unknown model {model!r} (choose from {', '.join(MODELS)})")
     start = time.perf_counter()
     intensities, usable = masked_observations(stack)
+    if trim is not None:
+        from photostereo.estimate.observations import rank_trim
+
+        if model == "lambertian":
+            raise PhotostereoError("trim: the official 'lambertian' baseline uses every observation; "
+                                   "trim with 'lambertian-robust' or another model")
+        usable = rank_trim(intensities, usable, trim)
     colour = stack.images[:, stack.mask, :]
     if usable.sum(axis=0).max(initial=0) < 3 and model != "lambertian":
         raise PhotostereoError("images: no pixel has three usable (neither dark nor saturated) observations")
@@ -143,7 +157,12 @@ def estimate_normals(
             intensities, usable, colour, stack.light_directions, model, roughness_mode=roughness_mode,
             region_labels=region_labels, max_iter=max_iter, tile_pixels=tile_pixels, progress=progress)
     timings["total"] = time.perf_counter() - start
-    return to_maps(stack.mask, stack.num_lights, fit, albedo_c, model, timings)
+    estimate = to_maps(stack.mask, stack.num_lights, fit, albedo_c, model, timings)
+    if trim is not None:
+        estimate.info["observations"] = {"rule": "rank_trim", "darkest": float(trim[0]),
+                                         "brightest": float(trim[1]),
+                                         "mean_kept": float(usable.sum(axis=0).mean())}
+    return estimate
 
 
 def fit_observations(

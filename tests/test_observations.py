@@ -1,0 +1,71 @@
+"""Per-pixel rank trimming of the observations (photostereo.estimate.observations)."""
+
+import numpy as np
+import pytest
+
+from photostereo import synthetic
+from photostereo.errors import PhotostereoError
+from photostereo.estimate import estimate_normals
+from photostereo.estimate.observations import DEFAULT_TRIM, MIN_KEPT, rank_trim, rank_trim_reference
+from photostereo.evaluate import angular_error
+
+
+def random_observations(k=20, p=300, seed=0):
+    rng = np.random.default_rng(seed)
+    values = rng.uniform(0, 1, (k, p)).astype(np.float32)
+    values[rng.uniform(size=(k, p)) < 0.1] = 0.5  # ties
+    usable = rng.uniform(size=(k, p)) > 0.3
+    usable[:, :5] = False  # pixels with too few usable observations
+    usable[:4, :5] = True
+    return values, usable
+
+
+@pytest.mark.parametrize("trim", [(0.1, 0.5), (0.0, 0.3), (0.25, 0.0), (0.45, 0.45)])
+def test_fast_trimming_agrees_with_the_reference(trim):
+    values, usable = random_observations()
+    assert np.array_equal(rank_trim(values, usable, trim), rank_trim_reference(values, usable, trim))
+
+
+def test_trimming_drops_the_stated_counts_from_each_end():
+    values, usable = random_observations(seed=1)
+    kept = rank_trim(values, usable, (0.1, 0.5))
+    assert not (kept & ~usable).any()
+    n = usable.sum(axis=0)
+    expected = n - np.floor(0.1 * n) - np.floor(0.5 * n)
+    enough = expected >= MIN_KEPT
+    assert np.array_equal(kept.sum(axis=0)[enough], expected[enough])
+    assert np.array_equal(kept[:, ~enough], usable[:, ~enough])  # too few: all usable kept
+    for pixel in np.flatnonzero(enough)[:50]:
+        inside = values[kept[:, pixel], pixel]
+        dropped = values[usable[:, pixel] & ~kept[:, pixel], pixel]
+        brighter = dropped[dropped > inside.max()]
+        darker = dropped[dropped < inside.min()]
+        assert brighter.size + darker.size + np.isin(dropped, [inside.min(), inside.max()]).sum() == dropped.size
+
+
+@pytest.mark.parametrize("trim", [(0.6, 0.5), (-0.1, 0.2), (0.1,), "ab", (0.1, 1.0)])
+def test_bad_fractions_are_named(trim):
+    values, usable = random_observations()
+    with pytest.raises(PhotostereoError, match="trim"):
+        rank_trim(values, usable, trim)
+
+
+def test_highlights_that_bias_robust_lambertian_are_trimmed_away():
+    surface = synthetic.sphere((64, 64))
+    lights = synthetic.grid_lights(cols=8, rows=5, max_polar_deg=50.0)
+    scene = synthetic.render(surface, lights, specular=0.6, shininess=30.0, noise=0.002, seed=2)
+    stack = scene.to_stack()
+    errors = {}
+    for name, trim in (("robust", None), ("trimmed", DEFAULT_TRIM)):
+        est = estimate_normals(stack, "lambertian-robust", trim=trim)
+        errors[name] = float(np.nanmean(angular_error(est.normals, stack.normals_gt, stack.mask)[stack.mask]))
+    assert errors["trimmed"] < 0.5 * errors["robust"]
+    est = estimate_normals(stack, "lambertian-robust", trim=DEFAULT_TRIM)
+    assert est.info["observations"]["rule"] == "rank_trim"
+    assert est.info["observations"]["mean_kept"] < 0.6 * stack.num_lights
+
+
+def test_the_official_baseline_refuses_trimming():
+    scene = synthetic.render(synthetic.sphere((16, 16)), synthetic.grid_lights(4, 3))
+    with pytest.raises(PhotostereoError, match="trim: the official 'lambertian' baseline"):
+        estimate_normals(scene.to_stack(), "lambertian", trim=DEFAULT_TRIM)
