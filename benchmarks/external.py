@@ -97,8 +97,17 @@ def _read_result(output: Path, stdout: str):
         return None
 
 
-def run(quick: bool = False, progress=print, out_dir: Path | None = None) -> dict:
-    """Every script present.
+def run(quick: bool = False, progress=print, out_dir: Path | None = None, scripts: list[str] | None = None,
+        previous: dict | None = None) -> dict:
+    """Every script present, or only ``scripts`` (the others keep their entries from ``previous``).
+
+    Parameters
+    ----------
+    scripts : list of str, optional
+        Module names (``bench_trimming``) to run; the rest are taken from the
+        earlier run's ``previous["modules"]`` as they were, command included.
+    previous : dict, optional
+        The earlier ``external.json``.
 
     Returns
     -------
@@ -110,7 +119,12 @@ def run(quick: bool = False, progress=print, out_dir: Path | None = None) -> dic
     mode = "quick" if quick else "full"
     deadline = Deadline(BUDGET_S[mode])
     modules = {}
+    kept = (previous or {}).get("modules", {})
     for name in discover():
+        if scripts is not None and name not in scripts:
+            if name in kept:
+                modules[name] = kept[name]
+            continue
         if deadline.remaining() < 60:
             modules[name] = {"command": None, "status": "skipped", "message": "the time budget of the scripts ran out",
                              "elapsed_s": 0.0, "result": None}

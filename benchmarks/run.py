@@ -42,6 +42,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="small sizes and few points: a smoke test")
     parser.add_argument("--only", nargs="+", choices=SECTIONS, help="run only these sections")
+    parser.add_argument("--scripts", nargs="+", metavar="bench_NAME",
+                        help="with --only external: run only these scripts, keep the others' earlier results")
     parser.add_argument("--out", type=Path, default=None,
                         help="results folder (default benchmarks/results, or benchmarks/results/tmp/quick with --quick)")
     parser.add_argument("--report", type=Path, default=None,
@@ -62,7 +64,8 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         say(f"section {name}")
         if name == "external":
-            result = external.run(quick=args.quick, progress=say, out_dir=out)
+            result = external.run(quick=args.quick, progress=say, out_dir=out, scripts=args.scripts,
+                                  previous=read_json(out / "external.json") if args.scripts else None)
         else:
             result = RUNNERS[name](quick=args.quick, progress=say)
         run["elapsed_s"][name] = time.perf_counter() - t0

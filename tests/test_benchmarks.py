@@ -211,3 +211,23 @@ def test_paper_form_keeps_the_jumps_and_agrees_with_ours_on_a_smooth_surface():
     paper, _ = bini_paper(bump_normals, square, tol=1e-8, cg_rtol=1e-10)
     smooth_ours, _ = integrate(bump_normals, square, method="bilateral")
     assert np.sqrt(np.mean((paper - smooth_ours) ** 2)) < 0.02 * np.ptp(smooth_ours)
+
+
+def test_external_runs_only_the_named_scripts_and_keeps_the_others(monkeypatch, tmp_path):
+    from benchmarks import external
+
+    ran = []
+
+    def fake_run_script(name, output, quick, limit=None):
+        ran.append(name)
+        return {"command": f"run {name}", "status": "ok", "message": None, "elapsed_s": 0.0, "result": {"new": 1}}
+
+    monkeypatch.setattr(external, "run_script", fake_run_script)
+    monkeypatch.setattr(external, "discover", lambda: ["bench_a", "bench_b", "bench_c"])
+    previous = {"modules": {"bench_a": {"command": "old a", "result": {"old": 1}},
+                            "bench_c": {"command": "old c", "result": {"old": 3}}}}
+    result = external.run(progress=lambda message: None, out_dir=tmp_path, scripts=["bench_b"], previous=previous)
+    assert ran == ["bench_b"]
+    assert result["modules"]["bench_a"] == previous["modules"]["bench_a"]
+    assert result["modules"]["bench_b"]["result"] == {"new": 1}
+    assert result["modules"]["bench_c"]["command"] == "old c"
