@@ -1,27 +1,13 @@
-"""``photostereo reconstruct STACK -o OUTDIR``: the main job, and the OUTDIR layout."""
+"""``photostereo reconstruct STACK -o OUTDIR``: the main job (the OUTDIR layout is :mod:`photostereo.output`)."""
 
 from __future__ import annotations
 
-import dataclasses
 import time
 import warnings
 from contextlib import ExitStack
 from pathlib import Path
 
-import numpy as np
-
 from photostereo.cli.progress import Progress
-
-OUTPUT_FILES = {
-    "normals.npy": "(H, W, 3) float32 unit normals, camera frame (x right, y up, z to camera), NaN outside",
-    "normals.png": "16-bit RGB, n * 0.5 + 0.5",
-    "albedo.npy": "(H, W, C) float32 per-channel albedo, NaN outside",
-    "albedo.png": "16-bit, albedo scaled by its 99.5th percentile",
-    "height.npy": "(H, W) float32 height in pixel units along +z, NaN outside",
-    "valid.npy": "(H, W) bool, pixels whose normal could be estimated",
-    "mesh.ply": "binary PLY, albedo as vertex colours",
-    "report.json": "model, parameters, timings, counts, errors",
-}
 
 
 def add_stack_arguments(parser) -> None:
@@ -163,7 +149,7 @@ def run(args) -> int:
         if "selection" in result.estimate.info:
             progress.say(result.estimate.info["selection"]["summary"])
         with progress.stage("write", f"writing {out}"):
-            write_outputs(tmp, stack, result, args, progress.timings, time.perf_counter() - start,
+            write_outputs(tmp, result, args, progress.timings, time.perf_counter() - start,
                           {"memory_budget": budget, "tile_rows": rows})
     if result.error_stats is not None:
         s = result.error_stats
@@ -200,86 +186,10 @@ def _reconstruct_in_bands(args, files, rows: int, options: dict, client, progres
     return stack, result
 
 
-def write_outputs(folder: Path, stack, result, args, timings: dict, seconds: float, plan: dict | None = None) -> None:
-    """Write every output file of a reconstruction into ``folder``."""
-    from photostereo.conventions import normals_to_rgb16
-    from photostereo.evaluate import error_map_rgb
-    from photostereo.io import write_image, write_json, write_npy
-    from photostereo.mesh import export_mesh
-    from photostereo.pipeline import albedo_colours
+def write_outputs(folder: Path, result, args, timings: dict, seconds: float, plan: dict | None = None) -> None:
+    """Write the output files into ``folder`` (:func:`photostereo.output.write_outputs`), with the CLI's options in the report."""
+    from photostereo import output
 
-    est = result.estimate
-    write_npy(folder / "normals.npy", est.normals)
-    write_image(folder / "normals.png", normals_to_rgb16(est.normals))
-    write_npy(folder / "albedo.npy", est.albedo)
-    albedo16 = np.round(albedo_colours(est.albedo) * 65535).astype(np.uint16)
-    write_image(folder / "albedo.png", albedo16 if albedo16.shape[2] == 3 else albedo16[:, :, 0])
-    write_npy(folder / "height.npy", result.height.astype(np.float32))
-    write_npy(folder / "valid.npy", est.valid)
-    for name in ("roughness", "residual", "uncertainty"):
-        values = getattr(est, name)
-        if values is not None and (name != "roughness" or args.model not in ("lambertian", "lambertian-robust")):
-            write_npy(folder / f"{name}.npy", values)
-    if est.roughness is not None:
-        r = np.nan_to_num(est.roughness)
-        top = max(float(np.nanmax(est.roughness)) if np.isfinite(est.roughness).any() else 1.0, 1e-6)
-        write_image(folder / "roughness.png", np.round(np.clip(r / top, 0, 1) * 65535).astype(np.uint16))
-    if result.error is not None:
-        write_npy(folder / "error.npy", result.error.astype(np.float32))
-        write_image(folder / "error.png", error_map_rgb(result.error))
-    export_mesh(result.mesh, folder / f"mesh.{args.mesh_format}")
-    write_json(folder / "report.json", build_report(stack, result, args, timings, seconds, plan))
-
-
-def _jsonable(value):
-    if dataclasses.is_dataclass(value):
-        value = {f.name: getattr(value, f.name) for f in dataclasses.fields(value)}
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()
-                if not (isinstance(v, np.ndarray) and v.size > 16)}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, float) and not np.isfinite(value):
-        return None
-    return value
-
-
-def observation_counts(stack) -> dict:
-    """Saturated and dark observations inside the mask (kept by a LazyStack, counted on an ImageStack)."""
-    counts = getattr(stack, "counts", None)
-    if counts is not None:
-        return dict(counts)
-    return {"saturated_observations": int(stack.saturated[:, stack.mask].sum()),
-            "dark_observations": int(stack.dark[:, stack.mask].sum())}
-
-
-def build_report(stack, result, args, timings: dict, seconds: float, plan: dict | None = None) -> dict:
-    """The ``report.json`` contents."""
-    from photostereo import __version__, conventions
-
-    est = result.estimate
-    return _jsonable({
-        "photostereo": __version__,
-        "command": "reconstruct",
-        "model": args.model,
-        "integrator": args.integrator,
-        "parameters": {"roughness_mode": args.roughness_mode, "max_iter": args.max_iter,
-                       "srgb": args.srgb, "dask": args.dask, **(plan or {})},
-        "frame": conventions.__doc__.split("\n\n")[1].strip().splitlines()[0],
-        "stack": {**stack.source, "images": len(stack.source.get("images", [])),
-                  "lights": stack.num_lights, "height": stack.shape[0], "width": stack.shape[1],
-                  "channels": stack.num_channels, "bit_depth": stack.bit_depth,
-                  "mask_pixels": int(stack.mask.sum()), **observation_counts(stack)},
-        "pixels": {"mask": int(stack.mask.sum()), "valid": int(est.valid.sum()),
-                   "invalid": int((stack.mask & ~est.valid).sum()),
-                   "invalid_reasons": est.info.get("invalid_reasons")},
-        "estimation": est.info,
-        "integration": result.integration,
-        "timings_s": {**timings, "total": seconds},
-        "errors_deg": result.error_stats,
-        "outputs": OUTPUT_FILES,
-    })
+    output.write_outputs(folder, result, mesh_format=args.mesh_format,
+                         parameters={"srgb": args.srgb, "dask": args.dask, **(plan or {})}, timings=timings,
+                         seconds=seconds)

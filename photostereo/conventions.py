@@ -18,11 +18,15 @@ DiLiGenT uses exactly this frame.
 
 from __future__ import annotations
 
+import inspect
+import os
+import typing
+import warnings
 from typing import Sequence
 
 import numpy as np
 
-from photostereo.errors import PhotostereoError
+from photostereo.errors import PhotostereoError, PhotostereoWarning
 
 VIEW = np.array([0.0, 0.0, 1.0])
 """(3,) float64: the orthographic view vector, from the surface toward the camera."""
@@ -87,9 +91,185 @@ def check_array(
             raise PhotostereoError(f"{name}: dimension {axis} is {got}, expected {want}")
     if dtype_kind is not None and arr.dtype.kind not in dtype_kind:
         raise PhotostereoError(f"{name}: dtype {arr.dtype} is not allowed here")
-    if finite and arr.dtype.kind in "fc" and not np.all(np.isfinite(arr)):
+    if finite and arr.size and not _all_finite(arr):
         raise PhotostereoError(f"{name}: contains NaN or infinite values")
     return arr
+
+
+def _all_finite(arr: np.ndarray) -> bool:
+    # min and max propagate NaN and show infinities without an (array-sized) mask:
+    # an ImageStack checks gigabytes of images this way.
+    if arr.dtype.kind == "f":
+        return bool(np.isfinite(arr.min()) and np.isfinite(arr.max()))
+    return arr.dtype.kind != "c" or bool(np.all(np.isfinite(arr)))
+
+
+def shown(value) -> str:
+    """A value as an error message shows it: one short line (an array by its shape and dtype)."""
+    if isinstance(value, np.ndarray):
+        return f"an array of shape {value.shape} ({value.dtype})"
+    text = " ".join(repr(value).split())
+    return text if len(text) <= 60 else f"a {type(value).__name__}"
+
+
+def check_type(name: str, value, types, expected: str, *, optional: bool = False):
+    """Check that ``value`` is an instance of ``types`` (or None, when ``optional``); return it.
+
+    Parameters
+    ----------
+    name : str
+        The parameter's name, used in the error message.
+    value : object
+    types : type or tuple of types
+    expected : str
+        What the message says was expected, e.g. ``"an ImageStack"``.
+    optional : bool
+        Accept None.
+
+    Raises
+    ------
+    PhotostereoError
+        ``"<name>: expected <expected>, got <value>"``.
+    """
+    if (value is None and optional) or isinstance(value, types):
+        return value
+    raise PhotostereoError(f"{name}: expected {expected}, got {shown(value)}")
+
+
+def check_option(name: str, value, choices: Sequence[str]) -> str:
+    """Check that ``value`` is one of the strings ``choices``; return it."""
+    if not (isinstance(value, str) and value in choices):
+        raise PhotostereoError(f"{name}: {shown(value)} is not one of {', '.join(choices)}")
+    return value
+
+
+def check_int(name: str, value, minimum: int | None = None, *, optional: bool = False) -> int | None:
+    """Check that ``value`` is an integer (not a bool), at least ``minimum``; return it as int."""
+    if value is None and optional:
+        return None
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+        raise PhotostereoError(f"{name}: expected an integer, got {shown(value)}")
+    if minimum is not None and value < minimum:
+        raise PhotostereoError(f"{name}: must be at least {minimum}, got {value}")
+    return int(value)
+
+
+def check_number(name: str, value, *, optional: bool = False) -> float | None:
+    """Check that ``value`` is a finite real number (not a bool); return it as float."""
+    if value is None and optional:
+        return None
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise PhotostereoError(f"{name}: expected a number, got {shown(value)}")
+    if not np.isfinite(value):
+        raise PhotostereoError(f"{name}: must be finite, got {value}")
+    return float(value)
+
+
+def check_numbers(name: str, value) -> np.ndarray:
+    """``value`` as a float64 array; an error naming ``name`` when it holds anything but numbers."""
+    try:
+        arr = np.asarray(value)
+    except ValueError:  # ragged nested sequences
+        arr = None
+    if arr is None or arr.dtype.kind not in "fiu":
+        raise PhotostereoError(f"{name}: expected numbers, got {shown(value)}")
+    return arr.astype(np.float64, copy=False)
+
+
+def check_path(name: str, value, *, optional: bool = False):
+    """Check that ``value`` is a path (str or os.PathLike), or None when ``optional``; return it."""
+    return check_type(name, value, (str, os.PathLike), "a path (str or pathlib.Path)", optional=optional)
+
+
+def check_keywords(options: dict, function, what: str) -> dict:
+    """Check keyword options against the keyword-only parameters of ``function``.
+
+    Names it does not take are errors, and so are values of the wrong type for a
+    parameter annotated ``int`` or ``float`` (optionally ``| None``); other values
+    are left to ``function``.
+
+    Parameters
+    ----------
+    options : dict
+        Keyword arguments meant for ``function``.
+    function : callable
+    what : str
+        What takes them, for the message (e.g. ``"method 'dct'"``).
+
+    Returns
+    -------
+    options : dict
+    """
+    parameters = {p.name for p in inspect.signature(function).parameters.values() if p.kind is p.KEYWORD_ONLY}
+    hints = typing.get_type_hints(function)
+    for key, value in options.items():
+        if key not in parameters:
+            accepted = ", ".join(sorted(parameters)) or "none"
+            raise PhotostereoError(f"{key}: not an option of {what} (its options: {accepted})")
+        allowed = set(typing.get_args(hints.get(key))) or {hints.get(key)}
+        optional = type(None) in allowed
+        if allowed - {type(None)} == {int}:
+            check_int(key, value, optional=optional)
+        elif allowed - {type(None)} == {float}:
+            check_number(key, value, optional=optional)
+    return options
+
+
+UNIT_TOLERANCE = 1e-3
+"""Light vectors whose length is off 1 by more than this are not unit: a reader
+normalises them with a warning, an :class:`~photostereo.stack.ImageStack` refuses them."""
+
+
+def check_light_directions(name: str, directions, *, normalise: bool = False) -> np.ndarray:
+    """Check (K, 3) light directions: finite, non-zero, above the horizon, unit length.
+
+    The one rule for lights, shared by the readers (``normalise=True``) and
+    :class:`~photostereo.stack.ImageStack` (``normalise=False``).
+
+    Parameters
+    ----------
+    name : str
+        The file or parameter, for the message.
+    directions : (K, 3) array_like of float
+        From the surface toward each light.
+    normalise : bool
+        Scale vectors whose length is off 1 by more than :data:`UNIT_TOLERANCE` to
+        unit length with a :class:`~photostereo.errors.PhotostereoWarning`; when
+        False they are an error (a light scaled by 10 would scale the albedo by 0.1).
+
+    Returns
+    -------
+    unit : (K, 3) float64
+        Unit vectors with z > 0.
+
+    Raises
+    ------
+    PhotostereoError
+        Wrong shape, NaN or infinite components, zero length, z <= 0 (at or
+        below the horizon), or (``normalise=False``) not unit length.
+    """
+    directions = check_numbers(name, directions)
+    if directions.ndim != 2 or directions.shape[1] != 3:
+        raise PhotostereoError(f"{name}: expected one x y z direction per row, got shape {directions.shape}")
+    if not np.all(np.isfinite(directions)):
+        bad = int(np.flatnonzero(~np.isfinite(directions).all(axis=1))[0])
+        raise PhotostereoError(f"{name}: light {bad + 1} has NaN or infinite components")
+    length = np.linalg.norm(directions, axis=1)
+    if np.any(length < 1e-8):
+        raise PhotostereoError(f"{name}: light {int(np.argmin(length)) + 1} has zero length")
+    unit = directions / length[:, None]
+    below = np.flatnonzero(unit[:, 2] <= 0)
+    if below.size:
+        raise PhotostereoError(f"{name}: light {below[0] + 1} points below the horizon (z <= 0)")
+    off = np.abs(length - 1.0)
+    if np.any(off > UNIT_TOLERANCE):
+        worst = int(np.argmax(off))
+        words = (f"{int((off > UNIT_TOLERANCE).sum())} light vector(s) are not unit length "
+                 f"(light {worst + 1} has length {length[worst]:.4g})")
+        if not normalise:
+            raise PhotostereoError(f"{name}: {words}; give unit vectors (light intensities go in light_intensities)")
+        warnings.warn(f"{name}: {words}; normalised", PhotostereoWarning, stacklevel=3)
+    return unit
 
 
 def normalize(vectors: np.ndarray, axis: int = -1, eps: float = 1e-12) -> np.ndarray:

@@ -28,7 +28,7 @@ import numpy as np
 from scipy import ndimage
 
 from photostereo._multigrid import GridLaplacian, PairwiseLaplacian
-from photostereo.conventions import check_array, normals_to_gradients
+from photostereo.conventions import check_array, check_keywords, check_option, normals_to_gradients
 from photostereo.errors import PhotostereoError
 
 METHODS = ("lsq", "dct", "fc", "bilateral")
@@ -80,6 +80,13 @@ class IntegrationResult:
     converged: bool = True
     weights: dict | None = None
     extras: dict = field(default_factory=dict)
+
+    def __repr__(self) -> str:
+        state = "converged" if self.converged else "not converged"
+        tolerance = f", tolerance {self.tolerance:.1e}" if self.tolerance is not None else ""
+        weights = f", weights {sorted(self.weights)}" if self.weights else ""
+        return (f"IntegrationResult(method {self.method!r}, {self.iterations} iterations, {state}{tolerance}, "
+                f"residual {self.residual:.3g}, {self.seconds:.3g} s{weights})")
 
 
 # --------------------------------------------------------------------------- helpers
@@ -965,16 +972,21 @@ def integrate(
         ``"lsq"`` (:func:`integrate_lsq`), ``"dct"`` (:func:`integrate_dct`),
         ``"fc"`` (:func:`integrate_fc`) or ``"bilateral"`` (:func:`integrate_bilateral`).
     **options
-        Passed to the method's function.
+        Passed to the method's function; an option it does not take, or an
+        integer or number option of another type, is an error.
 
     Returns
     -------
     height : (H, W) float32
         Pixel units along +z, NaN outside the mask.
     result : IntegrationResult
+
+    Raises
+    ------
+    PhotostereoError
+        Naming the argument or option that is wrong.
     """
     functions = {"lsq": integrate_lsq, "dct": integrate_dct, "fc": integrate_fc,
                  "bilateral": integrate_bilateral}
-    if method not in functions:
-        raise PhotostereoError(f"method: {method!r} is not one of {', '.join(METHODS)}")
-    return functions[method](normals, mask, **options)
+    function = functions[check_option("method", method, METHODS)]
+    return function(normals, mask, **check_keywords(options, function, f"method {method!r}"))

@@ -14,15 +14,15 @@ import re
 import shutil
 import sys
 import tempfile
-import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from photostereo.conventions import BT601_WEIGHTS, to_grey
-from photostereo.errors import PhotostereoError, PhotostereoWarning
+from photostereo import conventions
+from photostereo.conventions import BT601_WEIGHTS, check_array, check_numbers, check_path, check_type, to_grey
+from photostereo.errors import PhotostereoError
 from photostereo.stack import ImageStack
 
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".tga", ".jpg", ".jpeg", ".bmp", ".exr")
@@ -278,8 +278,6 @@ MAX_LIGHT_CONDITION = 100.0
 """Light matrices worse conditioned than this are rank-deficient or nearly coplanar:
 the normals' error would be amplified that many times (a ring of lights 1 degree off
 the view axis scores 81; DiLiGenT 3.2, UW 6.4)."""
-UNIT_TOLERANCE = 1e-3
-"""Light vectors whose length is off 1 by more than this are normalised with a warning."""
 
 
 def _read_text_lines(path, what: str) -> list[str]:
@@ -331,28 +329,10 @@ def check_light_directions(directions: np.ndarray, name: str) -> np.ndarray:
     """Validate (K, 3) light directions; return them normalised to unit length.
 
     Zero-length vectors and lights at or below the horizon (z <= 0) are errors;
-    vectors that are not unit length are normalised with a :class:`PhotostereoWarning`.
+    vectors that are not unit length are normalised with a :class:`~photostereo.errors.PhotostereoWarning`
+    (the rule is :func:`photostereo.conventions.check_light_directions`).
     """
-    directions = np.asarray(directions, dtype=np.float64)
-    if directions.ndim != 2 or directions.shape[1] != 3:
-        raise PhotostereoError(f"{name}: expected one x y z direction per row, got shape {directions.shape}")
-    if not np.all(np.isfinite(directions)):
-        bad = int(np.flatnonzero(~np.isfinite(directions).all(axis=1))[0])
-        raise PhotostereoError(f"{name}: light {bad + 1} has NaN or infinite components")
-    length = np.linalg.norm(directions, axis=1)
-    if np.any(length < 1e-8):
-        raise PhotostereoError(f"{name}: light {int(np.argmin(length)) + 1} has zero length")
-    unit = directions / length[:, None]
-    below = np.flatnonzero(unit[:, 2] <= 0)
-    if below.size:
-        raise PhotostereoError(f"{name}: light {below[0] + 1} points below the horizon (z <= 0)")
-    off = np.abs(length - 1.0)
-    if np.any(off > UNIT_TOLERANCE):
-        worst = int(np.argmax(off))
-        warnings.warn(f"{name}: {int((off > UNIT_TOLERANCE).sum())} light vector(s) are not unit length "
-                      f"(light {worst + 1} has length {length[worst]:.4g}); normalised",
-                      PhotostereoWarning, stacklevel=2)
-    return unit
+    return conventions.check_light_directions(name, directions, normalise=True)
 
 
 def check_light_set(unit: np.ndarray, name: str) -> None:
@@ -402,7 +382,9 @@ def expand_intensities(light_intensities, num_lights: int, channels: int, name: 
     """(K, C) float64 intensities from (K, 1), (K, 3) or None (ones)."""
     if light_intensities is None:
         return np.ones((num_lights, channels))
-    intensities = np.asarray(light_intensities, dtype=np.float64)
+    intensities = check_numbers(name, light_intensities)
+    if intensities.ndim not in (1, 2):
+        raise PhotostereoError(f"{name}: shape {intensities.shape}, expected ({num_lights}, {channels})")
     if intensities.ndim == 1:
         intensities = intensities[:, None]
     if intensities.shape[1] == 1 and channels == 3:
@@ -520,12 +502,18 @@ def build_stack(
         Mismatched images, bad lights, a mask of another size or empty, or a
         stack in which no pixel has 3 usable (neither dark nor saturated) observations.
     """
+    check_type("raw_images", raw_images, (list, tuple), "a list of (H, W, C) arrays")
+    check_type("names", names, (list, tuple), "a list of str", optional=True)
+    check_type("source", source, dict, "a dict", optional=True)
     k = len(raw_images)
     names = names or [f"image {i + 1}" for i in range(k)]
+    if len(names) != k:
+        raise PhotostereoError(f"names: {len(names)} names for {k} images")
     info = dict(source or {})
     stack_name = str(info.get("folder") or info.get("listing") or "images")
     if k == 0:
         raise PhotostereoError(f"{stack_name}: the stack has no images")
+    raw_images = [check_array(name, img, ("H", "W", "C"), dtype_kind="uif") for name, img in zip(names, raw_images)]
     first = raw_images[0]
     for name, img in zip(names, raw_images):
         check_same_format(name, img, names[0], first)
@@ -536,14 +524,20 @@ def build_stack(
     check_light_set(dirs, lights_name)
     h, w, c = first.shape
     intensities = expand_intensities(light_intensities, k, c, str(info.get("light_intensities") or "light intensities"))
+    mask_name = str(info.get("mask") or "mask")
     if mask is None:
         mask = np.ones((h, w), dtype=bool)
-    elif mask.shape != (h, w):
-        raise PhotostereoError(f"{info.get('mask') or 'mask'}: size {mask.shape[1]}x{mask.shape[0]}, images are {w}x{h}")
+    else:
+        mask = check_array(mask_name, mask, (None, None))
+        if mask.dtype.kind != "b":
+            raise PhotostereoError(f"{mask_name}: dtype {mask.dtype}, expected bool (e.g. mask > 0)")
+        if mask.shape != (h, w):
+            raise PhotostereoError(f"{mask_name}: size {mask.shape[1]}x{mask.shape[0]}, images are {w}x{h}")
     if not mask.any():
-        raise PhotostereoError(f"{info.get('mask') or 'mask'}: no pixel is inside the mask")
+        raise PhotostereoError(f"{mask_name}: no pixel is inside the mask")
     if normals_gt is not None:
-        normals_gt = np.asarray(normals_gt, dtype=np.float32)
+        normals_gt = check_array(str(info.get("normals_gt") or "normals_gt"), normals_gt, ("H", "W", "3"),
+                                 dtype_kind="fiu").astype(np.float32)
         if normals_gt.shape != (h, w, 3):
             raise PhotostereoError(f"{info.get('normals_gt') or 'ground-truth normals'}: shape {normals_gt.shape}, "
                                    f"expected ({h}, {w}, 3)")
@@ -821,7 +815,62 @@ def load_folder(folder, lights=None, intensities=None, mask=None, srgb: bool = F
 
 
 def load_stack(path, lights=None, intensities=None, mask=None, srgb: bool = False) -> ImageStack:
-    """Load a stack from any supported layout (see :func:`find_stack_files`)."""
+    """Load an image stack from disk, in any supported layout, into the camera frame.
+
+    The layout is chosen by what ``path`` is (:func:`find_stack_files`):
+
+    * a folder holding ``filenames.txt`` and ``light_directions.txt``: the DiLiGenT
+      layout (also ``light_intensities.txt``, ``mask.png``, optional ``Normal_gt.mat``
+      with key ``Normal_gt``);
+    * a ``.txt`` file: a UW psmImages listing (a count line, the image paths relative
+      to the folder above the listing's, the mask path), with ``lights.txt`` beside it;
+    * any other folder: a generic folder of images (PNG, TIFF, TGA, JPEG, BMP; 8- or
+      16-bit; grey or RGB), in ``filenames.txt`` order or sorted by name, with a
+      lights file (one of :data:`LIGHT_FILE_NAMES`) and optional ``mask.png`` and
+      ``light_intensities.txt``.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The stack's folder, or a UW listing file.
+    lights : str or os.PathLike, optional
+        A light directions file (txt/csv: one ``x y z`` row per image; json), or a
+        calibration folder written by ``photostereo calibrate``; replaces the
+        stack's own lights (and intensities, when the folder has them).
+    intensities : str or os.PathLike, optional
+        A per-light (K rows of 1 or 3 numbers) intensities file.
+    mask : str or os.PathLike, optional
+        A mask image (white = object) in place of the stack's own.
+    srgb : bool
+        Linearise sRGB-encoded 8-bit images.
+
+    Returns
+    -------
+    stack : ImageStack
+        ``images`` (K, H, W, C) float32 linear radiance with the intensities divided
+        out, unit ``light_directions`` (K, 3) float64, ``mask`` (H, W) bool, the
+        dark and saturated flags (K, H, W) bool, ``normals_gt`` where the stack has
+        ground truth, and ``source`` naming the files read.
+
+    Raises
+    ------
+    PhotostereoError
+        One line naming the file or argument that is wrong: a missing or unreadable
+        file, images of different sizes or bit depths, bad lights (fewer than 3,
+        nearly coplanar, below the horizon), a mask of another size or empty, or
+        no pixel with 3 usable observations.
+
+    Examples
+    --------
+    >>> import photostereo as ps
+    >>> stack = ps.load_stack("examples/rough_bumpy_sphere")
+    >>> stack.num_lights, stack.shape
+    (40, (112, 112))
+    """
+    check_path("path", path)
+    for name, value in (("lights", lights), ("intensities", intensities), ("mask", mask)):
+        check_path(name, value, optional=True)
+    check_type("srgb", srgb, (bool, np.bool_), "True or False")
     return load_files(find_stack_files(path, lights, intensities, mask, srgb))
 
 

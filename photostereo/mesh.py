@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from photostereo.conventions import check_array
+from photostereo.conventions import check_array, check_path, check_type
 from photostereo.errors import PhotostereoError
 
 if TYPE_CHECKING:
@@ -175,12 +175,19 @@ def export_mesh(mesh: trimesh.Trimesh, path) -> Path:
     Returns
     -------
     path : Path
+
+    Raises
+    ------
+    PhotostereoError
+        ``mesh`` is not a mesh, ``path`` not a path or of an unknown format, or
+        the file cannot be written.
     """
     import trimesh
 
     from photostereo.io import atomic_path
 
-    path = Path(path)
+    check_type("mesh", mesh, trimesh.Trimesh, "a trimesh.Trimesh (from height_to_mesh)")
+    path = Path(check_path("path", path))
     file_type = mesh_format(path)
     # The pixel map is ndarray metadata that some exporters try to serialise.
     export = trimesh.Trimesh(vertices=mesh.vertices, faces=mesh.faces, process=False,

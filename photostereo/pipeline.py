@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from photostereo.estimate import NormalEstimate, estimate_normals
+from photostereo.conventions import check_keywords, check_option, check_type, shown
+from photostereo.errors import PhotostereoError
+from photostereo.estimate import AUTO, MODELS, NormalEstimate, estimate_normals
 from photostereo.evaluate import angular_error, error_statistics
 from photostereo.stack import ImageStack
 
@@ -29,6 +32,16 @@ class Reconstruction:
     error_stats : dict or None
     timings : dict
         Wall seconds of each stage.
+    model, integrator : str
+        As requested of :func:`reconstruct` (``estimate.info["model"]`` is the
+        model ``"auto"`` chose).
+    estimate_options : dict
+        The options passed to the estimation.
+    stack_info : dict
+        The stack's size, bit depth, mask pixels, observation counts and source,
+        as ``report.json`` gives them (:func:`photostereo.output.stack_summary`).
+
+    :func:`photostereo.save` writes it to a folder as ``photostereo reconstruct`` does.
     """
 
     estimate: NormalEstimate
@@ -38,6 +51,25 @@ class Reconstruction:
     error: np.ndarray | None = None
     error_stats: dict | None = None
     timings: dict = field(default_factory=dict)
+    model: str = AUTO
+    integrator: str = "lsq"
+    estimate_options: dict = field(default_factory=dict)
+    stack_info: dict = field(default_factory=dict)
+
+    def __repr__(self) -> str:
+        est = self.estimate
+        h, w = self.height.shape
+        heights = self.height[np.isfinite(self.height)]
+        span = f"height {heights.min():.4g}..{heights.max():.4g} px" if heights.size else "no height"
+        chosen = est.info.get("model", self.model)
+        model = repr(self.model) + (f" (chose {chosen!r})" if chosen != self.model else "")
+        mesh = (f"mesh {len(self.mesh.vertices)} vertices, {len(self.mesh.faces)} faces"
+                if self.mesh is not None else "no mesh")
+        error = (f", angular error mean {self.error_stats['mean']:.3g} deg, median {self.error_stats['median']:.3g} deg"
+                 if self.error_stats else "")
+        return (f"Reconstruction(model {model}, {w}x{h} px, {int(est.valid.sum())} valid pixels, {span},\n"
+                f"  {self.integration!r},\n"
+                f"  {mesh}{error}, {sum(self.timings.values()):.3g} s)")
 
 
 def albedo_colours(albedo: np.ndarray) -> np.ndarray:
@@ -52,7 +84,7 @@ def albedo_colours(albedo: np.ndarray) -> np.ndarray:
 
 def reconstruct(
     stack: ImageStack,
-    model: str = "lambertian-robust",
+    model: str = AUTO,
     integrator: str = "lsq",
     *,
     estimate_options: dict | None = None,
@@ -67,9 +99,10 @@ def reconstruct(
     ----------
     stack : ImageStack
     model : str
-        See :func:`photostereo.estimate.estimate_normals`.
+        See :func:`photostereo.estimate.estimate_normals`; default ``"auto"``, as
+        the CLI's.
     integrator : str
-        See :func:`photostereo.integrate.integrate`.
+        One of :data:`photostereo.integrate.METHODS` (:func:`photostereo.integrate.integrate`).
     estimate_options, integrate_options : dict, optional
         Passed on to the two stages.
     make_mesh : bool
@@ -84,11 +117,31 @@ def reconstruct(
     Returns
     -------
     result : Reconstruction
+
+    Raises
+    ------
+    PhotostereoError
+        Naming the argument that is wrong (before any work).
     """
     from contextlib import nullcontext
 
-    from photostereo.integrate import integrate
+    from photostereo.integrate import METHODS, integrate
     from photostereo.mesh import height_to_mesh
+    from photostereo.output import stack_summary
+
+    if estimator is None:
+        check_type("stack", stack, ImageStack, "an ImageStack (photostereo.load_stack or ImageStack.from_arrays)")
+    else:
+        check_type("estimator", estimator, Callable, "a callable estimator(stack, model, **options)")
+    check_option("model", model, MODELS)
+    check_option("integrator", integrator, METHODS)
+    check_type("estimate_options", estimate_options, dict, "a dict of estimate_normals options", optional=True)
+    if estimator is None:
+        check_keywords(estimate_options or {}, estimate_normals, "estimate_normals")
+    check_type("integrate_options", integrate_options, dict, "a dict of integrate options", optional=True)
+    check_type("make_mesh", make_mesh, (bool, np.bool_), "True or False")
+    if progress is not None and not callable(getattr(progress, "stage", None)):
+        raise PhotostereoError(f"progress: expected an object with a stage(name, what) method, got {shown(progress)}")
 
     timings: dict[str, float] = {}
 
@@ -117,4 +170,5 @@ def reconstruct(
         error = angular_error(est.normals, stack.normals_gt, stack.mask)
         stats = error_statistics(error[stack.mask])
     return Reconstruction(estimate=est, height=height, integration=integration, mesh=mesh,
-                          error=error, error_stats=stats, timings=timings)
+                          error=error, error_stats=stats, timings=timings, model=model, integrator=integrator,
+                          estimate_options=dict(estimate_options or {}), stack_info=stack_summary(stack))

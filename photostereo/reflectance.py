@@ -46,7 +46,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from photostereo.conventions import VIEW, check_array
+from photostereo.conventions import VIEW, check_array, check_numbers, check_option
 from photostereo.errors import PhotostereoError
 
 MODELS = ("lambertian", "oren-nayar", "oren-nayar-full", "fujii", "eon")
@@ -127,14 +127,12 @@ class LocalShading(NamedTuple):
 
 def check_model(model: str) -> str:
     """Return ``model`` if it is one of :data:`MODELS`, else raise PhotostereoError."""
-    if model not in MODELS:
-        raise PhotostereoError(f"model: {model!r} is not one of {', '.join(MODELS)}")
-    return model
+    return check_option("model", model, MODELS)
 
 
 def check_roughness(model: str, roughness) -> np.ndarray:
     """Roughness as float64, checked against :data:`ROUGHNESS_BOUNDS` (lambertian: any)."""
-    rough = np.asarray(roughness, dtype=np.float64)
+    rough = check_numbers("roughness", roughness)
     if model == "lambertian":
         return rough
     if not np.all(np.isfinite(rough)):
@@ -477,7 +475,7 @@ def _prepare(model, normals, lights, albedo, roughness, view):
     l = np.asarray(l, dtype=np.float64)
     v = np.asarray(v, dtype=np.float64)
     num_pixels = dims["P"]
-    alb = np.asarray(albedo, dtype=np.float64)
+    alb = check_numbers("albedo", albedo)
     rough = check_roughness(model, roughness)
     for name, arr in (("albedo", alb), ("roughness", rough)):
         if arr.ndim > 1 or (arr.ndim == 1 and arr.shape[0] != num_pixels):

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from photostereo.conventions import check_array, to_grey
+from photostereo.conventions import check_array, check_light_directions, check_type, to_grey
 from photostereo.errors import PhotostereoError
 
 
@@ -18,9 +18,10 @@ class ImageStack:
     ----------
     images : (K, H, W, C) float32
         Linear radiance scaled to [0, 1] of full scale (raw / 65535 or raw / 255),
-        with each light's per-channel intensity divided out. C is 1 or 3.
+        with each light's per-channel intensity divided out. C is 1 or 3. Finite.
     light_directions : (K, 3) float64
-        Unit vectors from the surface toward each light.
+        Unit vectors from the surface toward each light (length within
+        :data:`~photostereo.conventions.UNIT_TOLERANCE` of 1, z > 0).
     light_intensities : (K, C) float64
         The per-light, per-channel intensities that were divided out of ``images``.
     mask : (H, W) bool
@@ -35,6 +36,9 @@ class ImageStack:
         8 or 16: the precision of the source images.
     source : dict
         Where each part came from (layout, paths), for the report.
+
+    Build one from files with :func:`photostereo.io.load_stack`, or from arrays
+    with :meth:`from_arrays`; constructed directly, every attribute is checked.
     """
 
     images: np.ndarray
@@ -49,7 +53,7 @@ class ImageStack:
 
     def __post_init__(self):
         dims: dict = {}
-        check_array("images", self.images, ("K", "H", "W", "C"), dtype_kind="f", dims=dims)
+        check_array("images", self.images, ("K", "H", "W", "C"), dtype_kind="f", finite=True, dims=dims)
         check_array("light_directions", self.light_directions, ("K", 3), finite=True, dims=dims)
         check_array("light_intensities", self.light_intensities, ("K", "C"), finite=True, dims=dims)
         check_array("mask", self.mask, ("H", "W"), dtype_kind="b", dims=dims)
@@ -59,6 +63,65 @@ class ImageStack:
             check_array("normals_gt", self.normals_gt, ("H", "W", 3), dims=dims)
         if dims["C"] not in (1, 3):
             raise PhotostereoError(f"images: expected 1 or 3 channels, got {dims['C']}")
+        check_light_directions("light_directions", self.light_directions)
+        check_type("source", self.source, dict, "a dict")
+
+    @classmethod
+    def from_arrays(cls, images, lights, mask=None, intensities=None) -> "ImageStack":
+        """A stack from raw images in memory, flagged as the file readers flag them.
+
+        Parameters
+        ----------
+        images : (K, H, W) or (K, H, W, C) uint8, uint16 or float array_like
+            Raw camera values, one image per light; C is 1 or 3 (RGB). Full scale is
+            255 (uint8), 65535 (uint16) or 1.0 (float): an observation with a channel
+            at full scale is saturated, one with every channel at or below 1/255 of
+            it is dark (:func:`photostereo.io.raw_flags`).
+        lights : (K, 3) float array_like
+            Directions from the surface toward each light; normalised (with a
+            warning) when not unit length; at least 3, well conditioned.
+        mask : (H, W) bool array_like, optional
+            The pixels to reconstruct; all pixels when absent.
+        intensities : (K,), (K, 1) or (K, C) float array_like, optional
+            Per-light (per-channel) intensities, divided out; ones when absent.
+
+        Returns
+        -------
+        stack : ImageStack
+            ``bit_depth`` 8, 16 or 32 (float), ``source["layout"] == "arrays"``.
+
+        Raises
+        ------
+        PhotostereoError
+            Naming the argument that is wrong (see :func:`photostereo.io.build_stack`).
+
+        Examples
+        --------
+        >>> stack = ImageStack.from_arrays(raw, lights, mask=raw.max(axis=0) > 0)  # doctest: +SKIP
+        """
+        from photostereo.io import build_stack
+
+        raw = np.asarray(images)
+        if raw.ndim == 3:
+            raw = raw[..., None]
+        check_array("images", raw, ("K", "H", "W", "C"), dtype_kind="uif")
+        return build_stack(list(raw), lights, intensities, mask,
+                           names=[f"images[{i}]" for i in range(len(raw))],
+                           source={"layout": "arrays", "light_directions": "lights",
+                                   "light_intensities": "intensities"})
+
+    def __repr__(self) -> str:
+        k, (h, w), c = self.num_lights, self.shape, self.num_channels
+        inside = self.mask.sum()
+        saturated = int(self.saturated[:, self.mask].sum())
+        dark = int(self.dark[:, self.mask].sum())
+        total = max(int(inside) * k, 1)
+        where = self.source.get("folder") or self.source.get("listing") or self.source.get("layout")
+        return (f"ImageStack({k} lights, {w}x{h} px, {c} channel(s), {self.bit_depth}-bit, {inside} mask pixels,\n"
+                f"  images {self.images.shape} {self.images.dtype}, saturated {saturated / total:.1%} and "
+                f"dark {dark / total:.1%} of the mask's observations,\n"
+                f"  ground truth {'yes' if self.normals_gt is not None else 'no'}"
+                + (f", from {where!r})" if where else ")"))
 
     @property
     def num_lights(self) -> int:

@@ -6,6 +6,7 @@ exit status, that stderr is exactly one ``photostereo: error:`` line naming the 
 or parameter, and that neither OUTDIR nor a temporary folder beside it is left.
 """
 
+import importlib
 import json
 import os
 import shutil
@@ -286,12 +287,10 @@ def test_bad_options(good_stack, tmp_path, capfd, option, value, words):
 
 @pytest.mark.parametrize("banded", [False, True])
 def test_ctrl_c_leaves_nothing_partial(good_stack, tmp_path, capfd, monkeypatch, banded):
-    import photostereo.integrate
-
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(photostereo.integrate, "integrate", interrupted)
+    monkeypatch.setattr(importlib.import_module("photostereo.integrate"), "integrate", interrupted)
     out = tmp_path / "out"
     extra = ["--tile-rows", "5"] if banded else []
     code, err = reconstruct(capfd, good_stack, out, *extra)
@@ -300,8 +299,6 @@ def test_ctrl_c_leaves_nothing_partial(good_stack, tmp_path, capfd, monkeypatch,
 
 
 def test_ctrl_c_with_force_keeps_the_old_outdir(good_stack, tmp_path, capfd, monkeypatch):
-    import photostereo.integrate
-
     out = tmp_path / "out"
     assert reconstruct(capfd, good_stack, out)[0] == 0
     before = {p.name: p.read_bytes() for p in out.iterdir()}
@@ -309,7 +306,7 @@ def test_ctrl_c_with_force_keeps_the_old_outdir(good_stack, tmp_path, capfd, mon
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(photostereo.integrate, "integrate", interrupted)
+    monkeypatch.setattr(importlib.import_module("photostereo.integrate"), "integrate", interrupted)
     assert reconstruct(capfd, good_stack, out, "--force")[0] == 130
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
     assert leftovers(out) == []

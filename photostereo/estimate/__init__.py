@@ -8,9 +8,11 @@ a stack's masked pixels to them, tile by tile, and back to (H, W) maps.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
 import numpy as np
 
+from photostereo.conventions import check_array, check_int, check_option, check_type
 from photostereo.errors import PhotostereoError
 from photostereo.estimate._result import NormalEstimate, PixelFit
 from photostereo.estimate.lambertian import (
@@ -82,9 +84,12 @@ def _unit_shading(model: str, normals: np.ndarray, lights: np.ndarray, roughness
     return radiance(model, n, lights, 1.0, np.nan_to_num(roughness))
 
 
+ROUGHNESS_MODES = ("scene", "region", "pixel")
+
+
 def estimate_normals(
     stack: ImageStack,
-    model: str = "lambertian-robust",
+    model: str = AUTO,
     *,
     roughness_mode: str = "scene",
     regions: np.ndarray | None = None,
@@ -98,7 +103,7 @@ def estimate_normals(
     ----------
     stack : ImageStack
     model : str
-        One of :data:`MODELS`. ``"lambertian"`` is the official DiLiGenT baseline
+        One of :data:`MODELS`, default ``"auto"`` (as the CLI's). ``"lambertian"`` is the official DiLiGenT baseline
         (all observations, ``N = I pinv(L)``); ``"lambertian-robust"`` leaves out
         dark, saturated and self-shadowed observations; the rough models fit
         Oren-Nayar-type shading by Levenberg-Marquardt from the robust estimate;
@@ -120,9 +125,20 @@ def estimate_normals(
     Returns
     -------
     estimate : NormalEstimate
+
+    Raises
+    ------
+    PhotostereoError
+        Naming the argument that is wrong.
     """
-    if model not in MODELS:
-        raise PhotostereoError(f"model: unknown model {model!r} (choose from {', '.join(MODELS)})")
+    check_type("stack", stack, ImageStack, "an ImageStack (photostereo.load_stack or ImageStack.from_arrays)")
+    check_option("model", model, MODELS)
+    check_option("roughness_mode", roughness_mode, ROUGHNESS_MODES)
+    if regions is not None:
+        regions = check_array("regions", regions, stack.shape, dtype_kind="iub")
+    check_int("max_iter", max_iter, 1, optional=True)
+    check_int("tile_pixels", tile_pixels, 1, optional=True)
+    check_type("progress", progress, Callable, "a callable progress(done, total)", optional=True)
     start = time.perf_counter()
     intensities, usable = masked_observations(stack)
     colour = stack.images[:, stack.mask, :]

@@ -7,6 +7,28 @@ from dataclasses import dataclass, field
 import numpy as np
 
 
+def _summary(kind: str, size: str, pixels, fit) -> str:
+    """A few lines of key figures of a PixelFit or NormalEstimate (over ``pixels`` pixels), for its repr."""
+    info = fit.info
+    valid = fit.valid
+    head = f"{kind}(model {info.get('model', '?')!r}, {size}, {int(valid.sum())} of {pixels} pixels valid"
+    figures = []
+    residual = fit.residual[valid]
+    if residual.size:
+        figures.append(f"residual median {float(np.nanmedian(residual)):.3g}")
+    if fit.roughness is not None and np.isfinite(fit.roughness[valid]).any():
+        figures.append(f"roughness mean {float(np.nanmean(fit.roughness[valid])):.3g} "
+                       f"{info.get('roughness_unit', '')}".rstrip())
+    if fit.converged is not None:
+        figures.append(f"converged {int(fit.converged[valid].sum())}/{int(valid.sum())}")
+    if fit.iterations is not None and valid.any():
+        figures.append(f"iterations mean {float(fit.iterations[valid].mean()):.3g}")
+    seconds = info.get("timings", {}).get("total", info.get("seconds"))
+    if seconds is not None:
+        figures.append(f"{seconds:.3g} s")
+    return head + (",\n  " + ", ".join(figures) if figures else "") + ")"
+
+
 @dataclass
 class PixelFit:
     """A solver's output over P pixels (the flattened masked pixels, or one tile).
@@ -42,6 +64,9 @@ class PixelFit:
     uncertainty: np.ndarray | None = None
     info: dict = field(default_factory=dict)
 
+    def __repr__(self) -> str:
+        return _summary("PixelFit", f"{len(self.valid)} pixels", len(self.valid), self)
+
 
 @dataclass
 class NormalEstimate:
@@ -76,3 +101,7 @@ class NormalEstimate:
     iterations: np.ndarray | None = None
     converged: np.ndarray | None = None
     info: dict = field(default_factory=dict)
+
+    def __repr__(self) -> str:
+        h, w = self.valid.shape
+        return _summary("NormalEstimate", f"{w}x{h} px", self.info.get("pixels", "?"), self)

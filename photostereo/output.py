@@ -1,0 +1,218 @@
+"""A reconstruction's files: what ``photostereo reconstruct`` writes, and :func:`save` for the API.
+
+The CLI and :func:`save` write through :func:`write_outputs`, so a notebook and the
+command line produce the same folder: arrays as ``.npy``, 16-bit PNG previews, the
+mesh and ``report.json`` (see the README's table).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from photostereo.conventions import check_option, check_path, check_type
+
+OUTPUT_FILES = {
+    "normals.npy": "(H, W, 3) float32 unit normals, camera frame (x right, y up, z to camera), NaN outside",
+    "normals.png": "16-bit RGB, n * 0.5 + 0.5",
+    "albedo.npy": "(H, W, C) float32 per-channel albedo, NaN outside",
+    "albedo.png": "16-bit, albedo scaled by its 99.5th percentile",
+    "height.npy": "(H, W) float32 height in pixel units along +z, NaN outside",
+    "valid.npy": "(H, W) bool, pixels whose normal could be estimated",
+    "mesh.ply": "binary PLY, albedo as vertex colours",
+    "report.json": "model, parameters, timings, counts, errors",
+}
+"""The files every reconstruction folder holds, and what each is (listed in ``report.json``)."""
+
+LAMBERTIAN = ("lambertian", "lambertian-robust")
+
+
+def observation_counts(stack) -> dict:
+    """Saturated and dark observations inside the mask (kept by a LazyStack, counted on an ImageStack)."""
+    counts = getattr(stack, "counts", None)
+    if counts is not None:
+        return dict(counts)
+    return {"saturated_observations": int(stack.saturated[:, stack.mask].sum()),
+            "dark_observations": int(stack.dark[:, stack.mask].sum())}
+
+
+def stack_summary(stack) -> dict:
+    """The ``"stack"`` section of ``report.json``: source, size, bit depth, mask pixels, counts.
+
+    Parameters
+    ----------
+    stack : ImageStack or photostereo.tiles.LazyStack
+
+    Returns
+    -------
+    summary : dict
+        ``stack.source`` (with ``images`` replaced by their number), ``lights``,
+        ``height``, ``width``, ``channels``, ``bit_depth``, ``mask_pixels``,
+        ``saturated_observations`` and ``dark_observations``.
+    """
+    return {**stack.source, "images": len(stack.source.get("images", [])),
+            "lights": stack.num_lights, "height": stack.shape[0], "width": stack.shape[1],
+            "channels": stack.num_channels, "bit_depth": stack.bit_depth,
+            "mask_pixels": int(stack.mask.sum()), **observation_counts(stack)}
+
+
+def _jsonable(value):
+    if dataclasses.is_dataclass(value):
+        value = {f.name: getattr(value, f.name) for f in dataclasses.fields(value)}
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()
+                if not (isinstance(v, np.ndarray) and v.size > 16) and not callable(v)}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    return value
+
+
+def build_report(result, *, command: str = "reconstruct", parameters: dict | None = None,
+                 timings: dict | None = None, seconds: float | None = None) -> dict:
+    """The ``report.json`` contents of a :class:`~photostereo.pipeline.Reconstruction`.
+
+    Parameters
+    ----------
+    result : Reconstruction
+    command : str
+        What made it (``"reconstruct"`` for the CLI).
+    parameters : dict, optional
+        Further parameters to record beside the estimation options (e.g. the CLI's
+        ``srgb``, ``dask`` and memory plan).
+    timings : dict, optional
+        Seconds per stage; default ``result.timings``.
+    seconds : float, optional
+        Total wall time; default the sum of the stages.
+
+    Returns
+    -------
+    report : dict
+        JSON-ready: arrays of more than 16 values and callables are left out,
+        non-finite floats become None.
+    """
+    from photostereo import __version__, conventions
+
+    est = result.estimate
+    options = result.estimate_options
+    timings = dict(result.timings if timings is None else timings)
+    mask_pixels = result.stack_info.get("mask_pixels", int(est.valid.sum()))
+    return _jsonable({
+        "photostereo": __version__,
+        "command": command,
+        "model": result.model,
+        "integrator": result.integrator,
+        "parameters": {"roughness_mode": options.get("roughness_mode", "scene"),
+                       "max_iter": options.get("max_iter"), **options, **(parameters or {})},
+        "frame": conventions.__doc__.split("\n\n")[1].strip().splitlines()[0],
+        "stack": result.stack_info,
+        "pixels": {"mask": mask_pixels, "valid": int(est.valid.sum()),
+                   "invalid": mask_pixels - int(est.valid.sum()),
+                   "invalid_reasons": est.info.get("invalid_reasons")},
+        "estimation": est.info,
+        "integration": result.integration,
+        "timings_s": {**timings, "total": sum(timings.values()) if seconds is None else seconds},
+        "errors_deg": result.error_stats,
+        "outputs": OUTPUT_FILES,
+    })
+
+
+def write_outputs(folder, result, *, mesh_format: str = "ply", command: str = "reconstruct",
+                  parameters: dict | None = None, timings: dict | None = None, seconds: float | None = None) -> None:
+    """Write every output file of a reconstruction into an existing ``folder``.
+
+    Parameters
+    ----------
+    folder : Path
+        Where the files go (the CLI's and :func:`save`'s temporary folder).
+    result : Reconstruction
+    mesh_format : {"ply", "obj", "stl", "glb"}
+        The mesh file is ``mesh.<mesh_format>``; no mesh file when ``result.mesh`` is None.
+    command, parameters, timings, seconds
+        For ``report.json`` (:func:`build_report`).
+    """
+    from photostereo.conventions import normals_to_rgb16
+    from photostereo.evaluate import error_map_rgb
+    from photostereo.io import write_image, write_json, write_npy
+    from photostereo.mesh import export_mesh
+    from photostereo.pipeline import albedo_colours
+
+    folder = Path(folder)
+    est = result.estimate
+    write_npy(folder / "normals.npy", est.normals)
+    write_image(folder / "normals.png", normals_to_rgb16(est.normals))
+    write_npy(folder / "albedo.npy", est.albedo)
+    albedo16 = np.round(albedo_colours(est.albedo) * 65535).astype(np.uint16)
+    write_image(folder / "albedo.png", albedo16 if albedo16.shape[2] == 3 else albedo16[:, :, 0])
+    write_npy(folder / "height.npy", result.height.astype(np.float32))
+    write_npy(folder / "valid.npy", est.valid)
+    for name in ("roughness", "residual", "uncertainty"):
+        values = getattr(est, name)
+        if values is not None and (name != "roughness" or result.model not in LAMBERTIAN):
+            write_npy(folder / f"{name}.npy", values)
+    if est.roughness is not None:
+        r = np.nan_to_num(est.roughness)
+        top = max(float(np.nanmax(est.roughness)) if np.isfinite(est.roughness).any() else 1.0, 1e-6)
+        write_image(folder / "roughness.png", np.round(np.clip(r / top, 0, 1) * 65535).astype(np.uint16))
+    if result.error is not None:
+        write_npy(folder / "error.npy", result.error.astype(np.float32))
+        write_image(folder / "error.png", error_map_rgb(result.error))
+    if result.mesh is not None:
+        export_mesh(result.mesh, folder / f"mesh.{mesh_format}")
+    write_json(folder / "report.json", build_report(result, command=command, parameters=parameters,
+                                                    timings=timings, seconds=seconds))
+
+
+def save(reconstruction, outdir, *, force: bool = False, mesh_format: str = "ply") -> Path:
+    """Write a reconstruction to a folder, as ``photostereo reconstruct`` does.
+
+    The files (normals, albedo, height, validity, residual and the rough models'
+    maps as ``.npy``; 16-bit PNG previews; the mesh; ``report.json``) are written
+    into a temporary folder beside ``outdir``, which is moved into place only when
+    complete (:func:`photostereo.io.atomic_directory`): an error or Ctrl-C leaves
+    nothing half-written.
+
+    Parameters
+    ----------
+    reconstruction : Reconstruction
+        From :func:`photostereo.reconstruct`.
+    outdir : str or os.PathLike
+        The folder to create.
+    force : bool
+        Replace a non-empty ``outdir`` (only once the new one is complete).
+    mesh_format : {"ply", "obj", "stl", "glb"}
+
+    Returns
+    -------
+    outdir : Path
+
+    Raises
+    ------
+    PhotostereoError
+        A bad argument, a non-empty ``outdir`` without ``force``, or a folder
+        that cannot be written.
+
+    Examples
+    --------
+    >>> import photostereo as ps
+    >>> result = ps.reconstruct(ps.load_stack("examples/rough_bumpy_sphere"))  # doctest: +SKIP
+    >>> ps.save(result, "out")  # doctest: +SKIP
+    """
+    from photostereo.io import atomic_directory
+    from photostereo.mesh import MESH_FORMATS
+    from photostereo.pipeline import Reconstruction
+
+    check_type("reconstruction", reconstruction, Reconstruction, "a Reconstruction (from photostereo.reconstruct)")
+    check_path("outdir", outdir)
+    check_type("force", force, (bool, np.bool_), "True or False")
+    check_option("mesh_format", mesh_format, tuple(MESH_FORMATS.values()))
+    with atomic_directory(outdir, force=force) as tmp:
+        write_outputs(tmp, reconstruction, mesh_format=mesh_format, command="photostereo.save")
+    return Path(outdir)
