@@ -200,19 +200,27 @@ def check_keywords(options: dict, function, what: str) -> dict:
     -------
     options : dict
     """
-    parameters = {p.name for p in inspect.signature(function).parameters.values() if p.kind is p.KEYWORD_ONLY}
-    hints = typing.get_type_hints(function)
+    parameters = {p.name: _annotation_names(p.annotation)
+                  for p in inspect.signature(function).parameters.values() if p.kind is p.KEYWORD_ONLY}
     for key, value in options.items():
         if key not in parameters:
             accepted = ", ".join(sorted(parameters)) or "none"
             raise PhotostereoError(f"{key}: not an option of {what} (its options: {accepted})")
-        allowed = set(typing.get_args(hints.get(key))) or {hints.get(key)}
-        optional = type(None) in allowed
-        if allowed - {type(None)} == {int}:
+        optional = bool(parameters[key] & {"None", "NoneType"})
+        kinds = parameters[key] - {"None", "NoneType"}
+        if kinds == {"int"}:
             check_int(key, value, optional=optional)
-        elif allowed - {type(None)} == {float}:
+        elif kinds == {"float"}:
             check_number(key, value, optional=optional)
     return options
+
+
+def _annotation_names(annotation) -> set[str]:
+    """The type names of an annotation, ``"int | None"`` -> {"int", "None"}, without evaluating it
+    (names imported only for type checking stay names)."""
+    if isinstance(annotation, str):
+        return {part.strip() for part in annotation.split("|")}
+    return {getattr(part, "__name__", str(part)) for part in typing.get_args(annotation) or (annotation,)}
 
 
 UNIT_TOLERANCE = 1e-3
