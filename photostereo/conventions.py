@@ -1,4 +1,4 @@
-"""The one camera frame of photostereo, its conversions, and the shape checks.
+"""The one camera frame of photostereo, its conversions, the light rule, and the argument checks.
 
 Frame (stated once here and in the README; every reader converts into it and
 every writer out of it):
@@ -20,9 +20,8 @@ from __future__ import annotations
 
 import inspect
 import os
-import typing
 import warnings
-from typing import Sequence
+from typing import Sequence, get_args
 
 import numpy as np
 
@@ -220,7 +219,7 @@ def _annotation_names(annotation) -> set[str]:
     (names imported only for type checking stay names)."""
     if isinstance(annotation, str):
         return {part.strip() for part in annotation.split("|")}
-    return {getattr(part, "__name__", str(part)) for part in typing.get_args(annotation) or (annotation,)}
+    return {getattr(part, "__name__", str(part)) for part in get_args(annotation) or (annotation,)}
 
 
 UNIT_TOLERANCE = 1e-3

@@ -14,6 +14,7 @@ import re
 import shutil
 import sys
 import tempfile
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -21,8 +22,16 @@ from pathlib import Path
 import numpy as np
 
 from photostereo import conventions
-from photostereo.conventions import BT601_WEIGHTS, check_array, check_numbers, check_path, check_type, to_grey
-from photostereo.errors import PhotostereoError
+from photostereo.conventions import (  # UNIT_TOLERANCE stays importable from here since the light rule moved
+    BT601_WEIGHTS,
+    UNIT_TOLERANCE,
+    check_array,
+    check_numbers,
+    check_path,
+    check_type,
+    to_grey,
+)
+from photostereo.errors import PhotostereoError, PhotostereoWarning
 from photostereo.stack import ImageStack
 
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".tga", ".jpg", ".jpeg", ".bmp", ".exr")
