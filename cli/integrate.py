@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
 
-from photostereo.errors import PhotostereoError
+from photostereo.errors import PhotostereoError, PhotostereoWarning
 
 OUTPUT_FILES = {
     "height.npy": "(H, W) float32 height in pixel units along +z (camera frame z with --K), NaN outside",
@@ -159,6 +160,8 @@ def run(args) -> int:
                 "options": {key: value for key, value in options.items() if value is not None},
                 "K": None if K is None else K.tolist(),
                 "pixels": int(mask.sum()),
+                "facing_away": result.facing_away,
+                "height_range": result.height_range,
                 "iterations": result.iterations,
                 "converged": result.converged,
                 "residual": result.residual,
@@ -167,6 +170,9 @@ def run(args) -> int:
                 "files": {path.name: OUTPUT_FILES.get(path.name, OUTPUT_FILES["mesh.ply"])
                           for path in sorted(tmp.iterdir())},
             })
+    if result.facing_away:
+        warnings.warn(f"{args.normals}: {result.facing_away} of {int(mask.sum())} pixels left out, their normals "
+                      "face away from the camera (n_z <= 0); their height is NaN", PhotostereoWarning)
     progress.say(f"{result.method}: {result.iterations} iterations, residual {result.residual:.3g}, "
                  f"{result.seconds:.2f} s")
     return 0

@@ -16,6 +16,11 @@ the mean of their two gradients (the trapezoid rule),
 with ``p = dz/dx = -n_x/n_z`` and ``q = dz/dy = -n_y/n_z``. The normals carry no
 information about a constant offset, so each connected component of the mask is
 returned with zero mean height.
+
+Every method leaves out of the mask the pixels whose normal faces away from the
+camera (``n_z <= 0``): no visible surface has such a normal, and its slope,
+clipped, would be integrated as a needle hundreds of pixels high. They are counted
+in ``IntegrationResult.facing_away`` and their height is NaN.
 """
 
 from __future__ import annotations
@@ -63,6 +68,14 @@ class IntegrationResult:
         The linear solver's relative residual tolerance, where there is one.
     converged : bool
         Whether the iteration met its tolerance before its iteration limit.
+    facing_away : int
+        Mask pixels left out because their normal faces away from the camera
+        (``n_z <= 0``; under ``perspective``, away from the pixel's ray): no
+        visible surface has such a normal, and its slope would be integrated as a
+        needle. Their height is NaN.
+    height_range : dict or None
+        Percentiles of the returned height (or depth) over the integrated pixels:
+        ``{"min", "p1", "p50", "p99", "max"}``.
     weights : dict of str to (H, W) float32, or None
         ``bilateral`` only: the weight of each pixel's one-sided equation toward
         ``"x+"`` (right), ``"x-"`` (left), ``"y+"`` (up) and ``"y-"`` (down), NaN
@@ -78,6 +91,8 @@ class IntegrationResult:
     seconds: float
     tolerance: float | None = None
     converged: bool = True
+    facing_away: int = 0
+    height_range: dict | None = None
     weights: dict | None = None
     extras: dict = field(default_factory=dict)
 
@@ -85,8 +100,13 @@ class IntegrationResult:
 # --------------------------------------------------------------------------- helpers
 
 
-def _check_inputs(normals, mask) -> tuple[np.ndarray, np.ndarray]:
-    """Check normals (H, W, 3) and mask (H, W) bool; return float64 normals and the mask."""
+def _check_inputs(normals, mask, facing=None) -> tuple[np.ndarray, np.ndarray, int]:
+    """Check normals (H, W, 3) and mask (H, W) bool.
+
+    Returns float64 normals, the mask without the pixels whose normal faces away
+    (``n_z <= 0``, or not ``facing(normals)`` when that callable is given), and
+    how many those were.
+    """
     dims: dict = {}
     normals = check_array("normals", normals, ("H", "W", 3), dtype_kind="fiu", dims=dims)
     mask = check_array("mask", mask, ("H", "W"), dtype_kind="b", dims=dims)
@@ -99,7 +119,21 @@ def _check_inputs(normals, mask) -> tuple[np.ndarray, np.ndarray]:
             f"normals: {int(bad.sum())} pixels inside the mask are NaN or infinite; "
             "remove them from the mask"
         )
-    return normals, mask
+    away = mask & ~(normals[..., 2] > 0 if facing is None else facing(normals))
+    if away.all(where=mask):
+        raise PhotostereoError(f"normals: all {int(mask.sum())} pixels of the mask face away from the camera "
+                               "(n_z <= 0): flipped normals?")
+    return normals, mask & ~away, int(away.sum())
+
+
+def height_range(height: np.ndarray) -> dict:
+    """``{"min", "p1", "p50", "p99", "max"}`` of a height map's finite values (float), for reports."""
+    values = height[np.isfinite(height)].astype(np.float64)
+    if not values.size:
+        return {}
+    p1, p50, p99 = np.percentile(values, [1, 50, 99])
+    return {"min": float(values.min()), "p1": float(p1), "p50": float(p50), "p99": float(p99),
+            "max": float(values.max())}
 
 
 @dataclass(frozen=True)
@@ -213,6 +247,12 @@ def _to_image(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return image
 
 
+def _harmonic_mean(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``2ab / (a + b)`` elementwise, 0 where both are 0."""
+    total = a + b
+    return np.divide(2.0 * a * b, total, out=np.zeros_like(total), where=total > 0)
+
+
 def _rms(values: np.ndarray) -> float:
     return float(np.sqrt(np.mean(values**2))) if values.size else 0.0
 
@@ -228,6 +268,7 @@ def integrate_gradients_lsq(
     rtol: float = LSQ_RTOL,
     maxiter: int | None = None,
     x0: np.ndarray | None = None,
+    weights: np.ndarray | None = None,
 ) -> tuple[np.ndarray, IntegrationResult]:
     """Masked least-squares integration of a gradient field with a free boundary.
 
@@ -250,12 +291,19 @@ def integrate_gradients_lsq(
         CG iteration limit (default: scipy's, 10 N).
     x0 : (H, W) float, optional
         Warm start, e.g. the height of a previous solve; NaN outside the mask is fine.
+    weights : (H, W) float, optional
+        Confidence of each pixel's gradient, positive and finite on the mask (e.g.
+        the inverse standard deviation of its slope, up to a factor). A pair's
+        equation weighs the harmonic mean of its two pixels' weights, which is
+        inversely proportional to the variance of the mean of two independent
+        slopes of those standard deviations. Default: every pair weighs 1.
 
     Returns
     -------
     height : (H, W) float32
         NaN outside the mask; each connected component has zero mean.
     result : IntegrationResult
+        ``residual`` is the unweighted RMS misfit.
     """
     start = time.perf_counter()
     dims: dict = {}
@@ -268,13 +316,24 @@ def integrate_gradients_lsq(
         raise PhotostereoError("p, q: NaN or infinite values inside the mask")
     if not rtol > 0:
         raise PhotostereoError(f"rtol: must be positive, got {rtol}")
+    if weights is not None:
+        weights = check_array("weights", weights, ("H", "W"), dtype_kind="fiu", dims=dims).astype(np.float64)
+        if not np.all(np.isfinite(weights[mask]) & (weights[mask] > 0)):
+            raise PhotostereoError("weights: must be positive and finite inside the mask")
     grid = _grid(mask)
     p, q = p[grid.box], q[grid.box]
     gx, gy = _pair_targets(grid, p, q)
     start_height = None if x0 is None else _crop_start(x0, mask, grid)
-    z, iterations, converged = _solve_pairs(
-        grid.right.astype(np.float64), grid.down.astype(np.float64), gx, gy,
-        rtol, _default_maxiter(maxiter, grid), start_height)
+    wx, wy = grid.right.astype(np.float64), grid.down.astype(np.float64)
+    solver = GridLaplacian
+    if weights is not None:
+        w = np.where(grid.inside, weights[grid.box], 0.0)
+        wx[:, :-1] *= _harmonic_mean(w[:, :-1], w[:, 1:])
+        wy[:-1] *= _harmonic_mean(w[:-1], w[1:])
+        # Weights that vary by orders of magnitude need aggregates that follow them.
+        solver = PairwiseLaplacian
+    z, iterations, converged = _solve_pairs(wx, wy, gx, gy, rtol, _default_maxiter(maxiter, grid), start_height,
+                                            solver)
     residual = _rms(_pair_misfits(z, grid, gx, gy))
     return _to_image(_zero_mean(z, grid), mask), IntegrationResult(
         method="lsq",
@@ -294,15 +353,19 @@ def integrate_lsq(
     maxiter: int | None = None,
     x0: np.ndarray | None = None,
     min_nz: float = 1e-3,
+    weights: np.ndarray | None = None,
 ) -> tuple[np.ndarray, IntegrationResult]:
     """Masked least-squares integration of a normal map (free boundary, multigrid CG).
+
+    Pixels whose normal faces away (``n_z <= 0``) are left out of the mask (counted
+    in ``result.facing_away``, NaN in the height), as in every integrator here.
 
     Parameters
     ----------
     normals : (H, W, 3) float
         Unit normals in the camera frame; finite on the mask.
     mask : (H, W) bool
-    rtol, maxiter, x0
+    rtol, maxiter, x0, weights
         See :func:`integrate_gradients_lsq`.
     min_nz : float
         ``n_z`` is clipped below at this value (grazing normals give large but
@@ -315,10 +378,10 @@ def integrate_lsq(
     result : IntegrationResult
     """
     start = time.perf_counter()
-    normals, mask = _check_inputs(normals, mask)
+    normals, mask, away = _check_inputs(normals, mask)
     p, q = normals_to_gradients(normals, min_nz=min_nz)
-    height, result = integrate_gradients_lsq(p, q, mask, rtol=rtol, maxiter=maxiter, x0=x0)
-    return height, _retimed(result, start)
+    height, result = integrate_gradients_lsq(p, q, mask, rtol=rtol, maxiter=maxiter, x0=x0, weights=weights)
+    return height, _retimed(result, start, facing_away=away, height_range=height_range(height))
 
 
 def _retimed(result: IntegrationResult, start: float, **changes) -> IntegrationResult:
@@ -335,13 +398,14 @@ def _box_gradients(normals, mask, min_nz):
     return grid, np.where(grid.inside, p, 0.0), np.where(grid.inside, q, 0.0)
 
 
-def _finish_box(z_box, grid, mask, p, q, method, start, iterations=0):
+def _finish_box(z_box, grid, mask, p, q, method, start, facing_away):
     """Zero mean on the mask, NaN elsewhere; the residual of the mask's pair equations."""
     values = z_box[grid.inside]
     residual = _rms(_pair_misfits(z_box, grid, *_pair_targets(grid, p, q)))
-    return _to_image(values - values.mean(), mask), IntegrationResult(
-        method=method, iterations=iterations, residual=residual,
-        seconds=time.perf_counter() - start,
+    height = _to_image(values - values.mean(), mask)
+    return height, IntegrationResult(
+        method=method, iterations=0, residual=residual,
+        seconds=time.perf_counter() - start, facing_away=facing_away, height_range=height_range(height),
     )
 
 
@@ -407,9 +471,9 @@ def integrate_dct(
     result : IntegrationResult
     """
     start = time.perf_counter()
-    normals, mask = _check_inputs(normals, mask)
+    normals, mask, away = _check_inputs(normals, mask)
     grid, p, q = _box_gradients(normals, mask, min_nz)
-    return _finish_box(poisson_dct(p, q), grid, mask, p, q, "dct", start)
+    return _finish_box(poisson_dct(p, q), grid, mask, p, q, "dct", start, away)
 
 
 def frankot_chellappa(p: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -473,9 +537,9 @@ def integrate_fc(
     result : IntegrationResult
     """
     start = time.perf_counter()
-    normals, mask = _check_inputs(normals, mask)
+    normals, mask, away = _check_inputs(normals, mask)
     grid, p, q = _box_gradients(normals, mask, min_nz)
-    return _finish_box(frankot_chellappa(p, q), grid, mask, p, q, "fc", start)
+    return _finish_box(frankot_chellappa(p, q), grid, mask, p, q, "fc", start, away)
 
 
 # ------------------------------------------------------ bilateral normal integration
@@ -705,7 +769,7 @@ def integrate_bilateral(
         change of each step.
     """
     start = time.perf_counter()
-    normals, mask = _check_inputs(normals, mask)
+    normals, mask, away = _check_inputs(normals, mask)
     for name, value in (("k", k), ("tol", tol), ("cg_rtol", cg_rtol), ("final_rtol", final_rtol),
                         ("cg_step_reduction", cg_step_reduction)):
         if not (np.isfinite(value) and value > 0):
@@ -778,13 +842,16 @@ def integrate_bilateral(
         "y+": _to_image(w_up, mask),
         "y-": _to_image(1.0 - w_up, mask),
     }
-    return _to_image(z, mask), IntegrationResult(
+    height = _to_image(z, mask)
+    return height, IntegrationResult(
         method="bilateral",
         iterations=steps,
         residual=float(np.sqrt(energies[-1] / max(2 * grid.pairs, 1))),
         seconds=time.perf_counter() - start,
         tolerance=cg_rtol,
         converged=converged,
+        facing_away=away,
+        height_range=height_range(height),
         weights=weight_maps,
         extras={"k": k, "tol": tol, "grazing_nz": grazing_nz, "cg_maxiter": cg_maxiter, "cg_iterations": cg_iterations,
                 "energies": energies, "height_changes": changes},
@@ -870,6 +937,12 @@ def log_depth_gradients(normals: np.ndarray, K: np.ndarray, min_cos: float = 1e-
     return g_col, g_row
 
 
+def _faces_camera(normals: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(H, W) bool: the normal (camera frame) has a negative component along its pixel's ray (OpenCV frame)."""
+    m = normals * np.array([1.0, -1.0, -1.0])
+    return np.einsum("hwc,hwc->hw", m, _rays(K, normals.shape[:2])) < 0
+
+
 def integrate_perspective(
     normals: np.ndarray,
     mask: np.ndarray,
@@ -905,13 +978,16 @@ def integrate_perspective(
     Returns
     -------
     depth : (H, W) float32
-        Distance along the optical axis (> 0), NaN outside the mask. Camera-frame
+        Distance along the optical axis (> 0), NaN outside the mask and where the
+        normal faces away from its pixel's ray (``result.facing_away``). Camera-frame
         points follow from :func:`backproject`.
     result : IntegrationResult
         ``method`` is ``"perspective"``; ``residual`` is in log-depth per pixel.
     """
     start = time.perf_counter()
-    normals, mask = _check_inputs(normals, mask)
+    # Under a pinhole camera a normal faces away when it does not face its pixel's ray.
+    normals, mask, away = _check_inputs(normals, mask,
+                                        facing=lambda n: _faces_camera(n, check_camera_matrix(K, n.shape[:2])))
     K = check_camera_matrix(K, mask.shape)
     if mean_depth is None:
         mean_depth = float(K[0, 0])
@@ -923,7 +999,8 @@ def integrate_perspective(
     depth = np.exp(log_depth.astype(np.float64))
     values = depth[mask]
     values *= mean_depth / _component_means(values, _grid(mask))
-    return _to_image(values, mask), _retimed(lsq, start, method="perspective")
+    depth = _to_image(values, mask)
+    return depth, _retimed(lsq, start, method="perspective", facing_away=away, height_range=height_range(depth))
 
 
 def backproject(depth: np.ndarray, K: np.ndarray) -> np.ndarray:

@@ -667,20 +667,90 @@ def read_uw_listing(listing) -> tuple[list[Path], Path | None]:
     return paths, (base / lines[1 + count] if len(lines) > count + 1 else None)
 
 
+def natural_key(name: str) -> list:
+    """Sort key that orders the digit runs of a name by value: ``img_2`` before ``img_10``.
+
+    Case-insensitive; digit runs compare as integers, the rest as text (a tiny key
+    rather than the natsort package: this is the only ordering the folders need).
+    """
+    return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", name.casefold())]
+
+
+MASK_STEM = re.compile(r"(?:^|.*[._])mask$", re.IGNORECASE)
+"""A file whose stem is ``mask``, ``*.mask`` or ``*_mask`` (any case) is a mask, never an image."""
+
+
+def is_mask_name(path: Path) -> bool:
+    """Whether a file's name says it is a mask (:data:`MASK_STEM`)."""
+    return MASK_STEM.fullmatch(Path(path).stem) is not None
+
+
+def _image_files(folder: Path) -> list[Path]:
+    """The image files (not folders) of a folder, by suffix."""
+    return [p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file()]
+
+
+def find_folder_mask(folder) -> Path | None:
+    """The mask of a generic folder: ``mask.png`` (and the other :data:`MASK_FILE_NAMES`)
+    first, else the one image file whose stem names a mask (:func:`is_mask_name`).
+
+    Raises
+    ------
+    PhotostereoError
+        Several files name a mask and none is ``mask.*``.
+    """
+    folder = Path(folder)
+    named = next((folder / n for n in MASK_FILE_NAMES if (folder / n).is_file()), None)
+    if named is not None:
+        return named
+    masks = sorted((p for p in _image_files(folder) if is_mask_name(p)), key=lambda p: natural_key(p.name))
+    if len(masks) > 1:
+        raise PhotostereoError(f"{folder}: several masks ({', '.join(repr(p.name) for p in masks)}); "
+                               "name the one to use with --mask")
+    return masks[0] if masks else None
+
+
 def list_folder_images(folder, mask_path: Path | None = None) -> list[Path]:
     """A folder's images: in ``filenames.txt`` order when present, else every image
-    file sorted by name except the mask and files named ``mask*`` or ``normal*``."""
+    file (folders named like images do not count) in natural order of their names
+    (:func:`natural_key`: ``img_2`` before ``img_10``), except the mask, files whose
+    stem names a mask (:func:`is_mask_name`) and files named ``mask*`` or ``normal*``."""
     folder = Path(folder)
     listing = folder / "filenames.txt"
     if listing.exists():
         paths = [folder / n for n in _read_text_lines(listing, "image listing")]
     else:
-        paths = sorted(p for p in folder.iterdir()
-                       if p.suffix.lower() in IMAGE_SUFFIXES and p != mask_path
-                       and not p.stem.lower().startswith(("mask", "normal")))
+        paths = sorted((p for p in _image_files(folder)
+                        if p != mask_path and not is_mask_name(p)
+                        and not p.stem.lower().startswith(("mask", "normal"))),
+                       key=lambda p: natural_key(p.name))
     if not paths:
         raise PhotostereoError(f"{folder}: no images found")
     return paths
+
+
+PAIRING_SHOWN = 3
+"""Image-light pairs recorded at each end of the list in ``source["pairing"]``."""
+
+
+def pairing_summary(image_paths, light_directions: np.ndarray) -> dict:
+    """The first and last few image-light pairs, for the report and the progress lines.
+
+    Returns
+    -------
+    pairing : dict
+        ``{"count": K, "first": [[name, [x, y, z]], ...], "last": [...]}`` with
+        :data:`PAIRING_SHOWN` pairs at each end (all K in ``first`` when K is small).
+    """
+    pairs = [[Path(p).name, [round(float(v), 4) for v in light]] for p, light in zip(image_paths, light_directions)]
+    if len(pairs) <= 2 * PAIRING_SHOWN:
+        return {"count": len(pairs), "first": pairs, "last": []}
+    return {"count": len(pairs), "first": pairs[:PAIRING_SHOWN], "last": pairs[-PAIRING_SHOWN:]}
+
+
+def _with_pairing(files: StackFiles) -> StackFiles:
+    return replace(files, source={**files.source, "pairing": pairing_summary(files.image_paths,
+                                                                             files.light_directions)})
 
 
 def _uw_files(listing: Path, lights=None) -> StackFiles:
@@ -707,7 +777,7 @@ def _folder_files(folder: Path, lights=None, intensities=None, mask=None, srgb: 
     def find(names):
         return next((folder / n for n in names if (folder / n).exists()), None)
 
-    mask_path = Path(mask) if mask else find(MASK_FILE_NAMES)
+    mask_path = Path(mask) if mask else find_folder_mask(folder)
     paths = list_folder_images(folder, mask_path)
     lights_path = Path(lights) if lights else find(LIGHT_FILE_NAMES)
     if lights_path is None:
@@ -775,11 +845,12 @@ def find_stack_files(path, lights=None, intensities=None, mask=None, srgb: bool 
         files = _folder_files(path, lights, intensities, mask, srgb)
     if mask is not None and files.mask_path != Path(mask):
         files = replace(files, mask_path=Path(mask), source={**files.source, "mask": str(mask)})
-    return files
+    return _with_pairing(files)
 
 
 def load_files(files: StackFiles, threads: int | None = None) -> ImageStack:
     """Decode a stack's images (in parallel threads) into an :class:`ImageStack`."""
+    files = _with_pairing(files)
     raw = read_images(files.image_paths, threads)
     for path, img in zip(files.image_paths, raw):
         check_same_format(str(path), img, str(files.image_paths[0]), raw[0])

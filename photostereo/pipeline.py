@@ -50,6 +50,46 @@ def albedo_colours(albedo: np.ndarray) -> np.ndarray:
     return np.clip(np.nan_to_num(albedo / max(top, 1e-12)), 0.0, 1.0)
 
 
+GRAZING_NZ = 0.3
+"""Normals with ``n_z`` below this (more than 72.5 degrees from the view) weigh less in
+the least-squares integration (:func:`integration_weights`); the constant of
+:data:`photostereo.integrate.BILATERAL_GRAZING_NZ`."""
+
+WEIGHT_FLOOR = 1e-4
+"""Smallest integration weight: keeps every pair of the mask in the system."""
+
+
+def integration_weights(estimate: NormalEstimate) -> np.ndarray:
+    """Per-pixel confidence of the normals, for :func:`photostereo.integrate.integrate_lsq`.
+
+    An inverse variance of the slope, up to a factor. The slope ``-n_x / n_z`` of
+    a normal with angular error ``e`` is off by about ``e / n_z^2``, so a pixel
+    weighs ``min(1, n_z / GRAZING_NZ)^4``; where the estimate has an uncertainty
+    map (the rough models' angular standard deviation ``u``), also
+    ``min(1, u_median / u)^2``, so that pixels less certain than the typical one
+    pull their neighbours less. Floored at :data:`WEIGHT_FLOOR`.
+
+    Parameters
+    ----------
+    estimate : NormalEstimate
+
+    Returns
+    -------
+    weights : (H, W) float64
+        In [WEIGHT_FLOOR, 1] on the valid pixels, 0 elsewhere.
+    """
+    valid = estimate.valid
+    nz = np.nan_to_num(estimate.normals[..., 2].astype(np.float64))
+    weights = np.minimum(np.maximum(nz, 0.0) / GRAZING_NZ, 1.0) ** 4
+    if estimate.uncertainty is not None:
+        u = estimate.uncertainty.astype(np.float64)
+        known = valid & np.isfinite(u) & (u > 0)
+        if known.any():
+            typical = float(np.median(u[known]))
+            weights = np.where(known, weights * np.minimum(1.0, typical / np.where(known, u, 1.0)) ** 2, weights)
+    return np.where(valid, np.maximum(weights, WEIGHT_FLOOR), 0.0)
+
+
 def reconstruct(
     stack: ImageStack,
     model: str = "lambertian-robust",
@@ -102,7 +142,10 @@ def reconstruct(
 
     t0 = time.perf_counter()
     with stage("integrate", f"integrating normals ({integrator})"):
-        height, integration = integrate(est.normals, est.valid, method=integrator, **(integrate_options or {}))
+        options = dict(integrate_options or {})
+        if integrator == "lsq":
+            options.setdefault("weights", integration_weights(est))
+        height, integration = integrate(est.normals, est.valid, method=integrator, **options)
     timings["integrate"] = time.perf_counter() - t0
 
     mesh = None

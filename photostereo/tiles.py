@@ -39,6 +39,7 @@ from photostereo.estimate import (
     MODELS,
     ROUGH_MODELS,
     NormalEstimate,
+    distrust_unseen_and_unlit,
     fit_observations,
     masked_observations,
 )
@@ -375,10 +376,12 @@ def stack_band(stack: ImageStack, first: int, stop: int) -> ImageStack:
                       saturated=stack.saturated[:, rows], dark=stack.dark[:, rows], bit_depth=stack.bit_depth)
 
 
-STATE_OUTSIDE, STATE_VALID, STATE_FEW, STATE_DEGENERATE = 0, 1, 2, 3
-"""The ``state`` field of a tile: outside the mask, valid, too few usable observations, degenerate."""
+STATE_OUTSIDE, STATE_VALID, STATE_FEW, STATE_DEGENERATE, STATE_FACING_AWAY, STATE_UNLIT = 0, 1, 2, 3, 4, 5
+"""The ``state`` field of a tile: outside the mask, valid, too few usable observations, degenerate,
+facing away or unlit (:func:`photostereo.estimate.distrust_unseen_and_unlit`)."""
 
-INVALID_REASONS = {STATE_FEW: "fewer_than_3_usable_observations", STATE_DEGENERATE: "degenerate_or_ill_conditioned"}
+INVALID_REASONS = {STATE_FEW: "fewer_than_3_usable_observations", STATE_DEGENERATE: "degenerate_or_ill_conditioned",
+                   STATE_FACING_AWAY: "facing_away_nz_at_most_0", STATE_UNLIT: "albedo_below_1/255"}
 
 
 def tile_fields(model: str, channels: int) -> list[tuple[str, int]]:
@@ -422,7 +425,9 @@ def solve_tile(band: ImageStack, model: str, *, roughness_mode: str = "scene", m
                                       roughness_mode=roughness_mode, max_iter=max_iter,
                                       scene_roughness=scene_roughness)
     few = usable.sum(axis=0) < MIN_OBSERVATIONS if model != "lambertian" else np.zeros(fit.valid.shape, bool)
-    state = np.where(fit.valid, STATE_VALID, np.where(few, STATE_FEW, STATE_DEGENERATE))
+    facing_away, unlit = distrust_unseen_and_unlit(fit, albedo, model)
+    state = np.select([fit.valid, few, facing_away, unlit],
+                      [STATE_VALID, STATE_FEW, STATE_FACING_AWAY, STATE_UNLIT], STATE_DEGENERATE)
     values = {
         "normals": np.where(fit.valid[:, None], fit.normals, np.nan),
         "albedo": albedo,

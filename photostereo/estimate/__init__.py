@@ -29,7 +29,7 @@ MODELS = LAMBERTIAN_MODELS + ROUGH_MODELS + (AUTO,)
 
 __all__ = [
     "MODELS", "NormalEstimate", "PixelFit", "estimate_normals", "fit_lambertian",
-    "fit_lambertian_robust", "fit_observations", "light_condition_number", "masked_observations",
+    "fit_lambertian_robust", "fit_observations", "distrust_unseen_and_unlit", "light_condition_number", "masked_observations",
     "channel_albedo", "to_maps",
 ]
 
@@ -142,8 +142,61 @@ def estimate_normals(
         fit, albedo_c, timings = fit_observations(
             intensities, usable, colour, stack.light_directions, model, roughness_mode=roughness_mode,
             region_labels=region_labels, max_iter=max_iter, tile_pixels=tile_pixels, progress=progress)
+    distrust_unseen_and_unlit(fit, albedo_c, model)
     timings["total"] = time.perf_counter() - start
     return to_maps(stack.mask, stack.num_lights, fit, albedo_c, model, timings)
+
+
+FACING_AWAY_NZ = 0.0
+"""A normal with ``n_z`` at or below this faces away from the camera (orthographic view
+along +z): no visible surface has it, so its pixel is invalid."""
+
+LOW_SIGNAL_ALBEDO = 1.0 / 255.0
+"""A pixel whose fitted grey albedo is below this (the dark level of
+:data:`photostereo.io.DARK_FRACTION`) is invalid: even a light along its normal would
+read no brighter than a shadow, so the observations it was fitted on are noise."""
+
+
+def distrust_unseen_and_unlit(fit: PixelFit, albedo: np.ndarray, model: str) -> tuple[np.ndarray, np.ndarray]:
+    """Mark invalid, in place, the pixels whose estimate cannot be a visible, lit surface.
+
+    The rule: a pixel is invalid when its normal faces away, ``n_z <=``
+    :data:`FACING_AWAY_NZ` (0), or its grey albedo is below :data:`LOW_SIGNAL_ALBEDO`
+    (1/255 of full scale). On the UW owl the first rule takes 12 pixels of its glossy
+    dark pupils (robust Lambertian), whose normals, integrated, made needles from
+    -714 to +762 px against a 1-99% height range of -132 to 110; on the DiLiGenT
+    crops it takes none on six objects and up to 1226 of harvest's 57k pixels. The
+    official baseline ``"lambertian"`` (every pixel, ``N = I pinv(L)``) is left as
+    DiLiGenT defines it; the integrators leave its facing-away pixels out anyway.
+
+    Parameters
+    ----------
+    fit : PixelFit
+        Its ``valid`` (P,) bool and ``normals`` (P, 3) are updated, and
+        ``info["invalid_reasons"]`` gains ``"facing_away_nz_at_most_0"`` and
+        ``"albedo_below_1/255"`` (counts of pixels newly invalid for each).
+    albedo : (P, C) float64
+        Per-channel albedo; set to NaN where a pixel becomes invalid.
+    model : str
+        The model fitted.
+
+    Returns
+    -------
+    facing_away, unlit : (P,) bool
+        The pixels made invalid by each rule.
+    """
+    checked = fit.valid & (model != "lambertian")
+    with np.errstate(invalid="ignore"):
+        facing_away = checked & ~(fit.normals[:, 2] > FACING_AWAY_NZ)
+        unlit = checked & ~facing_away & ~(fit.albedo >= LOW_SIGNAL_ALBEDO)
+    distrusted = facing_away | unlit
+    fit.valid = fit.valid & ~distrusted
+    fit.normals = np.where(distrusted[:, None], np.nan, fit.normals)
+    albedo[distrusted] = np.nan
+    reasons = fit.info.setdefault("invalid_reasons", {})
+    reasons["facing_away_nz_at_most_0"] = int(facing_away.sum())
+    reasons["albedo_below_1/255"] = int(unlit.sum())
+    return facing_away, unlit
 
 
 def fit_observations(

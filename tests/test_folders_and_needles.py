@@ -1,0 +1,246 @@
+"""Generic folders pair the right images with the right lights; heights have no needles.
+
+Issue 18 items 1 and 2, and issue 17's flipped-normals integration.
+"""
+
+import json
+import os
+import shutil
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from photostereo import synthetic as sy
+from photostereo.cli.main import main
+from photostereo.conventions import gradients_to_normals
+from photostereo.errors import PhotostereoWarning
+from photostereo.estimate import estimate_normals
+from photostereo.integrate import integrate, integrate_lsq, integrate_perspective
+from photostereo.io import build_stack, find_folder_mask, list_folder_images, load_stack, write_image
+from photostereo.pairing import check_pairing
+from photostereo.pipeline import integration_weights, reconstruct
+
+DATA = os.environ.get("PHOTOSTEREO_DATA", str(Path(__file__).resolve().parents[2] / "shared" / "data"))
+
+
+def _angles_deg(a, b):
+    """Angles between unit vectors, accurate near 0 (acos of a float32 dot product is off by 0.03 deg)."""
+    a, b = a.astype(np.float64), b.astype(np.float64)
+    return np.degrees(2.0 * np.arcsin(np.clip(np.linalg.norm(a - b, axis=-1) / 2.0, 0.0, 1.0)))
+
+
+# ------------------------------------------------------------ folder listing
+
+
+def test_natural_order_mask_names_and_folders_named_like_images(tmp_path):
+    tiny = np.full((4, 5), 128, dtype=np.uint8)
+    for i in range(12):
+        write_image(tmp_path / f"rock.{i}.png", tiny)
+    write_image(tmp_path / "rock.mask.png", tiny)
+    (tmp_path / "x.png").mkdir()  # a folder named like an image
+    mask = find_folder_mask(tmp_path)
+    assert mask.name == "rock.mask.png"
+    names = [p.name for p in list_folder_images(tmp_path, mask)]
+    assert names == [f"rock.{i}.png" for i in range(12)]
+    # Without the mask named, its stem still keeps it out of the images; so do *_mask and MASK.
+    write_image(tmp_path / "Object_MASK.png", tiny)
+    assert [p.name for p in list_folder_images(tmp_path)] == names
+    write_image(tmp_path / "mask.png", tiny)
+    assert find_folder_mask(tmp_path).name == "mask.png"  # mask.png first
+
+
+def _diligent_folder(tmp_path):
+    """A DiLiGenT-layout folder: the real ball crop copied when the data is here, else a synthetic one."""
+    source = os.path.join(DATA, "DiLiGenT", "pmsData_crop", "ballPNG")
+    folder = tmp_path / "diligent"
+    if os.path.isdir(source):
+        shutil.copytree(source, folder)
+    else:  # 16 lights: the order matters as much as with 96
+        scene = sy.render(sy.bumps((48, 48)), sy.grid_lights(4, 4), albedo=0.6, channels=3, bit_depth=8)
+        sy.write_scene(scene, folder)
+    return folder
+
+
+def _generic_copy(diligent, folder, order=None):
+    """The same images as ``img_1.png ... img_K.png`` with ``lights.txt`` and ``object.mask.png``.
+
+    ``order``: the rows of the light files, default the images' order.
+    """
+    folder.mkdir()
+    names = (diligent / "filenames.txt").read_text().split()
+    for i, name in enumerate(names, start=1):
+        shutil.copy(diligent / name, folder / f"img_{i}.png")
+    shutil.copy(diligent / "mask.png", folder / "object.mask.png")
+    rows = slice(None) if order is None else order
+    np.savetxt(folder / "lights.txt", np.loadtxt(diligent / "light_directions.txt")[rows])
+    if (diligent / "light_intensities.txt").exists():
+        np.savetxt(folder / "light_intensities.txt", np.loadtxt(diligent / "light_intensities.txt")[rows])
+    return names
+
+
+def test_generic_folder_gives_the_diligent_layouts_normals_and_reports_the_pairing(tmp_path, capsys):
+    diligent = _diligent_folder(tmp_path)
+    generic = tmp_path / "generic"
+    names = _generic_copy(diligent, generic)
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(generic), "-o", str(out), "--model", "lambertian-robust"]) == 0
+    err = capsys.readouterr().err
+    k = len(names)
+    assert "img_1.png <- light" in err and f"img_{k}.png <- light" in err and "warning" not in err
+    reference = estimate_normals(load_stack(diligent), "lambertian-robust").normals
+    normals = np.load(out / "normals.npy")
+    assert np.array_equal(np.isfinite(normals), np.isfinite(reference))
+    inside = np.isfinite(reference[..., 0])
+    assert _angles_deg(normals[inside], reference[inside]).max() <= 0.01
+    report = json.loads((out / "report.json").read_text())
+    pairing = report["stack"]["pairing"]
+    lights = np.loadtxt(diligent / "light_directions.txt")
+    assert pairing["count"] == k and pairing["first"][0][0] == "img_1.png" and pairing["last"][-1][0] == f"img_{k}.png"
+    lights /= np.linalg.norm(lights, axis=1, keepdims=True)
+    assert np.allclose(pairing["last"][-1][1], lights[-1], atol=1e-4)
+    assert report["stack"]["mask"].endswith("object.mask.png")
+    # The height's percentile range, as height.npy has it.
+    height = np.load(out / "height.npy")
+    values = height[np.isfinite(height)]
+    span = report["integration"]["height_range"]
+    assert span["p50"] == pytest.approx(np.percentile(values, 50), abs=1e-4)
+    assert span["min"] == pytest.approx(values.min()) and span["max"] == pytest.approx(values.max())
+    assert span["min"] <= span["p1"] < span["p99"] <= span["max"]
+
+
+def test_lights_in_plain_text_order_are_warned_about_with_the_figures(tmp_path):
+    diligent = _diligent_folder(tmp_path)
+    k = len((diligent / "filenames.txt").read_text().split())
+    plain = sorted(range(k), key=lambda i: f"img_{i + 1}.png")
+    _generic_copy(diligent, tmp_path / "plain", order=plain)
+    with pytest.warns(PhotostereoWarning, match=r"plain-text order .*median residual") as caught:
+        check = check_pairing(load_stack(tmp_path / "plain"))
+    assert check["plain_text_order_fits_better"]
+    assert check["plain_text_order_residual"] < 0.5 * check["given_order_residual"]
+    assert f"{check['plain_text_order_residual']:.4f}" in str(caught[0].message)
+    _generic_copy(diligent, tmp_path / "right")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", PhotostereoWarning)
+        check = check_pairing(load_stack(tmp_path / "right"))
+    assert check["given_order_residual"] < 0.5 * check["plain_text_order_residual"]
+
+
+# ------------------------------------------------------------ untrustworthy normals
+
+
+def test_facing_away_and_unlit_pixels_are_invalid_with_their_reasons():
+    lights = sy.grid_lights(6, 4)
+    h, w = 6, 8
+    normals = np.zeros((h, w, 3))
+    normals[..., 2] = 1.0
+    away = np.array([0.95, 0.0, -0.3]) / np.linalg.norm([0.95, 0.0, -0.3])
+    normals[1, 1] = away  # lit by the lights on its side only: a fit finds it exactly
+    albedo = np.full((h, w), 0.1)
+    albedo[3, 4] = 0.3 / 255  # below the dark level, seen only because the lights are bright
+    intensities = np.full((len(lights), 1), 8.0)
+    shading = np.maximum(np.einsum("hwc,kc->khw", normals, lights), 0.0)
+    raw = np.round(np.clip(shading * albedo * 8.0, 0, 1) * 65535).astype(np.uint16)[..., None]
+    stack = build_stack(list(raw), lights, intensities)
+    est = estimate_normals(stack, "lambertian-robust")
+    assert not est.valid[1, 1] and not est.valid[3, 4]
+    assert est.valid.sum() == h * w - 2 and np.isnan(est.normals[1, 1]).all() and np.isnan(est.albedo[3, 4]).all()
+    reasons = est.info["invalid_reasons"]
+    assert reasons["facing_away_nz_at_most_0"] == 1 and reasons["albedo_below_1/255"] == 1
+    # The official baseline stays as DiLiGenT defines it.
+    assert estimate_normals(stack, "lambertian").valid[1, 1]
+
+
+def _flipped_patch_surface():
+    rows, cols = np.mgrid[0:48, 0:64]
+    z = 9.0 * np.sin(cols / 8.0) * np.cos(rows / 10.0) + 0.004 * (cols - 30.0) ** 2
+    p, q = np.gradient(z, axis=1), -np.gradient(z, axis=0)
+    normals = gradients_to_normals(p, q)
+    flipped = normals.copy()
+    flipped[18:28, 24:36] *= -1.0  # n_z < 0 on a 10 x 12 patch
+    return z, flipped
+
+
+@pytest.mark.parametrize("method", ["lsq", "dct", "fc", "bilateral"])
+def test_integrators_leave_out_normals_that_face_away(method):
+    z, flipped = _flipped_patch_surface()
+    mask = np.ones(z.shape, dtype=bool)
+    height, result = integrate(flipped, mask, method=method)
+    assert result.facing_away == 120 and np.isnan(height[18:28, 24:36]).all()
+    assert np.nanmax(height) - np.nanmin(height) <= 1.5 * np.ptp(z)
+    assert result.height_range["max"] == pytest.approx(float(np.nanmax(height)))
+
+
+def test_perspective_leaves_out_normals_that_face_away_from_their_ray():
+    z, flipped = _flipped_patch_surface()
+    K = np.array([[500.0, 0, 32], [0, 500.0, 24], [0, 0, 1]])
+    depth, result = integrate_perspective(flipped, np.ones(z.shape, bool), K)
+    assert result.facing_away == 120 and np.isnan(depth[18:28, 24:36]).all() and np.isfinite(depth).sum() == 48 * 64 - 120
+
+
+def test_integrate_command_leaves_out_a_flipped_patch(tmp_path, capsys):
+    z, flipped = _flipped_patch_surface()
+    np.save(tmp_path / "n.npy", flipped)
+    out = tmp_path / "out"
+    assert main(["integrate", str(tmp_path / "n.npy"), "-o", str(out), "--quiet"]) == 0
+    assert "120 of 3072 pixels left out" in capsys.readouterr().err
+    height = np.load(out / "height.npy")
+    assert np.nanmax(height) - np.nanmin(height) <= 1.5 * np.ptp(z)
+    report = json.loads((out / "report.json").read_text())
+    assert report["facing_away"] == 120 and report["height_range"]["p99"] < report["height_range"]["max"]
+
+
+def test_weighted_lsq_keeps_a_bad_normal_from_bending_its_neighbours():
+    rows, cols = np.mgrid[0:32, 0:32]
+    z = 0.2 * cols + 0.1 * rows
+    normals = gradients_to_normals(np.gradient(z, axis=1), -np.gradient(z, axis=0))
+    normals[16, 16] = np.array([0.7, 0.0, 0.3]) / np.linalg.norm([0.7, 0.0, 0.3])  # slope 2.3 instead of 0.2
+    mask = np.ones(z.shape, dtype=bool)
+    plain, _ = integrate_lsq(normals, mask)
+    weights = np.ones(z.shape)
+    weights[16, 16] = 1e-3
+    weighted, _ = integrate_lsq(normals, mask, weights=weights)
+    truth = z - z.mean()
+
+    def neighbour_error(height):
+        return np.abs((height - np.nanmean(height)) - truth)[15:18, 14:19].max()
+
+    assert neighbour_error(weighted) < 0.1 * neighbour_error(plain)
+    # Equal weights are plain least squares.
+    same, _ = integrate_lsq(normals, mask, weights=np.full(z.shape, 3.0))
+    assert np.allclose(same, plain, atol=1e-4)
+
+
+def test_reconstruct_weights_the_integration_by_confidence(monkeypatch):
+    import photostereo.integrate as integrate_module
+
+    scene = sy.render(sy.sphere((40, 40)), sy.grid_lights(6, 4), albedo=0.6)
+    stack = build_stack(list(scene.raw_images), scene.light_directions, scene.light_intensities, scene.mask)
+    seen = {}
+    original = integrate_module.integrate
+
+    def spy(normals, mask, method="lsq", **options):
+        seen.update(options)
+        return original(normals, mask, method=method, **options)
+
+    monkeypatch.setattr(integrate_module, "integrate", spy)
+    result = reconstruct(stack, "lambertian-robust", make_mesh=False)
+    weights = seen["weights"]
+    nz = result.estimate.normals[..., 2]
+    grazing = result.estimate.valid & (nz < 0.15)
+    assert grazing.any()
+    assert np.allclose(weights[grazing], np.maximum((nz[grazing] / 0.3) ** 4, 1e-4))
+    assert np.all(weights[result.estimate.valid & (nz >= 0.3)] == 1.0)
+    assert np.array_equal(weights, integration_weights(result.estimate))
+
+
+@pytest.mark.parametrize("name", ["owl", "horse"])
+def test_uw_owl_and_horse_have_no_needles(data, name):
+    # lambertian-robust: what the default model, auto, chooses on both (it takes 5-8 s here, this 1-2 s).
+    stack = load_stack(data / "UW_psmImages" / "psmImages" / f"{name}.txt")
+    result = reconstruct(stack, "lambertian-robust", make_mesh=False)
+    est = result.estimate
+    assert not (est.valid & ~(est.normals[..., 2] > 0)).any()
+    span = result.integration.height_range
+    assert span["max"] - span["min"] <= 3.0 * (span["p99"] - span["p1"])
