@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 
 DESCRIPTION = """\
@@ -19,7 +20,7 @@ camera, s screenshot, h hide the key list, q quit."""
 
 def register(subparsers) -> argparse.ArgumentParser:
     """Add the ``view`` command to an argparse subparsers object."""
-    from photostereo.viewer import COLORINGS, SHADINGS
+    from photostereo.viewer import COLORINGS, SHADINGS, VIEWS
 
     parser = subparsers.add_parser(
         "view", help="show a reconstruction in 3-D, or render a screenshot",
@@ -35,6 +36,15 @@ def register(subparsers) -> argparse.ArgumentParser:
                         help="shade with the photometric normals or the mesh's own (default: normals where present)")
     parser.add_argument("--screenshot", metavar="FILE.png", default=None,
                         help="render off screen to this PNG and exit (works headless)")
+    parser.add_argument("--view", choices=VIEWS, default=None,
+                        help="camera direction by name: "
+                             + ", ".join(f"{name} (azimuth {az:g}, elevation {el:g})" for name, (az, el) in VIEWS.items())
+                             + "; default top")
+    parser.add_argument("--azimuth", type=float, metavar="DEG", default=None,
+                        help="camera azimuth around the view axis, from +x toward +y (default 0)")
+    parser.add_argument("--elevation", type=float, metavar="DEG", default=None,
+                        help="camera elevation, 90 = straight down the view axis, lower shows the relief "
+                             "from the side, where spikes stand out (0..90, default 90)")
     parser.add_argument("--size", nargs=2, type=int, metavar=("W", "H"), default=None,
                         help="image or window size in pixels (default 1280 960 for screenshots, 1024 768 windows)")
     parser.set_defaults(func=run)
@@ -43,13 +53,21 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 def run(args) -> int:
     """Run ``photostereo view``; returns the exit status."""
-    from photostereo.viewer import MeshViewer, load_scene, render_screenshot
+    from photostereo.errors import PhotostereoError
+    from photostereo.viewer import VIEWS, MeshViewer, load_scene, render_screenshot
 
+    if args.view and (args.azimuth, args.elevation) != (None, None):
+        raise PhotostereoError(f"--view {args.view}: give either a named view or --azimuth/--elevation, not both")
+    view = VIEWS[args.view] if args.view else (args.azimuth or 0.0, 90.0 if args.elevation is None else args.elevation)
+    if not math.isfinite(view[0]):
+        raise PhotostereoError(f"--azimuth {view[0]}: must be a finite number of degrees")
+    if not 0.0 <= view[1] <= 90.0:
+        raise PhotostereoError(f"--elevation {view[1]:g}: must be in 0..90 degrees (90 looks down the view axis)")
     scene = load_scene(args.source)
     if args.screenshot:
         size = tuple(args.size) if args.size else (1280, 960)
         render_screenshot(scene, args.screenshot, size=size, color=args.color,
-                          light_direction=args.light, shading=args.shading)
+                          light_direction=args.light, shading=args.shading, view=view)
         if not getattr(args, "quiet", False):
             print(f"wrote {args.screenshot} ({size[0]}x{size[1]})", file=sys.stderr)
         return 0
@@ -57,6 +75,7 @@ def run(args) -> int:
     viewer = MeshViewer(scene, color=args.color, light_direction=args.light, shading=args.shading,
                         off_screen=False, size=size)
     try:
+        viewer.set_view(*view)
         viewer.show()
     finally:
         viewer.close()

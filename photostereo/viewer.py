@@ -50,6 +50,12 @@ COLORMAPS = {"height": "viridis", "roughness": "magma", "residual": "inferno",
 SHADINGS = ("normals", "mesh")
 """Shade with the photometric normals, or with the normals of the mesh geometry."""
 
+VIEWS = {"top": (0.0, 90.0), "oblique": (-60.0, 30.0), "side": (-90.0, 5.0)}
+"""Named camera directions, (azimuth, elevation) in degrees as :func:`light_from_angles`
+takes them: ``top`` looks down the view axis like the photometric-stereo camera;
+``oblique`` and ``side`` look across the relief, where spikes that a view down the
+axis hides stand out."""
+
 LIGHT_STEP_DEG = 10.0
 AMBIENT = 0.12
 BACKGROUND = (0.16, 0.16, 0.18)
@@ -576,6 +582,32 @@ class MeshViewer:
         width, height = self.plotter.window_size
         camera.parallel_scale = 0.6 * max(ymax - ymin, (xmax - xmin) * height / width, 1.0)
 
+    def set_view(self, azimuth_deg: float = 0.0, elevation_deg: float = 90.0) -> None:
+        """Look at the whole mesh from a direction, orthographic.
+
+        Parameters
+        ----------
+        azimuth_deg : float
+            Around the view axis, from +x toward +y (the convention of
+            :func:`light_from_angles`); the camera sits on that side of the mesh.
+        elevation_deg : float
+            In [0, 90]: 90 looks straight down -z (:meth:`reset_camera`), 0 along
+            the image plane.
+        """
+        azimuth, elevation = float(azimuth_deg), float(elevation_deg)
+        if not np.isfinite(azimuth):
+            raise PhotostereoError(f"azimuth: must be a finite number of degrees, got {azimuth_deg}")
+        if not (np.isfinite(elevation) and 0.0 <= elevation <= 90.0):
+            raise PhotostereoError(f"elevation: must be in 0..90 degrees, got {elevation_deg}")
+        self.reset_camera()
+        if elevation == 90.0:
+            return
+        center = np.asarray(self.polydata.center)
+        camera = self.plotter.camera
+        camera.position = tuple(center + light_from_angles(azimuth, elevation) * 3.0 * max(self.polydata.length, 1.0))
+        camera.up = (0.0, 0.0, 1.0)  # the camera frame's z, toward the photographing camera, stays up
+        self.plotter.reset_camera()
+
     def toggle_help(self) -> None:
         if self._help_actor is not None:
             self._help_actor.SetVisibility(not self._help_actor.GetVisibility())
@@ -673,7 +705,7 @@ class MeshViewer:
 
 def render_screenshot(source, path=None, size=(800, 600), color: str | None = None,
                       light_direction=(0.0, 0.0, 1.0), shading: str | None = None,
-                      show_help: bool = False) -> np.ndarray:
+                      show_help: bool = False, view=(0.0, 90.0)) -> np.ndarray:
     """Render a scene off screen (headless) and optionally write it as a PNG.
 
     Parameters
@@ -691,6 +723,9 @@ def render_screenshot(source, path=None, size=(800, 600), color: str | None = No
     shading : {"normals", "mesh"}, optional
     show_help : bool
         Draw the key list (off by default in screenshots).
+    view : (float, float) or str
+        Camera direction, (azimuth, elevation) in degrees (:meth:`MeshViewer.set_view`),
+        or a name of :data:`VIEWS`; default straight down the view axis.
 
     Returns
     -------
@@ -705,9 +740,14 @@ def render_screenshot(source, path=None, size=(800, 600), color: str | None = No
         scene = scene_from_mesh(source)
     else:
         scene = load_scene(source)
+    if isinstance(view, str):
+        if view not in VIEWS:
+            raise PhotostereoError(f"view: {view!r} is not one of {', '.join(VIEWS)}")
+        view = VIEWS[view]
     viewer = MeshViewer(scene, color=color, light_direction=light_direction, shading=shading,
                         off_screen=True, size=size, show_help=show_help)
     try:
+        viewer.set_view(*view)
         return viewer.screenshot(path) if path is not None else viewer.image()
     finally:
         viewer.close()

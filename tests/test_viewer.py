@@ -230,3 +230,47 @@ def test_cli_screenshot(outdir, tmp_path):
     assert image.shape == (64, 96, 3)
     with pytest.raises(SystemExit):
         cli(["view", str(outdir), "--color", "shininess"])
+
+
+def needle_mesh():
+    """A flat square with one needle 30 px high in its middle: hidden from the top, plain from the side."""
+    height = np.zeros((H, W), dtype=np.float32)
+    height[H // 2, W // 2] = 30.0
+    return height_to_mesh(height, np.ones((H, W), dtype=bool))
+
+
+def test_oblique_view_shows_the_needle_a_top_view_hides():
+    mesh = needle_mesh()
+    flat = height_to_mesh(np.zeros((H, W), dtype=np.float32), np.ones((H, W), dtype=bool))
+
+    def changed(view):
+        with_needle = render_screenshot(mesh, size=SIZE, color="height", view=view).astype(int)
+        without = render_screenshot(flat, size=SIZE, color="height", view=view).astype(int)
+        return int((np.abs(with_needle - without).max(axis=2) > 30).sum())
+
+    top, oblique = changed((0.0, 90.0)), changed("oblique")
+    assert oblique > 5 * max(top, 1)
+    assert changed((-90.0, 20.0)) > 5 * max(top, 1)
+
+
+def test_view_angles_are_checked(outdir, tmp_path):
+    with pytest.raises(PhotostereoError, match="elevation"):
+        render_screenshot(outdir, size=SIZE, view=(0.0, 120.0))
+    with pytest.raises(PhotostereoError, match="view"):
+        render_screenshot(outdir, size=SIZE, view="sideways")
+    with pytest.raises(PhotostereoError, match="--elevation 95: must be in 0..90"):
+        cli(["view", str(outdir), "--screenshot", str(tmp_path / "a.png"), "--elevation", "95"])
+    with pytest.raises(PhotostereoError, match="--view oblique"):
+        cli(["view", str(outdir), "--screenshot", str(tmp_path / "a.png"), "--view", "oblique", "--azimuth", "10"])
+    assert not (tmp_path / "a.png").exists()
+
+
+def test_cli_oblique_screenshot_differs_from_the_top_view(outdir, tmp_path):
+    import cv2
+
+    top, side = tmp_path / "top.png", tmp_path / "side.png"
+    assert cli(["view", str(outdir), "--screenshot", str(top), "--size", "96", "64"]) == 0
+    assert cli(["view", str(outdir), "--screenshot", str(side), "--size", "96", "64",
+                "--azimuth", "-90", "--elevation", "20"]) == 0
+    difference = np.abs(cv2.imread(str(top)).astype(int) - cv2.imread(str(side)).astype(int)).max(axis=2)
+    assert (difference > 30).mean() > 0.1
