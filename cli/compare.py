@@ -59,17 +59,33 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def _held_out_index(text: str, num_lights: int):
+def _checked(option: str, check, value):
+    """``check(value)``, its error message naming the command-line option."""
     from photostereo.errors import PhotostereoError
 
-    if text == "auto":
-        return "auto"
-    if text == "none":
-        return None
     try:
-        number = int(text)
+        return check(value)
+    except PhotostereoError as exc:
+        raise PhotostereoError(f"{option}: {str(exc).partition(': ')[2]}") from None
+
+
+def _held_out_choice(text: str):
+    """'auto', None ('none') or a 1-based light number, checked before any work."""
+    from photostereo.errors import PhotostereoError
+
+    if text in ("auto", "none"):
+        return None if text == "none" else "auto"
+    try:
+        return int(text)
     except ValueError:
         raise PhotostereoError(f"--held-out: expected a light number, 'auto' or 'none', got {text!r}") from None
+
+
+def _held_out_index(number, num_lights: int):
+    from photostereo.errors import PhotostereoError
+
+    if number in ("auto", None):
+        return number
     if not 1 <= number <= num_lights:
         raise PhotostereoError(f"--held-out: light {number} is not in 1..{num_lights}")
     return number - 1
@@ -79,19 +95,21 @@ def run(args) -> int:
     """Run ``photostereo compare``; returns the exit status."""
     from photostereo.cli.progress import Progress
     from photostereo.cli.reconstruct import load_from_args
-    from photostereo.comparison import compare_models
+    from photostereo.comparison import check_budgets, check_models, compare_models
     from photostereo.errors import PhotostereoError
     from photostereo.io import atomic_directory
 
     out = Path(args.output)
     if out.is_dir() and any(out.iterdir()) and not args.force:
         raise PhotostereoError(f"{out}: output folder is not empty (use --force to overwrite)")
-    models = _model_list(args.models)
-    budgets = _int_list(args.budgets, "--budgets")
+    # Every option is checked before the stack is read or a model fitted.
+    models = _checked("--models", check_models, _model_list(args.models))
+    budgets = _checked("--budgets", check_budgets, _int_list(args.budgets, "--budgets"))
+    held_out_choice = _held_out_choice(args.held_out)
     progress = Progress(quiet=args.quiet)
     start = time.perf_counter()
     stack = load_from_args(args, progress)
-    held_out = _held_out_index(args.held_out, stack.num_lights)
+    held_out = _held_out_index(held_out_choice, stack.num_lights)
     with progress.stage("compare", f"comparing {', '.join(models)}"):
         comparison = compare_models(stack, models, held_out=held_out, budgets=budgets,
                                     estimate_options={"roughness_mode": args.roughness_mode},
@@ -101,7 +119,8 @@ def run(args) -> int:
             write_comparison(tmp, stack, comparison, args, time.perf_counter() - start)
     for row in sorted(comparison.rows(), key=lambda r: r["rank"]):
         error = f", mean error {row['angular_error_mean']:.2f} deg" if "angular_error_mean" in row else ""
-        progress.say(f"{row['rank']}. {row['model']}: RMS residual {row['rms_residual']:.4f}{error}, "
+        tied = f" (tied with {', '.join(row['tied_with'])})" if row["tied_with"] else ""
+        progress.say(f"{row['rank']}. {row['model']}{tied}: RMS residual {row['rms_residual']:.4f}{error}, "
                      f"{row['timings_s']['wall']:.2f} s")
     return 0
 
@@ -109,6 +128,7 @@ def run(args) -> int:
 def write_comparison(folder: Path, stack, comparison, args, seconds: float) -> list[str]:
     """Write the tables and figures of a comparison into ``folder``; return the file names."""
     from photostereo import figures
+    from photostereo.comparison import RANK_RULE
     from photostereo.io import write_json
 
     runs = comparison.runs
@@ -166,7 +186,11 @@ def write_comparison(folder: Path, stack, comparison, args, seconds: float) -> l
         "notes": {
             "rms_residual": "prediction minus grey observation over the observations that are neither dark nor "
                             "saturated, on the pixels valid in every model: the same set for each model",
-            "held_out_rms": "each model fitted without the held-out light, then asked to predict it",
+            "held_out_rms": "each model fitted without the held-out light, then asked to predict it: RMS of "
+                            "prediction minus grey observation over the pixels valid in every model's fit whose "
+                            "observation under that light is neither dark nor saturated (held_out_light.png shows "
+                            "the same figures)",
+            "rank": RANK_RULE,
         },
     }
     write_json(folder / "comparison.json", report)
@@ -220,7 +244,8 @@ def comparison_markdown(report: dict, figures_written: list[str]) -> str:
                   row["roughness_unit"] or "-", _cell(row["timings_s"].get("wall"), 3), stages or "-"]
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", "RMS residual: " + report["notes"]["rms_residual"] + ".",
-              "Held-out RMS: " + report["notes"]["held_out_rms"] + ".", ""]
+              "Held-out RMS: " + report["notes"]["held_out_rms"] + ".",
+              "Rank: " + report["notes"]["rank"] + ".", ""]
     for name in figures_written:
         lines += [f"![{name}]({name})", ""]
     return "\n".join(lines)

@@ -26,6 +26,48 @@ from photostereo.stack import ImageStack
 DEFAULT_MODELS = ("lambertian", "lambertian-robust", "oren-nayar")
 DEFAULT_BUDGETS = (1, 2, 5, 10)
 
+RANK_DIGITS = 4
+"""Models whose ranking figure agrees to this many significant digits (as the tables show
+it) share a rank: on rock, robust Lambertian and the Oren-Nayar models that fit sigma = 0
+leave the same RMS residual, 0.01789, and none of them is better."""
+
+RANK_RULE = (f"models whose ranking figure agrees to {RANK_DIGITS} significant digits share a rank "
+             "(the next rank skips as many places)")
+
+
+def check_models(models) -> list[str]:
+    """The model names, checked: at least one, each of :data:`photostereo.estimate.MODELS`, each once."""
+    from photostereo.estimate import MODELS
+
+    models = list(models)
+    if not models:
+        raise PhotostereoError("models: name at least one model")
+    unknown = [m for m in models if m not in MODELS]
+    if unknown:
+        raise PhotostereoError(f"models: unknown model {unknown[0]!r} (choose from {', '.join(MODELS)})")
+    if len(set(models)) != len(models):
+        raise PhotostereoError("models: each model may be named once")
+    return models
+
+
+def check_budgets(budgets) -> list[int]:
+    """Iteration budgets, sorted and unique, each at least 1."""
+    budgets = sorted({int(b) for b in budgets})
+    if budgets and budgets[0] < 1:
+        raise PhotostereoError(f"budgets: iteration budgets must be at least 1, got {budgets[0]}")
+    return budgets
+
+
+def held_out_rms(real: np.ndarray, render: np.ndarray) -> float:
+    """The held-out RMS: root mean square of ``render - real`` over the pixels where both are finite.
+
+    The one definition behind ``comparison.md``'s column and ``held_out_light.png``'s
+    titles; :func:`compare_models` leaves each render NaN off the scored pixels.
+    """
+    diff = np.asarray(render, dtype=np.float64) - np.asarray(real, dtype=np.float64)
+    diff = diff[np.isfinite(diff)]
+    return float(np.sqrt(np.mean(diff**2))) if diff.size else float("nan")
+
 
 @dataclass
 class ModelRun:
@@ -71,9 +113,14 @@ class HeldOutLight:
     real : (H, W) float64
         The observed grey image, NaN outside the mask.
     renders : dict of str to (H, W) float64
-        Per model, the prediction from a fit on the other lights.
+        Per model, the prediction from a fit on the other lights, on the scored
+        pixels only (NaN elsewhere).
     rms : dict of str to float
-        RMS prediction error over the mask pixels whose observation is usable.
+        :func:`held_out_rms` of each render: over the scored pixels, the same for
+        every model.
+    scored_pixels : int
+        Mask pixels valid in every model's fit without the light and whose
+        observation under it is neither dark nor saturated.
     """
 
     index: int
@@ -81,6 +128,7 @@ class HeldOutLight:
     real: np.ndarray
     renders: dict
     rms: dict
+    scored_pixels: int = 0
 
 
 @dataclass
@@ -112,15 +160,29 @@ class Comparison:
             return float(run.error_stats["mean"])
         return float(run.rms_residual)
 
+    def _rank_key(self, run: ModelRun) -> float:
+        """The score to :data:`RANK_DIGITS` significant digits; NaN last."""
+        score = self.score(run)
+        return float(f"{score:.{RANK_DIGITS}g}") if np.isfinite(score) else float("inf")
+
+    def ranks(self) -> dict:
+        """Model name to rank (1 is best): one more than the models with a lower
+        score at :data:`RANK_DIGITS` digits, so ties share a rank (:data:`RANK_RULE`)."""
+        keys = {run.model: self._rank_key(run) for run in self.runs}
+        return {model: 1 + sum(other < key for other in keys.values()) for model, key in keys.items()}
+
     def ranking(self) -> list[str]:
-        """Model names, best first."""
-        return [run.model for run in sorted(self.runs, key=self.score)]
+        """Model names, best first (tied models in the order run)."""
+        ranks = self.ranks()
+        return sorted((run.model for run in self.runs), key=ranks.get)
 
     def rows(self) -> list[dict]:
-        """One JSON-ready row per model, in the order run."""
+        """One JSON-ready row per model, in the order run; ``tied_with`` names the models sharing its rank."""
         rows = []
+        ranks = self.ranks()
         for run in self.runs:
-            row = {"model": run.model, "rank": self.ranking().index(run.model) + 1,
+            row = {"model": run.model, "rank": ranks[run.model],
+                   "tied_with": [m for m in ranks if ranks[m] == ranks[run.model] and m != run.model],
                    "rms_residual": run.rms_residual,
                    "roughness": run.roughness, "roughness_unit": run.roughness_unit,
                    "valid_pixels": int(run.estimate.valid.sum()),
@@ -266,20 +328,11 @@ def compare_models(
     -------
     comparison : Comparison
     """
-    from photostereo.estimate import LAMBERTIAN_MODELS, MODELS, estimate_normals, masked_observations
+    from photostereo.estimate import LAMBERTIAN_MODELS, estimate_normals, masked_observations
     from photostereo.evaluate import angular_error, error_statistics
 
-    models = list(models)
-    if not models:
-        raise PhotostereoError("models: name at least one model")
-    unknown = [m for m in models if m not in MODELS]
-    if unknown:
-        raise PhotostereoError(f"models: unknown model {unknown[0]!r} (choose from {', '.join(MODELS)})")
-    if len(set(models)) != len(models):
-        raise PhotostereoError("models: each model may be named once")
-    budgets = sorted({int(b) for b in budgets})
-    if budgets and budgets[0] < 1:
-        raise PhotostereoError(f"budgets: iteration budgets must be at least 1, got {budgets[0]}")
+    models = check_models(models)
+    budgets = check_budgets(budgets)
     if held_out == "auto":
         held_out = default_held_out_light(stack.light_directions)
     if held_out is not None:
@@ -302,6 +355,8 @@ def compare_models(
     for model in models:
         say(f"fitting {model}")
         estimates[model], seconds[model] = fit(stack, model)
+    # "auto" predicts with the model it chose.
+    fitted = {model: est.info.get("model", model) for model, est in estimates.items()}
 
     valid_everywhere = np.logical_and.reduce([est.valid[stack.mask] for est in estimates.values()])
     common = np.flatnonzero(valid_everywhere)
@@ -318,9 +373,9 @@ def compare_models(
         timings["wall"] = seconds[model]
         runs.append(ModelRun(
             model=model, estimate=est, error=error, error_stats=stats,
-            rms_residual=rms_prediction_error(model, est, stack.mask, grey, usable, lights, common),
+            rms_residual=rms_prediction_error(fitted[model], est, stack.mask, grey, usable, lights, common),
             roughness=_median_roughness(est),
-            roughness_unit=est.info.get("roughness_unit") if model not in LAMBERTIAN_MODELS else None,
+            roughness_unit=est.info.get("roughness_unit") if fitted[model] not in LAMBERTIAN_MODELS else None,
             timings=timings,
         ))
     comparison = Comparison(runs=runs, held_out=None, common_pixels=int(common.size),
@@ -329,7 +384,7 @@ def compare_models(
     for run in runs:
         comparison.speed_accuracy.append({"model": run.model, "max_iter": None,
                                           "seconds": run.timings["wall"], "value": comparison.score(run)})
-        if run.model in LAMBERTIAN_MODELS:
+        if fitted[run.model] in LAMBERTIAN_MODELS:
             continue
         for budget in budgets:
             say(f"fitting {run.model} with at most {budget} iterations")
@@ -338,7 +393,8 @@ def compare_models(
                 value = error_statistics(angular_error(est.normals, stack.normals_gt, stack.mask)[stack.mask])["mean"]
             else:
                 pixels = np.flatnonzero(valid_everywhere & est.valid[stack.mask])
-                value = rms_prediction_error(run.model, est, stack.mask, grey, usable, lights, pixels)
+                value = rms_prediction_error(est.info.get("model", run.model), est, stack.mask, grey, usable,
+                                             lights, pixels)
             comparison.speed_accuracy.append({"model": run.model, "max_iter": budget, "seconds": wall,
                                               "value": float(value)})
 
@@ -347,20 +403,25 @@ def compare_models(
         reduced = drop_light(stack, index)
         real = np.full(stack.shape, np.nan)
         real[stack.mask] = grey[index]
-        renders, rms = {}, {}
+        predictions = {}
         for model in models:
             say(f"fitting {model} without light {index + 1}")
             est, _ = fit(reduced, model)
             pixels = np.flatnonzero(est.valid[stack.mask])
             normals, albedo, rough = _pixel_values(est, stack.mask, pixels)
-            image = np.full(stack.shape, np.nan)
-            predicted = predict(model, normals, albedo, rough, stack.light_directions[index : index + 1])[0]
             flat = np.full(int(stack.mask.sum()), np.nan)
-            flat[pixels] = predicted
-            image[stack.mask] = flat
+            flat[pixels] = predict(est.info.get("model", model), normals, albedo, rough,
+                                   stack.light_directions[index : index + 1])[0]
+            predictions[model] = flat
+        # One set of pixels for every model: valid in each fit, usable observation.
+        scored = usable[index] & np.logical_and.reduce([np.isfinite(f) for f in predictions.values()])
+        renders = {}
+        for model, flat in predictions.items():
+            image = np.full(stack.shape, np.nan)
+            image[stack.mask] = np.where(scored, flat, np.nan)
             renders[model] = image
-            scored = usable[index] & np.isfinite(flat)
-            rms[model] = float(np.sqrt(np.mean((flat - grey[index])[scored] ** 2))) if scored.any() else float("nan")
         comparison.held_out = HeldOutLight(index=index, light_direction=stack.light_directions[index].copy(),
-                                           real=real, renders=renders, rms=rms)
+                                           real=real, renders=renders,
+                                           rms={m: held_out_rms(real, r) for m, r in renders.items()},
+                                           scored_pixels=int(scored.sum()))
     return comparison

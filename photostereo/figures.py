@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from photostereo.comparison import held_out_rms
 from photostereo.conventions import check_array
 from photostereo.errors import PhotostereoError
 
@@ -229,7 +230,9 @@ def plot_relighting(real: np.ndarray, renders: dict, path, light_direction, mask
     real : (H, W) float
         The observed (grey, linear) image under the held-out light.
     renders : dict of str to (H, W) float
-        Each model's prediction of it, from a fit that did not see this light.
+        Each model's prediction of it, from a fit that did not see this light;
+        NaN off the scored pixels. Each panel's RMS is
+        :func:`photostereo.comparison.held_out_rms`, the figure of ``comparison.md``.
     path : str or Path
     light_direction : (3,) float
     mask : (H, W) bool, optional
@@ -271,7 +274,7 @@ def plot_relighting(real: np.ndarray, renders: dict, path, light_direction, mask
     for i, (name, value) in enumerate(renders.items(), start=1):
         axes[0, i].imshow(value, cmap=grey, vmin=top[0], vmax=top[1], interpolation="nearest")
         axes[0, i].set_title(f"{name}: re-rendered")
-        rms = float(np.sqrt(np.nanmean(diffs[name] ** 2)))
+        rms = held_out_rms(real, value)
         diff_image = axes[1, i].imshow(diffs[name], cmap=_cmap("RdBu_r"), vmin=-d, vmax=d, interpolation="nearest")
         axes[1, i].set_title(f"{name} - real (RMS {rms:.4f})", fontsize=10)
     fig.colorbar(image, ax=axes[0, :].tolist(), shrink=0.85, label="radiance (fraction of full scale)")

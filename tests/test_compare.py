@@ -178,3 +178,74 @@ def test_cli_writes_tables_and_valid_figures(tmp_path):
         cli(["compare", str(stack_dir), "-o", str(tmp_path / "o2"), "--held-out", "13", "--quiet"])
     with pytest.raises(PhotostereoError, match="--budgets"):
         cli(["compare", str(stack_dir), "-o", str(tmp_path / "o3"), "--budgets", "two", "--quiet"])
+
+
+def test_auto_is_compared_with_the_model_it_chose(rough_stack):
+    c = compare_models(rough_stack, ["lambertian", "auto"], budgets=())
+    lam, auto = c.runs
+    chosen = auto.estimate.info["model"]
+    assert chosen != "auto" and auto.model == "auto"
+    assert np.isfinite(auto.rms_residual) and auto.rms_residual < 0.5 * lam.rms_residual
+    assert c.held_out.rms["auto"] < 0.5 * c.held_out.rms["lambertian"]
+    assert c.ranking() == ["auto", "lambertian"]
+
+
+def test_ties_share_a_rank_and_say_so():
+    from photostereo.comparison import RANK_DIGITS, Comparison, ModelRun
+
+    def run(model, rms):
+        return ModelRun(model=model, estimate=type("E", (), {"valid": np.ones(3, bool)})(), error=None,
+                        error_stats=None, rms_residual=rms, roughness=None, roughness_unit=None, timings={})
+
+    # Three models at 0.01789 to RANK_DIGITS digits, as on rock, and one worse.
+    c = Comparison(runs=[run("lambertian", 0.0201), run("lambertian-robust", 0.017891),
+                         run("oren-nayar", 0.017893), run("fujii", 0.0178904)], held_out=None)
+    assert RANK_DIGITS == 4
+    assert c.ranks() == {"lambertian": 4, "lambertian-robust": 1, "oren-nayar": 1, "fujii": 1}
+    assert c.ranking() == ["lambertian-robust", "oren-nayar", "fujii", "lambertian"]
+    rows = {row["model"]: row for row in c.rows()}
+    assert rows["oren-nayar"]["tied_with"] == ["lambertian-robust", "fujii"] and rows["lambertian"]["tied_with"] == []
+
+
+def test_held_out_rms_has_one_definition(rough_stack, rough_comparison, monkeypatch, tmp_path):
+    from photostereo import figures
+    from photostereo.comparison import held_out_rms
+
+    held = rough_comparison.held_out
+    usable = rough_stack.valid_observations()[held.index]
+    assert (~usable & rough_stack.mask).any()  # the definitions used to differ on these
+    for model, render in held.renders.items():
+        # The figure's formula, over what it is given, is the table's figure.
+        assert np.sqrt(np.nanmean((render - held.real) ** 2)) == pytest.approx(held.rms[model], rel=1e-12)
+        assert held.rms[model] == held_out_rms(held.real, render)
+        assert int(np.isfinite(render).sum()) == held.scored_pixels
+        assert not np.isfinite(render[~usable]).any()
+    shown = []
+
+    def spy(real, render):
+        shown.append(held_out_rms(real, render))
+        return shown[-1]
+
+    monkeypatch.setattr(figures, "held_out_rms", spy)
+    figures.plot_relighting(held.real, held.renders, tmp_path / "held.png", held.light_direction,
+                            mask=rough_stack.mask)
+    assert shown == pytest.approx(list(held.rms.values()), rel=1e-12)
+
+
+def test_cli_checks_every_option_before_reading_the_stack(tmp_path):
+    missing = str(tmp_path / "no-such-stack")
+    with pytest.raises(PhotostereoError, match=r"^--models: unknown model 'phong'"):
+        cli(["compare", missing, "-o", str(tmp_path / "o"), "--models", "lambertian,phong", "--quiet"])
+    with pytest.raises(PhotostereoError, match=r"^--budgets: .*at least 1"):
+        cli(["compare", missing, "-o", str(tmp_path / "o"), "--budgets", "0", "--quiet"])
+    with pytest.raises(PhotostereoError, match=r"^--held-out"):
+        cli(["compare", missing, "-o", str(tmp_path / "o"), "--held-out", "first", "--quiet"])
+
+
+def test_cli_compares_auto(tmp_path, capsys):
+    stack_dir = synthetic.write_scene(rough_scene(size=24), tmp_path / "stack")
+    out = tmp_path / "out"
+    assert cli(["compare", str(stack_dir), "-o", str(out), "--models", "lambertian,auto", "--budgets", ""]) == 0
+    report = json.loads((out / "comparison.json").read_text())
+    assert report["ranking"] == ["auto", "lambertian"] and "share a rank" in report["notes"]["rank"]
+    assert "1. auto" in capsys.readouterr().err
