@@ -13,7 +13,7 @@ import numpy as np
 
 from photostereo.errors import PhotostereoError
 from photostereo.io import (
-    MASK_FILE_NAMES, atomic_directory, check_same_format, full_scale, list_folder_images, read_images, read_mask,
+    MASK_FILE_NAMES, check_same_format, full_scale, list_folder_images, read_images, read_mask,
     read_uw_listing, write_image, write_json,
 )
 
@@ -222,11 +222,11 @@ def draw_overlay(maximum: np.ndarray, sphere: Sphere, positions: np.ndarray | No
 # ----------------------------------------------------------------------- writing
 
 
-def write_calibration(outdir, cal: Calibration, chrome: SphereImages, matte: SphereImages | None = None,
-                      force: bool = False) -> list[str]:
-    """Write a calibration folder atomically.
+def write_calibration(folder, cal: Calibration, chrome: SphereImages, matte: SphereImages | None = None) -> list[str]:
+    """Write the calibration files into ``folder``.
 
-    ``light_directions.txt`` (one ``x y z`` a row), ``light_intensities.txt``
+    ``folder`` is the temporary folder of :func:`photostereo.io.atomic_directory`,
+    which moves it into place once complete. ``light_directions.txt`` (one ``x y z`` a row), ``light_intensities.txt``
     (with a matte sphere: one ``r g b`` or ``v`` a row), ``calibration.json``,
     ``calibration.png`` (chrome circle and highlights) and, with a matte
     sphere, ``calibration_matte.png``.
@@ -236,18 +236,18 @@ def write_calibration(outdir, cal: Calibration, chrome: SphereImages, matte: Sph
     files : list of str
         The names written.
     """
+    folder = Path(folder)
     files = []
-    with atomic_directory(outdir, force=force) as tmp:
-        np.savetxt(tmp / "light_directions.txt", cal.directions, fmt="%.8f")
-        files.append("light_directions.txt")
-        if cal.intensities is not None:
-            np.savetxt(tmp / "light_intensities.txt", cal.intensities, fmt="%.8f")
-            files.append("light_intensities.txt")
-        write_json(tmp / "calibration.json", calibration_report(cal, chrome, matte))
-        positions = np.array([hl.position for hl in cal.chrome.highlights])
-        write_image(tmp / "calibration.png", draw_overlay(chrome.images.max(axis=0), cal.chrome.sphere, positions))
-        files += ["calibration.json", "calibration.png"]
-        if matte is not None and cal.matte_sphere is not None:
-            write_image(tmp / "calibration_matte.png", draw_overlay(matte.images.max(axis=0), cal.matte_sphere))
-            files.append("calibration_matte.png")
+    np.savetxt(folder / "light_directions.txt", cal.directions, fmt="%.8f")
+    files.append("light_directions.txt")
+    if cal.intensities is not None:
+        np.savetxt(folder / "light_intensities.txt", cal.intensities, fmt="%.8f")
+        files.append("light_intensities.txt")
+    write_json(folder / "calibration.json", calibration_report(cal, chrome, matte))
+    positions = np.array([hl.position for hl in cal.chrome.highlights])
+    write_image(folder / "calibration.png", draw_overlay(chrome.images.max(axis=0), cal.chrome.sphere, positions))
+    files += ["calibration.json", "calibration.png"]
+    if matte is not None and cal.matte_sphere is not None:
+        write_image(folder / "calibration_matte.png", draw_overlay(matte.images.max(axis=0), cal.matte_sphere))
+        files.append("calibration_matte.png")
     return files

@@ -44,6 +44,7 @@ def run(args) -> int:
     from photostereo.calibration.files import list_images, read_camera, read_sphere_images, write_calibration
     from photostereo.cli.progress import Progress
     from photostereo.errors import PhotostereoError
+    from photostereo.outdir import atomic_directory, check_output_folder
 
     if not 0 < args.min_contrast < 1:
         raise PhotostereoError(f"--min-contrast: must be between 0 and 1, got {args.min_contrast}")
@@ -52,8 +53,8 @@ def run(args) -> int:
     if args.refine_directions and not args.matte:
         raise PhotostereoError("--refine-directions: needs --matte")
     out = Path(args.output)
-    if out.is_dir() and any(out.iterdir()) and not args.force:
-        raise PhotostereoError(f"{out}: output folder is not empty (use --force to overwrite)")
+    reads = _inputs(args)
+    check_output_folder(out, force=args.force, reads=reads)  # before the work; checked again when written
     progress = Progress(quiet=args.quiet)
     with progress.stage("read", f"reading {args.chrome}"):
         chrome = read_sphere_images(args.chrome)
@@ -93,6 +94,19 @@ def run(args) -> int:
         extra = f", intensity {cal.intensities[k].mean():.3f}" if cal.intensities is not None else ""
         progress.say(f"  light {k + 1:2d}: ({d[0]: .4f}, {d[1]: .4f}, {d[2]: .4f}){extra}")
     with progress.stage("write", f"writing {out}"):
-        files = write_calibration(out, cal, chrome, matte, force=args.force)
+        with atomic_directory(out, force=args.force, reads=reads) as tmp:
+            files = write_calibration(tmp, cal, chrome, matte)
     progress.say(f"wrote {', '.join(files)}")
     return 0
+
+
+def _inputs(args) -> list:
+    """Every file and folder the calibration reads (OUTDIR may neither be nor contain one)."""
+    from photostereo.calibration.files import list_images
+
+    reads = [args.chrome, args.matte, args.object, args.camera]
+    for source in (args.chrome, args.matte, args.object):
+        if source is not None:
+            paths, mask = list_images(source)
+            reads += [*paths, mask]
+    return reads

@@ -78,26 +78,25 @@ def _held_out_index(text: str, num_lights: int):
 def run(args) -> int:
     """Run ``photostereo compare``; returns the exit status."""
     from photostereo.cli.progress import Progress
-    from photostereo.cli.reconstruct import load_from_args
+    from photostereo.cli.reconstruct import load_described, stack_inputs
     from photostereo.comparison import compare_models
-    from photostereo.errors import PhotostereoError
-    from photostereo.io import atomic_directory
+    from photostereo.io import atomic_directory, find_stack_files
 
     out = Path(args.output)
-    if out.is_dir() and any(out.iterdir()) and not args.force:
-        raise PhotostereoError(f"{out}: output folder is not empty (use --force to overwrite)")
     models = _model_list(args.models)
     budgets = _int_list(args.budgets, "--budgets")
     progress = Progress(quiet=args.quiet)
     start = time.perf_counter()
-    stack = load_from_args(args, progress)
-    held_out = _held_out_index(args.held_out, stack.num_lights)
-    with progress.stage("compare", f"comparing {', '.join(models)}"):
-        comparison = compare_models(stack, models, held_out=held_out, budgets=budgets,
-                                    estimate_options={"roughness_mode": args.roughness_mode},
-                                    progress=lambda text: progress.say(f"  {text}"))
-    with progress.stage("write", f"writing {out}"):
-        with atomic_directory(out, force=args.force) as tmp:
+    files = find_stack_files(args.stack, lights=args.lights, intensities=args.intensities, mask=args.mask,
+                             srgb=args.srgb)
+    with atomic_directory(out, force=args.force, reads=stack_inputs(args, files)) as tmp:
+        stack = load_described(files, args, progress)
+        held_out = _held_out_index(args.held_out, stack.num_lights)
+        with progress.stage("compare", f"comparing {', '.join(models)}"):
+            comparison = compare_models(stack, models, held_out=held_out, budgets=budgets,
+                                        estimate_options={"roughness_mode": args.roughness_mode},
+                                        progress=lambda text: progress.say(f"  {text}"))
+        with progress.stage("write", f"writing {out}"):
             write_comparison(tmp, stack, comparison, args, time.perf_counter() - start)
     for row in sorted(comparison.rows(), key=lambda r: r["rank"]):
         error = f", mean error {row['angular_error_mean']:.2f} deg" if "angular_error_mean" in row else ""

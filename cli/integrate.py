@@ -123,7 +123,7 @@ def run(args) -> int:
     out = Path(args.output)
     if args.K is not None and args.method != "lsq":
         raise PhotostereoError(f"--method {args.method}: a perspective camera (--K) is integrated with lsq only")
-    with atomic_directory(out, force=args.force) as tmp:
+    with atomic_directory(out, force=args.force, reads=(args.normals, args.mask, args.K)) as tmp:
         with progress.stage("load", f"loading {args.normals}"):
             normals = read_normals_file(args.normals, args.key)
             if args.mask is not None:

@@ -69,12 +69,18 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def load_from_args(args, progress: Progress):
-    from photostereo.io import load_stack
+def stack_inputs(args, files) -> list:
+    """Every file and folder a run on this stack reads (OUTDIR may neither be nor contain one)."""
+    return [args.stack, args.lights, args.intensities, args.mask, *files.image_paths, files.mask_path,
+            files.normals_gt_path, files.source.get("light_directions"), files.source.get("light_intensities")]
+
+
+def load_described(files, args, progress: Progress):
+    """Decode a stack's images as one timed stage and describe the stack."""
+    from photostereo.io import load_files
 
     with progress.stage("load", f"loading {args.stack}"):
-        stack = load_stack(args.stack, lights=args.lights, intensities=args.intensities, mask=args.mask,
-                           srgb=args.srgb)
+        stack = load_files(files)
     _describe(stack, progress)
     return stack
 
@@ -130,30 +136,28 @@ def plan_rows_for(args, files, first, budget: int) -> int | None:
 
 
 def run(args) -> int:
-    from photostereo.io import atomic_directory, find_stack_files, load_files, read_image
+    from photostereo.io import atomic_directory, find_stack_files, read_image
     from photostereo.pipeline import reconstruct
 
     budget = _check_options(args)
     out = Path(args.output)
     progress = Progress(quiet=args.quiet)
     start = time.perf_counter()
+    files = find_stack_files(args.stack, lights=args.lights, intensities=args.intensities, mask=args.mask,
+                             srgb=args.srgb)
     with ExitStack() as context:
         client = None
         if args.dask is not None:
             from photostereo.distributed import connect
 
             client = context.enter_context(connect(args.dask))
-        # The temporary folder beside OUTDIR is made first: a folder that cannot be
-        # written fails before any work, and an interruption removes it.
-        tmp = context.enter_context(atomic_directory(out, force=args.force))
-        files = find_stack_files(args.stack, lights=args.lights, intensities=args.intensities, mask=args.mask,
-                                 srgb=args.srgb)
+        # The temporary folder beside OUTDIR is made before any image is decoded: a
+        # folder that cannot be written fails before the work, and an interruption removes it.
+        tmp = context.enter_context(atomic_directory(out, force=args.force, reads=stack_inputs(args, files)))
         rows = plan_rows_for(args, files, read_image(files.image_paths[0]), budget)
         options = {"roughness_mode": args.roughness_mode, "max_iter": args.max_iter}
         if rows is None:
-            with progress.stage("load", f"loading {args.stack}"):
-                stack = load_files(files)
-            _describe(stack, progress)
+            stack = load_described(files, args, progress)
             warn_integration_memory(int(stack.mask.sum()), args.integrator, budget)
             result = reconstruct(stack, args.model, args.integrator, progress=progress,
                                  estimate_options=options)

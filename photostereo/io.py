@@ -11,7 +11,6 @@ import contextlib
 import json
 import os
 import re
-import shutil
 import sys
 import tempfile
 import warnings
@@ -23,6 +22,7 @@ import numpy as np
 
 from photostereo.conventions import BT601_WEIGHTS, to_grey
 from photostereo.errors import PhotostereoError, PhotostereoWarning
+from photostereo.outdir import atomic_directory, current_umask  # noqa: F401  (atomic_directory: re-exported)
 from photostereo.stack import ImageStack
 
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".tga", ".jpg", ".jpeg", ".bmp", ".exr")
@@ -828,66 +828,28 @@ def load_stack(path, lights=None, intensities=None, mask=None, srgb: bool = Fals
 # -------------------------------------------------------------------------- writing
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
 @contextlib.contextmanager
 def atomic_path(target):
     """Yield a temporary path beside ``target``; rename it onto ``target`` on success.
 
     On any exception (Ctrl-C included) the temporary file is removed, so no
-    half-written output is ever left under the target's name.
+    half-written output is ever left under the target's name. A failed write (a
+    full disk: NumPy's "N requested and M written", ``ENOSPC``) raises
+    :class:`~photostereo.errors.PhotostereoError` naming ``target``.
     """
     target = Path(target)
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=target.suffix + ".part", dir=target.parent)
     os.close(fd)
-    os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; outputs get the usual permissions
+    os.chmod(tmp, 0o666 & ~current_umask())  # mkstemp makes 0600; outputs get the usual permissions
     try:
         yield Path(tmp)
         os.replace(tmp, target)
-    except BaseException:
+    except BaseException as exc:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
-        raise
-
-
-@contextlib.contextmanager
-def atomic_directory(target, force: bool = False):
-    """Yield a fresh temporary folder beside ``target``; move it into place on success.
-
-    A non-empty ``target`` is an error unless ``force``, in which case it is
-    replaced only once the new contents are complete.
-    """
-    target = Path(target)
-    if target.exists() and not target.is_dir():
-        raise PhotostereoError(f"{target}: exists and is not a folder")
-    if target.is_dir() and any(target.iterdir()) and not force:
-        raise PhotostereoError(f"{target}: output folder is not empty (use --force to overwrite)")
-    parent = target.parent if str(target.parent) else Path(".")
-    blocking = next((p for p in (parent, *parent.parents) if p.exists()), None)
-    if blocking is not None and not blocking.is_dir():
-        raise PhotostereoError(f"{target}: cannot write output folder ({blocking} is not a folder)")
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".part", dir=parent))
-        os.chmod(tmp, 0o777 & ~_umask())
-    except OSError as exc:
-        raise PhotostereoError(f"{target}: cannot write output folder ({exc.strerror})") from None
-    try:
-        yield tmp
-        if target.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".old", dir=parent))
-            os.replace(target, old / "x")
-            os.replace(tmp, target)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, target)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        if isinstance(exc, OSError) and exc.filename in (None, tmp):
+            raise PhotostereoError(f"{target}: cannot write ({exc.strerror or exc})") from None
         raise
 
 
