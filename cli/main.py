@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import importlib
 import signal
 import sys
@@ -19,7 +18,10 @@ EXIT_SIGNAL_BASE = 128
 """Interrupted by signal N: exit 128 + N (Ctrl-C 130, SIGTERM 143, SIGHUP 129), as a shell reports it."""
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser():
+    """The ``argparse.ArgumentParser`` of every subcommand (argparse imported here: see main)."""
+    import argparse
+
     parser = argparse.ArgumentParser(
         prog="photostereo",
         description="Photometric stereo for rough diffuse surfaces: normals, albedo, roughness, height and mesh.",
@@ -82,6 +84,19 @@ def signals_as_interrupts():
             signal.signal(number, handler)
 
 
+OPENCV_NO_MEMORY = -4
+"""``cv2.error.code`` of a failed allocation (``StsNoMem``)."""
+
+
+def out_of_memory(exc: Exception) -> str | None:
+    """`` (what failed)`` when ``exc`` is an allocation failure (NumPy's or OpenCV's), else None."""
+    if isinstance(exc, MemoryError):
+        return f" ({exc})" if str(exc) else ""
+    if type(exc).__module__.startswith("cv2") and getattr(exc, "code", None) == OPENCV_NO_MEMORY:
+        return f" (OpenCV: {getattr(exc, 'err', '') or 'allocation failed'})"
+    return None
+
+
 def memory_advice(args) -> str:
     """What to change after running out of memory, naming ``--memory`` where the command has it."""
     if not hasattr(args, "memory"):
@@ -96,20 +111,23 @@ def main(argv=None) -> int:
     args = None
     try:
         with signals_as_interrupts():
-            # The parser imports every subcommand: inside, so that Ctrl-C there is one line too.
+            # The parser imports argparse and every subcommand: here, inside, so that Ctrl-C
+            # during start-up is one line too.
             args = build_parser().parse_args(argv)
             with one_line_warnings():
                 return int(args.func(args) or 0)
     except PhotostereoError as exc:
         say("error", exc)
         return EXIT_BAD_INPUT
-    except MemoryError as exc:
-        detail = f" ({exc})" if str(exc) else ""
-        say("error", f"out of memory{detail}; {memory_advice(args)}; no partial output was left")
-        return EXIT_BAD_INPUT
     except OSError as exc:
         where = exc.filename if exc.filename is not None else "file system"
         say("error", f"{where}: {exc.strerror or exc}")
+        return EXIT_BAD_INPUT
+    except Exception as exc:
+        detail = out_of_memory(exc)
+        if detail is None:
+            raise
+        say("error", f"out of memory{detail}; {memory_advice(args)}; no partial output was left")
         return EXIT_BAD_INPUT
     except KeyboardInterrupt as exc:
         signum = getattr(exc, "signum", signal.SIGINT)

@@ -1,17 +1,18 @@
 """photostereo: photometric stereo for rough diffuse surfaces.
 
 The curated public API; everything else lives in its module (see the README's
-layout). Heavy modules load on first use, so ``import photostereo`` stays quick.
+layout). Every module but the errors loads on first use, so ``import photostereo`` stays
+quick (and the command's start, before it can turn Ctrl-C into one line, short).
 """
 
 from importlib import import_module
 
 from photostereo.errors import PhotostereoError
-from photostereo.stack import ImageStack
 
 __version__ = "0.1.0"
 
 _PUBLIC = {
+    "ImageStack": "photostereo.stack",
     "load_stack": "photostereo.io",
     "estimate_normals": "photostereo.estimate",
     "NormalEstimate": "photostereo.estimate",
@@ -25,7 +26,7 @@ _PUBLIC = {
     "radiance": "photostereo.reflectance",
 }
 
-__all__ = ["PhotostereoError", "ImageStack", "__version__", *_PUBLIC]
+__all__ = ["PhotostereoError", "__version__", *_PUBLIC]
 
 
 def __getattr__(name):

@@ -849,7 +849,9 @@ def atomic_path(target):
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         if isinstance(exc, OSError) and exc.filename in (None, tmp):
-            raise PhotostereoError(f"{target}: cannot write ({exc.strerror or exc})") from None
+            # NumPy's short write says only "N requested and M written", without errno.
+            reason = exc.strerror or f"{exc}; is the disk full?"
+            raise PhotostereoError(f"{target}: cannot write ({reason})") from None
         raise
 
 

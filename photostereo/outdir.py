@@ -152,18 +152,19 @@ def clear_leftovers(real: Path, label: str) -> None:
     """Deal with the temporary folders that dead runs left beside OUTDIR ``real``.
 
     A live run's folder means that run is writing OUTDIR: refused. A dead run's
-    previous contents (``.old``) go back to OUTDIR when it is missing and that run's
-    new folder is still there (it was killed between its two renames); every other
-    dead run's folder is removed. Each action is announced by a warning.
+    previous contents (``.old``, named after its ``.part``) go back to OUTDIR when
+    that is missing and the run's ``.part`` is still there (it was killed between
+    its two renames); every other dead run's folder is removed. Each action is
+    announced by a warning.
     """
     leftovers = _leftovers(real)
     for folder, pid, _ in leftovers:
         if pid != os.getpid() and _pid_alive(pid):
             raise PhotostereoError(f"{label}: another photostereo run (PID {pid}) is writing it ({folder.name}); "
                                    f"wait for it to end, or remove {folder.name} if there is no such run")
-    dead_parts = {pid for _, pid, suffix in leftovers if suffix == PART}
+    parts = {folder.name.removesuffix(PART) for folder, _, suffix in leftovers if suffix == PART}
     for folder, pid, suffix in leftovers:
-        if suffix == OLD and pid in dead_parts and not os.path.lexists(real):
+        if suffix == OLD and folder.name.removesuffix(OLD) in parts and not os.path.lexists(real):
             os.rename(folder, real)
             warnings.warn(f"{label}: put back the previous contents from {folder.name}, moved aside by a photostereo "
                           f"run (PID {pid}) that was killed while replacing them", PhotostereoWarning)
@@ -224,22 +225,29 @@ def _exchange(first: Path, second: Path) -> bool:
 
 
 def _identity(path: Path):
+    """``(device, inode, change time)`` of ``path``, or None: a folder made anew, or one whose
+    entries changed, differs even where the file system reuses the inode number."""
     try:
         st = os.lstat(path)
     except FileNotFoundError:
         return None
-    return st.st_dev, st.st_ino
+    return st.st_dev, st.st_ino, st.st_ctime_ns
 
 
-def _rename_onto_empty(tmp: Path, real: Path, label: str) -> None:
+def _same_inode(path: Path, identity) -> bool:
+    """Whether ``path`` is still the inode of ``identity`` (a rename changes the change time)."""
+    found = _identity(path)
+    return found is not None and found[:2] == identity[:2]
+
+
+def _rename_onto_empty(tmp: Path, real: Path, label: str, what: str) -> None:
     """Rename ``tmp`` onto ``real`` when that is missing or an empty folder; else refuse, ``real`` untouched."""
     try:
         os.rename(tmp, real)
     except OSError as exc:
         if exc.errno in (errno.ENOTEMPTY, errno.EEXIST, errno.ENOTDIR, errno.EISDIR):
-            raise PhotostereoError(f"{label}: appeared during the run and is not an empty folder; it was left as "
-                                   "it is and the results were discarded (run again, with --force to replace it)"
-                                   ) from None
+            raise PhotostereoError(f"{label}: {what} during the run; it was left as it is and the results were "
+                                   "discarded (run again, with --force to replace it)") from None
         raise
 
 
@@ -248,19 +256,22 @@ def _move_into_place(tmp: Path, real: Path, replace, label: str) -> Path | None:
 
     ``replace`` is the identity of the folder that ``force`` may replace, or None.
     """
-    if replace is None or _identity(real) != replace:
-        _rename_onto_empty(tmp, real, label)
+    if replace is None:
+        _rename_onto_empty(tmp, real, label, "something other than an empty folder appeared there")
+        return None
+    if _identity(real) != replace:
+        _rename_onto_empty(tmp, real, label, "was changed")
         return None
     if _exchange(tmp, real):
-        if _identity(tmp) != replace:  # swapped for another folder in the meantime: undo
+        if not _same_inode(tmp, replace):  # swapped for another folder in the meantime: undo
             _exchange(tmp, real)
             raise PhotostereoError(f"{label}: was replaced during the run; it was left as it is and the results "
                                    "were discarded")
         return tmp
-    old = Path(tempfile.mkdtemp(prefix=tmp.name.removesuffix(PART) + "-", suffix=OLD, dir=real.parent))
+    old = tmp.with_name(tmp.name.removesuffix(PART) + OLD)  # free: named after this run's own folder
     os.rename(real, old)
     try:
-        if _identity(old) != replace:
+        if not _same_inode(old, replace):
             raise PhotostereoError(f"{label}: was replaced during the run; it was left as it is and the results "
                                    "were discarded")
         os.rename(tmp, real)
