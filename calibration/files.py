@@ -225,11 +225,12 @@ def draw_overlay(maximum: np.ndarray, sphere: Sphere, positions: np.ndarray | No
 def write_calibration(folder, cal: Calibration, chrome: SphereImages, matte: SphereImages | None = None) -> list[str]:
     """Write the calibration files into ``folder``.
 
-    ``folder`` is the temporary folder of :func:`photostereo.io.atomic_directory`,
-    which moves it into place once complete. ``light_directions.txt`` (one ``x y z`` a row), ``light_intensities.txt``
+    ``light_directions.txt`` (one ``x y z`` a row), ``light_intensities.txt``
     (with a matte sphere: one ``r g b`` or ``v`` a row), ``calibration.json``,
     ``calibration.png`` (chrome circle and highlights) and, with a matte
-    sphere, ``calibration_matte.png``.
+    sphere, ``calibration_matte.png``. ``folder`` is meant to be the temporary
+    folder of :func:`photostereo.outdir.atomic_directory`, which moves it into
+    place once complete.
 
     Returns
     -------

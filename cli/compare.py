@@ -80,7 +80,8 @@ def run(args) -> int:
     from photostereo.cli.progress import Progress
     from photostereo.cli.reconstruct import load_described, stack_inputs
     from photostereo.comparison import compare_models
-    from photostereo.io import atomic_directory, find_stack_files
+    from photostereo.io import find_stack_files
+    from photostereo.outdir import atomic_directory
 
     out = Path(args.output)
     models = _model_list(args.models)

@@ -115,8 +115,9 @@ def _checked_camera_matrix(path, shape) -> np.ndarray:
 def run(args) -> int:
     from photostereo.cli.progress import Progress
     from photostereo.integrate import backproject, integrate, integrate_perspective
-    from photostereo.io import atomic_directory, write_json, write_npy
+    from photostereo.io import write_json, write_npy
     from photostereo.mesh import export_mesh, height_to_mesh
+    from photostereo.outdir import atomic_directory
 
     progress = Progress(quiet=args.quiet)
     start = time.perf_counter()

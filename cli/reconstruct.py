@@ -136,7 +136,8 @@ def plan_rows_for(args, files, first, budget: int) -> int | None:
 
 
 def run(args) -> int:
-    from photostereo.io import atomic_directory, find_stack_files, read_image
+    from photostereo.io import find_stack_files, read_image
+    from photostereo.outdir import atomic_directory
     from photostereo.pipeline import reconstruct
 
     budget = _check_options(args)
@@ -179,12 +180,12 @@ def _reconstruct_in_bands(args, files, rows: int, options: dict, client, progres
                           budget: int):
     """Decode the images into an on-disk cache, estimate band by band (locally or on Dask), integrate."""
     import functools
-    import tempfile
 
+    from photostereo.outdir import cache_folder
     from photostereo.pipeline import reconstruct
     from photostereo.tiles import estimate_in_tiles, format_bytes, open_lazy_stack
 
-    with tempfile.TemporaryDirectory(prefix=".photostereo-cache-", dir=cache_root) as cache:
+    with cache_folder(cache_root) as cache:
         with progress.stage("load", f"decoding {args.stack} into an image cache"):
             stack = open_lazy_stack(files, cache, progress=progress.fraction("images decoded"))
         _describe(stack, progress)

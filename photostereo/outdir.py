@@ -26,6 +26,7 @@ import os
 import re
 import shutil
 import signal
+import socket
 import sys
 import tempfile
 import threading
@@ -175,6 +176,35 @@ def clear_leftovers(real: Path, label: str) -> None:
             shutil.rmtree(folder, ignore_errors=True)
             warnings.warn(f"{label}: removed {folder.name}, left by a photostereo run (PID {pid}) that ended "
                           "without cleaning up", PhotostereoWarning)
+
+
+CACHE_PREFIX = ".photostereo-cache-"
+
+
+def _host_tag() -> str:
+    """This machine's name in letters, digits and ``_`` (a cache folder may be shared by several)."""
+    return re.sub(r"\W", "_", socket.gethostname(), flags=re.ASCII) or "host"
+
+
+@contextlib.contextmanager
+def cache_folder(parent):
+    """Yield a temporary folder ``.photostereo-cache-HOST-PID-XXXXXXXX`` in ``parent``; removed on leaving.
+
+    Those that dead processes of this machine left in ``parent`` (``kill -9``) are
+    removed first, each with a warning; other machines' are left alone.
+    """
+    parent = Path(parent)
+    prefix = f"{CACHE_PREFIX}{_host_tag()}-"
+    pattern = re.compile(rf"{re.escape(prefix)}(\d+)-[a-z0-9_]+")
+    for entry in os.scandir(parent):
+        match = pattern.fullmatch(entry.name)
+        pid = int(match[1]) if match else None
+        if pid is not None and pid != os.getpid() and entry.is_dir(follow_symlinks=False) and not _pid_alive(pid):
+            shutil.rmtree(entry.path, ignore_errors=True)
+            warnings.warn(f"{parent}: removed the image cache {entry.name}, left by a photostereo run (PID {pid}) "
+                          "that ended without cleaning up", PhotostereoWarning)
+    with tempfile.TemporaryDirectory(prefix=f"{prefix}{os.getpid()}-", dir=parent) as folder:
+        yield folder
 
 
 # --------------------------------------------------------------------- moving

@@ -279,7 +279,8 @@ def test_contents_moved_aside_by_a_killed_force_are_put_back(stack, tmp_path, ca
     code, err = run(capfd, "reconstruct", stack, "-o", out, *FAST)
     lines = err.splitlines()
     assert code == 2 and len(lines) == 3, err
-    assert lines[0].startswith("photostereo: warning: ") and f"put back the previous contents from {old.name}" in lines[0]
+    assert lines[0].startswith("photostereo: warning: ")
+    assert f"put back the previous contents from {old.name}" in lines[0]
     assert f"removed .out.{pid}-abcd1234.part" in lines[1]
     assert "output folder is not empty" in lines[2]
     assert snapshot(out) == {"old.txt": b"old"} and beside(out) == []
@@ -309,7 +310,8 @@ def test_sigterm_and_sighup_clean_up_as_ctrl_c_does(stack, tmp_path, capfd, duri
     extra = [str(cache) if a == "CACHE" else a for a in banded]
     code, err = run(capfd, "reconstruct", stack, "-o", out, *FAST, *extra)
     name = signal.Signals(signum).name
-    assert code == 128 + signum and err.splitlines() == [f"photostereo: interrupted by {name}; no partial output was left"]
+    assert code == 128 + signum
+    assert err.splitlines() == [f"photostereo: interrupted by {name}; no partial output was left"]
     assert list(runs.iterdir()) == [] and list(cache.iterdir()) == []
 
 
@@ -327,22 +329,28 @@ def test_ctrl_c_while_the_parser_is_built_is_one_line(capfd, monkeypatch):
     assert code == 130 and err.splitlines() == ["photostereo: interrupted; no partial output was left"]
 
 
-def test_the_leftovers_of_a_killed_run_are_removed_by_the_next(stack, tmp_path, capfd):
-    out = tmp_path / "out"
+@pytest.mark.parametrize("cache_dir", [False, True])
+def test_the_leftovers_of_a_killed_run_are_removed_by_the_next(stack, tmp_path, capfd, cache_dir):
+    out, cache = tmp_path / "out", tmp_path / "cache"
+    cache.mkdir()
+    banded = ["--tile-rows", "5", *(["--cache-dir", cache] if cache_dir else [])]
     killed = ("import os, signal, sys; import photostereo.integrate as i; from photostereo.cli.main import main; "
               "i.integrate = lambda *a, **k: os.kill(os.getpid(), signal.SIGKILL); "
               "main(sys.argv[1:])")
     child = subprocess.run([sys.executable, "-c", killed, "reconstruct", str(stack), "-o", str(out), *FAST,
-                            "--tile-rows", "5"], capture_output=True, text=True, timeout=120)
+                            *map(str, banded)], capture_output=True, text=True, timeout=120)
     assert child.returncode == -signal.SIGKILL, child.stderr
     left = beside(out)
     assert len(left) == 1 and left[0].endswith(".part")
-    assert list((tmp_path / left[0]).rglob("raw.bin"))  # the banded image cache, too
-    code, err = run(capfd, "reconstruct", stack, "-o", out, *FAST)
+    caches = list((cache if cache_dir else tmp_path / left[0]).glob(".photostereo-cache-*"))
+    assert len(caches) == 1 and (caches[0] / "raw.bin").is_file()  # the banded image cache, 1.2 GB in the issue
+    code, err = run(capfd, "reconstruct", stack, "-o", out, *FAST, *banded)
     lines = err.splitlines()
-    assert code == 0 and len(lines) == 1, err
+    assert code == 0 and len(lines) == 1 + cache_dir, err
     assert lines[0].startswith(f"photostereo: warning: {out}: removed {left[0]}, left by a photostereo run")
-    assert beside(out) == [] and (out / "normals.npy").is_file()
+    if cache_dir:
+        assert lines[1].startswith(f"photostereo: warning: {cache}: removed the image cache {caches[0].name}")
+    assert beside(out) == [] and list(cache.iterdir()) == [] and (out / "normals.npy").is_file()
 
 
 # ------------------------------------------------------------ one-line messages
