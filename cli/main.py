@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib
 import signal
 import sys
+import threading
 import warnings
 from contextlib import contextmanager
 
@@ -67,13 +68,17 @@ class Terminated(KeyboardInterrupt):
 
 @contextmanager
 def signals_as_interrupts():
-    """Turn SIGTERM and SIGHUP into :class:`Terminated` inside (a signal ignored before stays ignored)."""
+    """Turn SIGTERM and SIGHUP into :class:`Terminated` inside.
+
+    A signal ignored before stays ignored; outside the main thread, where handlers
+    cannot be set, nothing changes.
+    """
 
     def interrupt(signum, frame):
         raise Terminated(signum)
 
     previous = {}
-    for name in ("SIGTERM", "SIGHUP"):
+    for name in ("SIGTERM", "SIGHUP") if threading.current_thread() is threading.main_thread() else ():
         number = getattr(signal, name, None)
         if number is not None and signal.getsignal(number) is not signal.SIG_IGN:
             previous[number] = signal.signal(number, interrupt)
