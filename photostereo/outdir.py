@@ -14,7 +14,8 @@ is followed: the results go where it points, and the link stays.
 Folders left beside OUTDIR by a process that died (``kill -9``, power loss) are
 recognised by the PID in their name: the next run on that OUTDIR removes them, or
 puts back the previous contents that a killed ``force`` had moved aside, and says
-so in a :class:`~photostereo.errors.PhotostereoWarning`.
+so in a :class:`~photostereo.errors.PhotostereoWarning`; the same holds for the
+banded image caches (:func:`cache_folder`) in a folder of the user's choosing.
 """
 
 from __future__ import annotations
