@@ -116,15 +116,16 @@ def _checked_camera_matrix(path, shape) -> np.ndarray:
 def run(args) -> int:
     from photostereo.cli.progress import Progress
     from photostereo.integrate import backproject, integrate, integrate_perspective
-    from photostereo.io import atomic_directory, write_json, write_npy
+    from photostereo.io import write_json, write_npy
     from photostereo.mesh import export_mesh, height_to_mesh
+    from photostereo.outdir import atomic_directory
 
     progress = Progress(quiet=args.quiet)
     start = time.perf_counter()
     out = Path(args.output)
     if args.K is not None and args.method != "lsq":
         raise PhotostereoError(f"--method {args.method}: a perspective camera (--K) is integrated with lsq only")
-    with atomic_directory(out, force=args.force) as tmp:
+    with atomic_directory(out, force=args.force, reads=(args.normals, args.mask, args.K)) as tmp:
         with progress.stage("load", f"loading {args.normals}"):
             normals = read_normals_file(args.normals, args.key)
             if args.mask is not None:
