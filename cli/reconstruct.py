@@ -74,14 +74,11 @@ def load_described(files, args, progress: Progress):
 def _describe(stack, progress: Progress) -> None:
     progress.say(f"{stack.num_lights} lights, {stack.shape[1]}x{stack.shape[0]} px, "
                  f"{int(stack.mask.sum())} in the mask, {stack.bit_depth}-bit, {stack.num_channels} channel(s)")
-    from photostereo.pairing import check_pairing
-
     pairing = stack.source.get("pairing", {})
     for i, (name, (x, y, z)) in enumerate(pairing.get("first", []) + pairing.get("last", [])):
         if pairing.get("last") and i == len(pairing["first"]):
             progress.say("  ...")
         progress.say(f"  {name} <- light ({x:+.3f}, {y:+.3f}, {z:+.3f})")
-    pairing["check"] = check_pairing(stack)
 
 
 INTEGRATION_BYTES_PER_PIXEL = {"lsq": 550, "bilateral": 950, "dct": 200, "fc": 200}

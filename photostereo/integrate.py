@@ -25,7 +25,9 @@ in ``IntegrationResult.facing_away`` and their height is NaN.
 
 from __future__ import annotations
 
+import sys
 import time
+import types
 from dataclasses import dataclass, field, replace
 
 import numba
@@ -1067,3 +1069,19 @@ def integrate(
                  "bilateral": integrate_bilateral}
     function = functions[check_option("method", method, METHODS)]
     return function(normals, mask, **check_keywords(options, function, f"method {method!r}"))
+
+
+class _CallableModule(types.ModuleType):
+    """This module's type: calling the module calls :func:`integrate`.
+
+    ``photostereo.integrate`` names both the function of the curated API and this
+    module; a callable module lets both readings work, whatever has been imported
+    (``ps.integrate(normals, mask)`` and ``import photostereo.integrate as m;
+    m.integrate_lsq(...)``).
+    """
+
+    def __call__(self, normals, mask, method: str = "lsq", **options):
+        return integrate(normals, mask, method=method, **options)
+
+
+sys.modules[__name__].__class__ = _CallableModule

@@ -188,6 +188,11 @@ def reconstruct(
     def stage(name, what):
         return progress.stage(name, what) if progress is not None else nullcontext()
 
+    pairing = stack.source.get("pairing")
+    if pairing is not None and "check" not in pairing:
+        from photostereo.pairing import check_pairing
+
+        pairing["check"] = check_pairing(stack)  # warns when the plain-text order fits much better
     t0 = time.perf_counter()
     with stage("normals", f"estimating normals ({model})"):
         est = (estimator or estimate_normals)(stack, model, **(estimate_options or {}))

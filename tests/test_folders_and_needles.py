@@ -213,7 +213,9 @@ def test_weighted_lsq_keeps_a_bad_normal_from_bending_its_neighbours():
 
 
 def test_reconstruct_weights_the_integration_by_confidence(monkeypatch):
-    import photostereo.integrate as integrate_module
+    import importlib
+
+    integrate_module = importlib.import_module("photostereo.integrate")  # the attribute is the function
 
     scene = sy.render(sy.sphere((40, 40)), sy.grid_lights(6, 4), albedo=0.6)
     stack = build_stack(list(scene.raw_images), scene.light_directions, scene.light_intensities, scene.mask)
