@@ -103,6 +103,50 @@ def test_a_model_fitted_to_another_models_renders_still_beats_lambertian():
     assert rough < 0.5 * lambert
 
 
+@pytest.mark.parametrize("mode", ["scene", "pixel"])
+def test_a_fit_started_at_sigma_zero_reaches_the_truth(mode):
+    """sigma = 0 is not stationary for the solver (it fits sigma^2): no trap at the start."""
+    normals = sphere_normals(1500)
+    intensities, usable = observe("oren-nayar", normals, 0.75, 0.4)
+    _, result = fit("oren-nayar", intensities, usable, roughness_init=0.0, roughness_mode=mode)
+    assert angular_error_deg(result.normals, normals).mean() <= 0.1
+    assert abs(result.info["roughness"] - 0.4) <= 0.01
+    assert result.converged.mean() > 0.99
+
+
+def test_a_scene_sigma_of_zero_does_not_freeze_the_per_pixel_fit():
+    normals = sphere_normals(800, max_polar_deg=75, seed=15)
+    intensities, usable = observe("oren-nayar", normals, 0.75, 0.4)
+    _, result = fit("oren-nayar", intensities, usable, roughness_mode="pixel", roughness_init=0.0,
+                    roughness_fixed=True, roughness_prior=1e-8)
+    tilted = np.degrees(np.arccos(normals[:, 2])) > 30
+    assert abs(np.median(result.roughness[tilted]) - 0.4) < 0.02
+    assert angular_error_deg(result.normals, normals).mean() <= 0.2
+
+
+def test_rough_fit_of_a_lambertian_render_is_never_worse_than_lambertian():
+    """With 5 lights and 2% noise the joint stage can move a pixel into another basin;
+    per-pixel step acceptance and the second start of stage 2 keep every pixel at
+    least as good as the Lambertian fit from the same start (sigma-hat = 0 makes the
+    two models one)."""
+    from photostereo import synthetic as sy
+
+    lights = sy.cone_lights(5, 45, seed=0)
+    stack = sy.render(sy.sphere((40, 40)), lights, noise=0.02, seed=0).to_stack()
+    intensities = stack.grey()[:, stack.mask]
+    usable = stack.valid_observations()[:, stack.mask]
+    start = fit_lambertian_robust(intensities, lights, usable)
+    init = np.where(start.valid[:, None], start.normals, [0.0, 0.0, 1.0])
+    lambert = fit_oren_nayar(intensities, lights, usable, init, model="lambertian")
+    rough = fit_oren_nayar(intensities, lights, usable, init, model="oren-nayar")
+    ok = start.valid & lambert.valid & rough.valid
+    assert rough.info["roughness"] < 0.05
+    rss_l = (lambert.residual[ok] ** 2) * usable[:, ok].sum(axis=0)
+    rss_r = (rough.residual[ok] ** 2) * usable[:, ok].sum(axis=0)
+    assert rss_r.sum() <= rss_l.sum() * (1 + 1e-6)
+    assert np.max(rss_r - rss_l) <= 1e-6
+
+
 # ------------------------------------------------------------------ roughness modes
 
 
@@ -166,8 +210,9 @@ def reference_pixel(model, y, used, sigma, start, albedo0, prior=None):
         n = gradient_normal(x[0], x[1])[None]
         s = x[3] if prior is not None else sigma
         res = radiance(model, n, lights, x[2], s)[:, 0] - obs
-        if prior is not None:
-            res = np.append(res, np.sqrt(prior[1]) * (x[3] - prior[0]))
+        if prior is not None:  # on the solver's parameter: sigma^2 for the Oren-Nayar models
+            power = 2 if model in on.SQUARED_ROUGHNESS else 1
+            res = np.append(res, np.sqrt(prior[1]) * (x[3] ** power - prior[0] ** power))
         return res
 
     x0 = [-start[0] / start[2], -start[1] / start[2], albedo0] + ([sigma] if prior is not None else [])
@@ -239,8 +284,12 @@ def test_compiled_normal_equations_match_the_numpy_twin(model, with_roughness):
     moved /= np.linalg.norm(moved, axis=1, keepdims=True)
     albedo = rng.uniform(0.4, 0.8, 80)
     rough = rng.uniform(0.2, 0.6, 80)
-    for project in ([True, False] if LINEAR_IN_ALBEDO[model] else [False]):
-        args = (model, obs, used, LIGHTS, moved, albedo, rough, with_roughness, project)
+    cases = [(p, False) for p in ([True, False] if LINEAR_IN_ALBEDO[model] else [False])]
+    if model in on.SQUARED_ROUGHNESS:  # the solver's parameter sigma^2, also at sigma = 0
+        rough = np.where(np.arange(80) % 4 == 0, 0.0, rough)
+        cases += [(p, True) for p, _ in cases]
+    for project, squared in cases:
+        args = (model, obs, used, LIGHTS, moved, albedo, rough, with_roughness, project, squared)
         fast, slow = on._equations(*args), on._equations_numpy(*args)
         scale = np.abs(slow.hessian).max()
         np.testing.assert_allclose(fast.hessian, slow.hessian, rtol=1e-9, atol=1e-11 * scale)

@@ -37,21 +37,26 @@ def _fon_g(mu):
 
 
 @njit(cache=True, inline="always")
-def _pixel_constants(code, cr, albedo, rough):
-    """Per-pixel constants of a model (they depend on n.v, albedo and roughness only)."""
+def _pixel_constants(code, cr, albedo, rough, squared):
+    """Per-pixel constants of a model (they depend on n.v, albedo and roughness only).
+
+    With ``squared`` the Oren-Nayar models' ``rough`` is sigma^2 and the derivatives
+    are taken with respect to it (they do not vanish at 0, as those in sigma do).
+    """
     z = 0.0
     if code == _QON or code == _FULL:
-        s2 = rough * rough
+        s2 = rough if squared else rough * rough
+        chain = 1.0 if squared else 2.0 * rough  # d(sigma^2) / d(parameter)
         qa = 1.0 - 0.5 * s2 / (s2 + 0.33)
-        dqa = -0.5 * 2.0 * rough * 0.33 / (s2 + 0.33) ** 2
+        dqa = -0.5 * chain * 0.33 / (s2 + 0.33) ** 2
         qb = 0.45 * s2 / (s2 + 0.09)
-        dqb = 0.45 * 2.0 * rough * 0.09 / (s2 + 0.09) ** 2
+        dqb = 0.45 * chain * 0.09 / (s2 + 0.09) ** 2
         if code == _QON:
             return (qa, dqa, qb, dqb, z, z, z, z, z, z)
         cr1 = min(cr, 1.0)
         return (qa, dqa, qb, dqb,
-                0.125 * s2 / (s2 + 0.09), 0.125 * 2.0 * rough * 0.09 / (s2 + 0.09) ** 2,
-                0.17 * s2 / (s2 + 0.13), 0.17 * 2.0 * rough * 0.13 / (s2 + 0.13) ** 2,
+                0.125 * s2 / (s2 + 0.09), 0.125 * chain * 0.09 / (s2 + 0.09) ** 2,
+                0.17 * s2 / (s2 + 0.13), 0.17 * chain * 0.13 / (s2 + 0.13) ** 2,
                 math.acos(cr1), math.sqrt(max((1.0 - cr1) * (1.0 + cr1), 0.0)))
     if code == _FUJII or code == _EON:
         r = rough
@@ -186,7 +191,7 @@ def _shade(code, ci, cr, lv, a, c):
 
 
 @njit(cache=True, parallel=True, fastmath=True)
-def normal_equations(code, obs, used, lights, normals, albedo, rough, with_roughness, project,
+def normal_equations(code, obs, used, lights, normals, albedo, rough, with_roughness, project, squared,
                      cost, hessian, gradient, albedo_out):
     """Fill each pixel's cost, GN Hessian, gradient and albedo (see oren_nayar._equations).
 
@@ -199,6 +204,8 @@ def normal_equations(code, obs, used, lights, normals, albedo, rough, with_rough
     used : (P, K) bool
     lights : (K, 3) float64, normals : (P, 3), albedo : (P,), rough : (P,) float64
     with_roughness, project : bool
+    squared : bool
+        The Oren-Nayar models' ``rough`` is sigma^2 (see ``_pixel_constants``).
     cost : (P,), hessian : (P, M, M), gradient : (P, M), albedo_out : (P,) float64
         Outputs; columns are the two tangent steps, the albedo unless
         ``project``, the roughness if ``with_roughness``.
@@ -215,7 +222,7 @@ def normal_equations(code, obs, used, lights, normals, albedo, rough, with_rough
         t1x, t1y, t1z = 1.0 - nx * nx * kk, -nx * ny * kk, -nx
         t2x, t2y, t2z = -nx * ny * kk, 1.0 - ny * ny * kk, -ny
         a = 1.0 if project else albedo[p]
-        consts = _pixel_constants(code, nz, a, rough[p])
+        consts = _pixel_constants(code, nz, a, rough[p], squared)
         # all four columns accumulated as scalars (cheaper than indexing small arrays)
         h00 = h01 = h02 = h03 = h11 = h12 = h13 = h22 = h23 = h33 = 0.0
         x0 = x1 = x2 = x3 = 0.0  # sum col * obs (project) or col * resid

@@ -10,9 +10,12 @@ to the observations marked usable, starting from a (robust Lambertian) estimate:
   pixel solves a 2x2 system (3x3 with a per-pixel roughness). Otherwise albedo is
   a third unknown.
 * Roughness is one value for the scene (the default), one per region, or one per
-  pixel. A shared roughness is fitted jointly with the normals of a subsample of
-  pixels (block-arrow normal equations, the roughness by Schur complement); the
-  normals of all pixels are then fitted at that roughness. Near the view axis the
+  pixel. The Oren-Nayar models are fitted in ``sigma^2`` (:data:`SQUARED_ROUGHNESS`).
+  A shared roughness is fitted jointly with the normals of a subsample of
+  pixels (block-arrow normal equations, the roughness by Schur complement, each
+  pixel's step kept only where it lowers that pixel's cost); the normals of all
+  pixels are then fitted at that roughness, the subsample's both from the joint
+  state and from the start, keeping the lower. Near the view axis the
   roughness term vanishes (``tan(beta) -> 0``) and albedo and roughness cannot be
   told apart; a shared roughness is decided by the pixels that can tell, and a
   per-pixel roughness is held to the scene value by a weak prior there. The
@@ -54,6 +57,16 @@ _SHARED_PRIOR = 1e-8
 squared observations of its pixels: enough to keep a label whose pixels all face the
 camera well-posed, far too weak to bias one that has information."""
 
+SQUARED_ROUGHNESS = ("oren-nayar", "oren-nayar-full")
+"""Models whose shading depends on sigma only through sigma^2. The solver fits
+``s = sigma^2`` for them: every derivative in sigma carries a factor 2 sigma, so
+sigma = 0 would be a stationary point that a fit started (or clipped) there never
+leaves; in ``s`` the derivatives at 0 are those of any other roughness, and
+a Lambertian surface is reached in one step onto the bound ``s = 0``."""
+
+_SE_FRACTION = 0.01
+"""A roughness step below this fraction of the roughness's standard error counts as converged."""
+
 _LAMBDA_START = 1e-3
 _LAMBDA_MIN, _LAMBDA_MAX = 1e-9, 1e9
 
@@ -79,14 +92,15 @@ except ImportError:  # numba missing
     _kernels = None
 
 
-def _equations(model, obs, used, lights, normals, albedo, rough, with_roughness, project_albedo):
+def _equations(model, obs, used, lights, normals, albedo, rough, with_roughness, project_albedo,
+               squared=False):
     """Residuals and normal equations of every pixel (compiled when numba is present).
 
     Arguments as :func:`_equations_numpy`.
     """
     if _kernels is None:
         return _equations_numpy(model, obs, used, lights, normals, albedo, rough, with_roughness,
-                                project_albedo)
+                                project_albedo, squared)
     num_pixels = normals.shape[0]
     m = 2 + (0 if project_albedo else 1) + (1 if with_roughness else 0)
     eq = _Equations(np.empty(num_pixels), np.empty((num_pixels, m, m)), np.empty((num_pixels, m)),
@@ -94,12 +108,13 @@ def _equations(model, obs, used, lights, normals, albedo, rough, with_roughness,
     _kernels.normal_equations(
         _kernels.MODEL_CODES[model], np.ascontiguousarray(obs), np.ascontiguousarray(used, dtype=bool), lights,
         np.ascontiguousarray(normals), np.ascontiguousarray(albedo, dtype=np.float64),
-        np.ascontiguousarray(rough, dtype=np.float64), with_roughness, project_albedo,
+        np.ascontiguousarray(rough, dtype=np.float64), with_roughness, project_albedo, squared,
         eq.cost, eq.hessian, eq.gradient, eq.albedo)
     return eq
 
 
-def _equations_numpy(model, obs, used, lights, normals, albedo, rough, with_roughness, project_albedo):
+def _equations_numpy(model, obs, used, lights, normals, albedo, rough, with_roughness, project_albedo,
+                     squared=False):
     """Residuals and normal equations of every pixel at (normals, albedo, rough).
 
     Parameters
@@ -115,6 +130,9 @@ def _equations_numpy(model, obs, used, lights, normals, albedo, rough, with_roug
     project_albedo : bool
         Eliminate albedo in closed form (needs a model linear in albedo); else
         albedo is a column.
+    squared : bool
+        ``rough`` is sigma^2 (a model of :data:`SQUARED_ROUGHNESS`), and so is
+        the roughness column's parameter.
     """
     obs = obs.T
     used = used.T.astype(np.float64)
@@ -122,7 +140,14 @@ def _equations_numpy(model, obs, used, lights, normals, albedo, rough, with_roug
     cr = normals[:, 2][None, :]
     lv = lights[:, 2][:, None]
     basis = tangent_basis(normals)
-    loc = local_shading(model, ci, cr, lv, 1.0 if project_albedo else albedo, rough)
+    sigma = np.sqrt(np.maximum(rough, 0.0)) if squared else rough
+    loc = local_shading(model, ci, cr, lv, 1.0 if project_albedo else albedo, sigma)
+    d_rough = loc.d_roughness
+    if with_roughness and squared:  # d/d(sigma^2) = d/dsigma / (2 sigma), its limit taken at 1e-6
+        at = np.maximum(sigma, 1e-6)
+        if np.any(sigma < 1e-6):
+            d_rough = local_shading(model, ci, cr, lv, 1.0 if project_albedo else albedo, at).d_roughness
+        d_rough = d_rough / (2.0 * at)
     columns = []
     for j in range(2):
         lt = lights @ basis[:, j, :].T
@@ -130,7 +155,7 @@ def _equations_numpy(model, obs, used, lights, normals, albedo, rough, with_roug
     if not project_albedo:
         columns.append(loc.d_albedo * used)
     if with_roughness:
-        columns.append(loc.d_roughness * used)
+        columns.append(d_rough * used)
     value = loc.value * used
 
     def dot(a, b):
@@ -169,6 +194,23 @@ def _damped_solve(hessian, rhs, lam):
     return x[..., 0] if vector else x
 
 
+def _bounded_step(hessian, gradient, lam, rough, bounds):
+    """The damped GN step; where it would take the roughness (last column) past a
+    bound, the roughness moves to the bound and the other parameters take their
+    best step given that move (the projected step: otherwise a pixel whose optimum
+    lies on the bound keeps proposing a step that the clip undoes, and never stops)."""
+    step = -_damped_solve(hessian, gradient, lam)
+    target = rough + step[:, -1]
+    outside = (target < bounds[0]) | (target > bounds[1])
+    if outside.any():
+        h = hessian[outside]
+        to_bound = np.clip(target[outside], *bounds) - rough[outside]
+        rest = gradient[outside, :-1] + h[:, :-1, -1] * to_bound[:, None]
+        step[outside, :-1] = -_damped_solve(h[:, :-1, :-1], rest, lam[outside])
+        step[outside, -1] = to_bound
+    return step
+
+
 def _apply_step(normals, albedo, rough, step, free_albedo, free_rough, bounds):
     """The state after a step; the normal stays in the visible hemisphere."""
     moved = retract(normals, step[:, :2])
@@ -195,12 +237,26 @@ def _put(eq: _Equations, index, part: _Equations) -> None:
 
 
 def _fit_shared_roughness(model, obs, used, lights, normals, albedo, labels, num_labels, rough0,
-                          prior_weight, max_iter, tol):
+                          prior_weight, max_iter, tol, bounds, squared):
     """Joint LM over the normals (and albedo) of P pixels and one roughness per label.
 
     The normal equations are block-arrow: each pixel's block couples only to its
-    label's roughness. The roughness step is solved by Schur complement, one LM
-    damping per label, and a label's step is kept only if its total cost fell.
+    label's roughness. The roughness step is solved by Schur complement, with one
+    LM damping per label and one per pixel. A label's roughness step is kept if its
+    total cost fell; given the roughness the pixels are independent, so each pixel
+    keeps its own step only if that lowers its cost at the new roughness (else it
+    stays where it was): no pixel can trade its basin for a fall of the label's
+    total. The roughness has converged when its step is below ``tol`` or below
+    1% of its standard error (and nearly all normals have settled).
+
+    Parameters
+    ----------
+    rough0 : float
+        Start, in the solver's parameter (sigma^2 for :data:`SQUARED_ROUGHNESS`).
+    bounds : (float, float)
+        Of the parameter.
+    squared : bool
+        The parameter is sigma^2.
 
     Returns
     -------
@@ -208,10 +264,17 @@ def _fit_shared_roughness(model, obs, used, lights, normals, albedo, labels, num
     converged : (R,) bool
     """
     project = LINEAR_IN_ALBEDO[model]
-    bounds = ROUGHNESS_BOUNDS[model]
     rough = np.full(num_labels, rough0, dtype=np.float64)
-    eq = _equations(model, obs, used, lights, normals, albedo, rough[labels], True, project)
-    lam = np.full(num_labels, _LAMBDA_START)
+
+    def equations(n, a, r):
+        return _equations(model, obs, used, lights, n, a, r[labels], True, project, squared)
+
+    eq = equations(normals, albedo, rough)
+    lam_label = np.full(num_labels, _LAMBDA_START)
+    lam_pixel = np.full(labels.size, _LAMBDA_START)
+    members = np.bincount(labels, None, num_labels)
+    num_params = 3 * members + 1
+    dof = np.maximum(np.bincount(labels, used.sum(axis=1), num_labels) - num_params, 1)
     converged = np.zeros(num_labels, dtype=bool)
     iterations = 0
 
@@ -221,12 +284,11 @@ def _fit_shared_roughness(model, obs, used, lights, normals, albedo, labels, num
     for iterations in range(1, max_iter + 1):
         local = eq.hessian[:, :-1, :-1]
         coupling = eq.hessian[:, :-1, -1]
-        lam_p = lam[labels]
-        solved = _damped_solve(local, np.stack([eq.gradient[:, :-1], coupling], axis=2), lam_p)
+        solved = _damped_solve(local, np.stack([eq.gradient[:, :-1], coupling], axis=2), lam_pixel)
         x_grad, x_coup = solved[..., 0], solved[..., 1]
-        schur = np.bincount(labels, eq.hessian[:, -1, -1] - np.sum(coupling * x_coup, axis=1), num_labels)
+        reduced = np.bincount(labels, eq.hessian[:, -1, -1] - np.sum(coupling * x_coup, axis=1), num_labels)
         rhs = np.bincount(labels, eq.gradient[:, -1] - np.sum(coupling * x_grad, axis=1), num_labels)
-        schur = schur * (1.0 + lam) + prior_weight
+        schur = reduced * (1.0 + lam_label) + prior_weight
         rhs = rhs + prior_weight * (rough - rough0)
         d_rough = -rhs / np.maximum(schur, 1e-300)
         d_rough = np.clip(rough + d_rough, *bounds) - rough
@@ -234,30 +296,42 @@ def _fit_shared_roughness(model, obs, used, lights, normals, albedo, labels, num
         step = np.concatenate([step_local, np.zeros((len(labels), 1))], axis=1)
         t_normals, t_albedo, _ = _apply_step(normals, albedo, rough[labels], step, not project, False, bounds)
         t_rough = rough + d_rough
-        t_eq = _equations(model, obs, used, lights, t_normals, t_albedo, t_rough[labels], True, project)
-        before, after = label_cost(eq.cost, rough), label_cost(t_eq.cost, t_rough)
+        t_eq = equations(t_normals, t_albedo, t_rough)
+        # each pixel's better of its step and its old state, at the new roughness
+        stay = equations(normals, albedo, t_rough) if np.any(d_rough != 0) else eq
+        better = t_eq.cost <= stay.cost
+        before = label_cost(eq.cost, rough)
+        after = label_cost(np.where(better, t_eq.cost, stay.cost), t_rough)
         accept = after <= before
-        take = accept[labels]
+        take, hold = accept[labels] & better, accept[labels] & ~better
         normals = np.where(take[:, None], t_normals, normals)
         albedo = np.where(take, t_albedo, albedo)
         rough = np.where(accept, t_rough, rough)
         _put(eq, take, _take(t_eq, take))
+        _put(eq, hold, _take(stay, hold))
         # The Schur step is the Newton step of the cost with the normals re-fitted; it
         # means that only once the normals have (nearly all) settled too. They are
         # refined afterwards, so 1e-4 rad is close enough here.
         moving = np.bincount(labels, np.max(np.abs(step_local[:, :2]), axis=1) > 1e-4, num_labels)
-        converged = (np.abs(d_rough) < tol) & (moving <= 0.01 * np.bincount(labels, None, num_labels))
-        lam = np.clip(np.where(accept, lam / 3.0, lam * 4.0), _LAMBDA_MIN, _LAMBDA_MAX)
-        if np.all(converged | (lam >= _LAMBDA_MAX)):
+        noise = np.bincount(labels, eq.cost, num_labels) / dof
+        std_error = np.sqrt(noise / np.maximum(reduced + prior_weight, 1e-300))
+        small = np.abs(d_rough) < np.maximum(tol, _SE_FRACTION * std_error)
+        converged = small & (moving <= 0.01 * members)
+        lam_label = np.clip(np.where(accept, lam_label / 3.0, lam_label * 4.0), _LAMBDA_MIN, _LAMBDA_MAX)
+        lam_pixel = np.clip(np.where(take, lam_pixel / 3.0, np.where(better, lam_pixel, lam_pixel * 4.0)),
+                            _LAMBDA_MIN, _LAMBDA_MAX)
+        if np.all(converged | (lam_label >= _LAMBDA_MAX)):
             break
     return rough, normals, albedo, iterations, converged
 
 
 def _fit_pixels(model, obs, used, lights, normals, albedo, rough, free_rough, prior_center, prior_weight,
-                max_iter, tol):
+                max_iter, tol, bounds, squared):
     """Independent per-pixel LM at a fixed roughness, or with a per-pixel roughness.
 
-    A per-pixel roughness carries the prior ``prior_weight (r - prior_center)^2``.
+    The roughness is the solver's parameter (sigma^2 for :data:`SQUARED_ROUGHNESS`,
+    ``squared``), within ``bounds``; a per-pixel one carries the prior
+    ``prior_weight (r - prior_center)^2`` and stops at a bound by a projected step.
     A pixel has converged when every component of its step is below ``tol`` or
     below 1% of that parameter's noise-limited standard deviation
     ``sqrt(s^2 / H_jj)`` (at the models' kinks GN otherwise zig-zags on at that
@@ -268,13 +342,12 @@ def _fit_pixels(model, obs, used, lights, normals, albedo, rough, free_rough, pr
     normals, albedo, rough, iterations (P,) int32, converged (P,) bool, eq (final _Equations)
     """
     project = LINEAR_IN_ALBEDO[model]
-    bounds = ROUGHNESS_BOUNDS[model]
     num_pixels = normals.shape[0]
 
     def evaluate(idx, n, a, r):
         whole = idx.size == num_pixels  # active sets only shrink, so this is every pixel in order
         eq = _equations(model, obs if whole else obs[idx], used if whole else used[idx], lights, n, a, r,
-                        free_rough, project)
+                        free_rough, project, squared)
         if free_rough:
             offset = r - prior_center[idx]
             eq.cost += prior_weight[idx] * offset**2
@@ -295,7 +368,10 @@ def _fit_pixels(model, obs, used, lights, normals, albedo, rough, free_rough, pr
         if active.size == 0:
             break
         cur = _take(eq, active)
-        step = -_damped_solve(cur.hessian, cur.gradient, lam[active])
+        if free_rough:
+            step = _bounded_step(cur.hessian, cur.gradient, lam[active], rough[active], bounds)
+        else:
+            step = -_damped_solve(cur.hessian, cur.gradient, lam[active])
         # a step below tol (or far below the noise) changes nothing that matters:
         # take it and stop, unevaluated
         diag = np.maximum(np.diagonal(cur.hessian, axis1=1, axis2=2), 1e-300)
@@ -411,7 +487,8 @@ def fit_oren_nayar(
     roughness_prior : float
         Weight of the per-pixel prior (``roughness_mode="pixel"``) pulling the
         roughness to the scene value, relative to the sum of the pixel's squared
-        observations. (A shared roughness carries a far weaker prior toward
+        observations. It acts on the solver's parameter: sigma^2 for
+        :data:`SQUARED_ROUGHNESS`, r otherwise. (A shared roughness carries a far weaker prior toward
         ``roughness_init``, only to stay well-posed.)
     sample_pixels : int or None
         Pixels per label used to fit a shared roughness (None: all); the normals
@@ -420,7 +497,8 @@ def fit_oren_nayar(
         Iteration limit of each LM stage.
     tol : float
         Convergence threshold on the step (radians of normal, units of albedo
-        and roughness).
+        and of the roughness parameter); a step below 1% of the parameter's
+        standard error also counts as converged.
 
     Returns
     -------
@@ -491,43 +569,74 @@ def fit_oren_nayar(
         albedo = np.einsum("pk,pk->p", shade, obs) / np.maximum(np.einsum("pk,pk->p", shade, shade), 1e-300)
     timings = {}
 
+    # The solver's roughness parameter: sigma^2 where sigma would be stationary at 0.
+    squared = model in SQUARED_ROUGHNESS
+
+    def to_parameter(value):
+        return value * value if squared else value
+
+    def to_roughness(value):
+        return np.sqrt(np.maximum(value, 0.0)) if squared else value
+
+    param_bounds = (to_parameter(bounds[0]), to_parameter(bounds[1]))
+    param0 = to_parameter(rough0)
+
     # 1. the shared roughness (scene or region; the prior centre in pixel mode)
     t0 = time.perf_counter()
     uniq, labels = np.unique(labels_all[idx], return_inverse=True)
     num_labels = uniq.size
     shared_iterations = 0
-    label_rough = np.full(num_labels, rough0)
+    label_param = np.full(num_labels, param0)
     label_converged = np.ones(num_labels, dtype=bool)
     energy = np.einsum("pk,pk->p", obs, obs)
+    start_normals, start_albedo = normals.copy(), albedo.copy()
+    sample = np.zeros(0, dtype=np.int64)
     if has_rough and idx.size and not roughness_fixed:
         fit_labels = labels if roughness_mode == "region" else np.zeros_like(labels)
         fit_count = num_labels if roughness_mode == "region" else 1
         sample = _subsample(fit_labels, fit_count, sample_pixels)
         prior_label = _SHARED_PRIOR * np.bincount(fit_labels[sample], energy[sample], fit_count)
-        label_rough, normals[sample], albedo[sample], shared_iterations, label_converged = _fit_shared_roughness(
+        label_param, normals[sample], albedo[sample], shared_iterations, label_converged = _fit_shared_roughness(
             model, obs[sample], used[sample], lights, normals[sample], albedo[sample],
-            fit_labels[sample], fit_count, rough0, prior_label, max_iter, tol)
-        rough = label_rough[fit_labels]
+            fit_labels[sample], fit_count, param0, prior_label, max_iter, tol, param_bounds, squared)
+        param = label_param[fit_labels]
     else:
-        rough = np.full(idx.size, rough0)
-    scene_rough = float(np.median(rough)) if rough.size else rough0
+        param = np.full(idx.size, param0)
+    label_rough = to_roughness(label_param)
+    scene_rough = float(np.median(to_roughness(param))) if param.size else rough0
     timings["roughness"] = time.perf_counter() - t0
 
     # 2. every pixel's normal (and albedo, and roughness in pixel mode)
     t0 = time.perf_counter()
     free_rough = has_rough and roughness_mode == "pixel"
-    prior_center = rough.copy()
+    prior_center = param.copy()
     prior_weight = roughness_prior * energy
-    normals, albedo, rough, iterations, converged, eq = _fit_pixels(
-        model, obs, used, lights, normals, albedo, rough.copy(), free_rough, prior_center, prior_weight,
-        max_iter, tol)
+
+    def fit_pixels(index, start_n, start_a):
+        return _fit_pixels(model, obs[index], used[index], lights, start_n[index].copy(), start_a[index].copy(),
+                           param[index].copy(), free_rough, prior_center[index], prior_weight[index],
+                           max_iter, tol, param_bounds, squared)
+
+    everyone = np.arange(idx.size)
+    normals, albedo, param, iterations, converged, eq = fit_pixels(everyone, normals, albedo)
+    if sample.size:
+        # The joint stage may leave a pixel in another basin than its start's; fit
+        # the sample from the start too and keep whichever ends lower.
+        alt_n, alt_a, alt_p, alt_it, alt_conv, alt_eq = fit_pixels(sample, start_normals, start_albedo)
+        lower = alt_eq.cost < eq.cost[sample]
+        chosen = sample[lower]
+        normals[chosen], albedo[chosen], param[chosen] = alt_n[lower], alt_a[lower], alt_p[lower]
+        iterations[chosen] = iterations[chosen] + alt_it[lower]
+        converged[chosen] = alt_conv[lower]
+        _put(eq, chosen, _take(alt_eq, lower))
+    rough = to_roughness(param)
     timings["normals"] = time.perf_counter() - t0
 
     # 3. uncertainty, residual and conditioning
     t0 = time.perf_counter()
     num_params = 3 + (1 if free_rough else 0)  # normal (2), albedo (free or eliminated), roughness
     uncertainty = _uncertainty_deg(eq, counts[idx], num_params) if idx.size else np.zeros(0)
-    data_cost = eq.cost - (prior_weight * (rough - prior_center) ** 2 if free_rough else 0.0)
+    data_cost = eq.cost - (prior_weight * (param - prior_center) ** 2 if free_rough else 0.0)
     rms = np.sqrt(np.maximum(data_cost, 0.0) / np.maximum(counts[idx], 1))
     if has_rough and idx.size:
         # summary statistics: the shared-roughness sample (every label) is plenty
