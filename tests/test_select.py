@@ -55,23 +55,26 @@ def roughness_params(selection):
 
 
 def test_criterion_matches_the_gaussian_likelihood_reference():
+    """One noise scale for every pixel times the noise model's shape, at its maximum likelihood."""
     rng = np.random.default_rng(0)
-    counts = rng.integers(5, 40, 30)
-    residuals = [rng.normal(0, rng.uniform(0.001, 0.01), n) for n in counts]
-    rss = np.array([np.sum(r ** 2) for r in residuals])
-    loglik = 0.0
-    for r in residuals:  # each pixel at its own maximum-likelihood noise level
-        loglik += norm.logpdf(r, scale=np.sqrt(np.mean(r ** 2))).sum()
+    counts = rng.integers(4, 40, 30)
+    variances = [rng.uniform(1e-6, 1e-4, n) for n in counts]  # v(I) of each observation
+    residuals = [rng.normal(0, np.sqrt(3.0 * v)) for v in variances]
+    chi2 = np.array([np.sum(r ** 2 / v) for r, v in zip(residuals, variances)])
+    scale = chi2.sum() / counts.sum()
+    loglik = sum(norm.logpdf(r, scale=np.sqrt(scale * v)).sum() for r, v in zip(residuals, variances))
+    shape_term = sum(np.log(v).sum() for v in variances)  # the same for every candidate: left out
     params = 3 * counts.size + 1
-    expected = -2 * loglik + (params + counts.size) * np.log(counts.sum())
-    assert information_criterion(rss, counts, params, noise_floor=1e-9) == pytest.approx(expected, rel=1e-10)
+    expected = -2 * loglik - shape_term + (params + 1) * np.log(counts.sum())
+    assert information_criterion(chi2, counts, params) == pytest.approx(expected, rel=1e-10)
 
 
 def test_criterion_penalises_parameters_and_floors_exact_fits():
     counts = np.full(10, 20)
-    rss = np.full(10, 1e-4)
-    a = information_criterion(rss, counts, 30)
-    assert information_criterion(rss, counts, 31) - a == pytest.approx(np.log(200))
+    chi2 = np.full(10, 20.0)
+    a = information_criterion(chi2, counts, 30)
+    assert information_criterion(chi2, counts, 31) - a == pytest.approx(np.log(200))
+    assert information_criterion(chi2 / 2, counts, 30) - a == pytest.approx(200 * np.log(0.5))
     assert np.isfinite(information_criterion(np.zeros(10), counts, 30))
 
 
@@ -277,8 +280,23 @@ def test_decide_only_leaves_the_fit_to_the_caller():
     assert [c["granularity"] for c in selection.info["candidates"]] == ["none", "scene"]
 
 
+@pytest.mark.parametrize("lights", [4, 5, 6])
+def test_few_lights_decide_and_do_as_well_as_the_rough_model(lights):
+    """The shared noise model lets pixels with 4-7 lights take part: auto decides."""
+    stack = sy.render(sy.sphere((48, 48)), sy.cone_lights(lights, 45, seed=11), model="oren-nayar", roughness=0.4,
+                      albedo=0.7, noise=0.002).to_stack()
+    auto = estimate_normals(stack, "auto")
+    rough = estimate_normals(stack, "oren-nayar")
+    assert auto.info["model"] == "oren-nayar"
+    assert auto.info["selection"]["decision"]["granularity"] == "scene"
+    error = evaluate_normals(auto.normals, stack.normals_gt, stack.mask)["mean"]
+    assert error <= evaluate_normals(rough.normals, stack.normals_gt, stack.mask)["mean"] + 1e-6
+    if lights == 6:
+        assert error <= 0.5
+
+
 def test_too_few_observations_per_pixel_keep_lambertian():
-    stack = sy.render(sy.sphere((16, 16)), sy.cone_lights(6, 45, seed=2), model="oren-nayar", roughness=0.5,
+    stack = sy.render(sy.sphere((16, 16)), sy.cone_lights(3, 30, seed=2), model="oren-nayar", roughness=0.5,
                       noise=0.001).to_stack()
     selection = select(stack)
     assert selection.model == "lambertian-robust" and selection.info["candidates"] == []
@@ -286,12 +304,11 @@ def test_too_few_observations_per_pixel_keep_lambertian():
 
 
 def test_gain_spread_tells_a_shared_gain_from_a_few_pixels():
-    counts = np.full(100, 20)
-    simple = np.full(100, 2e-5)
-    shared = gain_spread(simple, np.full(100, 1e-5), counts)
+    simple = np.full(100, 40.0)
+    shared = gain_spread(simple, np.full(100, 20.0))
     assert shared["pixels_improved"] == 1.0 and shared["gain_share_top10"] == pytest.approx(0.1)
     few = simple.copy()
-    few[:5] = 1e-7
-    local = gain_spread(simple, few, counts)
+    few[:5] = 1.0
+    local = gain_spread(simple, few)
     assert local["pixels_improved"] == 0.05 and local["gain_share_top10"] == pytest.approx(1.0)
-    assert gain_spread(simple, simple, counts)["gain_share_top10"] is None
+    assert gain_spread(simple, simple)["gain_share_top10"] is None

@@ -18,6 +18,7 @@ from photostereo.estimate.lambertian import (
     fit_lambertian,
     fit_lambertian_robust,
     light_condition_number,
+    observation_noise,
 )
 from photostereo.stack import ImageStack
 
@@ -133,15 +134,21 @@ def estimate_normals(
         if regions is None:
             raise PhotostereoError("regions: roughness_mode='region' needs a region map")
         region_labels = np.asarray(regions)[stack.mask]
+    noise = None
+    if model in ROUGH_MODELS + (AUTO,):  # the noise, not the exposure, says which observations are dark
+        noise = observation_noise(intensities, stack.light_directions, usable, stack.mask)
     if model == AUTO:  # decides the model and the roughness mode itself
         from photostereo.estimate.select import fit_auto
 
         fit, albedo_c, timings, model = fit_auto(intensities, usable, colour, stack.light_directions, stack.mask,
-                                                 max_iter=max_iter, tile_pixels=tile_pixels, progress=progress)
+                                                 max_iter=max_iter, tile_pixels=tile_pixels, progress=progress,
+                                                 noise=noise, saturated=stack.saturated[:, stack.mask])
     else:
+        if noise is not None:
+            usable = noise.usable(intensities, stack.saturated[:, stack.mask])
         fit, albedo_c, timings = fit_observations(
             intensities, usable, colour, stack.light_directions, model, roughness_mode=roughness_mode,
-            region_labels=region_labels, max_iter=max_iter, tile_pixels=tile_pixels, progress=progress)
+            region_labels=region_labels, max_iter=max_iter, tile_pixels=tile_pixels, progress=progress, noise=noise)
     timings["total"] = time.perf_counter() - start
     return to_maps(stack.mask, stack.num_lights, fit, albedo_c, model, timings)
 
@@ -159,6 +166,7 @@ def fit_observations(
     tile_pixels: int | None = None,
     progress=None,
     scene_roughness: float | None = None,
+    noise=None,
 ):
     """The pixel-level core of :func:`estimate_normals`, on P pixels' observations.
 
@@ -183,6 +191,8 @@ def fit_observations(
     scene_roughness : float, optional
         Rough models: the shared roughness, fitted beforehand (scene mode: used as
         it is; pixel mode: the prior centre), instead of fitting it here.
+    noise : photostereo.noise.NoiseModel, optional
+        The noise model that decided ``usable``; recorded as ``info["noise"]``.
 
     Returns
     -------
@@ -229,6 +239,8 @@ def fit_observations(
     albedo_c = channel_albedo(colour, shading, used)
     albedo_c[~fit.valid] = np.nan
     few = (usable.sum(axis=0) < MIN_OBSERVATIONS) if model != "lambertian" else np.zeros(p, dtype=bool)
+    if noise is not None:
+        fit.info["noise"] = noise.as_dict()
     fit.info["invalid_reasons"] = {
         "fewer_than_3_usable_observations": int((~fit.valid & few).sum()),
         "degenerate_or_ill_conditioned": int((~fit.valid & ~few).sum()),

@@ -142,3 +142,26 @@ def fit_lambertian_robust(intensities: np.ndarray, lights: np.ndarray, valid: np
     fit.info.update(model="lambertian-robust", seconds=time.perf_counter() - start,
                     used_observations=float(used.sum(axis=0).mean()) if used.size else 0.0)
     return fit
+
+
+def observation_noise(intensities: np.ndarray, lights: np.ndarray, valid: np.ndarray, mask: np.ndarray):
+    """The stack's noise model, from the residuals of a robust Lambertian fit.
+
+    Parameters
+    ----------
+    intensities : (K, P) float
+        Grey observations of the P pixels of ``mask``.
+    lights : (K, 3) float
+    valid : (K, P) bool
+        The loader's usable flags (not dark, not saturated) for the first fit.
+    mask : (H, W) bool
+
+    Returns
+    -------
+    noise : photostereo.noise.NoiseModel
+        (:func:`photostereo.noise.estimate_noise`).
+    """
+    from photostereo.noise import estimate_noise
+
+    fit = fit_lambertian_robust(intensities, lights, valid)
+    return estimate_noise(intensities, valid, lights, fit.normals, fit.albedo, mask)

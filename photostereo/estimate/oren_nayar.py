@@ -261,10 +261,11 @@ def _fit_shared_roughness(model, obs, used, lights, normals, albedo, labels, num
     Returns
     -------
     rough : (R,) float64, normals : (P, 3), albedo : (P,), iterations : int,
-    converged : (R,) bool
+    converged : (R,) bool, std_error : (R,) float64 (of the parameter, normals re-fitted)
     """
     project = LINEAR_IN_ALBEDO[model]
     rough = np.full(num_labels, rough0, dtype=np.float64)
+    std_error = np.full(num_labels, np.inf)
 
     def equations(n, a, r):
         return _equations(model, obs, used, lights, n, a, r[labels], True, project, squared)
@@ -322,7 +323,7 @@ def _fit_shared_roughness(model, obs, used, lights, normals, albedo, labels, num
                             _LAMBDA_MIN, _LAMBDA_MAX)
         if np.all(converged | (lam_label >= _LAMBDA_MAX)):
             break
-    return rough, normals, albedo, iterations, converged
+    return rough, normals, albedo, iterations, converged, std_error
 
 
 def _fit_pixels(model, obs, used, lights, normals, albedo, rough, free_rough, prior_center, prior_weight,
@@ -588,6 +589,7 @@ def fit_oren_nayar(
     shared_iterations = 0
     label_param = np.full(num_labels, param0)
     label_converged = np.ones(num_labels, dtype=bool)
+    label_std_error = np.full(num_labels, np.nan)
     energy = np.einsum("pk,pk->p", obs, obs)
     start_normals, start_albedo = normals.copy(), albedo.copy()
     sample = np.zeros(0, dtype=np.int64)
@@ -596,7 +598,8 @@ def fit_oren_nayar(
         fit_count = num_labels if roughness_mode == "region" else 1
         sample = _subsample(fit_labels, fit_count, sample_pixels)
         prior_label = _SHARED_PRIOR * np.bincount(fit_labels[sample], energy[sample], fit_count)
-        label_param, normals[sample], albedo[sample], shared_iterations, label_converged = _fit_shared_roughness(
+        (label_param, normals[sample], albedo[sample], shared_iterations, label_converged,
+         label_std_error) = _fit_shared_roughness(
             model, obs[sample], used[sample], lights, normals[sample], albedo[sample],
             fit_labels[sample], fit_count, param0, prior_label, max_iter, tol, param_bounds, squared)
         param = label_param[fit_labels]
@@ -664,6 +667,11 @@ def fit_oren_nayar(
         "roughness_unit": ROUGHNESS_UNITS[model],
         "roughness": scene_rough if roughness_mode != "region" else dict(zip(uniq.tolist(), label_rough.tolist())),
         "roughness_converged": bool(np.all(label_converged)),
+        # the fitted parameter (sigma^2 for SQUARED_ROUGHNESS) and its standard error
+        # with the normals re-fitted, per label (NaN where the roughness was not fitted)
+        "roughness_parameter": "sigma^2" if squared else ROUGHNESS_UNITS[model],
+        "roughness_parameter_value": label_param.tolist(),
+        "roughness_parameter_std_error": label_std_error.tolist(),
         "roughness_iterations": int(shared_iterations),
         "sample_pixels": sample_pixels,
         "valid_pixels": int(idx.size),

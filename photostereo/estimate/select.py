@@ -11,29 +11,37 @@ criterion:
   segmented from its per-pixel roughness map (:func:`segment_roughness`);
 * the same model with one roughness per pixel (P parameters).
 
-Every candidate has the same three parameters per pixel (normal and albedo) and
-the same noise parameters. The noise level is not assumed but estimated from the
-data, one variance per pixel (pixels differ in albedo, shading and specular
-contamination): the maximised Gaussian log-likelihood of a pixel with ``n``
-used observations and residual sum of squares ``RSS`` is
-``-n/2 (ln(2 pi RSS/n) + 1)``, so
+Every candidate has the same three parameters per pixel (normal and albedo). The
+noise is the stack's noise model (:mod:`photostereo.noise`, estimated once from
+the data: ``v(I) = offset + gain I``) up to one scale ``c`` shared by every pixel
+and fitted by each candidate (it absorbs what no candidate explains, such as
+interreflections on real objects, so that a misfit much larger than the sensor
+noise does not make every extra parameter look decisive). With ``chi2`` the sum
+over used observations of ``r^2 / v(I)``, the maximised Gaussian log-likelihood is
+``-N/2 (ln(2 pi chi2 / N) + 1)`` up to the same constant for every candidate, so
 
-``BIC = sum_p n_p (ln(2 pi RSS_p / n_p) + 1) + k ln N``
+``BIC = N (ln(2 pi chi2 / N) + 1) + (k + 1) ln N``
 
 with ``N`` the number of used observations and ``k`` the number of parameters.
+No pixel needs residual degrees of freedom of its own, so every pixel with
+``MIN_DECISION_OBSERVATIONS`` (4) usable observations takes part; a per-pixel
+roughness is fitted where a pixel has 5, the others keep the scene value.
 Every parameter pays ``ln N``, also a per-pixel roughness that only its pixel's
-``n_p`` observations inform: conservative toward the per-pixel map, which the
-regions are meant to replace where they suffice.
+observations inform: conservative toward the per-pixel map, which the regions
+are meant to replace where they suffice.
 Among the candidates whose BIC is within ``margin`` (10: "very strong" evidence
 on the Kass-Raftery scale) of the best, the one with the fewest parameters wins
 (ties go to the earlier candidate): a richer model is adopted only when the data
 tell it apart from every simpler one. The rough reflectance models (qualitative
 and full Oren-Nayar, Fujii, EON) are compared the same way, on a smaller subset
 at the granularity that won, and the first of ``models`` (the qualitative model)
-keeps its place unless another beats it by the margin.
+keeps its place unless another beats it by the margin. A shared roughness that its
+standard error does not tell from 0 (fitted value within two standard errors of
+it) is no roughness: Lambertian is chosen instead.
 
 The chosen candidate is then fitted to all pixels (reusing the decision fit when
-the grid is every pixel).
+the grid is every pixel); when Lambertian wins, that is the shadow-aware
+Lambertian fit that was scored.
 """
 
 from __future__ import annotations
@@ -46,6 +54,7 @@ import numpy as np
 from photostereo.conventions import check_array
 from photostereo.errors import PhotostereoError
 from photostereo.estimate._result import PixelFit
+from photostereo.noise import NoiseModel
 from photostereo.reflectance import ROUGHNESS_BOUNDS, ROUGHNESS_UNITS, radiance, radiance_and_jacobian
 
 ROUGH_CANDIDATES = ("oren-nayar", "fujii")
@@ -70,9 +79,15 @@ REFERENCE_ROUGHNESS = 0.3
 """Least roughness at which a pixel's ability to tell roughness is judged (the qualitative
 models' derivative vanishes at 0)."""
 
-MIN_DECISION_OBSERVATIONS = 8
-"""Usable observations a pixel needs to take part in the decision: its noise is estimated
-from its own residuals, which a per-pixel roughness (4 parameters) must leave enough of."""
+MIN_DECISION_OBSERVATIONS = 4
+"""Usable observations a pixel needs to take part in the decision: one more than its normal
+and albedo (the noise comes from the shared noise model, not from the pixel's residuals)."""
+
+MIN_PIXEL_ROUGHNESS_OBSERVATIONS = 5
+"""Usable observations a pixel needs for its own roughness in the per-pixel candidate."""
+
+ZERO_ROUGHNESS_SE = 2.0
+"""A shared roughness parameter within this many standard errors of 0 counts as none."""
 
 MIN_DECISION_PIXELS = 16
 """Fewer eligible pixels than this and nothing is decided: the Lambertian estimate stays."""
@@ -128,7 +143,7 @@ class Selection:
 # ------------------------------------------------------------------ criterion
 
 
-def pixel_rss(model, intensities, used, lights, normals, albedo, roughness) -> np.ndarray:
+def pixel_rss(model, intensities, used, lights, normals, albedo, roughness, weights=None) -> np.ndarray:
     """Residual sum of squares of each pixel over its used observations.
 
     Parameters
@@ -142,6 +157,9 @@ def pixel_rss(model, intensities, used, lights, normals, albedo, roughness) -> n
         Finite unit normals.
     albedo : (P,) float
     roughness : (P,) float or scalar
+    weights : (K, P) float, optional
+        Each observation's weight, e.g. ``1 / v(I)`` of a noise model (then the
+        sum is the pixel's chi-square).
 
     Returns
     -------
@@ -152,65 +170,59 @@ def pixel_rss(model, intensities, used, lights, normals, albedo, roughness) -> n
     w = check_array("used", used, ("K", "P"), dtype_kind="b", dims=dims)
     pred = radiance(model, normals, lights, albedo, roughness)
     resid = np.where(w, pred - np.nan_to_num(y.astype(np.float64)), 0.0)
+    if weights is not None:
+        return np.einsum("kp,kp,kp->p", resid, resid, check_array("weights", weights, ("K", "P"), dims=dims))
     return np.einsum("kp,kp->p", resid, resid)
 
 
-def information_criterion(rss, counts, parameters: int, noise_floor: float = 1e-6) -> float:
-    """BIC with one noise variance per pixel estimated from the data.
+def information_criterion(chi2, counts, parameters: int, scale_floor: float = 1e-12) -> float:
+    """BIC with the shared noise model, its scale fitted.
 
     Parameters
     ----------
-    rss : (P,) float
-        Residual sum of squares of each pixel.
+    chi2 : (P,) float
+        Each pixel's sum of squared residuals over the noise model's variance.
     counts : (P,) int
-        Used observations of each pixel (n_p).
+        Used observations of each pixel.
     parameters : int
-        Model parameters, noise variances excluded (they are the same for every
-        candidate: P of them).
-    noise_floor : float
-        Smallest noise standard deviation believed (keeps an exact fit finite).
+        Model parameters, the noise scale excluded (every candidate has it).
+    scale_floor : float
+        Smallest noise scale ``chi2 / N`` believed (keeps an exact fit finite).
 
     Returns
     -------
     bic : float
-        ``sum_p n_p (ln(2 pi max(RSS_p / n_p, floor^2)) + 1) + (parameters + P) ln(sum_p n_p)``.
+        ``N (ln(2 pi max(chi2 / N, floor)) + 1) + (parameters + 1) ln N``, ``N = sum counts``.
     """
     dims: dict = {}
-    rss = np.asarray(check_array("rss", rss, ("P",), dtype_kind="fiu", dims=dims), dtype=np.float64)
+    chi2 = np.asarray(check_array("chi2", chi2, ("P",), dtype_kind="fiu", dims=dims), dtype=np.float64)
     n = np.asarray(check_array("counts", counts, ("P",), dtype_kind="iu", dims=dims), dtype=np.float64)
     if np.any(n < 1):
         raise PhotostereoError("counts: every pixel needs at least one used observation")
-    variance = np.maximum(rss / n, noise_floor ** 2)
     total = n.sum()
-    return float(np.sum(n * (np.log(2.0 * np.pi * variance) + 1.0)) + (parameters + rss.size) * np.log(total))
+    scale = max(chi2.sum() / total, scale_floor)
+    return float(total * (np.log(2.0 * np.pi * scale) + 1.0) + (parameters + 1) * np.log(total))
 
 
-def gain_spread(rss_simple, rss_rich, counts, noise_floor: float = 1e-6) -> dict:
-    """How a richer candidate's likelihood gain over a simpler one is spread over the pixels.
+def gain_spread(chi2_simple, chi2_rich) -> dict:
+    """How a richer candidate's fit gain over a simpler one is spread over the pixels.
 
     A gain that a few pixels carry (highlights, edges) is weaker evidence of a
     different reflectance than one that most pixels share.
 
     Parameters
     ----------
-    rss_simple, rss_rich : (P,) float
-        Each pixel's residual sum of squares under the two candidates.
-    counts : (P,) int
-        Used observations of each pixel.
-    noise_floor : float
-        As :func:`information_criterion`.
+    chi2_simple, chi2_rich : (P,) float
+        Each pixel's chi-square under the two candidates.
 
     Returns
     -------
     spread : dict
-        ``pixels_improved`` (fraction whose likelihood rose) and
+        ``pixels_improved`` (fraction whose chi-square fell) and
         ``gain_share_top10`` (share of the total gain from the best 10% of the
         pixels, above 1 when other pixels lose; None when there is no gain).
     """
-    n = np.asarray(counts, dtype=np.float64)
-    floor = noise_floor ** 2
-    gain = n * (np.log(np.maximum(np.asarray(rss_simple) / n, floor))
-                - np.log(np.maximum(np.asarray(rss_rich) / n, floor)))
+    gain = np.asarray(chi2_simple, dtype=np.float64) - np.asarray(chi2_rich, dtype=np.float64)
     total = float(gain.sum())
     top = float(np.sort(gain)[::-1][:max(1, gain.size // 10)].sum())
     return {"pixels_improved": float(np.mean(gain > 0)), "gain_share_top10": top / total if total > 0 else None}
@@ -456,7 +468,7 @@ class _Subset:
     lights: np.ndarray  # (K, 3)
     normals: np.ndarray  # (D, 3) robust Lambertian start
     albedo: np.ndarray  # (D,)
-    noise_floor: float
+    weights: np.ndarray  # (K, D) 1 / v(I) of the noise model where used, else 0
     solver_options: dict
 
     @property
@@ -465,11 +477,15 @@ class _Subset:
 
     def take(self, cols: np.ndarray) -> "_Subset":
         return _Subset(self.obs[:, cols], self.used[:, cols], self.lights, self.normals[cols], self.albedo[cols],
-                       self.noise_floor, self.solver_options)
+                       self.weights[:, cols], self.solver_options)
 
 
-def _fit_candidate(sub: _Subset, model: str, granularity: str, regions=None, roughness_init=None):
+def _fit_candidate(sub: _Subset, model: str, granularity: str, regions=None, roughness_init=None,
+                   scene_chi2=None):
     """Fit one candidate to a subset and score it.
+
+    ``scene_chi2`` (D,): the per-pixel candidate's pixels with fewer than
+    :data:`MIN_PIXEL_ROUGHNESS_OBSERVATIONS` keep the scene fit (and its score).
 
     Returns
     -------
@@ -477,49 +493,71 @@ def _fit_candidate(sub: _Subset, model: str, granularity: str, regions=None, rou
         Over the subset's D pixels.
     candidate : dict
         ``model``, ``granularity``, ``roughness_parameters``, ``parameters``,
-        ``rss``, ``bic``, ``roughness`` (summary), ``seconds``.
-    rss : (D,) float64
-        Each pixel's residual sum of squares.
+        ``chi2``, ``noise_scale`` (chi2 / N), ``bic``, ``roughness`` (summary),
+        ``seconds``, and ``roughness_zero`` (the shared roughness within
+        :data:`ZERO_ROUGHNESS_SE` standard errors of 0, every label) for the
+        scene and region candidates.
+    chi2 : (D,) float64
+        Each pixel's chi-square.
     """
     from photostereo.estimate.oren_nayar import fit_oren_nayar
 
     t0 = time.perf_counter()
     fitted = "lambertian" if granularity == "none" else model
-    mode = "scene" if granularity == "none" else granularity
-    # A per-pixel roughness free of the solver's pull to the scene value: the
-    # criterion wants the likelihood's maximum and the segmentation an unbiased
-    # map (pixels that cannot tell roughness are left out by their std instead).
-    prior = {"roughness_prior": PIXEL_PRIOR} if granularity == "pixel" else {}
-    fit = fit_oren_nayar(sub.obs, sub.lights, sub.used, sub.normals, sub.albedo, model=fitted, roughness_mode=mode,
-                         regions=regions, roughness_init=roughness_init, sample_pixels=None, **prior,
-                         **sub.solver_options)
+    if granularity == "none":  # the robust Lambertian estimate itself: what is returned if it wins
+        fit = PixelFit(normals=sub.normals, albedo=sub.albedo, valid=np.all(np.isfinite(sub.normals), axis=1),
+                       residual=np.full(sub.albedo.shape, np.nan))
+    else:
+        # A per-pixel roughness free of the solver's pull to the scene value: the
+        # criterion wants the likelihood's maximum and the segmentation an unbiased
+        # map (pixels that cannot tell roughness are left out by their std instead).
+        prior = {"roughness_prior": PIXEL_PRIOR} if granularity == "pixel" else {}
+        fit = fit_oren_nayar(sub.obs, sub.lights, sub.used, sub.normals, sub.albedo, model=fitted,
+                             roughness_mode=granularity, regions=regions, roughness_init=roughness_init,
+                             sample_pixels=None, **prior, **sub.solver_options)
     seconds = time.perf_counter() - t0
     ok = fit.valid & np.all(np.isfinite(fit.normals), axis=1)
     rss = np.empty(ok.size)
     rough = 0.0 if fit.roughness is None else fit.roughness[ok]
-    rss[ok] = pixel_rss(fitted, sub.obs[:, ok], sub.used[:, ok], sub.lights, fit.normals[ok], fit.albedo[ok], rough)
+    rss[ok] = pixel_rss(fitted, sub.obs[:, ok], sub.used[:, ok], sub.lights, fit.normals[ok], fit.albedo[ok], rough,
+                        sub.weights[:, ok])
     if not ok.all():  # pixels the fit left out are scored at their Lambertian start
         rss[~ok] = pixel_rss("lambertian", sub.obs[:, ~ok], sub.used[:, ~ok], sub.lights,
-                             np.nan_to_num(sub.normals[~ok]), sub.albedo[~ok], 0.0)
-    extra = {"none": 0, "scene": 1, "pixel": ok.size}.get(granularity)
+                             np.nan_to_num(sub.normals[~ok]), sub.albedo[~ok], 0.0, sub.weights[:, ~ok])
+    extra = {"none": 0, "scene": 1}.get(granularity)
+    if granularity == "pixel":
+        few = sub.counts < MIN_PIXEL_ROUGHNESS_OBSERVATIONS
+        if scene_chi2 is not None and few.any():
+            rss[few] = scene_chi2[few]
+        extra = int((~few).sum()) + int(few.any())
     if granularity == "region":
         extra = int(np.unique(regions).size)
     params = 3 * ok.size + extra
     candidate = {
         "model": "lambertian" if granularity == "none" else model, "granularity": granularity,
-        "roughness_parameters": extra, "parameters": params, "rss": float(rss.sum()),
-        "bic": information_criterion(rss, sub.counts, params, sub.noise_floor),
+        "roughness_parameters": extra, "parameters": params, "chi2": float(rss.sum()),
+        "noise_scale": float(rss.sum() / max(sub.counts.sum(), 1)),
+        "bic": information_criterion(rss, sub.counts, params),
         "roughness": _roughness_summary(fit, granularity), "seconds": seconds,
     }
+    if granularity in ("scene", "region"):
+        value = np.asarray(fit.info["roughness_parameter_value"], dtype=np.float64)
+        error = np.asarray(fit.info["roughness_parameter_std_error"], dtype=np.float64)
+        candidate["roughness_zero"] = bool(np.all(~(value > ZERO_ROUGHNESS_SE * error)))
     return fit, candidate, rss
 
 
-def _pixel_roughness_std(sub: _Subset, model: str, fit: PixelFit) -> np.ndarray:
-    """(D,) std of a per-pixel fit's roughness (inf where the fit failed)."""
-    ok = fit.valid & np.all(np.isfinite(fit.normals), axis=1)
-    counts = sub.counts[ok]
+def _pixel_roughness_std(sub: _Subset, model: str, fit: PixelFit, noise_scale: float) -> np.ndarray:
+    """(D,) std of a per-pixel fit's roughness (inf where the fit failed or has no roughness of its own).
+
+    The noise variance of a pixel is the noise model's mean over its used
+    observations, times the candidate's fitted ``noise_scale``.
+    """
+    ok = fit.valid & np.all(np.isfinite(fit.normals), axis=1) & (sub.counts >= MIN_PIXEL_ROUGHNESS_OBSERVATIONS)
     at = np.clip(np.maximum(fit.roughness[ok], REFERENCE_ROUGHNESS), 0.0, ROUGHNESS_BOUNDS[model][1])
-    s2 = np.maximum(fit.residual[ok] ** 2 * counts / np.maximum(counts - 4, 1), sub.noise_floor ** 2)
+    inverse = np.where(sub.used[:, ok], sub.weights[:, ok], 0.0)
+    variance = np.where(sub.used[:, ok], 1.0 / np.where(inverse > 0, inverse, 1.0), 0.0)
+    s2 = noise_scale * variance.sum(axis=0) / np.maximum(sub.counts[ok], 1)
     std = np.full(ok.size, np.inf)
     std[ok] = roughness_std(model, sub.used[:, ok], sub.lights, fit.normals[ok], fit.albedo[ok], at, s2)
     return std
@@ -592,6 +630,7 @@ def select_model(
     min_region_pixels: int | None = None,
     min_step: float = 0.05,
     max_levels: int = 4,
+    noise: NoiseModel | None = None,
     noise_floor: float = 1e-6,
     max_iter: int | None = None,
     final_fit: bool = True,
@@ -605,7 +644,8 @@ def select_model(
        reference at the granularity it won with, on at most ``compare_pixels``
        of the grid; one that beats the reference by ``margin`` gets its own
        scene, pixel and region candidates on the grid.
-    3. The winner (:func:`choose`) is fitted to all pixels.
+    3. The winner (:func:`choose`) is fitted to all pixels; a shared roughness
+       indistinguishable from 0 makes Lambertian the winner.
 
     Parameters
     ----------
@@ -637,14 +677,18 @@ def select_model(
         Smallest roughness difference between regions (radians or r).
     max_levels : int
         Most roughness levels in the segmentation.
+    noise : NoiseModel, optional
+        The stack's noise model; estimated from ``lambertian``'s residuals when
+        absent (:func:`photostereo.noise.estimate_noise`).
     noise_floor : float
-        Smallest noise standard deviation believed (:func:`information_criterion`).
+        Smallest noise standard deviation believed (an exact render's noise model
+        may be 0).
     max_iter : int, optional
         Iteration limit of the rough solvers.
     final_fit : bool
         Fit the chosen candidate to all P pixels; when False only decide
-        (``Selection.fit`` is None, or the Lambertian estimate), e.g. to fit the
-        choice elsewhere in tiles.
+        (``Selection.fit`` is None, or ``lambertian``), e.g. to fit the choice
+        elsewhere in tiles.
 
     Returns
     -------
@@ -670,11 +714,15 @@ def select_model(
     _check_options(models, granularities, margin, decision_pixels, compare_pixels)
     num_pixels = dims["P"]
     used_all = usable & np.isfinite(y)
+    if noise is None:
+        from photostereo.noise import estimate_noise
+
+        noise = estimate_noise(y, used_all, lights, lambertian.normals, np.nan_to_num(lambertian.albedo), mask)
 
     # The decision grid: every stride-th row and column of the eligible pixels.
     eligible_p = lambertian.valid & (used_all.sum(axis=0) >= MIN_DECISION_OBSERVATIONS)
     if eligible_p.sum() < MIN_DECISION_PIXELS:
-        return _undecided(lambertian, num_pixels, int(eligible_p.sum()), margin, time.perf_counter() - start)
+        return _undecided(lambertian, num_pixels, int(eligible_p.sum()), margin, noise, time.perf_counter() - start)
     eligible = np.zeros(mask.shape, dtype=bool)
     eligible[mask] = eligible_p
     stride = decision_grid(eligible, decision_pixels)
@@ -683,52 +731,61 @@ def select_model(
     grid_mask = eligible[::stride, ::stride]
     subset = pixel_index[::stride, ::stride][grid_mask]  # row-major, as the grid
     solver_options = {} if max_iter is None else {"max_iter": max_iter}
-    sub = _Subset(y[:, subset], used_all[:, subset], lights, lambertian.normals[subset],
-                  np.nan_to_num(lambertian.albedo[subset]), noise_floor, solver_options)
+    grid_obs, grid_used = y[:, subset], used_all[:, subset]
+    weights = np.where(grid_used, 1.0 / np.maximum(noise.variance(np.nan_to_num(grid_obs)), noise_floor ** 2), 0.0)
+    sub = _Subset(grid_obs, grid_used, lights, lambertian.normals[subset],
+                  np.nan_to_num(lambertian.albedo[subset]), weights, solver_options)
     if min_region_pixels is None:
         min_region_pixels = max(64, int(0.02 * eligible_p.sum()))
     min_cells = max(4, int(np.ceil(min_region_pixels / stride ** 2)))
 
     candidates: list[dict] = []
     fits: list[PixelFit] = []
-    residuals: list[np.ndarray] = []  # (D,) RSS of each candidate's pixels
+    residuals: list[np.ndarray] = []  # (D,) chi-square of each candidate's pixels
     region_grid = None
 
     def add(model, granularity, **kw):
-        fit, candidate, rss = _fit_candidate(sub, model, granularity, **kw)
+        fit, candidate, chi2 = _fit_candidate(sub, model, granularity, **kw)
         candidates.append(candidate)
         fits.append(fit)
-        residuals.append(rss)
-        return fit
+        residuals.append(chi2)
+        return fit, chi2
 
-    def ladder(model, scene_fit):
+    def ladder(model, scene):
         """The per-pixel and per-region candidates of a model whose scene fit is known."""
         nonlocal region_grid
+        scene_fit, scene_chi2 = scene
         scene_rough = _scene_roughness(scene_fit)
         if granularities == ("scene",):
             return
-        pixel_fit, candidate, rss = _fit_candidate(sub, model, "pixel", roughness_init=scene_rough)
+        pixel_fit, candidate, chi2 = _fit_candidate(sub, model, "pixel", roughness_init=scene_rough,
+                                                    scene_chi2=scene_chi2)
         if "pixel" in granularities:
             candidates.append(candidate)
             fits.append(pixel_fit)
-            residuals.append(rss)
+            residuals.append(chi2)
         if "region" not in granularities:
             return
         if region_grid is None:
             rough_map = np.full(grid_mask.shape, np.nan)
             std_map = np.full(grid_mask.shape, np.inf)
             rough_map[grid_mask] = np.where(pixel_fit.valid, pixel_fit.roughness, np.nan)
-            std_map[grid_mask] = _pixel_roughness_std(sub, model, pixel_fit)
+            std_map[grid_mask] = _pixel_roughness_std(sub, model, pixel_fit, candidate["noise_scale"])
             region_grid = segment_roughness(rough_map, std_map, grid_mask, min_pixels=min_cells,
                                             min_step=min_step, max_levels=max_levels)
         labels = region_grid[grid_mask]
         if np.unique(labels).size > 1:
             add(model, "region", regions=labels, roughness_init=scene_rough)
 
+    def decide() -> int:
+        """:func:`choose`, but a shared roughness indistinguishable from 0 is Lambertian (candidate 0)."""
+        pick = choose(candidates, margin)
+        return 0 if candidates[pick].get("roughness_zero") else pick
+
     reference = models[0]
     add(reference, "none")
     ladder(reference, add(reference, "scene"))
-    chosen = choose(candidates, margin)
+    chosen = decide()
     comparison = None
     if candidates[chosen]["granularity"] != "none" and len(models) > 1:
         # At the granularity the reference won with: a model that does not
@@ -744,21 +801,21 @@ def select_model(
             c["delta_bic"] = c["bic"] - best
         if winner != reference:  # it beats the reference decisively: its own ladder on the grid
             ladder(winner, add(winner, "scene"))
-            chosen = choose(candidates, margin)
+            chosen = decide()
     decision_seconds = time.perf_counter() - start
 
     best = min(c["bic"] for c in candidates)
-    for c, rss in zip(candidates, residuals):
+    for c, chi2 in zip(candidates, residuals):
         c["delta_bic"] = c["bic"] - best
         if c["granularity"] != "none":  # residuals[0] is the Lambertian candidate's
-            c.update(gain_spread(residuals[0], rss, sub.counts, noise_floor))
+            c.update(gain_spread(residuals[0], chi2))
     pick = candidates[chosen]
     granularity = pick["granularity"]
     t0 = time.perf_counter()
     regions_full = None
-    if granularity == "none":
-        final = lambertian
-        model_name, mode = "lambertian-robust", None
+    init = np.where(lambertian.valid[:, None], np.nan_to_num(lambertian.normals), [0.0, 0.0, 1.0])
+    if granularity == "none":  # the robust Lambertian estimate: the candidate that was scored
+        model_name, mode, final = "lambertian-robust", None, lambertian
     else:
         model_name, mode = pick["model"], granularity
         if granularity == "region":
@@ -768,26 +825,27 @@ def select_model(
         elif subset.size == num_pixels:
             final = _scatter_fit(fits[chosen], subset, num_pixels)
         else:
-            scene_rough = next(_scene_roughness(f) for c, f in zip(candidates, fits)
-                               if c["model"] == model_name and c["granularity"] == "scene")
+            # one roughness for the scene: fitted from the solver's own start, exactly as
+            # ``--model`` would; the other modes start from the decision's scene value
+            scene_rough = None if granularity == "scene" else next(
+                _scene_roughness(f) for c, f in zip(candidates, fits)
+                if c["model"] == model_name and c["granularity"] == "scene")
             labels = None if regions_full is None else np.maximum(regions_full[mask], 0)
-            init = np.where(lambertian.valid[:, None], np.nan_to_num(lambertian.normals), [0.0, 0.0, 1.0])
             final = fit_oren_nayar(y, lights, usable, init, np.nan_to_num(lambertian.albedo), model=model_name,
                                    roughness_mode=mode, regions=labels, roughness_init=scene_rough,
                                    **solver_options)
             final.valid &= lambertian.valid
     final_seconds = time.perf_counter() - t0
 
-    chosen_fit = fits[chosen]
-    ok = chosen_fit.valid & np.all(np.isfinite(chosen_fit.normals), axis=1)
-    dof = np.maximum(sub.counts[ok] - 3 - (granularity == "pixel"), 1)
-    noise = float(np.median(chosen_fit.residual[ok] * np.sqrt(sub.counts[ok] / dof))) if ok.any() else None
+    # the chosen candidate's noise level: its fitted scale on the median observation's noise model
+    typical = float(np.median(noise.std(sub.obs[sub.used]))) if sub.used.any() else 0.0
     info = {
         "requested": "auto",
         "decision": {"model": model_name, "granularity": granularity,
                      "roughness_mode": mode, "roughness": pick["roughness"]},
-        "criterion": "BIC with one noise variance per pixel estimated from the residuals; the candidate "
-                     f"with the fewest parameters within {margin:g} of the lowest BIC",
+        "criterion": "BIC with the shared noise model (one scale fitted by each candidate); the candidate "
+                     f"with the fewest parameters within {margin:g} of the lowest BIC; a shared roughness "
+                     f"within {ZERO_ROUGHNESS_SE:g} standard errors of 0 is Lambertian",
         "margin": margin,
         "candidates": candidates,
         "reflectance_models": comparison,
@@ -796,13 +854,17 @@ def select_model(
         "pixels": int(num_pixels),
         "stride": int(stride),
         "observations": int(sub.counts.sum()),
-        "noise_level": noise,
+        "noise": noise.as_dict(),
+        "noise_level": typical * float(np.sqrt(pick["noise_scale"])),
         "regions": None if regions_full is None else {
             "count": int(regions_full.max() + 1),
             "pixels": np.bincount(regions_full[mask], minlength=int(regions_full.max() + 1)).tolist(),
             "min_pixels": int(min_region_pixels)},
         "timings": {"decision": decision_seconds, "final_fit": final_seconds},
     }
+    if choose(candidates, margin) != chosen:
+        info["zero_roughness"] = (f"{candidates[choose(candidates, margin)]['model']} won the criterion with a "
+                                  "roughness its standard error does not tell from 0")
     info["summary"] = summary_line(info)
     if regions_full is not None:
         info["region_map"] = regions_full
@@ -811,7 +873,8 @@ def select_model(
     return Selection(model=model_name, roughness_mode=mode, fit=final, regions=regions_full, info=info)
 
 
-def _undecided(lambertian: PixelFit, num_pixels: int, eligible: int, margin: float, seconds: float) -> Selection:
+def _undecided(lambertian: PixelFit, num_pixels: int, eligible: int, margin: float, noise: NoiseModel,
+               seconds: float) -> Selection:
     """The Lambertian estimate kept because too few pixels can take part in a decision."""
     info = {
         "requested": "auto",
@@ -820,6 +883,7 @@ def _undecided(lambertian: PixelFit, num_pixels: int, eligible: int, margin: flo
         "reason": f"only {eligible} pixels have {MIN_DECISION_OBSERVATIONS} usable observations, too few "
                   "to tell the models apart",
         "margin": margin, "candidates": [], "reflectance_models": None, "decision_pixels": 0,
+        "noise": noise.as_dict(),
         "pixels": int(num_pixels), "regions": None, "timings": {"decision": seconds, "final_fit": 0.0},
     }
     info["summary"] = summary_line(info)
@@ -860,13 +924,16 @@ def summary_line(info: dict) -> str:
 
 
 def fit_auto(intensities, usable, colour, lights, mask, *, max_iter: int | None = None,
-             tile_pixels: int | None = None, progress=None, **options):
+             tile_pixels: int | None = None, progress=None, noise: NoiseModel | None = None, saturated=None,
+             **options):
     """``estimate_normals(stack, "auto")`` on P pixels: robust Lambertian, selection, the chosen fit.
 
     Parameters
     ----------
     intensities : (K, P) float32
     usable : (K, P) bool
+        The loader's flags: the robust Lambertian fit (the result when no
+        roughness is needed) is ``--model lambertian-robust``'s.
     colour : (K, P, C) float32
         Per-channel observations, for the albedo.
     lights : (K, 3) float64
@@ -874,6 +941,10 @@ def fit_auto(intensities, usable, colour, lights, mask, *, max_iter: int | None 
         Where the P pixels are.
     max_iter, tile_pixels, progress :
         As :func:`photostereo.estimate.estimate_normals`.
+    noise : NoiseModel, optional
+        The stack's noise model, for :func:`select_model`; with ``saturated`` it
+        also decides which observations the decision and the rough fits use.
+    saturated : (K, P) bool, optional
     **options
         Passed to :func:`select_model`.
 
@@ -888,19 +959,22 @@ def fit_auto(intensities, usable, colour, lights, mask, *, max_iter: int | None 
     """
     from photostereo.estimate import channel_albedo, fit_observations
 
-    base, albedo_c, timings = fit_observations(intensities, usable, colour, lights, "lambertian-robust",
-                                               tile_pixels=tile_pixels, progress=progress)
+    base, base_albedo, timings = fit_observations(intensities, usable, colour, lights, "lambertian-robust",
+                                                  tile_pixels=tile_pixels, progress=progress)
     t0 = time.perf_counter()
-    selection = select_model(intensities, lights, usable, mask, base, max_iter=max_iter, **options)
+    decided = usable if noise is None or saturated is None else noise.usable(intensities, saturated)
+    selection = select_model(intensities, lights, decided, mask, base, max_iter=max_iter, noise=noise, **options)
     timings["selection"] = time.perf_counter() - t0
     fit = selection.fit
-    if selection.roughness_mode is None:
-        return fit, albedo_c, timings, selection.model
+    if noise is not None:
+        fit.info["noise"] = noise.as_dict()
+    if selection.roughness_mode is None:  # the robust Lambertian fit, as scored
+        return fit, base_albedo, timings, selection.model
     t0 = time.perf_counter()
     ok = fit.valid & np.all(np.isfinite(fit.normals), axis=1)
     shading = np.zeros(usable.shape)
     shading[:, ok] = radiance(selection.model, fit.normals[ok], lights, 1.0, fit.roughness[ok])
-    albedo_c = channel_albedo(colour, shading, usable)
+    albedo_c = channel_albedo(colour, shading, decided)
     albedo_c[~ok] = np.nan
     reasons = dict(base.info.get("invalid_reasons", {}))
     if np.any(base.valid & ~ok):

@@ -1,0 +1,172 @@
+"""A noise model estimated once from the data: ``variance(I) = offset + gain * I``.
+
+Shot noise grows with the signal and read noise does not, so the variance of an
+observation is affine in its intensity (Foi et al. 2008). The two coefficients
+come from the residuals of a first (robust Lambertian) fit where it predicts the
+observation lit. That fit's misfit on a rough surface is far larger than the
+noise but smooth across the image, so the residuals are differenced twice along
+rows and columns of pixels under the same light (``r[i-1] - 2 r[i] + r[i+1]``):
+a misfit that varies linearly across three pixels cancels, the noise adds (six
+times the variance). The differences are sorted by intensity into equal-count
+bins, each bin's variance is taken robustly (1.4826 x the median absolute
+deviation, so that cast shadows, highlights and edges the fit missed do not
+count), and the line is fitted to the bins by least squares with non-negative
+coefficients. Each residual is first scaled by ``sqrt(n / (n - 3))``: a pixel's
+three fitted parameters take that share of its ``n`` observations' variance
+(the Neyman-Scott bias of per-pixel variances).
+
+Both coefficients scale with the images (``offset`` with the square of the
+exposure, ``gain`` with it), so what the model decides (which observations are
+dark, how strong the evidence for a model is) does not depend on the exposure,
+unlike a fixed fraction of full scale.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from photostereo.conventions import check_array
+from photostereo.errors import PhotostereoError
+
+DARK_SIGMAS = 3.0
+"""An observation below this many noise standard deviations above the black level is dark
+(shadowed): pure noise exceeds it in 0.13% of the observations."""
+
+MIN_DOF = 1
+"""Pixels need more used observations than their 3 fitted parameters to say anything about the noise."""
+
+BINS = 16
+"""Equal-count intensity bins of the variance fit."""
+
+
+@dataclass(frozen=True)
+class NoiseModel:
+    """``variance(I) = offset + gain * max(I, 0)`` in the units of the grey observations.
+
+    Attributes
+    ----------
+    offset : float
+        Variance at the black level (read noise and quantisation), >= 0.
+    gain : float
+        Variance per unit of intensity (shot noise), >= 0.
+    black_level : float
+        Grey value of no light (the loaders subtract none: 0).
+    observations : int
+        Residuals the model was estimated from.
+    """
+
+    offset: float
+    gain: float
+    black_level: float = 0.0
+    observations: int = 0
+
+    def variance(self, intensity) -> np.ndarray:
+        """Noise variance of observations of the given grey value(s), float64."""
+        level = np.maximum(np.asarray(intensity, dtype=np.float64) - self.black_level, 0.0)
+        return self.offset + self.gain * level
+
+    def std(self, intensity) -> np.ndarray:
+        """Noise standard deviation of observations of the given grey value(s), float64."""
+        return np.sqrt(self.variance(intensity))
+
+    def dark_threshold(self, sigmas: float = DARK_SIGMAS) -> float:
+        """Grey value below which an observation is taken for a shadow: ``sigmas`` sd above black."""
+        return float(self.black_level + sigmas * np.sqrt(self.offset))
+
+    def usable(self, intensities, saturated) -> np.ndarray:
+        """(K, P) bool: finite, not saturated, and above :meth:`dark_threshold`.
+
+        The shadow rule: an observation that is dark at this threshold is left
+        out as shadowed whatever a model predicts for it (where the model
+        predicts it lit, it is a cast shadow or an occlusion the model has no
+        term for; where unlit, it carries no information about the normal).
+        """
+        values = np.asarray(intensities)
+        return np.isfinite(values) & ~np.asarray(saturated, dtype=bool) & (values > self.dark_threshold())
+
+    def as_dict(self) -> dict:
+        """For ``report.json``: the coefficients, the threshold and the sd at black and at 0.5."""
+        return {"variance": "offset + gain * intensity", "offset": self.offset, "gain": self.gain,
+                "black_level": self.black_level, "dark_threshold": self.dark_threshold(),
+                "dark_sigmas": DARK_SIGMAS, "std_at_black": float(np.sqrt(self.offset)),
+                "std_at_half": float(self.std(self.black_level + 0.5)), "observations": self.observations}
+
+
+def estimate_noise(intensities, used, lights, normals, albedo, mask, bins: int = BINS) -> NoiseModel:
+    """Fit :class:`NoiseModel` to neighbour differences of a Lambertian fit's residuals.
+
+    Parameters
+    ----------
+    intensities : (K, P) float
+        Grey observations of the P pixels of ``mask``.
+    used : (K, P) bool
+        The observations the fit used.
+    lights : (K, 3) float
+        Unit light directions.
+    normals : (P, 3) float
+        The fit's normals (NaN rows where it failed).
+    albedo : (P,) float
+        The fit's albedo.
+    mask : (H, W) bool
+        Where the P pixels are (row-major): runs of three pixels along a row or
+        a column are differenced.
+    bins : int
+        Equal-count intensity bins (fewer when there are few differences).
+
+    Returns
+    -------
+    noise : NoiseModel
+        ``offset = gain = 0`` when no run of three pixels has a residual each.
+    """
+    dims: dict = {}
+    y = np.asarray(check_array("intensities", intensities, ("K", "P"), dtype_kind="fiu", dims=dims), np.float64)
+    used = check_array("used", used, ("K", "P"), dtype_kind="b", dims=dims)
+    lights = np.asarray(check_array("lights", lights, ("K", 3), dtype_kind="f", dims=dims), np.float64)
+    normals = np.asarray(check_array("normals", normals, ("P", 3), dtype_kind="f", dims=dims), np.float64)
+    albedo = np.asarray(check_array("albedo", albedo, ("P",), dtype_kind="f", dims=dims), np.float64)
+    mask = check_array("mask", mask, (None, None), dtype_kind="b")
+    if int(mask.sum()) != dims["P"]:
+        raise PhotostereoError(f"mask: holds {int(mask.sum())} pixels, the observations {dims['P']}")
+    fitted = np.all(np.isfinite(normals), axis=1) & np.isfinite(albedo)
+    predicted = np.nan_to_num(albedo)[None, :] * (lights @ np.nan_to_num(normals).T)
+    take = used & fitted[None, :] & (predicted > 0) & np.isfinite(y)
+    counts = take.sum(axis=0)
+    inflate = np.sqrt(counts / np.maximum(counts - 3, 1))  # (P,) Neyman-Scott
+    residual = np.where(take & (counts > 3)[None, :], (y - predicted) * inflate[None, :], np.nan)
+    index = np.full(mask.shape, -1, dtype=np.int64)
+    index[mask] = np.arange(dims["P"])
+    runs = [(index[:, :-2], index[:, 1:-1], index[:, 2:]), (index[:-2, :], index[1:-1, :], index[2:, :])]
+    ends = [(a >= 0) & (b >= 0) & (c >= 0) for a, b, c in runs]
+    left, middle, right = (np.concatenate([run[i][inside] for run, inside in zip(runs, ends)]) for i in range(3))
+    difference = (residual[:, left] - 2.0 * residual[:, middle] + residual[:, right]).ravel()
+    level = predicted[:, middle].ravel()
+    have = np.isfinite(difference)
+    if not have.any():
+        return NoiseModel(0.0, 0.0)
+    level, difference = level[have], difference[have]
+    order = np.argsort(level, kind="stable")
+    level, difference = level[order], difference[order]
+    parts = max(1, min(bins, difference.size // 32))
+    edges = np.linspace(0, difference.size, parts + 1).astype(int)
+    centres = np.array([np.median(level[a:b]) for a, b in zip(edges[:-1], edges[1:])])
+    spreads = np.array([1.4826 * np.median(np.abs(difference[a:b] - np.median(difference[a:b])))
+                        for a, b in zip(edges[:-1], edges[1:])])
+    offset, gain = _nonnegative_line(centres, spreads ** 2 / 6.0)  # 1 + 4 + 1 variances
+    return NoiseModel(offset, gain, observations=int(difference.size))
+
+
+def _nonnegative_line(x: np.ndarray, v: np.ndarray) -> tuple[float, float]:
+    """Least-squares ``v = offset + gain x`` with both coefficients non-negative."""
+    if x.size >= 2 and np.ptp(x) > 0:
+        gain, offset = np.polyfit(x, v, 1)
+        if offset >= 0 and gain >= 0:
+            return float(offset), float(gain)
+        through_zero = float(max(np.dot(x, v) / max(np.dot(x, x), 1e-300), 0.0))
+        flat = float(max(v.mean(), 0.0))
+        # the better of the two one-coefficient fits
+        if np.sum((v - through_zero * x) ** 2) < np.sum((v - flat) ** 2):
+            return 0.0, through_zero
+        return flat, 0.0
+    return float(max(v.mean(), 0.0)), 0.0

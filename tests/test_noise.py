@@ -1,0 +1,120 @@
+"""Tests of the noise model and of what it decides: the dark threshold, shadows in noise,
+and fits that do not depend on the exposure."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from photostereo import synthetic as sy
+from photostereo.errors import PhotostereoError
+from photostereo.estimate import estimate_normals, fit_lambertian_robust, masked_observations
+from photostereo.evaluate import angular_error, evaluate_normals
+from photostereo.noise import NoiseModel, estimate_noise
+from photostereo.reflectance import radiance
+
+
+def lambertian_fit(stack):
+    intensities, usable = masked_observations(stack)
+    fit = fit_lambertian_robust(intensities, stack.light_directions, usable)
+    return intensities, usable, fit
+
+
+def test_the_variance_line_is_recovered_with_shot_and_read_noise():
+    surface = sy.bumps((48, 48), count=4, amplitude=6.0, width=8.0, seed=1)
+    lights = sy.cone_lights(20, 40, seed=2)
+    normals = surface.normals[surface.mask]
+    signal = radiance("lambertian", normals, lights, 0.8, 0.0)
+    offset, gain = 4e-6, 1e-4  # read noise 0.002, shot noise 0.01 at full scale
+    rng = np.random.default_rng(3)
+    observed = signal + rng.normal(0.0, 1.0, signal.shape) * np.sqrt(offset + gain * signal)
+    usable = signal > 0.05
+    fit = fit_lambertian_robust(observed, lights, usable)
+    noise = estimate_noise(observed, usable, lights, fit.normals, fit.albedo, surface.mask)
+    assert noise.offset == pytest.approx(offset, rel=0.3)
+    assert noise.gain == pytest.approx(gain, rel=0.1)
+    assert noise.observations > 10000
+
+
+def test_a_rough_surface_misfit_is_not_counted_as_noise():
+    """A Lambertian fit of an Oren-Nayar render is off by far more than the noise; the
+    second differences between neighbours cancel that smooth misfit."""
+    stack = sy.render(sy.sphere((48, 48)), sy.cone_lights(32, 45, seed=11), model="oren-nayar", roughness=0.4,
+                      noise=0.002).to_stack()
+    intensities, usable, fit = lambertian_fit(stack)
+    residual = np.nanmedian(np.abs(fit.residual))
+    assert residual > 0.005  # the Lambertian misfit
+    noise = estimate_noise(intensities, usable, stack.light_directions, fit.normals, fit.albedo, stack.mask)
+    assert np.sqrt(noise.offset + 0.5 * noise.gain) == pytest.approx(0.002, rel=0.3)
+
+
+def test_the_model_scales_with_the_exposure():
+    stack = sy.render(sy.sphere((40, 40)), sy.cone_lights(24, 45, seed=1), noise=0.004).to_stack()
+    intensities, usable, fit = lambertian_fit(stack)
+    lights = stack.light_directions
+    full = estimate_noise(intensities, usable, lights, fit.normals, fit.albedo, stack.mask)
+    half = estimate_noise(0.5 * intensities, usable, lights, fit.normals, 0.5 * fit.albedo, stack.mask)
+    assert half.offset == pytest.approx(0.25 * full.offset, rel=1e-6)
+    assert half.dark_threshold() == pytest.approx(0.5 * full.dark_threshold(), rel=1e-6)
+
+
+def test_the_dark_threshold_and_usable_observations():
+    noise = NoiseModel(offset=1e-4, gain=1e-3)
+    assert noise.dark_threshold() == pytest.approx(0.03)
+    assert noise.std(0.5) == pytest.approx(np.sqrt(1e-4 + 5e-4))
+    values = np.array([[0.02, 0.04, np.nan, 0.9]])
+    saturated = np.array([[False, False, False, True]])
+    assert noise.usable(values, saturated).tolist() == [[False, True, False, False]]
+    record = noise.as_dict()
+    assert record["dark_threshold"] == pytest.approx(0.03) and record["std_at_black"] == pytest.approx(0.01)
+
+
+def test_estimate_noise_checks_its_input():
+    with pytest.raises(PhotostereoError, match="mask"):
+        estimate_noise(np.ones((4, 3)), np.ones((4, 3), bool), np.eye(3)[[0, 1, 2, 2]] * 1.0,
+                       np.tile([0.0, 0.0, 1.0], (3, 1)), np.ones(3), np.ones((2, 2), bool))
+    empty = estimate_noise(np.ones((4, 3)), np.zeros((4, 3), bool), np.eye(3)[[0, 1, 2, 2]] * 1.0,
+                           np.tile([0.0, 0.0, 1.0], (3, 1)), np.ones(3), np.ones((1, 3), bool))
+    assert empty.offset == 0.0 and empty.gain == 0.0
+
+
+def test_shadows_in_one_percent_noise_are_shadows():
+    """Textured blob, cast shadows, 24 lights, 1% noise, sigma 0.4 (issue 15: 2.10 deg and
+    sigma 0.429 with the fixed 1/255 dark threshold, which a third of the shadows exceed)."""
+    surface = sy.bumps((48, 48), count=6, amplitude=30.0, width=9.0, seed=0)
+    albedo = sy.textured_albedo((48, 48), channels=1, seed=2)
+    stack = sy.render(surface, sy.cone_lights(24, 45, seed=1), model="oren-nayar", roughness=0.4, albedo=albedo,
+                      shadows="cast", noise=0.01).to_stack()
+    est = estimate_normals(stack, "oren-nayar")
+    assert evaluate_normals(est.normals, stack.normals_gt, stack.mask)["mean"] <= 1.0
+    assert est.info["roughness"] == pytest.approx(0.4, abs=0.01)
+    noise = est.info["noise"]  # what report.json records
+    assert noise["std_at_black"] == pytest.approx(0.01, rel=0.3)
+    assert noise["dark_threshold"] == pytest.approx(3 * noise["std_at_black"])
+
+
+@pytest.fixture(scope="module")
+def exposures():
+    """A noise-free 16-bit render that no candidate model fits exactly (EON's multiple
+    scattering), and the same images at half and a quarter of the exposure."""
+    surface = sy.bumps((40, 40), count=5, amplitude=20.0, width=7.0, seed=3)
+    albedo = sy.textured_albedo((40, 40), channels=1, seed=2)
+    scene = sy.render(surface, sy.cone_lights(24, 45, seed=1), model="eon", roughness=0.7, albedo=albedo,
+                      shadows="cast")
+
+    def scaled(factor):
+        raw = np.round(scene.raw_images.astype(np.float64) * factor).astype(np.uint16)
+        return dataclasses.replace(scene, raw_images=raw).to_stack()
+
+    return {factor: scaled(factor) for factor in (1.0, 0.5, 0.25)}
+
+
+@pytest.mark.parametrize("model", ["oren-nayar", "fujii", "auto"])
+def test_the_exposure_does_not_decide_which_observations_count(exposures, model):
+    """Old code: 0.10-0.27 deg at the worst pixel (a fixed 1/255 of full scale was dark)."""
+    reference = estimate_normals(exposures[1.0], model)
+    for factor in (0.5, 0.25):
+        scaled = estimate_normals(exposures[factor], model)
+        assert np.array_equal(scaled.valid, reference.valid)
+        difference = angular_error(scaled.normals, reference.normals, reference.valid)
+        assert np.nanmax(difference) <= 0.05, factor
