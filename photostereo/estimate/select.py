@@ -75,6 +75,10 @@ DEFAULT_DECISION_PIXELS = 1024
 DEFAULT_COMPARE_PIXELS = 256
 """Most pixels on which the rough reflectance models are compared with each other."""
 
+PROBE_PIXELS = 64
+"""Pixels of the grid on which the per-pixel roughness is tried first: the per-pixel and
+per-region candidates are fitted on the whole grid only if it could count there."""
+
 REFERENCE_ROUGHNESS = 0.3
 """Least roughness at which a pixel's ability to tell roughness is judged (the qualitative
 models' derivative vanishes at 0)."""
@@ -88,6 +92,19 @@ MIN_PIXEL_ROUGHNESS_OBSERVATIONS = 5
 
 ZERO_ROUGHNESS_SE = 2.0
 """A shared roughness parameter within this many standard errors of 0 counts as none."""
+
+MAX_GAIN_SHARE = 0.9
+"""A rough candidate whose best 10% of pixels carry more of its gain over Lambertian than
+this is not evidence of roughness (highlights, edges, interreflections): on renders the
+share is 0.24-0.46 with 6 or more lights and 0.72 with 4; on DiLiGenT bear, where
+Oren-Nayar is 1.5 degrees worse than Lambertian, 0.98."""
+
+MIN_EXPLAINED = 0.5
+"""Share of Lambertian's misfit beyond the noise model (its noise scale above 1) that a
+rough candidate must explain: one that explains less fits a surface whose misfit is mostly
+something else (gloss, interreflection), and its normals follow that. On renders of rough
+surfaces the share is about 1; on DiLiGenT pot1 (Oren-Nayar 9.1 degrees against Lambertian's
+8.7) Oren-Nayar explains 7%, on bear 37%."""
 
 MIN_DECISION_PIXELS = 16
 """Fewer eligible pixels than this and nothing is decided: the Lambertian estimate stays."""
@@ -742,10 +759,13 @@ def select_model(
     candidates: list[dict] = []
     fits: list[PixelFit] = []
     residuals: list[np.ndarray] = []  # (D,) chi-square of each candidate's pixels
+    skipped: list[str] = []  # candidates the cheap test left out
     region_grid = None
 
     def add(model, granularity, **kw):
         fit, candidate, chi2 = _fit_candidate(sub, model, granularity, **kw)
+        if candidates:  # candidate 0 is Lambertian
+            candidate.update(gain_spread(residuals[0], chi2), explained=_explained(candidates[0], candidate))
         candidates.append(candidate)
         fits.append(fit)
         residuals.append(chi2)
@@ -758,9 +778,23 @@ def select_model(
         scene_rough = _scene_roughness(scene_fit)
         if granularities == ("scene",):
             return
+        # the cheap test: a per-pixel roughness on a probe of the grid that is no
+        # evidence there (see _admissible) will not be on the whole grid either
+        probe = np.arange(0, subset.size, max(1, subset.size // PROBE_PIXELS))
+        probe_chi2 = _fit_candidate(sub.take(probe), model, "pixel", roughness_init=scene_rough,
+                                    scene_chi2=scene_chi2[probe])[2]
+        tried = _probe_candidate(residuals[0][probe], probe_chi2, sub.counts[probe])
+        if not _admissible(tried):
+            explained = "none" if tried["explained"] is None else f"{tried['explained']:.0%}"
+            share = "no gain" if tried["gain_share_top10"] is None else f"{tried['gain_share_top10']:.0%}"
+            skipped.append(f"{model} pixel and region: a per-pixel roughness on {probe.size} pixels of the grid "
+                           f"explains {explained} of Lambertian's misfit beyond the noise; 10% of them carry "
+                           f"{share} of its gain")
+            return
         pixel_fit, candidate, chi2 = _fit_candidate(sub, model, "pixel", roughness_init=scene_rough,
                                                     scene_chi2=scene_chi2)
         if "pixel" in granularities:
+            candidate.update(gain_spread(residuals[0], chi2), explained=_explained(candidates[0], candidate))
             candidates.append(candidate)
             fits.append(pixel_fit)
             residuals.append(chi2)
@@ -778,8 +812,10 @@ def select_model(
             add(model, "region", regions=labels, roughness_init=scene_rough)
 
     def decide() -> int:
-        """:func:`choose`, but a shared roughness indistinguishable from 0 is Lambertian (candidate 0)."""
-        pick = choose(candidates, margin)
+        """:func:`choose` among the candidates whose gain is not a few pixels' (:data:`MAX_GAIN_SHARE`);
+        a shared roughness indistinguishable from 0 is Lambertian (candidate 0)."""
+        admissible = [i for i, c in enumerate(candidates) if _admissible(c)]
+        pick = admissible[choose([candidates[i] for i in admissible], margin)]
         return 0 if candidates[pick].get("roughness_zero") else pick
 
     reference = models[0]
@@ -805,10 +841,8 @@ def select_model(
     decision_seconds = time.perf_counter() - start
 
     best = min(c["bic"] for c in candidates)
-    for c, chi2 in zip(candidates, residuals):
+    for c in candidates:
         c["delta_bic"] = c["bic"] - best
-        if c["granularity"] != "none":  # residuals[0] is the Lambertian candidate's
-            c.update(gain_spread(residuals[0], chi2))
     pick = candidates[chosen]
     granularity = pick["granularity"]
     t0 = time.perf_counter()
@@ -862,15 +896,47 @@ def select_model(
             "min_pixels": int(min_region_pixels)},
         "timings": {"decision": decision_seconds, "final_fit": final_seconds},
     }
-    if choose(candidates, margin) != chosen:
-        info["zero_roughness"] = (f"{candidates[choose(candidates, margin)]['model']} won the criterion with a "
+    if skipped:
+        info["skipped"] = skipped
+    admitted = [c for c in candidates if _admissible(c)]
+    if admitted[choose(admitted, margin)] is not pick:
+        info["zero_roughness"] = (f"{admitted[choose(admitted, margin)]['model']} won the criterion with a "
                                   "roughness its standard error does not tell from 0")
+    excluded = [f"{c['model']} {c['granularity']}" for c in candidates if not _admissible(c)]
+    if excluded:
+        info["not_evidence"] = (f"{', '.join(excluded)}: more than {MAX_GAIN_SHARE:.0%} of the gain over "
+                                f"Lambertian from 10% of the pixels, or less than {MIN_EXPLAINED:.0%} of its "
+                                "misfit beyond the noise explained; not counted")
     info["summary"] = summary_line(info)
     if regions_full is not None:
         info["region_map"] = regions_full
     if final is not None:
         final.info = {**final.info, "selection": info}
     return Selection(model=model_name, roughness_mode=mode, fit=final, regions=regions_full, info=info)
+
+
+def _probe_candidate(lambertian_chi2, chi2, counts) -> dict:
+    """The figures :func:`_admissible` judges, of a candidate's chi-square on some pixels."""
+    total = max(int(np.sum(counts)), 1)
+    lambertian = {"noise_scale": float(np.sum(lambertian_chi2)) / total}
+    tried = {"granularity": "pixel", "noise_scale": float(np.sum(chi2)) / total, **gain_spread(lambertian_chi2, chi2)}
+    tried["explained"] = _explained(lambertian, tried)
+    return tried
+
+
+def _explained(lambertian: dict, candidate: dict) -> float | None:
+    """Share of Lambertian's noise scale above 1 that a candidate removes (None when it has none)."""
+    excess = lambertian["noise_scale"] - 1.0
+    return (lambertian["noise_scale"] - candidate["noise_scale"]) / excess if excess > 0 else None
+
+
+def _admissible(candidate: dict) -> bool:
+    """Lambertian, or a rough candidate whose gain over it most pixels share
+    (:data:`MAX_GAIN_SHARE`) and that explains most of its misfit (:data:`MIN_EXPLAINED`)."""
+    if candidate["granularity"] == "none":
+        return True
+    share, explained = candidate.get("gain_share_top10"), candidate.get("explained")
+    return share is not None and share <= MAX_GAIN_SHARE and (explained is None or explained >= MIN_EXPLAINED)
 
 
 def _undecided(lambertian: PixelFit, num_pixels: int, eligible: int, margin: float, noise: NoiseModel,
