@@ -72,8 +72,15 @@ class NoiseModel:
         return np.sqrt(self.variance(intensity))
 
     def dark_threshold(self, sigmas: float = DARK_SIGMAS) -> float:
-        """Grey value below which an observation is taken for a shadow: ``sigmas`` sd above black."""
-        return float(self.black_level + sigmas * np.sqrt(self.offset))
+        """Grey value ``t`` below which an observation is taken for a shadow.
+
+        ``t`` is ``sigmas`` standard deviations of an observation of ``t`` above
+        black, ``t - black = sigmas sqrt(offset + gain (t - black))``: with read
+        noise alone, ``sigmas sqrt(offset)``; with shot noise alone (an offset
+        estimated as 0) still above black, ``sigmas^2 gain``.
+        """
+        k2 = sigmas * sigmas
+        return float(self.black_level + 0.5 * (k2 * self.gain + np.sqrt((k2 * self.gain) ** 2 + 4.0 * k2 * self.offset)))
 
     def usable(self, intensities, saturated) -> np.ndarray:
         """(K, P) bool: finite, not saturated, and above :meth:`dark_threshold`.

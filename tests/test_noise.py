@@ -59,14 +59,17 @@ def test_the_model_scales_with_the_exposure():
 
 
 def test_the_dark_threshold_and_usable_observations():
+    assert NoiseModel(offset=1e-4, gain=0.0).dark_threshold() == pytest.approx(0.03)
+    assert NoiseModel(offset=0.0, gain=1e-3).dark_threshold() == pytest.approx(9e-3)
     noise = NoiseModel(offset=1e-4, gain=1e-3)
-    assert noise.dark_threshold() == pytest.approx(0.03)
+    threshold = noise.dark_threshold()
+    assert threshold == pytest.approx(3 * noise.std(threshold))  # 3 sd of its own level above black
     assert noise.std(0.5) == pytest.approx(np.sqrt(1e-4 + 5e-4))
-    values = np.array([[0.02, 0.04, np.nan, 0.9]])
+    values = np.array([[threshold - 1e-3, threshold + 1e-3, np.nan, 0.9]])
     saturated = np.array([[False, False, False, True]])
     assert noise.usable(values, saturated).tolist() == [[False, True, False, False]]
     record = noise.as_dict()
-    assert record["dark_threshold"] == pytest.approx(0.03) and record["std_at_black"] == pytest.approx(0.01)
+    assert record["dark_threshold"] == pytest.approx(threshold) and record["std_at_black"] == pytest.approx(0.01)
 
 
 def test_estimate_noise_checks_its_input():
@@ -90,7 +93,7 @@ def test_shadows_in_one_percent_noise_are_shadows():
     assert est.info["roughness"] == pytest.approx(0.4, abs=0.01)
     noise = est.info["noise"]  # what report.json records
     assert noise["std_at_black"] == pytest.approx(0.01, rel=0.3)
-    assert noise["dark_threshold"] == pytest.approx(3 * noise["std_at_black"])
+    assert noise["dark_threshold"] == pytest.approx(3 * noise["std_at_black"], rel=0.05)
 
 
 @pytest.fixture(scope="module")

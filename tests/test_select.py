@@ -312,3 +312,43 @@ def test_gain_spread_tells_a_shared_gain_from_a_few_pixels():
     local = gain_spread(simple, few)
     assert local["pixels_improved"] == 0.05 and local["gain_share_top10"] == pytest.approx(1.0)
     assert gain_spread(simple, simple)["gain_share_top10"] is None
+
+
+def test_a_roughness_indistinguishable_from_zero_is_lambertian():
+    stack = sy.render(sy.sphere((SIZE, SIZE)), sy.cone_lights(24, 45, seed=1), noise=0.02).to_stack()
+    selection = select(stack, models=("oren-nayar",), granularities=("scene",))
+    scene = next(c for c in selection.info["candidates"] if c["granularity"] == "scene")
+    assert scene["delta_bic"] == 0 and scene["roughness_zero"]  # it won the criterion ...
+    assert selection.model == "lambertian-robust" and selection.roughness_mode is None  # ... with no roughness
+
+
+def test_when_lambertian_wins_the_fit_returned_is_the_one_scored():
+    from photostereo.noise import NoiseModel
+
+    stack = render(model="lambertian", noise=0.02)
+    intensities, usable = masked_observations(stack)
+    lights = stack.light_directions
+    base = fit_lambertian_robust(intensities, lights, usable)
+    selection = select_model(intensities, lights, usable, stack.mask, base)
+    assert selection.model == "lambertian-robust" and selection.fit is base
+    record = selection.info["noise"]
+    noise = NoiseModel(record["offset"], record["gain"])
+    grid = base.valid & (usable.sum(axis=0) >= 4)
+    assert selection.info["decision_pixels"] == grid.sum()  # stride 1: the grid is every eligible pixel
+    weights = np.where(usable[:, grid], 1.0 / noise.variance(intensities[:, grid]), 0.0)
+    chi2 = pixel_rss("lambertian", intensities[:, grid], usable[:, grid], lights, base.normals[grid],
+                     base.albedo[grid], 0.0, weights)
+    lambertian = selection.info["candidates"][0]
+    assert lambertian["granularity"] == "none" and lambertian["chi2"] == pytest.approx(chi2.sum(), rel=1e-9)
+
+
+def test_the_per_pixel_and_region_candidates_are_fitted_only_where_they_can_count():
+    """A glossy Lambertian sphere: the per-pixel roughness explains nothing of the misfit on
+    the probe, so neither it nor the regions are fitted on the grid."""
+    stack = sy.render(sy.sphere((SIZE, SIZE)), LIGHTS, specular=0.3, shininess=20, noise=0.002).to_stack()
+    selection = select(stack, models=("oren-nayar",))
+    assert selection.model == "lambertian-robust"
+    assert [c["granularity"] for c in selection.info["candidates"]] == ["none", "scene"]
+    assert "oren-nayar pixel and region" in selection.info["skipped"][0]
+    rough = select(render(model="oren-nayar", roughness=halves(0.2, 0.6)), models=("oren-nayar",))
+    assert "skipped" not in rough.info
