@@ -121,3 +121,16 @@ def test_the_exposure_does_not_decide_which_observations_count(exposures, model)
         assert np.array_equal(scaled.valid, reference.valid)
         difference = angular_error(scaled.normals, reference.normals, reference.valid)
         assert np.nanmax(difference) <= 0.05, factor
+
+
+def test_the_per_pixel_roughness_prior_is_weighted_by_the_noise():
+    """Near the view axis a pixel cannot tell its roughness; a prior weighted by the signal
+    (the old rule) let it wander 0.16 rad (std) at 1% noise, one weighted by the noise holds
+    it as at 0.1% noise."""
+    stack = sy.render(sy.sphere((48, 48)), sy.cone_lights(32, 45, seed=11), model="oren-nayar", roughness=0.4,
+                      albedo=0.7, noise=0.01).to_stack()
+    est = estimate_normals(stack, "oren-nayar", roughness_mode="pixel")
+    polar = np.degrees(np.arccos(stack.normals_gt[stack.mask][:, 2]))
+    near = est.roughness[stack.mask][polar < 10]
+    assert near.size > 20 and np.std(near) < 0.03
+    assert evaluate_normals(est.normals, stack.normals_gt, stack.mask)["mean"] < 0.7

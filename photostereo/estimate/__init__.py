@@ -226,6 +226,9 @@ def fit_observations(
         kwargs = {} if max_iter is None else {"max_iter": max_iter}
         if scene_roughness is not None:
             kwargs.update(roughness_init=scene_roughness, roughness_fixed=True)
+        if noise is not None and roughness_mode == "pixel":
+            variance = np.where(usable, noise.variance(np.nan_to_num(intensities)), 0.0)
+            kwargs["noise_variance"] = variance.sum(axis=0) / np.maximum(usable.sum(axis=0), 1)
         good = fit.valid
         init = np.where(good[:, None], fit.normals, np.array([0.0, 0.0, 1.0]))
         rough = fit_oren_nayar(intensities, lights, usable, init, np.nan_to_num(fit.albedo, nan=0.0),

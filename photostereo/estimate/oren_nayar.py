@@ -64,6 +64,11 @@ sigma = 0 would be a stationary point that a fit started (or clipped) there neve
 leaves; in ``s`` the derivatives at 0 are those of any other roughness, and
 a Lambertian surface is reached in one step onto the bound ``s = 0``."""
 
+PIXEL_PRIOR_SD = 0.05
+"""Standard deviation of the per-pixel roughness prior on the solver's parameter (sigma^2
+or r) when the noise is known: a pixel's roughness moves from the scene value only as
+far as its data tell it to, by the same measure at every noise level."""
+
 _SE_FRACTION = 0.01
 """A roughness step below this fraction of the roughness's standard error counts as converged."""
 
@@ -450,6 +455,7 @@ def fit_oren_nayar(
     roughness_init=None,
     roughness_fixed: bool = False,
     roughness_prior: float = 1e-4,
+    noise_variance=None,
     sample_pixels: int | None = 4096,
     max_iter: int = 50,
     tol: float = 1e-7,
@@ -489,7 +495,13 @@ def fit_oren_nayar(
         Weight of the per-pixel prior (``roughness_mode="pixel"``) pulling the
         roughness to the scene value, relative to the sum of the pixel's squared
         observations. It acts on the solver's parameter: sigma^2 for
-        :data:`SQUARED_ROUGHNESS`, r otherwise. (A shared roughness carries a far weaker prior toward
+        :data:`SQUARED_ROUGHNESS`, r otherwise.
+    noise_variance : (P,) float, optional
+        Each pixel's noise variance (e.g. a noise model's mean over its
+        observations). When given, the per-pixel prior is a Gaussian of standard
+        deviation :data:`PIXEL_PRIOR_SD` on the parameter (weight
+        ``noise_variance / PIXEL_PRIOR_SD^2``) instead of ``roughness_prior``:
+        weighted by the noise, not by the signal. (A shared roughness carries a far weaker prior toward
         ``roughness_init``, only to stay well-posed.)
     sample_pixels : int or None
         Pixels per label used to fit a shared roughness (None: all); the normals
@@ -535,6 +547,8 @@ def fit_oren_nayar(
         used_b = check_array("valid", valid, ("K", "P"), dtype_kind="b", dims=dims) & finite
     if init_albedo is not None:
         init_albedo = check_array("init_albedo", init_albedo, ("P",), dtype_kind="fiu", dims=dims)
+    if noise_variance is not None:
+        noise_variance = check_array("noise_variance", noise_variance, ("P",), dtype_kind="fiu", dims=dims)
     has_rough = ROUGHNESS_UNITS[model] is not None
     bounds = ROUGHNESS_BOUNDS[model]
     rough0 = DEFAULT_ROUGHNESS_INIT if roughness_init is None else float(roughness_init)
@@ -613,7 +627,10 @@ def fit_oren_nayar(
     t0 = time.perf_counter()
     free_rough = has_rough and roughness_mode == "pixel"
     prior_center = param.copy()
-    prior_weight = roughness_prior * energy
+    if noise_variance is None:
+        prior_weight = roughness_prior * energy
+    else:
+        prior_weight = np.asarray(noise_variance, dtype=np.float64)[idx] / PIXEL_PRIOR_SD ** 2
 
     def fit_pixels(index, start_n, start_a):
         return _fit_pixels(model, obs[index], used[index], lights, start_n[index].copy(), start_a[index].copy(),
