@@ -18,7 +18,7 @@ import numpy as np
 
 from photostereo.errors import PhotostereoError
 from photostereo.estimate import NormalEstimate
-from photostereo.tiles import LazyStack, band_stack, resolve_model, solve_tile, tile_fields, unpack_tiles
+from photostereo.tiles import LazyStack, band_noise, band_stack, resolve_model, solve_tile, tile_fields, unpack_tiles
 
 CONNECT_TIMEOUT_S = 20
 
@@ -43,15 +43,15 @@ def connect(address: str):
 
 
 def _tile_of_block(raw, mask, *, light_directions, light_intensities, srgb, model, roughness_mode, max_iter,
-                   scene_roughness):
+                   scene_roughness, noise):
     """map_blocks function: a raw (K, h, W, C) block and its (1, h, W, 1) mask to an (h, W, F) block."""
     band = band_stack(raw, mask[0, :, :, 0], light_directions, light_intensities, srgb)
     return solve_tile(band, model, roughness_mode=roughness_mode, max_iter=max_iter,
-                      scene_roughness=scene_roughness)
+                      scene_roughness=scene_roughness, noise=noise)
 
 
 def tile_array(stack: LazyStack, model: str, *, rows: int, roughness_mode: str = "scene",
-               max_iter: int | None = None, scene_roughness: float | None = None):
+               max_iter: int | None = None, scene_roughness: float | None = None, noise=None):
     """The lazy (H, W, F) float32 dask array of every tile's block.
 
     Parameters
@@ -63,6 +63,8 @@ def tile_array(stack: LazyStack, model: str, *, rows: int, roughness_mode: str =
         Rows per band (one chunk, one task).
     scene_roughness : float, optional
         The shared roughness of a rough model.
+    noise : photostereo.noise.NoiseModel, optional
+        The noise model of a rough model's bands (:func:`photostereo.tiles.band_noise`).
     """
     _require_dask()
     import dask.array as da
@@ -77,6 +79,7 @@ def tile_array(stack: LazyStack, model: str, *, rows: int, roughness_mode: str =
         chunks=(raw.chunks[1], (w,), (width,)), meta=np.empty((0, 0, 0), np.float32),
         light_directions=stack.light_directions, light_intensities=stack.light_intensities, srgb=stack.srgb,
         model=model, roughness_mode=roughness_mode, max_iter=max_iter, scene_roughness=scene_roughness,
+        noise=noise,
     )
 
 
@@ -116,7 +119,7 @@ def estimate_on_dask(
         model, roughness_mode, scene_roughness, info = resolve_model(stack, model, roughness_mode, max_iter)
         timings = {"decision": time.perf_counter() - start}
         blocks_lazy = tile_array(stack, model, rows=rows, roughness_mode=roughness_mode, max_iter=max_iter,
-                                 scene_roughness=scene_roughness)
+                                 scene_roughness=scene_roughness, noise=band_noise(info))
         pieces = blocks_lazy.to_delayed().ravel()
         starts = np.concatenate([[0], np.cumsum(blocks_lazy.chunks[0])])
         futures = client.compute(list(pieces))

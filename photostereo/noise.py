@@ -93,6 +93,12 @@ class NoiseModel:
         values = np.asarray(intensities)
         return np.isfinite(values) & ~np.asarray(saturated, dtype=bool) & (values > self.dark_threshold())
 
+    @classmethod
+    def from_dict(cls, record: dict) -> "NoiseModel":
+        """The model back from :meth:`as_dict` (e.g. from an estimate's ``info["noise"]``)."""
+        return cls(float(record["offset"]), float(record["gain"]), float(record["black_level"]),
+                   int(record["observations"]))
+
     def as_dict(self) -> dict:
         """For ``report.json``: the coefficients, the threshold and the sd at black and at 0.5."""
         return {"variance": "offset + gain * intensity", "offset": self.offset, "gain": self.gain,

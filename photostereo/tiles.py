@@ -42,7 +42,7 @@ from photostereo.estimate import (
     fit_observations,
     masked_observations,
 )
-from photostereo.estimate.lambertian import MIN_OBSERVATIONS
+from photostereo.estimate.lambertian import MIN_OBSERVATIONS, observation_noise
 from photostereo.io import (
     StackFiles,
     bit_depth_of,
@@ -390,7 +390,7 @@ def tile_fields(model: str, channels: int) -> list[tuple[str, int]]:
 
 
 def solve_tile(band: ImageStack, model: str, *, roughness_mode: str = "scene", max_iter: int | None = None,
-               scene_roughness: float | None = None) -> np.ndarray:
+               scene_roughness: float | None = None, noise=None) -> np.ndarray:
     """Fit one band and pack the result.
 
     Parameters
@@ -401,6 +401,9 @@ def solve_tile(band: ImageStack, model: str, *, roughness_mode: str = "scene", m
         As :func:`photostereo.estimate.estimate_normals`.
     scene_roughness : float, optional
         The shared roughness of the rough models (required for them).
+    noise : photostereo.noise.NoiseModel, optional
+        The stack's noise model (:func:`resolve_model`); for the rough models it
+        decides which observations are dark, as in memory.
 
     Returns
     -------
@@ -417,10 +420,13 @@ def solve_tile(band: ImageStack, model: str, *, roughness_mode: str = "scene", m
     if model in ROUGH_MODELS and scene_roughness is None:
         raise PhotostereoError("scene_roughness: tiles of a rough model need the shared roughness")
     intensities, usable = masked_observations(band)
+    if noise is not None and model in ROUGH_MODELS:
+        usable = noise.usable(intensities, band.saturated[:, band.mask])
     colour = band.images[:, band.mask, :]
     fit, albedo, _ = fit_observations(intensities, usable, colour, band.light_directions, model,
                                       roughness_mode=roughness_mode, max_iter=max_iter,
-                                      scene_roughness=scene_roughness)
+                                      scene_roughness=scene_roughness,
+                                      noise=noise if model in ROUGH_MODELS else None)
     few = usable.sum(axis=0) < MIN_OBSERVATIONS if model != "lambertian" else np.zeros(fit.valid.shape, bool)
     state = np.where(fit.valid, STATE_VALID, np.where(few, STATE_FEW, STATE_DEGENERATE))
     values = {
@@ -509,8 +515,36 @@ def get_band(source, first: int, stop: int) -> ImageStack:
     return stack_band(source, first, stop) if isinstance(source, ImageStack) else source.band(first, stop)
 
 
+def read_sample_rows(source, count: int = 64):
+    """Observations of evenly spaced rows of the mask, read one band each.
+
+    Returns
+    -------
+    intensities : (K, P) float32, usable : (K, P) bool, saturated : (K, P) bool, colour : (K, P, C) float32
+        Of the P mask pixels of the rows.
+    layout : (2 R - 1, W) bool
+        Where those pixels are: the R rows with an empty row between two, so
+        that no pixels of different rows are neighbours.
+    """
+    rows_with_mask = np.flatnonzero(source.mask.any(axis=1))
+    picks = rows_with_mask[np.linspace(0, rows_with_mask.size - 1, min(count, rows_with_mask.size)).astype(int)]
+    picks = np.unique(picks)
+    grey, usable, saturated, colour = [], [], [], []
+    layout = np.zeros((2 * picks.size - 1, source.mask.shape[1]), dtype=bool)
+    for i, row in enumerate(picks):
+        band = get_band(source, int(row), int(row) + 1)
+        g, u = masked_observations(band)
+        grey.append(g)
+        usable.append(u)
+        saturated.append(band.saturated[:, band.mask])
+        colour.append(band.images[:, band.mask, :])
+        layout[2 * i] = band.mask[0]
+    return (np.concatenate(grey, axis=1), np.concatenate(usable, axis=1), np.concatenate(saturated, axis=1),
+            np.concatenate(colour, axis=1), layout)
+
+
 def fit_scene_roughness(source, model: str, *, roughness_mode: str = "scene", max_iter: int | None = None,
-                        sample_rows: int = 64) -> float:
+                        sample_rows: int = 64, noise=None) -> float:
     """The shared roughness of a rough model, fitted on evenly spaced rows of the mask.
 
     Parameters
@@ -520,26 +554,27 @@ def fit_scene_roughness(source, model: str, *, roughness_mode: str = "scene", ma
         One of the rough models.
     sample_rows : int
         Rows read (one band each) for the fit.
+    noise : photostereo.noise.NoiseModel, optional
+        Decides which observations are dark (else the loader's flags).
 
     Returns
     -------
     roughness : float
         Oren-Nayar sigma (radians) or Fujii/EON r.
     """
-    rows_with_mask = np.flatnonzero(source.mask.any(axis=1))
-    picks = rows_with_mask[np.linspace(0, rows_with_mask.size - 1, min(sample_rows, rows_with_mask.size)).astype(int)]
-    picks = np.unique(picks)
-    grey, usable, colour = [], [], []
-    for row in picks:
-        band = get_band(source, int(row), int(row) + 1)
-        g, u = masked_observations(band)
-        grey.append(g)
-        usable.append(u)
-        colour.append(band.images[:, band.mask, :])
-    fit, _, _ = fit_observations(np.concatenate(grey, axis=1), np.concatenate(usable, axis=1),
-                                 np.concatenate(colour, axis=1), source.light_directions, model,
-                                 roughness_mode="scene", max_iter=max_iter)
+    grey, usable, saturated, colour, _ = read_sample_rows(source, sample_rows)
+    if noise is not None:
+        usable = noise.usable(grey, saturated)
+    fit, _, _ = fit_observations(grey, usable, colour, source.light_directions, model, roughness_mode="scene",
+                                 max_iter=max_iter)
     return float(fit.info["roughness"])
+
+
+def stack_noise(source):
+    """The noise model of a stack, from the residuals of a robust Lambertian fit on sample rows
+    (:func:`photostereo.estimate.lambertian.observation_noise`)."""
+    grey, usable, _, _, layout = read_sample_rows(source)
+    return observation_noise(grey, source.light_directions, usable, layout)
 
 
 def strided_substack(source, stride: int) -> ImageStack:
@@ -565,8 +600,10 @@ DECISION_SUBIMAGE_PIXELS = 16384
 (the selection thins it further to its own decision grid)."""
 
 
-def decide_model(source, *, max_iter: int | None = None):
+def decide_model(source, *, max_iter: int | None = None, noise=None):
     """``--model auto`` for bands: :func:`photostereo.estimate.select.select_model` on a strided sub-image.
+
+    ``noise`` (the stack's noise model) decides which observations the decision uses.
 
     Returns
     -------
@@ -580,8 +617,9 @@ def decide_model(source, *, max_iter: int | None = None):
     intensities, usable = masked_observations(sub)
     base, _, _ = fit_observations(intensities, usable, sub.images[:, sub.mask, :], sub.light_directions,
                                   "lambertian-robust")
-    selection = select_model(intensities, sub.light_directions, usable, sub.mask, base, max_iter=max_iter,
-                             final_fit=False)
+    decided = usable if noise is None else noise.usable(intensities, sub.saturated[:, sub.mask])
+    selection = select_model(intensities, sub.light_directions, decided, sub.mask, base, max_iter=max_iter,
+                             final_fit=False, noise=noise)
     selection.info["decision_stride"] = stride
     return selection
 
@@ -593,6 +631,8 @@ def resolve_model(source, model: str, roughness_mode: str, max_iter: int | None)
     for one roughness per region is fitted per pixel in bands (the regions live on
     the decision grid), with the regions' median as the prior centre. A rough
     model's shared roughness is fitted on sample rows (:func:`fit_scene_roughness`).
+    For the rough models and ``"auto"`` the noise model is estimated once, on the
+    sample rows (:func:`stack_noise`); the bands take it from ``info["noise"]``.
 
     Returns
     -------
@@ -600,12 +640,14 @@ def resolve_model(source, model: str, roughness_mode: str, max_iter: int | None)
     roughness_mode : str
     scene_roughness : float or None
     info : dict
-        ``selection`` (the evidence) for ``"auto"``.
+        ``selection`` (the evidence) for ``"auto"``; ``noise`` (the noise model,
+        :meth:`photostereo.noise.NoiseModel.as_dict`) for the rough models.
     """
     info: dict = {}
     scene_roughness = None
+    noise = stack_noise(source) if model in ROUGH_MODELS + (AUTO,) else None
     if model == AUTO:
-        selection = decide_model(source, max_iter=max_iter)
+        selection = decide_model(source, max_iter=max_iter, noise=noise)
         decision = selection.info["decision"]
         info["selection"] = {k: v for k, v in selection.info.items() if k != "region_map"}
         model = selection.model
@@ -618,10 +660,20 @@ def resolve_model(source, model: str, roughness_mode: str, max_iter: int | None)
             info["selection"]["banded_roughness_mode"] = roughness_mode
     check_tiled_model(model)
     if model in ROUGH_MODELS and scene_roughness is None:
-        scene_roughness = fit_scene_roughness(source, model, max_iter=max_iter)
+        scene_roughness = fit_scene_roughness(source, model, max_iter=max_iter, noise=noise)
     if scene_roughness is not None:
         info.update(roughness=scene_roughness, roughness_mode=roughness_mode)
+    if model in ROUGH_MODELS:
+        info["noise"] = noise.as_dict()
     return model, roughness_mode, scene_roughness, info
+
+
+def band_noise(info: dict):
+    """The noise model the bands of a rough model use (None for the Lambertian models), from
+    :func:`resolve_model`'s ``info``."""
+    from photostereo.noise import NoiseModel
+
+    return NoiseModel.from_dict(info["noise"]) if "noise" in info else None
 
 
 def check_tiled_model(model: str) -> None:
@@ -664,6 +716,7 @@ def estimate_in_tiles(
         raise PhotostereoError(f"rows: must be at least 1, got {rows}")
     start = time.perf_counter()
     model, roughness_mode, scene_roughness, info = resolve_model(source, model, roughness_mode, max_iter)
+    noise = band_noise(info)
     timings = {"decision": time.perf_counter() - start}
     h, w = source.shape
     fields = tile_fields(model, source.num_channels)
@@ -671,7 +724,7 @@ def estimate_in_tiles(
     bands = bands_of(h, rows)
     for i, (first, stop) in enumerate(bands):
         blocks[first:stop] = solve_tile(get_band(source, first, stop), model, roughness_mode=roughness_mode,
-                                        max_iter=max_iter, scene_roughness=scene_roughness)
+                                        max_iter=max_iter, scene_roughness=scene_roughness, noise=noise)
         if progress is not None:
             progress(i + 1, len(bands))
     timings["total"] = time.perf_counter() - start

@@ -81,13 +81,19 @@ def test_estimate_noise_checks_its_input():
     assert empty.offset == 0.0 and empty.gain == 0.0
 
 
-def test_shadows_in_one_percent_noise_are_shadows():
-    """Textured blob, cast shadows, 24 lights, 1% noise, sigma 0.4 (issue 15: 2.10 deg and
-    sigma 0.429 with the fixed 1/255 dark threshold, which a third of the shadows exceed)."""
+@pytest.fixture(scope="module")
+def noisy_blob():
+    """Textured blob, cast shadows, 24 lights, 1% noise, sigma 0.4."""
     surface = sy.bumps((48, 48), count=6, amplitude=30.0, width=9.0, seed=0)
     albedo = sy.textured_albedo((48, 48), channels=1, seed=2)
-    stack = sy.render(surface, sy.cone_lights(24, 45, seed=1), model="oren-nayar", roughness=0.4, albedo=albedo,
-                      shadows="cast", noise=0.01).to_stack()
+    return sy.render(surface, sy.cone_lights(24, 45, seed=1), model="oren-nayar", roughness=0.4, albedo=albedo,
+                     shadows="cast", noise=0.01).to_stack()
+
+
+def test_shadows_in_one_percent_noise_are_shadows(noisy_blob):
+    """Issue 15: 2.10 deg and sigma 0.429 with the fixed 1/255 dark threshold, which a
+    third of the shadowed observations exceed."""
+    stack = noisy_blob
     est = estimate_normals(stack, "oren-nayar")
     assert evaluate_normals(est.normals, stack.normals_gt, stack.mask)["mean"] <= 1.0
     assert est.info["roughness"] == pytest.approx(0.4, abs=0.01)
@@ -134,3 +140,12 @@ def test_the_per_pixel_roughness_prior_is_weighted_by_the_noise():
     near = est.roughness[stack.mask][polar < 10]
     assert near.size > 20 and np.std(near) < 0.03
     assert evaluate_normals(est.normals, stack.normals_gt, stack.mask)["mean"] < 0.7
+
+
+def test_the_bands_take_the_noise_model_along(noisy_blob):
+    from photostereo.tiles import estimate_in_tiles
+
+    whole = estimate_normals(noisy_blob, "oren-nayar")
+    banded = estimate_in_tiles(noisy_blob, "oren-nayar", rows=12)
+    assert banded.info["noise"]["dark_threshold"] == pytest.approx(whole.info["noise"]["dark_threshold"], rel=0.2)
+    assert evaluate_normals(banded.normals, noisy_blob.normals_gt, noisy_blob.mask)["mean"] <= 1.0
