@@ -18,7 +18,8 @@ to the observations marked usable, starting from a (robust Lambertian) estimate:
   state and from the start, keeping the lower. Near the view axis the
   roughness term vanishes (``tan(beta) -> 0``) and albedo and roughness cannot be
   told apart; a shared roughness is decided by the pixels that can tell, and a
-  per-pixel roughness is held to the scene value by a weak prior there. The
+  per-pixel roughness is held to the scene value by a weak prior there (weighted
+  by the pixel's noise variance when it is known, by its signal otherwise). The
   conditioning of each pixel's (normal, albedo, roughness) problem is reported.
 
 Everything is vectorised over pixels: batched small solves, no Python loop over
