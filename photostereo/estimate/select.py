@@ -5,11 +5,14 @@ subset of pixels (every ``stride``-th row and column of the mask, so that the
 subset keeps the image's layout) and scored by the Bayesian information
 criterion:
 
-* ``lambertian``: the shadow-aware Lambertian fit (no roughness parameter);
+* ``lambertian``: the robust Lambertian estimate itself (no roughness parameter),
+  which is what is returned when it wins;
 * a rough model with one roughness for the scene (1 parameter);
 * the same model with one roughness per region (R parameters), the regions
   segmented from its per-pixel roughness map (:func:`segment_roughness`);
-* the same model with one roughness per pixel (P parameters).
+* the same model with one roughness per pixel (P parameters). These two are
+  fitted only when a per-pixel roughness on a probe of the grid
+  (:data:`PROBE_PIXELS`) could count as evidence (the cheap test first).
 
 Every candidate has the same three parameters per pixel (normal and albedo). The
 noise is the stack's noise model (:mod:`photostereo.noise`, estimated once from
@@ -35,13 +38,17 @@ on the Kass-Raftery scale) of the best, the one with the fewest parameters wins
 tell it apart from every simpler one. The rough reflectance models (qualitative
 and full Oren-Nayar, Fujii, EON) are compared the same way, on a smaller subset
 at the granularity that won, and the first of ``models`` (the qualitative model)
-keeps its place unless another beats it by the margin. A shared roughness that its
-standard error does not tell from 0 (fitted value within two standard errors of
-it) is no roughness: Lambertian is chosen instead.
+keeps its place unless another beats it by the margin.
 
-The chosen candidate is then fitted to all pixels (reusing the decision fit when
-the grid is every pixel); when Lambertian wins, that is the shadow-aware
-Lambertian fit that was scored.
+Evidence that is not evidence: a rough candidate counts only if most pixels share
+its gain over Lambertian (:data:`MAX_GAIN_SHARE`) and it explains most of
+Lambertian's misfit beyond the noise model (:data:`MIN_EXPLAINED`); a shared
+roughness that its standard error does not tell from 0 (within
+:data:`ZERO_ROUGHNESS_SE` standard errors) is no roughness: Lambertian is chosen.
+
+The chosen rough candidate is then fitted to all pixels (reusing the decision fit
+when the grid is every pixel; one roughness for the scene exactly as ``--model``
+fits it).
 """
 
 from __future__ import annotations
