@@ -32,7 +32,10 @@ from photostereo.errors import PhotostereoError
 
 DARK_SIGMAS = 3.0
 """An observation below this many noise standard deviations above the black level is dark
-(shadowed): pure noise exceeds it in 0.13% of the observations."""
+(shadowed): pure noise exceeds it in 0.13% of the observations. On a textured blob with
+cast shadows, 24 lights, 1% noise, sigma 0.4, the Oren-Nayar fit gets 2.08, 1.16, 0.93,
+0.93 and 0.95 deg at 1, 2, 3, 4 and 5 standard deviations: 3 is the least that keeps the
+shadows out."""
 
 MIN_DOF = 1
 """Pixels need more used observations than their 3 fitted parameters to say anything about the noise."""
