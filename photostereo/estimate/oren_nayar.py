@@ -634,12 +634,13 @@ def fit_oren_nayar(
         prior_weight = np.asarray(noise_variance, dtype=np.float64)[idx] / PIXEL_PRIOR_SD ** 2
 
     def fit_pixels(index, start_n, start_a):
-        return _fit_pixels(model, obs[index], used[index], lights, start_n[index].copy(), start_a[index].copy(),
-                           param[index].copy(), free_rough, prior_center[index], prior_weight[index],
+        """Stage 2 on the pixels ``index`` (all, without copying the observations, when None)."""
+        pick = slice(None) if index is None else index
+        return _fit_pixels(model, obs[pick], used[pick], lights, start_n[pick].copy(), start_a[pick].copy(),
+                           param[pick].copy(), free_rough, prior_center[pick], prior_weight[pick],
                            max_iter, tol, param_bounds, squared)
 
-    everyone = np.arange(idx.size)
-    normals, albedo, param, iterations, converged, eq = fit_pixels(everyone, normals, albedo)
+    normals, albedo, param, iterations, converged, eq = fit_pixels(None, normals, albedo)
     if sample.size:
         # The joint stage may leave a pixel in another basin than its start's; fit
         # the sample from the start too and keep whichever ends lower.
