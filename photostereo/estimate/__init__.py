@@ -20,6 +20,7 @@ from photostereo.estimate.lambertian import (
     fit_lambertian,
     fit_lambertian_robust,
     light_condition_number,
+    observation_noise,
 )
 from photostereo.stack import ImageStack
 
@@ -148,13 +149,9 @@ def estimate_normals(
     check_type("progress", progress, Callable, "a callable progress(done, total)", optional=True)
     start = time.perf_counter()
     intensities, usable = masked_observations(stack)
-    if trim is not None:
-        from photostereo.estimate.observations import rank_trim
-
-        if model == "lambertian":
-            raise PhotostereoError("trim: the official 'lambertian' baseline uses every observation; "
-                                   "trim with 'lambertian-robust' or another model")
-        usable = rank_trim(intensities, usable, trim)
+    if trim is not None and model == "lambertian":
+        raise PhotostereoError("trim: the official 'lambertian' baseline uses every observation; "
+                               "trim with 'lambertian-robust' or another model")
     colour = stack.images[:, stack.mask, :]
     if usable.sum(axis=0).max(initial=0) < 3 and model != "lambertian":
         raise PhotostereoError("images: no pixel has three usable (neither dark nor saturated) observations")
@@ -163,15 +160,30 @@ def estimate_normals(
         if regions is None:
             raise PhotostereoError("regions: roughness_mode='region' needs a region map")
         region_labels = np.asarray(regions)[stack.mask]
+    noise = None
+    if model in ROUGH_MODELS + (AUTO,):  # the noise, not the exposure, says which observations are dark
+        noise = observation_noise(intensities, stack.light_directions, usable, stack.mask)
+    saturated = stack.saturated[:, stack.mask]
+    if noise is not None:
+        usable_by_noise = noise.usable(intensities, saturated)
+    if trim is not None:
+        from photostereo.estimate.observations import rank_trim
+
+        # Trim the set the fit would use; auto then decides on the trimmed set too.
+        usable = rank_trim(intensities, usable_by_noise if noise is not None else usable, trim)
+        saturated = None
     if model == AUTO:  # decides the model and the roughness mode itself
         from photostereo.estimate.select import fit_auto
 
         fit, albedo_c, timings, model = fit_auto(intensities, usable, colour, stack.light_directions, stack.mask,
-                                                 max_iter=max_iter, tile_pixels=tile_pixels, progress=progress)
+                                                 max_iter=max_iter, tile_pixels=tile_pixels, progress=progress,
+                                                 noise=noise, saturated=saturated)
     else:
+        if noise is not None and trim is None:
+            usable = usable_by_noise
         fit, albedo_c, timings = fit_observations(
             intensities, usable, colour, stack.light_directions, model, roughness_mode=roughness_mode,
-            region_labels=region_labels, max_iter=max_iter, tile_pixels=tile_pixels, progress=progress)
+            region_labels=region_labels, max_iter=max_iter, tile_pixels=tile_pixels, progress=progress, noise=noise)
     distrust_unseen_and_unlit(fit, albedo_c, model)
     timings["total"] = time.perf_counter() - start
     estimate = to_maps(stack.mask, stack.num_lights, fit, albedo_c, model, timings)
@@ -247,6 +259,7 @@ def fit_observations(
     tile_pixels: int | None = None,
     progress=None,
     scene_roughness: float | None = None,
+    noise=None,
 ):
     """The pixel-level core of :func:`estimate_normals`, on P pixels' observations.
 
@@ -271,6 +284,8 @@ def fit_observations(
     scene_roughness : float, optional
         Rough models: the shared roughness, fitted beforehand (scene mode: used as
         it is; pixel mode: the prior centre), instead of fitting it here.
+    noise : photostereo.noise.NoiseModel, optional
+        The noise model that decided ``usable``; recorded as ``info["noise"]``.
 
     Returns
     -------
@@ -304,6 +319,9 @@ def fit_observations(
         kwargs = {} if max_iter is None else {"max_iter": max_iter}
         if scene_roughness is not None:
             kwargs.update(roughness_init=scene_roughness, roughness_fixed=True)
+        if noise is not None and roughness_mode == "pixel":
+            variance = np.where(usable, noise.variance(np.nan_to_num(intensities)), 0.0)
+            kwargs["noise_variance"] = variance.sum(axis=0) / np.maximum(usable.sum(axis=0), 1)
         good = fit.valid
         init = np.where(good[:, None], fit.normals, np.array([0.0, 0.0, 1.0]))
         rough = fit_oren_nayar(intensities, lights, usable, init, np.nan_to_num(fit.albedo, nan=0.0),
@@ -317,6 +335,8 @@ def fit_observations(
     albedo_c = channel_albedo(colour, shading, used)
     albedo_c[~fit.valid] = np.nan
     few = (usable.sum(axis=0) < MIN_OBSERVATIONS) if model != "lambertian" else np.zeros(p, dtype=bool)
+    if noise is not None:
+        fit.info["noise"] = noise.as_dict()
     fit.info["invalid_reasons"] = {
         "fewer_than_3_usable_observations": int((~fit.valid & few).sum()),
         "degenerate_or_ill_conditioned": int((~fit.valid & ~few).sum()),
