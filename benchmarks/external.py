@@ -24,9 +24,9 @@ from benchmarks.common import REPO, Deadline
 EXPECTED = ("bench_oren_nayar", "bench_integration", "bench_calibration", "bench_memory")
 QUICK_ARGS = {"bench_oren_nayar": ["--pixels", "5000", "--repeats", "2", "--reference-pixels", "20"],
               "bench_memory": ["--sizes", "256x192", "--lights", "24"]}
-SCRIPT_ENV = {"bench_integration": {"OPENBLAS_NUM_THREADS": "1"}}
-"""Environment of a script beyond ours: bench_integration compares CPU times with
-figures measured on one core, which BLAS threads (in SciPy's CG) would inflate."""
+SCRIPT_ENV = {"bench_integration": {"OPENBLAS_NUM_THREADS": "1"}, "bench_depth": {"OPENBLAS_NUM_THREADS": "1"}}
+"""Environment of a script beyond ours: bench_integration and bench_depth compare CPU
+times with figures measured on one core, which BLAS threads (in SciPy's CG) would inflate."""
 LIMIT_S = {"full": 900.0, "quick": 120.0}
 """Time limit of one script."""
 BUDGET_S = {"full": 1200.0, "quick": 180.0}

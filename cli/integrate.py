@@ -37,7 +37,7 @@ def register(subparsers) -> None:
                         "(default: %(default)s)")
     p.add_argument("--K", metavar="FILE",
                    help="3x3 camera matrix (OpenCV layout, text or .npy) for a perspective camera: depth by "
-                        "least squares on log-depth, mesh vertices back-projected")
+                        "integrating log-depth (--method lsq or bilateral), mesh vertices back-projected")
     p.add_argument("--mean-depth", type=float, metavar="D",
                    help="with --K: the mean depth over the mask, which the normals cannot tell (default: fx)")
     p.add_argument("--k", type=float, default=2.0, metavar="K",
@@ -114,15 +114,16 @@ def _checked_camera_matrix(path, shape) -> np.ndarray:
 
 def run(args) -> int:
     from photostereo.cli.progress import Progress
-    from photostereo.integrate import backproject, integrate, integrate_perspective
+    from photostereo.integrate import PERSPECTIVE_METHODS, backproject, integrate
     from photostereo.io import atomic_directory, write_json, write_npy
     from photostereo.mesh import export_mesh, height_to_mesh
 
     progress = Progress(quiet=args.quiet)
     start = time.perf_counter()
     out = Path(args.output)
-    if args.K is not None and args.method != "lsq":
-        raise PhotostereoError(f"--method {args.method}: a perspective camera (--K) is integrated with lsq only")
+    if args.K is not None and args.method not in PERSPECTIVE_METHODS:
+        raise PhotostereoError(f"--method {args.method}: a perspective camera (--K) is integrated with "
+                               f"{' or '.join(PERSPECTIVE_METHODS)} only")
     with atomic_directory(out, force=args.force) as tmp:
         with progress.stage("load", f"loading {args.normals}"):
             normals = read_normals_file(args.normals, args.key)
@@ -134,13 +135,13 @@ def run(args) -> int:
                     raise PhotostereoError(f"{args.normals}: no finite non-zero normal to integrate")
             K = None if args.K is None else _checked_camera_matrix(args.K, mask.shape)
         with progress.stage("integrate", f"integrating {int(mask.sum())} pixels ({args.method})"):
+            options = {"k": args.k} if args.method == "bilateral" else {}
             if K is None:
-                options = {"k": args.k} if args.method == "bilateral" else {}
                 height, result = integrate(normals, mask, method=args.method, **options)
                 points = None
             else:
-                options = {"mean_depth": args.mean_depth}
-                depth, result = integrate_perspective(normals, mask, K, **options)
+                options["mean_depth"] = args.mean_depth
+                depth, result = integrate(normals, mask, method=args.method, K=K, **options)
                 points = backproject(depth, K)
                 height = points[..., 2]
         with progress.stage("mesh", "meshing"):

@@ -34,6 +34,9 @@ from photostereo.errors import PhotostereoError
 METHODS = ("lsq", "dct", "fc", "bilateral")
 """The orthographic integrators accepted by :func:`integrate`."""
 
+PERSPECTIVE_METHODS = ("lsq", "bilateral")
+"""The integrators :func:`integrate` offers for a pinhole camera (with ``K``)."""
+
 LSQ_RTOL = 1e-8
 """Default relative residual ``||b - A z|| / ||b||`` at which conjugate gradients stops.
 
@@ -530,6 +533,23 @@ found discontinuity it only settles the constant part of the jump, which the
 normals cannot tell."""
 
 
+BILATERAL_WEIGHTS_FROM = ("misfits", "differences")
+"""What the sigmoid of the bilateral weights compares (see :func:`_reweight`)."""
+
+PERSPECTIVE_GRAZING_COS = 1.0
+"""Default ``grazing_cos`` of :func:`integrate_perspective_bilateral`: every pixel's
+equations weigh ``cos^2`` (normal against viewing ray), Cao et al.'s form."""
+
+PERSPECTIVE_WEIGHTS_FROM = "differences"
+"""Default ``weights_from`` of :func:`integrate_perspective_bilateral`: the sigmoid
+compares ``cos`` times the one-sided differences of ``u = fx log(depth)``, Cao et
+al.'s form. On the ground-truth normals and true depth of the nine DiLiGenT
+objects (``benchmarks/bench_depth.py``) the mean depth error after a median scale
+(the paper's MADE) was 1.75 mm, against 1.65 mm with the orthographic defaults
+(weights from misfits, ``grazing_cos`` 0.3); but cat 0.09 mm against 0.34, cow
+0.06 against 0.23, bear 0.48 against 0.59."""
+
+
 def _grazing_scale(nz: np.ndarray, inside: np.ndarray, grazing_nz: float, min_nz: float) -> np.ndarray:
     """(h, w) float64 weight of each pixel's equations: ``min(1, n_z / grazing_nz)^2``, 0 outside.
 
@@ -541,7 +561,7 @@ def _grazing_scale(nz: np.ndarray, inside: np.ndarray, grazing_nz: float, min_nz
 
 
 @numba.jit(nopython=True, cache=True, nogil=True)
-def _reweight(z, p, q, right, down, k, w_right, w_up, update, scale):
+def _reweight(z, p, q, right, down, k, w_right, w_up, update, scale, from_differences):
     """The one-sided misfits at ``z``, new weights from them, and the energy.
 
     Each pixel has four one-sided equations: ``right = z[r, c+1] - z[r, c] - p``,
@@ -550,23 +570,41 @@ def _reweight(z, p, q, right, down, k, w_right, w_up, update, scale):
     the weights of the right and the upper equation become ``sigmoid(k (left^2 -
     right^2))`` and ``sigmoid(k (down^2 - up^2))`` (in place, (h, w) float64): the
     side whose equation fits worse is taken as the discontinuous one; the left and
-    the lower equation get ``1 -`` these. Returns the weighted sum of squared
-    misfits under the (new) weights, each pixel's four scaled by ``scale[r, c]``
-    (:func:`_grazing_scale`). One pass, compiled: the same in NumPy took a
-    tenth of a bilateral run.
+    the lower equation get ``1 -`` these. With ``from_differences`` the sigmoid
+    compares instead the one-sided height differences (``z[r, c+1] - z[r, c]``
+    and so on) times ``sqrt(scale[r, c])``: the side toward which the height
+    changes more is the discontinuous one (Cao et al.'s form). Returns the
+    weighted sum of squared misfits under the (new) weights, each pixel's four
+    scaled by ``scale[r, c]`` (:func:`_grazing_scale`). One pass, compiled: the
+    same in NumPy took a tenth of a bilateral run.
     """
     h, w = z.shape
     energy = 0.0
     for r in range(h):
         for c in range(w):
-            right_misfit = z[r, c + 1] - z[r, c] - p[r, c] if c + 1 < w and right[r, c] else 0.0
-            left_misfit = z[r, c] - z[r, c - 1] - p[r, c] if c > 0 and right[r, c - 1] else 0.0
-            down_misfit = z[r, c] - z[r + 1, c] - q[r, c] if r + 1 < h and down[r, c] else 0.0
-            up_misfit = z[r - 1, c] - z[r, c] - q[r, c] if r > 0 and down[r - 1, c] else 0.0
+            has_right = c + 1 < w and right[r, c]
+            has_left = c > 0 and right[r, c - 1]
+            has_down = r + 1 < h and down[r, c]
+            has_up = r > 0 and down[r - 1, c]
+            right_step = z[r, c + 1] - z[r, c] if has_right else 0.0
+            left_step = z[r, c] - z[r, c - 1] if has_left else 0.0
+            down_step = z[r, c] - z[r + 1, c] if has_down else 0.0
+            up_step = z[r - 1, c] - z[r, c] if has_up else 0.0
+            right_misfit = right_step - p[r, c] if has_right else 0.0
+            left_misfit = left_step - p[r, c] if has_left else 0.0
+            down_misfit = down_step - q[r, c] if has_down else 0.0
+            up_misfit = up_step - q[r, c] if has_up else 0.0
             if update:
+                if from_differences:
+                    # scale * (step^2 - step^2): sqrt(scale) times each step, squared.
+                    x_term = scale[r, c] * (left_step**2 - right_step**2)
+                    y_term = scale[r, c] * (down_step**2 - up_step**2)
+                else:
+                    x_term = left_misfit**2 - right_misfit**2
+                    y_term = down_misfit**2 - up_misfit**2
                 # sigmoid(t) = (1 + tanh(t / 2)) / 2
-                w_right[r, c] = 0.5 + 0.5 * np.tanh(0.5 * k * (left_misfit**2 - right_misfit**2))
-                w_up[r, c] = 0.5 + 0.5 * np.tanh(0.5 * k * (down_misfit**2 - up_misfit**2))
+                w_right[r, c] = 0.5 + 0.5 * np.tanh(0.5 * k * x_term)
+                w_up[r, c] = 0.5 + 0.5 * np.tanh(0.5 * k * y_term)
             energy += scale[r, c] * (w_right[r, c] * right_misfit**2 + (1.0 - w_right[r, c]) * left_misfit**2
                                      + w_up[r, c] * up_misfit**2 + (1.0 - w_up[r, c]) * down_misfit**2)
     return energy
@@ -613,6 +651,119 @@ def _bilateral_pairs(grid: _Grid, w_right, w_up, p, q, scale):
     return _merged_pairs(w_right, w_up, p, q, grid.right, grid.down, BILATERAL_WEIGHT_FLOOR, scale)
 
 
+def _check_bilateral_options(k, max_iter, tol, cg_rtol, final_rtol, cg_step_reduction, cg_maxiter,
+                             grazing_name, grazing, weights_from) -> None:
+    for name, value in (("k", k), ("tol", tol), ("cg_rtol", cg_rtol), ("final_rtol", final_rtol),
+                        ("cg_step_reduction", cg_step_reduction)):
+        if not (np.isfinite(value) and value > 0):
+            raise PhotostereoError(f"{name}: must be a positive number, got {value}")
+    if int(max_iter) < 1:
+        raise PhotostereoError(f"max_iter: must be at least 1, got {max_iter}")
+    if not (np.isfinite(grazing) and 0 <= grazing <= 1):
+        raise PhotostereoError(f"{grazing_name}: must be a number in [0, 1], got {grazing}")
+    if cg_maxiter is not None and int(cg_maxiter) < 1:
+        raise PhotostereoError(f"cg_maxiter: must be at least 1 or None, got {cg_maxiter}")
+    if weights_from not in BILATERAL_WEIGHTS_FROM:
+        raise PhotostereoError(f"weights_from: {weights_from!r} is not one of {', '.join(BILATERAL_WEIGHTS_FROM)}")
+
+
+@dataclass(frozen=True)
+class _BilateralRun:
+    """What :func:`_bilateral_irls` found on the crop: the unknown ``z`` (h, w) float64
+    (arbitrary offset per component), the weights ``w_right`` and ``w_up`` (h, w)
+    float64, and the per-step figures."""
+
+    z: np.ndarray
+    w_right: np.ndarray
+    w_up: np.ndarray
+    steps: int
+    converged: bool
+    cg_iterations: list
+    energies: list
+    changes: list
+
+
+def _bilateral_irls(grid: _Grid, p, q, scale, z_start, k, max_iter, tol, cg_rtol, final_rtol, cg_maxiter,
+                    cg_step_reduction, from_differences) -> _BilateralRun:
+    """The reweighting loop of :func:`integrate_bilateral` on a crop's gradients ``p``, ``q``.
+
+    ``scale``: (h, w) pixel weights (:func:`_grazing_scale`); ``z_start``: (h, w)
+    start, or None for the equal-weight solve. The other arguments are
+    :func:`integrate_bilateral`'s.
+    """
+    most = _default_maxiter(None, grid)
+    cg_iterations = []
+    if z_start is None:
+        half = np.full(grid.inside.shape, 0.5)
+        z, its, _ = _solve_pairs(*_bilateral_pairs(grid, half, half, p, q, scale), cg_rtol, most)
+        cg_iterations.append(its)
+    else:
+        z = z_start
+    w_right, w_up = np.zeros_like(p), np.zeros_like(p)
+    energies = [_reweight(z, p, q, grid.right, grid.down, float(k), w_right, w_up, True, scale, from_differences)]
+    changes = []
+    converged = False
+    steps = 0
+    pattern = None
+    for steps in range(1, int(max_iter) + 1):
+        wx, wy, gx, gy = _bilateral_pairs(grid, w_right, w_up, p, q, scale)
+        # Every pair keeps a weight (floored), so each step's Laplacian has the
+        # first one's sparsity pattern.
+        laplacian = PairwiseLaplacian(wx, wy, pattern)
+        pattern = laplacian.pattern
+        b = _normal_equations_rhs(wx, wy, gx, gy)
+        if cg_maxiter is None:
+            step_rtol, step_maxiter = cg_rtol, most
+        else:
+            # Solve each step only as far as the weights are right: cut the
+            # residual of the warm start by the factor cg_step_reduction.
+            step_rtol = max(cg_step_reduction * laplacian.relative_residual(z, b), cg_rtol)
+            step_maxiter = int(cg_maxiter)
+        previous = z
+        z, its, _ = laplacian.solve_grid(b, z, step_rtol, step_maxiter)
+        cg_iterations.append(its)
+        # Per-component means are not fixed by the system: compare shapes, not offsets.
+        moved = _zero_mean(z - previous, grid)
+        changes.append(_rms(moved) / max(float(np.ptp(z[grid.inside])), 1e-300))
+        energies.append(_reweight(z, p, q, grid.right, grid.down, float(k), w_right, w_up, True, scale, from_differences))
+        # Only once the changes shrink: from equal weights the reweighting starts
+        # slowly (each step finds a little more of the discontinuities), so a small
+        # first change does not mean convergence.
+        if changes[-1] <= tol and len(changes) > 1 and changes[-1] <= changes[-2]:
+            converged = True
+            break
+    if cg_maxiter is not None:
+        wx, wy, gx, gy = _bilateral_pairs(grid, w_right, w_up, p, q, scale)
+        z, its, _ = PairwiseLaplacian(wx, wy, pattern).solve_grid(_normal_equations_rhs(wx, wy, gx, gy), z,
+                                                                  final_rtol, most)
+        cg_iterations.append(its)
+        energies.append(_reweight(z, p, q, grid.right, grid.down, float(k), w_right, w_up, False, scale, from_differences))
+    return _BilateralRun(z=z, w_right=w_right, w_up=w_up, steps=steps, converged=converged,
+                         cg_iterations=cg_iterations, energies=energies, changes=changes)
+
+
+def _bilateral_weight_maps(run: _BilateralRun, grid: _Grid, mask: np.ndarray) -> dict:
+    """The ``weights`` of the result: (H, W) float32 maps ``"x+", "x-", "y+", "y-"``, NaN outside."""
+    w_right, w_up = run.w_right[grid.inside], run.w_up[grid.inside]
+    return {"x+": _to_image(w_right, mask), "x-": _to_image(1.0 - w_right, mask),
+            "y+": _to_image(w_up, mask), "y-": _to_image(1.0 - w_up, mask)}
+
+
+def _bilateral_result(method: str, run: _BilateralRun, grid: _Grid, mask, start: float, cg_rtol: float,
+                      options: dict) -> IntegrationResult:
+    return IntegrationResult(
+        method=method,
+        iterations=run.steps,
+        residual=float(np.sqrt(run.energies[-1] / max(2 * grid.pairs, 1))),
+        seconds=time.perf_counter() - start,
+        tolerance=cg_rtol,
+        converged=run.converged,
+        weights=_bilateral_weight_maps(run, grid, mask),
+        extras={**options, "cg_iterations": run.cg_iterations, "energies": run.energies,
+                "height_changes": run.changes},
+    )
+
+
 def integrate_bilateral(
     normals: np.ndarray,
     mask: np.ndarray,
@@ -627,6 +778,7 @@ def integrate_bilateral(
     x0: np.ndarray | None = None,
     min_nz: float = 1e-3,
     grazing_nz: float = BILATERAL_GRAZING_NZ,
+    weights_from: str = "misfits",
 ) -> tuple[np.ndarray, IntegrationResult]:
     """Discontinuity-preserving integration after bilateral normal integration (Cao et al. 2022).
 
@@ -706,89 +858,19 @@ def integrate_bilateral(
     """
     start = time.perf_counter()
     normals, mask = _check_inputs(normals, mask)
-    for name, value in (("k", k), ("tol", tol), ("cg_rtol", cg_rtol), ("final_rtol", final_rtol),
-                        ("cg_step_reduction", cg_step_reduction)):
-        if not (np.isfinite(value) and value > 0):
-            raise PhotostereoError(f"{name}: must be a positive number, got {value}")
-    if int(max_iter) < 1:
-        raise PhotostereoError(f"max_iter: must be at least 1, got {max_iter}")
-    if not (np.isfinite(grazing_nz) and 0 <= grazing_nz <= 1):
-        raise PhotostereoError(f"grazing_nz: must be a number in [0, 1], got {grazing_nz}")
-    if cg_maxiter is not None and int(cg_maxiter) < 1:
-        raise PhotostereoError(f"cg_maxiter: must be at least 1 or None, got {cg_maxiter}")
+    _check_bilateral_options(k, max_iter, tol, cg_rtol, final_rtol, cg_step_reduction, cg_maxiter,
+                             "grazing_nz", grazing_nz, weights_from)
     p_map, q_map = normals_to_gradients(normals, min_nz=min_nz)
     grid = _grid(mask)
     p = np.where(grid.inside, p_map[grid.box], 0.0)
     q = np.where(grid.inside, q_map[grid.box], 0.0)
-    most = _default_maxiter(None, grid)
     scale = _grazing_scale(normals[..., 2][grid.box], grid.inside, float(grazing_nz), min_nz)
+    run = _bilateral_irls(grid, p, q, scale, None if x0 is None else _crop_start(x0, mask, grid), k, max_iter,
+                          tol, cg_rtol, final_rtol, cg_maxiter, cg_step_reduction, weights_from == "differences")
+    return _to_image(_zero_mean(run.z, grid), mask), _bilateral_result(
+        "bilateral", run, grid, mask, start, cg_rtol,
+        {"k": k, "tol": tol, "grazing_nz": grazing_nz, "cg_maxiter": cg_maxiter, "weights_from": weights_from})
 
-    cg_iterations = []
-    if x0 is None:
-        half = np.full(grid.inside.shape, 0.5)
-        z, its, _ = _solve_pairs(*_bilateral_pairs(grid, half, half, p, q, scale), cg_rtol, most)
-        cg_iterations.append(its)
-    else:
-        z = _crop_start(x0, mask, grid)
-    w_right, w_up = np.zeros_like(p), np.zeros_like(p)
-    energies = [_reweight(z, p, q, grid.right, grid.down, float(k), w_right, w_up, True, scale)]
-    changes = []
-    converged = False
-    steps = 0
-    pattern = None
-    for steps in range(1, int(max_iter) + 1):
-        wx, wy, gx, gy = _bilateral_pairs(grid, w_right, w_up, p, q, scale)
-        # Every pair keeps a weight (floored), so each step's Laplacian has the
-        # first one's sparsity pattern.
-        laplacian = PairwiseLaplacian(wx, wy, pattern)
-        pattern = laplacian.pattern
-        b = _normal_equations_rhs(wx, wy, gx, gy)
-        if cg_maxiter is None:
-            step_rtol, step_maxiter = cg_rtol, most
-        else:
-            # Solve each step only as far as the weights are right: cut the
-            # residual of the warm start by the factor cg_step_reduction.
-            step_rtol = max(cg_step_reduction * laplacian.relative_residual(z, b), cg_rtol)
-            step_maxiter = int(cg_maxiter)
-        previous = z
-        z, its, _ = laplacian.solve_grid(b, z, step_rtol, step_maxiter)
-        cg_iterations.append(its)
-        # Per-component means are not fixed by the system: compare shapes, not offsets.
-        moved = _zero_mean(z - previous, grid)
-        changes.append(_rms(moved) / max(float(np.ptp(z[grid.inside])), 1e-300))
-        energies.append(_reweight(z, p, q, grid.right, grid.down, float(k), w_right, w_up, True, scale))
-        # Only once the changes shrink: from equal weights the reweighting starts
-        # slowly (each step finds a little more of the discontinuities), so a small
-        # first change does not mean convergence.
-        if changes[-1] <= tol and len(changes) > 1 and changes[-1] <= changes[-2]:
-            converged = True
-            break
-    if cg_maxiter is not None:
-        wx, wy, gx, gy = _bilateral_pairs(grid, w_right, w_up, p, q, scale)
-        z, its, _ = PairwiseLaplacian(wx, wy, pattern).solve_grid(_normal_equations_rhs(wx, wy, gx, gy), z,
-                                                                  final_rtol, most)
-        cg_iterations.append(its)
-        energies.append(_reweight(z, p, q, grid.right, grid.down, float(k), w_right, w_up, False, scale))
-
-    z = _zero_mean(z, grid)
-    w_right, w_up = w_right[grid.inside], w_up[grid.inside]
-    weight_maps = {
-        "x+": _to_image(w_right, mask),
-        "x-": _to_image(1.0 - w_right, mask),
-        "y+": _to_image(w_up, mask),
-        "y-": _to_image(1.0 - w_up, mask),
-    }
-    return _to_image(z, mask), IntegrationResult(
-        method="bilateral",
-        iterations=steps,
-        residual=float(np.sqrt(energies[-1] / max(2 * grid.pairs, 1))),
-        seconds=time.perf_counter() - start,
-        tolerance=cg_rtol,
-        converged=converged,
-        weights=weight_maps,
-        extras={"k": k, "tol": tol, "grazing_nz": grazing_nz, "cg_maxiter": cg_maxiter, "cg_iterations": cg_iterations,
-                "energies": energies, "height_changes": changes},
-    )
 
 # ------------------------------------------------------------------ perspective camera
 
@@ -837,6 +919,15 @@ def _rays(K: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     return pixels @ np.linalg.inv(K).T
 
 
+def _viewing_cosines(m: np.ndarray, rays: np.ndarray, length: np.ndarray, min_cos: float) -> np.ndarray:
+    """(H, W) float64: the cosine between each normal and the reversed viewing ray, at least ``min_cos``.
+
+    ``m``: (H, W, 3) normals in OpenCV's camera frame; ``rays``: (H, W, 3) ``K^-1 (u, v, 1)``,
+    of length ``length`` (H, W). A visible point's normal faces the camera, so ``m . ray < 0``.
+    """
+    return np.maximum(-np.einsum("hwc,hwc->hw", m, rays) / length, min_cos)
+
+
 def log_depth_gradients(normals: np.ndarray, K: np.ndarray, min_cos: float = 1e-3):
     """Gradients of log-depth along +col and +row under a pinhole camera.
 
@@ -862,8 +953,7 @@ def log_depth_gradients(normals: np.ndarray, K: np.ndarray, min_cos: float = 1e-
     m = np.asarray(normals, dtype=np.float64) * np.array([1.0, -1.0, -1.0])
     rays = _rays(K, normals.shape[:2])
     length = np.linalg.norm(rays, axis=-1)
-    # A visible point's normal faces the camera, so m . ray < 0; clip it away from 0.
-    facing = np.minimum(np.einsum("hwc,hwc->hw", m, rays) / length, -min_cos) * length
+    facing = -_viewing_cosines(m, rays, length, min_cos) * length
     k_inv = np.linalg.inv(K)
     g_col = -(m @ k_inv[:, 0]) / facing
     g_row = -(m @ k_inv[:, 1]) / facing
@@ -913,17 +1003,113 @@ def integrate_perspective(
     start = time.perf_counter()
     normals, mask = _check_inputs(normals, mask)
     K = check_camera_matrix(K, mask.shape)
-    if mean_depth is None:
-        mean_depth = float(K[0, 0])
-    if not (np.isfinite(mean_depth) and mean_depth > 0):
-        raise PhotostereoError(f"mean_depth: must be a positive number, got {mean_depth}")
+    mean_depth = _checked_mean_depth(mean_depth, K)
     g_col, g_row = log_depth_gradients(np.where(mask[..., None], normals, 0.0), K, min_cos)
     # integrate_gradients_lsq takes d/dx (x = +col) and d/dy (y = -row).
     log_depth, lsq = integrate_gradients_lsq(g_col, -g_row, mask, rtol=rtol, maxiter=maxiter)
-    depth = np.exp(log_depth.astype(np.float64))
-    values = depth[mask]
-    values *= mean_depth / _component_means(values, _grid(mask))
-    return _to_image(values, mask), _retimed(lsq, start, method="perspective")
+    depth = _depth_of_log_depth(log_depth[mask].astype(np.float64), _grid(mask), mean_depth)
+    return _to_image(depth, mask), _retimed(lsq, start, method="perspective")
+
+
+def _checked_mean_depth(mean_depth, K: np.ndarray) -> float:
+    """``mean_depth`` checked, or ``fx`` when None."""
+    if mean_depth is None:
+        return float(K[0, 0])
+    if not (np.isfinite(mean_depth) and mean_depth > 0):
+        raise PhotostereoError(f"mean_depth: must be a positive number, got {mean_depth}")
+    return float(mean_depth)
+
+
+def _depth_of_log_depth(log_depth: np.ndarray, grid: _Grid, mean_depth: float) -> np.ndarray:
+    """(N,) float64 depth of the mask pixels' log-depth ((N,), raster order), ``mean_depth`` per component."""
+    # Shift first: exp of a large log-depth would overflow before the rescaling.
+    depth = np.exp(log_depth - _component_means(log_depth, grid))
+    return depth * (mean_depth / _component_means(depth, grid))
+
+
+def integrate_perspective_bilateral(
+    normals: np.ndarray,
+    mask: np.ndarray,
+    K: np.ndarray,
+    *,
+    mean_depth: float | None = None,
+    k: float = 2.0,
+    max_iter: int = 150,
+    tol: float = BILATERAL_TOL,
+    cg_rtol: float = 1e-6,
+    final_rtol: float = 1e-4,
+    cg_maxiter: int | None = 20,
+    cg_step_reduction: float = BILATERAL_STEP_REDUCTION,
+    min_cos: float = 1e-3,
+    grazing_cos: float = PERSPECTIVE_GRAZING_COS,
+    weights_from: str = PERSPECTIVE_WEIGHTS_FROM,
+) -> tuple[np.ndarray, IntegrationResult]:
+    """Discontinuity-preserving depth under a pinhole camera: :func:`integrate_bilateral` on log-depth.
+
+    The unknown is ``u = fx log(depth)``, whose one-sided differences are the
+    gradients of :func:`log_depth_gradients` times ``fx``. Log-depth makes the
+    equations linear (Cao et al. 2022 do the same); the factor ``fx`` makes a
+    difference of ``u`` between neighbours the depth step in units of the pixel's
+    footprint on the surface (``depth / fx``), so that ``k`` means what it means
+    for the orthographic heights in pixels, whatever the scene's distance or units.
+    The one-sided equations, their sigmoid weights and the reweighting are those of
+    :func:`integrate_bilateral`, with the cosine between normal and viewing ray in
+    place of ``n_z`` for the grazing weight. ``exp(u / fx)``, scaled to
+    ``mean_depth`` per connected component, is the depth.
+
+    Parameters
+    ----------
+    normals : (H, W, 3) float
+        Unit normals in the camera frame (x right, y up, z toward the camera).
+    mask : (H, W) bool
+    K : (3, 3) float
+        Camera matrix in OpenCV layout for this image (see :func:`check_camera_matrix`).
+    mean_depth : float, optional
+        See :func:`integrate_perspective`.
+    k, max_iter, tol, cg_rtol, final_rtol, cg_maxiter, cg_step_reduction
+        See :func:`integrate_bilateral`; ``k`` in 1 / pixel^2 of ``u``.
+    min_cos : float
+        See :func:`log_depth_gradients`.
+    grazing_cos : float
+        In [0, 1]: a pixel whose normal makes a cosine below it with the viewing
+        ray weighs ``(cos / grazing_cos)^2`` (``grazing_nz`` of
+        :func:`integrate_bilateral`).
+
+    Returns
+    -------
+    depth : (H, W) float32
+        Distance along the optical axis (> 0), NaN outside the mask.
+    result : IntegrationResult
+        ``method`` is ``"perspective-bilateral"``; ``weights`` and ``extras`` as for
+        :func:`integrate_bilateral`, ``residual`` in units of ``u``.
+    """
+    start = time.perf_counter()
+    normals, mask = _check_inputs(normals, mask)
+    K = check_camera_matrix(K, mask.shape)
+    mean_depth = _checked_mean_depth(mean_depth, K)
+    _check_bilateral_options(k, max_iter, tol, cg_rtol, final_rtol, cg_step_reduction, cg_maxiter,
+                             "grazing_cos", grazing_cos, weights_from)
+    grid = _grid(mask)
+    crop_normals = np.where(grid.inside[..., None], normals[grid.box], 0.0)
+    # The crop's own camera: the principal point moves with the crop's corner.
+    crop_K = K.copy()
+    crop_K[0, 2] -= grid.box[1].start
+    crop_K[1, 2] -= grid.box[0].start
+    g_col, g_row = log_depth_gradients(crop_normals, crop_K, min_cos)
+    fx = float(K[0, 0])
+    # The bilateral machinery takes d/dx (x = +col) and d/dy (y = -row).
+    p = np.where(grid.inside, fx * g_col, 0.0)
+    q = np.where(grid.inside, -fx * g_row, 0.0)
+    rays = _rays(crop_K, grid.inside.shape)
+    cosines = _viewing_cosines(crop_normals * np.array([1.0, -1.0, -1.0]), rays, np.linalg.norm(rays, axis=-1),
+                               min_cos)
+    scale = _grazing_scale(cosines, grid.inside, float(grazing_cos), min_cos)
+    run = _bilateral_irls(grid, p, q, scale, None, k, max_iter, tol, cg_rtol, final_rtol, cg_maxiter,
+                          cg_step_reduction, weights_from == "differences")
+    depth = _depth_of_log_depth(run.z[grid.inside] / fx, grid, mean_depth)
+    return _to_image(depth, mask), _bilateral_result(
+        "perspective-bilateral", run, grid, mask, start, cg_rtol,
+        {"k": k, "tol": tol, "grazing_cos": grazing_cos, "cg_maxiter": cg_maxiter, "weights_from": weights_from})
 
 
 def backproject(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -952,9 +1138,9 @@ def backproject(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
 
 
 def integrate(
-    normals: np.ndarray, mask: np.ndarray, method: str = "lsq", **options
+    normals: np.ndarray, mask: np.ndarray, method: str = "lsq", *, K: np.ndarray | None = None, **options
 ) -> tuple[np.ndarray, IntegrationResult]:
-    """Integrate a normal map with one of :data:`METHODS` (orthographic camera).
+    """Integrate a normal map with one of :data:`METHODS` (orthographic camera, or pinhole with ``K``).
 
     Parameters
     ----------
@@ -963,16 +1149,28 @@ def integrate(
     mask : (H, W) bool
     method : str
         ``"lsq"`` (:func:`integrate_lsq`), ``"dct"`` (:func:`integrate_dct`),
-        ``"fc"`` (:func:`integrate_fc`) or ``"bilateral"`` (:func:`integrate_bilateral`).
+        ``"fc"`` (:func:`integrate_fc`) or ``"bilateral"`` (:func:`integrate_bilateral`);
+        with ``K`` one of :data:`PERSPECTIVE_METHODS`: ``"lsq"``
+        (:func:`integrate_perspective`) or ``"bilateral"``
+        (:func:`integrate_perspective_bilateral`).
+    K : (3, 3) float, optional
+        Camera matrix of a pinhole camera (see :func:`check_camera_matrix`).
     **options
         Passed to the method's function.
 
     Returns
     -------
     height : (H, W) float32
-        Pixel units along +z, NaN outside the mask.
+        Pixel units along +z, NaN outside the mask; with ``K``, the depth along the
+        optical axis instead.
     result : IntegrationResult
     """
+    if K is not None:
+        perspective = {"lsq": integrate_perspective, "bilateral": integrate_perspective_bilateral}
+        if method not in perspective:
+            raise PhotostereoError(f"method: {method!r} with a camera matrix K is not one of "
+                                   f"{', '.join(PERSPECTIVE_METHODS)}")
+        return perspective[method](normals, mask, K, **options)
     functions = {"lsq": integrate_lsq, "dct": integrate_dct, "fc": integrate_fc,
                  "bilateral": integrate_bilateral}
     if method not in functions:

@@ -430,10 +430,12 @@ def per_segment_rmse(height, z, segment):
     return np.array(out)
 
 
-def reference_bilateral(p, q, mask, k, steps, scale=None):
+def reference_bilateral(p, q, mask, k, steps, scale=None, from_differences=False):
     """Slow, obviously correct IRLS of the one-sided equations: dense weighted lstsq.
 
-    ``scale``: (H, W) extra weight of each pixel's four equations (default 1).
+    ``scale``: (H, W) extra weight of each pixel's four equations (default 1);
+    ``from_differences``: the sigmoid compares the one-sided height differences
+    times ``sqrt(scale)`` instead of the misfits.
     """
     h, w = mask.shape
     index = -np.ones((h, w), int)
@@ -454,7 +456,10 @@ def reference_bilateral(p, q, mask, k, steps, scale=None):
     def residuals(z):
         res = {s: np.zeros(n) for s in sides}
         for i, j, sign, target, side in equations:
-            res[side][i] = sign * (z[j] - z[i]) - target
+            if from_differences:
+                res[side][i] = np.sqrt(pixel_scale[i]) * sign * (z[j] - z[i])
+            else:
+                res[side][i] = sign * (z[j] - z[i]) - target
         return res
 
     pixel_scale = np.ones(n) if scale is None else scale[mask]
