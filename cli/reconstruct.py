@@ -17,7 +17,7 @@ OUTPUT_FILES = {
     "normals.png": "16-bit RGB, n * 0.5 + 0.5",
     "albedo.npy": "(H, W, C) float32 per-channel albedo, NaN outside",
     "albedo.png": "16-bit, albedo scaled by its 99.5th percentile",
-    "height.npy": "(H, W) float32 height in pixel units along +z, NaN outside",
+    "height.npy": "(H, W) float32 height in pixel units along +z (camera frame z with --K), NaN outside",
     "valid.npy": "(H, W) bool, pixels whose normal could be estimated",
     "mesh.ply": "binary PLY, albedo as vertex colours",
     "report.json": "model, parameters, timings, counts, errors",
@@ -49,6 +49,11 @@ def register(subparsers) -> None:
                         "(default: %(default)s)")
     p.add_argument("--integrator", default="lsq", choices=("lsq", "dct", "fc", "bilateral"),
                    help="normal integration method (default: %(default)s)")
+    p.add_argument("--K", metavar="FILE",
+                   help="3x3 camera matrix (OpenCV layout, text or .npy) for a perspective camera: depth by "
+                        "integrating log-depth (--integrator lsq or bilateral), mesh vertices back-projected")
+    p.add_argument("--mean-depth", type=float, metavar="D",
+                   help="with --K: the mean depth over the mask, which the normals cannot tell (default: fx)")
     p.add_argument("--roughness-mode", default="scene", choices=("scene", "pixel"),
                    help="rough models: one roughness for the scene or one per pixel (default: %(default)s)")
     p.add_argument("--max-iter", type=int, metavar="N", help="iteration limit of the rough solvers")
@@ -116,6 +121,20 @@ def _check_options(args) -> int:
     return parse_memory(args.memory) if args.memory is not None else default_memory_budget()
 
 
+def integrate_options_for(args, shape: tuple[int, int]) -> dict:
+    """The integrator's options from ``--K`` and ``--mean-depth`` (none without ``--K``)."""
+    from photostereo.cli.integrate import _checked_camera_matrix
+    from photostereo.errors import PhotostereoError
+    from photostereo.integrate import PERSPECTIVE_METHODS
+
+    if args.K is None:
+        return {}
+    if args.integrator not in PERSPECTIVE_METHODS:
+        raise PhotostereoError(f"--integrator {args.integrator}: a perspective camera (--K) is integrated with "
+                               f"{' or '.join(PERSPECTIVE_METHODS)} only")
+    return {"K": _checked_camera_matrix(args.K, shape), "mean_depth": args.mean_depth}
+
+
 def plan_rows_for(args, files, first, budget: int) -> int | None:
     """Rows per band for the banded path, or None when the whole stack fits in ``budget``."""
     from photostereo.tiles import in_memory_bytes, plan_rows
@@ -156,7 +175,7 @@ def run(args) -> int:
             _describe(stack, progress)
             warn_integration_memory(int(stack.mask.sum()), args.integrator, budget)
             result = reconstruct(stack, args.model, args.integrator, progress=progress,
-                                 estimate_options=options)
+                                 estimate_options=options, integrate_options=integrate_options_for(args, stack.shape))
         else:
             stack, result = _reconstruct_in_bands(args, files, rows, options, client, progress,
                                                   Path(args.cache_dir) if args.cache_dir else tmp, budget)
@@ -196,7 +215,7 @@ def _reconstruct_in_bands(args, files, rows: int, options: dict, client, progres
         else:
             estimator = estimate_in_tiles
         result = reconstruct(stack, args.model, args.integrator, estimate_options=bands, progress=progress,
-                             estimator=estimator)
+                             estimator=estimator, integrate_options=integrate_options_for(args, stack.shape))
     return stack, result
 
 

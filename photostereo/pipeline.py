@@ -71,7 +71,9 @@ def reconstruct(
     integrator : str
         See :func:`photostereo.integrate.integrate`.
     estimate_options, integrate_options : dict, optional
-        Passed on to the two stages.
+        Passed on to the two stages; with ``"K"`` in ``integrate_options`` (a pinhole
+        camera), the height is the camera-frame z of the back-projected depth, and
+        the mesh its points.
     make_mesh : bool
     progress : object, optional
         Something with a ``stage(name, what)`` context manager (the CLI's
@@ -87,7 +89,7 @@ def reconstruct(
     """
     from contextlib import nullcontext
 
-    from photostereo.integrate import integrate
+    from photostereo.integrate import backproject, integrate
     from photostereo.mesh import height_to_mesh
 
     timings: dict[str, float] = {}
@@ -103,13 +105,20 @@ def reconstruct(
     t0 = time.perf_counter()
     with stage("integrate", f"integrating normals ({integrator})"):
         height, integration = integrate(est.normals, est.valid, method=integrator, **(integrate_options or {}))
+        K = (integrate_options or {}).get("K")
+        points = None
+        if K is not None:
+            # With a camera matrix the integrator returns depth: the mesh is back-projected,
+            # the height is the camera-frame z.
+            points = backproject(height, K)
+            height = points[..., 2]
     timings["integrate"] = time.perf_counter() - t0
 
     mesh = None
     if make_mesh:
         t0 = time.perf_counter()
         with stage("mesh", "building the mesh"):
-            mesh = height_to_mesh(height, est.valid, vertex_colors=albedo_colours(est.albedo))
+            mesh = height_to_mesh(height, est.valid, vertex_colors=albedo_colours(est.albedo), points=points)
         timings["mesh"] = time.perf_counter() - t0
 
     error = stats = None

@@ -165,3 +165,45 @@ def test_depth_benchmark_scores_as_the_paper_defines():
     # A height toward the camera is an affine function of depth: no error once fitted.
     assert affine_mae(7.0 - 3.0 * depth_gt, depth_gt, mask) == pytest.approx(0.0, abs=1e-12)
     assert affine_mae(np.array([[0.0, 1.0], [2.0, 2.0]]), depth_gt, mask) > 0.1
+
+
+@pytest.fixture(scope="module")
+def sphere_stack(tmp_path_factory):
+    from photostereo import synthetic
+
+    folder = tmp_path_factory.mktemp("stack")
+    scene = synthetic.render(synthetic.sphere((40, 36)), synthetic.grid_lights(6, 4), albedo=0.6)
+    synthetic.write_scene(scene, folder)
+    return folder
+
+
+def test_reconstruct_with_a_camera_matrix(sphere_stack, tmp_path):
+    from photostereo.cli.main import main
+    from photostereo.mesh import load_mesh
+
+    np.savetxt(tmp_path / "K.txt", [[5000.0, 0, 17.5], [0, 5000.0, 19.5], [0, 0, 1]])
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(sphere_stack), "-o", str(out), "--integrator", "bilateral",
+                 "--K", str(tmp_path / "K.txt"), "--mean-depth", "100", "--quiet"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["integration"]["method"] == "perspective-bilateral"
+    height = np.load(out / "height.npy")
+    valid = np.load(out / "valid.npy")
+    # Camera-frame z of the back-projected depth: the surface lies near z = -100.
+    np.testing.assert_array_equal(np.isfinite(height), valid)
+    assert np.mean(height[valid]) == pytest.approx(-100.0, rel=1e-3)
+    assert len(load_mesh(out / "mesh.ply").vertices) == valid.sum()
+
+
+@pytest.mark.parametrize("case", ["principal point", "fc"])
+def test_reconstruct_refuses_a_bad_camera_option(sphere_stack, tmp_path, capsys, case):
+    from photostereo.cli.main import main
+
+    np.savetxt(tmp_path / "K.txt", [[5000.0, 0, 500.0 if case == "principal point" else 17.5], [0, 5000.0, 19.5],
+                                    [0, 0, 1]])
+    integrator = "fc" if case == "fc" else "bilateral"
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(sphere_stack), "-o", str(out), "--integrator", integrator,
+                 "--K", str(tmp_path / "K.txt"), "--quiet"]) == 2
+    assert {"principal point": "K.txt: principal point", "fc": "--integrator fc"}[case] in capsys.readouterr().err
+    assert not out.exists()
