@@ -40,8 +40,8 @@ def register(subparsers) -> None:
                         "integrating log-depth (--method lsq or bilateral), mesh vertices back-projected")
     p.add_argument("--mean-depth", type=float, metavar="D",
                    help="with --K: the mean depth over the mask, which the normals cannot tell (default: fx)")
-    p.add_argument("--k", type=float, default=2.0, metavar="K",
-                   help="bilateral: sigmoid sharpness in 1/pixel^2; larger finds smaller jumps (default: %(default)s)")
+    p.add_argument("--k", type=float, metavar="K",
+                   help="bilateral: sigmoid sharpness in 1/pixel^2; larger finds smaller jumps (default: 2)")
     p.add_argument("--key", default="Normal_gt", help="variable name in a .mat file (default: %(default)s)")
     p.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="output folder (created)")
     p.add_argument("--mesh-format", default="ply", choices=("ply", "obj", "stl", "glb"), help="mesh file type")
@@ -135,7 +135,7 @@ def run(args) -> int:
                     raise PhotostereoError(f"{args.normals}: no finite non-zero normal to integrate")
             K = None if args.K is None else _checked_camera_matrix(args.K, mask.shape)
         with progress.stage("integrate", f"integrating {int(mask.sum())} pixels ({args.method})"):
-            options = {"k": args.k} if args.method == "bilateral" else {}
+            options = {"k": args.k} if args.method == "bilateral" and args.k is not None else {}
             if K is None:
                 height, result = integrate(normals, mask, method=args.method, **options)
                 points = None

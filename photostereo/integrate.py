@@ -538,16 +538,41 @@ BILATERAL_WEIGHTS_FROM = ("misfits", "differences")
 
 PERSPECTIVE_GRAZING_COS = 1.0
 """Default ``grazing_cos`` of :func:`integrate_perspective_bilateral`: every pixel's
-equations weigh ``cos^2`` (normal against viewing ray), Cao et al.'s form."""
+equations weigh ``cos^2`` (normal against viewing ray), Cao et al.'s form; see
+:data:`PERSPECTIVE_WEIGHTS_FROM`."""
 
 PERSPECTIVE_WEIGHTS_FROM = "differences"
 """Default ``weights_from`` of :func:`integrate_perspective_bilateral`: the sigmoid
 compares ``cos`` times the one-sided differences of ``u = fx log(depth)``, Cao et
-al.'s form. On the ground-truth normals and true depth of the nine DiLiGenT
-objects (``benchmarks/bench_depth.py``) the mean depth error after a median scale
-(the paper's MADE) was 1.75 mm, against 1.65 mm with the orthographic defaults
-(weights from misfits, ``grazing_cos`` 0.3); but cat 0.09 mm against 0.34, cow
-0.06 against 0.23, bear 0.48 against 0.59."""
+al.'s form.
+
+Measured on the ground-truth normals and true depth of the nine DiLiGenT objects
+(``benchmarks/bench_depth.py``; MADE, the paper's mean depth error after a median
+scale, in mm, mean over the nine), with k = 2 and the orthographic stopping rule:
+1.75 in this form, 1.65 with the orthographic defaults (weights from misfits,
+``grazing_cos`` 0.3), 3.19 from misfits with ``cos^2`` weights, 1.51 from
+differences with ``grazing_cos`` 0.5 (at 4.5 times the CPU time). Per object the
+forms differ more than the means: this one gave cat 0.09 (0.34 from misfits), cow
+0.06 (0.23), bear 0.48 (0.59), buddha 1.67 (0.68). A start from the true depth is
+not a fixed point of either form: the errors come from how the reweighting cuts
+partial discontinuities (bear's neck, cat's paws), not from the equations."""
+
+PERSPECTIVE_TOL = 3e-4
+"""Default ``tol`` of :func:`integrate_perspective_bilateral`, chosen with
+:data:`PERSPECTIVE_STEP_REDUCTION` on the nine DiLiGenT objects (MADE in mm, mean
+over the nine; CPU time against perspective least squares in the same run, one
+core; ``benchmarks/bench_depth.py``).
+
+The orthographic 1e-3 stopped buddha and harvest early: the reweighting finds
+their discontinuities over 40 to 80 steps (harvest's MADE 6.4 after 5 steps, 2.3
+after 30, 1.9 after 60). With step reduction 0.2: tol 1e-3 1.75 mm at 5.8x, 3e-4
+1.45 at 8.7x, 1e-4 1.43 at 11.5x; with 0.3 and 3e-4: 1.56 at 6.3x; with 0.4 and
+2e-4: 1.54 at 7.1x. A larger k settles sooner (k = 3, tol 5e-4: 1.42 at 6.2x) but
+then the two planes of the tests lose their jump (per-plane error 0.042 against
+least squares' 0.096, 0.005 at k = 2) and cat goes from 0.09 to 0.21 mm."""
+
+PERSPECTIVE_STEP_REDUCTION = 0.3
+"""Default ``cg_step_reduction`` of :func:`integrate_perspective_bilateral` (see :data:`PERSPECTIVE_TOL`)."""
 
 
 def _grazing_scale(nz: np.ndarray, inside: np.ndarray, grazing_nz: float, min_nz: float) -> np.ndarray:
@@ -846,6 +871,11 @@ def integrate_bilateral(
     grazing_nz : float
         In [0, 1]: a pixel whose ``n_z`` is below it weighs ``(n_z / grazing_nz)^2``
         (default :data:`BILATERAL_GRAZING_NZ`); 0 weighs every pixel alike.
+    weights_from : str
+        ``"misfits"`` (default): the sigmoid compares the squared misfits of the two
+        one-sided equations; ``"differences"``: the squared one-sided height
+        differences, each pixel's times its weight (``(n_z / grazing_nz)^2``), the
+        paper's form (with ``grazing_nz = 1``).
 
     Returns
     -------
@@ -1035,11 +1065,11 @@ def integrate_perspective_bilateral(
     mean_depth: float | None = None,
     k: float = 2.0,
     max_iter: int = 150,
-    tol: float = BILATERAL_TOL,
+    tol: float = PERSPECTIVE_TOL,
     cg_rtol: float = 1e-6,
     final_rtol: float = 1e-4,
     cg_maxiter: int | None = 20,
-    cg_step_reduction: float = BILATERAL_STEP_REDUCTION,
+    cg_step_reduction: float = PERSPECTIVE_STEP_REDUCTION,
     min_cos: float = 1e-3,
     grazing_cos: float = PERSPECTIVE_GRAZING_COS,
     weights_from: str = PERSPECTIVE_WEIGHTS_FROM,
@@ -1052,9 +1082,12 @@ def integrate_perspective_bilateral(
     difference of ``u`` between neighbours the depth step in units of the pixel's
     footprint on the surface (``depth / fx``), so that ``k`` means what it means
     for the orthographic heights in pixels, whatever the scene's distance or units.
-    The one-sided equations, their sigmoid weights and the reweighting are those of
+    The one-sided equations and the reweighting are those of
     :func:`integrate_bilateral`, with the cosine between normal and viewing ray in
-    place of ``n_z`` for the grazing weight. ``exp(u / fx)``, scaled to
+    place of ``n_z``; but by default in the paper's form, which measured closer to
+    the true depth here (:data:`PERSPECTIVE_WEIGHTS_FROM`): every pixel's equations
+    weigh ``cos^2``, and the sigmoid compares ``cos`` times the one-sided
+    differences of ``u``, not the misfits. ``exp(u / fx)``, scaled to
     ``mean_depth`` per connected component, is the depth.
 
     Parameters
@@ -1067,13 +1100,17 @@ def integrate_perspective_bilateral(
     mean_depth : float, optional
         See :func:`integrate_perspective`.
     k, max_iter, tol, cg_rtol, final_rtol, cg_maxiter, cg_step_reduction
-        See :func:`integrate_bilateral`; ``k`` in 1 / pixel^2 of ``u``.
+        See :func:`integrate_bilateral`; ``k`` in 1 / pixel^2 of ``u``; defaults
+        :data:`PERSPECTIVE_TOL` and :data:`PERSPECTIVE_STEP_REDUCTION`.
     min_cos : float
         See :func:`log_depth_gradients`.
     grazing_cos : float
         In [0, 1]: a pixel whose normal makes a cosine below it with the viewing
         ray weighs ``(cos / grazing_cos)^2`` (``grazing_nz`` of
-        :func:`integrate_bilateral`).
+        :func:`integrate_bilateral`; default :data:`PERSPECTIVE_GRAZING_COS`).
+    weights_from : str
+        ``"differences"`` (default, :data:`PERSPECTIVE_WEIGHTS_FROM`) or
+        ``"misfits"``: what the sigmoid compares (see :func:`integrate_bilateral`).
 
     Returns
     -------

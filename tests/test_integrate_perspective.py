@@ -89,11 +89,11 @@ class TestPerspectiveBilateral:
         # The unknown is fx log(depth): its one-sided equations are integrate_bilateral's
         # on the log-depth gradients times fx, with the viewing-ray cosine as n_z.
         K, _, normals, mask, _ = sphere_in_front_of_a_camera(h=40, w=48, f=60.0)
-        depth, result = integrate_perspective_bilateral(normals, mask, K, grazing_cos=0.0, max_iter=3,
+        depth, result = integrate_perspective_bilateral(normals, mask, K, grazing_cos=0.0, k=2.0, max_iter=3,
                                                         tol=1e-30, cg_maxiter=None, cg_rtol=1e-12)
         g_col, g_row = log_depth_gradients(np.where(mask[..., None], normals, 0.0), K)
         fx = K[0, 0]
-        height, expected = integrate_bilateral(gradients_to_normals(fx * g_col, -fx * g_row), mask, grazing_nz=0.0,
+        height, expected = integrate_bilateral(gradients_to_normals(fx * g_col, -fx * g_row), mask, grazing_nz=0.0, k=2.0,
                                                max_iter=3, tol=1e-30, cg_maxiter=None, cg_rtol=1e-12,
                                                weights_from="differences")
         log_depth = np.log(depth[mask]) - np.log(depth[mask]).mean()
