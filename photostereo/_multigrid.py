@@ -799,6 +799,26 @@ class PairwiseLaplacian(_KCycleSolver):
         self.coarsest = _factorise_coarsest(*self.levels[-1]) if self._dense_last else None
         self._flat = None
 
+    def reweighted(self, wx: np.ndarray, wy: np.ndarray) -> "PairwiseLaplacian":
+        """The Laplacian of new weights on the same pairs, keeping this one's coarse levels.
+
+        Only the finest level takes the new weights; the aggregates and coarse
+        operators stay those of the old ones, so the cycle is a staler but valid
+        preconditioner for the flexible CG of :meth:`solve` (which iterates on the
+        new finest level), at the cost of the weights alone instead of a new
+        hierarchy (about two CG iterations).
+        """
+        shape, indptr, indices, cells, source = self.pattern
+        if shape != wx.shape:
+            raise ValueError(f"pattern is for a {shape} grid, the weights are {wx.shape}")
+        data, diag = _csr_values(np.ascontiguousarray(wx, dtype=np.float64),
+                                 np.ascontiguousarray(wy, dtype=np.float64), indptr, source)
+        new = object.__new__(type(self))
+        new.__dict__.update(self.__dict__)
+        new.levels = [(indptr, indices, data, diag), *self.levels[1:]]
+        new._flat = None
+        return new
+
     def flattened(self) -> tuple:
         """The hierarchy as the flat arrays of the compiled cycle (:func:`_flat_kcycle`)."""
         if self._flat is None:

@@ -557,22 +557,38 @@ forms differ more than the means: this one gave cat 0.09 (0.34 from misfits), co
 not a fixed point of either form: the errors come from how the reweighting cuts
 partial discontinuities (bear's neck, cat's paws), not from the equations."""
 
-PERSPECTIVE_TOL = 3e-4
+PERSPECTIVE_TOL = 1.5e-4
 """Default ``tol`` of :func:`integrate_perspective_bilateral`, chosen with
 :data:`PERSPECTIVE_STEP_REDUCTION` on the nine DiLiGenT objects (MADE in mm, mean
 over the nine; CPU time against perspective least squares in the same run, one
-core; ``benchmarks/bench_depth.py``).
+core; ``benchmarks/bench_depth.py``; the hierarchy rebuilt every step).
 
 The orthographic 1e-3 stopped buddha and harvest early: the reweighting finds
 their discontinuities over 40 to 80 steps (harvest's MADE 6.4 after 5 steps, 2.3
-after 30, 1.9 after 60). With step reduction 0.2: tol 1e-3 1.75 mm at 5.8x, 3e-4
-1.45 at 8.7x, 1e-4 1.43 at 11.5x; with 0.3 and 3e-4: 1.56 at 6.3x; with 0.4 and
-2e-4: 1.54 at 7.1x. A larger k settles sooner (k = 3, tol 5e-4: 1.42 at 6.2x) but
-then the two planes of the tests lose their jump (per-plane error 0.042 against
-least squares' 0.096, 0.005 at k = 2) and cat goes from 0.09 to 0.21 mm."""
+after 30, 1.9 after 60). Step reduction 0.2: tol 1e-3 1.75 mm at 5.8x, 3e-4 1.45
+at 8.7x, 1e-4 1.43 at 11.5x; 0.3: 3e-4 1.56 at 6.2x, 2e-4 1.56 at 6.3x; 0.4: 2e-4
+1.54 at 7.1x, 1.5e-4 1.49 at 7.0x, 1e-4 1.48 at 7.5x. Most of the spread is
+buddha, whose MADE falls from about 1.6 to about 0.9 mm during a stretch of slow
+steps that the rule may stop in. A larger k settles sooner (k = 3, tol 5e-4:
+1.42 at 6.2x) but then the two planes of the tests lose their jump (per-plane
+error 0.042 against least squares' 0.096, 0.005 at k = 2) and cat goes from 0.09
+to 0.21 mm."""
 
-PERSPECTIVE_STEP_REDUCTION = 0.3
+PERSPECTIVE_STEP_REDUCTION = 0.4
 """Default ``cg_step_reduction`` of :func:`integrate_perspective_bilateral` (see :data:`PERSPECTIVE_TOL`)."""
+
+PERSPECTIVE_REBUILD_EVERY = 5
+"""How often :func:`integrate_perspective_bilateral` builds a new multigrid hierarchy:
+every fifth reweighting step; in between, the last hierarchy's coarse levels
+precondition the new weights (:meth:`photostereo._multigrid.PairwiseLaplacian.reweighted`).
+
+With one or two CG iterations per step, building the hierarchy was about 40% of a
+step. On the nine DiLiGenT objects (MADE in mm, mean over the nine, and CPU time;
+same run, other settings the defaults): every step 1.49 at 5.18 s, every third
+1.45 at 4.56 s, every fifth 1.39 at 5.01 s, every tenth 1.51 at 4.41 s. The
+staler preconditioner also changes the inexact steps' path: every fifth, buddha
+went from 0.97 to 0.56 and harvest from 2.32 to 1.83; every tenth, buddha stopped
+at 1.64 again."""
 
 
 def _grazing_scale(nz: np.ndarray, inside: np.ndarray, grazing_nz: float, min_nz: float) -> np.ndarray:
@@ -709,12 +725,14 @@ class _BilateralRun:
 
 
 def _bilateral_irls(grid: _Grid, p, q, scale, z_start, k, max_iter, tol, cg_rtol, final_rtol, cg_maxiter,
-                    cg_step_reduction, from_differences) -> _BilateralRun:
+                    cg_step_reduction, from_differences, rebuild_every=1) -> _BilateralRun:
     """The reweighting loop of :func:`integrate_bilateral` on a crop's gradients ``p``, ``q``.
 
     ``scale``: (h, w) pixel weights (:func:`_grazing_scale`); ``z_start``: (h, w)
-    start, or None for the equal-weight solve. The other arguments are
-    :func:`integrate_bilateral`'s.
+    start, or None for the equal-weight solve; ``from_differences``: see
+    :func:`_reweight`; ``rebuild_every``: a new multigrid hierarchy every so many
+    steps, in between the last one's coarse levels (:data:`PERSPECTIVE_REBUILD_EVERY`).
+    The other arguments are :func:`integrate_bilateral`'s.
     """
     most = _default_maxiter(None, grid)
     cg_iterations = []
@@ -734,7 +752,10 @@ def _bilateral_irls(grid: _Grid, p, q, scale, z_start, k, max_iter, tol, cg_rtol
         wx, wy, gx, gy = _bilateral_pairs(grid, w_right, w_up, p, q, scale)
         # Every pair keeps a weight (floored), so each step's Laplacian has the
         # first one's sparsity pattern.
-        laplacian = PairwiseLaplacian(wx, wy, pattern)
+        if (steps - 1) % rebuild_every == 0:
+            laplacian = PairwiseLaplacian(wx, wy, pattern)
+        else:
+            laplacian = laplacian.reweighted(wx, wy)
         pattern = laplacian.pattern
         b = _normal_equations_rhs(wx, wy, gx, gy)
         if cg_maxiter is None:
@@ -1142,7 +1163,7 @@ def integrate_perspective_bilateral(
                                min_cos)
     scale = _grazing_scale(cosines, grid.inside, float(grazing_cos), min_cos)
     run = _bilateral_irls(grid, p, q, scale, None, k, max_iter, tol, cg_rtol, final_rtol, cg_maxiter,
-                          cg_step_reduction, weights_from == "differences")
+                          cg_step_reduction, weights_from == "differences", PERSPECTIVE_REBUILD_EVERY)
     depth = _depth_of_log_depth(run.z[grid.inside] / fx, grid, mean_depth)
     return _to_image(depth, mask), _bilateral_result(
         "perspective-bilateral", run, grid, mask, start, cg_rtol,

@@ -127,6 +127,26 @@ def test_pattern_of_one_laplacian_builds_another_with_the_same_pairs():
         mg.PairwiseLaplacian(wx2[:, :-1], wy2[:, :-1], first.pattern)
 
 
+def test_reweighted_laplacian_solves_the_new_weights_with_the_old_coarse_levels():
+    wx, wy = random_weights(40, 57, seed=23, floor_fraction=0.05)
+    old = mg.PairwiseLaplacian(wx, wy)
+    rng = np.random.default_rng(24)
+    wx2 = np.where(wx > 0, wx * rng.uniform(0.2, 5.0, wx.shape), 0.0)
+    wy2 = np.where(wy > 0, wy * rng.uniform(0.2, 5.0, wy.shape), 0.0)
+    new = old.reweighted(wx2, wy2)
+    fresh = mg.PairwiseLaplacian(wx2, wy2)
+    # The finest level is the new operator, the coarse ones are the old weights'.
+    for x, y in zip(new.levels[0], fresh.levels[0]):
+        np.testing.assert_array_equal(x, y)
+    assert all(a is b for a, b in zip(new.levels[1:], old.levels[1:]))
+    b, A = consistent_rhs(wx2, wy2, seed=25)
+    x, _, converged = new.solve_grid(b, None, 1e-10, 2000)
+    assert converged
+    assert np.linalg.norm(b.ravel() - A @ x.ravel()) <= 1e-9 * np.linalg.norm(b)
+    with pytest.raises(ValueError, match="pattern"):
+        old.reweighted(wx2[:, :-1], wy2[:, :-1])
+
+
 def test_pairwise_matching_never_joins_across_a_cut_pair():
     wx, wy = random_weights(20, 20, seed=8, hole=False)
     wx[:, 9] = 1e-4  # cut between columns 9 and 10
