@@ -27,6 +27,13 @@ def random_weights(h, w, seed, floor_fraction=0.0, hole=True):
     return wx, wy
 
 
+def reweighted_pairs(wx, wy, seed, low, high):
+    """The same pairs with each weight multiplied by a random factor in [low, high]."""
+    rng = np.random.default_rng(seed)
+    return (np.where(wx > 0, wx * rng.uniform(low, high, wx.shape), 0.0),
+            np.where(wy > 0, wy * rng.uniform(low, high, wy.shape), 0.0))
+
+
 def dense_laplacian(wx, wy):
     """(H W, H W) scipy sparse Laplacian of the pair weights, the obvious way."""
     h, w = wx.shape
@@ -115,9 +122,7 @@ def test_galerkin_operator_is_p_transpose_a_p():
 def test_pattern_of_one_laplacian_builds_another_with_the_same_pairs():
     wx, wy = random_weights(30, 25, seed=21, floor_fraction=0.1)
     first = mg.PairwiseLaplacian(wx, wy)
-    rng = np.random.default_rng(22)
-    wx2 = np.where(wx > 0, wx * rng.uniform(0.01, 3.0, wx.shape), 0.0)
-    wy2 = np.where(wy > 0, wy * rng.uniform(0.01, 3.0, wy.shape), 0.0)
+    wx2, wy2 = reweighted_pairs(wx, wy, seed=22, low=0.01, high=3.0)
     fresh, reused = mg.PairwiseLaplacian(wx2, wy2), mg.PairwiseLaplacian(wx2, wy2, first.pattern)
     assert fresh.sizes == reused.sizes
     for a, b in zip(fresh.levels, reused.levels):
@@ -130,9 +135,7 @@ def test_pattern_of_one_laplacian_builds_another_with_the_same_pairs():
 def test_reweighted_laplacian_solves_the_new_weights_with_the_old_coarse_levels():
     wx, wy = random_weights(40, 57, seed=23, floor_fraction=0.05)
     old = mg.PairwiseLaplacian(wx, wy)
-    rng = np.random.default_rng(24)
-    wx2 = np.where(wx > 0, wx * rng.uniform(0.2, 5.0, wx.shape), 0.0)
-    wy2 = np.where(wy > 0, wy * rng.uniform(0.2, 5.0, wy.shape), 0.0)
+    wx2, wy2 = reweighted_pairs(wx, wy, seed=24, low=0.2, high=5.0)
     new = old.reweighted(wx2, wy2)
     fresh = mg.PairwiseLaplacian(wx2, wy2)
     # The finest level is the new operator, the coarse ones are the old weights'.
