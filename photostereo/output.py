@@ -19,7 +19,7 @@ OUTPUT_FILES = {
     "normals.png": "16-bit RGB, n * 0.5 + 0.5",
     "albedo.npy": "(H, W, C) float32 per-channel albedo, NaN outside",
     "albedo.png": "16-bit, albedo scaled by its 99.5th percentile",
-    "height.npy": "(H, W) float32 height in pixel units along +z, NaN outside",
+    "height.npy": "(H, W) float32 height in pixel units along +z (camera frame z with --K), NaN outside",
     "valid.npy": "(H, W) bool, pixels whose normal could be estimated",
     "mesh.ply": "binary PLY, albedo as vertex colours",
     "report.json": "model, parameters, timings, counts, errors",

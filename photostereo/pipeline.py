@@ -144,7 +144,9 @@ def reconstruct(
     integrator : str
         One of :data:`photostereo.integrate.METHODS` (:func:`photostereo.integrate.integrate`).
     estimate_options, integrate_options : dict, optional
-        Passed on to the two stages.
+        Passed on to the two stages; with ``"K"`` in ``integrate_options`` (a pinhole
+        camera), the height is the camera-frame z of the back-projected depth, and
+        the mesh its points.
     make_mesh : bool
     progress : object, optional
         Something with a ``stage(name, what)`` context manager (the CLI's
@@ -165,7 +167,7 @@ def reconstruct(
     """
     from contextlib import nullcontext
 
-    from photostereo.integrate import METHODS, integrate
+    from photostereo.integrate import METHODS, backproject, integrate
     from photostereo.mesh import height_to_mesh
     from photostereo.output import stack_summary
 
@@ -201,16 +203,23 @@ def reconstruct(
     t0 = time.perf_counter()
     with stage("integrate", f"integrating normals ({integrator})"):
         options = dict(integrate_options or {})
-        if integrator == "lsq":
+        K = options.get("K")
+        if integrator == "lsq" and K is None:  # the perspective integrator takes no weights
             options.setdefault("weights", integration_weights(est))
         height, integration = integrate(est.normals, est.valid, method=integrator, **options)
+        points = None
+        if K is not None:
+            # With a camera matrix the integrator returns depth: the mesh is back-projected,
+            # the height is the camera-frame z.
+            points = backproject(height, K)
+            height = points[..., 2]
     timings["integrate"] = time.perf_counter() - t0
 
     mesh = None
     if make_mesh:
         t0 = time.perf_counter()
         with stage("mesh", "building the mesh"):
-            mesh = height_to_mesh(height, est.valid, vertex_colors=albedo_colours(est.albedo))
+            mesh = height_to_mesh(height, est.valid, vertex_colors=albedo_colours(est.albedo), points=points)
         timings["mesh"] = time.perf_counter() - t0
 
     error = stats = None
