@@ -34,13 +34,25 @@ __all__ = [
 ]
 
 
-def masked_observations(stack: ImageStack, clip: bool = True):
+def masked_observations(stack: ImageStack, clip: bool = False):
     """The grey observations and their usability flags over the mask.
+
+    Saturation is a property of the raw pixel, flagged before the light
+    intensities were divided out (``usable``); after the division a value above
+    1 is a real observation of a dimmer light, so the values are not clipped
+    unless asked. The DiLiGenT baseline ``"lambertian"`` clips at 1 in
+    :func:`fit_observations`.
+
+    Parameters
+    ----------
+    stack : ImageStack
+    clip : bool
+        Clip the grey values at 1, as MATLAB's ``rgb2gray`` does.
 
     Returns
     -------
     intensities : (K, P) float32
-        Grey values (BT.601, clipped at 1 as the DiLiGenT baseline does).
+        Grey values (BT.601).
     usable : (K, P) bool
         Neither dark nor saturated.
     """
@@ -169,7 +181,8 @@ def fit_observations(
     Parameters
     ----------
     intensities : (K, P) float32
-        Grey observations (:func:`masked_observations`).
+        Grey observations (:func:`masked_observations`); ``"lambertian"``, the
+        DiLiGenT baseline, clips them at 1 as the official code does.
     usable : (K, P) bool
         Observations neither dark nor saturated.
     colour : (K, P, C) float32
@@ -195,6 +208,8 @@ def fit_observations(
     """
     timings: dict[str, float] = {}
     start = time.perf_counter()
+    if model == "lambertian":
+        intensities = np.minimum(intensities, np.float32(1.0))
     p = intensities.shape[1]
     tile = tile_pixels or max(p, 1)
     parts = []
