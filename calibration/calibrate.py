@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from photostereo.conventions import check_array
+from photostereo.conventions import check_array, check_field_of_view
 from photostereo.errors import PhotostereoError
 
 from .chrome import ChromeCalibration, HighlightOptions, chrome_directions
@@ -109,9 +109,10 @@ def calibrate(
             raise PhotostereoError("matte saturated: required with matte images")
         check_array("matte images", matte_images, (dims["K"], None, None, None), dtype_kind="f")
         check_array("matte saturated", matte_saturated, matte_images.shape[:3], dtype_kind="b")
-    sphere = locate_sphere(chrome_images, chrome_mask)
     if camera is not None:
         camera = check_camera(camera)
+        check_field_of_view(camera, chrome_images.shape[1:3], "camera")
+    sphere = locate_sphere(chrome_images, chrome_mask)
     chrome = chrome_directions(chrome_images, chrome_saturated, sphere, options, chrome_names, camera)
     if matte_images is None:
         return Calibration(directions=chrome.directions, intensities=None, chrome=chrome)

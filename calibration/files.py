@@ -14,7 +14,7 @@ import numpy as np
 from photostereo.errors import PhotostereoError
 from photostereo.io import (
     MASK_FILE_NAMES, atomic_directory, check_same_format, full_scale, list_folder_images, read_images, read_mask,
-    read_uw_listing, write_image, write_json,
+    raw_flags, read_text, read_uw_listing, warn_exif_orientation, write_image, write_json,
 )
 
 from .calibrate import Calibration
@@ -32,7 +32,7 @@ class SphereImages:
     images : (K, H, W, C) float32
         Raw values over full scale (255, 65535, or 1 for float files).
     saturated : (K, H, W) bool
-        Any channel at full scale.
+        Any channel at full scale (never in float files: :func:`~photostereo.io.raw_flags`).
     mask : (H, W) bool or None
     names : list of str
         The image paths.
@@ -71,7 +71,7 @@ def list_images(path) -> tuple[list[Path], Path | None]:
     path = Path(path)
     if not path.exists():
         raise PhotostereoError(f"{path}: no such file or folder")
-    if path.is_file():
+    if not path.is_dir():
         if path.suffix.lower() != ".txt":
             raise PhotostereoError(f"{path}: expected a folder of images or a UW listing (.txt)")
         return read_uw_listing(path)
@@ -82,13 +82,14 @@ def list_images(path) -> tuple[list[Path], Path | None]:
 def read_sphere_images(path) -> SphereImages:
     """Read a calibration sphere's images (and mask) from a folder or UW listing."""
     paths, mask_path = list_images(path)
+    warn_exif_orientation(paths[0], mask_path)
     raw = read_images(paths)
     first = raw[0]
     for p, img in zip(paths, raw):
         check_same_format(str(p), img, str(paths[0]), first)
     stacked = np.stack(raw)
     scale = full_scale(first.dtype)
-    saturated = (stacked >= scale).any(axis=3)
+    saturated, _ = raw_flags(stacked)
     images = stacked.astype(np.float32) / np.float32(scale)
     mask = read_mask(mask_path, first.shape[:2]) if mask_path is not None else None
     return SphereImages(images=images, saturated=saturated, mask=mask, names=[str(p) for p in paths],
@@ -101,10 +102,9 @@ def read_camera(path) -> np.ndarray:
     from .sphere import check_camera
 
     path = Path(path)
-    if not path.is_file():
-        raise PhotostereoError(f"{path}: camera matrix file not found")
+    text = read_text(path, "camera matrix file")
     try:
-        rows = [ln.replace(",", " ").split() for ln in path.read_text().splitlines()
+        rows = [ln.replace(",", " ").split() for ln in text.splitlines()
                 if ln.strip() and not ln.lstrip().startswith("#")]
         matrix = np.asarray(rows, dtype=np.float64)
     except ValueError as exc:

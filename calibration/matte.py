@@ -15,12 +15,17 @@ and the direction is ``b_k / |b_k|``.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from photostereo.conventions import check_array, normalize, to_grey
-from photostereo.errors import PhotostereoError
+from photostereo.errors import PhotostereoError, PhotostereoWarning
+
+MAX_REFINED_TURN_DEG = 10.0
+"""Refining a direction on the matte sphere that turns it farther than this from the
+chrome sphere's is warned about: the two should agree within a few degrees."""
 
 
 @dataclass
@@ -207,6 +212,13 @@ def fit_matte(
         residual[k] = np.sqrt(np.mean((obs - model) ** 2)) / max(float(obs.mean()), 1e-12)
         scales[k] = scale
         counts[k] = int(inliers.sum())
+    far = np.flatnonzero(turned > MAX_REFINED_TURN_DEG)
+    if far.size:
+        worst = int(far[np.argmax(turned[far])])
+        warnings.warn(f"refine_directions: the matte sphere turns {far.size} light(s) more than "
+                      f"{MAX_REFINED_TURN_DEG:g} degrees from the chrome sphere's directions ({names[worst]}: "
+                      f"{turned[worst]:.1f} degrees); were both spheres taken under the same lights, in order?",
+                      PhotostereoWarning, stacklevel=2)
     intensities = scales / scales.mean()
     info = {"min_shading": min_shading, "refine_directions": refine_directions}
     if refine_directions:

@@ -43,6 +43,7 @@ def run(args) -> int:
     from photostereo.calibration import HighlightOptions, calibrate
     from photostereo.calibration.files import list_images, read_camera, read_sphere_images, write_calibration
     from photostereo.cli.progress import Progress
+    from photostereo.conventions import check_field_of_view
     from photostereo.errors import PhotostereoError
 
     if not 0 < args.min_contrast < 1:
@@ -66,13 +67,15 @@ def run(args) -> int:
         if object_count != count:
             raise PhotostereoError(f"{args.object}: {object_count} images, {args.chrome} has {count}")
     camera = None
+    h, w = chrome.images.shape[1:3]
     if args.camera:
         camera = read_camera(args.camera)
+        check_field_of_view(camera, (h, w), args.camera)
     elif args.focal_length is not None:
         if not args.focal_length > 0:
             raise PhotostereoError(f"--focal-length: must be positive, got {args.focal_length}")
-        h, w = chrome.images.shape[1:3]
         camera = np.array([[args.focal_length, 0, (w - 1) / 2], [0, args.focal_length, (h - 1) / 2], [0, 0, 1]])
+        check_field_of_view(camera, (h, w), "--focal-length")
     if camera is not None and matte is not None and matte.images.shape[1:3] != chrome.images.shape[1:3]:
         raise PhotostereoError(f"{args.matte}: the images' size differs from {args.chrome}'s; one camera "
                                "matrix cannot serve both")

@@ -20,28 +20,23 @@ def register(subparsers) -> None:
 def run(args) -> int:
     from pathlib import Path
 
+    from photostereo.cli.integrate import read_normals_file
     from photostereo.errors import PhotostereoError
     from photostereo.evaluate import evaluate_normals
-    from photostereo.io import read_mask, read_normals_mat
+    from photostereo.io import check_regular_file, read_mask, read_normals_mat
 
     path = Path(args.normals)
-    if not path.is_file():
-        raise PhotostereoError(f"{path}: normals file not found")
-    try:
-        normals = np.load(path)
-    except ValueError as exc:
-        raise PhotostereoError(f"{path}: not a NumPy .npy file ({exc})") from None
-    if normals.ndim != 3 or normals.shape[2] != 3:
-        raise PhotostereoError(f"{path}: expected (H, W, 3) normals, got shape {normals.shape}")
+    normals = read_normals_file(path, args.key)
     stack = Path(args.stack)
     gt_path = stack if stack.suffix == ".mat" else stack / "Normal_gt.mat"
-    if not gt_path.is_file():
-        raise PhotostereoError(f"{gt_path}: no ground-truth normals")
-    gt = read_normals_mat(gt_path, args.key)
+    gt = read_normals_mat(check_regular_file(gt_path, "ground-truth normals"), args.key)
     if gt.shape != normals.shape:
         raise PhotostereoError(f"{path}: shape {normals.shape} differs from the ground truth {gt.shape}")
     mask_path = Path(args.mask) if args.mask else gt_path.parent / "mask.png"
-    mask = read_mask(mask_path, gt.shape[:2]) if mask_path.is_file() else np.linalg.norm(gt, axis=2) > 0
+    if args.mask or mask_path.exists():
+        mask = read_mask(mask_path, gt.shape[:2])
+    else:
+        mask = np.linalg.norm(gt, axis=2) > 0
     stats = evaluate_normals(normals.astype(np.float32), gt, mask)
     if args.json:
         print(json.dumps(stats, indent=2))

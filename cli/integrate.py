@@ -52,36 +52,46 @@ def register(subparsers) -> None:
 
 def read_normals_file(path, key: str = "Normal_gt") -> np.ndarray:
     """(H, W, 3) float64 normals from a .npy or .mat file; raises PhotostereoError naming it."""
-    path = Path(path)
-    if not path.is_file():
-        raise PhotostereoError(f"{path}: normals file not found")
-    if path.suffix.lower() == ".mat":
-        from photostereo.io import read_normals_mat
+    from photostereo.io import check_regular_file, read_normals_mat
 
+    path = check_regular_file(path, "normals file")
+    if path.suffix.lower() == ".mat":
         normals = read_normals_mat(path, key)
     else:
-        try:
-            normals = np.load(path, allow_pickle=False)
-        except (ValueError, OSError) as exc:
-            raise PhotostereoError(f"{path}: not a NumPy .npy file ({exc})") from None
+        normals = load_npy(path)
     if normals.ndim != 3 or normals.shape[2] != 3 or normals.dtype.kind not in "fiu":
-        raise PhotostereoError(f"{path}: expected (H, W, 3) numeric normals, got {normals.dtype} {normals.shape}")
+        raise PhotostereoError(f"{path}: expected (H, W, 3) numeric normals, got {_dtype_words(normals.dtype)} "
+                               f"of shape {normals.shape}")
     return normals.astype(np.float64)
+
+
+def load_npy(path: Path) -> np.ndarray:
+    """An array from a .npy file (never unpickled); raises PhotostereoError naming it."""
+    try:
+        return np.load(path, allow_pickle=False)
+    except ValueError as exc:
+        if "allow_pickle" in str(exc):
+            raise PhotostereoError(f"{path}: holds pickled Python objects, not an array of numbers") from None
+        raise PhotostereoError(f"{path}: not a NumPy .npy file ({exc})") from None
+    except OSError as exc:
+        raise PhotostereoError(f"{path}: cannot read ({exc.strerror or exc})") from None
+
+
+def _dtype_words(dtype) -> str:
+    """``"strings (<U3)"`` style: what a .npy file holds, for messages."""
+    kinds = {"U": "strings", "S": "byte strings", "O": "Python objects", "c": "complex numbers", "b": "booleans",
+             "V": "records", "M": "dates", "m": "time spans"}
+    return f"{kinds.get(dtype.kind, 'numbers')} ({dtype})"
 
 
 def read_mask_file(path, shape: tuple[int, int]) -> np.ndarray:
     """(H, W) bool mask from an image (white = object) or a .npy file of that shape."""
+    from photostereo.io import check_regular_file, read_mask
+
     path = Path(path)
     if path.suffix.lower() != ".npy":
-        from photostereo.io import read_mask
-
         return read_mask(path, shape)
-    if not path.is_file():
-        raise PhotostereoError(f"{path}: mask file not found")
-    try:
-        mask = np.load(path, allow_pickle=False)
-    except (ValueError, OSError) as exc:
-        raise PhotostereoError(f"{path}: not a NumPy .npy file ({exc})") from None
+    mask = load_npy(check_regular_file(path, "mask file"))
     if mask.shape != tuple(shape):
         raise PhotostereoError(f"{path}: mask shape {mask.shape} differs from the normals' {tuple(shape)}")
     if not mask.any():
@@ -91,15 +101,19 @@ def read_mask_file(path, shape: tuple[int, int]) -> np.ndarray:
 
 def read_camera_matrix(path) -> np.ndarray:
     """(3, 3) float64 from a text file (3 rows of 3 numbers) or a .npy file."""
-    path = Path(path)
-    if not path.is_file():
-        raise PhotostereoError(f"{path}: camera matrix file not found")
-    try:
-        K = np.load(path, allow_pickle=False) if path.suffix.lower() == ".npy" else np.loadtxt(path, ndmin=2)
-    except (ValueError, OSError) as exc:
-        raise PhotostereoError(f"{path}: cannot read a 3x3 camera matrix ({exc})") from None
-    if K.shape != (3, 3):
-        raise PhotostereoError(f"{path}: expected a 3x3 camera matrix, got shape {K.shape}")
+    from photostereo.io import check_regular_file
+
+    path = check_regular_file(path, "camera matrix file")
+    if path.suffix.lower() == ".npy":
+        K = load_npy(path)
+    else:
+        try:
+            K = np.loadtxt(path, ndmin=2, encoding="utf-8-sig")
+        except (ValueError, OSError) as exc:
+            raise PhotostereoError(f"{path}: cannot read a 3x3 camera matrix ({exc})") from None
+    if K.shape != (3, 3) or K.dtype.kind not in "fiu":
+        raise PhotostereoError(f"{path}: expected a 3x3 camera matrix of numbers, got {_dtype_words(K.dtype)} "
+                               f"of shape {K.shape}")
     return K.astype(np.float64)
 
 
@@ -114,7 +128,7 @@ def _checked_camera_matrix(path, shape) -> np.ndarray:
 
 def run(args) -> int:
     from photostereo.cli.progress import Progress
-    from photostereo.integrate import backproject, integrate, integrate_perspective
+    from photostereo.integrate import backproject, check_mean_depth, integrate, integrate_perspective
     from photostereo.io import atomic_directory, write_json, write_npy
     from photostereo.mesh import export_mesh, height_to_mesh
 
@@ -123,6 +137,10 @@ def run(args) -> int:
     out = Path(args.output)
     if args.K is not None and args.method != "lsq":
         raise PhotostereoError(f"--method {args.method}: a perspective camera (--K) is integrated with lsq only")
+    if args.mean_depth is not None:
+        if args.K is None:
+            raise PhotostereoError("--mean-depth: sets the depth of a perspective camera; give --K too")
+        check_mean_depth(args.mean_depth, "--mean-depth")
     with atomic_directory(out, force=args.force) as tmp:
         with progress.stage("load", f"loading {args.normals}"):
             normals = read_normals_file(args.normals, args.key)

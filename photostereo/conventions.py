@@ -115,6 +115,40 @@ def pixel_to_camera_xy(rows, cols, height: int):
     return np.asarray(cols, dtype=np.float64), (height - 1) - np.asarray(rows, dtype=np.float64)
 
 
+MAX_HALF_FIELD_OF_VIEW_DEG = 80.0
+"""Pinhole camera matrices whose rays through the image corners lie farther than this
+from the optical axis are refused: that wide a view is no pinhole lens (a focal length
+given in other units than pixels, e.g. 1e-9, would put the rays in the image plane)."""
+
+
+def check_field_of_view(K: np.ndarray, shape: tuple[int, int], name: str) -> None:
+    """Raise unless the rays of a pinhole camera through an (H, W) image's corners stay
+    within :data:`MAX_HALF_FIELD_OF_VIEW_DEG` of the optical axis.
+
+    Parameters
+    ----------
+    K : (3, 3) float
+        ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]`` in pixels, fx, fy > 0, pixel
+        centres at integer ``(col, row)``.
+    shape : (H, W)
+    name : str
+        The matrix or option, for the message.
+    """
+    h, w = shape
+    rows = np.array([-0.5, -0.5, h - 0.5, h - 0.5])
+    cols = np.array([-0.5, w - 0.5, -0.5, w - 0.5])
+    with np.errstate(over="ignore"):
+        y = (rows - K[1, 2]) / K[1, 1]
+        x = (cols - K[0, 2] - K[0, 1] * y) / K[0, 0]
+        angle = float(np.degrees(np.arctan(np.max(np.hypot(x, y)))))
+    if not angle <= MAX_HALF_FIELD_OF_VIEW_DEG:
+        reach = float(np.max(np.hypot(cols - K[0, 2], rows - K[1, 2])))
+        raise PhotostereoError(
+            f"{name}: focal lengths fx={K[0, 0]:.4g}, fy={K[1, 1]:.4g} put the rays through the {w}x{h} image's "
+            f"corners {angle:.2f} degrees off the optical axis, more than {MAX_HALF_FIELD_OF_VIEW_DEG:g}; "
+            f"focal lengths are in pixels, at least {reach / np.tan(np.radians(MAX_HALF_FIELD_OF_VIEW_DEG)):.3g} here")
+
+
 def normals_to_gradients(normals: np.ndarray, min_nz: float = 1e-3):
     """Surface gradients of a normal map in the camera frame.
 

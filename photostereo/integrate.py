@@ -28,7 +28,7 @@ import numpy as np
 from scipy import ndimage
 
 from photostereo._multigrid import GridLaplacian, PairwiseLaplacian
-from photostereo.conventions import check_array, normals_to_gradients
+from photostereo.conventions import check_array, check_field_of_view, normals_to_gradients
 from photostereo.errors import PhotostereoError
 
 METHODS = ("lsq", "dct", "fc", "bilateral")
@@ -811,8 +811,10 @@ def check_camera_matrix(K, shape: tuple[int, int]) -> np.ndarray:
     Raises
     ------
     PhotostereoError
-        If K is not of that form, or its principal point lies outside the image
-        (the matrix of another resolution or an uncropped frame).
+        If K is not of that form, its principal point lies outside the image
+        (the matrix of another resolution or an uncropped frame), or its focal
+        lengths are too short for a pinhole camera
+        (:func:`~photostereo.conventions.check_field_of_view`).
     """
     K = check_array("K", K, (3, 3), dtype_kind="fiu", finite=True).astype(np.float64)
     if not np.allclose(K[2], [0.0, 0.0, 1.0]) or K[1, 0] != 0.0:
@@ -826,7 +828,23 @@ def check_camera_matrix(K, shape: tuple[int, int]) -> np.ndarray:
             f"K: principal point ({cx:g}, {cy:g}) lies outside the {w} x {h} image; "
             "is K for another image size or for the uncropped frame?"
         )
+    check_field_of_view(K, shape, "K")
     return K
+
+
+MEAN_DEPTH_RANGE = (1e-12, 1e12)
+"""Mean depths outside this range are refused: depths are float32 (normal numbers
+1.2e-38 to 3.4e38), and within it the depths, the back-projected points and their
+squares (mesh normals and areas) stay inside that range."""
+
+
+def check_mean_depth(mean_depth: float, name: str = "mean_depth") -> float:
+    """Raise unless ``mean_depth`` is a number within :data:`MEAN_DEPTH_RANGE`; return it as float."""
+    low, high = MEAN_DEPTH_RANGE
+    if not (isinstance(mean_depth, (int, float, np.number)) and low <= mean_depth <= high):
+        raise PhotostereoError(f"{name}: must be a number from {low:g} to {high:g} (a float32 depth map holds it "
+                               f"without overflow or underflow), got {mean_depth!r}")
+    return float(mean_depth)
 
 
 def _rays(K: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
@@ -896,7 +914,7 @@ def integrate_perspective(
     mean_depth : float, optional
         Mean depth over each connected component of the mask, in the units wanted
         for the output. Default ``fx``: there, one pixel spans about one unit, like
-        the pixel units of the orthographic heights.
+        the pixel units of the orthographic heights. Within :data:`MEAN_DEPTH_RANGE`.
     rtol, maxiter
         See :func:`integrate_gradients_lsq`.
     min_cos : float
@@ -913,10 +931,8 @@ def integrate_perspective(
     start = time.perf_counter()
     normals, mask = _check_inputs(normals, mask)
     K = check_camera_matrix(K, mask.shape)
-    if mean_depth is None:
-        mean_depth = float(K[0, 0])
-    if not (np.isfinite(mean_depth) and mean_depth > 0):
-        raise PhotostereoError(f"mean_depth: must be a positive number, got {mean_depth}")
+    name = "mean_depth" if mean_depth is not None else "mean_depth (default: fx)"
+    mean_depth = check_mean_depth(K[0, 0] if mean_depth is None else mean_depth, name)
     g_col, g_row = log_depth_gradients(np.where(mask[..., None], normals, 0.0), K, min_cos)
     # integrate_gradients_lsq takes d/dx (x = +col) and d/dy (y = -row).
     log_depth, lsq = integrate_gradients_lsq(g_col, -g_row, mask, rtol=rtol, maxiter=maxiter)

@@ -12,6 +12,8 @@ import json
 import os
 import re
 import shutil
+import stat
+import struct
 import sys
 import tempfile
 import warnings
@@ -28,6 +30,50 @@ from photostereo.stack import ImageStack
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".tga", ".jpg", ".jpeg", ".bmp", ".exr")
 DARK_FRACTION = 1.0 / 255.0
 """Raw values at or below this fraction of full scale count as dark (shadowed)."""
+
+
+# ---------------------------------------------------------------------------- files
+
+_FILE_KINDS = ((stat.S_ISDIR, "a folder"), (stat.S_ISFIFO, "a FIFO (named pipe)"), (stat.S_ISSOCK, "a socket"),
+               (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"))
+
+
+def check_regular_file(path, what: str) -> Path:
+    """Raise unless ``path`` is a regular file (links followed); call it before opening.
+
+    Opening a FIFO blocks until a writer comes, and a device may never end, so
+    every reader checks what it is given first.
+
+    Parameters
+    ----------
+    path : str or Path
+    what : str
+        What the file is, for the message (e.g. ``"image listing"``).
+
+    Returns
+    -------
+    path : Path
+    """
+    path = Path(path)
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        raise PhotostereoError(f"{path}: {what} not found") from None
+    except OSError as exc:
+        raise PhotostereoError(f"{path}: cannot read {what} ({exc.strerror or exc})") from None
+    if not stat.S_ISREG(mode):
+        kind = next((words for is_kind, words in _FILE_KINDS if is_kind(mode)), "not a file")
+        raise PhotostereoError(f"{path}: {what} is {kind}, not a regular file")
+    return path
+
+
+def read_text(path, what: str) -> str:
+    """The text of a regular file, UTF-8 with or without a byte-order mark."""
+    path = check_regular_file(path, what)
+    try:
+        return path.read_text(encoding="utf-8-sig")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise PhotostereoError(f"{path}: cannot read {what} ({getattr(exc, 'strerror', None) or exc})") from None
 
 
 # --------------------------------------------------------------------------- images
@@ -74,6 +120,67 @@ def _first_line(text: str) -> str:
     return ""
 
 
+MAX_DECODED_PIXELS = 2**30
+"""OpenCV decodes at most this many pixels per image (its CV_IO_MAX_IMAGE_PIXELS default)."""
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_PNG_SAMPLES = {0: 1, 2: 3, 3: 3, 4: 2, 6: 4}
+"""Samples per decoded pixel of each PNG colour type (grey, RGB, palette, grey + alpha, RGBA)."""
+
+
+def image_header_size(data: np.ndarray) -> tuple[int, int, int] | None:
+    """What an encoded image's header claims, read without decoding the pixels.
+
+    PNG's IHDR is read here; other formats by Pillow's lazy open, which reads
+    the header only.
+
+    Parameters
+    ----------
+    data : (N,) uint8
+        The file's bytes.
+
+    Returns
+    -------
+    size : (width, height, bytes per decoded pixel) or None
+        None where the header is not understood (OpenCV then decides).
+    """
+    head = data[:26].tobytes()
+    if head.startswith(_PNG_SIGNATURE) and head[12:16] == b"IHDR" and len(head) == 26:
+        width, height = struct.unpack(">II", head[16:24])
+        return width, height, _PNG_SAMPLES.get(head[25], 4) * (2 if head[24] == 16 else 1)
+    from io import BytesIO
+
+    from PIL import Image
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # Pillow's decompression-bomb warning: the size is checked here
+            with Image.open(BytesIO(data.tobytes())) as im:
+                width, height = im.size
+                sample = 4 if im.mode in ("I", "F") else 2 if im.mode.startswith("I;16") else 1
+                return width, height, len(im.getbands()) * sample
+    except Exception:  # not a format Pillow knows, corrupt, or over Pillow's own limit
+        return None
+
+
+def check_image_size(path, width: int, height: int, bytes_per_pixel: int) -> None:
+    """Raise unless an image of the claimed size can be decoded: at most
+    :data:`MAX_DECODED_PIXELS` pixels, and its decoded bytes within the memory
+    there is (:func:`photostereo.tiles.memory_limit`)."""
+    from photostereo.tiles import format_bytes, memory_limit
+
+    pixels, available = width * height, memory_limit()
+    decoded = pixels * bytes_per_pixel
+    if pixels > MAX_DECODED_PIXELS:
+        reason = f"OpenCV decodes at most {MAX_DECODED_PIXELS} pixels"
+    elif decoded > available:
+        reason = f"{format_bytes(available)} of memory is available"
+    else:
+        return
+    raise PhotostereoError(f"{path}: the header claims {width}x{height} pixels ({pixels:.3g} pixels, "
+                           f"{format_bytes(decoded)} decoded); {reason}")
+
+
 def decode_image(path) -> np.ndarray:
     """Decode one image at its native bit depth, without touching stderr.
 
@@ -84,17 +191,16 @@ def decode_image(path) -> np.ndarray:
     -------
     image : (H, W, C) uint8, uint16 or float32
     """
-    path = Path(path)
-    if not path.exists():
-        raise PhotostereoError(f"{path}: image file not found")
-    if not path.is_file():
-        raise PhotostereoError(f"{path}: not a regular file")
+    path = check_regular_file(path, "image file")
     try:
         data = np.fromfile(path, dtype=np.uint8)
     except OSError as exc:
         raise PhotostereoError(f"{path}: cannot read image ({exc.strerror or exc})") from None
     if data.size == 0:
         raise PhotostereoError(f"{path}: image file is empty")
+    claimed = image_header_size(data)
+    if claimed is not None:
+        check_image_size(path, *claimed)
     if path.suffix.lower() == ".tga":
         from io import BytesIO
 
@@ -114,7 +220,11 @@ def decode_image(path) -> np.ndarray:
     else:
         import cv2
 
-        arr = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+        try:
+            arr = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+        except cv2.error as exc:  # e.g. a size over OpenCV's limit in a header not read above
+            said = str(exc).split("error:", 1)[-1]
+            raise PhotostereoError(f"{path}: OpenCV cannot decode the image ({' '.join(said.split())})") from None
         if arr is None:
             raise PhotostereoError(f"{path}: cannot decode image (truncated, corrupt or unsupported)")
         if arr.ndim == 3:
@@ -163,6 +273,42 @@ def read_image(path) -> np.ndarray:
     if DECODER_TRUNCATION_HINT in text.lower():
         raise PhotostereoError(f"{path}: image is truncated [{said}]")
     return arr
+
+
+EXIF_ORIENTATIONS = {2: "mirrored left to right", 3: "rotated 180 degrees", 4: "mirrored top to bottom",
+                     5: "transposed", 6: "rotated 90 degrees clockwise", 7: "transversed",
+                     8: "rotated 90 degrees counter-clockwise"}
+"""How a viewer turns an image with each EXIF orientation tag (1 is as stored)."""
+
+
+def exif_orientation(path) -> int:
+    """The EXIF orientation tag of a JPEG or TIFF file: 1 (as stored) when absent or unreadable."""
+    if Path(path).suffix.lower() not in (".jpg", ".jpeg", ".tif", ".tiff"):
+        return 1
+    from PIL import Image
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            with Image.open(check_regular_file(path, "image file")) as im:
+                return int(im.getexif().get(0x0112, 1))
+    except Exception:  # a file Pillow cannot parse is reported by the decoder
+        return 1
+
+
+def warn_exif_orientation(image_path, mask_path=None) -> None:
+    """Warn when a stack's first image or its mask carries an EXIF orientation.
+
+    Pixels are used as stored, never turned: that is the frame in which the
+    lights are measured (a chrome sphere's images are read the same way), and a
+    mask drawn on the turned view would not match.
+    """
+    for path in (image_path, mask_path):
+        tag = exif_orientation(path) if path is not None else 1
+        if tag in EXIF_ORIENTATIONS:
+            warnings.warn(f"{path}: EXIF orientation {tag} ({EXIF_ORIENTATIONS[tag]} for display) is ignored; "
+                          "photostereo uses the pixels as stored, in the lights' frame, so a mask drawn on the "
+                          "turned view will not match", PhotostereoWarning, stacklevel=2)
 
 
 def full_scale(dtype) -> float:
@@ -240,7 +386,13 @@ def _depth_words(dtype) -> str:
 
 
 def read_mask(path, shape: tuple[int, int] | None = None) -> np.ndarray:
-    """Read a mask image: True where the grey value is full scale (the DiLiGenT protocol).
+    """Read a mask image: True where the grey value is at least half of full scale.
+
+    DiLiGenT's masks hold 0 and full scale only. A mask saved as JPEG (whose
+    compression noise scatters values around both) or drawn with soft edges
+    holds others too; they are thresholded at half scale, with a
+    :class:`PhotostereoWarning` saying how many there are. A mask with no value
+    that high (e.g. saved as 0 and 1) counts every non-zero pixel as inside.
 
     Parameters
     ----------
@@ -259,10 +411,17 @@ def read_mask(path, shape: tuple[int, int] | None = None) -> np.ndarray:
         grey = np.round(to_grey(raw.astype(np.float64) / scale, clip=True) * scale)
     else:
         grey = raw[:, :, 0].astype(np.float64)
-    mask = grey >= scale
-    if not mask.any():
-        # Masks saved as 0/1 or with anti-aliased edges: fall back to any non-zero pixel.
+    half = scale / 2
+    mask = grey >= half
+    reaches_half = bool(mask.any())
+    if not reaches_half:
         mask = grey > 0
+    between = int(((grey > 0) & (grey < scale)).sum())
+    if between and (reaches_half or grey.max() > 1):  # a mask saved as 0 and 1 is no surprise
+        rule = (f"those at {half:g} or above count as inside" if reaches_half
+                else f"none reaches {half:g}, so every non-zero pixel counts as inside")
+        warnings.warn(f"{path}: {between} mask pixel(s) ({between / grey.size:.1%}) are neither 0 nor {scale:g} "
+                      f"(JPEG compression or soft edges?); {rule}", PhotostereoWarning, stacklevel=2)
     if shape is not None and mask.shape != tuple(shape):
         raise PhotostereoError(f"{path}: mask is {mask.shape[1]}x{mask.shape[0]}, images are {shape[1]}x{shape[0]}")
     if not mask.any():
@@ -283,41 +442,30 @@ UNIT_TOLERANCE = 1e-3
 
 
 def _read_text_lines(path, what: str) -> list[str]:
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise PhotostereoError(f"{path}: {what} not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise PhotostereoError(f"{path}: cannot read {what} ({getattr(exc, 'strerror', None) or exc})") from None
-    return [line.strip() for line in text.splitlines() if line.strip()]
+    return [line.strip() for line in read_text(path, what).splitlines() if line.strip()]
 
 
 def _read_table(path, what: str) -> np.ndarray:
     path = Path(path)
-    if not path.is_file():
-        raise PhotostereoError(f"{path}: {what} file not found")
+    text = read_text(path, f"{what} file")
     try:
         if path.suffix.lower() == ".json":
-            with open(path) as fh:
-                data = json.load(fh)
+            data = json.loads(text)
             if isinstance(data, dict):
                 key = "directions" if "directions" in data else "intensities"
                 data = data.get(what.split()[-1], data.get(key))
             table = np.asarray(data, dtype=np.float64)
         else:
-            text = Path(path).read_text().replace(",", " ")
-            rows = [line.split() for line in text.splitlines() if line.strip() and not line.lstrip().startswith("#")]
+            rows = [line.split() for line in text.replace(",", " ").splitlines()
+                    if line.strip() and not line.lstrip().startswith("#")]
             # A lone count line first (the UW layout) is not a row of the table.
             if len(rows) > 1 and len(rows[0]) == 1 and len(rows[1]) > 1 and rows[0][0].isdigit():
                 if int(rows[0][0]) != len(rows) - 1:
                     raise ValueError(f"the count line says {rows[0][0]}, {len(rows) - 1} rows follow")
                 rows = rows[1:]
             table = np.asarray(rows, dtype=np.float64)
-    except (ValueError, TypeError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+    except (ValueError, TypeError) as exc:  # json.JSONDecodeError is a ValueError
         raise PhotostereoError(f"{path}: cannot parse {what} ({exc})") from None
-    except OSError as exc:
-        raise PhotostereoError(f"{path}: cannot read {what} ({exc.strerror or exc})") from None
     if table.ndim == 1:
         table = table[:, None]
     if table.ndim != 2 or table.size == 0:
@@ -339,10 +487,15 @@ def check_light_directions(directions: np.ndarray, name: str) -> np.ndarray:
     if not np.all(np.isfinite(directions)):
         bad = int(np.flatnonzero(~np.isfinite(directions).all(axis=1))[0])
         raise PhotostereoError(f"{name}: light {bad + 1} has NaN or infinite components")
-    length = np.linalg.norm(directions, axis=1)
+    # Scaled by the largest component first, so that the norm of a huge vector
+    # (1e200 components) does not overflow to a zero direction.
+    largest = np.max(np.abs(directions), axis=1)
+    relative = np.linalg.norm(directions / np.where(largest > 0, largest, 1.0)[:, None], axis=1)
+    with np.errstate(over="ignore"):
+        length = largest * relative
     if np.any(length < 1e-8):
         raise PhotostereoError(f"{name}: light {int(np.argmin(length)) + 1} has zero length")
-    unit = directions / length[:, None]
+    unit = directions / largest[:, None] / relative[:, None]
     below = np.flatnonzero(unit[:, 2] <= 0)
     if below.size:
         raise PhotostereoError(f"{name}: light {below[0] + 1} points below the horizon (z <= 0)")
@@ -350,9 +503,13 @@ def check_light_directions(directions: np.ndarray, name: str) -> np.ndarray:
     if np.any(off > UNIT_TOLERANCE):
         worst = int(np.argmax(off))
         warnings.warn(f"{name}: {int((off > UNIT_TOLERANCE).sum())} light vector(s) are not unit length "
-                      f"(light {worst + 1} has length {length[worst]:.4g}); normalised",
+                      f"(light {worst + 1} has length {_length_words(length[worst])}); normalised",
                       PhotostereoWarning, stacklevel=2)
     return unit
+
+
+def _length_words(length: float) -> str:
+    return f"{length:.4g}" if np.isfinite(length) else f"above {np.finfo(np.float64).max:.3g}"
 
 
 def check_light_set(unit: np.ndarray, name: str) -> None:
@@ -380,15 +537,34 @@ def read_light_directions(path) -> np.ndarray:
     return unit
 
 
+INTENSITY_RANGE = (1e-12, 1e12)
+"""Light intensities outside this range are refused: images are float32, whose normal
+numbers span 1.2e-38 to 3.4e38, and with intensities in this range every divided value
+(full scale, or one 16-bit step, over an intensity) and its square stay inside it."""
+
+
+def check_intensities(intensities: np.ndarray, name: str) -> None:
+    """Raise unless every intensity of (K, C) is finite, positive and within :data:`INTENSITY_RANGE`."""
+    if not np.all(np.isfinite(intensities)) or np.any(intensities <= 0):
+        raise PhotostereoError(f"{name}: every intensity must be positive and finite")
+    low, high = INTENSITY_RANGE
+    outside = (intensities < low) | (intensities > high)
+    if outside.any():
+        row = int(np.flatnonzero(outside.any(axis=1))[0])
+        worst = intensities[row][outside[row]][0]
+        raise PhotostereoError(f"{name}: intensity {worst:.3g} of light {row + 1} is outside {low:g} to {high:g}, "
+                               f"the range in which the divided float32 images neither overflow nor underflow "
+                               f"({int(outside.sum())} value(s) outside)")
+
+
 def read_light_intensities(path, num_lights: int) -> np.ndarray:
-    """Read per-light intensities (K, 1) or (K, 3) float64, all positive."""
+    """Read per-light intensities (K, 1) or (K, 3) float64, all positive (:func:`check_intensities`)."""
     table = _read_table(path, "light intensities")
     if table.shape[0] != num_lights:
         raise PhotostereoError(f"{path}: {table.shape[0]} intensities for {num_lights} lights")
     if table.shape[1] not in (1, 3):
         raise PhotostereoError(f"{path}: expected 1 or 3 intensities per row, got {table.shape[1]}")
-    if np.any(table <= 0):
-        raise PhotostereoError(f"{path}: light intensities must be positive")
+    check_intensities(table, str(path))
     return table
 
 
@@ -411,19 +587,31 @@ def expand_intensities(light_intensities, num_lights: int, channels: int, name: 
         intensities = intensities @ BT601_WEIGHTS[:, None]
     if intensities.shape != (num_lights, channels):
         raise PhotostereoError(f"{name}: shape {intensities.shape}, expected ({num_lights}, {channels})")
-    if not np.all(np.isfinite(intensities)) or np.any(intensities <= 0):
-        raise PhotostereoError(f"{name}: every intensity must be positive and finite")
+    check_intensities(intensities, name)
     return intensities
 
 
 def raw_flags(raw: np.ndarray):
     """Saturated (any channel at full scale) and dark (every channel at most
-    :data:`DARK_FRACTION` of full scale) flags of raw values (..., C); two (...) bool."""
+    :data:`DARK_FRACTION` of full scale) flags of raw values (..., C); two (...) bool.
+
+    Float images (e.g. HDR TIFF) have no full scale, so none of their values is
+    saturated (NaN and infinity are refused when they are decoded); dark is at
+    most :data:`DARK_FRACTION` of 1.
+    """
     scale = full_scale(raw.dtype)
     brightest = raw[..., 0]
     for c in range(1, raw.shape[-1]):  # faster than a reduction over a short last axis
         brightest = np.maximum(brightest, raw[..., c])
-    return brightest >= scale, brightest <= scale * DARK_FRACTION
+    saturated = np.zeros(brightest.shape, dtype=bool) if raw.dtype.kind == "f" else brightest >= scale
+    return saturated, brightest <= scale * DARK_FRACTION
+
+
+def check_srgb(dtype, srgb: bool, name: str) -> None:
+    """Raise when sRGB linearisation is asked for images that are not 8-bit."""
+    if srgb and np.dtype(dtype) != np.uint8:
+        raise PhotostereoError(f"srgb (--srgb): {name} is {_depth_words(dtype)} ({np.dtype(dtype)}); sRGB "
+                               "linearisation is for 8-bit encoded images, 16-bit and float ones are read as linear")
 
 
 def convert_raw(raw: np.ndarray, intensities: np.ndarray, srgb: bool = False):
@@ -529,6 +717,7 @@ def build_stack(
     first = raw_images[0]
     for name, img in zip(names, raw_images):
         check_same_format(name, img, names[0], first)
+    check_srgb(first.dtype, srgb, names[0])
     lights_name = str(info.get("light_directions") or "light directions")
     dirs = check_light_directions(light_directions, lights_name)
     if dirs.shape[0] != k:
@@ -573,6 +762,7 @@ def read_normals_mat(path, key: str = "Normal_gt") -> np.ndarray:
     """Read ground-truth normals (H, W, 3) float32 from a MATLAB file."""
     import scipy.io
 
+    check_regular_file(path, "MATLAB file")
     try:
         data = scipy.io.loadmat(str(path))
     except Exception as exc:
@@ -765,7 +955,7 @@ def find_stack_files(path, lights=None, intensities=None, mask=None, srgb: bool 
     path = Path(path)
     if not path.exists():
         raise PhotostereoError(f"{path}: no such file or folder")
-    if path.is_file():
+    if not path.is_dir():
         if path.suffix.lower() != ".txt":
             raise PhotostereoError(f"{path}: expected a folder or a UW listing (.txt)")
         files = _with_light_files(_uw_files(path), lights, intensities)
@@ -780,6 +970,7 @@ def find_stack_files(path, lights=None, intensities=None, mask=None, srgb: bool 
 
 def load_files(files: StackFiles, threads: int | None = None) -> ImageStack:
     """Decode a stack's images (in parallel threads) into an :class:`ImageStack`."""
+    warn_exif_orientation(files.image_paths[0], files.mask_path)
     raw = read_images(files.image_paths, threads)
     for path, img in zip(files.image_paths, raw):
         check_same_format(str(path), img, str(files.image_paths[0]), raw[0])

@@ -133,6 +133,10 @@ def height_to_mesh(
 
     vertex_pixels, faces = grid_triangles(mask)
     if len(faces) == 0:
+        h, w = mask.shape
+        if min(h, w) < 2:
+            raise PhotostereoError(f"height: the map is {w}x{h} pixels, one pixel {'tall' if h < 2 else 'wide'}; "
+                                   "a mesh needs a stack of at least 2x2 pixels")
         raise PhotostereoError("height: no 2x2 block of valid pixels to triangulate")
     rows, cols = vertex_pixels[:, 0], vertex_pixels[:, 1]
     if points is not None:

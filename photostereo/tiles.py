@@ -48,20 +48,24 @@ from photostereo.io import (
     bit_depth_of,
     check_observations,
     check_same_format,
+    check_srgb,
     convert_raw,
     expand_intensities,
     iter_images,
     raw_flags,
     read_mask,
     read_normals_mat,
+    warn_exif_orientation,
 )
 from photostereo.stack import ImageStack
 
 # ----------------------------------------------------------------------- memory
 
 DEFAULT_MEMORY_FRACTION = 0.5
-"""The default budget is this fraction of the machine's physical memory (a fixed
-number per machine, so the bands, and the results, do not vary between runs)."""
+"""The default budget is this fraction of the machine's physical memory or of its
+cgroup's memory limit (a fixed number per machine, so the bands, and the results,
+do not vary between runs; under ``ulimit -v`` it also depends on what is mapped
+when the budget is taken: :func:`default_memory_budget`)."""
 
 BASELINE_BYTES = 400 * 2**20
 """Python, NumPy, SciPy, OpenCV and numba once imported (measured: ~330 MB RSS)."""
@@ -99,14 +103,85 @@ def format_bytes(n: float) -> str:
     return f"{int(n)} B"
 
 
+CGROUP_ROOT = Path("/sys/fs/cgroup")
+"""Where the cgroup file systems are mounted (v2 at the top, v1 under ``memory/``)."""
+PROC_SELF = Path("/proc/self")
+
+
 def physical_memory() -> int:
     """The machine's physical memory in bytes."""
     return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
 
 
+def cgroup_memory_limit() -> int | None:
+    """The tightest memory limit of this process's cgroup and its ancestors, in bytes.
+
+    Reads cgroup v2 ``memory.max`` and v1 ``memory.limit_in_bytes`` along the
+    path of ``/proc/self/cgroup`` (and at the mount's top, which is the
+    container's own cgroup inside a container). None when no limit is set.
+    """
+    try:
+        lines = (PROC_SELF / "cgroup").read_text().splitlines()
+    except OSError:
+        lines = []
+    files = {CGROUP_ROOT / "memory.max", CGROUP_ROOT / "memory" / "memory.limit_in_bytes"}
+    for line in lines:
+        if line.count(":") < 2:
+            continue
+        hierarchy, controllers, path = line.split(":", 2)
+        if hierarchy == "0":
+            folder, name = CGROUP_ROOT, "memory.max"
+        elif "memory" in controllers.split(","):
+            folder, name = CGROUP_ROOT / "memory", "memory.limit_in_bytes"
+        else:
+            continue
+        parts = Path(path.strip()).parts[1:]
+        files.update(folder.joinpath(*parts[:depth]) / name for depth in range(len(parts) + 1))
+    limits = []
+    for file in files:
+        try:
+            text = file.read_text().strip()
+        except OSError:
+            continue
+        if text.isdigit():  # "max" (v2) means none; v1 writes a huge number instead
+            limits.append(int(text))
+    limit = min(limits, default=None)
+    return limit if limit is not None and limit < physical_memory() else None
+
+
+def address_space_left() -> int | None:
+    """Bytes of address space this process may still map under ``ulimit -v``
+    (``RLIMIT_AS``), or None when there is no such limit."""
+    import resource
+
+    soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+    if soft == resource.RLIM_INFINITY:
+        return None
+    try:
+        mapped = int((PROC_SELF / "statm").read_text().split()[0]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        mapped = BASELINE_BYTES
+    return max(0, soft - mapped)
+
+
+def memory_limit() -> int:
+    """The most memory this process can get: physical memory, capped by a cgroup
+    limit and by the address space left under ``ulimit -v``."""
+    limits = [physical_memory(), cgroup_memory_limit(), address_space_left()]
+    return min(limit for limit in limits if limit is not None)
+
+
 def default_memory_budget() -> int:
-    """:data:`DEFAULT_MEMORY_FRACTION` of the physical memory."""
-    return int(DEFAULT_MEMORY_FRACTION * physical_memory())
+    """:data:`DEFAULT_MEMORY_FRACTION` of the physical memory or of a cgroup memory limit,
+    whichever is smaller; under ``ulimit -v`` at most :data:`BASELINE_BYTES` (already
+    mapped) plus that fraction of the address space left (the rest goes to thread
+    stacks, allocator arenas and mapped libraries, which count there too)."""
+    limit = min(physical_memory(), cgroup_memory_limit() or physical_memory())
+    budget = DEFAULT_MEMORY_FRACTION * limit
+    address_space = address_space_left()
+    if address_space is not None:
+        budget = min(budget, BASELINE_BYTES + DEFAULT_MEMORY_FRACTION * address_space)
+    return int(budget)
 
 
 def solver_bytes(model: str) -> int:
@@ -310,11 +385,13 @@ def open_lazy_stack(files: StackFiles, cache_folder, threads: int | None = None,
     """
     paths = [str(p) for p in files.image_paths]
     k = len(paths)
+    warn_exif_orientation(files.image_paths[0], files.mask_path)
     cache = mask = intensities = usable = None
     dark = saturated = 0
     for i, image in enumerate(iter_images(files.image_paths, threads)):
         if cache is None:
             first = image
+            check_srgb(image.dtype, files.srgb, paths[0])
             h, w, c = image.shape
             cache = RawCache.create(cache_folder, (k, h, w, c), image.dtype)
             if files.mask_path is not None:

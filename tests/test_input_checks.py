@@ -1,0 +1,347 @@
+"""Inputs that lie or are not what they seem: each is refused or warned about, by name."""
+
+import os
+import re
+import signal
+import struct
+import subprocess
+import sys
+import warnings
+import zlib
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from PIL import Image
+
+from photostereo import synthetic as sy
+from photostereo.cli.main import main
+from photostereo.errors import PhotostereoError, PhotostereoWarning
+from photostereo.estimate import estimate_normals, fit_lambertian
+from photostereo.evaluate import evaluate_normals
+from photostereo.io import (
+    build_stack, check_light_directions, load_folder, load_stack, read_image, read_mask, write_diligent,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def small_scene(channels=1, shape=(24, 20), lights=6):
+    return sy.render(sy.sphere(shape), sy.ring_lights(lights, 35.0), albedo=0.6, channels=channels)
+
+
+def diligent_folder(folder: Path, channels=1) -> Path:
+    scene = small_scene(channels)
+    write_diligent(folder, scene.raw_images, scene.light_directions, scene.light_intensities, scene.mask,
+                   np.nan_to_num(scene.normals))
+    return folder
+
+
+def run_cli(*args, timeout=60):
+    """The command in a fresh process, so that a hang is a timeout, not a hung test run."""
+    return subprocess.run([sys.executable, "-m", "photostereo.cli.main", *map(str, args)], capture_output=True,
+                          text=True, timeout=timeout, cwd=REPO)
+
+
+class Blocked(Exception):
+    """Raised by :func:`no_hang` (not an OSError, which readers catch to try another name)."""
+
+
+@pytest.fixture
+def no_hang():
+    """Turn a read that blocks for 20 s into :class:`Blocked` in this (the main) thread, every 2 s after."""
+
+    def expire(signum, frame):
+        raise Blocked("blocked reading a file")
+
+    previous = signal.signal(signal.SIGALRM, expire)
+    signal.setitimer(signal.ITIMER_REAL, 20.0, 2.0)
+    yield
+    signal.setitimer(signal.ITIMER_REAL, 0.0)
+    signal.signal(signal.SIGALRM, previous)
+
+
+# ------------------------------------------------------------- 1. not a regular file
+
+
+def test_fifo_listing_exits_2_instead_of_hanging(tmp_path):
+    folder = diligent_folder(tmp_path / "s")
+    (folder / "filenames.txt").unlink()
+    os.mkfifo(folder / "filenames.txt")
+    done = run_cli("reconstruct", folder, "-o", tmp_path / "out", "--quiet")
+    assert done.returncode == 2
+    assert done.stderr.count("\n") == 1 and "filenames.txt: image listing is a FIFO" in done.stderr
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("name,what", [("Normal_gt.mat", "MATLAB file"),
+                                       ("light_intensities.txt", "light intensities file"),
+                                       ("light_directions.txt", "light directions file"),
+                                       ("mask.png", "image file"), ("002.png", "image file")])
+def test_every_stack_file_is_checked_before_it_is_opened(tmp_path, no_hang, name, what):
+    folder = diligent_folder(tmp_path)
+    (folder / name).unlink()
+    os.mkfifo(folder / name)
+    with pytest.raises(PhotostereoError, match=f"{name}: {what} is a FIFO"):
+        load_stack(folder)
+
+
+def test_fifo_normals_for_evaluate_and_integrate(tmp_path, no_hang, capsys):
+    folder = diligent_folder(tmp_path / "s")
+    os.mkfifo(tmp_path / "normals.npy")
+    assert main(["evaluate", str(tmp_path / "normals.npy"), str(folder)]) == 2
+    assert "normals.npy: normals file is a FIFO" in capsys.readouterr().err
+    assert main(["integrate", str(tmp_path / "normals.npy"), "-o", str(tmp_path / "out")]) == 2
+    assert "normals.npy: normals file is a FIFO" in capsys.readouterr().err
+    np.save(tmp_path / "n.npy", np.dstack([np.zeros((24, 20, 2)), np.ones((24, 20))]))
+    (folder / "Normal_gt.mat").unlink()
+    os.mkfifo(folder / "Normal_gt.mat")
+    assert main(["evaluate", str(tmp_path / "n.npy"), str(folder)]) == 2
+    assert "Normal_gt.mat: ground-truth normals is a FIFO" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------- 2. lying headers
+
+
+def png_claiming(width: int, height: int) -> bytes:
+    """A tiny PNG whose IHDR (with a valid CRC) claims width x height 8-bit grey pixels."""
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\0" * 64))
+            + chunk(b"IEND", b""))
+
+
+def test_huge_header_is_one_line_naming_the_claimed_size(tmp_path):
+    (tmp_path / "bomb.png").write_bytes(png_claiming(100000, 100000))
+    with pytest.raises(PhotostereoError, match=r"bomb.png: the header claims 100000x100000 pixels \(1e\+10"):
+        read_image(tmp_path / "bomb.png")
+    folder = diligent_folder(tmp_path / "s")
+    (folder / "003.png").write_bytes(png_claiming(100000, 100000))
+    done = run_cli("reconstruct", folder, "-o", tmp_path / "out", "--quiet")
+    assert done.returncode == 2
+    assert done.stderr.count("\n") == 1 and "003.png: the header claims 100000x100000 pixels" in done.stderr
+
+
+# ------------------------------------------------------------------ 3. memory limits
+
+
+def test_default_budget_follows_ulimit_v():
+    script = ("import resource; from photostereo import tiles; "
+              "mapped = int(open('/proc/self/statm').read().split()[0]) * resource.getpagesize(); "
+              "resource.setrlimit(resource.RLIMIT_AS, (mapped + 2**31, resource.getrlimit(resource.RLIMIT_AS)[1])); "
+              "print(tiles.default_memory_budget(), tiles.memory_limit())")
+    budget, limit = map(int, subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                                            check=True, timeout=60).stdout.split())
+    assert budget <= 2**31 and limit <= 2**31
+    # What the plan counts as already there, plus half of what is left.
+    from photostereo.tiles import BASELINE_BYTES
+    assert budget >= BASELINE_BYTES + 2**30 - 2**28
+
+
+@pytest.mark.parametrize("version", [1, 2])
+def test_default_budget_follows_a_cgroup_limit(tmp_path, monkeypatch, version):
+    from photostereo import tiles
+
+    proc = tmp_path / "proc"
+    proc.mkdir()
+    if version == 2:
+        (proc / "cgroup").write_text("0::/job/step\n")
+        limit_file = tmp_path / "cg" / "job" / "memory.max"
+    else:
+        (proc / "cgroup").write_text("4:memory:/job/step\n1:cpu:/job\n")
+        limit_file = tmp_path / "cg" / "memory" / "job" / "memory.limit_in_bytes"
+    limit_file.parent.mkdir(parents=True)
+    limit_file.write_text(f"{2**30}\n")  # on the parent: it binds the child too
+    (limit_file.parent / "step").mkdir()
+    (limit_file.parent / "step" / limit_file.name).write_text("max\n" if version == 2 else f"{2**62}\n")
+    monkeypatch.setattr(tiles, "CGROUP_ROOT", tmp_path / "cg")
+    monkeypatch.setattr(tiles, "PROC_SELF", proc)
+    assert tiles.cgroup_memory_limit() == 2**30
+    assert tiles.default_memory_budget() == int(tiles.DEFAULT_MEMORY_FRACTION * 2**30)
+
+
+# ----------------------------------------------------------------- 4. evaluate input
+
+
+@pytest.mark.parametrize("array,words", [
+    (np.full((24, 20, 3), "0.5"), r"got strings \(<U3\) of shape \(24, 20, 3\)"),
+    (np.empty((24, 20, 3), dtype=object), "holds pickled Python objects, not an array of numbers"),
+    (np.zeros((24, 20)), r"got numbers \(float64\) of shape \(24, 20\)"),
+])
+def test_evaluate_refuses_arrays_that_are_not_normals(tmp_path, capsys, array, words):
+    folder = diligent_folder(tmp_path / "s")
+    np.save(tmp_path / "n.npy", array, allow_pickle=True)
+    assert main(["evaluate", str(tmp_path / "n.npy"), str(folder)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "n.npy: " in err
+    assert re.search(words, err), err
+
+
+# ------------------------------------------------- 5. intensities below 1 not clipped
+
+
+def test_intensity_scale_does_not_change_the_robust_normals():
+    scene = small_scene(channels=3, shape=(40, 40), lights=8)
+    raw = list(scene.raw_images)
+    gt = scene.normals.astype(np.float32)
+    errors, albedo = {}, {}
+    for scale in (1.0, 0.25):
+        stack = build_stack(raw, scene.light_directions, scene.light_intensities * scale, scene.mask, gt)
+        assert not stack.saturated.any()
+        est = estimate_normals(stack, "lambertian-robust")
+        errors[scale] = evaluate_normals(est.normals, gt, scene.mask)["mean"]
+        albedo[scale] = np.nanmedian(est.albedo)
+        if scale == 0.25:
+            assert stack.images.max() > 2  # values above 1 are real observations of dimmer lights
+            # The DiLiGenT baseline still clips the divided grey values at 1, as the official code does.
+            base = estimate_normals(stack, "lambertian")
+            reference = fit_lambertian(np.minimum(stack.grey(clip=False)[:, stack.mask], 1.0), stack.light_directions)
+            assert np.array_equal(base.normals[stack.mask], reference.normals.astype(np.float32))
+    assert abs(errors[0.25] - errors[1.0]) < 0.05, errors
+    assert albedo[0.25] == pytest.approx(4 * albedo[1.0], rel=1e-4)
+
+
+# ----------------------------------------------------------- 6. extreme intensities
+
+
+@pytest.mark.parametrize("value", [1e-300, 1e300])
+def test_extreme_intensities_are_refused_by_name(tmp_path, value):
+    scene = small_scene()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no unnamed numpy overflow warning on the way
+        said = re.escape(f"intensity {value:.3g} of light 1 is outside 1e-12 to 1e+12")
+        with pytest.raises(PhotostereoError, match=said):
+            build_stack(list(scene.raw_images), scene.light_directions, np.full((6, 1), value), scene.mask)
+        folder = diligent_folder(tmp_path)
+        np.savetxt(folder / "light_intensities.txt", np.full((6, 1), value))
+        with pytest.raises(PhotostereoError, match="light_intensities.txt: intensity .* is outside 1e-12 to 1e"):
+            load_stack(folder)
+
+
+# ------------------------------------------------------------- 7. camera and depth
+
+
+def test_camera_and_depth_range_checks(tmp_path, capsys):
+    from photostereo.calibration import calibrate
+    from photostereo.integrate import check_camera_matrix, integrate_perspective
+
+    K = np.array([[1e-12, 0, 9.5], [0, 1e-12, 11.5], [0, 0, 1]])
+    with pytest.raises(PhotostereoError, match=r"K: focal lengths fx=1e-12, fy=1e-12 put the rays .* 90.00 degrees"):
+        check_camera_matrix(K, (24, 20))
+    normals = np.dstack([np.zeros((24, 20, 2)), np.ones((24, 20))])
+    good_K = np.array([[500.0, 0, 9.5], [0, 500.0, 11.5], [0, 0, 1]])
+    with pytest.raises(PhotostereoError, match=r"mean_depth: must be a number from 1e-12 to 1e\+12.*1e-300"):
+        integrate_perspective(normals, np.ones((24, 20), bool), good_K, mean_depth=1e-300)
+    np.save(tmp_path / "n.npy", normals)
+    np.savetxt(tmp_path / "K.txt", good_K)
+    assert main(["integrate", str(tmp_path / "n.npy"), "--K", str(tmp_path / "K.txt"), "--mean-depth", "1e-300",
+                 "-o", str(tmp_path / "out")]) == 2
+    assert "--mean-depth: must be a number from 1e-12" in capsys.readouterr().err
+    images = np.zeros((3, 24, 20, 1), np.float32)
+    with pytest.raises(PhotostereoError, match="camera: focal lengths fx=1e-09"):
+        calibrate(images, np.zeros((3, 24, 20), bool), None,
+                  camera=np.array([[1e-9, 0, 9.5], [0, 1e-9, 11.5], [0, 0, 1]]))
+
+
+def test_refining_a_light_far_from_the_chrome_direction_warns():
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from calibration_scenes import render_matte
+
+    from photostereo.calibration import fit_matte, sphere_from_mask, sphere_normals
+
+    lights = sy.ring_lights(6, 40.0)
+    raw, mask = render_matte(lights, np.ones((6, 3)), shape=(100, 110), centre=(48.0, 56.0), radius=40.0)
+    images = raw.astype(np.float32) / 65535
+    normals = sphere_normals(sphere_from_mask(mask), mask.shape, 0.9)
+    start = lights.copy()
+    start[2] = lights[3]  # the chrome sphere's direction of the next light
+    turn = np.degrees(np.arccos(lights[2] @ lights[3]))
+    with pytest.warns(PhotostereoWarning, match=r"turns 1 light\(s\) more than 10 degrees") as record:
+        fit = fit_matte(images, np.ones(images.shape[:3], bool), normals, start, refine_directions=True)
+    said = float(re.search(r"image 3: (\d+\.\d) degrees", str(record[0].message)).group(1))
+    assert said == pytest.approx(turn, abs=1.0) and np.degrees(np.arccos(fit.directions[2] @ lights[2])) < 1
+
+
+# ------------------------------------------------------------------------ 8. masks
+
+
+def test_jpeg_mask_is_thresholded_at_half_scale_with_a_warning(tmp_path):
+    rr, cc = np.mgrid[:120, :100]
+    disk = (rr - 60) ** 2 + (cc - 50) ** 2 < 40**2
+    rng = np.random.default_rng(0)
+    noisy = np.clip(np.where(disk, 255, 0) + rng.integers(-12, 13, disk.shape), 0, 255).astype(np.uint8)
+    cv2.imwrite(str(tmp_path / "mask.jpg"), noisy, [cv2.IMWRITE_JPEG_QUALITY, 60])
+    stored = read_image(tmp_path / "mask.jpg")[..., 0]
+    between = int(((stored > 0) & (stored < 255)).sum())
+    with pytest.warns(PhotostereoWarning, match=rf"mask.jpg: {between} mask pixel\(s\) .* are neither 0 nor 255"):
+        mask = read_mask(tmp_path / "mask.jpg")
+    assert np.mean(mask != disk) < 0.001
+
+
+def test_stray_full_scale_pixel_does_not_shrink_the_mask(tmp_path):
+    folder = diligent_folder(tmp_path)
+    scene = small_scene()
+    grey = np.where(scene.mask, 254, 0).astype(np.uint8)
+    grey[0, 0] = 255  # in the black background: dark in every image
+    cv2.imwrite(str(folder / "mask.png"), grey)
+    with pytest.warns(PhotostereoWarning, match="neither 0 nor 255"):
+        stack = load_stack(folder)
+    assert np.array_equal(stack.mask[1:], scene.mask[1:]) and stack.mask.sum() == scene.mask.sum() + 1
+
+
+# --------------------------------------------------------------- 9. bit depth words
+
+
+def test_srgb_is_for_8_bit_and_float_images_have_no_saturation():
+    scene = small_scene()
+    assert scene.raw_images.dtype == np.uint16
+    with pytest.raises(PhotostereoError, match=r"srgb \(--srgb\): image 1 is 16-bit \(uint16\); sRGB"):
+        build_stack(list(scene.raw_images), scene.light_directions, None, scene.mask, srgb=True)
+    hdr = [img.astype(np.float32) / 65535 * 3 for img in scene.raw_images]  # linear, up to 3 x "full scale"
+    assert max(float(img.max()) for img in hdr) > 1.5
+    stack = build_stack(hdr, scene.light_directions, None, scene.mask)
+    assert not stack.saturated.any()
+
+
+# --------------------------------------------------------------- 10. misleading words
+
+
+def test_huge_light_vector_is_normalised_not_below_the_horizon():
+    lights = sy.ring_lights(4, 35.0)
+    with pytest.warns(PhotostereoWarning, match="light 1 has length 1e\\+200"):
+        unit = check_light_directions(lights * np.array([[1e200], [1], [1], [1]]), "lights")
+    assert np.allclose(unit, lights)
+
+
+def test_bom_in_listing_and_light_file(tmp_path):
+    folder = diligent_folder(tmp_path)
+    for name in ("filenames.txt", "light_directions.txt"):
+        (folder / name).write_bytes(b"\xef\xbb\xbf" + (folder / name).read_bytes())
+    stack = load_stack(folder)
+    assert stack.source["images"][0].endswith("001.png")
+
+
+def test_exif_orientation_is_named(tmp_path):
+    scene = small_scene()
+    for i, img in enumerate(scene.raw_images):
+        exif = Image.Exif()
+        exif[0x0112] = 6
+        Image.fromarray((img[..., 0] >> 8).astype(np.uint8)).save(tmp_path / f"{i:03d}.jpg", quality=95,
+                                                                   exif=exif.tobytes())
+    np.savetxt(tmp_path / "lights.txt", scene.light_directions)
+    with pytest.warns(PhotostereoWarning, match="000.jpg: EXIF orientation 6 .* is ignored"):
+        stack = load_folder(tmp_path)
+    assert stack.shape == (24, 20)  # as stored, not turned
+
+
+def test_one_pixel_tall_stack_is_named_as_such():
+    from photostereo.mesh import height_to_mesh
+
+    with pytest.raises(PhotostereoError, match="height: the map is 7x1 pixels, one pixel tall; .* at least 2x2"):
+        height_to_mesh(np.zeros((1, 7)))
+    with pytest.raises(PhotostereoError, match="one pixel wide"):
+        height_to_mesh(np.zeros((7, 1)))
