@@ -227,6 +227,10 @@ UNIT_TOLERANCE = 1e-3
 normalises them with a warning, an :class:`~photostereo.stack.ImageStack` refuses them."""
 
 
+def _length_words(length: float) -> str:
+    return f"{length:.4g}" if np.isfinite(length) else f"above {np.finfo(np.float64).max:.3g}"
+
+
 def check_light_directions(name: str, directions, *, normalise: bool = False) -> np.ndarray:
     """Check (K, 3) light directions: finite, non-zero, above the horizon, unit length.
 
@@ -261,10 +265,15 @@ def check_light_directions(name: str, directions, *, normalise: bool = False) ->
     if not np.all(np.isfinite(directions)):
         bad = int(np.flatnonzero(~np.isfinite(directions).all(axis=1))[0])
         raise PhotostereoError(f"{name}: light {bad + 1} has NaN or infinite components")
-    length = np.linalg.norm(directions, axis=1)
+    # Scaled by the largest component first, so that the norm of a huge vector
+    # (1e200 components) does not overflow and read as a zero or downward direction.
+    largest = np.max(np.abs(directions), axis=1)
+    relative = np.linalg.norm(directions / np.where(largest > 0, largest, 1.0)[:, None], axis=1)
+    with np.errstate(over="ignore"):
+        length = largest * relative
     if np.any(length < 1e-8):
         raise PhotostereoError(f"{name}: light {int(np.argmin(length)) + 1} has zero length")
-    unit = directions / length[:, None]
+    unit = directions / largest[:, None] / relative[:, None]
     below = np.flatnonzero(unit[:, 2] <= 0)
     if below.size:
         raise PhotostereoError(f"{name}: light {below[0] + 1} points below the horizon (z <= 0)")
@@ -272,7 +281,7 @@ def check_light_directions(name: str, directions, *, normalise: bool = False) ->
     if np.any(off > UNIT_TOLERANCE):
         worst = int(np.argmax(off))
         words = (f"{int((off > UNIT_TOLERANCE).sum())} light vector(s) are not unit length "
-                 f"(light {worst + 1} has length {length[worst]:.4g})")
+                 f"(light {worst + 1} has length {_length_words(length[worst])})")
         if not normalise:
             raise PhotostereoError(f"{name}: {words}; give unit vectors (light intensities go in light_intensities)")
         warnings.warn(f"{name}: {words}; normalised", PhotostereoWarning, stacklevel=3)
@@ -300,6 +309,40 @@ def pixel_to_camera_xy(rows, cols, height: int):
     x, y : ndarray float64
     """
     return np.asarray(cols, dtype=np.float64), (height - 1) - np.asarray(rows, dtype=np.float64)
+
+
+MAX_HALF_FIELD_OF_VIEW_DEG = 80.0
+"""Pinhole camera matrices whose rays through the image corners lie farther than this
+from the optical axis are refused: that wide a view is no pinhole lens (a focal length
+given in other units than pixels, e.g. 1e-9, would put the rays in the image plane)."""
+
+
+def check_field_of_view(K: np.ndarray, shape: tuple[int, int], name: str) -> None:
+    """Raise unless the rays of a pinhole camera through an (H, W) image's corners stay
+    within :data:`MAX_HALF_FIELD_OF_VIEW_DEG` of the optical axis.
+
+    Parameters
+    ----------
+    K : (3, 3) float
+        ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]`` in pixels, fx, fy > 0, pixel
+        centres at integer ``(col, row)``.
+    shape : (H, W)
+    name : str
+        The matrix or option, for the message.
+    """
+    h, w = shape
+    rows = np.array([-0.5, -0.5, h - 0.5, h - 0.5])
+    cols = np.array([-0.5, w - 0.5, -0.5, w - 0.5])
+    with np.errstate(over="ignore"):
+        y = (rows - K[1, 2]) / K[1, 1]
+        x = (cols - K[0, 2] - K[0, 1] * y) / K[0, 0]
+        angle = float(np.degrees(np.arctan(np.max(np.hypot(x, y)))))
+    if not angle <= MAX_HALF_FIELD_OF_VIEW_DEG:
+        reach = float(np.max(np.hypot(cols - K[0, 2], rows - K[1, 2])))
+        raise PhotostereoError(
+            f"{name}: focal lengths fx={K[0, 0]:.4g}, fy={K[1, 1]:.4g} put the rays through the {w}x{h} image's "
+            f"corners {angle:.2f} degrees off the optical axis, more than {MAX_HALF_FIELD_OF_VIEW_DEG:g}; "
+            f"focal lengths are in pixels, at least {reach / np.tan(np.radians(MAX_HALF_FIELD_OF_VIEW_DEG)):.3g} here")
 
 
 def normals_to_gradients(normals: np.ndarray, min_nz: float = 1e-3):
