@@ -6,10 +6,12 @@ from pathlib import Path
 
 import numpy as np
 
+from photostereo.cli.main import SUBCOMMANDS
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
-        "calibrate", help="light directions from a chrome sphere, intensities from a matte sphere",
+        "calibrate", help=SUBCOMMANDS["calibrate"],
         description="Calibrate the lights from images of a mirror (chrome) sphere and, optionally, a "
                     "matte sphere taken under the same lights. CHROME and MATTE are a folder of images "
                     "(filenames.txt order when present, else sorted by name; mask.png optional) or a "

@@ -6,6 +6,8 @@ import math
 import time
 from pathlib import Path
 
+from photostereo.cli.main import SUBCOMMANDS
+
 COMPARE_FILES = {
     "comparison.json": "a row per model: errors, residual, roughness, timings; speed-accuracy points",
     "comparison.md": "the same table in Markdown, with the figures",
@@ -38,7 +40,7 @@ def register(subparsers) -> None:
     from photostereo.estimate import MODELS
 
     p = subparsers.add_parser(
-        "compare", help="run several models on one stack; tables and figures",
+        "compare", help=SUBCOMMANDS["compare"],
         description="Run each model on the same stack and write comparison.json, comparison.md and figures: "
                     "normal maps, angular-error maps (with ground truth), residual and roughness maps, a "
                     "held-out light re-rendered by each model, and speed against accuracy.",

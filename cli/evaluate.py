@@ -6,9 +6,11 @@ import json
 
 import numpy as np
 
+from photostereo.cli.main import SUBCOMMANDS
+
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("evaluate", help="angular error of a normal map against a stack's ground truth")
+    p = subparsers.add_parser("evaluate", help=SUBCOMMANDS["evaluate"])
     p.add_argument("normals", metavar="NORMALS.npy", help="(H, W, 3) normals in the camera frame")
     p.add_argument("stack", metavar="STACK", help="stack folder with Normal_gt.mat and mask.png, or a Normal_gt.mat")
     p.add_argument("--key", default="Normal_gt", help="key of the .mat file (default: %(default)s)")

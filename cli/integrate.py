@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from photostereo.cli.main import SUBCOMMANDS
 from photostereo.errors import PhotostereoError, PhotostereoWarning
 
 OUTPUT_FILES = {
@@ -23,7 +24,7 @@ def register(subparsers) -> None:
     from photostereo.integrate import METHODS
 
     p = subparsers.add_parser(
-        "integrate", help="height map and mesh from a normal map",
+        "integrate", help=SUBCOMMANDS["integrate"],
         description="Integrate a normal map (camera frame: x right, y up, z toward the camera) into a "
                     "height map, or a depth map under a pinhole camera with --K, and mesh it.",
     )

@@ -11,16 +11,36 @@ from contextlib import contextmanager
 
 from photostereo.errors import PhotostereoError
 
-SUBCOMMANDS = ("reconstruct", "evaluate", "calibrate", "view", "compare", "integrate")
-"""Modules of photostereo.cli, each with ``register(subparsers)`` setting ``func``."""
+SUBCOMMANDS = {
+    "reconstruct": "normals, albedo, height and mesh from an image stack",
+    "evaluate": "angular error of a normal map against a stack's ground truth",
+    "calibrate": "light directions from a chrome sphere, intensities from a matte sphere",
+    "view": "show a reconstruction in 3-D, or render a screenshot",
+    "compare": "run several models on one stack; tables and figures",
+    "integrate": "height map and mesh from a normal map",
+}
+"""Modules of photostereo.cli and their one-line help; each module has
+``register(subparsers)``, which builds its parser and sets ``func``."""
 
 EXIT_BAD_INPUT = 2
 EXIT_SIGNAL_BASE = 128
 """Interrupted by signal N: exit 128 + N (Ctrl-C 130, SIGTERM 143, SIGHUP 129), as a shell reports it."""
 
 
-def build_parser():
-    """The ``argparse.ArgumentParser`` of every subcommand (argparse imported here: see main)."""
+def named_command(argv) -> str | None:
+    """The subcommand that ``argv`` runs: its first word that is not an option, if it is one."""
+    words = [word for word in argv if not word.startswith("-")]
+    return words[0] if words and words[0] in SUBCOMMANDS else None
+
+
+def build_parser(argv=None):
+    """The ``argparse.ArgumentParser`` of the command (argparse imported here: see main).
+
+    With ``argv``, only the subcommand it runs is built in full; the others are
+    listed by name and help alone, so that a run imports no other subcommand's
+    modules (``photostereo --help`` none at all). Without it, every subcommand is
+    built.
+    """
     import argparse
 
     parser = argparse.ArgumentParser(
@@ -31,8 +51,12 @@ def build_parser():
 
     parser.add_argument("--version", action="version", version=f"photostereo {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name in SUBCOMMANDS:
-        importlib.import_module(f"photostereo.cli.{name}").register(sub)
+    chosen = named_command(argv) if argv is not None else None
+    for name, text in SUBCOMMANDS.items():
+        if argv is None or name == chosen:
+            importlib.import_module(f"photostereo.cli.{name}").register(sub)
+        else:
+            sub.add_parser(name, help=text)
     return parser
 
 
@@ -118,7 +142,8 @@ def main(argv=None) -> int:
         with signals_as_interrupts():
             # The parser imports argparse and every subcommand: here, inside, so that Ctrl-C
             # during start-up is one line too.
-            args = build_parser().parse_args(argv)
+            argv = sys.argv[1:] if argv is None else list(argv)
+            args = build_parser(argv).parse_args(argv)
             with one_line_warnings():
                 return int(args.func(args) or 0)
     except PhotostereoError as exc:

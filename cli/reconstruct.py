@@ -7,6 +7,7 @@ import warnings
 from contextlib import ExitStack
 from pathlib import Path
 
+from photostereo.cli.main import SUBCOMMANDS
 from photostereo.cli.progress import Progress
 
 
@@ -25,7 +26,7 @@ def register(subparsers) -> None:
     from photostereo.estimate import MODELS
     from photostereo.tiles import default_memory_budget, format_bytes
 
-    p = subparsers.add_parser("reconstruct", help="normals, albedo, height and mesh from an image stack",
+    p = subparsers.add_parser("reconstruct", help=SUBCOMMANDS["reconstruct"],
                               description="Reconstruct normals, albedo (roughness), a height map and a mesh.")
     add_stack_arguments(p)
     p.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="output folder (created)")

@@ -6,6 +6,8 @@ import argparse
 import math
 import sys
 
+from photostereo.cli.main import SUBCOMMANDS
+
 DESCRIPTION = """\
 Show a reconstruction in an interactive 3-D window: the mesh with its albedo or
 coloured by height, roughness, residual, uncertainty or angular error, under a
@@ -23,7 +25,7 @@ def register(subparsers) -> argparse.ArgumentParser:
     from photostereo.viewer import COLORINGS, SHADINGS, VIEWS
 
     parser = subparsers.add_parser(
-        "view", help="show a reconstruction in 3-D, or render a screenshot",
+        "view", help=SUBCOMMANDS["view"],
         description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("source", metavar="SOURCE", help="OUTDIR, mesh file or normals.npy")

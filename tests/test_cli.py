@@ -95,3 +95,38 @@ def test_uw_gray_listing_reconstructs(data, tmp_path):
     assert main(["reconstruct", str(data / "UW_psmImages/psmImages/gray.txt"), "-o", str(out), "--quiet"]) == 0
     n = np.load(out / "normals.npy")
     assert n.shape == (340, 512, 3) and np.isfinite(n[..., 2]).sum() > 30000
+
+
+def test_help_and_each_command_import_only_what_they_run():
+    # Which modules a command's start imports: --help none of the solvers (nor numpy),
+    # integrate not the estimators.
+    script = """
+import sys
+from photostereo.cli.main import build_parser, SUBCOMMANDS
+argv = sys.argv[1:]
+parser = build_parser(argv)
+listed = parser._subparsers._group_actions[0].choices
+assert sorted(listed) == sorted(SUBCOMMANDS), listed
+print(" ".join(m for m in ("numpy", "numba", "photostereo.integrate", "photostereo.estimate", "scipy")
+               if m in sys.modules))
+"""
+    def imported(*argv):
+        done = subprocess.run([sys.executable, "-c", script, *argv], capture_output=True, text=True, timeout=120)
+        assert done.returncode == 0, done.stderr[-2000:]
+        return set(done.stdout.split())
+
+    assert imported("--help") == set()
+    assert imported() == set()
+    assert "photostereo.estimate" not in imported("integrate", "n.npy", "-o", "x")
+    assert "photostereo.estimate" in imported("reconstruct", "s", "-o", "o")  # its --model choices
+
+
+def test_help_lists_every_command_with_its_help(capsys):
+    from photostereo.cli.main import SUBCOMMANDS
+
+    with pytest.raises(SystemExit) as done:
+        main(["--help"])
+    assert done.value.code == 0
+    out = capsys.readouterr().out
+    for name, text in SUBCOMMANDS.items():
+        assert name in out and text[:30] in out

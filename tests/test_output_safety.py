@@ -318,7 +318,7 @@ def test_sigterm_and_sighup_clean_up_as_ctrl_c_does(stack, tmp_path, capfd, duri
 def test_ctrl_c_while_the_parser_is_built_is_one_line(capfd, monkeypatch):
     import photostereo.cli.main
 
-    def interrupted():
+    def interrupted(argv=None):
         raise KeyboardInterrupt
 
     monkeypatch.setattr(photostereo.cli.main, "build_parser", interrupted)
