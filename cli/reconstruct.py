@@ -44,6 +44,10 @@ def register(subparsers) -> None:
     p.add_argument("--roughness-mode", default="scene", choices=("scene", "pixel"),
                    help="rough models: one roughness for the scene or one per pixel (default: %(default)s)")
     p.add_argument("--max-iter", type=int, metavar="N", help="iteration limit of the rough solvers")
+    p.add_argument("--trim", nargs="?", const="0.1,0.5", metavar="DARK,BRIGHT",
+                   help="fit each pixel without the darkest and brightest fractions of its observations "
+                        "(highlights, cast shadows); alone: 0.1,0.5, chosen leave-one-object-out on the "
+                        "DiLiGenT crops (BENCHMARKS.md); it helps shiny objects and hurts matte ones")
     p.add_argument("--mesh-format", default="ply", choices=("ply", "obj", "stl", "glb"), help="mesh file type")
     p.add_argument("--memory", metavar="SIZE",
                    help="peak memory of the estimation, e.g. 8G; a stack that does not fit is kept on disk "
@@ -105,6 +109,23 @@ def warn_integration_memory(mask_pixels: int, integrator: str, budget: int) -> N
                       f"{format_bytes(INTEGRATION_BYTES_PER_PIXEL[lighter] * mask_pixels)})", PhotostereoWarning)
 
 
+def parse_trim(text: str) -> tuple[float, float]:
+    """``--trim DARK,BRIGHT`` as two checked fractions."""
+    from photostereo.errors import PhotostereoError
+    from photostereo.estimate.observations import check_trim
+
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise PhotostereoError(f"--trim: expected DARK,BRIGHT fractions such as 0.1,0.5, got {text!r}") from None
+    if len(values) != 2:
+        raise PhotostereoError(f"--trim: expected two fractions DARK,BRIGHT, got {text!r}")
+    try:
+        return check_trim(values)
+    except PhotostereoError as exc:
+        raise PhotostereoError(f"--{exc}") from None
+
+
 def _check_options(args) -> int:
     """Validate the numeric options; returns the memory budget in bytes."""
     from photostereo.errors import PhotostereoError
@@ -116,6 +137,11 @@ def _check_options(args) -> int:
             raise PhotostereoError(f"--{name.replace('_', '-')}: must be at least 1, got {value}")
     if args.cache_dir is not None and not Path(args.cache_dir).is_dir():
         raise PhotostereoError(f"{args.cache_dir}: --cache-dir is not a folder")
+    if args.trim is not None:
+        args.trim = parse_trim(args.trim)
+        if args.model == "lambertian":
+            raise PhotostereoError("--trim: the official 'lambertian' baseline uses every observation; "
+                                   "use --model lambertian-robust or another model")
     return parse_memory(args.memory) if args.memory is not None else default_memory_budget()
 
 
@@ -147,6 +173,7 @@ def plan_rows_for(args, files, first, budget: int) -> int | None:
 
 
 def run(args) -> int:
+    from photostereo.errors import PhotostereoError
     from photostereo.io import find_stack_files, read_image
     from photostereo.outdir import atomic_directory
     from photostereo.pipeline import reconstruct
@@ -168,6 +195,11 @@ def run(args) -> int:
         tmp = context.enter_context(atomic_directory(out, force=args.force, reads=stack_inputs(args, files)))
         rows = plan_rows_for(args, files, read_image(files.image_paths[0]), budget)
         options = {"roughness_mode": args.roughness_mode, "max_iter": args.max_iter}
+        if args.trim is not None:
+            if rows is not None:
+                raise PhotostereoError("--trim: not available when the stack is estimated in bands (--memory, "
+                                       "--tile-rows, --dask); give more --memory or leave --trim out")
+            options["trim"] = args.trim
         if rows is None:
             stack = load_described(files, args, progress)
             warn_integration_memory(int(stack.mask.sum()), args.integrator, budget)

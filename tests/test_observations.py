@@ -1,5 +1,7 @@
 """Per-pixel rank trimming of the observations (photostereo.estimate.observations)."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -69,3 +71,28 @@ def test_the_official_baseline_refuses_trimming():
     scene = synthetic.render(synthetic.sphere((16, 16)), synthetic.grid_lights(4, 3))
     with pytest.raises(PhotostereoError, match="trim: the official 'lambertian' baseline"):
         estimate_normals(scene.to_stack(), "lambertian", trim=DEFAULT_TRIM)
+
+
+def test_reconstruct_trim_option(tmp_path, capsys):
+    from photostereo.cli.main import main
+
+    surface = synthetic.sphere((40, 40))
+    scene = synthetic.render(surface, synthetic.grid_lights(cols=8, rows=5, max_polar_deg=50.0),
+                             specular=0.6, shininess=30.0, noise=0.002, seed=2)
+    folder = synthetic.write_scene(scene, tmp_path / "stack")
+    errors = {}
+    for name, extra in (("plain", []), ("trimmed", ["--trim"])):
+        assert main(["reconstruct", str(folder), "-o", str(tmp_path / name), "--model", "lambertian-robust",
+                     "--quiet", *extra]) == 0
+        errors[name] = json.loads((tmp_path / name / "report.json").read_text())["errors_deg"]["mean"]
+    report = json.loads((tmp_path / "trimmed" / "report.json").read_text())
+    assert report["estimation"]["observations"]["darkest"] == 0.1
+    assert errors["trimmed"] < 0.5 * errors["plain"]
+    capsys.readouterr()
+    for bad, words in ((["--trim", "0.6,0.5"], "--trim: fractions must lie"), (["--trim", "x"], "--trim: expected"),
+                       (["--trim", "--model", "lambertian"], "--trim: the official"),
+                       (["--trim", "--tile-rows", "8"], "--trim: not available")):
+        assert main(["reconstruct", str(folder), "-o", str(tmp_path / "bad"), *bad]) == 2
+        err = capsys.readouterr().err
+        assert words in err and len(err.strip().splitlines()) == 1
+        assert not (tmp_path / "bad").exists()
