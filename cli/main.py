@@ -144,6 +144,7 @@ def main(argv=None) -> int:
             # during start-up is one line too.
             argv = sys.argv[1:] if argv is None else list(argv)
             args = build_parser(argv).parse_args(argv)
+            args.command_line = ["photostereo", *argv]  # as run, for the reports
             with one_line_warnings():
                 return int(args.func(args) or 0)
     except PhotostereoError as exc:

@@ -253,5 +253,14 @@ def write_outputs(folder: Path, result, args, timings: dict, seconds: float, pla
     from photostereo import output
 
     output.write_outputs(folder, result, mesh_format=args.mesh_format,
-                         parameters={"srgb": args.srgb, "dask": args.dask, **(plan or {})}, timings=timings,
-                         seconds=seconds)
+                         parameters={"srgb": args.srgb, "dask": args.dask, "trim": args.trim, **(plan or {})},
+                         timings=timings, seconds=seconds, invocation=invocation(args))
+
+
+def invocation(args) -> dict:
+    """The command line as run, the working folder, and every input path made absolute."""
+    import os
+
+    inputs = {name: os.path.abspath(getattr(args, name)) for name in ("stack", "lights", "intensities", "mask", "K")
+              if getattr(args, name, None) is not None}
+    return {"command_line": getattr(args, "command_line", None), "cwd": os.getcwd(), "inputs": inputs}

@@ -27,6 +27,11 @@ import numpy as np
 
 from photostereo.errors import PhotostereoError, PhotostereoWarning
 
+FRAME = ("orthographic camera, view vector v = (0, 0, 1); x to the right, y up, z toward the camera; "
+         "arrays [row, col] with row 0 at the top (+x = +col, +y = -row); lights are unit vectors from the "
+         "surface toward the light; normals unit and outward; heights in pixels along +z")
+"""The frame in one line, as ``report.json`` states it."""
+
 VIEW = np.array([0.0, 0.0, 1.0])
 """(3,) float64: the orthographic view vector, from the surface toward the camera."""
 

@@ -100,7 +100,8 @@ def shared_range(maps, low_percentile: float | None = None, high_percentile: flo
     else:
         low = float(np.percentile(values, low_percentile))
     if not high > low:
-        high = low + max(abs(low) * 1e-3, 1e-9)
+        # A constant map (a roughness of 0, say): a scale around it that reads as such.
+        high = low + max(abs(low) * 0.1, 0.1)
     return low, high
 
 
@@ -286,6 +287,49 @@ def plot_relighting(real: np.ndarray, renders: dict, path, light_direction, mask
     return -d, d
 
 
+LABEL_OFFSETS = ((4, 4), (4, -11), (-6, 4), (-6, -11), (6, -3), (-8, -3), (0, 10), (0, -18))
+"""Where a point's label may go, in points from it (negative x: right-aligned to the left)."""
+
+
+def _plain_log_ticks(axis) -> None:
+    """Ticks at 1, 2, 5 per decade labelled as plain numbers (no crowded 3x10^-1 labels)."""
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+
+    axis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+    axis.set_major_formatter(FuncFormatter(lambda value, _: f"{value:g}"))
+    axis.set_minor_formatter(NullFormatter())
+
+
+def _annotate_apart(ax, labels: list, fontsize: float) -> None:
+    """Put each ``(text, x, y)`` label at the first of :data:`LABEL_OFFSETS` where its box
+    overlaps neither an earlier label nor a marked point (else where it overlaps least)."""
+    ax.autoscale_view()
+    scale = ax.figure.dpi / 72.0  # display pixels per point
+    anchors = ax.transData.transform([(x, y) for _, x, y in labels]) if labels else np.empty((0, 2))
+    marker = 4.0 * scale
+    taken = [(px - marker, py - marker, px + marker, py + marker) for px, py in anchors]
+
+    def overlap(box):
+        return sum(max(0.0, min(box[2], t[2]) - max(box[0], t[0])) * max(0.0, min(box[3], t[3]) - max(box[1], t[1]))
+                   for t in taken)
+
+    for (text, x, y), (px, py) in zip(labels, anchors):
+        width, height = 0.6 * fontsize * len(text) * scale, fontsize * scale
+        best = None
+        for dx, dy in LABEL_OFFSETS:
+            left = px + dx * scale if dx >= 0 else px + dx * scale - width
+            box = (left, py + dy * scale, left + width, py + dy * scale + height)
+            score = overlap(box)
+            if best is None or score < best[0]:
+                best = (score, dx, dy, box)
+            if score == 0:
+                break
+        _, dx, dy, box = best
+        taken.append(box)
+        ax.annotate(text, (x, y), textcoords="offset points", xytext=(dx, dy), fontsize=fontsize,
+                    ha="left" if dx >= 0 else "right", va="bottom")
+
+
 def plot_speed_accuracy(points: list, path, metric_label: str, title: str = "Speed against accuracy") -> Path:
     """Accuracy against wall time: a point per model and iteration budget.
 
@@ -319,6 +363,7 @@ def plot_speed_accuracy(points: list, path, metric_label: str, title: str = "Spe
     fig = Figure(figsize=(7.0, 4.8), dpi=DPI, layout="constrained")
     ax = fig.subplots()
     models = list(dict.fromkeys(p["model"] for p in points))
+    labels = []
     for model in models:
         mine = sorted((p for p in points if p["model"] == model), key=lambda p: p["seconds"])
         x = [p["seconds"] for p in mine]
@@ -327,13 +372,15 @@ def plot_speed_accuracy(points: list, path, metric_label: str, title: str = "Spe
         for p in mine:
             label = p.get("label") or (f"{p['max_iter']} it" if p.get("max_iter") is not None else None)
             if label:
-                ax.annotate(label, (p["seconds"], p["value"]), textcoords="offset points",
-                            xytext=(4, 4), fontsize=8)
+                labels.append((label, p["seconds"], p["value"]))
     ax.set_xscale("log")
+    _plain_log_ticks(ax.xaxis)
     values = np.array([p["value"] for p in points], dtype=np.float64)
     positive = values[np.isfinite(values) & (values > 0)]
     if positive.size == values.size and positive.max() > 20 * positive.min():
         ax.set_yscale("log")  # errors spanning decades: Lambert's several degrees against a tenth
+        _plain_log_ticks(ax.yaxis)
+    _annotate_apart(ax, labels, fontsize=8)
     ax.set_xlabel("wall time of normal estimation (s, log scale)")
     ax.set_ylabel(metric_label)
     ax.set_title(f"{title}\nlower left is better; labels give the iteration budget")

@@ -20,11 +20,22 @@ OUTPUT_FILES = {
     "albedo.npy": "(H, W, C) float32 per-channel albedo, NaN outside",
     "albedo.png": "16-bit, albedo scaled by its 99.5th percentile",
     "height.npy": "(H, W) float32 height in pixel units along +z (camera frame z with --K), NaN outside",
+    "height.png": "the height map in false colour with its scale (pixels)",
     "valid.npy": "(H, W) bool, pixels whose normal could be estimated",
     "mesh.ply": "binary PLY, albedo as vertex colours",
     "report.json": "model, parameters, timings, counts, errors",
 }
 """The files every reconstruction folder holds, and what each is (listed in ``report.json``)."""
+
+OPTIONAL_FILES = {
+    "residual.npy": "(H, W) float32 RMS residual of the fit over the observations used, NaN outside",
+    "roughness.npy": "(H, W) float32 fitted roughness (unit in estimation.roughness_unit), NaN outside",
+    "roughness.png": "the roughness map in false colour with its scale",
+    "uncertainty.npy": "(H, W) float32 normal uncertainty in degrees, NaN outside",
+    "error.npy": "(H, W) float32 angular error in degrees against the ground truth, NaN outside",
+    "error.png": "the angular-error map in false colour with its scale (degrees)",
+}
+"""Files written only when the model or the stack has them (rough models, ground truth)."""
 
 LAMBERTIAN = ("lambertian", "lambertian-robust")
 
@@ -75,8 +86,16 @@ def _jsonable(value):
     return value
 
 
+def describe_file(name: str) -> str:
+    """What a file of a reconstruction folder holds (:data:`OUTPUT_FILES`, :data:`OPTIONAL_FILES`)."""
+    if name.startswith("mesh."):
+        return OUTPUT_FILES["mesh.ply"].replace("binary PLY", name.removeprefix("mesh.").upper())
+    return {**OUTPUT_FILES, **OPTIONAL_FILES}.get(name, "")
+
+
 def build_report(result, *, command: str = "reconstruct", parameters: dict | None = None,
-                 timings: dict | None = None, seconds: float | None = None) -> dict:
+                 timings: dict | None = None, seconds: float | None = None, written: list | None = None,
+                 invocation: dict | None = None) -> dict:
     """The ``report.json`` contents of a :class:`~photostereo.pipeline.Reconstruction`.
 
     Parameters
@@ -91,6 +110,10 @@ def build_report(result, *, command: str = "reconstruct", parameters: dict | Non
         Seconds per stage; default ``result.timings``.
     seconds : float, optional
         Total wall time; default the sum of the stages.
+    written : list of str, optional
+        The files of the folder, for ``outputs``; default the files every folder has.
+    invocation : dict, optional
+        How it was run (the CLI's command line, working folder and absolute input paths).
 
     Returns
     -------
@@ -107,11 +130,12 @@ def build_report(result, *, command: str = "reconstruct", parameters: dict | Non
     return _jsonable({
         "photostereo": __version__,
         "command": command,
+        **({"invocation": invocation} if invocation else {}),
         "model": result.model,
         "integrator": result.integrator,
         "parameters": {"roughness_mode": options.get("roughness_mode", "scene"),
                        "max_iter": options.get("max_iter"), **options, **(parameters or {})},
-        "frame": conventions.__doc__.split("\n\n")[1].strip().splitlines()[0],
+        "frame": conventions.FRAME,
         "stack": result.stack_info,
         "pixels": {"mask": mask_pixels, "valid": int(est.valid.sum()),
                    "invalid": mask_pixels - int(est.valid.sum()),
@@ -120,12 +144,13 @@ def build_report(result, *, command: str = "reconstruct", parameters: dict | Non
         "integration": result.integration,
         "timings_s": {**timings, "total": sum(timings.values()) if seconds is None else seconds},
         "errors_deg": result.error_stats,
-        "outputs": OUTPUT_FILES,
+        "outputs": {name: describe_file(name) for name in written} if written is not None else OUTPUT_FILES,
     })
 
 
 def write_outputs(folder, result, *, mesh_format: str = "ply", command: str = "reconstruct",
-                  parameters: dict | None = None, timings: dict | None = None, seconds: float | None = None) -> None:
+                  parameters: dict | None = None, timings: dict | None = None, seconds: float | None = None,
+                  invocation: dict | None = None) -> None:
     """Write every output file of a reconstruction into an existing ``folder``.
 
     Parameters
@@ -135,11 +160,11 @@ def write_outputs(folder, result, *, mesh_format: str = "ply", command: str = "r
     result : Reconstruction
     mesh_format : {"ply", "obj", "stl", "glb"}
         The mesh file is ``mesh.<mesh_format>``; no mesh file when ``result.mesh`` is None.
-    command, parameters, timings, seconds
+    command, parameters, timings, seconds, invocation
         For ``report.json`` (:func:`build_report`).
     """
     from photostereo.conventions import normals_to_rgb16
-    from photostereo.evaluate import error_map_rgb
+    from photostereo.figures import plot_error_maps, plot_maps
     from photostereo.io import write_image, write_json, write_npy
     from photostereo.mesh import export_mesh
     from photostereo.pipeline import albedo_colours
@@ -157,17 +182,24 @@ def write_outputs(folder, result, *, mesh_format: str = "ply", command: str = "r
         values = getattr(est, name)
         if values is not None and (name != "roughness" or result.model not in LAMBERTIAN):
             write_npy(folder / f"{name}.npy", values)
-    if est.roughness is not None:
-        r = np.nan_to_num(est.roughness)
-        top = max(float(np.nanmax(est.roughness)) if np.isfinite(est.roughness).any() else 1.0, 1e-6)
-        write_image(folder / "roughness.png", np.round(np.clip(r / top, 0, 1) * 65535).astype(np.uint16))
+    plot_maps({"height": result.height}, folder / "height.png", "height (px, +z toward the camera)",
+              "Height", cmap="viridis")
+    if est.roughness is not None and result.model not in LAMBERTIAN:
+        unit = est.info.get("roughness_unit")
+        label = "Oren-Nayar sigma (rad)" if unit == "sigma_rad" else "roughness r (0 to 1)"
+        plot_maps({est.info.get("model", result.model): est.roughness}, folder / "roughness.png", label,
+                  "Fitted roughness", floor=0.0)
     if result.error is not None:
         write_npy(folder / "error.npy", result.error.astype(np.float32))
-        write_image(folder / "error.png", error_map_rgb(result.error))
+        stats = result.error_stats
+        plot_error_maps({est.info.get("model", result.model): result.error}, folder / "error.png",
+                        stats={est.info.get("model", result.model): stats} if stats else None)
     if result.mesh is not None:
         export_mesh(result.mesh, folder / f"mesh.{mesh_format}")
+    written = sorted(p.name for p in folder.iterdir()) + ["report.json"]
     write_json(folder / "report.json", build_report(result, command=command, parameters=parameters,
-                                                    timings=timings, seconds=seconds))
+                                                    timings=timings, seconds=seconds, written=written,
+                                                    invocation=invocation))
 
 
 def save(reconstruction, outdir, *, force: bool = False, mesh_format: str = "ply") -> Path:

@@ -130,3 +130,29 @@ def test_help_lists_every_command_with_its_help(capsys):
     out = capsys.readouterr().out
     for name, text in SUBCOMMANDS.items():
         assert name in out and text[:30] in out
+
+
+def test_report_names_every_file_written_the_frame_and_how_it_was_run(stack_dir, tmp_path, monkeypatch, capsys):
+    from photostereo.conventions import FRAME
+
+    monkeypatch.chdir(stack_dir.parent)
+    out = tmp_path / "out"
+    argv = ["reconstruct", stack_dir.name, "-o", str(out), "--model", "oren-nayar", "--quiet"]
+    assert main(argv) == 0
+    names = sorted(p.name for p in out.iterdir())
+    report = json.loads((out / "report.json").read_text())
+    assert sorted(report["outputs"]) == names
+    assert {"residual.npy", "roughness.npy", "roughness.png", "uncertainty.npy", "error.png", "height.png"} <= set(names)
+    assert all(report["outputs"].values())  # each described
+    assert report["frame"] == FRAME and FRAME.count("y up") == 1
+    assert report["invocation"]["command_line"] == ["photostereo", *argv]
+    assert report["invocation"]["inputs"]["stack"] == str(stack_dir.resolve())
+    for name in ("height.png", "roughness.png", "error.png"):  # figures with a colour bar, wider than the map
+        assert read_image(out / name).shape[1] > 36 * 2
+
+
+def test_a_constant_map_gets_a_readable_scale():
+    from photostereo.figures import shared_range
+
+    low, high = shared_range([np.zeros((4, 4))], floor=0.0)
+    assert low == 0.0 and high >= 0.1

@@ -112,3 +112,27 @@ def test_bad_input_is_named(tmp_path, call, match):
     with pytest.raises(PhotostereoError, match=match):
         call(tmp_path)
     assert not any(tmp_path.iterdir())
+
+
+def test_speed_accuracy_labels_do_not_overlap(tmp_path):
+    from photostereo.figures import LABEL_OFFSETS
+
+    # Five labelled points nearly on top of one another.
+    points = [{"model": "m", "seconds": 0.30 + 0.002 * i, "value": 1.0 + 0.01 * i, "max_iter": i + 1} for i in range(5)]
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(7.0, 4.8), dpi=110)
+    ax = fig.subplots()
+    ax.set_xscale("log")
+    ax.plot([p["seconds"] for p in points], [p["value"] for p in points], "o")
+    figures._annotate_apart(ax, [(f"{p['max_iter']} it", p["seconds"], p["value"]) for p in points], fontsize=8)
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    FigureCanvasAgg(fig).draw()
+    boxes = [text.get_window_extent() for text in ax.texts]
+    assert len(boxes) == 5 and len(LABEL_OFFSETS) >= 5
+    for i in range(5):
+        for j in range(i + 1, 5):
+            assert not boxes[i].overlaps(boxes[j]), (i, j)
+    figures.plot_speed_accuracy(points, tmp_path / "sa.png", "error (deg)")
+    assert_valid_png(tmp_path / "sa.png")
