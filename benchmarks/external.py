@@ -29,7 +29,7 @@ SCRIPT_ENV = {"bench_integration": {"OPENBLAS_NUM_THREADS": "1"}, "bench_depth":
 times with figures measured on one core, which BLAS threads (in SciPy's CG) would inflate."""
 LIMIT_S = {"full": 900.0, "quick": 120.0}
 """Time limit of one script."""
-BUDGET_S = {"full": 1200.0, "quick": 180.0}
+BUDGET_S = {"full": 1800.0, "quick": 180.0}
 """Time limit of all scripts together; a script starts only with at least a minute of it left."""
 
 
