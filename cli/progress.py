@@ -29,7 +29,10 @@ class Progress:
         self.say(f"{what}: {self.timings[name]:.2f} s")
 
     def fraction(self, label: str):
-        """A ``callback(done, total)`` that prints percentages at most every 10%."""
+        """A ``callback(done, total)``: a progress bar with the time remaining on a terminal
+        (tqdm), else a line at most every 10% (logs stay short)."""
+        if not self.quiet and getattr(self.stream, "isatty", lambda: False)():
+            return _TerminalBar(label, self.stream)
         last = [-1]
 
         def report(done: int, total: int) -> None:
@@ -39,3 +42,37 @@ class Progress:
                 self.say(f"  {label} {pct}%")
 
         return report
+
+
+class _TerminalBar:
+    """``callback(done, total)`` drawing a tqdm bar on a terminal; closed when done reaches total."""
+
+    def __init__(self, label: str, stream):
+        self.label, self.stream, self.bar = label, stream, None
+
+    def __call__(self, done: int, total: int) -> None:
+        from tqdm import tqdm
+
+        if self.bar is None:
+            self.bar = tqdm(total=total, desc=f"photostereo:   {self.label}", file=self.stream, leave=False,
+                            unit="", dynamic_ncols=True)
+        self.bar.update(done - self.bar.n)
+        if done >= total:
+            self.bar.close()
+
+
+def warn_unconverged(estimate) -> None:
+    """Warn when some pixels of a rough fit stopped at the iteration limit, with the count."""
+    import warnings
+
+    from photostereo.errors import PhotostereoWarning
+
+    converged = getattr(estimate, "converged", None)
+    if converged is None:
+        return
+    valid = estimate.valid
+    stopped = int((valid & ~converged).sum())
+    if stopped:
+        warnings.warn(f"{stopped} of {int(valid.sum())} pixels ({100 * stopped / max(int(valid.sum()), 1):.1f}%) "
+                      f"stopped at the iteration limit before converging; --max-iter raises it "
+                      f"(report.json: estimation)", PhotostereoWarning)

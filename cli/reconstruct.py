@@ -8,7 +8,7 @@ from contextlib import ExitStack
 from pathlib import Path
 
 from photostereo.cli.main import SUBCOMMANDS
-from photostereo.cli.progress import Progress
+from photostereo.cli.progress import Progress, warn_unconverged
 
 
 def add_stack_arguments(parser) -> None:
@@ -210,6 +210,7 @@ def run(args) -> int:
                                                   Path(args.cache_dir) if args.cache_dir else tmp, budget)
         if "selection" in result.estimate.info:
             progress.say(result.estimate.info["selection"]["summary"])
+        warn_unconverged(result.estimate)
         with progress.stage("write", f"writing {out}"):
             write_outputs(tmp, result, args, progress.timings, time.perf_counter() - start,
                           {"memory_budget": budget, "tile_rows": rows})

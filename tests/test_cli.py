@@ -156,3 +156,40 @@ def test_a_constant_map_gets_a_readable_scale():
 
     low, high = shared_range([np.zeros((4, 4))], floor=0.0)
     assert low == 0.0 and high >= 0.1
+
+
+def test_progress_draws_a_bar_on_a_terminal_and_lines_in_a_log():
+    import io
+
+    from photostereo.cli.progress import Progress
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    log, terminal = io.StringIO(), Terminal()
+    for stream in (log, terminal):
+        report = Progress(stream=stream).fraction("bands")
+        for done in range(1, 21):
+            report(done, 20)
+    assert log.getvalue().count("bands") == 11 and "100%" in log.getvalue()  # 0%, 10%, ..., 100%
+    assert "20/20" in terminal.getvalue() and "\r" in terminal.getvalue()
+
+
+def test_pixels_stopped_at_the_iteration_limit_are_warned_about():
+    from types import SimpleNamespace
+
+    from photostereo.cli.progress import warn_unconverged
+    from photostereo.errors import PhotostereoWarning
+
+    valid = np.ones((4, 5), bool)
+    converged = valid.copy()
+    converged[0, :3] = False
+    with pytest.warns(PhotostereoWarning, match=r"3 of 20 pixels \(15.0%\) stopped at the iteration limit"):
+        warn_unconverged(SimpleNamespace(valid=valid, converged=converged))
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        warn_unconverged(SimpleNamespace(valid=valid, converged=valid))
+        warn_unconverged(SimpleNamespace(valid=valid, converged=None))
