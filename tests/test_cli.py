@@ -173,7 +173,7 @@ def test_progress_draws_a_bar_on_a_terminal_and_lines_in_a_log():
         for done in range(1, 21):
             report(done, 20)
     assert log.getvalue().count("bands") == 11 and "100%" in log.getvalue()  # 0%, 10%, ..., 100%
-    assert "20/20" in terminal.getvalue() and "\r" in terminal.getvalue()
+    assert "photostereo:   bands:" in terminal.getvalue() and "/20 [" in terminal.getvalue()  # a tqdm bar
 
 
 def test_pixels_stopped_at_the_iteration_limit_are_warned_about():
