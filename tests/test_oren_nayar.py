@@ -392,3 +392,17 @@ def test_fixed_roughness_is_used_as_given_and_matches_the_fitted_fit():
     assert np.all(other.roughness[other.valid] == 0.1)
     with pytest.raises(PhotostereoError, match="roughness_fixed"):
         fit_oren_nayar(obs, stack.light_directions, usable, init, roughness_fixed=True)
+
+
+def test_progress_reports_the_pixels_that_stopped():
+    from photostereo import synthetic as sy
+    from photostereo.estimate import estimate_normals
+
+    stack = sy.render(sy.sphere((24, 24)), sy.grid_lights(6, 4), model="oren-nayar", roughness=0.4,
+                      noise=0.01, seed=3).to_stack()
+    calls = []
+    estimate_normals(stack, "oren-nayar", roughness_mode="pixel", progress=lambda done, total: calls.append((done, total)))
+    pixels = int(stack.mask.sum())
+    assert len(calls) >= 2 and calls[-1] == (pixels, pixels)
+    assert all(total == pixels for _, total in calls)
+    assert all(a[0] <= b[0] for a, b in zip(calls, calls[1:]))

@@ -134,7 +134,9 @@ def estimate_normals(
     tile_pixels : int, optional
         Process the Lambertian stage in tiles of this many pixels (bounded memory).
     progress : callable, optional
-        Called as ``progress(done, total)`` after each tile.
+        Called as ``progress(done, total)`` after each tile of ``tile_pixels``
+        and, for the rough models, as pixels finish their fit (``total`` the
+        pixels of the mask).
     trim : (float, float), optional
         Fit only the middle of each pixel's usable observations: drop these
         fractions of its darkest and brightest (specular highlights, cast
@@ -322,7 +324,7 @@ def fit_observations(
             parts.append(fit_lambertian(intensities[:, sl], lights))
         else:
             parts.append(fit_lambertian_robust(intensities[:, sl], lights, usable[:, sl]))
-        if progress is not None:
+        if progress is not None and tile_pixels is not None:
             progress(sl.stop, p)
     fit = _concatenate(parts) if parts else fit_lambertian(intensities, lights, usable)
     timings["lambertian"] = time.perf_counter() - start
@@ -340,7 +342,8 @@ def fit_observations(
         good = fit.valid
         init = np.where(good[:, None], fit.normals, np.array([0.0, 0.0, 1.0]))
         rough = fit_oren_nayar(intensities, lights, usable, init, np.nan_to_num(fit.albedo, nan=0.0),
-                               model=model, roughness_mode=roughness_mode, regions=region_labels, **kwargs)
+                               model=model, roughness_mode=roughness_mode, regions=region_labels,
+                               progress=progress, **kwargs)
         rough.valid &= good
         rough.info.setdefault("model", model)
         fit = rough

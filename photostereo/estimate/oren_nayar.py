@@ -333,7 +333,7 @@ def _fit_shared_roughness(model, obs, used, lights, normals, albedo, labels, num
 
 
 def _fit_pixels(model, obs, used, lights, normals, albedo, rough, free_rough, prior_center, prior_weight,
-                max_iter, tol, bounds, squared):
+                max_iter, tol, bounds, squared, progress=None):
     """Independent per-pixel LM at a fixed roughness, or with a per-pixel roughness.
 
     The roughness is the solver's parameter (sigma^2 for :data:`SQUARED_ROUGHNESS`,
@@ -343,6 +343,9 @@ def _fit_pixels(model, obs, used, lights, normals, albedo, rough, free_rough, pr
     below 1% of that parameter's noise-limited standard deviation
     ``sqrt(s^2 / H_jj)`` (at the models' kinks GN otherwise zig-zags on at that
     scale); converged pixels drop out of the active set.
+
+    ``progress(done, total)``, when given, is called after each iteration with the
+    pixels that have stopped.
 
     Returns
     -------
@@ -402,6 +405,10 @@ def _fit_pixels(model, obs, used, lights, normals, albedo, rough, free_rough, pr
         _put(eq, moved, _take(t_eq, accept))
         lam[active] = np.clip(np.where(accept, lam[active] / 3.0, lam[active] * 4.0), _LAMBDA_MIN, _LAMBDA_MAX)
         active = active[lam[active] < _LAMBDA_MAX]  # the rest are stuck
+        if progress is not None:
+            progress(num_pixels - active.size, num_pixels)
+    if progress is not None:
+        progress(num_pixels, num_pixels)
     return normals, albedo, rough, iterations, converged, eq
 
 
@@ -460,6 +467,7 @@ def fit_oren_nayar(
     sample_pixels: int | None = 4096,
     max_iter: int = 50,
     tol: float = 1e-7,
+    progress=None,
 ) -> PixelFit:
     """Fit normals, albedo and roughness of a rough-diffuse model, pixel by pixel.
 
@@ -513,6 +521,9 @@ def fit_oren_nayar(
         Convergence threshold on the step (radians of normal, units of albedo
         and of the roughness parameter); a step below 1% of the parameter's
         standard error also counts as converged.
+    progress : callable, optional
+        ``progress(done, total)`` after each iteration of the every-pixel stage,
+        with the pixels that have stopped (for a progress bar).
 
     Returns
     -------
@@ -638,7 +649,7 @@ def fit_oren_nayar(
         pick = slice(None) if index is None else index
         return _fit_pixels(model, obs[pick], used[pick], lights, start_n[pick].copy(), start_a[pick].copy(),
                            param[pick].copy(), free_rough, prior_center[pick], prior_weight[pick],
-                           max_iter, tol, param_bounds, squared)
+                           max_iter, tol, param_bounds, squared, progress if index is None else None)
 
     normals, albedo, param, iterations, converged, eq = fit_pixels(None, normals, albedo)
     if sample.size:
