@@ -108,10 +108,14 @@ def run(folder: Path, objects, repeats: int, progress=print) -> dict:
                 surface, result = _call(column, normals, mask, K)
                 cpu[name][column].append(time.process_time() - start)
                 if repeat == 0:
-                    error = (made(surface, depth_gt, mask) if METHODS[column][1]
-                             else affine_mae(surface, depth_gt, mask))
+                    # Pixels whose normal faces away are left out by every integrator (NaN
+                    # there); the error is over the mask pixels that have a surface.
+                    scored = mask & np.isfinite(surface)
+                    error = (made(surface, depth_gt, scored) if METHODS[column][1]
+                             else affine_mae(surface, depth_gt, scored))
                     rows[name][column] = {"error_mm": error, "iterations": result.iterations,
-                                          "converged": result.converged}
+                                          "converged": result.converged,
+                                          "left_out_facing_away": int(result.facing_away)}
             progress(f"{name} (repeat {repeat + 1}/{repeats}): " + ", ".join(
                 f"{column} {rows[name][column]['error_mm']:.3f} mm {cpu[name][column][-1]:.2f} s" for column in METHODS))
     for name in objects:
@@ -135,13 +139,21 @@ def summarise(table: list) -> dict:
     return out
 
 
+def _left_out_words(result: dict) -> str:
+    counts = [f"{row['object']} {row['orthographic_lsq'].get('left_out_facing_away', 0)}"
+              for row in result["objects"] if row["orthographic_lsq"].get("left_out_facing_away")]
+    return ", ".join(counts) or "none here"
+
+
 def markdown(result: dict) -> str:
     """The report's section for this script's JSON: one row per object, then the totals."""
     if result.get("skipped"):
         return f"Skipped: {result['skipped']}\n"
     lines = [f"BLAS threads: {result['machine'].get('blas_threads')}; CPU seconds are medians of "
              f"{result['repeats']} interleaved runs. Perspective: MADE (Cao et al.'s metric, median scale) in mm; "
-             "orthographic: MAE after a least-squares scale and offset, in mm.", "",
+             "orthographic: MAE after a least-squares scale and offset, in mm. Each over the mask pixels that "
+             "have a surface: the orthographic integrators leave out the true normals with n_z <= 0 "
+             "(" + _left_out_words(result) + ").", "",
              "| object | pixels | persp. lsq mm (s) | persp. bilateral mm (s) | Cao et al. MADE mm "
              "| ortho. lsq mm (s) | ortho. bilateral mm (s) |",
              "|---|---|---|---|---|---|---|"]
