@@ -1,7 +1,8 @@
 """Run the benchmarks and generate BENCHMARKS.md: ``python -m benchmarks.run [--quick]``.
 
-Full mode (``make bench``) writes the JSON and PNG charts to
-``benchmarks/results/`` and the report to ``BENCHMARKS.md``. Quick mode
+Full mode (``make bench``) writes the JSON, the PNG charts and the report's
+detail pages to ``benchmarks/results/`` and the report's top page to
+``BENCHMARKS.md`` (:func:`benchmarks.report.build_report`). Quick mode
 (``make bench-quick``, the CI smoke test: small images, a few points per sweep,
 a few minutes on 2 cores) writes all of it to ``benchmarks/results/tmp/quick/``,
 an ignored folder, so it never replaces the committed full results.

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import importlib
 import json
+import re
+import shutil
 import time
 
 import numpy as np
@@ -117,7 +119,8 @@ def tiny(monkeypatch):
 def test_quick_run_writes_json_charts_and_a_report_from_them(tiny, tmp_path):
     assert run.main(["--quick", "--only", "speed_accuracy", "realdata", "stability", "scaling",
                      "--out", str(tmp_path)]) == 0
-    text = (tmp_path / "BENCHMARKS.md").read_text()
+    pages = [tmp_path / "BENCHMARKS.md"] + [tmp_path / f"{name}.md" for name in report.PAGES]
+    text = "\n".join(page.read_text() for page in pages)
     run_info = json.loads((tmp_path / "run.json").read_text())
     sa = json.loads((tmp_path / "speed_accuracy.json").read_text())
     st = json.loads((tmp_path / "stability.json").read_text())
@@ -143,6 +146,66 @@ def test_quick_run_writes_json_charts_and_a_report_from_them(tiny, tmp_path):
     assert lsq["time_exponent"] is not None and all(p["peak_mib"] > 0 for p in lsq["points"])
     for png in ("speed_accuracy_synthetic.png", "stability_lights.png", "stability_coplanar.png", "scaling.png"):
         assert (tmp_path / png).stat().st_size > 10_000 and f"({png})" in text
+
+
+def _row(text: str, first_cell: str, after: str = "") -> list[str]:
+    """The cells of the first table row of ``text`` (after the line ``after``) that starts with ``first_cell``."""
+    lines = text.splitlines()
+    start = lines.index(after) if after else 0
+    row = next(line for line in lines[start:] if line.startswith(f"| {first_cell} |"))
+    return [cell.strip() for cell in row.strip("|").split("|")]
+
+
+def test_report_top_page_is_short_and_its_detail_pages_hold_every_table(tmp_path, monkeypatch):
+    results = tmp_path / "results"
+    shutil.copytree(common.RESULTS, results, ignore=shutil.ignore_patterns("*.png", "*.md", "tmp"))
+    charts = importlib.import_module("benchmarks.charts")
+    for chart in ("speed_accuracy_chart", "stability_chart", "scaling_chart"):
+        # Drawing is not what this test is about: a chart's name is all a page needs.
+        monkeypatch.setattr(charts, chart, lambda *args: args[1].name)
+    top = report.build_report(results, tmp_path / "BENCHMARKS.md")
+    text = top.read_text()
+    assert len(text.splitlines()) < 300
+
+    linked = {(top.parent / link).resolve() for link in re.findall(r"\]\(([^)#]+\.md)\)", text)}
+    assert linked == {(results / f"{name}.md").resolve() for name in report.PAGES}
+    pages = {name: (results / f"{name}.md").read_text() for name in report.PAGES}
+    real = json.loads((results / "realdata.json").read_text())
+    stacks = [s for s in real["stacks"] if s.get("truth")]
+    for method in dict.fromkeys(r["method"] for s in stacks for r in s["records"]):
+        errors = [next(r for r in s["records"] if r["method"] == method).get("mean_deg") for s in stacks]
+        cells = _row(pages["realdata"], method)[1:1 + len(stacks)]
+        assert [cell.rstrip(" ★") for cell in cells] == [report.fmt(e) for e in errors]
+    crops = [s for s in stacks if s["kind"] == "diligent-crop"]
+    lam_mean = np.mean([next(r for r in s["records"] if r["method"] == "lambertian")["mean_deg"] for s in crops])
+    assert _row(text, f"**mean of {len(crops)} crops**")[2] == f"**{report.fmt(float(lam_mean))}**"
+
+    sa = json.loads((results / "speed_accuracy.json").read_text())
+    for method in dict.fromkeys(r["method"] for s in sa["scenes"] for r in s["records"]):
+        records = [next((r for r in s["records"] if r["method"] == method), {}) for s in sa["scenes"]]
+        assert [c.rstrip(" ★") for c in _row(pages["synthetic"], method)[1:]] == [
+            report.fmt(r.get("mean_deg")) if r.get("status") == "ok" else r.get("status", "–") for r in records]
+
+    st = json.loads((results / "stability.json").read_text())
+    for sweep in st["sweeps"]:
+        heads = _row(pages["stability"], sweep["axis"], after=f"### {sweep['title']}")
+        for point in sweep["points"]:
+            cells = _row(pages["stability"], f"{point['value'] * sweep.get('display_scale', 1.0):g}",
+                         after=f"### {sweep['title']}")
+            for r in point["records"]:
+                if r["status"] == "ok":
+                    assert cells[heads.index(r["method"])] == f"{report.fmt(r.get('mean_valid_deg'))}° / " \
+                                                              f"{report.pct(r.get('failure', 0))}"
+
+    sc = json.loads((results / "scaling.json").read_text())
+    for stage, curves in sc["curves"].items():
+        for curve in curves:
+            row = f"| {stage} | {curve['label']} | {curve['x_name']} | {report.fmt(curve.get('time_exponent'))} |"
+            assert row in pages["scaling"]
+    external = json.loads((results / "external.json").read_text())
+    for name, entry in external["modules"].items():
+        if entry.get("result"):
+            assert f"Command: `{entry['command']}`" in pages[report.SCRIPT_PAGES.get(name, "external")]
 
 
 def test_report_renders_json_it_has_no_renderer_for():
