@@ -1,7 +1,8 @@
 """Run the benchmarks and generate BENCHMARKS.md: ``python -m benchmarks.run [--quick]``.
 
-Full mode (``make bench``) writes the JSON and PNG charts to
-``benchmarks/results/`` and the report to ``BENCHMARKS.md``. Quick mode
+Full mode (``make bench``) writes the JSON, the PNG charts and the report's
+detail pages to ``benchmarks/results/`` and the report's top page to
+``BENCHMARKS.md`` (:func:`benchmarks.report.build_report`). Quick mode
 (``make bench-quick``, the CI smoke test: small images, a few points per sweep,
 a few minutes on 2 cores) writes all of it to ``benchmarks/results/tmp/quick/``,
 an ignored folder, so it never replaces the committed full results.
@@ -58,7 +59,10 @@ def main(argv=None) -> int:
     previous = read_json(out / "run.json") if args.only else None
     run = {"command": command, "quick": args.quick, "results_dir": str(out),
            "machine_start": machine_info(), "sections": sections,
-           "elapsed_s": dict((previous or {}).get("elapsed_s", {}))}
+           "elapsed_s": dict((previous or {}).get("elapsed_s", {})),
+           # A partial run keeps the other sections' results: say which runs made them.
+           "earlier_commands": ([*previous.get("earlier_commands", []), previous["command"]]
+                                if previous and previous.get("command") else [])}
     run["elapsed_s"].pop("total", None)
     for name in sections:
         t0 = time.perf_counter()
