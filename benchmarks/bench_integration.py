@@ -56,8 +56,8 @@ from benchmarks.bini_paper import bini_paper
 from benchmarks.common import QUICK_RESULTS, RESULTS, data_root, loglog_slope, machine_info, write_json
 from photostereo.conventions import gradients_to_normals, normals_to_gradients, pixel_to_camera_xy
 from photostereo.evaluate import angular_error
-from photostereo._multigrid import PairwiseLaplacian
 from photostereo.integrate import METHODS, integrate
+from photostereo.integrate._multigrid import PairwiseLaplacian
 from photostereo.synthetic import stepped_planes
 
 DILIGENT_OBJECTS = ("ball", "cat", "pot1", "bear", "pot2", "buddha", "goblet", "reading", "cow", "harvest")
@@ -305,7 +305,7 @@ BILATERAL_SETTINGS = {
 }
 """Settings of ``bilateral`` in the speed-accuracy sweep (changes from the defaults).
 ``cycle`` is not an option of ``bilateral`` but the compiled cycle of its multigrid
-(:attr:`photostereo._multigrid.PairwiseLaplacian.compiled_cycle`); ``scaled
+(:attr:`photostereo.integrate._multigrid.PairwiseLaplacian.compiled_cycle`); ``scaled
 V-cycle, tol 6e-4``: the default before the K-cycle replaced it."""
 
 

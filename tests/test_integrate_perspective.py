@@ -1,4 +1,4 @@
-"""Tests of the perspective bilateral integration (photostereo.integrate.integrate_perspective_bilateral)."""
+"""Tests of photostereo.integrate.perspective: log-depth, lsq and bilateral under a pinhole camera, K."""
 
 from __future__ import annotations
 
@@ -12,6 +12,8 @@ import pytest
 from photostereo.conventions import gradients_to_normals
 from photostereo.errors import PhotostereoError
 from photostereo.integrate import (
+    backproject,
+    check_camera_matrix,
     integrate,
     integrate_bilateral,
     integrate_perspective,
@@ -20,7 +22,58 @@ from photostereo.integrate import (
 )
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from test_integrate import grid_xy, irregular_mask, reference_bilateral, sphere_in_front_of_a_camera  # noqa: E402
+from integrate_helpers import grid_xy, irregular_mask, reference_bilateral, sphere_in_front_of_a_camera  # noqa: E402
+
+
+class TestPerspective:
+    def test_sphere_depth(self):
+        K, depth_true, normals, mask, _ = sphere_in_front_of_a_camera()
+        depth, result = integrate_perspective(normals, mask, K, mean_depth=depth_true[mask].mean())
+        assert result.method == "perspective"
+        error = (depth - depth_true)[mask]
+        assert np.sqrt(np.mean(error**2)) <= 0.005 * np.ptp(depth_true[mask])
+        assert np.all(np.isnan(depth[~mask]))
+
+    def test_log_depth_gradients_match_finite_differences(self):
+        K, depth_true, normals, mask, _ = sphere_in_front_of_a_camera()
+        g_col, g_row = log_depth_gradients(normals, K)
+        log_depth = np.log(np.where(mask, depth_true, np.nan))
+        fd_col = (log_depth[:, 2:] - log_depth[:, :-2]) / 2
+        fd_row = (log_depth[2:] - log_depth[:-2]) / 2
+        # Central differences are second order: compare where the curvature is mild.
+        inner = (mask & (normals[..., 2] > 0.8))[1:-1, 1:-1]
+        assert np.abs(g_col).max() > 0.01
+        np.testing.assert_allclose(fd_col[1:-1][inner], g_col[1:-1, 1:-1][inner], atol=5e-5)
+        np.testing.assert_allclose(fd_row[:, 1:-1][inner], g_row[1:-1, 1:-1][inner], atol=5e-5)
+
+    def test_fronto_parallel_normals_give_constant_depth_fx_by_default(self):
+        K = np.array([[300.0, 0, 20], [0, 300.0, 15], [0, 0, 1]])
+        n = np.dstack([np.zeros((30, 40, 2)), np.ones((30, 40))])
+        depth, _ = integrate_perspective(n, np.ones((30, 40), bool), K)
+        np.testing.assert_allclose(depth, 300.0, rtol=1e-5)
+
+    def test_backprojection_of_the_sphere(self):
+        K, depth_true, _, mask, points_true = sphere_in_front_of_a_camera()
+        points = backproject(depth_true, K)
+        np.testing.assert_allclose(points[mask], points_true[mask], rtol=1e-5, atol=1e-5)
+        # Camera frame: right of the centre x > 0, above it (smaller row) y > 0, z = -depth.
+        centre_row, centre_col = 48, 64
+        assert points[centre_row, centre_col + 5, 0] > 0
+        assert points[centre_row - 5, centre_col, 1] > 0
+        np.testing.assert_allclose(points[..., 2][mask], -depth_true[mask], rtol=1e-6)
+
+    @pytest.mark.parametrize(
+        "K, message",
+        [
+            (np.eye(2), "K"),
+            (np.array([[100.0, 0, 10], [0, 100, 10], [0, 0, 2]]), "K: expected"),
+            (np.array([[-100.0, 0, 10], [0, 100, 10], [0, 0, 1]]), "K: focal"),
+            (np.array([[100.0, 0, 306], [0, 100, 256], [0, 0, 1]]), "principal point"),
+        ],
+    )
+    def test_bad_camera_matrix(self, K, message):
+        with pytest.raises(PhotostereoError, match=message):
+            check_camera_matrix(K, (20, 30))
 
 
 def planes_seen_through_a_pinhole(h=48, w=72, f=200.0, edge=36):

@@ -1,4 +1,4 @@
-"""Tests of photostereo._multigrid: the solvers against dense references, and their kernels."""
+"""Tests of photostereo.integrate._multigrid: the solvers against dense references, and their kernels."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from photostereo import _multigrid as mg
+from photostereo.integrate import _multigrid as mg
 
 
 def random_weights(h, w, seed, floor_fraction=0.0, hole=True):

@@ -1,0 +1,132 @@
+"""Normal integration: from a normal map to a height map (or a depth map).
+
+Every method takes normals ``(H, W, 3)`` in the camera frame of
+:mod:`photostereo.conventions` and a mask ``(H, W)`` bool, and returns a height
+``(H, W) float32`` in pixel units along +z (toward the camera), NaN outside the
+mask, together with an :class:`IntegrationResult`.
+
+Discretisation (shared by ``lsq``, ``dct`` and the reference in the tests): one
+equation per pair of 4-neighbouring pixels, the difference of their heights equals
+the mean of their two gradients (the trapezoid rule),
+
+* horizontal pair ``(r, c), (r, c+1)``: ``z[r, c+1] - z[r, c] = (p[r, c] + p[r, c+1]) / 2``,
+* vertical pair ``(r, c), (r+1, c)``: ``z[r+1, c] - z[r, c] = -(q[r, c] + q[r+1, c]) / 2``
+  (row + 1 is y - 1 because y is up),
+
+with ``p = dz/dx = -n_x/n_z`` and ``q = dz/dy = -n_y/n_z``. The normals carry no
+information about a constant offset, so each connected component of the mask is
+returned with zero mean height.
+
+Every method leaves out of the mask the pixels whose normal faces away from the
+camera (``n_z <= 0``): no visible surface has such a normal, and its slope,
+clipped, would be integrated as a needle hundreds of pixels high. They are counted
+in ``IntegrationResult.facing_away`` and their height is NaN.
+
+The methods live one per module: :mod:`~photostereo.integrate.lsq` (masked least
+squares), :mod:`~photostereo.integrate.fourier` (DCT Poisson and Frankot-Chellappa
+on the bounding box), :mod:`~photostereo.integrate.bilateral` (discontinuities),
+:mod:`~photostereo.integrate.perspective` (pinhole camera), with their multigrid
+solvers in :mod:`photostereo.integrate._multigrid`; this module dispatches.
+"""
+
+from __future__ import annotations
+
+import sys
+import types
+
+import numpy as np
+
+from photostereo.conventions import check_keywords, check_option
+from photostereo.errors import PhotostereoError
+from photostereo.integrate._common import IntegrationResult, height_range
+from photostereo.integrate.bilateral import (
+    BILATERAL_GRAZING_NZ, BILATERAL_STEP_REDUCTION, BILATERAL_TOL, BILATERAL_WEIGHT_FLOOR, BILATERAL_WEIGHTS_FROM,
+    integrate_bilateral,
+)
+from photostereo.integrate.fourier import frankot_chellappa, integrate_dct, integrate_fc, poisson_dct
+from photostereo.integrate.lsq import LSQ_RTOL, integrate_gradients_lsq, integrate_lsq
+from photostereo.integrate.perspective import (
+    MEAN_DEPTH_RANGE, PERSPECTIVE_GRAZING_COS, PERSPECTIVE_REBUILD_EVERY, PERSPECTIVE_STEP_REDUCTION, PERSPECTIVE_TOL,
+    PERSPECTIVE_WEIGHTS_FROM, backproject, check_camera_matrix, check_mean_depth, integrate_perspective,
+    integrate_perspective_bilateral, log_depth_gradients,
+)
+
+METHODS = ("lsq", "dct", "fc", "bilateral")
+"""The orthographic integrators accepted by :func:`integrate`."""
+
+PERSPECTIVE_METHODS = ("lsq", "bilateral")
+"""The integrators :func:`integrate` offers for a pinhole camera (with ``K``)."""
+
+__all__ = [
+    "METHODS", "PERSPECTIVE_METHODS", "IntegrationResult", "integrate", "height_range",
+    "LSQ_RTOL", "integrate_gradients_lsq", "integrate_lsq",
+    "poisson_dct", "integrate_dct", "frankot_chellappa", "integrate_fc",
+    "BILATERAL_TOL", "BILATERAL_STEP_REDUCTION", "BILATERAL_GRAZING_NZ", "BILATERAL_WEIGHT_FLOOR",
+    "BILATERAL_WEIGHTS_FROM", "integrate_bilateral",
+    "PERSPECTIVE_GRAZING_COS", "PERSPECTIVE_WEIGHTS_FROM", "PERSPECTIVE_TOL", "PERSPECTIVE_STEP_REDUCTION",
+    "PERSPECTIVE_REBUILD_EVERY", "MEAN_DEPTH_RANGE", "check_camera_matrix", "check_mean_depth",
+    "log_depth_gradients", "integrate_perspective", "integrate_perspective_bilateral", "backproject",
+]
+
+
+def integrate(
+    normals: np.ndarray, mask: np.ndarray, method: str = "lsq", *, K: np.ndarray | None = None, **options
+) -> tuple[np.ndarray, IntegrationResult]:
+    """Integrate a normal map with one of :data:`METHODS` (orthographic camera, or pinhole with ``K``).
+
+    Parameters
+    ----------
+    normals : (H, W, 3) float
+        Unit normals in the camera frame; finite on the mask.
+    mask : (H, W) bool
+    method : str
+        ``"lsq"`` (:func:`integrate_lsq`), ``"dct"`` (:func:`integrate_dct`),
+        ``"fc"`` (:func:`integrate_fc`) or ``"bilateral"`` (:func:`integrate_bilateral`);
+        with ``K`` one of :data:`PERSPECTIVE_METHODS`: ``"lsq"``
+        (:func:`integrate_perspective`) or ``"bilateral"``
+        (:func:`integrate_perspective_bilateral`).
+    K : (3, 3) float, optional
+        Camera matrix of a pinhole camera (see :func:`check_camera_matrix`).
+    **options
+        Passed to the method's function; an option it does not take, or an
+        integer or number option of another type, is an error.
+
+    Returns
+    -------
+    height : (H, W) float32
+        Pixel units along +z, NaN outside the mask; with ``K``, the depth along the
+        optical axis instead.
+    result : IntegrationResult
+
+    Raises
+    ------
+    PhotostereoError
+        Naming the argument or option that is wrong.
+    """
+    if K is not None:
+        perspective = {"lsq": integrate_perspective, "bilateral": integrate_perspective_bilateral}
+        if method not in perspective:
+            raise PhotostereoError(f"method: {method!r} with a camera matrix K is not one of "
+                                   f"{', '.join(PERSPECTIVE_METHODS)}")
+        function = perspective[method]
+        return function(normals, mask, K, **check_keywords(options, function, f"method {method!r} with K"))
+    functions = {"lsq": integrate_lsq, "dct": integrate_dct, "fc": integrate_fc,
+                 "bilateral": integrate_bilateral}
+    function = functions[check_option("method", method, METHODS)]
+    return function(normals, mask, **check_keywords(options, function, f"method {method!r}"))
+
+
+class _CallableModule(types.ModuleType):
+    """This module's type: calling the module calls :func:`integrate`.
+
+    ``photostereo.integrate`` names both the function of the curated API and this
+    module; a callable module lets both readings work, whatever has been imported
+    (``ps.integrate(normals, mask)`` and ``import photostereo.integrate as m;
+    m.integrate_lsq(...)``).
+    """
+
+    def __call__(self, normals, mask, method: str = "lsq", **options):
+        return integrate(normals, mask, method=method, **options)
+
+
+sys.modules[__name__].__class__ = _CallableModule

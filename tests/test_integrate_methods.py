@@ -1,0 +1,195 @@
+"""Tests of photostereo.integrate.integrate, every method through it: signs, analytic accuracy, the CLI."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from photostereo.conventions import gradients_to_normals
+from photostereo.integrate import METHODS, integrate
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from integrate_helpers import grid_xy, rmse_best_offset, sphere_in_front_of_a_camera  # noqa: E402
+
+
+# ------------------------------------------------------------------------------ signs
+
+
+@pytest.mark.parametrize("method", METHODS)
+class TestSigns:
+    def test_plane_with_positive_p_rises_to_the_right(self, method):
+        n = np.broadcast_to(gradients_to_normals(np.array(0.3), np.array(0.0)), (20, 30, 3))
+        height, _ = integrate(n, np.ones((20, 30), bool), method=method)
+        assert np.all(np.diff(height, axis=1) > 0.29)
+        np.testing.assert_allclose(np.diff(height, axis=1), 0.3, atol=1e-4)
+
+    def test_plane_with_positive_q_rises_toward_row_zero(self, method):
+        n = np.broadcast_to(gradients_to_normals(np.array(0.0), np.array(0.2)), (20, 30, 3))
+        height, _ = integrate(n, np.ones((20, 30), bool), method=method)
+        np.testing.assert_allclose(np.diff(height, axis=0), -0.2, atol=1e-4)
+
+    def test_sphere_cap_is_highest_in_the_middle(self, method):
+        h = w = 41
+        x, y = grid_xy(h, w)
+        r2 = (x - 20) ** 2 + (y - 20) ** 2
+        mask = r2 < 15**2
+        z = np.sqrt(np.maximum(30.0**2 - r2, 0))
+        n = gradients_to_normals(-(x - 20) / z, -(y - 20) / z)
+        height, _ = integrate(n, mask, method=method)
+        assert height[20, 20] == pytest.approx(np.nanmax(height), abs=1e-3)
+        assert height[20, 20] - height[20, 6] > 3.0
+
+
+# --------------------------------------------------------------- analytic accuracy
+
+SURFACE_SHAPE = (64, 80)
+
+
+def _centred_grid():
+    h, w = SURFACE_SHAPE
+    x, y = grid_xy(h, w)
+    return x, y, x - (w - 1) / 2, y - (h - 1) / 2
+
+
+def sphere_cap(rectangle):
+    """Cap of a sphere (R 30 px) over a disc of radius 21 px; on a rectangle, set in a plane."""
+    _, _, X, Y = _centred_grid()
+    radius, rim = 30.0, 21.0
+    r2 = X**2 + Y**2
+    inside = r2 < rim**2
+    dome = np.sqrt(np.maximum(radius**2 - r2, 1e-9))
+    z = np.where(inside, dome - np.sqrt(radius**2 - rim**2), 0.0)
+    p = np.where(inside, -X / dome, 0.0)
+    q = np.where(inside, -Y / dome, 0.0)
+    return z, p, q, np.ones(SURFACE_SHAPE, bool) if rectangle else inside
+
+
+def gaussian_bumps(rectangle):
+    """Three Gaussian bumps and dips; on an ellipse, or the whole (nearly periodic) box."""
+    _, _, X, Y = _centred_grid()
+    z, p, q = (np.zeros(SURFACE_SHAPE) for _ in range(3))
+    for bx, by, s, amplitude in [(-12, 5, 7, 8.0), (15, -8, 9, -6.0), (5, 14, 5, 4.0)]:
+        g = amplitude * np.exp(-((X - bx) ** 2 + (Y - by) ** 2) / (2 * s * s))
+        z, p, q = z + g, p - g * (X - bx) / s**2, q - g * (Y - by) / s**2
+    mask = np.ones(SURFACE_SHAPE, bool) if rectangle else (X / 38) ** 2 + (Y / 30) ** 2 < 1
+    return z, p, q, mask
+
+
+def tilted_plane(rectangle):
+    x, y, X, Y = _centred_grid()
+    mask = np.ones(SURFACE_SHAPE, bool) if rectangle else X**2 + Y**2 < 28**2
+    return 0.4 * x - 0.25 * y, np.full(SURFACE_SHAPE, 0.4), np.full(SURFACE_SHAPE, -0.25), mask
+
+
+def vase(rectangle):
+    """A surface of revolution about the y axis, radius 18 + 5 sin(y / 9) px.
+
+    The mask stops at 90% of the radius (the slope there is about 2); on a rectangle
+    it is a box inside the narrowest part.
+    """
+    _, _, X, Y = _centred_grid()
+    radius = 18 + 5 * np.sin(Y / 9.0)
+    slope = 5 / 9.0 * np.cos(Y / 9.0)
+    inside = np.abs(X) < 0.9 * radius
+    body = np.sqrt(np.maximum(radius**2 - X**2, 1e-9))
+    z = np.where(inside, body, 0.0)
+    p = np.where(inside, -X / body, 0.0)
+    q = np.where(inside, radius * slope / body, 0.0)
+    mask = (np.abs(X) < 11) & (np.abs(Y) < 28) if rectangle else inside
+    return z, p, q, mask
+
+
+SURFACES = {"sphere cap": sphere_cap, "gaussian bumps": gaussian_bumps,
+            "tilted plane": tilted_plane, "vase": vase}
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("surface", SURFACES)
+def test_analytic_surface_within_half_a_percent_of_its_range(surface, method):
+    # FC and DCT work on rectangles; lsq and bilateral on the surface's own mask.
+    z, p, q, mask = SURFACES[surface](rectangle=method in ("dct", "fc"))
+    height, result = integrate(gradients_to_normals(p, q), mask, method=method)
+    assert result.method == method
+    assert rmse_best_offset(height, z, mask) <= 0.005 * np.ptp(z[mask])
+
+
+# ------------------------------------------------------------------------------ CLI
+
+
+def cap_normals_files(folder):
+    """normals.npy (NaN outside) and mask.png of a sphere cap; returns their paths and the height."""
+    import cv2
+
+    z, p, q, mask = sphere_cap(rectangle=False)
+    normals = gradients_to_normals(p, q).astype(np.float32)
+    normals[~mask] = np.nan
+    np.save(folder / "normals.npy", normals)
+    cv2.imwrite(str(folder / "mask.png"), (mask * 255).astype(np.uint8))
+    return folder / "normals.npy", folder / "mask.png", z, mask
+
+
+class TestCli:
+    def run(self, *argv):
+        from photostereo.cli.main import main
+
+        return main([str(a) for a in argv])
+
+    @pytest.mark.parametrize("method", METHODS)
+    def test_writes_height_mesh_and_report(self, tmp_path, method):
+        import json
+
+        from photostereo.mesh import load_mesh
+
+        normals, mask_path, z, mask = cap_normals_files(tmp_path)
+        out = tmp_path / "out"
+        assert self.run("integrate", normals, "--mask", mask_path, "--method", method, "-o", out, "--quiet") == 0
+        height = np.load(out / "height.npy")
+        assert height.dtype == np.float32 and np.all(np.isnan(height[~mask]))
+        assert rmse_best_offset(height, z, mask) <= 0.005 * np.ptp(z[mask])
+        mesh = load_mesh(out / "mesh.ply")
+        assert len(mesh.vertices) == mask.sum()
+        report = json.loads((out / "report.json").read_text())
+        assert report["method"] == method and report["pixels"] == int(mask.sum())
+        assert (out / "weights.npy").exists() == (method == "bilateral")
+
+    def test_mask_defaults_to_the_finite_normals(self, tmp_path):
+        normals, _, z, mask = cap_normals_files(tmp_path)
+        assert self.run("integrate", normals, "-o", tmp_path / "out", "--quiet") == 0
+        height = np.load(tmp_path / "out" / "height.npy")
+        np.testing.assert_array_equal(np.isfinite(height), mask)
+
+    def test_perspective_camera(self, tmp_path):
+        K, depth_true, normals, mask, _ = sphere_in_front_of_a_camera()
+        normals = np.where(mask[..., None], normals, np.nan)
+        np.save(tmp_path / "normals.npy", normals)
+        np.save(tmp_path / "mask.npy", mask)
+        np.savetxt(tmp_path / "K.txt", K)
+        out = tmp_path / "out"
+        assert self.run("integrate", tmp_path / "normals.npy", "--mask", tmp_path / "mask.npy",
+                        "--K", tmp_path / "K.txt", "--mean-depth", depth_true[mask].mean(),
+                        "-o", out, "--quiet") == 0
+        depth = np.load(out / "depth.npy")
+        assert np.sqrt(np.nanmean((depth - depth_true)[mask] ** 2)) <= 0.005 * np.ptp(depth_true[mask])
+        np.testing.assert_allclose(np.load(out / "height.npy")[mask], -depth[mask], rtol=1e-6)
+
+    @pytest.mark.parametrize("case", ["missing normals", "bad K", "K with fc", "mask size", "not empty"])
+    def test_bad_input_exits_2_naming_the_problem(self, tmp_path, capsys, case):
+        normals, mask_path, _, _ = cap_normals_files(tmp_path)
+        np.savetxt(tmp_path / "K.txt", [[100.0, 0, 500], [0, 100, 30], [0, 0, 1]])
+        np.save(tmp_path / "small.npy", np.ones((3, 3), bool))
+        (tmp_path / "full").mkdir()
+        (tmp_path / "full" / "x").write_text("x")
+        argv, expected = {
+            "missing normals": ((tmp_path / "none.npy",), "none.npy"),
+            "bad K": ((normals, "--K", tmp_path / "K.txt"), "K.txt: principal point"),
+            "K with fc": ((normals, "--K", tmp_path / "K.txt", "--method", "fc"), "--method fc"),
+            "mask size": ((normals, "--mask", tmp_path / "small.npy"), "small.npy"),
+            "not empty": ((normals,), "not empty"),
+        }[case]
+        out = tmp_path / "full" if case == "not empty" else tmp_path / "out"
+        assert self.run("integrate", *argv, "-o", out, "--quiet") == 2
+        assert expected in capsys.readouterr().err
+        assert not (tmp_path / "out").exists()
