@@ -201,9 +201,9 @@ def run(args) -> int:
                                        "--tile-rows, --dask); give more --memory or leave --trim out")
             options["trim"] = args.trim
         if rows is None:
-            from photostereo.estimate import ROUGH_MODELS
+            from photostereo.estimate import AUTO, ROUGH_MODELS
 
-            if args.model in ROUGH_MODELS:
+            if args.model in ROUGH_MODELS + (AUTO,):
                 options["progress"] = progress.fraction("pixels fitted")
             stack = load_described(files, args, progress)
             warn_integration_memory(int(stack.mask.sum()), args.integrator, budget)

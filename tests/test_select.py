@@ -352,3 +352,17 @@ def test_the_per_pixel_and_region_candidates_are_fitted_only_where_they_can_coun
     assert "oren-nayar pixel and region" in selection.info["skipped"][0]
     rough = select(render(model="oren-nayar", roughness=halves(0.2, 0.6)), models=("oren-nayar",))
     assert "skipped" not in rough.info
+
+
+def test_auto_reports_the_progress_of_its_final_rough_fit():
+    from photostereo import synthetic as sy
+    from photostereo.estimate import estimate_normals
+
+    stack = sy.render(sy.sphere((64, 64)), sy.grid_lights(8, 5), model="oren-nayar", roughness=0.5,
+                      noise=0.002, seed=4).to_stack()
+    calls = []
+    est = estimate_normals(stack, "auto", progress=lambda done, total: calls.append((done, total)))
+    assert est.info["model"] == "oren-nayar"
+    pixels = int(stack.mask.sum())
+    assert calls and calls[-1] == (pixels, pixels)
+    assert all(a[0] <= b[0] for a, b in zip(calls, calls[1:]))

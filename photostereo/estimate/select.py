@@ -658,6 +658,7 @@ def select_model(
     noise_floor: float = 1e-6,
     max_iter: int | None = None,
     final_fit: bool = True,
+    progress=None,
 ) -> Selection:
     """Decide from the data how much reflectance model a scene needs, and fit it.
 
@@ -713,6 +714,9 @@ def select_model(
         Fit the chosen candidate to all P pixels; when False only decide
         (``Selection.fit`` is None, or ``lambertian``), e.g. to fit the choice
         elsewhere in tiles.
+    progress : callable, optional
+        ``progress(done, total)`` during the final fit of a rough choice
+        (:func:`~photostereo.estimate.oren_nayar.fit_oren_nayar`).
 
     Returns
     -------
@@ -874,7 +878,7 @@ def select_model(
             labels = None if regions_full is None else np.maximum(regions_full[mask], 0)
             final = fit_oren_nayar(y, lights, usable, init, np.nan_to_num(lambertian.albedo), model=model_name,
                                    roughness_mode=mode, regions=labels, roughness_init=scene_rough,
-                                   **solver_options)
+                                   progress=progress, **solver_options)
             final.valid &= lambertian.valid
     final_seconds = time.perf_counter() - t0
 
@@ -1036,7 +1040,8 @@ def fit_auto(intensities, usable, colour, lights, mask, *, max_iter: int | None 
                                                   tile_pixels=tile_pixels, progress=progress)
     t0 = time.perf_counter()
     decided = usable if noise is None or saturated is None else noise.usable(intensities, saturated)
-    selection = select_model(intensities, lights, decided, mask, base, max_iter=max_iter, noise=noise, **options)
+    selection = select_model(intensities, lights, decided, mask, base, max_iter=max_iter, noise=noise,
+                             progress=progress, **options)
     timings["selection"] = time.perf_counter() - t0
     fit = selection.fit
     if noise is not None:
