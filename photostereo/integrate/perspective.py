@@ -222,16 +222,33 @@ def integrate_perspective(
         ``method`` is ``"perspective"``; ``residual`` is in log-depth per pixel.
     """
     start = time.perf_counter()
-    # Under a pinhole camera a normal faces away when it does not face its pixel's ray.
-    normals, mask, away = _check_inputs(normals, mask,
-                                        facing=lambda n: _faces_camera(n, check_camera_matrix(K, n.shape[:2])))
-    K = check_camera_matrix(K, mask.shape)
-    mean_depth = _checked_mean_depth(mean_depth, K)
+    normals, mask, away, K, mean_depth = _checked_perspective_inputs(normals, mask, K, mean_depth)
     g_col, g_row = log_depth_gradients(np.where(mask[..., None], normals, 0.0), K, min_cos)
     # integrate_gradients_lsq takes d/dx (x = +col) and d/dy (y = -row).
     log_depth, lsq = integrate_gradients_lsq(g_col, -g_row, mask, rtol=rtol, maxiter=maxiter)
     depth = _to_image(_depth_of_log_depth(log_depth[mask].astype(np.float64), _grid(mask), mean_depth), mask)
     return depth, _retimed(lsq, start, method="perspective", facing_away=away, height_range=height_range(depth))
+
+
+def _checked_perspective_inputs(normals, mask, K, mean_depth):
+    """The checks both perspective integrators start with.
+
+    Normals and mask as :func:`_check_inputs` checks them, except that under a
+    pinhole camera a normal faces away when it does not face its pixel's ray; the
+    camera matrix for the image's size (checked once); the mean depth.
+
+    Returns
+    -------
+    normals, mask, away, K, mean_depth
+    """
+    camera = []
+
+    def faces_camera(n):
+        camera.append(check_camera_matrix(K, n.shape[:2]))
+        return _faces_camera(n, camera[0])
+
+    normals, mask, away = _check_inputs(normals, mask, facing=faces_camera)
+    return normals, mask, away, camera[0], _checked_mean_depth(mean_depth, camera[0])
 
 
 def _checked_mean_depth(mean_depth, K: np.ndarray) -> float:
@@ -312,10 +329,7 @@ def integrate_perspective_bilateral(
         :func:`integrate_bilateral`, ``residual`` in units of ``u``.
     """
     start = time.perf_counter()
-    normals, mask, away = _check_inputs(normals, mask,
-                                        facing=lambda n: _faces_camera(n, check_camera_matrix(K, n.shape[:2])))
-    K = check_camera_matrix(K, mask.shape)
-    mean_depth = _checked_mean_depth(mean_depth, K)
+    normals, mask, away, K, mean_depth = _checked_perspective_inputs(normals, mask, K, mean_depth)
     _check_bilateral_options(k, max_iter, tol, cg_rtol, final_rtol, cg_step_reduction, cg_maxiter,
                              "grazing_cos", grazing_cos, weights_from)
     grid = _grid(mask)
