@@ -16,6 +16,7 @@ from photostereo.io import (
     MASK_FILE_NAMES, check_same_format, full_scale, list_folder_images, raw_flags, read_images, read_mask,
     read_text, read_uw_listing, warn_exif_orientation, write_image, write_json,
 )
+from photostereo.labels import least_overlapping
 
 from .calibrate import Calibration
 from .sphere import Sphere
@@ -227,23 +228,13 @@ def draw_overlay(maximum: np.ndarray, sphere: Sphere, positions: np.ndarray | No
 def _label_origin(x: int, y: int, width: int, height: int, gap: int, taken: list, shape) -> tuple[int, int]:
     """Where a label of this size goes beside the marker at (x, y): the first of eight
     places around it whose box overlaps no box in ``taken`` (else the least-overlapping)."""
-
-    def overlap(box):
-        return sum(max(0, min(box[2], t[2]) - max(box[0], t[0])) * max(0, min(box[3], t[3]) - max(box[1], t[1]))
-                   for t in taken)
-
-    best, best_overlap = None, None
+    origins = []
     for dx, dy in ((1, -1), (1, 1), (-1, -1), (-1, 1), (1, 0), (-1, 0), (0, -1), (0, 1)):
         left = x + gap if dx > 0 else (x - gap - width if dx < 0 else x - width // 2)
         bottom = y - gap if dy < 0 else (y + gap + height if dy > 0 else y + height // 2)
-        left = int(np.clip(left, 0, shape[1] - width))
-        bottom = int(np.clip(bottom, height, shape[0] - 1))
-        score = overlap((left, bottom - height, left + width, bottom))
-        if best is None or score < best_overlap:
-            best, best_overlap = (left, bottom), score
-        if score == 0:
-            break
-    return best
+        origins.append((int(np.clip(left, 0, shape[1] - width)), int(np.clip(bottom, height, shape[0] - 1))))
+    boxes = [(left, bottom - height, left + width, bottom) for left, bottom in origins]
+    return origins[least_overlapping(boxes, taken)]
 
 
 # ----------------------------------------------------------------------- writing

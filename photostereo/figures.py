@@ -19,6 +19,7 @@ import numpy as np
 from photostereo.comparison import held_out_rms
 from photostereo.conventions import check_array
 from photostereo.errors import PhotostereoError
+from photostereo.labels import least_overlapping
 
 PANEL_INCHES = 3.2
 MAX_COLUMNS = 4
@@ -308,24 +309,15 @@ def _annotate_apart(ax, labels: list, fontsize: float) -> None:
     anchors = ax.transData.transform([(x, y) for _, x, y in labels]) if labels else np.empty((0, 2))
     marker = 4.0 * scale
     taken = [(px - marker, py - marker, px + marker, py + marker) for px, py in anchors]
-
-    def overlap(box):
-        return sum(max(0.0, min(box[2], t[2]) - max(box[0], t[0])) * max(0.0, min(box[3], t[3]) - max(box[1], t[1]))
-                   for t in taken)
-
     for (text, x, y), (px, py) in zip(labels, anchors):
         width, height = 0.6 * fontsize * len(text) * scale, fontsize * scale
-        best = None
+        boxes = []
         for dx, dy in LABEL_OFFSETS:
             left = px + dx * scale if dx >= 0 else px + dx * scale - width
-            box = (left, py + dy * scale, left + width, py + dy * scale + height)
-            score = overlap(box)
-            if best is None or score < best[0]:
-                best = (score, dx, dy, box)
-            if score == 0:
-                break
-        _, dx, dy, box = best
-        taken.append(box)
+            boxes.append((left, py + dy * scale, left + width, py + dy * scale + height))
+        pick = least_overlapping(boxes, taken)
+        dx, dy = LABEL_OFFSETS[pick]
+        taken.append(boxes[pick])
         ax.annotate(text, (x, y), textcoords="offset points", xytext=(dx, dy), fontsize=fontsize,
                     ha="left" if dx >= 0 else "right", va="bottom")
 

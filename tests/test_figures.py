@@ -136,3 +136,12 @@ def test_speed_accuracy_labels_do_not_overlap(tmp_path):
             assert not boxes[i].overlaps(boxes[j]), (i, j)
     figures.plot_speed_accuracy(points, tmp_path / "sa.png", "error (deg)")
     assert_valid_png(tmp_path / "sa.png")
+
+
+def test_the_least_overlapping_label_box_is_the_first_free_one():
+    from photostereo.labels import least_overlapping, overlap_area
+
+    taken = [(0, 0, 10, 10)]
+    assert overlap_area((5, 5, 15, 15), taken) == 25
+    assert least_overlapping([(5, 5, 15, 15), (20, 0, 30, 10), (40, 0, 50, 10)], taken) == 1
+    assert least_overlapping([(5, 5, 15, 15), (8, 8, 18, 18)], taken) == 1  # least overlap when none is free

@@ -1,0 +1,26 @@
+"""Placing a text label beside its marker where no other label or marker is (pure geometry).
+
+Used by the figures (:mod:`photostereo.figures`) and by ``calibration.png``; boxes
+are ``(left, top, right, bottom)`` in any one unit.
+"""
+
+from __future__ import annotations
+
+
+def overlap_area(box, boxes) -> float:
+    """Total area by which ``box`` overlaps the ``boxes``."""
+    return sum(max(0, min(box[2], t[2]) - max(box[0], t[0])) * max(0, min(box[3], t[3]) - max(box[1], t[1]))
+               for t in boxes)
+
+
+def least_overlapping(candidates, taken) -> int:
+    """Index of the first candidate box that overlaps none of ``taken``, else of the
+    first one with the least overlap."""
+    best, best_area = 0, None
+    for i, box in enumerate(candidates):
+        area = overlap_area(box, taken)
+        if area == 0:
+            return i
+        if best_area is None or area < best_area:
+            best, best_area = i, area
+    return best
