@@ -178,13 +178,13 @@ def estimate_normals(
     if model in ROUGH_MODELS + (AUTO,):  # the noise, not the exposure, says which observations are dark
         noise = observation_noise(intensities, stack.light_directions, usable, stack.mask)
     saturated = stack.saturated[:, stack.mask]
-    if noise is not None:
-        usable_by_noise = noise.usable(intensities, saturated)
+    if noise is not None and (model != AUTO or trim is not None):
+        usable = noise.usable(intensities, saturated)  # auto untrimmed takes this itself, from saturated
     if trim is not None:
         from photostereo.estimate.observations import rank_trim
 
         # Trim the set the fit would use; auto then decides on the trimmed set too.
-        usable = rank_trim(intensities, usable_by_noise if noise is not None else usable, trim)
+        usable = rank_trim(intensities, usable, trim)
         saturated = None
     if model == AUTO:  # decides the model and the roughness mode itself
         from photostereo.estimate.select import fit_auto
@@ -193,8 +193,6 @@ def estimate_normals(
                                                  max_iter=max_iter, tile_pixels=tile_pixels, progress=progress,
                                                  noise=noise, saturated=saturated)
     else:
-        if noise is not None and trim is None:
-            usable = usable_by_noise
         fit, albedo_c, timings = fit_observations(
             intensities, usable, colour, stack.light_directions, model, roughness_mode=roughness_mode,
             region_labels=region_labels, max_iter=max_iter, tile_pixels=tile_pixels, progress=progress, noise=noise)
