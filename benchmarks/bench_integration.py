@@ -472,7 +472,8 @@ def markdown(result: dict) -> str:
         summary = dil.get("bilateral_summary", {})
         if summary:
             lines.append(f"\nBilateral over the nine: {summary['bilateral_cpu_s']:.2f} s CPU "
-                         f"({summary['bilateral_wall_s']:.2f} s wall) against 15.8 s: "
+                         f"({summary['bilateral_wall_s']:.2f} s wall) against the 15.8 s quoted for Cao et al.'s "
+                         f"code in an earlier issue (measured elsewhere, not side by side): "
                          f"{summary['speedup_cpu']:.2f}x (goal 3x); RMS difference from fully converged runs, "
                          f"relative to the height range: median {summary.get('vs_converged_rms_rel_median', float('nan')):.2%}, "
                          f"worst {summary.get('vs_converged_rms_rel_max', float('nan')):.2%}.")

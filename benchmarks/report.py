@@ -839,7 +839,8 @@ def integration_summary(data: dict) -> list[str]:
                  fmt(t["slope_error_deg_mean_over_objects"]["central_median"])] for m, t in totals.items()]
         reference = (dil.get("reference") or {}).get("bilateral_total_s")
         if reference is not None:
-            rows.append(["Cao et al.'s code (bilateral, reference)", fmt(reference, 1), "–", "–"])
+            rows.append(["Cao et al.'s code (bilateral; a figure quoted in an earlier issue, not run here)",
+                         fmt(reference, 1), "–", "–"])
         out += [f"From the true normals of {next(iter(totals.values())).get('objects', '–')} DiLiGenT objects (goblet "
                 "left out): total CPU seconds and the slope error of the height against the normals, degrees.", ""]
         out += table(["integrator", "CPU s", "slope error, one-sided mean", "central median"], rows)
