@@ -153,39 +153,16 @@ def estimate_normals(
     PhotostereoError
         Naming the argument that is wrong.
     """
-    check_type("stack", stack, ImageStack, "an ImageStack (photostereo.load_stack or ImageStack.from_arrays)")
-    check_option("model", model, MODELS)
-    check_option("roughness_mode", roughness_mode, ROUGHNESS_MODES)
-    if regions is not None:
-        regions = check_array("regions", regions, stack.shape, dtype_kind="iub")
-    check_int("max_iter", max_iter, 1, optional=True)
-    check_int("tile_pixels", tile_pixels, 1, optional=True)
-    check_type("progress", progress, Callable, "a callable progress(done, total)", optional=True)
+    _check_arguments(stack, model, roughness_mode, regions, max_iter, tile_pixels, progress, trim)
     start = time.perf_counter()
     intensities, usable = masked_observations(stack)
-    if trim is not None and model == "lambertian":
-        raise PhotostereoError("trim: the official 'lambertian' baseline uses every observation; "
-                               "trim with 'lambertian-robust' or another model")
     colour = stack.images[:, stack.mask, :]
     if usable.sum(axis=0).max(initial=0) < 3 and model != "lambertian":
         raise PhotostereoError("images: no pixel has three usable (neither dark nor saturated) observations")
     region_labels = None
     if model in ROUGH_MODELS and roughness_mode == "region":
-        if regions is None:
-            raise PhotostereoError("regions: roughness_mode='region' needs a region map")
         region_labels = np.asarray(regions)[stack.mask]
-    noise = None
-    if model in ROUGH_MODELS + (AUTO,):  # the noise, not the exposure, says which observations are dark
-        noise = observation_noise(intensities, stack.light_directions, usable, stack.mask)
-    saturated = stack.saturated[:, stack.mask]
-    if noise is not None and (model != AUTO or trim is not None):
-        usable = noise.usable(intensities, saturated)  # auto untrimmed takes this itself, from saturated
-    if trim is not None:
-        from photostereo.estimate.observations import rank_trim
-
-        # Trim the set the fit would use; auto then decides on the trimmed set too.
-        usable = rank_trim(intensities, usable, trim)
-        saturated = None
+    usable, saturated, noise = _observations_to_fit(stack, model, intensities, usable, trim)
     if model == AUTO:  # decides the model and the roughness mode itself
         from photostereo.estimate.select import fit_auto
 
@@ -204,6 +181,53 @@ def estimate_normals(
                                          "brightest": float(trim[1]),
                                          "mean_kept": float(usable.sum(axis=0).mean())}
     return estimate
+
+
+def _check_arguments(stack, model, roughness_mode, regions, max_iter, tile_pixels, progress, trim) -> None:
+    """Raise a :class:`PhotostereoError` naming the first wrong argument of :func:`estimate_normals`."""
+    check_type("stack", stack, ImageStack, "an ImageStack (photostereo.load_stack or ImageStack.from_arrays)")
+    check_option("model", model, MODELS)
+    check_option("roughness_mode", roughness_mode, ROUGHNESS_MODES)
+    if regions is not None:
+        check_array("regions", regions, stack.shape, dtype_kind="iub")
+    check_int("max_iter", max_iter, 1, optional=True)
+    check_int("tile_pixels", tile_pixels, 1, optional=True)
+    check_type("progress", progress, Callable, "a callable progress(done, total)", optional=True)
+    if trim is not None and model == "lambertian":
+        raise PhotostereoError("trim: the official 'lambertian' baseline uses every observation; "
+                               "trim with 'lambertian-robust' or another model")
+    if model in ROUGH_MODELS and roughness_mode == "region" and regions is None:
+        raise PhotostereoError("regions: roughness_mode='region' needs a region map")
+
+
+def _observations_to_fit(stack: ImageStack, model: str, intensities: np.ndarray, usable: np.ndarray, trim):
+    """Which of the (K, P) observations the fit uses, the saturation flags and the noise model.
+
+    Returns
+    -------
+    usable : (K, P) bool
+        The observations to fit: neither dark nor saturated by the exposure
+        (Lambertian models) or by the noise model (rough models, ``"auto"``
+        when trimmed), then rank-trimmed when ``trim`` is given.
+    saturated : (K, P) bool or None
+        The raw saturation flags, from which untrimmed ``"auto"`` derives its
+        own usable set; None once trimmed.
+    noise : photostereo.noise.NoiseModel or None
+        The stack's noise model, for the rough models and ``"auto"``.
+    """
+    noise = None
+    if model in ROUGH_MODELS + (AUTO,):  # the noise, not the exposure, says which observations are dark
+        noise = observation_noise(intensities, stack.light_directions, usable, stack.mask)
+    saturated = stack.saturated[:, stack.mask]
+    if noise is not None and (model != AUTO or trim is not None):
+        usable = noise.usable(intensities, saturated)  # auto untrimmed takes this itself, from saturated
+    if trim is not None:
+        from photostereo.estimate.observations import rank_trim
+
+        # Trim the set the fit would use; auto then decides on the trimmed set too.
+        usable = rank_trim(intensities, usable, trim)
+        saturated = None
+    return usable, saturated, noise
 
 
 FACING_AWAY_NZ = 0.0
@@ -313,6 +337,25 @@ def fit_observations(
     start = time.perf_counter()
     if model == "lambertian":
         intensities = np.minimum(intensities, np.float32(1.0))
+    fit = _fit_lambertian_tiles(intensities, usable, lights, model, tile_pixels, progress)
+    timings["lambertian"] = time.perf_counter() - start
+    if model in ROUGH_MODELS:
+        t0 = time.perf_counter()
+        fit = _fit_rough(fit, intensities, usable, lights, model, roughness_mode, region_labels, max_iter,
+                         progress, scene_roughness, noise)
+        timings["rough_fit"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    albedo_c = _albedo_and_invalid_reasons(fit, colour, usable, lights, model, noise)
+    timings["albedo"] = time.perf_counter() - t0
+    return fit, albedo_c, timings
+
+
+def _fit_lambertian_tiles(intensities, usable, lights, model, tile_pixels, progress) -> PixelFit:
+    """The Lambertian stage of :func:`fit_observations`, ``tile_pixels`` pixels at a time.
+
+    ``"lambertian"`` fits every observation (the DiLiGenT baseline), any other
+    model the usable ones; the result starts the rough models' fit.
+    """
     p = intensities.shape[1]
     tile = tile_pixels or max(p, 1)
     parts = []
@@ -324,32 +367,41 @@ def fit_observations(
             parts.append(fit_lambertian_robust(intensities[:, sl], lights, usable[:, sl]))
         if progress is not None and tile_pixels is not None:
             progress(sl.stop, p)
-    fit = _concatenate(parts) if parts else fit_lambertian(intensities, lights, usable)
-    timings["lambertian"] = time.perf_counter() - start
-    used = None if model == "lambertian" else usable
-    if model in ROUGH_MODELS:
-        from photostereo.estimate.oren_nayar import fit_oren_nayar
+    return _concatenate(parts) if parts else fit_lambertian(intensities, lights, usable)
 
-        t0 = time.perf_counter()
-        kwargs = {} if max_iter is None else {"max_iter": max_iter}
-        if scene_roughness is not None:
-            kwargs.update(roughness_init=scene_roughness, roughness_fixed=True)
-        if noise is not None and roughness_mode == "pixel":
-            variance = np.where(usable, noise.variance(np.nan_to_num(intensities)), 0.0)
-            kwargs["noise_variance"] = variance.sum(axis=0) / np.maximum(usable.sum(axis=0), 1)
-        good = fit.valid
-        init = np.where(good[:, None], fit.normals, np.array([0.0, 0.0, 1.0]))
-        rough = fit_oren_nayar(intensities, lights, usable, init, np.nan_to_num(fit.albedo, nan=0.0),
-                               model=model, roughness_mode=roughness_mode, regions=region_labels,
-                               progress=progress, **kwargs)
-        rough.valid &= good
-        rough.info.setdefault("model", model)
-        fit = rough
-        timings["rough_fit"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
+
+def _fit_rough(fit, intensities, usable, lights, model, roughness_mode, region_labels, max_iter, progress,
+               scene_roughness, noise) -> PixelFit:
+    """The rough model's fit of :func:`fit_observations`, started from the Lambertian ``fit``.
+
+    Pixels invalid in the Lambertian fit start from (0, 0, 1) and stay invalid.
+    """
+    from photostereo.estimate.oren_nayar import fit_oren_nayar
+
+    kwargs = {} if max_iter is None else {"max_iter": max_iter}
+    if scene_roughness is not None:
+        kwargs.update(roughness_init=scene_roughness, roughness_fixed=True)
+    if noise is not None and roughness_mode == "pixel":
+        variance = np.where(usable, noise.variance(np.nan_to_num(intensities)), 0.0)
+        kwargs["noise_variance"] = variance.sum(axis=0) / np.maximum(usable.sum(axis=0), 1)
+    good = fit.valid
+    init = np.where(good[:, None], fit.normals, np.array([0.0, 0.0, 1.0]))
+    rough = fit_oren_nayar(intensities, lights, usable, init, np.nan_to_num(fit.albedo, nan=0.0),
+                           model=model, roughness_mode=roughness_mode, regions=region_labels,
+                           progress=progress, **kwargs)
+    rough.valid &= good
+    rough.info.setdefault("model", model)
+    return rough
+
+
+def _albedo_and_invalid_reasons(fit: PixelFit, colour, usable, lights, model, noise) -> np.ndarray:
+    """The (P, C) per-channel albedo of ``fit`` (NaN where invalid); records in
+    ``fit.info`` the noise model and why pixels are invalid."""
+    used = None if model == "lambertian" else usable
     shading = _unit_shading(model, fit.normals, lights, fit.roughness)
     albedo_c = channel_albedo(colour, shading, used)
     albedo_c[~fit.valid] = np.nan
+    p = usable.shape[1]
     few = (usable.sum(axis=0) < MIN_OBSERVATIONS) if model != "lambertian" else np.zeros(p, dtype=bool)
     if noise is not None:
         fit.info["noise"] = noise.as_dict()
@@ -357,8 +409,7 @@ def fit_observations(
         "fewer_than_3_usable_observations": int((~fit.valid & few).sum()),
         "degenerate_or_ill_conditioned": int((~fit.valid & ~few).sum()),
     }
-    timings["albedo"] = time.perf_counter() - t0
-    return fit, albedo_c, timings
+    return albedo_c
 
 
 def _concatenate(parts: list[PixelFit]) -> PixelFit:
