@@ -23,6 +23,14 @@ from photostereo.conventions import BT601_WEIGHTS
 from photostereo.errors import PhotostereoError
 from photostereo.stack import ImageStack
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = [
+    "DEFAULT_MODELS", "DEFAULT_BUDGETS", "RANK_DIGITS", "RANK_RULE", "check_models",
+    "check_budgets", "held_out_rms", "ModelRun", "HeldOutLight", "Comparison", "grey_albedo",
+    "rms_prediction_error", "drop_light", "default_held_out_light", "compare_models"
+]
+
+
 DEFAULT_MODELS = ("lambertian", "lambertian-robust", "oren-nayar")
 DEFAULT_BUDGETS = (1, 2, 5, 10)
 
@@ -328,11 +336,35 @@ def compare_models(
     -------
     comparison : Comparison
     """
-    from photostereo.estimate import LAMBERTIAN_MODELS, estimate_normals, masked_observations
-    from photostereo.evaluate import angular_error, error_statistics
+    from photostereo.estimate import masked_observations
 
     models = check_models(models)
     budgets = check_budgets(budgets)
+    held_out = _checked_held_out(stack, held_out)
+    options = dict(estimate_options or {})
+    say = progress or (lambda text: None)
+    grey, usable = masked_observations(stack)
+    grey = grey.astype(np.float64)
+
+    estimates, seconds = {}, {}
+    for model in models:
+        say(f"fitting {model}")
+        estimates[model], seconds[model] = _timed_fit(stack, model, options)
+    valid_everywhere = np.logical_and.reduce([est.valid[stack.mask] for est in estimates.values()])
+    if not valid_everywhere.any():
+        raise PhotostereoError("models: no pixel is valid in every model's estimate")
+    runs = _model_runs(stack, estimates, seconds, grey, usable, valid_everywhere)
+    comparison = Comparison(runs=runs, held_out=None, common_pixels=int(valid_everywhere.sum()),
+                            metric="mean_angular_error_deg" if stack.normals_gt is not None else "rms_residual")
+    comparison.speed_accuracy = _speed_accuracy(stack, comparison, budgets, options, grey, usable,
+                                                valid_everywhere, say)
+    if held_out is not None:
+        comparison.held_out = _held_out_light(stack, models, held_out, options, grey, usable, say)
+    return comparison
+
+
+def _checked_held_out(stack: ImageStack, held_out) -> int | None:
+    """:func:`compare_models`'s ``held_out`` as a 0-based light index (or None), checked."""
     if held_out == "auto":
         held_out = default_held_out_light(stack.light_directions)
     if held_out is not None:
@@ -340,88 +372,99 @@ def compare_models(
             raise PhotostereoError(f"held_out: light {held_out} is not in 0..{stack.num_lights - 1}")
         if stack.num_lights < 4:
             raise PhotostereoError(f"held_out: needs at least 4 lights, the stack has {stack.num_lights}")
-    options = dict(estimate_options or {})
-    say = progress or (lambda text: None)
-    grey, usable = masked_observations(stack)
-    grey = grey.astype(np.float64)
-    lights = stack.light_directions
+        held_out = int(held_out)
+    return held_out
 
-    def fit(target: ImageStack, model: str, **extra):
-        start = time.perf_counter()
-        est = estimate_normals(target, model, **{**options, **extra})
-        return est, time.perf_counter() - start
 
-    estimates, seconds = {}, {}
-    for model in models:
-        say(f"fitting {model}")
-        estimates[model], seconds[model] = fit(stack, model)
-    # "auto" predicts with the model it chose.
-    fitted = {model: est.info.get("model", model) for model, est in estimates.items()}
+def _timed_fit(target: ImageStack, model: str, options: dict, **extra):
+    """One :func:`~photostereo.estimate.estimate_normals` run and its wall time in seconds."""
+    from photostereo.estimate import estimate_normals
 
-    valid_everywhere = np.logical_and.reduce([est.valid[stack.mask] for est in estimates.values()])
+    start = time.perf_counter()
+    est = estimate_normals(target, model, **{**options, **extra})
+    return est, time.perf_counter() - start
+
+
+def _fitted_model(model: str, est) -> str:
+    """The model an estimate was fitted with: ``"auto"`` predicts with the model it chose."""
+    return est.info.get("model", model)
+
+
+def _model_runs(stack: ImageStack, estimates: dict, seconds: dict, grey, usable, valid_everywhere) -> list[ModelRun]:
+    """Each model's figures: angular error where the stack has truth, RMS residual over
+    the pixels valid in every model (``valid_everywhere``, (P,) bool), roughness, times."""
+    from photostereo.estimate import LAMBERTIAN_MODELS
+    from photostereo.evaluate import angular_error, error_statistics
+
     common = np.flatnonzero(valid_everywhere)
-    if common.size == 0:
-        raise PhotostereoError("models: no pixel is valid in every model's estimate")
-    has_truth = stack.normals_gt is not None
     runs = []
     for model, est in estimates.items():
+        fitted = _fitted_model(model, est)
         error = stats = None
-        if has_truth:
+        if stack.normals_gt is not None:
             error = angular_error(est.normals, stack.normals_gt, stack.mask)
             stats = error_statistics(error[stack.mask])
         timings = dict(est.info.get("timings", {}))
         timings["wall"] = seconds[model]
         runs.append(ModelRun(
             model=model, estimate=est, error=error, error_stats=stats,
-            rms_residual=rms_prediction_error(fitted[model], est, stack.mask, grey, usable, lights, common),
+            rms_residual=rms_prediction_error(fitted, est, stack.mask, grey, usable, stack.light_directions, common),
             roughness=_median_roughness(est),
-            roughness_unit=est.info.get("roughness_unit") if fitted[model] not in LAMBERTIAN_MODELS else None,
+            roughness_unit=est.info.get("roughness_unit") if fitted not in LAMBERTIAN_MODELS else None,
             timings=timings,
         ))
-    comparison = Comparison(runs=runs, held_out=None, common_pixels=int(common.size),
-                            metric="mean_angular_error_deg" if has_truth else "rms_residual")
+    return runs
 
-    for run in runs:
-        comparison.speed_accuracy.append({"model": run.model, "max_iter": None,
-                                          "seconds": run.timings["wall"], "value": comparison.score(run)})
-        if fitted[run.model] in LAMBERTIAN_MODELS:
+
+def _speed_accuracy(stack: ImageStack, comparison: Comparison, budgets, options: dict, grey, usable,
+                    valid_everywhere, say) -> list[dict]:
+    """The speed-accuracy points: each model's default run, and each rough model re-run
+    at every iteration budget (scored by angular error, or RMS residual without truth)."""
+    from photostereo.estimate import LAMBERTIAN_MODELS
+    from photostereo.evaluate import angular_error, error_statistics
+
+    points = []
+    for run in comparison.runs:
+        points.append({"model": run.model, "max_iter": None,
+                       "seconds": run.timings["wall"], "value": comparison.score(run)})
+        if _fitted_model(run.model, run.estimate) in LAMBERTIAN_MODELS:
             continue
         for budget in budgets:
             say(f"fitting {run.model} with at most {budget} iterations")
-            est, wall = fit(stack, run.model, max_iter=budget)
-            if has_truth:
+            est, wall = _timed_fit(stack, run.model, options, max_iter=budget)
+            if stack.normals_gt is not None:
                 value = error_statistics(angular_error(est.normals, stack.normals_gt, stack.mask)[stack.mask])["mean"]
             else:
                 pixels = np.flatnonzero(valid_everywhere & est.valid[stack.mask])
-                value = rms_prediction_error(est.info.get("model", run.model), est, stack.mask, grey, usable,
-                                             lights, pixels)
-            comparison.speed_accuracy.append({"model": run.model, "max_iter": budget, "seconds": wall,
-                                              "value": float(value)})
+                value = rms_prediction_error(_fitted_model(run.model, est), est, stack.mask, grey, usable,
+                                             stack.light_directions, pixels)
+            points.append({"model": run.model, "max_iter": budget, "seconds": wall, "value": float(value)})
+    return points
 
-    if held_out is not None:
-        index = int(held_out)
-        reduced = drop_light(stack, index)
-        real = np.full(stack.shape, np.nan)
-        real[stack.mask] = grey[index]
-        predictions = {}
-        for model in models:
-            say(f"fitting {model} without light {index + 1}")
-            est, _ = fit(reduced, model)
-            pixels = np.flatnonzero(est.valid[stack.mask])
-            normals, albedo, rough = _pixel_values(est, stack.mask, pixels)
-            flat = np.full(int(stack.mask.sum()), np.nan)
-            flat[pixels] = predict(est.info.get("model", model), normals, albedo, rough,
-                                   stack.light_directions[index : index + 1])[0]
-            predictions[model] = flat
-        # One set of pixels for every model: valid in each fit, usable observation.
-        scored = usable[index] & np.logical_and.reduce([np.isfinite(f) for f in predictions.values()])
-        renders = {}
-        for model, flat in predictions.items():
-            image = np.full(stack.shape, np.nan)
-            image[stack.mask] = np.where(scored, flat, np.nan)
-            renders[model] = image
-        comparison.held_out = HeldOutLight(index=index, light_direction=stack.light_directions[index].copy(),
-                                           real=real, renders=renders,
-                                           rms={m: held_out_rms(real, r) for m, r in renders.items()},
-                                           scored_pixels=int(scored.sum()))
-    return comparison
+
+def _held_out_light(stack: ImageStack, models, index: int, options: dict, grey, usable, say) -> HeldOutLight:
+    """Each model fitted without light ``index`` and its render under that light, scored
+    over one set of pixels: valid in every fit, with a usable observation there."""
+    real = np.full(stack.shape, np.nan)
+    real[stack.mask] = grey[index]
+    reduced = drop_light(stack, index)
+    predictions = {}
+    for model in models:
+        say(f"fitting {model} without light {index + 1}")
+        est, _ = _timed_fit(reduced, model, options)
+        pixels = np.flatnonzero(est.valid[stack.mask])
+        normals, albedo, rough = _pixel_values(est, stack.mask, pixels)
+        flat = np.full(int(stack.mask.sum()), np.nan)
+        flat[pixels] = predict(_fitted_model(model, est), normals, albedo, rough,
+                               stack.light_directions[index : index + 1])[0]
+        predictions[model] = flat
+    scored = usable[index] & np.logical_and.reduce([np.isfinite(f) for f in predictions.values()])
+    renders = {}
+    for model, flat in predictions.items():
+        image = np.full(stack.shape, np.nan)
+        image[stack.mask] = np.where(scored, flat, np.nan)
+        renders[model] = image
+    return HeldOutLight(index=index, light_direction=stack.light_directions[index].copy(),
+                        real=real, renders=renders,
+                        rms={m: held_out_rms(real, r) for m, r in renders.items()},
+                        scored_pixels=int(scored.sum()))

@@ -14,6 +14,9 @@ from photostereo.estimate import AUTO, MODELS, NormalEstimate, estimate_normals
 from photostereo.evaluate import angular_error, error_statistics
 from photostereo.stack import ImageStack
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = ["Reconstruction", "albedo_colours", "integration_weights", "reconstruct"]
+
 
 @dataclass
 class Reconstruction:
@@ -167,24 +170,10 @@ def reconstruct(
     """
     from contextlib import nullcontext
 
-    from photostereo.integrate import METHODS, backproject, integrate
     from photostereo.mesh import height_to_mesh
     from photostereo.output import stack_summary
 
-    if estimator is None:
-        check_type("stack", stack, ImageStack, "an ImageStack (photostereo.load_stack or ImageStack.from_arrays)")
-    else:
-        check_type("estimator", estimator, Callable, "a callable estimator(stack, model, **options)")
-    check_option("model", model, MODELS)
-    check_option("integrator", integrator, METHODS)
-    check_type("estimate_options", estimate_options, dict, "a dict of estimate_normals options", optional=True)
-    if estimator is None:
-        check_keywords(estimate_options or {}, estimate_normals, "estimate_normals")
-    check_type("integrate_options", integrate_options, dict, "a dict of integrate options", optional=True)
-    check_type("make_mesh", make_mesh, (bool, np.bool_), "True or False")
-    if progress is not None and not callable(getattr(progress, "stage", None)):
-        raise PhotostereoError(f"progress: expected an object with a stage(name, what) method, got {shown(progress)}")
-
+    _check_arguments(stack, model, integrator, estimate_options, integrate_options, make_mesh, progress, estimator)
     timings: dict[str, float] = {}
 
     def stage(name, what):
@@ -202,17 +191,7 @@ def reconstruct(
 
     t0 = time.perf_counter()
     with stage("integrate", f"integrating normals ({integrator})"):
-        options = dict(integrate_options or {})
-        K = options.get("K")
-        if integrator == "lsq" and K is None:  # the perspective integrator takes no weights
-            options.setdefault("weights", integration_weights(est))
-        height, integration = integrate(est.normals, est.valid, method=integrator, **options)
-        points = None
-        if K is not None:
-            # With a camera matrix the integrator returns depth: the mesh is back-projected,
-            # the height is the camera-frame z.
-            points = backproject(height, K)
-            height = points[..., 2]
+        height, integration, points = _integrate_estimate(est, integrator, integrate_options)
     timings["integrate"] = time.perf_counter() - t0
 
     mesh = None
@@ -229,3 +208,51 @@ def reconstruct(
     return Reconstruction(estimate=est, height=height, integration=integration, mesh=mesh,
                           error=error, error_stats=stats, timings=timings, model=model, integrator=integrator,
                           estimate_options=dict(estimate_options or {}), stack_info=stack_summary(stack))
+
+
+def _check_arguments(stack, model, integrator, estimate_options, integrate_options, make_mesh, progress,
+                     estimator) -> None:
+    """Raise a :class:`PhotostereoError` naming the first wrong argument of :func:`reconstruct`."""
+    from photostereo.integrate import METHODS
+
+    if estimator is None:
+        check_type("stack", stack, ImageStack, "an ImageStack (photostereo.load_stack or ImageStack.from_arrays)")
+    else:
+        check_type("estimator", estimator, Callable, "a callable estimator(stack, model, **options)")
+    check_option("model", model, MODELS)
+    check_option("integrator", integrator, METHODS)
+    check_type("estimate_options", estimate_options, dict, "a dict of estimate_normals options", optional=True)
+    if estimator is None:
+        check_keywords(estimate_options or {}, estimate_normals, "estimate_normals")
+    check_type("integrate_options", integrate_options, dict, "a dict of integrate options", optional=True)
+    check_type("make_mesh", make_mesh, (bool, np.bool_), "True or False")
+    if progress is not None and not callable(getattr(progress, "stage", None)):
+        raise PhotostereoError(f"progress: expected an object with a stage(name, what) method, got {shown(progress)}")
+
+
+def _integrate_estimate(est: NormalEstimate, integrator: str, integrate_options: dict | None):
+    """Integrate an estimate's normals: the height, the integrator's result and the points.
+
+    Returns
+    -------
+    height : (H, W) float32
+        Pixel units along +z; with ``"K"`` in ``integrate_options``, the camera-frame z.
+    integration : object
+        The integrator's result object.
+    points : (H, W, 3) float or None
+        With ``"K"``: the back-projected points of the mesh.
+    """
+    from photostereo.integrate import backproject, integrate
+
+    options = dict(integrate_options or {})
+    K = options.get("K")
+    if integrator == "lsq" and K is None:  # the perspective integrator takes no weights
+        options.setdefault("weights", integration_weights(est))
+    height, integration = integrate(est.normals, est.valid, method=integrator, **options)
+    points = None
+    if K is not None:
+        # With a camera matrix the integrator returns depth: the mesh is back-projected,
+        # the height is the camera-frame z.
+        points = backproject(height, K)
+        height = points[..., 2]
+    return height, integration, points
