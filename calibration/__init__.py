@@ -12,6 +12,7 @@ from .sphere import (
     sphere_normals, view_directions,
 )
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = [
     "Calibration", "calibrate",
     "ChromeCalibration", "Highlight", "HighlightOptions", "chrome_directions", "find_highlight",

@@ -13,6 +13,10 @@ from .chrome import ChromeCalibration, HighlightOptions, chrome_directions
 from .matte import MatteFit, fit_matte
 from .sphere import Sphere, check_camera, find_sphere, sphere_normals
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = ["Calibration", "calibrate"]
+
+
 DARK_LEVEL = 1.0 / 255.0
 """Matte observations at or below this fraction of full scale are left out (shadow, noise)."""
 

@@ -26,6 +26,12 @@ from photostereo.errors import PhotostereoError, PhotostereoWarning
 
 from .sphere import Sphere, sphere_normals, view_directions
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = [
+    "HighlightOptions", "Highlight", "ChromeCalibration", "mirror_directions", "find_highlight",
+    "chrome_directions"
+]
+
 
 @dataclass(frozen=True)
 class HighlightOptions:

@@ -21,6 +21,10 @@ from photostereo.labels import least_overlapping
 from .calibrate import Calibration
 from .sphere import Sphere
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = ["list_images", "read_sphere_images", "read_camera", "draw_overlay", "write_calibration"]
+
+
 FORMAT_VERSION = 1
 
 

@@ -23,6 +23,10 @@ import numpy as np
 from photostereo.conventions import check_array, normalize, to_grey
 from photostereo.errors import PhotostereoError, PhotostereoWarning
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = ["MatteFit", "refine_direction", "fit_matte"]
+
+
 MAX_REFINED_TURN_DEG = 10.0
 """Refining a direction on the matte sphere that turns it farther than this from the
 chrome sphere's is warned about: the two should agree within a few degrees."""

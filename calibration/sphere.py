@@ -20,6 +20,13 @@ import numpy as np
 from photostereo.conventions import check_array
 from photostereo.errors import PhotostereoError, PhotostereoWarning
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = [
+    "Sphere", "fit_circle", "fit_circle_robust", "sphere_from_mask", "find_sphere", "check_camera",
+    "pixel_rays", "sphere_centre_in_camera", "sphere_normals", "view_directions"
+]
+
+
 MIN_RADIUS = 8.0
 """Smallest sphere radius in pixels that can give useful directions."""
 

@@ -30,6 +30,10 @@ _PUBLIC = {
     "radiance": "photostereo.reflectance",
 }
 
+# Public, here and throughout: a name in this __all__, or in the __all__ of its module
+# (modules whose names start with an underscore are private; their __all__ only says what
+# the package uses). Every public function and class has References and Examples sections,
+# whose examples the test suite runs (tests/test_docstrings.py, pytest --doctest-modules).
 __all__ = ["PhotostereoError", "__version__", *_PUBLIC]
 
 

@@ -27,6 +27,16 @@ import numpy as np
 
 from photostereo.errors import PhotostereoError, PhotostereoWarning
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = [
+    "FRAME", "VIEW", "BT601_WEIGHTS", "UNIT_TOLERANCE", "check_array", "shown", "check_type",
+    "check_option", "check_int", "check_numbers", "check_path", "check_keywords",
+    "check_light_directions", "normalize", "pixel_to_camera_xy", "check_field_of_view",
+    "normals_to_gradients", "gradients_to_normals", "normals_to_rgb16", "rgb16_to_normals",
+    "to_grey"
+]
+
+
 FRAME = ("orthographic camera, view vector v = (0, 0, 1); x to the right, y up, z toward the camera; "
          "arrays [row, col] with row 0 at the top (+x = +col, +y = -row); lights are unit vectors from the "
          "surface toward the light; normals unit and outward; heights in pixels along +z")

@@ -20,6 +20,10 @@ from photostereo.errors import PhotostereoError
 from photostereo.estimate import NormalEstimate
 from photostereo.tiles import LazyStack, band_noise, band_stack, resolve_model, solve_tile, tile_fields, unpack_tiles
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = ["connect", "tile_array", "estimate_on_dask"]
+
+
 CONNECT_TIMEOUT_S = 20
 
 

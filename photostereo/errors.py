@@ -1,5 +1,8 @@
 """The one exception type for problems a user can cause and fix."""
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = ["PhotostereoError", "PhotostereoWarning"]
+
 
 class PhotostereoError(ValueError):
     """Bad input, named.

@@ -6,6 +6,10 @@ import numpy as np
 
 from photostereo.conventions import check_array
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = ["angular_error", "error_statistics", "evaluate_normals", "error_map_rgb"]
+
+
 THRESHOLDS_DEG = (11.25, 30.0, 45.0)
 
 

@@ -21,6 +21,13 @@ from photostereo.conventions import check_array
 from photostereo.errors import PhotostereoError
 from photostereo.labels import least_overlapping
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = [
+    "LABEL_OFFSETS", "shared_range", "normals_to_display", "plot_normal_maps", "plot_maps",
+    "plot_error_maps", "plot_relighting", "plot_speed_accuracy"
+]
+
+
 PANEL_INCHES = 3.2
 MAX_COLUMNS = 4
 DPI = 110

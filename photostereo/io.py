@@ -36,6 +36,19 @@ from photostereo.errors import PhotostereoError, PhotostereoWarning
 from photostereo.outdir import atomic_directory, current_umask  # noqa: F401  (atomic_directory: re-exported)
 from photostereo.stack import ImageStack
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = [
+    "MAX_LIGHT_CONDITION", "MASK_FILE_NAMES", "check_regular_file", "read_text", "read_image",
+    "warn_exif_orientation", "full_scale", "iter_images", "read_images", "check_same_format",
+    "read_mask", "check_light_directions", "read_light_directions", "read_light_intensities",
+    "expand_intensities", "raw_flags", "check_srgb", "convert_raw", "check_observations",
+    "build_stack", "bit_depth_of", "read_normals_mat", "StackFiles", "read_uw_listing",
+    "find_folder_mask", "list_folder_images", "find_stack_files", "load_files", "load_diligent",
+    "load_uw", "load_folder", "load_stack", "atomic_directory", "atomic_path", "write_image",
+    "write_npy", "write_json", "write_diligent"
+]
+
+
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".tga", ".jpg", ".jpeg", ".bmp", ".exr")
 DARK_FRACTION = 1.0 / 255.0
 """Raw values at or below this fraction of full scale count as dark (shadowed)."""

@@ -6,6 +6,9 @@ are ``(left, top, right, bottom)`` in any one unit.
 
 from __future__ import annotations
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = ["overlap_area", "least_overlapping"]
+
 
 def overlap_area(box, boxes) -> float:
     """Total area by which ``box`` overlaps the ``boxes``."""

@@ -20,6 +20,10 @@ from photostereo.errors import PhotostereoError
 if TYPE_CHECKING:
     import trimesh  # imported where used: it takes about a second, and every CLI command loads this module
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = ["MESH_FORMATS", "grid_triangles", "height_to_mesh", "export_mesh", "load_mesh"]
+
+
 MESH_FORMATS = {".ply": "ply", ".obj": "obj", ".stl": "stl", ".glb": "glb"}
 """File suffix to trimesh file type, for :func:`export_mesh` and :func:`load_mesh`."""
 

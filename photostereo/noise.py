@@ -30,6 +30,10 @@ import numpy as np
 from photostereo.conventions import check_array
 from photostereo.errors import PhotostereoError
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = ["NoiseModel", "estimate_noise"]
+
+
 DARK_SIGMAS = 3.0
 """An observation below this many noise standard deviations above the black level is dark
 (shadowed): pure noise exceeds it in 0.13% of the observations. On a textured blob with

@@ -36,6 +36,10 @@ from pathlib import Path
 
 from photostereo.errors import PhotostereoError, PhotostereoWarning
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = ["current_umask", "check_output_folder", "cache_folder", "atomic_directory"]
+
+
 PART, OLD = ".part", ".old"
 """Suffixes of a run's new contents and of the previous contents it moved aside."""
 

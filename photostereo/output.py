@@ -14,6 +14,10 @@ import numpy as np
 
 from photostereo.conventions import check_option, check_path, check_type
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = ["stack_summary", "write_outputs", "save"]
+
+
 OUTPUT_FILES = {
     "normals.npy": "(H, W, 3) float32 unit normals, camera frame (x right, y up, z to camera), NaN outside",
     "normals.png": "16-bit RGB, n * 0.5 + 0.5",

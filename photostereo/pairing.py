@@ -20,6 +20,10 @@ import numpy as np
 
 from photostereo.errors import PhotostereoWarning
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = ["check_pairing"]
+
+
 CHECK_PIXELS = 4000
 """Mask pixels (about) on which the two pairings are fitted: two robust Lambertian fits
 of this size take milliseconds, and their median residuals are stable to a few percent."""

@@ -19,6 +19,10 @@ from __future__ import annotations
 import sys
 import time
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = ["PATHS", "warm_up"]
+
+
 PATHS = (
     ("auto", "lsq"),
     ("oren-nayar", "bilateral"),

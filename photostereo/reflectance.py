@@ -49,6 +49,14 @@ import numpy as np
 from photostereo.conventions import VIEW, check_array, check_numbers, check_option
 from photostereo.errors import PhotostereoError
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = [
+    "MODELS", "ROUGHNESS_UNITS", "ROUGHNESS_BOUNDS", "LINEAR_IN_ALBEDO", "FON_C1", "FON_C2",
+    "check_model", "tangent_basis", "retract", "fon_g", "local_shading", "radiance",
+    "radiance_and_jacobian", "directional_albedo"
+]
+
+
 MODELS = ("lambertian", "oren-nayar", "oren-nayar-full", "fujii", "eon")
 """The reflectance models, by the names the CLI and the solvers use."""
 

@@ -9,6 +9,9 @@ import numpy as np
 from photostereo.conventions import check_array, check_light_directions, check_type, to_grey
 from photostereo.errors import PhotostereoError
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = ["ImageStack"]
+
 
 @dataclass(frozen=True)
 class ImageStack:

@@ -15,6 +15,12 @@ import numpy as np
 from photostereo.conventions import check_array, gradients_to_normals, normalize, pixel_to_camera_xy
 from photostereo.errors import PhotostereoError
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = [
+    "Surface", "SyntheticScene", "sphere", "bumps", "stepped_planes", "grid_lights", "ring_lights",
+    "cone_lights", "cast_shadow_masks", "textured_albedo", "render", "write_scene"
+]
+
 
 @dataclass
 class Surface:

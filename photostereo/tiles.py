@@ -60,6 +60,16 @@ from photostereo.io import (
 )
 from photostereo.stack import ImageStack
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = [
+    "DEFAULT_MEMORY_FRACTION", "BASELINE_BYTES", "parse_memory", "format_bytes",
+    "cgroup_memory_limit", "memory_limit", "default_memory_budget", "bytes_per_band_pixel",
+    "bytes_per_image_pixel", "in_memory_bytes", "plan_rows", "RawCache", "LazyStack",
+    "open_lazy_stack", "band_stack", "stack_band", "tile_fields", "solve_tile", "unpack_tiles",
+    "strided_substack", "resolve_model", "band_noise", "check_tiled_model", "estimate_in_tiles"
+]
+
+
 # ----------------------------------------------------------------------- memory
 
 DEFAULT_MEMORY_FRACTION = 0.5

@@ -31,6 +31,13 @@ from photostereo.mesh import MESH_FORMATS, height_to_mesh, load_mesh
 if TYPE_CHECKING:
     import trimesh
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = [
+    "COLORINGS", "SHADINGS", "VIEWS", "LIGHT_STEP_DEG", "BACKGROUND", "load_scene", "check_opengl",
+    "light_from_angles", "angles_from_light", "MeshViewer", "render_screenshot"
+]
+
+
 COLORINGS = ("albedo", "height", "roughness", "residual", "uncertainty", "error")
 """The colourings, in the order of their keys 1..6."""
 

@@ -30,10 +30,11 @@ AUTO = "auto"
 """Choose the model and the roughness granularity from the data (:mod:`photostereo.estimate.select`)."""
 MODELS = LAMBERTIAN_MODELS + ROUGH_MODELS + (AUTO,)
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = [
-    "MODELS", "NormalEstimate", "PixelFit", "estimate_normals", "fit_lambertian",
-    "fit_lambertian_robust", "fit_observations", "distrust_unseen_and_unlit", "light_condition_number", "masked_observations",
-    "channel_albedo", "to_maps",
+    "MODELS", "LAMBERTIAN_MODELS", "ROUGH_MODELS", "AUTO", "NormalEstimate", "PixelFit", "estimate_normals",
+    "fit_lambertian", "fit_lambertian_robust", "fit_observations", "distrust_unseen_and_unlit",
+    "light_condition_number", "masked_observations", "channel_albedo",
 ]
 
 

@@ -15,6 +15,10 @@ from numba import njit, prange
 
 from photostereo.reflectance import FON_C1, FON_C2, MODELS
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = ["MODEL_CODES", "normal_equations"]
+
+
 MODEL_CODES = {name: code for code, name in enumerate(MODELS)}
 _LAMBERTIAN, _QON, _FULL, _FUJII, _EON = (MODEL_CODES[m] for m in MODELS)
 _TINY = 1e-12

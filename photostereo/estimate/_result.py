@@ -6,6 +6,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = ["PixelFit", "NormalEstimate"]
+
 
 def _summary(kind: str, size: str, pixels, fit) -> str:
     """A few lines of key figures of a PixelFit or NormalEstimate (over ``pixels`` pixels), for its repr."""

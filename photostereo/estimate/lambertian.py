@@ -13,6 +13,13 @@ from photostereo.conventions import check_array
 from photostereo.errors import PhotostereoError
 from photostereo.estimate._result import PixelFit
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = [
+    "MIN_OBSERVATIONS", "light_condition_number", "fit_lambertian", "fit_lambertian_robust",
+    "observation_noise"
+]
+
+
 MIN_OBSERVATIONS = 3
 """A normal has three unknowns: fewer usable lights leave a pixel invalid."""
 

@@ -14,6 +14,10 @@ import numpy as np
 from photostereo.conventions import check_array
 from photostereo.errors import PhotostereoError
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = ["DEFAULT_TRIM", "MIN_KEPT", "check_trim", "rank_trim", "rank_trim_reference"]
+
+
 DEFAULT_TRIM = (0.1, 0.5)
 """(darkest, brightest) fractions dropped per pixel, chosen by leave-one-object-out
 over the ten DiLiGenT crops (benchmarks/bench_trimming.py; grid darkest 0-0.3,

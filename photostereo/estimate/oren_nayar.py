@@ -46,6 +46,10 @@ from photostereo.reflectance import (
     tangent_basis,
 )
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = ["SQUARED_ROUGHNESS", "fit_oren_nayar"]
+
+
 ROUGHNESS_MODES = ("scene", "region", "pixel")
 MIN_OBSERVATIONS = 3
 DEFAULT_ROUGHNESS_INIT = 0.3

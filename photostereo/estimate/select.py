@@ -64,6 +64,14 @@ from photostereo.estimate._result import PixelFit
 from photostereo.noise import NoiseModel
 from photostereo.reflectance import ROUGHNESS_BOUNDS, ROUGHNESS_UNITS, radiance, radiance_and_jacobian
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = [
+    "pixel_rss", "information_criterion", "gain_spread", "choose", "roughness_std",
+    "roughness_levels", "segment_roughness", "upsample_labels", "decision_grid", "select_model",
+    "fit_auto"
+]
+
+
 ROUGH_CANDIDATES = ("oren-nayar", "fujii")
 """Rough models compared by default; the first is the reference the others must beat.
 

@@ -57,6 +57,7 @@ METHODS = ("lsq", "dct", "fc", "bilateral")
 PERSPECTIVE_METHODS = ("lsq", "bilateral")
 """The integrators :func:`integrate` offers for a pinhole camera (with ``K``)."""
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = [
     "METHODS", "PERSPECTIVE_METHODS", "IntegrationResult", "integrate", "height_range",
     "LSQ_RTOL", "integrate_gradients_lsq", "integrate_lsq",

@@ -16,6 +16,9 @@ from photostereo.conventions import check_array
 from photostereo.errors import PhotostereoError
 from photostereo.integrate._multigrid import GridLaplacian
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = ["IntegrationResult", "height_range"]
+
 
 @dataclass(frozen=True)
 class IntegrationResult:

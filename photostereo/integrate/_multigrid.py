@@ -48,6 +48,10 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = ["STRONG_COUPLING", "DENSE_AT_MOST", "GridLaplacian", "PairwiseLaplacian"]
+
+
 COARSEST = 200
 """A level with at most this many unknowns (grid cells) is solved directly."""
 

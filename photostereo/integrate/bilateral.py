@@ -20,6 +20,13 @@ from photostereo.integrate._common import (
 )
 from photostereo.integrate._multigrid import PairwiseLaplacian
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = [
+    "BILATERAL_TOL", "BILATERAL_STEP_REDUCTION", "BILATERAL_GRAZING_NZ", "BILATERAL_WEIGHT_FLOOR",
+    "BILATERAL_WEIGHTS_FROM", "integrate_bilateral"
+]
+
+
 BILATERAL_TOL = 1e-3
 """Default stopping rule of :func:`integrate_bilateral`: the reweighting stops once a
 step moves the height by less than this RMS fraction of its range, and by less

@@ -11,6 +11,9 @@ from photostereo.integrate._common import (
     IntegrationResult, _check_inputs, _grid, _pair_misfits, _pair_targets, _rms, _to_image, height_range,
 )
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = ["poisson_dct", "integrate_dct", "frankot_chellappa", "integrate_fc"]
+
 
 def _box_gradients(normals, mask, min_nz):
     """The mask's :class:`_Grid`, and gradients on its crop, zero on crop pixels outside the mask."""

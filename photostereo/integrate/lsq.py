@@ -18,6 +18,10 @@ from photostereo.integrate._common import (
 )
 from photostereo.integrate._multigrid import GridLaplacian, PairwiseLaplacian
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = ["LSQ_RTOL", "integrate_gradients_lsq", "integrate_lsq"]
+
+
 LSQ_RTOL = 1e-8
 """Default relative residual ``||b - A z|| / ||b||`` at which conjugate gradients stops.
 

@@ -16,6 +16,15 @@ from photostereo.integrate.bilateral import (
 )
 from photostereo.integrate.lsq import LSQ_RTOL, integrate_gradients_lsq
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = [
+    "PERSPECTIVE_GRAZING_COS", "PERSPECTIVE_WEIGHTS_FROM", "PERSPECTIVE_TOL",
+    "PERSPECTIVE_STEP_REDUCTION", "PERSPECTIVE_REBUILD_EVERY", "MEAN_DEPTH_RANGE",
+    "check_camera_matrix", "check_mean_depth", "log_depth_gradients", "integrate_perspective",
+    "integrate_perspective_bilateral", "backproject"
+]
+
+
 PERSPECTIVE_GRAZING_COS = 1.0
 """Default ``grazing_cos`` of :func:`integrate_perspective_bilateral`: every pixel's
 equations weigh ``cos^2`` (normal against viewing ray), Cao et al.'s form; see
