@@ -30,6 +30,21 @@ def angular_error(normals: np.ndarray, normals_gt: np.ndarray, mask: np.ndarray)
     -------
     error : (H, W) float64
         Degrees, NaN outside the mask.
+
+    References
+    ----------
+    .. [1] Shi, B., Wu, Z., Mo, Z., Duan, D., Yeung, S.-K., & Tan, P. (2016). A benchmark
+           dataset and evaluation for non-Lambertian and uncalibrated photometric stereo.
+           CVPR 2016, 3707-3716; extended in IEEE TPAMI 41(2), 2019.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.evaluate import angular_error
+    >>> truth = np.zeros((1, 3, 3)); truth[..., 2] = 1.0
+    >>> estimate = truth.copy(); estimate[0, 1] = [np.sin(0.1), 0.0, np.cos(0.1)]; estimate[0, 2] = np.nan
+    >>> np.round(angular_error(estimate, truth, np.ones((1, 3), bool)), 3).tolist()
+    [[0.0, 5.73, 90.0]]
     """
     dims: dict = {}
     normals = check_array("normals", normals, ("H", "W", 3), dtype_kind="f", dims=dims)
@@ -54,6 +69,20 @@ def error_statistics(errors_deg: np.ndarray) -> dict:
     stats : dict
         ``mean``, ``median``, ``under_11.25``, ``under_30``, ``under_45``
         (fractions in [0, 1]) and ``pixels``.
+
+    References
+    ----------
+    .. [1] Shi, B., Wu, Z., Mo, Z., Duan, D., Yeung, S.-K., & Tan, P. (2016). A benchmark
+           dataset and evaluation for non-Lambertian and uncalibrated photometric stereo.
+           CVPR 2016, 3707-3716; extended in IEEE TPAMI 41(2), 2019.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.evaluate import error_statistics
+    >>> stats = error_statistics(np.array([1.0, 5.0, 20.0, 40.0, np.nan]))
+    >>> stats["mean"], stats["median"], stats["under_11.25"], stats["pixels"]
+    (16.5, 12.5, 0.5, 4)
     """
     e = np.asarray(errors_deg, dtype=np.float64)
     e = e[np.isfinite(e)]
@@ -65,7 +94,25 @@ def error_statistics(errors_deg: np.ndarray) -> dict:
 
 
 def evaluate_normals(normals: np.ndarray, normals_gt: np.ndarray, mask: np.ndarray) -> dict:
-    """:func:`error_statistics` of :func:`angular_error`."""
+    """:func:`error_statistics` of :func:`angular_error`.
+
+    References
+    ----------
+    .. [1] Shi, B., Wu, Z., Mo, Z., Duan, D., Yeung, S.-K., & Tan, P. (2016). A benchmark
+           dataset and evaluation for non-Lambertian and uncalibrated photometric stereo.
+           CVPR 2016, 3707-3716; extended in IEEE TPAMI 41(2), 2019.
+
+    Examples
+    --------
+    >>> from photostereo import synthetic
+    >>> scene = synthetic.render(synthetic.sphere((24, 24)), synthetic.grid_lights(4, 3), albedo=0.6)
+    >>> stack = scene.to_stack()
+    >>> from photostereo.estimate import estimate_normals
+    >>> from photostereo.evaluate import evaluate_normals
+    >>> est = estimate_normals(stack, "lambertian-robust")
+    >>> round(evaluate_normals(est.normals, stack.normals_gt, stack.mask)["mean"], 2)
+    0.0
+    """
     return error_statistics(angular_error(normals, normals_gt, mask))
 
 
@@ -82,6 +129,18 @@ def error_map_rgb(error_deg: np.ndarray, max_deg: float = 45.0) -> np.ndarray:
     Returns
     -------
     rgb : (H, W, 3) uint8
+
+    References
+    ----------
+    .. [1] The colour map is OpenCV's COLORMAP_VIRIDIS (cv2.applyColorMap).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.evaluate import error_map_rgb
+    >>> rgb = error_map_rgb(np.array([[0.0, 45.0, np.nan]]))
+    >>> rgb.shape, rgb.dtype.name, rgb[0, 2].tolist()
+    ((1, 3, 3), 'uint8', [0, 0, 0])
     """
     import cv2
 

@@ -44,6 +44,18 @@ def grid_triangles(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         ``(row, col)`` of each vertex, in row-major order.
     faces : (F, 3) int64
         Vertex indices; counter-clockwise seen from +z with y = H - 1 - row.
+
+    References
+    ----------
+    .. [1] The camera frame of the README, section "Notation and conventions".
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.mesh import grid_triangles
+    >>> vertex_pixels, faces = grid_triangles(np.ones((2, 3), bool))
+    >>> len(vertex_pixels), faces.tolist()
+    (6, [[0, 3, 1], [1, 4, 2], [1, 3, 4], [2, 4, 5]])
     """
     mask = check_array("mask", mask, (None, None), dtype_kind="b")
     quad = mask[:-1, :-1] & mask[:-1, 1:] & mask[1:, :-1] & mask[1:, 1:]
@@ -113,6 +125,20 @@ def height_to_mesh(
     ------
     PhotostereoError
         On mismatched shapes, or when no 2x2 block of valid pixels exists.
+
+    References
+    ----------
+    .. [1] The camera frame of the README, section "Notation and conventions".
+    .. [2] Turk, G. (1994). The PLY polygon file format (Stanford University); written by
+           trimesh.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.mesh import height_to_mesh
+    >>> mesh = height_to_mesh(np.zeros((3, 3), np.float32))
+    >>> len(mesh.vertices), len(mesh.faces), (mesh.face_normals[0].round(3) + 0.0).tolist()
+    (9, 8, [0.0, 0.0, 1.0])
     """
     dims: dict = {}
     height = check_array("height", height, ("H", "W"), dtype_kind="fiu", dims=dims)
@@ -189,6 +215,23 @@ def export_mesh(mesh: trimesh.Trimesh, path) -> Path:
     PhotostereoError
         ``mesh`` is not a mesh, ``path`` not a path or of an unknown format, or
         the file cannot be written.
+
+    References
+    ----------
+    .. [1] Turk, G. (1994). The PLY polygon file format (Stanford University); written by
+           trimesh.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> from photostereo.mesh import export_mesh, height_to_mesh, load_mesh
+    >>> mesh = height_to_mesh(np.zeros((3, 3), np.float32))
+    >>> with tempfile.TemporaryDirectory() as folder:
+    ...     path = export_mesh(mesh, Path(folder) / "plane.ply")
+    ...     print(path.name, len(load_mesh(path).faces))
+    plane.ply 8
     """
     import trimesh
 
@@ -221,6 +264,22 @@ def load_mesh(path) -> trimesh.Trimesh:
     Vertex order is kept as written. A GLB (or any file holding a scene) is
     flattened into a single mesh; an STL, which stores three corners per
     triangle, has its coincident corners merged back into shared vertices.
+
+    References
+    ----------
+    .. [1] Turk, G. (1994). The PLY polygon file format (Stanford University); written by
+           trimesh.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> from photostereo.mesh import export_mesh, height_to_mesh, load_mesh
+    >>> with tempfile.TemporaryDirectory() as folder:
+    ...     path = export_mesh(height_to_mesh(np.zeros((4, 4), np.float32)), Path(folder) / "plane.obj")
+    ...     print(len(load_mesh(path).vertices))
+    16
     """
     import trimesh
 

@@ -62,6 +62,19 @@ class NoiseModel:
         Grey value of no light (the loaders subtract none: 0).
     observations : int
         Residuals the model was estimated from.
+
+    References
+    ----------
+    .. [1] Foi, A., Trimeche, M., Katkovnik, V., & Egiazarian, K. (2008). Practical
+           Poissonian-Gaussian noise modeling and fitting for single-image raw-data. IEEE
+           Transactions on Image Processing, 17(10), 1737-1754.
+
+    Examples
+    --------
+    >>> from photostereo.noise import NoiseModel
+    >>> model = NoiseModel(offset=1e-6, gain=1e-4, black_level=0.0, observations=1000)
+    >>> round(float(model.variance(0.5)), 6)
+    5.1e-05
     """
 
     offset: float
@@ -139,6 +152,25 @@ def estimate_noise(intensities, used, lights, normals, albedo, mask, bins: int =
     -------
     noise : NoiseModel
         ``offset = gain = 0`` when no run of three pixels has a residual each.
+
+    References
+    ----------
+    .. [1] Foi, A., Trimeche, M., Katkovnik, V., & Egiazarian, K. (2008). Practical
+           Poissonian-Gaussian noise modeling and fitting for single-image raw-data. IEEE
+           Transactions on Image Processing, 17(10), 1737-1754.
+
+    Examples
+    --------
+    >>> from photostereo import synthetic
+    >>> from photostereo.estimate.lambertian import fit_lambertian_robust
+    >>> from photostereo.noise import estimate_noise
+    >>> scene = synthetic.render(synthetic.sphere((32, 32)), synthetic.grid_lights(4, 3), noise=0.01, seed=1)
+    >>> stack = scene.to_stack()
+    >>> grey, used = stack.grey()[:, stack.mask], stack.valid_observations()[:, stack.mask]
+    >>> fit = fit_lambertian_robust(grey, stack.light_directions, used)
+    >>> noise = estimate_noise(grey, used, stack.light_directions, fit.normals, fit.albedo, stack.mask)
+    >>> round(noise.offset ** 0.5, 3), noise.observations > 1000
+    (0.01, True)
     """
     dims: dict = {}
     y = np.asarray(check_array("intensities", intensities, ("K", "P"), dtype_kind="fiu", dims=dims), np.float64)

@@ -28,7 +28,22 @@ MAX_CONDITION = 1e6
 
 
 def light_condition_number(lights: np.ndarray) -> float:
-    """Condition number of a (K, 3) light matrix (inf when rank-deficient)."""
+    """Condition number of a (K, 3) light matrix (inf when rank-deficient).
+
+    References
+    ----------
+    .. [1] Woodham, R. J. (1980). Photometric method for determining surface orientation
+           from multiple images. Optical Engineering, 19(1), 139-144.
+
+    Examples
+    --------
+    >>> from photostereo import synthetic
+    >>> from photostereo.estimate.lambertian import light_condition_number
+    >>> round(light_condition_number(synthetic.ring_lights(8, polar_deg=40.0)), 2)
+    1.69
+    >>> light_condition_number([[0.0, 0.0, 1.0]] * 3)
+    inf
+    """
     s = np.linalg.svd(np.asarray(lights, dtype=np.float64), compute_uv=False)
     return float(s[0] / s[-1]) if s[-1] > 0 else float("inf")
 
@@ -55,6 +70,26 @@ def fit_lambertian(intensities: np.ndarray, lights: np.ndarray, valid: np.ndarra
     fit : PixelFit
         ``normals`` (P, 3), ``albedo`` (P,), ``residual`` (P,) RMS over the
         observations used, ``valid`` (P,).
+
+    References
+    ----------
+    .. [1] Woodham, R. J. (1980). Photometric method for determining surface orientation
+           from multiple images. Optical Engineering, 19(1), 139-144.
+    .. [2] Shi, B., Wu, Z., Mo, Z., Duan, D., Yeung, S.-K., & Tan, P. (2016). A benchmark
+           dataset and evaluation for non-Lambertian and uncalibrated photometric stereo.
+           CVPR 2016, 3707-3716; extended in IEEE TPAMI 41(2), 2019.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> from photostereo.estimate.lambertian import fit_lambertian
+    >>> from photostereo.reflectance import radiance
+    >>> lights = synthetic.ring_lights(6, polar_deg=30.0)
+    >>> normals = np.array([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8]])
+    >>> fit = fit_lambertian(radiance("lambertian", normals, lights, 0.5, 0.0), lights)
+    >>> (np.round(fit.normals, 3) + 0.0).tolist(), np.round(fit.albedo, 3).tolist()
+    ([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8]], [0.5, 0.5])
     """
     dims: dict = {}
     intensities = check_array("intensities", intensities, ("K", "P"), dtype_kind="fiu", dims=dims)
@@ -129,6 +164,27 @@ def fit_lambertian_robust(intensities: np.ndarray, lights: np.ndarray, valid: np
     -------
     fit : PixelFit
         As :func:`fit_lambertian`; ``info["used_observations"]`` is the mean count.
+
+    References
+    ----------
+    .. [1] Woodham, R. J. (1980). Photometric method for determining surface orientation
+           from multiple images. Optical Engineering, 19(1), 139-144.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> from photostereo.estimate.lambertian import fit_lambertian, fit_lambertian_robust
+    >>> scene = synthetic.render(synthetic.sphere((24, 24)), synthetic.grid_lights(4, 3), albedo=0.6)
+    >>> stack = scene.to_stack()
+    >>> grey = stack.grey()[:, stack.mask]
+    >>> plain = fit_lambertian(grey, stack.light_directions)
+    >>> robust = fit_lambertian_robust(grey, stack.light_directions, stack.valid_observations()[:, stack.mask])
+    >>> truth = scene.normals[stack.mask]
+    >>> def mean_error(fit):
+    ...     return float(np.degrees(np.arccos(np.clip((fit.normals * truth).sum(1), -1, 1))).mean())
+    >>> round(mean_error(plain), 1), round(mean_error(robust), 1)
+    (2.2, 0.0)
     """
     dims: dict = {}
     intensities = check_array("intensities", intensities, ("K", "P"), dtype_kind="fiu", dims=dims)
@@ -167,6 +223,23 @@ def observation_noise(intensities: np.ndarray, lights: np.ndarray, valid: np.nda
     -------
     noise : photostereo.noise.NoiseModel
         (:func:`photostereo.noise.estimate_noise`).
+
+    References
+    ----------
+    .. [1] Foi, A., Trimeche, M., Katkovnik, V., & Egiazarian, K. (2008). Practical
+           Poissonian-Gaussian noise modeling and fitting for single-image raw-data. IEEE
+           Transactions on Image Processing, 17(10), 1737-1754.
+
+    Examples
+    --------
+    >>> from photostereo import synthetic
+    >>> from photostereo.estimate.lambertian import observation_noise
+    >>> scene = synthetic.render(synthetic.sphere((32, 32)), synthetic.grid_lights(4, 3), noise=0.01, seed=1)
+    >>> stack = scene.to_stack()
+    >>> noise = observation_noise(stack.grey()[:, stack.mask], stack.light_directions,
+    ...                           stack.valid_observations()[:, stack.mask], stack.mask)
+    >>> round(noise.offset ** 0.5, 3)
+    0.01
     """
     from photostereo.noise import estimate_noise
 

@@ -103,6 +103,28 @@ def integrate(
     ------
     PhotostereoError
         Naming the argument or option that is wrong.
+
+    References
+    ----------
+    .. [1] Queau, Y., Durou, J.-D., & Aujol, J.-F. (2018). Normal integration: a survey.
+           Journal of Mathematical Imaging and Vision, 60(4), 576-593.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> surface = synthetic.bumps((32, 32), count=4, amplitude=3.0, width=5.0)
+    >>> def rms_error(height):  # against the true height, both with zero mean
+    ...     error = (height - surface.height)[surface.mask]
+    ...     return round(float(np.sqrt(np.mean((error - error.mean()) ** 2))), 3)
+    >>> from photostereo.integrate import integrate
+    >>> for method in ("lsq", "dct", "fc", "bilateral"):
+    ...     height, result = integrate(surface.normals, surface.mask, method=method)
+    ...     print(method, rms_error(height), result.converged)
+    lsq 0.004 True
+    dct 0.004 True
+    fc 0.146 True
+    bilateral 0.004 True
     """
     if K is not None:
         perspective = {"lsq": integrate_perspective, "bilateral": integrate_perspective_bilateral}

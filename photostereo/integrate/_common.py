@@ -56,6 +56,24 @@ class IntegrationResult:
         discontinuity on that side.
     extras : dict
         Method-specific numbers (e.g. the CG iterations of each reweighting step).
+
+    References
+    ----------
+    .. [1] Queau, Y., Durou, J.-D., & Aujol, J.-F. (2018). Normal integration: a survey.
+           Journal of Mathematical Imaging and Vision, 60(4), 576-593.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> surface = synthetic.bumps((32, 32), count=4, amplitude=3.0, width=5.0)
+    >>> def rms_error(height):  # against the true height, both with zero mean
+    ...     error = (height - surface.height)[surface.mask]
+    ...     return round(float(np.sqrt(np.mean((error - error.mean()) ** 2))), 3)
+    >>> from photostereo.integrate import integrate_dct
+    >>> height, result = integrate_dct(surface.normals, surface.mask)
+    >>> result.method, result.iterations, result.facing_away, round(result.residual, 4)
+    ('dct', 0, 0, 0.0002)
     """
 
     method: str
@@ -104,7 +122,20 @@ def _check_inputs(normals, mask, facing=None) -> tuple[np.ndarray, np.ndarray, i
 
 
 def height_range(height: np.ndarray) -> dict:
-    """``{"min", "p1", "p50", "p99", "max"}`` of a height map's finite values (float), for reports."""
+    """``{"min", "p1", "p50", "p99", "max"}`` of a height map's finite values (float), for reports.
+
+    References
+    ----------
+    .. [1] The ``integration.height_range`` entry of ``report.json`` (README, "What
+           OUTDIR holds").
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.integrate import height_range
+    >>> height_range(np.array([[0.0, 1.0, np.nan], [2.0, 3.0, 4.0]]))
+    {'min': 0.0, 'p1': 0.04, 'p50': 2.0, 'p99': 3.96, 'max': 4.0}
+    """
     values = height[np.isfinite(height)].astype(np.float64)
     if not values.size:
         return {}

@@ -399,6 +399,24 @@ def integrate_bilateral(
         ``weights`` holds the maps ``"x+", "x-", "y+", "y-"`` (right, left, up,
         down); ``extras`` the CG iterations, the energy and the relative height
         change of each step.
+
+    References
+    ----------
+    .. [1] Cao, X., Santo, H., Shi, B., Okura, F., & Matsushita, Y. (2022). Bilateral
+           normal integration. European Conference on Computer Vision (ECCV 2022).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> from photostereo.integrate import integrate_bilateral, integrate_lsq
+    >>> surface, plane = synthetic.stepped_planes((24, 32), [(0.3, 0.1, 0.0), (-0.3, 1.1, 20.0)], [16])
+    >>> def worst_plane_error(height):  # the shape of each plane, whatever the jump between them
+    ...     return round(max(float(np.std((height - surface.height)[plane == k])) for k in (0, 1)), 2)
+    >>> worst_plane_error(integrate_bilateral(surface.normals, surface.mask)[0])
+    0.04
+    >>> worst_plane_error(integrate_lsq(surface.normals, surface.mask)[0])
+    1.75
     """
     start = time.perf_counter()
     normals, mask, away = _check_inputs(normals, mask)

@@ -51,6 +51,20 @@ def poisson_dct(p: np.ndarray, q: np.ndarray) -> np.ndarray:
     -------
     z : (H, W) float64
         Zero mean.
+
+    References
+    ----------
+    .. [1] Simchony, T., Chellappa, R., & Shao, M. (1990). Direct analytical methods for
+           solving Poisson equations in computer vision problems. IEEE Transactions on
+           Pattern Analysis and Machine Intelligence, 12(5), 435-446.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.integrate import poisson_dct
+    >>> z = poisson_dct(np.full((8, 8), 1.0), np.zeros((8, 8)))  # slope 1 along x
+    >>> round(float(z[0, 1] - z[0, 0]), 4), round(float(z.mean()), 4)
+    (1.0, 0.0)
     """
     from scipy.fft import dctn, idctn
 
@@ -93,6 +107,25 @@ def integrate_dct(
     height : (H, W) float32
         NaN outside the mask, zero mean on it.
     result : IntegrationResult
+
+    References
+    ----------
+    .. [1] Simchony, T., Chellappa, R., & Shao, M. (1990). Direct analytical methods for
+           solving Poisson equations in computer vision problems. IEEE Transactions on
+           Pattern Analysis and Machine Intelligence, 12(5), 435-446.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> surface = synthetic.bumps((32, 32), count=4, amplitude=3.0, width=5.0)
+    >>> def rms_error(height):  # against the true height, both with zero mean
+    ...     error = (height - surface.height)[surface.mask]
+    ...     return round(float(np.sqrt(np.mean((error - error.mean()) ** 2))), 3)
+    >>> from photostereo.integrate import integrate_dct
+    >>> height, result = integrate_dct(surface.normals, surface.mask)
+    >>> rms_error(height)
+    0.004
     """
     start = time.perf_counter()
     normals, mask, away = _check_inputs(normals, mask)
@@ -117,6 +150,22 @@ def frankot_chellappa(p: np.ndarray, q: np.ndarray) -> np.ndarray:
     -------
     z : (H, W) float64
         Zero mean.
+
+    References
+    ----------
+    .. [1] Frankot, R. T., & Chellappa, R. (1988). A method for enforcing integrability
+           in shape from shading algorithms. IEEE Transactions on Pattern Analysis and
+           Machine Intelligence, 10(4), 439-451.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.integrate import frankot_chellappa
+    >>> cols = np.arange(16)
+    >>> p = np.tile(np.cos(2 * np.pi * cols / 16) * 2 * np.pi / 16, (16, 1))  # z = sin(2 pi x / 16)
+    >>> z = frankot_chellappa(p, np.zeros((16, 16)))
+    >>> round(float(np.abs(z[0] - np.sin(2 * np.pi * cols / 16)).max()), 3)
+    0.0
     """
     from scipy.fft import fft2, ifft2
 
@@ -159,6 +208,25 @@ def integrate_fc(
     height : (H, W) float32
         NaN outside the mask, zero mean on it.
     result : IntegrationResult
+
+    References
+    ----------
+    .. [1] Frankot, R. T., & Chellappa, R. (1988). A method for enforcing integrability
+           in shape from shading algorithms. IEEE Transactions on Pattern Analysis and
+           Machine Intelligence, 10(4), 439-451.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> surface = synthetic.bumps((32, 32), count=4, amplitude=3.0, width=5.0)
+    >>> def rms_error(height):  # against the true height, both with zero mean
+    ...     error = (height - surface.height)[surface.mask]
+    ...     return round(float(np.sqrt(np.mean((error - error.mean()) ** 2))), 3)
+    >>> from photostereo.integrate import integrate_fc
+    >>> height, result = integrate_fc(surface.normals, surface.mask)
+    >>> rms_error(height)
+    0.146
     """
     start = time.perf_counter()
     normals, mask, away = _check_inputs(normals, mask)

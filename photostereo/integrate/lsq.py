@@ -80,6 +80,27 @@ def integrate_gradients_lsq(
         NaN outside the mask; each connected component has zero mean.
     result : IntegrationResult
         ``residual`` is the unweighted RMS misfit.
+
+    References
+    ----------
+    .. [1] Queau, Y., Durou, J.-D., & Aujol, J.-F. (2018). Normal integration: a survey.
+           Journal of Mathematical Imaging and Vision, 60(4), 576-593.
+    .. [2] Hestenes, M. R., & Stiefel, E. (1952). Methods of conjugate gradients for
+           solving linear systems. Journal of Research of the National Bureau of
+           Standards, 49(6), 409-436.
+    .. [3] Notay, Y., & Vassilevski, P. S. (2008). Recursive Krylov-based multigrid
+           cycles. Numerical Linear Algebra with Applications, 15(5), 473-487.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.integrate import integrate_gradients_lsq
+    >>> rows, cols = np.mgrid[0:16, 0:16]
+    >>> p, q = np.full((16, 16), 0.5), np.full((16, 16), -0.25)  # the plane z = 0.5 x - 0.25 y
+    >>> mask = (rows - 7.5) ** 2 + (cols - 7.5) ** 2 < 50
+    >>> height, result = integrate_gradients_lsq(p, q, mask)
+    >>> round(float(height[8, 9] - height[8, 8]), 4), round(float(height[7, 8] - height[8, 8]), 4)
+    (0.5, -0.25)
     """
     start = time.perf_counter()
     dims: dict = {}
@@ -152,6 +173,29 @@ def integrate_lsq(
     height : (H, W) float32
         Pixel units along +z, NaN outside the mask, zero mean per connected component.
     result : IntegrationResult
+
+    References
+    ----------
+    .. [1] Queau, Y., Durou, J.-D., & Aujol, J.-F. (2018). Normal integration: a survey.
+           Journal of Mathematical Imaging and Vision, 60(4), 576-593.
+    .. [2] Hestenes, M. R., & Stiefel, E. (1952). Methods of conjugate gradients for
+           solving linear systems. Journal of Research of the National Bureau of
+           Standards, 49(6), 409-436.
+    .. [3] Notay, Y., & Vassilevski, P. S. (2008). Recursive Krylov-based multigrid
+           cycles. Numerical Linear Algebra with Applications, 15(5), 473-487.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> surface = synthetic.bumps((32, 32), count=4, amplitude=3.0, width=5.0)
+    >>> def rms_error(height):  # against the true height, both with zero mean
+    ...     error = (height - surface.height)[surface.mask]
+    ...     return round(float(np.sqrt(np.mean((error - error.mean()) ** 2))), 3)
+    >>> from photostereo.integrate import integrate_lsq
+    >>> height, result = integrate_lsq(surface.normals, surface.mask)
+    >>> rms_error(height), result.converged
+    (0.004, True)
     """
     start = time.perf_counter()
     normals, mask, away = _check_inputs(normals, mask)

@@ -102,6 +102,25 @@ def check_camera_matrix(K, shape: tuple[int, int]) -> np.ndarray:
         (the matrix of another resolution or an uncropped frame), or its focal
         lengths are too short for a pinhole camera
         (:func:`~photostereo.conventions.check_field_of_view`).
+
+    References
+    ----------
+    .. [1] Hartley, R., & Zisserman, A. (2004). Multiple View Geometry in Computer Vision
+           (2nd ed.), Cambridge University Press: the pinhole camera matrix K.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.errors import PhotostereoError
+    >>> from photostereo.integrate import check_camera_matrix
+    >>> K = check_camera_matrix([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]], (480, 640))
+    >>> K.dtype.name
+    'float64'
+    >>> try:
+    ...     check_camera_matrix(np.eye(2), (480, 640))
+    ... except PhotostereoError as error:
+    ...     print(error)
+    K: dimension 0 is 2, expected 3
     """
     K = check_array("K", K, (3, 3), dtype_kind="fiu", finite=True).astype(np.float64)
     if not np.allclose(K[2], [0.0, 0.0, 1.0]) or K[1, 0] != 0.0:
@@ -126,7 +145,25 @@ squares (mesh normals and areas) stay inside that range."""
 
 
 def check_mean_depth(mean_depth: float, name: str = "mean_depth") -> float:
-    """Raise unless ``mean_depth`` is a number within :data:`MEAN_DEPTH_RANGE`; return it as float."""
+    """Raise unless ``mean_depth`` is a number within :data:`MEAN_DEPTH_RANGE`; return it as float.
+
+    References
+    ----------
+    .. [1] Hartley, R., & Zisserman, A. (2004). Multiple View Geometry in Computer Vision
+           (2nd ed.), Cambridge University Press: the pinhole camera matrix K.
+
+    Examples
+    --------
+    >>> from photostereo.errors import PhotostereoError
+    >>> from photostereo.integrate import check_mean_depth
+    >>> check_mean_depth(1500)
+    1500.0
+    >>> try:
+    ...     check_mean_depth(-1.0)
+    ... except PhotostereoError as error:
+    ...     print(error)  # doctest: +ELLIPSIS
+    mean_depth: must be a number from 1e-12 to 1e+12 (...), got -1.0
+    """
     low, high = MEAN_DEPTH_RANGE
     if not (isinstance(mean_depth, (int, float, np.number)) and low <= mean_depth <= high):
         raise PhotostereoError(f"{name}: must be a number from {low:g} to {high:g} (a float32 depth map holds it "
@@ -172,6 +209,24 @@ def log_depth_gradients(normals: np.ndarray, K: np.ndarray, min_cos: float = 1e-
     Returns
     -------
     g_col, g_row : (H, W) float64
+
+    References
+    ----------
+    .. [1] Cao, X., Santo, H., Shi, B., Okura, F., & Matsushita, Y. (2022). Bilateral
+           normal integration. European Conference on Computer Vision (ECCV 2022).
+    .. [2] Hartley, R., & Zisserman, A. (2004). Multiple View Geometry in Computer Vision
+           (2nd ed.), Cambridge University Press: the pinhole camera matrix K.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> K = np.array([[40.0, 0.0, 15.5], [0.0, 40.0, 15.5], [0.0, 0.0, 1.0]])
+    >>> normals = np.zeros((32, 32, 3)); normals[..., 2] = 1.0  # a fronto-parallel plane
+    >>> mask = np.ones((32, 32), bool)
+    >>> from photostereo.integrate import log_depth_gradients
+    >>> g_col, g_row = log_depth_gradients(normals, K)
+    >>> round(float(np.abs(g_col).max()), 6), round(float(np.abs(g_row).max()), 6)
+    (0.0, 0.0)
     """
     m = np.asarray(normals, dtype=np.float64) * np.array([1.0, -1.0, -1.0])
     rays = _rays(K, normals.shape[:2])
@@ -229,6 +284,26 @@ def integrate_perspective(
         points follow from :func:`backproject`.
     result : IntegrationResult
         ``method`` is ``"perspective"``; ``residual`` is in log-depth per pixel.
+
+    References
+    ----------
+    .. [1] Cao, X., Santo, H., Shi, B., Okura, F., & Matsushita, Y. (2022). Bilateral
+           normal integration. European Conference on Computer Vision (ECCV 2022).
+    .. [2] Queau, Y., Durou, J.-D., & Aujol, J.-F. (2018). Normal integration: a survey.
+           Journal of Mathematical Imaging and Vision, 60(4), 576-593.
+    .. [3] Hartley, R., & Zisserman, A. (2004). Multiple View Geometry in Computer Vision
+           (2nd ed.), Cambridge University Press: the pinhole camera matrix K.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> K = np.array([[40.0, 0.0, 15.5], [0.0, 40.0, 15.5], [0.0, 0.0, 1.0]])
+    >>> normals = np.zeros((32, 32, 3)); normals[..., 2] = 1.0  # a fronto-parallel plane
+    >>> mask = np.ones((32, 32), bool)
+    >>> from photostereo.integrate import integrate_perspective
+    >>> depth, result = integrate_perspective(normals, mask, K, mean_depth=100.0)
+    >>> round(float(np.nanmin(depth)), 3), round(float(np.nanmax(depth)), 3)
+    (100.0, 100.0)
     """
     start = time.perf_counter()
     normals, mask, away, K, mean_depth = _checked_perspective_inputs(normals, mask, K, mean_depth)
@@ -336,6 +411,24 @@ def integrate_perspective_bilateral(
     result : IntegrationResult
         ``method`` is ``"perspective-bilateral"``; ``weights`` and ``extras`` as for
         :func:`integrate_bilateral`, ``residual`` in units of ``u``.
+
+    References
+    ----------
+    .. [1] Cao, X., Santo, H., Shi, B., Okura, F., & Matsushita, Y. (2022). Bilateral
+           normal integration. European Conference on Computer Vision (ECCV 2022).
+    .. [2] Hartley, R., & Zisserman, A. (2004). Multiple View Geometry in Computer Vision
+           (2nd ed.), Cambridge University Press: the pinhole camera matrix K.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> K = np.array([[40.0, 0.0, 15.5], [0.0, 40.0, 15.5], [0.0, 0.0, 1.0]])
+    >>> normals = np.zeros((32, 32, 3)); normals[..., 2] = 1.0  # a fronto-parallel plane
+    >>> mask = np.ones((32, 32), bool)
+    >>> from photostereo.integrate import integrate_perspective_bilateral
+    >>> depth, result = integrate_perspective_bilateral(normals, mask, K, mean_depth=100.0)
+    >>> round(float(np.nanmin(depth)), 3), round(float(np.nanmax(depth)), 3)
+    (100.0, 100.0)
     """
     start = time.perf_counter()
     normals, mask, away, K, mean_depth = _checked_perspective_inputs(normals, mask, K, mean_depth)
@@ -380,6 +473,21 @@ def backproject(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     points : (H, W, 3) float32
         In photostereo's camera frame (x right, y up, z toward the camera, camera at
         the origin), so visible points have z = -depth; NaN where depth is NaN.
+
+    References
+    ----------
+    .. [1] Hartley, R., & Zisserman, A. (2004). Multiple View Geometry in Computer Vision
+           (2nd ed.), Cambridge University Press: the pinhole camera matrix K.
+    .. [2] The camera frame of the README, section "Notation and conventions".
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.integrate import backproject
+    >>> K = np.array([[10.0, 0.0, 1.0], [0.0, 10.0, 1.0], [0.0, 0.0, 1.0]])
+    >>> points = backproject(np.full((3, 3), 20.0), K)
+    >>> (points[0, 2] + 0.0).tolist(), (points[1, 1] + 0.0).tolist()
+    ([2.0, 2.0, -20.0], [0.0, 0.0, -20.0])
     """
     depth = check_array("depth", depth, (None, None), dtype_kind="fiu")
     K = check_camera_matrix(K, depth.shape)

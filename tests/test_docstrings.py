@@ -1,0 +1,110 @@
+"""Every public function and class cites its method and shows a runnable example.
+
+Public means: in ``photostereo.__all__``, or in the ``__all__`` of a module of
+photostereo/ or calibration/ whose name has no leading underscore (README, "Python
+API"). The examples themselves run as doctests (``--doctest-modules`` in pyproject.toml).
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+import pkgutil
+import tomllib
+from pathlib import Path
+
+import pytest
+
+import photostereo
+import photostereo.calibration
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _modules() -> list[str]:
+    names = ["photostereo"]
+    for package in (photostereo, photostereo.calibration):
+        names.append(package.__name__)
+        names += [m.name for m in pkgutil.walk_packages(package.__path__, package.__name__ + ".")
+                  if not m.name.startswith("photostereo.cli")]
+    return sorted(set(names))
+
+
+MODULES = _modules()
+
+
+def _is_private(module_name: str) -> bool:
+    return any(part.startswith("_") for part in module_name.split("."))
+
+
+def _public_objects(module_name: str) -> list[tuple[str, object]]:
+    """The functions and classes of a module's ``__all__`` (constants and modules have no sections)."""
+    module = importlib.import_module(module_name)
+    objects = []
+    for name in module.__all__:
+        value = getattr(module, name)
+        if inspect.isfunction(value) or inspect.isclass(value):
+            objects.append((name, value))
+    return objects
+
+
+def _section(doc: str, title: str) -> str | None:
+    """The text of a numpydoc section (``title`` underlined by dashes), or None."""
+    lines = doc.splitlines()
+    for i, line in enumerate(lines[:-1]):
+        if line.strip() == title and set(lines[i + 1].strip()) == {"-"}:
+            body = []
+            for rest, underline in zip(lines[i + 2:], lines[i + 3:] + [""]):
+                if rest.strip() and set(underline.strip()) == {"-"} and len(underline.strip()) >= 3:
+                    break
+                body.append(rest)
+            return "\n".join(body)
+    return None
+
+
+def test_the_modules_are_found():
+    assert "photostereo.estimate.select" in MODULES and "photostereo.calibration.chrome" in MODULES
+
+
+@pytest.mark.parametrize("module_name", MODULES)
+def test_every_module_says_what_it_exports(module_name):
+    module = importlib.import_module(module_name)
+    assert isinstance(getattr(module, "__all__", None), (list, tuple)), f"{module_name} has no __all__"
+    missing = [name for name in module.__all__ if not hasattr(module, name)]
+    assert not missing, f"{module_name}.__all__ names what it does not have: {missing}"
+
+
+# Issue #21 item 4, still to do: strict, so each entry must go once its module is documented.
+NOT_YET_DOCUMENTED = {
+    "photostereo", "photostereo.calibration", "photostereo.calibration.calibrate", "photostereo.calibration.chrome",
+    "photostereo.calibration.files", "photostereo.calibration.matte", "photostereo.calibration.sphere",
+    "photostereo.comparison", "photostereo.conventions", "photostereo.distributed", "photostereo.estimate",
+    "photostereo.estimate.observations", "photostereo.estimate.oren_nayar", "photostereo.estimate.select",
+    "photostereo.figures", "photostereo.io", "photostereo.labels", "photostereo.outdir", "photostereo.output",
+    "photostereo.pairing", "photostereo.pipeline", "photostereo.precompile", "photostereo.reflectance",
+    "photostereo.stack", "photostereo.tiles", "photostereo.viewer",
+}
+
+
+@pytest.mark.parametrize("module_name", [
+    pytest.param(m, marks=pytest.mark.xfail(strict=True, reason="not yet documented (issue #21 item 4)"))
+    if m in NOT_YET_DOCUMENTED else m
+    for m in MODULES if not _is_private(m)
+])
+def test_every_public_name_has_references_and_examples(module_name):
+    lacking = []
+    for name, value in _public_objects(module_name):
+        doc = inspect.getdoc(value) or ""
+        references = _section(doc, "References")
+        examples = _section(doc, "Examples")
+        if not references or not references.strip():
+            lacking.append(f"{name}: no References")
+        if examples is None or ">>> " not in examples:
+            lacking.append(f"{name}: no runnable Examples")
+    assert not lacking, f"{module_name}: " + "; ".join(lacking)
+
+
+def test_the_test_command_runs_the_examples():
+    options = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["pytest"]["ini_options"]
+    assert "--doctest-modules" in options["addopts"].split()
+    assert {"tests", "photostereo", "calibration"} <= set(options["testpaths"])
