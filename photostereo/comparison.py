@@ -44,7 +44,18 @@ RANK_RULE = (f"models whose ranking figure agrees to {RANK_DIGITS} significant d
 
 
 def check_models(models) -> list[str]:
-    """The model names, checked: at least one, each of :data:`photostereo.estimate.MODELS`, each once."""
+    """The model names, checked: at least one, each of :data:`photostereo.estimate.MODELS`, each once.
+
+    References
+    ----------
+    .. [1] The comparison of the README, section "Using it" (``photostereo compare``).
+
+    Examples
+    --------
+    >>> from photostereo.comparison import check_models
+    >>> check_models(["lambertian", "oren-nayar"])
+    ['lambertian', 'oren-nayar']
+    """
     from photostereo.estimate import MODELS
 
     models = list(models)
@@ -59,7 +70,18 @@ def check_models(models) -> list[str]:
 
 
 def check_budgets(budgets) -> list[int]:
-    """Iteration budgets, sorted and unique, each at least 1."""
+    """Iteration budgets, sorted and unique, each at least 1.
+
+    References
+    ----------
+    .. [1] The comparison of the README, section "Using it" (``photostereo compare``).
+
+    Examples
+    --------
+    >>> from photostereo.comparison import check_budgets
+    >>> check_budgets([10, 2, 10])
+    [2, 10]
+    """
     budgets = sorted({int(b) for b in budgets})
     if budgets and budgets[0] < 1:
         raise PhotostereoError(f"budgets: iteration budgets must be at least 1, got {budgets[0]}")
@@ -71,6 +93,17 @@ def held_out_rms(real: np.ndarray, render: np.ndarray) -> float:
 
     The one definition behind ``comparison.md``'s column and ``held_out_light.png``'s
     titles; :func:`compare_models` leaves each render NaN off the scored pixels.
+
+    References
+    ----------
+    .. [1] The comparison of the README, section "Using it" (``photostereo compare``).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.comparison import held_out_rms
+    >>> round(held_out_rms(np.array([0.5, 0.5, np.nan]), np.array([0.4, 0.7, 0.1])), 4)
+    0.1581
     """
     diff = np.asarray(render, dtype=np.float64) - np.asarray(real, dtype=np.float64)
     diff = diff[np.isfinite(diff)]
@@ -97,6 +130,20 @@ class ModelRun:
         ``"sigma_rad"`` or ``"r"``.
     timings : dict
         Seconds of each estimation stage (``total`` included).
+
+    References
+    ----------
+    .. [1] The comparison of the README, section "Using it" (``photostereo compare``).
+
+    Examples
+    --------
+    >>> from photostereo import synthetic
+    >>> scene = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(8, polar_deg=45.0), albedo=0.6)
+    >>> stack = scene.to_stack()
+    >>> from photostereo.comparison import compare_models
+    >>> run = compare_models(stack, ["lambertian"], held_out=None, budgets=()).runs[0]
+    >>> run.model, round(run.error_stats["mean"], 2), run.roughness
+    ('lambertian', 4.93, None)
     """
 
     model: str
@@ -129,6 +176,20 @@ class HeldOutLight:
     scored_pixels : int
         Mask pixels valid in every model's fit without the light and whose
         observation under it is neither dark nor saturated.
+
+    References
+    ----------
+    .. [1] The comparison of the README, section "Using it" (``photostereo compare``).
+
+    Examples
+    --------
+    >>> from photostereo import synthetic
+    >>> scene = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(8, polar_deg=45.0), albedo=0.6)
+    >>> stack = scene.to_stack()
+    >>> from photostereo.comparison import compare_models
+    >>> held_out = compare_models(stack, ["lambertian-robust"], held_out=0, budgets=()).held_out
+    >>> held_out.index, round(held_out.rms["lambertian-robust"], 4)
+    (0, 0.0)
     """
 
     index: int
@@ -154,6 +215,23 @@ class Comparison:
         ``"mean_angular_error_deg"`` with ground truth, else ``"rms_residual"``.
     common_pixels : int
         Pixels valid in every model (where the residual is measured).
+
+    References
+    ----------
+    .. [1] The comparison of the README, section "Using it" (``photostereo compare``).
+    .. [2] Shi, B., Wu, Z., Mo, Z., Duan, D., Yeung, S.-K., & Tan, P. (2016). A benchmark
+           dataset and evaluation for non-Lambertian and uncalibrated photometric stereo.
+           CVPR 2016, 3707-3716; extended in IEEE TPAMI 41(2), 2019.
+
+    Examples
+    --------
+    >>> from photostereo import synthetic
+    >>> scene = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(8, polar_deg=45.0), albedo=0.6)
+    >>> stack = scene.to_stack()
+    >>> from photostereo.comparison import compare_models
+    >>> comparison = compare_models(stack, ["lambertian", "lambertian-robust"], held_out=None, budgets=())
+    >>> comparison.metric, [round(comparison.score(run), 2) for run in comparison.runs]
+    ('mean_angular_error_deg', [4.93, 0.0])
     """
 
     runs: list
@@ -209,7 +287,20 @@ def reflectance_model(model: str) -> str:
 
 
 def grey_albedo(albedo: np.ndarray) -> np.ndarray:
-    """(..., C) per-channel albedo to the albedo of the grey signal (BT.601, unclipped)."""
+    """(..., C) per-channel albedo to the albedo of the grey signal (BT.601, unclipped).
+
+    References
+    ----------
+    .. [1] ITU-R Recommendation BT.601, Studio encoding parameters of digital television
+           (luma weights).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.comparison import grey_albedo
+    >>> round(float(grey_albedo(np.array([1.0, 1.0, 1.0]))), 4), round(float(grey_albedo(np.array([1.0, 0.0, 0.0]))), 4)
+    (0.9999, 0.2989)
+    """
     albedo = np.asarray(albedo, dtype=np.float64)
     if albedo.shape[-1] == 1:
         return albedo[..., 0]
@@ -271,6 +362,24 @@ def rms_prediction_error(model: str, estimate, mask: np.ndarray, grey: np.ndarra
     -------
     rms : float
         NaN when no observation is usable.
+
+    References
+    ----------
+    .. [1] The comparison of the README, section "Using it" (``photostereo compare``).
+
+    Examples
+    --------
+    >>> from photostereo import synthetic
+    >>> scene = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(8, polar_deg=45.0), albedo=0.6)
+    >>> stack = scene.to_stack()
+    >>> import numpy as np
+    >>> from photostereo.comparison import rms_prediction_error
+    >>> from photostereo.estimate import estimate_normals, masked_observations
+    >>> grey, usable = masked_observations(stack)
+    >>> est = estimate_normals(stack, "lambertian-robust")
+    >>> pixels = np.flatnonzero(est.valid[stack.mask])
+    >>> round(rms_prediction_error("lambertian-robust", est, stack.mask, grey, usable, stack.light_directions, pixels), 4)
+    0.0
     """
     normals, albedo, rough = _pixel_values(estimate, mask, pixels)
     prediction = predict(model, normals, albedo, rough, lights)
@@ -281,7 +390,21 @@ def rms_prediction_error(model: str, estimate, mask: np.ndarray, grey: np.ndarra
 
 
 def drop_light(stack: ImageStack, index: int) -> ImageStack:
-    """The stack without light ``index`` (0-based)."""
+    """The stack without light ``index`` (0-based).
+
+    References
+    ----------
+    .. [1] The comparison of the README, section "Using it" (``photostereo compare``).
+
+    Examples
+    --------
+    >>> from photostereo import synthetic
+    >>> scene = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(8, polar_deg=45.0), albedo=0.6)
+    >>> stack = scene.to_stack()
+    >>> from photostereo.comparison import drop_light
+    >>> drop_light(stack, 0).num_lights, stack.num_lights
+    (7, 8)
+    """
     keep = np.arange(stack.num_lights) != index
     return ImageStack(
         images=stack.images[keep], light_directions=stack.light_directions[keep],
@@ -292,7 +415,18 @@ def drop_light(stack: ImageStack, index: int) -> ImageStack:
 
 
 def default_held_out_light(light_directions: np.ndarray) -> int:
-    """The most oblique light: where rough and Lambertian shading differ most."""
+    """The most oblique light: where rough and Lambertian shading differ most.
+
+    References
+    ----------
+    .. [1] The comparison of the README, section "Using it" (``photostereo compare``).
+
+    Examples
+    --------
+    >>> from photostereo.comparison import default_held_out_light
+    >>> default_held_out_light([[0.0, 0.0, 1.0], [0.8, 0.0, 0.6], [0.0, 0.6, 0.8]])
+    1
+    """
     return int(np.argmin(np.asarray(light_directions)[:, 2]))
 
 
@@ -335,6 +469,23 @@ def compare_models(
     Returns
     -------
     comparison : Comparison
+
+    References
+    ----------
+    .. [1] The comparison of the README, section "Using it" (``photostereo compare``).
+    .. [2] Shi, B., Wu, Z., Mo, Z., Duan, D., Yeung, S.-K., & Tan, P. (2016). A benchmark
+           dataset and evaluation for non-Lambertian and uncalibrated photometric stereo.
+           CVPR 2016, 3707-3716; extended in IEEE TPAMI 41(2), 2019.
+
+    Examples
+    --------
+    >>> from photostereo import synthetic
+    >>> scene = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(8, polar_deg=45.0), albedo=0.6)
+    >>> stack = scene.to_stack()
+    >>> from photostereo.comparison import compare_models
+    >>> comparison = compare_models(stack, ["lambertian", "oren-nayar"], held_out=None, budgets=())
+    >>> [(run.model, round(run.error_stats["mean"], 2)) for run in comparison.runs]
+    [('lambertian', 4.93), ('oren-nayar', 0.0)]
     """
     from photostereo.estimate import masked_observations
 

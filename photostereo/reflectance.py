@@ -134,7 +134,30 @@ class LocalShading(NamedTuple):
 
 
 def check_model(model: str) -> str:
-    """Return ``model`` if it is one of :data:`MODELS`, else raise PhotostereoError."""
+    """Return ``model`` if it is one of :data:`MODELS`, else raise PhotostereoError.
+
+    References
+    ----------
+    .. [1] Oren, M., & Nayar, S. K. (1994). Generalization of Lambert's reflectance
+           model. Proceedings of SIGGRAPH '94, 239-246.
+    .. [2] Fujii, Y. (2012). A tiny improvement of Oren-Nayar reflectance model
+           (technical note, web).
+    .. [3] Portsmouth, J., Kutz, P., & Hill, S. (2025). EON: A practical energy-
+           preserving rough diffuse BRDF. Journal of Computer Graphics Techniques (JCGT),
+           14(1).
+
+    Examples
+    --------
+    >>> from photostereo.errors import PhotostereoError
+    >>> from photostereo.reflectance import check_model
+    >>> check_model("eon")
+    'eon'
+    >>> try:
+    ...     check_model("phong")
+    ... except PhotostereoError as error:
+    ...     print(error)  # doctest: +ELLIPSIS
+    model: 'phong' is not one of lambertian, oren-nayar, oren-nayar-full, fujii, eon
+    """
     return check_option("model", model, MODELS)
 
 
@@ -171,6 +194,21 @@ def tangent_basis(normals: np.ndarray) -> np.ndarray:
     -------
     basis : (P, 2, 3) float64
         ``basis[p, 0] = t_1``, ``basis[p, 1] = t_2``, both orthogonal to ``n``.
+
+    References
+    ----------
+    .. [1] The rotation of the camera axis onto the normal by Rodrigues' rotation
+           formula.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.reflectance import tangent_basis
+    >>> (tangent_basis(np.array([[0.0, 0.0, 1.0]])) + 0.0).tolist()
+    [[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]]
+    >>> basis = tangent_basis(np.array([[0.6, 0.0, 0.8]]))
+    >>> (np.round(basis[0] @ np.array([0.6, 0.0, 0.8]), 12) + 0.0).tolist()  # both tangent to the normal
+    [0.0, 0.0]
     """
     n = np.asarray(normals, dtype=np.float64)
     nx, ny, nz = n[:, 0], n[:, 1], n[:, 2]
@@ -191,6 +229,19 @@ def retract(normals: np.ndarray, delta: np.ndarray) -> np.ndarray:
     Returns
     -------
     moved : (P, 3) float64 unit normals
+
+    References
+    ----------
+    .. [1] The rotation of the camera axis onto the normal by Rodrigues' rotation
+           formula.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.reflectance import retract
+    >>> moved = retract(np.array([[0.0, 0.0, 1.0]]), np.array([[0.1, 0.0]]))
+    >>> np.round(moved, 4).tolist(), round(float(np.degrees(np.arccos(moved[0, 2]))), 2)
+    ([[0.0995, 0.0, 0.995]], 5.71)
     """
     basis = tangent_basis(normals)
     moved = normals + np.einsum("pj,pjc->pc", delta, basis)
@@ -283,6 +334,20 @@ def fon_g(mu):
     Returns
     -------
     g, dg : ndarray float64, shaped like mu
+
+    References
+    ----------
+    .. [1] Portsmouth, J., Kutz, P., & Hill, S. (2025). EON: A practical energy-
+           preserving rough diffuse BRDF. Journal of Computer Graphics Techniques (JCGT),
+           14(1).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.reflectance import fon_g
+    >>> g, dg = fon_g(np.array([0.5, 1.0]))
+    >>> (np.round(g, 4) + 0.0).tolist(), (np.round(dg, 4) + 0.0).tolist()
+    ([0.3592, 0.0], [-1.0489, 0.0])
     """
     mu = np.clip(np.asarray(mu, dtype=np.float64), 1e-4, 1.0)
     sin = np.sqrt((1.0 - mu) * (1.0 + mu))
@@ -467,6 +532,24 @@ def local_shading(model: str, ci, cr, lv, albedo, roughness) -> LocalShading:
     -------
     LocalShading
         Fields broadcast to (K, P) float64.
+
+    References
+    ----------
+    .. [1] Oren, M., & Nayar, S. K. (1994). Generalization of Lambert's reflectance
+           model. Proceedings of SIGGRAPH '94, 239-246.
+    .. [2] Fujii, Y. (2012). A tiny improvement of Oren-Nayar reflectance model
+           (technical note, web).
+    .. [3] Portsmouth, J., Kutz, P., & Hill, S. (2025). EON: A practical energy-
+           preserving rough diffuse BRDF. Journal of Computer Graphics Techniques (JCGT),
+           14(1).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.reflectance import local_shading
+    >>> shading = local_shading("lambertian", np.array([[0.5]]), np.array([1.0]), np.array([0.5]), 0.8, 0.0)
+    >>> float(shading.value[0, 0])
+    0.4
     """
     seen = cr > _MIN_CR
     local = _LOCAL[model](ci, np.where(seen, cr, _MIN_CR), lv, albedo, roughness)
@@ -522,6 +605,30 @@ def radiance(model: str, normals, lights, albedo, roughness, view=VIEW) -> np.nd
     ------
     PhotostereoError
         Unknown model, bad shapes, non-finite input or roughness out of range.
+
+    References
+    ----------
+    .. [1] Lambert, J. H. (1760). Photometria, sive de mensura et gradibus luminis,
+           colorum et umbrae.
+    .. [2] Oren, M., & Nayar, S. K. (1994). Generalization of Lambert's reflectance
+           model. Proceedings of SIGGRAPH '94, 239-246.
+    .. [3] Fujii, Y. (2012). A tiny improvement of Oren-Nayar reflectance model
+           (technical note, web).
+    .. [4] Portsmouth, J., Kutz, P., & Hill, S. (2025). EON: A practical energy-
+           preserving rough diffuse BRDF. Journal of Computer Graphics Techniques (JCGT),
+           14(1).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.reflectance import radiance
+    >>> normal, light = np.array([[0.0, 0.0, 1.0]]), np.array([[np.sin(1.0), 0.0, np.cos(1.0)]])
+    >>> for model, roughness in [("lambertian", 0.0), ("oren-nayar", 0.5), ("fujii", 0.5), ("eon", 0.5)]:
+    ...     print(model, round(float(radiance(model, normal, light, 0.8, roughness)[0, 0]), 4))
+    lambertian 0.4322
+    oren-nayar 0.3391
+    fujii 0.3779
+    eon 0.4148
     """
     _, _, _, ci, cr, lv, alb, rough = _prepare(model, normals, lights, albedo, roughness, view)
     return np.broadcast_to(local_shading(model, ci, cr, lv, alb, rough).value, ci.shape).copy()
@@ -545,6 +652,27 @@ def radiance_and_jacobian(model: str, normals, lights, albedo, roughness, view=V
         ``value`` (K, P), ``d_normal`` (K, P, 2), ``d_albedo`` (K, P),
         ``d_roughness`` (K, P), all float64. Derivatives are one-sided at the
         models' kinks (``s = 0``, ``n.l = n.v``).
+
+    References
+    ----------
+    .. [1] Oren, M., & Nayar, S. K. (1994). Generalization of Lambert's reflectance
+           model. Proceedings of SIGGRAPH '94, 239-246.
+    .. [2] Fujii, Y. (2012). A tiny improvement of Oren-Nayar reflectance model
+           (technical note, web).
+    .. [3] Portsmouth, J., Kutz, P., & Hill, S. (2025). EON: A practical energy-
+           preserving rough diffuse BRDF. Journal of Computer Graphics Techniques (JCGT),
+           14(1).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.reflectance import radiance, radiance_and_jacobian, retract
+    >>> normals, lights = np.array([[0.3, 0.1, np.sqrt(0.9)]]), np.array([[0.6, 0.0, 0.8], [0.0, 0.6, 0.8]])
+    >>> shading = radiance_and_jacobian("oren-nayar", normals, lights, 0.7, 0.4)
+    >>> step = 1e-6  # a finite difference along the first tangent direction agrees
+    >>> moved = radiance("oren-nayar", retract(normals, np.array([[step, 0.0]])), lights, 0.7, 0.4)
+    >>> bool(np.allclose((moved - shading.value) / step, shading.d_normal[..., 0], atol=1e-4))
+    True
     """
     n, l, v, ci, cr, lv, alb, rough = _prepare(model, normals, lights, albedo, roughness, view)
     loc = local_shading(model, ci, cr, lv, alb, rough)
@@ -592,6 +720,20 @@ def directional_albedo(
     Returns
     -------
     albedo : float
+
+    References
+    ----------
+    .. [1] Portsmouth, J., Kutz, P., & Hill, S. (2025). EON: A practical energy-
+           preserving rough diffuse BRDF. Journal of Computer Graphics Techniques (JCGT),
+           14(1).
+
+    Examples
+    --------
+    >>> from photostereo.reflectance import directional_albedo
+    >>> round(directional_albedo("lambertian", 1.0, 0.0, num_polar=48, num_azimuth=96), 3)
+    1.0
+    >>> round(directional_albedo("eon", 1.0, 1.0, num_polar=48, num_azimuth=96), 3)
+    1.0
     """
     check_model(model)
     if not 0.0 <= view_angle < np.pi / 2:

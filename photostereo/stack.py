@@ -42,6 +42,23 @@ class ImageStack:
 
     Build one from files with :func:`photostereo.io.load_stack`, or from arrays
     with :meth:`from_arrays`; constructed directly, every attribute is checked.
+
+    References
+    ----------
+    .. [1] The camera frame and shapes of the README, section "Notation and conventions".
+    .. [2] Shi, B., Wu, Z., Mo, Z., Duan, D., Yeung, S.-K., & Tan, P. (2016). A benchmark
+           dataset and evaluation for non-Lambertian and uncalibrated photometric stereo.
+           CVPR 2016, 3707-3716; extended in IEEE TPAMI 41(2), 2019.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.stack import ImageStack
+    >>> raw = np.full((3, 4, 5), 128, np.uint8)
+    >>> lights = [[0.0, 0.0, 1.0], [0.6, 0.0, 0.8], [0.0, 0.6, 0.8]]
+    >>> stack = ImageStack.from_arrays(raw, lights)
+    >>> stack.num_lights, stack.shape, stack.bit_depth, round(float(stack.images.max()), 4)
+    (3, (4, 5), 8, 0.502)
     """
 
     images: np.ndarray

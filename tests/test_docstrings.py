@@ -76,13 +76,12 @@ def test_every_module_says_what_it_exports(module_name):
 
 # Issue #21 item 4, still to do: strict, so each entry must go once its module is documented.
 NOT_YET_DOCUMENTED = {
-    "photostereo", "photostereo.calibration", "photostereo.calibration.calibrate", "photostereo.calibration.chrome",
-    "photostereo.calibration.files", "photostereo.calibration.matte", "photostereo.calibration.sphere",
-    "photostereo.comparison", "photostereo.conventions", "photostereo.distributed", "photostereo.estimate",
-    "photostereo.estimate.observations", "photostereo.estimate.oren_nayar", "photostereo.estimate.select",
+    "photostereo", "photostereo.calibration", "photostereo.calibration.calibrate",
+    "photostereo.calibration.chrome", "photostereo.calibration.files", "photostereo.calibration.matte",
+    "photostereo.calibration.sphere", "photostereo.conventions", "photostereo.distributed",
     "photostereo.figures", "photostereo.io", "photostereo.labels", "photostereo.outdir", "photostereo.output",
-    "photostereo.pairing", "photostereo.pipeline", "photostereo.precompile", "photostereo.reflectance",
-    "photostereo.stack", "photostereo.tiles", "photostereo.viewer",
+    "photostereo.pairing", "photostereo.pipeline", "photostereo.precompile", "photostereo.tiles",
+    "photostereo.viewer",
 }
 
 

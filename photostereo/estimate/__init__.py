@@ -59,6 +59,21 @@ def masked_observations(stack: ImageStack, clip: bool = False):
         Grey values (BT.601).
     usable : (K, P) bool
         Neither dark nor saturated.
+
+    References
+    ----------
+    .. [1] ITU-R Recommendation BT.601, Studio encoding parameters of digital television
+           (luma weights).
+
+    Examples
+    --------
+    >>> from photostereo import synthetic
+    >>> scene = synthetic.render(synthetic.sphere((24, 24)), synthetic.grid_lights(4, 3), albedo=0.6)
+    >>> stack = scene.to_stack()
+    >>> from photostereo.estimate import masked_observations
+    >>> intensities, usable = masked_observations(stack)
+    >>> intensities.shape == (stack.num_lights, int(stack.mask.sum())), round(float(usable.mean()), 3)
+    (True, 0.915)
     """
     grey = stack.grey(clip=clip)
     return grey[:, stack.mask], stack.valid_observations()[:, stack.mask]
@@ -79,6 +94,20 @@ def channel_albedo(colour: np.ndarray, shading: np.ndarray, used: np.ndarray | N
     -------
     albedo : (P, C) float64
         ``sum_k I_c s / sum_k s^2`` over the used observations.
+
+    References
+    ----------
+    .. [1] Woodham, R. J. (1980). Photometric method for determining surface orientation
+           from multiple images. Optical Engineering, 19(1), 139-144.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.estimate import channel_albedo
+    >>> shading = np.array([[1.0], [0.5], [0.25]])
+    >>> colour = shading[:, :, None] * np.array([0.2, 0.4, 0.8])
+    >>> np.round(channel_albedo(colour, shading), 3).tolist()
+    [[0.2, 0.4, 0.8]]
     """
     w = np.ones(shading.shape) if used is None else used.astype(np.float64)
     s = shading * w
@@ -153,6 +182,26 @@ def estimate_normals(
     ------
     PhotostereoError
         Naming the argument that is wrong.
+
+    References
+    ----------
+    .. [1] Woodham, R. J. (1980). Photometric method for determining surface orientation
+           from multiple images. Optical Engineering, 19(1), 139-144.
+    .. [2] Oren, M., & Nayar, S. K. (1994). Generalization of Lambert's reflectance
+           model. Proceedings of SIGGRAPH '94, 239-246.
+
+    Examples
+    --------
+    >>> from photostereo import synthetic
+    >>> from photostereo.estimate import estimate_normals
+    >>> from photostereo.evaluate import evaluate_normals
+    >>> stack = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(12, polar_deg=45.0),
+    ...                          model="oren-nayar", roughness=0.5).to_stack()
+    >>> for model in ("lambertian-robust", "oren-nayar"):
+    ...     est = estimate_normals(stack, model)
+    ...     print(model, round(evaluate_normals(est.normals, stack.normals_gt, stack.mask)["mean"], 1))
+    lambertian-robust 5.9
+    oren-nayar 0.0
     """
     _check_arguments(stack, model, roughness_mode, regions, max_iter, tile_pixels, progress, trim)
     start = time.perf_counter()
@@ -160,20 +209,10 @@ def estimate_normals(
     colour = stack.images[:, stack.mask, :]
     if usable.sum(axis=0).max(initial=0) < 3 and model != "lambertian":
         raise PhotostereoError("images: no pixel has three usable (neither dark nor saturated) observations")
-    region_labels = None
-    if model in ROUGH_MODELS and roughness_mode == "region":
-        region_labels = np.asarray(regions)[stack.mask]
     usable, saturated, noise = _observations_to_fit(stack, model, intensities, usable, trim)
-    if model == AUTO:  # decides the model and the roughness mode itself
-        from photostereo.estimate.select import fit_auto
-
-        fit, albedo_c, timings, model = fit_auto(intensities, usable, colour, stack.light_directions, stack.mask,
-                                                 max_iter=max_iter, tile_pixels=tile_pixels, progress=progress,
-                                                 noise=noise, saturated=saturated)
-    else:
-        fit, albedo_c, timings = fit_observations(
-            intensities, usable, colour, stack.light_directions, model, roughness_mode=roughness_mode,
-            region_labels=region_labels, max_iter=max_iter, tile_pixels=tile_pixels, progress=progress, noise=noise)
+    fit, albedo_c, timings, model = _fit_model(stack, model, intensities, usable, colour, noise, saturated,
+                                               roughness_mode=roughness_mode, regions=regions, max_iter=max_iter,
+                                               tile_pixels=tile_pixels, progress=progress)
     distrust_unseen_and_unlit(fit, albedo_c, model)
     timings["total"] = time.perf_counter() - start
     estimate = to_maps(stack.mask, stack.num_lights, fit, albedo_c, model, timings)
@@ -231,6 +270,26 @@ def _observations_to_fit(stack: ImageStack, model: str, intensities: np.ndarray,
     return usable, saturated, noise
 
 
+def _fit_model(stack: ImageStack, model: str, intensities, usable, colour, noise, saturated, *, roughness_mode,
+               regions, max_iter, tile_pixels, progress):
+    """Fit the P masked pixels: ``"auto"`` decides the model and the roughness mode itself.
+
+    Returns :func:`fit_observations`'s fit, albedo and timings, and the model fitted.
+    """
+    if model == AUTO:
+        from photostereo.estimate.select import fit_auto
+
+        return fit_auto(intensities, usable, colour, stack.light_directions, stack.mask, max_iter=max_iter,
+                        tile_pixels=tile_pixels, progress=progress, noise=noise, saturated=saturated)
+    region_labels = None
+    if model in ROUGH_MODELS and roughness_mode == "region":
+        region_labels = np.asarray(regions)[stack.mask]
+    fit, albedo_c, timings = fit_observations(
+        intensities, usable, colour, stack.light_directions, model, roughness_mode=roughness_mode,
+        region_labels=region_labels, max_iter=max_iter, tile_pixels=tile_pixels, progress=progress, noise=noise)
+    return fit, albedo_c, timings, model
+
+
 FACING_AWAY_NZ = 0.0
 """A normal with ``n_z`` at or below this faces away from the camera (orthographic view
 along +z): no visible surface has it, so its pixel is invalid."""
@@ -268,6 +327,21 @@ def distrust_unseen_and_unlit(fit: PixelFit, albedo: np.ndarray, model: str) -> 
     -------
     facing_away, unlit : (P,) bool
         The pixels made invalid by each rule.
+
+    References
+    ----------
+    .. [1] The "valid.npy" rule of the README, section "What OUTDIR holds".
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.estimate import PixelFit, distrust_unseen_and_unlit
+    >>> fit = PixelFit(normals=np.array([[0.0, 0.0, 1.0], [0.0, 0.6, -0.8], [0.0, 0.0, 1.0]]),
+    ...                albedo=np.array([0.5, 0.5, 0.001]), valid=np.ones(3, bool), residual=np.zeros(3))
+    >>> albedo = np.full((3, 1), 0.5)
+    >>> facing_away, unlit = distrust_unseen_and_unlit(fit, albedo, "lambertian-robust")
+    >>> fit.valid.tolist(), fit.info["invalid_reasons"]
+    ([True, False, False], {'facing_away_nz_at_most_0': 1, 'albedo_below_1/255': 1})
     """
     checked = fit.valid & (model != "lambertian")
     with np.errstate(invalid="ignore"):
@@ -333,6 +407,26 @@ def fit_observations(
         Per-channel albedo, NaN where invalid.
     timings : dict
         Seconds of each stage.
+
+    References
+    ----------
+    .. [1] Woodham, R. J. (1980). Photometric method for determining surface orientation
+           from multiple images. Optical Engineering, 19(1), 139-144.
+    .. [2] Oren, M., & Nayar, S. K. (1994). Generalization of Lambert's reflectance
+           model. Proceedings of SIGGRAPH '94, 239-246.
+
+    Examples
+    --------
+    >>> from photostereo import synthetic
+    >>> scene = synthetic.render(synthetic.sphere((24, 24)), synthetic.grid_lights(4, 3), albedo=0.6)
+    >>> stack = scene.to_stack()
+    >>> import numpy as np
+    >>> from photostereo.estimate import fit_observations, masked_observations
+    >>> intensities, usable = masked_observations(stack)
+    >>> fit, albedo, timings = fit_observations(intensities, usable, stack.images[:, stack.mask, :],
+    ...                                         stack.light_directions, "lambertian-robust", tile_pixels=100)
+    >>> int(fit.valid.sum()), round(float(np.nanmedian(albedo)), 3), fit.info["tiles"]
+    (368, 0.6, 4)
     """
     timings: dict[str, float] = {}
     start = time.perf_counter()

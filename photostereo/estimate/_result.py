@@ -55,6 +55,22 @@ class PixelFit:
         Angular standard deviation of the normal in degrees (Gauss-Newton covariance).
     info : dict
         Small summary: model, parameters, scene roughness, convergence counts, timings.
+
+    References
+    ----------
+    .. [1] Woodham, R. J. (1980). Photometric method for determining surface orientation
+           from multiple images. Optical Engineering, 19(1), 139-144.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> from photostereo.estimate import fit_lambertian
+    >>> from photostereo.reflectance import radiance
+    >>> lights = synthetic.ring_lights(6)
+    >>> fit = fit_lambertian(radiance("lambertian", np.array([[0.0, 0.0, 1.0]]), lights, 0.5, 0.0), lights)
+    >>> fit.normals.shape, fit.valid.tolist(), round(float(fit.albedo[0]), 3)
+    ((1, 3), [True], 0.5)
     """
 
     normals: np.ndarray
@@ -93,6 +109,21 @@ class NormalEstimate:
     converged : (H, W) bool or None
     info : dict
         Model, parameters, timings, convergence statistics.
+
+    References
+    ----------
+    .. [1] Woodham, R. J. (1980). Photometric method for determining surface orientation
+           from multiple images. Optical Engineering, 19(1), 139-144.
+
+    Examples
+    --------
+    >>> from photostereo import synthetic
+    >>> scene = synthetic.render(synthetic.sphere((24, 24)), synthetic.grid_lights(4, 3), albedo=0.6)
+    >>> stack = scene.to_stack()
+    >>> from photostereo.estimate import estimate_normals
+    >>> est = estimate_normals(stack, "lambertian-robust")
+    >>> est.normals.shape, est.albedo.shape, int(est.valid.sum()), est.roughness is None
+    ((24, 24, 3), (24, 24, 1), 368, True)
     """
 
     normals: np.ndarray

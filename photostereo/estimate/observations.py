@@ -31,7 +31,25 @@ where trimming would leave fewer, the pixel keeps all its usable observations.""
 
 
 def check_trim(trim) -> tuple[float, float]:
-    """Validate ``(darkest, brightest)`` fractions: each in [0, 1), together below 1."""
+    """Validate ``(darkest, brightest)`` fractions: each in [0, 1), together below 1.
+
+    References
+    ----------
+    .. [1] The observation trimming of the README, section "Using it" (``--trim``), and
+           BENCHMARKS.md (``bench_trimming``).
+
+    Examples
+    --------
+    >>> from photostereo.errors import PhotostereoError
+    >>> from photostereo.estimate.observations import check_trim
+    >>> check_trim((0.1, 0.5))
+    (0.1, 0.5)
+    >>> try:
+    ...     check_trim((0.6, 0.5))
+    ... except PhotostereoError as error:
+    ...     print(error)
+    trim: fractions must lie in [0, 1) and sum below 1, got 0.6 and 0.5
+    """
     try:
         dark, bright = (float(v) for v in trim)
     except (TypeError, ValueError):
@@ -69,6 +87,11 @@ def rank_trim(intensities: np.ndarray, usable: np.ndarray, trim=DEFAULT_TRIM) ->
     >>> values = np.array([[0.1], [0.5], [0.9], [0.3], [0.7], [0.2], [0.6], [0.8], [0.4], [1.0]])
     >>> rank_trim(values, np.ones_like(values, bool), (0.1, 0.5))[:, 0].astype(int)
     array([0, 1, 0, 1, 0, 1, 0, 0, 1, 0])
+
+    References
+    ----------
+    .. [1] The observation trimming of the README, section "Using it" (``--trim``), and
+           BENCHMARKS.md (``bench_trimming``).
     """
     dims: dict = {}
     values = check_array("intensities", intensities, ("K", "P"), dtype_kind="fiu", dims=dims)
@@ -88,7 +111,22 @@ def rank_trim(intensities: np.ndarray, usable: np.ndarray, trim=DEFAULT_TRIM) ->
 
 
 def rank_trim_reference(intensities: np.ndarray, usable: np.ndarray, trim=DEFAULT_TRIM) -> np.ndarray:
-    """:func:`rank_trim` pixel by pixel in plain Python: slow, for the tests."""
+    """:func:`rank_trim` pixel by pixel in plain Python: slow, for the tests.
+
+    References
+    ----------
+    .. [1] The observation trimming of the README, section "Using it" (``--trim``), and
+           BENCHMARKS.md (``bench_trimming``).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.estimate.observations import rank_trim, rank_trim_reference
+    >>> rng = np.random.default_rng(0)
+    >>> intensities, usable = rng.random((20, 50)), rng.random((20, 50)) > 0.2
+    >>> bool((rank_trim_reference(intensities, usable, (0.1, 0.5)) == rank_trim(intensities, usable, (0.1, 0.5))).all())
+    True
+    """
     dark, bright = check_trim(trim)
     kept = np.zeros(usable.shape, dtype=bool)
     for pixel in range(usable.shape[1]):

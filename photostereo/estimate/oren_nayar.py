@@ -545,6 +545,34 @@ def fit_oren_nayar(
     ------
     PhotostereoError
         Bad shapes, unknown model or mode, or bad region labels.
+
+    References
+    ----------
+    .. [1] Oren, M., & Nayar, S. K. (1994). Generalization of Lambert's reflectance
+           model. Proceedings of SIGGRAPH '94, 239-246.
+    .. [2] Fujii, Y. (2012). A tiny improvement of Oren-Nayar reflectance model
+           (technical note, web).
+    .. [3] Portsmouth, J., Kutz, P., & Hill, S. (2025). EON: A practical energy-
+           preserving rough diffuse BRDF. Journal of Computer Graphics Techniques (JCGT),
+           14(1).
+    .. [4] Marquardt, D. W. (1963). An algorithm for least-squares estimation of
+           nonlinear parameters. Journal of the Society for Industrial and Applied
+           Mathematics, 11(2), 431-441.
+
+    Examples
+    --------
+    >>> from photostereo import synthetic
+    >>> scene = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(12, polar_deg=45.0),
+    ...                          model="oren-nayar", roughness=0.5, albedo=0.6)
+    >>> stack = scene.to_stack()
+    >>> import numpy as np
+    >>> from photostereo.estimate import fit_lambertian_robust, masked_observations
+    >>> from photostereo.estimate.oren_nayar import fit_oren_nayar
+    >>> intensities, usable = masked_observations(stack)
+    >>> start = fit_lambertian_robust(intensities, stack.light_directions, usable)
+    >>> fit = fit_oren_nayar(intensities, stack.light_directions, usable, start.normals, start.albedo)
+    >>> round(float(np.median(fit.roughness)), 2), round(float(np.median(fit.albedo)), 2)
+    (0.5, 0.6)
     """
     start = time.perf_counter()
     check_model(model)

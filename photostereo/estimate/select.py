@@ -196,6 +196,25 @@ def pixel_rss(model, intensities, used, lights, normals, albedo, roughness, weig
     Returns
     -------
     rss : (P,) float64
+
+    References
+    ----------
+    .. [1] Woodham, R. J. (1980). Photometric method for determining surface orientation
+           from multiple images. Optical Engineering, 19(1), 139-144.
+    .. [2] Oren, M., & Nayar, S. K. (1994). Generalization of Lambert's reflectance
+           model. Proceedings of SIGGRAPH '94, 239-246.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> from photostereo.estimate.select import pixel_rss
+    >>> from photostereo.reflectance import radiance
+    >>> lights, normals = synthetic.ring_lights(8), np.array([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8]])
+    >>> observed = radiance("lambertian", normals, lights, 0.5, 0.0) + 0.01
+    >>> np.round(pixel_rss("lambertian", observed, np.ones(observed.shape, bool), lights, normals,
+    ...                    np.array([0.5, 0.5]), 0.0), 6).tolist()
+    [0.0008, 0.0008]
     """
     dims: dict = {}
     y = check_array("intensities", intensities, ("K", "P"), dtype_kind="fiu", dims=dims)
@@ -225,6 +244,21 @@ def information_criterion(chi2, counts, parameters: int, scale_floor: float = 1e
     -------
     bic : float
         ``N (ln(2 pi max(chi2 / N, floor)) + 1) + (parameters + 1) ln N``, ``N = sum counts``.
+
+    References
+    ----------
+    .. [1] Schwarz, G. (1978). Estimating the dimension of a model. The Annals of
+           Statistics, 6(2), 461-464.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.estimate.select import information_criterion
+    >>> chi2, counts = np.full(100, 12.0), np.full(100, 12)
+    >>> simple = information_criterion(chi2, counts, parameters=300)
+    >>> richer = information_criterion(0.99 * chi2, counts, parameters=301)  # 1% better fit, one more parameter
+    >>> round(richer - simple, 2)
+    -4.97
     """
     dims: dict = {}
     chi2 = np.asarray(check_array("chi2", chi2, ("P",), dtype_kind="fiu", dims=dims), dtype=np.float64)
@@ -253,6 +287,19 @@ def gain_spread(chi2_simple, chi2_rich) -> dict:
         ``pixels_improved`` (fraction whose chi-square fell) and
         ``gain_share_top10`` (share of the total gain from the best 10% of the
         pixels, above 1 when other pixels lose; None when there is no gain).
+
+    References
+    ----------
+    .. [1] The model selection of the README, section "Using it" (``--model auto``).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.estimate.select import gain_spread
+    >>> simple = np.full(10, 10.0)
+    >>> spread = gain_spread(simple, np.array([1.0] + [10.0] * 9))  # one pixel carries the whole gain
+    >>> spread["pixels_improved"], spread["gain_share_top10"]
+    (0.1, 1.0)
     """
     gain = np.asarray(chi2_simple, dtype=np.float64) - np.asarray(chi2_rich, dtype=np.float64)
     total = float(gain.sum())
@@ -265,6 +312,19 @@ def choose(candidates: list[dict], margin: float = DEFAULT_MARGIN) -> int:
 
     Candidates are ranked by ``parameters``, then by their order in the list
     (earlier is preferred: put the reference model first).
+
+    References
+    ----------
+    .. [1] Schwarz, G. (1978). Estimating the dimension of a model. The Annals of
+           Statistics, 6(2), 461-464.
+    .. [2] The model selection of the README, section "Using it" (``--model auto``).
+
+    Examples
+    --------
+    >>> from photostereo.estimate.select import choose
+    >>> candidates = [{"parameters": 3, "bic": 100.0}, {"parameters": 4, "bic": 98.0}, {"parameters": 5, "bic": 60.0}]
+    >>> choose(candidates, margin=10.0), choose(candidates, margin=50.0)
+    (2, 0)
     """
     if not candidates:
         raise PhotostereoError("candidates: nothing to choose from")
@@ -301,6 +361,30 @@ def roughness_std(model, used, lights, normals, albedo, roughness, noise_varianc
     -------
     std : (P,) float64
         In the model's roughness unit; inf where the roughness is not identifiable.
+
+    References
+    ----------
+    .. [1] Marquardt, D. W. (1963). An algorithm for least-squares estimation of
+           nonlinear parameters. Journal of the Society for Industrial and Applied
+           Mathematics, 11(2), 431-441.
+    .. [2] Oren, M., & Nayar, S. K. (1994). Generalization of Lambert's reflectance
+           model. Proceedings of SIGGRAPH '94, 239-246.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> from photostereo.estimate import fit_lambertian_robust, masked_observations
+    >>> scene = synthetic.render(synthetic.sphere((20, 20)), synthetic.ring_lights(12, polar_deg=45.0),
+    ...                          model="oren-nayar", roughness=0.5, noise=0.002)
+    >>> stack = scene.to_stack()
+    >>> intensities, usable = masked_observations(stack)
+    >>> lambertian = fit_lambertian_robust(intensities, stack.light_directions, usable)
+    >>> from photostereo.estimate.select import roughness_std
+    >>> std = roughness_std("oren-nayar", usable, stack.light_directions, np.nan_to_num(lambertian.normals),
+    ...                     lambertian.albedo, 0.5, np.full(usable.shape[1], 0.002 ** 2))
+    >>> bool(np.nanmedian(std) < 0.1)
+    True
     """
     dims: dict = {}
     w = check_array("used", used, ("K", "P"), dtype_kind="b", dims=dims).astype(np.float64)
@@ -353,6 +437,20 @@ def roughness_levels(values: np.ndarray, *, min_step: float, min_count: int, max
     Returns
     -------
     centres : (L,) float64 sorted, labels : (M,) int64 in [0, L)
+
+    References
+    ----------
+    .. [1] Lloyd, S. P. (1982). Least squares quantization in PCM. IEEE Transactions on
+           Information Theory, 28(2), 129-137.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.estimate.select import roughness_levels
+    >>> values = np.array([0.1] * 50 + [0.5] * 50) + np.linspace(-0.01, 0.01, 100)
+    >>> centres, labels = roughness_levels(values, min_step=0.1, min_count=10, max_levels=4)
+    >>> np.round(centres, 2).tolist(), np.bincount(labels).tolist()
+    ([0.09, 0.51], [50, 50])
     """
     values = np.asarray(values, dtype=np.float64)
     if values.size == 0:
@@ -410,6 +508,21 @@ def segment_roughness(roughness, std, mask, *, min_pixels: int, min_step: float 
     -------
     labels : (H, W) int32
         0 .. R-1 inside the mask (R >= 1 when the mask is not empty), -1 outside.
+
+    References
+    ----------
+    .. [1] Lloyd, S. P. (1982). Least squares quantization in PCM. IEEE Transactions on
+           Information Theory, 28(2), 129-137.
+    .. [2] The model selection of the README, section "Using it" (``--model auto``).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.estimate.select import segment_roughness
+    >>> roughness = np.where(np.arange(16) < 8, 0.1, 0.5) * np.ones((16, 1))  # two halves
+    >>> labels = segment_roughness(roughness, np.full((16, 16), 0.01), np.ones((16, 16), bool), min_pixels=20)
+    >>> np.unique(labels).tolist(), bool(labels[0, 0] != labels[0, 15])
+    ([0, 1], True)
     """
     from scipy import ndimage
 
@@ -465,6 +578,17 @@ def upsample_labels(labels_grid: np.ndarray, stride: int, mask: np.ndarray) -> n
     Returns
     -------
     labels : (H, W) int32, -1 outside the mask
+
+    References
+    ----------
+    .. [1] The model selection of the README, section "Using it" (``--model auto``).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.estimate.select import upsample_labels
+    >>> upsample_labels(np.array([[0, 1]]), 2, np.ones((2, 4), bool)).tolist()
+    [[0, 0, 1, 1], [0, 0, 1, 1]]
     """
     from scipy import ndimage
 
@@ -480,7 +604,19 @@ def upsample_labels(labels_grid: np.ndarray, stride: int, mask: np.ndarray) -> n
 
 
 def decision_grid(eligible: np.ndarray, max_pixels: int) -> int:
-    """The smallest stride whose ``[::stride, ::stride]`` grid holds at most ``max_pixels`` eligible pixels."""
+    """The smallest stride whose ``[::stride, ::stride]`` grid holds at most ``max_pixels`` eligible pixels.
+
+    References
+    ----------
+    .. [1] The model selection of the README, section "Using it" (``--model auto``).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.estimate.select import decision_grid
+    >>> decision_grid(np.ones((100, 100), bool), max_pixels=2500)
+    2
+    """
     total = int(eligible.sum())
     stride = max(1, int(np.floor(np.sqrt(total / max(max_pixels, 1)))))
     while int(eligible[::stride, ::stride].sum()) > max_pixels:
@@ -734,6 +870,32 @@ def select_model(
     ------
     PhotostereoError
         Bad shapes, unknown models or granularities, bad limits.
+
+    References
+    ----------
+    .. [1] Schwarz, G. (1978). Estimating the dimension of a model. The Annals of
+           Statistics, 6(2), 461-464.
+    .. [2] Oren, M., & Nayar, S. K. (1994). Generalization of Lambert's reflectance
+           model. Proceedings of SIGGRAPH '94, 239-246.
+    .. [3] Foi, A., Trimeche, M., Katkovnik, V., & Egiazarian, K. (2008). Practical
+           Poissonian-Gaussian noise modeling and fitting for single-image raw-data. IEEE
+           Transactions on Image Processing, 17(10), 1737-1754.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> from photostereo.estimate import fit_lambertian_robust, masked_observations
+    >>> scene = synthetic.render(synthetic.sphere((20, 20)), synthetic.ring_lights(12, polar_deg=45.0),
+    ...                          model="oren-nayar", roughness=0.5, noise=0.002)
+    >>> stack = scene.to_stack()
+    >>> intensities, usable = masked_observations(stack)
+    >>> lambertian = fit_lambertian_robust(intensities, stack.light_directions, usable)
+    >>> from photostereo.estimate.select import select_model
+    >>> selection = select_model(intensities, stack.light_directions, usable, stack.mask, lambertian,
+    ...                          granularities=("scene",))
+    >>> selection.model, selection.roughness_mode
+    ('oren-nayar', 'scene')
     """
     from photostereo.estimate.oren_nayar import fit_oren_nayar
 
@@ -1041,6 +1203,28 @@ def fit_auto(intensities, usable, colour, lights, mask, *, max_iter: int | None 
     timings : dict
     model : str
         The model chosen (``"lambertian-robust"`` or a rough model).
+
+    References
+    ----------
+    .. [1] Schwarz, G. (1978). Estimating the dimension of a model. The Annals of
+           Statistics, 6(2), 461-464.
+    .. [2] The model selection of the README, section "Using it" (``--model auto``).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> from photostereo.estimate import fit_lambertian_robust, masked_observations
+    >>> scene = synthetic.render(synthetic.sphere((20, 20)), synthetic.ring_lights(12, polar_deg=45.0),
+    ...                          model="oren-nayar", roughness=0.5, noise=0.002)
+    >>> stack = scene.to_stack()
+    >>> intensities, usable = masked_observations(stack)
+    >>> lambertian = fit_lambertian_robust(intensities, stack.light_directions, usable)
+    >>> from photostereo.estimate.select import fit_auto
+    >>> fit, albedo, timings, model = fit_auto(intensities, usable, stack.images[:, stack.mask, :],
+    ...                                        stack.light_directions, stack.mask, granularities=("scene",))
+    >>> model, fit.info["selection"]["decision"]["roughness_mode"]
+    ('oren-nayar', 'scene')
     """
     from photostereo.estimate import channel_albedo, fit_observations
 
