@@ -38,6 +38,33 @@ class Calibration:
     chrome : ChromeCalibration
     matte_sphere : Sphere or None
     matte : MatteFit or None
+
+    References
+    ----------
+    .. [1] The mirror-sphere construction: a light's direction is the view reflected
+           about the sphere's normal at its highlight, l = 2 (n . v) n - v (law of
+           reflection), as with the mirrored-ball light probes of Debevec, P. (1998).
+           Rendering synthetic objects into real scenes. Proceedings of SIGGRAPH '98,
+           189-198.
+    .. [2] Woodham, R. J. (1980). Photometric method for determining surface orientation
+           from multiple images. Optical Engineering, 19(1), 139-144.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.calibration import sphere_from_mask
+    >>> rows, cols = np.mgrid[0:64, 0:64]
+    >>> x, y = (cols - 31.5) / 25.0, (31.5 - rows) / 25.0  # a sphere of radius 25 px, y up
+    >>> mask = x ** 2 + y ** 2 < 1
+    >>> normals = np.dstack([x, y, np.sqrt(np.clip(1 - x ** 2 - y ** 2, 0, None))])
+    >>> lights = np.array([[0.5, 0.0, 0.75 ** 0.5], [0.0, -0.5, 0.75 ** 0.5]])
+    >>> halves = (lights + [0, 0, 1]) / np.linalg.norm(lights + [0, 0, 1], axis=1)[:, None]
+    >>> images = np.where(mask, 0.1 + 0.9 * np.exp(-300 * (1 - np.einsum("hwc,kc->khw", normals, halves))), 0.0)
+    >>> images, saturated = images[..., None], np.zeros(images.shape, bool)  # a highlight where n = half vector
+    >>> from photostereo.calibration import calibrate
+    >>> calibration = calibrate(images, saturated, mask)
+    >>> calibration.directions.round(3).tolist(), calibration.intensities
+    ([[0.499, 0.0, 0.866], [0.0, -0.499, 0.866]], None)
     """
 
     directions: np.ndarray
@@ -97,6 +124,35 @@ def calibrate(
     Returns
     -------
     calibration : Calibration
+
+    References
+    ----------
+    .. [1] The mirror-sphere construction: a light's direction is the view reflected
+           about the sphere's normal at its highlight, l = 2 (n . v) n - v (law of
+           reflection), as with the mirrored-ball light probes of Debevec, P. (1998).
+           Rendering synthetic objects into real scenes. Proceedings of SIGGRAPH '98,
+           189-198.
+    .. [2] Woodham, R. J. (1980). Photometric method for determining surface orientation
+           from multiple images. Optical Engineering, 19(1), 139-144.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.calibration import sphere_from_mask
+    >>> rows, cols = np.mgrid[0:64, 0:64]
+    >>> x, y = (cols - 31.5) / 25.0, (31.5 - rows) / 25.0  # a sphere of radius 25 px, y up
+    >>> mask = x ** 2 + y ** 2 < 1
+    >>> normals = np.dstack([x, y, np.sqrt(np.clip(1 - x ** 2 - y ** 2, 0, None))])
+    >>> lights = np.array([[0.5, 0.0, 0.75 ** 0.5], [0.0, -0.5, 0.75 ** 0.5]])
+    >>> halves = (lights + [0, 0, 1]) / np.linalg.norm(lights + [0, 0, 1], axis=1)[:, None]
+    >>> images = np.where(mask, 0.1 + 0.9 * np.exp(-300 * (1 - np.einsum("hwc,kc->khw", normals, halves))), 0.0)
+    >>> images, saturated = images[..., None], np.zeros(images.shape, bool)  # a highlight where n = half vector
+    >>> from photostereo.calibration import calibrate
+    >>> matte = np.array([1.0, 2.0])[:, None, None] * 0.4 * np.clip(np.einsum("hwc,kc->khw", normals, lights), 0, None)
+    >>> matte = np.where(mask, matte, 0.0)[..., None]
+    >>> calibration = calibrate(images, saturated, mask, matte, np.zeros(matte.shape[:3], bool), mask)
+    >>> calibration.directions.round(3).tolist(), calibration.intensities.round(3).tolist()
+    ([[0.499, 0.0, 0.866], [0.0, -0.499, 0.866]], [[0.667], [1.333]])
     """
     dims: dict = {}
     chrome_images = check_array("chrome images", chrome_images, ("K", "H", "W", None), dtype_kind="f", dims=dims)

@@ -53,6 +53,20 @@ class HighlightOptions:
     rim_margin : float
         A blob pixel within ``max(1.5 px, rim_margin * radius)`` of the rim is
         an error (a light behind the sphere, or a reflection of the backdrop).
+
+    References
+    ----------
+    .. [1] The mirror-sphere construction: a light's direction is the view reflected
+           about the sphere's normal at its highlight, l = 2 (n . v) n - v (law of
+           reflection), as with the mirrored-ball light probes of Debevec, P. (1998).
+           Rendering synthetic objects into real scenes. Proceedings of SIGGRAPH '98,
+           189-198.
+
+    Examples
+    --------
+    >>> from photostereo.calibration import HighlightOptions
+    >>> HighlightOptions().level, HighlightOptions(level=0.7).level
+    (0.5, 0.7)
     """
 
     min_contrast: float = 0.1
@@ -84,6 +98,31 @@ class Highlight:
     spread_deg : float
         Weighted RMS angle between the blob pixels' reflected directions and
         ``direction``: the light's apparent angular radius, roughly.
+
+    References
+    ----------
+    .. [1] The mirror-sphere construction: a light's direction is the view reflected
+           about the sphere's normal at its highlight, l = 2 (n . v) n - v (law of
+           reflection), as with the mirrored-ball light probes of Debevec, P. (1998).
+           Rendering synthetic objects into real scenes. Proceedings of SIGGRAPH '98,
+           189-198.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.calibration import sphere_from_mask
+    >>> rows, cols = np.mgrid[0:64, 0:64]
+    >>> x, y = (cols - 31.5) / 25.0, (31.5 - rows) / 25.0  # a sphere of radius 25 px, y up
+    >>> mask = x ** 2 + y ** 2 < 1
+    >>> normals = np.dstack([x, y, np.sqrt(np.clip(1 - x ** 2 - y ** 2, 0, None))])
+    >>> lights = np.array([[0.5, 0.0, 0.75 ** 0.5], [0.0, -0.5, 0.75 ** 0.5]])
+    >>> halves = (lights + [0, 0, 1]) / np.linalg.norm(lights + [0, 0, 1], axis=1)[:, None]
+    >>> images = np.where(mask, 0.1 + 0.9 * np.exp(-300 * (1 - np.einsum("hwc,kc->khw", normals, halves))), 0.0)
+    >>> images, saturated = images[..., None], np.zeros(images.shape, bool)  # a highlight where n = half vector
+    >>> from photostereo.calibration import find_highlight
+    >>> highlight = find_highlight(images[0, ..., 0], saturated[0], sphere_from_mask(mask))
+    >>> highlight.position.round(1).tolist(), highlight.direction.round(3).tolist()
+    ([31.5, 37.9], [0.499, 0.0, 0.866])
     """
 
     direction: np.ndarray
@@ -116,6 +155,31 @@ class ChromeCalibration:
     sphere : Sphere
     info : dict
         The options used.
+
+    References
+    ----------
+    .. [1] The mirror-sphere construction: a light's direction is the view reflected
+           about the sphere's normal at its highlight, l = 2 (n . v) n - v (law of
+           reflection), as with the mirrored-ball light probes of Debevec, P. (1998).
+           Rendering synthetic objects into real scenes. Proceedings of SIGGRAPH '98,
+           189-198.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.calibration import sphere_from_mask
+    >>> rows, cols = np.mgrid[0:64, 0:64]
+    >>> x, y = (cols - 31.5) / 25.0, (31.5 - rows) / 25.0  # a sphere of radius 25 px, y up
+    >>> mask = x ** 2 + y ** 2 < 1
+    >>> normals = np.dstack([x, y, np.sqrt(np.clip(1 - x ** 2 - y ** 2, 0, None))])
+    >>> lights = np.array([[0.5, 0.0, 0.75 ** 0.5], [0.0, -0.5, 0.75 ** 0.5]])
+    >>> halves = (lights + [0, 0, 1]) / np.linalg.norm(lights + [0, 0, 1], axis=1)[:, None]
+    >>> images = np.where(mask, 0.1 + 0.9 * np.exp(-300 * (1 - np.einsum("hwc,kc->khw", normals, halves))), 0.0)
+    >>> images, saturated = images[..., None], np.zeros(images.shape, bool)  # a highlight where n = half vector
+    >>> from photostereo.calibration import chrome_directions
+    >>> calibration = chrome_directions(images, saturated, sphere_from_mask(mask))
+    >>> calibration.directions.shape, len(calibration.highlights)
+    ((2, 3), 2)
     """
 
     directions: np.ndarray
@@ -138,6 +202,22 @@ def mirror_directions(normals: np.ndarray, views: np.ndarray | None = None) -> n
     -------
     directions : (..., 3) float64
         ``2 (n . v) n - v``.
+
+    References
+    ----------
+    .. [1] The mirror-sphere construction: a light's direction is the view reflected
+           about the sphere's normal at its highlight, l = 2 (n . v) n - v (law of
+           reflection), as with the mirrored-ball light probes of Debevec, P. (1998).
+           Rendering synthetic objects into real scenes. Proceedings of SIGGRAPH '98,
+           189-198.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.calibration import mirror_directions
+    >>> normal = np.array([np.sin(np.pi / 8), 0.0, np.cos(np.pi / 8)])  # 22.5 deg from the view
+    >>> round(float(np.degrees(np.arccos(mirror_directions(normal)[2]))), 3)
+    45.0
     """
     n = np.asarray(normals, dtype=np.float64)
     v = VIEW if views is None else np.asarray(views, dtype=np.float64)
@@ -193,6 +273,31 @@ def find_highlight(
     PhotostereoError
         No highlight, two highlights, a highlight touching the rim, saturated
         over a large area, or pointing behind the sphere.
+
+    References
+    ----------
+    .. [1] The mirror-sphere construction: a light's direction is the view reflected
+           about the sphere's normal at its highlight, l = 2 (n . v) n - v (law of
+           reflection), as with the mirrored-ball light probes of Debevec, P. (1998).
+           Rendering synthetic objects into real scenes. Proceedings of SIGGRAPH '98,
+           189-198.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.calibration import sphere_from_mask
+    >>> rows, cols = np.mgrid[0:64, 0:64]
+    >>> x, y = (cols - 31.5) / 25.0, (31.5 - rows) / 25.0  # a sphere of radius 25 px, y up
+    >>> mask = x ** 2 + y ** 2 < 1
+    >>> normals = np.dstack([x, y, np.sqrt(np.clip(1 - x ** 2 - y ** 2, 0, None))])
+    >>> lights = np.array([[0.5, 0.0, 0.75 ** 0.5], [0.0, -0.5, 0.75 ** 0.5]])
+    >>> halves = (lights + [0, 0, 1]) / np.linalg.norm(lights + [0, 0, 1], axis=1)[:, None]
+    >>> images = np.where(mask, 0.1 + 0.9 * np.exp(-300 * (1 - np.einsum("hwc,kc->khw", normals, halves))), 0.0)
+    >>> images, saturated = images[..., None], np.zeros(images.shape, bool)  # a highlight where n = half vector
+    >>> from photostereo.calibration import find_highlight
+    >>> highlight = find_highlight(images[1, ..., 0], saturated[1], sphere_from_mask(mask))
+    >>> round(float(np.degrees(np.arccos(highlight.direction @ lights[1]))), 2)
+    0.05
     """
     dims: dict = {}
     img = check_array("image", image, ("H", "W"), dtype_kind="f", finite=True, dims=dims)
@@ -302,6 +407,31 @@ def chrome_directions(
     Returns
     -------
     calibration : ChromeCalibration
+
+    References
+    ----------
+    .. [1] The mirror-sphere construction: a light's direction is the view reflected
+           about the sphere's normal at its highlight, l = 2 (n . v) n - v (law of
+           reflection), as with the mirrored-ball light probes of Debevec, P. (1998).
+           Rendering synthetic objects into real scenes. Proceedings of SIGGRAPH '98,
+           189-198.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.calibration import sphere_from_mask
+    >>> rows, cols = np.mgrid[0:64, 0:64]
+    >>> x, y = (cols - 31.5) / 25.0, (31.5 - rows) / 25.0  # a sphere of radius 25 px, y up
+    >>> mask = x ** 2 + y ** 2 < 1
+    >>> normals = np.dstack([x, y, np.sqrt(np.clip(1 - x ** 2 - y ** 2, 0, None))])
+    >>> lights = np.array([[0.5, 0.0, 0.75 ** 0.5], [0.0, -0.5, 0.75 ** 0.5]])
+    >>> halves = (lights + [0, 0, 1]) / np.linalg.norm(lights + [0, 0, 1], axis=1)[:, None]
+    >>> images = np.where(mask, 0.1 + 0.9 * np.exp(-300 * (1 - np.einsum("hwc,kc->khw", normals, halves))), 0.0)
+    >>> images, saturated = images[..., None], np.zeros(images.shape, bool)  # a highlight where n = half vector
+    >>> from photostereo.calibration import chrome_directions
+    >>> found = chrome_directions(images, saturated, sphere_from_mask(mask)).directions
+    >>> np.round(np.degrees(np.arccos(np.clip((found * lights).sum(1), -1, 1))), 2).tolist()
+    [0.05, 0.05]
     """
     dims: dict = {}
     imgs = check_array("images", images, ("K", "H", "W", None), dtype_kind="f", dims=dims)

@@ -72,6 +72,25 @@ def list_images(path) -> tuple[list[Path], Path | None]:
     -------
     paths : list of Path
     mask : Path or None
+
+    References
+    ----------
+    .. [1] The calibration files of the README, section "Using it" (``photostereo
+           calibrate``).
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> from photostereo.calibration.files import list_images
+    >>> from photostereo.io import write_image
+    >>> with tempfile.TemporaryDirectory() as folder:
+    ...     for name in ("img_2.png", "img_10.png", "mask.png"):
+    ...         write_image(Path(folder) / name, np.zeros((4, 4), np.uint8))
+    ...     paths, mask = list_images(folder)
+    ...     print([p.name for p in paths], mask.name)
+    ['img_2.png', 'img_10.png'] mask.png
     """
     path = Path(path)
     if not path.exists():
@@ -85,7 +104,27 @@ def list_images(path) -> tuple[list[Path], Path | None]:
 
 
 def read_sphere_images(path) -> SphereImages:
-    """Read a calibration sphere's images (and mask) from a folder or UW listing."""
+    """Read a calibration sphere's images (and mask) from a folder or UW listing.
+
+    References
+    ----------
+    .. [1] The calibration files of the README, section "Using it" (``photostereo
+           calibrate``).
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> from photostereo.calibration.files import read_sphere_images
+    >>> from photostereo.io import write_image
+    >>> with tempfile.TemporaryDirectory() as folder:
+    ...     for k in range(3):
+    ...         write_image(Path(folder) / f"chrome_{k}.png", np.full((4, 5), 60 * k, np.uint8))
+    ...     chrome = read_sphere_images(folder)
+    ...     print(chrome.images.shape, chrome.mask)
+    (3, 4, 5, 1) None
+    """
     paths, mask_path = list_images(path)
     warn_exif_orientation(paths[0], mask_path)
     raw = read_images(paths)
@@ -103,7 +142,24 @@ def read_sphere_images(path) -> SphereImages:
 
 
 def read_camera(path) -> np.ndarray:
-    """A 3x3 camera matrix from a text file (one row a line, spaces or commas)."""
+    """A 3x3 camera matrix from a text file (one row a line, spaces or commas).
+
+    References
+    ----------
+    .. [1] Hartley, R., & Zisserman, A. (2004). Multiple View Geometry in Computer Vision
+           (2nd ed.), Cambridge University Press: the pinhole camera matrix K.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> from photostereo.calibration.files import read_camera
+    >>> with tempfile.TemporaryDirectory() as folder:
+    ...     path = Path(folder) / "K.txt"
+    ...     _ = path.write_text("500 0 320\\n0 500 240\\n0 0 1\\n")
+    ...     print(read_camera(path).tolist())
+    [[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]]
+    """
     from .sphere import check_camera
 
     path = Path(path)
@@ -190,6 +246,24 @@ def draw_overlay(maximum: np.ndarray, sphere: Sphere, positions: np.ndarray | No
     -------
     overlay : (H * s, W * s, 3) uint8
         RGB.
+
+    References
+    ----------
+    .. [1] The calibration files of the README, section "Using it" (``photostereo
+           calibrate``).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.calibration import sphere_from_mask
+    >>> rows, cols = np.mgrid[0:64, 0:64]
+    >>> x, y = (cols - 31.5) / 25.0, (31.5 - rows) / 25.0  # a sphere of radius 25 px, y up
+    >>> mask = x ** 2 + y ** 2 < 1
+    >>> normals = np.dstack([x, y, np.sqrt(np.clip(1 - x ** 2 - y ** 2, 0, None))])
+    >>> from photostereo.calibration.files import draw_overlay
+    >>> overlay = draw_overlay(np.where(mask, 0.5, 0.0)[..., None], sphere_from_mask(mask))
+    >>> overlay.dtype.name, overlay.shape[2], overlay.shape[0] >= 64
+    ('uint8', 3, True)
     """
     import cv2
 
@@ -258,6 +332,37 @@ def write_calibration(folder, cal: Calibration, chrome: SphereImages, matte: Sph
     -------
     files : list of str
         The names written.
+
+    References
+    ----------
+    .. [1] The calibration files of the README, section "Using it" (``photostereo
+           calibrate``).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.calibration import sphere_from_mask
+    >>> rows, cols = np.mgrid[0:64, 0:64]
+    >>> x, y = (cols - 31.5) / 25.0, (31.5 - rows) / 25.0  # a sphere of radius 25 px, y up
+    >>> mask = x ** 2 + y ** 2 < 1
+    >>> normals = np.dstack([x, y, np.sqrt(np.clip(1 - x ** 2 - y ** 2, 0, None))])
+    >>> lights = np.array([[0.5, 0.0, 0.75 ** 0.5], [0.0, -0.5, 0.75 ** 0.5]])
+    >>> halves = (lights + [0, 0, 1]) / np.linalg.norm(lights + [0, 0, 1], axis=1)[:, None]
+    >>> images = np.where(mask, 0.1 + 0.9 * np.exp(-300 * (1 - np.einsum("hwc,kc->khw", normals, halves))), 0.0)
+    >>> images, saturated = images[..., None], np.zeros(images.shape, bool)  # a highlight where n = half vector
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> from photostereo.calibration import calibrate
+    >>> from photostereo.calibration.files import read_sphere_images, write_calibration
+    >>> from photostereo.io import write_image
+    >>> calibration = calibrate(images, saturated, mask)
+    >>> with tempfile.TemporaryDirectory() as folder:
+    ...     for k, image in enumerate(images):
+    ...         write_image(Path(folder) / f"chrome_{k}.png", (image[..., 0] * 255).astype(np.uint8))
+    ...     chrome = read_sphere_images(folder)
+    ...     (Path(folder) / "out").mkdir()
+    ...     print(sorted(write_calibration(Path(folder) / "out", calibration, chrome)))
+    ['calibration.json', 'calibration.png', 'light_directions.txt']
     """
     folder = Path(folder)
     files = []

@@ -49,6 +49,26 @@ class MatteFit:
         Inlier pixels per light.
     info : dict
         Settings and the change of direction when refined (degrees).
+
+    References
+    ----------
+    .. [1] Woodham, R. J. (1980). Photometric method for determining surface orientation
+           from multiple images. Optical Engineering, 19(1), 139-144.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.calibration import sphere_from_mask
+    >>> rows, cols = np.mgrid[0:64, 0:64]
+    >>> x, y = (cols - 31.5) / 25.0, (31.5 - rows) / 25.0  # a sphere of radius 25 px, y up
+    >>> mask = x ** 2 + y ** 2 < 1
+    >>> normals = np.dstack([x, y, np.sqrt(np.clip(1 - x ** 2 - y ** 2, 0, None))])
+    >>> from photostereo.calibration import fit_matte
+    >>> lights = np.array([[0.5, 0.0, 0.75 ** 0.5], [0.0, -0.5, 0.75 ** 0.5]])
+    >>> matte = 0.4 * np.clip(np.einsum("hwc,kc->khw", np.where(mask[..., None], normals, np.nan), lights), 0, None)
+    >>> fit = fit_matte(matte[..., None], np.ones(matte.shape, bool), np.where(mask[..., None], normals, np.nan), lights)
+    >>> fit.intensities.round(3).tolist(), bool((fit.num_pixels > 100).all())
+    ([[1.0], [1.0]], True)
     """
 
     intensities: np.ndarray
@@ -134,6 +154,27 @@ def refine_direction(
     -------
     direction : (3,) float64
         Unit.
+
+    References
+    ----------
+    .. [1] Woodham, R. J. (1980). Photometric method for determining surface orientation
+           from multiple images. Optical Engineering, 19(1), 139-144.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.calibration import sphere_from_mask
+    >>> rows, cols = np.mgrid[0:64, 0:64]
+    >>> x, y = (cols - 31.5) / 25.0, (31.5 - rows) / 25.0  # a sphere of radius 25 px, y up
+    >>> mask = x ** 2 + y ** 2 < 1
+    >>> normals = np.dstack([x, y, np.sqrt(np.clip(1 - x ** 2 - y ** 2, 0, None))])
+    >>> from photostereo.calibration import refine_direction
+    >>> light = np.array([0.3, 0.2, np.sqrt(0.87)])
+    >>> values = np.clip(np.where(mask[..., None], normals, 0.0) @ light, 0, None)
+    >>> guess = np.array([0.25, 0.25, np.sqrt(0.875)])
+    >>> refined = refine_direction(values, np.where(mask[..., None], normals, np.nan), mask, guess)
+    >>> round(float(np.degrees(np.arccos(min(1.0, refined @ light)))), 3)
+    0.0
     """
     direction = np.asarray(direction, dtype=np.float64)
     for _ in range(iterations):
@@ -180,6 +221,27 @@ def fit_matte(
     Returns
     -------
     fit : MatteFit
+
+    References
+    ----------
+    .. [1] Woodham, R. J. (1980). Photometric method for determining surface orientation
+           from multiple images. Optical Engineering, 19(1), 139-144.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.calibration import sphere_from_mask
+    >>> rows, cols = np.mgrid[0:64, 0:64]
+    >>> x, y = (cols - 31.5) / 25.0, (31.5 - rows) / 25.0  # a sphere of radius 25 px, y up
+    >>> mask = x ** 2 + y ** 2 < 1
+    >>> normals = np.dstack([x, y, np.sqrt(np.clip(1 - x ** 2 - y ** 2, 0, None))])
+    >>> from photostereo.calibration import fit_matte
+    >>> lights = np.array([[0.5, 0.0, 0.75 ** 0.5], [0.0, -0.5, 0.75 ** 0.5]])
+    >>> brightness = np.array([1.0, 2.0])[:, None, None]  # the second light twice as bright
+    >>> matte = brightness * 0.4 * np.clip(np.einsum("hwc,kc->khw", np.nan_to_num(normals), lights), 0, None)
+    >>> fit = fit_matte(matte[..., None], np.ones(matte.shape, bool), np.where(mask[..., None], normals, np.nan), lights)
+    >>> fit.intensities.round(3).tolist()
+    [[0.667], [1.333]]
     """
     dims: dict = {}
     imgs = check_array("images", images, ("K", "H", "W", "C"), dtype_kind="f", dims=dims)

@@ -52,6 +52,23 @@ class Sphere:
     edge_points : (N, 2) float64 or None
         The inlier rim points ``(row, col)``; a perspective camera fits the
         sphere's cone of sight to them (its image is an ellipse off the axis).
+
+    References
+    ----------
+    .. [1] Kasa, I. (1976). A circle fitting procedure and its error analysis. IEEE
+           Transactions on Instrumentation and Measurement, IM-25(1), 8-14.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.calibration import sphere_from_mask
+    >>> rows, cols = np.mgrid[0:64, 0:64]
+    >>> x, y = (cols - 31.5) / 25.0, (31.5 - rows) / 25.0  # a sphere of radius 25 px, y up
+    >>> mask = x ** 2 + y ** 2 < 1
+    >>> normals = np.dstack([x, y, np.sqrt(np.clip(1 - x ** 2 - y ** 2, 0, None))])
+    >>> sphere = sphere_from_mask(mask)
+    >>> sphere.centre.round(2).tolist(), round(sphere.radius, 1), sphere.method
+    ([31.5, 31.5], 25.1, 'mask')
     """
 
     centre: np.ndarray
@@ -90,6 +107,20 @@ def fit_circle(points: np.ndarray) -> tuple[np.ndarray, float]:
     -------
     centre : (2,) float64
     radius : float
+
+    References
+    ----------
+    .. [1] Kasa, I. (1976). A circle fitting procedure and its error analysis. IEEE
+           Transactions on Instrumentation and Measurement, IM-25(1), 8-14.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.calibration import fit_circle
+    >>> angles = np.linspace(0.0, np.pi, 20)  # half a circle is enough
+    >>> centre, radius = fit_circle(np.column_stack([10 + 5 * np.sin(angles), 20 + 5 * np.cos(angles)]))
+    >>> centre.round(6).tolist(), round(radius, 6)
+    ([10.0, 20.0], 5.0)
     """
     pts = check_array("points", points, (None, 2), dtype_kind="fiu", finite=True).astype(np.float64)
     if pts.shape[0] < 3:
@@ -139,6 +170,22 @@ def fit_circle_robust(
     rms : float
         RMS distance of the inliers from the circle, pixels.
     inliers : (N,) bool
+
+    References
+    ----------
+    .. [1] Kasa, I. (1976). A circle fitting procedure and its error analysis. IEEE
+           Transactions on Instrumentation and Measurement, IM-25(1), 8-14.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.calibration import fit_circle_robust
+    >>> angles = np.linspace(0.0, 2 * np.pi, 40, endpoint=False)
+    >>> points = np.column_stack([10 + 5 * np.sin(angles), 20 + 5 * np.cos(angles)])
+    >>> points[:4] += 3.0  # four stray edge points
+    >>> centre, radius, rms, inliers = fit_circle_robust(points)
+    >>> centre.round(3).tolist(), round(radius, 3), int(inliers.sum())
+    ([10.0, 20.0], 5.0, 36)
     """
     pts = check_array("points", points, (None, 2), dtype_kind="fiu", finite=True).astype(np.float64)
     inliers = np.ones(len(pts), dtype=bool)
@@ -322,6 +369,23 @@ def sphere_from_mask(mask: np.ndarray) -> Sphere:
     Returns
     -------
     sphere : Sphere
+
+    References
+    ----------
+    .. [1] Kasa, I. (1976). A circle fitting procedure and its error analysis. IEEE
+           Transactions on Instrumentation and Measurement, IM-25(1), 8-14.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.calibration import sphere_from_mask
+    >>> rows, cols = np.mgrid[0:64, 0:64]
+    >>> x, y = (cols - 31.5) / 25.0, (31.5 - rows) / 25.0  # a sphere of radius 25 px, y up
+    >>> mask = x ** 2 + y ** 2 < 1
+    >>> normals = np.dstack([x, y, np.sqrt(np.clip(1 - x ** 2 - y ** 2, 0, None))])
+    >>> sphere = sphere_from_mask(mask)
+    >>> sphere.centre.round(2).tolist(), round(sphere.radius, 1)
+    ([31.5, 31.5], 25.1)
     """
     mask = check_array("mask", mask, (None, None), dtype_kind="b")
     outline = _largest_component(mask)
@@ -384,6 +448,27 @@ def find_sphere(image: np.ndarray, mask: np.ndarray | None = None) -> Sphere:
     ------
     PhotostereoError
         When no circular bright blob or Hough circle is found.
+
+    References
+    ----------
+    .. [1] Kasa, I. (1976). A circle fitting procedure and its error analysis. IEEE
+           Transactions on Instrumentation and Measurement, IM-25(1), 8-14.
+    .. [2] Otsu, N. (1979). A threshold selection method from gray-level histograms. IEEE
+           Transactions on Systems, Man, and Cybernetics, 9(1), 62-66.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.calibration import sphere_from_mask
+    >>> rows, cols = np.mgrid[0:64, 0:64]
+    >>> x, y = (cols - 31.5) / 25.0, (31.5 - rows) / 25.0  # a sphere of radius 25 px, y up
+    >>> mask = x ** 2 + y ** 2 < 1
+    >>> normals = np.dstack([x, y, np.sqrt(np.clip(1 - x ** 2 - y ** 2, 0, None))])
+    >>> from photostereo.calibration import find_sphere
+    >>> image = np.where(mask, 0.3 + 0.5 * normals[..., 2], 0.02)  # no mask: found in the image
+    >>> sphere = find_sphere(image)
+    >>> sphere.centre.round(1).tolist(), round(sphere.radius, 1), sphere.method
+    ([31.5, 31.5], 24.9, 'threshold')
     """
     img = check_array("image", image, (None, None), dtype_kind="fiu", finite=True).astype(np.float64)
     if mask is not None:
@@ -418,6 +503,17 @@ def check_camera(camera) -> np.ndarray:
 
     ``[[fx, skew, cx], [0, fy, cy], [0, 0, 1]]`` with ``u = col`` and ``v = row``
     (pixel centres at whole numbers), focal lengths in pixels.
+
+    References
+    ----------
+    .. [1] Hartley, R., & Zisserman, A. (2004). Multiple View Geometry in Computer Vision
+           (2nd ed.), Cambridge University Press: the pinhole camera matrix K.
+
+    Examples
+    --------
+    >>> from photostereo.calibration import check_camera
+    >>> check_camera([[500, 0, 320], [0, 500, 240], [0, 0, 1]]).dtype.name
+    'float64'
     """
     k = check_array("camera", camera, (3, 3), dtype_kind="fiu", finite=True).astype(np.float64)
     if not np.allclose(k[2], [0, 0, 1]) or k[1, 0] != 0 or k[0, 0] <= 0 or k[1, 1] <= 0:
@@ -439,6 +535,19 @@ def pixel_rays(rows, cols, camera: np.ndarray) -> np.ndarray:
     rays : (*S, 3) float64
         From the camera into the scene: x right, y up, z toward the camera, so
         a ray's z is negative.
+
+    References
+    ----------
+    .. [1] Hartley, R., & Zisserman, A. (2004). Multiple View Geometry in Computer Vision
+           (2nd ed.), Cambridge University Press: the pinhole camera matrix K.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.calibration import pixel_rays
+    >>> K = np.array([[100.0, 0.0, 50.0], [0.0, 100.0, 40.0], [0.0, 0.0, 1.0]])
+    >>> (np.round(pixel_rays(np.array([40, 40]), np.array([50, 150]), K), 4) + 0.0).tolist()
+    [[0.0, 0.0, -1.0], [0.7071, 0.0, -0.7071]]
     """
     k_inv = np.linalg.inv(check_camera(camera))
     pix = np.stack([np.asarray(cols, float), np.asarray(rows, float), np.ones(np.shape(rows))], axis=-1)
@@ -460,6 +569,25 @@ def sphere_centre_in_camera(sphere: Sphere, camera: np.ndarray) -> np.ndarray:
     -------
     centre : (3,) float64
         In units of the sphere's radius, camera frame.
+
+    References
+    ----------
+    .. [1] Hartley, R., & Zisserman, A. (2004). Multiple View Geometry in Computer Vision
+           (2nd ed.), Cambridge University Press: the pinhole camera matrix K.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.calibration import sphere_from_mask
+    >>> rows, cols = np.mgrid[0:64, 0:64]
+    >>> x, y = (cols - 31.5) / 25.0, (31.5 - rows) / 25.0  # a sphere of radius 25 px, y up
+    >>> mask = x ** 2 + y ** 2 < 1
+    >>> normals = np.dstack([x, y, np.sqrt(np.clip(1 - x ** 2 - y ** 2, 0, None))])
+    >>> from photostereo.calibration.sphere import sphere_centre_in_camera
+    >>> K = np.array([[1000.0, 0.0, 31.5], [0.0, 1000.0, 31.5], [0.0, 0.0, 1.0]])
+    >>> centre = sphere_centre_in_camera(sphere_from_mask(mask), K)  # unit radius: 40 radii away
+    >>> (np.round(centre, 1) + 0.0).tolist()
+    [0.0, 0.0, -39.9]
     """
     points = sphere.edge_points
     if points is None or len(points) < 10:
@@ -491,6 +619,24 @@ def sphere_normals(
     -------
     normals : (H, W, 3) float64
         Unit normals (x right, y up, z toward the camera); NaN off the sphere.
+
+    References
+    ----------
+    .. [1] Kasa, I. (1976). A circle fitting procedure and its error analysis. IEEE
+           Transactions on Instrumentation and Measurement, IM-25(1), 8-14.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.calibration import sphere_from_mask
+    >>> rows, cols = np.mgrid[0:64, 0:64]
+    >>> x, y = (cols - 31.5) / 25.0, (31.5 - rows) / 25.0  # a sphere of radius 25 px, y up
+    >>> mask = x ** 2 + y ** 2 < 1
+    >>> normals = np.dstack([x, y, np.sqrt(np.clip(1 - x ** 2 - y ** 2, 0, None))])
+    >>> from photostereo.calibration import sphere_normals
+    >>> found = sphere_normals(sphere_from_mask(mask), mask.shape)
+    >>> round(float(np.degrees(np.nanmedian(np.arccos(np.clip((found * normals).sum(-1)[mask], -1, 1))))), 2)
+    0.17
     """
     h, w = shape
     rr, cc = np.mgrid[:h, :w].astype(np.float64)
@@ -521,6 +667,18 @@ def view_directions(shape: tuple[int, int], camera: np.ndarray | None = None) ->
     -------
     views : (H, W, 3) float64
         ``(0, 0, 1)`` everywhere without a camera; the reversed pixel rays with one.
+
+    References
+    ----------
+    .. [1] Hartley, R., & Zisserman, A. (2004). Multiple View Geometry in Computer Vision
+           (2nd ed.), Cambridge University Press: the pinhole camera matrix K.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.calibration import view_directions
+    >>> view_directions((2, 2))[0, 0].tolist()
+    [0.0, 0.0, 1.0]
     """
     h, w = shape
     if camera is None:

@@ -76,12 +76,9 @@ def test_every_module_says_what_it_exports(module_name):
 
 # Issue #21 item 4, still to do: strict, so each entry must go once its module is documented.
 NOT_YET_DOCUMENTED = {
-    "photostereo", "photostereo.calibration", "photostereo.calibration.calibrate",
-    "photostereo.calibration.chrome", "photostereo.calibration.files", "photostereo.calibration.matte",
-    "photostereo.calibration.sphere", "photostereo.conventions", "photostereo.distributed",
-    "photostereo.figures", "photostereo.io", "photostereo.labels", "photostereo.outdir", "photostereo.output",
-    "photostereo.pairing", "photostereo.pipeline", "photostereo.precompile", "photostereo.tiles",
-    "photostereo.viewer",
+    "photostereo", "photostereo.conventions", "photostereo.distributed", "photostereo.figures",
+    "photostereo.io", "photostereo.labels", "photostereo.outdir", "photostereo.output", "photostereo.pairing",
+    "photostereo.pipeline", "photostereo.precompile", "photostereo.tiles", "photostereo.viewer",
 }
 
 
