@@ -85,6 +85,23 @@ def check_array(
     ------
     PhotostereoError
         Naming ``name`` and what is wrong.
+
+    References
+    ----------
+    .. [1] The error convention of the README, section "Python API" (one-line messages
+           naming the argument).
+
+    Examples
+    --------
+    >>> from photostereo.conventions import check_array
+    >>> from photostereo.errors import PhotostereoError
+    >>> check_array("lights", [[0.0, 0.0, 1.0]], ("K", 3)).shape
+    (1, 3)
+    >>> try:
+    ...     check_array("lights", [[0.0, 1.0]], ("K", 3))
+    ... except PhotostereoError as error:
+    ...     print(error)
+    lights: dimension 1 is 2, expected 3
     """
     arr = np.asarray(array)
     if arr.ndim != len(shape):
@@ -119,7 +136,20 @@ def _all_finite(arr: np.ndarray) -> bool:
 
 
 def shown(value) -> str:
-    """A value as an error message shows it: one short line (an array by its shape and dtype)."""
+    """A value as an error message shows it: one short line (an array by its shape and dtype).
+
+    References
+    ----------
+    .. [1] The error convention of the README, section "Python API" (one-line messages
+           naming the argument).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.conventions import shown
+    >>> shown(np.zeros((2, 3), np.float32)), shown("a" * 100)[-5:]
+    ('an array of shape (2, 3) (float32)', 'a str')
+    """
     if isinstance(value, np.ndarray):
         return f"an array of shape {value.shape} ({value.dtype})"
     text = " ".join(repr(value).split())
@@ -144,6 +174,21 @@ def check_type(name: str, value, types, expected: str, *, optional: bool = False
     ------
     PhotostereoError
         ``"<name>: expected <expected>, got <value>"``.
+
+    References
+    ----------
+    .. [1] The error convention of the README, section "Python API" (one-line messages
+           naming the argument).
+
+    Examples
+    --------
+    >>> from photostereo.conventions import check_type
+    >>> from photostereo.errors import PhotostereoError
+    >>> try:
+    ...     check_type("stack", 3, dict, "a dict")
+    ... except PhotostereoError as error:
+    ...     print(error)
+    stack: expected a dict, got 3
     """
     if (value is None and optional) or isinstance(value, types):
         return value
@@ -151,14 +196,48 @@ def check_type(name: str, value, types, expected: str, *, optional: bool = False
 
 
 def check_option(name: str, value, choices: Sequence[str]) -> str:
-    """Check that ``value`` is one of the strings ``choices``; return it."""
+    """Check that ``value`` is one of the strings ``choices``; return it.
+
+    References
+    ----------
+    .. [1] The error convention of the README, section "Python API" (one-line messages
+           naming the argument).
+
+    Examples
+    --------
+    >>> from photostereo.conventions import check_option
+    >>> from photostereo.errors import PhotostereoError
+    >>> try:
+    ...     check_option("method", "fft", ("lsq", "dct"))
+    ... except PhotostereoError as error:
+    ...     print(error)
+    method: 'fft' is not one of lsq, dct
+    """
     if not (isinstance(value, str) and value in choices):
         raise PhotostereoError(f"{name}: {shown(value)} is not one of {', '.join(choices)}")
     return value
 
 
 def check_int(name: str, value, minimum: int | None = None, *, optional: bool = False) -> int | None:
-    """Check that ``value`` is an integer (not a bool), at least ``minimum``; return it as int."""
+    """Check that ``value`` is an integer (not a bool), at least ``minimum``; return it as int.
+
+    References
+    ----------
+    .. [1] The error convention of the README, section "Python API" (one-line messages
+           naming the argument).
+
+    Examples
+    --------
+    >>> from photostereo.conventions import check_int
+    >>> from photostereo.errors import PhotostereoError
+    >>> check_int("tile_pixels", 64, 1)
+    64
+    >>> try:
+    ...     check_int("tile_pixels", 1.5, 1)
+    ... except PhotostereoError as error:
+    ...     print(error)
+    tile_pixels: expected an integer, got 1.5
+    """
     if value is None and optional:
         return None
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
@@ -180,7 +259,25 @@ def check_number(name: str, value, *, optional: bool = False) -> float | None:
 
 
 def check_numbers(name: str, value) -> np.ndarray:
-    """``value`` as a float64 array; an error naming ``name`` when it holds anything but numbers."""
+    """``value`` as a float64 array; an error naming ``name`` when it holds anything but numbers.
+
+    References
+    ----------
+    .. [1] The error convention of the README, section "Python API" (one-line messages
+           naming the argument).
+
+    Examples
+    --------
+    >>> from photostereo.conventions import check_numbers
+    >>> from photostereo.errors import PhotostereoError
+    >>> check_numbers("weights", [1, 2]).dtype.name
+    'float64'
+    >>> try:
+    ...     check_numbers("weights", ["a", 2])
+    ... except PhotostereoError as error:
+    ...     print(error)  # doctest: +ELLIPSIS
+    weights: expected numbers, got ['a', 2]
+    """
     try:
         arr = np.asarray(value)
     except ValueError:  # ragged nested sequences
@@ -191,7 +288,25 @@ def check_numbers(name: str, value) -> np.ndarray:
 
 
 def check_path(name: str, value, *, optional: bool = False):
-    """Check that ``value`` is a path (str or os.PathLike), or None when ``optional``; return it."""
+    """Check that ``value`` is a path (str or os.PathLike), or None when ``optional``; return it.
+
+    References
+    ----------
+    .. [1] The error convention of the README, section "Python API" (one-line messages
+           naming the argument).
+
+    Examples
+    --------
+    >>> from photostereo.conventions import check_path
+    >>> from photostereo.errors import PhotostereoError
+    >>> check_path("outdir", "out")
+    'out'
+    >>> try:
+    ...     check_path("outdir", 3)
+    ... except PhotostereoError as error:
+    ...     print(error)  # doctest: +ELLIPSIS
+    outdir: expected a path (str or pathlib.Path), got 3
+    """
     return check_type(name, value, (str, os.PathLike), "a path (str or pathlib.Path)", optional=optional)
 
 
@@ -213,6 +328,24 @@ def check_keywords(options: dict, function, what: str) -> dict:
     Returns
     -------
     options : dict
+
+    References
+    ----------
+    .. [1] The error convention of the README, section "Python API" (one-line messages
+           naming the argument).
+
+    Examples
+    --------
+    >>> from photostereo.conventions import check_keywords
+    >>> from photostereo.errors import PhotostereoError
+    >>> def solve(normals, *, rtol: float = 1e-6, maxiter: int | None = None): ...
+    >>> check_keywords({"rtol": 1e-8}, solve, "method 'lsq'")
+    {'rtol': 1e-08}
+    >>> try:
+    ...     check_keywords({"k": 2}, solve, "method 'lsq'")
+    ... except PhotostereoError as error:
+    ...     print(error)
+    k: not an option of method 'lsq' (its options: maxiter, rtol)
     """
     parameters = {p.name: _annotation_names(p.annotation)
                   for p in inspect.signature(function).parameters.values() if p.kind is p.KEYWORD_ONLY}
@@ -273,6 +406,22 @@ def check_light_directions(name: str, directions, *, normalise: bool = False) ->
     PhotostereoError
         Wrong shape, NaN or infinite components, zero length, z <= 0 (at or
         below the horizon), or (``normalise=False``) not unit length.
+
+    References
+    ----------
+    .. [1] The camera frame and shapes of the README, section "Notation and conventions".
+    .. [2] The error convention of the README, section "Python API" (one-line messages
+           naming the argument).
+
+    Examples
+    --------
+    >>> from photostereo.conventions import check_light_directions
+    >>> from photostereo.errors import PhotostereoError
+    >>> try:
+    ...     check_light_directions("lights.txt", [[0.0, 0.6, -0.8]])
+    ... except PhotostereoError as error:
+    ...     print(error)  # doctest: +ELLIPSIS
+    lights.txt: light 1 points below the horizon (z <= 0)
     """
     directions = check_numbers(name, directions)
     if directions.ndim != 2 or directions.shape[1] != 3:
@@ -304,7 +453,19 @@ def check_light_directions(name: str, directions, *, normalise: bool = False) ->
 
 
 def normalize(vectors: np.ndarray, axis: int = -1, eps: float = 1e-12) -> np.ndarray:
-    """Scale vectors to unit length along ``axis``; zero vectors stay zero."""
+    """Scale vectors to unit length along ``axis``; zero vectors stay zero.
+
+    References
+    ----------
+    .. [1] The camera frame and shapes of the README, section "Notation and conventions".
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.conventions import normalize
+    >>> normalize(np.array([[3.0, 0.0, 4.0], [0.0, 0.0, 0.0]])).tolist()
+    [[0.6, 0.0, 0.8], [0.0, 0.0, 0.0]]
+    """
     vectors = np.asarray(vectors)
     length = np.linalg.norm(vectors, axis=axis, keepdims=True)
     return vectors / np.maximum(length, eps)
@@ -322,6 +483,17 @@ def pixel_to_camera_xy(rows, cols, height: int):
     Returns
     -------
     x, y : ndarray float64
+
+    References
+    ----------
+    .. [1] The camera frame and shapes of the README, section "Notation and conventions".
+
+    Examples
+    --------
+    >>> from photostereo.conventions import pixel_to_camera_xy
+    >>> x, y = pixel_to_camera_xy([0, 9], [0, 4], height=10)  # the top-left and a bottom pixel
+    >>> x.tolist(), y.tolist()
+    ([0.0, 4.0], [9.0, 0.0])
     """
     return np.asarray(cols, dtype=np.float64), (height - 1) - np.asarray(rows, dtype=np.float64)
 
@@ -344,6 +516,23 @@ def check_field_of_view(K: np.ndarray, shape: tuple[int, int], name: str) -> Non
     shape : (H, W)
     name : str
         The matrix or option, for the message.
+
+    References
+    ----------
+    .. [1] Hartley, R., & Zisserman, A. (2004). Multiple View Geometry in Computer Vision
+           (2nd ed.), Cambridge University Press: the pinhole camera matrix K.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.conventions import check_field_of_view
+    >>> from photostereo.errors import PhotostereoError
+    >>> check_field_of_view(np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]]), (480, 640), "K")
+    >>> try:
+    ...     check_field_of_view(np.array([[1.0, 0, 320], [0, 1.0, 240], [0, 0, 1]]), (480, 640), "K")
+    ... except PhotostereoError as error:
+    ...     print(error)  # doctest: +ELLIPSIS
+    K: focal lengths fx=1, fy=1 put the rays through the 640x480 image's corners 89.86 degrees off ...
     """
     h, w = shape
     rows = np.array([-0.5, -0.5, h - 0.5, h - 0.5])
@@ -376,6 +565,18 @@ def normals_to_gradients(normals: np.ndarray, min_nz: float = 1e-3):
     p, q : (H, W) float64
         ``p = dz/dx = -n_x/n_z`` (x = col) and ``q = dz/dy = -n_y/n_z`` (y up, so
         ``dz/drow = -q``).
+
+    References
+    ----------
+    .. [1] The camera frame and shapes of the README, section "Notation and conventions".
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.conventions import normals_to_gradients
+    >>> p, q = normals_to_gradients(np.array([[[-0.6, 0.0, 0.8]]]))  # a plane rising toward +x
+    >>> round(float(p[0, 0]), 4), float(q[0, 0]) + 0.0
+    (0.75, 0.0)
     """
     n = np.asarray(normals, dtype=np.float64)
     nz = np.maximum(n[..., 2], min_nz)
@@ -383,7 +584,19 @@ def normals_to_gradients(normals: np.ndarray, min_nz: float = 1e-3):
 
 
 def gradients_to_normals(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Unit normals (H, W, 3) float64 from gradients p = dz/dx and q = dz/dy."""
+    """Unit normals (H, W, 3) float64 from gradients p = dz/dx and q = dz/dy.
+
+    References
+    ----------
+    .. [1] The camera frame and shapes of the README, section "Notation and conventions".
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.conventions import gradients_to_normals
+    >>> (gradients_to_normals(np.array([[0.75]]), np.array([[0.0]]))[0, 0].round(4) + 0.0).tolist()
+    [-0.6, 0.0, 0.8]
+    """
     n = np.stack([-np.asarray(p, float), -np.asarray(q, float), np.ones(np.shape(p))], axis=-1)
     return normalize(n)
 
@@ -399,13 +612,41 @@ def normals_to_rgb16(normals: np.ndarray) -> np.ndarray:
     -------
     rgb : (H, W, 3) uint16
         Channel order R = x, G = y, B = z (convert to BGR only when calling OpenCV).
+
+    References
+    ----------
+    .. [1] The 16-bit normal-map PNG of DiLiGenT's ``Normal_gt.png`` convention, ``(n +
+           1) / 2``.
+    .. [2] The camera frame and shapes of the README, section "Notation and conventions".
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.conventions import normals_to_rgb16
+    >>> normals_to_rgb16(np.array([[[0.0, 0.0, 1.0], [np.nan, np.nan, np.nan]]])).tolist()
+    [[[32768, 32768, 65535], [0, 0, 0]]]
     """
     n = np.nan_to_num(np.asarray(normals, dtype=np.float64), nan=-1.0)
     return np.round(np.clip(n * 0.5 + 0.5, 0.0, 1.0) * 65535.0).astype(np.uint16)
 
 
 def rgb16_to_normals(rgb: np.ndarray) -> np.ndarray:
-    """Decode :func:`normals_to_rgb16`; returns (H, W, 3) float32 unit normals."""
+    """Decode :func:`normals_to_rgb16`; returns (H, W, 3) float32 unit normals.
+
+    References
+    ----------
+    .. [1] The 16-bit normal-map PNG of DiLiGenT's ``Normal_gt.png`` convention, ``(n +
+           1) / 2``.
+    .. [2] The camera frame and shapes of the README, section "Notation and conventions".
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.conventions import normals_to_rgb16, rgb16_to_normals
+    >>> normal = np.array([[[0.6, 0.0, 0.8]]])
+    >>> rgb16_to_normals(normals_to_rgb16(normal))[0, 0].astype(float).round(4).tolist()
+    [0.6, 0.0, 0.8]
+    """
     n = np.asarray(rgb, dtype=np.float64) / 65535.0 * 2.0 - 1.0
     return normalize(n).astype(np.float32)
 
@@ -424,6 +665,19 @@ def to_grey(images: np.ndarray, clip: bool = True) -> np.ndarray:
     Returns
     -------
     grey : (...) float32
+
+    References
+    ----------
+    .. [1] ITU-R Recommendation BT.601, Studio encoding parameters of digital television
+           (luma weights).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.conventions import to_grey
+    >>> grey = to_grey(np.array([[1.0, 0.0, 0.0], [1.0, 1.0, 1.0], [2.0, 2.0, 2.0]]))
+    >>> grey.astype(float).round(4).tolist()
+    [0.2989, 0.9999, 1.0]
     """
     images = np.asarray(images)
     if images.shape[-1] == 1:

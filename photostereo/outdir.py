@@ -50,7 +50,21 @@ _active: set[Path] = set()
 
 
 def current_umask() -> int:
-    """The process's file-creation mask (read without changing it for longer than a call)."""
+    """The process's file-creation mask (read without changing it for longer than a call).
+
+    References
+    ----------
+    .. [1] The output-folder rules of the README, section "What OUTDIR holds" (temporary
+           folder, one atomic move; Linux renameat2(2) for the exchange).
+
+    Examples
+    --------
+    >>> import os
+    >>> from photostereo.outdir import current_umask
+    >>> previous = os.umask(0o022)
+    >>> oct(current_umask()), oct(os.umask(previous))
+    ('0o22', '0o22')
+    """
     mask = os.umask(0)
     os.umask(mask)
     return mask
@@ -86,6 +100,27 @@ def check_output_folder(target, force: bool = False, reads=()) -> Path:
     -------
     real : Path
         OUTDIR, absolute, links followed.
+
+    References
+    ----------
+    .. [1] The output-folder rules of the README, section "What OUTDIR holds" (temporary
+           folder, one atomic move; Linux renameat2(2) for the exchange).
+
+    Examples
+    --------
+    >>> import os
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> from photostereo.errors import PhotostereoError
+    >>> from photostereo.outdir import check_output_folder
+    >>> with tempfile.TemporaryDirectory() as folder:
+    ...     print(check_output_folder(Path(folder) / "new").name)
+    ...     try:
+    ...         check_output_folder(folder, reads=[folder])  # an OUTDIR that holds an input is refused
+    ...     except PhotostereoError as error:
+    ...         print(type(error).__name__)
+    new
+    PhotostereoError
     """
     target = Path(target)
     real = resolve_output(target)
@@ -197,6 +232,23 @@ def cache_folder(parent):
 
     Those that dead processes of this machine left in ``parent`` (``kill -9``) are
     removed first, each with a warning; other machines' are left alone.
+
+    References
+    ----------
+    .. [1] The output-folder rules of the README, section "What OUTDIR holds" (temporary
+           folder, one atomic move; Linux renameat2(2) for the exchange).
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> from photostereo.outdir import cache_folder
+    >>> with tempfile.TemporaryDirectory() as parent:
+    ...     with cache_folder(parent) as cache:
+    ...         print(Path(cache).name.startswith(".photostereo-cache-"), Path(cache).is_dir())
+    ...     print(Path(cache).exists())
+    True True
+    False
     """
     parent = Path(parent)
     prefix = f"{CACHE_PREFIX}{_host_tag()}-"
@@ -338,6 +390,24 @@ def atomic_directory(target, force: bool = False, reads=()):
     PhotostereoError
         OUTDIR is refused (see :func:`check_output_folder`), another run is writing
         it, or at the end something other than an empty folder took its place.
+
+    References
+    ----------
+    .. [1] The output-folder rules of the README, section "What OUTDIR holds" (temporary
+           folder, one atomic move; Linux renameat2(2) for the exchange).
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> from photostereo.outdir import atomic_directory
+    >>> with tempfile.TemporaryDirectory() as parent:
+    ...     with atomic_directory(Path(parent) / "out") as part:
+    ...         _ = (part / "a.txt").write_text("done")
+    ...         print((Path(parent) / "out").exists())
+    ...     print((Path(parent) / "out" / "a.txt").read_text())
+    False
+    done
     """
     target = Path(target)
     real = check_output_folder(target, force=True, reads=reads)

@@ -66,6 +66,19 @@ def stack_summary(stack) -> dict:
         ``stack.source`` (with ``images`` replaced by their number), ``lights``,
         ``height``, ``width``, ``channels``, ``bit_depth``, ``mask_pixels``,
         ``saturated_observations`` and ``dark_observations``.
+
+    References
+    ----------
+    .. [1] The OUTDIR layout of the README, section "What OUTDIR holds".
+
+    Examples
+    --------
+    >>> from photostereo import synthetic
+    >>> stack = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(8, polar_deg=45.0)).to_stack()
+    >>> from photostereo.output import stack_summary
+    >>> summary = stack_summary(stack)
+    >>> summary["lights"], summary["height"], summary["width"], summary["bit_depth"], summary["mask_pixels"]
+    (8, 24, 24, 16, 368)
     """
     return {**stack.source, "images": len(stack.source.get("images", [])),
             "lights": stack.num_lights, "height": stack.shape[0], "width": stack.shape[1],
@@ -166,6 +179,24 @@ def write_outputs(folder, result, *, mesh_format: str = "ply", command: str = "r
         The mesh file is ``mesh.<mesh_format>``; no mesh file when ``result.mesh`` is None.
     command, parameters, timings, seconds, invocation
         For ``report.json`` (:func:`build_report`).
+
+    References
+    ----------
+    .. [1] The OUTDIR layout of the README, section "What OUTDIR holds".
+
+    Examples
+    --------
+    >>> from photostereo import synthetic
+    >>> stack = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(8, polar_deg=45.0)).to_stack()
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> from photostereo.output import write_outputs
+    >>> from photostereo.pipeline import reconstruct
+    >>> result = reconstruct(stack, "lambertian-robust")
+    >>> with tempfile.TemporaryDirectory() as folder:
+    ...     write_outputs(folder, result)
+    ...     print(sorted(p.name for p in Path(folder).iterdir())[:5])
+    ['albedo.npy', 'albedo.png', 'error.npy', 'error.png', 'height.npy']
     """
     from photostereo.conventions import normals_to_rgb16
     from photostereo.figures import plot_error_maps, plot_maps
@@ -235,11 +266,25 @@ def save(reconstruction, outdir, *, force: bool = False, mesh_format: str = "ply
         A bad argument, a non-empty ``outdir`` without ``force``, or a folder
         that cannot be written.
 
+    References
+    ----------
+    .. [1] The OUTDIR layout of the README, section "What OUTDIR holds".
+    .. [2] The output-folder rules of the README, section "What OUTDIR holds" (temporary
+           folder, one atomic move; Linux renameat2(2) for the exchange).
+
     Examples
     --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
     >>> import photostereo as ps
-    >>> result = ps.reconstruct(ps.load_stack("examples/rough_bumpy_sphere"))  # doctest: +SKIP
-    >>> ps.save(result, "out")  # doctest: +SKIP
+    >>> from photostereo import synthetic
+    >>> stack = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(8, polar_deg=45.0)).to_stack()
+    >>> result = ps.reconstruct(stack, "lambertian-robust", make_mesh=False)
+    >>> with tempfile.TemporaryDirectory() as folder:
+    ...     out = ps.save(result, Path(folder) / "out")
+    ...     print(np.load(out / "normals.npy").shape, (out / "report.json").exists())
+    (24, 24, 3) True
     """
     from photostereo.io import atomic_directory
     from photostereo.mesh import MESH_FORMATS

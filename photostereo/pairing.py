@@ -71,6 +71,21 @@ def check_pairing(stack) -> dict | None:
     check : dict or None
         ``{"given_order_residual", "plain_text_order_residual", "plain_text_order_fits_better"}``;
         None when the names are already in plain-text order (nothing to compare).
+
+    References
+    ----------
+    .. [1] The image-light pairing check of the README, section "Using it".
+
+    Examples
+    --------
+    >>> import dataclasses
+    >>> from photostereo import synthetic
+    >>> from photostereo.pairing import check_pairing
+    >>> stack = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(10, polar_deg=45.0)).to_stack()
+    >>> named = dataclasses.replace(stack, source={"images": [f"img_{k + 1}.png" for k in range(10)]})
+    >>> check = check_pairing(named)  # plain-text order would be img_1, img_10, img_2, ...
+    >>> check["plain_text_order_fits_better"], check["given_order_residual"] < check["plain_text_order_residual"]
+    (False, True)
     """
     from photostereo.estimate import masked_observations
     from photostereo.tiles import strided_substack

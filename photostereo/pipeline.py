@@ -45,6 +45,22 @@ class Reconstruction:
         as ``report.json`` gives them (:func:`photostereo.output.stack_summary`).
 
     :func:`photostereo.save` writes it to a folder as ``photostereo reconstruct`` does.
+
+    References
+    ----------
+    .. [1] Woodham, R. J. (1980). Photometric method for determining surface orientation
+           from multiple images. Optical Engineering, 19(1), 139-144.
+    .. [2] Queau, Y., Durou, J.-D., & Aujol, J.-F. (2018). Normal integration: a survey.
+           Journal of Mathematical Imaging and Vision, 60(4), 576-593.
+
+    Examples
+    --------
+    >>> from photostereo import synthetic
+    >>> stack = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(8, polar_deg=45.0)).to_stack()
+    >>> from photostereo.pipeline import reconstruct
+    >>> result = reconstruct(stack, "lambertian-robust")
+    >>> result.height.shape, round(result.error_stats["mean"], 2), len(result.mesh.faces) > 0
+    ((24, 24), 0.0, True)
     """
 
     estimate: NormalEstimate
@@ -79,6 +95,17 @@ def albedo_colours(albedo: np.ndarray) -> np.ndarray:
     """(H, W, C) albedo scaled to [0, 1] by its 99.5th percentile, for display.
 
     One factor for all channels, so the colour balance is kept.
+
+    References
+    ----------
+    .. [1] The OUTDIR layout of the README, section "What OUTDIR holds".
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.pipeline import albedo_colours
+    >>> albedo_colours(np.array([[[0.2, 0.4, 0.8]], [[np.nan, 0.1, 0.1]]])).round(3).tolist()
+    [[[0.253, 0.505, 1.0]], [[0.0, 0.126, 0.126]]]
     """
     finite = albedo[np.isfinite(albedo)]
     top = float(np.percentile(finite, 99.5)) if finite.size else 1.0
@@ -112,6 +139,22 @@ def integration_weights(estimate: NormalEstimate) -> np.ndarray:
     -------
     weights : (H, W) float64
         In [WEIGHT_FLOOR, 1] on the valid pixels, 0 elsewhere.
+
+    References
+    ----------
+    .. [1] Queau, Y., Durou, J.-D., & Aujol, J.-F. (2018). Normal integration: a survey.
+           Journal of Mathematical Imaging and Vision, 60(4), 576-593.
+
+    Examples
+    --------
+    >>> from photostereo import synthetic
+    >>> stack = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(8, polar_deg=45.0)).to_stack()
+    >>> import numpy as np
+    >>> from photostereo.estimate import estimate_normals
+    >>> from photostereo.pipeline import integration_weights
+    >>> weights = integration_weights(estimate_normals(stack, "lambertian-robust"))
+    >>> float(weights.max()), bool(weights[0, 0] == 0.0), round(float(weights[stack.mask].min()), 4)
+    (1.0, True, 0.0415)
     """
     valid = estimate.valid
     nz = np.nan_to_num(estimate.normals[..., 2].astype(np.float64))
@@ -167,6 +210,23 @@ def reconstruct(
     ------
     PhotostereoError
         Naming the argument that is wrong (before any work).
+
+    References
+    ----------
+    .. [1] Woodham, R. J. (1980). Photometric method for determining surface orientation
+           from multiple images. Optical Engineering, 19(1), 139-144.
+    .. [2] Queau, Y., Durou, J.-D., & Aujol, J.-F. (2018). Normal integration: a survey.
+           Journal of Mathematical Imaging and Vision, 60(4), 576-593.
+
+    Examples
+    --------
+    >>> from photostereo import synthetic
+    >>> stack = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(8, polar_deg=45.0)).to_stack()
+    >>> import numpy as np
+    >>> import photostereo as ps
+    >>> result = ps.reconstruct(stack, "lambertian-robust", "lsq")
+    >>> round(result.error_stats["mean"], 2), round(float(np.nanmax(result.height) - np.nanmin(result.height)), 1)
+    (0.0, 10.2)
     """
     from contextlib import nullcontext
 

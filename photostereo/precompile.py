@@ -45,6 +45,20 @@ def warm_up(shape: tuple[int, int] = (40, 40)) -> float:
     -------
     seconds : float
         Wall time of the whole warm-up (compilation included on a cold cache).
+
+    References
+    ----------
+    .. [1] Numba's on-disk cache of compiled functions (``cache=True``),
+           https://numba.readthedocs.io.
+
+    Examples
+    --------
+    Not run with the tests (``+SKIP``): it compiles every numba kernel and writes numba's
+    cache files beside the package, seconds of CPU.
+
+    >>> from photostereo.precompile import warm_up
+    >>> warm_up((16, 16)) > 0  # doctest: +SKIP
+    True
     """
     from photostereo import synthetic
     from photostereo.pipeline import reconstruct
