@@ -75,6 +75,27 @@ def check_regular_file(path, what: str) -> Path:
     Returns
     -------
     path : Path
+
+    References
+    ----------
+    .. [1] The error convention of the README, section "Python API" (one-line messages
+           naming the file).
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> folder = Path(tmp.name)
+    >>> from photostereo.errors import PhotostereoError
+    >>> from photostereo.io import check_regular_file
+    >>> try:
+    ...     check_regular_file(folder, "lights file")  # a folder, not a file
+    ... except PhotostereoError as error:
+    ...     print(type(error).__name__)
+    PhotostereoError
+    >>> tmp.cleanup()
     """
     path = Path(path)
     try:
@@ -90,7 +111,26 @@ def check_regular_file(path, what: str) -> Path:
 
 
 def read_text(path, what: str) -> str:
-    """The text of a regular file, UTF-8 with or without a byte-order mark."""
+    """The text of a regular file, UTF-8 with or without a byte-order mark.
+
+    References
+    ----------
+    .. [1] The error convention of the README, section "Python API" (one-line messages
+           naming the file).
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> folder = Path(tmp.name)
+    >>> from photostereo.io import read_text
+    >>> _ = (folder / "lights.txt").write_bytes(b"\\xef\\xbb\\xbf0 0 1")  # with a byte-order mark
+    >>> read_text(folder / "lights.txt", "lights file")
+    '0 0 1'
+    >>> tmp.cleanup()
+    """
     path = check_regular_file(path, what)
     try:
         return path.read_text(encoding="utf-8-sig")
@@ -280,6 +320,24 @@ def read_image(path) -> np.ndarray:
     -------
     image : (H, W, C) uint8, uint16 or float32
         C is 1 (grey) or 3 (RGB); an alpha channel is dropped.
+
+    References
+    ----------
+    .. [1] The stack layouts of the README, section "Using it" (the ``STACK`` table).
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> folder = Path(tmp.name)
+    >>> from photostereo.io import read_image, write_image
+    >>> write_image(folder / "a.png", np.array([[[65535, 0, 0]]], np.uint16))  # one red 16-bit pixel
+    >>> image = read_image(folder / "a.png")
+    >>> image.dtype.name, image[0, 0].tolist()
+    ('uint16', [65535, 0, 0])
+    >>> tmp.cleanup()
     """
     path = Path(path)
     error = None
@@ -324,6 +382,28 @@ def warn_exif_orientation(image_path, mask_path=None) -> None:
     Pixels are used as stored, never turned: that is the frame in which the
     lights are measured (a chrome sphere's images are read the same way), and a
     mask drawn on the turned view would not match.
+
+    References
+    ----------
+    .. [1] JEITA CP-3451, Exchangeable image file format for digital still cameras
+           (Exif): the Orientation tag.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> folder = Path(tmp.name)
+    >>> import warnings
+    >>> from photostereo.io import warn_exif_orientation, write_image
+    >>> write_image(folder / "a.png", np.zeros((2, 2), np.uint8))
+    >>> with warnings.catch_warnings(record=True) as caught:
+    ...     warnings.simplefilter("always")
+    ...     warn_exif_orientation(folder / "a.png")  # a PNG carries no EXIF orientation
+    >>> len(caught)
+    0
+    >>> tmp.cleanup()
     """
     for path in (image_path, mask_path):
         tag = exif_orientation(path) if path is not None else 1
@@ -334,7 +414,20 @@ def warn_exif_orientation(image_path, mask_path=None) -> None:
 
 
 def full_scale(dtype) -> float:
-    """The raw value of full scale: 255 for uint8, 65535 for uint16, 1 for float."""
+    """The raw value of full scale: 255 for uint8, 65535 for uint16, 1 for float.
+
+    References
+    ----------
+    .. [1] The camera frame and the observation flags of the README, section "Notation
+           and conventions".
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.io import full_scale
+    >>> full_scale(np.uint8), full_scale(np.uint16), full_scale(np.float32)
+    (255.0, 65535.0, 1.0)
+    """
     return {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0}.get(np.dtype(dtype), 1.0)
 
 
@@ -368,6 +461,24 @@ def iter_images(paths, threads: int | None = None):
     Yields
     ------
     image : (H, W, C) uint8, uint16 or float32
+
+    References
+    ----------
+    .. [1] The stack layouts of the README, section "Using it" (the ``STACK`` table).
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> scene = synthetic.render(synthetic.sphere((16, 16)), synthetic.ring_lights(6), bit_depth=8)
+    >>> folder = synthetic.write_scene(scene, Path(tmp.name) / "sphere")  # DiLiGenT layout: 001.png, ...
+    >>> from photostereo.io import iter_images
+    >>> [image.shape for image in iter_images(sorted(folder.glob("00*.png"))[:2])]
+    [(16, 16, 1), (16, 16, 1)]
+    >>> tmp.cleanup()
     """
     paths = [Path(p) for p in paths]
     workers = threads or default_threads()
@@ -387,12 +498,49 @@ def iter_images(paths, threads: int | None = None):
 
 
 def read_images(paths, threads: int | None = None) -> list[np.ndarray]:
-    """Decode many images in parallel threads (see :func:`iter_images`)."""
+    """Decode many images in parallel threads (see :func:`iter_images`).
+
+    References
+    ----------
+    .. [1] The stack layouts of the README, section "Using it" (the ``STACK`` table).
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> scene = synthetic.render(synthetic.sphere((16, 16)), synthetic.ring_lights(6), bit_depth=8)
+    >>> folder = synthetic.write_scene(scene, Path(tmp.name) / "sphere")  # DiLiGenT layout: 001.png, ...
+    >>> from photostereo.io import read_images
+    >>> images = read_images(sorted(folder.glob("00*.png")))
+    >>> len(images), images[0].dtype.name
+    (6, 'uint8')
+    >>> tmp.cleanup()
+    """
     return list(iter_images(paths, threads))
 
 
 def check_same_format(name: str, image: np.ndarray, first_name: str, first: np.ndarray) -> None:
-    """Raise unless ``image`` has the size, channel count and pixel type of ``first``."""
+    """Raise unless ``image`` has the size, channel count and pixel type of ``first``.
+
+    References
+    ----------
+    .. [1] The error convention of the README, section "Python API" (one-line messages
+           naming the file).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.errors import PhotostereoError
+    >>> from photostereo.io import check_same_format
+    >>> try:
+    ...     check_same_format("002.png", np.zeros((4, 4, 1), np.uint16), "001.png", np.zeros((4, 4, 1), np.uint8))
+    ... except PhotostereoError as error:
+    ...     print(error)  # doctest: +ELLIPSIS
+    002.png: pixel type uint16 (16-bit) differs from 001.png (uint8, 8-bit)
+    """
     if image.shape[:2] != first.shape[:2]:
         raise PhotostereoError(f"{name}: size {image.shape[1]}x{image.shape[0]} differs from {first_name} "
                                f"({first.shape[1]}x{first.shape[0]})")
@@ -425,6 +573,23 @@ def read_mask(path, shape: tuple[int, int] | None = None) -> np.ndarray:
     Returns
     -------
     mask : (H, W) bool
+
+    References
+    ----------
+    .. [1] The stack layouts of the README, section "Using it" (the ``STACK`` table).
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> folder = Path(tmp.name)
+    >>> from photostereo.io import read_mask, write_image
+    >>> write_image(folder / "mask.png", np.array([[0, 255, 255, 0]], np.uint8))
+    >>> read_mask(folder / "mask.png").tolist()
+    [[False, True, True, False]]
+    >>> tmp.cleanup()
     """
     raw = read_image(path)
     scale = full_scale(raw.dtype)
@@ -501,6 +666,23 @@ def check_light_directions(directions: np.ndarray, name: str) -> np.ndarray:
     Zero-length vectors and lights at or below the horizon (z <= 0) are errors;
     vectors that are not unit length are normalised with a :class:`~photostereo.errors.PhotostereoWarning`
     (the rule is :func:`photostereo.conventions.check_light_directions`).
+
+    References
+    ----------
+    .. [1] The camera frame and the observation flags of the README, section "Notation
+           and conventions".
+    .. [2] The error convention of the README, section "Python API" (one-line messages
+           naming the file).
+
+    Examples
+    --------
+    >>> import warnings
+    >>> from photostereo.io import check_light_directions
+    >>> with warnings.catch_warnings():
+    ...     warnings.simplefilter("ignore")  # it warns that it normalised them
+    ...     lights = check_light_directions([[0.0, 0.0, 2.0], [0.0, 0.6, 0.8], [0.6, 0.0, 0.8]], "lights.txt")
+    >>> lights[0].tolist()
+    [0.0, 0.0, 1.0]
     """
     return conventions.check_light_directions(name, directions, normalise=True)
 
@@ -521,6 +703,26 @@ def read_light_directions(path) -> np.ndarray:
 
     A first line holding just the count (the UW ``lights.txt`` layout) is skipped.
     The set must hold at least 3 lights and be well conditioned (:func:`check_light_set`).
+
+    References
+    ----------
+    .. [1] The stack layouts of the README, section "Using it" (the ``STACK`` table).
+    .. [2] The camera frame and the observation flags of the README, section "Notation
+           and conventions".
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> folder = Path(tmp.name)
+    >>> from photostereo.io import read_light_directions
+    >>> _ = (folder / "lights.txt").write_text("0 0 1\\n0.6 0 0.8\\n0 0.6 0.8\\n")
+    >>> read_light_directions(folder / "lights.txt").round(12).tolist()
+    [[0.0, 0.0, 1.0], [0.6, 0.0, 0.8], [0.0, 0.6, 0.8]]
+    >>> tmp.cleanup()
+
     """
     table = _read_table(path, "light directions")
     if table.shape[1] != 3:
@@ -551,7 +753,26 @@ def check_intensities(intensities: np.ndarray, name: str) -> None:
 
 
 def read_light_intensities(path, num_lights: int) -> np.ndarray:
-    """Read per-light intensities (K, 1) or (K, 3) float64, all positive (:func:`check_intensities`)."""
+    """Read per-light intensities (K, 1) or (K, 3) float64, all positive (:func:`check_intensities`).
+
+    References
+    ----------
+    .. [1] The stack layouts of the README, section "Using it" (the ``STACK`` table).
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> folder = Path(tmp.name)
+    >>> from photostereo.io import read_light_intensities
+    >>> _ = (folder / "light_intensities.txt").write_text("1 1 1\\n0.5 0.6 0.7\\n")
+    >>> read_light_intensities(folder / "light_intensities.txt", 2).tolist()
+    [[1.0, 1.0, 1.0], [0.5, 0.6, 0.7]]
+    >>> tmp.cleanup()
+
+    """
     table = _read_table(path, "light intensities")
     if table.shape[0] != num_lights:
         raise PhotostereoError(f"{path}: {table.shape[0]} intensities for {num_lights} lights")
@@ -568,7 +789,18 @@ MIN_USABLE = 3
 
 
 def expand_intensities(light_intensities, num_lights: int, channels: int, name: str = "light intensities") -> np.ndarray:
-    """(K, C) float64 intensities from (K, 1), (K, 3) or None (ones)."""
+    """(K, C) float64 intensities from (K, 1), (K, 3) or None (ones).
+
+    References
+    ----------
+    .. [1] The stack layouts of the README, section "Using it" (the ``STACK`` table).
+
+    Examples
+    --------
+    >>> from photostereo.io import expand_intensities
+    >>> expand_intensities(None, 2, 3).tolist(), expand_intensities([[2.0], [4.0]], 2, 3).tolist()
+    ([[1.0, 1.0, 1.0], [1.0, 1.0, 1.0]], [[2.0, 2.0, 2.0], [4.0, 4.0, 4.0]])
+    """
     if light_intensities is None:
         return np.ones((num_lights, channels))
     intensities = check_numbers(name, light_intensities)
@@ -593,6 +825,19 @@ def raw_flags(raw: np.ndarray):
     Float images (e.g. HDR TIFF) have no full scale, so none of their values is
     saturated (NaN and infinity are refused when they are decoded); dark is at
     most :data:`DARK_FRACTION` of 1.
+
+    References
+    ----------
+    .. [1] The camera frame and the observation flags of the README, section "Notation
+           and conventions".
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.io import raw_flags
+    >>> saturated, dark = raw_flags(np.array([[[255, 0, 0], [1, 1, 0], [100, 100, 100]]], np.uint8))
+    >>> saturated.tolist(), dark.tolist()
+    ([[True, False, False]], [[False, True, False]])
     """
     scale = full_scale(raw.dtype)
     brightest = raw[..., 0]
@@ -603,7 +848,25 @@ def raw_flags(raw: np.ndarray):
 
 
 def check_srgb(dtype, srgb: bool, name: str) -> None:
-    """Raise when sRGB linearisation is asked for images that are not 8-bit."""
+    """Raise when sRGB linearisation is asked for images that are not 8-bit.
+
+    References
+    ----------
+    .. [1] IEC 61966-2-1:1999, Multimedia systems and equipment - Colour measurement and
+           management - sRGB.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.errors import PhotostereoError
+    >>> from photostereo.io import check_srgb
+    >>> check_srgb(np.uint8, True, "--srgb")
+    >>> try:
+    ...     check_srgb(np.uint16, True, "--srgb")
+    ... except PhotostereoError as error:
+    ...     print(type(error).__name__)
+    PhotostereoError
+    """
     if srgb and np.dtype(dtype) != np.uint8:
         raise PhotostereoError(f"srgb (--srgb): {name} is {_depth_words(dtype)} ({np.dtype(dtype)}); sRGB "
                                "linearisation is for 8-bit encoded images, 16-bit and float ones are read as linear")
@@ -630,6 +893,21 @@ def convert_raw(raw: np.ndarray, intensities: np.ndarray, srgb: bool = False):
         Any channel at full scale.
     dark : (...) bool
         Every channel at or below :data:`DARK_FRACTION` of full scale.
+
+    References
+    ----------
+    .. [1] The camera frame and the observation flags of the README, section "Notation
+           and conventions".
+    .. [2] IEC 61966-2-1:1999, Multimedia systems and equipment - Colour measurement and
+           management - sRGB.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.io import convert_raw
+    >>> images, saturated, dark = convert_raw(np.array([[[255], [51]]], np.uint8), np.array([[0.5]]))
+    >>> images.astype(float).round(3).tolist(), saturated.tolist(), dark.tolist()
+    ([[[2.0], [0.4]]], [[True, False]], [[False, False]])
     """
     saturated, dark = raw_flags(raw)
     frame = raw.astype(np.float32) / np.float32(full_scale(raw.dtype))
@@ -652,6 +930,24 @@ def check_observations(usable_counts: np.ndarray, dark: int, saturated: int, tot
         Observation counts inside the mask.
     name : str
         The stack, for the message.
+
+    References
+    ----------
+    .. [1] The camera frame and the observation flags of the README, section "Notation
+           and conventions".
+    .. [2] The error convention of the README, section "Python API" (one-line messages
+           naming the file).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.errors import PhotostereoError
+    >>> from photostereo.io import check_observations
+    >>> try:
+    ...     check_observations(np.array([2, 1, 0]), dark=10, saturated=2, total=12, name="images")
+    ... except PhotostereoError as error:
+    ...     print(error)  # doctest: +ELLIPSIS
+    images: no pixel inside the mask has 3 observations that are neither dark nor saturated (83% dark, 17% saturated)
     """
     if usable_counts.size and int(usable_counts.max()) >= MIN_USABLE:
         return
@@ -702,6 +998,20 @@ def build_stack(
     PhotostereoError
         Mismatched images, bad lights, a mask of another size or empty, or a
         stack in which no pixel has 3 usable (neither dark nor saturated) observations.
+
+    References
+    ----------
+    .. [1] The camera frame and the observation flags of the README, section "Notation
+           and conventions".
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.io import build_stack
+    >>> raw = [np.full((4, 4, 1), value, np.uint8) for value in (100, 120, 140, 255, 0)]
+    >>> stack = build_stack(raw, [[0.0, 0.0, 1.0], [0.6, 0.0, 0.8], [0.0, 0.6, 0.8], [-0.6, 0.0, 0.8], [0.0, -0.6, 0.8]])
+    >>> stack.num_lights, int(stack.saturated.sum()), int(stack.dark.sum())
+    (5, 16, 16)
     """
     check_type("raw_images", raw_images, (list, tuple), "a list of (H, W, C) arrays")
     check_type("names", names, (list, tuple), "a list of str", optional=True)
@@ -761,12 +1071,49 @@ def build_stack(
 
 
 def bit_depth_of(dtype) -> int:
-    """16 for uint16, 8 for uint8, 32 for float images."""
+    """16 for uint16, 8 for uint8, 32 for float images.
+
+    References
+    ----------
+    .. [1] The camera frame and the observation flags of the README, section "Notation
+           and conventions".
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.io import bit_depth_of
+    >>> bit_depth_of(np.uint8), bit_depth_of(np.uint16), bit_depth_of(np.float32)
+    (8, 16, 32)
+    """
     return {np.dtype(np.uint16): 16, np.dtype(np.uint8): 8}.get(np.dtype(dtype), 32)
 
 
 def read_normals_mat(path, key: str = "Normal_gt") -> np.ndarray:
-    """Read ground-truth normals (H, W, 3) float32 from a MATLAB file."""
+    """Read ground-truth normals (H, W, 3) float32 from a MATLAB file.
+
+    References
+    ----------
+    .. [1] The MATLAB MAT-file format as read by scipy.io.loadmat (DiLiGenT's
+           ``Normal_gt.mat``).
+    .. [2] Shi, B., Wu, Z., Mo, Z., Duan, D., Yeung, S.-K., & Tan, P. (2016). A benchmark
+           dataset and evaluation for non-Lambertian and uncalibrated photometric stereo.
+           CVPR 2016, 3707-3716; extended in IEEE TPAMI 41(2), 2019.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> scene = synthetic.render(synthetic.sphere((16, 16)), synthetic.ring_lights(6), bit_depth=8)
+    >>> folder = synthetic.write_scene(scene, Path(tmp.name) / "sphere")  # DiLiGenT layout: 001.png, ...
+    >>> from photostereo.io import read_normals_mat
+    >>> normals = read_normals_mat(folder / "Normal_gt.mat")
+    >>> normals.shape, normals.dtype.name
+    ((16, 16, 3), 'float32')
+    >>> tmp.cleanup()
+    """
     import scipy.io
 
     check_regular_file(path, "MATLAB file")
@@ -802,6 +1149,25 @@ class StackFiles:
         Linearise sRGB-encoded images.
     source : dict
         Layout and paths, for the report.
+
+    References
+    ----------
+    .. [1] The stack layouts of the README, section "Using it" (the ``STACK`` table).
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> scene = synthetic.render(synthetic.sphere((16, 16)), synthetic.ring_lights(6), bit_depth=8)
+    >>> folder = synthetic.write_scene(scene, Path(tmp.name) / "sphere")  # DiLiGenT layout: 001.png, ...
+    >>> from photostereo.io import find_stack_files
+    >>> files = find_stack_files(folder)
+    >>> len(files.image_paths), files.mask_path.name, files.source["layout"]
+    (6, 'mask.png', 'diligent')
+    >>> tmp.cleanup()
     """
 
     image_paths: list
@@ -850,6 +1216,27 @@ def read_uw_listing(listing) -> tuple[list[Path], Path | None]:
 
     A count line, the image paths, then optionally the mask path, all relative to
     the folder above the listing's folder.
+
+    References
+    ----------
+    .. [1] The UW psmImages listing format of the README's ``STACK`` table (the
+           University of Washington photometric stereo course data of Steven Seitz; see
+           the data's SOURCE.md).
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> folder = Path(tmp.name)
+    >>> from photostereo.io import read_uw_listing
+    >>> _ = (folder / "cat.txt").write_text("2\\ncat/cat.0.tga\\ncat/cat.1.tga\\ncat/cat.mask.tga\\n")
+    >>> images, mask = read_uw_listing(folder / "cat.txt")
+    >>> [p.relative_to(folder.parent).as_posix() for p in images], mask.name
+    (['cat/cat.0.tga', 'cat/cat.1.tga'], 'cat.mask.tga')
+    >>> tmp.cleanup()
+
     """
     listing = Path(listing)
     lines = _read_text_lines(listing, "UW listing")
@@ -895,6 +1282,23 @@ def find_folder_mask(folder) -> Path | None:
     ------
     PhotostereoError
         Several files name a mask and none is ``mask.*``.
+
+    References
+    ----------
+    .. [1] The stack layouts of the README, section "Using it" (the ``STACK`` table).
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> folder = Path(tmp.name)
+    >>> from photostereo.io import find_folder_mask, write_image
+    >>> write_image(folder / "object_mask.png", np.zeros((2, 2), np.uint8))
+    >>> find_folder_mask(folder).name
+    'object_mask.png'
+    >>> tmp.cleanup()
     """
     folder = Path(folder)
     named = next((folder / n for n in MASK_FILE_NAMES if (folder / n).is_file()), None)
@@ -911,7 +1315,26 @@ def list_folder_images(folder, mask_path: Path | None = None) -> list[Path]:
     """A folder's images: in ``filenames.txt`` order when present, else every image
     file (folders named like images do not count) in natural order of their names
     (:func:`natural_key`: ``img_2`` before ``img_10``), except the mask, files whose
-    stem names a mask (:func:`is_mask_name`) and files named ``mask*`` or ``normal*``."""
+    stem names a mask (:func:`is_mask_name`) and files named ``mask*`` or ``normal*``.
+
+    References
+    ----------
+    .. [1] The stack layouts of the README, section "Using it" (the ``STACK`` table).
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> folder = Path(tmp.name)
+    >>> from photostereo.io import list_folder_images, write_image
+    >>> for name in ("img_10.png", "img_2.png", "mask.png"):
+    ...     write_image(folder / name, np.zeros((2, 2), np.uint8))
+    >>> [p.name for p in list_folder_images(folder, folder / "mask.png")]
+    ['img_2.png', 'img_10.png']
+    >>> tmp.cleanup()
+    """
     folder = Path(folder)
     listing = folder / "filenames.txt"
     if listing.exists():
@@ -1028,6 +1451,25 @@ def find_stack_files(path, lights=None, intensities=None, mask=None, srgb: bool 
     and optionally ``light_intensities.txt``), ``intensities`` and ``mask``
     replace the stack's own. Light files are read and checked; images are not
     decoded.
+
+    References
+    ----------
+    .. [1] The stack layouts of the README, section "Using it" (the ``STACK`` table).
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> scene = synthetic.render(synthetic.sphere((16, 16)), synthetic.ring_lights(6), bit_depth=8)
+    >>> folder = synthetic.write_scene(scene, Path(tmp.name) / "sphere")  # DiLiGenT layout: 001.png, ...
+    >>> from photostereo.io import find_stack_files
+    >>> files = find_stack_files(folder)
+    >>> files.image_paths[0].name, files.light_directions.shape, files.normals_gt_path.name
+    ('001.png', (6, 3), 'Normal_gt.mat')
+    >>> tmp.cleanup()
     """
     path = Path(path)
     if not path.exists():
@@ -1046,7 +1488,27 @@ def find_stack_files(path, lights=None, intensities=None, mask=None, srgb: bool 
 
 
 def load_files(files: StackFiles, threads: int | None = None) -> ImageStack:
-    """Decode a stack's images (in parallel threads) into an :class:`ImageStack`."""
+    """Decode a stack's images (in parallel threads) into an :class:`ImageStack`.
+
+    References
+    ----------
+    .. [1] The stack layouts of the README, section "Using it" (the ``STACK`` table).
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> scene = synthetic.render(synthetic.sphere((16, 16)), synthetic.ring_lights(6), bit_depth=8)
+    >>> folder = synthetic.write_scene(scene, Path(tmp.name) / "sphere")  # DiLiGenT layout: 001.png, ...
+    >>> from photostereo.io import find_stack_files, load_files
+    >>> stack = load_files(find_stack_files(folder))
+    >>> stack.num_lights, stack.shape, stack.bit_depth
+    (6, (16, 16), 8)
+    >>> tmp.cleanup()
+    """
     files = _with_pairing(files)
     warn_exif_orientation(files.image_paths[0], files.mask_path)
     raw = read_images(files.image_paths, threads)
@@ -1063,6 +1525,28 @@ def load_diligent(folder, srgb: bool = False) -> ImageStack:
 
     ``filenames.txt``, ``light_directions.txt``, ``light_intensities.txt``,
     ``mask.png`` and optionally ``Normal_gt.mat`` (key ``Normal_gt``).
+
+    References
+    ----------
+    .. [1] Shi, B., Wu, Z., Mo, Z., Duan, D., Yeung, S.-K., & Tan, P. (2016). A benchmark
+           dataset and evaluation for non-Lambertian and uncalibrated photometric stereo.
+           CVPR 2016, 3707-3716; extended in IEEE TPAMI 41(2), 2019.
+    .. [2] The stack layouts of the README, section "Using it" (the ``STACK`` table).
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> scene = synthetic.render(synthetic.sphere((16, 16)), synthetic.ring_lights(6), bit_depth=8)
+    >>> folder = synthetic.write_scene(scene, Path(tmp.name) / "sphere")  # DiLiGenT layout: 001.png, ...
+    >>> from photostereo.io import load_diligent
+    >>> stack = load_diligent(folder)
+    >>> stack.num_lights, stack.normals_gt is not None
+    (6, True)
+    >>> tmp.cleanup()
     """
     return load_files(_diligent_files(Path(folder), srgb))
 
@@ -1073,6 +1557,35 @@ def load_uw(listing, lights=None) -> ImageStack:
     The listing holds a count line, the image paths, then the mask path; the paths
     are relative to the folder above the listing's folder. The lights come from
     ``lights.txt`` beside the listing unless ``lights`` names another file.
+
+    References
+    ----------
+    .. [1] The UW psmImages listing format of the README's ``STACK`` table (the
+           University of Washington photometric stereo course data of Steven Seitz; see
+           the data's SOURCE.md).
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> folder = Path(tmp.name)
+    >>> from photostereo import synthetic
+    >>> from photostereo.io import load_uw, write_image
+    >>> scene = synthetic.render(synthetic.sphere((8, 8)), synthetic.ring_lights(4), bit_depth=8)
+    >>> (folder / "ball").mkdir()
+    >>> for k, image in enumerate(scene.raw_images):
+    ...     write_image(folder / "ball" / f"ball.{k}.png", image[..., 0])
+    >>> write_image(folder / "ball" / "ball.mask.png", scene.mask.astype(np.uint8) * 255)
+    >>> names = [f"ball/ball.{k}.png" for k in range(4)] + ["ball/ball.mask.png"]
+    >>> _ = (folder / "ball" / "ball.txt").write_text("4\\n" + "\\n".join(names) + "\\n")
+    >>> np.savetxt(folder / "ball" / "lights.txt", scene.light_directions, header="4", comments="")
+    >>> stack = load_uw(folder / "ball" / "ball.txt")
+    >>> stack.num_lights, stack.shape
+    (4, (8, 8))
+    >>> tmp.cleanup()
+
     """
     return load_files(_uw_files(Path(listing), lights))
 
@@ -1085,6 +1598,28 @@ def load_folder(folder, lights=None, intensities=None, mask=None, srgb: bool = F
     file or a calibration folder) or the first of :data:`LIGHT_FILE_NAMES`
     present (txt/csv: one ``x y z`` per row, a lone count line allowed; json: a
     list of triples or ``{"directions": ...}``).
+
+    References
+    ----------
+    .. [1] The stack layouts of the README, section "Using it" (the ``STACK`` table).
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> folder = Path(tmp.name)
+    >>> from photostereo import synthetic
+    >>> from photostereo.io import load_folder, write_image
+    >>> scene = synthetic.render(synthetic.sphere((8, 8)), synthetic.ring_lights(4), bit_depth=8)
+    >>> for k, image in enumerate(scene.raw_images):
+    ...     write_image(folder / f"img_{k + 1}.png", image[..., 0])
+    >>> np.savetxt(folder / "lights.txt", scene.light_directions)
+    >>> stack = load_folder(folder)
+    >>> stack.num_lights, stack.shape, int(stack.mask.sum())
+    (4, (8, 8), 64)
+    >>> tmp.cleanup()
     """
     return load_files(_folder_files(Path(folder), lights, intensities, mask, srgb))
 
@@ -1135,6 +1670,13 @@ def load_stack(path, lights=None, intensities=None, mask=None, srgb: bool = Fals
         nearly coplanar, below the horizon), a mask of another size or empty, or
         no pixel with 3 usable observations.
 
+    References
+    ----------
+    .. [1] The stack layouts of the README, section "Using it" (the ``STACK`` table).
+    .. [2] Shi, B., Wu, Z., Mo, Z., Duan, D., Yeung, S.-K., & Tan, P. (2016). A benchmark
+           dataset and evaluation for non-Lambertian and uncalibrated photometric stereo.
+           CVPR 2016, 3707-3716; extended in IEEE TPAMI 41(2), 2019.
+
     Examples
     --------
     >>> import photostereo as ps
@@ -1160,6 +1702,27 @@ def atomic_path(target):
     half-written output is ever left under the target's name. A failed write (a
     full disk: NumPy's "N requested and M written", ``ENOSPC``) raises
     :class:`~photostereo.errors.PhotostereoError` naming ``target``.
+
+    References
+    ----------
+    .. [1] The atomic writes of the README, section "What OUTDIR holds" (a temporary
+           name, then one rename).
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> folder = Path(tmp.name)
+    >>> from photostereo.io import atomic_path
+    >>> with atomic_path(folder / "a.txt") as part:
+    ...     _ = part.write_text("done")
+    ...     print((folder / "a.txt").exists())
+    False
+    >>> (folder / "a.txt").read_text()
+    'done'
+    >>> tmp.cleanup()
     """
     target = Path(target)
     target.parent.mkdir(parents=True, exist_ok=True)
@@ -1180,7 +1743,27 @@ def atomic_path(target):
 
 
 def write_image(path, image: np.ndarray) -> None:
-    """Write an 8- or 16-bit image (RGB order, or grey) with OpenCV, atomically."""
+    """Write an 8- or 16-bit image (RGB order, or grey) with OpenCV, atomically.
+
+    References
+    ----------
+    .. [1] The atomic writes of the README, section "What OUTDIR holds" (a temporary
+           name, then one rename).
+    .. [2] The stack layouts of the README, section "Using it" (the ``STACK`` table).
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> folder = Path(tmp.name)
+    >>> from photostereo.io import read_image, write_image
+    >>> write_image(folder / "a.png", np.array([[1000, 65535]], np.uint16))
+    >>> read_image(folder / "a.png").tolist()
+    [[[1000], [65535]]]
+    >>> tmp.cleanup()
+    """
     import cv2
 
     image = np.asarray(image)
@@ -1195,14 +1778,55 @@ def write_image(path, image: np.ndarray) -> None:
 
 
 def write_npy(path, array: np.ndarray) -> None:
-    """Save a NumPy array atomically."""
+    """Save a NumPy array atomically.
+
+    References
+    ----------
+    .. [1] NEP 1, A simple file format for NumPy arrays (the .npy format).
+    .. [2] The atomic writes of the README, section "What OUTDIR holds" (a temporary
+           name, then one rename).
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> folder = Path(tmp.name)
+    >>> from photostereo.io import write_npy
+    >>> write_npy(folder / "a.npy", np.arange(3.0))
+    >>> np.load(folder / "a.npy").tolist()
+    [0.0, 1.0, 2.0]
+    >>> tmp.cleanup()
+    """
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
             np.save(fh, np.asarray(array))
 
 
 def write_json(path, data) -> None:
-    """Write JSON atomically (NumPy scalars and arrays converted)."""
+    """Write JSON atomically (NumPy scalars and arrays converted).
+
+    References
+    ----------
+    .. [1] RFC 8259, The JavaScript Object Notation (JSON) Data Interchange Format.
+    .. [2] The atomic writes of the README, section "What OUTDIR holds" (a temporary
+           name, then one rename).
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> folder = Path(tmp.name)
+    >>> import json
+    >>> from photostereo.io import write_json
+    >>> write_json(folder / "a.json", {"mean": np.float32(1.5), "counts": np.arange(2)})
+    >>> json.loads((folder / "a.json").read_text())
+    {'mean': 1.5, 'counts': [0, 1]}
+    >>> tmp.cleanup()
+    """
 
     def default(obj):
         if isinstance(obj, np.generic):
@@ -1230,6 +1854,28 @@ def write_diligent(folder, raw_images, light_directions, light_intensities=None,
     mask : (H, W) bool, optional
     normals_gt : (H, W, 3) float, optional
         Saved as ``Normal_gt.mat``.
+
+    References
+    ----------
+    .. [1] Shi, B., Wu, Z., Mo, Z., Duan, D., Yeung, S.-K., & Tan, P. (2016). A benchmark
+           dataset and evaluation for non-Lambertian and uncalibrated photometric stereo.
+           CVPR 2016, 3707-3716; extended in IEEE TPAMI 41(2), 2019.
+    .. [2] The stack layouts of the README, section "Using it" (the ``STACK`` table).
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> folder = Path(tmp.name)
+    >>> from photostereo import synthetic
+    >>> from photostereo.io import load_stack, write_diligent
+    >>> scene = synthetic.render(synthetic.sphere((8, 8)), synthetic.ring_lights(4))
+    >>> write_diligent(folder / "ball", list(scene.raw_images), scene.light_directions, mask=scene.mask)
+    >>> load_stack(folder / "ball").num_lights, sorted(p.name for p in (folder / "ball").iterdir())[:2]
+    (4, ['001.png', '002.png'])
+    >>> tmp.cleanup()
     """
     import scipy.io
 

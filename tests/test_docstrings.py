@@ -76,8 +76,7 @@ def test_every_module_says_what_it_exports(module_name):
 
 # Issue #21 item 4, still to do: strict, so each entry must go once its module is documented.
 NOT_YET_DOCUMENTED = {
-    "photostereo", "photostereo.distributed", "photostereo.figures", "photostereo.io", "photostereo.tiles",
-    "photostereo.viewer",
+    "photostereo.distributed", "photostereo.figures", "photostereo.tiles", "photostereo.viewer",
 }
 
 

@@ -81,17 +81,17 @@ def rank_trim(intensities: np.ndarray, usable: np.ndarray, trim=DEFAULT_TRIM) ->
     kept : (K, P) bool
         A subset of ``usable``.
 
+    References
+    ----------
+    .. [1] The observation trimming of the README, section "Using it" (``--trim``), and
+           BENCHMARKS.md (``bench_trimming``).
+
     Examples
     --------
     >>> import numpy as np
     >>> values = np.array([[0.1], [0.5], [0.9], [0.3], [0.7], [0.2], [0.6], [0.8], [0.4], [1.0]])
     >>> rank_trim(values, np.ones_like(values, bool), (0.1, 0.5))[:, 0].astype(int)
     array([0, 1, 0, 1, 0, 1, 0, 0, 1, 0])
-
-    References
-    ----------
-    .. [1] The observation trimming of the README, section "Using it" (``--trim``), and
-           BENCHMARKS.md (``bench_trimming``).
     """
     dims: dict = {}
     values = check_array("intensities", intensities, ("K", "P"), dtype_kind="fiu", dims=dims)
