@@ -36,7 +36,20 @@ def _require_dask():
 
 
 def connect(address: str):
-    """A ``distributed.Client`` for a scheduler address (``tcp://host:8786``, ``inproc://...``)."""
+    """A ``distributed.Client`` for a scheduler address (``tcp://host:8786``, ``inproc://...``).
+
+    References
+    ----------
+    .. [1] Dask and dask.distributed (https://docs.dask.org): ``dask.array.map_blocks`` over
+           row bands on a cluster.
+
+    Examples
+    --------
+    Not run with the tests (``+SKIP``): it needs a running Dask scheduler.
+
+    >>> from photostereo.distributed import connect
+    >>> client = connect("tcp://scheduler:8786")  # doctest: +SKIP
+    """
     _require_dask()
     from distributed import Client
 
@@ -69,6 +82,30 @@ def tile_array(stack: LazyStack, model: str, *, rows: int, roughness_mode: str =
         The shared roughness of a rough model.
     noise : photostereo.noise.NoiseModel, optional
         The noise model of a rough model's bands (:func:`photostereo.tiles.band_noise`).
+
+    References
+    ----------
+    .. [1] Dask and dask.distributed (https://docs.dask.org): ``dask.array.map_blocks``
+           over row bands on a cluster.
+    .. [2] The banded estimation of the README, section "Using it" (``--memory``: large
+           stacks kept on disk, estimated in bands of rows).
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> from photostereo.io import find_stack_files
+    >>> from photostereo.tiles import open_lazy_stack
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> scene = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(8, polar_deg=45.0))
+    >>> lazy = open_lazy_stack(find_stack_files(synthetic.write_scene(scene, Path(tmp.name) / "s")), tmp.name)
+    >>> from photostereo.distributed import tile_array
+    >>> blocks = tile_array(lazy, "lambertian-robust", rows=8)
+    >>> blocks.shape[:2], blocks.numblocks[0]
+    ((24, 24), 3)
+    >>> tmp.cleanup()
     """
     _require_dask()
     import dask.array as da
@@ -111,6 +148,24 @@ def estimate_on_dask(
     -------
     estimate : NormalEstimate
         ``info["dask"]`` holds the scheduler address and the worker count.
+
+    References
+    ----------
+    .. [1] Dask and dask.distributed (https://docs.dask.org): ``dask.array.map_blocks`` over
+           row bands on a cluster.
+    .. [2] The banded estimation of the README, section "Using it" (``--dask ADDRESS``).
+
+    Examples
+    --------
+    Not run with the tests (``+SKIP``): it needs a running Dask scheduler, and a stack on
+    disk (:func:`photostereo.tiles.open_lazy_stack`) that its workers can read.
+
+    >>> from photostereo.distributed import connect, estimate_on_dask
+    >>> from photostereo.io import find_stack_files
+    >>> from photostereo.tiles import open_lazy_stack
+    >>> lazy = open_lazy_stack(find_stack_files("examples/rough_bumpy_sphere"), "cache")  # doctest: +SKIP
+    >>> client = connect("tcp://scheduler:8786")  # doctest: +SKIP
+    >>> estimate = estimate_on_dask(lazy, "lambertian-robust", client=client, rows=64)  # doctest: +SKIP
     """
     if rows < 1:
         raise PhotostereoError(f"rows: must be at least 1, got {rows}")

@@ -95,6 +95,17 @@ def shared_range(maps, low_percentile: float | None = None, high_percentile: flo
     Returns
     -------
     (low, high) : floats with high > low.
+
+    References
+    ----------
+    .. [1] The figures of ``photostereo compare``, README section "Using it".
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.figures import shared_range
+    >>> shared_range([np.arange(100.0), np.array([np.nan, 50.0])], low_percentile=1.0)
+    (1.0, 98.0)
     """
     values = np.concatenate([np.asarray(m, dtype=np.float64).ravel() for m in maps])
     values = values[np.isfinite(values)]
@@ -114,7 +125,19 @@ def shared_range(maps, low_percentile: float | None = None, high_percentile: flo
 
 
 def normals_to_display(normals: np.ndarray) -> np.ndarray:
-    """(H, W, 3) unit normals to an (H, W, 4) float RGBA image, n * 0.5 + 0.5; NaN transparent."""
+    """(H, W, 3) unit normals to an (H, W, 4) float RGBA image, n * 0.5 + 0.5; NaN transparent.
+
+    References
+    ----------
+    .. [1] The camera frame of the README, section "Notation and conventions".
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.figures import normals_to_display
+    >>> normals_to_display(np.array([[[0.0, 0.0, 1.0], [np.nan] * 3]])).tolist()
+    [[[0.5, 0.5, 1.0, 1.0], [0.5, 0.5, 0.5, 0.0]]]
+    """
     normals = np.asarray(normals, dtype=np.float64)
     known = np.all(np.isfinite(normals), axis=2)
     rgb = np.clip(np.nan_to_num(normals) * 0.5 + 0.5, 0.0, 1.0)
@@ -137,6 +160,26 @@ def plot_normal_maps(normal_maps: dict, path, ground_truth: np.ndarray | None = 
     Returns
     -------
     path : Path
+
+    References
+    ----------
+    .. [1] Hunter, J. D. (2007). Matplotlib: A 2D graphics environment. Computing in
+           Science & Engineering, 9(3), 90-95.
+    .. [2] The figures of ``photostereo compare``, README section "Using it".
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> folder = Path(tmp.name)
+    >>> from photostereo import synthetic
+    >>> from photostereo.figures import plot_normal_maps
+    >>> normals = synthetic.sphere((16, 16)).normals
+    >>> plot_normal_maps({"truth": normals}, folder / "normals.png").name, (folder / "normals.png").stat().st_size > 0
+    ('normals.png', True)
+    >>> tmp.cleanup()
     """
     maps = dict(normal_maps)
     if ground_truth is not None:
@@ -180,6 +223,26 @@ def plot_maps(maps: dict, path, label: str, title: str, cmap: str = "viridis",
     Returns
     -------
     (low, high) : the shared colour range.
+
+    References
+    ----------
+    .. [1] Hunter, J. D. (2007). Matplotlib: A 2D graphics environment. Computing in
+           Science & Engineering, 9(3), 90-95.
+    .. [2] The figures of ``photostereo compare``, README section "Using it".
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> folder = Path(tmp.name)
+    >>> from photostereo.figures import plot_maps
+    >>> maps = {"a": np.full((4, 4), 1.0), "b": np.linspace(0.0, 2.0, 16).reshape(4, 4)}
+    >>> low, high = plot_maps(maps, folder / "maps.png", "value", "Two maps", value_range=(0.0, 2.0))
+    >>> low, high, (folder / "maps.png").exists()
+    (0.0, 2.0, True)
+    >>> tmp.cleanup()
     """
     maps = _check_maps("maps", maps)
     low, high = value_range or shared_range(maps.values(), floor=floor)
@@ -217,6 +280,24 @@ def plot_error_maps(error_maps: dict, path, max_deg: float | None = None, stats:
     Returns
     -------
     (0, max_deg) : the shared range.
+
+    References
+    ----------
+    .. [1] Hunter, J. D. (2007). Matplotlib: A 2D graphics environment. Computing in
+           Science & Engineering, 9(3), 90-95.
+    .. [2] The figures of ``photostereo compare``, README section "Using it".
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> folder = Path(tmp.name)
+    >>> from photostereo.figures import plot_error_maps
+    >>> plot_error_maps({"lambertian": np.full((4, 4), 5.0)}, folder / "error.png", max_deg=30.0)
+    (0.0, 30.0)
+    >>> tmp.cleanup()
     """
     subtitles = None
     if stats:
@@ -252,6 +333,26 @@ def plot_relighting(real: np.ndarray, renders: dict, path, light_direction, mask
     Returns
     -------
     (-d, d) : the shared range of the differences.
+
+    References
+    ----------
+    .. [1] Hunter, J. D. (2007). Matplotlib: A 2D graphics environment. Computing in
+           Science & Engineering, 9(3), 90-95.
+    .. [2] The figures of ``photostereo compare``, README section "Using it".
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> folder = Path(tmp.name)
+    >>> from photostereo.figures import plot_relighting
+    >>> real = np.full((4, 4), 0.5)
+    >>> low, high = plot_relighting(real, {"lambertian": real + 0.1}, folder / "held_out.png", [0.0, 0.0, 1.0])
+    >>> round(low, 3), round(high, 3)
+    (-0.1, 0.1)
+    >>> tmp.cleanup()
     """
     dims: dict = {}
     real = check_array("real", real, ("H", "W"), dtype_kind="fiu", dims=dims).astype(np.float64)
@@ -347,6 +448,26 @@ def plot_speed_accuracy(points: list, path, metric_label: str, title: str = "Spe
     Returns
     -------
     path : Path
+
+    References
+    ----------
+    .. [1] Hunter, J. D. (2007). Matplotlib: A 2D graphics environment. Computing in
+           Science & Engineering, 9(3), 90-95.
+    .. [2] The figures of ``photostereo compare``, README section "Using it".
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> folder = Path(tmp.name)
+    >>> from photostereo.figures import plot_speed_accuracy
+    >>> points = [{"model": "lambertian", "max_iter": None, "seconds": 0.1, "value": 5.0},
+    ...           {"model": "oren-nayar", "max_iter": None, "seconds": 1.0, "value": 2.0}]
+    >>> plot_speed_accuracy(points, folder / "speed.png", "mean angular error (deg)").name
+    'speed.png'
+    >>> tmp.cleanup()
     """
     if not points:
         raise PhotostereoError("points: nothing to draw")

@@ -93,7 +93,18 @@ UNITS = {"": 1, "b": 1, "k": 2**10, "kb": 2**10, "kib": 2**10, "m": 2**20, "mb":
 
 
 def parse_memory(text: str, name: str = "--memory") -> int:
-    """Bytes from a size such as ``"8G"``, ``"512MiB"`` or ``"1.5g"`` (binary units)."""
+    """Bytes from a size such as ``"8G"``, ``"512MiB"`` or ``"1.5g"`` (binary units).
+
+    References
+    ----------
+    .. [1] IEC 80000-13:2008, binary prefixes (KiB, MiB, GiB) for sizes in bytes.
+
+    Examples
+    --------
+    >>> from photostereo.tiles import parse_memory
+    >>> parse_memory("8G"), parse_memory("512MiB"), parse_memory("1.5g")
+    (8589934592, 536870912, 1610612736)
+    """
     s = str(text).strip().lower().replace(" ", "")
     number = s.rstrip("abcdefghijklmnopqrstuvwxyz")
     unit = s[len(number):]
@@ -107,7 +118,18 @@ def parse_memory(text: str, name: str = "--memory") -> int:
 
 
 def format_bytes(n: float) -> str:
-    """``"6.9 GiB"`` style."""
+    """``"6.9 GiB"`` style.
+
+    References
+    ----------
+    .. [1] IEC 80000-13:2008, binary prefixes (KiB, MiB, GiB) for sizes in bytes.
+
+    Examples
+    --------
+    >>> from photostereo.tiles import format_bytes
+    >>> format_bytes(7.4e9), format_bytes(2048)
+    ('6.9 GiB', '2.0 KiB')
+    """
     for unit, size in (("TiB", 2**40), ("GiB", 2**30), ("MiB", 2**20), ("KiB", 2**10)):
         if n >= size:
             return f"{n / size:.1f} {unit}"
@@ -130,6 +152,18 @@ def cgroup_memory_limit() -> int | None:
     Reads cgroup v2 ``memory.max`` and v1 ``memory.limit_in_bytes`` along the
     path of ``/proc/self/cgroup`` (and at the mount's top, which is the
     container's own cgroup inside a container). None when no limit is set.
+
+    References
+    ----------
+    .. [1] The Linux kernel's Control Group v2 documentation (``memory.max``); cgroup v1
+           ``memory.limit_in_bytes``.
+
+    Examples
+    --------
+    >>> from photostereo.tiles import cgroup_memory_limit
+    >>> limit = cgroup_memory_limit()  # None where no cgroup limits memory
+    >>> limit is None or limit > 0
+    True
     """
     try:
         lines = (PROC_SELF / "cgroup").read_text().splitlines()
@@ -177,7 +211,20 @@ def address_space_left() -> int | None:
 
 def memory_limit() -> int:
     """The most memory this process can get: physical memory, capped by a cgroup
-    limit and by the address space left under ``ulimit -v``."""
+    limit and by the address space left under ``ulimit -v``.
+
+    References
+    ----------
+    .. [1] The Linux kernel's Control Group v2 documentation (``memory.max``); cgroup v1
+           ``memory.limit_in_bytes``.
+    .. [2] POSIX getrlimit(): RLIMIT_AS, the address-space limit that ``ulimit -v`` sets.
+
+    Examples
+    --------
+    >>> from photostereo.tiles import memory_limit, physical_memory
+    >>> 0 < memory_limit() <= physical_memory()
+    True
+    """
     limits = [physical_memory(), cgroup_memory_limit(), address_space_left()]
     return min(limit for limit in limits if limit is not None)
 
@@ -186,7 +233,21 @@ def default_memory_budget() -> int:
     """:data:`DEFAULT_MEMORY_FRACTION` of the physical memory or of a cgroup memory limit,
     whichever is smaller; under ``ulimit -v`` at most :data:`BASELINE_BYTES` (already
     mapped) plus that fraction of the address space left (the rest goes to thread
-    stacks, allocator arenas and mapped libraries, which count there too)."""
+    stacks, allocator arenas and mapped libraries, which count there too).
+
+    References
+    ----------
+    .. [1] The banded estimation of the README, section "Using it" (``--memory``: large
+           stacks kept on disk, estimated in bands of rows).
+    .. [2] The Linux kernel's Control Group v2 documentation (``memory.max``); cgroup v1
+           ``memory.limit_in_bytes``.
+
+    Examples
+    --------
+    >>> from photostereo.tiles import DEFAULT_MEMORY_FRACTION, default_memory_budget, memory_limit
+    >>> default_memory_budget() <= DEFAULT_MEMORY_FRACTION * memory_limit() + 1
+    True
+    """
     limit = min(physical_memory(), cgroup_memory_limit() or physical_memory())
     budget = DEFAULT_MEMORY_FRACTION * limit
     address_space = address_space_left()
@@ -200,7 +261,19 @@ def solver_bytes(model: str) -> int:
 
 
 def bytes_per_band_pixel(num_lights: int, channels: int, itemsize: int, model: str) -> int:
-    """Working bytes per pixel of a band: raw, converted, grey, flags, masked copies, solver."""
+    """Working bytes per pixel of a band: raw, converted, grey, flags, masked copies, solver.
+
+    References
+    ----------
+    .. [1] The banded estimation of the README, section "Using it" (``--memory``: large
+           stacks kept on disk, estimated in bands of rows).
+
+    Examples
+    --------
+    >>> from photostereo.tiles import bytes_per_band_pixel
+    >>> bytes_per_band_pixel(96, 3, 2, "lambertian-robust") < bytes_per_band_pixel(96, 3, 2, "oren-nayar")
+    True
+    """
     per_observation = (channels * (itemsize + 4 + 4)  # raw, float32 frame, masked colour
                        + 4 + 4 + 3                      # grey (and its product), dark/saturated/usable
                        + 4 + 1 + solver_bytes(model))   # masked grey, masked usable, solver
@@ -208,13 +281,37 @@ def bytes_per_band_pixel(num_lights: int, channels: int, itemsize: int, model: s
 
 
 def bytes_per_image_pixel(channels: int, model: str, with_truth: bool) -> int:
-    """Bytes per pixel of the whole-image arrays kept while tiling (blocks, maps, mask)."""
+    """Bytes per pixel of the whole-image arrays kept while tiling (blocks, maps, mask).
+
+    References
+    ----------
+    .. [1] The banded estimation of the README, section "Using it" (``--memory``: large
+           stacks kept on disk, estimated in bands of rows).
+
+    Examples
+    --------
+    >>> from photostereo.tiles import bytes_per_image_pixel
+    >>> bytes_per_image_pixel(3, "oren-nayar", True) > bytes_per_image_pixel(3, "lambertian-robust", False)
+    True
+    """
     fields = sum(width for _, width in tile_fields(model, channels))
     return 2 * 4 * fields + 2 + 2 + (12 if with_truth else 0)
 
 
 def in_memory_bytes(num_lights: int, shape, channels: int, itemsize: int, mask_pixels: int, model: str) -> int:
-    """Peak bytes of the in-memory path: every image decoded, converted and fitted at once."""
+    """Peak bytes of the in-memory path: every image decoded, converted and fitted at once.
+
+    References
+    ----------
+    .. [1] The banded estimation of the README, section "Using it" (``--memory``: large
+           stacks kept on disk, estimated in bands of rows).
+
+    Examples
+    --------
+    >>> from photostereo.tiles import format_bytes, in_memory_bytes
+    >>> format_bytes(in_memory_bytes(96, (512, 612), 3, 2, 100_000, "lambertian-robust"))
+    '2.1 GiB'
+    """
     h, w = shape
     frames = num_lights * h * w * (channels * (itemsize + 4) + 2 + 4)  # raw list, images, flags, grey
     fitted = num_lights * mask_pixels * (4 + 1 + 4 * channels + solver_bytes(model))
@@ -229,6 +326,18 @@ def plan_rows(shape, num_lights: int, channels: int, itemsize: int, model: str, 
     ------
     PhotostereoError
         When not even one row fits (naming ``--memory`` and what is needed).
+
+    References
+    ----------
+    .. [1] The banded estimation of the README, section "Using it" (``--memory``: large
+           stacks kept on disk, estimated in bands of rows).
+
+    Examples
+    --------
+    >>> from photostereo.tiles import plan_rows
+    >>> rows = plan_rows((512, 612), 96, 3, 2, "lambertian-robust", budget=2 ** 30)
+    >>> 0 < rows <= 512
+    True
     """
     h, w = shape
     fixed = BASELINE_BYTES + h * w * bytes_per_image_pixel(channels, model, with_truth)
@@ -256,6 +365,24 @@ class RawCache:
         The cache file.
     shape : (K, H, W, C)
     dtype : uint8, uint16 or float32
+
+    References
+    ----------
+    .. [1] The banded estimation of the README, section "Using it" (``--memory``: large
+           stacks kept on disk, estimated in bands of rows).
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> import numpy as np
+    >>> from photostereo.tiles import RawCache
+    >>> images = np.arange(2 * 4 * 3, dtype=np.uint16).reshape(2, 4, 3, 1)
+    >>> with tempfile.TemporaryDirectory() as folder:
+    ...     cache = RawCache.create(folder, images.shape, np.uint16)
+    ...     for k, image in enumerate(images):
+    ...         cache.write_image(k, image)
+    ...     print(bool((cache.read_band(1, 3) == images[:, 1:3]).all()))
+    True
     """
 
     def __init__(self, path, shape, dtype):
@@ -344,6 +471,27 @@ class LazyStack:
     source : dict
     counts : dict
         ``saturated_observations``, ``dark_observations`` inside the mask.
+
+    References
+    ----------
+    .. [1] The banded estimation of the README, section "Using it" (``--memory``: large
+           stacks kept on disk, estimated in bands of rows).
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> from photostereo.io import find_stack_files
+    >>> from photostereo.tiles import open_lazy_stack
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> scene = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(8, polar_deg=45.0))
+    >>> lazy = open_lazy_stack(find_stack_files(synthetic.write_scene(scene, Path(tmp.name) / "s")), tmp.name)
+    >>> band = lazy.band(0, 8)
+    >>> lazy.num_lights, lazy.shape, band.shape
+    (8, (24, 24), (8, 24))
+    >>> tmp.cleanup()
     """
 
     cache: RawCache
@@ -393,6 +541,26 @@ def open_lazy_stack(files: StackFiles, cache_folder, threads: int | None = None,
         Decoder threads.
     progress : callable, optional
         ``progress(done, total)`` after each image.
+
+    References
+    ----------
+    .. [1] The banded estimation of the README, section "Using it" (``--memory``: large
+           stacks kept on disk, estimated in bands of rows).
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> from photostereo.io import find_stack_files
+    >>> from photostereo.tiles import open_lazy_stack
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> scene = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(8, polar_deg=45.0))
+    >>> lazy = open_lazy_stack(find_stack_files(synthetic.write_scene(scene, Path(tmp.name) / "s")), tmp.name)
+    >>> bool((lazy.band(0, 24).images == scene.to_stack().images).all())
+    True
+    >>> tmp.cleanup()
     """
     paths = [str(p) for p in files.image_paths]
     k = len(paths)
@@ -448,6 +616,22 @@ def band_stack(raw: np.ndarray, mask: np.ndarray, light_directions: np.ndarray, 
     light_directions : (K, 3) float64
     light_intensities : (K, C) float64
     srgb : bool
+
+    References
+    ----------
+    .. [1] The banded estimation of the README, section "Using it" (``--memory``: large
+           stacks kept on disk, estimated in bands of rows).
+
+    Examples
+    --------
+    >>> from photostereo import synthetic
+    >>> stack = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(8, polar_deg=45.0)).to_stack()
+    >>> import numpy as np
+    >>> from photostereo.tiles import band_stack
+    >>> raw = np.full((8, 2, 24, 1), 30000, np.uint16)
+    >>> band = band_stack(raw, stack.mask[:2], stack.light_directions, stack.light_intensities)
+    >>> band.shape, round(float(band.images.max()), 4)
+    ((2, 24), 0.4578)
     """
     images, saturated, dark = convert_raw(raw, light_intensities[:, None, None, :], srgb)
     return ImageStack(images=images, light_directions=light_directions, light_intensities=light_intensities,
@@ -456,7 +640,21 @@ def band_stack(raw: np.ndarray, mask: np.ndarray, light_directions: np.ndarray, 
 
 
 def stack_band(stack: ImageStack, first: int, stop: int) -> ImageStack:
-    """Rows ``first:stop`` of an in-memory ImageStack (views)."""
+    """Rows ``first:stop`` of an in-memory ImageStack (views).
+
+    References
+    ----------
+    .. [1] The banded estimation of the README, section "Using it" (``--memory``: large
+           stacks kept on disk, estimated in bands of rows).
+
+    Examples
+    --------
+    >>> from photostereo import synthetic
+    >>> stack = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(8, polar_deg=45.0)).to_stack()
+    >>> from photostereo.tiles import stack_band
+    >>> stack_band(stack, 4, 10).shape
+    (6, 24)
+    """
     rows = slice(first, stop)
     return ImageStack(images=stack.images[:, rows], light_directions=stack.light_directions,
                       light_intensities=stack.light_intensities, mask=stack.mask[rows],
@@ -472,7 +670,19 @@ INVALID_REASONS = {STATE_FEW: "fewer_than_3_usable_observations", STATE_DEGENERA
 
 
 def tile_fields(model: str, channels: int) -> list[tuple[str, int]]:
-    """The (name, width) fields packed in a tile block, in order."""
+    """The (name, width) fields packed in a tile block, in order.
+
+    References
+    ----------
+    .. [1] The banded estimation of the README, section "Using it" (``--memory``: large
+           stacks kept on disk, estimated in bands of rows).
+
+    Examples
+    --------
+    >>> from photostereo.tiles import tile_fields
+    >>> [name for name, width in tile_fields("lambertian-robust", 3)]
+    ['normals', 'albedo', 'residual', 'state']
+    """
     fields = [("normals", 3), ("albedo", channels), ("residual", 1), ("state", 1)]
     if model in ROUGH_MODELS:
         fields += [("roughness", 1), ("uncertainty", 1), ("iterations", 1), ("converged", 1)]
@@ -499,6 +709,20 @@ def solve_tile(band: ImageStack, model: str, *, roughness_mode: str = "scene", m
     -------
     block : (h, W, F) float32
         The fields of :func:`tile_fields`; NaN outside the mask (``state`` 0 there).
+
+    References
+    ----------
+    .. [1] The banded estimation of the README, section "Using it" (``--memory``: large
+           stacks kept on disk, estimated in bands of rows).
+
+    Examples
+    --------
+    >>> from photostereo import synthetic
+    >>> stack = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(8, polar_deg=45.0)).to_stack()
+    >>> from photostereo.tiles import solve_tile, stack_band, tile_fields
+    >>> block = solve_tile(stack_band(stack, 8, 16), "lambertian-robust")
+    >>> block.shape == (8, 24, sum(width for _, width in tile_fields("lambertian-robust", 1)))
+    True
     """
     fields = tile_fields(model, band.num_channels)
     h, w = band.shape
@@ -564,6 +788,24 @@ def unpack_tiles(blocks: np.ndarray, mask: np.ndarray, model: str, channels: int
     -------
     estimate : NormalEstimate
         ``info`` holds ``invalid_pixels`` and ``invalid_reasons`` counted from the tiles.
+
+    References
+    ----------
+    .. [1] The banded estimation of the README, section "Using it" (``--memory``: large
+           stacks kept on disk, estimated in bands of rows).
+
+    Examples
+    --------
+    >>> from photostereo import synthetic
+    >>> stack = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(8, polar_deg=45.0)).to_stack()
+    >>> import numpy as np
+    >>> from photostereo.estimate import estimate_normals
+    >>> from photostereo.tiles import solve_tile, stack_band, unpack_tiles
+    >>> blocks = np.concatenate([solve_tile(stack_band(stack, r, r + 8), "lambertian-robust") for r in (0, 8, 16)])
+    >>> est = unpack_tiles(blocks, stack.mask, "lambertian-robust", 1, stack.num_lights)
+    >>> whole = estimate_normals(stack, "lambertian-robust")
+    >>> bool(np.allclose(est.normals, whole.normals, equal_nan=True, atol=1e-6))
+    True
     """
     fields = tile_fields(model, channels)
     columns = _field_columns(fields)
@@ -674,6 +916,19 @@ def strided_substack(source, stride: int) -> ImageStack:
 
     Keeps the image's layout (for decisions that look at neighbours) at a
     ``stride**2``-th of the pixels.
+
+    References
+    ----------
+    .. [1] The banded estimation of the README, section "Using it" (``--memory``: large
+           stacks kept on disk, estimated in bands of rows).
+
+    Examples
+    --------
+    >>> from photostereo import synthetic
+    >>> stack = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(8, polar_deg=45.0)).to_stack()
+    >>> from photostereo.tiles import strided_substack
+    >>> strided_substack(stack, 3).shape
+    (8, 8)
     """
     rows = np.arange(stride // 2, source.shape[0], stride)
     bands = [get_band(source, int(r), int(r) + 1) for r in rows]
@@ -734,6 +989,22 @@ def resolve_model(source, model: str, roughness_mode: str, max_iter: int | None)
     info : dict
         ``selection`` (the evidence) for ``"auto"``; ``noise`` (the noise model,
         :meth:`photostereo.noise.NoiseModel.as_dict`) for the rough models.
+
+    References
+    ----------
+    .. [1] The banded estimation of the README, section "Using it" (``--memory``: large
+           stacks kept on disk, estimated in bands of rows).
+    .. [2] Schwarz, G. (1978). Estimating the dimension of a model. The Annals of
+           Statistics, 6(2), 461-464.
+
+    Examples
+    --------
+    >>> from photostereo import synthetic
+    >>> stack = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(8, polar_deg=45.0)).to_stack()
+    >>> from photostereo.tiles import resolve_model
+    >>> model, mode, roughness, info = resolve_model(stack, "lambertian-robust", "scene", None)
+    >>> model, mode, roughness, sorted(info)
+    ('lambertian-robust', 'scene', None, [])
     """
     info: dict = {}
     scene_roughness = None
@@ -762,14 +1033,45 @@ def resolve_model(source, model: str, roughness_mode: str, max_iter: int | None)
 
 def band_noise(info: dict):
     """The noise model the bands of a rough model use (None for the Lambertian models), from
-    :func:`resolve_model`'s ``info``."""
+    :func:`resolve_model`'s ``info``.
+
+    References
+    ----------
+    .. [1] The banded estimation of the README, section "Using it" (``--memory``: large
+           stacks kept on disk, estimated in bands of rows).
+
+    Examples
+    --------
+    >>> from photostereo.noise import NoiseModel
+    >>> from photostereo.tiles import band_noise
+    >>> noise = NoiseModel(offset=1e-6, gain=1e-4, black_level=0.0, observations=100)
+    >>> band_noise({}) is None, band_noise({"noise": noise.as_dict()}).gain
+    (True, 0.0001)
+    """
     from photostereo.noise import NoiseModel
 
     return NoiseModel.from_dict(info["noise"]) if "noise" in info else None
 
 
 def check_tiled_model(model: str) -> None:
-    """Raise for a model that is not fitted pixel by pixel (``auto`` is resolved before)."""
+    """Raise for a model that is not fitted pixel by pixel (``auto`` is resolved before).
+
+    References
+    ----------
+    .. [1] The banded estimation of the README, section "Using it" (``--memory``: large
+           stacks kept on disk, estimated in bands of rows).
+
+    Examples
+    --------
+    >>> from photostereo.errors import PhotostereoError
+    >>> from photostereo.tiles import check_tiled_model
+    >>> check_tiled_model("oren-nayar")
+    >>> try:
+    ...     check_tiled_model("not-a-model")
+    ... except PhotostereoError as error:
+    ...     print(type(error).__name__)
+    PhotostereoError
+    """
     if model not in MODELS:
         raise PhotostereoError(f"model: unknown model {model!r} (choose from {', '.join(MODELS)})")
     if model not in LAMBERTIAN_MODELS + ROUGH_MODELS:
@@ -803,6 +1105,32 @@ def estimate_in_tiles(
     estimate : NormalEstimate
         ``info`` adds ``tiles``, ``rows_per_tile``, for rough models ``roughness``, and
         for ``"auto"`` the ``selection``; ``info["model"]`` is the model fitted.
+
+    References
+    ----------
+    .. [1] The banded estimation of the README, section "Using it" (``--memory``: large
+           stacks kept on disk, estimated in bands of rows).
+    .. [2] Oren, M., & Nayar, S. K. (1994). Generalization of Lambert's reflectance
+           model. Proceedings of SIGGRAPH '94, 239-246.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> from photostereo.io import find_stack_files
+    >>> from photostereo.tiles import open_lazy_stack
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> scene = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(8, polar_deg=45.0))
+    >>> lazy = open_lazy_stack(find_stack_files(synthetic.write_scene(scene, Path(tmp.name) / "s")), tmp.name)
+    >>> from photostereo.estimate import estimate_normals
+    >>> from photostereo.tiles import estimate_in_tiles
+    >>> banded = estimate_in_tiles(lazy, "lambertian-robust", rows=8)
+    >>> whole = estimate_normals(lazy.band(0, 24), "lambertian-robust")  # all rows at once
+    >>> banded.info["tiles"], bool(np.array_equal(banded.normals, whole.normals, equal_nan=True))
+    (3, True)
+    >>> tmp.cleanup()
     """
     if rows < 1:
         raise PhotostereoError(f"rows: must be at least 1, got {rows}")

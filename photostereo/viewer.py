@@ -283,6 +283,29 @@ def load_scene(path) -> Scene:
 
     A ``normals.npy`` is shown on a flat plane, with the albedo and other maps
     beside it in its folder as colourings.
+
+    References
+    ----------
+    .. [1] The viewer of the README, section "Using it" (``photostereo view``).
+    .. [2] Sullivan, C. B., & Kaszynski, A. (2019). PyVista: 3D plotting and mesh
+           analysis through a streamlined interface for the Visualization Toolkit (VTK).
+           Journal of Open Source Software, 4(37), 1450.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> folder = Path(tmp.name)
+    >>> from photostereo import synthetic
+    >>> from photostereo.io import write_npy
+    >>> from photostereo.viewer import load_scene
+    >>> write_npy(folder / "normals.npy", synthetic.sphere((16, 16)).normals.astype(np.float32))
+    >>> scene = load_scene(folder / "normals.npy")  # integrated here, for the shape
+    >>> len(scene.mesh.vertices) > 0
+    True
+    >>> tmp.cleanup()
     """
     path = Path(path)
     if not path.exists():
@@ -344,6 +367,22 @@ def check_opengl(interactive: bool = False) -> str:
     ------
     PhotostereoError
         Naming the missing system package, or the missing display.
+
+    References
+    ----------
+    .. [1] The viewer of the README, section "Using it" (``photostereo view``, ``--screenshot``).
+    .. [2] Sullivan, C. B., & Kaszynski, A. (2019). PyVista: 3D plotting and mesh analysis
+           through a streamlined interface for the Visualization Toolkit (VTK). Journal of Open
+           Source Software, 4(37), 1450.
+
+    Examples
+    --------
+    Not run with the tests (``+SKIP``): it opens an OpenGL context, which a machine without
+    EGL or a display does not have.
+
+    >>> from photostereo.viewer import check_opengl
+    >>> check_opengl()  # doctest: +SKIP
+    'vtkEGLRenderWindow'
     """
     key = bool(interactive)
     if key in _GL_CHECKED:
@@ -389,13 +428,38 @@ def check_opengl(interactive: bool = False) -> str:
 
 
 def light_from_angles(azimuth_deg: float, elevation_deg: float) -> np.ndarray:
-    """(3,) float64 unit direction toward the light; elevation 90 is the view axis."""
+    """(3,) float64 unit direction toward the light; elevation 90 is the view axis.
+
+    References
+    ----------
+    .. [1] The viewer of the README, section "Using it" (``photostereo view``).
+    .. [2] The camera frame of the README, section "Notation and conventions".
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.viewer import light_from_angles
+    >>> (light_from_angles(0.0, 90.0).round(6) + 0.0).tolist(), (light_from_angles(90.0, 0.0).round(6) + 0.0).tolist()
+    ([0.0, 0.0, 1.0], [0.0, 1.0, 0.0])
+    """
     az, el = np.radians(azimuth_deg), np.radians(elevation_deg)
     return np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
 
 
 def angles_from_light(direction) -> tuple[float, float]:
-    """(azimuth, elevation) in degrees of a direction (normalised here)."""
+    """(azimuth, elevation) in degrees of a direction (normalised here).
+
+    References
+    ----------
+    .. [1] The viewer of the README, section "Using it" (``photostereo view``).
+    .. [2] The camera frame of the README, section "Notation and conventions".
+
+    Examples
+    --------
+    >>> from photostereo.viewer import angles_from_light, light_from_angles
+    >>> [round(a, 6) for a in angles_from_light(light_from_angles(30.0, 45.0))]
+    [30.0, 45.0]
+    """
     x, y, z = normalize(np.asarray(direction, dtype=np.float64))
     return float(np.degrees(np.arctan2(y, x))), float(np.degrees(np.arcsin(np.clip(z, -1.0, 1.0))))
 
@@ -427,6 +491,20 @@ class MeshViewer:
         Draw the key list in the window.
     screenshot_dir : str or Path
         Where the ``s`` key saves numbered screenshots.
+
+    References
+    ----------
+    .. [1] The viewer of the README, section "Using it" (``photostereo view``, ``--screenshot``).
+    .. [2] Sullivan, C. B., & Kaszynski, A. (2019). PyVista: 3D plotting and mesh analysis
+           through a streamlined interface for the Visualization Toolkit (VTK). Journal of Open
+           Source Software, 4(37), 1450.
+
+    Examples
+    --------
+    Not run with the tests (``+SKIP``): it opens a window.
+
+    >>> from photostereo.viewer import MeshViewer, load_scene
+    >>> MeshViewer(load_scene("demo-out")).show()  # doctest: +SKIP
     """
 
     def __init__(self, scene: Scene, color: str | None = None, light_direction=(0.0, 0.0, 1.0),
@@ -738,6 +816,22 @@ def render_screenshot(source, path=None, size=(800, 600), color: str | None = No
     -------
     image : (H, W, 3) uint8
         RGB, H = size[1], W = size[0].
+
+    References
+    ----------
+    .. [1] The viewer of the README, section "Using it" (``photostereo view``, ``--screenshot``).
+    .. [2] Sullivan, C. B., & Kaszynski, A. (2019). PyVista: 3D plotting and mesh analysis
+           through a streamlined interface for the Visualization Toolkit (VTK). Journal of Open
+           Source Software, 4(37), 1450.
+
+    Examples
+    --------
+    Not run with the tests (``+SKIP``): it needs an OpenGL context (EGL) and writes a PNG.
+
+    >>> from photostereo.viewer import render_screenshot
+    >>> image = render_screenshot("demo-out", "view.png", size=(400, 300), view="oblique")  # doctest: +SKIP
+    >>> image.shape  # doctest: +SKIP
+    (300, 400, 3)
     """
     import trimesh
 

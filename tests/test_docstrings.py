@@ -74,17 +74,8 @@ def test_every_module_says_what_it_exports(module_name):
     assert not missing, f"{module_name}.__all__ names what it does not have: {missing}"
 
 
-# Issue #21 item 4, still to do: strict, so each entry must go once its module is documented.
-NOT_YET_DOCUMENTED = {
-    "photostereo.distributed", "photostereo.figures", "photostereo.tiles", "photostereo.viewer",
-}
 
-
-@pytest.mark.parametrize("module_name", [
-    pytest.param(m, marks=pytest.mark.xfail(strict=True, reason="not yet documented (issue #21 item 4)"))
-    if m in NOT_YET_DOCUMENTED else m
-    for m in MODULES if not _is_private(m)
-])
+@pytest.mark.parametrize("module_name", [m for m in MODULES if not _is_private(m)])
 def test_every_public_name_has_references_and_examples(module_name):
     lacking = []
     for name, value in _public_objects(module_name):
