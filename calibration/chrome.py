@@ -285,19 +285,14 @@ def find_highlight(
     Examples
     --------
     >>> import numpy as np
-    >>> from photostereo.calibration import sphere_from_mask
+    >>> from photostereo.calibration import find_highlight, sphere_from_mask
     >>> rows, cols = np.mgrid[0:64, 0:64]
-    >>> x, y = (cols - 31.5) / 25.0, (31.5 - rows) / 25.0  # a sphere of radius 25 px, y up
-    >>> mask = x ** 2 + y ** 2 < 1
-    >>> normals = np.dstack([x, y, np.sqrt(np.clip(1 - x ** 2 - y ** 2, 0, None))])
-    >>> lights = np.array([[0.5, 0.0, 0.75 ** 0.5], [0.0, -0.5, 0.75 ** 0.5]])
-    >>> halves = (lights + [0, 0, 1]) / np.linalg.norm(lights + [0, 0, 1], axis=1)[:, None]
-    >>> images = np.where(mask, 0.1 + 0.9 * np.exp(-300 * (1 - np.einsum("hwc,kc->khw", normals, halves))), 0.0)
-    >>> images, saturated = images[..., None], np.zeros(images.shape, bool)  # a highlight where n = half vector
-    >>> from photostereo.calibration import find_highlight
-    >>> highlight = find_highlight(images[1, ..., 0], saturated[1], sphere_from_mask(mask))
-    >>> round(float(np.degrees(np.arccos(highlight.direction @ lights[1]))), 2)
-    0.05
+    >>> mask = (rows - 31.5) ** 2 + (cols - 31.5) ** 2 < 25 ** 2
+    >>> image = np.where(mask, 0.1, 0.0)
+    >>> image[31:33, 44:46] = 1.0  # 13 px right of the centre: n = (0.52, 0, 0.85), l = 2 (n . v) n - v
+    >>> highlight = find_highlight(image, np.zeros(mask.shape, bool), sphere_from_mask(mask))
+    >>> (highlight.direction.round(3) + 0.0).tolist()
+    [0.887, 0.0, 0.462]
     """
     dims: dict = {}
     img = check_array("image", image, ("H", "W"), dtype_kind="f", finite=True, dims=dims)
