@@ -236,10 +236,9 @@ def diligent(root: Path | None, methods, progress=print, converged_runs: bool = 
     ours = totals.get("bilateral", {})
     summary = {}
     if ours:
+        # No ratio to the reference: it was measured elsewhere, not side by side with ours.
         summary = {"bilateral_cpu_s": ours["cpu_s"], "bilateral_wall_s": ours["wall_s"],
-                   "reference_bilateral_s": REFERENCE["bilateral_total_s"],
-                   "speedup_cpu": REFERENCE["bilateral_total_s"] / ours["cpu_s"],
-                   "speedup_wall": REFERENCE["bilateral_total_s"] / ours["wall_s"], "goal_speedup": 3.0}
+                   "reference_bilateral_s": REFERENCE["bilateral_total_s"]}
         if paper_form:
             paper = totals["paper_form"]
             summary.update({
@@ -472,9 +471,10 @@ def markdown(result: dict) -> str:
         summary = dil.get("bilateral_summary", {})
         if summary:
             lines.append(f"\nBilateral over the nine: {summary['bilateral_cpu_s']:.2f} s CPU "
-                         f"({summary['bilateral_wall_s']:.2f} s wall) against the 15.8 s quoted for Cao et al.'s "
-                         f"code in an earlier issue (measured elsewhere, not side by side): "
-                         f"{summary['speedup_cpu']:.2f}x (goal 3x); RMS difference from fully converged runs, "
+                         f"({summary['bilateral_wall_s']:.2f} s wall); the 15.8 s quoted for Cao et al.'s code in an "
+                         f"earlier issue was measured elsewhere, not side by side, so no speed-up is given from it "
+                         f"(the side-by-side comparison is with the paper's form below); RMS difference from fully "
+                         f"converged runs, "
                          f"relative to the height range: median {summary.get('vs_converged_rms_rel_median', float('nan')):.2%}, "
                          f"worst {summary.get('vs_converged_rms_rel_max', float('nan')):.2%}.")
             if "paper_form_cpu_s" in summary:
