@@ -157,12 +157,13 @@ def run(args) -> int:
             K = None if args.K is None else _checked_camera_matrix(args.K, mask.shape)
         with progress.stage("integrate", f"integrating {int(mask.sum())} pixels ({args.method})"):
             options = {"k": args.k} if args.method == "bilateral" and args.k is not None else {}
+            bar = progress.fraction(f"integration ({args.method})")
             if K is None:
-                height, result = integrate(normals, mask, method=args.method, **options)
+                height, result = integrate(normals, mask, method=args.method, progress=bar, **options)
                 points = None
             else:
                 options["mean_depth"] = args.mean_depth
-                depth, result = integrate(normals, mask, method=args.method, K=K, **options)
+                depth, result = integrate(normals, mask, method=args.method, K=K, progress=bar, **options)
                 points = backproject(depth, K)
                 height = points[..., 2]
         with progress.stage("mesh", "meshing"):

@@ -145,18 +145,19 @@ def _check_options(args) -> int:
     return parse_memory(args.memory) if args.memory is not None else default_memory_budget()
 
 
-def integrate_options_for(args, shape: tuple[int, int]) -> dict:
-    """The integrator's options from ``--K`` and ``--mean-depth`` (none without ``--K``)."""
+def integrate_options_for(args, shape: tuple[int, int], progress: Progress) -> dict:
+    """The integrator's options: its progress bar, and ``--K`` and ``--mean-depth``."""
     from photostereo.cli.integrate import _checked_camera_matrix
     from photostereo.errors import PhotostereoError
     from photostereo.integrate import PERSPECTIVE_METHODS
 
+    options = {"progress": progress.fraction(f"integration ({args.integrator})")}
     if args.K is None:
-        return {}
+        return options
     if args.integrator not in PERSPECTIVE_METHODS:
         raise PhotostereoError(f"--integrator {args.integrator}: a perspective camera (--K) is integrated with "
                                f"{' or '.join(PERSPECTIVE_METHODS)} only")
-    return {"K": _checked_camera_matrix(args.K, shape), "mean_depth": args.mean_depth}
+    return {**options, "K": _checked_camera_matrix(args.K, shape), "mean_depth": args.mean_depth}
 
 
 def plan_rows_for(args, files, first, budget: int) -> int | None:
@@ -208,7 +209,7 @@ def run(args) -> int:
             stack = load_described(files, args, progress)
             warn_integration_memory(int(stack.mask.sum()), args.integrator, budget)
             result = reconstruct(stack, args.model, args.integrator, progress=progress,
-                                 estimate_options=options, integrate_options=integrate_options_for(args, stack.shape))
+                                 estimate_options=options, integrate_options=integrate_options_for(args, stack.shape, progress))
         else:
             stack, result = _reconstruct_in_bands(args, files, rows, options, client, progress,
                                                   Path(args.cache_dir) if args.cache_dir else tmp, budget)
@@ -217,7 +218,7 @@ def run(args) -> int:
         warn_unconverged(result.estimate)
         with progress.stage("write", f"writing {out}"):
             write_outputs(tmp, result, args, progress.timings, time.perf_counter() - start,
-                          {"memory_budget": budget, "tile_rows": rows})
+                          {"memory_budget": budget, "tile_rows": rows}, progress.fraction("files written"))
     if result.error_stats is not None:
         s = result.error_stats
         progress.say(f"angular error: mean {s['mean']:.2f} deg, median {s['median']:.2f} deg")
@@ -249,17 +250,19 @@ def _reconstruct_in_bands(args, files, rows: int, options: dict, client, progres
         else:
             estimator = estimate_in_tiles
         result = reconstruct(stack, args.model, args.integrator, estimate_options=bands, progress=progress,
-                             estimator=estimator, integrate_options=integrate_options_for(args, stack.shape))
+                             estimator=estimator, integrate_options=integrate_options_for(args, stack.shape, progress))
     return stack, result
 
 
-def write_outputs(folder: Path, result, args, timings: dict, seconds: float, plan: dict | None = None) -> None:
-    """Write the output files into ``folder`` (:func:`photostereo.output.write_outputs`), with the CLI's options in the report."""
+def write_outputs(folder: Path, result, args, timings: dict, seconds: float, plan: dict | None = None,
+                  progress=None) -> None:
+    """Write the output files into ``folder`` (:func:`photostereo.output.write_outputs`), with the CLI's options
+    in the report; ``progress(done, total)`` after each file."""
     from photostereo import output
 
     output.write_outputs(folder, result, mesh_format=args.mesh_format,
                          parameters={"srgb": args.srgb, "dask": args.dask, "trim": args.trim, **(plan or {})},
-                         timings=timings, seconds=seconds, invocation=invocation(args))
+                         timings=timings, seconds=seconds, invocation=invocation(args), progress=progress)
 
 
 def invocation(args) -> dict:

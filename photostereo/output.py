@@ -150,7 +150,7 @@ def build_report(result, *, command: str = "reconstruct", parameters: dict | Non
 
 def write_outputs(folder, result, *, mesh_format: str = "ply", command: str = "reconstruct",
                   parameters: dict | None = None, timings: dict | None = None, seconds: float | None = None,
-                  invocation: dict | None = None) -> None:
+                  invocation: dict | None = None, progress=None) -> None:
     """Write every output file of a reconstruction into an existing ``folder``.
 
     Parameters
@@ -162,44 +162,69 @@ def write_outputs(folder, result, *, mesh_format: str = "ply", command: str = "r
         The mesh file is ``mesh.<mesh_format>``; no mesh file when ``result.mesh`` is None.
     command, parameters, timings, seconds, invocation
         For ``report.json`` (:func:`build_report`).
+    progress : callable, optional
+        ``progress(done, total)`` after each file written, ``total`` the number of
+        files (``report.json``, the last, included).
     """
-    from photostereo.conventions import normals_to_rgb16
-    from photostereo.figures import plot_error_maps, plot_maps
-    from photostereo.io import write_image, write_json, write_npy
-    from photostereo.mesh import export_mesh
-    from photostereo.pipeline import albedo_colours
+    from photostereo.io import write_json
 
     folder = Path(folder)
-    est = result.estimate
-    write_npy(folder / "normals.npy", est.normals)
-    write_image(folder / "normals.png", normals_to_rgb16(est.normals))
-    write_npy(folder / "albedo.npy", est.albedo)
-    albedo16 = np.round(albedo_colours(est.albedo) * 65535).astype(np.uint16)
-    write_image(folder / "albedo.png", albedo16 if albedo16.shape[2] == 3 else albedo16[:, :, 0])
-    write_npy(folder / "height.npy", result.height.astype(np.float32))
-    write_npy(folder / "valid.npy", est.valid)
-    for name in ("roughness", "residual", "uncertainty"):
-        values = getattr(est, name)
-        if values is not None and (name != "roughness" or result.model not in LAMBERTIAN):
-            write_npy(folder / f"{name}.npy", values)
-    plot_maps({"height": result.height}, folder / "height.png", "height (px, +z toward the camera)",
-              "Height", cmap="viridis")
-    if est.roughness is not None and result.model not in LAMBERTIAN:
-        unit = est.info.get("roughness_unit")
-        label = "Oren-Nayar sigma (rad)" if unit == "sigma_rad" else "roughness r (0 to 1)"
-        plot_maps({est.info.get("model", result.model): est.roughness}, folder / "roughness.png", label,
-                  "Fitted roughness", floor=0.0)
-    if result.error is not None:
-        write_npy(folder / "error.npy", result.error.astype(np.float32))
-        stats = result.error_stats
-        plot_error_maps({est.info.get("model", result.model): result.error}, folder / "error.png",
-                        stats={est.info.get("model", result.model): stats} if stats else None)
-    if result.mesh is not None:
-        export_mesh(result.mesh, folder / f"mesh.{mesh_format}")
+    writers = _file_writers(folder, result, mesh_format)
+    total = len(writers) + 1
+    for done, write in enumerate(writers, 1):
+        write()
+        if progress is not None:
+            progress(done, total)
     written = sorted(p.name for p in folder.iterdir()) + ["report.json"]
     write_json(folder / "report.json", build_report(result, command=command, parameters=parameters,
                                                     timings=timings, seconds=seconds, written=written,
                                                     invocation=invocation))
+    if progress is not None:
+        progress(total, total)
+
+
+def _file_writers(folder: Path, result, mesh_format: str) -> list:
+    """One callable per output file of :func:`write_outputs` other than ``report.json``, each writing its file."""
+    from photostereo.conventions import normals_to_rgb16
+    from photostereo.figures import plot_error_maps, plot_maps
+    from photostereo.io import write_image, write_npy
+    from photostereo.mesh import export_mesh
+    from photostereo.pipeline import albedo_colours
+
+    est = result.estimate
+    chosen = est.info.get("model", result.model)
+
+    def albedo_png():
+        albedo16 = np.round(albedo_colours(est.albedo) * 65535).astype(np.uint16)
+        write_image(folder / "albedo.png", albedo16 if albedo16.shape[2] == 3 else albedo16[:, :, 0])
+
+    writers = [
+        lambda: write_npy(folder / "normals.npy", est.normals),
+        lambda: write_image(folder / "normals.png", normals_to_rgb16(est.normals)),
+        lambda: write_npy(folder / "albedo.npy", est.albedo),
+        albedo_png,
+        lambda: write_npy(folder / "height.npy", result.height.astype(np.float32)),
+        lambda: write_npy(folder / "valid.npy", est.valid),
+    ]
+    for name in ("roughness", "residual", "uncertainty"):
+        values = getattr(est, name)
+        if values is not None and (name != "roughness" or result.model not in LAMBERTIAN):
+            writers.append(lambda name=name, values=values: write_npy(folder / f"{name}.npy", values))
+    writers.append(lambda: plot_maps({"height": result.height}, folder / "height.png",
+                                     "height (px, +z toward the camera)", "Height", cmap="viridis"))
+    if est.roughness is not None and result.model not in LAMBERTIAN:
+        unit = est.info.get("roughness_unit")
+        label = "Oren-Nayar sigma (rad)" if unit == "sigma_rad" else "roughness r (0 to 1)"
+        writers.append(lambda: plot_maps({chosen: est.roughness}, folder / "roughness.png", label,
+                                         "Fitted roughness", floor=0.0))
+    if result.error is not None:
+        stats = result.error_stats
+        writers.append(lambda: write_npy(folder / "error.npy", result.error.astype(np.float32)))
+        writers.append(lambda: plot_error_maps({chosen: result.error}, folder / "error.png",
+                                               stats={chosen: stats} if stats else None))
+    if result.mesh is not None:
+        writers.append(lambda: export_mesh(result.mesh, folder / f"mesh.{mesh_format}"))
+    return writers
 
 
 def save(reconstruction, outdir, *, force: bool = False, mesh_format: str = "ply") -> Path:

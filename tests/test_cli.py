@@ -193,3 +193,50 @@ def test_pixels_stopped_at_the_iteration_limit_are_warned_about():
         warnings.simplefilter("error")
         warn_unconverged(SimpleNamespace(valid=valid, converged=valid))
         warn_unconverged(SimpleNamespace(valid=valid, converged=None))
+
+
+class _Terminal:
+    """A stderr that says it is a terminal, so that the progress bars are drawn (tqdm)."""
+
+    def __init__(self):
+        import io
+
+        self.buffer = io.StringIO()
+
+    def isatty(self):
+        return True
+
+    def write(self, text):
+        return self.buffer.write(text)
+
+    def flush(self):
+        pass
+
+
+def test_integration_and_write_stages_draw_bars_unless_quiet(stack_dir, tmp_path, monkeypatch):
+    terminal = _Terminal()
+    monkeypatch.setattr(sys, "stderr", terminal)
+    assert main(["reconstruct", str(stack_dir), "-o", str(tmp_path / "a"), "--model", "lambertian-robust",
+                 "--integrator", "bilateral"]) == 0
+    drawn = terminal.buffer.getvalue()
+    assert "photostereo:   integration (bilateral):" in drawn and "/152 [" in drawn  # max_iter 150 + 2
+    files = len(list((tmp_path / "a").iterdir()))
+    assert "photostereo:   files written:" in drawn and f"/{files} [" in drawn
+    quiet = _Terminal()
+    monkeypatch.setattr(sys, "stderr", quiet)
+    assert main(["reconstruct", str(stack_dir), "-o", str(tmp_path / "b"), "--model", "lambertian-robust",
+                 "--integrator", "bilateral", "--quiet"]) == 0
+    assert quiet.buffer.getvalue() == ""
+
+
+def test_integrate_command_draws_the_integrator_bar(tmp_path, monkeypatch):
+    normals = sy.sphere((30, 34)).normals
+    np.save(tmp_path / "n.npy", normals)
+    terminal = _Terminal()
+    monkeypatch.setattr(sys, "stderr", terminal)
+    assert main(["integrate", str(tmp_path / "n.npy"), "-o", str(tmp_path / "o")]) == 0
+    assert "photostereo:   integration (lsq):" in terminal.buffer.getvalue()
+    quiet = _Terminal()
+    monkeypatch.setattr(sys, "stderr", quiet)
+    assert main(["integrate", str(tmp_path / "n.npy"), "-o", str(tmp_path / "q"), "--quiet"]) == 0
+    assert quiet.buffer.getvalue() == ""

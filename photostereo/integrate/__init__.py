@@ -33,10 +33,11 @@ from __future__ import annotations
 
 import sys
 import types
+from collections.abc import Callable
 
 import numpy as np
 
-from photostereo.conventions import check_keywords, check_option
+from photostereo.conventions import check_keywords, check_option, check_type
 from photostereo.errors import PhotostereoError
 from photostereo.integrate._common import IntegrationResult, height_range
 from photostereo.integrate.bilateral import (
@@ -70,7 +71,8 @@ __all__ = [
 
 
 def integrate(
-    normals: np.ndarray, mask: np.ndarray, method: str = "lsq", *, K: np.ndarray | None = None, **options
+    normals: np.ndarray, mask: np.ndarray, method: str = "lsq", *, K: np.ndarray | None = None,
+    progress: Callable[[int, int], None] | None = None, **options
 ) -> tuple[np.ndarray, IntegrationResult]:
     """Integrate a normal map with one of :data:`METHODS` (orthographic camera, or pinhole with ``K``).
 
@@ -87,6 +89,11 @@ def integrate(
         (:func:`integrate_perspective_bilateral`).
     K : (3, 3) float, optional
         Camera matrix of a pinhole camera (see :func:`check_camera_matrix`).
+    progress : callable, optional
+        ``progress(done, total)``, called as the integrator goes (``lsq``: the
+        solve's progress in log residual; ``bilateral``: each reweighting step out
+        of ``max_iter + 2``; ``dct`` and ``fc``, one transform: once at the end),
+        last with ``done == total``. It only reports: a progress bar, a log line.
     **options
         Passed to the method's function; an option it does not take, or an
         integer or number option of another type, is an error.
@@ -103,17 +110,24 @@ def integrate(
     PhotostereoError
         Naming the argument or option that is wrong.
     """
+    check_type("progress", progress, Callable, "a callable progress(done, total)", optional=True)
     if K is not None:
         perspective = {"lsq": integrate_perspective, "bilateral": integrate_perspective_bilateral}
         if method not in perspective:
             raise PhotostereoError(f"method: {method!r} with a camera matrix K is not one of "
                                    f"{', '.join(PERSPECTIVE_METHODS)}")
         function = perspective[method]
-        return function(normals, mask, K, **check_keywords(options, function, f"method {method!r} with K"))
+        return function(normals, mask, K, progress=progress,
+                        **check_keywords(options, function, f"method {method!r} with K"))
     functions = {"lsq": integrate_lsq, "dct": integrate_dct, "fc": integrate_fc,
                  "bilateral": integrate_bilateral}
     function = functions[check_option("method", method, METHODS)]
-    return function(normals, mask, **check_keywords(options, function, f"method {method!r}"))
+    if method in ("dct", "fc"):
+        height, result = function(normals, mask, **check_keywords(options, function, f"method {method!r}"))
+        if progress is not None:
+            progress(1, 1)
+        return height, result
+    return function(normals, mask, progress=progress, **check_keywords(options, function, f"method {method!r}"))
 
 
 class _CallableModule(types.ModuleType):

@@ -180,14 +180,15 @@ def _normal_equations_rhs(wx, wy, gx, gy) -> np.ndarray:
     return b
 
 
-def _solve_pairs(wx, wy, gx, gy, rtol: float, maxiter: int, x0=None, solver=GridLaplacian):
+def _solve_pairs(wx, wy, gx, gy, rtol: float, maxiter: int, x0=None, solver=GridLaplacian, progress=None):
     """Minimise ``sum w (z[head] - z[tail] - g)^2`` on the crop: (z (h, w), iterations, converged).
 
     ``wx``, ``wy``: (h, w) pair weights, 0 off the pairs; ``gx``, ``gy``: targets;
-    ``solver``: a class of :mod:`photostereo.integrate._multigrid`. ``z`` is 0 off the mask
-    and has an arbitrary offset per component.
+    ``solver``: a class of :mod:`photostereo.integrate._multigrid`; ``progress``: the
+    solve's callback (:meth:`~photostereo.integrate._multigrid.GridLaplacian.solve`).
+    ``z`` is 0 off the mask and has an arbitrary offset per component.
     """
-    return solver(wx, wy).solve_grid(_normal_equations_rhs(wx, wy, gx, gy), x0, rtol, maxiter)
+    return solver(wx, wy).solve_grid(_normal_equations_rhs(wx, wy, gx, gy), x0, rtol, maxiter, progress)
 
 
 def _component_means(values: np.ndarray, grid: _Grid) -> np.ndarray:

@@ -68,7 +68,27 @@ DENSE_AT_MOST = 1000
 STALLED = 0.9
 """Coarsening stops when a level would keep this fraction of its unknowns."""
 
+PROGRESS_STEPS = 100
+"""A solve given a ``progress`` callback reports ``(done, PROGRESS_STEPS)``: the
+fraction of the way from its start to its tolerance in log residual, which CG
+covers at a roughly constant rate, so the time remaining follows from it."""
+
+PROGRESS_EVERY = 4
+"""With a ``progress`` callback, the compiled solve reports after every so many CG iterations."""
+
 _JIT = {"nopython": True, "cache": True, "nogil": True}
+
+
+def _log_residual_progress(progress, start: float, limit: float):
+    """``report(norm)``: ``progress(done, PROGRESS_STEPS)`` for a residual of norm ``norm`` on the
+    way from ``start`` to ``limit`` (at most ``PROGRESS_STEPS - 1`` until the solve ends)."""
+    span = np.log(start / limit)
+
+    def report(norm: float) -> None:
+        done = int(PROGRESS_STEPS * np.log(start / max(norm, 1e-300)) / span)
+        progress(min(max(done, 0), PROGRESS_STEPS - 1), PROGRESS_STEPS)
+
+    return report
 
 
 # ------------------------------------------------------------- vector kernels (1-D)
@@ -294,10 +314,10 @@ class _KCycleSolver:
         """(H, W) float64 grid array of the unknowns ``x``, 0 on cells without pairs."""
         raise NotImplementedError
 
-    def solve_grid(self, b: np.ndarray, x0, rtol: float, maxiter: int):
+    def solve_grid(self, b: np.ndarray, x0, rtol: float, maxiter: int, progress=None):
         """:meth:`solve` for (H, W) float64 arrays ``b``, ``x0``; returns (x (H, W), iterations, converged)."""
         x, iterations, converged = self.solve(
-            self._gather(b), None if x0 is None else self._gather(x0), rtol, maxiter)
+            self._gather(b), None if x0 is None else self._gather(x0), rtol, maxiter, progress)
         return self._scatter(x, b.shape), iterations, converged
 
     def relative_residual(self, x: np.ndarray, b: np.ndarray) -> float:
@@ -312,7 +332,7 @@ class _KCycleSolver:
         self._residual(0, x, b, out)
         return out
 
-    def solve(self, b: np.ndarray, x0, rtol: float, maxiter: int):
+    def solve(self, b: np.ndarray, x0, rtol: float, maxiter: int, progress=None):
         """Flexible CG for ``A x = b`` until ``||b - A x|| <= rtol ||b||``.
 
         Parameters
@@ -323,6 +343,9 @@ class _KCycleSolver:
             Start (zero if None).
         rtol : float
         maxiter : int
+        progress : callable, optional
+            ``progress(done, total)`` after iterations (see :data:`PROGRESS_STEPS`),
+            and with ``done == total`` when the solve ends.
 
         Returns
         -------
@@ -330,6 +353,13 @@ class _KCycleSolver:
         iterations : int
         converged : bool
         """
+        x, iterations, converged = self._fcg(b, x0, rtol, maxiter, progress)
+        if progress is not None:
+            progress(PROGRESS_STEPS, PROGRESS_STEPS)
+        return x, iterations, converged
+
+    def _fcg(self, b, x0, rtol, maxiter, progress):
+        """The iterations of :meth:`solve`."""
         if not np.any(b):
             return np.zeros_like(b), 0, True
         x = np.zeros_like(b) if x0 is None else np.array(x0, dtype=np.float64)
@@ -337,6 +367,7 @@ class _KCycleSolver:
         limit = rtol * np.sqrt(_dot(b, b))
         if np.sqrt(_dot(r, r)) <= limit:
             return x, 0, True
+        report = None if progress is None else _log_residual_progress(progress, np.sqrt(_dot(r, r)), limit)
         d = self.cycle(r)
         q = np.empty_like(b)
         for iteration in range(1, maxiter + 1):
@@ -349,6 +380,8 @@ class _KCycleSolver:
             _axpy(-alpha, q, r)
             if np.sqrt(_dot(r, r)) <= limit:
                 return x, iteration, True
+            if report is not None:
+                report(np.sqrt(_dot(r, r)))
             z = self.cycle(r)
             # Flexible CG: A-orthogonalise the new direction against the last one.
             _combine(1.0, z, -_dot(z, q) / dq, d, d)
@@ -839,19 +872,36 @@ class PairwiseLaplacian(_KCycleSolver):
             )
         return self._flat
 
-    def solve(self, b, x0, rtol, maxiter):
-        """As :meth:`_KCycleSolver.solve`, compiled whole (the Python cycle's calls
-        from level to level cost more than their arithmetic)."""
+    def _fcg(self, b, x0, rtol, maxiter, progress):
+        """As :meth:`_KCycleSolver._fcg`, its iterations compiled (the Python cycle's calls
+        from level to level cost more than their arithmetic): in one call, or with
+        ``progress`` in calls of :data:`PROGRESS_EVERY` iterations, which carry the
+        whole state (``x``, ``r``, ``d``), so the iterates are the same."""
         if not np.any(b):
             return np.zeros_like(b), 0, True
+        b = np.ascontiguousarray(b, dtype=np.float64)
         x = np.zeros_like(b) if x0 is None else np.array(x0, dtype=np.float64)
-        iterations, converged = _flat_fcg(np.ascontiguousarray(b, dtype=np.float64), x, float(rtol),
-                                          int(maxiter), self.flattened())
-        return x, iterations, converged
+        r = self.residual(x, b)
+        limit = rtol * np.sqrt(_dot(b, b))
+        if np.sqrt(_dot(r, r)) <= limit:
+            return x, 0, True
+        report = None if progress is None else _log_residual_progress(progress, np.sqrt(_dot(r, r)), limit)
+        hierarchy = self.flattened()
+        work = _flat_workspace(hierarchy)
+        d = _flat_kcycle(r, hierarchy, work)
+        chunk = int(maxiter) if report is None else PROGRESS_EVERY
+        first = 1
+        while True:
+            iteration, status = _flat_fcg_iterations(x, r, d, float(limit), first, min(first + chunk - 1, int(maxiter)),
+                                                     hierarchy, work)
+            if status != 0 or iteration >= maxiter:
+                return x, iteration, status > 0
+            report(np.sqrt(_dot(r, r)))
+            first = iteration + 1
 
     def solve_reference(self, b, x0, rtol, maxiter):
         """The same solve through the Python cycle of :class:`_KCycleSolver` (for tests)."""
-        return super().solve(b, x0, rtol, maxiter)
+        return _KCycleSolver._fcg(self, b, x0, rtol, maxiter, None)
 
     def _solve_coarsest(self, b):
         if self._dense_last:
@@ -1023,29 +1073,24 @@ def _flat_kcycle(b, hierarchy, work):
 
 
 @numba.jit(**_JIT)
-def _flat_fcg(b, x, rtol, maxiter, hierarchy):
-    """Flexible CG for the finest level of a flattened hierarchy, preconditioned by
-    its cycle, in place on ``x``; the compiled twin of :meth:`_KCycleSolver.solve`.
-    Returns (iterations, converged)."""
+def _flat_fcg_iterations(x, r, d, limit, first, last, hierarchy, work):
+    """Iterations ``first`` to ``last`` of flexible CG on the finest level of a flattened
+    hierarchy, preconditioned by its cycle, in place on the iterate ``x``, its
+    residual ``r`` and the search direction ``d``; the compiled twin of the loop of
+    :meth:`_KCycleSolver._fcg`. Returns (iteration, status): status 1 when
+    ``||r|| <= limit``, -1 when the direction lost positive curvature, 0 otherwise."""
     indptr, indices, data, diag = _flat_level(0, hierarchy)
-    r = np.empty(b.size)
-    _csr_residual(indptr, indices, data, diag, x, b, r, 1)
-    limit = rtol * np.sqrt(_dot(b, b))
-    if np.sqrt(_dot(r, r)) <= limit:
-        return 0, True
-    work = _flat_workspace(hierarchy)
-    d = _flat_kcycle(r, hierarchy, work)
-    q = np.empty(b.size)
-    for iteration in range(1, maxiter + 1):
+    q = np.empty(r.size)
+    for iteration in range(first, last + 1):
         _csr_residual(indptr, indices, data, diag, d, d, q, -1)
         dq = _dot(d, q)
         if dq <= 0.0:
-            return iteration, False
+            return iteration, -1
         alpha = _dot(d, r) / dq
         _axpy(alpha, d, x)
         _axpy(-alpha, q, r)
         if np.sqrt(_dot(r, r)) <= limit:
-            return iteration, True
+            return iteration, 1
         z = _flat_kcycle(r, hierarchy, work)
         _combine(1.0, z, -_dot(z, q) / dq, d, d)
-    return maxiter, False
+    return last, 0

@@ -7,6 +7,7 @@ form (:func:`photostereo.integrate.perspective.integrate_perspective_bilateral`)
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numba
@@ -71,7 +72,16 @@ normals cannot tell."""
 
 
 BILATERAL_WEIGHTS_FROM = ("misfits", "differences")
-"""What the sigmoid of the bilateral weights compares (see :func:`_reweight`)."""
+"""What the sigmoid of the bilateral weights compares (see :func:`_reweight`).
+
+The orthographic default, ``"misfits"``, and its gradient-form equations (only
+grazing pixels down-weighted, :data:`BILATERAL_GRAZING_NZ`) differ from Cao et
+al.'s form, both because on planes meeting at a step the paper's form glued the
+boundary column of the steeper plane to the other side: the squared height
+differences make a steep but smooth surface look discontinuous, and equations
+multiplied by ``n_z`` under-weight steep surfaces. Against ground truth on
+DiLiGenT the two forms are compared side by side in
+``benchmarks/bench_integration.py``."""
 
 
 def _grazing_scale(nz: np.ndarray, inside: np.ndarray, grazing_nz: float, min_nz: float) -> np.ndarray:
@@ -175,6 +185,15 @@ def _bilateral_pairs(grid: _Grid, w_right, w_up, p, q, scale):
     return _merged_pairs(w_right, w_up, p, q, grid.right, grid.down, BILATERAL_WEIGHT_FLOOR, scale)
 
 
+def _orthographic_equations(normals: np.ndarray, grid: _Grid, min_nz: float, grazing_nz: float):
+    """The crop's slopes ``p``, ``q`` (:func:`~photostereo.conventions.normals_to_gradients`)
+    and pixel weights (:func:`_grazing_scale`), (h, w) float64 each, 0 off the mask."""
+    p_map, q_map = normals_to_gradients(normals, min_nz=min_nz)
+    p = np.where(grid.inside, p_map[grid.box], 0.0)
+    q = np.where(grid.inside, q_map[grid.box], 0.0)
+    return p, q, _grazing_scale(normals[..., 2][grid.box], grid.inside, float(grazing_nz), min_nz)
+
+
 def _check_bilateral_options(k, max_iter, tol, cg_rtol, final_rtol, cg_step_reduction, cg_maxiter,
                              grazing_name, grazing, weights_from) -> None:
     for name, value in (("k", k), ("tol", tol), ("cg_rtol", cg_rtol), ("final_rtol", final_rtol),
@@ -208,17 +227,32 @@ class _BilateralRun:
 
 
 def _bilateral_irls(grid: _Grid, p, q, scale, z_start, k, max_iter, tol, cg_rtol, final_rtol, cg_maxiter,
-                    cg_step_reduction, from_differences, rebuild_every=1) -> _BilateralRun:
+                    cg_step_reduction, from_differences, rebuild_every=1, progress=None) -> _BilateralRun:
     """The reweighting loop of :func:`integrate_bilateral` on a crop's gradients ``p``, ``q``.
+
+    Each step is a weighted graph Laplacian, solved by CG warm started from the
+    previous height until its residual has fallen by ``cg_step_reduction`` (at
+    most ``cg_maxiter`` iterations), preconditioned by aggregation multigrid whose
+    aggregates follow the step's strong pairs, so that they never straddle a found
+    discontinuity (:class:`photostereo.integrate._multigrid.PairwiseLaplacian`,
+    K-cycle; building it costs about as much as two CG iterations).
 
     ``scale``: (h, w) pixel weights (:func:`_grazing_scale`); ``z_start``: (h, w)
     start, or None for the equal-weight solve; ``from_differences``: see
     :func:`_reweight`; ``rebuild_every``: a new multigrid hierarchy every so many
     steps, in between the last one's coarse levels
-    (:data:`~photostereo.integrate.perspective.PERSPECTIVE_REBUILD_EVERY`).
-    The other arguments are :func:`integrate_bilateral`'s.
+    (:data:`~photostereo.integrate.perspective.PERSPECTIVE_REBUILD_EVERY`);
+    ``progress``: ``progress(done, max_iter + 2)`` after the first solve, each
+    step and the last solve, which reports ``done == max_iter + 2`` however many
+    steps the stopping rule took. The other arguments are :func:`integrate_bilateral`'s.
     """
     most = _default_maxiter(None, grid)
+    total = int(max_iter) + 2
+
+    def report(done: int) -> None:
+        if progress is not None:
+            progress(done, total)
+
     cg_iterations = []
     if z_start is None:
         half = np.full(grid.inside.shape, 0.5)
@@ -226,6 +260,7 @@ def _bilateral_irls(grid: _Grid, p, q, scale, z_start, k, max_iter, tol, cg_rtol
         cg_iterations.append(its)
     else:
         z = z_start
+    report(1)
     w_right, w_up = np.zeros_like(p), np.zeros_like(p)
     energies = [_reweight(z, p, q, grid.right, grid.down, float(k), w_right, w_up, True, scale, from_differences)]
     changes = []
@@ -256,6 +291,7 @@ def _bilateral_irls(grid: _Grid, p, q, scale, z_start, k, max_iter, tol, cg_rtol
         moved = _zero_mean(z - previous, grid)
         changes.append(_rms(moved) / max(float(np.ptp(z[grid.inside])), 1e-300))
         energies.append(_reweight(z, p, q, grid.right, grid.down, float(k), w_right, w_up, True, scale, from_differences))
+        report(1 + steps)
         # Only once the changes shrink: from equal weights the reweighting starts
         # slowly (each step finds a little more of the discontinuities), so a small
         # first change does not mean convergence.
@@ -268,6 +304,7 @@ def _bilateral_irls(grid: _Grid, p, q, scale, z_start, k, max_iter, tol, cg_rtol
                                                                   final_rtol, most)
         cg_iterations.append(its)
         energies.append(_reweight(z, p, q, grid.right, grid.down, float(k), w_right, w_up, False, scale, from_differences))
+    report(total)
     return _BilateralRun(z=z, w_right=w_right, w_up=w_up, steps=steps, converged=converged,
                          cg_iterations=cg_iterations, energies=energies, changes=changes)
 
@@ -311,6 +348,7 @@ def integrate_bilateral(
     min_nz: float = 1e-3,
     grazing_nz: float = BILATERAL_GRAZING_NZ,
     weights_from: str = "misfits",
+    progress: Callable[[int, int], None] | None = None,
 ) -> tuple[np.ndarray, IntegrationResult]:
     """Discontinuity-preserving integration after bilateral normal integration (Cao et al. 2022).
 
@@ -320,27 +358,16 @@ def integrate_bilateral(
     direction are weighted ``w`` and ``1 - w``, ``w_right = sigmoid(k (r_left^2 -
     r_right^2))`` from the misfits ``r`` of the two equations at the current height,
     so that the side across which the height jumps stops constraining the pixel.
-    Iteratively reweighted least squares from equal weights (plain least squares).
-    Each step is a weighted graph Laplacian; it is solved only roughly, since the
-    weights move on anyway: CG warm started from the previous height, until its
-    residual has fallen by ``cg_step_reduction`` (at most ``cg_maxiter``
-    iterations), preconditioned by aggregation multigrid whose aggregates follow
-    the step's strong pairs, so that they never straddle a found discontinuity
-    (:class:`photostereo.integrate._multigrid.PairwiseLaplacian`, K-cycle, rebuilt each step:
-    it costs about as much as two CG iterations). The loop stops when a step moves the
-    height by less than ``tol`` (RMS, relative to the height range) and less than
-    the step before, or after ``max_iter`` steps; a last solve to ``final_rtol``
-    with the final weights gives the returned height.
+    Iteratively reweighted least squares from equal weights (plain least squares),
+    each step solved only roughly, since the weights move on anyway
+    (:func:`_bilateral_irls`). The loop stops when a step moves the height by less
+    than ``tol`` (RMS, relative to the height range) and less than the step
+    before, or after ``max_iter`` steps; a last solve to ``final_rtol`` with the
+    final weights gives the returned height.
 
-    Two choices differ from the paper, both because on planes meeting at a step
-    the paper's form glued the boundary column of the steeper plane to the other
-    side: the sigmoid compares the squared misfits of the two one-sided equations,
-    not the squared height differences (which makes a steep but smooth surface look
-    discontinuous), and the equations are in gradient form rather than multiplied
-    by ``n_z`` (which under-weights steep surfaces); only grazing pixels, whose
-    slopes are ill-conditioned, are down-weighted (``grazing_nz``). Against ground
-    truth on DiLiGenT the two forms are compared side by side in
-    ``benchmarks/bench_integration.py``.
+    Two choices differ from the paper (see :data:`BILATERAL_WEIGHTS_FROM`): the
+    sigmoid compares misfits, not height differences, and only grazing pixels are
+    down-weighted (``grazing_nz``), not every equation multiplied by ``n_z``.
 
     Parameters
     ----------
@@ -383,6 +410,9 @@ def integrate_bilateral(
         one-sided equations; ``"differences"``: the squared one-sided height
         differences, each pixel's times its weight (``(n_z / grazing_nz)^2``), the
         paper's form (with ``grazing_nz = 1``).
+    progress : callable, optional
+        ``progress(done, total)`` after each reweighting step, ``total = max_iter + 2``
+        (the first and the last solve included); last with ``done == total``.
 
     Returns
     -------
@@ -397,13 +427,11 @@ def integrate_bilateral(
     normals, mask, away = _check_inputs(normals, mask)
     _check_bilateral_options(k, max_iter, tol, cg_rtol, final_rtol, cg_step_reduction, cg_maxiter,
                              "grazing_nz", grazing_nz, weights_from)
-    p_map, q_map = normals_to_gradients(normals, min_nz=min_nz)
     grid = _grid(mask)
-    p = np.where(grid.inside, p_map[grid.box], 0.0)
-    q = np.where(grid.inside, q_map[grid.box], 0.0)
-    scale = _grazing_scale(normals[..., 2][grid.box], grid.inside, float(grazing_nz), min_nz)
+    p, q, scale = _orthographic_equations(normals, grid, min_nz, grazing_nz)
     run = _bilateral_irls(grid, p, q, scale, None if x0 is None else _crop_start(x0, mask, grid), k, max_iter,
-                          tol, cg_rtol, final_rtol, cg_maxiter, cg_step_reduction, weights_from == "differences")
+                          tol, cg_rtol, final_rtol, cg_maxiter, cg_step_reduction, weights_from == "differences",
+                          progress=progress)
     height = _to_image(_zero_mean(run.z, grid), mask)
     return height, _bilateral_result(
         "bilateral", run, grid, mask, start, cg_rtol,

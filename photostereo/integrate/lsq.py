@@ -7,6 +7,7 @@ pair of neighbouring mask pixels, optionally weighted by each pixel's confidence
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -41,6 +42,7 @@ def integrate_gradients_lsq(
     maxiter: int | None = None,
     x0: np.ndarray | None = None,
     weights: np.ndarray | None = None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> tuple[np.ndarray, IntegrationResult]:
     """Masked least-squares integration of a gradient field with a free boundary.
 
@@ -69,6 +71,10 @@ def integrate_gradients_lsq(
         equation weighs the harmonic mean of its two pixels' weights, which is
         inversely proportional to the variance of the mean of two independent
         slopes of those standard deviations. Default: every pair weighs 1.
+    progress : callable, optional
+        ``progress(done, total)``, called as CG goes: ``done`` out of ``total``
+        (:data:`~photostereo.integrate._multigrid.PROGRESS_STEPS`) is the fraction
+        of the way to ``rtol`` in log residual; last with ``done == total``.
 
     Returns
     -------
@@ -105,7 +111,7 @@ def integrate_gradients_lsq(
         # Weights that vary by orders of magnitude need aggregates that follow them.
         solver = PairwiseLaplacian
     z, iterations, converged = _solve_pairs(wx, wy, gx, gy, rtol, _default_maxiter(maxiter, grid), start_height,
-                                            solver)
+                                            solver, progress)
     residual = _rms(_pair_misfits(z, grid, gx, gy))
     return _to_image(_zero_mean(z, grid), mask), IntegrationResult(
         method="lsq",
@@ -126,6 +132,7 @@ def integrate_lsq(
     x0: np.ndarray | None = None,
     min_nz: float = 1e-3,
     weights: np.ndarray | None = None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> tuple[np.ndarray, IntegrationResult]:
     """Masked least-squares integration of a normal map (free boundary, multigrid CG).
 
@@ -137,7 +144,7 @@ def integrate_lsq(
     normals : (H, W, 3) float
         Unit normals in the camera frame; finite on the mask.
     mask : (H, W) bool
-    rtol, maxiter, x0, weights
+    rtol, maxiter, x0, weights, progress
         See :func:`integrate_gradients_lsq`.
     min_nz : float
         ``n_z`` is clipped below at this value (grazing normals give large but
@@ -152,5 +159,6 @@ def integrate_lsq(
     start = time.perf_counter()
     normals, mask, away = _check_inputs(normals, mask)
     p, q = normals_to_gradients(normals, min_nz=min_nz)
-    height, result = integrate_gradients_lsq(p, q, mask, rtol=rtol, maxiter=maxiter, x0=x0, weights=weights)
+    height, result = integrate_gradients_lsq(p, q, mask, rtol=rtol, maxiter=maxiter, x0=x0, weights=weights,
+                                             progress=progress)
     return height, _retimed(result, start, facing_away=away, height_range=height_range(height))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -189,6 +190,7 @@ def integrate_perspective(
     rtol: float = LSQ_RTOL,
     maxiter: int | None = None,
     min_cos: float = 1e-3,
+    progress: Callable[[int, int], None] | None = None,
 ) -> tuple[np.ndarray, IntegrationResult]:
     """Depth under a pinhole camera: masked least squares on log-depth.
 
@@ -207,7 +209,7 @@ def integrate_perspective(
         Mean depth over each connected component of the mask, in the units wanted
         for the output. Default ``fx``: there, one pixel spans about one unit, like
         the pixel units of the orthographic heights. Within :data:`MEAN_DEPTH_RANGE`.
-    rtol, maxiter
+    rtol, maxiter, progress
         See :func:`integrate_gradients_lsq`.
     min_cos : float
         See :func:`log_depth_gradients`.
@@ -225,7 +227,7 @@ def integrate_perspective(
     normals, mask, away, K, mean_depth = _checked_perspective_inputs(normals, mask, K, mean_depth)
     g_col, g_row = log_depth_gradients(np.where(mask[..., None], normals, 0.0), K, min_cos)
     # integrate_gradients_lsq takes d/dx (x = +col) and d/dy (y = -row).
-    log_depth, lsq = integrate_gradients_lsq(g_col, -g_row, mask, rtol=rtol, maxiter=maxiter)
+    log_depth, lsq = integrate_gradients_lsq(g_col, -g_row, mask, rtol=rtol, maxiter=maxiter, progress=progress)
     depth = _to_image(_depth_of_log_depth(log_depth[mask].astype(np.float64), _grid(mask), mean_depth), mask)
     return depth, _retimed(lsq, start, method="perspective", facing_away=away, height_range=height_range(depth))
 
@@ -281,6 +283,7 @@ def integrate_perspective_bilateral(
     min_cos: float = 1e-3,
     grazing_cos: float = PERSPECTIVE_GRAZING_COS,
     weights_from: str = PERSPECTIVE_WEIGHTS_FROM,
+    progress: Callable[[int, int], None] | None = None,
 ) -> tuple[np.ndarray, IntegrationResult]:
     """Discontinuity-preserving depth under a pinhole camera: :func:`integrate_bilateral` on log-depth.
 
@@ -319,6 +322,8 @@ def integrate_perspective_bilateral(
     weights_from : str
         ``"differences"`` (default, :data:`PERSPECTIVE_WEIGHTS_FROM`) or
         ``"misfits"``: what the sigmoid compares (see :func:`integrate_bilateral`).
+    progress : callable, optional
+        See :func:`integrate_bilateral`.
 
     Returns
     -------
@@ -348,7 +353,7 @@ def integrate_perspective_bilateral(
                                min_cos)
     scale = _grazing_scale(cosines, grid.inside, float(grazing_cos), min_cos)
     run = _bilateral_irls(grid, p, q, scale, None, k, max_iter, tol, cg_rtol, final_rtol, cg_maxiter,
-                          cg_step_reduction, weights_from == "differences", PERSPECTIVE_REBUILD_EVERY)
+                          cg_step_reduction, weights_from == "differences", PERSPECTIVE_REBUILD_EVERY, progress)
     depth = _to_image(_depth_of_log_depth(run.z[grid.inside] / fx, grid, mean_depth), mask)
     return depth, _bilateral_result(
         "perspective-bilateral", run, grid, mask, start, cg_rtol,
