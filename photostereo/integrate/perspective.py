@@ -36,7 +36,21 @@ differences with ``grazing_cos`` 0.5 (at 4.5 times the CPU time). Per object the
 forms differ more than the means: this one gave cat 0.09 (0.34 from misfits), cow
 0.06 (0.23), bear 0.48 (0.59), buddha 1.67 (0.68). A start from the true depth is
 not a fixed point of either form: the errors come from how the reweighting cuts
-partial discontinuities (bear's neck, cat's paws), not from the equations."""
+partial discontinuities (bear's neck, cat's paws), not from the equations.
+
+Where it loses to Cao et al.'s published figures (bear 0.49 against 0.33 mm, cat
+0.09 against 0.07) the error is a rigid offset of the head against the body: the
+cut found along the chin grows, step by step, to the sides of the neck, where
+head and body meet smoothly. Exact steps do not help (bear 0.50, cat 0.09); along
+the exact path bear's MADE is 0.07 after two steps, 0.36 after five and 0.50
+from the twentieth on, so the published figure is that of an earlier iterate
+(slow solvers barely move such an offset, the lowest mode of the system). None
+of these won eight of the nine (each against the published figures, other
+settings the defaults): k 1.5 (bear 0.24, cat 0.07, but buddha 1.87 and harvest
+2.56; two of nine), 1.75 (two), 1.9 (three), 2.1 (six); a pair weight floor of
+1e-2 (three); the sigmoid of the plain differences of ``u`` (two) or of the
+misfits times ``cos^2`` (none); 100 steps (six: buddha 0.48 and harvest 1.55,
+but cow 0.069)."""
 
 PERSPECTIVE_TOL = 1.5e-4
 """Default ``tol`` of :func:`integrate_perspective_bilateral`, chosen with
