@@ -214,12 +214,17 @@ class _Terminal:
 
 
 def test_integration_and_write_stages_draw_bars_unless_quiet(stack_dir, tmp_path, monkeypatch):
+    import inspect
+
+    from photostereo.integrate import integrate_bilateral
+
     terminal = _Terminal()
     monkeypatch.setattr(sys, "stderr", terminal)
     assert main(["reconstruct", str(stack_dir), "-o", str(tmp_path / "a"), "--model", "lambertian-robust",
                  "--integrator", "bilateral"]) == 0
     drawn = terminal.buffer.getvalue()
-    assert "photostereo:   integration (bilateral):" in drawn and "/152 [" in drawn  # max_iter 150 + 2
+    steps = inspect.signature(integrate_bilateral).parameters["max_iter"].default + 2  # first and last solve
+    assert "photostereo:   integration (bilateral):" in drawn and f"/{steps} [" in drawn
     files = len(list((tmp_path / "a").iterdir()))
     assert "photostereo:   files written:" in drawn and f"/{files} [" in drawn
     quiet = _Terminal()
