@@ -43,8 +43,11 @@ Where it loses to Cao et al.'s published figures (bear 0.49 against 0.33 mm, cat
 cut found along the chin grows, step by step, to the sides of the neck, where
 head and body meet smoothly. Exact steps do not help (bear 0.50, cat 0.09); along
 the exact path bear's MADE is 0.07 after two steps, 0.36 after five and 0.50
-from the twentieth on, so the published figure is that of an earlier iterate
-(slow solvers barely move such an offset, the lowest mode of the system). None
+from the twentieth on: the published figures are those of a solver that barely
+moves such an offset (the system's lowest mode). These equations and weights
+solved as the paper describes (SciPy CG, Jacobi preconditioner, warm start,
+relative residual 1e-3 per step, energy rule 1e-4) gave bear 0.40 and cat 0.086,
+with each step solved to 1e-6 0.50 and 0.093, as here. None
 of these won eight of the nine (each against the published figures, other
 settings the defaults): k 1.5 (bear 0.24, cat 0.07, but buddha 1.87 and harvest
 2.56; two of nine), 1.75 (two), 1.9 (three), 2.1 (six); a pair weight floor of
