@@ -394,10 +394,8 @@ def integrate_bilateral(
         Most CG iterations per reweighting step; None solves every step to
         ``cg_rtol`` (exact IRLS, several times slower, same result on the tests).
     cg_step_reduction : float
-        Factor by which each step's CG cuts the residual of its warm start
-        (default :data:`BILATERAL_STEP_REDUCTION`). Smaller is slower and nearer
-        exact IRLS; the trade-off on DiLiGenT is charted in BENCHMARKS.md
-        (``benchmarks/bench_integration.py``).
+        Factor by which each step's CG cuts the residual of its warm start (default
+        :data:`BILATERAL_STEP_REDUCTION`); smaller is slower and nearer exact IRLS.
     x0 : (H, W) float, optional
         Start height (e.g. from ``lsq``), replacing the first, equal-weight solve.
     min_nz : float
@@ -411,8 +409,7 @@ def integrate_bilateral(
         differences, each pixel's times its weight (``(n_z / grazing_nz)^2``), the
         paper's form (with ``grazing_nz = 1``).
     progress : callable, optional
-        ``progress(done, total)`` after each reweighting step, ``total = max_iter + 2``
-        (the first and the last solve included); last with ``done == total``.
+        ``progress(done, max_iter + 2)`` after the first solve, each step and the last solve.
 
     Returns
     -------
