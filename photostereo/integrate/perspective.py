@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -44,7 +45,24 @@ differences with ``grazing_cos`` 0.5 (at 4.5 times the CPU time). Per object the
 forms differ more than the means: this one gave cat 0.09 (0.34 from misfits), cow
 0.06 (0.23), bear 0.48 (0.59), buddha 1.67 (0.68). A start from the true depth is
 not a fixed point of either form: the errors come from how the reweighting cuts
-partial discontinuities (bear's neck, cat's paws), not from the equations."""
+partial discontinuities (bear's neck, cat's paws), not from the equations.
+
+Where it loses to Cao et al.'s published figures (bear 0.49 against 0.33 mm, cat
+0.09 against 0.07) the error is a rigid offset of the head against the body: the
+cut found along the chin grows, step by step, to the sides of the neck, where
+head and body meet smoothly. Exact steps do not help (bear 0.50, cat 0.09); along
+the exact path bear's MADE is 0.07 after two steps, 0.36 after five and 0.50
+from the twentieth on: the published figures are those of a solver that barely
+moves such an offset (the system's lowest mode). These equations and weights
+solved as the paper describes (SciPy CG, Jacobi preconditioner, warm start,
+relative residual 1e-3 per step, energy rule 1e-4) gave bear 0.40 and cat 0.086,
+with each step solved to 1e-6 0.50 and 0.093, as here. None
+of these won eight of the nine (each against the published figures, other
+settings the defaults): k 1.5 (bear 0.24, cat 0.07, but buddha 1.87 and harvest
+2.56; two of nine), 1.75 (two), 1.9 (three), 2.1 (six); a pair weight floor of
+1e-2 (three); the sigmoid of the plain differences of ``u`` (two) or of the
+misfits times ``cos^2`` (none); 100 steps (six: buddha 0.48 and harvest 1.55,
+but cow 0.069)."""
 
 PERSPECTIVE_TOL = 1.5e-4
 """Default ``tol`` of :func:`integrate_perspective_bilateral`, chosen with
@@ -253,6 +271,7 @@ def integrate_perspective(
     rtol: float = LSQ_RTOL,
     maxiter: int | None = None,
     min_cos: float = 1e-3,
+    progress: Callable[[int, int], None] | None = None,
 ) -> tuple[np.ndarray, IntegrationResult]:
     """Depth under a pinhole camera: masked least squares on log-depth.
 
@@ -271,7 +290,7 @@ def integrate_perspective(
         Mean depth over each connected component of the mask, in the units wanted
         for the output. Default ``fx``: there, one pixel spans about one unit, like
         the pixel units of the orthographic heights. Within :data:`MEAN_DEPTH_RANGE`.
-    rtol, maxiter
+    rtol, maxiter, progress
         See :func:`integrate_gradients_lsq`.
     min_cos : float
         See :func:`log_depth_gradients`.
@@ -309,7 +328,7 @@ def integrate_perspective(
     normals, mask, away, K, mean_depth = _checked_perspective_inputs(normals, mask, K, mean_depth)
     g_col, g_row = log_depth_gradients(np.where(mask[..., None], normals, 0.0), K, min_cos)
     # integrate_gradients_lsq takes d/dx (x = +col) and d/dy (y = -row).
-    log_depth, lsq = integrate_gradients_lsq(g_col, -g_row, mask, rtol=rtol, maxiter=maxiter)
+    log_depth, lsq = integrate_gradients_lsq(g_col, -g_row, mask, rtol=rtol, maxiter=maxiter, progress=progress)
     depth = _to_image(_depth_of_log_depth(log_depth[mask].astype(np.float64), _grid(mask), mean_depth), mask)
     return depth, _retimed(lsq, start, method="perspective", facing_away=away, height_range=height_range(depth))
 
@@ -365,6 +384,7 @@ def integrate_perspective_bilateral(
     min_cos: float = 1e-3,
     grazing_cos: float = PERSPECTIVE_GRAZING_COS,
     weights_from: str = PERSPECTIVE_WEIGHTS_FROM,
+    progress: Callable[[int, int], None] | None = None,
 ) -> tuple[np.ndarray, IntegrationResult]:
     """Discontinuity-preserving depth under a pinhole camera: :func:`integrate_bilateral` on log-depth.
 
@@ -403,6 +423,8 @@ def integrate_perspective_bilateral(
     weights_from : str
         ``"differences"`` (default, :data:`PERSPECTIVE_WEIGHTS_FROM`) or
         ``"misfits"``: what the sigmoid compares (see :func:`integrate_bilateral`).
+    progress : callable, optional
+        See :func:`integrate_bilateral`.
 
     Returns
     -------
@@ -450,7 +472,7 @@ def integrate_perspective_bilateral(
                                min_cos)
     scale = _grazing_scale(cosines, grid.inside, float(grazing_cos), min_cos)
     run = _bilateral_irls(grid, p, q, scale, None, k, max_iter, tol, cg_rtol, final_rtol, cg_maxiter,
-                          cg_step_reduction, weights_from == "differences", PERSPECTIVE_REBUILD_EVERY)
+                          cg_step_reduction, weights_from == "differences", PERSPECTIVE_REBUILD_EVERY, progress)
     depth = _to_image(_depth_of_log_depth(run.z[grid.inside] / fx, grid, mean_depth), mask)
     return depth, _bilateral_result(
         "perspective-bilateral", run, grid, mask, start, cg_rtol,
