@@ -44,6 +44,7 @@ from photostereo.estimate import (
     masked_observations,
 )
 from photostereo.estimate.lambertian import MIN_OBSERVATIONS, observation_noise
+from photostereo.estimate.observations import stack_unshadowed
 from photostereo.io import (
     StackFiles,
     bit_depth_of,
@@ -502,6 +503,8 @@ def solve_tile(band: ImageStack, model: str, *, roughness_mode: str = "scene", m
     intensities, usable = masked_observations(band)
     if noise is not None and model in ROUGH_MODELS:
         usable = noise.usable(intensities, band.saturated[:, band.mask])
+    elif model == "lambertian-robust":
+        usable = stack_unshadowed(band, intensities)
     colour = band.images[:, band.mask, :]
     fit, albedo, _ = fit_observations(intensities, usable, colour, band.light_directions, model,
                                       roughness_mode=roughness_mode, max_iter=max_iter,

@@ -118,9 +118,10 @@ def exposures():
     return {factor: scaled(factor) for factor in (1.0, 0.5, 0.25)}
 
 
-@pytest.mark.parametrize("model", ["oren-nayar", "fujii", "auto"])
+@pytest.mark.parametrize("model", ["oren-nayar", "fujii", "auto", "lambertian-robust", "lambertian"])
 def test_the_exposure_does_not_decide_which_observations_count(exposures, model):
-    """Old code: 0.10-0.27 deg at the worst pixel (a fixed 1/255 of full scale was dark)."""
+    """Old code: 0.10-0.27 deg at the worst pixel (a fixed 1/255 of full scale was dark), 5.1 deg
+    for robust Lambertian. The official baseline uses every observation: no threshold to move."""
     reference = estimate_normals(exposures[1.0], model)
     for factor in (0.5, 0.25):
         scaled = estimate_normals(exposures[factor], model)

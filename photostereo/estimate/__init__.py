@@ -180,6 +180,10 @@ def estimate_normals(
     saturated = stack.saturated[:, stack.mask]
     if noise is not None and (model != AUTO or trim is not None):
         usable = noise.usable(intensities, saturated)  # auto untrimmed takes this itself, from saturated
+    elif model in ("lambertian-robust", AUTO):  # dark relative to each pixel's brightest, not to full scale
+        from photostereo.estimate.observations import stack_unshadowed
+
+        usable = stack_unshadowed(stack, intensities)
     if trim is not None:
         from photostereo.estimate.observations import rank_trim
 
