@@ -48,6 +48,9 @@ def register(subparsers) -> None:
                    help="fit each pixel without the darkest and brightest fractions of its observations "
                         "(highlights, cast shadows); alone: 0.1,0.5, chosen leave-one-object-out on the "
                         "DiLiGenT crops (BENCHMARKS.md); it helps shiny objects and hurts matte ones")
+    p.add_argument("--loss", default="l2", choices=("l2", "cauchy", "tukey"),
+                   help="fitted models: least squares, or a robust loss by iteratively reweighted least "
+                        "squares with the residuals in units of the stack's noise (default: %(default)s)")
     p.add_argument("--mesh-format", default="ply", choices=("ply", "obj", "stl", "glb"), help="mesh file type")
     p.add_argument("--memory", metavar="SIZE",
                    help="peak memory of the estimation, e.g. 8G; a stack that does not fit is kept on disk "
@@ -142,6 +145,9 @@ def _check_options(args) -> int:
         if args.model == "lambertian":
             raise PhotostereoError("--trim: the official 'lambertian' baseline uses every observation; "
                                    "use --model lambertian-robust or another model")
+    if args.loss != "l2" and args.model in ("lambertian", "auto"):
+        raise PhotostereoError(f"--loss: {args.loss!r} is for the fitted models, not --model {args.model} "
+                               "(use --model lambertian-robust or a rough model)")
     return parse_memory(args.memory) if args.memory is not None else default_memory_budget()
 
 
@@ -200,6 +206,11 @@ def run(args) -> int:
                 raise PhotostereoError("--trim: not available when the stack is estimated in bands (--memory, "
                                        "--tile-rows, --dask); give more --memory or leave --trim out")
             options["trim"] = args.trim
+        if args.loss != "l2":
+            if rows is not None:
+                raise PhotostereoError("--loss: not available when the stack is estimated in bands (--memory, "
+                                       "--tile-rows, --dask); give more --memory or leave --loss out")
+            options["loss"] = args.loss
         if rows is None:
             from photostereo.estimate import AUTO, ROUGH_MODELS
 
@@ -258,7 +269,8 @@ def write_outputs(folder: Path, result, args, timings: dict, seconds: float, pla
     from photostereo import output
 
     output.write_outputs(folder, result, mesh_format=args.mesh_format,
-                         parameters={"srgb": args.srgb, "dask": args.dask, "trim": args.trim, **(plan or {})},
+                         parameters={"srgb": args.srgb, "dask": args.dask, "trim": args.trim, "loss": args.loss,
+                                     **(plan or {})},
                          timings=timings, seconds=seconds, invocation=invocation(args))
 
 

@@ -110,6 +110,7 @@ def estimate_normals(
     tile_pixels: int | None = None,
     progress=None,
     trim=None,
+    loss: str = "l2",
 ) -> NormalEstimate:
     """Estimate normals, albedo (and roughness) over a stack's mask.
 
@@ -143,6 +144,11 @@ def estimate_normals(
         shadows; :func:`photostereo.estimate.observations.rank_trim`,
         e.g. :data:`~photostereo.estimate.observations.DEFAULT_TRIM`). Not for
         the official ``"lambertian"`` baseline, which uses every observation.
+    loss : {"l2", "cauchy", "tukey"}
+        ``"l2"`` least squares; ``"cauchy"`` or ``"tukey"`` a robust loss by
+        iteratively reweighted least squares, with the residuals scaled by the
+        stack's noise model (:func:`photostereo.estimate.observations.fit_robust`).
+        Not for the official ``"lambertian"`` baseline, nor (yet) ``"auto"``.
 
     Returns
     -------
@@ -161,6 +167,11 @@ def estimate_normals(
     check_int("max_iter", max_iter, 1, optional=True)
     check_int("tile_pixels", tile_pixels, 1, optional=True)
     check_type("progress", progress, Callable, "a callable progress(done, total)", optional=True)
+    from photostereo.estimate.observations import LOSSES
+
+    check_option("loss", loss, LOSSES)
+    if loss != "l2" and model in ("lambertian", AUTO):
+        raise PhotostereoError(f"loss: {loss!r} is for the fitted models, not {model!r} (it takes 'l2')")
     start = time.perf_counter()
     intensities, usable = masked_observations(stack)
     if trim is not None and model == "lambertian":
@@ -175,10 +186,10 @@ def estimate_normals(
             raise PhotostereoError("regions: roughness_mode='region' needs a region map")
         region_labels = np.asarray(regions)[stack.mask]
     noise = None
-    if model in ROUGH_MODELS + (AUTO,):  # the noise, not the exposure, says which observations are dark
+    if model in ROUGH_MODELS + (AUTO,) or loss != "l2":  # the noise, not the exposure, decides what is dark
         noise = observation_noise(intensities, stack.light_directions, usable, stack.mask)
     saturated = stack.saturated[:, stack.mask]
-    if noise is not None and (model != AUTO or trim is not None):
+    if model in ROUGH_MODELS or (model == AUTO and trim is not None):
         usable = noise.usable(intensities, saturated)  # auto untrimmed takes this itself, from saturated
     elif model in ("lambertian-robust", AUTO):  # dark relative to each pixel's brightest, not to full scale
         from photostereo.estimate.observations import stack_unshadowed
@@ -199,7 +210,8 @@ def estimate_normals(
     else:
         fit, albedo_c, timings = fit_observations(
             intensities, usable, colour, stack.light_directions, model, roughness_mode=roughness_mode,
-            region_labels=region_labels, max_iter=max_iter, tile_pixels=tile_pixels, progress=progress, noise=noise)
+            region_labels=region_labels, max_iter=max_iter, tile_pixels=tile_pixels, progress=progress, noise=noise,
+            loss=loss)
     distrust_unseen_and_unlit(fit, albedo_c, model)
     timings["total"] = time.perf_counter() - start
     estimate = to_maps(stack.mask, stack.num_lights, fit, albedo_c, model, timings)
@@ -276,6 +288,7 @@ def fit_observations(
     progress=None,
     scene_roughness: float | None = None,
     noise=None,
+    loss: str = "l2",
 ):
     """The pixel-level core of :func:`estimate_normals`, on P pixels' observations.
 
@@ -303,6 +316,8 @@ def fit_observations(
         it is; pixel mode: the prior centre), instead of fitting it here.
     noise : photostereo.noise.NoiseModel, optional
         The noise model that decided ``usable``; recorded as ``info["noise"]``.
+    loss : str
+        As :func:`estimate_normals`; a robust loss needs ``noise``.
 
     Returns
     -------
@@ -331,11 +346,11 @@ def fit_observations(
     fit = _concatenate(parts) if parts else fit_lambertian(intensities, lights, usable)
     timings["lambertian"] = time.perf_counter() - start
     used = None if model == "lambertian" else usable
+    kwargs = {} if max_iter is None else {"max_iter": max_iter}
     if model in ROUGH_MODELS:
         from photostereo.estimate.oren_nayar import fit_oren_nayar
 
         t0 = time.perf_counter()
-        kwargs = {} if max_iter is None else {"max_iter": max_iter}
         if scene_roughness is not None:
             kwargs.update(roughness_init=scene_roughness, roughness_fixed=True)
         if noise is not None and roughness_mode == "pixel":
@@ -350,6 +365,13 @@ def fit_observations(
         rough.info.setdefault("model", model)
         fit = rough
         timings["rough_fit"] = time.perf_counter() - t0
+    if loss != "l2":
+        from photostereo.estimate.observations import fit_robust
+
+        t0 = time.perf_counter()
+        fit, used = fit_robust(intensities, lights, usable, fit, model, noise, loss, roughness_mode=roughness_mode,
+                               regions=region_labels, **kwargs)
+        timings["robust_loss"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     shading = _unit_shading(model, fit.normals, lights, fit.roughness)
     albedo_c = channel_albedo(colour, shading, used)

@@ -201,7 +201,9 @@ def normal_equations(code, obs, used, lights, normals, albedo, rough, with_rough
         Index of the model in reflectance.MODELS.
     obs : (P, K) float64
         Observations, pixel-major (each pixel's K values contiguous).
-    used : (P, K) bool
+    used : (P, K) bool or float64
+        The observations used; float: the square roots of their weights (0: unused),
+        so that each pixel's cost is ``sum_k w_k r_k^2``.
     lights : (K, 3) float64, normals : (P, 3), albedo : (P,), rough : (P,) float64
     with_roughness, project : bool
     squared : bool
@@ -231,13 +233,15 @@ def normal_equations(code, obs, used, lights, normals, albedo, rough, with_rough
         for k in range(num_lights):
             if not used[p, k]:
                 continue
+            root_w = used[p, k] * 1.0  # weighted least squares: every term scaled by sqrt(w)
             lx, ly, lz = lights[k, 0], lights[k, 1], lights[k, 2]
-            y = obs[p, k]
+            y = obs[p, k] * root_w
             ci = lx * nx + ly * ny + lz * nz
             if ci <= 0.0:  # attached shadow: the model is 0 with no derivatives
                 yy += y * y
                 continue
             val, d_ci, d_cr, c2, c3 = _shade(code, ci, nz, lz, a, consts)
+            val, d_ci, d_cr, c2, c3 = val * root_w, d_ci * root_w, d_cr * root_w, c2 * root_w, c3 * root_w
             c0 = d_ci * (lx * t1x + ly * t1y + lz * t1z) + d_cr * t1z
             c1 = d_ci * (lx * t2x + ly * t2y + lz * t2z) + d_cr * t2z
             h00 += c0 * c0

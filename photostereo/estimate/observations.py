@@ -167,3 +167,128 @@ def rank_trim_reference(intensities: np.ndarray, usable: np.ndarray, trim=DEFAUL
             kept[k, pixel] = True
     return kept
 
+
+LOSSES = ("l2", "cauchy", "tukey")
+"""Losses of the per-pixel fits: least squares, or a robust loss by iteratively
+reweighted least squares (:func:`fit_robust`). The default everywhere is ``"l2"``.
+Robust Lambertian's mean over the ten DiLiGenT crops is 15.35 deg with l2, 14.67 with
+Cauchy and 14.95 with Tukey (Cauchy better on 8 of 10, but cow 29.55 -> 31.61 and pot2
+15.88 -> 15.98 deg); UW gray 4.65, 4.14 and 5.05 deg; at 3-10x the time of the l2 fit. On a
+sigma = 0.4 Oren-Nayar sphere with 10% of observations +0.3 (24 lights, 0.5% noise) the
+Oren-Nayar fit gets 17.0, 9.3 and 3.3 deg. Since the loss costs accuracy on some real
+objects and several times the time, it is an option (``--loss``), not the default."""
+
+LOSS_TUNING = {"cauchy": 2.3849, "tukey": 4.6851}
+"""Tuning constants ``c`` in noise standard deviations: each loss's 95% asymptotic
+efficiency under Gaussian noise (Holland and Welsch 1977)."""
+
+ROBUST_ITERATIONS = 5
+"""At most this many reweighted fits; they stop earlier once no weight moves by more
+than :data:`WEIGHT_TOLERANCE`."""
+
+WEIGHT_TOLERANCE = 0.01
+
+
+def robust_weights(standardised: np.ndarray, loss: str) -> np.ndarray:
+    """IRLS weights ``psi(u) / u`` of residuals in units of their noise standard deviation.
+
+    ``cauchy``: ``1 / (1 + (u / c)^2)``; ``tukey``: ``(1 - (u / c)^2)^2`` inside ``|u| < c``,
+    0 outside; ``l2``: 1. ``c`` is :data:`LOSS_TUNING`.
+
+    Parameters
+    ----------
+    standardised : (K, P) float
+        Residuals divided by the noise standard deviation.
+    loss : str
+        One of :data:`LOSSES`.
+
+    Returns
+    -------
+    weights : (K, P) float64 in [0, 1]
+    """
+    u = np.asarray(standardised, dtype=np.float64)
+    if loss == "l2":
+        return np.ones(u.shape)
+    ratio2 = (u / LOSS_TUNING[loss]) ** 2
+    if loss == "cauchy":
+        return 1.0 / (1.0 + ratio2)
+    return np.where(ratio2 < 1.0, (1.0 - ratio2) ** 2, 0.0)
+
+
+def fit_robust(intensities, lights, usable, start, model: str, noise, loss: str, **fit_options):
+    """A robust fit of ``model`` by iteratively reweighted least squares from a least-squares one.
+
+    Each round takes the residuals of the current fit in units of the noise model's
+    standard deviation at the predicted value, ``u = (I - f) / sd(f)``, weights the
+    observations by :func:`robust_weights` and fits again by Levenberg-Marquardt
+    (:func:`photostereo.estimate.oren_nayar.fit_oren_nayar`, its ``"lambertian"``
+    model for robust Lambertian; a shared roughness is fitted again from its current
+    value). A pixel left with fewer than 3 observations of non-zero weight keeps
+    them all at weight 1.
+
+    Parameters
+    ----------
+    intensities : (K, P) float
+    lights : (K, 3) float
+    usable : (K, P) bool
+        The observations the least-squares fit used.
+    start : PixelFit
+        The least-squares fit (normals, albedo, roughness).
+    model : str
+        ``"lambertian-robust"`` or a rough model.
+    noise : photostereo.noise.NoiseModel
+        The stack's noise model: the scale of the residuals.
+    loss : str
+        One of :data:`LOSSES` other than ``"l2"``.
+    **fit_options
+        ``roughness_mode``, ``regions``, ``roughness_init``, ``roughness_fixed``,
+        ``noise_variance``, ``max_iter`` as for ``fit_oren_nayar``.
+
+    Returns
+    -------
+    fit : PixelFit
+        ``residual`` is the unweighted RMS over the usable observations;
+        ``info["loss"]`` holds the loss, its ``c``, the rounds and the mean weight.
+    weights : (K, P) float64
+        The weights of the last round (0 where not usable).
+    """
+    from photostereo.estimate.oren_nayar import fit_oren_nayar
+    from photostereo.reflectance import radiance
+
+    y = np.asarray(intensities, dtype=np.float64)
+    solver_model = "lambertian" if model == "lambertian-robust" else model
+    fit, weights, rounds = start, None, 0
+    # the smallest positive noise sd: a noise-free render's residuals stay finite
+    floor = max(float(noise.std(noise.black_level)), 1e-6 * float(np.nanmax(np.abs(y), initial=1.0)))
+    for rounds in range(1, ROBUST_ITERATIONS + 1):
+        ok = fit.valid & np.all(np.isfinite(fit.normals), axis=1)
+        rough = 0.0 if fit.roughness is None else np.nan_to_num(fit.roughness[ok])
+        predicted = np.zeros(y.shape)
+        predicted[:, ok] = radiance(solver_model, fit.normals[ok], lights, fit.albedo[ok], rough)
+        scale = np.maximum(noise.std(predicted), floor)
+        new = np.where(usable, robust_weights(np.nan_to_num(y - predicted) / scale, loss), 0.0)
+        few = np.count_nonzero(new, axis=0) < MIN_KEPT
+        new[:, few] = usable[:, few]
+        if weights is not None and np.max(np.abs(new - weights), initial=0.0) < WEIGHT_TOLERANCE:
+            break
+        weights = new
+        options = dict(fit_options)
+        if fit.roughness is not None and not options.get("roughness_fixed"):
+            options["roughness_init"] = float(fit.info["roughness"]) if np.isscalar(fit.info["roughness"]) \
+                else options.get("roughness_init")
+        init = np.where(ok[:, None], fit.normals, np.array([0.0, 0.0, 1.0]))
+        refit = fit_oren_nayar(y, lights, usable, init, np.nan_to_num(fit.albedo), model=solver_model,
+                               weights=weights, **options)
+        refit.valid &= start.valid
+        fit = refit
+    ok = fit.valid & np.all(np.isfinite(fit.normals), axis=1)
+    rough = 0.0 if fit.roughness is None else np.nan_to_num(fit.roughness[ok])
+    predicted = np.zeros(y.shape)
+    predicted[:, ok] = radiance(solver_model, fit.normals[ok], lights, fit.albedo[ok], rough)
+    squared = np.where(usable, (y - predicted) ** 2, 0.0).sum(axis=0)
+    fit.residual = np.where(ok, np.sqrt(squared / np.maximum(usable.sum(axis=0), 1)), np.nan)
+    if solver_model == "lambertian":  # no roughness to report
+        fit.info = {key: value for key, value in fit.info.items() if not key.startswith("roughness")}
+    fit.info.update(model=model, loss={"loss": loss, "c": LOSS_TUNING[loss], "rounds": rounds,
+                                       "mean_weight": float(weights[usable].mean()) if usable.any() else 1.0})
+    return fit, weights

@@ -112,7 +112,8 @@ def _equations(model, obs, used, lights, normals, albedo, rough, with_roughness,
     eq = _Equations(np.empty(num_pixels), np.empty((num_pixels, m, m)), np.empty((num_pixels, m)),
                     np.empty(num_pixels))
     _kernels.normal_equations(
-        _kernels.MODEL_CODES[model], np.ascontiguousarray(obs), np.ascontiguousarray(used, dtype=bool), lights,
+        _kernels.MODEL_CODES[model], np.ascontiguousarray(obs),
+        np.ascontiguousarray(used if used.dtype == np.float64 else used.astype(bool, copy=False)), lights,
         np.ascontiguousarray(normals), np.ascontiguousarray(albedo, dtype=np.float64),
         np.ascontiguousarray(rough, dtype=np.float64), with_roughness, project_albedo, squared,
         eq.cost, eq.hessian, eq.gradient, eq.albedo)
@@ -127,8 +128,9 @@ def _equations_numpy(model, obs, used, lights, normals, albedo, rough, with_roug
     ----------
     obs : (P, K) float64
         Observations, pixel-major, zero where not used.
-    used : (P, K) bool
-        The observations used.
+    used : (P, K) bool or float64
+        The observations used; float: the square roots of their weights (0:
+        unused), for the cost ``sum_k w_k r_k^2``.
     lights : (K, 3) float64
     normals : (P, 3), albedo : (P,), rough : (P,) float64
     with_roughness : bool
@@ -140,8 +142,8 @@ def _equations_numpy(model, obs, used, lights, normals, albedo, rough, with_roug
         ``rough`` is sigma^2 (a model of :data:`SQUARED_ROUGHNESS`), and so is
         the roughness column's parameter.
     """
-    obs = obs.T
     used = used.T.astype(np.float64)
+    obs = obs.T * used
     ci = lights @ normals.T
     cr = normals[:, 2][None, :]
     lv = lights[:, 2][:, None]
@@ -281,7 +283,7 @@ def _fit_shared_roughness(model, obs, used, lights, normals, albedo, labels, num
     lam_pixel = np.full(labels.size, _LAMBDA_START)
     members = np.bincount(labels, None, num_labels)
     num_params = 3 * members + 1
-    dof = np.maximum(np.bincount(labels, used.sum(axis=1), num_labels) - num_params, 1)
+    dof = np.maximum(np.bincount(labels, np.count_nonzero(used, axis=1), num_labels) - num_params, 1)
     converged = np.zeros(num_labels, dtype=bool)
     iterations = 0
 
@@ -367,7 +369,7 @@ def _fit_pixels(model, obs, used, lights, normals, albedo, rough, free_rough, pr
 
     everyone = np.arange(num_pixels)
     num_params = 3 + (1 if free_rough else 0)
-    dof = np.maximum(used.sum(axis=1) - num_params, 1)
+    dof = np.maximum(np.count_nonzero(used, axis=1) - num_params, 1)
     eq = evaluate(everyone, normals, albedo, rough)
     albedo = eq.albedo.copy()
     lam = np.full(num_pixels, _LAMBDA_START)
@@ -464,6 +466,7 @@ def fit_oren_nayar(
     roughness_fixed: bool = False,
     roughness_prior: float = 1e-4,
     noise_variance=None,
+    weights=None,
     sample_pixels: int | None = 4096,
     max_iter: int = 50,
     tol: float = 1e-7,
@@ -512,6 +515,10 @@ def fit_oren_nayar(
         ``noise_variance / PIXEL_PRIOR_SD^2``) instead of ``roughness_prior``:
         weighted by the noise, not by the signal. (A shared roughness carries a far weaker prior toward
         ``roughness_init``, only to stay well-posed.)
+    weights : (K, P) float, optional
+        Non-negative per-observation weights of the least squares (robust losses
+        by iteratively reweighted least squares,
+        :func:`photostereo.estimate.observations.fit_robust`); 1 when absent.
     sample_pixels : int or None
         Pixels per label used to fit a shared roughness (None: all); the normals
         of all pixels are fitted afterwards at that roughness.
@@ -561,6 +568,10 @@ def fit_oren_nayar(
         init_albedo = check_array("init_albedo", init_albedo, ("P",), dtype_kind="fiu", dims=dims)
     if noise_variance is not None:
         noise_variance = check_array("noise_variance", noise_variance, ("P",), dtype_kind="fiu", dims=dims)
+    if weights is not None:
+        weights = check_array("weights", weights, ("K", "P"), dtype_kind="fiu", dims=dims)
+        if not np.all(weights[used_b] >= 0):
+            raise PhotostereoError("weights: must be non-negative and finite where observations are used")
     has_rough = ROUGHNESS_UNITS[model] is not None
     bounds = ROUGHNESS_BOUNDS[model]
     rough0 = DEFAULT_ROUGHNESS_INIT if roughness_init is None else float(roughness_init)
@@ -594,6 +605,8 @@ def fit_oren_nayar(
     else:  # the Lambertian projection of the data on the start normals
         shade = np.maximum(normals @ lights.T, 0.0) * used
         albedo = np.einsum("pk,pk->p", shade, obs) / np.maximum(np.einsum("pk,pk->p", shade, shade), 1e-300)
+    if weights is not None:  # the solvers take the square roots of the weights in place of the flags
+        used = np.ascontiguousarray(np.sqrt(np.asarray(weights, dtype=np.float64)[:, idx].T) * used)
     timings = {}
 
     # The solver's roughness parameter: sigma^2 where sigma would be stationary at 0.
@@ -616,7 +629,7 @@ def fit_oren_nayar(
     label_param = np.full(num_labels, param0)
     label_converged = np.ones(num_labels, dtype=bool)
     label_std_error = np.full(num_labels, np.nan)
-    energy = np.einsum("pk,pk->p", obs, obs)
+    energy = np.einsum("pk,pk->p", obs, obs) if weights is None else np.einsum("pk,pk,pk->p", obs, obs, used * used)
     start_normals, start_albedo = normals.copy(), albedo.copy()
     sample = np.zeros(0, dtype=np.int64)
     if has_rough and idx.size and not roughness_fixed:
