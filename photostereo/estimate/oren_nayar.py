@@ -550,6 +550,50 @@ def fit_oren_nayar(
         Bad shapes, unknown model or mode, or bad region labels.
     """
     start = time.perf_counter()
+    problem = _checked_problem(intensities, lights, valid, init_normals, init_albedo, model, roughness_mode,
+                               regions, roughness_init, roughness_fixed, noise_variance, weights)
+    state = _start_state(problem, init_normals, init_albedo, weights)
+    timings = {}
+    t0 = time.perf_counter()
+    shared = _shared_stage(problem, state, sample_pixels, max_iter, tol)
+    timings["roughness"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    pixels = _pixel_stage(problem, state, shared, roughness_prior, max_iter, tol, progress)
+    timings["normals"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    diagnostics = _diagnostics(problem, state, shared, pixels, sample_pixels)
+    timings["diagnostics"] = time.perf_counter() - t0
+    timings["total"] = time.perf_counter() - start
+    return _assemble(problem, state, shared, pixels, diagnostics, sample_pixels, timings)
+
+
+@dataclass
+class _Problem:
+    """The checked inputs of :func:`fit_oren_nayar`, in the solver's terms."""
+
+    model: str
+    roughness_mode: str
+    y: np.ndarray  # (K, P) observations as given
+    lights: np.ndarray  # (K, 3) float64
+    used: np.ndarray  # (K, P) bool: usable and finite
+    labels: np.ndarray  # (P,) int64 region labels (0 outside region mode)
+    noise_variance: np.ndarray | None
+    roughness_fixed: bool
+    has_rough: bool
+    squared: bool  # the roughness parameter is sigma^2 (SQUARED_ROUGHNESS)
+    rough0: float  # start of the roughness (sigma or r)
+    bounds: tuple  # (low, high) of the roughness parameter
+
+    def to_parameter(self, value):
+        return value * value if self.squared else value
+
+    def to_roughness(self, value):
+        return np.sqrt(np.maximum(value, 0.0)) if self.squared else value
+
+
+def _checked_problem(intensities, lights, valid, init_normals, init_albedo, model, roughness_mode, regions,
+                     roughness_init, roughness_fixed, noise_variance, weights) -> _Problem:
+    """Check every argument of :func:`fit_oren_nayar` (one-line :class:`PhotostereoError` naming it)."""
     check_model(model)
     if roughness_mode not in ROUGHNESS_MODES:
         raise PhotostereoError(f"roughness_mode: {roughness_mode!r} is not one of {', '.join(ROUGHNESS_MODES)}")
@@ -557,15 +601,14 @@ def fit_oren_nayar(
     y = check_array("intensities", intensities, ("K", "P"), dtype_kind="fiu", dims=dims)
     lights = np.asarray(check_array("lights", lights, ("K", 3), dtype_kind="fiu", finite=True, dims=dims),
                         dtype=np.float64)
-    init_normals = check_array("init_normals", init_normals, ("P", 3), dtype_kind="fiu", dims=dims)
-    num_pixels = dims["P"]
+    check_array("init_normals", init_normals, ("P", 3), dtype_kind="fiu", dims=dims)
     finite = np.isfinite(y)
     if valid is None:
         used_b = finite
     else:
         used_b = check_array("valid", valid, ("K", "P"), dtype_kind="b", dims=dims) & finite
     if init_albedo is not None:
-        init_albedo = check_array("init_albedo", init_albedo, ("P",), dtype_kind="fiu", dims=dims)
+        check_array("init_albedo", init_albedo, ("P",), dtype_kind="fiu", dims=dims)
     if noise_variance is not None:
         noise_variance = check_array("noise_variance", noise_variance, ("P",), dtype_kind="fiu", dims=dims)
     if weights is not None:
@@ -584,120 +627,183 @@ def fit_oren_nayar(
     if roughness_mode == "region":
         if regions is None:
             raise PhotostereoError("regions: roughness_mode='region' needs (P,) region labels")
-        labels_all = check_array("regions", regions, ("P",), dtype_kind="iu", dims=dims).astype(np.int64)
-        if labels_all.size and labels_all.min() < 0:
+        labels = check_array("regions", regions, ("P",), dtype_kind="iu", dims=dims).astype(np.int64)
+        if labels.size and labels.min() < 0:
             raise PhotostereoError("regions: labels must be non-negative integers")
     else:
-        labels_all = np.zeros(num_pixels, dtype=np.int64)
+        labels = np.zeros(dims["P"], dtype=np.int64)
+    # The solver's roughness parameter: sigma^2 where sigma would be stationary at 0.
+    squared = model in SQUARED_ROUGHNESS
+    param_bounds = tuple(value * value for value in bounds) if squared else bounds
+    return _Problem(model, roughness_mode, y, lights, used_b, labels, noise_variance, roughness_fixed,
+                    has_rough, squared, rough0, param_bounds)
 
-    counts = used_b.sum(axis=0)
-    ok = counts >= MIN_OBSERVATIONS
-    idx = np.flatnonzero(ok)
-    used = np.ascontiguousarray(used_b[:, idx].T)  # (P, K): each pixel's observations contiguous
-    obs = np.where(used, y[:, idx].T, 0.0).astype(np.float64)
+
+@dataclass
+class _State:
+    """The pixels with enough observations, pixel-major, and their start."""
+
+    idx: np.ndarray  # (N,) indices of those pixels among the P
+    counts: np.ndarray  # (P,) usable observations of every pixel
+    obs: np.ndarray  # (N, K) float64, zero where not used
+    used: np.ndarray  # (N, K) bool, or float64 square roots of the weights
+    normals: np.ndarray  # (N, 3)
+    albedo: np.ndarray  # (N,)
+    energy: np.ndarray  # (N,) weighted sum of squared observations
+
+
+def _start_state(problem: _Problem, init_normals, init_albedo, weights) -> _State:
+    """Gather the pixels with at least :data:`MIN_OBSERVATIONS` usable observations and their
+    start: the given normals (NaN or zero rows at the view axis, kept in the visible
+    hemisphere), the given albedo or the Lambertian projection of the data on them."""
+    counts = problem.used.sum(axis=0)
+    idx = np.flatnonzero(counts >= MIN_OBSERVATIONS)
+    used = np.ascontiguousarray(problem.used[:, idx].T)  # (P, K): each pixel's observations contiguous
+    obs = np.where(used, problem.y[:, idx].T, 0.0).astype(np.float64)
     normals = np.nan_to_num(np.asarray(init_normals, dtype=np.float64)[idx])
     length = np.linalg.norm(normals, axis=1)
     normals = np.where(length[:, None] > 0, normals / np.where(length > 0, length, 1.0)[:, None], [0.0, 0.0, 1.0])
     normals[:, 2] = np.maximum(normals[:, 2], 1e-3)
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-    if init_albedo is not None and not LINEAR_IN_ALBEDO[model]:
+    if init_albedo is not None and not LINEAR_IN_ALBEDO[problem.model]:
         albedo = np.nan_to_num(np.asarray(init_albedo, dtype=np.float64)[idx])
     else:  # the Lambertian projection of the data on the start normals
-        shade = np.maximum(normals @ lights.T, 0.0) * used
+        shade = np.maximum(normals @ problem.lights.T, 0.0) * used
         albedo = np.einsum("pk,pk->p", shade, obs) / np.maximum(np.einsum("pk,pk->p", shade, shade), 1e-300)
-    if weights is not None:  # the solvers take the square roots of the weights in place of the flags
+    if weights is None:
+        energy = np.einsum("pk,pk->p", obs, obs)
+    else:  # the solvers take the square roots of the weights in place of the flags
         used = np.ascontiguousarray(np.sqrt(np.asarray(weights, dtype=np.float64)[:, idx].T) * used)
-    timings = {}
+        energy = np.einsum("pk,pk,pk->p", obs, obs, used * used)
+    return _State(idx, counts, obs, used, normals, albedo, energy)
 
-    # The solver's roughness parameter: sigma^2 where sigma would be stationary at 0.
-    squared = model in SQUARED_ROUGHNESS
 
-    def to_parameter(value):
-        return value * value if squared else value
+@dataclass
+class _Shared:
+    """Stage 1's result: the shared roughness parameter of each label and of each pixel."""
 
-    def to_roughness(value):
-        return np.sqrt(np.maximum(value, 0.0)) if squared else value
+    uniq: np.ndarray  # (R,) the region labels present
+    labels: np.ndarray  # (N,) each pixel's index into uniq
+    label_param: np.ndarray  # (R,)
+    converged: np.ndarray  # (R,) bool
+    std_error: np.ndarray  # (R,) of the parameter (NaN where not fitted)
+    iterations: int
+    param: np.ndarray  # (N,) the parameter each pixel starts stage 2 with
+    sample: np.ndarray  # pixels (indices into N) the joint fit used
+    start_normals: np.ndarray  # (N, 3) and start_albedo (N,): the state before the joint fit
+    start_albedo: np.ndarray
 
-    param_bounds = (to_parameter(bounds[0]), to_parameter(bounds[1]))
-    param0 = to_parameter(rough0)
 
-    # 1. the shared roughness (scene or region; the prior centre in pixel mode)
-    t0 = time.perf_counter()
-    uniq, labels = np.unique(labels_all[idx], return_inverse=True)
+def _shared_stage(problem: _Problem, state: _State, sample_pixels, max_iter, tol) -> _Shared:
+    """Stage 1: one roughness per label (scene or region; the prior centre in pixel mode),
+    fitted jointly with the normals of a subsample (:func:`_fit_shared_roughness`), whose
+    normals and albedo in ``state`` are updated in place."""
+    uniq, labels = np.unique(problem.labels[state.idx], return_inverse=True)
     num_labels = uniq.size
-    shared_iterations = 0
-    label_param = np.full(num_labels, param0)
-    label_converged = np.ones(num_labels, dtype=bool)
-    label_std_error = np.full(num_labels, np.nan)
-    energy = np.einsum("pk,pk->p", obs, obs) if weights is None else np.einsum("pk,pk,pk->p", obs, obs, used * used)
-    start_normals, start_albedo = normals.copy(), albedo.copy()
-    sample = np.zeros(0, dtype=np.int64)
-    if has_rough and idx.size and not roughness_fixed:
-        fit_labels = labels if roughness_mode == "region" else np.zeros_like(labels)
-        fit_count = num_labels if roughness_mode == "region" else 1
+    param0 = problem.to_parameter(problem.rough0)
+    shared = _Shared(uniq, labels, np.full(num_labels, param0), np.ones(num_labels, dtype=bool),
+                     np.full(num_labels, np.nan), 0, np.full(state.idx.size, param0), np.zeros(0, dtype=np.int64),
+                     state.normals.copy(), state.albedo.copy())
+    if problem.has_rough and state.idx.size and not problem.roughness_fixed:
+        region = problem.roughness_mode == "region"
+        fit_labels = labels if region else np.zeros_like(labels)
+        fit_count = num_labels if region else 1
         sample = _subsample(fit_labels, fit_count, sample_pixels)
-        prior_label = _SHARED_PRIOR * np.bincount(fit_labels[sample], energy[sample], fit_count)
-        (label_param, normals[sample], albedo[sample], shared_iterations, label_converged,
-         label_std_error) = _fit_shared_roughness(
-            model, obs[sample], used[sample], lights, normals[sample], albedo[sample],
-            fit_labels[sample], fit_count, param0, prior_label, max_iter, tol, param_bounds, squared)
-        param = label_param[fit_labels]
-    else:
-        param = np.full(idx.size, param0)
-    label_rough = to_roughness(label_param)
-    scene_rough = float(np.median(to_roughness(param))) if param.size else rough0
-    timings["roughness"] = time.perf_counter() - t0
+        prior_label = _SHARED_PRIOR * np.bincount(fit_labels[sample], state.energy[sample], fit_count)
+        (shared.label_param, state.normals[sample], state.albedo[sample], shared.iterations, shared.converged,
+         shared.std_error) = _fit_shared_roughness(
+            problem.model, state.obs[sample], state.used[sample], problem.lights, state.normals[sample],
+            state.albedo[sample], fit_labels[sample], fit_count, param0, prior_label, max_iter, tol,
+            problem.bounds, problem.squared)
+        shared.param = shared.label_param[fit_labels]
+        shared.sample = sample
+    return shared
 
-    # 2. every pixel's normal (and albedo, and roughness in pixel mode)
-    t0 = time.perf_counter()
-    free_rough = has_rough and roughness_mode == "pixel"
-    prior_center = param.copy()
-    if noise_variance is None:
-        prior_weight = roughness_prior * energy
-    else:
-        prior_weight = np.asarray(noise_variance, dtype=np.float64)[idx] / PIXEL_PRIOR_SD ** 2
 
-    def fit_pixels(index, start_n, start_a):
+@dataclass
+class _Pixels:
+    """Stage 2's result over the N pixels."""
+
+    normals: np.ndarray
+    albedo: np.ndarray
+    param: np.ndarray
+    iterations: np.ndarray
+    converged: np.ndarray
+    eq: _Equations
+    free_rough: bool
+    prior_center: np.ndarray
+    prior_weight: np.ndarray
+
+
+def _pixel_stage(problem: _Problem, state: _State, shared: _Shared, roughness_prior, max_iter, tol,
+                 progress) -> _Pixels:
+    """Stage 2: every pixel's normal (and albedo, and roughness in pixel mode) at the shared
+    roughness (:func:`_fit_pixels`). The joint stage may leave a pixel in another basin than
+    its start's, so the sample is fitted from the start too, keeping whichever ends lower."""
+    free_rough = problem.has_rough and problem.roughness_mode == "pixel"
+    prior_center = shared.param.copy()
+    if problem.noise_variance is None:
+        prior_weight = roughness_prior * state.energy
+    else:
+        prior_weight = np.asarray(problem.noise_variance, dtype=np.float64)[state.idx] / PIXEL_PRIOR_SD ** 2
+
+    def fit_pixels(index, start_n, start_a, start_p):
         """Stage 2 on the pixels ``index`` (all, without copying the observations, when None)."""
         pick = slice(None) if index is None else index
-        return _fit_pixels(model, obs[pick], used[pick], lights, start_n[pick].copy(), start_a[pick].copy(),
-                           param[pick].copy(), free_rough, prior_center[pick], prior_weight[pick],
-                           max_iter, tol, param_bounds, squared, progress if index is None else None)
+        return _fit_pixels(problem.model, state.obs[pick], state.used[pick], problem.lights, start_n[pick].copy(),
+                           start_a[pick].copy(), start_p[pick].copy(), free_rough, prior_center[pick],
+                           prior_weight[pick], max_iter, tol, problem.bounds, problem.squared,
+                           progress if index is None else None)
 
-    normals, albedo, param, iterations, converged, eq = fit_pixels(None, normals, albedo)
-    if sample.size:
-        # The joint stage may leave a pixel in another basin than its start's; fit
-        # the sample from the start too and keep whichever ends lower.
-        alt_n, alt_a, alt_p, alt_it, alt_conv, alt_eq = fit_pixels(sample, start_normals, start_albedo)
+    normals, albedo, param, iterations, converged, eq = fit_pixels(None, state.normals, state.albedo, shared.param)
+    sample = shared.sample
+    if sample.size:  # from the start normals, at the roughness the first pass reached
+        alt_n, alt_a, alt_p, alt_it, alt_conv, alt_eq = fit_pixels(sample, shared.start_normals,
+                                                                   shared.start_albedo, param)
         lower = alt_eq.cost < eq.cost[sample]
         chosen = sample[lower]
         normals[chosen], albedo[chosen], param[chosen] = alt_n[lower], alt_a[lower], alt_p[lower]
         iterations[chosen] = iterations[chosen] + alt_it[lower]
         converged[chosen] = alt_conv[lower]
         _put(eq, chosen, _take(alt_eq, lower))
-    rough = to_roughness(param)
-    timings["normals"] = time.perf_counter() - t0
+    return _Pixels(normals, albedo, param, iterations, converged, eq, free_rough, prior_center, prior_weight)
 
-    # 3. uncertainty, residual and conditioning
-    t0 = time.perf_counter()
-    num_params = 3 + (1 if free_rough else 0)  # normal (2), albedo (free or eliminated), roughness
-    uncertainty = _uncertainty_deg(eq, counts[idx], num_params) if idx.size else np.zeros(0)
-    data_cost = eq.cost - (prior_weight * (param - prior_center) ** 2 if free_rough else 0.0)
-    rms = np.sqrt(np.maximum(data_cost, 0.0) / np.maximum(counts[idx], 1))
-    if has_rough and idx.size:
-        # summary statistics: the shared-roughness sample (every label) is plenty
-        probe = _subsample(labels, num_labels, sample_pixels)
-        cond = _condition_numbers(model, obs[probe], used[probe], lights, normals[probe], albedo[probe],
-                                  rough[probe])
+
+def _diagnostics(problem: _Problem, state: _State, shared: _Shared, pixels: _Pixels, sample_pixels):
+    """Stage 3: each pixel's normal uncertainty (degrees) and RMS residual (the prior's term
+    left out), and the conditioning summary over the shared-roughness sample of every label.
+
+    Returns
+    -------
+    uncertainty : (N,), rms : (N,) float64, condition : dict
+    """
+    counts = state.counts[state.idx]
+    num_params = 3 + (1 if pixels.free_rough else 0)  # normal (2), albedo (free or eliminated), roughness
+    uncertainty = _uncertainty_deg(pixels.eq, counts, num_params) if state.idx.size else np.zeros(0)
+    prior_cost = pixels.prior_weight * (pixels.param - pixels.prior_center) ** 2 if pixels.free_rough else 0.0
+    rms = np.sqrt(np.maximum(pixels.eq.cost - prior_cost, 0.0) / np.maximum(counts, 1))
+    condition = {}
+    if problem.has_rough and state.idx.size:
+        probe = _subsample(shared.labels, shared.uniq.size, sample_pixels)
+        cond = _condition_numbers(problem.model, state.obs[probe], state.used[probe], problem.lights,
+                                  pixels.normals[probe], pixels.albedo[probe],
+                                  problem.to_roughness(pixels.param)[probe])
         condition = {
             "median": float(np.median(cond)),
             "p95": float(np.percentile(cond, 95)),
             "fraction_above_1e4": float(np.mean(cond > ILL_CONDITIONED)),
         }
-    else:
-        condition = {}
-    timings["diagnostics"] = time.perf_counter() - t0
-    timings["total"] = time.perf_counter() - start
+    return uncertainty, rms, condition
+
+
+def _assemble(problem: _Problem, state: _State, shared: _Shared, pixels: _Pixels, diagnostics, sample_pixels,
+              timings) -> PixelFit:
+    """The :class:`PixelFit` over all P pixels (NaN, 0 or False where too few observations) and its info."""
+    uncertainty, rms, condition = diagnostics
+    model, idx, num_pixels = problem.model, state.idx, problem.y.shape[1]
+    rough = problem.to_roughness(pixels.param)
+    label_rough = problem.to_roughness(shared.label_param)
+    scene_rough = float(np.median(problem.to_roughness(shared.param))) if shared.param.size else problem.rough0
 
     def scatter(values, fill, dtype=np.float64):
         out = np.full((num_pixels,) + values.shape[1:], fill, dtype=dtype)
@@ -706,33 +812,36 @@ def fit_oren_nayar(
 
     info = {
         "model": model,
-        "roughness_mode": roughness_mode,
+        "roughness_mode": problem.roughness_mode,
         "roughness_unit": ROUGHNESS_UNITS[model],
-        "roughness": scene_rough if roughness_mode != "region" else dict(zip(uniq.tolist(), label_rough.tolist())),
-        "roughness_converged": bool(np.all(label_converged)),
+        "roughness": scene_rough if problem.roughness_mode != "region"
+        else dict(zip(shared.uniq.tolist(), label_rough.tolist())),
+        "roughness_converged": bool(np.all(shared.converged)),
         # the fitted parameter (sigma^2 for SQUARED_ROUGHNESS) and its standard error
         # with the normals re-fitted, per label (NaN where the roughness was not fitted)
-        "roughness_parameter": "sigma^2" if squared else ROUGHNESS_UNITS[model],
-        "roughness_parameter_value": label_param.tolist(),
-        "roughness_parameter_std_error": label_std_error.tolist(),
-        "roughness_iterations": int(shared_iterations),
+        "roughness_parameter": "sigma^2" if problem.squared else ROUGHNESS_UNITS[model],
+        "roughness_parameter_value": shared.label_param.tolist(),
+        "roughness_parameter_std_error": shared.std_error.tolist(),
+        "roughness_iterations": int(shared.iterations),
         "sample_pixels": sample_pixels,
         "valid_pixels": int(idx.size),
         "invalid_pixels": int(num_pixels - idx.size),
-        "converged_pixels": int(converged.sum()),
-        "iterations_mean": float(iterations.mean()) if idx.size else 0.0,
-        "iterations_max": int(iterations.max(initial=0)),
+        "converged_pixels": int(pixels.converged.sum()),
+        "iterations_mean": float(pixels.iterations.mean()) if idx.size else 0.0,
+        "iterations_max": int(pixels.iterations.max(initial=0)),
         "condition": condition,
         "timings": timings,
     }
+    valid = np.zeros(num_pixels, dtype=bool)
+    valid[idx] = True
     return PixelFit(
-        normals=scatter(normals, np.nan),
-        albedo=scatter(albedo, np.nan),
-        valid=ok.copy(),
+        normals=scatter(pixels.normals, np.nan),
+        albedo=scatter(pixels.albedo, np.nan),
+        valid=valid,
         residual=scatter(rms, np.nan),
-        roughness=scatter(rough, np.nan) if has_rough else None,
-        iterations=scatter(iterations, 0, np.int32),
-        converged=scatter(converged, False, bool),
+        roughness=scatter(rough, np.nan) if problem.has_rough else None,
+        iterations=scatter(pixels.iterations, 0, np.int32),
+        converged=scatter(pixels.converged, False, bool),
         uncertainty=scatter(uncertainty, np.nan),
         info=info,
     )
