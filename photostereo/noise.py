@@ -162,10 +162,15 @@ def estimate_noise(intensities, used, lights, normals, albedo, mask, bins: int =
     if not have.any():
         return NoiseModel(0.0, 0.0)
     level, difference = level[have], difference[have]
-    order = np.argsort(level, kind="stable")
-    level, difference = level[order], difference[order]
     parts = max(1, min(bins, difference.size // 32))
     edges = np.linspace(0, difference.size, parts + 1).astype(int)
+    # Each bin needs its members, not their order: a partition at the bin edges is several
+    # times cheaper than a full sort of the millions of differences. Every middle pixel
+    # has a row and a column difference at one level, so ties are broken by position
+    # (the key level + i * position, compared lexicographically), as a stable sort would.
+    key = level + 1j * np.arange(level.size, dtype=np.float64)
+    order = np.argpartition(key, edges[1:-1]) if parts > 1 else np.arange(level.size)
+    level, difference = level[order], difference[order]
     centres = np.array([np.median(level[a:b]) for a, b in zip(edges[:-1], edges[1:])])
     spreads = np.array([1.4826 * np.median(np.abs(difference[a:b] - np.median(difference[a:b])))
                         for a, b in zip(edges[:-1], edges[1:])])

@@ -406,3 +406,16 @@ def test_progress_reports_the_pixels_that_stopped():
     assert len(calls) >= 2 and calls[-1] == (pixels, pixels)
     assert all(total == pixels for _, total in calls)
     assert all(a[0] <= b[0] for a, b in zip(calls, calls[1:]))
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_compiled_unit_shading_matches_the_reflectance_module(model):
+    if on._kernels is None:
+        pytest.skip("numba is not installed: the NumPy path is the only one")
+    rng = np.random.default_rng(12)
+    normals = np.vstack([sphere_normals(60, seed=12), np.zeros((1, 3))])  # a zero row (NaN normal) gives 0
+    rough = rng.uniform(0.0, 0.9, 61)
+    fast = on.unit_shading(model, normals, LIGHTS, rough)
+    slow = radiance(model, normals, LIGHTS, 1.0, rough)
+    np.testing.assert_allclose(fast, slow, rtol=1e-12, atol=1e-14)
+    assert np.any(slow[:, :-1] == 0) and np.all(fast[:, -1] == 0)

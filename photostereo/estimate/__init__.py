@@ -92,9 +92,9 @@ def _unit_shading(model: str, normals: np.ndarray, lights: np.ndarray, roughness
     n = np.nan_to_num(normals)
     if model in LAMBERTIAN_MODELS:
         return np.maximum(lights @ n.T, 0.0)
-    from photostereo.reflectance import radiance
+    from photostereo.estimate.oren_nayar import unit_shading
 
-    return radiance(model, n, lights, 1.0, np.nan_to_num(roughness))
+    return unit_shading(model, n, lights, np.nan_to_num(roughness))
 
 
 ROUGHNESS_MODES = ("scene", "region", "pixel")

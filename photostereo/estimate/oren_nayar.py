@@ -24,6 +24,14 @@ to the observations marked usable, starting from a (robust Lambertian) estimate:
 
 Everything is vectorised over pixels: batched small solves, no Python loop over
 pixels.
+
+The full 1994 model's interreflection term and EON's multiple scattering grow with the
+square of the albedo, which they take as a reflectance in [0, 1]: the images' scale is part
+of those models, so scaling the images is not a change of albedo alone. A noise-free render
+of each fitted by its own model gets 0.0004 deg; the same images at x0.5 and x0.25 get 0.11
+and 0.17 deg (full, sigma 0.5 fitted as 0.45 and 0.43) and 0.52 and 0.77 deg (EON). Those two
+models are exposure invariant only with images in reflectance units (a radiometric
+calibration); the others, linear in albedo, are.
 """
 
 from __future__ import annotations
@@ -118,6 +126,20 @@ def _equations(model, obs, used, lights, normals, albedo, rough, with_roughness,
         np.ascontiguousarray(rough, dtype=np.float64), with_roughness, project_albedo, squared,
         eq.cost, eq.hessian, eq.gradient, eq.albedo)
     return eq
+
+
+def unit_shading(model, normals, lights, roughness) -> np.ndarray:
+    """(K, P) float64 radiance at albedo 1 (:func:`photostereo.reflectance.radiance`), compiled when
+    numba is present; ``normals`` (P, 3) unit or zero (zero rows give 0), ``roughness`` (P,)."""
+    if _kernels is None:
+        from photostereo.reflectance import radiance
+
+        return radiance(model, normals, lights, 1.0, roughness)
+    out = np.empty((normals.shape[0], lights.shape[0]))
+    _kernels.unit_shading(_kernels.MODEL_CODES[model], np.ascontiguousarray(normals, dtype=np.float64),
+                          np.ascontiguousarray(lights, dtype=np.float64),
+                          np.ascontiguousarray(np.broadcast_to(roughness, normals.shape[:1]), dtype=np.float64), out)
+    return out.T
 
 
 def _equations_numpy(model, obs, used, lights, normals, albedo, rough, with_roughness, project_albedo,
