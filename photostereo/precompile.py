@@ -56,6 +56,8 @@ def warm_up(shape: tuple[int, int] = (40, 40)) -> float:
         for roughness_mode in ("scene", "pixel") if model != "auto" else ("scene",):
             reconstruct(stack, model, integrator, estimate_options={"roughness_mode": roughness_mode},
                         make_mesh=False)
+    # the weighted normal equations of --loss (numba compiles them apart: float weights, not flags)
+    reconstruct(stack, "oren-nayar", "lsq", estimate_options={"loss": "cauchy"}, make_mesh=False)
     return time.perf_counter() - start
 
 
