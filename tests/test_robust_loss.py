@@ -160,3 +160,10 @@ def test_reconstruct_loss_option(spoiled_sphere, tmp_path, capsys):
         err = capsys.readouterr().err
         assert words in err and len(err.strip().splitlines()) == 1
         assert not (tmp_path / "bad").exists()
+
+
+def test_robust_fits_name_what_is_missing():
+    with pytest.raises(PhotostereoError, match="^loss: 'huber' is not one of l2, cauchy, tukey"):
+        robust_weights(np.zeros((2, 2)), "huber")
+    with pytest.raises(PhotostereoError, match="^noise: the 'cauchy' loss scales the residuals"):
+        fit_robust(np.zeros((3, 2)), np.eye(3), np.ones((3, 2), bool), None, "oren-nayar", None, "cauchy")

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from photostereo.conventions import check_array
+from photostereo.conventions import check_array, check_option
 from photostereo.errors import PhotostereoError
 
 DARK_OF_BRIGHTEST = 1.0 / 512.0
@@ -206,6 +206,7 @@ def robust_weights(standardised: np.ndarray, loss: str) -> np.ndarray:
     -------
     weights : (K, P) float64 in [0, 1]
     """
+    check_option("loss", loss, LOSSES)
     u = np.asarray(standardised, dtype=np.float64)
     if loss == "l2":
         return np.ones(u.shape)
@@ -255,6 +256,8 @@ def fit_robust(intensities, lights, usable, start, model: str, noise, loss: str,
     from photostereo.estimate.oren_nayar import fit_oren_nayar
     from photostereo.reflectance import radiance
 
+    if noise is None:
+        raise PhotostereoError(f"noise: the {loss!r} loss scales the residuals by the stack's noise model; none given")
     y = np.asarray(intensities, dtype=np.float64)
     solver_model = "lambertian" if model == "lambertian-robust" else model
     fit, weights, rounds = start, None, 0
