@@ -122,9 +122,9 @@ def _unit_shading(model: str, normals: np.ndarray, lights: np.ndarray, roughness
     n = np.nan_to_num(normals)
     if model in LAMBERTIAN_MODELS:
         return np.maximum(lights @ n.T, 0.0)
-    from photostereo.reflectance import radiance
+    from photostereo.estimate.oren_nayar import unit_shading
 
-    return radiance(model, n, lights, 1.0, np.nan_to_num(roughness))
+    return unit_shading(model, n, lights, np.nan_to_num(roughness))
 
 
 ROUGHNESS_MODES = ("scene", "region", "pixel")
@@ -140,6 +140,7 @@ def estimate_normals(
     tile_pixels: int | None = None,
     progress=None,
     trim=None,
+    loss: str = "l2",
 ) -> NormalEstimate:
     """Estimate normals, albedo (and roughness) over a stack's mask.
 
@@ -173,6 +174,11 @@ def estimate_normals(
         shadows; :func:`photostereo.estimate.observations.rank_trim`,
         e.g. :data:`~photostereo.estimate.observations.DEFAULT_TRIM`). Not for
         the official ``"lambertian"`` baseline, which uses every observation.
+    loss : {"l2", "cauchy", "tukey"}
+        ``"l2"`` least squares; ``"cauchy"`` or ``"tukey"`` a robust loss by
+        iteratively reweighted least squares, with the residuals scaled by the
+        stack's noise model (:func:`photostereo.estimate.observations.fit_robust`).
+        Not for the official ``"lambertian"`` baseline, nor (yet) ``"auto"``.
 
     Returns
     -------
@@ -203,16 +209,16 @@ def estimate_normals(
     lambertian-robust 5.9
     oren-nayar 0.0
     """
-    _check_arguments(stack, model, roughness_mode, regions, max_iter, tile_pixels, progress, trim)
+    _check_arguments(stack, model, roughness_mode, regions, max_iter, tile_pixels, progress, trim, loss)
     start = time.perf_counter()
     intensities, usable = masked_observations(stack)
     colour = stack.images[:, stack.mask, :]
     if usable.sum(axis=0).max(initial=0) < 3 and model != "lambertian":
         raise PhotostereoError("images: no pixel has three usable (neither dark nor saturated) observations")
-    usable, saturated, noise = _observations_to_fit(stack, model, intensities, usable, trim)
+    usable, saturated, noise = _observations_to_fit(stack, model, intensities, usable, trim, loss)
     fit, albedo_c, timings, model = _fit_model(stack, model, intensities, usable, colour, noise, saturated,
                                                roughness_mode=roughness_mode, regions=regions, max_iter=max_iter,
-                                               tile_pixels=tile_pixels, progress=progress)
+                                               tile_pixels=tile_pixels, progress=progress, loss=loss)
     distrust_unseen_and_unlit(fit, albedo_c, model)
     timings["total"] = time.perf_counter() - start
     estimate = to_maps(stack.mask, stack.num_lights, fit, albedo_c, model, timings)
@@ -223,7 +229,7 @@ def estimate_normals(
     return estimate
 
 
-def _check_arguments(stack, model, roughness_mode, regions, max_iter, tile_pixels, progress, trim) -> None:
+def _check_arguments(stack, model, roughness_mode, regions, max_iter, tile_pixels, progress, trim, loss) -> None:
     """Raise a :class:`PhotostereoError` naming the first wrong argument of :func:`estimate_normals`."""
     check_type("stack", stack, ImageStack, "an ImageStack (photostereo.load_stack or ImageStack.from_arrays)")
     check_option("model", model, MODELS)
@@ -233,6 +239,11 @@ def _check_arguments(stack, model, roughness_mode, regions, max_iter, tile_pixel
     check_int("max_iter", max_iter, 1, optional=True)
     check_int("tile_pixels", tile_pixels, 1, optional=True)
     check_type("progress", progress, Callable, "a callable progress(done, total)", optional=True)
+    from photostereo.estimate.observations import LOSSES
+
+    check_option("loss", loss, LOSSES)
+    if loss != "l2" and model in ("lambertian", AUTO):
+        raise PhotostereoError(f"loss: {loss!r} is for the fitted models, not {model!r} (it takes 'l2')")
     if trim is not None and model == "lambertian":
         raise PhotostereoError("trim: the official 'lambertian' baseline uses every observation; "
                                "trim with 'lambertian-robust' or another model")
@@ -240,7 +251,7 @@ def _check_arguments(stack, model, roughness_mode, regions, max_iter, tile_pixel
         raise PhotostereoError("regions: roughness_mode='region' needs a region map")
 
 
-def _observations_to_fit(stack: ImageStack, model: str, intensities: np.ndarray, usable: np.ndarray, trim):
+def _observations_to_fit(stack: ImageStack, model: str, intensities: np.ndarray, usable: np.ndarray, trim, loss):
     """Which of the (K, P) observations the fit uses, the saturation flags and the noise model.
 
     Returns
@@ -256,11 +267,15 @@ def _observations_to_fit(stack: ImageStack, model: str, intensities: np.ndarray,
         The stack's noise model, for the rough models and ``"auto"``.
     """
     noise = None
-    if model in ROUGH_MODELS + (AUTO,):  # the noise, not the exposure, says which observations are dark
+    if model in ROUGH_MODELS + (AUTO,) or loss != "l2":  # the noise, not the exposure, decides what is dark
         noise = observation_noise(intensities, stack.light_directions, usable, stack.mask)
     saturated = stack.saturated[:, stack.mask]
-    if noise is not None and (model != AUTO or trim is not None):
+    if model in ROUGH_MODELS or (model == AUTO and trim is not None):
         usable = noise.usable(intensities, saturated)  # auto untrimmed takes this itself, from saturated
+    elif model in ("lambertian-robust", AUTO):  # dark relative to each pixel's brightest, not to full scale
+        from photostereo.estimate.observations import stack_unshadowed
+
+        usable = stack_unshadowed(stack, intensities)
     if trim is not None:
         from photostereo.estimate.observations import rank_trim
 
@@ -271,7 +286,7 @@ def _observations_to_fit(stack: ImageStack, model: str, intensities: np.ndarray,
 
 
 def _fit_model(stack: ImageStack, model: str, intensities, usable, colour, noise, saturated, *, roughness_mode,
-               regions, max_iter, tile_pixels, progress):
+               regions, max_iter, tile_pixels, progress, loss):
     """Fit the P masked pixels: ``"auto"`` decides the model and the roughness mode itself.
 
     Returns :func:`fit_observations`'s fit, albedo and timings, and the model fitted.
@@ -286,7 +301,8 @@ def _fit_model(stack: ImageStack, model: str, intensities, usable, colour, noise
         region_labels = np.asarray(regions)[stack.mask]
     fit, albedo_c, timings = fit_observations(
         intensities, usable, colour, stack.light_directions, model, roughness_mode=roughness_mode,
-        region_labels=region_labels, max_iter=max_iter, tile_pixels=tile_pixels, progress=progress, noise=noise)
+        region_labels=region_labels, max_iter=max_iter, tile_pixels=tile_pixels, progress=progress, noise=noise,
+        loss=loss)
     return fit, albedo_c, timings, model
 
 
@@ -371,6 +387,7 @@ def fit_observations(
     progress=None,
     scene_roughness: float | None = None,
     noise=None,
+    loss: str = "l2",
 ):
     """The pixel-level core of :func:`estimate_normals`, on P pixels' observations.
 
@@ -398,6 +415,8 @@ def fit_observations(
         it is; pixel mode: the prior centre), instead of fitting it here.
     noise : photostereo.noise.NoiseModel, optional
         The noise model that decided ``usable``; recorded as ``info["noise"]``.
+    loss : str
+        As :func:`estimate_normals`; a robust loss needs ``noise``.
 
     Returns
     -------
@@ -439,8 +458,17 @@ def fit_observations(
         fit = _fit_rough(fit, intensities, usable, lights, model, roughness_mode, region_labels, max_iter,
                          progress, scene_roughness, noise)
         timings["rough_fit"] = time.perf_counter() - t0
+    used = None if model == "lambertian" else usable
+    if loss != "l2":
+        from photostereo.estimate.observations import fit_robust
+
+        t0 = time.perf_counter()
+        kwargs = {} if max_iter is None else {"max_iter": max_iter}
+        fit, used = fit_robust(intensities, lights, usable, fit, model, noise, loss, roughness_mode=roughness_mode,
+                               regions=region_labels, **kwargs)
+        timings["robust_loss"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    albedo_c = _albedo_and_invalid_reasons(fit, colour, usable, lights, model, noise)
+    albedo_c = _albedo_and_invalid_reasons(fit, colour, usable, used, lights, model, noise)
     timings["albedo"] = time.perf_counter() - t0
     return fit, albedo_c, timings
 
@@ -489,10 +517,10 @@ def _fit_rough(fit, intensities, usable, lights, model, roughness_mode, region_l
     return rough
 
 
-def _albedo_and_invalid_reasons(fit: PixelFit, colour, usable, lights, model, noise) -> np.ndarray:
-    """The (P, C) per-channel albedo of ``fit`` (NaN where invalid); records in
+def _albedo_and_invalid_reasons(fit: PixelFit, colour, usable, used, lights, model, noise) -> np.ndarray:
+    """The (P, C) per-channel albedo of ``fit`` (NaN where invalid), weighting the
+    observations by ``used`` ((K, P) bool or weights; None: all); records in
     ``fit.info`` the noise model and why pixels are invalid."""
-    used = None if model == "lambertian" else usable
     shading = _unit_shading(model, fit.normals, lights, fit.roughness)
     albedo_c = channel_albedo(colour, shading, used)
     albedo_c[~fit.valid] = np.nan

@@ -1,4 +1,4 @@
-"""Which observations a fit uses: per-pixel rank trimming of the usable ones.
+"""Which observations a fit uses: robust Lambertian's shadow rule, per-pixel rank trimming.
 
 On real captures the observations that break a diffuse model sit at the two ends
 of each pixel's intensity ranking: the brightest carry specular highlights and
@@ -11,12 +11,23 @@ from __future__ import annotations
 
 import numpy as np
 
-from photostereo.conventions import check_array
+from photostereo.conventions import check_array, check_option
 from photostereo.errors import PhotostereoError
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = ["DEFAULT_TRIM", "MIN_KEPT", "check_trim", "rank_trim", "rank_trim_reference"]
 
+DARK_OF_BRIGHTEST = 1.0 / 512.0
+"""Robust Lambertian calls an observation dark (shadowed, or lost in the noise floor) when
+it is at most this fraction of its pixel's brightest unsaturated observation, or within one
+quantisation step of black (:func:`unshadowed`). Relative to the pixel, not to full scale, so
+that the exposure does not decide it: on a noise-free 16-bit render scaled by 0.5 and 0.25 the
+worst pixel moved 5.1 deg under the old rule (1/255 of full scale) and 0.007 deg under this one.
+On the ten DiLiGenT crops (8-bit, where one step is the old 1/255) the fractions 0, 1/1024,
+1/512, 1/255, 1/128 and 1/32 moved reading from 19.42 deg to 19.42, 19.42, 19.44, 19.47,
+19.57 and 20.48 deg and every other crop by at most 0.001 deg up to 1/128: 1/512 is the
+largest of these that keeps every crop within 0.02 deg of the old rule. (The 16-bit ball goes from
+2.74 to 2.86 deg at any fraction: its floor is now one step, not 1/255 of full scale.)"""
 
 DEFAULT_TRIM = (0.1, 0.5)
 """(darkest, brightest) fractions dropped per pixel, chosen by leave-one-object-out
@@ -28,6 +39,65 @@ out (11.20 deg when tuned on all ten), better on every crop."""
 MIN_KEPT = 3
 """A pixel keeps at least this many observations (a normal has three unknowns):
 where trimming would leave fewer, the pixel keeps all its usable observations."""
+
+
+def quantisation_dark(stack) -> np.ndarray:
+    """(K, P) bool over the mask: the stack's dark flags, less those that only the loader's
+    full-scale rule set (brightest raw channel at most :data:`photostereo.io.DARK_FRACTION`
+    of full scale but more than one quantisation step above black).
+
+    For 8-bit images the two rules are one (1/255 of full scale is one step), so the
+    flags are kept as they are; 16-bit and float values are recovered from the images and
+    the light intensities divided out (float images have no step: only 0 stays dark).
+    """
+    from photostereo.io import DARK_FRACTION
+
+    dark = stack.dark[:, stack.mask]
+    if stack.bit_depth <= 8:
+        return dark
+    step = 1.0 / (2.0 ** stack.bit_depth - 1.0) if stack.bit_depth <= 16 else 0.0
+    raw = (stack.images[:, stack.mask, :] * stack.light_intensities[:, None, :].astype(np.float32)).max(axis=2)
+    # slack of half a step (or a part in 1e6): the division by the intensities is rounded in float32
+    only_full_scale = (raw > 1.5 * step) & (raw <= DARK_FRACTION * (1.0 + 1e-6))
+    return dark & ~only_full_scale
+
+
+def unshadowed(intensities: np.ndarray, saturated: np.ndarray, quantised_dark: np.ndarray,
+               fraction: float = DARK_OF_BRIGHTEST) -> np.ndarray:
+    """Robust Lambertian's usable observations: finite, unsaturated, and lit.
+
+    An observation is dark when it is at most ``fraction`` of the brightest finite,
+    unsaturated observation of its pixel, or ``quantised_dark``. Scaling the
+    images scales both sides, so the set does not depend on the exposure.
+
+    Parameters
+    ----------
+    intensities : (K, P) float
+        Grey observations.
+    saturated : (K, P) bool
+        Observations at the sensor's maximum.
+    quantised_dark : (K, P) bool
+        The stack's dark flags within one quantisation step of black (:func:`quantisation_dark`).
+    fraction : float
+        :data:`DARK_OF_BRIGHTEST` by default.
+
+    Returns
+    -------
+    usable : (K, P) bool
+    """
+    dims: dict = {}
+    values = check_array("intensities", intensities, ("K", "P"), dtype_kind="fiu", dims=dims)
+    saturated = check_array("saturated", saturated, ("K", "P"), dtype_kind="b", dims=dims)
+    quantised_dark = check_array("quantised_dark", quantised_dark, ("K", "P"), dtype_kind="b", dims=dims)
+    candidate = np.isfinite(values) & ~saturated
+    brightest = np.where(candidate, values, -np.inf).max(axis=0, initial=-np.inf)
+    return candidate & ~quantised_dark & (values > fraction * brightest[None, :])
+
+
+def stack_unshadowed(stack, intensities: np.ndarray) -> np.ndarray:
+    """:func:`unshadowed` for a stack (or a band of one) whose masked grey values are
+    ``intensities`` (K, P): the set robust Lambertian fits."""
+    return unshadowed(intensities, stack.saturated[:, stack.mask], quantisation_dark(stack))
 
 
 def check_trim(trim) -> tuple[float, float]:
@@ -137,3 +207,132 @@ def rank_trim_reference(intensities: np.ndarray, usable: np.ndarray, trim=DEFAUL
         for k in (lights if high - low < MIN_KEPT else lights[low:high]):
             kept[k, pixel] = True
     return kept
+
+
+LOSSES = ("l2", "cauchy", "tukey")
+"""Losses of the per-pixel fits: least squares, or a robust loss by iteratively
+reweighted least squares (:func:`fit_robust`). The default everywhere is ``"l2"``.
+Robust Lambertian's mean over the ten DiLiGenT crops is 15.35 deg with l2, 14.67 with
+Cauchy and 14.95 with Tukey (Cauchy better on 8 of 10, but cow 29.55 -> 31.61 and pot2
+15.88 -> 15.98 deg); UW gray 4.65, 4.14 and 5.05 deg; at 3-10x the time of the l2 fit. On a
+sigma = 0.4 Oren-Nayar sphere with 10% of observations +0.3 (24 lights, 0.5% noise) the
+Oren-Nayar fit gets 17.0, 9.3 and 3.3 deg. Since the loss costs accuracy on some real
+objects and several times the time, it is an option (``--loss``), not the default."""
+
+LOSS_TUNING = {"cauchy": 2.3849, "tukey": 4.6851}
+"""Tuning constants ``c`` in noise standard deviations: each loss's 95% asymptotic
+efficiency under Gaussian noise (Holland and Welsch 1977)."""
+
+ROBUST_ITERATIONS = 5
+"""At most this many reweighted fits; they stop earlier once no weight moves by more
+than :data:`WEIGHT_TOLERANCE`."""
+
+WEIGHT_TOLERANCE = 0.01
+
+
+def robust_weights(standardised: np.ndarray, loss: str) -> np.ndarray:
+    """IRLS weights ``psi(u) / u`` of residuals in units of their noise standard deviation.
+
+    ``cauchy``: ``1 / (1 + (u / c)^2)``; ``tukey``: ``(1 - (u / c)^2)^2`` inside ``|u| < c``,
+    0 outside; ``l2``: 1. ``c`` is :data:`LOSS_TUNING`.
+
+    Parameters
+    ----------
+    standardised : (K, P) float
+        Residuals divided by the noise standard deviation.
+    loss : str
+        One of :data:`LOSSES`.
+
+    Returns
+    -------
+    weights : (K, P) float64 in [0, 1]
+    """
+    check_option("loss", loss, LOSSES)
+    u = np.asarray(standardised, dtype=np.float64)
+    if loss == "l2":
+        return np.ones(u.shape)
+    ratio2 = (u / LOSS_TUNING[loss]) ** 2
+    if loss == "cauchy":
+        return 1.0 / (1.0 + ratio2)
+    return np.where(ratio2 < 1.0, (1.0 - ratio2) ** 2, 0.0)
+
+
+def fit_robust(intensities, lights, usable, start, model: str, noise, loss: str, **fit_options):
+    """A robust fit of ``model`` by iteratively reweighted least squares from a least-squares one.
+
+    Each round takes the residuals of the current fit in units of the noise model's
+    standard deviation at the predicted value, ``u = (I - f) / sd(f)``, weights the
+    observations by :func:`robust_weights` and fits again by Levenberg-Marquardt
+    (:func:`photostereo.estimate.oren_nayar.fit_oren_nayar`, its ``"lambertian"``
+    model for robust Lambertian; a shared roughness is fitted again from its current
+    value). A pixel left with fewer than 3 observations of non-zero weight keeps
+    them all at weight 1.
+
+    Parameters
+    ----------
+    intensities : (K, P) float
+    lights : (K, 3) float
+    usable : (K, P) bool
+        The observations the least-squares fit used.
+    start : PixelFit
+        The least-squares fit (normals, albedo, roughness).
+    model : str
+        ``"lambertian-robust"`` or a rough model.
+    noise : photostereo.noise.NoiseModel
+        The stack's noise model: the scale of the residuals.
+    loss : str
+        One of :data:`LOSSES` other than ``"l2"``.
+    **fit_options
+        ``roughness_mode``, ``regions``, ``roughness_init``, ``roughness_fixed``,
+        ``noise_variance``, ``max_iter`` as for ``fit_oren_nayar``.
+
+    Returns
+    -------
+    fit : PixelFit
+        ``residual`` is the unweighted RMS over the usable observations;
+        ``info["loss"]`` holds the loss, its ``c``, the rounds and the mean weight.
+    weights : (K, P) float64
+        The weights of the last round (0 where not usable).
+    """
+    from photostereo.estimate.oren_nayar import fit_oren_nayar
+    from photostereo.reflectance import radiance
+
+    if noise is None:
+        raise PhotostereoError(f"noise: the {loss!r} loss scales the residuals by the stack's noise model; none given")
+    y = np.asarray(intensities, dtype=np.float64)
+    solver_model = "lambertian" if model == "lambertian-robust" else model
+    fit, weights, rounds = start, None, 0
+    # the smallest positive noise sd: a noise-free render's residuals stay finite
+    floor = max(float(noise.std(noise.black_level)), 1e-6 * float(np.nanmax(np.abs(y), initial=1.0)))
+    for rounds in range(1, ROBUST_ITERATIONS + 1):
+        ok = fit.valid & np.all(np.isfinite(fit.normals), axis=1)
+        rough = 0.0 if fit.roughness is None else np.nan_to_num(fit.roughness[ok])
+        predicted = np.zeros(y.shape)
+        predicted[:, ok] = radiance(solver_model, fit.normals[ok], lights, fit.albedo[ok], rough)
+        scale = np.maximum(noise.std(predicted), floor)
+        new = np.where(usable, robust_weights(np.nan_to_num(y - predicted) / scale, loss), 0.0)
+        few = np.count_nonzero(new, axis=0) < MIN_KEPT
+        new[:, few] = usable[:, few]
+        if weights is not None and np.max(np.abs(new - weights), initial=0.0) < WEIGHT_TOLERANCE:
+            break
+        weights = new
+        options = dict(fit_options)
+        if fit.roughness is not None and not options.get("roughness_fixed"):
+            options["roughness_init"] = float(fit.info["roughness"]) if np.isscalar(fit.info["roughness"]) \
+                else options.get("roughness_init")
+        init = np.where(ok[:, None], fit.normals, np.array([0.0, 0.0, 1.0]))
+        refit = fit_oren_nayar(y, lights, usable, init, np.nan_to_num(fit.albedo), model=solver_model,
+                               weights=weights, **options)
+        refit.valid &= start.valid
+        fit = refit
+    ok = fit.valid & np.all(np.isfinite(fit.normals), axis=1)
+    rough = 0.0 if fit.roughness is None else np.nan_to_num(fit.roughness[ok])
+    predicted = np.zeros(y.shape)
+    predicted[:, ok] = radiance(solver_model, fit.normals[ok], lights, fit.albedo[ok], rough)
+    squared = np.where(usable, (y - predicted) ** 2, 0.0).sum(axis=0)
+    fit.residual = np.where(ok, np.sqrt(squared / np.maximum(usable.sum(axis=0), 1)), np.nan)
+    if solver_model == "lambertian":  # no roughness to report
+        fit.info = {key: value for key, value in fit.info.items() if not key.startswith("roughness")}
+    fit.info.update(model=model, loss={"loss": loss, "c": LOSS_TUNING[loss], "rounds": rounds,
+                                       "mean_weight": float(weights[usable].mean()) if usable.any() else 1.0})
+    return fit, weights
