@@ -463,9 +463,10 @@ def fit_observations(
         from photostereo.estimate.observations import fit_robust
 
         t0 = time.perf_counter()
-        kwargs = {} if max_iter is None else {"max_iter": max_iter}
+        options = (_rough_options(intensities, usable, roughness_mode, max_iter, scene_roughness, noise)
+                   if model in ROUGH_MODELS else {} if max_iter is None else {"max_iter": max_iter})
         fit, used = fit_robust(intensities, lights, usable, fit, model, noise, loss, roughness_mode=roughness_mode,
-                               regions=region_labels, **kwargs)
+                               regions=region_labels, **options)
         timings["robust_loss"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     albedo_c = _albedo_and_invalid_reasons(fit, colour, usable, used, lights, model, noise)
@@ -501,12 +502,7 @@ def _fit_rough(fit, intensities, usable, lights, model, roughness_mode, region_l
     """
     from photostereo.estimate.oren_nayar import fit_oren_nayar
 
-    kwargs = {} if max_iter is None else {"max_iter": max_iter}
-    if scene_roughness is not None:
-        kwargs.update(roughness_init=scene_roughness, roughness_fixed=True)
-    if noise is not None and roughness_mode == "pixel":
-        variance = np.where(usable, noise.variance(np.nan_to_num(intensities)), 0.0)
-        kwargs["noise_variance"] = variance.sum(axis=0) / np.maximum(usable.sum(axis=0), 1)
+    kwargs = _rough_options(intensities, usable, roughness_mode, max_iter, scene_roughness, noise)
     good = fit.valid
     init = np.where(good[:, None], fit.normals, np.array([0.0, 0.0, 1.0]))
     rough = fit_oren_nayar(intensities, lights, usable, init, np.nan_to_num(fit.albedo, nan=0.0),
@@ -515,6 +511,19 @@ def _fit_rough(fit, intensities, usable, lights, model, roughness_mode, region_l
     rough.valid &= good
     rough.info.setdefault("model", model)
     return rough
+
+
+def _rough_options(intensities, usable, roughness_mode, max_iter, scene_roughness, noise) -> dict:
+    """The keyword arguments of :func:`~photostereo.estimate.oren_nayar.fit_oren_nayar` that
+    :func:`fit_observations` passes on: the iteration limit, a given shared roughness, and
+    in pixel mode each pixel's mean noise variance (for the prior)."""
+    kwargs = {} if max_iter is None else {"max_iter": max_iter}
+    if scene_roughness is not None:
+        kwargs.update(roughness_init=scene_roughness, roughness_fixed=True)
+    if noise is not None and roughness_mode == "pixel":
+        variance = np.where(usable, noise.variance(np.nan_to_num(intensities)), 0.0)
+        kwargs["noise_variance"] = variance.sum(axis=0) / np.maximum(usable.sum(axis=0), 1)
+    return kwargs
 
 
 def _albedo_and_invalid_reasons(fit: PixelFit, colour, usable, used, lights, model, noise) -> np.ndarray:
