@@ -206,7 +206,7 @@ def estimate_normals(
     >>> for model in ("lambertian-robust", "oren-nayar"):
     ...     est = estimate_normals(stack, model)
     ...     print(model, round(evaluate_normals(est.normals, stack.normals_gt, stack.mask)["mean"], 1))
-    lambertian-robust 5.9
+    lambertian-robust 5.7
     oren-nayar 0.0
     """
     _check_arguments(stack, model, roughness_mode, regions, max_iter, tile_pixels, progress, trim, loss)
