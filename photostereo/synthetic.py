@@ -199,47 +199,9 @@ def cone_lights(count: int = 24, half_angle_deg: float = 45.0, seed: int = 0) ->
 # -------------------------------------------------------------------------- shadows
 
 
-def cast_shadow_masks(height: np.ndarray, lights: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Which pixels the surface itself blocks from each light (orthographic).
-
-    A ray marches from each pixel toward the light in steps of one pixel; the
-    pixel is in cast shadow when the surface rises above the ray.
-
-    Parameters
-    ----------
-    height : (H, W) float
-        NaN outside the mask (treated as the floor, the mask's lowest height).
-    lights : (K, 3) float
-    mask : (H, W) bool
-
-    Returns
-    -------
-    shadowed : (K, H, W) bool
-    """
-    from scipy.ndimage import map_coordinates
-
-    z = np.where(mask, height, np.nanmin(height[mask]))
-    h, w = z.shape
-    rows, cols = np.mgrid[0:h, 0:w].astype(np.float64)
-    span = float(z.max() - z.min())
-    out = np.zeros((len(lights), h, w), dtype=bool)
-    for k, (lx, ly, lz) in enumerate(np.asarray(lights, float)):
-        horiz = np.hypot(lx, ly)
-        if horiz < 1e-9:
-            continue
-        rise = lz / horiz  # ray height gained per pixel travelled
-        steps = int(min(np.ceil(span / rise) + 1, max(h, w)))
-        dc, dr = lx / horiz, -ly / horiz  # +y is toward row 0
-        blocked = np.zeros((h, w), dtype=bool)
-        for s in range(1, steps + 1):
-            rr, cc = rows + dr * s, cols + dc * s
-            inside = (rr >= 0) & (rr <= h - 1) & (cc >= 0) & (cc <= w - 1)
-            if not inside.any():
-                break
-            zs = map_coordinates(z, [rr.ravel(), cc.ravel()], order=1, mode="nearest").reshape(h, w)
-            blocked |= inside & (zs > z + rise * s + 1e-6)
-        out[k] = blocked & mask
-    return out
+# The renderer's cast shadows are the visibility module's, which the shape-aware
+# reconstruction computes from a recovered height.
+from photostereo.visibility import cast_shadow_masks  # noqa: E402
 
 
 # ------------------------------------------------------------------------ rendering
