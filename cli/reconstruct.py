@@ -48,6 +48,11 @@ def register(subparsers) -> None:
                    help="fit each pixel without the darkest and brightest fractions of its observations "
                         "(highlights, cast shadows); alone: 0.1,0.5, chosen leave-one-object-out on the "
                         "DiLiGenT crops (BENCHMARKS.md); it helps shiny objects and hurts matte ones")
+    p.add_argument("--shape-aware", nargs="?", const="shadows+interreflections",
+                   choices=("shadows", "shadows+interreflections"),
+                   help="after the first estimate, integrate and estimate again (up to 3 times) without the "
+                        "observations the recovered shape shadows itself and (alone: also) less the light it "
+                        "reflects onto itself, for concave objects; orthographic and in-memory only")
     p.add_argument("--mesh-format", default="ply", choices=("ply", "obj", "stl", "glb"), help="mesh file type")
     p.add_argument("--memory", metavar="SIZE",
                    help="peak memory of the estimation, e.g. 8G; a stack that does not fit is kept on disk "
@@ -137,6 +142,11 @@ def _check_options(args) -> int:
             raise PhotostereoError(f"--{name.replace('_', '-')}: must be at least 1, got {value}")
     if args.cache_dir is not None and not Path(args.cache_dir).is_dir():
         raise PhotostereoError(f"{args.cache_dir}: --cache-dir is not a folder")
+    if args.shape_aware is not None and args.model == "lambertian":
+        raise PhotostereoError("--shape-aware: the official 'lambertian' baseline uses every observation; "
+                               "use --model lambertian-robust or another model")
+    if args.shape_aware is not None and args.K is not None:
+        raise PhotostereoError("--shape-aware: needs an orthographic height field; leave --K out")
     if args.trim is not None:
         args.trim = parse_trim(args.trim)
         if args.model == "lambertian":
@@ -200,6 +210,9 @@ def run(args) -> int:
                 raise PhotostereoError("--trim: not available when the stack is estimated in bands (--memory, "
                                        "--tile-rows, --dask); give more --memory or leave --trim out")
             options["trim"] = args.trim
+        if args.shape_aware is not None and rows is not None:
+            raise PhotostereoError("--shape-aware: not available when the stack is estimated in bands (--memory, "
+                                   "--tile-rows, --dask); give more --memory or leave --shape-aware out")
         if rows is None:
             from photostereo.estimate import AUTO, ROUGH_MODELS
 
@@ -207,7 +220,7 @@ def run(args) -> int:
                 options["progress"] = progress.fraction("pixels fitted")
             stack = load_described(files, args, progress)
             warn_integration_memory(int(stack.mask.sum()), args.integrator, budget)
-            result = reconstruct(stack, args.model, args.integrator, progress=progress,
+            result = reconstruct(stack, args.model, args.integrator, progress=progress, shape_aware=args.shape_aware,
                                  estimate_options=options, integrate_options=integrate_options_for(args, stack.shape))
         else:
             stack, result = _reconstruct_in_bands(args, files, rows, options, client, progress,
@@ -258,7 +271,8 @@ def write_outputs(folder: Path, result, args, timings: dict, seconds: float, pla
     from photostereo import output
 
     output.write_outputs(folder, result, mesh_format=args.mesh_format,
-                         parameters={"srgb": args.srgb, "dask": args.dask, "trim": args.trim, **(plan or {})},
+                         parameters={"srgb": args.srgb, "dask": args.dask, "trim": args.trim,
+                                     "shape_aware": args.shape_aware, **(plan or {})},
                          timings=timings, seconds=seconds, invocation=invocation(args))
 
 

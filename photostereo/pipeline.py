@@ -122,6 +122,105 @@ def integration_weights(estimate: NormalEstimate) -> np.ndarray:
     return np.where(valid, np.maximum(weights, WEIGHT_FLOOR), 0.0)
 
 
+SHAPE_AWARE = ("shadows", "shadows+interreflections")
+"""What the shape-aware loop of :func:`reconstruct` takes from the recovered shape."""
+
+SHAPE_AWARE_PASSES = 3
+"""Most re-estimations of the shape-aware loop after the first estimate."""
+
+SHAPE_AWARE_TOLERANCE_DEG = 0.25
+"""The loop stops once a pass moves the normals by less than this on average (degrees)."""
+
+
+def _check_shape_aware(model: str, integrator: str, estimator, integrate_options: dict) -> None:
+    if model == "lambertian":
+        raise PhotostereoError("shape_aware: the official 'lambertian' baseline uses every observation; "
+                               "use 'lambertian-robust' or another model")
+    if estimator is not None:
+        raise PhotostereoError("shape_aware: needs the whole stack in memory (not a banded or custom estimator)")
+    if integrate_options.get("K") is not None:
+        raise PhotostereoError("shape_aware: needs an orthographic height field (no camera matrix K)")
+
+
+def _orthographic_height(est: NormalEstimate, integrator: str, integrate_options: dict) -> np.ndarray:
+    from photostereo.integrate import integrate
+
+    options = dict(integrate_options)
+    if integrator == "lsq":
+        options.setdefault("weights", integration_weights(est))
+    return integrate(est.normals, est.valid, method=integrator, **options)[0]
+
+
+def shape_aware_passes(stack: ImageStack, est: NormalEstimate, model: str, estimate_options: dict,
+                       integrator: str = "lsq", integrate_options: dict | None = None, *,
+                       interreflections: bool = True) -> NormalEstimate:
+    """Re-estimate with the cast shadows and interreflections of the recovered shape, to a fixed point.
+
+    Each pass integrates the current normals, marks the observations the height
+    field shadows itself (:func:`photostereo.visibility.cast_shadow_masks`) as
+    excluded, optionally subtracts the one-bounce interreflected light of the
+    current normals and albedo (:func:`photostereo.visibility.interreflection`)
+    from the images, and estimates again from the original stack so corrected.
+
+    Parameters
+    ----------
+    stack : ImageStack
+    est : NormalEstimate
+        The first estimate.
+    model : str
+        As given to the first estimate (``"auto"`` decides again each pass).
+    estimate_options : dict
+        Passed to each estimate.
+    integrator : str
+        Orthographic integrator of the height between passes.
+    integrate_options : dict, optional
+    interreflections : bool
+        Subtract the interreflected light too (a scene without any, such as a
+        synthetic render with black cast shadows, only loses by it).
+
+    Returns
+    -------
+    estimate : NormalEstimate
+        The last pass's, with ``info["shape_aware"]``: one entry per pass
+        (``cast_shadowed_fraction`` of the observations on valid pixels,
+        ``interreflected_fraction`` of the light, mean ``normal_change_deg``,
+        median ``residual``) and ``converged``.
+    """
+    from dataclasses import replace
+
+    from photostereo.visibility import cast_shadow_masks, interreflection
+
+    passes = [{"pass": 0, "residual": _median_residual(est)}]
+    converged = False
+    for number in range(1, SHAPE_AWARE_PASSES + 1):
+        height = _orthographic_height(est, integrator, integrate_options or {})
+        shadowed = cast_shadow_masks(height, stack.light_directions, est.valid)
+        bounced = np.zeros(stack.images.shape)
+        if interreflections:
+            bounced[:] = interreflection(height, est.normals, est.albedo, stack.light_directions, est.valid,
+                                         shadowed)
+        corrected = replace(stack, images=np.maximum(stack.images - bounced, 0.0).astype(np.float32))
+        previous = est
+        est = estimate_normals(corrected, model, **{**estimate_options, "exclude": shadowed})
+        both = previous.valid & est.valid
+        change = angular_error(est.normals, previous.normals, both)[both]
+        lit = np.maximum(stack.images[:, previous.valid], 1e-12).sum()
+        passes.append({"pass": number, "cast_shadowed_fraction": float(shadowed[:, previous.valid].mean()),
+                       "interreflected_fraction": float(bounced[:, previous.valid].sum() / lit),
+                       "normal_change_deg": float(change.mean()) if change.size else 0.0,
+                       "residual": _median_residual(est)})
+        if passes[-1]["normal_change_deg"] < SHAPE_AWARE_TOLERANCE_DEG:
+            converged = True
+            break
+    est.info["shape_aware"] = {"interreflections": interreflections, "passes": passes, "converged": converged}
+    return est
+
+
+def _median_residual(est: NormalEstimate) -> float:
+    residual = est.residual[est.valid]
+    return float(np.nanmedian(residual)) if residual.size else float("nan")
+
+
 def reconstruct(
     stack: ImageStack,
     model: str = AUTO,
@@ -132,6 +231,7 @@ def reconstruct(
     make_mesh: bool = True,
     progress=None,
     estimator=None,
+    shape_aware: str | None = None,
 ) -> Reconstruction:
     """Run estimation, integration and meshing on a stack.
 
@@ -155,6 +255,15 @@ def reconstruct(
         ``estimator(stack, model, **estimate_options) -> NormalEstimate`` in place of
         :func:`~photostereo.estimate.estimate_normals` (e.g. the tiled estimation of
         :mod:`photostereo.tiles`, whose stack only needs ``mask`` and ``normals_gt``).
+    shape_aware : {None, "shadows", "shadows+interreflections"}
+        After the first estimate, integrate, find from the height the cast
+        shadows (and the one-bounce interreflected light;
+        :mod:`photostereo.visibility`), and estimate again with those
+        observations left out (and that light subtracted), up to
+        :data:`SHAPE_AWARE_PASSES` times or until the normals move less than
+        :data:`SHAPE_AWARE_TOLERANCE_DEG` (:func:`shape_aware_passes`; each pass
+        is ``estimate.info["shape_aware"]["passes"]``). Orthographic, in-memory
+        estimation only, and not the official ``"lambertian"`` baseline.
 
     Returns
     -------
@@ -182,6 +291,9 @@ def reconstruct(
         check_keywords(estimate_options or {}, estimate_normals, "estimate_normals")
     check_type("integrate_options", integrate_options, dict, "a dict of integrate options", optional=True)
     check_type("make_mesh", make_mesh, (bool, np.bool_), "True or False")
+    if shape_aware is not None:
+        check_option("shape_aware", shape_aware, SHAPE_AWARE)
+        _check_shape_aware(model, integrator, estimator, integrate_options or {})
     if progress is not None and not callable(getattr(progress, "stage", None)):
         raise PhotostereoError(f"progress: expected an object with a stage(name, what) method, got {shown(progress)}")
 
@@ -199,6 +311,12 @@ def reconstruct(
     with stage("normals", f"estimating normals ({model})"):
         est = (estimator or estimate_normals)(stack, model, **(estimate_options or {}))
     timings["normals"] = time.perf_counter() - t0
+    if shape_aware:
+        t0 = time.perf_counter()
+        with stage("shape_aware", "re-estimating with the shadows and interreflections of the recovered shape"):
+            est = shape_aware_passes(stack, est, model, estimate_options or {}, integrator, integrate_options or {},
+                                     interreflections=shape_aware == "shadows+interreflections")
+        timings["shape_aware"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     with stage("integrate", f"integrating normals ({integrator})"):

@@ -110,6 +110,7 @@ def estimate_normals(
     tile_pixels: int | None = None,
     progress=None,
     trim=None,
+    exclude: np.ndarray | None = None,
 ) -> NormalEstimate:
     """Estimate normals, albedo (and roughness) over a stack's mask.
 
@@ -143,6 +144,10 @@ def estimate_normals(
         shadows; :func:`photostereo.estimate.observations.rank_trim`,
         e.g. :data:`~photostereo.estimate.observations.DEFAULT_TRIM`). Not for
         the official ``"lambertian"`` baseline, which uses every observation.
+    exclude : (K, H, W) bool, optional
+        Observations to treat as shadowed besides the stack's own flags (e.g.
+        cast shadows from the recovered shape, :mod:`photostereo.visibility`).
+        Not for the official ``"lambertian"`` baseline.
 
     Returns
     -------
@@ -163,6 +168,11 @@ def estimate_normals(
     check_type("progress", progress, Callable, "a callable progress(done, total)", optional=True)
     start = time.perf_counter()
     intensities, usable = masked_observations(stack)
+    if exclude is not None:
+        if model == "lambertian":
+            raise PhotostereoError("exclude: the official 'lambertian' baseline uses every observation; "
+                                   "exclude with 'lambertian-robust' or another model")
+        exclude = check_array("exclude", exclude, (stack.num_lights,) + stack.shape, dtype_kind="b")[:, stack.mask]
     if trim is not None and model == "lambertian":
         raise PhotostereoError("trim: the official 'lambertian' baseline uses every observation; "
                                "trim with 'lambertian-robust' or another model")
@@ -180,6 +190,9 @@ def estimate_normals(
     saturated = stack.saturated[:, stack.mask]
     if noise is not None and (model != AUTO or trim is not None):
         usable = noise.usable(intensities, saturated)  # auto untrimmed takes this itself, from saturated
+    if exclude is not None:
+        usable = usable & ~exclude
+        saturated = saturated | exclude  # the set auto derives from saturated leaves them out too
     if trim is not None:
         from photostereo.estimate.observations import rank_trim
 

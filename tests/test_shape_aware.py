@@ -1,0 +1,98 @@
+"""Tests of the shape-aware loop (photostereo.pipeline.reconstruct(shape_aware=...)), the estimator's
+``exclude=`` and ``photostereo reconstruct --shape-aware``."""
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from photostereo import synthetic as sy
+from photostereo.cli.main import main
+from photostereo.errors import PhotostereoError
+from photostereo.estimate import estimate_normals
+from photostereo.pipeline import reconstruct
+
+LIGHTS = np.concatenate([sy.ring_lights(8, 30.0), sy.ring_lights(8, 55.0, 22.5)])
+
+
+@pytest.fixture(scope="module")
+def grey_shadows():
+    """Bumps whose cast shadows are filled to a third of the lit value (as light from the rest of a
+    scene would fill them), so the shadowed observations are not dark and a single pass fits them."""
+    surface = sy.bumps((48, 48), count=6, amplitude=12.0, width=6.0, seed=2)
+    lit = sy.render(surface, LIGHTS, albedo=0.7, shadows="attached")
+    cast = sy.render(surface, LIGHTS, albedo=0.7, shadows="cast")
+    raw = np.round(cast.raw_images + (lit.raw_images.astype(float) - cast.raw_images) / 3).astype(np.uint16)
+    shadowed = sy.cast_shadow_masks(surface.height, LIGHTS, surface.mask)
+    return replace(cast, raw_images=raw).to_stack(), shadowed
+
+
+def test_the_loop_removes_the_error_of_grey_cast_shadows_that_one_pass_keeps(grey_shadows):
+    stack, _ = grey_shadows
+    once = reconstruct(stack, "lambertian-robust", make_mesh=False)
+    aware = reconstruct(stack, "lambertian-robust", make_mesh=False, shape_aware="shadows")
+    once_far, aware_far = (r.error[stack.mask] > 5.0 for r in (once, aware))
+    assert once.error_stats["mean"] > 0.5 and once_far.mean() > 0.03  # one pass is off where shadows are
+    assert aware.error_stats["mean"] < 0.1 * once.error_stats["mean"]
+    assert aware_far.mean() < 0.1 * once_far.mean()
+    info = aware.estimate.info["shape_aware"]
+    assert info["converged"] and 2 <= len(info["passes"]) <= 4
+    assert info["passes"][-1]["normal_change_deg"] < 0.25
+    assert 0.01 < info["passes"][1]["cast_shadowed_fraction"] < 0.2
+    assert "shape_aware" in aware.timings
+
+
+def test_subtracting_interreflections_a_scene_lacks_raises_the_residual(grey_shadows):
+    # The scene has no interreflected light: the residual says that subtracting some does not pay.
+    stack, _ = grey_shadows
+    shadows = reconstruct(stack, "lambertian-robust", make_mesh=False, shape_aware="shadows")
+    both = reconstruct(stack, "lambertian-robust", make_mesh=False, shape_aware="shadows+interreflections")
+    last = [r.estimate.info["shape_aware"]["passes"][-1] for r in (shadows, both)]
+    assert last[1]["interreflected_fraction"] > 0.01 and last[0]["interreflected_fraction"] == 0.0
+    assert last[1]["residual"] > 10 * last[0]["residual"]
+
+
+def test_exclude_leaves_the_given_observations_out(grey_shadows):
+    stack, shadowed = grey_shadows
+    plain = estimate_normals(stack, "lambertian-robust")
+    oracle = estimate_normals(stack, "lambertian-robust", exclude=shadowed)
+    error = sy_error(oracle, stack)
+    assert error.mean() < 0.01 < sy_error(plain, stack).mean()
+
+
+def sy_error(est, stack):
+    from photostereo.evaluate import angular_error
+
+    return angular_error(est.normals, stack.normals_gt, stack.mask)[stack.mask]
+
+
+def test_wrong_use_names_the_argument(grey_shadows):
+    stack, shadowed = grey_shadows
+    with pytest.raises(PhotostereoError, match="exclude"):
+        estimate_normals(stack, "lambertian-robust", exclude=shadowed[:3])
+    with pytest.raises(PhotostereoError, match="exclude: the official 'lambertian'"):
+        estimate_normals(stack, "lambertian", exclude=shadowed)
+    with pytest.raises(PhotostereoError, match="shape_aware"):
+        reconstruct(stack, "lambertian-robust", shape_aware="everything")
+    with pytest.raises(PhotostereoError, match="shape_aware: the official"):
+        reconstruct(stack, "lambertian", shape_aware="shadows")
+    with pytest.raises(PhotostereoError, match="shape_aware: needs an orthographic"):
+        reconstruct(stack, "lambertian-robust", shape_aware="shadows",
+                    integrate_options={"K": np.array([[100.0, 0, 24], [0, 100.0, 24], [0, 0, 1]])})
+
+
+def test_cli_shape_aware_reports_its_passes(tmp_path, capsys):
+    folder = tmp_path / "stack"
+    surface = sy.bumps((32, 32), count=4, amplitude=8.0, width=5.0, seed=1)
+    sy.write_scene(sy.render(surface, LIGHTS, albedo=0.6, shadows="cast"), folder)
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(folder), "-o", str(out), "--model", "lambertian-robust",
+                 "--shape-aware", "shadows", "--quiet"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["parameters"]["shape_aware"] == "shadows"
+    assert report["estimation"]["shape_aware"]["passes"][0]["pass"] == 0
+    assert main(["reconstruct", str(folder), "-o", str(tmp_path / "o2"), "--model", "lambertian",
+                 "--shape-aware", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--shape-aware" in err and not (tmp_path / "o2").exists()
