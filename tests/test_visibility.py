@@ -1,11 +1,16 @@
 """Tests of photostereo.visibility: cast shadows and one-bounce interreflections of a height field,
 against brute-force references and closed forms."""
 
+import json
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from photostereo.conventions import normalize
 from photostereo.errors import PhotostereoError
+from photostereo.io import load_stack
+from photostereo.reflectance import radiance
 from photostereo.synthetic import bumps, ring_lights
 from photostereo.visibility import cast_shadow_masks, interreflection
 
@@ -158,3 +163,31 @@ def test_bad_input_names_the_argument():
         cast_shadow_masks(z[:4], ring_lights(2), mask)
     with pytest.raises(PhotostereoError, match="patch"):
         interreflection(z, np.zeros(z.shape + (3,)), np.ones(z.shape), ring_lights(2), mask, patch=0)
+
+
+GI_RENDERS = Path(__file__).parent / "data" / "gi"
+
+
+@pytest.mark.parametrize("scene", ["grooves", "bowl"])
+def test_one_bounce_accounts_for_the_light_cycles_adds_to_the_direct_shading(scene):
+    # benchmarks/render_gi.py's renders: the light beyond the direct Fujii shading of the true
+    # surface, on the lit observations, is the interreflected light the estimate must match.
+    folder = GI_RENDERS / scene
+    stack = load_stack(folder)
+    params = json.loads((folder / "truth" / "scene.json").read_text())
+    normals = np.load(folder / "truth" / "normals.npy").astype(np.float64)
+    height = np.load(folder / "truth" / "height.npy").astype(np.float64)
+    lights, mask, r = stack.light_directions, stack.mask, params["roughness_fujii_r"]
+    shadowed = cast_shadow_masks(height, lights, mask)
+    direct = np.zeros(shadowed.shape)
+    direct[:, mask] = radiance("fujii", normals[mask], lights, params["albedo"], r)
+    # A plane of the render's albedo facing a light reads this (render_gi's normalisation).
+    facing_value = params["albedo"] * np.pi / (np.pi + 0.904 * r)
+    bounced = interreflection(height, normals, np.full(mask.shape, facing_value), lights, mask, shadowed, patch=8)
+    lit = ~shadowed & (direct > 0.05)
+    excess = (stack.grey() - direct)[lit]
+    assert excess.mean() > 0.01  # the renders do hold interreflected light
+    # Subtracting the estimate leaves at most half the excess's energy (render noise and the
+    # patches' coarseness keep it from vanishing).
+    assert np.mean((excess - bounced[lit]) ** 2) < 0.5 * np.mean(excess ** 2)
+    assert 0.8 < bounced[lit].mean() / excess.mean() < 1.3
