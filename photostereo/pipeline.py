@@ -201,7 +201,9 @@ def shape_aware_passes(stack: ImageStack, est: NormalEstimate, model: str, estim
                                          shadowed)
         corrected = replace(stack, images=np.maximum(stack.images - bounced, 0.0).astype(np.float32))
         previous = est
-        est = estimate_normals(corrected, model, **{**estimate_options, "exclude": shadowed})
+        given = estimate_options.get("exclude")
+        exclude = shadowed if given is None else shadowed | given
+        est = estimate_normals(corrected, model, **{**estimate_options, "exclude": exclude})
         both = previous.valid & est.valid
         change = angular_error(est.normals, previous.normals, both)[both]
         lit = np.maximum(stack.images[:, previous.valid], 1e-12).sum()
@@ -214,6 +216,74 @@ def shape_aware_passes(stack: ImageStack, est: NormalEstimate, model: str, estim
             break
     est.info["shape_aware"] = {"interreflections": interreflections, "passes": passes, "converged": converged}
     return est
+
+
+def held_out_light_error(stack: ImageStack, model: str = AUTO, shape_aware: str | None = None, *,
+                         folds: int = 4, estimate_options: dict | None = None) -> dict:
+    """How well a fit predicts the images of lights it was not given: whether the shape-aware pass pays.
+
+    The lights are dealt into ``folds`` groups (light k to group k mod folds);
+    each group in turn is left out of the fit (``exclude``), the others are
+    fitted (with the ``shape_aware`` passes if asked), and the group's images
+    are predicted from the normals, albedo and roughness, dark where the
+    recovered height (lsq) casts a shadow and, for
+    ``"shadows+interreflections"``, plus its one-bounce interreflected light.
+
+    Parameters
+    ----------
+    stack : ImageStack
+    model : str
+    shape_aware : {None, "shadows", "shadows+interreflections"}
+    folds : int
+        At least 2.
+    estimate_options : dict, optional
+
+    Returns
+    -------
+    figures : dict
+        ``rms`` of the prediction error over the observations neither dark nor
+        saturated of the pixels valid in the fit, ``relative`` (``rms`` over
+        their mean), ``observations``, and the ``models`` each fold chose.
+    """
+    from photostereo.conventions import check_int
+    from photostereo.estimate import _unit_shading
+    from photostereo.visibility import cast_shadow_masks, interreflection
+
+    check_int("folds", folds, 2)
+    if shape_aware is not None:
+        check_option("shape_aware", shape_aware, SHAPE_AWARE)
+        _check_shape_aware(model, "lsq", None, {})
+    options = dict(estimate_options or {})
+    usable = stack.valid_observations()
+    squared, observed, count, models = 0.0, 0.0, 0, []
+    for fold in range(folds):
+        held = np.arange(stack.num_lights) % folds == fold
+        options["exclude"] = np.broadcast_to(held[:, None, None], usable.shape)
+        est = estimate_normals(stack, model, **options)
+        if shape_aware is not None:
+            est = shape_aware_passes(stack, est, model, options,
+                                     interreflections=shape_aware == "shadows+interreflections")
+        chosen = est.info["model"]
+        models.append(chosen)
+        valid = est.valid
+        lights = stack.light_directions[held]
+        roughness = None if est.roughness is None else est.roughness[valid]
+        predicted = np.zeros((len(lights),) + stack.images.shape[1:])
+        shading = _unit_shading(chosen, est.normals[valid].astype(np.float64), lights, roughness)
+        predicted[:, valid] = shading[:, :, None] * est.albedo[valid][None]
+        if shape_aware is not None:
+            height = _orthographic_height(est, "lsq", {})
+            shadowed = cast_shadow_masks(height, lights, valid)
+            predicted[shadowed] = 0.0
+            if shape_aware == "shadows+interreflections":
+                predicted += interreflection(height, est.normals, est.albedo, lights, valid, shadowed)
+        used = usable[held] & valid
+        squared += float(((predicted - stack.images[held]) ** 2)[used].sum())
+        observed += float(stack.images[held][used].sum())
+        count += int(used.sum()) * stack.num_channels
+    rms = float(np.sqrt(squared / max(count, 1)))
+    return {"rms": rms, "relative": rms / max(observed / max(count, 1), 1e-12), "observations": count,
+            "models": models}
 
 
 def _median_residual(est: NormalEstimate) -> float:

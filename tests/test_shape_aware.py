@@ -11,7 +11,7 @@ from photostereo import synthetic as sy
 from photostereo.cli.main import main
 from photostereo.errors import PhotostereoError
 from photostereo.estimate import estimate_normals
-from photostereo.pipeline import reconstruct
+from photostereo.pipeline import held_out_light_error, reconstruct
 
 LIGHTS = np.concatenate([sy.ring_lights(8, 30.0), sy.ring_lights(8, 55.0, 22.5)])
 
@@ -96,3 +96,17 @@ def test_cli_shape_aware_reports_its_passes(tmp_path, capsys):
                  "--shape-aware", "--quiet"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--shape-aware" in err and not (tmp_path / "o2").exists()
+
+
+def test_held_out_lights_say_whether_each_pass_pays(grey_shadows):
+    # Without truth: predicting the images of left-out lights. Leaving the grey cast shadows out
+    # pays; subtracting interreflections this scene does not have costs.
+    stack, _ = grey_shadows
+    errors = {mode: held_out_light_error(stack, "lambertian-robust", mode, folds=2)
+              for mode in (None, "shadows", "shadows+interreflections")}
+    assert errors["shadows"]["rms"] < 0.7 * errors[None]["rms"]
+    assert errors["shadows+interreflections"]["rms"] > errors["shadows"]["rms"]
+    assert errors[None]["models"] == ["lambertian-robust"] * 2
+    assert errors[None]["observations"] > 0.5 * stack.mask.sum() * stack.num_lights
+    with pytest.raises(PhotostereoError, match="folds"):
+        held_out_light_error(stack, "lambertian-robust", folds=1)
