@@ -51,6 +51,11 @@ def register(subparsers) -> None:
     p.add_argument("--loss", default="l2", choices=("l2", "cauchy", "tukey"),
                    help="fitted models: least squares, or a robust loss by iteratively reweighted least "
                         "squares with the residuals in units of the stack's noise (default: %(default)s)")
+    p.add_argument("--shape-aware", nargs="?", const="shadows+interreflections",
+                   choices=("shadows", "shadows+interreflections"),
+                   help="after the first estimate, integrate and estimate again (up to 3 times) without the "
+                        "observations the recovered shape shadows itself and (alone: also) less the light it "
+                        "reflects onto itself, for concave objects; orthographic and in-memory only")
     p.add_argument("--mesh-format", default="ply", choices=("ply", "obj", "stl", "glb"), help="mesh file type")
     p.add_argument("--memory", metavar="SIZE",
                    help="peak memory of the estimation, e.g. 8G; a stack that does not fit is kept on disk "
@@ -140,6 +145,11 @@ def _check_options(args) -> int:
             raise PhotostereoError(f"--{name.replace('_', '-')}: must be at least 1, got {value}")
     if args.cache_dir is not None and not Path(args.cache_dir).is_dir():
         raise PhotostereoError(f"{args.cache_dir}: --cache-dir is not a folder")
+    if args.shape_aware is not None and args.model == "lambertian":
+        raise PhotostereoError("--shape-aware: the official 'lambertian' baseline uses every observation; "
+                               "use --model lambertian-robust or another model")
+    if args.shape_aware is not None and args.K is not None:
+        raise PhotostereoError("--shape-aware: needs an orthographic height field; leave --K out")
     if args.trim is not None:
         args.trim = parse_trim(args.trim)
         if args.model == "lambertian":
@@ -212,6 +222,9 @@ def run(args) -> int:
                 raise PhotostereoError("--loss: not available when the stack is estimated in bands (--memory, "
                                        "--tile-rows, --dask); give more --memory or leave --loss out")
             options["loss"] = args.loss
+        if args.shape_aware is not None and rows is not None:
+            raise PhotostereoError("--shape-aware: not available when the stack is estimated in bands (--memory, "
+                                   "--tile-rows, --dask); give more --memory or leave --shape-aware out")
         if rows is None:
             from photostereo.estimate import AUTO, ROUGH_MODELS
 
@@ -219,8 +232,9 @@ def run(args) -> int:
                 options["progress"] = progress.fraction("pixels fitted")
             stack = load_described(files, args, progress)
             warn_integration_memory(int(stack.mask.sum()), args.integrator, budget)
-            result = reconstruct(stack, args.model, args.integrator, progress=progress,
-                                 estimate_options=options, integrate_options=integrate_options_for(args, stack.shape, progress))
+            result = reconstruct(stack, args.model, args.integrator, progress=progress, shape_aware=args.shape_aware,
+                                 estimate_options=options,
+                                 integrate_options=integrate_options_for(args, stack.shape, progress))
         else:
             stack, result = _reconstruct_in_bands(args, files, rows, options, client, progress,
                                                   Path(args.cache_dir) if args.cache_dir else tmp, budget)
@@ -273,7 +287,7 @@ def write_outputs(folder: Path, result, args, timings: dict, seconds: float, pla
 
     output.write_outputs(folder, result, mesh_format=args.mesh_format,
                          parameters={"srgb": args.srgb, "dask": args.dask, "trim": args.trim, "loss": args.loss,
-                                     **(plan or {})},
+                                     "shape_aware": args.shape_aware, **(plan or {})},
                          timings=timings, seconds=seconds, invocation=invocation(args), progress=progress)
 
 

@@ -141,6 +141,7 @@ def estimate_normals(
     progress=None,
     trim=None,
     loss: str = "l2",
+    exclude: np.ndarray | None = None,
 ) -> NormalEstimate:
     """Estimate normals, albedo (and roughness) over a stack's mask.
 
@@ -179,6 +180,10 @@ def estimate_normals(
         iteratively reweighted least squares, with the residuals scaled by the
         stack's noise model (:func:`photostereo.estimate.observations.fit_robust`).
         Not for the official ``"lambertian"`` baseline, nor (yet) ``"auto"``.
+    exclude : (K, H, W) bool, optional
+        Observations to treat as shadowed besides the stack's own flags (e.g.
+        cast shadows from the recovered shape, :mod:`photostereo.visibility`).
+        Not for the official ``"lambertian"`` baseline.
 
     Returns
     -------
@@ -209,13 +214,13 @@ def estimate_normals(
     lambertian-robust 5.7
     oren-nayar 0.0
     """
-    _check_arguments(stack, model, roughness_mode, regions, max_iter, tile_pixels, progress, trim, loss)
+    _check_arguments(stack, model, roughness_mode, regions, max_iter, tile_pixels, progress, trim, loss, exclude)
     start = time.perf_counter()
     intensities, usable = masked_observations(stack)
     colour = stack.images[:, stack.mask, :]
     if usable.sum(axis=0).max(initial=0) < 3 and model != "lambertian":
         raise PhotostereoError("images: no pixel has three usable (neither dark nor saturated) observations")
-    usable, saturated, noise = _observations_to_fit(stack, model, intensities, usable, trim, loss)
+    usable, saturated, noise = _observations_to_fit(stack, model, intensities, usable, trim, loss, exclude)
     fit, albedo_c, timings, model = _fit_model(stack, model, intensities, usable, colour, noise, saturated,
                                                roughness_mode=roughness_mode, regions=regions, max_iter=max_iter,
                                                tile_pixels=tile_pixels, progress=progress, loss=loss)
@@ -229,7 +234,8 @@ def estimate_normals(
     return estimate
 
 
-def _check_arguments(stack, model, roughness_mode, regions, max_iter, tile_pixels, progress, trim, loss) -> None:
+def _check_arguments(stack, model, roughness_mode, regions, max_iter, tile_pixels, progress, trim, loss,
+                     exclude) -> None:
     """Raise a :class:`PhotostereoError` naming the first wrong argument of :func:`estimate_normals`."""
     check_type("stack", stack, ImageStack, "an ImageStack (photostereo.load_stack or ImageStack.from_arrays)")
     check_option("model", model, MODELS)
@@ -244,6 +250,11 @@ def _check_arguments(stack, model, roughness_mode, regions, max_iter, tile_pixel
     check_option("loss", loss, LOSSES)
     if loss != "l2" and model in ("lambertian", AUTO):
         raise PhotostereoError(f"loss: {loss!r} is for the fitted models, not {model!r} (it takes 'l2')")
+    if exclude is not None:
+        if model == "lambertian":
+            raise PhotostereoError("exclude: the official 'lambertian' baseline uses every observation; "
+                                   "exclude with 'lambertian-robust' or another model")
+        check_array("exclude", exclude, (stack.num_lights,) + stack.shape, dtype_kind="b")
     if trim is not None and model == "lambertian":
         raise PhotostereoError("trim: the official 'lambertian' baseline uses every observation; "
                                "trim with 'lambertian-robust' or another model")
@@ -251,7 +262,8 @@ def _check_arguments(stack, model, roughness_mode, regions, max_iter, tile_pixel
         raise PhotostereoError("regions: roughness_mode='region' needs a region map")
 
 
-def _observations_to_fit(stack: ImageStack, model: str, intensities: np.ndarray, usable: np.ndarray, trim, loss):
+def _observations_to_fit(stack: ImageStack, model: str, intensities: np.ndarray, usable: np.ndarray, trim, loss,
+                         exclude):
     """Which of the (K, P) observations the fit uses, the saturation flags and the noise model.
 
     Returns
@@ -259,7 +271,7 @@ def _observations_to_fit(stack: ImageStack, model: str, intensities: np.ndarray,
     usable : (K, P) bool
         The observations to fit: neither dark nor saturated by the exposure
         (Lambertian models) or by the noise model (rough models, ``"auto"``
-        when trimmed), then rank-trimmed when ``trim`` is given.
+        when trimmed), less ``exclude``, then rank-trimmed when ``trim`` is given.
     saturated : (K, P) bool or None
         The raw saturation flags, from which untrimmed ``"auto"`` derives its
         own usable set; None once trimmed.
@@ -276,6 +288,10 @@ def _observations_to_fit(stack: ImageStack, model: str, intensities: np.ndarray,
         from photostereo.estimate.observations import stack_unshadowed
 
         usable = stack_unshadowed(stack, intensities)
+    if exclude is not None:
+        exclude = np.asarray(exclude)[:, stack.mask]
+        usable = usable & ~exclude
+        saturated = saturated | exclude  # the set auto derives from saturated leaves them out too
     if trim is not None:
         from photostereo.estimate.observations import rank_trim
 
