@@ -336,14 +336,15 @@ def default_threads() -> int:
     return min(8, (os.cpu_count() or 2) * 2)
 
 
-def _try_decode(path: Path):
+def _try_decode(path: Path, index: int, then):
     try:
-        return decode_image(path)
+        image = decode_image(path)
     except PhotostereoError as exc:
         return exc
+    return image if then is None else then(index, image)
 
 
-def iter_images(paths, threads: int | None = None):
+def iter_images(paths, threads: int | None = None, then=None):
     """Decode images in parallel threads and yield them in order, a few at a time.
 
     At most ``threads`` decoded images are held at once beyond the one the
@@ -352,9 +353,21 @@ def iter_images(paths, threads: int | None = None):
     e.g. for progress lines); a failing file is decoded again alone so that its
     error carries the decoder's own message.
 
+    Parameters
+    ----------
+    paths : list of str or Path
+    threads : int, optional
+        Decoder threads (:func:`default_threads`).
+    then : callable, optional
+        ``then(index, image)``, run in the decoding thread as each image arrives
+        (e.g. to convert it into its place in a stack); its result is yielded
+        instead of the image. A :class:`PhotostereoError` it returns (not raises)
+        is raised in the caller's thread, in the order of ``paths``.
+
     Yields
     ------
     image : (H, W, C) uint8, uint16 or float32
+        Or what ``then`` returned.
     """
     paths = [Path(p) for p in paths]
     workers = threads or default_threads()
@@ -362,7 +375,8 @@ def iter_images(paths, threads: int | None = None):
         for first in range(0, len(paths), workers):
             batch = paths[first : first + workers]
             with decoder_messages() as messages:
-                results = list(pool.map(_try_decode, batch))
+                results = list(pool.map(_try_decode, batch, range(first, first + len(batch)),
+                                        [then] * len(batch)))
             suspicious = bool(messages) and DECODER_TRUNCATION_HINT in messages[0].lower()
             for path, result in zip(batch, results):
                 if isinstance(result, PhotostereoError) or (
@@ -573,9 +587,10 @@ def expand_intensities(light_intensities, num_lights: int, channels: int, name: 
     return intensities
 
 
-def raw_flags(raw: np.ndarray):
+def raw_flags(raw: np.ndarray, saturated: np.ndarray | None = None, dark: np.ndarray | None = None):
     """Saturated (any channel at full scale) and dark (every channel at most
-    :data:`DARK_FRACTION` of full scale) flags of raw values (..., C); two (...) bool.
+    :data:`DARK_FRACTION` of full scale) flags of raw values (..., C); two (...) bool,
+    written into ``saturated`` and ``dark`` when given.
 
     Float images (e.g. HDR TIFF) have no full scale, so none of their values is
     saturated (NaN and infinity are refused when they are decoded); dark is at
@@ -585,8 +600,16 @@ def raw_flags(raw: np.ndarray):
     brightest = raw[..., 0]
     for c in range(1, raw.shape[-1]):  # faster than a reduction over a short last axis
         brightest = np.maximum(brightest, raw[..., c])
-    saturated = np.zeros(brightest.shape, dtype=bool) if raw.dtype.kind == "f" else brightest >= scale
-    return saturated, brightest <= scale * DARK_FRACTION
+    if saturated is None:
+        saturated = np.empty(brightest.shape, dtype=bool)
+    if dark is None:
+        dark = np.empty(brightest.shape, dtype=bool)
+    if raw.dtype.kind == "f":
+        saturated[...] = False
+    else:
+        np.greater_equal(brightest, scale, out=saturated)
+    np.less_equal(brightest, scale * DARK_FRACTION, out=dark)
+    return saturated, dark
 
 
 def check_srgb(dtype, srgb: bool, name: str) -> None:
@@ -596,7 +619,7 @@ def check_srgb(dtype, srgb: bool, name: str) -> None:
                                "linearisation is for 8-bit encoded images, 16-bit and float ones are read as linear")
 
 
-def convert_raw(raw: np.ndarray, intensities: np.ndarray, srgb: bool = False):
+def convert_raw(raw: np.ndarray, intensities: np.ndarray, srgb: bool = False, out=None):
     """Raw values to linear radiance with the intensities divided out, plus the flags.
 
     Elementwise, so converting a whole frame or a band of rows gives the same bits.
@@ -608,6 +631,9 @@ def convert_raw(raw: np.ndarray, intensities: np.ndarray, srgb: bool = False):
         Broadcast against ``raw`` (e.g. (C,) for one frame, (K, 1, 1, C) for a band).
     srgb : bool
         Linearise sRGB-encoded values.
+    out : (images, saturated, dark), optional
+        Arrays of the shapes and dtypes returned, written in place (e.g. one frame
+        of a stack), so that no temporary of the frame's size is made.
 
     Returns
     -------
@@ -618,12 +644,14 @@ def convert_raw(raw: np.ndarray, intensities: np.ndarray, srgb: bool = False):
     dark : (...) bool
         Every channel at or below :data:`DARK_FRACTION` of full scale.
     """
-    saturated, dark = raw_flags(raw)
-    frame = raw.astype(np.float32) / np.float32(full_scale(raw.dtype))
+    frame, saturated, dark = out if out is not None else (np.empty(raw.shape, dtype=np.float32), None, None)
+    saturated, dark = raw_flags(raw, saturated, dark)
+    # float32 division of the exact float32 values of the raw integers, straight into place.
+    np.divide(raw, np.float32(full_scale(raw.dtype)), out=frame, dtype=np.float32)
     if srgb:
-        frame = srgb_to_linear(frame)
-    # Clip at 0 as the DiLiGenT baseline does (float inputs may carry negative noise).
-    np.maximum(frame, 0.0, out=frame)
+        frame[...] = srgb_to_linear(frame)
+    if raw.dtype.kind == "f":  # clip at 0 as the DiLiGenT baseline does (float inputs may carry negative noise)
+        np.maximum(frame, 0.0, out=frame)
     frame /= np.asarray(intensities).astype(np.float32)
     return frame, saturated, dark
 
@@ -702,49 +730,82 @@ def build_stack(
     if k == 0:
         raise PhotostereoError(f"{stack_name}: the stack has no images")
     raw_images = [check_array(name, img, ("H", "W", "C"), dtype_kind="uif") for name, img in zip(names, raw_images)]
-    first = raw_images[0]
     for name, img in zip(names, raw_images):
-        check_same_format(name, img, names[0], first)
-    check_srgb(first.dtype, srgb, names[0])
-    lights_name = str(info.get("light_directions") or "light directions")
-    dirs = check_light_directions(light_directions, lights_name)
-    if dirs.shape[0] != k:
-        raise PhotostereoError(f"{lights_name}: {dirs.shape[0]} lights for {k} images")
-    check_light_set(dirs, lights_name)
-    h, w, c = first.shape
-    intensities = expand_intensities(light_intensities, k, c, str(info.get("light_intensities") or "light intensities"))
-    mask_name = str(info.get("mask") or "mask")
-    if mask is None:
-        mask = np.ones((h, w), dtype=bool)
-    else:
-        mask = check_array(mask_name, mask, (None, None))
-        if mask.dtype.kind != "b":
-            raise PhotostereoError(f"{mask_name}: dtype {mask.dtype}, expected bool (e.g. mask > 0)")
-        if mask.shape != (h, w):
-            raise PhotostereoError(f"{mask_name}: size {mask.shape[1]}x{mask.shape[0]}, images are {w}x{h}")
-    if not mask.any():
-        raise PhotostereoError(f"{mask_name}: no pixel is inside the mask")
-    if normals_gt is not None:
-        normals_gt = check_array(str(info.get("normals_gt") or "normals_gt"), normals_gt, ("H", "W", "3"),
-                                 dtype_kind="fiu").astype(np.float32)
-        if normals_gt.shape != (h, w, 3):
-            raise PhotostereoError(f"{info.get('normals_gt') or 'ground-truth normals'}: shape {normals_gt.shape}, "
-                                   f"expected ({h}, {w}, 3)")
-    images = np.empty((k, h, w, c), dtype=np.float32)
-    saturated = np.empty((k, h, w), dtype=bool)
-    dark = np.empty((k, h, w), dtype=bool)
+        check_same_format(name, img, names[0], raw_images[0])
+    assembly = _StackAssembly(raw_images[0], names, light_directions, light_intensities, mask, normals_gt, srgb, info)
     for i, img in enumerate(raw_images):
-        images[i], saturated[i], dark[i] = convert_raw(img, intensities[i], srgb)
-    sat_in, dark_in = saturated[:, mask], dark[:, mask]
-    check_observations((~(sat_in | dark_in)).sum(axis=0), int(dark_in.sum()), int(sat_in.sum()), sat_in.size,
-                       stack_name)
-    info.setdefault("images", names)
-    info["dtype"] = str(first.dtype)
-    return ImageStack(
-        images=images, light_directions=dirs, light_intensities=intensities, mask=mask,
-        saturated=saturated, dark=dark, normals_gt=normals_gt,
-        bit_depth=bit_depth_of(first.dtype), source=info,
-    )
+        assembly.add(i, img)
+    return assembly.stack()
+
+
+class _StackAssembly:
+    """An :class:`ImageStack` filled one converted frame at a time, from any thread.
+
+    Built from the first decoded image, which fixes the size, channel count and
+    pixel type; checks the lights, intensities, mask and ground truth against it
+    (as :func:`build_stack` documents) before any frame is converted.
+    """
+
+    def __init__(self, first: np.ndarray, names: list[str], light_directions, light_intensities, mask, normals_gt,
+                 srgb: bool, info: dict):
+        k = len(names)
+        self.first, self.names, self.srgb, self.info = first, names, srgb, info
+        self.stack_name = str(info.get("folder") or info.get("listing") or "images")
+        check_srgb(first.dtype, srgb, names[0])
+        lights_name = str(info.get("light_directions") or "light directions")
+        self.dirs = check_light_directions(light_directions, lights_name)
+        if self.dirs.shape[0] != k:
+            raise PhotostereoError(f"{lights_name}: {self.dirs.shape[0]} lights for {k} images")
+        check_light_set(self.dirs, lights_name)
+        h, w, c = first.shape
+        self.intensities = expand_intensities(light_intensities, k, c,
+                                              str(info.get("light_intensities") or "light intensities"))
+        mask_name = str(info.get("mask") or "mask")
+        if mask is None:
+            mask = np.ones((h, w), dtype=bool)
+        else:
+            mask = check_array(mask_name, mask, (None, None))
+            if mask.dtype.kind != "b":
+                raise PhotostereoError(f"{mask_name}: dtype {mask.dtype}, expected bool (e.g. mask > 0)")
+            if mask.shape != (h, w):
+                raise PhotostereoError(f"{mask_name}: size {mask.shape[1]}x{mask.shape[0]}, images are {w}x{h}")
+        if not mask.any():
+            raise PhotostereoError(f"{mask_name}: no pixel is inside the mask")
+        self.mask = mask
+        if normals_gt is not None:
+            normals_gt = check_array(str(info.get("normals_gt") or "normals_gt"), normals_gt, ("H", "W", "3"),
+                                     dtype_kind="fiu").astype(np.float32)
+            if normals_gt.shape != (h, w, 3):
+                raise PhotostereoError(f"{info.get('normals_gt') or 'ground-truth normals'}: shape "
+                                       f"{normals_gt.shape}, expected ({h}, {w}, 3)")
+        self.normals_gt = normals_gt
+        self.images = np.empty((k, h, w, c), dtype=np.float32)
+        self.saturated = np.empty((k, h, w), dtype=bool)
+        self.dark = np.empty((k, h, w), dtype=bool)
+
+    def add(self, index: int, raw: np.ndarray) -> PhotostereoError | None:
+        """Convert decoded image ``index`` into its frame; the format mismatch, returned, if it has one."""
+        try:
+            check_same_format(self.names[index], raw, self.names[0], self.first)
+        except PhotostereoError as exc:
+            return exc
+        convert_raw(raw, self.intensities[index], self.srgb,
+                    out=(self.images[index], self.saturated[index], self.dark[index]))
+        return None
+
+    def stack(self) -> ImageStack:
+        """The stack of every frame added, once each pixel's usable observations are checked."""
+        sat_in, dark_in = self.saturated[:, self.mask], self.dark[:, self.mask]
+        check_observations((~(sat_in | dark_in)).sum(axis=0), int(dark_in.sum()), int(sat_in.sum()), sat_in.size,
+                           self.stack_name)
+        info = self.info
+        info.setdefault("images", self.names)
+        info["dtype"] = str(self.first.dtype)
+        return ImageStack(
+            images=self.images, light_directions=self.dirs, light_intensities=self.intensities, mask=self.mask,
+            saturated=self.saturated, dark=self.dark, normals_gt=self.normals_gt,
+            bit_depth=bit_depth_of(self.first.dtype), source=info,
+        )
 
 
 def bit_depth_of(dtype) -> int:
@@ -1033,16 +1094,24 @@ def find_stack_files(path, lights=None, intensities=None, mask=None, srgb: bool 
 
 
 def load_files(files: StackFiles, threads: int | None = None) -> ImageStack:
-    """Decode a stack's images (in parallel threads) into an :class:`ImageStack`."""
+    """Decode a stack's images (in parallel threads) into an :class:`ImageStack`.
+
+    Each image is converted into its frame in the thread that decoded it, as it
+    arrives, so the raw images are never all held at once.
+    """
     files = _with_pairing(files)
-    warn_exif_orientation(files.image_paths[0], files.mask_path)
-    raw = read_images(files.image_paths, threads)
-    for path, img in zip(files.image_paths, raw):
-        check_same_format(str(path), img, str(files.image_paths[0]), raw[0])
-    mask = read_mask(files.mask_path, raw[0].shape[:2]) if files.mask_path is not None else None
+    paths = files.image_paths
+    warn_exif_orientation(paths[0], files.mask_path)
+    first = read_image(paths[0])  # fixes the stack's size and pixel type
+    mask = read_mask(files.mask_path, first.shape[:2]) if files.mask_path is not None else None
     normals_gt = read_normals_mat(files.normals_gt_path) if files.normals_gt_path is not None else None
-    return build_stack(raw, files.light_directions, files.light_intensities, mask, normals_gt,
-                       names=[str(p) for p in files.image_paths], srgb=files.srgb, source=files.source)
+    assembly = _StackAssembly(first, [str(p) for p in paths], files.light_directions, files.light_intensities,
+                              mask, normals_gt, files.srgb, dict(files.source))
+    assembly.add(0, first)
+    for problem in iter_images(paths[1:], threads, then=lambda i, image: assembly.add(i + 1, image)):
+        if problem is not None:
+            raise problem
+    return assembly.stack()
 
 
 def load_diligent(folder, srgb: bool = False) -> ImageStack:
