@@ -15,6 +15,7 @@ import stat
 import struct
 import sys
 import tempfile
+import threading
 import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
@@ -34,7 +35,7 @@ from photostereo.conventions import (  # UNIT_TOLERANCE stays importable from he
 )
 from photostereo.errors import PhotostereoError, PhotostereoWarning
 from photostereo.outdir import atomic_directory, current_umask  # noqa: F401  (atomic_directory: re-exported)
-from photostereo.stack import ImageStack
+from photostereo.stack import FRAMES_CHECKED_FINITE, ImageStack
 
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".tga", ".jpg", ".jpeg", ".bmp", ".exr")
 DARK_FRACTION = 1.0 / 255.0
@@ -340,7 +341,11 @@ def _try_decode(path: Path, index: int, then):
     try:
         image = decode_image(path)
     except PhotostereoError as exc:
-        return exc
+        image = exc
+    except Exception as exc:  # a bug or no memory: ``then`` still hears of it, then it propagates
+        if then is not None:
+            then(index, exc)
+        raise
     return image if then is None else then(index, image)
 
 
@@ -361,8 +366,9 @@ def iter_images(paths, threads: int | None = None, then=None):
     then : callable, optional
         ``then(index, image)``, run in the decoding thread as each image arrives
         (e.g. to convert it into its place in a stack); its result is yielded
-        instead of the image. A :class:`PhotostereoError` it returns (not raises)
-        is raised in the caller's thread, in the order of ``paths``.
+        instead of the image. ``image`` is the exception instead where decoding
+        failed; a :class:`PhotostereoError` that ``then`` returns (not raises) is
+        raised in the caller's thread, in the order of ``paths``.
 
     Yields
     ------
@@ -408,6 +414,15 @@ def _depth_words(dtype) -> str:
     return {np.dtype(np.uint8): "8-bit", np.dtype(np.uint16): "16-bit"}.get(np.dtype(dtype), "float")
 
 
+def check_mask_size(path, mask: np.ndarray, shape: tuple[int, int], image_name: str | None = None) -> None:
+    """Raise unless the (H, W) mask read from ``path`` has the images' size ``shape``
+    (that of ``image_name`` when given, so the message names it too)."""
+    if mask.shape != tuple(shape):
+        which = f" (the first, {image_name})" if image_name else ""
+        raise PhotostereoError(f"{path}: mask is {mask.shape[1]}x{mask.shape[0]}, "
+                               f"images are {shape[1]}x{shape[0]}{which}")
+
+
 def read_mask(path, shape: tuple[int, int] | None = None) -> np.ndarray:
     """Read a mask image: True where the grey value is at least half of full scale.
 
@@ -445,8 +460,8 @@ def read_mask(path, shape: tuple[int, int] | None = None) -> np.ndarray:
                 else f"none reaches {half:g}, so every non-zero pixel counts as inside")
         warnings.warn(f"{path}: {between} mask pixel(s) ({between / grey.size:.1%}) are neither 0 nor {scale:g} "
                       f"(JPEG compression or soft edges?); {rule}", PhotostereoWarning, stacklevel=2)
-    if shape is not None and mask.shape != tuple(shape):
-        raise PhotostereoError(f"{path}: mask is {mask.shape[1]}x{mask.shape[0]}, images are {shape[1]}x{shape[0]}")
+    if shape is not None:
+        check_mask_size(path, mask, shape)
     if not mask.any():
         raise PhotostereoError(f"{path}: mask is empty")
     return mask
@@ -732,34 +747,54 @@ def build_stack(
     raw_images = [check_array(name, img, ("H", "W", "C"), dtype_kind="uif") for name, img in zip(names, raw_images)]
     for name, img in zip(names, raw_images):
         check_same_format(name, img, names[0], raw_images[0])
-    assembly = _StackAssembly(raw_images[0], names, light_directions, light_intensities, mask, normals_gt, srgb, info)
+    assembly = _StackAssembly(names, light_directions, light_intensities, srgb, info,
+                              lambda h, w: (mask, normals_gt))
     for i, img in enumerate(raw_images):
-        assembly.add(i, img)
+        problem = assembly.add(i, img)
+        if problem is not None:
+            raise problem
     return assembly.stack()
 
 
 class _StackAssembly:
     """An :class:`ImageStack` filled one converted frame at a time, from any thread.
 
-    Built from the first decoded image, which fixes the size, channel count and
-    pixel type; checks the lights, intensities, mask and ground truth against it
-    (as :func:`build_stack` documents) before any frame is converted.
+    The first image (index 0) fixes the size, channel count and pixel type: its
+    :meth:`add` checks the lights, intensities, mask and ground truth against it
+    (as :func:`build_stack` documents) and allocates the stack; the other frames
+    wait for that, then convert into their places.
+
+    Parameters
+    ----------
+    names : list of str
+        The K images, for messages.
+    light_directions, light_intensities, srgb :
+        As :func:`build_stack`.
+    info : dict
+        The stack's ``source``.
+    extras : callable
+        ``extras(h, w) -> (mask or None, normals_gt or None)``, called once the size is known.
     """
 
-    def __init__(self, first: np.ndarray, names: list[str], light_directions, light_intensities, mask, normals_gt,
-                 srgb: bool, info: dict):
-        k = len(names)
-        self.first, self.names, self.srgb, self.info = first, names, srgb, info
+    def __init__(self, names: list[str], light_directions, light_intensities, srgb: bool, info: dict, extras):
+        self.names, self.light_directions, self.light_intensities = names, light_directions, light_intensities
+        self.srgb, self.info, self.extras = srgb, info, extras
         self.stack_name = str(info.get("folder") or info.get("listing") or "images")
-        check_srgb(first.dtype, srgb, names[0])
+        self.first = self.images = None
+        self.laid_out = threading.Event()
+
+    def _lay_out(self, first: np.ndarray) -> None:
+        info, k = self.info, len(self.names)
+        check_srgb(first.dtype, self.srgb, self.names[0])
         lights_name = str(info.get("light_directions") or "light directions")
-        self.dirs = check_light_directions(light_directions, lights_name)
-        if self.dirs.shape[0] != k:
-            raise PhotostereoError(f"{lights_name}: {self.dirs.shape[0]} lights for {k} images")
-        check_light_set(self.dirs, lights_name)
+        dirs = check_light_directions(self.light_directions, lights_name)
+        if dirs.shape[0] != k:
+            raise PhotostereoError(f"{lights_name}: {dirs.shape[0]} lights for {k} images")
+        check_light_set(dirs, lights_name)
         h, w, c = first.shape
-        self.intensities = expand_intensities(light_intensities, k, c,
-                                              str(info.get("light_intensities") or "light intensities"))
+        intensities = expand_intensities(self.light_intensities, k, c,
+                                         str(info.get("light_intensities") or "light intensities"))
+        mask, normals_gt = self.extras(h, w)
         mask_name = str(info.get("mask") or "mask")
         if mask is None:
             mask = np.ones((h, w), dtype=bool)
@@ -771,41 +806,79 @@ class _StackAssembly:
                 raise PhotostereoError(f"{mask_name}: size {mask.shape[1]}x{mask.shape[0]}, images are {w}x{h}")
         if not mask.any():
             raise PhotostereoError(f"{mask_name}: no pixel is inside the mask")
-        self.mask = mask
         if normals_gt is not None:
             normals_gt = check_array(str(info.get("normals_gt") or "normals_gt"), normals_gt, ("H", "W", "3"),
                                      dtype_kind="fiu").astype(np.float32)
             if normals_gt.shape != (h, w, 3):
                 raise PhotostereoError(f"{info.get('normals_gt') or 'ground-truth normals'}: shape "
                                        f"{normals_gt.shape}, expected ({h}, {w}, 3)")
-        self.normals_gt = normals_gt
+        self.dirs, self.intensities, self.mask, self.normals_gt = dirs, intensities, mask, normals_gt
+        self.mask_pixels = np.flatnonzero(mask)
         self.images = np.empty((k, h, w, c), dtype=np.float32)
         self.saturated = np.empty((k, h, w), dtype=bool)
         self.dark = np.empty((k, h, w), dtype=bool)
+        self.usable = np.empty((k, self.mask_pixels.size), dtype=bool)  # inside the mask
+        self.counts = np.zeros((k, 2), dtype=np.int64)  # dark, saturated inside the mask
+        self.first = first
 
-    def add(self, index: int, raw: np.ndarray) -> PhotostereoError | None:
-        """Convert decoded image ``index`` into its frame; the format mismatch, returned, if it has one."""
+    def add(self, index: int, raw) -> PhotostereoError | None:
+        """Convert decoded image ``index`` into its frame (image 0 first lays out the stack).
+
+        ``raw`` is the (H, W, C) image, or the exception that decoding it raised.
+
+        Returns
+        -------
+        problem : PhotostereoError or None
+            What is wrong with this image, or with the stack as image 0 fixes it;
+            None for the other images when image 0 had a problem (it is raised first).
+        """
+        if isinstance(raw, Exception):  # it did not decode: the others must not wait for it
+            if index == 0:
+                self.laid_out.set()
+            return raw if isinstance(raw, PhotostereoError) else None
+        if index == 0:
+            try:
+                self._lay_out(raw)
+            except PhotostereoError as exc:
+                return exc
+            finally:
+                self.laid_out.set()
+        else:
+            self.laid_out.wait()
+            if self.first is None:
+                return None
+        name = self.names[index]
         try:
-            check_same_format(self.names[index], raw, self.names[0], self.first)
+            check_same_format(name, raw, self.names[0], self.first)
         except PhotostereoError as exc:
             return exc
-        convert_raw(raw, self.intensities[index], self.srgb,
-                    out=(self.images[index], self.saturated[index], self.dark[index]))
+        frame, saturated, dark = convert_raw(raw, self.intensities[index], self.srgb,
+                                             out=(self.images[index], self.saturated[index], self.dark[index]))
+        if not np.isfinite(frame).all():
+            return PhotostereoError(f"{name}: values not finite after dividing by its light intensities "
+                                    f"{self.intensities[index].tolist()}")
+        dark_in = dark.reshape(-1)[self.mask_pixels]
+        saturated_in = saturated.reshape(-1)[self.mask_pixels]
+        np.logical_not(dark_in | saturated_in, out=self.usable[index])
+        self.counts[index] = int(np.count_nonzero(dark_in)), int(np.count_nonzero(saturated_in))
         return None
 
     def stack(self) -> ImageStack:
         """The stack of every frame added, once each pixel's usable observations are checked."""
-        sat_in, dark_in = self.saturated[:, self.mask], self.dark[:, self.mask]
-        check_observations((~(sat_in | dark_in)).sum(axis=0), int(dark_in.sum()), int(sat_in.sum()), sat_in.size,
-                           self.stack_name)
+        dark, saturated = (int(n) for n in self.counts.sum(axis=0))
+        check_observations(self.usable.sum(axis=0), dark, saturated, self.usable.size, self.stack_name)
         info = self.info
         info.setdefault("images", self.names)
         info["dtype"] = str(self.first.dtype)
-        return ImageStack(
-            images=self.images, light_directions=self.dirs, light_intensities=self.intensities, mask=self.mask,
-            saturated=self.saturated, dark=self.dark, normals_gt=self.normals_gt,
-            bit_depth=bit_depth_of(self.first.dtype), source=info,
-        )
+        checked = FRAMES_CHECKED_FINITE.set(True)
+        try:
+            return ImageStack(
+                images=self.images, light_directions=self.dirs, light_intensities=self.intensities, mask=self.mask,
+                saturated=self.saturated, dark=self.dark, normals_gt=self.normals_gt,
+                bit_depth=bit_depth_of(self.first.dtype), source=info,
+            )
+        finally:
+            FRAMES_CHECKED_FINITE.reset(checked)
 
 
 def bit_depth_of(dtype) -> int:
@@ -1102,13 +1175,18 @@ def load_files(files: StackFiles, threads: int | None = None) -> ImageStack:
     files = _with_pairing(files)
     paths = files.image_paths
     warn_exif_orientation(paths[0], files.mask_path)
-    first = read_image(paths[0])  # fixes the stack's size and pixel type
-    mask = read_mask(files.mask_path, first.shape[:2]) if files.mask_path is not None else None
+    # Read here, not in a decoding thread, whose stderr (a warning's too) is captured as decoder chatter.
+    mask = read_mask(files.mask_path) if files.mask_path is not None else None
     normals_gt = read_normals_mat(files.normals_gt_path) if files.normals_gt_path is not None else None
-    assembly = _StackAssembly(first, [str(p) for p in paths], files.light_directions, files.light_intensities,
-                              mask, normals_gt, files.srgb, dict(files.source))
-    assembly.add(0, first)
-    for problem in iter_images(paths[1:], threads, then=lambda i, image: assembly.add(i + 1, image)):
+
+    def extras(h: int, w: int):
+        if mask is not None:
+            check_mask_size(files.mask_path, mask, (h, w), str(paths[0]))  # the others are not all decoded yet
+        return mask, normals_gt
+
+    assembly = _StackAssembly([str(p) for p in paths], files.light_directions, files.light_intensities,
+                              files.srgb, dict(files.source), extras)
+    for problem in iter_images(paths, threads, then=assembly.add):
         if problem is not None:
             raise problem
     return assembly.stack()

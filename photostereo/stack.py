@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+from contextvars import ContextVar
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from photostereo.conventions import check_array, check_light_directions, check_type, to_grey
 from photostereo.errors import PhotostereoError
+
+FRAMES_CHECKED_FINITE: ContextVar[bool] = ContextVar("frames_checked_finite", default=False)
+"""Set by a loader that checked each frame finite as it converted it (in parallel threads), so that
+constructing the stack does not pass over every value once more."""
 
 
 @dataclass(frozen=True)
@@ -53,7 +58,8 @@ class ImageStack:
 
     def __post_init__(self):
         dims: dict = {}
-        check_array("images", self.images, ("K", "H", "W", "C"), dtype_kind="f", finite=True, dims=dims)
+        check_array("images", self.images, ("K", "H", "W", "C"), dtype_kind="f",
+                    finite=not FRAMES_CHECKED_FINITE.get(), dims=dims)
         check_array("light_directions", self.light_directions, ("K", 3), finite=True, dims=dims)
         check_array("light_intensities", self.light_intensities, ("K", "C"), finite=True, dims=dims)
         check_array("mask", self.mask, ("H", "W"), dtype_kind="b", dims=dims)
