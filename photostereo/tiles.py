@@ -59,6 +59,7 @@ from photostereo.io import (
     warn_exif_orientation,
 )
 from photostereo.stack import ImageStack
+from photostereo.threads import solver_threads
 
 # ----------------------------------------------------------------------- memory
 
@@ -469,6 +470,7 @@ def tile_fields(model: str, channels: int) -> list[tuple[str, int]]:
     return fields
 
 
+@solver_threads()
 def solve_tile(band: ImageStack, model: str, *, roughness_mode: str = "scene", max_iter: int | None = None,
                scene_roughness: float | None = None, noise=None) -> np.ndarray:
     """Fit one band and pack the result.
@@ -766,6 +768,7 @@ def check_tiled_model(model: str) -> None:
         raise PhotostereoError(f"--model {model}: banded estimation needs a model fitted pixel by pixel")
 
 
+@solver_threads()
 def estimate_in_tiles(
     source,
     model: str = "lambertian-robust",

@@ -10,6 +10,11 @@ import pytest
 
 from photostereo import io as ps_io
 from photostereo import synthetic as sy
+from photostereo.conventions import to_grey
+from photostereo.errors import PhotostereoError
+from photostereo.estimate import estimate_normals, masked_colour
+from photostereo.estimate.lambertian import official_baseline
+from photostereo.evaluate import evaluate_normals
 from photostereo.io import full_scale, load_stack, read_images, write_diligent, write_image
 
 DARK_FRACTION = 1.0 / 255.0
@@ -85,8 +90,7 @@ def test_frames_are_converted_in_the_decode_threads(tmp_path, monkeypatch):
 
     monkeypatch.setattr(ps_io, "convert_raw", recording)
     load_stack(tmp_path)
-    # The first image fixes the stack's layout (converted by the caller); the other 11 as they arrive.
-    assert len(converting) == 12 and sum(converting) == 1
+    assert len(converting) == 12 and not any(converting)  # every frame in a decoding thread
 
 
 @pytest.mark.realdata
@@ -94,3 +98,99 @@ def test_ball_16bit_loads_bit_identical(data):
     stack = load_stack(data / "DiLiGenT/pmsData/ballPNG")
     assert stack.bit_depth == 16 and stack.images.shape == (96, 512, 612, 3)
     _assert_bit_identical(stack, frames=[0, 1, 50, 95])  # a few frames keep the test short
+
+
+@pytest.mark.parametrize("broken", [0, 5])
+def test_an_undecodable_image_is_named_and_nothing_waits_for_it(tmp_path, broken):
+    scene = _scene(16)
+    write_diligent(tmp_path, scene.raw_images, scene.light_directions, scene.light_intensities, scene.mask)
+    path = tmp_path / sorted(p.name for p in tmp_path.glob("0*.png"))[broken]
+    path.write_bytes(path.read_bytes()[:60])  # truncated: the other frames must not wait for its layout
+    with pytest.raises(PhotostereoError, match=path.name):
+        load_stack(tmp_path)
+
+
+def _reference_baseline(grey, colour, lights):
+    """The official baseline as it was, in float64: G = pinv(L) I, and the per-channel albedo under max(0, n.l)."""
+    obs = np.minimum(grey, 1.0).astype(np.float64)
+    g = np.linalg.pinv(lights) @ obs  # (3, P)
+    albedo = np.linalg.norm(g, axis=0)
+    with np.errstate(invalid="ignore"):  # unlit pixels: NaN, as the baseline leaves them
+        normals = (g / albedo).T
+    residual = np.sqrt(((lights @ g - obs) ** 2).mean(axis=0))
+    shading = np.maximum(lights @ normals.T, 0.0)
+    albedo_c = np.einsum("kp,kpc->pc", shading, colour.astype(np.float64)) / (shading ** 2).sum(axis=0)[:, None]
+    return normals, albedo, residual, albedo_c
+
+
+def _angles_deg(a, b):
+    """Angles between rows, without arccos's loss of precision near 0."""
+    return np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), (a * b).sum(axis=-1)))
+
+
+def test_float32_baseline_agrees_with_the_float64_one():
+    rng = np.random.default_rng(3)
+    scene = sy.render(sy.sphere((48, 40)), sy.ring_lights(16, 45.0), albedo=0.7, bit_depth=16, channels=3,
+                      intensities=np.linspace(0.6, 1.4, 48).reshape(16, 3))
+    stack = scene.to_stack()
+    colour = masked_colour(stack) + rng.normal(0, 0.01, (16, int(stack.mask.sum()), 3)).astype(np.float32)
+    grey = to_grey(colour, clip=False)
+    fit, albedo_c = official_baseline(np.minimum(grey, np.float32(1.0)), colour, stack.light_directions)
+    normals, albedo, residual, albedo_ref = _reference_baseline(grey, colour, stack.light_directions)
+    assert fit.valid.all() and fit.normals.dtype == np.float32 and albedo_c.dtype == np.float32
+    # float32 throughout: within 1e-3 degrees and 1e-5 relative of float64 (1e-4 for the residual's RMS).
+    assert _angles_deg(fit.normals.astype(np.float64), normals).max() < 1e-3
+    assert np.allclose(fit.albedo, albedo, rtol=1e-5)
+    assert np.allclose(fit.residual, residual, rtol=1e-4)
+    assert np.allclose(albedo_c, albedo_ref, rtol=1e-5)
+
+
+@pytest.mark.realdata
+def test_official_baseline_figures_are_the_float64_ones(data):
+    """Ball 16-bit (4.096 degrees) and a crop, to the printed precision and within 1e-4 degrees
+    (benchmarks/bench_speed.py checks all ten crops)."""
+    for folder, printed in [("pmsData/ballPNG", "4.096"), ("pmsData_crop/catPNG", "8.76")]:
+        stack = load_stack(data / "DiLiGenT" / folder)
+        est = estimate_normals(stack, "lambertian")
+        mean = evaluate_normals(est.normals, stack.normals_gt, stack.mask)["mean"]
+        normals, *_ = _reference_baseline(stack.grey(clip=False)[:, stack.mask], masked_colour(stack),
+                                          stack.light_directions)
+        reference = np.full(stack.mask.shape + (3,), np.nan)
+        reference[stack.mask] = normals
+        expected = evaluate_normals(reference, stack.normals_gt, stack.mask)["mean"]
+        decimals = len(printed.split(".")[1])
+        assert f"{mean:.{decimals}f}" == printed == f"{expected:.{decimals}f}", folder
+        assert abs(mean - expected) < 1e-4, folder
+
+
+def test_solver_threads_limit_blas_and_numba_and_restore_them():
+    numba = pytest.importorskip("numba")
+    from threadpoolctl import threadpool_info
+
+    from photostereo.threads import solver_threads
+
+    def blas_threads():
+        return [pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"]
+
+    before, numba_before = blas_threads(), numba.get_num_threads()
+    assert before  # NumPy's BLAS is loaded
+    with solver_threads(blas=1, numba_threads=1):
+        assert blas_threads() == [1] * len(before) and numba.get_num_threads() == 1
+    assert blas_threads() == before and numba.get_num_threads() == numba_before
+
+
+def test_estimate_normals_solves_with_one_blas_thread(monkeypatch):
+    from threadpoolctl import threadpool_info
+
+    import photostereo.estimate as estimate
+
+    seen = []
+    baseline = estimate.official_baseline
+
+    def recording(*args):
+        seen.extend(pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas")
+        return baseline(*args)
+
+    monkeypatch.setattr(estimate, "official_baseline", recording)
+    estimate_normals(_scene(16).to_stack(), "lambertian")
+    assert seen and set(seen) == {1}

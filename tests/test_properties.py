@@ -61,9 +61,10 @@ def test_lambertian_reproduces_random_scenes(seed, lights, pixels):
     for fit in (fit_lambertian(observed, light_dirs),
                 fit_lambertian_robust(observed, light_dirs, np.ones(observed.shape, bool))):
         assert fit.valid.all()
-        assert np.allclose(fit.normals, normals, atol=1e-9)
-        assert np.allclose(fit.albedo, albedo, rtol=1e-9)
-        assert np.all(fit.residual < 1e-9)
+        tol = 1e-9 if fit.normals.dtype == np.float64 else 1e-4  # the plain baseline runs in float32
+        assert np.allclose(fit.normals, normals, atol=tol)
+        assert np.allclose(fit.albedo, albedo, rtol=tol)
+        assert np.all(fit.residual < tol)
 
 
 @FAST

@@ -12,7 +12,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from photostereo.conventions import check_array, check_int, check_option, check_type
+from photostereo.conventions import check_array, check_int, check_option, check_type, to_grey
 from photostereo.errors import PhotostereoError
 from photostereo.estimate._result import NormalEstimate, PixelFit
 from photostereo.estimate.lambertian import (
@@ -21,8 +21,10 @@ from photostereo.estimate.lambertian import (
     fit_lambertian_robust,
     light_condition_number,
     observation_noise,
+    official_baseline,
 )
 from photostereo.stack import ImageStack
+from photostereo.threads import solver_threads
 
 LAMBERTIAN_MODELS = ("lambertian", "lambertian-robust")
 ROUGH_MODELS = ("oren-nayar", "oren-nayar-full", "fujii", "eon")
@@ -59,8 +61,17 @@ def masked_observations(stack: ImageStack, clip: bool = False):
     usable : (K, P) bool
         Neither dark nor saturated.
     """
-    grey = stack.grey(clip=clip)
-    return grey[:, stack.mask], stack.valid_observations()[:, stack.mask]
+    return to_grey(masked_colour(stack), clip=clip), stack.valid_observations()[:, stack.mask]
+
+
+def masked_colour(stack: ImageStack) -> np.ndarray:
+    """(K, P, C) float32, C-contiguous: the observations of the P pixels of the mask.
+
+    ``images[:, mask]`` holds the same values in a (P, K, C) memory order, on which
+    the grey conversion's product runs ten times slower.
+    """
+    k, h, w, c = stack.images.shape
+    return np.take(stack.images.reshape(k, h * w, c), np.flatnonzero(stack.mask), axis=1)
 
 
 def channel_albedo(colour: np.ndarray, shading: np.ndarray, used: np.ndarray | None = None) -> np.ndarray:
@@ -100,6 +111,7 @@ def _unit_shading(model: str, normals: np.ndarray, lights: np.ndarray, roughness
 ROUGHNESS_MODES = ("scene", "region", "pixel")
 
 
+@solver_threads()
 def estimate_normals(
     stack: ImageStack,
     model: str = AUTO,
@@ -162,12 +174,14 @@ def estimate_normals(
     check_int("tile_pixels", tile_pixels, 1, optional=True)
     check_type("progress", progress, Callable, "a callable progress(done, total)", optional=True)
     start = time.perf_counter()
-    intensities, usable = masked_observations(stack)
     if trim is not None and model == "lambertian":
         raise PhotostereoError("trim: the official 'lambertian' baseline uses every observation; "
                                "trim with 'lambertian-robust' or another model")
-    colour = stack.images[:, stack.mask, :]
-    if usable.sum(axis=0).max(initial=0) < 3 and model != "lambertian":
+    colour = masked_colour(stack)
+    intensities = to_grey(colour, clip=False)  # as masked_observations, from the one gather of the mask
+    # The baseline uses every observation: it needs no usability flags.
+    usable = None if model == "lambertian" else stack.valid_observations()[:, stack.mask]
+    if model != "lambertian" and usable.sum(axis=0).max(initial=0) < 3:
         raise PhotostereoError("images: no pixel has three usable (neither dark nor saturated) observations")
     region_labels = None
     if model in ROUGH_MODELS and roughness_mode == "region":
@@ -177,7 +191,7 @@ def estimate_normals(
     noise = None
     if model in ROUGH_MODELS + (AUTO,):  # the noise, not the exposure, says which observations are dark
         noise = observation_noise(intensities, stack.light_directions, usable, stack.mask)
-    saturated = stack.saturated[:, stack.mask]
+    saturated = None if model == "lambertian" else stack.saturated[:, stack.mask]
     if noise is not None and (model != AUTO or trim is not None):
         usable = noise.usable(intensities, saturated)  # auto untrimmed takes this itself, from saturated
     if trim is not None:
@@ -315,18 +329,19 @@ def fit_observations(
         intensities = np.minimum(intensities, np.float32(1.0))
     p = intensities.shape[1]
     tile = tile_pixels or max(p, 1)
-    parts = []
+    parts, baseline_albedo = [], []
     for first in range(0, p, tile):
         sl = slice(first, min(p, first + tile))
         if model == "lambertian":
-            parts.append(fit_lambertian(intensities[:, sl], lights))
+            part, albedo_part = official_baseline(intensities[:, sl], colour[:, sl], lights)
+            parts.append(part)
+            baseline_albedo.append(albedo_part)
         else:
             parts.append(fit_lambertian_robust(intensities[:, sl], lights, usable[:, sl]))
         if progress is not None and tile_pixels is not None:
             progress(sl.stop, p)
     fit = _concatenate(parts) if parts else fit_lambertian(intensities, lights, usable)
     timings["lambertian"] = time.perf_counter() - start
-    used = None if model == "lambertian" else usable
     if model in ROUGH_MODELS:
         from photostereo.estimate.oren_nayar import fit_oren_nayar
 
@@ -347,8 +362,11 @@ def fit_observations(
         fit = rough
         timings["rough_fit"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    shading = _unit_shading(model, fit.normals, lights, fit.roughness)
-    albedo_c = channel_albedo(colour, shading, used)
+    if model == "lambertian":  # its albedo came out of the fit's own pass over the data
+        albedo_c = np.concatenate(baseline_albedo)
+    else:
+        shading = _unit_shading(model, fit.normals, lights, fit.roughness)
+        albedo_c = channel_albedo(colour, shading, usable)
     albedo_c[~fit.valid] = np.nan
     few = (usable.sum(axis=0) < MIN_OBSERVATIONS) if model != "lambertian" else np.zeros(p, dtype=bool)
     if noise is not None:

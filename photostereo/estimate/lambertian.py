@@ -47,40 +47,34 @@ def fit_lambertian(intensities: np.ndarray, lights: np.ndarray, valid: np.ndarra
     -------
     fit : PixelFit
         ``normals`` (P, 3), ``albedo`` (P,), ``residual`` (P,) RMS over the
-        observations used, ``valid`` (P,).
+        observations used, ``valid`` (P,); float32 for the baseline (which
+        :func:`official_baseline` computes with the per-channel albedo), float64
+        with ``valid``.
     """
     dims: dict = {}
     intensities = check_array("intensities", intensities, ("K", "P"), dtype_kind="fiu", dims=dims)
     lights = check_array("lights", lights, ("K", 3), dtype_kind="f", finite=True, dims=dims)
     start = time.perf_counter()
-    obs = intensities.astype(np.float64, copy=False)
     if valid is None:
-        if light_condition_number(lights) > MAX_CONDITION or lights.shape[0] < MIN_OBSERVATIONS:
-            raise PhotostereoError(
-                f"lights: the light set is rank-deficient (condition number {light_condition_number(lights):.3g})"
-            )
-        g = np.linalg.pinv(lights) @ obs  # (3, P)
-        g = g.T
-        used = np.ones(obs.shape, dtype=bool)
-        ok = np.ones(obs.shape[1], dtype=bool)
-    else:
-        used = check_array("valid", valid, ("K", "P"), dtype_kind="b", dims=dims)
-        w = used.astype(np.float64)
-        # Normal equations A g = b per pixel, A = sum_k w l l^T (3x3), b = sum_k w I l.
-        outer = (lights[:, :, None] * lights[:, None, :]).reshape(-1, 9)  # (K, 9)
-        # Contiguous (small, K) @ (K, P) products: several times faster than (P, K) @ (K, small).
-        a = np.ascontiguousarray((outer.T @ w).T).reshape(-1, 3, 3)
-        b = (lights.T @ (w * obs)).T  # (P, 3)
-        count = used.sum(axis=0)
-        # A is symmetric positive semi-definite: its condition number is the ratio
-        # of its extreme eigenvalues (eigvalsh is ~4x cheaper than np.linalg.cond).
-        eig = np.linalg.eigvalsh(a) if a.shape[0] else np.ones((0, 3))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            cond = np.where(eig[:, 0] > 0, eig[:, 2] / eig[:, 0], np.inf)
-        ok = (count >= MIN_OBSERVATIONS) & (cond < MAX_CONDITION)
-        g = np.full((obs.shape[1], 3), np.nan)
-        if ok.any():
-            g[ok] = np.linalg.solve(a[ok], b[ok][:, :, None])[:, :, 0]
+        return _official_baseline(intensities, lights, start)
+    obs = intensities.astype(np.float64, copy=False)
+    used = check_array("valid", valid, ("K", "P"), dtype_kind="b", dims=dims)
+    w = used.astype(np.float64)
+    # Normal equations A g = b per pixel, A = sum_k w l l^T (3x3), b = sum_k w I l.
+    outer = (lights[:, :, None] * lights[:, None, :]).reshape(-1, 9)  # (K, 9)
+    # Contiguous (small, K) @ (K, P) products: several times faster than (P, K) @ (K, small).
+    a = np.ascontiguousarray((outer.T @ w).T).reshape(-1, 3, 3)
+    b = (lights.T @ (w * obs)).T  # (P, 3)
+    count = used.sum(axis=0)
+    # A is symmetric positive semi-definite: its condition number is the ratio
+    # of its extreme eigenvalues (eigvalsh is ~4x cheaper than np.linalg.cond).
+    eig = np.linalg.eigvalsh(a) if a.shape[0] else np.ones((0, 3))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cond = np.where(eig[:, 0] > 0, eig[:, 2] / eig[:, 0], np.inf)
+    ok = (count >= MIN_OBSERVATIONS) & (cond < MAX_CONDITION)
+    g = np.full((obs.shape[1], 3), np.nan)
+    if ok.any():
+        g[ok] = np.linalg.solve(a[ok], b[ok][:, :, None])[:, :, 0]
     albedo = np.linalg.norm(g, axis=1)
     ok &= np.isfinite(albedo) & (albedo > 0)
     normals = np.full_like(g, np.nan)
@@ -93,8 +87,7 @@ def fit_lambertian(intensities: np.ndarray, lights: np.ndarray, valid: np.ndarra
     rms = np.where(ok, rms, np.nan)
     return PixelFit(
         normals=normals, albedo=albedo, valid=ok, residual=rms,
-        info={"model": "lambertian" if valid is None else "lambertian-robust",
-              "seconds": time.perf_counter() - start, "invalid_pixels": int((~ok).sum())},
+        info={"model": "lambertian-robust", "seconds": time.perf_counter() - start, "invalid_pixels": int((~ok).sum())},
     )
 
 
@@ -165,3 +158,103 @@ def observation_noise(intensities: np.ndarray, lights: np.ndarray, valid: np.nda
 
     fit = fit_lambertian_robust(intensities, lights, valid)
     return estimate_noise(intensities, valid, lights, fit.normals, fit.albedo, mask)
+
+
+BLOCK_PIXELS = 2048
+"""Pixels per block of the baseline's pass over the data: a block's (K, 2048) predictions and (C, K, 2048)
+colours stay in cache, where the whole (K, P) arrays would not."""
+
+
+def _official_baseline(intensities: np.ndarray, lights: np.ndarray, start: float, colour=None):
+    """The DiLiGenT baseline ``G = pinv(L) I`` in float32: one product, then one blocked pass
+    for the residual (and the per-channel albedo).
+
+    Parameters
+    ----------
+    intensities : (K, P) float
+    lights : (K, 3) float64
+    start : float
+        ``time.perf_counter()`` when the fit began, for ``info["seconds"]``.
+    colour : (K, P, C) float32, optional
+        Per-channel observations: their least-squares albedo under the fitted
+        shading ``max(0, n . l)`` is returned too.
+
+    Returns
+    -------
+    fit : PixelFit
+        As :func:`fit_lambertian`, its arrays float32.
+    albedo : (P, C) float32
+        Only with ``colour``; NaN where the fit is invalid or the shading is zero.
+    """
+    k, p = intensities.shape
+    # Singular values of L are the square roots of the eigenvalues of its 3x3 normal matrix L^T L.
+    eig = np.linalg.eigvalsh(lights.T @ lights)
+    condition = float(np.sqrt(eig[2] / eig[0])) if eig[0] > 0 else float("inf")
+    if condition > MAX_CONDITION or k < MIN_OBSERVATIONS:
+        raise PhotostereoError(f"lights: the light set is rank-deficient (condition number {condition:.3g})")
+    obs = intensities.astype(np.float32, copy=False)
+    lights32 = lights.astype(np.float32)
+    g = np.linalg.pinv(lights).astype(np.float32) @ obs  # (3, P)
+    albedo = np.sqrt(np.einsum("ip,ip->p", g, g))
+    ok = np.isfinite(albedo) & (albedo > 0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        inverse_albedo = np.where(ok, np.float32(1.0) / albedo, np.float32(0.0))
+    squared = np.empty(p, dtype=np.float32)
+    if colour is not None:
+        channels = colour.shape[2]
+        numerator = np.empty((p, channels), dtype=np.float32)
+        denominator = np.empty(p, dtype=np.float32)
+        planes = np.empty((channels, k, min(p, BLOCK_PIXELS)), dtype=np.float32)
+    for first in range(0, p, BLOCK_PIXELS):
+        block = slice(first, min(p, first + BLOCK_PIXELS))
+        prediction = lights32 @ g[:, block]  # the linear model (no clamp)
+        residual = prediction - obs[:, block]
+        np.einsum("kp,kp->p", residual, residual, out=squared[block])
+        if colour is not None:
+            shading = np.maximum(prediction, 0.0)
+            shading *= inverse_albedo[block]  # unit albedo: max(0, n . l)
+            np.einsum("kp,kp->p", shading, shading, out=denominator[block])
+            # Channel planes, contiguous: "kp,kp->p" is several times faster than "kp,kpc->pc".
+            width = block.stop - first
+            np.copyto(planes[:, :, :width], colour[:, block, :].transpose(2, 0, 1))
+            for c in range(channels):
+                np.einsum("kp,kp->p", shading, planes[c, :, :width], out=numerator[block, c])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        normals = np.where(ok[:, None], g.T * inverse_albedo[:, None], np.float32(np.nan))
+    nan = np.float32(np.nan)
+    fit = PixelFit(
+        normals=normals, albedo=np.where(ok, albedo, nan), valid=ok,
+        residual=np.where(ok, np.sqrt(squared / np.float32(k)), nan),
+        info={"model": "lambertian", "seconds": time.perf_counter() - start, "invalid_pixels": int((~ok).sum())},
+    )
+    if colour is None:
+        return fit
+    with np.errstate(invalid="ignore", divide="ignore"):
+        albedo_c = np.where((ok & (denominator > 0))[:, None], numerator / denominator[:, None], nan)
+    return fit, albedo_c
+
+
+def official_baseline(intensities: np.ndarray, colour: np.ndarray, lights: np.ndarray):
+    """The official DiLiGenT baseline with its per-channel albedo, in one pass over the data.
+
+    Parameters
+    ----------
+    intensities : (K, P) float32
+        Grey observations, clipped at 1 as the official code does.
+    colour : (K, P, C) float32
+        Per-channel observations.
+    lights : (K, 3) float64
+        Unit light directions.
+
+    Returns
+    -------
+    fit : PixelFit
+        As :func:`fit_lambertian` without ``valid``; float32 arrays.
+    albedo : (P, C) float32
+        ``sum_k I_c s / sum_k s^2`` with ``s = max(0, n . l_k)``, NaN where invalid.
+    """
+    dims: dict = {}
+    intensities = check_array("intensities", intensities, ("K", "P"), dtype_kind="fiu", dims=dims)
+    colour = check_array("colour", colour, ("K", "P", "C"), dtype_kind="f", dims=dims)
+    lights = check_array("lights", lights, ("K", 3), dtype_kind="f", finite=True, dims=dims)
+    return _official_baseline(intensities, lights, time.perf_counter(), colour)

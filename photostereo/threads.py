@@ -1,0 +1,56 @@
+"""One thread policy for the solvers: BLAS on one thread, numba on every core.
+
+The per-pixel solvers are long runs of small matrix products (K x 3 and 3 x 3
+per pixel, or (3, K) @ (K, P) in blocks that fit in cache), on which OpenBLAS's
+threads cost more in start-up and contention than they gain, while the numba
+kernels parallelise over pixels with ``prange`` and use the cores themselves.
+Measured on the 2-core test machine (7 developers' processes beside it, load
+8-11; ``estimate_normals`` on the DiLiGenT cat crop, 96 lights x 45,200 pixels,
+best of 4, interleaved):
+
+=====================  ==============  =============  ================
+model                  BLAS default    BLAS 1 thread  BLAS 1, numba 1
+=====================  ==============  =============  ================
+lambertian             1070 ms         250 ms         211 ms
+lambertian-robust      2317 ms         1445 ms        1222 ms
+oren-nayar (scene)     10236 ms        9598 ms        11699 ms
+=====================  ==============  =============  ================
+
+So :func:`solver_threads` puts BLAS on one thread and leaves numba at its
+default (one thread a core), which the Oren-Nayar kernels need; the NumPy-only
+Lambertian paths do not call numba. The previous limits are restored on exit.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import sys
+
+BLAS_THREADS = 1
+"""BLAS threads during the per-pixel solves."""
+
+
+@contextlib.contextmanager
+def solver_threads(blas: int = BLAS_THREADS, numba_threads: int | None = None):
+    """Run the enclosed solves with ``blas`` BLAS threads (and ``numba_threads`` numba threads).
+
+    Parameters
+    ----------
+    blas : int
+        BLAS threads (OpenBLAS, MKL, BLIS) while inside; restored on exit.
+    numba_threads : int, optional
+        numba threads while inside, when numba is loaded (it is not imported
+        for this); restored on exit. Default: numba's own setting.
+    """
+    from threadpoolctl import threadpool_limits
+
+    numba = sys.modules.get("numba") if numba_threads is not None else None
+    previous = numba.get_num_threads() if numba is not None else None
+    with threadpool_limits(limits=blas, user_api="blas"):
+        if numba is not None:
+            numba.set_num_threads(numba_threads)
+        try:
+            yield
+        finally:
+            if numba is not None:
+                numba.set_num_threads(previous)
