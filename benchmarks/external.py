@@ -21,7 +21,7 @@ from pathlib import Path
 
 from benchmarks.common import REPO, Deadline
 
-EXPECTED = ("bench_oren_nayar", "bench_integration", "bench_calibration", "bench_memory")
+EXPECTED = ("bench_oren_nayar", "bench_integration", "bench_calibration", "bench_memory", "bench_speed")
 QUICK_ARGS = {"bench_oren_nayar": ["--pixels", "5000", "--repeats", "2", "--reference-pixels", "20"],
               "bench_memory": ["--sizes", "256x192", "--lights", "24"]}
 SCRIPT_ENV = {"bench_integration": {"OPENBLAS_NUM_THREADS": "1"}, "bench_depth": {"OPENBLAS_NUM_THREADS": "1"}}
