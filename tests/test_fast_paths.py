@@ -3,7 +3,9 @@ converted in the decode threads, and the plain Lambertian baseline."""
 
 from __future__ import annotations
 
+import sys
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -93,9 +95,18 @@ def test_frames_are_converted_in_the_decode_threads(tmp_path, monkeypatch):
     assert len(converting) == 12 and not any(converting)  # every frame in a decoding thread
 
 
+@pytest.fixture(scope="module")
+def ball():
+    """The 16-bit DiLiGenT ball, loaded once for this module's tests."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from conftest import data_root
+
+    return load_stack(data_root() / "DiLiGenT/pmsData/ballPNG")
+
+
 @pytest.mark.realdata
-def test_ball_16bit_loads_bit_identical(data):
-    stack = load_stack(data / "DiLiGenT/pmsData/ballPNG")
+def test_ball_16bit_loads_bit_identical(ball):
+    stack = ball
     assert stack.bit_depth == 16 and stack.images.shape == (96, 512, 612, 3)
     _assert_bit_identical(stack, frames=[0, 1, 50, 95])  # a few frames keep the test short
 
@@ -146,11 +157,10 @@ def test_float32_baseline_agrees_with_the_float64_one():
 
 
 @pytest.mark.realdata
-def test_official_baseline_figures_are_the_float64_ones(data):
+def test_official_baseline_figures_are_the_float64_ones(data, ball):
     """Ball 16-bit (4.096 degrees) and a crop, to the printed precision and within 1e-4 degrees
     (benchmarks/bench_speed.py checks all ten crops)."""
-    for folder, printed in [("pmsData/ballPNG", "4.096"), ("pmsData_crop/catPNG", "8.76")]:
-        stack = load_stack(data / "DiLiGenT" / folder)
+    for stack, printed in [(ball, "4.096"), (load_stack(data / "DiLiGenT/pmsData_crop/catPNG"), "8.76")]:
         est = estimate_normals(stack, "lambertian")
         mean = evaluate_normals(est.normals, stack.normals_gt, stack.mask)["mean"]
         normals, *_ = _reference_baseline(stack.grey(clip=False)[:, stack.mask], masked_colour(stack),
@@ -159,8 +169,8 @@ def test_official_baseline_figures_are_the_float64_ones(data):
         reference[stack.mask] = normals
         expected = evaluate_normals(reference, stack.normals_gt, stack.mask)["mean"]
         decimals = len(printed.split(".")[1])
-        assert f"{mean:.{decimals}f}" == printed == f"{expected:.{decimals}f}", folder
-        assert abs(mean - expected) < 1e-4, folder
+        assert f"{mean:.{decimals}f}" == printed == f"{expected:.{decimals}f}", printed
+        assert abs(mean - expected) < 1e-4, printed
 
 
 def test_solver_threads_limit_blas_and_numba_and_restore_them():
