@@ -354,9 +354,10 @@ def iter_images(paths, threads: int | None = None, then=None):
 
     At most ``threads`` decoded images are held at once beyond the one the
     caller holds, so a long stack of large images streams in bounded memory.
-    Decoder chatter is captured per batch (stderr stays clean between batches,
-    e.g. for progress lines); a failing file is decoded again alone so that its
-    error carries the decoder's own message.
+    Decoder chatter is captured per batch of ``threads`` images (stderr stays
+    clean between batches, e.g. for progress lines), or over the whole run with
+    ``then``; a failing file is decoded again alone so that its error carries the
+    decoder's own message.
 
     Parameters
     ----------
@@ -377,9 +378,12 @@ def iter_images(paths, threads: int | None = None, then=None):
     """
     paths = [Path(p) for p in paths]
     workers = threads or default_threads()
+    # With ``then`` each decoded image is consumed in its thread, so memory stays bounded by the
+    # threads without batches; one batch then spares a wait for the slowest image of every batch.
+    per_batch = max(len(paths), 1) if then is not None else workers
     with ThreadPoolExecutor(max_workers=workers) as pool:
-        for first in range(0, len(paths), workers):
-            batch = paths[first : first + workers]
+        for first in range(0, len(paths), per_batch):
+            batch = paths[first : first + per_batch]
             with decoder_messages() as messages:
                 results = list(pool.map(_try_decode, batch, range(first, first + len(batch)),
                                         [then] * len(batch)))
