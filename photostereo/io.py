@@ -15,6 +15,7 @@ import stat
 import struct
 import sys
 import tempfile
+import threading
 import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
@@ -34,7 +35,7 @@ from photostereo.conventions import (  # UNIT_TOLERANCE stays importable from he
 )
 from photostereo.errors import PhotostereoError, PhotostereoWarning
 from photostereo.outdir import atomic_directory, current_umask  # noqa: F401  (atomic_directory: re-exported)
-from photostereo.stack import ImageStack
+from photostereo.stack import FRAMES_CHECKED_FINITE, ImageStack
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = [
@@ -442,25 +443,44 @@ def default_threads() -> int:
     return min(8, (os.cpu_count() or 2) * 2)
 
 
-def _try_decode(path: Path):
+def _try_decode(path: Path, index: int, then):
     try:
-        return decode_image(path)
+        image = decode_image(path)
     except PhotostereoError as exc:
-        return exc
+        image = exc
+    except Exception as exc:  # a bug or no memory: ``then`` still hears of it, then it propagates
+        if then is not None:
+            then(index, exc)
+        raise
+    return image if then is None else then(index, image)
 
 
-def iter_images(paths, threads: int | None = None):
+def iter_images(paths, threads: int | None = None, then=None):
     """Decode images in parallel threads and yield them in order, a few at a time.
 
     At most ``threads`` decoded images are held at once beyond the one the
     caller holds, so a long stack of large images streams in bounded memory.
-    Decoder chatter is captured per batch (stderr stays clean between batches,
-    e.g. for progress lines); a failing file is decoded again alone so that its
-    error carries the decoder's own message.
+    Decoder chatter is captured per batch of ``threads`` images (stderr stays
+    clean between batches, e.g. for progress lines), or over the whole run with
+    ``then``; a failing file is decoded again alone so that its error carries the
+    decoder's own message.
+
+    Parameters
+    ----------
+    paths : list of str or Path
+    threads : int, optional
+        Decoder threads (:func:`default_threads`).
+    then : callable, optional
+        ``then(index, image)``, run in the decoding thread as each image arrives
+        (e.g. to convert it into its place in a stack); its result is yielded
+        instead of the image. ``image`` is the exception instead where decoding
+        failed; a :class:`PhotostereoError` that ``then`` returns (not raises) is
+        raised in the caller's thread, in the order of ``paths``.
 
     Yields
     ------
     image : (H, W, C) uint8, uint16 or float32
+        Or what ``then`` returned.
 
     References
     ----------
@@ -482,11 +502,15 @@ def iter_images(paths, threads: int | None = None):
     """
     paths = [Path(p) for p in paths]
     workers = threads or default_threads()
+    # With ``then`` each decoded image is consumed in its thread, so memory stays bounded by the
+    # threads without batches; one batch then spares a wait for the slowest image of every batch.
+    per_batch = max(len(paths), 1) if then is not None else workers
     with ThreadPoolExecutor(max_workers=workers) as pool:
-        for first in range(0, len(paths), workers):
-            batch = paths[first : first + workers]
+        for first in range(0, len(paths), per_batch):
+            batch = paths[first : first + per_batch]
             with decoder_messages() as messages:
-                results = list(pool.map(_try_decode, batch))
+                results = list(pool.map(_try_decode, batch, range(first, first + len(batch)),
+                                        [then] * len(batch)))
             suspicious = bool(messages) and DECODER_TRUNCATION_HINT in messages[0].lower()
             for path, result in zip(batch, results):
                 if isinstance(result, PhotostereoError) or (
@@ -555,6 +579,15 @@ def _depth_words(dtype) -> str:
     return {np.dtype(np.uint8): "8-bit", np.dtype(np.uint16): "16-bit"}.get(np.dtype(dtype), "float")
 
 
+def check_mask_size(path, mask: np.ndarray, shape: tuple[int, int], image_name: str | None = None) -> None:
+    """Raise unless the (H, W) mask read from ``path`` has the images' size ``shape``
+    (that of ``image_name`` when given, so the message names it too)."""
+    if mask.shape != tuple(shape):
+        which = f" (the first, {image_name})" if image_name else ""
+        raise PhotostereoError(f"{path}: mask is {mask.shape[1]}x{mask.shape[0]}, "
+                               f"images are {shape[1]}x{shape[0]}{which}")
+
+
 def read_mask(path, shape: tuple[int, int] | None = None) -> np.ndarray:
     """Read a mask image: True where the grey value is at least half of full scale.
 
@@ -609,8 +642,8 @@ def read_mask(path, shape: tuple[int, int] | None = None) -> np.ndarray:
                 else f"none reaches {half:g}, so every non-zero pixel counts as inside")
         warnings.warn(f"{path}: {between} mask pixel(s) ({between / grey.size:.1%}) are neither 0 nor {scale:g} "
                       f"(JPEG compression or soft edges?); {rule}", PhotostereoWarning, stacklevel=2)
-    if shape is not None and mask.shape != tuple(shape):
-        raise PhotostereoError(f"{path}: mask is {mask.shape[1]}x{mask.shape[0]}, images are {shape[1]}x{shape[0]}")
+    if shape is not None:
+        check_mask_size(path, mask, shape)
     if not mask.any():
         raise PhotostereoError(f"{path}: mask is empty")
     return mask
@@ -818,9 +851,10 @@ def expand_intensities(light_intensities, num_lights: int, channels: int, name: 
     return intensities
 
 
-def raw_flags(raw: np.ndarray):
+def raw_flags(raw: np.ndarray, saturated: np.ndarray | None = None, dark: np.ndarray | None = None):
     """Saturated (any channel at full scale) and dark (every channel at most
-    :data:`DARK_FRACTION` of full scale) flags of raw values (..., C); two (...) bool.
+    :data:`DARK_FRACTION` of full scale) flags of raw values (..., C); two (...) bool,
+    written into ``saturated`` and ``dark`` when given.
 
     Float images (e.g. HDR TIFF) have no full scale, so none of their values is
     saturated (NaN and infinity are refused when they are decoded); dark is at
@@ -843,8 +877,16 @@ def raw_flags(raw: np.ndarray):
     brightest = raw[..., 0]
     for c in range(1, raw.shape[-1]):  # faster than a reduction over a short last axis
         brightest = np.maximum(brightest, raw[..., c])
-    saturated = np.zeros(brightest.shape, dtype=bool) if raw.dtype.kind == "f" else brightest >= scale
-    return saturated, brightest <= scale * DARK_FRACTION
+    if saturated is None:
+        saturated = np.empty(brightest.shape, dtype=bool)
+    if dark is None:
+        dark = np.empty(brightest.shape, dtype=bool)
+    if raw.dtype.kind == "f":
+        saturated[...] = False
+    else:
+        np.greater_equal(brightest, scale, out=saturated)
+    np.less_equal(brightest, scale * DARK_FRACTION, out=dark)
+    return saturated, dark
 
 
 def check_srgb(dtype, srgb: bool, name: str) -> None:
@@ -872,7 +914,7 @@ def check_srgb(dtype, srgb: bool, name: str) -> None:
                                "linearisation is for 8-bit encoded images, 16-bit and float ones are read as linear")
 
 
-def convert_raw(raw: np.ndarray, intensities: np.ndarray, srgb: bool = False):
+def convert_raw(raw: np.ndarray, intensities: np.ndarray, srgb: bool = False, out=None):
     """Raw values to linear radiance with the intensities divided out, plus the flags.
 
     Elementwise, so converting a whole frame or a band of rows gives the same bits.
@@ -884,6 +926,9 @@ def convert_raw(raw: np.ndarray, intensities: np.ndarray, srgb: bool = False):
         Broadcast against ``raw`` (e.g. (C,) for one frame, (K, 1, 1, C) for a band).
     srgb : bool
         Linearise sRGB-encoded values.
+    out : (images, saturated, dark), optional
+        Arrays of the shapes and dtypes returned, written in place (e.g. one frame
+        of a stack), so that no temporary of the frame's size is made.
 
     Returns
     -------
@@ -909,12 +954,14 @@ def convert_raw(raw: np.ndarray, intensities: np.ndarray, srgb: bool = False):
     >>> images.astype(float).round(3).tolist(), saturated.tolist(), dark.tolist()
     ([[[2.0], [0.4]]], [[True, False]], [[False, False]])
     """
-    saturated, dark = raw_flags(raw)
-    frame = raw.astype(np.float32) / np.float32(full_scale(raw.dtype))
+    frame, saturated, dark = out if out is not None else (np.empty(raw.shape, dtype=np.float32), None, None)
+    saturated, dark = raw_flags(raw, saturated, dark)
+    # float32 division of the exact float32 values of the raw integers, straight into place.
+    np.divide(raw, np.float32(full_scale(raw.dtype)), out=frame, dtype=np.float32)
     if srgb:
-        frame = srgb_to_linear(frame)
-    # Clip at 0 as the DiLiGenT baseline does (float inputs may carry negative noise).
-    np.maximum(frame, 0.0, out=frame)
+        frame[...] = srgb_to_linear(frame)
+    if raw.dtype.kind == "f":  # clip at 0 as the DiLiGenT baseline does (float inputs may carry negative noise)
+        np.maximum(frame, 0.0, out=frame)
     frame /= np.asarray(intensities).astype(np.float32)
     return frame, saturated, dark
 
@@ -1025,49 +1072,140 @@ def build_stack(
     if k == 0:
         raise PhotostereoError(f"{stack_name}: the stack has no images")
     raw_images = [check_array(name, img, ("H", "W", "C"), dtype_kind="uif") for name, img in zip(names, raw_images)]
-    first = raw_images[0]
     for name, img in zip(names, raw_images):
-        check_same_format(name, img, names[0], first)
-    check_srgb(first.dtype, srgb, names[0])
-    lights_name = str(info.get("light_directions") or "light directions")
-    dirs = check_light_directions(light_directions, lights_name)
-    if dirs.shape[0] != k:
-        raise PhotostereoError(f"{lights_name}: {dirs.shape[0]} lights for {k} images")
-    check_light_set(dirs, lights_name)
-    h, w, c = first.shape
-    intensities = expand_intensities(light_intensities, k, c, str(info.get("light_intensities") or "light intensities"))
-    mask_name = str(info.get("mask") or "mask")
-    if mask is None:
-        mask = np.ones((h, w), dtype=bool)
-    else:
-        mask = check_array(mask_name, mask, (None, None))
-        if mask.dtype.kind != "b":
-            raise PhotostereoError(f"{mask_name}: dtype {mask.dtype}, expected bool (e.g. mask > 0)")
-        if mask.shape != (h, w):
-            raise PhotostereoError(f"{mask_name}: size {mask.shape[1]}x{mask.shape[0]}, images are {w}x{h}")
-    if not mask.any():
-        raise PhotostereoError(f"{mask_name}: no pixel is inside the mask")
-    if normals_gt is not None:
-        normals_gt = check_array(str(info.get("normals_gt") or "normals_gt"), normals_gt, ("H", "W", "3"),
-                                 dtype_kind="fiu").astype(np.float32)
-        if normals_gt.shape != (h, w, 3):
-            raise PhotostereoError(f"{info.get('normals_gt') or 'ground-truth normals'}: shape {normals_gt.shape}, "
-                                   f"expected ({h}, {w}, 3)")
-    images = np.empty((k, h, w, c), dtype=np.float32)
-    saturated = np.empty((k, h, w), dtype=bool)
-    dark = np.empty((k, h, w), dtype=bool)
+        check_same_format(name, img, names[0], raw_images[0])
+    assembly = _StackAssembly(names, light_directions, light_intensities, srgb, info,
+                              lambda h, w: (mask, normals_gt))
     for i, img in enumerate(raw_images):
-        images[i], saturated[i], dark[i] = convert_raw(img, intensities[i], srgb)
-    sat_in, dark_in = saturated[:, mask], dark[:, mask]
-    check_observations((~(sat_in | dark_in)).sum(axis=0), int(dark_in.sum()), int(sat_in.sum()), sat_in.size,
-                       stack_name)
-    info.setdefault("images", names)
-    info["dtype"] = str(first.dtype)
-    return ImageStack(
-        images=images, light_directions=dirs, light_intensities=intensities, mask=mask,
-        saturated=saturated, dark=dark, normals_gt=normals_gt,
-        bit_depth=bit_depth_of(first.dtype), source=info,
-    )
+        problem = assembly.add(i, img)
+        if problem is not None:
+            raise problem
+    return assembly.stack()
+
+
+class _StackAssembly:
+    """An :class:`ImageStack` filled one converted frame at a time, from any thread.
+
+    The first image (index 0) fixes the size, channel count and pixel type: its
+    :meth:`add` checks the lights, intensities, mask and ground truth against it
+    (as :func:`build_stack` documents) and allocates the stack; the other frames
+    wait for that, then convert into their places.
+
+    Parameters
+    ----------
+    names : list of str
+        The K images, for messages.
+    light_directions, light_intensities, srgb :
+        As :func:`build_stack`.
+    info : dict
+        The stack's ``source``.
+    extras : callable
+        ``extras(h, w) -> (mask or None, normals_gt or None)``, called once the size is known.
+    """
+
+    def __init__(self, names: list[str], light_directions, light_intensities, srgb: bool, info: dict, extras):
+        self.names, self.light_directions, self.light_intensities = names, light_directions, light_intensities
+        self.srgb, self.info, self.extras = srgb, info, extras
+        self.stack_name = str(info.get("folder") or info.get("listing") or "images")
+        self.first = self.images = None
+        self.laid_out = threading.Event()
+
+    def _lay_out(self, first: np.ndarray) -> None:
+        info, k = self.info, len(self.names)
+        check_srgb(first.dtype, self.srgb, self.names[0])
+        lights_name = str(info.get("light_directions") or "light directions")
+        dirs = check_light_directions(self.light_directions, lights_name)
+        if dirs.shape[0] != k:
+            raise PhotostereoError(f"{lights_name}: {dirs.shape[0]} lights for {k} images")
+        check_light_set(dirs, lights_name)
+        h, w, c = first.shape
+        intensities = expand_intensities(self.light_intensities, k, c,
+                                         str(info.get("light_intensities") or "light intensities"))
+        mask, normals_gt = self.extras(h, w)
+        mask_name = str(info.get("mask") or "mask")
+        if mask is None:
+            mask = np.ones((h, w), dtype=bool)
+        else:
+            mask = check_array(mask_name, mask, (None, None))
+            if mask.dtype.kind != "b":
+                raise PhotostereoError(f"{mask_name}: dtype {mask.dtype}, expected bool (e.g. mask > 0)")
+            if mask.shape != (h, w):
+                raise PhotostereoError(f"{mask_name}: size {mask.shape[1]}x{mask.shape[0]}, images are {w}x{h}")
+        if not mask.any():
+            raise PhotostereoError(f"{mask_name}: no pixel is inside the mask")
+        if normals_gt is not None:
+            normals_gt = check_array(str(info.get("normals_gt") or "normals_gt"), normals_gt, ("H", "W", "3"),
+                                     dtype_kind="fiu").astype(np.float32)
+            if normals_gt.shape != (h, w, 3):
+                raise PhotostereoError(f"{info.get('normals_gt') or 'ground-truth normals'}: shape "
+                                       f"{normals_gt.shape}, expected ({h}, {w}, 3)")
+        self.dirs, self.intensities, self.mask, self.normals_gt = dirs, intensities, mask, normals_gt
+        self.mask_pixels = np.flatnonzero(mask)
+        self.images = np.empty((k, h, w, c), dtype=np.float32)
+        self.saturated = np.empty((k, h, w), dtype=bool)
+        self.dark = np.empty((k, h, w), dtype=bool)
+        self.usable = np.empty((k, self.mask_pixels.size), dtype=bool)  # inside the mask
+        self.counts = np.zeros((k, 2), dtype=np.int64)  # dark, saturated inside the mask
+        self.first = first
+
+    def add(self, index: int, raw) -> PhotostereoError | None:
+        """Convert decoded image ``index`` into its frame (image 0 first lays out the stack).
+
+        ``raw`` is the (H, W, C) image, or the exception that decoding it raised.
+
+        Returns
+        -------
+        problem : PhotostereoError or None
+            What is wrong with this image, or with the stack as image 0 fixes it;
+            None for the other images when image 0 had a problem (it is raised first).
+        """
+        if isinstance(raw, Exception):  # it did not decode: the others must not wait for it
+            if index == 0:
+                self.laid_out.set()
+            return raw if isinstance(raw, PhotostereoError) else None
+        if index == 0:
+            try:
+                self._lay_out(raw)
+            except PhotostereoError as exc:
+                return exc
+            finally:
+                self.laid_out.set()
+        else:
+            self.laid_out.wait()
+            if self.first is None:
+                return None
+        name = self.names[index]
+        try:
+            check_same_format(name, raw, self.names[0], self.first)
+        except PhotostereoError as exc:
+            return exc
+        frame, saturated, dark = convert_raw(raw, self.intensities[index], self.srgb,
+                                             out=(self.images[index], self.saturated[index], self.dark[index]))
+        if not np.isfinite(frame).all():
+            return PhotostereoError(f"{name}: values not finite after dividing by its light intensities "
+                                    f"{self.intensities[index].tolist()}")
+        dark_in = dark.reshape(-1)[self.mask_pixels]
+        saturated_in = saturated.reshape(-1)[self.mask_pixels]
+        np.logical_not(dark_in | saturated_in, out=self.usable[index])
+        self.counts[index] = int(np.count_nonzero(dark_in)), int(np.count_nonzero(saturated_in))
+        return None
+
+    def stack(self) -> ImageStack:
+        """The stack of every frame added, once each pixel's usable observations are checked."""
+        dark, saturated = (int(n) for n in self.counts.sum(axis=0))
+        check_observations(self.usable.sum(axis=0), dark, saturated, self.usable.size, self.stack_name)
+        info = self.info
+        info.setdefault("images", self.names)
+        info["dtype"] = str(self.first.dtype)
+        checked = FRAMES_CHECKED_FINITE.set(True)
+        try:
+            return ImageStack(
+                images=self.images, light_directions=self.dirs, light_intensities=self.intensities, mask=self.mask,
+                saturated=self.saturated, dark=self.dark, normals_gt=self.normals_gt,
+                bit_depth=bit_depth_of(self.first.dtype), source=info,
+            )
+        finally:
+            FRAMES_CHECKED_FINITE.reset(checked)
 
 
 def bit_depth_of(dtype) -> int:
@@ -1490,6 +1628,9 @@ def find_stack_files(path, lights=None, intensities=None, mask=None, srgb: bool 
 def load_files(files: StackFiles, threads: int | None = None) -> ImageStack:
     """Decode a stack's images (in parallel threads) into an :class:`ImageStack`.
 
+    Each image is converted into its frame in the thread that decoded it, as it
+    arrives, so the raw images are never all held at once.
+
     References
     ----------
     .. [1] The stack layouts of the README, section "Using it" (the ``STACK`` table).
@@ -1510,14 +1651,23 @@ def load_files(files: StackFiles, threads: int | None = None) -> ImageStack:
     >>> tmp.cleanup()
     """
     files = _with_pairing(files)
-    warn_exif_orientation(files.image_paths[0], files.mask_path)
-    raw = read_images(files.image_paths, threads)
-    for path, img in zip(files.image_paths, raw):
-        check_same_format(str(path), img, str(files.image_paths[0]), raw[0])
-    mask = read_mask(files.mask_path, raw[0].shape[:2]) if files.mask_path is not None else None
+    paths = files.image_paths
+    warn_exif_orientation(paths[0], files.mask_path)
+    # Read here, not in a decoding thread, whose stderr (a warning's too) is captured as decoder chatter.
+    mask = read_mask(files.mask_path) if files.mask_path is not None else None
     normals_gt = read_normals_mat(files.normals_gt_path) if files.normals_gt_path is not None else None
-    return build_stack(raw, files.light_directions, files.light_intensities, mask, normals_gt,
-                       names=[str(p) for p in files.image_paths], srgb=files.srgb, source=files.source)
+
+    def extras(h: int, w: int):
+        if mask is not None:
+            check_mask_size(files.mask_path, mask, (h, w), str(paths[0]))  # the others are not all decoded yet
+        return mask, normals_gt
+
+    assembly = _StackAssembly([str(p) for p in paths], files.light_directions, files.light_intensities,
+                              files.srgb, dict(files.source), extras)
+    for problem in iter_images(paths, threads, then=assembly.add):
+        if problem is not None:
+            raise problem
+    return assembly.stack()
 
 
 def load_diligent(folder, srgb: bool = False) -> ImageStack:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from contextvars import ContextVar
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -11,6 +12,10 @@ from photostereo.errors import PhotostereoError
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = ["ImageStack"]
+
+FRAMES_CHECKED_FINITE: ContextVar[bool] = ContextVar("frames_checked_finite", default=False)
+"""Set by a loader that checked each frame finite as it converted it (in parallel threads), so that
+constructing the stack does not pass over every value once more."""
 
 
 @dataclass(frozen=True)
@@ -73,7 +78,8 @@ class ImageStack:
 
     def __post_init__(self):
         dims: dict = {}
-        check_array("images", self.images, ("K", "H", "W", "C"), dtype_kind="f", finite=True, dims=dims)
+        check_array("images", self.images, ("K", "H", "W", "C"), dtype_kind="f",
+                    finite=not FRAMES_CHECKED_FINITE.get(), dims=dims)
         check_array("light_directions", self.light_directions, ("K", 3), finite=True, dims=dims)
         check_array("light_intensities", self.light_intensities, ("K", "C"), finite=True, dims=dims)
         check_array("mask", self.mask, ("H", "W"), dtype_kind="b", dims=dims)

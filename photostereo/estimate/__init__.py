@@ -12,7 +12,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from photostereo.conventions import check_array, check_int, check_option, check_type
+from photostereo.conventions import check_array, check_int, check_option, check_type, to_grey
 from photostereo.errors import PhotostereoError
 from photostereo.estimate._result import NormalEstimate, PixelFit
 from photostereo.estimate.lambertian import (
@@ -21,8 +21,10 @@ from photostereo.estimate.lambertian import (
     fit_lambertian_robust,
     light_condition_number,
     observation_noise,
+    official_baseline,
 )
 from photostereo.stack import ImageStack
+from photostereo.threads import solver_threads
 
 LAMBERTIAN_MODELS = ("lambertian", "lambertian-robust")
 ROUGH_MODELS = ("oren-nayar", "oren-nayar-full", "fujii", "eon")
@@ -75,8 +77,17 @@ def masked_observations(stack: ImageStack, clip: bool = False):
     >>> intensities.shape == (stack.num_lights, int(stack.mask.sum())), round(float(usable.mean()), 3)
     (True, 0.915)
     """
-    grey = stack.grey(clip=clip)
-    return grey[:, stack.mask], stack.valid_observations()[:, stack.mask]
+    return to_grey(masked_colour(stack), clip=clip), stack.valid_observations()[:, stack.mask]
+
+
+def masked_colour(stack: ImageStack) -> np.ndarray:
+    """(K, P, C) float32, C-contiguous: the observations of the P pixels of the mask.
+
+    ``images[:, mask]`` holds the same values in a (P, K, C) memory order, on which
+    the grey conversion's product runs ten times slower.
+    """
+    k, h, w, c = stack.images.shape
+    return np.take(stack.images.reshape(k, h * w, c), np.flatnonzero(stack.mask), axis=1)
 
 
 def channel_albedo(colour: np.ndarray, shading: np.ndarray, used: np.ndarray | None = None) -> np.ndarray:
@@ -130,6 +141,7 @@ def _unit_shading(model: str, normals: np.ndarray, lights: np.ndarray, roughness
 ROUGHNESS_MODES = ("scene", "region", "pixel")
 
 
+@solver_threads()
 def estimate_normals(
     stack: ImageStack,
     model: str = AUTO,
@@ -216,9 +228,11 @@ def estimate_normals(
     """
     _check_arguments(stack, model, roughness_mode, regions, max_iter, tile_pixels, progress, trim, loss, exclude)
     start = time.perf_counter()
-    intensities, usable = masked_observations(stack)
-    colour = stack.images[:, stack.mask, :]
-    if usable.sum(axis=0).max(initial=0) < 3 and model != "lambertian":
+    colour = masked_colour(stack)
+    intensities = to_grey(colour, clip=False)  # as masked_observations, from the one gather of the mask
+    # The baseline uses every observation: it needs no usability flags.
+    usable = None if model == "lambertian" else stack.valid_observations()[:, stack.mask]
+    if model != "lambertian" and usable.sum(axis=0).max(initial=0) < 3:
         raise PhotostereoError("images: no pixel has three usable (neither dark nor saturated) observations")
     usable, saturated, noise = _observations_to_fit(stack, model, intensities, usable, trim, loss, exclude)
     fit, albedo_c, timings, model = _fit_model(stack, model, intensities, usable, colour, noise, saturated,
@@ -281,7 +295,7 @@ def _observations_to_fit(stack: ImageStack, model: str, intensities: np.ndarray,
     noise = None
     if model in ROUGH_MODELS + (AUTO,) or loss != "l2":  # the noise, not the exposure, decides what is dark
         noise = observation_noise(intensities, stack.light_directions, usable, stack.mask)
-    saturated = stack.saturated[:, stack.mask]
+    saturated = None if model == "lambertian" else stack.saturated[:, stack.mask]
     if model in ROUGH_MODELS or (model == AUTO and trim is not None):
         usable = noise.usable(intensities, saturated)  # auto untrimmed takes this itself, from saturated
     elif model in ("lambertian-robust", AUTO):  # dark relative to each pixel's brightest, not to full scale
@@ -467,7 +481,7 @@ def fit_observations(
     start = time.perf_counter()
     if model == "lambertian":
         intensities = np.minimum(intensities, np.float32(1.0))
-    fit = _fit_lambertian_tiles(intensities, usable, lights, model, tile_pixels, progress)
+    fit, baseline_albedo = _fit_lambertian_tiles(intensities, colour, usable, lights, model, tile_pixels, progress)
     timings["lambertian"] = time.perf_counter() - start
     if model in ROUGH_MODELS:
         t0 = time.perf_counter()
@@ -485,29 +499,36 @@ def fit_observations(
                                regions=region_labels, **options)
         timings["robust_loss"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    albedo_c = _albedo_and_invalid_reasons(fit, colour, usable, used, lights, model, noise)
+    albedo_c = _albedo_and_invalid_reasons(fit, colour, usable, used, lights, model, noise, baseline_albedo)
     timings["albedo"] = time.perf_counter() - t0
     return fit, albedo_c, timings
 
 
-def _fit_lambertian_tiles(intensities, usable, lights, model, tile_pixels, progress) -> PixelFit:
+def _fit_lambertian_tiles(intensities, colour, usable, lights, model, tile_pixels,
+                          progress) -> tuple[PixelFit, np.ndarray | None]:
     """The Lambertian stage of :func:`fit_observations`, ``tile_pixels`` pixels at a time.
 
-    ``"lambertian"`` fits every observation (the DiLiGenT baseline), any other
-    model the usable ones; the result starts the rough models' fit.
+    ``"lambertian"`` fits every observation (the DiLiGenT baseline,
+    :func:`~photostereo.estimate.lambertian.official_baseline`, whose one pass over the
+    data also gives the (P, C) albedo, returned second; None for the other models),
+    any other model the usable ones; the result starts the rough models' fit.
     """
     p = intensities.shape[1]
     tile = tile_pixels or max(p, 1)
-    parts = []
+    parts, baseline_albedo = [], []
     for first in range(0, p, tile):
         sl = slice(first, min(p, first + tile))
         if model == "lambertian":
-            parts.append(fit_lambertian(intensities[:, sl], lights))
+            part, albedo_part = official_baseline(intensities[:, sl], colour[:, sl], lights)
+            parts.append(part)
+            baseline_albedo.append(albedo_part)
         else:
             parts.append(fit_lambertian_robust(intensities[:, sl], lights, usable[:, sl]))
         if progress is not None and tile_pixels is not None:
             progress(sl.stop, p)
-    return _concatenate(parts) if parts else fit_lambertian(intensities, lights, usable)
+    if not parts:
+        return fit_lambertian(intensities, lights, usable), np.zeros((0, colour.shape[2])) if model == "lambertian" else None
+    return _concatenate(parts), np.concatenate(baseline_albedo) if model == "lambertian" else None
 
 
 def _fit_rough(fit, intensities, usable, lights, model, roughness_mode, region_labels, max_iter, progress,
@@ -542,14 +563,18 @@ def _rough_options(intensities, usable, roughness_mode, max_iter, scene_roughnes
     return kwargs
 
 
-def _albedo_and_invalid_reasons(fit: PixelFit, colour, usable, used, lights, model, noise) -> np.ndarray:
+def _albedo_and_invalid_reasons(fit: PixelFit, colour, usable, used, lights, model, noise,
+                                baseline_albedo) -> np.ndarray:
     """The (P, C) per-channel albedo of ``fit`` (NaN where invalid), weighting the
-    observations by ``used`` ((K, P) bool or weights; None: all); records in
-    ``fit.info`` the noise model and why pixels are invalid."""
-    shading = _unit_shading(model, fit.normals, lights, fit.roughness)
-    albedo_c = channel_albedo(colour, shading, used)
+    observations by ``used`` ((K, P) bool or weights; None: all), or the official
+    baseline's own ``baseline_albedo``; records in ``fit.info`` the noise model and
+    why pixels are invalid."""
+    if baseline_albedo is not None:  # its albedo came out of the fit's own pass over the data
+        albedo_c = baseline_albedo
+    else:
+        albedo_c = channel_albedo(colour, _unit_shading(model, fit.normals, lights, fit.roughness), used)
     albedo_c[~fit.valid] = np.nan
-    p = usable.shape[1]
+    p = fit.normals.shape[0]
     few = (usable.sum(axis=0) < MIN_OBSERVATIONS) if model != "lambertian" else np.zeros(p, dtype=bool)
     if noise is not None:
         fit.info["noise"] = noise.as_dict()
