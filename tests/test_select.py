@@ -366,3 +366,52 @@ def test_auto_reports_the_progress_of_its_final_rough_fit():
     pixels = int(stack.mask.sum())
     assert calls and calls[-1] == (pixels, pixels)
     assert all(a[0] <= b[0] for a, b in zip(calls, calls[1:]))
+
+
+# ------------------------------------------------------- held-out lights
+
+
+def test_auto_trims_a_glossy_object_where_trimming_predicts_held_out_lights_better():
+    """Trimming helps the glossy sphere (its highlights bias every-observation Lambertian) and
+    hurts the matte, noisier one (fewer observations); auto tells which from held-out lights."""
+    glossy = render(specular=0.5, shininess=50, noise=0.002)
+    matte = render(noise=0.01)
+    for stack, trims in ((glossy, True), (matte, False)):
+        auto = estimate_normals(stack, "auto")
+        errors = {name: evaluate_normals(est.normals, stack.normals_gt, stack.mask)["mean"] for name, est in (
+            ("auto", auto), ("robust", estimate_normals(stack, "lambertian-robust")),
+            ("trimmed", estimate_normals(stack, "lambertian-robust", trim=(0.1, 0.5))))}
+        verdict = auto.info["selection"]["trimming"]
+        assert auto.info["model"] == "lambertian-robust" and verdict["richer_predicts_better"] is trims
+        assert errors["auto"] == pytest.approx(errors["trimmed" if trims else "robust"], abs=1e-9)
+        assert errors["auto"] == pytest.approx(min(errors["robust"], errors["trimmed"]), abs=1e-9)
+    assert estimate_normals(glossy, "auto", trim=(0.1, 0.5)).info["selection"]["trimming"] is None
+
+
+def test_held_out_error_predicts_each_fold_from_the_other_lights():
+    from photostereo.estimate.select import held_out_error
+
+    stack = render(model="lambertian", noise=0.0)
+    intensities, usable = masked_observations(stack)
+    lights = stack.light_directions
+    seen = []
+
+    def predict(train):
+        seen.append(np.flatnonzero(~train.any(axis=1)))
+        fit = fit_lambertian_robust(intensities, lights, train)
+        return np.maximum(lights @ (fit.normals * fit.albedo[:, None]).T, 0.0)
+
+    error = held_out_error(intensities, lights, usable, usable, predict, folds=4)
+    assert [list(rows) for rows in seen] == [list(range(k, lights.shape[0], 4)) for k in range(4)]
+    assert np.isnan(error[~usable]).all() and np.nanmax(error) < 1e-4  # an exact render predicts itself
+
+
+def test_select_model_reports_each_decision_step():
+    stack = render(model="oren-nayar", roughness=halves(0.2, 0.6))
+    calls = []
+    selection = select(stack, decision_progress=lambda done, total: calls.append((done, total)))
+    assert selection.roughness_mode == "region"
+    total = calls[-1][1]
+    assert calls[-1] == (total, total) and len(calls) >= 5  # Lambertian, scene, probe, pixel, region, ...
+    assert [done for done, _ in calls] == sorted(done for done, _ in calls)
+    assert {t for _, t in calls} == {total}

@@ -110,6 +110,7 @@ def estimate_normals(
     tile_pixels: int | None = None,
     progress=None,
     trim=None,
+    decision_progress=None,
 ) -> NormalEstimate:
     """Estimate normals, albedo (and roughness) over a stack's mask.
 
@@ -143,6 +144,11 @@ def estimate_normals(
         shadows; :func:`photostereo.estimate.observations.rank_trim`,
         e.g. :data:`~photostereo.estimate.observations.DEFAULT_TRIM`). Not for
         the official ``"lambertian"`` baseline, which uses every observation.
+        Without it ``"auto"`` decides itself whether trimming pays
+        (:func:`photostereo.estimate.select.trimming_pays`).
+    decision_progress : callable, optional
+        ``"auto"`` only: called as ``decision_progress(done, total)`` after each
+        step of the model decision (:func:`photostereo.estimate.select.select_model`).
 
     Returns
     -------
@@ -161,6 +167,8 @@ def estimate_normals(
     check_int("max_iter", max_iter, 1, optional=True)
     check_int("tile_pixels", tile_pixels, 1, optional=True)
     check_type("progress", progress, Callable, "a callable progress(done, total)", optional=True)
+    check_type("decision_progress", decision_progress, Callable, "a callable decision_progress(done, total)",
+               optional=True)
     start = time.perf_counter()
     intensities, usable = masked_observations(stack)
     if trim is not None and model == "lambertian":
@@ -191,7 +199,8 @@ def estimate_normals(
 
         fit, albedo_c, timings, model = fit_auto(intensities, usable, colour, stack.light_directions, stack.mask,
                                                  max_iter=max_iter, tile_pixels=tile_pixels, progress=progress,
-                                                 noise=noise, saturated=saturated)
+                                                 noise=noise, saturated=saturated, consider_trim=trim is None,
+                                                 decision_progress=decision_progress)
     else:
         fit, albedo_c, timings = fit_observations(
             intensities, usable, colour, stack.light_directions, model, roughness_mode=roughness_mode,

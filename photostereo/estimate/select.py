@@ -54,13 +54,14 @@ fits it).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from photostereo.conventions import check_array
 from photostereo.errors import PhotostereoError
 from photostereo.estimate._result import PixelFit
+from photostereo.estimate.lambertian import fit_lambertian_robust
 from photostereo.noise import NoiseModel
 from photostereo.reflectance import ROUGHNESS_BOUNDS, ROUGHNESS_UNITS, radiance, radiance_and_jacobian
 
@@ -115,6 +116,21 @@ surfaces the share is about 1; on DiLiGenT pot1 (Oren-Nayar 9.1 degrees against 
 
 MIN_DECISION_PIXELS = 16
 """Fewer eligible pixels than this and nothing is decided: the Lambertian estimate stays."""
+
+HOLDOUT_FOLDS = 4
+"""Interleaved folds of the lights in the held-out-light checks (each fold's lights predicted from the rest)."""
+
+HOLDOUT_MARGIN = 0.05
+"""Relative lead in median held-out error a richer fit (trimmed observations, a roughness) needs
+over the simpler one: the smallest gain that went with better normals on DiLiGenT was trimming
+on pot1, 11%."""
+
+MIN_HOLDOUT_LIGHTS = 8
+"""Fewer lights than this and no held-out check is made: with :data:`HOLDOUT_FOLDS` folds a
+pixel keeps at least 6 lights to fit, two more than a rough pixel's four parameters."""
+
+MIN_HOLDOUT_OBSERVATIONS = 100
+"""Fewer held-out observations predicted by both fits than this and the simpler fit stays."""
 
 PIXEL_PRIOR = 1e-8
 """Weight of the solver's per-pixel roughness prior in the decision's per-pixel fit (nearly none)."""
@@ -659,6 +675,7 @@ def select_model(
     max_iter: int | None = None,
     final_fit: bool = True,
     progress=None,
+    decision_progress=None,
 ) -> Selection:
     """Decide from the data how much reflectance model a scene needs, and fit it.
 
@@ -669,7 +686,10 @@ def select_model(
        reference at the granularity it won with, on at most ``compare_pixels``
        of the grid; one that beats the reference by ``margin`` gets its own
        scene, pixel and region candidates on the grid.
-    3. The winner (:func:`choose`) is fitted to all pixels; a shared roughness
+    3. A rough winner must also predict held-out lights better than Lambertian
+       (:func:`held_out_error`, :data:`HOLDOUT_MARGIN`; with at least
+       :data:`MIN_HOLDOUT_LIGHTS` lights), else Lambertian wins.
+    4. The winner (:func:`choose`) is fitted to all pixels; a shared roughness
        indistinguishable from 0 makes Lambertian the winner.
 
     Parameters
@@ -716,7 +736,11 @@ def select_model(
         elsewhere in tiles.
     progress : callable, optional
         ``progress(done, total)`` during the final fit of a rough choice
-        (:func:`~photostereo.estimate.oren_nayar.fit_oren_nayar`).
+        (:func:`~photostereo.estimate.oren_nayar.fit_oren_nayar`; pixels).
+    decision_progress : callable, optional
+        ``decision_progress(done, total)`` after each step of the decision (a
+        candidate fitted, the held-out check); ``total`` is the most steps the
+        decision can take, and the last call has ``done == total``.
 
     Returns
     -------
@@ -727,9 +751,45 @@ def select_model(
     PhotostereoError
         Bad shapes, unknown models or granularities, bad limits.
     """
-    from photostereo.estimate.oren_nayar import fit_oren_nayar
-
     start = time.perf_counter()
+    y, lights, used_all, mask, models = _checked_inputs(intensities, lights, usable, mask, lambertian, models)
+    _check_options(models, granularities, margin, decision_pixels, compare_pixels)
+    if noise is None:
+        from photostereo.noise import estimate_noise
+
+        noise = estimate_noise(y, used_all, lights, lambertian.normals, np.nan_to_num(lambertian.albedo), mask)
+    eligible_p = lambertian.valid & (used_all.sum(axis=0) >= MIN_DECISION_OBSERVATIONS)
+    if eligible_p.sum() < MIN_DECISION_PIXELS:
+        return _undecided(lambertian, y.shape[1], int(eligible_p.sum()), margin, noise, time.perf_counter() - start)
+    if min_region_pixels is None:
+        min_region_pixels = max(64, int(0.02 * eligible_p.sum()))
+    sub, subset, grid_mask, stride = _decision_subset(y, lights, used_all, mask, lambertian, eligible_p, noise,
+                                                      decision_pixels, noise_floor, max_iter)
+    decision = _Decision(sub, grid_mask, stride, tuple(granularities), margin, min_step, max_levels,
+                         min_cells=max(4, int(np.ceil(min_region_pixels / stride ** 2))),
+                         steps=_StepCounter(decision_progress, _most_steps(models)))
+    chosen, comparison = decision.run(models, compare_pixels)
+    held_out = None
+    if decision.candidates[chosen]["granularity"] != "none" and lights.shape[0] >= MIN_HOLDOUT_LIGHTS:
+        held_out = decision.held_out_check(chosen)
+        if not held_out["richer_predicts_better"]:
+            chosen = 0
+    decision.steps.finish()
+    decision_seconds = time.perf_counter() - start
+
+    t0 = time.perf_counter()
+    model_name, mode, final, regions_full = _fit_choice(decision, chosen, y, lights, used_all, mask, lambertian,
+                                                        subset, final_fit, progress)
+    info = _selection_info(decision, chosen, comparison, held_out, noise, y.shape[1], regions_full, mask,
+                           min_region_pixels, model_name, mode)
+    info["timings"] = {"decision": decision_seconds, "final_fit": time.perf_counter() - t0}
+    if final is not None:
+        final.info = {**final.info, "selection": info}
+    return Selection(model=model_name, roughness_mode=mode, fit=final, regions=regions_full, info=info)
+
+
+def _checked_inputs(intensities, lights, usable, mask, lambertian: PixelFit, models):
+    """The inputs of :func:`select_model` checked: (y, lights, used, mask, models)."""
     dims: dict = {}
     y = check_array("intensities", intensities, ("K", "P"), dtype_kind="fiu", dims=dims)
     lights = np.asarray(check_array("lights", lights, ("K", 3), dtype_kind="f", finite=True, dims=dims), np.float64)
@@ -738,180 +798,271 @@ def select_model(
     if int(mask.sum()) != dims["P"]:
         raise PhotostereoError(f"mask: holds {int(mask.sum())} pixels, the observations {dims['P']}")
     check_array("lambertian.normals", lambertian.normals, (dims["P"], 3))
-    models = tuple(models)
-    _check_options(models, granularities, margin, decision_pixels, compare_pixels)
-    num_pixels = dims["P"]
-    used_all = usable & np.isfinite(y)
-    if noise is None:
-        from photostereo.noise import estimate_noise
+    return y, lights, usable & np.isfinite(y), mask, tuple(models)
 
-        noise = estimate_noise(y, used_all, lights, lambertian.normals, np.nan_to_num(lambertian.albedo), mask)
 
-    # The decision grid: every stride-th row and column of the eligible pixels.
-    eligible_p = lambertian.valid & (used_all.sum(axis=0) >= MIN_DECISION_OBSERVATIONS)
-    if eligible_p.sum() < MIN_DECISION_PIXELS:
-        return _undecided(lambertian, num_pixels, int(eligible_p.sum()), margin, noise, time.perf_counter() - start)
+def _decision_subset(y, lights, used_all, mask, lambertian: PixelFit, eligible_p, noise: NoiseModel,
+                     decision_pixels: int, noise_floor: float, max_iter):
+    """The decision grid, every stride-th row and column of the eligible pixels.
+
+    Returns
+    -------
+    sub : _Subset
+    subset : (D,) int64
+        The grid's pixels among the P, row-major as the grid.
+    grid_mask : (ceil(H/stride), ceil(W/stride)) bool
+    stride : int
+    """
     eligible = np.zeros(mask.shape, dtype=bool)
     eligible[mask] = eligible_p
     stride = decision_grid(eligible, decision_pixels)
     pixel_index = np.full(mask.shape, -1, dtype=np.int64)
-    pixel_index[mask] = np.arange(num_pixels)
+    pixel_index[mask] = np.arange(y.shape[1])
     grid_mask = eligible[::stride, ::stride]
-    subset = pixel_index[::stride, ::stride][grid_mask]  # row-major, as the grid
-    solver_options = {} if max_iter is None else {"max_iter": max_iter}
+    subset = pixel_index[::stride, ::stride][grid_mask]
     grid_obs, grid_used = y[:, subset], used_all[:, subset]
     weights = np.where(grid_used, 1.0 / np.maximum(noise.variance(np.nan_to_num(grid_obs)), noise_floor ** 2), 0.0)
-    sub = _Subset(grid_obs, grid_used, lights, lambertian.normals[subset],
-                  np.nan_to_num(lambertian.albedo[subset]), weights, solver_options)
-    if min_region_pixels is None:
-        min_region_pixels = max(64, int(0.02 * eligible_p.sum()))
-    min_cells = max(4, int(np.ceil(min_region_pixels / stride ** 2)))
+    sub = _Subset(grid_obs, grid_used, lights, lambertian.normals[subset], np.nan_to_num(lambertian.albedo[subset]),
+                  weights, {} if max_iter is None else {"max_iter": max_iter})
+    return sub, subset, grid_mask, stride
 
-    candidates: list[dict] = []
-    fits: list[PixelFit] = []
-    residuals: list[np.ndarray] = []  # (D,) chi-square of each candidate's pixels
-    skipped: list[str] = []  # candidates the cheap test left out
-    region_grid = None
 
-    def add(model, granularity, **kw):
-        fit, candidate, chi2 = _fit_candidate(sub, model, granularity, **kw)
-        if candidates:  # candidate 0 is Lambertian
-            candidate.update(gain_spread(residuals[0], chi2), explained=_explained(candidates[0], candidate))
-        candidates.append(candidate)
-        fits.append(fit)
-        residuals.append(chi2)
+def _most_steps(models) -> int:
+    """Most decision steps: Lambertian, the reference's scene, probe, pixel and region fits, the
+    comparison and the winner's four, the held-out check."""
+    return 5 + (5 if len(models) > 1 else 0) + 1
+
+
+class _StepCounter:
+    """Calls ``callback(done, total)`` after each decision step; ``finish`` reports ``total``."""
+
+    def __init__(self, callback, total: int):
+        self.callback, self.total, self.done = callback, total, 0
+
+    def step(self) -> None:
+        self.done = min(self.done + 1, self.total)
+        if self.callback is not None:
+            self.callback(self.done, self.total)
+
+    def finish(self) -> None:
+        if self.callback is not None and self.done < self.total:
+            self.done = self.total
+            self.callback(self.total, self.total)
+
+
+@dataclass
+class _Decision:
+    """The candidates scored on the decision grid so far, and the steps that add more."""
+
+    sub: _Subset
+    grid_mask: np.ndarray
+    stride: int
+    granularities: tuple
+    margin: float
+    min_step: float
+    max_levels: int
+    min_cells: int
+    steps: _StepCounter
+    candidates: list = field(default_factory=list)
+    fits: list = field(default_factory=list)
+    residuals: list = field(default_factory=list)  # (D,) chi-square of each candidate's pixels
+    skipped: list = field(default_factory=list)  # candidates the cheap test left out
+    region_grid: np.ndarray | None = None
+    compare_step: int = 1
+
+    def run(self, models, compare_pixels: int):
+        """Lambertian, the reference's ladder, and the other models where the reference won:
+        (index of the chosen candidate, the reflectance comparison or None)."""
+        reference = models[0]
+        self.add(reference, "none")
+        self.ladder(reference, self.add(reference, "scene"))
+        chosen = self.decide()
+        comparison = None
+        if self.candidates[chosen]["granularity"] != "none" and len(models) > 1:
+            comparison = self.compare(models, self.candidates[chosen]["granularity"], compare_pixels)
+            winner = comparison[choose(comparison, self.margin)]["model"]
+            if winner != reference:  # it beats the reference decisively: its own ladder on the grid
+                self.ladder(winner, self.add(winner, "scene"))
+                chosen = self.decide()
+        return chosen, comparison
+
+    def add(self, model, granularity, **kw):
+        """Fit, score and keep one candidate: (its fit, its (D,) chi-square)."""
+        fit, candidate, chi2 = _fit_candidate(self.sub, model, granularity, **kw)
+        if self.candidates:  # candidate 0 is Lambertian
+            candidate.update(gain_spread(self.residuals[0], chi2),
+                             explained=_explained(self.candidates[0], candidate))
+        self.candidates.append(candidate)
+        self.fits.append(fit)
+        self.residuals.append(chi2)
+        self.steps.step()
         return fit, chi2
 
-    def ladder(model, scene):
+    def ladder(self, model, scene) -> None:
         """The per-pixel and per-region candidates of a model whose scene fit is known."""
-        nonlocal region_grid
         scene_fit, scene_chi2 = scene
         scene_rough = _scene_roughness(scene_fit)
-        if granularities == ("scene",):
+        if self.granularities == ("scene",):
             return
+        sub = self.sub
         # the cheap test: a per-pixel roughness on a probe of the grid that is no
         # evidence there (see _admissible) will not be on the whole grid either
-        probe = np.arange(0, subset.size, max(1, subset.size // PROBE_PIXELS))
+        probe = np.arange(0, sub.albedo.size, max(1, sub.albedo.size // PROBE_PIXELS))
         probe_chi2 = _fit_candidate(sub.take(probe), model, "pixel", roughness_init=scene_rough,
                                     scene_chi2=scene_chi2[probe])[2]
-        tried = _probe_candidate(residuals[0][probe], probe_chi2, sub.counts[probe])
+        self.steps.step()
+        tried = _probe_candidate(self.residuals[0][probe], probe_chi2, sub.counts[probe])
         if not _admissible(tried):
             explained = "none" if tried["explained"] is None else f"{tried['explained']:.0%}"
             share = "no gain" if tried["gain_share_top10"] is None else f"{tried['gain_share_top10']:.0%}"
-            skipped.append(f"{model} pixel and region: a per-pixel roughness on {probe.size} pixels of the grid "
-                           f"explains {explained} of Lambertian's misfit beyond the noise; 10% of them carry "
-                           f"{share} of its gain")
+            self.skipped.append(f"{model} pixel and region: a per-pixel roughness on {probe.size} pixels of the "
+                                f"grid explains {explained} of Lambertian's misfit beyond the noise; 10% of them "
+                                f"carry {share} of its gain")
             return
         pixel_fit, candidate, chi2 = _fit_candidate(sub, model, "pixel", roughness_init=scene_rough,
                                                     scene_chi2=scene_chi2)
-        if "pixel" in granularities:
-            candidate.update(gain_spread(residuals[0], chi2), explained=_explained(candidates[0], candidate))
-            candidates.append(candidate)
-            fits.append(pixel_fit)
-            residuals.append(chi2)
-        if "region" not in granularities:
+        self.steps.step()
+        if "pixel" in self.granularities:
+            candidate.update(gain_spread(self.residuals[0], chi2), explained=_explained(self.candidates[0], candidate))
+            self.candidates.append(candidate)
+            self.fits.append(pixel_fit)
+            self.residuals.append(chi2)
+        if "region" not in self.granularities:
             return
-        if region_grid is None:
-            rough_map = np.full(grid_mask.shape, np.nan)
-            std_map = np.full(grid_mask.shape, np.inf)
-            rough_map[grid_mask] = np.where(pixel_fit.valid, pixel_fit.roughness, np.nan)
-            std_map[grid_mask] = _pixel_roughness_std(sub, model, pixel_fit, candidate["noise_scale"])
-            region_grid = segment_roughness(rough_map, std_map, grid_mask, min_pixels=min_cells,
-                                            min_step=min_step, max_levels=max_levels)
-        labels = region_grid[grid_mask]
+        if self.region_grid is None:
+            self.region_grid = self._segment(model, pixel_fit, candidate["noise_scale"])
+        labels = self.region_grid[self.grid_mask]
         if np.unique(labels).size > 1:
-            add(model, "region", regions=labels, roughness_init=scene_rough)
+            self.add(model, "region", regions=labels, roughness_init=scene_rough)
 
-    def decide() -> int:
+    def _segment(self, model, pixel_fit: PixelFit, noise_scale: float) -> np.ndarray:
+        """Regions of the grid from a per-pixel fit's roughness map (:func:`segment_roughness`)."""
+        rough_map = np.full(self.grid_mask.shape, np.nan)
+        std_map = np.full(self.grid_mask.shape, np.inf)
+        rough_map[self.grid_mask] = np.where(pixel_fit.valid, pixel_fit.roughness, np.nan)
+        std_map[self.grid_mask] = _pixel_roughness_std(self.sub, model, pixel_fit, noise_scale)
+        return segment_roughness(rough_map, std_map, self.grid_mask, min_pixels=self.min_cells,
+                                 min_step=self.min_step, max_levels=self.max_levels)
+
+    def decide(self) -> int:
         """:func:`choose` among the candidates whose gain is not a few pixels' (:data:`MAX_GAIN_SHARE`);
         a shared roughness indistinguishable from 0 is Lambertian (candidate 0)."""
-        admissible = [i for i, c in enumerate(candidates) if _admissible(c)]
-        pick = admissible[choose([candidates[i] for i in admissible], margin)]
-        return 0 if candidates[pick].get("roughness_zero") else pick
+        admissible = [i for i, c in enumerate(self.candidates) if _admissible(c)]
+        pick = admissible[choose([self.candidates[i] for i in admissible], self.margin)]
+        return 0 if self.candidates[pick].get("roughness_zero") else pick
 
-    reference = models[0]
-    add(reference, "none")
-    ladder(reference, add(reference, "scene"))
-    chosen = decide()
-    comparison = None
-    if candidates[chosen]["granularity"] != "none" and len(models) > 1:
-        # At the granularity the reference won with: a model that does not
-        # fit that structure would lose by its misfit, and fit it slowly.
-        step = int(np.ceil(subset.size / compare_pixels))
-        cols = np.arange(0, subset.size, step)
-        level = candidates[chosen]["granularity"]
-        regions = region_grid[grid_mask][cols] if level == "region" else None
-        comparison = [_fit_candidate(sub.take(cols), model, level, regions=regions)[1] for model in models]
-        winner = comparison[choose(comparison, margin)]["model"]
+    def compare(self, models, level: str, compare_pixels: int) -> list[dict]:
+        """The rough models at the granularity the reference won with, on at most ``compare_pixels``:
+        a model that does not fit that structure would lose by its misfit, and fit it slowly."""
+        self.compare_step = int(np.ceil(self.sub.albedo.size / compare_pixels))
+        cols = np.arange(0, self.sub.albedo.size, self.compare_step)
+        regions = self.region_grid[self.grid_mask][cols] if level == "region" else None
+        comparison = [_fit_candidate(self.sub.take(cols), model, level, regions=regions)[1] for model in models]
         best = min(c["bic"] for c in comparison)
         for c in comparison:
             c["delta_bic"] = c["bic"] - best
-        if winner != reference:  # it beats the reference decisively: its own ladder on the grid
-            ladder(winner, add(winner, "scene"))
-            chosen = decide()
-    decision_seconds = time.perf_counter() - start
+        self.steps.step()
+        return comparison
 
+    def held_out_check(self, chosen: int) -> dict:
+        """Whether candidate ``chosen`` predicts held-out lights better than Lambertian on the grid."""
+        from photostereo.estimate.oren_nayar import fit_oren_nayar
+
+        pick, sub = self.candidates[chosen], self.sub
+        regions = self.region_grid[self.grid_mask] if pick["granularity"] == "region" else None
+        roughness_init = None if pick["granularity"] == "scene" else _scene_roughness(self.fits[chosen])
+
+        def lambertian(train):
+            return _lambertian_prediction(sub.obs, sub.lights, train)
+
+        def rough(train):
+            start = fit_lambertian_robust(sub.obs, sub.lights, train)  # no normal from the held-out lights
+            fit = fit_oren_nayar(sub.obs, sub.lights, train, np.where(start.valid[:, None], np.nan_to_num(
+                                     start.normals), [0.0, 0.0, 1.0]), np.nan_to_num(start.albedo),
+                                 model=pick["model"],
+                                 roughness_mode=pick["granularity"], regions=regions, roughness_init=roughness_init,
+                                 sample_pixels=None, **sub.solver_options)
+            return _prediction(pick["model"], fit, sub.lights)
+
+        scored = _core_observations(sub.obs, sub.used)
+        simple = held_out_error(sub.obs, sub.lights, sub.used, scored, lambertian)
+        rich = held_out_error(sub.obs, sub.lights, sub.used, scored, rough)
+        self.steps.step()
+        return {"candidate": f"{pick['model']} {pick['granularity']}", **compare_held_out(simple, rich)}
+
+
+def _fit_choice(decision: _Decision, chosen: int, y, lights, used_all, mask, lambertian: PixelFit, subset,
+                final_fit: bool, progress):
+    """The chosen candidate fitted to all P pixels: (model, roughness mode, fit or None, (H, W) regions or None).
+
+    Reuses the decision fit when the grid is every pixel; one roughness for the
+    scene is fitted from the solver's own start, exactly as ``--model`` fits it,
+    the other modes start from the decision's scene value.
+    """
+    from photostereo.estimate.oren_nayar import fit_oren_nayar
+
+    pick = decision.candidates[chosen]
+    granularity = pick["granularity"]
+    if granularity == "none":  # the robust Lambertian estimate: the candidate that was scored
+        return "lambertian-robust", None, lambertian, None
+    model = pick["model"]
+    regions_full = upsample_labels(decision.region_grid, decision.stride, mask) if granularity == "region" else None
+    if not final_fit:
+        return model, granularity, None, regions_full
+    if subset.size == y.shape[1]:
+        return model, granularity, _scatter_fit(decision.fits[chosen], subset, y.shape[1]), regions_full
+    scene_rough = None if granularity == "scene" else next(
+        _scene_roughness(f) for c, f in zip(decision.candidates, decision.fits)
+        if c["model"] == model and c["granularity"] == "scene")
+    labels = None if regions_full is None else np.maximum(regions_full[mask], 0)
+    init = np.where(lambertian.valid[:, None], np.nan_to_num(lambertian.normals), [0.0, 0.0, 1.0])
+    final = fit_oren_nayar(y, lights, used_all, init, np.nan_to_num(lambertian.albedo), model=model,
+                           roughness_mode=granularity, regions=labels, roughness_init=scene_rough,
+                           progress=progress, **decision.sub.solver_options)
+    final.valid &= lambertian.valid
+    return model, granularity, final, regions_full
+
+
+def _selection_info(decision: _Decision, chosen: int, comparison, held_out, noise: NoiseModel, num_pixels: int,
+                    regions_full, mask, min_region_pixels: int, model: str, mode) -> dict:
+    """:attr:`Selection.info` (without ``timings``) of a decision."""
+    candidates, margin, sub = decision.candidates, decision.margin, decision.sub
     best = min(c["bic"] for c in candidates)
     for c in candidates:
         c["delta_bic"] = c["bic"] - best
     pick = candidates[chosen]
-    granularity = pick["granularity"]
-    t0 = time.perf_counter()
-    regions_full = None
-    init = np.where(lambertian.valid[:, None], np.nan_to_num(lambertian.normals), [0.0, 0.0, 1.0])
-    if granularity == "none":  # the robust Lambertian estimate: the candidate that was scored
-        model_name, mode, final = "lambertian-robust", None, lambertian
-    else:
-        model_name, mode = pick["model"], granularity
-        if granularity == "region":
-            regions_full = upsample_labels(region_grid, stride, mask)
-        if not final_fit:
-            final = None
-        elif subset.size == num_pixels:
-            final = _scatter_fit(fits[chosen], subset, num_pixels)
-        else:
-            # one roughness for the scene: fitted from the solver's own start, exactly as
-            # ``--model`` would; the other modes start from the decision's scene value
-            scene_rough = None if granularity == "scene" else next(
-                _scene_roughness(f) for c, f in zip(candidates, fits)
-                if c["model"] == model_name and c["granularity"] == "scene")
-            labels = None if regions_full is None else np.maximum(regions_full[mask], 0)
-            final = fit_oren_nayar(y, lights, usable, init, np.nan_to_num(lambertian.albedo), model=model_name,
-                                   roughness_mode=mode, regions=labels, roughness_init=scene_rough,
-                                   progress=progress, **solver_options)
-            final.valid &= lambertian.valid
-    final_seconds = time.perf_counter() - t0
-
     # the chosen candidate's noise level: its fitted scale on the median observation's noise model
     typical = float(np.median(noise.std(sub.obs[sub.used]))) if sub.used.any() else 0.0
     info = {
         "requested": "auto",
-        "decision": {"model": model_name, "granularity": granularity,
-                     "roughness_mode": mode, "roughness": pick["roughness"]},
+        "decision": {"model": model, "granularity": pick["granularity"], "roughness_mode": mode,
+                     "roughness": pick["roughness"]},
         "criterion": "BIC with the shared noise model (one scale fitted by each candidate); the candidate "
                      f"with the fewest parameters within {margin:g} of the lowest BIC; a shared roughness "
-                     f"within {ZERO_ROUGHNESS_SE:g} standard errors of 0 is Lambertian",
+                     f"within {ZERO_ROUGHNESS_SE:g} standard errors of 0 is Lambertian; a rough winner must "
+                     f"predict held-out lights {HOLDOUT_MARGIN:.0%} better than Lambertian",
         "margin": margin,
         "candidates": candidates,
         "reflectance_models": comparison,
-        "compare_pixels": None if comparison is None else int(np.ceil(subset.size / step)),
-        "decision_pixels": int(subset.size),
+        "compare_pixels": None if comparison is None else int(np.ceil(sub.albedo.size / decision.compare_step)),
+        "decision_pixels": int(sub.albedo.size),
         "pixels": int(num_pixels),
-        "stride": int(stride),
+        "stride": int(decision.stride),
         "observations": int(sub.counts.sum()),
         "noise": noise.as_dict(),
         "noise_level": typical * float(np.sqrt(pick["noise_scale"])),
+        "held_out": held_out,
         "regions": None if regions_full is None else {
             "count": int(regions_full.max() + 1),
             "pixels": np.bincount(regions_full[mask], minlength=int(regions_full.max() + 1)).tolist(),
             "min_pixels": int(min_region_pixels)},
-        "timings": {"decision": decision_seconds, "final_fit": final_seconds},
     }
-    if skipped:
-        info["skipped"] = skipped
+    if decision.skipped:
+        info["skipped"] = decision.skipped
     admitted = [c for c in candidates if _admissible(c)]
-    if admitted[choose(admitted, margin)] is not pick:
-        info["zero_roughness"] = (f"{admitted[choose(admitted, margin)]['model']} won the criterion with a "
+    criterion_pick = admitted[choose(admitted, margin)]
+    if criterion_pick is not pick and criterion_pick.get("roughness_zero"):
+        info["zero_roughness"] = (f"{criterion_pick['model']} won the criterion with a "
                                   "roughness its standard error does not tell from 0")
     excluded = [f"{c['model']} {c['granularity']}" for c in candidates if not _admissible(c)]
     if excluded:
@@ -921,9 +1072,150 @@ def select_model(
     info["summary"] = summary_line(info)
     if regions_full is not None:
         info["region_map"] = regions_full
-    if final is not None:
-        final.info = {**final.info, "selection": info}
-    return Selection(model=model_name, roughness_mode=mode, fit=final, regions=regions_full, info=info)
+    return info
+
+
+# ------------------------------------------------------- held-out lights
+
+
+def held_out_error(intensities, lights, used, scored, predict, folds: int = HOLDOUT_FOLDS) -> np.ndarray:
+    """Absolute error of each scored observation predicted without its light.
+
+    The lights are split into ``folds`` interleaved folds; each fold in turn is
+    held out, ``predict`` fits the other lights' used observations and predicts
+    every light, and the held-out lights' predictions are compared with what was
+    observed.
+
+    Parameters
+    ----------
+    intensities : (K, P) float
+    lights : (K, 3) float
+    used : (K, P) bool
+        Observations a fit may use.
+    scored : (K, P) bool
+        Observations whose prediction is scored.
+    predict : callable
+        ``predict(train)`` with ``train`` (K, P) bool returns (K, P) float
+        predictions, NaN for pixels it could not fit.
+    folds : int
+
+    Returns
+    -------
+    error : (K, P) float64
+        ``|prediction - observation|`` where scored and predicted, NaN elsewhere.
+    """
+    dims: dict = {}
+    y = np.nan_to_num(np.asarray(check_array("intensities", intensities, ("K", "P"), dtype_kind="fiu", dims=dims),
+                                 np.float64))
+    used = check_array("used", used, ("K", "P"), dtype_kind="b", dims=dims)
+    scored = check_array("scored", scored, ("K", "P"), dtype_kind="b", dims=dims)
+    error = np.full(y.shape, np.nan)
+    for fold in range(min(folds, dims["K"])):
+        rows = np.arange(fold, dims["K"], folds)
+        train = used.copy()
+        train[rows] = False
+        prediction = predict(train)[rows]
+        error[rows] = np.where(scored[rows], np.abs(prediction - y[rows]), np.nan)
+    return error
+
+
+def compare_held_out(simple, rich, margin: float = HOLDOUT_MARGIN) -> dict:
+    """Median held-out errors of two candidates on the observations both predicted.
+
+    Parameters
+    ----------
+    simple, rich : (K, P) float
+        :func:`held_out_error` of the simpler and the richer candidate.
+    margin : float
+        Relative lead the richer one needs.
+
+    Returns
+    -------
+    verdict : dict
+        ``observations`` (predicted by both), ``median_simple``, ``median_rich``
+        (None when fewer than :data:`MIN_HOLDOUT_OBSERVATIONS`) and
+        ``richer_predicts_better`` (its median below ``(1 - margin)`` times the
+        simpler one's).
+    """
+    both = np.isfinite(simple) & np.isfinite(rich)
+    count = int(both.sum())
+    if count < MIN_HOLDOUT_OBSERVATIONS:
+        return {"observations": count, "median_simple": None, "median_rich": None, "richer_predicts_better": False}
+    median_simple, median_rich = float(np.median(simple[both])), float(np.median(rich[both]))
+    return {"observations": count, "median_simple": median_simple, "median_rich": median_rich,
+            "richer_predicts_better": bool(median_rich < (1.0 - margin) * median_simple)}
+
+
+def _core_observations(intensities, used) -> np.ndarray:
+    """(K, P) bool: the used observations that both a diffuse fit and its trimmed variant claim to
+    explain (the middle of each pixel's ranking, :func:`~photostereo.estimate.observations.rank_trim`)."""
+    from photostereo.estimate.observations import DEFAULT_TRIM, rank_trim
+
+    return rank_trim(intensities, used, DEFAULT_TRIM)
+
+
+def _prediction(model: str, fit: PixelFit, lights) -> np.ndarray:
+    """(K, P) intensities a fit predicts for every light, NaN for the pixels it could not fit."""
+    ok = fit.valid & np.all(np.isfinite(fit.normals), axis=1) & np.isfinite(fit.albedo)
+    prediction = np.full((lights.shape[0], ok.size), np.nan)
+    rough = 0.0 if fit.roughness is None else fit.roughness[ok]
+    prediction[:, ok] = radiance(model, fit.normals[ok], lights, fit.albedo[ok], rough)
+    return prediction
+
+
+def _lambertian_prediction(intensities, lights, train) -> np.ndarray:
+    """:func:`_prediction` of the robust Lambertian fit to the ``train`` observations."""
+    return _prediction("lambertian", fit_lambertian_robust(intensities, lights, train), lights)
+
+
+def trimming_pays(intensities, lights, usable, *, trim=None, pixels: int = DEFAULT_DECISION_PIXELS,
+                  margin: float = HOLDOUT_MARGIN) -> dict:
+    """Whether rank trimming makes robust Lambertian predict held-out lights better.
+
+    Both fits (all usable observations, and the rank-trimmed ones) are scored on
+    the middle of each pixel's ranking (:func:`_core_observations`), which
+    neither fit's specular highlights or cast shadows reach: on a shiny object
+    the trimmed fit predicts it better, on a matte one the fit with every
+    observation does. On the ten DiLiGenT crops the median held-out error of the
+    trimmed fit is 11-57% lower (pot1 11%, bear 55%) and the trimmed normals are
+    better on every crop; on UW gray, where trimming costs 2.3 degrees, it is 77%
+    higher.
+
+    Parameters
+    ----------
+    intensities : (K, P) float
+    lights : (K, 3) float
+    usable : (K, P) bool
+    trim : (float, float), optional
+        :data:`~photostereo.estimate.observations.DEFAULT_TRIM` by default.
+    pixels : int
+        Most pixels scored (evenly spaced in the mask's order).
+    margin : float
+        Relative lead the trimmed fit needs (:func:`compare_held_out`).
+
+    Returns
+    -------
+    verdict : dict
+        :func:`compare_held_out`'s figures (``richer`` is the trimmed fit),
+        ``trim`` and ``pixels``.
+    """
+    from photostereo.estimate.observations import DEFAULT_TRIM, rank_trim
+
+    trim = DEFAULT_TRIM if trim is None else trim
+    dims: dict = {}
+    y = check_array("intensities", intensities, ("K", "P"), dtype_kind="fiu", dims=dims)
+    usable = check_array("usable", usable, ("K", "P"), dtype_kind="b", dims=dims)
+    cols = np.arange(0, dims["P"], max(1, int(np.ceil(dims["P"] / pixels))))
+    obs, used = y[:, cols], usable[:, cols]
+    trimmed = rank_trim(obs, used, trim)
+    scored = _core_observations(obs, used)
+
+    def trimmed_fit(train):
+        return _lambertian_prediction(obs, lights, train & trimmed)
+
+    every = held_out_error(obs, lights, used, scored, lambda train: _lambertian_prediction(obs, lights, train))
+    verdict = compare_held_out(every, held_out_error(obs, lights, used, scored, trimmed_fit), margin)
+    return {**verdict, "trim": [float(v) for v in trim], "pixels": int(cols.size)}
 
 
 def _probe_candidate(lambertian_chi2, chi2, counts) -> dict:
@@ -1002,15 +1294,25 @@ def summary_line(info: dict) -> str:
 
 def fit_auto(intensities, usable, colour, lights, mask, *, max_iter: int | None = None,
              tile_pixels: int | None = None, progress=None, noise: NoiseModel | None = None, saturated=None,
-             **options):
+             consider_trim: bool = True, decision_progress=None, **options):
     """``estimate_normals(stack, "auto")`` on P pixels: robust Lambertian, selection, the chosen fit.
+
+    First the reflectance model (:func:`select_model`) on the usable observations;
+    when no roughness is needed, which observations count: all usable ones, or
+    each pixel's rank-trimmed middle
+    (:func:`~photostereo.estimate.observations.rank_trim`) where that makes
+    robust Lambertian predict held-out lights better (:func:`trimming_pays`).
+    A rough model is not tried on the trimmed observations: on the ten DiLiGenT
+    crops its candidates there were all declined and trimmed robust Lambertian
+    kept.
 
     Parameters
     ----------
     intensities : (K, P) float32
     usable : (K, P) bool
         The loader's flags: the robust Lambertian fit (the result when no
-        roughness is needed) is ``--model lambertian-robust``'s.
+        roughness is needed) is ``--model lambertian-robust``'s (with ``--trim``
+        when trimming is chosen).
     colour : (K, P, C) float32
         Per-channel observations, for the albedo.
     lights : (K, 3) float64
@@ -1022,26 +1324,44 @@ def fit_auto(intensities, usable, colour, lights, mask, *, max_iter: int | None 
         The stack's noise model, for :func:`select_model`; with ``saturated`` it
         also decides which observations the decision and the rough fits use.
     saturated : (K, P) bool, optional
+    consider_trim : bool
+        Whether trimming is a candidate (False when the caller trimmed already).
+    decision_progress : callable, optional
+        As :func:`select_model`.
     **options
         Passed to :func:`select_model`.
 
     Returns
     -------
     fit : PixelFit
-        ``info["selection"]`` holds the decision and the evidence.
+        ``info["selection"]`` holds the decision and the evidence
+        (``trimming``: :func:`trimming_pays`, None when not considered).
     albedo : (P, C) float64
     timings : dict
     model : str
         The model chosen (``"lambertian-robust"`` or a rough model).
     """
     from photostereo.estimate import channel_albedo, fit_observations
+    from photostereo.estimate.observations import rank_trim
 
     base, base_albedo, timings = fit_observations(intensities, usable, colour, lights, "lambertian-robust",
                                                   tile_pixels=tile_pixels, progress=progress)
     t0 = time.perf_counter()
     decided = usable if noise is None or saturated is None else noise.usable(intensities, saturated)
     selection = select_model(intensities, lights, decided, mask, base, max_iter=max_iter, noise=noise,
-                             progress=progress, **options)
+                             progress=progress, decision_progress=decision_progress, **options)
+    trimming = None
+    if consider_trim and selection.roughness_mode is None and lights.shape[0] >= MIN_HOLDOUT_LIGHTS:
+        trimming = trimming_pays(intensities, lights, usable)
+        if trimming["richer_predicts_better"]:
+            trimmed = rank_trim(intensities, usable, trimming["trim"])
+            fit, base_albedo, trimmed_timings = fit_observations(intensities, trimmed, colour, lights,
+                                                                 "lambertian-robust", tile_pixels=tile_pixels)
+            timings["lambertian_trimmed"] = trimmed_timings["lambertian"]
+            fit.info = {**fit.info, "selection": selection.info}
+            selection.fit = fit
+            selection.info["summary"] += "; on rank-trimmed observations (they predict held-out lights better)"
+    selection.info["trimming"] = trimming
     timings["selection"] = time.perf_counter() - t0
     fit = selection.fit
     if noise is not None:
