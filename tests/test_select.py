@@ -415,3 +415,38 @@ def test_select_model_reports_each_decision_step():
     assert calls[-1] == (total, total) and len(calls) >= 5  # Lambertian, scene, probe, pixel, region, ...
     assert [done for done, _ in calls] == sorted(done for done, _ in calls)
     assert {t for _, t in calls} == {total}
+
+
+def test_errors_in_the_light_directions_do_not_hide_the_roughness():
+    """Light directions each 4 degrees off: most of Lambertian's misfit is the calibration, which
+    no reflectance explains, yet Oren-Nayar's normals are several times better; auto keeps it."""
+    stack = sy.render(sy.sphere((SIZE, SIZE)), LIGHTS, model="oren-nayar", roughness=0.4, noise=0.002).to_stack()
+    rng = np.random.default_rng(7)
+    lights = stack.light_directions
+    tangent = rng.standard_normal(lights.shape)
+    tangent -= np.sum(tangent * lights, axis=1, keepdims=True) * lights
+    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+    off = stack.with_lights(np.cos(np.radians(4.0)) * lights + np.sin(np.radians(4.0)) * tangent)
+    auto = estimate_normals(off, "auto")
+    errors = {name: evaluate_normals(est.normals, off.normals_gt, off.mask)["mean"]
+              for name, est in (("auto", auto), ("rough", estimate_normals(off, "oren-nayar")),
+                                ("lambertian", estimate_normals(off, "lambertian-robust")))}
+    assert errors["rough"] < errors["lambertian"] / 2
+    assert auto.info["model"] == "oren-nayar" and errors["auto"] <= errors["rough"] + 0.05
+    assert auto.info["selection"]["held_out"]["richer_predicts_better"]
+
+
+def test_regions_decided_on_a_coarse_grid_have_their_boundary_at_pixel_resolution():
+    """The decision grid takes every 4th pixel, the true boundary is not on it: each pixel near
+    the boundary joins the region whose roughness fits it, so none is on the wrong side."""
+    size, boundary = 48, 21
+    columns = np.arange(size)[None, :] * np.ones((size, 1))
+    stack = sy.render(sy.sphere((size, size)), LIGHTS, model="oren-nayar", noise=0.001,
+                      roughness=np.where(columns < boundary, 0.2, 0.6)).to_stack()
+    selection = select(stack, models=("oren-nayar",), decision_pixels=150)
+    assert selection.roughness_mode == "region" and selection.info["stride"] >= 3
+    labels, mask = selection.regions, stack.mask
+    right = (columns >= boundary) & mask
+    right_label = np.bincount(labels[right]).argmax()
+    truth = np.where(right, right_label, 1 - right_label)
+    assert labels.max() == 1 and np.sum((labels != truth) & mask) <= 2

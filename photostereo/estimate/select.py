@@ -41,10 +41,16 @@ at the granularity that won, and the first of ``models`` (the qualitative model)
 keeps its place unless another beats it by the margin.
 
 Evidence that is not evidence: a rough candidate counts only if most pixels share
-its gain over Lambertian (:data:`MAX_GAIN_SHARE`) and it explains most of
+its gain over Lambertian (:data:`MAX_GAIN_SHARE`) and it explains enough of
 Lambertian's misfit beyond the noise model (:data:`MIN_EXPLAINED`); a shared
 roughness that its standard error does not tell from 0 (within
 :data:`ZERO_ROUGHNESS_SE` standard errors) is no roughness: Lambertian is chosen.
+A rough winner must also predict held-out lights better than Lambertian
+(:func:`held_out_error`, :data:`HOLDOUT_MARGIN`).
+
+When Lambertian is chosen, :func:`fit_auto` also decides by held-out lights
+whether each pixel's rank-trimmed observations serve it better than all of them
+(:func:`trimming_pays`).
 
 The chosen rough candidate is then fitted to all pixels (reusing the decision fit
 when the grid is every pixel; one roughness for the scene exactly as ``--model``
@@ -107,12 +113,19 @@ this is not evidence of roughness (highlights, edges, interreflections): on rend
 share is 0.24-0.46 with 6 or more lights and 0.72 with 4; on DiLiGenT bear, where
 Oren-Nayar is 1.5 degrees worse than Lambertian, 0.98."""
 
-MIN_EXPLAINED = 0.5
-"""Share of Lambertian's misfit beyond the noise model (its noise scale above 1) that a
-rough candidate must explain: one that explains less fits a surface whose misfit is mostly
-something else (gloss, interreflection), and its normals follow that. On renders of rough
-surfaces the share is about 1; on DiLiGenT pot1 (Oren-Nayar 9.1 degrees against Lambertian's
-8.7) Oren-Nayar explains 7%, on bear 37%."""
+MIN_EXPLAINED = 0.2
+"""Share of Lambertian's misfit beyond the noise model (its noise scale above 1) that a rough
+candidate with one roughness for the scene or per region must explain: one that explains less
+fits a surface whose misfit is mostly something else (gloss, interreflection), and its normals
+follow that. On renders of rough surfaces the share is about 1, and 23-51% with 3-5 degree
+errors in the light directions (where Oren-Nayar's normals are 3-4 times better than
+Lambertian's); on DiLiGenT pot1 (Oren-Nayar 9.1 degrees against Lambertian's 8.7) Oren-Nayar
+explains 7%, pot2 16%, cat 11%, ball 1%."""
+
+MIN_EXPLAINED_PIXEL = 0.5
+""":data:`MIN_EXPLAINED` of a roughness per pixel, which explains more of any misfit by its
+many parameters: on DiLiGenT pot2 Fujii per pixel explains 26% and its normals are 0.8 degrees
+worse than Lambertian's, on pot1 19%; with 3-5 degree errors in the light directions 25-53%."""
 
 MIN_DECISION_PIXELS = 16
 """Fewer eligible pixels than this and nothing is decided: the Lambertian estimate stays."""
@@ -122,7 +135,10 @@ HOLDOUT_FOLDS = 4
 
 HOLDOUT_MARGIN = 0.05
 """Relative lead in median held-out error a richer fit (trimmed observations, a roughness) needs
-over the simpler one: the smallest gain that went with better normals on DiLiGenT was trimming
+over the simpler one. Trimming on DiLiGenT pot1, which improved the normals, had 11%; a rough
+model on a sphere with 3-5 degree errors in the light directions (it improved the normals
+threefold) 7-22%; Fujii per region on pot1 and Oren-Nayar per region on ball (worse normals
+than Lambertian) 2-3%.: the smallest gain that went with better normals on DiLiGenT was trimming
 on pot1, 11%."""
 
 MIN_HOLDOUT_LIGHTS = 8
@@ -487,6 +503,79 @@ def upsample_labels(labels_grid: np.ndarray, stride: int, mask: np.ndarray) -> n
     return out
 
 
+def refine_region_boundaries(labels, mask, chi2_by_label, *, width: int, min_gain: float = 4.0) -> np.ndarray:
+    """Regions at the image's resolution: pixels near a boundary join the region that fits them.
+
+    Labels spread from a coarse grid (:func:`upsample_labels`) put every boundary
+    on the grid's blocks. Each mask pixel within ``width`` pixels of another
+    region takes the region under whose roughness its chi-square is lowest, where
+    that is lower than under its own label's by ``min_gain`` (pixels that cannot
+    tell the roughness apart, e.g. facing the camera, keep their label); then each
+    region keeps only its connected part (8-neighbour) of the most pixels, and
+    the pixels cut off join the neighbouring region they touch most.
+
+    Parameters
+    ----------
+    labels : (H, W) int
+        0 .. R-1 inside the mask, -1 outside.
+    mask : (H, W) bool
+    chi2_by_label : callable
+        ``chi2_by_label(pixels)`` with ``pixels`` (M,) indices into the mask's
+        pixels (row-major) returns (R, M) float: each pixel's chi-square under
+        each region's roughness.
+    width : int
+        Half-width of the band around the boundaries that is re-decided, pixels
+        (the decision grid's stride).
+    min_gain : float
+        Chi-square drop a pixel needs to change region (4: two standard deviations).
+
+    Returns
+    -------
+    labels : (H, W) int32
+    """
+    from scipy import ndimage
+
+    labels = np.asarray(labels, dtype=np.int32).copy()
+    size = 2 * width + 1
+    inside = np.where(mask, labels, np.iinfo(np.int32).max)
+    band = mask & ((ndimage.maximum_filter(np.where(mask, labels, -1), size=size) != labels)
+                   | (ndimage.minimum_filter(inside, size=size) != labels))
+    order = np.full(mask.shape, -1, dtype=np.int64)
+    order[mask] = np.arange(int(mask.sum()))
+    pixels = order[band]
+    if pixels.size == 0:
+        return labels
+    chi2 = np.asarray(chi2_by_label(pixels), dtype=np.float64)
+    current = labels[band]
+    best = np.argmin(chi2, axis=0)
+    columns = np.arange(pixels.size)
+    better = chi2[best, columns] < chi2[current, columns] - min_gain
+    labels[band] = np.where(better, best, current)
+    return _keep_largest_components(labels, mask)
+
+
+def _keep_largest_components(labels: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Each label's largest connected part (8-neighbour); the other parts join the label they border most."""
+    from scipy import ndimage
+
+    structure = np.ones((3, 3))
+    for value in np.unique(labels[mask]):
+        parts, count = ndimage.label(labels == value, structure=structure)
+        if count < 2:
+            continue
+        keep = np.argmax(np.bincount(parts.ravel())[1:]) + 1
+        for part in range(1, count + 1):
+            if part == keep:
+                continue
+            piece = parts == part
+            ring = ndimage.binary_dilation(piece, structure=structure) & ~piece & mask
+            neighbours = labels[ring]
+            neighbours = neighbours[neighbours != value]
+            if neighbours.size:
+                labels[piece] = np.bincount(neighbours).argmax()
+    return labels
+
+
 def decision_grid(eligible: np.ndarray, max_pixels: int) -> int:
     """The smallest stride whose ``[::stride, ::stride]`` grid holds at most ``max_pixels`` eligible pixels."""
     total = int(eligible.sum())
@@ -779,7 +868,7 @@ def select_model(
 
     t0 = time.perf_counter()
     model_name, mode, final, regions_full = _fit_choice(decision, chosen, y, lights, used_all, mask, lambertian,
-                                                        subset, final_fit, progress)
+                                                        subset, noise, final_fit, progress)
     info = _selection_info(decision, chosen, comparison, held_out, noise, y.shape[1], regions_full, mask,
                            min_region_pixels, model_name, mode)
     info["timings"] = {"decision": decision_seconds, "final_fit": time.perf_counter() - t0}
@@ -984,20 +1073,22 @@ class _Decision:
                                  sample_pixels=None, **sub.solver_options)
             return _prediction(pick["model"], fit, sub.lights)
 
-        scored = _core_observations(sub.obs, sub.used)
-        simple = held_out_error(sub.obs, sub.lights, sub.used, scored, lambertian)
-        rich = held_out_error(sub.obs, sub.lights, sub.used, scored, rough)
+        simple = held_out_error(sub.obs, sub.lights, sub.used, sub.used, lambertian)
+        rich = held_out_error(sub.obs, sub.lights, sub.used, sub.used, rough)
         self.steps.step()
-        return {"candidate": f"{pick['model']} {pick['granularity']}", **compare_held_out(simple, rich)}
+        return {"candidate": f"{pick['model']} {pick['granularity']}",
+                **compare_held_out(simple, rich)}
 
 
 def _fit_choice(decision: _Decision, chosen: int, y, lights, used_all, mask, lambertian: PixelFit, subset,
-                final_fit: bool, progress):
+                noise: NoiseModel, final_fit: bool, progress):
     """The chosen candidate fitted to all P pixels: (model, roughness mode, fit or None, (H, W) regions or None).
 
     Reuses the decision fit when the grid is every pixel; one roughness for the
     scene is fitted from the solver's own start, exactly as ``--model`` fits it,
-    the other modes start from the decision's scene value.
+    the other modes start from the decision's scene value. Regions decided on a
+    coarser grid get their boundaries at the image's resolution
+    (:func:`refine_region_boundaries`).
     """
     from photostereo.estimate.oren_nayar import fit_oren_nayar
 
@@ -1006,7 +1097,15 @@ def _fit_choice(decision: _Decision, chosen: int, y, lights, used_all, mask, lam
     if granularity == "none":  # the robust Lambertian estimate: the candidate that was scored
         return "lambertian-robust", None, lambertian, None
     model = pick["model"]
-    regions_full = upsample_labels(decision.region_grid, decision.stride, mask) if granularity == "region" else None
+    regions_full = None
+    if granularity == "region":
+        regions_full = upsample_labels(decision.region_grid, decision.stride, mask)
+        if decision.stride > 1:
+            roughness = decision.fits[chosen].info["roughness"]
+            regions_full = refine_region_boundaries(
+                regions_full, mask, lambda pixels: _chi2_by_roughness(y, lights, used_all, lambertian, noise, model,
+                                                                      roughness, pixels, decision.sub.solver_options),
+                width=decision.stride)
     if not final_fit:
         return model, granularity, None, regions_full
     if subset.size == y.shape[1]:
@@ -1021,6 +1120,25 @@ def _fit_choice(decision: _Decision, chosen: int, y, lights, used_all, mask, lam
                            progress=progress, **decision.sub.solver_options)
     final.valid &= lambertian.valid
     return model, granularity, final, regions_full
+
+
+def _chi2_by_roughness(y, lights, used_all, lambertian: PixelFit, noise: NoiseModel, model: str, roughness: dict,
+                       pixels, solver_options: dict) -> np.ndarray:
+    """(R, M) chi-square of M pixels, each fitted with every region's roughness held fixed."""
+    from photostereo.estimate.oren_nayar import fit_oren_nayar
+
+    obs, used = y[:, pixels], used_all[:, pixels]
+    weights = np.where(used, 1.0 / np.maximum(noise.variance(np.nan_to_num(obs)), 1e-12), 0.0)
+    start = np.where(lambertian.valid[pixels, None], np.nan_to_num(lambertian.normals[pixels]), [0.0, 0.0, 1.0])
+    albedo = np.nan_to_num(lambertian.albedo[pixels])
+    chi2 = np.full((len(roughness), pixels.size), np.inf)
+    for label, value in roughness.items():
+        fit = fit_oren_nayar(obs, lights, used, start, albedo, model=model, roughness_mode="scene",
+                             roughness_init=float(value), roughness_fixed=True, sample_pixels=None, **solver_options)
+        ok = fit.valid & np.all(np.isfinite(fit.normals), axis=1)
+        chi2[int(label), ok] = pixel_rss(model, obs[:, ok], used[:, ok], lights, fit.normals[ok], fit.albedo[ok],
+                                         fit.roughness[ok], weights[:, ok])
+    return chi2
 
 
 def _selection_info(decision: _Decision, chosen: int, comparison, held_out, noise: NoiseModel, num_pixels: int,
@@ -1068,7 +1186,8 @@ def _selection_info(decision: _Decision, chosen: int, comparison, held_out, nois
     if excluded:
         info["not_evidence"] = (f"{', '.join(excluded)}: more than {MAX_GAIN_SHARE:.0%} of the gain over "
                                 f"Lambertian from 10% of the pixels, or less than {MIN_EXPLAINED:.0%} of its "
-                                "misfit beyond the noise explained; not counted")
+                                f"misfit beyond the noise explained ({MIN_EXPLAINED_PIXEL:.0%} per pixel); "
+                                "not counted")
     info["summary"] = summary_line(info)
     if regions_full is not None:
         info["region_map"] = regions_full
@@ -1234,12 +1353,13 @@ def _explained(lambertian: dict, candidate: dict) -> float | None:
 
 
 def _admissible(candidate: dict) -> bool:
-    """Lambertian, or a rough candidate whose gain over it most pixels share
-    (:data:`MAX_GAIN_SHARE`) and that explains most of its misfit (:data:`MIN_EXPLAINED`)."""
+    """Lambertian, or a rough candidate whose gain over it most pixels share (:data:`MAX_GAIN_SHARE`)
+    and that explains enough of its misfit (:data:`MIN_EXPLAINED`, :data:`MIN_EXPLAINED_PIXEL`)."""
     if candidate["granularity"] == "none":
         return True
     share, explained = candidate.get("gain_share_top10"), candidate.get("explained")
-    return share is not None and share <= MAX_GAIN_SHARE and (explained is None or explained >= MIN_EXPLAINED)
+    least = MIN_EXPLAINED_PIXEL if candidate["granularity"] == "pixel" else MIN_EXPLAINED
+    return share is not None and share <= MAX_GAIN_SHARE and (explained is None or explained >= least)
 
 
 def _undecided(lambertian: PixelFit, num_pixels: int, eligible: int, margin: float, noise: NoiseModel,
