@@ -59,6 +59,9 @@ SWEEPS = (
           (80.0, 40.0, 20.0, 10.0, 5.0, 2.0), (80.0, 10.0, 2.0)),
     Sweep("calibration", "Calibration error", "error of each light direction, deg", "light_error_deg",
           (0.0, 1.0, 2.0, 3.0, 4.0, 5.0), (0.0, 2.0, 5.0)),
+    # noise-level black turns shadows into data unless the dark rule follows the noise (#15)
+    Sweep("cast_shadows", "Cast shadows in noise", "fraction of lit observations in cast shadow, noise 1%",
+          "occluded", (0.0, 0.1, 0.2, 0.3, 0.4, 0.5), (0.0, 0.4), base_changes=(("noise", 0.01),)),
 )
 
 FULL = {"size": BASE.size, "limit_s": 120.0, "pixel_mode": True, "models": ROUGH_MODELS, "auto": True,

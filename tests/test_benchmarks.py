@@ -294,3 +294,12 @@ def test_external_runs_only_the_named_scripts_and_keeps_the_others(monkeypatch, 
     assert result["modules"]["bench_a"] == previous["modules"]["bench_a"]
     assert result["modules"]["bench_b"]["result"] == {"new": 1}
     assert result["modules"]["bench_c"]["command"] == "old c"
+
+
+def test_the_cast_shadow_sweep_is_at_one_percent_noise_and_reaches_thirty_percent_shadowed():
+    sweep = next(s for s in stability.SWEEPS if s.name == "cast_shadows")
+    spec = stability.BASE.with_(**dict(sweep.base_changes))
+    assert spec.noise == 0.01 and sweep.field == "occluded"
+    hardest = scenes.build_scene(spec.with_(size=24, occluded=sweep.values[-1]))
+    assert hardest.shadowed >= 0.30
+    assert set(sweep.quick_values) <= set(sweep.values) and len(sweep.quick_values) <= 2
