@@ -450,3 +450,25 @@ def test_regions_decided_on_a_coarse_grid_have_their_boundary_at_pixel_resolutio
     right_label = np.bincount(labels[right]).argmax()
     truth = np.where(right, right_label, 1 - right_label)
     assert labels.max() == 1 and np.sum((labels != truth) & mask) <= 2
+
+
+def test_auto_fits_robust_lambertian_to_every_pixel_once(monkeypatch):
+    """The noise model and auto's start are the same robust Lambertian fit: it is made once."""
+    import photostereo.estimate as estimate
+    import photostereo.estimate.lambertian as lambertian
+    import photostereo.estimate.select as select_module
+
+    stack = render(model="lambertian", noise=0.01)
+    pixels = int(stack.mask.sum())
+    sizes = []
+
+    def counted(intensities, lights, valid, **kwargs):
+        if valid.any(axis=1).all():  # not a held-out-light fit
+            sizes.append(intensities.shape[1])
+        return fit_lambertian_robust(intensities, lights, valid, **kwargs)
+
+    for module in (estimate, lambertian, select_module):
+        monkeypatch.setattr(module, "fit_lambertian_robust", counted)
+    est = estimate_normals(stack, "auto")
+    assert est.info["model"] == "lambertian-robust" and not est.info["selection"]["trimming"]["richer_predicts_better"]
+    assert sizes.count(pixels) == 1

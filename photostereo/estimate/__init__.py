@@ -182,9 +182,11 @@ def estimate_normals(
         if regions is None:
             raise PhotostereoError("regions: roughness_mode='region' needs a region map")
         region_labels = np.asarray(regions)[stack.mask]
-    noise = None
+    noise = lambertian = None
+    if model == AUTO and trim is None and tile_pixels is None:  # auto starts from the fit the noise comes from
+        lambertian = fit_lambertian_robust(intensities, stack.light_directions, usable)
     if model in ROUGH_MODELS + (AUTO,):  # the noise, not the exposure, says which observations are dark
-        noise = observation_noise(intensities, stack.light_directions, usable, stack.mask)
+        noise = observation_noise(intensities, stack.light_directions, usable, stack.mask, fit=lambertian)
     saturated = stack.saturated[:, stack.mask]
     if noise is not None and (model != AUTO or trim is not None):
         usable = noise.usable(intensities, saturated)  # auto untrimmed takes this itself, from saturated
@@ -200,7 +202,7 @@ def estimate_normals(
         fit, albedo_c, timings, model = fit_auto(intensities, usable, colour, stack.light_directions, stack.mask,
                                                  max_iter=max_iter, tile_pixels=tile_pixels, progress=progress,
                                                  noise=noise, saturated=saturated, consider_trim=trim is None,
-                                                 decision_progress=decision_progress)
+                                                 decision_progress=decision_progress, lambertian=lambertian)
     else:
         fit, albedo_c, timings = fit_observations(
             intensities, usable, colour, stack.light_directions, model, roughness_mode=roughness_mode,
@@ -281,6 +283,7 @@ def fit_observations(
     progress=None,
     scene_roughness: float | None = None,
     noise=None,
+    lambertian: PixelFit | None = None,
 ):
     """The pixel-level core of :func:`estimate_normals`, on P pixels' observations.
 
@@ -308,6 +311,9 @@ def fit_observations(
         it is; pixel mode: the prior centre), instead of fitting it here.
     noise : photostereo.noise.NoiseModel, optional
         The noise model that decided ``usable``; recorded as ``info["noise"]``.
+    lambertian : PixelFit, optional
+        ``fit_lambertian_robust(intensities, lights, usable)`` when the caller has
+        it already (not for ``"lambertian"``); used instead of fitting it again.
 
     Returns
     -------
@@ -324,15 +330,18 @@ def fit_observations(
         intensities = np.minimum(intensities, np.float32(1.0))
     p = intensities.shape[1]
     tile = tile_pixels or max(p, 1)
-    parts = []
-    for first in range(0, p, tile):
-        sl = slice(first, min(p, first + tile))
-        if model == "lambertian":
-            parts.append(fit_lambertian(intensities[:, sl], lights))
-        else:
-            parts.append(fit_lambertian_robust(intensities[:, sl], lights, usable[:, sl]))
-        if progress is not None and tile_pixels is not None:
-            progress(sl.stop, p)
+    if lambertian is not None and model != "lambertian":  # the caller fitted these very observations
+        parts = [lambertian]
+    else:
+        parts = []
+        for first in range(0, p, tile):
+            sl = slice(first, min(p, first + tile))
+            if model == "lambertian":
+                parts.append(fit_lambertian(intensities[:, sl], lights))
+            else:
+                parts.append(fit_lambertian_robust(intensities[:, sl], lights, usable[:, sl]))
+            if progress is not None and tile_pixels is not None:
+                progress(sl.stop, p)
     fit = _concatenate(parts) if parts else fit_lambertian(intensities, lights, usable)
     timings["lambertian"] = time.perf_counter() - start
     used = None if model == "lambertian" else usable

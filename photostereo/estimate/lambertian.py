@@ -144,7 +144,8 @@ def fit_lambertian_robust(intensities: np.ndarray, lights: np.ndarray, valid: np
     return fit
 
 
-def observation_noise(intensities: np.ndarray, lights: np.ndarray, valid: np.ndarray, mask: np.ndarray):
+def observation_noise(intensities: np.ndarray, lights: np.ndarray, valid: np.ndarray, mask: np.ndarray,
+                      fit: PixelFit | None = None):
     """The stack's noise model, from the residuals of a robust Lambertian fit.
 
     Parameters
@@ -155,6 +156,8 @@ def observation_noise(intensities: np.ndarray, lights: np.ndarray, valid: np.nda
     valid : (K, P) bool
         The loader's usable flags (not dark, not saturated) for the first fit.
     mask : (H, W) bool
+    fit : PixelFit, optional
+        ``fit_lambertian_robust(intensities, lights, valid)`` when the caller has it already.
 
     Returns
     -------
@@ -163,5 +166,5 @@ def observation_noise(intensities: np.ndarray, lights: np.ndarray, valid: np.nda
     """
     from photostereo.noise import estimate_noise
 
-    fit = fit_lambertian_robust(intensities, lights, valid)
+    fit = fit_lambertian_robust(intensities, lights, valid) if fit is None else fit
     return estimate_noise(intensities, valid, lights, fit.normals, fit.albedo, mask)

@@ -768,18 +768,9 @@ def select_model(
 ) -> Selection:
     """Decide from the data how much reflectance model a scene needs, and fit it.
 
-    1. On the decision grid (at most ``decision_pixels``): Lambertian, the
-       reference model (``models[0]``) with one roughness for the scene, per
-       pixel, and per region (segmented from the per-pixel map).
-    2. If a rough candidate wins, the other ``models`` are compared with the
-       reference at the granularity it won with, on at most ``compare_pixels``
-       of the grid; one that beats the reference by ``margin`` gets its own
-       scene, pixel and region candidates on the grid.
-    3. A rough winner must also predict held-out lights better than Lambertian
-       (:func:`held_out_error`, :data:`HOLDOUT_MARGIN`; with at least
-       :data:`MIN_HOLDOUT_LIGHTS` lights), else Lambertian wins.
-    4. The winner (:func:`choose`) is fitted to all pixels; a shared roughness
-       indistinguishable from 0 makes Lambertian the winner.
+    The candidates are fitted to a decision grid and scored as the module's
+    docstring says (:meth:`_Decision.run`: the criterion, what is not evidence,
+    the held-out lights); the winner is fitted to all pixels.
 
     Parameters
     ----------
@@ -797,39 +788,31 @@ def select_model(
     models : sequence of str
         Rough models to compare; the first is the reference.
     granularities : sequence of str
-        Which of ``"scene"``, ``"region"``, ``"pixel"`` to consider beyond
-        ``"none"`` (the regions come from a per-pixel fit either way).
+        Which of ``"scene"``, ``"region"``, ``"pixel"`` to consider beyond ``"none"``.
     margin : float
         BIC lead a richer candidate needs (see :func:`choose`).
-    decision_pixels : int
-        Most pixels in the decision grid.
-    compare_pixels : int
-        Most pixels on which the rough models are compared.
-    min_region_pixels : int, optional
-        Smallest region, in image pixels; ``max(64, 2%`` of the mask) by default.
-    min_step : float
-        Smallest roughness difference between regions (radians or r).
-    max_levels : int
-        Most roughness levels in the segmentation.
+    decision_pixels, compare_pixels : int
+        Most pixels in the decision grid, and in the comparison of the rough models.
+    min_region_pixels, min_step, max_levels :
+        The regions (:func:`segment_roughness`): the smallest, in image pixels
+        (``max(64, 2%`` of the mask) by default), the smallest roughness step
+        between them (radians or r), the most roughness levels.
     noise : NoiseModel, optional
         The stack's noise model; estimated from ``lambertian``'s residuals when
         absent (:func:`photostereo.noise.estimate_noise`).
     noise_floor : float
-        Smallest noise standard deviation believed (an exact render's noise model
-        may be 0).
+        Smallest noise standard deviation believed (an exact render's may be 0).
     max_iter : int, optional
         Iteration limit of the rough solvers.
     final_fit : bool
         Fit the chosen candidate to all P pixels; when False only decide
-        (``Selection.fit`` is None, or ``lambertian``), e.g. to fit the choice
-        elsewhere in tiles.
+        (``Selection.fit`` is None, or ``lambertian``), e.g. to fit it in tiles.
     progress : callable, optional
-        ``progress(done, total)`` during the final fit of a rough choice
-        (:func:`~photostereo.estimate.oren_nayar.fit_oren_nayar`; pixels).
+        ``progress(done, total)`` during the final fit of a rough choice (pixels).
     decision_progress : callable, optional
-        ``decision_progress(done, total)`` after each step of the decision (a
-        candidate fitted, the held-out check); ``total`` is the most steps the
-        decision can take, and the last call has ``done == total``.
+        ``decision_progress(done, total)`` after each decision step (a candidate
+        fitted, the held-out check); ``total`` is the most steps the decision can
+        take, and the last call has ``done == total``.
 
     Returns
     -------
@@ -843,10 +826,7 @@ def select_model(
     start = time.perf_counter()
     y, lights, used_all, mask, models = _checked_inputs(intensities, lights, usable, mask, lambertian, models)
     _check_options(models, granularities, margin, decision_pixels, compare_pixels)
-    if noise is None:
-        from photostereo.noise import estimate_noise
-
-        noise = estimate_noise(y, used_all, lights, lambertian.normals, np.nan_to_num(lambertian.albedo), mask)
+    noise = _noise_or_estimate(noise, y, used_all, lights, lambertian, mask)
     eligible_p = lambertian.valid & (used_all.sum(axis=0) >= MIN_DECISION_OBSERVATIONS)
     if eligible_p.sum() < MIN_DECISION_PIXELS:
         return _undecided(lambertian, y.shape[1], int(eligible_p.sum()), margin, noise, time.perf_counter() - start)
@@ -857,13 +837,7 @@ def select_model(
     decision = _Decision(sub, grid_mask, stride, tuple(granularities), margin, min_step, max_levels,
                          min_cells=max(4, int(np.ceil(min_region_pixels / stride ** 2))),
                          steps=_StepCounter(decision_progress, _most_steps(models)))
-    chosen, comparison = decision.run(models, compare_pixels)
-    held_out = None
-    if decision.candidates[chosen]["granularity"] != "none" and lights.shape[0] >= MIN_HOLDOUT_LIGHTS:
-        held_out = decision.held_out_check(chosen)
-        if not held_out["richer_predicts_better"]:
-            chosen = 0
-    decision.steps.finish()
+    chosen, comparison, held_out = decision.run(models, compare_pixels)
     decision_seconds = time.perf_counter() - start
 
     t0 = time.perf_counter()
@@ -888,6 +862,15 @@ def _checked_inputs(intensities, lights, usable, mask, lambertian: PixelFit, mod
         raise PhotostereoError(f"mask: holds {int(mask.sum())} pixels, the observations {dims['P']}")
     check_array("lambertian.normals", lambertian.normals, (dims["P"], 3))
     return y, lights, usable & np.isfinite(y), mask, tuple(models)
+
+
+def _noise_or_estimate(noise: NoiseModel | None, y, used_all, lights, lambertian: PixelFit, mask) -> NoiseModel:
+    """``noise``, or the noise model estimated from ``lambertian``'s residuals when it is None."""
+    if noise is not None:
+        return noise
+    from photostereo.noise import estimate_noise
+
+    return estimate_noise(y, used_all, lights, lambertian.normals, np.nan_to_num(lambertian.albedo), mask)
 
 
 def _decision_subset(y, lights, used_all, mask, lambertian: PixelFit, eligible_p, noise: NoiseModel,
@@ -960,8 +943,9 @@ class _Decision:
     compare_step: int = 1
 
     def run(self, models, compare_pixels: int):
-        """Lambertian, the reference's ladder, and the other models where the reference won:
-        (index of the chosen candidate, the reflectance comparison or None)."""
+        """Lambertian, the reference's ladder, the other models where the reference won, and the
+        held-out check of a rough winner: (index of the chosen candidate, the reflectance
+        comparison or None, :meth:`held_out_check` or None)."""
         reference = models[0]
         self.add(reference, "none")
         self.ladder(reference, self.add(reference, "scene"))
@@ -973,7 +957,13 @@ class _Decision:
             if winner != reference:  # it beats the reference decisively: its own ladder on the grid
                 self.ladder(winner, self.add(winner, "scene"))
                 chosen = self.decide()
-        return chosen, comparison
+        held_out = None
+        if self.candidates[chosen]["granularity"] != "none" and self.sub.lights.shape[0] >= MIN_HOLDOUT_LIGHTS:
+            held_out = self.held_out_check(chosen)
+            if not held_out["richer_predicts_better"]:
+                chosen = 0
+        self.steps.finish()
+        return chosen, comparison, held_out
 
     def add(self, model, granularity, **kw):
         """Fit, score and keep one candidate: (its fit, its (D,) chi-square)."""
@@ -1327,7 +1317,7 @@ def trimming_pays(intensities, lights, usable, *, trim=None, pixels: int = DEFAU
     cols = np.arange(0, dims["P"], max(1, int(np.ceil(dims["P"] / pixels))))
     obs, used = y[:, cols], usable[:, cols]
     trimmed = rank_trim(obs, used, trim)
-    scored = _core_observations(obs, used)
+    scored = trimmed if tuple(trim) == DEFAULT_TRIM else _core_observations(obs, used)
 
     def trimmed_fit(train):
         return _lambertian_prediction(obs, lights, train & trimmed)
@@ -1414,7 +1404,8 @@ def summary_line(info: dict) -> str:
 
 def fit_auto(intensities, usable, colour, lights, mask, *, max_iter: int | None = None,
              tile_pixels: int | None = None, progress=None, noise: NoiseModel | None = None, saturated=None,
-             consider_trim: bool = True, decision_progress=None, **options):
+             consider_trim: bool = True, decision_progress=None, lambertian: PixelFit | None = None,
+             **options):
     """``estimate_normals(stack, "auto")`` on P pixels: robust Lambertian, selection, the chosen fit.
 
     First the reflectance model (:func:`select_model`) on the usable observations;
@@ -1448,6 +1439,9 @@ def fit_auto(intensities, usable, colour, lights, mask, *, max_iter: int | None 
         Whether trimming is a candidate (False when the caller trimmed already).
     decision_progress : callable, optional
         As :func:`select_model`.
+    lambertian : PixelFit, optional
+        ``fit_lambertian_robust(intensities, lights, usable)`` when the caller has
+        it already (from the noise estimate): not fitted again.
     **options
         Passed to :func:`select_model`.
 
@@ -1465,7 +1459,7 @@ def fit_auto(intensities, usable, colour, lights, mask, *, max_iter: int | None 
     from photostereo.estimate.observations import rank_trim
 
     base, base_albedo, timings = fit_observations(intensities, usable, colour, lights, "lambertian-robust",
-                                                  tile_pixels=tile_pixels, progress=progress)
+                                                  tile_pixels=tile_pixels, progress=progress, lambertian=lambertian)
     t0 = time.perf_counter()
     decided = usable if noise is None or saturated is None else noise.usable(intensities, saturated)
     selection = select_model(intensities, lights, decided, mask, base, max_iter=max_iter, noise=noise,
