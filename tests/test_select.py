@@ -366,3 +366,109 @@ def test_auto_reports_the_progress_of_its_final_rough_fit():
     pixels = int(stack.mask.sum())
     assert calls and calls[-1] == (pixels, pixels)
     assert all(a[0] <= b[0] for a, b in zip(calls, calls[1:]))
+
+
+# ------------------------------------------------------- held-out lights
+
+
+def test_auto_trims_a_glossy_object_where_trimming_predicts_held_out_lights_better():
+    """Trimming helps the glossy sphere (its highlights bias every-observation Lambertian) and
+    hurts the matte, noisier one (fewer observations); auto tells which from held-out lights."""
+    glossy = render(specular=0.5, shininess=50, noise=0.002)
+    matte = render(noise=0.01)
+    for stack, trims in ((glossy, True), (matte, False)):
+        auto = estimate_normals(stack, "auto")
+        errors = {name: evaluate_normals(est.normals, stack.normals_gt, stack.mask)["mean"] for name, est in (
+            ("auto", auto), ("robust", estimate_normals(stack, "lambertian-robust")),
+            ("trimmed", estimate_normals(stack, "lambertian-robust", trim=(0.1, 0.5))))}
+        verdict = auto.info["selection"]["trimming"]
+        assert auto.info["model"] == "lambertian-robust" and verdict["richer_predicts_better"] is trims
+        assert errors["auto"] == pytest.approx(errors["trimmed" if trims else "robust"], abs=1e-9)
+        assert errors["auto"] == pytest.approx(min(errors["robust"], errors["trimmed"]), abs=1e-9)
+    assert estimate_normals(glossy, "auto", trim=(0.1, 0.5)).info["selection"]["trimming"] is None
+
+
+def test_held_out_error_predicts_each_fold_from_the_other_lights():
+    from photostereo.estimate.select import held_out_error
+
+    stack = render(model="lambertian", noise=0.0)
+    intensities, usable = masked_observations(stack)
+    lights = stack.light_directions
+    seen = []
+
+    def predict(train):
+        seen.append(np.flatnonzero(~train.any(axis=1)))
+        fit = fit_lambertian_robust(intensities, lights, train)
+        return np.maximum(lights @ (fit.normals * fit.albedo[:, None]).T, 0.0)
+
+    error = held_out_error(intensities, lights, usable, usable, predict, folds=4)
+    assert [list(rows) for rows in seen] == [list(range(k, lights.shape[0], 4)) for k in range(4)]
+    assert np.isnan(error[~usable]).all() and np.nanmax(error) < 1e-4  # an exact render predicts itself
+
+
+def test_select_model_reports_each_decision_step():
+    stack = render(model="oren-nayar", roughness=halves(0.2, 0.6))
+    calls = []
+    selection = select(stack, decision_progress=lambda done, total: calls.append((done, total)))
+    assert selection.roughness_mode == "region"
+    total = calls[-1][1]
+    assert calls[-1] == (total, total) and len(calls) >= 5  # Lambertian, scene, probe, pixel, region, ...
+    assert [done for done, _ in calls] == sorted(done for done, _ in calls)
+    assert {t for _, t in calls} == {total}
+
+
+def test_errors_in_the_light_directions_do_not_hide_the_roughness():
+    """Light directions each 4 degrees off: most of Lambertian's misfit is the calibration, which
+    no reflectance explains, yet Oren-Nayar's normals are several times better; auto keeps it."""
+    stack = sy.render(sy.sphere((SIZE, SIZE)), LIGHTS, model="oren-nayar", roughness=0.4, noise=0.002).to_stack()
+    rng = np.random.default_rng(7)
+    lights = stack.light_directions
+    tangent = rng.standard_normal(lights.shape)
+    tangent -= np.sum(tangent * lights, axis=1, keepdims=True) * lights
+    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+    off = stack.with_lights(np.cos(np.radians(4.0)) * lights + np.sin(np.radians(4.0)) * tangent)
+    auto = estimate_normals(off, "auto")
+    errors = {name: evaluate_normals(est.normals, off.normals_gt, off.mask)["mean"]
+              for name, est in (("auto", auto), ("rough", estimate_normals(off, "oren-nayar")),
+                                ("lambertian", estimate_normals(off, "lambertian-robust")))}
+    assert errors["rough"] < errors["lambertian"] / 2
+    assert auto.info["model"] == "oren-nayar" and errors["auto"] <= errors["rough"] + 0.05
+    assert auto.info["selection"]["held_out"]["richer_predicts_better"]
+
+
+def test_regions_decided_on_a_coarse_grid_have_their_boundary_at_pixel_resolution():
+    """The decision grid takes every 4th pixel, the true boundary is not on it: each pixel near
+    the boundary joins the region whose roughness fits it, so none is on the wrong side."""
+    size, boundary = 48, 21
+    columns = np.arange(size)[None, :] * np.ones((size, 1))
+    stack = sy.render(sy.sphere((size, size)), LIGHTS, model="oren-nayar", noise=0.001,
+                      roughness=np.where(columns < boundary, 0.2, 0.6)).to_stack()
+    selection = select(stack, models=("oren-nayar",), decision_pixels=150)
+    assert selection.roughness_mode == "region" and selection.info["stride"] >= 3
+    labels, mask = selection.regions, stack.mask
+    right = (columns >= boundary) & mask
+    right_label = np.bincount(labels[right]).argmax()
+    truth = np.where(right, right_label, 1 - right_label)
+    assert labels.max() == 1 and np.sum((labels != truth) & mask) <= 2
+
+
+def test_auto_fits_robust_lambertian_to_every_pixel_once(monkeypatch):
+    """The noise model and auto's start are the same robust Lambertian fit: it is made once."""
+    import photostereo.estimate as estimate
+    import photostereo.estimate.lambertian as lambertian
+    import photostereo.estimate.select as select_module
+
+    stack = render(model="lambertian", noise=0.01)
+    pixels = int(stack.mask.sum())
+    sizes = []
+
+    def counted(intensities, lights, valid, **kwargs):
+        if valid.any(axis=1).all():  # not a held-out-light fit
+            sizes.append(intensities.shape[1])
+        return fit_lambertian_robust(intensities, lights, valid, **kwargs)
+
+    for module in (estimate, lambertian, select_module):
+        monkeypatch.setattr(module, "fit_lambertian_robust", counted)
+    est = estimate_normals(stack, "auto")
+    assert est.info["model"] == "lambertian-robust" and not est.info["selection"]["trimming"]["richer_predicts_better"]
+    assert sizes.count(pixels) == 1

@@ -154,6 +154,7 @@ def estimate_normals(
     trim=None,
     loss: str = "l2",
     exclude: np.ndarray | None = None,
+    decision_progress=None,
 ) -> NormalEstimate:
     """Estimate normals, albedo (and roughness) over a stack's mask.
 
@@ -187,6 +188,8 @@ def estimate_normals(
         shadows; :func:`photostereo.estimate.observations.rank_trim`,
         e.g. :data:`~photostereo.estimate.observations.DEFAULT_TRIM`). Not for
         the official ``"lambertian"`` baseline, which uses every observation.
+        Without it ``"auto"`` decides itself whether trimming pays
+        (:func:`photostereo.estimate.select.trimming_pays`).
     loss : {"l2", "cauchy", "tukey"}
         ``"l2"`` least squares; ``"cauchy"`` or ``"tukey"`` a robust loss by
         iteratively reweighted least squares, with the residuals scaled by the
@@ -196,6 +199,9 @@ def estimate_normals(
         Observations to treat as shadowed besides the stack's own flags (e.g.
         cast shadows from the recovered shape, :mod:`photostereo.visibility`).
         Not for the official ``"lambertian"`` baseline.
+    decision_progress : callable, optional
+        ``"auto"`` only: called as ``decision_progress(done, total)`` after each
+        step of the model decision (:func:`photostereo.estimate.select.select_model`).
 
     Returns
     -------
@@ -227,6 +233,8 @@ def estimate_normals(
     oren-nayar 0.0
     """
     _check_arguments(stack, model, roughness_mode, regions, max_iter, tile_pixels, progress, trim, loss, exclude)
+    check_type("decision_progress", decision_progress, Callable, "a callable decision_progress(done, total)",
+               optional=True)
     start = time.perf_counter()
     colour = masked_colour(stack)
     intensities = to_grey(colour, clip=False)  # as masked_observations, from the one gather of the mask
@@ -234,10 +242,12 @@ def estimate_normals(
     usable = None if model == "lambertian" else stack.valid_observations()[:, stack.mask]
     if model != "lambertian" and usable.sum(axis=0).max(initial=0) < 3:
         raise PhotostereoError("images: no pixel has three usable (neither dark nor saturated) observations")
-    usable, saturated, noise = _observations_to_fit(stack, model, intensities, usable, trim, loss, exclude)
+    usable, saturated, noise, lambertian = _observations_to_fit(stack, model, intensities, usable, trim, loss,
+                                                                exclude, tile_pixels)
     fit, albedo_c, timings, model = _fit_model(stack, model, intensities, usable, colour, noise, saturated,
                                                roughness_mode=roughness_mode, regions=regions, max_iter=max_iter,
-                                               tile_pixels=tile_pixels, progress=progress, loss=loss)
+                                               tile_pixels=tile_pixels, progress=progress, loss=loss,
+                                               trim=trim, decision_progress=decision_progress, lambertian=lambertian)
     distrust_unseen_and_unlit(fit, albedo_c, model)
     timings["total"] = time.perf_counter() - start
     estimate = to_maps(stack.mask, stack.num_lights, fit, albedo_c, model, timings)
@@ -277,7 +287,7 @@ def _check_arguments(stack, model, roughness_mode, regions, max_iter, tile_pixel
 
 
 def _observations_to_fit(stack: ImageStack, model: str, intensities: np.ndarray, usable: np.ndarray, trim, loss,
-                         exclude):
+                         exclude, tile_pixels):
     """Which of the (K, P) observations the fit uses, the saturation flags and the noise model.
 
     Returns
@@ -291,19 +301,31 @@ def _observations_to_fit(stack: ImageStack, model: str, intensities: np.ndarray,
         own usable set; None once trimmed.
     noise : photostereo.noise.NoiseModel or None
         The stack's noise model, for the rough models and ``"auto"``.
+    lambertian : PixelFit or None
+        Untrimmed, untiled ``"auto"``: the robust Lambertian fit of ``usable``, which
+        both the noise model and auto's decision start from (fitted once).
     """
-    noise = None
+    from photostereo.estimate.observations import stack_unshadowed
+
+    lights = stack.light_directions
+    exclude = None if exclude is None else np.asarray(exclude)[:, stack.mask]
+    noise = lambertian = None
+    if model == AUTO and trim is None:
+        # Dark relative to each pixel's brightest, not to full scale; the noise model comes
+        # from the robust Lambertian fit of this set, which auto's decision starts from.
+        usable = stack_unshadowed(stack, intensities)
+        if exclude is not None:
+            usable = usable & ~exclude
+        if tile_pixels is None:
+            lambertian = fit_lambertian_robust(intensities, lights, usable)
     if model in ROUGH_MODELS + (AUTO,) or loss != "l2":  # the noise, not the exposure, decides what is dark
-        noise = observation_noise(intensities, stack.light_directions, usable, stack.mask)
+        noise = observation_noise(intensities, lights, usable, stack.mask, fit=lambertian)
     saturated = None if model == "lambertian" else stack.saturated[:, stack.mask]
     if model in ROUGH_MODELS or (model == AUTO and trim is not None):
         usable = noise.usable(intensities, saturated)  # auto untrimmed takes this itself, from saturated
-    elif model in ("lambertian-robust", AUTO):  # dark relative to each pixel's brightest, not to full scale
-        from photostereo.estimate.observations import stack_unshadowed
-
+    elif model == "lambertian-robust":  # dark relative to each pixel's brightest, not to full scale
         usable = stack_unshadowed(stack, intensities)
     if exclude is not None:
-        exclude = np.asarray(exclude)[:, stack.mask]
         usable = usable & ~exclude
         saturated = saturated | exclude  # the set auto derives from saturated leaves them out too
     if trim is not None:
@@ -312,11 +334,11 @@ def _observations_to_fit(stack: ImageStack, model: str, intensities: np.ndarray,
         # Trim the set the fit would use; auto then decides on the trimmed set too.
         usable = rank_trim(intensities, usable, trim)
         saturated = None
-    return usable, saturated, noise
+    return usable, saturated, noise, lambertian
 
 
 def _fit_model(stack: ImageStack, model: str, intensities, usable, colour, noise, saturated, *, roughness_mode,
-               regions, max_iter, tile_pixels, progress, loss):
+               regions, max_iter, tile_pixels, progress, loss, trim, decision_progress, lambertian):
     """Fit the P masked pixels: ``"auto"`` decides the model and the roughness mode itself.
 
     Returns :func:`fit_observations`'s fit, albedo and timings, and the model fitted.
@@ -325,7 +347,8 @@ def _fit_model(stack: ImageStack, model: str, intensities, usable, colour, noise
         from photostereo.estimate.select import fit_auto
 
         return fit_auto(intensities, usable, colour, stack.light_directions, stack.mask, max_iter=max_iter,
-                        tile_pixels=tile_pixels, progress=progress, noise=noise, saturated=saturated)
+                        tile_pixels=tile_pixels, progress=progress, noise=noise, saturated=saturated,
+                        consider_trim=trim is None, decision_progress=decision_progress, lambertian=lambertian)
     region_labels = None
     if model in ROUGH_MODELS and roughness_mode == "region":
         region_labels = np.asarray(regions)[stack.mask]
@@ -418,6 +441,7 @@ def fit_observations(
     scene_roughness: float | None = None,
     noise=None,
     loss: str = "l2",
+    lambertian: PixelFit | None = None,
 ):
     """The pixel-level core of :func:`estimate_normals`, on P pixels' observations.
 
@@ -447,6 +471,9 @@ def fit_observations(
         The noise model that decided ``usable``; recorded as ``info["noise"]``.
     loss : str
         As :func:`estimate_normals`; a robust loss needs ``noise``.
+    lambertian : PixelFit, optional
+        ``fit_lambertian_robust(intensities, lights, usable)`` when the caller has
+        it already (not for ``"lambertian"``); used instead of fitting it again.
 
     Returns
     -------
@@ -481,7 +508,11 @@ def fit_observations(
     start = time.perf_counter()
     if model == "lambertian":
         intensities = np.minimum(intensities, np.float32(1.0))
-    fit, baseline_albedo = _fit_lambertian_tiles(intensities, colour, usable, lights, model, tile_pixels, progress)
+    if lambertian is not None and model != "lambertian":  # the caller fitted these very observations
+        fit, baseline_albedo = lambertian, None
+    else:
+        fit, baseline_albedo = _fit_lambertian_tiles(intensities, colour, usable, lights, model, tile_pixels,
+                                                     progress)
     timings["lambertian"] = time.perf_counter() - start
     if model in ROUGH_MODELS:
         t0 = time.perf_counter()
