@@ -230,6 +230,8 @@ def run(args) -> int:
 
             if args.model in ROUGH_MODELS + (AUTO,):
                 options["progress"] = progress.fraction("pixels fitted")
+            if args.model == AUTO:
+                options["decision_progress"] = progress.fraction("model decision")
             stack = load_described(files, args, progress)
             warn_integration_memory(int(stack.mask.sum()), args.integrator, budget)
             result = reconstruct(stack, args.model, args.integrator, progress=progress, shape_aware=args.shape_aware,

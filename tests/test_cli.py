@@ -234,6 +234,18 @@ def test_integration_and_write_stages_draw_bars_unless_quiet(stack_dir, tmp_path
     assert quiet.buffer.getvalue() == ""
 
 
+def test_auto_draws_the_model_decision_bar_unless_quiet(stack_dir, tmp_path, monkeypatch):
+    terminal = _Terminal()
+    monkeypatch.setattr(sys, "stderr", terminal)
+    assert main(["reconstruct", str(stack_dir), "-o", str(tmp_path / "a"), "--model", "auto"]) == 0
+    drawn = terminal.buffer.getvalue()
+    assert "photostereo:   model decision:" in drawn
+    quiet = _Terminal()
+    monkeypatch.setattr(sys, "stderr", quiet)
+    assert main(["reconstruct", str(stack_dir), "-o", str(tmp_path / "b"), "--model", "auto", "--quiet"]) == 0
+    assert quiet.buffer.getvalue() == ""
+
+
 def test_integrate_command_draws_the_integrator_bar(tmp_path, monkeypatch):
     normals = sy.sphere((30, 34)).normals
     np.save(tmp_path / "n.npy", normals)
