@@ -15,6 +15,12 @@ import numpy as np
 from photostereo.conventions import check_array, gradients_to_normals, normalize, pixel_to_camera_xy
 from photostereo.errors import PhotostereoError
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = [
+    "Surface", "SyntheticScene", "sphere", "bumps", "revolution", "stepped_planes", "grid_lights", "ring_lights",
+    "cone_lights", "cast_shadow_masks", "textured_albedo", "render", "write_scene"
+]
+
 
 @dataclass
 class Surface:
@@ -27,6 +33,17 @@ class Surface:
     normals : (H, W, 3) float64
         Unit normals, NaN outside the mask.
     mask : (H, W) bool
+
+    References
+    ----------
+    .. [1] The camera frame of the README, section "Notation and conventions".
+
+    Examples
+    --------
+    >>> from photostereo import synthetic
+    >>> surface = synthetic.sphere((16, 16))
+    >>> surface.height.shape, surface.normals.shape, int(surface.mask.sum())
+    ((16, 16), (16, 16, 3), 164)
     """
 
     height: np.ndarray
@@ -57,6 +74,18 @@ def sphere(shape=(128, 128), radius: float | None = None, center=(0.0, 0.0)) -> 
         In pixels; 45% of the smaller side by default.
     center : (x, y)
         Offset of the centre from the image centre, camera frame, pixels.
+
+    References
+    ----------
+    .. [1] The camera frame of the README, section "Notation and conventions".
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> surface = synthetic.sphere((16, 16))
+    >>> np.round(surface.normals[7, 7], 3).tolist(), round(float(np.nanmax(surface.height)), 2)
+    ([-0.069, 0.069, 0.995], 7.17)
     """
     radius = radius or 0.45 * min(shape)
     x, y = _grid(shape)
@@ -84,6 +113,18 @@ def bumps(shape=(128, 128), count: int = 12, amplitude: float = 10.0, width: flo
     seed : int
     mask : (H, W) bool, optional
         All pixels by default.
+
+    References
+    ----------
+    .. [1] The camera frame of the README, section "Notation and conventions".
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> surface = synthetic.bumps((32, 32), count=4, amplitude=3.0, width=5.0)
+    >>> bool(surface.mask.all()), round(float(np.ptp(surface.height)), 2)
+    (True, 4.68)
     """
     rng = np.random.default_rng(seed)
     x, y = _grid(shape)
@@ -113,6 +154,25 @@ def revolution(shape=(160, 128), profile=None) -> Surface:
         ``radius(t)`` for t in [-1, 1] from bottom to top, in units of half the
         width, with its derivative as ``profile(t, derivative=True)``. A vase
         ``0.55 + 0.25 sin(2.5 t)`` by default.
+
+    Returns
+    -------
+    surface : Surface
+        Masked to the visible body (99% of the radius, 95% of the height).
+
+    References
+    ----------
+    .. [1] The camera frame of the README, section "Notation and conventions".
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> surface = synthetic.revolution((40, 32))
+    >>> int(surface.mask.sum()), round(float(np.nanmax(surface.height)), 2)
+    (644, 12.39)
+    >>> np.round(surface.normals[20, 16], 3).tolist()
+    [0.054, -0.444, 0.894]
     """
     h, w = shape
     half_w, half_h = (w - 1) / 2.0, (h - 1) / 2.0
@@ -148,6 +208,17 @@ def stepped_planes(shape, planes, edges) -> tuple[Surface, np.ndarray]:
         Full mask.
     segment : (H, W) int64
         The plane of each pixel.
+
+    References
+    ----------
+    .. [1] The camera frame of the README, section "Notation and conventions".
+
+    Examples
+    --------
+    >>> from photostereo import synthetic
+    >>> surface, segment = synthetic.stepped_planes((4, 8), [(0.0, 0.0, 0.0), (0.0, 0.0, 5.0)], [4])
+    >>> segment[0].tolist(), float(surface.height[0, 4] - surface.height[0, 3])
+    ([0, 0, 0, 0, 1, 1, 1, 1], 5.0)
     """
     h, w = shape
     rows, cols = np.mgrid[0:h, 0:w]
@@ -171,6 +242,20 @@ def grid_lights(cols: int = 12, rows: int = 8, max_polar_deg: float = 42.0) -> n
     -------
     lights : (rows * cols, 3) float64 unit
         Ordered column by column, as DiLiGenT's.
+
+    References
+    ----------
+    .. [1] Shi, B., Wu, Z., Mo, Z., Duan, D., Yeung, S.-K., & Tan, P. (2016). A benchmark
+           dataset and evaluation for non-Lambertian and uncalibrated photometric stereo.
+           CVPR 2016, 3707-3716; extended in IEEE TPAMI 41(2), 2019.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> lights = synthetic.grid_lights()
+    >>> lights.shape, round(float(np.degrees(np.arccos(lights[:, 2].min()))), 1)
+    ((96, 3), 39.2)
     """
     extent = np.tan(np.radians(max_polar_deg)) / np.sqrt(2)
     xs = np.linspace(-extent, extent, cols)
@@ -180,14 +265,39 @@ def grid_lights(cols: int = 12, rows: int = 8, max_polar_deg: float = 42.0) -> n
 
 
 def ring_lights(count: int = 12, polar_deg: float = 40.0, phase_deg: float = 0.0) -> np.ndarray:
-    """(count, 3) unit lights evenly around a cone of the given polar angle."""
+    """(count, 3) unit lights evenly around a cone of the given polar angle.
+
+    References
+    ----------
+    .. [1] The camera frame of the README, section "Notation and conventions".
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> np.round(synthetic.ring_lights(4, polar_deg=30.0), 3).tolist()
+    [[0.5, 0.0, 0.866], [0.0, 0.5, 0.866], [-0.5, 0.0, 0.866], [-0.0, -0.5, 0.866]]
+    """
     phi = np.radians(phase_deg) + np.linspace(0, 2 * np.pi, count, endpoint=False)
     th = np.radians(polar_deg)
     return np.stack([np.sin(th) * np.cos(phi), np.sin(th) * np.sin(phi), np.full(count, np.cos(th))], axis=1)
 
 
 def cone_lights(count: int = 24, half_angle_deg: float = 45.0, seed: int = 0) -> np.ndarray:
-    """(count, 3) unit lights drawn uniformly (by solid angle) within a cone about +z."""
+    """(count, 3) unit lights drawn uniformly (by solid angle) within a cone about +z.
+
+    References
+    ----------
+    .. [1] The camera frame of the README, section "Notation and conventions".
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> lights = synthetic.cone_lights(100, half_angle_deg=45.0)
+    >>> lights.shape, bool((lights[:, 2] >= np.cos(np.radians(45.0)) - 1e-12).all())
+    ((100, 3), True)
+    """
     rng = np.random.default_rng(seed)
     cos_max = np.cos(np.radians(half_angle_deg))
     cz = rng.uniform(cos_max, 1.0, count)
@@ -226,6 +336,18 @@ class SyntheticScene:
     height : (H, W) float64
     model : str
     params : dict
+
+    References
+    ----------
+    .. [1] The DiLiGenT folder layout of the README, section "Using it" (the ``STACK``
+           table).
+
+    Examples
+    --------
+    >>> from photostereo import synthetic
+    >>> scene = synthetic.render(synthetic.sphere((16, 16)), synthetic.ring_lights(6), bit_depth=8)
+    >>> scene.raw_images.shape, scene.raw_images.dtype.name, scene.to_stack().num_lights
+    ((6, 16, 16, 1), 'uint8', 6)
     """
 
     raw_images: np.ndarray
@@ -249,7 +371,19 @@ class SyntheticScene:
 
 
 def textured_albedo(shape, channels: int = 3, seed: int = 0, low: float = 0.3, high: float = 0.9) -> np.ndarray:
-    """A smooth random albedo texture, (H, W, C) float64 in [low, high]."""
+    """A smooth random albedo texture, (H, W, C) float64 in [low, high].
+
+    References
+    ----------
+    .. [1] The camera frame of the README, section "Notation and conventions".
+
+    Examples
+    --------
+    >>> from photostereo import synthetic
+    >>> albedo = synthetic.textured_albedo((16, 16), channels=3, low=0.3, high=0.9)
+    >>> albedo.shape, round(float(albedo.min()), 3), round(float(albedo.max()), 3)
+    ((16, 16, 3), 0.3, 0.9)
+    """
     from scipy.ndimage import gaussian_filter
 
     rng = np.random.default_rng(seed)
@@ -306,6 +440,19 @@ def render(
     -------
     scene : SyntheticScene
         Saturated values clip at full scale.
+
+    References
+    ----------
+    .. [1] The camera frame of the README, section "Notation and conventions".
+    .. [2] Blinn, J. F. (1977). Models of light reflection for computer synthesized
+           pictures. Proceedings of SIGGRAPH '77, 192-198.
+
+    Examples
+    --------
+    >>> from photostereo import synthetic
+    >>> scene = synthetic.render(synthetic.sphere((16, 16)), synthetic.ring_lights(6), albedo=0.5)
+    >>> int(scene.raw_images[:, 7, 7, 0].max()), round(0.5 * 65535 * float(scene.light_directions[:, 2].max()))
+    (26978, 25101)
     """
     from photostereo.reflectance import radiance
 
@@ -363,6 +510,23 @@ def write_scene(scene: SyntheticScene, folder) -> Path:
     ``folder`` gets the images, ``filenames.txt``, ``light_directions.txt``,
     ``light_intensities.txt``, ``mask.png`` and ``Normal_gt.mat``; ``folder/truth``
     gets ``albedo.npy``, ``roughness.npy``, ``height.npy`` and ``scene.json``.
+
+    References
+    ----------
+    .. [1] The DiLiGenT folder layout of the README, section "Using it" (the ``STACK``
+           table).
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> from photostereo import synthetic
+    >>> from photostereo.io import load_stack
+    >>> scene = synthetic.render(synthetic.sphere((16, 16)), synthetic.ring_lights(6))
+    >>> with tempfile.TemporaryDirectory() as folder:
+    ...     path = synthetic.write_scene(scene, Path(folder) / "sphere")
+    ...     print(load_stack(path).num_lights, (path / "Normal_gt.mat").exists())
+    6 True
     """
     from photostereo.io import write_diligent, write_json, write_npy
 

@@ -26,6 +26,9 @@ from __future__ import annotations
 import contextlib
 import sys
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = ["BLAS_THREADS", "solver_threads"]
+
 BLAS_THREADS = 1
 """BLAS threads during the per-pixel solves."""
 
@@ -41,6 +44,25 @@ def solver_threads(blas: int = BLAS_THREADS, numba_threads: int | None = None):
     numba_threads : int, optional
         numba threads while inside, when numba is loaded (it is not imported
         for this); restored on exit. Default: numba's own setting.
+
+    References
+    ----------
+    .. [1] threadpoolctl (joblib developers): ``threadpool_limits``, which sets the
+           BLAS libraries' thread counts at run time; https://github.com/joblib/threadpoolctl.
+    .. [2] The measurements of this module's docstring (the thread policy they chose).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from threadpoolctl import threadpool_info
+    >>> from photostereo.threads import solver_threads
+    >>> def blas_threads():
+    ...     return sorted({pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"})
+    >>> before = blas_threads()
+    >>> with solver_threads():
+    ...     inside = blas_threads()
+    >>> inside, blas_threads() == before
+    ([1], True)
     """
     from threadpoolctl import threadpool_limits
 

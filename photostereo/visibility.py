@@ -15,6 +15,9 @@ import numpy as np
 
 from photostereo.conventions import check_array, check_int, normalize
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = ["SHADOW_TOLERANCE", "cast_shadow_masks", "interreflection"]
+
 SHADOW_TOLERANCE = 1e-6
 """Pixels: a ray is blocked only where the surface rises above it by more than this."""
 
@@ -49,6 +52,20 @@ def cast_shadow_masks(height: np.ndarray, lights: np.ndarray, mask: np.ndarray,
     -------
     shadowed : (K, H, W) bool
         False outside the mask.
+
+    References
+    ----------
+    .. [1] The shadow-ray (horizon) construction on the camera frame of the README,
+           sections "Notation and conventions" and "Using it" (``--shape-aware``).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo import synthetic, visibility
+    >>> surface, _ = synthetic.stepped_planes((4, 12), [(0.0, 0.0, 0.0), (0.0, 0.0, 6.0)], [6])
+    >>> from_the_right = np.array([[0.8, 0.0, 0.6]])  # the high plane is on the right
+    >>> visibility.cast_shadow_masks(surface.height, from_the_right, surface.mask)[0, 0].astype(int).tolist()
+    [1, 1, 1, 1, 1, 1, 0, 0, 0, 0, 0, 0]
     """
     from scipy.ndimage import map_coordinates
 
@@ -168,6 +185,31 @@ def interreflection(height: np.ndarray, normals: np.ndarray, albedo: np.ndarray,
     bounced : (K, H, W) or (K, H, W, C) float64
         The interreflected part of each observation (the shape of ``albedo``
         with K in front), 0 outside the mask.
+
+    References
+    ----------
+    .. [1] Nayar, S. K., Ikeuchi, K., & Kanade, T. (1991). Shape from interreflections.
+           International Journal of Computer Vision, 6(3), 173-195.
+    .. [2] The shape-aware reconstruction of the README, section "Using it"
+           (``--shape-aware``).
+
+    Examples
+    --------
+    A V-groove lit from the camera: the two walls light each other, most near the
+    fold; a plane receives nothing.
+
+    >>> import numpy as np
+    >>> from photostereo import synthetic, visibility
+    >>> groove, _ = synthetic.stepped_planes((8, 16), [(-0.5, 0.0, 4.0), (0.5, 0.0, -4.0)], [8])
+    >>> overhead = np.array([[0.0, 0.0, 1.0]])
+    >>> bounced = visibility.interreflection(groove.height, groove.normals, np.full((8, 16), 0.5),
+    ...                                      overhead, groove.mask, patch=2)
+    >>> bounced.shape, np.round(bounced[0, 4, [0, 7]], 3).tolist()
+    ((1, 8, 16), [0.004, 0.029])
+    >>> plane, _ = synthetic.stepped_planes((8, 16), [(0.0, 0.0, 0.0)], [])
+    >>> float(visibility.interreflection(plane.height, plane.normals, np.full((8, 16), 0.5),
+    ...                                  overhead, plane.mask, patch=2).max())
+    0.0
     """
     mask = check_array("mask", mask, (None, None), dtype_kind="b")
     shape = mask.shape
