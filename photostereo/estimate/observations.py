@@ -15,7 +15,11 @@ from photostereo.conventions import check_array, check_option
 from photostereo.errors import PhotostereoError
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
-__all__ = ["DEFAULT_TRIM", "MIN_KEPT", "check_trim", "rank_trim", "rank_trim_reference"]
+__all__ = [
+    "DARK_OF_BRIGHTEST", "DEFAULT_TRIM", "MIN_KEPT", "LOSSES", "LOSS_TUNING", "quantisation_dark",
+    "unshadowed", "stack_unshadowed", "check_trim", "rank_trim", "rank_trim_reference", "robust_weights",
+    "fit_robust",
+]
 
 DARK_OF_BRIGHTEST = 1.0 / 512.0
 """Robust Lambertian calls an observation dark (shadowed, or lost in the noise floor) when
@@ -49,6 +53,36 @@ def quantisation_dark(stack) -> np.ndarray:
     For 8-bit images the two rules are one (1/255 of full scale is one step), so the
     flags are kept as they are; 16-bit and float values are recovered from the images and
     the light intensities divided out (float images have no step: only 0 stays dark).
+
+    Parameters
+    ----------
+    stack : ImageStack
+        Or a band of one (its ``dark``, ``mask``, ``images``, ``bit_depth`` and
+        ``light_intensities``).
+
+    Returns
+    -------
+    quantised_dark : (K, P) bool
+        P = the mask's pixel count.
+
+    References
+    ----------
+    .. [1] Woodham, R. J. (1980). Photometric method for determining surface orientation
+           from multiple images. Optical Engineering, 19(1), 139-144.
+    .. [2] The robust Lambertian model of the README, section "Using it" (``lambertian-robust``
+           leaves out dark, saturated and self-shadowed observations).
+
+    Examples
+    --------
+    A 16-bit sphere lit from 60 degrees: of the loader's dark flags, the few more than
+    one step above black are dropped.
+
+    >>> from photostereo import synthetic
+    >>> from photostereo.estimate.observations import quantisation_dark
+    >>> stack = synthetic.render(synthetic.sphere((16, 16)), synthetic.ring_lights(6, polar_deg=60.0)).to_stack()
+    >>> dark = quantisation_dark(stack)
+    >>> dark.shape, int(stack.dark[:, stack.mask].sum()), int(dark.sum())
+    ((6, 164), 252, 248)
     """
     from photostereo.io import DARK_FRACTION
 
@@ -84,6 +118,26 @@ def unshadowed(intensities: np.ndarray, saturated: np.ndarray, quantised_dark: n
     Returns
     -------
     usable : (K, P) bool
+
+    References
+    ----------
+    .. [1] Woodham, R. J. (1980). Photometric method for determining surface orientation
+           from multiple images. Optical Engineering, 19(1), 139-144.
+    .. [2] The robust Lambertian model of the README, section "Using it" (``lambertian-robust``
+           leaves out dark, saturated and self-shadowed observations).
+
+    Examples
+    --------
+    Two pixels of four lights; the first pixel's last observation is saturated, so its
+    brightest is 0.5 and 0.001 is above 0.5 / 512; the second pixel's 0.001 is not above
+    0.8 / 512.
+
+    >>> import numpy as np
+    >>> from photostereo.estimate.observations import unshadowed
+    >>> values = np.array([[0.0, 0.8], [0.001, 0.4], [0.5, 0.001], [1.0, 0.2]])
+    >>> saturated = np.array([[False, False], [False, False], [False, False], [True, False]])
+    >>> unshadowed(values, saturated, np.zeros((4, 2), bool)).astype(int).tolist()
+    [[0, 1], [1, 1], [1, 0], [0, 1]]
     """
     dims: dict = {}
     values = check_array("intensities", intensities, ("K", "P"), dtype_kind="fiu", dims=dims)
@@ -96,7 +150,36 @@ def unshadowed(intensities: np.ndarray, saturated: np.ndarray, quantised_dark: n
 
 def stack_unshadowed(stack, intensities: np.ndarray) -> np.ndarray:
     """:func:`unshadowed` for a stack (or a band of one) whose masked grey values are
-    ``intensities`` (K, P): the set robust Lambertian fits."""
+    ``intensities`` (K, P): the set robust Lambertian fits.
+
+    Parameters
+    ----------
+    stack : ImageStack
+        Or a band of one.
+    intensities : (K, P) float
+        Grey observations over the mask.
+
+    Returns
+    -------
+    usable : (K, P) bool
+
+    References
+    ----------
+    .. [1] Woodham, R. J. (1980). Photometric method for determining surface orientation
+           from multiple images. Optical Engineering, 19(1), 139-144.
+    .. [2] The robust Lambertian model of the README, section "Using it" (``lambertian-robust``
+           leaves out dark, saturated and self-shadowed observations).
+
+    Examples
+    --------
+    >>> from photostereo import synthetic
+    >>> from photostereo.estimate.observations import stack_unshadowed
+    >>> stack = synthetic.render(synthetic.sphere((16, 16)), synthetic.ring_lights(6, polar_deg=60.0)).to_stack()
+    >>> grey = stack.images[:, stack.mask, :].mean(axis=2)
+    >>> usable = stack_unshadowed(stack, grey)
+    >>> int(usable.sum()), usable.size
+    (736, 984)
+    """
     return unshadowed(intensities, stack.saturated[:, stack.mask], quantisation_dark(stack))
 
 
@@ -246,6 +329,22 @@ def robust_weights(standardised: np.ndarray, loss: str) -> np.ndarray:
     Returns
     -------
     weights : (K, P) float64 in [0, 1]
+
+    References
+    ----------
+    .. [1] Holland, P. W., & Welsch, R. E. (1977). Robust regression using iteratively
+           reweighted least-squares. Communications in Statistics - Theory and Methods,
+           6(9), 813-827.
+    .. [2] Huber, P. J. (1981). Robust Statistics. Wiley (the Cauchy and Tukey losses and
+           their tuning constants).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.estimate.observations import robust_weights
+    >>> residuals = np.array([[0.0, 2.0, 5.0]])  # noise standard deviations
+    >>> np.round(robust_weights(residuals, "cauchy"), 3).tolist(), np.round(robust_weights(residuals, "tukey"), 3).tolist()
+    ([[1.0, 0.587, 0.185]], [[1.0, 0.669, 0.0]])
     """
     check_option("loss", loss, LOSSES)
     u = np.asarray(standardised, dtype=np.float64)
@@ -293,6 +392,38 @@ def fit_robust(intensities, lights, usable, start, model: str, noise, loss: str,
         ``info["loss"]`` holds the loss, its ``c``, the rounds and the mean weight.
     weights : (K, P) float64
         The weights of the last round (0 where not usable).
+
+    References
+    ----------
+    .. [1] Holland, P. W., & Welsch, R. E. (1977). Robust regression using iteratively
+           reweighted least-squares. Communications in Statistics - Theory and Methods,
+           6(9), 813-827.
+    .. [2] Huber, P. J. (1981). Robust Statistics. Wiley (the Cauchy and Tukey losses and
+           their tuning constants).
+
+    Examples
+    --------
+    Two matte pixels of albedo 0.5 under 12 lights, each with a +0.3 highlight on the
+    first light: least squares leans 8-9 degrees toward it, the Cauchy loss gives it
+    almost no weight and recovers the normals.
+
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> from photostereo.estimate.lambertian import fit_lambertian_robust
+    >>> from photostereo.estimate.observations import fit_robust
+    >>> from photostereo.noise import NoiseModel
+    >>> lights = synthetic.cone_lights(12, 40.0, seed=1)
+    >>> truth = np.array([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8]])
+    >>> values = 0.5 * np.maximum(lights @ truth.T, 0.0)
+    >>> values[0] += 0.3
+    >>> usable = np.ones(values.shape, bool)
+    >>> start = fit_lambertian_robust(values, lights, usable)
+    >>> fit, weights = fit_robust(values, lights, usable, start, "lambertian-robust",
+    ...                           NoiseModel(0.004 ** 2, 0.0), "cauchy")
+    >>> def error_deg(normals):
+    ...     return np.round(np.degrees(np.arccos(np.clip((normals * truth).sum(axis=1), -1, 1))), 2).tolist()
+    >>> error_deg(start.normals), error_deg(fit.normals), np.round(weights[0], 3).tolist()
+    ([8.39, 8.78], [0.01, 0.01], [0.001, 0.001])
     """
     from photostereo.estimate.oren_nayar import fit_oren_nayar
     from photostereo.reflectance import radiance
