@@ -74,8 +74,8 @@ from photostereo.reflectance import ROUGHNESS_BOUNDS, ROUGHNESS_UNITS, radiance,
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = [
     "pixel_rss", "information_criterion", "gain_spread", "choose", "roughness_std",
-    "roughness_levels", "segment_roughness", "upsample_labels", "decision_grid", "select_model",
-    "fit_auto"
+    "roughness_levels", "segment_roughness", "upsample_labels", "refine_region_boundaries", "decision_grid",
+    "select_model", "held_out_error", "compare_held_out", "trimming_pays", "fit_auto"
 ]
 
 
@@ -664,6 +664,24 @@ def refine_region_boundaries(labels, mask, chi2_by_label, *, width: int, min_gai
     Returns
     -------
     labels : (H, W) int32
+
+    References
+    ----------
+    .. [1] The model selection of the README, section "Using it" (``--model auto``).
+
+    Examples
+    --------
+    Coarse labels put the boundary at column 8; the pixels fit best by the other
+    region up to column 5 move to it.
+
+    >>> import numpy as np
+    >>> from photostereo.estimate.select import refine_region_boundaries
+    >>> coarse = np.where(np.arange(12) < 8, 0, 1) * np.ones((8, 1), int)
+    >>> truth = (np.where(np.arange(12) < 5, 0, 1) * np.ones((8, 1), int)).ravel()
+    >>> def chi2_by_label(pixels):  # 0 under the true region's roughness, 10 under the other
+    ...     return np.stack([np.where(truth[pixels] == region, 0.0, 10.0) for region in (0, 1)])
+    >>> refine_region_boundaries(coarse, np.ones((8, 12), bool), chi2_by_label, width=4)[0].tolist()
+    [0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 1, 1]
     """
     from scipy import ndimage
 
@@ -1382,6 +1400,36 @@ def held_out_error(intensities, lights, used, scored, predict, folds: int = HOLD
     -------
     error : (K, P) float64
         ``|prediction - observation|`` where scored and predicted, NaN elsewhere.
+
+    References
+    ----------
+    .. [1] Stone, M. (1974). Cross-validatory choice and assessment of statistical
+           predictions. Journal of the Royal Statistical Society, Series B, 36(2), 111-147.
+    .. [2] The held-out lights of the README, section "Using it" (``--model auto``).
+
+    Examples
+    --------
+    A Lambertian sphere predicts its held-out lights exactly; the mean of the other
+    lights' observations does not.
+
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> from photostereo.estimate.lambertian import fit_lambertian_robust
+    >>> from photostereo.estimate.select import held_out_error
+    >>> lights = synthetic.cone_lights(12, 40.0, seed=1)
+    >>> sphere = synthetic.sphere((8, 8))
+    >>> values = 0.5 * np.maximum(lights @ sphere.normals[sphere.mask].T, 0.0)  # (12, 44)
+    >>> lit = values > 0
+    >>> def lambertian(train):
+    ...     fit = fit_lambertian_robust(values, lights, train)
+    ...     return fit.albedo[None, :] * np.maximum(lights @ fit.normals.T, 0.0)
+    >>> def mean_of_the_others(train):
+    ...     return np.broadcast_to(np.nanmean(np.where(train, values, np.nan), axis=0), values.shape)
+    >>> exact = held_out_error(values, lights, lit, lit, lambertian, folds=4)
+    >>> exact.shape, round(float(np.nanmedian(exact)), 6)
+    ((12, 44), 0.0)
+    >>> round(float(np.nanmedian(held_out_error(values, lights, lit, lit, mean_of_the_others, folds=4))), 3)
+    0.065
     """
     dims: dict = {}
     y = np.nan_to_num(np.asarray(check_array("intensities", intensities, ("K", "P"), dtype_kind="fiu", dims=dims),
@@ -1415,6 +1463,36 @@ def compare_held_out(simple, rich, margin: float = HOLDOUT_MARGIN) -> dict:
         (None when fewer than :data:`MIN_HOLDOUT_OBSERVATIONS`) and
         ``richer_predicts_better`` (its median below ``(1 - margin)`` times the
         simpler one's).
+
+    References
+    ----------
+    .. [1] Stone, M. (1974). Cross-validatory choice and assessment of statistical
+           predictions. Journal of the Royal Statistical Society, Series B, 36(2), 111-147.
+    .. [2] The held-out lights of the README, section "Using it" (``--model auto``).
+
+    Examples
+    --------
+    The two predictors of :func:`held_out_error`'s example, the mean of the other
+    lights as the simpler candidate and the Lambertian fit as the richer:
+
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> from photostereo.estimate.lambertian import fit_lambertian_robust
+    >>> from photostereo.estimate.select import held_out_error
+    >>> lights = synthetic.cone_lights(12, 40.0, seed=1)
+    >>> sphere = synthetic.sphere((8, 8))
+    >>> values = 0.5 * np.maximum(lights @ sphere.normals[sphere.mask].T, 0.0)  # (12, 44)
+    >>> lit = values > 0
+    >>> def lambertian(train):
+    ...     fit = fit_lambertian_robust(values, lights, train)
+    ...     return fit.albedo[None, :] * np.maximum(lights @ fit.normals.T, 0.0)
+    >>> def mean_of_the_others(train):
+    ...     return np.broadcast_to(np.nanmean(np.where(train, values, np.nan), axis=0), values.shape)
+    >>> from photostereo.estimate.select import compare_held_out
+    >>> verdict = compare_held_out(held_out_error(values, lights, lit, lit, mean_of_the_others, folds=4),
+    ...                            held_out_error(values, lights, lit, lit, lambertian, folds=4))
+    >>> verdict["observations"], round(verdict["median_simple"], 3), verdict["richer_predicts_better"]
+    (483, 0.065, True)
     """
     both = np.isfinite(simple) & np.isfinite(rich)
     count = int(both.sum())
@@ -1477,6 +1555,33 @@ def trimming_pays(intensities, lights, usable, *, trim=None, pixels: int = DEFAU
     verdict : dict
         :func:`compare_held_out`'s figures (``richer`` is the trimmed fit),
         ``trim`` and ``pixels``.
+
+    References
+    ----------
+    .. [1] Stone, M. (1974). Cross-validatory choice and assessment of statistical
+           predictions. Journal of the Royal Statistical Society, Series B, 36(2), 111-147.
+    .. [2] The held-out lights of the README, section "Using it" (``--model auto``).
+    .. [3] The observation trimming of the README, section "Using it" (``--trim``), and
+           BENCHMARKS.md (``bench_trimming``).
+
+    Examples
+    --------
+    A matte sphere and the same sphere with Blinn-Phong highlights, 24 lights: trimming
+    pays only on the shiny one.
+
+    >>> from photostereo import synthetic
+    >>> from photostereo.estimate.observations import stack_unshadowed
+    >>> from photostereo.estimate.select import trimming_pays
+    >>> lights = synthetic.cone_lights(24, 45.0, seed=2)
+    >>> for specular in (0.0, 0.6):
+    ...     stack = synthetic.render(synthetic.sphere((24, 24)), lights, specular=specular, shininess=30.0,
+    ...                              noise=0.002).to_stack()
+    ...     grey = stack.images[:, stack.mask, 0]
+    ...     verdict = trimming_pays(grey, lights, stack_unshadowed(stack, grey))
+    ...     print(specular, verdict["richer_predicts_better"], round(verdict["median_simple"], 4),
+    ...           round(verdict["median_rich"], 4))
+    0.0 False 0.0016 0.0019
+    0.6 True 0.0035 0.0021
     """
     from photostereo.estimate.observations import DEFAULT_TRIM, rank_trim
 
