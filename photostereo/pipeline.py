@@ -15,7 +15,10 @@ from photostereo.evaluate import angular_error, error_statistics
 from photostereo.stack import ImageStack
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
-__all__ = ["Reconstruction", "albedo_colours", "integration_weights", "reconstruct"]
+__all__ = [
+    "Reconstruction", "albedo_colours", "integration_weights", "SHAPE_AWARE", "shape_aware_passes",
+    "held_out_light_error", "reconstruct",
+]
 
 
 @dataclass
@@ -231,6 +234,39 @@ def shape_aware_passes(stack: ImageStack, est: NormalEstimate, model: str, estim
         (``cast_shadowed_fraction`` of the observations on valid pixels,
         ``interreflected_fraction`` of the light, mean ``normal_change_deg``,
         median ``residual``) and ``converged``.
+
+    References
+    ----------
+    .. [1] The shape-aware reconstruction of the README, section "Using it"
+           (``--shape-aware``), and its shadow-ray construction
+           (:func:`photostereo.visibility.cast_shadow_masks`).
+    .. [2] Nayar, S. K., Ikeuchi, K., & Kanade, T. (1991). Shape from interreflections.
+           International Journal of Computer Vision, 6(3), 173-195.
+
+    Examples
+    --------
+    Bumps whose cast shadows are filled to a third of the lit value (as light from the
+    rest of a scene would fill them): one estimate leans into the shadows, the passes
+    leave them out.
+
+    >>> import numpy as np
+    >>> from dataclasses import replace
+    >>> from photostereo import synthetic
+    >>> lights = np.concatenate([synthetic.ring_lights(8, 30.0), synthetic.ring_lights(8, 55.0, 22.5)])
+    >>> surface = synthetic.bumps((24, 24), count=3, amplitude=8.0, width=4.0, seed=2)
+    >>> lit = synthetic.render(surface, lights, albedo=0.7)
+    >>> cast = synthetic.render(surface, lights, albedo=0.7, shadows="cast")
+    >>> grey = np.round(cast.raw_images + (lit.raw_images - cast.raw_images.astype(float)) / 3)
+    >>> stack = replace(cast, raw_images=grey.astype(np.uint16)).to_stack()
+    >>> from photostereo.estimate import estimate_normals
+    >>> from photostereo.evaluate import angular_error
+    >>> from photostereo.pipeline import shape_aware_passes
+    >>> first = estimate_normals(stack, "lambertian-robust")
+    >>> aware = shape_aware_passes(stack, first, "lambertian-robust", {}, interreflections=False)
+    >>> def mean_error_deg(estimate):
+    ...     return round(float(angular_error(estimate.normals, stack.normals_gt, stack.mask)[stack.mask].mean()), 2)
+    >>> mean_error_deg(first), mean_error_deg(aware), aware.info["shape_aware"]["converged"]
+    (0.41, 0.02, True)
     """
     from dataclasses import replace
 
@@ -290,6 +326,34 @@ def held_out_light_error(stack: ImageStack, model: str = AUTO, shape_aware: str 
         ``rms`` of the prediction error over the observations neither dark nor
         saturated of the pixels valid in the fit, ``relative`` (``rms`` over
         their mean), ``observations``, and the ``models`` each fold chose.
+
+    References
+    ----------
+    .. [1] Stone, M. (1974). Cross-validatory choice and assessment of statistical
+           predictions. Journal of the Royal Statistical Society, Series B, 36(2), 111-147.
+    .. [2] The shape-aware reconstruction of the README, section "Using it"
+           (``--shape-aware``: whether it pays on an object without truth).
+
+    Examples
+    --------
+    The scene of :func:`shape_aware_passes`' example: leaving the cast shadows out
+    halves the error of the held-out lights' images.
+
+    >>> import numpy as np
+    >>> from dataclasses import replace
+    >>> from photostereo import synthetic
+    >>> lights = np.concatenate([synthetic.ring_lights(8, 30.0), synthetic.ring_lights(8, 55.0, 22.5)])
+    >>> surface = synthetic.bumps((24, 24), count=3, amplitude=8.0, width=4.0, seed=2)
+    >>> lit = synthetic.render(surface, lights, albedo=0.7)
+    >>> cast = synthetic.render(surface, lights, albedo=0.7, shadows="cast")
+    >>> grey = np.round(cast.raw_images + (lit.raw_images - cast.raw_images.astype(float)) / 3)
+    >>> stack = replace(cast, raw_images=grey.astype(np.uint16)).to_stack()
+    >>> from photostereo.pipeline import held_out_light_error
+    >>> for mode in (None, "shadows"):
+    ...     figures = held_out_light_error(stack, "lambertian-robust", mode, folds=2)
+    ...     print(mode, round(figures["rms"], 4), figures["observations"])
+    None 0.0238 8929
+    shadows 0.0119 8929
     """
     from photostereo.conventions import check_int
     from photostereo.estimate import _unit_shading
