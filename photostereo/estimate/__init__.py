@@ -36,7 +36,7 @@ MODELS = LAMBERTIAN_MODELS + ROUGH_MODELS + (AUTO,)
 __all__ = [
     "MODELS", "LAMBERTIAN_MODELS", "ROUGH_MODELS", "AUTO", "NormalEstimate", "PixelFit", "estimate_normals",
     "fit_lambertian", "fit_lambertian_robust", "fit_observations", "distrust_unseen_and_unlit",
-    "light_condition_number", "masked_observations", "channel_albedo",
+    "light_condition_number", "masked_observations", "masked_colour", "channel_albedo",
 ]
 
 
@@ -85,6 +85,30 @@ def masked_colour(stack: ImageStack) -> np.ndarray:
 
     ``images[:, mask]`` holds the same values in a (P, K, C) memory order, on which
     the grey conversion's product runs ten times slower.
+
+    Parameters
+    ----------
+    stack : ImageStack
+
+    Returns
+    -------
+    colour : (K, P, C) float32
+        P = the mask's pixel count, in row-major order.
+
+    References
+    ----------
+    .. [1] The shapes of the README, section "Notation and conventions" (K lights, P
+           masked pixels, C channels).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> from photostereo.estimate import masked_colour
+    >>> stack = synthetic.render(synthetic.sphere((16, 16)), synthetic.ring_lights(6), channels=3).to_stack()
+    >>> colour = masked_colour(stack)
+    >>> colour.shape, colour.flags["C_CONTIGUOUS"], bool(np.array_equal(colour, stack.images[:, stack.mask]))
+    ((6, 164, 3), True, True)
     """
     k, h, w, c = stack.images.shape
     return np.take(stack.images.reshape(k, h * w, c), np.flatnonzero(stack.mask), axis=1)

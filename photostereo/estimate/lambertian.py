@@ -16,7 +16,7 @@ from photostereo.estimate._result import PixelFit
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = [
     "MIN_OBSERVATIONS", "light_condition_number", "fit_lambertian", "fit_lambertian_robust",
-    "observation_noise"
+    "observation_noise", "official_baseline"
 ]
 
 
@@ -90,7 +90,7 @@ def fit_lambertian(intensities: np.ndarray, lights: np.ndarray, valid: np.ndarra
     >>> lights = synthetic.ring_lights(6, polar_deg=30.0)
     >>> normals = np.array([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8]])
     >>> fit = fit_lambertian(radiance("lambertian", normals, lights, 0.5, 0.0), lights)
-    >>> (np.round(fit.normals, 3) + 0.0).tolist(), np.round(fit.albedo, 3).tolist()
+    >>> (np.round(fit.normals.astype(float), 3) + 0.0).tolist(), np.round(fit.albedo.astype(float), 3).tolist()
     ([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8]], [0.5, 0.5])
     """
     dims: dict = {}
@@ -335,6 +335,27 @@ def official_baseline(intensities: np.ndarray, colour: np.ndarray, lights: np.nd
         As :func:`fit_lambertian` without ``valid``; float32 arrays.
     albedo : (P, C) float32
         ``sum_k I_c s / sum_k s^2`` with ``s = max(0, n . l_k)``, NaN where invalid.
+
+    References
+    ----------
+    .. [1] Woodham, R. J. (1980). Photometric method for determining surface orientation
+           from multiple images. Optical Engineering, 19(1), 139-144.
+    .. [2] Shi, B., Wu, Z., Mo, Z., Duan, D., Yeung, S.-K., & Tan, P. (2016). A benchmark
+           dataset and evaluation for non-Lambertian and uncalibrated photometric stereo.
+           CVPR 2016, 3707-3716; extended in IEEE TPAMI 41(2), 2019.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> from photostereo.estimate import masked_colour
+    >>> from photostereo.estimate.lambertian import official_baseline
+    >>> albedo = np.array([0.2, 0.4, 0.8]) * np.ones((16, 16, 3))
+    >>> stack = synthetic.render(synthetic.sphere((16, 16)), synthetic.ring_lights(6), albedo=albedo).to_stack()
+    >>> colour = masked_colour(stack)
+    >>> fit, albedo_c = official_baseline(np.minimum(colour.mean(axis=2), 1.0), colour, stack.light_directions)
+    >>> fit.normals.dtype.name, np.round(np.nanmedian(albedo_c, axis=0).astype(float), 3).tolist()
+    ('float32', [0.2, 0.4, 0.8])
     """
     dims: dict = {}
     intensities = check_array("intensities", intensities, ("K", "P"), dtype_kind="fiu", dims=dims)

@@ -55,7 +55,7 @@ from photostereo.reflectance import (
 )
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
-__all__ = ["SQUARED_ROUGHNESS", "fit_oren_nayar"]
+__all__ = ["SQUARED_ROUGHNESS", "unit_shading", "fit_oren_nayar"]
 
 
 ROUGHNESS_MODES = ("scene", "region", "pixel")
@@ -134,7 +134,45 @@ def _equations(model, obs, used, lights, normals, albedo, rough, with_roughness,
 
 def unit_shading(model, normals, lights, roughness) -> np.ndarray:
     """(K, P) float64 radiance at albedo 1 (:func:`photostereo.reflectance.radiance`), compiled when
-    numba is present; ``normals`` (P, 3) unit or zero (zero rows give 0), ``roughness`` (P,)."""
+    numba is present; ``normals`` (P, 3) unit or zero (zero rows give 0), ``roughness`` (P,).
+
+    Parameters
+    ----------
+    model : str
+        A reflectance model of :data:`photostereo.reflectance.MODELS`.
+    normals : (P, 3) float
+    lights : (K, 3) float
+    roughness : (P,) float or float
+        In the model's unit (README, "Reflectance models").
+
+    Returns
+    -------
+    shading : (K, P) float64
+
+    References
+    ----------
+    .. [1] Oren, M., & Nayar, S. K. (1994). Generalization of Lambert's reflectance
+           model. Proceedings of SIGGRAPH '94, 239-246.
+    .. [2] Fujii, Y. (2012). A tiny improvement of Oren-Nayar reflectance model
+           (technical note, web).
+    .. [3] Portsmouth, J., Kutz, P., & Hill, S. (2025). EON: A practical energy-
+           preserving rough diffuse BRDF. Journal of Computer Graphics Techniques (JCGT),
+           14(1).
+
+    Examples
+    --------
+    A pixel facing the camera and a zero normal, under an overhead and an oblique
+    light: Lambert's cosines, and the rough model's darker values at sigma 0.5.
+
+    >>> import numpy as np
+    >>> from photostereo.estimate.oren_nayar import unit_shading
+    >>> normals = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 0.0]])
+    >>> lights = np.array([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8]])
+    >>> np.round(unit_shading("lambertian", normals, lights, np.zeros(2)), 3).tolist()
+    [[1.0, 0.0], [0.8, 0.0]]
+    >>> np.round(unit_shading("oren-nayar", normals, lights, np.full(2, 0.5)), 3).tolist()
+    [[0.784, 0.0], [0.628, 0.0]]
+    """
     if _kernels is None:
         from photostereo.reflectance import radiance
 
