@@ -132,6 +132,17 @@ def integrate(
     dct 0.004 True
     fc 0.146 True
     bilateral 0.004 True
+
+    ``progress`` hears the solve's steps: ``lsq``'s fraction of the way to ``rtol`` out
+    of 100, one call for a transform.
+
+    >>> for method in ("lsq", "dct"):
+    ...     calls = []
+    ...     _ = integrate(surface.normals, surface.mask, method=method,
+    ...                   progress=lambda done, total: calls.append((done, total)))
+    ...     print(method, len(calls) > 1, calls[-1])
+    lsq True (100, 100)
+    dct False (1, 1)
     """
     check_type("progress", progress, Callable, "a callable progress(done, total)", optional=True)
     if K is not None:

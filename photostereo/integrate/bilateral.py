@@ -444,6 +444,14 @@ def integrate_bilateral(
     0.04
     >>> worst_plane_error(integrate_lsq(surface.normals, surface.mask)[0])
     1.75
+
+    ``progress`` hears each step out of the most there may be (``max_iter + 2``), and the
+    total when it converged earlier:
+
+    >>> calls = []
+    >>> _ = integrate_bilateral(surface.normals, surface.mask, progress=lambda done, total: calls.append((done, total)))
+    >>> calls[:2], calls[-1], len(calls)
+    ([(1, 152), (2, 152)], (152, 152), 13)
     """
     start = time.perf_counter()
     normals, mask, away = _check_inputs(normals, mask)
