@@ -39,10 +39,10 @@ from photostereo.stack import FRAMES_CHECKED_FINITE, ImageStack
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = [
-    "MAX_LIGHT_CONDITION", "MASK_FILE_NAMES", "check_regular_file", "read_text", "read_image",
+    "DARK_FRACTION", "MAX_LIGHT_CONDITION", "MASK_FILE_NAMES", "check_regular_file", "read_text", "read_image",
     "warn_exif_orientation", "full_scale", "iter_images", "read_images", "check_same_format",
     "read_mask", "check_light_directions", "read_light_directions", "read_light_intensities",
-    "expand_intensities", "raw_flags", "check_srgb", "convert_raw", "check_observations",
+    "expand_intensities", "default_threads", "raw_flags", "check_srgb", "convert_raw", "check_observations",
     "build_stack", "bit_depth_of", "read_normals_mat", "StackFiles", "read_uw_listing",
     "find_folder_mask", "list_folder_images", "find_stack_files", "load_files", "load_diligent",
     "load_uw", "load_folder", "load_stack", "atomic_directory", "atomic_path", "write_image",
@@ -439,7 +439,25 @@ def srgb_to_linear(values: np.ndarray) -> np.ndarray:
 
 
 def default_threads() -> int:
-    """Decoder threads: OpenCV releases the GIL, so twice the cores, at most 8."""
+    """Decoder threads: OpenCV releases the GIL, so twice the cores, at most 8.
+
+    Returns
+    -------
+    threads : int
+        ``min(8, 2 * os.cpu_count())`` (2 cores assumed where unknown).
+
+    References
+    ----------
+    .. [1] The threads of the README, section "Speed and accuracy" (images are decoded in
+           ``2 x cores`` threads, at most 8).
+
+    Examples
+    --------
+    >>> import os
+    >>> from photostereo.io import default_threads
+    >>> default_threads() == min(8, 2 * (os.cpu_count() or 2)), 2 <= default_threads() <= 8
+    (True, True)
+    """
     return min(8, (os.cpu_count() or 2) * 2)
 
 

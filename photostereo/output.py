@@ -197,9 +197,11 @@ def write_outputs(folder, result, *, mesh_format: str = "ply", command: str = "r
     >>> from photostereo.pipeline import reconstruct
     >>> result = reconstruct(stack, "lambertian-robust")
     >>> with tempfile.TemporaryDirectory() as folder:
-    ...     write_outputs(folder, result)
-    ...     print(sorted(p.name for p in Path(folder).iterdir())[:5])
-    ['albedo.npy', 'albedo.png', 'error.npy', 'error.png', 'height.npy']
+    ...     calls = []
+    ...     write_outputs(folder, result, progress=lambda done, total: calls.append((done, total)))
+    ...     names = sorted(p.name for p in Path(folder).iterdir())
+    >>> names[:5], calls[-1] == (len(names), len(names)), len(calls) == len(names)
+    (['albedo.npy', 'albedo.png', 'error.npy', 'error.png', 'height.npy'], True, True)
     """
     from photostereo.io import write_json
 

@@ -11,7 +11,7 @@ from photostereo.conventions import check_array, check_light_directions, check_t
 from photostereo.errors import PhotostereoError
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
-__all__ = ["ImageStack"]
+__all__ = ["FRAMES_CHECKED_FINITE", "ImageStack"]
 
 FRAMES_CHECKED_FINITE: ContextVar[bool] = ContextVar("frames_checked_finite", default=False)
 """Set by a loader that checked each frame finite as it converted it (in parallel threads), so that

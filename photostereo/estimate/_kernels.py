@@ -16,7 +16,7 @@ from numba import njit, prange
 from photostereo.reflectance import FON_C1, FON_C2, MODELS
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
-__all__ = ["MODEL_CODES", "normal_equations"]
+__all__ = ["MODEL_CODES", "normal_equations", "unit_shading"]
 
 
 MODEL_CODES = {name: code for code, name in enumerate(MODELS)}
