@@ -168,6 +168,9 @@ def test_the_plan_fits_the_budget_and_says_when_nothing_fits():
         plan_rows(shape, k, c, 2, "lambertian-robust", 512 * 2**20)
 
 
+FIXED_ALLOWANCE = 512 * 2**10
+
+
 @pytest.mark.parametrize("model", MODELS)
 def test_band_memory_stays_within_the_model(stacks, model):
     """tracemalloc sees NumPy's allocations: one band's peak is within what the plan assumes."""
@@ -181,7 +184,9 @@ def test_band_memory_stays_within_the_model(stacks, model):
         tracemalloc.stop()
         planned = h * w * bytes_per_image_pixel(3, model, False) + rows * w * bytes_per_band_pixel(
             lazy.num_lights, 3, 2, model)
-        assert peaks[rows] <= planned, (rows, peaks[rows], planned)
+        # Plus a fixed allowance, inside the plan's BASELINE_BYTES: each band's thread-pool
+        # limit (threadpoolctl) inspects the loaded libraries, ~230 KB once trimesh is loaded.
+        assert peaks[rows] <= planned + FIXED_ALLOWANCE, (rows, peaks[rows], planned)
     assert peaks[3] < peaks[h] / 4
 
 

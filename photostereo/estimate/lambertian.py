@@ -90,7 +90,7 @@ def fit_lambertian(intensities: np.ndarray, lights: np.ndarray, valid: np.ndarra
     >>> lights = synthetic.ring_lights(6, polar_deg=30.0)
     >>> normals = np.array([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8]])
     >>> fit = fit_lambertian(radiance("lambertian", normals, lights, 0.5, 0.0), lights)
-    >>> (np.round(fit.normals, 3) + 0.0).tolist(), np.round(fit.albedo, 3).tolist()
+    >>> (np.round(fit.normals.astype(float), 3) + 0.0).tolist(), np.round(fit.albedo.astype(float), 3).tolist()
     ([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8]], [0.5, 0.5])
     """
     dims: dict = {}
