@@ -612,3 +612,108 @@ def directional_albedo(
     values = radiance(model, np.array([[0.0, 0.0, 1.0]]), lights, albedo, roughness, view=view)[:, 0]
     d_omega = np.repeat(mu_w, num_azimuth) * (2.0 * np.pi / num_azimuth)
     return float(np.sum(values * d_omega) / np.pi)
+
+
+# --------------------------------------------------------------------------------
+# Specular lobes: the microfacet (GGX) lobes that the diffuse + specular models add,
+# each with unit weight; their weights are fitted, so no Fresnel or shadowing term.
+# --------------------------------------------------------------------------------
+
+
+def ggx_distribution(cos_h, alpha):
+    """The GGX (Trowbridge-Reitz) microfacet distribution and its derivative.
+
+    ``D(c) = alpha^2 / (pi (c^2 (alpha^2 - 1) + 1)^2)`` with ``c = n.h``.
+
+    Parameters
+    ----------
+    cos_h : ndarray float
+        ``n.h``, the cosine between the normal and the half vector.
+    alpha : float
+        GGX width (roughness squared in the usual parametrisation), > 0.
+
+    Returns
+    -------
+    d, dd_dcos : ndarray float64, shaped like ``cos_h``
+    """
+    c = np.asarray(cos_h, dtype=np.float64)
+    a2 = alpha * alpha
+    denom = c * c * (a2 - 1.0) + 1.0
+    d = a2 / (np.pi * denom * denom)
+    return d, -4.0 * a2 * (a2 - 1.0) * c / (np.pi * denom ** 3)
+
+
+def half_vectors(lights, view=VIEW) -> np.ndarray:
+    """(K, 3) float64 unit half vectors ``normalize(l + v)`` of unit lights and view."""
+    h = np.asarray(lights, dtype=np.float64) + np.asarray(view, dtype=np.float64)
+    return h / np.maximum(np.linalg.norm(h, axis=1, keepdims=True), _TINY)
+
+
+def _ggx_inputs(normals, lights, alpha, view):
+    """Checked float64 normals, lights, view and ``n.l``, ``n.h``, clamped ``n.v`` and its seen mask."""
+    dims: dict = {}
+    n = np.asarray(check_array("normals", normals, ("P", 3), dtype_kind="fiu", finite=True, dims=dims), np.float64)
+    l = np.asarray(check_array("lights", lights, ("K", 3), dtype_kind="fiu", finite=True, dims=dims), np.float64)
+    v = np.asarray(check_array("view", view, (3,), dtype_kind="fiu", finite=True), np.float64)
+    if not (np.isfinite(alpha) and alpha > 0):
+        raise PhotostereoError(f"alpha: the GGX width must be a positive number, got {alpha!r}")
+    h = half_vectors(l, v)
+    cr_raw = n @ v
+    seen = cr_raw > _MIN_CR
+    return n, v, h, l @ n.T, h @ n.T, np.where(seen, cr_raw, _MIN_CR)[None, :], seen
+
+
+def ggx_lobe(normals, lights, alpha, view=VIEW) -> np.ndarray:
+    """A unit-weight GGX lobe ``S = D_GGX(n.h; alpha) / (4 n.v)``, ``h = normalize(l + v)``.
+
+    Parameters
+    ----------
+    normals : (P, 3) float
+        Unit normals in the camera frame.
+    lights : (K, 3) float
+        Unit directions toward the lights.
+    alpha : float
+        GGX width, > 0.
+    view : (3,) float
+        Unit vector toward the camera.
+
+    Returns
+    -------
+    value : (K, P) float64
+        0 where ``n.l <= 0`` (attached shadow) or ``n.h <= 0``; ``n.v`` is
+        clamped below at 1e-6 as in the diffuse models.
+
+    Raises
+    ------
+    PhotostereoError
+        Bad shapes, non-finite input or ``alpha <= 0``.
+    """
+    _, _, _, ci, ch, cr, _ = _ggx_inputs(normals, lights, alpha, view)
+    return np.where((ci > 0.0) & (ch > 0.0), ggx_distribution(ch, alpha)[0] / (4.0 * cr), 0.0)
+
+
+def ggx_lobe_and_jacobian(normals, lights, alpha, view=VIEW) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`ggx_lobe` and its derivative with respect to the normal.
+
+    Parameters
+    ----------
+    Same as :func:`ggx_lobe`.
+
+    Returns
+    -------
+    value : (K, P) float64
+        As :func:`ggx_lobe`.
+    d_normal : (K, P, 2) float64
+        Derivative along the two tangent directions of :func:`tangent_basis`
+        (as :attr:`Shading.d_normal`).
+    """
+    n, v, h, ci, ch, cr, seen = _ggx_inputs(normals, lights, alpha, view)
+    on = (ci > 0.0) & (ch > 0.0)
+    d, dd = ggx_distribution(ch, alpha)
+    value = np.where(on, d / (4.0 * cr), 0.0)
+    d_ch = np.where(on, dd / (4.0 * cr), 0.0)
+    d_cr = np.where(on & seen[None, :], -value / cr, 0.0)
+    basis = tangent_basis(n)
+    h_t = np.einsum("kc,pjc->kpj", h, basis)
+    v_t = np.einsum("c,pjc->pj", v, basis)
+    return value, d_ch[..., None] * h_t + d_cr[..., None] * v_t[None]

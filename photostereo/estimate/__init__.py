@@ -22,13 +22,14 @@ from photostereo.estimate.lambertian import (
     light_condition_number,
     observation_noise,
 )
+from photostereo.estimate.specular import SPECULAR_MODELS
 from photostereo.stack import ImageStack
 
 LAMBERTIAN_MODELS = ("lambertian", "lambertian-robust")
 ROUGH_MODELS = ("oren-nayar", "oren-nayar-full", "fujii", "eon")
 AUTO = "auto"
 """Choose the model and the roughness granularity from the data (:mod:`photostereo.estimate.select`)."""
-MODELS = LAMBERTIAN_MODELS + ROUGH_MODELS + (AUTO,)
+MODELS = LAMBERTIAN_MODELS + ROUGH_MODELS + SPECULAR_MODELS + (AUTO,)
 
 __all__ = [
     "MODELS", "NormalEstimate", "PixelFit", "estimate_normals", "fit_lambertian",
@@ -94,6 +95,12 @@ def _unit_shading(model: str, normals: np.ndarray, lights: np.ndarray, roughness
         return np.maximum(lights @ n.T, 0.0)
     from photostereo.reflectance import radiance
 
+    if model in SPECULAR_MODELS:  # the diffuse part: the albedo is the diffuse reflectance
+        from photostereo.estimate.specular import DIFFUSE_MODELS
+
+        model = DIFFUSE_MODELS[model]
+        if roughness is None:  # a Lambertian diffuse part
+            return np.maximum(lights @ n.T, 0.0)
     return radiance(model, n, lights, 1.0, np.nan_to_num(roughness))
 
 
@@ -175,7 +182,7 @@ def estimate_normals(
             raise PhotostereoError("regions: roughness_mode='region' needs a region map")
         region_labels = np.asarray(regions)[stack.mask]
     noise = None
-    if model in ROUGH_MODELS + (AUTO,):  # the noise, not the exposure, says which observations are dark
+    if model in ROUGH_MODELS + SPECULAR_MODELS + (AUTO,):  # the noise, not the exposure, says which observations are dark
         noise = observation_noise(intensities, stack.light_directions, usable, stack.mask)
     saturated = stack.saturated[:, stack.mask]
     if noise is not None and (model != AUTO or trim is not None):
@@ -346,6 +353,15 @@ def fit_observations(
         rough.info.setdefault("model", model)
         fit = rough
         timings["rough_fit"] = time.perf_counter() - t0
+    if model in SPECULAR_MODELS:
+        from photostereo.estimate.specular import fit_diffuse_specular, lobe_light
+
+        t0 = time.perf_counter()
+        fit = fit_diffuse_specular(intensities, usable, lights, fit, model, noise=noise)
+        # Highlights are the light's colour: off each channel before its diffuse albedo.
+        colour = colour - lobe_light(fit.normals, lights, fit.specular,
+                                     fit.info["specular"]["lobe_alphas"])[..., None].astype(np.float32)
+        timings["specular_fit"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     shading = _unit_shading(model, fit.normals, lights, fit.roughness)
     albedo_c = channel_albedo(colour, shading, used)
@@ -398,5 +414,7 @@ def to_maps(mask: np.ndarray, num_lights: int, fit: PixelFit, albedo_c: np.ndarr
         uncertainty=None if fit.uncertainty is None else scatter(fit.uncertainty, np.nan, np.float32),
         iterations=None if fit.iterations is None else scatter(fit.iterations, 0, np.int32),
         converged=None if fit.converged is None else scatter(fit.converged, False, bool),
+        specular=None if fit.specular is None else scatter(fit.specular, np.nan, np.float32,
+                                                            (fit.specular.shape[1],)),
         info=info,
     )

@@ -50,6 +50,8 @@ class PixelFit:
     converged : (P,) bool or None
     uncertainty : (P,) float64 or None
         Angular standard deviation of the normal in degrees (Gauss-Newton covariance).
+    specular : (P, J) float64 or None
+        Diffuse + specular models: the weights of the J specular lobes.
     info : dict
         Small summary: model, parameters, scene roughness, convergence counts, timings.
     """
@@ -62,6 +64,7 @@ class PixelFit:
     iterations: np.ndarray | None = None
     converged: np.ndarray | None = None
     uncertainty: np.ndarray | None = None
+    specular: np.ndarray | None = None
     info: dict = field(default_factory=dict)
 
     def __repr__(self) -> str:
@@ -88,6 +91,9 @@ class NormalEstimate:
         Angular standard deviation of the normal, degrees.
     iterations : (H, W) int32 or None
     converged : (H, W) bool or None
+    specular : (H, W, J) float32 or None
+        Diffuse + specular models: the weights of the J specular lobes (the
+        specular map; the lobes' widths are ``info["specular"]["lobe_alphas"]``).
     info : dict
         Model, parameters, timings, convergence statistics.
     """
@@ -100,6 +106,7 @@ class NormalEstimate:
     uncertainty: np.ndarray | None = None
     iterations: np.ndarray | None = None
     converged: np.ndarray | None = None
+    specular: np.ndarray | None = None
     info: dict = field(default_factory=dict)
 
     def __repr__(self) -> str:

@@ -1,0 +1,357 @@
+"""Diffuse + specular photometric stereo: a diffuse model plus fixed GGX lobes, robustly.
+
+Per pixel, the observations are fitted by
+
+    I_k = albedo * D(n, l_k) + sum_j w_j S_j(n, l_k),   albedo >= 0, w_j >= 0,
+
+with ``D`` a diffuse model of :mod:`photostereo.reflectance` that is linear in
+albedo (Lambertian, QON, Fujii) at a fixed scene roughness and ``S_j`` the
+unit-weight GGX lobes of a small fixed dictionary of widths
+(:func:`photostereo.reflectance.ggx_lobe_and_jacobian`). The linear coefficients
+are eliminated exactly (non-negative least squares over every subset of the few
+columns) at each evaluation, so Levenberg-Marquardt only moves the normal. The
+loss is Cauchy, by iterative reweighting: scale ``CAUCHY_SCALE * max(1.4826
+median|r|, floor)``, the floor the pixel's noise, so that a clean pixel is not
+reweighted on its noise alone. Cast shadows and interreflections get small
+weights; highlights are fitted by the lobes.
+
+For a rough diffuse model the roughness is fitted on the light that is diffuse:
+a first pass with a Lambertian diffuse term, then the scene roughness fitted
+(:func:`photostereo.estimate.oren_nayar.fit_oren_nayar`) on its inliers with
+the fitted lobes subtracted, then the second pass at that roughness.
+
+Grazing pixels: near the occluding contour ``1 / (4 n.v)`` makes the lobes
+large and broad enough to mimic diffuse shading, and the fit can trade the
+normal for lobe light. A pixel keeps the lobe fit only where it is supported:
+its normal within :data:`MAX_TURN_DEG` of the robust Lambertian start, or its
+lobes explaining a clear share of the light; elsewhere it falls back to the
+robust Lambertian fit (counted in ``info["specular"]``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from photostereo.conventions import check_array
+from photostereo.errors import PhotostereoError
+from photostereo.estimate._result import PixelFit
+from photostereo.reflectance import (
+    LINEAR_IN_ALBEDO,
+    MODELS,
+    ggx_lobe,
+    ggx_lobe_and_jacobian,
+    half_vectors,
+    radiance_and_jacobian,
+    retract,
+)
+
+LOBE_ALPHAS = (0.1, 0.3)
+"""GGX widths of the lobe dictionary."""
+
+CAUCHY_SCALE = 2.385
+"""Cauchy scale in robust residual standard deviations (95% efficiency at Gaussian noise)."""
+
+MAX_ITER = 40
+MIN_OBSERVATIONS = 3 + len(LOBE_ALPHAS)
+"""The normal's two steps, the albedo and the lobe weights: fewer usable lights leave a pixel invalid."""
+
+DIFFUSE_MODELS = {"lambertian+specular": "lambertian", "oren-nayar+specular": "oren-nayar",
+                  "fujii+specular": "fujii"}
+"""The diffuse + specular models by name, and the diffuse model of each."""
+SPECULAR_MODELS = tuple(DIFFUSE_MODELS)
+
+
+def _checked(intensities, lights, usable, init_normals, floor, diffuse, roughness, alphas):
+    dims: dict = {}
+    obs = check_array("intensities", intensities, ("K", "P"), dtype_kind="fiu", dims=dims)
+    lights = np.asarray(check_array("lights", lights, ("K", 3), dtype_kind="f", finite=True, dims=dims), np.float64)
+    usable = check_array("usable", usable, ("K", "P"), dtype_kind="b", dims=dims)
+    init = np.asarray(init_normals, dtype=np.float64)
+    init = check_array("init_normals", init[None] if init.ndim == 2 else init, ("S", "P", 3), dtype_kind="f", dims=dims)
+    if diffuse not in MODELS or not LINEAR_IN_ALBEDO[diffuse]:
+        linear = [m for m in MODELS if LINEAR_IN_ALBEDO[m]]
+        raise PhotostereoError(f"diffuse: must be one of {', '.join(linear)} (linear in albedo), got {diffuse!r}")
+    alphas = np.asarray(alphas, dtype=np.float64).ravel()
+    if not (1 <= alphas.size <= 4 and np.all(np.isfinite(alphas)) and np.all(alphas > 0)):
+        raise PhotostereoError(f"alphas: one to four positive GGX widths, got {alphas.tolist()}")
+    floor = np.broadcast_to(np.asarray(floor, dtype=np.float64), (dims["P"],)).copy()
+    obs = np.asarray(obs, dtype=np.float64)
+    use = usable & np.isfinite(obs)
+    # Start where the normal faces the camera (the view axis for missing starts).
+    start = np.where(np.isfinite(init).all(axis=2, keepdims=True) & (init[..., 2:3] > 0), init, [0.0, 0.0, 1.0])
+    return obs, lights, use, start, floor, float(roughness), alphas
+
+
+def fit_specular(intensities, lights, usable, init_normals, *, floor=1.0 / 255.0, diffuse="lambertian",
+                 roughness=0.0, alphas=LOBE_ALPHAS, scale=CAUCHY_SCALE, max_iter=MAX_ITER) -> tuple[PixelFit, np.ndarray, np.ndarray]:
+    """Fit normal, albedo and non-negative lobe weights per pixel, by Cauchy IRLS (compiled).
+
+    Parameters
+    ----------
+    intensities : (K, P) float
+        Grey observations (light intensities divided out).
+    lights : (K, 3) float
+        Unit light directions.
+    usable : (K, P) bool
+        Observations to fit (neither dark nor saturated).
+    init_normals : (P, 3) or (S, P, 3) float
+        Start normals, e.g. robust Lambertian; NaN rows or rows facing away
+        start at the view axis. With S starts each pixel keeps the fit of least
+        Cauchy loss at the smallest of their final scales.
+    floor : float or (P,) float
+        Lowest Cauchy scale (before ``scale``), the noise sd of each pixel.
+    diffuse : str
+        The diffuse model, one linear in albedo (``lambertian``, ``oren-nayar``, ``fujii``).
+    roughness : float
+        Its fixed roughness (sigma in radians or r).
+    alphas : sequence of float
+        GGX widths, one to four.
+    scale : float
+        Cauchy scale in robust residual standard deviations.
+    max_iter : int
+
+    Returns
+    -------
+    fit : PixelFit
+        ``normals`` (P, 3), ``albedo`` (P,), ``residual`` (P,) RMS over the used
+        observations, ``iterations``; ``valid`` where at least
+        :data:`MIN_OBSERVATIONS` observations were usable.
+    lobes : (P, J) float64
+        The lobe weights (NaN where invalid).
+    cauchy : (P,) float64
+        The final Cauchy scale of each pixel (an observation whose residual is
+        within it has weight above 1/2).
+    """
+    from photostereo.estimate import _specular_kernels as kernels
+    from photostereo.estimate._kernels import MODEL_CODES
+
+    obs, lights, use, start, floor, rough, alphas = _checked(intensities, lights, usable, init_normals, floor,
+                                                            diffuse, roughness, alphas)
+    num_pixels = obs.shape[1]
+    normals = np.empty((num_pixels, 3))
+    coef = np.empty((num_pixels, 1 + alphas.size))
+    residual, cauchy, inliers, iterations = (np.empty(num_pixels), np.empty(num_pixels),
+                                             np.empty(num_pixels, np.int64), np.empty(num_pixels, np.int64))
+    kernels.fit_pixels(MODEL_CODES[diffuse], rough, np.ascontiguousarray(np.nan_to_num(obs.T)),
+                       np.ascontiguousarray(use.T), lights, half_vectors(lights), alphas, start, floor,
+                       float(scale), int(max_iter), normals, coef, residual, cauchy, inliers, iterations)
+    return _pixel_fit(use, normals, coef, residual, iterations, inliers, diffuse, alphas, cauchy)
+
+
+def _pixel_fit(use, normals, coef, residual, iterations, inliers, diffuse, alphas, cauchy):
+    valid = use.sum(axis=0) >= MIN_OBSERVATIONS
+    valid &= np.isfinite(normals).all(axis=1) & (coef[:, 0] > 0)
+    nan = np.where(valid, 0.0, np.nan)
+    fit = PixelFit(normals=normals + nan[:, None], albedo=coef[:, 0] + nan, valid=valid,
+                   residual=residual + nan, iterations=iterations.astype(np.int32),
+                   info={"model": f"{diffuse}+specular", "lobe_alphas": [float(a) for a in alphas],
+                         "inliers_mean": float(inliers[valid].mean()) if valid.any() else 0.0})
+    return fit, coef[:, 1:] + nan[:, None], cauchy + nan
+
+
+def _columns_reference(diffuse, rough, normal, lights, alphas):
+    """(K, C) model columns and (K, C, 2) tangent derivatives of one pixel, from reflectance."""
+    shading = radiance_and_jacobian(diffuse, normal[None], lights, 1.0, rough)
+    cols, dcols = [shading.value[:, 0]], [shading.d_normal[:, 0]]
+    for alpha in alphas:
+        value, d_normal = ggx_lobe_and_jacobian(normal[None], lights, alpha)
+        cols.append(value[:, 0])
+        dcols.append(d_normal[:, 0])
+    return np.stack(cols, axis=1), np.stack(dcols, axis=1)
+
+
+def _nnls_reference(cols, y, w):
+    from scipy.optimize import nnls
+
+    root = np.sqrt(w)
+    coef, _ = nnls(cols * root[:, None], y * root)
+    resid = cols @ coef - y
+    return coef, float(np.sum(w * resid * resid))
+
+
+def fit_specular_reference(intensities, lights, usable, init_normals, *, floor=1.0 / 255.0, diffuse="lambertian",
+                           roughness=0.0, alphas=LOBE_ALPHAS, scale=CAUCHY_SCALE,
+                           max_iter=MAX_ITER) -> tuple[PixelFit, np.ndarray, np.ndarray]:
+    """:func:`fit_specular` pixel by pixel on the NumPy reflectance functions: slow, for the tests.
+
+    The same iteration (Cauchy weights from the current residuals, one damped
+    Kaufman Gauss-Newton step that must lower the weighted cost) with SciPy's
+    NNLS for the coefficients.
+    """
+    obs, lights, use, start, floor, rough, alphas = _checked(intensities, lights, usable, init_normals, floor,
+                                                            diffuse, roughness, alphas)
+    num_pixels = obs.shape[1]
+    normals = np.empty((num_pixels, 3))
+    coef_all = np.empty((num_pixels, 1 + alphas.size))
+    residual, cauchy = np.empty(num_pixels), np.empty(num_pixels)
+    inliers, iterations = np.empty(num_pixels, np.int64), np.empty(num_pixels, np.int64)
+    for p in range(num_pixels):
+        y, light = obs[use[:, p], p], lights[use[:, p]]
+        if y.size < 3:
+            normals[p], coef_all[p], residual[p], cauchy[p], inliers[p], iterations[p] = np.nan, np.nan, np.nan, np.nan, 0, 0
+            continue
+
+        def residuals(cols, coef):
+            r = cols @ coef - y
+            return r, scale * max(1.4826 * np.median(np.abs(r)), floor[p])
+
+        fits = []
+        for n in start[:, p]:
+            cols, dcols = _columns_reference(diffuse, rough, n, light, alphas)
+            coef, _ = _nnls_reference(cols, y, np.ones(y.size))
+            lam, it = 1e-3, 0
+            while it < max_iter:
+                it += 1
+                r, c = residuals(cols, coef)
+                w = 1.0 / (1.0 + (r / c) ** 2)
+                coef, cost = _nnls_reference(cols, y, w)
+                r = cols @ coef - y
+                jac = np.einsum("c,kcd->kd", coef, dcols)
+                active = cols[:, coef > 0]
+                wa = active * w[:, None]
+                # Kaufman: the part of the Jacobian in the active columns' span is projected out.
+                proj = jac - active @ np.linalg.solve(wa.T @ active, wa.T @ jac) if active.shape[1] else jac
+                hess = proj.T @ (w[:, None] * proj)
+                grad = jac.T @ (w * r)
+                accepted, step = False, 0.0
+                for _ in range(8):
+                    damped = hess + np.diag(np.diag(hess) * lam + 1e-12)
+                    delta = -np.linalg.solve(damped, grad)
+                    step = float(np.linalg.norm(delta))
+                    moved = retract(n[None], delta[None])[0]
+                    trial_cols, trial_dcols = _columns_reference(diffuse, rough, moved, light, alphas)
+                    trial_coef, trial = _nnls_reference(trial_cols, y, w)
+                    if trial < cost and moved[2] > 0:
+                        n, cols, dcols, coef = moved, trial_cols, trial_dcols, trial_coef
+                        lam, accepted = max(lam / 3.0, 1e-9), True
+                        break
+                    lam = min(lam * 4.0, 1e9)
+                if not accepted or step < 1e-5:
+                    break
+            fits.append((n, coef, it) + residuals(cols, coef))
+        common = min(f[4] for f in fits)
+        n, coef, it, r, c = min(fits, key=lambda f: np.sum(np.log1p((f[3] / common) ** 2)))
+        normals[p], coef_all[p], cauchy[p] = n, coef, c
+        residual[p] = np.sqrt(np.mean(r * r))
+        inliers[p], iterations[p] = int((1.0 / (1.0 + (r / c) ** 2) > 0.5).sum()), it
+    return _pixel_fit(use, normals, coef_all, residual, iterations, inliers, diffuse, alphas, cauchy)
+
+
+MAX_TURN_DEG = 20.0
+"""A lobe fit that turns a normal further than this from its robust Lambertian start
+is kept only where the lobes carry at least :data:`MIN_LOBE_SHARE` of the pixel's
+fitted light; otherwise the pixel falls back to the start (grazing pixels)."""
+
+MIN_LOBE_SHARE = 0.1
+
+
+def lobe_light(normals, lights, lobes, alphas=LOBE_ALPHAS) -> np.ndarray:
+    """(K, P) float64 specular light ``sum_j w_j S_j`` of P pixels' (P, J) lobe weights."""
+    n = np.nan_to_num(normals)
+    w = np.nan_to_num(lobes)
+    return sum(w[:, j][None, :] * ggx_lobe(n, lights, alpha) for j, alpha in enumerate(alphas))
+
+
+def noise_floor(intensities, usable, noise) -> np.ndarray:
+    """(P,) float64 noise sd of each pixel: the noise model's mean variance over its usable observations."""
+    if noise is None:
+        return np.full(intensities.shape[1], 1.0 / 255.0)
+    variance = np.where(usable, noise.variance(np.nan_to_num(intensities)), 0.0)
+    return np.sqrt(variance.sum(axis=0) / np.maximum(usable.sum(axis=0), 1))
+
+
+def specular_starts(intensities, usable, lights, start: PixelFit) -> np.ndarray:
+    """(3, P, 3) float64 start normals of the lobe fit.
+
+    The robust Lambertian fit; the same on the rank-trimmed observations
+    (:func:`photostereo.estimate.observations.rank_trim`, highlights and cast
+    shadows mostly left out); and the half vector of each pixel's brightest usable
+    observation, where a mirror-like highlight puts the normal. The Cauchy fit
+    has local minima where a broad highlight covers many lights (DiLiGenT cow:
+    from the robust Lambertian start alone its error was 31.5 deg, from the true
+    normals 9.9 deg).
+    """
+    from photostereo.estimate.lambertian import fit_lambertian_robust
+    from photostereo.estimate.observations import DEFAULT_TRIM, rank_trim
+
+    trimmed = fit_lambertian_robust(intensities, lights, rank_trim(intensities, usable, DEFAULT_TRIM))
+    brightest = np.argmax(np.where(usable, np.nan_to_num(intensities, nan=-1.0), -1.0), axis=0)
+    return np.stack([start.normals, trimmed.normals, half_vectors(lights)[brightest]])
+
+
+def fit_diffuse_specular(intensities, usable, lights, start: PixelFit, model: str, *, noise=None,
+                         alphas=LOBE_ALPHAS, scale=CAUCHY_SCALE, max_iter=MAX_ITER) -> PixelFit:
+    """The diffuse + specular model ``model`` over P pixels, from a robust Lambertian fit.
+
+    Parameters
+    ----------
+    intensities : (K, P) float
+    usable : (K, P) bool
+    lights : (K, 3) float
+    start : PixelFit
+        The robust Lambertian fit: the start, and the fallback of unsupported pixels.
+    model : str
+        One of :data:`SPECULAR_MODELS`.
+    noise : photostereo.noise.NoiseModel, optional
+        Sets each pixel's Cauchy scale floor (1/255 without it).
+    alphas, scale, max_iter :
+        As :func:`fit_specular`.
+
+    Returns
+    -------
+    fit : PixelFit
+        ``specular`` (P, J) the lobe weights; ``roughness`` the diffuse model's
+        scene roughness (rough models); ``info["specular"]`` the lobe widths,
+        the Cauchy scale and the pixels that fell back to the start.
+    """
+    if model not in DIFFUSE_MODELS:
+        raise PhotostereoError(f"model: {model!r} is not one of {', '.join(SPECULAR_MODELS)}")
+    if len(lights) < MIN_OBSERVATIONS:
+        raise PhotostereoError(f"lights: {model} needs at least {MIN_OBSERVATIONS} lights (normal, albedo and "
+                               f"{len(LOBE_ALPHAS)} lobe weights), got {len(lights)}")
+    diffuse = DIFFUSE_MODELS[model]
+    floor = noise_floor(intensities, usable, noise)
+    options = {"floor": floor, "alphas": alphas, "scale": scale, "max_iter": max_iter}
+    starts = specular_starts(intensities, usable, lights, start)
+    fit, lobes, cauchy = fit_specular(intensities, lights, usable, starts, **options)
+    roughness = None
+    if diffuse != "lambertian":
+        from photostereo.estimate.oren_nayar import fit_oren_nayar
+
+        # The roughness from the light that is diffuse: the lobes taken off, the outliers left out.
+        diffuse_light = np.asarray(intensities, np.float64) - lobe_light(fit.normals, lights, lobes, alphas)
+        predicted = fit.albedo[None, :] * np.maximum(lights @ np.nan_to_num(fit.normals).T, 0.0)
+        inliers = usable & fit.valid[None, :] & (np.abs(diffuse_light - predicted) < cauchy[None, :])
+        rough = fit_oren_nayar(diffuse_light, lights, inliers, np.nan_to_num(fit.normals),
+                               np.nan_to_num(fit.albedo), model=diffuse, roughness_mode="scene")
+        roughness = float(rough.info["roughness"])
+        fit, lobes, cauchy = fit_specular(intensities, lights, usable, np.where(fit.valid[:, None], fit.normals,
+                                                                               start.normals),
+                                          diffuse=diffuse, roughness=roughness, **options)
+    fallback = _unsupported(fit, lobes, start, lights, alphas)
+    fit.normals[fallback] = start.normals[fallback]
+    fit.albedo[fallback] = start.albedo[fallback]
+    fit.residual[fallback] = start.residual[fallback]
+    lobes[fallback] = 0.0
+    fit.valid &= start.valid
+    fit.specular = lobes
+    if roughness is not None:
+        fit.roughness = np.where(fit.valid, roughness, np.nan)
+        fit.info.update(roughness=roughness, roughness_unit="sigma_rad" if diffuse == "oren-nayar" else "r")
+    fit.info.update(model=model, specular={
+        "lobe_alphas": [float(a) for a in alphas], "cauchy_scale": float(scale),
+        "scale_floor_median": float(np.median(floor)) if floor.size else 0.0,
+        "fallback_pixels": int(fallback.sum()),
+        "lobe_pixels": int((fit.valid & (np.nansum(lobes, axis=1) > 0)).sum())})
+    return fit
+
+
+def _unsupported(fit, lobes, start, lights, alphas) -> np.ndarray:
+    """(P,) bool: pixels whose lobe fit the data do not support (see :data:`MAX_TURN_DEG`)."""
+    cos = np.einsum("pc,pc->p", np.nan_to_num(fit.normals), np.nan_to_num(start.normals))
+    turned = cos < np.cos(np.radians(MAX_TURN_DEG))
+    spec = lobe_light(fit.normals, lights, lobes, alphas).sum(axis=0)
+    diff = np.nan_to_num(fit.albedo) * np.maximum(lights @ np.nan_to_num(fit.normals).T, 0.0).sum(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        share = spec / (spec + diff)
+    return start.valid & (~fit.valid | (turned & ~(share >= MIN_LOBE_SHARE)))

@@ -1,0 +1,114 @@
+"""Diffuse + specular-lobe models: kernel against reference, lobe derivatives, a shiny sphere, bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from photostereo import synthetic
+from photostereo.errors import PhotostereoError
+from photostereo.estimate import estimate_normals
+from photostereo.estimate.specular import LOBE_ALPHAS, fit_specular, fit_specular_reference
+from photostereo.reflectance import ggx_distribution, ggx_lobe, ggx_lobe_and_jacobian, radiance, retract
+from photostereo.stack import ImageStack
+
+
+def _shiny_sphere(shape=(40, 40), lights=None, lobe_weight=0.2, alpha=0.2, albedo=0.5, model="lambertian",
+                  roughness=0.0, noise=0.0, seed=0):
+    """Observations (K, P) of a sphere: a diffuse model plus a GGX lobe of width ``alpha``."""
+    surface = synthetic.sphere(shape)
+    lights = synthetic.cone_lights(40, 50.0, seed=1) if lights is None else lights
+    normals = surface.normals[surface.mask]
+    values = radiance(model, normals, lights, albedo, roughness) + lobe_weight * ggx_lobe(normals, lights, alpha)
+    values += np.random.default_rng(seed).normal(0.0, noise, values.shape)
+    return surface, lights, normals, values
+
+
+def _degrees(a, b):
+    return np.degrees(np.arccos(np.clip(np.einsum("pc,pc->p", a, b), -1.0, 1.0)))
+
+
+def test_ggx_distribution_derivative_matches_finite_differences():
+    cos_h = np.linspace(0.05, 1.0, 40)
+    step = 1e-6
+    for alpha in (0.1, 0.3, 0.7):
+        d, dd = ggx_distribution(cos_h, alpha)
+        numeric = (ggx_distribution(cos_h + step, alpha)[0] - ggx_distribution(cos_h - step, alpha)[0]) / (2 * step)
+        np.testing.assert_allclose(dd, numeric, rtol=1e-5, atol=1e-6 * np.abs(d).max())
+
+
+def test_lobe_normal_derivatives_match_finite_differences():
+    rng = np.random.default_rng(3)
+    normals = rng.normal(size=(30, 3))
+    normals[:, 2] = np.abs(normals[:, 2]) + 0.3
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    lights = synthetic.cone_lights(12, 50.0, seed=2)
+    step = 1e-6
+    for alpha in LOBE_ALPHAS:
+        value, d_normal = ggx_lobe_and_jacobian(normals, lights, alpha)
+        np.testing.assert_array_equal(value, ggx_lobe(normals, lights, alpha))
+        for j in range(2):
+            delta = np.zeros((len(normals), 2))
+            delta[:, j] = step
+            numeric = (ggx_lobe(retract(normals, delta), lights, alpha)
+                       - ggx_lobe(retract(normals, -delta), lights, alpha)) / (2 * step)
+            np.testing.assert_allclose(d_normal[..., j], numeric, rtol=1e-5, atol=1e-6 * np.abs(value).max())
+
+
+def test_compiled_fit_matches_numpy_reference():
+    _, lights, normals, values = _shiny_sphere((24, 24), noise=0.002)
+    usable = values > 0.01
+    # Two starts per pixel: the true normal tilted two ways, so the fits have work to do.
+    starts = np.stack([retract(normals, np.full((len(normals), 2), 0.1)),
+                       retract(normals, np.full((len(normals), 2), -0.15))])
+    picked = slice(0, None, 9)
+    fast, fast_lobes, fast_scale = fit_specular(values[:, picked], lights, usable[:, picked], starts[:, picked])
+    slow, slow_lobes, slow_scale = fit_specular_reference(values[:, picked], lights, usable[:, picked],
+                                                          starts[:, picked])
+    assert fast.valid.all() and slow.valid.all()
+    np.testing.assert_allclose(fast.normals, slow.normals, atol=1e-5)
+    np.testing.assert_allclose(fast.albedo, slow.albedo, rtol=1e-4)
+    np.testing.assert_allclose(fast_lobes, slow_lobes, atol=1e-3 * fast_lobes.max())
+    np.testing.assert_allclose(fast_scale, slow_scale, rtol=1e-3)
+
+
+def _stack(surface, lights, values):
+    images = np.zeros((len(lights),) + surface.mask.shape)
+    images[:, surface.mask] = np.clip(values, 0.0, 1.0)
+    return ImageStack.from_arrays(images.astype(np.float32), lights, mask=surface.mask)
+
+
+def test_lobe_model_recovers_a_shiny_sphere_that_robust_lambertian_misses():
+    surface, lights, normals, values = _shiny_sphere(noise=0.001)
+    stack = _stack(surface, lights, values)
+    robust = estimate_normals(stack, "lambertian-robust")
+    shiny = estimate_normals(stack, "lambertian+specular")
+    robust_error = np.nanmean(_degrees(robust.normals[surface.mask], normals))
+    shiny_error = np.nanmean(_degrees(shiny.normals[surface.mask], normals))
+    assert robust_error > 1.5
+    assert shiny_error < 0.5
+    assert shiny.specular.shape == surface.mask.shape + (len(LOBE_ALPHAS),)
+    assert np.nanmax(shiny.specular) > 0.0
+    # The albedo is the diffuse one, with the highlights taken off.
+    assert np.nanmedian(np.abs(shiny.albedo[surface.mask][:, 0] - 0.5)) < 0.01
+
+
+def test_fujii_specular_fits_the_roughness_on_the_diffuse_light():
+    surface, lights, normals, values = _shiny_sphere(model="fujii", roughness=0.6, noise=0.001)
+    est = estimate_normals(_stack(surface, lights, values), "fujii+specular")
+    assert abs(est.info["roughness"] - 0.6) < 0.1
+    assert np.nanmean(_degrees(est.normals[surface.mask], normals)) < 1.0
+
+
+def test_unknown_model_is_a_one_line_error():
+    surface, lights, _, values = _shiny_sphere((12, 12))
+    with pytest.raises(PhotostereoError, match=r"^model: .*phong\+specular") as caught:
+        estimate_normals(_stack(surface, lights, values), "phong+specular")
+    assert "\n" not in str(caught.value)
+
+
+def test_too_few_lights_is_a_one_line_error():
+    lights = synthetic.ring_lights(4, 40.0)
+    surface, lights, _, values = _shiny_sphere((12, 12), lights=lights)
+    with pytest.raises(PhotostereoError, match=r"^lights: lambertian\+specular needs at least 5 lights.*got 4$"):
+        estimate_normals(_stack(surface, lights, values), "lambertian+specular")
