@@ -26,6 +26,10 @@ _TINY = 1e-12
 _MIN_CR = 1e-6
 _PI = math.pi
 _LAMBDA_START, _LAMBDA_MIN, _LAMBDA_MAX = 1e-3, 1e-9, 1e9
+_PROBE_ITER = 3
+"""Iterations each start runs before the pixel continues from the best of them only."""
+_SAME_START_COS = math.cos(math.radians(1.0))
+"""A start within 1 degree of an earlier one of the same pixel is not run."""
 _MAX_TRIES = 8
 """Levenberg-Marquardt damping increases tried per iteration before the pixel stops."""
 _STEP_TOL = 1e-5
@@ -126,7 +130,10 @@ def _nnls(cols, y, w, gram, rhs, yy, coef, work_a, work_b, work_x, sel):
     best = yy  # the empty support: every coefficient 0
     for c in range(num_cols):
         coef[c] = 0.0
-    for subset in range(1, 1 << num_cols):
+    full = (1 << num_cols) - 1
+    for step in range(full):
+        # The full set first: when its optimum is feasible it is the NNLS solution.
+        subset = full if step == 0 else step
         m = 0
         for c in range(num_cols):
             if subset & (1 << c):
@@ -151,6 +158,8 @@ def _nnls(cols, y, w, gram, rhs, yy, coef, work_a, work_b, work_x, sel):
                 coef[c] = 0.0
             for r in range(m):
                 coef[sel[r]] = work_x[r]
+            if subset == full:
+                break
     return max(best, 0.0)
 
 
@@ -193,10 +202,105 @@ def _cauchy_weights(cols, coef, y, scale_factor, floor, resid, w):
     return scale
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
+def _levenberg_marquardt(code, consts, lights, halves, alphas, idx, y, floor, scale_factor, num_iter, state, lam,
+                         cols, dcols, coef, w, resid, trial_cols, trial_dcols, trial_coef, gram, rhs,
+                         work_a, work_b, work_x, sel):
+    """Up to ``num_iter`` reweighted LM iterations of one pixel from ``state``.
+
+    ``state`` is (nx, ny, nz, done); ``cols``, ``dcols`` and ``coef`` hold the
+    columns and coefficients at that normal. All of them and the damping
+    ``lam[0]`` are updated (``state[3]`` becomes 1 once converged or stuck).
+    Returns the iterations run.
+    """
+    count, num_cols = cols.shape
+    nx, ny, nz = state[0], state[1], state[2]
+    it = 0
+    while it < num_iter and state[3] == 0.0:
+        it += 1
+        _cauchy_weights(cols, coef, y, scale_factor, floor, resid, w)
+        cost = _weighted_fit(cols, y, w, coef, gram, rhs, work_a, work_b, work_x, sel)
+        # Kaufman's reduced Gauss-Newton system: J = sum_c coef_c dA_c, with the
+        # component in the span of the active columns projected out.
+        g0 = g1 = h00 = h01 = h11 = 0.0
+        m = 0
+        for c in range(num_cols):
+            if coef[c] > 0.0:
+                sel[m] = c
+                m += 1
+        aj = np.zeros((m, 2))
+        for i in range(count):
+            j0 = j1 = pred = 0.0
+            for c in range(num_cols):
+                j0 += coef[c] * dcols[i, c, 0]
+                j1 += coef[c] * dcols[i, c, 1]
+                pred += coef[c] * cols[i, c]
+            r = pred - y[i]
+            wi = w[i]
+            g0 += wi * j0 * r
+            g1 += wi * j1 * r
+            h00 += wi * j0 * j0
+            h01 += wi * j0 * j1
+            h11 += wi * j1 * j1
+            for q in range(m):
+                aj[q, 0] += wi * cols[i, sel[q]] * j0
+                aj[q, 1] += wi * cols[i, sel[q]] * j1
+        for d in range(2):  # subtract (A^T W J)^T (A^T W A)^-1 (A^T W J)
+            for r in range(m):
+                work_b[r] = aj[r, d]
+                for q in range(m):
+                    work_a[r, q] = gram[sel[r], sel[q]]
+            if m > 0 and _solve_small(m, work_a, work_b, work_x):
+                for r in range(m):
+                    if d == 0:
+                        h00 -= aj[r, 0] * work_x[r]
+                        h01 -= aj[r, 1] * work_x[r]
+                    else:
+                        h11 -= aj[r, 1] * work_x[r]
+        h00 = max(h00, 0.0)
+        h11 = max(h11, 0.0)
+        accepted = False
+        step = 0.0
+        for _ in range(_MAX_TRIES):
+            a00 = h00 * (1.0 + lam[0]) + 1e-12
+            a11 = h11 * (1.0 + lam[0]) + 1e-12
+            det = a00 * a11 - h01 * h01
+            if det <= 0.0:
+                lam[0] = min(lam[0] * 4.0, _LAMBDA_MAX)
+                continue
+            d0 = -(a11 * g0 - h01 * g1) / det
+            d1 = -(a00 * g1 - h01 * g0) / det
+            step = math.sqrt(d0 * d0 + d1 * d1)
+            kk = 1.0 / max(1.0 + nz, _TINY)
+            mx = nx + d0 * (1.0 - nx * nx * kk) + d1 * (-nx * ny * kk)
+            my = ny + d0 * (-nx * ny * kk) + d1 * (1.0 - ny * ny * kk)
+            mz = nz - d0 * nx - d1 * ny
+            norm = math.sqrt(mx * mx + my * my + mz * mz)
+            mx, my, mz = mx / norm, my / norm, mz / norm
+            _columns(code, consts, mx, my, mz, lights, halves, alphas, idx, trial_cols, trial_dcols)
+            trial = _weighted_fit(trial_cols, y, w, trial_coef, gram, rhs, work_a, work_b, work_x, sel)
+            if trial < cost and mz > 0.0:
+                nx, ny, nz = mx, my, mz
+                cols[:, :] = trial_cols
+                dcols[:, :, :] = trial_dcols
+                coef[:] = trial_coef
+                lam[0] = max(lam[0] / 3.0, _LAMBDA_MIN)
+                accepted = True
+                break
+            lam[0] = min(lam[0] * 4.0, _LAMBDA_MAX)
+        if not accepted or step < _STEP_TOL:
+            state[3] = 1.0
+    state[0], state[1], state[2] = nx, ny, nz
+    return it
+
+
+@njit(cache=True, parallel=True, fastmath=True)
 def fit_pixels(code, rough, obs, used, lights, halves, alphas, init, floor, scale_factor, max_iter,
                normals_out, coef_out, residual_out, scale_out, inliers_out, iterations_out):
     """Fit every pixel's normal, albedo and lobe weights.
+
+    Each start runs :data:`_PROBE_ITER` iterations; the pixel then continues
+    from the start of least Cauchy loss (at the smallest of the starts' scales).
 
     Parameters
     ----------
@@ -212,8 +316,7 @@ def fit_pixels(code, rough, obs, used, lights, halves, alphas, init, floor, scal
     alphas : (J,) float64
         GGX widths of the lobes, J <= :data:`MAX_LOBES`.
     init : (S, P, 3) float64
-        Start normals (n_z > 0): each pixel is fitted from each of its S starts
-        and keeps the fit of least Cauchy loss at the smallest of their scales.
+        Start normals (n_z > 0).
     floor : (P,) float64
         Lowest robust residual scale of each pixel (its noise).
     scale_factor : float
@@ -250,140 +353,76 @@ def fit_pixels(code, rough, obs, used, lights, halves, alphas, init, floor, scal
                 idx[count] = k
                 y[count] = obs[p, k]
                 count += 1
-        cols = np.empty((count, num_cols))
-        dcols = np.empty((count, num_cols, 2))
+        cols = np.empty((num_starts, count, num_cols))
+        dcols = np.empty((num_starts, count, num_cols, 2))
+        coefs = np.zeros((num_starts, num_cols))
+        states = np.empty((num_starts, 4))
+        lams = np.empty(num_starts)
+        its = np.zeros(num_starts, dtype=np.int64)
+        resids = np.empty((num_starts, count))
+        scales = np.empty(num_starts)
         trial_cols = np.empty((count, num_cols))
         trial_dcols = np.empty((count, num_cols, 2))
-        w = np.ones(count)
-        resid = np.empty(count)
-        coef = np.zeros(num_cols)
         trial_coef = np.zeros(num_cols)
+        w = np.ones(count)
         gram = np.empty((num_cols, num_cols))
         rhs = np.empty(num_cols)
         work_a = np.empty((num_cols, num_cols))
         work_b = np.empty(num_cols)
         work_x = np.empty(num_cols)
         sel = np.empty(num_cols, dtype=np.int64)
-        scales = np.empty(num_starts)
-        cand_resid = np.empty((num_starts, count))
-        cand_normal = np.empty((num_starts, 3))
-        cand_coef = np.empty((num_starts, num_cols))
-        cand_iter = np.empty(num_starts, dtype=np.int64)
         for st in range(num_starts):
-            nx, ny, nz = init[st, p, 0], init[st, p, 1], init[st, p, 2]
+            duplicate = False  # a start next to an earlier one is not run again
+            for other in range(st):
+                if (init[st, p, 0] * init[other, p, 0] + init[st, p, 1] * init[other, p, 1]
+                        + init[st, p, 2] * init[other, p, 2]) > _SAME_START_COS:
+                    duplicate = True
+            if duplicate:
+                scales[st] = np.inf
+                continue
+            state = states[st]
+            state[0], state[1], state[2], state[3] = init[st, p, 0], init[st, p, 1], init[st, p, 2], 0.0
+            lams[st] = _LAMBDA_START
             w[:] = 1.0
-            _columns(code, consts, nx, ny, nz, lights, halves, alphas, idx, cols, dcols)
-            _weighted_fit(cols, y, w, coef, gram, rhs, work_a, work_b, work_x, sel)
-            lam = _LAMBDA_START
-            it = 0
-            scale = 0.0
-            while it < max_iter:
-                it += 1
-                scale = _cauchy_weights(cols, coef, y, scale_factor, floor[p], resid, w)
-                cost = _weighted_fit(cols, y, w, coef, gram, rhs, work_a, work_b, work_x, sel)
-                # Kaufman's reduced Gauss-Newton system: J = sum_c coef_c dA_c, with the
-                # component in the span of the active columns projected out.
-                g0 = g1 = h00 = h01 = h11 = 0.0
-                m = 0
-                for c in range(num_cols):
-                    if coef[c] > 0.0:
-                        sel[m] = c
-                        m += 1
-                aj = np.zeros((m, 2))
+            _columns(code, consts, state[0], state[1], state[2], lights, halves, alphas, idx, cols[st], dcols[st])
+            _weighted_fit(cols[st], y, w, coefs[st], gram, rhs, work_a, work_b, work_x, sel)
+            probe = max_iter if num_starts == 1 else min(_PROBE_ITER, max_iter)
+            its[st] = _levenberg_marquardt(code, consts, lights, halves, alphas, idx, y, floor[p], scale_factor,
+                                           probe, state, lams[st:st + 1], cols[st], dcols[st], coefs[st], w,
+                                           resids[st], trial_cols, trial_dcols, trial_coef, gram, rhs,
+                                           work_a, work_b, work_x, sel)
+            scales[st] = _cauchy_weights(cols[st], coefs[st], y, scale_factor, floor[p], resids[st], w)
+        best = 0
+        if num_starts > 1:
+            # The starts compared by their Cauchy loss at one scale, the smallest of theirs.
+            common = scales.min()
+            best_loss = np.inf
+            for st in range(num_starts):
+                if scales[st] == np.inf:
+                    continue
+                loss = 0.0
                 for i in range(count):
-                    j0 = j1 = pred = 0.0
-                    for c in range(num_cols):
-                        j0 += coef[c] * dcols[i, c, 0]
-                        j1 += coef[c] * dcols[i, c, 1]
-                        pred += coef[c] * cols[i, c]
-                    r = pred - y[i]
-                    wi = w[i]
-                    g0 += wi * j0 * r
-                    g1 += wi * j1 * r
-                    h00 += wi * j0 * j0
-                    h01 += wi * j0 * j1
-                    h11 += wi * j1 * j1
-                    for q in range(m):
-                        aj[q, 0] += wi * cols[i, sel[q]] * j0
-                        aj[q, 1] += wi * cols[i, sel[q]] * j1
-                for d in range(2):  # subtract (A^T W J)^T (A^T W A)^-1 (A^T W J)
-                    for r in range(m):
-                        work_b[r] = aj[r, d]
-                        for q in range(m):
-                            work_a[r, q] = gram[sel[r], sel[q]]
-                    if m > 0 and _solve_small(m, work_a, work_b, work_x):
-                        for r in range(m):
-                            if d == 0:
-                                h00 -= aj[r, 0] * work_x[r]
-                                h01 -= aj[r, 1] * work_x[r]
-                            else:
-                                h11 -= aj[r, 1] * work_x[r]
-                h00 = max(h00, 0.0)
-                h11 = max(h11, 0.0)
-                accepted = False
-                step = 0.0
-                for _ in range(_MAX_TRIES):
-                    a00 = h00 * (1.0 + lam) + 1e-12
-                    a11 = h11 * (1.0 + lam) + 1e-12
-                    det = a00 * a11 - h01 * h01
-                    if det <= 0.0:
-                        lam = min(lam * 4.0, _LAMBDA_MAX)
-                        continue
-                    d0 = -(a11 * g0 - h01 * g1) / det
-                    d1 = -(a00 * g1 - h01 * g0) / det
-                    step = math.sqrt(d0 * d0 + d1 * d1)
-                    kk = 1.0 / max(1.0 + nz, _TINY)
-                    mx = nx + d0 * (1.0 - nx * nx * kk) + d1 * (-nx * ny * kk)
-                    my = ny + d0 * (-nx * ny * kk) + d1 * (1.0 - ny * ny * kk)
-                    mz = nz - d0 * nx - d1 * ny
-                    norm = math.sqrt(mx * mx + my * my + mz * mz)
-                    mx, my, mz = mx / norm, my / norm, mz / norm
-                    _columns(code, consts, mx, my, mz, lights, halves, alphas, idx, trial_cols, trial_dcols)
-                    trial = _weighted_fit(trial_cols, y, w, trial_coef, gram, rhs, work_a, work_b, work_x, sel)
-                    if trial < cost and mz > 0.0:
-                        nx, ny, nz = mx, my, mz
-                        cols[:, :] = trial_cols
-                        dcols[:, :, :] = trial_dcols
-                        coef[:] = trial_coef
-                        lam = max(lam / 3.0, _LAMBDA_MIN)
-                        accepted = True
-                        break
-                    lam = min(lam * 4.0, _LAMBDA_MAX)
-                if not accepted or step < _STEP_TOL:
-                    break
-            scales[st] = _cauchy_weights(cols, coef, y, scale_factor, floor[p], resid, w)
-            cand_resid[st, :] = resid
-            cand_normal[st, 0], cand_normal[st, 1], cand_normal[st, 2] = nx, ny, nz
-            cand_coef[st, :] = coef
-            cand_iter[st] = it
-        # The starts' fits compared by their Cauchy loss at one scale, the smallest of theirs.
-        common = scales.min()
-        best, best_loss = 0, np.inf
-        for st in range(num_starts):
-            loss = 0.0
-            for i in range(count):
-                q = cand_resid[st, i] / common
-                loss += math.log1p(q * q)
-            if loss < best_loss:
-                best, best_loss = st, loss
-        nx, ny, nz = cand_normal[best, 0], cand_normal[best, 1], cand_normal[best, 2]
-        coef[:] = cand_coef[best]
-        it = cand_iter[best]
-        scale = scales[best]
-        for i in range(count):
-            resid[i] = cand_resid[best, i]
-            q = resid[i] / scale
-            w[i] = 1.0 / (1.0 + q * q)
+                    q = resids[st, i] / common
+                    loss += math.log1p(q * q)
+                if loss < best_loss:
+                    best, best_loss = st, loss
+            its[best] += _levenberg_marquardt(code, consts, lights, halves, alphas, idx, y, floor[p], scale_factor,
+                                              max_iter - its[best], states[best], lams[best:best + 1], cols[best],
+                                              dcols[best], coefs[best], w, resids[best], trial_cols, trial_dcols,
+                                              trial_coef, gram, rhs, work_a, work_b, work_x, sel)
+        resid = resids[best]
+        scale = _cauchy_weights(cols[best], coefs[best], y, scale_factor, floor[p], resid, w)
         ss = 0.0
         inl = 0
         for i in range(count):
             ss += resid[i] * resid[i]
             if w[i] > 0.5:
                 inl += 1
-        normals_out[p, 0], normals_out[p, 1], normals_out[p, 2] = nx, ny, nz
+        for c in range(3):
+            normals_out[p, c] = states[best, c]
         for c in range(num_cols):
-            coef_out[p, c] = coef[c]
-        residual_out[p] = math.sqrt(ss / max(count, 1))
+            coef_out[p, c] = coefs[best, c]
+        residual_out[p] = math.sqrt(ss / count)
         scale_out[p] = scale
         inliers_out[p] = inl
-        iterations_out[p] = it
+        iterations_out[p] = its[best]

@@ -20,11 +20,12 @@ a first pass with a Lambertian diffuse term, then the scene roughness fitted
 (:func:`photostereo.estimate.oren_nayar.fit_oren_nayar`) on its inliers with
 the fitted lobes subtracted, then the second pass at that roughness.
 
-Grazing pixels: near the occluding contour ``1 / (4 n.v)`` makes the lobes
-large and broad enough to mimic diffuse shading, and the fit can trade the
-normal for lobe light. A pixel keeps the lobe fit only where it is supported:
-its normal within :data:`MAX_TURN_DEG` of the robust Lambertian start, or its
-lobes explaining a clear share of the light; elsewhere it falls back to the
+Unsupported pixels: ``1 / (4 n.v)`` makes a broad lobe large and smooth enough
+to mimic diffuse shading, and the fit can trade the normal for lobe light
+(grazing pixels, and on matte parts a normal flipped toward the camera). A
+pixel keeps the lobe fit where its normal stays within :data:`MAX_TURN_DEG` of
+the robust Lambertian fit, or where the lobes lower the RMS residual below
+:data:`MIN_RESIDUAL_GAIN` of robust Lambertian's; elsewhere it falls back to the
 robust Lambertian fit (counted in ``info["specular"]``).
 """
 
@@ -175,8 +176,9 @@ def fit_specular_reference(intensities, lights, usable, init_normals, *, floor=1
     """:func:`fit_specular` pixel by pixel on the NumPy reflectance functions: slow, for the tests.
 
     The same iteration (Cauchy weights from the current residuals, one damped
-    Kaufman Gauss-Newton step that must lower the weighted cost) with SciPy's
-    NNLS for the coefficients.
+    Kaufman Gauss-Newton step that must lower the weighted cost; three
+    iterations from each distinct start, then on from the best) with SciPy's NNLS for
+    the coefficients.
     """
     obs, lights, use, start, floor, rough, alphas = _checked(intensities, lights, usable, init_normals, floor,
                                                             diffuse, roughness, alphas)
@@ -195,13 +197,8 @@ def fit_specular_reference(intensities, lights, usable, init_normals, *, floor=1
             r = cols @ coef - y
             return r, scale * max(1.4826 * np.median(np.abs(r)), floor[p])
 
-        fits = []
-        for n in start[:, p]:
-            cols, dcols = _columns_reference(diffuse, rough, n, light, alphas)
-            coef, _ = _nnls_reference(cols, y, np.ones(y.size))
-            lam, it = 1e-3, 0
-            while it < max_iter:
-                it += 1
+        def iterate(n, cols, dcols, coef, lam, num_iter):
+            for it in range(1, num_iter + 1):
                 r, c = residuals(cols, coef)
                 w = 1.0 / (1.0 + (r / c) ** 2)
                 coef, cost = _nnls_reference(cols, y, w)
@@ -227,10 +224,26 @@ def fit_specular_reference(intensities, lights, usable, init_normals, *, floor=1
                         break
                     lam = min(lam * 4.0, 1e9)
                 if not accepted or step < 1e-5:
-                    break
-            fits.append((n, coef, it) + residuals(cols, coef))
-        common = min(f[4] for f in fits)
-        n, coef, it, r, c = min(fits, key=lambda f: np.sum(np.log1p((f[3] / common) ** 2)))
+                    return [n, cols, dcols, coef, lam, it, True]
+            return [n, cols, dcols, coef, lam, num_iter, False]
+
+        fits, tried = [], []
+        for n in start[:, p]:
+            if any(n @ m > np.cos(np.radians(1.0)) for m in tried):
+                continue
+            tried.append(n)
+            cols, dcols = _columns_reference(diffuse, rough, n, light, alphas)
+            coef, _ = _nnls_reference(cols, y, np.ones(y.size))
+            fits.append(iterate(n, cols, dcols, coef, 1e-3, max_iter if len(start) == 1 else min(3, max_iter)))
+        # Continue from the start of least Cauchy loss at the smallest of the starts' scales.
+        common = min(residuals(f[1], f[3])[1] for f in fits)
+        best = min(fits, key=lambda f: np.sum(np.log1p((residuals(f[1], f[3])[0] / common) ** 2)))
+        if not best[6]:
+            done = best[5]
+            best = iterate(*best[:5], max_iter - done)
+            best[5] += done
+        n, cols, _, coef, _, it, _ = best
+        r, c = residuals(cols, coef)
         normals[p], coef_all[p], cauchy[p] = n, coef, c
         residual[p] = np.sqrt(np.mean(r * r))
         inliers[p], iterations[p] = int((1.0 / (1.0 + (r / c) ** 2) > 0.5).sum()), it
@@ -238,11 +251,18 @@ def fit_specular_reference(intensities, lights, usable, init_normals, *, floor=1
 
 
 MAX_TURN_DEG = 20.0
-"""A lobe fit that turns a normal further than this from its robust Lambertian start
-is kept only where the lobes carry at least :data:`MIN_LOBE_SHARE` of the pixel's
-fitted light; otherwise the pixel falls back to the start (grazing pixels)."""
+"""A lobe fit that turns a pixel's normal further than this from its robust Lambertian
+fit must also explain the light clearly better (:data:`MIN_RESIDUAL_GAIN`), or the pixel
+falls back to the robust Lambertian fit."""
 
-MIN_LOBE_SHARE = 0.1
+MIN_RESIDUAL_GAIN = 0.7
+"""A turned pixel keeps its lobe fit only where its RMS residual is below this fraction
+of the robust Lambertian's. Where the lobes fit little more than diffuse shading seen
+through ``1 / (4 n.v)`` (the normal flipped toward the camera, the broad lobe mimicking
+the cosine), the residual barely drops: on the DiLiGenT crops such pixels had a median
+ratio of 0.81-0.86 and errors 5 deg above robust Lambertian, the well-fitted
+highlights 0.30-0.37. (T, t) = (20 deg, 0.7) were chosen on the ten DiLiGenT crops
+(benchmarks/bench_specular.py, with the held-out figure)."""
 
 
 def lobe_light(normals, lights, lobes, alphas=LOBE_ALPHAS) -> np.ndarray:
@@ -280,7 +300,8 @@ def specular_starts(intensities, usable, lights, start: PixelFit) -> np.ndarray:
 
 
 def fit_diffuse_specular(intensities, usable, lights, start: PixelFit, model: str, *, noise=None,
-                         alphas=LOBE_ALPHAS, scale=CAUCHY_SCALE, max_iter=MAX_ITER) -> PixelFit:
+                         alphas=LOBE_ALPHAS, scale=CAUCHY_SCALE, max_iter=MAX_ITER, max_turn_deg=MAX_TURN_DEG,
+                         min_gain=MIN_RESIDUAL_GAIN) -> PixelFit:
     """The diffuse + specular model ``model`` over P pixels, from a robust Lambertian fit.
 
     Parameters
@@ -296,6 +317,8 @@ def fit_diffuse_specular(intensities, usable, lights, start: PixelFit, model: st
         Sets each pixel's Cauchy scale floor (1/255 without it).
     alphas, scale, max_iter :
         As :func:`fit_specular`.
+    max_turn_deg, min_gain : float
+        The fallback rule (:func:`unsupported_pixels`).
 
     Returns
     -------
@@ -328,12 +351,12 @@ def fit_diffuse_specular(intensities, usable, lights, start: PixelFit, model: st
         fit, lobes, cauchy = fit_specular(intensities, lights, usable, np.where(fit.valid[:, None], fit.normals,
                                                                                start.normals),
                                           diffuse=diffuse, roughness=roughness, **options)
-    fallback = _unsupported(fit, lobes, start, lights, alphas)
+    fallback = unsupported_pixels(fit, start, max_turn_deg, min_gain)
     fit.normals[fallback] = start.normals[fallback]
     fit.albedo[fallback] = start.albedo[fallback]
     fit.residual[fallback] = start.residual[fallback]
     lobes[fallback] = 0.0
-    fit.valid &= start.valid
+    fit.valid = (fit.valid | fallback) & start.valid
     fit.specular = lobes
     if roughness is not None:
         fit.roughness = np.where(fit.valid, roughness, np.nan)
@@ -346,12 +369,32 @@ def fit_diffuse_specular(intensities, usable, lights, start: PixelFit, model: st
     return fit
 
 
-def _unsupported(fit, lobes, start, lights, alphas) -> np.ndarray:
-    """(P,) bool: pixels whose lobe fit the data do not support (see :data:`MAX_TURN_DEG`)."""
+def unsupported_pixels(fit: PixelFit, start: PixelFit, max_turn_deg=MAX_TURN_DEG,
+                       min_gain=MIN_RESIDUAL_GAIN) -> np.ndarray:
+    """Pixels whose lobe fit the data do not support: they fall back to robust Lambertian.
+
+    Parameters
+    ----------
+    fit : PixelFit
+        The lobe fit of P pixels.
+    start : PixelFit
+        Their robust Lambertian fit.
+    max_turn_deg, min_gain : float
+        A pixel whose normal turned further than ``max_turn_deg`` from ``start``
+        is unsupported unless its RMS residual is below ``min_gain`` times
+        ``start``'s (:data:`MAX_TURN_DEG`, :data:`MIN_RESIDUAL_GAIN`); so is a
+        pixel valid in ``start`` but not in ``fit``, or whose diffuse albedo
+        the lobes left below :data:`photostereo.estimate.LOW_SIGNAL_ALBEDO`.
+
+    Returns
+    -------
+    unsupported : (P,) bool
+    """
     cos = np.einsum("pc,pc->p", np.nan_to_num(fit.normals), np.nan_to_num(start.normals))
-    turned = cos < np.cos(np.radians(MAX_TURN_DEG))
-    spec = lobe_light(fit.normals, lights, lobes, alphas).sum(axis=0)
-    diff = np.nan_to_num(fit.albedo) * np.maximum(lights @ np.nan_to_num(fit.normals).T, 0.0).sum(axis=0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        share = spec / (spec + diff)
-    return start.valid & (~fit.valid | (turned & ~(share >= MIN_LOBE_SHARE)))
+    turned = cos < np.cos(np.radians(max_turn_deg))
+    from photostereo.estimate import LOW_SIGNAL_ALBEDO
+
+    with np.errstate(invalid="ignore"):
+        gained = fit.residual < min_gain * start.residual
+        unlit = ~(fit.albedo >= LOW_SIGNAL_ALBEDO)  # the lobes took all the light: no diffuse shading left
+    return start.valid & (~fit.valid | unlit | (turned & ~gained))
