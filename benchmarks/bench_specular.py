@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.bench_trimming import choose
 from benchmarks.common import Deadline, data_root
 from photostereo.estimate import distrust_unseen_and_unlit, estimate_normals, masked_observations
 from photostereo.estimate.lambertian import fit_lambertian_robust, observation_noise
@@ -95,12 +96,6 @@ def timed_runs(stack, truth, eval_mask) -> dict:
                                       "lobe_weight_median": np.nanmedian(lobes, axis=0).tolist(),
                                       "pixels_with_lobes_fraction": float(np.mean(np.nansum(lobes, axis=1) > 0))}
     return out
-
-
-def choose(records: dict, names: list[str]) -> str:
-    """The grid point with the lowest mean error over ``names``."""
-    keys = records[names[0]]["grid"].keys()
-    return min(keys, key=lambda key: np.mean([records[n]["grid"][key] for n in names]))
 
 
 def run(quick: bool) -> dict:
