@@ -32,6 +32,8 @@ OPTIONAL_FILES = {
     "roughness.npy": "(H, W) float32 fitted roughness (unit in estimation.roughness_unit), NaN outside",
     "roughness.png": "the roughness map in false colour with its scale",
     "uncertainty.npy": "(H, W) float32 normal uncertainty in degrees, NaN outside",
+    "specular.npy": "(H, W, J) float32 weights of the J specular lobes of the diffuse + specular models "
+                    "(their GGX widths in estimation.specular.lobe_alphas), NaN outside",
     "error.npy": "(H, W) float32 angular error in degrees against the ground truth, NaN outside",
     "error.png": "the angular-error map in false colour with its scale (degrees)",
 }
@@ -178,7 +180,7 @@ def write_outputs(folder, result, *, mesh_format: str = "ply", command: str = "r
     write_image(folder / "albedo.png", albedo16 if albedo16.shape[2] == 3 else albedo16[:, :, 0])
     write_npy(folder / "height.npy", result.height.astype(np.float32))
     write_npy(folder / "valid.npy", est.valid)
-    for name in ("roughness", "residual", "uncertainty"):
+    for name in ("roughness", "residual", "uncertainty", "specular"):
         values = getattr(est, name)
         if values is not None and (name != "roughness" or result.model not in LAMBERTIAN):
             write_npy(folder / f"{name}.npy", values)

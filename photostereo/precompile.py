@@ -25,6 +25,7 @@ PATHS = (
     ("fujii", "dct"),
     ("eon", "fc"),
     ("oren-nayar-full", "lsq"),
+    ("fujii+specular", "lsq"),
 )
 """(model, integrator) pairs reconstructed; together they reach every compiled kernel."""
 

@@ -36,7 +36,7 @@ _STEP_TOL = 1e-5
 """A tangent step (radians) below this ends a pixel's iterations."""
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _columns(code, consts, nx, ny, nz, lights, halves, alphas, idx, cols, dcols):
     """Fill the model columns (diffuse, lobes) and their tangent derivatives at normal n.
 
@@ -85,7 +85,7 @@ def _columns(code, consts, nx, ny, nz, lights, halves, alphas, idx, cols, dcols)
             dcols[i, 1 + j, 1] = ds_ch * ht2 + ds_cr * t2z
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _solve_small(m, a, b, x):
     """Solve the m x m system a x = b in place (Gaussian elimination, partial pivoting).
 
@@ -115,7 +115,7 @@ def _solve_small(m, a, b, x):
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _nnls(cols, y, w, gram, rhs, yy, coef, work_a, work_b, work_x, sel):
     """Exact weighted NNLS of y on the columns, every coefficient >= 0.
 
@@ -163,7 +163,7 @@ def _nnls(cols, y, w, gram, rhs, yy, coef, work_a, work_b, work_x, sel):
     return max(best, 0.0)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _weighted_fit(cols, y, w, coef, gram, rhs, work_a, work_b, work_x, sel):
     """Weighted normal equations of the columns, then their NNLS; returns the cost."""
     n, num_cols = cols.shape
@@ -186,7 +186,7 @@ def _weighted_fit(cols, y, w, coef, gram, rhs, work_a, work_b, work_x, sel):
     return _nnls(cols, y, w, gram, rhs, yy, coef, work_a, work_b, work_x, sel)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _cauchy_weights(cols, coef, y, scale_factor, floor, resid, w):
     """Cauchy weights ``1 / (1 + (r / c)^2)``, ``c = scale_factor * max(1.4826 median|r|, floor)``."""
     n, num_cols = cols.shape
@@ -202,7 +202,7 @@ def _cauchy_weights(cols, coef, y, scale_factor, floor, resid, w):
     return scale
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _levenberg_marquardt(code, consts, lights, halves, alphas, idx, y, floor, scale_factor, num_iter, state, lam,
                          cols, dcols, coef, w, resid, trial_cols, trial_dcols, trial_coef, gram, rhs,
                          work_a, work_b, work_x, sel):
@@ -294,7 +294,7 @@ def _levenberg_marquardt(code, consts, lights, halves, alphas, idx, y, floor, sc
     return it
 
 
-@njit(cache=True, parallel=True, fastmath=True)
+@njit(cache=True, parallel=True, fastmath=True, error_model="numpy")
 def fit_pixels(code, rough, obs, used, lights, halves, alphas, init, floor, scale_factor, max_iter,
                normals_out, coef_out, residual_out, scale_out, inliers_out, iterations_out):
     """Fit every pixel's normal, albedo and lobe weights.

@@ -272,12 +272,20 @@ def lobe_light(normals, lights, lobes, alphas=LOBE_ALPHAS) -> np.ndarray:
     return sum(w[:, j][None, :] * ggx_lobe(n, lights, alpha) for j, alpha in enumerate(alphas))
 
 
+MIN_FLOOR = 1.0 / (65535.0 * np.sqrt(12.0))
+"""Lowest Cauchy scale floor: the quantisation noise of a 16-bit image (no recorded
+image has less), so that a noise-free fit is not reweighted on rounding alone."""
+
+
 def noise_floor(intensities, usable, noise) -> np.ndarray:
-    """(P,) float64 noise sd of each pixel: the noise model's mean variance over its usable observations."""
+    """(P,) float64 noise sd of each pixel: the noise model's mean variance over its usable observations.
+
+    At least :data:`MIN_FLOOR`; 1/255 (8-bit quantisation) without a noise model.
+    """
     if noise is None:
         return np.full(intensities.shape[1], 1.0 / 255.0)
     variance = np.where(usable, noise.variance(np.nan_to_num(intensities)), 0.0)
-    return np.sqrt(variance.sum(axis=0) / np.maximum(usable.sum(axis=0), 1))
+    return np.maximum(np.sqrt(variance.sum(axis=0) / np.maximum(usable.sum(axis=0), 1)), MIN_FLOOR)
 
 
 def specular_starts(intensities, usable, lights, start: PixelFit) -> np.ndarray:
