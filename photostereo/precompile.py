@@ -25,7 +25,9 @@ PATHS = (
     ("fujii", "dct"),
     ("eon", "fc"),
     ("oren-nayar-full", "lsq"),
-    ("fujii+specular", "lsq"),
+    ("lambertian+specular", "lsq"),
+    ("oren-nayar+specular", "dct"),
+    ("fujii+specular", "fc"),
 )
 """(model, integrator) pairs reconstructed; together they reach every compiled kernel."""
 
