@@ -38,8 +38,10 @@ from photostereo.estimate.specular import (
 from photostereo.evaluate import angular_error
 from photostereo.io import load_stack
 
-SETTINGS = ((CAUCHY_SCALE, LOBE_ALPHAS), (1.5, LOBE_ALPHAS), (4.0, LOBE_ALPHAS), (CAUCHY_SCALE, (0.05, 0.2)))
-"""(Cauchy scale, lobe widths) fitted: the defaults, then one change at a time."""
+SETTINGS = ((CAUCHY_SCALE, LOBE_ALPHAS), (1.5, LOBE_ALPHAS), (CAUCHY_SCALE, (0.05, 0.2)))
+"""(Cauchy scale, lobe widths) fitted: the defaults, then one change at a time (few: each
+is a fit of every crop, and the whole script must finish within the external runner's
+limit on a shared 2-core machine)."""
 TURNS = (10.0, 20.0, 30.0, 180.0)
 GAINS = (0.6, 0.7, 0.8, 0.9)
 """The fallback rule's grid: (T, t); T = 180 never falls back."""

@@ -130,7 +130,11 @@ def estimate_normals(
         Oren-Nayar-type shading by Levenberg-Marquardt from the robust estimate;
         ``"auto"`` decides from the data which model, and which roughness mode,
         the scene needs (:func:`photostereo.estimate.select.select_model`; the
-        evidence is ``info["selection"]``).
+        evidence is ``info["selection"]``). The diffuse + specular models
+        (``"lambertian+specular"``, ``"oren-nayar+specular"``, ``"fujii+specular"``)
+        add fixed GGX lobes with non-negative weights and a Cauchy loss
+        (:mod:`photostereo.estimate.specular`; the lobe weights are the
+        estimate's ``specular`` map).
     roughness_mode : {"scene", "region", "pixel"}
         For the rough models: one roughness for the scene, one per region of
         ``regions``, or one per pixel (``"auto"`` chooses its own).
