@@ -47,6 +47,12 @@ def check_models(models) -> list[str]:
         raise PhotostereoError(f"models: unknown model {unknown[0]!r} (choose from {', '.join(MODELS)})")
     if len(set(models)) != len(models):
         raise PhotostereoError("models: each model may be named once")
+    from photostereo.estimate.specular import SPECULAR_MODELS
+
+    shiny = [m for m in models if m in SPECULAR_MODELS]
+    if shiny:  # the held-out-light prediction has no lobe term yet
+        raise PhotostereoError(f"models: compare does not yet predict the diffuse + specular model {shiny[0]!r}; "
+                               "run it with reconstruct")
     return models
 
 

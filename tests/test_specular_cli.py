@@ -47,3 +47,13 @@ def test_unknown_model_name_exits_2(tmp_path, capsys):
         code = stop.code
     assert code == 2
     assert "phong+specular" in capsys.readouterr().err
+
+
+def test_compare_refuses_the_specular_models_in_one_line(tmp_path, capsys):
+    stack = _shiny_folder(tmp_path / "stack", sy.cone_lights(8, 50.0, seed=3))
+    code = main(["compare", str(stack), "-o", str(tmp_path / "out"), "--models", "lambertian,fujii+specular"])
+    assert code == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == (
+        "photostereo: error: --models: compare does not yet predict the diffuse + specular model 'fujii+specular'; "
+        "run it with reconstruct")
+    assert not (tmp_path / "out").exists()
