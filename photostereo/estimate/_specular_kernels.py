@@ -4,8 +4,9 @@ Each pixel is fitted on its own, in parallel over pixels: iteratively reweighted
 (Cauchy) Levenberg-Marquardt on the normal's two tangent steps, with the linear
 coefficients (the diffuse albedo and the non-negative lobe weights) eliminated in
 closed form at every evaluation by an exact non-negative least squares over the
-few columns (every subset of lobes is tried; there are at most 2^4). The Gauss-
-Newton matrix is Kaufman's variable-projection approximation. The scalar formulas
+few columns (the full set, then every subset of the at most 5 columns where the
+full set's optimum is not feasible). The Gauss-Newton matrix is Kaufman's
+variable-projection approximation. The scalar formulas
 are those of :func:`photostereo.reflectance.ggx_lobe_and_jacobian` and of the
 diffuse kernels in :mod:`photostereo.estimate._kernels`; the slow reference in
 :mod:`photostereo.estimate.specular` runs the same algorithm on those NumPy

@@ -53,6 +53,7 @@ CAUCHY_SCALE = 2.385
 """Cauchy scale in robust residual standard deviations (95% efficiency at Gaussian noise)."""
 
 MAX_ITER = 40
+"""Iteration limit of each pixel's fit (probes of its starts included)."""
 MIN_OBSERVATIONS = 3 + len(LOBE_ALPHAS)
 """The normal's two steps, the albedo and the lobe weights: fewer usable lights leave a pixel invalid."""
 
