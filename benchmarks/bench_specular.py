@@ -38,7 +38,7 @@ from photostereo.estimate.specular import (
 from photostereo.evaluate import angular_error
 from photostereo.io import load_stack
 
-SETTINGS = ((CAUCHY_SCALE, LOBE_ALPHAS), (1.5, LOBE_ALPHAS), (CAUCHY_SCALE, (0.05, 0.2)))
+SETTINGS = ((CAUCHY_SCALE, LOBE_ALPHAS), (1.5, LOBE_ALPHAS), (CAUCHY_SCALE, (0.1, 0.3)))
 """(Cauchy scale, lobe widths) fitted: the defaults, then one change at a time (few: each
 is a fit of every crop, and the whole script must finish within the external runner's
 limit on a shared 2-core machine)."""
@@ -100,18 +100,27 @@ def timed_runs(stack, truth, eval_mask) -> dict:
     return out
 
 
-def run(quick: bool) -> dict:
+def run(quick: bool, budget_s: float | None = BUDGET_S, resume: dict | None = None) -> dict:
+    """The grid on every crop, the choices, and the shipped model on every stack.
+
+    ``resume``: the result of an earlier run cut short by its budget; its crops and
+    stacks are kept, not fitted again.
+    """
     base = data_root()
     root = base / "DiLiGenT" / "pmsData_crop" if base is not None else None
     if root is None or not root.is_dir():
         return {"skipped": f"no DiLiGenT crops under {root or 'PHOTOSTEREO_DATA'}"}
-    deadline = Deadline(BUDGET_S)
+    deadline = Deadline(budget_s)
+    resume = resume or {}
     names = [n.removesuffix("PNG") for n in (root / "objects.txt").read_text().split()]
     if quick:
         names = [n for n in names if n in QUICK_CROPS]
     settings = SETTINGS if not quick else SETTINGS[:1]
     records, skipped = {}, []
     for name in names:
+        if name in resume.get("objects", {}):
+            records[name] = {key: resume["objects"][name][key] for key in ("grid", "runs")}
+            continue
         if deadline.expired():
             skipped.append(name)
             continue
@@ -128,6 +137,9 @@ def run(quick: bool) -> dict:
     extra = [("ball 16-bit", base / "DiLiGenT" / "pmsData" / "ballPNG")] if not quick else []
     extra += [("UW gray", base / "UW_psmImages" / "psmImages" / "gray.txt")] if not quick else []
     for label, path in extra:
+        if label in resume.get("others", {}):
+            others[label] = resume["others"][label]
+            continue
         if not path.exists() or deadline.expired():
             skipped.append(label)
             continue
@@ -145,7 +157,8 @@ def run(quick: bool) -> dict:
         means[model] = float(np.mean([r["runs"][model]["error"] for r in records.values()]))
     return {"objects": records, "others": others, "tuned_choice": tuned, "default": default,
             "settings": [{"scale": s, "alphas": list(a)} for s, a in settings], "turns_deg": list(TURNS),
-            "gains": list(GAINS), "means": means, "skipped_for_time": skipped}
+            "gains": list(GAINS), "means": means, "skipped_for_time": skipped,
+            "resumed": sorted(set(resume.get("objects", {})) | set(resume.get("others", {})))}
 
 
 def _ratio(runs: dict, model: str) -> str:
@@ -181,6 +194,9 @@ def markdown(result: dict) -> str:
                      f"{_ratio(runs, 'lambertian-robust')} |")
     if result.get("skipped_for_time"):
         lines += ["", f"Not run (time budget): {', '.join(result['skipped_for_time'])}."]
+    if result.get("resumed"):
+        lines += ["", f"Kept from an earlier run of the same code cut short by its budget: "
+                      f"{', '.join(result['resumed'])}."]
     return "\n".join(lines) + "\n"
 
 
@@ -188,8 +204,12 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="two crops, the default setting only")
     parser.add_argument("--output", type=Path, required=True)
+    parser.add_argument("--budget", type=float, default=BUDGET_S,
+                        help=f"seconds after which no new stack starts (default {BUDGET_S:g}; 0: none)")
+    parser.add_argument("--resume", type=Path, help="keep the stacks of this earlier, cut-short result")
     args = parser.parse_args(argv)
-    result = run(args.quick)
+    resume = json.loads(args.resume.read_text()) if args.resume else None
+    result = run(args.quick, args.budget or None, resume)
     args.output.parent.mkdir(parents=True, exist_ok=True)
     args.output.write_text(json.dumps(result, indent=2) + "\n")
     print(markdown(result))

@@ -6,6 +6,7 @@ import numpy as np
 
 from photostereo import synthetic as sy
 from photostereo.cli.main import main
+from photostereo.estimate.specular import LOBE_ALPHAS
 
 
 def _shiny_folder(folder, lights):
@@ -24,7 +25,7 @@ def test_reconstruct_writes_the_specular_map(tmp_path):
     assert np.nanmax(lobes[inside]) > 0.0 and np.all(lobes[inside] >= 0.0)
     report = json.loads((out / "report.json").read_text())
     assert report["model"] == "lambertian+specular"
-    assert report["estimation"]["specular"]["lobe_alphas"] == [0.1, 0.3]
+    assert report["estimation"]["specular"]["lobe_alphas"] == list(LOBE_ALPHAS)
     assert "specular.npy" in report["outputs"]
 
 

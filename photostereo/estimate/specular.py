@@ -46,8 +46,11 @@ from photostereo.reflectance import (
     retract,
 )
 
-LOBE_ALPHAS = (0.1, 0.3)
-"""GGX widths of the lobe dictionary."""
+LOBE_ALPHAS = (0.05, 0.2)
+"""GGX widths of the lobe dictionary, chosen with :data:`CAUCHY_SCALE` and the fallback
+rule leave-one-object-out on the ten DiLiGenT crops (benchmarks/bench_specular.py; grid:
+these or (0.1, 0.3), Cauchy scale 1.5 or 2.385): all ten held-out choices took these
+widths and the scale 2.385."""
 
 CAUCHY_SCALE = 2.385
 """Cauchy scale in robust residual standard deviations (95% efficiency at Gaussian noise)."""
@@ -256,14 +259,14 @@ MAX_TURN_DEG = 20.0
 fit must also explain the light clearly better (:data:`MIN_RESIDUAL_GAIN`), or the pixel
 falls back to the robust Lambertian fit."""
 
-MIN_RESIDUAL_GAIN = 0.7
+MIN_RESIDUAL_GAIN = 0.8
 """A turned pixel keeps its lobe fit only where its RMS residual is below this fraction
 of the robust Lambertian's. Where the lobes fit little more than diffuse shading seen
 through ``1 / (4 n.v)`` (the normal flipped toward the camera, the broad lobe mimicking
-the cosine), the residual barely drops: on the DiLiGenT crops such pixels had a median
-ratio of 0.81-0.86 and errors 5 deg above robust Lambertian, the well-fitted
-highlights 0.30-0.37. (T, t) = (20 deg, 0.7) were chosen on the ten DiLiGenT crops
-(benchmarks/bench_specular.py, with the held-out figure)."""
+the cosine), the residual barely drops: on the DiLiGenT crops, with lobes of width 0.1
+and 0.3, such pixels had a median ratio of 0.81-0.86 and errors 5 deg above robust
+Lambertian, the well-fitted highlights 0.30-0.37. (T, t) = (20 deg, 0.8) was the
+choice of 7 of the 10 leave-one-object-out folds (benchmarks/bench_specular.py)."""
 
 
 def lobe_light(normals, lights, lobes, alphas=LOBE_ALPHAS) -> np.ndarray:
