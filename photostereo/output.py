@@ -36,6 +36,8 @@ OPTIONAL_FILES = {
     "roughness.npy": "(H, W) float32 fitted roughness (unit in estimation.roughness_unit), NaN outside",
     "roughness.png": "the roughness map in false colour with its scale",
     "uncertainty.npy": "(H, W) float32 normal uncertainty in degrees, NaN outside",
+    "specular.npy": "(H, W, J) float32 weights of the J specular lobes of the diffuse + specular models "
+                    "(their GGX widths in estimation.specular.lobe_alphas), NaN outside",
     "error.npy": "(H, W) float32 angular error in degrees against the ground truth, NaN outside",
     "error.png": "the angular-error map in false colour with its scale (degrees)",
 }
@@ -241,7 +243,7 @@ def _file_writers(folder: Path, result, mesh_format: str) -> list:
         lambda: write_npy(folder / "height.npy", result.height.astype(np.float32)),
         lambda: write_npy(folder / "valid.npy", est.valid),
     ]
-    for name in ("roughness", "residual", "uncertainty"):
+    for name in ("roughness", "residual", "uncertainty", "specular"):
         values = getattr(est, name)
         if values is not None and (name != "roughness" or result.model not in LAMBERTIAN):
             writers.append(lambda name=name, values=values: write_npy(folder / f"{name}.npy", values))

@@ -23,6 +23,7 @@ from photostereo.estimate.lambertian import (
     observation_noise,
     official_baseline,
 )
+from photostereo.estimate.specular import SPECULAR_MODELS
 from photostereo.stack import ImageStack
 from photostereo.threads import solver_threads
 
@@ -30,7 +31,7 @@ LAMBERTIAN_MODELS = ("lambertian", "lambertian-robust")
 ROUGH_MODELS = ("oren-nayar", "oren-nayar-full", "fujii", "eon")
 AUTO = "auto"
 """Choose the model and the roughness granularity from the data (:mod:`photostereo.estimate.select`)."""
-MODELS = LAMBERTIAN_MODELS + ROUGH_MODELS + (AUTO,)
+MODELS = LAMBERTIAN_MODELS + ROUGH_MODELS + SPECULAR_MODELS + (AUTO,)
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = [
@@ -133,6 +134,12 @@ def _unit_shading(model: str, normals: np.ndarray, lights: np.ndarray, roughness
     n = np.nan_to_num(normals)
     if model in LAMBERTIAN_MODELS:
         return np.maximum(lights @ n.T, 0.0)
+    if model in SPECULAR_MODELS:  # the diffuse part: the albedo is the diffuse reflectance
+        from photostereo.estimate.specular import DIFFUSE_MODELS
+
+        model = DIFFUSE_MODELS[model]
+        if roughness is None:  # a Lambertian diffuse part
+            return np.maximum(lights @ n.T, 0.0)
     from photostereo.estimate.oren_nayar import unit_shading
 
     return unit_shading(model, n, lights, np.nan_to_num(roughness))
@@ -168,7 +175,11 @@ def estimate_normals(
         Oren-Nayar-type shading by Levenberg-Marquardt from the robust estimate;
         ``"auto"`` decides from the data which model, and which roughness mode,
         the scene needs (:func:`photostereo.estimate.select.select_model`; the
-        evidence is ``info["selection"]``).
+        evidence is ``info["selection"]``). The diffuse + specular models
+        (``"lambertian+specular"``, ``"oren-nayar+specular"``, ``"fujii+specular"``)
+        add fixed GGX lobes with non-negative weights and a Cauchy loss
+        (:mod:`photostereo.estimate.specular`; the lobe weights are the
+        estimate's ``specular`` map).
     roughness_mode : {"scene", "region", "pixel"}
         For the rough models: one roughness for the scene, one per region of
         ``regions``, or one per pixel (``"auto"`` chooses its own).
@@ -274,6 +285,8 @@ def _check_arguments(stack, model, roughness_mode, regions, max_iter, tile_pixel
     check_option("loss", loss, LOSSES)
     if loss != "l2" and model in ("lambertian", AUTO):
         raise PhotostereoError(f"loss: {loss!r} is for the fitted models, not {model!r} (it takes 'l2')")
+    if loss != "l2" and model in SPECULAR_MODELS:
+        raise PhotostereoError(f"loss: {model!r} fits with its own Cauchy loss (it takes 'l2')")
     if exclude is not None:
         if model == "lambertian":
             raise PhotostereoError("exclude: the official 'lambertian' baseline uses every observation; "
@@ -318,10 +331,10 @@ def _observations_to_fit(stack: ImageStack, model: str, intensities: np.ndarray,
             usable = usable & ~exclude
         if tile_pixels is None:
             lambertian = fit_lambertian_robust(intensities, lights, usable)
-    if model in ROUGH_MODELS + (AUTO,) or loss != "l2":  # the noise, not the exposure, decides what is dark
+    if model in ROUGH_MODELS + SPECULAR_MODELS + (AUTO,) or loss != "l2":  # the noise decides what is dark
         noise = observation_noise(intensities, lights, usable, stack.mask, fit=lambertian)
     saturated = None if model == "lambertian" else stack.saturated[:, stack.mask]
-    if model in ROUGH_MODELS or (model == AUTO and trim is not None):
+    if model in ROUGH_MODELS + SPECULAR_MODELS or (model == AUTO and trim is not None):
         usable = noise.usable(intensities, saturated)  # auto untrimmed takes this itself, from saturated
     elif model == "lambertian-robust":  # dark relative to each pixel's brightest, not to full scale
         usable = stack_unshadowed(stack, intensities)
@@ -519,6 +532,15 @@ def fit_observations(
         fit = _fit_rough(fit, intensities, usable, lights, model, roughness_mode, region_labels, max_iter,
                          progress, scene_roughness, noise)
         timings["rough_fit"] = time.perf_counter() - t0
+    if model in SPECULAR_MODELS:
+        from photostereo.estimate.specular import fit_diffuse_specular, lobe_light
+
+        t0 = time.perf_counter()
+        fit = fit_diffuse_specular(intensities, usable, lights, fit, model, noise=noise)
+        # Highlights are the light's colour: off each channel before its diffuse albedo.
+        colour = colour - lobe_light(fit.normals, lights, fit.specular,
+                                     fit.info["specular"]["lobe_alphas"])[..., None].astype(np.float32)
+        timings["specular_fit"] = time.perf_counter() - t0
     used = None if model == "lambertian" else usable
     if loss != "l2":
         from photostereo.estimate.observations import fit_robust
@@ -653,5 +675,7 @@ def to_maps(mask: np.ndarray, num_lights: int, fit: PixelFit, albedo_c: np.ndarr
         uncertainty=None if fit.uncertainty is None else scatter(fit.uncertainty, np.nan, np.float32),
         iterations=None if fit.iterations is None else scatter(fit.iterations, 0, np.int32),
         converged=None if fit.converged is None else scatter(fit.converged, False, bool),
+        specular=None if fit.specular is None else scatter(fit.specular, np.nan, np.float32,
+                                                            (fit.specular.shape[1],)),
         info=info,
     )
