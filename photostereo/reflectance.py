@@ -53,7 +53,8 @@ from photostereo.errors import PhotostereoError
 __all__ = [
     "MODELS", "ROUGHNESS_UNITS", "ROUGHNESS_BOUNDS", "LINEAR_IN_ALBEDO", "FON_C1", "FON_C2",
     "check_model", "tangent_basis", "retract", "fon_g", "local_shading", "radiance",
-    "radiance_and_jacobian", "directional_albedo"
+    "radiance_and_jacobian", "directional_albedo", "ggx_distribution", "half_vectors", "ggx_lobe",
+    "ggx_lobe_and_jacobian"
 ]
 
 
@@ -785,6 +786,22 @@ def ggx_distribution(cos_h, alpha):
     Returns
     -------
     d, dd_dcos : ndarray float64, shaped like ``cos_h``
+
+    References
+    ----------
+    .. [1] Walter, B., Marschner, S. R., Li, H., & Torrance, K. E. (2007). Microfacet
+           models for refraction through rough surfaces. Eurographics Symposium on
+           Rendering (EGSR 2007), 195-206.
+
+    Examples
+    --------
+    The peak ``1 / (pi alpha^2)`` at ``n.h = 1``, and how fast a narrow lobe falls off:
+
+    >>> import numpy as np
+    >>> from photostereo.reflectance import ggx_distribution
+    >>> d, dd_dcos = ggx_distribution(np.array([1.0, 0.9]), 0.2)
+    >>> np.round(d, 3).tolist(), np.round(dd_dcos, 3).tolist()
+    ([7.958, 0.257], [763.944, 4.0])
     """
     c = np.asarray(cos_h, dtype=np.float64)
     a2 = alpha * alpha
@@ -794,7 +811,31 @@ def ggx_distribution(cos_h, alpha):
 
 
 def half_vectors(lights, view=VIEW) -> np.ndarray:
-    """(K, 3) float64 unit half vectors ``normalize(l + v)`` of unit lights and view."""
+    """(K, 3) float64 unit half vectors ``normalize(l + v)`` of unit lights and view.
+
+    Parameters
+    ----------
+    lights : (K, 3) float
+        Unit directions toward the lights.
+    view : (3,) float
+        Unit vector toward the camera (:data:`VIEW` by default).
+
+    Returns
+    -------
+    halves : (K, 3) float64
+
+    References
+    ----------
+    .. [1] Blinn, J. F. (1977). Models of light reflection for computer synthesized
+           pictures. Proceedings of SIGGRAPH '77, 192-198.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.reflectance import half_vectors
+    >>> np.round(half_vectors(np.array([[0.6, 0.0, 0.8], [0.0, 0.0, 1.0]])), 3).tolist()
+    [[0.316, 0.0, 0.949], [0.0, 0.0, 1.0]]
+    """
     h = np.asarray(lights, dtype=np.float64) + np.asarray(view, dtype=np.float64)
     return h / np.maximum(np.linalg.norm(h, axis=1, keepdims=True), _TINY)
 
@@ -837,6 +878,24 @@ def ggx_lobe(normals, lights, alpha, view=VIEW) -> np.ndarray:
     ------
     PhotostereoError
         Bad shapes, non-finite input or ``alpha <= 0``.
+
+    References
+    ----------
+    .. [1] Walter, B., Marschner, S. R., Li, H., & Torrance, K. E. (2007). Microfacet
+           models for refraction through rough surfaces. Eurographics Symposium on
+           Rendering (EGSR 2007), 195-206.
+
+    Examples
+    --------
+    A normal facing the camera and one tilted 37 degrees, under an overhead light and
+    one 37 degrees off: bright where the half vector meets the normal.
+
+    >>> import numpy as np
+    >>> from photostereo.reflectance import ggx_lobe
+    >>> normals = np.array([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8]])
+    >>> lights = np.array([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8]])
+    >>> np.round(ggx_lobe(normals, lights, 0.2), 3).tolist()
+    [[1.989, 0.027], [0.172, 0.215]]
     """
     _, _, _, ci, ch, cr, _ = _ggx_inputs(normals, lights, alpha, view)
     return np.where((ci > 0.0) & (ch > 0.0), ggx_distribution(ch, alpha)[0] / (4.0 * cr), 0.0)
@@ -856,6 +915,26 @@ def ggx_lobe_and_jacobian(normals, lights, alpha, view=VIEW) -> tuple[np.ndarray
     d_normal : (K, P, 2) float64
         Derivative along the two tangent directions of :func:`tangent_basis`
         (as :attr:`Shading.d_normal`).
+
+    References
+    ----------
+    .. [1] Walter, B., Marschner, S. R., Li, H., & Torrance, K. E. (2007). Microfacet
+           models for refraction through rough surfaces. Eurographics Symposium on
+           Rendering (EGSR 2007), 195-206.
+
+    Examples
+    --------
+    The derivative against a finite difference along the first tangent direction:
+
+    >>> import numpy as np
+    >>> from photostereo.reflectance import ggx_lobe, ggx_lobe_and_jacobian, retract
+    >>> normals = np.array([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8]])
+    >>> lights = np.array([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8]])
+    >>> value, d_normal = ggx_lobe_and_jacobian(normals, lights, 0.2)
+    >>> moved = retract(normals, np.array([[1e-6, 0.0], [1e-6, 0.0]]))
+    >>> difference = (ggx_lobe(moved, lights, 0.2) - value) / 1e-6
+    >>> d_normal.shape, np.round(d_normal[..., 0], 3).tolist(), bool(np.allclose(difference, d_normal[..., 0], atol=1e-4))
+    ((2, 2, 2), [[0.0, -0.108], [1.458, -1.661]], True)
     """
     n, v, h, ci, ch, cr, seen = _ggx_inputs(normals, lights, alpha, view)
     on = (ci > 0.0) & (ch > 0.0)

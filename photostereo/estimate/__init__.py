@@ -37,7 +37,7 @@ MODELS = LAMBERTIAN_MODELS + ROUGH_MODELS + SPECULAR_MODELS + (AUTO,)
 __all__ = [
     "MODELS", "LAMBERTIAN_MODELS", "ROUGH_MODELS", "AUTO", "NormalEstimate", "PixelFit", "estimate_normals",
     "fit_lambertian", "fit_lambertian_robust", "fit_observations", "distrust_unseen_and_unlit",
-    "light_condition_number", "masked_observations", "masked_colour", "channel_albedo",
+    "LOW_SIGNAL_ALBEDO", "light_condition_number", "masked_observations", "masked_colour", "channel_albedo",
 ]
 
 

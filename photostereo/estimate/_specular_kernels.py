@@ -22,6 +22,9 @@ from numba import njit, prange
 
 from photostereo.estimate._kernels import _pixel_constants, _shade
 
+# What the package uses: photostereo.estimate.specular calls the per-pixel fit.
+__all__ = ["fit_pixels"]
+
 MAX_LOBES = 4
 _TINY = 1e-12
 _MIN_CR = 1e-6

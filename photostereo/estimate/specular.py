@@ -46,6 +46,12 @@ from photostereo.reflectance import (
     retract,
 )
 
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = [
+    "LOBE_ALPHAS", "CAUCHY_SCALE", "DIFFUSE_MODELS", "SPECULAR_MODELS", "MAX_TURN_DEG", "MIN_RESIDUAL_GAIN",
+    "fit_specular", "fit_specular_reference", "lobe_light", "fit_diffuse_specular", "unsupported_pixels",
+]
+
 LOBE_ALPHAS = (0.05, 0.2)
 """GGX widths of the lobe dictionary, chosen with :data:`CAUCHY_SCALE` and the fallback
 rule leave-one-object-out on the ten DiLiGenT crops (benchmarks/bench_specular.py; grid:
@@ -126,6 +132,46 @@ def fit_specular(intensities, lights, usable, init_normals, *, floor=1.0 / 255.0
     cauchy : (P,) float64
         The final Cauchy scale of each pixel (an observation whose residual is
         within it has weight above 1/2).
+
+    References
+    ----------
+    .. [1] Walter, B., Marschner, S. R., Li, H., & Torrance, K. E. (2007). Microfacet
+           models for refraction through rough surfaces. Eurographics Symposium on
+           Rendering (EGSR 2007), 195-206.
+    .. [2] Lawson, C. L., & Hanson, R. J. (1974). Solving Least Squares Problems.
+           Prentice-Hall (non-negative least squares).
+    .. [3] Holland, P. W., & Welsch, R. E. (1977). Robust regression using iteratively
+           reweighted least-squares. Communications in Statistics - Theory and Methods,
+           6(9), 813-827.
+    .. [4] Kaufman, L. (1975). A variable projection method for solving separable
+           nonlinear least squares problems. BIT Numerical Mathematics, 15(1), 49-57.
+
+    Examples
+    --------
+    Three pixels of albedo 0.5 under 20 lights, two with GGX highlights, 0.2% noise:
+    robust Lambertian leans toward the highlights; the lobe fit recovers the normals,
+    the albedo and the lobe weights.
+
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> from photostereo.estimate.lambertian import fit_lambertian_robust
+    >>> from photostereo.estimate.specular import lobe_light
+    >>> lights = synthetic.cone_lights(20, 45.0, seed=3)
+    >>> truth = np.array([[0.2, 0.1, 0.97], [0.3, -0.1, 0.95], [-0.4, 0.2, 0.89]])
+    >>> truth /= np.linalg.norm(truth, axis=1, keepdims=True)
+    >>> weights = np.array([[0.0, 0.03], [0.003, 0.0], [0.0, 0.0]])  # a broad, a narrow, no highlight
+    >>> values = 0.5 * np.maximum(lights @ truth.T, 0.0) + lobe_light(truth, lights, weights)
+    >>> values += np.random.default_rng(0).normal(0.0, 0.002, values.shape)
+    >>> usable = np.ones(values.shape, bool)
+    >>> start = fit_lambertian_robust(values, lights, usable)
+    >>> def error_deg(normals):
+    ...     return np.round(np.degrees(np.arccos(np.clip((normals * truth).sum(axis=1), -1, 1))), 2).tolist()
+    >>> from photostereo.estimate.specular import fit_specular
+    >>> fit, lobes, cauchy = fit_specular(values, lights, usable, start.normals, floor=0.002)
+    >>> error_deg(start.normals), error_deg(fit.normals)
+    ([2.88, 0.59, 0.11], [0.16, 0.14, 0.12])
+    >>> np.round(fit.albedo, 3).tolist(), np.round(lobes, 3).tolist()
+    ([0.5, 0.5, 0.5], [[0.0, 0.031], [0.003, 0.0], [0.0, 0.0]])
     """
     from photostereo.estimate import _specular_kernels as kernels
     from photostereo.estimate._kernels import MODEL_CODES
@@ -183,6 +229,56 @@ def fit_specular_reference(intensities, lights, usable, init_normals, *, floor=1
     Kaufman Gauss-Newton step that must lower the weighted cost; three
     iterations from each distinct start, then on from the best) with SciPy's NNLS for
     the coefficients.
+
+    Parameters
+    ----------
+    intensities, lights, usable, init_normals, floor, diffuse, roughness, alphas, scale, max_iter
+        As :func:`fit_specular`.
+
+    Returns
+    -------
+    fit : PixelFit
+    lobes : (P, J) float64
+    cauchy : (P,) float64
+        As :func:`fit_specular`.
+
+    References
+    ----------
+    .. [1] Walter, B., Marschner, S. R., Li, H., & Torrance, K. E. (2007). Microfacet
+           models for refraction through rough surfaces. Eurographics Symposium on
+           Rendering (EGSR 2007), 195-206.
+    .. [2] Lawson, C. L., & Hanson, R. J. (1974). Solving Least Squares Problems.
+           Prentice-Hall (non-negative least squares).
+    .. [3] Holland, P. W., & Welsch, R. E. (1977). Robust regression using iteratively
+           reweighted least-squares. Communications in Statistics - Theory and Methods,
+           6(9), 813-827.
+    .. [4] Kaufman, L. (1975). A variable projection method for solving separable
+           nonlinear least squares problems. BIT Numerical Mathematics, 15(1), 49-57.
+
+    Examples
+    --------
+    Two pixels with a narrow and a broad highlight, fitted by both from robust
+    Lambertian (whose second normal is 2.5 degrees off):
+
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> from photostereo.estimate.lambertian import fit_lambertian_robust
+    >>> from photostereo.estimate.specular import fit_specular, fit_specular_reference, lobe_light
+    >>> lights = synthetic.cone_lights(16, 45.0, seed=5)
+    >>> truth = np.array([[0.3, -0.1, 0.95], [0.1, 0.2, 0.97]])
+    >>> truth /= np.linalg.norm(truth, axis=1, keepdims=True)
+    >>> values = 0.5 * np.maximum(lights @ truth.T, 0.0) + lobe_light(truth, lights, np.array([[0.003, 0.0], [0.0, 0.03]]))
+    >>> values += np.random.default_rng(1).normal(0.0, 0.002, values.shape)
+    >>> usable = np.ones(values.shape, bool)
+    >>> start = fit_lambertian_robust(values, lights, usable).normals
+    >>> reference, lobes, _ = fit_specular_reference(values, lights, usable, start, floor=0.002)
+    >>> compiled = fit_specular(values, lights, usable, start, floor=0.002)[0]
+    >>> def error_deg(normals):
+    ...     return np.round(np.degrees(np.arccos(np.clip((normals * truth).sum(axis=1), -1, 1))), 2).tolist()
+    >>> error_deg(start), error_deg(reference.normals), error_deg(compiled.normals)
+    ([0.09, 2.48], [0.27, 0.29], [0.27, 0.29])
+    >>> np.round(lobes, 3).tolist()
+    [[0.006, 0.0], [0.001, 0.027]]
     """
     obs, lights, use, start, floor, rough, alphas = _checked(intensities, lights, usable, init_normals, floor,
                                                             diffuse, roughness, alphas)
@@ -270,7 +366,37 @@ choice of 7 of the 10 leave-one-object-out folds (benchmarks/bench_specular.py).
 
 
 def lobe_light(normals, lights, lobes, alphas=LOBE_ALPHAS) -> np.ndarray:
-    """(K, P) float64 specular light ``sum_j w_j S_j`` of P pixels' (P, J) lobe weights."""
+    """(K, P) float64 specular light ``sum_j w_j S_j`` of P pixels' (P, J) lobe weights.
+
+    Parameters
+    ----------
+    normals : (P, 3) float
+        NaN rows give 0.
+    lights : (K, 3) float
+    lobes : (P, J) float
+        Lobe weights (NaN counts as 0).
+    alphas : sequence of J floats
+        The lobes' GGX widths (:data:`LOBE_ALPHAS` by default).
+
+    Returns
+    -------
+    light : (K, P) float64
+
+    References
+    ----------
+    .. [1] Walter, B., Marschner, S. R., Li, H., & Torrance, K. E. (2007). Microfacet
+           models for refraction through rough surfaces. Eurographics Symposium on
+           Rendering (EGSR 2007), 195-206.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.estimate.specular import lobe_light
+    >>> normal = np.array([[0.0, 0.0, 1.0]])
+    >>> lights = np.array([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8]])
+    >>> np.round(lobe_light(normal, lights, np.array([[0.0, 0.03]])), 4).tolist()
+    [[0.0597], [0.0052]]
+    """
     n = np.nan_to_num(normals)
     w = np.nan_to_num(lobes)
     return sum(w[:, j][None, :] * ggx_lobe(n, lights, alpha) for j, alpha in enumerate(alphas))
@@ -338,6 +464,46 @@ def fit_diffuse_specular(intensities, usable, lights, start: PixelFit, model: st
         ``specular`` (P, J) the lobe weights; ``roughness`` the diffuse model's
         scene roughness (rough models); ``info["specular"]`` the lobe widths,
         the Cauchy scale and the pixels that fell back to the start.
+
+    References
+    ----------
+    .. [1] Walter, B., Marschner, S. R., Li, H., & Torrance, K. E. (2007). Microfacet
+           models for refraction through rough surfaces. Eurographics Symposium on
+           Rendering (EGSR 2007), 195-206.
+    .. [2] Lawson, C. L., & Hanson, R. J. (1974). Solving Least Squares Problems.
+           Prentice-Hall (non-negative least squares).
+    .. [3] Holland, P. W., & Welsch, R. E. (1977). Robust regression using iteratively
+           reweighted least-squares. Communications in Statistics - Theory and Methods,
+           6(9), 813-827.
+    .. [4] Kaufman, L. (1975). A variable projection method for solving separable
+           nonlinear least squares problems. BIT Numerical Mathematics, 15(1), 49-57.
+    .. [5] The diffuse + specular models of the README, section "Using it"
+           (``--model lambertian+specular``).
+
+    Examples
+    --------
+    The pixels of :func:`fit_specular`'s example (the two with highlights shown):
+
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> from photostereo.estimate.lambertian import fit_lambertian_robust
+    >>> from photostereo.estimate.specular import lobe_light
+    >>> lights = synthetic.cone_lights(20, 45.0, seed=3)
+    >>> truth = np.array([[0.2, 0.1, 0.97], [0.3, -0.1, 0.95], [-0.4, 0.2, 0.89]])
+    >>> truth /= np.linalg.norm(truth, axis=1, keepdims=True)
+    >>> weights = np.array([[0.0, 0.03], [0.003, 0.0], [0.0, 0.0]])  # a broad, a narrow, no highlight
+    >>> values = 0.5 * np.maximum(lights @ truth.T, 0.0) + lobe_light(truth, lights, weights)
+    >>> values += np.random.default_rng(0).normal(0.0, 0.002, values.shape)
+    >>> usable = np.ones(values.shape, bool)
+    >>> start = fit_lambertian_robust(values, lights, usable)
+    >>> def error_deg(normals):
+    ...     return np.round(np.degrees(np.arccos(np.clip((normals * truth).sum(axis=1), -1, 1))), 2).tolist()
+    >>> from photostereo.estimate.specular import fit_diffuse_specular
+    >>> from photostereo.noise import NoiseModel
+    >>> fit = fit_diffuse_specular(values, usable, lights, start, "lambertian+specular",
+    ...                            noise=NoiseModel(0.002 ** 2, 0.0))
+    >>> error_deg(fit.normals)[:2], np.round(fit.specular[:2], 3).tolist(), fit.info["model"]
+    ([0.16, 0.14], [[0.0, 0.031], [0.003, 0.0]], 'lambertian+specular')
     """
     if model not in DIFFUSE_MODELS:
         raise PhotostereoError(f"model: {model!r} is not one of {', '.join(SPECULAR_MODELS)}")
@@ -401,6 +567,28 @@ def unsupported_pixels(fit: PixelFit, start: PixelFit, max_turn_deg=MAX_TURN_DEG
     Returns
     -------
     unsupported : (P,) bool
+
+    References
+    ----------
+    .. [1] The diffuse + specular models of the README, section "Using it", and
+           benchmarks/bench_specular.py (the leave-one-object-out choice of
+           :data:`MAX_TURN_DEG` and :data:`MIN_RESIDUAL_GAIN`).
+
+    Examples
+    --------
+    Three lobe fits against their robust Lambertian fits: one turned 30 degrees whose
+    residual barely fell, one turned as far whose residual halved, one not turned.
+
+    >>> import numpy as np
+    >>> from photostereo.estimate._result import PixelFit
+    >>> from photostereo.estimate.specular import unsupported_pixels
+    >>> tilted = [np.sin(np.radians(30.0)), 0.0, np.cos(np.radians(30.0))]
+    >>> start = PixelFit(normals=np.array([[0.0, 0.0, 1.0]] * 3), albedo=np.full(3, 0.5),
+    ...                  valid=np.ones(3, bool), residual=np.full(3, 0.01))
+    >>> fit = PixelFit(normals=np.array([tilted, tilted, [0.0, 0.0, 1.0]]), albedo=np.full(3, 0.5),
+    ...                valid=np.ones(3, bool), residual=np.array([0.009, 0.005, 0.009]))
+    >>> unsupported_pixels(fit, start).tolist()
+    [True, False, False]
     """
     cos = np.einsum("pc,pc->p", np.nan_to_num(fit.normals), np.nan_to_num(start.normals))
     turned = cos < np.cos(np.radians(max_turn_deg))
