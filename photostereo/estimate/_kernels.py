@@ -199,6 +199,10 @@ def normal_equations(code, obs, used, lights, normals, albedo, rough, with_rough
                      cost, hessian, gradient, albedo_out):
     """Fill each pixel's cost, GN Hessian, gradient and albedo (see oren_nayar._equations).
 
+    About 100 lines on purpose: one compiled ``prange`` loop over the pixels that
+    accumulates the shading, its derivatives and the normal equations in one pass over
+    each pixel's observations; split, every observation would be visited once per piece.
+
     Parameters
     ----------
     code : int

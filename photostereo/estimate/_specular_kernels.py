@@ -300,6 +300,10 @@ def fit_pixels(code, rough, obs, used, lights, halves, alphas, init, floor, scal
                normals_out, coef_out, residual_out, scale_out, inliers_out, iterations_out):
     """Fit every pixel's normal, albedo and lobe weights.
 
+    About 100 lines on purpose: one compiled ``prange`` loop over the pixels, whose
+    per-pixel work (starts, Levenberg-Marquardt steps, the NNLS) runs in registers and
+    small scratch arrays; split into functions it would pass those arrays per pixel.
+
     Each start runs :data:`_PROBE_ITER` iterations; the pixel then continues
     from the start of least Cauchy loss (at the smallest of the starts' scales).
 
