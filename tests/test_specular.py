@@ -112,3 +112,22 @@ def test_too_few_lights_is_a_one_line_error():
     surface, lights, _, values = _shiny_sphere((12, 12), lights=lights)
     with pytest.raises(PhotostereoError, match=r"^lights: lambertian\+specular needs at least 5 lights.*got 4$"):
         estimate_normals(_stack(surface, lights, values), "lambertian+specular")
+
+
+def test_the_fit_is_the_same_on_identical_input_when_starts_coincide():
+    """Two of the three starts within a degree: the skipped one's unset state must never win
+    (under fastmath an ``inf`` marker was dropped and NaN normals came back now and then)."""
+    from photostereo.estimate.lambertian import fit_lambertian_robust
+    from photostereo.estimate.specular import fit_specular, lobe_light, specular_starts
+
+    lights = synthetic.cone_lights(20, 45.0, seed=3)
+    truth = np.array([[0.0, 0.0, 1.0], [0.3, 0.1, 0.95], [-0.4, 0.2, 0.89]])
+    truth /= np.linalg.norm(truth, axis=1, keepdims=True)
+    y = 0.5 * np.maximum(lights @ truth.T, 0) + lobe_light(truth, lights,
+                                                            np.array([[0.0, 0.05], [0.004, 0.0], [0.0, 0.0]]))
+    y = y + np.random.default_rng(0).normal(0, 0.002, y.shape)
+    usable = np.ones(y.shape, bool)
+    starts = specular_starts(y, usable, lights, fit_lambertian_robust(y, lights, usable))
+    runs = [fit_specular(y, lights, usable, starts, floor=1 / 255)[0].normals for _ in range(30)]
+    assert np.isfinite(runs[0]).all()
+    assert all(np.array_equal(run, runs[0]) for run in runs[1:])

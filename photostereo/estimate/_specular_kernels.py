@@ -369,6 +369,7 @@ def fit_pixels(code, rough, obs, used, lights, halves, alphas, init, floor, scal
         its = np.zeros(num_starts, dtype=np.int64)
         resids = np.empty((num_starts, count))
         scales = np.empty(num_starts)
+        skipped = np.zeros(num_starts, dtype=np.bool_)
         trial_cols = np.empty((count, num_cols))
         trial_dcols = np.empty((count, num_cols, 2))
         trial_coef = np.zeros(num_cols)
@@ -385,35 +386,40 @@ def fit_pixels(code, rough, obs, used, lights, halves, alphas, init, floor, scal
                 if (init[st, p, 0] * init[other, p, 0] + init[st, p, 1] * init[other, p, 1]
                         + init[st, p, 2] * init[other, p, 2]) > _SAME_START_COS:
                     duplicate = True
-            if duplicate:
-                scales[st] = np.inf
-                continue
-            state = states[st]
-            state[0], state[1], state[2], state[3] = init[st, p, 0], init[st, p, 1], init[st, p, 2], 0.0
-            lams[st] = _LAMBDA_START
-            w[:] = 1.0
-            _columns(code, consts, state[0], state[1], state[2], lights, halves, alphas, idx, cols[st], dcols[st])
-            _weighted_fit(cols[st], y, w, coefs[st], gram, rhs, work_a, work_b, work_x, sel)
-            probe = max_iter if num_starts == 1 else min(_PROBE_ITER, max_iter)
-            its[st] = _levenberg_marquardt(code, consts, lights, halves, alphas, idx, y, floor[p], scale_factor,
-                                           probe, state, lams[st:st + 1], cols[st], dcols[st], coefs[st], w,
-                                           resids[st], trial_cols, trial_dcols, trial_coef, gram, rhs,
-                                           work_a, work_b, work_x, sel)
-            scales[st] = _cauchy_weights(cols[st], coefs[st], y, scale_factor, floor[p], resids[st], w)
+            # A flag, not scales[st] = inf: under fastmath the compiler may assume no value is
+            # infinite and drop the test, and a skipped start's unset state then won now and
+            # then (identical inputs gave NaN normals).
+            skipped[st] = duplicate
+            if not duplicate:
+                state = states[st]
+                state[0], state[1], state[2], state[3] = init[st, p, 0], init[st, p, 1], init[st, p, 2], 0.0
+                lams[st] = _LAMBDA_START
+                w[:] = 1.0
+                _columns(code, consts, state[0], state[1], state[2], lights, halves, alphas, idx, cols[st],
+                         dcols[st])
+                _weighted_fit(cols[st], y, w, coefs[st], gram, rhs, work_a, work_b, work_x, sel)
+                probe = max_iter if num_starts == 1 else min(_PROBE_ITER, max_iter)
+                its[st] = _levenberg_marquardt(code, consts, lights, halves, alphas, idx, y, floor[p], scale_factor,
+                                               probe, state, lams[st:st + 1], cols[st], dcols[st], coefs[st], w,
+                                               resids[st], trial_cols, trial_dcols, trial_coef, gram, rhs,
+                                               work_a, work_b, work_x, sel)
+                scales[st] = _cauchy_weights(cols[st], coefs[st], y, scale_factor, floor[p], resids[st], w)
         best = 0
         if num_starts > 1:
             # The starts compared by their Cauchy loss at one scale, the smallest of theirs.
-            common = scales.min()
-            best_loss = np.inf
+            common = scales[0]  # start 0 is never skipped
+            for st in range(1, num_starts):
+                if not skipped[st] and scales[st] < common:
+                    common = scales[st]
+            best_loss = -1.0  # none yet (a loss is >= 0; no infinity under fastmath)
             for st in range(num_starts):
-                if scales[st] == np.inf:
-                    continue
-                loss = 0.0
-                for i in range(count):
-                    q = resids[st, i] / common
-                    loss += math.log1p(q * q)
-                if loss < best_loss:
-                    best, best_loss = st, loss
+                if not skipped[st]:
+                    loss = 0.0
+                    for i in range(count):
+                        q = resids[st, i] / common
+                        loss += math.log1p(q * q)
+                    if best_loss < 0.0 or loss < best_loss:
+                        best, best_loss = st, loss
             its[best] += _levenberg_marquardt(code, consts, lights, halves, alphas, idx, y, floor[p], scale_factor,
                                               max_iter - its[best], states[best], lams[best:best + 1], cols[best],
                                               dcols[best], coefs[best], w, resids[best], trial_cols, trial_dcols,
