@@ -383,8 +383,13 @@ def test_auto_trims_a_glossy_object_where_trimming_predicts_held_out_lights_bett
             ("trimmed", estimate_normals(stack, "lambertian-robust", trim=(0.1, 0.5))))}
         verdict = auto.info["selection"]["trimming"]
         assert auto.info["model"] == "lambertian-robust" and verdict["richer_predicts_better"] is trims
-        assert errors["auto"] == pytest.approx(errors["trimmed" if trims else "robust"], abs=1e-9)
-        assert errors["auto"] == pytest.approx(min(errors["robust"], errors["trimmed"]), abs=1e-9)
+        # auto trims within the noise model's lit set, `trim=` within robust Lambertian's
+        # unshadowed one: on the glossy sphere both beat every-observation robust Lambertian.
+        if trims:
+            assert errors["auto"] < 0.6 * errors["robust"] and errors["trimmed"] < 0.6 * errors["robust"]
+        else:
+            assert errors["auto"] == pytest.approx(errors["robust"], abs=1e-9)
+            assert errors["robust"] < errors["trimmed"]
     assert estimate_normals(glossy, "auto", trim=(0.1, 0.5)).info["selection"]["trimming"] is None
 
 
@@ -472,3 +477,18 @@ def test_auto_fits_robust_lambertian_to_every_pixel_once(monkeypatch):
     est = estimate_normals(stack, "auto")
     assert est.info["model"] == "lambertian-robust" and not est.info["selection"]["trimming"]["richer_predicts_better"]
     assert sizes.count(pixels) == 1
+
+
+def test_auto_never_trims_noise_level_shadows_into_the_fit():
+    """1% noise and 29% of the lit observations in cast shadow at noise level: the shadows
+    are the middle of each pixel's ranking, so trimming within the unshadowed set kept
+    them (66.7 deg against robust Lambertian's 14.4); auto trims within the noise model's lit set."""
+    from benchmarks.scenes import build_scene
+    from benchmarks.stability import BASE
+    from photostereo.estimate import estimate_normals
+    from photostereo.evaluate import evaluate_normals
+
+    stack = build_scene(BASE.with_(noise=0.01, occluded=0.4)).stack
+    errors = {model: evaluate_normals(estimate_normals(stack, model).normals, stack.normals_gt, stack.mask)["mean"]
+              for model in ("auto", "lambertian-robust")}
+    assert errors["auto"] <= errors["lambertian-robust"] + 0.5

@@ -1763,9 +1763,12 @@ def fit_auto(intensities, usable, colour, lights, mask, *, max_iter: int | None 
                              progress=progress, decision_progress=decision_progress, **options)
     trimming = None
     if consider_trim and selection.roughness_mode is None and lights.shape[0] >= MIN_HOLDOUT_LIGHTS:
-        trimming = trimming_pays(intensities, lights, usable)
+        # Trim within what the noise model calls lit: noise-level shadows counted as usable
+        # would be the middle of the ranking, and trimming would keep them (1% noise, 29% of
+        # the lit observations in cast shadow: 66.7 deg trimmed, 14.4 untrimmed).
+        trimming = trimming_pays(intensities, lights, decided)
         if trimming["richer_predicts_better"]:
-            trimmed = rank_trim(intensities, usable, trimming["trim"])
+            trimmed = rank_trim(intensities, decided, trimming["trim"])
             fit, base_albedo, trimmed_timings = fit_observations(intensities, trimmed, colour, lights,
                                                                  "lambertian-robust", tile_pixels=tile_pixels)
             timings["lambertian_trimmed"] = trimmed_timings["lambertian"]
