@@ -187,7 +187,7 @@ def test_band_memory_stays_within_the_model(stacks, model):
         # Plus a fixed allowance, inside the plan's BASELINE_BYTES: each band's thread-pool
         # limit (threadpoolctl) inspects the loaded libraries, ~230 KB once trimesh is loaded.
         assert peaks[rows] <= planned + FIXED_ALLOWANCE, (rows, peaks[rows], planned)
-    assert peaks[3] < peaks[h] / 4
+    assert peaks[3] < peaks[h] / 4 + FIXED_ALLOWANCE / 2  # the fixed part is in both
 
 
 def test_auto_decides_on_a_strided_subimage_then_fits_the_bands(stacks):

@@ -50,6 +50,7 @@ from photostereo.reflectance import (
 __all__ = [
     "LOBE_ALPHAS", "CAUCHY_SCALE", "DIFFUSE_MODELS", "SPECULAR_MODELS", "MAX_TURN_DEG", "MIN_RESIDUAL_GAIN",
     "fit_specular", "fit_specular_reference", "lobe_light", "fit_diffuse_specular", "unsupported_pixels",
+    "specular_starts",
 ]
 
 LOBE_ALPHAS = (0.05, 0.2)
@@ -428,6 +429,25 @@ def specular_starts(intensities, usable, lights, start: PixelFit) -> np.ndarray:
     has local minima where a broad highlight covers many lights (DiLiGenT cow:
     from the robust Lambertian start alone its error was 31.5 deg, from the true
     normals 9.9 deg).
+
+    References
+    ----------
+    .. [1] Blinn, J. F. (1977). Models of light reflection for computer synthesized
+           pictures. SIGGRAPH '77, 192-198 (the half vector).
+    .. [2] The observation trimming of the README, section "Using it" (``--trim``).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> from photostereo.estimate.lambertian import fit_lambertian_robust
+    >>> from photostereo.estimate.specular import specular_starts
+    >>> lights = synthetic.cone_lights(20, 45.0, seed=3)
+    >>> y = 0.5 * np.maximum(lights @ np.array([[0.0, 0.0, 1.0]]).T, 0.0)
+    >>> usable = np.ones(y.shape, bool)
+    >>> starts = specular_starts(y, usable, lights, fit_lambertian_robust(y, lights, usable))
+    >>> starts.shape, np.round(starts[0, 0], 3).tolist()
+    ((3, 1, 3), [0.0, 0.0, 1.0])
     """
     from photostereo.estimate.lambertian import fit_lambertian_robust
     from photostereo.estimate.observations import DEFAULT_TRIM, rank_trim
