@@ -267,9 +267,8 @@ def estimate_normals(
     lambertian-robust 5.7
     oren-nayar 0.0
     """
-    _check_arguments(stack, model, roughness_mode, regions, max_iter, tile_pixels, progress, trim, loss, exclude)
-    check_type("decision_progress", decision_progress, Callable, "a callable decision_progress(done, total)",
-               optional=True)
+    _check_arguments(stack, model, roughness_mode, regions, max_iter, tile_pixels, progress, trim, loss, exclude,
+                     decision_progress)
     start = time.perf_counter()
     colour = masked_colour(stack)
     intensities = to_grey(colour, clip=False)  # as masked_observations, from the one gather of the mask
@@ -294,7 +293,7 @@ def estimate_normals(
 
 
 def _check_arguments(stack, model, roughness_mode, regions, max_iter, tile_pixels, progress, trim, loss,
-                     exclude) -> None:
+                     exclude, decision_progress) -> None:
     """Raise a :class:`PhotostereoError` naming the first wrong argument of :func:`estimate_normals`."""
     check_type("stack", stack, ImageStack, "an ImageStack (photostereo.load_stack or ImageStack.from_arrays)")
     check_option("model", model, MODELS)
@@ -304,6 +303,8 @@ def _check_arguments(stack, model, roughness_mode, regions, max_iter, tile_pixel
     check_int("max_iter", max_iter, 1, optional=True)
     check_int("tile_pixels", tile_pixels, 1, optional=True)
     check_type("progress", progress, Callable, "a callable progress(done, total)", optional=True)
+    check_type("decision_progress", decision_progress, Callable, "a callable decision_progress(done, total)",
+               optional=True)
     from photostereo.estimate.observations import LOSSES
 
     check_option("loss", loss, LOSSES)
