@@ -25,9 +25,13 @@ from __future__ import annotations
 
 import contextlib
 import sys
+import threading
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = ["BLAS_THREADS", "solver_threads"]
+
+_ACTIVE = threading.local()
+"""The limits :func:`solver_threads` has set in this thread, if any."""
 
 BLAS_THREADS = 1
 """BLAS threads during the per-pixel solves."""
@@ -64,15 +68,23 @@ def solver_threads(blas: int = BLAS_THREADS, numba_threads: int | None = None):
     >>> inside, blas_threads() == before
     ([1], True)
     """
+    if getattr(_ACTIVE, "limits", None) == (blas, numba_threads):
+        # Already inside the same limits (estimate_in_tiles around each band's solve_tile):
+        # setting them again would inspect every loaded library once more per band.
+        yield
+        return
     from threadpoolctl import threadpool_limits
 
     numba = sys.modules.get("numba") if numba_threads is not None else None
     previous = numba.get_num_threads() if numba is not None else None
+    outer = getattr(_ACTIVE, "limits", None)
     with threadpool_limits(limits=blas, user_api="blas"):
         if numba is not None:
             numba.set_num_threads(numba_threads)
+        _ACTIVE.limits = (blas, numba_threads)
         try:
             yield
         finally:
+            _ACTIVE.limits = outer
             if numba is not None:
                 numba.set_num_threads(previous)
