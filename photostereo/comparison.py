@@ -66,12 +66,6 @@ def check_models(models) -> list[str]:
         raise PhotostereoError(f"models: unknown model {unknown[0]!r} (choose from {', '.join(MODELS)})")
     if len(set(models)) != len(models):
         raise PhotostereoError("models: each model may be named once")
-    from photostereo.estimate.specular import SPECULAR_MODELS
-
-    shiny = [m for m in models if m in SPECULAR_MODELS]
-    if shiny:  # the held-out-light prediction has no lobe term yet
-        raise PhotostereoError(f"models: compare does not yet predict the diffuse + specular model {shiny[0]!r}; "
-                               "run it with reconstruct")
     return models
 
 
@@ -288,7 +282,11 @@ class Comparison:
 
 
 def reflectance_model(model: str) -> str:
-    """The forward model of an estimation model (both Lambertian variants predict Lambert)."""
+    """The diffuse forward model of an estimation model (both Lambertian variants and
+    ``lambertian+specular`` predict Lambert; the lobes are added by :func:`predict`)."""
+    from photostereo.estimate.specular import DIFFUSE_MODELS
+
+    model = DIFFUSE_MODELS.get(model, model)
     return "lambertian" if model.startswith("lambertian") else model
 
 
@@ -313,7 +311,8 @@ def grey_albedo(albedo: np.ndarray) -> np.ndarray:
     return albedo @ BT601_WEIGHTS
 
 
-def predict(model: str, normals: np.ndarray, albedo: np.ndarray, roughness, lights: np.ndarray) -> np.ndarray:
+def predict(model: str, normals: np.ndarray, albedo: np.ndarray, roughness, lights: np.ndarray,
+            lobes: np.ndarray | None = None, lobe_alphas=None) -> np.ndarray:
     """A model's grey prediction of P pixels under K lights.
 
     Parameters
@@ -323,27 +322,54 @@ def predict(model: str, normals: np.ndarray, albedo: np.ndarray, roughness, ligh
     normals : (P, 3) float
         Unit normals (finite).
     albedo : (P,) float
-        Grey albedo.
+        Grey albedo (the diffuse albedo of the diffuse + specular models).
     roughness : (P,) float, scalar or None
     lights : (K, 3) float
+    lobes : (P, J) float, optional
+        The diffuse + specular models: the lobe weights (the estimate's
+        ``specular``), whose light is added to the diffuse prediction.
+    lobe_alphas : sequence of J floats, optional
+        Their GGX widths (:data:`photostereo.estimate.specular.LOBE_ALPHAS` by default).
 
     Returns
     -------
     prediction : (K, P) float64
+
+    References
+    ----------
+    .. [1] The comparison of the README, section "Using it" (``photostereo compare``).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.comparison import predict
+    >>> normal, lights = np.array([[0.0, 0.0, 1.0]]), np.array([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8]])
+    >>> np.round(predict("lambertian-robust", normal, np.array([0.5]), None, lights), 4).tolist()
+    [[0.5], [0.4]]
+    >>> np.round(predict("lambertian+specular", normal, np.array([0.5]), None, lights,
+    ...                  lobes=np.array([[0.0, 0.03]])), 4).tolist()
+    [[0.5597], [0.4052]]
     """
+    from photostereo.estimate.specular import LOBE_ALPHAS, SPECULAR_MODELS, lobe_light
     from photostereo.reflectance import radiance
 
     forward = reflectance_model(model)
     rough = 0.0 if roughness is None or forward == "lambertian" else np.nan_to_num(roughness)
-    return radiance(forward, normals, lights, albedo, rough)
+    prediction = radiance(forward, normals, lights, albedo, rough)
+    if model in SPECULAR_MODELS and lobes is not None:
+        prediction = prediction + lobe_light(normals, lights, lobes, LOBE_ALPHAS if lobe_alphas is None
+                                             else lobe_alphas)
+    return prediction
 
 
-def _pixel_values(estimate, mask: np.ndarray, pixels: np.ndarray):
-    """Normals (P, 3), grey albedo (P,), roughness (P,) or None at mask-relative ``pixels``."""
-    normals = estimate.normals[mask][pixels].astype(np.float64)
-    albedo = grey_albedo(estimate.albedo[mask][pixels])
-    rough = None if estimate.roughness is None else estimate.roughness[mask][pixels].astype(np.float64)
-    return normals, albedo, rough
+def _pixel_values(estimate, mask: np.ndarray, pixels: np.ndarray) -> dict:
+    """``predict``'s per-pixel arguments at mask-relative ``pixels``: normals (P, 3), grey
+    albedo (P,), roughness (P,) or None, and the lobes (P, J) and their widths or None."""
+    lobes = None if estimate.specular is None else estimate.specular[mask][pixels].astype(np.float64)
+    return {"normals": estimate.normals[mask][pixels].astype(np.float64),
+            "albedo": grey_albedo(estimate.albedo[mask][pixels]),
+            "roughness": None if estimate.roughness is None else estimate.roughness[mask][pixels].astype(np.float64),
+            "lobes": lobes, "lobe_alphas": (estimate.info.get("specular") or {}).get("lobe_alphas")}
 
 
 def rms_prediction_error(model: str, estimate, mask: np.ndarray, grey: np.ndarray, usable: np.ndarray,
@@ -387,8 +413,7 @@ def rms_prediction_error(model: str, estimate, mask: np.ndarray, grey: np.ndarra
     >>> round(rms_prediction_error("lambertian-robust", est, stack.mask, grey, usable, stack.light_directions, pixels), 4)
     0.0
     """
-    normals, albedo, rough = _pixel_values(estimate, mask, pixels)
-    prediction = predict(model, normals, albedo, rough, lights)
+    prediction = predict(model, lights=lights, **_pixel_values(estimate, mask, pixels))
     used = usable[:, pixels]
     if not used.any():
         return float("nan")
@@ -610,10 +635,9 @@ def _held_out_light(stack: ImageStack, models, index: int, options: dict, grey, 
         say(f"fitting {model} without light {index + 1}")
         est, _ = _timed_fit(reduced, model, options)
         pixels = np.flatnonzero(est.valid[stack.mask])
-        normals, albedo, rough = _pixel_values(est, stack.mask, pixels)
         flat = np.full(int(stack.mask.sum()), np.nan)
-        flat[pixels] = predict(_fitted_model(model, est), normals, albedo, rough,
-                               stack.light_directions[index : index + 1])[0]
+        flat[pixels] = predict(_fitted_model(model, est), lights=stack.light_directions[index : index + 1],
+                               **_pixel_values(est, stack.mask, pixels))[0]
         predictions[model] = flat
     scored = usable[index] & np.logical_and.reduce([np.isfinite(f) for f in predictions.values()])
     renders = {}

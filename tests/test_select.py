@@ -373,7 +373,8 @@ def test_auto_reports_the_progress_of_its_final_rough_fit():
 
 def test_auto_trims_a_glossy_object_where_trimming_predicts_held_out_lights_better():
     """Trimming helps the glossy sphere (its highlights bias every-observation Lambertian) and
-    hurts the matte, noisier one (fewer observations); auto tells which from held-out lights."""
+    hurts the matte, noisier one (fewer observations); auto tells which from held-out lights,
+    and where trimming pays fits the highlights with lobes."""
     glossy = render(specular=0.5, shininess=50, noise=0.002)
     matte = render(noise=0.01)
     for stack, trims in ((glossy, True), (matte, False)):
@@ -382,11 +383,10 @@ def test_auto_trims_a_glossy_object_where_trimming_predicts_held_out_lights_bett
             ("auto", auto), ("robust", estimate_normals(stack, "lambertian-robust")),
             ("trimmed", estimate_normals(stack, "lambertian-robust", trim=(0.1, 0.5))))}
         verdict = auto.info["selection"]["trimming"]
-        assert auto.info["model"] == "lambertian-robust" and verdict["richer_predicts_better"] is trims
-        # auto trims within the noise model's lit set, `trim=` within robust Lambertian's
-        # unshadowed one: on the glossy sphere both beat every-observation robust Lambertian.
-        if trims:
-            assert errors["auto"] < 0.6 * errors["robust"] and errors["trimmed"] < 0.6 * errors["robust"]
+        assert verdict["richer_predicts_better"] is trims
+        assert auto.info["model"] == ("lambertian+specular" if trims else "lambertian-robust")
+        if trims:  # both beat every-observation robust Lambertian, the lobes the more
+            assert errors["auto"] < 0.6 * errors["trimmed"] and errors["trimmed"] < 0.6 * errors["robust"]
         else:
             assert errors["auto"] == pytest.approx(errors["robust"], abs=1e-9)
             assert errors["robust"] < errors["trimmed"]
@@ -458,7 +458,9 @@ def test_regions_decided_on_a_coarse_grid_have_their_boundary_at_pixel_resolutio
 
 
 def test_auto_fits_robust_lambertian_to_every_pixel_once(monkeypatch):
-    """The noise model and auto's start are the same robust Lambertian fit: it is made once."""
+    """Two robust Lambertian fits of every pixel, each made once: the noise model's, of the
+    loader's flags, and auto's start, of the per-pixel dark rule's set (the noise model cannot
+    come from that one: :func:`test_auto_holds_like_oren_nayar_where_most_lit_observations_are_shadowed`)."""
     import photostereo.estimate as estimate
     import photostereo.estimate.lambertian as lambertian
     import photostereo.estimate.select as select_module
@@ -476,7 +478,7 @@ def test_auto_fits_robust_lambertian_to_every_pixel_once(monkeypatch):
         monkeypatch.setattr(module, "fit_lambertian_robust", counted)
     est = estimate_normals(stack, "auto")
     assert est.info["model"] == "lambertian-robust" and not est.info["selection"]["trimming"]["richer_predicts_better"]
-    assert sizes.count(pixels) == 1
+    assert sizes.count(pixels) == 2
 
 
 def test_auto_never_trims_noise_level_shadows_into_the_fit():
@@ -492,3 +494,23 @@ def test_auto_never_trims_noise_level_shadows_into_the_fit():
     errors = {model: evaluate_normals(estimate_normals(stack, model).normals, stack.normals_gt, stack.mask)["mean"]
               for model in ("auto", "lambertian-robust")}
     assert errors["auto"] <= errors["lambertian-robust"] + 0.5
+
+
+@pytest.mark.parametrize("noise, occluded", [(0.002, 0.6), (0.01, 0.4)])
+def test_auto_holds_like_oren_nayar_where_most_lit_observations_are_shadowed(noise, occluded):
+    """The stability sweeps' hard points (lit observations blacked out to the noise level):
+    the noise model came from the per-pixel dark rule's set, which keeps such observations,
+    and grew with the misfit until no pixel had 4 lit observations (sd 0.18 for a true 0.002)
+    or roughness was declined: auto gave robust Lambertian's 20.3 and 14.4 deg where
+    Oren-Nayar gets 0.34 and 1.75."""
+    from benchmarks.scenes import build_scene
+    from benchmarks.stability import BASE
+    from photostereo.estimate import estimate_normals
+    from photostereo.evaluate import evaluate_normals
+
+    stack = build_scene(BASE.with_(noise=noise, occluded=occluded)).stack
+    estimates = {model: estimate_normals(stack, model) for model in ("auto", "oren-nayar")}
+    errors = {model: evaluate_normals(est.normals, stack.normals_gt, stack.mask)["mean"]
+              for model, est in estimates.items()}
+    assert estimates["auto"].info["model"] == "oren-nayar"
+    assert errors["auto"] <= errors["oren-nayar"] + 0.05

@@ -50,11 +50,25 @@ def test_unknown_model_name_exits_2(tmp_path, capsys):
     assert "phong+specular" in capsys.readouterr().err
 
 
-def test_compare_refuses_the_specular_models_in_one_line(tmp_path, capsys):
+def test_compare_predicts_the_lobes_of_the_specular_models(tmp_path):
+    """The diffuse + specular fit's prediction has its lobes: on a shiny sphere its RMS
+    residual is below robust Lambertian's, and so is its median error on the held-out
+    light (its RMS there is not: a narrow lobe fitted to the tails of a highlight
+    overshoots its peak under a light it did not see, 8.4 against 0.85 at worst)."""
+    from photostereo.comparison import compare_models
+
+    stack = sy.render(sy.sphere((32, 32)), sy.cone_lights(24, 50.0, seed=3), albedo=0.5, specular=0.4,
+                      shininess=60.0, noise=0.002).to_stack()
+    comparison = compare_models(stack, ["lambertian-robust", "lambertian+specular"], budgets=())
+    robust, shiny = comparison.runs
+    assert shiny.rms_residual < 0.7 * robust.rms_residual
+    held_out = comparison.held_out
+    median = {m: np.nanmedian(np.abs(render - held_out.real)) for m, render in held_out.renders.items()}
+    assert median["lambertian+specular"] < 0.6 * median["lambertian-robust"]
+
+
+def test_compare_takes_the_specular_models_on_the_command_line(tmp_path):
     stack = _shiny_folder(tmp_path / "stack", sy.cone_lights(8, 50.0, seed=3))
-    code = main(["compare", str(stack), "-o", str(tmp_path / "out"), "--models", "lambertian,fujii+specular"])
-    assert code == 2
-    assert capsys.readouterr().err.strip().splitlines()[-1] == (
-        "photostereo: error: --models: compare does not yet predict the diffuse + specular model 'fujii+specular'; "
-        "run it with reconstruct")
-    assert not (tmp_path / "out").exists()
+    assert main(["compare", str(stack), "-o", str(tmp_path / "out"), "--models", "lambertian,fujii+specular",
+                 "--quiet"]) == 0
+    assert (tmp_path / "out").is_dir()

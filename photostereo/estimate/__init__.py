@@ -348,16 +348,20 @@ def _observations_to_fit(stack: ImageStack, model: str, intensities: np.ndarray,
     lights = stack.light_directions
     exclude = None if exclude is None else np.asarray(exclude)[:, stack.mask]
     noise = lambertian = None
+    if model in ROUGH_MODELS + SPECULAR_MODELS + (AUTO,) or loss != "l2":  # the noise decides what is dark
+        # From the loader's flags (dark at a fixed fraction of full scale), not from the
+        # per-pixel rule below: that one keeps observations blacked out to the noise level,
+        # and where they are many (60% of the lit ones) the fit's residuals and the noise
+        # estimated from them grow until everything is dark (sd 0.18 for a true 0.002).
+        noise = observation_noise(intensities, lights, usable, stack.mask)
     if model == AUTO and trim is None:
-        # Dark relative to each pixel's brightest, not to full scale; the noise model comes
-        # from the robust Lambertian fit of this set, which auto's decision starts from.
+        # Dark relative to each pixel's brightest, not to full scale: auto's decision starts
+        # from the robust Lambertian fit of this set.
         usable = stack_unshadowed(stack, intensities)
         if exclude is not None:
             usable = usable & ~exclude
         if tile_pixels is None:
             lambertian = fit_lambertian_robust(intensities, lights, usable)
-    if model in ROUGH_MODELS + SPECULAR_MODELS + (AUTO,) or loss != "l2":  # the noise decides what is dark
-        noise = observation_noise(intensities, lights, usable, stack.mask, fit=lambertian)
     saturated = None if model == "lambertian" else stack.saturated[:, stack.mask]
     if model in ROUGH_MODELS + SPECULAR_MODELS or (model == AUTO and trim is not None):
         usable = noise.usable(intensities, saturated)  # auto untrimmed takes this itself, from saturated

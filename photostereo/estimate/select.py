@@ -50,7 +50,10 @@ A rough winner must also predict held-out lights better than Lambertian
 
 When Lambertian is chosen, :func:`fit_auto` also decides by held-out lights
 whether each pixel's rank-trimmed observations serve it better than all of them
-(:func:`trimming_pays`).
+(:func:`trimming_pays`). Where they do, the light is not all diffuse (highlights,
+cast shadows), and the fit returned is Lambertian + specular lobes with a Cauchy
+loss (:mod:`photostereo.estimate.specular`), which keeps the robust Lambertian
+fit wherever the lobes do not earn their keep.
 
 The chosen rough candidate is then fitted to all pixels (reusing the decision fit
 when the grid is every pixel; one roughness for the scene exactly as ``--model``
@@ -174,7 +177,8 @@ class Selection:
     Attributes
     ----------
     model : str
-        ``"lambertian-robust"`` or the chosen rough model.
+        ``"lambertian-robust"`` or the chosen rough model (:func:`fit_auto` may
+        make it ``"lambertian+specular"``).
     roughness_mode : str or None
         ``"scene"``, ``"region"`` or ``"pixel"``; None for the Lambertian choice.
     fit : PixelFit or None
@@ -1677,6 +1681,38 @@ def summary_line(info: dict) -> str:
             f"({info['decision_pixels']} of {info['pixels']} pixels)")
 
 
+NON_DIFFUSE_WORDS = {"lambertian+specular": "with specular lobes",
+                     "lambertian-robust": "on rank-trimmed observations"}
+"""How :func:`summary_line` names the fit of light that is not all diffuse."""
+
+
+def _fit_non_diffuse(intensities, decided, colour, lights, noise, trimming, tile_pixels, progress, timings):
+    """The fit where trimming pays: Lambertian + specular lobes, or trimmed robust Lambertian.
+
+    The lobes (:mod:`photostereo.estimate.specular`) where the stack has the lights
+    for them and a noise model: on the ten DiLiGenT crops they give 9.73 deg against
+    trimmed robust Lambertian's 11.67 (better on 9 of 10; ball 2.40 against 2.33),
+    the 16-bit ball 1.83 deg against 2.89.
+
+    Returns the fit, its (P, C) albedo and the model fitted; ``timings`` gains its stages.
+    """
+    from photostereo.estimate import fit_observations
+    from photostereo.estimate.observations import rank_trim
+    from photostereo.estimate.specular import MIN_OBSERVATIONS
+
+    if noise is not None and lights.shape[0] >= MIN_OBSERVATIONS:
+        model = "lambertian+specular"
+        fit, albedo, stages = fit_observations(intensities, decided, colour, lights, model, tile_pixels=tile_pixels,
+                                               progress=progress, noise=noise)
+        timings.update({f"{model} {k}": v for k, v in stages.items()})
+        return fit, albedo, model
+    trimmed = rank_trim(intensities, decided, trimming["trim"])
+    fit, albedo, stages = fit_observations(intensities, trimmed, colour, lights, "lambertian-robust",
+                                           tile_pixels=tile_pixels)
+    timings["lambertian_trimmed"] = stages["lambertian"]
+    return fit, albedo, "lambertian-robust"
+
+
 def fit_auto(intensities, usable, colour, lights, mask, *, max_iter: int | None = None,
              tile_pixels: int | None = None, progress=None, noise: NoiseModel | None = None, saturated=None,
              consider_trim: bool = True, decision_progress=None, lambertian: PixelFit | None = None,
@@ -1684,13 +1720,13 @@ def fit_auto(intensities, usable, colour, lights, mask, *, max_iter: int | None 
     """``estimate_normals(stack, "auto")`` on P pixels: robust Lambertian, selection, the chosen fit.
 
     First the reflectance model (:func:`select_model`) on the usable observations;
-    when no roughness is needed, which observations count: all usable ones, or
-    each pixel's rank-trimmed middle
-    (:func:`~photostereo.estimate.observations.rank_trim`) where that makes
-    robust Lambertian predict held-out lights better (:func:`trimming_pays`).
-    A rough model is not tried on the trimmed observations: on the ten DiLiGenT
-    crops its candidates there were all declined and trimmed robust Lambertian
-    kept.
+    when no roughness is needed, whether the light is all diffuse: where each
+    pixel's rank-trimmed middle (:func:`~photostereo.estimate.observations.rank_trim`)
+    makes robust Lambertian predict held-out lights better (:func:`trimming_pays`),
+    it is not, and Lambertian + specular lobes are fitted (``"lambertian+specular"``;
+    trimmed robust Lambertian with fewer lights than the lobes need, or without a
+    noise model). A rough model is not tried there: on the ten DiLiGenT crops its
+    candidates on the trimmed observations were all declined.
 
     Parameters
     ----------
@@ -1728,7 +1764,7 @@ def fit_auto(intensities, usable, colour, lights, mask, *, max_iter: int | None 
     albedo : (P, C) float64
     timings : dict
     model : str
-        The model chosen (``"lambertian-robust"`` or a rough model).
+        The model chosen (``"lambertian-robust"``, ``"lambertian+specular"`` or a rough model).
 
     References
     ----------
@@ -1753,7 +1789,6 @@ def fit_auto(intensities, usable, colour, lights, mask, *, max_iter: int | None 
     ('oren-nayar', 'scene')
     """
     from photostereo.estimate import channel_albedo, fit_observations
-    from photostereo.estimate.observations import rank_trim
 
     base, base_albedo, timings = fit_observations(intensities, usable, colour, lights, "lambertian-robust",
                                                   tile_pixels=tile_pixels, progress=progress, lambertian=lambertian)
@@ -1768,13 +1803,13 @@ def fit_auto(intensities, usable, colour, lights, mask, *, max_iter: int | None 
         # the lit observations in cast shadow: 66.7 deg trimmed, 14.4 untrimmed).
         trimming = trimming_pays(intensities, lights, decided)
         if trimming["richer_predicts_better"]:
-            trimmed = rank_trim(intensities, decided, trimming["trim"])
-            fit, base_albedo, trimmed_timings = fit_observations(intensities, trimmed, colour, lights,
-                                                                 "lambertian-robust", tile_pixels=tile_pixels)
-            timings["lambertian_trimmed"] = trimmed_timings["lambertian"]
+            fit, base_albedo, model = _fit_non_diffuse(intensities, decided, colour, lights, noise, trimming,
+                                                       tile_pixels, progress, timings)
             fit.info = {**fit.info, "selection": selection.info}
-            selection.fit = fit
-            selection.info["summary"] += "; on rank-trimmed observations (they predict held-out lights better)"
+            selection.fit, selection.model = fit, model
+            selection.info["decision"]["model"] = model
+            selection.info["summary"] += (f"; {NON_DIFFUSE_WORDS[model]} (trimming predicts held-out lights "
+                                          "better: the light is not all diffuse)")
     selection.info["trimming"] = trimming
     timings["selection"] = time.perf_counter() - t0
     fit = selection.fit

@@ -48,7 +48,8 @@ from photostereo.reflectance import (
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = [
-    "LOBE_ALPHAS", "CAUCHY_SCALE", "DIFFUSE_MODELS", "SPECULAR_MODELS", "MAX_TURN_DEG", "MIN_RESIDUAL_GAIN",
+    "LOBE_ALPHAS", "CAUCHY_SCALE", "MIN_OBSERVATIONS", "DIFFUSE_MODELS", "SPECULAR_MODELS", "MAX_TURN_DEG",
+    "MIN_RESIDUAL_GAIN",
     "fit_specular", "fit_specular_reference", "lobe_light", "fit_diffuse_specular", "unsupported_pixels",
     "specular_starts",
 ]
