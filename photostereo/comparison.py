@@ -281,15 +281,6 @@ class Comparison:
         return rows
 
 
-def reflectance_model(model: str) -> str:
-    """The diffuse forward model of an estimation model (both Lambertian variants and
-    ``lambertian+specular`` predict Lambert; the lobes are added by :func:`predict`)."""
-    from photostereo.estimate.specular import DIFFUSE_MODELS
-
-    model = DIFFUSE_MODELS.get(model, model)
-    return "lambertian" if model.startswith("lambertian") else model
-
-
 def grey_albedo(albedo: np.ndarray) -> np.ndarray:
     """(..., C) per-channel albedo to the albedo of the grey signal (BT.601, unclipped).
 
@@ -309,57 +300,6 @@ def grey_albedo(albedo: np.ndarray) -> np.ndarray:
     if albedo.shape[-1] == 1:
         return albedo[..., 0]
     return albedo @ BT601_WEIGHTS
-
-
-def predict(model: str, normals: np.ndarray, albedo: np.ndarray, roughness, lights: np.ndarray,
-            lobes: np.ndarray | None = None, lobe_alphas=None) -> np.ndarray:
-    """A model's grey prediction of P pixels under K lights.
-
-    Parameters
-    ----------
-    model : str
-        An estimation model (``lambertian-robust`` predicts like ``lambertian``).
-    normals : (P, 3) float
-        Unit normals (finite).
-    albedo : (P,) float
-        Grey albedo (the diffuse albedo of the diffuse + specular models).
-    roughness : (P,) float, scalar or None
-    lights : (K, 3) float
-    lobes : (P, J) float, optional
-        The diffuse + specular models: the lobe weights (the estimate's
-        ``specular``), whose light is added to the diffuse prediction.
-    lobe_alphas : sequence of J floats, optional
-        Their GGX widths (:data:`photostereo.estimate.specular.LOBE_ALPHAS` by default).
-
-    Returns
-    -------
-    prediction : (K, P) float64
-
-    References
-    ----------
-    .. [1] The comparison of the README, section "Using it" (``photostereo compare``).
-
-    Examples
-    --------
-    >>> import numpy as np
-    >>> from photostereo.comparison import predict
-    >>> normal, lights = np.array([[0.0, 0.0, 1.0]]), np.array([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8]])
-    >>> np.round(predict("lambertian-robust", normal, np.array([0.5]), None, lights), 4).tolist()
-    [[0.5], [0.4]]
-    >>> np.round(predict("lambertian+specular", normal, np.array([0.5]), None, lights,
-    ...                  lobes=np.array([[0.0, 0.03]])), 4).tolist()
-    [[0.5597], [0.4052]]
-    """
-    from photostereo.estimate.specular import LOBE_ALPHAS, SPECULAR_MODELS, lobe_light
-    from photostereo.reflectance import radiance
-
-    forward = reflectance_model(model)
-    rough = 0.0 if roughness is None or forward == "lambertian" else np.nan_to_num(roughness)
-    prediction = radiance(forward, normals, lights, albedo, rough)
-    if model in SPECULAR_MODELS and lobes is not None:
-        prediction = prediction + lobe_light(normals, lights, lobes, LOBE_ALPHAS if lobe_alphas is None
-                                             else lobe_alphas)
-    return prediction
 
 
 def _pixel_values(estimate, mask: np.ndarray, pixels: np.ndarray) -> dict:
@@ -413,6 +353,8 @@ def rms_prediction_error(model: str, estimate, mask: np.ndarray, grey: np.ndarra
     >>> round(rms_prediction_error("lambertian-robust", est, stack.mask, grey, usable, stack.light_directions, pixels), 4)
     0.0
     """
+    from photostereo.estimate import predict
+
     prediction = predict(model, lights=lights, **_pixel_values(estimate, mask, pixels))
     used = usable[:, pixels]
     if not used.any():
@@ -627,6 +569,8 @@ def _speed_accuracy(stack: ImageStack, comparison: Comparison, budgets, options:
 def _held_out_light(stack: ImageStack, models, index: int, options: dict, grey, usable, say) -> HeldOutLight:
     """Each model fitted without light ``index`` and its render under that light, scored
     over one set of pixels: valid in every fit, with a usable observation there."""
+    from photostereo.estimate import predict
+
     real = np.full(stack.shape, np.nan)
     real[stack.mask] = grey[index]
     reduced = drop_light(stack, index)

@@ -356,7 +356,7 @@ def held_out_light_error(stack: ImageStack, model: str = AUTO, shape_aware: str 
     shadows 0.0119 8929
     """
     from photostereo.conventions import check_int
-    from photostereo.estimate import _unit_shading
+    from photostereo.estimate import predict
     from photostereo.visibility import cast_shadow_masks, interreflection
 
     check_int("folds", folds, 2)
@@ -378,9 +378,10 @@ def held_out_light_error(stack: ImageStack, model: str = AUTO, shape_aware: str 
         valid = est.valid
         lights = stack.light_directions[held]
         roughness = None if est.roughness is None else est.roughness[valid]
+        lobes = None if est.specular is None else est.specular[valid]
         predicted = np.zeros((len(lights),) + stack.images.shape[1:])
-        shading = _unit_shading(chosen, est.normals[valid].astype(np.float64), lights, roughness)
-        predicted[:, valid] = shading[:, :, None] * est.albedo[valid][None]
+        predicted[:, valid] = predict(chosen, est.normals[valid], est.albedo[valid], lights, roughness, lobes,
+                                      (est.info.get("specular") or {}).get("lobe_alphas"))
         if shape_aware is not None:
             height = _orthographic_height(est, "lsq", {})
             shadowed = cast_shadow_masks(height, lights, valid)

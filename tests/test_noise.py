@@ -150,3 +150,25 @@ def test_the_bands_take_the_noise_model_along(noisy_blob):
     banded = estimate_in_tiles(noisy_blob, "oren-nayar", rows=12)
     assert banded.info["noise"]["dark_threshold"] == pytest.approx(whole.info["noise"]["dark_threshold"], rel=0.2)
     assert evaluate_normals(banded.normals, noisy_blob.normals_gt, noisy_blob.mask)["mean"] <= 1.0
+
+
+@pytest.mark.parametrize("occluded, first_sd", [(0.4, 0.11), (0.5, 0.14)])
+def test_the_noise_model_is_refined_past_shadows_at_the_noise_level(occluded, first_sd):
+    """1% noise, a random share of the lit observations blacked out to the noise level: the
+    first estimate (from the loader's flags, which count many of them lit) had an sd of
+    ``first_sd``, its dark threshold threw away every observation below 0.35-0.57, and
+    Oren-Nayar got 1.75 and 13.97 deg; refined, the sd is the true one and the fit holds."""
+    from benchmarks.scenes import build_scene
+    from benchmarks.stability import BASE
+    from photostereo.estimate.lambertian import observation_noise
+
+    stack = build_scene(BASE.with_(noise=0.01, occluded=occluded)).stack
+    intensities, usable = masked_observations(stack)
+    noise = observation_noise(intensities, stack.light_directions, usable, stack.mask)
+    assert np.sqrt(noise.offset + noise.gain * 0.35) == pytest.approx(0.01, rel=0.25)
+    first = fit_lambertian_robust(intensities, stack.light_directions, usable)
+    unrefined = estimate_noise(intensities, usable, stack.light_directions, first.normals, first.albedo, stack.mask)
+    assert np.sqrt(unrefined.offset) > 0.5 * first_sd  # the scene still fools the first estimate
+    est = estimate_normals(stack, "oren-nayar")
+    assert evaluate_normals(est.normals, stack.normals_gt, stack.mask)["mean"] <= 1.1
+    assert est.info["roughness"] == pytest.approx(0.4, abs=0.01)

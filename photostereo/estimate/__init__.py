@@ -38,6 +38,7 @@ __all__ = [
     "MODELS", "LAMBERTIAN_MODELS", "ROUGH_MODELS", "AUTO", "NormalEstimate", "PixelFit", "estimate_normals",
     "fit_lambertian", "fit_lambertian_robust", "fit_observations", "distrust_unseen_and_unlit",
     "LOW_SIGNAL_ALBEDO", "light_condition_number", "masked_observations", "masked_colour", "channel_albedo",
+    "predict",
 ]
 
 
@@ -167,6 +168,62 @@ def _unit_shading(model: str, normals: np.ndarray, lights: np.ndarray, roughness
     from photostereo.estimate.oren_nayar import unit_shading
 
     return unit_shading(model, n, lights, np.nan_to_num(roughness))
+
+
+def predict(model: str, normals: np.ndarray, albedo: np.ndarray, lights: np.ndarray, roughness=None,
+            lobes: np.ndarray | None = None, lobe_alphas=None) -> np.ndarray:
+    """The observations a fit predicts for K lights: its shading times its albedo, plus its lobes.
+
+    Parameters
+    ----------
+    model : str
+        One of :data:`MODELS` but ``"auto"`` (the model an estimate was fitted
+        with is ``info["model"]``).
+    normals : (P, 3) float
+        NaN rows predict the lobes' 0 and a NaN-free 0 shading.
+    albedo : (P,) or (P, C) float
+        Grey or per-channel albedo (the diffuse albedo of the diffuse + specular models).
+    lights : (K, 3) float
+    roughness : (P,) float, scalar or None
+        The rough models' roughness (None for the Lambertian ones).
+    lobes : (P, J) float, optional
+        The diffuse + specular models' lobe weights (an estimate's ``specular``):
+        their light, the light's colour, is added to every channel.
+    lobe_alphas : sequence of J floats, optional
+        Their GGX widths (:data:`photostereo.estimate.specular.LOBE_ALPHAS` by default).
+
+    Returns
+    -------
+    prediction : (K, P) or (K, P, C) float64
+        As ``albedo`` has a channel axis or not.
+
+    References
+    ----------
+    .. [1] The comparison of the README, section "Using it" (``photostereo compare``).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.estimate import predict
+    >>> normal, lights = np.array([[0.0, 0.0, 1.0]]), np.array([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8]])
+    >>> np.round(predict("lambertian-robust", normal, np.array([0.5]), lights), 4).tolist()
+    [[0.5], [0.4]]
+    >>> np.round(predict("lambertian+specular", normal, np.array([0.5]), lights,
+    ...                  lobes=np.array([[0.0, 0.03]])), 4).tolist()
+    [[0.5597], [0.4052]]
+    """
+    from photostereo.estimate.specular import LOBE_ALPHAS, lobe_light
+
+    check_option("model", model, tuple(m for m in MODELS if m != AUTO))
+    normals = np.asarray(normals, np.float64)
+    albedo = np.nan_to_num(np.asarray(albedo, np.float64))
+    rough = None if model in LAMBERTIAN_MODELS or roughness is None else np.asarray(roughness, np.float64)
+    shading = _unit_shading(model, normals, np.asarray(lights, np.float64), rough)
+    prediction = shading * albedo[None] if albedo.ndim == 1 else shading[..., None] * albedo[None]
+    if model in SPECULAR_MODELS and lobes is not None:
+        light = lobe_light(normals, lights, lobes, LOBE_ALPHAS if lobe_alphas is None else lobe_alphas)
+        prediction = prediction + (light if albedo.ndim == 1 else light[..., None])
+    return prediction
 
 
 ROUGHNESS_MODES = ("scene", "region", "pixel")
