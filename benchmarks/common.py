@@ -338,7 +338,9 @@ def score(estimate, mask: np.ndarray, normals_gt=None) -> dict:
             out[key] = estimate.info[key]
     decision = (estimate.info.get("selection") or {}).get("decision")
     if isinstance(decision, dict):  # what automatic model selection chose
-        out["chosen"] = ("lambertian" if decision.get("granularity") == "none"
+        plain = {"lambertian-robust": "lambertian"}
+        out["chosen"] = (plain.get(decision.get("model"), decision.get("model"))
+                         if decision.get("granularity") == "none"
                          else f"{decision.get('model')} {decision.get('granularity')}")
     if normals_gt is not None:
         err = angular_error(estimate.normals, np.asarray(normals_gt, np.float64), mask)[mask]
