@@ -31,7 +31,9 @@ def weighted_cost(model, obs, weights, normals, albedo, rough, project):
 @pytest.mark.parametrize("model", [m for m in MODELS if m != "lambertian"])
 def test_weighted_normal_equations_are_the_gradient_of_the_weighted_cost(model):
     """Central differences of sum_k w r^2 against 2 J^T W r, the normal's steps and the roughness;
-    unit weights give the unweighted equations bit for bit."""
+    unit weights give the unweighted equations to rounding (not bit for bit: the kernel is
+    compiled with fastmath, whose vectorised sums may group terms by the arrays' alignment,
+    and a whole-suite run once differed in the last bits for oren-nayar-full and eon)."""
     rng = np.random.default_rng(3)
     normals = np.array([[0.2, -0.1, 0.97], [-0.3, 0.25, 0.92], [0.05, 0.4, 0.91]])
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
@@ -54,7 +56,8 @@ def test_weighted_normal_equations_are_the_gradient_of_the_weighted_cost(model):
         np.testing.assert_allclose((up - down) / (2 * h), 2 * eq.gradient[:, -1], rtol=1e-5)
         plain = on._equations(model, obs, used, LIGHTS, normals, albedo, rough, True, project)
         ones = on._equations(model, obs, np.ones(obs.shape), LIGHTS, normals, albedo, rough, True, project)
-        assert np.array_equal(plain.hessian, ones.hessian) and np.array_equal(plain.cost, ones.cost)
+        np.testing.assert_allclose(plain.hessian, ones.hessian, rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(plain.cost, ones.cost, rtol=1e-12, atol=1e-15)
         twin = on._equations_numpy(model, obs, np.sqrt(weights), LIGHTS, normals, albedo, rough, True, project)
         np.testing.assert_allclose(eq.hessian, twin.hessian, rtol=1e-9, atol=1e-12)
 
