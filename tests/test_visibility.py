@@ -191,3 +191,23 @@ def test_one_bounce_accounts_for_the_light_cycles_adds_to_the_direct_shading(sce
     # patches' coarseness keep it from vanishing).
     assert np.mean((excess - bounced[lit]) ** 2) < 0.5 * np.mean(excess ** 2)
     assert 0.8 < bounced[lit].mean() / excess.mean() < 1.3
+
+
+@pytest.mark.parametrize("scene", ["bowl", "egg_crate", "grooves"])
+def test_auto_finds_the_roughness_of_the_gi_renders(scene):
+    """Rough concave surfaces with interreflections and cast shadows: auto's error is at most a
+    third of robust Lambertian's. Old code: bowl 6.57 deg (the held-out check declined Fujii,
+    4.1% ahead, for lobes) and grooves 14.67 (roughness declined), against 6.21 and 14.51."""
+    from photostereo.estimate import ROUGH_MODELS, estimate_normals
+    from photostereo.evaluate import angular_error
+
+    folder = GI_RENDERS / scene
+    stack = load_stack(folder)
+    truth = np.load(folder / "truth" / "normals.npy").astype(np.float64)
+    errors = {}
+    for model in ("auto", "lambertian-robust"):
+        est = estimate_normals(stack, model)
+        errors[model] = float(angular_error(est.normals, truth, stack.mask)[stack.mask].mean())
+        if model == "auto":
+            assert est.info["model"] in ROUGH_MODELS
+    assert errors["auto"] <= errors["lambertian-robust"] / 3.0

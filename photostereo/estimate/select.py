@@ -144,13 +144,14 @@ MIN_DECISION_PIXELS = 16
 HOLDOUT_FOLDS = 4
 """Interleaved folds of the lights in the held-out-light checks (each fold's lights predicted from the rest)."""
 
-HOLDOUT_MARGIN = 0.05
+HOLDOUT_MARGIN = 0.035
 """Relative lead in median held-out error a richer fit (trimmed observations, a roughness) needs
 over the simpler one. Trimming on DiLiGenT pot1, which improved the normals, had 11%; a rough
 model on a sphere with 3-5 degree errors in the light directions (it improved the normals
-threefold) 7-22%; Fujii per region on pot1 and Oren-Nayar per region on ball (worse normals
-than Lambertian) 2-3%.: the smallest gain that went with better normals on DiLiGenT was trimming
-on pot1, 11%."""
+threefold) 7-22%; Fujii for the scene on our Cycles render of a rough bowl (1.12 degrees against
+6.21) 4.1%; Fujii per region on pot1 and Oren-Nayar per region on ball (worse normals than
+Lambertian) 2-3%. 3.5% lies between those that went with better normals and those that did not
+(at 5% the bowl kept robust Lambertian; the ten DiLiGenT crops and UW gray decide alike at both)."""
 
 MIN_HOLDOUT_LIGHTS = 8
 """Fewer lights than this and no held-out check is made: with :data:`HOLDOUT_FOLDS` folds a
