@@ -173,7 +173,7 @@ def estimate_noise(intensities, used, lights, normals, albedo, mask, bins: int =
     (0.01, True)
     """
     dims: dict = {}
-    y = np.asarray(check_array("intensities", intensities, ("K", "P"), dtype_kind="fiu", dims=dims), np.float64)
+    y = check_array("intensities", intensities, ("K", "P"), dtype_kind="fiu", dims=dims)
     used = check_array("used", used, ("K", "P"), dtype_kind="b", dims=dims)
     lights = np.asarray(check_array("lights", lights, ("K", 3), dtype_kind="f", dims=dims), np.float64)
     normals = np.asarray(check_array("normals", normals, ("P", 3), dtype_kind="f", dims=dims), np.float64)
@@ -181,37 +181,71 @@ def estimate_noise(intensities, used, lights, normals, albedo, mask, bins: int =
     mask = check_array("mask", mask, (None, None), dtype_kind="b")
     if int(mask.sum()) != dims["P"]:
         raise PhotostereoError(f"mask: holds {int(mask.sum())} pixels, the observations {dims['P']}")
+    left, middle, right = _runs(mask)
+    if _noise_kernels is None:
+        level, difference = _differences(np.asarray(y, np.float64), used, lights, normals, albedo, left, middle, right)
+    else:
+        residual = np.empty(y.shape)
+        _noise_kernels.residuals(np.ascontiguousarray(y, np.float32 if y.dtype == np.float32 else np.float64),
+                                 np.ascontiguousarray(used), lights,
+                                 np.ascontiguousarray(normals), albedo, residual)
+        level, difference = _noise_kernels.second_differences(residual, lights, normals, albedo, left, middle, right)
+    if not difference.size:
+        return NoiseModel(0.0, 0.0)
+    parts = max(1, min(bins, difference.size // 32))
+    edges = np.linspace(0, difference.size, parts + 1).astype(np.int64)
+    statistics = _bin_statistics if _noise_kernels is None else _noise_kernels.bin_statistics
+    centres, spreads = statistics(level, difference, edges)
+    offset, gain = _nonnegative_line(centres, spreads ** 2 / 6.0)  # 1 + 4 + 1 variances
+    return NoiseModel(offset, gain, observations=int(difference.size))
+
+
+try:  # the compiled passes; the NumPy ones below are their reference and fallback
+    from photostereo import _noise_kernels
+except ImportError:  # numba missing
+    _noise_kernels = None
+
+
+def _runs(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(R,) int64 indices among the mask's P pixels of the left (top), middle and right (bottom)
+    pixel of every run of three along a row, then along a column."""
+    index = np.full(mask.shape, -1, dtype=np.int64)
+    index[mask] = np.arange(int(mask.sum()))
+    runs = [(index[:, :-2], index[:, 1:-1], index[:, 2:]), (index[:-2, :], index[1:-1, :], index[2:, :])]
+    ends = [(a >= 0) & (b >= 0) & (c >= 0) for a, b, c in runs]
+    left, middle, right = (np.concatenate([run[i][inside] for run, inside in zip(runs, ends)]) for i in range(3))
+    return left, middle, right
+
+
+def _differences(y, used, lights, normals, albedo, left, middle, right) -> tuple[np.ndarray, np.ndarray]:
+    """The finite second differences of the scaled residuals (light-major, then run) and the
+    middle pixel's predicted level of each, (N,) float64 (what ``_noise_kernels`` compiles)."""
     fitted = np.all(np.isfinite(normals), axis=1) & np.isfinite(albedo)
     predicted = np.nan_to_num(albedo)[None, :] * (lights @ np.nan_to_num(normals).T)
     take = used & fitted[None, :] & (predicted > 0) & np.isfinite(y)
     counts = take.sum(axis=0)
     inflate = np.sqrt(counts / np.maximum(counts - 3, 1))  # (P,) Neyman-Scott
     residual = np.where(take & (counts > 3)[None, :], (y - predicted) * inflate[None, :], np.nan)
-    index = np.full(mask.shape, -1, dtype=np.int64)
-    index[mask] = np.arange(dims["P"])
-    runs = [(index[:, :-2], index[:, 1:-1], index[:, 2:]), (index[:-2, :], index[1:-1, :], index[2:, :])]
-    ends = [(a >= 0) & (b >= 0) & (c >= 0) for a, b, c in runs]
-    left, middle, right = (np.concatenate([run[i][inside] for run, inside in zip(runs, ends)]) for i in range(3))
     difference = (residual[:, left] - 2.0 * residual[:, middle] + residual[:, right]).ravel()
-    level = predicted[:, middle].ravel()
     have = np.isfinite(difference)
-    if not have.any():
-        return NoiseModel(0.0, 0.0)
-    level, difference = level[have], difference[have]
-    parts = max(1, min(bins, difference.size // 32))
-    edges = np.linspace(0, difference.size, parts + 1).astype(int)
+    return predicted[:, middle].ravel()[have], difference[have]
+
+
+def _bin_statistics(level, difference, edges) -> tuple[np.ndarray, np.ndarray]:
+    """Median level and robust spread of the differences (1.4826 x their median absolute
+    deviation) in each equal-count bin of ``edges``, (B,) float64 (what ``_noise_kernels``
+    compiles)."""
     # Each bin needs its members, not their order: a partition at the bin edges is several
     # times cheaper than a full sort of the millions of differences. Every middle pixel
     # has a row and a column difference at one level, so ties are broken by position
     # (the key level + i * position, compared lexicographically), as a stable sort would.
     key = level + 1j * np.arange(level.size, dtype=np.float64)
-    order = np.argpartition(key, edges[1:-1]) if parts > 1 else np.arange(level.size)
+    order = np.argpartition(key, edges[1:-1]) if edges.size > 2 else np.arange(level.size)
     level, difference = level[order], difference[order]
     centres = np.array([np.median(level[a:b]) for a, b in zip(edges[:-1], edges[1:])])
     spreads = np.array([1.4826 * np.median(np.abs(difference[a:b] - np.median(difference[a:b])))
                         for a, b in zip(edges[:-1], edges[1:])])
-    offset, gain = _nonnegative_line(centres, spreads ** 2 / 6.0)  # 1 + 4 + 1 variances
-    return NoiseModel(offset, gain, observations=int(difference.size))
+    return centres, spreads
 
 
 def _nonnegative_line(x: np.ndarray, v: np.ndarray) -> tuple[float, float]:

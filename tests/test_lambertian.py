@@ -92,3 +92,35 @@ def test_official_baseline_on_the_ten_crops(data):
         means[name] = evaluate_normals(estimate_normals(stack, "lambertian").normals, stack.normals_gt, stack.mask)["mean"]
         assert means[name] == pytest.approx(expected, abs=0.02), name
     assert np.mean(list(means.values())) == pytest.approx(15.97, abs=0.02)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("threshold", [0.0, 0.1])
+def test_compiled_fit_matches_the_numpy_reference(monkeypatch, dtype, threshold):
+    """The numba kernel of the per-pixel fits against their NumPy code: the same valid pixels,
+    normals, albedo and residuals to rounding, with shadows, a few-light pixel and a
+    degenerate one (every light the same)."""
+    from photostereo.estimate import lambertian
+
+    if lambertian._kernels is None:
+        pytest.skip("numba is not installed: the NumPy path is the only one")
+    stack = sy.render(sy.bumps((24, 24), count=3, amplitude=5.0, width=6.0, seed=4), sy.cone_lights(16, 50, seed=3),
+                      albedo=0.7, noise=0.01, seed=2).to_stack()
+    grey = stack.grey()[:, stack.mask].astype(dtype)
+    valid = stack.valid_observations()[:, stack.mask].copy()
+    valid[3:, 0] = False  # three observations left
+    valid[2:, 1] = False  # two: invalid
+    lights = np.array(stack.light_directions)
+    fits = {}
+    for compiled in (True, False):
+        if not compiled:
+            monkeypatch.setattr(lambertian, "_kernels", None)
+        fits[compiled] = (fit_lambertian(grey, lights, valid),
+                          fit_lambertian_robust(grey, lights, valid, shadow_threshold=threshold, iterations=2))
+    for fast, slow in zip(fits[True], fits[False]):
+        np.testing.assert_array_equal(fast.valid, slow.valid)
+        assert not fast.valid[1] and fast.valid[0]
+        np.testing.assert_allclose(fast.normals, slow.normals, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(fast.albedo, slow.albedo, rtol=1e-12)
+        np.testing.assert_allclose(fast.residual, slow.residual, rtol=1e-9, atol=1e-15)
+        assert fast.info.get("used_observations") == slow.info.get("used_observations")

@@ -150,3 +150,34 @@ def test_the_bands_take_the_noise_model_along(noisy_blob):
     banded = estimate_in_tiles(noisy_blob, "oren-nayar", rows=12)
     assert banded.info["noise"]["dark_threshold"] == pytest.approx(whole.info["noise"]["dark_threshold"], rel=0.2)
     assert evaluate_normals(banded.normals, noisy_blob.normals_gt, noisy_blob.mask)["mean"] <= 1.0
+
+
+def test_the_compiled_passes_match_the_numpy_reference():
+    """The numba kernels of estimate_noise against its NumPy code: the same differences (to
+    rounding), and exactly the same bin centres and spreads, also with levels tied at the
+    bin edges (broken by position, as a stable sort would)."""
+    from photostereo import noise
+
+    if noise._noise_kernels is None:
+        pytest.skip("numba is not installed: the NumPy path is the only one")
+    kernels = noise._noise_kernels
+    stack = sy.render(sy.sphere((40, 40)), sy.cone_lights(24, 45, seed=1), noise=0.004, seed=3).to_stack()
+    intensities, usable, fit = lambertian_fit(stack)
+    lights = stack.light_directions
+    normals, albedo = np.asarray(fit.normals, np.float64), np.asarray(fit.albedo, np.float64)
+    left, middle, right = noise._runs(stack.mask)
+    residual = np.empty(intensities.shape)
+    kernels.residuals(np.ascontiguousarray(intensities), usable, lights, normals, albedo, residual)
+    level, difference = kernels.second_differences(residual, lights, normals, albedo, left, middle, right)
+    ref_level, ref_difference = noise._differences(intensities.astype(np.float64), usable, lights, normals, albedo,
+                                                   left, middle, right)
+    np.testing.assert_allclose(level, ref_level, rtol=1e-12)
+    np.testing.assert_allclose(difference, ref_difference, rtol=0, atol=1e-14)
+    tied = np.round(ref_level, 2) + 0.01  # many ties, some at the edges
+    for values in (ref_level, tied):
+        for parts in (16, 5, 1):
+            edges = np.linspace(0, values.size, parts + 1).astype(np.int64)
+            centres, spreads = kernels.bin_statistics(values, ref_difference, edges)
+            ref_centres, ref_spreads = noise._bin_statistics(values, ref_difference, edges)
+            np.testing.assert_array_equal(centres, ref_centres)
+            np.testing.assert_array_equal(spreads, ref_spreads)

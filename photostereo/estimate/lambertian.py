@@ -99,8 +99,10 @@ def fit_lambertian(intensities: np.ndarray, lights: np.ndarray, valid: np.ndarra
     start = time.perf_counter()
     if valid is None:
         return _official_baseline(intensities, lights, start)
-    obs = intensities.astype(np.float64, copy=False)
     used = check_array("valid", valid, ("K", "P"), dtype_kind="b", dims=dims)
+    if _kernels is not None:
+        return _compiled_fit(intensities, lights, used, 0.0, 0, start)[0]
+    obs = intensities.astype(np.float64, copy=False)
     w = used.astype(np.float64)
     # Normal equations A g = b per pixel, A = sum_k w l l^T (3x3), b = sum_k w I l.
     outer = (lights[:, :, None] * lights[:, None, :]).reshape(-1, 9)  # (K, 9)
@@ -185,6 +187,10 @@ def fit_lambertian_robust(intensities: np.ndarray, lights: np.ndarray, valid: np
     start = time.perf_counter()
     base = np.ones(intensities.shape, dtype=bool) if valid is None else check_array(
         "valid", valid, ("K", "P"), dtype_kind="b", dims=dims)
+    if _kernels is not None:
+        fit, counts = _compiled_fit(intensities, lights, base, shadow_threshold, iterations, start)
+        fit.info.update(used_observations=float(counts.mean()) if counts.size else 0.0)
+        return fit
     fit = fit_lambertian(intensities, lights, base)
     used = base
     for _ in range(iterations):
@@ -198,6 +204,27 @@ def fit_lambertian_robust(intensities: np.ndarray, lights: np.ndarray, valid: np
     fit.info.update(model="lambertian-robust", seconds=time.perf_counter() - start,
                     used_observations=float(used.sum(axis=0).mean()) if used.size else 0.0)
     return fit
+
+
+try:  # the compiled fit; the NumPy code above is its reference and fallback
+    from photostereo.estimate import _lambertian_kernels as _kernels
+except ImportError:  # numba missing
+    _kernels = None
+
+
+def _compiled_fit(intensities, lights, valid, shadow_threshold, iterations, start) -> tuple[PixelFit, np.ndarray]:
+    """:func:`fit_lambertian_robust` (``iterations`` 0: :func:`fit_lambertian` with ``valid``) by
+    the compiled kernel; also the (P,) count of observations each pixel's last fit used."""
+    values = intensities if intensities.dtype in (np.float32, np.float64) else intensities.astype(np.float64)
+    out = np.empty((values.shape[1], 7))
+    _kernels.robust_lambertian(np.ascontiguousarray(values), np.ascontiguousarray(lights, dtype=np.float64),
+                               np.ascontiguousarray(valid), float(shadow_threshold), int(iterations),
+                               MAX_CONDITION, out)
+    ok = out[:, 6] > 0
+    fit = PixelFit(normals=out[:, :3].copy(), albedo=out[:, 3].copy(), valid=ok, residual=out[:, 4].copy(),
+                   info={"model": "lambertian-robust", "seconds": time.perf_counter() - start,
+                         "invalid_pixels": int((~ok).sum())})
+    return fit, out[:, 5]
 
 
 def observation_noise(intensities: np.ndarray, lights: np.ndarray, valid: np.ndarray, mask: np.ndarray,

@@ -1,0 +1,270 @@
+"""Compiled (numba) passes of the noise model's estimate (:func:`photostereo.noise.estimate_noise`).
+
+The NumPy code of :mod:`photostereo.noise` is their reference (tests check that they
+agree exactly): the residuals and their second differences in one pass each,
+without (K, P) temporaries, and the equal-count bins' medians without sorting the
+millions of differences (a radix select finds the bin edges).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = ["residuals", "second_differences", "bin_statistics"]
+
+_BLOCK = 256
+"""Pixels per parallel block: each light's row of a block is contiguous."""
+
+_RADIX_BITS = 20
+"""Leading bits of a level's float64 pattern that pick its histogram bucket (1M buckets)."""
+
+
+@njit(cache=True, parallel=True)
+def residuals(y, used, lights, normals, albedo, residual):
+    """Fill ``residual`` (K, P) float64 with each lit, used observation's Neyman-Scott scaled
+    residual ``(y - albedo n . l) sqrt(n / (n - 3))`` (NaN elsewhere, and where a pixel has 3
+    or fewer); ``normals`` (P, 3), ``albedo`` (P,) float64 (NaN where the fit failed)."""
+    num_lights, num_pixels = y.shape
+    for block in prange((num_pixels + _BLOCK - 1) // _BLOCK):
+        first, stop = block * _BLOCK, min(num_pixels, (block + 1) * _BLOCK)
+        counts = np.zeros(stop - first, dtype=np.int64)
+        for k in range(num_lights):
+            lx, ly, lz = lights[k, 0], lights[k, 1], lights[k, 2]
+            for p in range(first, stop):
+                predicted = albedo[p] * (lx * normals[p, 0] + ly * normals[p, 1] + lz * normals[p, 2])
+                value = y[k, p]
+                if used[k, p] and predicted > 0.0 and math.isfinite(value):  # NaN fits predict NaN
+                    counts[p - first] += 1
+                    residual[k, p] = value - predicted
+                else:
+                    residual[k, p] = np.nan
+        inflate = np.empty(stop - first)
+        for i in range(stop - first):
+            count = counts[i]
+            inflate[i] = math.sqrt(count / max(count - 3, 1)) if count > 3 else np.nan
+        for k in range(num_lights):
+            for p in range(first, stop):
+                residual[k, p] = residual[k, p] * inflate[p - first]
+
+
+@njit(cache=True, parallel=True)
+def second_differences(residual, lights, normals, albedo, left, middle, right):
+    """``r[left] - 2 r[middle] + r[right]`` of each light's residuals where finite, with the
+    middle pixel's predicted level, in NumPy's order (light-major, then run).
+
+    Returns
+    -------
+    level, difference : (N,) float64
+    """
+    num_lights, num_runs = residual.shape[0], middle.size
+    counts = np.zeros(num_lights, dtype=np.int64)
+    for k in prange(num_lights):
+        found = 0
+        for r in range(num_runs):
+            if math.isfinite(residual[k, left[r]] - 2.0 * residual[k, middle[r]] + residual[k, right[r]]):
+                found += 1
+        counts[k] = found
+    offsets = np.zeros(num_lights + 1, dtype=np.int64)
+    offsets[1:] = np.cumsum(counts)
+    level = np.empty(offsets[-1])
+    difference = np.empty(offsets[-1])
+    for k in prange(num_lights):
+        lx, ly, lz = lights[k, 0], lights[k, 1], lights[k, 2]
+        at = offsets[k]
+        for r in range(num_runs):
+            m = middle[r]
+            d = residual[k, left[r]] - 2.0 * residual[k, m] + residual[k, right[r]]
+            if math.isfinite(d):
+                difference[at] = d
+                level[at] = albedo[m] * (lx * normals[m, 0] + ly * normals[m, 1] + lz * normals[m, 2])
+                at += 1
+    return level, difference
+
+
+@njit(cache=True)
+def _order_statistics(level, ranks):
+    """The ``ranks``-th smallest of the positive ``level`` ((R,) ascending int64 ranks) and how
+    many levels lie below each, by a histogram of the leading bits of their float64 patterns
+    (in the order of the values, for positive floats), then a sort of the ranks' buckets alone.
+
+    Returns
+    -------
+    values : (R,) float64
+    below : (R,) int64
+        Levels smaller than each value.
+    """
+    shift = np.uint64(64 - _RADIX_BITS)
+    keys = level.view(np.uint64)
+    histogram = np.zeros(1 << _RADIX_BITS, dtype=np.int64)
+    for key in keys:
+        histogram[key >> shift] += 1
+    end = np.cumsum(histogram)
+    bucket = np.searchsorted(end, ranks, side="right")
+    slot = np.full(histogram.size, -1, dtype=np.int64)  # each rank's bucket's place in ``members``
+    offsets = np.zeros(ranks.size + 1, dtype=np.int64)
+    count = 0
+    for e in range(ranks.size):
+        if slot[bucket[e]] < 0:
+            slot[bucket[e]] = count
+            offsets[count + 1] = offsets[count] + histogram[bucket[e]]
+            count += 1
+    members = np.empty(offsets[count])
+    filled = offsets[:count].copy()
+    for i in range(keys.size):
+        s = slot[keys[i] >> shift]
+        if s >= 0:
+            members[filled[s]] = level[i]
+            filled[s] += 1
+    for s in range(count):
+        members[offsets[s]:offsets[s + 1]].sort()
+    values = np.empty(ranks.size)
+    below = np.empty(ranks.size, dtype=np.int64)
+    for e in range(ranks.size):
+        s, first = slot[bucket[e]], end[bucket[e]] - histogram[bucket[e]]
+        sorted_bucket = members[offsets[s]:offsets[s + 1]]
+        values[e] = sorted_bucket[ranks[e] - first]
+        below[e] = first + np.searchsorted(sorted_bucket, values[e], side="left")
+    return values, below
+
+
+@njit(cache=True, parallel=True)
+def _bin_of_each(level, edges, values, below):
+    """Each level's equal-count bin (0 .. B - 1 of ``edges``) in the order of ``(level,
+    position)``, the order of a stable sort by level, without sorting; ``values`` and
+    ``below`` are the levels at the inner edges and the counts below them."""
+    inner = values.size
+    bins = np.empty(level.size, dtype=np.int64)
+    tied = 0
+    for i in prange(level.size):
+        x = level[i]
+        low = 0  # edge values below x, counted without branches (a bisection's mispredict)
+        for e in range(inner):
+            low += values[e] < x
+        bins[i] = low
+        if low < inner and values[low] == x:
+            tied += 1
+    if tied:  # a level equal to an edge value: its position among its ties decides
+        met = np.zeros(inner, dtype=np.int64)  # ties with each edge value met so far
+        for i in range(level.size):
+            e = bins[i]
+            if e < inner and values[e] == level[i]:
+                bins[i] = np.searchsorted(edges, below[e] + met[e], side="right") - 1
+                met[e] += 1
+    return bins
+
+
+@njit(cache=True, parallel=True)
+def _group(values, bins, edges):
+    """``values`` grouped by bin (bin 0's, then bin 1's ...; within a bin in no particular
+    order), in parallel over chunks of the elements."""
+    num_bins, n = edges.size - 1, values.size
+    chunks = 64
+    size = (n + chunks - 1) // chunks
+    counts = np.zeros((chunks, num_bins), dtype=np.int64)
+    for c in prange(chunks):
+        for i in range(c * size, min(n, (c + 1) * size)):
+            counts[c, bins[i]] += 1
+    starts = np.empty((chunks, num_bins), dtype=np.int64)  # each chunk's place in each bin
+    for b in range(num_bins):
+        at = edges[b]
+        for c in range(chunks):
+            starts[c, b] = at
+            at += counts[c, b]
+    grouped = np.empty(n)
+    for c in prange(chunks):
+        filled = starts[c].copy()
+        for i in range(c * size, min(n, (c + 1) * size)):
+            grouped[filled[bins[i]]] = values[i]
+            filled[bins[i]] += 1
+    return grouped
+
+
+@njit(cache=True)
+def _ordered_keys(values):
+    """(N,) uint64 keys in the order of the float64 ``values`` (no NaN): the sign bit set on
+    the non-negative, every bit flipped on the negative."""
+    bits = values.view(np.uint64)
+    keys = np.empty(values.size, dtype=np.uint64)
+    top = np.uint64(1) << np.uint64(63)
+    for i in range(values.size):
+        keys[i] = ~bits[i] if bits[i] & top else bits[i] | top
+    return keys
+
+
+@njit(cache=True)
+def _select(keys, rank):
+    """The ``rank``-th smallest of the uint64 ``keys``: histograms of 16-bit digits, from the
+    leading one, each over the candidates left by the one before, then a sort of the few left."""
+    candidates = keys
+    shift = 48
+    while candidates.size > 1024 and shift >= 0:
+        histogram = np.zeros(1 << 16, dtype=np.int64)
+        for key in candidates:
+            histogram[(key >> np.uint64(shift)) & np.uint64(0xFFFF)] += 1
+        end = np.cumsum(histogram)
+        digit = np.searchsorted(end, rank, side="right")
+        rank -= end[digit] - histogram[digit]
+        chosen = np.empty(histogram[digit], dtype=np.uint64)
+        at = 0
+        for key in candidates:
+            if (key >> np.uint64(shift)) & np.uint64(0xFFFF) == digit:
+                chosen[at] = key
+                at += 1
+        candidates = chosen
+        shift -= 16
+    return np.sort(candidates)[rank]
+
+
+@njit(cache=True)
+def _median(values):
+    """``np.median`` of the float64 ``values`` (no NaN), by radix selection of the middle ranks."""
+    n = values.size
+    keys = _ordered_keys(values)
+    middle = np.empty(2, dtype=np.uint64)
+    middle[0] = _select(keys, (n - 1) // 2)
+    middle[1] = middle[0] if n % 2 else _select(keys, n // 2)
+    top = np.uint64(1) << np.uint64(63)
+    for i in range(2):  # back from keys to float64 patterns
+        middle[i] = middle[i] ^ top if middle[i] & top else ~middle[i]
+    pair = middle.view(np.float64)
+    return (pair[0] + pair[1]) / 2.0
+
+
+@njit(cache=True, parallel=True)
+def bin_statistics(level, difference, edges):
+    """The median level and the robust spread (1.4826 x median absolute deviation) of the
+    differences in each equal-count bin of ``edges`` ((B + 1,) int64 ranks, 0 .. N), the bins
+    taken in the order of ``(level, position)``.
+
+    Parameters
+    ----------
+    level, difference : (N,) float64
+        The levels positive.
+    edges : (B + 1,) int64
+
+    Returns
+    -------
+    centres, spreads : (B,) float64
+    """
+    num_bins = edges.size - 1
+    # a bin's median level is the mean of two order statistics of all the levels
+    sizes = edges[1:] - edges[:-1]
+    middle = np.concatenate((edges[:-1] + (sizes - 1) // 2, edges[:-1] + sizes // 2))
+    ranks = np.unique(np.concatenate((edges[1:-1], middle)))
+    values, below = _order_statistics(level, ranks)
+    centres = (values[np.searchsorted(ranks, middle[:num_bins])]
+               + values[np.searchsorted(ranks, middle[num_bins:])]) / 2.0
+    if num_bins > 1:
+        at_edges = np.searchsorted(ranks, edges[1:-1])
+        grouped = _group(difference, _bin_of_each(level, edges, values[at_edges], below[at_edges]), edges)
+    else:
+        grouped = difference
+    spreads = np.empty(num_bins)
+    for b in prange(num_bins):
+        values_b = grouped[edges[b]:edges[b + 1]]
+        spreads[b] = 1.4826 * _median(np.abs(values_b - _median(values_b)))
+    return centres, spreads

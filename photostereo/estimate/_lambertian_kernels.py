@@ -1,0 +1,125 @@
+"""Compiled (numba) per-pixel Lambertian least squares over the usable observations.
+
+The NumPy code of :func:`photostereo.estimate.lambertian.fit_lambertian` (with ``valid``)
+and :func:`~photostereo.estimate.lambertian.fit_lambertian_robust` is the reference
+(tests check that they agree to rounding): here each pixel's 3x3 normal equations, their
+condition number, the solve, the residual and the re-fit without the self-shadowed
+observations are one pass over its observations, in parallel over pixels, without the
+(K, P) float64 temporaries.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+# Public: what other modules, the CLI, the tests and users import (README, "Python API").
+__all__ = ["robust_lambertian"]
+
+
+@njit(cache=True, inline="always")
+def _eigen_extremes(a00, a01, a02, a11, a12, a22):
+    """Smallest and largest eigenvalue of a symmetric 3x3 matrix (closed form, Smith 1961)."""
+    p1 = a01 * a01 + a02 * a02 + a12 * a12
+    q = (a00 + a11 + a22) / 3.0
+    b00, b11, b22 = a00 - q, a11 - q, a22 - q
+    p = math.sqrt((b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * p1) / 6.0)
+    if p == 0.0:
+        return q, q
+    det = (b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02) + a02 * (a01 * a12 - b11 * a02))
+    r = min(max(det / (2.0 * p * p * p), -1.0), 1.0)
+    phi = math.acos(r) / 3.0
+    return q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0), q + 2.0 * p * math.cos(phi)
+
+
+@njit(cache=True, inline="always")
+def _uses(lights, valid, k, p, lit_only, nx, ny, nz, threshold):
+    """Observation k of pixel p is valid (and, with ``lit_only``, lit above ``threshold`` by (nx, ny, nz))."""
+    if not valid[k, p]:
+        return False
+    return not lit_only or lights[k, 0] * nx + lights[k, 1] * ny + lights[k, 2] * nz > threshold
+
+
+@njit(cache=True, inline="always")
+def _fit_pixel(intensities, lights, valid, p, lit_only, nx, ny, nz, threshold, max_condition, out):
+    """One pixel's fit over its valid observations (and, with ``lit_only``, only those that
+    (nx, ny, nz) predicts lit above ``threshold``); writes normal, albedo, RMS residual, the
+    used count and ok to ``out[p]``."""
+    num_lights = lights.shape[0]
+    a00 = a01 = a02 = a11 = a12 = a22 = b0 = b1 = b2 = 0.0
+    count = 0
+    for k in range(num_lights):
+        if not _uses(lights, valid, k, p, lit_only, nx, ny, nz, threshold):
+            continue
+        lx, ly, lz = lights[k, 0], lights[k, 1], lights[k, 2]
+        y = np.float64(intensities[k, p])
+        count += 1
+        a00 += lx * lx
+        a01 += lx * ly
+        a02 += lx * lz
+        a11 += ly * ly
+        a12 += ly * lz
+        a22 += lz * lz
+        b0 += y * lx
+        b1 += y * ly
+        b2 += y * lz
+    low, high = _eigen_extremes(a00, a01, a02, a11, a12, a22)
+    ok = count >= 3 and low > 0.0 and high / low < max_condition
+    g0 = g1 = g2 = 0.0
+    if ok:  # the symmetric adjugate over the determinant
+        c00, c01, c02 = a11 * a22 - a12 * a12, a02 * a12 - a01 * a22, a01 * a12 - a02 * a11
+        c11, c12, c22 = a00 * a22 - a02 * a02, a01 * a02 - a00 * a12, a00 * a11 - a01 * a01
+        inv_det = 1.0 / (a00 * c00 + a01 * c01 + a02 * c02)
+        g0 = (c00 * b0 + c01 * b1 + c02 * b2) * inv_det
+        g1 = (c01 * b0 + c11 * b1 + c12 * b2) * inv_det
+        g2 = (c02 * b0 + c12 * b1 + c22 * b2) * inv_det
+    albedo = math.sqrt(g0 * g0 + g1 * g1 + g2 * g2)
+    ok = ok and math.isfinite(albedo) and albedo > 0.0
+    squared = 0.0
+    if ok:
+        for k in range(num_lights):
+            if _uses(lights, valid, k, p, lit_only, nx, ny, nz, threshold):
+                resid = lights[k, 0] * g0 + lights[k, 1] * g1 + lights[k, 2] * g2 - np.float64(intensities[k, p])
+                squared += resid * resid
+        out[p, 0], out[p, 1], out[p, 2] = g0 / albedo, g1 / albedo, g2 / albedo
+        out[p, 3] = albedo
+        out[p, 4] = math.sqrt(squared / max(count, 1))
+    else:
+        for i in range(5):
+            out[p, i] = np.nan
+    out[p, 5] = count
+    out[p, 6] = 1.0 if ok else 0.0
+
+
+@njit(cache=True, parallel=True)
+def robust_lambertian(intensities, lights, valid, threshold, iterations, max_condition, out):
+    """Fill ``out`` (P, 7) float64 with each pixel's normal (3), albedo, RMS residual, used
+    count and ok (1 or 0) of the Lambertian fit over its ``valid`` observations, re-fitted
+    ``iterations`` times without those the last fit predicts in attached shadow
+    (``n . l <= threshold``) where at least 3 are left (see
+    :func:`photostereo.estimate.lambertian.fit_lambertian_robust`).
+
+    Parameters
+    ----------
+    intensities : (K, P) float32 or float64
+    lights : (K, 3) float64
+    valid : (K, P) bool
+    threshold : float
+    iterations : int
+    max_condition : float
+        Pixels whose normal equations are worse conditioned are left invalid.
+    out : (P, 7) float64
+    """
+    num_pixels = intensities.shape[1]
+    for p in prange(num_pixels):
+        _fit_pixel(intensities, lights, valid, p, False, 0.0, 0.0, 0.0, threshold, max_condition, out)
+        for _ in range(iterations):
+            nx, ny, nz = out[p, 0], out[p, 1], out[p, 2]
+            if not out[p, 6]:  # NaN normals: nothing is predicted lit, so the set stays
+                nx = ny = nz = 0.0
+            lit = 0
+            for k in range(lights.shape[0]):
+                lit += _uses(lights, valid, k, p, True, nx, ny, nz, threshold)
+            _fit_pixel(intensities, lights, valid, p, lit >= 3, nx, ny, nz, threshold, max_condition, out)
