@@ -131,107 +131,116 @@ def _order_statistics(level, ranks):
     return values, below
 
 
-@njit(cache=True, parallel=True)
-def _bin_of_each(level, edges, values, below):
-    """Each level's equal-count bin (0 .. B - 1 of ``edges``) in the order of ``(level,
-    position)``, the order of a stable sort by level, without sorting; ``values`` and
-    ``below`` are the levels at the inner edges and the counts below them."""
-    inner = values.size
-    bins = np.empty(level.size, dtype=np.int64)
-    tied = 0
-    for i in prange(level.size):
-        x = level[i]
-        low = 0  # edge values below x, counted without branches (a bisection's mispredict)
-        for e in range(inner):
-            low += values[e] < x
-        bins[i] = low
-        if low < inner and values[low] == x:
-            tied += 1
-    if tied:  # a level equal to an edge value: its position among its ties decides
-        met = np.zeros(inner, dtype=np.int64)  # ties with each edge value met so far
-        for i in range(level.size):
-            e = bins[i]
-            if e < inner and values[e] == level[i]:
-                bins[i] = np.searchsorted(edges, below[e] + met[e], side="right") - 1
-                met[e] += 1
-    return bins
+_CHUNKS = 64
+"""Chunks of the elements that the binning passes run over in parallel (in order within each)."""
 
 
 @njit(cache=True, parallel=True)
-def _group(values, bins, edges):
-    """``values`` grouped by bin (bin 0's, then bin 1's ...; within a bin in no particular
-    order), in parallel over chunks of the elements."""
-    num_bins, n = edges.size - 1, values.size
-    chunks = 64
-    size = (n + chunks - 1) // chunks
-    counts = np.zeros((chunks, num_bins), dtype=np.int64)
-    for c in prange(chunks):
+def _group_by_bin(level, difference, edges, values, below):
+    """The differences grouped by their level's equal-count bin of ``edges`` (bin 0's, then
+    bin 1's ...; within a bin in no particular order), the bins taken in the order of
+    ``(level, position)``, a stable sort's, without sorting; ``values`` and ``below`` are
+    the levels at the inner edges and the counts of levels below them."""
+    inner, n = values.size, level.size
+    size = (n + _CHUNKS - 1) // _CHUNKS
+    shift = np.uint64(64 - _RADIX_BITS)
+    keys = level.view(np.uint64)
+    # The bin of every level in a histogram bucket of _order_statistics that holds no edge
+    # value, looked up; the levels of the few buckets that hold one are compared.
+    mixed = np.uint16(65535)
+    table = np.empty(1 << _RADIX_BITS, dtype=np.uint16)
+    edge_buckets = values.view(np.uint64) >> shift
+    below_bucket = 0
+    for j in range(table.size):
+        while below_bucket < inner and edge_buckets[below_bucket] < j:
+            below_bucket += 1
+        table[j] = mixed if below_bucket < inner and edge_buckets[below_bucket] == j else below_bucket
+    bins = np.empty(n, dtype=np.uint16)  # fewer than 65535 bins
+    counts = np.zeros((_CHUNKS, inner + 1), dtype=np.int64)
+    tied = np.zeros(_CHUNKS, dtype=np.int64)
+    for c in prange(_CHUNKS):
         for i in range(c * size, min(n, (c + 1) * size)):
-            counts[c, bins[i]] += 1
-    starts = np.empty((chunks, num_bins), dtype=np.int64)  # each chunk's place in each bin
-    for b in range(num_bins):
+            low = table[keys[i] >> shift]
+            if low == mixed:
+                x = level[i]
+                low = 0
+                for e in range(inner):
+                    low += values[e] < x
+            bins[i] = low
+            counts[c, low] += 1
+            if low < inner and values[low] == level[i]:
+                tied[c] += 1
+    met = np.zeros(inner, dtype=np.int64)  # ties with each edge value met so far, in order
+    for c in range(_CHUNKS):
+        if not tied[c]:
+            continue
+        for i in range(c * size, min(n, (c + 1) * size)):
+            e = bins[i]
+            if e < inner and values[e] == level[i]:  # its position among the ties decides
+                moved = np.searchsorted(edges, below[e] + met[e], side="right") - 1
+                met[e] += 1
+                counts[c, e] -= 1
+                counts[c, moved] += 1
+                bins[i] = moved
+    starts = np.empty((_CHUNKS, inner + 1), dtype=np.int64)  # each chunk's place in each bin
+    for b in range(inner + 1):
         at = edges[b]
-        for c in range(chunks):
+        for c in range(_CHUNKS):
             starts[c, b] = at
             at += counts[c, b]
     grouped = np.empty(n)
-    for c in prange(chunks):
+    for c in prange(_CHUNKS):
         filled = starts[c].copy()
         for i in range(c * size, min(n, (c + 1) * size)):
-            grouped[filled[bins[i]]] = values[i]
+            grouped[filled[bins[i]]] = difference[i]
             filled[bins[i]] += 1
     return grouped
 
 
-@njit(cache=True)
-def _ordered_keys(values):
-    """(N,) uint64 keys in the order of the float64 ``values`` (no NaN): the sign bit set on
-    the non-negative, every bit flipped on the negative."""
-    bits = values.view(np.uint64)
-    keys = np.empty(values.size, dtype=np.uint64)
-    top = np.uint64(1) << np.uint64(63)
-    for i in range(values.size):
-        keys[i] = ~bits[i] if bits[i] & top else bits[i] | top
-    return keys
+@njit(cache=True, inline="always")
+def _digit(bits, shift):
+    """The 16-bit digit at ``shift`` of the key in the order of the float64 whose pattern is
+    ``bits`` (not NaN): the sign bit set on the non-negative, every bit flipped on the negative."""
+    key = ~bits if bits >> np.uint64(63) else bits | (np.uint64(1) << np.uint64(63))
+    return (key >> shift) & np.uint64(0xFFFF)
 
 
 @njit(cache=True)
-def _select(keys, rank):
-    """The ``rank``-th smallest of the uint64 ``keys``: histograms of 16-bit digits, from the
-    leading one, each over the candidates left by the one before, then a sort of the few left."""
-    candidates = keys
-    shift = 48
-    while candidates.size > 1024 and shift >= 0:
+def _middle_pair(values):
+    """The ``(n - 1) // 2``-th and ``n // 2``-th smallest of the float64 ``values`` (no NaN), by
+    histograms of their keys' 16-bit digits from the leading one, each over the candidates the
+    one before left, then a sort of the few left."""
+    low_rank, high_rank = (values.size - 1) // 2, values.size // 2
+    candidates = np.ascontiguousarray(values).view(np.uint64)
+    shift = np.uint64(48)
+    while candidates.size > 1024:
         histogram = np.zeros(1 << 16, dtype=np.int64)
-        for key in candidates:
-            histogram[(key >> np.uint64(shift)) & np.uint64(0xFFFF)] += 1
+        for bits in candidates:
+            histogram[_digit(bits, shift)] += 1
         end = np.cumsum(histogram)
-        digit = np.searchsorted(end, rank, side="right")
-        rank -= end[digit] - histogram[digit]
-        chosen = np.empty(histogram[digit], dtype=np.uint64)
+        low = np.searchsorted(end, low_rank, side="right")
+        high = np.searchsorted(end, high_rank, side="right")
+        first = end[low] - histogram[low]  # the ranks below the candidates kept
+        chosen = np.empty(end[high] - first, dtype=np.uint64)
         at = 0
-        for key in candidates:
-            if (key >> np.uint64(shift)) & np.uint64(0xFFFF) == digit:
-                chosen[at] = key
+        low_digit, high_digit = np.uint64(low), np.uint64(high)
+        for bits in candidates:
+            if low_digit <= _digit(bits, shift) <= high_digit:
+                chosen[at] = bits
                 at += 1
-        candidates = chosen
-        shift -= 16
-    return np.sort(candidates)[rank]
+        candidates, low_rank, high_rank = chosen, low_rank - first, high_rank - first
+        if shift == 0:
+            break
+        shift -= np.uint64(16)
+    ordered = np.sort(candidates.view(np.float64))
+    return ordered[low_rank], ordered[high_rank]
 
 
 @njit(cache=True)
 def _median(values):
-    """``np.median`` of the float64 ``values`` (no NaN), by radix selection of the middle ranks."""
-    n = values.size
-    keys = _ordered_keys(values)
-    middle = np.empty(2, dtype=np.uint64)
-    middle[0] = _select(keys, (n - 1) // 2)
-    middle[1] = middle[0] if n % 2 else _select(keys, n // 2)
-    top = np.uint64(1) << np.uint64(63)
-    for i in range(2):  # back from keys to float64 patterns
-        middle[i] = middle[i] ^ top if middle[i] & top else ~middle[i]
-    pair = middle.view(np.float64)
-    return (pair[0] + pair[1]) / 2.0
+    """``np.median`` of the float64 ``values`` (no NaN)."""
+    low, high = _middle_pair(values)
+    return (low + high) / 2.0
 
 
 @njit(cache=True, parallel=True)
@@ -260,7 +269,7 @@ def bin_statistics(level, difference, edges):
                + values[np.searchsorted(ranks, middle[num_bins:])]) / 2.0
     if num_bins > 1:
         at_edges = np.searchsorted(ranks, edges[1:-1])
-        grouped = _group(difference, _bin_of_each(level, edges, values[at_edges], below[at_edges]), edges)
+        grouped = _group_by_bin(level, difference, edges, values[at_edges], below[at_edges])
     else:
         grouped = difference
     spreads = np.empty(num_bins)

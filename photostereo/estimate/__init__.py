@@ -145,10 +145,18 @@ def channel_albedo(colour: np.ndarray, shading: np.ndarray, used: np.ndarray | N
     >>> np.round(channel_albedo(colour, shading), 3).tolist()
     [[0.2, 0.4, 0.8]]
     """
-    w = np.ones(shading.shape) if used is None else used.astype(np.float64)
-    s = shading * w
-    den = (s * shading).sum(axis=0)
-    num = np.einsum("kp,kpc->pc", s, colour.astype(np.float64))
+    from photostereo.estimate.lambertian import _kernels
+
+    if _kernels is not None and colour.dtype in (np.float32, np.float64):
+        den, num = np.empty(shading.shape[1]), np.empty(colour.shape[1:])
+        flags = np.ones(shading.shape, dtype=bool) if used is None else used
+        _kernels.channel_sums(colour, np.asarray(shading, dtype=np.float64), flags if flags.dtype == bool
+                              else np.asarray(flags, dtype=np.float64), num, den)
+    else:
+        w = np.ones(shading.shape) if used is None else used.astype(np.float64)
+        s = shading * w
+        den = (s * shading).sum(axis=0)
+        num = np.einsum("kp,kpc->pc", s, colour.astype(np.float64))
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(den[:, None] > 0, num / den[:, None], np.nan)
 

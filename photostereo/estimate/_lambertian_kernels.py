@@ -123,3 +123,34 @@ def robust_lambertian(intensities, lights, valid, threshold, iterations, max_con
             for k in range(lights.shape[0]):
                 lit += _uses(lights, valid, k, p, True, nx, ny, nz, threshold)
             _fit_pixel(intensities, lights, valid, p, lit >= 3, nx, ny, nz, threshold, max_condition, out)
+
+
+@njit(cache=True, parallel=True)
+def channel_sums(colour, shading, used, numerator, denominator):
+    """Fill ``numerator`` (P, C) with ``sum_k w s I_c`` and ``denominator`` (P,) with
+    ``sum_k w s^2`` (``s`` the shading, ``w`` the weight) for
+    :func:`photostereo.estimate.channel_albedo`, without a float64 copy of ``colour``.
+
+    Parameters
+    ----------
+    colour : (K, P, C) float32 or float64
+    shading : (K, P) float64, any strides
+    used : (K, P) bool or float64
+        The observations used, or their weights.
+    numerator : (P, C) float64, denominator : (P,) float64
+        Outputs.
+    """
+    num_lights, num_pixels, channels = colour.shape
+    block = 256
+    for b in prange((num_pixels + block - 1) // block):
+        first, stop = b * block, min(num_pixels, (b + 1) * block)
+        for p in range(first, stop):
+            denominator[p] = 0.0
+            for c in range(channels):
+                numerator[p, c] = 0.0
+        for k in range(num_lights):
+            for p in range(first, stop):
+                s = shading[k, p] * np.float64(used[k, p])
+                denominator[p] += s * shading[k, p]
+                for c in range(channels):
+                    numerator[p, c] += s * np.float64(colour[k, p, c])
