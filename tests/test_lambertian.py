@@ -116,6 +116,7 @@ def test_compiled_fit_matches_the_numpy_reference(monkeypatch, dtype, threshold)
         if not compiled:
             monkeypatch.setattr(lambertian, "_kernels", None)
         fits[compiled] = (fit_lambertian(grey, lights, valid),
+                          fit_lambertian_robust(grey, lights, valid, shadow_threshold=threshold),
                           fit_lambertian_robust(grey, lights, valid, shadow_threshold=threshold, iterations=2))
     for fast, slow in zip(fits[True], fits[False]):
         np.testing.assert_array_equal(fast.valid, slow.valid)
@@ -124,3 +125,21 @@ def test_compiled_fit_matches_the_numpy_reference(monkeypatch, dtype, threshold)
         np.testing.assert_allclose(fast.albedo, slow.albedo, rtol=1e-12)
         np.testing.assert_allclose(fast.residual, slow.residual, rtol=1e-9, atol=1e-15)
         assert fast.info.get("used_observations") == slow.info.get("used_observations")
+
+
+@pytest.mark.parametrize("weights", ["none", "flags", "weights"])
+def test_compiled_channel_albedo_matches_the_numpy_reference(monkeypatch, weights):
+    from photostereo.estimate import channel_albedo, lambertian
+
+    if lambertian._kernels is None:
+        pytest.skip("numba is not installed: the NumPy path is the only one")
+    rng = np.random.default_rng(5)
+    colour = rng.uniform(0.0, 1.0, (12, 300, 3)).astype(np.float32)
+    shading = rng.uniform(0.0, 1.0, (300, 12)).T  # a transposed view, as the rough models give it
+    shading[:, :5] = 0.0  # no shading: NaN
+    used = {"none": None, "flags": rng.random((12, 300)) > 0.3, "weights": rng.uniform(0.0, 1.0, (12, 300))}[weights]
+    fast = channel_albedo(colour, shading, used)
+    monkeypatch.setattr(lambertian, "_kernels", None)
+    slow = channel_albedo(colour, shading, used)
+    assert np.isnan(fast[:5]).all() and np.isfinite(fast[5:]).all()
+    np.testing.assert_allclose(fast, slow, rtol=1e-12)

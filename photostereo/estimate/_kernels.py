@@ -328,3 +328,26 @@ def unit_shading(code, normals, lights, rough, out):
         for k in range(num_lights):
             ci = lights[k, 0] * nx + lights[k, 1] * ny + lights[k, 2] * nz
             out[p, k] = _shade(code, ci, nz, lights[k, 2], 1.0, consts)[0] if ci > 0.0 else 0.0
+
+
+@njit(cache=True, parallel=True)
+def pixel_major(y, used, idx, obs, used_out):
+    """Gather the pixels ``idx`` of (K, P) ``y`` and ``used`` into pixel-major (N, K) ``obs``
+    (float64, 0 where not used) and ``used_out`` (bool), in blocks of pixels (a transpose
+    that stays in cache).
+
+    Parameters
+    ----------
+    y : (K, P) float, used : (K, P) bool, idx : (N,) int64
+    obs : (N, K) float64, used_out : (N, K) bool
+        Outputs.
+    """
+    num_lights, block = y.shape[0], 64
+    for b in prange((idx.size + block - 1) // block):
+        first, stop = b * block, min(idx.size, (b + 1) * block)
+        for k in range(num_lights):
+            for j in range(first, stop):
+                p = idx[j]
+                flag = used[k, p]
+                used_out[j, k] = flag
+                obs[j, k] = np.float64(y[k, p]) if flag else 0.0

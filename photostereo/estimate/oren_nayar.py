@@ -750,8 +750,7 @@ def _start_state(problem: _Problem, init_normals, init_albedo, weights) -> _Stat
     hemisphere), the given albedo or the Lambertian projection of the data on them."""
     counts = problem.used.sum(axis=0)
     idx = np.flatnonzero(counts >= MIN_OBSERVATIONS)
-    used = np.ascontiguousarray(problem.used[:, idx].T)  # (P, K): each pixel's observations contiguous
-    obs = np.where(used, problem.y[:, idx].T, 0.0).astype(np.float64)
+    used, obs = _pixel_major(problem.y, problem.used, idx)
     normals = np.nan_to_num(np.asarray(init_normals, dtype=np.float64)[idx])
     length = np.linalg.norm(normals, axis=1)
     normals = np.where(length[:, None] > 0, normals / np.where(length > 0, length, 1.0)[:, None], [0.0, 0.0, 1.0])
@@ -768,6 +767,17 @@ def _start_state(problem: _Problem, init_normals, init_albedo, weights) -> _Stat
         used = np.ascontiguousarray(np.sqrt(np.asarray(weights, dtype=np.float64)[:, idx].T) * used)
         energy = np.einsum("pk,pk,pk->p", obs, obs, used * used)
     return _State(idx, counts, obs, used, normals, albedo, energy)
+
+
+def _pixel_major(y, used, idx):
+    """(N, K) bool flags and float64 observations (0 where not used) of the pixels ``idx`` of
+    (K, P) ``y`` and ``used``: each pixel's observations contiguous."""
+    if _kernels is None or y.dtype not in (np.float32, np.float64):
+        flags = np.ascontiguousarray(used[:, idx].T)
+        return flags, np.where(flags, y[:, idx].T, 0.0).astype(np.float64)
+    flags, obs = np.empty((idx.size, y.shape[0]), dtype=bool), np.empty((idx.size, y.shape[0]))
+    _kernels.pixel_major(np.ascontiguousarray(y), np.ascontiguousarray(used), idx, obs, flags)
+    return flags, obs
 
 
 @dataclass
