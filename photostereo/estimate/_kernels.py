@@ -331,15 +331,17 @@ def unit_shading(code, normals, lights, rough, out):
 
 
 @njit(cache=True, parallel=True)
-def pixel_major(y, used, idx, obs, used_out):
+def pixel_major(y, used, idx, normals, lights, obs, used_out, projection, energy):
     """Gather the pixels ``idx`` of (K, P) ``y`` and ``used`` into pixel-major (N, K) ``obs``
     (float64, 0 where not used) and ``used_out`` (bool), in blocks of pixels (a transpose
-    that stays in cache).
+    that stays in cache), with each pixel's Lambertian projection ``sum s y / sum s^2``
+    (``s = max(n . l, 0)`` where used) and ``energy`` ``sum y^2``.
 
     Parameters
     ----------
     y : (K, P) float, used : (K, P) bool, idx : (N,) int64
-    obs : (N, K) float64, used_out : (N, K) bool
+    normals : (N, 3) float64, lights : (K, 3) float64
+    obs : (N, K) float64, used_out : (N, K) bool, projection : (N,), energy : (N,) float64
         Outputs.
     """
     num_lights, block = y.shape[0], 64
@@ -351,3 +353,15 @@ def pixel_major(y, used, idx, obs, used_out):
                 flag = used[k, p]
                 used_out[j, k] = flag
                 obs[j, k] = np.float64(y[k, p]) if flag else 0.0
+        for j in range(first, stop):
+            numerator = denominator = squares = 0.0
+            for k in range(num_lights):
+                value = obs[j, k]
+                squares += value * value
+                if used_out[j, k]:
+                    shade = max(normals[j, 0] * lights[k, 0] + normals[j, 1] * lights[k, 1]
+                                + normals[j, 2] * lights[k, 2], 0.0)
+                    numerator += shade * value
+                    denominator += shade * shade
+            projection[j] = numerator / max(denominator, 1e-300)
+            energy[j] = squares

@@ -750,34 +750,42 @@ def _start_state(problem: _Problem, init_normals, init_albedo, weights) -> _Stat
     hemisphere), the given albedo or the Lambertian projection of the data on them."""
     counts = problem.used.sum(axis=0)
     idx = np.flatnonzero(counts >= MIN_OBSERVATIONS)
-    used, obs = _pixel_major(problem.y, problem.used, idx)
     normals = np.nan_to_num(np.asarray(init_normals, dtype=np.float64)[idx])
     length = np.linalg.norm(normals, axis=1)
     normals = np.where(length[:, None] > 0, normals / np.where(length > 0, length, 1.0)[:, None], [0.0, 0.0, 1.0])
     normals[:, 2] = np.maximum(normals[:, 2], 1e-3)
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    used, obs, projection, energy = _pixel_major(problem.y, problem.used, idx, normals, problem.lights)
     if init_albedo is not None and not LINEAR_IN_ALBEDO[problem.model]:
         albedo = np.nan_to_num(np.asarray(init_albedo, dtype=np.float64)[idx])
     else:  # the Lambertian projection of the data on the start normals
-        shade = np.maximum(normals @ problem.lights.T, 0.0) * used
-        albedo = np.einsum("pk,pk->p", shade, obs) / np.maximum(np.einsum("pk,pk->p", shade, shade), 1e-300)
-    if weights is None:
-        energy = np.einsum("pk,pk->p", obs, obs)
-    else:  # the solvers take the square roots of the weights in place of the flags
+        albedo = projection
+    if weights is not None:  # the solvers take the square roots of the weights in place of the flags
         used = np.ascontiguousarray(np.sqrt(np.asarray(weights, dtype=np.float64)[:, idx].T) * used)
         energy = np.einsum("pk,pk,pk->p", obs, obs, used * used)
     return _State(idx, counts, obs, used, normals, albedo, energy)
 
 
-def _pixel_major(y, used, idx):
-    """(N, K) bool flags and float64 observations (0 where not used) of the pixels ``idx`` of
-    (K, P) ``y`` and ``used``: each pixel's observations contiguous."""
+def _pixel_major(y, used, idx, normals, lights):
+    """The pixels ``idx`` of (K, P) ``y`` and ``used``, pixel-major (each pixel's observations
+    contiguous), with the Lambertian projection of each pixel's data on its ``normals``
+    (N, 3) and the sum of its squared observations.
+
+    Returns
+    -------
+    flags : (N, K) bool, obs : (N, K) float64 (0 where not used), projection : (N,), energy : (N,)
+    """
     if _kernels is None or y.dtype not in (np.float32, np.float64):
         flags = np.ascontiguousarray(used[:, idx].T)
-        return flags, np.where(flags, y[:, idx].T, 0.0).astype(np.float64)
+        obs = np.where(flags, y[:, idx].T, 0.0).astype(np.float64)
+        shade = np.maximum(normals @ lights.T, 0.0) * flags
+        projection = np.einsum("pk,pk->p", shade, obs) / np.maximum(np.einsum("pk,pk->p", shade, shade), 1e-300)
+        return flags, obs, projection, np.einsum("pk,pk->p", obs, obs)
     flags, obs = np.empty((idx.size, y.shape[0]), dtype=bool), np.empty((idx.size, y.shape[0]))
-    _kernels.pixel_major(np.ascontiguousarray(y), np.ascontiguousarray(used), idx, obs, flags)
-    return flags, obs
+    projection, energy = np.empty(idx.size), np.empty(idx.size)
+    _kernels.pixel_major(np.ascontiguousarray(y), np.ascontiguousarray(used), idx, normals, lights, obs, flags,
+                         projection, energy)
+    return flags, obs, projection, energy
 
 
 @dataclass
