@@ -43,10 +43,10 @@ def _uses(lights, valid, k, p, lit_only, nx, ny, nz, threshold):
 
 
 @njit(cache=True, inline="always")
-def _fit_pixel(intensities, lights, valid, p, lit_only, nx, ny, nz, threshold, max_condition, out):
+def _fit_pixel(intensities, lights, valid, p, lit_only, nx, ny, nz, threshold, max_condition, out, last):
     """One pixel's fit over its valid observations (and, with ``lit_only``, only those that
-    (nx, ny, nz) predicts lit above ``threshold``); writes normal, albedo, RMS residual, the
-    used count and ok to ``out[p]``."""
+    (nx, ny, nz) predicts lit above ``threshold``); writes normal, albedo, RMS residual (only
+    for the ``last`` fit, else 0), the used count and ok to ``out[p]``."""
     num_lights = lights.shape[0]
     a00 = a01 = a02 = a11 = a12 = a22 = b0 = b1 = b2 = 0.0
     count = 0
@@ -78,11 +78,12 @@ def _fit_pixel(intensities, lights, valid, p, lit_only, nx, ny, nz, threshold, m
     albedo = math.sqrt(g0 * g0 + g1 * g1 + g2 * g2)
     ok = ok and math.isfinite(albedo) and albedo > 0.0
     squared = 0.0
-    if ok:
+    if ok and last:
         for k in range(num_lights):
             if _uses(lights, valid, k, p, lit_only, nx, ny, nz, threshold):
                 resid = lights[k, 0] * g0 + lights[k, 1] * g1 + lights[k, 2] * g2 - np.float64(intensities[k, p])
                 squared += resid * resid
+    if ok:
         out[p, 0], out[p, 1], out[p, 2] = g0 / albedo, g1 / albedo, g2 / albedo
         out[p, 3] = albedo
         out[p, 4] = math.sqrt(squared / max(count, 1))
@@ -114,15 +115,17 @@ def robust_lambertian(intensities, lights, valid, threshold, iterations, max_con
     """
     num_pixels = intensities.shape[1]
     for p in prange(num_pixels):
-        _fit_pixel(intensities, lights, valid, p, False, 0.0, 0.0, 0.0, threshold, max_condition, out)
-        for _ in range(iterations):
+        _fit_pixel(intensities, lights, valid, p, False, 0.0, 0.0, 0.0, threshold, max_condition, out,
+                   iterations == 0)
+        for fit in range(iterations):
             nx, ny, nz = out[p, 0], out[p, 1], out[p, 2]
             if not out[p, 6]:  # NaN normals: nothing is predicted lit, so the set stays
                 nx = ny = nz = 0.0
             lit = 0
             for k in range(lights.shape[0]):
                 lit += _uses(lights, valid, k, p, True, nx, ny, nz, threshold)
-            _fit_pixel(intensities, lights, valid, p, lit >= 3, nx, ny, nz, threshold, max_condition, out)
+            _fit_pixel(intensities, lights, valid, p, lit >= 3, nx, ny, nz, threshold, max_condition, out,
+                       fit == iterations - 1)
 
 
 @njit(cache=True, parallel=True)
