@@ -17,8 +17,14 @@ oren-nayar (scene)     10236 ms        9598 ms        11699 ms
 =====================  ==============  =============  ================
 
 So :func:`solver_threads` puts BLAS on one thread and leaves numba at its
-default (one thread a core), which the Oren-Nayar kernels need; the NumPy-only
-Lambertian paths do not call numba. The previous limits are restored on exit.
+default (one thread a core), which the Oren-Nayar kernels need; the official
+baseline ``lambertian`` does not call numba. The previous limits are restored on exit.
+
+Since the noise model and the robust Lambertian fit were compiled too, an Oren-Nayar
+estimate of the cat crop runs some 30 short parallel loops, and on the loaded machine
+(other developers' processes, load 4 on its 2 cores) one numba thread beat two:
+967 against 1184 ms, the best of 7 interleaved. On an idle machine two should win;
+the default is left as it is.
 """
 
 from __future__ import annotations

@@ -446,7 +446,7 @@ def specular_starts(intensities, usable, lights, start: PixelFit) -> np.ndarray:
     >>> y = 0.5 * np.maximum(lights @ np.array([[0.0, 0.0, 1.0]]).T, 0.0)
     >>> usable = np.ones(y.shape, bool)
     >>> starts = specular_starts(y, usable, lights, fit_lambertian_robust(y, lights, usable))
-    >>> starts.shape, np.round(starts[0, 0], 3).tolist()
+    >>> starts.shape, (np.round(starts[0, 0], 3) + 0.0).tolist()  # + 0.0: no sign on a rounded 0
     ((3, 1, 3), [0.0, 0.0, 1.0])
     """
     from photostereo.estimate.lambertian import fit_lambertian_robust
