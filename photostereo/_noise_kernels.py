@@ -143,32 +143,18 @@ def _group_by_bin(level, difference, edges, values, below):
     the levels at the inner edges and the counts of levels below them."""
     inner, n = values.size, level.size
     size = (n + _CHUNKS - 1) // _CHUNKS
-    shift = np.uint64(64 - _RADIX_BITS)
-    keys = level.view(np.uint64)
-    # The bin of every level in a histogram bucket of _order_statistics that holds no edge
-    # value, looked up; the levels of the few buckets that hold one are compared.
-    mixed = np.uint16(65535)
-    table = np.empty(1 << _RADIX_BITS, dtype=np.uint16)
-    edge_buckets = values.view(np.uint64) >> shift
-    below_bucket = 0
-    for j in range(table.size):
-        while below_bucket < inner and edge_buckets[below_bucket] < j:
-            below_bucket += 1
-        table[j] = mixed if below_bucket < inner and edge_buckets[below_bucket] == j else below_bucket
-    bins = np.empty(n, dtype=np.uint16)  # fewer than 65535 bins
+    bins = np.empty(n, dtype=np.uint16)  # up to 65536 bins
     counts = np.zeros((_CHUNKS, inner + 1), dtype=np.int64)
     tied = np.zeros(_CHUNKS, dtype=np.int64)
     for c in prange(_CHUNKS):
         for i in range(c * size, min(n, (c + 1) * size)):
-            low = table[keys[i] >> shift]
-            if low == mixed:
-                x = level[i]
-                low = 0
-                for e in range(inner):
-                    low += values[e] < x
+            x = level[i]
+            low = 0  # edge values below x, counted without branches (a bisection mispredicts)
+            for e in range(inner):
+                low += values[e] < x
             bins[i] = low
             counts[c, low] += 1
-            if low < inner and values[low] == level[i]:
+            if low < inner and values[low] == x:
                 tied[c] += 1
     met = np.zeros(inner, dtype=np.int64)  # ties with each edge value met so far, in order
     for c in range(_CHUNKS):
