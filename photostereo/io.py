@@ -226,13 +226,14 @@ def image_header_size(data: np.ndarray) -> tuple[int, int, int] | None:
         return None
 
 
-def check_image_size(path, width: int, height: int, bytes_per_pixel: int) -> None:
+def check_image_size(path, width: int, height: int, bytes_per_pixel: int, available: int | None = None) -> None:
     """Raise unless an image of the claimed size can be decoded: at most
-    :data:`MAX_DECODED_PIXELS` pixels, and its decoded bytes within the memory
-    there is (:func:`photostereo.tiles.memory_limit`)."""
+    :data:`MAX_DECODED_PIXELS` pixels, and its decoded bytes within ``available``
+    (default: the memory there is now, :func:`photostereo.tiles.memory_limit`)."""
     from photostereo.tiles import format_bytes, memory_limit
 
-    pixels, available = width * height, memory_limit()
+    pixels = width * height
+    available = memory_limit() if available is None else available
     decoded = pixels * bytes_per_pixel
     if pixels > MAX_DECODED_PIXELS:
         reason = f"OpenCV decodes at most {MAX_DECODED_PIXELS} pixels"
@@ -244,11 +245,12 @@ def check_image_size(path, width: int, height: int, bytes_per_pixel: int) -> Non
                            f"{format_bytes(decoded)} decoded); {reason}")
 
 
-def decode_image(path) -> np.ndarray:
+def decode_image(path, available: int | None = None) -> np.ndarray:
     """Decode one image at its native bit depth, without touching stderr.
 
     Use :func:`read_image` (or :func:`iter_images`) unless you capture the
-    decoders' messages yourself (:func:`decoder_messages`).
+    decoders' messages yourself (:func:`decoder_messages`). ``available`` is the
+    memory the decoded image may take (:func:`check_image_size`).
 
     Returns
     -------
@@ -263,7 +265,7 @@ def decode_image(path) -> np.ndarray:
         raise PhotostereoError(f"{path}: image file is empty")
     claimed = image_header_size(data)
     if claimed is not None:
-        check_image_size(path, *claimed)
+        check_image_size(path, *claimed, available=available)
     if path.suffix.lower() == ".tga":
         from io import BytesIO
 
@@ -290,10 +292,11 @@ def decode_image(path) -> np.ndarray:
             raise PhotostereoError(f"{path}: OpenCV cannot decode the image ({' '.join(said.split())})") from None
         if arr is None:
             raise PhotostereoError(f"{path}: cannot decode image (truncated, corrupt or unsupported)")
-        if arr.ndim == 3:
-            if arr.shape[2] == 4:
-                arr = arr[:, :, :3]
-            arr = arr[:, :, ::-1]  # OpenCV's BGR to RGB
+        if arr.ndim == 3 and arr.shape[2] in (3, 4) and arr.dtype in (np.uint8, np.uint16, np.float32):
+            # OpenCV's BGR(A) to RGB, contiguous in one pass: copying a reversed view takes 15x longer.
+            arr = cv2.cvtColor(arr, cv2.COLOR_BGR2RGB if arr.shape[2] == 3 else cv2.COLOR_BGRA2RGB)
+        elif arr.ndim == 3 and arr.shape[2] == 4:  # a pixel type refused below, not for its alpha
+            arr = arr[:, :, :3]
     if arr.ndim == 2:
         arr = arr[:, :, None]
     if arr.ndim != 3 or arr.shape[2] not in (1, 3):
@@ -461,9 +464,9 @@ def default_threads() -> int:
     return min(8, (os.cpu_count() or 2) * 2)
 
 
-def _try_decode(path: Path, index: int, then):
+def _try_decode(path: Path, index: int, then, available: int):
     try:
-        image = decode_image(path)
+        image = decode_image(path, available)
     except PhotostereoError as exc:
         image = exc
     except Exception as exc:  # a bug or no memory: ``then`` still hears of it, then it propagates
@@ -518,6 +521,8 @@ def iter_images(paths, threads: int | None = None, then=None):
     [(16, 16, 1), (16, 16, 1)]
     >>> tmp.cleanup()
     """
+    from photostereo.tiles import memory_limit
+
     paths = [Path(p) for p in paths]
     workers = threads or default_threads()
     # With ``then`` each decoded image is consumed in its thread, so memory stays bounded by the
@@ -526,9 +531,10 @@ def iter_images(paths, threads: int | None = None, then=None):
     with ThreadPoolExecutor(max_workers=workers) as pool:
         for first in range(0, len(paths), per_batch):
             batch = paths[first : first + per_batch]
+            available = memory_limit()  # once a batch: 0.2 ms of cgroup files, 2% of a 612x512 PNG's decoding
             with decoder_messages() as messages:
                 results = list(pool.map(_try_decode, batch, range(first, first + len(batch)),
-                                        [then] * len(batch)))
+                                        [then] * len(batch), [available] * len(batch)))
             suspicious = bool(messages) and DECODER_TRUNCATION_HINT in messages[0].lower()
             for path, result in zip(batch, results):
                 if isinstance(result, PhotostereoError) or (
@@ -980,8 +986,23 @@ def convert_raw(raw: np.ndarray, intensities: np.ndarray, srgb: bool = False, ou
         frame[...] = srgb_to_linear(frame)
     if raw.dtype.kind == "f":  # clip at 0 as the DiLiGenT baseline does (float inputs may carry negative noise)
         np.maximum(frame, 0.0, out=frame)
-    frame /= np.asarray(intensities).astype(np.float32)
+    _divide_channels(frame, np.asarray(intensities).astype(np.float32))
     return frame, saturated, dark
+
+
+def _divide_channels(frame: np.ndarray, divisor: np.ndarray) -> None:
+    """``frame /= divisor`` in place: (..., W, C) float32 by a float32 divisor broadcast against it.
+
+    One frame's (C,) divisor is laid out as a row of W * C, which NumPy divides
+    with its vector loop; broadcast along a last axis of 3 it takes ten times longer.
+    The quotients are the same bits either way.
+    """
+    if divisor.ndim <= 1 and frame.ndim >= 2 and frame.flags.c_contiguous:
+        width, channels = frame.shape[-2:]
+        rows = frame.reshape(-1, width * channels)
+        rows /= np.tile(np.broadcast_to(divisor, (channels,)), width)
+    else:
+        frame /= divisor
 
 
 def check_observations(usable_counts: np.ndarray, dark: int, saturated: int, total: int, name: str) -> None:
@@ -1092,13 +1113,12 @@ def build_stack(
     raw_images = [check_array(name, img, ("H", "W", "C"), dtype_kind="uif") for name, img in zip(names, raw_images)]
     for name, img in zip(names, raw_images):
         check_same_format(name, img, names[0], raw_images[0])
-    assembly = _StackAssembly(names, light_directions, light_intensities, srgb, info,
-                              lambda h, w: (mask, normals_gt))
+    assembly = _StackAssembly(names, light_directions, light_intensities, srgb, info, lambda h, w: mask)
     for i, img in enumerate(raw_images):
         problem = assembly.add(i, img)
         if problem is not None:
             raise problem
-    return assembly.stack()
+    return assembly.stack(normals_gt)
 
 
 class _StackAssembly:
@@ -1117,13 +1137,13 @@ class _StackAssembly:
         As :func:`build_stack`.
     info : dict
         The stack's ``source``.
-    extras : callable
-        ``extras(h, w) -> (mask or None, normals_gt or None)``, called once the size is known.
+    mask_for : callable
+        ``mask_for(h, w) -> mask or None``, called once the size is known.
     """
 
-    def __init__(self, names: list[str], light_directions, light_intensities, srgb: bool, info: dict, extras):
+    def __init__(self, names: list[str], light_directions, light_intensities, srgb: bool, info: dict, mask_for):
         self.names, self.light_directions, self.light_intensities = names, light_directions, light_intensities
-        self.srgb, self.info, self.extras = srgb, info, extras
+        self.srgb, self.info, self.mask_for = srgb, info, mask_for
         self.stack_name = str(info.get("folder") or info.get("listing") or "images")
         self.first = self.images = None
         self.laid_out = threading.Event()
@@ -1139,7 +1159,7 @@ class _StackAssembly:
         h, w, c = first.shape
         intensities = expand_intensities(self.light_intensities, k, c,
                                          str(info.get("light_intensities") or "light intensities"))
-        mask, normals_gt = self.extras(h, w)
+        mask = self.mask_for(h, w)
         mask_name = str(info.get("mask") or "mask")
         if mask is None:
             mask = np.ones((h, w), dtype=bool)
@@ -1151,13 +1171,7 @@ class _StackAssembly:
                 raise PhotostereoError(f"{mask_name}: size {mask.shape[1]}x{mask.shape[0]}, images are {w}x{h}")
         if not mask.any():
             raise PhotostereoError(f"{mask_name}: no pixel is inside the mask")
-        if normals_gt is not None:
-            normals_gt = check_array(str(info.get("normals_gt") or "normals_gt"), normals_gt, ("H", "W", "3"),
-                                     dtype_kind="fiu").astype(np.float32)
-            if normals_gt.shape != (h, w, 3):
-                raise PhotostereoError(f"{info.get('normals_gt') or 'ground-truth normals'}: shape "
-                                       f"{normals_gt.shape}, expected ({h}, {w}, 3)")
-        self.dirs, self.intensities, self.mask, self.normals_gt = dirs, intensities, mask, normals_gt
+        self.dirs, self.intensities, self.mask = dirs, intensities, mask
         self.mask_pixels = np.flatnonzero(mask)
         self.images = np.empty((k, h, w, c), dtype=np.float32)
         self.saturated = np.empty((k, h, w), dtype=bool)
@@ -1199,7 +1213,8 @@ class _StackAssembly:
             return exc
         frame, saturated, dark = convert_raw(raw, self.intensities[index], self.srgb,
                                              out=(self.images[index], self.saturated[index], self.dark[index]))
-        if not np.isfinite(frame).all():
+        # Integer values over intensities within INTENSITY_RANGE are finite; float ones may overflow.
+        if raw.dtype.kind == "f" and not np.isfinite(frame).all():
             return PhotostereoError(f"{name}: values not finite after dividing by its light intensities "
                                     f"{self.intensities[index].tolist()}")
         dark_in = dark.reshape(-1)[self.mask_pixels]
@@ -1208,10 +1223,24 @@ class _StackAssembly:
         self.counts[index] = int(np.count_nonzero(dark_in)), int(np.count_nonzero(saturated_in))
         return None
 
-    def stack(self) -> ImageStack:
-        """The stack of every frame added, once each pixel's usable observations are checked."""
+    def _checked_normals(self, normals_gt) -> np.ndarray | None:
+        """(H, W, 3) float32 ground truth of the images' size, or None."""
+        if normals_gt is None:
+            return None
+        info, (h, w) = self.info, self.first.shape[:2]
+        normals_gt = check_array(str(info.get("normals_gt") or "normals_gt"), normals_gt, ("H", "W", "3"),
+                                 dtype_kind="fiu").astype(np.float32)
+        if normals_gt.shape != (h, w, 3):
+            raise PhotostereoError(f"{info.get('normals_gt') or 'ground-truth normals'}: shape "
+                                   f"{normals_gt.shape}, expected ({h}, {w}, 3)")
+        return normals_gt
+
+    def stack(self, normals_gt=None) -> ImageStack:
+        """The stack of every frame added, with ``normals_gt`` (H, W, 3) when given, once each
+        pixel's usable observations are checked."""
         dark, saturated = (int(n) for n in self.counts.sum(axis=0))
         check_observations(self.usable.sum(axis=0), dark, saturated, self.usable.size, self.stack_name)
+        normals_gt = self._checked_normals(normals_gt)
         info = self.info
         info.setdefault("images", self.names)
         info["dtype"] = str(self.first.dtype)
@@ -1219,7 +1248,7 @@ class _StackAssembly:
         try:
             return ImageStack(
                 images=self.images, light_directions=self.dirs, light_intensities=self.intensities, mask=self.mask,
-                saturated=self.saturated, dark=self.dark, normals_gt=self.normals_gt,
+                saturated=self.saturated, dark=self.dark, normals_gt=normals_gt,
                 bit_depth=bit_depth_of(self.first.dtype), source=info,
             )
         finally:
@@ -1673,19 +1702,21 @@ def load_files(files: StackFiles, threads: int | None = None) -> ImageStack:
     warn_exif_orientation(paths[0], files.mask_path)
     # Read here, not in a decoding thread, whose stderr (a warning's too) is captured as decoder chatter.
     mask = read_mask(files.mask_path) if files.mask_path is not None else None
-    normals_gt = read_normals_mat(files.normals_gt_path) if files.normals_gt_path is not None else None
 
-    def extras(h: int, w: int):
+    def mask_for(h: int, w: int):
         if mask is not None:
             check_mask_size(files.mask_path, mask, (h, w), str(paths[0]))  # the others are not all decoded yet
-        return mask, normals_gt
+        return mask
 
     assembly = _StackAssembly([str(p) for p in paths], files.light_directions, files.light_intensities,
-                              files.srgb, dict(files.source), extras)
-    for problem in iter_images(paths, threads, then=assembly.add):
-        if problem is not None:
-            raise problem
-    return assembly.stack()
+                              files.srgb, dict(files.source), mask_for)
+    with ThreadPoolExecutor(max_workers=1) as beside:
+        # The ground truth (25 ms of MATLAB decompression for the DiLiGenT ball) is read while the images decode.
+        normals_gt = beside.submit(read_normals_mat, files.normals_gt_path) if files.normals_gt_path else None
+        for problem in iter_images(paths, threads, then=assembly.add):
+            if problem is not None:
+                raise problem
+        return assembly.stack(normals_gt.result() if normals_gt is not None else None)
 
 
 def load_diligent(folder, srgb: bool = False) -> ImageStack:
