@@ -684,7 +684,7 @@ def to_grey(images: np.ndarray, clip: bool = True) -> np.ndarray:
         grey = images[..., 0].astype(np.float32)
     elif images.shape[-1] == 3:
         grey = np.tensordot(images, BT601_WEIGHTS.astype(np.float32), axes=([-1], [0]))
-        grey = grey.astype(np.float32)
+        grey = grey.astype(np.float32, copy=False)  # tensordot of float32 is float32 already: no copy
     else:
         raise PhotostereoError(f"images: expected 1 or 3 channels, got {images.shape[-1]}")
     if clip:

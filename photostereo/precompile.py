@@ -8,9 +8,9 @@ first reconstruction is as fast as later ones::
     python -m photostereo.precompile
 
 It reconstructs a small synthetic stack of the same kind as real input (16-bit
-RGB, cast shadows) with every compiled path a run can take: the rough models'
-normal equations, model selection, and the lsq and bilateral integrators'
-multigrid. Numba compiles per argument type, so the stack goes through the
+RGB, cast shadows) with every compiled path a run can take: the official
+baseline's pass over the observations, the rough models' normal equations,
+model selection, and the lsq and bilateral integrators' multigrid. Numba compiles per argument type, so the stack goes through the
 same loading conversions as a stack read from disk.
 """
 
@@ -24,6 +24,7 @@ __all__ = ["PATHS", "warm_up"]
 
 
 PATHS = (
+    ("lambertian", "lsq"),
     ("auto", "lsq"),
     ("oren-nayar", "bilateral"),
     ("fujii", "dct"),
@@ -74,7 +75,7 @@ def warm_up(shape: tuple[int, int] = (40, 40)) -> float:
                              noise=0.001, bit_depth=16, seed=1)
     stack = scene.to_stack()
     for model, integrator in PATHS:
-        for roughness_mode in ("scene", "pixel") if model != "auto" else ("scene",):
+        for roughness_mode in ("scene", "pixel") if model not in ("auto", "lambertian") else ("scene",):
             reconstruct(stack, model, integrator, estimate_options={"roughness_mode": roughness_mode},
                         make_mesh=False)
     # the weighted normal equations of --loss (numba compiles them apart: float weights, not flags)

@@ -36,6 +36,26 @@ _ACTIVE = threading.local()
 BLAS_THREADS = 1
 """BLAS threads during the per-pixel solves."""
 
+_CONTROLLER: tuple = (None, None)
+"""(``len(sys.modules)`` when it was made, threadpoolctl's ``ThreadpoolController``)."""
+
+
+def _controller():
+    """threadpoolctl's controller of the loaded thread pools, made again only after an import.
+
+    Making one inspects every loaded shared library (0.9 ms, as long as the whole
+    limit); a BLAS library only loads with a module, so while no module is
+    imported the one made before still sees every pool.
+    """
+    global _CONTROLLER
+    from threadpoolctl import ThreadpoolController
+
+    modules, controller = _CONTROLLER
+    if controller is None or modules != len(sys.modules):
+        controller = ThreadpoolController()
+        _CONTROLLER = (len(sys.modules), controller)
+    return controller
+
 
 @contextlib.contextmanager
 def solver_threads(blas: int = BLAS_THREADS, numba_threads: int | None = None):
@@ -73,12 +93,10 @@ def solver_threads(blas: int = BLAS_THREADS, numba_threads: int | None = None):
         # setting them again would inspect every loaded library once more per band.
         yield
         return
-    from threadpoolctl import threadpool_limits
-
     numba = sys.modules.get("numba") if numba_threads is not None else None
     previous = numba.get_num_threads() if numba is not None else None
     outer = getattr(_ACTIVE, "limits", None)
-    with threadpool_limits(limits=blas, user_api="blas"):
+    with _controller().limit(limits=blas, user_api="blas"):
         if numba is not None:
             numba.set_num_threads(numba_threads)
         _ACTIVE.limits = (blas, numba_threads)

@@ -156,6 +156,24 @@ def test_float32_baseline_agrees_with_the_float64_one():
     assert np.allclose(albedo_c, albedo_ref, rtol=1e-5)
 
 
+def test_the_baseline_by_blocks_has_the_normals_of_one_product_over_every_pixel():
+    from photostereo.estimate.lambertian import BLOCK_PIXELS
+
+    scene = sy.render(sy.sphere((120, 100)), sy.ring_lights(16, 45.0), albedo=0.7, bit_depth=16, channels=3,
+                      intensities=np.linspace(0.6, 1.4, 48).reshape(16, 3))
+    stack = scene.to_stack()
+    colour = masked_colour(stack)
+    assert colour.shape[1] > 2 * BLOCK_PIXELS  # several blocks, the last one short
+    grey = to_grey(colour, clip=True)
+    g = np.linalg.pinv(stack.light_directions).astype(np.float32) @ grey
+    expected = g.T * (np.float32(1.0) / np.sqrt(np.einsum("ip,ip->p", g, g)))[:, None]
+    fits = [official_baseline(given, colour, stack.light_directions) for given in (grey, None)]
+    for fit, _ in fits:
+        assert np.array_equal(fit.normals.view(np.uint32), expected.view(np.uint32))
+    (given, albedo_given), (converted, albedo_converted) = fits
+    assert np.array_equal(given.residual, converted.residual) and np.array_equal(albedo_given, albedo_converted)
+
+
 @pytest.mark.realdata
 def test_official_baseline_figures_are_the_float64_ones(data, ball):
     """Ball 16-bit (4.096 degrees) and a crop, to the printed precision and within 1e-4 degrees
@@ -187,6 +205,19 @@ def test_solver_threads_limit_blas_and_numba_and_restore_them():
     with solver_threads(blas=1, numba_threads=1):
         assert blas_threads() == [1] * len(before) and numba.get_num_threads() == 1
     assert blas_threads() == before and numba.get_num_threads() == numba_before
+
+
+def test_solver_threads_inspect_the_libraries_again_only_after_an_import(monkeypatch):
+    import types
+
+    from photostereo import threads
+
+    with threads.solver_threads(blas=2):
+        pass
+    first = threads._controller()
+    assert threads._controller() is first
+    monkeypatch.setitem(sys.modules, "photostereo_test_imported", types.ModuleType("photostereo_test_imported"))
+    assert threads._controller() is not first
 
 
 def test_estimate_normals_solves_with_one_blas_thread(monkeypatch):

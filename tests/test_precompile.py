@@ -5,8 +5,9 @@ from photostereo.integrate import METHODS
 from photostereo.precompile import PATHS
 
 
-def test_warm_up_covers_every_rough_model_and_integrator():
+def test_warm_up_covers_every_compiled_model_and_integrator():
     models = {model for model, _ in PATHS}
     integrators = {integrator for _, integrator in PATHS}
-    assert set(MODELS) - set(LAMBERTIAN_MODELS) <= models
+    # The official baseline has its compiled pass; robust Lambertian is NumPy only.
+    assert set(MODELS) - set(LAMBERTIAN_MODELS) | {"lambertian"} <= models
     assert set(METHODS) <= integrators

@@ -271,7 +271,8 @@ def estimate_normals(
                      decision_progress)
     start = time.perf_counter()
     colour = masked_colour(stack)
-    intensities = to_grey(colour, clip=False)  # as masked_observations, from the one gather of the mask
+    # As masked_observations, from the one gather of the mask; the baseline converts a block at a time.
+    intensities = None if model == "lambertian" else to_grey(colour, clip=False)
     # The baseline uses every observation: it needs no usability flags.
     usable = None if model == "lambertian" else stack.valid_observations()[:, stack.mask]
     if model != "lambertian" and usable.sum(axis=0).max(initial=0) < 3:
@@ -489,9 +490,11 @@ def fit_observations(
 
     Parameters
     ----------
-    intensities : (K, P) float32
+    intensities : (K, P) float32 or None
         Grey observations (:func:`masked_observations`); ``"lambertian"``, the
-        DiLiGenT baseline, clips them at 1 as the official code does.
+        DiLiGenT baseline, clips them at 1 as the official code does, and takes
+        None for those of ``colour``, clipped, converted a block at a time
+        (:func:`~photostereo.estimate.lambertian.official_baseline`).
     usable : (K, P) bool
         Observations neither dark nor saturated.
     colour : (K, P, C) float32
@@ -544,7 +547,7 @@ def fit_observations(
     """
     timings: dict[str, float] = {}
     start = time.perf_counter()
-    if model == "lambertian":
+    if model == "lambertian" and intensities is not None:
         intensities = np.minimum(intensities, np.float32(1.0))
     if lambertian is not None and model != "lambertian":  # the caller fitted these very observations
         fit, baseline_albedo = lambertian, None
@@ -591,21 +594,23 @@ def _fit_lambertian_tiles(intensities, colour, usable, lights, model, tile_pixel
     data also gives the (P, C) albedo, returned second; None for the other models),
     any other model the usable ones; the result starts the rough models' fit.
     """
-    p = intensities.shape[1]
+    p = colour.shape[1]
     tile = tile_pixels or max(p, 1)
     parts, baseline_albedo = [], []
     for first in range(0, p, tile):
         sl = slice(first, min(p, first + tile))
         if model == "lambertian":
-            part, albedo_part = official_baseline(intensities[:, sl], colour[:, sl], lights)
+            part, albedo_part = official_baseline(None if intensities is None else intensities[:, sl],
+                                                  colour[:, sl], lights)
             parts.append(part)
             baseline_albedo.append(albedo_part)
         else:
             parts.append(fit_lambertian_robust(intensities[:, sl], lights, usable[:, sl]))
         if progress is not None and tile_pixels is not None:
             progress(sl.stop, p)
-    if not parts:
-        return fit_lambertian(intensities, lights, usable), np.zeros((0, colour.shape[2])) if model == "lambertian" else None
+    if not parts:  # no pixel
+        return official_baseline(intensities, colour, lights) if model == "lambertian" else (
+            fit_lambertian(intensities, lights, usable), None)
     return _concatenate(parts), np.concatenate(baseline_albedo) if model == "lambertian" else None
 
 
@@ -680,10 +685,11 @@ def to_maps(mask: np.ndarray, num_lights: int, fit: PixelFit, albedo_c: np.ndarr
             timings: dict) -> NormalEstimate:
     """Scatter P pixels' fit over the True pixels of an (H, W) bool ``mask``."""
     h, w = mask.shape
+    inside = np.flatnonzero(mask)  # once: indexing by it is twice as fast as by the boolean mask, each time
 
     def scatter(values, fill, dtype, trailing=()):
         out = np.full((h, w) + trailing, fill, dtype=dtype)
-        out[mask] = values
+        out.reshape((h * w,) + trailing)[inside] = values
         return out
 
     valid = scatter(fit.valid, False, bool)

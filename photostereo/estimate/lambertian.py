@@ -9,7 +9,7 @@ import time
 
 import numpy as np
 
-from photostereo.conventions import check_array
+from photostereo.conventions import check_array, to_grey
 from photostereo.errors import PhotostereoError
 from photostereo.estimate._result import PixelFit
 
@@ -244,21 +244,23 @@ def observation_noise(intensities: np.ndarray, lights: np.ndarray, valid: np.nda
 
 
 BLOCK_PIXELS = 2048
-"""Pixels per block of the baseline's pass over the data: a block's (K, 2048) predictions and (C, K, 2048)
-colours stay in cache, where the whole (K, P) arrays would not."""
+"""Pixels per block of the baseline: a block's (K, 2048) grey values and (K, 2048, C) colours stay in
+cache from their grey conversion through ``pinv(L) I`` to the residual and albedo sums."""
 
 
-def _official_baseline(intensities: np.ndarray, lights: np.ndarray, start: float, colour=None):
-    """The DiLiGenT baseline ``G = pinv(L) I`` in float32: one product, then one blocked pass
-    for the residual (and the per-channel albedo).
+def _official_baseline(intensities, lights: np.ndarray, start: float, colour=None):
+    """The DiLiGenT baseline ``G = pinv(L) I`` in float32, a block of pixels at a time: the grey
+    values (when not given), the product, then one compiled pass for the residual (and the
+    per-channel albedo) over the block while it is in cache.
 
     Parameters
     ----------
-    intensities : (K, P) float
+    intensities : (K, P) float or None
+        The grey observations; None: those of ``colour`` by BT.601, clipped at 1.
     lights : (K, 3) float64
     start : float
         ``time.perf_counter()`` when the fit began, for ``info["seconds"]``.
-    colour : (K, P, C) float32, optional
+    colour : (K, P, C) float, optional
         Per-channel observations: their least-squares albedo under the fitted
         shading ``max(0, n . l)`` is returned too.
 
@@ -269,40 +271,36 @@ def _official_baseline(intensities: np.ndarray, lights: np.ndarray, start: float
     albedo : (P, C) float32
         Only with ``colour``; NaN where the fit is invalid or the shading is zero.
     """
-    k, p = intensities.shape
+    from photostereo.estimate._lambertian_kernels import residual_and_albedo_sums
+
+    k, p = lights.shape[0], (colour if intensities is None else intensities).shape[1]
     # Singular values of L are the square roots of the eigenvalues of its 3x3 normal matrix L^T L.
     eig = np.linalg.eigvalsh(lights.T @ lights)
     condition = float(np.sqrt(eig[2] / eig[0])) if eig[0] > 0 else float("inf")
     if condition > MAX_CONDITION or k < MIN_OBSERVATIONS:
         raise PhotostereoError(f"lights: the light set is rank-deficient (condition number {condition:.3g})")
-    obs = intensities.astype(np.float32, copy=False)
-    lights32 = lights.astype(np.float32)
-    g = np.linalg.pinv(lights).astype(np.float32) @ obs  # (3, P)
+    pinv, lights32 = np.linalg.pinv(lights).astype(np.float32), lights.astype(np.float32)
+    channels = 0 if colour is None else colour.shape[2]
+    g = np.empty((3, p), dtype=np.float32)
+    squared, denominator = np.empty(p, dtype=np.float32), np.empty(p, dtype=np.float32)
+    numerator = np.empty((p, channels), dtype=np.float32)
+    for first in range(0, p, BLOCK_PIXELS):
+        block = slice(first, min(p, first + BLOCK_PIXELS))
+        planes = (np.empty((k, block.stop - first, 0), dtype=np.float32) if colour is None
+                  else np.ascontiguousarray(colour[:, block], dtype=np.float32))
+        obs = to_grey(planes, clip=True) if intensities is None else intensities[:, block]
+        obs = np.ascontiguousarray(obs, dtype=np.float32)
+        g_block = pinv @ obs  # the same bits as the product over every pixel at once: each column on its own
+        g[:, block] = g_block
+        with np.errstate(invalid="ignore", divide="ignore"):
+            inverse = np.float32(1.0) / np.sqrt(np.einsum("ip,ip->p", g_block, g_block))
+        inverse[~np.isfinite(inverse)] = 0.0  # no albedo: no shading
+        residual_and_albedo_sums(lights32, g_block, obs, planes, inverse, squared[block], numerator[block],
+                                 denominator[block])
     albedo = np.sqrt(np.einsum("ip,ip->p", g, g))
     ok = np.isfinite(albedo) & (albedo > 0)
     with np.errstate(invalid="ignore", divide="ignore"):
         inverse_albedo = np.where(ok, np.float32(1.0) / albedo, np.float32(0.0))
-    squared = np.empty(p, dtype=np.float32)
-    if colour is not None:
-        channels = colour.shape[2]
-        numerator = np.empty((p, channels), dtype=np.float32)
-        denominator = np.empty(p, dtype=np.float32)
-        planes = np.empty((channels, k, min(p, BLOCK_PIXELS)), dtype=np.float32)
-    for first in range(0, p, BLOCK_PIXELS):
-        block = slice(first, min(p, first + BLOCK_PIXELS))
-        prediction = lights32 @ g[:, block]  # the linear model (no clamp)
-        residual = prediction - obs[:, block]
-        np.einsum("kp,kp->p", residual, residual, out=squared[block])
-        if colour is not None:
-            shading = np.maximum(prediction, 0.0)
-            shading *= inverse_albedo[block]  # unit albedo: max(0, n . l)
-            np.einsum("kp,kp->p", shading, shading, out=denominator[block])
-            # Channel planes, contiguous: "kp,kp->p" is several times faster than "kp,kpc->pc".
-            width = block.stop - first
-            np.copyto(planes[:, :, :width], colour[:, block, :].transpose(2, 0, 1))
-            for c in range(channels):
-                np.einsum("kp,kp->p", shading, planes[c, :, :width], out=numerator[block, c])
-    with np.errstate(invalid="ignore", divide="ignore"):
         normals = np.where(ok[:, None], g.T * inverse_albedo[:, None], np.float32(np.nan))
     nan = np.float32(np.nan)
     fit = PixelFit(
@@ -317,13 +315,16 @@ def _official_baseline(intensities: np.ndarray, lights: np.ndarray, start: float
     return fit, albedo_c
 
 
-def official_baseline(intensities: np.ndarray, colour: np.ndarray, lights: np.ndarray):
+def official_baseline(intensities: np.ndarray | None, colour: np.ndarray, lights: np.ndarray):
     """The official DiLiGenT baseline with its per-channel albedo, in one pass over the data.
 
     Parameters
     ----------
-    intensities : (K, P) float32
-        Grey observations, clipped at 1 as the official code does.
+    intensities : (K, P) float32 or None
+        Grey observations, clipped at 1 as the official code does; None: those of
+        ``colour`` by BT.601 (:func:`~photostereo.conventions.to_grey`), clipped
+        at 1, converted a block of pixels at a time (the same values, without a
+        pass over every observation of its own).
     colour : (K, P, C) float32
         Per-channel observations.
     lights : (K, 3) float64
@@ -356,9 +357,15 @@ def official_baseline(intensities: np.ndarray, colour: np.ndarray, lights: np.nd
     >>> fit, albedo_c = official_baseline(np.minimum(colour.mean(axis=2), 1.0), colour, stack.light_directions)
     >>> fit.normals.dtype.name, np.round(np.nanmedian(albedo_c, axis=0).astype(float), 3).tolist()
     ('float32', [0.2, 0.4, 0.8])
+    >>> from photostereo.conventions import to_grey
+    >>> converted, _ = official_baseline(None, colour, stack.light_directions)  # the grey of colour, clipped
+    >>> bool(np.array_equal(converted.normals, official_baseline(to_grey(colour, clip=True), colour,
+    ...                                                          stack.light_directions)[0].normals))
+    True
     """
     dims: dict = {}
-    intensities = check_array("intensities", intensities, ("K", "P"), dtype_kind="fiu", dims=dims)
+    if intensities is not None:
+        intensities = check_array("intensities", intensities, ("K", "P"), dtype_kind="fiu", dims=dims)
     colour = check_array("colour", colour, ("K", "P", "C"), dtype_kind="f", dims=dims)
     lights = check_array("lights", lights, ("K", 3), dtype_kind="f", finite=True, dims=dims)
     return _official_baseline(intensities, lights, time.perf_counter(), colour)
