@@ -17,8 +17,9 @@ oren-nayar (scene)     10236 ms        9598 ms        11699 ms
 =====================  ==============  =============  ================
 
 So :func:`solver_threads` puts BLAS on one thread and leaves numba at its
-default (one thread a core), which the Oren-Nayar kernels need; the NumPy-only
-Lambertian paths do not call numba. The previous limits are restored on exit.
+default (one thread a core), which the Oren-Nayar kernels need; the Lambertian
+paths use none of numba's threads (the baseline's compiled pass runs on one).
+The previous limits are restored on exit.
 """
 
 from __future__ import annotations
