@@ -16,7 +16,7 @@ from photostereo.estimate._result import PixelFit
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = [
     "MIN_OBSERVATIONS", "light_condition_number", "fit_lambertian", "fit_lambertian_robust",
-    "observation_noise", "official_baseline"
+    "observation_noise", "official_baseline", "BLOCK_PIXELS"
 ]
 
 
