@@ -40,7 +40,7 @@ from photostereo.stack import FRAMES_CHECKED_FINITE, ImageStack
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = [
     "DARK_FRACTION", "MAX_LIGHT_CONDITION", "MASK_FILE_NAMES", "check_regular_file", "read_text", "read_image",
-    "warn_exif_orientation", "full_scale", "iter_images", "read_images", "check_same_format",
+    "warn_exif_orientation", "full_scale", "iter_images", "read_images", "check_same_format", "check_mask_size",
     "read_mask", "check_light_directions", "read_light_directions", "read_light_intensities",
     "expand_intensities", "default_threads", "raw_flags", "check_srgb", "convert_raw", "check_observations",
     "build_stack", "bit_depth_of", "read_normals_mat", "StackFiles", "read_uw_listing",
@@ -476,7 +476,7 @@ def _try_decode(path: Path, index: int, then, available: int):
     return image if then is None else then(index, image)
 
 
-def iter_images(paths, threads: int | None = None, then=None):
+def iter_images(paths, threads: int | None = None, then=None, batch: int | None = None):
     """Decode images in parallel threads and yield them in order, a few at a time.
 
     At most ``threads`` decoded images are held at once beyond the one the
@@ -497,6 +497,9 @@ def iter_images(paths, threads: int | None = None, then=None):
         instead of the image. ``image`` is the exception instead where decoding
         failed; a :class:`PhotostereoError` that ``then`` returns (not raises) is
         raised in the caller's thread, in the order of ``paths``.
+    batch : int, optional
+        Images decoded per batch, between which stderr is the caller's (e.g. for
+        progress lines): ``threads`` without ``then``, all the images with it.
 
     Yields
     ------
@@ -527,7 +530,7 @@ def iter_images(paths, threads: int | None = None, then=None):
     workers = threads or default_threads()
     # With ``then`` each decoded image is consumed in its thread, so memory stays bounded by the
     # threads without batches; one batch then spares a wait for the slowest image of every batch.
-    per_batch = max(len(paths), 1) if then is not None else workers
+    per_batch = batch or (max(len(paths), 1) if then is not None else workers)
     with ThreadPoolExecutor(max_workers=workers) as pool:
         for first in range(0, len(paths), per_batch):
             batch = paths[first : first + per_batch]
@@ -605,7 +608,34 @@ def _depth_words(dtype) -> str:
 
 def check_mask_size(path, mask: np.ndarray, shape: tuple[int, int], image_name: str | None = None) -> None:
     """Raise unless the (H, W) mask read from ``path`` has the images' size ``shape``
-    (that of ``image_name`` when given, so the message names it too)."""
+    (that of ``image_name`` when given, so the message names it too).
+
+    Parameters
+    ----------
+    path : str or Path
+        The mask file, for the message.
+    mask : (H, W) bool
+    shape : (H, W)
+        The images' size.
+    image_name : str, optional
+        The image that gave ``shape``.
+
+    References
+    ----------
+    .. [1] The error convention of the README, section "Python API" (one-line messages
+           naming the file).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.errors import PhotostereoError
+    >>> from photostereo.io import check_mask_size
+    >>> try:
+    ...     check_mask_size("mask.png", np.ones((4, 6), bool), (4, 5), "001.png")
+    ... except PhotostereoError as error:
+    ...     print(error)
+    mask.png: mask is 6x4, images are 5x4 (the first, 001.png)
+    """
     if mask.shape != tuple(shape):
         which = f" (the first, {image_name})" if image_name else ""
         raise PhotostereoError(f"{path}: mask is {mask.shape[1]}x{mask.shape[0]}, "
@@ -1121,12 +1151,69 @@ def build_stack(
     return assembly.stack(normals_gt)
 
 
-class _StackAssembly:
+class _FrameAssembly:
+    """Decoded images taken in one at a time, from the decoding threads (``iter_images(..., then=add)``).
+
+    The first image (index 0) fixes the size, channel count and pixel type and
+    lays out what the others go into (:meth:`_lay_out`, which sets ``first``);
+    the others wait for that, are checked against it, then go in (:meth:`_fill`).
+
+    Parameters
+    ----------
+    names : list of str
+        The K images, for messages.
+    """
+
+    def __init__(self, names: list[str]):
+        self.names = names
+        self.first = None
+        self.laid_out = threading.Event()
+
+    def _lay_out(self, first: np.ndarray) -> None:
+        raise NotImplementedError
+
+    def _fill(self, index: int, raw: np.ndarray) -> PhotostereoError | None:
+        raise NotImplementedError
+
+    def add(self, index: int, raw) -> PhotostereoError | None:
+        """Take in decoded image ``index`` (image 0 first lays out the rest).
+
+        ``raw`` is the (H, W, C) image, or the exception that decoding it raised.
+
+        Returns
+        -------
+        problem : PhotostereoError or None
+            What is wrong with this image, or with the stack as image 0 fixes it;
+            None for the other images when image 0 had a problem (it is raised first).
+        """
+        if isinstance(raw, Exception):  # it did not decode: the others must not wait for it
+            if index == 0:
+                self.laid_out.set()
+            return raw if isinstance(raw, PhotostereoError) else None
+        if index == 0:
+            try:
+                self._lay_out(raw)
+            except PhotostereoError as exc:
+                return exc
+            finally:
+                self.laid_out.set()
+        else:
+            self.laid_out.wait()
+            if self.first is None:
+                return None
+        try:
+            check_same_format(self.names[index], raw, self.names[0], self.first)
+        except PhotostereoError as exc:
+            return exc
+        return self._fill(index, raw)
+
+
+class _StackAssembly(_FrameAssembly):
     """An :class:`ImageStack` filled one converted frame at a time, from any thread.
 
     The first image (index 0) fixes the size, channel count and pixel type: its
-    :meth:`add` checks the lights, intensities, mask and ground truth against it
-    (as :func:`build_stack` documents) and allocates the stack; the other frames
+    :meth:`_lay_out` checks the lights, intensities and mask against it (as
+    :func:`build_stack` documents) and allocates the stack; the other frames
     wait for that, then convert into their places.
 
     Parameters
@@ -1142,11 +1229,11 @@ class _StackAssembly:
     """
 
     def __init__(self, names: list[str], light_directions, light_intensities, srgb: bool, info: dict, mask_for):
-        self.names, self.light_directions, self.light_intensities = names, light_directions, light_intensities
+        super().__init__(names)
+        self.light_directions, self.light_intensities = light_directions, light_intensities
         self.srgb, self.info, self.mask_for = srgb, info, mask_for
         self.stack_name = str(info.get("folder") or info.get("listing") or "images")
-        self.first = self.images = None
-        self.laid_out = threading.Event()
+        self.images = None
 
     def _lay_out(self, first: np.ndarray) -> None:
         info, k = self.info, len(self.names)
@@ -1180,37 +1267,9 @@ class _StackAssembly:
         self.counts = np.zeros((k, 2), dtype=np.int64)  # dark, saturated inside the mask
         self.first = first
 
-    def add(self, index: int, raw) -> PhotostereoError | None:
-        """Convert decoded image ``index`` into its frame (image 0 first lays out the stack).
-
-        ``raw`` is the (H, W, C) image, or the exception that decoding it raised.
-
-        Returns
-        -------
-        problem : PhotostereoError or None
-            What is wrong with this image, or with the stack as image 0 fixes it;
-            None for the other images when image 0 had a problem (it is raised first).
-        """
-        if isinstance(raw, Exception):  # it did not decode: the others must not wait for it
-            if index == 0:
-                self.laid_out.set()
-            return raw if isinstance(raw, PhotostereoError) else None
-        if index == 0:
-            try:
-                self._lay_out(raw)
-            except PhotostereoError as exc:
-                return exc
-            finally:
-                self.laid_out.set()
-        else:
-            self.laid_out.wait()
-            if self.first is None:
-                return None
+    def _fill(self, index: int, raw: np.ndarray) -> PhotostereoError | None:
+        """Convert image ``index`` into its frame."""
         name = self.names[index]
-        try:
-            check_same_format(name, raw, self.names[0], self.first)
-        except PhotostereoError as exc:
-            return exc
         frame, saturated, dark = convert_raw(raw, self.intensities[index], self.srgb,
                                              out=(self.images[index], self.saturated[index], self.dark[index]))
         # Integer values over intensities within INTENSITY_RANGE are finite; float ones may overflow.

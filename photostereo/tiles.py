@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,11 +48,13 @@ from photostereo.estimate.lambertian import MIN_OBSERVATIONS, observation_noise
 from photostereo.estimate.observations import stack_unshadowed
 from photostereo.io import (
     StackFiles,
+    _FrameAssembly,
     bit_depth_of,
+    check_mask_size,
     check_observations,
-    check_same_format,
     check_srgb,
     convert_raw,
+    default_threads,
     expand_intensities,
     iter_images,
     raw_flags,
@@ -527,6 +530,41 @@ class LazyStack:
                           self.light_intensities, self.srgb)
 
 
+class _CacheFill(_FrameAssembly):
+    """Decoded images written into a :class:`RawCache` from the decoding threads, with the
+    counts :func:`open_lazy_stack` checks: image 0 creates the cache and checks the mask
+    (``mask``, read beforehand, or None for every pixel) against its size."""
+
+    def __init__(self, files: StackFiles, cache_folder, mask: np.ndarray | None):
+        super().__init__([str(p) for p in files.image_paths])
+        self.files, self.cache_folder, self.mask = files, cache_folder, mask
+        self.lock = threading.Lock()
+
+    def _lay_out(self, first: np.ndarray) -> None:
+        files, k = self.files, len(self.names)
+        check_srgb(first.dtype, files.srgb, self.names[0])
+        h, w, c = first.shape
+        if self.mask is None:
+            self.mask = np.ones((h, w), dtype=bool)
+        else:
+            check_mask_size(files.mask_path, self.mask, (h, w))
+        self.intensities = expand_intensities(files.light_intensities, k, c,
+                                              str(files.source.get("light_intensities") or "light intensities"))
+        self.cache = RawCache.create(self.cache_folder, (k, h, w, c), first.dtype)
+        self.usable = np.zeros(int(self.mask.sum()), dtype=np.int32)
+        self.counts = np.zeros((k, 2), dtype=np.int64)  # saturated, dark inside the mask
+        self.first = first
+
+    def _fill(self, index: int, raw: np.ndarray) -> None:
+        self.cache.write_image(index, raw)
+        saturated, dark = raw_flags(raw)
+        saturated, dark = saturated[self.mask], dark[self.mask]
+        self.counts[index] = int(np.count_nonzero(saturated)), int(np.count_nonzero(dark))
+        usable = ~(saturated | dark)
+        with self.lock:
+            self.usable += usable
+
+
 def open_lazy_stack(files: StackFiles, cache_folder, threads: int | None = None, progress=None) -> LazyStack:
     """Decode a stack's images, once each, into a :class:`RawCache` in ``cache_folder``.
 
@@ -567,31 +605,19 @@ def open_lazy_stack(files: StackFiles, cache_folder, threads: int | None = None,
     paths = [str(p) for p in files.image_paths]
     k = len(paths)
     warn_exif_orientation(files.image_paths[0], files.mask_path)
-    cache = mask = intensities = usable = None
-    dark = saturated = 0
-    for i, image in enumerate(iter_images(files.image_paths, threads)):
-        if cache is None:
-            first = image
-            check_srgb(image.dtype, files.srgb, paths[0])
-            h, w, c = image.shape
-            cache = RawCache.create(cache_folder, (k, h, w, c), image.dtype)
-            if files.mask_path is not None:
-                mask = read_mask(files.mask_path, (h, w))
-            else:
-                mask = np.ones((h, w), dtype=bool)
-            intensities = expand_intensities(files.light_intensities, k, c,
-                                             str(files.source.get("light_intensities") or "light intensities"))
-            usable = np.zeros(int(mask.sum()), dtype=np.int32)
-        check_same_format(paths[i], image, paths[0], first)
-        cache.write_image(i, image)
-        sat_i, dark_i = raw_flags(image)
-        sat_i, dark_i = sat_i[mask], dark_i[mask]
-        usable += ~(sat_i | dark_i)
-        saturated += int(sat_i.sum())
-        dark += int(dark_i.sum())
-        del image
+    # Read here, not in a decoding thread, whose stderr (a warning's too) is captured as decoder chatter.
+    mask = read_mask(files.mask_path) if files.mask_path is not None else None
+    fill = _CacheFill(files, cache_folder, mask)
+    workers = threads or default_threads()
+    # Each image goes into the cache in the thread that decoded it; a batch of them at a time, so that
+    # the progress lines come between batches, when stderr is not the decoders'.
+    for i, problem in enumerate(iter_images(files.image_paths, workers, then=fill.add, batch=workers)):
+        if problem is not None:
+            raise problem
         if progress is not None:
             progress(i + 1, k)
+    (h, w), cache, mask, intensities, usable = fill.first.shape[:2], fill.cache, fill.mask, fill.intensities, fill.usable
+    saturated, dark = (int(n) for n in fill.counts.sum(axis=0))
     check_observations(usable, dark, saturated, k * usable.size, files.name)
     normals_gt = None
     if files.normals_gt_path is not None:

@@ -95,6 +95,32 @@ def test_frames_are_converted_in_the_decode_threads(tmp_path, monkeypatch):
     assert len(converting) == 12 and not any(converting)  # every frame in a decoding thread
 
 
+def test_the_banded_loader_fills_its_cache_in_the_decode_threads(tmp_path, monkeypatch):
+    from photostereo import tiles
+
+    scene = _scene(16)
+    folder = tmp_path / "stack"
+    write_diligent(folder, scene.raw_images, scene.light_directions, scene.light_intensities, scene.mask)
+    flagging, progress = [], []
+    flags = tiles.raw_flags
+
+    def recording(raw, *args):
+        flagging.append(threading.current_thread() is threading.main_thread())
+        return flags(raw, *args)
+
+    monkeypatch.setattr(tiles, "raw_flags", recording)
+    files = ps_io.find_stack_files(folder)
+    lazy = tiles.open_lazy_stack(files, tmp_path, threads=3,
+                                 progress=lambda done, total: progress.append((done, total, threading.current_thread()
+                                                                               is threading.main_thread())))
+    assert len(flagging) == 12 and not any(flagging)  # every image in a decoding thread
+    assert progress == [(i + 1, 12, True) for i in range(12)]  # each image, from the caller's thread
+    stack = load_stack(folder)
+    assert np.array_equal(lazy.band(0, stack.shape[0]).images, stack.images)
+    assert lazy.counts == {"saturated_observations": int(stack.saturated[:, stack.mask].sum()),
+                           "dark_observations": int(stack.dark[:, stack.mask].sum())}
+
+
 @pytest.fixture(scope="module")
 def ball():
     """The 16-bit DiLiGenT ball, loaded once for this module's tests."""
