@@ -40,7 +40,7 @@ from photostereo.stack import FRAMES_CHECKED_FINITE, ImageStack
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = [
     "DARK_FRACTION", "MAX_LIGHT_CONDITION", "MASK_FILE_NAMES", "check_regular_file", "read_text", "read_image",
-    "warn_exif_orientation", "full_scale", "iter_images", "read_images", "check_same_format", "check_mask_size",
+    "warn_exif_orientation", "full_scale", "iter_images", "read_images", "check_same_format",
     "read_mask", "check_light_directions", "read_light_directions", "read_light_intensities",
     "expand_intensities", "default_threads", "raw_flags", "check_srgb", "convert_raw", "check_observations",
     "build_stack", "bit_depth_of", "read_normals_mat", "StackFiles", "read_uw_listing",
@@ -606,36 +606,9 @@ def _depth_words(dtype) -> str:
     return {np.dtype(np.uint8): "8-bit", np.dtype(np.uint16): "16-bit"}.get(np.dtype(dtype), "float")
 
 
-def check_mask_size(path, mask: np.ndarray, shape: tuple[int, int], image_name: str | None = None) -> None:
+def _check_mask_size(path, mask: np.ndarray, shape: tuple[int, int], image_name: str | None = None) -> None:
     """Raise unless the (H, W) mask read from ``path`` has the images' size ``shape``
-    (that of ``image_name`` when given, so the message names it too).
-
-    Parameters
-    ----------
-    path : str or Path
-        The mask file, for the message.
-    mask : (H, W) bool
-    shape : (H, W)
-        The images' size.
-    image_name : str, optional
-        The image that gave ``shape``.
-
-    References
-    ----------
-    .. [1] The error convention of the README, section "Python API" (one-line messages
-           naming the file).
-
-    Examples
-    --------
-    >>> import numpy as np
-    >>> from photostereo.errors import PhotostereoError
-    >>> from photostereo.io import check_mask_size
-    >>> try:
-    ...     check_mask_size("mask.png", np.ones((4, 6), bool), (4, 5), "001.png")
-    ... except PhotostereoError as error:
-    ...     print(error)
-    mask.png: mask is 6x4, images are 5x4 (the first, 001.png)
-    """
+    (that of ``image_name`` when given, so the message names it too)."""
     if mask.shape != tuple(shape):
         which = f" (the first, {image_name})" if image_name else ""
         raise PhotostereoError(f"{path}: mask is {mask.shape[1]}x{mask.shape[0]}, "
@@ -697,7 +670,7 @@ def read_mask(path, shape: tuple[int, int] | None = None) -> np.ndarray:
         warnings.warn(f"{path}: {between} mask pixel(s) ({between / grey.size:.1%}) are neither 0 nor {scale:g} "
                       f"(JPEG compression or soft edges?); {rule}", PhotostereoWarning, stacklevel=2)
     if shape is not None:
-        check_mask_size(path, mask, shape)
+        _check_mask_size(path, mask, shape)
     if not mask.any():
         raise PhotostereoError(f"{path}: mask is empty")
     return mask
@@ -1764,7 +1737,7 @@ def load_files(files: StackFiles, threads: int | None = None) -> ImageStack:
 
     def mask_for(h: int, w: int):
         if mask is not None:
-            check_mask_size(files.mask_path, mask, (h, w), str(paths[0]))  # the others are not all decoded yet
+            _check_mask_size(files.mask_path, mask, (h, w), str(paths[0]))  # the others are not all decoded yet
         return mask
 
     assembly = _StackAssembly([str(p) for p in paths], files.light_directions, files.light_intensities,

@@ -48,9 +48,9 @@ from photostereo.estimate.lambertian import MIN_OBSERVATIONS, observation_noise
 from photostereo.estimate.observations import stack_unshadowed
 from photostereo.io import (
     StackFiles,
+    _check_mask_size,
     _FrameAssembly,
     bit_depth_of,
-    check_mask_size,
     check_observations,
     check_srgb,
     convert_raw,
@@ -547,7 +547,7 @@ class _CacheFill(_FrameAssembly):
         if self.mask is None:
             self.mask = np.ones((h, w), dtype=bool)
         else:
-            check_mask_size(files.mask_path, self.mask, (h, w))
+            _check_mask_size(files.mask_path, self.mask, (h, w))
         self.intensities = expand_intensities(files.light_intensities, k, c,
                                               str(files.source.get("light_intensities") or "light intensities"))
         self.cache = RawCache.create(self.cache_folder, (k, h, w, c), first.dtype)
