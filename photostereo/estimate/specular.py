@@ -58,7 +58,9 @@ LOBE_ALPHAS = (0.05, 0.2)
 """GGX widths of the lobe dictionary, chosen with :data:`CAUCHY_SCALE` and the fallback
 rule leave-one-object-out on the ten DiLiGenT crops (benchmarks/bench_specular.py; grid:
 these or (0.1, 0.3), Cauchy scale 1.5 or 2.385): all ten held-out choices took these
-widths and the scale 2.385."""
+widths and the scale 2.385. Rerun after a fix to the kernel's skipped starts, every fold
+chose these widths with scale 1.5 and no fallback (T 180, t 0.6): 9.60 deg held out
+against 9.72 for the defaults, which are kept, the fallback being the grazing pixels' rule."""
 
 CAUCHY_SCALE = 2.385
 """Cauchy scale in robust residual standard deviations (95% efficiency at Gaussian noise)."""
@@ -364,7 +366,9 @@ through ``1 / (4 n.v)`` (the normal flipped toward the camera, the broad lobe mi
 the cosine), the residual barely drops: on the DiLiGenT crops, with lobes of width 0.1
 and 0.3, such pixels had a median ratio of 0.81-0.86 and errors 5 deg above robust
 Lambertian, the well-fitted highlights 0.30-0.37. (T, t) = (20 deg, 0.8) was the
-choice of 7 of the 10 leave-one-object-out folds (benchmarks/bench_specular.py)."""
+choice of 7 of the 10 leave-one-object-out folds (benchmarks/bench_specular.py); after the
+kernel fix of :data:`LOBE_ALPHAS`'s note, the folds chose no fallback (0.12 deg better on
+the crops' mean), but the rule is what keeps grazing pixels as good as robust Lambertian."""
 
 
 def lobe_light(normals, lights, lobes, alphas=LOBE_ALPHAS) -> np.ndarray:
