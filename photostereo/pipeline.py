@@ -200,6 +200,29 @@ def _orthographic_height(est: NormalEstimate, integrator: str, integrate_options
     return integrate(est.normals, est.valid, method=integrator, **options)[0]
 
 
+def _first_choice(est: NormalEstimate, model: str, options: dict) -> tuple[str, dict]:
+    """The model and options of the passes: ``"auto"``'s choice on the stack as given, kept.
+
+    Decided again on the corrected images, auto flipped between passes: on our Cycles
+    bowl it chose Fujii (1.12 deg), then, with the interreflections taken off, declined
+    roughness and fitted lobes (5.09 deg after the passes, against 0.70 for Fujii kept).
+    """
+    if model != AUTO:
+        return model, options
+    selection = est.info.get("selection") or {}
+    decision = selection.get("decision") or {}
+    kept = dict(options)
+    mode = decision.get("roughness_mode")
+    if mode == "region" and selection.get("region_map") is not None:
+        kept.update(roughness_mode="region", regions=selection["region_map"])
+    elif mode is not None:
+        kept["roughness_mode"] = "pixel" if mode == "region" else mode
+    trimming = selection.get("trimming") or {}
+    if est.info["model"] == "lambertian-robust" and trimming.get("richer_predicts_better"):
+        kept["trim"] = tuple(trimming["trim"])
+    return est.info["model"], kept
+
+
 def shape_aware_passes(stack: ImageStack, est: NormalEstimate, model: str, estimate_options: dict,
                        integrator: str = "lsq", integrate_options: dict | None = None, *,
                        interreflections: bool = True) -> NormalEstimate:
@@ -217,7 +240,9 @@ def shape_aware_passes(stack: ImageStack, est: NormalEstimate, model: str, estim
     est : NormalEstimate
         The first estimate.
     model : str
-        As given to the first estimate (``"auto"`` decides again each pass).
+        As given to the first estimate. For ``"auto"`` the passes keep the model
+        (and roughness mode) it chose on the stack as given
+        (:func:`_first_choice`).
     estimate_options : dict
         Passed to each estimate.
     integrator : str
@@ -272,6 +297,7 @@ def shape_aware_passes(stack: ImageStack, est: NormalEstimate, model: str, estim
 
     from photostereo.visibility import cast_shadow_masks, interreflection
 
+    model, estimate_options = _first_choice(est, model, estimate_options)
     passes = [{"pass": 0, "residual": _median_residual(est)}]
     converged = False
     for number in range(1, SHAPE_AWARE_PASSES + 1):

@@ -110,3 +110,23 @@ def test_held_out_lights_say_whether_each_pass_pays(grey_shadows):
     assert errors[None]["observations"] > 0.5 * stack.mask.sum() * stack.num_lights
     with pytest.raises(PhotostereoError, match="folds"):
         held_out_light_error(stack, "lambertian-robust", folds=1)
+
+
+def test_auto_keeps_its_first_choice_through_the_passes():
+    """Our Cycles bowl: auto chooses Fujii on the stack as given. Deciding again on the corrected
+    images, it declined roughness and fitted lobes (5.09 deg after the passes, 1.12 before them);
+    kept, Fujii goes to 0.70."""
+    from pathlib import Path
+
+    from photostereo.evaluate import angular_error
+    from photostereo.io import load_stack
+    from photostereo.pipeline import shape_aware_passes
+
+    folder = Path(__file__).parent / "data" / "gi" / "bowl"
+    stack = load_stack(folder)
+    truth = np.load(folder / "truth" / "normals.npy").astype(np.float64)
+    first = estimate_normals(stack, "auto")
+    aware = shape_aware_passes(stack, first, "auto", {})
+    assert first.info["model"] == aware.info["model"] == "fujii"
+    errors = [float(angular_error(est.normals, truth, stack.mask)[stack.mask].mean()) for est in (first, aware)]
+    assert errors[1] < 0.75 * errors[0] and errors[1] < 1.0
