@@ -240,7 +240,18 @@ def test_a_symlinked_outdir_is_followed_and_stays_a_link(stack, tmp_path, capfd,
 # ------------------------------------------ --force replacement interrupted
 
 
-def test_a_signal_between_the_two_renames_of_force_waits_for_the_second(stack, tmp_path, capfd, monkeypatch):
+@pytest.fixture
+def interruptible():
+    """Ctrl-C handled as Python's default, whatever this process inherited: a job started in the
+    background of a non-interactive shell inherits SIGINT ignored, which the CLI rightly keeps
+    ignored (and this test then saw exit 0 instead of 130)."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
+def test_a_signal_between_the_two_renames_of_force_waits_for_the_second(stack, tmp_path, capfd, monkeypatch,
+                                                                          interruptible):
     import photostereo.outdir
 
     out = tmp_path / "out"
