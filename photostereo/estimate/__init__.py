@@ -407,7 +407,8 @@ def _observations_to_fit(stack: ImageStack, model: str, intensities: np.ndarray,
         The stack's noise model, for the rough models and ``"auto"``.
     lambertian : PixelFit or None
         Untrimmed, untiled ``"auto"``: the robust Lambertian fit of ``usable``, which
-        both the noise model and auto's decision start from (fitted once).
+        auto's decision starts from (fitted once; the noise model has its own, of the
+        loader's flags).
     """
     from photostereo.estimate.observations import stack_unshadowed
 

@@ -238,8 +238,7 @@ NOISE_KEPT = 0.25
 differences left too few lit observations: the threshold is relaxed instead."""
 
 
-def observation_noise(intensities: np.ndarray, lights: np.ndarray, valid: np.ndarray, mask: np.ndarray,
-                      fit: PixelFit | None = None):
+def observation_noise(intensities: np.ndarray, lights: np.ndarray, valid: np.ndarray, mask: np.ndarray):
     """The stack's noise model, from the residuals of a robust Lambertian fit, refined.
 
     The first estimate comes from a fit of the loader's flags. Observations that
@@ -264,8 +263,6 @@ def observation_noise(intensities: np.ndarray, lights: np.ndarray, valid: np.nda
     valid : (K, P) bool
         The loader's usable flags (not dark, not saturated) for the first fit.
     mask : (H, W) bool
-    fit : PixelFit, optional
-        ``fit_lambertian_robust(intensities, lights, valid)`` when the caller has it already.
 
     Returns
     -------
@@ -291,7 +288,7 @@ def observation_noise(intensities: np.ndarray, lights: np.ndarray, valid: np.nda
     """
     from photostereo.noise import NoiseModel, estimate_noise
 
-    fit = fit_lambertian_robust(intensities, lights, valid) if fit is None else fit
+    fit = fit_lambertian_robust(intensities, lights, valid)
     noise = estimate_noise(intensities, valid, lights, fit.normals, fit.albedo, mask)
     first = noise.observations
     for _ in range(NOISE_REFINEMENTS):

@@ -1684,16 +1684,16 @@ def summary_line(info: dict) -> str:
 
 NON_DIFFUSE_WORDS = {"lambertian+specular": "with specular lobes",
                      "lambertian-robust": "on rank-trimmed observations"}
-"""How :func:`summary_line` names the fit of light that is not all diffuse."""
+"""How :func:`fit_auto`'s summary line names the fit of light that is not all diffuse."""
 
 
 def _fit_non_diffuse(intensities, decided, colour, lights, noise, trimming, tile_pixels, progress, timings):
     """The fit where trimming pays: Lambertian + specular lobes, or trimmed robust Lambertian.
 
     The lobes (:mod:`photostereo.estimate.specular`) where the stack has the lights
-    for them and a noise model: on the ten DiLiGenT crops they give 9.73 deg against
-    trimmed robust Lambertian's 11.67 (better on 9 of 10; ball 2.40 against 2.33),
-    the 16-bit ball 1.83 deg against 2.89.
+    for them and a noise model: on the ten DiLiGenT crops they give 9.72 deg against
+    trimmed robust Lambertian's 11.67 (better on 9 of 10; ball 2.39 against 2.33),
+    the 16-bit ball 1.82 deg against 2.89.
 
     Returns the fit, its (P, C) albedo and the model fitted; ``timings`` gains its stages.
     """
@@ -1753,7 +1753,7 @@ def fit_auto(intensities, usable, colour, lights, mask, *, max_iter: int | None 
         As :func:`select_model`.
     lambertian : PixelFit, optional
         ``fit_lambertian_robust(intensities, lights, usable)`` when the caller has
-        it already (from the noise estimate): not fitted again.
+        it already: not fitted again.
     **options
         Passed to :func:`select_model`.
 
