@@ -60,15 +60,16 @@ def connect(address: str):
 
 
 def _tile_of_block(raw, mask, *, light_directions, light_intensities, srgb, model, roughness_mode, max_iter,
-                   scene_roughness, noise):
+                   scene_roughness, scene_exposure, noise):
     """map_blocks function: a raw (K, h, W, C) block and its (1, h, W, 1) mask to an (h, W, F) block."""
     band = band_stack(raw, mask[0, :, :, 0], light_directions, light_intensities, srgb)
     return solve_tile(band, model, roughness_mode=roughness_mode, max_iter=max_iter,
-                      scene_roughness=scene_roughness, noise=noise)
+                      scene_roughness=scene_roughness, scene_exposure=scene_exposure, noise=noise)
 
 
 def tile_array(stack: LazyStack, model: str, *, rows: int, roughness_mode: str = "scene",
-               max_iter: int | None = None, scene_roughness: float | None = None, noise=None):
+               max_iter: int | None = None, scene_roughness: float | None = None,
+               scene_exposure: float | None = None, noise=None):
     """The lazy (H, W, F) float32 dask array of every tile's block.
 
     Parameters
@@ -80,6 +81,8 @@ def tile_array(stack: LazyStack, model: str, *, rows: int, roughness_mode: str =
         Rows per band (one chunk, one task).
     scene_roughness : float, optional
         The shared roughness of a rough model.
+    scene_exposure : float, optional
+        The exposure of a model not linear in albedo (:func:`photostereo.tiles.resolve_model`).
     noise : photostereo.noise.NoiseModel, optional
         The noise model of a rough model's bands (:func:`photostereo.tiles.band_noise`).
 
@@ -120,7 +123,7 @@ def tile_array(stack: LazyStack, model: str, *, rows: int, roughness_mode: str =
         chunks=(raw.chunks[1], (w,), (width,)), meta=np.empty((0, 0, 0), np.float32),
         light_directions=stack.light_directions, light_intensities=stack.light_intensities, srgb=stack.srgb,
         model=model, roughness_mode=roughness_mode, max_iter=max_iter, scene_roughness=scene_roughness,
-        noise=noise,
+        scene_exposure=scene_exposure, noise=noise,
     )
 
 
@@ -178,7 +181,8 @@ def estimate_on_dask(
         model, roughness_mode, scene_roughness, info = resolve_model(stack, model, roughness_mode, max_iter)
         timings = {"decision": time.perf_counter() - start}
         blocks_lazy = tile_array(stack, model, rows=rows, roughness_mode=roughness_mode, max_iter=max_iter,
-                                 scene_roughness=scene_roughness, noise=band_noise(info))
+                                 scene_roughness=scene_roughness, scene_exposure=info.get("exposure"),
+                                 noise=band_noise(info))
         pieces = blocks_lazy.to_delayed().ravel()
         starts = np.concatenate([[0], np.cumsum(blocks_lazy.chunks[0])])
         futures = client.compute(list(pieces))

@@ -719,7 +719,8 @@ def tile_fields(model: str, channels: int) -> list[tuple[str, int]]:
 
 @solver_threads()
 def solve_tile(band: ImageStack, model: str, *, roughness_mode: str = "scene", max_iter: int | None = None,
-               scene_roughness: float | None = None, noise=None) -> np.ndarray:
+               scene_roughness: float | None = None, scene_exposure: float | None = None,
+               noise=None) -> np.ndarray:
     """Fit one band and pack the result.
 
     Parameters
@@ -730,6 +731,9 @@ def solve_tile(band: ImageStack, model: str, *, roughness_mode: str = "scene", m
         As :func:`photostereo.estimate.estimate_normals`.
     scene_roughness : float, optional
         The shared roughness of the rough models (required for them).
+    scene_exposure : float, optional
+        The exposure of the models not linear in albedo (:func:`resolve_model`'s
+        ``info["exposure"]``), so that every band shares one.
     noise : photostereo.noise.NoiseModel, optional
         The stack's noise model (:func:`resolve_model`); for the rough models it
         decides which observations are dark, as in memory.
@@ -770,7 +774,7 @@ def solve_tile(band: ImageStack, model: str, *, roughness_mode: str = "scene", m
     colour = band.images[:, band.mask, :]
     fit, albedo, _ = fit_observations(intensities, usable, colour, band.light_directions, model,
                                       roughness_mode=roughness_mode, max_iter=max_iter,
-                                      scene_roughness=scene_roughness,
+                                      scene_roughness=scene_roughness, scene_exposure=scene_exposure,
                                       noise=noise if model in ROUGH_MODELS else None)
     few = usable.sum(axis=0) < MIN_OBSERVATIONS if model != "lambertian" else np.zeros(fit.valid.shape, bool)
     facing_away, unlit = distrust_unseen_and_unlit(fit, albedo, model)
@@ -909,8 +913,8 @@ def read_sample_rows(source, count: int = 64):
 
 
 def fit_scene_roughness(source, model: str, *, roughness_mode: str = "scene", max_iter: int | None = None,
-                        sample_rows: int = 64, noise=None) -> float:
-    """The shared roughness of a rough model, fitted on evenly spaced rows of the mask.
+                        sample_rows: int = 64, noise=None) -> tuple[float, float | None]:
+    """The shared roughness of a rough model, and its exposure, fitted on evenly spaced rows of the mask.
 
     Parameters
     ----------
@@ -926,13 +930,16 @@ def fit_scene_roughness(source, model: str, *, roughness_mode: str = "scene", ma
     -------
     roughness : float
         Oren-Nayar sigma (radians) or Fujii/EON r.
+    exposure : float or None
+        The exposure of the models not linear in albedo
+        (:func:`photostereo.estimate.oren_nayar.fit_oren_nayar`); None for the others.
     """
     grey, usable, saturated, colour, _ = read_sample_rows(source, sample_rows)
     if noise is not None:
         usable = noise.usable(grey, saturated)
     fit, _, _ = fit_observations(grey, usable, colour, source.light_directions, model, roughness_mode="scene",
                                  max_iter=max_iter)
-    return float(fit.info["roughness"])
+    return float(fit.info["roughness"]), fit.info.get("exposure")
 
 
 def stack_noise(source):
@@ -1019,7 +1026,8 @@ def resolve_model(source, model: str, roughness_mode: str, max_iter: int | None)
     scene_roughness : float or None
     info : dict
         ``selection`` (the evidence) for ``"auto"``; ``noise`` (the noise model,
-        :meth:`photostereo.noise.NoiseModel.as_dict`) for the rough models.
+        :meth:`photostereo.noise.NoiseModel.as_dict`) for the rough models;
+        ``exposure`` for the models not linear in albedo (the bands' ``scene_exposure``).
 
     References
     ----------
@@ -1054,7 +1062,9 @@ def resolve_model(source, model: str, roughness_mode: str, max_iter: int | None)
             info["selection"]["banded_roughness_mode"] = roughness_mode
     check_tiled_model(model)
     if model in ROUGH_MODELS and scene_roughness is None:
-        scene_roughness = fit_scene_roughness(source, model, max_iter=max_iter, noise=noise)
+        scene_roughness, exposure = fit_scene_roughness(source, model, max_iter=max_iter, noise=noise)
+        if exposure is not None:
+            info["exposure"] = exposure
     if scene_roughness is not None:
         info.update(roughness=scene_roughness, roughness_mode=roughness_mode)
     if model in ROUGH_MODELS:
@@ -1176,7 +1186,8 @@ def estimate_in_tiles(
     bands = bands_of(h, rows)
     for i, (first, stop) in enumerate(bands):
         blocks[first:stop] = solve_tile(get_band(source, first, stop), model, roughness_mode=roughness_mode,
-                                        max_iter=max_iter, scene_roughness=scene_roughness, noise=noise)
+                                        max_iter=max_iter, scene_roughness=scene_roughness,
+                                        scene_exposure=info.get("exposure"), noise=noise)
         if progress is not None:
             progress(i + 1, len(bands))
     timings["total"] = time.perf_counter() - start

@@ -8,7 +8,7 @@ import pytest
 
 from photostereo import synthetic as sy
 from photostereo.errors import PhotostereoError
-from photostereo.estimate import estimate_normals, fit_lambertian_robust, masked_observations
+from photostereo.estimate import MODELS, estimate_normals, fit_lambertian_robust, masked_observations
 from photostereo.evaluate import angular_error, evaluate_normals
 from photostereo.noise import NoiseModel, estimate_noise
 from photostereo.reflectance import radiance
@@ -103,31 +103,94 @@ def test_shadows_in_one_percent_noise_are_shadows(noisy_blob):
 
 
 @pytest.fixture(scope="module")
-def exposures():
-    """A noise-free 16-bit render that no candidate model fits exactly (EON's multiple
-    scattering), and the same images at half and a quarter of the exposure."""
+def exposure_scene():
+    """A noise-free 16-bit render that no candidate model fits exactly but EON (its multiple
+    scattering), with cast shadows."""
     surface = sy.bumps((40, 40), count=5, amplitude=20.0, width=7.0, seed=3)
     albedo = sy.textured_albedo((40, 40), channels=1, seed=2)
-    scene = sy.render(surface, sy.cone_lights(24, 45, seed=1), model="eon", roughness=0.7, albedo=albedo,
-                      shadows="cast")
+    return sy.render(surface, sy.cone_lights(24, 45, seed=1), model="eon", roughness=0.7, albedo=albedo,
+                     shadows="cast")
+
+
+@pytest.fixture(scope="module")
+def exposures(exposure_scene):
+    """The render, and the same images at half and a quarter of the exposure, rounded to 16 bits."""
 
     def scaled(factor):
-        raw = np.round(scene.raw_images.astype(np.float64) * factor).astype(np.uint16)
-        return dataclasses.replace(scene, raw_images=raw).to_stack()
+        raw = np.round(exposure_scene.raw_images.astype(np.float64) * factor).astype(np.uint16)
+        return dataclasses.replace(exposure_scene, raw_images=raw).to_stack()
 
     return {factor: scaled(factor) for factor in (1.0, 0.5, 0.25)}
 
 
-@pytest.mark.parametrize("model", ["oren-nayar", "fujii", "auto", "lambertian-robust", "lambertian"])
+@pytest.mark.parametrize("model", ["oren-nayar", "oren-nayar-full", "fujii", "eon", "auto", "lambertian-robust",
+                                   "lambertian"])
 def test_the_exposure_does_not_decide_which_observations_count(exposures, model):
     """Old code: 0.10-0.27 deg at the worst pixel (a fixed 1/255 of full scale was dark), 5.1 deg
-    for robust Lambertian. The official baseline uses every observation: no threshold to move."""
+    for robust Lambertian; oren-nayar-full and EON, their images' scale taken as reflectance,
+    0.98 and 2.10 deg. The official baseline uses every observation: no threshold to move."""
     reference = estimate_normals(exposures[1.0], model)
     for factor in (0.5, 0.25):
         scaled = estimate_normals(exposures[factor], model)
         assert np.array_equal(scaled.valid, reference.valid)
         difference = angular_error(scaled.normals, reference.normals, reference.valid)
         assert np.nanmax(difference) <= 0.05, factor
+
+
+@pytest.mark.parametrize("model", [m for m in MODELS if m != "lambertian"])
+def test_every_model_is_exactly_exposure_invariant_without_rounding(exposure_scene, model):
+    """Float images scaled by powers of two (exact): nothing in any fit depends on the scale.
+    Rounded to 16 bits the lobe models can differ at a pixel whose two starts nearly tie (one
+    of 1600 here, 2.0 deg for lambertian+specular): that is the rounding, not the scale."""
+    base = (exposure_scene.raw_images.astype(np.float64) / 65535.0).astype(np.float32)
+
+    def fit(factor):
+        stack = dataclasses.replace(exposure_scene, raw_images=base * np.float32(factor)).to_stack()
+        return estimate_normals(stack, model)
+
+    reference = fit(1.0)
+    for factor in (0.5, 0.25):
+        scaled = fit(factor)
+        assert np.array_equal(scaled.valid, reference.valid)
+        assert np.nanmax(angular_error(scaled.normals, reference.normals, reference.valid)) <= 1e-4, factor
+
+
+@pytest.mark.parametrize("model", ["oren-nayar-full", "eon"])
+def test_the_models_not_linear_in_albedo_fit_the_exposure(exposures, model):
+    """Their multiple scattering grows with the square of the reflectance, so the images'
+    scale is a parameter: EON on its own render finds it (1 at full exposure) and r = 0.7,
+    and at x0.5 half of it; the albedo stays in image units."""
+    whole = estimate_normals(exposures[1.0], model)
+    half = estimate_normals(exposures[0.5], model)
+    assert half.info["exposure"] == pytest.approx(0.5 * whole.info["exposure"], rel=2e-3)
+    assert np.nanmedian(half.albedo / whole.albedo) == pytest.approx(0.5, rel=2e-3)
+    if model == "eon":
+        assert whole.info["exposure"] == pytest.approx(1.0, rel=2e-3)
+        assert whole.info["roughness"] == pytest.approx(0.7, abs=1e-3)
+        truth = angular_error(whole.normals, exposures[1.0].normals_gt, exposures[1.0].mask)
+        assert np.nanmean(truth) <= 0.01
+
+
+def test_the_bands_share_one_exposure(exposures):
+    from photostereo.tiles import estimate_in_tiles
+
+    reference = estimate_in_tiles(exposures[1.0], "eon", rows=10)
+    quarter = estimate_in_tiles(exposures[0.25], "eon", rows=10)
+    assert quarter.info["exposure"] == pytest.approx(0.25 * reference.info["exposure"], rel=2e-3)
+    assert np.nanmax(angular_error(quarter.normals, reference.normals, reference.valid)) <= 0.05
+
+
+def test_a_given_exposure_is_held_and_a_bad_one_refused(exposures):
+    from photostereo.estimate.oren_nayar import fit_oren_nayar
+
+    intensities, usable, start = lambertian_fit(exposures[1.0])
+    lights = exposures[1.0].light_directions
+    held = fit_oren_nayar(intensities, lights, usable, start.normals, start.albedo, model="eon", exposure=0.8)
+    assert held.info["exposure"] == 0.8
+    assert "exposure" not in fit_oren_nayar(intensities, lights, usable, start.normals, model="fujii").info
+    for bad in (0.0, -1.0, np.inf, "bright"):
+        with pytest.raises(PhotostereoError, match="^exposure: "):
+            fit_oren_nayar(intensities, lights, usable, start.normals, start.albedo, model="eon", exposure=bad)
 
 
 def test_the_per_pixel_roughness_prior_is_weighted_by_the_noise():

@@ -201,15 +201,16 @@ def gradient_normal(p, q):
     return n / np.linalg.norm(n)
 
 
-def reference_pixel(model, y, used, sigma, start, albedo0, prior=None):
-    """One pixel by scipy least_squares over (p, q, albedo[, sigma]) with a numeric Jacobian."""
+def reference_pixel(model, y, used, sigma, start, albedo0, prior=None, exposure=1.0):
+    """One pixel by scipy least_squares over (p, q, albedo[, sigma]) with a numeric Jacobian;
+    ``y = exposure * radiance(albedo / exposure)`` (albedo in image units)."""
     lights = LIGHTS[used]
     obs = y[used].astype(np.float64)
 
     def residuals(x):
         n = gradient_normal(x[0], x[1])[None]
         s = x[3] if prior is not None else sigma
-        res = radiance(model, n, lights, x[2], s)[:, 0] - obs
+        res = exposure * radiance(model, n, lights, x[2] / exposure, s)[:, 0] - obs
         if prior is not None:  # on the solver's parameter: sigma^2 for the Oren-Nayar models
             power = 2 if model in on.SQUARED_ROUGHNESS else 1
             res = np.append(res, np.sqrt(prior[1]) * (x[3] ** power - prior[0] ** power))
@@ -227,9 +228,10 @@ def test_fast_solver_agrees_with_the_per_pixel_reference(model):
     normals = sphere_normals(60, max_polar_deg=70, seed=8)
     intensities, usable = observe(model, normals, 0.6, 0.5)
     _, result = fit(model, intensities, usable, sample_pixels=None)
-    sigma = result.info["roughness"]
+    sigma, exposure = result.info["roughness"], result.info.get("exposure", 1.0)
     for p in range(0, 60, 6):
-        n_ref, a_ref, _ = reference_pixel(model, intensities[:, p], usable[:, p], sigma, normals[p], 0.6)
+        n_ref, a_ref, _ = reference_pixel(model, intensities[:, p], usable[:, p], sigma, normals[p], 0.6,
+                                          exposure=exposure)
         assert angular_error_deg(result.normals[p:p + 1], n_ref[None])[0] < 1e-4
         assert result.albedo[p] == pytest.approx(a_ref, rel=1e-6)
 

@@ -548,6 +548,7 @@ def fit_observations(
     tile_pixels: int | None = None,
     progress=None,
     scene_roughness: float | None = None,
+    scene_exposure: float | None = None,
     noise=None,
     loss: str = "l2",
     lambertian: PixelFit | None = None,
@@ -578,6 +579,9 @@ def fit_observations(
     scene_roughness : float, optional
         Rough models: the shared roughness, fitted beforehand (scene mode: used as
         it is; pixel mode: the prior centre), instead of fitting it here.
+    scene_exposure : float, optional
+        The models not linear in albedo: their exposure, fitted beforehand
+        (``info["exposure"]``), instead of fitting it here.
     noise : photostereo.noise.NoiseModel, optional
         The noise model that decided ``usable``; recorded as ``info["noise"]``.
     loss : str
@@ -628,7 +632,7 @@ def fit_observations(
     if model in ROUGH_MODELS:
         t0 = time.perf_counter()
         fit = _fit_rough(fit, intensities, usable, lights, model, roughness_mode, region_labels, max_iter,
-                         progress, scene_roughness, noise)
+                         progress, scene_roughness, scene_exposure, noise)
         timings["rough_fit"] = time.perf_counter() - t0
     if model in SPECULAR_MODELS:
         from photostereo.estimate.specular import fit_diffuse_specular, lobe_light
@@ -644,7 +648,8 @@ def fit_observations(
         from photostereo.estimate.observations import fit_robust
 
         t0 = time.perf_counter()
-        options = (_rough_options(intensities, usable, roughness_mode, max_iter, scene_roughness, noise)
+        options = (_rough_options(intensities, usable, roughness_mode, max_iter, scene_roughness, scene_exposure,
+                                  noise)
                    if model in ROUGH_MODELS else {} if max_iter is None else {"max_iter": max_iter})
         fit, used = fit_robust(intensities, lights, usable, fit, model, noise, loss, roughness_mode=roughness_mode,
                                regions=region_labels, **options)
@@ -685,14 +690,14 @@ def _fit_lambertian_tiles(intensities, colour, usable, lights, model, tile_pixel
 
 
 def _fit_rough(fit, intensities, usable, lights, model, roughness_mode, region_labels, max_iter, progress,
-               scene_roughness, noise) -> PixelFit:
+               scene_roughness, scene_exposure, noise) -> PixelFit:
     """The rough model's fit of :func:`fit_observations`, started from the Lambertian ``fit``.
 
     Pixels invalid in the Lambertian fit start from (0, 0, 1) and stay invalid.
     """
     from photostereo.estimate.oren_nayar import fit_oren_nayar
 
-    kwargs = _rough_options(intensities, usable, roughness_mode, max_iter, scene_roughness, noise)
+    kwargs = _rough_options(intensities, usable, roughness_mode, max_iter, scene_roughness, scene_exposure, noise)
     good = fit.valid
     init = np.where(good[:, None], fit.normals, np.array([0.0, 0.0, 1.0]))
     rough = fit_oren_nayar(intensities, lights, usable, init, np.nan_to_num(fit.albedo, nan=0.0),
@@ -703,13 +708,15 @@ def _fit_rough(fit, intensities, usable, lights, model, roughness_mode, region_l
     return rough
 
 
-def _rough_options(intensities, usable, roughness_mode, max_iter, scene_roughness, noise) -> dict:
+def _rough_options(intensities, usable, roughness_mode, max_iter, scene_roughness, scene_exposure, noise) -> dict:
     """The keyword arguments of :func:`~photostereo.estimate.oren_nayar.fit_oren_nayar` that
-    :func:`fit_observations` passes on: the iteration limit, a given shared roughness, and
-    in pixel mode each pixel's mean noise variance (for the prior)."""
+    :func:`fit_observations` passes on: the iteration limit, a given shared roughness and
+    exposure, and in pixel mode each pixel's mean noise variance (for the prior)."""
     kwargs = {} if max_iter is None else {"max_iter": max_iter}
     if scene_roughness is not None:
         kwargs.update(roughness_init=scene_roughness, roughness_fixed=True)
+    if scene_exposure is not None:
+        kwargs["exposure"] = scene_exposure
     if noise is not None and roughness_mode == "pixel":
         variance = np.where(usable, noise.variance(np.nan_to_num(intensities)), 0.0)
         kwargs["noise_variance"] = variance.sum(axis=0) / np.maximum(usable.sum(axis=0), 1)

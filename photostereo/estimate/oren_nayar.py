@@ -27,11 +27,15 @@ pixels.
 
 The full 1994 model's interreflection term and EON's multiple scattering grow with the
 square of the albedo, which they take as a reflectance in [0, 1]: the images' scale is part
-of those models, so scaling the images is not a change of albedo alone. A noise-free render
-of each fitted by its own model gets 0.0004 deg; the same images at x0.5 and x0.25 get 0.11
-and 0.17 deg (full, sigma 0.5 fitted as 0.45 and 0.43) and 0.52 and 0.77 deg (EON). Those two
-models are exposure invariant only with images in reflectance units (a radiometric
-calibration); the others, linear in albedo, are.
+of those models, so scaling the images is not a change of albedo alone. Unless it is given,
+their fit therefore takes the scene's exposure (image value of unit reflectance under unit
+light) as one more shared unknown, fitted with the shared roughness
+(:data:`EXPOSURE_BRIGHTEST`); the images are divided by it and its fit works on images
+normalised by their own brightness, so its result does not depend on the images' scale.
+Without it, a noise-free 16-bit EON render at x0.5 and x0.25 moved EON's normals by up to
+1.37 and 2.10 deg (r 0.700 fitted as 0.644 and 0.618); with it by 0.010 deg, the rounding to
+16 bits (r 0.700 at each; the full model 0.011 deg). The other models are linear in albedo:
+their fits are the same at any scale.
 """
 
 from __future__ import annotations
@@ -41,7 +45,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from photostereo.conventions import check_array
+from photostereo.conventions import check_array, check_numbers
 from photostereo.errors import PhotostereoError
 from photostereo.estimate._result import PixelFit
 from photostereo.reflectance import (
@@ -84,6 +88,19 @@ far as its data tell it to, by the same measure at every noise level."""
 
 _SE_FRACTION = 0.01
 """A roughness step below this fraction of the roughness's standard error counts as converged."""
+
+EXPOSURE_BRIGHTEST = (0.02, 2.0)
+"""Bracket of the exposure fitted for the models not linear in albedo, as the reflectance it
+gives the 99th percentile of the start albedo: from a dark scene, whose multiple scattering
+vanishes, to twice white (the start is a Lambertian albedo, which a rough surface's darker
+grazing light can halve)."""
+
+EXPOSURE_SAMPLE = 1024
+"""Pixels (per label) the exposure is fitted on: one number, which a thousand pixels under
+every light settle, at an eighth of the shared stage's cost per try."""
+
+_EXPOSURE_TOL = 1e-3
+"""Of the exposure fit, in log exposure (a 0.1% exposure moves EON's r by about 1e-4)."""
 
 _LAMBDA_START = 1e-3
 _LAMBDA_MIN, _LAMBDA_MAX = 1e-9, 1e9
@@ -531,6 +548,7 @@ def fit_oren_nayar(
     roughness_prior: float = 1e-4,
     noise_variance=None,
     weights=None,
+    exposure: float | None = None,
     sample_pixels: int | None = 4096,
     max_iter: int = 50,
     tol: float = 1e-7,
@@ -583,6 +601,13 @@ def fit_oren_nayar(
         Non-negative per-observation weights of the least squares (robust losses
         by iteratively reweighted least squares,
         :func:`photostereo.estimate.observations.fit_robust`); 1 when absent.
+    exposure : float, optional
+        For the models not linear in albedo (``"oren-nayar-full"``, ``"eon"``): the
+        image value of unit reflectance under unit light, ``y = exposure * radiance``.
+        Fitted when absent (:func:`_fit_exposure`, on the shared roughness's sample,
+        at the fixed roughness when ``roughness_fixed``), so that their fit does not
+        depend on the images' scale; given, it is held (tiles and bands share one).
+        Ignored by the other models.
     sample_pixels : int or None
         Pixels per label used to fit a shared roughness (None: all); the normals
         of all pixels are fitted afterwards at that roughness.
@@ -606,7 +631,8 @@ def fit_oren_nayar(
         ``roughness_unit``, ``converged_pixels``, ``iterations_mean``/``max``,
         ``condition`` (median, p95 and fraction above 1e4 of the scaled condition
         number of the (normal, albedo, roughness) problem, over the roughness
-        sample), ``timings``.
+        sample), ``timings``; for the models not linear in albedo ``exposure`` (the
+        returned ``albedo`` is in image units, the reflectance ``albedo / exposure``).
 
     Raises
     ------
@@ -644,8 +670,20 @@ def fit_oren_nayar(
     start = time.perf_counter()
     problem = _checked_problem(intensities, lights, valid, init_normals, init_albedo, model, roughness_mode,
                                regions, roughness_init, roughness_fixed, noise_variance, weights)
+    if exposure is not None:
+        exposure = float(check_numbers("exposure", exposure))
+        if not (np.isfinite(exposure) and exposure > 0):
+            raise PhotostereoError(f"exposure: must be a positive finite number, got {exposure}")
     state = _start_state(problem, init_normals, init_albedo, weights)
     timings = {}
+    t0 = time.perf_counter()
+    if problem.has_rough and not LINEAR_IN_ALBEDO[model]:
+        if exposure is None:
+            exposure = _fit_exposure(problem, state, sample_pixels, max_iter, tol)
+            timings["exposure"] = time.perf_counter() - t0
+        _divide_by_exposure(problem, state, exposure)
+    else:
+        exposure = None
     t0 = time.perf_counter()
     shared = _shared_stage(problem, state, sample_pixels, max_iter, tol)
     timings["roughness"] = time.perf_counter() - t0
@@ -656,7 +694,7 @@ def fit_oren_nayar(
     diagnostics = _diagnostics(problem, state, shared, pixels, sample_pixels)
     timings["diagnostics"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - start
-    return _assemble(problem, state, shared, pixels, diagnostics, sample_pixels, timings)
+    return _assemble(problem, state, shared, pixels, diagnostics, sample_pixels, timings, exposure)
 
 
 @dataclass
@@ -764,6 +802,64 @@ def _start_state(problem: _Problem, init_normals, init_albedo, weights) -> _Stat
         used = np.ascontiguousarray(np.sqrt(np.asarray(weights, dtype=np.float64)[:, idx].T) * used)
         energy = np.einsum("pk,pk,pk->p", obs, obs, used * used)
     return _State(idx, counts, obs, used, normals, albedo, energy)
+
+
+def _fit_exposure(problem: _Problem, state: _State, sample_pixels, max_iter, tol) -> float:
+    """The exposure ``g`` of a model not linear in albedo (``y = g * radiance``): bounded Brent
+    over log ``g`` of the cost, in image units, of the shared stage's fit (at a fixed roughness:
+    of the pixels' fit) on :data:`EXPOSURE_SAMPLE` pixels per label with the images divided by
+    ``g``, each fit started where the best so far ended. The bracket, :data:`EXPOSURE_BRIGHTEST`,
+    is relative to the start albedo's 99th percentile, so the same images at another scale give
+    the same fit, scaled; 1 where there is no signal."""
+    from scipy.optimize import minimize_scalar
+
+    uniq, labels = np.unique(problem.labels[state.idx], return_inverse=True)
+    count = uniq.size if problem.roughness_mode == "region" else 1
+    fit_labels = labels if problem.roughness_mode == "region" else np.zeros_like(labels)
+    per_label = EXPOSURE_SAMPLE if sample_pixels is None else min(sample_pixels, EXPOSURE_SAMPLE)
+    sample = _subsample(fit_labels, count, per_label)
+    bright = float(np.percentile(state.albedo[sample], 99)) if sample.size else 0.0
+    if not bright > 0:
+        return 1.0
+    obs, used, sample_labels = state.obs[sample], state.used[sample], fit_labels[sample]
+    prior = _SHARED_PRIOR * np.bincount(sample_labels, state.energy[sample], count)
+    # the best fit so far, its albedo in image units: where the next one starts
+    best = {"cost": np.inf, "normals": state.normals[sample], "albedo": state.albedo[sample],
+            "param": np.full(count, problem.to_parameter(problem.rough0))}
+
+    def cost(log_reflectance):
+        g = bright / np.exp(log_reflectance)
+        y, start_a = obs / g, best["albedo"] / g
+        if problem.roughness_fixed:
+            param = best["param"][sample_labels]
+            normals, a, _, _, _, eq = _fit_pixels(problem.model, y, used, problem.lights, best["normals"].copy(),
+                                                  start_a, param.copy(), False, param, np.zeros(sample.size),
+                                                  max_iter, tol, problem.bounds, problem.squared)
+            rough = best["param"]
+        else:
+            rough, normals, a, *_ = _fit_shared_roughness(
+                problem.model, y, used, problem.lights, best["normals"], start_a, sample_labels, count,
+                float(best["param"][0]) if count == 1 else problem.to_parameter(problem.rough0),
+                prior / (g * g), max_iter, tol, problem.bounds, problem.squared)
+            eq = _equations(problem.model, y, used, problem.lights, normals, a, rough[sample_labels], False, False,
+                            problem.squared)
+        value = g * g * float(eq.cost.sum())
+        if value < best["cost"]:
+            best.update(cost=value, normals=normals, albedo=a * g, param=rough)
+        return value
+
+    found = minimize_scalar(cost, bounds=tuple(np.log(EXPOSURE_BRIGHTEST)), method="bounded",
+                            options={"xatol": _EXPOSURE_TOL})
+    return bright / float(np.exp(found.x))
+
+
+def _divide_by_exposure(problem: _Problem, state: _State, exposure: float) -> None:
+    """The observations (and what scales with them) in units of ``exposure``, in place."""
+    state.obs = state.obs / exposure
+    state.albedo = state.albedo / exposure
+    state.energy = state.energy / exposure**2
+    if problem.noise_variance is not None:
+        problem.noise_variance = np.asarray(problem.noise_variance, dtype=np.float64) / exposure**2
 
 
 def _pixel_major(y, used, idx, normals, lights):
@@ -907,9 +1003,11 @@ def _diagnostics(problem: _Problem, state: _State, shared: _Shared, pixels: _Pix
 
 
 def _assemble(problem: _Problem, state: _State, shared: _Shared, pixels: _Pixels, diagnostics, sample_pixels,
-              timings) -> PixelFit:
-    """The :class:`PixelFit` over all P pixels (NaN, 0 or False where too few observations) and its info."""
+              timings, exposure) -> PixelFit:
+    """The :class:`PixelFit` over all P pixels (NaN, 0 or False where too few observations) and its
+    info; albedo and residual back in image units where the images were divided by ``exposure``."""
     uncertainty, rms, condition = diagnostics
+    scale = 1.0 if exposure is None else exposure
     model, idx, num_pixels = problem.model, state.idx, problem.y.shape[1]
     rough = problem.to_roughness(pixels.param)
     label_rough = problem.to_roughness(shared.label_param)
@@ -942,13 +1040,15 @@ def _assemble(problem: _Problem, state: _State, shared: _Shared, pixels: _Pixels
         "condition": condition,
         "timings": timings,
     }
+    if exposure is not None:
+        info["exposure"] = exposure
     valid = np.zeros(num_pixels, dtype=bool)
     valid[idx] = True
     return PixelFit(
         normals=scatter(pixels.normals, np.nan),
-        albedo=scatter(pixels.albedo, np.nan),
+        albedo=scatter(pixels.albedo * scale, np.nan),
         valid=valid,
-        residual=scatter(rms, np.nan),
+        residual=scatter(rms * scale, np.nan),
         roughness=scatter(rough, np.nan) if problem.has_rough else None,
         iterations=scatter(pixels.iterations, 0, np.int32),
         converged=scatter(pixels.converged, False, bool),
