@@ -51,11 +51,13 @@ def register(subparsers) -> None:
     p.add_argument("--loss", default="l2", choices=("l2", "cauchy", "tukey"),
                    help="fitted models: least squares, or a robust loss by iteratively reweighted least "
                         "squares with the residuals in units of the stack's noise (default: %(default)s)")
-    p.add_argument("--shape-aware", nargs="?", const="shadows+interreflections",
-                   choices=("shadows", "shadows+interreflections"),
+    p.add_argument("--shape-aware", nargs="?", const="shadows+interreflections", default="auto",
+                   choices=("auto", "off", "shadows", "shadows+interreflections"),
                    help="after the first estimate, integrate and estimate again (up to 3 times) without the "
                         "observations the recovered shape shadows itself and (alone: also) less the light it "
-                        "reflects onto itself, for concave objects; orthographic and in-memory only")
+                        "reflects onto itself, for concave objects; orthographic and in-memory only; auto "
+                        "(default) does so where the recovered shape reflects at least 3%% of the light onto "
+                        "itself")
     p.add_argument("--mesh-format", default="ply", choices=("ply", "obj", "stl", "glb"), help="mesh file type")
     p.add_argument("--memory", metavar="SIZE",
                    help="peak memory of the estimation, e.g. 8G; a stack that does not fit is kept on disk "
@@ -145,10 +147,11 @@ def _check_options(args) -> int:
             raise PhotostereoError(f"--{name.replace('_', '-')}: must be at least 1, got {value}")
     if args.cache_dir is not None and not Path(args.cache_dir).is_dir():
         raise PhotostereoError(f"{args.cache_dir}: --cache-dir is not a folder")
-    if args.shape_aware is not None and args.model == "lambertian":
+    explicit_shape_aware = args.shape_aware not in ("auto", "off")
+    if explicit_shape_aware and args.model == "lambertian":
         raise PhotostereoError("--shape-aware: the official 'lambertian' baseline uses every observation; "
                                "use --model lambertian-robust or another model")
-    if args.shape_aware is not None and args.K is not None:
+    if explicit_shape_aware and args.K is not None:
         raise PhotostereoError("--shape-aware: needs an orthographic height field; leave --K out")
     if args.trim is not None:
         args.trim = parse_trim(args.trim)
@@ -222,7 +225,7 @@ def run(args) -> int:
                 raise PhotostereoError("--loss: not available when the stack is estimated in bands (--memory, "
                                        "--tile-rows, --dask); give more --memory or leave --loss out")
             options["loss"] = args.loss
-        if args.shape_aware is not None and rows is not None:
+        if args.shape_aware not in ("auto", "off") and rows is not None:
             raise PhotostereoError("--shape-aware: not available when the stack is estimated in bands (--memory, "
                                    "--tile-rows, --dask); give more --memory or leave --shape-aware out")
         if rows is None:
@@ -234,7 +237,7 @@ def run(args) -> int:
                 options["decision_progress"] = progress.fraction("model decision")
             stack = load_described(files, args, progress)
             warn_integration_memory(int(stack.mask.sum()), args.integrator, budget)
-            result = reconstruct(stack, args.model, args.integrator, progress=progress, shape_aware=args.shape_aware,
+            result = reconstruct(stack, args.model, args.integrator, progress=progress, shape_aware=None if args.shape_aware == "off" else args.shape_aware,
                                  estimate_options=options,
                                  integrate_options=integrate_options_for(args, stack.shape, progress))
         else:

@@ -16,7 +16,8 @@ from photostereo.stack import ImageStack
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = [
-    "Reconstruction", "albedo_colours", "integration_weights", "SHAPE_AWARE", "shape_aware_passes",
+    "Reconstruction", "albedo_colours", "integration_weights", "SHAPE_AWARE", "SHAPE_AWARE_AUTO",
+    "shape_aware_decision", "shape_aware_passes",
     "held_out_light_error", "reconstruct",
 ]
 
@@ -174,11 +175,101 @@ def integration_weights(estimate: NormalEstimate) -> np.ndarray:
 SHAPE_AWARE = ("shadows", "shadows+interreflections")
 """What the shape-aware loop of :func:`reconstruct` takes from the recovered shape."""
 
+SHAPE_AWARE_AUTO = "auto"
+""":func:`reconstruct`'s default: the passes with interreflections where the recovered shape
+lights itself (:func:`shape_aware_decision`), none elsewhere."""
+
 SHAPE_AWARE_PASSES = 3
 """Most re-estimations of the shape-aware loop after the first estimate."""
 
 SHAPE_AWARE_TOLERANCE_DEG = 0.25
 """The loop stops once a pass moves the normals by less than this on average (degrees)."""
+
+
+SHAPE_AWARE_MIN_BOUNCED = 0.03
+"""``shape_aware="auto"`` runs the passes (with interreflections) where the first estimate's
+shape reflects at least this share of the observed light onto itself
+(:func:`shape_aware_decision`, after ``auto``). Our Cycles renders of rough concave objects
+(bowl, egg crate, grooves): 7.6, 11.3 and 10.1%, where the passes took the pixels off by over
+10 deg from 0.4 / 5.9 / 12.1% to 0.1 / 0.0 / 6.0%; the ten DiLiGenT crops at most 0.57%
+(buddha), the DiLiGenT ball and UW gray 0."""
+
+SHAPE_AWARE_DECISION_PIXELS = 4096
+"""Mask pixels of the strided grid on which :func:`shape_aware_decision` estimates the
+interreflected light (its cost grows with the square of the pixels)."""
+
+
+def shape_aware_decision(stack: ImageStack, est: NormalEstimate, integrator: str = "lsq",
+                         integrate_options: dict | None = None) -> dict:
+    """Whether the shape-aware passes pay: does the recovered shape light itself?
+
+    The first estimate is integrated; on every ``stride``-th row and column (about
+    :data:`SHAPE_AWARE_DECISION_PIXELS` pixels, heights in that grid's pixel units) the
+    cast shadows and the one-bounce interreflected light of that shape
+    (:mod:`photostereo.visibility`) are computed, and the passes run where the
+    interreflected share of the observed light reaches :data:`SHAPE_AWARE_MIN_BOUNCED`.
+    A convex object neither shadows nor lights itself, and there the passes cost time
+    for nothing.
+
+    Parameters
+    ----------
+    stack : ImageStack
+    est : NormalEstimate
+        The first estimate.
+    integrator : str
+    integrate_options : dict, optional
+        The orthographic integration of the passes.
+
+    Returns
+    -------
+    decision : dict
+        ``run`` (bool), ``interreflected_fraction`` (of the grid's observed light),
+        ``cast_shadowed_fraction`` (of its observations), ``threshold``, ``stride``.
+
+    References
+    ----------
+    .. [1] Nayar, S. K., Ikeuchi, K., & Kanade, T. (1991). Shape from interreflections.
+           International Journal of Computer Vision, 6(3), 173-195.
+    .. [2] The shape-aware reconstruction of the README, section "Using it"
+           (``--shape-aware``).
+
+    Examples
+    --------
+    A sphere does not light itself:
+
+    >>> from photostereo import synthetic
+    >>> from photostereo.estimate import estimate_normals
+    >>> from photostereo.pipeline import shape_aware_decision
+    >>> stack = synthetic.render(synthetic.sphere((32, 32)), synthetic.ring_lights(8, polar_deg=45.0)).to_stack()
+    >>> decision = shape_aware_decision(stack, estimate_normals(stack, "lambertian-robust"))
+    >>> decision["run"], decision["interreflected_fraction"]
+    (False, 0.0)
+    """
+    from photostereo.visibility import cast_shadow_masks, interreflection
+
+    height = _orthographic_height(est, integrator, integrate_options or {})
+    stride = max(1, int(np.ceil(np.sqrt(est.valid.sum() / SHAPE_AWARE_DECISION_PIXELS))))
+    grid = (slice(stride // 2, None, stride),) * 2
+    valid = est.valid[grid]
+    coarse = height[grid] / stride  # in the grid's pixels
+    lights = stack.light_directions
+    shadowed = cast_shadow_masks(coarse, lights, valid)
+    bounced = interreflection(coarse, est.normals[grid], est.albedo[grid], lights, valid, shadowed)
+    observed = np.maximum(stack.images[(slice(None),) + grid][:, valid], 0.0).sum()
+    fraction = float(bounced[:, valid].sum() / observed) if observed > 0 else 0.0
+    return {"run": fraction >= SHAPE_AWARE_MIN_BOUNCED, "interreflected_fraction": round(fraction, 6),
+            "cast_shadowed_fraction": float(shadowed[:, valid].mean()) if valid.any() else 0.0,
+            "threshold": SHAPE_AWARE_MIN_BOUNCED, "stride": stride}
+
+
+def _decide_shape_aware(stack, est, model, integrator, integrate_options, estimator) -> tuple[str | None, dict]:
+    """``shape_aware="auto"``: the mode to run (None for none) and the decision's record."""
+    try:
+        _check_shape_aware(model, integrator, estimator, integrate_options)
+    except PhotostereoError as exc:  # the passes are not possible here: auto runs none
+        return None, {"run": False, "why_not": str(exc).removeprefix("shape_aware: ")}
+    decision = shape_aware_decision(stack, est, integrator, integrate_options)
+    return ("shadows+interreflections" if decision["run"] else None), decision
 
 
 def _check_shape_aware(model: str, integrator: str, estimator, integrate_options: dict) -> None:
@@ -438,7 +529,7 @@ def reconstruct(
     make_mesh: bool = True,
     progress=None,
     estimator=None,
-    shape_aware: str | None = None,
+    shape_aware: str | None = SHAPE_AWARE_AUTO,
 ) -> Reconstruction:
     """Run estimation, integration and meshing on a stack.
 
@@ -462,7 +553,7 @@ def reconstruct(
         ``estimator(stack, model, **estimate_options) -> NormalEstimate`` in place of
         :func:`~photostereo.estimate.estimate_normals` (e.g. the tiled estimation of
         :mod:`photostereo.tiles`, whose stack only needs ``mask`` and ``normals_gt``).
-    shape_aware : {None, "shadows", "shadows+interreflections"}
+    shape_aware : {"auto", None, "shadows", "shadows+interreflections"}
         After the first estimate, integrate, find from the height the cast
         shadows (and the one-bounce interreflected light;
         :mod:`photostereo.visibility`), and estimate again with those
@@ -471,6 +562,10 @@ def reconstruct(
         :data:`SHAPE_AWARE_TOLERANCE_DEG` (:func:`shape_aware_passes`; each pass
         is ``estimate.info["shape_aware"]["passes"]``). Orthographic, in-memory
         estimation only, and not the official ``"lambertian"`` baseline.
+        ``"auto"`` (the default) runs ``"shadows+interreflections"`` where the
+        first estimate's shape lights itself (:func:`shape_aware_decision`,
+        recorded as ``estimate.info["shape_aware"]["decision"]``) and where the
+        passes are possible at all; None runs none.
 
     Returns
     -------
@@ -519,12 +614,21 @@ def reconstruct(
     with stage("normals", f"estimating normals ({model})"):
         est = (estimator or estimate_normals)(stack, model, **(estimate_options or {}))
     timings["normals"] = time.perf_counter() - t0
+    decision = None
+    if shape_aware == SHAPE_AWARE_AUTO:
+        t0 = time.perf_counter()
+        with stage("shape_aware_decision", "deciding whether the recovered shape lights itself"):
+            shape_aware, decision = _decide_shape_aware(stack, est, model, integrator, integrate_options or {},
+                                                        estimator)
+        timings["shape_aware_decision"] = time.perf_counter() - t0
     if shape_aware:
         t0 = time.perf_counter()
         with stage("shape_aware", "re-estimating with the shadows and interreflections of the recovered shape"):
             est = shape_aware_passes(stack, est, model, estimate_options or {}, integrator, integrate_options or {},
                                      interreflections=shape_aware == "shadows+interreflections")
         timings["shape_aware"] = time.perf_counter() - t0
+    if decision is not None:
+        est.info.setdefault("shape_aware", {})["decision"] = decision
 
     t0 = time.perf_counter()
     with stage("integrate", f"integrating normals ({integrator})"):
@@ -563,8 +667,8 @@ def _check_arguments(stack, model, integrator, estimate_options, integrate_optio
         check_keywords(estimate_options or {}, estimate_normals, "estimate_normals")
     check_type("integrate_options", integrate_options, dict, "a dict of integrate options", optional=True)
     check_type("make_mesh", make_mesh, (bool, np.bool_), "True or False")
-    if shape_aware is not None:
-        check_option("shape_aware", shape_aware, SHAPE_AWARE)
+    if shape_aware is not None and shape_aware != SHAPE_AWARE_AUTO:
+        check_option("shape_aware", shape_aware, (SHAPE_AWARE_AUTO,) + SHAPE_AWARE)
         _check_shape_aware(model, integrator, estimator, integrate_options or {})
     if progress is not None and not callable(getattr(progress, "stage", None)):
         raise PhotostereoError(f"progress: expected an object with a stage(name, what) method, got {shown(progress)}")

@@ -92,6 +92,12 @@ def test_cli_shape_aware_reports_its_passes(tmp_path, capsys):
     report = json.loads((out / "report.json").read_text())
     assert report["parameters"]["shape_aware"] == "shadows"
     assert report["estimation"]["shape_aware"]["passes"][0]["pass"] == 0
+    for flag, recorded in (([], {"decision"}), (["--shape-aware", "off"], None)):
+        target = tmp_path / f"out{len(flag)}"
+        assert main(["reconstruct", str(folder), "-o", str(target), "--model", "lambertian-robust", "--quiet",
+                     *flag]) == 0
+        estimation = json.loads((target / "report.json").read_text())["estimation"]
+        assert (set(estimation["shape_aware"]) if "shape_aware" in estimation else None) == recorded
     assert main(["reconstruct", str(folder), "-o", str(tmp_path / "o2"), "--model", "lambertian",
                  "--shape-aware", "--quiet"]) == 2
     err = capsys.readouterr().err
@@ -112,21 +118,39 @@ def test_held_out_lights_say_whether_each_pass_pays(grey_shadows):
         held_out_light_error(stack, "lambertian-robust", folds=1)
 
 
-def test_auto_keeps_its_first_choice_through_the_passes():
-    """Our Cycles bowl: auto chooses Fujii on the stack as given. Deciding again on the corrected
-    images, it declined roughness and fitted lobes (5.09 deg after the passes, 1.12 before them);
-    kept, Fujii goes to 0.70."""
+def test_by_default_the_passes_run_where_the_shape_lights_itself_and_keep_autos_choice():
+    """Our Cycles bowl: the first estimate's shape reflects 7.6% of the light onto itself, so
+    reconstruct's default runs the passes. auto chooses Fujii on the stack as given; deciding
+    again on the corrected images, it declined roughness and fitted lobes (5.09 deg after the
+    passes, 1.12 before them); kept, Fujii goes to 0.70."""
     from pathlib import Path
 
     from photostereo.evaluate import angular_error
     from photostereo.io import load_stack
-    from photostereo.pipeline import shape_aware_passes
+    from photostereo.pipeline import SHAPE_AWARE_MIN_BOUNCED, shape_aware_decision
 
     folder = Path(__file__).parent / "data" / "gi" / "bowl"
     stack = load_stack(folder)
     truth = np.load(folder / "truth" / "normals.npy").astype(np.float64)
     first = estimate_normals(stack, "auto")
-    aware = shape_aware_passes(stack, first, "auto", {})
+    decision = shape_aware_decision(stack, first)
+    assert decision["run"] and decision["interreflected_fraction"] > 2 * SHAPE_AWARE_MIN_BOUNCED
+    aware = reconstruct(stack, make_mesh=False).estimate
+    assert aware.info["shape_aware"]["decision"] == decision and len(aware.info["shape_aware"]["passes"]) >= 2
     assert first.info["model"] == aware.info["model"] == "fujii"
     errors = [float(angular_error(est.normals, truth, stack.mask)[stack.mask].mean()) for est in (first, aware)]
     assert errors[1] < 0.75 * errors[0] and errors[1] < 1.0
+
+
+def test_by_default_a_convex_object_gets_no_pass_and_the_record_says_why():
+    stack = sy.render(sy.sphere((40, 40)), LIGHTS, model="oren-nayar", roughness=0.4, albedo=0.6).to_stack()
+    plain = reconstruct(stack, "oren-nayar", make_mesh=False)
+    decision = plain.estimate.info["shape_aware"]["decision"]
+    assert not decision["run"] and decision["interreflected_fraction"] < 1e-3
+    assert set(plain.estimate.info["shape_aware"]) == {"decision"}
+    off = reconstruct(stack, "oren-nayar", make_mesh=False, shape_aware=None)
+    assert "shape_aware" not in off.estimate.info
+    np.testing.assert_array_equal(plain.estimate.normals, off.estimate.normals)
+    # where the passes are impossible, auto runs none and says why; an explicit mode is an error
+    baseline = reconstruct(stack, "lambertian", make_mesh=False).estimate.info["shape_aware"]["decision"]
+    assert not baseline["run"] and baseline["why_not"].startswith("the official 'lambertian' baseline")
