@@ -15,6 +15,7 @@ import numpy as np
 from photostereo.conventions import check_array, check_int, check_option, check_type, to_grey
 from photostereo.errors import PhotostereoError
 from photostereo.estimate._result import NormalEstimate, PixelFit
+from photostereo.estimate.intensities import IntensityFit, refine_intensities, scale_identifiability
 from photostereo.estimate.lambertian import (
     MIN_OBSERVATIONS,
     fit_lambertian,
@@ -38,7 +39,7 @@ __all__ = [
     "MODELS", "LAMBERTIAN_MODELS", "ROUGH_MODELS", "AUTO", "NormalEstimate", "PixelFit", "estimate_normals",
     "fit_lambertian", "fit_lambertian_robust", "fit_observations", "distrust_unseen_and_unlit",
     "LOW_SIGNAL_ALBEDO", "light_condition_number", "masked_observations", "masked_colour", "channel_albedo",
-    "predict",
+    "predict", "IntensityFit", "refine_intensities", "scale_identifiability",
 ]
 
 
