@@ -56,6 +56,10 @@ def register(subparsers) -> None:
                    help="after the first estimate, integrate and estimate again (up to 3 times) without the "
                         "observations the recovered shape shadows itself and (alone: also) less the light it "
                         "reflects onto itself, for concave objects; orthographic and in-memory only")
+    p.add_argument("--refine-intensities", action="store_true",
+                   help="fit a scale per light from the object itself (jointly with its normals, the scale "
+                        "combinations the images cannot tell held) and divide it out before the model fits; "
+                        "report.json records the scales and whether they were applied; in-memory only")
     p.add_argument("--mesh-format", default="ply", choices=("ply", "obj", "stl", "glb"), help="mesh file type")
     p.add_argument("--memory", metavar="SIZE",
                    help="peak memory of the estimation, e.g. 8G; a stack that does not fit is kept on disk "
@@ -222,6 +226,9 @@ def run(args) -> int:
                 raise PhotostereoError("--loss: not available when the stack is estimated in bands (--memory, "
                                        "--tile-rows, --dask); give more --memory or leave --loss out")
             options["loss"] = args.loss
+        if args.refine_intensities and rows is not None:
+            raise PhotostereoError("--refine-intensities: not available when the stack is estimated in bands "
+                                   "(--memory, --tile-rows, --dask); give more --memory or leave it out")
         if args.shape_aware is not None and rows is not None:
             raise PhotostereoError("--shape-aware: not available when the stack is estimated in bands (--memory, "
                                    "--tile-rows, --dask); give more --memory or leave --shape-aware out")
@@ -235,7 +242,7 @@ def run(args) -> int:
             stack = load_described(files, args, progress)
             warn_integration_memory(int(stack.mask.sum()), args.integrator, budget)
             result = reconstruct(stack, args.model, args.integrator, progress=progress, shape_aware=args.shape_aware,
-                                 estimate_options=options,
+                                 refine_intensities=args.refine_intensities, estimate_options=options,
                                  integrate_options=integrate_options_for(args, stack.shape, progress))
         else:
             stack, result = _reconstruct_in_bands(args, files, rows, options, client, progress,
@@ -289,7 +296,9 @@ def write_outputs(folder: Path, result, args, timings: dict, seconds: float, pla
 
     output.write_outputs(folder, result, mesh_format=args.mesh_format,
                          parameters={"srgb": args.srgb, "dask": args.dask, "trim": args.trim, "loss": args.loss,
-                                     "shape_aware": args.shape_aware, **(plan or {})},
+                                     "shape_aware": args.shape_aware,
+                                     "refine_intensities": args.refine_intensities,
+                                     **(plan or {})},
                          timings=timings, seconds=seconds, invocation=invocation(args), progress=progress)
 
 

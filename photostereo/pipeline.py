@@ -17,7 +17,7 @@ from photostereo.stack import ImageStack
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = [
     "Reconstruction", "albedo_colours", "integration_weights", "SHAPE_AWARE", "shape_aware_passes",
-    "held_out_light_error", "reconstruct",
+    "held_out_light_error", "refined_stack", "reconstruct",
 ]
 
 
@@ -423,6 +423,58 @@ def held_out_light_error(stack: ImageStack, model: str = AUTO, shape_aware: str 
             "models": models}
 
 
+def refined_stack(stack: ImageStack, model: str = AUTO) -> tuple[ImageStack, dict]:
+    """The stack with per-light intensity scales fitted from the object divided out.
+
+    The scales are :func:`photostereo.estimate.refine_intensities`' over the
+    mask's grey observations, with ``model``'s pixel fit where it is a rough
+    model and robust Lambertian otherwise (auto, the Lambertian and the diffuse
+    + specular models). They are applied unless no combination of them is
+    identifiable.
+
+    Parameters
+    ----------
+    stack : ImageStack
+    model : str
+        The model the reconstruction fits.
+
+    Returns
+    -------
+    stack : ImageStack
+        ``light_intensities`` times the scales, ``images`` divided by them (the
+        stack itself when not applied).
+    record : dict
+        :meth:`~photostereo.estimate.intensities.IntensityFit.as_dict` and
+        ``applied``, for ``report.json``.
+
+    References
+    ----------
+    .. [1] Woodham, R. J. (1980). Photometric method for determining surface orientation
+           from multiple images. Optical Engineering, 19(1), 139-144.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> from photostereo.pipeline import refined_stack
+    >>> stack = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(8, 40.0)).to_stack()
+    >>> refined, record = refined_stack(stack)
+    >>> record["applied"], record["reference"], np.round(record["scales"], 3).tolist()
+    (True, 0, [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0])
+    """
+    from photostereo.estimate import masked_observations
+    from photostereo.estimate.intensities import REFINE_MODELS, refine_intensities
+
+    intensities, usable = masked_observations(stack)
+    fit = refine_intensities(intensities, usable, stack.light_directions,
+                             model if model in REFINE_MODELS else "lambertian-robust")
+    applied = fit.fitted_combinations > 0
+    record = {**fit.as_dict(), "applied": applied}
+    if not applied:
+        return stack, record
+    return stack.with_lights(stack.light_directions, stack.light_intensities * fit.scales[:, None]), record
+
+
 def _median_residual(est: NormalEstimate) -> float:
     residual = est.residual[est.valid]
     return float(np.nanmedian(residual)) if residual.size else float("nan")
@@ -439,6 +491,7 @@ def reconstruct(
     progress=None,
     estimator=None,
     shape_aware: str | None = None,
+    refine_intensities: bool = False,
 ) -> Reconstruction:
     """Run estimation, integration and meshing on a stack.
 
@@ -471,6 +524,11 @@ def reconstruct(
         :data:`SHAPE_AWARE_TOLERANCE_DEG` (:func:`shape_aware_passes`; each pass
         is ``estimate.info["shape_aware"]["passes"]``). Orthographic, in-memory
         estimation only, and not the official ``"lambertian"`` baseline.
+    refine_intensities : bool
+        Before the estimate, fit a scale per light from the object and divide it
+        out of the images (:func:`refined_stack`; the scales, and whether they
+        were applied, are ``estimate.info["intensity_refinement"]``). In-memory
+        estimation only.
 
     Returns
     -------
@@ -504,7 +562,7 @@ def reconstruct(
     from photostereo.output import stack_summary
 
     _check_arguments(stack, model, integrator, estimate_options, integrate_options, make_mesh, progress, estimator,
-                     shape_aware)
+                     shape_aware, refine_intensities)
     timings: dict[str, float] = {}
 
     def stage(name, what):
@@ -515,6 +573,12 @@ def reconstruct(
         from photostereo.pairing import check_pairing
 
         pairing["check"] = check_pairing(stack)  # warns when the plain-text order fits much better
+    refinement = None
+    if refine_intensities:
+        t0 = time.perf_counter()
+        with stage("intensities", "refining the per-light intensities from the object"):
+            stack, refinement = refined_stack(stack, model)
+        timings["intensities"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     with stage("normals", f"estimating normals ({model})"):
         est = (estimator or estimate_normals)(stack, model, **(estimate_options or {}))
@@ -525,6 +589,8 @@ def reconstruct(
             est = shape_aware_passes(stack, est, model, estimate_options or {}, integrator, integrate_options or {},
                                      interreflections=shape_aware == "shadows+interreflections")
         timings["shape_aware"] = time.perf_counter() - t0
+    if refinement is not None:
+        est.info["intensity_refinement"] = refinement
 
     t0 = time.perf_counter()
     with stage("integrate", f"integrating normals ({integrator})"):
@@ -548,7 +614,7 @@ def reconstruct(
 
 
 def _check_arguments(stack, model, integrator, estimate_options, integrate_options, make_mesh, progress,
-                     estimator, shape_aware) -> None:
+                     estimator, shape_aware, refine_intensities) -> None:
     """Raise a :class:`PhotostereoError` naming the first wrong argument of :func:`reconstruct`."""
     from photostereo.integrate import METHODS
 
@@ -563,6 +629,10 @@ def _check_arguments(stack, model, integrator, estimate_options, integrate_optio
         check_keywords(estimate_options or {}, estimate_normals, "estimate_normals")
     check_type("integrate_options", integrate_options, dict, "a dict of integrate options", optional=True)
     check_type("make_mesh", make_mesh, (bool, np.bool_), "True or False")
+    check_type("refine_intensities", refine_intensities, (bool, np.bool_), "True or False")
+    if refine_intensities and estimator is not None:
+        raise PhotostereoError("refine_intensities: needs the whole stack in memory (not a banded or custom "
+                               "estimator)")
     if shape_aware is not None:
         check_option("shape_aware", shape_aware, SHAPE_AWARE)
         _check_shape_aware(model, integrator, estimator, integrate_options or {})

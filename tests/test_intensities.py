@@ -153,3 +153,50 @@ def test_bad_input_names_the_parameter(change, message):
     arguments = {"intensities": intensities, "usable": usable, "lights": stack.light_directions}
     with pytest.raises(PhotostereoError, match=message):
         refine_intensities(**change(arguments))
+
+
+def _scene_folder(tmp_path):
+    """A Lambertian render under ``TRUE`` whose intensities file says all 1."""
+    folder = tmp_path / "stack"
+    scene = synthetic.render(synthetic.sphere((40, 40)), synthetic.ring_lights(8, 40.0), intensities=TRUE[:, None])
+    synthetic.write_scene(scene, folder)
+    (folder / "light_intensities.txt").write_text("1 1 1\n" * len(TRUE))
+    return folder
+
+
+def test_cli_records_the_scales_and_that_they_were_applied(tmp_path, capsys):
+    import json
+
+    from photostereo.cli.main import main
+
+    folder = _scene_folder(tmp_path)
+    reports = {}
+    for flag in ([], ["--refine-intensities"]):
+        out = tmp_path / f"out{len(flag)}"
+        assert main(["reconstruct", str(folder), "-o", str(out), "--model", "lambertian-robust", "--quiet",
+                     *flag]) == 0
+        reports[len(flag)] = json.loads((out / "report.json").read_text())
+    refined = reports[1]
+    assert refined["parameters"]["refine_intensities"] is True and reports[0]["parameters"]["refine_intensities"] is False
+    record = refined["estimation"]["intensity_refinement"]
+    assert record["applied"] is True and len(record["scales"]) == len(TRUE)
+    assert record["scales"][record["reference"]] == 1.0 and record["fitted_combinations"] == len(TRUE) - 3
+    assert "intensity_refinement" not in reports[0]["estimation"]
+    # The two tilt combinations held, most of TRUE's error stays (5.98 deg, refined 5.57).
+    assert refined["errors_deg"]["mean"] < 0.95 * reports[0]["errors_deg"]["mean"]
+
+
+def test_refinement_needs_the_whole_stack_in_memory(tmp_path, capsys):
+    from photostereo.cli.main import main
+    from photostereo.pipeline import reconstruct
+
+    folder = _scene_folder(tmp_path)
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(folder), "-o", str(out), "--tile-rows", "8", "--refine-intensities",
+                 "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--refine-intensities" in err and not out.exists()
+    with pytest.raises(PhotostereoError, match="refine_intensities: needs the whole stack"):
+        reconstruct(_render(), "lambertian-robust", refine_intensities=True, estimator=lambda s, m, **o: None)
+    with pytest.raises(PhotostereoError, match="refine_intensities: expected True or False"):
+        reconstruct(_render(), "lambertian-robust", refine_intensities="yes")
