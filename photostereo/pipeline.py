@@ -430,7 +430,10 @@ def refined_stack(stack: ImageStack, model: str = AUTO) -> tuple[ImageStack, dic
     mask's grey observations, with ``model``'s pixel fit where it is a rough
     model and robust Lambertian otherwise (auto, the Lambertian and the diffuse
     + specular models). They are applied unless no combination of them is
-    identifiable.
+    identifiable. On real data it has not paid (``benchmarks/intensity_refinement.py``):
+    UW gray's robust Lambertian 4.65 -> 4.68 deg, the DiLiGenT crops' 15.34 -> 16.02
+    and auto's 9.72 -> 11.32 (cow 11.19 -> 25.79: on a shiny object the Lambertian
+    misfit goes into the scales).
 
     Parameters
     ----------
