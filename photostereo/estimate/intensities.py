@@ -367,18 +367,18 @@ def _clearly_lit(fit: PixelFit, usable: np.ndarray, lights: np.ndarray, min_shad
 
 
 def _scale_step(values, predicted, lit, loss, rounds: int = 5) -> np.ndarray:
-    """Each light's scale in closed form over its lit set, Cauchy-reweighted ``rounds`` times."""
+    """Each light's scale in closed form over its lit set, Cauchy-reweighted ``rounds`` times.
+
+    All lights at once on (K, P) arrays, the unlit observations weighted 0: a loop over
+    the lights took 13.7 s a step on the DiLiGenT ball crop, this 1.0 s (2 cores, load 5).
+    """
     _check_lit(lit)
-    scales = np.empty(len(values))
-    for k, (v, m, used) in enumerate(zip(values, predicted, lit)):
-        v, m = v[used], m[used]
-        w = np.ones_like(v)
-        for _ in range(rounds if loss == "cauchy" else 1):
-            scale = (w * v) @ m / ((w * m) @ m)
-            residual = v - scale * m
-            sigma = max(1.4826 * float(np.median(np.abs(residual))), 1e-12)
-            w = 1.0 / (1.0 + (residual / (CAUCHY_SCALE * sigma)) ** 2)
-        scales[k] = scale
+    w = lit.astype(np.float64)
+    for _ in range(rounds if loss == "cauchy" else 1):
+        scales = (w * values * predicted).sum(axis=1) / (w * predicted * predicted).sum(axis=1)
+        residual = values - scales[:, None] * predicted
+        sigma = np.maximum(1.4826 * np.nanmedian(np.where(lit, np.abs(residual), np.nan), axis=1), 1e-12)
+        w = lit / (1.0 + (residual / (CAUCHY_SCALE * sigma[:, None])) ** 2)
     return scales
 
 
