@@ -6,7 +6,7 @@ and under our own ``calibrate`` of the chrome sphere, for every diffuse model an
 auto; the ten DiLiGenT crops and the 16-bit ball for robust Lambertian and auto.
 The refinement runs as the pipeline runs it (:func:`photostereo.pipeline.refined_stack`).
 Prints one JSON object per stack and model. Not one of the ``bench_*.py`` scripts
-the report runs: the whole of it took 13 minutes of a 2-core machine at load 5.
+the report runs: it measures an option that auto does not use.
 
 Usage: ``python -m benchmarks.intensity_refinement [--only gray|diligent] [--models M,M]``
 """

@@ -200,3 +200,20 @@ def test_refinement_needs_the_whole_stack_in_memory(tmp_path, capsys):
         reconstruct(_render(), "lambertian-robust", refine_intensities=True, estimator=lambda s, m, **o: None)
     with pytest.raises(PhotostereoError, match="refine_intensities: expected True or False"):
         reconstruct(_render(), "lambertian-robust", refine_intensities="yes")
+
+
+def test_scales_nothing_identifies_are_not_applied(monkeypatch):
+    from photostereo.estimate import intensities
+    from photostereo.pipeline import refined_stack
+
+    stack = _render()
+    monkeypatch.setattr(intensities, "MIN_IDENTIFIABILITY", 0.999)
+    with pytest.warns(PhotostereoWarning, match="no combination"):
+        same, record = refined_stack(stack, "lambertian-robust")
+    assert same is stack and record["applied"] is False and record["fitted_combinations"] == 0
+    monkeypatch.undo()
+    refined, record = refined_stack(stack, "lambertian-robust")
+    assert record["applied"] is True
+    np.testing.assert_allclose(refined.light_intensities[:, 0], record["scales"])
+    np.testing.assert_allclose(refined.images * np.array(record["scales"])[:, None, None, None], stack.images,
+                               rtol=1e-5, atol=1e-7)
