@@ -58,6 +58,10 @@ def register(subparsers) -> None:
                         "reflects onto itself, for concave objects; orthographic and in-memory only; auto "
                         "(default) does so where the recovered shape reflects at least 3%% of the light onto "
                         "itself")
+    p.add_argument("--refine-intensities", action="store_true",
+                   help="fit a scale per light from the object itself (jointly with its normals, the scale "
+                        "combinations the images cannot tell held) and divide it out before the model fits; "
+                        "report.json records the scales and whether they were applied; in-memory only")
     p.add_argument("--mesh-format", default="ply", choices=("ply", "obj", "stl", "glb"), help="mesh file type")
     p.add_argument("--memory", metavar="SIZE",
                    help="peak memory of the estimation, e.g. 8G; a stack that does not fit is kept on disk "
@@ -225,6 +229,9 @@ def run(args) -> int:
                 raise PhotostereoError("--loss: not available when the stack is estimated in bands (--memory, "
                                        "--tile-rows, --dask); give more --memory or leave --loss out")
             options["loss"] = args.loss
+        if args.refine_intensities and rows is not None:
+            raise PhotostereoError("--refine-intensities: not available when the stack is estimated in bands "
+                                   "(--memory, --tile-rows, --dask); give more --memory or leave it out")
         if args.shape_aware not in ("auto", "off") and rows is not None:
             raise PhotostereoError("--shape-aware: not available when the stack is estimated in bands (--memory, "
                                    "--tile-rows, --dask); give more --memory or leave --shape-aware out")
@@ -237,8 +244,9 @@ def run(args) -> int:
                 options["decision_progress"] = progress.fraction("model decision")
             stack = load_described(files, args, progress)
             warn_integration_memory(int(stack.mask.sum()), args.integrator, budget)
-            result = reconstruct(stack, args.model, args.integrator, progress=progress, shape_aware=None if args.shape_aware == "off" else args.shape_aware,
-                                 estimate_options=options,
+            result = reconstruct(stack, args.model, args.integrator, progress=progress,
+                                 shape_aware=None if args.shape_aware == "off" else args.shape_aware,
+                                 refine_intensities=args.refine_intensities, estimate_options=options,
                                  integrate_options=integrate_options_for(args, stack.shape, progress))
         else:
             stack, result = _reconstruct_in_bands(args, files, rows, options, client, progress,
@@ -292,7 +300,9 @@ def write_outputs(folder: Path, result, args, timings: dict, seconds: float, pla
 
     output.write_outputs(folder, result, mesh_format=args.mesh_format,
                          parameters={"srgb": args.srgb, "dask": args.dask, "trim": args.trim, "loss": args.loss,
-                                     "shape_aware": args.shape_aware, **(plan or {})},
+                                     "shape_aware": args.shape_aware,
+                                     "refine_intensities": args.refine_intensities,
+                                     **(plan or {})},
                          timings=timings, seconds=seconds, invocation=invocation(args), progress=progress)
 
 

@@ -17,8 +17,8 @@ from photostereo.stack import ImageStack
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = [
     "Reconstruction", "albedo_colours", "integration_weights", "SHAPE_AWARE", "SHAPE_AWARE_AUTO",
-    "shape_aware_decision", "shape_aware_passes",
-    "held_out_light_error", "reconstruct",
+    "SHAPE_AWARE_MIN_BOUNCED", "SHAPE_AWARE_MIN_SEEN", "shape_aware_decision", "shape_aware_passes", "held_out_light_error",
+    "refined_stack", "reconstruct",
 ]
 
 
@@ -194,6 +194,12 @@ shape reflects at least this share of the observed light onto itself
 10 deg from 0.4 / 5.9 / 12.1% to 0.1 / 0.0 / 6.0%; the ten DiLiGenT crops at most 0.57%
 (buddha), the DiLiGenT ball and UW gray 0."""
 
+SHAPE_AWARE_MIN_SEEN = 0.3
+"""... and where the images show, in the cast shadows that shape predicts, at least this
+share of the bounced light it predicts there: a render without interreflections is black
+there (a bumps render of our tests: 0.05, with 3.2% of its light predicted bounced, where
+the passes took 0.15 deg to 1.34), our Cycles renders show 0.63 / 0.69 / 0.73 of it."""
+
 SHAPE_AWARE_DECISION_PIXELS = 4096
 """Mask pixels of the strided grid on which :func:`shape_aware_decision` estimates the
 interreflected light (its cost grows with the square of the pixels)."""
@@ -207,7 +213,9 @@ def shape_aware_decision(stack: ImageStack, est: NormalEstimate, integrator: str
     :data:`SHAPE_AWARE_DECISION_PIXELS` pixels, heights in that grid's pixel units) the
     cast shadows and the one-bounce interreflected light of that shape
     (:mod:`photostereo.visibility`) are computed, and the passes run where the
-    interreflected share of the observed light reaches :data:`SHAPE_AWARE_MIN_BOUNCED`.
+    interreflected share of the observed light reaches :data:`SHAPE_AWARE_MIN_BOUNCED`
+    and the images show that light in the predicted cast shadows
+    (:data:`SHAPE_AWARE_MIN_SEEN`).
     A convex object neither shadows nor lights itself, and there the passes cost time
     for nothing.
 
@@ -224,6 +232,7 @@ def shape_aware_decision(stack: ImageStack, est: NormalEstimate, integrator: str
     -------
     decision : dict
         ``run`` (bool), ``interreflected_fraction`` (of the grid's observed light),
+        ``seen_in_cast_shadows`` (the observed over the predicted light there),
         ``cast_shadowed_fraction`` (of its observations), ``threshold``, ``stride``.
 
     References
@@ -255,10 +264,17 @@ def shape_aware_decision(stack: ImageStack, est: NormalEstimate, integrator: str
     lights = stack.light_directions
     shadowed = cast_shadow_masks(coarse, lights, valid)
     bounced = interreflection(coarse, est.normals[grid], est.albedo[grid], lights, valid, shadowed)
-    observed = np.maximum(stack.images[(slice(None),) + grid][:, valid], 0.0).sum()
-    fraction = float(bounced[:, valid].sum() / observed) if observed > 0 else 0.0
-    return {"run": fraction >= SHAPE_AWARE_MIN_BOUNCED, "interreflected_fraction": round(fraction, 6),
-            "cast_shadowed_fraction": float(shadowed[:, valid].mean()) if valid.any() else 0.0,
+    images = np.maximum(stack.images[(slice(None),) + grid][:, valid], 0.0)
+    observed, predicted = images.sum(), bounced[:, valid]
+    fraction = float(predicted.sum() / observed) if observed > 0 else 0.0
+    # In the cast shadows the shape predicts, all the light there is bounced light: a capture
+    # shows it, a render without interreflections is black there.
+    in_shadow = shadowed[:, valid]
+    expected = predicted[in_shadow].sum()
+    seen = float(images[in_shadow].sum() / expected) if expected > 0 else 0.0
+    return {"run": fraction >= SHAPE_AWARE_MIN_BOUNCED and seen >= SHAPE_AWARE_MIN_SEEN,
+            "interreflected_fraction": round(fraction, 6), "seen_in_cast_shadows": round(seen, 4),
+            "cast_shadowed_fraction": float(in_shadow.mean()) if valid.any() else 0.0,
             "threshold": SHAPE_AWARE_MIN_BOUNCED, "stride": stride}
 
 
@@ -514,6 +530,61 @@ def held_out_light_error(stack: ImageStack, model: str = AUTO, shape_aware: str 
             "models": models}
 
 
+def refined_stack(stack: ImageStack, model: str = AUTO) -> tuple[ImageStack, dict]:
+    """The stack with per-light intensity scales fitted from the object divided out.
+
+    The scales are :func:`photostereo.estimate.refine_intensities`' over the
+    mask's grey observations, with ``model``'s pixel fit where it is a rough
+    model and robust Lambertian otherwise (auto, the Lambertian and the diffuse
+    + specular models). They are applied unless no combination of them is
+    identifiable. On real data it has not paid (``benchmarks/intensity_refinement.py``):
+    UW gray's robust Lambertian 4.65 -> 4.68 deg, the DiLiGenT crops' 15.34 -> 16.02
+    and auto's 9.72 -> 11.32 (cow 11.19 -> 25.79: on a shiny object the Lambertian
+    misfit goes into the scales).
+
+    Parameters
+    ----------
+    stack : ImageStack
+    model : str
+        The model the reconstruction fits.
+
+    Returns
+    -------
+    stack : ImageStack
+        ``light_intensities`` times the scales, ``images`` divided by them (the
+        stack itself when not applied).
+    record : dict
+        :meth:`~photostereo.estimate.intensities.IntensityFit.as_dict` and
+        ``applied``, for ``report.json``.
+
+    References
+    ----------
+    .. [1] Woodham, R. J. (1980). Photometric method for determining surface orientation
+           from multiple images. Optical Engineering, 19(1), 139-144.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> from photostereo.pipeline import refined_stack
+    >>> stack = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(8, 40.0)).to_stack()
+    >>> refined, record = refined_stack(stack)
+    >>> record["applied"], record["reference"], np.round(record["scales"], 3).tolist()
+    (True, 0, [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0])
+    """
+    from photostereo.estimate import masked_observations
+    from photostereo.estimate.intensities import REFINE_MODELS, refine_intensities
+
+    intensities, usable = masked_observations(stack)
+    fit = refine_intensities(intensities, usable, stack.light_directions,
+                             model if model in REFINE_MODELS else "lambertian-robust")
+    applied = fit.fitted_combinations > 0
+    record = {**fit.as_dict(), "applied": applied}
+    if not applied:
+        return stack, record
+    return stack.with_lights(stack.light_directions, stack.light_intensities * fit.scales[:, None]), record
+
+
 def _median_residual(est: NormalEstimate) -> float:
     residual = est.residual[est.valid]
     return float(np.nanmedian(residual)) if residual.size else float("nan")
@@ -530,6 +601,7 @@ def reconstruct(
     progress=None,
     estimator=None,
     shape_aware: str | None = SHAPE_AWARE_AUTO,
+    refine_intensities: bool = False,
 ) -> Reconstruction:
     """Run estimation, integration and meshing on a stack.
 
@@ -566,6 +638,11 @@ def reconstruct(
         first estimate's shape lights itself (:func:`shape_aware_decision`,
         recorded as ``estimate.info["shape_aware"]["decision"]``) and where the
         passes are possible at all; None runs none.
+    refine_intensities : bool
+        Before the estimate, fit a scale per light from the object and divide it
+        out of the images (:func:`refined_stack`; the scales, and whether they
+        were applied, are ``estimate.info["intensity_refinement"]``). In-memory
+        estimation only.
 
     Returns
     -------
@@ -599,7 +676,7 @@ def reconstruct(
     from photostereo.output import stack_summary
 
     _check_arguments(stack, model, integrator, estimate_options, integrate_options, make_mesh, progress, estimator,
-                     shape_aware)
+                     shape_aware, refine_intensities)
     timings: dict[str, float] = {}
 
     def stage(name, what):
@@ -610,6 +687,12 @@ def reconstruct(
         from photostereo.pairing import check_pairing
 
         pairing["check"] = check_pairing(stack)  # warns when the plain-text order fits much better
+    refinement = None
+    if refine_intensities:
+        t0 = time.perf_counter()
+        with stage("intensities", "refining the per-light intensities from the object"):
+            stack, refinement = refined_stack(stack, model)
+        timings["intensities"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     with stage("normals", f"estimating normals ({model})"):
         est = (estimator or estimate_normals)(stack, model, **(estimate_options or {}))
@@ -629,6 +712,8 @@ def reconstruct(
         timings["shape_aware"] = time.perf_counter() - t0
     if decision is not None:
         est.info.setdefault("shape_aware", {})["decision"] = decision
+    if refinement is not None:
+        est.info["intensity_refinement"] = refinement
 
     t0 = time.perf_counter()
     with stage("integrate", f"integrating normals ({integrator})"):
@@ -652,7 +737,7 @@ def reconstruct(
 
 
 def _check_arguments(stack, model, integrator, estimate_options, integrate_options, make_mesh, progress,
-                     estimator, shape_aware) -> None:
+                     estimator, shape_aware, refine_intensities) -> None:
     """Raise a :class:`PhotostereoError` naming the first wrong argument of :func:`reconstruct`."""
     from photostereo.integrate import METHODS
 
@@ -667,6 +752,10 @@ def _check_arguments(stack, model, integrator, estimate_options, integrate_optio
         check_keywords(estimate_options or {}, estimate_normals, "estimate_normals")
     check_type("integrate_options", integrate_options, dict, "a dict of integrate options", optional=True)
     check_type("make_mesh", make_mesh, (bool, np.bool_), "True or False")
+    check_type("refine_intensities", refine_intensities, (bool, np.bool_), "True or False")
+    if refine_intensities and estimator is not None:
+        raise PhotostereoError("refine_intensities: needs the whole stack in memory (not a banded or custom "
+                               "estimator)")
     if shape_aware is not None and shape_aware != SHAPE_AWARE_AUTO:
         check_option("shape_aware", shape_aware, (SHAPE_AWARE_AUTO,) + SHAPE_AWARE)
         _check_shape_aware(model, integrator, estimator, integrate_options or {})

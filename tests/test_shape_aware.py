@@ -127,7 +127,7 @@ def test_by_default_the_passes_run_where_the_shape_lights_itself_and_keep_autos_
 
     from photostereo.evaluate import angular_error
     from photostereo.io import load_stack
-    from photostereo.pipeline import SHAPE_AWARE_MIN_BOUNCED, shape_aware_decision
+    from photostereo.pipeline import SHAPE_AWARE_MIN_BOUNCED, SHAPE_AWARE_MIN_SEEN, shape_aware_decision
 
     folder = Path(__file__).parent / "data" / "gi" / "bowl"
     stack = load_stack(folder)
@@ -135,6 +135,7 @@ def test_by_default_the_passes_run_where_the_shape_lights_itself_and_keep_autos_
     first = estimate_normals(stack, "auto")
     decision = shape_aware_decision(stack, first)
     assert decision["run"] and decision["interreflected_fraction"] > 2 * SHAPE_AWARE_MIN_BOUNCED
+    assert decision["seen_in_cast_shadows"] > 1.5 * SHAPE_AWARE_MIN_SEEN
     aware = reconstruct(stack, make_mesh=False).estimate
     assert aware.info["shape_aware"]["decision"] == decision and len(aware.info["shape_aware"]["passes"]) >= 2
     assert first.info["model"] == aware.info["model"] == "fujii"
@@ -154,3 +155,15 @@ def test_by_default_a_convex_object_gets_no_pass_and_the_record_says_why():
     # where the passes are impossible, auto runs none and says why; an explicit mode is an error
     baseline = reconstruct(stack, "lambertian", make_mesh=False).estimate.info["shape_aware"]["decision"]
     assert not baseline["run"] and baseline["why_not"].startswith("the official 'lambertian' baseline")
+
+
+def test_a_render_without_interreflections_gets_no_pass_though_its_shape_would_light_itself():
+    """Its shape would throw 3.2% of the light onto itself, but its cast shadows are black: the
+    passes would subtract light that is not there (0.15 deg went to 1.34)."""
+    from photostereo.pipeline import SHAPE_AWARE_MIN_BOUNCED, SHAPE_AWARE_MIN_SEEN
+
+    scene = sy.render(sy.bumps((45, 38), count=5, amplitude=8.0, width=6.0), sy.grid_lights(5, 3, max_polar_deg=65),
+                      channels=3, albedo=sy.textured_albedo((45, 38)), shadows="cast", noise=0.002)
+    decision = reconstruct(scene.to_stack(), make_mesh=False).estimate.info["shape_aware"]["decision"]
+    assert decision["interreflected_fraction"] >= SHAPE_AWARE_MIN_BOUNCED
+    assert decision["seen_in_cast_shadows"] < 0.5 * SHAPE_AWARE_MIN_SEEN and not decision["run"]
