@@ -232,7 +232,8 @@ def shape_aware_decision(stack: ImageStack, est: NormalEstimate, integrator: str
     -------
     decision : dict
         ``run`` (bool), ``interreflected_fraction`` (of the grid's observed light),
-        ``seen_in_cast_shadows`` (the observed over the predicted light there),
+        ``seen_in_cast_shadows`` (the observed over the predicted light there; None
+        where the shape predicts next to none),
         ``cast_shadowed_fraction`` (of its observations), ``threshold``, ``stride``.
 
     References
@@ -258,7 +259,12 @@ def shape_aware_decision(stack: ImageStack, est: NormalEstimate, integrator: str
 
     height = _orthographic_height(est, integrator, integrate_options or {})
     stride = max(1, int(np.ceil(np.sqrt(est.valid.sum() / SHAPE_AWARE_DECISION_PIXELS))))
-    grid = (slice(stride // 2, None, stride),) * 2
+    rows, cols = np.flatnonzero(est.valid.any(axis=1)), np.flatnonzero(est.valid.any(axis=0))
+    if rows.size == 0:
+        return {"run": False, "interreflected_fraction": 0.0, "seen_in_cast_shadows": None,
+                "cast_shadowed_fraction": 0.0, "threshold": SHAPE_AWARE_MIN_BOUNCED, "stride": stride}
+    # the mask's bounding box: a small object in a large frame costs what its pixels cost
+    grid = (slice(rows[0] + stride // 2, rows[-1] + 1, stride), slice(cols[0] + stride // 2, cols[-1] + 1, stride))
     valid = est.valid[grid]
     coarse = height[grid] / stride  # in the grid's pixels
     lights = stack.light_directions
@@ -271,9 +277,10 @@ def shape_aware_decision(stack: ImageStack, est: NormalEstimate, integrator: str
     # shows it, a render without interreflections is black there.
     in_shadow = shadowed[:, valid]
     expected = predicted[in_shadow].sum()
-    seen = float(images[in_shadow].sum() / expected) if expected > 0 else 0.0
-    return {"run": fraction >= SHAPE_AWARE_MIN_BOUNCED and seen >= SHAPE_AWARE_MIN_SEEN,
-            "interreflected_fraction": round(fraction, 6), "seen_in_cast_shadows": round(seen, 4),
+    seen = float(images[in_shadow].sum() / expected) if expected > 1e-6 * observed else None
+    return {"run": fraction >= SHAPE_AWARE_MIN_BOUNCED and seen is not None and seen >= SHAPE_AWARE_MIN_SEEN,
+            "interreflected_fraction": round(fraction, 6),
+            "seen_in_cast_shadows": None if seen is None else round(seen, 4),
             "cast_shadowed_fraction": float(in_shadow.mean()) if valid.any() else 0.0,
             "threshold": SHAPE_AWARE_MIN_BOUNCED, "stride": stride}
 
