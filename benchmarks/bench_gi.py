@@ -7,8 +7,8 @@ The scenes are the Cycles renders of ``benchmarks/render_gi.py`` committed under
 cast shadows, 20 lights; the truth is read from each scene's ``truth/``). Each
 is reconstructed with the official Lambertian baseline and with the default
 model (``auto``) without the shape-aware pass, with it for cast shadows only,
-with shadows and interreflections, and as reconstruct's default (the pass where
-the shape lights itself); and with the renderer's own model
+with shadows and interreflections, and with ``--shape-aware auto`` (the pass
+where the shape lights itself); and with the renderer's own model
 (``fujii``) without and with the full pass. Reported per scene: the mean and
 median angular error, the fraction of pixels off by more than 10 degrees, the
 CPU seconds of the whole reconstruction (no mesh), the in-sample median
@@ -33,8 +33,8 @@ from benchmarks.common import REPO, write_json
 SCENES_DIR = REPO / "tests" / "data" / "gi"
 RUNS = (("lambertian", None), ("auto", None), ("auto", "shadows"), ("auto", "shadows+interreflections"),
         ("auto", "auto"), ("fujii", None), ("fujii", "shadows+interreflections"))
-"""(model, shape_aware): ``("auto", "auto")`` is reconstruct's default, the passes where the
-first estimate's shape lights itself (:func:`photostereo.pipeline.shape_aware_decision`)."""
+"""(model, shape_aware): ``("auto", "auto")`` runs the passes where the first estimate's shape
+lights itself (:func:`photostereo.pipeline.shape_aware_decision`)."""
 HELD_OUT = ("auto", (None, "shadows+interreflections"))
 FOLDS = 2
 FAR_DEG = 10.0
@@ -62,7 +62,7 @@ def scene_record(stack, held_out: bool = True) -> dict:
         error = result.error[stack.mask]
         info = result.estimate.info
         passes = info.get("shape_aware", {}).get("passes", [])
-        label = "default (auto, shape-aware auto)" if shape_aware == "auto" else f"{model} {shape_aware or 'single pass'}"
+        label = f"{model} {shape_aware or 'single pass'}"
         runs[label] = {
             "model": model, "shape_aware": shape_aware, "chosen": info["model"],
             "mean_deg": float(np.nanmean(error)), "median_deg": float(np.nanmedian(error)),

@@ -17,7 +17,7 @@ from photostereo.stack import ImageStack
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = [
     "Reconstruction", "albedo_colours", "integration_weights", "SHAPE_AWARE", "SHAPE_AWARE_AUTO",
-    "SHAPE_AWARE_MIN_BOUNCED", "SHAPE_AWARE_MIN_SEEN", "shape_aware_decision", "shape_aware_passes", "held_out_light_error",
+    "SHAPE_AWARE_MIN_BOUNCED", "SHAPE_AWARE_SEEN_RANGE", "shape_aware_decision", "shape_aware_passes", "held_out_light_error",
     "refined_stack", "reconstruct",
 ]
 
@@ -176,8 +176,10 @@ SHAPE_AWARE = ("shadows", "shadows+interreflections")
 """What the shape-aware loop of :func:`reconstruct` takes from the recovered shape."""
 
 SHAPE_AWARE_AUTO = "auto"
-""":func:`reconstruct`'s default: the passes with interreflections where the recovered shape
-lights itself (:func:`shape_aware_decision`), none elsewhere."""
+"""The passes with interreflections where the recovered shape lights itself
+(:func:`shape_aware_decision`), none elsewhere. Not the default: the one-bounce estimate
+costs pixels x patches x lights, and the passes took 112 s on a 256x192 frame under 24
+lights (bench_memory's scene), 8-12 s on our 128x128 renders."""
 
 SHAPE_AWARE_PASSES = 3
 """Most re-estimations of the shape-aware loop after the first estimate."""
@@ -194,11 +196,14 @@ shape reflects at least this share of the observed light onto itself
 10 deg from 0.4 / 5.9 / 12.1% to 0.1 / 0.0 / 6.0%; the ten DiLiGenT crops at most 0.57%
 (buddha), the DiLiGenT ball and UW gray 0."""
 
-SHAPE_AWARE_MIN_SEEN = 0.3
-"""... and where the images show, in the cast shadows that shape predicts, at least this
-share of the bounced light it predicts there: a render without interreflections is black
-there (a bumps render of our tests: 0.05, with 3.2% of its light predicted bounced, where
-the passes took 0.15 deg to 1.34), our Cycles renders show 0.63 / 0.69 / 0.73 of it."""
+SHAPE_AWARE_SEEN_RANGE = (0.3, 3.0)
+"""... and where the images show, in the cast shadows that shape predicts, between these
+multiples of the bounced light it predicts there. Our Cycles renders show 0.63 / 0.69 /
+0.73 of it. Below, the shadows are black: a render without interreflections (a bumps
+render of our tests: 0.05, with 3.2% of its light predicted bounced, where the passes took
+0.15 deg to 1.34). Above, direct light falls where the shape predicts shadow, so the
+shape's shadows are not to be trusted (bench_memory's wavy bowl, rendered without cast
+shadows: 4.05; the DiLiGenT crops 0.5-20)."""
 
 SHAPE_AWARE_DECISION_PIXELS = 4096
 """Mask pixels of the strided grid on which :func:`shape_aware_decision` estimates the
@@ -215,7 +220,7 @@ def shape_aware_decision(stack: ImageStack, est: NormalEstimate, integrator: str
     (:mod:`photostereo.visibility`) are computed, and the passes run where the
     interreflected share of the observed light reaches :data:`SHAPE_AWARE_MIN_BOUNCED`
     and the images show that light in the predicted cast shadows
-    (:data:`SHAPE_AWARE_MIN_SEEN`).
+    (:data:`SHAPE_AWARE_SEEN_RANGE`).
     A convex object neither shadows nor lights itself, and there the passes cost time
     for nothing.
 
@@ -278,7 +283,8 @@ def shape_aware_decision(stack: ImageStack, est: NormalEstimate, integrator: str
     in_shadow = shadowed[:, valid]
     expected = predicted[in_shadow].sum()
     seen = float(images[in_shadow].sum() / expected) if expected > 1e-6 * observed else None
-    return {"run": fraction >= SHAPE_AWARE_MIN_BOUNCED and seen is not None and seen >= SHAPE_AWARE_MIN_SEEN,
+    low, high = SHAPE_AWARE_SEEN_RANGE
+    return {"run": fraction >= SHAPE_AWARE_MIN_BOUNCED and seen is not None and low <= seen <= high,
             "interreflected_fraction": round(fraction, 6),
             "seen_in_cast_shadows": None if seen is None else round(seen, 4),
             "cast_shadowed_fraction": float(in_shadow.mean()) if valid.any() else 0.0,
@@ -607,7 +613,7 @@ def reconstruct(
     make_mesh: bool = True,
     progress=None,
     estimator=None,
-    shape_aware: str | None = SHAPE_AWARE_AUTO,
+    shape_aware: str | None = None,
     refine_intensities: bool = False,
 ) -> Reconstruction:
     """Run estimation, integration and meshing on a stack.
@@ -632,7 +638,7 @@ def reconstruct(
         ``estimator(stack, model, **estimate_options) -> NormalEstimate`` in place of
         :func:`~photostereo.estimate.estimate_normals` (e.g. the tiled estimation of
         :mod:`photostereo.tiles`, whose stack only needs ``mask`` and ``normals_gt``).
-    shape_aware : {"auto", None, "shadows", "shadows+interreflections"}
+    shape_aware : {None, "auto", "shadows", "shadows+interreflections"}
         After the first estimate, integrate, find from the height the cast
         shadows (and the one-bounce interreflected light;
         :mod:`photostereo.visibility`), and estimate again with those
@@ -641,10 +647,10 @@ def reconstruct(
         :data:`SHAPE_AWARE_TOLERANCE_DEG` (:func:`shape_aware_passes`; each pass
         is ``estimate.info["shape_aware"]["passes"]``). Orthographic, in-memory
         estimation only, and not the official ``"lambertian"`` baseline.
-        ``"auto"`` (the default) runs ``"shadows+interreflections"`` where the
-        first estimate's shape lights itself (:func:`shape_aware_decision`,
-        recorded as ``estimate.info["shape_aware"]["decision"]``) and where the
-        passes are possible at all; None runs none.
+        ``"auto"`` runs ``"shadows+interreflections"`` where the first
+        estimate's shape lights itself (:func:`shape_aware_decision`, recorded as
+        ``estimate.info["shape_aware"]["decision"]``) and where the passes are
+        possible at all (:data:`SHAPE_AWARE_AUTO`); None (the default) runs none.
     refine_intensities : bool
         Before the estimate, fit a scale per light from the object and divide it
         out of the images (:func:`refined_stack`; the scales, and whether they

@@ -92,7 +92,7 @@ def test_cli_shape_aware_reports_its_passes(tmp_path, capsys):
     report = json.loads((out / "report.json").read_text())
     assert report["parameters"]["shape_aware"] == "shadows"
     assert report["estimation"]["shape_aware"]["passes"][0]["pass"] == 0
-    for flag, recorded in (([], {"decision"}), (["--shape-aware", "off"], None)):
+    for flag, recorded in (([], None), (["--shape-aware", "auto"], {"decision"})):
         target = tmp_path / f"out{len(flag)}"
         assert main(["reconstruct", str(folder), "-o", str(target), "--model", "lambertian-robust", "--quiet",
                      *flag]) == 0
@@ -118,16 +118,16 @@ def test_held_out_lights_say_whether_each_pass_pays(grey_shadows):
         held_out_light_error(stack, "lambertian-robust", folds=1)
 
 
-def test_by_default_the_passes_run_where_the_shape_lights_itself_and_keep_autos_choice():
+def test_shape_aware_auto_runs_the_passes_where_the_shape_lights_itself_and_keeps_autos_choice():
     """Our Cycles bowl: the first estimate's shape reflects 7.6% of the light onto itself, so
-    reconstruct's default runs the passes. auto chooses Fujii on the stack as given; deciding
+    shape_aware="auto" runs the passes. auto chooses Fujii on the stack as given; deciding
     again on the corrected images, it declined roughness and fitted lobes (5.09 deg after the
     passes, 1.12 before them); kept, Fujii goes to 0.70."""
     from pathlib import Path
 
     from photostereo.evaluate import angular_error
     from photostereo.io import load_stack
-    from photostereo.pipeline import SHAPE_AWARE_MIN_BOUNCED, SHAPE_AWARE_MIN_SEEN, shape_aware_decision
+    from photostereo.pipeline import SHAPE_AWARE_MIN_BOUNCED, SHAPE_AWARE_SEEN_RANGE, shape_aware_decision
 
     folder = Path(__file__).parent / "data" / "gi" / "bowl"
     stack = load_stack(folder)
@@ -135,35 +135,53 @@ def test_by_default_the_passes_run_where_the_shape_lights_itself_and_keep_autos_
     first = estimate_normals(stack, "auto")
     decision = shape_aware_decision(stack, first)
     assert decision["run"] and decision["interreflected_fraction"] > 2 * SHAPE_AWARE_MIN_BOUNCED
-    assert decision["seen_in_cast_shadows"] > 1.5 * SHAPE_AWARE_MIN_SEEN
-    aware = reconstruct(stack, make_mesh=False).estimate
+    assert 1.5 * SHAPE_AWARE_SEEN_RANGE[0] < decision["seen_in_cast_shadows"] < SHAPE_AWARE_SEEN_RANGE[1] / 2
+    aware = reconstruct(stack, make_mesh=False, shape_aware="auto").estimate
     assert aware.info["shape_aware"]["decision"] == decision and len(aware.info["shape_aware"]["passes"]) >= 2
     assert first.info["model"] == aware.info["model"] == "fujii"
     errors = [float(angular_error(est.normals, truth, stack.mask)[stack.mask].mean()) for est in (first, aware)]
     assert errors[1] < 0.75 * errors[0] and errors[1] < 1.0
 
 
-def test_by_default_a_convex_object_gets_no_pass_and_the_record_says_why():
+def test_shape_aware_auto_gives_a_convex_object_no_pass_and_the_record_says_why():
     stack = sy.render(sy.sphere((40, 40)), LIGHTS, model="oren-nayar", roughness=0.4, albedo=0.6).to_stack()
-    plain = reconstruct(stack, "oren-nayar", make_mesh=False)
+    plain = reconstruct(stack, "oren-nayar", make_mesh=False, shape_aware="auto")
     decision = plain.estimate.info["shape_aware"]["decision"]
     assert not decision["run"] and decision["interreflected_fraction"] < 1e-3
     assert set(plain.estimate.info["shape_aware"]) == {"decision"}
-    off = reconstruct(stack, "oren-nayar", make_mesh=False, shape_aware=None)
+    off = reconstruct(stack, "oren-nayar", make_mesh=False)  # the default: none
     assert "shape_aware" not in off.estimate.info
     np.testing.assert_array_equal(plain.estimate.normals, off.estimate.normals)
     # where the passes are impossible, auto runs none and says why; an explicit mode is an error
-    baseline = reconstruct(stack, "lambertian", make_mesh=False).estimate.info["shape_aware"]["decision"]
+    baseline = reconstruct(stack, "lambertian", make_mesh=False,
+                           shape_aware="auto").estimate.info["shape_aware"]["decision"]
     assert not baseline["run"] and baseline["why_not"].startswith("the official 'lambertian' baseline")
 
 
 def test_a_render_without_interreflections_gets_no_pass_though_its_shape_would_light_itself():
     """Its shape would throw 3.2% of the light onto itself, but its cast shadows are black: the
     passes would subtract light that is not there (0.15 deg went to 1.34)."""
-    from photostereo.pipeline import SHAPE_AWARE_MIN_BOUNCED, SHAPE_AWARE_MIN_SEEN
+    from photostereo.pipeline import SHAPE_AWARE_MIN_BOUNCED, SHAPE_AWARE_SEEN_RANGE
 
     scene = sy.render(sy.bumps((45, 38), count=5, amplitude=8.0, width=6.0), sy.grid_lights(5, 3, max_polar_deg=65),
                       channels=3, albedo=sy.textured_albedo((45, 38)), shadows="cast", noise=0.002)
-    decision = reconstruct(scene.to_stack(), make_mesh=False).estimate.info["shape_aware"]["decision"]
+    decision = reconstruct(scene.to_stack(), make_mesh=False,
+                           shape_aware="auto").estimate.info["shape_aware"]["decision"]
     assert decision["interreflected_fraction"] >= SHAPE_AWARE_MIN_BOUNCED
-    assert decision["seen_in_cast_shadows"] < 0.5 * SHAPE_AWARE_MIN_SEEN and not decision["run"]
+    assert decision["seen_in_cast_shadows"] < 0.5 * SHAPE_AWARE_SEEN_RANGE[0] and not decision["run"]
+
+
+def test_shape_aware_auto_declines_a_shape_whose_predicted_shadows_are_lit(tmp_path):
+    """bench_memory's wavy bowl, rendered without cast shadows: its shape would throw 5.2% of
+    the light onto itself, but where it predicts shadow the images show 4 times the bounced
+    light it predicts there: direct light, so its shadows are not to be trusted (the passes
+    ran 112 s there)."""
+    from benchmarks.bench_memory import write_stack
+    from photostereo.io import load_stack
+    from photostereo.pipeline import SHAPE_AWARE_MIN_BOUNCED, SHAPE_AWARE_SEEN_RANGE, shape_aware_decision
+
+    write_stack(tmp_path, 256, 192, 24)
+    stack = load_stack(tmp_path)
+    decision = shape_aware_decision(stack, estimate_normals(stack, "lambertian-robust"))
+    assert decision["interreflected_fraction"] >= SHAPE_AWARE_MIN_BOUNCED
+    assert decision["seen_in_cast_shadows"] > SHAPE_AWARE_SEEN_RANGE[1] and not decision["run"]
