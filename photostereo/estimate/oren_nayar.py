@@ -813,16 +813,12 @@ def _fit_exposure(problem: _Problem, state: _State, sample_pixels, max_iter, tol
     the same fit, scaled; 1 where there is no signal."""
     from scipy.optimize import minimize_scalar
 
-    uniq, labels = np.unique(problem.labels[state.idx], return_inverse=True)
-    count = uniq.size if problem.roughness_mode == "region" else 1
-    fit_labels = labels if problem.roughness_mode == "region" else np.zeros_like(labels)
     per_label = EXPOSURE_SAMPLE if sample_pixels is None else min(sample_pixels, EXPOSURE_SAMPLE)
-    sample = _subsample(fit_labels, count, per_label)
+    _, _, fit_labels, count, sample, prior = _joint_sample(problem, state, per_label)
     bright = float(np.percentile(state.albedo[sample], 99)) if sample.size else 0.0
     if not bright > 0:
         return 1.0
     obs, used, sample_labels = state.obs[sample], state.used[sample], fit_labels[sample]
-    prior = _SHARED_PRIOR * np.bincount(sample_labels, state.energy[sample], count)
     # the best fit so far, its albedo in image units: where the next one starts
     best = {"cost": np.inf, "normals": state.normals[sample], "albedo": state.albedo[sample],
             "param": np.full(count, problem.to_parameter(problem.rough0))}
@@ -900,22 +896,36 @@ class _Shared:
     start_albedo: np.ndarray
 
 
+def _joint_sample(problem: _Problem, state: _State, per_label):
+    """The labels and subsample of a joint fit of one roughness per label.
+
+    Returns
+    -------
+    uniq : (R,) the region labels present, labels : (N,) each pixel's index into ``uniq``,
+    fit_labels : (N,) the joint fit's label of each pixel (all 0 but in region mode),
+    count : int (of fit labels), sample : (S,) pixel indices (:func:`_subsample`),
+    prior : (count,) float64 the weight of each fit label's roughness prior (:data:`_SHARED_PRIOR`)
+    """
+    uniq, labels = np.unique(problem.labels[state.idx], return_inverse=True)
+    region = problem.roughness_mode == "region"
+    fit_labels = labels if region else np.zeros_like(labels)
+    count = uniq.size if region else 1
+    sample = _subsample(fit_labels, count, per_label)
+    prior = _SHARED_PRIOR * np.bincount(fit_labels[sample], state.energy[sample], count)
+    return uniq, labels, fit_labels, count, sample, prior
+
+
 def _shared_stage(problem: _Problem, state: _State, sample_pixels, max_iter, tol) -> _Shared:
     """Stage 1: one roughness per label (scene or region; the prior centre in pixel mode),
     fitted jointly with the normals of a subsample (:func:`_fit_shared_roughness`), whose
     normals and albedo in ``state`` are updated in place."""
-    uniq, labels = np.unique(problem.labels[state.idx], return_inverse=True)
+    uniq, labels, fit_labels, fit_count, sample, prior_label = _joint_sample(problem, state, sample_pixels)
     num_labels = uniq.size
     param0 = problem.to_parameter(problem.rough0)
     shared = _Shared(uniq, labels, np.full(num_labels, param0), np.ones(num_labels, dtype=bool),
                      np.full(num_labels, np.nan), 0, np.full(state.idx.size, param0), np.zeros(0, dtype=np.int64),
                      state.normals.copy(), state.albedo.copy())
     if problem.has_rough and state.idx.size and not problem.roughness_fixed:
-        region = problem.roughness_mode == "region"
-        fit_labels = labels if region else np.zeros_like(labels)
-        fit_count = num_labels if region else 1
-        sample = _subsample(fit_labels, fit_count, sample_pixels)
-        prior_label = _SHARED_PRIOR * np.bincount(fit_labels[sample], state.energy[sample], fit_count)
         (shared.label_param, state.normals[sample], state.albedo[sample], shared.iterations, shared.converged,
          shared.std_error) = _fit_shared_roughness(
             problem.model, state.obs[sample], state.used[sample], problem.lights, state.normals[sample],
