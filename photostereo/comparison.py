@@ -309,7 +309,7 @@ def _pixel_values(estimate, mask: np.ndarray, pixels: np.ndarray) -> dict:
     return {"normals": estimate.normals[mask][pixels].astype(np.float64),
             "albedo": grey_albedo(estimate.albedo[mask][pixels]),
             "roughness": None if estimate.roughness is None else estimate.roughness[mask][pixels].astype(np.float64),
-            "lobes": lobes, "lobe_alphas": (estimate.info.get("specular") or {}).get("lobe_alphas")}
+            "lobes": lobes, "lobe_alphas": estimate.lobe_alphas}
 
 
 def rms_prediction_error(model: str, estimate, mask: np.ndarray, grey: np.ndarray, usable: np.ndarray,

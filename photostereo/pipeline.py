@@ -17,8 +17,8 @@ from photostereo.stack import ImageStack
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = [
     "Reconstruction", "albedo_colours", "integration_weights", "SHAPE_AWARE", "SHAPE_AWARE_AUTO",
-    "SHAPE_AWARE_MIN_BOUNCED", "SHAPE_AWARE_SEEN_RANGE", "shape_aware_decision", "shape_aware_passes", "held_out_light_error",
-    "refined_stack", "reconstruct",
+    "SHAPE_AWARE_MIN_BOUNCED", "SHAPE_AWARE_SEEN_RANGE", "shape_aware_decision", "shape_aware_passes",
+    "held_out_light_error", "refined_stack", "reconstruct",
 ]
 
 
@@ -527,7 +527,7 @@ def held_out_light_error(stack: ImageStack, model: str = AUTO, shape_aware: str 
         lobes = None if est.specular is None else est.specular[valid]
         predicted = np.zeros((len(lights),) + stack.images.shape[1:])
         predicted[:, valid] = predict(chosen, est.normals[valid], est.albedo[valid], lights, roughness, lobes,
-                                      (est.info.get("specular") or {}).get("lobe_alphas"))
+                                      est.lobe_alphas)
         if shape_aware is not None:
             height = _orthographic_height(est, "lsq", {})
             shadowed = cast_shadow_masks(height, lights, valid)

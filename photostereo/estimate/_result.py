@@ -143,6 +143,12 @@ class NormalEstimate:
     specular: np.ndarray | None = None
     info: dict = field(default_factory=dict)
 
+    @property
+    def lobe_alphas(self) -> list | None:
+        """The GGX widths of :attr:`specular`'s lobes (``info["specular"]["lobe_alphas"]``), None
+        for the diffuse models."""
+        return (self.info.get("specular") or {}).get("lobe_alphas")
+
     def __repr__(self) -> str:
         h, w = self.valid.shape
         return _summary("NormalEstimate", f"{w}x{h} px", self.info.get("pixels", "?"), self)
