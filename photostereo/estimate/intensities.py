@@ -30,6 +30,7 @@ import numpy as np
 from photostereo.conventions import check_array, check_int, check_option
 from photostereo.errors import PhotostereoError, PhotostereoWarning
 from photostereo.estimate._result import PixelFit
+from photostereo.estimate.observations import robust_weights
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = ["IntensityFit", "refine_intensities", "scale_identifiability", "MIN_IDENTIFIABILITY",
@@ -53,9 +54,6 @@ module's docstring). On UW gray two combinations keep 0.014 and 0.022 and the ot
 NULL_SHARE = 1e-6
 """Combinations keeping at most this share are never fitted, whatever ``min_identifiability``
 says: the images do not tell them at all (a plane's two tilt combinations)."""
-
-CAUCHY_SCALE = 2.385
-"""Cauchy width in robust standard deviations (95% efficiency under Gaussian noise)."""
 
 MIN_LIT_PIXELS = 10
 """A light must clearly light at least this many usable pixels to have a scale."""
@@ -378,7 +376,7 @@ def _scale_step(values, predicted, lit, loss, rounds: int = 5) -> np.ndarray:
         scales = (w * values * predicted).sum(axis=1) / (w * predicted * predicted).sum(axis=1)
         residual = values - scales[:, None] * predicted
         sigma = np.maximum(1.4826 * np.nanmedian(np.where(lit, np.abs(residual), np.nan), axis=1), 1e-12)
-        w = lit / (1.0 + (residual / (CAUCHY_SCALE * sigma[:, None])) ** 2)
+        w = lit * robust_weights(residual / sigma[:, None], "cauchy")
     return scales
 
 
