@@ -140,6 +140,12 @@ def parse_trim(text: str) -> tuple[float, float]:
         raise PhotostereoError(f"--{exc}") from None
 
 
+def _passes_asked_for(args) -> bool:
+    """``--shape-aware`` names passes to run (not ``off``, nor ``auto``, which runs none where
+    they are impossible)."""
+    return args.shape_aware not in ("auto", "off")
+
+
 def _check_options(args) -> int:
     """Validate the numeric options; returns the memory budget in bytes."""
     from photostereo.errors import PhotostereoError
@@ -151,7 +157,7 @@ def _check_options(args) -> int:
             raise PhotostereoError(f"--{name.replace('_', '-')}: must be at least 1, got {value}")
     if args.cache_dir is not None and not Path(args.cache_dir).is_dir():
         raise PhotostereoError(f"{args.cache_dir}: --cache-dir is not a folder")
-    explicit_shape_aware = args.shape_aware not in ("auto", "off")
+    explicit_shape_aware = _passes_asked_for(args)
     if explicit_shape_aware and args.model == "lambertian":
         raise PhotostereoError("--shape-aware: the official 'lambertian' baseline uses every observation; "
                                "use --model lambertian-robust or another model")
@@ -232,7 +238,7 @@ def run(args) -> int:
         if args.refine_intensities and rows is not None:
             raise PhotostereoError("--refine-intensities: not available when the stack is estimated in bands "
                                    "(--memory, --tile-rows, --dask); give more --memory or leave it out")
-        if args.shape_aware not in ("auto", "off") and rows is not None:
+        if _passes_asked_for(args) and rows is not None:
             raise PhotostereoError("--shape-aware: not available when the stack is estimated in bands (--memory, "
                                    "--tile-rows, --dask); give more --memory or leave --shape-aware out")
         if rows is None:
