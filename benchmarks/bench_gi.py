@@ -8,7 +8,8 @@ cast shadows, 20 lights; the truth is read from each scene's ``truth/``). Each
 is reconstructed with the official Lambertian baseline and with the default
 model (``auto``) without the shape-aware pass, with it for cast shadows only,
 with shadows and interreflections, and with ``--shape-aware auto`` (the pass
-where the shape lights itself); and with the renderer's own model
+where the shape lights itself: the default of ``reconstruct`` and the command
+line); and with the renderer's own model
 (``fujii``) without and with the full pass. Reported per scene: the mean and
 median angular error, the fraction of pixels off by more than 10 degrees, the
 CPU seconds of the whole reconstruction (no mesh), the in-sample median
@@ -33,8 +34,9 @@ from benchmarks.common import REPO, write_json
 SCENES_DIR = REPO / "tests" / "data" / "gi"
 RUNS = (("lambertian", None), ("auto", None), ("auto", "shadows"), ("auto", "shadows+interreflections"),
         ("auto", "auto"), ("fujii", None), ("fujii", "shadows+interreflections"))
-"""(model, shape_aware): ``("auto", "auto")`` runs the passes where the first estimate's shape
-lights itself (:func:`photostereo.pipeline.shape_aware_decision`)."""
+"""(model, shape_aware): ``("auto", "auto")``, the default, runs the passes where the first
+estimate's shape lights itself (:func:`photostereo.pipeline.shape_aware_decision`)."""
+DEFAULT = ("auto", "auto")
 HELD_OUT = ("auto", (None, "shadows+interreflections"))
 FOLDS = 2
 FAR_DEG = 10.0
@@ -62,7 +64,7 @@ def scene_record(stack, held_out: bool = True) -> dict:
         error = result.error[stack.mask]
         info = result.estimate.info
         passes = info.get("shape_aware", {}).get("passes", [])
-        label = f"{model} {shape_aware or 'single pass'}"
+        label = f"{model} {shape_aware or 'single pass'}" + (" (default)" if (model, shape_aware) == DEFAULT else "")
         runs[label] = {
             "model": model, "shape_aware": shape_aware, "chosen": info["model"],
             "mean_deg": float(np.nanmean(error)), "median_deg": float(np.nanmedian(error)),

@@ -51,13 +51,14 @@ def register(subparsers) -> None:
     p.add_argument("--loss", default="l2", choices=("l2", "cauchy", "tukey"),
                    help="fitted models: least squares, or a robust loss by iteratively reweighted least "
                         "squares with the residuals in units of the stack's noise (default: %(default)s)")
-    p.add_argument("--shape-aware", nargs="?", const="shadows+interreflections", default="off",
+    p.add_argument("--shape-aware", nargs="?", const="shadows+interreflections", default="auto",
                    choices=("auto", "off", "shadows", "shadows+interreflections"),
                    help="after the first estimate, integrate and estimate again (up to 3 times) without the "
                         "observations the recovered shape shadows itself and (alone: also) less the light it "
                         "reflects onto itself, for concave objects; orthographic and in-memory only; auto "
                         "does so where the recovered shape reflects at least 3%% of the light onto itself and "
-                        "the images confirm it (default: %(default)s; it costs minutes on large frames)")
+                        "the images confirm it, where the passes can run (in memory, orthographic, not the "
+                        "'lambertian' baseline) (default: %(default)s)")
     p.add_argument("--refine-intensities", action="store_true",
                    help="fit a scale per light from the object itself (jointly with its normals, the scale "
                         "combinations the images cannot tell held) and divide it out before the model fits; "

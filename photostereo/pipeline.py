@@ -17,8 +17,8 @@ from photostereo.stack import ImageStack
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = [
     "Reconstruction", "albedo_colours", "integration_weights", "SHAPE_AWARE", "SHAPE_AWARE_AUTO",
-    "SHAPE_AWARE_MIN_BOUNCED", "SHAPE_AWARE_SEEN_RANGE", "shape_aware_decision", "shape_aware_passes",
-    "held_out_light_error", "refined_stack", "reconstruct",
+    "SHAPE_AWARE_MIN_BOUNCED", "SHAPE_AWARE_SEEN_RANGE", "SHAPE_AWARE_GRID_PIXELS", "grid_stride",
+    "shape_aware_decision", "shape_aware_passes", "held_out_light_error", "refined_stack", "reconstruct",
 ]
 
 
@@ -176,10 +176,11 @@ SHAPE_AWARE = ("shadows", "shadows+interreflections")
 """What the shape-aware loop of :func:`reconstruct` takes from the recovered shape."""
 
 SHAPE_AWARE_AUTO = "auto"
-"""The passes with interreflections where the recovered shape lights itself
-(:func:`shape_aware_decision`), none elsewhere. Not the default: the one-bounce estimate
-costs pixels x patches x lights, and the passes took 112 s on a 256x192 frame under 24
-lights (bench_memory's scene), 8-12 s on our 128x128 renders."""
+"""The default of :func:`reconstruct`: the passes with interreflections where the recovered
+shape lights itself (:func:`shape_aware_decision`), none elsewhere. The decision costs one
+integration and the one-bounce estimate on a grid of :data:`SHAPE_AWARE_GRID_PIXELS`
+pixels; the passes, where they run, up to three integrations, shadow marches and estimates,
+their one-bounce estimate being on that grid too."""
 
 SHAPE_AWARE_PASSES = 3
 """Most re-estimations of the shape-aware loop after the first estimate."""
@@ -205,9 +206,44 @@ render of our tests: 0.05, with 3.2% of its light predicted bounced, where the p
 shape's shadows are not to be trusted (bench_memory's wavy bowl, rendered without cast
 shadows: 4.05; the DiLiGenT crops 0.5-20)."""
 
-SHAPE_AWARE_DECISION_PIXELS = 4096
-"""Mask pixels of the strided grid on which :func:`shape_aware_decision` estimates the
-interreflected light (its cost grows with the square of the pixels)."""
+SHAPE_AWARE_GRID_PIXELS = 4096
+"""Mask pixels of the grid (every ``stride``-th row and column) between which the shape-aware
+passes exchange light (:func:`photostereo.visibility.interreflection`, patches of 4 x 4 of its
+pixels: about 256 emitters), and on which :func:`shape_aware_decision` estimates it, so that
+the one-bounce estimate costs the same at any size (its cost grows with the square of the
+grid's pixels): two passes took 9.6 s on a 400 x 400 RGB render under 48 lights, most of it
+the two estimates. On our 128 x 128 Cycles renders (every 2nd row and column) the passes
+took the mean error to 0.69, 1.36 and 2.53 deg (bowl, egg crate, grooves); with 16384 pixels
+(all of them) to 0.70, 1.51 and 3.75, with 1024 to 0.64, 1.94 and 3.13. Chosen for the
+cost, but with those figures seen."""
+
+
+def grid_stride(pixels: int, budget: int) -> int:
+    """The step between the rows and columns of a grid that holds at most about ``budget`` of ``pixels``.
+
+    Parameters
+    ----------
+    pixels : int
+        The pixels the grid samples (e.g. a mask's).
+    budget : int
+
+    Returns
+    -------
+    stride : int
+        At least 1; every ``stride``-th row and column keeps ``pixels / stride**2``.
+
+    References
+    ----------
+    .. [1] The shape-aware reconstruction of the README, section "Using it"
+           (``--shape-aware``).
+
+    Examples
+    --------
+    >>> from photostereo.pipeline import grid_stride
+    >>> grid_stride(16384, 16384), grid_stride(150_000, 16384)
+    (1, 4)
+    """
+    return max(1, int(np.ceil(np.sqrt(pixels / budget))))
 
 
 def shape_aware_decision(stack: ImageStack, est: NormalEstimate, integrator: str = "lsq",
@@ -215,7 +251,7 @@ def shape_aware_decision(stack: ImageStack, est: NormalEstimate, integrator: str
     """Whether the shape-aware passes pay: does the recovered shape light itself?
 
     The first estimate is integrated; on every ``stride``-th row and column (about
-    :data:`SHAPE_AWARE_DECISION_PIXELS` pixels, heights in that grid's pixel units) the
+    :data:`SHAPE_AWARE_GRID_PIXELS` pixels, heights in that grid's pixel units) the
     cast shadows and the one-bounce interreflected light of that shape
     (:mod:`photostereo.visibility`) are computed, and the passes run where the
     interreflected share of the observed light reaches :data:`SHAPE_AWARE_MIN_BOUNCED`
@@ -263,7 +299,7 @@ def shape_aware_decision(stack: ImageStack, est: NormalEstimate, integrator: str
     from photostereo.visibility import cast_shadow_masks, interreflection
 
     height = _orthographic_height(est, integrator, integrate_options or {})
-    stride = max(1, int(np.ceil(np.sqrt(est.valid.sum() / SHAPE_AWARE_DECISION_PIXELS))))
+    stride = grid_stride(int(est.valid.sum()), SHAPE_AWARE_GRID_PIXELS)
     rows, cols = np.flatnonzero(est.valid.any(axis=1)), np.flatnonzero(est.valid.any(axis=0))
     if rows.size == 0:
         return {"run": False, "interreflected_fraction": 0.0, "seen_in_cast_shadows": None,
@@ -418,16 +454,17 @@ def shape_aware_passes(stack: ImageStack, est: NormalEstimate, model: str, estim
     from photostereo.visibility import cast_shadow_masks, interreflection
 
     model, estimate_options = _first_choice(est, model, estimate_options)
+    stride = grid_stride(int(est.valid.sum()), SHAPE_AWARE_GRID_PIXELS)
     passes = [{"pass": 0, "residual": _median_residual(est)}]
     converged = False
     for number in range(1, SHAPE_AWARE_PASSES + 1):
         height = _orthographic_height(est, integrator, integrate_options or {})
         shadowed = cast_shadow_masks(height, stack.light_directions, est.valid)
-        bounced = np.zeros(stack.images.shape)
+        bounced = np.zeros(stack.images.shape, dtype=np.float32)
         if interreflections:
             bounced[:] = interreflection(height, est.normals, est.albedo, stack.light_directions, est.valid,
-                                         shadowed)
-        corrected = replace(stack, images=np.maximum(stack.images - bounced, 0.0).astype(np.float32))
+                                         shadowed, stride=stride)
+        corrected = replace(stack, images=np.maximum(stack.images - bounced, 0.0, dtype=np.float32))
         previous = est
         given = estimate_options.get("exclude")
         exclude = shadowed if given is None else shadowed | given
@@ -533,7 +570,8 @@ def held_out_light_error(stack: ImageStack, model: str = AUTO, shape_aware: str 
             shadowed = cast_shadow_masks(height, lights, valid)
             predicted[shadowed] = 0.0
             if shape_aware == "shadows+interreflections":
-                predicted += interreflection(height, est.normals, est.albedo, lights, valid, shadowed)
+                predicted += interreflection(height, est.normals, est.albedo, lights, valid, shadowed,
+                                             stride=grid_stride(int(valid.sum()), SHAPE_AWARE_GRID_PIXELS))
         used = usable[held] & valid
         squared += float(((predicted - stack.images[held]) ** 2)[used].sum())
         observed += float(stack.images[held][used].sum())
@@ -613,7 +651,7 @@ def reconstruct(
     make_mesh: bool = True,
     progress=None,
     estimator=None,
-    shape_aware: str | None = None,
+    shape_aware: str | None = "auto",
     refine_intensities: bool = False,
 ) -> Reconstruction:
     """Run estimation, integration and meshing on a stack.
@@ -650,7 +688,7 @@ def reconstruct(
         ``"auto"`` runs ``"shadows+interreflections"`` where the first
         estimate's shape lights itself (:func:`shape_aware_decision`, recorded as
         ``estimate.info["shape_aware"]["decision"]``) and where the passes are
-        possible at all (:data:`SHAPE_AWARE_AUTO`); None (the default) runs none.
+        possible at all (:data:`SHAPE_AWARE_AUTO`; the default); None runs none.
     refine_intensities : bool
         Before the estimate, fit a scale per light from the object and divide it
         out of the images (:func:`refined_stack`; the scales, and whether they

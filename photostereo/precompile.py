@@ -10,7 +10,7 @@ first reconstruction is as fast as later ones::
 It reconstructs a small synthetic stack of the same kind as real input (16-bit
 RGB, cast shadows) with every compiled path a run can take: the official
 baseline's pass over the observations, the rough models' normal equations,
-model selection, and the lsq and bilateral integrators' multigrid. Numba compiles per argument type, so the stack goes through the
+model selection, the shape-aware passes, and the lsq and bilateral integrators' multigrid. Numba compiles per argument type, so the stack goes through the
 same loading conversions as a stack read from disk.
 """
 
@@ -80,6 +80,9 @@ def warm_up(shape: tuple[int, int] = (40, 40)) -> float:
                         make_mesh=False)
     # the weighted normal equations of --loss (numba compiles them apart: float weights, not flags)
     reconstruct(stack, "oren-nayar", "lsq", estimate_options={"loss": "cauchy"}, make_mesh=False)
+    # the shape-aware passes' shadow march and one bounce, on a grid and spread (the sphere's
+    # decision declines them), as the default's decision runs them
+    reconstruct(stack, "auto", "lsq", make_mesh=False, shape_aware="shadows+interreflections")
     return time.perf_counter() - start
 
 

@@ -35,7 +35,9 @@ def cast_shadow_masks(height: np.ndarray, lights: np.ndarray, mask: np.ndarray,
 
     A ray marches from each pixel toward the light in steps of one pixel; the
     pixel is in cast shadow when the surface (bilinear between pixel centres)
-    rises above the ray by more than ``tolerance``.
+    rises above the ray by more than ``tolerance``. Compiled (numba, both cores):
+    the cost is lights x pixels x the steps until a ray is blocked, leaves the
+    image or clears the highest point.
 
     Parameters
     ----------
@@ -67,33 +69,40 @@ def cast_shadow_masks(height: np.ndarray, lights: np.ndarray, mask: np.ndarray,
     >>> visibility.cast_shadow_masks(surface.height, from_the_right, surface.mask)[0, 0].astype(int).tolist()
     [1, 1, 1, 1, 1, 1, 0, 0, 0, 0, 0, 0]
     """
-    from scipy.ndimage import map_coordinates
-
     mask = check_array("mask", mask, (None, None), dtype_kind="b")
     height = check_array("height", height, mask.shape, dtype_kind="f")
     lights = check_array("lights", lights, (None, 3), dtype_kind="f", finite=True)
     z = _floored_height(height, mask)
-    h, w = z.shape
-    rows, cols = np.mgrid[0:h, 0:w].astype(np.float64)
-    span = float(z.max() - z.min())
-    out = np.zeros((len(lights), h, w), dtype=bool)
+    out = np.zeros((len(lights),) + z.shape, dtype=bool)
+    top = float(z.max())
     for k, (lx, ly, lz) in enumerate(lights):
         horiz = np.hypot(lx, ly)
         if horiz < 1e-9 or lz <= 0:
             continue
-        rise = lz / horiz  # ray height gained per pixel travelled
-        reach = min(span / rise + 1, np.hypot(h, w))
-        dc, dr = lx / horiz, -ly / horiz  # +y is toward row 0
-        blocked = np.zeros((h, w), dtype=bool)
-        for s in range(1, int(np.ceil(reach)) + 1):
-            rr, cc = rows + dr * s, cols + dc * s
-            inside = (rr >= 0) & (rr <= h - 1) & (cc >= 0) & (cc <= w - 1)
-            if not inside.any():
-                break
-            zs = map_coordinates(z, [rr.ravel(), cc.ravel()], order=1, mode="nearest").reshape(h, w)
-            blocked |= inside & (zs > z + rise * s + tolerance)
-        out[k] = blocked & mask
+        # +y is toward row 0; the ray gains lz / horiz in height per pixel travelled
+        _march_shadows(z, mask, -ly / horiz, lx / horiz, lz / horiz, top, float(tolerance), out[k])
     return out
+
+
+@numba.njit(parallel=True, cache=True)
+def _march_shadows(z, mask, dr, dc, rise, top, tolerance, out):
+    """out[r, c] = whether the ray from (r, c) along (dr, dc), rising by ``rise`` a step, meets the surface."""
+    h, w = z.shape
+    for r in numba.prange(h):
+        for c in range(w):
+            if not mask[r, c]:
+                continue
+            z0 = z[r, c]
+            s = 1
+            while True:
+                rr, cc = r + dr * s, c + dc * s
+                ray = z0 + rise * s
+                if rr < 0 or rr > h - 1 or cc < 0 or cc > w - 1 or ray > top:
+                    break  # the ray left the image, or passed over the highest point
+                if _bilinear(z, rr, cc) > ray + tolerance:
+                    out[r, c] = True
+                    break
+                s += 1
 
 
 @numba.njit(cache=True)
@@ -121,11 +130,12 @@ def _sees(z, r0, c0, z0, r1, c1, z1, tolerance):
 @numba.njit(parallel=True, cache=True)
 def _gather_bounce(z, rows, cols, normals, emit_rows, emit_cols, emit_z, emit_normals, emit_area, emitted,
                    tolerance):
-    """sum_e cos_p cos_e / (pi r^2) A_e V(p, e) emitted[k, e], for every receiver p and light k."""
-    k_lights, n_emit = emitted.shape
+    """The irradiance vector sum_e d_pe cos_e A_e V(p, e) emitted[j, e] / (pi r^2) of every receiver p
+    and light (and channel) j, over the emitters in front of p: (n_recv, J, 3)."""
+    n_lit, n_emit = emitted.shape
     n_recv = rows.shape[0]
     h = z.shape[0]
-    out = np.zeros((k_lights, n_recv))
+    out = np.zeros((n_recv, n_lit, 3))
     for p in numba.prange(n_recv):
         rp, cp = rows[p], cols[p]
         xp, yp, zp = cp, (h - 1) - rp, z[int(rp), int(cp)]
@@ -143,15 +153,47 @@ def _gather_bounce(z, rows, cols, normals, emit_rows, emit_cols, emit_z, emit_no
                 continue
             if not _sees(z, rp, cp, zp, re, ce, emit_z[e], tolerance):
                 continue
-            factor = cos_p * cos_e * emit_area[e] / (np.pi * r2)
-            for k in range(k_lights):
-                out[k, p] += factor * emitted[k, e]
+            factor = cos_e * emit_area[e] / (np.pi * r2 * r)  # n_p . (dx, dy, dz) factor = cos_p cos_e A / (pi r^2)
+            fx, fy, fz = factor * dx, factor * dy, factor * dz
+            for j in range(n_lit):
+                out[p, j, 0] += fx * emitted[j, e]
+                out[p, j, 1] += fy * emitted[j, e]
+                out[p, j, 2] += fz * emitted[j, e]
     return out
+
+
+@numba.njit(parallel=True, cache=True)
+def _spread_bounce(vectors, origin, stride, normals, live, out):
+    """out[j, r, c] = max(n . E, 0) at every live pixel, E bilinear between the grid's irradiance
+    vectors (gh, gw, J, 3), grid node (i, k) at pixel (origin[0] + i stride, origin[1] + k stride)."""
+    gh, gw, n_lit = vectors.shape[0], vectors.shape[1], vectors.shape[2]
+    h, w = live.shape
+    for r in numba.prange(h):
+        fr = min(max((r - origin[0]) / stride, 0.0), gh - 1.0)
+        i0 = min(int(fr), max(gh - 2, 0))
+        i1 = min(i0 + 1, gh - 1)
+        ar = fr - i0
+        for c in range(w):
+            if not live[r, c]:
+                continue
+            fc = min(max((c - origin[1]) / stride, 0.0), gw - 1.0)
+            k0 = min(int(fc), max(gw - 2, 0))
+            k1 = min(k0 + 1, gw - 1)
+            ac = fc - k0
+            w00, w01, w10, w11 = (1 - ar) * (1 - ac), (1 - ar) * ac, ar * (1 - ac), ar * ac
+            nx, ny, nz = normals[r, c, 0], normals[r, c, 1], normals[r, c, 2]
+            for j in range(n_lit):
+                value = 0.0
+                for d in range(3):
+                    n_d = nx if d == 0 else (ny if d == 1 else nz)
+                    value += n_d * (w00 * vectors[i0, k0, j, d] + w01 * vectors[i0, k1, j, d]
+                                    + w10 * vectors[i1, k0, j, d] + w11 * vectors[i1, k1, j, d])
+                out[j, r, c] = max(value, 0.0)
 
 
 def interreflection(height: np.ndarray, normals: np.ndarray, albedo: np.ndarray, lights: np.ndarray,
                     mask: np.ndarray, shadowed: np.ndarray | None = None, *, patch: int = 4,
-                    tolerance: float = 0.5) -> np.ndarray:
+                    tolerance: float = 0.5, stride: int = 1) -> np.ndarray:
     """One bounce of light between the parts of a Lambertian height field.
 
     Each light's direct image, ``albedo max(n . l, 0)`` outside the cast
@@ -160,6 +202,14 @@ def interreflection(height: np.ndarray, normals: np.ndarray, albedo: np.ndarray,
     (the segment between them stays above the height field), the irradiance
     ``I_e cos_p cos_e A_e / (pi r^2)`` with ``A_e`` the patch's surface area,
     and reflects its albedo's share of it.
+
+    With ``stride`` > 1 the light is exchanged between the pixels of every
+    ``stride``-th row and column only (``patch`` then counts that grid's pixels),
+    which costs ``stride**4`` times less: each of them gathers the irradiance
+    vector ``E`` (the sum of the light arriving, times its direction), and every
+    pixel reflects ``max(n . E, 0)`` of the ``E`` interpolated between the four
+    nearest (bilinear), with its own normal. The light bounced inside a concavity
+    changes slowly across it; its own normal is what varies from pixel to pixel.
 
     Parameters
     ----------
@@ -175,14 +225,17 @@ def interreflection(height: np.ndarray, normals: np.ndarray, albedo: np.ndarray,
     shadowed : (K, H, W) bool, optional
         Cast shadows (:func:`cast_shadow_masks`); none by default.
     patch : int
-        Side in pixels of the emitting patches (the cost falls with its square).
+        Side, in pixels of the grid, of the emitting patches (the cost falls with
+        its square).
     tolerance : float
-        Pixels the surface may rise above a segment before it blocks it (the
-        heights of an integrated normal map are not exact).
+        Pixels of the grid the surface may rise above a segment before it blocks
+        it (the heights of an integrated normal map are not exact).
+    stride : int
+        Rows and columns between the pixels that exchange light (1: all of them).
 
     Returns
     -------
-    bounced : (K, H, W) or (K, H, W, C) float64
+    bounced : (K, H, W) or (K, H, W, C) float32
         The interreflected part of each observation (the shape of ``albedo``
         with K in front), 0 outside the mask.
 
@@ -190,7 +243,9 @@ def interreflection(height: np.ndarray, normals: np.ndarray, albedo: np.ndarray,
     ----------
     .. [1] Nayar, S. K., Ikeuchi, K., & Kanade, T. (1991). Shape from interreflections.
            International Journal of Computer Vision, 6(3), 173-195.
-    .. [2] The shape-aware reconstruction of the README, section "Using it"
+    .. [2] Arvo, J. (1994). The irradiance Jacobian for partially occluded polyhedral
+           sources. SIGGRAPH 1994, 343-350 (the irradiance vector).
+    .. [3] The shape-aware reconstruction of the README, section "Using it"
            (``--shape-aware``).
 
     Examples
@@ -204,7 +259,7 @@ def interreflection(height: np.ndarray, normals: np.ndarray, albedo: np.ndarray,
     >>> overhead = np.array([[0.0, 0.0, 1.0]])
     >>> bounced = visibility.interreflection(groove.height, groove.normals, np.full((8, 16), 0.5),
     ...                                      overhead, groove.mask, patch=2)
-    >>> bounced.shape, np.round(bounced[0, 4, [0, 7]], 3).tolist()
+    >>> bounced.shape, np.round(bounced[0, 4, [0, 7]].astype(float), 3).tolist()
     ((1, 8, 16), [0.004, 0.029])
     >>> plane, _ = synthetic.stepped_planes((8, 16), [(0.0, 0.0, 0.0)], [])
     >>> float(visibility.interreflection(plane.height, plane.normals, np.full((8, 16), 0.5),
@@ -220,6 +275,7 @@ def interreflection(height: np.ndarray, normals: np.ndarray, albedo: np.ndarray,
     grey = albedo.ndim == 2
     albedo = check_array("albedo", albedo[..., None] if grey else albedo, shape + (None,), dtype_kind="f")
     check_int("patch", patch, 1)
+    check_int("stride", stride, 1)
     if shadowed is None:
         shadowed = np.zeros((len(lights),) + shape, dtype=bool)
     shadowed = check_array("shadowed", shadowed, (len(lights),) + shape, dtype_kind="b")
@@ -227,11 +283,34 @@ def interreflection(height: np.ndarray, normals: np.ndarray, albedo: np.ndarray,
     z = _floored_height(height, mask)
     n = np.where(live[..., None], np.nan_to_num(normals), 0.0)
     rho = np.where(live[..., None], np.nan_to_num(albedo), 0.0)
-    direct = np.maximum(np.einsum("kd,hwd->khw", lights, n), 0.0) * ~shadowed  # (K, H, W) with albedo 1
+    k, c = len(lights), rho.shape[2]
+    out = np.zeros((k, c) + shape, dtype=np.float32)
+    rows, cols = np.flatnonzero(live.any(axis=1)), np.flatnonzero(live.any(axis=0))
+    if rows.size:
+        # The live pixels' bounding box: a small object in a large frame costs what its pixels cost.
+        box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
+        grid = (slice(rows[0] + stride // 2, rows[-1] + 1, stride), slice(cols[0] + stride // 2, cols[-1] + 1, stride))
+        if live[grid].any():
+            vectors = _grid_irradiance(z[grid] / stride, n[grid], rho[grid], lights, live[grid],
+                                       shadowed[(slice(None),) + grid], patch, tolerance)  # (gh, gw, K C, 3)
+            spread = np.zeros((k * c,) + live[box].shape, dtype=np.float32)
+            _spread_bounce(vectors, np.array([stride // 2, stride // 2], dtype=np.float64), float(stride),
+                           n[box], live[box], spread)
+            out[(slice(None), slice(None)) + box] = spread.reshape((k, c) + spread.shape[1:])
+    out *= np.moveaxis(rho, -1, 0)[None].astype(np.float32)
+    out = np.moveaxis(out, 1, -1)
+    return out[..., 0] if grey else np.ascontiguousarray(out)
 
+
+def _grid_irradiance(z, n, rho, lights, live, shadowed, patch, tolerance) -> np.ndarray:
+    """The irradiance vectors (h, w, K * C, 3) float64 of one height field's pixels, from its patches;
+    a pixel outside ``live`` takes its nearest live pixel's, for the interpolation."""
+    from scipy.ndimage import distance_transform_edt
+
+    h, w = live.shape
+    direct = np.maximum(np.einsum("kd,hwd->khw", lights, n), 0.0) * ~shadowed  # (K, h, w) with albedo 1
     # Emitters: each patch's live pixels merged into one point at their mean
     # position, with their summed area (1 / n_z per pixel) and mean radiance.
-    h, w = shape
     ph, pw = -(-h // patch), -(-w // patch)
     cells = (np.arange(h)[:, None] // patch) * pw + np.arange(w)[None, :] // patch
     ids = cells[live]
@@ -246,14 +325,13 @@ def interreflection(height: np.ndarray, normals: np.ndarray, albedo: np.ndarray,
     emit_rows, emit_cols, emit_z = per_patch(rows.astype(float)), per_patch(cols.astype(float)), per_patch(z[live])
     emit_normals = normalize(np.stack([per_patch(n[live][:, d]) for d in range(3)], axis=1))
     emit_area = np.bincount(ids, weights=area_px, minlength=ph * pw)[used]
-    k, c = len(lights), rho.shape[2]
-    out = np.zeros((k, h, w, c))
-    for channel in range(c):
-        radiance = direct[:, live] * rho[live][:, channel] * area_px  # weighted by area within the patch
-        emitted = np.stack([np.bincount(ids, weights=radiance[j], minlength=ph * pw)[used] for j in range(k)])
-        emitted /= emit_area
-        gathered = _gather_bounce(z, rows.astype(np.float64), cols.astype(np.float64), n[live],
-                                  emit_rows, emit_cols, emit_z, emit_normals, emit_area,
-                                  emitted, float(tolerance))
-        out[:, live, channel] = gathered * rho[live][:, channel]
-    return out[..., 0] if grey else out
+    # radiance weighted by area within the patch, light by light and channel by channel (j = k C + c)
+    radiance = (direct[:, live][:, None, :] * rho[live].T[None] * area_px).reshape(-1, ids.size)
+    emitted = np.stack([np.bincount(ids, weights=row, minlength=ph * pw)[used] for row in radiance])
+    emitted /= emit_area
+    gathered = _gather_bounce(z, rows.astype(np.float64), cols.astype(np.float64), n[live],
+                              emit_rows, emit_cols, emit_z, emit_normals, emit_area, emitted, float(tolerance))
+    nearest = distance_transform_edt(~live, return_distances=False, return_indices=True)
+    vectors = np.zeros((h, w) + gathered.shape[1:])
+    vectors[live] = gathered
+    return vectors[nearest[0], nearest[1]]

@@ -92,7 +92,8 @@ def test_cli_shape_aware_reports_its_passes(tmp_path, capsys):
     report = json.loads((out / "report.json").read_text())
     assert report["parameters"]["shape_aware"] == "shadows"
     assert report["estimation"]["shape_aware"]["passes"][0]["pass"] == 0
-    for flag, recorded in (([], None), (["--shape-aware", "auto"], {"decision"})):
+    # the default is auto, which records its decision; off records nothing
+    for flag, recorded in ((["--shape-aware", "off"], None), ([], {"decision"})):
         target = tmp_path / f"out{len(flag)}"
         assert main(["reconstruct", str(folder), "-o", str(target), "--model", "lambertian-robust", "--quiet",
                      *flag]) == 0
@@ -145,11 +146,11 @@ def test_shape_aware_auto_runs_the_passes_where_the_shape_lights_itself_and_keep
 
 def test_shape_aware_auto_gives_a_convex_object_no_pass_and_the_record_says_why():
     stack = sy.render(sy.sphere((40, 40)), LIGHTS, model="oren-nayar", roughness=0.4, albedo=0.6).to_stack()
-    plain = reconstruct(stack, "oren-nayar", make_mesh=False, shape_aware="auto")
+    plain = reconstruct(stack, "oren-nayar", make_mesh=False)  # the default: auto
     decision = plain.estimate.info["shape_aware"]["decision"]
     assert not decision["run"] and decision["interreflected_fraction"] < 1e-3
     assert set(plain.estimate.info["shape_aware"]) == {"decision"}
-    off = reconstruct(stack, "oren-nayar", make_mesh=False)  # the default: none
+    off = reconstruct(stack, "oren-nayar", make_mesh=False, shape_aware=None)
     assert "shape_aware" not in off.estimate.info
     np.testing.assert_array_equal(plain.estimate.normals, off.estimate.normals)
     # where the passes are impossible, auto runs none and says why; an explicit mode is an error

@@ -134,17 +134,41 @@ def spherical_bowl(radius=20.0, shape=(48, 48)):
     return np.where(mask, -depth, np.nan), np.where(mask[..., None], normals, np.nan), mask
 
 
-def test_inside_a_sphere_every_point_gets_the_same_share_of_the_emitted_light():
+@pytest.mark.parametrize(("stride", "patch"), [(1, 2), (2, 1), (3, 1)])
+def test_inside_a_sphere_every_point_gets_the_same_share_of_the_emitted_light(stride, patch):
     # Inside a sphere of radius R, cos_p cos_q / r^2 = 1 / (4 R^2) for any two points, so each
-    # point receives sum_q I_q A_q / (4 pi R^2): the same everywhere.
+    # point receives sum_q I_q A_q / (4 pi R^2): the same everywhere; also where the light is
+    # exchanged between every 2nd or 3rd row and column only, and interpolated between them.
     radius, rho = 20.0, 0.6
     height, normals, mask = spherical_bowl(radius)
     light = np.array([[0.0, 0.0, 1.0]])
-    bounced = interreflection(height, normals, np.full(mask.shape, rho), light, mask, patch=2)[0]
+    bounced = interreflection(height, normals, np.full(mask.shape, rho), light, mask, patch=patch, stride=stride)[0]
     emitted = (rho * normals[mask][:, 2] / normals[mask][:, 2]).sum()  # I_q A_q with A_q = 1 / n_z
     expected = rho * emitted / (4 * np.pi * radius**2)
     inner = mask & (np.hypot(*np.mgrid[-23.5:24.5, -23.5:24.5]) < 0.8 * radius)
     np.testing.assert_allclose(bounced[inner], expected, rtol=0.05)
+
+
+@pytest.mark.parametrize("scene", ["bowl", "grooves"])
+def test_a_strided_bounce_stays_close_to_the_full_one(scene):
+    """Every 2nd row and column, patches of the same size in pixels: the bounced light within
+    a few percent of the full computation (bowl 0.4%, grooves 5.3% mean absolute deviation
+    when written), at a quarter of the receivers and emitters; colour channels at once."""
+    folder = GI_RENDERS / scene
+    stack = load_stack(folder)
+    normals = np.load(folder / "truth" / "normals.npy").astype(np.float64)
+    height = np.load(folder / "truth" / "height.npy").astype(np.float64)
+    lights, mask = stack.light_directions[::4], stack.mask
+    shadowed = cast_shadow_masks(height, lights, mask)
+    albedo = np.stack([np.full(mask.shape, 0.3), np.full(mask.shape, 0.6)], axis=-1)
+    full = interreflection(height, normals, albedo, lights, mask, shadowed, patch=4)
+    strided = interreflection(height, normals, albedo, lights, mask, shadowed, patch=2, stride=2)
+    assert strided.shape == full.shape == (len(lights),) + mask.shape + (2,) and strided.dtype == np.float32
+    # each channel's light reflected twice by its own albedo: twice the albedo, four times the light
+    np.testing.assert_allclose(full[..., 1], 4 * full[..., 0], rtol=1e-5, atol=1e-9)
+    deviation = np.abs(strided - full)[:, mask].mean() / full[:, mask].mean()
+    assert full[:, mask].mean() > 0.005 and deviation < 0.08
+    assert not strided[:, ~mask].any()
 
 
 def test_a_plane_sends_no_light_to_itself():
