@@ -460,20 +460,22 @@ def shape_aware_passes(stack: ImageStack, est: NormalEstimate, model: str, estim
     for number in range(1, SHAPE_AWARE_PASSES + 1):
         height = _orthographic_height(est, integrator, integrate_options or {})
         shadowed = cast_shadow_masks(height, stack.light_directions, est.valid)
-        bounced = np.zeros(stack.images.shape, dtype=np.float32)
+        corrected, interreflected = stack, 0.0
         if interreflections:
-            bounced[:] = interreflection(height, est.normals, est.albedo, stack.light_directions, est.valid,
-                                         shadowed, stride=stride)
-        corrected = replace(stack, images=np.maximum(stack.images - bounced, 0.0, dtype=np.float32))
+            bounced = interreflection(height, est.normals, est.albedo, stack.light_directions, est.valid,
+                                      shadowed, stride=stride).reshape(stack.images.shape)
+            corrected = replace(stack, images=np.maximum(stack.images - bounced, 0.0, dtype=np.float32))
+            lit = np.maximum(stack.images[:, est.valid], 1e-12).sum()
+            interreflected = float(bounced[:, est.valid].sum() / lit)
+            del bounced  # the size of the stack
         previous = est
         given = estimate_options.get("exclude")
         exclude = shadowed if given is None else shadowed | given
         est = estimate_normals(corrected, model, **{**estimate_options, "exclude": exclude})
         both = previous.valid & est.valid
         change = angular_error(est.normals, previous.normals, both)[both]
-        lit = np.maximum(stack.images[:, previous.valid], 1e-12).sum()
         passes.append({"pass": number, "cast_shadowed_fraction": float(shadowed[:, previous.valid].mean()),
-                       "interreflected_fraction": float(bounced[:, previous.valid].sum() / lit),
+                       "interreflected_fraction": interreflected,
                        "normal_change_deg": float(change.mean()) if change.size else 0.0,
                        "residual": _median_residual(est)})
         if passes[-1]["normal_change_deg"] < SHAPE_AWARE_TOLERANCE_DEG:

@@ -164,9 +164,11 @@ def _gather_bounce(z, rows, cols, normals, emit_rows, emit_cols, emit_z, emit_no
 
 @numba.njit(parallel=True, cache=True)
 def _spread_bounce(vectors, origin, stride, normals, live, out):
-    """out[j, r, c] = max(n . E, 0) at every live pixel, E bilinear between the grid's irradiance
-    vectors (gh, gw, J, 3), grid node (i, k) at pixel (origin[0] + i stride, origin[1] + k stride)."""
-    gh, gw, n_lit = vectors.shape[0], vectors.shape[1], vectors.shape[2]
+    """out[k, r, c, ch] = max(n . E, 0) at every live pixel, E bilinear between the grid's
+    irradiance vectors (gh, gw, K C, 3) of light k and channel ch (j = k C + ch), grid node
+    (i, m) at pixel (origin[0] + i stride, origin[1] + m stride)."""
+    gh, gw = vectors.shape[0], vectors.shape[1]
+    channels = out.shape[3]
     h, w = live.shape
     for r in numba.prange(h):
         fr = min(max((r - origin[0]) / stride, 0.0), gh - 1.0)
@@ -177,18 +179,16 @@ def _spread_bounce(vectors, origin, stride, normals, live, out):
             if not live[r, c]:
                 continue
             fc = min(max((c - origin[1]) / stride, 0.0), gw - 1.0)
-            k0 = min(int(fc), max(gw - 2, 0))
-            k1 = min(k0 + 1, gw - 1)
-            ac = fc - k0
+            m0 = min(int(fc), max(gw - 2, 0))
+            m1 = min(m0 + 1, gw - 1)
+            ac = fc - m0
             w00, w01, w10, w11 = (1 - ar) * (1 - ac), (1 - ar) * ac, ar * (1 - ac), ar * ac
-            nx, ny, nz = normals[r, c, 0], normals[r, c, 1], normals[r, c, 2]
-            for j in range(n_lit):
+            for j in range(vectors.shape[2]):
                 value = 0.0
                 for d in range(3):
-                    n_d = nx if d == 0 else (ny if d == 1 else nz)
-                    value += n_d * (w00 * vectors[i0, k0, j, d] + w01 * vectors[i0, k1, j, d]
-                                    + w10 * vectors[i1, k0, j, d] + w11 * vectors[i1, k1, j, d])
-                out[j, r, c] = max(value, 0.0)
+                    value += normals[r, c, d] * (w00 * vectors[i0, m0, j, d] + w01 * vectors[i0, m1, j, d]
+                                                 + w10 * vectors[i1, m0, j, d] + w11 * vectors[i1, m1, j, d])
+                out[j // channels, r, c, j % channels] = max(value, 0.0)
 
 
 def interreflection(height: np.ndarray, normals: np.ndarray, albedo: np.ndarray, lights: np.ndarray,
@@ -283,8 +283,7 @@ def interreflection(height: np.ndarray, normals: np.ndarray, albedo: np.ndarray,
     z = _floored_height(height, mask)
     n = np.where(live[..., None], np.nan_to_num(normals), 0.0)
     rho = np.where(live[..., None], np.nan_to_num(albedo), 0.0)
-    k, c = len(lights), rho.shape[2]
-    out = np.zeros((k, c) + shape, dtype=np.float32)
+    out = np.zeros((len(lights),) + shape + (rho.shape[2],), dtype=np.float32)
     rows, cols = np.flatnonzero(live.any(axis=1)), np.flatnonzero(live.any(axis=0))
     if rows.size:
         # The live pixels' bounding box: a small object in a large frame costs what its pixels cost.
@@ -293,13 +292,10 @@ def interreflection(height: np.ndarray, normals: np.ndarray, albedo: np.ndarray,
         if live[grid].any():
             vectors = _grid_irradiance(z[grid] / stride, n[grid], rho[grid], lights, live[grid],
                                        shadowed[(slice(None),) + grid], patch, tolerance)  # (gh, gw, K C, 3)
-            spread = np.zeros((k * c,) + live[box].shape, dtype=np.float32)
             _spread_bounce(vectors, np.array([stride // 2, stride // 2], dtype=np.float64), float(stride),
-                           n[box], live[box], spread)
-            out[(slice(None), slice(None)) + box] = spread.reshape((k, c) + spread.shape[1:])
-    out *= np.moveaxis(rho, -1, 0)[None].astype(np.float32)
-    out = np.moveaxis(out, 1, -1)
-    return out[..., 0] if grey else np.ascontiguousarray(out)
+                           n[box], live[box], out[(slice(None),) + box])
+    out *= rho.astype(np.float32)
+    return out[..., 0] if grey else out
 
 
 def _grid_irradiance(z, n, rho, lights, live, shadowed, patch, tolerance) -> np.ndarray:

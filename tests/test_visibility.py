@@ -152,7 +152,7 @@ def test_inside_a_sphere_every_point_gets_the_same_share_of_the_emitted_light(st
 @pytest.mark.parametrize("scene", ["bowl", "grooves"])
 def test_a_strided_bounce_stays_close_to_the_full_one(scene):
     """Every 2nd row and column, patches of the same size in pixels: the bounced light within
-    a few percent of the full computation (bowl 0.4%, grooves 5.3% mean absolute deviation
+    a few percent of the full computation (bowl 0.3%, grooves 4.2% mean absolute deviation
     when written), at a quarter of the receivers and emitters; colour channels at once."""
     folder = GI_RENDERS / scene
     stack = load_stack(folder)
