@@ -38,6 +38,11 @@ RUNS = (("lambertian", None), ("auto", None), ("auto", "shadows"), ("auto", "sha
 estimate's shape lights itself (:func:`photostereo.pipeline.shape_aware_decision`)."""
 DEFAULT = ("auto", "auto")
 HELD_OUT = ("auto", (None, "shadows+interreflections"))
+COST_SCALES = (1, 2, 4)
+"""The bowl's truth enlarged 1x, 2x and 4x (each pixel repeated, heights scaled) for the cost
+of the one-bounce estimate on the passes' grid against between all pixels."""
+ALL_PIXELS_UP_TO = 2
+"""Between all pixels only up to this scale: its cost grows with the fourth power of it."""
 FOLDS = 2
 FAR_DEG = 10.0
 
@@ -87,6 +92,45 @@ def scene_record(stack, held_out: bool = True) -> dict:
     return record
 
 
+def bounce_cost(folder: Path, scales=COST_SCALES) -> list[dict]:
+    """Wall seconds of :func:`~photostereo.visibility.cast_shadow_masks` and of
+    :func:`~photostereo.visibility.interreflection` on the passes' grid
+    (:data:`~photostereo.pipeline.SHAPE_AWARE_GRID_PIXELS`) and between all pixels, on the
+    render's true shape enlarged, with the mean absolute difference of the two bounces."""
+    from photostereo.io import load_stack
+    from photostereo.pipeline import SHAPE_AWARE_GRID_PIXELS, grid_stride
+    from photostereo.visibility import cast_shadow_masks, interreflection
+
+    stack = load_stack(folder)
+    height = np.load(folder / "truth" / "height.npy").astype(np.float64)
+    normals = np.load(folder / "truth" / "normals.npy").astype(np.float64)
+    lights = stack.light_directions
+    # the compiled kernels loaded before anything is timed
+    interreflection(height, normals, np.full(stack.mask.shape, 0.6), lights, stack.mask,
+                    cast_shadow_masks(height, lights, stack.mask), stride=2)
+    rows = []
+    for scale in scales:
+        z = np.kron(height, np.ones((scale, scale))) * scale
+        n = np.repeat(np.repeat(normals, scale, axis=0), scale, axis=1)
+        mask = np.kron(stack.mask, np.ones((scale, scale), dtype=bool))
+        albedo = np.full(mask.shape, 0.6)
+        start = time.perf_counter()
+        shadowed = cast_shadow_masks(z, lights, mask)
+        shadows_s = time.perf_counter() - start
+        stride = grid_stride(int(mask.sum()), SHAPE_AWARE_GRID_PIXELS)
+        start = time.perf_counter()
+        grid = interreflection(z, n, albedo, lights, mask, shadowed, stride=stride)
+        row = {"scale": scale, "pixels": int(mask.sum()), "lights": len(lights), "shadows_s": shadows_s,
+               "stride": stride, "grid_s": time.perf_counter() - start, "all_pixels_s": None, "deviation": None}
+        if scale <= ALL_PIXELS_UP_TO:
+            start = time.perf_counter()
+            every = interreflection(z, n, albedo, lights, mask, shadowed, patch=4 * stride)
+            row["all_pixels_s"] = time.perf_counter() - start
+            row["deviation"] = float(np.abs(grid - every)[:, mask].mean() / every[:, mask].mean())
+        rows.append(row)
+    return rows
+
+
 def run(quick: bool = False) -> dict:
     scenes = sorted(p.parent.parent.name for p in SCENES_DIR.glob("*/truth/scene.json"))
     if not scenes:
@@ -99,7 +143,8 @@ def run(quick: bool = False) -> dict:
         record = scene_record(load_scene(folder), held_out=not quick)
         record["scene"] = json.loads((folder / "truth" / "scene.json").read_text())
         records[name] = record
-    return {"scenes": records, "far_deg": FAR_DEG, "folds": FOLDS}
+    cost = bounce_cost(SCENES_DIR / "bowl", COST_SCALES[:2] if quick else COST_SCALES) if "bowl" in scenes else []
+    return {"scenes": records, "far_deg": FAR_DEG, "folds": FOLDS, "bounce_cost": cost}
 
 
 def markdown(result: dict) -> str:
@@ -128,6 +173,20 @@ def markdown(result: dict) -> str:
                   "| scene | " + " | ".join(modes) + " |", "|---|" + "---|" * len(modes)]
         for name, figures in held:
             lines.append(f"| {name} | " + " | ".join(f"{figures[m]['relative']:.2%}" for m in modes) + " |")
+    if result.get("bounce_cost"):
+        lines += ["", "Cost of the passes' light transport on the bowl's true shape enlarged (wall seconds, every "
+                  "pixel repeated): the cast shadows, and the one bounce on the passes' grid of about "
+                  "4096 pixels (`SHAPE_AWARE_GRID_PIXELS`) against between all pixels, with patches of the "
+                  "same size in pixels; deviation: the grid's mean absolute difference from all pixels, relative "
+                  "to their mean.", "",
+                  "| size | pixels | shadows s | grid stride | grid s | all pixels s | deviation |",
+                  "|---|---|---|---|---|---|---|"]
+        for row in result["bounce_cost"]:
+            every = "" if row["all_pixels_s"] is None else f"{row['all_pixels_s']:.2f}"
+            deviation = "" if row["deviation"] is None else f"{row['deviation']:.1%}"
+            side = int(round(np.sqrt(row["pixels"])))
+            lines.append(f"| {side}×{side} | {row['pixels']} | {row['shadows_s']:.2f} | {row['stride']} | "
+                         f"{row['grid_s']:.2f} | {every} | {deviation} |")
     return "\n".join(lines) + "\n"
 
 
