@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import re
 import stat
@@ -1008,6 +1009,82 @@ def _divide_channels(frame: np.ndarray, divisor: np.ndarray) -> None:
         frame /= divisor
 
 
+_COMPILED_DTYPES = (np.dtype(np.uint8), np.dtype(np.uint16), np.dtype(np.float32))
+"""Pixel types :func:`_convert_frame` converts (what :func:`decode_image` returns)."""
+
+
+def _reference_frame(raw, intensities, srgb, mask_pixels, frame, saturated, dark, usable) -> tuple[int, int]:
+    """:func:`_convert_frame` in NumPy (:func:`convert_raw`, then the mask's flags): its reference,
+    and the path of pixel types it does not compile. ``mask_pixels`` (P,) int, the mask's flat indices."""
+    convert_raw(raw, intensities, srgb, out=(frame, saturated, dark))
+    dark_in = dark.reshape(-1)[mask_pixels]
+    saturated_in = saturated.reshape(-1)[mask_pixels]
+    np.logical_not(dark_in | saturated_in, out=usable)
+    return int(np.count_nonzero(dark_in)), int(np.count_nonzero(saturated_in))
+
+
+def _convert_frame(raw, intensities, srgb, mask, frame, saturated, dark, usable) -> tuple[int, int]:
+    """:func:`convert_raw` of one image into its frame, with its flags inside the mask, in one pass.
+
+    A compiled pass (:mod:`photostereo._load_kernels`) that releases the GIL, so that
+    frames convert while other threads decode; the same bits as :func:`convert_raw`.
+
+    Parameters
+    ----------
+    raw : (H, W, C) uint8, uint16 or float32
+    intensities : (C,) float
+    srgb : bool
+        Linearise sRGB-encoded (8-bit) values.
+    mask : (H, W) bool
+    frame : (H, W, C) float32, C-contiguous
+        Written: :func:`convert_raw`'s images.
+    saturated, dark : (H, W) bool
+        Written: :func:`convert_raw`'s flags.
+    usable : (P,) bool
+        Written: neither dark nor saturated, for the P mask pixels in row-major order.
+
+    Returns
+    -------
+    dark_inside, saturated_inside : int
+        Dark and saturated pixels inside the mask.
+
+    References
+    ----------
+    .. [1] The camera frame and the observation flags of the README, section "Notation
+           and conventions".
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.io import _convert_frame
+    >>> raw = np.array([[[255], [51], [0]]], np.uint8)
+    >>> frame, saturated, dark = np.empty((1, 3, 1), np.float32), np.empty((1, 3), bool), np.empty((1, 3), bool)
+    >>> usable = np.empty(2, bool)
+    >>> _convert_frame(raw, np.array([0.5]), False, np.array([[True, True, False]]), frame, saturated, dark,
+    ...                usable)
+    (0, 1)
+    >>> frame.astype(float).round(3).tolist(), usable.tolist(), dark.tolist()
+    ([[[2.0], [0.4], [0.0]]], [False, True], [[False, False, True]])
+    """
+    from photostereo import _load_kernels
+
+    raw, mask = np.ascontiguousarray(raw), np.ascontiguousarray(mask)  # no copies for decoded images
+    divisor = np.tile(np.asarray(intensities).astype(np.float32), raw.shape[1])  # the row of _divide_channels
+    scale = full_scale(raw.dtype)
+    if raw.dtype.kind == "f":  # as NumPy compares float32 with a Python float: in float32; never saturated
+        saturated_at, dark_at = np.float32(np.nan), np.float32(scale * DARK_FRACTION)
+    else:  # integers against the thresholds as exact integers
+        saturated_at, dark_at = raw.dtype.type(math.ceil(scale)), raw.dtype.type(math.floor(scale * DARK_FRACTION))
+    counts = _load_kernels.convert_frame(raw, _srgb_table() if srgb else None, np.float32(scale), raw.dtype.kind == "f",
+                                         divisor, saturated_at, dark_at, mask, frame, saturated, dark, usable)
+    return int(counts[0]), int(counts[1])
+
+
+def _srgb_table() -> np.ndarray:
+    """(256,) float32: :func:`convert_raw`'s linearised value of each uint8 value."""
+    return srgb_to_linear(np.divide(np.arange(256, dtype=np.uint8), np.float32(255.0), dtype=np.float32))
+
+
 def check_observations(usable_counts: np.ndarray, dark: int, saturated: int, total: int, name: str) -> None:
     """Raise when no pixel has :data:`MIN_USABLE` usable observations.
 
@@ -1243,16 +1320,17 @@ class _StackAssembly(_FrameAssembly):
     def _fill(self, index: int, raw: np.ndarray) -> PhotostereoError | None:
         """Convert image ``index`` into its frame."""
         name = self.names[index]
-        frame, saturated, dark = convert_raw(raw, self.intensities[index], self.srgb,
-                                             out=(self.images[index], self.saturated[index], self.dark[index]))
+        out = (self.images[index], self.saturated[index], self.dark[index])
+        if raw.dtype in _COMPILED_DTYPES:
+            self.counts[index] = _convert_frame(raw, self.intensities[index], self.srgb, self.mask, *out,
+                                                self.usable[index])
+        else:  # other pixel types of build_stack's arrays
+            self.counts[index] = _reference_frame(raw, self.intensities[index], self.srgb, self.mask_pixels, *out,
+                                                  self.usable[index])
         # Integer values over intensities within INTENSITY_RANGE are finite; float ones may overflow.
-        if raw.dtype.kind == "f" and not np.isfinite(frame).all():
+        if raw.dtype.kind == "f" and not np.isfinite(out[0]).all():
             return PhotostereoError(f"{name}: values not finite after dividing by its light intensities "
                                     f"{self.intensities[index].tolist()}")
-        dark_in = dark.reshape(-1)[self.mask_pixels]
-        saturated_in = saturated.reshape(-1)[self.mask_pixels]
-        np.logical_not(dark_in | saturated_in, out=self.usable[index])
-        self.counts[index] = int(np.count_nonzero(dark_in)), int(np.count_nonzero(saturated_in))
         return None
 
     def _checked_normals(self, normals_gt) -> np.ndarray | None:

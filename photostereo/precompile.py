@@ -11,7 +11,8 @@ It reconstructs a small synthetic stack of the same kind as real input (16-bit
 RGB, cast shadows) with every compiled path a run can take: the official
 baseline's pass over the observations, the rough models' normal equations,
 model selection, and the lsq and bilateral integrators' multigrid. Numba compiles per argument type, so the stack goes through the
-same loading conversions as a stack read from disk.
+same loading conversions as a stack read from disk, and 8-bit (sRGB too) and float
+copies of its images through the loader's conversion.
 """
 
 from __future__ import annotations
@@ -74,6 +75,7 @@ def warm_up(shape: tuple[int, int] = (40, 40)) -> float:
                              albedo=synthetic.textured_albedo(shape, 3, seed=1), shadows="cast",
                              noise=0.001, bit_depth=16, seed=1)
     stack = scene.to_stack()
+    _warm_loading(scene)
     for model, integrator in PATHS:
         for roughness_mode in ("scene", "pixel") if model not in ("auto", "lambertian") else ("scene",):
             reconstruct(stack, model, integrator, estimate_options={"roughness_mode": roughness_mode},
@@ -81,6 +83,18 @@ def warm_up(shape: tuple[int, int] = (40, 40)) -> float:
     # the weighted normal equations of --loss (numba compiles them apart: float weights, not flags)
     reconstruct(stack, "oren-nayar", "lsq", estimate_options={"loss": "cauchy"}, make_mesh=False)
     return time.perf_counter() - start
+
+
+def _warm_loading(scene) -> None:
+    """The loader's conversion of the pixel types a decoder gives besides uint16 (numba compiles
+    one per type): uint8 (sRGB too) and float32, from ``scene``'s 16-bit raw images."""
+    import numpy as np
+
+    from photostereo.io import build_stack
+
+    eight_bit, floats = (scene.raw_images >> 8).astype(np.uint8), (scene.raw_images / 65535.0).astype(np.float32)
+    for images, srgb in ((eight_bit, False), (eight_bit, True), (floats, False)):
+        build_stack(list(images), scene.light_directions, scene.light_intensities, scene.mask, srgb=srgb)
 
 
 def main() -> int:

@@ -84,15 +84,75 @@ def test_frames_are_converted_in_the_decode_threads(tmp_path, monkeypatch):
     scene = _scene(16)
     write_diligent(tmp_path, scene.raw_images, scene.light_directions, scene.light_intensities, scene.mask)
     converting = []
-    convert = ps_io.convert_raw
+    convert = ps_io._convert_frame
 
     def recording(*args, **kwargs):
         converting.append(threading.current_thread() is threading.main_thread())
         return convert(*args, **kwargs)
 
-    monkeypatch.setattr(ps_io, "convert_raw", recording)
+    monkeypatch.setattr(ps_io, "_convert_frame", recording)
     load_stack(tmp_path)
     assert len(converting) == 12 and not any(converting)  # every frame in a decoding thread
+
+
+def _random_raw(rng, dtype, shape):
+    """Random raw values of ``shape`` (H, W, C), a third of them and a quarter of the whole pixels
+    set to full scale, the dark threshold and its neighbours, zero (and -0.0 and tiny ones for float)."""
+    if np.dtype(dtype).kind == "f":
+        raw = rng.normal(0.3, 0.5, shape).astype(np.float32)
+        edge = np.float32(DARK_FRACTION)
+        specials = np.array([0.0, -0.0, edge, np.nextafter(edge, 1), np.nextafter(edge, 0), 1.0, 2.0, -1e-30, 1e-45],
+                            np.float32)
+    else:
+        top = np.iinfo(dtype).max
+        raw = rng.integers(0, top + 1, shape).astype(dtype)
+        specials = np.array([0, 1, top // 255, top // 255 + 1, top - 1, top], dtype)
+    values = rng.integers(0, raw.size, raw.size // 3)
+    raw.reshape(-1)[values] = rng.choice(specials, values.size)
+    pixels = rng.integers(0, shape[0] * shape[1], shape[0] * shape[1] // 4)
+    raw.reshape(-1, shape[2])[pixels] = rng.choice(specials, pixels.size)[:, None]
+    return raw
+
+
+def _frame_outputs(convert, raw, intensities, srgb, mask, mask_arg):
+    h, w, _ = raw.shape
+    out = (np.empty(raw.shape, np.float32), np.empty((h, w), bool), np.empty((h, w), bool),
+           np.empty(int(mask.sum()), bool))
+    counts = convert(raw, intensities, srgb, mask_arg, *out)
+    return out, counts
+
+
+@pytest.mark.parametrize("dtype, srgb", [(np.uint8, False), (np.uint8, True), (np.uint16, False), (np.float32, False)])
+@pytest.mark.parametrize("channels", [1, 3])
+def test_the_compiled_conversion_is_numpys_bit_for_bit(dtype, srgb, channels):
+    rng = np.random.default_rng(channels)
+    for shape, intensities in [((7, 13), np.ones(channels)), ((64, 61), rng.uniform(0.05, 3.0, channels)),
+                               ((3, 1), np.full(channels, 0.7)), ((5, 40), rng.uniform(1e-3, 1e3, channels))]:
+        raw = _random_raw(rng, dtype, (*shape, channels))
+        mask = rng.random(shape) < 0.6
+        fast, fast_counts = _frame_outputs(ps_io._convert_frame, raw, intensities, srgb, mask, mask)
+        slow, slow_counts = _frame_outputs(ps_io._reference_frame, raw, intensities, srgb, mask, np.flatnonzero(mask))
+        assert np.array_equal(fast[0].view(np.uint32), slow[0].view(np.uint32))  # -0.0 and +0.0 told apart
+        for got, expected in zip(fast[1:], slow[1:]):
+            assert np.array_equal(got, expected)
+        assert fast_counts == slow_counts
+        if raw.size > 100:  # both flags exercised where they exist
+            assert slow[1].any() == (dtype != np.float32) and slow[2].any()
+
+
+def test_a_float_frame_that_overflows_when_divided_is_named():
+    raw = [np.full((4, 4, 1), value, np.float32) for value in (0.2, 0.4, 0.6, 3e38)]
+    lights = [[0.0, 0.0, 1.0], [0.6, 0.0, 0.8], [0.0, 0.6, 0.8], [-0.6, 0.0, 0.8]]
+    with pytest.raises(PhotostereoError, match=r"^image 4: values not finite after dividing by its light "
+                                               r"intensities \[0\.5\]$"):
+        ps_io.build_stack(raw, lights, light_intensities=np.full((4, 1), 0.5))
+
+
+def test_pixel_types_that_are_not_compiled_convert_as_before():
+    raw = [np.full((3, 2, 1), value, np.float64) for value in (0.2, 0.4, 0.6, 0.0)]
+    stack = ps_io.build_stack(raw, [[0.0, 0.0, 1.0], [0.6, 0.0, 0.8], [0.0, 0.6, 0.8], [-0.6, 0.0, 0.8]])
+    assert stack.images[:, 0, 0, 0].tolist() == np.float32([0.2, 0.4, 0.6, 0.0]).tolist()
+    assert stack.dark[3].all() and not stack.dark[:3].any() and not stack.saturated.any()
 
 
 def test_the_banded_loader_fills_its_cache_in_the_decode_threads(tmp_path, monkeypatch):
