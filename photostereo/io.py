@@ -192,6 +192,26 @@ _PNG_SAMPLES = {0: 1, 2: 3, 3: 3, 4: 2, 6: 4}
 """Samples per decoded pixel of each PNG colour type (grey, RGB, palette, grey + alpha, RGBA)."""
 
 
+def _png_header(data: np.ndarray) -> tuple[int, int, int, int] | None:
+    """Width, height, bit depth and colour type of a PNG's IHDR; None for another format."""
+    head = data[:26].tobytes()
+    if head.startswith(_PNG_SIGNATURE) and head[12:16] == b"IHDR" and len(head) == 26:
+        width, height = struct.unpack(">II", head[16:24])
+        return width, height, head[24], head[25]
+    return None
+
+
+def _opencv_flags(data: np.ndarray) -> int:
+    """OpenCV's reading of the file's pixels as stored: an RGB PNG decoded in RGB order at its own depth
+    (sparing a BGR-to-RGB copy, 2% of the decoding), anything else unchanged."""
+    import cv2
+
+    png = _png_header(data)
+    if png is not None and png[3] == 2 and hasattr(cv2, "IMREAD_COLOR_RGB"):  # colour type 2: RGB; OpenCV 4.11+
+        return cv2.IMREAD_COLOR_RGB | cv2.IMREAD_ANYDEPTH | cv2.IMREAD_IGNORE_ORIENTATION
+    return cv2.IMREAD_UNCHANGED
+
+
 def image_header_size(data: np.ndarray) -> tuple[int, int, int] | None:
     """What an encoded image's header claims, read without decoding the pixels.
 
@@ -208,10 +228,10 @@ def image_header_size(data: np.ndarray) -> tuple[int, int, int] | None:
     size : (width, height, bytes per decoded pixel) or None
         None where the header is not understood (OpenCV then decides).
     """
-    head = data[:26].tobytes()
-    if head.startswith(_PNG_SIGNATURE) and head[12:16] == b"IHDR" and len(head) == 26:
-        width, height = struct.unpack(">II", head[16:24])
-        return width, height, _PNG_SAMPLES.get(head[25], 4) * (2 if head[24] == 16 else 1)
+    png = _png_header(data)
+    if png is not None:
+        width, height, depth, colour_type = png
+        return width, height, _PNG_SAMPLES.get(colour_type, 4) * (2 if depth == 16 else 1)
     from io import BytesIO
 
     from PIL import Image
@@ -286,14 +306,16 @@ def decode_image(path, available: int | None = None) -> np.ndarray:
     else:
         import cv2
 
+        flags = _opencv_flags(data)
         try:
-            arr = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+            arr = cv2.imdecode(data, flags)
         except cv2.error as exc:  # e.g. a size over OpenCV's limit in a header not read above
             said = str(exc).split("error:", 1)[-1]
             raise PhotostereoError(f"{path}: OpenCV cannot decode the image ({' '.join(said.split())})") from None
         if arr is None:
             raise PhotostereoError(f"{path}: cannot decode image (truncated, corrupt or unsupported)")
-        if arr.ndim == 3 and arr.shape[2] in (3, 4) and arr.dtype in (np.uint8, np.uint16, np.float32):
+        if flags == cv2.IMREAD_UNCHANGED and arr.ndim == 3 and arr.shape[2] in (3, 4) and \
+                arr.dtype in (np.uint8, np.uint16, np.float32):
             # OpenCV's BGR(A) to RGB, contiguous in one pass: copying a reversed view takes 15x longer.
             arr = cv2.cvtColor(arr, cv2.COLOR_BGR2RGB if arr.shape[2] == 3 else cv2.COLOR_BGRA2RGB)
         elif arr.ndim == 3 and arr.shape[2] == 4:  # a pixel type refused below, not for its alpha

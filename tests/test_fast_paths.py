@@ -155,6 +155,29 @@ def test_pixel_types_that_are_not_compiled_convert_as_before():
     assert stack.dark[3].all() and not stack.dark[:3].any() and not stack.saturated.any()
 
 
+@pytest.mark.parametrize("kind", ["8-bit", "16-bit", "transparent colour", "EXIF orientation"])
+def test_an_rgb_png_decoded_in_rgb_order_is_the_unchanged_decoding_reversed(tmp_path, kind):
+    import cv2
+    from PIL import Image
+
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 65536 if kind == "16-bit" else 256, (13, 17, 3)).astype(
+        np.uint16 if kind == "16-bit" else np.uint8)
+    path = tmp_path / "a.png"
+    if kind in ("8-bit", "16-bit"):
+        cv2.imwrite(str(path), image[:, :, ::-1])
+    elif kind == "transparent colour":  # a tRNS chunk: OpenCV's unchanged decoding adds an alpha channel
+        Image.fromarray(image).save(path, transparency=tuple(int(v) for v in image[0, 0]))
+    else:  # an eXIf chunk that OpenCV would turn the pixels by, but for IMREAD_IGNORE_ORIENTATION
+        exif = Image.Exif()
+        exif[0x0112] = 6
+        Image.fromarray(image).save(path, exif=exif)
+    unchanged = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    decoded = ps_io.decode_image(path)
+    assert decoded.dtype == image.dtype and decoded.flags.c_contiguous
+    assert np.array_equal(decoded, unchanged[:, :, 2::-1]) and np.array_equal(decoded, image)
+
+
 def test_the_banded_loader_fills_its_cache_in_the_decode_threads(tmp_path, monkeypatch):
     from photostereo import tiles
 
