@@ -152,8 +152,10 @@ def channel_albedo(colour: np.ndarray, shading: np.ndarray, used: np.ndarray | N
     if _kernels is not None and colour.dtype in (np.float32, np.float64):
         den, num = np.empty(shading.shape[1]), np.empty(colour.shape[1:])
         flags = np.ones(shading.shape, dtype=bool) if used is None else used
-        _kernels.channel_sums(colour, np.asarray(shading, dtype=np.float64), flags if flags.dtype == bool
-                              else np.asarray(flags, dtype=np.float64), num, den)
+        # C order: a transposed (Fortran-order) mask would compile a variant of its own on the first
+        # run after install (1.5 s of the bundled example's), and read across the cache lines
+        _kernels.channel_sums(colour, np.asarray(shading, dtype=np.float64),
+                              np.ascontiguousarray(flags, dtype=bool if flags.dtype == bool else np.float64), num, den)
     else:
         w = np.ones(shading.shape) if used is None else used.astype(np.float64)
         s = shading * w
