@@ -186,3 +186,27 @@ def test_shape_aware_auto_declines_a_shape_whose_predicted_shadows_are_lit(tmp_p
     decision = shape_aware_decision(stack, estimate_normals(stack, "lambertian-robust"))
     assert decision["interreflected_fraction"] >= SHAPE_AWARE_MIN_BOUNCED
     assert decision["seen_in_cast_shadows"] > SHAPE_AWARE_SEEN_RANGE[1] and not decision["run"]
+
+
+@pytest.mark.parametrize("scene", ["bowl", "egg_crate", "grooves"])
+def test_the_default_meets_issue_16s_line_on_our_gi_renders(scene):
+    """The default (auto, and the shape-aware pass where the shape lights itself): at most a third
+    of the official baseline's error, and at most half the pixels off by over 10 deg that auto
+    without the pass leaves. When written: 0.69 / 1.36 / 2.53 deg against 6.25 / 13.29 / 16.37,
+    and 0.0 / 0.0 / 0.1% against 0.4 / 5.9 / 12.1%."""
+    from pathlib import Path
+
+    from photostereo.io import load_stack
+
+    folder = Path(__file__).parent / "data" / "gi" / scene
+    stack = replace(load_stack(folder), normals_gt=np.load(folder / "truth" / "normals.npy"))
+    default = reconstruct(stack, make_mesh=False)
+    single = reconstruct(stack, make_mesh=False, shape_aware=None)
+    baseline = reconstruct(stack, "lambertian", make_mesh=False)
+    assert default.estimate.info["shape_aware"]["decision"]["run"]
+
+    def far(result):
+        return float(np.mean(~(result.error[stack.mask] <= 10.0)))
+
+    assert default.error_stats["mean"] <= baseline.error_stats["mean"] / 3
+    assert far(default) <= far(single) / 2 and far(single) > 0.003
