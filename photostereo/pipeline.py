@@ -653,7 +653,7 @@ def reconstruct(
     make_mesh: bool = True,
     progress=None,
     estimator=None,
-    shape_aware: str | None = "auto",
+    shape_aware: str | None = SHAPE_AWARE_AUTO,
     refine_intensities: bool = False,
 ) -> Reconstruction:
     """Run estimation, integration and meshing on a stack.
