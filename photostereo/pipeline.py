@@ -464,10 +464,11 @@ def shape_aware_passes(stack: ImageStack, est: NormalEstimate, model: str, estim
         if interreflections:
             bounced = interreflection(height, est.normals, est.albedo, stack.light_directions, est.valid,
                                       shadowed, stride=stride).reshape(stack.images.shape)
-            corrected = replace(stack, images=np.maximum(stack.images - bounced, 0.0, dtype=np.float32))
             lit = np.maximum(stack.images[:, est.valid], 1e-12).sum()
             interreflected = float(bounced[:, est.valid].sum() / lit)
-            del bounced  # the size of the stack
+            # the corrected images in the bounced light's float32 array: one array the size of the stack
+            np.maximum(np.subtract(stack.images, bounced, out=bounced), 0.0, out=bounced)
+            corrected = replace(stack, images=bounced)
         previous = est
         given = estimate_options.get("exclude")
         exclude = shadowed if given is None else shadowed | given
