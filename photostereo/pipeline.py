@@ -296,16 +296,15 @@ def shape_aware_decision(stack: ImageStack, est: NormalEstimate, integrator: str
     >>> decision["run"], decision["interreflected_fraction"]
     (False, 0.0)
     """
-    from photostereo.visibility import cast_shadow_masks, interreflection
+    from photostereo.visibility import cast_shadow_masks, grid_slices, interreflection
 
     height = _orthographic_height(est, integrator, integrate_options or {})
     stride = grid_stride(int(est.valid.sum()), SHAPE_AWARE_GRID_PIXELS)
-    rows, cols = np.flatnonzero(est.valid.any(axis=1)), np.flatnonzero(est.valid.any(axis=0))
-    if rows.size == 0:
+    slices = grid_slices(est.valid, stride)
+    if slices is None:
         return {"run": False, "interreflected_fraction": 0.0, "seen_in_cast_shadows": None,
                 "cast_shadowed_fraction": 0.0, "threshold": SHAPE_AWARE_MIN_BOUNCED, "stride": stride}
-    # the mask's bounding box: a small object in a large frame costs what its pixels cost
-    grid = (slice(rows[0] + stride // 2, rows[-1] + 1, stride), slice(cols[0] + stride // 2, cols[-1] + 1, stride))
+    grid = slices[1]
     valid = est.valid[grid]
     coarse = height[grid] / stride  # in the grid's pixels
     lights = stack.light_directions

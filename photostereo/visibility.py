@@ -16,7 +16,7 @@ import numpy as np
 from photostereo.conventions import check_array, check_int, normalize
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
-__all__ = ["SHADOW_TOLERANCE", "cast_shadow_masks", "interreflection"]
+__all__ = ["SHADOW_TOLERANCE", "cast_shadow_masks", "interreflection", "grid_slices"]
 
 SHADOW_TOLERANCE = 1e-6
 """Pixels: a ray is blocked only where the surface rises above it by more than this."""
@@ -191,6 +191,45 @@ def _spread_bounce(vectors, origin, stride, normals, live, out):
                 out[j // channels, r, c, j % channels] = max(value, 0.0)
 
 
+def grid_slices(mask: np.ndarray, stride: int):
+    """The bounding box of ``mask`` and, within it, every ``stride``-th row and column.
+
+    A small object in a large frame then costs what its pixels cost. The grid starts
+    ``stride // 2`` rows and columns into the box, so each of its pixels stands for
+    the ``stride`` x ``stride`` block around it.
+
+    Parameters
+    ----------
+    mask : (H, W) bool
+    stride : int
+
+    Returns
+    -------
+    box, grid : (slice, slice) each, or None where ``mask`` is empty
+
+    References
+    ----------
+    .. [1] The shape-aware reconstruction of the README, section "Using it"
+           (``--shape-aware``).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.visibility import grid_slices
+    >>> mask = np.zeros((8, 8), bool)
+    >>> mask[2:7, 1:5] = True
+    >>> box, grid = grid_slices(mask, 2)
+    >>> mask[box].shape, mask[grid].shape
+    ((5, 4), (2, 2))
+    """
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    if rows.size == 0:
+        return None
+    box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
+    grid = (slice(rows[0] + stride // 2, rows[-1] + 1, stride), slice(cols[0] + stride // 2, cols[-1] + 1, stride))
+    return box, grid
+
+
 def interreflection(height: np.ndarray, normals: np.ndarray, albedo: np.ndarray, lights: np.ndarray,
                     mask: np.ndarray, shadowed: np.ndarray | None = None, *, patch: int = 4,
                     tolerance: float = 0.5, stride: int = 1) -> np.ndarray:
@@ -284,11 +323,9 @@ def interreflection(height: np.ndarray, normals: np.ndarray, albedo: np.ndarray,
     n = np.where(live[..., None], np.nan_to_num(normals), 0.0)
     rho = np.where(live[..., None], np.nan_to_num(albedo), 0.0)
     out = np.zeros((len(lights),) + shape + (rho.shape[2],), dtype=np.float32)
-    rows, cols = np.flatnonzero(live.any(axis=1)), np.flatnonzero(live.any(axis=0))
-    if rows.size:
-        # The live pixels' bounding box: a small object in a large frame costs what its pixels cost.
-        box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
-        grid = (slice(rows[0] + stride // 2, rows[-1] + 1, stride), slice(cols[0] + stride // 2, cols[-1] + 1, stride))
+    slices = grid_slices(live, stride)
+    if slices is not None:
+        box, grid = slices
         if live[grid].any():
             vectors = _grid_irradiance(z[grid] / stride, n[grid], rho[grid], lights, live[grid],
                                        shadowed[(slice(None),) + grid], patch, tolerance)  # (gh, gw, K C, 3)
