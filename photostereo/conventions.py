@@ -30,7 +30,7 @@ from photostereo.errors import PhotostereoError, PhotostereoWarning
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = [
     "FRAME", "VIEW", "BT601_WEIGHTS", "UNIT_TOLERANCE", "check_array", "shown", "check_type",
-    "check_option", "check_int", "check_numbers", "check_path", "check_keywords",
+    "check_option", "check_int", "check_number", "check_numbers", "check_path", "check_keywords",
     "check_light_directions", "normalize", "pixel_to_camera_xy", "check_field_of_view",
     "normals_to_gradients", "gradients_to_normals", "normals_to_rgb16", "rgb16_to_normals",
     "to_grey"
@@ -248,7 +248,25 @@ def check_int(name: str, value, minimum: int | None = None, *, optional: bool = 
 
 
 def check_number(name: str, value, *, optional: bool = False) -> float | None:
-    """Check that ``value`` is a finite real number (not a bool); return it as float."""
+    """Check that ``value`` is a finite real number (not a bool); return it as float.
+
+    References
+    ----------
+    .. [1] The error convention of the README, section "Python API" (one-line messages
+           naming the argument).
+
+    Examples
+    --------
+    >>> from photostereo.conventions import check_number
+    >>> from photostereo.errors import PhotostereoError
+    >>> check_number("exposure", 2)
+    2.0
+    >>> try:
+    ...     check_number("exposure", [1.0, 2.0])
+    ... except PhotostereoError as error:
+    ...     print(error)
+    exposure: expected a number, got [1.0, 2.0]
+    """
     if value is None and optional:
         return None
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):

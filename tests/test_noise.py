@@ -188,7 +188,7 @@ def test_a_given_exposure_is_held_and_a_bad_one_refused(exposures):
     held = fit_oren_nayar(intensities, lights, usable, start.normals, start.albedo, model="eon", exposure=0.8)
     assert held.info["exposure"] == 0.8
     assert "exposure" not in fit_oren_nayar(intensities, lights, usable, start.normals, model="fujii").info
-    for bad in (0.0, -1.0, np.inf, "bright"):
+    for bad in (0.0, -1.0, np.inf, "bright", [1.0, 2.0]):
         with pytest.raises(PhotostereoError, match="^exposure: "):
             fit_oren_nayar(intensities, lights, usable, start.normals, start.albedo, model="eon", exposure=bad)
 

@@ -45,7 +45,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from photostereo.conventions import check_array, check_numbers
+from photostereo.conventions import check_array, check_number
 from photostereo.errors import PhotostereoError
 from photostereo.estimate._result import PixelFit
 from photostereo.reflectance import (
@@ -671,8 +671,8 @@ def fit_oren_nayar(
     problem = _checked_problem(intensities, lights, valid, init_normals, init_albedo, model, roughness_mode,
                                regions, roughness_init, roughness_fixed, noise_variance, weights)
     if exposure is not None:
-        exposure = float(check_numbers("exposure", exposure))
-        if not (np.isfinite(exposure) and exposure > 0):
+        exposure = check_number("exposure", exposure)
+        if not exposure > 0:
             raise PhotostereoError(f"exposure: must be a positive finite number, got {exposure}")
     state = _start_state(problem, init_normals, init_albedo, weights)
     timings = {}
