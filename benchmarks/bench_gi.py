@@ -98,8 +98,8 @@ def bounce_cost(folder: Path, scales=COST_SCALES) -> list[dict]:
     (:data:`~photostereo.pipeline.SHAPE_AWARE_GRID_PIXELS`) and between all pixels, on the
     render's true shape enlarged, with the mean absolute difference of the two bounces."""
     from photostereo.io import load_stack
-    from photostereo.pipeline import SHAPE_AWARE_GRID_PIXELS, grid_stride
-    from photostereo.visibility import cast_shadow_masks, interreflection
+    from photostereo.pipeline import SHAPE_AWARE_GRID_PIXELS
+    from photostereo.visibility import cast_shadow_masks, grid_stride, interreflection
 
     stack = load_stack(folder)
     height = np.load(folder / "truth" / "height.npy").astype(np.float64)

@@ -17,7 +17,7 @@ from photostereo.stack import ImageStack
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = [
     "Reconstruction", "albedo_colours", "integration_weights", "SHAPE_AWARE", "SHAPE_AWARE_AUTO",
-    "SHAPE_AWARE_MIN_BOUNCED", "SHAPE_AWARE_SEEN_RANGE", "SHAPE_AWARE_GRID_PIXELS", "grid_stride",
+    "SHAPE_AWARE_MIN_BOUNCED", "SHAPE_AWARE_SEEN_RANGE", "SHAPE_AWARE_GRID_PIXELS",
     "shape_aware_decision", "shape_aware_passes", "held_out_light_error", "refined_stack", "reconstruct",
 ]
 
@@ -218,34 +218,6 @@ took the mean error to 0.69, 1.36 and 2.53 deg (bowl, egg crate, grooves); with 
 cost, but with those figures seen."""
 
 
-def grid_stride(pixels: int, budget: int) -> int:
-    """The step between the rows and columns of a grid that holds at most about ``budget`` of ``pixels``.
-
-    Parameters
-    ----------
-    pixels : int
-        The pixels the grid samples (e.g. a mask's).
-    budget : int
-
-    Returns
-    -------
-    stride : int
-        At least 1; every ``stride``-th row and column keeps ``pixels / stride**2``.
-
-    References
-    ----------
-    .. [1] The shape-aware reconstruction of the README, section "Using it"
-           (``--shape-aware``).
-
-    Examples
-    --------
-    >>> from photostereo.pipeline import grid_stride
-    >>> grid_stride(16384, 16384), grid_stride(150_000, 16384)
-    (1, 4)
-    """
-    return max(1, int(np.ceil(np.sqrt(pixels / budget))))
-
-
 def shape_aware_decision(stack: ImageStack, est: NormalEstimate, integrator: str = "lsq",
                          integrate_options: dict | None = None) -> dict:
     """Whether the shape-aware passes pay: does the recovered shape light itself?
@@ -296,7 +268,7 @@ def shape_aware_decision(stack: ImageStack, est: NormalEstimate, integrator: str
     >>> decision["run"], decision["interreflected_fraction"]
     (False, 0.0)
     """
-    from photostereo.visibility import cast_shadow_masks, grid_slices, interreflection
+    from photostereo.visibility import cast_shadow_masks, grid_slices, grid_stride, interreflection
 
     height = _orthographic_height(est, integrator, integrate_options or {})
     stride = grid_stride(int(est.valid.sum()), SHAPE_AWARE_GRID_PIXELS)
@@ -450,7 +422,7 @@ def shape_aware_passes(stack: ImageStack, est: NormalEstimate, model: str, estim
     """
     from dataclasses import replace
 
-    from photostereo.visibility import cast_shadow_masks, interreflection
+    from photostereo.visibility import cast_shadow_masks, grid_stride, interreflection
 
     model, estimate_options = _first_choice(est, model, estimate_options)
     stride = grid_stride(int(est.valid.sum()), SHAPE_AWARE_GRID_PIXELS)
@@ -542,7 +514,7 @@ def held_out_light_error(stack: ImageStack, model: str = AUTO, shape_aware: str 
     """
     from photostereo.conventions import check_int
     from photostereo.estimate import predict
-    from photostereo.visibility import cast_shadow_masks, interreflection
+    from photostereo.visibility import cast_shadow_masks, grid_stride, interreflection
 
     check_int("folds", folds, 2)
     if shape_aware is not None:

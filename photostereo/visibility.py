@@ -16,7 +16,7 @@ import numpy as np
 from photostereo.conventions import check_array, check_int, normalize
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
-__all__ = ["SHADOW_TOLERANCE", "cast_shadow_masks", "interreflection", "grid_slices"]
+__all__ = ["SHADOW_TOLERANCE", "cast_shadow_masks", "interreflection", "grid_stride", "grid_slices"]
 
 SHADOW_TOLERANCE = 1e-6
 """Pixels: a ray is blocked only where the surface rises above it by more than this."""
@@ -189,6 +189,34 @@ def _spread_bounce(vectors, origin, stride, normals, live, out):
                     value += normals[r, c, d] * (w00 * vectors[i0, m0, j, d] + w01 * vectors[i0, m1, j, d]
                                                  + w10 * vectors[i1, m0, j, d] + w11 * vectors[i1, m1, j, d])
                 out[j // channels, r, c, j % channels] = max(value, 0.0)
+
+
+def grid_stride(pixels: int, budget: int) -> int:
+    """The step between the rows and columns of a grid that holds at most about ``budget`` of ``pixels``.
+
+    Parameters
+    ----------
+    pixels : int
+        The pixels the grid samples (e.g. a mask's).
+    budget : int
+
+    Returns
+    -------
+    stride : int
+        At least 1; every ``stride``-th row and column keeps ``pixels / stride**2``.
+
+    References
+    ----------
+    .. [1] The shape-aware reconstruction of the README, section "Using it"
+           (``--shape-aware``).
+
+    Examples
+    --------
+    >>> from photostereo.visibility import grid_stride
+    >>> grid_stride(16384, 16384), grid_stride(150_000, 16384)
+    (1, 4)
+    """
+    return max(1, int(np.ceil(np.sqrt(pixels / budget))))
 
 
 def grid_slices(mask: np.ndarray, stride: int):
