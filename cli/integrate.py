@@ -52,6 +52,9 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
+MEAN_DEPTH_NEEDS_K = "--mean-depth: sets the depth of a perspective camera; give --K too"
+
+
 def read_normals_file(path, key: str = "Normal_gt") -> np.ndarray:
     """(H, W, 3) float64 normals from a .npy or .mat file; raises PhotostereoError naming it."""
     from photostereo.io import check_regular_file, read_normals_mat
@@ -122,8 +125,9 @@ def read_camera_matrix(path) -> np.ndarray:
 def _checked_camera_matrix(path, shape) -> np.ndarray:
     from photostereo.integrate import check_camera_matrix
 
+    K = read_camera_matrix(path)  # its errors name the file already
     try:
-        return check_camera_matrix(read_camera_matrix(path), shape)
+        return check_camera_matrix(K, shape)
     except PhotostereoError as exc:
         raise PhotostereoError(f"{path}: {str(exc).removeprefix('K: ')}") from None
 
@@ -141,9 +145,11 @@ def run(args) -> int:
     if args.K is not None and args.method not in PERSPECTIVE_METHODS:
         raise PhotostereoError(f"--method {args.method}: a perspective camera (--K) is integrated with "
                                f"{' or '.join(PERSPECTIVE_METHODS)} only")
+    if args.k is not None and args.method != "bilateral":
+        raise PhotostereoError(f"--k: the sharpness of --method bilateral; --method {args.method} has none")
     if args.mean_depth is not None:
         if args.K is None:
-            raise PhotostereoError("--mean-depth: sets the depth of a perspective camera; give --K too")
+            raise PhotostereoError(MEAN_DEPTH_NEEDS_K)
         check_mean_depth(args.mean_depth, "--mean-depth")
     with atomic_directory(out, force=args.force, reads=(args.normals, args.mask, args.K)) as tmp:
         with progress.stage("load", f"loading {args.normals}"):
@@ -156,7 +162,7 @@ def run(args) -> int:
                     raise PhotostereoError(f"{args.normals}: no finite non-zero normal to integrate")
             K = None if args.K is None else _checked_camera_matrix(args.K, mask.shape)
         with progress.stage("integrate", f"integrating {int(mask.sum())} pixels ({args.method})"):
-            options = {"k": args.k} if args.method == "bilateral" and args.k is not None else {}
+            options = {} if args.k is None else {"k": args.k}
             bar = progress.fraction(f"integration ({args.method})")
             if K is None:
                 height, result = integrate(normals, mask, method=args.method, progress=bar, **options)

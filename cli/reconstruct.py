@@ -41,9 +41,11 @@ def register(subparsers) -> None:
                         "integrating log-depth (--integrator lsq or bilateral), mesh vertices back-projected")
     p.add_argument("--mean-depth", type=float, metavar="D",
                    help="with --K: the mean depth over the mask, which the normals cannot tell (default: fx)")
-    p.add_argument("--roughness-mode", default="scene", choices=("scene", "pixel"),
-                   help="rough models: one roughness for the scene or one per pixel (default: %(default)s)")
-    p.add_argument("--max-iter", type=int, metavar="N", help="iteration limit of the rough solvers")
+    p.add_argument("--roughness-mode", choices=("scene", "pixel"),
+                   help="rough models: one roughness for the scene or one per pixel (default: scene; auto "
+                        "chooses its own)")
+    p.add_argument("--max-iter", type=int, metavar="N",
+                   help="iteration limit of the rough solvers, auto's and a robust --loss's")
     p.add_argument("--trim", nargs="?", const="0.1,0.5", metavar="DARK,BRIGHT",
                    help="fit each pixel without the darkest and brightest fractions of its observations "
                         "(highlights, cast shadows); alone: 0.1,0.5, chosen leave-one-object-out on the "
@@ -147,9 +149,25 @@ def _passes_asked_for(args) -> bool:
     return args.shape_aware not in ("auto", "off")
 
 
+def _check_model_options(args) -> None:
+    """Refuse ``--roughness-mode`` and ``--max-iter`` where the model would ignore them."""
+    from photostereo.errors import PhotostereoError
+    from photostereo.estimate import AUTO, ROUGH_MODELS
+
+    if args.roughness_mode is not None and args.model not in ROUGH_MODELS:
+        chosen = "auto chooses its own" if args.model == AUTO else f"--model {args.model} fits none"
+        raise PhotostereoError(f"--roughness-mode: sets the roughness of the rough models "
+                               f"({', '.join(ROUGH_MODELS)}); {chosen}")
+    if args.max_iter is not None and args.model not in ROUGH_MODELS + (AUTO,) and args.loss == "l2":
+        raise PhotostereoError(f"--max-iter: --model {args.model} solves in closed form; the limit is for the "
+                               "rough models, auto and a robust --loss")
+
+
 def _check_options(args) -> int:
     """Validate the numeric options; returns the memory budget in bytes."""
+    from photostereo.cli.integrate import MEAN_DEPTH_NEEDS_K
     from photostereo.errors import PhotostereoError
+    from photostereo.integrate import check_mean_depth
     from photostereo.tiles import default_memory_budget, parse_memory
 
     for name in ("max_iter", "tile_rows"):
@@ -172,6 +190,11 @@ def _check_options(args) -> int:
     if args.loss != "l2" and args.model in ("lambertian", "auto"):
         raise PhotostereoError(f"--loss: {args.loss!r} is for the fitted models, not --model {args.model} "
                                "(use --model lambertian-robust or a rough model)")
+    _check_model_options(args)
+    if args.K is None and args.mean_depth is not None:
+        raise PhotostereoError(MEAN_DEPTH_NEEDS_K)
+    if args.mean_depth is not None:
+        check_mean_depth(args.mean_depth, "--mean-depth")
     return parse_memory(args.memory) if args.memory is not None else default_memory_budget()
 
 
@@ -225,7 +248,7 @@ def run(args) -> int:
         # folder that cannot be written fails before the work, and an interruption removes it.
         tmp = context.enter_context(atomic_directory(out, force=args.force, reads=stack_inputs(args, files)))
         rows = plan_rows_for(args, files, read_image(files.image_paths[0]), budget)
-        options = {"roughness_mode": args.roughness_mode, "max_iter": args.max_iter}
+        options = {"roughness_mode": args.roughness_mode or "scene", "max_iter": args.max_iter}
         if args.trim is not None:
             if rows is not None:
                 raise PhotostereoError("--trim: not available when the stack is estimated in bands (--memory, "

@@ -1,5 +1,6 @@
 """Inputs that lie or are not what they seem: each is refused or warned about, by name."""
 
+import json
 import os
 import re
 import signal
@@ -245,6 +246,23 @@ def test_camera_and_depth_range_checks(tmp_path, capsys):
     with pytest.raises(PhotostereoError, match="camera: focal lengths fx=1e-09"):
         calibrate(images, np.zeros((3, 24, 20), bool), None,
                   camera=np.array([[1e-9, 0, 9.5], [0, 1e-9, 11.5], [0, 0, 1]]))
+
+
+def test_integrate_refuses_options_its_method_ignores_and_names_a_bad_camera_file_once(tmp_path, capsys):
+    normals = np.dstack([np.zeros((24, 20, 2)), np.ones((24, 20))])
+    np.save(tmp_path / "n.npy", normals)
+    (tmp_path / "K.txt").write_text("1 2\n")
+    cases = {("--k", "3"): "--k: the sharpness of --method bilateral; --method lsq has none",
+             ("--K", str(tmp_path / "K.txt")): f"{tmp_path / 'K.txt'}: expected a 3x3 camera matrix"}
+    for options, said in cases.items():
+        assert main(["integrate", str(tmp_path / "n.npy"), *options, "-o", str(tmp_path / "out"), "--quiet"]) == 2
+        err = capsys.readouterr().err
+        assert err.splitlines() == [f"photostereo: error: {err.split('error: ', 1)[1].strip()}"], err
+        assert said in err and err.count(str(tmp_path / "K.txt")) <= 1, err
+        assert not (tmp_path / "out").exists()
+    assert main(["integrate", str(tmp_path / "n.npy"), "--method", "bilateral", "--k", "3", "-o",
+                 str(tmp_path / "out"), "--quiet"]) == 0
+    assert json.loads((tmp_path / "out" / "report.json").read_text())["options"]["k"] == 3.0
 
 
 def test_refining_a_light_far_from_the_chrome_direction_warns():

@@ -10,6 +10,7 @@ import importlib
 import json
 import os
 import shutil
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -280,6 +281,32 @@ def test_output_in_a_read_only_folder(good_stack, tmp_path, capfd):
 def test_bad_options(good_stack, tmp_path, capfd, option, value, words):
     out = tmp_path / "out"
     assert_rejected(*reconstruct(capfd, good_stack, out, f"{option}={value}"), out, words)
+
+
+@pytest.mark.parametrize("options, words", [
+    (["--roughness-mode", "pixel"], "--roughness-mode: sets the roughness of the rough models"),  # auto's own
+    (["--model", "lambertian-robust", "--roughness-mode", "scene"], "--model lambertian-robust fits none"),
+    (["--model", "fujii+specular", "--roughness-mode", "pixel"], "--model fujii+specular fits none"),
+    (["--model", "lambertian", "--max-iter", "5"], "--max-iter: --model lambertian solves in closed form"),
+    (["--model", "lambertian+specular", "--max-iter", "5"], "--model lambertian+specular solves in closed form"),
+    (["--mean-depth", "5"], "--mean-depth: sets the depth of a perspective camera; give --K too"),
+])
+def test_options_the_model_would_ignore_are_refused(good_stack, tmp_path, capfd, options, words):
+    """An option that would change nothing is an error, not silently dropped."""
+    out = tmp_path / "out"
+    assert_rejected(*reconstruct(capfd, good_stack, out, *options), out, words)
+
+
+def test_options_the_model_uses_are_taken(tmp_path, capfd):
+    """The same options where they apply: the iteration limit reaches the robust loss's report."""
+    folder = Path(__file__).resolve().parents[1] / "examples" / "rough_bumpy_sphere"  # rough: the loss reweights
+    most = {}
+    for limit in ([], ["--max-iter", "1"]):
+        out = tmp_path / f"out{len(limit)}"
+        code, err = reconstruct(capfd, folder, out, "--model", "lambertian-robust", "--loss", "cauchy", *limit)
+        assert code == 0, err
+        most[len(limit)] = json.loads((out / "report.json").read_text())["estimation"]["iterations_max"]
+    assert most[0] > 1 and most[2] == 1, most
 
 
 # -------------------------------------------------------------- interruption
