@@ -31,6 +31,13 @@ MAX_REFINED_TURN_DEG = 10.0
 """Refining a direction on the matte sphere that turns it farther than this from the
 chrome sphere's is warned about: the two should agree within a few degrees."""
 
+MAX_MATTE_RESIDUAL = 0.35
+"""A matte fit whose RMS residual exceeds this share of the sphere's mean brightness is
+warned about: it is not the diffuse shading of these lights. Rendered spheres leave
+0.02 (Lambertian, 1% noise), 0.10 (Oren-Nayar sigma 0.6), 0.14 (sigma 1.0) and 0.21
+(Fujii r = 1); UW's matte grey sphere 0.05-0.09; UW's chrome sphere given as the
+matte one 0.69-0.91, with intensities still written, 25% apart."""
+
 
 @dataclass
 class MatteFit:
@@ -189,6 +196,17 @@ def refine_direction(
     return direction
 
 
+def _warn_unlike_shading(residual: np.ndarray, names: list[str]) -> None:
+    """Warn where the (K,) relative residuals say the images are not a matte sphere's shading."""
+    far = np.flatnonzero(residual > MAX_MATTE_RESIDUAL)
+    if far.size:
+        worst = int(far[np.argmax(residual[far])])
+        warnings.warn(f"matte sphere: the Lambertian shading leaves an RMS residual over {MAX_MATTE_RESIDUAL:g} of "
+                      f"the mean brightness on {far.size} of {residual.size} images ({names[worst]}: "
+                      f"{residual[worst]:.2f}); is it a matte sphere, taken under these lights? Its intensities "
+                      "are unreliable", PhotostereoWarning, stacklevel=3)
+
+
 def fit_matte(
     images: np.ndarray,
     usable: np.ndarray,
@@ -221,6 +239,13 @@ def fit_matte(
     Returns
     -------
     fit : MatteFit
+
+    Warns
+    -----
+    PhotostereoWarning
+        Where a light's fit leaves more than :data:`MAX_MATTE_RESIDUAL` of the mean
+        brightness unexplained (not a matte sphere, or not under these lights), and
+        where a refined direction turns more than :data:`MAX_REFINED_TURN_DEG`.
 
     References
     ----------
@@ -285,6 +310,7 @@ def fit_matte(
                       f"{MAX_REFINED_TURN_DEG:g} degrees from the chrome sphere's directions ({names[worst]}: "
                       f"{turned[worst]:.1f} degrees); were both spheres taken under the same lights, in order?",
                       PhotostereoWarning, stacklevel=2)
+    _warn_unlike_shading(residual, names)
     intensities = scales / scales.mean()
     info = {"min_shading": min_shading, "refine_directions": refine_directions}
     if refine_directions:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 import json
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +23,8 @@ from photostereo.calibration import (  # noqa: E402
 )
 from photostereo.calibration.sphere import check_camera, pixel_rays, sphere_centre_in_camera  # noqa: E402
 from photostereo.cli.main import main  # noqa: E402
-from photostereo.errors import PhotostereoError  # noqa: E402
+from photostereo.calibration.matte import MAX_MATTE_RESIDUAL  # noqa: E402
+from photostereo.errors import PhotostereoError, PhotostereoWarning  # noqa: E402
 from photostereo.io import (  # noqa: E402
     find_stack_files, load_stack, read_image, read_light_directions, read_light_intensities, write_image,
 )
@@ -376,6 +378,19 @@ def test_matte_refines_directions():
     assert angular_errors_deg(fit.directions, LIGHTS).max() < 0.2
     assert np.abs(fit.intensities / relative(truth) - 1).max() < 0.005
     assert len(fit.info["direction_change_deg"]) == len(LIGHTS)
+
+
+def test_a_mirror_sphere_given_as_the_matte_one_is_warned_about():
+    raw, mask = render_chrome(LIGHTS)
+    images, saturated = to_float(raw)
+    normals = sphere_normals(sphere_from_mask(mask), mask.shape, 0.9)
+    usable = ~saturated & (images > 0.01).any(axis=3)
+    with pytest.warns(PhotostereoWarning, match=r"matte sphere: the Lambertian shading leaves .* on \d+ of 12 images"):
+        fit_matte(images, usable, normals, LIGHTS)
+    matte, matte_saturated, matte_normals, _ = matte_scene()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", PhotostereoWarning)  # a matte sphere's fit is not warned about
+        assert fit_matte(matte, ~matte_saturated, matte_normals, LIGHTS).residual.max() < MAX_MATTE_RESIDUAL / 10
 
 
 def test_matte_errors():
