@@ -24,7 +24,7 @@ def run(args) -> int:
 
     from photostereo.cli.integrate import read_normals_file
     from photostereo.errors import PhotostereoError
-    from photostereo.evaluate import evaluate_normals
+    from photostereo.evaluate import evaluate_normals, missing_normals
     from photostereo.io import check_regular_file, read_mask, read_normals_mat
 
     path = Path(args.normals)
@@ -40,10 +40,13 @@ def run(args) -> int:
     else:
         mask = np.linalg.norm(gt, axis=2) > 0
     stats = evaluate_normals(normals.astype(np.float32), gt, mask)
+    stats["missing"] = missing_normals(normals, mask)  # in the figures at 90 degrees
     if args.json:
         print(json.dumps(stats, indent=2))
     else:
         print(f"pixels      {stats['pixels']}")
+        if stats["missing"]:
+            print(f"missing     {stats['missing']} (no normal: scored 90 deg)")
         print(f"mean        {stats['mean']:.3f} deg")
         print(f"median      {stats['median']:.3f} deg")
         for key in ("under_11.25", "under_30", "under_45"):

@@ -288,8 +288,11 @@ def run(args) -> int:
             write_outputs(tmp, result, args, progress.timings, time.perf_counter() - start,
                           {"memory_budget": budget, "tile_rows": rows}, progress.fraction("files written"))
     if result.error_stats is not None:
-        s = result.error_stats
-        progress.say(f"angular error: mean {s['mean']:.2f} deg, median {s['median']:.2f} deg")
+        from photostereo.evaluate import missing_normals
+
+        s, missing = result.error_stats, missing_normals(result.estimate.normals, stack.mask)
+        without = f" ({missing} pixels without a normal, scored 90 deg)" if missing else ""
+        progress.say(f"angular error: mean {s['mean']:.2f} deg, median {s['median']:.2f} deg{without}")
     return 0
 
 

@@ -7,7 +7,7 @@ import numpy as np
 from photostereo.conventions import check_array
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
-__all__ = ["angular_error", "error_statistics", "evaluate_normals", "error_map_rgb"]
+__all__ = ["angular_error", "error_statistics", "evaluate_normals", "missing_normals", "error_map_rgb"]
 
 
 THRESHOLDS_DEG = (11.25, 30.0, 45.0)
@@ -114,6 +114,36 @@ def evaluate_normals(normals: np.ndarray, normals_gt: np.ndarray, mask: np.ndarr
     0.0
     """
     return error_statistics(angular_error(normals, normals_gt, mask))
+
+
+def missing_normals(normals: np.ndarray, mask: np.ndarray) -> int:
+    """How many pixels of ``mask`` have no normal (NaN or zero length): :func:`angular_error`
+    scores each 90 degrees, so a figure that counts them should say how many there are.
+
+    Parameters
+    ----------
+    normals : (H, W, 3) float
+    mask : (H, W) bool
+
+    References
+    ----------
+    .. [1] Shi, B., Wu, Z., Mo, Z., Duan, D., Yeung, S.-K., & Tan, P. (2016). A benchmark
+           dataset and evaluation for non-Lambertian and uncalibrated photometric stereo.
+           CVPR 2016, 3707-3716; extended in IEEE TPAMI 41(2), 2019.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.evaluate import missing_normals
+    >>> normals = np.zeros((1, 3, 3)); normals[0, 0] = [0.0, 0.0, 1.0]; normals[0, 1] = np.nan
+    >>> missing_normals(normals, np.ones((1, 3), bool))
+    2
+    """
+    dims: dict = {}
+    normals = check_array("normals", normals, ("H", "W", 3), dtype_kind="f", dims=dims)
+    mask = check_array("mask", mask, ("H", "W"), dtype_kind="b", dims=dims)
+    lengths = np.linalg.norm(np.nan_to_num(normals[mask].astype(np.float64), nan=0.0), axis=1)
+    return int((lengths < 1e-6).sum())
 
 
 def error_map_rgb(error_deg: np.ndarray, max_deg: float = 45.0) -> np.ndarray:

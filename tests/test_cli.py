@@ -55,13 +55,44 @@ def test_quiet_and_non_empty_outdir(stack_dir, tmp_path, capsys):
     assert not (out / "precious.txt").exists()
 
 
+def evaluate_missing_free(normals, stack_dir) -> int:
+    """Mask pixels of ``normals`` that have a normal."""
+    from photostereo.io import read_mask
+
+    mask = read_mask(stack_dir / "mask.png")
+    return int(np.isfinite(normals[mask]).all(axis=1).sum())
+
+
 def test_evaluate_prints_figures(stack_dir, tmp_path, capsys):
     out = tmp_path / "o"
     main(["reconstruct", str(stack_dir), "-o", str(out), "--quiet"])
     capsys.readouterr()
     assert main(["evaluate", str(out / "normals.npy"), str(stack_dir), "--json"]) == 0
     stats = json.loads(capsys.readouterr().out)
-    assert stats["mean"] < 0.1 and stats["pixels"] > 500
+    assert stats["mean"] < 0.1 and stats["pixels"] > 500 and stats["missing"] == 0
+    holed = np.load(out / "normals.npy")
+    holed[holed.shape[0] // 2, :] = np.nan  # a row of pixels without a normal
+    np.save(tmp_path / "holed.npy", holed)
+    assert main(["evaluate", str(tmp_path / "holed.npy"), str(stack_dir)]) == 0
+    table = capsys.readouterr().out
+    said = stats["pixels"] - evaluate_missing_free(holed, stack_dir)
+    assert f"missing     {said} (no normal: scored 90 deg)" in table and said > 10, table
+
+
+def test_reconstruct_says_how_many_pixels_its_error_scores_at_90_degrees(stack_dir, tmp_path, capsys):
+    import shutil
+
+    import cv2
+
+    folder = shutil.copytree(stack_dir, tmp_path / "blacked")
+    for path in sorted(folder.glob("0*.png")):  # a 3x4 patch dark under every light: no normal there
+        image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        image[18:21, 16:20] = 0
+        cv2.imwrite(str(path), image)
+    assert main(["reconstruct", str(folder), "-o", str(tmp_path / "o")]) == 0
+    last = capsys.readouterr().err.splitlines()[-1]
+    assert last.startswith("photostereo: angular error: mean ") and last.endswith(
+        "(12 pixels without a normal, scored 90 deg)"), last
 
 
 def test_bad_input_is_one_line_exit_2_no_traceback(tmp_path):
