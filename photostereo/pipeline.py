@@ -268,9 +268,13 @@ def shape_aware_decision(stack: ImageStack, est: NormalEstimate, integrator: str
     >>> decision["run"], decision["interreflected_fraction"]
     (False, 0.0)
     """
+    return _decision_on(stack, est, _orthographic_height(est, integrator, integrate_options or {}))
+
+
+def _decision_on(stack: ImageStack, est: NormalEstimate, height: np.ndarray) -> dict:
+    """:func:`shape_aware_decision` on the first estimate's (H, W) ``height``, integrated already."""
     from photostereo.visibility import cast_shadow_masks, grid_slices, grid_stride, interreflection
 
-    height = _orthographic_height(est, integrator, integrate_options or {})
     stride = grid_stride(int(est.valid.sum()), SHAPE_AWARE_GRID_PIXELS)
     slices = grid_slices(est.valid, stride)
     if slices is None:
@@ -298,14 +302,17 @@ def shape_aware_decision(stack: ImageStack, est: NormalEstimate, integrator: str
             "threshold": SHAPE_AWARE_MIN_BOUNCED, "stride": stride}
 
 
-def _decide_shape_aware(stack, est, model, integrator, integrate_options, estimator) -> tuple[str | None, dict]:
-    """``shape_aware="auto"``: the mode to run (None for none) and the decision's record."""
+def _decide_shape_aware(stack, est, model, integrator, integrate_options, estimator):
+    """``shape_aware="auto"``: the mode to run (None for none), the decision's record, and the
+    first estimate's integration (:func:`_integrate_estimate`'s, which :func:`reconstruct`
+    keeps where no pass runs; None where the passes are not possible)."""
     try:
         _check_shape_aware(model, integrator, estimator, integrate_options)
     except PhotostereoError as exc:  # the passes are not possible here: auto runs none
-        return None, {"run": False, "why_not": str(exc).removeprefix("shape_aware: ")}
-    decision = shape_aware_decision(stack, est, integrator, integrate_options)
-    return ("shadows+interreflections" if decision["run"] else None), decision
+        return None, {"run": False, "why_not": str(exc).removeprefix("shape_aware: ")}, None
+    first = _integrate_estimate(est, integrator, integrate_options)
+    decision = _decision_on(stack, est, first[0])
+    return ("shadows+interreflections" if decision["run"] else None), decision, first
 
 
 def _check_shape_aware(model: str, integrator: str, estimator, integrate_options: dict) -> None:
@@ -319,12 +326,8 @@ def _check_shape_aware(model: str, integrator: str, estimator, integrate_options
 
 
 def _orthographic_height(est: NormalEstimate, integrator: str, integrate_options: dict) -> np.ndarray:
-    from photostereo.integrate import integrate
-
-    options = dict(integrate_options)
-    if integrator == "lsq":
-        options.setdefault("weights", integration_weights(est))
-    return integrate(est.normals, est.valid, method=integrator, **options)[0]
+    """(H, W) height of the estimate, as :func:`reconstruct` integrates it (no ``K`` here)."""
+    return _integrate_estimate(est, integrator, integrate_options)[0]
 
 
 def _first_choice(est: NormalEstimate, model: str, options: dict) -> tuple[str, dict]:
@@ -722,12 +725,12 @@ def reconstruct(
     with stage("normals", f"estimating normals ({model})"):
         est = (estimator or estimate_normals)(stack, model, **(estimate_options or {}))
     timings["normals"] = time.perf_counter() - t0
-    decision = None
+    decision = integrated = None
     if shape_aware == SHAPE_AWARE_AUTO:
         t0 = time.perf_counter()
         with stage("shape_aware_decision", "deciding whether the recovered shape lights itself"):
-            shape_aware, decision = _decide_shape_aware(stack, est, model, integrator, integrate_options or {},
-                                                        estimator)
+            shape_aware, decision, integrated = _decide_shape_aware(stack, est, model, integrator,
+                                                                    integrate_options or {}, estimator)
         timings["shape_aware_decision"] = time.perf_counter() - t0
     if shape_aware:
         t0 = time.perf_counter()
@@ -735,14 +738,17 @@ def reconstruct(
             est = shape_aware_passes(stack, est, model, estimate_options or {}, integrator, integrate_options or {},
                                      interreflections=shape_aware == "shadows+interreflections")
         timings["shape_aware"] = time.perf_counter() - t0
+        integrated = None  # of the first estimate, not of this one
     if decision is not None:
         est.info.setdefault("shape_aware", {})["decision"] = decision
     if refinement is not None:
         est.info["intensity_refinement"] = refinement
 
     t0 = time.perf_counter()
-    with stage("integrate", f"integrating normals ({integrator})"):
-        height, integration, points = _integrate_estimate(est, integrator, integrate_options)
+    kept = " (kept from the shape-aware decision)" if integrated else ""
+    with stage("integrate", f"integrating normals ({integrator}){kept}"):
+        # Where auto declined the passes, the decision integrated these very normals.
+        height, integration, points = integrated or _integrate_estimate(est, integrator, integrate_options)
     timings["integrate"] = time.perf_counter() - t0
 
     mesh = None

@@ -210,3 +210,18 @@ def test_the_default_meets_issue_16s_line_on_our_gi_renders(scene):
 
     assert default.error_stats["mean"] <= baseline.error_stats["mean"] / 3
     assert far(default) <= far(single) / 2 and far(single) > 0.003
+
+
+def test_a_declined_decision_integrates_the_estimate_once(monkeypatch):
+    """Where auto runs no pass, the final height is the decision's integration of the same
+    normals: one solve, the same height as with the passes off."""
+    import photostereo.integrate as integration
+
+    stack = sy.render(sy.sphere((40, 40)), LIGHTS, albedo=0.6).to_stack()
+    calls = []
+    solve = integration.integrate
+    monkeypatch.setattr(integration, "integrate", lambda *args, **kwargs: calls.append(1) or solve(*args, **kwargs))
+    declined = reconstruct(stack, "lambertian-robust", make_mesh=False)
+    assert declined.estimate.info["shape_aware"]["decision"]["run"] is False and len(calls) == 1
+    off = reconstruct(stack, "lambertian-robust", shape_aware=None, make_mesh=False)
+    assert len(calls) == 2 and np.array_equal(declined.height, off.height, equal_nan=True)
