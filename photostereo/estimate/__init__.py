@@ -424,18 +424,10 @@ def _observations_to_fit(stack: ImageStack, model: str, intensities: np.ndarray,
         # and where they are many (60% of the lit ones) the fit's residuals and the noise
         # estimated from them grow until everything is dark (sd 0.18 for a true 0.002).
         noise = observation_noise(intensities, lights, usable, stack.mask)
-    if model == AUTO and trim is None:
-        # Dark relative to each pixel's brightest, not to full scale: auto's decision starts
-        # from the robust Lambertian fit of this set.
-        usable = stack_unshadowed(stack, intensities)
-        if exclude is not None:
-            usable = usable & ~exclude
-        if tile_pixels is None:
-            lambertian = fit_lambertian_robust(intensities, lights, usable)
     saturated = None if model == "lambertian" else stack.saturated[:, stack.mask]
     if model in ROUGH_MODELS + SPECULAR_MODELS or (model == AUTO and trim is not None):
         usable = noise.usable(intensities, saturated)  # auto untrimmed takes this itself, from saturated
-    elif model == "lambertian-robust":  # dark relative to each pixel's brightest, not to full scale
+    elif model in ("lambertian-robust", AUTO):  # dark relative to each pixel's brightest, not to full scale
         usable = stack_unshadowed(stack, intensities)
     if exclude is not None:
         usable = usable & ~exclude
@@ -446,6 +438,8 @@ def _observations_to_fit(stack: ImageStack, model: str, intensities: np.ndarray,
         # Trim the set the fit would use; auto then decides on the trimmed set too.
         usable = rank_trim(intensities, usable, trim)
         saturated = None
+    elif model == AUTO and tile_pixels is None:
+        lambertian = fit_lambertian_robust(intensities, lights, usable)  # auto's decision starts from it
     return usable, saturated, noise, lambertian
 
 
