@@ -24,7 +24,7 @@ from photostereo.conventions import check_array, normalize, to_grey
 from photostereo.errors import PhotostereoError, PhotostereoWarning
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
-__all__ = ["MatteFit", "refine_direction", "fit_matte"]
+__all__ = ["MatteFit", "refine_direction", "fit_matte", "MAX_MATTE_RESIDUAL", "MAX_REFINED_TURN_DEG"]
 
 
 MAX_REFINED_TURN_DEG = 10.0
