@@ -49,6 +49,31 @@ def sphere_errors(stack, truth: np.ndarray, inner: np.ndarray) -> dict:
     return out
 
 
+def matte_held_out(chrome_lit, sphere, matte_normals: np.ndarray, truth: np.ndarray, inner: np.ndarray) -> dict:
+    """Gray's intensities fitted on one half of the sphere, its Lambertian error on the other half.
+
+    UW has one matte sphere, so ``chrome + matte intensities`` fits and scores the same
+    pixels; a half held out says how much of that row's gain carries to pixels the fit
+    did not see. ``chrome_lit`` is gray with the chrome directions.
+    """
+    from photostereo.calibration import fit_matte
+
+    rows, cols = np.mgrid[0:truth.shape[0], 0:truth.shape[1]]
+    halves = {"left": cols < sphere.centre[1], "right": cols >= sphere.centre[1],
+              "top": rows < sphere.centre[0], "bottom": rows >= sphere.centre[0]}
+    out = {}
+    for fitted, scored in (("left", "right"), ("right", "left"), ("top", "bottom"), ("bottom", "top")):
+        normals = np.where(halves[fitted][..., None], matte_normals, np.nan)
+        fit = fit_matte(chrome_lit.images, chrome_lit.valid_observations(), normals, chrome_lit.light_directions)
+        lit = chrome_lit.with_lights(chrome_lit.light_directions, chrome_lit.light_intensities * fit.intensities)
+        part = inner & halves[scored]
+        out[f"fitted on {fitted}, scored on {scored}"] = {
+            "chrome": sphere_errors(chrome_lit, truth, part)["lambertian"],
+            "chrome + held-out matte intensities": sphere_errors(lit, truth, part)["lambertian"],
+        }
+    return out
+
+
 PERSPECTIVE_FOCALS_PX = (800, 1000, 1500, 2500)
 """Focal lengths tried for UW (512 x 340 images): about 35 to 12 degrees across."""
 
@@ -103,6 +128,7 @@ def run() -> dict:
             "chrome + matte, directions refined on gray (circular)": load_stack(uw / "gray.txt", lights=refined),
         }
         gray_errors = {name: sphere_errors(stack, truth, inner) for name, stack in sets.items()}
+        held_out = matte_held_out(sets["chrome"], sphere, matte_normals, truth, inner)
         # The UW camera's focal length is not known: a sweep shows what perspective changes.
         perspective = {}
         for focal in PERSPECTIVE_FOCALS_PX:
@@ -132,6 +158,7 @@ def run() -> dict:
             "fit_residual": [round(light["matte_residual"], 4) for light in report["lights"]],
         },
         "gray_sphere_normals_inner_80pct": gray_errors,
+        "matte_intensities_held_out_halves": held_out,
         "perspective_assumed_focal_px": perspective,
     }
 

@@ -646,6 +646,7 @@ def render_calibration(r: dict) -> list[str]:
              fmt(e["lambertian_robust"]["mean_deg"]), fmt(e["lambertian_robust"]["median_deg"])]
             for name, e in r["gray_sphere_normals_inner_80pct"].items()]
     out += table(["lights", "Lambertian mean", "median", "robust mean", "median"], rows)
+    out += held_out_matte_lines(r)
     persp = r.get("perspective_assumed_focal_px")
     if persp:
         out += ["Perspective calibration at assumed focal lengths (indicative: the gray normals stay orthographic):", ""]
@@ -896,6 +897,18 @@ def stability_summary(st: dict) -> list[str]:
             + break_table(sweeps, methods))
 
 
+def held_out_matte_lines(r: dict) -> list[str]:
+    """bench_calibration's held-out halves: does the matte row's gain carry to pixels not fitted?"""
+    halves = r.get("matte_intensities_held_out_halves")
+    if not halves:
+        return []
+    rows = [[name, fmt(v["chrome"]["mean_deg"]), fmt(v["chrome + held-out matte intensities"]["mean_deg"])]
+            for name, v in halves.items()]
+    return (["UW has one matte sphere, so the matte rows fit and score the same pixels. Intensities fitted on one "
+             "half of gray, Lambertian mean error on the other half:", ""]
+            + table(["halves", "chrome", "chrome + the other half's matte intensities"], rows))
+
+
 def calibration_summary(r: dict) -> list[str]:
     """bench_calibration's result: the chrome-sphere lights against lights.txt, UW gray with each light set."""
     c = r["chrome"]
@@ -904,7 +917,7 @@ def calibration_summary(r: dict) -> list[str]:
     return ([f"Chrome-sphere light directions against UW's `lights.txt`: mean {fmt(c['mean_angle_from_lights_txt_deg'])}°, "
              f"worst {fmt(c['max_angle_from_lights_txt_deg'])}°. UW gray's mean normal error, degrees, with each light "
              "set:", ""]
-            + table(["lights", "Lambertian", "robust Lambertian"], rows))
+            + table(["lights", "Lambertian", "robust Lambertian"], rows) + held_out_matte_lines(r))
 
 
 def trimming_summary(r: dict) -> list[str]:
