@@ -89,7 +89,8 @@ def second_differences(residual, lights, normals, albedo, left, middle, right):
 def _order_statistics(level, ranks):
     """The ``ranks``-th smallest of the positive ``level`` ((R,) ascending int64 ranks) and how
     many levels lie below each, by a histogram of the leading bits of their float64 patterns
-    (in the order of the values, for positive floats), then a sort of the ranks' buckets alone.
+    (in the order of the values, for positive floats), then a selection in the ranks' buckets
+    alone (several times cheaper than sorting their ~10,000 members each).
 
     Returns
     -------
@@ -105,6 +106,9 @@ def _order_statistics(level, ranks):
     end = np.cumsum(histogram)
     bucket = np.searchsorted(end, ranks, side="right")
     slot = np.full(histogram.size, -1, dtype=np.int64)  # each rank's bucket's place in ``members``
+    # a bit per bucket, whether it is a rank's: 128 KB stay in cache, the 8 MB of slots do not
+    wanted = np.zeros(histogram.size >> 6, dtype=np.uint64)
+    six, low_bits, one = np.uint64(6), np.uint64(63), np.uint64(1)
     offsets = np.zeros(ranks.size + 1, dtype=np.int64)
     count = 0
     for e in range(ranks.size):
@@ -112,22 +116,26 @@ def _order_statistics(level, ranks):
             slot[bucket[e]] = count
             offsets[count + 1] = offsets[count] + histogram[bucket[e]]
             count += 1
+            b = np.uint64(bucket[e])
+            wanted[b >> six] |= one << (b & low_bits)
     members = np.empty(offsets[count])
     filled = offsets[:count].copy()
     for i in range(keys.size):
-        s = slot[keys[i] >> shift]
-        if s >= 0:
+        b = keys[i] >> shift
+        if (wanted[b >> six] >> (b & low_bits)) & one:
+            s = slot[b]
             members[filled[s]] = level[i]
             filled[s] += 1
-    for s in range(count):
-        members[offsets[s]:offsets[s + 1]].sort()
     values = np.empty(ranks.size)
     below = np.empty(ranks.size, dtype=np.int64)
     for e in range(ranks.size):
         s, first = slot[bucket[e]], end[bucket[e]] - histogram[bucket[e]]
-        sorted_bucket = members[offsets[s]:offsets[s + 1]]
-        values[e] = sorted_bucket[ranks[e] - first]
-        below[e] = first + np.searchsorted(sorted_bucket, values[e], side="left")
+        in_bucket = members[offsets[s]:offsets[s + 1]]
+        value = _select_pair(in_bucket, ranks[e] - first, ranks[e] - first)[0]
+        smaller = 0
+        for x in in_bucket:
+            smaller += x < value
+        values[e], below[e] = value, first + smaller
     return values, below
 
 
@@ -192,11 +200,10 @@ def _digit(bits, shift):
 
 
 @njit(cache=True)
-def _middle_pair(values):
-    """The ``(n - 1) // 2``-th and ``n // 2``-th smallest of the float64 ``values`` (no NaN), by
-    histograms of their keys' 16-bit digits from the leading one, each over the candidates the
-    one before left, then a sort of the few left."""
-    low_rank, high_rank = (values.size - 1) // 2, values.size // 2
+def _select_pair(values, low_rank, high_rank):
+    """The ``low_rank``-th and ``high_rank``-th smallest (``low_rank <= high_rank``) of the float64
+    ``values`` (no NaN), by histograms of their keys' 16-bit digits from the leading one, each
+    over the candidates the one before left, then a sort of the few left."""
     candidates = np.ascontiguousarray(values).view(np.uint64)
     shift = np.uint64(48)
     while candidates.size > 1024:
@@ -209,9 +216,10 @@ def _middle_pair(values):
         first = end[low] - histogram[low]  # the ranks below the candidates kept
         chosen = np.empty(end[high] - first, dtype=np.uint64)
         at = 0
-        low_digit, high_digit = np.uint64(low), np.uint64(high)
+        low_digit, span = np.uint64(low), np.uint64(high - low)
         for bits in candidates:
-            if low_digit <= _digit(bits, shift) <= high_digit:
+            # one unsigned comparison (below low wraps above span): two made this loop 3x slower
+            if _digit(bits, shift) - low_digit <= span:
                 chosen[at] = bits
                 at += 1
         candidates, low_rank, high_rank = chosen, low_rank - first, high_rank - first
@@ -225,7 +233,7 @@ def _middle_pair(values):
 @njit(cache=True)
 def _median(values):
     """``np.median`` of the float64 ``values`` (no NaN)."""
-    low, high = _middle_pair(values)
+    low, high = _select_pair(values, (values.size - 1) // 2, values.size // 2)
     return (low + high) / 2.0
 
 

@@ -266,3 +266,40 @@ def test_the_compiled_passes_match_the_numpy_reference():
             ref_centres, ref_spreads = noise._bin_statistics(values, ref_difference, edges)
             np.testing.assert_array_equal(centres, ref_centres)
             np.testing.assert_array_equal(spreads, ref_spreads)
+
+
+def test_the_refinement_refits_only_the_pixels_whose_set_changed():
+    """observation_noise's refit copies the pixels whose lit set did not change: the same bits
+    as fitting them all again (the compiled fit reads a pixel's own column alone)."""
+    from benchmarks.scenes import build_scene
+    from benchmarks.stability import BASE
+    from photostereo.estimate.lambertian import _refit
+
+    stack = build_scene(BASE.with_(noise=0.01, occluded=0.4)).stack
+    intensities, usable = masked_observations(stack)
+    lights = stack.light_directions
+    fit = fit_lambertian_robust(intensities, lights, usable)
+    lit = usable & (intensities > 0.05)
+    changed = np.any(lit != usable, axis=0)
+    assert 0 < changed.sum() < changed.size  # some pixels keep their set, some do not
+    normals, albedo = _refit(fit, usable, intensities, lights, lit)
+    full = fit_lambertian_robust(intensities, lights, lit)
+    np.testing.assert_array_equal(normals, full.normals)
+    np.testing.assert_array_equal(albedo, full.albedo)
+
+
+def test_the_compiled_selection_matches_a_sort():
+    """The radix selection behind the bins' medians and edges: any pair of ranks, with ties,
+    negative values, signed zeros and more values than its final sort takes."""
+    from photostereo import noise
+
+    if noise._noise_kernels is None:
+        pytest.skip("numba is not installed: the NumPy path is the only one")
+    rng = np.random.default_rng(5)
+    for values in (rng.normal(0.0, 1e-3, 5000), np.round(rng.normal(0.0, 1.0, 3000), 1),
+                   np.concatenate([np.zeros(2000), -np.zeros(2000), rng.uniform(0.1, 0.2, 10)]),
+                   rng.uniform(1.0, 2.0, 7)):
+        ordered = np.sort(values)
+        for low, high in ((0, 0), (values.size // 3, values.size // 2), (values.size - 1, values.size - 1)):
+            pair = noise._noise_kernels._select_pair(values.copy(), low, high)
+            assert pair == (ordered[low], ordered[high])

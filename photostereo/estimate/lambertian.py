@@ -295,8 +295,8 @@ def observation_noise(intensities: np.ndarray, lights: np.ndarray, valid: np.nda
         lit = valid & (intensities > noise.dark_threshold())
         if np.array_equal(lit, valid):  # the threshold is below the loader's: the same fit again
             break
-        refit = fit_lambertian_robust(intensities, lights, lit)
-        refined = estimate_noise(intensities, lit, lights, refit.normals, refit.albedo, mask)
+        normals, albedo = _refit(fit, valid, intensities, lights, lit)
+        refined = estimate_noise(intensities, lit, lights, normals, albedo, mask)
         if refined.observations < NOISE_KEPT * first:  # too strict: too few lit observations left
             noise = NoiseModel(noise.offset / 4.0, noise.gain / 4.0, noise.black_level, noise.observations)
             continue
@@ -304,6 +304,21 @@ def observation_noise(intensities: np.ndarray, lights: np.ndarray, valid: np.nda
             break
         noise = refined
     return noise
+
+
+def _refit(fit: PixelFit, fitted: np.ndarray, intensities: np.ndarray, lights: np.ndarray, used: np.ndarray):
+    """The normals (P, 3) and albedo (P,) float64 of :func:`fit_lambertian_robust` of ``used``,
+    given ``fit``, its fit of ``fitted`` ((K, P) bool both): only the pixels whose set changed are
+    fitted again. The compiled fit of a pixel reads its own column alone, so the others' are the
+    same bits; the NumPy fallback's matrix products are not promised to be, so it fits them all."""
+    if _kernels is None:
+        refit = fit_lambertian_robust(intensities, lights, used)
+        return refit.normals, refit.albedo
+    changed = np.flatnonzero(np.any(used != fitted, axis=0))
+    part = fit_lambertian_robust(intensities[:, changed], lights, used[:, changed])
+    normals, albedo = fit.normals.copy(), fit.albedo.copy()
+    normals[changed], albedo[changed] = part.normals, part.albedo
+    return normals, albedo
 
 
 BLOCK_PIXELS = 2048
