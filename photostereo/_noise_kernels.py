@@ -51,7 +51,6 @@ def residuals(y, used, lights, normals, albedo, residual):
                 residual[k, p] = residual[k, p] * inflate[p - first]
 
 
-@njit(cache=True, parallel=True)
 def second_differences(residual, lights, normals, albedo, left, middle, right):
     """``r[left] - 2 r[middle] + r[right]`` of each light's residuals where finite, with the
     middle pixel's predicted level, in NumPy's order (light-major, then run).
@@ -60,6 +59,19 @@ def second_differences(residual, lights, normals, albedo, left, middle, right):
     -------
     level, difference : (N,) float64
     """
+    counts = _finite_differences(residual, left, middle, right)
+    offsets = np.zeros(counts.size + 1, dtype=np.int64)
+    offsets[1:] = np.cumsum(counts)
+    # allocated by NumPy, which asks for huge pages: the kernel's own allocation of these
+    # 125 MB (on cat) took twice as long as filling them
+    level, difference = np.empty(offsets[-1]), np.empty(offsets[-1])
+    _fill_differences(residual, lights, normals, albedo, left, middle, right, offsets, level, difference)
+    return level, difference
+
+
+@njit(cache=True, parallel=True)
+def _finite_differences(residual, left, middle, right):
+    """(K,) int64: how many of each light's second differences are finite."""
     num_lights, num_runs = residual.shape[0], middle.size
     counts = np.zeros(num_lights, dtype=np.int64)
     for k in prange(num_lights):
@@ -68,21 +80,22 @@ def second_differences(residual, lights, normals, albedo, left, middle, right):
             if math.isfinite(residual[k, left[r]] - 2.0 * residual[k, middle[r]] + residual[k, right[r]]):
                 found += 1
         counts[k] = found
-    offsets = np.zeros(num_lights + 1, dtype=np.int64)
-    offsets[1:] = np.cumsum(counts)
-    level = np.empty(offsets[-1])
-    difference = np.empty(offsets[-1])
-    for k in prange(num_lights):
+    return counts
+
+
+@njit(cache=True, parallel=True)
+def _fill_differences(residual, lights, normals, albedo, left, middle, right, offsets, level, difference):
+    """Write light k's finite second differences and their levels from ``offsets[k]`` on."""
+    for k in prange(residual.shape[0]):
         lx, ly, lz = lights[k, 0], lights[k, 1], lights[k, 2]
         at = offsets[k]
-        for r in range(num_runs):
+        for r in range(middle.size):
             m = middle[r]
             d = residual[k, left[r]] - 2.0 * residual[k, m] + residual[k, right[r]]
             if math.isfinite(d):
                 difference[at] = d
                 level[at] = albedo[m] * (lx * normals[m, 0] + ly * normals[m, 1] + lz * normals[m, 2])
                 at += 1
-    return level, difference
 
 
 @njit(cache=True)
@@ -142,18 +155,23 @@ def _order_statistics(level, ranks):
 _CHUNKS = 64
 """Chunks of the elements that the binning passes run over in parallel (in order within each)."""
 
+_TIES = 16
+"""Levels tied with an edge value that a chunk keeps the place of (on cat: 30 in 19 chunks), so
+that their pass visits them alone, not every element of their chunks."""
+
 
 @njit(cache=True, parallel=True)
-def _group_by_bin(level, difference, edges, values, below):
-    """The differences grouped by their level's equal-count bin of ``edges`` (bin 0's, then
-    bin 1's ...; within a bin in no particular order), the bins taken in the order of
-    ``(level, position)``, a stable sort's, without sorting; ``values`` and ``below`` are
-    the levels at the inner edges and the counts of levels below them."""
+def _group_by_bin(level, difference, edges, values, below, bins, grouped):
+    """Write to ``grouped`` (N,) float64 the differences grouped by their level's equal-count bin
+    of ``edges`` (bin 0's, then bin 1's ...; within a bin in no particular order), the bins
+    taken in the order of ``(level, position)``, a stable sort's, without sorting; ``values``
+    and ``below`` are the levels at the inner edges and the counts of levels below them,
+    ``bins`` (N,) uint16 (up to 65536 bins) is work space."""
     inner, n = values.size, level.size
     size = (n + _CHUNKS - 1) // _CHUNKS
-    bins = np.empty(n, dtype=np.uint16)  # up to 65536 bins
     counts = np.zeros((_CHUNKS, inner + 1), dtype=np.int64)
     tied = np.zeros(_CHUNKS, dtype=np.int64)
+    found = np.empty((_CHUNKS, _TIES), dtype=np.int64)  # the first ties of each chunk, in order
     for c in prange(_CHUNKS):
         for i in range(c * size, min(n, (c + 1) * size)):
             x = level[i]
@@ -163,32 +181,37 @@ def _group_by_bin(level, difference, edges, values, below):
             bins[i] = low
             counts[c, low] += 1
             if low < inner and values[low] == x:
+                if tied[c] < _TIES:
+                    found[c, tied[c]] = i
                 tied[c] += 1
     met = np.zeros(inner, dtype=np.int64)  # ties with each edge value met so far, in order
     for c in range(_CHUNKS):
-        if not tied[c]:
-            continue
-        for i in range(c * size, min(n, (c + 1) * size)):
+        positions = found[c, :tied[c]]
+        if tied[c] > _TIES:  # more than were kept: find them again
+            positions = np.empty(tied[c], dtype=np.int64)
+            at = 0
+            for i in range(c * size, min(n, (c + 1) * size)):
+                if bins[i] < inner and values[bins[i]] == level[i]:
+                    positions[at] = i
+                    at += 1
+        for i in positions:  # its position among the ties decides
             e = bins[i]
-            if e < inner and values[e] == level[i]:  # its position among the ties decides
-                moved = np.searchsorted(edges, below[e] + met[e], side="right") - 1
-                met[e] += 1
-                counts[c, e] -= 1
-                counts[c, moved] += 1
-                bins[i] = moved
+            moved = np.searchsorted(edges, below[e] + met[e], side="right") - 1
+            met[e] += 1
+            counts[c, e] -= 1
+            counts[c, moved] += 1
+            bins[i] = moved
     starts = np.empty((_CHUNKS, inner + 1), dtype=np.int64)  # each chunk's place in each bin
     for b in range(inner + 1):
         at = edges[b]
         for c in range(_CHUNKS):
             starts[c, b] = at
             at += counts[c, b]
-    grouped = np.empty(n)
     for c in prange(_CHUNKS):
         filled = starts[c].copy()
         for i in range(c * size, min(n, (c + 1) * size)):
             grouped[filled[bins[i]]] = difference[i]
             filled[bins[i]] += 1
-    return grouped
 
 
 @njit(cache=True, inline="always")
@@ -237,7 +260,6 @@ def _median(values):
     return (low + high) / 2.0
 
 
-@njit(cache=True, parallel=True)
 def bin_statistics(level, difference, edges):
     """The median level and the robust spread (1.4826 x median absolute deviation) of the
     differences in each equal-count bin of ``edges`` ((B + 1,) int64 ranks, 0 .. N), the bins
@@ -261,13 +283,26 @@ def bin_statistics(level, difference, edges):
     values, below = _order_statistics(level, ranks)
     centres = (values[np.searchsorted(ranks, middle[:num_bins])]
                + values[np.searchsorted(ranks, middle[num_bins:])]) / 2.0
+    # the work arrays allocated by NumPy, which asks for huge pages (see second_differences)
+    grouped = difference
     if num_bins > 1:
         at_edges = np.searchsorted(ranks, edges[1:-1])
-        grouped = _group_by_bin(level, difference, edges, values[at_edges], below[at_edges])
-    else:
-        grouped = difference
+        grouped = np.empty(level.size)
+        _group_by_bin(level, difference, edges, values[at_edges], below[at_edges],
+                      np.empty(level.size, dtype=np.uint16), grouped)
+    return centres, _spreads(grouped, edges, np.empty(level.size))
+
+
+@njit(cache=True, parallel=True)
+def _spreads(grouped, edges, deviation):
+    """(B,) float64: 1.4826 x the median absolute deviation of each bin of ``grouped``;
+    ``deviation`` (N,) float64 is work space."""
+    num_bins = edges.size - 1
     spreads = np.empty(num_bins)
     for b in prange(num_bins):
-        values_b = grouped[edges[b]:edges[b + 1]]
-        spreads[b] = 1.4826 * _median(np.abs(values_b - _median(values_b)))
-    return centres, spreads
+        values_b, deviation_b = grouped[edges[b]:edges[b + 1]], deviation[edges[b]:edges[b + 1]]
+        median = _median(values_b)
+        for i in range(values_b.size):
+            deviation_b[i] = abs(values_b[i] - median)
+        spreads[b] = 1.4826 * _median(deviation_b)
+    return spreads
