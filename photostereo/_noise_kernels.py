@@ -161,29 +161,40 @@ that their pass visits them alone, not every element of their chunks."""
 
 
 @njit(cache=True, parallel=True)
-def _group_by_bin(level, difference, edges, values, below, bins, grouped):
+def _group_by_bin(level, difference, edges, values, below, bins, table, grouped):
     """Write to ``grouped`` (N,) float64 the differences grouped by their level's equal-count bin
     of ``edges`` (bin 0's, then bin 1's ...; within a bin in no particular order), the bins
     taken in the order of ``(level, position)``, a stable sort's, without sorting; ``values``
-    and ``below`` are the levels at the inner edges and the counts of levels below them,
-    ``bins`` (N,) uint16 (up to 65536 bins) is work space."""
+    and ``below`` are the levels at the inner edges and the counts of levels below them;
+    ``bins`` (N,) uint16 (up to 65536 bins) and ``table`` (2 ** _RADIX_BITS,) int32 are work
+    space."""
     inner, n = values.size, level.size
     size = (n + _CHUNKS - 1) // _CHUNKS
+    # A positive level's leading bits (its _order_statistics bucket) give its bin, unless an
+    # edge value shares them (-1): a look-up is 3x cheaper than comparing with every edge.
+    shift = np.uint64(64 - _RADIX_BITS)
+    keys, edge_buckets = level.view(np.uint64), (values.view(np.uint64) >> shift).astype(np.int64)
+    e = 0
+    for b in range(table.size):
+        while e < inner and edge_buckets[e] < b:
+            e += 1
+        table[b] = -1 if e < inner and edge_buckets[e] == b else e
     counts = np.zeros((_CHUNKS, inner + 1), dtype=np.int64)
     tied = np.zeros(_CHUNKS, dtype=np.int64)
     found = np.empty((_CHUNKS, _TIES), dtype=np.int64)  # the first ties of each chunk, in order
     for c in prange(_CHUNKS):
         for i in range(c * size, min(n, (c + 1) * size)):
-            x = level[i]
-            low = 0  # edge values below x, counted without branches (a bisection mispredicts)
-            for e in range(inner):
-                low += values[e] < x
+            low = np.int64(table[keys[i] >> shift])
+            if low < 0:  # edge values below x, counted without branches (a bisection mispredicts)
+                x, low = level[i], 0
+                for e in range(inner):
+                    low += values[e] < x
+                if low < inner and values[low] == x:  # ties share their bucket with the edge
+                    if tied[c] < _TIES:
+                        found[c, tied[c]] = i
+                    tied[c] += 1
             bins[i] = low
             counts[c, low] += 1
-            if low < inner and values[low] == x:
-                if tied[c] < _TIES:
-                    found[c, tied[c]] = i
-                tied[c] += 1
     met = np.zeros(inner, dtype=np.int64)  # ties with each edge value met so far, in order
     for c in range(_CHUNKS):
         positions = found[c, :tied[c]]
@@ -288,8 +299,8 @@ def bin_statistics(level, difference, edges):
     if num_bins > 1:
         at_edges = np.searchsorted(ranks, edges[1:-1])
         grouped = np.empty(level.size)
-        _group_by_bin(level, difference, edges, values[at_edges], below[at_edges],
-                      np.empty(level.size, dtype=np.uint16), grouped)
+        bins, table = np.empty(level.size, dtype=np.uint16), np.empty(1 << _RADIX_BITS, dtype=np.int32)
+        _group_by_bin(level, difference, edges, values[at_edges], below[at_edges], bins, table, grouped)
     return centres, _spreads(grouped, edges, np.empty(level.size))
 
 
