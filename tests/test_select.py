@@ -459,9 +459,9 @@ def test_regions_decided_on_a_coarse_grid_have_their_boundary_at_pixel_resolutio
 
 def test_auto_fits_robust_lambertian_to_every_pixel_once(monkeypatch):
     """Each robust Lambertian fit of every pixel is made once: the noise model's, of the
-    loader's flags, and its refinement's, of what the noise calls lit (one here), and auto's
-    start, of the per-pixel dark rule's set (the noise model cannot come from that one:
-    :func:`test_auto_holds_like_oren_nayar_where_most_lit_observations_are_shadowed`)."""
+    loader's flags, and auto's start, of the per-pixel dark rule's set (the noise model cannot
+    come from that one: :func:`test_auto_holds_like_oren_nayar_where_most_lit_observations_are_shadowed`);
+    the refinement's, of what the noise calls lit (one here), fits only the pixels whose set changed."""
     import photostereo.estimate as estimate
     import photostereo.estimate.lambertian as lambertian
     import photostereo.estimate.select as select_module
@@ -479,7 +479,8 @@ def test_auto_fits_robust_lambertian_to_every_pixel_once(monkeypatch):
         monkeypatch.setattr(module, "fit_lambertian_robust", counted)
     est = estimate_normals(stack, "auto")
     assert est.info["model"] == "lambertian-robust" and not est.info["selection"]["trimming"]["richer_predicts_better"]
-    assert sizes.count(pixels) == 3
+    assert sizes.count(pixels) == 2
+    assert len(sizes) == 3 and 0 < min(sizes) < pixels
 
 
 def test_auto_never_trims_noise_level_shadows_into_the_fit():
