@@ -295,25 +295,26 @@ def bin_statistics(level, difference, edges):
     centres = (values[np.searchsorted(ranks, middle[:num_bins])]
                + values[np.searchsorted(ranks, middle[num_bins:])]) / 2.0
     # the work arrays allocated by NumPy, which asks for huge pages (see second_differences)
-    grouped = difference
-    if num_bins > 1:
+    if num_bins == 1:
+        grouped = difference.copy()
+    else:
         at_edges = np.searchsorted(ranks, edges[1:-1])
         grouped = np.empty(level.size)
         bins, table = np.empty(level.size, dtype=np.uint16), np.empty(1 << _RADIX_BITS, dtype=np.int32)
         _group_by_bin(level, difference, edges, values[at_edges], below[at_edges], bins, table, grouped)
-    return centres, _spreads(grouped, edges, np.empty(level.size))
+    return centres, _spreads(grouped, edges)
 
 
 @njit(cache=True, parallel=True)
-def _spreads(grouped, edges, deviation):
-    """(B,) float64: 1.4826 x the median absolute deviation of each bin of ``grouped``;
-    ``deviation`` (N,) float64 is work space."""
+def _spreads(grouped, edges):
+    """(B,) float64: 1.4826 x the median absolute deviation of each bin of ``grouped`` (N,)
+    float64, which it overwrites with the deviations (fresh memory costs more than the pass)."""
     num_bins = edges.size - 1
     spreads = np.empty(num_bins)
     for b in prange(num_bins):
-        values_b, deviation_b = grouped[edges[b]:edges[b + 1]], deviation[edges[b]:edges[b + 1]]
+        values_b = grouped[edges[b]:edges[b + 1]]
         median = _median(values_b)
         for i in range(values_b.size):
-            deviation_b[i] = abs(values_b[i] - median)
-        spreads[b] = 1.4826 * _median(deviation_b)
+            values_b[i] = abs(values_b[i] - median)
+        spreads[b] = 1.4826 * _median(values_b)
     return spreads
