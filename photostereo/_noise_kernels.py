@@ -51,7 +51,6 @@ def residuals(y, used, lights, normals, albedo, residual):
                 residual[k, p] = residual[k, p] * inflate[p - first]
 
 
-@njit(cache=True, parallel=True)
 def second_differences(residual, lights, normals, albedo, left, middle, right):
     """``r[left] - 2 r[middle] + r[right]`` of each light's residuals where finite, with the
     middle pixel's predicted level, in NumPy's order (light-major, then run).
@@ -60,6 +59,19 @@ def second_differences(residual, lights, normals, albedo, left, middle, right):
     -------
     level, difference : (N,) float64
     """
+    counts = _finite_differences(residual, left, middle, right)
+    offsets = np.zeros(counts.size + 1, dtype=np.int64)
+    offsets[1:] = np.cumsum(counts)
+    # allocated by NumPy, which asks for huge pages: the kernel's own allocation of these
+    # 125 MB (on cat) took twice as long as filling them
+    level, difference = np.empty(offsets[-1]), np.empty(offsets[-1])
+    _fill_differences(residual, lights, normals, albedo, left, middle, right, offsets, level, difference)
+    return level, difference
+
+
+@njit(cache=True, parallel=True)
+def _finite_differences(residual, left, middle, right):
+    """(K,) int64: how many of each light's second differences are finite."""
     num_lights, num_runs = residual.shape[0], middle.size
     counts = np.zeros(num_lights, dtype=np.int64)
     for k in prange(num_lights):
@@ -68,28 +80,30 @@ def second_differences(residual, lights, normals, albedo, left, middle, right):
             if math.isfinite(residual[k, left[r]] - 2.0 * residual[k, middle[r]] + residual[k, right[r]]):
                 found += 1
         counts[k] = found
-    offsets = np.zeros(num_lights + 1, dtype=np.int64)
-    offsets[1:] = np.cumsum(counts)
-    level = np.empty(offsets[-1])
-    difference = np.empty(offsets[-1])
-    for k in prange(num_lights):
+    return counts
+
+
+@njit(cache=True, parallel=True)
+def _fill_differences(residual, lights, normals, albedo, left, middle, right, offsets, level, difference):
+    """Write light k's finite second differences and their levels from ``offsets[k]`` on."""
+    for k in prange(residual.shape[0]):
         lx, ly, lz = lights[k, 0], lights[k, 1], lights[k, 2]
         at = offsets[k]
-        for r in range(num_runs):
+        for r in range(middle.size):
             m = middle[r]
             d = residual[k, left[r]] - 2.0 * residual[k, m] + residual[k, right[r]]
             if math.isfinite(d):
                 difference[at] = d
                 level[at] = albedo[m] * (lx * normals[m, 0] + ly * normals[m, 1] + lz * normals[m, 2])
                 at += 1
-    return level, difference
 
 
 @njit(cache=True)
 def _order_statistics(level, ranks):
     """The ``ranks``-th smallest of the positive ``level`` ((R,) ascending int64 ranks) and how
     many levels lie below each, by a histogram of the leading bits of their float64 patterns
-    (in the order of the values, for positive floats), then a sort of the ranks' buckets alone.
+    (in the order of the values, for positive floats), then a selection in the ranks' buckets
+    alone (several times cheaper than sorting their ~10,000 members each).
 
     Returns
     -------
@@ -105,6 +119,9 @@ def _order_statistics(level, ranks):
     end = np.cumsum(histogram)
     bucket = np.searchsorted(end, ranks, side="right")
     slot = np.full(histogram.size, -1, dtype=np.int64)  # each rank's bucket's place in ``members``
+    # a bit per bucket, whether it is a rank's: 128 KB stay in cache, the 8 MB of slots do not
+    wanted = np.zeros(histogram.size >> 6, dtype=np.uint64)
+    six, low_bits, one = np.uint64(6), np.uint64(63), np.uint64(1)
     offsets = np.zeros(ranks.size + 1, dtype=np.int64)
     count = 0
     for e in range(ranks.size):
@@ -112,75 +129,100 @@ def _order_statistics(level, ranks):
             slot[bucket[e]] = count
             offsets[count + 1] = offsets[count] + histogram[bucket[e]]
             count += 1
+            b = np.uint64(bucket[e])
+            wanted[b >> six] |= one << (b & low_bits)
     members = np.empty(offsets[count])
     filled = offsets[:count].copy()
     for i in range(keys.size):
-        s = slot[keys[i] >> shift]
-        if s >= 0:
+        b = keys[i] >> shift
+        if (wanted[b >> six] >> (b & low_bits)) & one:
+            s = slot[b]
             members[filled[s]] = level[i]
             filled[s] += 1
-    for s in range(count):
-        members[offsets[s]:offsets[s + 1]].sort()
     values = np.empty(ranks.size)
     below = np.empty(ranks.size, dtype=np.int64)
     for e in range(ranks.size):
         s, first = slot[bucket[e]], end[bucket[e]] - histogram[bucket[e]]
-        sorted_bucket = members[offsets[s]:offsets[s + 1]]
-        values[e] = sorted_bucket[ranks[e] - first]
-        below[e] = first + np.searchsorted(sorted_bucket, values[e], side="left")
+        in_bucket = members[offsets[s]:offsets[s + 1]]
+        value = _select_pair(in_bucket, ranks[e] - first, ranks[e] - first)[0]
+        smaller = 0
+        for x in in_bucket:
+            smaller += x < value
+        values[e], below[e] = value, first + smaller
     return values, below
 
 
 _CHUNKS = 64
 """Chunks of the elements that the binning passes run over in parallel (in order within each)."""
 
+_TIES = 16
+"""Levels tied with an edge value that a chunk keeps the place of (on cat: 30 in 19 chunks), so
+that their pass visits them alone, not every element of their chunks."""
+
 
 @njit(cache=True, parallel=True)
-def _group_by_bin(level, difference, edges, values, below):
-    """The differences grouped by their level's equal-count bin of ``edges`` (bin 0's, then
-    bin 1's ...; within a bin in no particular order), the bins taken in the order of
-    ``(level, position)``, a stable sort's, without sorting; ``values`` and ``below`` are
-    the levels at the inner edges and the counts of levels below them."""
+def _group_by_bin(level, difference, edges, values, below, bins, table, grouped):
+    """Write to ``grouped`` (N,) float64 the differences grouped by their level's equal-count bin
+    of ``edges`` (bin 0's, then bin 1's ...; within a bin in no particular order), the bins
+    taken in the order of ``(level, position)``, a stable sort's, without sorting; ``values``
+    and ``below`` are the levels at the inner edges and the counts of levels below them;
+    ``bins`` (N,) uint16 (up to 65536 bins) and ``table`` (2 ** _RADIX_BITS,) int32 are work
+    space."""
     inner, n = values.size, level.size
     size = (n + _CHUNKS - 1) // _CHUNKS
-    bins = np.empty(n, dtype=np.uint16)  # up to 65536 bins
+    # A positive level's leading bits (its _order_statistics bucket) give its bin, unless an
+    # edge value shares them (-1): a look-up is 3x cheaper than comparing with every edge.
+    shift = np.uint64(64 - _RADIX_BITS)
+    keys, edge_buckets = level.view(np.uint64), (values.view(np.uint64) >> shift).astype(np.int64)
+    e = 0
+    for b in range(table.size):
+        while e < inner and edge_buckets[e] < b:
+            e += 1
+        table[b] = -1 if e < inner and edge_buckets[e] == b else e
     counts = np.zeros((_CHUNKS, inner + 1), dtype=np.int64)
     tied = np.zeros(_CHUNKS, dtype=np.int64)
+    found = np.empty((_CHUNKS, _TIES), dtype=np.int64)  # the first ties of each chunk, in order
     for c in prange(_CHUNKS):
         for i in range(c * size, min(n, (c + 1) * size)):
-            x = level[i]
-            low = 0  # edge values below x, counted without branches (a bisection mispredicts)
-            for e in range(inner):
-                low += values[e] < x
+            low = np.int64(table[keys[i] >> shift])
+            if low < 0:  # edge values below x, counted without branches (a bisection mispredicts)
+                x, low = level[i], 0
+                for e in range(inner):
+                    low += values[e] < x
+                if low < inner and values[low] == x:  # ties share their bucket with the edge
+                    if tied[c] < _TIES:
+                        found[c, tied[c]] = i
+                    tied[c] += 1
             bins[i] = low
             counts[c, low] += 1
-            if low < inner and values[low] == x:
-                tied[c] += 1
     met = np.zeros(inner, dtype=np.int64)  # ties with each edge value met so far, in order
     for c in range(_CHUNKS):
-        if not tied[c]:
-            continue
-        for i in range(c * size, min(n, (c + 1) * size)):
+        positions = found[c, :tied[c]]
+        if tied[c] > _TIES:  # more than were kept: find them again
+            positions = np.empty(tied[c], dtype=np.int64)
+            at = 0
+            for i in range(c * size, min(n, (c + 1) * size)):
+                if bins[i] < inner and values[bins[i]] == level[i]:
+                    positions[at] = i
+                    at += 1
+        for i in positions:  # its position among the ties decides
             e = bins[i]
-            if e < inner and values[e] == level[i]:  # its position among the ties decides
-                moved = np.searchsorted(edges, below[e] + met[e], side="right") - 1
-                met[e] += 1
-                counts[c, e] -= 1
-                counts[c, moved] += 1
-                bins[i] = moved
+            moved = np.searchsorted(edges, below[e] + met[e], side="right") - 1
+            met[e] += 1
+            counts[c, e] -= 1
+            counts[c, moved] += 1
+            bins[i] = moved
     starts = np.empty((_CHUNKS, inner + 1), dtype=np.int64)  # each chunk's place in each bin
     for b in range(inner + 1):
         at = edges[b]
         for c in range(_CHUNKS):
             starts[c, b] = at
             at += counts[c, b]
-    grouped = np.empty(n)
     for c in prange(_CHUNKS):
         filled = starts[c].copy()
         for i in range(c * size, min(n, (c + 1) * size)):
             grouped[filled[bins[i]]] = difference[i]
             filled[bins[i]] += 1
-    return grouped
 
 
 @njit(cache=True, inline="always")
@@ -192,11 +234,10 @@ def _digit(bits, shift):
 
 
 @njit(cache=True)
-def _middle_pair(values):
-    """The ``(n - 1) // 2``-th and ``n // 2``-th smallest of the float64 ``values`` (no NaN), by
-    histograms of their keys' 16-bit digits from the leading one, each over the candidates the
-    one before left, then a sort of the few left."""
-    low_rank, high_rank = (values.size - 1) // 2, values.size // 2
+def _select_pair(values, low_rank, high_rank):
+    """The ``low_rank``-th and ``high_rank``-th smallest (``low_rank <= high_rank``) of the float64
+    ``values`` (no NaN), by histograms of their keys' 16-bit digits from the leading one, each
+    over the candidates the one before left, then a sort of the few left."""
     candidates = np.ascontiguousarray(values).view(np.uint64)
     shift = np.uint64(48)
     while candidates.size > 1024:
@@ -209,9 +250,10 @@ def _middle_pair(values):
         first = end[low] - histogram[low]  # the ranks below the candidates kept
         chosen = np.empty(end[high] - first, dtype=np.uint64)
         at = 0
-        low_digit, high_digit = np.uint64(low), np.uint64(high)
+        low_digit, span = np.uint64(low), np.uint64(high - low)
         for bits in candidates:
-            if low_digit <= _digit(bits, shift) <= high_digit:
+            # one unsigned comparison (below low wraps above span): two made this loop 3x slower
+            if _digit(bits, shift) - low_digit <= span:
                 chosen[at] = bits
                 at += 1
         candidates, low_rank, high_rank = chosen, low_rank - first, high_rank - first
@@ -225,11 +267,10 @@ def _middle_pair(values):
 @njit(cache=True)
 def _median(values):
     """``np.median`` of the float64 ``values`` (no NaN)."""
-    low, high = _middle_pair(values)
+    low, high = _select_pair(values, (values.size - 1) // 2, values.size // 2)
     return (low + high) / 2.0
 
 
-@njit(cache=True, parallel=True)
 def bin_statistics(level, difference, edges):
     """The median level and the robust spread (1.4826 x median absolute deviation) of the
     differences in each equal-count bin of ``edges`` ((B + 1,) int64 ranks, 0 .. N), the bins
@@ -253,13 +294,27 @@ def bin_statistics(level, difference, edges):
     values, below = _order_statistics(level, ranks)
     centres = (values[np.searchsorted(ranks, middle[:num_bins])]
                + values[np.searchsorted(ranks, middle[num_bins:])]) / 2.0
-    if num_bins > 1:
-        at_edges = np.searchsorted(ranks, edges[1:-1])
-        grouped = _group_by_bin(level, difference, edges, values[at_edges], below[at_edges])
+    # the work arrays allocated by NumPy, which asks for huge pages (see second_differences)
+    if num_bins == 1:
+        grouped = difference.copy()
     else:
-        grouped = difference
+        at_edges = np.searchsorted(ranks, edges[1:-1])
+        grouped = np.empty(level.size)
+        bins, table = np.empty(level.size, dtype=np.uint16), np.empty(1 << _RADIX_BITS, dtype=np.int32)
+        _group_by_bin(level, difference, edges, values[at_edges], below[at_edges], bins, table, grouped)
+    return centres, _spreads(grouped, edges)
+
+
+@njit(cache=True, parallel=True)
+def _spreads(grouped, edges):
+    """(B,) float64: 1.4826 x the median absolute deviation of each bin of ``grouped`` (N,)
+    float64, which it overwrites with the deviations (fresh memory costs more than the pass)."""
+    num_bins = edges.size - 1
     spreads = np.empty(num_bins)
     for b in prange(num_bins):
         values_b = grouped[edges[b]:edges[b + 1]]
-        spreads[b] = 1.4826 * _median(np.abs(values_b - _median(values_b)))
-    return centres, spreads
+        median = _median(values_b)
+        for i in range(values_b.size):
+            values_b[i] = abs(values_b[i] - median)
+        spreads[b] = 1.4826 * _median(values_b)
+    return spreads
