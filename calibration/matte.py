@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from photostereo.conventions import check_array, normalize, to_grey
+from photostereo.conventions import MAD_TO_SD, check_array, normalize, to_grey
 from photostereo.errors import PhotostereoError, PhotostereoWarning
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
@@ -103,7 +103,7 @@ def _trimmed_scale(values: np.ndarray, shading: np.ndarray, rounds: int = 3):
         d = shading[inliers]
         scale = d @ values[inliers] / (d @ d)
         resid = np.abs(values - shading[:, None] * scale).max(axis=1)
-        sigma = 1.4826 * np.median(resid[inliers])
+        sigma = MAD_TO_SD * np.median(resid[inliers])
         new = resid <= max(3.0 * sigma, 1e-9)
         if np.array_equal(new, inliers) or new.sum() < 10:
             break
@@ -129,7 +129,7 @@ def _trimmed_vector(values: np.ndarray, normals: np.ndarray, rounds: int = 3):
     for _ in range(rounds):
         b, *_ = np.linalg.lstsq(normals[inliers], values[inliers], rcond=None)
         resid = np.abs(values - normals @ b)
-        sigma = 1.4826 * np.median(resid[inliers])
+        sigma = MAD_TO_SD * np.median(resid[inliers])
         new = resid <= max(3.0 * sigma, 1e-9)
         if np.array_equal(new, inliers) or new.sum() < 10:
             break

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from photostereo.conventions import check_array
+from photostereo.conventions import MAD_TO_SD, check_array
 from photostereo.errors import PhotostereoError, PhotostereoWarning
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
@@ -194,7 +194,7 @@ def fit_circle_robust(
             break
         centre, radius = fit_circle(pts[inliers])
         dist = np.abs(np.linalg.norm(pts - centre, axis=1) - radius)
-        sigma = 1.4826 * np.median(dist[inliers])
+        sigma = MAD_TO_SD * np.median(dist[inliers])
         new = dist <= max(0.5, 3.0 * sigma)
         if np.array_equal(new, inliers):
             break
@@ -273,7 +273,7 @@ def radial_edge_points(
     first = np.argmax(nearness, axis=1)
     rays = np.arange(num_rays)
     # The step must stand clear of the spread on either side of it (not noise).
-    spread = 1.4826 * np.maximum(
+    spread = MAD_TO_SD * np.maximum(
         np.median(np.abs(profiles[:, :third] - inside[:, None]), axis=1),
         np.median(np.abs(profiles[:, -third:] - outside[:, None]), axis=1))
     good = (falls.any(axis=1) & (inside - outside >= np.maximum(min_contrast * span, 5.0 * spread))

@@ -13,6 +13,8 @@ import math
 import numpy as np
 from numba import njit, prange
 
+from photostereo.conventions import MAD_TO_SD
+
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = ["residuals", "second_differences", "bin_statistics"]
 
@@ -316,5 +318,5 @@ def _spreads(grouped, edges):
         median = _median(values_b)
         for i in range(values_b.size):
             values_b[i] = abs(values_b[i] - median)
-        spreads[b] = 1.4826 * _median(values_b)
+        spreads[b] = MAD_TO_SD * _median(values_b)
     return spreads

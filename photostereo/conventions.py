@@ -29,7 +29,7 @@ from photostereo.errors import PhotostereoError, PhotostereoWarning
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = [
-    "FRAME", "VIEW", "BT601_WEIGHTS", "UNIT_TOLERANCE", "check_array", "shown", "check_type",
+    "FRAME", "VIEW", "BT601_WEIGHTS", "MAD_TO_SD", "UNIT_TOLERANCE", "check_array", "shown", "check_type",
     "check_option", "check_int", "check_number", "check_numbers", "check_path", "check_keywords",
     "check_light_directions", "normalize", "pixel_to_camera_xy", "check_field_of_view",
     "normals_to_gradients", "gradients_to_normals", "normals_to_rgb16", "rgb16_to_normals",
@@ -47,6 +47,10 @@ VIEW = np.array([0.0, 0.0, 1.0])
 
 BT601_WEIGHTS = np.array([0.2989, 0.5870, 0.1140])
 """(3,) float64: MATLAB ``rgb2gray`` weights, used by the official DiLiGenT baseline."""
+
+MAD_TO_SD = 1.4826
+"""The standard deviation of normal residuals per median absolute value (1 / Phi^-1(3/4)
+to four places): every robust scale of the package, ``MAD_TO_SD * median |r|``."""
 
 
 def check_array(

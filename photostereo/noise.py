@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from photostereo.conventions import check_array
+from photostereo.conventions import MAD_TO_SD, check_array
 from photostereo.errors import PhotostereoError
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
@@ -243,7 +243,7 @@ def _bin_statistics(level, difference, edges) -> tuple[np.ndarray, np.ndarray]:
     order = np.argpartition(key, edges[1:-1]) if edges.size > 2 else np.arange(level.size)
     level, difference = level[order], difference[order]
     centres = np.array([np.median(level[a:b]) for a, b in zip(edges[:-1], edges[1:])])
-    spreads = np.array([1.4826 * np.median(np.abs(difference[a:b] - np.median(difference[a:b])))
+    spreads = np.array([MAD_TO_SD * np.median(np.abs(difference[a:b] - np.median(difference[a:b])))
                         for a, b in zip(edges[:-1], edges[1:])])
     return centres, spreads
 

@@ -20,6 +20,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
+from photostereo.conventions import MAD_TO_SD
 from photostereo.estimate._kernels import _pixel_constants, _shade
 
 # What the package uses: photostereo.estimate.specular calls the per-pixel fit.
@@ -199,7 +200,7 @@ def _cauchy_weights(cols, coef, y, scale_factor, floor, resid, w):
         for c in range(num_cols):
             pred += cols[i, c] * coef[c]
         resid[i] = pred - y[i]
-    scale = scale_factor * max(1.4826 * np.median(np.abs(resid)), floor)
+    scale = scale_factor * max(MAD_TO_SD * np.median(np.abs(resid)), floor)
     for i in range(n):
         q = resid[i] / scale
         w[i] = 1.0 / (1.0 + q * q)

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from photostereo.conventions import check_array, check_int, check_option
+from photostereo.conventions import MAD_TO_SD, check_array, check_int, check_option
 from photostereo.errors import PhotostereoError, PhotostereoWarning
 from photostereo.estimate._result import PixelFit
 from photostereo.estimate.observations import robust_weights
@@ -375,7 +375,7 @@ def _scale_step(values, predicted, lit, loss, rounds: int = 5) -> np.ndarray:
     for _ in range(rounds if loss == "cauchy" else 1):
         scales = (w * values * predicted).sum(axis=1) / (w * predicted * predicted).sum(axis=1)
         residual = values - scales[:, None] * predicted
-        sigma = np.maximum(1.4826 * np.nanmedian(np.where(lit, np.abs(residual), np.nan), axis=1), 1e-12)
+        sigma = np.maximum(MAD_TO_SD * np.nanmedian(np.where(lit, np.abs(residual), np.nan), axis=1), 1e-12)
         w = lit * robust_weights(residual / sigma[:, None], "cauchy")
     return scales
 

@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from photostereo.conventions import check_array
+from photostereo.conventions import MAD_TO_SD, check_array
 from photostereo.errors import PhotostereoError
 from photostereo.estimate._result import PixelFit
 from photostereo.reflectance import (
@@ -299,7 +299,7 @@ def fit_specular_reference(intensities, lights, usable, init_normals, *, floor=1
 
         def residuals(cols, coef):
             r = cols @ coef - y
-            return r, scale * max(1.4826 * np.median(np.abs(r)), floor[p])
+            return r, scale * max(MAD_TO_SD * np.median(np.abs(r)), floor[p])
 
         def iterate(n, cols, dcols, coef, lam, num_iter):
             for it in range(1, num_iter + 1):
