@@ -188,9 +188,12 @@ def estimate_on_dask(
         futures = client.compute(list(pieces))
         where = {f.key: i for i, f in enumerate(futures)}
         blocks = np.empty(blocks_lazy.shape, dtype=np.float32)
-        for done, (future, block) in enumerate(as_completed(futures, with_results=True), start=1):
+        # Each band fetched in turn as it finishes: as_completed(with_results=True) gathers them
+        # concurrently, and once in our test suite that spun without end with every band done
+        # (dask/distributed#7331 reports the same loop).
+        for done, future in enumerate(as_completed(futures), start=1):
             i = where[future.key]
-            blocks[starts[i]:starts[i + 1]] = block
+            blocks[starts[i]:starts[i + 1]] = future.result()
             if progress is not None:
                 progress(done, len(futures))
         timings["total"] = time.perf_counter() - start

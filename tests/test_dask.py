@@ -32,6 +32,25 @@ def lazy(scene_dir, tmp_path_factory):
     return open_lazy_stack(find_stack_files(scene_dir), tmp_path_factory.mktemp("cache"))
 
 
+HANG_S = 180
+"""A test of this module that takes longer has hung (they take seconds): it fails instead."""
+
+
+@pytest.fixture(autouse=True)
+def no_hang():
+    """Fail a test that hangs on the cluster rather than block the suite (SIGALRM interrupts the wait)."""
+    import signal
+
+    def hung(signum, frame):
+        raise TimeoutError(f"a Dask test ran past {HANG_S} s")
+
+    before = signal.signal(signal.SIGALRM, hung)
+    signal.alarm(HANG_S)
+    yield
+    signal.alarm(0)
+    signal.signal(signal.SIGALRM, before)
+
+
 @pytest.fixture(scope="module")
 def client():
     with distributed.LocalCluster(processes=False, n_workers=1, threads_per_worker=2,
