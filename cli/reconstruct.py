@@ -159,7 +159,7 @@ def _check_model_options(args) -> None:
         raise PhotostereoError(f"--roughness-mode: sets the roughness of the rough models "
                                f"({', '.join(ROUGH_MODELS)}); {chosen}")
     if args.max_iter is not None and args.model not in ROUGH_MODELS + (AUTO,) and args.loss == "l2":
-        raise PhotostereoError(f"--max-iter: --model {args.model} solves in closed form; the limit is for the "
+        raise PhotostereoError(f"--max-iter: --model {args.model} takes no iteration limit; it is for the "
                                "rough models, auto and a robust --loss")
 
 

@@ -287,8 +287,8 @@ def test_bad_options(good_stack, tmp_path, capfd, option, value, words):
     (["--roughness-mode", "pixel"], "--roughness-mode: sets the roughness of the rough models"),  # auto's own
     (["--model", "lambertian-robust", "--roughness-mode", "scene"], "--model lambertian-robust fits none"),
     (["--model", "fujii+specular", "--roughness-mode", "pixel"], "--model fujii+specular fits none"),
-    (["--model", "lambertian", "--max-iter", "5"], "--max-iter: --model lambertian solves in closed form"),
-    (["--model", "lambertian+specular", "--max-iter", "5"], "--model lambertian+specular solves in closed form"),
+    (["--model", "lambertian", "--max-iter", "5"], "--max-iter: --model lambertian takes no iteration limit"),
+    (["--model", "lambertian+specular", "--max-iter", "5"], "--model lambertian+specular takes no iteration"),
     (["--mean-depth", "5"], "--mean-depth: sets the depth of a perspective camera; give --K too"),
 ])
 def test_options_the_model_would_ignore_are_refused(good_stack, tmp_path, capfd, options, words):
