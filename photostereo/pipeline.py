@@ -271,11 +271,19 @@ def shape_aware_decision(stack: ImageStack, est: NormalEstimate, integrator: str
     return _decision_on(stack, est, _orthographic_height(est, integrator, integrate_options or {}))
 
 
+def _grid_stride(valid: np.ndarray) -> int:
+    """The stride of the shape-aware grid over the (H, W) bool ``valid`` pixels: about
+    :data:`SHAPE_AWARE_GRID_PIXELS` of them (:func:`photostereo.visibility.grid_stride`)."""
+    from photostereo.visibility import grid_stride
+
+    return grid_stride(int(valid.sum()), SHAPE_AWARE_GRID_PIXELS)
+
+
 def _decision_on(stack: ImageStack, est: NormalEstimate, height: np.ndarray) -> dict:
     """:func:`shape_aware_decision` on the first estimate's (H, W) ``height``, integrated already."""
-    from photostereo.visibility import cast_shadow_masks, grid_slices, grid_stride, interreflection
+    from photostereo.visibility import cast_shadow_masks, grid_slices, interreflection
 
-    stride = grid_stride(int(est.valid.sum()), SHAPE_AWARE_GRID_PIXELS)
+    stride = _grid_stride(est.valid)
     slices = grid_slices(est.valid, stride)
     if slices is None:
         return {"run": False, "interreflected_fraction": 0.0, "seen_in_cast_shadows": None,
@@ -425,10 +433,10 @@ def shape_aware_passes(stack: ImageStack, est: NormalEstimate, model: str, estim
     """
     from dataclasses import replace
 
-    from photostereo.visibility import cast_shadow_masks, grid_stride, interreflection
+    from photostereo.visibility import cast_shadow_masks, interreflection
 
     model, estimate_options = _first_choice(est, model, estimate_options)
-    stride = grid_stride(int(est.valid.sum()), SHAPE_AWARE_GRID_PIXELS)
+    stride = _grid_stride(est.valid)
     passes = [{"pass": 0, "residual": _median_residual(est)}]
     converged = False
     for number in range(1, SHAPE_AWARE_PASSES + 1):
@@ -517,7 +525,7 @@ def held_out_light_error(stack: ImageStack, model: str = AUTO, shape_aware: str 
     """
     from photostereo.conventions import check_int
     from photostereo.estimate import predict
-    from photostereo.visibility import cast_shadow_masks, grid_stride, interreflection
+    from photostereo.visibility import cast_shadow_masks, interreflection
 
     check_int("folds", folds, 2)
     if shape_aware is not None:
@@ -548,7 +556,7 @@ def held_out_light_error(stack: ImageStack, model: str = AUTO, shape_aware: str 
             predicted[shadowed] = 0.0
             if shape_aware == "shadows+interreflections":
                 predicted += interreflection(height, est.normals, est.albedo, lights, valid, shadowed,
-                                             stride=grid_stride(int(valid.sum()), SHAPE_AWARE_GRID_PIXELS))
+                                             stride=_grid_stride(valid))
         used = usable[held] & valid
         squared += float(((predicted - stack.images[held]) ** 2)[used].sum())
         observed += float(stack.images[held][used].sum())
