@@ -431,6 +431,12 @@ def shape_aware_passes(stack: ImageStack, est: NormalEstimate, model: str, estim
     >>> mean_error_deg(first), mean_error_deg(aware), aware.info["shape_aware"]["converged"]
     (0.41, 0.02, True)
     """
+    return _passes(stack, est, model, estimate_options, integrator, integrate_options or {}, interreflections)
+
+
+def _passes(stack: ImageStack, est: NormalEstimate, model: str, estimate_options: dict, integrator: str,
+            integrate_options: dict, interreflections: bool, first_height: np.ndarray | None = None):
+    """:func:`shape_aware_passes`, given the first estimate's (H, W) height where it is integrated already."""
     from dataclasses import replace
 
     from photostereo.visibility import cast_shadow_masks, interreflection
@@ -440,7 +446,8 @@ def shape_aware_passes(stack: ImageStack, est: NormalEstimate, model: str, estim
     passes = [{"pass": 0, "residual": _median_residual(est)}]
     converged = False
     for number in range(1, SHAPE_AWARE_PASSES + 1):
-        height = _orthographic_height(est, integrator, integrate_options or {})
+        height = (first_height if number == 1 and first_height is not None
+                  else _orthographic_height(est, integrator, integrate_options))
         shadowed = cast_shadow_masks(height, stack.light_directions, est.valid)
         corrected, interreflected = stack, 0.0
         if interreflections:
@@ -743,8 +750,9 @@ def reconstruct(
     if shape_aware:
         t0 = time.perf_counter()
         with stage("shape_aware", "re-estimating with the shadows and interreflections of the recovered shape"):
-            est = shape_aware_passes(stack, est, model, estimate_options or {}, integrator, integrate_options or {},
-                                     interreflections=shape_aware == "shadows+interreflections")
+            # the decision's height of the first estimate, where auto decided, starts the first pass
+            est = _passes(stack, est, model, estimate_options or {}, integrator, integrate_options or {},
+                          shape_aware == "shadows+interreflections", None if integrated is None else integrated[0])
         timings["shape_aware"] = time.perf_counter() - t0
         integrated = None  # of the first estimate, not of this one
     if decision is not None:

@@ -225,3 +225,24 @@ def test_a_declined_decision_integrates_the_estimate_once(monkeypatch):
     assert declined.estimate.info["shape_aware"]["decision"]["run"] is False and len(calls) == 1
     off = reconstruct(stack, "lambertian-robust", shape_aware=None, make_mesh=False)
     assert len(calls) == 2 and np.array_equal(declined.height, off.height, equal_nan=True)
+
+
+def test_where_auto_runs_the_passes_the_first_starts_from_the_decisions_height(monkeypatch):
+    """auto's passes give the bits of the passes asked for by name, with no more solves: the first
+    pass takes the height the decision integrated."""
+    from pathlib import Path
+
+    import photostereo.integrate as integration
+    from photostereo.io import load_stack
+
+    stack = load_stack(Path(__file__).parent / "data" / "gi" / "bowl")
+    calls = []
+    solve = integration.integrate
+    monkeypatch.setattr(integration, "integrate", lambda *args, **kwargs: calls.append(1) or solve(*args, **kwargs))
+    auto = reconstruct(stack, "lambertian-robust", make_mesh=False)
+    auto_solves = len(calls)
+    named = reconstruct(stack, "lambertian-robust", shape_aware="shadows+interreflections", make_mesh=False)
+    assert auto.estimate.info["shape_aware"]["decision"]["run"]
+    assert auto_solves == len(calls) - auto_solves == len(auto.estimate.info["shape_aware"]["passes"])
+    assert np.array_equal(auto.estimate.normals, named.estimate.normals, equal_nan=True)
+    assert np.array_equal(auto.height, named.height, equal_nan=True)
