@@ -105,7 +105,8 @@ def _order_statistics(level, ranks):
     """The ``ranks``-th smallest of the positive ``level`` ((R,) ascending int64 ranks) and how
     many levels lie below each, by a histogram of the leading bits of their float64 patterns
     (in the order of the values, for positive floats), then a selection in the ranks' buckets
-    alone (several times cheaper than sorting their ~10,000 members each).
+    alone (several times cheaper than sorting their ~10,000 members each), or a sort of a
+    bucket that holds several ranks.
 
     Returns
     -------
@@ -141,15 +142,27 @@ def _order_statistics(level, ranks):
             s = slot[b]
             members[filled[s]] = level[i]
             filled[s] += 1
+    # A bucket that holds several ranks is sorted once: a flat stretch of a render puts 100,000
+    # equal levels in one bucket, and a selection for each of its ranks cost several times more.
+    shared = np.zeros(count, dtype=np.int64)
+    for e in range(ranks.size):
+        shared[slot[bucket[e]]] += 1
+    for s in range(count):
+        if shared[s] > 1:
+            members[offsets[s]:offsets[s + 1]].sort()
     values = np.empty(ranks.size)
     below = np.empty(ranks.size, dtype=np.int64)
     for e in range(ranks.size):
         s, first = slot[bucket[e]], end[bucket[e]] - histogram[bucket[e]]
         in_bucket = members[offsets[s]:offsets[s + 1]]
-        value = _select_pair(in_bucket, ranks[e] - first, ranks[e] - first)[0]
-        smaller = 0
-        for x in in_bucket:
-            smaller += x < value
+        if shared[s] > 1:
+            value = in_bucket[ranks[e] - first]
+            smaller = np.searchsorted(in_bucket, value, side="left")
+        else:
+            value = _select_pair(in_bucket, ranks[e] - first, ranks[e] - first)[0]
+            smaller = 0
+            for x in in_bucket:
+                smaller += x < value
         values[e], below[e] = value, first + smaller
     return values, below
 
