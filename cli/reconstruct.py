@@ -44,6 +44,10 @@ def register(subparsers) -> None:
     p.add_argument("--roughness-mode", choices=("scene", "pixel"),
                    help="rough models: one roughness for the scene or one per pixel (default: scene; auto "
                         "chooses its own)")
+    p.add_argument("--roughness-evidence", choices=("required", "ignored"),
+                   help="rough models with one roughness for the scene: keep the fitted roughness only where "
+                        "the data are evidence of it by auto's rules, else fit at roughness 0 and say why in "
+                        "report.json (required, the default), or keep it always (ignored)")
     p.add_argument("--max-iter", type=int, metavar="N",
                    help="iteration limit of the rough solvers, auto's and a robust --loss's")
     p.add_argument("--trim", nargs="?", const="0.1,0.5", metavar="DARK,BRIGHT",
@@ -150,13 +154,19 @@ def _passes_asked_for(args) -> bool:
 
 
 def _check_model_options(args) -> None:
-    """Refuse ``--roughness-mode`` and ``--max-iter`` where the model would ignore them."""
+    """Refuse ``--roughness-mode``, ``--roughness-evidence`` and ``--max-iter`` where the model would ignore them."""
     from photostereo.errors import PhotostereoError
     from photostereo.estimate import AUTO, ROUGH_MODELS
 
     if args.roughness_mode is not None and args.model not in ROUGH_MODELS:
         chosen = "auto chooses its own" if args.model == AUTO else f"--model {args.model} fits none"
         raise PhotostereoError(f"--roughness-mode: sets the roughness of the rough models "
+                               f"({', '.join(ROUGH_MODELS)}); {chosen}")
+    if args.roughness_evidence is not None and (args.model not in ROUGH_MODELS or args.roughness_mode == "pixel"):
+        chosen = ("auto decides by the same rules" if args.model == AUTO
+                  else "--roughness-mode pixel fits one per pixel" if args.model in ROUGH_MODELS
+                  else f"--model {args.model} fits none")
+        raise PhotostereoError(f"--roughness-evidence: judges the one roughness for the scene of the rough models "
                                f"({', '.join(ROUGH_MODELS)}); {chosen}")
     if args.max_iter is not None and args.model not in ROUGH_MODELS + (AUTO,) and args.loss == "l2":
         raise PhotostereoError(f"--max-iter: --model {args.model} takes no iteration limit; it is for the "
@@ -259,6 +269,12 @@ def run(args) -> int:
                 raise PhotostereoError("--loss: not available when the stack is estimated in bands (--memory, "
                                        "--tile-rows, --dask); give more --memory or leave --loss out")
             options["loss"] = args.loss
+        if args.roughness_evidence is not None:
+            if rows is not None:
+                raise PhotostereoError("--roughness-evidence: not available when the stack is estimated in bands "
+                                       "(--memory, --tile-rows, --dask), which require it; give more --memory or "
+                                       "leave it out")
+            options["roughness_evidence"] = args.roughness_evidence == "required"
         if args.refine_intensities and rows is not None:
             raise PhotostereoError("--refine-intensities: not available when the stack is estimated in bands "
                                    "(--memory, --tile-rows, --dask); give more --memory or leave it out")
@@ -283,6 +299,8 @@ def run(args) -> int:
                                                   Path(args.cache_dir) if args.cache_dir else tmp, budget)
         if "selection" in result.estimate.info:
             progress.say(result.estimate.info["selection"]["summary"])
+        if "roughness_evidence" in result.estimate.info:
+            progress.say(result.estimate.info["roughness_evidence"]["summary"])
         warn_unconverged(result.estimate)
         with progress.stage("write", f"writing {out}"):
             write_outputs(tmp, result, args, progress.timings, time.perf_counter() - start,

@@ -913,7 +913,7 @@ def read_sample_rows(source, count: int = 64):
 
 
 def fit_scene_roughness(source, model: str, *, roughness_mode: str = "scene", max_iter: int | None = None,
-                        sample_rows: int = 64, noise=None) -> tuple[float, float | None]:
+                        sample_rows: int = 64, noise=None) -> tuple[float, float | None, dict | None]:
     """The shared roughness of a rough model, and its exposure, fitted on evenly spaced rows of the mask.
 
     Parameters
@@ -924,7 +924,9 @@ def fit_scene_roughness(source, model: str, *, roughness_mode: str = "scene", ma
     sample_rows : int
         Rows read (one band each) for the fit.
     noise : photostereo.noise.NoiseModel, optional
-        Decides which observations are dark (else the loader's flags).
+        Decides which observations are dark (else the loader's flags); in scene
+        mode, also whether the fitted roughness is evidence of roughness (else it
+        is 0), as in memory (:func:`photostereo.estimate.fit_observations`).
 
     Returns
     -------
@@ -933,13 +935,17 @@ def fit_scene_roughness(source, model: str, *, roughness_mode: str = "scene", ma
     exposure : float or None
         The exposure of the models not linear in albedo
         (:func:`photostereo.estimate.oren_nayar.fit_oren_nayar`); None for the others.
+    evidence : dict or None
+        :func:`photostereo.estimate.select.scene_roughness_evidence` of the sample
+        rows' fit, where it was judged.
     """
     grey, usable, saturated, colour, _ = read_sample_rows(source, sample_rows)
     if noise is not None:
         usable = noise.usable(grey, saturated)
+    # A per-pixel roughness takes the scene value as its prior's centre, unjudged.
     fit, _, _ = fit_observations(grey, usable, colour, source.light_directions, model, roughness_mode="scene",
-                                 max_iter=max_iter)
-    return float(fit.info["roughness"]), fit.info.get("exposure")
+                                 max_iter=max_iter, noise=noise if roughness_mode == "scene" else None)
+    return float(fit.info["roughness"]), fit.info.get("exposure"), fit.info.get("roughness_evidence")
 
 
 def stack_noise(source):
@@ -1062,9 +1068,12 @@ def resolve_model(source, model: str, roughness_mode: str, max_iter: int | None)
             info["selection"]["banded_roughness_mode"] = roughness_mode
     check_tiled_model(model)
     if model in ROUGH_MODELS and scene_roughness is None:
-        scene_roughness, exposure = fit_scene_roughness(source, model, max_iter=max_iter, noise=noise)
+        scene_roughness, exposure, evidence = fit_scene_roughness(source, model, roughness_mode=roughness_mode,
+                                                                  max_iter=max_iter, noise=noise)
         if exposure is not None:
             info["exposure"] = exposure
+        if evidence is not None:
+            info["roughness_evidence"] = evidence
     if scene_roughness is not None:
         info.update(roughness=scene_roughness, roughness_mode=roughness_mode)
     if model in ROUGH_MODELS:

@@ -290,6 +290,12 @@ def test_bad_options(good_stack, tmp_path, capfd, option, value, words):
     (["--model", "lambertian", "--max-iter", "5"], "--max-iter: --model lambertian takes no iteration limit"),
     (["--model", "lambertian+specular", "--max-iter", "5"], "--model lambertian+specular takes no iteration"),
     (["--mean-depth", "5"], "--mean-depth: sets the depth of a perspective camera; give --K too"),
+    (["--roughness-evidence", "ignored"], "--roughness-evidence: judges the one roughness for the scene"),
+    (["--model", "lambertian-robust", "--roughness-evidence", "required"], "--model lambertian-robust fits none"),
+    (["--model", "fujii", "--roughness-mode", "pixel", "--roughness-evidence", "ignored"],
+     "--roughness-mode pixel fits one per pixel"),
+    (["--model", "oren-nayar", "--roughness-evidence", "ignored", "--tile-rows", "8"],
+     "--roughness-evidence: not available when the stack is estimated in bands"),
 ])
 def test_options_the_model_would_ignore_are_refused(good_stack, tmp_path, capfd, options, words):
     """An option that would change nothing is an error, not silently dropped."""

@@ -516,3 +516,77 @@ def test_auto_holds_like_oren_nayar_where_most_lit_observations_are_shadowed(noi
               for model, est in estimates.items()}
     assert estimates["auto"].info["model"] == "oren-nayar"
     assert errors["auto"] <= errors["oren-nayar"] + 0.05
+
+
+# ------------------------------------------------------------ scene roughness evidence
+
+
+def test_scene_roughness_evidence_keeps_a_rendered_roughness_and_declines_a_forced_one():
+    """Rendered sigma 0.4: kept, explaining about all of Lambertian's misfit. A Lambertian
+    render fitted at a forced sigma 0.3: the fit is worse than Lambertian on most pixels,
+    so it is no evidence (there is no gain to share)."""
+    from photostereo.estimate.oren_nayar import fit_oren_nayar
+    from photostereo.estimate.select import scene_roughness_evidence
+    from photostereo.noise import NoiseModel
+
+    noise = NoiseModel(offset=0.001 ** 2, gain=0.0)
+    verdicts = {}
+    for name, rendered, forced in (("rough", 0.4, {}), ("lambertian", 0.0, {"roughness_init": 0.3,
+                                                                           "roughness_fixed": True})):
+        stack = render(model="oren-nayar", roughness=rendered)
+        y, usable = masked_observations(stack)
+        start = fit_lambertian_robust(y, stack.light_directions, usable)
+        rough = fit_oren_nayar(y, stack.light_directions, usable, start.normals, start.albedo, **forced)
+        verdicts[name] = scene_roughness_evidence(y, usable, stack.light_directions, start, rough, "oren-nayar",
+                                                  noise)
+    assert verdicts["rough"]["admitted"] and verdicts["rough"]["explained"] > 0.9
+    assert abs(verdicts["rough"]["fitted_roughness"] - 0.4) < 0.01
+    assert not verdicts["lambertian"]["admitted"] and verdicts["lambertian"]["gain_share_top10"] is None
+    assert "not evidence of roughness" in verdicts["lambertian"]["summary"]
+    assert verdicts["rough"]["pixels"] == int(stack.mask.sum())  # under EVIDENCE_PIXELS: every pixel
+
+
+def test_rough_models_keep_their_rendered_roughness_with_the_evidence_rule():
+    """The rule changes nothing where the roughness is real: each rough model on its own render."""
+    for model, roughness in (("oren-nayar", 0.5), ("fujii", 0.7), ("eon", 0.6), ("oren-nayar-full", 0.4)):
+        stack = render(model=model, roughness=roughness, noise=0.01)
+        est = estimate_normals(stack, model)
+        assert est.info["roughness_evidence"]["admitted"], (model, est.info["roughness_evidence"])
+        assert abs(est.info["roughness"] - roughness) < 0.05, model
+
+
+def test_roughness_evidence_rejects_a_non_boolean():
+    with pytest.raises(PhotostereoError, match="roughness_evidence"):
+        estimate_normals(render(), "oren-nayar", roughness_evidence="yes")
+
+
+@pytest.mark.realdata
+def test_oren_nayar_declines_a_roughness_that_lowers_the_residual_but_worsens_the_normals():
+    """UW's matte grey sphere with its lights.txt: a scene sigma of 0.16 lowers the misfit and
+    takes the normals from 4.65 to 5.77 deg (against the sphere fitted to the mask). It explains
+    12% of Lambertian's misfit beyond the noise: not evidence, so Oren-Nayar is fitted at 0
+    and no worse than robust Lambertian (#16)."""
+    from tests.conftest import data_root
+    from photostereo.calibration import sphere_from_mask, sphere_normals
+    from photostereo.io import load_stack
+
+    uw = data_root() / "UW_psmImages" / "psmImages"
+    if not (uw / "gray.txt").exists():
+        pytest.skip(f"UW psmImages not found under {uw}")
+    gray = load_stack(uw / "gray.txt")
+    truth = sphere_normals(sphere_from_mask(gray.mask), gray.shape, 0.8)
+    inner = np.isfinite(truth[..., 0]) & gray.mask
+
+    def error(est):
+        cos = np.clip(np.sum(np.nan_to_num(est.normals[inner]) * truth[inner], axis=1), -1, 1)
+        return float(np.degrees(np.arccos(cos)).mean())
+
+    judged = estimate_normals(gray, "oren-nayar")
+    kept = estimate_normals(gray, "oren-nayar", roughness_evidence=False)
+    lambertian = estimate_normals(gray, "lambertian-robust")
+    evidence = judged.info["roughness_evidence"]
+    assert not evidence["admitted"] and judged.info["roughness"] == 0.0
+    assert evidence["fitted_roughness"] == pytest.approx(kept.info["roughness"]) and kept.info["roughness"] > 0.1
+    assert np.nanmean(kept.residual[gray.mask]) < np.nanmean(judged.residual[gray.mask])  # the richer fits better
+    assert error(kept) > error(judged) + 0.5  # ... and its normals are worse
+    assert error(judged) <= error(lambertian) + 0.01

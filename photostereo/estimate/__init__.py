@@ -254,6 +254,7 @@ def estimate_normals(
     loss: str = "l2",
     exclude: np.ndarray | None = None,
     decision_progress=None,
+    roughness_evidence: bool = True,
 ) -> NormalEstimate:
     """Estimate normals, albedo (and roughness) over a stack's mask.
 
@@ -305,6 +306,13 @@ def estimate_normals(
     decision_progress : callable, optional
         ``"auto"`` only: called as ``decision_progress(done, total)`` after each
         step of the model decision (:func:`photostereo.estimate.select.select_model`).
+    roughness_evidence : bool
+        The rough models with one roughness for the scene: keep the fitted
+        roughness only where the data are evidence of it, by ``auto``'s rules
+        (:func:`photostereo.estimate.select.scene_roughness_evidence`: clear of 0,
+        a gain most pixels share, at least a fifth of Lambertian's misfit beyond
+        the noise explained); else the model is fitted at roughness 0 and
+        ``info["roughness_evidence"]`` says why. False keeps the fitted value.
 
     Returns
     -------
@@ -337,6 +345,7 @@ def estimate_normals(
     """
     _check_arguments(stack, model, roughness_mode, regions, max_iter, tile_pixels, progress, trim, loss, exclude,
                      decision_progress)
+    check_type("roughness_evidence", roughness_evidence, (bool, np.bool_), "True or False")
     start = time.perf_counter()
     colour = masked_colour(stack)
     # As masked_observations, from the one gather of the mask; the baseline converts a block at a time.
@@ -350,7 +359,8 @@ def estimate_normals(
     fit, albedo_c, timings, model = _fit_model(stack, model, intensities, usable, colour, noise, saturated,
                                                roughness_mode=roughness_mode, regions=regions, max_iter=max_iter,
                                                tile_pixels=tile_pixels, progress=progress, loss=loss,
-                                               trim=trim, decision_progress=decision_progress, lambertian=lambertian)
+                                               trim=trim, decision_progress=decision_progress, lambertian=lambertian,
+                                               roughness_evidence=bool(roughness_evidence))
     distrust_unseen_and_unlit(fit, albedo_c, model)
     timings["total"] = time.perf_counter() - start
     estimate = to_maps(stack.mask, stack.num_lights, fit, albedo_c, model, timings)
@@ -444,7 +454,8 @@ def _observations_to_fit(stack: ImageStack, model: str, intensities: np.ndarray,
 
 
 def _fit_model(stack: ImageStack, model: str, intensities, usable, colour, noise, saturated, *, roughness_mode,
-               regions, max_iter, tile_pixels, progress, loss, trim, decision_progress, lambertian):
+               regions, max_iter, tile_pixels, progress, loss, trim, decision_progress, lambertian,
+               roughness_evidence=True):
     """Fit the P masked pixels: ``"auto"`` decides the model and the roughness mode itself.
 
     Returns :func:`fit_observations`'s fit, albedo and timings, and the model fitted.
@@ -461,7 +472,7 @@ def _fit_model(stack: ImageStack, model: str, intensities, usable, colour, noise
     fit, albedo_c, timings = fit_observations(
         intensities, usable, colour, stack.light_directions, model, roughness_mode=roughness_mode,
         region_labels=region_labels, max_iter=max_iter, tile_pixels=tile_pixels, progress=progress, noise=noise,
-        loss=loss)
+        loss=loss, roughness_evidence=roughness_evidence)
     return fit, albedo_c, timings, model
 
 
@@ -549,6 +560,7 @@ def fit_observations(
     noise=None,
     loss: str = "l2",
     lambertian: PixelFit | None = None,
+    roughness_evidence: bool = True,
 ):
     """The pixel-level core of :func:`estimate_normals`, on P pixels' observations.
 
@@ -586,6 +598,11 @@ def fit_observations(
     lambertian : PixelFit, optional
         ``fit_lambertian_robust(intensities, lights, usable)`` when the caller has
         it already (not for ``"lambertian"``); used instead of fitting it again.
+    roughness_evidence : bool
+        Rough models fitting one roughness for the scene here, given ``noise``:
+        keep the fitted roughness only where it is evidence of roughness
+        (:func:`~photostereo.estimate.select.scene_roughness_evidence`), else fit
+        at roughness 0 (``info["roughness_evidence"]`` says which and why).
 
     Returns
     -------
@@ -628,9 +645,22 @@ def fit_observations(
     timings["lambertian"] = time.perf_counter() - start
     if model in ROUGH_MODELS:
         t0 = time.perf_counter()
-        fit = _fit_rough(fit, intensities, usable, lights, model, roughness_mode, region_labels, max_iter,
+        start_fit = fit
+        fit = _fit_rough(start_fit, intensities, usable, lights, model, roughness_mode, region_labels, max_iter,
                          progress, scene_roughness, scene_exposure, noise)
         timings["rough_fit"] = time.perf_counter() - t0
+        if (roughness_evidence and noise is not None and roughness_mode == "scene" and scene_roughness is None
+                and float(fit.info["roughness"]) > 0.0):
+            from photostereo.estimate.select import scene_roughness_evidence
+
+            t0 = time.perf_counter()
+            evidence = scene_roughness_evidence(intensities, usable, lights, start_fit, fit, model, noise)
+            if not evidence["admitted"]:  # the model's zero-roughness limit, Lambert's shading
+                scene_roughness = 0.0
+                fit = _fit_rough(start_fit, intensities, usable, lights, model, roughness_mode, region_labels,
+                                 max_iter, None, scene_roughness, scene_exposure, noise)
+            fit.info["roughness_evidence"] = evidence
+            timings["roughness_evidence"] = time.perf_counter() - t0
     if model in SPECULAR_MODELS:
         from photostereo.estimate.specular import fit_diffuse_specular, lobe_light
 

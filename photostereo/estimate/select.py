@@ -78,7 +78,8 @@ from photostereo.reflectance import ROUGHNESS_BOUNDS, ROUGHNESS_UNITS, radiance,
 __all__ = [
     "pixel_rss", "information_criterion", "gain_spread", "choose", "roughness_std",
     "roughness_levels", "segment_roughness", "upsample_labels", "refine_region_boundaries", "decision_grid",
-    "select_model", "held_out_error", "compare_held_out", "trimming_pays", "fit_auto"
+    "select_model", "held_out_error", "compare_held_out", "trimming_pays", "fit_auto",
+    "scene_roughness_evidence", "EVIDENCE_PIXELS"
 ]
 
 
@@ -1620,6 +1621,108 @@ def _explained(lambertian: dict, candidate: dict) -> float | None:
     """Share of Lambertian's noise scale above 1 that a candidate removes (None when it has none)."""
     excess = lambertian["noise_scale"] - 1.0
     return (lambertian["noise_scale"] - candidate["noise_scale"]) / excess if excess > 0 else None
+
+
+EVIDENCE_PIXELS = 4096
+"""Pixels (evenly spaced) on which :func:`scene_roughness_evidence` scores a fitted scene roughness."""
+
+
+def scene_roughness_evidence(intensities, usable, lights, lambertian: PixelFit, rough: PixelFit, model: str,
+                             noise: NoiseModel, *, pixels: int = EVIDENCE_PIXELS, noise_floor: float = 1e-6) -> dict:
+    """Whether a rough model's fitted scene roughness is evidence of roughness, by ``auto``'s rules.
+
+    A shared roughness lowers any misfit a little, whatever its cause (gloss,
+    interreflection, errors in the lights), and the normals then follow that
+    misfit. So, as ``auto`` does for its candidates, the roughness counts only
+    when it stands clear of 0 (:data:`ZERO_ROUGHNESS_SE` standard errors), most
+    pixels share its gain over Lambertian (:data:`MAX_GAIN_SHARE`) and it
+    explains at least :data:`MIN_EXPLAINED` of Lambertian's misfit beyond the
+    noise model. Scored by chi-square under ``noise`` on up to ``pixels`` evenly
+    spaced pixels that both fits have.
+
+    Parameters
+    ----------
+    intensities : (K, P) float
+        Grey observations.
+    usable : (K, P) bool
+        The observations both fits used.
+    lights : (K, 3) float
+    lambertian : PixelFit
+        The robust Lambertian fit of ``usable`` (the rough fit's start).
+    rough : PixelFit
+        The rough model's fit at its scene roughness (``info["roughness"]``, and
+        ``info["exposure"]`` for the models not linear in albedo).
+    model : str
+        One of the rough models of :data:`photostereo.reflectance.MODELS`.
+    noise : photostereo.noise.NoiseModel
+    pixels : int
+    noise_floor : float
+        Least noise standard deviation of an observation's weight.
+
+    Returns
+    -------
+    evidence : dict
+        ``admitted`` (bool), ``fitted_roughness``, ``roughness_unit``,
+        ``roughness_zero``, ``explained``, ``gain_share_top10``,
+        ``pixels_improved``, ``pixels`` (those scored) and ``summary`` (a line saying
+        what was decided and why).
+
+    References
+    ----------
+    .. [1] The model selection of the README, section "Using it" (``--model auto``).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo import synthetic
+    >>> from photostereo.estimate import fit_lambertian_robust, masked_observations
+    >>> from photostereo.estimate.oren_nayar import fit_oren_nayar
+    >>> from photostereo.estimate.select import scene_roughness_evidence
+    >>> from photostereo.noise import NoiseModel
+    >>> scene = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(12, polar_deg=45.0),
+    ...                          model="oren-nayar", roughness=0.5, albedo=0.6, noise=0.005, seed=2)
+    >>> stack = scene.to_stack()
+    >>> y, usable = masked_observations(stack)
+    >>> start = fit_lambertian_robust(y, stack.light_directions, usable)
+    >>> rough = fit_oren_nayar(y, stack.light_directions, usable, start.normals, start.albedo)
+    >>> evidence = scene_roughness_evidence(y, usable, stack.light_directions, start, rough, "oren-nayar",
+    ...                                     NoiseModel(offset=0.005 ** 2, gain=0.0))
+    >>> evidence["admitted"], evidence["explained"] > 0.9
+    (True, True)
+    """
+    dims: dict = {}
+    y = check_array("intensities", intensities, ("K", "P"), dtype_kind="fiu", dims=dims)
+    used = check_array("usable", usable, ("K", "P"), dtype_kind="b", dims=dims)
+    value = np.asarray(rough.info["roughness_parameter_value"], dtype=np.float64)
+    error = np.asarray(rough.info["roughness_parameter_std_error"], dtype=np.float64)
+    both = (lambertian.valid & rough.valid & np.all(np.isfinite(lambertian.normals), axis=1)
+            & np.all(np.isfinite(rough.normals), axis=1))
+    have = np.flatnonzero(both)
+    cols = have[::max(1, int(np.ceil(have.size / pixels)))] if have.size else have
+    obs, seen = np.nan_to_num(np.asarray(y[:, cols], np.float64)), used[:, cols]
+    weights = np.where(seen, 1.0 / np.maximum(noise.variance(obs), noise_floor ** 2), 0.0)
+    chi2_lambertian = pixel_rss("lambertian", obs, seen, lights, lambertian.normals[cols],
+                                np.nan_to_num(lambertian.albedo[cols]), 0.0, weights)
+    exposure = float(rough.info.get("exposure") or 1.0)  # image value of unit reflectance (EON, full ON)
+    roughness = rough.roughness[cols] if rough.roughness is not None else float(rough.info["roughness"])
+    predicted = exposure * radiance(model, rough.normals[cols], lights, rough.albedo[cols] / exposure, roughness)
+    residual = np.where(seen, predicted - obs, 0.0)
+    chi2_rough = np.einsum("kp,kp,kp->p", residual, residual, weights)
+    total = max(int(seen.sum()), 1)
+    candidate = {"granularity": "scene", "noise_scale": float(chi2_rough.sum()) / total,
+                 **gain_spread(chi2_lambertian, chi2_rough)}
+    candidate["explained"] = _explained({"noise_scale": float(chi2_lambertian.sum()) / total}, candidate)
+    zero = bool(np.all(~(value > ZERO_ROUGHNESS_SE * error)))
+    admitted = bool(cols.size) and not zero and _admissible(candidate)
+    fitted, unit = float(rough.info["roughness"]), ROUGHNESS_UNITS[model]
+    share, explained = candidate["gain_share_top10"], candidate["explained"]
+    why = ("within 2 standard errors of 0" if zero else
+           f"{'no' if share is None else f'{share:.0%} of its'} gain over Lambertian from 10% of the pixels, "
+           f"{'none' if explained is None else f'{explained:.0%}'} of Lambertian's misfit beyond the noise explained")
+    verdict = "kept" if admitted else "not evidence of roughness: fitted at 0"
+    return {"admitted": admitted, "fitted_roughness": fitted, "roughness_unit": unit, "roughness_zero": zero,
+            "explained": explained, "gain_share_top10": share, "pixels_improved": candidate["pixels_improved"],
+            "pixels": int(cols.size), "summary": f"{model} roughness {fitted:.3f} ({unit}): {why}; {verdict}"}
 
 
 def _admissible(candidate: dict) -> bool:
