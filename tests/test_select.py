@@ -590,3 +590,19 @@ def test_oren_nayar_declines_a_roughness_that_lowers_the_residual_but_worsens_th
     assert np.nanmean(kept.residual[gray.mask]) < np.nanmean(judged.residual[gray.mask])  # the richer fits better
     assert error(kept) > error(judged) + 0.5  # ... and its normals are worse
     assert error(judged) <= error(lambertian) + 0.01
+
+
+@pytest.mark.parametrize("lights, judged", [(4, True), (3, False)])
+def test_few_lights_keep_a_rendered_roughness(lights, judged):
+    """The stability sweep's few lights (sigma 0.4): with 4, the gain is judged on the pixels
+    with 4 usable observations, as auto's are (with the 3-observation pixels, which either
+    model fits exactly, the share read 0.91 and sigma was declined: 9.97 deg against 2.42);
+    with 3 no pixel has 4, so nothing is judged and the fitted value stays."""
+    from benchmarks.scenes import build_scene
+    from benchmarks.stability import BASE
+
+    stack = build_scene(BASE.with_(lights=lights)).stack
+    evidence = estimate_normals(stack, "oren-nayar").info["roughness_evidence"]
+    assert evidence["admitted"] and evidence["judged"] == judged, evidence
+    if judged:
+        assert evidence["gain_share_top10"] < 0.9 and evidence["explained"] > 0.9

@@ -244,6 +244,27 @@ def test_rough_models_in_bands_share_one_roughness(tmp_path):
     assert np.nanmean(np.abs(est.normals - whole.normals)) < 1e-3
 
 
+def test_bands_judge_the_scene_roughness_as_in_memory(tmp_path):
+    """The rendered sigma 0.4 is evidence in bands too; UW gray's sigma (which only lowers the
+    misfit) is declined in bands as in memory, so both fit it at 0."""
+    from tests.conftest import data_root
+
+    scene = sy.render(sy.sphere((48, 40)), sy.grid_lights(5, 4, max_polar_deg=60), model="oren-nayar",
+                      roughness=0.4, albedo=0.6, channels=3, noise=0.005, seed=4)
+    sy.write_scene(scene, tmp_path / "rough")
+    banded = estimate_in_tiles(open_lazy_stack(find_stack_files(tmp_path / "rough"), tmp_path), "oren-nayar", rows=9)
+    assert banded.info["roughness_evidence"]["admitted"] and banded.info["roughness"] > 0.35
+    uw = data_root() / "UW_psmImages" / "psmImages"
+    if not (uw / "gray.txt").exists():
+        pytest.skip(f"UW psmImages not found under {uw}")
+    files = find_stack_files(uw / "gray.txt")
+    banded = estimate_in_tiles(open_lazy_stack(files, tmp_path), "oren-nayar", rows=64)
+    whole = estimate_normals(load_files(files), "oren-nayar")
+    for estimate in (banded, whole):
+        assert not estimate.info["roughness_evidence"]["admitted"] and estimate.info["roughness"] == 0.0
+    assert banded.info["roughness_evidence"]["fitted_roughness"] > 0.1
+
+
 def test_auto_in_bands_picks_a_rough_model_for_a_rough_scene(tmp_path):
     from photostereo.evaluate import angular_error
 

@@ -1638,7 +1638,10 @@ def scene_roughness_evidence(intensities, usable, lights, lambertian: PixelFit, 
     pixels share its gain over Lambertian (:data:`MAX_GAIN_SHARE`) and it
     explains at least :data:`MIN_EXPLAINED` of Lambertian's misfit beyond the
     noise model. Scored by chi-square under ``noise`` on up to ``pixels`` evenly
-    spaced pixels that both fits have.
+    spaced pixels that both fits have, with at least
+    :data:`MIN_DECISION_OBSERVATIONS` usable observations (``auto``'s eligible
+    pixels); with fewer than :data:`MIN_DECISION_PIXELS` of them nothing is
+    judged and the roughness is kept.
 
     Parameters
     ----------
@@ -1662,7 +1665,7 @@ def scene_roughness_evidence(intensities, usable, lights, lambertian: PixelFit, 
     Returns
     -------
     evidence : dict
-        ``admitted`` (bool), ``fitted_roughness``, ``roughness_unit``,
+        ``admitted`` (bool), ``judged`` (bool), ``fitted_roughness``, ``roughness_unit``,
         ``roughness_zero``, ``explained``, ``gain_share_top10``,
         ``pixels_improved``, ``pixels`` (those scored) and ``summary`` (a line saying
         what was decided and why).
@@ -1695,8 +1698,9 @@ def scene_roughness_evidence(intensities, usable, lights, lambertian: PixelFit, 
     used = check_array("usable", usable, ("K", "P"), dtype_kind="b", dims=dims)
     value = np.asarray(rough.info["roughness_parameter_value"], dtype=np.float64)
     error = np.asarray(rough.info["roughness_parameter_std_error"], dtype=np.float64)
+    # auto's eligible pixels: with the normal and albedo, fewer observations leave nothing to judge by
     both = (lambertian.valid & rough.valid & np.all(np.isfinite(lambertian.normals), axis=1)
-            & np.all(np.isfinite(rough.normals), axis=1))
+            & np.all(np.isfinite(rough.normals), axis=1) & (used.sum(axis=0) >= MIN_DECISION_OBSERVATIONS))
     have = np.flatnonzero(both)
     cols = have[::max(1, int(np.ceil(have.size / pixels)))] if have.size else have
     obs, seen = np.nan_to_num(np.asarray(y[:, cols], np.float64)), used[:, cols]
@@ -1713,14 +1717,17 @@ def scene_roughness_evidence(intensities, usable, lights, lambertian: PixelFit, 
                  **gain_spread(chi2_lambertian, chi2_rough)}
     candidate["explained"] = _explained({"noise_scale": float(chi2_lambertian.sum()) / total}, candidate)
     zero = bool(np.all(~(value > ZERO_ROUGHNESS_SE * error)))
-    admitted = bool(cols.size) and not zero and _admissible(candidate)
+    judged = cols.size >= MIN_DECISION_PIXELS
+    admitted = not judged or (not zero and _admissible(candidate))
     fitted, unit = float(rough.info["roughness"]), ROUGHNESS_UNITS[model]
     share, explained = candidate["gain_share_top10"], candidate["explained"]
-    why = ("within 2 standard errors of 0" if zero else
+    why = (f"too few pixels with {MIN_DECISION_OBSERVATIONS} usable observations to judge it" if not judged else
+           "within 2 standard errors of 0" if zero else
            f"{'no' if share is None else f'{share:.0%} of its'} gain over Lambertian from 10% of the pixels, "
            f"{'none' if explained is None else f'{explained:.0%}'} of Lambertian's misfit beyond the noise explained")
     verdict = "kept" if admitted else "not evidence of roughness: fitted at 0"
-    return {"admitted": admitted, "fitted_roughness": fitted, "roughness_unit": unit, "roughness_zero": zero,
+    return {"admitted": admitted, "judged": judged, "fitted_roughness": fitted, "roughness_unit": unit,
+            "roughness_zero": zero,
             "explained": explained, "gain_share_top10": share, "pixels_improved": candidate["pixels_improved"],
             "pixels": int(cols.size), "summary": f"{model} roughness {fitted:.3f} ({unit}): {why}; {verdict}"}
 
