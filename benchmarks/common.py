@@ -333,6 +333,9 @@ def score(estimate, mask: np.ndarray, normals_gt=None) -> dict:
     scene = estimate.info.get("roughness")
     if isinstance(scene, (int, float)):
         out["roughness_scene"] = float(scene)
+    evidence = estimate.info.get("roughness_evidence")
+    if evidence is not None and not evidence["admitted"]:  # fitted, then declined as no evidence of roughness
+        out["roughness_declined"] = float(evidence["fitted_roughness"])
     for key in ("iterations_mean", "iterations_max", "condition"):
         if key in estimate.info:
             out[key] = estimate.info[key]

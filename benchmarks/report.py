@@ -177,8 +177,13 @@ def headlines(data: dict) -> list[str]:
         fitted = [(n, v) for n, v in fitted if v is not None]
         if fitted:
             rough = [f"{n} {v:.2f}" for n, v in fitted if v > ROUGH_SIGMA]
+            declined = [(s["name"], _by_method(s["records"]).get(DEFAULT_METHOD, {}).get("roughness_declined"))
+                        for s in real["stacks"]]
+            declined = [f"{n} {v:.2f}" for n, v in declined if v is not None]
             out.append(f"- Fitted scene σ above {ROUGH_SIGMA:g} rad on {len(rough)} of {len(fitted)} real stacks"
                        + (f" ({', '.join(rough)})" if rough else "")
+                       + (f"; fitted, then declined as no evidence of roughness (fitted at 0) on {len(declined)}"
+                          f" ({', '.join(declined)})" if declined else "")
                        + "; elsewhere the Oren–Nayar fit settles at σ ≈ 0, the robust Lambertian answer.")
     ext = (data.get("external") or {}).get("modules", {})
     on_speed = (ext.get("bench_oren_nayar") or {}).get("result")
