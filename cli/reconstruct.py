@@ -270,10 +270,6 @@ def run(args) -> int:
                                        "--tile-rows, --dask); give more --memory or leave --loss out")
             options["loss"] = args.loss
         if args.roughness_evidence is not None:
-            if rows is not None:
-                raise PhotostereoError("--roughness-evidence: not available when the stack is estimated in bands "
-                                       "(--memory, --tile-rows, --dask), which require it; give more --memory or "
-                                       "leave it out")
             options["roughness_evidence"] = args.roughness_evidence == "required"
         if args.refine_intensities and rows is not None:
             raise PhotostereoError("--refine-intensities: not available when the stack is estimated in bands "

@@ -136,13 +136,14 @@ def estimate_on_dask(
     roughness_mode: str = "scene",
     max_iter: int | None = None,
     progress=None,
+    roughness_evidence: bool = True,
 ) -> NormalEstimate:
     """:func:`photostereo.tiles.estimate_in_tiles` with the bands computed on a Dask cluster.
 
     Parameters
     ----------
     stack : LazyStack
-    model, rows, roughness_mode, max_iter, progress :
+    model, rows, roughness_mode, max_iter, progress, roughness_evidence :
         As :func:`photostereo.tiles.estimate_in_tiles`.
     client : distributed.Client or str
         A client, or a scheduler address for :func:`connect`.
@@ -178,7 +179,8 @@ def estimate_on_dask(
         from distributed import as_completed
 
         start = time.perf_counter()
-        model, roughness_mode, scene_roughness, info = resolve_model(stack, model, roughness_mode, max_iter)
+        model, roughness_mode, scene_roughness, info = resolve_model(stack, model, roughness_mode, max_iter,
+                                                                     roughness_evidence=roughness_evidence)
         timings = {"decision": time.perf_counter() - start}
         blocks_lazy = tile_array(stack, model, rows=rows, roughness_mode=roughness_mode, max_iter=max_iter,
                                  scene_roughness=scene_roughness, scene_exposure=info.get("exposure"),

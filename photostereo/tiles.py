@@ -913,7 +913,8 @@ def read_sample_rows(source, count: int = 64):
 
 
 def fit_scene_roughness(source, model: str, *, roughness_mode: str = "scene", max_iter: int | None = None,
-                        sample_rows: int = 64, noise=None) -> tuple[float, float | None, dict | None]:
+                        sample_rows: int = 64, noise=None,
+                        roughness_evidence: bool = True) -> tuple[float, float | None, dict | None]:
     """The shared roughness of a rough model, and its exposure, fitted on evenly spaced rows of the mask.
 
     Parameters
@@ -927,6 +928,8 @@ def fit_scene_roughness(source, model: str, *, roughness_mode: str = "scene", ma
         Decides which observations are dark (else the loader's flags); in scene
         mode, also whether the fitted roughness is evidence of roughness (else it
         is 0), as in memory (:func:`photostereo.estimate.fit_observations`).
+    roughness_evidence : bool
+        False keeps the fitted roughness unjudged.
 
     Returns
     -------
@@ -944,7 +947,8 @@ def fit_scene_roughness(source, model: str, *, roughness_mode: str = "scene", ma
         usable = noise.usable(grey, saturated)
     # A per-pixel roughness takes the scene value as its prior's centre, unjudged.
     fit, _, _ = fit_observations(grey, usable, colour, source.light_directions, model, roughness_mode="scene",
-                                 max_iter=max_iter, noise=noise if roughness_mode == "scene" else None)
+                                 max_iter=max_iter, noise=noise if roughness_mode == "scene" else None,
+                                 roughness_evidence=roughness_evidence)
     return float(fit.info["roughness"]), fit.info.get("exposure"), fit.info.get("roughness_evidence")
 
 
@@ -1015,13 +1019,16 @@ def decide_model(source, *, max_iter: int | None = None, noise=None):
     return selection
 
 
-def resolve_model(source, model: str, roughness_mode: str, max_iter: int | None):
+def resolve_model(source, model: str, roughness_mode: str, max_iter: int | None, *,
+                  roughness_evidence: bool = True):
     """What the bands fit: the model, its roughness mode and the shared roughness.
 
     ``"auto"`` is decided on a strided sub-image (:func:`decide_model`); a decision
     for one roughness per region is fitted per pixel in bands (the regions live on
     the decision grid), with the regions' median as the prior centre. A rough
-    model's shared roughness is fitted on sample rows (:func:`fit_scene_roughness`).
+    model's shared roughness is fitted on sample rows (:func:`fit_scene_roughness`),
+    and in scene mode kept only as evidence of roughness unless ``roughness_evidence``
+    is False (``info["roughness_evidence"]``).
     For the rough models and ``"auto"`` the noise model is estimated once, on the
     sample rows (:func:`stack_noise`); the bands take it from ``info["noise"]``.
 
@@ -1069,7 +1076,8 @@ def resolve_model(source, model: str, roughness_mode: str, max_iter: int | None)
     check_tiled_model(model)
     if model in ROUGH_MODELS and scene_roughness is None:
         scene_roughness, exposure, evidence = fit_scene_roughness(source, model, roughness_mode=roughness_mode,
-                                                                  max_iter=max_iter, noise=noise)
+                                                                  max_iter=max_iter, noise=noise,
+                                                                  roughness_evidence=roughness_evidence)
         if exposure is not None:
             info["exposure"] = exposure
         if evidence is not None:
@@ -1137,15 +1145,17 @@ def estimate_in_tiles(
     roughness_mode: str = "scene",
     max_iter: int | None = None,
     progress=None,
+    roughness_evidence: bool = True,
 ) -> NormalEstimate:
     """Estimate normals band by band; peak memory is one band plus the output maps.
 
     Parameters
     ----------
     source : ImageStack or LazyStack
-    model, roughness_mode, max_iter :
+    model, roughness_mode, max_iter, roughness_evidence :
         As :func:`photostereo.estimate.estimate_normals` (roughness_mode "scene" or "pixel";
-        ``"auto"`` is decided first, :func:`resolve_model`).
+        ``"auto"`` is decided first, :func:`resolve_model`; the scene roughness is
+        judged on the sample rows, :func:`fit_scene_roughness`).
     rows : int
         Rows per band (:func:`plan_rows`).
     progress : callable, optional
@@ -1186,7 +1196,8 @@ def estimate_in_tiles(
     if rows < 1:
         raise PhotostereoError(f"rows: must be at least 1, got {rows}")
     start = time.perf_counter()
-    model, roughness_mode, scene_roughness, info = resolve_model(source, model, roughness_mode, max_iter)
+    model, roughness_mode, scene_roughness, info = resolve_model(source, model, roughness_mode, max_iter,
+                                                                 roughness_evidence=roughness_evidence)
     noise = band_noise(info)
     timings = {"decision": time.perf_counter() - start}
     h, w = source.shape

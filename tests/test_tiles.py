@@ -263,6 +263,25 @@ def test_bands_judge_the_scene_roughness_as_in_memory(tmp_path):
     for estimate in (banded, whole):
         assert not estimate.info["roughness_evidence"]["admitted"] and estimate.info["roughness"] == 0.0
     assert banded.info["roughness_evidence"]["fitted_roughness"] > 0.1
+    kept = estimate_in_tiles(open_lazy_stack(files, tmp_path), "oren-nayar", rows=64, roughness_evidence=False)
+    assert kept.info["roughness"] == pytest.approx(banded.info["roughness_evidence"]["fitted_roughness"])
+    assert "roughness_evidence" not in kept.info
+
+
+def test_cli_bands_take_the_roughness_evidence_option(tmp_path, capsys):
+    """``--roughness-evidence`` reaches the bands, and its verdict the report, as in memory."""
+    scene = sy.render(sy.sphere((40, 36)), sy.grid_lights(5, 4, max_polar_deg=60), model="oren-nayar",
+                      roughness=0.4, noise=0.003, seed=5)
+    folder = sy.write_scene(scene, tmp_path / "rough")
+    reports = {}
+    for name, extra in (("judged", []), ("ignored", ["--roughness-evidence", "ignored"])):
+        out = tmp_path / name
+        assert main(["reconstruct", str(folder), "-o", str(out), "--model", "oren-nayar", "--tile-rows", "7",
+                     "--quiet", *extra]) == 0
+        reports[name] = json.loads((out / "report.json").read_text())["estimation"]
+    assert reports["judged"]["roughness_evidence"]["admitted"] and reports["judged"]["roughness_evidence"]["judged"]
+    assert "roughness_evidence" not in reports["ignored"]
+    assert reports["judged"]["roughness"] == pytest.approx(reports["ignored"]["roughness"])
 
 
 def test_auto_in_bands_picks_a_rough_model_for_a_rough_scene(tmp_path):
