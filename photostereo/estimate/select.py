@@ -1722,14 +1722,14 @@ def scene_roughness_evidence(intensities, usable, lights, lambertian: PixelFit, 
     fitted, unit = float(rough.info["roughness"]), ROUGHNESS_UNITS[model]
     share, explained = candidate["gain_share_top10"], candidate["explained"]
     why = (f"too few pixels with {MIN_DECISION_OBSERVATIONS} usable observations to judge it" if not judged else
-           "within 2 standard errors of 0" if zero else
+           f"within {ZERO_ROUGHNESS_SE:g} standard errors of 0" if zero else
            f"{'no' if share is None else f'{share:.0%} of its'} gain over Lambertian from 10% of the pixels, "
            f"{'none' if explained is None else f'{explained:.0%}'} of Lambertian's misfit beyond the noise explained")
     verdict = "kept" if admitted else "not evidence of roughness: fitted at 0"
     return {"admitted": admitted, "judged": judged, "fitted_roughness": fitted, "roughness_unit": unit,
-            "roughness_zero": zero,
-            "explained": explained, "gain_share_top10": share, "pixels_improved": candidate["pixels_improved"],
-            "pixels": int(cols.size), "summary": f"{model} roughness {fitted:.3f} ({unit}): {why}; {verdict}"}
+            "roughness_zero": zero, "explained": explained, "gain_share_top10": share,
+            "pixels_improved": candidate["pixels_improved"], "pixels": int(cols.size),
+            "summary": f"{model} roughness {fitted:.3f} ({unit}): {why}; {verdict}"}
 
 
 def _admissible(candidate: dict) -> bool:
