@@ -157,17 +157,19 @@ def _check_model_options(args) -> None:
     """Refuse ``--roughness-mode``, ``--roughness-evidence`` and ``--max-iter`` where the model would ignore them."""
     from photostereo.errors import PhotostereoError
     from photostereo.estimate import AUTO, ROUGH_MODELS
+    from photostereo.estimate.specular import ROUGH_SPECULAR_MODELS
 
     if args.roughness_mode is not None and args.model not in ROUGH_MODELS:
         chosen = "auto chooses its own" if args.model == AUTO else f"--model {args.model} fits none"
         raise PhotostereoError(f"--roughness-mode: sets the roughness of the rough models "
                                f"({', '.join(ROUGH_MODELS)}); {chosen}")
-    if args.roughness_evidence is not None and (args.model not in ROUGH_MODELS or args.roughness_mode == "pixel"):
+    judged = ROUGH_MODELS + ROUGH_SPECULAR_MODELS
+    if args.roughness_evidence is not None and (args.model not in judged or args.roughness_mode == "pixel"):
         chosen = ("auto decides by the same rules" if args.model == AUTO
                   else "--roughness-mode pixel fits one per pixel" if args.model in ROUGH_MODELS
                   else f"--model {args.model} fits none")
         raise PhotostereoError(f"--roughness-evidence: judges the one roughness for the scene of the rough models "
-                               f"({', '.join(ROUGH_MODELS)}); {chosen}")
+                               f"({', '.join(judged)}); {chosen}")
     if args.max_iter is not None and args.model not in ROUGH_MODELS + (AUTO,) and args.loss == "l2":
         raise PhotostereoError(f"--max-iter: --model {args.model} takes no iteration limit; it is for the "
                                "rough models, auto and a robust --loss")

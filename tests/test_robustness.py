@@ -294,6 +294,8 @@ def test_bad_options(good_stack, tmp_path, capfd, option, value, words):
     (["--model", "lambertian-robust", "--roughness-evidence", "required"], "--model lambertian-robust fits none"),
     (["--model", "fujii", "--roughness-mode", "pixel", "--roughness-evidence", "ignored"],
      "--roughness-mode pixel fits one per pixel"),
+    (["--model", "lambertian+specular", "--roughness-evidence", "ignored"],
+     "--model lambertian+specular fits none"),
 ])
 def test_options_the_model_would_ignore_are_refused(good_stack, tmp_path, capfd, options, words):
     """An option that would change nothing is an error, not silently dropped."""

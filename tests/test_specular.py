@@ -97,7 +97,32 @@ def test_fujii_specular_fits_the_roughness_on_the_diffuse_light():
     surface, lights, normals, values = _shiny_sphere(model="fujii", roughness=0.6, noise=0.001)
     est = estimate_normals(_stack(surface, lights, values), "fujii+specular")
     assert abs(est.info["roughness"] - 0.6) < 0.1
+    assert est.info["roughness_evidence"]["admitted"]
     assert np.nanmean(_degrees(est.normals[surface.mask], normals)) < 1.0
+
+
+@pytest.mark.realdata
+def test_a_diffuse_roughness_that_is_no_evidence_leaves_the_lambertian_lobe_fit():
+    """DiLiGenT's ball crop: Fujii's r on the diffuse light (0.025) explains nothing of the
+    misfit, and with it the normals were 2.77 deg against Lambertian + lobes' 2.39. Declined,
+    the fit is the Lambertian + specular one, bit for bit."""
+    from tests.conftest import data_root
+    from photostereo.io import load_stack
+
+    folder = data_root() / "DiLiGenT" / "pmsData_crop" / "ballPNG"
+    if not folder.is_dir():
+        pytest.skip(f"DiLiGenT crops not found under {folder.parent}")
+    stack = load_stack(folder)
+    rough = estimate_normals(stack, "fujii+specular")
+    lambertian = estimate_normals(stack, "lambertian+specular")
+    evidence = rough.info["roughness_evidence"]
+    assert not evidence["admitted"] and evidence["fitted_roughness"] > 0 and rough.info["roughness"] == 0.0
+    assert np.array_equal(rough.normals, lambertian.normals, equal_nan=True)
+    kept = estimate_normals(stack, "fujii+specular", roughness_evidence=False)
+    assert kept.info["roughness"] == pytest.approx(evidence["fitted_roughness"])
+    truth = stack.normals_gt[stack.mask]
+    assert (np.nanmean(_degrees(kept.normals[stack.mask], truth))
+            > np.nanmean(_degrees(rough.normals[stack.mask], truth)) + 0.2)
 
 
 def test_unknown_model_is_a_one_line_error():

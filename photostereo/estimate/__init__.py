@@ -665,7 +665,8 @@ def fit_observations(
         from photostereo.estimate.specular import fit_diffuse_specular, lobe_light
 
         t0 = time.perf_counter()
-        fit = fit_diffuse_specular(intensities, usable, lights, fit, model, noise=noise)
+        fit = fit_diffuse_specular(intensities, usable, lights, fit, model, noise=noise,
+                                   roughness_evidence=roughness_evidence)
         # Highlights are the light's colour: off each channel before its diffuse albedo.
         colour = colour - lobe_light(fit.normals, lights, fit.specular,
                                      fit.info["specular"]["lobe_alphas"])[..., None].astype(np.float32)

@@ -48,8 +48,8 @@ from photostereo.reflectance import (
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = [
-    "LOBE_ALPHAS", "CAUCHY_SCALE", "MIN_OBSERVATIONS", "DIFFUSE_MODELS", "SPECULAR_MODELS", "MAX_TURN_DEG",
-    "MIN_RESIDUAL_GAIN",
+    "LOBE_ALPHAS", "CAUCHY_SCALE", "MIN_OBSERVATIONS", "DIFFUSE_MODELS", "SPECULAR_MODELS", "ROUGH_SPECULAR_MODELS",
+    "MAX_TURN_DEG", "MIN_RESIDUAL_GAIN",
     "fit_specular", "fit_specular_reference", "lobe_light", "fit_diffuse_specular", "unsupported_pixels",
     "specular_starts",
 ]
@@ -74,6 +74,8 @@ DIFFUSE_MODELS = {"lambertian+specular": "lambertian", "oren-nayar+specular": "o
                   "fujii+specular": "fujii"}
 """The diffuse + specular models by name, and the diffuse model of each."""
 SPECULAR_MODELS = tuple(DIFFUSE_MODELS)
+ROUGH_SPECULAR_MODELS = tuple(name for name, diffuse in DIFFUSE_MODELS.items() if diffuse != "lambertian")
+"""The diffuse + specular models whose diffuse part has a roughness (fitted on the diffuse light)."""
 
 
 def _checked(intensities, lights, usable, init_normals, floor, diffuse, roughness, alphas):
@@ -464,7 +466,7 @@ def specular_starts(intensities, usable, lights, start: PixelFit) -> np.ndarray:
 
 def fit_diffuse_specular(intensities, usable, lights, start: PixelFit, model: str, *, noise=None,
                          alphas=LOBE_ALPHAS, scale=CAUCHY_SCALE, max_iter=MAX_ITER, max_turn_deg=MAX_TURN_DEG,
-                         min_gain=MIN_RESIDUAL_GAIN) -> PixelFit:
+                         min_gain=MIN_RESIDUAL_GAIN, roughness_evidence: bool = True) -> PixelFit:
     """The diffuse + specular model ``model`` over P pixels, from a robust Lambertian fit.
 
     Parameters
@@ -482,6 +484,13 @@ def fit_diffuse_specular(intensities, usable, lights, start: PixelFit, model: st
         As :func:`fit_specular`.
     max_turn_deg, min_gain : float
         The fallback rule (:func:`unsupported_pixels`).
+    roughness_evidence : bool
+        The rough diffuse models, given ``noise``: keep the roughness fitted on
+        the diffuse light only where it is evidence of roughness against the
+        Lambertian diffuse part on the same light
+        (:func:`photostereo.estimate.select.scene_roughness_evidence`); else the
+        roughness is 0 and the fit is the Lambertian + specular one, its limit
+        (``info["roughness_evidence"]`` says which and why).
 
     Returns
     -------
@@ -551,9 +560,19 @@ def fit_diffuse_specular(intensities, usable, lights, start: PixelFit, model: st
         rough = fit_oren_nayar(diffuse_light, lights, inliers, np.nan_to_num(fit.normals),
                                np.nan_to_num(fit.albedo), model=diffuse, roughness_mode="scene")
         roughness = float(rough.info["roughness"])
-        fit, lobes, cauchy = fit_specular(intensities, lights, usable, np.where(fit.valid[:, None], fit.normals,
-                                                                               start.normals),
-                                          diffuse=diffuse, roughness=roughness, **options)
+        evidence = None
+        if roughness_evidence and noise is not None and roughness > 0.0:
+            from photostereo.estimate.select import scene_roughness_evidence
+
+            evidence = scene_roughness_evidence(diffuse_light, inliers, lights, fit, rough, diffuse, noise)
+            if not evidence["admitted"]:
+                roughness = 0.0
+        if roughness > 0.0:
+            fit, lobes, cauchy = fit_specular(intensities, lights, usable,
+                                              np.where(fit.valid[:, None], fit.normals, start.normals),
+                                              diffuse=diffuse, roughness=roughness, **options)
+        if evidence is not None:
+            fit.info["roughness_evidence"] = evidence
     fallback = unsupported_pixels(fit, start, max_turn_deg, min_gain)
     fit.normals[fallback] = start.normals[fallback]
     fit.albedo[fallback] = start.albedo[fallback]
