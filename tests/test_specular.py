@@ -117,6 +117,7 @@ def test_a_diffuse_roughness_that_is_no_evidence_leaves_the_lambertian_lobe_fit(
     lambertian = estimate_normals(stack, "lambertian+specular")
     evidence = rough.info["roughness_evidence"]
     assert not evidence["admitted"] and evidence["fitted_roughness"] > 0 and rough.info["roughness"] == 0.0
+    assert "not evidence of roughness" in evidence["summary"]
     assert np.array_equal(rough.normals, lambertian.normals, equal_nan=True)
     kept = estimate_normals(stack, "fujii+specular", roughness_evidence=False)
     assert kept.info["roughness"] == pytest.approx(evidence["fitted_roughness"])

@@ -1716,12 +1716,14 @@ def scene_roughness_evidence(intensities, usable, lights, lambertian: PixelFit, 
     candidate = {"granularity": "scene", "noise_scale": float(chi2_rough.sum()) / total,
                  **gain_spread(chi2_lambertian, chi2_rough)}
     candidate["explained"] = _explained({"noise_scale": float(chi2_lambertian.sum()) / total}, candidate)
-    zero = bool(np.all(~(value > ZERO_ROUGHNESS_SE * error)))
+    zero = bool(np.all(~(value > ZERO_ROUGHNESS_SE * error)))  # an undefined (NaN) error counts as zero
+    unsettled = not np.all(np.isfinite(error))
     judged = cols.size >= MIN_DECISION_PIXELS
     admitted = not judged or (not zero and _admissible(candidate))
     fitted, unit = float(rough.info["roughness"]), ROUGHNESS_UNITS[model]
     share, explained = candidate["gain_share_top10"], candidate["explained"]
     why = (f"too few pixels with {MIN_DECISION_OBSERVATIONS} usable observations to judge it" if not judged else
+           "its standard error is undefined (the roughness fit did not settle)" if unsettled else
            f"within {ZERO_ROUGHNESS_SE:g} standard errors of 0" if zero else
            f"{'no' if share is None else f'{share:.0%} of its'} gain over Lambertian from 10% of the pixels, "
            f"{'none' if explained is None else f'{explained:.0%}'} of Lambertian's misfit beyond the noise explained")
