@@ -421,3 +421,24 @@ def test_compiled_unit_shading_matches_the_reflectance_module(model):
     slow = radiance(model, normals, LIGHTS, 1.0, rough)
     np.testing.assert_allclose(fast, slow, rtol=1e-12, atol=1e-14)
     assert np.any(slow[:, :-1] == 0) and np.all(fast[:, -1] == 0)
+
+
+def test_a_pixel_with_zero_albedo_does_not_stall_the_shared_roughness():
+    """A pixel whose observations are all 0 has albedo 0 and a zero Jacobian. Its damped solve
+    had a subnormal floor (1e-312) and came out NaN, which the shared roughness's Schur sums
+    spread to every pixel: the fit never accepted a step and kept its start (fujii+specular on
+    DiLiGenT pot1's diffuse light: r 0.3, standard error NaN). Now that pixel takes a zero step."""
+    solved = on._damped_solve(np.zeros((1, 3, 3)), np.zeros((1, 3)), np.ones(1))
+    assert np.all(solved == 0.0)
+    from photostereo.synthetic import render, ring_lights, sphere
+
+    scene = render(sphere((24, 24)), ring_lights(12, polar_deg=45.0), model="oren-nayar", roughness=0.5, albedo=0.6)
+    stack = scene.to_stack()
+    intensities = stack.grey()[:, stack.mask].astype(np.float64)
+    usable = np.ones(intensities.shape, dtype=bool)
+    intensities[:, 0] = 0.0  # one black pixel, still counted as seen
+    start = fit_lambertian(intensities, stack.light_directions, usable)
+    result = fit_oren_nayar(intensities, stack.light_directions, usable, np.nan_to_num(start.normals),
+                            np.nan_to_num(start.albedo), sample_pixels=None)
+    assert result.info["roughness_converged"] and abs(result.info["roughness"] - 0.5) < 0.01
+    assert np.all(np.isfinite(result.info["roughness_parameter_std_error"]))

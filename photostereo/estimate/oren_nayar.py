@@ -276,7 +276,10 @@ def _damped_solve(hessian, rhs, lam):
     """Solve (H + lam diag(H)) x = rhs per pixel; rhs (P, M) or (P, M, R)."""
     m = hessian.shape[-1]
     diag = np.diagonal(hessian, axis1=1, axis2=2)
-    floor = 1e-12 * np.maximum(diag.max(axis=1, initial=0.0), 1e-300)
+    # Relative, but never subnormal: a pixel whose Jacobian is zero (albedo 0) then takes a zero
+    # step; with a 1e-312 floor its solve was NaN, which the shared roughness's Schur sums spread
+    # to every pixel (the fit then never accepted a step and kept its start).
+    floor = np.maximum(1e-12 * diag.max(axis=1, initial=0.0), 1e-300)
     damped = hessian + (lam[:, None] * diag + floor[:, None])[:, :, None] * np.eye(m)
     vector = rhs.ndim == 2
     x = np.linalg.solve(damped, rhs[..., None] if vector else rhs)
