@@ -1707,11 +1707,12 @@ def scene_roughness_evidence(intensities, usable, lights, lambertian: PixelFit, 
     weights = np.where(seen, 1.0 / np.maximum(noise.variance(obs), noise_floor ** 2), 0.0)
     chi2_lambertian = pixel_rss("lambertian", obs, seen, lights, lambertian.normals[cols],
                                 np.nan_to_num(lambertian.albedo[cols]), 0.0, weights)
-    exposure = float(rough.info.get("exposure") or 1.0)  # image value of unit reflectance (EON, full ON)
+    # The models not linear in albedo predict exposure * radiance(albedo / exposure): scored in
+    # reflectance units, with the weights scaled back.
+    exposure = float(rough.info.get("exposure") or 1.0)
     roughness = rough.roughness[cols] if rough.roughness is not None else float(rough.info["roughness"])
-    predicted = exposure * radiance(model, rough.normals[cols], lights, rough.albedo[cols] / exposure, roughness)
-    residual = np.where(seen, predicted - obs, 0.0)
-    chi2_rough = np.einsum("kp,kp,kp->p", residual, residual, weights)
+    chi2_rough = pixel_rss(model, obs / exposure, seen, lights, rough.normals[cols], rough.albedo[cols] / exposure,
+                           roughness, weights * exposure ** 2)
     total = max(int(seen.sum()), 1)
     candidate = {"granularity": "scene", "noise_scale": float(chi2_rough.sum()) / total,
                  **gain_spread(chi2_lambertian, chi2_rough)}
