@@ -24,16 +24,9 @@ MODELS = ("fujii+specular", "oren-nayar+specular")
 CROPS = ("ball", "bear", "buddha", "cat", "cow", "goblet", "harvest", "pot1", "pot2", "reading")
 
 
-def mean_error(est, stack) -> float:
-    """Mean angular error in degrees over the mask (the DiLiGenT protocol: a missing normal scores 90)."""
-    from photostereo.evaluate import angular_error
-
-    error = angular_error(est.normals, stack.normals_gt, stack.mask)[stack.mask]
-    return float(np.where(np.isfinite(error), error, 90.0).mean())
-
-
 def main(argv=None) -> int:
     from benchmarks.common import data_root
+    from benchmarks.intensity_refinement import mean_error  # a missing normal scores 90 (DiLiGenT's protocol)
     from photostereo.estimate import estimate_normals
     from photostereo.io import load_stack
 
@@ -51,8 +44,8 @@ def main(argv=None) -> int:
         for model in models:
             judged, kept = (estimate_normals(stack, model, roughness_evidence=flag) for flag in (True, False))
             evidence = judged.info.get("roughness_evidence") or {}
-            errors[model, True].append(mean_error(judged, stack))
-            errors[model, False].append(mean_error(kept, stack))
+            errors[model, True].append(mean_error(judged, stack.normals_gt, stack.mask))
+            errors[model, False].append(mean_error(kept, stack.normals_gt, stack.mask))
             print(json.dumps({"crop": crop, "model": model, "with_rule_deg": round(errors[model, True][-1], 3),
                               "without_rule_deg": round(errors[model, False][-1], 3),
                               "fitted_roughness": kept.info.get("roughness"), "kept": evidence.get("admitted"),
