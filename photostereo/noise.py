@@ -102,16 +102,33 @@ class NoiseModel:
         k2 = sigmas * sigmas
         return float(self.black_level + 0.5 * (k2 * self.gain + np.sqrt((k2 * self.gain) ** 2 + 4.0 * k2 * self.offset)))
 
-    def usable(self, intensities, saturated) -> np.ndarray:
+    @property
+    def measured(self) -> bool:
+        """Whether the model says anything about the noise: estimated from some residuals,
+        or given with a non-zero coefficient. :func:`estimate_noise` returns ``offset = gain = 0``
+        from no residual at all (3 lights: each pixel's 3 parameters take all its observations;
+        or no run of three fitted pixels), which is no measurement of zero noise."""
+        return self.observations > 0 or self.offset > 0.0 or self.gain > 0.0
+
+    def usable(self, intensities, saturated, unmeasured=None) -> np.ndarray:
         """(K, P) bool: finite, not saturated, and above :meth:`dark_threshold`.
 
         The shadow rule: an observation that is dark at this threshold is left
         out as shadowed whatever a model predicts for it (where the model
         predicts it lit, it is a cast shadow or an occlusion the model has no
         term for; where unlit, it carries no information about the normal).
+
+        ``unmeasured`` ((K, P) bool, optional; the loader's flags) decides instead
+        when the model is not :attr:`measured`: its threshold would be the black
+        level, and the noise of every shadow would count as light (3 lights, 0.1%
+        noise: pixels lit by two of them were fitted, 13 degrees off).
         """
         values = np.asarray(intensities)
-        return np.isfinite(values) & ~np.asarray(saturated, dtype=bool) & (values > self.dark_threshold())
+        if unmeasured is not None and not self.measured:
+            lit = np.asarray(unmeasured, dtype=bool)
+        else:
+            lit = values > self.dark_threshold()
+        return np.isfinite(values) & ~np.asarray(saturated, dtype=bool) & lit
 
     @classmethod
     def from_dict(cls, record: dict) -> "NoiseModel":

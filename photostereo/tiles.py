@@ -768,7 +768,7 @@ def solve_tile(band: ImageStack, model: str, *, roughness_mode: str = "scene", m
         raise PhotostereoError("scene_roughness: tiles of a rough model need the shared roughness")
     intensities, usable = masked_observations(band)
     if noise is not None and model in ROUGH_MODELS:
-        usable = noise.usable(intensities, band.saturated[:, band.mask])
+        usable = noise.usable(intensities, band.saturated[:, band.mask], unmeasured=usable)
     elif model == "lambertian-robust":
         usable = stack_unshadowed(band, intensities)
     colour = band.images[:, band.mask, :]
@@ -944,7 +944,7 @@ def fit_scene_roughness(source, model: str, *, roughness_mode: str = "scene", ma
     """
     grey, usable, saturated, colour, _ = read_sample_rows(source, sample_rows)
     if noise is not None:
-        usable = noise.usable(grey, saturated)
+        usable = noise.usable(grey, saturated, unmeasured=usable)
     # A per-pixel roughness takes the scene value as its prior's centre, unjudged.
     fit, _, _ = fit_observations(grey, usable, colour, source.light_directions, model, roughness_mode="scene",
                                  max_iter=max_iter, noise=noise if roughness_mode == "scene" else None,
@@ -1012,7 +1012,8 @@ def decide_model(source, *, max_iter: int | None = None, noise=None):
     intensities, usable = masked_observations(sub)
     base, _, _ = fit_observations(intensities, usable, sub.images[:, sub.mask, :], sub.light_directions,
                                   "lambertian-robust")
-    decided = usable if noise is None else noise.usable(intensities, sub.saturated[:, sub.mask])
+    decided = usable if noise is None else noise.usable(intensities, sub.saturated[:, sub.mask],
+                                                        unmeasured=usable)
     selection = select_model(intensities, sub.light_directions, decided, sub.mask, base, max_iter=max_iter,
                              final_fit=False, noise=noise)
     selection.info["decision_stride"] = stride

@@ -303,3 +303,24 @@ def test_the_compiled_selection_matches_a_sort():
         for low, high in ((0, 0), (values.size // 3, values.size // 2), (values.size - 1, values.size - 1)):
             pair = noise._noise_kernels._select_pair(values.copy(), low, high)
             assert pair == (ordered[low], ordered[high])
+
+
+@pytest.mark.parametrize("model", ["oren-nayar", "fujii"])
+def test_three_lights_leave_the_noise_unmeasured_and_shadows_dark(model):
+    """With 3 lights every pixel's 3 parameters take all its observations: no residual
+    measures the noise (``observations`` 0). Such a model once said "no noise" (threshold
+    0), so a shadow's noise counted as light and pixels lit by 1 or 2 lights were valid,
+    13 deg off; the loader's flags decide darkness instead."""
+    surface = sy.sphere((48, 48))
+    lights = sy.ring_lights(3, polar_deg=45.0)
+    scene = sy.render(surface, lights, albedo=0.5, noise=0.001, seed=0)
+    stack = scene.to_stack()
+    estimate = estimate_normals(stack, model)
+    assert estimate.info["noise"]["observations"] == 0
+    inside = stack.mask
+    lit = (scene.normals[inside] @ lights.T > 0).sum(axis=1)
+    valid = estimate.valid[inside]
+    assert valid[lit == 3].mean() > 0.95
+    assert not valid[lit < 3].any()  # two unknowns of the normal left by two lit observations
+    error = angular_error(estimate.normals, scene.normals, estimate.valid & inside)
+    assert np.nanmax(error) < 3.0

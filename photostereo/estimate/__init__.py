@@ -436,7 +436,8 @@ def _observations_to_fit(stack: ImageStack, model: str, intensities: np.ndarray,
         noise = observation_noise(intensities, lights, usable, stack.mask)
     saturated = None if model == "lambertian" else stack.saturated[:, stack.mask]
     if model in ROUGH_MODELS + SPECULAR_MODELS or (model == AUTO and trim is not None):
-        usable = noise.usable(intensities, saturated)  # auto untrimmed takes this itself, from saturated
+        # auto untrimmed takes this itself, from saturated
+        usable = noise.usable(intensities, saturated, unmeasured=usable)
     elif model in ("lambertian-robust", AUTO):  # dark relative to each pixel's brightest, not to full scale
         usable = stack_unshadowed(stack, intensities)
     if exclude is not None:

@@ -1907,7 +1907,8 @@ def fit_auto(intensities, usable, colour, lights, mask, *, max_iter: int | None 
     base, base_albedo, timings = fit_observations(intensities, usable, colour, lights, "lambertian-robust",
                                                   tile_pixels=tile_pixels, progress=progress, lambertian=lambertian)
     t0 = time.perf_counter()
-    decided = usable if noise is None or saturated is None else noise.usable(intensities, saturated)
+    decided = (usable if noise is None or saturated is None
+               else noise.usable(intensities, saturated, unmeasured=usable))
     selection = select_model(intensities, lights, decided, mask, base, max_iter=max_iter, noise=noise,
                              progress=progress, decision_progress=decision_progress, **options)
     trimming = None
