@@ -1,5 +1,7 @@
 """Automatic model selection: the criterion, the segmentation and the decisions on renders."""
 
+import warnings
+
 import numpy as np
 import pytest
 from scipy.optimize import approx_fprime
@@ -312,6 +314,19 @@ def test_gain_spread_tells_a_shared_gain_from_a_few_pixels():
     local = gain_spread(simple, few)
     assert local["pixels_improved"] == 0.05 and local["gain_share_top10"] == pytest.approx(1.0)
     assert gain_spread(simple, simple)["gain_share_top10"] is None
+
+
+def test_a_roughness_with_no_pixel_to_judge_it_by_warns_of_nothing():
+    """Under 3 lights no pixel has the 4 usable observations that judging a scene roughness
+    takes; the evidence's spread of an empty gain was NumPy's mean of an empty slice, which
+    the CLI printed as 'photostereo: warning: Mean of empty slice'."""
+    empty = gain_spread(np.zeros(0), np.zeros(0))
+    assert empty == {"pixels_improved": None, "gain_share_top10": None}
+    stack = sy.render(sy.sphere((SIZE, SIZE)), sy.ring_lights(3, polar_deg=45.0), noise=0.001).to_stack()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        evidence = estimate_normals(stack, "oren-nayar").info["roughness_evidence"]
+    assert not evidence["judged"] and evidence["pixels"] == 0 and evidence["pixels_improved"] is None
 
 
 def test_a_roughness_indistinguishable_from_zero_is_lambertian():

@@ -322,7 +322,7 @@ def gain_spread(chi2_simple, chi2_rich) -> dict:
     Returns
     -------
     spread : dict
-        ``pixels_improved`` (fraction whose chi-square fell) and
+        ``pixels_improved`` (fraction whose chi-square fell; None for no pixel) and
         ``gain_share_top10`` (share of the total gain from the best 10% of the
         pixels, above 1 when other pixels lose; None when there is no gain).
 
@@ -342,7 +342,8 @@ def gain_spread(chi2_simple, chi2_rich) -> dict:
     gain = np.asarray(chi2_simple, dtype=np.float64) - np.asarray(chi2_rich, dtype=np.float64)
     total = float(gain.sum())
     top = float(np.sort(gain)[::-1][:max(1, gain.size // 10)].sum())
-    return {"pixels_improved": float(np.mean(gain > 0)), "gain_share_top10": top / total if total > 0 else None}
+    improved = float(np.mean(gain > 0)) if gain.size else None  # no pixel scored: no fraction (nor NumPy's warning)
+    return {"pixels_improved": improved, "gain_share_top10": top / total if total > 0 else None}
 
 
 def choose(candidates: list[dict], margin: float = DEFAULT_MARGIN) -> int:
