@@ -266,16 +266,18 @@ def check_image_size(path, width: int, height: int, bytes_per_pixel: int, availa
                            f"{format_bytes(decoded)} decoded); {reason}")
 
 
-def decode_image(path, available: int | None = None) -> np.ndarray:
+def decode_image(path, available: int | None = None, alpha: bool = False) -> np.ndarray:
     """Decode one image at its native bit depth, without touching stderr.
 
     Use :func:`read_image` (or :func:`iter_images`) unless you capture the
     decoders' messages yourself (:func:`decoder_messages`). ``available`` is the
-    memory the decoded image may take (:func:`check_image_size`).
+    memory the decoded image may take (:func:`check_image_size`); ``alpha``
+    keeps an alpha channel (a grey one comes as RGB) as a fourth.
 
     Returns
     -------
     image : (H, W, C) uint8, uint16 or float32
+        C is 1 or 3, or 4 (RGBA) with ``alpha`` for a file that has one.
     """
     path = check_regular_file(path, "image file")
     try:
@@ -298,7 +300,8 @@ def decode_image(path, available: int | None = None) -> np.ndarray:
                 mode = im.mode
                 if mode in ("I;16", "I;16B", "I"):
                     raise PhotostereoError(f"{path}: 16-bit TGA is not supported")
-                arr = np.asarray(im.convert("L" if mode in ("L", "1") else "RGB"))
+                keep = alpha and (mode in ("RGBA", "LA", "PA") or (mode == "P" and "transparency" in im.info))
+                arr = np.asarray(im.convert("RGBA" if keep else "L" if mode in ("L", "1") else "RGB"))
         except PhotostereoError:
             raise
         except Exception as exc:  # Pillow raises many types for corrupt files
@@ -317,12 +320,13 @@ def decode_image(path, available: int | None = None) -> np.ndarray:
         if flags == cv2.IMREAD_UNCHANGED and arr.ndim == 3 and arr.shape[2] in (3, 4) and \
                 arr.dtype in (np.uint8, np.uint16, np.float32):
             # OpenCV's BGR(A) to RGB, contiguous in one pass: copying a reversed view takes 15x longer.
-            arr = cv2.cvtColor(arr, cv2.COLOR_BGR2RGB if arr.shape[2] == 3 else cv2.COLOR_BGRA2RGB)
-        elif arr.ndim == 3 and arr.shape[2] == 4:  # a pixel type refused below, not for its alpha
+            arr = cv2.cvtColor(arr, cv2.COLOR_BGR2RGB if arr.shape[2] == 3 else
+                               cv2.COLOR_BGRA2RGBA if alpha else cv2.COLOR_BGRA2RGB)
+        elif arr.ndim == 3 and arr.shape[2] == 4 and not alpha:  # a pixel type refused below, not for its alpha
             arr = arr[:, :, :3]
     if arr.ndim == 2:
         arr = arr[:, :, None]
-    if arr.ndim != 3 or arr.shape[2] not in (1, 3):
+    if arr.ndim != 3 or arr.shape[2] not in ((1, 3, 4) if alpha else (1, 3)):
         raise PhotostereoError(f"{path}: expected a grey or RGB image, got shape {arr.shape}")
     if arr.dtype not in (np.uint8, np.uint16, np.float32):
         raise PhotostereoError(f"{path}: unsupported pixel type {arr.dtype}")
@@ -331,7 +335,7 @@ def decode_image(path, available: int | None = None) -> np.ndarray:
     return np.ascontiguousarray(arr)
 
 
-def read_image(path) -> np.ndarray:
+def read_image(path, alpha: bool = False) -> np.ndarray:
     """Read one image at its native bit depth, channels in RGB order.
 
     OpenCV decodes everything but TGA (8- and 16-bit kept as they are); Pillow
@@ -342,11 +346,14 @@ def read_image(path) -> np.ndarray:
     Parameters
     ----------
     path : str or Path
+    alpha : bool
+        Keep an alpha channel (masks: a transparent pixel is outside) instead of dropping it.
 
     Returns
     -------
     image : (H, W, C) uint8, uint16 or float32
-        C is 1 (grey) or 3 (RGB); an alpha channel is dropped.
+        C is 1 (grey) or 3 (RGB); an alpha channel is dropped, or with ``alpha``
+        kept as a fourth after the colour (a grey image with alpha comes as RGBA).
 
     References
     ----------
@@ -370,7 +377,7 @@ def read_image(path) -> np.ndarray:
     error = None
     with decoder_messages() as messages:
         try:
-            arr = decode_image(path)
+            arr = decode_image(path, alpha=alpha)
         except PhotostereoError as exc:
             error = exc
     text = messages[0] if messages else ""
@@ -646,6 +653,10 @@ def read_mask(path, shape: tuple[int, int] | None = None) -> np.ndarray:
     holds others too; they are thresholded at half scale, with a
     :class:`PhotostereoWarning` saying how many there are. A mask with no value
     that high (e.g. saved as 0 and 1) counts every non-zero pixel as inside.
+    A transparent pixel is outside: with an alpha channel the grey value is
+    taken over black (times alpha / full scale, rounded), so a mask exported
+    from a layer (white, the rest transparent) is its opaque part, and a fully
+    opaque alpha changes nothing.
 
     Parameters
     ----------
@@ -674,13 +685,16 @@ def read_mask(path, shape: tuple[int, int] | None = None) -> np.ndarray:
     [[False, True, True, False]]
     >>> tmp.cleanup()
     """
-    raw = read_image(path)
+    raw = read_image(path, alpha=True)
     scale = full_scale(raw.dtype)
-    if raw.shape[2] == 3:
+    if raw.shape[2] >= 3:
         # rgb2gray on integers rounds; a 0/255 mask stays 0/255.
-        grey = np.round(to_grey(raw.astype(np.float64) / scale, clip=True) * scale)
+        grey = np.round(to_grey(raw[:, :, :3].astype(np.float64) / scale, clip=True) * scale)
     else:
         grey = raw[:, :, 0].astype(np.float64)
+    if raw.shape[2] == 4:  # over black: what is transparent is not drawn, whatever its colour
+        grey = grey * (raw[:, :, 3].astype(np.float64) / scale)
+        grey = np.round(grey) if raw.dtype.kind != "f" else grey
     half = scale / 2
     mask = grey >= half
     reaches_half = bool(mask.any())

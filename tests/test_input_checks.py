@@ -311,6 +311,24 @@ def test_stray_full_scale_pixel_does_not_shrink_the_mask(tmp_path):
     assert np.array_equal(stack.mask[1:], scene.mask[1:]) and stack.mask.sum() == scene.mask.sum() + 1
 
 
+@pytest.mark.parametrize("suffix", ["png", "tga"])
+def test_a_mask_drawn_on_a_transparent_layer_is_its_opaque_part(tmp_path, suffix):
+    """A mask exported from a layer: white everywhere, the object opaque and the rest
+    transparent. Its alpha was dropped, so every pixel of the frame was inside."""
+    disk = np.hypot(*np.mgrid[-10:10, -15:15]) < 8
+    white_layer = np.dstack([np.full(disk.shape + (3,), 255, np.uint8), np.where(disk, 255, 0).astype(np.uint8)])
+    Image.fromarray(white_layer, "RGBA").save(tmp_path / f"mask.{suffix}")
+    assert np.array_equal(read_mask(tmp_path / f"mask.{suffix}"), disk)
+    grey_layer = np.dstack([np.where(disk, 255, 0), np.where(disk, 255, 0)]).astype(np.uint8)
+    Image.fromarray(grey_layer, "LA").save(tmp_path / "mask_la.png")  # grey + alpha, black and transparent outside
+    assert np.array_equal(read_mask(tmp_path / "mask_la.png"), disk)
+    opaque = white_layer.copy()
+    opaque[..., :3] = np.where(disk, 255, 0)[..., None]
+    opaque[..., 3] = 255
+    Image.fromarray(opaque, "RGBA").save(tmp_path / "mask_opaque.png")  # an alpha that hides nothing changes nothing
+    assert np.array_equal(read_mask(tmp_path / "mask_opaque.png"), disk)
+
+
 # --------------------------------------------------------------- 9. bit depth words
 
 
