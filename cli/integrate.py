@@ -72,14 +72,9 @@ def read_normals_file(path, key: str = "Normal_gt") -> np.ndarray:
 
 def load_npy(path: Path) -> np.ndarray:
     """An array from a .npy file (never unpickled); raises PhotostereoError naming it."""
-    try:
-        return np.load(path, allow_pickle=False)
-    except ValueError as exc:
-        if "allow_pickle" in str(exc):
-            raise PhotostereoError(f"{path}: holds pickled Python objects, not an array of numbers") from None
-        raise PhotostereoError(f"{path}: not a NumPy .npy file ({exc})") from None
-    except OSError as exc:
-        raise PhotostereoError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    from photostereo.io import read_npy
+
+    return read_npy(path)
 
 
 def _dtype_words(dtype) -> str:

@@ -18,6 +18,7 @@ import sys
 import tempfile
 import threading
 import warnings
+import zipfile
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -44,7 +45,7 @@ __all__ = [
     "warn_exif_orientation", "full_scale", "iter_images", "read_images", "check_same_format",
     "read_mask", "check_light_directions", "read_light_directions", "read_light_intensities",
     "expand_intensities", "default_threads", "raw_flags", "check_srgb", "convert_raw", "check_observations",
-    "build_stack", "bit_depth_of", "read_normals_mat", "StackFiles", "read_uw_listing",
+    "build_stack", "bit_depth_of", "read_npy", "read_normals_mat", "StackFiles", "read_uw_listing",
     "find_folder_mask", "list_folder_images", "find_stack_files", "load_files", "load_diligent",
     "load_uw", "load_folder", "load_stack", "atomic_directory", "atomic_path", "write_image",
     "write_npy", "write_json", "write_diligent"
@@ -1417,6 +1418,76 @@ def bit_depth_of(dtype) -> int:
     (8, 16, 32)
     """
     return {np.dtype(np.uint16): 16, np.dtype(np.uint8): 8}.get(np.dtype(dtype), 32)
+
+
+_NPY_MAGIC = b"\x93NUMPY"
+_OTHER_MAGICS = {b"PK\x03\x04": "an .npz archive", b"\x89PNG": "a PNG image", b"\xff\xd8\xff": "a JPEG image",
+                 b"II*\x00": "a TIFF image", b"MM\x00*": "a TIFF image"}
+"""File signatures named when a .npy file is expected and another format is given."""
+
+
+def read_npy(path, what: str = "array file") -> np.ndarray:
+    """An array from a .npy file, never unpickled; anything else is a :class:`PhotostereoError` naming the file.
+
+    ``np.load`` alone returns an ``NpzFile`` for an .npz archive and tries to unpickle
+    any other file; here an archive is named with its keys and other files by what
+    their first bytes say they are.
+
+    Parameters
+    ----------
+    path : str or Path
+    what : str
+        What the file is, for the message (:func:`check_regular_file`).
+
+    Returns
+    -------
+    array : numpy.ndarray
+        Of the shape and dtype stored.
+
+    References
+    ----------
+    .. [1] The NumPy .npy format (``numpy.lib.format``): a ``\\x93NUMPY`` magic string, a header, the data.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> from photostereo.errors import PhotostereoError
+    >>> from photostereo.io import read_npy
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> folder = Path(tmp.name)
+    >>> np.save(folder / "a.npy", np.eye(2))
+    >>> read_npy(folder / "a.npy").tolist()
+    [[1.0, 0.0], [0.0, 1.0]]
+    >>> np.savez(folder / "b.npz", normals=np.eye(2))
+    >>> try:
+    ...     read_npy(folder / "b.npz")
+    ... except PhotostereoError as error:
+    ...     print(str(error).split(": ", 1)[1])
+    an .npz archive (normals), not a .npy file: save the array with numpy.save
+    >>> tmp.cleanup()
+    """
+    path = check_regular_file(path, what)
+    try:
+        with open(path, "rb") as file:
+            head = file.read(len(_NPY_MAGIC))
+        kind = None if head.startswith(_NPY_MAGIC) else \
+            next((name for magic, name in _OTHER_MAGICS.items() if head.startswith(magic)), "")
+        if kind == "an .npz archive":
+            with np.load(path, allow_pickle=False) as archive:
+                keys = ", ".join(archive.files)
+        elif kind is None:
+            return np.load(path, allow_pickle=False)
+    except (ValueError, zipfile.BadZipFile) as exc:  # a PhotostereoError is a ValueError: none is raised in here
+        if "allow_pickle" in str(exc):
+            raise PhotostereoError(f"{path}: holds pickled Python objects, not an array of numbers") from None
+        raise PhotostereoError(f"{path}: not a NumPy .npy file ({exc})") from None
+    except OSError as exc:
+        raise PhotostereoError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    if kind == "an .npz archive":
+        raise PhotostereoError(f"{path}: an .npz archive ({keys}), not a .npy file: save the array with numpy.save")
+    raise PhotostereoError(f"{path}: not a NumPy .npy file" + (f" ({kind}?)" if kind else ""))
 
 
 def read_normals_mat(path, key: str = "Normal_gt") -> np.ndarray:

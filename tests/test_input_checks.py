@@ -182,6 +182,25 @@ def test_evaluate_refuses_arrays_that_are_not_normals(tmp_path, capsys, array, w
     assert re.search(words, err), err
 
 
+@pytest.mark.parametrize("command", ["evaluate", "integrate"])
+def test_normals_that_are_no_npy_file_are_named_for_what_they_are(tmp_path, capsys, command):
+    """An .npz archive was returned by np.load as an NpzFile and ended in a traceback
+    (AttributeError: 'NpzFile' object has no attribute 'ndim'); the normals.png preview
+    was said to hold pickled Python objects."""
+    folder = diligent_folder(tmp_path / "s")
+    normals = small_scene().normals
+    np.savez(tmp_path / "normals.npz", normals=normals)
+    cv2.imwrite(str(tmp_path / "normals.png"), np.zeros((24, 20, 3), np.uint16))
+    for name, words in (("normals.npz", r"an \.npz archive \(normals\), not a \.npy file"),
+                        ("normals.png", r"not a NumPy \.npy file \(a PNG image\?\)")):
+        args = [str(tmp_path / name), str(folder)] if command == "evaluate" else \
+            [str(tmp_path / name), "-o", str(tmp_path / f"out_{name}"), "--quiet"]
+        assert main([command, *args]) == 2
+        err = capsys.readouterr().err.splitlines()
+        assert len(err) == 1 and re.search(rf"{name}: {words}", err[-1]), err
+    assert not (tmp_path / "out_normals.npz").exists()
+
+
 # ------------------------------------------------- 5. intensities below 1 not clipped
 
 
