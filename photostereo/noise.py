@@ -41,6 +41,9 @@ cast shadows, 24 lights, 1% noise, sigma 0.4, the Oren-Nayar fit gets 2.08, 1.16
 0.93 and 0.95 deg at 1, 2, 3, 4 and 5 standard deviations: 3 is the least that keeps the
 shadows out."""
 
+PIXEL_PARAMETERS = 3
+"""The parameters a Lambertian fit gives each pixel (the normal's two angles and the albedo)."""
+
 MIN_DOF = 1
 """Pixels need more used observations than their 3 fitted parameters to say anything about the noise."""
 
@@ -119,12 +122,16 @@ class NoiseModel:
         term for; where unlit, it carries no information about the normal).
 
         ``unmeasured`` ((K, P) bool, optional; the loader's flags) decides instead
-        when the model is not :attr:`measured`: its threshold would be the black
-        level, and the noise of every shadow would count as light (3 lights, 0.1%
-        noise: pixels lit by two of them were fitted, 13 degrees off).
+        when no model could be measured, K being at most :data:`PIXEL_PARAMETERS`
+        (no residual exists): the threshold would be the black level, and the
+        noise of every shadow would count as light (3 lights, 0.1% noise: pixels
+        lit by two of them were fitted, 13 degrees off). With more lights a model
+        goes unmeasured where the loader's flags themselves left too few
+        observations (float images far below 1) or the mask has no run of three
+        pixels; there the flags are no better a rule and the threshold stays.
         """
         values = np.asarray(intensities)
-        if unmeasured is not None and not self.measured:
+        if unmeasured is not None and not self.measured and values.shape[0] <= PIXEL_PARAMETERS:
             lit = np.asarray(unmeasured, dtype=bool)
         else:
             lit = values > self.dark_threshold()

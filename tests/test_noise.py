@@ -12,6 +12,7 @@ from photostereo.estimate import MODELS, estimate_normals, fit_lambertian_robust
 from photostereo.evaluate import angular_error, evaluate_normals
 from photostereo.noise import NoiseModel, estimate_noise
 from photostereo.reflectance import radiance
+from photostereo.stack import ImageStack
 
 
 def lambertian_fit(stack):
@@ -324,3 +325,18 @@ def test_three_lights_leave_the_noise_unmeasured_and_shadows_dark(model):
     assert not valid[lit < 3].any()  # two unknowns of the normal left by two lit observations
     error = angular_error(estimate.normals, scene.normals, estimate.valid & inside)
     assert np.nanmax(error) < 3.0
+
+
+def test_more_lights_keep_their_pixels_when_the_loader_calls_most_observations_dark():
+    """A float stack at 0.008 of full scale: the loader's fixed 1/255 rule calls 88% of the
+    observations dark and leaves no residual to measure the noise by; those flags are then
+    no rule to fall back on (every pixel but 81 of 1020 would go)."""
+    surface = sy.sphere((40, 40))
+    scene = sy.render(surface, sy.cone_lights(12, 45), model="oren-nayar", roughness=0.4, albedo=0.6,
+                      noise=0.002)
+    floats = scene.raw_images.astype(np.float32) / np.float32(65535.0)
+    stack = ImageStack.from_arrays(floats * np.float32(0.008), scene.light_directions, scene.mask)
+    estimate = estimate_normals(stack, "oren-nayar")
+    assert estimate.info["noise"]["observations"] == 0
+    assert estimate.valid[scene.mask].all()
+    assert evaluate_normals(estimate.normals, scene.normals, scene.mask)["mean"] < 0.5
