@@ -304,12 +304,13 @@ def grey_albedo(albedo: np.ndarray) -> np.ndarray:
 
 def _pixel_values(estimate, mask: np.ndarray, pixels: np.ndarray) -> dict:
     """``predict``'s per-pixel arguments at mask-relative ``pixels``: normals (P, 3), grey
-    albedo (P,), roughness (P,) or None, and the lobes (P, J) and their widths or None."""
+    albedo (P,), roughness (P,) or None, the lobes (P, J) and their widths or None, and the
+    exposure of the models not linear in albedo or None."""
     lobes = None if estimate.specular is None else estimate.specular[mask][pixels].astype(np.float64)
     return {"normals": estimate.normals[mask][pixels].astype(np.float64),
             "albedo": grey_albedo(estimate.albedo[mask][pixels]),
             "roughness": None if estimate.roughness is None else estimate.roughness[mask][pixels].astype(np.float64),
-            "lobes": lobes, "lobe_alphas": estimate.lobe_alphas}
+            "lobes": lobes, "lobe_alphas": estimate.lobe_alphas, "exposure": estimate.info.get("exposure")}
 
 
 def rms_prediction_error(model: str, estimate, mask: np.ndarray, grey: np.ndarray, usable: np.ndarray,

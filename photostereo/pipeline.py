@@ -556,7 +556,7 @@ def held_out_light_error(stack: ImageStack, model: str = AUTO, shape_aware: str 
         lobes = None if est.specular is None else est.specular[valid]
         predicted = np.zeros((len(lights),) + stack.images.shape[1:])
         predicted[:, valid] = predict(chosen, est.normals[valid], est.albedo[valid], lights, roughness, lobes,
-                                      est.lobe_alphas)
+                                      est.lobe_alphas, est.info.get("exposure"))
         if shape_aware is not None:
             height = _orthographic_height(est, "lsq", {})
             shadowed = cast_shadow_masks(height, lights, valid)

@@ -112,6 +112,24 @@ def test_residual_of_the_true_surface_is_the_noise_level():
     assert wrong > 10 * rms
 
 
+@pytest.mark.parametrize("model", ["eon", "oren-nayar-full"])
+def test_the_models_not_linear_in_albedo_predict_their_own_fit(model):
+    """predict scaled the shading of a white surface (albedo 1, no exposure) by the albedo,
+    so a noise-free render these models fit to a residual of 4e-6 was given an RMS residual
+    of 0.020 (eon) and 0.015 (oren-nayar-full) in compare's table."""
+    from photostereo.estimate import estimate_normals, masked_observations
+
+    scene = synthetic.render(synthetic.sphere((32, 32)), synthetic.cone_lights(12, 40.0), model=model,
+                             roughness=0.5, albedo=0.7)
+    stack = scene.to_stack()
+    grey, usable = masked_observations(stack)
+    estimate = estimate_normals(stack, model)
+    assert estimate.info["roughness"] == pytest.approx(0.5, abs=1e-3)
+    pixels = np.flatnonzero(estimate.valid[stack.mask])
+    rms = rms_prediction_error(model, estimate, stack.mask, grey, usable, stack.light_directions, pixels)
+    assert rms < 1e-4
+
+
 def test_grey_albedo_uses_bt601():
     np.testing.assert_allclose(grey_albedo(np.array([[1.0, 0.0, 0.0], [0.5, 0.5, 0.5]])), [0.2989, 0.49995])
     np.testing.assert_allclose(grey_albedo(np.array([[0.3]])), [0.3])

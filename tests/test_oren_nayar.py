@@ -421,6 +421,10 @@ def test_compiled_unit_shading_matches_the_reflectance_module(model):
     slow = radiance(model, normals, LIGHTS, 1.0, rough)
     np.testing.assert_allclose(fast, slow, rtol=1e-12, atol=1e-14)
     assert np.any(slow[:, :-1] == 0) and np.all(fast[:, -1] == 0)
+    albedo = rng.uniform(0.05, 1.0, 61)  # per unit albedo at each pixel's own
+    at_albedo = on.unit_shading(model, normals, LIGHTS, rough, albedo)
+    np.testing.assert_allclose(at_albedo, radiance(model, normals, LIGHTS, albedo, rough) / albedo, rtol=1e-12,
+                               atol=1e-14)
 
 
 def test_a_pixel_with_zero_albedo_does_not_stall_the_shared_roughness():
@@ -442,3 +446,30 @@ def test_a_pixel_with_zero_albedo_does_not_stall_the_shared_roughness():
                             np.nan_to_num(start.albedo), sample_pixels=None)
     assert result.info["roughness_converged"] and abs(result.info["roughness"] - 0.5) < 0.01
     assert np.all(np.isfinite(result.info["roughness_parameter_std_error"]))
+
+
+@pytest.mark.parametrize("model", [m for m in MODELS if not LINEAR_IN_ALBEDO[m]])
+def test_the_channel_albedo_of_the_models_not_linear_in_albedo_is_their_albedo(model):
+    """The per-channel albedo was the least-squares scale of the shading at albedo 1, whose
+    interreflection (multiple-scattering) term is that of a white surface: on a noise-free
+    render at albedo 0.5, roughness 0.3 (exposure 1), eon read 0.483 and oren-nayar-full
+    0.486, and a colour albedo (0.3, 0.5, 0.7) 2-5% low per channel. (The exposure fitted
+    to the grey of a colour render is itself 7% low, 0.93: the grey of a non-linear model's
+    channels is not that model at the grey albedo; the albedo in image units, which the
+    fit's predictions use, does not depend on it.)"""
+    from photostereo import synthetic as sy
+    from photostereo.estimate import estimate_normals
+
+    surface = sy.sphere((40, 40))
+    lights = sy.cone_lights(12, half_angle_deg=40.0)
+    grey = sy.render(surface, lights, model=model, roughness=0.3, albedo=0.5)
+    estimate = estimate_normals(grey.to_stack(), model)
+    inside = estimate.valid & grey.mask
+    assert estimate.info["exposure"] == pytest.approx(1.0, rel=1e-3)
+    assert np.median(estimate.albedo[inside]) / estimate.info["exposure"] == pytest.approx(0.5, rel=1e-3)
+    truth = (0.3, 0.5, 0.7)
+    colour = sy.render(surface, lights, model=model, roughness=0.3,
+                       albedo=np.dstack([np.full((40, 40), value) for value in truth]))
+    estimate = estimate_normals(colour.to_stack(), model)
+    inside = estimate.valid & colour.mask
+    assert np.median(estimate.albedo[inside], axis=0) == pytest.approx(truth, rel=5e-3)

@@ -12,7 +12,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from photostereo.conventions import check_array, check_int, check_option, check_type, to_grey
+from photostereo.conventions import check_array, check_int, check_number, check_option, check_type, to_grey
 from photostereo.errors import PhotostereoError
 from photostereo.estimate._result import NormalEstimate, PixelFit
 from photostereo.estimate.intensities import IntensityFit, refine_intensities, scale_identifiability
@@ -25,6 +25,7 @@ from photostereo.estimate.lambertian import (
     official_baseline,
 )
 from photostereo.estimate.specular import SPECULAR_MODELS
+from photostereo.reflectance import LINEAR_IN_ALBEDO
 from photostereo.stack import ImageStack
 from photostereo.threads import solver_threads
 
@@ -165,8 +166,9 @@ def channel_albedo(colour: np.ndarray, shading: np.ndarray, used: np.ndarray | N
         return np.where(den[:, None] > 0, num / den[:, None], np.nan)
 
 
-def _unit_shading(model: str, normals: np.ndarray, lights: np.ndarray, roughness) -> np.ndarray:
-    """(K, P) radiance with albedo 1; NaN normals give 0."""
+def _unit_shading(model: str, normals: np.ndarray, lights: np.ndarray, roughness, albedo=None) -> np.ndarray:
+    """(K, P) radiance with albedo 1 (per unit albedo at ``albedo`` (P,), positive, where given:
+    the models not linear in albedo depend on it); NaN normals give 0."""
     n = np.nan_to_num(normals)
     if model in LAMBERTIAN_MODELS:
         return np.maximum(lights @ n.T, 0.0)
@@ -178,11 +180,11 @@ def _unit_shading(model: str, normals: np.ndarray, lights: np.ndarray, roughness
             return np.maximum(lights @ n.T, 0.0)
     from photostereo.estimate.oren_nayar import unit_shading
 
-    return unit_shading(model, n, lights, np.nan_to_num(roughness))
+    return unit_shading(model, n, lights, np.nan_to_num(roughness), albedo)
 
 
 def predict(model: str, normals: np.ndarray, albedo: np.ndarray, lights: np.ndarray, roughness=None,
-            lobes: np.ndarray | None = None, lobe_alphas=None) -> np.ndarray:
+            lobes: np.ndarray | None = None, lobe_alphas=None, exposure: float | None = None) -> np.ndarray:
     """The observations a fit predicts for K lights: its shading times its albedo, plus its lobes.
 
     Parameters
@@ -202,6 +204,11 @@ def predict(model: str, normals: np.ndarray, albedo: np.ndarray, lights: np.ndar
         their light, the light's colour, is added to every channel.
     lobe_alphas : sequence of J floats, optional
         Their GGX widths (:data:`photostereo.estimate.specular.LOBE_ALPHAS` by default).
+    exposure : float, optional
+        The fit's ``info["exposure"]``, for the models not linear in albedo
+        (``oren-nayar-full``, ``eon``): they predict ``exposure * radiance(albedo / exposure)``,
+        whose multiple scattering is that of the reflectance ``albedo / exposure``. Without
+        it, as for every other model, the shading at albedo 1 is scaled by the albedo.
 
     Returns
     -------
@@ -229,8 +236,18 @@ def predict(model: str, normals: np.ndarray, albedo: np.ndarray, lights: np.ndar
     normals = np.asarray(normals, np.float64)
     albedo = np.nan_to_num(np.asarray(albedo, np.float64))
     rough = None if model in LAMBERTIAN_MODELS or roughness is None else np.asarray(roughness, np.float64)
-    shading = _unit_shading(model, normals, np.asarray(lights, np.float64), rough)
-    prediction = shading * albedo[None] if albedo.ndim == 1 else shading[..., None] * albedo[None]
+    lights = np.asarray(lights, np.float64)
+    if exposure is not None and rough is not None and model in ROUGH_MODELS and not LINEAR_IN_ALBEDO[model]:
+        exposure = check_number("exposure", exposure)
+        channels = albedo if albedo.ndim == 2 else albedo[:, None]
+        # each channel's shading per unit albedo at its own reflectance (0 albedo: any shading, times 0)
+        prediction = np.stack([_unit_shading(model, normals, lights, rough,
+                                             np.where(a > 0, a, 1.0) / exposure) * a[None] for a in channels.T],
+                              axis=-1)
+        prediction = prediction if albedo.ndim == 2 else prediction[..., 0]
+    else:
+        shading = _unit_shading(model, normals, lights, rough)
+        prediction = shading * albedo[None] if albedo.ndim == 1 else shading[..., None] * albedo[None]
     if model in SPECULAR_MODELS and lobes is not None:
         light = lobe_light(normals, lights, lobes, LOBE_ALPHAS if lobe_alphas is None else lobe_alphas)
         prediction = prediction + (light if albedo.ndim == 1 else light[..., None])
@@ -762,6 +779,8 @@ def _albedo_and_invalid_reasons(fit: PixelFit, colour, usable, used, lights, mod
         albedo_c = baseline_albedo
     else:
         albedo_c = channel_albedo(colour, _unit_shading(model, fit.normals, lights, fit.roughness), used)
+        if fit.info.get("exposure") is not None and fit.roughness is not None:
+            albedo_c = _channel_albedo_not_linear(colour, model, fit, lights, used, albedo_c)
     albedo_c[~fit.valid] = np.nan
     p = fit.normals.shape[0]
     few = (usable.sum(axis=0) < MIN_OBSERVATIONS) if model != "lambertian" else np.zeros(p, dtype=bool)
@@ -772,6 +791,56 @@ def _albedo_and_invalid_reasons(fit: PixelFit, colour, usable, used, lights, mod
         "degenerate_or_ill_conditioned": int((~fit.valid & ~few).sum()),
     }
     return albedo_c
+
+
+CHANNEL_ALBEDO_ROUNDS = 8
+"""Most accelerated rounds (two fixed-point steps each) of :func:`_channel_albedo_not_linear`;
+noise-free EON renders at albedo 0.3 to 0.9, r 0.3 to 0.8 settle to 1e-7 in 2 or 3."""
+
+
+def _channel_albedo_not_linear(colour, model: str, fit: PixelFit, lights, used, start) -> np.ndarray:
+    """(P, C) float64 per-channel albedo (image units) of a model not linear in albedo.
+
+    Such a fit predicts ``y_c = g * radiance(a_c / g)`` (``g`` its exposure), whose
+    multiple-scattering term grows with the reflectance ``a_c / g``: the scale of the
+    shading at albedo 1 (``start``, from :func:`channel_albedo`) credits every channel
+    with a white surface's interreflection and comes out low (EON at albedo 0.5, r 0.3:
+    0.483). Each channel's albedo is the least-squares scale of the shading per unit
+    albedo at its own reflectance, a fixed point ``a = T(a)`` reached from ``start`` by
+    Aitken's extrapolation of two steps at a time (the shading changes little with the
+    albedo, so each step alone shrinks the error only a few times).
+    """
+    from photostereo.estimate.oren_nayar import unit_shading
+
+    exposure = float(fit.info["exposure"])
+    normals = np.nan_to_num(fit.normals)
+    roughness = np.broadcast_to(np.nan_to_num(np.asarray(fit.roughness, dtype=np.float64)), (normals.shape[0],))
+    albedo = np.array(start, dtype=np.float64)
+    for c in range(albedo.shape[1]):
+        fitted = np.flatnonzero(np.isfinite(albedo[:, c]) & (albedo[:, c] > 0))
+        pixel_normals, pixel_roughness = normals[fitted], roughness[fitted]
+        observed, seen = colour[:, fitted, c:c + 1], None if used is None else used[:, fitted]
+
+        def step(values):
+            shading = unit_shading(model, pixel_normals, lights, pixel_roughness, values / exposure)
+            return channel_albedo(observed, shading, seen)[:, 0]
+
+        values = albedo[fitted, c]
+        for _ in range(CHANNEL_ALBEDO_ROUNDS):
+            once = step(values)
+            twice = step(once)
+            curvature = twice - 2.0 * once + values
+            with np.errstate(invalid="ignore", divide="ignore"):
+                extrapolated = values - (once - values) ** 2 / curvature
+            # where the two steps do not shrink like a contraction, or leave the albedo's range, take the second
+            values_next = np.where(np.isfinite(extrapolated) & (extrapolated > 0) & (np.abs(curvature) > 0),
+                                   extrapolated, twice)
+            settled = not np.any(np.abs(values_next - twice) > 1e-7 * np.abs(values_next))
+            values = values_next
+            if settled:
+                break
+        albedo[fitted, c] = values
+    return albedo
 
 
 def _concatenate(parts: list[PixelFit]) -> PixelFit:

@@ -310,24 +310,28 @@ def normal_equations(code, obs, used, lights, normals, albedo, rough, with_rough
 
 
 @njit(cache=True, parallel=True, fastmath=True)
-def unit_shading(code, normals, lights, rough, out):
-    """Fill ``out`` (P, K) with each observation's radiance at albedo 1 (reflectance.radiance's
-    value, view along +z, roughness sigma or r), 0 where ``n . l <= 0``, in parallel over pixels.
+def unit_shading(code, normals, lights, rough, albedo, out):
+    """Fill ``out`` (P, K) with each observation's radiance per unit albedo at its pixel's albedo
+    (reflectance.radiance's value at ``albedo`` over ``albedo``, view along +z, roughness sigma
+    or r; at albedo 1 the radiance), 0 where ``n . l <= 0``, in parallel over pixels.
 
     Parameters
     ----------
     code : int
         Index of the model in reflectance.MODELS.
     normals : (P, 3) float64 unit normals, lights : (K, 3) float64, rough : (P,) float64
+    albedo : (P,) float64
+        Positive; only the models not linear in albedo depend on it.
     out : (P, K) float64
     """
     num_pixels, num_lights = out.shape
     for p in prange(num_pixels):
         nx, ny, nz = normals[p, 0], normals[p, 1], normals[p, 2]
-        consts = _pixel_constants(code, nz, 1.0, rough[p], False)
+        a = albedo[p]
+        consts = _pixel_constants(code, nz, a, rough[p], False)
         for k in range(num_lights):
             ci = lights[k, 0] * nx + lights[k, 1] * ny + lights[k, 2] * nz
-            out[p, k] = _shade(code, ci, nz, lights[k, 2], 1.0, consts)[0] if ci > 0.0 else 0.0
+            out[p, k] = _shade(code, ci, nz, lights[k, 2], a, consts)[0] / a if ci > 0.0 else 0.0
 
 
 @njit(cache=True, parallel=True)

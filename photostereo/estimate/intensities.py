@@ -355,7 +355,7 @@ def _fit_pixels(values, usable, lights, scales, model) -> tuple[PixelFit, np.nda
         divided = (values / scales[:, None]).astype(np.float32)
         fit, _, _ = fit_observations(divided, usable, divided[..., None], lights, model)
     predicted = predict(model, np.where(fit.valid[:, None], fit.normals, np.nan),
-                        np.where(fit.valid, fit.albedo, 0.0), lights, fit.roughness)
+                        np.where(fit.valid, fit.albedo, 0.0), lights, fit.roughness, exposure=fit.info.get("exposure"))
     return fit, predicted
 
 

@@ -149,9 +149,11 @@ def _equations(model, obs, used, lights, normals, albedo, rough, with_roughness,
     return eq
 
 
-def unit_shading(model, normals, lights, roughness) -> np.ndarray:
+def unit_shading(model, normals, lights, roughness, albedo=None) -> np.ndarray:
     """(K, P) float64 radiance at albedo 1 (:func:`photostereo.reflectance.radiance`), compiled when
     numba is present; ``normals`` (P, 3) unit or zero (zero rows give 0), ``roughness`` (P,).
+    With ``albedo``, the radiance per unit albedo at each pixel's own albedo, which differs
+    from it for the models not linear in albedo (their multiple scattering grows with it).
 
     Parameters
     ----------
@@ -161,10 +163,13 @@ def unit_shading(model, normals, lights, roughness) -> np.ndarray:
     lights : (K, 3) float
     roughness : (P,) float or float
         In the model's unit (README, "Reflectance models").
+    albedo : (P,) float, optional
+        Positive; default 1.
 
     Returns
     -------
     shading : (K, P) float64
+        ``radiance(albedo) / albedo``.
 
     References
     ----------
@@ -190,14 +195,16 @@ def unit_shading(model, normals, lights, roughness) -> np.ndarray:
     >>> np.round(unit_shading("oren-nayar", normals, lights, np.full(2, 0.5)), 3).tolist()
     [[0.784, 0.0], [0.628, 0.0]]
     """
+    albedo = np.ones(normals.shape[0]) if albedo is None else np.asarray(albedo, dtype=np.float64)
     if _kernels is None:
         from photostereo.reflectance import radiance
 
-        return radiance(model, normals, lights, 1.0, roughness)
+        return radiance(model, normals, lights, albedo, roughness) / albedo
     out = np.empty((normals.shape[0], lights.shape[0]))
     _kernels.unit_shading(_kernels.MODEL_CODES[model], np.ascontiguousarray(normals, dtype=np.float64),
                           np.ascontiguousarray(lights, dtype=np.float64),
-                          np.ascontiguousarray(np.broadcast_to(roughness, normals.shape[:1]), dtype=np.float64), out)
+                          np.ascontiguousarray(np.broadcast_to(roughness, normals.shape[:1]), dtype=np.float64),
+                          np.ascontiguousarray(albedo), out)
     return out.T
 
 
