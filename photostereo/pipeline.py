@@ -740,6 +740,7 @@ def reconstruct(
     with stage("normals", f"estimating normals ({model})"):
         est = (estimator or estimate_normals)(stack, model, **(estimate_options or {}))
     timings["normals"] = time.perf_counter() - t0
+    _check_some_pixel(est, stack)
     decision = integrated = None
     if shape_aware == SHAPE_AWARE_AUTO:
         t0 = time.perf_counter()
@@ -781,6 +782,24 @@ def reconstruct(
     return Reconstruction(estimate=est, height=height, integration=integration, mesh=mesh,
                           error=error, error_stats=stats, timings=timings, model=model, integrator=integrator,
                           estimate_options=dict(estimate_options or {}), stack_info=stack_summary(stack))
+
+
+def _check_some_pixel(est: NormalEstimate, stack: ImageStack) -> None:
+    """Raise, naming why, when no pixel of the mask has a normal: there is nothing to integrate
+    (the integrator would only say that its mask is empty)."""
+    if est.valid.any():
+        return
+    from photostereo.estimate import LOW_SIGNAL_ALBEDO
+
+    reasons = {name: count for name, count in (est.info.get("invalid_reasons") or {}).items() if count}
+    said = ", ".join(f"{count} {name.replace('_', ' ')}" for name, count in reasons.items()) or "no reason recorded"
+    hint = ""
+    if reasons.get("albedo_below_1/255"):
+        # the albedo is in units of full scale per unit intensity: intensities in other units shrink it
+        hint = (f"; the albedo is the image over the light intensities, which reach "
+                f"{float(np.max(stack.light_intensities)):.3g}: a pixel needs an albedo of "
+                f"{LOW_SIGNAL_ALBEDO:.3g} or more (given in another unit? scale them to about 1)")
+    raise PhotostereoError(f"images: no pixel of the mask could be estimated ({said}){hint}")
 
 
 def _check_arguments(stack, model, integrator, estimate_options, integrate_options, make_mesh, progress,

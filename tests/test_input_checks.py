@@ -242,6 +242,21 @@ def test_extreme_intensities_are_refused_by_name(tmp_path, value):
             load_stack(folder)
 
 
+@pytest.mark.parametrize("model", ["lambertian-robust", "auto"])
+def test_intensities_that_leave_no_albedo_above_the_dark_level_are_named(tmp_path, capsys, model):
+    """Intensities of 300 (a light meter's units) divide every albedo below 1/255, so every
+    pixel is invalid; the run ended in the integrator's 'mask: no pixel is set'."""
+    scene = small_scene(shape=(40, 40), lights=8)
+    folder = tmp_path / "stack"
+    write_diligent(folder, scene.raw_images, scene.light_directions, np.full((8, 1), 300.0), scene.mask,
+                   np.nan_to_num(scene.normals))
+    assert main(["reconstruct", str(folder), "-o", str(tmp_path / "out"), "--model", model, "--quiet"]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and not (tmp_path / "out").exists()
+    assert re.search(r"no pixel of the mask could be estimated \(\d+ albedo below 1/255\).*light intensities, "
+                     r"which reach 300", err[0]), err
+
+
 # ------------------------------------------------------------- 7. camera and depth
 
 
