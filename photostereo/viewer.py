@@ -218,10 +218,9 @@ def scene_from_mesh(mesh: trimesh.Trimesh, source: str = "") -> Scene:
 
 
 def _read_npy(path: Path) -> np.ndarray:
-    try:
-        return np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as exc:
-        raise PhotostereoError(f"{path}: cannot read array ({exc})") from None
+    from photostereo.io import read_npy
+
+    return read_npy(path)
 
 
 def _find_key(data, key):

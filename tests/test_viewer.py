@@ -196,6 +196,16 @@ def test_bad_input_is_named(outdir, tmp_path):
         load_scene(bad)
 
 
+def test_an_npz_archive_named_npy_is_named_not_a_traceback(tmp_path):
+    """np.load gave the viewer an NpzFile, which failed on .ndim (AttributeError)."""
+    np.savez(tmp_path / "archive.npz", normals=np.zeros((4, 5, 3)))
+    (tmp_path / "archive.npz").rename(tmp_path / "normals.npy")
+    with pytest.raises(PhotostereoError, match=r"normals.npy: an \.npz archive \(normals\), not a \.npy file"):
+        load_scene(tmp_path / "normals.npy")
+    with pytest.raises(PhotostereoError, match=r"normals.npy: an \.npz archive"):
+        load_scene(tmp_path)
+
+
 def test_missing_opengl_names_the_system_package(monkeypatch):
     monkeypatch.setattr(viewer, "_GL_CHECKED", {})
     monkeypatch.setattr(viewer, "_loadable", lambda *names: False)
