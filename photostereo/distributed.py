@@ -59,10 +59,10 @@ def connect(address: str):
         raise PhotostereoError(f"--dask {address}: cannot reach the scheduler ({exc})") from None
 
 
-def _tile_of_block(raw, mask, *, light_directions, light_intensities, srgb, model, roughness_mode, max_iter,
+def _tile_of_block(raw, mask, *, light_directions, light_intensities, srgb, white, model, roughness_mode, max_iter,
                    scene_roughness, scene_exposure, noise):
     """map_blocks function: a raw (K, h, W, C) block and its (1, h, W, 1) mask to an (h, W, F) block."""
-    band = band_stack(raw, mask[0, :, :, 0], light_directions, light_intensities, srgb)
+    band = band_stack(raw, mask[0, :, :, 0], light_directions, light_intensities, srgb, white)
     return solve_tile(band, model, roughness_mode=roughness_mode, max_iter=max_iter,
                       scene_roughness=scene_roughness, scene_exposure=scene_exposure, noise=noise)
 
@@ -121,7 +121,7 @@ def tile_array(stack: LazyStack, model: str, *, rows: int, roughness_mode: str =
     return da.map_blocks(
         _tile_of_block, raw, mask, dtype=np.float32, drop_axis=[0, 3], new_axis=[2],
         chunks=(raw.chunks[1], (w,), (width,)), meta=np.empty((0, 0, 0), np.float32),
-        light_directions=stack.light_directions, light_intensities=stack.light_intensities, srgb=stack.srgb,
+        light_directions=stack.light_directions, light_intensities=stack.light_intensities, srgb=stack.srgb, white=stack.white,
         model=model, roughness_mode=roughness_mode, max_iter=max_iter, scene_roughness=scene_roughness,
         scene_exposure=scene_exposure, noise=noise,
     )

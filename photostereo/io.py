@@ -44,7 +44,8 @@ __all__ = [
     "DARK_FRACTION", "MAX_LIGHT_CONDITION", "MASK_FILE_NAMES", "check_regular_file", "read_text", "read_image",
     "warn_exif_orientation", "full_scale", "iter_images", "read_images", "check_same_format",
     "read_mask", "check_light_directions", "read_light_directions", "read_light_intensities",
-    "expand_intensities", "default_threads", "raw_flags", "check_srgb", "convert_raw", "check_observations",
+    "expand_intensities", "default_threads", "white_level", "clipped_frames", "warn_white_level",
+    "raw_flags", "check_srgb", "convert_raw", "check_observations",
     "build_stack", "bit_depth_of", "read_npy", "read_normals_mat", "StackFiles", "read_uw_listing",
     "find_folder_mask", "list_folder_images", "find_stack_files", "load_files", "load_diligent",
     "load_uw", "load_folder", "load_stack", "atomic_directory", "atomic_path", "write_image",
@@ -916,14 +917,141 @@ def expand_intensities(light_intensities, num_lights: int, channels: int, name: 
     return intensities
 
 
-def raw_flags(raw: np.ndarray, saturated: np.ndarray | None = None, dark: np.ndarray | None = None):
-    """Saturated (any channel at full scale) and dark (every channel at most
+MIN_SENSOR_BITS = 8
+"""The fewest significant bits :func:`white_level` takes for a sensor's."""
+
+
+def white_level(peak: int, dtype) -> float:
+    """The raw value at which a stack's sensor clipped: full scale, or below it for a 16-bit
+    file that holds a sensor of fewer bits.
+
+    A 10-, 12- or 14-bit camera's values in a 16-bit file top out at ``2^b - 1`` (stored
+    as they are, 4095 for 12 bits) or at ``65536 - 2^(16 - b)`` (shifted to the top bits,
+    65520), never at 65535, so full scale alone never flags their clipped highlights
+    (a sphere with 35% of its observations clipped at 4095: robust Lambertian 5.15 deg
+    against 0.053 with them flagged). So where the stack's largest value has that bit
+    pattern (its set bits contiguous, at least :data:`MIN_SENSOR_BITS` of them), it is
+    taken for the white level. Unclipped 16-bit data whose largest value happens to
+    have the pattern (8 of the 32,767 values from 32,768 up) lose only their
+    observations at that value, which are the stack's brightest.
+
+    Parameters
+    ----------
+    peak : int
+        The largest raw value of the stack.
+    dtype : numpy dtype
+        Its pixel type.
+
+    Returns
+    -------
+    level : float
+        Raw values at or above it are saturated: ``peak`` where it is such a sensor's
+        full scale, else :func:`full_scale` (8-bit and float stacks always).
+
+    References
+    ----------
+    .. [1] The camera frame and the observation flags of the README, section "Notation
+           and conventions".
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.io import white_level
+    >>> white_level(4095, np.uint16), white_level(65520, np.uint16), white_level(4000, np.uint16)
+    (4095.0, 65520.0, 65535.0)
+    >>> white_level(65535, np.uint16), white_level(127, np.uint8)
+    (65535.0, 255.0)
+    """
+    scale = full_scale(dtype)
+    peak = int(peak)
+    if np.dtype(dtype) != np.uint16 or not 0 < peak < scale:
+        return scale
+    lowest = peak & -peak
+    contiguous = (peak + lowest) & (peak + lowest - 1) == 0
+    ones = (peak + lowest).bit_length() - lowest.bit_length()
+    if contiguous and ones >= MIN_SENSOR_BITS and peak > scale * DARK_FRACTION:
+        return float(peak)
+    return scale
+
+
+def clipped_frames(images: np.ndarray, intensities: np.ndarray, level: float, dtype) -> np.ndarray:
+    """Where converted frames hold a raw value at or above ``level`` in any channel.
+
+    :func:`convert_raw`'s conversion is strictly increasing in the raw value (the
+    quotients of consecutive 16-bit values by full scale are 1.5e-5 apart, far above
+    float32's rounding), so ``raw >= level`` is exactly ``image >= conversion(level)``:
+    the flags of :func:`raw_flags` at :func:`white_level`, found after conversion.
+
+    Parameters
+    ----------
+    images : (K, H, W, C) float32
+        Frames as :func:`convert_raw` makes them (not sRGB-linearised).
+    intensities : (K, C) float
+        Their light intensities.
+    level : float
+        Raw white level.
+    dtype : numpy dtype
+        The raw pixel type.
+
+    Returns
+    -------
+    clipped : (K, H, W) bool
+
+    References
+    ----------
+    .. [1] The camera frame and the observation flags of the README, section "Notation
+           and conventions".
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.io import clipped_frames, convert_raw
+    >>> raw = np.array([[[[4095], [4094]]]], np.uint16)
+    >>> images, _, _ = convert_raw(raw, np.array([[[[0.5]]]]))
+    >>> clipped_frames(images, np.array([[0.5]]), 4095.0, np.uint16).tolist()
+    [[[True, False]]]
+    """
+    threshold = np.float32(level) / np.float32(full_scale(dtype)) / np.asarray(intensities).astype(np.float32)
+    clipped = np.empty(images.shape[:-1], dtype=bool)
+    for k in range(images.shape[0]):  # a frame at a time: no (K, H, W, C) temporary
+        np.any(images[k] >= threshold[k], axis=-1, out=clipped[k])
+    return clipped
+
+
+def warn_white_level(name: str, level: float, clipped: int, total: int) -> None:
+    """The one warning that a stack's white level is below full scale, with its clipped share.
+
+    References
+    ----------
+    .. [1] The camera frame and the observation flags of the README, section "Notation
+           and conventions".
+
+    Examples
+    --------
+    >>> import warnings
+    >>> from photostereo.io import warn_white_level
+    >>> with warnings.catch_warnings(record=True) as caught:
+    ...     warnings.simplefilter("always")
+    ...     warn_white_level("images", 4095.0, 25, 100)
+    >>> print(caught[0].message)  # doctest: +ELLIPSIS
+    images: 16-bit values top out at 4095, ... (25 observations, 25.00% of the mask's, flagged saturated)
+    """
+    warnings.warn(f"{name}: 16-bit values top out at {level:g}, a sensor's full scale below 65535: read as "
+                  f"clipped there ({clipped} observations, {clipped / max(total, 1):.2%} of the mask's, "
+                  "flagged saturated)", PhotostereoWarning, stacklevel=3)
+
+
+def raw_flags(raw: np.ndarray, saturated: np.ndarray | None = None, dark: np.ndarray | None = None,
+              white: float | None = None):
+    """Saturated (any channel at full scale, or at ``white``) and dark (every channel at most
     :data:`DARK_FRACTION` of full scale) flags of raw values (..., C); two (...) bool,
     written into ``saturated`` and ``dark`` when given.
 
     Float images (e.g. HDR TIFF) have no full scale, so none of their values is
     saturated (NaN and infinity are refused when they are decoded); dark is at
     most :data:`DARK_FRACTION` of 1.
+    ``white`` (a raw value, :func:`white_level`) takes the place of full scale as
+    the level of saturation, for integer images.
 
     References
     ----------
@@ -949,7 +1077,7 @@ def raw_flags(raw: np.ndarray, saturated: np.ndarray | None = None, dark: np.nda
     if raw.dtype.kind == "f":
         saturated[...] = False
     else:
-        np.greater_equal(brightest, scale, out=saturated)
+        np.greater_equal(brightest, scale if white is None else white, out=saturated)
     np.less_equal(brightest, scale * DARK_FRACTION, out=dark)
     return saturated, dark
 
@@ -979,7 +1107,7 @@ def check_srgb(dtype, srgb: bool, name: str) -> None:
                                "linearisation is for 8-bit encoded images, 16-bit and float ones are read as linear")
 
 
-def convert_raw(raw: np.ndarray, intensities: np.ndarray, srgb: bool = False, out=None):
+def convert_raw(raw: np.ndarray, intensities: np.ndarray, srgb: bool = False, out=None, white: float | None = None):
     """Raw values to linear radiance with the intensities divided out, plus the flags.
 
     Elementwise, so converting a whole frame or a band of rows gives the same bits.
@@ -994,13 +1122,15 @@ def convert_raw(raw: np.ndarray, intensities: np.ndarray, srgb: bool = False, ou
     out : (images, saturated, dark), optional
         Arrays of the shapes and dtypes returned, written in place (e.g. one frame
         of a stack), so that no temporary of the frame's size is made.
+    white : float, optional
+        Raw white level (:func:`white_level`), full scale by default.
 
     Returns
     -------
     images : (..., C) float32
         ``max(raw / full_scale, 0) / intensity``.
     saturated : (...) bool
-        Any channel at full scale.
+        Any channel at full scale (or ``white``).
     dark : (...) bool
         Every channel at or below :data:`DARK_FRACTION` of full scale.
 
@@ -1020,7 +1150,7 @@ def convert_raw(raw: np.ndarray, intensities: np.ndarray, srgb: bool = False, ou
     ([[[2.0], [0.4]]], [[True, False]], [[False, False]])
     """
     frame, saturated, dark = out if out is not None else (np.empty(raw.shape, dtype=np.float32), None, None)
-    saturated, dark = raw_flags(raw, saturated, dark)
+    saturated, dark = raw_flags(raw, saturated, dark, white)
     # float32 division of the exact float32 values of the raw integers, straight into place.
     np.divide(raw, np.float32(full_scale(raw.dtype)), out=frame, dtype=np.float32)
     if srgb:
@@ -1352,12 +1482,15 @@ class _StackAssembly(_FrameAssembly):
         self.dark = np.empty((k, h, w), dtype=bool)
         self.usable = np.empty((k, self.mask_pixels.size), dtype=bool)  # inside the mask
         self.counts = np.zeros((k, 2), dtype=np.int64)  # dark, saturated inside the mask
+        self.peaks = np.zeros(k, dtype=np.int64)  # each 16-bit frame's largest value, for white_level
         self.first = first
 
     def _fill(self, index: int, raw: np.ndarray) -> PhotostereoError | None:
         """Convert image ``index`` into its frame."""
         name = self.names[index]
         out = (self.images[index], self.saturated[index], self.dark[index])
+        if raw.dtype == np.uint16:
+            self.peaks[index] = int(raw.max())
         if raw.dtype in _COMPILED_DTYPES:
             self.counts[index] = _convert_frame(raw, self.intensities[index], self.srgb, self.mask, *out,
                                                 self.usable[index])
@@ -1382,9 +1515,25 @@ class _StackAssembly(_FrameAssembly):
                                    f"{normals_gt.shape}, expected ({h}, {w}, 3)")
         return normals_gt
 
+    def _flag_clipped(self) -> None:
+        """Flag as saturated what reaches a :func:`white_level` below full scale (16-bit files of a
+        sensor with fewer bits), recorded in the source as ``white_level``."""
+        dtype = self.first.dtype
+        level = white_level(int(self.peaks.max()), dtype)
+        if level >= full_scale(dtype):
+            return
+        clipped = clipped_frames(self.images, self.intensities, level, dtype)
+        np.logical_or(self.saturated, clipped, out=self.saturated)
+        inside = clipped.reshape(clipped.shape[0], -1)[:, self.mask_pixels]
+        self.usable &= ~inside
+        self.counts[:, 1] = np.count_nonzero(self.saturated.reshape(clipped.shape[0], -1)[:, self.mask_pixels], axis=1)
+        self.info["white_level"] = level
+        warn_white_level(self.stack_name, level, int(np.count_nonzero(inside)), inside.size)
+
     def stack(self, normals_gt=None) -> ImageStack:
         """The stack of every frame added, with ``normals_gt`` (H, W, 3) when given, once each
         pixel's usable observations are checked."""
+        self._flag_clipped()
         dark, saturated = (int(n) for n in self.counts.sum(axis=0))
         check_observations(self.usable.sum(axis=0), dark, saturated, self.usable.size, self.stack_name)
         normals_gt = self._checked_normals(normals_gt)

@@ -56,11 +56,14 @@ from photostereo.io import (
     convert_raw,
     default_threads,
     expand_intensities,
+    full_scale,
     iter_images,
     raw_flags,
     read_mask,
     read_normals_mat,
     warn_exif_orientation,
+    warn_white_level,
+    white_level,
 )
 from photostereo.stack import ImageStack
 from photostereo.threads import solver_threads
@@ -428,6 +431,14 @@ class RawCache:
             fh.seek(index * self.frame_bytes)
             fh.write(memoryview(image).cast("B"))
 
+    def read_image(self, index: int) -> np.ndarray:
+        """Image ``index``: (H, W, C) of the cache's dtype."""
+        count = int(np.prod(self.shape[1:]))
+        image = np.fromfile(self.path, dtype=self.dtype, count=count, offset=index * self.frame_bytes)
+        if image.size != count:
+            raise PhotostereoError(f"{self.path}: image cache is truncated")
+        return image.reshape(self.shape[1:])
+
     def read_band(self, first: int, stop: int) -> np.ndarray:
         """Rows ``first:stop`` of every image: (K, stop - first, W, C)."""
         k, h, w, c = self.shape
@@ -476,6 +487,8 @@ class LazyStack:
     source : dict
     counts : dict
         ``saturated_observations``, ``dark_observations`` inside the mask.
+    white : float or None
+        Raw white level below full scale (:func:`photostereo.io.white_level`), or None.
 
     References
     ----------
@@ -507,6 +520,7 @@ class LazyStack:
     srgb: bool = False
     source: dict = field(default_factory=dict)
     counts: dict = field(default_factory=dict)
+    white: float | None = None
 
     @property
     def num_lights(self) -> int:
@@ -527,7 +541,7 @@ class LazyStack:
     def band(self, first: int, stop: int) -> ImageStack:
         """Rows ``first:stop`` as an ImageStack (converted as the in-memory loader does)."""
         return band_stack(self.cache.read_band(first, stop), self.mask[first:stop], self.light_directions,
-                          self.light_intensities, self.srgb)
+                          self.light_intensities, self.srgb, self.white)
 
 
 class _CacheFill(_FrameAssembly):
@@ -553,11 +567,17 @@ class _CacheFill(_FrameAssembly):
         self.cache = RawCache.create(self.cache_folder, (k, h, w, c), first.dtype)
         self.usable = np.zeros(int(self.mask.sum()), dtype=np.int32)
         self.counts = np.zeros((k, 2), dtype=np.int64)  # saturated, dark inside the mask
+        self.peaks = np.zeros(k, dtype=np.int64)  # each 16-bit frame's largest value, for white_level
         self.first = first
 
     def _fill(self, index: int, raw: np.ndarray) -> None:
         self.cache.write_image(index, raw)
-        saturated, dark = raw_flags(raw)
+        if raw.dtype == np.uint16:
+            self.peaks[index] = int(raw.max())
+        self._count(index, raw)
+
+    def _count(self, index: int, raw: np.ndarray, white: float | None = None) -> None:
+        saturated, dark = raw_flags(raw, white=white)
         saturated, dark = saturated[self.mask], dark[self.mask]
         self.counts[index] = int(np.count_nonzero(saturated)), int(np.count_nonzero(dark))
         usable = ~(saturated | dark)
@@ -616,6 +636,13 @@ def open_lazy_stack(files: StackFiles, cache_folder, threads: int | None = None,
             raise problem
         if progress is not None:
             progress(i + 1, k)
+    white = white_level(int(fill.peaks.max()), fill.first.dtype)
+    if white < full_scale(fill.first.dtype):  # count again at the sensor's own full scale
+        fill.usable[:] = 0
+        for index in range(k):
+            fill._count(index, fill.cache.read_image(index), white)
+        saturated = int(fill.counts[:, 0].sum())
+        warn_white_level(files.name, white, saturated, k * int(fill.usable.size))
     (h, w), cache, mask, intensities, usable = fill.first.shape[:2], fill.cache, fill.mask, fill.intensities, fill.usable
     saturated, dark = (int(n) for n in fill.counts.sum(axis=0))
     check_observations(usable, dark, saturated, k * usable.size, files.name)
@@ -625,16 +652,20 @@ def open_lazy_stack(files: StackFiles, cache_folder, threads: int | None = None,
         if normals_gt.shape != (h, w, 3):
             raise PhotostereoError(f"{files.normals_gt_path}: shape {normals_gt.shape}, expected ({h}, {w}, 3)")
     source = {**files.source, "images": paths, "dtype": str(cache.dtype), "cache": str(cache.path)}
+    clipped = white < full_scale(cache.dtype)
+    if clipped:
+        source["white_level"] = white
     return LazyStack(cache=cache, light_directions=files.light_directions, light_intensities=intensities,
                      mask=mask, normals_gt=normals_gt, srgb=files.srgb, source=source,
-                     counts={"saturated_observations": saturated, "dark_observations": dark})
+                     counts={"saturated_observations": saturated, "dark_observations": dark},
+                     white=white if clipped else None)
 
 
 # ---------------------------------------------------------------------- tile API
 
 
 def band_stack(raw: np.ndarray, mask: np.ndarray, light_directions: np.ndarray, light_intensities: np.ndarray,
-               srgb: bool = False) -> ImageStack:
+               srgb: bool = False, white: float | None = None) -> ImageStack:
     """An ImageStack of one band of raw rows.
 
     Parameters
@@ -644,6 +675,8 @@ def band_stack(raw: np.ndarray, mask: np.ndarray, light_directions: np.ndarray, 
     light_directions : (K, 3) float64
     light_intensities : (K, C) float64
     srgb : bool
+    white : float, optional
+        Raw white level below full scale (:func:`photostereo.io.white_level`).
 
     References
     ----------
@@ -661,7 +694,7 @@ def band_stack(raw: np.ndarray, mask: np.ndarray, light_directions: np.ndarray, 
     >>> band.shape, round(float(band.images.max()), 4)
     ((2, 24), 0.4578)
     """
-    images, saturated, dark = convert_raw(raw, light_intensities[:, None, None, :], srgb)
+    images, saturated, dark = convert_raw(raw, light_intensities[:, None, None, :], srgb, white=white)
     return ImageStack(images=images, light_directions=light_directions, light_intensities=light_intensities,
                       mask=np.ascontiguousarray(mask), saturated=saturated, dark=dark,
                       bit_depth=bit_depth_of(raw.dtype))

@@ -187,9 +187,9 @@ def test_the_banded_loader_fills_its_cache_in_the_decode_threads(tmp_path, monke
     flagging, progress = [], []
     flags = tiles.raw_flags
 
-    def recording(raw, *args):
+    def recording(raw, *args, **kwargs):
         flagging.append(threading.current_thread() is threading.main_thread())
-        return flags(raw, *args)
+        return flags(raw, *args, **kwargs)
 
     monkeypatch.setattr(tiles, "raw_flags", recording)
     files = ps_io.find_stack_files(folder)

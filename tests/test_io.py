@@ -157,3 +157,56 @@ def test_atomic_directory_refuses_non_empty_without_force(tmp_path):
         (tmp / "new.txt").write_text("new")
     assert sorted(p.name for p in out.iterdir()) == ["new.txt"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+def test_the_white_level_is_a_sensors_full_scale_below_65535():
+    from photostereo.io import white_level
+
+    for bits in (10, 12, 14):
+        assert white_level(2 ** bits - 1, np.uint16) == 2 ** bits - 1  # stored as they are
+        assert white_level(65536 - 2 ** (16 - bits), np.uint16) == 65536 - 2 ** (16 - bits)  # shifted up
+    for peak in (65535, 4000, 4093, 40000, 0, 127):  # full scale, unclipped, or too few bits
+        assert white_level(peak, np.uint16) == 65535.0
+    assert white_level(127, np.uint8) == 255.0 and white_level(0.5, np.float32) == 1.0
+
+
+def twelve_bit_folder(tmp_path, shift):
+    """A 16-bit RGB scene re-quantised to a 12-bit sensor that clips (exposure x1.6), stored
+    as it is (shift 0) or in the top bits (shift 4); its unclipped twin's normals."""
+    scene = sy.render(sy.sphere((40, 40)), sy.cone_lights(12, 40), albedo=0.9, channels=3)
+    folder = sy.write_scene(scene, tmp_path / f"scene{shift}")
+    for path in sorted(folder.glob("[0-9]*.png")):
+        raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED).astype(np.float64)
+        twelve = np.clip(np.round(raw / 65535 * 4095 * 1.6), 0, 4095).astype(np.uint16)
+        cv2.imwrite(str(path), twelve << shift)
+    return folder, scene
+
+
+@pytest.mark.parametrize("shift", [0, 4])
+def test_a_twelve_bit_sensor_in_sixteen_bit_files_clips_at_its_own_full_scale(tmp_path, shift):
+    from photostereo.estimate import estimate_normals
+    from photostereo.evaluate import evaluate_normals
+    from photostereo.io import PhotostereoWarning, convert_raw, find_stack_files, load_files
+
+    folder, scene = twelve_bit_folder(tmp_path, shift)
+    level = (4095 << shift) + 0.0
+    with pytest.warns(PhotostereoWarning, match=f"top out at {level:g}"):
+        stack = load_files(find_stack_files(folder))
+    assert stack.source["white_level"] == level
+    # the flags are raw_flags' at the white level, computed on the raw values
+    raw = np.stack([cv2.imread(str(p), cv2.IMREAD_UNCHANGED)[..., ::-1] for p in sorted(folder.glob("[0-9]*.png"))])
+    _, saturated, _ = convert_raw(raw, stack.light_intensities[:, None, None, :], white=level)
+    assert np.array_equal(stack.saturated, saturated) and 0.2 < saturated[:, stack.mask].mean() < 0.6
+    assert not (stack.valid_observations() & saturated).any()
+    estimate = estimate_normals(stack, "lambertian-robust")
+    # clipped light read as light bent these normals by 9 deg; flagged, what is left is exact
+    assert evaluate_normals(estimate.normals, scene.normals, scene.mask & estimate.valid)["mean"] < 0.05
+
+
+def test_sixteen_bit_data_that_reach_full_scale_keep_it(tmp_path):
+    from photostereo.io import find_stack_files, load_files
+
+    scene = small_scene(16)
+    folder = sy.write_scene(scene, tmp_path / "s")
+    stack = load_files(find_stack_files(folder))
+    assert "white_level" not in stack.source

@@ -295,3 +295,22 @@ def test_auto_in_bands_picks_a_rough_model_for_a_rough_scene(tmp_path):
     assert est.info["selection"]["decision"]["model"] != "lambertian-robust"
     assert est.info["model"] == est.info["selection"]["decision"]["model"] and est.roughness is not None
     assert np.mean(angular_error(est.normals, scene.normals, lazy.mask)[est.valid]) < 1.5
+
+
+def test_bands_flag_a_twelve_bit_sensors_clipped_light_as_memory_does(tmp_path):
+    from tests.test_io import twelve_bit_folder
+
+    folder, _ = twelve_bit_folder(tmp_path, 0)
+    files = find_stack_files(folder)
+    with pytest.warns(UserWarning, match="top out at 4095"):
+        whole = load_files(files)
+    with pytest.warns(UserWarning, match="top out at 4095"):
+        lazy = open_lazy_stack(files, tmp_path)
+    assert lazy.white == 4095 and lazy.source["white_level"] == whole.source["white_level"]
+    assert lazy.counts["saturated_observations"] == int(whole.saturated[:, whole.mask].sum()) > 0
+    band = lazy.band(0, lazy.shape[0])
+    assert np.array_equal(band.saturated, whole.saturated)
+    estimate = estimate_in_tiles(lazy, "lambertian-robust", rows=9)
+    memory = estimate_normals(whole, "lambertian-robust")
+    assert np.array_equal(estimate.valid, memory.valid)
+    assert np.nanmax(np.abs(estimate.normals - memory.normals)) < 1e-5
