@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+from pathlib import Path
 
 from photostereo.cli.main import SUBCOMMANDS
 
@@ -38,6 +39,8 @@ def register(subparsers) -> argparse.ArgumentParser:
                         help="shade with the photometric normals or the mesh's own (default: normals where present)")
     parser.add_argument("--screenshot", metavar="FILE.png", default=None,
                         help="render off screen to this PNG and exit (works headless)")
+    parser.add_argument("--force", action="store_true",
+                        help="overwrite an existing --screenshot file (e.g. a reconstruction's own normals.png)")
     parser.add_argument("--view", choices=VIEWS, default=None,
                         help="camera direction by name: "
                              + ", ".join(f"{name} (azimuth {az:g}, elevation {el:g})" for name, (az, el) in VIEWS.items())
@@ -65,6 +68,8 @@ def run(args) -> int:
         raise PhotostereoError(f"--azimuth {view[0]}: must be a finite number of degrees")
     if not 0.0 <= view[1] <= 90.0:
         raise PhotostereoError(f"--elevation {view[1]:g}: must be in 0..90 degrees (90 looks down the view axis)")
+    if args.screenshot and Path(args.screenshot).exists() and not args.force:
+        raise PhotostereoError(f"--screenshot {args.screenshot}: the file exists; give --force to overwrite it")
     scene = load_scene(args.source)
     if args.screenshot:
         size = tuple(args.size) if args.size else (1280, 960)

@@ -242,6 +242,23 @@ def test_cli_screenshot(outdir, tmp_path):
         cli(["view", str(outdir), "--color", "shininess"])
 
 
+def test_a_screenshot_does_not_overwrite_a_file_without_force(outdir, tmp_path):
+    import shutil
+
+    import cv2
+
+    outputs = tmp_path / "out"
+    shutil.copytree(outdir, outputs)
+    normals_png = outputs / "normals.png"  # what reconstruct writes beside the arrays
+    normals_png.write_bytes(b"a reconstruction's normal map")
+    before = normals_png.read_bytes()
+    with pytest.raises(PhotostereoError, match="normals.png: the file exists; give --force"):
+        cli(["view", str(outputs), "--screenshot", str(normals_png), "--size", "96", "64"])
+    assert normals_png.read_bytes() == before
+    assert cli(["view", str(outputs), "--screenshot", str(normals_png), "--size", "96", "64", "--force"]) == 0
+    assert cv2.imread(str(normals_png)).shape == (64, 96, 3)
+
+
 def needle_mesh():
     """A flat square with one needle 30 px high in its middle: hidden from the top, plain from the side."""
     height = np.zeros((H, W), dtype=np.float32)
