@@ -344,3 +344,28 @@ def test_estimate_normals_solves_with_one_blas_thread(monkeypatch):
     monkeypatch.setattr(estimate, "official_baseline", recording)
     estimate_normals(_scene(16).to_stack(), "lambertian")
     assert seen and set(seen) == {1}
+
+
+@pytest.mark.parametrize("shape, channels, fill", [((17, 23), 3, 0.5), ((9, 8), 1, 0.3), ((6, 5), 3, 0.0),
+                                                   ((6, 5), 3, 1.0)])
+def test_the_compiled_gather_of_the_mask_is_numpys_take(shape, channels, fill):
+    """masked_colour's parallel copy against np.take: the same bits (-0.0 and a subnormal included;
+    a stack holds no NaN), for a part of the image, all of it and none; float64 and non-contiguous
+    images take np.take."""
+    from photostereo.stack import ImageStack
+
+    rng = np.random.default_rng(7)
+    k = 5
+    images = rng.uniform(-1.0, 2.0, (k,) + shape + (channels,)).astype(np.float32)
+    images[0, 0, 0, 0], images[1, -1, -1, -1] = -0.0, np.float32(1e-40)
+    mask = rng.uniform(size=shape) < fill
+    mask[0, 0] = mask[-1, -1] = fill > 0  # both inside (unless the mask is empty)
+    lights = sy.ring_lights(k)
+    flags = np.zeros((k,) + shape, dtype=bool)
+    for planes in (images, images.astype(np.float64), images[:, :, ::-1]):
+        stack = ImageStack(np.asarray(planes), lights, np.ones((k, channels)), mask, flags, flags)
+        reference = np.take(stack.images.reshape(k, -1, channels), np.flatnonzero(mask), axis=1)
+        colour = masked_colour(stack)
+        assert colour.dtype == reference.dtype and colour.shape == (k, int(mask.sum()), channels)
+        assert colour.flags["C_CONTIGUOUS"]
+        np.testing.assert_array_equal(colour.view(np.uint8), reference.view(np.uint8))

@@ -113,8 +113,15 @@ def masked_colour(stack: ImageStack) -> np.ndarray:
     >>> colour.shape, colour.flags["C_CONTIGUOUS"], bool(np.array_equal(colour, stack.images[:, stack.mask]))
     ((6, 164, 3), True, True)
     """
+    from photostereo.estimate.lambertian import _kernels
+
     k, h, w, c = stack.images.shape
-    return np.take(stack.images.reshape(k, h * w, c), np.flatnonzero(stack.mask), axis=1)
+    planes, pixels = stack.images.reshape(k, h * w, c), np.flatnonzero(stack.mask)
+    if _kernels is None or planes.dtype != np.float32 or not planes.flags.c_contiguous:
+        return np.take(planes, pixels, axis=1)
+    colour = np.empty((k, pixels.size, c), dtype=np.float32)
+    _kernels.gather_pixels(planes, pixels, colour)  # the same copy, over every core
+    return colour
 
 
 def channel_albedo(colour: np.ndarray, shading: np.ndarray, used: np.ndarray | None = None) -> np.ndarray:

@@ -16,7 +16,7 @@ import numpy as np
 from numba import njit, prange
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
-__all__ = ["robust_lambertian"]
+__all__ = ["robust_lambertian", "channel_sums", "gather_pixels"]
 
 
 @njit(cache=True, inline="always")
@@ -157,3 +157,17 @@ def channel_sums(colour, shading, used, numerator, denominator):
                 denominator[p] += s * shading[k, p]
                 for c in range(channels):
                     numerator[p, c] += s * np.float64(colour[k, p, c])
+
+
+@njit(cache=True, parallel=True)
+def gather_pixels(images, pixels, out):
+    """Copy the pixels ``pixels`` ((P,) int64 ascending) of each light's (H W, C) float32 plane of
+    ``images`` (K, H W, C) into ``out`` (K, P, C) float32, in parallel over the lights (NumPy's
+    ``take`` along that axis copies them one thread at a time, twice as long on two cores)."""
+    channels = images.shape[2]
+    for k in prange(images.shape[0]):
+        source, target = images[k], out[k]
+        for j in range(pixels.size):
+            p = pixels[j]
+            for c in range(channels):
+                target[j, c] = source[p, c]
