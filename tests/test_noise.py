@@ -270,22 +270,31 @@ def test_the_compiled_passes_match_the_numpy_reference():
 
 def test_the_refinement_refits_only_the_pixels_whose_set_changed():
     """observation_noise's refit copies the pixels whose lit set did not change: the same bits
-    as fitting them all again (the compiled fit reads a pixel's own column alone)."""
+    as fitting them all again (the compiled fit reads a pixel's own column alone), its valid
+    flags, residuals and info too; so does the fit that estimate_normals starts from, refitted
+    from the refinement's (from a light-major and a pixel-major set alike)."""
     from benchmarks.scenes import build_scene
     from benchmarks.stability import BASE
-    from photostereo.estimate.lambertian import _refit
+    from photostereo.estimate.lambertian import _counted_robust_fit, _refit
 
     stack = build_scene(BASE.with_(noise=0.01, occluded=0.4)).stack
     intensities, usable = masked_observations(stack)
     lights = stack.light_directions
-    fit = fit_lambertian_robust(intensities, lights, usable)
+    fit, counts = _counted_robust_fit(intensities, lights, usable)
     lit = usable & (intensities > 0.05)
     changed = np.any(lit != usable, axis=0)
     assert 0 < changed.sum() < changed.size  # some pixels keep their set, some do not
-    normals, albedo = _refit(fit, usable, intensities, lights, lit)
-    full = fit_lambertian_robust(intensities, lights, lit)
-    np.testing.assert_array_equal(normals, full.normals)
-    np.testing.assert_array_equal(albedo, full.albedo)
+    for fitted, target in ((usable, lit), (np.ascontiguousarray(usable), lit), (lit, usable), (usable, usable)):
+        start, start_counts = _counted_robust_fit(intensities, lights, fitted)
+        refit, refit_counts = _refit(start, start_counts, fitted, intensities, lights, target)
+        full, full_counts = _counted_robust_fit(intensities, lights, target)
+        for name in ("normals", "albedo", "valid", "residual"):
+            np.testing.assert_array_equal(getattr(refit, name), getattr(full, name))
+        if full_counts is not None:
+            np.testing.assert_array_equal(refit_counts, full_counts)
+        assert list(refit.info) == list(full.info)  # the same keys in the same order
+        assert {**refit.info, "seconds": 0} == {**full.info, "seconds": 0}
+    assert {**fit.info, "seconds": 0} == {**fit_lambertian_robust(intensities, lights, usable).info, "seconds": 0}
 
 
 def test_the_compiled_selection_matches_a_sort():

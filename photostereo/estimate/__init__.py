@@ -21,7 +21,6 @@ from photostereo.estimate.lambertian import (
     fit_lambertian,
     fit_lambertian_robust,
     light_condition_number,
-    observation_noise,
     official_baseline,
 )
 from photostereo.estimate.specular import SPECULAR_MODELS
@@ -426,21 +425,24 @@ def _observations_to_fit(stack: ImageStack, model: str, intensities: np.ndarray,
     noise : photostereo.noise.NoiseModel or None
         The stack's noise model, for the rough models and ``"auto"``.
     lambertian : PixelFit or None
-        Untrimmed, untiled ``"auto"``: the robust Lambertian fit of ``usable``, which
-        auto's decision starts from (fitted once; the noise model has its own, of the
-        loader's flags).
+        Untiled, given a noise model (untrimmed for ``"auto"``): the robust Lambertian fit
+        of ``usable``, which the rough and specular models' fit and auto's decision start
+        from. It is the noise refinement's last fit with the pixels whose observation set
+        differs fitted again (the same bits as a fit of them all, half the pixels on the
+        DiLiGenT cat, 2% for auto's set).
     """
+    from photostereo.estimate.lambertian import _refined_noise, _refit
     from photostereo.estimate.observations import stack_unshadowed
 
     lights = stack.light_directions
     exclude = None if exclude is None else np.asarray(exclude)[:, stack.mask]
-    noise = lambertian = None
+    noise = lambertian = noise_fit = None
     if model in ROUGH_MODELS + SPECULAR_MODELS + (AUTO,) or loss != "l2":  # the noise decides what is dark
         # From the loader's flags (dark at a fixed fraction of full scale), not from the
         # per-pixel rule below: that one keeps observations blacked out to the noise level,
         # and where they are many (60% of the lit ones) the fit's residuals and the noise
         # estimated from them grow until everything is dark (sd 0.18 for a true 0.002).
-        noise = observation_noise(intensities, lights, usable, stack.mask)
+        noise, *noise_fit = _refined_noise(intensities, lights, usable, stack.mask)
     saturated = None if model == "lambertian" else stack.saturated[:, stack.mask]
     if model in ROUGH_MODELS + SPECULAR_MODELS or (model == AUTO and trim is not None):
         usable = noise.usable(intensities, saturated)  # auto untrimmed takes this itself, from saturated
@@ -455,8 +457,8 @@ def _observations_to_fit(stack: ImageStack, model: str, intensities: np.ndarray,
         # Trim the set the fit would use; auto then decides on the trimmed set too.
         usable = rank_trim(intensities, usable, trim)
         saturated = None
-    elif model == AUTO and tile_pixels is None:
-        lambertian = fit_lambertian_robust(intensities, lights, usable)  # auto's decision starts from it
+    if noise_fit is not None and tile_pixels is None and model != "lambertian" and (model != AUTO or trim is None):
+        lambertian = _refit(*noise_fit, intensities, lights, usable)[0]  # the fit (auto's decision) starts from it
     return usable, saturated, noise, lambertian
 
 
@@ -479,7 +481,7 @@ def _fit_model(stack: ImageStack, model: str, intensities, usable, colour, noise
     fit, albedo_c, timings = fit_observations(
         intensities, usable, colour, stack.light_directions, model, roughness_mode=roughness_mode,
         region_labels=region_labels, max_iter=max_iter, tile_pixels=tile_pixels, progress=progress, noise=noise,
-        loss=loss, roughness_evidence=roughness_evidence)
+        loss=loss, lambertian=lambertian, roughness_evidence=roughness_evidence)
     return fit, albedo_c, timings, model
 
 

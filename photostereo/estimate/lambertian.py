@@ -181,6 +181,13 @@ def fit_lambertian_robust(intensities: np.ndarray, lights: np.ndarray, valid: np
     >>> round(mean_error(plain), 1), round(mean_error(robust), 1)
     (2.2, 0.0)
     """
+    return _counted_robust_fit(intensities, lights, valid, shadow_threshold, iterations)[0]
+
+
+def _counted_robust_fit(intensities, lights, valid=None, shadow_threshold=0.0, iterations=1):
+    """:func:`fit_lambertian_robust` and, from the compiled fit, the (P,) float64 count of the
+    observations each pixel's last fit used (None from the NumPy fallback): what a fit of some
+    of the pixels needs to be merged into it (:func:`_refit`)."""
     dims: dict = {}
     intensities = check_array("intensities", intensities, ("K", "P"), dtype_kind="fiu", dims=dims)
     lights = check_array("lights", lights, ("K", 3), dtype_kind="f", finite=True, dims=dims)
@@ -190,7 +197,7 @@ def fit_lambertian_robust(intensities: np.ndarray, lights: np.ndarray, valid: np
     if _kernels is not None:
         fit, counts = _compiled_fit(intensities, lights, base, shadow_threshold, iterations, start)
         fit.info.update(used_observations=float(counts.mean()) if counts.size else 0.0)
-        return fit
+        return fit, counts
     fit = fit_lambertian(intensities, lights, base)
     used = base
     for _ in range(iterations):
@@ -203,7 +210,7 @@ def fit_lambertian_robust(intensities: np.ndarray, lights: np.ndarray, valid: np
         fit = fit_lambertian(intensities, lights, used)
     fit.info.update(model="lambertian-robust", seconds=time.perf_counter() - start,
                     used_observations=float(used.sum(axis=0).mean()) if used.size else 0.0)
-    return fit
+    return fit, None
 
 
 try:  # the compiled fit; the NumPy code above is its reference and fallback
@@ -286,39 +293,74 @@ def observation_noise(intensities: np.ndarray, lights: np.ndarray, valid: np.nda
     >>> round(noise.offset ** 0.5, 3)
     0.01
     """
+    return _refined_noise(intensities, lights, valid, mask)[0]
+
+
+def _refined_noise(intensities, lights, valid, mask):
+    """:func:`observation_noise`'s model, and the last robust Lambertian fit its refinement
+    made, of the loader's flags or of an observation set it called lit.
+
+    Returns
+    -------
+    noise : photostereo.noise.NoiseModel
+    fit : PixelFit
+        ``fit_lambertian_robust(intensities, lights, fitted)``.
+    counts : (P,) float64 or None
+        The observations each pixel's fit used (None from the NumPy fallback).
+    fitted : (K, P) bool
+        The observations ``fit`` was given: a fit of another set refits only the pixels
+        whose set differs (:func:`_refit`).
+    """
     from photostereo.noise import NoiseModel, estimate_noise
 
-    fit = fit_lambertian_robust(intensities, lights, valid)
-    noise = estimate_noise(intensities, valid, lights, fit.normals, fit.albedo, mask)
+    # The loader's flags of the masked pixels come pixel-major ((P, K) in memory): the kernels
+    # below would each copy them to light-major, 5 ms a copy on the DiLiGenT cat.
+    valid = np.ascontiguousarray(valid)
+    first_fit, first_counts = _counted_robust_fit(intensities, lights, valid)
+    noise = estimate_noise(intensities, valid, lights, first_fit.normals, first_fit.albedo, mask)
+    last = (first_fit, first_counts, valid)
     first = noise.observations
     for _ in range(NOISE_REFINEMENTS):
         lit = valid & (intensities > noise.dark_threshold())
         if np.array_equal(lit, valid):  # the threshold is below the loader's: the same fit again
             break
-        normals, albedo = _refit(fit, valid, intensities, lights, lit)
-        refined = estimate_noise(intensities, lit, lights, normals, albedo, mask)
+        fit, counts = _refit(first_fit, first_counts, valid, intensities, lights, lit)
+        last = (fit, counts, lit)
+        refined = estimate_noise(intensities, lit, lights, fit.normals, fit.albedo, mask)
         if refined.observations < NOISE_KEPT * first:  # too strict: too few lit observations left
             noise = NoiseModel(noise.offset / 4.0, noise.gain / 4.0, noise.black_level, noise.observations)
             continue
         if refined.dark_threshold() >= (1.0 - NOISE_SETTLED) * noise.dark_threshold():
             break
         noise = refined
-    return noise
+    return (noise,) + last
 
 
-def _refit(fit: PixelFit, fitted: np.ndarray, intensities: np.ndarray, lights: np.ndarray, used: np.ndarray):
-    """The normals (P, 3) and albedo (P,) float64 of :func:`fit_lambertian_robust` of ``used``,
-    given ``fit``, its fit of ``fitted`` ((K, P) bool both): only the pixels whose set changed are
-    fitted again. The compiled fit of a pixel reads its own column alone, so the others' are the
-    same bits; the NumPy fallback's matrix products are not promised to be, so it fits them all."""
-    if _kernels is None:
-        refit = fit_lambertian_robust(intensities, lights, used)
-        return refit.normals, refit.albedo
+def _refit(fit: PixelFit, counts, fitted: np.ndarray, intensities: np.ndarray, lights: np.ndarray,
+           used: np.ndarray) -> tuple[PixelFit, np.ndarray | None]:
+    """:func:`fit_lambertian_robust` of ``used`` and its counts (as :func:`_counted_robust_fit`),
+    given ``fit``, its fit of ``fitted`` ((K, P) bool both), and that fit's (P,) ``counts``:
+    only the pixels whose set changed are fitted again. The compiled fit of a pixel reads its
+    own column alone, so the others' are the same bits (its info's mean count too, the mean of
+    the same counts); the NumPy fallback's matrix products are not promised to be, so it fits
+    them all."""
+    if _kernels is None or counts is None:
+        return _counted_robust_fit(intensities, lights, used)
+    start = time.perf_counter()
     changed = np.flatnonzero(np.any(used != fitted, axis=0))
-    part = fit_lambertian_robust(intensities[:, changed], lights, used[:, changed])
-    normals, albedo = fit.normals.copy(), fit.albedo.copy()
-    normals[changed], albedo[changed] = part.normals, part.albedo
-    return normals, albedo
+    # take, not [:, changed]: that gives the columns pixel-major, which the kernel copies back
+    part, part_counts = _counted_robust_fit(np.take(intensities, changed, axis=1), lights,
+                                            np.take(used, changed, axis=1))
+    normals, albedo, valid, residual = fit.normals.copy(), fit.albedo.copy(), fit.valid.copy(), fit.residual.copy()
+    counts = counts.copy()
+    normals[changed], albedo[changed], valid[changed], residual[changed] = (part.normals, part.albedo, part.valid,
+                                                                            part.residual)
+    counts[changed] = part_counts
+    merged = PixelFit(normals=normals, albedo=albedo, valid=valid, residual=residual,
+                      info={"model": "lambertian-robust", "seconds": time.perf_counter() - start,
+                            "invalid_pixels": int((~valid).sum()),
+                            "used_observations": float(counts.mean()) if counts.size else 0.0})
+    return merged, counts
 
 
 BLOCK_PIXELS = 2048
