@@ -369,3 +369,22 @@ def test_the_compiled_gather_of_the_mask_is_numpys_take(shape, channels, fill):
         assert colour.dtype == reference.dtype and colour.shape == (k, int(mask.sum()), channels)
         assert colour.flags["C_CONTIGUOUS"]
         np.testing.assert_array_equal(colour.view(np.uint8), reference.view(np.uint8))
+
+
+@pytest.mark.parametrize("fill", [0.0, 0.4, 1.0])
+def test_the_masked_flags_are_the_boolean_index_light_major(fill):
+    """estimate_normals' flags of the masked pixels: the values of ``flags[:, mask]``, light-major
+    (C-contiguous), for a part of the mask, all of it and none."""
+    from photostereo.estimate import _masked_flags
+    from photostereo.stack import ImageStack
+
+    rng = np.random.default_rng(3)
+    k, shape = 4, (7, 9)
+    mask = rng.uniform(size=shape) < fill
+    dark, saturated = rng.uniform(size=(k,) + shape) < 0.3, rng.uniform(size=(k,) + shape) < 0.2
+    stack = ImageStack(np.full((k,) + shape + (1,), 0.5, np.float32), sy.ring_lights(k), np.ones((k, 1)), mask,
+                       saturated, dark)
+    for flags in (stack.valid_observations(), stack.saturated):
+        masked = _masked_flags(stack, flags)
+        assert masked.flags["C_CONTIGUOUS"] and masked.dtype == bool
+        np.testing.assert_array_equal(masked, flags[:, mask])

@@ -123,6 +123,17 @@ def masked_colour(stack: ImageStack) -> np.ndarray:
     return colour
 
 
+def _masked_flags(stack: ImageStack, flags: np.ndarray) -> np.ndarray:
+    """(K, P) bool, C-contiguous: ``flags`` (K, H, W) bool of the P pixels of the mask.
+
+    ``flags[:, mask]`` holds the same values pixel-major ((P, K) in memory), which the noise
+    model's and the fits' kernels each copy (5 ms a copy on the DiLiGenT cat) and on which an
+    operation with a light-major array, such as :meth:`~photostereo.noise.NoiseModel.usable`,
+    runs three times slower.
+    """
+    return np.take(flags.reshape(flags.shape[0], -1), np.flatnonzero(stack.mask), axis=1)
+
+
 def channel_albedo(colour: np.ndarray, shading: np.ndarray, used: np.ndarray | None = None) -> np.ndarray:
     """Least-squares per-channel albedo given the unit-albedo shading.
 
@@ -357,7 +368,7 @@ def estimate_normals(
     # As masked_observations, from the one gather of the mask; the baseline converts a block at a time.
     intensities = None if model == "lambertian" else to_grey(colour, clip=False)
     # The baseline uses every observation: it needs no usability flags.
-    usable = None if model == "lambertian" else stack.valid_observations()[:, stack.mask]
+    usable = None if model == "lambertian" else _masked_flags(stack, stack.valid_observations())
     if model != "lambertian" and usable.sum(axis=0).max(initial=0) < 3:
         raise PhotostereoError("images: no pixel has three usable (neither dark nor saturated) observations")
     usable, saturated, noise, lambertian = _observations_to_fit(stack, model, intensities, usable, trim, loss,
@@ -443,7 +454,7 @@ def _observations_to_fit(stack: ImageStack, model: str, intensities: np.ndarray,
         # and where they are many (60% of the lit ones) the fit's residuals and the noise
         # estimated from them grow until everything is dark (sd 0.18 for a true 0.002).
         noise, *noise_fit = _refined_noise(intensities, lights, usable, stack.mask)
-    saturated = None if model == "lambertian" else stack.saturated[:, stack.mask]
+    saturated = None if model == "lambertian" else _masked_flags(stack, stack.saturated)
     if model in ROUGH_MODELS + SPECULAR_MODELS or (model == AUTO and trim is not None):
         usable = noise.usable(intensities, saturated)  # auto untrimmed takes this itself, from saturated
     elif model in ("lambertian-robust", AUTO):  # dark relative to each pixel's brightest, not to full scale
