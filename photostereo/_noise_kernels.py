@@ -53,9 +53,29 @@ def residuals(y, used, lights, normals, albedo, residual):
                 residual[k, p] = residual[k, p] * inflate[p - first]
 
 
-def second_differences(residual, lights, normals, albedo, left, middle, right):
+def work_array(work, name, size, dtype=np.float64):
+    """A (size,) array of ``dtype``: fresh when ``work`` is None, else the start of the one
+    ``work`` (a dict kept from one estimate to the next) holds under ``name``, grown when too
+    small. The second estimate of :func:`photostereo.estimate.lambertian.observation_noise`
+    thus writes over the first one's 240 MB (on the DiLiGenT cat) instead of new memory,
+    which the system zeroes first (4.7 ms per 62 MB).
+
+    Returns
+    -------
+    array : (size,) dtype, C-contiguous
+    """
+    if work is None:
+        return np.empty(size, dtype=dtype)
+    held = work.get(name)
+    if held is None or held.size < size or held.dtype != dtype:
+        held = work[name] = np.empty(size, dtype=dtype)
+    return held[:size]
+
+
+def second_differences(residual, lights, normals, albedo, left, middle, right, work=None):
     """``r[left] - 2 r[middle] + r[right]`` of each light's residuals where finite, with the
-    middle pixel's predicted level, in NumPy's order (light-major, then run).
+    middle pixel's predicted level, in NumPy's order (light-major, then run); the arrays from
+    ``work`` (:func:`work_array`) when given.
 
     Returns
     -------
@@ -66,7 +86,7 @@ def second_differences(residual, lights, normals, albedo, left, middle, right):
     offsets[1:] = np.cumsum(counts)
     # allocated by NumPy, which asks for huge pages: the kernel's own allocation of these
     # 125 MB (on cat) took twice as long as filling them
-    level, difference = np.empty(offsets[-1]), np.empty(offsets[-1])
+    level, difference = work_array(work, "level", offsets[-1]), work_array(work, "difference", offsets[-1])
     _fill_differences(residual, lights, normals, albedo, left, middle, right, offsets, level, difference)
     return level, difference
 
@@ -286,7 +306,7 @@ def _median(values):
     return (low + high) / 2.0
 
 
-def bin_statistics(level, difference, edges):
+def bin_statistics(level, difference, edges, work=None):
     """The median level and the robust spread (1.4826 x median absolute deviation) of the
     differences in each equal-count bin of ``edges`` ((B + 1,) int64 ranks, 0 .. N), the bins
     taken in the order of ``(level, position)``.
@@ -296,6 +316,8 @@ def bin_statistics(level, difference, edges):
     level, difference : (N,) float64
         The levels positive.
     edges : (B + 1,) int64
+    work : dict, optional
+        Where the work arrays come from (:func:`work_array`); fresh ones when None.
 
     Returns
     -------
@@ -310,12 +332,13 @@ def bin_statistics(level, difference, edges):
     centres = (values[np.searchsorted(ranks, middle[:num_bins])]
                + values[np.searchsorted(ranks, middle[num_bins:])]) / 2.0
     # the work arrays allocated by NumPy, which asks for huge pages (see second_differences)
+    grouped = work_array(work, "grouped", level.size)
     if num_bins == 1:
-        grouped = difference.copy()
+        grouped[:] = difference
     else:
         at_edges = np.searchsorted(ranks, edges[1:-1])
-        grouped = np.empty(level.size)
-        bins, table = np.empty(level.size, dtype=np.uint16), np.empty(1 << _RADIX_BITS, dtype=np.int32)
+        bins = work_array(work, "bins", level.size, np.uint16)
+        table = work_array(work, "table", 1 << _RADIX_BITS, np.int32)
         _group_by_bin(level, difference, edges, values[at_edges], below[at_edges], bins, table, grouped)
     return centres, _spreads(grouped, edges)
 

@@ -172,6 +172,12 @@ def estimate_noise(intensities, used, lights, normals, albedo, mask, bins: int =
     >>> round(noise.offset ** 0.5, 3), noise.observations > 1000
     (0.01, True)
     """
+    return _estimate_noise(intensities, used, lights, normals, albedo, mask, bins)
+
+
+def _estimate_noise(intensities, used, lights, normals, albedo, mask, bins: int = BINS, work=None) -> NoiseModel:
+    """:func:`estimate_noise`, the compiled passes' work arrays from ``work`` (a dict kept from
+    one estimate to the next, :func:`photostereo._noise_kernels.work_array`) when given."""
     dims: dict = {}
     y = check_array("intensities", intensities, ("K", "P"), dtype_kind="fiu", dims=dims)
     used = check_array("used", used, ("K", "P"), dtype_kind="b", dims=dims)
@@ -185,17 +191,20 @@ def estimate_noise(intensities, used, lights, normals, albedo, mask, bins: int =
     if _noise_kernels is None:
         level, difference = _differences(np.asarray(y, np.float64), used, lights, normals, albedo, left, middle, right)
     else:
-        residual = np.empty(y.shape)
+        residual = _noise_kernels.work_array(work, "residual", y.size).reshape(y.shape)
         _noise_kernels.residuals(np.ascontiguousarray(y, np.float32 if y.dtype == np.float32 else np.float64),
                                  np.ascontiguousarray(used), lights,
                                  np.ascontiguousarray(normals), albedo, residual)
-        level, difference = _noise_kernels.second_differences(residual, lights, normals, albedo, left, middle, right)
+        level, difference = _noise_kernels.second_differences(residual, lights, normals, albedo, left, middle, right,
+                                                              work)
     if not difference.size:
         return NoiseModel(0.0, 0.0)
     parts = max(1, min(bins, difference.size // 32))
     edges = np.linspace(0, difference.size, parts + 1).astype(np.int64)
-    statistics = _bin_statistics if _noise_kernels is None else _noise_kernels.bin_statistics
-    centres, spreads = statistics(level, difference, edges)
+    if _noise_kernels is None:
+        centres, spreads = _bin_statistics(level, difference, edges)
+    else:
+        centres, spreads = _noise_kernels.bin_statistics(level, difference, edges, work)
     offset, gain = _nonnegative_line(centres, spreads ** 2 / 6.0)  # 1 + 4 + 1 variances
     return NoiseModel(offset, gain, observations=int(difference.size))
 

@@ -268,6 +268,33 @@ def test_the_compiled_passes_match_the_numpy_reference():
             np.testing.assert_array_equal(spreads, ref_spreads)
 
 
+def test_estimates_that_share_their_work_arrays_are_those_of_fresh_ones():
+    """The noise refinement's estimates write over each other's work arrays: the same model as
+    a fresh estimate, for a larger, a smaller and an empty set after another, and the same
+    bins (one and several, levels tied at the edges) from work arrays of another size."""
+    from photostereo import noise
+
+    if noise._noise_kernels is None:
+        pytest.skip("numba is not installed: the NumPy path is the only one")
+    stack = sy.render(sy.sphere((40, 40)), sy.cone_lights(24, 45, seed=1), noise=0.004, seed=3).to_stack()
+    intensities, usable, fit = lambertian_fit(stack)
+    lights, mask = stack.light_directions, stack.mask
+    work: dict = {}
+    for used in (usable, usable & (intensities > 0.3), usable, np.zeros_like(usable)):
+        shared = noise._estimate_noise(intensities, used, lights, fit.normals, fit.albedo, mask, work=work)
+        assert shared == estimate_noise(intensities, used, lights, fit.normals, fit.albedo, mask)
+    rng = np.random.default_rng(2)
+    for size, parts in ((5000, 16), (700, 5), (9000, 1), (3000, 16)):
+        level = np.round(rng.uniform(0.01, 1.0, size), 2)  # many ties, some at the edges
+        difference = rng.normal(0.0, 0.01, size)
+        edges = np.linspace(0, size, parts + 1).astype(np.int64)
+        reference = noise._bin_statistics(level, difference, edges)
+        for result in (noise._noise_kernels.bin_statistics(level, difference, edges, work),
+                       noise._noise_kernels.bin_statistics(level, difference, edges)):
+            np.testing.assert_array_equal(result[0], reference[0])
+            np.testing.assert_array_equal(result[1], reference[1])
+
+
 def test_the_refinement_refits_only_the_pixels_whose_set_changed():
     """observation_noise's refit copies the pixels whose lit set did not change: the same bits
     as fitting them all again (the compiled fit reads a pixel's own column alone), its valid

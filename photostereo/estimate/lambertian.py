@@ -311,13 +311,14 @@ def _refined_noise(intensities, lights, valid, mask):
         The observations ``fit`` was given: a fit of another set refits only the pixels
         whose set differs (:func:`_refit`).
     """
-    from photostereo.noise import NoiseModel, estimate_noise
+    from photostereo.noise import NoiseModel, _estimate_noise
 
     # The loader's flags of the masked pixels come pixel-major ((P, K) in memory): the kernels
     # below would each copy them to light-major, 5 ms a copy on the DiLiGenT cat.
     valid = np.ascontiguousarray(valid)
     first_fit, first_counts = _counted_robust_fit(intensities, lights, valid)
-    noise = estimate_noise(intensities, valid, lights, first_fit.normals, first_fit.albedo, mask)
+    work: dict = {}  # the estimates' work arrays, written over by the next
+    noise = _estimate_noise(intensities, valid, lights, first_fit.normals, first_fit.albedo, mask, work=work)
     last = (first_fit, first_counts, valid)
     first = noise.observations
     for _ in range(NOISE_REFINEMENTS):
@@ -326,7 +327,7 @@ def _refined_noise(intensities, lights, valid, mask):
             break
         fit, counts = _refit(first_fit, first_counts, valid, intensities, lights, lit)
         last = (fit, counts, lit)
-        refined = estimate_noise(intensities, lit, lights, fit.normals, fit.albedo, mask)
+        refined = _estimate_noise(intensities, lit, lights, fit.normals, fit.albedo, mask, work=work)
         if refined.observations < NOISE_KEPT * first:  # too strict: too few lit observations left
             noise = NoiseModel(noise.offset / 4.0, noise.gain / 4.0, noise.black_level, noise.observations)
             continue
