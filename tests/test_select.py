@@ -458,29 +458,28 @@ def test_regions_decided_on_a_coarse_grid_have_their_boundary_at_pixel_resolutio
 
 
 def test_auto_fits_robust_lambertian_to_every_pixel_once(monkeypatch):
-    """Each robust Lambertian fit of every pixel is made once: the noise model's, of the
-    loader's flags, and auto's start, of the per-pixel dark rule's set (the noise model cannot
-    come from that one: :func:`test_auto_holds_like_oren_nayar_where_most_lit_observations_are_shadowed`);
-    the refinement's, of what the noise calls lit (one here), fits only the pixels whose set changed."""
-    import photostereo.estimate as estimate
+    """One robust Lambertian fit of every pixel is made: the noise model's, of the loader's
+    flags. The refinement's, of what the noise calls lit (one here), fits only the pixels whose
+    set changed, and so does auto's start, of the per-pixel dark rule's set (the noise model
+    cannot come from that one: :func:`test_auto_holds_like_oren_nayar_where_most_lit_observations_are_shadowed`),
+    from the refinement's last fit."""
     import photostereo.estimate.lambertian as lambertian
-    import photostereo.estimate.select as select_module
 
     stack = render(model="lambertian", noise=0.01)
     pixels = int(stack.mask.sum())
     sizes = []
+    every_fit = lambertian._counted_robust_fit  # fit_lambertian_robust and the refits go through it
 
-    def counted(intensities, lights, valid, **kwargs):
-        if valid.any(axis=1).all():  # not a held-out-light fit
+    def counted(intensities, lights, valid=None, *args, **kwargs):
+        if valid is not None and valid.any(axis=1).all():  # not a held-out-light fit
             sizes.append(intensities.shape[1])
-        return fit_lambertian_robust(intensities, lights, valid, **kwargs)
+        return every_fit(intensities, lights, valid, *args, **kwargs)
 
-    for module in (estimate, lambertian, select_module):
-        monkeypatch.setattr(module, "fit_lambertian_robust", counted)
+    monkeypatch.setattr(lambertian, "_counted_robust_fit", counted)
     est = estimate_normals(stack, "auto")
     assert est.info["model"] == "lambertian-robust" and not est.info["selection"]["trimming"]["richer_predicts_better"]
-    assert sizes.count(pixels) == 2
-    assert len(sizes) == 3 and 0 < min(sizes) < pixels
+    assert sizes.count(pixels) == 1 and sizes[0] == pixels
+    assert len(sizes) == 3 and 0 < min(sizes) and max(sizes[1:]) < pixels
 
 
 def test_auto_never_trims_noise_level_shadows_into_the_fit():

@@ -129,8 +129,13 @@ def _masked_flags(stack: ImageStack, flags: np.ndarray) -> np.ndarray:
     ``flags[:, mask]`` holds the same values pixel-major ((P, K) in memory), which the noise
     model's and the fits' kernels each copy (5 ms a copy on the DiLiGenT cat) and on which an
     operation with a light-major array, such as :meth:`~photostereo.noise.NoiseModel.usable`,
-    runs three times slower.
+    takes twice as long (14.9 against 6.9 ms on the cat). Without numba, ``flags[:, mask]`` itself: the NumPy fallback's
+    matrix products are not promised the same bits in another memory layout.
     """
+    from photostereo.estimate.lambertian import _kernels
+
+    if _kernels is None:
+        return flags[:, stack.mask]
     return np.take(flags.reshape(flags.shape[0], -1), np.flatnonzero(stack.mask), axis=1)
 
 

@@ -313,9 +313,10 @@ def _refined_noise(intensities, lights, valid, mask):
     """
     from photostereo.noise import NoiseModel, _estimate_noise
 
-    # The loader's flags of the masked pixels come pixel-major ((P, K) in memory): the kernels
-    # below would each copy them to light-major, 5 ms a copy on the DiLiGenT cat.
-    valid = np.ascontiguousarray(valid)
+    # Flags of the masked pixels may come pixel-major ((P, K) in memory, as flags[:, mask] gives
+    # them): the kernels below would each copy them to light-major, 5 ms a copy on the DiLiGenT
+    # cat. The NumPy fallback's matrix products are not promised the same bits in another layout.
+    valid = valid if _kernels is None else np.ascontiguousarray(valid)
     first_fit, first_counts = _counted_robust_fit(intensities, lights, valid)
     work: dict = {}  # the estimates' work arrays, written over by the next
     noise = _estimate_noise(intensities, valid, lights, first_fit.normals, first_fit.albedo, mask, work=work)
