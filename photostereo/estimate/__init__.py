@@ -21,7 +21,6 @@ from photostereo.estimate.lambertian import (
     fit_lambertian,
     fit_lambertian_robust,
     light_condition_number,
-    observation_noise,
     official_baseline,
 )
 from photostereo.estimate.specular import SPECULAR_MODELS
@@ -114,8 +113,31 @@ def masked_colour(stack: ImageStack) -> np.ndarray:
     >>> colour.shape, colour.flags["C_CONTIGUOUS"], bool(np.array_equal(colour, stack.images[:, stack.mask]))
     ((6, 164, 3), True, True)
     """
+    from photostereo.estimate.lambertian import _kernels
+
     k, h, w, c = stack.images.shape
-    return np.take(stack.images.reshape(k, h * w, c), np.flatnonzero(stack.mask), axis=1)
+    planes, pixels = stack.images.reshape(k, h * w, c), np.flatnonzero(stack.mask)
+    if _kernels is None or planes.dtype != np.float32 or not planes.flags.c_contiguous:
+        return np.take(planes, pixels, axis=1)
+    colour = np.empty((k, pixels.size, c), dtype=np.float32)
+    _kernels.gather_pixels(planes, pixels, colour)  # the same copy, over every core
+    return colour
+
+
+def _masked_flags(stack: ImageStack, flags: np.ndarray) -> np.ndarray:
+    """(K, P) bool, C-contiguous: ``flags`` (K, H, W) bool of the P pixels of the mask.
+
+    ``flags[:, mask]`` holds the same values pixel-major ((P, K) in memory), which the noise
+    model's and the fits' kernels each copy (5 ms a copy on the DiLiGenT cat) and on which an
+    operation with a light-major array, such as :meth:`~photostereo.noise.NoiseModel.usable`,
+    takes twice as long (14.9 against 6.9 ms on the cat). Without numba, ``flags[:, mask]`` itself: the NumPy fallback's
+    matrix products are not promised the same bits in another memory layout.
+    """
+    from photostereo.estimate.lambertian import _kernels
+
+    if _kernels is None:
+        return flags[:, stack.mask]
+    return np.take(flags.reshape(flags.shape[0], -1), np.flatnonzero(stack.mask), axis=1)
 
 
 def channel_albedo(colour: np.ndarray, shading: np.ndarray, used: np.ndarray | None = None) -> np.ndarray:
@@ -368,7 +390,7 @@ def estimate_normals(
     # As masked_observations, from the one gather of the mask; the baseline converts a block at a time.
     intensities = None if model == "lambertian" else to_grey(colour, clip=False)
     # The baseline uses every observation: it needs no usability flags.
-    usable = None if model == "lambertian" else stack.valid_observations()[:, stack.mask]
+    usable = None if model == "lambertian" else _masked_flags(stack, stack.valid_observations())
     if model != "lambertian" and usable.sum(axis=0).max(initial=0) < 3:
         raise PhotostereoError("images: no pixel has three usable (neither dark nor saturated) observations")
     usable, saturated, noise, lambertian = _observations_to_fit(stack, model, intensities, usable, trim, loss,
@@ -436,22 +458,25 @@ def _observations_to_fit(stack: ImageStack, model: str, intensities: np.ndarray,
     noise : photostereo.noise.NoiseModel or None
         The stack's noise model, for the rough models and ``"auto"``.
     lambertian : PixelFit or None
-        Untrimmed, untiled ``"auto"``: the robust Lambertian fit of ``usable``, which
-        auto's decision starts from (fitted once; the noise model has its own, of the
-        loader's flags).
+        Untiled, given a noise model (untrimmed for ``"auto"``): the robust Lambertian fit
+        of ``usable``, which the rough and specular models' fit and auto's decision start
+        from. It is the noise refinement's last fit with the pixels whose observation set
+        differs fitted again (the same bits as a fit of them all, half the pixels on the
+        DiLiGenT cat, 2% for auto's set).
     """
+    from photostereo.estimate.lambertian import _refined_noise, _refit
     from photostereo.estimate.observations import stack_unshadowed
 
     lights = stack.light_directions
     exclude = None if exclude is None else np.asarray(exclude)[:, stack.mask]
-    noise = lambertian = None
+    noise = lambertian = noise_fit = None
     if model in ROUGH_MODELS + SPECULAR_MODELS + (AUTO,) or loss != "l2":  # the noise decides what is dark
         # From the loader's flags (dark at a fixed fraction of full scale), not from the
         # per-pixel rule below: that one keeps observations blacked out to the noise level,
         # and where they are many (60% of the lit ones) the fit's residuals and the noise
         # estimated from them grow until everything is dark (sd 0.18 for a true 0.002).
-        noise = observation_noise(intensities, lights, usable, stack.mask)
-    saturated = None if model == "lambertian" else stack.saturated[:, stack.mask]
+        noise, *noise_fit = _refined_noise(intensities, lights, usable, stack.mask)
+    saturated = None if model == "lambertian" else _masked_flags(stack, stack.saturated)
     if model in ROUGH_MODELS + SPECULAR_MODELS or (model == AUTO and trim is not None):
         # auto untrimmed takes this itself, from saturated
         usable = noise.usable(intensities, saturated, unmeasured=usable)
@@ -466,8 +491,8 @@ def _observations_to_fit(stack: ImageStack, model: str, intensities: np.ndarray,
         # Trim the set the fit would use; auto then decides on the trimmed set too.
         usable = rank_trim(intensities, usable, trim)
         saturated = None
-    elif model == AUTO and tile_pixels is None:
-        lambertian = fit_lambertian_robust(intensities, lights, usable)  # auto's decision starts from it
+    if noise_fit is not None and tile_pixels is None and model != "lambertian" and (model != AUTO or trim is None):
+        lambertian = _refit(*noise_fit, intensities, lights, usable)[0]  # the fit (auto's decision) starts from it
     return usable, saturated, noise, lambertian
 
 
@@ -490,7 +515,7 @@ def _fit_model(stack: ImageStack, model: str, intensities, usable, colour, noise
     fit, albedo_c, timings = fit_observations(
         intensities, usable, colour, stack.light_directions, model, roughness_mode=roughness_mode,
         region_labels=region_labels, max_iter=max_iter, tile_pixels=tile_pixels, progress=progress, noise=noise,
-        loss=loss, roughness_evidence=roughness_evidence)
+        loss=loss, lambertian=lambertian, roughness_evidence=roughness_evidence)
     return fit, albedo_c, timings, model
 
 
