@@ -109,7 +109,7 @@ def run(args) -> int:
     progress = Progress(quiet=args.quiet)
     start = time.perf_counter()
     files = find_stack_files(args.stack, lights=args.lights, intensities=args.intensities, mask=args.mask,
-                             srgb=args.srgb)
+                             srgb=args.srgb, white_level=args.white_level)
     with atomic_directory(out, force=args.force, reads=stack_inputs(args, files)) as tmp:
         stack = load_described(files, args, progress)
         held_out = _held_out_index(held_out_choice, stack.num_lights)

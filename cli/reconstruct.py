@@ -20,6 +20,10 @@ def add_stack_arguments(parser) -> None:
     parser.add_argument("--intensities", metavar="FILE", help="per-light (and per-channel) intensities file")
     parser.add_argument("--mask", metavar="FILE", help="mask image (white = object)")
     parser.add_argument("--srgb", action="store_true", help="linearise sRGB-encoded 8-bit images")
+    parser.add_argument("--white-level", type=float, metavar="N", default=None,
+                        help="raw value at which the sensor clips, e.g. 15359 for 14-bit data after a black level "
+                             "of 1024 (default: 65535, or the full scale of a 10-16 bit sensor the 16-bit values "
+                             "top out at)")
 
 
 def register(subparsers) -> None:
@@ -249,7 +253,7 @@ def run(args) -> int:
     progress = Progress(quiet=args.quiet)
     start = time.perf_counter()
     files = find_stack_files(args.stack, lights=args.lights, intensities=args.intensities, mask=args.mask,
-                             srgb=args.srgb)
+                             srgb=args.srgb, white_level=args.white_level)
     with ExitStack() as context:
         client = None
         if args.dask is not None:

@@ -30,6 +30,7 @@ from photostereo.conventions import (  # UNIT_TOLERANCE stays importable from he
     BT601_WEIGHTS,
     UNIT_TOLERANCE,
     check_array,
+    check_number,
     check_numbers,
     check_path,
     check_type,
@@ -44,7 +45,8 @@ __all__ = [
     "DARK_FRACTION", "MAX_LIGHT_CONDITION", "MASK_FILE_NAMES", "check_regular_file", "read_text", "read_image",
     "warn_exif_orientation", "full_scale", "iter_images", "read_images", "check_same_format",
     "read_mask", "check_light_directions", "read_light_directions", "read_light_intensities",
-    "expand_intensities", "default_threads", "white_level", "clipped_frames", "warn_white_level",
+    "expand_intensities", "default_threads", "white_level", "check_white_level", "clipped_frames",
+    "warn_white_level",
     "raw_flags", "check_srgb", "convert_raw", "check_observations",
     "build_stack", "bit_depth_of", "read_npy", "read_normals_mat", "StackFiles", "read_uw_listing",
     "find_folder_mask", "list_folder_images", "find_stack_files", "load_files", "load_diligent",
@@ -974,7 +976,42 @@ def white_level(peak: int, dtype) -> float:
     return scale
 
 
-def clipped_frames(images: np.ndarray, intensities: np.ndarray, level: float, dtype) -> np.ndarray:
+def check_white_level(level: float | None, dtype, name: str) -> None:
+    """Raise unless a given white level (``--white-level``) fits integer images of ``dtype``:
+    above their dark level (:data:`DARK_FRACTION` of full scale), at most full scale.
+
+    References
+    ----------
+    .. [1] The camera frame and the observation flags of the README, section "Notation
+           and conventions".
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.errors import PhotostereoError
+    >>> from photostereo.io import check_white_level
+    >>> check_white_level(15359, np.uint16, "001.png")
+    >>> try:
+    ...     check_white_level(300, np.uint8, "001.png")
+    ... except PhotostereoError as error:
+    ...     print(error)
+    --white-level 300: 001.png is 8-bit, whose values run to 255
+    """
+    if level is None:
+        return
+    scale = full_scale(dtype)
+    if np.dtype(dtype).kind == "f":
+        raise PhotostereoError(f"--white-level {level:g}: {name} is float ({np.dtype(dtype)}), whose values have no "
+                               "white level")
+    if level > scale:
+        raise PhotostereoError(f"--white-level {level:g}: {name} is {_depth_words(dtype)}, whose values run to "
+                               f"{scale:g}")
+    if level <= scale * DARK_FRACTION:
+        raise PhotostereoError(f"--white-level {level:g}: at or below the dark level of {name}, "
+                               f"{math.floor(scale * DARK_FRACTION)}")
+
+
+def clipped_frames(images: np.ndarray, intensities: np.ndarray, level: float, dtype, srgb: bool = False) -> np.ndarray:
     """Where converted frames hold a raw value at or above ``level`` in any channel.
 
     :func:`convert_raw`'s conversion is strictly increasing in the raw value (the
@@ -991,7 +1028,9 @@ def clipped_frames(images: np.ndarray, intensities: np.ndarray, level: float, dt
     level : float
         Raw white level.
     dtype : numpy dtype
-        The raw pixel type.
+        The raw pixel type (integer).
+    srgb : bool
+        The frames were sRGB-linearised (8-bit).
 
     Returns
     -------
@@ -1011,7 +1050,12 @@ def clipped_frames(images: np.ndarray, intensities: np.ndarray, level: float, dt
     >>> clipped_frames(images, np.array([[0.5]]), 4095.0, np.uint16).tolist()
     [[[True, False]]]
     """
-    threshold = np.float32(level) / np.float32(full_scale(dtype)) / np.asarray(intensities).astype(np.float32)
+    first = math.ceil(level)  # the least integer raw value at the level
+    if srgb:
+        value = _srgb_table()[min(first, 255)]
+    else:
+        value = np.float32(first) / np.float32(full_scale(dtype))
+    threshold = value / np.asarray(intensities).astype(np.float32)
     clipped = np.empty(images.shape[:-1], dtype=bool)
     for k in range(images.shape[0]):  # a frame at a time: no (K, H, W, C) temporary
         np.any(images[k] >= threshold[k], axis=-1, out=clipped[k])
@@ -1443,18 +1487,22 @@ class _StackAssembly(_FrameAssembly):
         The stack's ``source``.
     mask_for : callable
         ``mask_for(h, w) -> mask or None``, called once the size is known.
+    white : float, optional
+        The raw white level given (``--white-level``); None: :func:`white_level` detects it.
     """
 
-    def __init__(self, names: list[str], light_directions, light_intensities, srgb: bool, info: dict, mask_for):
+    def __init__(self, names: list[str], light_directions, light_intensities, srgb: bool, info: dict, mask_for,
+                 white: float | None = None):
         super().__init__(names)
         self.light_directions, self.light_intensities = light_directions, light_intensities
-        self.srgb, self.info, self.mask_for = srgb, info, mask_for
+        self.srgb, self.info, self.mask_for, self.white = srgb, info, mask_for, white
         self.stack_name = str(info.get("folder") or info.get("listing") or "images")
         self.images = None
 
     def _lay_out(self, first: np.ndarray) -> None:
         info, k = self.info, len(self.names)
         check_srgb(first.dtype, self.srgb, self.names[0])
+        check_white_level(self.white, first.dtype, self.names[0])
         lights_name = str(info.get("light_directions") or "light directions")
         dirs = check_light_directions(self.light_directions, lights_name)
         if dirs.shape[0] != k:
@@ -1489,7 +1537,7 @@ class _StackAssembly(_FrameAssembly):
         """Convert image ``index`` into its frame."""
         name = self.names[index]
         out = (self.images[index], self.saturated[index], self.dark[index])
-        if raw.dtype == np.uint16:
+        if raw.dtype == np.uint16 and self.white is None:
             self.peaks[index] = int(raw.max())
         if raw.dtype in _COMPILED_DTYPES:
             self.counts[index] = _convert_frame(raw, self.intensities[index], self.srgb, self.mask, *out,
@@ -1519,16 +1567,17 @@ class _StackAssembly(_FrameAssembly):
         """Flag as saturated what reaches a :func:`white_level` below full scale (16-bit files of a
         sensor with fewer bits), recorded in the source as ``white_level``."""
         dtype = self.first.dtype
-        level = white_level(int(self.peaks.max()), dtype)
+        level = white_level(int(self.peaks.max()), dtype) if self.white is None else self.white
         if level >= full_scale(dtype):
             return
-        clipped = clipped_frames(self.images, self.intensities, level, dtype)
+        clipped = clipped_frames(self.images, self.intensities, level, dtype, self.srgb)
         np.logical_or(self.saturated, clipped, out=self.saturated)
         inside = clipped.reshape(clipped.shape[0], -1)[:, self.mask_pixels]
         self.usable &= ~inside
         self.counts[:, 1] = np.count_nonzero(self.saturated.reshape(clipped.shape[0], -1)[:, self.mask_pixels], axis=1)
         self.info["white_level"] = level
-        warn_white_level(self.stack_name, level, int(np.count_nonzero(inside)), inside.size)
+        if self.white is None:  # detected: say so
+            warn_white_level(self.stack_name, level, int(np.count_nonzero(inside)), inside.size)
 
     def stack(self, normals_gt=None) -> ImageStack:
         """The stack of every frame added, with ``normals_gt`` (H, W, 3) when given, once each
@@ -1700,6 +1749,9 @@ class StackFiles:
         Linearise sRGB-encoded images.
     source : dict
         Layout and paths, for the report.
+    white_level : float or None
+        Raw value at which the sensor clips (:func:`check_white_level`); None: detected
+        (:func:`white_level`).
 
     References
     ----------
@@ -1728,6 +1780,7 @@ class StackFiles:
     normals_gt_path: Path | None
     srgb: bool = False
     source: dict = field(default_factory=dict)
+    white_level: float | None = None
 
     @property
     def num_lights(self) -> int:
@@ -1991,7 +2044,8 @@ def _with_light_files(files: StackFiles, lights=None, intensities=None) -> Stack
     return replace(files, light_directions=dirs, light_intensities=intens, source=source)
 
 
-def find_stack_files(path, lights=None, intensities=None, mask=None, srgb: bool = False) -> StackFiles:
+def find_stack_files(path, lights=None, intensities=None, mask=None, srgb: bool = False,
+                     white_level: float | None = None) -> StackFiles:
     """Find a stack's files in any supported layout, chosen by what ``path`` is.
 
     * a ``.txt`` file: a UW psmImages listing;
@@ -2000,8 +2054,9 @@ def find_stack_files(path, lights=None, intensities=None, mask=None, srgb: bool 
 
     ``lights`` (a file, or a calibration folder holding ``light_directions.txt``
     and optionally ``light_intensities.txt``), ``intensities`` and ``mask``
-    replace the stack's own. Light files are read and checked; images are not
-    decoded.
+    replace the stack's own. ``white_level`` (a raw value) is where the sensor
+    clips, in place of the one :func:`white_level` detects. Light files are read
+    and checked; images are not decoded.
 
     References
     ----------
@@ -2035,6 +2090,9 @@ def find_stack_files(path, lights=None, intensities=None, mask=None, srgb: bool 
         files = _folder_files(path, lights, intensities, mask, srgb)
     if mask is not None and files.mask_path != Path(mask):
         files = replace(files, mask_path=Path(mask), source={**files.source, "mask": str(mask)})
+    if white_level is not None:
+        level = check_number("white_level (--white-level)", white_level)
+        files = replace(files, white_level=level, source={**files.source, "white_level_given": level})
     return _with_pairing(files)
 
 
@@ -2075,7 +2133,7 @@ def load_files(files: StackFiles, threads: int | None = None) -> ImageStack:
         return mask
 
     assembly = _StackAssembly([str(p) for p in paths], files.light_directions, files.light_intensities,
-                              files.srgb, dict(files.source), mask_for)
+                              files.srgb, dict(files.source), mask_for, files.white_level)
     with ThreadPoolExecutor(max_workers=1) as beside:
         # The ground truth (25 ms of MATLAB decompression for the DiLiGenT ball) is read while the images decode.
         normals_gt = beside.submit(read_normals_mat, files.normals_gt_path) if files.normals_gt_path else None

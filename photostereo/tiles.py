@@ -53,6 +53,7 @@ from photostereo.io import (
     bit_depth_of,
     check_observations,
     check_srgb,
+    check_white_level,
     convert_raw,
     default_threads,
     expand_intensities,
@@ -557,6 +558,7 @@ class _CacheFill(_FrameAssembly):
     def _lay_out(self, first: np.ndarray) -> None:
         files, k = self.files, len(self.names)
         check_srgb(first.dtype, files.srgb, self.names[0])
+        check_white_level(files.white_level, first.dtype, self.names[0])
         h, w, c = first.shape
         if self.mask is None:
             self.mask = np.ones((h, w), dtype=bool)
@@ -572,9 +574,9 @@ class _CacheFill(_FrameAssembly):
 
     def _fill(self, index: int, raw: np.ndarray) -> None:
         self.cache.write_image(index, raw)
-        if raw.dtype == np.uint16:
+        if raw.dtype == np.uint16 and self.files.white_level is None:
             self.peaks[index] = int(raw.max())
-        self._count(index, raw)
+        self._count(index, raw, self.files.white_level)
 
     def _count(self, index: int, raw: np.ndarray, white: float | None = None) -> None:
         saturated, dark = raw_flags(raw, white=white)
@@ -636,8 +638,10 @@ def open_lazy_stack(files: StackFiles, cache_folder, threads: int | None = None,
             raise problem
         if progress is not None:
             progress(i + 1, k)
-    white = white_level(int(fill.peaks.max()), fill.first.dtype)
-    if white < full_scale(fill.first.dtype):  # count again at the sensor's own full scale
+    white = files.white_level
+    if white is None:
+        white = white_level(int(fill.peaks.max()), fill.first.dtype)
+    if files.white_level is None and white < full_scale(fill.first.dtype):  # count again at its own full scale
         fill.usable[:] = 0
         for index in range(k):
             fill._count(index, fill.cache.read_image(index), white)

@@ -210,3 +210,32 @@ def test_sixteen_bit_data_that_reach_full_scale_keep_it(tmp_path):
     folder = sy.write_scene(scene, tmp_path / "s")
     stack = load_files(find_stack_files(folder))
     assert "white_level" not in stack.source
+
+
+def test_a_given_white_level_flags_what_reaches_it_and_a_bad_one_is_named(tmp_path):
+    from photostereo.io import convert_raw, find_stack_files, load_files
+    from photostereo.tiles import open_lazy_stack
+
+    folder, _ = twelve_bit_folder(tmp_path, 0)
+    raw = np.stack([cv2.imread(str(p), cv2.IMREAD_UNCHANGED)[..., ::-1] for p in sorted(folder.glob("[0-9]*.png"))])
+    files = find_stack_files(folder, white_level=4000)  # a black level of 95 taken off a 12-bit sensor's 4095
+    stack, lazy = load_files(files), open_lazy_stack(files, tmp_path)
+    _, saturated, _ = convert_raw(raw, stack.light_intensities[:, None, None, :], white=4000)
+    assert np.array_equal(stack.saturated, saturated) and saturated.sum() > (raw.max(axis=-1) == 4095).sum()
+    assert stack.source["white_level"] == 4000 and lazy.white == 4000
+    assert np.array_equal(lazy.band(0, lazy.shape[0]).saturated, saturated)
+    for level, message in ((70000, "16-bit, whose values run to 65535"), (100, "at or below the dark level"),
+                           (float("nan"), "white_level")):
+        with pytest.raises(PhotostereoError, match=message):
+            load_files(find_stack_files(folder, white_level=level))
+
+
+def test_a_given_white_level_of_srgb_images_flags_their_raw_values(tmp_path):
+    from photostereo.io import convert_raw, find_stack_files, load_files
+
+    scene = sy.render(sy.sphere((24, 24)), sy.cone_lights(8, 40), albedo=0.9, bit_depth=8, channels=3)
+    folder = sy.write_scene(scene, tmp_path / "s")
+    raw = np.stack([cv2.imread(str(p), cv2.IMREAD_UNCHANGED)[..., ::-1] for p in sorted(folder.glob("[0-9]*.png"))])
+    stack = load_files(find_stack_files(folder, srgb=True, white_level=200.5))  # raw 201 and up
+    _, saturated, _ = convert_raw(raw, stack.light_intensities[:, None, None, :], srgb=True, white=201)
+    assert np.array_equal(stack.saturated, saturated) and saturated.any()
