@@ -19,20 +19,25 @@ __all__ = ["convert_frame"]
 
 
 @njit(nogil=True, cache=True)
-def _flag_row(raw_row, mask_row, saturated_row, dark_row, usable, used, saturated_at, dark_at, counts):
+def _flag_row(raw_row, mask_row, saturated_row, dark_row, usable, used, saturated_at, dark_at, counts, peak):
     """Flags of one row (W, C) into ``saturated_row`` and ``dark_row`` (W,) bool, and of its
-    mask pixels into ``usable`` from index ``used``; returns the next index."""
+    mask pixels into ``usable`` from index ``used``, raising ``peak[0]`` to the row's largest
+    value; returns the next index."""
     width, channels = raw_row.shape
+    largest = peak[0]
     if channels == 3:  # spelled out: the whole pass over a 612x512 ball frame takes 0.8 ms, not 1.2 to 1.9
         for x in range(width):
             brightest = max(raw_row[x, 0], max(raw_row[x, 1], raw_row[x, 2]))
             saturated_row[x], dark_row[x] = brightest >= saturated_at, brightest <= dark_at
+            largest = max(largest, brightest)
     else:
         for x in range(width):
             brightest = raw_row[x, 0]
             for c in range(1, channels):
                 brightest = max(brightest, raw_row[x, c])
             saturated_row[x], dark_row[x] = brightest >= saturated_at, brightest <= dark_at
+            largest = max(largest, brightest)
+    peak[0] = largest
     for x in range(width):
         if mask_row[x]:
             usable[used] = not (saturated_row[x] or dark_row[x])
@@ -43,7 +48,7 @@ def _flag_row(raw_row, mask_row, saturated_row, dark_row, usable, used, saturate
 
 
 @njit(nogil=True, cache=True, error_model="numpy")
-def convert_frame(raw, table, scale, clip, divisor, saturated_at, dark_at, mask, frame, saturated, dark, usable):
+def convert_frame(raw, table, scale, clip, divisor, saturated_at, dark_at, mask, frame, saturated, dark, usable, peak):
     """``frame = max(raw / scale, 0 if clip) / divisor``, or ``table[raw] / divisor``, in
     float32, with the flags.
 
@@ -69,6 +74,9 @@ def convert_frame(raw, table, scale, clip, divisor, saturated_at, dark_at, mask,
         Written.
     usable : (P,) bool
         Written: neither flag, for the P mask pixels in row-major order.
+    peak : (1,) of raw's dtype
+        Raised to the frame's largest value (:func:`photostereo.io.white_level` is decided
+        on the stack's); start it at 0.
 
     Returns
     -------
@@ -91,5 +99,5 @@ def convert_frame(raw, table, scale, clip, divisor, saturated_at, dark_at, mask,
         else:
             for i in range(row.size):
                 out[i] = np.float32(row[i]) / scale / divisor[i]
-        used = _flag_row(raw[y], mask[y], saturated[y], dark[y], usable, used, saturated_at, dark_at, counts)
+        used = _flag_row(raw[y], mask[y], saturated[y], dark[y], usable, used, saturated_at, dark_at, counts, peak)
     return counts

@@ -1224,17 +1224,18 @@ _COMPILED_DTYPES = (np.dtype(np.uint8), np.dtype(np.uint16), np.dtype(np.float32
 """Pixel types :func:`_convert_frame` converts (what :func:`decode_image` returns)."""
 
 
-def _reference_frame(raw, intensities, srgb, mask_pixels, frame, saturated, dark, usable) -> tuple[int, int]:
+def _reference_frame(raw, intensities, srgb, mask_pixels, frame, saturated, dark, usable) -> tuple[int, int, int]:
     """:func:`_convert_frame` in NumPy (:func:`convert_raw`, then the mask's flags): its reference,
     and the path of pixel types it does not compile. ``mask_pixels`` (P,) int, the mask's flat indices."""
     convert_raw(raw, intensities, srgb, out=(frame, saturated, dark))
     dark_in = dark.reshape(-1)[mask_pixels]
     saturated_in = saturated.reshape(-1)[mask_pixels]
     np.logical_not(dark_in | saturated_in, out=usable)
-    return int(np.count_nonzero(dark_in)), int(np.count_nonzero(saturated_in))
+    peak = int(max(raw.max(), 0)) if raw.dtype.kind in "ui" else 0
+    return int(np.count_nonzero(dark_in)), int(np.count_nonzero(saturated_in)), peak
 
 
-def _convert_frame(raw, intensities, srgb, mask, frame, saturated, dark, usable) -> tuple[int, int]:
+def _convert_frame(raw, intensities, srgb, mask, frame, saturated, dark, usable) -> tuple[int, int, int]:
     """:func:`convert_raw` of one image into its frame, with its flags inside the mask, in one pass.
 
     A compiled pass (:mod:`photostereo._load_kernels`) that releases the GIL, so that
@@ -1258,6 +1259,8 @@ def _convert_frame(raw, intensities, srgb, mask, frame, saturated, dark, usable)
     -------
     dark_inside, saturated_inside : int
         Dark and saturated pixels inside the mask.
+    peak : int
+        The frame's largest raw value, for :func:`white_level` (0 for float images).
 
     References
     ----------
@@ -1273,7 +1276,7 @@ def _convert_frame(raw, intensities, srgb, mask, frame, saturated, dark, usable)
     >>> usable = np.empty(2, bool)
     >>> _convert_frame(raw, np.array([0.5]), False, np.array([[True, True, False]]), frame, saturated, dark,
     ...                usable)
-    (0, 1)
+    (0, 1, 255)
     >>> frame.astype(float).round(3).tolist(), usable.tolist(), dark.tolist()
     ([[[2.0], [0.4], [0.0]]], [False, True], [[False, False, True]])
     """
@@ -1286,9 +1289,10 @@ def _convert_frame(raw, intensities, srgb, mask, frame, saturated, dark, usable)
         saturated_at, dark_at = np.float32(np.nan), np.float32(scale * DARK_FRACTION)
     else:  # the thresholds as exact integers of raw's type: no float64 comparison (flags 0.3 ms a frame, not 0.5)
         saturated_at, dark_at = raw.dtype.type(math.ceil(scale)), raw.dtype.type(math.floor(scale * DARK_FRACTION))
+    peak = np.zeros(1, dtype=raw.dtype)
     counts = _load_kernels.convert_frame(raw, _srgb_table() if srgb else None, np.float32(scale), raw.dtype.kind == "f",
-                                         divisor, saturated_at, dark_at, mask, frame, saturated, dark, usable)
-    return int(counts[0]), int(counts[1])
+                                         divisor, saturated_at, dark_at, mask, frame, saturated, dark, usable, peak)
+    return int(counts[0]), int(counts[1]), int(peak[0]) if raw.dtype.kind in "ui" else 0
 
 
 def _srgb_table() -> np.ndarray:
@@ -1530,21 +1534,20 @@ class _StackAssembly(_FrameAssembly):
         self.dark = np.empty((k, h, w), dtype=bool)
         self.usable = np.empty((k, self.mask_pixels.size), dtype=bool)  # inside the mask
         self.counts = np.zeros((k, 2), dtype=np.int64)  # dark, saturated inside the mask
-        self.peaks = np.zeros(k, dtype=np.int64)  # each 16-bit frame's largest value, for white_level
+        self.peaks = np.zeros(k, dtype=np.int64)  # each frame's largest value, for white_level
         self.first = first
 
     def _fill(self, index: int, raw: np.ndarray) -> PhotostereoError | None:
         """Convert image ``index`` into its frame."""
         name = self.names[index]
         out = (self.images[index], self.saturated[index], self.dark[index])
-        if raw.dtype == np.uint16 and self.white is None:
-            self.peaks[index] = int(raw.max())
         if raw.dtype in _COMPILED_DTYPES:
-            self.counts[index] = _convert_frame(raw, self.intensities[index], self.srgb, self.mask, *out,
-                                                self.usable[index])
+            dark, saturated, peak = _convert_frame(raw, self.intensities[index], self.srgb, self.mask, *out,
+                                                   self.usable[index])
         else:  # other pixel types of build_stack's arrays
-            self.counts[index] = _reference_frame(raw, self.intensities[index], self.srgb, self.mask_pixels, *out,
-                                                  self.usable[index])
+            dark, saturated, peak = _reference_frame(raw, self.intensities[index], self.srgb, self.mask_pixels,
+                                                     *out, self.usable[index])
+        self.counts[index], self.peaks[index] = (dark, saturated), peak
         # Integer values over intensities within INTENSITY_RANGE are finite; float ones may overflow.
         if raw.dtype.kind == "f" and not np.isfinite(out[0]).all():
             return PhotostereoError(f"{name}: values not finite after dividing by its light intensities "
