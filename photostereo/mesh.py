@@ -167,7 +167,10 @@ def height_to_mesh(
         if min(h, w) < 2:
             raise PhotostereoError(f"height: the map is {w}x{h} pixels, one pixel {'tall' if h < 2 else 'wide'}; "
                                    "a mesh needs a stack of at least 2x2 pixels")
-        raise PhotostereoError("height: no 2x2 block of valid pixels to triangulate")
+        valid = int(mask.sum())
+        raise PhotostereoError(f"height: no 2x2 block of valid pixels to triangulate ({valid} valid "
+                               f"pixel{'' if valid == 1 else 's'} under the mask and the finite heights, none with "
+                               "its three neighbours right and below; a mesh needs at least one 2x2 block)")
     rows, cols = vertex_pixels[:, 0], vertex_pixels[:, 1]
     if points is not None:
         vertices = points[rows, cols].astype(np.float64)

@@ -114,8 +114,8 @@ def test_vertex_colors_are_clipped_8bit_rgba():
         ({"height": np.zeros((3, 3)), "vertex_colors": np.zeros((3, 3, 2))}, "vertex_colors"),
         ({"height": np.zeros((3, 3)), "vertex_colors": np.zeros((2, 3, 3))}, "vertex_colors"),
         ({"height": np.zeros((3, 3)), "points": np.zeros((3, 3, 2))}, "points"),
-        ({"height": np.full((3, 3), np.nan)}, "no 2x2 block"),
-        ({"height": np.zeros((3, 3)), "mask": np.eye(3, dtype=bool)}, "no 2x2 block"),
+        ({"height": np.full((3, 3), np.nan)}, r"no 2x2 block of valid pixels to triangulate \(0 valid"),
+        ({"height": np.zeros((3, 3)), "mask": np.eye(3, dtype=bool)}, r"no 2x2 block .*\(3 valid pixels"),
     ],
 )
 def test_bad_input_is_named(kwargs, match):
