@@ -1016,13 +1016,14 @@ def clipped_frames(images: np.ndarray, intensities: np.ndarray, level: float, dt
 
     :func:`convert_raw`'s conversion is strictly increasing in the raw value (the
     quotients of consecutive 16-bit values by full scale are 1.5e-5 apart, far above
-    float32's rounding), so ``raw >= level`` is exactly ``image >= conversion(level)``:
-    the flags of :func:`raw_flags` at :func:`white_level`, found after conversion.
+    float32's rounding), so ``raw >= level`` is exactly ``image >= conversion(level)``,
+    the level converted by :func:`convert_raw` itself under each light: the flags of
+    :func:`raw_flags` at the level, found after conversion.
 
     Parameters
     ----------
     images : (K, H, W, C) float32
-        Frames as :func:`convert_raw` makes them (not sRGB-linearised).
+        Frames as :func:`convert_raw` makes them.
     intensities : (K, C) float
         Their light intensities.
     level : float
@@ -1050,12 +1051,10 @@ def clipped_frames(images: np.ndarray, intensities: np.ndarray, level: float, dt
     >>> clipped_frames(images, np.array([[0.5]]), 4095.0, np.uint16).tolist()
     [[[True, False]]]
     """
-    first = math.ceil(level)  # the least integer raw value at the level
-    if srgb:
-        value = _srgb_table()[min(first, 255)]
-    else:
-        value = np.float32(first) / np.float32(full_scale(dtype))
-    threshold = value / np.asarray(intensities).astype(np.float32)
+    intensities = np.asarray(intensities)
+    # the least integer raw value at the level, as a one-pixel frame under each light
+    at_level = np.full((intensities.shape[0], 1, intensities.shape[1]), math.ceil(level), dtype=dtype)
+    threshold = convert_raw(at_level, intensities[:, None, :], srgb)[0][:, 0]  # (K, C)
     clipped = np.empty(images.shape[:-1], dtype=bool)
     for k in range(images.shape[0]):  # a frame at a time: no (K, H, W, C) temporary
         np.any(images[k] >= threshold[k], axis=-1, out=clipped[k])
