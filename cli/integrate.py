@@ -57,24 +57,17 @@ MEAN_DEPTH_NEEDS_K = "--mean-depth: sets the depth of a perspective camera; give
 
 def read_normals_file(path, key: str = "Normal_gt") -> np.ndarray:
     """(H, W, 3) float64 normals from a .npy or .mat file; raises PhotostereoError naming it."""
-    from photostereo.io import check_regular_file, read_normals_mat
+    from photostereo.io import check_regular_file, read_normals_mat, read_npy
 
     path = check_regular_file(path, "normals file")
     if path.suffix.lower() == ".mat":
         normals = read_normals_mat(path, key)
     else:
-        normals = load_npy(path)
+        normals = read_npy(path, "normals file")
     if normals.ndim != 3 or normals.shape[2] != 3 or normals.dtype.kind not in "fiu":
         raise PhotostereoError(f"{path}: expected (H, W, 3) numeric normals, got {_dtype_words(normals.dtype)} "
                                f"of shape {normals.shape}")
     return normals.astype(np.float64)
-
-
-def load_npy(path: Path) -> np.ndarray:
-    """An array from a .npy file (never unpickled); raises PhotostereoError naming it."""
-    from photostereo.io import read_npy
-
-    return read_npy(path)
 
 
 def _dtype_words(dtype) -> str:
@@ -86,12 +79,12 @@ def _dtype_words(dtype) -> str:
 
 def read_mask_file(path, shape: tuple[int, int]) -> np.ndarray:
     """(H, W) bool mask from an image (white = object) or a .npy file of that shape."""
-    from photostereo.io import check_regular_file, read_mask
+    from photostereo.io import read_mask, read_npy
 
     path = Path(path)
     if path.suffix.lower() != ".npy":
         return read_mask(path, shape)
-    mask = load_npy(check_regular_file(path, "mask file"))
+    mask = read_npy(path, "mask file")
     if mask.shape != tuple(shape):
         raise PhotostereoError(f"{path}: mask shape {mask.shape} differs from the normals' {tuple(shape)}")
     if not mask.any():
@@ -101,11 +94,11 @@ def read_mask_file(path, shape: tuple[int, int]) -> np.ndarray:
 
 def read_camera_matrix(path) -> np.ndarray:
     """(3, 3) float64 from a text file (3 rows of 3 numbers) or a .npy file."""
-    from photostereo.io import check_regular_file
+    from photostereo.io import check_regular_file, read_npy
 
     path = check_regular_file(path, "camera matrix file")
     if path.suffix.lower() == ".npy":
-        K = load_npy(path)
+        K = read_npy(path, "camera matrix file")
     else:
         try:
             K = np.loadtxt(path, ndmin=2, encoding="utf-8-sig")

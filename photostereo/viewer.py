@@ -217,12 +217,6 @@ def scene_from_mesh(mesh: trimesh.Trimesh, source: str = "") -> Scene:
     return Scene(mesh=mesh, maps=maps, source=source)
 
 
-def _read_npy(path: Path) -> np.ndarray:
-    from photostereo.io import read_npy
-
-    return read_npy(path)
-
-
 def _find_key(data, key):
     """The first value of ``key`` anywhere in nested dicts and lists, or None."""
     if isinstance(data, dict):
@@ -256,16 +250,18 @@ def load_outdir(folder, flat: bool = False) -> Scene:
     ``residual.npy``, ``uncertainty.npy``, ``error.npy`` for colourings where
     present. ``flat`` ignores the height and shows the normal map on a plane.
     """
+    from photostereo.io import read_npy
+
     folder = Path(folder)
     normals_path, height_path = folder / "normals.npy", folder / "height.npy"
-    normals = _read_npy(normals_path) if normals_path.is_file() else None
-    height = _read_npy(height_path) if height_path.is_file() and not flat else None
+    normals = read_npy(normals_path) if normals_path.is_file() else None
+    height = read_npy(height_path) if height_path.is_file() and not flat else None
     if height is None and normals is None:
         mesh_path = folder / "mesh.ply"
         if mesh_path.is_file():
             return scene_from_mesh(load_mesh(mesh_path), source=str(mesh_path))
         raise PhotostereoError(f"{folder}: holds none of height.npy, normals.npy, mesh.ply")
-    maps = {name: _read_npy(folder / file) for name, file in MAP_FILES.items()
+    maps = {name: read_npy(folder / file) for name, file in MAP_FILES.items()
             if name != "height" and (folder / file).is_file()}
     titles = {}
     roughness_title = _roughness_title(folder / "report.json")
@@ -306,6 +302,8 @@ def load_scene(path) -> Scene:
     True
     >>> tmp.cleanup()
     """
+    from photostereo.io import read_npy
+
     path = Path(path)
     if not path.exists():
         raise PhotostereoError(f"{path}: no such file or folder")
@@ -315,14 +313,14 @@ def load_scene(path) -> Scene:
     if suffix in MESH_FORMATS:
         return scene_from_mesh(load_mesh(path), source=str(path))
     if suffix == ".npy":
-        normals = _read_npy(path)
+        normals = read_npy(path)
         if normals.ndim != 3 or normals.shape[2] != 3:
             raise PhotostereoError(f"{path}: expected an (H, W, 3) normal map, got shape {normals.shape}")
         maps = {}
         for name, file in MAP_FILES.items():
             other = path.parent / file
             if name != "height" and other.is_file() and other != path:
-                value = _read_npy(other)
+                value = read_npy(other)
                 if value.shape[:2] == normals.shape[:2]:
                     maps[name] = value
         return scene_from_maps(None, normals, maps, source=str(path))
