@@ -193,6 +193,23 @@ def test_conditioning_is_poor_only_near_the_view_axis():
     assert cond[2] < 1e3 and cond[3] < 1e3
 
 
+def test_conditioning_at_zero_roughness_is_judged_in_the_fitted_parameter():
+    # A matte (sigma = 0) scene: in sigma^2 the roughness column is alive at 0, in sigma it
+    # vanishes, which reported every pixel of most real stacks as unidentifiable (median 1e299).
+    normals = sphere_normals(800, seed=3)
+    intensities, usable = observe("oren-nayar", normals, 0.7, 0.0)
+    _, result = fit("oren-nayar", intensities, usable)
+    assert result.info["roughness"] < 0.05
+    assert result.info["condition"]["median"] < 1e3
+    assert result.info["condition"]["fraction_above_1e4"] < 0.05
+    tilted = normals[normals[:, 2] < 0.8][:5]
+    obs, use = observe("oren-nayar", tilted, 0.7, 0.0, noise=0.0)
+    args = (np.where(use, obs, 0.0).T.astype(np.float64), use.T.copy(), LIGHTS, tilted, np.full(len(tilted), 0.7),
+            np.zeros(len(tilted)))
+    assert np.all(on._condition_numbers("oren-nayar", *args, squared=True) < 1e3)
+    assert np.all(on._condition_numbers("oren-nayar", *args) > 1e12)  # sigma's column is zero there
+
+
 # ------------------------------------------------------------------ the slow reference
 
 

@@ -521,9 +521,12 @@ def _uncertainty_deg(eq: _Equations, counts, num_params):
     return np.degrees(np.sqrt(s2 * trace))
 
 
-def _condition_numbers(model, obs, used, lights, normals, albedo, rough):
-    """Scaled condition number of each pixel's full (normal, albedo, roughness) GN Hessian."""
-    eq = _equations(model, obs, used, lights, normals, albedo, rough, True, False)
+def _condition_numbers(model, obs, used, lights, normals, albedo, param, squared=False):
+    """Scaled condition number of each pixel's full (normal, albedo, roughness) GN Hessian, in
+    the fit's roughness parameter ``param`` (sigma^2 when ``squared``): in sigma itself the
+    roughness column vanishes at sigma = 0, where most real scenes settle, and every pixel
+    would read as unidentifiable."""
+    eq = _equations(model, obs, used, lights, normals, albedo, param, True, False, squared)
     diag = np.diagonal(eq.hessian, axis1=1, axis2=2)
     scale = 1.0 / np.sqrt(np.maximum(diag, 1e-300))
     scaled = eq.hessian * scale[:, :, None] * scale[:, None, :]
@@ -1012,8 +1015,8 @@ def _diagnostics(problem: _Problem, state: _State, shared: _Shared, pixels: _Pix
     if problem.has_rough and state.idx.size:
         probe = _subsample(shared.labels, shared.uniq.size, sample_pixels)
         cond = _condition_numbers(problem.model, state.obs[probe], state.used[probe], problem.lights,
-                                  pixels.normals[probe], pixels.albedo[probe],
-                                  problem.to_roughness(pixels.param)[probe])
+                                  pixels.normals[probe], pixels.albedo[probe], pixels.param[probe],
+                                  problem.squared)
         condition = {
             "median": float(np.median(cond)),
             "p95": float(np.percentile(cond, 95)),
