@@ -604,6 +604,33 @@ def test_oren_nayar_declines_a_roughness_that_lowers_the_residual_but_worsens_th
     assert np.nanmean(kept.residual[gray.mask]) < np.nanmean(judged.residual[gray.mask])  # the richer fits better
     assert error(kept) > error(judged) + 0.5  # ... and its normals are worse
     assert error(judged) <= error(lambertian) + 0.01
+    # the reference model's evidence does not rescue another model's roughness here
+    fujii = estimate_normals(gray, "fujii").info
+    assert fujii["roughness"] == 0.0 and not fujii["roughness_evidence"]["reference"]["admitted"]
+
+
+def test_other_rough_models_keep_a_roughness_that_the_qualitative_model_shows():
+    """The stability sweep's sphere within 20 deg of the view, rendered with qualitative
+    Oren-Nayar sigma 0.4: Fujii's own roughness explains little of the misfit (its shape is
+    not the shading's), yet it helps the normals; qualitative Oren-Nayar on the same light is
+    evidence of roughness, so Fujii keeps its fit."""
+    from benchmarks.scenes import build_scene
+    from benchmarks.stability import BASE
+
+    stack = build_scene(BASE.with_(cap_deg=20.0)).stack
+    truth = stack.normals_gt[stack.mask]
+
+    def error(est):
+        return float(np.degrees(np.arccos(np.clip(np.sum(est.normals[stack.mask] * truth, axis=1), -1, 1))).mean())
+
+    fujii = estimate_normals(stack, "fujii")
+    evidence = fujii.info["roughness_evidence"]
+    assert evidence["explained"] < 0.2  # its own evidence: declined
+    assert evidence["admitted"] and evidence["reference"]["admitted"]
+    assert abs(evidence["reference"]["fitted_roughness"] - 0.4) < 0.02
+    assert fujii.info["roughness"] == evidence["fitted_roughness"] > 0.0
+    assert "kept, as oren-nayar's scene roughness" in evidence["summary"]
+    assert error(fujii) < error(estimate_normals(stack, "lambertian-robust")) - 0.4
 
 
 @pytest.mark.parametrize("lights, judged", [(4, True), (3, False)])

@@ -694,10 +694,8 @@ def fit_observations(
         timings["rough_fit"] = time.perf_counter() - t0
         if (roughness_evidence and noise is not None and roughness_mode == "scene" and scene_roughness is None
                 and float(fit.info["roughness"]) > 0.0):
-            from photostereo.estimate.select import scene_roughness_evidence
-
             t0 = time.perf_counter()
-            evidence = scene_roughness_evidence(intensities, usable, lights, start_fit, fit, model, noise)
+            evidence = _roughness_evidence(intensities, usable, lights, start_fit, fit, model, noise)
             if not evidence["admitted"]:  # the model's zero-roughness limit, Lambert's shading
                 scene_roughness = 0.0
                 fit = _fit_rough(start_fit, intensities, usable, lights, model, roughness_mode, region_labels,
@@ -758,6 +756,27 @@ def _fit_lambertian_tiles(intensities, colour, usable, lights, model, tile_pixel
         return official_baseline(intensities, colour, lights) if model == "lambertian" else (
             fit_lambertian(intensities, lights, usable), None)
     return _concatenate(parts), np.concatenate(baseline_albedo) if model == "lambertian" else None
+
+
+def _roughness_evidence(intensities, usable, lights, lambertian, rough, model, noise) -> dict:
+    """Whether ``rough``'s scene roughness is kept: its own evidence
+    (:func:`~photostereo.estimate.select.scene_roughness_evidence`) or, where that declines it
+    for a model other than the reference, the qualitative Oren-Nayar's on the same light
+    (:func:`~photostereo.estimate.select.reference_roughness_evidence`), under ``reference``."""
+    from photostereo.estimate.select import REFERENCE_ROUGH_MODEL, reference_roughness_evidence, \
+        scene_roughness_evidence
+
+    evidence = scene_roughness_evidence(intensities, usable, lights, lambertian, rough, model, noise)
+    if evidence["admitted"] or model == REFERENCE_ROUGH_MODEL:
+        return evidence
+    reference = reference_roughness_evidence(intensities, usable, lights, lambertian, noise)
+    if not (reference["admitted"] and reference["judged"]):
+        return {**evidence, "reference": reference}
+    return {**evidence, "admitted": True, "reference": reference,
+            "summary": f"{model} roughness {evidence['fitted_roughness']:.3f} ({evidence['roughness_unit']}): "
+                       f"{evidence['reason']}; kept, as {REFERENCE_ROUGH_MODEL}'s scene roughness "
+                       f"{reference['fitted_roughness']:.3f} ({reference['roughness_unit']}) on the same light is "
+                       f"evidence of roughness ({reference['reason']})"}
 
 
 def _fit_rough(fit, intensities, usable, lights, model, roughness_mode, region_labels, max_iter, progress,

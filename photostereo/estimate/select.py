@@ -79,7 +79,7 @@ __all__ = [
     "pixel_rss", "information_criterion", "gain_spread", "choose", "roughness_std",
     "roughness_levels", "segment_roughness", "upsample_labels", "refine_region_boundaries", "decision_grid",
     "select_model", "held_out_error", "compare_held_out", "trimming_pays", "fit_auto",
-    "scene_roughness_evidence", "EVIDENCE_PIXELS"
+    "scene_roughness_evidence", "reference_roughness_evidence", "EVIDENCE_PIXELS", "REFERENCE_ROUGH_MODEL"
 ]
 
 
@@ -1699,10 +1699,7 @@ def scene_roughness_evidence(intensities, usable, lights, lambertian: PixelFit, 
     used = check_array("usable", usable, ("K", "P"), dtype_kind="b", dims=dims)
     value = np.asarray(rough.info["roughness_parameter_value"], dtype=np.float64)
     error = np.asarray(rough.info["roughness_parameter_std_error"], dtype=np.float64)
-    # auto's eligible pixels: with the normal and albedo, fewer observations leave nothing to judge by
-    both = (lambertian.valid & rough.valid & np.all(np.isfinite(lambertian.normals), axis=1)
-            & np.all(np.isfinite(rough.normals), axis=1) & (used.sum(axis=0) >= MIN_DECISION_OBSERVATIONS))
-    have = np.flatnonzero(both)
+    have = np.flatnonzero(_evidence_pixels(lambertian, used) & _evidence_pixels(rough, used))
     cols = have[::max(1, int(np.ceil(have.size / pixels)))] if have.size else have
     obs, seen = np.nan_to_num(np.asarray(y[:, cols], np.float64)), used[:, cols]
     weights = np.where(seen, 1.0 / np.maximum(noise.variance(obs), noise_floor ** 2), 0.0)
@@ -1732,8 +1729,65 @@ def scene_roughness_evidence(intensities, usable, lights, lambertian: PixelFit, 
     verdict = "kept" if admitted else "not evidence of roughness: fitted at 0"
     return {"admitted": admitted, "judged": judged, "fitted_roughness": fitted, "roughness_unit": unit,
             "roughness_zero": zero, "explained": explained, "gain_share_top10": share,
-            "pixels_improved": candidate["pixels_improved"], "pixels": int(cols.size),
+            "pixels_improved": candidate["pixels_improved"], "pixels": int(cols.size), "reason": why,
             "summary": f"{model} roughness {fitted:.3f} ({unit}): {why}; {verdict}"}
+
+
+REFERENCE_ROUGH_MODEL = "oren-nayar"
+"""The rough model whose evidence of roughness also counts for the others of the family."""
+
+
+def reference_roughness_evidence(intensities, usable, lights, lambertian: PixelFit, noise: NoiseModel, *,
+                                 pixels: int = EVIDENCE_PIXELS) -> dict:
+    """:func:`scene_roughness_evidence` of the qualitative Oren-Nayar model (:data:`REFERENCE_ROUGH_MODEL`),
+    fitted with one scene roughness on the pixels that the evidence scores, from ``lambertian``.
+
+    Whether a scene is rough is a question about the scene, not about the model asked
+    for. A model whose shape differs from the shading's (the full model, Fujii or EON on
+    light that qualitative Oren-Nayar describes) finds a roughness that explains little of
+    the misfit and yet helps its normals (the stability sweep's sphere within 20° of the
+    view: 1.60-1.74° kept, 2.37° declined), so :func:`fit_observations` keeps the roughness
+    of such a model when this reference is evidence of it.
+
+    Parameters
+    ----------
+    intensities : (K, P) float
+    usable : (K, P) bool
+    lights : (K, 3) float
+    lambertian : PixelFit
+        The robust Lambertian fit of ``usable``: the start, and the fit the roughness must beat.
+    noise : photostereo.noise.NoiseModel
+    pixels : int
+
+    Returns
+    -------
+    evidence : dict
+        As :func:`scene_roughness_evidence`'s, of the reference model.
+    """
+    from photostereo.estimate.oren_nayar import fit_oren_nayar
+
+    dims: dict = {}
+    y = check_array("intensities", intensities, ("K", "P"), dtype_kind="fiu", dims=dims)
+    used = check_array("usable", usable, ("K", "P"), dtype_kind="b", dims=dims)
+    have = np.flatnonzero(_evidence_pixels(lambertian, used))
+    cols = have[::max(1, int(np.ceil(have.size / pixels)))] if have.size else have
+    start = _pixel_subset(lambertian, cols)
+    obs, seen = y[:, cols], used[:, cols]
+    rough = fit_oren_nayar(obs, lights, seen, start.normals, start.albedo, model=REFERENCE_ROUGH_MODEL,
+                           sample_pixels=None)
+    return scene_roughness_evidence(obs, seen, lights, start, rough, REFERENCE_ROUGH_MODEL, noise, pixels=pixels)
+
+
+def _evidence_pixels(fit: PixelFit, used: np.ndarray) -> np.ndarray:
+    """(P,) bool: ``auto``'s eligible pixels of a fit, valid with :data:`MIN_DECISION_OBSERVATIONS`
+    usable observations: with the normal and albedo, fewer leave nothing to judge by."""
+    return fit.valid & np.all(np.isfinite(fit.normals), axis=1) & (used.sum(axis=0) >= MIN_DECISION_OBSERVATIONS)
+
+
+def _pixel_subset(fit: PixelFit, cols: np.ndarray) -> PixelFit:
+    """The normals, albedo, validity and residual of ``fit`` at the pixels ``cols`` (a Lambertian start)."""
+    return PixelFit(normals=fit.normals[cols], albedo=fit.albedo[cols], valid=fit.valid[cols],
+                    residual=fit.residual[cols])
 
 
 def _admissible(candidate: dict) -> bool:
