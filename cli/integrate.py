@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from photostereo.cli.main import SUBCOMMANDS
+from photostereo.cli.progress import warn_integration_unconverged
 from photostereo.errors import PhotostereoError, PhotostereoWarning
 
 OUTPUT_FILES = {
@@ -160,6 +161,7 @@ def run(args) -> int:
                 depth, result = integrate(normals, mask, method=args.method, K=K, progress=bar, **options)
                 points = backproject(depth, K)
                 height = points[..., 2]
+        warn_integration_unconverged(result, args.method)
         with progress.stage("mesh", "meshing"):
             mesh = height_to_mesh(height, mask, points=points)
         with progress.stage("write", f"writing {out}"):

@@ -76,3 +76,16 @@ def warn_unconverged(estimate) -> None:
         warnings.warn(f"{stopped} of {int(valid.sum())} pixels ({100 * stopped / max(int(valid.sum()), 1):.1f}%) "
                       f"stopped at the iteration limit before converging; --max-iter raises it "
                       f"(report.json: estimation)", PhotostereoWarning)
+
+
+def warn_integration_unconverged(integration, method: str) -> None:
+    """Warn when the normal integration stopped short of its tolerance (its height is then off)."""
+    import warnings
+
+    from photostereo.errors import PhotostereoWarning
+
+    if integration is not None and getattr(integration, "converged", True) is False:
+        tolerance = "" if integration.tolerance is None else f" {integration.tolerance:g}"
+        warnings.warn(f"integration ({method}) stopped after {integration.iterations} iterations short of its "
+                      f"tolerance{tolerance}: the height map and mesh may be off (report.json: integration)",
+                      PhotostereoWarning)

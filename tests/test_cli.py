@@ -226,6 +226,25 @@ def test_pixels_stopped_at_the_iteration_limit_are_warned_about():
         warn_unconverged(SimpleNamespace(valid=valid, converged=None))
 
 
+def test_an_integration_short_of_its_tolerance_is_warned_about():
+    import warnings
+
+    from photostereo.cli.progress import warn_integration_unconverged
+    from photostereo.errors import PhotostereoWarning
+    from photostereo.integrate import IntegrationResult
+
+    stopped = IntegrationResult(method="lsq", iterations=5, residual=0.2, seconds=0.1, tolerance=1e-8,
+                                converged=False)
+    with pytest.warns(PhotostereoWarning, match=r"integration \(lsq\) stopped after 5 iterations short of its "
+                                                 r"tolerance 1e-08: the height map and mesh may be off"):
+        warn_integration_unconverged(stopped, "lsq")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        warn_integration_unconverged(IntegrationResult(method="dct", iterations=0, residual=0.2, seconds=0.1,
+                                                       tolerance=None, converged=True), "dct")
+        warn_integration_unconverged(None, "lsq")
+
+
 class _Terminal:
     """A stderr that says it is a terminal, so that the progress bars are drawn (tqdm)."""
 

@@ -177,3 +177,30 @@ class TestBadInput:
         with pytest.raises(PhotostereoError, match="rtol"):
             integrate_gradients_lsq(np.zeros((3, 3)), np.zeros((3, 3)), np.ones((3, 3), bool),
                                     rtol=0.0)
+
+
+def test_weighted_solve_with_weakly_weighted_specks_meets_its_tolerance():
+    """A noisy sphere and four specks of a few pixels, some weights at 1e-4 (UW rock's
+    confidence weights look like this): the cycle's output carried a large constant on a
+    speck, CG lost its curvature to rounding and stopped after 21 iterations, reporting
+    converged False. The components are independent, so the sphere's heights must be those
+    of the sphere alone."""
+    from photostereo import synthetic
+
+    rng = np.random.default_rng(0)
+    surface = synthetic.sphere((120, 120))
+    normals, mask = surface.normals.copy(), surface.mask.copy()
+    sphere = mask.copy()
+    for r, c, size in ((2, 2, 2), (2, 110, 1), (110, 3, 3), (115, 115, 2)):
+        mask[r:r + size, c:c + size + 1] = True
+        normals[r:r + size, c:c + size + 1] = (0.0, 0.0, 1.0)
+    normals = normals + rng.normal(0.0, 0.05, normals.shape)
+    normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
+    weights = np.zeros(mask.shape)
+    weights[mask] = np.where(rng.random(int(mask.sum())) < 0.01, 1e-4, 1.0)
+    weights[2:4, 2:5] = 1e-4
+    height, result = integrate_lsq(normals, mask, weights=weights)
+    alone, alone_result = integrate_lsq(normals, sphere, weights=np.where(sphere, weights, 0.0))
+    assert result.converged and alone_result.converged
+    difference = component_offsets_removed(height, alone, sphere)
+    assert np.max(np.abs(difference)) <= 1e-6 * np.ptp(alone[sphere])

@@ -120,6 +120,41 @@ def _combine(a, x, b, y, out):
         out[i] = a * x[i] + b * y[i]
 
 
+@numba.jit(**_JIT)
+def _remove_component_means(x, labels, sizes):
+    """Subtract from ``x`` (N,) float64, in place, its mean over each connected component
+    (``labels`` (N,) int64, -1 on unknowns without a pair, left as they are; ``sizes``
+    (C,) float64)."""
+    sums = np.zeros(sizes.size)
+    for i in range(x.size):
+        if labels[i] >= 0:
+            sums[labels[i]] += x[i]
+    for i in range(x.size):
+        if labels[i] >= 0:
+            x[i] -= sums[labels[i]] / sizes[labels[i]]
+
+
+def _pair_components(num_unknowns: int, tails: np.ndarray, heads: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The connected components of the pairs ``(tails[e], heads[e])`` among ``num_unknowns``.
+
+    Returns
+    -------
+    labels : (N,) int64
+        Each unknown's component; -1 for an unknown in no pair.
+    sizes : (C,) float64
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    graph = coo_matrix((np.ones(tails.size), (tails, heads)), shape=(num_unknowns, num_unknowns))
+    _, labels = connected_components(graph, directed=False)
+    in_pair = np.zeros(num_unknowns, dtype=bool)
+    in_pair[tails], in_pair[heads] = True, True
+    _, labels = np.unique(np.where(in_pair, labels, -1), return_inverse=True)
+    labels = labels.astype(np.int64) - (0 if in_pair.all() else 1)
+    return labels, np.bincount(labels[labels >= 0]).astype(np.float64)
+
+
 DEPENDENT_PIVOT = 1e-10
 """A Cholesky pivot below this fraction of its diagonal marks a dependent row."""
 
@@ -310,6 +345,26 @@ class _KCycleSolver:
         _combine(step - gamma * alpha2 / (rho1 * rho2), c1, alpha2 / rho2, c2, c1)
         return c1
 
+    def _pairs(self) -> tuple[np.ndarray, np.ndarray]:
+        """(E,) int64 tails and heads of the finest level's pairs, as unknowns."""
+        raise NotImplementedError
+
+    def components(self) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`_pair_components` of the finest level (cached): (N,) int64 labels, (C,) float64 sizes."""
+        if getattr(self, "_components", None) is None:
+            self._components = _pair_components(self.sizes[0], *self._pairs())
+        return self._components
+
+    def _preconditioned(self, r: np.ndarray) -> np.ndarray:
+        """One cycle for ``r``, less its mean on each component. ``A`` is blind to a constant
+        on a component, and the cycle can return a large one (on a weakly weighted speck of
+        a mask: 1e5 times the rest on UW's rock); CG's curvature ``d . A d`` is then lost in
+        rounding and the solve stops short of its tolerance (rock: 5 iterations, relative
+        residual 0.098). In exact arithmetic the constant changes no iterate but by constants."""
+        z = self.cycle(r)
+        _remove_component_means(z, *self.components())
+        return z
+
     def _gather(self, grid_vector: np.ndarray) -> np.ndarray:
         """(N,) float64 unknowns of an (H, W) grid array."""
         raise NotImplementedError
@@ -372,7 +427,7 @@ class _KCycleSolver:
         if np.sqrt(_dot(r, r)) <= limit:
             return x, 0, True
         report = None if progress is None else _log_residual_progress(progress, np.sqrt(_dot(r, r)), limit)
-        d = self.cycle(r)
+        d = self._preconditioned(r)
         q = np.empty_like(b)
         for iteration in range(1, maxiter + 1):
             self._apply(0, d, q)
@@ -386,7 +441,7 @@ class _KCycleSolver:
                 return x, iteration, True
             if report is not None:
                 report(np.sqrt(_dot(r, r)))
-            z = self.cycle(r)
+            z = self._preconditioned(r)
             # Flexible CG: A-orthogonalise the new direction against the last one.
             _combine(1.0, z, -_dot(z, q) / dq, d, d)
         return x, maxiter, False
@@ -570,6 +625,11 @@ class GridLaplacian(_KCycleSolver):
         out = np.zeros_like(shape_like)
         out[self._cells] = x
         return out
+
+    def _pairs(self):
+        wx, wy = self.levels[0][:2]
+        right, down = np.flatnonzero(wx > 0), np.flatnonzero(wy > 0)
+        return np.concatenate((right, down)), np.concatenate((right + 1, down + wx.shape[1]))
 
     def _gather(self, grid_vector):
         return np.ascontiguousarray(grid_vector, dtype=np.float64).ravel()
@@ -892,12 +952,14 @@ class PairwiseLaplacian(_KCycleSolver):
         report = None if progress is None else _log_residual_progress(progress, np.sqrt(_dot(r, r)), limit)
         hierarchy = self.flattened()
         work = _flat_workspace(hierarchy)
+        labels, sizes = self.components()
         d = _flat_kcycle(r, hierarchy, work)
+        _remove_component_means(d, labels, sizes)
         chunk = int(maxiter) if report is None else PROGRESS_EVERY
         first = 1
         while True:
             iteration, status = _flat_fcg_iterations(x, r, d, float(limit), first, min(first + chunk - 1, int(maxiter)),
-                                                     hierarchy, work)
+                                                     hierarchy, work, labels, sizes)
             if status != 0 or iteration >= maxiter:
                 return x, iteration, status > 0
             report(np.sqrt(_dot(r, r)))
@@ -915,6 +977,11 @@ class PairwiseLaplacian(_KCycleSolver):
         self._smooth(level, x, b, False)
         self._smooth(level, x, b, True)
         return x
+
+    def _pairs(self):
+        indptr, indices = self.levels[0][:2]
+        tails = np.repeat(np.arange(len(indptr) - 1, dtype=np.int64), np.diff(indptr))
+        return tails, np.asarray(indices, dtype=np.int64)
 
     def _gather(self, grid_vector):
         return np.ascontiguousarray(grid_vector, dtype=np.float64).ravel()[self.cells]
@@ -1077,9 +1144,10 @@ def _flat_kcycle(b, hierarchy, work):
 
 
 @numba.jit(**_JIT)
-def _flat_fcg_iterations(x, r, d, limit, first, last, hierarchy, work):
+def _flat_fcg_iterations(x, r, d, limit, first, last, hierarchy, work, labels, sizes):
     """Iterations ``first`` to ``last`` of flexible CG on the finest level of a flattened
-    hierarchy, preconditioned by its cycle, in place on the iterate ``x``, its
+    hierarchy, preconditioned by its cycle less each component's mean (``labels``,
+    ``sizes``: :meth:`_KCycleSolver.components`), in place on the iterate ``x``, its
     residual ``r`` and the search direction ``d``; the compiled twin of the loop of
     :meth:`_KCycleSolver._fcg`. Returns (iteration, status): status 1 when
     ``||r|| <= limit``, -1 when the direction lost positive curvature, 0 otherwise."""
@@ -1096,5 +1164,6 @@ def _flat_fcg_iterations(x, r, d, limit, first, last, hierarchy, work):
         if np.sqrt(_dot(r, r)) <= limit:
             return iteration, 1
         z = _flat_kcycle(r, hierarchy, work)
+        _remove_component_means(z, labels, sizes)
         _combine(1.0, z, -_dot(z, q) / dq, d, d)
     return last, 0
