@@ -15,7 +15,7 @@ import numpy as np
 from numba import njit
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
-__all__ = ["convert_frame"]
+__all__ = ["convert_frame", "flag_frame"]
 
 
 @njit(nogil=True, cache=True)
@@ -99,5 +99,27 @@ def convert_frame(raw, table, scale, clip, divisor, saturated_at, dark_at, mask,
         else:
             for i in range(row.size):
                 out[i] = np.float32(row[i]) / scale / divisor[i]
+        used = _flag_row(raw[y], mask[y], saturated[y], dark[y], usable, used, saturated_at, dark_at, counts, peak)
+    return counts
+
+
+@njit(nogil=True, cache=True)
+def flag_frame(raw, saturated_at, dark_at, mask, saturated, dark, usable, peak):
+    """:func:`convert_frame`'s flags and peak alone, for images kept raw (the banded loader's cache).
+
+    Parameters
+    ----------
+    raw : (H, W, C) uint8, uint16 or float32, C-contiguous
+    saturated_at, dark_at, mask, saturated, dark, usable, peak :
+        As :func:`convert_frame`.
+
+    Returns
+    -------
+    counts : (2,) int64
+        Dark and saturated pixels inside the mask.
+    """
+    counts = np.zeros(2, dtype=np.int64)
+    used = 0
+    for y in range(raw.shape[0]):
         used = _flag_row(raw[y], mask[y], saturated[y], dark[y], usable, used, saturated_at, dark_at, counts, peak)
     return counts

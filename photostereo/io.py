@@ -47,7 +47,7 @@ __all__ = [
     "read_mask", "check_light_directions", "read_light_directions", "read_light_intensities",
     "expand_intensities", "default_threads", "white_level", "check_white_level", "clipped_frames",
     "warn_white_level",
-    "raw_flags", "check_srgb", "convert_raw", "check_observations",
+    "raw_flags", "flag_frame", "check_srgb", "convert_raw", "check_observations",
     "build_stack", "bit_depth_of", "read_npy", "read_normals_mat", "StackFiles", "read_uw_listing",
     "find_folder_mask", "list_folder_images", "find_stack_files", "load_files", "load_diligent",
     "load_uw", "load_folder", "load_stack", "atomic_directory", "atomic_path", "write_image",
@@ -1284,13 +1284,81 @@ def _convert_frame(raw, intensities, srgb, mask, frame, saturated, dark, usable)
     raw, mask = np.ascontiguousarray(raw), np.ascontiguousarray(mask)  # no copies for decoded images
     divisor = np.tile(np.asarray(intensities).astype(np.float32), raw.shape[1])  # the row of _divide_channels
     scale = full_scale(raw.dtype)
-    if raw.dtype.kind == "f":  # as NumPy compares float32 with a Python float: in float32; never saturated
-        saturated_at, dark_at = np.float32(np.nan), np.float32(scale * DARK_FRACTION)
-    else:  # the thresholds as exact integers of raw's type: no float64 comparison (flags 0.3 ms a frame, not 0.5)
-        saturated_at, dark_at = raw.dtype.type(math.ceil(scale)), raw.dtype.type(math.floor(scale * DARK_FRACTION))
+    saturated_at, dark_at = _flag_thresholds(raw.dtype)
     peak = np.zeros(1, dtype=raw.dtype)
     counts = _load_kernels.convert_frame(raw, _srgb_table() if srgb else None, np.float32(scale), raw.dtype.kind == "f",
                                          divisor, saturated_at, dark_at, mask, frame, saturated, dark, usable, peak)
+    return int(counts[0]), int(counts[1]), int(peak[0]) if raw.dtype.kind in "ui" else 0
+
+
+def _flag_thresholds(dtype, white: float | None = None):
+    """:func:`raw_flags`' saturation and dark levels as scalars of the raw ``dtype``, for the compiled
+    flags: a raw value at or above the first (NaN for float images: never) is saturated, one at or
+    below the second dark."""
+    dtype = np.dtype(dtype)
+    scale = full_scale(dtype)
+    if dtype.kind == "f":  # as NumPy compares float32 with a Python float: in float32; never saturated
+        return np.float32(np.nan), np.float32(scale * DARK_FRACTION)
+    # exact integers of raw's type: no float64 comparison (flags 0.3 ms a frame, not 0.5); an integer is at
+    # or above a level when it is at or above the level's ceiling
+    return (dtype.type(math.ceil(scale if white is None else white)),
+            dtype.type(math.floor(scale * DARK_FRACTION)))
+
+
+def flag_frame(raw: np.ndarray, mask: np.ndarray, usable: np.ndarray,
+               white: float | None = None) -> tuple[int, int, int]:
+    """:func:`raw_flags` of one image inside the mask, and its largest value, in one pass.
+
+    For images kept raw (the banded loader's cache): the flags and the peak of
+    :func:`_convert_frame` without the conversion, by the same compiled row pass
+    (:mod:`photostereo._load_kernels`, which releases the GIL); NumPy for the pixel
+    types it does not compile.
+
+    Parameters
+    ----------
+    raw : (H, W, C) uint8, uint16 or float32 (or another type of :func:`raw_flags`)
+    mask : (H, W) bool
+    usable : (P,) bool
+        Written: neither dark nor saturated, for the P mask pixels in row-major order.
+    white : float, optional
+        Raw white level (:func:`white_level`), full scale by default.
+
+    Returns
+    -------
+    dark_inside, saturated_inside : int
+        Dark and saturated pixels inside the mask.
+    peak : int
+        The image's largest raw value, for :func:`white_level` (0 for float images).
+
+    References
+    ----------
+    .. [1] The camera frame and the observation flags of the README, section "Notation
+           and conventions".
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.io import flag_frame
+    >>> usable = np.empty(2, bool)
+    >>> flag_frame(np.array([[[40950], [5100], [0]]], np.uint16), np.array([[True, True, False]]), usable, white=40950)
+    (0, 1, 40950)
+    >>> usable.tolist()
+    [False, True]
+    """
+    h, w = raw.shape[:2]
+    if raw.dtype not in _COMPILED_DTYPES:
+        saturated, dark = raw_flags(raw, white=white)
+        saturated, dark = saturated[mask], dark[mask]
+        np.logical_not(saturated | dark, out=usable)
+        peak = int(max(raw.max(), 0)) if raw.dtype.kind in "ui" else 0
+        return int(np.count_nonzero(dark)), int(np.count_nonzero(saturated)), peak
+    from photostereo import _load_kernels
+
+    raw, mask = np.ascontiguousarray(raw), np.ascontiguousarray(mask)
+    saturated_at, dark_at = _flag_thresholds(raw.dtype, white)
+    peak = np.zeros(1, dtype=raw.dtype)
+    counts = _load_kernels.flag_frame(raw, saturated_at, dark_at, mask, np.empty((h, w), dtype=bool),
+                                      np.empty((h, w), dtype=bool), usable, peak)
     return int(counts[0]), int(counts[1]), int(peak[0]) if raw.dtype.kind in "ui" else 0
 
 

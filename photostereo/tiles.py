@@ -57,9 +57,9 @@ from photostereo.io import (
     convert_raw,
     default_threads,
     expand_intensities,
+    flag_frame,
     full_scale,
     iter_images,
-    raw_flags,
     read_mask,
     read_normals_mat,
     warn_exif_orientation,
@@ -569,22 +569,22 @@ class _CacheFill(_FrameAssembly):
         self.cache = RawCache.create(self.cache_folder, (k, h, w, c), first.dtype)
         self.usable = np.zeros(int(self.mask.sum()), dtype=np.int32)
         self.counts = np.zeros((k, 2), dtype=np.int64)  # saturated, dark inside the mask
-        self.peaks = np.zeros(k, dtype=np.int64)  # each 16-bit frame's largest value, for white_level
+        self.peaks = np.zeros(k, dtype=np.int64)  # each frame's largest value, for white_level
         self.first = first
 
     def _fill(self, index: int, raw: np.ndarray) -> None:
         self.cache.write_image(index, raw)
-        if raw.dtype == np.uint16 and self.files.white_level is None:
-            self.peaks[index] = int(raw.max())
-        self._count(index, raw, self.files.white_level)
+        self.peaks[index] = self._count(index, raw, self.files.white_level)
 
-    def _count(self, index: int, raw: np.ndarray, white: float | None = None) -> None:
-        saturated, dark = raw_flags(raw, white=white)
-        saturated, dark = saturated[self.mask], dark[self.mask]
-        self.counts[index] = int(np.count_nonzero(saturated)), int(np.count_nonzero(dark))
-        usable = ~(saturated | dark)
+    def _count(self, index: int, raw: np.ndarray, white: float | None = None) -> int:
+        """Count image ``index``'s flags inside the mask (at ``white``, or full scale); return its peak,
+        which the flags' pass finds (:func:`photostereo.io.flag_frame`)."""
+        usable = np.empty(self.usable.size, dtype=bool)
+        dark, saturated, peak = flag_frame(raw, self.mask, usable, white)
+        self.counts[index] = saturated, dark
         with self.lock:
             self.usable += usable
+        return peak
 
 
 def open_lazy_stack(files: StackFiles, cache_folder, threads: int | None = None, progress=None) -> LazyStack:

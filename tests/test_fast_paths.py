@@ -140,6 +140,28 @@ def test_the_compiled_conversion_is_numpys_bit_for_bit(dtype, srgb, channels):
             assert slow[1].any() == (dtype != np.float32) and slow[2].any()
 
 
+@pytest.mark.parametrize("dtype, white", [(np.uint8, None), (np.uint16, None), (np.uint16, 4095.0),
+                                          (np.uint16, 4095.5), (np.float32, None), (np.int32, None)])
+@pytest.mark.parametrize("channels", [1, 3])
+def test_the_banded_loaders_flags_and_peak_are_raw_flags_and_the_max(dtype, white, channels):
+    """flag_frame (the banded cache's flags, by convert_frame's compiled row pass) against raw_flags
+    and raw.max(), which the banded loader took before as a pass of its own per frame; int32 (a
+    build_stack type the kernel does not compile) takes the NumPy path."""
+    rng = np.random.default_rng(channels)
+    for shape in ((7, 13), (64, 61), (3, 1)):
+        raw = (_random_raw(rng, np.int32, (*shape, channels)) if dtype == np.int32
+               else _random_raw(rng, dtype, (*shape, channels)))
+        if dtype == np.int32:
+            raw = raw % 70000 - 100
+        mask = rng.random(shape) < 0.6
+        usable = np.empty(int(mask.sum()), bool)
+        dark_inside, saturated_inside, peak = ps_io.flag_frame(raw, mask, usable, white)
+        saturated, dark = ps_io.raw_flags(raw, white=white)
+        assert np.array_equal(usable, ~(saturated | dark)[mask])
+        assert (dark_inside, saturated_inside) == (int(dark[mask].sum()), int(saturated[mask].sum()))
+        assert peak == (int(max(raw.max(), 0)) if np.dtype(dtype).kind in "ui" else 0)
+
+
 def test_a_float_frame_that_overflows_when_divided_is_named():
     raw = [np.full((4, 4, 1), value, np.float32) for value in (0.2, 0.4, 0.6, 3e38)]
     lights = [[0.0, 0.0, 1.0], [0.6, 0.0, 0.8], [0.0, 0.6, 0.8], [-0.6, 0.0, 0.8]]
@@ -185,13 +207,13 @@ def test_the_banded_loader_fills_its_cache_in_the_decode_threads(tmp_path, monke
     folder = tmp_path / "stack"
     write_diligent(folder, scene.raw_images, scene.light_directions, scene.light_intensities, scene.mask)
     flagging, progress = [], []
-    flags = tiles.raw_flags
+    flags = tiles.flag_frame
 
     def recording(raw, *args, **kwargs):
         flagging.append(threading.current_thread() is threading.main_thread())
         return flags(raw, *args, **kwargs)
 
-    monkeypatch.setattr(tiles, "raw_flags", recording)
+    monkeypatch.setattr(tiles, "flag_frame", recording)
     files = ps_io.find_stack_files(folder)
     lazy = tiles.open_lazy_stack(files, tmp_path, threads=3,
                                  progress=lambda done, total: progress.append((done, total, threading.current_thread()
