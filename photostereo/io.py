@@ -731,6 +731,34 @@ def _read_text_lines(path, what: str) -> list[str]:
     return [line.strip() for line in read_text(path, what).splitlines() if line.strip()]
 
 
+def _is_number(token: str) -> bool:
+    try:
+        float(token)
+    except ValueError:
+        return False
+    return True
+
+
+def _without_header(rows: list[list[str]]) -> list[list[str]]:
+    """``rows`` (the tokens of a text table's lines) less a first line of column names.
+
+    A first line is a header when none of its tokens is a number and it names as
+    many columns as the line after it holds numbers (``x,y,z`` over ``0,0,1``);
+    anything else is left to fail as a row that is not numbers.
+
+    Examples
+    --------
+    >>> _without_header([["x", "y", "z"], ["0", "0", "1"]])
+    [['0', '0', '1']]
+    >>> _without_header([["x", "y"], ["0", "0", "1"]])  # not the table's columns: left as it is
+    [['x', 'y'], ['0', '0', '1']]
+    """
+    if len(rows) > 1 and not any(_is_number(token) for token in rows[0]) and len(rows[0]) == len(rows[1]) \
+            and all(_is_number(token) for token in rows[1]):
+        return rows[1:]
+    return rows
+
+
 def _read_table(path, what: str) -> np.ndarray:
     path = Path(path)
     text = read_text(path, f"{what} file")
@@ -744,6 +772,7 @@ def _read_table(path, what: str) -> np.ndarray:
         else:
             rows = [line.split() for line in text.replace(",", " ").splitlines()
                     if line.strip() and not line.lstrip().startswith("#")]
+            rows = _without_header(rows)  # a spreadsheet's CSV names its columns first
             # A lone count line first (the UW layout) is not a row of the table.
             if len(rows) > 1 and len(rows[0]) == 1 and len(rows[1]) > 1 and rows[0][0].isdigit():
                 if int(rows[0][0]) != len(rows) - 1:

@@ -239,3 +239,23 @@ def test_a_given_white_level_of_srgb_images_flags_their_raw_values(tmp_path):
     stack = load_files(find_stack_files(folder, srgb=True, white_level=200.5))  # raw 201 and up
     _, saturated, _ = convert_raw(raw, stack.light_intensities[:, None, None, :], srgb=True, white=201)
     assert np.array_equal(stack.saturated, saturated) and saturated.any()
+
+
+def test_light_files_with_a_header_line_are_read_and_garbage_is_one_line(tmp_path):
+    """A spreadsheet's CSV names its columns on its first line: that line is skipped when it holds no
+    number and names as many columns as the table has; any other line that is not numbers is an
+    error naming the file, in one line (a header line was refused as such before)."""
+    from photostereo.io import read_light_intensities
+
+    directions = tmp_path / "light_directions.csv"
+    directions.write_text("x,y,z\n0,0,1\n0.6,0,0.8\n0,0.6,0.8\n")
+    assert np.allclose(read_light_directions(directions), [[0, 0, 1], [0.6, 0, 0.8], [0, 0.6, 0.8]])
+    intensities = tmp_path / "light_intensities.csv"
+    intensities.write_text("r, g, b\n1, 1, 1\n0.5, 0.6, 0.7\n")
+    assert read_light_intensities(intensities, 2).tolist() == [[1, 1, 1], [0.5, 0.6, 0.7]]
+    for garbage in ("light x y z\n0 0 1\n0.6 0 0.8\n0 0.6 0.8\n", "x y z\n0 0 1\nzero 0 0.8\n0 0.6 0.8\n",
+                    "x y z\nu v w\n0 0 1\n"):
+        directions.write_text(garbage)
+        with pytest.raises(PhotostereoError, match=r"^[^\n]*light_directions.csv: cannot parse light directions"
+                                                   r" \([^\n]*\)$"):
+            read_light_directions(directions)
