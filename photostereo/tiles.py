@@ -44,7 +44,7 @@ from photostereo.estimate import (
     fit_observations,
     masked_observations,
 )
-from photostereo.estimate.lambertian import MIN_OBSERVATIONS, observation_noise
+from photostereo.estimate.lambertian import MIN_OBSERVATIONS, observation_noise, warn_clipped_at_one
 from photostereo.estimate.observations import stack_unshadowed
 from photostereo.io import (
     StackFiles,
@@ -749,6 +749,8 @@ def tile_fields(model: str, channels: int) -> list[tuple[str, int]]:
     ['normals', 'albedo', 'residual', 'state']
     """
     fields = [("normals", 3), ("albedo", channels), ("residual", 1), ("state", 1)]
+    if model == "lambertian":  # each pixel's observations above 1, which the baseline clips at 1
+        fields.append(("clipped", 1))
     if model in ROUGH_MODELS:
         fields += [("roughness", 1), ("uncertainty", 1), ("iterations", 1), ("converged", 1)]
     return fields
@@ -823,6 +825,8 @@ def solve_tile(band: ImageStack, model: str, *, roughness_mode: str = "scene", m
         "residual": fit.residual,
         "state": state,
     }
+    if model == "lambertian":
+        values["clipped"] = np.count_nonzero(intensities > 1.0, axis=0)
     if model in ROUGH_MODELS:
         values.update(roughness=fit.roughness, uncertainty=fit.uncertainty, iterations=fit.iterations,
                       converged=fit.converged)
@@ -895,6 +899,9 @@ def unpack_tiles(blocks: np.ndarray, mask: np.ndarray, model: str, channels: int
     if rough:
         converged = take("converged") == 1
         estimate_info["converged_pixels"] = int(converged.sum())
+    if model == "lambertian":  # the warning of the in-memory baseline, once for all the tiles
+        estimate_info["clipped_observations"] = int(np.nansum(take("clipped", np.float64)))
+        warn_clipped_at_one(estimate_info["clipped_observations"], int(num_lights) * estimate_info["pixels"])
     return NormalEstimate(
         normals=take("normals"),
         albedo=take("albedo") if channels > 1 else take("albedo")[:, :, None],

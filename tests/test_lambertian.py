@@ -143,3 +143,80 @@ def test_compiled_channel_albedo_matches_the_numpy_reference(monkeypatch, weight
     slow = channel_albedo(colour, shading, used)
     assert np.isnan(fast[:5]).all() and np.isfinite(fast[5:]).all()
     np.testing.assert_allclose(fast, slow, rtol=1e-12)
+
+
+# ------------------------------------------------ the baseline's clip at 1, warned
+
+
+def _scaled_float_stack(scale):
+    """A sphere's 16-bit render as float images times ``scale`` (full scale 1): above 1 where scale > 1."""
+    from photostereo.stack import ImageStack
+
+    scene = sy.render(sy.sphere((40, 40)), sy.grid_lights(6, 4), albedo=0.8, noise=0.002, seed=3)
+    floats = scene.raw_images.astype(np.float32) / np.float32(65535.0) * np.float32(scale)
+    return ImageStack.from_arrays(floats, scene.light_directions, scene.mask), scene
+
+
+def test_the_baseline_warns_when_its_clip_at_1_takes_a_material_share():
+    """The official baseline clips the grey values at 1, as DiLiGenT defines it, float images too:
+    x100 that took this sphere from 1.6 deg to 33 deg without a word. Now it says so, once, in one line,
+    with the count (the same in bands); unscaled, nothing is clipped and nothing is said."""
+    import warnings
+
+    from photostereo.errors import PhotostereoWarning
+    from photostereo.tiles import estimate_in_tiles
+
+    stack, scene = _scaled_float_stack(1.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", PhotostereoWarning)
+        assert estimate_normals(stack, "lambertian").info["clipped_observations"] == 0
+        assert estimate_in_tiles(stack, "lambertian", rows=7).info["clipped_observations"] == 0
+    stack, scene = _scaled_float_stack(100.0)
+    from photostereo.conventions import to_grey
+
+    over = int((to_grey(stack.images[:, stack.mask], clip=False) > 1).sum())
+    total = stack.num_lights * int(stack.mask.sum())
+    assert over > 0.5 * total
+    for estimate in (lambda: estimate_normals(stack, "lambertian"),
+                     lambda: estimate_in_tiles(stack, "lambertian", rows=7)):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            est = estimate()
+        said = [str(w.message) for w in caught if issubclass(w.category, PhotostereoWarning)]
+        assert est.info["clipped_observations"] == over
+        assert len(said) == 1 and "\n" not in said[0]
+        assert said[0].startswith(f"lambertian: {over} of {total} observations ({over / total:.1%}) are above 1")
+        assert "lambertian-robust" in said[0] and "scale the images" in said[0]
+        assert evaluate_normals(est.normals, scene.normals, scene.mask)["mean"] > 20.0  # what it warns of
+
+
+def test_the_clip_warning_reaches_the_command_line(tmp_path, capsys):
+    """16-bit images under light intensities of 0.01: divided out, the values pass 1 a hundredfold."""
+    from photostereo.cli.main import main
+    from photostereo.io import write_diligent
+
+    scene = sy.render(sy.sphere((32, 32)), sy.grid_lights(6, 4), albedo=0.8)
+    write_diligent(tmp_path / "dim", scene.raw_images, scene.light_directions, np.full((24, 3), 0.01), scene.mask)
+    assert main(["reconstruct", str(tmp_path / "dim"), "-o", str(tmp_path / "out"), "--model", "lambertian",
+                 "--quiet"]) == 0
+    lines = [line for line in capsys.readouterr().err.splitlines() if "clipped at 1" in line]
+    assert len(lines) == 1 and lines[0].startswith("photostereo: warning: lambertian: ")
+
+
+@pytest.mark.realdata
+def test_diligents_own_values_above_1_do_not_warn(data):
+    """DiLiGenT's intensity-divided values pass 1 in a few observations (reading 0.082%, the most of
+    the ten crops; the 16-bit ball 0.018%): the baseline clips them silently, as defined, and keeps
+    its figure."""
+    import warnings
+
+    from photostereo.errors import PhotostereoWarning
+
+    for path, clipped in (("pmsData_crop/readingPNG", 2185), ("pmsData/ballPNG", 269)):
+        stack = load_stack(data / "DiLiGenT" / path)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", PhotostereoWarning)
+            est = estimate_normals(stack, "lambertian")
+        assert est.info["clipped_observations"] == clipped
+    assert evaluate_normals(est.normals, stack.normals_gt, stack.mask)["mean"] == pytest.approx(4.096129840418703,
+                                                                                               abs=1e-12)

@@ -129,10 +129,12 @@ def test_bands_outside_the_mask_are_skipped(stacks):
     mask[:9] = False
     cropped = type(stack)(**{**stack.__dict__, "mask": mask})
     block = solve_tile(stack_band(cropped, 0, 9), "lambertian")
-    assert block.shape == (9, 38, 8) and np.isnan(block[:, :, :7]).all() and (block[:, :, 7] == 0).all()
+    # normals, albedo (3), residual, state, then the baseline's count of observations clipped at 1
+    assert block.shape == (9, 38, 9) and np.isnan(block[:, :, :7]).all() and (block[:, :, 7] == 0).all()
+    assert np.isnan(block[:, :, 8]).all()
     est = estimate_in_tiles(cropped, "lambertian", rows=9)
     assert not est.valid[:9].any() and est.valid[9:].all()
-    assert solve_tile(stack_band(stack, 0, 0), "lambertian").shape == (0, 38, 8)
+    assert solve_tile(stack_band(stack, 0, 0), "lambertian").shape == (0, 38, 9)
 
 
 def test_pixels_with_too_few_observations_have_a_reason(stacks):

@@ -22,6 +22,7 @@ from photostereo.estimate.lambertian import (
     fit_lambertian_robust,
     light_condition_number,
     official_baseline,
+    warn_clipped_at_one,
 )
 from photostereo.estimate.specular import SPECULAR_MODELS
 from photostereo.reflectance import LINEAR_IN_ALBEDO
@@ -401,6 +402,8 @@ def estimate_normals(
                                                trim=trim, decision_progress=decision_progress, lambertian=lambertian,
                                                roughness_evidence=bool(roughness_evidence))
     distrust_unseen_and_unlit(fit, albedo_c, model)
+    if model == "lambertian":
+        warn_clipped_at_one(fit.info["clipped_observations"], stack.num_lights * fit.valid.size)
     timings["total"] = time.perf_counter() - start
     estimate = to_maps(stack.mask, stack.num_lights, fit, albedo_c, model, timings)
     if trim is not None:
@@ -617,7 +620,8 @@ def fit_observations(
         Grey observations (:func:`masked_observations`); ``"lambertian"``, the
         DiLiGenT baseline, clips them at 1 as the official code does, and takes
         None for those of ``colour``, clipped, converted a block at a time
-        (:func:`~photostereo.estimate.lambertian.official_baseline`).
+        (:func:`~photostereo.estimate.lambertian.official_baseline`); its
+        ``info["clipped_observations"]`` counts the values the clip took.
     usable : (K, P) bool
         Observations neither dark nor saturated.
     colour : (K, P, C) float32
@@ -678,13 +682,17 @@ def fit_observations(
     """
     timings: dict[str, float] = {}
     start = time.perf_counter()
+    clipped = None
     if model == "lambertian" and intensities is not None:
+        clipped = int(np.count_nonzero(intensities > 1.0))
         intensities = np.minimum(intensities, np.float32(1.0))
     if lambertian is not None and model != "lambertian":  # the caller fitted these very observations
         fit, baseline_albedo = lambertian, None
     else:
         fit, baseline_albedo = _fit_lambertian_tiles(intensities, colour, usable, lights, model, tile_pixels,
                                                      progress)
+    if clipped is not None:
+        fit.info["clipped_observations"] = clipped
     timings["lambertian"] = time.perf_counter() - start
     if model in ROUGH_MODELS:
         t0 = time.perf_counter()
@@ -757,7 +765,10 @@ def _fit_lambertian_tiles(intensities, colour, usable, lights, model, tile_pixel
     if not parts:  # no pixel
         return official_baseline(intensities, colour, lights) if model == "lambertian" else (
             fit_lambertian(intensities, lights, usable), None)
-    return _concatenate(parts), np.concatenate(baseline_albedo) if model == "lambertian" else None
+    fit = _concatenate(parts)
+    if model == "lambertian" and intensities is None:  # each tile counted what its conversion clipped
+        fit.info["clipped_observations"] = sum(part.info["clipped_observations"] for part in parts)
+    return fit, np.concatenate(baseline_albedo) if model == "lambertian" else None
 
 
 def _fit_rough(fit, intensities, usable, lights, model, roughness_mode, region_labels, max_iter, progress,

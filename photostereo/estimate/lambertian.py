@@ -6,17 +6,18 @@ Model: ``I_k = albedo * max(0, n . l_k)`` for each light k.
 from __future__ import annotations
 
 import time
+import warnings
 
 import numpy as np
 
 from photostereo.conventions import check_array, to_grey
-from photostereo.errors import PhotostereoError
+from photostereo.errors import PhotostereoError, PhotostereoWarning
 from photostereo.estimate._result import PixelFit
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = [
     "MIN_OBSERVATIONS", "light_condition_number", "fit_lambertian", "fit_lambertian_robust",
-    "observation_noise", "official_baseline", "BLOCK_PIXELS"
+    "observation_noise", "official_baseline", "BLOCK_PIXELS", "CLIPPED_SHARE_WARNED", "warn_clipped_at_one"
 ]
 
 
@@ -370,6 +371,47 @@ BLOCK_PIXELS = 2048
 cache from their grey conversion through ``pinv(L) I`` to the residual and albedo sums."""
 
 
+CLIPPED_SHARE_WARNED = 0.01
+"""The share of a stack's observations above 1 from which the official baseline, which clips
+them at 1, warns (:func:`warn_clipped_at_one`). DiLiGenT's own intensity-divided stacks pass 1
+in at most 0.082% of their observations (reading; harvest 0.028%, the 16-bit ball 0.018%,
+goblet 0.004%, the other six none); the bundled example as float images x2 passes it in 11%
+(6.60 -> 7.14 deg), x100 in 94% (6.60 -> 32.9 deg)."""
+
+
+def warn_clipped_at_one(clipped: int, total: int) -> None:
+    """Warn, in one line, when the official baseline's clip at 1 took more than
+    :data:`CLIPPED_SHARE_WARNED` of ``total`` observations (``clipped`` of them).
+
+    The clip is DiLiGenT's definition of the baseline (MATLAB's ``rgb2gray`` of float
+    images), kept as it is; on images whose values pass 1 (float images in another
+    scale, or dim light intensities divided out) it flattens the shading, and the
+    normals with it, without a word but this one.
+
+    References
+    ----------
+    .. [1] Shi, B., Wu, Z., Mo, Z., Duan, D., Yeung, S.-K., & Tan, P. (2016). A benchmark
+           dataset and evaluation for non-Lambertian and uncalibrated photometric stereo.
+           CVPR 2016, 3707-3716; extended in IEEE TPAMI 41(2), 2019.
+
+    Examples
+    --------
+    >>> import warnings
+    >>> from photostereo.estimate.lambertian import warn_clipped_at_one
+    >>> with warnings.catch_warnings(record=True) as caught:
+    ...     warnings.simplefilter("always")
+    ...     warn_clipped_at_one(5, 1000)  # 0.5%: no warning
+    ...     warn_clipped_at_one(300, 1000)
+    >>> len(caught), str(caught[0].message)[:62]
+    (1, 'lambertian: 300 of 1000 observations (30.0%) are above 1 and w')
+    """
+    if total > 0 and clipped > CLIPPED_SHARE_WARNED * total:
+        warnings.warn(f"lambertian: {clipped} of {total} observations ({clipped / total:.1%}) are above 1 and were "
+                      "clipped at 1, as the DiLiGenT baseline defines it, which bends the normals; fit them with "
+                      "lambertian-robust, or scale the images (or the light intensities divided out) to at most 1",
+                      PhotostereoWarning, stacklevel=3)
+
+
 def _official_baseline(intensities, lights: np.ndarray, start: float, colour=None):
     """The DiLiGenT baseline ``G = pinv(L) I`` in float32, a block of pixels at a time: the grey
     values (when not given), the product, then one compiled pass for the residual (and the
@@ -389,7 +431,8 @@ def _official_baseline(intensities, lights: np.ndarray, start: float, colour=Non
     Returns
     -------
     fit : PixelFit
-        As :func:`fit_lambertian`, its arrays float32.
+        As :func:`fit_lambertian`, its arrays float32; converting ``colour`` (``intensities``
+        None), ``info["clipped_observations"]`` counts the grey values the clip took.
     albedo : (P, C) float32
         Only with ``colour``; NaN where the fit is invalid or the shading is zero.
     """
@@ -406,11 +449,17 @@ def _official_baseline(intensities, lights: np.ndarray, start: float, colour=Non
     g = np.empty((3, p), dtype=np.float32)
     squared, denominator = np.empty(p, dtype=np.float32), np.empty(p, dtype=np.float32)
     numerator = np.empty((p, channels), dtype=np.float32)
+    clipped = 0
     for first in range(0, p, BLOCK_PIXELS):
         block = slice(first, min(p, first + BLOCK_PIXELS))
         planes = (np.empty((k, block.stop - first, 0), dtype=np.float32) if colour is None
                   else np.ascontiguousarray(colour[:, block], dtype=np.float32))
-        obs = to_grey(planes, clip=True) if intensities is None else intensities[:, block]
+        if intensities is None:  # to_grey's clip, counted: the same bits as to_grey(planes, clip=True)
+            obs = to_grey(planes, clip=False)
+            clipped += int(np.count_nonzero(obs > 1.0))
+            np.minimum(obs, 1.0, out=obs)
+        else:
+            obs = intensities[:, block]
         obs = np.ascontiguousarray(obs, dtype=np.float32)
         g_block = pinv @ obs  # the same bits as the product over every pixel at once: each column on its own
         g[:, block] = g_block
@@ -430,6 +479,8 @@ def _official_baseline(intensities, lights: np.ndarray, start: float, colour=Non
         residual=np.where(ok, np.sqrt(squared / np.float32(k)), nan),
         info={"model": "lambertian", "seconds": time.perf_counter() - start, "invalid_pixels": int((~ok).sum())},
     )
+    if intensities is None:
+        fit.info["clipped_observations"] = clipped
     if colour is None:
         return fit
     with np.errstate(invalid="ignore", divide="ignore"):
