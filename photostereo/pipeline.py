@@ -795,10 +795,10 @@ def _check_some_pixel(est: NormalEstimate, stack: ImageStack) -> None:
     said = ", ".join(f"{count} {name.replace('_', ' ')}" for name, count in reasons.items()) or "no reason recorded"
     hint = ""
     if reasons.get("albedo_below_1/255"):
-        # the albedo is in units of full scale per unit intensity: intensities in other units shrink it
-        hint = (f"; the albedo is the image over the light intensities, which reach "
-                f"{float(np.max(stack.light_intensities)):.3g}: a pixel needs an albedo of "
-                f"{LOW_SIGNAL_ALBEDO:.3g} or more (given in another unit? scale them to about 1)")
+        brightest = float(np.max(stack.light_intensities))
+        hint = (f"; a pixel needs an albedo of {LOW_SIGNAL_ALBEDO / brightest:.3g} or more (the images over the light "
+                f"intensities, which reach {brightest:.3g}): under that even the brightest light along its normal "
+                f"reads under {LOW_SIGNAL_ALBEDO:.3g} of full scale, the dark level")
     raise PhotostereoError(f"images: no pixel of the mask could be estimated ({said}){hint}")
 
 

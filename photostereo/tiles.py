@@ -816,7 +816,7 @@ def solve_tile(band: ImageStack, model: str, *, roughness_mode: str = "scene", m
                                       scene_roughness=scene_roughness, scene_exposure=scene_exposure,
                                       noise=noise if model in ROUGH_MODELS else None)
     few = usable.sum(axis=0) < MIN_OBSERVATIONS if model != "lambertian" else np.zeros(fit.valid.shape, bool)
-    facing_away, unlit = distrust_unseen_and_unlit(fit, albedo, model)
+    facing_away, unlit = distrust_unseen_and_unlit(fit, albedo, model, float(np.max(band.light_intensities)))
     state = np.select([fit.valid, few, facing_away, unlit],
                       [STATE_VALID, STATE_FEW, STATE_FACING_AWAY, STATE_UNLIT], STATE_DEGENERATE)
     values = {

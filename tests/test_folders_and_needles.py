@@ -138,7 +138,9 @@ def test_facing_away_and_unlit_pixels_are_invalid_with_their_reasons():
     away = np.array([0.95, 0.0, -0.3]) / np.linalg.norm([0.95, 0.0, -0.3])
     normals[1, 1] = away  # lit by the lights on its side only: a fit finds it exactly
     albedo = np.full((h, w), 0.1)
-    albedo[3, 4] = 0.3 / 255  # below the dark level, seen only because the lights are bright
+    # below the dark level even under the brightest light along its normal: raw at most 0.8/255 of full
+    # scale (0.3/255, read 2.4/255, was called unlit for the albedo alone, the intensities' units)
+    albedo[3, 4] = 0.1 / 255
     intensities = np.full((len(lights), 1), 8.0)
     shading = np.maximum(np.einsum("hwc,kc->khw", normals, lights), 0.0)
     raw = np.round(np.clip(shading * albedo * 8.0, 0, 1) * 65535).astype(np.uint16)[..., None]
@@ -150,6 +152,31 @@ def test_facing_away_and_unlit_pixels_are_invalid_with_their_reasons():
     assert reasons["facing_away_nz_at_most_0"] == 1 and reasons["albedo_below_1/255"] == 1
     # The official baseline stays as DiLiGenT defines it.
     assert estimate_normals(stack, "lambertian").valid[1, 1]
+
+
+@pytest.mark.parametrize("model", ["lambertian-robust", "auto", "oren-nayar"])
+def test_the_unlit_rule_does_not_depend_on_the_intensities_units(model):
+    """The same raw images with every light intensity at 1 and at 10 (another unit): the albedo is
+    a tenth, the normals and the valid pixels the same. The rule measured the divided albedo against
+    1/255 alone, so at 10 every pixel under albedo 0.04 was invalid (a patch of 0.02, read at up to
+    5/255 of full scale in 16 bits, was lost)."""
+    surface = sy.sphere((32, 32))
+    albedo = np.full(surface.mask.shape, 0.6)
+    albedo[8:24, 8:24] = 0.02
+    scene = sy.render(surface, sy.grid_lights(4, 3), albedo=albedo, noise=0.0005, seed=2)
+    estimates = [estimate_normals(build_stack(list(scene.raw_images), scene.light_directions,
+                                              np.full((12, 1), unit), scene.mask), model) for unit in (1.0, 10.0)]
+    assert np.array_equal(estimates[0].valid, estimates[1].valid)
+    assert estimates[0].valid[12:20, 12:20].all()  # the dim patch's middle, lit by most lights
+    assert np.allclose(estimates[0].normals, estimates[1].normals, atol=1e-4, equal_nan=True)
+    assert np.allclose(estimates[1].albedo * 10.0, estimates[0].albedo, rtol=1e-3, equal_nan=True)
+    assert estimates[1].info["invalid_reasons"]["albedo_below_1/255"] == 0
+    if model == "lambertian-robust":  # bands take the rule with their stack's intensities
+        from photostereo.tiles import estimate_in_tiles
+
+        banded = estimate_in_tiles(build_stack(list(scene.raw_images), scene.light_directions,
+                                               np.full((12, 1), 10.0), scene.mask), model, rows=8)
+        assert np.array_equal(banded.valid, estimates[1].valid)
 
 
 def _flipped_patch_surface():

@@ -243,18 +243,37 @@ def test_extreme_intensities_are_refused_by_name(tmp_path, value):
 
 
 @pytest.mark.parametrize("model", ["lambertian-robust", "auto"])
-def test_intensities_that_leave_no_albedo_above_the_dark_level_are_named(tmp_path, capsys, model):
-    """Intensities of 300 (a light meter's units) divide every albedo below 1/255, so every
-    pixel is invalid; the run ended in the integrator's 'mask: no pixel is set'."""
+def test_intensities_in_another_unit_leave_the_pixels_valid(tmp_path, model):
+    """Intensities of 300 (a light meter's units) divide every albedo below 1/255: the unlit rule,
+    measuring the albedo against 1/255 alone, made every pixel invalid (and this test asserted the
+    error that said so). The rule is the albedo times the brightest intensity, the raw reading:
+    the same pixels as with intensities of 1."""
     scene = small_scene(shape=(40, 40), lights=8)
-    folder = tmp_path / "stack"
-    write_diligent(folder, scene.raw_images, scene.light_directions, np.full((8, 1), 300.0), scene.mask,
-                   np.nan_to_num(scene.normals))
-    assert main(["reconstruct", str(folder), "-o", str(tmp_path / "out"), "--model", model, "--quiet"]) == 2
-    err = capsys.readouterr().err.splitlines()
-    assert len(err) == 1 and not (tmp_path / "out").exists()
-    assert re.search(r"no pixel of the mask could be estimated \(\d+ albedo below 1/255\).*light intensities, "
-                     r"which reach 300", err[0]), err
+    valid = []
+    for unit in (1.0, 300.0):
+        folder = tmp_path / f"stack{unit:g}"
+        write_diligent(folder, scene.raw_images, scene.light_directions, np.full((8, 1), unit), scene.mask,
+                       np.nan_to_num(scene.normals))
+        assert main(["reconstruct", str(folder), "-o", str(tmp_path / f"out{unit:g}"), "--model", model,
+                     "--quiet"]) == 0
+        valid.append(np.load(tmp_path / f"out{unit:g}" / "valid.npy"))
+    assert np.array_equal(valid[0], valid[1]) and valid[1].sum() > 0.9 * scene.mask.sum()
+
+
+def test_a_stack_with_no_albedo_above_the_dark_level_is_named():
+    """Every pixel read under 1/255 of full scale even by its brightest light (a stack built without
+    the loader's dark flags): the run ended in the integrator's 'mask: no pixel is set'."""
+    from photostereo.pipeline import reconstruct
+    from photostereo.stack import ImageStack
+
+    scene = small_scene(shape=(40, 40), lights=8)
+    stack = scene.to_stack()
+    dim = ImageStack(images=stack.images * np.float32(0.002), light_directions=stack.light_directions,
+                     light_intensities=stack.light_intensities * 2.0, mask=stack.mask, saturated=stack.saturated,
+                     dark=np.zeros_like(stack.dark), bit_depth=32)
+    with pytest.raises(PhotostereoError, match=r"no pixel of the mask could be estimated \(\d+ albedo below "
+                                               r"1/255\).*light intensities, which reach 2\b"):
+        reconstruct(dim, "lambertian-robust")
 
 
 # ------------------------------------------------------------- 7. camera and depth

@@ -401,7 +401,7 @@ def estimate_normals(
                                                tile_pixels=tile_pixels, progress=progress, loss=loss,
                                                trim=trim, decision_progress=decision_progress, lambertian=lambertian,
                                                roughness_evidence=bool(roughness_evidence))
-    distrust_unseen_and_unlit(fit, albedo_c, model)
+    distrust_unseen_and_unlit(fit, albedo_c, model, float(np.max(stack.light_intensities)))
     if model == "lambertian":
         warn_clipped_at_one(fit.info["clipped_observations"], stack.num_lights * fit.valid.size)
     timings["total"] = time.perf_counter() - start
@@ -527,18 +527,22 @@ FACING_AWAY_NZ = 0.0
 along +z): no visible surface has it, so its pixel is invalid."""
 
 LOW_SIGNAL_ALBEDO = 1.0 / 255.0
-"""A pixel whose fitted grey albedo is below this (the dark level of
-:data:`photostereo.io.DARK_FRACTION`) is invalid: even a light along its normal would
-read no brighter than a shadow, so the observations it was fitted on are noise."""
+"""A pixel whose fitted grey albedo times the brightest light's intensity is below this
+(the dark level of :data:`photostereo.io.DARK_FRACTION`, a fraction of full scale) is
+invalid: even the brightest light along its normal would read no brighter than a shadow,
+so the observations it was fitted on are noise. The albedo is in units of full scale per
+unit intensity (the images have the intensities divided out): times the intensity it is
+the raw reading, in the dark level's units, whatever units the intensities are given in."""
 
 
-def distrust_unseen_and_unlit(fit: PixelFit, albedo: np.ndarray, model: str) -> tuple[np.ndarray, np.ndarray]:
+def distrust_unseen_and_unlit(fit: PixelFit, albedo: np.ndarray, model: str,
+                              brightest_intensity: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Mark invalid, in place, the pixels whose estimate cannot be a visible, lit surface.
 
     The rule: a pixel is invalid when its normal faces away, ``n_z <=``
-    :data:`FACING_AWAY_NZ` (0), or its grey albedo is below :data:`LOW_SIGNAL_ALBEDO`
-    (1/255 of full scale). On the UW owl the first rule takes 12 pixels of its glossy
-    dark pupils (robust Lambertian), whose normals, integrated, made needles from
+    :data:`FACING_AWAY_NZ` (0), or its grey albedo times ``brightest_intensity`` is
+    below :data:`LOW_SIGNAL_ALBEDO` (1/255 of full scale). On the UW owl the first rule
+    takes 12 pixels of its glossy dark pupils (robust Lambertian), whose normals, integrated, made needles from
     -714 to +762 px against a 1-99% height range of -132 to 110; on the DiLiGenT
     crops it takes none on six objects and up to 1226 of harvest's 57k pixels. The
     official baseline ``"lambertian"`` (every pixel, ``N = I pinv(L)``) is left as
@@ -554,6 +558,11 @@ def distrust_unseen_and_unlit(fit: PixelFit, albedo: np.ndarray, model: str) -> 
         Per-channel albedo; set to NaN where a pixel becomes invalid.
     model : str
         The model fitted.
+    brightest_intensity : float
+        The largest light intensity divided out of the images (any light, any channel:
+        ``stack.light_intensities.max()``), which turns the albedo into the raw reading
+        of that light along the normal. With the albedo measured against 1/255 alone,
+        intensities given as 10 for 1 made every pixel under albedo 0.04 invalid.
 
     Returns
     -------
@@ -578,7 +587,7 @@ def distrust_unseen_and_unlit(fit: PixelFit, albedo: np.ndarray, model: str) -> 
     checked = fit.valid & (model != "lambertian")
     with np.errstate(invalid="ignore"):
         facing_away = checked & ~(fit.normals[:, 2] > FACING_AWAY_NZ)
-        unlit = checked & ~facing_away & ~(fit.albedo >= LOW_SIGNAL_ALBEDO)
+        unlit = checked & ~facing_away & ~(fit.albedo * brightest_intensity >= LOW_SIGNAL_ALBEDO)
     distrusted = facing_away | unlit
     fit.valid = fit.valid & ~distrusted
     fit.normals = np.where(distrusted[:, None], np.nan, fit.normals)
