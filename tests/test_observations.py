@@ -96,3 +96,24 @@ def test_reconstruct_trim_option(tmp_path, capsys):
         err = capsys.readouterr().err
         assert words in err and len(err.strip().splitlines()) == 1
         assert not (tmp_path / "bad").exists()
+
+
+@pytest.mark.parametrize("model", ["lambertian-robust", "auto", "banded lambertian-robust"])
+def test_three_lights_leave_pixels_lit_by_fewer_invalid_not_wrong(model):
+    """Under 3 lights every fit reproduces its 3 observations exactly, so no residual tells a
+    shadow's noise from light: above 1/512 of the pixel's brightest it was fitted as light, and
+    104 pixels lit by 1 or 2 of the lights were valid, 13.3 deg off on average (35.6 at worst).
+    The loader's fixed dark level (1/255 of full scale) decides there, as for the rough models."""
+    from photostereo.tiles import estimate_in_tiles
+
+    lights = synthetic.ring_lights(3, polar_deg=45.0)
+    scene = synthetic.render(synthetic.sphere((48, 48)), lights, albedo=0.5, noise=0.001, seed=0)
+    stack = scene.to_stack()
+    estimate = (estimate_in_tiles(stack, "lambertian-robust", rows=10) if model.startswith("banded")
+                else estimate_normals(stack, model))
+    inside = stack.mask
+    lit = (scene.normals[inside] @ lights.T > 0).sum(axis=1)
+    valid = estimate.valid[inside]
+    assert not valid[lit < 3].any()
+    assert valid[lit == 3].mean() > 0.98  # 869 of 878: grazing light under 1/255 leaves a few invalid
+    assert np.nanmax(angular_error(estimate.normals, scene.normals, estimate.valid & inside)) < 1.0

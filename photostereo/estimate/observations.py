@@ -17,7 +17,7 @@ from photostereo.errors import PhotostereoError
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = [
     "DARK_OF_BRIGHTEST", "DEFAULT_TRIM", "MIN_KEPT", "LOSSES", "LOSS_TUNING", "quantisation_dark",
-    "unshadowed", "stack_unshadowed", "check_trim", "rank_trim", "rank_trim_reference", "robust_weights",
+    "unshadowed", "MIN_MEASURED_LIGHTS", "stack_unshadowed", "check_trim", "rank_trim", "rank_trim_reference", "robust_weights",
     "fit_robust",
 ]
 
@@ -148,9 +148,24 @@ def unshadowed(intensities: np.ndarray, saturated: np.ndarray, quantised_dark: n
     return candidate & ~quantised_dark & (values > fraction * brightest[None, :])
 
 
+MIN_MEASURED_LIGHTS = 4
+"""Fewer lights than this (3, the normal's unknowns) leave every fit exact: no residual can tell
+a shadow's noise from light, so :func:`stack_unshadowed` keeps the loader's fixed dark rule."""
+
+
 def stack_unshadowed(stack, intensities: np.ndarray) -> np.ndarray:
     """:func:`unshadowed` for a stack (or a band of one) whose masked grey values are
     ``intensities`` (K, P): the set robust Lambertian fits.
+
+    Under fewer than :data:`MIN_MEASURED_LIGHTS` lights the stack's own dark flags stay
+    whole (1/255 of full scale, as the rough models fall back on them,
+    :meth:`photostereo.noise.NoiseModel.usable`), not only those within a quantisation step:
+    with 3 observations the fit reproduces each exactly, so a shadow's noise above
+    1/512 of the pixel's brightest was fitted as light. On a 48x48 sphere under 3 lights
+    at 45 deg (noise 0.001) that kept 104 pixels lit by only 1 or 2 lights, 13.3 deg off
+    on average (35.6 at worst); now none, for 9 of the 878 pixels lit by all three (grazing
+    light read under 1/255; 45 at a quarter of the exposure), which are left invalid. Noise
+    above the fixed level still passes (sd 0.01: 173 such pixels, as the rough models keep).
 
     Parameters
     ----------
@@ -180,7 +195,8 @@ def stack_unshadowed(stack, intensities: np.ndarray) -> np.ndarray:
     >>> int(usable.sum()), usable.size
     (736, 984)
     """
-    return unshadowed(intensities, stack.saturated[:, stack.mask], quantisation_dark(stack))
+    dark = stack.dark[:, stack.mask] if stack.num_lights < MIN_MEASURED_LIGHTS else quantisation_dark(stack)
+    return unshadowed(intensities, stack.saturated[:, stack.mask], dark)
 
 
 def check_trim(trim) -> tuple[float, float]:
