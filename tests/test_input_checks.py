@@ -217,8 +217,10 @@ def test_intensity_scale_does_not_change_the_robust_normals():
         albedo[scale] = np.nanmedian(est.albedo)
         if scale == 0.25:
             assert stack.images.max() > 2  # values above 1 are real observations of dimmer lights
-            # The DiLiGenT baseline still clips the divided grey values at 1, as the official code does.
-            base = estimate_normals(stack, "lambertian")
+            # The DiLiGenT baseline still clips the divided grey values at 1, as the official code does,
+            # and says so
+            with pytest.warns(PhotostereoWarning, match=r"^lambertian: \d+ of 8160 observations .* clipped at 1"):
+                base = estimate_normals(stack, "lambertian")
             reference = fit_lambertian(np.minimum(stack.grey(clip=False)[:, stack.mask], 1.0), stack.light_directions)
             assert np.array_equal(base.normals[stack.mask], reference.normals.astype(np.float32))
     assert abs(errors[0.25] - errors[1.0]) < 0.05, errors
