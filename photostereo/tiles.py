@@ -44,7 +44,7 @@ from photostereo.estimate import (
     fit_observations,
     masked_observations,
 )
-from photostereo.estimate.lambertian import MIN_OBSERVATIONS, observation_noise
+from photostereo.estimate.lambertian import MIN_OBSERVATIONS, observation_noise, warn_clipped_at_one
 from photostereo.estimate.observations import stack_unshadowed
 from photostereo.io import (
     StackFiles,
@@ -57,9 +57,9 @@ from photostereo.io import (
     convert_raw,
     default_threads,
     expand_intensities,
+    flag_frame,
     full_scale,
     iter_images,
-    raw_flags,
     read_mask,
     read_normals_mat,
     warn_exif_orientation,
@@ -569,22 +569,22 @@ class _CacheFill(_FrameAssembly):
         self.cache = RawCache.create(self.cache_folder, (k, h, w, c), first.dtype)
         self.usable = np.zeros(int(self.mask.sum()), dtype=np.int32)
         self.counts = np.zeros((k, 2), dtype=np.int64)  # saturated, dark inside the mask
-        self.peaks = np.zeros(k, dtype=np.int64)  # each 16-bit frame's largest value, for white_level
+        self.peaks = np.zeros(k, dtype=np.int64)  # each frame's largest value, for white_level
         self.first = first
 
     def _fill(self, index: int, raw: np.ndarray) -> None:
         self.cache.write_image(index, raw)
-        if raw.dtype == np.uint16 and self.files.white_level is None:
-            self.peaks[index] = int(raw.max())
-        self._count(index, raw, self.files.white_level)
+        self.peaks[index] = self._count(index, raw, self.files.white_level)
 
-    def _count(self, index: int, raw: np.ndarray, white: float | None = None) -> None:
-        saturated, dark = raw_flags(raw, white=white)
-        saturated, dark = saturated[self.mask], dark[self.mask]
-        self.counts[index] = int(np.count_nonzero(saturated)), int(np.count_nonzero(dark))
-        usable = ~(saturated | dark)
+    def _count(self, index: int, raw: np.ndarray, white: float | None = None) -> int:
+        """Count image ``index``'s flags inside the mask (at ``white``, or full scale); return its peak,
+        which the flags' pass finds (:func:`photostereo.io.flag_frame`)."""
+        usable = np.empty(self.usable.size, dtype=bool)
+        dark, saturated, peak = flag_frame(raw, self.mask, usable, white)
+        self.counts[index] = saturated, dark
         with self.lock:
             self.usable += usable
+        return peak
 
 
 def open_lazy_stack(files: StackFiles, cache_folder, threads: int | None = None, progress=None) -> LazyStack:
@@ -749,6 +749,8 @@ def tile_fields(model: str, channels: int) -> list[tuple[str, int]]:
     ['normals', 'albedo', 'residual', 'state']
     """
     fields = [("normals", 3), ("albedo", channels), ("residual", 1), ("state", 1)]
+    if model == "lambertian":  # each pixel's observations above 1, which the baseline clips at 1
+        fields.append(("clipped", 1))
     if model in ROUGH_MODELS:
         fields += [("roughness", 1), ("uncertainty", 1), ("iterations", 1), ("converged", 1)]
     return fields
@@ -814,7 +816,7 @@ def solve_tile(band: ImageStack, model: str, *, roughness_mode: str = "scene", m
                                       scene_roughness=scene_roughness, scene_exposure=scene_exposure,
                                       noise=noise if model in ROUGH_MODELS else None)
     few = usable.sum(axis=0) < MIN_OBSERVATIONS if model != "lambertian" else np.zeros(fit.valid.shape, bool)
-    facing_away, unlit = distrust_unseen_and_unlit(fit, albedo, model)
+    facing_away, unlit = distrust_unseen_and_unlit(fit, albedo, model, float(np.max(band.light_intensities)))
     state = np.select([fit.valid, few, facing_away, unlit],
                       [STATE_VALID, STATE_FEW, STATE_FACING_AWAY, STATE_UNLIT], STATE_DEGENERATE)
     values = {
@@ -823,6 +825,8 @@ def solve_tile(band: ImageStack, model: str, *, roughness_mode: str = "scene", m
         "residual": fit.residual,
         "state": state,
     }
+    if model == "lambertian":
+        values["clipped"] = np.count_nonzero(intensities > 1.0, axis=0)
     if model in ROUGH_MODELS:
         values.update(roughness=fit.roughness, uncertainty=fit.uncertainty, iterations=fit.iterations,
                       converged=fit.converged)
@@ -895,6 +899,9 @@ def unpack_tiles(blocks: np.ndarray, mask: np.ndarray, model: str, channels: int
     if rough:
         converged = take("converged") == 1
         estimate_info["converged_pixels"] = int(converged.sum())
+    if model == "lambertian":  # the warning of the in-memory baseline, once for all the tiles
+        estimate_info["clipped_observations"] = int(np.nansum(take("clipped", np.float64)))
+        warn_clipped_at_one(estimate_info["clipped_observations"], int(num_lights) * estimate_info["pixels"])
     return NormalEstimate(
         normals=take("normals"),
         albedo=take("albedo") if channels > 1 else take("albedo")[:, :, None],
