@@ -17,8 +17,8 @@ from photostereo.errors import PhotostereoError
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = [
     "DARK_OF_BRIGHTEST", "DEFAULT_TRIM", "MIN_KEPT", "LOSSES", "LOSS_TUNING", "quantisation_dark",
-    "unshadowed", "MIN_MEASURED_LIGHTS", "stack_unshadowed", "check_trim", "rank_trim", "rank_trim_reference", "robust_weights",
-    "fit_robust",
+    "unshadowed", "MIN_MEASURED_LIGHTS", "stack_unshadowed", "check_trim", "rank_trim", "rank_trim_reference",
+    "robust_weights", "fit_robust",
 ]
 
 DARK_OF_BRIGHTEST = 1.0 / 512.0
