@@ -649,6 +649,32 @@ def _check_mask_size(path, mask: np.ndarray, shape: tuple[int, int], image_name:
                                f"images are {shape[1]}x{shape[0]}{which}")
 
 
+def _rounded_grey(rgb: np.ndarray) -> np.ndarray:
+    """``round(to_grey(rgb / full scale) * full scale)``: (..., 3) uint8, uint16 or float32 to (...) float32.
+
+    rgb2gray on integers rounds; a 0/255 mask stays 0/255.
+    """
+    scale = full_scale(rgb.dtype)
+    return np.round(to_grey(rgb.astype(np.float64) / scale, clip=True) * scale)
+
+
+def _mask_grey(rgb: np.ndarray) -> np.ndarray:
+    """:func:`_rounded_grey` of a mask's colours, (H, W, 3) to (H, W) float32.
+
+    An 8-bit mask whose three channels are equal everywhere (DiLiGenT's are stored so)
+    has its values looked up in :func:`_rounded_grey` of the 256 grey levels: 1 ms
+    instead of 12 of float64 passes, read before any image decodes, and of a BLAS
+    product whose threads then spin beside the decoders. The same values: each level
+    ``v`` gives ``v * 0.9999`` before rounding, within 0.03 of ``v``, so no last-bit
+    difference of the product can round it otherwise.
+    """
+    if rgb.dtype == np.uint8 and np.array_equal(rgb[:, :, 0], rgb[:, :, 1]) and \
+            np.array_equal(rgb[:, :, 0], rgb[:, :, 2]):
+        levels = np.repeat(np.arange(256, dtype=np.uint8)[:, None], 3, axis=1)
+        return _rounded_grey(levels).take(rgb[:, :, 0])
+    return _rounded_grey(rgb)
+
+
 def read_mask(path, shape: tuple[int, int] | None = None) -> np.ndarray:
     """Read a mask image: True where the grey value is at least half of full scale.
 
@@ -692,8 +718,7 @@ def read_mask(path, shape: tuple[int, int] | None = None) -> np.ndarray:
     raw = read_image(path, alpha=True)
     scale = full_scale(raw.dtype)
     if raw.shape[2] >= 3:
-        # rgb2gray on integers rounds; a 0/255 mask stays 0/255.
-        grey = np.round(to_grey(raw[:, :, :3].astype(np.float64) / scale, clip=True) * scale)
+        grey = _mask_grey(raw[:, :, :3])
     else:
         grey = raw[:, :, 0].astype(np.float64)
     if raw.shape[2] == 4:  # over black: what is transparent is not drawn, whatever its colour
@@ -1586,7 +1611,9 @@ class _StackAssembly(_FrameAssembly):
         pixel's usable observations are checked."""
         self._flag_clipped()
         dark, saturated = (int(n) for n in self.counts.sum(axis=0))
-        check_observations(self.usable.sum(axis=0), dark, saturated, self.usable.size, self.stack_name)
+        k = self.usable.shape[0]  # counted in uint16 for fewer than 2**16 images: 0.15 ms, not 0.7 in int64
+        check_observations(self.usable.sum(axis=0, dtype=np.uint16 if k < 2**16 else np.int64), dark, saturated,
+                           self.usable.size, self.stack_name)
         normals_gt = self._checked_normals(normals_gt)
         info = self.info
         info.setdefault("images", self.names)
@@ -1967,11 +1994,23 @@ def pairing_summary(image_paths, light_directions: np.ndarray) -> dict:
     pairing : dict
         ``{"count": K, "first": [[name, [x, y, z]], ...], "last": [...]}`` with
         :data:`PAIRING_SHOWN` pairs at each end (all K in ``first`` when K is small).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.io import pairing_summary
+    >>> pairing = pairing_summary([f"{i:03d}.png" for i in range(1, 97)], np.tile([0.0, 0.6, 0.8], (96, 1)))
+    >>> pairing["count"], [name for name, _ in pairing["first"] + pairing["last"]], pairing["last"][-1][1]
+    (96, ['001.png', '002.png', '003.png', '094.png', '095.png', '096.png'], [0.0, 0.6, 0.8])
     """
-    pairs = [[Path(p).name, [round(float(v), 4) for v in light]] for p, light in zip(image_paths, light_directions)]
-    if len(pairs) <= 2 * PAIRING_SHOWN:
-        return {"count": len(pairs), "first": pairs, "last": []}
-    return {"count": len(pairs), "first": pairs[:PAIRING_SHOWN], "last": pairs[-PAIRING_SHOWN:]}
+    count = min(len(image_paths), len(light_directions))
+
+    def pairs(indices: range) -> list:  # only those shown: the K Path objects took 0.6 ms of the loading's start
+        return [[Path(image_paths[i]).name, [round(float(v), 4) for v in light_directions[i]]] for i in indices]
+
+    if count <= 2 * PAIRING_SHOWN:
+        return {"count": count, "first": pairs(range(count)), "last": []}
+    return {"count": count, "first": pairs(range(PAIRING_SHOWN)), "last": pairs(range(count - PAIRING_SHOWN, count))}
 
 
 def _with_pairing(files: StackFiles) -> StackFiles:
@@ -2125,20 +2164,21 @@ def load_files(files: StackFiles, threads: int | None = None) -> ImageStack:
     """
     files = _with_pairing(files)
     paths = files.image_paths
-    warn_exif_orientation(paths[0], files.mask_path)
-    # Read here, not in a decoding thread, whose stderr (a warning's too) is captured as decoder chatter.
-    mask = read_mask(files.mask_path) if files.mask_path is not None else None
-
-    def mask_for(h: int, w: int):
-        if mask is not None:
-            _check_mask_size(files.mask_path, mask, (h, w), str(paths[0]))  # the others are not all decoded yet
-        return mask
-
-    assembly = _StackAssembly([str(p) for p in paths], files.light_directions, files.light_intensities,
-                              files.srgb, dict(files.source), mask_for, files.white_level)
     with ThreadPoolExecutor(max_workers=1) as beside:
-        # The ground truth (25 ms of MATLAB decompression for the DiLiGenT ball) is read while the images decode.
+        # The ground truth (30 ms of MATLAB decompression for the DiLiGenT ball) is read from the start, on
+        # the core that the mask's reading leaves idle, then while the images decode.
         normals_gt = beside.submit(read_normals_mat, files.normals_gt_path) if files.normals_gt_path else None
+        warn_exif_orientation(paths[0], files.mask_path)
+        # Read here, not in a decoding thread, whose stderr (a warning's too) is captured as decoder chatter.
+        mask = read_mask(files.mask_path) if files.mask_path is not None else None
+
+        def mask_for(h: int, w: int):
+            if mask is not None:
+                _check_mask_size(files.mask_path, mask, (h, w), str(paths[0]))  # the others are not all decoded yet
+            return mask
+
+        assembly = _StackAssembly([str(p) for p in paths], files.light_directions, files.light_intensities,
+                                  files.srgb, dict(files.source), mask_for, files.white_level)
         for problem in iter_images(paths, threads, then=assembly.add):
             if problem is not None:
                 raise problem

@@ -363,6 +363,24 @@ def test_a_mask_drawn_on_a_transparent_layer_is_its_opaque_part(tmp_path, suffix
     assert np.array_equal(read_mask(tmp_path / "mask_opaque.png"), disk)
 
 
+@pytest.mark.parametrize("channels", ["equal", "unequal"])
+def test_an_eight_bit_grey_mask_stored_as_rgb_reads_as_its_float_grey(tmp_path, channels):
+    """Equal channels (DiLiGenT's masks) are looked up in a table of the 256 levels'
+    grey: every level, soft edges and the warning as the float64 rgb2gray gives them."""
+    rng = np.random.default_rng(1)
+    levels = rng.permutation(np.repeat(np.arange(256, dtype=np.uint8), 4)).reshape(32, 32)
+    rgb = np.repeat(levels[..., None], 3, axis=2)
+    if channels == "unequal":
+        rgb[5, 7] = (255, 0, 128)
+    cv2.imwrite(str(tmp_path / "mask.png"), rgb[..., ::-1])
+    from photostereo.io import _mask_grey, _rounded_grey
+
+    assert np.array_equal(_mask_grey(rgb), _rounded_grey(rgb)) and _mask_grey(rgb).dtype == np.float32
+    with pytest.warns(PhotostereoWarning, match=r"mask.png: \d+ mask pixel"):
+        mask = read_mask(tmp_path / "mask.png")
+    assert np.array_equal(mask, _rounded_grey(rgb) >= 127.5)
+
+
 # --------------------------------------------------------------- 9. bit depth words
 
 

@@ -239,3 +239,15 @@ def test_a_given_white_level_of_srgb_images_flags_their_raw_values(tmp_path):
     stack = load_files(find_stack_files(folder, srgb=True, white_level=200.5))  # raw 201 and up
     _, saturated, _ = convert_raw(raw, stack.light_intensities[:, None, None, :], srgb=True, white=201)
     assert np.array_equal(stack.saturated, saturated) and saturated.any()
+
+
+
+@pytest.mark.parametrize("count", [6, 8])
+def test_the_pairing_shows_the_first_and_last_images_with_their_lights(tmp_path, count):
+    from photostereo.io import find_stack_files
+
+    scene = sy.render(sy.sphere((8, 8)), sy.ring_lights(count, 35.0), bit_depth=8)
+    files = find_stack_files(sy.write_scene(scene, tmp_path / "scene"))
+    pairs = [[p.name, [round(float(v), 4) for v in light]] for p, light in zip(files.image_paths, files.light_directions)]
+    shown = (pairs, []) if count <= 2 * 3 else (pairs[:3], pairs[-3:])  # PAIRING_SHOWN at each end
+    assert files.source["pairing"] == {"count": count, "first": shown[0], "last": shown[1]}
