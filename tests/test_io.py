@@ -259,3 +259,14 @@ def test_light_files_with_a_header_line_are_read_and_garbage_is_one_line(tmp_pat
         with pytest.raises(PhotostereoError, match=r"^[^\n]*light_directions.csv: cannot parse light directions"
                                                    r" \([^\n]*\)$"):
             read_light_directions(directions)
+
+
+@pytest.mark.parametrize("count", [6, 8])
+def test_the_pairing_shows_the_first_and_last_images_with_their_lights(tmp_path, count):
+    from photostereo.io import find_stack_files
+
+    scene = sy.render(sy.sphere((8, 8)), sy.ring_lights(count, 35.0), bit_depth=8)
+    files = find_stack_files(sy.write_scene(scene, tmp_path / "scene"))
+    pairs = [[p.name, [round(float(v), 4) for v in light]] for p, light in zip(files.image_paths, files.light_directions)]
+    shown = (pairs, []) if count <= 2 * 3 else (pairs[:3], pairs[-3:])  # PAIRING_SHOWN at each end
+    assert files.source["pairing"] == {"count": count, "first": shown[0], "last": shown[1]}
