@@ -296,6 +296,55 @@ def test_estimates_that_share_their_work_arrays_are_those_of_fresh_ones():
             np.testing.assert_array_equal(result[1], reference[1])
 
 
+def test_a_stack_below_the_cap_is_estimated_from_every_difference():
+    """Below MAX_DIFFERENCES no run is left out: the same bits as an estimate of them all."""
+    from photostereo.noise import MAX_DIFFERENCES
+
+    stack = sy.render(sy.sphere((40, 40)), sy.cone_lights(24, 45, seed=1), noise=0.004, seed=3).to_stack()
+    intensities, usable, fit = lambertian_fit(stack)
+    args = (intensities, usable, stack.light_directions, fit.normals, fit.albedo, stack.mask)
+    capped = estimate_noise(*args)
+    assert capped == estimate_noise(*args, max_differences=None)
+    assert 10000 < capped.observations < MAX_DIFFERENCES
+
+
+def test_the_runs_are_thinned_evenly_above_the_cap():
+    """Every s-th run along the rows and every s-th along the columns, s the fewest that bring
+    lights x runs to the cap."""
+    from photostereo import noise
+
+    mask = sy.sphere((40, 40)).mask
+    full = np.stack(noise._runs(mask))
+    rows = int(np.sum(full[2] - full[1] == 1))  # the row runs come first, neighbours in a row
+    for stride in (2, 5):
+        thinned = np.stack(noise._runs(mask, 24, -(-24 * full.shape[1] // stride)))
+        expected = np.concatenate([full[:, :rows][:, ::stride], full[:, rows:][:, ::stride]], axis=1)
+        np.testing.assert_array_equal(thinned, expected)
+    np.testing.assert_array_equal(np.stack(noise._runs(mask, 24, 24 * full.shape[1])), full)
+
+
+def test_a_stack_just_above_the_cap_keeps_its_noise_model():
+    """40 lights x 50,560 runs (2.02 million differences), just above MAX_DIFFERENCES: half of
+    the runs give the noise sd at 0.5 within 1% and the dark threshold within 2% of all of them
+    (0.02% and 0.03% here; both estimates' sd 0.6% off the true one)."""
+    from photostereo.noise import MAX_DIFFERENCES
+
+    surface = sy.bumps((160, 160), count=6, amplitude=8.0, width=14.0, seed=4)
+    lights = sy.cone_lights(40, 40, seed=5)
+    signal = radiance("lambertian", surface.normals[surface.mask], lights, 0.7, 0.0)
+    offset, gain = 4e-6, 1e-4  # read noise 0.002, shot noise 0.01 at full scale
+    observed = signal + np.random.default_rng(6).normal(0.0, 1.0, signal.shape) * np.sqrt(offset + gain * signal)
+    usable = signal > 0.05
+    fit = fit_lambertian_robust(observed, lights, usable)
+    args = (observed, usable, lights, fit.normals, fit.albedo, surface.mask)
+    thinned, every = estimate_noise(*args), estimate_noise(*args, max_differences=None)
+    assert thinned.observations <= MAX_DIFFERENCES < every.observations
+    assert thinned.observations == pytest.approx(every.observations / 2, rel=0.01)
+    assert thinned.std(0.5) == pytest.approx(every.std(0.5), rel=0.01)
+    assert thinned.dark_threshold() == pytest.approx(every.dark_threshold(), rel=0.02)
+    assert every.std(0.5) == pytest.approx(np.sqrt(offset + 0.5 * gain), rel=0.05)
+
+
 def test_the_refinement_refits_only_the_pixels_whose_set_changed():
     """observation_noise's refit copies the pixels whose lit set did not change: the same bits
     as fitting them all again (the compiled fit reads a pixel's own column alone), its valid
