@@ -56,8 +56,11 @@ MAX_DIFFERENCES = 2_000_000
 from: a larger stack's runs are thinned evenly (:func:`_runs`). Its 16 bins then hold 125,000
 differences each, whose robust spread has a standard error of 0.33% (1.17 / sqrt(n)). On the
 DiLiGenT cat crop (8.2 million, 1.6 million kept) the offset moves 0.4%, the gain 0.7% and
-the dark threshold 0.17%, and its Oren-Nayar fit takes half the time (two estimates of
-the model, 300 ms of 600 before)."""
+the dark threshold 0.17%; ``estimate_normals(cat, "oren-nayar")``, which estimates the
+model twice, took 0.51-0.80x the time it took with all of them (A/B runs on 2 shared cores,
+loads 1.9-6.4). The line's fit to 16 bins errs by about 0.5% at that size (other samples
+of the same count: -0.3 to +1.3%): harvest's threshold moved 0.84%, its Oren-Nayar error
+35.32 -> 35.24 deg, the most of any real stack."""
 
 
 @dataclass(frozen=True)
