@@ -120,13 +120,30 @@ def _fill_differences(residual, lights, normals, albedo, left, middle, right, of
                 at += 1
 
 
+def order_statistics(level, ranks, work=None):
+    """:func:`_order_statistics` with its three (2 ** _RADIX_BITS,) int64 tables from ``work``
+    (:func:`work_array`; fresh when None), allocated by NumPy: numba's own allocation of
+    their 24 MB, page by page, cost more than the rest of the pass (26 against 9 ms on the
+    DiLiGenT cat's 1.6 million levels).
+
+    Returns
+    -------
+    values : (R,) float64
+    below : (R,) int64
+    """
+    size = 1 << _RADIX_BITS
+    tables = [work_array(work, name, size, np.int64) for name in ("histogram", "end", "slot")]
+    return _order_statistics(level, ranks, *tables)
+
+
 @njit(cache=True)
-def _order_statistics(level, ranks):
+def _order_statistics(level, ranks, histogram, end, slot):
     """The ``ranks``-th smallest of the positive ``level`` ((R,) ascending int64 ranks) and how
     many levels lie below each, by a histogram of the leading bits of their float64 patterns
     (in the order of the values, for positive floats), then a selection in the ranks' buckets
     alone (several times cheaper than sorting their ~10,000 members each), or a sort of a
-    bucket that holds several ranks.
+    bucket that holds several ranks; ``histogram``, ``end`` and ``slot`` ((2 ** _RADIX_BITS,)
+    int64) are work space, overwritten.
 
     Returns
     -------
@@ -136,12 +153,15 @@ def _order_statistics(level, ranks):
     """
     shift = np.uint64(64 - _RADIX_BITS)
     keys = level.view(np.uint64)
-    histogram = np.zeros(1 << _RADIX_BITS, dtype=np.int64)
+    histogram[:] = 0
     for key in keys:
         histogram[key >> shift] += 1
-    end = np.cumsum(histogram)
+    total = 0
+    for b in range(histogram.size):
+        total += histogram[b]
+        end[b] = total
     bucket = np.searchsorted(end, ranks, side="right")
-    slot = np.full(histogram.size, -1, dtype=np.int64)  # each rank's bucket's place in ``members``
+    slot[:] = -1  # each rank's bucket's place in ``members``
     # a bit per bucket, whether it is a rank's: 128 KB stay in cache, the 8 MB of slots do not
     wanted = np.zeros(histogram.size >> 6, dtype=np.uint64)
     six, low_bits, one = np.uint64(6), np.uint64(63), np.uint64(1)
@@ -328,7 +348,7 @@ def bin_statistics(level, difference, edges, work=None):
     sizes = edges[1:] - edges[:-1]
     middle = np.concatenate((edges[:-1] + (sizes - 1) // 2, edges[:-1] + sizes // 2))
     ranks = np.unique(np.concatenate((edges[1:-1], middle)))
-    values, below = _order_statistics(level, ranks)
+    values, below = order_statistics(level, ranks, work)
     centres = (values[np.searchsorted(ranks, middle[:num_bins])]
                + values[np.searchsorted(ranks, middle[num_bins:])]) / 2.0
     # the work arrays allocated by NumPy, which asks for huge pages (see second_differences)
