@@ -1763,6 +1763,26 @@ def reference_roughness_evidence(intensities, usable, lights, lambertian: PixelF
     -------
     evidence : dict
         As :func:`scene_roughness_evidence`'s, of the reference model.
+
+    References
+    ----------
+    .. [1] The roughness evidence of the README, section "Using it" (``--model``).
+
+    Examples
+    --------
+    >>> from photostereo import synthetic
+    >>> from photostereo.estimate import fit_lambertian_robust, masked_observations
+    >>> from photostereo.estimate.select import reference_roughness_evidence
+    >>> from photostereo.noise import NoiseModel
+    >>> scene = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(12, polar_deg=45.0),
+    ...                          model="oren-nayar", roughness=0.5, albedo=0.6, noise=0.005, seed=2)
+    >>> stack = scene.to_stack()
+    >>> y, usable = masked_observations(stack)
+    >>> start = fit_lambertian_robust(y, stack.light_directions, usable)
+    >>> evidence = reference_roughness_evidence(y, usable, stack.light_directions, start,
+    ...                                         NoiseModel(offset=0.005 ** 2, gain=0.0))
+    >>> evidence["admitted"], round(evidence["fitted_roughness"], 1)
+    (True, 0.5)
     """
     from photostereo.estimate.oren_nayar import fit_oren_nayar
 
