@@ -1699,8 +1699,7 @@ def scene_roughness_evidence(intensities, usable, lights, lambertian: PixelFit, 
     used = check_array("usable", usable, ("K", "P"), dtype_kind="b", dims=dims)
     value = np.asarray(rough.info["roughness_parameter_value"], dtype=np.float64)
     error = np.asarray(rough.info["roughness_parameter_std_error"], dtype=np.float64)
-    have = np.flatnonzero(_evidence_pixels(lambertian, used) & _evidence_pixels(rough, used))
-    cols = have[::max(1, int(np.ceil(have.size / pixels)))] if have.size else have
+    cols = _evidence_columns(_evidence_pixels(lambertian, used) & _evidence_pixels(rough, used), pixels)
     obs, seen = np.nan_to_num(np.asarray(y[:, cols], np.float64)), used[:, cols]
     weights = np.where(seen, 1.0 / np.maximum(noise.variance(obs), noise_floor ** 2), 0.0)
     chi2_lambertian = pixel_rss("lambertian", obs, seen, lights, lambertian.normals[cols],
@@ -1789,8 +1788,7 @@ def reference_roughness_evidence(intensities, usable, lights, lambertian: PixelF
     dims: dict = {}
     y = check_array("intensities", intensities, ("K", "P"), dtype_kind="fiu", dims=dims)
     used = check_array("usable", usable, ("K", "P"), dtype_kind="b", dims=dims)
-    have = np.flatnonzero(_evidence_pixels(lambertian, used))
-    cols = have[::max(1, int(np.ceil(have.size / pixels)))] if have.size else have
+    cols = _evidence_columns(_evidence_pixels(lambertian, used), pixels)
     start = _pixel_subset(lambertian, cols)
     obs, seen = y[:, cols], used[:, cols]
     rough = fit_oren_nayar(obs, lights, seen, start.normals, start.albedo, model=REFERENCE_ROUGH_MODEL,
@@ -1802,6 +1800,12 @@ def _evidence_pixels(fit: PixelFit, used: np.ndarray) -> np.ndarray:
     """(P,) bool: ``auto``'s eligible pixels of a fit, valid with :data:`MIN_DECISION_OBSERVATIONS`
     usable observations: with the normal and albedo, fewer leave nothing to judge by."""
     return fit.valid & np.all(np.isfinite(fit.normals), axis=1) & (used.sum(axis=0) >= MIN_DECISION_OBSERVATIONS)
+
+
+def _evidence_columns(eligible: np.ndarray, pixels: int) -> np.ndarray:
+    """(N,) int64: at most ``pixels`` of the ``eligible`` ((P,) bool) pixels, evenly spaced."""
+    have = np.flatnonzero(eligible)
+    return have[::max(1, int(np.ceil(have.size / pixels)))] if have.size else have
 
 
 def _pixel_subset(fit: PixelFit, cols: np.ndarray) -> PixelFit:
