@@ -121,10 +121,11 @@ def _fill_differences(residual, lights, normals, albedo, left, middle, right, of
 
 
 def order_statistics(level, ranks, work=None):
-    """:func:`_order_statistics` with its three (2 ** _RADIX_BITS,) int64 tables from ``work``
+    """:func:`_order_statistics` with its three (2 ** _RADIX_BITS,) tables from ``work``
     (:func:`work_array`; fresh when None), allocated by NumPy: numba's own allocation of
-    their 24 MB, page by page, cost more than the rest of the pass (26 against 9 ms on the
-    DiLiGenT cat's 1.6 million levels).
+    them, page by page, cost more than the rest of the pass (26 against 9 ms on the DiLiGenT
+    cat's 1.6 million levels). They count levels, so int32 holds them below 2^31 levels: 12
+    MB instead of 24, which fresh from the system cost 7.0 against 13.2 ms on the cat.
 
     Returns
     -------
@@ -132,7 +133,8 @@ def order_statistics(level, ranks, work=None):
     below : (R,) int64
     """
     size = 1 << _RADIX_BITS
-    tables = [work_array(work, name, size, np.int64) for name in ("histogram", "end", "slot")]
+    dtype = np.int32 if level.size < np.iinfo(np.int32).max else np.int64
+    tables = [work_array(work, name, size, dtype) for name in ("histogram", "end", "slot")]
     return _order_statistics(level, ranks, *tables)
 
 
@@ -143,7 +145,7 @@ def _order_statistics(level, ranks, histogram, end, slot):
     (in the order of the values, for positive floats), then a selection in the ranks' buckets
     alone (several times cheaper than sorting their ~10,000 members each), or a sort of a
     bucket that holds several ranks; ``histogram``, ``end`` and ``slot`` ((2 ** _RADIX_BITS,)
-    int64) are work space, overwritten.
+    int32, or int64 from 2^31 levels on) are work space, overwritten.
 
     Returns
     -------

@@ -410,3 +410,126 @@ def test_the_masked_flags_are_the_boolean_index_light_major(fill):
         masked = _masked_flags(stack, flags)
         assert masked.flags["C_CONTIGUOUS"] and masked.dtype == bool
         np.testing.assert_array_equal(masked, flags[:, mask])
+
+
+# ------------------------------------------------------------------ the rough models' fast paths
+
+
+def _positive_definite(rng, count, size):
+    factors = rng.normal(size=(count, size, size + 3))
+    return factors @ factors.transpose(0, 2, 1)
+
+
+def test_the_damped_2x2_solve_is_lapacks():
+    """The rough pixel stage's 2x2 damped systems are solved by elimination instead of
+    ``np.linalg.solve``: the same steps to rounding, and a zero Hessian (albedo 0) takes a zero
+    step, not a NaN (its 1e-300 floor squared would underflow in Cramer's rule)."""
+    from photostereo.estimate import oren_nayar as on
+
+    rng = np.random.default_rng(5)
+    hessian, rhs = _positive_definite(rng, 500, 2), rng.normal(size=(500, 2))
+    lam = 10.0 ** rng.uniform(-9, 3, 500)
+    diag = np.diagonal(hessian, axis1=1, axis2=2)
+    floor = np.maximum(1e-12 * diag.max(axis=1), 1e-300)
+    damped = hessian + (lam[:, None] * diag + floor[:, None])[:, :, None] * np.eye(2)
+    reference = np.linalg.solve(damped, rhs[..., None])[..., 0]
+    step = on._damped_solve(hessian, rhs, lam)
+    np.testing.assert_allclose(step, reference, rtol=1e-10, atol=1e-13 * np.abs(reference).max())
+    assert np.all(on._damped_solve(np.zeros((3, 2, 2)), np.zeros((3, 2)), np.ones(3)) == 0.0)
+
+
+def test_the_2x2_uncertainty_is_the_inverses_trace():
+    """The normal's uncertainty of a 2x2 Hessian (albedo projected out) from the inverse's
+    trace by elimination, against ``np.linalg.inv``; a zero Hessian's is NaN as before."""
+    from photostereo.estimate import oren_nayar as on
+
+    rng = np.random.default_rng(6)
+    hessian = _positive_definite(rng, 400, 2)
+    cost, counts = rng.uniform(0.01, 1.0, 400), np.full(400, 12)
+    diag = np.diagonal(hessian, axis1=1, axis2=2)
+    inverse = np.linalg.inv(hessian + 1e-12 * diag.max(axis=1)[:, None, None] * np.eye(2))
+    reference = np.degrees(np.sqrt(cost / (12 - 3) * (inverse[:, 0, 0] + inverse[:, 1, 1])))
+    eq = on._Equations(cost, hessian, np.zeros((400, 2)), np.ones(400))
+    np.testing.assert_allclose(on._uncertainty_deg(eq, counts, 3), reference, rtol=1e-10)
+    zero = on._Equations(np.zeros(1), np.zeros((1, 2, 2)), np.zeros((1, 2)), np.ones(1))
+    assert np.isnan(on._uncertainty_deg(zero, np.full(1, 12), 3)[0])
+
+
+@pytest.mark.parametrize("model", ["oren-nayar", "fujii", "lambertian"])  # the models linear in albedo
+def test_the_tangent_kernel_is_the_general_one_with_the_albedo_projected(model):
+    """``_equations`` at a fixed roughness with the albedo projected out runs the kernel that
+    takes the tangent columns alone: the general kernel's cost, gradient and albedo bit for
+    bit, its Hessian to the last bits (the general kernel's fast-math sums are not symmetric)."""
+    from photostereo.estimate import _kernels, oren_nayar as on
+
+    rng = np.random.default_rng(7)
+    lights = sy.ring_lights(16, polar_deg=40.0)
+    normals = rng.normal(size=(300, 3)) * [0.4, 0.4, 1.0]
+    normals[:, 2] = np.abs(normals[:, 2])
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    obs, used = rng.uniform(0.0, 0.8, (300, 16)), rng.uniform(size=(300, 16)) < 0.8
+    obs[~used] = 0.0
+    rough, albedo = rng.uniform(0.0, 0.6, 300), np.ones(300)
+    tangent = on._equations(model, obs, used, lights, normals, albedo, rough, False, True)
+    general = on._Equations(np.empty(300), np.empty((300, 2, 2)), np.empty((300, 2)), np.empty(300))
+    _kernels.normal_equations(_kernels.MODEL_CODES[model], obs, used, lights, normals, albedo, rough, False, True,
+                              False, general.cost, general.hessian, general.gradient, general.albedo)
+    for name in ("cost", "gradient", "albedo"):
+        np.testing.assert_array_equal(getattr(tangent, name), getattr(general, name))
+    np.testing.assert_allclose(tangent.hessian, general.hessian, rtol=1e-13, atol=1e-15)
+
+
+@pytest.mark.parametrize("shape", [(96, 45200), (5, 1), (3, 2049), (0, 7)])
+def test_the_compiled_observation_counts_are_numpys_sum(shape):
+    from photostereo.estimate.observations import observation_counts
+
+    flags = np.random.default_rng(8).uniform(size=shape) < 0.6
+    counts = observation_counts(flags)
+    assert counts.dtype == np.int64
+    np.testing.assert_array_equal(counts, flags.sum(axis=0))
+    np.testing.assert_array_equal(observation_counts(np.asfortranarray(flags)), flags.sum(axis=0))
+    weights = np.where(flags, 0.5, 0.0)
+    np.testing.assert_array_equal(observation_counts(weights), weights.sum(axis=0))
+
+
+def test_the_noise_models_order_statistics_are_the_same_with_int32_tables():
+    """Below 2^31 levels the radix tables are int32 (half the fresh memory): the same values
+    and counts below as with int64 tables."""
+    from photostereo import _noise_kernels
+
+    rng = np.random.default_rng(9)
+    level = np.concatenate((rng.uniform(0.001, 1.0, 200_000), np.full(30_000, 0.25)))
+    rng.shuffle(level)
+    ranks = np.unique(rng.integers(0, level.size, 40))
+    size = 1 << _noise_kernels._RADIX_BITS
+    wide = _noise_kernels._order_statistics(level, ranks, *(np.empty(size, np.int64) for _ in range(3)))
+    narrow = _noise_kernels.order_statistics(level, ranks)
+    for a, b in zip(wide, narrow):
+        np.testing.assert_array_equal(a, b)
+    ordered = np.sort(level)
+    np.testing.assert_array_equal(narrow[0], ordered[ranks])
+    np.testing.assert_array_equal(narrow[1], np.searchsorted(ordered, ordered[ranks], side="left"))
+
+
+@pytest.mark.parametrize("model", ["oren-nayar", "oren-nayar-full", "fujii+specular"])
+def test_the_channel_albedo_by_blocks_is_the_one_of_the_whole_shading(model, monkeypatch):
+    """The rough models' per-channel albedo, its shading computed a block of pixels at a time,
+    is bit for bit the albedo of the whole (K, P) shading at once."""
+    import photostereo.estimate as est
+
+    rng = np.random.default_rng(10)
+    k, p = 12, 1000
+    lights = sy.ring_lights(k, polar_deg=35.0)
+    normals = rng.normal(size=(p, 3)) * [0.5, 0.5, 1.0]
+    normals[:, 2] = np.abs(normals[:, 2])
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    normals[::97] = np.nan
+    colour = rng.uniform(0.0, 1.0, (k, p, 3)).astype(np.float32)
+    used = rng.uniform(size=(k, p)) < 0.8
+    rough = rng.uniform(0.0, 0.5, p)
+    whole = est.channel_albedo(colour, est._unit_shading(model, normals, lights, rough), used)
+    monkeypatch.setattr(est, "SHADING_BLOCK", 128)
+    blocked = est._shaded_channel_albedo(colour, model, normals, lights, rough, used)
+    np.testing.assert_array_equal(blocked, whole)
+    np.testing.assert_array_equal(est._shaded_channel_albedo(colour, model, normals, lights, rough, None),
+                                  est.channel_albedo(colour, est._unit_shading(model, normals, lights, rough), None))

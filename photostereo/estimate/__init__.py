@@ -24,6 +24,7 @@ from photostereo.estimate.lambertian import (
     official_baseline,
     warn_clipped_at_one,
 )
+from photostereo.estimate.observations import observation_counts
 from photostereo.estimate.specular import SPECULAR_MODELS
 from photostereo.reflectance import LINEAR_IN_ALBEDO
 from photostereo.stack import ImageStack
@@ -175,18 +176,54 @@ def channel_albedo(colour: np.ndarray, shading: np.ndarray, used: np.ndarray | N
 
     if _kernels is not None and colour.dtype in (np.float32, np.float64):
         den, num = np.empty(shading.shape[1]), np.empty(colour.shape[1:])
-        flags = np.ones(shading.shape, dtype=bool) if used is None else used
-        # C order: a transposed (Fortran-order) mask would compile a variant of its own on the first
-        # run after install (1.5 s of the bundled example's), and read across the cache lines
-        _kernels.channel_sums(colour, np.asarray(shading, dtype=np.float64),
-                              np.ascontiguousarray(flags, dtype=bool if flags.dtype == bool else np.float64), num, den)
+        _kernels.channel_sums(colour, np.asarray(shading, dtype=np.float64), _channel_flags(used, shading.shape), 0,
+                              num, den)
     else:
         w = np.ones(shading.shape) if used is None else used.astype(np.float64)
         s = shading * w
         den = (s * shading).sum(axis=0)
         num = np.einsum("kp,kpc->pc", s, colour.astype(np.float64))
+    return _albedo_of_sums(num, den)
+
+
+def _albedo_of_sums(numerator, denominator) -> np.ndarray:
+    """(P, C) ``numerator / denominator`` ((P, C) and (P,)) where the denominator is positive, NaN elsewhere."""
     with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(den[:, None] > 0, num / den[:, None], np.nan)
+        return np.where(denominator[:, None] > 0, numerator / denominator[:, None], np.nan)
+
+
+def _channel_flags(used, shape) -> np.ndarray:
+    """The (K, P) flags or weights the compiled channel sums read: C order (a transposed
+    (Fortran-order) mask would compile a variant of its own on the first run after install,
+    1.5 s of the bundled example's, and read across the cache lines), all set when None."""
+    flags = np.ones(shape, dtype=bool) if used is None else used
+    return np.ascontiguousarray(flags, dtype=bool if flags.dtype == bool else np.float64)
+
+
+SHADING_BLOCK = 4096
+"""Pixels whose shading :func:`_shaded_channel_albedo` computes at a time: (K, 4096) float64
+is 3 MB on 96 lights, which stays in cache; the whole (K, P) shading of the DiLiGenT cat was
+35 MB of fresh memory, which the system zeroes before the first write."""
+
+
+def _shaded_channel_albedo(colour, model: str, normals, lights, roughness, used) -> np.ndarray:
+    """``channel_albedo(colour, _unit_shading(model, normals, lights, roughness), used)``: for the
+    compiled rough models :data:`SHADING_BLOCK` pixels at a time, with the same bits (each
+    pixel's shading and sums are its own), else at once."""
+    from photostereo.estimate.lambertian import _kernels
+
+    if (_kernels is None or colour.dtype not in (np.float32, np.float64) or roughness is None
+            or model in LAMBERTIAN_MODELS or normals.shape[0] <= SHADING_BLOCK):
+        return channel_albedo(colour, _unit_shading(model, normals, lights, roughness), used)
+    num_pixels = normals.shape[0]
+    rough = np.broadcast_to(roughness, (num_pixels,))
+    flags = _channel_flags(used, (lights.shape[0], num_pixels))
+    den, num = np.empty(num_pixels), np.empty(colour.shape[1:])
+    for first in range(0, num_pixels, SHADING_BLOCK):
+        block = slice(first, first + SHADING_BLOCK)
+        shading = _unit_shading(model, normals[block], lights, rough[block])
+        _kernels.channel_sums(colour, shading, flags, first, num[block], den[block])
+    return _albedo_of_sums(num, den)
 
 
 def _unit_shading(model: str, normals: np.ndarray, lights: np.ndarray, roughness, albedo=None) -> np.ndarray:
@@ -392,7 +429,7 @@ def estimate_normals(
     intensities = None if model == "lambertian" else to_grey(colour, clip=False)
     # The baseline uses every observation: it needs no usability flags.
     usable = None if model == "lambertian" else _masked_flags(stack, stack.valid_observations())
-    if model != "lambertian" and usable.sum(axis=0).max(initial=0) < 3:
+    if model != "lambertian" and observation_counts(usable).max(initial=0) < 3:
         raise PhotostereoError("images: no pixel has three usable (neither dark nor saturated) observations")
     usable, saturated, noise, lambertian = _observations_to_fit(stack, model, intensities, usable, trim, loss,
                                                                 exclude, tile_pixels)
@@ -842,12 +879,12 @@ def _albedo_and_invalid_reasons(fit: PixelFit, colour, usable, used, lights, mod
     if baseline_albedo is not None:  # its albedo came out of the fit's own pass over the data
         albedo_c = baseline_albedo
     else:
-        albedo_c = channel_albedo(colour, _unit_shading(model, fit.normals, lights, fit.roughness), used)
+        albedo_c = _shaded_channel_albedo(colour, model, fit.normals, lights, fit.roughness, used)
         if fit.info.get("exposure") is not None and fit.roughness is not None:
             albedo_c = _channel_albedo_not_linear(colour, model, fit, lights, used, albedo_c)
     albedo_c[~fit.valid] = np.nan
     p = fit.normals.shape[0]
-    few = (usable.sum(axis=0) < MIN_OBSERVATIONS) if model != "lambertian" else np.zeros(p, dtype=bool)
+    few = (observation_counts(usable) < MIN_OBSERVATIONS) if model != "lambertian" else np.zeros(p, dtype=bool)
     if noise is not None:
         fit.info["noise"] = noise.as_dict()
     fit.info["invalid_reasons"] = {

@@ -16,7 +16,7 @@ import numpy as np
 from numba import njit, prange
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
-__all__ = ["robust_lambertian", "channel_sums", "gather_pixels"]
+__all__ = ["robust_lambertian", "channel_sums", "gather_pixels", "column_counts"]
 
 
 @njit(cache=True, inline="always")
@@ -129,21 +129,24 @@ def robust_lambertian(intensities, lights, valid, threshold, iterations, max_con
 
 
 @njit(cache=True, parallel=True)
-def channel_sums(colour, shading, used, numerator, denominator):
-    """Fill ``numerator`` (P, C) with ``sum_k w s I_c`` and ``denominator`` (P,) with
-    ``sum_k w s^2`` (``s`` the shading, ``w`` the weight) for
+def channel_sums(colour, shading, used, offset, numerator, denominator):
+    """Fill ``numerator`` (B, C) with ``sum_k w s I_c`` and ``denominator`` (B,) with
+    ``sum_k w s^2`` (``s`` the shading, ``w`` the weight) of the B pixels from ``offset`` on, for
     :func:`photostereo.estimate.channel_albedo`, without a float64 copy of ``colour``.
 
     Parameters
     ----------
     colour : (K, P, C) float32 or float64
-    shading : (K, P) float64, any strides
+    shading : (K, B) float64, any strides
+        Of pixels ``offset`` to ``offset + B`` of ``colour``.
     used : (K, P) bool or float64
         The observations used, or their weights.
-    numerator : (P, C) float64, denominator : (P,) float64
+    offset : int
+    numerator : (B, C) float64, denominator : (B,) float64
         Outputs.
     """
-    num_lights, num_pixels, channels = colour.shape
+    num_lights, channels = colour.shape[0], colour.shape[2]
+    num_pixels = shading.shape[1]
     block = 256
     for b in prange((num_pixels + block - 1) // block):
         first, stop = b * block, min(num_pixels, (b + 1) * block)
@@ -153,10 +156,10 @@ def channel_sums(colour, shading, used, numerator, denominator):
                 numerator[p, c] = 0.0
         for k in range(num_lights):
             for p in range(first, stop):
-                s = shading[k, p] * np.float64(used[k, p])
+                s = shading[k, p] * np.float64(used[k, offset + p])
                 denominator[p] += s * shading[k, p]
                 for c in range(channels):
-                    numerator[p, c] += s * np.float64(colour[k, p, c])
+                    numerator[p, c] += s * np.float64(colour[k, offset + p, c])
 
 
 @njit(cache=True, parallel=True)
@@ -171,3 +174,22 @@ def gather_pixels(images, pixels, out):
             p = pixels[j]
             for c in range(channels):
                 target[j, c] = source[p, c]
+
+
+@njit(cache=True, parallel=True)
+def column_counts(flags, out):
+    """Fill ``out`` (P,) int64 with how many of each column of ``flags`` (K, P) bool, C-contiguous,
+    are set, in parallel over blocks of columns, each summed as bytes into an int32 block that
+    stays in cache (NumPy's ``sum(axis=0)`` of bools runs on one thread and widens every flag
+    to int64 first: 2.8 against 0.24 ms on the DiLiGenT cat's 96 x 45,200)."""
+    num_rows, num_columns = flags.shape
+    block = 1024
+    for b in prange((num_columns + block - 1) // block):
+        first, stop = b * block, min(num_columns, (b + 1) * block)
+        counts = np.zeros(stop - first, dtype=np.int32)
+        for k in range(num_rows):
+            row = flags[k, first:stop].view(np.uint8)
+            for j in range(stop - first):
+                counts[j] += row[j]
+        for j in range(stop - first):
+            out[first + j] = counts[j]
