@@ -48,12 +48,18 @@ not a fixed point of either form: the errors come from how the reweighting cuts
 partial discontinuities (bear's neck, cat's paws), not from the equations.
 
 Where it loses to Cao et al.'s published figures (bear 0.49 against 0.33 mm, cat
-0.09 against 0.07) the error is a rigid offset of the head against the body: the
-cut found along the chin grows, step by step, to the sides of the neck, where
-head and body meet smoothly. Exact steps do not help (bear 0.50, cat 0.09); along
-the exact path bear's MADE is 0.07 after two steps, 0.36 after five and 0.50
-from the twentieth on: the published figures are those of a solver that barely
-moves such an offset (the system's lowest mode). These equations and weights
+0.09 against 0.07) the error on bear is a rigid offset of the head against the
+body (-2.7 px of ``u``, about 1 mm). It comes from the chin, an occluding contour
+that the weights never cut: the occluded chest pixels drop their equation toward
+the chin, but the grazing chin pixels keep theirs (median weight 0.53), since
+their sigmoid is flattened by ``cos^2`` and the step across the contour is smaller
+than their own steep slope; that slope, extrapolated across the contour, sets the
+head's offset. The energy prefers this state to the true depth (bear 145.8
+against 178.0 under each one's own weights), so exact steps do not help (bear
+0.50, cat 0.09), and bear's MADE of 0.07 after two steps is the path crossing
+the truth (the head's offset goes from +6.6 px at the start to -2.7 px). Letting
+a pixel's cut remove its neighbour's equation of the pair too won bear and cat
+(0.18, 0.07 mm) but lost cow (0.077) and harvest (2.88). These equations and weights
 solved as the paper describes (SciPy CG, Jacobi preconditioner, warm start,
 relative residual 1e-3 per step, energy rule 1e-4) gave bear 0.40 and cat 0.086,
 with each step solved to 1e-6 0.50 and 0.093, as here. None
