@@ -976,6 +976,11 @@ def expand_intensities(light_intensities, num_lights: int, channels: int, name: 
 MIN_SENSOR_BITS = 8
 """The fewest significant bits :func:`white_level` takes for a sensor's."""
 
+SENSOR_FULL_SCALES = frozenset([2 ** bits - 1 for bits in range(MIN_SENSOR_BITS, 16)]
+                               + [65536 - 2 ** (16 - bits) for bits in range(MIN_SENSOR_BITS, 16)])
+"""The 16-bit values at which a sensor of ``b`` bits (``MIN_SENSOR_BITS <= b <= 15``) clips:
+``2^b - 1``, stored as it is, or ``65536 - 2^(16 - b)``, shifted to the top bits."""
+
 
 def white_level(peak: int, dtype) -> float:
     """The raw value at which a stack's sensor clipped: full scale, or below it for a 16-bit
@@ -986,10 +991,13 @@ def white_level(peak: int, dtype) -> float:
     65520), never at 65535, so full scale alone never flags their clipped highlights
     (a sphere with 35% of its observations clipped at 4095: robust Lambertian 5.15 deg
     against 0.053 with them flagged). So where the stack's largest value has that bit
-    pattern (its set bits contiguous, at least :data:`MIN_SENSOR_BITS` of them), it is
-    taken for the white level. Unclipped 16-bit data whose largest value happens to
-    have the pattern (8 of the 32,767 values from 32,768 up) lose only their
-    observations at that value, which are the stack's brightest.
+    pattern, one of :data:`SENSOR_FULL_SCALES` (``b`` from :data:`MIN_SENSOR_BITS` to 15)
+    above the dark level, it is taken for the white level. Contiguous set bits alone are
+    not the pattern: 32766 (``0x7FFE``) or 32764 are no sensor's full scale, and random
+    16-bit images that topped out there were flagged. Unclipped 16-bit data whose largest
+    value happens to have the pattern (15 of the 65,534 values below full scale, 8 of
+    them from 32,768 up) lose only their observations at that value, which are the
+    stack's brightest.
 
     Parameters
     ----------
@@ -1015,17 +1023,12 @@ def white_level(peak: int, dtype) -> float:
     >>> from photostereo.io import white_level
     >>> white_level(4095, np.uint16), white_level(65520, np.uint16), white_level(4000, np.uint16)
     (4095.0, 65520.0, 65535.0)
-    >>> white_level(65535, np.uint16), white_level(127, np.uint8)
-    (65535.0, 255.0)
+    >>> white_level(65535, np.uint16), white_level(127, np.uint8), white_level(32766, np.uint16)
+    (65535.0, 255.0, 65535.0)
     """
     scale = full_scale(dtype)
     peak = int(peak)
-    if np.dtype(dtype) != np.uint16 or not 0 < peak < scale:
-        return scale
-    lowest = peak & -peak
-    contiguous = (peak + lowest) & (peak + lowest - 1) == 0
-    ones = (peak + lowest).bit_length() - lowest.bit_length()
-    if contiguous and ones >= MIN_SENSOR_BITS and peak > scale * DARK_FRACTION:
+    if np.dtype(dtype) == np.uint16 and peak in SENSOR_FULL_SCALES and peak > scale * DARK_FRACTION:
         return float(peak)
     return scale
 

@@ -170,6 +170,20 @@ def test_the_white_level_is_a_sensors_full_scale_below_65535():
     assert white_level(127, np.uint8) == 255.0 and white_level(0.5, np.float32) == 1.0
 
 
+def test_contiguous_bits_neither_low_aligned_nor_in_the_top_bits_are_no_white_level():
+    """32766 (0x7FFE) and 32764 (0x7FFC) have 14 and 13 contiguous set bits, but no sensor of b bits
+    stores them: its full scale is 2^b - 1 or 65536 - 2^(16 - b). Taken for white levels, a random
+    16-bit image whose largest value was one of them warned and lost its brightest observations."""
+    from photostereo.io import white_level
+
+    for peak in (32766, 32764, 0x3FF0, 0x0FF0, 0x7F80):  # contiguous runs ending neither at bit 0 nor at bit 15
+        assert white_level(peak, np.uint16) == 65535.0
+    for bits in (9, 15):  # the shortest and longest sensors both ways (8 bits low-aligned, 255, is dark)
+        assert white_level(2 ** bits - 1, np.uint16) == 2 ** bits - 1
+        assert white_level(65536 - 2 ** (16 - bits), np.uint16) == 65536 - 2 ** (16 - bits)
+    assert white_level(65280, np.uint16) == 65280.0 and white_level(255, np.uint16) == 65535.0
+
+
 def twelve_bit_folder(tmp_path, shift):
     """A 16-bit RGB scene re-quantised to a 12-bit sensor that clips (exposure x1.6), stored
     as it is (shift 0) or in the top bits (shift 4); its unclipped twin's normals."""
