@@ -66,18 +66,19 @@ def grid_errors(stack, settings=SETTINGS) -> dict:
     noise = observation_noise(intensities, lights, usable, stack.mask)
     usable = noise.usable(intensities, stack.saturated[:, stack.mask])
     start = fit_lambertian_robust(intensities, lights, usable)
+    brightest = float(np.max(stack.light_intensities))  # the unlit rules' units, as estimate_normals takes them
     errors = {}
     for setting in settings:
         scale, alphas = setting
         raw = fit_diffuse_specular(intensities, usable, lights, start, "lambertian+specular", noise=noise,
-                                   alphas=alphas, scale=scale, max_turn_deg=180.0)
+                                   alphas=alphas, scale=scale, max_turn_deg=180.0, brightest_intensity=brightest)
         for turn in TURNS:
             for gain in GAINS if turn < 180.0 else GAINS[:1]:
-                back = unsupported_pixels(raw, start, turn, gain)
+                back = unsupported_pixels(raw, start, turn, gain, brightest)
                 normals = np.where(back[:, None], start.normals, raw.normals)
                 fit = type(raw)(normals=normals, albedo=np.where(back, start.albedo, raw.albedo),
                                 valid=raw.valid.copy(), residual=raw.residual)
-                distrust_unseen_and_unlit(fit, np.zeros((len(normals), 1)), "lambertian+specular")
+                distrust_unseen_and_unlit(fit, np.zeros((len(normals), 1)), "lambertian+specular", brightest)
                 full = np.full(stack.shape + (3,), np.nan)
                 full[stack.mask] = np.where(fit.valid[:, None], fit.normals, np.nan)
                 errors[_key(setting, turn, gain)] = _mean_error(full, stack.normals_gt, stack.mask)

@@ -157,3 +157,35 @@ def test_the_fit_is_the_same_on_identical_input_when_starts_coincide():
     runs = [fit_specular(y, lights, usable, starts, floor=1 / 255)[0].normals for _ in range(30)]
     assert np.isfinite(runs[0]).all()
     assert all(np.array_equal(run, runs[0]) for run in runs[1:])
+
+
+@pytest.mark.parametrize("model", ["lambertian+specular", "auto"])
+def test_the_fallback_rule_does_not_depend_on_the_intensities_units(model):
+    """The same raw images with every light intensity at 1 and at 10 (another unit): the diffuse
+    albedo is a tenth, the fallback pixels and the normals the same. The rule measured the divided
+    albedo against 1/255 alone, so at 10 a glossy patch of albedo 0.02 (read at up to 5/255 of full
+    scale) fell back to robust Lambertian, its normals bent by the highlights (``auto`` fits the
+    lobes here: trimming predicts held-out lights better)."""
+    from photostereo.io import build_stack
+
+    surface = synthetic.sphere((32, 32))
+    lights = synthetic.cone_lights(40, 50.0, seed=1)
+    albedo = np.full(surface.mask.shape, 0.5)
+    albedo[8:24, 8:24] = 0.02
+    normals = surface.normals[surface.mask]
+    values = (radiance("lambertian", normals, lights, albedo[surface.mask], 0.0)
+              + 0.1 * albedo[surface.mask] * ggx_lobe(normals, lights, 0.2))
+    values += np.random.default_rng(4).normal(0.0, 0.0005, values.shape)
+    images = np.zeros((len(lights),) + surface.mask.shape + (1,))
+    images[:, surface.mask, 0] = values
+    raw = np.round(np.clip(images, 0.0, 1.0) * 65535).astype(np.uint16)
+    estimates = [estimate_normals(build_stack(list(raw), lights, np.full((len(lights), 1), unit), surface.mask),
+                                  model) for unit in (1.0, 10.0)]
+    assert [est.info["model"] for est in estimates] == ["lambertian+specular"] * 2
+    fallbacks = [est.info["specular"]["fallback_pixels"] for est in estimates]
+    assert fallbacks[0] == fallbacks[1]
+    assert np.array_equal(estimates[0].valid, estimates[1].valid)
+    assert np.allclose(estimates[0].normals, estimates[1].normals, atol=1e-4, equal_nan=True)
+    patch = np.zeros(surface.mask.shape, bool)
+    patch[12:20, 12:20] = True  # the dim patch's middle, lit by most lights
+    assert np.nanmean(_degrees(estimates[1].normals[patch], surface.normals[patch])) < 1.0

@@ -506,19 +506,21 @@ def _fit_model(stack: ImageStack, model: str, intensities, usable, colour, noise
 
     Returns :func:`fit_observations`'s fit, albedo and timings, and the model fitted.
     """
+    brightest = float(np.max(stack.light_intensities))
     if model == AUTO:
         from photostereo.estimate.select import fit_auto
 
         return fit_auto(intensities, usable, colour, stack.light_directions, stack.mask, max_iter=max_iter,
                         tile_pixels=tile_pixels, progress=progress, noise=noise, saturated=saturated,
-                        consider_trim=trim is None, decision_progress=decision_progress, lambertian=lambertian)
+                        consider_trim=trim is None, decision_progress=decision_progress, lambertian=lambertian,
+                        brightest_intensity=brightest)
     region_labels = None
     if model in ROUGH_MODELS and roughness_mode == "region":
         region_labels = np.asarray(regions)[stack.mask]
     fit, albedo_c, timings = fit_observations(
         intensities, usable, colour, stack.light_directions, model, roughness_mode=roughness_mode,
         region_labels=region_labels, max_iter=max_iter, tile_pixels=tile_pixels, progress=progress, noise=noise,
-        loss=loss, lambertian=lambertian, roughness_evidence=roughness_evidence)
+        loss=loss, lambertian=lambertian, roughness_evidence=roughness_evidence, brightest_intensity=brightest)
     return fit, albedo_c, timings, model
 
 
@@ -616,6 +618,7 @@ def fit_observations(
     loss: str = "l2",
     lambertian: PixelFit | None = None,
     roughness_evidence: bool = True,
+    brightest_intensity: float = 1.0,
 ):
     """The pixel-level core of :func:`estimate_normals`, on P pixels' observations.
 
@@ -659,6 +662,10 @@ def fit_observations(
         keep the fitted roughness only where it is evidence of roughness
         (:func:`~photostereo.estimate.select.scene_roughness_evidence`), else fit
         at roughness 0 (``info["roughness_evidence"]`` says which and why).
+    brightest_intensity : float
+        The specular models: the largest light intensity divided out of the images
+        (``stack.light_intensities.max()``), for their fallback rule's unlit pixels
+        (:func:`~photostereo.estimate.specular.unsupported_pixels`).
 
     Returns
     -------
@@ -724,7 +731,7 @@ def fit_observations(
 
         t0 = time.perf_counter()
         fit = fit_diffuse_specular(intensities, usable, lights, fit, model, noise=noise,
-                                   roughness_evidence=roughness_evidence)
+                                   roughness_evidence=roughness_evidence, brightest_intensity=brightest_intensity)
         # Highlights are the light's colour: off each channel before its diffuse albedo.
         colour = colour - lobe_light(fit.normals, lights, fit.specular,
                                      fit.info["specular"]["lobe_alphas"])[..., None].astype(np.float32)

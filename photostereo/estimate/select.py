@@ -1879,7 +1879,8 @@ NON_DIFFUSE_WORDS = {"lambertian+specular": "with specular lobes",
 """How :func:`fit_auto`'s summary line names the fit of light that is not all diffuse."""
 
 
-def _fit_non_diffuse(intensities, decided, colour, lights, noise, trimming, tile_pixels, progress, timings):
+def _fit_non_diffuse(intensities, decided, colour, lights, noise, trimming, tile_pixels, progress, timings,
+                     brightest_intensity=1.0):
     """The fit where trimming pays: Lambertian + specular lobes, or trimmed robust Lambertian.
 
     The lobes (:mod:`photostereo.estimate.specular`) where the stack has the lights
@@ -1887,7 +1888,8 @@ def _fit_non_diffuse(intensities, decided, colour, lights, noise, trimming, tile
     trimmed robust Lambertian's 11.67 (better on 9 of 10; ball 2.39 against 2.33),
     the 16-bit ball 1.82 deg against 2.89.
 
-    Returns the fit, its (P, C) albedo and the model fitted; ``timings`` gains its stages.
+    Returns the fit, its (P, C) albedo and the model fitted; ``timings`` gains its stages;
+    ``brightest_intensity`` is :func:`fit_auto`'s.
     """
     from photostereo.estimate import fit_observations
     from photostereo.estimate.observations import rank_trim
@@ -1896,7 +1898,7 @@ def _fit_non_diffuse(intensities, decided, colour, lights, noise, trimming, tile
     if noise is not None and lights.shape[0] >= MIN_OBSERVATIONS:
         model = "lambertian+specular"
         fit, albedo, stages = fit_observations(intensities, decided, colour, lights, model, tile_pixels=tile_pixels,
-                                               progress=progress, noise=noise)
+                                               progress=progress, noise=noise, brightest_intensity=brightest_intensity)
         timings.update({f"{model} {k}": v for k, v in stages.items()})
         return fit, albedo, model
     trimmed = rank_trim(intensities, decided, trimming["trim"])
@@ -1909,7 +1911,7 @@ def _fit_non_diffuse(intensities, decided, colour, lights, noise, trimming, tile
 def fit_auto(intensities, usable, colour, lights, mask, *, max_iter: int | None = None,
              tile_pixels: int | None = None, progress=None, noise: NoiseModel | None = None, saturated=None,
              consider_trim: bool = True, decision_progress=None, lambertian: PixelFit | None = None,
-             **options):
+             brightest_intensity: float = 1.0, **options):
     """``estimate_normals(stack, "auto")`` on P pixels: robust Lambertian, selection, the chosen fit.
 
     First the reflectance model (:func:`select_model`) on the usable observations;
@@ -1946,6 +1948,9 @@ def fit_auto(intensities, usable, colour, lights, mask, *, max_iter: int | None 
     lambertian : PixelFit, optional
         ``fit_lambertian_robust(intensities, lights, usable)`` when the caller has
         it already: not fitted again.
+    brightest_intensity : float
+        The largest light intensity divided out of the images, for the lobe fit's
+        fallback rule (:func:`photostereo.estimate.fit_observations`).
     **options
         Passed to :func:`select_model`.
 
@@ -1998,7 +2003,7 @@ def fit_auto(intensities, usable, colour, lights, mask, *, max_iter: int | None 
         trimming = trimming_pays(intensities, lights, decided)
         if trimming["richer_predicts_better"]:
             fit, base_albedo, model = _fit_non_diffuse(intensities, decided, colour, lights, noise, trimming,
-                                                       tile_pixels, progress, timings)
+                                                       tile_pixels, progress, timings, brightest_intensity)
             fit.info = {**fit.info, "selection": selection.info}
             selection.fit, selection.model = fit, model
             selection.info["decision"]["model"] = model

@@ -466,7 +466,8 @@ def specular_starts(intensities, usable, lights, start: PixelFit) -> np.ndarray:
 
 def fit_diffuse_specular(intensities, usable, lights, start: PixelFit, model: str, *, noise=None,
                          alphas=LOBE_ALPHAS, scale=CAUCHY_SCALE, max_iter=MAX_ITER, max_turn_deg=MAX_TURN_DEG,
-                         min_gain=MIN_RESIDUAL_GAIN, roughness_evidence: bool = True) -> PixelFit:
+                         min_gain=MIN_RESIDUAL_GAIN, roughness_evidence: bool = True,
+                         brightest_intensity: float = 1.0) -> PixelFit:
     """The diffuse + specular model ``model`` over P pixels, from a robust Lambertian fit.
 
     Parameters
@@ -482,7 +483,7 @@ def fit_diffuse_specular(intensities, usable, lights, start: PixelFit, model: st
         Sets each pixel's Cauchy scale floor (1/255 without it).
     alphas, scale, max_iter :
         As :func:`fit_specular`.
-    max_turn_deg, min_gain : float
+    max_turn_deg, min_gain, brightest_intensity : float
         The fallback rule (:func:`unsupported_pixels`).
     roughness_evidence : bool
         The rough diffuse models, given ``noise``: keep the roughness fitted on
@@ -573,7 +574,7 @@ def fit_diffuse_specular(intensities, usable, lights, start: PixelFit, model: st
                                               diffuse=diffuse, roughness=roughness, **options)
         if evidence is not None:
             fit.info["roughness_evidence"] = evidence
-    fallback = unsupported_pixels(fit, start, max_turn_deg, min_gain)
+    fallback = unsupported_pixels(fit, start, max_turn_deg, min_gain, brightest_intensity)
     fit.normals[fallback] = start.normals[fallback]
     fit.albedo[fallback] = start.albedo[fallback]
     fit.residual[fallback] = start.residual[fallback]
@@ -592,7 +593,7 @@ def fit_diffuse_specular(intensities, usable, lights, start: PixelFit, model: st
 
 
 def unsupported_pixels(fit: PixelFit, start: PixelFit, max_turn_deg=MAX_TURN_DEG,
-                       min_gain=MIN_RESIDUAL_GAIN) -> np.ndarray:
+                       min_gain=MIN_RESIDUAL_GAIN, brightest_intensity: float = 1.0) -> np.ndarray:
     """Pixels whose lobe fit the data do not support: they fall back to robust Lambertian.
 
     Parameters
@@ -606,7 +607,14 @@ def unsupported_pixels(fit: PixelFit, start: PixelFit, max_turn_deg=MAX_TURN_DEG
         is unsupported unless its RMS residual is below ``min_gain`` times
         ``start``'s (:data:`MAX_TURN_DEG`, :data:`MIN_RESIDUAL_GAIN`); so is a
         pixel valid in ``start`` but not in ``fit``, or whose diffuse albedo
-        the lobes left below :data:`photostereo.estimate.LOW_SIGNAL_ALBEDO`.
+        times ``brightest_intensity`` the lobes left below
+        :data:`photostereo.estimate.LOW_SIGNAL_ALBEDO`.
+    brightest_intensity : float
+        The largest light intensity divided out of the images
+        (``stack.light_intensities.max()``): times it the albedo is the raw diffuse
+        reading, in full scale's units, whatever units the intensities are given in
+        (the albedo alone against 1/255 made intensities of 10 for 1 send every
+        pixel under diffuse albedo 0.04 back to robust Lambertian).
 
     Returns
     -------
@@ -640,5 +648,6 @@ def unsupported_pixels(fit: PixelFit, start: PixelFit, max_turn_deg=MAX_TURN_DEG
 
     with np.errstate(invalid="ignore"):
         gained = fit.residual < min_gain * start.residual
-        unlit = ~(fit.albedo >= LOW_SIGNAL_ALBEDO)  # the lobes took all the light: no diffuse shading left
+        # the lobes took all the light: no diffuse shading left
+        unlit = ~(fit.albedo * brightest_intensity >= LOW_SIGNAL_ALBEDO)
     return start.valid & (~fit.valid | unlit | (turned & ~gained))
