@@ -59,8 +59,9 @@ LOBE_ALPHAS = (0.05, 0.2)
 rule leave-one-object-out on the ten DiLiGenT crops (benchmarks/bench_specular.py; grid:
 these or (0.1, 0.3), Cauchy scale 1.5 or 2.385): all ten held-out choices took these
 widths and the scale 2.385. Rerun after a fix to the kernel's skipped starts, every fold
-chose these widths with scale 1.5 and no fallback (T 180, t 0.6): 9.60 deg held out
-against 9.72 for the defaults, which are kept, the fallback being the grazing pixels' rule."""
+chose these widths with scale 1.5 and no fallback (T 180, t 0.6): 9.49 deg held out
+against 9.59 for the defaults (9.60 and 9.72 before the fallback's unlit rule took the
+light intensities' units), which are kept, the fallback being the grazing pixels' rule."""
 
 CAUCHY_SCALE = 2.385
 """Cauchy scale in robust residual standard deviations (95% efficiency at Gaussian noise)."""
