@@ -30,6 +30,7 @@ import numpy as np
 
 from photostereo.conventions import MAD_TO_SD, check_array
 from photostereo.errors import PhotostereoError
+from photostereo.scratch import OBSERVATIONS, scratch_array
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = ["NoiseModel", "estimate_noise", "MAX_DIFFERENCES"]
@@ -233,7 +234,7 @@ def _estimate_noise(intensities, used, lights, normals, albedo, mask, bins: int 
     if _noise_kernels is None:
         level, difference = _differences(np.asarray(y, np.float64), used, lights, normals, albedo, left, middle, right)
     else:
-        residual = _noise_kernels.work_array(work, "residual", y.size).reshape(y.shape)
+        residual = scratch_array(OBSERVATIONS, y.size).reshape(y.shape)
         _noise_kernels.residuals(np.ascontiguousarray(y, np.float32 if y.dtype == np.float32 else np.float64),
                                  np.ascontiguousarray(used), lights,
                                  np.ascontiguousarray(normals), albedo, residual)

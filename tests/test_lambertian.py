@@ -127,6 +127,34 @@ def test_compiled_fit_matches_the_numpy_reference(monkeypatch, dtype, threshold)
         assert fast.info.get("used_observations") == slow.info.get("used_observations")
 
 
+def test_compiled_fit_decides_the_conditioning_as_the_eigenvalues_do(monkeypatch):
+    """Pixels whose four lights lie ever closer to one plane, their condition numbers from 10 to
+    1e10 (around MAX_CONDITION too): the compiled fit, which settles most pixels by a bound
+    (trace^3 / det) instead of the eigenvalues, keeps exactly the pixels NumPy's eigvalsh keeps."""
+    from photostereo.estimate import lambertian
+    from photostereo.estimate.lambertian import MAX_CONDITION
+
+    if lambertian._kernels is None:
+        pytest.skip("numba is not installed: the NumPy path is the only one")
+    tilts = np.geomspace(1e-6, 0.5, 400)
+    angles = np.radians([0.0, 100.0, 210.0, 300.0])
+    groups = [np.column_stack((np.cos(angles), np.sin(angles), [t, -t, t, 0.3 * t])) for t in tilts]
+    conds = np.array([np.linalg.cond(g.T @ g) for g in groups])
+    keep = np.abs(np.log(conds / MAX_CONDITION)) > 0.01  # none within 1% of the limit itself
+    lights = np.concatenate([g / np.linalg.norm(g, axis=1, keepdims=True) for g, k in zip(groups, keep) if k])
+    pixels = int(keep.sum())
+    valid = np.zeros((lights.shape[0], pixels), dtype=bool)
+    for p in range(pixels):
+        valid[4 * p:4 * p + 4, p] = True
+    normal = np.array([0.1, 0.2, 0.97]) / np.linalg.norm([0.1, 0.2, 0.97])
+    grey = np.abs(lights @ normal)[:, None] * np.ones(pixels)
+    fast = fit_lambertian(grey, lights, valid)
+    monkeypatch.setattr(lambertian, "_kernels", None)
+    slow = fit_lambertian(grey, lights, valid)
+    np.testing.assert_array_equal(fast.valid, slow.valid)
+    assert 0 < fast.valid.sum() < pixels  # both sides of the limit are there
+
+
 @pytest.mark.parametrize("weights", ["none", "flags", "weights"])
 def test_compiled_channel_albedo_matches_the_numpy_reference(monkeypatch, weights):
     from photostereo.estimate import channel_albedo, lambertian

@@ -27,6 +27,7 @@ from photostereo.estimate.lambertian import (
 from photostereo.estimate.observations import observation_counts
 from photostereo.estimate.specular import SPECULAR_MODELS
 from photostereo.reflectance import LINEAR_IN_ALBEDO
+from photostereo.scratch import scratch_scope
 from photostereo.stack import ImageStack
 from photostereo.threads import solver_threads
 
@@ -139,7 +140,12 @@ def _masked_flags(stack: ImageStack, flags: np.ndarray) -> np.ndarray:
 
     if _kernels is None:
         return flags[:, stack.mask]
-    return np.take(flags.reshape(flags.shape[0], -1), np.flatnonzero(stack.mask), axis=1)
+    planes, pixels = flags.reshape(flags.shape[0], -1), np.flatnonzero(stack.mask)
+    if not planes.flags.c_contiguous or planes.dtype != np.bool_:
+        return np.take(planes, pixels, axis=1)
+    masked = np.empty((planes.shape[0], pixels.size), dtype=bool)
+    _kernels.gather_flags(planes, pixels, masked)  # np.take's copy, over every core
+    return masked
 
 
 def channel_albedo(colour: np.ndarray, shading: np.ndarray, used: np.ndarray | None = None) -> np.ndarray:
@@ -423,6 +429,14 @@ def estimate_normals(
     _check_arguments(stack, model, roughness_mode, regions, max_iter, tile_pixels, progress, trim, loss, exclude,
                      decision_progress)
     check_type("roughness_evidence", roughness_evidence, (bool, np.bool_), "True or False")
+    with scratch_scope():  # the stages hand their big temporaries on (photostereo.scratch)
+        return _estimate(stack, model, roughness_mode, regions, max_iter, tile_pixels, progress, trim, loss,
+                         exclude, decision_progress, roughness_evidence)
+
+
+def _estimate(stack, model, roughness_mode, regions, max_iter, tile_pixels, progress, trim, loss, exclude,
+              decision_progress, roughness_evidence) -> NormalEstimate:
+    """:func:`estimate_normals` of checked arguments."""
     start = time.perf_counter()
     colour = masked_colour(stack)
     # As masked_observations, from the one gather of the mask; the baseline converts a block at a time.

@@ -16,7 +16,7 @@ import numpy as np
 from numba import njit, prange
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
-__all__ = ["robust_lambertian", "channel_sums", "gather_pixels", "column_counts"]
+__all__ = ["robust_lambertian", "channel_sums", "gather_pixels", "gather_flags", "column_counts"]
 
 
 @njit(cache=True, inline="always")
@@ -32,6 +32,15 @@ def _eigen_extremes(a00, a01, a02, a11, a12, a22):
     r = min(max(det / (2.0 * p * p * p), -1.0), 1.0)
     phi = math.acos(r) / 3.0
     return q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0), q + 2.0 * p * math.cos(phi)
+
+
+_CLEARLY = 0.5
+"""A pixel whose normal equations A (positive semi-definite 3x3) have ``trace^3 < 0.5 x
+MAX_CONDITION x det`` is well conditioned without its eigenvalues: ``lambda_max <= trace`` and
+``lambda_min >= det / lambda_max^2``, so its condition number is at most ``trace^3 / det``, half
+the limit, far outside the closed-form eigenvalues' rounding (1e-8 relative at worst, where
+two coincide). The decision is the eigenvalues' own; the acos and two cos it skips were a
+third of the robust fit's time."""
 
 
 @njit(cache=True, inline="always")
@@ -65,13 +74,19 @@ def _fit_pixel(intensities, lights, valid, p, lit_only, nx, ny, nz, threshold, m
         b0 += y * lx
         b1 += y * ly
         b2 += y * lz
-    low, high = _eigen_extremes(a00, a01, a02, a11, a12, a22)
-    ok = count >= 3 and low > 0.0 and high / low < max_condition
+    # the symmetric adjugate, and the determinant
+    c00, c01, c02 = a11 * a22 - a12 * a12, a02 * a12 - a01 * a22, a01 * a12 - a02 * a11
+    c11, c12, c22 = a00 * a22 - a02 * a02, a01 * a02 - a00 * a12, a00 * a11 - a01 * a01
+    det = a00 * c00 + a01 * c01 + a02 * c02
+    trace = a00 + a11 + a22
+    if count >= 3 and det > 0.0 and trace * trace * trace < _CLEARLY * max_condition * det:
+        ok = True  # well conditioned by a bound: most pixels need no eigenvalues (an acos, two cos)
+    else:
+        low, high = _eigen_extremes(a00, a01, a02, a11, a12, a22)
+        ok = count >= 3 and low > 0.0 and high / low < max_condition
     g0 = g1 = g2 = 0.0
-    if ok:  # the symmetric adjugate over the determinant
-        c00, c01, c02 = a11 * a22 - a12 * a12, a02 * a12 - a01 * a22, a01 * a12 - a02 * a11
-        c11, c12, c22 = a00 * a22 - a02 * a02, a01 * a02 - a00 * a12, a00 * a11 - a01 * a01
-        inv_det = 1.0 / (a00 * c00 + a01 * c01 + a02 * c02)
+    if ok:
+        inv_det = 1.0 / det
         g0 = (c00 * b0 + c01 * b1 + c02 * b2) * inv_det
         g1 = (c01 * b0 + c11 * b1 + c12 * b2) * inv_det
         g2 = (c02 * b0 + c12 * b1 + c22 * b2) * inv_det
@@ -193,3 +208,15 @@ def column_counts(flags, out):
                 counts[j] += row[j]
         for j in range(stop - first):
             out[first + j] = counts[j]
+
+
+@njit(cache=True, parallel=True)
+def gather_flags(flags, pixels, out):
+    """Copy the pixels ``pixels`` ((P,) int64 ascending) of each light's row of ``flags`` (K, H W)
+    bool into ``out`` (K, P) bool, in parallel over the lights (NumPy's ``take`` copies them on
+    one thread)."""
+    for k in prange(flags.shape[0]):
+        source, target = flags[k], out[k]
+        for j in range(pixels.size):
+            target[j] = source[pixels[j]]
+

@@ -13,10 +13,11 @@ import numpy as np
 from photostereo.conventions import check_array, to_grey
 from photostereo.errors import PhotostereoError, PhotostereoWarning
 from photostereo.estimate._result import PixelFit
+from photostereo.scratch import scratch_scope
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = [
-    "MIN_OBSERVATIONS", "light_condition_number", "fit_lambertian", "fit_lambertian_robust",
+    "MIN_OBSERVATIONS", "MAX_CONDITION", "light_condition_number", "fit_lambertian", "fit_lambertian_robust",
     "observation_noise", "official_baseline", "BLOCK_PIXELS", "CLIPPED_SHARE_WARNED", "warn_clipped_at_one"
 ]
 
@@ -312,12 +313,18 @@ def _refined_noise(intensities, lights, valid, mask):
         The observations ``fit`` was given: a fit of another set refits only the pixels
         whose set differs (:func:`_refit`).
     """
-    from photostereo.noise import NoiseModel, _estimate_noise
-
     # Flags of the masked pixels may come pixel-major ((P, K) in memory, as flags[:, mask] gives
     # them): the kernels below would each copy them to light-major, 5 ms a copy on the DiLiGenT
     # cat. The NumPy fallback's matrix products are not promised the same bits in another layout.
     valid = valid if _kernels is None else np.ascontiguousarray(valid)
+    with scratch_scope():  # the estimates' residuals, each written over the last's
+        return _refinement(intensities, lights, valid, mask)
+
+
+def _refinement(intensities, lights, valid, mask):
+    """:func:`_refined_noise`'s loop."""
+    from photostereo.noise import NoiseModel, _estimate_noise
+
     first_fit, first_counts = _counted_robust_fit(intensities, lights, valid)
     work: dict = {}  # the estimates' work arrays, written over by the next
     noise = _estimate_noise(intensities, valid, lights, first_fit.normals, first_fit.albedo, mask, work=work)

@@ -49,6 +49,7 @@ from photostereo.conventions import check_array, check_number
 from photostereo.errors import PhotostereoError
 from photostereo.estimate._result import PixelFit
 from photostereo.estimate.observations import observation_counts
+from photostereo.scratch import OBSERVATIONS, scratch_array
 from photostereo.reflectance import (
     LINEAR_IN_ALBEDO,
     ROUGHNESS_BOUNDS,
@@ -916,10 +917,9 @@ def _pixel_major(y, used, idx, normals, lights):
         shade = np.maximum(normals @ lights.T, 0.0) * flags
         projection = np.einsum("pk,pk->p", shade, obs) / np.maximum(np.einsum("pk,pk->p", shade, shade), 1e-300)
         return flags, obs, projection, np.einsum("pk,pk->p", obs, obs)
-    global _HACK
-    if "_HACK" not in globals() or _HACK[1].shape != (idx.size, y.shape[0]):
-        _HACK = (np.empty((idx.size, y.shape[0]), dtype=bool), np.empty((idx.size, y.shape[0])))
-    flags, obs = _HACK
+    # the float64 values in the noise model's residual buffer, written already (no fresh pages)
+    flags = np.empty((idx.size, y.shape[0]), dtype=bool)
+    obs = scratch_array(OBSERVATIONS, idx.size * y.shape[0]).reshape(idx.size, y.shape[0])
     projection, energy = np.empty(idx.size), np.empty(idx.size)
     _kernels.pixel_major(np.ascontiguousarray(y), np.ascontiguousarray(used), idx, normals, lights, obs, flags,
                          projection, energy)
