@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import contextvars
 import sys
+import threading
 
 import numpy as np
 
@@ -26,6 +27,10 @@ residuals (:func:`photostereo.noise.estimate_noise`), then the rough fit's pixel
 observations (:func:`photostereo.estimate.oren_nayar.fit_oren_nayar`)."""
 
 _POOL: contextvars.ContextVar = contextvars.ContextVar("photostereo_scratch", default=None)
+
+_OWNER = "thread"
+"""The pool's entry that names the thread that opened the scope: a context copied into other
+threads (``contextvars.copy_context``) would otherwise hand them one buffer at once."""
 
 _UNREFERENCED = 3
 """``sys.getrefcount`` of a buffer that only the pool holds: the pool's dict, the local name
@@ -55,7 +60,7 @@ def scratch_scope():
     if _POOL.get() is not None:
         yield
         return
-    token = _POOL.set({})
+    token = _POOL.set({_OWNER: threading.get_ident()})
     try:
         yield
     finally:
@@ -93,7 +98,7 @@ def scratch_array(name: str, size: int, dtype=np.float64) -> np.ndarray:
     False
     """
     pool = _POOL.get()
-    if pool is None:
+    if pool is None or pool[_OWNER] != threading.get_ident():  # a scope's buffers serve its own thread
         return np.empty(size, dtype=dtype)
     held = pool.get(name)
     if held is not None and sys.getrefcount(held) > _UNREFERENCED:

@@ -533,3 +533,37 @@ def test_the_channel_albedo_by_blocks_is_the_one_of_the_whole_shading(model, mon
     np.testing.assert_array_equal(blocked, whole)
     np.testing.assert_array_equal(est._shaded_channel_albedo(colour, model, normals, lights, rough, None),
                                   est.channel_albedo(colour, est._unit_shading(model, normals, lights, rough), None))
+
+
+def test_scratch_buffers_are_handed_out_once_at_a_time_and_only_in_their_thread():
+    """photostereo.scratch: a buffer is reused only when nothing made from it is alive, only
+    inside its scope and only by the thread that opened it; estimate_normals gives the same
+    maps inside another scope as outside."""
+    import contextvars
+    import threading
+
+    from photostereo.scratch import scratch_array, scratch_scope
+
+    with scratch_scope():
+        first = scratch_array("test", 100).reshape(10, 10)
+        assert not np.shares_memory(first, scratch_array("test", 100))  # still alive: fresh
+        address = first.ctypes.data
+        del first
+        again = scratch_array("test", 50)
+        assert again.ctypes.data == address  # released: reused
+        context = contextvars.copy_context()
+        found = []
+        worker = threading.Thread(target=lambda: found.append(context.run(scratch_array, "other", 10)))
+        worker.start()
+        worker.join()
+        assert found[0].base is None  # another thread got fresh memory, not the scope's
+        del again
+    stack = sy.render(sy.sphere((24, 24)), sy.ring_lights(12, polar_deg=45.0), model="oren-nayar",
+                      roughness=0.4, noise=0.002, seed=4).to_stack()
+    plain = estimate_normals(stack, "oren-nayar")
+    with scratch_scope():
+        scoped = estimate_normals(stack, "oren-nayar")
+        twice = estimate_normals(stack, "oren-nayar")
+    for other in (scoped, twice):
+        np.testing.assert_array_equal(other.normals, plain.normals)
+        np.testing.assert_array_equal(other.albedo, plain.albedo)
