@@ -1884,9 +1884,10 @@ def _fit_non_diffuse(intensities, decided, colour, lights, noise, trimming, tile
     """The fit where trimming pays: Lambertian + specular lobes, or trimmed robust Lambertian.
 
     The lobes (:mod:`photostereo.estimate.specular`) where the stack has the lights
-    for them and a noise model: on the ten DiLiGenT crops they give 9.72 deg against
-    trimmed robust Lambertian's 11.67 (better on 9 of 10; ball 2.39 against 2.33),
-    the 16-bit ball 1.82 deg against 2.89.
+    for them and a noise model: on the ten DiLiGenT crops they give 9.59 deg against
+    trimmed robust Lambertian's 11.20 (fractions 0.1 and 0.5 on every crop,
+    benchmarks/results/trimming.md), better on 8 of 10 (ball 2.39 against 2.24, cat 6.15
+    against 5.97); the 16-bit ball 1.82 deg.
 
     Returns the fit, its (P, C) albedo and the model fitted; ``timings`` gains its stages;
     ``brightest_intensity`` is :func:`fit_auto`'s.
