@@ -57,8 +57,9 @@ def work_array(work, name, size, dtype=np.float64):
     """A (size,) array of ``dtype``: fresh when ``work`` is None, else the start of the one
     ``work`` (a dict kept from one estimate to the next) holds under ``name``, grown when too
     small. The second estimate of :func:`photostereo.estimate.lambertian.observation_noise`
-    thus writes over the first one's 240 MB (on the DiLiGenT cat) instead of new memory,
-    which the system zeroes first (4.7 ms per 62 MB).
+    thus writes over the first one's 57 MB (on the DiLiGenT cat; the residuals themselves come
+    from :mod:`photostereo.scratch`) instead of new memory, which the system zeroes first
+    (4.7 ms per 62 MB).
 
     Returns
     -------

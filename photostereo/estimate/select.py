@@ -71,6 +71,7 @@ from photostereo.conventions import check_array
 from photostereo.errors import PhotostereoError
 from photostereo.estimate._result import PixelFit
 from photostereo.estimate.lambertian import fit_lambertian_robust
+from photostereo.estimate.observations import observation_counts
 from photostereo.noise import NoiseModel
 from photostereo.reflectance import ROUGHNESS_BOUNDS, ROUGHNESS_UNITS, radiance, radiance_and_jacobian
 
@@ -1699,7 +1700,7 @@ def scene_roughness_evidence(intensities, usable, lights, lambertian: PixelFit, 
     used = check_array("usable", usable, ("K", "P"), dtype_kind="b", dims=dims)
     value = np.asarray(rough.info["roughness_parameter_value"], dtype=np.float64)
     error = np.asarray(rough.info["roughness_parameter_std_error"], dtype=np.float64)
-    cols = _evidence_columns(_evidence_pixels(lambertian, used) & _evidence_pixels(rough, used), pixels)
+    cols = _evidence_columns(_evidence_pixels(used, lambertian, rough), pixels)
     obs, seen = np.nan_to_num(np.asarray(y[:, cols], np.float64)), used[:, cols]
     weights = np.where(seen, 1.0 / np.maximum(noise.variance(obs), noise_floor ** 2), 0.0)
     chi2_lambertian = pixel_rss("lambertian", obs, seen, lights, lambertian.normals[cols],
@@ -1788,7 +1789,7 @@ def reference_roughness_evidence(intensities, usable, lights, lambertian: PixelF
     dims: dict = {}
     y = check_array("intensities", intensities, ("K", "P"), dtype_kind="fiu", dims=dims)
     used = check_array("usable", usable, ("K", "P"), dtype_kind="b", dims=dims)
-    cols = _evidence_columns(_evidence_pixels(lambertian, used), pixels)
+    cols = _evidence_columns(_evidence_pixels(used, lambertian), pixels)
     start = _pixel_subset(lambertian, cols)
     obs, seen = y[:, cols], used[:, cols]
     rough = fit_oren_nayar(obs, lights, seen, start.normals, start.albedo, model=REFERENCE_ROUGH_MODEL,
@@ -1796,10 +1797,14 @@ def reference_roughness_evidence(intensities, usable, lights, lambertian: PixelF
     return scene_roughness_evidence(obs, seen, lights, start, rough, REFERENCE_ROUGH_MODEL, noise, pixels=pixels)
 
 
-def _evidence_pixels(fit: PixelFit, used: np.ndarray) -> np.ndarray:
-    """(P,) bool: ``auto``'s eligible pixels of a fit, valid with :data:`MIN_DECISION_OBSERVATIONS`
-    usable observations: with the normal and albedo, fewer leave nothing to judge by."""
-    return fit.valid & np.all(np.isfinite(fit.normals), axis=1) & (used.sum(axis=0) >= MIN_DECISION_OBSERVATIONS)
+def _evidence_pixels(used: np.ndarray, *fits: PixelFit) -> np.ndarray:
+    """(P,) bool: ``auto``'s eligible pixels, valid in every one of ``fits`` with
+    :data:`MIN_DECISION_OBSERVATIONS` usable observations (counted once): with the normal and
+    albedo, fewer leave nothing to judge by."""
+    eligible = observation_counts(used) >= MIN_DECISION_OBSERVATIONS
+    for fit in fits:
+        eligible &= fit.valid & np.all(np.isfinite(fit.normals), axis=1)
+    return eligible
 
 
 def _evidence_columns(eligible: np.ndarray, pixels: int) -> np.ndarray:
