@@ -8,6 +8,7 @@ writer converts out of it. Errors a user can cause raise
 from __future__ import annotations
 
 import contextlib
+import io
 import json
 import math
 import os
@@ -19,6 +20,7 @@ import tempfile
 import threading
 import warnings
 import zipfile
+import zlib
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -216,6 +218,61 @@ def _opencv_flags(data: np.ndarray) -> int:
     return cv2.IMREAD_UNCHANGED
 
 
+def _libpng_pixels(data: np.ndarray) -> np.ndarray | None:
+    """The pixels of an 8- or 16-bit grey or RGB PNG by imagecodecs' libpng; None for any other file.
+
+    The same values as OpenCV's (in RGB order), in less time: 8.9 against 10.9 ms a
+    16-bit 612x512 RGB frame of the DiLiGenT ball on one thread. None too where
+    imagecodecs cannot decode the file, so that OpenCV decodes it or says why it cannot.
+    A transparency chunk (tRNS), which imagecodecs expands into alpha, is dropped as
+    OpenCV's reading of colour types 0 and 2 drops it.
+
+    Parameters
+    ----------
+    data : (N,) uint8
+        The file's bytes.
+
+    Returns
+    -------
+    pixels : (H, W) or (H, W, 3) uint8 or uint16, or None
+    """
+    png = _png_header(data)
+    if png is None or png[3] not in (0, 2) or png[2] not in (8, 16):
+        return None
+    import imagecodecs
+
+    try:
+        pixels = imagecodecs.png_decode(data)
+    except Exception:  # imagecodecs.PngError and whatever else a corrupt file raises
+        return None
+    if pixels.ndim == 3 and pixels.shape[2] in (2, 4):  # tRNS as alpha
+        pixels = pixels[:, :, 0] if pixels.shape[2] == 2 else np.ascontiguousarray(pixels[:, :, :3])
+    return pixels
+
+
+def _opencv_pixels(path: Path, data: np.ndarray, alpha: bool) -> np.ndarray:
+    """OpenCV's decoding of an image file's bytes ``data`` (N,) uint8, in RGB(A) order; alpha kept
+    only with ``alpha``. Raises a :class:`PhotostereoError` naming ``path`` where it cannot."""
+    import cv2
+
+    flags = _opencv_flags(data)
+    try:
+        arr = cv2.imdecode(data, flags)
+    except cv2.error as exc:  # e.g. a size over OpenCV's limit in a header not read above
+        said = str(exc).split("error:", 1)[-1]
+        raise PhotostereoError(f"{path}: OpenCV cannot decode the image ({' '.join(said.split())})") from None
+    if arr is None:
+        raise PhotostereoError(f"{path}: cannot decode image (truncated, corrupt or unsupported)")
+    if flags == cv2.IMREAD_UNCHANGED and arr.ndim == 3 and arr.shape[2] in (3, 4) and \
+            arr.dtype in (np.uint8, np.uint16, np.float32):
+        # OpenCV's BGR(A) to RGB, contiguous in one pass: copying a reversed view takes 15x longer.
+        arr = cv2.cvtColor(arr, cv2.COLOR_BGR2RGB if arr.shape[2] == 3 else
+                           cv2.COLOR_BGRA2RGBA if alpha else cv2.COLOR_BGRA2RGB)
+    elif arr.ndim == 3 and arr.shape[2] == 4 and not alpha:  # a pixel type refused below, not for its alpha
+        arr = arr[:, :, :3]
+    return arr
+
+
 def image_header_size(data: np.ndarray) -> tuple[int, int, int] | None:
     """What an encoded image's header claims, read without decoding the pixels.
 
@@ -311,23 +368,9 @@ def decode_image(path, available: int | None = None, alpha: bool = False) -> np.
         except Exception as exc:  # Pillow raises many types for corrupt files
             raise PhotostereoError(f"{path}: cannot decode TGA image ({exc})") from None
     else:
-        import cv2
-
-        flags = _opencv_flags(data)
-        try:
-            arr = cv2.imdecode(data, flags)
-        except cv2.error as exc:  # e.g. a size over OpenCV's limit in a header not read above
-            said = str(exc).split("error:", 1)[-1]
-            raise PhotostereoError(f"{path}: OpenCV cannot decode the image ({' '.join(said.split())})") from None
+        arr = _libpng_pixels(data)
         if arr is None:
-            raise PhotostereoError(f"{path}: cannot decode image (truncated, corrupt or unsupported)")
-        if flags == cv2.IMREAD_UNCHANGED and arr.ndim == 3 and arr.shape[2] in (3, 4) and \
-                arr.dtype in (np.uint8, np.uint16, np.float32):
-            # OpenCV's BGR(A) to RGB, contiguous in one pass: copying a reversed view takes 15x longer.
-            arr = cv2.cvtColor(arr, cv2.COLOR_BGR2RGB if arr.shape[2] == 3 else
-                               cv2.COLOR_BGRA2RGBA if alpha else cv2.COLOR_BGRA2RGB)
-        elif arr.ndim == 3 and arr.shape[2] == 4 and not alpha:  # a pixel type refused below, not for its alpha
-            arr = arr[:, :, :3]
+            arr = _opencv_pixels(path, data, alpha)
     if arr.ndim == 2:
         arr = arr[:, :, None]
     if arr.ndim != 3 or arr.shape[2] not in ((1, 3, 4) if alpha else (1, 3)):
@@ -342,8 +385,8 @@ def decode_image(path, available: int | None = None, alpha: bool = False) -> np.
 def read_image(path, alpha: bool = False) -> np.ndarray:
     """Read one image at its native bit depth, channels in RGB order.
 
-    OpenCV decodes everything but TGA (8- and 16-bit kept as they are); Pillow
-    decodes TGA, which is 8-bit only (Pillow truncates 16-bit RGB PNG, so it is
+    imagecodecs' libpng decodes grey and RGB PNG (OpenCV's pixels, sooner), OpenCV
+    everything else but TGA (8- and 16-bit kept as they are); Pillow decodes TGA, which is 8-bit only (Pillow truncates 16-bit RGB PNG, so it is
     never used for anything else). The decoders' own complaints are caught and
     put into the error message; a truncated JPEG (which libjpeg pads) is an error.
 
@@ -1817,6 +1860,56 @@ def read_npy(path, what: str = "array file") -> np.ndarray:
     raise PhotostereoError(f"{path}: not a NumPy .npy file" + (f" ({kind}?)" if kind else ""))
 
 
+MAT_COMPRESSED = 15
+"""The data type of a level-5 MAT-file's compressed element (miCOMPRESSED): a zlib stream of one element."""
+
+
+def _inflated_mat(data: bytes) -> bytes | None:
+    """A level-5 MAT-file with each element inflated by zlib-ng, or None to read it as it is.
+
+    scipy.io.loadmat inflates with Python's zlib: 28 of its 30 ms on the DiLiGenT ball's
+    ``Normal_gt.mat``, against 2.5 ms by imagecodecs' zlib-ng. The file of the inflated
+    elements behind the same header is one that loadmat reads to the same arrays. None
+    for anything else (level 4, HDF5-based 7.3, big-endian, an uncompressed element, a
+    stream zlib-ng refuses): loadmat reads those itself and says what is wrong.
+
+    Parameters
+    ----------
+    data : bytes
+        The file.
+
+    Returns
+    -------
+    inflated : bytes or None
+    """
+    if len(data) <= 128 or data[126:128] != b"IM":  # little-endian level 5 after a 128-byte header
+        return None
+    import imagecodecs
+
+    parts, offset = [data[:128]], 128
+    while offset < len(data):
+        if offset + 8 > len(data):
+            return None
+        kind, size = struct.unpack_from("<II", data, offset)
+        stream = data[offset + 8 : offset + 8 + size]
+        if kind != MAT_COMPRESSED or len(stream) != size:
+            return None
+        # The inflated element's own tag gives its size, which zlib-ng then fills in one go (2.5 ms, not 14).
+        try:
+            tag = zlib.decompressobj().decompress(stream, 8)
+            if len(tag) < 8:
+                return None
+            expected = 8 + struct.unpack("<II", tag)[1]
+            element = imagecodecs.zlibng_decode(stream, out=expected)
+        except Exception:  # zlib.error, imagecodecs.ZlibngError: a corrupt stream, or one longer than its tag says
+            return None
+        if len(element) != expected:
+            return None
+        parts.append(element)
+        offset += 8 + size
+    return b"".join(parts)
+
+
 def read_normals_mat(path, key: str = "Normal_gt") -> np.ndarray:
     """Read ground-truth normals (H, W, 3) float32 from a MATLAB file.
 
@@ -1845,9 +1938,10 @@ def read_normals_mat(path, key: str = "Normal_gt") -> np.ndarray:
     """
     import scipy.io
 
-    check_regular_file(path, "MATLAB file")
+    path = check_regular_file(path, "MATLAB file")
     try:
-        data = scipy.io.loadmat(str(path))
+        inflated = _inflated_mat(path.read_bytes())
+        data = scipy.io.loadmat(str(path) if inflated is None else io.BytesIO(inflated))
     except Exception as exc:
         raise PhotostereoError(f"{path}: cannot read MATLAB file ({exc})") from None
     if key not in data:

@@ -1,6 +1,9 @@
 """Loaders for every layout, real data included, and the safe writers."""
 
+import io
 import json
+import struct
+import zlib
 
 import cv2
 import numpy as np
@@ -44,6 +47,98 @@ def test_sixteen_bit_precision_is_kept(tmp_path):
     cv2.imwrite(str(tmp_path / "a.png"), img[:, :, ::-1])
     back = read_image(tmp_path / "a.png")
     assert back.dtype == np.uint16 and np.array_equal(back, img)
+
+
+def _png_with_chunk(png: bytes, kind: bytes, data: bytes) -> bytes:
+    """``png`` with an ancillary chunk inserted after its IHDR (8 signature + 25 bytes)."""
+    chunk = struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+    return png[:33] + chunk + png[33:]
+
+
+def _opencv_pixels(png: bytes) -> np.ndarray:
+    """OpenCV's reading of a PNG as decode_image made it before imagecodecs: RGB order, alpha dropped."""
+    flags = cv2.IMREAD_COLOR_RGB | cv2.IMREAD_ANYDEPTH | cv2.IMREAD_IGNORE_ORIENTATION
+    grey = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
+    return grey[:, :, None] if grey.ndim == 2 else cv2.imdecode(np.frombuffer(png, np.uint8), flags)
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+@pytest.mark.parametrize("channels", [1, 3])
+def test_pngs_decode_to_opencvs_pixels_through_imagecodecs(tmp_path, monkeypatch, dtype, channels):
+    import imagecodecs
+
+    calls = []
+    decode = imagecodecs.png_decode
+    monkeypatch.setattr(imagecodecs, "png_decode", lambda data: calls.append(1) or decode(data))
+    rng = np.random.default_rng(channels)
+    image = rng.integers(0, np.iinfo(dtype).max + 1, (9, 11, channels) if channels == 3 else (9, 11), dtype=dtype)
+    png = cv2.imencode(".png", image)[1].tobytes()
+    first = image.reshape(-1, channels)[0]
+    variants = {  # chunks a decoder could apply: neither decoder does
+        "plain": png,
+        "gAMA": _png_with_chunk(png, b"gAMA", struct.pack(">I", 100000)),
+        "sBIT": _png_with_chunk(png, b"sBIT", bytes([np.iinfo(dtype).bits - 4] * channels)),
+        "tRNS": _png_with_chunk(png, b"tRNS", struct.pack(f">{channels}H", *(int(v) for v in first))),
+    }
+    for name, data in variants.items():
+        (tmp_path / f"{name}.png").write_bytes(data)
+        got = read_image(tmp_path / f"{name}.png")
+        expected = _opencv_pixels(data)
+        assert got.dtype == dtype and got.flags.c_contiguous and np.array_equal(got, expected), name
+    assert len(calls) == len(variants)  # every one decoded by imagecodecs, none fell back
+
+
+def test_a_png_imagecodecs_refuses_is_opencvs_to_judge(tmp_path, monkeypatch):
+    import imagecodecs
+
+    def refuse(data):
+        raise imagecodecs.PngError("refused")
+
+    image = np.arange(60, dtype=np.uint8).reshape(5, 4, 3)
+    cv2.imwrite(str(tmp_path / "a.png"), image[:, :, ::-1])
+    monkeypatch.setattr(imagecodecs, "png_decode", refuse)
+    assert np.array_equal(read_image(tmp_path / "a.png"), image)  # OpenCV decoded it
+    (tmp_path / "b.png").write_bytes((tmp_path / "a.png").read_bytes()[:45])
+    with pytest.raises(PhotostereoError, match="b.png: cannot decode"):
+        read_image(tmp_path / "b.png")
+
+
+@pytest.mark.parametrize("compressed", [True, False])
+def test_mat_files_read_through_zlib_ng_as_loadmat_reads_them(tmp_path, monkeypatch, compressed):
+    import scipy.io
+
+    from photostereo import io as ps_io
+
+    rng = np.random.default_rng(3)
+    normals = rng.normal(size=(13, 11, 3))
+    variables = {"Normal_gt": normals, "other": rng.integers(0, 9, (4, 5)), "note": "x"}
+    scipy.io.savemat(tmp_path / "n.mat", variables, do_compression=compressed)
+    data = (tmp_path / "n.mat").read_bytes()
+    inflated = ps_io._inflated_mat(data)
+    assert (inflated is not None) == compressed  # an uncompressed element: loadmat reads the file itself
+    if compressed:
+        ours, theirs = scipy.io.loadmat(io.BytesIO(inflated)), scipy.io.loadmat(tmp_path / "n.mat")
+        assert sorted(k for k in ours if not k.startswith("__")) == ["Normal_gt", "note", "other"]  # every element
+        for key in ("Normal_gt", "other", "note"):
+            assert ours[key].dtype == theirs[key].dtype and np.array_equal(ours[key], theirs[key])
+    assert np.array_equal(ps_io.read_normals_mat(tmp_path / "n.mat"), normals.astype(np.float32))
+    if compressed:  # a corrupt stream: loadmat's own error, in one line naming the file
+        (tmp_path / "bad.mat").write_bytes(data[:200] + bytes(64) + data[264:])
+        assert ps_io._inflated_mat((tmp_path / "bad.mat").read_bytes()) is None
+        with pytest.raises(PhotostereoError, match="bad.mat: cannot read MATLAB file"):
+            ps_io.read_normals_mat(tmp_path / "bad.mat")
+
+
+def test_level_4_and_truncated_mat_files_are_left_to_loadmat(tmp_path):
+    import scipy.io
+
+    from photostereo import io as ps_io
+
+    scipy.io.savemat(tmp_path / "v4.mat", {"a": np.ones((2, 3))}, format="4")
+    assert ps_io._inflated_mat((tmp_path / "v4.mat").read_bytes()) is None
+    scipy.io.savemat(tmp_path / "v5.mat", {"a": np.ones((2, 3))}, do_compression=True)
+    data = (tmp_path / "v5.mat").read_bytes()
+    assert ps_io._inflated_mat(data) is not None and ps_io._inflated_mat(data[:-3]) is None
 
 
 def test_generic_folder_tga_json_and_grey(tmp_path):
