@@ -221,8 +221,8 @@ def _opencv_flags(data: np.ndarray) -> int:
 def _libpng_pixels(data: np.ndarray) -> np.ndarray | None:
     """The pixels of an 8- or 16-bit grey or RGB PNG by imagecodecs' libpng; None for any other file.
 
-    The same values as OpenCV's (in RGB order), in less time: 8.9 against 10.9 ms a
-    16-bit 612x512 RGB frame of the DiLiGenT ball on one thread. None too where
+    The same values as OpenCV's (in RGB order), in less time: 8.4-9.9 against 10.9-11.1 ms
+    a 16-bit 612x512 RGB frame of the DiLiGenT ball on one thread (best of 11, two runs). None too where
     imagecodecs cannot decode the file, so that OpenCV decodes it or says why it cannot.
     A transparency chunk (tRNS), which imagecodecs expands into alpha, is dropped as
     OpenCV's reading of colour types 0 and 2 drops it.
