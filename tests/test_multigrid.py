@@ -253,3 +253,30 @@ def test_compiled_cycles_solve_the_same_system_in_ever_fewer_iterations():
     for cycle in (1, 2):
         x = results[cycle][0]
         np.testing.assert_allclose(x - x.mean(), x_plain - x_plain.mean(), atol=1e-6 * np.abs(x_plain).max())
+
+
+def _first_appearance(labels):
+    """Labels renumbered in the order each first appears (-1 kept): equal for equal partitions."""
+    out = np.full(labels.shape, -1, dtype=np.int64)
+    seen = {}
+    for i, label in enumerate(labels.tolist()):
+        if label >= 0:
+            out[i] = seen.setdefault(label, len(seen))
+    return out
+
+
+@pytest.mark.parametrize("solver", [mg.GridLaplacian, mg.PairwiseLaplacian])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_compiled_components_are_scipys(solver, seed):
+    rng = np.random.default_rng(seed)
+    wx, wy = random_weights(23, 31, seed)
+    for weights in (wx, wy):  # specks, cut lines and lone cells: many components
+        weights[rng.random(weights.shape) < 0.35] = 0.0
+    laplacian = solver(wx, wy)
+    labels, sizes = laplacian.components()
+    expected_labels, expected_sizes = mg._pair_components(laplacian.sizes[0], *laplacian._pairs())
+    assert sizes.size > 3  # several components; the grid's cells outside the mask are in no pair
+    assert (labels < 0).any() == (solver is mg.GridLaplacian)
+    assert np.array_equal(labels, _first_appearance(expected_labels))
+    assert np.array_equal(_first_appearance(labels), labels)  # numbered by first unknown
+    assert np.array_equal(np.sort(sizes), np.sort(expected_sizes)) and sizes.sum() == (labels >= 0).sum()
