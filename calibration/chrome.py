@@ -241,6 +241,21 @@ def _grow(binary: np.ndarray, pixels: int) -> np.ndarray:
     return cv2.dilate(binary.astype(np.uint8), kernel).astype(bool)
 
 
+def _check_inside_image(rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int], name: str) -> None:
+    """Raise where a highlight's blob pixels (``rows``, ``cols``: (N,) int) reach the image's border.
+
+    The part beyond the border is unseen, so the centroid of what is left is pulled
+    inward (3.9 degrees for a 6-degree light half cut off at 70 degrees from the view).
+    """
+    h, w = shape
+    on_edge = np.flatnonzero((rows == 0) | (rows == h - 1) | (cols == 0) | (cols == w - 1))
+    if on_edge.size:
+        row, col = int(rows[on_edge[0]]), int(cols[on_edge[0]])
+        where = f"row {row}" if row in (0, h - 1) else f"col {col}"
+        raise PhotostereoError(f"{name}: the highlight runs off the image (at {where}); its direction cannot be "
+                               "told from the part in view: frame the whole sphere")
+
+
 def find_highlight(
     image: np.ndarray,
     saturated: np.ndarray,
@@ -271,8 +286,8 @@ def find_highlight(
     Raises
     ------
     PhotostereoError
-        No highlight, two highlights, a highlight touching the rim, saturated
-        over a large area, or pointing behind the sphere.
+        No highlight, two highlights, a highlight touching the rim or running
+        off the image, saturated over a large area, or pointing behind the sphere.
 
     References
     ----------
@@ -316,6 +331,7 @@ def find_highlight(
     blob = labels == peak_label
     area = int(areas[peak_label])
     rows, cols = np.nonzero(blob)
+    _check_inside_image(rows, cols, img.shape, name)
     dist = np.hypot(rows - sphere.centre[0], cols - sphere.centre[1])
     margin = max(1.5, options.rim_margin * sphere.radius)
     if dist.max() > sphere.radius - margin:

@@ -257,6 +257,23 @@ def test_highlight_on_the_rim():
     chrome_error(r"a\.png: the highlight touches the sphere's rim", lights=np.array([behind, LIGHTS[0]]))
 
 
+def test_highlight_cut_by_the_image_border():
+    # A sphere running off the left edge, a light 70 deg out to the left: its highlight
+    # lies across column 0, and what is left of it gave a direction 3.9 deg off.
+    polar = np.radians(70.0)
+    light = np.array([[-np.sin(polar), 0.0, np.cos(polar)]])
+    kwargs = dict(shape=(200, 200), radius=80.0, bit_depth=16, peak=0.7, supersample=3, light_radius_deg=6.0)
+    raw, mask = render_chrome(light, centre=(100.0, 44.0), **kwargs)
+    images, saturated = to_float(raw)
+    with pytest.raises(PhotostereoError, match=r"^a\.png: the highlight runs off the image \(at col 0\); "):
+        chrome_directions(images, saturated, sphere_from_mask(mask), names=["a.png"])
+    # The same sphere 16 px farther in: the highlight is whole, and right.
+    raw, mask = render_chrome(light, centre=(100.0, 60.0), **kwargs)
+    images, saturated = to_float(raw)
+    found = chrome_directions(images, saturated, sphere_from_mask(mask)).directions
+    assert angular_errors_deg(found, light)[0] < 0.1
+
+
 def test_highlight_saturated_over_a_large_area():
     chrome_error(r"a\.png: the highlight is saturated over", light_radius_deg=25.0, peak=3.0)
     raw, mask = render_chrome(LIGHTS[:2], shape=(120, 120), centre=(60.0, 60.0), radius=50.0, supersample=2,
