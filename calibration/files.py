@@ -6,15 +6,16 @@ Everything that touches files or draws lives here; the compute modules
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from photostereo.errors import PhotostereoError
+from photostereo.errors import PhotostereoError, PhotostereoWarning
 from photostereo.io import (
     MASK_FILE_NAMES, check_same_format, full_scale, list_folder_images, raw_flags, read_images, read_mask,
-    read_text, read_uw_listing, warn_exif_orientation, write_image, write_json,
+    read_text, read_uw_listing, warn_exif_orientation, white_level, write_image, write_json,
 )
 from photostereo.labels import least_overlapping
 
@@ -37,7 +38,7 @@ class SphereImages:
     images : (K, H, W, C) float32
         Raw values over full scale (255, 65535, or 1 for float files).
     saturated : (K, H, W) bool
-        Any channel at full scale (never in float files: :func:`~photostereo.io.raw_flags`).
+        Any channel at the white level (never in float files: :func:`~photostereo.io.raw_flags`).
     mask : (H, W) bool or None
     names : list of str
         The image paths.
@@ -46,6 +47,10 @@ class SphereImages:
     mask_path : str or None
     dtype : str
         The files' pixel type.
+    white_level : float or None
+        The raw value from which a pixel counts as saturated: full scale, or a 16-bit
+        file's sensor full scale below it (:func:`~photostereo.io.white_level`); None
+        for float files.
     """
 
     images: np.ndarray
@@ -55,6 +60,7 @@ class SphereImages:
     source: str
     mask_path: str | None
     dtype: str
+    white_level: float | None = None
 
 
 def list_images(path) -> tuple[list[Path], Path | None]:
@@ -133,12 +139,19 @@ def read_sphere_images(path) -> SphereImages:
         check_same_format(str(p), img, str(paths[0]), first)
     stacked = np.stack(raw)
     scale = full_scale(first.dtype)
-    saturated, _ = raw_flags(stacked)
+    # A 16-bit file of a 12-bit sensor clips at 4095: full scale alone would leave its
+    # clipped highlights and matte pixels unflagged (intensities 4.1% off on a test sphere).
+    white = None if first.dtype.kind == "f" else white_level(int(stacked.max()), first.dtype)
+    saturated, _ = raw_flags(stacked, white=white)
+    if white is not None and white < scale:
+        warnings.warn(f"{path}: 16-bit values top out at {white:g}, a sensor's full scale below 65535: read as "
+                      f"clipped there ({int(saturated.sum())} pixels of {saturated.size} flagged saturated)",
+                      PhotostereoWarning, stacklevel=2)
     images = stacked.astype(np.float32) / np.float32(scale)
     mask = read_mask(mask_path, first.shape[:2]) if mask_path is not None else None
     return SphereImages(images=images, saturated=saturated, mask=mask, names=[str(p) for p in paths],
                         source=str(path), mask_path=str(mask_path) if mask_path else None,
-                        dtype=str(first.dtype))
+                        dtype=str(first.dtype), white_level=white)
 
 
 def read_camera(path) -> np.ndarray:
@@ -212,16 +225,18 @@ def calibration_report(cal: Calibration, chrome: SphereImages, matte: SphereImag
             "residual_deg": "weighted RMS angle of the highlight pixels' reflected directions "
                             "about the light direction (the light's apparent size)",
             "matte_residual": "RMS residual of the matte fit over its mean brightness",
+            "white_level": "the raw value from which a pixel counts as saturated (null for float files)",
         },
         "num_lights": int(len(cal.directions)),
         "chrome": {"source": chrome.source, "mask": chrome.mask_path, "dtype": chrome.dtype,
-                   "sphere": cal.chrome.sphere.as_dict(), "options": cal.chrome.info.get("options")},
+                   "white_level": chrome.white_level, "sphere": cal.chrome.sphere.as_dict(),
+                   "options": cal.chrome.info.get("options")},
         "matte": None,
         "lights": lights,
     }
     if cal.matte is not None:
         report["matte"] = {"source": matte.source, "mask": matte.mask_path, "dtype": matte.dtype,
-                           "sphere": cal.matte_sphere.as_dict(), **cal.matte.info}
+                           "white_level": matte.white_level, "sphere": cal.matte_sphere.as_dict(), **cal.matte.info}
     return report
 
 

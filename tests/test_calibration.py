@@ -488,6 +488,26 @@ def test_calibrate_command_end_to_end(sphere_folders, tmp_path, capsys):
     assert np.allclose(files.light_intensities, read)
 
 
+def test_calibrate_command_12_bit_sensor_in_16_bit_files(sphere_folders, tmp_path, capsys):
+    # A matte sphere from a 12-bit camera in 16-bit PNGs, bright enough to clip at 4095 on
+    # 4.7% of its pixels: those were not flagged and the intensities came out 4.1% off.
+    root, order, intensities = sphere_folders
+    raw, _ = render_matte(LIGHTS, intensities[np.argsort(order)], albedo=1.2)
+    twelve_bit = np.round(raw[order].astype(np.float64) * (4095 / 65535)).astype(np.uint16)
+    assert (twelve_bit.max(axis=3) == 4095).sum() > 20000
+    write_folder(tmp_path / "matte12", twelve_bit, None, listing=False)
+    out = tmp_path / "cal"
+    assert main(["calibrate", "--chrome", str(root / "chrome"), "--matte", str(tmp_path / "matte12"),
+                 "-o", str(out), "--quiet"]) == 0
+    warned = capsys.readouterr().err
+    assert "matte12: 16-bit values top out at 4095, a sensor's full scale below 65535" in warned
+    assert "(24796 pixels of 528000 flagged saturated)" in warned and warned.count("\n") == 1
+    read = read_light_intensities(out / "light_intensities.txt", len(LIGHTS))
+    assert np.abs(read / relative(intensities) - 1).max() < 0.01
+    report = json.loads((out / "calibration.json").read_text())
+    assert report["matte"]["white_level"] == 4095 and report["chrome"]["white_level"] == 65535
+
+
 def test_calibrate_command_perspective(tmp_path):
     lights = LIGHTS[:4]
     raw, mask = render_chrome_perspective(lights, CAMERA, np.array([0.3, 0.2, -7.0]), shape=(220, 260),
