@@ -119,7 +119,8 @@ def calibrate(
         Image names for error messages.
     camera : (3, 3) float, optional
         A pinhole camera matrix (:func:`~.sphere.check_camera`) for a
-        perspective calibration; orthographic without it.
+        perspective calibration of both spheres, whose images must then be of
+        one size; orthographic without it.
 
     Returns
     -------
@@ -172,6 +173,10 @@ def calibrate(
     if camera is not None:
         camera = check_camera(camera)
         check_field_of_view(camera, chrome_images.shape[1:3], "camera")
+        if matte_images is not None and matte_images.shape[1:3] != chrome_images.shape[1:3]:
+            raise PhotostereoError("camera: the matte images are {} x {} pixels, the chrome images {} x {}; one "
+                                   "camera matrix cannot serve both".format(*matte_images.shape[1:3],
+                                                                            *chrome_images.shape[1:3]))
     sphere = locate_sphere(chrome_images, chrome_mask)
     chrome = chrome_directions(chrome_images, chrome_saturated, sphere, options, chrome_names, camera)
     if matte_images is None:

@@ -79,9 +79,6 @@ def run(args) -> int:
             raise PhotostereoError(f"--focal-length: must be positive, got {args.focal_length}")
         camera = np.array([[args.focal_length, 0, (w - 1) / 2], [0, args.focal_length, (h - 1) / 2], [0, 0, 1]])
         check_field_of_view(camera, (h, w), "--focal-length")
-    if camera is not None and matte is not None and matte.images.shape[1:3] != chrome.images.shape[1:3]:
-        raise PhotostereoError(f"{args.matte}: the images' size differs from {args.chrome}'s; one camera "
-                               "matrix cannot serve both")
     options = HighlightOptions(min_contrast=args.min_contrast, max_saturated_fraction=args.max_saturated)
     with progress.stage("calibrate", f"calibrating {count} lights"):
         cal = calibrate(chrome.images, chrome.saturated, chrome.mask,

@@ -429,6 +429,20 @@ def test_calibrate_counts_must_agree():
         calibrate(images, saturated, mask, refine_directions=True)
 
 
+def test_calibrate_one_camera_needs_one_image_size():
+    # The matte images' own size with the chrome images' camera matrix: the matte normals
+    # came from rays through the wrong principal point, without a word.
+    lights = LIGHTS[:3]
+    raw, mask = render_chrome_perspective(lights, CAMERA, np.array([0.0, 0.0, -7.0]), shape=(220, 260),
+                                          supersample=2)
+    images, saturated = to_float(raw)
+    matte_raw, _ = render_matte(lights, np.ones((3, 3)))
+    matte, matte_saturated = to_float(matte_raw)
+    with pytest.raises(PhotostereoError, match=r"^camera: the matte images are 200 x 220 pixels, the chrome "
+                                               r"images 220 x 260; one camera matrix cannot serve both$"):
+        calibrate(images, saturated, mask, matte, matte_saturated, camera=CAMERA)
+
+
 # ------------------------------------------------------------------ command line
 
 
