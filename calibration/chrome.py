@@ -98,6 +98,11 @@ class Highlight:
     spread_deg : float
         Weighted RMS angle between the blob pixels' reflected directions and
         ``direction``: the light's apparent angular radius, roughly.
+    elongation : float
+        Length over width of the highlight on the sky: the square root of the
+        ratio of the principal second moments of its reflected directions about
+        ``direction``. A round light gives about 1 (UW's 1.4-1.7); a saturated
+        highlight smeared along a column (a sensor's bloom) gives several.
 
     References
     ----------
@@ -132,6 +137,7 @@ class Highlight:
     peak: float
     contrast: float
     spread_deg: float
+    elongation: float
 
     def as_dict(self) -> dict:
         return {
@@ -139,7 +145,7 @@ class Highlight:
             "highlight_row": float(self.position[0]), "highlight_col": float(self.position[1]),
             "blob_area": int(self.area), "saturated_pixels": int(self.saturated),
             "peak": float(self.peak), "contrast": float(self.contrast),
-            "spread_deg": float(self.spread_deg),
+            "spread_deg": float(self.spread_deg), "elongation": float(self.elongation),
         }
 
 
@@ -371,12 +377,54 @@ def find_highlight(
     cosines = np.clip(reflected @ direction, -1.0, 1.0)
     spread = float(np.degrees(np.sqrt(weights @ np.arccos(cosines) ** 2)))
     return Highlight(direction=direction, position=position, area=area, saturated=num_saturated,
-                     peak=peak, contrast=contrast, spread_deg=spread)
+                     peak=peak, contrast=contrast, spread_deg=spread,
+                     elongation=_elongation(reflected, weights, direction))
+
+
+def _elongation(reflected: np.ndarray, weights: np.ndarray, direction: np.ndarray) -> float:
+    """Length over width of a highlight on the sky.
+
+    Parameters
+    ----------
+    reflected : (N, 3) float64
+        The highlight pixels' reflected directions.
+    weights : (N,) float64
+        Their weights, summing to 1.
+    direction : (3,) float64
+        The light's direction, unit.
+
+    Returns
+    -------
+    elongation : float
+        The square root of the ratio of the larger to the smaller principal second
+        moment of the directions' components across ``direction``.
+    """
+    # Two unit axes across the light's direction; the coordinate axis least along it
+    # keeps the cross product well away from zero.
+    first = np.cross(direction, np.eye(3)[int(np.argmin(np.abs(direction)))])
+    first /= np.linalg.norm(first)
+    across = np.stack([first, np.cross(direction, first)])
+    offsets = reflected @ across.T
+    offsets -= weights @ offsets
+    low, high = np.linalg.eigvalsh((offsets * weights[:, None]).T @ offsets)
+    return float(np.sqrt(high / max(low, 1e-300)))
 
 
 WEAK_HIGHLIGHT_FRACTION = 0.25
 """A highlight whose contrast is under this fraction of the median highlight's is
 weak: its light was dim, far off, or partly hidden, and its direction is less sure."""
+
+MAX_ELONGATION = 2.5
+"""A highlight longer than this many times its width on the sky (:attr:`Highlight.elongation`)
+is warned about: UW's round lights give 1.4-1.7, and a saturated highlight of an 8-bit render
+smeared 10 px down its column, as a sensor's bloom does, 3.0-4.2 with its direction 3-4 degrees
+off (5 px: 1.6-2.0, about 1 degree)."""
+
+
+def _listed(flagged: np.ndarray, names: list[str], values: np.ndarray, digits: int) -> str:
+    """The first five flagged images' names with their values, and how many more."""
+    listed = ", ".join(f"{names[k]} ({values[k]:.{digits}f})" for k in flagged[:5])
+    return listed + (f" and {flagged.size - 5} more" if flagged.size > 5 else "")
 
 
 def _warn_weak_highlights(highlights: list, names: list[str]) -> None:
@@ -385,10 +433,19 @@ def _warn_weak_highlights(highlights: list, names: list[str]) -> None:
     floor = WEAK_HIGHLIGHT_FRACTION * float(np.median(contrasts))
     weak = np.flatnonzero(contrasts < floor)
     if weak.size:
-        listed = ", ".join(f"{names[k]} ({contrasts[k]:.3f})" for k in weak[:5])
-        more = f" and {weak.size - 5} more" if weak.size > 5 else ""
         warnings.warn(f"chrome sphere: {weak.size} weak highlight(s), contrast under "
-                      f"{WEAK_HIGHLIGHT_FRACTION:g} of the median {np.median(contrasts):.3f}: {listed}{more}",
+                      f"{WEAK_HIGHLIGHT_FRACTION:g} of the median {np.median(contrasts):.3f}: "
+                      f"{_listed(weak, names, contrasts, 3)}", PhotostereoWarning, stacklevel=3)
+
+
+def _warn_elongated_highlights(highlights: list, names: list[str]) -> None:
+    """Warn, naming them, about highlights longer than :data:`MAX_ELONGATION` times their width."""
+    elongations = np.array([h.elongation for h in highlights])
+    long = np.flatnonzero(elongations > MAX_ELONGATION)
+    if long.size:
+        warnings.warn(f"chrome sphere: {long.size} highlight(s) more than {MAX_ELONGATION:g} times as long as "
+                      f"wide on the sky (a saturated highlight bloomed or smeared along the sensor, or a long "
+                      f"light), their centres unsure: {_listed(long, names, elongations, 1)}",
                       PhotostereoWarning, stacklevel=3)
 
 
@@ -418,6 +475,13 @@ def chrome_directions(
     Returns
     -------
     calibration : ChromeCalibration
+
+    Warns
+    -----
+    PhotostereoWarning
+        Where highlights are much fainter than the median one
+        (:data:`WEAK_HIGHLIGHT_FRACTION`) or longer than :data:`MAX_ELONGATION`
+        times their width on the sky.
 
     References
     ----------
@@ -453,6 +517,7 @@ def chrome_directions(
         for k in range(dims["K"])
     ]
     _warn_weak_highlights(highlights, names)
+    _warn_elongated_highlights(highlights, names)
     directions = np.stack([h.direction for h in highlights])
     return ChromeCalibration(directions=directions, highlights=highlights, sphere=sphere,
                              info={"options": options.__dict__.copy(),

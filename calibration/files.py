@@ -224,6 +224,7 @@ def calibration_report(cal: Calibration, chrome: SphereImages, matte: SphereImag
             "blob_area": "highlight pixels above the blob level",
             "residual_deg": "weighted RMS angle of the highlight pixels' reflected directions "
                             "about the light direction (the light's apparent size)",
+            "elongation": "length over width of the highlight on the sky (about 1 for a round light)",
             "matte_residual": "RMS residual of the matte fit over its mean brightness",
             "white_level": "the raw value from which a pixel counts as saturated (null for float files)",
         },

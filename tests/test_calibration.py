@@ -274,6 +274,26 @@ def test_highlight_cut_by_the_image_border():
     assert angular_errors_deg(found, light)[0] < 0.1
 
 
+def test_highlight_bloomed_down_its_column_is_warned_about():
+    raw, mask = render_chrome(LIGHTS[:4], shape=(200, 210), centre=(100.0, 105.0), radius=80.0, supersample=3)
+    images, saturated = to_float(raw)
+    sphere = sphere_from_mask(mask)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # round highlights: no warning
+        clean = chrome_directions(images, saturated, sphere, names=list("abcd"))
+    assert max(h.elongation for h in clean.highlights) < 1.5
+    # A sensor's bloom: the saturated core runs on 10 px down its column, in two images.
+    for k in (1, 3):
+        rows, cols = np.nonzero(saturated[k])
+        raw[k, rows.max():rows.max() + 10, int(np.median(cols))] = 255
+    images, saturated = to_float(raw)
+    with pytest.warns(PhotostereoWarning, match=r"^chrome sphere: 2 highlight\(s\) more than 2\.5 times as long as "
+                                                r"wide on the sky .*: b \(\d\.\d\), d \(\d\.\d\)$"):
+        bloomed = chrome_directions(images, saturated, sphere, names=list("abcd"))
+    assert angular_errors_deg(bloomed.directions, LIGHTS[:4])[[1, 3]].min() > 2.0  # why it is worth a word
+    assert [h.elongation > 3.0 for h in bloomed.highlights] == [False, True, False, True]
+
+
 def test_highlight_saturated_over_a_large_area():
     chrome_error(r"a\.png: the highlight is saturated over", light_radius_deg=25.0, peak=3.0)
     raw, mask = render_chrome(LIGHTS[:2], shape=(120, 120), centre=(60.0, 60.0), radius=50.0, supersample=2,
