@@ -14,7 +14,7 @@ import numpy as np
 
 from photostereo.errors import PhotostereoError, PhotostereoWarning
 from photostereo.io import (
-    MASK_FILE_NAMES, check_same_format, full_scale, list_folder_images, raw_flags, read_images, read_mask,
+    check_same_format, find_folder_mask, full_scale, list_folder_images, raw_flags, read_images, read_mask,
     read_text, read_uw_listing, warn_exif_orientation, white_level, write_image, write_json,
 )
 from photostereo.labels import least_overlapping
@@ -67,8 +67,10 @@ def list_images(path) -> tuple[list[Path], Path | None]:
     """The image paths and mask path of a folder or a UW listing.
 
     A folder's images are those in ``filenames.txt`` order when it exists, else
-    every image file sorted by name except masks; its mask is the first of
-    ``mask.png``, ``mask.tif``, ... present.
+    every image file sorted by name except masks; its mask is a stack folder's
+    (:func:`~photostereo.io.find_folder_mask`): the first of ``mask.png``,
+    ``mask.tif``, ... present, else the one image whose stem names a mask
+    (``chrome_mask.png``, ``chrome.mask.tga``).
 
     Parameters
     ----------
@@ -105,7 +107,7 @@ def list_images(path) -> tuple[list[Path], Path | None]:
         if path.suffix.lower() != ".txt":
             raise PhotostereoError(f"{path}: expected a folder of images or a UW listing (.txt)")
         return read_uw_listing(path)
-    mask = next((path / n for n in MASK_FILE_NAMES if (path / n).exists()), None)
+    mask = find_folder_mask(path)  # as a stack's folder: mask.png first, else one *_mask or *.mask file
     return list_folder_images(path, mask), mask
 
 

@@ -14,8 +14,8 @@ def register(subparsers) -> None:
         "calibrate", help=SUBCOMMANDS["calibrate"],
         description="Calibrate the lights from images of a mirror (chrome) sphere and, optionally, a "
                     "matte sphere taken under the same lights. CHROME and MATTE are a folder of images "
-                    "(filenames.txt order when present, else sorted by name; mask.png optional) or a "
-                    "UW-style listing <object>.txt. OUTDIR gets light_directions.txt, "
+                    "(filenames.txt order when present, else sorted by name; mask.png or one *_mask image "
+                    "optional) or a UW-style listing <object>.txt. OUTDIR gets light_directions.txt, "
                     "light_intensities.txt (with --matte), calibration.json and calibration.png; use it "
                     "as `photostereo reconstruct STACK --lights OUTDIR`.")
     p.add_argument("--chrome", required=True, metavar="CHROME", help="the chrome sphere's images")

@@ -581,6 +581,21 @@ def test_calibrate_command_chrome_only_without_mask(sphere_folders, tmp_path):
     assert angular_errors_deg(read_light_directions(out / "light_directions.txt"), LIGHTS[order]).max() < 0.5
 
 
+def test_calibrate_command_takes_a_folder_mask_named_like_the_stacks_one(sphere_folders, tmp_path):
+    # chrome_mask.png was kept out of the images as a mask, but not used as one: the
+    # sphere was looked for in the images instead, and the report said mask null.
+    root, order, _ = sphere_folders
+    chrome = tmp_path / "chrome"
+    chrome.mkdir()
+    for p in (root / "chrome").iterdir():
+        (chrome / ("chrome_mask.png" if p.name == "mask.png" else p.name)).write_bytes(p.read_bytes())
+    out = tmp_path / "cal"
+    assert main(["calibrate", "--chrome", str(chrome), "-o", str(out), "--quiet"]) == 0
+    report = json.loads((out / "calibration.json").read_text())
+    assert report["chrome"]["mask"] == str(chrome / "chrome_mask.png")
+    assert report["chrome"]["sphere"]["method"] == "mask" and report["num_lights"] == len(LIGHTS)
+
+
 def test_calibrate_command_errors(sphere_folders, tmp_path, capsys):
     root, _, _ = sphere_folders
     few = tmp_path / "few"
