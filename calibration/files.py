@@ -14,8 +14,9 @@ import numpy as np
 
 from photostereo.errors import PhotostereoError, PhotostereoWarning
 from photostereo.io import (
-    check_same_format, find_folder_mask, full_scale, list_folder_images, raw_flags, read_images, read_mask,
-    read_text, read_uw_listing, warn_exif_orientation, white_level, write_image, write_json,
+    check_same_format, check_srgb, find_folder_mask, full_scale, list_folder_images, raw_flags, read_images,
+    read_mask, read_text, read_uw_listing, srgb_to_linear, warn_exif_orientation, white_level, write_image,
+    write_json,
 )
 from photostereo.labels import least_overlapping
 
@@ -36,7 +37,8 @@ class SphereImages:
     Attributes
     ----------
     images : (K, H, W, C) float32
-        Raw values over full scale (255, 65535, or 1 for float files).
+        Raw values over full scale (255, 65535, or 1 for float files), linearised
+        when they were read as sRGB.
     saturated : (K, H, W) bool
         Any channel at the white level (never in float files: :func:`~photostereo.io.raw_flags`).
     mask : (H, W) bool or None
@@ -51,6 +53,8 @@ class SphereImages:
         The raw value from which a pixel counts as saturated: full scale, or a 16-bit
         file's sensor full scale below it (:func:`~photostereo.io.white_level`); None
         for float files.
+    srgb : bool
+        The 8-bit images were sRGB-encoded and are linearised.
     """
 
     images: np.ndarray
@@ -61,6 +65,7 @@ class SphereImages:
     mask_path: str | None
     dtype: str
     white_level: float | None = None
+    srgb: bool = False
 
 
 def list_images(path) -> tuple[list[Path], Path | None]:
@@ -111,8 +116,13 @@ def list_images(path) -> tuple[list[Path], Path | None]:
     return list_folder_images(path, mask), mask
 
 
-def read_sphere_images(path) -> SphereImages:
+def read_sphere_images(path, srgb: bool = False) -> SphereImages:
     """Read a calibration sphere's images (and mask) from a folder or UW listing.
+
+    ``srgb`` says that 8-bit images are sRGB-encoded, as ``reconstruct --srgb`` reads
+    an object's: they are linearised (the flags stay on the raw values). Read as
+    linear, such a matte sphere's intensities are pulled toward their mean (lights of
+    0.4 to 1 came out 0.80 to 1.18 times their mean, not 0.57 to 1.43: 40% off).
 
     References
     ----------
@@ -137,6 +147,7 @@ def read_sphere_images(path) -> SphereImages:
     warn_exif_orientation(paths[0], mask_path)
     raw = read_images(paths)
     first = raw[0]
+    check_srgb(first.dtype, srgb, str(paths[0]))
     for p, img in zip(paths, raw):
         check_same_format(str(p), img, str(paths[0]), first)
     stacked = np.stack(raw)
@@ -150,10 +161,12 @@ def read_sphere_images(path) -> SphereImages:
                       f"clipped there ({int(saturated.sum())} pixels of {saturated.size} flagged saturated)",
                       PhotostereoWarning, stacklevel=2)
     images = stacked.astype(np.float32) / np.float32(scale)
+    if srgb:
+        images = srgb_to_linear(images)
     mask = read_mask(mask_path, first.shape[:2]) if mask_path is not None else None
     return SphereImages(images=images, saturated=saturated, mask=mask, names=[str(p) for p in paths],
                         source=str(path), mask_path=str(mask_path) if mask_path else None,
-                        dtype=str(first.dtype), white_level=white)
+                        dtype=str(first.dtype), white_level=white, srgb=srgb)
 
 
 def read_camera(path) -> np.ndarray:
@@ -229,17 +242,19 @@ def calibration_report(cal: Calibration, chrome: SphereImages, matte: SphereImag
             "elongation": "length over width of the highlight on the sky (about 1 for a round light)",
             "matte_residual": "RMS residual of the matte fit over its mean brightness",
             "white_level": "the raw value from which a pixel counts as saturated (null for float files)",
+            "srgb": "the 8-bit images were read as sRGB-encoded and linearised (--srgb)",
         },
         "num_lights": int(len(cal.directions)),
         "chrome": {"source": chrome.source, "mask": chrome.mask_path, "dtype": chrome.dtype,
-                   "white_level": chrome.white_level, "sphere": cal.chrome.sphere.as_dict(),
+                   "white_level": chrome.white_level, "srgb": chrome.srgb, "sphere": cal.chrome.sphere.as_dict(),
                    "options": cal.chrome.info.get("options")},
         "matte": None,
         "lights": lights,
     }
     if cal.matte is not None:
         report["matte"] = {"source": matte.source, "mask": matte.mask_path, "dtype": matte.dtype,
-                           "white_level": matte.white_level, "sphere": cal.matte_sphere.as_dict(), **cal.matte.info}
+                           "white_level": matte.white_level, "srgb": matte.srgb, "sphere": cal.matte_sphere.as_dict(),
+                           **cal.matte.info}
     return report
 
 

@@ -30,6 +30,9 @@ def register(subparsers) -> None:
     camera.add_argument("--focal-length", type=float, metavar="PX",
                         help="perspective calibration with this focal length in pixels and the principal "
                              "point at the image centre")
+    p.add_argument("--srgb", action="store_true",
+                   help="the spheres' 8-bit images are sRGB-encoded: linearise them, as reconstruct --srgb "
+                        "does an object's")
     p.add_argument("--refine-directions", action="store_true",
                    help="refine the directions on the matte sphere too (Lambertian fit)")
     p.add_argument("--min-contrast", type=float, default=0.1, metavar="F",
@@ -60,8 +63,8 @@ def run(args) -> int:
     check_output_folder(out, force=args.force, reads=reads)  # before the work; checked again when written
     progress = Progress(quiet=args.quiet)
     with progress.stage("read", f"reading {args.chrome}"):
-        chrome = read_sphere_images(args.chrome)
-        matte = read_sphere_images(args.matte) if args.matte else None
+        chrome = read_sphere_images(args.chrome, srgb=args.srgb)
+        matte = read_sphere_images(args.matte, srgb=args.srgb) if args.matte else None
     count = len(chrome.names)
     if matte is not None and len(matte.names) != count:
         raise PhotostereoError(f"{args.matte}: {len(matte.names)} images, {args.chrome} has {count}")

@@ -49,7 +49,7 @@ __all__ = [
     "read_mask", "check_light_directions", "read_light_directions", "read_light_intensities",
     "expand_intensities", "default_threads", "white_level", "check_white_level", "clipped_frames",
     "warn_white_level",
-    "raw_flags", "flag_frame", "check_srgb", "convert_raw", "check_observations",
+    "raw_flags", "flag_frame", "check_srgb", "srgb_to_linear", "convert_raw", "check_observations",
     "build_stack", "bit_depth_of", "read_npy", "read_normals_mat", "StackFiles", "read_uw_listing",
     "find_folder_mask", "list_folder_images", "find_stack_files", "load_files", "load_diligent",
     "load_uw", "load_folder", "load_stack", "atomic_directory", "atomic_path", "write_image",
@@ -513,7 +513,29 @@ def full_scale(dtype) -> float:
 
 
 def srgb_to_linear(values: np.ndarray) -> np.ndarray:
-    """Invert the sRGB transfer curve; values in [0, 1]."""
+    """Invert the sRGB transfer curve; values in [0, 1].
+
+    Parameters
+    ----------
+    values : (...) float
+        sRGB-encoded values over full scale.
+
+    Returns
+    -------
+    linear : (...) float32
+
+    References
+    ----------
+    .. [1] IEC 61966-2-1:1999, Multimedia systems and equipment - Colour measurement and
+           management - sRGB.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.io import srgb_to_linear
+    >>> [round(float(v), 4) for v in srgb_to_linear(np.array([0.0, 0.5, 1.0]))]
+    [0.0, 0.214, 1.0]
+    """
     v = np.asarray(values, dtype=np.float32)
     return np.where(v <= 0.04045, v / 12.92, ((v + 0.055) / 1.055) ** 2.4).astype(np.float32)
 

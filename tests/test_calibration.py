@@ -542,6 +542,40 @@ def test_calibrate_command_12_bit_sensor_in_16_bit_files(sphere_folders, tmp_pat
     assert report["matte"]["white_level"] == 4095 and report["chrome"]["white_level"] == 65535
 
 
+def test_calibrate_command_srgb_encoded_8_bit_spheres(tmp_path, capsys):
+    # A camera's 8-bit sRGB PNGs: read as linear, the matte sphere's intensities came
+    # out compressed toward 1 (the encoding's gamma), with no way to say what they were.
+    from photostereo.io import srgb_to_linear
+
+    def encoded(raw):
+        linear = raw.astype(np.float64) / 65535
+        code = np.where(linear <= 0.0031308, 12.92 * linear, 1.055 * linear ** (1 / 2.4) - 0.055)
+        assert np.allclose(srgb_to_linear(code.astype(np.float32)), linear, atol=1e-5)
+        return np.round(code * 255).astype(np.uint8)
+
+    lights = LIGHTS[:6]
+    intensities = np.linspace(0.4, 1.0, 6)[:, None] * np.ones(3)
+    chrome, mask = render_chrome(lights, shape=(160, 170), centre=(78.0, 88.0), radius=66.0, bit_depth=16,
+                                 peak=0.9, supersample=2)
+    matte, _ = render_matte(lights, intensities, albedo=0.9)
+    write_folder(tmp_path / "chrome", encoded(chrome), mask, listing=False)
+    write_folder(tmp_path / "matte", encoded(matte), None, listing=False)
+    for extra, worst in (([], 0.15), (["--srgb"], 0.01)):
+        out = tmp_path / f"cal{len(extra)}"
+        assert main(["calibrate", "--chrome", str(tmp_path / "chrome"), "--matte", str(tmp_path / "matte"),
+                     "-o", str(out), "--quiet", *extra]) == 0, capsys.readouterr().err
+        error = np.abs(read_light_intensities(out / "light_intensities.txt", 6) / relative(intensities) - 1).max()
+        assert (error < worst) == bool(extra), error
+        assert angular_errors_deg(read_light_directions(out / "light_directions.txt"), lights).max() < 0.5
+        report = json.loads((out / "calibration.json").read_text())
+        assert report["chrome"]["srgb"] is report["matte"]["srgb"] is bool(extra)
+    write_folder(tmp_path / "chrome16", chrome, mask, listing=False)  # 16-bit: linear already
+    assert main(["calibrate", "--chrome", str(tmp_path / "chrome16"), "-o", str(tmp_path / "cal16"), "--srgb",
+                 "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "srgb (--srgb): " in err and "is 16-bit" in err and err.count("\n") == 1, err
+
+
 def test_calibrate_command_perspective(tmp_path):
     lights = LIGHTS[:4]
     raw, mask = render_chrome_perspective(lights, CAMERA, np.array([0.3, 0.2, -7.0]), shape=(220, 260),
