@@ -6,15 +6,17 @@ Everything that touches files or draws lives here; the compute modules
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from photostereo.errors import PhotostereoError
+from photostereo.errors import PhotostereoError, PhotostereoWarning
 from photostereo.io import (
-    MASK_FILE_NAMES, check_same_format, full_scale, list_folder_images, raw_flags, read_images, read_mask,
-    read_text, read_uw_listing, warn_exif_orientation, write_image, write_json,
+    check_same_format, check_srgb, find_folder_mask, full_scale, list_folder_images, raw_flags, read_images,
+    read_mask, read_text, read_uw_listing, srgb_to_linear, warn_exif_orientation, white_level, write_image,
+    write_json,
 )
 from photostereo.labels import least_overlapping
 
@@ -35,9 +37,10 @@ class SphereImages:
     Attributes
     ----------
     images : (K, H, W, C) float32
-        Raw values over full scale (255, 65535, or 1 for float files).
+        Raw values over full scale (255, 65535, or 1 for float files), linearised
+        when they were read as sRGB.
     saturated : (K, H, W) bool
-        Any channel at full scale (never in float files: :func:`~photostereo.io.raw_flags`).
+        Any channel at the white level (never in float files: :func:`~photostereo.io.raw_flags`).
     mask : (H, W) bool or None
     names : list of str
         The image paths.
@@ -46,6 +49,12 @@ class SphereImages:
     mask_path : str or None
     dtype : str
         The files' pixel type.
+    white_level : float or None
+        The raw value from which a pixel counts as saturated: full scale, or a 16-bit
+        file's sensor full scale below it (:func:`~photostereo.io.white_level`); None
+        for float files.
+    srgb : bool
+        The 8-bit images were sRGB-encoded and are linearised.
     """
 
     images: np.ndarray
@@ -55,14 +64,18 @@ class SphereImages:
     source: str
     mask_path: str | None
     dtype: str
+    white_level: float | None = None
+    srgb: bool = False
 
 
 def list_images(path) -> tuple[list[Path], Path | None]:
     """The image paths and mask path of a folder or a UW listing.
 
     A folder's images are those in ``filenames.txt`` order when it exists, else
-    every image file sorted by name except masks; its mask is the first of
-    ``mask.png``, ``mask.tif``, ... present.
+    every image file sorted by name except masks; its mask is a stack folder's
+    (:func:`~photostereo.io.find_folder_mask`): the first of ``mask.png``,
+    ``mask.tif``, ... present, else the one image whose stem names a mask
+    (``chrome_mask.png``, ``chrome.mask.tga``).
 
     Parameters
     ----------
@@ -99,12 +112,17 @@ def list_images(path) -> tuple[list[Path], Path | None]:
         if path.suffix.lower() != ".txt":
             raise PhotostereoError(f"{path}: expected a folder of images or a UW listing (.txt)")
         return read_uw_listing(path)
-    mask = next((path / n for n in MASK_FILE_NAMES if (path / n).exists()), None)
+    mask = find_folder_mask(path)  # as a stack's folder: mask.png first, else one *_mask or *.mask file
     return list_folder_images(path, mask), mask
 
 
-def read_sphere_images(path) -> SphereImages:
+def read_sphere_images(path, srgb: bool = False) -> SphereImages:
     """Read a calibration sphere's images (and mask) from a folder or UW listing.
+
+    ``srgb`` says that 8-bit images are sRGB-encoded, as ``reconstruct --srgb`` reads
+    an object's: they are linearised (the flags stay on the raw values). Read as
+    linear, such a matte sphere's intensities are pulled toward their mean (lights of
+    0.4 to 1 came out 0.80 to 1.18 times their mean, not 0.57 to 1.43: 40% off).
 
     References
     ----------
@@ -129,16 +147,26 @@ def read_sphere_images(path) -> SphereImages:
     warn_exif_orientation(paths[0], mask_path)
     raw = read_images(paths)
     first = raw[0]
+    check_srgb(first.dtype, srgb, str(paths[0]))
     for p, img in zip(paths, raw):
         check_same_format(str(p), img, str(paths[0]), first)
     stacked = np.stack(raw)
     scale = full_scale(first.dtype)
-    saturated, _ = raw_flags(stacked)
+    # A 16-bit file of a 12-bit sensor clips at 4095: full scale alone would leave its
+    # clipped highlights and matte pixels unflagged (intensities 4.1% off on a test sphere).
+    white = None if first.dtype.kind == "f" else white_level(int(stacked.max()), first.dtype)
+    saturated, _ = raw_flags(stacked, white=white)
+    if white is not None and white < scale:
+        warnings.warn(f"{path}: 16-bit values top out at {white:g}, a sensor's full scale below 65535: read as "
+                      f"clipped there ({int(saturated.sum())} pixels of {saturated.size} flagged saturated)",
+                      PhotostereoWarning, stacklevel=2)
     images = stacked.astype(np.float32) / np.float32(scale)
+    if srgb:
+        images = srgb_to_linear(images)
     mask = read_mask(mask_path, first.shape[:2]) if mask_path is not None else None
     return SphereImages(images=images, saturated=saturated, mask=mask, names=[str(p) for p in paths],
                         source=str(path), mask_path=str(mask_path) if mask_path else None,
-                        dtype=str(first.dtype))
+                        dtype=str(first.dtype), white_level=white, srgb=srgb)
 
 
 def read_camera(path) -> np.ndarray:
@@ -211,17 +239,22 @@ def calibration_report(cal: Calibration, chrome: SphereImages, matte: SphereImag
             "blob_area": "highlight pixels above the blob level",
             "residual_deg": "weighted RMS angle of the highlight pixels' reflected directions "
                             "about the light direction (the light's apparent size)",
+            "elongation": "length over width of the highlight on the sky (about 1 for a round light)",
             "matte_residual": "RMS residual of the matte fit over its mean brightness",
+            "white_level": "the raw value from which a pixel counts as saturated (null for float files)",
+            "srgb": "the 8-bit images were read as sRGB-encoded and linearised (--srgb)",
         },
         "num_lights": int(len(cal.directions)),
         "chrome": {"source": chrome.source, "mask": chrome.mask_path, "dtype": chrome.dtype,
-                   "sphere": cal.chrome.sphere.as_dict(), "options": cal.chrome.info.get("options")},
+                   "white_level": chrome.white_level, "srgb": chrome.srgb, "sphere": cal.chrome.sphere.as_dict(),
+                   "options": cal.chrome.info.get("options")},
         "matte": None,
         "lights": lights,
     }
     if cal.matte is not None:
         report["matte"] = {"source": matte.source, "mask": matte.mask_path, "dtype": matte.dtype,
-                           "sphere": cal.matte_sphere.as_dict(), **cal.matte.info}
+                           "white_level": matte.white_level, "srgb": matte.srgb, "sphere": cal.matte_sphere.as_dict(),
+                           **cal.matte.info}
     return report
 
 

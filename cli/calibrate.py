@@ -14,8 +14,8 @@ def register(subparsers) -> None:
         "calibrate", help=SUBCOMMANDS["calibrate"],
         description="Calibrate the lights from images of a mirror (chrome) sphere and, optionally, a "
                     "matte sphere taken under the same lights. CHROME and MATTE are a folder of images "
-                    "(filenames.txt order when present, else sorted by name; mask.png optional) or a "
-                    "UW-style listing <object>.txt. OUTDIR gets light_directions.txt, "
+                    "(filenames.txt order when present, else sorted by name; mask.png or one *_mask image "
+                    "optional) or a UW-style listing <object>.txt. OUTDIR gets light_directions.txt, "
                     "light_intensities.txt (with --matte), calibration.json and calibration.png; use it "
                     "as `photostereo reconstruct STACK --lights OUTDIR`.")
     p.add_argument("--chrome", required=True, metavar="CHROME", help="the chrome sphere's images")
@@ -30,6 +30,9 @@ def register(subparsers) -> None:
     camera.add_argument("--focal-length", type=float, metavar="PX",
                         help="perspective calibration with this focal length in pixels and the principal "
                              "point at the image centre")
+    p.add_argument("--srgb", action="store_true",
+                   help="the spheres' 8-bit images are sRGB-encoded: linearise them, as reconstruct --srgb "
+                        "does an object's")
     p.add_argument("--refine-directions", action="store_true",
                    help="refine the directions on the matte sphere too (Lambertian fit)")
     p.add_argument("--min-contrast", type=float, default=0.1, metavar="F",
@@ -60,8 +63,8 @@ def run(args) -> int:
     check_output_folder(out, force=args.force, reads=reads)  # before the work; checked again when written
     progress = Progress(quiet=args.quiet)
     with progress.stage("read", f"reading {args.chrome}"):
-        chrome = read_sphere_images(args.chrome)
-        matte = read_sphere_images(args.matte) if args.matte else None
+        chrome = read_sphere_images(args.chrome, srgb=args.srgb)
+        matte = read_sphere_images(args.matte, srgb=args.srgb) if args.matte else None
     count = len(chrome.names)
     if matte is not None and len(matte.names) != count:
         raise PhotostereoError(f"{args.matte}: {len(matte.names)} images, {args.chrome} has {count}")
@@ -79,9 +82,6 @@ def run(args) -> int:
             raise PhotostereoError(f"--focal-length: must be positive, got {args.focal_length}")
         camera = np.array([[args.focal_length, 0, (w - 1) / 2], [0, args.focal_length, (h - 1) / 2], [0, 0, 1]])
         check_field_of_view(camera, (h, w), "--focal-length")
-    if camera is not None and matte is not None and matte.images.shape[1:3] != chrome.images.shape[1:3]:
-        raise PhotostereoError(f"{args.matte}: the images' size differs from {args.chrome}'s; one camera "
-                               "matrix cannot serve both")
     options = HighlightOptions(min_contrast=args.min_contrast, max_saturated_fraction=args.max_saturated)
     with progress.stage("calibrate", f"calibrating {count} lights"):
         cal = calibrate(chrome.images, chrome.saturated, chrome.mask,

@@ -257,6 +257,43 @@ def test_highlight_on_the_rim():
     chrome_error(r"a\.png: the highlight touches the sphere's rim", lights=np.array([behind, LIGHTS[0]]))
 
 
+def test_highlight_cut_by_the_image_border():
+    # A sphere running off the left edge, a light 70 deg out to the left: its highlight
+    # lies across column 0, and what is left of it gave a direction 3.9 deg off.
+    polar = np.radians(70.0)
+    light = np.array([[-np.sin(polar), 0.0, np.cos(polar)]])
+    kwargs = dict(shape=(200, 200), radius=80.0, bit_depth=16, peak=0.7, supersample=3, light_radius_deg=6.0)
+    raw, mask = render_chrome(light, centre=(100.0, 44.0), **kwargs)
+    images, saturated = to_float(raw)
+    with pytest.raises(PhotostereoError, match=r"^a\.png: the highlight runs off the image \(at col 0\); "):
+        chrome_directions(images, saturated, sphere_from_mask(mask), names=["a.png"])
+    # The same sphere 16 px farther in: the highlight is whole, and right.
+    raw, mask = render_chrome(light, centre=(100.0, 60.0), **kwargs)
+    images, saturated = to_float(raw)
+    found = chrome_directions(images, saturated, sphere_from_mask(mask)).directions
+    assert angular_errors_deg(found, light)[0] < 0.1
+
+
+def test_highlight_bloomed_down_its_column_is_warned_about():
+    raw, mask = render_chrome(LIGHTS[:4], shape=(200, 210), centre=(100.0, 105.0), radius=80.0, supersample=3)
+    images, saturated = to_float(raw)
+    sphere = sphere_from_mask(mask)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # round highlights: no warning
+        clean = chrome_directions(images, saturated, sphere, names=list("abcd"))
+    assert max(h.elongation for h in clean.highlights) < 1.5
+    # A sensor's bloom: the saturated core runs on 10 px down its column, in two images.
+    for k in (1, 3):
+        rows, cols = np.nonzero(saturated[k])
+        raw[k, rows.max():rows.max() + 10, int(np.median(cols))] = 255
+    images, saturated = to_float(raw)
+    with pytest.warns(PhotostereoWarning, match=r"^chrome sphere: 2 highlight\(s\) more than 2\.5 times as long as "
+                                                r"wide on the sky .*: b \(\d\.\d\), d \(\d\.\d\)$"):
+        bloomed = chrome_directions(images, saturated, sphere, names=list("abcd"))
+    assert angular_errors_deg(bloomed.directions, LIGHTS[:4])[[1, 3]].min() > 2.0  # why it is worth a word
+    assert [h.elongation > 3.0 for h in bloomed.highlights] == [False, True, False, True]
+
+
 def test_highlight_saturated_over_a_large_area():
     chrome_error(r"a\.png: the highlight is saturated over", light_radius_deg=25.0, peak=3.0)
     raw, mask = render_chrome(LIGHTS[:2], shape=(120, 120), centre=(60.0, 60.0), radius=50.0, supersample=2,
@@ -412,6 +449,20 @@ def test_calibrate_counts_must_agree():
         calibrate(images, saturated, mask, refine_directions=True)
 
 
+def test_calibrate_one_camera_needs_one_image_size():
+    # The matte images' own size with the chrome images' camera matrix: the matte normals
+    # came from rays through the wrong principal point, without a word.
+    lights = LIGHTS[:3]
+    raw, mask = render_chrome_perspective(lights, CAMERA, np.array([0.0, 0.0, -7.0]), shape=(220, 260),
+                                          supersample=2)
+    images, saturated = to_float(raw)
+    matte_raw, _ = render_matte(lights, np.ones((3, 3)))
+    matte, matte_saturated = to_float(matte_raw)
+    with pytest.raises(PhotostereoError, match=r"^camera: the matte images are 200 x 220 pixels, the chrome "
+                                               r"images 220 x 260; one camera matrix cannot serve both$"):
+        calibrate(images, saturated, mask, matte, matte_saturated, camera=CAMERA)
+
+
 # ------------------------------------------------------------------ command line
 
 
@@ -471,6 +522,60 @@ def test_calibrate_command_end_to_end(sphere_folders, tmp_path, capsys):
     assert np.allclose(files.light_intensities, read)
 
 
+def test_calibrate_command_12_bit_sensor_in_16_bit_files(sphere_folders, tmp_path, capsys):
+    # A matte sphere from a 12-bit camera in 16-bit PNGs, bright enough to clip at 4095 on
+    # 4.7% of its pixels: those were not flagged and the intensities came out 4.1% off.
+    root, order, intensities = sphere_folders
+    raw, _ = render_matte(LIGHTS, intensities[np.argsort(order)], albedo=1.2)
+    twelve_bit = np.round(raw[order].astype(np.float64) * (4095 / 65535)).astype(np.uint16)
+    assert (twelve_bit.max(axis=3) == 4095).sum() > 20000
+    write_folder(tmp_path / "matte12", twelve_bit, None, listing=False)
+    out = tmp_path / "cal"
+    assert main(["calibrate", "--chrome", str(root / "chrome"), "--matte", str(tmp_path / "matte12"),
+                 "-o", str(out), "--quiet"]) == 0
+    warned = capsys.readouterr().err
+    assert "matte12: 16-bit values top out at 4095, a sensor's full scale below 65535" in warned
+    assert "(24796 pixels of 528000 flagged saturated)" in warned and warned.count("\n") == 1
+    read = read_light_intensities(out / "light_intensities.txt", len(LIGHTS))
+    assert np.abs(read / relative(intensities) - 1).max() < 0.01
+    report = json.loads((out / "calibration.json").read_text())
+    assert report["matte"]["white_level"] == 4095 and report["chrome"]["white_level"] == 65535
+
+
+def test_calibrate_command_srgb_encoded_8_bit_spheres(tmp_path, capsys):
+    # A camera's 8-bit sRGB PNGs: read as linear, the matte sphere's intensities came
+    # out compressed toward 1 (the encoding's gamma), with no way to say what they were.
+    from photostereo.io import srgb_to_linear
+
+    def encoded(raw):
+        linear = raw.astype(np.float64) / 65535
+        code = np.where(linear <= 0.0031308, 12.92 * linear, 1.055 * linear ** (1 / 2.4) - 0.055)
+        assert np.allclose(srgb_to_linear(code.astype(np.float32)), linear, atol=1e-5)
+        return np.round(code * 255).astype(np.uint8)
+
+    lights = LIGHTS[:6]
+    intensities = np.linspace(0.4, 1.0, 6)[:, None] * np.ones(3)
+    chrome, mask = render_chrome(lights, shape=(160, 170), centre=(78.0, 88.0), radius=66.0, bit_depth=16,
+                                 peak=0.9, supersample=2)
+    matte, _ = render_matte(lights, intensities, albedo=0.9)
+    write_folder(tmp_path / "chrome", encoded(chrome), mask, listing=False)
+    write_folder(tmp_path / "matte", encoded(matte), None, listing=False)
+    for extra, worst in (([], 0.15), (["--srgb"], 0.01)):
+        out = tmp_path / f"cal{len(extra)}"
+        assert main(["calibrate", "--chrome", str(tmp_path / "chrome"), "--matte", str(tmp_path / "matte"),
+                     "-o", str(out), "--quiet", *extra]) == 0, capsys.readouterr().err
+        error = np.abs(read_light_intensities(out / "light_intensities.txt", 6) / relative(intensities) - 1).max()
+        assert (error < worst) == bool(extra), error
+        assert angular_errors_deg(read_light_directions(out / "light_directions.txt"), lights).max() < 0.5
+        report = json.loads((out / "calibration.json").read_text())
+        assert report["chrome"]["srgb"] is report["matte"]["srgb"] is bool(extra)
+    write_folder(tmp_path / "chrome16", chrome, mask, listing=False)  # 16-bit: linear already
+    assert main(["calibrate", "--chrome", str(tmp_path / "chrome16"), "-o", str(tmp_path / "cal16"), "--srgb",
+                 "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "srgb (--srgb): " in err and "is 16-bit" in err and err.count("\n") == 1, err
+
+
 def test_calibrate_command_perspective(tmp_path):
     lights = LIGHTS[:4]
     raw, mask = render_chrome_perspective(lights, CAMERA, np.array([0.3, 0.2, -7.0]), shape=(220, 260),
@@ -508,6 +613,21 @@ def test_calibrate_command_chrome_only_without_mask(sphere_folders, tmp_path):
     report = json.loads((out / "calibration.json").read_text())
     assert report["chrome"]["sphere"]["method"] == "threshold" and report["matte"] is None
     assert angular_errors_deg(read_light_directions(out / "light_directions.txt"), LIGHTS[order]).max() < 0.5
+
+
+def test_calibrate_command_takes_a_folder_mask_named_like_the_stacks_one(sphere_folders, tmp_path):
+    # chrome_mask.png was kept out of the images as a mask, but not used as one: the
+    # sphere was looked for in the images instead, and the report said mask null.
+    root, order, _ = sphere_folders
+    chrome = tmp_path / "chrome"
+    chrome.mkdir()
+    for p in (root / "chrome").iterdir():
+        (chrome / ("chrome_mask.png" if p.name == "mask.png" else p.name)).write_bytes(p.read_bytes())
+    out = tmp_path / "cal"
+    assert main(["calibrate", "--chrome", str(chrome), "-o", str(out), "--quiet"]) == 0
+    report = json.loads((out / "calibration.json").read_text())
+    assert report["chrome"]["mask"] == str(chrome / "chrome_mask.png")
+    assert report["chrome"]["sphere"]["method"] == "mask" and report["num_lights"] == len(LIGHTS)
 
 
 def test_calibrate_command_errors(sphere_folders, tmp_path, capsys):
