@@ -36,7 +36,8 @@ def register(subparsers) -> None:
     p.add_argument("--refine-directions", action="store_true",
                    help="refine the directions on the matte sphere too (Lambertian fit)")
     p.add_argument("--min-contrast", type=float, default=0.1, metavar="F",
-                   help="least highlight peak above the sphere's median, fraction of full scale (default: %(default)s)")
+                   help="least highlight peak above the sphere's median, fraction of the sensor's full scale "
+                        "(its white level in 16-bit files of fewer bits; default: %(default)s)")
     p.add_argument("--max-saturated", type=float, default=0.01, metavar="F",
                    help="most saturated highlight pixels, fraction of the sphere's area (default: %(default)s)")
     p.add_argument("--force", action="store_true", help="replace a non-empty OUTDIR")
@@ -50,6 +51,7 @@ def run(args) -> int:
     from photostereo.cli.progress import Progress
     from photostereo.conventions import check_field_of_view
     from photostereo.errors import PhotostereoError
+    from photostereo.io import full_scale
     from photostereo.outdir import atomic_directory, check_output_folder
 
     if not 0 < args.min_contrast < 1:
@@ -82,7 +84,10 @@ def run(args) -> int:
             raise PhotostereoError(f"--focal-length: must be positive, got {args.focal_length}")
         camera = np.array([[args.focal_length, 0, (w - 1) / 2], [0, args.focal_length, (h - 1) / 2], [0, 0, 1]])
         check_field_of_view(camera, (h, w), "--focal-length")
-    options = HighlightOptions(min_contrast=args.min_contrast, max_saturated_fraction=args.max_saturated)
+    # --min-contrast is of the sensor's full scale: a 12-bit camera's highlight in 16-bit files peaks at
+    # 4095 / 65535 = 0.06 of the files', which the default 0.1 refused as no highlight at all.
+    sensor = 1.0 if chrome.white_level is None else chrome.white_level / full_scale(np.dtype(chrome.dtype))
+    options = HighlightOptions(min_contrast=args.min_contrast * sensor, max_saturated_fraction=args.max_saturated)
     with progress.stage("calibrate", f"calibrating {count} lights"):
         cal = calibrate(chrome.images, chrome.saturated, chrome.mask,
                         matte.images if matte else None, matte.saturated if matte else None,

@@ -542,6 +542,24 @@ def test_calibrate_command_12_bit_sensor_in_16_bit_files(sphere_folders, tmp_pat
     assert report["matte"]["white_level"] == 4095 and report["chrome"]["white_level"] == 65535
 
 
+def test_a_12_bit_chrome_sphere_in_16_bit_files_calibrates_as_its_16_bit_twin(sphere_folders, tmp_path, capsys):
+    # Its highlight peaks near 4095 / 65535 = 0.06 of the files' full scale: the contrast rule,
+    # a fraction of 65535, refused it as "no highlight" until it counted the sensor's full scale.
+    root, _, _ = sphere_folders
+    raw, mask = render_chrome(LIGHTS, shape=(160, 170), centre=(78.0, 88.0), radius=66.0, bit_depth=16,
+                              peak=0.9, supersample=2)
+    twelve_bit = np.round(raw.astype(np.float64) * (4095 / 65535)).astype(np.uint16)
+    assert twelve_bit.max() == 4095
+    write_folder(tmp_path / "chrome12", twelve_bit, mask, listing=False)
+    assert main(["calibrate", "--chrome", str(tmp_path / "chrome12"), "-o", str(tmp_path / "c12"), "--quiet"]) == 0
+    assert main(["calibrate", "--chrome", str(root / "chrome"), "-o", str(tmp_path / "c16"), "--quiet"]) == 0
+    capsys.readouterr()
+    order = [int(n[4:6]) for n in (root / "chrome" / "filenames.txt").read_text().split()]
+    twelve = read_light_directions(tmp_path / "c12" / "light_directions.txt")
+    sixteen = read_light_directions(tmp_path / "c16" / "light_directions.txt")[np.argsort(order)]
+    assert np.degrees(np.arccos(np.clip(np.sum(twelve * sixteen, axis=1), -1, 1))).max() < 0.2
+
+
 def test_calibrate_command_srgb_encoded_8_bit_spheres(tmp_path, capsys):
     # A camera's 8-bit sRGB PNGs: read as linear, the matte sphere's intensities came
     # out compressed toward 1 (the encoding's gamma), with no way to say what they were.
