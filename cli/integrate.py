@@ -123,7 +123,7 @@ def _checked_camera_matrix(path, shape) -> np.ndarray:
 
 def run(args) -> int:
     from photostereo.cli.progress import Progress
-    from photostereo.integrate import PERSPECTIVE_METHODS, backproject, check_mean_depth, integrate
+    from photostereo.integrate import PERSPECTIVE_METHODS, camera_frame_height, check_mean_depth, integrate
     from photostereo.io import write_json, write_npy
     from photostereo.mesh import export_mesh, height_to_mesh
     from photostereo.outdir import atomic_directory
@@ -159,8 +159,7 @@ def run(args) -> int:
             else:
                 options["mean_depth"] = args.mean_depth
                 depth, result = integrate(normals, mask, method=args.method, K=K, progress=bar, **options)
-                points = backproject(depth, K)
-                height = points[..., 2]
+                points, height, result = camera_frame_height(depth, K, result)
         warn_integration_unconverged(result, args.method)
         with progress.stage("mesh", "meshing"):
             mesh = height_to_mesh(height, mask, points=points)
@@ -180,6 +179,7 @@ def run(args) -> int:
                 "pixels": int(mask.sum()),
                 "facing_away": result.facing_away,
                 "height_range": result.height_range,
+                **({"depth_range": result.extras["depth_range"]} if K is not None else {}),
                 "iterations": result.iterations,
                 "converged": result.converged,
                 "residual": result.residual,

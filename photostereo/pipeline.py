@@ -841,7 +841,7 @@ def _integrate_estimate(est: NormalEstimate, integrator: str, integrate_options:
     points : (H, W, 3) float or None
         With ``"K"``: the back-projected points of the mesh.
     """
-    from photostereo.integrate import backproject, integrate
+    from photostereo.integrate import camera_frame_height, integrate
 
     options = dict(integrate_options or {})
     K = options.get("K")
@@ -852,6 +852,5 @@ def _integrate_estimate(est: NormalEstimate, integrator: str, integrate_options:
     if K is not None:
         # With a camera matrix the integrator returns depth: the mesh is back-projected,
         # the height is the camera-frame z.
-        points = backproject(height, K)
-        height = points[..., 2]
+        points, height, integration = camera_frame_height(height, K, integration)
     return height, integration, points

@@ -260,3 +260,32 @@ def test_reconstruct_refuses_a_bad_camera_option(sphere_stack, tmp_path, capsys,
                  "--K", str(tmp_path / "K.txt"), "--quiet"]) == 2
     assert {"principal point": "K.txt: principal point", "fc": "--integrator fc"}[case] in capsys.readouterr().err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("command", ["reconstruct", "integrate"])
+def test_the_reported_height_range_is_that_of_the_written_height(sphere_stack, tmp_path, command):
+    """With --K, height.npy holds camera-frame z (= -depth): report.json's height range must be its range,
+    not the depth's (which has the other sign), and the depth's range is given under its own name."""
+    from photostereo.cli.main import main
+
+    np.savetxt(tmp_path / "K.txt", [[5000.0, 0, 17.5], [0, 5000.0, 19.5], [0, 0, 1]])
+    out = tmp_path / "out"
+    if command == "reconstruct":
+        argv = ["reconstruct", str(sphere_stack), "--model", "lambertian-robust"]
+    else:
+        first = tmp_path / "first"
+        assert main(["reconstruct", str(sphere_stack), "-o", str(first), "--model", "lambertian-robust",
+                     "--quiet"]) == 0
+        argv = ["integrate", str(first / "normals.npy")]
+    assert main(argv + ["-o", str(out), "--K", str(tmp_path / "K.txt"), "--mean-depth", "100", "--quiet"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    integration = report["integration"] if command == "reconstruct" else report
+    height = np.load(out / "height.npy").astype(np.float64)
+    values = height[np.isfinite(height)]
+    assert values.max() < -90.0  # the surface lies near z = -100
+    assert integration["height_range"]["min"] == pytest.approx(values.min(), abs=1e-4)
+    assert integration["height_range"]["max"] == pytest.approx(values.max(), abs=1e-4)
+    assert integration["height_range"]["p50"] == pytest.approx(np.median(values), abs=1e-4)
+    depth_range = integration["extras"]["depth_range"] if command == "reconstruct" else integration["depth_range"]
+    assert depth_range["min"] == pytest.approx(-values.max(), abs=1e-4)
+    assert depth_range["max"] == pytest.approx(-values.min(), abs=1e-4)

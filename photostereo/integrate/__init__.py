@@ -48,8 +48,8 @@ from photostereo.integrate.fourier import frankot_chellappa, integrate_dct, inte
 from photostereo.integrate.lsq import LSQ_RTOL, integrate_gradients_lsq, integrate_lsq
 from photostereo.integrate.perspective import (
     MEAN_DEPTH_RANGE, PERSPECTIVE_GRAZING_COS, PERSPECTIVE_REBUILD_EVERY, PERSPECTIVE_STEP_REDUCTION, PERSPECTIVE_TOL,
-    PERSPECTIVE_WEIGHTS_FROM, backproject, check_camera_matrix, check_mean_depth, integrate_perspective,
-    integrate_perspective_bilateral, log_depth_gradients,
+    PERSPECTIVE_WEIGHTS_FROM, backproject, camera_frame_height, check_camera_matrix, check_mean_depth,
+    integrate_perspective, integrate_perspective_bilateral, log_depth_gradients,
 )
 
 METHODS = ("lsq", "dct", "fc", "bilateral")
@@ -68,6 +68,7 @@ __all__ = [
     "PERSPECTIVE_GRAZING_COS", "PERSPECTIVE_WEIGHTS_FROM", "PERSPECTIVE_TOL", "PERSPECTIVE_STEP_REDUCTION",
     "PERSPECTIVE_REBUILD_EVERY", "MEAN_DEPTH_RANGE", "check_camera_matrix", "check_mean_depth",
     "log_depth_gradients", "integrate_perspective", "integrate_perspective_bilateral", "backproject",
+    "camera_frame_height",
 ]
 
 

@@ -48,7 +48,8 @@ class IntegrationResult:
         needle. Their height is NaN.
     height_range : dict or None
         Percentiles of the returned height (or depth) over the integrated pixels:
-        ``{"min", "p1", "p50", "p99", "max"}``.
+        ``{"min", "p1", "p50", "p99", "max"}``; after
+        :func:`~photostereo.integrate.camera_frame_height`, of the camera-frame z.
     weights : dict of str to (H, W) float32, or None
         ``bilateral`` only: the weight of each pixel's one-sided equation toward
         ``"x+"`` (right), ``"x-"`` (left), ``"y+"`` (up) and ``"y-"`` (down), NaN

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 
@@ -22,7 +23,7 @@ __all__ = [
     "PERSPECTIVE_GRAZING_COS", "PERSPECTIVE_WEIGHTS_FROM", "PERSPECTIVE_TOL",
     "PERSPECTIVE_STEP_REDUCTION", "PERSPECTIVE_REBUILD_EVERY", "MEAN_DEPTH_RANGE",
     "check_camera_matrix", "check_mean_depth", "log_depth_gradients", "integrate_perspective",
-    "integrate_perspective_bilateral", "backproject"
+    "integrate_perspective_bilateral", "backproject", "camera_frame_height"
 ]
 
 
@@ -521,3 +522,52 @@ def backproject(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     K = check_camera_matrix(K, depth.shape)
     points = _rays(K, depth.shape) * depth[..., None]
     return (points * np.array([1.0, -1.0, -1.0])).astype(np.float32)
+
+
+def camera_frame_height(depth: np.ndarray, K: np.ndarray,
+                        result: IntegrationResult) -> tuple[np.ndarray, np.ndarray, IntegrationResult]:
+    """The points and camera-frame height of a perspective integration, with the result to report.
+
+    The perspective integrators return depth, positive away from the camera; what
+    ``reconstruct`` and ``integrate`` write as the height is the points' camera-frame
+    ``z = -depth``. The result's ``height_range`` is made that height's, so that a
+    report gives the range of the map it describes; the depth's is kept as
+    ``extras["depth_range"]``.
+
+    Parameters
+    ----------
+    depth : (H, W) float
+        From :func:`integrate_perspective` or :func:`integrate_perspective_bilateral`.
+    K : (3, 3) float
+        Its camera matrix.
+    result : IntegrationResult
+        Its result.
+
+    Returns
+    -------
+    points : (H, W, 3) float32
+        :func:`backproject` of ``depth``.
+    height : (H, W) float32
+        ``points[..., 2]``: camera-frame z, NaN where the depth is.
+    result : IntegrationResult
+        ``height_range`` of ``height``, ``extras["depth_range"]`` of ``depth``.
+
+    References
+    ----------
+    .. [1] The camera frame of the README, section "Notation and conventions".
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.integrate import camera_frame_height, integrate_perspective
+    >>> K = np.array([[40.0, 0.0, 15.5], [0.0, 40.0, 15.5], [0.0, 0.0, 1.0]])
+    >>> normals = np.zeros((32, 32, 3)); normals[..., 2] = 1.0  # a fronto-parallel plane
+    >>> depth, result = integrate_perspective(normals, np.ones((32, 32), bool), K, mean_depth=100.0)
+    >>> points, height, result = camera_frame_height(depth, K, result)
+    >>> round(float(np.nanmax(height)), 3), round(result.height_range["max"], 3), result.extras["depth_range"]["max"]
+    (-100.0, -100.0, 100.0)
+    """
+    points = backproject(depth, K)
+    height = points[..., 2]
+    return points, height, replace(result, height_range=height_range(height),
+                                   extras={**result.extras, "depth_range": height_range(depth)})
