@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from photostereo.cli.main import SUBCOMMANDS
-from photostereo.cli.progress import warn_integration_unconverged
+from photostereo.cli.progress import warn_integration_parts, warn_integration_unconverged
 from photostereo.errors import PhotostereoError, PhotostereoWarning
 
 OUTPUT_FILES = {
@@ -161,6 +161,7 @@ def run(args) -> int:
                 depth, result = integrate(normals, mask, method=args.method, K=K, progress=bar, **options)
                 points, height, result = camera_frame_height(depth, K, result)
         warn_integration_unconverged(result, args.method)
+        warn_integration_parts(result, args.method)
         with progress.stage("mesh", "meshing"):
             mesh = height_to_mesh(height, mask, points=points)
         with progress.stage("write", f"writing {out}"):
@@ -178,6 +179,8 @@ def run(args) -> int:
                 "K": None if K is None else K.tolist(),
                 "pixels": int(mask.sum()),
                 "facing_away": result.facing_away,
+                "components": result.components,
+                "component_pixels": result.component_pixels,
                 "height_range": result.height_range,
                 **({"depth_range": result.extras["depth_range"]} if K is not None else {}),
                 "iterations": result.iterations,

@@ -78,6 +78,28 @@ def warn_unconverged(estimate) -> None:
                       f"(report.json: estimation)", PhotostereoWarning)
 
 
+def warn_integration_parts(integration, method: str) -> None:
+    """Warn when the integrated pixels form separate parts, whose relative heights the normals do not tell."""
+    import warnings
+
+    from photostereo.errors import PhotostereoWarning
+
+    count = getattr(integration, "components", 1)
+    if integration is None or count <= 1:
+        return
+    sizes = ", ".join(str(n) for n in integration.component_pixels)
+    listed = len(integration.component_pixels)
+    largest = "" if count == listed else f"the largest {listed}: "
+    offsets = {"dct": "set by flat ground across the gaps", "fc": "set by flat ground across the gaps",
+               "perspective": "each at the mean depth", "perspective-bilateral": "each at the mean depth"}
+    warnings.warn(f"integration ({method}): the integrated pixels form {count} separate parts ({largest}"
+                  f"{sizes} pixels); the normals do not tell how high they lie relative to one another, so their "
+                  f"offsets in the height map and mesh are arbitrary "
+                  f"({offsets.get(integration.method, 'each of zero mean height')}; report.json: "
+                  "integration.components)",
+                  PhotostereoWarning)
+
+
 def warn_integration_unconverged(integration, method: str) -> None:
     """Warn when the normal integration stopped short of its tolerance (its height is then off)."""
     import warnings

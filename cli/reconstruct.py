@@ -8,7 +8,7 @@ from contextlib import ExitStack
 from pathlib import Path
 
 from photostereo.cli.main import SUBCOMMANDS
-from photostereo.cli.progress import Progress, warn_integration_unconverged, warn_unconverged
+from photostereo.cli.progress import Progress, warn_integration_parts, warn_integration_unconverged, warn_unconverged
 
 
 def add_stack_arguments(parser) -> None:
@@ -305,6 +305,7 @@ def run(args) -> int:
             progress.say(result.estimate.info["roughness_evidence"]["summary"])
         warn_unconverged(result.estimate)
         warn_integration_unconverged(result.integration, args.integrator)
+        warn_integration_parts(result.integration, args.integrator)
         with progress.stage("write", f"writing {out}"):
             write_outputs(tmp, result, args, progress.timings, time.perf_counter() - start,
                           {"memory_budget": budget, "tile_rows": rows}, progress.fraction("files written"))

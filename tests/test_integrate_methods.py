@@ -193,3 +193,67 @@ class TestCli:
         assert self.run("integrate", *argv, "-o", out, "--quiet") == 2
         assert expected in capsys.readouterr().err
         assert not (tmp_path / "out").exists()
+
+
+# ------------------------------------------------------------------ separate parts
+
+
+def separate_parts_of_a_plane(shape=(24, 40)):
+    """A tilted plane seen through a mask of two blocks (one with a hole) and an isolated pixel.
+
+    Returns normals (H, W, 3), mask (H, W) and the part sizes, largest first.
+    """
+    normals = np.broadcast_to(gradients_to_normals(np.array(0.3), np.array(-0.2)), (*shape, 3)).copy()
+    mask = np.zeros(shape, bool)
+    mask[2:20, 2:15] = True
+    mask[10, 8] = False  # a hole does not split its block
+    mask[2:20, 20:38] = True
+    mask[22, 30] = True
+    return normals, mask, (18 * 18, 18 * 13 - 1, 1)
+
+
+@pytest.mark.parametrize("method", [*METHODS, "perspective lsq", "perspective bilateral"])
+def test_the_result_counts_the_separate_parts_of_the_mask(method):
+    """The normals cannot tell how high separate parts lie relative to one another: the result says
+    how many there are and how large, rather than leaving their offsets silently arbitrary."""
+    normals, mask, sizes = separate_parts_of_a_plane()
+    if method.startswith("perspective"):
+        K = np.array([[60.0, 0.0, 19.5], [0.0, 60.0, 11.5], [0.0, 0.0, 1.0]])
+        _, result = integrate(normals, mask, method=method.split()[1], K=K)
+    else:
+        _, result = integrate(normals, mask, method=method)
+    assert result.components == 3
+    assert result.component_pixels == sizes
+
+
+def test_one_part_is_one_component():
+    normals, mask, _ = separate_parts_of_a_plane()
+    mask[:] = False
+    mask[2:20, 2:38] = True
+    _, result = integrate(normals, mask)
+    assert result.components == 1 and result.component_pixels == (18 * 36,)
+
+
+@pytest.mark.parametrize("command", ["integrate", "reconstruct"])
+def test_the_commands_warn_of_separate_parts_and_report_them(tmp_path, capsys, command):
+    import json
+
+    from photostereo import synthetic
+    from photostereo.cli.main import main
+
+    normals, mask, sizes = separate_parts_of_a_plane()
+    out = tmp_path / "out"
+    if command == "integrate":
+        np.save(tmp_path / "normals.npy", np.where(mask[..., None], normals, np.nan))
+        argv = ["integrate", str(tmp_path / "normals.npy")]
+    else:
+        surface = synthetic.Surface(height=np.zeros(mask.shape), normals=np.where(mask[..., None], normals, np.nan),
+                                    mask=mask)
+        synthetic.write_scene(synthetic.render(surface, synthetic.ring_lights(8, 35.0), albedo=0.6), tmp_path / "s")
+        argv = ["reconstruct", str(tmp_path / "s"), "--model", "lambertian-robust", "--shape-aware", "off"]
+    assert main(argv + ["-o", str(out), "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert "3 separate parts" in err and "324, 233, 1 pixels" in err and err.count("\n") == 1
+    report = json.loads((out / "report.json").read_text())
+    integration = report["integration"] if command == "reconstruct" else report
+    assert integration["components"] == 3 and integration["component_pixels"] == list(sizes)

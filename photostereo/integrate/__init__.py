@@ -39,7 +39,7 @@ import numpy as np
 
 from photostereo.conventions import check_keywords, check_option, check_type
 from photostereo.errors import PhotostereoError
-from photostereo.integrate._common import IntegrationResult, height_range
+from photostereo.integrate._common import COMPONENT_PIXELS_LISTED, IntegrationResult, height_range
 from photostereo.integrate.bilateral import (
     BILATERAL_GRAZING_NZ, BILATERAL_STEP_REDUCTION, BILATERAL_TOL, BILATERAL_WEIGHT_FLOOR, BILATERAL_WEIGHTS_FROM,
     integrate_bilateral,
@@ -60,7 +60,7 @@ PERSPECTIVE_METHODS = ("lsq", "bilateral")
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = [
-    "METHODS", "PERSPECTIVE_METHODS", "IntegrationResult", "integrate", "height_range",
+    "METHODS", "PERSPECTIVE_METHODS", "IntegrationResult", "COMPONENT_PIXELS_LISTED", "integrate", "height_range",
     "LSQ_RTOL", "integrate_gradients_lsq", "integrate_lsq",
     "poisson_dct", "integrate_dct", "frankot_chellappa", "integrate_fc",
     "BILATERAL_TOL", "BILATERAL_STEP_REDUCTION", "BILATERAL_GRAZING_NZ", "BILATERAL_WEIGHT_FLOOR",

@@ -17,7 +17,7 @@ from photostereo.errors import PhotostereoError
 from photostereo.integrate._multigrid import GridLaplacian
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
-__all__ = ["IntegrationResult", "height_range"]
+__all__ = ["COMPONENT_PIXELS_LISTED", "IntegrationResult", "height_range"]
 
 
 @dataclass(frozen=True)
@@ -46,6 +46,14 @@ class IntegrationResult:
         (``n_z <= 0``; under ``perspective``, away from the pixel's ray): no
         visible surface has such a normal, and its slope would be integrated as a
         needle. Their height is NaN.
+    components : int
+        The 4-connected parts of the integrated pixels. The normals do not tell how
+        high separate parts lie relative to one another: ``lsq`` and ``bilateral``
+        give each part zero mean height, the perspective methods the mean depth,
+        ``dct`` and ``fc`` join them by flat ground across the bounding box. Their
+        offsets are arbitrary wherever this is more than 1.
+    component_pixels : tuple of int
+        The pixel counts of the :data:`COMPONENT_PIXELS_LISTED` largest parts, largest first.
     height_range : dict or None
         Percentiles of the returned height (or depth) over the integrated pixels:
         ``{"min", "p1", "p50", "p99", "max"}``; after
@@ -84,6 +92,8 @@ class IntegrationResult:
     tolerance: float | None = None
     converged: bool = True
     facing_away: int = 0
+    components: int = 1
+    component_pixels: tuple = ()
     height_range: dict | None = None
     weights: dict | None = None
     extras: dict = field(default_factory=dict)
@@ -120,6 +130,21 @@ def _check_inputs(normals, mask, facing=None) -> tuple[np.ndarray, np.ndarray, i
         raise PhotostereoError(f"normals: all {int(mask.sum())} pixels of the mask face away from the camera "
                                "(n_z <= 0): flipped normals?")
     return normals, mask & ~away, int(away.sum())
+
+
+COMPONENT_PIXELS_LISTED = 10
+"""How many parts' sizes :attr:`IntegrationResult.component_pixels` lists (a mask may have thousands)."""
+
+
+def _surface_parts(height: np.ndarray) -> dict:
+    """``components`` and ``component_pixels`` of :class:`IntegrationResult` for a returned (H, W) height.
+
+    The parts are the 4-connected components of the finite heights (the pairs of
+    the integrators' equations), so that a part's height is tied to itself only.
+    """
+    labels, count = ndimage.label(np.isfinite(height))  # the default structure is 4-connectivity
+    sizes = np.sort(np.bincount(labels.ravel())[1:])[::-1]
+    return {"components": int(count), "component_pixels": tuple(int(n) for n in sizes[:COMPONENT_PIXELS_LISTED])}
 
 
 def height_range(height: np.ndarray) -> dict:

@@ -17,7 +17,7 @@ from photostereo.conventions import normals_to_gradients
 from photostereo.errors import PhotostereoError
 from photostereo.integrate._common import (
     IntegrationResult, _check_inputs, _crop_start, _default_maxiter, _Grid, _grid, _normal_equations_rhs, _rms,
-    _solve_pairs, _to_image, _zero_mean, height_range,
+    _solve_pairs, _surface_parts, _to_image, _zero_mean, height_range,
 )
 from photostereo.integrate._multigrid import PairwiseLaplacian
 
@@ -334,6 +334,7 @@ def _bilateral_result(method: str, run: _BilateralRun, grid: _Grid, mask, start:
         converged=run.converged,
         facing_away=facing_away,
         height_range=height_range(height),
+        **_surface_parts(height),
         weights=_bilateral_weight_maps(run, grid, mask),
         extras={**options, "cg_iterations": run.cg_iterations, "energies": run.energies,
                 "height_changes": run.changes},

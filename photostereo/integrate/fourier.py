@@ -8,7 +8,8 @@ import numpy as np
 
 from photostereo.conventions import normals_to_gradients
 from photostereo.integrate._common import (
-    IntegrationResult, _check_inputs, _grid, _pair_misfits, _pair_targets, _rms, _to_image, height_range,
+    IntegrationResult, _check_inputs, _grid, _pair_misfits, _pair_targets, _rms, _surface_parts, _to_image,
+    height_range,
 )
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
@@ -30,6 +31,7 @@ def _finish_box(z_box, grid, mask, p, q, method, start, facing_away):
     return height, IntegrationResult(
         method=method, iterations=0, residual=residual,
         seconds=time.perf_counter() - start, facing_away=facing_away, height_range=height_range(height),
+        **_surface_parts(height),
     )
 
 

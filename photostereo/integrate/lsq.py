@@ -15,7 +15,7 @@ from photostereo.conventions import check_array, normals_to_gradients
 from photostereo.errors import PhotostereoError
 from photostereo.integrate._common import (
     IntegrationResult, _check_inputs, _crop_start, _default_maxiter, _grid, _pair_misfits, _pair_targets,
-    _retimed, _rms, _solve_pairs, _to_image, _zero_mean, height_range,
+    _retimed, _rms, _solve_pairs, _surface_parts, _to_image, _zero_mean, height_range,
 )
 from photostereo.integrate._multigrid import GridLaplacian, PairwiseLaplacian
 
@@ -138,13 +138,15 @@ def integrate_gradients_lsq(
     z, iterations, converged = _solve_pairs(wx, wy, gx, gy, rtol, _default_maxiter(maxiter, grid), start_height,
                                             solver, progress)
     residual = _rms(_pair_misfits(z, grid, gx, gy))
-    return _to_image(_zero_mean(z, grid), mask), IntegrationResult(
+    height = _to_image(_zero_mean(z, grid), mask)
+    return height, IntegrationResult(
         method="lsq",
         iterations=iterations,
         residual=residual,
         seconds=time.perf_counter() - start,
         tolerance=rtol,
         converged=converged,
+        **_surface_parts(height),
     )
 
 
