@@ -2663,8 +2663,26 @@ def write_npy(path, array: np.ndarray) -> None:
             np.save(fh, np.asarray(array))
 
 
+def _finite_json(value):
+    """``value`` with NumPy scalars and arrays as Python values and every NaN or infinity as None."""
+    if isinstance(value, dict):
+        return {key: _finite_json(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite_json(item) for item in value]
+    if isinstance(value, np.ndarray):
+        return _finite_json(value.tolist())
+    if isinstance(value, np.generic):
+        return _finite_json(value.item())
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
 def write_json(path, data) -> None:
-    """Write JSON atomically (NumPy scalars and arrays converted).
+    """Write JSON atomically (NumPy scalars and arrays converted; NaN and infinities as null).
+
+    Python's ``json`` writes NaN and Infinity, which RFC 8259 does not allow and strict
+    readers (JavaScript's ``JSON.parse``) refuse: they are written as null.
 
     References
     ----------
@@ -2687,17 +2705,13 @@ def write_json(path, data) -> None:
     >>> tmp.cleanup()
     """
 
-    def default(obj):
-        if isinstance(obj, np.generic):
-            return obj.item()
-        if isinstance(obj, np.ndarray):
-            return obj.tolist()
+    def default(obj):  # NumPy values are converted by _finite_json already
         if isinstance(obj, Path):
             return str(obj)
         raise TypeError(f"not JSON serialisable: {type(obj)}")
 
     with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(data, indent=2, default=default) + "\n")
+        tmp.write_text(json.dumps(_finite_json(data), indent=2, default=default, allow_nan=False) + "\n")
 
 
 def write_diligent(folder, raw_images, light_directions, light_intensities=None, mask=None,

@@ -97,9 +97,9 @@ def _jsonable(value):
     if isinstance(value, (list, tuple)):
         return [_jsonable(v) for v in value]
     if isinstance(value, np.ndarray):
-        return value.tolist()
+        return _jsonable(value.tolist())
     if isinstance(value, np.generic):
-        return value.item()
+        return _jsonable(value.item())  # a NumPy NaN is a float NaN once unwrapped
     if isinstance(value, float) and not np.isfinite(value):
         return None
     return value

@@ -1,0 +1,52 @@
+"""What a reconstruction folder holds, read back: report.json is strict JSON."""
+
+import json
+
+import numpy as np
+import pytest
+
+from photostereo import synthetic as sy
+
+
+@pytest.fixture(scope="module")
+def sphere_result():
+    from photostereo.pipeline import reconstruct
+
+    stack = sy.render(sy.sphere((24, 24)), sy.ring_lights(8, polar_deg=45.0)).to_stack()
+    return reconstruct(stack, "lambertian-robust", shape_aware=None, make_mesh=False)
+
+
+def strict_json(text: str):
+    """Parse as RFC 8259 does: NaN and Infinity are not JSON (Python's json module accepts them)."""
+
+    def refuse(constant):
+        raise ValueError(f"not JSON: {constant}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_report_has_no_nan_or_infinity_from_numpy_values(sphere_result, tmp_path):
+    from photostereo.output import write_outputs
+
+    # NumPy scalars and short arrays reach the report from the estimators' info.
+    sphere_result.estimate.info.update(probe_scalar=np.float64("nan"), probe_float32=np.float32("inf"),
+                                       probe_array=np.array([1.5, np.nan, -np.inf]),
+                                       probe_list=[np.float64("nan"), 2.0])
+    try:
+        write_outputs(tmp_path, sphere_result)
+    finally:
+        for key in ("probe_scalar", "probe_float32", "probe_array", "probe_list"):
+            sphere_result.estimate.info.pop(key)
+    report = strict_json((tmp_path / "report.json").read_text())
+    estimation = report["estimation"]
+    assert estimation["probe_scalar"] is None and estimation["probe_float32"] is None
+    assert estimation["probe_array"] == [1.5, None, None]
+    assert estimation["probe_list"] == [None, 2.0]
+
+
+def test_write_json_writes_strict_json(tmp_path):
+    from photostereo.io import write_json
+
+    write_json(tmp_path / "a.json", {"residual": float("nan"), "range": np.array([0.0, np.inf]),
+                                     "value": np.float32(2.5)})
+    assert strict_json((tmp_path / "a.json").read_text()) == {"residual": None, "range": [0.0, None], "value": 2.5}
