@@ -182,7 +182,8 @@ def run(args) -> int:
                 "components": result.components,
                 "component_pixels": result.component_pixels,
                 "height_range": result.height_range,
-                **({"depth_range": result.extras["depth_range"]} if K is not None else {}),
+                **({"mean_depth": result.extras["mean_depth"], "depth_range": result.extras["depth_range"]}
+                   if K is not None else {}),
                 "iterations": result.iterations,
                 "converged": result.converged,
                 "residual": result.residual,

@@ -222,6 +222,14 @@ def write_outputs(folder, result, *, mesh_format: str = "ply", command: str = "r
         progress(total, total)
 
 
+def height_label(result) -> str:
+    """The colour bar's label of ``height.png``: pixels, or with a camera matrix the units of its mean depth."""
+    extras = getattr(result.integration, "extras", None) or {}
+    if "mean_depth" not in extras:
+        return "height (px, +z toward the camera)"
+    return f"camera-frame z (units of the mean depth {extras['mean_depth']:g}; the camera at 0)"
+
+
 def _file_writers(folder: Path, result, mesh_format: str) -> list:
     """One callable per output file of :func:`write_outputs` other than ``report.json``, each writing its file."""
     from photostereo.conventions import normals_to_rgb16
@@ -249,8 +257,8 @@ def _file_writers(folder: Path, result, mesh_format: str) -> list:
         values = getattr(est, name)
         if values is not None and (name != "roughness" or result.model not in LAMBERTIAN):
             writers.append(lambda name=name, values=values: write_npy(folder / f"{name}.npy", values))
-    writers.append(lambda: plot_maps({"height": result.height}, folder / "height.png",
-                                     "height (px, +z toward the camera)", "Height", cmap="viridis"))
+    writers.append(lambda: plot_maps({"height": result.height}, folder / "height.png", height_label(result),
+                                     "Height", cmap="viridis"))
     if est.roughness is not None and result.model not in LAMBERTIAN:
         unit = est.info.get("roughness_unit")
         label = "Oren-Nayar sigma (rad)" if unit == "sigma_rad" else "roughness r (0 to 1)"

@@ -262,10 +262,12 @@ def test_reconstruct_refuses_a_bad_camera_option(sphere_stack, tmp_path, capsys,
     assert not out.exists()
 
 
-@pytest.mark.parametrize("command", ["reconstruct", "integrate"])
-def test_the_reported_height_range_is_that_of_the_written_height(sphere_stack, tmp_path, command):
-    """With --K, height.npy holds camera-frame z (= -depth): report.json's height range must be its range,
-    not the depth's (which has the other sign), and the depth's range is given under its own name."""
+def run_with_a_camera(command, sphere_stack, tmp_path, *options):
+    """Run ``reconstruct`` on the sphere, or ``integrate`` on its normals, with --K (fx 5000).
+
+    Returns what report.json says of the integration (reconstruct's ``integration``,
+    integrate's whole report; ``extras`` flattened in) and height.npy as float64.
+    """
     from photostereo.cli.main import main
 
     np.savetxt(tmp_path / "K.txt", [[5000.0, 0, 17.5], [0, 5000.0, 19.5], [0, 0, 1]])
@@ -277,15 +279,29 @@ def test_the_reported_height_range_is_that_of_the_written_height(sphere_stack, t
         assert main(["reconstruct", str(sphere_stack), "-o", str(first), "--model", "lambertian-robust",
                      "--quiet"]) == 0
         argv = ["integrate", str(first / "normals.npy")]
-    assert main(argv + ["-o", str(out), "--K", str(tmp_path / "K.txt"), "--mean-depth", "100", "--quiet"]) == 0
+    assert main([*argv, "-o", str(out), "--K", str(tmp_path / "K.txt"), *options, "--quiet"]) == 0
     report = json.loads((out / "report.json").read_text())
     integration = report["integration"] if command == "reconstruct" else report
-    height = np.load(out / "height.npy").astype(np.float64)
+    return {**integration, **integration.get("extras", {})}, np.load(out / "height.npy").astype(np.float64)
+
+
+@pytest.mark.parametrize("command", ["reconstruct", "integrate"])
+def test_the_reported_height_range_is_that_of_the_written_height(sphere_stack, tmp_path, command):
+    """With --K, height.npy holds camera-frame z (= -depth): report.json's height range must be its range,
+    not the depth's (which has the other sign), and the depth's range is given under its own name."""
+    integration, height = run_with_a_camera(command, sphere_stack, tmp_path, "--mean-depth", "100")
     values = height[np.isfinite(height)]
     assert values.max() < -90.0  # the surface lies near z = -100
     assert integration["height_range"]["min"] == pytest.approx(values.min(), abs=1e-4)
     assert integration["height_range"]["max"] == pytest.approx(values.max(), abs=1e-4)
     assert integration["height_range"]["p50"] == pytest.approx(np.median(values), abs=1e-4)
-    depth_range = integration["extras"]["depth_range"] if command == "reconstruct" else integration["depth_range"]
-    assert depth_range["min"] == pytest.approx(-values.max(), abs=1e-4)
-    assert depth_range["max"] == pytest.approx(-values.min(), abs=1e-4)
+    assert integration["depth_range"]["min"] == pytest.approx(-values.max(), abs=1e-4)
+    assert integration["depth_range"]["max"] == pytest.approx(-values.min(), abs=1e-4)
+
+
+@pytest.mark.parametrize("command", ["reconstruct", "integrate"])
+def test_the_report_gives_the_mean_depth_used_also_by_default(sphere_stack, tmp_path, command):
+    """The height's scale under --K is the mean depth, fx unless given: report.json says which was used."""
+    integration, height = run_with_a_camera(command, sphere_stack, tmp_path)
+    assert integration["mean_depth"] == 5000.0
+    assert np.nanmean(height) == pytest.approx(-5000.0, rel=1e-3)

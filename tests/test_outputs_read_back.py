@@ -50,3 +50,31 @@ def test_write_json_writes_strict_json(tmp_path):
     write_json(tmp_path / "a.json", {"residual": float("nan"), "range": np.array([0.0, np.inf]),
                                      "value": np.float32(2.5)})
     assert strict_json((tmp_path / "a.json").read_text()) == {"residual": None, "range": [0.0, None], "value": 2.5}
+
+
+@pytest.mark.parametrize("camera", [None, "K"])
+def test_the_height_figure_names_the_unit_of_the_height(tmp_path, monkeypatch, camera):
+    """Orthographic heights are in pixels; with K the height is camera-frame z in the mean depth's units."""
+    import photostereo.figures
+    from photostereo.output import write_outputs
+    from photostereo.pipeline import reconstruct
+
+    labels = {}
+    drawn = photostereo.figures.plot_maps
+
+    def spy(maps, path, label, *args, **kwargs):
+        labels[path.name] = label
+        return drawn(maps, path, label, *args, **kwargs)
+
+    monkeypatch.setattr(photostereo.figures, "plot_maps", spy)
+    stack = sy.render(sy.sphere((24, 24)), sy.ring_lights(8, polar_deg=45.0)).to_stack()
+    options = {} if camera is None else {"K": np.array([[500.0, 0, 11.5], [0, 500.0, 11.5], [0, 0, 1]]),
+                                         "mean_depth": 80.0}
+    result = reconstruct(stack, "lambertian-robust", shape_aware=None, make_mesh=False, integrate_options=options)
+    write_outputs(tmp_path, result)
+    if camera is None:
+        assert labels["height.png"] == "height (px, +z toward the camera)"
+    else:
+        assert float(np.nanmax(result.height)) < -70.0
+        assert "px" not in labels["height.png"] and "camera-frame z" in labels["height.png"]
+        assert "mean depth 80" in labels["height.png"]

@@ -337,7 +337,8 @@ def integrate_perspective(
     # integrate_gradients_lsq takes d/dx (x = +col) and d/dy (y = -row).
     log_depth, lsq = integrate_gradients_lsq(g_col, -g_row, mask, rtol=rtol, maxiter=maxiter, progress=progress)
     depth = _to_image(_depth_of_log_depth(log_depth[mask].astype(np.float64), _grid(mask), mean_depth), mask)
-    return depth, _retimed(lsq, start, method="perspective", facing_away=away, height_range=height_range(depth))
+    return depth, _retimed(lsq, start, method="perspective", facing_away=away, height_range=height_range(depth),
+                           extras={"mean_depth": mean_depth})
 
 
 def _checked_perspective_inputs(normals, mask, K, mean_depth):
@@ -483,7 +484,8 @@ def integrate_perspective_bilateral(
     depth = _to_image(_depth_of_log_depth(run.z[grid.inside] / fx, grid, mean_depth), mask)
     return depth, _bilateral_result(
         "perspective-bilateral", run, grid, mask, start, cg_rtol,
-        {"k": k, "tol": tol, "grazing_cos": grazing_cos, "cg_maxiter": cg_maxiter, "weights_from": weights_from},
+        {"k": k, "tol": tol, "grazing_cos": grazing_cos, "cg_maxiter": cg_maxiter, "weights_from": weights_from,
+         "mean_depth": mean_depth},
         away, depth)
 
 
