@@ -29,8 +29,8 @@ from photostereo.errors import PhotostereoError, PhotostereoWarning
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = [
-    "FRAME", "VIEW", "BT601_WEIGHTS", "MAD_TO_SD", "UNIT_TOLERANCE", "check_array", "shown", "check_type",
-    "check_option", "check_int", "check_number", "check_numbers", "check_path", "check_keywords",
+    "FRAME", "PINHOLE_HEIGHTS", "VIEW", "BT601_WEIGHTS", "MAD_TO_SD", "UNIT_TOLERANCE", "check_array", "shown",
+    "check_type", "check_option", "check_int", "check_number", "check_numbers", "check_path", "check_keywords",
     "check_light_directions", "normalize", "pixel_to_camera_xy", "check_field_of_view",
     "normals_to_gradients", "gradients_to_normals", "normals_to_rgb16", "rgb16_to_normals",
     "to_grey"
@@ -41,6 +41,11 @@ FRAME = ("orthographic camera, view vector v = (0, 0, 1); x to the right, y up, 
          "arrays [row, col] with row 0 at the top (+x = +col, +y = -row); lights are unit vectors from the "
          "surface toward the light; normals unit and outward; heights in pixels along +z")
 """The frame in one line, as ``report.json`` states it."""
+
+PINHOLE_HEIGHTS = ("with a camera matrix K (a pinhole camera), the height is the camera-frame z of the points "
+                   "back-projected through K, the camera at the origin and the surface at z < 0, in the units of "
+                   "the mean depth (integration.extras.mean_depth), and the mesh vertices are those points")
+"""What :data:`FRAME` adds in ``report.json`` where the height was integrated under a pinhole camera."""
 
 VIEW = np.array([0.0, 0.0, 1.0])
 """(3,) float64: the orthographic view vector, from the surface toward the camera."""

@@ -154,7 +154,7 @@ def build_report(result, *, command: str = "reconstruct", parameters: dict | Non
         "integrator": result.integrator,
         "parameters": {"roughness_mode": options.get("roughness_mode", "scene"),
                        "max_iter": options.get("max_iter"), **options, **(parameters or {})},
-        "frame": conventions.FRAME,
+        "frame": conventions.FRAME + (f"; {conventions.PINHOLE_HEIGHTS}" if _pinhole(result) else ""),
         "stack": result.stack_info,
         "pixels": {"mask": mask_pixels, "valid": int(est.valid.sum()),
                    "invalid": mask_pixels - int(est.valid.sum()),
@@ -222,12 +222,16 @@ def write_outputs(folder, result, *, mesh_format: str = "ply", command: str = "r
         progress(total, total)
 
 
+def _pinhole(result) -> bool:
+    """Whether the reconstruction's height was integrated under a pinhole camera (with K)."""
+    return str(getattr(result.integration, "method", "")).startswith("perspective")
+
+
 def height_label(result) -> str:
     """The colour bar's label of ``height.png``: pixels, or with a camera matrix the units of its mean depth."""
-    extras = getattr(result.integration, "extras", None) or {}
-    if "mean_depth" not in extras:
+    if not _pinhole(result):
         return "height (px, +z toward the camera)"
-    return f"camera-frame z (units of the mean depth {extras['mean_depth']:g}; the camera at 0)"
+    return f"camera-frame z (units of the mean depth {result.integration.extras['mean_depth']:g}; the camera at 0)"
 
 
 def _file_writers(folder: Path, result, mesh_format: str) -> list:

@@ -78,3 +78,21 @@ def test_the_height_figure_names_the_unit_of_the_height(tmp_path, monkeypatch, c
         assert float(np.nanmax(result.height)) < -70.0
         assert "px" not in labels["height.png"] and "camera-frame z" in labels["height.png"]
         assert "mean depth 80" in labels["height.png"]
+
+
+@pytest.mark.parametrize("camera", [None, "K"])
+def test_the_report_frame_says_what_the_heights_are(tmp_path, camera):
+    """report.json's frame says heights in pixels; with K they are camera-frame z in the mean depth's units."""
+    from photostereo.conventions import FRAME
+    from photostereo.output import write_outputs
+    from photostereo.pipeline import reconstruct
+
+    stack = sy.render(sy.sphere((24, 24)), sy.ring_lights(8, polar_deg=45.0)).to_stack()
+    options = {} if camera is None else {"K": np.array([[500.0, 0, 11.5], [0, 500.0, 11.5], [0, 0, 1]])}
+    write_outputs(tmp_path, reconstruct(stack, "lambertian-robust", shape_aware=None, make_mesh=False,
+                                        integrate_options=options))
+    frame = strict_json((tmp_path / "report.json").read_text())["frame"]
+    if camera is None:
+        assert frame == FRAME
+    else:
+        assert frame.startswith(FRAME) and "integration.extras.mean_depth" in frame and "z < 0" in frame
