@@ -14,8 +14,11 @@ the mean of their two gradients (the trapezoid rule),
   (row + 1 is y - 1 because y is up),
 
 with ``p = dz/dx = -n_x/n_z`` and ``q = dz/dy = -n_y/n_z``. The normals carry no
-information about a constant offset, so each connected component of the mask is
-returned with zero mean height.
+information about a constant offset: ``lsq`` and ``bilateral`` return each
+4-connected component of the mask with zero mean height (the perspective methods at
+the mean depth), ``dct`` and ``fc`` the whole mask with zero mean, its components
+joined by the flat ground of the bounding box. Either way the components' offsets
+are arbitrary; ``IntegrationResult.components`` counts them.
 
 Every method leaves out of the mask the pixels whose normal faces away from the
 camera (``n_z <= 0``): no visible surface has such a normal, and its slope,
