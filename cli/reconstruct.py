@@ -91,9 +91,11 @@ def register(subparsers) -> None:
 
 
 def stack_inputs(args, files) -> list:
-    """Every file and folder a run on this stack reads (OUTDIR may neither be nor contain one)."""
-    return [args.stack, args.lights, args.intensities, args.mask, *files.image_paths, files.mask_path,
-            files.normals_gt_path, files.source.get("light_directions"), files.source.get("light_intensities")]
+    """Every file and folder a run on this stack reads (OUTDIR may neither be nor contain one), the
+    camera matrix of ``reconstruct --K`` included (``compare`` has none)."""
+    return [args.stack, args.lights, args.intensities, args.mask, getattr(args, "K", None), *files.image_paths,
+            files.mask_path, files.normals_gt_path, files.source.get("light_directions"),
+            files.source.get("light_intensities")]
 
 
 def load_described(files, args, progress: Progress):

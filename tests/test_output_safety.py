@@ -170,12 +170,21 @@ def intensities_folder(stack, tmp_path):
     return ["--intensities", folder / "i.txt"], folder
 
 
+def camera_folder(stack, tmp_path):
+    folder = tmp_path / "camera"
+    folder.mkdir()
+    h, w = SHAPE
+    np.savetxt(folder / "K.txt", [[500.0, 0, (w - 1) / 2], [0, 500.0, (h - 1) / 2], [0, 0, 1]])
+    return ["--K", folder / "K.txt"], folder
+
+
 @pytest.mark.parametrize("case, words", [
     ("stack", "is the input"),
     ("parent", "contains the input"),
     (calibration_folder, "is the input"),
     (mask_folder, "contains the input"),
     (intensities_folder, "contains the input"),
+    (camera_folder, "contains the input"),
     ("cwd", "is the working directory"),
     ("home", "is the home folder"),
 ])
