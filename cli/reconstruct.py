@@ -194,6 +194,16 @@ def _check_options(args) -> int:
             raise PhotostereoError(f"--{name.replace('_', '-')}: must be at least 1, got {value}")
     if args.cache_dir is not None and not Path(args.cache_dir).is_dir():
         raise PhotostereoError(f"{args.cache_dir}: --cache-dir is not a folder")
+    if args.cache_dir is not None:
+        import os
+
+        cache, out = Path(os.path.realpath(args.cache_dir)), Path(os.path.realpath(args.output))
+        # The OUTDIR is moved into place, or replaced whole by --force, only if unchanged since the start.
+        if cache == out or out in cache.parents:
+            where = "is" if cache == out else "is inside"
+            raise PhotostereoError(f"{args.cache_dir}: --cache-dir {where} the OUTDIR {args.output}, which the run "
+                                   "replaces whole; put the image cache elsewhere, or leave --cache-dir out (the "
+                                   "default is the run's temporary folder)")
     explicit_shape_aware = _passes_asked_for(args)
     if explicit_shape_aware and args.model == "lambertian":
         raise PhotostereoError("--shape-aware: the official 'lambertian' baseline uses every observation; "

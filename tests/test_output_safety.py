@@ -430,3 +430,20 @@ def test_running_out_of_memory_names_the_memory_option(stack, tmp_path, capfd, d
     line = one_error_line(err)
     assert code == 2 and words in line and "lower --memory (now 2G)" in line
     assert not out.exists() and beside(out) == []
+
+
+@pytest.mark.parametrize("inside", [False, True])
+def test_an_image_cache_inside_outdir_is_refused_before_the_work(stack, tmp_path, capfd, inside):
+    """A cache made and removed inside the OUTDIR that --force replaces changed that folder: the whole run's
+    results were discarded at the end ('was changed during the run'). It is refused up front instead."""
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "old.txt").write_text("old")
+    cache = out / "cache" if inside else out
+    cache.mkdir(exist_ok=True)
+    before = snapshot(tmp_path)
+    code, err = run(capfd, "reconstruct", stack, "-o", out, *FAST, "--tile-rows", "5", "--cache-dir", cache,
+                    "--force")
+    line = one_error_line(err)
+    assert code == 2 and "--cache-dir" in line and "OUTDIR" in line, line
+    assert snapshot(tmp_path) == before
