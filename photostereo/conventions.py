@@ -399,7 +399,8 @@ def _annotation_names(annotation) -> set[str]:
 
 UNIT_TOLERANCE = 1e-3
 """Light vectors whose length is off 1 by more than this are not unit: a reader
-normalises them with a warning, an :class:`~photostereo.stack.ImageStack` refuses them."""
+normalises them with a warning, an :class:`~photostereo.stack.ImageStack` refuses them.
+The integrators normalise the normals so far from unit length (:mod:`photostereo.integrate`)."""
 
 
 def _length_words(length: float) -> str:

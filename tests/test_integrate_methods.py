@@ -18,6 +18,15 @@ from integrate_helpers import grid_xy, rmse_best_offset, sphere_in_front_of_a_ca
 # ------------------------------------------------------------------------------ signs
 
 
+def cap_normals(size: int, rim: float, radius: float):
+    """The normals (size, size, 3) of a sphere cap (radius in px) over a centred disc, and that disc's mask."""
+    x, y = grid_xy(size, size)
+    centre = (size - 1) / 2
+    r2 = (x - centre) ** 2 + (y - centre) ** 2
+    z = np.sqrt(np.maximum(radius**2 - r2, 1.0))
+    return gradients_to_normals(-(x - centre) / z, -(y - centre) / z), r2 < rim**2
+
+
 @pytest.mark.parametrize("method", METHODS)
 class TestSigns:
     def test_plane_with_positive_p_rises_to_the_right(self, method):
@@ -32,12 +41,7 @@ class TestSigns:
         np.testing.assert_allclose(np.diff(height, axis=0), -0.2, atol=1e-4)
 
     def test_sphere_cap_is_highest_in_the_middle(self, method):
-        h = w = 41
-        x, y = grid_xy(h, w)
-        r2 = (x - 20) ** 2 + (y - 20) ** 2
-        mask = r2 < 15**2
-        z = np.sqrt(np.maximum(30.0**2 - r2, 0))
-        n = gradients_to_normals(-(x - 20) / z, -(y - 20) / z)
+        n, mask = cap_normals(41, rim=15.0, radius=30.0)
         height, _ = integrate(n, mask, method=method)
         assert height[20, 20] == pytest.approx(np.nanmax(height), abs=1e-3)
         assert height[20, 20] - height[20, 6] > 3.0
@@ -257,3 +261,17 @@ def test_the_commands_warn_of_separate_parts_and_report_them(tmp_path, capsys, c
     report = json.loads((out / "report.json").read_text())
     integration = report["integration"] if command == "reconstruct" else report
     assert integration["components"] == 3 and integration["component_pixels"] == list(sizes)
+
+
+@pytest.mark.parametrize("method", [*METHODS, "perspective lsq", "perspective bilateral"])
+def test_normals_of_other_lengths_integrate_as_their_directions(method):
+    """A normals file need not hold unit vectors (an albedo-scaled or 8-bit-decoded map): every method must
+    integrate the directions. The bilateral weights read n_z (the cosine to the view) as if unit."""
+    normals, mask = cap_normals(40, rim=16.0, radius=22.0)
+    lengths = np.random.default_rng(0).uniform(0.3, 1.0, (*mask.shape, 1))
+    options = {}
+    if method.startswith("perspective"):
+        options["K"] = np.array([[80.0, 0.0, 19.5], [0.0, 80.0, 19.5], [0.0, 0.0, 1.0]])
+    unit, _ = integrate(normals, mask, method=method.split()[-1], **options)
+    scaled, _ = integrate(normals * lengths, mask, method=method.split()[-1], **options)
+    np.testing.assert_allclose(scaled[mask], unit[mask], rtol=1e-5, atol=1e-4)

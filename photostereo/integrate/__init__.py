@@ -84,7 +84,8 @@ def integrate(
     Parameters
     ----------
     normals : (H, W, 3) float
-        Unit normals in the camera frame; finite on the mask.
+        Normals in the camera frame, finite on the mask; vectors not of unit length
+        (more than :data:`~photostereo.conventions.UNIT_TOLERANCE` off) are normalised.
     mask : (H, W) bool
     method : str
         ``"lsq"`` (:func:`integrate_lsq`), ``"dct"`` (:func:`integrate_dct`),

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy import ndimage
 
-from photostereo.conventions import check_array
+from photostereo.conventions import UNIT_TOLERANCE, check_array
 from photostereo.errors import PhotostereoError
 from photostereo.integrate._multigrid import GridLaplacian
 
@@ -109,9 +109,9 @@ class IntegrationResult:
 def _check_inputs(normals, mask, facing=None) -> tuple[np.ndarray, np.ndarray, int]:
     """Check normals (H, W, 3) and mask (H, W) bool.
 
-    Returns float64 normals, the mask without the pixels whose normal faces away
-    (``n_z <= 0``, or not ``facing(normals)`` when that callable is given), and
-    how many those were.
+    Returns float64 normals, of unit length on the mask, the mask without the pixels
+    whose normal faces away (``n_z <= 0``, or not ``facing(normals)`` when that
+    callable is given), and how many those were.
     """
     dims: dict = {}
     normals = check_array("normals", normals, ("H", "W", 3), dtype_kind="fiu", dims=dims)
@@ -125,6 +125,7 @@ def _check_inputs(normals, mask, facing=None) -> tuple[np.ndarray, np.ndarray, i
             f"normals: {int(bad.sum())} pixels inside the mask are NaN or infinite; "
             "remove them from the mask"
         )
+    normals = _unit_on_mask(normals, mask)
     away = mask & ~(normals[..., 2] > 0 if facing is None else facing(normals))
     if away.all(where=mask):
         raise PhotostereoError(f"normals: all {int(mask.sum())} pixels of the mask face away from the camera "
@@ -134,6 +135,24 @@ def _check_inputs(normals, mask, facing=None) -> tuple[np.ndarray, np.ndarray, i
 
 COMPONENT_PIXELS_LISTED = 10
 """How many parts' sizes :attr:`IntegrationResult.component_pixels` lists (a mask may have thousands)."""
+
+
+def _unit_on_mask(normals: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(H, W, 3) float64 ``normals`` with the mask's vectors of other than unit length made unit.
+
+    A normals file may hold scaled vectors (an albedo-scaled map, a decoded 8-bit one). The
+    slopes do not depend on the length, but the bilateral and perspective weights read ``n_z``
+    (the cosine to the view) as if unit. Vectors within :data:`UNIT_TOLERANCE` of unit length
+    are kept as they are (float32 normals are unit to about 1e-7), zero vectors stay zero (they
+    face away).
+    """
+    length = np.linalg.norm(normals, axis=-1)
+    rescale = mask & (np.abs(length - 1.0) > UNIT_TOLERANCE) & (length > 0)
+    if not rescale.any():
+        return normals
+    normals = normals.copy()
+    normals[rescale] /= length[rescale][:, None]
+    return normals
 
 
 def _surface_parts(height: np.ndarray) -> dict:
