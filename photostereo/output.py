@@ -294,7 +294,10 @@ def save(reconstruction, outdir, *, force: bool = False, mesh_format: str = "ply
     outdir : str or os.PathLike
         The folder to create.
     force : bool
-        Replace a non-empty ``outdir`` (only once the new one is complete).
+        Replace a non-empty ``outdir`` (only once the new one is complete). An
+        ``outdir`` that is or holds a file or folder the stack was read from (its
+        folder, listing, lights, intensities, mask, ground truth), the working
+        directory or the home folder is refused all the same, as by ``reconstruct``.
     mesh_format : {"ply", "obj", "stl", "glb"}
 
     Returns
@@ -304,8 +307,9 @@ def save(reconstruction, outdir, *, force: bool = False, mesh_format: str = "ply
     Raises
     ------
     PhotostereoError
-        A bad argument, a non-empty ``outdir`` without ``force``, or a folder
-        that cannot be written.
+        A bad argument, a non-empty ``outdir`` without ``force``, an ``outdir``
+        that is or holds what the stack was read from, or a folder that cannot be
+        written.
 
     References
     ----------
@@ -335,6 +339,15 @@ def save(reconstruction, outdir, *, force: bool = False, mesh_format: str = "ply
     check_path("outdir", outdir)
     check_type("force", force, (bool, np.bool_), "True or False")
     check_option("mesh_format", mesh_format, tuple(MESH_FORMATS.values()))
-    with atomic_directory(outdir, force=force) as tmp:
+    with atomic_directory(outdir, force=force, reads=stack_paths(reconstruction.stack_info)) as tmp:
         write_outputs(tmp, reconstruction, mesh_format=mesh_format, command="photostereo.save")
     return Path(outdir)
+
+
+STACK_PATH_KEYS = ("folder", "listing", "light_directions", "light_intensities", "mask", "normals_gt")
+"""The entries of a stack's ``source`` (:func:`stack_summary`) that name the files and folders it was read from."""
+
+
+def stack_paths(stack_info: dict) -> list[str]:
+    """The files and folders a reconstruction's stack was read from, which :func:`save` may not write over."""
+    return [stack_info[key] for key in STACK_PATH_KEYS if isinstance(stack_info.get(key), str)]

@@ -96,3 +96,21 @@ def test_the_report_frame_says_what_the_heights_are(tmp_path, camera):
         assert frame == FRAME
     else:
         assert frame.startswith(FRAME) and "integration.extras.mean_depth" in frame and "z < 0" in frame
+
+
+@pytest.mark.parametrize("target", ["stack", "parent"])
+def test_save_never_replaces_the_stack_it_was_made_from(tmp_path, target):
+    """``photostereo reconstruct --force`` refuses an OUTDIR that is or holds its inputs; ``photostereo.save``
+    with ``force=True`` replaced the stack folder, images and all."""
+    import photostereo as ps
+    from photostereo.errors import PhotostereoError
+
+    sy.write_scene(sy.render(sy.sphere((24, 24)), sy.ring_lights(8, polar_deg=45.0)), tmp_path / "stack")
+    result = ps.reconstruct(ps.load_stack(tmp_path / "stack"), "lambertian-robust", shape_aware=None,
+                            make_mesh=False)
+    before = sorted(p.name for p in (tmp_path / "stack").iterdir())
+    outdir = tmp_path / "stack" if target == "stack" else tmp_path
+    with pytest.raises(PhotostereoError, match="which this run reads"):
+        ps.save(result, outdir, force=True)
+    assert sorted(p.name for p in (tmp_path / "stack").iterdir()) == before
+    assert "001.png" in before
