@@ -57,7 +57,12 @@ MEAN_DEPTH_NEEDS_K = "--mean-depth: sets the depth of a perspective camera; give
 
 
 def read_normals_file(path, key: str = "Normal_gt") -> np.ndarray:
-    """(H, W, 3) float64 normals from a .npy or .mat file; raises PhotostereoError naming it."""
+    """(H, W, 3) float64 normals from a .npy or .mat file; raises PhotostereoError naming it.
+
+    Integers are refused: a normal's components are fractions in [-1, 1], so an integer
+    array is an encoded image (``(n + 1) / 2`` times full scale), whose every vector would
+    face the camera.
+    """
     from photostereo.io import check_regular_file, read_normals_mat, read_npy
 
     path = check_regular_file(path, "normals file")
@@ -68,6 +73,10 @@ def read_normals_file(path, key: str = "Normal_gt") -> np.ndarray:
     if normals.ndim != 3 or normals.shape[2] != 3 or normals.dtype.kind not in "fiu":
         raise PhotostereoError(f"{path}: expected (H, W, 3) numeric normals, got {_dtype_words(normals.dtype)} "
                                f"of shape {normals.shape}")
+    if normals.dtype.kind in "iu":
+        raise PhotostereoError(f"{path}: holds integers ({normals.dtype}), not normals, whose components are "
+                               "fractions in [-1, 1]: an encoded normal image? Decode it to n = value / full scale "
+                               "* 2 - 1 (photostereo.conventions.rgb16_to_normals for 16-bit) and save floats")
     return normals.astype(np.float64)
 
 

@@ -454,3 +454,19 @@ def test_one_pixel_tall_stack_is_named_as_such():
         height_to_mesh(np.zeros((1, 7)))
     with pytest.raises(PhotostereoError, match="one pixel wide"):
         height_to_mesh(np.zeros((7, 1)))
+
+
+@pytest.mark.parametrize("command", ["evaluate", "integrate"])
+def test_integer_normals_are_refused_as_an_encoded_image(tmp_path, capsys, command):
+    """A normal map saved as its 16-bit encoding ((n + 1) / 2 * 65535, uint16) was integrated as vectors of
+    components 0-65535, all facing the camera: a mesh of nothing like the surface, without a word."""
+    from photostereo.conventions import normals_to_rgb16
+
+    folder = diligent_folder(tmp_path / "s")
+    np.save(tmp_path / "n.npy", normals_to_rgb16(small_scene().normals))
+    args = [str(tmp_path / "n.npy"), str(folder)] if command == "evaluate" else \
+        [str(tmp_path / "n.npy"), "-o", str(tmp_path / "out"), "--quiet"]
+    assert main([command, *args]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and "n.npy: " in err[0] and "integers (uint16)" in err[0], err
+    assert not (tmp_path / "out").exists()
