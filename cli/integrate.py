@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from photostereo.cli.main import SUBCOMMANDS
-from photostereo.cli.progress import warn_integration_unconverged
+from photostereo.cli.progress import warn_integration_parts, warn_integration_unconverged
 from photostereo.errors import PhotostereoError, PhotostereoWarning
 
 OUTPUT_FILES = {
@@ -57,7 +57,12 @@ MEAN_DEPTH_NEEDS_K = "--mean-depth: sets the depth of a perspective camera; give
 
 
 def read_normals_file(path, key: str = "Normal_gt") -> np.ndarray:
-    """(H, W, 3) float64 normals from a .npy or .mat file; raises PhotostereoError naming it."""
+    """(H, W, 3) float64 normals from a .npy or .mat file; raises PhotostereoError naming it.
+
+    Integers are refused: a normal's components are fractions in [-1, 1], so an integer
+    array is an encoded image (``(n + 1) / 2`` times full scale), whose every vector would
+    face the camera.
+    """
     from photostereo.io import check_regular_file, read_normals_mat, read_npy
 
     path = check_regular_file(path, "normals file")
@@ -68,6 +73,10 @@ def read_normals_file(path, key: str = "Normal_gt") -> np.ndarray:
     if normals.ndim != 3 or normals.shape[2] != 3 or normals.dtype.kind not in "fiu":
         raise PhotostereoError(f"{path}: expected (H, W, 3) numeric normals, got {_dtype_words(normals.dtype)} "
                                f"of shape {normals.shape}")
+    if normals.dtype.kind in "iu":
+        raise PhotostereoError(f"{path}: holds integers ({normals.dtype}), not normals, whose components are "
+                               "fractions in [-1, 1]: an encoded normal image? Decode it to n = value / full scale "
+                               "* 2 - 1 (photostereo.conventions.rgb16_to_normals for 16-bit) and save floats")
     return normals.astype(np.float64)
 
 
@@ -123,7 +132,7 @@ def _checked_camera_matrix(path, shape) -> np.ndarray:
 
 def run(args) -> int:
     from photostereo.cli.progress import Progress
-    from photostereo.integrate import PERSPECTIVE_METHODS, backproject, check_mean_depth, integrate
+    from photostereo.integrate import PERSPECTIVE_METHODS, camera_frame_height, check_mean_depth, integrate
     from photostereo.io import write_json, write_npy
     from photostereo.mesh import export_mesh, height_to_mesh
     from photostereo.outdir import atomic_directory
@@ -159,9 +168,9 @@ def run(args) -> int:
             else:
                 options["mean_depth"] = args.mean_depth
                 depth, result = integrate(normals, mask, method=args.method, K=K, progress=bar, **options)
-                points = backproject(depth, K)
-                height = points[..., 2]
+                points, height, result = camera_frame_height(depth, K, result)
         warn_integration_unconverged(result, args.method)
+        warn_integration_parts(result, args.method)
         with progress.stage("mesh", "meshing"):
             mesh = height_to_mesh(height, mask, points=points)
         with progress.stage("write", f"writing {out}"):
@@ -179,7 +188,11 @@ def run(args) -> int:
                 "K": None if K is None else K.tolist(),
                 "pixels": int(mask.sum()),
                 "facing_away": result.facing_away,
+                "components": result.components,
+                "component_pixels": result.component_pixels,
                 "height_range": result.height_range,
+                **({"mean_depth": result.extras["mean_depth"], "depth_range": result.extras["depth_range"]}
+                   if K is not None else {}),
                 "iterations": result.iterations,
                 "converged": result.converged,
                 "residual": result.residual,

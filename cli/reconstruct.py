@@ -8,7 +8,7 @@ from contextlib import ExitStack
 from pathlib import Path
 
 from photostereo.cli.main import SUBCOMMANDS
-from photostereo.cli.progress import Progress, warn_integration_unconverged, warn_unconverged
+from photostereo.cli.progress import Progress, warn_integration_parts, warn_integration_unconverged, warn_unconverged
 
 
 def add_stack_arguments(parser) -> None:
@@ -91,9 +91,11 @@ def register(subparsers) -> None:
 
 
 def stack_inputs(args, files) -> list:
-    """Every file and folder a run on this stack reads (OUTDIR may neither be nor contain one)."""
-    return [args.stack, args.lights, args.intensities, args.mask, *files.image_paths, files.mask_path,
-            files.normals_gt_path, files.source.get("light_directions"), files.source.get("light_intensities")]
+    """Every file and folder a run on this stack reads (OUTDIR may neither be nor contain one), the
+    camera matrix of ``reconstruct --K`` included (``compare`` has none)."""
+    return [args.stack, args.lights, args.intensities, args.mask, getattr(args, "K", None), *files.image_paths,
+            files.mask_path, files.normals_gt_path, files.source.get("light_directions"),
+            files.source.get("light_intensities")]
 
 
 def load_described(files, args, progress: Progress):
@@ -192,6 +194,16 @@ def _check_options(args) -> int:
             raise PhotostereoError(f"--{name.replace('_', '-')}: must be at least 1, got {value}")
     if args.cache_dir is not None and not Path(args.cache_dir).is_dir():
         raise PhotostereoError(f"{args.cache_dir}: --cache-dir is not a folder")
+    if args.cache_dir is not None:
+        import os
+
+        cache, out = Path(os.path.realpath(args.cache_dir)), Path(os.path.realpath(args.output))
+        # The OUTDIR is moved into place, or replaced whole by --force, only if unchanged since the start.
+        if cache == out or out in cache.parents:
+            where = "is" if cache == out else "is inside"
+            raise PhotostereoError(f"{args.cache_dir}: --cache-dir {where} the OUTDIR {args.output}, which the run "
+                                   "replaces whole; put the image cache elsewhere, or leave --cache-dir out (the "
+                                   "default is the run's temporary folder)")
     explicit_shape_aware = _passes_asked_for(args)
     if explicit_shape_aware and args.model == "lambertian":
         raise PhotostereoError("--shape-aware: the official 'lambertian' baseline uses every observation; "
@@ -305,6 +317,7 @@ def run(args) -> int:
             progress.say(result.estimate.info["roughness_evidence"]["summary"])
         warn_unconverged(result.estimate)
         warn_integration_unconverged(result.integration, args.integrator)
+        warn_integration_parts(result.integration, args.integrator)
         with progress.stage("write", f"writing {out}"):
             write_outputs(tmp, result, args, progress.timings, time.perf_counter() - start,
                           {"memory_budget": budget, "tile_rows": rows}, progress.fraction("files written"))

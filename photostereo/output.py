@@ -97,9 +97,9 @@ def _jsonable(value):
     if isinstance(value, (list, tuple)):
         return [_jsonable(v) for v in value]
     if isinstance(value, np.ndarray):
-        return value.tolist()
+        return _jsonable(value.tolist())
     if isinstance(value, np.generic):
-        return value.item()
+        return _jsonable(value.item())  # a NumPy NaN is a float NaN once unwrapped
     if isinstance(value, float) and not np.isfinite(value):
         return None
     return value
@@ -154,7 +154,7 @@ def build_report(result, *, command: str = "reconstruct", parameters: dict | Non
         "integrator": result.integrator,
         "parameters": {"roughness_mode": options.get("roughness_mode", "scene"),
                        "max_iter": options.get("max_iter"), **options, **(parameters or {})},
-        "frame": conventions.FRAME,
+        "frame": conventions.FRAME + (f"; {conventions.PINHOLE_HEIGHTS}" if _pinhole(result) else ""),
         "stack": result.stack_info,
         "pixels": {"mask": mask_pixels, "valid": int(est.valid.sum()),
                    "invalid": mask_pixels - int(est.valid.sum()),
@@ -222,6 +222,18 @@ def write_outputs(folder, result, *, mesh_format: str = "ply", command: str = "r
         progress(total, total)
 
 
+def _pinhole(result) -> bool:
+    """Whether the reconstruction's height was integrated under a pinhole camera (with K)."""
+    return str(getattr(result.integration, "method", "")).startswith("perspective")
+
+
+def height_label(result) -> str:
+    """The colour bar's label of ``height.png``: pixels, or with a camera matrix the units of its mean depth."""
+    if not _pinhole(result):
+        return "height (px, +z toward the camera)"
+    return f"camera-frame z (units of the mean depth {result.integration.extras['mean_depth']:g}; the camera at 0)"
+
+
 def _file_writers(folder: Path, result, mesh_format: str) -> list:
     """One callable per output file of :func:`write_outputs` other than ``report.json``, each writing its file."""
     from photostereo.conventions import normals_to_rgb16
@@ -249,8 +261,8 @@ def _file_writers(folder: Path, result, mesh_format: str) -> list:
         values = getattr(est, name)
         if values is not None and (name != "roughness" or result.model not in LAMBERTIAN):
             writers.append(lambda name=name, values=values: write_npy(folder / f"{name}.npy", values))
-    writers.append(lambda: plot_maps({"height": result.height}, folder / "height.png",
-                                     "height (px, +z toward the camera)", "Height", cmap="viridis"))
+    writers.append(lambda: plot_maps({"height": result.height}, folder / "height.png", height_label(result),
+                                     "Height", cmap="viridis"))
     if est.roughness is not None and result.model not in LAMBERTIAN:
         unit = est.info.get("roughness_unit")
         label = "Oren-Nayar sigma (rad)" if unit == "sigma_rad" else "roughness r (0 to 1)"
@@ -282,7 +294,10 @@ def save(reconstruction, outdir, *, force: bool = False, mesh_format: str = "ply
     outdir : str or os.PathLike
         The folder to create.
     force : bool
-        Replace a non-empty ``outdir`` (only once the new one is complete).
+        Replace a non-empty ``outdir`` (only once the new one is complete). An
+        ``outdir`` that is or holds a file or folder the stack was read from (its
+        folder, listing, lights, intensities, mask, ground truth), the working
+        directory or the home folder is refused all the same, as by ``reconstruct``.
     mesh_format : {"ply", "obj", "stl", "glb"}
 
     Returns
@@ -292,8 +307,9 @@ def save(reconstruction, outdir, *, force: bool = False, mesh_format: str = "ply
     Raises
     ------
     PhotostereoError
-        A bad argument, a non-empty ``outdir`` without ``force``, or a folder
-        that cannot be written.
+        A bad argument, a non-empty ``outdir`` without ``force``, an ``outdir``
+        that is or holds what the stack was read from, or a folder that cannot be
+        written.
 
     References
     ----------
@@ -323,6 +339,15 @@ def save(reconstruction, outdir, *, force: bool = False, mesh_format: str = "ply
     check_path("outdir", outdir)
     check_type("force", force, (bool, np.bool_), "True or False")
     check_option("mesh_format", mesh_format, tuple(MESH_FORMATS.values()))
-    with atomic_directory(outdir, force=force) as tmp:
+    with atomic_directory(outdir, force=force, reads=stack_paths(reconstruction.stack_info)) as tmp:
         write_outputs(tmp, reconstruction, mesh_format=mesh_format, command="photostereo.save")
     return Path(outdir)
+
+
+STACK_PATH_KEYS = ("folder", "listing", "light_directions", "light_intensities", "mask", "normals_gt")
+"""The entries of a stack's ``source`` (:func:`stack_summary`) that name the files and folders it was read from."""
+
+
+def stack_paths(stack_info: dict) -> list[str]:
+    """The files and folders a reconstruction's stack was read from, which :func:`save` may not write over."""
+    return [stack_info[key] for key in STACK_PATH_KEYS if isinstance(stack_info.get(key), str)]

@@ -14,8 +14,11 @@ the mean of their two gradients (the trapezoid rule),
   (row + 1 is y - 1 because y is up),
 
 with ``p = dz/dx = -n_x/n_z`` and ``q = dz/dy = -n_y/n_z``. The normals carry no
-information about a constant offset, so each connected component of the mask is
-returned with zero mean height.
+information about a constant offset: ``lsq`` and ``bilateral`` return each
+4-connected component of the mask with zero mean height (the perspective methods at
+the mean depth), ``dct`` and ``fc`` the whole mask with zero mean, its components
+joined by the flat ground of the bounding box. Either way the components' offsets
+are arbitrary; ``IntegrationResult.components`` counts them.
 
 Every method leaves out of the mask the pixels whose normal faces away from the
 camera (``n_z <= 0``): no visible surface has such a normal, and its slope,
@@ -39,7 +42,7 @@ import numpy as np
 
 from photostereo.conventions import check_keywords, check_option, check_type
 from photostereo.errors import PhotostereoError
-from photostereo.integrate._common import IntegrationResult, height_range
+from photostereo.integrate._common import COMPONENT_PIXELS_LISTED, IntegrationResult, height_range
 from photostereo.integrate.bilateral import (
     BILATERAL_GRAZING_NZ, BILATERAL_STEP_REDUCTION, BILATERAL_TOL, BILATERAL_WEIGHT_FLOOR, BILATERAL_WEIGHTS_FROM,
     integrate_bilateral,
@@ -48,8 +51,8 @@ from photostereo.integrate.fourier import frankot_chellappa, integrate_dct, inte
 from photostereo.integrate.lsq import LSQ_RTOL, integrate_gradients_lsq, integrate_lsq
 from photostereo.integrate.perspective import (
     MEAN_DEPTH_RANGE, PERSPECTIVE_GRAZING_COS, PERSPECTIVE_REBUILD_EVERY, PERSPECTIVE_STEP_REDUCTION, PERSPECTIVE_TOL,
-    PERSPECTIVE_WEIGHTS_FROM, backproject, check_camera_matrix, check_mean_depth, integrate_perspective,
-    integrate_perspective_bilateral, log_depth_gradients,
+    PERSPECTIVE_WEIGHTS_FROM, backproject, camera_frame_height, check_camera_matrix, check_mean_depth,
+    integrate_perspective, integrate_perspective_bilateral, log_depth_gradients,
 )
 
 METHODS = ("lsq", "dct", "fc", "bilateral")
@@ -60,7 +63,7 @@ PERSPECTIVE_METHODS = ("lsq", "bilateral")
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = [
-    "METHODS", "PERSPECTIVE_METHODS", "IntegrationResult", "integrate", "height_range",
+    "METHODS", "PERSPECTIVE_METHODS", "IntegrationResult", "COMPONENT_PIXELS_LISTED", "integrate", "height_range",
     "LSQ_RTOL", "integrate_gradients_lsq", "integrate_lsq",
     "poisson_dct", "integrate_dct", "frankot_chellappa", "integrate_fc",
     "BILATERAL_TOL", "BILATERAL_STEP_REDUCTION", "BILATERAL_GRAZING_NZ", "BILATERAL_WEIGHT_FLOOR",
@@ -68,6 +71,7 @@ __all__ = [
     "PERSPECTIVE_GRAZING_COS", "PERSPECTIVE_WEIGHTS_FROM", "PERSPECTIVE_TOL", "PERSPECTIVE_STEP_REDUCTION",
     "PERSPECTIVE_REBUILD_EVERY", "MEAN_DEPTH_RANGE", "check_camera_matrix", "check_mean_depth",
     "log_depth_gradients", "integrate_perspective", "integrate_perspective_bilateral", "backproject",
+    "camera_frame_height",
 ]
 
 
@@ -80,7 +84,8 @@ def integrate(
     Parameters
     ----------
     normals : (H, W, 3) float
-        Unit normals in the camera frame; finite on the mask.
+        Normals in the camera frame, finite on the mask; vectors not of unit length
+        (more than :data:`~photostereo.conventions.UNIT_TOLERANCE` off) are normalised.
     mask : (H, W) bool
     method : str
         ``"lsq"`` (:func:`integrate_lsq`), ``"dct"`` (:func:`integrate_dct`),

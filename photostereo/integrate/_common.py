@@ -12,12 +12,12 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy import ndimage
 
-from photostereo.conventions import check_array
+from photostereo.conventions import UNIT_TOLERANCE, check_array
 from photostereo.errors import PhotostereoError
 from photostereo.integrate._multigrid import GridLaplacian
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
-__all__ = ["IntegrationResult", "height_range"]
+__all__ = ["COMPONENT_PIXELS_LISTED", "IntegrationResult", "height_range"]
 
 
 @dataclass(frozen=True)
@@ -46,9 +46,18 @@ class IntegrationResult:
         (``n_z <= 0``; under ``perspective``, away from the pixel's ray): no
         visible surface has such a normal, and its slope would be integrated as a
         needle. Their height is NaN.
+    components : int
+        The 4-connected parts of the integrated pixels. The normals do not tell how
+        high separate parts lie relative to one another: ``lsq`` and ``bilateral``
+        give each part zero mean height, the perspective methods the mean depth,
+        ``dct`` and ``fc`` join them by flat ground across the bounding box. Their
+        offsets are arbitrary wherever this is more than 1.
+    component_pixels : tuple of int
+        The pixel counts of the :data:`COMPONENT_PIXELS_LISTED` largest parts, largest first.
     height_range : dict or None
         Percentiles of the returned height (or depth) over the integrated pixels:
-        ``{"min", "p1", "p50", "p99", "max"}``.
+        ``{"min", "p1", "p50", "p99", "max"}``; after
+        :func:`~photostereo.integrate.camera_frame_height`, of the camera-frame z.
     weights : dict of str to (H, W) float32, or None
         ``bilateral`` only: the weight of each pixel's one-sided equation toward
         ``"x+"`` (right), ``"x-"`` (left), ``"y+"`` (up) and ``"y-"`` (down), NaN
@@ -83,6 +92,8 @@ class IntegrationResult:
     tolerance: float | None = None
     converged: bool = True
     facing_away: int = 0
+    components: int = 1
+    component_pixels: tuple = ()
     height_range: dict | None = None
     weights: dict | None = None
     extras: dict = field(default_factory=dict)
@@ -98,9 +109,9 @@ class IntegrationResult:
 def _check_inputs(normals, mask, facing=None) -> tuple[np.ndarray, np.ndarray, int]:
     """Check normals (H, W, 3) and mask (H, W) bool.
 
-    Returns float64 normals, the mask without the pixels whose normal faces away
-    (``n_z <= 0``, or not ``facing(normals)`` when that callable is given), and
-    how many those were.
+    Returns float64 normals, of unit length on the mask, the mask without the pixels
+    whose normal faces away (``n_z <= 0``, or not ``facing(normals)`` when that
+    callable is given), and how many those were.
     """
     dims: dict = {}
     normals = check_array("normals", normals, ("H", "W", 3), dtype_kind="fiu", dims=dims)
@@ -114,11 +125,45 @@ def _check_inputs(normals, mask, facing=None) -> tuple[np.ndarray, np.ndarray, i
             f"normals: {int(bad.sum())} pixels inside the mask are NaN or infinite; "
             "remove them from the mask"
         )
+    normals = _unit_on_mask(normals, mask)
     away = mask & ~(normals[..., 2] > 0 if facing is None else facing(normals))
     if away.all(where=mask):
         raise PhotostereoError(f"normals: all {int(mask.sum())} pixels of the mask face away from the camera "
                                "(n_z <= 0): flipped normals?")
     return normals, mask & ~away, int(away.sum())
+
+
+COMPONENT_PIXELS_LISTED = 10
+"""How many parts' sizes :attr:`IntegrationResult.component_pixels` lists (a mask may have thousands)."""
+
+
+def _unit_on_mask(normals: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(H, W, 3) float64 ``normals`` with the mask's vectors of other than unit length made unit.
+
+    A normals file may hold scaled vectors (an albedo-scaled map, a decoded 8-bit one). The
+    slopes do not depend on the length, but the bilateral and perspective weights read ``n_z``
+    (the cosine to the view) as if unit. Vectors within :data:`UNIT_TOLERANCE` of unit length
+    are kept as they are (float32 normals are unit to about 1e-7), zero vectors stay zero (they
+    face away).
+    """
+    length = np.linalg.norm(normals, axis=-1)
+    rescale = mask & (np.abs(length - 1.0) > UNIT_TOLERANCE) & (length > 0)
+    if not rescale.any():
+        return normals
+    normals = normals.copy()
+    normals[rescale] /= length[rescale][:, None]
+    return normals
+
+
+def _surface_parts(height: np.ndarray) -> dict:
+    """``components`` and ``component_pixels`` of :class:`IntegrationResult` for a returned (H, W) height.
+
+    The parts are the 4-connected components of the finite heights (the pairs of
+    the integrators' equations), so that a part's height is tied to itself only.
+    """
+    labels, count = ndimage.label(np.isfinite(height))  # the default structure is 4-connectivity
+    sizes = np.sort(np.bincount(labels.ravel())[1:])[::-1]
+    return {"components": int(count), "component_pixels": tuple(int(n) for n in sizes[:COMPONENT_PIXELS_LISTED])}
 
 
 def height_range(height: np.ndarray) -> dict:
