@@ -172,14 +172,20 @@ def run(args) -> int:
         warn_integration_unconverged(result, args.method)
         warn_integration_parts(result, args.method)
         with progress.stage("mesh", "meshing"):
-            mesh = height_to_mesh(height, mask, points=points)
+            try:
+                mesh, mesh_skipped = height_to_mesh(height, mask, points=points), None
+            except PhotostereoError as exc:  # a mask too thin to triangulate: keep the height
+                mesh, mesh_skipped = None, str(exc)
+        if mesh_skipped:
+            warnings.warn(f"no mesh: {mesh_skipped}; the other outputs are written", PhotostereoWarning)
         with progress.stage("write", f"writing {out}"):
             write_npy(tmp / "height.npy", height.astype(np.float32))
             if K is not None:
                 write_npy(tmp / "depth.npy", depth)
             if result.weights is not None:
                 write_npy(tmp / "weights.npy", np.stack([result.weights[s] for s in ("x+", "x-", "y+", "y-")]))
-            export_mesh(mesh, tmp / f"mesh.{args.mesh_format}")
+            if mesh is not None:
+                export_mesh(mesh, tmp / f"mesh.{args.mesh_format}")
             write_json(tmp / "report.json", {
                 "normals": str(args.normals),
                 "mask": None if args.mask is None else str(args.mask),
@@ -197,6 +203,7 @@ def run(args) -> int:
                 "converged": result.converged,
                 "residual": result.residual,
                 "tolerance": result.tolerance,
+                **({"mesh_skipped": mesh_skipped} if mesh_skipped else {}),
                 "seconds": {**progress.timings, "total": time.perf_counter() - start},
                 "files": {path.name: OUTPUT_FILES.get(path.name, OUTPUT_FILES["mesh.ply"])
                           for path in sorted(tmp.iterdir())},

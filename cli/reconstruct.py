@@ -318,6 +318,10 @@ def run(args) -> int:
         warn_unconverged(result.estimate)
         warn_integration_unconverged(result.integration, args.integrator)
         warn_integration_parts(result.integration, args.integrator)
+        if result.mesh_skipped:
+            from photostereo.errors import PhotostereoWarning
+
+            warnings.warn(f"no mesh: {result.mesh_skipped}; the other outputs are written", PhotostereoWarning)
         with progress.stage("write", f"writing {out}"):
             write_outputs(tmp, result, args, progress.timings, time.perf_counter() - start,
                           {"memory_budget": budget, "tile_rows": rows}, progress.fraction("files written"))

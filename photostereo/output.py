@@ -163,6 +163,7 @@ def build_report(result, *, command: str = "reconstruct", parameters: dict | Non
         "integration": result.integration,
         "timings_s": {**timings, "total": sum(timings.values()) if seconds is None else seconds},
         "errors_deg": result.error_stats,
+        **({"mesh_skipped": result.mesh_skipped} if getattr(result, "mesh_skipped", None) else {}),
         "outputs": {name: describe_file(name) for name in written} if written is not None else OUTPUT_FILES,
     })
 

@@ -34,6 +34,9 @@ class Reconstruction:
     integration : object
         The integrator's result object (method, iterations, residual, seconds).
     mesh : trimesh.Trimesh or None
+    mesh_skipped : str or None
+        Why no mesh was made although one was asked for (the mesher's message: the
+        valid pixels hold no 2x2 block to triangulate); the rest is complete.
     error : (H, W) float64 or None
         Angular error in degrees where the stack has ground truth.
     error_stats : dict or None
@@ -78,6 +81,7 @@ class Reconstruction:
     integrator: str = "lsq"
     estimate_options: dict = field(default_factory=dict)
     stack_info: dict = field(default_factory=dict)
+    mesh_skipped: str | None = None
 
     def __repr__(self) -> str:
         est = self.estimate
@@ -87,7 +91,7 @@ class Reconstruction:
         chosen = est.info.get("model", self.model)
         model = repr(self.model) + (f" (chose {chosen!r})" if chosen != self.model else "")
         mesh = (f"mesh {len(self.mesh.vertices)} vertices, {len(self.mesh.faces)} faces"
-                if self.mesh is not None else "no mesh")
+                if self.mesh is not None else "no mesh" + (f" ({self.mesh_skipped})" if self.mesh_skipped else ""))
         error = (f", angular error mean {self.error_stats['mean']:.3g} deg, median {self.error_stats['median']:.3g} deg"
                  if self.error_stats else "")
         return (f"Reconstruction(model {model}, {w}x{h} px, {int(est.valid.sum())} valid pixels, {span},\n"
@@ -661,6 +665,8 @@ def reconstruct(
         camera), the height is the camera-frame z of the back-projected depth, and
         the mesh its points.
     make_mesh : bool
+        Whether to build the mesh; one the valid pixels cannot give (no 2x2 block) is
+        left out and said in ``mesh_skipped``, not raised, so the estimate is not lost.
     progress : object, optional
         Something with a ``stage(name, what)`` context manager (the CLI's
         progress reporter); stages are timed either way.
@@ -768,11 +774,14 @@ def reconstruct(
         height, integration, points = integrated or _integrate_estimate(est, integrator, integrate_options)
     timings["integrate"] = time.perf_counter() - t0
 
-    mesh = None
+    mesh = mesh_skipped = None
     if make_mesh:
         t0 = time.perf_counter()
         with stage("mesh", "building the mesh"):
-            mesh = height_to_mesh(height, est.valid, vertex_colors=albedo_colours(est.albedo), points=points)
+            try:
+                mesh = height_to_mesh(height, est.valid, vertex_colors=albedo_colours(est.albedo), points=points)
+            except PhotostereoError as exc:  # a mask too thin to triangulate: keep the normals and height
+                mesh_skipped = str(exc)
         timings["mesh"] = time.perf_counter() - t0
 
     error = stats = None
@@ -781,7 +790,8 @@ def reconstruct(
         stats = error_statistics(error[stack.mask])
     return Reconstruction(estimate=est, height=height, integration=integration, mesh=mesh,
                           error=error, error_stats=stats, timings=timings, model=model, integrator=integrator,
-                          estimate_options=dict(estimate_options or {}), stack_info=stack_summary(stack))
+                          estimate_options=dict(estimate_options or {}), stack_info=stack_summary(stack),
+                          mesh_skipped=mesh_skipped)
 
 
 def _check_some_pixel(est: NormalEstimate, stack: ImageStack) -> None:

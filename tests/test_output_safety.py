@@ -447,3 +447,50 @@ def test_an_image_cache_inside_outdir_is_refused_before_the_work(stack, tmp_path
     line = one_error_line(err)
     assert code == 2 and "--cache-dir" in line and "OUTDIR" in line, line
     assert snapshot(tmp_path) == before
+
+
+@pytest.mark.parametrize("banded", [False, True])
+def test_a_mask_too_thin_to_mesh_keeps_the_other_results(stack, tmp_path, capfd, banded):
+    """A mask whose valid pixels hold no 2x2 block cannot be meshed. The mesher's error came after the
+    estimation and integration and threw their results away (exit 2, nothing written); now the mesh alone
+    is left out, said in a warning and in report.json."""
+    import json
+
+    import cv2
+
+    mask = np.zeros(SHAPE, np.uint8)
+    mask[SHAPE[0] // 2, 3:-3] = 255  # one row of pixels
+    cv2.imwrite(str(stack / "mask.png"), mask)
+    out = tmp_path / "out"
+    code, err = run(capfd, "reconstruct", stack, "-o", out, *FAST, *(["--tile-rows", "5"] if banded else []))
+    warnings = [line for line in err.splitlines() if line.startswith("photostereo: warning: no mesh: ")]
+    assert code == 0 and len(warnings) == 1 and "2x2 block" in warnings[0], err
+    names = sorted(p.name for p in out.iterdir())
+    assert not [name for name in names if name.startswith("mesh.")]
+    assert {"normals.npy", "albedo.npy", "height.npy", "valid.npy", "report.json"} <= set(names)
+    normals = np.load(out / "normals.npy")
+    assert np.isfinite(normals[SHAPE[0] // 2, 3:-3]).all() and np.isfinite(np.load(out / "height.npy")).sum() > 0
+    report = json.loads((out / "report.json").read_text())
+    assert "2x2 block" in report["mesh_skipped"] and not [n for n in report["outputs"] if n.startswith("mesh.")]
+
+
+def test_integrate_keeps_the_height_of_a_mask_too_thin_to_mesh(tmp_path, capfd):
+    """``photostereo integrate`` on the same kind of mask: the height is written, the mesh left out and said."""
+    import json
+
+    import cv2
+
+    normals = np.zeros(SHAPE + (3,), np.float32)
+    normals[..., 2] = 1.0
+    np.save(tmp_path / "normals.npy", normals)
+    mask = np.zeros(SHAPE, np.uint8)
+    mask[3:-3, SHAPE[1] // 2] = 255  # one column of pixels
+    cv2.imwrite(str(tmp_path / "mask.png"), mask)
+    out = tmp_path / "out"
+    code, err = run(capfd, "integrate", tmp_path / "normals.npy", "--mask", tmp_path / "mask.png", "-o", out,
+                    "--quiet")
+    assert code == 0 and "photostereo: warning: no mesh: " in err, err
+    names = sorted(p.name for p in out.iterdir())
+    assert "height.npy" in names and not [name for name in names if name.startswith("mesh.")]
+    assert np.isfinite(np.load(out / "height.npy")).sum() == SHAPE[0] - 6
+    assert "2x2 block" in json.loads((out / "report.json").read_text())["mesh_skipped"]
