@@ -205,8 +205,8 @@ def run(args) -> int:
                 "tolerance": result.tolerance,
                 **({"mesh_skipped": mesh_skipped} if mesh_skipped else {}),
                 "seconds": {**progress.timings, "total": time.perf_counter() - start},
-                "files": {path.name: OUTPUT_FILES.get(path.name, OUTPUT_FILES["mesh.ply"])
-                          for path in sorted(tmp.iterdir())},
+                "files": {name: OUTPUT_FILES.get(name, OUTPUT_FILES["mesh.ply"])
+                          for name in sorted([path.name for path in tmp.iterdir()] + ["report.json"])},
             })
     if result.facing_away:
         warnings.warn(f"{args.normals}: {result.facing_away} of {int(mask.sum())} pixels left out, their normals "

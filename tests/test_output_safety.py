@@ -493,4 +493,6 @@ def test_integrate_keeps_the_height_of_a_mask_too_thin_to_mesh(tmp_path, capfd):
     names = sorted(p.name for p in out.iterdir())
     assert "height.npy" in names and not [name for name in names if name.startswith("mesh.")]
     assert np.isfinite(np.load(out / "height.npy")).sum() == SHAPE[0] - 6
-    assert "2x2 block" in json.loads((out / "report.json").read_text())["mesh_skipped"]
+    report = json.loads((out / "report.json").read_text())
+    assert "2x2 block" in report["mesh_skipped"]
+    assert sorted(report["files"]) == names  # report.json among them, as reconstruct's outputs list it
