@@ -17,8 +17,9 @@ def angular_error(normals: np.ndarray, normals_gt: np.ndarray, mask: np.ndarray)
     """Per-pixel angle between estimated and ground-truth normals.
 
     Follows the DiLiGenT protocol, the angle ``acos(n_gt . n_est)`` over the mask
-    (computed as ``atan2(|n_gt x n_est|, n_gt . n_est)``, equal for unit vectors). Zero-length ground-truth normals and missing (NaN) estimates inside the
-    mask score 90 degrees, so invalid pixels are never silently dropped.
+    (computed as ``atan2(|n_gt x n_est|, n_gt . n_est)``, equal for unit vectors). Zero-length ground-truth normals and missing estimates inside the
+    mask score 90 degrees, so invalid pixels are never silently dropped; a vector with
+    any NaN or infinite component (estimate or ground truth) counts as zero-length.
 
     Parameters
     ----------
@@ -50,13 +51,14 @@ def angular_error(normals: np.ndarray, normals_gt: np.ndarray, mask: np.ndarray)
     normals = check_array("normals", normals, ("H", "W", 3), dtype_kind="f", dims=dims)
     normals_gt = check_array("normals_gt", normals_gt, ("H", "W", 3), dtype_kind="f", dims=dims)
     mask = check_array("mask", mask, ("H", "W"), dtype_kind="b", dims=dims)
-    est = np.nan_to_num(normals.astype(np.float64), nan=0.0)
-    gt = normals_gt.astype(np.float64)
+    degenerate = _no_direction(normals) | _no_direction(normals_gt)
+    # Zeroed, a vector without a direction gives a finite angle, replaced by 90 below.
+    est = np.where(degenerate[..., None], 0.0, normals.astype(np.float64))
+    gt = np.where(degenerate[..., None], 0.0, normals_gt.astype(np.float64))
     # atan2(|a x b|, a . b) is the same angle as acos(a . b) for unit vectors but
     # stays accurate near 0 deg for float32 inputs, whose norms are off by ~1e-7.
     cross = np.linalg.norm(np.cross(est, gt), axis=-1)
     err = np.degrees(np.arctan2(cross, np.sum(est * gt, axis=-1)))
-    degenerate = (np.linalg.norm(est, axis=-1) < 1e-6) | (np.linalg.norm(gt, axis=-1) < 1e-6)
     err[degenerate] = 90.0
     return np.where(mask, err, np.nan)
 
@@ -117,7 +119,7 @@ def evaluate_normals(normals: np.ndarray, normals_gt: np.ndarray, mask: np.ndarr
 
 
 def missing_normals(normals: np.ndarray, mask: np.ndarray) -> int:
-    """How many pixels of ``mask`` have no normal (NaN or zero length): :func:`angular_error`
+    """How many pixels of ``mask`` have no normal (zero length, or a NaN or infinite component): :func:`angular_error`
     scores each 90 degrees, so a figure that counts them should say how many there are.
 
     Parameters
@@ -142,8 +144,17 @@ def missing_normals(normals: np.ndarray, mask: np.ndarray) -> int:
     dims: dict = {}
     normals = check_array("normals", normals, ("H", "W", 3), dtype_kind="f", dims=dims)
     mask = check_array("mask", mask, ("H", "W"), dtype_kind="b", dims=dims)
-    lengths = np.linalg.norm(np.nan_to_num(normals[mask].astype(np.float64), nan=0.0), axis=1)
-    return int((lengths < 1e-6).sum())
+    return int(_no_direction(normals[mask]).sum())
+
+
+def _no_direction(vectors: np.ndarray) -> np.ndarray:
+    """(..., 3) vectors to (...) bool: True where a vector has no direction, zero length or
+    a NaN or infinite component (zeroing only the NaN of ``[nan, 0, 1]`` would score it as
+    ``(0, 0, 1)``, a normal the estimate never gave)."""
+    vectors = np.asarray(vectors, dtype=np.float64)
+    finite = np.isfinite(vectors).all(axis=-1)
+    lengths = np.linalg.norm(np.where(finite[..., None], vectors, 0.0), axis=-1)
+    return ~finite | (lengths < 1e-6)
 
 
 def error_map_rgb(error_deg: np.ndarray, max_deg: float = 45.0) -> np.ndarray:

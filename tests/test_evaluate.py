@@ -33,3 +33,28 @@ def test_bad_shapes_and_colour_map():
     rgb = error_map_rgb(np.array([[0.0, 45.0, np.nan]]))
     assert rgb.shape == (1, 3, 3) and rgb.dtype == np.uint8
     assert (rgb[0, 2] == 0).all() and not np.array_equal(rgb[0, 0], rgb[0, 1])
+
+
+def test_non_finite_vectors_score_90_and_count_as_missing():
+    """A normal with any NaN or infinite component has no direction: before, [nan, 0, 1] was
+    scored 0 deg as if it were (0, 0, 1) and [inf, 0, 1] scored 90 deg without being counted
+    missing; a NaN ground-truth normal left the figures (648 pixels scored as 598)."""
+    import warnings
+
+    from photostereo.evaluate import missing_normals
+
+    gt = np.zeros((1, 4, 3))
+    gt[..., 2] = 1
+    est = gt.copy()
+    est[0, 0] = [np.nan, 0, 1]
+    est[0, 1] = [np.inf, 0, 1]
+    gt_with_nan = gt.copy()
+    gt_with_nan[0, 2] = [np.nan, 0, 1]
+    mask = np.ones((1, 4), bool)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no overflow warning from the infinite component
+        assert angular_error(est, gt, mask)[0].tolist() == [90.0, 90.0, 0.0, 0.0]
+        assert missing_normals(est, mask) == 2
+        err = angular_error(gt, gt_with_nan, mask)
+    assert err[0].tolist() == [0.0, 0.0, 90.0, 0.0]
+    assert error_statistics(err)["pixels"] == 4
