@@ -24,7 +24,7 @@ def run(args) -> int:
 
     from photostereo.cli.integrate import read_normals_file
     from photostereo.errors import PhotostereoError
-    from photostereo.evaluate import evaluate_normals, missing_normals
+    from photostereo.evaluate import check_ground_truth_facing, evaluate_normals, missing_normals
     from photostereo.io import check_regular_file, read_mask, read_normals_mat
 
     path = Path(args.normals)
@@ -39,6 +39,7 @@ def run(args) -> int:
         mask = read_mask(mask_path, gt.shape[:2])
     else:
         mask = np.linalg.norm(gt, axis=2) > 0
+    check_ground_truth_facing(gt, mask, str(gt_path))
     stats = evaluate_normals(normals.astype(np.float32), gt, mask)
     stats["missing"] = missing_normals(normals, mask)  # in the figures at 90 degrees
     if args.json:

@@ -7,7 +7,8 @@ import numpy as np
 from photostereo.conventions import check_array
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
-__all__ = ["angular_error", "error_statistics", "evaluate_normals", "missing_normals", "error_map_rgb"]
+__all__ = ["angular_error", "error_statistics", "evaluate_normals", "missing_normals", "check_ground_truth_facing",
+           "error_map_rgb"]
 
 
 THRESHOLDS_DEG = (11.25, 30.0, 45.0)
@@ -145,6 +146,49 @@ def missing_normals(normals: np.ndarray, mask: np.ndarray) -> int:
     normals = check_array("normals", normals, ("H", "W", 3), dtype_kind="f", dims=dims)
     mask = check_array("mask", mask, ("H", "W"), dtype_kind="b", dims=dims)
     return int(_no_direction(normals[mask]).sum())
+
+
+def check_ground_truth_facing(normals_gt: np.ndarray, mask: np.ndarray, name: str) -> None:
+    """Refuse ground truth whose normals mostly point away from the camera (n_z < 0).
+
+    In the camera frame of this package z points toward the camera, so the normals of what
+    a camera sees face it: DiLiGenT's ground truth has at most 0.93% of its normals below
+    n_z = 0 (goblet: 244 of 26193, at grazing angles). A map with most of them below is in a
+    frame whose z points away, and every angular error read against it would be its
+    supplement (180 deg for a perfect estimate), so it is an error, not a figure.
+
+    Parameters
+    ----------
+    normals_gt : (H, W, 3) float
+    mask : (H, W) bool
+    name : str
+        The ground truth's file, for the message.
+
+    References
+    ----------
+    .. [1] The camera frame of the README, section "Notation and conventions".
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.errors import PhotostereoError
+    >>> from photostereo.evaluate import check_ground_truth_facing
+    >>> truth = np.zeros((1, 2, 3)); truth[..., 2] = -1.0
+    >>> try:
+    ...     check_ground_truth_facing(truth, np.ones((1, 2), bool), "Normal_gt.mat")
+    ... except PhotostereoError as error:
+    ...     print(str(error).split(";")[0])
+    Normal_gt.mat: 2 of the 2 ground-truth normals in the mask point away from the camera (n_z < 0)
+    """
+    from photostereo.errors import PhotostereoError
+
+    inside = np.asarray(normals_gt)[mask]
+    directed = inside[~_no_direction(inside)]
+    away = int((directed[:, 2] < 0).sum())
+    if away > directed.shape[0] / 2:
+        raise PhotostereoError(f"{name}: {away} of the {directed.shape[0]} ground-truth normals in the mask point away "
+                               "from the camera (n_z < 0); z points toward the camera here (README, \"Notation and "
+                               "conventions\"): negate the normals, or convert them from their frame")
 
 
 def _no_direction(vectors: np.ndarray) -> np.ndarray:

@@ -1744,7 +1744,9 @@ class _StackAssembly(_FrameAssembly):
         return None
 
     def _checked_normals(self, normals_gt) -> np.ndarray | None:
-        """(H, W, 3) float32 ground truth of the images' size, or None."""
+        """(H, W, 3) float32 ground truth of the images' size, facing the camera, or None."""
+        from photostereo.evaluate import check_ground_truth_facing
+
         if normals_gt is None:
             return None
         info, (h, w) = self.info, self.first.shape[:2]
@@ -1753,6 +1755,7 @@ class _StackAssembly(_FrameAssembly):
         if normals_gt.shape != (h, w, 3):
             raise PhotostereoError(f"{info.get('normals_gt') or 'ground-truth normals'}: shape "
                                    f"{normals_gt.shape}, expected ({h}, {w}, 3)")
+        check_ground_truth_facing(normals_gt, self.mask, info.get("normals_gt") or "ground-truth normals")
         return normals_gt
 
     def _flag_clipped(self) -> None:

@@ -58,3 +58,27 @@ def test_non_finite_vectors_score_90_and_count_as_missing():
         err = angular_error(gt, gt_with_nan, mask)
     assert err[0].tolist() == [0.0, 0.0, 90.0, 0.0]
     assert error_statistics(err)["pixels"] == 4
+
+
+def test_ground_truth_facing_away_from_the_camera_is_refused(tmp_path, capsys):
+    """Ground truth in a frame whose z points away from the camera (here the DiLiGenT
+    normals negated) was scored as given: `evaluate` of the true normals reported a mean of
+    180 deg with exit 0, and `compare` ranked models by it. Now a one-line error naming the
+    file, exit 2, from `evaluate` and from the loader that `compare` and `reconstruct` use."""
+    import scipy.io
+
+    from photostereo import synthetic
+    from photostereo.cli.main import main
+    from photostereo.io import load_stack
+
+    scene = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(6, polar_deg=45.0), albedo=0.6)
+    folder = synthetic.write_scene(scene, tmp_path / "sphere")
+    truth = scipy.io.loadmat(folder / "Normal_gt.mat")["Normal_gt"]
+    np.save(tmp_path / "normals.npy", truth)
+    scipy.io.savemat(folder / "Normal_gt.mat", {"Normal_gt": -truth})
+    assert main(["evaluate", str(tmp_path / "normals.npy"), str(folder)]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == "" and captured.err.count("\n") == 1
+    assert "Normal_gt.mat" in captured.err and "away from the camera" in captured.err, captured.err
+    with pytest.raises(PhotostereoError, match="Normal_gt.mat.*away from the camera"):
+        load_stack(folder)
