@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import warnings
 
 import numpy as np
 
@@ -23,8 +24,8 @@ def run(args) -> int:
     from pathlib import Path
 
     from photostereo.cli.integrate import read_normals_file
-    from photostereo.errors import PhotostereoError
-    from photostereo.evaluate import check_ground_truth_facing, evaluate_normals, missing_normals
+    from photostereo.errors import PhotostereoError, PhotostereoWarning
+    from photostereo.evaluate import check_ground_truth_facing, evaluate_normals, mirrored_frame_hint, missing_normals
     from photostereo.io import check_regular_file, read_mask, read_normals_mat
 
     path = Path(args.normals)
@@ -42,6 +43,9 @@ def run(args) -> int:
     check_ground_truth_facing(gt, mask, str(gt_path))
     stats = evaluate_normals(normals.astype(np.float32), gt, mask)
     stats["missing"] = missing_normals(normals, mask)  # in the figures at 90 degrees
+    hint = mirrored_frame_hint(normals, gt, mask)
+    if hint is not None:
+        warnings.warn(f"{path}: {hint}", PhotostereoWarning)
     if args.json:
         print(json.dumps(stats, indent=2))
     else:

@@ -8,10 +8,19 @@ from photostereo.conventions import check_array
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = ["angular_error", "error_statistics", "evaluate_normals", "missing_normals", "check_ground_truth_facing",
-           "error_map_rgb"]
+           "mirrored_frame_hint", "error_map_rgb"]
 
 
 THRESHOLDS_DEG = (11.25, 30.0, 45.0)
+
+MIRRORS = (("n_x", (-1.0, 1.0, 1.0)), ("n_y", (1.0, -1.0, 1.0)), ("n_x and n_y", (-1.0, -1.0, 1.0)))
+"""The other frames normals are commonly saved in: x to the left, y down (image rows, as in
+OpenCV), both (a half turn about the view), each as the components it negates."""
+
+MIRROR_RATIO = 0.5
+"""A mirrored estimate whose mean error is below this fraction of the estimate's own is
+reported: an estimate in the right frame is far worse mirrored (a sphere: 0 deg against
+about 50), and one that is poor either way stays near its own figure."""
 
 
 def angular_error(normals: np.ndarray, normals_gt: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -189,6 +198,51 @@ def check_ground_truth_facing(normals_gt: np.ndarray, mask: np.ndarray, name: st
         raise PhotostereoError(f"{name}: {away} of the {directed.shape[0]} ground-truth normals in the mask point away "
                                "from the camera (n_z < 0); z points toward the camera here (README, \"Notation and "
                                "conventions\"): negate the normals, or convert them from their frame")
+
+
+def mirrored_frame_hint(normals: np.ndarray, normals_gt: np.ndarray, mask: np.ndarray) -> str | None:
+    """Say so when the estimate fits the ground truth far better in a mirrored frame.
+
+    The figures themselves are never changed: a normal map saved with y down (or x to the
+    left) is scored as given, and this says which components, negated, would score how much
+    better (:data:`MIRRORS`, :data:`MIRROR_RATIO`), so that a frame mix-up is not read as the
+    method's error.
+
+    Parameters
+    ----------
+    normals : (H, W, 3) float
+    normals_gt : (H, W, 3) float
+    mask : (H, W) bool
+
+    Returns
+    -------
+    hint : str or None
+        One line for a warning, or None when no mirror scores below ``MIRROR_RATIO`` of the
+        mean error as given.
+
+    References
+    ----------
+    .. [1] The camera frame of the README, section "Notation and conventions".
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.evaluate import mirrored_frame_hint
+    >>> truth = np.zeros((1, 2, 3)); truth[0, 0] = [0.0, 0.6, 0.8]; truth[0, 1] = [0.6, 0.0, 0.8]
+    >>> print(mirrored_frame_hint(truth, truth, np.ones((1, 2), bool)))
+    None
+    >>> mirrored_frame_hint(truth * [1, -1, 1], truth, np.ones((1, 2), bool)).split(":")[0]
+    'the normals agree with the ground truth far better with n_y negated (mean 0.00 deg against 36.87 deg)'
+    """
+    given = evaluate_normals(normals, normals_gt, mask)["mean"]
+    means = {axis: evaluate_normals(normals * np.asarray(signs, normals.dtype), normals_gt, mask)["mean"]
+             for axis, signs in MIRRORS}
+    axis = min(means, key=means.get)
+    if not means[axis] < MIRROR_RATIO * given:
+        return None
+    return (f"the normals agree with the ground truth far better with {axis} negated (mean {means[axis]:.2f} deg "
+            f"against {given:.2f} deg): is one of them saved in another frame? Here x points right and y up, "
+            "toward row 0 (README, \"Notation and conventions\"); the figures are as given")
 
 
 def _no_direction(vectors: np.ndarray) -> np.ndarray:

@@ -82,3 +82,26 @@ def test_ground_truth_facing_away_from_the_camera_is_refused(tmp_path, capsys):
     assert "Normal_gt.mat" in captured.err and "away from the camera" in captured.err, captured.err
     with pytest.raises(PhotostereoError, match="Normal_gt.mat.*away from the camera"):
         load_stack(folder)
+
+
+@pytest.mark.parametrize("flip, axis", [([1, -1, 1], "n_y"), ([-1, 1, 1], "n_x"), ([-1, -1, 1], "n_x and n_y")])
+def test_evaluate_warns_when_the_estimate_fits_far_better_mirrored(tmp_path, capsys, flip, axis):
+    """Normals saved in a y-down frame (image rows down, as OpenCV has it) against ground truth
+    in this package's y-up frame: before, `evaluate` printed the sphere's mean of 53.7 deg and
+    nothing else; now the same figures with a warning that negating n_y makes them 0 deg."""
+    from photostereo import synthetic
+    from photostereo.cli.main import main
+    from photostereo.io import read_normals_mat
+
+    scene = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(6, polar_deg=45.0), albedo=0.6)
+    folder = synthetic.write_scene(scene, tmp_path / "sphere")
+    truth = read_normals_mat(folder / "Normal_gt.mat")
+    np.save(tmp_path / "mirrored.npy", truth * np.array(flip, np.float32))
+    np.save(tmp_path / "right.npy", truth)
+    assert main(["evaluate", str(tmp_path / "mirrored.npy"), str(folder)]) == 0
+    captured = capsys.readouterr()
+    warning = [line for line in captured.err.splitlines() if "warning" in line]
+    assert len(warning) == 1 and f"with {axis} negated" in warning[0], captured.err
+    assert "mean 0.00 deg" in warning[0] and "y up" in warning[0]
+    assert main(["evaluate", str(tmp_path / "right.npy"), str(folder)]) == 0
+    assert "warning" not in capsys.readouterr().err
