@@ -200,7 +200,8 @@ def check_ground_truth_facing(normals_gt: np.ndarray, mask: np.ndarray, name: st
                                "conventions\"): negate the normals, or convert them from their frame")
 
 
-def mirrored_frame_hint(normals: np.ndarray, normals_gt: np.ndarray, mask: np.ndarray) -> str | None:
+def mirrored_frame_hint(normals: np.ndarray, normals_gt: np.ndarray, mask: np.ndarray,
+                        what: str = "the normals") -> str | None:
     """Say so when the estimate fits the ground truth far better in a mirrored frame.
 
     The figures themselves are never changed: a normal map saved with y down (or x to the
@@ -213,6 +214,8 @@ def mirrored_frame_hint(normals: np.ndarray, normals_gt: np.ndarray, mask: np.nd
     normals : (H, W, 3) float
     normals_gt : (H, W, 3) float
     mask : (H, W) bool
+    what : str
+        What the normals are, for the message (e.g. ``"oren-nayar's normals"``).
 
     Returns
     -------
@@ -240,7 +243,7 @@ def mirrored_frame_hint(normals: np.ndarray, normals_gt: np.ndarray, mask: np.nd
     axis = min(means, key=means.get)
     if not means[axis] < MIRROR_RATIO * given:
         return None
-    return (f"the normals agree with the ground truth far better with {axis} negated (mean {means[axis]:.2f} deg "
+    return (f"{what} agree with the ground truth far better with {axis} negated (mean {means[axis]:.2f} deg "
             f"against {given:.2f} deg): is one of them saved in another frame? Here x points right and y up, "
             "toward row 0 (README, \"Notation and conventions\"); the figures are as given")
 

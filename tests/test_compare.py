@@ -14,7 +14,7 @@ from photostereo.comparison import (
     grey_albedo,
     rms_prediction_error,
 )
-from photostereo.errors import PhotostereoError
+from photostereo.errors import PhotostereoError, PhotostereoWarning
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 SIGMA = 0.5
@@ -267,3 +267,23 @@ def test_cli_compares_auto(tmp_path, capsys):
     report = json.loads((out / "comparison.json").read_text())
     assert report["ranking"] == ["auto", "lambertian"] and "share a rank" in report["notes"]["rank"]
     assert "1. auto" in capsys.readouterr().err
+
+
+def test_cli_warns_when_the_models_fit_the_ground_truth_far_better_mirrored(tmp_path):
+    """Ground truth saved with y down beside y-up lights: before, `compare` ranked the models by
+    mean errors of 53.7 deg on a sphere they fit exactly, and said nothing; now it warns that
+    the best model's normals, n_y negated, score 0 deg (the figures stay as measured)."""
+    import scipy.io
+
+    scene = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(6, polar_deg=45.0), albedo=0.6)
+    stack_dir = synthetic.write_scene(scene, tmp_path / "stack")
+    truth = scipy.io.loadmat(stack_dir / "Normal_gt.mat")["Normal_gt"]
+    scipy.io.savemat(stack_dir / "Normal_gt.mat", {"Normal_gt": truth * [1.0, -1.0, 1.0]})
+    out = tmp_path / "out"
+    with pytest.warns(PhotostereoWarning) as warned:
+        assert cli(["compare", str(stack_dir), "-o", str(out), "--models", "lambertian-robust", "--budgets", "",
+                    "--held-out", "none", "--quiet"]) == 0
+    said = [str(w.message) for w in warned if issubclass(w.category, PhotostereoWarning)]
+    assert len(said) == 1 and "Normal_gt.mat" in said[0] and "lambertian-robust" in said[0], said
+    assert "with n_y negated (mean 0.00 deg" in said[0]
+    assert json.loads((out / "comparison.json").read_text())["models"][0]["angular_error_mean"] > 50
