@@ -149,6 +149,7 @@ def write_comparison(folder: Path, stack, comparison, args, seconds: float) -> l
     """Write the tables and figures of a comparison into ``folder``; return the file names."""
     from photostereo import figures
     from photostereo.comparison import RANK_RULE
+    from photostereo.evaluate import missing_normals
     from photostereo.io import write_json
 
     runs = comparison.runs
@@ -195,6 +196,8 @@ def write_comparison(folder: Path, stack, comparison, args, seconds: float) -> l
         "lights": stack.num_lights,
         "pixels": int(stack.mask.sum()),
         "common_pixels": comparison.common_pixels,
+        # Scored at 90 degrees in every model's angular error, as the DiLiGenT protocol does.
+        "pixels_without_truth": None if stack.normals_gt is None else missing_normals(stack.normals_gt, stack.mask),
         "ranking_metric": comparison.metric,
         "ranking": comparison.ranking(),
         "models": comparison.rows(),
@@ -249,7 +252,9 @@ def comparison_markdown(report: dict, figures_written: list[str]) -> str:
         f"# Model comparison: {report['stack']}",
         "",
         f"{report['lights']} lights, {report['pixels']} pixels in the mask ({report['common_pixels']} valid in "
-        f"every model). Ranked by {'mean angular error' if with_truth else 'RMS residual'} (lower is better).",
+        f"every model). Ranked by {'mean angular error' if with_truth else 'RMS residual'} (lower is better)."
+        + (f" {report['pixels_without_truth']} mask pixels have no ground truth (zero-length): each model's "
+           "angular error scores them 90 deg." if report.get("pixels_without_truth") else ""),
         "",
         "| " + " | ".join(header) + " |",
         "|" + "|".join("---" for _ in header) + "|",

@@ -43,6 +43,7 @@ def run(args) -> int:
     check_ground_truth_facing(gt, mask, str(gt_path))
     stats = evaluate_normals(normals.astype(np.float32), gt, mask)
     stats["missing"] = missing_normals(normals, mask)  # in the figures at 90 degrees
+    stats["no_truth"] = missing_normals(gt, mask)  # zero-length ground truth: 90 degrees too
     hint = mirrored_frame_hint(normals, gt, mask)
     if hint is not None:
         warnings.warn(f"{path}: {hint}", PhotostereoWarning)
@@ -52,6 +53,8 @@ def run(args) -> int:
         print(f"pixels      {stats['pixels']}")
         if stats["missing"]:
             print(f"missing     {stats['missing']} (no normal: scored 90 deg)")
+        if stats["no_truth"]:
+            print(f"no truth    {stats['no_truth']} (zero-length ground truth: scored 90 deg)")
         print(f"mean        {stats['mean']:.3f} deg")
         print(f"median      {stats['median']:.3f} deg")
         for key in ("under_11.25", "under_30", "under_45"):

@@ -287,3 +287,24 @@ def test_cli_warns_when_the_models_fit_the_ground_truth_far_better_mirrored(tmp_
     assert len(said) == 1 and "Normal_gt.mat" in said[0] and "lambertian-robust" in said[0], said
     assert "with n_y negated (mean 0.00 deg" in said[0]
     assert json.loads((out / "comparison.json").read_text())["models"][0]["angular_error_mean"] > 50
+
+
+def test_cli_says_how_many_mask_pixels_have_no_ground_truth(tmp_path):
+    """A --mask wider than the ground truth: every model's angular error scores the pixels
+    without truth 90 deg (the DiLiGenT protocol), which comparison.json and .md did not say
+    (a 24x24 sphere under the whole image: 208 of 576 pixels). Now ``pixels_without_truth``."""
+    import cv2
+
+    scene = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(6, polar_deg=45.0), albedo=0.6)
+    stack_dir = synthetic.write_scene(scene, tmp_path / "stack")
+    cv2.imwrite(str(tmp_path / "all.png"), np.full((24, 24), 255, np.uint8))
+    without = int((np.linalg.norm(np.nan_to_num(scene.normals), axis=2) == 0).sum())
+    for mask, expected in ((["--mask", str(tmp_path / "all.png")], without), ([], 0)):
+        out = tmp_path / f"out{expected}"
+        assert cli(["compare", str(stack_dir), "-o", str(out), "--models", "lambertian", "--budgets", "",
+                    "--held-out", "none", "--quiet", *mask]) == 0
+        report = json.loads((out / "comparison.json").read_text())
+        assert report["pixels_without_truth"] == expected
+        said = f"{expected} mask pixels have no ground truth" in (out / "comparison.md").read_text()
+        assert said == (expected > 0)
+    assert without == 208

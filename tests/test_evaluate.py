@@ -1,3 +1,5 @@
+import json
+
 import numpy as np
 import pytest
 
@@ -105,3 +107,31 @@ def test_evaluate_warns_when_the_estimate_fits_far_better_mirrored(tmp_path, cap
     assert "mean 0.00 deg" in warning[0] and "y up" in warning[0]
     assert main(["evaluate", str(tmp_path / "right.npy"), str(folder)]) == 0
     assert "warning" not in capsys.readouterr().err
+
+
+def test_evaluate_says_how_many_mask_pixels_have_no_ground_truth(tmp_path, capsys):
+    """Mask pixels whose ground truth is zero-length score 90 deg (the DiLiGenT protocol; pot2
+    has 73), like missing estimates, but only the missing estimates were counted: a mask wider
+    than the truth (here the whole 24x24 image, 208 pixels without truth) raised the mean from
+    0 to 32.5 deg with nothing said. Now `evaluate` prints and its JSON holds ``no_truth``."""
+    import cv2
+
+    from photostereo import synthetic
+    from photostereo.cli.main import main
+    from photostereo.io import read_normals_mat
+
+    scene = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(6, polar_deg=45.0), albedo=0.6)
+    folder = synthetic.write_scene(scene, tmp_path / "sphere")
+    truth = read_normals_mat(folder / "Normal_gt.mat")
+    without_truth = np.linalg.norm(truth, axis=2) == 0
+    np.save(tmp_path / "normals.npy", np.where(without_truth[..., None], np.float32([0, 0, 1]), truth))
+    cv2.imwrite(str(tmp_path / "all.png"), np.full((24, 24), 255, np.uint8))
+    without = int(without_truth.sum())
+    assert main(["evaluate", str(tmp_path / "normals.npy"), str(folder), "--mask", str(tmp_path / "all.png"),
+                 "--json"]) == 0
+    stats = json.loads(capsys.readouterr().out)
+    assert stats["no_truth"] == without > 0 and stats["missing"] == 0 and stats["pixels"] == 24 * 24
+    assert main(["evaluate", str(tmp_path / "normals.npy"), str(folder), "--mask", str(tmp_path / "all.png")]) == 0
+    assert f"no truth    {without} (zero-length ground truth: scored 90 deg)" in capsys.readouterr().out
+    assert main(["evaluate", str(tmp_path / "normals.npy"), str(folder), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["no_truth"] == 0
