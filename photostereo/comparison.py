@@ -462,12 +462,14 @@ def compare_models(
     [('lambertian', 4.93), ('oren-nayar', 0.0)]
     """
     from photostereo.estimate import masked_observations
+    from photostereo.pairing import check_stack_pairing
 
     models = check_models(models)
     budgets = check_budgets(budgets)
     held_out = _checked_held_out(stack, held_out)
     options = dict(estimate_options or {})
     say = progress or (lambda text: None)
+    check_stack_pairing(stack)  # as reconstruct does: mis-paired lights make every figure wrong
     grey, usable = masked_observations(stack)
     grey = grey.astype(np.float64)
 

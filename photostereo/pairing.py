@@ -21,7 +21,7 @@ import numpy as np
 from photostereo.errors import PhotostereoWarning
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
-__all__ = ["check_pairing"]
+__all__ = ["check_pairing", "check_stack_pairing"]
 
 
 CHECK_PIXELS = 4000
@@ -114,3 +114,31 @@ def check_pairing(stack) -> dict | None:
             PhotostereoWarning, stacklevel=2)
     return {"given_order_residual": given, "plain_text_order_residual": plain,
             "plain_text_order_fits_better": better}
+
+
+def check_stack_pairing(stack) -> None:
+    """:func:`check_pairing` once per loaded stack, its result kept in ``source["pairing"]["check"]``.
+
+    Every command that estimates from a stack whose loader reported a pairing runs it
+    (``reconstruct`` and ``compare``), so that mis-paired lights are warned about whichever
+    is run; a stack checked before is not checked again.
+
+    Parameters
+    ----------
+    stack : ImageStack or LazyStack
+
+    References
+    ----------
+    .. [1] The image-light pairing check of the README, section "Using it".
+
+    Examples
+    --------
+    >>> from photostereo import synthetic
+    >>> from photostereo.pairing import check_stack_pairing
+    >>> stack = synthetic.render(synthetic.sphere((16, 16)), synthetic.ring_lights(6)).to_stack()
+    >>> check_stack_pairing(stack), "pairing" in stack.source  # arrays: no pairing to check
+    (None, False)
+    """
+    pairing = stack.source.get("pairing")
+    if pairing is not None and "check" not in pairing:
+        pairing["check"] = check_pairing(stack)  # warns when the plain-text order fits much better

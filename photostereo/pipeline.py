@@ -731,11 +731,9 @@ def reconstruct(
     def stage(name, what):
         return progress.stage(name, what) if progress is not None else nullcontext()
 
-    pairing = stack.source.get("pairing")
-    if pairing is not None and "check" not in pairing:
-        from photostereo.pairing import check_pairing
+    from photostereo.pairing import check_stack_pairing
 
-        pairing["check"] = check_pairing(stack)  # warns when the plain-text order fits much better
+    check_stack_pairing(stack)
     refinement = None
     if refine_intensities:
         t0 = time.perf_counter()

@@ -308,3 +308,21 @@ def test_cli_says_how_many_mask_pixels_have_no_ground_truth(tmp_path):
         said = f"{expected} mask pixels have no ground truth" in (out / "comparison.md").read_text()
         assert said == (expected > 0)
     assert without == 208
+
+
+def test_cli_checks_the_image_light_pairing_as_reconstruct_does(tmp_path):
+    """Lights listed in plain-text order of img_1 ... img_16: `reconstruct` warns with both
+    residuals, but `compare` ran no pairing check and ranked the models on mis-paired images
+    without a word. Now it warns as reconstruct does and comparison.json holds the check."""
+    from tests.test_folders_and_needles import _generic_copy
+
+    scene = synthetic.render(synthetic.bumps((32, 32)), synthetic.grid_lights(4, 4), albedo=0.6, bit_depth=8)
+    diligent = synthetic.write_scene(scene, tmp_path / "diligent")
+    plain = sorted(range(16), key=lambda i: f"img_{i + 1}.png")
+    _generic_copy(diligent, tmp_path / "plain", order=plain)
+    out = tmp_path / "out"
+    with pytest.warns(PhotostereoWarning, match=r"plain-text order .*median residual"):
+        assert cli(["compare", str(tmp_path / "plain"), "-o", str(out), "--models", "lambertian-robust",
+                    "--budgets", "", "--held-out", "none", "--quiet"]) == 0
+    check = json.loads((out / "comparison.json").read_text())["source"]["pairing"]["check"]
+    assert check["plain_text_order_fits_better"]
