@@ -202,7 +202,8 @@ def write_comparison(folder: Path, stack, comparison, args, seconds: float) -> l
         "ranking": comparison.ranking(),
         "models": comparison.rows(),
         "held_out_light": None if held is None else {
-            "number": held.index + 1, "direction": held.light_direction.tolist(), "rms": held.rms},
+            "number": held.index + 1, "direction": held.light_direction.tolist(), "rms": held.rms,
+            "scored_pixels": held.scored_pixels},
         "speed_accuracy": comparison.speed_accuracy,
         "seconds": seconds,
         "files": {name: COMPARE_FILES.get(name, COMPARE_FILES["roughness.png"]) for name in written},
@@ -211,8 +212,11 @@ def write_comparison(folder: Path, stack, comparison, args, seconds: float) -> l
                             "saturated, on the pixels valid in every model: the same set for each model",
             "held_out_rms": "each model fitted without the held-out light, then asked to predict it: RMS of "
                             "prediction minus grey observation over the pixels valid in every model's fit whose "
-                            "observation under that light is neither dark nor saturated (held_out_light.png shows "
-                            "the same figures)",
+                            "observation under that light is neither dark nor saturated (held_out_light.scored_pixels "
+                            "of them; held_out_light.png shows the same figures)",
+            "roughness": "the median of the model's fitted roughness over its valid pixels (one value with "
+                         "--roughness-mode scene), in roughness_unit: sigma_rad, the Oren-Nayar sigma in radians, "
+                         "or r, the Fujii and EON roughness in [0, 1]",
             "rank": RANK_RULE,
         },
     }
@@ -247,7 +251,7 @@ def comparison_markdown(report: dict, figures_written: list[str]) -> str:
     header = ["rank", "model"]
     if with_truth:
         header += ["mean err (deg)", "median err (deg)", "< 11.25 deg", "< 30 deg", "< 45 deg"]
-    header += ["RMS residual", "held-out RMS", "roughness", "unit", "fit time (s)", "stages (s)"]
+    header += ["RMS residual", "held-out RMS", "median roughness", "unit", "fit time (s)", "stages (s)"]
     lines = [
         f"# Model comparison: {report['stack']}",
         "",
@@ -270,6 +274,7 @@ def comparison_markdown(report: dict, figures_written: list[str]) -> str:
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", "RMS residual: " + report["notes"]["rms_residual"] + ".",
               "Held-out RMS: " + report["notes"]["held_out_rms"] + ".",
+              "Roughness: " + report["notes"]["roughness"] + ".",
               "Rank: " + report["notes"]["rank"] + ".", ""]
     for name in figures_written:
         lines += [f"![{name}]({name})", ""]

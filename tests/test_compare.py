@@ -326,3 +326,19 @@ def test_cli_checks_the_image_light_pairing_as_reconstruct_does(tmp_path):
                     "--budgets", "", "--held-out", "none", "--quiet"]) == 0
     check = json.loads((out / "comparison.json").read_text())["source"]["pairing"]["check"]
     assert check["plain_text_order_fits_better"]
+
+
+def test_cli_report_says_over_what_its_held_out_and_roughness_figures_are(tmp_path):
+    """comparison.json gave the held-out RMS without the number of pixels it is over (computed,
+    HeldOutLight.scored_pixels, but not written), and a roughness per model without saying it
+    is a median over the model's valid pixels; the Markdown header said 'roughness'."""
+    stack_dir = synthetic.write_scene(rough_scene(size=24), tmp_path / "stack")
+    out = tmp_path / "out"
+    assert cli(["compare", str(stack_dir), "-o", str(out), "--models", "lambertian,oren-nayar",
+                "--budgets", "", "--roughness-mode", "pixel", "--quiet"]) == 0
+    report = json.loads((out / "comparison.json").read_text())
+    held = report["held_out_light"]
+    assert 0 < held["scored_pixels"] <= report["pixels"]
+    assert "median" in report["notes"]["roughness"] and "valid pixels" in report["notes"]["roughness"]
+    markdown = (out / "comparison.md").read_text()
+    assert "| median roughness |" in markdown and "Roughness: " + report["notes"]["roughness"] in markdown
