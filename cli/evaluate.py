@@ -15,7 +15,8 @@ def register(subparsers) -> None:
     p.add_argument("normals", metavar="NORMALS.npy", help="(H, W, 3) normals in the camera frame")
     p.add_argument("stack", metavar="STACK", help="stack folder with Normal_gt.mat and mask.png, or a Normal_gt.mat")
     p.add_argument("--key", default="Normal_gt", help="key of the .mat file (default: %(default)s)")
-    p.add_argument("--mask", metavar="FILE", help="mask image (default: the stack's mask.png)")
+    p.add_argument("--mask", metavar="FILE",
+                   help="mask image or (H, W) .npy, e.g. valid.npy (default: the stack's mask.png)")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.set_defaults(func=run)
 
@@ -23,10 +24,10 @@ def register(subparsers) -> None:
 def run(args) -> int:
     from pathlib import Path
 
-    from photostereo.cli.integrate import read_normals_file
+    from photostereo.cli.integrate import read_mask_file, read_normals_file
     from photostereo.errors import PhotostereoError, PhotostereoWarning
     from photostereo.evaluate import check_ground_truth_facing, evaluate_normals, mirrored_frame_hint, missing_normals
-    from photostereo.io import check_regular_file, read_mask, read_normals_mat
+    from photostereo.io import check_regular_file, read_normals_mat
 
     path = Path(args.normals)
     normals = read_normals_file(path, args.key)
@@ -37,7 +38,7 @@ def run(args) -> int:
         raise PhotostereoError(f"{path}: shape {normals.shape} differs from the ground truth {gt.shape}")
     mask_path = Path(args.mask) if args.mask else gt_path.parent / "mask.png"
     if args.mask or mask_path.exists():
-        mask = read_mask(mask_path, gt.shape[:2])
+        mask = read_mask_file(mask_path, gt.shape[:2])  # an image, or a .npy such as reconstruct's valid.npy
     else:
         mask = np.linalg.norm(gt, axis=2) > 0
     check_ground_truth_facing(gt, mask, str(gt_path))

@@ -135,3 +135,25 @@ def test_evaluate_says_how_many_mask_pixels_have_no_ground_truth(tmp_path, capsy
     assert f"no truth    {without} (zero-length ground truth: scored 90 deg)" in capsys.readouterr().out
     assert main(["evaluate", str(tmp_path / "normals.npy"), str(folder), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["no_truth"] == 0
+
+
+def test_evaluate_takes_a_npy_mask_as_integrate_does(tmp_path, capsys):
+    """reconstruct writes its mask of valid pixels as valid.npy and integrate takes a .npy
+    --mask, but evaluate read --mask as an image only: 'valid.npy: cannot decode image'."""
+    from photostereo import synthetic
+    from photostereo.cli.main import main
+    from photostereo.io import read_normals_mat
+
+    scene = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(6, polar_deg=45.0), albedo=0.6)
+    folder = synthetic.write_scene(scene, tmp_path / "sphere")
+    truth = read_normals_mat(folder / "Normal_gt.mat")
+    np.save(tmp_path / "normals.npy", truth)
+    half = np.linalg.norm(truth, axis=2) > 0
+    half[:12] = False
+    np.save(tmp_path / "valid.npy", half)
+    assert main(["evaluate", str(tmp_path / "normals.npy"), str(folder), "--mask", str(tmp_path / "valid.npy"),
+                 "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["pixels"] == int(half.sum())
+    np.save(tmp_path / "small.npy", half[:10])
+    assert main(["evaluate", str(tmp_path / "normals.npy"), str(folder), "--mask", str(tmp_path / "small.npy")]) == 2
+    assert "small.npy" in capsys.readouterr().err
