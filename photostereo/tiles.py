@@ -46,6 +46,7 @@ from photostereo.estimate import (
 )
 from photostereo.estimate.lambertian import MIN_OBSERVATIONS, observation_noise, warn_clipped_at_one
 from photostereo.estimate.observations import stack_unshadowed
+from photostereo.evaluate import check_ground_truth_facing
 from photostereo.io import (
     StackFiles,
     _check_mask_size,
@@ -655,6 +656,7 @@ def open_lazy_stack(files: StackFiles, cache_folder, threads: int | None = None,
         normals_gt = read_normals_mat(files.normals_gt_path)
         if normals_gt.shape != (h, w, 3):
             raise PhotostereoError(f"{files.normals_gt_path}: shape {normals_gt.shape}, expected ({h}, {w}, 3)")
+        check_ground_truth_facing(normals_gt, mask, str(files.normals_gt_path))
     source = {**files.source, "images": paths, "dtype": str(cache.dtype), "cache": str(cache.path)}
     clipped = white < full_scale(cache.dtype)
     if clipped:

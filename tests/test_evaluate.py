@@ -157,3 +157,22 @@ def test_evaluate_takes_a_npy_mask_as_integrate_does(tmp_path, capsys):
     np.save(tmp_path / "small.npy", half[:10])
     assert main(["evaluate", str(tmp_path / "normals.npy"), str(folder), "--mask", str(tmp_path / "small.npy")]) == 2
     assert "small.npy" in capsys.readouterr().err
+
+
+def test_ground_truth_facing_away_is_refused_by_the_banded_loader_too(tmp_path, capsys):
+    """reconstruct in bands (--tile-rows) reads the ground truth through its own loader, which
+    took negated ground truth and reported a mean error of about 180 deg; now exit 2, as the
+    whole-stack loader does, and no OUTDIR."""
+    import scipy.io
+
+    from photostereo import synthetic
+    from photostereo.cli.main import main
+
+    scene = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(6, polar_deg=45.0), albedo=0.6)
+    folder = synthetic.write_scene(scene, tmp_path / "sphere")
+    truth = scipy.io.loadmat(folder / "Normal_gt.mat")["Normal_gt"]
+    scipy.io.savemat(folder / "Normal_gt.mat", {"Normal_gt": -truth})
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(folder), "-o", str(out), "--model", "lambertian-robust", "--tile-rows", "8",
+                 "--quiet"]) == 2
+    assert "away from the camera" in capsys.readouterr().err and not out.exists()
