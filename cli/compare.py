@@ -117,6 +117,7 @@ def run(args) -> int:
             comparison = compare_models(stack, models, held_out=held_out, budgets=budgets,
                                         estimate_options={"roughness_mode": args.roughness_mode},
                                         progress=lambda text: progress.say(f"  {text}"))
+        warn_mirrored_truth(stack, comparison)
         with progress.stage("write", f"writing {out}"):
             write_comparison(tmp, stack, comparison, args, time.perf_counter() - start)
     for row in sorted(comparison.rows(), key=lambda r: r["rank"]):
@@ -127,10 +128,28 @@ def run(args) -> int:
     return 0
 
 
+def warn_mirrored_truth(stack, comparison) -> None:
+    """Warn when the best model's normals fit the ground truth far better mirrored: the lights
+    or the ground truth are then in another frame, and every error figure measures that."""
+    import warnings
+
+    from photostereo.errors import PhotostereoWarning
+    from photostereo.evaluate import mirrored_frame_hint
+
+    if stack.normals_gt is None:
+        return
+    best = next(run for run in comparison.runs if run.model == comparison.ranking()[0])
+    hint = mirrored_frame_hint(best.estimate.normals, stack.normals_gt, stack.mask, f"{best.model}'s normals")
+    if hint is not None:
+        truth = stack.source.get("normals_gt") or "the ground truth"
+        warnings.warn(f"{truth}: {hint}", PhotostereoWarning)
+
+
 def write_comparison(folder: Path, stack, comparison, args, seconds: float) -> list[str]:
     """Write the tables and figures of a comparison into ``folder``; return the file names."""
     from photostereo import figures
     from photostereo.comparison import RANK_RULE
+    from photostereo.evaluate import missing_normals
     from photostereo.io import write_json
 
     runs = comparison.runs
@@ -177,11 +196,14 @@ def write_comparison(folder: Path, stack, comparison, args, seconds: float) -> l
         "lights": stack.num_lights,
         "pixels": int(stack.mask.sum()),
         "common_pixels": comparison.common_pixels,
+        # Scored at 90 degrees in every model's angular error, as the DiLiGenT protocol does.
+        "pixels_without_truth": None if stack.normals_gt is None else missing_normals(stack.normals_gt, stack.mask),
         "ranking_metric": comparison.metric,
         "ranking": comparison.ranking(),
         "models": comparison.rows(),
         "held_out_light": None if held is None else {
-            "number": held.index + 1, "direction": held.light_direction.tolist(), "rms": held.rms},
+            "number": held.index + 1, "direction": held.light_direction.tolist(), "rms": held.rms,
+            "scored_pixels": held.scored_pixels},
         "speed_accuracy": comparison.speed_accuracy,
         "seconds": seconds,
         "files": {name: COMPARE_FILES.get(name, COMPARE_FILES["roughness.png"]) for name in written},
@@ -190,8 +212,11 @@ def write_comparison(folder: Path, stack, comparison, args, seconds: float) -> l
                             "saturated, on the pixels valid in every model: the same set for each model",
             "held_out_rms": "each model fitted without the held-out light, then asked to predict it: RMS of "
                             "prediction minus grey observation over the pixels valid in every model's fit whose "
-                            "observation under that light is neither dark nor saturated (held_out_light.png shows "
-                            "the same figures)",
+                            "observation under that light is neither dark nor saturated (held_out_light.scored_pixels "
+                            "of them; held_out_light.png shows the same figures)",
+            "roughness": "the median of the model's fitted roughness over its valid pixels (one value with "
+                         "--roughness-mode scene), in roughness_unit: sigma_rad, the Oren-Nayar sigma in radians, "
+                         "or r, the Fujii and EON roughness in [0, 1]",
             "rank": RANK_RULE,
         },
     }
@@ -226,12 +251,14 @@ def comparison_markdown(report: dict, figures_written: list[str]) -> str:
     header = ["rank", "model"]
     if with_truth:
         header += ["mean err (deg)", "median err (deg)", "< 11.25 deg", "< 30 deg", "< 45 deg"]
-    header += ["RMS residual", "held-out RMS", "roughness", "unit", "fit time (s)", "stages (s)"]
+    header += ["RMS residual", "held-out RMS", "median roughness", "unit", "fit time (s)", "stages (s)"]
     lines = [
         f"# Model comparison: {report['stack']}",
         "",
         f"{report['lights']} lights, {report['pixels']} pixels in the mask ({report['common_pixels']} valid in "
-        f"every model). Ranked by {'mean angular error' if with_truth else 'RMS residual'} (lower is better).",
+        f"every model). Ranked by {'mean angular error' if with_truth else 'RMS residual'} (lower is better)."
+        + (f" {report['pixels_without_truth']} mask pixels have no ground truth (zero-length): each model's "
+           "angular error scores them 90 deg." if report.get("pixels_without_truth") else ""),
         "",
         "| " + " | ".join(header) + " |",
         "|" + "|".join("---" for _ in header) + "|",
@@ -247,6 +274,7 @@ def comparison_markdown(report: dict, figures_written: list[str]) -> str:
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", "RMS residual: " + report["notes"]["rms_residual"] + ".",
               "Held-out RMS: " + report["notes"]["held_out_rms"] + ".",
+              "Roughness: " + report["notes"]["roughness"] + ".",
               "Rank: " + report["notes"]["rank"] + ".", ""]
     for name in figures_written:
         lines += [f"![{name}]({name})", ""]

@@ -7,18 +7,29 @@ import numpy as np
 from photostereo.conventions import check_array
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
-__all__ = ["angular_error", "error_statistics", "evaluate_normals", "missing_normals", "error_map_rgb"]
+__all__ = ["angular_error", "error_statistics", "evaluate_normals", "missing_normals", "check_ground_truth_facing",
+           "mirrored_frame_hint", "error_map_rgb"]
 
 
 THRESHOLDS_DEG = (11.25, 30.0, 45.0)
+
+MIRRORS = (("n_x", (-1.0, 1.0, 1.0)), ("n_y", (1.0, -1.0, 1.0)), ("n_x and n_y", (-1.0, -1.0, 1.0)))
+"""The other frames normals are commonly saved in: x to the left, y down (image rows, as in
+OpenCV), both (a half turn about the view), each as the components it negates."""
+
+MIRROR_RATIO = 0.5
+"""A mirrored estimate whose mean error is below this fraction of the estimate's own is
+reported: an estimate in the right frame is far worse mirrored (a sphere: 0 deg against
+about 50), and one that is poor either way stays near its own figure."""
 
 
 def angular_error(normals: np.ndarray, normals_gt: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """Per-pixel angle between estimated and ground-truth normals.
 
     Follows the DiLiGenT protocol, the angle ``acos(n_gt . n_est)`` over the mask
-    (computed as ``atan2(|n_gt x n_est|, n_gt . n_est)``, equal for unit vectors). Zero-length ground-truth normals and missing (NaN) estimates inside the
-    mask score 90 degrees, so invalid pixels are never silently dropped.
+    (computed as ``atan2(|n_gt x n_est|, n_gt . n_est)``, equal for unit vectors). Zero-length ground-truth normals and missing estimates inside the
+    mask score 90 degrees, so invalid pixels are never silently dropped; a vector with
+    any NaN or infinite component (estimate or ground truth) counts as zero-length.
 
     Parameters
     ----------
@@ -50,13 +61,14 @@ def angular_error(normals: np.ndarray, normals_gt: np.ndarray, mask: np.ndarray)
     normals = check_array("normals", normals, ("H", "W", 3), dtype_kind="f", dims=dims)
     normals_gt = check_array("normals_gt", normals_gt, ("H", "W", 3), dtype_kind="f", dims=dims)
     mask = check_array("mask", mask, ("H", "W"), dtype_kind="b", dims=dims)
-    est = np.nan_to_num(normals.astype(np.float64), nan=0.0)
-    gt = normals_gt.astype(np.float64)
+    degenerate = _no_direction(normals) | _no_direction(normals_gt)
+    # Zeroed, a vector without a direction gives a finite angle, replaced by 90 below.
+    est = np.where(degenerate[..., None], 0.0, normals.astype(np.float64))
+    gt = np.where(degenerate[..., None], 0.0, normals_gt.astype(np.float64))
     # atan2(|a x b|, a . b) is the same angle as acos(a . b) for unit vectors but
     # stays accurate near 0 deg for float32 inputs, whose norms are off by ~1e-7.
     cross = np.linalg.norm(np.cross(est, gt), axis=-1)
     err = np.degrees(np.arctan2(cross, np.sum(est * gt, axis=-1)))
-    degenerate = (np.linalg.norm(est, axis=-1) < 1e-6) | (np.linalg.norm(gt, axis=-1) < 1e-6)
     err[degenerate] = 90.0
     return np.where(mask, err, np.nan)
 
@@ -117,7 +129,7 @@ def evaluate_normals(normals: np.ndarray, normals_gt: np.ndarray, mask: np.ndarr
 
 
 def missing_normals(normals: np.ndarray, mask: np.ndarray) -> int:
-    """How many pixels of ``mask`` have no normal (NaN or zero length): :func:`angular_error`
+    """How many pixels of ``mask`` have no normal (zero length, or a NaN or infinite component): :func:`angular_error`
     scores each 90 degrees, so a figure that counts them should say how many there are.
 
     Parameters
@@ -142,8 +154,108 @@ def missing_normals(normals: np.ndarray, mask: np.ndarray) -> int:
     dims: dict = {}
     normals = check_array("normals", normals, ("H", "W", 3), dtype_kind="f", dims=dims)
     mask = check_array("mask", mask, ("H", "W"), dtype_kind="b", dims=dims)
-    lengths = np.linalg.norm(np.nan_to_num(normals[mask].astype(np.float64), nan=0.0), axis=1)
-    return int((lengths < 1e-6).sum())
+    return int(_no_direction(normals[mask]).sum())
+
+
+def check_ground_truth_facing(normals_gt: np.ndarray, mask: np.ndarray, name: str) -> None:
+    """Refuse ground truth whose normals mostly point away from the camera (n_z < 0).
+
+    In the camera frame of this package z points toward the camera, so the normals of what
+    a camera sees face it: DiLiGenT's ground truth has at most 0.93% of its normals below
+    n_z = 0 (goblet: 244 of 26193, at grazing angles). A map with most of them below is in a
+    frame whose z points away, and every angular error read against it would be its
+    supplement (180 deg for a perfect estimate), so it is an error, not a figure.
+
+    Parameters
+    ----------
+    normals_gt : (H, W, 3) float
+    mask : (H, W) bool
+    name : str
+        The ground truth's file, for the message.
+
+    References
+    ----------
+    .. [1] The camera frame of the README, section "Notation and conventions".
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.errors import PhotostereoError
+    >>> from photostereo.evaluate import check_ground_truth_facing
+    >>> truth = np.zeros((1, 2, 3)); truth[..., 2] = -1.0
+    >>> try:
+    ...     check_ground_truth_facing(truth, np.ones((1, 2), bool), "Normal_gt.mat")
+    ... except PhotostereoError as error:
+    ...     print(str(error).split(";")[0])
+    Normal_gt.mat: 2 of the 2 ground-truth normals in the mask point away from the camera (n_z < 0)
+    """
+    from photostereo.errors import PhotostereoError
+
+    inside = np.asarray(normals_gt)[mask]
+    directed = inside[~_no_direction(inside)]
+    away = int((directed[:, 2] < 0).sum())
+    if away > directed.shape[0] / 2:
+        raise PhotostereoError(f"{name}: {away} of the {directed.shape[0]} ground-truth normals in the mask point away "
+                               "from the camera (n_z < 0); z points toward the camera here (README, \"Notation and "
+                               "conventions\"): negate the normals, or convert them from their frame")
+
+
+def mirrored_frame_hint(normals: np.ndarray, normals_gt: np.ndarray, mask: np.ndarray,
+                        what: str = "the normals") -> str | None:
+    """Say so when the estimate fits the ground truth far better in a mirrored frame.
+
+    The figures themselves are never changed: a normal map saved with y down (or x to the
+    left) is scored as given, and this says which components, negated, would score how much
+    better (:data:`MIRRORS`, :data:`MIRROR_RATIO`), so that a frame mix-up is not read as the
+    method's error.
+
+    Parameters
+    ----------
+    normals : (H, W, 3) float
+    normals_gt : (H, W, 3) float
+    mask : (H, W) bool
+    what : str
+        What the normals are, for the message (e.g. ``"oren-nayar's normals"``).
+
+    Returns
+    -------
+    hint : str or None
+        One line for a warning, or None when no mirror scores below ``MIRROR_RATIO`` of the
+        mean error as given.
+
+    References
+    ----------
+    .. [1] The camera frame of the README, section "Notation and conventions".
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.evaluate import mirrored_frame_hint
+    >>> truth = np.zeros((1, 2, 3)); truth[0, 0] = [0.0, 0.6, 0.8]; truth[0, 1] = [0.6, 0.0, 0.8]
+    >>> print(mirrored_frame_hint(truth, truth, np.ones((1, 2), bool)))
+    None
+    >>> mirrored_frame_hint(truth * [1, -1, 1], truth, np.ones((1, 2), bool)).split(":")[0]
+    'the normals agree with the ground truth far better with n_y negated (mean 0.00 deg against 36.87 deg)'
+    """
+    given = evaluate_normals(normals, normals_gt, mask)["mean"]
+    means = {axis: evaluate_normals(normals * np.asarray(signs, normals.dtype), normals_gt, mask)["mean"]
+             for axis, signs in MIRRORS}
+    axis = min(means, key=means.get)
+    if not means[axis] < MIRROR_RATIO * given:
+        return None
+    return (f"{what} agree with the ground truth far better with {axis} negated (mean {means[axis]:.2f} deg "
+            f"against {given:.2f} deg): is one of them saved in another frame? Here x points right and y up, "
+            "toward row 0 (README, \"Notation and conventions\"); the figures are as given")
+
+
+def _no_direction(vectors: np.ndarray) -> np.ndarray:
+    """(..., 3) vectors to (...) bool: True where a vector has no direction, zero length or
+    a NaN or infinite component (zeroing only the NaN of ``[nan, 0, 1]`` would score it as
+    ``(0, 0, 1)``, a normal the estimate never gave)."""
+    vectors = np.asarray(vectors, dtype=np.float64)
+    finite = np.isfinite(vectors).all(axis=-1)
+    lengths = np.linalg.norm(np.where(finite[..., None], vectors, 0.0), axis=-1)
+    return ~finite | (lengths < 1e-6)
 
 
 def error_map_rgb(error_deg: np.ndarray, max_deg: float = 45.0) -> np.ndarray:

@@ -14,7 +14,7 @@ from photostereo.comparison import (
     grey_albedo,
     rms_prediction_error,
 )
-from photostereo.errors import PhotostereoError
+from photostereo.errors import PhotostereoError, PhotostereoWarning
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 SIGMA = 0.5
@@ -267,3 +267,78 @@ def test_cli_compares_auto(tmp_path, capsys):
     report = json.loads((out / "comparison.json").read_text())
     assert report["ranking"] == ["auto", "lambertian"] and "share a rank" in report["notes"]["rank"]
     assert "1. auto" in capsys.readouterr().err
+
+
+def test_cli_warns_when_the_models_fit_the_ground_truth_far_better_mirrored(tmp_path):
+    """Ground truth saved with y down beside y-up lights: before, `compare` ranked the models by
+    mean errors of 53.7 deg on a sphere they fit exactly, and said nothing; now it warns that
+    the best model's normals, n_y negated, score 0 deg (the figures stay as measured)."""
+    import scipy.io
+
+    scene = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(6, polar_deg=45.0), albedo=0.6)
+    stack_dir = synthetic.write_scene(scene, tmp_path / "stack")
+    truth = scipy.io.loadmat(stack_dir / "Normal_gt.mat")["Normal_gt"]
+    scipy.io.savemat(stack_dir / "Normal_gt.mat", {"Normal_gt": truth * [1.0, -1.0, 1.0]})
+    out = tmp_path / "out"
+    with pytest.warns(PhotostereoWarning) as warned:
+        assert cli(["compare", str(stack_dir), "-o", str(out), "--models", "lambertian-robust", "--budgets", "",
+                    "--held-out", "none", "--quiet"]) == 0
+    said = [str(w.message) for w in warned if issubclass(w.category, PhotostereoWarning)]
+    assert len(said) == 1 and "Normal_gt.mat" in said[0] and "lambertian-robust" in said[0], said
+    assert "with n_y negated (mean 0.00 deg" in said[0]
+    assert json.loads((out / "comparison.json").read_text())["models"][0]["angular_error_mean"] > 50
+
+
+def test_cli_says_how_many_mask_pixels_have_no_ground_truth(tmp_path):
+    """A --mask wider than the ground truth: every model's angular error scores the pixels
+    without truth 90 deg (the DiLiGenT protocol), which comparison.json and .md did not say
+    (a 24x24 sphere under the whole image: 208 of 576 pixels). Now ``pixels_without_truth``."""
+    import cv2
+
+    scene = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(6, polar_deg=45.0), albedo=0.6)
+    stack_dir = synthetic.write_scene(scene, tmp_path / "stack")
+    cv2.imwrite(str(tmp_path / "all.png"), np.full((24, 24), 255, np.uint8))
+    without = int((np.linalg.norm(np.nan_to_num(scene.normals), axis=2) == 0).sum())
+    for mask, expected in ((["--mask", str(tmp_path / "all.png")], without), ([], 0)):
+        out = tmp_path / f"out{expected}"
+        assert cli(["compare", str(stack_dir), "-o", str(out), "--models", "lambertian", "--budgets", "",
+                    "--held-out", "none", "--quiet", *mask]) == 0
+        report = json.loads((out / "comparison.json").read_text())
+        assert report["pixels_without_truth"] == expected
+        said = f"{expected} mask pixels have no ground truth" in (out / "comparison.md").read_text()
+        assert said == (expected > 0)
+    assert without == 208
+
+
+def test_cli_checks_the_image_light_pairing_as_reconstruct_does(tmp_path):
+    """Lights listed in plain-text order of img_1 ... img_16: `reconstruct` warns with both
+    residuals, but `compare` ran no pairing check and ranked the models on mis-paired images
+    without a word. Now it warns as reconstruct does and comparison.json holds the check."""
+    from tests.test_folders_and_needles import _generic_copy
+
+    scene = synthetic.render(synthetic.bumps((32, 32)), synthetic.grid_lights(4, 4), albedo=0.6, bit_depth=8)
+    diligent = synthetic.write_scene(scene, tmp_path / "diligent")
+    plain = sorted(range(16), key=lambda i: f"img_{i + 1}.png")
+    _generic_copy(diligent, tmp_path / "plain", order=plain)
+    out = tmp_path / "out"
+    with pytest.warns(PhotostereoWarning, match=r"plain-text order .*median residual"):
+        assert cli(["compare", str(tmp_path / "plain"), "-o", str(out), "--models", "lambertian-robust",
+                    "--budgets", "", "--held-out", "none", "--quiet"]) == 0
+    check = json.loads((out / "comparison.json").read_text())["source"]["pairing"]["check"]
+    assert check["plain_text_order_fits_better"]
+
+
+def test_cli_report_says_over_what_its_held_out_and_roughness_figures_are(tmp_path):
+    """comparison.json gave the held-out RMS without the number of pixels it is over (computed,
+    HeldOutLight.scored_pixels, but not written), and a roughness per model without saying it
+    is a median over the model's valid pixels; the Markdown header said 'roughness'."""
+    stack_dir = synthetic.write_scene(rough_scene(size=24), tmp_path / "stack")
+    out = tmp_path / "out"
+    assert cli(["compare", str(stack_dir), "-o", str(out), "--models", "lambertian,oren-nayar",
+                "--budgets", "", "--roughness-mode", "pixel", "--quiet"]) == 0
+    report = json.loads((out / "comparison.json").read_text())
+    held = report["held_out_light"]
+    assert 0 < held["scored_pixels"] <= report["pixels"]
+    assert "median" in report["notes"]["roughness"] and "valid pixels" in report["notes"]["roughness"]
+    markdown = (out / "comparison.md").read_text()
+    assert "| median roughness |" in markdown and "Roughness: " + report["notes"]["roughness"] in markdown
