@@ -24,6 +24,7 @@ is reproducible bit for bit, and a Dask run gives the same bits as a local one.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import threading
@@ -409,9 +410,21 @@ class RawCache:
         if free < cache.nbytes:
             raise PhotostereoError(f"{folder}: the image cache needs {format_bytes(cache.nbytes)}, only "
                                    f"{format_bytes(free)} free (choose another place with --cache-dir)")
-        with open(cache.path, "wb") as fh:
+        with cache._writing(), open(cache.path, "wb") as fh:
             fh.truncate(cache.nbytes)
         return cache
+
+    @contextlib.contextmanager
+    def _writing(self):
+        """Turn a failed write of the cache (a full disk, a file-size limit) into an error naming the cache:
+        the OSError of a write says only "No space left on device", without the file."""
+        try:
+            yield
+        except OSError as exc:
+            if exc.filename not in (None, str(self.path)):
+                raise
+            raise PhotostereoError(f"{self.path}: cannot write the image cache ({exc.strerror or exc}; "
+                                   "choose another place with --cache-dir)") from None
 
     @property
     def frame_bytes(self) -> int:
@@ -428,7 +441,7 @@ class RawCache:
     def write_image(self, index: int, image: np.ndarray) -> None:
         """Store image ``index``, (H, W, C) of the cache's dtype."""
         image = np.ascontiguousarray(image, dtype=self.dtype)
-        with open(self.path, "r+b") as fh:
+        with self._writing(), open(self.path, "r+b") as fh:
             fh.seek(index * self.frame_bytes)
             fh.write(memoryview(image).cast("B"))
 

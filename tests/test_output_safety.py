@@ -403,6 +403,28 @@ def test_a_full_disk_names_the_file(stack, tmp_path, capfd):
     assert not out.exists() and beside(out) == []
 
 
+
+@pytest.mark.parametrize("cache_dir", [False, True])
+def test_a_full_disk_under_the_image_cache_names_the_cache(stack, tmp_path, capfd, cache_dir):
+    """The banded image cache (7.5 kB here) cannot be written: the error said only "file system: File too
+    large", naming neither the cache nor --cache-dir; now it names the cache file and where to put it."""
+    out, cache = tmp_path / "out", tmp_path / "cache"
+    cache.mkdir()
+    limit = resource.getrlimit(resource.RLIMIT_FSIZE)
+    previous = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails instead
+    resource.setrlimit(resource.RLIMIT_FSIZE, (3000, limit[1]))
+    try:
+        code, err = run(capfd, "reconstruct", stack, "-o", out, *FAST, "--tile-rows", "5",
+                        *(["--cache-dir", cache] if cache_dir else []))
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, limit)
+        signal.signal(signal.SIGXFSZ, previous)
+    line = one_error_line(err)
+    assert code == 2 and "raw.bin: cannot write the image cache (" in line and "--cache-dir" in line, line
+    assert (str(cache) in line) == cache_dir
+    assert not out.exists() and beside(out) == [] and list(cache.iterdir()) == []
+
+
 # ------------------------------------------------------------------- memory
 
 
