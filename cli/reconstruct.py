@@ -276,6 +276,10 @@ def run(args) -> int:
         # folder that cannot be written fails before the work, and an interruption removes it.
         tmp = context.enter_context(atomic_directory(out, force=args.force, reads=stack_inputs(args, files)))
         rows = plan_rows_for(args, files, read_image(files.image_paths[0]), budget)
+        if rows is not None and args.model != "auto":  # before the images are decoded into the cache
+            from photostereo.tiles import check_tiled_model
+
+            check_tiled_model(args.model)
         options = {"roughness_mode": args.roughness_mode or "scene", "max_iter": args.max_iter}
         if args.trim is not None:
             if rows is not None:

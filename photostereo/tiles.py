@@ -1191,7 +1191,9 @@ def check_tiled_model(model: str) -> None:
     if model not in MODELS:
         raise PhotostereoError(f"model: unknown model {model!r} (choose from {', '.join(MODELS)})")
     if model not in LAMBERTIAN_MODELS + ROUGH_MODELS:
-        raise PhotostereoError(f"--model {model}: banded estimation needs a model fitted pixel by pixel")
+        raise PhotostereoError(f"--model {model}: banded estimation (--memory, --tile-rows, --dask) needs a model "
+                               f"fitted pixel by pixel ({', '.join(LAMBERTIAN_MODELS + ROUGH_MODELS)} or auto); "
+                               "give more --memory or choose one of those")
 
 
 @solver_threads()

@@ -214,6 +214,19 @@ def test_models_the_bands_cannot_fit_are_refused_clearly():
         check_tiled_model("phong")
 
 
+
+def test_a_model_the_bands_cannot_fit_is_refused_before_the_images_are_decoded(scene_dir, tmp_path, capsys):
+    """``--model lambertian+specular`` in bands was refused only after every image had been decoded into the
+    image cache (on 96 lights of 4000x3000, the minute of bench_memory's load); now before any work."""
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(scene_dir), "-o", str(out), "--model", "lambertian+specular",
+                 "--tile-rows", "6"]) == 2
+    err = capsys.readouterr().err
+    assert "decoding" not in err and "images decoded" not in err, err
+    line = err.splitlines()[-1]
+    assert line.startswith("photostereo: error: --model lambertian+specular: ") and "--memory" in line, line
+    assert list(tmp_path.iterdir()) == []
+
 def test_cli_bands_match_the_in_memory_run(scene_dir, tmp_path, capsys):
     whole, banded = tmp_path / "whole", tmp_path / "banded"
     assert main(["reconstruct", str(scene_dir), "-o", str(whole), "--quiet"]) == 0
