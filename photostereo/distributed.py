@@ -127,6 +127,24 @@ def tile_array(stack: LazyStack, model: str, *, rows: int, roughness_mode: str =
     )
 
 
+def _band_block(future, client, futures, first: int, stop: int) -> np.ndarray:
+    """The (stop - first, W, F) block of the band of rows ``first:stop``, from its finished future.
+
+    Where every worker that ran the band died (killed for memory, say), distributed's
+    ``KilledWorker`` would leave the CLI as a traceback: it becomes a
+    :class:`~photostereo.errors.PhotostereoError` naming the scheduler and the rows, and
+    the other bands are cancelled rather than left running on the cluster.
+    """
+    from distributed.scheduler import KilledWorker
+
+    try:
+        return future.result()
+    except KilledWorker:
+        client.cancel(futures)
+        raise PhotostereoError(f"--dask {client.scheduler.address}: rows {first}-{stop - 1}: every worker that "
+                               "fitted them died (out of memory? see the workers' logs)") from None
+
+
 def estimate_on_dask(
     stack: LazyStack,
     model: str = "lambertian-robust",
@@ -195,7 +213,7 @@ def estimate_on_dask(
         # (dask/distributed#7331 reports the same loop).
         for done, future in enumerate(as_completed(futures), start=1):
             i = where[future.key]
-            blocks[starts[i]:starts[i + 1]] = future.result()
+            blocks[starts[i]:starts[i + 1]] = _band_block(future, client, futures, starts[i], starts[i + 1])
             if progress is not None:
                 progress(done, len(futures))
         timings["total"] = time.perf_counter() - start

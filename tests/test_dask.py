@@ -1,11 +1,13 @@
 """The tile API on Dask: map_blocks over row bands on a local cluster gives the local bits."""
 
+import os
 import sys
 
 import numpy as np
 import pytest
 
 pytest.importorskip("dask.array", reason="dask is not installed (the optional extra: pip install 'photostereo[dask]')")
+import dask  # noqa: E402  (dask.array is importable, so dask is)
 distributed = pytest.importorskip("distributed", reason="dask.distributed is not installed "
                                   "(the optional extra: pip install 'photostereo[dask]')")
 
@@ -13,7 +15,7 @@ from photostereo import synthetic as sy  # noqa: E402
 from photostereo.cli.main import main  # noqa: E402
 from photostereo.errors import PhotostereoError  # noqa: E402
 from photostereo.io import find_stack_files  # noqa: E402
-from photostereo.tiles import estimate_in_tiles, open_lazy_stack  # noqa: E402
+from photostereo.tiles import RawCache, estimate_in_tiles, open_lazy_stack  # noqa: E402
 
 ROWS = 7
 
@@ -95,6 +97,30 @@ def test_worker_processes_read_the_cache_themselves(lazy):
         remote = estimate_on_dask(lazy, "lambertian-robust", client=cluster.scheduler_address, rows=ROWS)
     assert_same_bits(remote, estimate_in_tiles(lazy, "lambertian-robust", rows=ROWS))
 
+
+
+class DyingCache(RawCache):
+    """A cache whose reader kills the worker process that reads it (as the kernel's OOM killer would)."""
+
+    def read_band(self, first, stop):
+        os._exit(1)
+
+
+def test_a_band_whose_workers_die_is_one_line_naming_it(lazy):
+    """Every worker that read a band died: distributed's KilledWorker came out of reconstruct --dask as
+    a traceback; now a PhotostereoError (one line, exit 2) that names the scheduler and the band."""
+    import dataclasses
+
+    from photostereo.distributed import estimate_on_dask
+
+    dying = dataclasses.replace(lazy, cache=DyingCache(lazy.cache.path, lazy.cache.shape, lazy.cache.dtype))
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0}), distributed.LocalCluster(
+            processes=True, n_workers=1, threads_per_worker=1, dashboard_address=":0") as cluster:
+        with pytest.raises(PhotostereoError) as caught:
+            estimate_on_dask(dying, "lambertian-robust", client=cluster.scheduler_address, rows=ROWS)
+    message = str(caught.value)
+    assert message.startswith(f"--dask {cluster.scheduler_address}: rows ") and "died" in message, message
+    assert "\n" not in message
 
 def test_cli_dask_output_is_identical(scene_dir, client, tmp_path, capsys):
     local, remote = tmp_path / "local", tmp_path / "remote"
