@@ -159,6 +159,11 @@ def _passes_asked_for(args) -> bool:
     return args.shape_aware not in ("auto", "off")
 
 
+def shape_aware_for(args) -> str | None:
+    """``--shape-aware`` as :func:`photostereo.pipeline.reconstruct` takes it (``off`` is None), banded or not."""
+    return None if args.shape_aware == "off" else args.shape_aware
+
+
 def _check_model_options(args) -> None:
     """Refuse ``--roughness-mode``, ``--roughness-evidence`` and ``--max-iter`` where the model would ignore them."""
     from photostereo.errors import PhotostereoError
@@ -309,7 +314,7 @@ def run(args) -> int:
             stack = load_described(files, args, progress)
             warn_integration_memory(int(stack.mask.sum()), args.integrator, budget)
             result = reconstruct(stack, args.model, args.integrator, progress=progress,
-                                 shape_aware=None if args.shape_aware == "off" else args.shape_aware,
+                                 shape_aware=shape_aware_for(args),
                                  refine_intensities=args.refine_intensities, estimate_options=options,
                                  integrate_options=integrate_options_for(args, stack.shape, progress))
         else:
@@ -363,7 +368,8 @@ def _reconstruct_in_bands(args, files, rows: int, options: dict, client, progres
         else:
             estimator = estimate_in_tiles
         result = reconstruct(stack, args.model, args.integrator, estimate_options=bands, progress=progress,
-                             estimator=estimator, integrate_options=integrate_options_for(args, stack.shape, progress))
+                             estimator=estimator, shape_aware=shape_aware_for(args),
+                             integrate_options=integrate_options_for(args, stack.shape, progress))
     return stack, result
 
 

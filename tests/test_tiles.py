@@ -243,6 +243,19 @@ def test_cli_bands_match_the_in_memory_run(scene_dir, tmp_path, capsys):
     assert not [p for p in banded.iterdir() if p.name.startswith(".")]
 
 
+
+def test_cli_bands_take_shape_aware_off_as_memory_does(scene_dir, tmp_path):
+    """``--shape-aware off`` did not reach the bands: their report.json recorded auto's decision, declined
+    ("needs the whole stack in memory"), for a run that had asked for none; in memory it records none."""
+    reports = {}
+    for name, extra in (("memory", []), ("bands", ["--tile-rows", "6"])):
+        out = tmp_path / name
+        assert main(["reconstruct", str(scene_dir), "-o", str(out), "--model", "lambertian-robust", "--quiet",
+                     "--shape-aware", "off", *extra]) == 0
+        reports[name] = json.loads((out / "report.json").read_text())
+    for report in reports.values():
+        assert report["parameters"]["shape_aware"] == "off" and "shape_aware" not in report["estimation"]
+
 def test_rough_models_in_bands_share_one_roughness(tmp_path):
     from photostereo.evaluate import angular_error
 
