@@ -127,22 +127,32 @@ def tile_array(stack: LazyStack, model: str, *, rows: int, roughness_mode: str =
     )
 
 
-def _band_block(future, client, futures, first: int, stop: int) -> np.ndarray:
+def _band_block(future, client, futures, first: int, stop: int, cache_path) -> np.ndarray:
     """The (stop - first, W, F) block of the band of rows ``first:stop``, from its finished future.
 
     Where every worker that ran the band died (killed for memory, say), distributed's
-    ``KilledWorker`` would leave the CLI as a traceback: it becomes a
-    :class:`~photostereo.errors.PhotostereoError` naming the scheduler and the rows, and
-    the other bands are cancelled rather than left running on the cluster.
+    ``KilledWorker`` would leave the CLI as a traceback, and where the workers cannot
+    open ``cache_path`` (another machine's folder) their bare ``No such file or directory``
+    would not say why: each becomes a :class:`~photostereo.errors.PhotostereoError`
+    naming the scheduler, and the other bands are cancelled rather than left running
+    on the cluster.
     """
     from distributed.scheduler import KilledWorker
 
+    address = client.scheduler.address
     try:
         return future.result()
     except KilledWorker:
         client.cancel(futures)
-        raise PhotostereoError(f"--dask {client.scheduler.address}: rows {first}-{stop - 1}: every worker that "
-                               "fitted them died (out of memory? see the workers' logs)") from None
+        raise PhotostereoError(f"--dask {address}: rows {first}-{stop - 1}: every worker that fitted them died "
+                               "(out of memory? see the workers' logs)") from None
+    except OSError as exc:
+        if exc.filename != str(cache_path):
+            raise
+        client.cancel(futures)
+        raise PhotostereoError(f"--dask {address}: the workers cannot read the image cache {cache_path} "
+                               f"({exc.strerror or exc}); give --cache-dir a folder that they share with this "
+                               "machine") from None
 
 
 def estimate_on_dask(
@@ -213,7 +223,8 @@ def estimate_on_dask(
         # (dask/distributed#7331 reports the same loop).
         for done, future in enumerate(as_completed(futures), start=1):
             i = where[future.key]
-            blocks[starts[i]:starts[i + 1]] = _band_block(future, client, futures, starts[i], starts[i + 1])
+            blocks[starts[i]:starts[i + 1]] = _band_block(future, client, futures, starts[i], starts[i + 1],
+                                                          stack.cache.path)
             if progress is not None:
                 progress(done, len(futures))
         timings["total"] = time.perf_counter() - start

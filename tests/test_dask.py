@@ -122,6 +122,22 @@ def test_a_band_whose_workers_die_is_one_line_naming_it(lazy):
     assert message.startswith(f"--dask {cluster.scheduler_address}: rows ") and "died" in message, message
     assert "\n" not in message
 
+
+def test_workers_that_cannot_see_the_image_cache_are_told_to_share_it(lazy, client, tmp_path):
+    """Workers on other machines that do not see the cache (the default one is in the run's temporary folder):
+    the error was the worker's bare "[Errno 2] No such file or directory: '.../raw.bin'"; now it says that the
+    workers cannot read the cache, and that --cache-dir must be a folder they share."""
+    import dataclasses
+
+    from photostereo.distributed import estimate_on_dask
+
+    elsewhere = RawCache(tmp_path / "not-on-the-workers" / "raw.bin", lazy.cache.shape, lazy.cache.dtype)
+    with pytest.raises(PhotostereoError) as caught:
+        estimate_on_dask(dataclasses.replace(lazy, cache=elsewhere), "lambertian-robust", client=client, rows=ROWS)
+    message = str(caught.value)
+    assert message.startswith(f"--dask {client.scheduler.address}: the workers cannot read the image cache "
+                              f"{elsewhere.path} (") and "--cache-dir" in message, message
+
 def test_cli_dask_output_is_identical(scene_dir, client, tmp_path, capsys):
     local, remote = tmp_path / "local", tmp_path / "remote"
     address = client.scheduler.address
