@@ -668,7 +668,8 @@ def open_lazy_stack(files: StackFiles, cache_folder, threads: int | None = None,
         normals_gt = read_normals_mat(files.normals_gt_path)
         if normals_gt.shape != (h, w, 3):
             raise PhotostereoError(f"{files.normals_gt_path}: shape {normals_gt.shape}, expected ({h}, {w}, 3)")
-    source = {**files.source, "images": paths, "dtype": str(cache.dtype), "cache": str(cache.path)}
+    # Not the cache's path: it is removed with the run's temporary folder, and the report would name a lost file.
+    source = {**files.source, "images": paths, "dtype": str(cache.dtype)}
     clipped = white < full_scale(cache.dtype)
     if clipped:
         source["white_level"] = white

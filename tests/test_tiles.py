@@ -2,6 +2,7 @@
 
 import json
 import tracemalloc
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -255,6 +256,17 @@ def test_cli_bands_take_shape_aware_off_as_memory_does(scene_dir, tmp_path):
         reports[name] = json.loads((out / "report.json").read_text())
     for report in reports.values():
         assert report["parameters"]["shape_aware"] == "off" and "shape_aware" not in report["estimation"]
+
+
+def test_a_banded_report_names_no_file_that_the_run_removed(scene_dir, tmp_path):
+    """report.json's ``stack`` named the image cache (``cache``: .../.OUTDIR.PID-XXXXXXXX.part/.photostereo-cache-
+    .../raw.bin), a file in a folder that is gone once the run ends; every path it names now exists."""
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(scene_dir), "-o", str(out), "--model", "lambertian-robust", "--quiet",
+                 "--tile-rows", "6"]) == 0
+    stack = json.loads((out / "report.json").read_text())["stack"]
+    paths = [value for value in stack.values() if isinstance(value, str) and value.startswith("/")]
+    assert paths and [path for path in paths if not Path(path).exists()] == []
 
 def test_rough_models_in_bands_share_one_roughness(tmp_path):
     from photostereo.evaluate import angular_error
