@@ -1053,6 +1053,10 @@ DECISION_SUBIMAGE_PIXELS = 16384
 (the selection thins it further to its own decision grid)."""
 
 
+BANDS_SKIP_NON_DIFFUSE = "not in banded estimation"
+"""Why ``--model auto`` in bands records its test for light that is not all diffuse as not run."""
+
+
 def decide_model(source, *, max_iter: int | None = None, noise=None):
     """``--model auto`` for bands: :func:`photostereo.estimate.select.select_model` on a strided sub-image.
 
@@ -1061,7 +1065,8 @@ def decide_model(source, *, max_iter: int | None = None, noise=None):
     Returns
     -------
     selection : photostereo.estimate.select.Selection
-        The decision only (``final_fit=False``).
+        The decision only (``final_fit=False``); where it needs no roughness, its ``info["trimming"]``
+        and summary line say that the test for light that is not all diffuse was not run.
     """
     from photostereo.estimate.select import select_model
 
@@ -1075,6 +1080,15 @@ def decide_model(source, *, max_iter: int | None = None, noise=None):
     selection = select_model(intensities, sub.light_directions, decided, sub.mask, base, max_iter=max_iter,
                              final_fit=False, noise=noise)
     selection.info["decision_stride"] = stride
+    trimming = None  # as in memory, where a rough decision is not tested for non-diffuse light either
+    if selection.roughness_mode is None:
+        # In memory auto would now ask whether trimming predicts held-out lights better and fit specular lobes
+        # (photostereo.estimate.select.fit_auto); the bands fit neither, which the record says rather than
+        # letting the light pass for all diffuse.
+        trimming = {"tested": False, "why_not": BANDS_SKIP_NON_DIFFUSE}
+        selection.info["summary"] += (f"; not tested for light that is not all diffuse (trimming, specular lobes): "
+                                      f"{BANDS_SKIP_NON_DIFFUSE}")
+    selection.info["trimming"] = trimming
     return selection
 
 

@@ -203,6 +203,19 @@ def test_auto_decides_on_a_strided_subimage_then_fits_the_bands(stacks):
     assert np.array_equal(est.normals, same.normals, equal_nan=True)
 
 
+
+def test_auto_in_bands_says_that_it_did_not_test_for_non_diffuse_light(stacks):
+    """In memory, auto without roughness asks whether trimming predicts held-out lights better (and then fits
+    specular lobes); in bands it does not, and its summary line and report said nothing of it, as if the
+    light had been found all diffuse. Now both say the test was not run, and why."""
+    stack, lazy = stacks
+    memory = estimate_normals(stack, "auto").info["selection"]
+    assert memory["decision"]["model"] == "lambertian-robust" and memory["trimming"] is not None
+    selection = estimate_in_tiles(lazy, "auto", rows=10).info["selection"]
+    assert selection["trimming"] == {"tested": False, "why_not": "not in banded estimation"}
+    assert selection["summary"].endswith("; not tested for light that is not all diffuse (trimming, specular "
+                                         "lobes): not in banded estimation")
+
 def test_strided_subimage_keeps_the_layout(stacks):
     stack, lazy = stacks
     sub = strided_substack(lazy, 3)
