@@ -12,6 +12,7 @@ folder), and have photostereo installed.
 
 from __future__ import annotations
 
+import contextlib
 import time
 
 import numpy as np
@@ -127,29 +128,43 @@ def tile_array(stack: LazyStack, model: str, *, rows: int, roughness_mode: str =
     )
 
 
+def _cancel(client, futures) -> None:
+    """Cancel the bands still running after one failed; a scheduler already gone cannot be told (CommClosedError
+    is an OSError), and the error that follows matters more."""
+    with contextlib.suppress(OSError, TimeoutError):
+        client.cancel(futures)
+
+
 def _band_block(future, client, futures, first: int, stop: int, cache_path) -> np.ndarray:
     """The (stop - first, W, F) block of the band of rows ``first:stop``, from its finished future.
 
     Where every worker that ran the band died (killed for memory, say), distributed's
-    ``KilledWorker`` would leave the CLI as a traceback, and where the workers cannot
-    open ``cache_path`` (another machine's folder) their bare ``No such file or directory``
-    would not say why: each becomes a :class:`~photostereo.errors.PhotostereoError`
-    naming the scheduler, and the other bands are cancelled rather than left running
-    on the cluster.
+    ``KilledWorker`` would leave the CLI as a traceback, as would its ``FutureCancelledError``
+    where the band was cancelled (the scheduler lost: "scheduler-connection-lost"); and where
+    the workers cannot open ``cache_path`` (another machine's folder) their bare ``No such
+    file or directory`` would not say why. Each becomes a
+    :class:`~photostereo.errors.PhotostereoError` naming the scheduler, and the other bands
+    are cancelled rather than left running on the cluster.
     """
+    from concurrent.futures import CancelledError
+
     from distributed.scheduler import KilledWorker
 
     address = client.scheduler.address
     try:
         return future.result()
+    except CancelledError:
+        _cancel(client, futures)
+        raise PhotostereoError(f"--dask {address}: rows {first}-{stop - 1}: cancelled on the cluster (was the "
+                               "scheduler stopped or restarted?)") from None
     except KilledWorker:
-        client.cancel(futures)
+        _cancel(client, futures)
         raise PhotostereoError(f"--dask {address}: rows {first}-{stop - 1}: every worker that fitted them died "
                                "(out of memory? see the workers' logs)") from None
     except OSError as exc:
         if exc.filename != str(cache_path):
             raise
-        client.cancel(futures)
+        _cancel(client, futures)
         raise PhotostereoError(f"--dask {address}: the workers cannot read the image cache {cache_path} "
                                f"({exc.strerror or exc}); give --cache-dir a folder that they share with this "
                                "machine") from None

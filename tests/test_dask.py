@@ -138,6 +138,25 @@ def test_workers_that_cannot_see_the_image_cache_are_told_to_share_it(lazy, clie
     assert message.startswith(f"--dask {client.scheduler.address}: the workers cannot read the image cache "
                               f"{elsewhere.path} (") and "--cache-dir" in message, message
 
+
+def test_bands_cancelled_on_the_cluster_are_one_line(lazy, client, monkeypatch):
+    """A scheduler that goes away mid-run (killed: the client's futures are cancelled, "scheduler-connection-
+    lost") let distributed's FutureCancelledError out of reconstruct --dask as a traceback; now it is a
+    PhotostereoError naming the scheduler and the band. Here the futures are cancelled as that does."""
+    from photostereo.distributed import estimate_on_dask
+
+    original = distributed.as_completed
+
+    def cancelled_first(futures, **options):
+        client.cancel(futures)
+        return original(futures, **options)
+
+    monkeypatch.setattr(distributed, "as_completed", cancelled_first)
+    with pytest.raises(PhotostereoError) as caught:
+        estimate_on_dask(lazy, "lambertian-robust", client=client, rows=ROWS)
+    message = str(caught.value)
+    assert message.startswith(f"--dask {client.scheduler.address}: rows ") and "cancelled" in message, message
+
 def test_cli_dask_output_is_identical(scene_dir, client, tmp_path, capsys):
     local, remote = tmp_path / "local", tmp_path / "remote"
     address = client.scheduler.address
