@@ -251,12 +251,33 @@ def plan_rows_for(args, files, first, budget: int) -> int | None:
     from photostereo.tiles import in_memory_bytes, plan_rows
 
     h, w, c = first.shape
-    if args.tile_rows is not None:
-        return min(args.tile_rows, h)
     k, itemsize = files.num_lights, first.dtype.itemsize
+    with_truth = files.normals_gt_path is not None
+    if args.tile_rows is not None:
+        rows = min(args.tile_rows, h)
+        if args.memory is not None:
+            _warn_rows_beyond_memory(rows, (h, w), k, c, itemsize, args.model, budget, with_truth)
+        return rows
     if args.dask is None and in_memory_bytes(k, (h, w), c, itemsize, h * w, args.model) <= budget:
         return None
-    return plan_rows((h, w), k, c, itemsize, args.model, budget, with_truth=files.normals_gt_path is not None)
+    return plan_rows((h, w), k, c, itemsize, args.model, budget, with_truth=with_truth)
+
+
+def _warn_rows_beyond_memory(rows: int, shape, k: int, c: int, itemsize: int, model: str, budget: int,
+                             with_truth: bool) -> None:
+    """Warn where ``--tile-rows``, which sets the bands, asks for more than the ``--memory`` also given."""
+    from photostereo.errors import PhotostereoError, PhotostereoWarning
+    from photostereo.tiles import band_plan_bytes, format_bytes, plan_rows
+
+    need = band_plan_bytes(shape, k, c, itemsize, model, rows, with_truth)
+    if need <= budget:
+        return
+    try:
+        fits = f"--tile-rows {plan_rows(shape, k, c, itemsize, model, budget, with_truth=with_truth)} fits"
+    except PhotostereoError:
+        fits = "not one row fits"
+    warnings.warn(f"--tile-rows {rows}: bands of {rows} rows need about {format_bytes(need)}, more than the "
+                  f"{format_bytes(budget)} of --memory ({fits})", PhotostereoWarning)
 
 
 def run(args) -> int:

@@ -74,7 +74,7 @@ from photostereo.threads import solver_threads
 __all__ = [
     "DEFAULT_MEMORY_FRACTION", "BASELINE_BYTES", "parse_memory", "format_bytes",
     "cgroup_memory_limit", "memory_limit", "default_memory_budget", "bytes_per_band_pixel",
-    "bytes_per_image_pixel", "in_memory_bytes", "plan_rows", "RawCache", "LazyStack",
+    "bytes_per_image_pixel", "in_memory_bytes", "plan_rows", "band_plan_bytes", "RawCache", "LazyStack",
     "open_lazy_stack", "band_stack", "stack_band", "tile_fields", "solve_tile", "unpack_tiles",
     "strided_substack", "resolve_model", "band_noise", "check_tiled_model", "estimate_in_tiles"
 ]
@@ -350,13 +350,35 @@ def plan_rows(shape, num_lights: int, channels: int, itemsize: int, model: str, 
     True
     """
     h, w = shape
-    fixed = BASELINE_BYTES + h * w * bytes_per_image_pixel(channels, model, with_truth)
-    per_row = w * bytes_per_band_pixel(num_lights, channels, itemsize, model)
+    fixed = band_plan_bytes(shape, num_lights, channels, itemsize, model, 0, with_truth)
+    per_row = band_plan_bytes(shape, num_lights, channels, itemsize, model, 1, with_truth) - fixed
     rows = (budget - fixed) // per_row
     if rows < 1:
         raise PhotostereoError(f"--memory: {format_bytes(budget)} is too little for a {w}x{h} stack of "
                                f"{num_lights} lights; it needs at least {format_bytes(fixed + per_row)}")
     return int(min(h, rows))
+
+
+def band_plan_bytes(shape, num_lights: int, channels: int, itemsize: int, model: str, rows: int,
+                    with_truth: bool = False) -> int:
+    """Peak bytes of the estimation in bands of ``rows`` rows of an (H, W) stack: the baseline, the
+    whole-image arrays and one band (what :func:`plan_rows` keeps within the budget).
+
+    References
+    ----------
+    .. [1] The README's ``--memory`` (section "Using it"); ``reconstruct`` warns where
+           ``--tile-rows`` asks for more than it.
+
+    Examples
+    --------
+    >>> from photostereo.tiles import band_plan_bytes, format_bytes, plan_rows
+    >>> rows = plan_rows((512, 612), 96, 3, 2, "lambertian-robust", budget=2 ** 30)
+    >>> band_plan_bytes((512, 612), 96, 3, 2, "lambertian-robust", rows) <= 2 ** 30
+    True
+    """
+    h, w = shape
+    return (BASELINE_BYTES + h * w * bytes_per_image_pixel(channels, model, with_truth)
+            + rows * w * bytes_per_band_pixel(num_lights, channels, itemsize, model))
 
 
 # ------------------------------------------------------------------- raw cache

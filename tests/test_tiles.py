@@ -281,6 +281,23 @@ def test_a_banded_report_names_no_file_that_the_run_removed(scene_dir, tmp_path)
     paths = [value for value in stack.values() if isinstance(value, str) and value.startswith("/")]
     assert paths and [path for path in paths if not Path(path).exists()] == []
 
+
+def test_tile_rows_beyond_the_memory_given_are_warned_about(scene_dir, tmp_path, capsys):
+    """``--memory`` with ``--tile-rows`` was ignored without a word: bands of 45 rows ran under a --memory
+    that holds bands of 2. Now a warning says what the bands need and how many rows fit."""
+    budget = "401M"
+    fits = plan_rows((45, 38), 15, 3, 2, "lambertian-robust", parse_memory(budget), with_truth=True)
+    assert 1 <= fits < 45
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(scene_dir), "-o", str(out), "--model", "lambertian-robust", "--quiet",
+                 "--memory", budget, "--tile-rows", "45"]) == 0
+    err = capsys.readouterr().err
+    assert (f"photostereo: warning: --tile-rows 45: bands of 45 rows need about " in err
+            and f"more than the 401.0 MiB of --memory (--tile-rows {fits} fits)" in err), err
+    assert main(["reconstruct", str(scene_dir), "-o", str(tmp_path / "fits"), "--model", "lambertian-robust",
+                 "--quiet", "--memory", budget, "--tile-rows", str(fits)]) == 0
+    assert "warning" not in capsys.readouterr().err
+
 def test_rough_models_in_bands_share_one_roughness(tmp_path):
     from photostereo.evaluate import angular_error
 
