@@ -159,6 +159,11 @@ def _passes_asked_for(args) -> bool:
     return args.shape_aware not in ("auto", "off")
 
 
+def shape_aware_for(args) -> str | None:
+    """``--shape-aware`` as :func:`photostereo.pipeline.reconstruct` takes it (``off`` is None), banded or not."""
+    return None if args.shape_aware == "off" else args.shape_aware
+
+
 def _check_model_options(args) -> None:
     """Refuse ``--roughness-mode``, ``--roughness-evidence`` and ``--max-iter`` where the model would ignore them."""
     from photostereo.errors import PhotostereoError
@@ -246,12 +251,33 @@ def plan_rows_for(args, files, first, budget: int) -> int | None:
     from photostereo.tiles import in_memory_bytes, plan_rows
 
     h, w, c = first.shape
-    if args.tile_rows is not None:
-        return min(args.tile_rows, h)
     k, itemsize = files.num_lights, first.dtype.itemsize
+    with_truth = files.normals_gt_path is not None
+    if args.tile_rows is not None:
+        rows = min(args.tile_rows, h)
+        if args.memory is not None:
+            _warn_rows_beyond_memory(rows, (h, w), k, c, itemsize, args.model, budget, with_truth)
+        return rows
     if args.dask is None and in_memory_bytes(k, (h, w), c, itemsize, h * w, args.model) <= budget:
         return None
-    return plan_rows((h, w), k, c, itemsize, args.model, budget, with_truth=files.normals_gt_path is not None)
+    return plan_rows((h, w), k, c, itemsize, args.model, budget, with_truth=with_truth)
+
+
+def _warn_rows_beyond_memory(rows: int, shape, k: int, c: int, itemsize: int, model: str, budget: int,
+                             with_truth: bool) -> None:
+    """Warn where ``--tile-rows``, which sets the bands, asks for more than the ``--memory`` also given."""
+    from photostereo.errors import PhotostereoError, PhotostereoWarning
+    from photostereo.tiles import band_plan_bytes, format_bytes, plan_rows
+
+    need = band_plan_bytes(shape, k, c, itemsize, model, rows, with_truth)
+    if need <= budget:
+        return
+    try:
+        fits = f"--tile-rows {plan_rows(shape, k, c, itemsize, model, budget, with_truth=with_truth)} fits"
+    except PhotostereoError:
+        fits = "not one row fits"
+    warnings.warn(f"--tile-rows {rows}: bands of {rows} rows need about {format_bytes(need)}, more than the "
+                  f"{format_bytes(budget)} of --memory ({fits})", PhotostereoWarning)
 
 
 def run(args) -> int:
@@ -276,6 +302,10 @@ def run(args) -> int:
         # folder that cannot be written fails before the work, and an interruption removes it.
         tmp = context.enter_context(atomic_directory(out, force=args.force, reads=stack_inputs(args, files)))
         rows = plan_rows_for(args, files, read_image(files.image_paths[0]), budget)
+        if rows is not None and args.model != "auto":  # before the images are decoded into the cache
+            from photostereo.tiles import check_tiled_model
+
+            check_tiled_model(args.model)
         options = {"roughness_mode": args.roughness_mode or "scene", "max_iter": args.max_iter}
         if args.trim is not None:
             if rows is not None:
@@ -305,7 +335,7 @@ def run(args) -> int:
             stack = load_described(files, args, progress)
             warn_integration_memory(int(stack.mask.sum()), args.integrator, budget)
             result = reconstruct(stack, args.model, args.integrator, progress=progress,
-                                 shape_aware=None if args.shape_aware == "off" else args.shape_aware,
+                                 shape_aware=shape_aware_for(args),
                                  refine_intensities=args.refine_intensities, estimate_options=options,
                                  integrate_options=integrate_options_for(args, stack.shape, progress))
         else:
@@ -359,7 +389,8 @@ def _reconstruct_in_bands(args, files, rows: int, options: dict, client, progres
         else:
             estimator = estimate_in_tiles
         result = reconstruct(stack, args.model, args.integrator, estimate_options=bands, progress=progress,
-                             estimator=estimator, integrate_options=integrate_options_for(args, stack.shape, progress))
+                             estimator=estimator, shape_aware=shape_aware_for(args),
+                             integrate_options=integrate_options_for(args, stack.shape, progress))
     return stack, result
 
 

@@ -12,6 +12,7 @@ folder), and have photostereo installed.
 
 from __future__ import annotations
 
+import contextlib
 import time
 
 import numpy as np
@@ -127,6 +128,48 @@ def tile_array(stack: LazyStack, model: str, *, rows: int, roughness_mode: str =
     )
 
 
+def _cancel(client, futures) -> None:
+    """Cancel the bands still running after one failed; a scheduler already gone cannot be told (CommClosedError
+    is an OSError), and the error that follows matters more."""
+    with contextlib.suppress(OSError, TimeoutError):
+        client.cancel(futures)
+
+
+def _band_block(future, client, futures, first: int, stop: int, cache_path) -> np.ndarray:
+    """The (stop - first, W, F) block of the band of rows ``first:stop``, from its finished future.
+
+    Where every worker that ran the band died (killed for memory, say), distributed's
+    ``KilledWorker`` would leave the CLI as a traceback, as would its ``FutureCancelledError``
+    where the band was cancelled (the scheduler lost: "scheduler-connection-lost"); and where
+    the workers cannot open ``cache_path`` (another machine's folder) their bare ``No such
+    file or directory`` would not say why. Each becomes a
+    :class:`~photostereo.errors.PhotostereoError` naming the scheduler, and the other bands
+    are cancelled rather than left running on the cluster.
+    """
+    from concurrent.futures import CancelledError
+
+    from distributed.scheduler import KilledWorker
+
+    address = client.scheduler.address
+    try:
+        return future.result()
+    except CancelledError:
+        _cancel(client, futures)
+        raise PhotostereoError(f"--dask {address}: rows {first}-{stop - 1}: cancelled on the cluster (was the "
+                               "scheduler stopped or restarted?)") from None
+    except KilledWorker:
+        _cancel(client, futures)
+        raise PhotostereoError(f"--dask {address}: rows {first}-{stop - 1}: every worker that fitted them died "
+                               "(out of memory? see the workers' logs)") from None
+    except OSError as exc:
+        if exc.filename != str(cache_path):
+            raise
+        _cancel(client, futures)
+        raise PhotostereoError(f"--dask {address}: the workers cannot read the image cache {cache_path} "
+                               f"({exc.strerror or exc}); give --cache-dir a folder that they share with this "
+                               "machine") from None
+
+
 def estimate_on_dask(
     stack: LazyStack,
     model: str = "lambertian-robust",
@@ -195,7 +238,8 @@ def estimate_on_dask(
         # (dask/distributed#7331 reports the same loop).
         for done, future in enumerate(as_completed(futures), start=1):
             i = where[future.key]
-            blocks[starts[i]:starts[i + 1]] = future.result()
+            blocks[starts[i]:starts[i + 1]] = _band_block(future, client, futures, starts[i], starts[i + 1],
+                                                          stack.cache.path)
             if progress is not None:
                 progress(done, len(futures))
         timings["total"] = time.perf_counter() - start

@@ -24,6 +24,7 @@ is reproducible bit for bit, and a Dask run gives the same bits as a local one.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import threading
@@ -74,7 +75,7 @@ from photostereo.threads import solver_threads
 __all__ = [
     "DEFAULT_MEMORY_FRACTION", "BASELINE_BYTES", "parse_memory", "format_bytes",
     "cgroup_memory_limit", "memory_limit", "default_memory_budget", "bytes_per_band_pixel",
-    "bytes_per_image_pixel", "in_memory_bytes", "plan_rows", "RawCache", "LazyStack",
+    "bytes_per_image_pixel", "in_memory_bytes", "plan_rows", "band_plan_bytes", "RawCache", "LazyStack",
     "open_lazy_stack", "band_stack", "stack_band", "tile_fields", "solve_tile", "unpack_tiles",
     "strided_substack", "resolve_model", "band_noise", "check_tiled_model", "estimate_in_tiles"
 ]
@@ -350,13 +351,35 @@ def plan_rows(shape, num_lights: int, channels: int, itemsize: int, model: str, 
     True
     """
     h, w = shape
-    fixed = BASELINE_BYTES + h * w * bytes_per_image_pixel(channels, model, with_truth)
-    per_row = w * bytes_per_band_pixel(num_lights, channels, itemsize, model)
+    fixed = band_plan_bytes(shape, num_lights, channels, itemsize, model, 0, with_truth)
+    per_row = band_plan_bytes(shape, num_lights, channels, itemsize, model, 1, with_truth) - fixed
     rows = (budget - fixed) // per_row
     if rows < 1:
         raise PhotostereoError(f"--memory: {format_bytes(budget)} is too little for a {w}x{h} stack of "
                                f"{num_lights} lights; it needs at least {format_bytes(fixed + per_row)}")
     return int(min(h, rows))
+
+
+def band_plan_bytes(shape, num_lights: int, channels: int, itemsize: int, model: str, rows: int,
+                    with_truth: bool = False) -> int:
+    """Peak bytes of the estimation in bands of ``rows`` rows of an (H, W) stack: the baseline, the
+    whole-image arrays and one band (what :func:`plan_rows` keeps within the budget).
+
+    References
+    ----------
+    .. [1] The README's ``--memory`` (section "Using it"); ``reconstruct`` warns where
+           ``--tile-rows`` asks for more than it.
+
+    Examples
+    --------
+    >>> from photostereo.tiles import band_plan_bytes, format_bytes, plan_rows
+    >>> rows = plan_rows((512, 612), 96, 3, 2, "lambertian-robust", budget=2 ** 30)
+    >>> band_plan_bytes((512, 612), 96, 3, 2, "lambertian-robust", rows) <= 2 ** 30
+    True
+    """
+    h, w = shape
+    return (BASELINE_BYTES + h * w * bytes_per_image_pixel(channels, model, with_truth)
+            + rows * w * bytes_per_band_pixel(num_lights, channels, itemsize, model))
 
 
 # ------------------------------------------------------------------- raw cache
@@ -410,9 +433,21 @@ class RawCache:
         if free < cache.nbytes:
             raise PhotostereoError(f"{folder}: the image cache needs {format_bytes(cache.nbytes)}, only "
                                    f"{format_bytes(free)} free (choose another place with --cache-dir)")
-        with open(cache.path, "wb") as fh:
+        with cache._writing(), open(cache.path, "wb") as fh:
             fh.truncate(cache.nbytes)
         return cache
+
+    @contextlib.contextmanager
+    def _writing(self):
+        """Turn a failed write of the cache (a full disk, a file-size limit) into an error naming the cache:
+        the OSError of a write says only "No space left on device", without the file."""
+        try:
+            yield
+        except OSError as exc:
+            if exc.filename not in (None, str(self.path)):
+                raise
+            raise PhotostereoError(f"{self.path}: cannot write the image cache ({exc.strerror or exc}; "
+                                   "choose another place with --cache-dir)") from None
 
     @property
     def frame_bytes(self) -> int:
@@ -429,7 +464,7 @@ class RawCache:
     def write_image(self, index: int, image: np.ndarray) -> None:
         """Store image ``index``, (H, W, C) of the cache's dtype."""
         image = np.ascontiguousarray(image, dtype=self.dtype)
-        with open(self.path, "r+b") as fh:
+        with self._writing(), open(self.path, "r+b") as fh:
             fh.seek(index * self.frame_bytes)
             fh.write(memoryview(image).cast("B"))
 
@@ -657,7 +692,8 @@ def open_lazy_stack(files: StackFiles, cache_folder, threads: int | None = None,
         if normals_gt.shape != (h, w, 3):
             raise PhotostereoError(f"{files.normals_gt_path}: shape {normals_gt.shape}, expected ({h}, {w}, 3)")
         check_ground_truth_facing(normals_gt, mask, str(files.normals_gt_path))
-    source = {**files.source, "images": paths, "dtype": str(cache.dtype), "cache": str(cache.path)}
+    # Not the cache's path: it is removed with the run's temporary folder, and the report would name a lost file.
+    source = {**files.source, "images": paths, "dtype": str(cache.dtype)}
     clipped = white < full_scale(cache.dtype)
     if clipped:
         source["white_level"] = white
@@ -1041,6 +1077,10 @@ DECISION_SUBIMAGE_PIXELS = 16384
 (the selection thins it further to its own decision grid)."""
 
 
+BANDS_SKIP_NON_DIFFUSE = "not in banded estimation"
+"""Why ``--model auto`` in bands records its test for light that is not all diffuse as not run."""
+
+
 def decide_model(source, *, max_iter: int | None = None, noise=None):
     """``--model auto`` for bands: :func:`photostereo.estimate.select.select_model` on a strided sub-image.
 
@@ -1049,7 +1089,8 @@ def decide_model(source, *, max_iter: int | None = None, noise=None):
     Returns
     -------
     selection : photostereo.estimate.select.Selection
-        The decision only (``final_fit=False``).
+        The decision only (``final_fit=False``); where it needs no roughness, its ``info["trimming"]``
+        and summary line say that the test for light that is not all diffuse was not run.
     """
     from photostereo.estimate.select import select_model
 
@@ -1063,6 +1104,15 @@ def decide_model(source, *, max_iter: int | None = None, noise=None):
     selection = select_model(intensities, sub.light_directions, decided, sub.mask, base, max_iter=max_iter,
                              final_fit=False, noise=noise)
     selection.info["decision_stride"] = stride
+    trimming = None  # as in memory, where a rough decision is not tested for non-diffuse light either
+    if selection.roughness_mode is None:
+        # In memory auto would now ask whether trimming predicts held-out lights better and fit specular lobes
+        # (photostereo.estimate.select.fit_auto); the bands fit neither, which the record says rather than
+        # letting the light pass for all diffuse.
+        trimming = {"tested": False, "why_not": BANDS_SKIP_NON_DIFFUSE}
+        selection.info["summary"] += (f"; not tested for light that is not all diffuse (trimming, specular lobes): "
+                                      f"{BANDS_SKIP_NON_DIFFUSE}")
+    selection.info["trimming"] = trimming
     return selection
 
 
@@ -1180,7 +1230,9 @@ def check_tiled_model(model: str) -> None:
     if model not in MODELS:
         raise PhotostereoError(f"model: unknown model {model!r} (choose from {', '.join(MODELS)})")
     if model not in LAMBERTIAN_MODELS + ROUGH_MODELS:
-        raise PhotostereoError(f"--model {model}: banded estimation needs a model fitted pixel by pixel")
+        raise PhotostereoError(f"--model {model}: banded estimation (--memory, --tile-rows, --dask) needs a model "
+                               f"fitted pixel by pixel ({', '.join(LAMBERTIAN_MODELS + ROUGH_MODELS)} or auto); "
+                               "give more --memory or choose one of those")
 
 
 @solver_threads()

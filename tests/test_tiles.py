@@ -2,6 +2,7 @@
 
 import json
 import tracemalloc
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -202,6 +203,19 @@ def test_auto_decides_on_a_strided_subimage_then_fits_the_bands(stacks):
     assert np.array_equal(est.normals, same.normals, equal_nan=True)
 
 
+
+def test_auto_in_bands_says_that_it_did_not_test_for_non_diffuse_light(stacks):
+    """In memory, auto without roughness asks whether trimming predicts held-out lights better (and then fits
+    specular lobes); in bands it does not, and its summary line and report said nothing of it, as if the
+    light had been found all diffuse. Now both say the test was not run, and why."""
+    stack, lazy = stacks
+    memory = estimate_normals(stack, "auto").info["selection"]
+    assert memory["decision"]["model"] == "lambertian-robust" and memory["trimming"] is not None
+    selection = estimate_in_tiles(lazy, "auto", rows=10).info["selection"]
+    assert selection["trimming"] == {"tested": False, "why_not": "not in banded estimation"}
+    assert selection["summary"].endswith("; not tested for light that is not all diffuse (trimming, specular "
+                                         "lobes): not in banded estimation")
+
 def test_strided_subimage_keeps_the_layout(stacks):
     stack, lazy = stacks
     sub = strided_substack(lazy, 3)
@@ -213,6 +227,19 @@ def test_models_the_bands_cannot_fit_are_refused_clearly():
     with pytest.raises(PhotostereoError, match="unknown model"):
         check_tiled_model("phong")
 
+
+
+def test_a_model_the_bands_cannot_fit_is_refused_before_the_images_are_decoded(scene_dir, tmp_path, capsys):
+    """``--model lambertian+specular`` in bands was refused only after every image had been decoded into the
+    image cache (on 96 lights of 4000x3000, the minute of bench_memory's load); now before any work."""
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(scene_dir), "-o", str(out), "--model", "lambertian+specular",
+                 "--tile-rows", "6"]) == 2
+    err = capsys.readouterr().err
+    assert "decoding" not in err and "images decoded" not in err, err
+    line = err.splitlines()[-1]
+    assert line.startswith("photostereo: error: --model lambertian+specular: ") and "--memory" in line, line
+    assert list(tmp_path.iterdir()) == []
 
 def test_cli_bands_match_the_in_memory_run(scene_dir, tmp_path, capsys):
     whole, banded = tmp_path / "whole", tmp_path / "banded"
@@ -229,6 +256,47 @@ def test_cli_bands_match_the_in_memory_run(scene_dir, tmp_path, capsys):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["banded", "whole"]  # no cache left
     assert not [p for p in banded.iterdir() if p.name.startswith(".")]
 
+
+
+def test_cli_bands_take_shape_aware_off_as_memory_does(scene_dir, tmp_path):
+    """``--shape-aware off`` did not reach the bands: their report.json recorded auto's decision, declined
+    ("needs the whole stack in memory"), for a run that had asked for none; in memory it records none."""
+    reports = {}
+    for name, extra in (("memory", []), ("bands", ["--tile-rows", "6"])):
+        out = tmp_path / name
+        assert main(["reconstruct", str(scene_dir), "-o", str(out), "--model", "lambertian-robust", "--quiet",
+                     "--shape-aware", "off", *extra]) == 0
+        reports[name] = json.loads((out / "report.json").read_text())
+    for report in reports.values():
+        assert report["parameters"]["shape_aware"] == "off" and "shape_aware" not in report["estimation"]
+
+
+def test_a_banded_report_names_no_file_that_the_run_removed(scene_dir, tmp_path):
+    """report.json's ``stack`` named the image cache (``cache``: .../.OUTDIR.PID-XXXXXXXX.part/.photostereo-cache-
+    .../raw.bin), a file in a folder that is gone once the run ends; every path it names now exists."""
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(scene_dir), "-o", str(out), "--model", "lambertian-robust", "--quiet",
+                 "--tile-rows", "6"]) == 0
+    stack = json.loads((out / "report.json").read_text())["stack"]
+    paths = [value for value in stack.values() if isinstance(value, str) and value.startswith("/")]
+    assert paths and [path for path in paths if not Path(path).exists()] == []
+
+
+def test_tile_rows_beyond_the_memory_given_are_warned_about(scene_dir, tmp_path, capsys):
+    """``--memory`` with ``--tile-rows`` was ignored without a word: bands of 45 rows ran under a --memory
+    that holds bands of 2. Now a warning says what the bands need and how many rows fit."""
+    budget = "401M"
+    fits = plan_rows((45, 38), 15, 3, 2, "lambertian-robust", parse_memory(budget), with_truth=True)
+    assert 1 <= fits < 45
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(scene_dir), "-o", str(out), "--model", "lambertian-robust", "--quiet",
+                 "--memory", budget, "--tile-rows", "45"]) == 0
+    err = capsys.readouterr().err
+    assert (f"photostereo: warning: --tile-rows 45: bands of 45 rows need about " in err
+            and f"more than the 401.0 MiB of --memory (--tile-rows {fits} fits)" in err), err
+    assert main(["reconstruct", str(scene_dir), "-o", str(tmp_path / "fits"), "--model", "lambertian-robust",
+                 "--quiet", "--memory", budget, "--tile-rows", str(fits)]) == 0
+    assert "warning" not in capsys.readouterr().err
 
 def test_rough_models_in_bands_share_one_roughness(tmp_path):
     from photostereo.evaluate import angular_error
