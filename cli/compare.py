@@ -95,7 +95,7 @@ def _held_out_index(number, num_lights: int):
 
 def run(args) -> int:
     """Run ``photostereo compare``; returns the exit status."""
-    from photostereo.cli.progress import Progress
+    from photostereo.cli.progress import Progress, warn_mirrored_truth
     from photostereo.cli.reconstruct import load_described, stack_inputs
     from photostereo.comparison import check_budgets, check_models, compare_models
     from photostereo.io import find_stack_files
@@ -117,7 +117,8 @@ def run(args) -> int:
             comparison = compare_models(stack, models, held_out=held_out, budgets=budgets,
                                         estimate_options={"roughness_mode": args.roughness_mode},
                                         progress=lambda text: progress.say(f"  {text}"))
-        warn_mirrored_truth(stack, comparison)
+        best = next(run for run in comparison.runs if run.model == comparison.ranking()[0])
+        warn_mirrored_truth(stack, best.estimate.normals, f"{best.model}'s normals")
         with progress.stage("write", f"writing {out}"):
             write_comparison(tmp, stack, comparison, args, time.perf_counter() - start)
     for row in sorted(comparison.rows(), key=lambda r: r["rank"]):
@@ -126,23 +127,6 @@ def run(args) -> int:
         progress.say(f"{row['rank']}. {row['model']}{tied}: RMS residual {row['rms_residual']:.4f}{error}, "
                      f"{row['timings_s']['wall']:.2f} s")
     return 0
-
-
-def warn_mirrored_truth(stack, comparison) -> None:
-    """Warn when the best model's normals fit the ground truth far better mirrored: the lights
-    or the ground truth are then in another frame, and every error figure measures that."""
-    import warnings
-
-    from photostereo.errors import PhotostereoWarning
-    from photostereo.evaluate import mirrored_frame_hint
-
-    if stack.normals_gt is None:
-        return
-    best = next(run for run in comparison.runs if run.model == comparison.ranking()[0])
-    hint = mirrored_frame_hint(best.estimate.normals, stack.normals_gt, stack.mask, f"{best.model}'s normals")
-    if hint is not None:
-        truth = stack.source.get("normals_gt") or "the ground truth"
-        warnings.warn(f"{truth}: {hint}", PhotostereoWarning)
 
 
 def write_comparison(folder: Path, stack, comparison, args, seconds: float) -> list[str]:

@@ -111,3 +111,19 @@ def warn_integration_unconverged(integration, method: str) -> None:
         warnings.warn(f"integration ({method}) stopped after {integration.iterations} iterations short of its "
                       f"tolerance{tolerance}: the height map and mesh may be off (report.json: integration)",
                       PhotostereoWarning)
+
+
+def warn_mirrored_truth(stack, normals, what: str = "the normals") -> None:
+    """Warn when ``normals`` ((H, W, 3) float) fit the stack's ground truth far better mirrored: the
+    lights or the ground truth are then in another frame, and every error figure measures that."""
+    import warnings
+
+    from photostereo.errors import PhotostereoWarning
+    from photostereo.evaluate import mirrored_frame_hint
+
+    if stack.normals_gt is None:
+        return
+    hint = mirrored_frame_hint(normals, stack.normals_gt, stack.mask, what)
+    if hint is not None:
+        truth = stack.source.get("normals_gt") or "the ground truth"
+        warnings.warn(f"{truth}: {hint}", PhotostereoWarning)

@@ -8,7 +8,8 @@ from contextlib import ExitStack
 from pathlib import Path
 
 from photostereo.cli.main import SUBCOMMANDS
-from photostereo.cli.progress import Progress, warn_integration_parts, warn_integration_unconverged, warn_unconverged
+from photostereo.cli.progress import (Progress, warn_integration_parts, warn_integration_unconverged,
+                                      warn_mirrored_truth, warn_unconverged)
 
 
 def add_stack_arguments(parser) -> None:
@@ -348,6 +349,7 @@ def run(args) -> int:
         warn_unconverged(result.estimate)
         warn_integration_unconverged(result.integration, args.integrator)
         warn_integration_parts(result.integration, args.integrator)
+        warn_mirrored_truth(stack, result.estimate.normals)
         if result.mesh_skipped:
             from photostereo.errors import PhotostereoWarning
 

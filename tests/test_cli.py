@@ -307,3 +307,26 @@ def test_integrate_command_draws_the_integrator_bar(tmp_path, monkeypatch):
     monkeypatch.setattr(sys, "stderr", quiet)
     assert main(["integrate", str(tmp_path / "n.npy"), "-o", str(tmp_path / "q"), "--quiet"]) == 0
     assert quiet.buffer.getvalue() == ""
+
+
+@pytest.mark.parametrize("banded", [False, True])
+def test_reconstruct_warns_when_the_normals_fit_the_ground_truth_far_better_mirrored(tmp_path, capfd, banded):
+    """Ground truth saved with y down beside y-up lights: ``reconstruct`` printed a mean error of
+    about 54 deg on a sphere it fits exactly, with nothing said (``evaluate`` and ``compare``
+    warn); now it warns that n_y negated scores 0 deg, and the figures stay as measured."""
+    import json
+
+    import scipy.io
+
+    from photostereo import synthetic
+
+    scene = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(6, polar_deg=45.0), albedo=0.6)
+    stack_dir = synthetic.write_scene(scene, tmp_path / "stack")
+    truth = scipy.io.loadmat(stack_dir / "Normal_gt.mat")["Normal_gt"]
+    scipy.io.savemat(stack_dir / "Normal_gt.mat", {"Normal_gt": truth * [1.0, -1.0, 1.0]})
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(stack_dir), "-o", str(out), "--model", "lambertian-robust", "--quiet",
+                 *(["--tile-rows", "8"] if banded else [])]) == 0
+    said = [line for line in capfd.readouterr().err.splitlines() if "negated" in line]
+    assert len(said) == 1 and "Normal_gt.mat" in said[0] and "with n_y negated (mean 0.00 deg" in said[0], said
+    assert json.loads((out / "report.json").read_text())["errors_deg"]["mean"] > 50
