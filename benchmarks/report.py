@@ -646,11 +646,10 @@ def render_calibration(r: dict) -> list[str]:
            f"with other sphere parameters, not the truth): mean {fmt(c['mean_angle_from_lights_txt_deg'])}°, median "
            f"{fmt(c['median_angle_from_lights_txt_deg'])}°, worst {fmt(c['max_angle_from_lights_txt_deg'])}° "
            f"(calibration took {fmt_time(c.get('seconds'))}).", "",
-           "UW gray reconstructed with each light set, against its analytic sphere normals (inner 80% of the radius):", ""]
-    rows = [[name, fmt(e["lambertian"]["mean_deg"]), fmt(e["lambertian"]["median_deg"]),
-             fmt(e["lambertian_robust"]["mean_deg"]), fmt(e["lambertian_robust"]["median_deg"])]
-            for name, e in r["gray_sphere_normals_inner_80pct"].items()]
-    out += table(["lights", "Lambertian mean", "median", "robust mean", "median"], rows)
+           "UW gray reconstructed with each light set, against its analytic sphere normals (inner 80% of the radius, "
+           "orthographic), mean (median) error in degrees:", ""]
+    out += gray_table(r["gray_sphere_normals_inner_80pct"], medians=True)
+    out += focal_lines(r, medians=True)
     out += held_out_matte_lines(r)
     persp = r.get("perspective_assumed_focal_px")
     if persp:
@@ -902,6 +901,48 @@ def stability_summary(st: dict) -> list[str]:
             + break_table(sweeps, methods))
 
 
+GRAY_MODELS = (("lambertian", "Lambertian"), ("lambertian_robust", "robust Lambertian"), ("default", "default"),
+               ("oren_nayar", "Oren–Nayar"))
+
+
+def gray_table(errors: dict, medians: bool = False) -> list[str]:
+    """bench_calibration's UW gray errors: a row per light set, a column per model."""
+    models = [(key, label) for key, label in GRAY_MODELS if all(key in e for e in errors.values())]
+
+    def cell(e):
+        return fmt(e["mean_deg"]) + (f" ({fmt(e['median_deg'])})" if medians else "")
+
+    return table(["lights", *(label for _, label in models)],
+                 [[name, *(cell(e[key]) for key, _ in models)] for name, e in errors.items()])
+
+
+def focal_lines(r: dict, medians: bool = False) -> list[str]:
+    """bench_calibration's focal length fitted on the matte sphere, scored at it and on held-out halves."""
+    fit = r.get("focal_length_fit")
+    if not fit:
+        return []
+    if fit["focal_px"] is None:
+        head = (f"`calibrate`'s focal length fit kept the orthographic model (best {fmt(fit['best_px'])} px, matte "
+                f"residual {fmt(fit['residual'])} against {fmt(fit['orthographic_residual'])}).")
+    else:
+        head = (f"`calibrate`'s default with a matte sphere fitted a focal length of {fit['focal_px']:.0f} px on gray "
+                f"(matte residual {fit['residual']:.4f} against {fit['orthographic_residual']:.4f} orthographic).")
+    out = [head, ""]
+    persp = r.get("gray_against_perspective_normals_at_fitted_focal")
+    if persp:
+        out += ["The same rows against gray's perspective normals at that focal length:", ""]
+        out += gray_table(persp, medians=medians)
+    halves = r.get("focal_length_held_out_halves")
+    if halves:
+        rows = [[name, "–" if v["focal_px"] is None else f"{v['focal_px']:.0f}", fmt(v["orthographic"]["mean_deg"]),
+                 fmt(v["fitted focal"]["mean_deg"])] for name, v in halves.items()]
+        out += ["The focal length fitted on one half of gray (the other half's observations unused), chrome "
+                "directions at it, Lambertian mean error on the other half (against its normals at that focal "
+                "length):", ""]
+        out += table(["halves", "focal, px", "chrome, orthographic", "chrome at the fitted focal"], rows)
+    return out
+
+
 def held_out_matte_lines(r: dict) -> list[str]:
     """bench_calibration's held-out halves: does the matte row's gain carry to pixels not fitted?"""
     halves = r.get("matte_intensities_held_out_halves")
@@ -917,12 +958,10 @@ def held_out_matte_lines(r: dict) -> list[str]:
 def calibration_summary(r: dict) -> list[str]:
     """bench_calibration's result: the chrome-sphere lights against lights.txt, UW gray with each light set."""
     c = r["chrome"]
-    rows = [[name, fmt(e["lambertian"]["mean_deg"]), fmt(e["lambertian_robust"]["mean_deg"])]
-            for name, e in r["gray_sphere_normals_inner_80pct"].items()]
     return ([f"Chrome-sphere light directions against UW's `lights.txt`: mean {fmt(c['mean_angle_from_lights_txt_deg'])}°, "
              f"worst {fmt(c['max_angle_from_lights_txt_deg'])}°. UW gray's mean normal error, degrees, with each light "
-             "set:", ""]
-            + table(["lights", "Lambertian", "robust Lambertian"], rows) + held_out_matte_lines(r))
+             "set (against its orthographic sphere normals):", ""]
+            + gray_table(r["gray_sphere_normals_inner_80pct"]) + focal_lines(r) + held_out_matte_lines(r))
 
 
 def trimming_summary(r: dict) -> list[str]:

@@ -4,7 +4,7 @@ Compute on arrays (:mod:`.sphere`, :mod:`.chrome`, :mod:`.matte`,
 :mod:`.calibrate`); files and drawing in :mod:`.files`.
 """
 
-from .calibrate import Calibration, calibrate
+from .calibrate import Calibration, FocalFit, calibrate, centred_camera, fit_focal_length
 from .chrome import ChromeCalibration, Highlight, HighlightOptions, chrome_directions, find_highlight, mirror_directions
 from .matte import MatteFit, fit_matte, refine_direction
 from .sphere import (
@@ -14,7 +14,7 @@ from .sphere import (
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = [
-    "Calibration", "calibrate",
+    "Calibration", "calibrate", "FocalFit", "centred_camera", "fit_focal_length",
     "ChromeCalibration", "Highlight", "HighlightOptions", "chrome_directions", "find_highlight",
     "mirror_directions",
     "MatteFit", "fit_matte", "refine_direction",

@@ -209,8 +209,9 @@ def read_camera(path) -> np.ndarray:
 # ------------------------------------------------------------------------ report
 
 
-def calibration_report(cal: Calibration, chrome: SphereImages, matte: SphereImages | None) -> dict:
-    """The content of ``calibration.json``."""
+def calibration_report(cal: Calibration, chrome: SphereImages, matte: SphereImages | None,
+                       focal_fit=None) -> dict:
+    """The content of ``calibration.json`` (``focal_fit``: a :class:`~.calibrate.FocalFit`, or None)."""
     lights = []
     for k, hl in enumerate(cal.chrome.highlights):
         entry = {"index": k + 1, "image": chrome.names[k], **hl.as_dict()}
@@ -243,6 +244,8 @@ def calibration_report(cal: Calibration, chrome: SphereImages, matte: SphereImag
             "matte_residual": "RMS residual of the matte fit over its mean brightness",
             "white_level": "the raw value from which a pixel counts as saturated (null for float files)",
             "srgb": "the 8-bit images were read as sRGB-encoded and linearised (--srgb)",
+            "focal_length_fit": "with --focal-length auto: the focal length fitted on the matte sphere, in "
+                                "pixels (focal_px null: the orthographic model kept); null otherwise",
         },
         "num_lights": int(len(cal.directions)),
         "chrome": {"source": chrome.source, "mask": chrome.mask_path, "dtype": chrome.dtype,
@@ -255,6 +258,7 @@ def calibration_report(cal: Calibration, chrome: SphereImages, matte: SphereImag
         report["matte"] = {"source": matte.source, "mask": matte.mask_path, "dtype": matte.dtype,
                            "white_level": matte.white_level, "srgb": matte.srgb, "sphere": cal.matte_sphere.as_dict(),
                            **cal.matte.info}
+    report["focal_length_fit"] = None if focal_fit is None else focal_fit.as_dict()
     return report
 
 
@@ -351,7 +355,8 @@ def _label_origin(x: int, y: int, width: int, height: int, gap: int, taken: list
 # ----------------------------------------------------------------------- writing
 
 
-def write_calibration(folder, cal: Calibration, chrome: SphereImages, matte: SphereImages | None = None) -> list[str]:
+def write_calibration(folder, cal: Calibration, chrome: SphereImages, matte: SphereImages | None = None,
+                      focal_fit=None) -> list[str]:
     """Write the calibration files into ``folder``.
 
     ``light_directions.txt`` (one ``x y z`` a row), ``light_intensities.txt``
@@ -359,7 +364,8 @@ def write_calibration(folder, cal: Calibration, chrome: SphereImages, matte: Sph
     ``calibration.png`` (chrome circle and highlights) and, with a matte
     sphere, ``calibration_matte.png``. ``folder`` is meant to be the temporary
     folder of :func:`photostereo.outdir.atomic_directory`, which moves it into
-    place once complete.
+    place once complete. ``focal_fit`` (a :class:`~.calibrate.FocalFit`) goes into
+    ``calibration.json`` when the focal length was fitted.
 
     Returns
     -------
@@ -404,7 +410,7 @@ def write_calibration(folder, cal: Calibration, chrome: SphereImages, matte: Sph
     if cal.intensities is not None:
         np.savetxt(folder / "light_intensities.txt", cal.intensities, fmt="%.8f")
         files.append("light_intensities.txt")
-    write_json(folder / "calibration.json", calibration_report(cal, chrome, matte))
+    write_json(folder / "calibration.json", calibration_report(cal, chrome, matte, focal_fit))
     positions = np.array([hl.position for hl in cal.chrome.highlights])
     write_image(folder / "calibration.png", draw_overlay(chrome.images.max(axis=0), cal.chrome.sphere, positions))
     files += ["calibration.json", "calibration.png"]

@@ -27,9 +27,12 @@ def register(subparsers) -> None:
     camera.add_argument("--camera", metavar="FILE",
                         help="perspective calibration: a 3x3 camera matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] "
                              "in pixels (text, one row a line; OpenCV layout)")
-    camera.add_argument("--focal-length", type=float, metavar="PX",
+    camera.add_argument("--focal-length", metavar="PX|auto|orthographic",
                         help="perspective calibration with this focal length in pixels and the principal "
-                             "point at the image centre")
+                             "point at the image centre; 'auto' fits it on the matte sphere (needs --matte of "
+                             "the chrome images' size) and keeps the orthographic model where that fits as "
+                             "well; 'orthographic' assumes a distant camera. Default: auto with a --matte of "
+                             "the chrome images' size, else orthographic")
     p.add_argument("--srgb", action="store_true",
                    help="the spheres' 8-bit images are sRGB-encoded: linearise them, as reconstruct --srgb "
                         "does an object's")
@@ -46,7 +49,7 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    from photostereo.calibration import HighlightOptions, calibrate
+    from photostereo.calibration import HighlightOptions, calibrate, centred_camera, fit_focal_length
     from photostereo.calibration.files import list_images, read_camera, read_sphere_images, write_calibration
     from photostereo.cli.progress import Progress
     from photostereo.conventions import check_field_of_view
@@ -60,6 +63,10 @@ def run(args) -> int:
         raise PhotostereoError(f"--max-saturated: must be in (0, 1], got {args.max_saturated}")
     if args.refine_directions and not args.matte:
         raise PhotostereoError("--refine-directions: needs --matte")
+    focal = _focal_length(args.focal_length)
+    if focal == "auto" and not args.matte:
+        raise PhotostereoError("--focal-length auto: needs --matte (the focal length is fitted on the matte "
+                               "sphere's shading)")
     out = Path(args.output)
     reads = _inputs(args)
     check_output_folder(out, force=args.force, reads=reads)  # before the work; checked again when written
@@ -79,15 +86,36 @@ def run(args) -> int:
     if args.camera:
         camera = read_camera(args.camera)
         check_field_of_view(camera, (h, w), args.camera)
-    elif args.focal_length is not None:
-        if not args.focal_length > 0:
-            raise PhotostereoError(f"--focal-length: must be positive, got {args.focal_length}")
-        camera = np.array([[args.focal_length, 0, (w - 1) / 2], [0, args.focal_length, (h - 1) / 2], [0, 0, 1]])
+    elif focal is not None and focal != "auto":
+        camera = centred_camera(focal, (h, w))
         check_field_of_view(camera, (h, w), "--focal-length")
+    if args.focal_length is None and args.camera is None and matte is not None:
+        # The default: a matte sphere in the chrome sphere's frame says whether perspective matters
+        # (UW gray 4.54 -> 3.34 deg, BENCHMARKS.md); one of another size cannot share its camera.
+        focal = "auto" if matte.images.shape[1:3] == (h, w) else None
+        if focal is None:
+            progress.say("focal length: orthographic; the matte images are of another size than the chrome "
+                         "images, so the focal length is not fitted on them (--camera or --focal-length gives it)")
+    if focal == "auto" and matte.images.shape[1:3] != (h, w):
+        raise PhotostereoError("--focal-length auto: the matte images are {} x {} pixels, the chrome images {} x "
+                               "{}; one camera cannot serve both".format(*matte.images.shape[1:3], h, w))
     # --min-contrast is of the sensor's full scale: a 12-bit camera's highlight in 16-bit files peaks at
     # 4095 / 65535 = 0.06 of the files', which the default 0.1 refused as no highlight at all.
     sensor = 1.0 if chrome.white_level is None else chrome.white_level / full_scale(np.dtype(chrome.dtype))
     options = HighlightOptions(min_contrast=args.min_contrast * sensor, max_saturated_fraction=args.max_saturated)
+    focal_fit = None
+    if focal == "auto":
+        with progress.stage("focal", "fitting the focal length on the matte sphere"):
+            focal_fit = fit_focal_length(chrome.images, chrome.saturated, chrome.mask, matte.images,
+                                         matte.saturated, matte.mask, options=options)
+        if focal_fit.focal_px is not None:
+            camera = centred_camera(focal_fit.focal_px, (h, w))
+            progress.say(f"focal length fitted on the matte sphere: {focal_fit.focal_px:.0f} px (matte residual "
+                         f"{focal_fit.residual:.4f}, orthographic {focal_fit.orthographic_residual:.4f})")
+        else:
+            progress.say(f"focal length: orthographic kept; the best focal length, {focal_fit.best_px:.0f} px, "
+                         f"fits the matte sphere little better (residual {focal_fit.residual:.4f} against "
+                         f"{focal_fit.orthographic_residual:.4f})")
     with progress.stage("calibrate", f"calibrating {count} lights"):
         cal = calibrate(chrome.images, chrome.saturated, chrome.mask,
                         matte.images if matte else None, matte.saturated if matte else None,
@@ -105,9 +133,27 @@ def run(args) -> int:
         progress.say(f"  light {k + 1:2d}: ({d[0]: .4f}, {d[1]: .4f}, {d[2]: .4f}){extra}")
     with progress.stage("write", f"writing {out}"):
         with atomic_directory(out, force=args.force, reads=reads) as tmp:
-            files = write_calibration(tmp, cal, chrome, matte)
+            files = write_calibration(tmp, cal, chrome, matte, focal_fit)
     progress.say(f"wrote {', '.join(files)}")
     return 0
+
+
+def _focal_length(value: str | None):
+    """``--focal-length``: None (orthographic), ``"auto"`` or a positive number of pixels."""
+    from photostereo.errors import PhotostereoError
+
+    if value is None or value == "orthographic":
+        return None
+    if value == "auto":
+        return value
+    try:
+        focal = float(value)
+    except ValueError:
+        raise PhotostereoError(f"--focal-length: expected a number of pixels, 'auto' or 'orthographic', "
+                               f"got {value!r}") from None
+    if not focal > 0:
+        raise PhotostereoError(f"--focal-length: must be positive, got {value}")
+    return focal
 
 
 def _inputs(args) -> list:

@@ -2,7 +2,7 @@
 
 A chrome sphere reflects small disk-shaped area lights and a dim surrounding
 room; a matte sphere is Lambertian. Both are rendered by orthographic ray
-casting with supersampling (so the rim and the highlights are anti-aliased as
+casting (the ``_perspective`` renderers: through a pinhole camera) with supersampling (so the rim and the highlights are anti-aliased as
 a real sensor integrates them) and quantised to 8 or 16 bits.
 """
 
@@ -168,6 +168,62 @@ def angular_errors_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(np.sum(a * b, axis=1), -1.0, 1.0)))
 
 
+def _perspective_hits(rows, cols, camera, centre):
+    """Camera-frame unit rays through pixel (row, col) positions, the normals of a sphere
+    of radius 1 at ``centre`` where they hit it, and whether they do."""
+    k_inv = np.linalg.inv(np.asarray(camera, float))
+    pix = np.stack([cols, rows, np.ones_like(rows)], axis=-1) @ k_inv.T
+    rays = pix * np.array([1.0, -1.0, -1.0])
+    rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+    along = rays @ centre
+    disc = along**2 - (centre @ centre - 1.0)
+    depth = along - np.sqrt(np.clip(disc, 0, None))
+    normals = depth[..., None] * rays - centre
+    normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
+    return rays, normals, disc >= 0
+
+
+def _render_perspective(lights, camera, centre, shape, radiance_of, background, supersample, noise, seed):
+    """16-bit RGB images of a sphere of radius 1 at ``centre`` through a pinhole camera:
+    ``radiance_of(rays, normals, light)`` on the sphere, ``background`` off it; and the
+    mask of the pixels whose central ray hits it."""
+    rng = np.random.default_rng(seed)
+    rows, cols = _subsamples(shape, supersample)
+    rays, normals, inside = _perspective_hits(rows, cols, camera, centre)
+    images = []
+    for light in np.asarray(lights, dtype=np.float64):
+        pixel = _box(np.where(inside, radiance_of(rays, normals, light), background), shape, supersample)
+        images.append(_quantise(np.repeat(pixel[..., None], 3, axis=2), 16, rng, noise))
+    rr, cc = np.mgrid[:shape[0], :shape[1]].astype(np.float64)
+    return np.stack(images), _perspective_hits(rr, cc, camera, centre)[2]
+
+
+def render_matte_perspective(
+    lights: np.ndarray,
+    camera: np.ndarray,
+    centre: np.ndarray,
+    shape=(200, 240),
+    albedo: float = 0.7,
+    background: float = 0.03,
+    supersample: int = 2,
+    noise: float = 0.001,
+    seed: int = 1,
+):
+    """A Lambertian sphere of radius 1 at ``centre`` (camera frame) under distant lights,
+    seen by a pinhole camera; 16-bit.
+
+    Returns
+    -------
+    images : (K, H, W, 3) uint16
+    mask : (H, W) bool
+        Pixels whose central ray hits the sphere.
+    """
+    def lambert(rays, normals, light):
+        return albedo * np.clip(normals @ light, 0.0, None)
+
+    return _render_perspective(lights, camera, centre, shape, lambert, background, supersample, noise, seed)
+
+
 def render_chrome_perspective(
     lights: np.ndarray,
     camera: np.ndarray,
@@ -189,31 +245,11 @@ def render_chrome_perspective(
     mask : (H, W) bool
         Pixels whose central ray hits the sphere.
     """
-    rng = np.random.default_rng(seed)
-    k_inv = np.linalg.inv(np.asarray(camera, float))
-
-    def hits(rows, cols):
-        pix = np.stack([cols, rows, np.ones_like(rows)], axis=-1) @ k_inv.T
-        rays = pix * np.array([1.0, -1.0, -1.0])
-        rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
-        along = rays @ centre
-        disc = along**2 - (centre @ centre - 1.0)
-        depth = along - np.sqrt(np.clip(disc, 0, None))
-        normals = depth[..., None] * rays - centre
-        normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
-        return rays, normals, disc >= 0
-
-    rows, cols = _subsamples(shape, supersample)
-    rays, normals, inside = hits(rows, cols)
-    reflected = rays - 2.0 * np.sum(rays * normals, axis=-1, keepdims=True) * normals
-    room_radiance = room * (0.8 + 0.2 * reflected[..., 1])
     alpha = np.radians(light_radius_deg)
-    images = []
-    for light in np.asarray(lights, dtype=np.float64):
+
+    def mirror(rays, normals, light):
+        reflected = rays - 2.0 * np.sum(rays * normals, axis=-1, keepdims=True) * normals
         angle = np.arccos(np.clip(reflected @ light, -1.0, 1.0))
-        radiance = room_radiance + peak * np.clip((1.2 * alpha - angle) / (0.4 * alpha), 0.0, 1.0)
-        pixel = _box(np.where(inside, radiance, background), shape, supersample)
-        images.append(_quantise(np.repeat(pixel[..., None], 3, axis=2), 16, rng, noise))
-    h, w = shape
-    rr, cc = np.mgrid[:h, :w].astype(np.float64)
-    return np.stack(images), hits(rr, cc)[2]
+        return room * (0.8 + 0.2 * reflected[..., 1]) + peak * np.clip((1.2 * alpha - angle) / (0.4 * alpha), 0.0, 1.0)
+
+    return _render_perspective(lights, camera, centre, shape, mirror, background, supersample, noise, seed)

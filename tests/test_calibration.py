@@ -13,13 +13,14 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from calibration_scenes import (  # noqa: E402
-    angular_errors_deg, random_lights, render_chrome, render_chrome_perspective, render_matte, to_float,
+    angular_errors_deg, random_lights, render_chrome, render_chrome_perspective, render_matte,
+    render_matte_perspective, to_float,
 )
 from conftest import data_root  # noqa: E402
 
 from photostereo.calibration import (  # noqa: E402
     HighlightOptions, Sphere, calibrate, chrome_directions, find_highlight, find_sphere, fit_circle,
-    fit_circle_robust, fit_matte, mirror_directions, sphere_from_mask, sphere_normals,
+    fit_circle_robust, fit_focal_length, fit_matte, mirror_directions, sphere_from_mask, sphere_normals,
 )
 from photostereo.calibration.sphere import check_camera, pixel_rays, sphere_centre_in_camera  # noqa: E402
 from photostereo.cli.main import main  # noqa: E402
@@ -618,6 +619,78 @@ def test_calibrate_command_perspective(tmp_path):
                  "-o", str(tmp_path / "cal3"), "--quiet"]) == 2
 
 
+@functools.lru_cache(maxsize=None)
+def perspective_spheres():
+    """A chrome and a matte sphere 7 and 6 radii from a camera of focal length 500 px (220 x 260)."""
+    lights = LIGHTS[:8]
+    chrome, chrome_mask = render_chrome_perspective(lights, CAMERA, np.array([0.3, 0.2, -7.0]), shape=(220, 260),
+                                                    supersample=2)
+    matte, matte_mask = render_matte_perspective(lights, CAMERA, np.array([-0.4, -0.1, -6.0]), shape=(220, 260))
+    return lights, chrome, chrome_mask, matte, matte_mask
+
+
+def test_fit_focal_length_recovers_the_camera():
+    lights, chrome, chrome_mask, matte, matte_mask = perspective_spheres()
+    images, saturated = to_float(chrome)
+    matte_images, matte_saturated = to_float(matte)
+    fit = fit_focal_length(images, saturated, chrome_mask, matte_images, matte_saturated, matte_mask)
+    assert fit.focal_px is not None and abs(fit.focal_px / 500.0 - 1) < 0.03, fit
+    assert fit.residual < 0.1 * fit.orthographic_residual
+    camera = np.array([[fit.focal_px, 0, 129.5], [0, fit.focal_px, 109.5], [0, 0, 1.0]])
+    fitted = calibrate(images, saturated, chrome_mask, matte_images, matte_saturated, matte_mask, camera=camera)
+    assert angular_errors_deg(fitted.directions, lights).max() < 0.3
+    orthographic = calibrate(images, saturated, chrome_mask, matte_images, matte_saturated, matte_mask)
+    assert angular_errors_deg(orthographic.directions, lights).mean() > 1.0
+
+
+def test_fit_focal_length_keeps_an_orthographic_scene_orthographic():
+    lights = LIGHTS[:8]
+    chrome, chrome_mask = render_chrome(lights, shape=(200, 220), centre=(100.0, 110.0), radius=80.0, supersample=2)
+    matte, matte_mask = render_matte(lights, np.ones((8, 3)), shape=(200, 220))
+    images, saturated = to_float(chrome)
+    matte_images, matte_saturated = to_float(matte)
+    fit = fit_focal_length(images, saturated, chrome_mask, matte_images, matte_saturated, matte_mask)
+    assert fit.focal_px is None and fit.residual > (1 - 0.03) * fit.orthographic_residual, fit
+    assert fit.searched_px[0] < fit.best_px <= fit.searched_px[1] * 1.001 and fit.evaluations > 7
+    with pytest.raises(PhotostereoError, match=r"^focal length: the matte images are 100 x 220 pixels"):
+        fit_focal_length(images, saturated, chrome_mask, matte_images[:, :100], matte_saturated[:, :100])
+
+
+def test_calibrate_command_fits_the_focal_length_with_a_matte_sphere(tmp_path):
+    lights, chrome, chrome_mask, matte, matte_mask = perspective_spheres()
+    write_folder(tmp_path / "chrome", chrome, chrome_mask, listing=False)
+    write_folder(tmp_path / "matte", matte, matte_mask, listing=False)
+    spheres = ["--chrome", str(tmp_path / "chrome"), "--matte", str(tmp_path / "matte"), "--quiet"]
+    assert main(["calibrate", *spheres, "-o", str(tmp_path / "default")]) == 0  # auto, the default
+    report = json.loads((tmp_path / "default" / "calibration.json").read_text())
+    assert report["projection"] == "perspective"
+    assert abs(report["focal_length_fit"]["focal_px"] / 500.0 - 1) < 0.03
+    assert abs(report["camera"][0][0] - report["focal_length_fit"]["focal_px"]) < 1e-9
+    assert angular_errors_deg(read_light_directions(tmp_path / "default" / "light_directions.txt"),
+                              lights).max() < 0.3
+    assert main(["calibrate", *spheres, "--focal-length", "orthographic", "-o", str(tmp_path / "ortho")]) == 0
+    report = json.loads((tmp_path / "ortho" / "calibration.json").read_text())
+    assert report["projection"].startswith("orthographic") and report["focal_length_fit"] is None
+    assert angular_errors_deg(read_light_directions(tmp_path / "ortho" / "light_directions.txt"),
+                              lights).mean() > 1.0
+
+
+@pytest.mark.parametrize("extra,message", [
+    (["--focal-length", "auto"], "--focal-length auto: needs --matte (the focal length is fitted on the matte "
+                                 "sphere's shading)"),
+    (["--focal-length", "wide"], "--focal-length: expected a number of pixels, 'auto' or 'orthographic', "
+                                 "got 'wide'"),
+    (["--focal-length", "-3"], "--focal-length: must be positive, got -3"),
+])
+def test_calibrate_command_focal_length_errors(tmp_path, capsys, extra, message):
+    _, chrome, chrome_mask, _, _ = perspective_spheres()
+    write_folder(tmp_path / "chrome", chrome, chrome_mask, listing=False)
+    assert main(["calibrate", "--chrome", str(tmp_path / "chrome"), *extra, "-o", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err == f"photostereo: error: {message}\n", err
+    assert not (tmp_path / "out").exists()
+
+
 def test_calibrate_command_chrome_only_without_mask(sphere_folders, tmp_path):
     root, order, _ = sphere_folders
     chrome = tmp_path / "chrome"
@@ -716,3 +789,7 @@ def test_uw_chrome_and_gray(tmp_path):
     with_calibration = uw_gray_errors(load_stack(uw / "gray.txt", lights=out), sphere)
     assert 4.0 < with_reference < 5.2
     assert with_calibration <= with_reference
+    # The focal length fitted on gray by default: UW's 512 x 340 frames at some 2000 px (about 16 deg across).
+    fit = json.loads((out / "calibration.json").read_text())["focal_length_fit"]
+    assert fit["focal_px"] is not None and 1000 < fit["focal_px"] < 4000, fit
+    assert fit["residual"] < 0.95 * fit["orthographic_residual"]
