@@ -7,8 +7,8 @@ normals (mask circle, inner 80% of the radius) with each light set, for
 Lambertian least squares, robust Lambertian, the default model (the whole
 ``reconstruct`` estimate) and Oren-Nayar. The calibrations are written with
 the ``calibrate`` command and read back as ``reconstruct --lights OUTDIR``
-reads them. The camera's focal length is unknown: ``calibrate`` fits it on the
-matte sphere by default (``--focal-length auto``), scored here against the
+reads them. The camera's focal length is unknown: ``calibrate --focal-length
+auto`` fits it on the matte sphere, scored here (where kept) against the
 sphere's perspective normals at that focal length as well, and with the focal
 length fitted on one half of gray and scored on the other; a few assumed ones
 are shown too (the gray normals stay orthographic there, so those rows are
@@ -196,13 +196,13 @@ def run() -> dict:
             "chrome + matte, directions refined on gray (orthographic; circular)": load_stack(
                 uw / "gray.txt", lights=refined),
         }
-        fitted = calibrate_to(tmp / "fitted", uw, matte=True, focal="auto")  # calibrate's default with --matte
+        fitted = calibrate_to(tmp / "fitted", uw, matte=True, focal="auto")
         focal_fit = json.loads((fitted / "calibration.json").read_text())["focal_length_fit"]
         directions_only = tmp / "fitted_directions"
         directions_only.mkdir()
         (directions_only / "light_directions.txt").write_bytes((fitted / "light_directions.txt").read_bytes())
         sets["chrome, focal length fitted on gray"] = load_stack(uw / "gray.txt", lights=directions_only)
-        sets["chrome + matte intensities, focal length fitted on gray (the default)"] = load_stack(
+        sets["chrome + matte intensities, focal length fitted on gray"] = load_stack(
             uw / "gray.txt", lights=fitted)
         perspective_truth = None
         if focal_fit["focal_px"] is not None:

@@ -922,11 +922,12 @@ def focal_lines(r: dict, medians: bool = False) -> list[str]:
     if not fit:
         return []
     if fit["focal_px"] is None:
-        head = (f"`calibrate`'s focal length fit kept the orthographic model (best {fmt(fit['best_px'])} px, matte "
-                f"residual {fmt(fit['residual'])} against {fmt(fit['orthographic_residual'])}).")
+        head = (f"`calibrate --focal-length auto` kept the orthographic model on gray: its best focal length, "
+                f"{fit['best_px']:.0f} px, has a matte misfit of {fit['residual']:.4f} against "
+                f"{fit['orthographic_residual']:.4f} orthographic (kept only {fit['min_gain']:.0%} lower).")
     else:
-        head = (f"`calibrate`'s default with a matte sphere fitted a focal length of {fit['focal_px']:.0f} px on gray "
-                f"(matte residual {fit['residual']:.4f} against {fit['orthographic_residual']:.4f} orthographic).")
+        head = (f"`calibrate --focal-length auto` fitted a focal length of {fit['focal_px']:.0f} px on gray "
+                f"(matte misfit {fit['residual']:.4f} against {fit['orthographic_residual']:.4f} orthographic).")
     out = [head, ""]
     persp = r.get("gray_against_perspective_normals_at_fitted_focal")
     if persp:
@@ -936,9 +937,9 @@ def focal_lines(r: dict, medians: bool = False) -> list[str]:
     if halves:
         rows = [[name, "–" if v["focal_px"] is None else f"{v['focal_px']:.0f}", fmt(v["orthographic"]["mean_deg"]),
                  fmt(v["fitted focal"]["mean_deg"])] for name, v in halves.items()]
-        out += ["The focal length fitted on one half of gray (the other half's observations unused), chrome "
-                "directions at it, Lambertian mean error on the other half (against its normals at that focal "
-                "length):", ""]
+        out += ["The focal length fitted on one half of gray (the other half's observations unused; – where the "
+                "orthographic model is kept), chrome directions at it, Lambertian mean error on the other half "
+                "(against its normals at that focal length):", ""]
         out += table(["halves", "focal, px", "chrome, orthographic", "chrome at the fitted focal"], rows)
     return out
 

@@ -7,16 +7,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from photostereo.conventions import check_array, check_field_of_view
+from photostereo.conventions import check_array, check_field_of_view, to_grey
 from photostereo.errors import PhotostereoError
 
 from .chrome import ChromeCalibration, HighlightOptions, chrome_directions
-from .matte import MatteFit, fit_matte
+from .matte import MatteFit, _trimmed_vector, fit_matte
 from .sphere import Sphere, check_camera, find_sphere, sphere_normals
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
-__all__ = ["Calibration", "calibrate", "FocalFit", "fit_focal_length", "centred_camera", "FOCAL_SEARCH_DIAGONALS",
-           "MIN_FOCAL_GAIN"]
+__all__ = ["Calibration", "calibrate", "FocalFit", "fit_focal_length", "centred_camera", "matte_misfit",
+           "FOCAL_SEARCH_DIAGONALS", "MIN_FOCAL_GAIN"]
 
 
 DARK_LEVEL = 1.0 / 255.0
@@ -80,10 +80,13 @@ FOCAL_SEARCH_DIAGONALS = (0.5, 50.0)
 """:func:`fit_focal_length` searches focal lengths from 0.5 to 50 image diagonals (in
 pixels): a half field of view across the diagonal of 45 degrees down to 0.6."""
 
-MIN_FOCAL_GAIN = 0.03
-"""A fitted focal length is kept only where it lowers the matte sphere's residual by at
-least this fraction of the orthographic one: a flatter minimum is noise, and the
-orthographic model is then as good."""
+MIN_FOCAL_GAIN = 0.10
+"""A fitted focal length is kept only where it lowers the matte sphere's misfit by at
+least this fraction of the orthographic one. Synthetic spheres whose orthographic
+directions are 0.75 to 2.5 degrees off gain 89 to 97%; a flatter minimum is the
+fit taking up something else (the left half of UW gray alone drew 511 px for a
+gain of 4.4%, and scored on the right half its directions did worse: 7.44 against
+5.03 degrees)."""
 
 FOCAL_GRID_POINTS = 7
 """Log-spaced focal lengths tried before the bounded search refines the best."""
@@ -101,8 +104,8 @@ class FocalFit:
     best_px : float
         The focal length of the least residual, kept or not.
     residual : float
-        The matte sphere's residual at ``best_px``: the mean over lights of the RMS
-        misfit of its Lambertian fit over its mean brightness.
+        The matte sphere's misfit at ``best_px`` (:func:`matte_misfit`: the mean over
+        lights of the RMS residual of an affine Lambertian fit over its mean value).
     orthographic_residual : float
         The same with the orthographic model.
     searched_px : (2,) tuple of float
@@ -118,7 +121,7 @@ class FocalFit:
     Examples
     --------
     >>> from photostereo.calibration import FocalFit
-    >>> fit = FocalFit(focal_px=None, best_px=9000.0, residual=0.0101, orthographic_residual=0.0100,
+    >>> fit = FocalFit(focal_px=None, best_px=9000.0, residual=0.0098, orthographic_residual=0.0100,
     ...                searched_px=(50.0, 5000.0), evaluations=16)
     >>> fit.as_dict()["focal_px"] is None  # no better than orthographic: not kept
     True
@@ -136,8 +139,61 @@ class FocalFit:
                 "orthographic_residual": self.orthographic_residual, "searched_px": list(self.searched_px),
                 "evaluations": self.evaluations, "min_gain": MIN_FOCAL_GAIN,
                 "rule": "the focal length (principal point at the image centre) whose chrome directions and "
-                        "sphere normals fit the matte sphere's shading best; kept where it lowers the "
-                        "orthographic residual by at least min_gain of it"}
+                        "sphere normals fit the matte sphere's shading best (a Lambertian scale and an offset "
+                        "per light, relative RMS residual); kept where it lowers the orthographic residual by "
+                        "at least min_gain of it"}
+
+
+def matte_misfit(grey: np.ndarray, usable: np.ndarray, normals: np.ndarray, directions: np.ndarray,
+                 min_shading: float = 0.2) -> float:
+    """How far a matte sphere's shading is from Lambertian under these directions.
+
+    Each light's grey values on the lit pixels (``n . l`` at least ``min_shading``)
+    are fitted as ``a (n . l) + b``, outliers over 3 robust sigmas trimmed; the
+    misfit is the mean over lights of the RMS residual over the mean value. The
+    offset ``b`` takes up what a constant does (ambient light, a black level, most
+    of a camera response's curvature), which a wrong camera would otherwise be
+    fitted to explain.
+
+    Parameters
+    ----------
+    grey : (K, P) float
+    usable : (K, P) bool
+    normals : (P, 3) float
+    directions : (K, 3) float
+
+    Returns
+    -------
+    misfit : float
+        ``inf`` where some light lights fewer than 10 usable pixels.
+
+    References
+    ----------
+    .. [1] Lambert's law as in Woodham's photometric stereo (Optical Engineering 19(1),
+           1980), with a constant for ambient light added per image.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.calibration.calibrate import matte_misfit
+    >>> normals = np.random.default_rng(0).normal(size=(500, 3)) * [1, 1, 0.2] + [0, 0, 1]
+    >>> normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    >>> lights = np.array([[0.3, 0.0, 0.954], [0.0, -0.3, 0.954]])
+    >>> grey = 0.05 + 0.6 * np.clip(lights @ normals.T, 0, None)  # ambient 0.05
+    >>> round(matte_misfit(grey, np.ones(grey.shape, bool), normals, lights), 6)
+    0.0
+    """
+    misfits = []
+    for k, light in enumerate(directions):
+        shading = normals @ light
+        lit = usable[k] & (shading >= min_shading)
+        if lit.sum() < 10:
+            return np.inf
+        design = np.column_stack([shading[lit], np.ones(int(lit.sum()))])
+        coefficients, inliers = _trimmed_vector(grey[k][lit], design)
+        values = grey[k][lit][inliers]
+        misfits.append(np.sqrt(np.mean((values - design[inliers] @ coefficients) ** 2)) / max(values.mean(), 1e-12))
+    return float(np.mean(misfits))
 
 
 def centred_camera(focal_px: float, shape: tuple[int, int]) -> np.ndarray:
@@ -174,10 +230,11 @@ def fit_focal_length(
     view ray at the highlight is not (0, 0, 1)) and the matte sphere's normals at
     each pixel; the right focal length is the one under which the two agree, i.e.
     the matte sphere's shading is best explained as Lambertian under the chrome
-    directions. The matte residual (the mean of :attr:`MatteFit.residual`) is
-    evaluated on a log-spaced grid over :data:`FOCAL_SEARCH_DIAGONALS`, and the
-    best grid point refined by a bounded scalar search in log focal length. One
-    parameter, fitted on a calibration target of known shape: the object is not used.
+    directions. The misfit (:func:`matte_misfit`, with an offset per light, so that
+    ambient light or a black level is not taken for perspective) is evaluated on a
+    log-spaced grid over :data:`FOCAL_SEARCH_DIAGONALS`, and the best grid point
+    refined by a bounded scalar search in log focal length. One parameter, fitted on
+    a calibration target of known shape: the object is not used.
 
     Parameters
     ----------
@@ -234,28 +291,33 @@ def fit_focal_length(
     usable = ~(matte_saturated | (matte_images <= DARK_LEVEL).all(axis=3))
     evaluations = 0
 
+    grey = to_grey(matte_images, clip=False)
+
     def residual(camera) -> float:
         nonlocal evaluations
         evaluations += 1
         normals = sphere_normals(matte_sphere, shape, MATTE_RADIUS_FRACTION, camera)
-        if matte_mask is not None:
-            normals[~matte_mask] = np.nan
+        on_sphere = np.isfinite(normals[..., 0]) if matte_mask is None else np.isfinite(normals[..., 0]) & matte_mask
         # The calibration that follows warns once of weak or elongated highlights; not each try.
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             directions = chrome_directions(chrome_images, chrome_saturated, chrome_sphere, options,
                                            camera=camera).directions
-            return float(np.mean(fit_matte(matte_images, usable, normals, directions).residual))
+        return matte_misfit(grey[:, on_sphere], usable[:, on_sphere], normals[on_sphere], directions)
 
     def residual_at(log_focal: float) -> float:
         try:
             return residual(centred_camera(float(np.exp(log_focal)), shape))
         except PhotostereoError:
-            return np.inf  # a focal length under which some light does not light the matte sphere
+            return np.inf  # a focal length whose view rays miss the chrome sphere's highlights
 
     diagonal = float(np.hypot(*shape))
     low, high = (np.log(f * diagonal) for f in FOCAL_SEARCH_DIAGONALS)
-    orthographic = residual(None)  # its errors are the calibration's own, said as they are
+    orthographic = residual(None)
+    if not np.isfinite(orthographic):
+        raise PhotostereoError("focal length: some light lights fewer than 10 usable pixels of the matte sphere "
+                               "under the chrome sphere's directions; calibrate without fitting the focal length "
+                               "says which")
     grid = np.linspace(low, high, FOCAL_GRID_POINTS)
     values = np.array([residual_at(g) for g in grid])
     best = int(np.argmin(values))

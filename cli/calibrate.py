@@ -30,9 +30,8 @@ def register(subparsers) -> None:
     camera.add_argument("--focal-length", metavar="PX|auto|orthographic",
                         help="perspective calibration with this focal length in pixels and the principal "
                              "point at the image centre; 'auto' fits it on the matte sphere (needs --matte of "
-                             "the chrome images' size) and keeps the orthographic model where that fits as "
-                             "well; 'orthographic' assumes a distant camera. Default: auto with a --matte of "
-                             "the chrome images' size, else orthographic")
+                             "the chrome images' size) and keeps the orthographic model unless perspective fits "
+                             "it clearly better; 'orthographic' (the default) assumes a distant camera")
     p.add_argument("--srgb", action="store_true",
                    help="the spheres' 8-bit images are sRGB-encoded: linearise them, as reconstruct --srgb "
                         "does an object's")
@@ -89,13 +88,6 @@ def run(args) -> int:
     elif focal is not None and focal != "auto":
         camera = centred_camera(focal, (h, w))
         check_field_of_view(camera, (h, w), "--focal-length")
-    if args.focal_length is None and args.camera is None and matte is not None:
-        # The default: a matte sphere in the chrome sphere's frame says whether perspective matters
-        # (UW gray 4.54 -> 3.34 deg, BENCHMARKS.md); one of another size cannot share its camera.
-        focal = "auto" if matte.images.shape[1:3] == (h, w) else None
-        if focal is None:
-            progress.say("focal length: orthographic; the matte images are of another size than the chrome "
-                         "images, so the focal length is not fitted on them (--camera or --focal-length gives it)")
     if focal == "auto" and matte.images.shape[1:3] != (h, w):
         raise PhotostereoError("--focal-length auto: the matte images are {} x {} pixels, the chrome images {} x "
                                "{}; one camera cannot serve both".format(*matte.images.shape[1:3], h, w))
@@ -110,11 +102,11 @@ def run(args) -> int:
                                          matte.saturated, matte.mask, options=options)
         if focal_fit.focal_px is not None:
             camera = centred_camera(focal_fit.focal_px, (h, w))
-            progress.say(f"focal length fitted on the matte sphere: {focal_fit.focal_px:.0f} px (matte residual "
+            progress.say(f"focal length fitted on the matte sphere: {focal_fit.focal_px:.0f} px (matte misfit "
                          f"{focal_fit.residual:.4f}, orthographic {focal_fit.orthographic_residual:.4f})")
         else:
             progress.say(f"focal length: orthographic kept; the best focal length, {focal_fit.best_px:.0f} px, "
-                         f"fits the matte sphere little better (residual {focal_fit.residual:.4f} against "
+                         f"fits the matte sphere not clearly better (misfit {focal_fit.residual:.4f} against "
                          f"{focal_fit.orthographic_residual:.4f})")
     with progress.stage("calibrate", f"calibrating {count} lights"):
         cal = calibrate(chrome.images, chrome.saturated, chrome.mask,

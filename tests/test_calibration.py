@@ -629,10 +629,12 @@ def perspective_spheres():
     return lights, chrome, chrome_mask, matte, matte_mask
 
 
-def test_fit_focal_length_recovers_the_camera():
+@pytest.mark.parametrize("ambient", [0.0, 0.05])
+def test_fit_focal_length_recovers_the_camera(ambient):
     lights, chrome, chrome_mask, matte, matte_mask = perspective_spheres()
     images, saturated = to_float(chrome)
     matte_images, matte_saturated = to_float(matte)
+    matte_images = np.where(matte_mask[None, :, :, None], matte_images + np.float32(ambient), matte_images)
     fit = fit_focal_length(images, saturated, chrome_mask, matte_images, matte_saturated, matte_mask)
     assert fit.focal_px is not None and abs(fit.focal_px / 500.0 - 1) < 0.03, fit
     assert fit.residual < 0.1 * fit.orthographic_residual
@@ -643,14 +645,18 @@ def test_fit_focal_length_recovers_the_camera():
     assert angular_errors_deg(orthographic.directions, lights).mean() > 1.0
 
 
-def test_fit_focal_length_keeps_an_orthographic_scene_orthographic():
+@pytest.mark.parametrize("ambient,gamma", [(0.0, 1.0), (0.05, 1.0), (0.15, 1.0), (0.0, 0.8)])
+def test_fit_focal_length_keeps_an_orthographic_scene_orthographic(ambient, gamma):
+    # Ambient light on the matte sphere (or a camera response's curve) is no evidence of perspective:
+    # fitted without an offset, ambient 0.05 drew the focal length to 2000 px and turned the directions 0.5 deg.
     lights = LIGHTS[:8]
     chrome, chrome_mask = render_chrome(lights, shape=(200, 220), centre=(100.0, 110.0), radius=80.0, supersample=2)
-    matte, matte_mask = render_matte(lights, np.ones((8, 3)), shape=(200, 220))
+    matte, matte_mask = render_matte(lights, np.ones((8, 3)), shape=(200, 220), ambient=ambient)
     images, saturated = to_float(chrome)
     matte_images, matte_saturated = to_float(matte)
+    matte_images = matte_images ** np.float32(gamma)
     fit = fit_focal_length(images, saturated, chrome_mask, matte_images, matte_saturated, matte_mask)
-    assert fit.focal_px is None and fit.residual > (1 - 0.03) * fit.orthographic_residual, fit
+    assert fit.focal_px is None and fit.residual > (1 - 0.03) * fit.orthographic_residual, fit  # not even close
     assert fit.searched_px[0] < fit.best_px <= fit.searched_px[1] * 1.001 and fit.evaluations > 7
     with pytest.raises(PhotostereoError, match=r"^focal length: the matte images are 100 x 220 pixels"):
         fit_focal_length(images, saturated, chrome_mask, matte_images[:, :100], matte_saturated[:, :100])
@@ -661,18 +667,19 @@ def test_calibrate_command_fits_the_focal_length_with_a_matte_sphere(tmp_path):
     write_folder(tmp_path / "chrome", chrome, chrome_mask, listing=False)
     write_folder(tmp_path / "matte", matte, matte_mask, listing=False)
     spheres = ["--chrome", str(tmp_path / "chrome"), "--matte", str(tmp_path / "matte"), "--quiet"]
-    assert main(["calibrate", *spheres, "-o", str(tmp_path / "default")]) == 0  # auto, the default
-    report = json.loads((tmp_path / "default" / "calibration.json").read_text())
+    assert main(["calibrate", *spheres, "--focal-length", "auto", "-o", str(tmp_path / "auto")]) == 0
+    report = json.loads((tmp_path / "auto" / "calibration.json").read_text())
     assert report["projection"] == "perspective"
     assert abs(report["focal_length_fit"]["focal_px"] / 500.0 - 1) < 0.03
     assert abs(report["camera"][0][0] - report["focal_length_fit"]["focal_px"]) < 1e-9
-    assert angular_errors_deg(read_light_directions(tmp_path / "default" / "light_directions.txt"),
+    assert angular_errors_deg(read_light_directions(tmp_path / "auto" / "light_directions.txt"),
                               lights).max() < 0.3
-    assert main(["calibrate", *spheres, "--focal-length", "orthographic", "-o", str(tmp_path / "ortho")]) == 0
-    report = json.loads((tmp_path / "ortho" / "calibration.json").read_text())
-    assert report["projection"].startswith("orthographic") and report["focal_length_fit"] is None
-    assert angular_errors_deg(read_light_directions(tmp_path / "ortho" / "light_directions.txt"),
-                              lights).mean() > 1.0
+    for default in ([], ["--focal-length", "orthographic"]):
+        out = tmp_path / f"ortho{len(default)}"
+        assert main(["calibrate", *spheres, *default, "-o", str(out)]) == 0
+        report = json.loads((out / "calibration.json").read_text())
+        assert report["projection"].startswith("orthographic") and report["focal_length_fit"] is None
+        assert angular_errors_deg(read_light_directions(out / "light_directions.txt"), lights).mean() > 1.0
 
 
 @pytest.mark.parametrize("extra,message", [
@@ -789,7 +796,10 @@ def test_uw_chrome_and_gray(tmp_path):
     with_calibration = uw_gray_errors(load_stack(uw / "gray.txt", lights=out), sphere)
     assert 4.0 < with_reference < 5.2
     assert with_calibration <= with_reference
-    # The focal length fitted on gray by default: UW's 512 x 340 frames at some 2000 px (about 16 deg across).
-    fit = json.loads((out / "calibration.json").read_text())["focal_length_fit"]
-    assert fit["focal_px"] is not None and 1000 < fit["focal_px"] < 4000, fit
-    assert fit["residual"] < 0.95 * fit["orthographic_residual"]
+    # Fitted on gray, the focal length explains nothing that an offset does not: orthographic kept (a
+    # fit without the offset took 2102 px, as a synthetic sphere's ambient light also draws it).
+    assert main(["calibrate", "--chrome", str(uw / "chrome.txt"), "--matte", str(uw / "gray.txt"),
+                 "--focal-length", "auto", "-o", str(tmp_path / "auto"), "--quiet"]) == 0
+    fit = json.loads((tmp_path / "auto" / "calibration.json").read_text())["focal_length_fit"]
+    assert fit["focal_px"] is None and fit["residual"] > 0.97 * fit["orthographic_residual"], fit
+    assert np.array_equal(read_light_directions(tmp_path / "auto" / "light_directions.txt"), calibrated)
