@@ -27,6 +27,10 @@ __all__ = ["connect", "tile_array", "estimate_on_dask"]
 
 CONNECT_TIMEOUT_S = 20
 
+WORKER_WAIT_S = 60
+"""How long a scheduler without workers is given for one to join before the run stops:
+without the wait's end, the bands queued on it waited for ever with nothing said."""
+
 
 def _require_dask():
     try:
@@ -128,6 +132,18 @@ def tile_array(stack: LazyStack, model: str, *, rows: int, roughness_mode: str =
     )
 
 
+def _wait_for_a_worker(client) -> None:
+    """Raise unless the scheduler has a worker, or gets one within :data:`WORKER_WAIT_S`."""
+    if client.scheduler_info().get("workers"):
+        return
+    try:
+        client.wait_for_workers(1, timeout=WORKER_WAIT_S)
+    except (TimeoutError, OSError):
+        raise PhotostereoError(f"--dask {client.scheduler.address}: the scheduler has no workers (none joined in "
+                               f"{WORKER_WAIT_S:g} s); start some with `dask worker {client.scheduler.address}`"
+                               ) from None
+
+
 def _cancel(client, futures) -> None:
     """Cancel the bands still running after one failed; a scheduler already gone cannot be told (CommClosedError
     is an OSError), and the error that follows matters more."""
@@ -220,6 +236,8 @@ def estimate_on_dask(
     client = connect(client) if own else client
     try:
         from distributed import as_completed
+
+        _wait_for_a_worker(client)
 
         start = time.perf_counter()
         model, roughness_mode, scene_roughness, info = resolve_model(stack, model, roughness_mode, max_iter,

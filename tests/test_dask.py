@@ -181,6 +181,21 @@ def test_an_unreachable_scheduler_is_one_line(scene_dir, tmp_path, capsys, monke
     assert not out.exists() and list(tmp_path.iterdir()) == []
 
 
+def test_a_scheduler_without_workers_is_one_line(lazy, monkeypatch):
+    """A scheduler that no worker has joined: the bands queued on it and the run waited with nothing said
+    (g16 saw it); now, after WORKER_WAIT_S with none joining, one line naming the scheduler."""
+    import photostereo.distributed
+    from photostereo.distributed import estimate_on_dask
+
+    monkeypatch.setattr(photostereo.distributed, "WORKER_WAIT_S", 1)
+    with distributed.LocalCluster(processes=False, n_workers=0, dashboard_address=":0") as cluster:
+        with pytest.raises(PhotostereoError) as caught:
+            estimate_on_dask(lazy, "lambertian-robust", client=cluster.scheduler_address, rows=ROWS)
+    message = str(caught.value)
+    assert message == (f"--dask {cluster.scheduler_address}: the scheduler has no workers (none joined in 1 s); "
+                       f"start some with `dask worker {cluster.scheduler_address}`"), message
+
+
 def test_without_dask_the_error_names_the_extra(monkeypatch):
     from photostereo.distributed import connect
 
