@@ -924,7 +924,8 @@ def focal_lines(r: dict, medians: bool = False) -> list[str]:
     if fit["focal_px"] is None:
         head = (f"`calibrate --focal-length auto` kept the orthographic model on gray: its best focal length, "
                 f"{fit['best_px']:.0f} px, has a matte misfit of {fit['residual']:.4f} against "
-                f"{fit['orthographic_residual']:.4f} orthographic (kept only {fit['min_gain']:.0%} lower).")
+                f"{fit['orthographic_residual']:.4f} orthographic (a focal length is kept where it is "
+                f"{fit['min_gain']:.0%} lower).")
     else:
         head = (f"`calibrate --focal-length auto` fitted a focal length of {fit['focal_px']:.0f} px on gray "
                 f"(matte misfit {fit['residual']:.4f} against {fit['orthographic_residual']:.4f} orthographic).")
