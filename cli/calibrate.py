@@ -143,8 +143,8 @@ def _focal_length(value: str | None):
     except ValueError:
         raise PhotostereoError(f"--focal-length: expected a number of pixels, 'auto' or 'orthographic', "
                                f"got {value!r}") from None
-    if not focal > 0:
-        raise PhotostereoError(f"--focal-length: must be positive, got {value}")
+    if not 0 < focal < np.inf:
+        raise PhotostereoError(f"--focal-length: must be a positive, finite number of pixels, got {value}")
     return focal
 
 

@@ -687,7 +687,9 @@ def test_calibrate_command_fits_the_focal_length_with_a_matte_sphere(tmp_path):
                                  "sphere's shading)"),
     (["--focal-length", "wide"], "--focal-length: expected a number of pixels, 'auto' or 'orthographic', "
                                  "got 'wide'"),
-    (["--focal-length", "-3"], "--focal-length: must be positive, got -3"),
+    (["--focal-length", "-3"], "--focal-length: must be a positive, finite number of pixels, got -3"),
+    (["--focal-length", "inf"], "--focal-length: must be a positive, finite number of pixels, got inf"),
+    (["--focal-length", "nan"], "--focal-length: must be a positive, finite number of pixels, got nan"),
 ])
 def test_calibrate_command_focal_length_errors(tmp_path, capsys, extra, message):
     _, chrome, chrome_mask, _, _ = perspective_spheres()
