@@ -975,9 +975,16 @@ def read_sample_rows(source, count: int = 64):
         Of the P mask pixels of the rows.
     layout : (2 R - 1, W) bool
         Where those pixels are: the R rows with an empty row between two, so
-        that no pixels of different rows are neighbours.
+        that no pixels of different rows are neighbours; where the mask spans
+        at most ``count`` rows, all of them as they are, (R, W).
     """
     rows_with_mask = np.flatnonzero(source.mask.any(axis=1))
+    if rows_with_mask.size <= count:
+        # All of them: read as one band, the rows are the image's and so are their neighbours (the noise
+        # model's runs down the columns), so the fits on them are the in-memory ones.
+        band = get_band(source, int(rows_with_mask[0]), int(rows_with_mask[-1]) + 1)
+        grey, usable = masked_observations(band)
+        return grey, usable, band.saturated[:, band.mask], band.images[:, band.mask, :], band.mask
     picks = rows_with_mask[np.linspace(0, rows_with_mask.size - 1, min(count, rows_with_mask.size)).astype(int)]
     picks = np.unique(picks)
     grey, usable, saturated, colour = [], [], [], []

@@ -384,3 +384,16 @@ def test_bands_flag_a_twelve_bit_sensors_clipped_light_as_memory_does(tmp_path):
     memory = estimate_normals(whole, "lambertian-robust")
     assert np.array_equal(estimate.valid, memory.valid)
     assert np.nanmax(np.abs(estimate.normals - memory.normals)) < 1e-5
+
+
+def test_a_short_mask_gives_the_bands_the_in_memory_noise_model():
+    """A mask of at most 64 rows is read whole for the bands' noise model and shared roughness: read a row at a
+    time, its runs down the columns were lost (9,211 differences for 18,605), and the dark threshold moved
+    (0.0107 for 0.0114), so that 132 of 1,020 pixels of --roughness-mode pixel came out otherwise than in memory."""
+    scene = sy.render(sy.sphere((48, 40)), sy.grid_lights(4, 3, max_polar_deg=60), model="oren-nayar",
+                      roughness=0.4, noise=0.003)
+    stack = scene.to_stack()
+    whole = estimate_normals(stack, "oren-nayar", roughness_mode="pixel")
+    tiled = estimate_in_tiles(stack, "oren-nayar", rows=12, roughness_mode="pixel")
+    assert tiled.info["noise"] == whole.info["noise"]
+    assert tiled.info["roughness"] == whole.info["roughness"]
