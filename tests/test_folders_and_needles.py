@@ -273,3 +273,19 @@ def test_uw_owl_and_horse_have_no_needles(data, name):
     assert not (est.valid & ~(est.normals[..., 2] > 0)).any()
     span = result.integration.height_range
     assert span["max"] - span["min"] <= 3.0 * (span["p99"] - span["p1"])
+
+
+def test_a_pixel_without_a_per_channel_albedo_is_not_valid():
+    """A fit whose grey albedo is fine but whose per-channel albedo could not be formed (NaN: a
+    robust loss left weight only on the observations its normal does not see; on the bundled
+    example with ``--loss tukey`` one pixel of 7,900) was kept valid, its albedo.npy NaN beside a
+    valid.npy True. It is unlit by the rule: its albedo is not at least 1/255."""
+    from photostereo.estimate import PixelFit, distrust_unseen_and_unlit
+
+    fit = PixelFit(normals=np.array([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8]]), albedo=np.array([0.5, 0.5]),
+                   valid=np.ones(2, bool), residual=np.zeros(2))
+    albedo = np.array([[0.5, 0.4, 0.3], [0.5, np.nan, 0.3]])
+    facing_away, unlit = distrust_unseen_and_unlit(fit, albedo, "lambertian-robust")
+    assert fit.valid.tolist() == [True, False] and unlit.tolist() == [False, True] and not facing_away.any()
+    assert np.isnan(fit.normals[1]).all() and np.isnan(albedo[1]).all() and np.isfinite(albedo[0]).all()
+    assert fit.info["invalid_reasons"]["albedo_below_1/255"] == 1

@@ -594,7 +594,9 @@ def distrust_unseen_and_unlit(fit: PixelFit, albedo: np.ndarray, model: str,
 
     The rule: a pixel is invalid when its normal faces away, ``n_z <=``
     :data:`FACING_AWAY_NZ` (0), or its grey albedo times ``brightest_intensity`` is
-    below :data:`LOW_SIGNAL_ALBEDO` (1/255 of full scale). On the UW owl the first rule
+    below :data:`LOW_SIGNAL_ALBEDO` (1/255 of full scale), or a channel of ``albedo`` is
+    not finite (a robust loss can leave weight only on observations the normal does not
+    see: one pixel of the bundled example under Tukey's). On the UW owl the first rule
     takes 12 pixels of its glossy dark pupils (robust Lambertian), whose normals, integrated, made needles from
     -714 to +762 px against a 1-99% height range of -132 to 110; on the DiLiGenT
     crops it takes none on six objects and up to 1226 of harvest's 57k pixels. The
@@ -641,6 +643,8 @@ def distrust_unseen_and_unlit(fit: PixelFit, albedo: np.ndarray, model: str,
     with np.errstate(invalid="ignore"):
         facing_away = checked & ~(fit.normals[:, 2] > FACING_AWAY_NZ)
         unlit = checked & ~facing_away & ~(fit.albedo * brightest_intensity >= LOW_SIGNAL_ALBEDO)
+        # a NaN channel albedo (no weighted observation the normal sees) is not at least 1/255 either
+        unlit |= checked & ~facing_away & ~np.isfinite(albedo).all(axis=1)
     distrusted = facing_away | unlit
     fit.valid = fit.valid & ~distrusted
     fit.normals = np.where(distrusted[:, None], np.nan, fit.normals)
