@@ -150,8 +150,7 @@ def build_report(result, *, command: str = "reconstruct", parameters: dict | Non
         **({"invocation": invocation} if invocation else {}),
         "model": result.model,
         "integrator": result.integrator,
-        "parameters": {"roughness_mode": options.get("roughness_mode", "scene"),
-                       "max_iter": options.get("max_iter"), **options, **(parameters or {})},
+        "parameters": {**estimation_parameters(result.model, options), **(parameters or {})},
         "frame": conventions.FRAME + (f"; {conventions.PINHOLE_HEIGHTS}" if _pinhole(result) else ""),
         "stack": result.stack_info,
         "pixels": {"mask": mask_pixels, "valid": int(est.valid.sum()),
@@ -164,6 +163,47 @@ def build_report(result, *, command: str = "reconstruct", parameters: dict | Non
         **({"mesh_skipped": result.mesh_skipped} if getattr(result, "mesh_skipped", None) else {}),
         "outputs": {name: describe_file(name) for name in written} if written is not None else OUTPUT_FILES,
     })
+
+
+def estimation_parameters(model: str, options: dict) -> dict:
+    """The estimation options of ``report.json`` as ``model`` took them.
+
+    ``roughness_mode`` only for the rough models (auto chooses its own: the estimation's
+    ``roughness_mode``), ``roughness_evidence`` (default True) only where one roughness for
+    the scene is judged, ``max_iter`` (default
+    :data:`~photostereo.estimate.oren_nayar.MAX_ITER`) only where a solver iterates: None
+    where the model ignores the option. The other options as given.
+
+    Parameters
+    ----------
+    model : str
+        As requested (``"auto"`` included).
+    options : dict
+        The keyword arguments given to the estimation.
+
+    Returns
+    -------
+    parameters : dict
+
+    Examples
+    --------
+    >>> from photostereo.output import estimation_parameters
+    >>> estimation_parameters("lambertian-robust", {"roughness_mode": "scene"})
+    {'roughness_mode': None, 'max_iter': None, 'roughness_evidence': None}
+    >>> estimation_parameters("oren-nayar", {})
+    {'roughness_mode': 'scene', 'max_iter': 50, 'roughness_evidence': True}
+    """
+    from photostereo.estimate import AUTO, ROUGH_MODELS
+    from photostereo.estimate.oren_nayar import MAX_ITER
+    from photostereo.estimate.specular import ROUGH_SPECULAR_MODELS
+
+    mode = options.get("roughness_mode", "scene") if model in ROUGH_MODELS else None
+    judged = model in ROUGH_SPECULAR_MODELS or mode == "scene"
+    iterates = model in ROUGH_MODELS + (AUTO,) or options.get("loss", "l2") != "l2"
+    taken = {"roughness_mode": mode,
+             "max_iter": (options.get("max_iter") or MAX_ITER) if iterates else None,
+             "roughness_evidence": bool(options.get("roughness_evidence", True)) if judged else None}
+    return {**taken, **{name: value for name, value in options.items() if name not in taken}}
 
 
 def write_outputs(folder, result, *, mesh_format: str = "ply", command: str = "reconstruct",

@@ -114,3 +114,30 @@ def test_save_never_replaces_the_stack_it_was_made_from(tmp_path, target):
         ps.save(result, outdir, force=True)
     assert sorted(p.name for p in (tmp_path / "stack").iterdir()) == before
     assert "001.png" in before
+
+
+@pytest.mark.parametrize("model, options, expected", [
+    # the CLI's options for a model that fits no roughness: it took neither, nor an iteration limit
+    ("lambertian-robust", {"roughness_mode": "scene", "max_iter": None},
+     {"roughness_mode": None, "roughness_evidence": None, "max_iter": None}),
+    # the defaults a rough model ran with: one roughness, judged, at most 50 iterations
+    ("oren-nayar", {}, {"roughness_mode": "scene", "roughness_evidence": True, "max_iter": 50}),
+    ("fujii", {"roughness_mode": "pixel", "max_iter": 7},
+     {"roughness_mode": "pixel", "roughness_evidence": None, "max_iter": 7}),
+    # auto chooses its own mode and judges by its own rules
+    ("auto", {"roughness_mode": "scene"}, {"roughness_mode": None, "roughness_evidence": None, "max_iter": 50}),
+    ("lambertian-robust", {"loss": "cauchy"}, {"roughness_mode": None, "roughness_evidence": None, "max_iter": 50}),
+])
+def test_report_parameters_say_what_the_estimation_took(model, options, expected, tmp_path):
+    """report.json's parameters recorded ``roughness_mode: "scene"`` for models that fit no roughness
+    and for auto (which chooses its own), left out the default ``roughness_evidence`` (True) the
+    rough models ran with, and gave ``max_iter: null`` for the default limit of 50."""
+    from photostereo.output import write_outputs
+    from photostereo.pipeline import reconstruct
+
+    stack = sy.render(sy.sphere((16, 16)), sy.ring_lights(8, polar_deg=45.0), model="oren-nayar",
+                      roughness=0.3).to_stack()
+    result = reconstruct(stack, model, estimate_options=options, make_mesh=False, shape_aware=None)
+    write_outputs(tmp_path, result)
+    parameters = json.loads((tmp_path / "report.json").read_text())["parameters"]
+    assert {name: parameters[name] for name in expected} == expected

@@ -61,13 +61,15 @@ from photostereo.reflectance import (
 )
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
-__all__ = ["SQUARED_ROUGHNESS", "unit_shading", "fit_oren_nayar"]
+__all__ = ["SQUARED_ROUGHNESS", "MAX_ITER", "unit_shading", "fit_oren_nayar"]
 
 
 ROUGHNESS_MODES = ("scene", "region", "pixel")
 MIN_OBSERVATIONS = 3
 DEFAULT_ROUGHNESS_INIT = 0.3
 """Start value of sigma (radians) or r when none is given."""
+MAX_ITER = 50
+"""Default iteration limit of each Levenberg-Marquardt stage (``max_iter``; ``report.json`` records it)."""
 ILL_CONDITIONED = 1e4
 """Scaled condition number above which a pixel's roughness is called unidentifiable."""
 
@@ -594,7 +596,7 @@ def fit_oren_nayar(
     weights=None,
     exposure: float | None = None,
     sample_pixels: int | None = 4096,
-    max_iter: int = 50,
+    max_iter: int = MAX_ITER,
     tol: float = 1e-7,
     progress=None,
 ) -> PixelFit:
