@@ -224,6 +224,10 @@ def _check_options(args) -> int:
     if args.loss != "l2" and args.model in ("lambertian", "auto"):
         raise PhotostereoError(f"--loss: {args.loss!r} is for the fitted models, not --model {args.model} "
                                "(use --model lambertian-robust or a rough model)")
+    from photostereo.estimate.specular import SPECULAR_MODELS
+
+    if args.loss != "l2" and args.model in SPECULAR_MODELS:  # the fit refuses it too, after the images are read
+        raise PhotostereoError(f"--loss: --model {args.model} fits with its own Cauchy loss (leave --loss out)")
     _check_model_options(args)
     if args.K is None and args.mean_depth is not None:
         raise PhotostereoError(MEAN_DEPTH_NEEDS_K)

@@ -158,7 +158,10 @@ def test_reconstruct_loss_option(spoiled_sphere, tmp_path, capsys):
     assert errors["tukey"] < 0.5 * errors["l2"]
     capsys.readouterr()
     for bad, words in ((["--loss", "cauchy"], "--loss: 'cauchy' is for the fitted models, not --model auto"),
-                       (["--loss", "tukey", "--model", "oren-nayar", "--tile-rows", "8"], "--loss: not available")):
+                       (["--loss", "tukey", "--model", "oren-nayar", "--tile-rows", "8"], "--loss: not available"),
+                       # refused before the images are read, naming the option (was "loss: ...", from the fit)
+                       (["--loss", "cauchy", "--model", "lambertian+specular"],
+                        "error: --loss: --model lambertian+specular fits with its own Cauchy loss")):
         assert main(["reconstruct", str(folder), "-o", str(tmp_path / "bad"), *bad]) == 2
         err = capsys.readouterr().err
         assert words in err and len(err.strip().splitlines()) == 1
