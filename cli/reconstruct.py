@@ -172,7 +172,9 @@ def _check_model_options(args) -> None:
     from photostereo.estimate.specular import ROUGH_SPECULAR_MODELS
 
     if args.roughness_mode is not None and args.model not in ROUGH_MODELS:
-        chosen = "auto chooses its own" if args.model == AUTO else f"--model {args.model} fits none"
+        chosen = ("auto chooses its own" if args.model == AUTO
+                  else f"--model {args.model} always fits one for the scene" if args.model in ROUGH_SPECULAR_MODELS
+                  else f"--model {args.model} fits none")
         raise PhotostereoError(f"--roughness-mode: sets the roughness of the rough models "
                                f"({', '.join(ROUGH_MODELS)}); {chosen}")
     judged = ROUGH_MODELS + ROUGH_SPECULAR_MODELS

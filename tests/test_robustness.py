@@ -286,7 +286,9 @@ def test_bad_options(good_stack, tmp_path, capfd, option, value, words):
 @pytest.mark.parametrize("options, words", [
     (["--roughness-mode", "pixel"], "--roughness-mode: sets the roughness of the rough models"),  # auto's own
     (["--model", "lambertian-robust", "--roughness-mode", "scene"], "--model lambertian-robust fits none"),
-    (["--model", "fujii+specular", "--roughness-mode", "pixel"], "--model fujii+specular fits none"),
+    # it fits one roughness for the scene (the message said it fitted none)
+    (["--model", "fujii+specular", "--roughness-mode", "pixel"],
+     "--model fujii+specular always fits one for the scene"),
     (["--model", "lambertian", "--max-iter", "5"], "--max-iter: --model lambertian takes no iteration limit"),
     (["--model", "lambertian+specular", "--max-iter", "5"], "--model lambertian+specular takes no iteration"),
     (["--mean-depth", "5"], "--mean-depth: sets the depth of a perspective camera; give --K too"),
