@@ -400,7 +400,8 @@ def shape_aware_passes(stack: ImageStack, est: NormalEstimate, model: str, estim
         The last pass's, with ``info["shape_aware"]``: one entry per pass
         (``cast_shadowed_fraction`` of the observations on valid pixels,
         ``interreflected_fraction`` of the light, mean ``normal_change_deg``,
-        median ``residual``) and ``converged``.
+        median ``residual``) and ``converged``; for ``"auto"``, the first estimate's
+        ``selection`` (why it chose the model the passes fit).
 
     References
     ----------
@@ -446,6 +447,7 @@ def _passes(stack: ImageStack, est: NormalEstimate, model: str, estimate_options
     from photostereo.visibility import cast_shadow_masks, interreflection
 
     model, estimate_options = _first_choice(est, model, estimate_options)
+    first = est
     stride = _grid_stride(est.valid)
     passes = [{"pass": 0, "residual": _median_residual(est)}]
     converged = False
@@ -476,6 +478,8 @@ def _passes(stack: ImageStack, est: NormalEstimate, model: str, estimate_options
             converged = True
             break
     est.info["shape_aware"] = {"interreflections": interreflections, "passes": passes, "converged": converged}
+    if "selection" in first.info:  # the passes fit auto's choice by name: why it was chosen is the first's
+        est.info["selection"] = first.info["selection"]
     return est
 
 

@@ -246,3 +246,16 @@ def test_where_auto_runs_the_passes_the_first_starts_from_the_decisions_height(m
     assert auto_solves == len(calls) - auto_solves == len(auto.estimate.info["shape_aware"]["passes"])
     assert np.array_equal(auto.estimate.normals, named.estimate.normals, equal_nan=True)
     assert np.array_equal(auto.height, named.height, equal_nan=True)
+
+
+def test_the_passes_keep_the_record_of_autos_choice():
+    """The passes fit the model auto chose, by name, so their estimate had no ``selection``: with the
+    passes run, report.json lost why auto chose its model (the criteria of every candidate) and the
+    CLI its summary line."""
+    stack = sy.render(sy.sphere((24, 24)), sy.ring_lights(8, polar_deg=45.0), model="oren-nayar",
+                      roughness=0.3).to_stack()
+    first = estimate_normals(stack, "auto")
+    aware = reconstruct(stack, "auto", shape_aware="shadows", make_mesh=False).estimate
+    assert len(aware.info["shape_aware"]["passes"]) >= 2 and aware.info["model"] == first.info["model"]
+    assert aware.info["selection"]["decision"] == first.info["selection"]["decision"]
+    assert aware.info["selection"]["summary"] == first.info["selection"]["summary"]
