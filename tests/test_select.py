@@ -647,3 +647,24 @@ def test_few_lights_keep_a_rendered_roughness(lights, judged):
     assert evidence["admitted"] and evidence["judged"] == judged, evidence
     if judged:
         assert evidence["gain_share_top10"] < 0.9 and evidence["explained"] > 0.9
+
+
+def test_the_evidence_says_when_lambertian_fits_within_the_noise():
+    """Where Lambertian's misfit is within the noise there is none beyond it to explain, and that
+    test is not applied; the reason read 'none of Lambertian's misfit beyond the noise explained;
+    kept', as though the roughness had explained 0% of it and been kept all the same."""
+    from photostereo.estimate import fit_lambertian_robust, masked_observations
+    from photostereo.estimate.oren_nayar import fit_oren_nayar
+    from photostereo.estimate.select import scene_roughness_evidence
+    from photostereo.noise import NoiseModel
+
+    stack = sy.render(sy.sphere((32, 32)), sy.ring_lights(12, polar_deg=45.0), model="oren-nayar",
+                      roughness=0.3).to_stack()
+    y, usable = masked_observations(stack)
+    start = fit_lambertian_robust(y, stack.light_directions, usable)
+    rough = fit_oren_nayar(y, stack.light_directions, usable, start.normals, start.albedo)
+    evidence = scene_roughness_evidence(y, usable, stack.light_directions, start, rough, "oren-nayar",
+                                        NoiseModel(offset=0.05 ** 2, gain=0.0))  # noise far above the misfit
+    assert evidence["explained"] is None and evidence["admitted"]
+    assert "Lambertian fits within the noise (no misfit beyond it to explain)" in evidence["reason"]
+    assert "none of Lambertian's misfit" not in evidence["summary"]

@@ -1725,7 +1725,8 @@ def scene_roughness_evidence(intensities, usable, lights, lambertian: PixelFit, 
            "its standard error is undefined (the roughness fit did not settle)" if unsettled else
            f"within {ZERO_ROUGHNESS_SE:g} standard errors of 0" if zero else
            f"{'no' if share is None else f'{share:.0%} of its'} gain over Lambertian from 10% of the pixels, "
-           f"{'none' if explained is None else f'{explained:.0%}'} of Lambertian's misfit beyond the noise explained")
+           + ("Lambertian fits within the noise (no misfit beyond it to explain)" if explained is None
+              else f"{explained:.0%} of Lambertian's misfit beyond the noise explained"))
     verdict = "kept" if admitted else "not evidence of roughness: fitted at 0"
     return {"admitted": admitted, "judged": judged, "fitted_roughness": fitted, "roughness_unit": unit,
             "roughness_zero": zero, "explained": explained, "gain_share_top10": share,
