@@ -172,7 +172,9 @@ def _check_model_options(args) -> None:
     from photostereo.estimate.specular import ROUGH_SPECULAR_MODELS
 
     if args.roughness_mode is not None and args.model not in ROUGH_MODELS:
-        chosen = "auto chooses its own" if args.model == AUTO else f"--model {args.model} fits none"
+        chosen = ("auto chooses its own" if args.model == AUTO
+                  else f"--model {args.model} always fits one for the scene" if args.model in ROUGH_SPECULAR_MODELS
+                  else f"--model {args.model} fits none")
         raise PhotostereoError(f"--roughness-mode: sets the roughness of the rough models "
                                f"({', '.join(ROUGH_MODELS)}); {chosen}")
     judged = ROUGH_MODELS + ROUGH_SPECULAR_MODELS
@@ -224,6 +226,10 @@ def _check_options(args) -> int:
     if args.loss != "l2" and args.model in ("lambertian", "auto"):
         raise PhotostereoError(f"--loss: {args.loss!r} is for the fitted models, not --model {args.model} "
                                "(use --model lambertian-robust or a rough model)")
+    from photostereo.estimate.specular import SPECULAR_MODELS
+
+    if args.loss != "l2" and args.model in SPECULAR_MODELS:  # the fit refuses it too, after the images are read
+        raise PhotostereoError(f"--loss: --model {args.model} fits with its own Cauchy loss (leave --loss out)")
     _check_model_options(args)
     if args.K is None and args.mean_depth is not None:
         raise PhotostereoError(MEAN_DEPTH_NEEDS_K)
