@@ -2232,6 +2232,51 @@ def pairing_summary(image_paths, light_directions: np.ndarray) -> dict:
     return {"count": count, "first": pairs(range(PAIRING_SHOWN)), "last": pairs(range(count - PAIRING_SHOWN, count))}
 
 
+def check_listed_once(image_paths, light_directions: np.ndarray, name: str) -> None:
+    """Raise where one image file is listed for two lights whose directions differ.
+
+    One photograph is taken under one light: a name repeated in a listing (a slip
+    of ``filenames.txt`` or a UW listing) pairs its pixels with a second light,
+    and every normal comes out wrong with nothing said (a 6-light sphere: 0.003
+    to 9.1 degrees). A repeat with the same direction is odd but not wrong; a
+    :class:`PhotostereoWarning` gives the count.
+
+    Parameters
+    ----------
+    image_paths : list of str or Path
+        K images, in light order; the same file spelt two ways counts once.
+    light_directions : (K, 3) float64
+    name : str
+        The listing or folder, for the message.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.errors import PhotostereoError
+    >>> from photostereo.io import check_listed_once
+    >>> lights = np.array([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8], [0.0, 0.6, 0.8]])
+    >>> try:
+    ...     check_listed_once(["a.png", "b.png", "./a.png"], lights, "filenames.txt")
+    ... except PhotostereoError as error:
+    ...     print(error)  # doctest: +ELLIPSIS
+    filenames.txt: a.png is listed for lights 1 and 3, whose directions differ ...
+    """
+    first: dict = {}
+    repeats = []
+    for i, path in enumerate(image_paths):
+        j = first.setdefault(os.path.abspath(path), i)  # string work only: no call on the file system
+        if j != i:
+            repeats.append((j, i))
+    for j, i in repeats:
+        if not np.array_equal(light_directions[j], light_directions[i]):
+            raise PhotostereoError(f"{name}: {Path(image_paths[i]).name} is listed for lights {j + 1} and {i + 1}, "
+                                   f"whose directions differ ({len(repeats)} image(s) listed more than once); "
+                                   "an image is taken under one light")
+    if repeats:
+        warnings.warn(f"{name}: {len(repeats)} image(s) listed more than once, each time with the same light "
+                      "direction; each listing counts as an observation", PhotostereoWarning, stacklevel=2)
+
+
 def _with_pairing(files: StackFiles) -> StackFiles:
     return replace(files, source={**files.source, "pairing": pairing_summary(files.image_paths,
                                                                              files.light_directions)})
@@ -2353,6 +2398,8 @@ def find_stack_files(path, lights=None, intensities=None, mask=None, srgb: bool 
     if white_level is not None:
         level = check_number("white_level (--white-level)", white_level)
         files = replace(files, white_level=level, source={**files.source, "white_level_given": level})
+    listing = files.source.get("listing") or (path / "filenames.txt" if (path / "filenames.txt").is_file() else path)
+    check_listed_once(files.image_paths, files.light_directions, str(listing))
     return _with_pairing(files)
 
 

@@ -15,7 +15,7 @@ import pytest
 from photostereo import synthetic as sy
 from photostereo.cli.main import main
 from photostereo.conventions import gradients_to_normals
-from photostereo.errors import PhotostereoWarning
+from photostereo.errors import PhotostereoError, PhotostereoWarning
 from photostereo.estimate import estimate_normals
 from photostereo.integrate import integrate, integrate_lsq, integrate_perspective
 from photostereo.io import build_stack, find_folder_mask, list_folder_images, load_stack, write_image
@@ -78,6 +78,22 @@ def _generic_copy(diligent, folder, order=None):
     if (diligent / "light_intensities.txt").exists():
         np.savetxt(folder / "light_intensities.txt", np.loadtxt(diligent / "light_intensities.txt")[rows])
     return names
+
+
+def test_an_image_listed_for_two_different_lights_is_refused(tmp_path):
+    # A copy-paste slip in filenames.txt (002.png listed as 001.png) paired one image with two lights.
+    scene = sy.render(sy.sphere((24, 24)), sy.ring_lights(6, 35.0), albedo=0.6, bit_depth=16)
+    folder = sy.write_scene(scene, tmp_path / "sphere")
+    names = (folder / "filenames.txt").read_text().split()
+    (folder / "filenames.txt").write_text("\n".join([names[0], names[0], *names[2:]]) + "\n")
+    with pytest.raises(PhotostereoError, match=r"filenames\.txt: 001\.png is listed for lights 1 and 2"):
+        load_stack(folder)
+    # Listed twice with the same light twice: odd, not wrong; said with the count.
+    lights = np.loadtxt(folder / "light_directions.txt")
+    lights[1] = lights[0]
+    np.savetxt(folder / "light_directions.txt", lights)
+    with pytest.warns(PhotostereoWarning, match=r"1 image\(s\) listed more than once"):
+        assert load_stack(folder).num_lights == 6
 
 
 def test_generic_folder_gives_the_diligent_layouts_normals_and_reports_the_pairing(tmp_path, capsys):
