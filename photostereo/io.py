@@ -2192,8 +2192,10 @@ def list_folder_images(folder, mask_path: Path | None = None) -> list[Path]:
     if listing.exists():
         paths = [folder / n for n in _read_text_lines(listing, "image listing")]
     else:
+        # The mask by its absolute spelling: a --mask given otherwise than the folder was still taken for an image.
+        mask_file = os.path.abspath(mask_path) if mask_path is not None else None
         paths = sorted((p for p in _image_files(folder)
-                        if p != mask_path and not is_mask_name(p)
+                        if os.path.abspath(p) != mask_file and not is_mask_name(p)
                         and not p.stem.lower().startswith(("mask", "normal"))),
                        key=lambda p: natural_key(p.name))
     if not paths:

@@ -96,6 +96,19 @@ def test_an_image_listed_for_two_different_lights_is_refused(tmp_path):
         assert load_stack(folder).num_lights == 6
 
 
+def test_a_mask_named_by_another_spelling_of_its_path_is_not_an_image(tmp_path, monkeypatch):
+    # --mask /abs/stack/outline.png for the stack "stack": the mask was listed among the images too.
+    scene = sy.render(sy.sphere((24, 24)), sy.ring_lights(6, 35.0), albedo=0.6, bit_depth=8)
+    diligent = sy.write_scene(scene, tmp_path / "sphere")
+    folder = tmp_path / "stack"
+    _generic_copy(diligent, folder)
+    (folder / "object.mask.png").rename(folder / "outline.png")
+    monkeypatch.chdir(tmp_path)
+    for mask in (str(folder / "outline.png"), "./stack/../stack/outline.png"):
+        stack = load_stack("stack", mask=mask)
+        assert stack.num_lights == 6 and np.array_equal(stack.mask, scene.mask)
+
+
 def test_generic_folder_gives_the_diligent_layouts_normals_and_reports_the_pairing(tmp_path, capsys):
     diligent = _diligent_folder(tmp_path)
     generic = tmp_path / "generic"
