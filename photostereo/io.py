@@ -2040,7 +2040,7 @@ class StackFiles:
         return str(self.source.get("folder") or self.source.get("listing"))
 
 
-def _diligent_files(folder: Path, srgb: bool) -> StackFiles:
+def _diligent_files(folder: Path, srgb: bool, mask=None) -> StackFiles:
     listing = folder / "filenames.txt"
     paths = [folder / n for n in _read_text_lines(listing, "image listing")]
     if not paths:
@@ -2051,14 +2051,15 @@ def _diligent_files(folder: Path, srgb: bool) -> StackFiles:
         raise PhotostereoError(f"{lights_path}: {dirs.shape[0]} lights for {len(paths)} images in {listing}")
     intens_path = folder / "light_intensities.txt"
     intensities = read_light_intensities(intens_path, len(paths)) if intens_path.exists() else None
-    mask_path = folder / "mask.png"
+    # As a generic folder's: a mask.tif or object_mask.png was no mask at all, every pixel in.
+    mask_path = Path(mask) if mask else find_folder_mask(folder)
     gt_path = folder / "Normal_gt.mat"
     return StackFiles(
-        paths, dirs, intensities, mask_path if mask_path.exists() else None,
+        paths, dirs, intensities, mask_path,
         gt_path if gt_path.exists() else None, srgb,
         {"layout": "diligent", "folder": str(folder), "light_directions": str(lights_path),
          "light_intensities": str(intens_path) if intensities is not None else None,
-         "mask": str(mask_path) if mask_path.exists() else None,
+         "mask": str(mask_path) if mask_path is not None else None,
          "normals_gt": str(gt_path) if gt_path.exists() else None},
     )
 
@@ -2153,7 +2154,8 @@ def find_folder_mask(folder) -> Path | None:
     >>> tmp.cleanup()
     """
     folder = Path(folder)
-    named = next((folder / n for n in MASK_FILE_NAMES if (folder / n).is_file()), None)
+    # Not is_file(): a FIFO or device named mask.png is then refused by its reader, not skipped as no mask.
+    named = next((folder / n for n in MASK_FILE_NAMES if (folder / n).exists() and not (folder / n).is_dir()), None)
     if named is not None:
         return named
     masks = sorted((p for p in _image_files(folder) if is_mask_name(p)), key=lambda p: natural_key(p.name))
@@ -2392,7 +2394,7 @@ def find_stack_files(path, lights=None, intensities=None, mask=None, srgb: bool 
             raise PhotostereoError(f"{path}: expected a folder or a UW listing (.txt)")
         files = _with_light_files(_uw_files(path), lights, intensities)
     elif (path / "filenames.txt").exists() and (path / "light_directions.txt").exists():
-        files = _with_light_files(_diligent_files(path, srgb), lights, intensities)
+        files = _with_light_files(_diligent_files(path, srgb, mask), lights, intensities)
     else:
         files = _folder_files(path, lights, intensities, mask, srgb)
     if mask is not None and files.mask_path != Path(mask):
@@ -2457,7 +2459,7 @@ def load_diligent(folder, srgb: bool = False) -> ImageStack:
     """Load a stack in the DiLiGenT layout.
 
     ``filenames.txt``, ``light_directions.txt``, ``light_intensities.txt``,
-    ``mask.png`` and optionally ``Normal_gt.mat`` (key ``Normal_gt``).
+    ``mask.png`` (or another mask name, :func:`find_folder_mask`) and optionally ``Normal_gt.mat`` (key ``Normal_gt``).
 
     References
     ----------

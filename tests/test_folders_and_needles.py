@@ -109,6 +109,21 @@ def test_a_mask_named_by_another_spelling_of_its_path_is_not_an_image(tmp_path, 
         assert stack.num_lights == 6 and np.array_equal(stack.mask, scene.mask)
 
 
+def test_a_diligent_folder_finds_its_mask_as_a_generic_folder_does(tmp_path):
+    # A DiLiGenT-layout folder whose mask is object_mask.png (or mask.tif) was read without one, every pixel in.
+    scene = sy.render(sy.sphere((24, 24)), sy.ring_lights(6, 35.0), albedo=0.6, bit_depth=8)
+    folder = sy.write_scene(scene, tmp_path / "sphere")
+    (folder / "mask.png").rename(folder / "object_mask.png")
+    stack = load_stack(folder)
+    assert stack.source["layout"] == "diligent" and stack.source["mask"].endswith("object_mask.png")
+    assert np.array_equal(stack.mask, scene.mask) and stack.mask.sum() < stack.mask.size
+    # Two mask names and none is mask.*: --mask says which, as in a generic folder.
+    write_image(folder / "old_mask.png", np.zeros(scene.mask.shape, np.uint8))
+    with pytest.raises(PhotostereoError, match="several masks"):
+        load_stack(folder)
+    assert np.array_equal(load_stack(folder, mask=folder / "object_mask.png").mask, scene.mask)
+
+
 def test_generic_folder_gives_the_diligent_layouts_normals_and_reports_the_pairing(tmp_path, capsys):
     diligent = _diligent_folder(tmp_path)
     generic = tmp_path / "generic"
