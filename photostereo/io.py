@@ -2099,6 +2099,14 @@ def read_uw_listing(listing) -> tuple[list[Path], Path | None]:
         raise PhotostereoError(f"{listing}: first line must be the image count") from None
     if count < 1 or len(lines) < count + 1:
         raise PhotostereoError(f"{listing}: lists {len(lines) - 1} paths, the count line says {count}")
+    # A count that disagrees with the lines shifts the mask into the images, or an image into the mask.
+    if len(lines) > count + 2:
+        raise PhotostereoError(f"{listing}: {len(lines) - 1} lines follow the count line, which says {count} "
+                               "(the images, then at most the mask)")
+    named = next((i for i, p in enumerate(lines[1 : 1 + count]) if is_mask_name(Path(p))), None)
+    if named is not None:
+        raise PhotostereoError(f"{listing}: image {named + 1} of the {count} the count line says, "
+                               f"{lines[1 + named]}, is named as a mask")
     base = listing.parent.parent
     paths = [base / p for p in lines[1 : 1 + count]]
     return paths, (base / lines[1 + count] if len(lines) > count + 1 else None)

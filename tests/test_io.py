@@ -165,7 +165,9 @@ def test_generic_folder_csv_with_srgb(tmp_path):
     assert np.all(w < v)  # the sRGB curve lifts mid-tones; undoing it lowers them
 
 
-def test_uw_listing_relative_paths(tmp_path):
+def _uw_ball(tmp_path):
+    """``small_scene(8)`` as UW psmImages: ``psmImages/ball/ball.{i}.tga``, its mask and ``lights.txt``,
+    and the listing ``psmImages/ball.txt`` of them. Returns the scene, the image lines and the listing."""
     scene = small_scene(8)
     obj = tmp_path / "psmImages" / "ball"
     obj.mkdir(parents=True)
@@ -178,9 +180,30 @@ def test_uw_listing_relative_paths(tmp_path):
     listing.write_text("6\n" + "\n".join(names) + "\npsmImages/ball/ball.mask.tga\n")
     (tmp_path / "psmImages" / "lights.txt").write_text(
         "6\n" + "\n".join(" ".join(f"{v:.6f}" for v in row) for row in scene.light_directions) + "\n")
+    return scene, names, listing
+
+
+def test_uw_listing_relative_paths(tmp_path):
+    scene, _, listing = _uw_ball(tmp_path)
     stack = load_stack(listing)
     assert stack.source["layout"] == "uw" and stack.num_lights == 6
     assert np.array_equal(stack.mask, scene.mask)
+
+
+def test_uw_listing_whose_count_line_disagrees_with_its_lines(tmp_path):
+    # The last image's line deleted, the count kept: the mask was read as the 6th image, under light 6, and
+    # the stack had no mask; with one line too many, the 6th image was read as the mask.
+    scene, names, listing = _uw_ball(tmp_path)
+    listing.write_text("6\n" + "\n".join(names[:5]) + "\npsmImages/ball/ball.mask.tga\n")
+    with pytest.raises(PhotostereoError, match=r"ball\.txt: image 6 of the 6 the count line says, "
+                                               r"psmImages/ball/ball\.mask\.tga, is named as a mask"):
+        load_stack(listing)
+    listing.write_text("5\n" + "\n".join(names) + "\npsmImages/ball/ball.mask.tga\n")
+    np.savetxt(tmp_path / "five.txt", scene.light_directions[:5])
+    with pytest.raises(PhotostereoError, match=r"ball\.txt: 7 lines follow the count line, which says 5"):
+        load_stack(listing, lights=tmp_path / "five.txt")
+    listing.write_text("6\n" + "\n".join(names) + "\npsmImages/ball/ball.mask.tga\n")
+    assert np.array_equal(load_stack(listing).mask, scene.mask)
 
 
 @pytest.mark.realdata
