@@ -46,7 +46,7 @@ from photostereo.stack import FRAMES_CHECKED_FINITE, ImageStack
 __all__ = [
     "DARK_FRACTION", "MAX_LIGHT_CONDITION", "MASK_FILE_NAMES", "check_regular_file", "read_text", "read_image",
     "warn_exif_orientation", "full_scale", "iter_images", "read_images", "check_same_format",
-    "read_mask", "check_light_directions", "read_light_directions", "read_light_intensities",
+    "read_mask", "check_light_directions", "check_light_set", "read_light_directions", "read_light_intensities",
     "expand_intensities", "default_threads", "white_level", "check_white_level", "clipped_frames",
     "warn_white_level",
     "raw_flags", "flag_frame", "check_srgb", "srgb_to_linear", "convert_raw", "check_observations",
@@ -908,7 +908,37 @@ def check_light_directions(directions: np.ndarray, name: str) -> np.ndarray:
 
 
 def check_light_set(unit: np.ndarray, name: str) -> None:
-    """Raise unless (K, 3) unit lights can determine a normal: K >= 3, well conditioned."""
+    """Raise unless (K, 3) unit lights can determine a normal: K >= 3, well conditioned.
+
+    Parameters
+    ----------
+    unit : (K, 3) float64
+        Unit vectors toward the lights.
+    name : str
+        The file or parameter, for the message.
+
+    Raises
+    ------
+    PhotostereoError
+        Fewer than :data:`MIN_LIGHTS` lights, or a condition number above :data:`MAX_LIGHT_CONDITION`.
+
+    References
+    ----------
+    .. [1] The lights of the README, section "Notation and conventions", and
+           :data:`MAX_LIGHT_CONDITION` for the bound's figures (DiLiGenT 3.2, UW 6.4).
+
+    Examples
+    --------
+    >>> from photostereo.io import check_light_set
+    >>> from photostereo.errors import PhotostereoError
+    >>> import numpy as np
+    >>> check_light_set(np.array([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8], [0.0, 0.6, 0.8]]), "lights.txt")
+    >>> try:
+    ...     check_light_set(np.array([[0.0, 0.0, 1.0]] * 3), "lights.txt")
+    ... except PhotostereoError as error:
+    ...     print(error)
+    lights.txt: the light set is rank-deficient or nearly coplanar (condition number inf, at most 100 usable)
+    """
     if unit.shape[0] < MIN_LIGHTS:
         raise PhotostereoError(f"{name}: {unit.shape[0]} light(s); photometric stereo needs at least {MIN_LIGHTS}")
     s = np.linalg.svd(unit, compute_uv=False)

@@ -174,25 +174,31 @@ class ImageStack:
         """A copy with other lights (e.g. from a calibration).
 
         The images are re-scaled so that the new intensities, not the old ones, are
-        divided out.
+        divided out. The lights are checked as the loaders check a lights file's.
+
+        Parameters
+        ----------
+        light_directions : (K, 3) float array_like
+            Unit vectors toward the lights, at least 3, well conditioned
+            (:func:`photostereo.io.check_light_set`).
+        light_intensities : (K,), (K, 1) or (K, C) float array_like, optional
+            Positive; the stack's own when absent (:func:`photostereo.io.expand_intensities`).
+
+        Returns
+        -------
+        stack : ImageStack
         """
+        from photostereo.io import check_light_set, expand_intensities  # io imports this module
+
         dirs = np.asarray(light_directions, dtype=np.float64)
         check_array("light_directions", dirs, (self.num_lights, 3), finite=True)
+        check_light_directions("light_directions", dirs)
+        # As the loaders check a lights file: a nearly coplanar set was taken.
+        check_light_set(dirs, "light_directions")
         images = self.images
         intensities = self.light_intensities
         if light_intensities is not None:
-            new = check_array(
-                "light_intensities", np.asarray(light_intensities, np.float64),
-                (self.num_lights, None), finite=True,
-            )
-            if new.shape[1] == 1 and self.num_channels == 3:
-                new = np.repeat(new, 3, axis=1)
-            if new.shape[1] != self.num_channels:
-                raise PhotostereoError(
-                    f"light_intensities: {new.shape[1]} channels for images with {self.num_channels}"
-                )
-            if np.any(new <= 0):
-                raise PhotostereoError("light_intensities: every intensity must be positive")
+            new = expand_intensities(light_intensities, self.num_lights, self.num_channels, "light_intensities")
             scale = (intensities / new).astype(np.float32)
             images = images * scale[:, None, None, :]
             intensities = new

@@ -206,6 +206,20 @@ def test_uw_listing_whose_count_line_disagrees_with_its_lines(tmp_path):
     assert np.array_equal(load_stack(listing).mask, scene.mask)
 
 
+def test_with_lights_checks_the_lights_as_the_loaders_do():
+    # A ring 0.1 deg above the horizon (condition number 406; a lights file is refused above 100) was taken.
+    stack = small_scene(16).to_stack()
+    flat = stack.light_directions * [1.0, 1.0, 0.0] + [0.0, 0.0, 1e-3]
+    flat /= np.linalg.norm(flat, axis=1, keepdims=True)
+    with pytest.raises(PhotostereoError, match="light_directions: the light set is rank-deficient or nearly coplanar"):
+        stack.with_lights(flat)
+    with pytest.raises(PhotostereoError, match="light_intensities: intensity 1e-30 of light 1 is outside"):
+        stack.with_lights(stack.light_directions, [1e-30, 1, 1, 1, 1, 1])
+    # (K,) intensities, as from_arrays takes them: each light's, over its three channels.
+    halved = stack.with_lights(stack.light_directions, np.full(6, 0.5))
+    assert np.allclose(halved.images, stack.images * (stack.light_intensities / 0.5)[:, None, None, :], rtol=1e-6)
+
+
 @pytest.mark.realdata
 def test_real_diligent_ball_16bit(data):
     stack = load_stack(data / "DiLiGenT/pmsData/ballPNG")
