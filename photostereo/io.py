@@ -849,6 +849,26 @@ def _without_header(rows: list[list[str]]) -> list[list[str]]:
     return rows
 
 
+_COLOUR_NAMES = {"red": "r", "green": "g", "blue": "b"}
+
+
+def _named_order(header: list[str], axes: str) -> list[int] | None:
+    """The column of each of ``axes`` (``"xyz"`` or ``"rgb"``) that a header line names, or None
+    where it does not name each once (``x y z``, ``lx,ly,lz``, ``B G R``, ``blue green red``).
+
+    Examples
+    --------
+    >>> _named_order(["b", "g", "r"], "rgb"), _named_order(["lx", "ly", "lz"], "xyz")
+    ([2, 1, 0], [0, 1, 2])
+    >>> _named_order(["u", "v", "w"], "xyz") is None
+    True
+    """
+    names = [_COLOUR_NAMES.get(t.casefold(), t.casefold()) for t in header]
+    if len(names) != len(axes) or len({n[:-1] for n in names}) != 1 or sorted(n[-1] for n in names) != sorted(axes):
+        return None
+    return [[n[-1] for n in names].index(axis) for axis in axes]
+
+
 def _read_table(path, what: str) -> np.ndarray:
     path = Path(path)
     text = read_text(path, f"{what} file")
@@ -862,13 +882,19 @@ def _read_table(path, what: str) -> np.ndarray:
         else:
             rows = [line.split() for line in text.replace(",", " ").splitlines()
                     if line.strip() and not line.lstrip().startswith("#")]
-            rows = _without_header(rows)  # a spreadsheet's CSV names its columns first
+            table_rows = _without_header(rows)  # a spreadsheet's CSV names its columns first
+            # Columns named in another order (z,y,x; b,g,r) are read by their names, not their places.
+            order = (_named_order(rows[0], "xyz" if "directions" in what else "rgb")
+                     if len(table_rows) < len(rows) else None)
+            rows = table_rows
             # A lone count line first (the UW layout) is not a row of the table.
             if len(rows) > 1 and len(rows[0]) == 1 and len(rows[1]) > 1 and rows[0][0].isdigit():
                 if int(rows[0][0]) != len(rows) - 1:
                     raise ValueError(f"the count line says {rows[0][0]}, {len(rows) - 1} rows follow")
                 rows = rows[1:]
             table = np.asarray(rows, dtype=np.float64)
+            if order is not None and table.ndim == 2:
+                table = table[:, order]
     except (ValueError, TypeError) as exc:  # json.JSONDecodeError is a ValueError
         raise PhotostereoError(f"{path}: cannot parse {what} ({exc})") from None
     if table.ndim == 1:

@@ -407,6 +407,20 @@ def test_light_files_with_a_header_line_are_read_and_garbage_is_one_line(tmp_pat
             read_light_directions(directions)
 
 
+def test_light_file_columns_named_in_another_order_are_read_by_their_names(tmp_path):
+    # A header "b,g,r" or "z,y,x" was skipped and its columns read as r, g, b and x, y, z.
+    from photostereo.io import read_light_intensities
+
+    intensities = tmp_path / "light_intensities.csv"
+    intensities.write_text("b,g,r\n0.7,0.6,0.5\n1,2,3\n")
+    assert read_light_intensities(intensities, 2).tolist() == [[0.5, 0.6, 0.7], [3, 2, 1]]
+    intensities.write_text("Blue Green Red\n0.7 0.6 0.5\n1 2 3\n")
+    assert read_light_intensities(intensities, 2).tolist() == [[0.5, 0.6, 0.7], [3, 2, 1]]
+    directions = tmp_path / "lights.csv"
+    directions.write_text("lz,ly,lx\n1,0,0\n0.8,0,0.6\n0.8,0.6,0\n")
+    assert np.allclose(read_light_directions(directions), [[0, 0, 1], [0.6, 0, 0.8], [0, 0.6, 0.8]])
+
+
 @pytest.mark.parametrize("count", [6, 8])
 def test_the_pairing_shows_the_first_and_last_images_with_their_lights(tmp_path, count):
     from photostereo.io import find_stack_files
