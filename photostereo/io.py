@@ -46,7 +46,7 @@ from photostereo.stack import FRAMES_CHECKED_FINITE, ImageStack
 __all__ = [
     "DARK_FRACTION", "MAX_LIGHT_CONDITION", "MASK_FILE_NAMES", "check_regular_file", "read_text", "read_image",
     "warn_exif_orientation", "full_scale", "iter_images", "read_images", "check_same_format",
-    "read_mask", "check_light_directions", "read_light_directions", "read_light_intensities",
+    "read_mask", "check_light_directions", "check_light_set", "read_light_directions", "read_light_intensities",
     "expand_intensities", "default_threads", "white_level", "check_white_level", "clipped_frames",
     "warn_white_level",
     "raw_flags", "flag_frame", "check_srgb", "srgb_to_linear", "convert_raw", "check_observations",
@@ -849,6 +849,26 @@ def _without_header(rows: list[list[str]]) -> list[list[str]]:
     return rows
 
 
+_COLOUR_NAMES = {"red": "r", "green": "g", "blue": "b"}
+
+
+def _named_order(header: list[str], axes: str) -> list[int] | None:
+    """The column of each of ``axes`` (``"xyz"`` or ``"rgb"``) that a header line names, or None
+    where it does not name each once (``x y z``, ``lx,ly,lz``, ``B G R``, ``blue green red``).
+
+    Examples
+    --------
+    >>> _named_order(["b", "g", "r"], "rgb"), _named_order(["lx", "ly", "lz"], "xyz")
+    ([2, 1, 0], [0, 1, 2])
+    >>> _named_order(["u", "v", "w"], "xyz") is None
+    True
+    """
+    names = [_COLOUR_NAMES.get(t.casefold(), t.casefold()) for t in header]
+    if len(names) != len(axes) or len({n[:-1] for n in names}) != 1 or sorted(n[-1] for n in names) != sorted(axes):
+        return None
+    return [[n[-1] for n in names].index(axis) for axis in axes]
+
+
 def _read_table(path, what: str) -> np.ndarray:
     path = Path(path)
     text = read_text(path, f"{what} file")
@@ -862,13 +882,19 @@ def _read_table(path, what: str) -> np.ndarray:
         else:
             rows = [line.split() for line in text.replace(",", " ").splitlines()
                     if line.strip() and not line.lstrip().startswith("#")]
-            rows = _without_header(rows)  # a spreadsheet's CSV names its columns first
+            table_rows = _without_header(rows)  # a spreadsheet's CSV names its columns first
+            # Columns named in another order (z,y,x; b,g,r) are read by their names, not their places.
+            order = (_named_order(rows[0], "xyz" if "directions" in what else "rgb")
+                     if len(table_rows) < len(rows) else None)
+            rows = table_rows
             # A lone count line first (the UW layout) is not a row of the table.
             if len(rows) > 1 and len(rows[0]) == 1 and len(rows[1]) > 1 and rows[0][0].isdigit():
                 if int(rows[0][0]) != len(rows) - 1:
                     raise ValueError(f"the count line says {rows[0][0]}, {len(rows) - 1} rows follow")
                 rows = rows[1:]
             table = np.asarray(rows, dtype=np.float64)
+            if order is not None and table.ndim == 2:
+                table = table[:, order]
     except (ValueError, TypeError) as exc:  # json.JSONDecodeError is a ValueError
         raise PhotostereoError(f"{path}: cannot parse {what} ({exc})") from None
     if table.ndim == 1:
@@ -908,7 +934,37 @@ def check_light_directions(directions: np.ndarray, name: str) -> np.ndarray:
 
 
 def check_light_set(unit: np.ndarray, name: str) -> None:
-    """Raise unless (K, 3) unit lights can determine a normal: K >= 3, well conditioned."""
+    """Raise unless (K, 3) unit lights can determine a normal: K >= 3, well conditioned.
+
+    Parameters
+    ----------
+    unit : (K, 3) float64
+        Unit vectors toward the lights.
+    name : str
+        The file or parameter, for the message.
+
+    Raises
+    ------
+    PhotostereoError
+        Fewer than :data:`MIN_LIGHTS` lights, or a condition number above :data:`MAX_LIGHT_CONDITION`.
+
+    References
+    ----------
+    .. [1] The lights of the README, section "Notation and conventions", and
+           :data:`MAX_LIGHT_CONDITION` for the bound's figures (DiLiGenT 3.2, UW 6.4).
+
+    Examples
+    --------
+    >>> from photostereo.io import check_light_set
+    >>> from photostereo.errors import PhotostereoError
+    >>> import numpy as np
+    >>> check_light_set(np.array([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8], [0.0, 0.6, 0.8]]), "lights.txt")
+    >>> try:
+    ...     check_light_set(np.array([[0.0, 0.0, 1.0]] * 3), "lights.txt")
+    ... except PhotostereoError as error:
+    ...     print(error)
+    lights.txt: the light set is rank-deficient or nearly coplanar (condition number inf, at most 100 usable)
+    """
     if unit.shape[0] < MIN_LIGHTS:
         raise PhotostereoError(f"{name}: {unit.shape[0]} light(s); photometric stereo needs at least {MIN_LIGHTS}")
     s = np.linalg.svd(unit, compute_uv=False)
@@ -2040,7 +2096,7 @@ class StackFiles:
         return str(self.source.get("folder") or self.source.get("listing"))
 
 
-def _diligent_files(folder: Path, srgb: bool) -> StackFiles:
+def _diligent_files(folder: Path, srgb: bool, mask=None) -> StackFiles:
     listing = folder / "filenames.txt"
     paths = [folder / n for n in _read_text_lines(listing, "image listing")]
     if not paths:
@@ -2051,14 +2107,15 @@ def _diligent_files(folder: Path, srgb: bool) -> StackFiles:
         raise PhotostereoError(f"{lights_path}: {dirs.shape[0]} lights for {len(paths)} images in {listing}")
     intens_path = folder / "light_intensities.txt"
     intensities = read_light_intensities(intens_path, len(paths)) if intens_path.exists() else None
-    mask_path = folder / "mask.png"
+    # As a generic folder's: a mask.tif or object_mask.png was no mask at all, every pixel in.
+    mask_path = Path(mask) if mask else find_folder_mask(folder)
     gt_path = folder / "Normal_gt.mat"
     return StackFiles(
-        paths, dirs, intensities, mask_path if mask_path.exists() else None,
+        paths, dirs, intensities, mask_path,
         gt_path if gt_path.exists() else None, srgb,
         {"layout": "diligent", "folder": str(folder), "light_directions": str(lights_path),
          "light_intensities": str(intens_path) if intensities is not None else None,
-         "mask": str(mask_path) if mask_path.exists() else None,
+         "mask": str(mask_path) if mask_path is not None else None,
          "normals_gt": str(gt_path) if gt_path.exists() else None},
     )
 
@@ -2098,6 +2155,14 @@ def read_uw_listing(listing) -> tuple[list[Path], Path | None]:
         raise PhotostereoError(f"{listing}: first line must be the image count") from None
     if count < 1 or len(lines) < count + 1:
         raise PhotostereoError(f"{listing}: lists {len(lines) - 1} paths, the count line says {count}")
+    # A count that disagrees with the lines shifts the mask into the images, or an image into the mask.
+    if len(lines) > count + 2:
+        raise PhotostereoError(f"{listing}: {len(lines) - 1} lines follow the count line, which says {count} "
+                               "(the images, then at most the mask)")
+    named = next((i for i, p in enumerate(lines[1 : 1 + count]) if is_mask_name(Path(p))), None)
+    if named is not None:
+        raise PhotostereoError(f"{listing}: image {named + 1} of the {count} the count line says, "
+                               f"{lines[1 + named]}, is named as a mask")
     base = listing.parent.parent
     paths = [base / p for p in lines[1 : 1 + count]]
     return paths, (base / lines[1 + count] if len(lines) > count + 1 else None)
@@ -2153,7 +2218,8 @@ def find_folder_mask(folder) -> Path | None:
     >>> tmp.cleanup()
     """
     folder = Path(folder)
-    named = next((folder / n for n in MASK_FILE_NAMES if (folder / n).is_file()), None)
+    # Not is_file(): a FIFO or device named mask.png is then refused by its reader, not skipped as no mask.
+    named = next((folder / n for n in MASK_FILE_NAMES if (folder / n).exists() and not (folder / n).is_dir()), None)
     if named is not None:
         return named
     masks = sorted((p for p in _image_files(folder) if is_mask_name(p)), key=lambda p: natural_key(p.name))
@@ -2192,8 +2258,10 @@ def list_folder_images(folder, mask_path: Path | None = None) -> list[Path]:
     if listing.exists():
         paths = [folder / n for n in _read_text_lines(listing, "image listing")]
     else:
+        # The mask by its absolute spelling: a --mask given otherwise than the folder was still taken for an image.
+        mask_file = os.path.abspath(mask_path) if mask_path is not None else None
         paths = sorted((p for p in _image_files(folder)
-                        if p != mask_path and not is_mask_name(p)
+                        if os.path.abspath(p) != mask_file and not is_mask_name(p)
                         and not p.stem.lower().startswith(("mask", "normal"))),
                        key=lambda p: natural_key(p.name))
     if not paths:
@@ -2230,6 +2298,51 @@ def pairing_summary(image_paths, light_directions: np.ndarray) -> dict:
     if count <= 2 * PAIRING_SHOWN:
         return {"count": count, "first": pairs(range(count)), "last": []}
     return {"count": count, "first": pairs(range(PAIRING_SHOWN)), "last": pairs(range(count - PAIRING_SHOWN, count))}
+
+
+def check_listed_once(image_paths, light_directions: np.ndarray, name: str) -> None:
+    """Raise where one image file is listed for two lights whose directions differ.
+
+    One photograph is taken under one light: a name repeated in a listing (a slip
+    of ``filenames.txt`` or a UW listing) pairs its pixels with a second light,
+    and every normal comes out wrong with nothing said (a 6-light sphere: 0.003
+    to 9.1 degrees). A repeat with the same direction is odd but not wrong; a
+    :class:`PhotostereoWarning` gives the count.
+
+    Parameters
+    ----------
+    image_paths : list of str or Path
+        K images, in light order; the same file spelt two ways counts once.
+    light_directions : (K, 3) float64
+    name : str
+        The listing or folder, for the message.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.errors import PhotostereoError
+    >>> from photostereo.io import check_listed_once
+    >>> lights = np.array([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8], [0.0, 0.6, 0.8]])
+    >>> try:
+    ...     check_listed_once(["a.png", "b.png", "./a.png"], lights, "filenames.txt")
+    ... except PhotostereoError as error:
+    ...     print(error)  # doctest: +ELLIPSIS
+    filenames.txt: a.png is listed for lights 1 and 3, whose directions differ ...
+    """
+    first: dict = {}
+    repeats = []
+    for i, path in enumerate(image_paths):
+        j = first.setdefault(os.path.abspath(path), i)  # string work only: no call on the file system
+        if j != i:
+            repeats.append((j, i))
+    for j, i in repeats:
+        if not np.array_equal(light_directions[j], light_directions[i]):
+            raise PhotostereoError(f"{name}: {Path(image_paths[i]).name} is listed for lights {j + 1} and {i + 1}, "
+                                   f"whose directions differ ({len(repeats)} image(s) listed more than once); "
+                                   "an image is taken under one light")
+    if repeats:
+        warnings.warn(f"{name}: {len(repeats)} image(s) listed more than once, each time with the same light "
+                      "direction; each listing counts as an observation", PhotostereoWarning, stacklevel=2)
 
 
 def _with_pairing(files: StackFiles) -> StackFiles:
@@ -2345,7 +2458,7 @@ def find_stack_files(path, lights=None, intensities=None, mask=None, srgb: bool 
             raise PhotostereoError(f"{path}: expected a folder or a UW listing (.txt)")
         files = _with_light_files(_uw_files(path), lights, intensities)
     elif (path / "filenames.txt").exists() and (path / "light_directions.txt").exists():
-        files = _with_light_files(_diligent_files(path, srgb), lights, intensities)
+        files = _with_light_files(_diligent_files(path, srgb, mask), lights, intensities)
     else:
         files = _folder_files(path, lights, intensities, mask, srgb)
     if mask is not None and files.mask_path != Path(mask):
@@ -2353,6 +2466,8 @@ def find_stack_files(path, lights=None, intensities=None, mask=None, srgb: bool 
     if white_level is not None:
         level = check_number("white_level (--white-level)", white_level)
         files = replace(files, white_level=level, source={**files.source, "white_level_given": level})
+    listing = files.source.get("listing") or (path / "filenames.txt" if (path / "filenames.txt").is_file() else path)
+    check_listed_once(files.image_paths, files.light_directions, str(listing))
     return _with_pairing(files)
 
 
@@ -2408,7 +2523,7 @@ def load_diligent(folder, srgb: bool = False) -> ImageStack:
     """Load a stack in the DiLiGenT layout.
 
     ``filenames.txt``, ``light_directions.txt``, ``light_intensities.txt``,
-    ``mask.png`` and optionally ``Normal_gt.mat`` (key ``Normal_gt``).
+    ``mask.png`` (or another mask name, :func:`find_folder_mask`) and optionally ``Normal_gt.mat`` (key ``Normal_gt``).
 
     References
     ----------

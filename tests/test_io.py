@@ -165,7 +165,9 @@ def test_generic_folder_csv_with_srgb(tmp_path):
     assert np.all(w < v)  # the sRGB curve lifts mid-tones; undoing it lowers them
 
 
-def test_uw_listing_relative_paths(tmp_path):
+def _uw_ball(tmp_path):
+    """``small_scene(8)`` as UW psmImages: ``psmImages/ball/ball.{i}.tga``, its mask and ``lights.txt``,
+    and the listing ``psmImages/ball.txt`` of them. Returns the scene, the image lines and the listing."""
     scene = small_scene(8)
     obj = tmp_path / "psmImages" / "ball"
     obj.mkdir(parents=True)
@@ -178,9 +180,44 @@ def test_uw_listing_relative_paths(tmp_path):
     listing.write_text("6\n" + "\n".join(names) + "\npsmImages/ball/ball.mask.tga\n")
     (tmp_path / "psmImages" / "lights.txt").write_text(
         "6\n" + "\n".join(" ".join(f"{v:.6f}" for v in row) for row in scene.light_directions) + "\n")
+    return scene, names, listing
+
+
+def test_uw_listing_relative_paths(tmp_path):
+    scene, _, listing = _uw_ball(tmp_path)
     stack = load_stack(listing)
     assert stack.source["layout"] == "uw" and stack.num_lights == 6
     assert np.array_equal(stack.mask, scene.mask)
+
+
+def test_uw_listing_whose_count_line_disagrees_with_its_lines(tmp_path):
+    # The last image's line deleted, the count kept: the mask was read as the 6th image, under light 6, and
+    # the stack had no mask; with one line too many, the 6th image was read as the mask.
+    scene, names, listing = _uw_ball(tmp_path)
+    listing.write_text("6\n" + "\n".join(names[:5]) + "\npsmImages/ball/ball.mask.tga\n")
+    with pytest.raises(PhotostereoError, match=r"ball\.txt: image 6 of the 6 the count line says, "
+                                               r"psmImages/ball/ball\.mask\.tga, is named as a mask"):
+        load_stack(listing)
+    listing.write_text("5\n" + "\n".join(names) + "\npsmImages/ball/ball.mask.tga\n")
+    np.savetxt(tmp_path / "five.txt", scene.light_directions[:5])
+    with pytest.raises(PhotostereoError, match=r"ball\.txt: 7 lines follow the count line, which says 5"):
+        load_stack(listing, lights=tmp_path / "five.txt")
+    listing.write_text("6\n" + "\n".join(names) + "\npsmImages/ball/ball.mask.tga\n")
+    assert np.array_equal(load_stack(listing).mask, scene.mask)
+
+
+def test_with_lights_checks_the_lights_as_the_loaders_do():
+    # A ring 0.1 deg above the horizon (condition number 406; a lights file is refused above 100) was taken.
+    stack = small_scene(16).to_stack()
+    flat = stack.light_directions * [1.0, 1.0, 0.0] + [0.0, 0.0, 1e-3]
+    flat /= np.linalg.norm(flat, axis=1, keepdims=True)
+    with pytest.raises(PhotostereoError, match="light_directions: the light set is rank-deficient or nearly coplanar"):
+        stack.with_lights(flat)
+    with pytest.raises(PhotostereoError, match="light_intensities: intensity 1e-30 of light 1 is outside"):
+        stack.with_lights(stack.light_directions, [1e-30, 1, 1, 1, 1, 1])
+    # (K,) intensities, as from_arrays takes them: each light's, over its three channels.
+    halved = stack.with_lights(stack.light_directions, np.full(6, 0.5))
+    assert np.allclose(halved.images, stack.images * (stack.light_intensities / 0.5)[:, None, None, :], rtol=1e-6)
 
 
 @pytest.mark.realdata
@@ -368,6 +405,20 @@ def test_light_files_with_a_header_line_are_read_and_garbage_is_one_line(tmp_pat
         with pytest.raises(PhotostereoError, match=r"^[^\n]*light_directions.csv: cannot parse light directions"
                                                    r" \([^\n]*\)$"):
             read_light_directions(directions)
+
+
+def test_light_file_columns_named_in_another_order_are_read_by_their_names(tmp_path):
+    # A header "b,g,r" or "z,y,x" was skipped and its columns read as r, g, b and x, y, z.
+    from photostereo.io import read_light_intensities
+
+    intensities = tmp_path / "light_intensities.csv"
+    intensities.write_text("b,g,r\n0.7,0.6,0.5\n1,2,3\n")
+    assert read_light_intensities(intensities, 2).tolist() == [[0.5, 0.6, 0.7], [3, 2, 1]]
+    intensities.write_text("Blue Green Red\n0.7 0.6 0.5\n1 2 3\n")
+    assert read_light_intensities(intensities, 2).tolist() == [[0.5, 0.6, 0.7], [3, 2, 1]]
+    directions = tmp_path / "lights.csv"
+    directions.write_text("lz,ly,lx\n1,0,0\n0.8,0,0.6\n0.8,0.6,0\n")
+    assert np.allclose(read_light_directions(directions), [[0, 0, 1], [0.6, 0, 0.8], [0, 0.6, 0.8]])
 
 
 @pytest.mark.parametrize("count", [6, 8])
