@@ -187,7 +187,7 @@ def test_a_scheduler_without_workers_is_one_line(lazy, monkeypatch):
     import photostereo.distributed
     from photostereo.distributed import estimate_on_dask
 
-    monkeypatch.setattr(photostereo.distributed, "WORKER_WAIT_S", 1)
+    monkeypatch.setattr(photostereo.distributed, "WORKER_WAIT_S", 1, raising=False)  # before the fix: a hang
     with distributed.LocalCluster(processes=False, n_workers=0, dashboard_address=":0") as cluster:
         with pytest.raises(PhotostereoError) as caught:
             estimate_on_dask(lazy, "lambertian-robust", client=cluster.scheduler_address, rows=ROWS)
