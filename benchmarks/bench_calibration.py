@@ -77,6 +77,17 @@ def all_errors(stack, truths: dict, inner_of) -> dict:
     return out
 
 
+HALVES = (("left", "right"), ("right", "left"), ("top", "bottom"), ("bottom", "top"))
+"""The held-out halves of gray: (fitted on, scored on)."""
+
+
+def sphere_halves(sphere, shape) -> dict:
+    """(H, W) bool masks of the image's halves about the sphere's centre, by name."""
+    rows, cols = np.mgrid[0:shape[0], 0:shape[1]]
+    return {"left": cols < sphere.centre[1], "right": cols >= sphere.centre[1],
+            "top": rows < sphere.centre[0], "bottom": rows >= sphere.centre[0]}
+
+
 def matte_held_out(chrome_lit, sphere, matte_normals: np.ndarray, truth: np.ndarray, inner: np.ndarray) -> dict:
     """Gray's intensities fitted on one half of the sphere, its Lambertian error on the other half.
 
@@ -86,11 +97,9 @@ def matte_held_out(chrome_lit, sphere, matte_normals: np.ndarray, truth: np.ndar
     """
     from photostereo.calibration import fit_matte
 
-    rows, cols = np.mgrid[0:truth.shape[0], 0:truth.shape[1]]
-    halves = {"left": cols < sphere.centre[1], "right": cols >= sphere.centre[1],
-              "top": rows < sphere.centre[0], "bottom": rows >= sphere.centre[0]}
+    halves = sphere_halves(sphere, truth.shape[:2])
     out = {}
-    for fitted, scored in (("left", "right"), ("right", "left"), ("top", "bottom"), ("bottom", "top")):
+    for fitted, scored in HALVES:
         normals = np.where(halves[fitted][..., None], matte_normals, np.nan)
         fit = fit_matte(chrome_lit.images, chrome_lit.valid_observations(), normals, chrome_lit.light_directions)
         lit = chrome_lit.with_lights(chrome_lit.light_directions, chrome_lit.light_intensities * fit.intensities)
@@ -112,25 +121,22 @@ def focal_held_out(uw: Path, sphere) -> dict:
     """
     from photostereo.calibration import calibrate, centred_camera, fit_focal_length, sphere_normals
     from photostereo.calibration.files import read_sphere_images
-    from photostereo.estimate.lambertian import fit_lambertian
     from photostereo.io import load_stack
 
     chrome = read_sphere_images(uw / "chrome.txt")
     matte = read_sphere_images(uw / "gray.txt")
     shape = matte.images.shape[1:3]
-    rows, cols = np.mgrid[0:shape[0], 0:shape[1]]
-    halves = {"left": cols < sphere.centre[1], "right": cols >= sphere.centre[1],
-              "top": rows < sphere.centre[0], "bottom": rows >= sphere.centre[0]}
-    grey = load_stack(uw / "gray.txt").grey()  # as the other rows score it
+    halves = sphere_halves(sphere, shape)
+    gray = load_stack(uw / "gray.txt")
 
     def error(camera, part):
         directions = calibrate(chrome.images, chrome.saturated, chrome.mask, camera=camera).directions
         truth = sphere_normals(sphere, shape, 0.8, camera)
         scored = np.isfinite(truth[..., 0]) & matte.mask & part
-        return _stats(fit_lambertian(grey[:, scored], directions).normals, truth[scored])
+        return sphere_errors(gray.with_lights(directions), truth, scored)["lambertian"]
 
     out = {}
-    for fitted, scored in (("left", "right"), ("right", "left"), ("top", "bottom"), ("bottom", "top")):
+    for fitted, scored in HALVES:
         fit = fit_focal_length(chrome.images, chrome.saturated, chrome.mask, matte.images,
                                matte.saturated | ~halves[fitted][None], matte.mask)
         camera = None if fit.focal_px is None else centred_camera(fit.focal_px, shape)

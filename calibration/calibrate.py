@@ -11,12 +11,12 @@ from photostereo.conventions import check_array, check_field_of_view, to_grey
 from photostereo.errors import PhotostereoError
 
 from .chrome import ChromeCalibration, HighlightOptions, chrome_directions
-from .matte import MatteFit, _trimmed_vector, fit_matte
+from .matte import MatteFit, fit_matte, matte_misfit
 from .sphere import Sphere, check_camera, find_sphere, sphere_normals
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
-__all__ = ["Calibration", "calibrate", "FocalFit", "fit_focal_length", "centred_camera", "matte_misfit",
-           "FOCAL_SEARCH_DIAGONALS", "MIN_FOCAL_GAIN"]
+__all__ = ["Calibration", "calibrate", "FocalFit", "fit_focal_length", "centred_camera", "FOCAL_SEARCH_DIAGONALS",
+           "MIN_FOCAL_GAIN"]
 
 
 DARK_LEVEL = 1.0 / 255.0
@@ -144,58 +144,6 @@ class FocalFit:
                         "at least min_gain of it"}
 
 
-def matte_misfit(grey: np.ndarray, usable: np.ndarray, normals: np.ndarray, directions: np.ndarray,
-                 min_shading: float = 0.2) -> float:
-    """How far a matte sphere's shading is from Lambertian under these directions.
-
-    Each light's grey values on the lit pixels (``n . l`` at least ``min_shading``)
-    are fitted as ``a (n . l) + b``, outliers over 3 robust sigmas trimmed; the
-    misfit is the mean over lights of the RMS residual over the mean value. The
-    offset ``b`` takes up what a constant does (ambient light, a black level, most
-    of a camera response's curvature), which a wrong camera would otherwise be
-    fitted to explain.
-
-    Parameters
-    ----------
-    grey : (K, P) float
-    usable : (K, P) bool
-    normals : (P, 3) float
-    directions : (K, 3) float
-
-    Returns
-    -------
-    misfit : float
-        ``inf`` where some light lights fewer than 10 usable pixels.
-
-    References
-    ----------
-    .. [1] Lambert's law as in Woodham's photometric stereo (Optical Engineering 19(1),
-           1980), with a constant for ambient light added per image.
-
-    Examples
-    --------
-    >>> import numpy as np
-    >>> from photostereo.calibration.calibrate import matte_misfit
-    >>> normals = np.random.default_rng(0).normal(size=(500, 3)) * [1, 1, 0.2] + [0, 0, 1]
-    >>> normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-    >>> lights = np.array([[0.3, 0.0, 0.954], [0.0, -0.3, 0.954]])
-    >>> grey = 0.05 + 0.6 * np.clip(lights @ normals.T, 0, None)  # ambient 0.05
-    >>> round(matte_misfit(grey, np.ones(grey.shape, bool), normals, lights), 6)
-    0.0
-    """
-    misfits = []
-    for k, light in enumerate(directions):
-        shading = normals @ light
-        lit = usable[k] & (shading >= min_shading)
-        if lit.sum() < 10:
-            return np.inf
-        design = np.column_stack([shading[lit], np.ones(int(lit.sum()))])
-        coefficients, inliers = _trimmed_vector(grey[k][lit], design)
-        values = grey[k][lit][inliers]
-        misfits.append(np.sqrt(np.mean((values - design[inliers] @ coefficients) ** 2)) / max(values.mean(), 1e-12))
-    return float(np.mean(misfits))
-
-
 def centred_camera(focal_px: float, shape: tuple[int, int]) -> np.ndarray:
     """(3, 3) float64 pinhole matrix of focal ``focal_px`` with the principal point at the
     centre of an (H, W) image (pixel centres at integer coordinates).
@@ -288,7 +236,7 @@ def fit_focal_length(
     shape = chrome_images.shape[1:3]
     chrome_sphere = locate_sphere(chrome_images, chrome_mask)
     matte_sphere = locate_sphere(matte_images, matte_mask)
-    usable = ~(matte_saturated | (matte_images <= DARK_LEVEL).all(axis=3))
+    usable = matte_usable(matte_images, matte_saturated)
     evaluations = 0
 
     grey = to_grey(matte_images, clip=False)
@@ -331,6 +279,18 @@ def fit_focal_length(
     return FocalFit(focal_px=best_px if kept else None, best_px=best_px, residual=best_value,
                     orthographic_residual=orthographic,
                     searched_px=(float(np.exp(low)), float(np.exp(high))), evaluations=evaluations)
+
+
+def matte_usable(images: np.ndarray, saturated: np.ndarray) -> np.ndarray:
+    """(K, H, W) bool: the matte sphere's observations neither saturated nor dark (every
+    channel at or below :data:`DARK_LEVEL`), as its fits take them.
+
+    Parameters
+    ----------
+    images : (K, H, W, C) float
+    saturated : (K, H, W) bool
+    """
+    return ~(saturated | (images <= DARK_LEVEL).all(axis=3))
 
 
 def locate_sphere(images: np.ndarray, mask: np.ndarray | None) -> Sphere:
@@ -444,8 +404,7 @@ def calibrate(
     normals = sphere_normals(matte_sphere, matte_images.shape[1:3], MATTE_RADIUS_FRACTION, camera)
     if matte_mask is not None:
         normals[~matte_mask] = np.nan
-    dark = (matte_images <= DARK_LEVEL).all(axis=3)
-    fit = fit_matte(matte_images, ~(matte_saturated | dark), normals, chrome.directions,
+    fit = fit_matte(matte_images, matte_usable(matte_images, matte_saturated), normals, chrome.directions,
                     refine_directions=refine_directions, names=matte_names)
     return Calibration(directions=fit.directions, intensities=fit.intensities, chrome=chrome,
                        matte_sphere=matte_sphere, matte=fit)

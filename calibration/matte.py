@@ -24,7 +24,7 @@ from photostereo.conventions import MAD_TO_SD, check_array, normalize, to_grey
 from photostereo.errors import PhotostereoError, PhotostereoWarning
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
-__all__ = ["MatteFit", "refine_direction", "fit_matte", "MAX_MATTE_RESIDUAL", "MAX_REFINED_TURN_DEG"]
+__all__ = ["MatteFit", "refine_direction", "fit_matte", "matte_misfit", "MAX_MATTE_RESIDUAL", "MAX_REFINED_TURN_DEG"]
 
 
 MAX_REFINED_TURN_DEG = 10.0
@@ -316,3 +316,55 @@ def fit_matte(
     if refine_directions:
         info["direction_change_deg"] = turned.tolist()
     return MatteFit(intensities=intensities, directions=dirs, residual=residual, num_pixels=counts, info=info)
+
+
+def matte_misfit(grey: np.ndarray, usable: np.ndarray, normals: np.ndarray, directions: np.ndarray,
+                 min_shading: float = 0.2) -> float:
+    """How far a matte sphere's shading is from Lambertian under these directions.
+
+    Each light's grey values on the lit pixels (``n . l`` at least ``min_shading``)
+    are fitted as ``a (n . l) + b``, outliers over 3 robust sigmas trimmed; the
+    misfit is the mean over lights of the RMS residual over the mean value. The
+    offset ``b`` takes up what a constant does (ambient light, a black level, most
+    of a camera response's curvature), which a wrong camera would otherwise be
+    fitted to explain.
+
+    Parameters
+    ----------
+    grey : (K, P) float
+    usable : (K, P) bool
+    normals : (P, 3) float
+    directions : (K, 3) float
+
+    Returns
+    -------
+    misfit : float
+        ``inf`` where some light lights fewer than 10 usable pixels.
+
+    References
+    ----------
+    .. [1] Lambert's law as in Woodham's photometric stereo (Optical Engineering 19(1),
+           1980), with a constant for ambient light added per image.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.calibration.matte import matte_misfit
+    >>> normals = np.random.default_rng(0).normal(size=(500, 3)) * [1, 1, 0.2] + [0, 0, 1]
+    >>> normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    >>> lights = np.array([[0.3, 0.0, 0.954], [0.0, -0.3, 0.954]])
+    >>> grey = 0.05 + 0.6 * np.clip(lights @ normals.T, 0, None)  # ambient 0.05
+    >>> round(matte_misfit(grey, np.ones(grey.shape, bool), normals, lights), 6)
+    0.0
+    """
+    misfits = []
+    for k, light in enumerate(directions):
+        shading = normals @ light
+        lit = usable[k] & (shading >= min_shading)
+        if lit.sum() < 10:
+            return np.inf
+        design = np.column_stack([shading[lit], np.ones(int(lit.sum()))])
+        coefficients, inliers = _trimmed_vector(grey[k][lit], design)
+        values = grey[k][lit][inliers]
+        misfits.append(np.sqrt(np.mean((values - design[inliers] @ coefficients) ** 2)) / max(values.mean(), 1e-12))
+    return float(np.mean(misfits))
