@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from photostereo import synthetic
-from photostereo.errors import PhotostereoError
+from photostereo.errors import PhotostereoError, PhotostereoWarning
 from photostereo.estimate import estimate_normals
 from photostereo.estimate.specular import LOBE_ALPHAS, fit_specular, fit_specular_reference
 from photostereo.reflectance import ggx_distribution, ggx_lobe, ggx_lobe_and_jacobian, radiance, retract
@@ -189,3 +189,28 @@ def test_the_fallback_rule_does_not_depend_on_the_intensities_units(model):
     patch = np.zeros(surface.mask.shape, bool)
     patch[12:20, 12:20] = True  # the dim patch's middle, lit by most lights
     assert np.nanmean(_degrees(estimates[1].normals[patch], surface.normals[patch])) < 1.0
+
+
+def test_coloured_highlights_leave_no_negative_albedo_and_say_so():
+    # A metal's highlights take its colour: here strong in red, faint in blue, on a surface
+    # whose blue diffuse albedo is small. The grey-fitted lobe light, taken off every channel,
+    # is more than the blue channel holds where the highlight is.
+    surface = synthetic.sphere((40, 40))
+    lights = synthetic.cone_lights(40, 50.0, seed=1)
+    normals = surface.normals[surface.mask]
+    diffuse = np.maximum(lights @ normals.T, 0.0)
+    lobe = 0.2 * ggx_lobe(normals, lights, 0.2)
+    albedo, highlight = np.array([0.5, 0.35, 0.02]), np.array([1.6, 0.8, 0.05])
+    colour = diffuse[..., None] * albedo + lobe[..., None] * highlight
+    images = np.zeros((len(lights),) + surface.mask.shape + (3,))
+    images[:, surface.mask] = np.clip(colour, 0.0, 1.0)
+    stack = ImageStack.from_arrays(images.astype(np.float32), lights, mask=surface.mask)
+    with pytest.warns(PhotostereoWarning, match="below 0 once the highlights"):
+        est = estimate_normals(stack, "lambertian+specular")
+    valid = est.valid & surface.mask
+    assert np.nanmin(est.albedo[valid]) >= 0.0
+    record = est.info["specular"]["negative_albedo_clamped"]
+    assert record["pixels"] > 0.01 * valid.sum() and record["channels"][2] == record["pixels"]
+    assert record["channels"][0] == 0
+    median = np.median(est.albedo[valid], axis=0)
+    assert np.allclose(median[:2], albedo[:2], atol=0.02) and 0.0 < median[2] < albedo[2]

@@ -804,6 +804,10 @@ def fit_observations(
         timings["robust_loss"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     albedo_c = _albedo_and_invalid_reasons(fit, colour, usable, used, lights, model, noise, baseline_albedo)
+    if model in SPECULAR_MODELS:
+        from photostereo.estimate.specular import clamp_diffuse_albedo
+
+        fit.info["specular"]["negative_albedo_clamped"] = clamp_diffuse_albedo(albedo_c, model)
     timings["albedo"] = time.perf_counter() - t0
     return fit, albedo_c, timings
 

@@ -31,10 +31,12 @@ robust Lambertian fit (counted in ``info["specular"]``).
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 from photostereo.conventions import MAD_TO_SD, check_array
-from photostereo.errors import PhotostereoError
+from photostereo.errors import PhotostereoError, PhotostereoWarning
 from photostereo.estimate._result import PixelFit
 from photostereo.reflectance import (
     LINEAR_IN_ALBEDO,
@@ -51,7 +53,7 @@ __all__ = [
     "LOBE_ALPHAS", "CAUCHY_SCALE", "MIN_OBSERVATIONS", "DIFFUSE_MODELS", "SPECULAR_MODELS", "ROUGH_SPECULAR_MODELS",
     "MAX_TURN_DEG", "MIN_RESIDUAL_GAIN",
     "fit_specular", "fit_specular_reference", "lobe_light", "fit_diffuse_specular", "unsupported_pixels",
-    "specular_starts",
+    "specular_starts", "clamp_diffuse_albedo", "NEGATIVE_ALBEDO_SHARE_WARNED",
 ]
 
 LOBE_ALPHAS = (0.05, 0.2)
@@ -591,6 +593,63 @@ def fit_diffuse_specular(intensities, usable, lights, start: PixelFit, model: st
         "fallback_pixels": int(fallback.sum()),
         "lobe_pixels": int((fit.valid & (np.nansum(lobes, axis=1) > 0)).sum())})
     return fit
+
+
+NEGATIVE_ALBEDO_SHARE_WARNED = 0.01
+"""The share of the valid pixels with a channel clamped by :func:`clamp_diffuse_albedo` from
+which it warns. Default-model runs on the DiLiGenT crops: cow 12,967 of 26,260 (49%, blue),
+harvest 14,103 of 54,105 (26%), goblet 2.3%, reading 1.7%, cat 10 pixels, ball none."""
+
+
+def clamp_diffuse_albedo(albedo: np.ndarray, model: str) -> dict:
+    """Set to 0, in place, the per-channel diffuse albedos below 0, and count them.
+
+    The lobes are fitted on the grey observations and their light, the light's
+    colour, is taken off every channel before its diffuse albedo is fitted. Where
+    the highlights are coloured (a metal, metallic paint: the DiLiGenT cow's
+    highlights are about (1.16, 0.95, 0.52) of the light's colour per channel), a
+    channel darker than the grey lobe light is left with less than nothing, and
+    its least-squares albedo comes out below 0; 0 is the non-negative least-squares
+    albedo of that channel, what it can be. The normals are not affected.
+
+    Parameters
+    ----------
+    albedo : (P, C) float
+        Per-channel diffuse albedo (NaN where invalid), modified in place.
+    model : str
+        The diffuse + specular model, for the warning.
+
+    Returns
+    -------
+    record : dict
+        ``pixels``: how many have a channel clamped, ``channels``: how many per
+        channel (C ints), ``valid_pixels``: of how many with a finite albedo.
+
+    Warns
+    -----
+    PhotostereoWarning
+        Where more than :data:`NEGATIVE_ALBEDO_SHARE_WARNED` of the valid pixels are clamped.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.estimate.specular import clamp_diffuse_albedo
+    >>> albedo = np.full((200, 3), 0.3)
+    >>> albedo[0] = 0.5, 0.4, -0.01
+    >>> albedo[1] = np.nan
+    >>> record = clamp_diffuse_albedo(albedo, "lambertian+specular")  # 1 of 199: no warning
+    >>> albedo[0].tolist(), record
+    ([0.5, 0.4, 0.0], {'pixels': 1, 'channels': [0, 0, 1], 'valid_pixels': 199})
+    """
+    below = albedo < 0.0  # NaN compares False
+    pixels, valid = int(below.any(axis=1).sum()), int(np.isfinite(albedo).all(axis=1).sum())
+    albedo[below] = 0.0
+    if pixels > NEGATIVE_ALBEDO_SHARE_WARNED * max(valid, 1):
+        warnings.warn(f"{model}: {pixels} of {valid} pixels ({pixels / max(valid, 1):.1%}) have a channel whose "
+                      "diffuse albedo came out below 0 once the highlights, taken to be the light's colour, were "
+                      "taken off; it is set to 0. Their highlights are coloured (a metal or metallic paint?): "
+                      "those albedos are too low, the normals are not affected", PhotostereoWarning, stacklevel=4)
+    return {"pixels": pixels, "channels": below.sum(axis=0).tolist(), "valid_pixels": valid}
 
 
 def unsupported_pixels(fit: PixelFit, start: PixelFit, max_turn_deg=MAX_TURN_DEG,
