@@ -630,6 +630,14 @@ def clamp_diffuse_albedo(albedo: np.ndarray, model: str) -> dict:
     PhotostereoWarning
         Where more than :data:`NEGATIVE_ALBEDO_SHARE_WARNED` of the valid pixels are clamped.
 
+    References
+    ----------
+    .. [1] Shafer, S. A. (1985). Using color to separate reflection components. Color
+           Research & Application, 10(4), 210-218 (the dichromatic model: a dielectric's
+           highlights are the light's colour, a metal's are not).
+    .. [2] Lawson, C. L., & Hanson, R. J. (1974). Solving Least Squares Problems.
+           Prentice-Hall (non-negative least squares).
+
     Examples
     --------
     >>> import numpy as np
