@@ -318,7 +318,24 @@ def find_highlight(
     dims: dict = {}
     img = check_array("image", image, ("H", "W"), dtype_kind="f", finite=True, dims=dims)
     check_array("saturated", saturated, ("H", "W"), dtype_kind="b", dims=dims)
-    normals = sphere_normals(sphere, img.shape, camera=camera)
+    return _find_highlight(img, saturated, sphere, options, name, sphere_normals(sphere, img.shape, camera=camera),
+                           view_directions(img.shape, camera))
+
+
+def _brightness(images: np.ndarray) -> np.ndarray:
+    """(K, H, W) the maximum of (K, H, W, C) ``images`` over their channels, as ``np.max(images,
+    axis=-1)`` (NaN too), by ``np.maximum`` of the C planes: the reduction over the short last axis
+    took 140 ms of UW's 12 chrome images, each of the 18 times ``--focal-length auto`` asks."""
+    brightest = np.array(images[..., 0])
+    for c in range(1, images.shape[-1]):
+        np.maximum(brightest, images[..., c], out=brightest)
+    return brightest
+
+
+def _find_highlight(img, saturated, sphere, options, name, normals, views) -> Highlight:
+    """:func:`find_highlight` of checked arguments, given the sphere's (H, W, 3) ``normals`` and the
+    (H, W, 3) ``views`` of the camera: the same for every image of a stack, so computed once
+    (per image they were most of ``calibrate --focal-length auto``'s time)."""
     disk = ~np.isnan(normals[..., 0])
     if disk.sum() < 10:
         raise PhotostereoError(f"{name}: the sphere has almost no pixels inside the image")
@@ -368,7 +385,7 @@ def find_highlight(
     rows, cols = np.nonzero(region)
     weights = np.clip(img[region] - local, 0.0, None)
     weights = weights / weights.sum()
-    reflected = mirror_directions(normals[region], view_directions(img.shape, camera)[region])
+    reflected = mirror_directions(normals[region], views[region])
     direction = weights @ reflected
     direction /= np.linalg.norm(direction)
     if direction[2] <= 0:
@@ -512,10 +529,14 @@ def chrome_directions(
     imgs = check_array("images", images, ("K", "H", "W", None), dtype_kind="f", dims=dims)
     check_array("saturated", saturated, ("K", "H", "W"), dtype_kind="b", dims=dims)
     names = names or [f"image {k + 1}" for k in range(dims["K"])]
-    highlights = [
-        find_highlight(imgs[k].max(axis=-1), saturated[k], sphere, options, names[k], camera)
-        for k in range(dims["K"])
-    ]
+    shape = (dims["H"], dims["W"])
+    normals, views = sphere_normals(sphere, shape, camera=camera), view_directions(shape, camera)
+    brightness = _brightness(imgs)
+    not_finite = ~np.isfinite(brightness).all(axis=(1, 2))
+    if not_finite.any():
+        raise PhotostereoError(f"{names[int(np.argmax(not_finite))]}: contains NaN or infinite values")
+    highlights = [_find_highlight(brightness[k], saturated[k], sphere, options, names[k], normals, views)
+                  for k in range(dims["K"])]
     _warn_weak_highlights(highlights, names)
     _warn_elongated_highlights(highlights, names)
     directions = np.stack([h.direction for h in highlights])

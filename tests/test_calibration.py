@@ -304,6 +304,35 @@ def test_highlight_saturated_over_a_large_area():
     assert chrome_directions(images, saturated, sphere_from_mask(mask), loose).directions.shape == (2, 3)
 
 
+@pytest.mark.parametrize("perspective", [False, True])
+def test_chrome_directions_are_each_images_find_highlight(perspective):
+    """chrome_directions computes the sphere's normals, the view rays and the brightness once
+    for all the images; find_highlight of each image alone is its reference, bit for bit."""
+    if perspective:
+        raw, mask = render_chrome_perspective(LIGHTS[:4], CAMERA, np.array([0.3, -0.2, 7.0]), shape=(220, 260),
+                                              supersample=2)
+    else:
+        raw, mask = render_chrome(LIGHTS[:4], shape=(160, 170), centre=(80.0, 85.0), radius=60.0, supersample=2)
+    images, saturated = to_float(raw)
+    camera = CAMERA if perspective else None
+    sphere = sphere_from_mask(mask)
+    found = chrome_directions(images, saturated, sphere, camera=camera)
+    for k, highlight in enumerate(found.highlights):
+        alone = find_highlight(images[k].max(axis=-1), saturated[k], sphere, camera=camera)
+        assert np.array_equal(alone.direction, highlight.direction)
+        assert np.array_equal(alone.position, highlight.position) and alone.spread_deg == highlight.spread_deg
+
+
+def test_chrome_image_not_finite_is_named():
+    raw, mask = render_chrome(LIGHTS[:3], shape=(120, 120), centre=(60.0, 60.0), radius=45.0, supersample=2)
+    images, saturated = to_float(raw)
+    images = images.copy()
+    images[1, 5, 7, 2] = np.nan
+    with pytest.raises(PhotostereoError, match=r"^chrome 2\.png: contains NaN or infinite values$"):
+        chrome_directions(images, saturated, sphere_from_mask(mask), names=["chrome 1.png", "chrome 2.png",
+                                                                             "chrome 3.png"])
+
+
 def test_chrome_bad_shapes():
     sphere = make_sphere((30.0, 30.0), 20.0)
     with pytest.raises(PhotostereoError, match="saturated"):
