@@ -15,8 +15,8 @@ import numpy as np
 from photostereo.errors import PhotostereoError, PhotostereoWarning
 from photostereo.io import (
     check_same_format, check_srgb, find_folder_mask, full_scale, list_folder_images, raw_flags, read_images,
-    read_mask, read_text, read_uw_listing, srgb_to_linear, warn_exif_orientation, white_level, write_image,
-    write_json,
+    number_table, read_mask, read_text, read_uw_listing, srgb_to_linear, warn_exif_orientation, white_level,
+    write_image, write_json,
 )
 from photostereo.labels import least_overlapping
 
@@ -193,9 +193,9 @@ def read_camera(path) -> np.ndarray:
     path = Path(path)
     text = read_text(path, "camera matrix file")
     try:
-        rows = [ln.replace(",", " ").split() for ln in text.splitlines()
+        rows = [(number, ln.replace(",", " ").split()) for number, ln in enumerate(text.splitlines(), 1)
                 if ln.strip() and not ln.lstrip().startswith("#")]
-        matrix = np.asarray(rows, dtype=np.float64)
+        matrix = number_table(rows)
     except ValueError as exc:
         raise PhotostereoError(f"{path}: cannot parse the camera matrix ({exc})") from None
     if matrix.shape != (3, 3):

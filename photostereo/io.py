@@ -46,8 +46,8 @@ from photostereo.stack import FRAMES_CHECKED_FINITE, ImageStack
 __all__ = [
     "DARK_FRACTION", "MAX_LIGHT_CONDITION", "MASK_FILE_NAMES", "check_regular_file", "read_text", "read_image",
     "warn_exif_orientation", "full_scale", "iter_images", "read_images", "check_same_format",
-    "read_mask", "check_light_directions", "check_light_set", "read_light_directions", "read_light_intensities",
-    "expand_intensities", "default_threads", "white_level", "check_white_level", "clipped_frames",
+    "read_mask", "number_table", "check_light_directions", "check_light_set", "read_light_directions",
+    "read_light_intensities", "expand_intensities", "default_threads", "white_level", "check_white_level", "clipped_frames",
     "warn_white_level",
     "raw_flags", "flag_frame", "check_srgb", "srgb_to_linear", "convert_raw", "check_observations",
     "build_stack", "bit_depth_of", "read_npy", "read_normals_mat", "StackFiles", "read_uw_listing",
@@ -821,12 +821,64 @@ def _read_text_lines(path, what: str) -> list[str]:
     return [line.strip() for line in read_text(path, what).splitlines() if line.strip()]
 
 
+NUMBER = re.compile(r"[+-]?(?:(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][+-]?\d+)?|nan|inf(?:inity)?)", re.IGNORECASE | re.ASCII)
+"""A number as a light, intensity or camera file writes it: ASCII digits with an optional sign,
+point and exponent, or ``nan``/``inf`` (read, then refused by name as not finite). Python's
+``float`` also takes ``1_5`` (as 15), full-width and other non-ASCII digits, which no such file means."""
+
+COUNT = re.compile(r"\d+", re.ASCII)
+"""A count line: ASCII digits only (``int`` also takes ``1_2``, as 12)."""
+
+
 def _is_number(token: str) -> bool:
-    try:
-        float(token)
-    except ValueError:
-        return False
-    return True
+    return NUMBER.fullmatch(token) is not None
+
+
+def number_table(rows) -> np.ndarray:
+    """The float64 array of a text table's rows, each token a :data:`NUMBER`.
+
+    Parameters
+    ----------
+    rows : list of (int, list of str)
+        Each row's line number in its file and its tokens.
+
+    Raises
+    ------
+    ValueError
+        Naming the line and the first token that is not a number (``float`` would
+        read ``1_5`` as 15), or for rows of different lengths; the caller names the file.
+
+    References
+    ----------
+    .. [1] The stack layouts of the README, section "Using it" (the ``STACK`` table).
+    .. [2] Python's ``float``: PEP 515 (underscores in numeric literals), which ``float``
+           and ``int`` accept in strings too.
+
+    Examples
+    --------
+    >>> number_table([(1, ["0", "-.5", "1e0"])]).tolist()
+    [[0.0, -0.5, 1.0]]
+    >>> number_table([(1, ["0", "0", "1"]), (2, ["1_5", "0", "0.8"])])
+    Traceback (most recent call last):
+    ...
+    ValueError: line 2: '1_5' is not a number
+    """
+    for line, tokens in rows:
+        bad = next((token for token in tokens if not _is_number(token)), None)
+        if bad is not None:
+            raise ValueError(f"line {line}: {bad!r} is not a number")
+    return np.asarray([tokens for _, tokens in rows], dtype=np.float64)
+
+
+def _json_numbers(data, where: str = ""):
+    """``data`` (parsed JSON), raising ValueError at the first leaf that is not a JSON number
+    (a string ``"0.5"`` or ``true`` was read as 0.5 or 1)."""
+    if isinstance(data, list):
+        for i, item in enumerate(data):
+            _json_numbers(item, f"{where}[{i}]")
+    elif isinstance(data, bool) or not isinstance(data, (int, float)):
+        raise ValueError(f"{where or 'the file'}: {data!r} is not a number")
+    return data
 
 
 def _without_header(rows: list[list[str]]) -> list[list[str]]:
@@ -869,32 +921,39 @@ def _named_order(header: list[str], axes: str) -> list[int] | None:
     return [[n[-1] for n in names].index(axis) for axis in axes]
 
 
+def _json_table(text: str, what: str) -> np.ndarray:
+    data = json.loads(text)
+    where = ""
+    if isinstance(data, dict):
+        where = "directions" if "directions" in data else "intensities"
+        where = what.split()[-1] if what.split()[-1] in data else where
+        data = data.get(where)
+    return np.asarray(_json_numbers(data, where), dtype=np.float64)
+
+
+def _text_table(text: str, what: str) -> np.ndarray:
+    rows = [(number, line.split()) for number, line in enumerate(text.replace(",", " ").splitlines(), 1)
+            if line.strip() and not line.lstrip().startswith("#")]
+    # A spreadsheet's CSV names its columns first; columns named in another order (z,y,x; b,g,r)
+    # are read by their names, not their places.
+    order = None
+    if len(_without_header([tokens for _, tokens in rows])) < len(rows):
+        order = _named_order(rows[0][1], "xyz" if "directions" in what else "rgb")
+        rows = rows[1:]
+    # A lone count line first (the UW layout) is not a row of the table.
+    if len(rows) > 1 and len(rows[0][1]) == 1 and len(rows[1][1]) > 1 and COUNT.fullmatch(rows[0][1][0]):
+        if int(rows[0][1][0]) != len(rows) - 1:
+            raise ValueError(f"the count line says {rows[0][1][0]}, {len(rows) - 1} rows follow")
+        rows = rows[1:]
+    table = number_table(rows)
+    return table[:, order] if order is not None and table.ndim == 2 else table
+
+
 def _read_table(path, what: str) -> np.ndarray:
     path = Path(path)
     text = read_text(path, f"{what} file")
     try:
-        if path.suffix.lower() == ".json":
-            data = json.loads(text)
-            if isinstance(data, dict):
-                key = "directions" if "directions" in data else "intensities"
-                data = data.get(what.split()[-1], data.get(key))
-            table = np.asarray(data, dtype=np.float64)
-        else:
-            rows = [line.split() for line in text.replace(",", " ").splitlines()
-                    if line.strip() and not line.lstrip().startswith("#")]
-            table_rows = _without_header(rows)  # a spreadsheet's CSV names its columns first
-            # Columns named in another order (z,y,x; b,g,r) are read by their names, not their places.
-            order = (_named_order(rows[0], "xyz" if "directions" in what else "rgb")
-                     if len(table_rows) < len(rows) else None)
-            rows = table_rows
-            # A lone count line first (the UW layout) is not a row of the table.
-            if len(rows) > 1 and len(rows[0]) == 1 and len(rows[1]) > 1 and rows[0][0].isdigit():
-                if int(rows[0][0]) != len(rows) - 1:
-                    raise ValueError(f"the count line says {rows[0][0]}, {len(rows) - 1} rows follow")
-                rows = rows[1:]
-            table = np.asarray(rows, dtype=np.float64)
-            if order is not None and table.ndim == 2:
-                table = table[:, order]
+        table = _json_table(text, what) if path.suffix.lower() == ".json" else _text_table(text, what)
     except (ValueError, TypeError) as exc:  # json.JSONDecodeError is a ValueError
         raise PhotostereoError(f"{path}: cannot parse {what} ({exc})") from None
     if table.ndim == 1:
@@ -2149,10 +2208,10 @@ def read_uw_listing(listing) -> tuple[list[Path], Path | None]:
     """
     listing = Path(listing)
     lines = _read_text_lines(listing, "UW listing")
-    try:
-        count = int(lines[0])
-    except (ValueError, IndexError):
-        raise PhotostereoError(f"{listing}: first line must be the image count") from None
+    if not lines or not COUNT.fullmatch(lines[0]):
+        said = f", not {lines[0]!r}" if lines else ""
+        raise PhotostereoError(f"{listing}: first line must be the image count{said}")
+    count = int(lines[0])
     if count < 1 or len(lines) < count + 1:
         raise PhotostereoError(f"{listing}: lists {len(lines) - 1} paths, the count line says {count}")
     # A count that disagrees with the lines shifts the mask into the images, or an image into the mask.

@@ -430,3 +430,44 @@ def test_the_pairing_shows_the_first_and_last_images_with_their_lights(tmp_path,
     pairs = [[p.name, [round(float(v), 4) for v in light]] for p, light in zip(files.image_paths, files.light_directions)]
     shown = (pairs, []) if count <= 2 * 3 else (pairs[:3], pairs[-3:])  # PAIRING_SHOWN at each end
     assert files.source["pairing"] == {"count": count, "first": shown[0], "last": shown[1]}
+
+
+def test_numbers_python_reads_loosely_are_refused_naming_the_file_line_and_token(tmp_path):
+    # float("1_5") is 15 and int("1_2") is 12: a light at x = 1_5 was read as 15 (then normalised, a
+    # light 86 degrees off the one meant), a UW count line "1_2" as 12, a JSON string "0.5" as 0.5.
+    from photostereo.calibration.files import read_camera
+    from photostereo.io import read_light_intensities, read_uw_listing
+
+    directions = tmp_path / "lights.txt"
+    directions.write_text("0 0 1\n1_5 0 0.8\n0 0.6 0.8\n")
+    with pytest.raises(PhotostereoError, match=r"^[^\n]*lights\.txt: cannot parse light directions "
+                                               r"\(line 2: '1_5' is not a number\)$"):
+        read_light_directions(directions)
+    directions.write_text("# comment\n3\n0 0 1\n0.6 0 0.8\n0 \uff10.6 0.8\n")  # a full-width zero
+    with pytest.raises(PhotostereoError, match=r"lights\.txt: cannot parse light directions \(line 5: '\uff10.6'"):
+        read_light_directions(directions)
+    intensities = tmp_path / "light_intensities.csv"
+    intensities.write_text("1,1,1\n0.5,0_6,0.7\n")
+    with pytest.raises(PhotostereoError, match=r"light_intensities\.csv: cannot parse light intensities "
+                                               r"\(line 2: '0_6' is not a number\)"):
+        read_light_intensities(intensities, 2)
+    as_json = tmp_path / "lights.json"
+    as_json.write_text(json.dumps({"directions": [[0, 0, 1], [0.6, 0, "0.8"], [0, 0.6, 0.8]]}))
+    with pytest.raises(PhotostereoError, match=r"lights\.json: cannot parse light directions "
+                                               r"\(directions\[1\]\[2\]: '0.8' is not a number\)"):
+        read_light_directions(as_json)
+    as_json.write_text(json.dumps([[0, 0, 1], [True, 0, 0.8], [0, 0.6, 0.8]]))
+    with pytest.raises(PhotostereoError, match=r"lights\.json: cannot parse light directions \(\[1\]\[0\]: True"):
+        read_light_directions(as_json)
+    listing = tmp_path / "psm" / "ball.txt"
+    listing.parent.mkdir()
+    listing.write_text("1_2\n" + "".join(f"ball/{i}.png\n" for i in range(12)))
+    with pytest.raises(PhotostereoError, match=r"ball\.txt: first line must be the image count, not '1_2'"):
+        read_uw_listing(listing)
+    camera = tmp_path / "K.txt"
+    camera.write_text("5_00 0 320\n0 500 240\n0 0 1\n")
+    with pytest.raises(PhotostereoError, match=r"K\.txt: cannot parse the camera matrix \(line 1: '5_00' is not"):
+        read_camera(camera)
+    # What they are meant to read still reads: signs, exponents, a point at either end, a count line.
+    directions.write_text("3\n+0 -0. 1e0\n.6 0 8E-1\n0 0.6 0.8\n")
+    assert np.allclose(read_light_directions(directions), [[0, 0, 1], [0.6, 0, 0.8], [0, 0.6, 0.8]])
