@@ -47,7 +47,7 @@ __all__ = [
     "DARK_FRACTION", "MAX_LIGHT_CONDITION", "MASK_FILE_NAMES", "check_regular_file", "read_text", "read_image",
     "warn_exif_orientation", "full_scale", "iter_images", "read_images", "check_same_format",
     "read_mask", "number_table", "check_light_directions", "check_light_set", "read_light_directions",
-    "read_light_intensities", "expand_intensities", "default_threads", "white_level", "check_white_level", "clipped_frames",
+    "read_light_intensities", "read_carried_intensities", "expand_intensities", "default_threads", "white_level", "check_white_level", "clipped_frames",
     "warn_white_level",
     "raw_flags", "flag_frame", "check_srgb", "srgb_to_linear", "convert_raw", "check_observations",
     "build_stack", "bit_depth_of", "read_npy", "read_normals_mat", "StackFiles", "read_uw_listing",
@@ -922,12 +922,14 @@ def _named_order(header: list[str], axes: str) -> list[int] | None:
 
 
 def _json_table(text: str, what: str) -> np.ndarray:
+    """A JSON list of rows, or the ``directions`` or ``intensities`` (the last word of ``what``) of an object."""
     data = json.loads(text)
     where = ""
     if isinstance(data, dict):
-        where = "directions" if "directions" in data else "intensities"
-        where = what.split()[-1] if what.split()[-1] in data else where
-        data = data.get(where)
+        where = what.split()[-1]
+        if where not in data:  # an intensities file of directions alone was read as intensities
+            raise ValueError(f"no {where!r} key; keys: {', '.join(map(str, data)) or 'none'}")
+        data = data[where]
     return np.asarray(_json_numbers(data, where), dtype=np.float64)
 
 
@@ -1115,6 +1117,64 @@ def read_light_intensities(path, num_lights: int) -> np.ndarray:
         raise PhotostereoError(f"{path}: expected 1 or 3 intensities per row, got {table.shape[1]}")
     check_intensities(table, str(path))
     return table
+
+
+def read_carried_intensities(lights_path, num_lights: int) -> np.ndarray | None:
+    """The intensities a lights JSON carries beside its directions, or None.
+
+    A lights file ``{"directions": [...], "intensities": [...]}`` holds both; any
+    other lights file (txt, csv, a JSON list or an object without ``intensities``)
+    holds none. They are read and checked as an intensities file's are
+    (:func:`read_light_intensities`).
+
+    References
+    ----------
+    .. [1] The stack layouts of the README, section "Using it" (the ``STACK`` table).
+
+    Examples
+    --------
+    >>> import json, tempfile
+    >>> from pathlib import Path
+    >>> from photostereo.io import read_carried_intensities
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> path = Path(tmp.name) / "lights.json"
+    >>> lights = {"directions": [[0, 0, 1], [0.6, 0, 0.8], [0, 0.6, 0.8]], "intensities": [1, 0.5, 2]}
+    >>> _ = path.write_text(json.dumps(lights))
+    >>> read_carried_intensities(path, 3).tolist()
+    [[1.0], [0.5], [2.0]]
+    >>> tmp.cleanup()
+    """
+    path = Path(lights_path)
+    if path.suffix.lower() != ".json":
+        return None
+    try:
+        data = json.loads(read_text(path, "light directions file"))
+    except ValueError:  # reported by read_light_directions, which reads the file first
+        return None
+    if not isinstance(data, dict) or "intensities" not in data:
+        return None
+    return read_light_intensities(path, num_lights)
+
+
+def _agreed_intensities(lights_path, carried, intens_path, num_lights: int):
+    """The stack's intensities and their file: ``intens_path``'s, else those ``lights_path`` carried.
+
+    Both there (and not one file) they must agree (relative 1e-6, a (K, 1) column against each
+    channel), else one line names both files and the first light that differs.
+    """
+    separate = read_light_intensities(intens_path, num_lights) if intens_path is not None else None
+    if carried is None or separate is not None and os.path.abspath(intens_path) == os.path.abspath(lights_path):
+        return separate, intens_path
+    if separate is None:
+        return carried, lights_path
+    ours, theirs = np.broadcast_arrays(carried, separate)
+    differ = ~np.isclose(ours, theirs, rtol=1e-6, atol=0.0)
+    if differ.any():
+        k = int(np.flatnonzero(differ.any(axis=1))[0])
+        raise PhotostereoError(f"{lights_path}: its intensities differ from those of {intens_path} (light {k + 1}: "
+                               f"{np.round(ours[k], 6).tolist()} against {np.round(theirs[k], 6).tolist()}); "
+                               "give the intensities in one of them")
+    return separate, intens_path
 
 
 # --------------------------------------------------------------------------- stacks
@@ -2445,8 +2505,11 @@ def _folder_files(folder: Path, lights=None, intensities=None, mask=None, srgb: 
     dirs = read_light_directions(lights_path)
     if dirs.shape[0] != len(paths):
         raise PhotostereoError(f"{lights_path}: {dirs.shape[0]} lights for {len(paths)} images in {folder}")
-    intens_path = Path(intensities) if intensities else find(INTENSITY_FILE_NAMES)
-    intens = read_light_intensities(intens_path, len(paths)) if intens_path else None
+    carried = read_carried_intensities(lights_path, len(paths))
+    # Those of a lights JSON given with --lights replace the folder's own, as a calibration folder's do.
+    own = None if carried is not None and lights else find(INTENSITY_FILE_NAMES)
+    intens, intens_path = _agreed_intensities(lights_path, carried, Path(intensities) if intensities else own,
+                                              len(paths))
     gt_path = folder / "Normal_gt.mat"
     return StackFiles(
         paths, dirs, intens, mask_path, gt_path if gt_path.exists() else None, srgb,
@@ -2470,9 +2533,10 @@ def _with_light_files(files: StackFiles, lights=None, intensities=None) -> Stack
         if dirs.shape[0] != files.num_lights:
             raise PhotostereoError(f"{lights}: {dirs.shape[0]} lights for {files.num_lights} images in {files.name}")
         source["light_directions"] = str(lights)
-    if intensities is not None:
-        intens = read_light_intensities(intensities, files.num_lights)
-        source["light_intensities"] = str(intensities)
+    carried = read_carried_intensities(lights, files.num_lights) if lights is not None else None
+    if intensities is not None or carried is not None:
+        intens, intens_path = _agreed_intensities(lights, carried, intensities, files.num_lights)
+        source["light_intensities"] = str(intens_path)
     return replace(files, light_directions=dirs, light_intensities=intens, source=source)
 
 
@@ -2485,8 +2549,9 @@ def find_stack_files(path, lights=None, intensities=None, mask=None, srgb: bool 
     * any other folder: a generic folder of images plus a lights file.
 
     ``lights`` (a file, or a calibration folder holding ``light_directions.txt``
-    and optionally ``light_intensities.txt``), ``intensities`` and ``mask``
-    replace the stack's own. ``white_level`` (a raw value) is where the sensor
+    and optionally ``light_intensities.txt``; a lights JSON's ``"intensities"``
+    count as such a file's), ``intensities`` and ``mask`` replace the stack's own;
+    intensities given twice that disagree are refused (:func:`load_folder`). ``white_level`` (a raw value) is where the sensor
     clips, in place of the one :func:`white_level` detects. Light files are read
     and checked; images are not decoded.
 
@@ -2655,7 +2720,12 @@ def load_folder(folder, lights=None, intensities=None, mask=None, srgb: bool = F
     ``filenames.txt`` order when that exists). The lights file is ``lights`` (a
     file or a calibration folder) or the first of :data:`LIGHT_FILE_NAMES`
     present (txt/csv: one ``x y z`` per row, a lone count line allowed; json: a
-    list of triples or ``{"directions": ...}``).
+    list of triples or ``{"directions": ...}``). A lights JSON's ``"intensities"``
+    are divided out as an intensities file's are (:func:`read_carried_intensities`);
+    where an intensities file is also given, or found in the folder beside a lights
+    JSON found there, the two must agree, or the stack is refused naming both; a
+    lights JSON given with ``lights`` replaces the folder's own intensities, as a
+    calibration folder's do.
 
     References
     ----------
@@ -2704,9 +2774,11 @@ def load_stack(path, lights=None, intensities=None, mask=None, srgb: bool = Fals
     lights : str or os.PathLike, optional
         A light directions file (txt/csv: one ``x y z`` row per image; json), or a
         calibration folder written by ``photostereo calibrate``; replaces the
-        stack's own lights (and intensities, when the folder has them).
+        stack's own lights (and intensities, when the folder or a lights JSON's
+        ``"intensities"`` has them).
     intensities : str or os.PathLike, optional
-        A per-light (K rows of 1 or 3 numbers) intensities file.
+        A per-light (K rows of 1 or 3 numbers) intensities file; where the lights
+        JSON carries intensities too, they must agree.
     mask : str or os.PathLike, optional
         A mask image (white = object) in place of the stack's own.
     srgb : bool

@@ -471,3 +471,54 @@ def test_numbers_python_reads_loosely_are_refused_naming_the_file_line_and_token
     # What they are meant to read still reads: signs, exponents, a point at either end, a count line.
     directions.write_text("3\n+0 -0. 1e0\n.6 0 8E-1\n0 0.6 0.8\n")
     assert np.allclose(read_light_directions(directions), [[0, 0, 1], [0.6, 0, 0.8], [0, 0.6, 0.8]])
+
+
+def _folder_with_json_lights(tmp_path, scene, intensities):
+    """``scene``'s images as ``img_{i}.png`` and a ``lights.json`` with its directions and ``intensities``."""
+    folder = tmp_path / "json_lights"
+    folder.mkdir()
+    for i, raw in enumerate(scene.raw_images):
+        cv2.imwrite(str(folder / f"img_{i}.png"), raw[:, :, ::-1])
+    lights = {"directions": scene.light_directions.tolist()}
+    if intensities is not None:
+        lights["intensities"] = np.asarray(intensities).tolist()
+    (folder / "lights.json").write_text(json.dumps(lights))
+    return folder
+
+
+def test_a_lights_jsons_intensities_are_divided_out_and_a_disagreeing_file_is_refused(tmp_path):
+    # {"directions": ..., "intensities": ...} was read for its directions only: the intensities (0.5 to 1.5)
+    # were left in the images, and the albedo came out 0.5 to 1.5 times what it is, unless the same file
+    # was also given as --intensities.
+    from photostereo.io import find_stack_files
+
+    scene = small_scene(16)
+    folder = _folder_with_json_lights(tmp_path, scene, scene.light_intensities)
+    stack = load_folder(folder)
+    assert np.allclose(stack.light_intensities, scene.light_intensities)
+    assert stack.source["light_intensities"] == str(folder / "lights.json")
+    same = load_folder(folder, intensities=folder / "lights.json")
+    assert np.array_equal(same.images, stack.images)
+    # Intensities given besides: the same values are fine, others are refused naming both files.
+    np.savetxt(tmp_path / "same.txt", scene.light_intensities)
+    assert np.array_equal(load_folder(folder, intensities=tmp_path / "same.txt").images, stack.images)
+    np.savetxt(tmp_path / "other.txt", scene.light_intensities * [[1.0, 1.0, 2.0]])
+    with pytest.raises(PhotostereoError, match=r"^[^\n]*lights\.json: its intensities differ from those of "
+                                               r"[^\n]*other\.txt \(light 1: "):
+        find_stack_files(folder, intensities=tmp_path / "other.txt")
+    # Found beside it in the folder, they are the stack's own too: the same check.
+    np.savetxt(folder / "light_intensities.txt", scene.light_intensities * 2)
+    with pytest.raises(PhotostereoError, match=r"lights\.json: its intensities differ from those of "
+                                               r"[^\n]*light_intensities\.txt"):
+        find_stack_files(folder)
+    # Given with --lights, they replace the stack's own, as a calibration folder's do.
+    diligent = tmp_path / "diligent"
+    write_diligent(diligent, scene.raw_images, scene.light_directions, np.ones((6, 3)), scene.mask)
+    replaced = load_stack(diligent, lights=folder / "lights.json")
+    assert np.allclose(replaced.light_intensities, scene.light_intensities)
+    assert np.allclose(replaced.images, stack.images, rtol=1e-6)
+    # An intensities file that is a JSON of directions alone was read as intensities.
+    (tmp_path / "directions.json").write_text(json.dumps({"directions": scene.light_directions.tolist()}))
+    with pytest.raises(PhotostereoError, match=r"directions\.json: cannot parse light intensities \(no "
+                                               r"'intensities' key; keys: directions\)"):
+        load_folder(folder, intensities=tmp_path / "directions.json")
