@@ -144,7 +144,7 @@ def read_sphere_images(path, srgb: bool = False) -> SphereImages:
     (3, 4, 5, 1) None
     """
     paths, mask_path = list_images(path)
-    warn_exif_orientation(paths[0], mask_path)
+    warn_exif_orientation(paths, mask_path)
     raw = read_images(paths)
     first = raw[0]
     check_srgb(first.dtype, srgb, str(paths[0]))

@@ -45,7 +45,7 @@ from photostereo.stack import FRAMES_CHECKED_FINITE, ImageStack
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = [
     "DARK_FRACTION", "MAX_LIGHT_CONDITION", "MASK_FILE_NAMES", "check_regular_file", "read_text", "read_image",
-    "warn_exif_orientation", "full_scale", "iter_images", "read_images", "check_same_format",
+    "exif_orientation", "warn_exif_orientation", "full_scale", "iter_images", "read_images", "check_same_format",
     "read_mask", "number_table", "check_light_directions", "check_light_set", "read_light_directions",
     "read_light_intensities", "read_carried_intensities", "expand_intensities", "default_threads", "white_level", "check_white_level", "clipped_frames",
     "warn_white_level",
@@ -442,27 +442,109 @@ EXIF_ORIENTATIONS = {2: "mirrored left to right", 3: "rotated 180 degrees", 4: "
 """How a viewer turns an image with each EXIF orientation tag (1 is as stored)."""
 
 
-def exif_orientation(path) -> int:
-    """The EXIF orientation tag of a JPEG or TIFF file: 1 (as stored) when absent or unreadable."""
-    if Path(path).suffix.lower() not in (".jpg", ".jpeg", ".tif", ".tiff"):
-        return 1
-    from PIL import Image
+PNG_EXIF_TAIL = 1 << 16
+"""Bytes at the end of a PNG searched for an ``eXIf`` chunk after the image data (where
+libpng may write it; the chunks there are small: text, time, the EXIF, ``IEND``)."""
 
+
+def _chunk_in(data: bytes, kind: bytes) -> bytes | None:
+    """The data of the first whole PNG chunk ``kind`` in ``data`` whose CRC holds, or None
+    (the CRC tells a chunk from the same four bytes inside compressed image data)."""
+    at = data.find(kind, 4)
+    while at >= 0:
+        end = at + 4 + struct.unpack(">I", data[at - 4 : at])[0]
+        if end + 4 <= len(data) and zlib.crc32(data[at:end]) == struct.unpack(">I", data[end : end + 4])[0]:
+            return data[at + 4 : end]
+        at = data.find(kind, at + 1)
+    return None
+
+
+def _png_exif(path: Path) -> bytes | None:
+    """A PNG's ``eXIf`` chunk, read without the pixels: the chunks ahead of the image data
+    header by header, then the last :data:`PNG_EXIF_TAIL` bytes."""
+    with open(path, "rb", buffering=0) as file:
+        if file.read(8) != _PNG_SIGNATURE:
+            return None
+        while True:
+            head = file.read(8)
+            if len(head) < 8:
+                return None
+            length, kind = struct.unpack(">I4s", head)
+            if kind == b"eXIf":
+                return file.read(length)
+            if kind == b"IDAT":
+                break
+            file.seek(length + 4, os.SEEK_CUR)
+        file.seek(max(file.tell(), os.fstat(file.fileno()).st_size - PNG_EXIF_TAIL))
+        return _chunk_in(file.read(), b"eXIf")
+
+
+def exif_orientation(path) -> int:
+    """The EXIF orientation tag of a JPEG, TIFF or PNG file: 1 (as stored) when absent or unreadable.
+
+    Only headers are read, never the pixels: Pillow's for JPEG and TIFF, the ``eXIf``
+    chunk for PNG (:func:`_png_exif`; Pillow would decode a PNG to find one after its
+    image data). The DiLiGenT ball's 96 16-bit PNGs take 14 ms in all (37 ms from a cold
+    page cache), of the 2.5 s its loading takes on two cores.
+
+    References
+    ----------
+    .. [1] JEITA CP-3451, Exchangeable image file format for digital still cameras
+           (Exif): the Orientation tag (0x0112).
+    .. [2] Extensions to the PNG 1.2 Specification, version 1.5.0: the ``eXIf`` chunk.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> from PIL import Image
+    >>> from photostereo.io import exif_orientation
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> exif = Image.Exif()
+    >>> exif[0x0112] = 6
+    >>> Image.fromarray(np.zeros((2, 3), np.uint8)).save(Path(tmp.name) / "a.png", exif=exif.tobytes())
+    >>> exif_orientation(Path(tmp.name) / "a.png")
+    6
+    >>> tmp.cleanup()
+    """
+    suffix = Path(path).suffix.lower()
+    if suffix not in (".jpg", ".jpeg", ".tif", ".tiff", ".png"):
+        return 1
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            with Image.open(check_regular_file(path, "image file")) as im:
+            path = check_regular_file(path, "image file")
+            exif = _png_exif(path) if suffix == ".png" else None
+            if suffix == ".png" and not exif:  # most PNGs: no Pillow to import
+                return 1
+            from PIL import Image
+
+            if exif:
+                tags = Image.Exif()
+                tags.load(exif)
+                return int(tags.get(0x0112, 1))
+            with Image.open(path) as im:
                 return int(im.getexif().get(0x0112, 1))
     except Exception:  # a file Pillow cannot parse is reported by the decoder
         return 1
 
 
-def warn_exif_orientation(image_path, mask_path=None) -> None:
-    """Warn when a stack's first image or its mask carries an EXIF orientation.
+def warn_exif_orientation(image_paths, mask_path=None) -> None:
+    """Warn when a stack's images or its mask carry an EXIF orientation.
 
     Pixels are used as stored, never turned: that is the frame in which the
     lights are measured (a chrome sphere's images are read the same way), and a
-    mask drawn on the turned view would not match.
+    mask drawn on the turned view would not match. Every image is looked at (by
+    its header, :func:`exif_orientation`): one warning names the first image
+    that carries an orientation and how many do, so that one turned image among
+    its siblings is not passed over.
+
+    Parameters
+    ----------
+    image_paths : path or list of paths
+        The stack's images (one path: that image alone).
+    mask_path : path, optional
 
     References
     ----------
@@ -481,17 +563,25 @@ def warn_exif_orientation(image_path, mask_path=None) -> None:
     >>> write_image(folder / "a.png", np.zeros((2, 2), np.uint8))
     >>> with warnings.catch_warnings(record=True) as caught:
     ...     warnings.simplefilter("always")
-    ...     warn_exif_orientation(folder / "a.png")  # a PNG carries no EXIF orientation
+    ...     warn_exif_orientation([folder / "a.png"])  # written without an EXIF orientation
     >>> len(caught)
     0
     >>> tmp.cleanup()
     """
-    for path in (image_path, mask_path):
-        tag = exif_orientation(path) if path is not None else 1
-        if tag in EXIF_ORIENTATIONS:
-            warnings.warn(f"{path}: EXIF orientation {tag} ({EXIF_ORIENTATIONS[tag]} for display) is ignored; "
-                          "photostereo uses the pixels as stored, in the lights' frame, so a mask drawn on the "
-                          "turned view will not match", PhotostereoWarning, stacklevel=2)
+    paths = [image_paths] if isinstance(image_paths, (str, os.PathLike)) else list(image_paths)
+    turned = [(path, tag) for path, tag in ((p, exif_orientation(p)) for p in paths) if tag in EXIF_ORIENTATIONS]
+    if turned:
+        count = f"{len(turned)} of {len(paths)} images {'carries' if len(turned) == 1 else 'carry'} one"
+        _warn_orientation(*turned[0], f" ({count})" if len(paths) > 1 else "")
+    tag = exif_orientation(mask_path) if mask_path is not None else 1
+    if tag in EXIF_ORIENTATIONS:
+        _warn_orientation(mask_path, tag, "")
+
+
+def _warn_orientation(path, tag: int, how_many: str) -> None:
+    warnings.warn(f"{path}: EXIF orientation {tag} ({EXIF_ORIENTATIONS[tag]} for display) is ignored{how_many}; "
+                  "photostereo uses the pixels as stored, in the lights' frame, so a mask drawn on the turned "
+                  "view will not match", PhotostereoWarning, stacklevel=4)
 
 
 def full_scale(dtype) -> float:
@@ -2626,7 +2716,7 @@ def load_files(files: StackFiles, threads: int | None = None) -> ImageStack:
         # The ground truth (30 ms of MATLAB decompression for the DiLiGenT ball) is read from the start, on
         # the core that the mask's reading leaves idle, then while the images decode.
         normals_gt = beside.submit(read_normals_mat, files.normals_gt_path) if files.normals_gt_path else None
-        warn_exif_orientation(paths[0], files.mask_path)
+        warn_exif_orientation(paths, files.mask_path)
         # Read here, not in a decoding thread, whose stderr (a warning's too) is captured as decoder chatter.
         mask = read_mask(files.mask_path) if files.mask_path is not None else None
 

@@ -447,6 +447,36 @@ def test_exif_orientation_is_named(tmp_path):
     assert stack.shape == (24, 20)  # as stored, not turned
 
 
+def _png_chunk(kind: bytes, data: bytes) -> bytes:
+    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+
+@pytest.mark.parametrize("where", ["jpeg", "png before IDAT", "png after IDAT"])
+def test_exif_orientation_is_named_on_any_image_of_the_stack(tmp_path, where):
+    # Only the first image (and the mask) was looked at, and a PNG's eXIf never: image 4 of 6 turned
+    # 180 degrees for display loaded as stored with nothing said, while its siblings were not turned.
+    scene = small_scene()
+    exif = Image.Exif()
+    exif[0x0112] = 3
+    for i, img in enumerate(scene.raw_images):
+        grey = Image.fromarray((img[..., 0] >> 8).astype(np.uint8))
+        if where == "jpeg":
+            grey.save(tmp_path / f"{i:03d}.jpg", quality=95, **({"exif": exif.tobytes()} if i == 3 else {}))
+            continue
+        grey.save(tmp_path / f"{i:03d}.png")
+        if i == 3:
+            png = (tmp_path / f"{i:03d}.png").read_bytes()
+            at = png.index(b"IDAT") - 4 if where == "png before IDAT" else len(png) - 12  # before IEND
+            (tmp_path / f"{i:03d}.png").write_bytes(png[:at] + _png_chunk(b"eXIf", exif.tobytes()) + png[at:])
+    np.savetxt(tmp_path / "lights.txt", scene.light_directions)
+    suffix = "jpg" if where == "jpeg" else "png"
+    with pytest.warns(PhotostereoWarning, match=rf"003\.{suffix}: EXIF orientation 3 \(rotated 180 degrees for "
+                                                rf"display\) is ignored \(1 of 6 images carries one\)"):
+        stack = load_folder(tmp_path)
+    stored = np.asarray(Image.open(tmp_path / f"003.{suffix}"))  # Pillow does not turn it either
+    assert stack.shape == (24, 20) and np.array_equal(np.rint(stack.images[3, ..., 0] * 255), stored)
+
+
 def test_one_pixel_tall_stack_is_named_as_such():
     from photostereo.mesh import height_to_mesh
 
