@@ -51,7 +51,7 @@ __all__ = [
     "warn_white_level",
     "raw_flags", "flag_frame", "check_srgb", "srgb_to_linear", "convert_raw", "check_observations",
     "build_stack", "bit_depth_of", "read_npy", "read_normals_mat", "StackFiles", "read_uw_listing",
-    "find_folder_mask", "list_folder_images", "find_stack_files", "load_files", "load_diligent",
+    "find_folder_mask", "natural_order", "list_folder_images", "find_stack_files", "load_files", "load_diligent",
     "load_uw", "load_folder", "load_stack", "atomic_directory", "atomic_path", "write_image",
     "write_npy", "write_json", "write_diligent"
 ]
@@ -2386,6 +2386,40 @@ def natural_key(name: str) -> list:
     return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", name.casefold())]
 
 
+def natural_order(paths, folder) -> list[Path]:
+    """``paths`` in natural order of their names (:func:`natural_key`).
+
+    Raises
+    ------
+    PhotostereoError
+        Two names sort as one (``img1`` and ``img01``, ``IMG_2`` and ``img_2``): their
+        order would be the directory listing's, and with it which image goes with which
+        light. The message names both and ``folder``.
+
+    References
+    ----------
+    .. [1] The stack layouts of the README, section "Using it" (the ``STACK`` table).
+
+    Examples
+    --------
+    >>> from pathlib import Path
+    >>> from photostereo.io import natural_order
+    >>> [p.name for p in natural_order([Path("img_10.png"), Path("img_2.png")], "stack")]
+    ['img_2.png', 'img_10.png']
+    >>> natural_order([Path("img1.png"), Path("img01.png")], "stack")  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    photostereo.errors.PhotostereoError: stack: img01.png and img1.png sort as one name ...
+    """
+    keyed = sorted((natural_key(p.name), p.name, p) for p in paths)  # the name breaks a tie only for the message
+    for (key, name, _), (next_key, next_name, _) in zip(keyed, keyed[1:]):
+        if key == next_key:
+            raise PhotostereoError(f"{folder}: {name} and {next_name} sort as one name (digit runs by value, "
+                                   "case aside), so which of them goes with which light would be the directory "
+                                   "listing's choice; rename one, or list the images in order in filenames.txt")
+    return [p for _, _, p in keyed]
+
+
 MASK_STEM = re.compile(r"(?:^|.*[._])mask$", re.IGNORECASE)
 """A file whose stem is ``mask``, ``*.mask`` or ``*_mask`` (any case) is a mask, never an image."""
 
@@ -2441,8 +2475,9 @@ def find_folder_mask(folder) -> Path | None:
 def list_folder_images(folder, mask_path: Path | None = None) -> list[Path]:
     """A folder's images: in ``filenames.txt`` order when present, else every image
     file (folders named like images do not count) in natural order of their names
-    (:func:`natural_key`: ``img_2`` before ``img_10``), except the mask, files whose
-    stem names a mask (:func:`is_mask_name`) and files named ``mask*`` or ``normal*``.
+    (:func:`natural_order`: ``img_2`` before ``img_10``; two names that sort as one are
+    refused), except the mask, files whose stem names a mask (:func:`is_mask_name`) and
+    files named ``mask*`` or ``normal*``.
 
     References
     ----------
@@ -2469,10 +2504,9 @@ def list_folder_images(folder, mask_path: Path | None = None) -> list[Path]:
     else:
         # The mask by its absolute spelling: a --mask given otherwise than the folder was still taken for an image.
         mask_file = os.path.abspath(mask_path) if mask_path is not None else None
-        paths = sorted((p for p in _image_files(folder)
-                        if os.path.abspath(p) != mask_file and not is_mask_name(p)
-                        and not p.stem.lower().startswith(("mask", "normal"))),
-                       key=lambda p: natural_key(p.name))
+        paths = natural_order([p for p in _image_files(folder)
+                               if os.path.abspath(p) != mask_file and not is_mask_name(p)
+                               and not p.stem.lower().startswith(("mask", "normal"))], folder)
     if not paths:
         raise PhotostereoError(f"{folder}: no images found")
     return paths

@@ -51,6 +51,29 @@ def test_natural_order_mask_names_and_folders_named_like_images(tmp_path):
     assert find_folder_mask(tmp_path).name == "mask.png"  # mask.png first
 
 
+def test_names_that_sort_as_one_are_refused_naming_both(tmp_path, monkeypatch):
+    # img1 and img01 have one natural key: sorted() kept them in the directory listing's order, so which
+    # of the two went with light 1 and which with light 2 was the file system's choice, without a word.
+    import photostereo.io as ps_io
+
+    tiny = np.full((4, 5), 128, dtype=np.uint8)
+    for name in ("img01.png", "img1.png", "img2.png", "img3.png"):
+        write_image(tmp_path / name, tiny)
+    listed = ps_io._image_files
+    for order in (sorted, lambda paths: sorted(paths, reverse=True)):  # two listings of the same folder
+        monkeypatch.setattr(ps_io, "_image_files", lambda folder, order=order: order(listed(folder)))
+        with pytest.raises(PhotostereoError, match=r"^[^\n]*: img01\.png and img1\.png sort as one name "
+                                                   r"\(digit runs by value, case aside\)[^\n]*filenames\.txt[^\n]*$"):
+            list_folder_images(tmp_path)
+    monkeypatch.setattr(ps_io, "_image_files", listed)
+    (tmp_path / "img01.png").rename(tmp_path / "IMG2.png")  # another case of img2.png
+    with pytest.raises(PhotostereoError, match=r": IMG2\.png and img2\.png sort as one name"):
+        list_folder_images(tmp_path)
+    # Listed in filenames.txt, the order is the user's: nothing to refuse.
+    (tmp_path / "filenames.txt").write_text("img1.png\nIMG2.png\nimg2.png\nimg3.png\n")
+    assert [p.name for p in list_folder_images(tmp_path)] == ["img1.png", "IMG2.png", "img2.png", "img3.png"]
+
+
 def _diligent_folder(tmp_path):
     """A DiLiGenT-layout folder: the real ball crop copied when the data is here, else a synthetic one."""
     source = os.path.join(DATA, "DiLiGenT", "pmsData_crop", "ballPNG")
