@@ -47,7 +47,8 @@ __all__ = [
     "DARK_FRACTION", "MAX_LIGHT_CONDITION", "MASK_FILE_NAMES", "check_regular_file", "read_text", "read_image",
     "exif_orientation", "warn_exif_orientation", "full_scale", "iter_images", "read_images", "check_same_format",
     "read_mask", "number_table", "check_light_directions", "check_light_set", "read_light_directions",
-    "read_light_intensities", "read_carried_intensities", "expand_intensities", "default_threads", "white_level", "check_white_level", "clipped_frames",
+    "read_light_intensities", "read_carried_intensities", "expand_intensities", "default_threads", "white_level",
+    "check_white_level", "clipped_frames",
     "warn_white_level",
     "raw_flags", "flag_frame", "check_srgb", "srgb_to_linear", "convert_raw", "check_observations",
     "build_stack", "bit_depth_of", "read_npy", "read_normals_mat", "StackFiles", "read_uw_listing",
@@ -2672,12 +2673,12 @@ def find_stack_files(path, lights=None, intensities=None, mask=None, srgb: bool 
     * a folder with ``filenames.txt`` and ``light_directions.txt``: DiLiGenT;
     * any other folder: a generic folder of images plus a lights file.
 
-    ``lights`` (a file, or a calibration folder holding ``light_directions.txt``
-    and optionally ``light_intensities.txt``; a lights JSON's ``"intensities"``
-    count as such a file's), ``intensities`` and ``mask`` replace the stack's own;
-    intensities given twice that disagree are refused (:func:`load_folder`). ``white_level`` (a raw value) is where the sensor
-    clips, in place of the one :func:`white_level` detects. Light files are read
-    and checked; images are not decoded.
+    ``lights`` (a file, or a calibration folder holding ``light_directions.txt`` and
+    optionally ``light_intensities.txt``; a lights JSON's ``"intensities"`` count as
+    such a file's), ``intensities`` and ``mask`` replace the stack's own; intensities
+    given twice that disagree are refused (:func:`load_folder`). ``white_level`` (a raw
+    value) is where the sensor clips, in place of the one :func:`white_level` detects.
+    Light files are read and checked; images are not decoded.
 
     References
     ----------
