@@ -45,13 +45,14 @@ from photostereo.stack import FRAMES_CHECKED_FINITE, ImageStack
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = [
     "DARK_FRACTION", "MAX_LIGHT_CONDITION", "MASK_FILE_NAMES", "check_regular_file", "read_text", "read_image",
-    "warn_exif_orientation", "full_scale", "iter_images", "read_images", "check_same_format",
-    "read_mask", "check_light_directions", "check_light_set", "read_light_directions", "read_light_intensities",
-    "expand_intensities", "default_threads", "white_level", "check_white_level", "clipped_frames",
+    "exif_orientation", "warn_exif_orientation", "full_scale", "iter_images", "read_images", "check_same_format",
+    "read_mask", "number_table", "check_light_directions", "check_light_set", "read_light_directions",
+    "read_light_intensities", "read_carried_intensities", "expand_intensities", "default_threads", "white_level",
+    "check_white_level", "clipped_frames",
     "warn_white_level",
     "raw_flags", "flag_frame", "check_srgb", "srgb_to_linear", "convert_raw", "check_observations",
     "build_stack", "bit_depth_of", "read_npy", "read_normals_mat", "StackFiles", "read_uw_listing",
-    "find_folder_mask", "list_folder_images", "find_stack_files", "load_files", "load_diligent",
+    "find_folder_mask", "natural_order", "list_folder_images", "find_stack_files", "load_files", "load_diligent",
     "load_uw", "load_folder", "load_stack", "atomic_directory", "atomic_path", "write_image",
     "write_npy", "write_json", "write_diligent"
 ]
@@ -442,27 +443,109 @@ EXIF_ORIENTATIONS = {2: "mirrored left to right", 3: "rotated 180 degrees", 4: "
 """How a viewer turns an image with each EXIF orientation tag (1 is as stored)."""
 
 
-def exif_orientation(path) -> int:
-    """The EXIF orientation tag of a JPEG or TIFF file: 1 (as stored) when absent or unreadable."""
-    if Path(path).suffix.lower() not in (".jpg", ".jpeg", ".tif", ".tiff"):
-        return 1
-    from PIL import Image
+PNG_EXIF_TAIL = 1 << 16
+"""Bytes at the end of a PNG searched for an ``eXIf`` chunk after the image data (where
+libpng may write it; the chunks there are small: text, time, the EXIF, ``IEND``)."""
 
+
+def _chunk_in(data: bytes, kind: bytes) -> bytes | None:
+    """The data of the first whole PNG chunk ``kind`` in ``data`` whose CRC holds, or None
+    (the CRC tells a chunk from the same four bytes inside compressed image data)."""
+    at = data.find(kind, 4)
+    while at >= 0:
+        end = at + 4 + struct.unpack(">I", data[at - 4 : at])[0]
+        if end + 4 <= len(data) and zlib.crc32(data[at:end]) == struct.unpack(">I", data[end : end + 4])[0]:
+            return data[at + 4 : end]
+        at = data.find(kind, at + 1)
+    return None
+
+
+def _png_exif(path: Path) -> bytes | None:
+    """A PNG's ``eXIf`` chunk, read without the pixels: the chunks ahead of the image data
+    header by header, then the last :data:`PNG_EXIF_TAIL` bytes."""
+    with open(path, "rb", buffering=0) as file:
+        if file.read(8) != _PNG_SIGNATURE:
+            return None
+        while True:
+            head = file.read(8)
+            if len(head) < 8:
+                return None
+            length, kind = struct.unpack(">I4s", head)
+            if kind == b"eXIf":
+                return file.read(length)
+            if kind == b"IDAT":
+                break
+            file.seek(length + 4, os.SEEK_CUR)
+        file.seek(max(file.tell(), os.fstat(file.fileno()).st_size - PNG_EXIF_TAIL))
+        return _chunk_in(file.read(), b"eXIf")
+
+
+def exif_orientation(path) -> int:
+    """The EXIF orientation tag of a JPEG, TIFF or PNG file: 1 (as stored) when absent or unreadable.
+
+    Only headers are read, never the pixels: Pillow's for JPEG and TIFF, the ``eXIf``
+    chunk for PNG (:func:`_png_exif`; Pillow would decode a PNG to find one after its
+    image data). The DiLiGenT ball's 96 16-bit PNGs take 14 ms in all (37 ms from a cold
+    page cache), of the 2.5 s its loading takes on two cores.
+
+    References
+    ----------
+    .. [1] JEITA CP-3451, Exchangeable image file format for digital still cameras
+           (Exif): the Orientation tag (0x0112).
+    .. [2] Extensions to the PNG 1.2 Specification, version 1.5.0: the ``eXIf`` chunk.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> from PIL import Image
+    >>> from photostereo.io import exif_orientation
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> exif = Image.Exif()
+    >>> exif[0x0112] = 6
+    >>> Image.fromarray(np.zeros((2, 3), np.uint8)).save(Path(tmp.name) / "a.png", exif=exif.tobytes())
+    >>> exif_orientation(Path(tmp.name) / "a.png")
+    6
+    >>> tmp.cleanup()
+    """
+    suffix = Path(path).suffix.lower()
+    if suffix not in (".jpg", ".jpeg", ".tif", ".tiff", ".png"):
+        return 1
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            with Image.open(check_regular_file(path, "image file")) as im:
+            path = check_regular_file(path, "image file")
+            exif = _png_exif(path) if suffix == ".png" else None
+            if suffix == ".png" and not exif:  # most PNGs: no Pillow to import
+                return 1
+            from PIL import Image
+
+            if exif:
+                tags = Image.Exif()
+                tags.load(exif)
+                return int(tags.get(0x0112, 1))
+            with Image.open(path) as im:
                 return int(im.getexif().get(0x0112, 1))
     except Exception:  # a file Pillow cannot parse is reported by the decoder
         return 1
 
 
-def warn_exif_orientation(image_path, mask_path=None) -> None:
-    """Warn when a stack's first image or its mask carries an EXIF orientation.
+def warn_exif_orientation(image_paths, mask_path=None) -> None:
+    """Warn when a stack's images or its mask carry an EXIF orientation.
 
     Pixels are used as stored, never turned: that is the frame in which the
     lights are measured (a chrome sphere's images are read the same way), and a
-    mask drawn on the turned view would not match.
+    mask drawn on the turned view would not match. Every image is looked at (by
+    its header, :func:`exif_orientation`): one warning names the first image
+    that carries an orientation and how many do, so that one turned image among
+    its siblings is not passed over.
+
+    Parameters
+    ----------
+    image_paths : path or list of paths
+        The stack's images (one path: that image alone).
+    mask_path : path, optional
 
     References
     ----------
@@ -481,17 +564,25 @@ def warn_exif_orientation(image_path, mask_path=None) -> None:
     >>> write_image(folder / "a.png", np.zeros((2, 2), np.uint8))
     >>> with warnings.catch_warnings(record=True) as caught:
     ...     warnings.simplefilter("always")
-    ...     warn_exif_orientation(folder / "a.png")  # a PNG carries no EXIF orientation
+    ...     warn_exif_orientation([folder / "a.png"])  # written without an EXIF orientation
     >>> len(caught)
     0
     >>> tmp.cleanup()
     """
-    for path in (image_path, mask_path):
-        tag = exif_orientation(path) if path is not None else 1
-        if tag in EXIF_ORIENTATIONS:
-            warnings.warn(f"{path}: EXIF orientation {tag} ({EXIF_ORIENTATIONS[tag]} for display) is ignored; "
-                          "photostereo uses the pixels as stored, in the lights' frame, so a mask drawn on the "
-                          "turned view will not match", PhotostereoWarning, stacklevel=2)
+    paths = [image_paths] if isinstance(image_paths, (str, os.PathLike)) else list(image_paths)
+    turned = [(path, tag) for path, tag in ((p, exif_orientation(p)) for p in paths) if tag in EXIF_ORIENTATIONS]
+    if turned:
+        count = f"{len(turned)} of {len(paths)} images {'carries' if len(turned) == 1 else 'carry'} one"
+        _warn_orientation(*turned[0], f" ({count})" if len(paths) > 1 else "")
+    tag = exif_orientation(mask_path) if mask_path is not None else 1
+    if tag in EXIF_ORIENTATIONS:
+        _warn_orientation(mask_path, tag, "")
+
+
+def _warn_orientation(path, tag: int, how_many: str) -> None:
+    warnings.warn(f"{path}: EXIF orientation {tag} ({EXIF_ORIENTATIONS[tag]} for display) is ignored{how_many}; "
+                  "photostereo uses the pixels as stored, in the lights' frame, so a mask drawn on the turned "
+                  "view will not match", PhotostereoWarning, stacklevel=4)
 
 
 def full_scale(dtype) -> float:
@@ -821,12 +912,64 @@ def _read_text_lines(path, what: str) -> list[str]:
     return [line.strip() for line in read_text(path, what).splitlines() if line.strip()]
 
 
+NUMBER = re.compile(r"[+-]?(?:(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][+-]?\d+)?|nan|inf(?:inity)?)", re.IGNORECASE | re.ASCII)
+"""A number as a light, intensity or camera file writes it: ASCII digits with an optional sign,
+point and exponent, or ``nan``/``inf`` (read, then refused by name as not finite). Python's
+``float`` also takes ``1_5`` (as 15), full-width and other non-ASCII digits, which no such file means."""
+
+COUNT = re.compile(r"\d+", re.ASCII)
+"""A count line: ASCII digits only (``int`` also takes ``1_2``, as 12)."""
+
+
 def _is_number(token: str) -> bool:
-    try:
-        float(token)
-    except ValueError:
-        return False
-    return True
+    return NUMBER.fullmatch(token) is not None
+
+
+def number_table(rows) -> np.ndarray:
+    """The float64 array of a text table's rows, each token a :data:`NUMBER`.
+
+    Parameters
+    ----------
+    rows : list of (int, list of str)
+        Each row's line number in its file and its tokens.
+
+    Raises
+    ------
+    ValueError
+        Naming the line and the first token that is not a number (``float`` would
+        read ``1_5`` as 15), or for rows of different lengths; the caller names the file.
+
+    References
+    ----------
+    .. [1] The stack layouts of the README, section "Using it" (the ``STACK`` table).
+    .. [2] Python's ``float``: PEP 515 (underscores in numeric literals), which ``float``
+           and ``int`` accept in strings too.
+
+    Examples
+    --------
+    >>> number_table([(1, ["0", "-.5", "1e0"])]).tolist()
+    [[0.0, -0.5, 1.0]]
+    >>> number_table([(1, ["0", "0", "1"]), (2, ["1_5", "0", "0.8"])])
+    Traceback (most recent call last):
+    ...
+    ValueError: line 2: '1_5' is not a number
+    """
+    for line, tokens in rows:
+        bad = next((token for token in tokens if not _is_number(token)), None)
+        if bad is not None:
+            raise ValueError(f"line {line}: {bad!r} is not a number")
+    return np.asarray([tokens for _, tokens in rows], dtype=np.float64)
+
+
+def _json_numbers(data, where: str = ""):
+    """``data`` (parsed JSON), raising ValueError at the first leaf that is not a JSON number
+    (a string ``"0.5"`` or ``true`` was read as 0.5 or 1)."""
+    if isinstance(data, list):
+        for i, item in enumerate(data):
+            _json_numbers(item, f"{where}[{i}]")
+    elif isinstance(data, bool) or not isinstance(data, (int, float)):
+        raise ValueError(f"{where or 'the file'}: {data!r} is not a number")
+    return data
 
 
 def _without_header(rows: list[list[str]]) -> list[list[str]]:
@@ -869,32 +1012,41 @@ def _named_order(header: list[str], axes: str) -> list[int] | None:
     return [[n[-1] for n in names].index(axis) for axis in axes]
 
 
+def _json_table(text: str, what: str) -> np.ndarray:
+    """A JSON list of rows, or the ``directions`` or ``intensities`` (the last word of ``what``) of an object."""
+    data = json.loads(text)
+    where = ""
+    if isinstance(data, dict):
+        where = what.split()[-1]
+        if where not in data:  # an intensities file of directions alone was read as intensities
+            raise ValueError(f"no {where!r} key; keys: {', '.join(map(str, data)) or 'none'}")
+        data = data[where]
+    return np.asarray(_json_numbers(data, where), dtype=np.float64)
+
+
+def _text_table(text: str, what: str) -> np.ndarray:
+    rows = [(number, line.split()) for number, line in enumerate(text.replace(",", " ").splitlines(), 1)
+            if line.strip() and not line.lstrip().startswith("#")]
+    # A spreadsheet's CSV names its columns first; columns named in another order (z,y,x; b,g,r)
+    # are read by their names, not their places.
+    order = None
+    if len(_without_header([tokens for _, tokens in rows])) < len(rows):
+        order = _named_order(rows[0][1], "xyz" if "directions" in what else "rgb")
+        rows = rows[1:]
+    # A lone count line first (the UW layout) is not a row of the table.
+    if len(rows) > 1 and len(rows[0][1]) == 1 and len(rows[1][1]) > 1 and COUNT.fullmatch(rows[0][1][0]):
+        if int(rows[0][1][0]) != len(rows) - 1:
+            raise ValueError(f"the count line says {rows[0][1][0]}, {len(rows) - 1} rows follow")
+        rows = rows[1:]
+    table = number_table(rows)
+    return table[:, order] if order is not None and table.ndim == 2 else table
+
+
 def _read_table(path, what: str) -> np.ndarray:
     path = Path(path)
     text = read_text(path, f"{what} file")
     try:
-        if path.suffix.lower() == ".json":
-            data = json.loads(text)
-            if isinstance(data, dict):
-                key = "directions" if "directions" in data else "intensities"
-                data = data.get(what.split()[-1], data.get(key))
-            table = np.asarray(data, dtype=np.float64)
-        else:
-            rows = [line.split() for line in text.replace(",", " ").splitlines()
-                    if line.strip() and not line.lstrip().startswith("#")]
-            table_rows = _without_header(rows)  # a spreadsheet's CSV names its columns first
-            # Columns named in another order (z,y,x; b,g,r) are read by their names, not their places.
-            order = (_named_order(rows[0], "xyz" if "directions" in what else "rgb")
-                     if len(table_rows) < len(rows) else None)
-            rows = table_rows
-            # A lone count line first (the UW layout) is not a row of the table.
-            if len(rows) > 1 and len(rows[0]) == 1 and len(rows[1]) > 1 and rows[0][0].isdigit():
-                if int(rows[0][0]) != len(rows) - 1:
-                    raise ValueError(f"the count line says {rows[0][0]}, {len(rows) - 1} rows follow")
-                rows = rows[1:]
-            table = np.asarray(rows, dtype=np.float64)
-            if order is not None and table.ndim == 2:
-                table = table[:, order]
+        table = _json_table(text, what) if path.suffix.lower() == ".json" else _text_table(text, what)
     except (ValueError, TypeError) as exc:  # json.JSONDecodeError is a ValueError
         raise PhotostereoError(f"{path}: cannot parse {what} ({exc})") from None
     if table.ndim == 1:
@@ -1056,6 +1208,64 @@ def read_light_intensities(path, num_lights: int) -> np.ndarray:
         raise PhotostereoError(f"{path}: expected 1 or 3 intensities per row, got {table.shape[1]}")
     check_intensities(table, str(path))
     return table
+
+
+def read_carried_intensities(lights_path, num_lights: int) -> np.ndarray | None:
+    """The intensities a lights JSON carries beside its directions, or None.
+
+    A lights file ``{"directions": [...], "intensities": [...]}`` holds both; any
+    other lights file (txt, csv, a JSON list or an object without ``intensities``)
+    holds none. They are read and checked as an intensities file's are
+    (:func:`read_light_intensities`).
+
+    References
+    ----------
+    .. [1] The stack layouts of the README, section "Using it" (the ``STACK`` table).
+
+    Examples
+    --------
+    >>> import json, tempfile
+    >>> from pathlib import Path
+    >>> from photostereo.io import read_carried_intensities
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> path = Path(tmp.name) / "lights.json"
+    >>> lights = {"directions": [[0, 0, 1], [0.6, 0, 0.8], [0, 0.6, 0.8]], "intensities": [1, 0.5, 2]}
+    >>> _ = path.write_text(json.dumps(lights))
+    >>> read_carried_intensities(path, 3).tolist()
+    [[1.0], [0.5], [2.0]]
+    >>> tmp.cleanup()
+    """
+    path = Path(lights_path)
+    if path.suffix.lower() != ".json":
+        return None
+    try:
+        data = json.loads(read_text(path, "light directions file"))
+    except ValueError:  # reported by read_light_directions, which reads the file first
+        return None
+    if not isinstance(data, dict) or "intensities" not in data:
+        return None
+    return read_light_intensities(path, num_lights)
+
+
+def _agreed_intensities(lights_path, carried, intens_path, num_lights: int):
+    """The stack's intensities and their file: ``intens_path``'s, else those ``lights_path`` carried.
+
+    Both there (and not one file) they must agree (relative 1e-6, a (K, 1) column against each
+    channel), else one line names both files and the first light that differs.
+    """
+    separate = read_light_intensities(intens_path, num_lights) if intens_path is not None else None
+    if carried is None or separate is not None and os.path.abspath(intens_path) == os.path.abspath(lights_path):
+        return separate, intens_path
+    if separate is None:
+        return carried, lights_path
+    ours, theirs = np.broadcast_arrays(carried, separate)
+    differ = ~np.isclose(ours, theirs, rtol=1e-6, atol=0.0)
+    if differ.any():
+        k = int(np.flatnonzero(differ.any(axis=1))[0])
+        raise PhotostereoError(f"{lights_path}: its intensities differ from those of {intens_path} (light {k + 1}: "
+                               f"{np.round(ours[k], 6).tolist()} against {np.round(theirs[k], 6).tolist()}); "
+                               "give the intensities in one of them")
+    return separate, intens_path
 
 
 # --------------------------------------------------------------------------- stacks
@@ -2149,10 +2359,10 @@ def read_uw_listing(listing) -> tuple[list[Path], Path | None]:
     """
     listing = Path(listing)
     lines = _read_text_lines(listing, "UW listing")
-    try:
-        count = int(lines[0])
-    except (ValueError, IndexError):
-        raise PhotostereoError(f"{listing}: first line must be the image count") from None
+    if not lines or not COUNT.fullmatch(lines[0]):
+        said = f", not {lines[0]!r}" if lines else ""
+        raise PhotostereoError(f"{listing}: first line must be the image count{said}")
+    count = int(lines[0])
     if count < 1 or len(lines) < count + 1:
         raise PhotostereoError(f"{listing}: lists {len(lines) - 1} paths, the count line says {count}")
     # A count that disagrees with the lines shifts the mask into the images, or an image into the mask.
@@ -2175,6 +2385,40 @@ def natural_key(name: str) -> list:
     rather than the natsort package: this is the only ordering the folders need).
     """
     return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", name.casefold())]
+
+
+def natural_order(paths, folder) -> list[Path]:
+    """``paths`` in natural order of their names (:func:`natural_key`).
+
+    Raises
+    ------
+    PhotostereoError
+        Two names sort as one (``img1`` and ``img01``, ``IMG_2`` and ``img_2``): their
+        order would be the directory listing's, and with it which image goes with which
+        light. The message names both and ``folder``.
+
+    References
+    ----------
+    .. [1] The stack layouts of the README, section "Using it" (the ``STACK`` table).
+
+    Examples
+    --------
+    >>> from pathlib import Path
+    >>> from photostereo.io import natural_order
+    >>> [p.name for p in natural_order([Path("img_10.png"), Path("img_2.png")], "stack")]
+    ['img_2.png', 'img_10.png']
+    >>> natural_order([Path("img1.png"), Path("img01.png")], "stack")  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    photostereo.errors.PhotostereoError: stack: img01.png and img1.png sort as one name ...
+    """
+    keyed = sorted((natural_key(p.name), p.name, p) for p in paths)  # the name breaks a tie only for the message
+    for (key, name, _), (next_key, next_name, _) in zip(keyed, keyed[1:]):
+        if key == next_key:
+            raise PhotostereoError(f"{folder}: {name} and {next_name} sort as one name (digit runs by value, "
+                                   "case aside), so which of them goes with which light would be the directory "
+                                   "listing's choice; rename one, or list the images in order in filenames.txt")
+    return [p for _, _, p in keyed]
 
 
 MASK_STEM = re.compile(r"(?:^|.*[._])mask$", re.IGNORECASE)
@@ -2232,8 +2476,9 @@ def find_folder_mask(folder) -> Path | None:
 def list_folder_images(folder, mask_path: Path | None = None) -> list[Path]:
     """A folder's images: in ``filenames.txt`` order when present, else every image
     file (folders named like images do not count) in natural order of their names
-    (:func:`natural_key`: ``img_2`` before ``img_10``), except the mask, files whose
-    stem names a mask (:func:`is_mask_name`) and files named ``mask*`` or ``normal*``.
+    (:func:`natural_order`: ``img_2`` before ``img_10``; two names that sort as one are
+    refused), except the mask, files whose stem names a mask (:func:`is_mask_name`) and
+    files named ``mask*`` or ``normal*``.
 
     References
     ----------
@@ -2260,10 +2505,9 @@ def list_folder_images(folder, mask_path: Path | None = None) -> list[Path]:
     else:
         # The mask by its absolute spelling: a --mask given otherwise than the folder was still taken for an image.
         mask_file = os.path.abspath(mask_path) if mask_path is not None else None
-        paths = sorted((p for p in _image_files(folder)
-                        if os.path.abspath(p) != mask_file and not is_mask_name(p)
-                        and not p.stem.lower().startswith(("mask", "normal"))),
-                       key=lambda p: natural_key(p.name))
+        paths = natural_order([p for p in _image_files(folder)
+                               if os.path.abspath(p) != mask_file and not is_mask_name(p)
+                               and not p.stem.lower().startswith(("mask", "normal"))], folder)
     if not paths:
         raise PhotostereoError(f"{folder}: no images found")
     return paths
@@ -2386,8 +2630,11 @@ def _folder_files(folder: Path, lights=None, intensities=None, mask=None, srgb: 
     dirs = read_light_directions(lights_path)
     if dirs.shape[0] != len(paths):
         raise PhotostereoError(f"{lights_path}: {dirs.shape[0]} lights for {len(paths)} images in {folder}")
-    intens_path = Path(intensities) if intensities else find(INTENSITY_FILE_NAMES)
-    intens = read_light_intensities(intens_path, len(paths)) if intens_path else None
+    carried = read_carried_intensities(lights_path, len(paths))
+    # Those of a lights JSON given with --lights replace the folder's own, as a calibration folder's do.
+    own = None if carried is not None and lights else find(INTENSITY_FILE_NAMES)
+    intens, intens_path = _agreed_intensities(lights_path, carried, Path(intensities) if intensities else own,
+                                              len(paths))
     gt_path = folder / "Normal_gt.mat"
     return StackFiles(
         paths, dirs, intens, mask_path, gt_path if gt_path.exists() else None, srgb,
@@ -2411,9 +2658,10 @@ def _with_light_files(files: StackFiles, lights=None, intensities=None) -> Stack
         if dirs.shape[0] != files.num_lights:
             raise PhotostereoError(f"{lights}: {dirs.shape[0]} lights for {files.num_lights} images in {files.name}")
         source["light_directions"] = str(lights)
-    if intensities is not None:
-        intens = read_light_intensities(intensities, files.num_lights)
-        source["light_intensities"] = str(intensities)
+    carried = read_carried_intensities(lights, files.num_lights) if lights is not None else None
+    if intensities is not None or carried is not None:
+        intens, intens_path = _agreed_intensities(lights, carried, intensities, files.num_lights)
+        source["light_intensities"] = str(intens_path)
     return replace(files, light_directions=dirs, light_intensities=intens, source=source)
 
 
@@ -2425,11 +2673,12 @@ def find_stack_files(path, lights=None, intensities=None, mask=None, srgb: bool 
     * a folder with ``filenames.txt`` and ``light_directions.txt``: DiLiGenT;
     * any other folder: a generic folder of images plus a lights file.
 
-    ``lights`` (a file, or a calibration folder holding ``light_directions.txt``
-    and optionally ``light_intensities.txt``), ``intensities`` and ``mask``
-    replace the stack's own. ``white_level`` (a raw value) is where the sensor
-    clips, in place of the one :func:`white_level` detects. Light files are read
-    and checked; images are not decoded.
+    ``lights`` (a file, or a calibration folder holding ``light_directions.txt`` and
+    optionally ``light_intensities.txt``; a lights JSON's ``"intensities"`` count as
+    such a file's), ``intensities`` and ``mask`` replace the stack's own; intensities
+    given twice that disagree are refused (:func:`load_folder`). ``white_level`` (a raw
+    value) is where the sensor clips, in place of the one :func:`white_level` detects.
+    Light files are read and checked; images are not decoded.
 
     References
     ----------
@@ -2502,7 +2751,7 @@ def load_files(files: StackFiles, threads: int | None = None) -> ImageStack:
         # The ground truth (30 ms of MATLAB decompression for the DiLiGenT ball) is read from the start, on
         # the core that the mask's reading leaves idle, then while the images decode.
         normals_gt = beside.submit(read_normals_mat, files.normals_gt_path) if files.normals_gt_path else None
-        warn_exif_orientation(paths[0], files.mask_path)
+        warn_exif_orientation(paths, files.mask_path)
         # Read here, not in a decoding thread, whose stderr (a warning's too) is captured as decoder chatter.
         mask = read_mask(files.mask_path) if files.mask_path is not None else None
 
@@ -2596,7 +2845,12 @@ def load_folder(folder, lights=None, intensities=None, mask=None, srgb: bool = F
     ``filenames.txt`` order when that exists). The lights file is ``lights`` (a
     file or a calibration folder) or the first of :data:`LIGHT_FILE_NAMES`
     present (txt/csv: one ``x y z`` per row, a lone count line allowed; json: a
-    list of triples or ``{"directions": ...}``).
+    list of triples or ``{"directions": ...}``). A lights JSON's ``"intensities"``
+    are divided out as an intensities file's are (:func:`read_carried_intensities`);
+    where an intensities file is also given, or found in the folder beside a lights
+    JSON found there, the two must agree, or the stack is refused naming both; a
+    lights JSON given with ``lights`` replaces the folder's own intensities, as a
+    calibration folder's do.
 
     References
     ----------
@@ -2645,9 +2899,11 @@ def load_stack(path, lights=None, intensities=None, mask=None, srgb: bool = Fals
     lights : str or os.PathLike, optional
         A light directions file (txt/csv: one ``x y z`` row per image; json), or a
         calibration folder written by ``photostereo calibrate``; replaces the
-        stack's own lights (and intensities, when the folder has them).
+        stack's own lights (and intensities, when the folder or a lights JSON's
+        ``"intensities"`` has them).
     intensities : str or os.PathLike, optional
-        A per-light (K rows of 1 or 3 numbers) intensities file.
+        A per-light (K rows of 1 or 3 numbers) intensities file; where the lights
+        JSON carries intensities too, they must agree.
     mask : str or os.PathLike, optional
         A mask image (white = object) in place of the stack's own.
     srgb : bool
