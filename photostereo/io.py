@@ -2717,7 +2717,22 @@ def find_stack_files(path, lights=None, intensities=None, mask=None, srgb: bool 
         files = replace(files, white_level=level, source={**files.source, "white_level_given": level})
     listing = files.source.get("listing") or (path / "filenames.txt" if (path / "filenames.txt").is_file() else path)
     check_listed_once(files.image_paths, files.light_directions, str(listing))
+    _check_mask_not_an_image(files.mask_path, files.image_paths, str(listing))
     return _with_pairing(files)
+
+
+def _check_mask_not_an_image(mask_path, image_paths, listing: str) -> None:
+    """Raise where the mask is one of the stack's images (``--mask`` naming a file that
+    ``filenames.txt`` or a UW listing lists): the photograph, thresholded at half scale,
+    became the mask and was fitted as an image too, with nothing said (the bundled
+    example with ``--mask 001.png``: a mask of 7,775 pixels for its mask's 7,900)."""
+    if mask_path is None:
+        return
+    mask_file = os.path.abspath(mask_path)
+    for k, image in enumerate(image_paths):
+        if os.path.abspath(image) == mask_file:
+            raise PhotostereoError(f"{mask_path}: the mask is image {k + 1} of {listing}; give the object's mask "
+                                   "(white inside, black outside), not a photograph of the stack")
 
 
 def load_files(files: StackFiles, threads: int | None = None) -> ImageStack:

@@ -132,6 +132,29 @@ def test_a_mask_named_by_another_spelling_of_its_path_is_not_an_image(tmp_path, 
         assert stack.num_lights == 6 and np.array_equal(stack.mask, scene.mask)
 
 
+def test_a_mask_that_is_one_of_the_listed_images_is_refused(tmp_path, monkeypatch):
+    # --mask 001.png in a DiLiGenT-layout folder: the photograph, thresholded, became the mask and
+    # stayed an image as well; a UW listing's images likewise.
+    scene = sy.render(sy.sphere((24, 24)), sy.ring_lights(6, 35.0), albedo=0.6, bit_depth=8)
+    folder = sy.write_scene(scene, tmp_path / "sphere")
+    monkeypatch.chdir(tmp_path)
+    for mask in (folder / "002.png", "./sphere/../sphere/002.png"):
+        with pytest.raises(PhotostereoError, match=r"002\.png: the mask is image 2 of .*filenames\.txt"):
+            load_stack(folder, mask=mask)
+    assert np.array_equal(load_stack(folder, mask=folder / "mask.png").mask, scene.mask)
+    names = (folder / "filenames.txt").read_text().split()
+    lights = np.loadtxt(folder / "light_directions.txt")
+    listing = tmp_path / "sphere.txt"
+    # UW's paths are relative to the folder above the listing's
+    listing.write_text("\n".join([str(len(names))] + [f"{tmp_path.name}/sphere/{n}" for n in names]
+                                   + [f"{tmp_path.name}/sphere/mask.png"]) + "\n")
+    (tmp_path / "lights.txt").write_text(f"{len(lights)}\n" + "\n".join(" ".join(f"{v:.9f}" for v in row)
+                                                                          for row in lights) + "\n")
+    assert load_stack(listing).num_lights == len(names)
+    with pytest.raises(PhotostereoError, match=r"001\.png: the mask is image 1 of .*sphere\.txt"):
+        load_stack(listing, mask=folder / "001.png")
+
+
 def test_a_diligent_folder_finds_its_mask_as_a_generic_folder_does(tmp_path):
     # A DiLiGenT-layout folder whose mask is object_mask.png (or mask.tif) was read without one, every pixel in.
     scene = sy.render(sy.sphere((24, 24)), sy.ring_lights(6, 35.0), albedo=0.6, bit_depth=8)
