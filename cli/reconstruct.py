@@ -168,22 +168,10 @@ def shape_aware_for(args) -> str | None:
 def _check_model_options(args) -> None:
     """Refuse ``--roughness-mode``, ``--roughness-evidence`` and ``--max-iter`` where the model would ignore them."""
     from photostereo.errors import PhotostereoError
-    from photostereo.estimate import AUTO, ROUGH_MODELS
-    from photostereo.estimate.specular import ROUGH_SPECULAR_MODELS
+    from photostereo.estimate import AUTO, ROUGH_MODELS, check_model_options
 
-    if args.roughness_mode is not None and args.model not in ROUGH_MODELS:
-        chosen = ("auto chooses its own" if args.model == AUTO
-                  else f"--model {args.model} always fits one for the scene" if args.model in ROUGH_SPECULAR_MODELS
-                  else f"--model {args.model} fits none")
-        raise PhotostereoError(f"--roughness-mode: sets the roughness of the rough models "
-                               f"({', '.join(ROUGH_MODELS)}); {chosen}")
-    judged = ROUGH_MODELS + ROUGH_SPECULAR_MODELS
-    if args.roughness_evidence is not None and (args.model not in judged or args.roughness_mode == "pixel"):
-        chosen = ("auto decides by the same rules" if args.model == AUTO
-                  else "--roughness-mode pixel fits one per pixel" if args.model in ROUGH_MODELS
-                  else f"--model {args.model} fits none")
-        raise PhotostereoError(f"--roughness-evidence: judges the one roughness for the scene of the rough models "
-                               f"({', '.join(judged)}); {chosen}")
+    evidence = None if args.roughness_evidence is None else args.roughness_evidence == "required"
+    check_model_options(args.model, roughness_mode=args.roughness_mode, roughness_evidence=evidence, flags=True)
     if args.max_iter is not None and args.model not in ROUGH_MODELS + (AUTO,) and args.loss == "l2":
         raise PhotostereoError(f"--max-iter: --model {args.model} takes no iteration limit; it is for the "
                                "rough models, auto and a robust --loss")

@@ -436,7 +436,9 @@ def compare_models(
         speed-accuracy curve (empty: only the default run of each model).
     estimate_options : dict, optional
         Passed to :func:`photostereo.estimate.estimate_normals` (e.g.
-        ``roughness_mode``, ``max_iter``).
+        ``roughness_mode``, ``max_iter``), to each model those it takes
+        (:func:`photostereo.estimate.model_options`: ``roughness_mode="pixel"``
+        reaches the rough models, not the Lambertian ones, which would refuse it).
     progress : callable, optional
         Called with a short text before each fit.
 
@@ -504,11 +506,12 @@ def _checked_held_out(stack: ImageStack, held_out) -> int | None:
 
 
 def _timed_fit(target: ImageStack, model: str, options: dict, **extra):
-    """One :func:`~photostereo.estimate.estimate_normals` run and its wall time in seconds."""
-    from photostereo.estimate import estimate_normals
+    """One :func:`~photostereo.estimate.estimate_normals` run and its wall time in seconds, given
+    those of the options shared by every model that ``model`` takes (it refuses the others)."""
+    from photostereo.estimate import estimate_normals, model_options
 
     start = time.perf_counter()
-    est = estimate_normals(target, model, **{**options, **extra})
+    est = estimate_normals(target, model, **{**model_options(model, options), **extra})
     return est, time.perf_counter() - start
 
 

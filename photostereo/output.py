@@ -193,12 +193,12 @@ def estimation_parameters(model: str, options: dict) -> dict:
     >>> estimation_parameters("oren-nayar", {})
     {'roughness_mode': 'scene', 'max_iter': 50, 'roughness_evidence': True}
     """
-    from photostereo.estimate import AUTO, ROUGH_MODELS
+    from photostereo.estimate import AUTO, ROUGH_MODELS, options_used
     from photostereo.estimate.oren_nayar import MAX_ITER
-    from photostereo.estimate.specular import ROUGH_SPECULAR_MODELS
 
-    mode = options.get("roughness_mode", "scene") if model in ROUGH_MODELS else None
-    judged = model in ROUGH_SPECULAR_MODELS or mode == "scene"
+    used = options_used(model, options.get("roughness_mode", "scene"))
+    mode = options.get("roughness_mode", "scene") if used["roughness_mode"] else None
+    judged = used["roughness_evidence"]
     iterates = model in ROUGH_MODELS + (AUTO,) or options.get("loss", "l2") != "l2"
     taken = {"roughness_mode": mode,
              "max_iter": (options.get("max_iter") or MAX_ITER) if iterates else None,

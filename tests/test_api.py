@@ -92,6 +92,34 @@ def test_image_stack_refuses_lights_and_images_that_lie(stack, change, words):
     assert words in message
 
 
+@pytest.mark.parametrize("model, options, name, words", [
+    ("lambertian", {"roughness_mode": "pixel"}, "roughness_mode", "model='lambertian' fits none"),
+    ("lambertian-robust", {"roughness_mode": "region", "regions": np.zeros((24, 24), int)}, "roughness_mode",
+     "model='lambertian-robust' fits none"),
+    ("auto", {"roughness_mode": "pixel"}, "roughness_mode", "auto chooses its own"),
+    ("fujii+specular", {"roughness_mode": "pixel"}, "roughness_mode",
+     "model='fujii+specular' always fits one for the scene"),
+    ("lambertian-robust", {"roughness_evidence": False}, "roughness_evidence", "model='lambertian-robust' fits none"),
+    ("lambertian+specular", {"roughness_evidence": False}, "roughness_evidence",
+     "model='lambertian+specular' fits none"),
+    ("auto", {"roughness_evidence": False}, "roughness_evidence", "auto decides by the same rules"),
+    ("oren-nayar", {"roughness_mode": "pixel", "roughness_evidence": False}, "roughness_evidence",
+     "roughness_mode='pixel' fits one per pixel"),
+])
+def test_roughness_options_the_model_would_ignore_are_refused(stack, model, options, name, words):
+    """They were dropped without a word: estimate_normals(stack, "lambertian", roughness_mode="pixel")
+    returned the plain Lambertian estimate, as the CLI's --roughness-mode refuses to."""
+    assert words in rejected(lambda: ps.estimate_normals(stack, model, **options), name)
+
+
+def test_roughness_defaults_given_explicitly_are_taken(stack):
+    """The defaults, spelled out, change nothing (the CLI passes roughness_mode="scene" to every model)."""
+    plain = ps.estimate_normals(stack, "lambertian-robust")
+    spelled = ps.estimate_normals(stack, "lambertian-robust", roughness_mode="scene", roughness_evidence=True)
+    assert np.array_equal(plain.normals, spelled.normals, equal_nan=True)
+    rough = ps.estimate_normals(stack, "oren-nayar", roughness_mode="pixel", roughness_evidence=True)
+    assert rough.roughness[stack.mask].std() > 0  # one per pixel
+
 # ------------------------------------------------------------------ integrate stays a function
 
 

@@ -342,3 +342,19 @@ def test_cli_report_says_over_what_its_held_out_and_roughness_figures_are(tmp_pa
     assert "median" in report["notes"]["roughness"] and "valid pixels" in report["notes"]["roughness"]
     markdown = (out / "comparison.md").read_text()
     assert "| median roughness |" in markdown and "Roughness: " + report["notes"]["roughness"] in markdown
+
+
+def test_options_for_the_rough_models_reach_them_and_spare_the_others(rough_stack):
+    """estimate_normals refuses roughness_mode="pixel" and roughness_evidence=False for a Lambertian
+    model (it would ignore them); compare_models gives each model only the options it takes."""
+    from photostereo.estimate import estimate_normals
+
+    c = compare_models(rough_stack, ["lambertian-robust", "oren-nayar"], held_out=None, budgets=(),
+                       estimate_options={"roughness_mode": "pixel"})
+    lam, on = c.runs
+    assert np.array_equal(lam.estimate.normals, estimate_normals(rough_stack, "lambertian-robust").normals,
+                          equal_nan=True)
+    assert on.estimate.roughness[rough_stack.mask].std() > 0  # one per pixel (one for the scene: std 0)
+    c = compare_models(rough_stack, ["lambertian", "oren-nayar"], held_out=None, budgets=(),
+                       estimate_options={"roughness_evidence": False})
+    assert "roughness_evidence" not in c.runs[1].estimate.info  # the rule was not applied

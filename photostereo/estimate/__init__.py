@@ -25,7 +25,7 @@ from photostereo.estimate.lambertian import (
     warn_clipped_at_one,
 )
 from photostereo.estimate.observations import observation_counts
-from photostereo.estimate.specular import SPECULAR_MODELS
+from photostereo.estimate.specular import ROUGH_SPECULAR_MODELS, SPECULAR_MODELS
 from photostereo.reflectance import LINEAR_IN_ALBEDO
 from photostereo.scratch import scratch_scope
 from photostereo.stack import ImageStack
@@ -42,7 +42,8 @@ __all__ = [
     "MODELS", "LAMBERTIAN_MODELS", "ROUGH_MODELS", "AUTO", "NormalEstimate", "PixelFit", "estimate_normals",
     "fit_lambertian", "fit_lambertian_robust", "fit_observations", "distrust_unseen_and_unlit",
     "LOW_SIGNAL_ALBEDO", "light_condition_number", "masked_observations", "masked_colour", "channel_albedo",
-    "predict", "IntensityFit", "refine_intensities", "scale_identifiability",
+    "predict", "IntensityFit", "refine_intensities", "scale_identifiability", "check_model_options", "model_options",
+    "options_used", "ROUGHNESS_JUDGED_MODELS",
 ]
 
 
@@ -429,6 +430,8 @@ def estimate_normals(
     _check_arguments(stack, model, roughness_mode, regions, max_iter, tile_pixels, progress, trim, loss, exclude,
                      decision_progress)
     check_type("roughness_evidence", roughness_evidence, (bool, np.bool_), "True or False")
+    check_model_options(model, **_given_model_options(roughness_mode=roughness_mode,
+                                                      roughness_evidence=roughness_evidence))
     with scratch_scope():  # the stages hand their big temporaries on (photostereo.scratch)
         return _estimate(stack, model, roughness_mode, regions, max_iter, tile_pixels, progress, trim, loss,
                          exclude, decision_progress, roughness_evidence)
@@ -494,6 +497,157 @@ def _check_arguments(stack, model, roughness_mode, regions, max_iter, tile_pixel
                                "trim with 'lambertian-robust' or another model")
     if model in ROUGH_MODELS and roughness_mode == "region" and regions is None:
         raise PhotostereoError("regions: roughness_mode='region' needs a region map")
+
+
+ROUGHNESS_JUDGED_MODELS = ROUGH_MODELS + ROUGH_SPECULAR_MODELS
+"""The models whose one roughness for the scene ``roughness_evidence`` judges."""
+
+
+def options_used(model: str, roughness_mode: str = "scene") -> dict:
+    """Which of the options that only some models take ``model`` uses.
+
+    Parameters
+    ----------
+    model : str
+        One of :data:`MODELS`.
+    roughness_mode : str
+        The roughness mode it is fitted in (``"scene"`` by default).
+
+    Returns
+    -------
+    used : dict
+        ``roughness_mode`` (the rough models), ``roughness_evidence`` (one roughness
+        for the scene, of the models in :data:`ROUGHNESS_JUDGED_MODELS`): True where
+        the model uses the option, False where it ignores it.
+
+    References
+    ----------
+    .. [1] The options of the README, section "Python API" (:func:`estimate_normals`).
+
+    Examples
+    --------
+    >>> from photostereo.estimate import options_used
+    >>> options_used("lambertian-robust")
+    {'roughness_mode': False, 'roughness_evidence': False}
+    >>> options_used("oren-nayar", "pixel")
+    {'roughness_mode': True, 'roughness_evidence': False}
+    """
+    one_for_the_scene = model in ROUGH_SPECULAR_MODELS or (model in ROUGH_MODELS and roughness_mode == "scene")
+    return {"roughness_mode": model in ROUGH_MODELS, "roughness_evidence": one_for_the_scene}
+
+
+def check_model_options(model: str, *, roughness_mode: str | None = None, roughness_evidence: bool | None = None,
+                        flags: bool = False) -> None:
+    """Refuse an option that ``model`` would ignore; the one rule of :func:`estimate_normals` and the CLI.
+
+    Parameters
+    ----------
+    model : str
+        One of :data:`MODELS`.
+    roughness_mode : str or None
+        A roughness mode asked for; None where it is not (:func:`estimate_normals`
+        passes its default ``"scene"`` as None: the CLI gives ``"scene"`` to every model).
+    roughness_evidence : bool or None
+        Whether the evidence rule was asked for or against; None where it is not
+        (:func:`estimate_normals` passes its default True as None).
+    flags : bool
+        Name the options as the command line does (``--roughness-mode``, ``--model
+        lambertian``) rather than as keywords (``roughness_mode``, ``model='lambertian'``).
+
+    Raises
+    ------
+    PhotostereoError
+        Naming the option and why the model would ignore it.
+
+    References
+    ----------
+    .. [1] The error convention of the README, section "Python API" (one-line messages
+           naming the argument).
+
+    Examples
+    --------
+    >>> from photostereo.errors import PhotostereoError
+    >>> from photostereo.estimate import check_model_options
+    >>> check_model_options("oren-nayar", roughness_mode="pixel")
+    >>> try:
+    ...     check_model_options("lambertian", roughness_mode="pixel", flags=True)
+    ... except PhotostereoError as error:
+    ...     print(str(error).split("; ")[1])
+    --model lambertian fits none
+    """
+    ignored = _ignored_model_option(model, roughness_mode, roughness_evidence, flags)
+    if ignored is not None:
+        raise PhotostereoError(ignored[1])
+
+
+def model_options(model: str, options: dict) -> dict:
+    """The :func:`estimate_normals` options that ``model`` takes: ``options`` less those it would ignore.
+
+    For running several models with one set of options (:func:`photostereo.comparison.compare_models`),
+    where :func:`estimate_normals` refuses, by :func:`check_model_options`, an option its model ignores.
+
+    Parameters
+    ----------
+    model : str
+        One of :data:`MODELS`.
+    options : dict
+        Keyword arguments of :func:`estimate_normals`.
+
+    Returns
+    -------
+    options : dict
+        A copy, without the options ``model`` would ignore (which leaves it their defaults).
+
+    References
+    ----------
+    .. [1] The comparison of the README, section "Using it" (``photostereo compare``).
+
+    Examples
+    --------
+    >>> from photostereo.estimate import model_options
+    >>> model_options("lambertian", {"roughness_mode": "pixel", "tile_pixels": 512})
+    {'tile_pixels': 512}
+    >>> model_options("oren-nayar", {"roughness_mode": "pixel"})
+    {'roughness_mode': 'pixel'}
+    """
+    kept = dict(options)
+    while (ignored := _ignored_model_option(model, **_given_model_options(**kept))) is not None:
+        del kept[ignored[0]]
+    return kept
+
+
+def _given_model_options(*, roughness_mode: str = "scene", roughness_evidence: bool = True, **_) -> dict:
+    """:func:`check_model_options`' arguments from :func:`estimate_normals`' keywords: a default
+    (``"scene"``, True) is not asked for, as the CLI's options left out."""
+    return {"roughness_mode": None if roughness_mode == "scene" else roughness_mode,
+            "roughness_evidence": None if roughness_evidence else False}
+
+
+def _spelled(name: str, value=None, flags: bool = False) -> str:
+    """An option (with its value) as a keyword, ``model='lambertian'``, or as a flag, ``--model lambertian``."""
+    if flags:
+        return f"--{name.replace('_', '-')}" + ("" if value is None else f" {value}")
+    return name if value is None else f"{name}={value!r}"
+
+
+def _ignored_model_option(model: str, roughness_mode, roughness_evidence, flags: bool = False):
+    """(name, message) of the first option given (not None) that ``model`` would ignore, or None."""
+    named = _spelled("model", model, flags)
+    used = options_used(model, roughness_mode or "scene")
+    if roughness_mode is not None and not used["roughness_mode"]:
+        chosen = ("auto chooses its own" if model == AUTO
+                  else f"{named} always fits one for the scene" if model in ROUGH_SPECULAR_MODELS
+                  else f"{named} fits none")
+        return "roughness_mode", (f"{_spelled('roughness_mode', flags=flags)}: sets the roughness of the rough "
+                                  f"models ({', '.join(ROUGH_MODELS)}); {chosen}")
+    if roughness_evidence is not None and not used["roughness_evidence"]:
+        chosen = ("auto decides by the same rules" if model == AUTO
+                  else f"{_spelled('roughness_mode', roughness_mode, flags)} fits one per {roughness_mode}"
+                  if model in ROUGH_MODELS else f"{named} fits none")
+        return "roughness_evidence", (f"{_spelled('roughness_evidence', flags=flags)}: judges the one roughness "
+                                      f"for the scene of the rough models ({', '.join(ROUGHNESS_JUDGED_MODELS)}); "
+                                      f"{chosen}")
+    return None
 
 
 def _observations_to_fit(stack: ImageStack, model: str, intensities: np.ndarray, usable: np.ndarray, trim, loss,
