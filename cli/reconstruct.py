@@ -167,14 +167,11 @@ def shape_aware_for(args) -> str | None:
 
 def _check_model_options(args) -> None:
     """Refuse ``--roughness-mode``, ``--roughness-evidence`` and ``--max-iter`` where the model would ignore them."""
-    from photostereo.errors import PhotostereoError
-    from photostereo.estimate import AUTO, ROUGH_MODELS, check_model_options
+    from photostereo.estimate import check_model_options
 
     evidence = None if args.roughness_evidence is None else args.roughness_evidence == "required"
-    check_model_options(args.model, roughness_mode=args.roughness_mode, roughness_evidence=evidence, flags=True)
-    if args.max_iter is not None and args.model not in ROUGH_MODELS + (AUTO,) and args.loss == "l2":
-        raise PhotostereoError(f"--max-iter: --model {args.model} takes no iteration limit; it is for the "
-                               "rough models, auto and a robust --loss")
+    check_model_options(args.model, roughness_mode=args.roughness_mode, roughness_evidence=evidence,
+                        max_iter=args.max_iter, loss=args.loss, flags=True)
 
 
 def _check_options(args) -> int:

@@ -432,8 +432,9 @@ def compare_models(
         0-based light to leave out and predict; "auto": the most oblique light;
         None: no held-out test. Needs at least 4 lights.
     budgets : sequence of int
-        Iteration limits at which the rough models are re-run for the
-        speed-accuracy curve (empty: only the default run of each model).
+        Iteration limits at which the models that iterate (the rough ones, auto unless
+        it chose a Lambertian model) are re-run for the speed-accuracy curve (empty:
+        only the default run of each model).
     estimate_options : dict, optional
         Passed to :func:`photostereo.estimate.estimate_normals` (e.g.
         ``roughness_mode``, ``max_iter``), to each model those it takes
@@ -548,16 +549,18 @@ def _model_runs(stack: ImageStack, estimates: dict, seconds: dict, grey, usable,
 
 def _speed_accuracy(stack: ImageStack, comparison: Comparison, budgets, options: dict, grey, usable,
                     valid_everywhere, say) -> list[dict]:
-    """The speed-accuracy points: each model's default run, and each rough model re-run
-    at every iteration budget (scored by angular error, or RMS residual without truth)."""
-    from photostereo.estimate import LAMBERTIAN_MODELS
+    """The speed-accuracy points: each model's default run, and each model that iterates (not
+    auto's choice of a Lambertian one) re-run at every iteration budget (scored by angular error,
+    or RMS residual without truth)."""
+    from photostereo.estimate import LAMBERTIAN_MODELS, options_used
     from photostereo.evaluate import angular_error, error_statistics
 
     points = []
     for run in comparison.runs:
         points.append({"model": run.model, "max_iter": None,
                        "seconds": run.timings["wall"], "value": comparison.score(run)})
-        if _fitted_model(run.model, run.estimate) in LAMBERTIAN_MODELS:
+        iterates = options_used(run.model, loss=options.get("loss", "l2"))["max_iter"]
+        if not iterates or _fitted_model(run.model, run.estimate) in LAMBERTIAN_MODELS:
             continue
         for budget in budgets:
             say(f"fitting {run.model} with at most {budget} iterations")

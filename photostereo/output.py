@@ -193,16 +193,14 @@ def estimation_parameters(model: str, options: dict) -> dict:
     >>> estimation_parameters("oren-nayar", {})
     {'roughness_mode': 'scene', 'max_iter': 50, 'roughness_evidence': True}
     """
-    from photostereo.estimate import AUTO, ROUGH_MODELS, options_used
+    from photostereo.estimate import options_used
     from photostereo.estimate.oren_nayar import MAX_ITER
 
-    used = options_used(model, options.get("roughness_mode", "scene"))
-    mode = options.get("roughness_mode", "scene") if used["roughness_mode"] else None
-    judged = used["roughness_evidence"]
-    iterates = model in ROUGH_MODELS + (AUTO,) or options.get("loss", "l2") != "l2"
-    taken = {"roughness_mode": mode,
-             "max_iter": (options.get("max_iter") or MAX_ITER) if iterates else None,
-             "roughness_evidence": bool(options.get("roughness_evidence", True)) if judged else None}
+    used = options_used(model, options.get("roughness_mode", "scene"), options.get("loss", "l2"))
+    taken = {"roughness_mode": options.get("roughness_mode", "scene") if used["roughness_mode"] else None,
+             "max_iter": (options.get("max_iter") or MAX_ITER) if used["max_iter"] else None,
+             "roughness_evidence": bool(options.get("roughness_evidence", True)) if used["roughness_evidence"]
+             else None}
     return {**taken, **{name: value for name, value in options.items() if name not in taken}}
 
 

@@ -120,6 +120,23 @@ def test_roughness_defaults_given_explicitly_are_taken(stack):
     rough = ps.estimate_normals(stack, "oren-nayar", roughness_mode="pixel", roughness_evidence=True)
     assert rough.roughness[stack.mask].std() > 0  # one per pixel
 
+@pytest.mark.parametrize("model", ["lambertian", "lambertian-robust", "lambertian+specular"])
+def test_an_iteration_limit_the_model_would_ignore_is_refused(stack, model):
+    """max_iter=5 for a model that does not iterate returned its estimate as without it, where
+    the CLI refuses --max-iter."""
+    message = rejected(lambda: ps.estimate_normals(stack, model, max_iter=5), "max_iter")
+    assert f"model={model!r} takes no iteration limit" in message
+
+
+def test_an_iteration_limit_the_model_uses_is_taken(stack):
+    """A robust loss iterates: there max_iter is the IRLS limit (and None, the default, is taken anywhere)."""
+    rough = sy.render(sy.sphere((24, 24)), sy.grid_lights(4, 3), model="oren-nayar", roughness=0.5).to_stack()
+    free = ps.estimate_normals(rough, "lambertian-robust", loss="cauchy")  # the misfit is reweighted
+    limited = ps.estimate_normals(rough, "lambertian-robust", loss="cauchy", max_iter=1)
+    assert free.iterations[free.valid].max() > 1 and limited.iterations[limited.valid].max() == 1
+    assert np.array_equal(ps.estimate_normals(stack, "lambertian", max_iter=None).normals,
+                          ps.estimate_normals(stack, "lambertian").normals, equal_nan=True)
+
 # ------------------------------------------------------------------ integrate stays a function
 
 

@@ -358,3 +358,11 @@ def test_options_for_the_rough_models_reach_them_and_spare_the_others(rough_stac
     c = compare_models(rough_stack, ["lambertian", "oren-nayar"], held_out=None, budgets=(),
                        estimate_options={"roughness_evidence": False})
     assert "roughness_evidence" not in c.runs[1].estimate.info  # the rule was not applied
+
+
+def test_budgets_rerun_only_the_models_that_iterate(rough_stack):
+    """lambertian+specular takes no iteration limit (estimate_normals refuses max_iter for it): it
+    was re-run at each budget all the same, the limit ignored, a point per budget of the one fit."""
+    c = compare_models(rough_stack, ["lambertian+specular", "oren-nayar"], held_out=None, budgets=(2,))
+    assert [(p["model"], p["max_iter"]) for p in c.speed_accuracy] == [
+        ("lambertian+specular", None), ("oren-nayar", None), ("oren-nayar", 2)]

@@ -431,7 +431,8 @@ def estimate_normals(
                      decision_progress)
     check_type("roughness_evidence", roughness_evidence, (bool, np.bool_), "True or False")
     check_model_options(model, **_given_model_options(roughness_mode=roughness_mode,
-                                                      roughness_evidence=roughness_evidence))
+                                                      roughness_evidence=roughness_evidence, max_iter=max_iter,
+                                                      loss=loss))
     with scratch_scope():  # the stages hand their big temporaries on (photostereo.scratch)
         return _estimate(stack, model, roughness_mode, regions, max_iter, tile_pixels, progress, trim, loss,
                          exclude, decision_progress, roughness_evidence)
@@ -503,7 +504,7 @@ ROUGHNESS_JUDGED_MODELS = ROUGH_MODELS + ROUGH_SPECULAR_MODELS
 """The models whose one roughness for the scene ``roughness_evidence`` judges."""
 
 
-def options_used(model: str, roughness_mode: str = "scene") -> dict:
+def options_used(model: str, roughness_mode: str = "scene", loss: str = "l2") -> dict:
     """Which of the options that only some models take ``model`` uses.
 
     Parameters
@@ -512,13 +513,16 @@ def options_used(model: str, roughness_mode: str = "scene") -> dict:
         One of :data:`MODELS`.
     roughness_mode : str
         The roughness mode it is fitted in (``"scene"`` by default).
+    loss : str
+        Its loss (``"l2"`` by default; a robust loss iterates).
 
     Returns
     -------
     used : dict
         ``roughness_mode`` (the rough models), ``roughness_evidence`` (one roughness
-        for the scene, of the models in :data:`ROUGHNESS_JUDGED_MODELS`): True where
-        the model uses the option, False where it ignores it.
+        for the scene, of the models in :data:`ROUGHNESS_JUDGED_MODELS`), ``max_iter``
+        (the rough models, auto and a robust loss): True where the model uses the
+        option, False where it ignores it.
 
     References
     ----------
@@ -528,16 +532,19 @@ def options_used(model: str, roughness_mode: str = "scene") -> dict:
     --------
     >>> from photostereo.estimate import options_used
     >>> options_used("lambertian-robust")
-    {'roughness_mode': False, 'roughness_evidence': False}
+    {'roughness_mode': False, 'roughness_evidence': False, 'max_iter': False}
     >>> options_used("oren-nayar", "pixel")
-    {'roughness_mode': True, 'roughness_evidence': False}
+    {'roughness_mode': True, 'roughness_evidence': False, 'max_iter': True}
+    >>> options_used("lambertian-robust", loss="cauchy")["max_iter"]
+    True
     """
     one_for_the_scene = model in ROUGH_SPECULAR_MODELS or (model in ROUGH_MODELS and roughness_mode == "scene")
-    return {"roughness_mode": model in ROUGH_MODELS, "roughness_evidence": one_for_the_scene}
+    return {"roughness_mode": model in ROUGH_MODELS, "roughness_evidence": one_for_the_scene,
+            "max_iter": model in ROUGH_MODELS + (AUTO,) or loss != "l2"}
 
 
 def check_model_options(model: str, *, roughness_mode: str | None = None, roughness_evidence: bool | None = None,
-                        flags: bool = False) -> None:
+                        max_iter: int | None = None, loss: str = "l2", flags: bool = False) -> None:
     """Refuse an option that ``model`` would ignore; the one rule of :func:`estimate_normals` and the CLI.
 
     Parameters
@@ -550,6 +557,10 @@ def check_model_options(model: str, *, roughness_mode: str | None = None, roughn
     roughness_evidence : bool or None
         Whether the evidence rule was asked for or against; None where it is not
         (:func:`estimate_normals` passes its default True as None).
+    max_iter : int or None
+        An iteration limit asked for; None where it is not (the default).
+    loss : str
+        The loss the model is fitted with (a robust one iterates).
     flags : bool
         Name the options as the command line does (``--roughness-mode``, ``--model
         lambertian``) rather than as keywords (``roughness_mode``, ``model='lambertian'``).
@@ -575,7 +586,7 @@ def check_model_options(model: str, *, roughness_mode: str | None = None, roughn
     ...     print(str(error).split("; ")[1])
     --model lambertian fits none
     """
-    ignored = _ignored_model_option(model, roughness_mode, roughness_evidence, flags)
+    ignored = _ignored_model_option(model, roughness_mode, roughness_evidence, max_iter, loss, flags)
     if ignored is not None:
         raise PhotostereoError(ignored[1])
 
@@ -616,11 +627,12 @@ def model_options(model: str, options: dict) -> dict:
     return kept
 
 
-def _given_model_options(*, roughness_mode: str = "scene", roughness_evidence: bool = True, **_) -> dict:
+def _given_model_options(*, roughness_mode: str = "scene", roughness_evidence: bool = True, max_iter=None,
+                         loss: str = "l2", **_) -> dict:
     """:func:`check_model_options`' arguments from :func:`estimate_normals`' keywords: a default
-    (``"scene"``, True) is not asked for, as the CLI's options left out."""
+    (``"scene"``, True, None) is not asked for, as the CLI's options left out."""
     return {"roughness_mode": None if roughness_mode == "scene" else roughness_mode,
-            "roughness_evidence": None if roughness_evidence else False}
+            "roughness_evidence": None if roughness_evidence else False, "max_iter": max_iter, "loss": loss}
 
 
 def _spelled(name: str, value=None, flags: bool = False) -> str:
@@ -630,10 +642,11 @@ def _spelled(name: str, value=None, flags: bool = False) -> str:
     return name if value is None else f"{name}={value!r}"
 
 
-def _ignored_model_option(model: str, roughness_mode, roughness_evidence, flags: bool = False):
+def _ignored_model_option(model: str, roughness_mode, roughness_evidence, max_iter, loss: str = "l2",
+                          flags: bool = False):
     """(name, message) of the first option given (not None) that ``model`` would ignore, or None."""
     named = _spelled("model", model, flags)
-    used = options_used(model, roughness_mode or "scene")
+    used = options_used(model, roughness_mode or "scene", loss)
     if roughness_mode is not None and not used["roughness_mode"]:
         chosen = ("auto chooses its own" if model == AUTO
                   else f"{named} always fits one for the scene" if model in ROUGH_SPECULAR_MODELS
@@ -647,6 +660,9 @@ def _ignored_model_option(model: str, roughness_mode, roughness_evidence, flags:
         return "roughness_evidence", (f"{_spelled('roughness_evidence', flags=flags)}: judges the one roughness "
                                       f"for the scene of the rough models ({', '.join(ROUGHNESS_JUDGED_MODELS)}); "
                                       f"{chosen}")
+    if max_iter is not None and not used["max_iter"]:
+        return "max_iter", (f"{_spelled('max_iter', flags=flags)}: {named} takes no iteration limit; it is for "
+                            f"the rough models, auto and a robust {_spelled('loss', flags=flags)}")
     return None
 
 
