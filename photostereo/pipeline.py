@@ -8,9 +8,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from photostereo.conventions import check_keywords, check_option, check_type, shown
+from photostereo.conventions import check_option, check_type, shown
 from photostereo.errors import PhotostereoError
-from photostereo.estimate import AUTO, MODELS, NormalEstimate, estimate_normals
+from photostereo.estimate import AUTO, MODELS, NormalEstimate, check_estimate_options, estimate_normals
 from photostereo.evaluate import angular_error, error_statistics
 from photostereo.stack import ImageStack
 
@@ -826,8 +826,8 @@ def _check_arguments(stack, model, integrator, estimate_options, integrate_optio
     check_option("model", model, MODELS)
     check_option("integrator", integrator, METHODS)
     check_type("estimate_options", estimate_options, dict, "a dict of estimate_normals options", optional=True)
-    if estimator is None:
-        check_keywords(estimate_options or {}, estimate_normals, "estimate_normals")
+    if estimator is None:  # the options' values too, before the intensity refinement's work
+        check_estimate_options(stack, model, estimate_options)
     check_type("integrate_options", integrate_options, dict, "a dict of integrate options", optional=True)
     check_type("make_mesh", make_mesh, (bool, np.bool_), "True or False")
     check_type("refine_intensities", refine_intensities, (bool, np.bool_), "True or False")

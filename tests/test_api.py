@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import doctest
 import importlib
@@ -136,6 +137,32 @@ def test_an_iteration_limit_the_model_uses_is_taken(stack):
     assert free.iterations[free.valid].max() > 1 and limited.iterations[limited.valid].max() == 1
     assert np.array_equal(ps.estimate_normals(stack, "lambertian", max_iter=None).normals,
                           ps.estimate_normals(stack, "lambertian").normals, equal_nan=True)
+
+class _Stages:
+    """A progress reporter that records the stages entered."""
+
+    def __init__(self):
+        self.entered = []
+
+    def stage(self, name, what):
+        self.entered.append(name)
+        return contextlib.nullcontext()
+
+
+@pytest.mark.parametrize("model, options, name", [
+    ("lambertian-robust", {"loss": "huber"}, "loss"),
+    ("lambertian", {"loss": "cauchy"}, "loss"),
+    ("oren-nayar", {"max_iter": 0}, "max_iter"),
+    ("lambertian-robust", {"roughness_mode": "pixel"}, "roughness_mode"),
+    ("lambertian-robust", {"trim": (0.6, 0.5)}, "trim"),
+])
+def test_reconstruct_checks_the_estimate_options_before_any_work(stack, model, options, name):
+    """With refine_intensities=True a bad estimate option (loss="huber") was named only after
+    the per-light intensities had been fitted (the refinement, then estimate_normals' check)."""
+    stages = _Stages()
+    rejected(lambda: ps.reconstruct(stack, model, refine_intensities=True, estimate_options=options,
+                                    progress=stages), name)
+    assert stages.entered == []
 
 # ------------------------------------------------------------------ integrate stays a function
 

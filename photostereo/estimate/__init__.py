@@ -7,12 +7,21 @@ a stack's masked pixels to them, tile by tile, and back to (H, W) maps.
 
 from __future__ import annotations
 
+import inspect
 import time
 from collections.abc import Callable
 
 import numpy as np
 
-from photostereo.conventions import check_array, check_int, check_number, check_option, check_type, to_grey
+from photostereo.conventions import (
+    check_array,
+    check_int,
+    check_keywords,
+    check_number,
+    check_option,
+    check_type,
+    to_grey,
+)
 from photostereo.errors import PhotostereoError
 from photostereo.estimate._result import NormalEstimate, PixelFit
 from photostereo.estimate.intensities import IntensityFit, refine_intensities, scale_identifiability
@@ -42,7 +51,7 @@ __all__ = [
     "MODELS", "LAMBERTIAN_MODELS", "ROUGH_MODELS", "AUTO", "NormalEstimate", "PixelFit", "estimate_normals",
     "fit_lambertian", "fit_lambertian_robust", "fit_observations", "distrust_unseen_and_unlit",
     "LOW_SIGNAL_ALBEDO", "light_condition_number", "masked_observations", "masked_colour", "channel_albedo",
-    "predict", "IntensityFit", "refine_intensities", "scale_identifiability", "check_model_options", "model_options",
+    "predict", "IntensityFit", "refine_intensities", "scale_identifiability", "check_model_options", "model_options", "check_estimate_options",
     "options_used", "ROUGHNESS_JUDGED_MODELS",
 ]
 
@@ -428,11 +437,7 @@ def estimate_normals(
     oren-nayar 0.0
     """
     _check_arguments(stack, model, roughness_mode, regions, max_iter, tile_pixels, progress, trim, loss, exclude,
-                     decision_progress)
-    check_type("roughness_evidence", roughness_evidence, (bool, np.bool_), "True or False")
-    check_model_options(model, **_given_model_options(roughness_mode=roughness_mode,
-                                                      roughness_evidence=roughness_evidence, max_iter=max_iter,
-                                                      loss=loss))
+                     decision_progress, roughness_evidence)
     with scratch_scope():  # the stages hand their big temporaries on (photostereo.scratch)
         return _estimate(stack, model, roughness_mode, regions, max_iter, tile_pixels, progress, trim, loss,
                          exclude, decision_progress, roughness_evidence)
@@ -468,8 +473,50 @@ def _estimate(stack, model, roughness_mode, regions, max_iter, tile_pixels, prog
     return estimate
 
 
+def check_estimate_options(stack: ImageStack, model: str = AUTO, options: dict | None = None) -> None:
+    """Check the arguments of ``estimate_normals(stack, model, **options)`` without running it.
+
+    For a caller with work to do before the estimate (:func:`photostereo.pipeline.reconstruct`'s
+    intensity refinement), so that a wrong option is named before that work.
+
+    Parameters
+    ----------
+    stack : ImageStack
+    model : str
+    options : dict, optional
+        Keyword arguments of :func:`estimate_normals`.
+
+    Raises
+    ------
+    PhotostereoError
+        Naming the first wrong argument, as :func:`estimate_normals` would.
+
+    References
+    ----------
+    .. [1] The error convention of the README, section "Python API" (one-line messages
+           naming the argument).
+
+    Examples
+    --------
+    >>> from photostereo import synthetic
+    >>> from photostereo.errors import PhotostereoError
+    >>> from photostereo.estimate import check_estimate_options
+    >>> stack = synthetic.render(synthetic.sphere((8, 8)), synthetic.ring_lights(6)).to_stack()
+    >>> check_estimate_options(stack, "lambertian-robust", {"loss": "cauchy"})
+    >>> try:
+    ...     check_estimate_options(stack, "lambertian-robust", {"loss": "huber"})
+    ... except PhotostereoError as error:
+    ...     print(error)
+    loss: 'huber' is not one of l2, cauchy, tukey
+    """
+    check_keywords(options or {}, estimate_normals, "estimate_normals")
+    bound = inspect.signature(estimate_normals).bind(stack, model, **(options or {}))
+    bound.apply_defaults()
+    _check_arguments(**bound.arguments)
+
+
 def _check_arguments(stack, model, roughness_mode, regions, max_iter, tile_pixels, progress, trim, loss,
-                     exclude, decision_progress) -> None:
+                     exclude, decision_progress, roughness_evidence) -> None:
     """Raise a :class:`PhotostereoError` naming the first wrong argument of :func:`estimate_normals`."""
     check_type("stack", stack, ImageStack, "an ImageStack (photostereo.load_stack or ImageStack.from_arrays)")
     check_option("model", model, MODELS)
@@ -498,6 +545,14 @@ def _check_arguments(stack, model, roughness_mode, regions, max_iter, tile_pixel
                                "trim with 'lambertian-robust' or another model")
     if model in ROUGH_MODELS and roughness_mode == "region" and regions is None:
         raise PhotostereoError("regions: roughness_mode='region' needs a region map")
+    if trim is not None:
+        from photostereo.estimate.observations import check_trim
+
+        check_trim(trim)
+    check_type("roughness_evidence", roughness_evidence, (bool, np.bool_), "True or False")
+    check_model_options(model, **_given_model_options(roughness_mode=roughness_mode,
+                                                      roughness_evidence=roughness_evidence, max_iter=max_iter,
+                                                      loss=loss))
 
 
 ROUGHNESS_JUDGED_MODELS = ROUGH_MODELS + ROUGH_SPECULAR_MODELS
