@@ -18,7 +18,7 @@ import time
 import numpy as np
 
 from photostereo.errors import PhotostereoError
-from photostereo.estimate import NormalEstimate
+from photostereo.estimate import NormalEstimate, check_model_keywords
 from photostereo.tiles import LazyStack, band_noise, band_stack, resolve_model, solve_tile, tile_fields, unpack_tiles
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
@@ -232,6 +232,8 @@ def estimate_on_dask(
     """
     if rows < 1:
         raise PhotostereoError(f"rows: must be at least 1, got {rows}")
+    check_model_keywords(model, {"roughness_mode": roughness_mode, "max_iter": max_iter,
+                                 "roughness_evidence": roughness_evidence})
     own = isinstance(client, str)
     client = connect(client) if own else client
     try:

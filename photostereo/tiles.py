@@ -41,6 +41,7 @@ from photostereo.estimate import (
     MODELS,
     ROUGH_MODELS,
     NormalEstimate,
+    check_model_keywords,
     distrust_unseen_and_unlit,
     fit_observations,
     masked_observations,
@@ -1301,6 +1302,8 @@ def estimate_in_tiles(
     """
     if rows < 1:
         raise PhotostereoError(f"rows: must be at least 1, got {rows}")
+    check_model_keywords(model, {"roughness_mode": roughness_mode, "max_iter": max_iter,
+                                 "roughness_evidence": roughness_evidence})
     start = time.perf_counter()
     model, roughness_mode, scene_roughness, info = resolve_model(source, model, roughness_mode, max_iter,
                                                                  roughness_evidence=roughness_evidence)

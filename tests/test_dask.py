@@ -196,6 +196,14 @@ def test_a_scheduler_without_workers_is_one_line(lazy, monkeypatch):
                        f"start some with `dask worker {cluster.scheduler_address}`"), message
 
 
+def test_options_the_model_would_ignore_are_refused_before_the_cluster_works(lazy, client):
+    """estimate_on_dask(lazy, "lambertian", max_iter=5) fitted the bands without the limit, as
+    estimate_in_tiles did; the CLI refuses --max-iter for --model lambertian."""
+    from photostereo.distributed import estimate_on_dask
+
+    with pytest.raises(PhotostereoError, match=r"^max_iter: model='lambertian' takes no iteration limit"):
+        estimate_on_dask(lazy, "lambertian", client=client, rows=ROWS, max_iter=5)
+
 def test_without_dask_the_error_names_the_extra(monkeypatch):
     from photostereo.distributed import connect
 

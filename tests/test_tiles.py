@@ -229,6 +229,20 @@ def test_models_the_bands_cannot_fit_are_refused_clearly():
 
 
 
+@pytest.mark.parametrize("model, options, name", [
+    ("lambertian-robust", {"roughness_mode": "pixel"}, "roughness_mode"),
+    ("auto", {"roughness_mode": "pixel"}, "roughness_mode"),
+    ("lambertian", {"max_iter": 5}, "max_iter"),
+    ("lambertian-robust", {"roughness_evidence": False}, "roughness_evidence"),
+])
+def test_options_the_model_would_ignore_are_refused_in_bands_too(stacks, model, options, name):
+    """estimate_in_tiles(lazy, "lambertian-robust", roughness_mode="pixel") returned the plain
+    banded estimate, as estimate_normals did before it refused such options (the CLI refuses them)."""
+    from photostereo.tiles import estimate_in_tiles
+
+    with pytest.raises(PhotostereoError, match=rf"^{name}: "):
+        estimate_in_tiles(stacks[1], model, rows=16, **options)
+
 def test_a_model_the_bands_cannot_fit_is_refused_before_the_images_are_decoded(scene_dir, tmp_path, capsys):
     """``--model lambertian+specular`` in bands was refused only after every image had been decoded into the
     image cache (on 96 lights of 4000x3000, the minute of bench_memory's load); now before any work."""

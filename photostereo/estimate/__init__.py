@@ -51,7 +51,7 @@ __all__ = [
     "MODELS", "LAMBERTIAN_MODELS", "ROUGH_MODELS", "AUTO", "NormalEstimate", "PixelFit", "estimate_normals",
     "fit_lambertian", "fit_lambertian_robust", "fit_observations", "distrust_unseen_and_unlit",
     "LOW_SIGNAL_ALBEDO", "light_condition_number", "masked_observations", "masked_colour", "channel_albedo",
-    "predict", "IntensityFit", "refine_intensities", "scale_identifiability", "check_model_options", "model_options", "check_estimate_options",
+    "predict", "IntensityFit", "refine_intensities", "scale_identifiability", "check_model_options", "check_model_keywords", "model_options", "check_estimate_options",
     "options_used", "ROUGHNESS_JUDGED_MODELS",
 ]
 
@@ -550,9 +550,8 @@ def _check_arguments(stack, model, roughness_mode, regions, max_iter, tile_pixel
 
         check_trim(trim)
     check_type("roughness_evidence", roughness_evidence, (bool, np.bool_), "True or False")
-    check_model_options(model, **_given_model_options(roughness_mode=roughness_mode,
-                                                      roughness_evidence=roughness_evidence, max_iter=max_iter,
-                                                      loss=loss))
+    check_model_keywords(model, {"roughness_mode": roughness_mode, "roughness_evidence": roughness_evidence,
+                                 "max_iter": max_iter, "loss": loss})
 
 
 ROUGHNESS_JUDGED_MODELS = ROUGH_MODELS + ROUGH_SPECULAR_MODELS
@@ -644,6 +643,45 @@ def check_model_options(model: str, *, roughness_mode: str | None = None, roughn
     ignored = _ignored_model_option(model, roughness_mode, roughness_evidence, max_iter, loss, flags)
     if ignored is not None:
         raise PhotostereoError(ignored[1])
+
+
+def check_model_keywords(model: str, options: dict) -> None:
+    """:func:`check_model_options` of :func:`estimate_normals`' keywords, whose defaults are taken anywhere.
+
+    For the estimators that take its options (:func:`estimate_normals`,
+    :func:`photostereo.tiles.estimate_in_tiles`, :func:`photostereo.distributed.estimate_on_dask`):
+    ``roughness_mode="scene"``, ``roughness_evidence=True`` and ``max_iter=None`` are not asked
+    for, as the CLI's options left out.
+
+    Parameters
+    ----------
+    model : str
+        One of :data:`MODELS`.
+    options : dict
+        Keyword arguments of :func:`estimate_normals` (others are not looked at).
+
+    Raises
+    ------
+    PhotostereoError
+        Naming the keyword that ``model`` would ignore.
+
+    References
+    ----------
+    .. [1] The error convention of the README, section "Python API" (one-line messages
+           naming the argument).
+
+    Examples
+    --------
+    >>> from photostereo.errors import PhotostereoError
+    >>> from photostereo.estimate import check_model_keywords
+    >>> check_model_keywords("lambertian", {"roughness_mode": "scene", "max_iter": None})
+    >>> try:
+    ...     check_model_keywords("lambertian", {"max_iter": 5})
+    ... except PhotostereoError as error:
+    ...     print(str(error).split(";")[0])
+    max_iter: model='lambertian' takes no iteration limit
+    """
+    check_model_options(model, **_given_model_options(**options))
 
 
 def model_options(model: str, options: dict) -> dict:
