@@ -817,7 +817,7 @@ def _check_some_pixel(est: NormalEstimate, stack: ImageStack) -> None:
 def _check_arguments(stack, model, integrator, estimate_options, integrate_options, make_mesh, progress,
                      estimator, shape_aware, refine_intensities) -> None:
     """Raise a :class:`PhotostereoError` naming the first wrong argument of :func:`reconstruct`."""
-    from photostereo.integrate import METHODS
+    from photostereo.integrate import METHODS, check_integrate_options
 
     if estimator is None:
         check_type("stack", stack, ImageStack, "an ImageStack (photostereo.load_stack or ImageStack.from_arrays)")
@@ -829,6 +829,7 @@ def _check_arguments(stack, model, integrator, estimate_options, integrate_optio
     if estimator is None:  # the options' values too, before the intensity refinement's work
         check_estimate_options(stack, model, estimate_options)
     check_type("integrate_options", integrate_options, dict, "a dict of integrate options", optional=True)
+    check_integrate_options(integrator, integrate_options, None if estimator is not None else stack.shape)
     check_type("make_mesh", make_mesh, (bool, np.bool_), "True or False")
     check_type("refine_intensities", refine_intensities, (bool, np.bool_), "True or False")
     if refine_intensities and estimator is not None:

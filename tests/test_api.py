@@ -164,6 +164,23 @@ def test_reconstruct_checks_the_estimate_options_before_any_work(stack, model, o
                                     progress=stages), name)
     assert stages.entered == []
 
+
+@pytest.mark.parametrize("integrator, options, name", [
+    ("lsq", {"k": 2.0}, "k"),
+    ("lsq", {"mean_depth": 50.0}, "mean_depth"),  # the CLI: --mean-depth needs --K
+    ("dct", {"K": np.array([[30.0, 0, 12], [0, 30.0, 12], [0, 0, 1]])}, "method"),
+    ("bilateral", {"k": "sharp"}, "k"),
+    ("lsq", {"K": np.eye(2)}, "K"),
+    ("lsq", {"K": np.array([[30.0, 0, 12], [0, 30.0, 12], [0, 0, 1]]), "mean_depth": -1.0}, "mean_depth"),
+])
+def test_reconstruct_checks_the_integrate_options_before_any_work(stack, integrator, options, name):
+    """An integrate option the integrator does not take (k for lsq, mean_depth without K, K for
+    dct) was named only once the normals had been estimated, and the shape-aware decision made."""
+    stages = _Stages()
+    rejected(lambda: ps.reconstruct(stack, "lambertian-robust", integrator, integrate_options=options,
+                                    progress=stages), name)
+    assert stages.entered == []
+
 # ------------------------------------------------------------------ integrate stays a function
 
 

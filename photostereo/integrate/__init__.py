@@ -70,6 +70,7 @@ __all__ = [
     "BILATERAL_WEIGHTS_FROM", "integrate_bilateral",
     "PERSPECTIVE_GRAZING_COS", "PERSPECTIVE_WEIGHTS_FROM", "PERSPECTIVE_TOL", "PERSPECTIVE_STEP_REDUCTION",
     "PERSPECTIVE_REBUILD_EVERY", "MEAN_DEPTH_RANGE", "check_camera_matrix", "check_mean_depth",
+    "check_integrate_options",
     "log_depth_gradients", "integrate_perspective", "integrate_perspective_bilateral", "backproject",
     "camera_frame_height",
 ]
@@ -150,23 +151,78 @@ def integrate(
     dct False (1, 1)
     """
     check_type("progress", progress, Callable, "a callable progress(done, total)", optional=True)
+    function = _checked_method(method, K is not None, options)
     if K is not None:
-        perspective = {"lsq": integrate_perspective, "bilateral": integrate_perspective_bilateral}
-        if method not in perspective:
-            raise PhotostereoError(f"method: {method!r} with a camera matrix K is not one of "
-                                   f"{', '.join(PERSPECTIVE_METHODS)}")
-        function = perspective[method]
-        return function(normals, mask, K, progress=progress,
-                        **check_keywords(options, function, f"method {method!r} with K"))
-    functions = {"lsq": integrate_lsq, "dct": integrate_dct, "fc": integrate_fc,
-                 "bilateral": integrate_bilateral}
-    function = functions[check_option("method", method, METHODS)]
+        return function(normals, mask, K, progress=progress, **options)
     if method in ("dct", "fc"):
-        height, result = function(normals, mask, **check_keywords(options, function, f"method {method!r}"))
+        height, result = function(normals, mask, **options)
         if progress is not None:
             progress(1, 1)
         return height, result
-    return function(normals, mask, progress=progress, **check_keywords(options, function, f"method {method!r}"))
+    return function(normals, mask, progress=progress, **options)
+
+
+def check_integrate_options(method: str, options: dict | None = None, shape: tuple[int, int] | None = None) -> None:
+    """Check :func:`integrate`'s ``method`` and its ``options`` (``K`` among them) without integrating.
+
+    For a caller with work to do before the integration (:func:`photostereo.pipeline.reconstruct`'s
+    estimation), so that a wrong option is named before that work.
+
+    Parameters
+    ----------
+    method : str
+        One of :data:`METHODS` (with ``K``, of :data:`PERSPECTIVE_METHODS`).
+    options : dict, optional
+        Keyword arguments of :func:`integrate` (``K``, ``progress`` and the method's options).
+    shape : (int, int), optional
+        The (H, W) of the normals to come, against which ``K`` is checked
+        (:func:`check_camera_matrix`); ``mean_depth`` is checked by :func:`check_mean_depth`.
+
+    Raises
+    ------
+    PhotostereoError
+        Naming the first wrong one, as :func:`integrate` would.
+
+    References
+    ----------
+    .. [1] The error convention of the README, section "Python API" (one-line messages
+           naming the argument).
+
+    Examples
+    --------
+    >>> from photostereo.errors import PhotostereoError
+    >>> from photostereo.integrate import check_integrate_options
+    >>> check_integrate_options("bilateral", {"k": 2.0})
+    >>> try:
+    ...     check_integrate_options("lsq", {"k": 2.0})
+    ... except PhotostereoError as error:
+    ...     print(str(error).split(" (")[0])
+    k: not an option of method 'lsq'
+    """
+    options = dict(options or {})
+    K, progress = options.pop("K", None), options.pop("progress", None)
+    check_type("progress", progress, Callable, "a callable progress(done, total)", optional=True)
+    _checked_method(method, K is not None, options)
+    if K is not None and shape is not None:
+        check_camera_matrix(K, shape)
+    if options.get("mean_depth") is not None:
+        check_mean_depth(options["mean_depth"])
+
+
+def _checked_method(method: str, perspective: bool, options: dict):
+    """The function of ``method`` (of a pinhole camera where ``perspective``), its ``options`` checked."""
+    if perspective:
+        functions = {"lsq": integrate_perspective, "bilateral": integrate_perspective_bilateral}
+        if method not in functions:
+            raise PhotostereoError(f"method: {method!r} with a camera matrix K is not one of "
+                                   f"{', '.join(PERSPECTIVE_METHODS)}")
+        check_keywords(options, functions[method], f"method {method!r} with K")
+        return functions[method]
+    functions = {"lsq": integrate_lsq, "dct": integrate_dct, "fc": integrate_fc,
+                 "bilateral": integrate_bilateral}
+    function = functions[check_option("method", method, METHODS)]
+    check_keywords(options, function, f"method {method!r}")
+    return function
 
 
 class _CallableModule(types.ModuleType):
