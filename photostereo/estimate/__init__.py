@@ -51,8 +51,8 @@ __all__ = [
     "MODELS", "LAMBERTIAN_MODELS", "ROUGH_MODELS", "AUTO", "NormalEstimate", "PixelFit", "estimate_normals",
     "fit_lambertian", "fit_lambertian_robust", "fit_observations", "distrust_unseen_and_unlit",
     "LOW_SIGNAL_ALBEDO", "light_condition_number", "masked_observations", "masked_colour", "channel_albedo",
-    "predict", "IntensityFit", "refine_intensities", "scale_identifiability", "check_model_options", "check_model_keywords", "model_options", "check_estimate_options",
-    "options_used", "ROUGHNESS_JUDGED_MODELS",
+    "predict", "IntensityFit", "refine_intensities", "scale_identifiability", "check_estimate_options",
+    "ROUGHNESS_JUDGED_MODELS", "options_used", "check_model_options", "check_model_keywords", "model_options",
 ]
 
 
