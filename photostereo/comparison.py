@@ -432,11 +432,14 @@ def compare_models(
         0-based light to leave out and predict; "auto": the most oblique light;
         None: no held-out test. Needs at least 4 lights.
     budgets : sequence of int
-        Iteration limits at which the rough models are re-run for the
-        speed-accuracy curve (empty: only the default run of each model).
+        Iteration limits at which the models that iterate (the rough ones, auto unless
+        it chose a Lambertian model) are re-run for the speed-accuracy curve (empty:
+        only the default run of each model).
     estimate_options : dict, optional
         Passed to :func:`photostereo.estimate.estimate_normals` (e.g.
-        ``roughness_mode``, ``max_iter``).
+        ``roughness_mode``, ``max_iter``), to each model those it takes
+        (:func:`photostereo.estimate.model_options`: ``roughness_mode="pixel"``
+        reaches the rough models, not the Lambertian ones, which would refuse it).
     progress : callable, optional
         Called with a short text before each fit.
 
@@ -504,11 +507,12 @@ def _checked_held_out(stack: ImageStack, held_out) -> int | None:
 
 
 def _timed_fit(target: ImageStack, model: str, options: dict, **extra):
-    """One :func:`~photostereo.estimate.estimate_normals` run and its wall time in seconds."""
-    from photostereo.estimate import estimate_normals
+    """One :func:`~photostereo.estimate.estimate_normals` run and its wall time in seconds, given
+    those of the options shared by every model that ``model`` takes (it refuses the others)."""
+    from photostereo.estimate import estimate_normals, model_options
 
     start = time.perf_counter()
-    est = estimate_normals(target, model, **{**options, **extra})
+    est = estimate_normals(target, model, **{**model_options(model, options), **extra})
     return est, time.perf_counter() - start
 
 
@@ -545,16 +549,18 @@ def _model_runs(stack: ImageStack, estimates: dict, seconds: dict, grey, usable,
 
 def _speed_accuracy(stack: ImageStack, comparison: Comparison, budgets, options: dict, grey, usable,
                     valid_everywhere, say) -> list[dict]:
-    """The speed-accuracy points: each model's default run, and each rough model re-run
-    at every iteration budget (scored by angular error, or RMS residual without truth)."""
-    from photostereo.estimate import LAMBERTIAN_MODELS
+    """The speed-accuracy points: each model's default run, and each model that iterates (not
+    auto's choice of a Lambertian one) re-run at every iteration budget (scored by angular error,
+    or RMS residual without truth)."""
+    from photostereo.estimate import LAMBERTIAN_MODELS, options_used
     from photostereo.evaluate import angular_error, error_statistics
 
     points = []
     for run in comparison.runs:
         points.append({"model": run.model, "max_iter": None,
                        "seconds": run.timings["wall"], "value": comparison.score(run)})
-        if _fitted_model(run.model, run.estimate) in LAMBERTIAN_MODELS:
+        iterates = options_used(run.model, loss=options.get("loss", "l2"))["max_iter"]
+        if not iterates or _fitted_model(run.model, run.estimate) in LAMBERTIAN_MODELS:
             continue
         for budget in budgets:
             say(f"fitting {run.model} with at most {budget} iterations")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import doctest
 import importlib
@@ -91,6 +92,94 @@ def test_image_stack_refuses_lights_and_images_that_lie(stack, change, words):
     message = rejected(lambda: ps.ImageStack(**{**fields, **change(stack)}), next(iter(change(stack))))
     assert words in message
 
+
+@pytest.mark.parametrize("model, options, name, words", [
+    ("lambertian", {"roughness_mode": "pixel"}, "roughness_mode", "model='lambertian' fits none"),
+    ("lambertian-robust", {"roughness_mode": "region", "regions": np.zeros((24, 24), int)}, "roughness_mode",
+     "model='lambertian-robust' fits none"),
+    ("auto", {"roughness_mode": "pixel"}, "roughness_mode", "auto chooses its own"),
+    ("fujii+specular", {"roughness_mode": "pixel"}, "roughness_mode",
+     "model='fujii+specular' always fits one for the scene"),
+    ("lambertian-robust", {"roughness_evidence": False}, "roughness_evidence", "model='lambertian-robust' fits none"),
+    ("lambertian+specular", {"roughness_evidence": False}, "roughness_evidence",
+     "model='lambertian+specular' fits none"),
+    ("auto", {"roughness_evidence": False}, "roughness_evidence", "auto decides by the same rules"),
+    ("oren-nayar", {"roughness_mode": "pixel", "roughness_evidence": False}, "roughness_evidence",
+     "roughness_mode='pixel' fits one per pixel"),
+])
+def test_roughness_options_the_model_would_ignore_are_refused(stack, model, options, name, words):
+    """They were dropped without a word: estimate_normals(stack, "lambertian", roughness_mode="pixel")
+    returned the plain Lambertian estimate, as the CLI's --roughness-mode refuses to."""
+    assert words in rejected(lambda: ps.estimate_normals(stack, model, **options), name)
+
+
+def test_roughness_defaults_given_explicitly_are_taken(stack):
+    """The defaults, spelled out, change nothing (the CLI passes roughness_mode="scene" to every model)."""
+    plain = ps.estimate_normals(stack, "lambertian-robust")
+    spelled = ps.estimate_normals(stack, "lambertian-robust", roughness_mode="scene", roughness_evidence=True)
+    assert np.array_equal(plain.normals, spelled.normals, equal_nan=True)
+    rough = ps.estimate_normals(stack, "oren-nayar", roughness_mode="pixel", roughness_evidence=True)
+    assert rough.roughness[stack.mask].std() > 0  # one per pixel
+
+@pytest.mark.parametrize("model", ["lambertian", "lambertian-robust", "lambertian+specular"])
+def test_an_iteration_limit_the_model_would_ignore_is_refused(stack, model):
+    """max_iter=5 for a model that does not iterate returned its estimate as without it, where
+    the CLI refuses --max-iter."""
+    message = rejected(lambda: ps.estimate_normals(stack, model, max_iter=5), "max_iter")
+    assert f"model={model!r} takes no iteration limit" in message
+
+
+def test_an_iteration_limit_the_model_uses_is_taken(stack):
+    """A robust loss iterates: there max_iter is the IRLS limit (and None, the default, is taken anywhere)."""
+    rough = sy.render(sy.sphere((24, 24)), sy.grid_lights(4, 3), model="oren-nayar", roughness=0.5).to_stack()
+    free = ps.estimate_normals(rough, "lambertian-robust", loss="cauchy")  # the misfit is reweighted
+    limited = ps.estimate_normals(rough, "lambertian-robust", loss="cauchy", max_iter=1)
+    assert free.iterations[free.valid].max() > 1 and limited.iterations[limited.valid].max() == 1
+    assert np.array_equal(ps.estimate_normals(stack, "lambertian", max_iter=None).normals,
+                          ps.estimate_normals(stack, "lambertian").normals, equal_nan=True)
+
+class _Stages:
+    """A progress reporter that records the stages entered."""
+
+    def __init__(self):
+        self.entered = []
+
+    def stage(self, name, what):
+        self.entered.append(name)
+        return contextlib.nullcontext()
+
+
+@pytest.mark.parametrize("model, options, name", [
+    ("lambertian-robust", {"loss": "huber"}, "loss"),
+    ("lambertian", {"loss": "cauchy"}, "loss"),
+    ("oren-nayar", {"max_iter": 0}, "max_iter"),
+    ("lambertian-robust", {"roughness_mode": "pixel"}, "roughness_mode"),
+    ("lambertian-robust", {"trim": (0.6, 0.5)}, "trim"),
+])
+def test_reconstruct_checks_the_estimate_options_before_any_work(stack, model, options, name):
+    """With refine_intensities=True a bad estimate option (loss="huber") was named only after
+    the per-light intensities had been fitted (the refinement, then estimate_normals' check)."""
+    stages = _Stages()
+    rejected(lambda: ps.reconstruct(stack, model, refine_intensities=True, estimate_options=options,
+                                    progress=stages), name)
+    assert stages.entered == []
+
+
+@pytest.mark.parametrize("integrator, options, name", [
+    ("lsq", {"k": 2.0}, "k"),
+    ("lsq", {"mean_depth": 50.0}, "mean_depth"),  # the CLI: --mean-depth needs --K
+    ("dct", {"K": np.array([[30.0, 0, 12], [0, 30.0, 12], [0, 0, 1]])}, "method"),
+    ("bilateral", {"k": "sharp"}, "k"),
+    ("lsq", {"K": np.eye(2)}, "K"),
+    ("lsq", {"K": np.array([[30.0, 0, 12], [0, 30.0, 12], [0, 0, 1]]), "mean_depth": -1.0}, "mean_depth"),
+])
+def test_reconstruct_checks_the_integrate_options_before_any_work(stack, integrator, options, name):
+    """An integrate option the integrator does not take (k for lsq, mean_depth without K, K for
+    dct) was named only once the normals had been estimated, and the shape-aware decision made."""
+    stages = _Stages()
+    rejected(lambda: ps.reconstruct(stack, "lambertian-robust", integrator, integrate_options=options,
+                                    progress=stages), name)
+    assert stages.entered == []
 
 # ------------------------------------------------------------------ integrate stays a function
 

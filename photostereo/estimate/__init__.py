@@ -7,12 +7,21 @@ a stack's masked pixels to them, tile by tile, and back to (H, W) maps.
 
 from __future__ import annotations
 
+import inspect
 import time
 from collections.abc import Callable
 
 import numpy as np
 
-from photostereo.conventions import check_array, check_int, check_number, check_option, check_type, to_grey
+from photostereo.conventions import (
+    check_array,
+    check_int,
+    check_keywords,
+    check_number,
+    check_option,
+    check_type,
+    to_grey,
+)
 from photostereo.errors import PhotostereoError
 from photostereo.estimate._result import NormalEstimate, PixelFit
 from photostereo.estimate.intensities import IntensityFit, refine_intensities, scale_identifiability
@@ -25,7 +34,7 @@ from photostereo.estimate.lambertian import (
     warn_clipped_at_one,
 )
 from photostereo.estimate.observations import observation_counts
-from photostereo.estimate.specular import SPECULAR_MODELS
+from photostereo.estimate.specular import ROUGH_SPECULAR_MODELS, SPECULAR_MODELS
 from photostereo.reflectance import LINEAR_IN_ALBEDO
 from photostereo.scratch import scratch_scope
 from photostereo.stack import ImageStack
@@ -42,7 +51,8 @@ __all__ = [
     "MODELS", "LAMBERTIAN_MODELS", "ROUGH_MODELS", "AUTO", "NormalEstimate", "PixelFit", "estimate_normals",
     "fit_lambertian", "fit_lambertian_robust", "fit_observations", "distrust_unseen_and_unlit",
     "LOW_SIGNAL_ALBEDO", "light_condition_number", "masked_observations", "masked_colour", "channel_albedo",
-    "predict", "IntensityFit", "refine_intensities", "scale_identifiability",
+    "predict", "IntensityFit", "refine_intensities", "scale_identifiability", "check_estimate_options",
+    "ROUGHNESS_JUDGED_MODELS", "options_used", "check_model_options", "check_model_keywords", "model_options",
 ]
 
 
@@ -427,8 +437,7 @@ def estimate_normals(
     oren-nayar 0.0
     """
     _check_arguments(stack, model, roughness_mode, regions, max_iter, tile_pixels, progress, trim, loss, exclude,
-                     decision_progress)
-    check_type("roughness_evidence", roughness_evidence, (bool, np.bool_), "True or False")
+                     decision_progress, roughness_evidence)
     with scratch_scope():  # the stages hand their big temporaries on (photostereo.scratch)
         return _estimate(stack, model, roughness_mode, regions, max_iter, tile_pixels, progress, trim, loss,
                          exclude, decision_progress, roughness_evidence)
@@ -464,8 +473,50 @@ def _estimate(stack, model, roughness_mode, regions, max_iter, tile_pixels, prog
     return estimate
 
 
+def check_estimate_options(stack: ImageStack, model: str = AUTO, options: dict | None = None) -> None:
+    """Check the arguments of ``estimate_normals(stack, model, **options)`` without running it.
+
+    For a caller with work to do before the estimate (:func:`photostereo.pipeline.reconstruct`'s
+    intensity refinement), so that a wrong option is named before that work.
+
+    Parameters
+    ----------
+    stack : ImageStack
+    model : str
+    options : dict, optional
+        Keyword arguments of :func:`estimate_normals`.
+
+    Raises
+    ------
+    PhotostereoError
+        Naming the first wrong argument, as :func:`estimate_normals` would.
+
+    References
+    ----------
+    .. [1] The error convention of the README, section "Python API" (one-line messages
+           naming the argument).
+
+    Examples
+    --------
+    >>> from photostereo import synthetic
+    >>> from photostereo.errors import PhotostereoError
+    >>> from photostereo.estimate import check_estimate_options
+    >>> stack = synthetic.render(synthetic.sphere((8, 8)), synthetic.ring_lights(6)).to_stack()
+    >>> check_estimate_options(stack, "lambertian-robust", {"loss": "cauchy"})
+    >>> try:
+    ...     check_estimate_options(stack, "lambertian-robust", {"loss": "huber"})
+    ... except PhotostereoError as error:
+    ...     print(error)
+    loss: 'huber' is not one of l2, cauchy, tukey
+    """
+    check_keywords(options or {}, estimate_normals, "estimate_normals")
+    bound = inspect.signature(estimate_normals).bind(stack, model, **(options or {}))
+    bound.apply_defaults()
+    _check_arguments(**bound.arguments)
+
+
 def _check_arguments(stack, model, roughness_mode, regions, max_iter, tile_pixels, progress, trim, loss,
-                     exclude, decision_progress) -> None:
+                     exclude, decision_progress, roughness_evidence) -> None:
     """Raise a :class:`PhotostereoError` naming the first wrong argument of :func:`estimate_normals`."""
     check_type("stack", stack, ImageStack, "an ImageStack (photostereo.load_stack or ImageStack.from_arrays)")
     check_option("model", model, MODELS)
@@ -494,6 +545,218 @@ def _check_arguments(stack, model, roughness_mode, regions, max_iter, tile_pixel
                                "trim with 'lambertian-robust' or another model")
     if model in ROUGH_MODELS and roughness_mode == "region" and regions is None:
         raise PhotostereoError("regions: roughness_mode='region' needs a region map")
+    if trim is not None:
+        from photostereo.estimate.observations import check_trim
+
+        check_trim(trim)
+    check_type("roughness_evidence", roughness_evidence, (bool, np.bool_), "True or False")
+    check_model_keywords(model, {"roughness_mode": roughness_mode, "roughness_evidence": roughness_evidence,
+                                 "max_iter": max_iter, "loss": loss})
+
+
+ROUGHNESS_JUDGED_MODELS = ROUGH_MODELS + ROUGH_SPECULAR_MODELS
+"""The models whose one roughness for the scene ``roughness_evidence`` judges."""
+
+
+def options_used(model: str, roughness_mode: str = "scene", loss: str = "l2") -> dict:
+    """Which of the options that only some models take ``model`` uses.
+
+    Parameters
+    ----------
+    model : str
+        One of :data:`MODELS`.
+    roughness_mode : str
+        The roughness mode it is fitted in (``"scene"`` by default).
+    loss : str
+        Its loss (``"l2"`` by default; a robust loss iterates).
+
+    Returns
+    -------
+    used : dict
+        ``roughness_mode`` (the rough models), ``roughness_evidence`` (one roughness
+        for the scene, of the models in :data:`ROUGHNESS_JUDGED_MODELS`), ``max_iter``
+        (the rough models, auto and a robust loss): True where the model uses the
+        option, False where it ignores it.
+
+    References
+    ----------
+    .. [1] The options of the README, section "Python API" (:func:`estimate_normals`).
+
+    Examples
+    --------
+    >>> from photostereo.estimate import options_used
+    >>> options_used("lambertian-robust")
+    {'roughness_mode': False, 'roughness_evidence': False, 'max_iter': False}
+    >>> options_used("oren-nayar", "pixel")
+    {'roughness_mode': True, 'roughness_evidence': False, 'max_iter': True}
+    >>> options_used("lambertian-robust", loss="cauchy")["max_iter"]
+    True
+    """
+    one_for_the_scene = model in ROUGH_SPECULAR_MODELS or (model in ROUGH_MODELS and roughness_mode == "scene")
+    return {"roughness_mode": model in ROUGH_MODELS, "roughness_evidence": one_for_the_scene,
+            "max_iter": model in ROUGH_MODELS + (AUTO,) or loss != "l2"}
+
+
+def check_model_options(model: str, *, roughness_mode: str | None = None, roughness_evidence: bool | None = None,
+                        max_iter: int | None = None, loss: str = "l2", flags: bool = False) -> None:
+    """Refuse an option that ``model`` would ignore; the one rule of :func:`estimate_normals` and the CLI.
+
+    Parameters
+    ----------
+    model : str
+        One of :data:`MODELS`.
+    roughness_mode : str or None
+        A roughness mode asked for; None where it is not (:func:`estimate_normals`
+        passes its default ``"scene"`` as None: the CLI gives ``"scene"`` to every model).
+    roughness_evidence : bool or None
+        Whether the evidence rule was asked for or against; None where it is not
+        (:func:`estimate_normals` passes its default True as None).
+    max_iter : int or None
+        An iteration limit asked for; None where it is not (the default).
+    loss : str
+        The loss the model is fitted with (a robust one iterates).
+    flags : bool
+        Name the options as the command line does (``--roughness-mode``, ``--model
+        lambertian``) rather than as keywords (``roughness_mode``, ``model='lambertian'``).
+
+    Raises
+    ------
+    PhotostereoError
+        Naming the option and why the model would ignore it.
+
+    References
+    ----------
+    .. [1] The error convention of the README, section "Python API" (one-line messages
+           naming the argument).
+
+    Examples
+    --------
+    >>> from photostereo.errors import PhotostereoError
+    >>> from photostereo.estimate import check_model_options
+    >>> check_model_options("oren-nayar", roughness_mode="pixel")
+    >>> try:
+    ...     check_model_options("lambertian", roughness_mode="pixel", flags=True)
+    ... except PhotostereoError as error:
+    ...     print(str(error).split("; ")[1])
+    --model lambertian fits none
+    """
+    ignored = _ignored_model_option(model, roughness_mode, roughness_evidence, max_iter, loss, flags)
+    if ignored is not None:
+        raise PhotostereoError(ignored[1])
+
+
+def check_model_keywords(model: str, options: dict) -> None:
+    """:func:`check_model_options` of :func:`estimate_normals`' keywords, whose defaults are taken anywhere.
+
+    For the estimators that take its options (:func:`estimate_normals`,
+    :func:`photostereo.tiles.estimate_in_tiles`, :func:`photostereo.distributed.estimate_on_dask`):
+    ``roughness_mode="scene"``, ``roughness_evidence=True`` and ``max_iter=None`` are not asked
+    for, as the CLI's options left out.
+
+    Parameters
+    ----------
+    model : str
+        One of :data:`MODELS`.
+    options : dict
+        Keyword arguments of :func:`estimate_normals` (others are not looked at).
+
+    Raises
+    ------
+    PhotostereoError
+        Naming the keyword that ``model`` would ignore.
+
+    References
+    ----------
+    .. [1] The error convention of the README, section "Python API" (one-line messages
+           naming the argument).
+
+    Examples
+    --------
+    >>> from photostereo.errors import PhotostereoError
+    >>> from photostereo.estimate import check_model_keywords
+    >>> check_model_keywords("lambertian", {"roughness_mode": "scene", "max_iter": None})
+    >>> try:
+    ...     check_model_keywords("lambertian", {"max_iter": 5})
+    ... except PhotostereoError as error:
+    ...     print(str(error).split(";")[0])
+    max_iter: model='lambertian' takes no iteration limit
+    """
+    check_model_options(model, **_given_model_options(**options))
+
+
+def model_options(model: str, options: dict) -> dict:
+    """The :func:`estimate_normals` options that ``model`` takes: ``options`` less those it would ignore.
+
+    For running several models with one set of options (:func:`photostereo.comparison.compare_models`),
+    where :func:`estimate_normals` refuses, by :func:`check_model_options`, an option its model ignores.
+
+    Parameters
+    ----------
+    model : str
+        One of :data:`MODELS`.
+    options : dict
+        Keyword arguments of :func:`estimate_normals`.
+
+    Returns
+    -------
+    options : dict
+        A copy, without the options ``model`` would ignore (which leaves it their defaults).
+
+    References
+    ----------
+    .. [1] The comparison of the README, section "Using it" (``photostereo compare``).
+
+    Examples
+    --------
+    >>> from photostereo.estimate import model_options
+    >>> model_options("lambertian", {"roughness_mode": "pixel", "tile_pixels": 512})
+    {'tile_pixels': 512}
+    >>> model_options("oren-nayar", {"roughness_mode": "pixel"})
+    {'roughness_mode': 'pixel'}
+    """
+    kept = dict(options)
+    while (ignored := _ignored_model_option(model, **_given_model_options(**kept))) is not None:
+        del kept[ignored[0]]
+    return kept
+
+
+def _given_model_options(*, roughness_mode: str = "scene", roughness_evidence: bool = True, max_iter=None,
+                         loss: str = "l2", **_) -> dict:
+    """:func:`check_model_options`' arguments from :func:`estimate_normals`' keywords: a default
+    (``"scene"``, True, None) is not asked for, as the CLI's options left out."""
+    return {"roughness_mode": None if roughness_mode == "scene" else roughness_mode,
+            "roughness_evidence": None if roughness_evidence else False, "max_iter": max_iter, "loss": loss}
+
+
+def _spelled(name: str, value=None, flags: bool = False) -> str:
+    """An option (with its value) as a keyword, ``model='lambertian'``, or as a flag, ``--model lambertian``."""
+    if flags:
+        return f"--{name.replace('_', '-')}" + ("" if value is None else f" {value}")
+    return name if value is None else f"{name}={value!r}"
+
+
+def _ignored_model_option(model: str, roughness_mode, roughness_evidence, max_iter, loss: str = "l2",
+                          flags: bool = False):
+    """(name, message) of the first option given (not None) that ``model`` would ignore, or None."""
+    named = _spelled("model", model, flags)
+    used = options_used(model, roughness_mode or "scene", loss)
+    if roughness_mode is not None and not used["roughness_mode"]:
+        chosen = ("auto chooses its own" if model == AUTO
+                  else f"{named} always fits one for the scene" if model in ROUGH_SPECULAR_MODELS
+                  else f"{named} fits none")
+        return "roughness_mode", (f"{_spelled('roughness_mode', flags=flags)}: sets the roughness of the rough "
+                                  f"models ({', '.join(ROUGH_MODELS)}); {chosen}")
+    if roughness_evidence is not None and not used["roughness_evidence"]:
+        chosen = ("auto decides by the same rules" if model == AUTO
+                  else f"{_spelled('roughness_mode', roughness_mode, flags)} fits one per {roughness_mode}"
+                  if model in ROUGH_MODELS else f"{named} fits none")
+        return "roughness_evidence", (f"{_spelled('roughness_evidence', flags=flags)}: judges the one roughness "
+                                      f"for the scene of the rough models ({', '.join(ROUGHNESS_JUDGED_MODELS)}); "
+                                      f"{chosen}")
+    if max_iter is not None and not used["max_iter"]:
+        return "max_iter", (f"{_spelled('max_iter', flags=flags)}: {named} takes no iteration limit; it is for "
+                            f"the rough models, auto and a robust {_spelled('loss', flags=flags)}")
+    return None
 
 
 def _observations_to_fit(stack: ImageStack, model: str, intensities: np.ndarray, usable: np.ndarray, trim, loss,
