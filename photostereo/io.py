@@ -54,7 +54,7 @@ __all__ = [
     "build_stack", "bit_depth_of", "read_npy", "read_normals_mat", "StackFiles", "read_uw_listing",
     "find_folder_mask", "natural_order", "list_folder_images", "find_stack_files", "load_files", "load_diligent",
     "load_uw", "load_folder", "load_stack", "atomic_directory", "atomic_path", "write_image",
-    "write_npy", "write_json", "write_diligent"
+    "write_npy", "write_json", "finite_json", "write_diligent"
 ]
 
 
@@ -3074,16 +3074,32 @@ def write_npy(path, array: np.ndarray) -> None:
             np.save(fh, np.asarray(array))
 
 
-def _finite_json(value):
-    """``value`` with NumPy scalars and arrays as Python values and every NaN or infinity as None."""
+def finite_json(value):
+    """``value`` with NumPy scalars and arrays as Python values and every NaN or infinity as None.
+
+    Strict JSON has no NaN (``json.dumps`` writes ``NaN``, which other readers refuse), so
+    :func:`write_json` and ``report.json`` write a missing figure as null.
+
+    References
+    ----------
+    .. [1] Bray, T. (ed.) (2017). The JavaScript Object Notation (JSON) Data Interchange
+           Format. RFC 8259 (numbers: no NaN or infinity).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from photostereo.io import finite_json
+    >>> finite_json({"mean": np.float32(0.5), "range": np.array([np.nan, 2.0]), "n": np.int64(3)})
+    {'mean': 0.5, 'range': [None, 2.0], 'n': 3}
+    """
     if isinstance(value, dict):
-        return {key: _finite_json(item) for key, item in value.items()}
+        return {key: finite_json(item) for key, item in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_finite_json(item) for item in value]
+        return [finite_json(item) for item in value]
     if isinstance(value, np.ndarray):
-        return _finite_json(value.tolist())
+        return finite_json(value.tolist())
     if isinstance(value, np.generic):
-        return _finite_json(value.item())
+        return finite_json(value.item())
     if isinstance(value, float) and not math.isfinite(value):
         return None
     return value
@@ -3116,13 +3132,13 @@ def write_json(path, data) -> None:
     >>> tmp.cleanup()
     """
 
-    def default(obj):  # NumPy values are converted by _finite_json already
+    def default(obj):  # NumPy values are converted by finite_json already
         if isinstance(obj, Path):
             return str(obj)
         raise TypeError(f"not JSON serialisable: {type(obj)}")
 
     with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(_finite_json(data), indent=2, default=default, allow_nan=False) + "\n")
+        tmp.write_text(json.dumps(finite_json(data), indent=2, default=default, allow_nan=False) + "\n")
 
 
 def write_diligent(folder, raw_images, light_directions, light_intensities=None, mask=None,

@@ -91,7 +91,7 @@ def stack_summary(stack) -> dict:
 def _jsonable(value):
     """The report's values as JSON: dataclasses as dicts, arrays of more than 16 values and
     callables left out, the rest as :func:`photostereo.io.write_json` writes it."""
-    from photostereo.io import _finite_json
+    from photostereo.io import finite_json
 
     if dataclasses.is_dataclass(value):
         value = {f.name: getattr(value, f.name) for f in dataclasses.fields(value)}
@@ -100,7 +100,7 @@ def _jsonable(value):
                 if not (isinstance(v, np.ndarray) and v.size > 16) and not callable(v)}
     if isinstance(value, (list, tuple)):
         return [_jsonable(v) for v in value]
-    return _finite_json(value)  # NumPy values unwrapped, NaN and infinities as None
+    return finite_json(value)  # NumPy values unwrapped, NaN and infinities as None
 
 
 def describe_file(name: str) -> str:
