@@ -22,7 +22,7 @@ import sys
 import time
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
-__all__ = ["PATHS", "warm_up"]
+__all__ = ["PATHS", "warm_up_runs", "warm_up"]
 
 
 PATHS = (
@@ -37,6 +37,29 @@ PATHS = (
     ("fujii+specular", "fc"),
 )
 """(model, integrator) pairs reconstructed; together they reach every compiled kernel."""
+
+
+def warm_up_runs() -> list[tuple[str, str, dict]]:
+    """The (model, integrator, estimate options) of :func:`warm_up`'s reconstructions of
+    :data:`PATHS`: the rough models per scene and per pixel, the others with their defaults
+    (``reconstruct`` refuses a roughness mode that a model would ignore).
+
+    References
+    ----------
+    .. [1] Numba's on-disk cache of compiled functions (``cache=True``),
+           https://numba.readthedocs.io.
+
+    Examples
+    --------
+    >>> from photostereo.precompile import warm_up_runs
+    >>> [run for run in warm_up_runs() if run[0] == "oren-nayar"]
+    [('oren-nayar', 'bilateral', {'roughness_mode': 'scene'}), ('oren-nayar', 'bilateral', {'roughness_mode': 'pixel'})]
+    """
+    from photostereo.estimate import options_used
+
+    return [(model, integrator, {"roughness_mode": mode} if mode else {})
+            for model, integrator in PATHS
+            for mode in (("scene", "pixel") if options_used(model)["roughness_mode"] else (None,))]
 
 
 def warm_up(shape: tuple[int, int] = (40, 40)) -> float:
@@ -77,10 +100,8 @@ def warm_up(shape: tuple[int, int] = (40, 40)) -> float:
                              noise=0.001, bit_depth=16, seed=1)
     stack = scene.to_stack()
     _warm_loading(scene)
-    for model, integrator in PATHS:
-        for roughness_mode in ("scene", "pixel") if model not in ("auto", "lambertian") else ("scene",):
-            reconstruct(stack, model, integrator, estimate_options={"roughness_mode": roughness_mode},
-                        make_mesh=False)
+    for model, integrator, options in warm_up_runs():
+        reconstruct(stack, model, integrator, estimate_options=options, make_mesh=False)
     # the weighted normal equations of --loss (numba compiles them apart: float weights, not flags)
     reconstruct(stack, "oren-nayar", "lsq", estimate_options={"loss": "cauchy"}, make_mesh=False)
     # the shape-aware passes' compiled shadow march and one bounce: the default's decision
