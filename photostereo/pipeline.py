@@ -10,7 +10,7 @@ import numpy as np
 
 from photostereo.conventions import check_option, check_type, shown
 from photostereo.errors import PhotostereoError
-from photostereo.estimate import AUTO, MODELS, NormalEstimate, check_estimate_options, estimate_normals
+from photostereo.estimate import AUTO, MODELS, NormalEstimate, check_estimate_options, estimate_normals, model_options
 from photostereo.evaluate import angular_error, error_statistics
 from photostereo.stack import ImageStack
 
@@ -362,7 +362,8 @@ def _first_choice(est: NormalEstimate, model: str, options: dict) -> tuple[str, 
     trimming = selection.get("trimming") or {}
     if est.info["model"] == "lambertian-robust" and trimming.get("richer_predicts_better"):
         kept["trim"] = tuple(trimming["trim"])
-    return est.info["model"], kept
+    # auto's own options (max_iter, a roughness mode) that the chosen model does not take
+    return est.info["model"], model_options(est.info["model"], kept)
 
 
 def shape_aware_passes(stack: ImageStack, est: NormalEstimate, model: str, estimate_options: dict,

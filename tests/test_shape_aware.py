@@ -259,3 +259,17 @@ def test_the_passes_keep_the_record_of_autos_choice():
     assert len(aware.info["shape_aware"]["passes"]) >= 2 and aware.info["model"] == first.info["model"]
     assert aware.info["selection"]["decision"] == first.info["selection"]["decision"]
     assert aware.info["selection"]["summary"] == first.info["selection"]["summary"]
+
+
+@pytest.mark.parametrize("roughness", [0.0, 0.3])
+def test_autos_own_options_are_not_passed_to_a_model_that_ignores_them(tmp_path, roughness):
+    """auto takes max_iter; the passes fit the model it chose with auto's options, and one that
+    does not iterate (robust Lambertian, on a smooth sphere) now refuses max_iter: the run
+    stopped with an error after its first estimate."""
+    stack = sy.render(sy.sphere((24, 24)), sy.ring_lights(8, polar_deg=45.0), model="oren-nayar",
+                      roughness=roughness, noise=0.002, seed=1).to_stack()
+    aware = reconstruct(stack, "auto", estimate_options={"max_iter": 20}, shape_aware="shadows",
+                        make_mesh=False).estimate
+    assert len(aware.info["shape_aware"]["passes"]) >= 2
+    assert (aware.info["model"] == "lambertian-robust") == (roughness == 0.0)
+    assert np.isfinite(aware.normals[stack.mask]).all()
