@@ -46,8 +46,8 @@ def warm_up_runs() -> list[tuple[str, str, dict]]:
 
     References
     ----------
-    .. [1] Numba's on-disk cache of compiled functions (``cache=True``),
-           https://numba.readthedocs.io.
+    .. [1] The set-up of the README, section "Quick start" (``make install`` runs
+           ``python -m photostereo.precompile``).
 
     Examples
     --------
