@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from photostereo.cli.main import SUBCOMMANDS
+from photostereo.cli.numbers import number
 
 
 def register(subparsers) -> None:
@@ -37,10 +38,10 @@ def register(subparsers) -> None:
                         "does an object's")
     p.add_argument("--refine-directions", action="store_true",
                    help="refine the directions on the matte sphere too (Lambertian fit)")
-    p.add_argument("--min-contrast", type=float, default=0.1, metavar="F",
+    p.add_argument("--min-contrast", action=number(float), default=0.1, metavar="F",
                    help="least highlight peak above the sphere's median, fraction of the sensor's full scale "
                         "(its white level in 16-bit files of fewer bits; default: %(default)s)")
-    p.add_argument("--max-saturated", type=float, default=0.01, metavar="F",
+    p.add_argument("--max-saturated", action=number(float), default=0.01, metavar="F",
                    help="most saturated highlight pixels, fraction of the sphere's area (default: %(default)s)")
     p.add_argument("--force", action="store_true", help="replace a non-empty OUTDIR")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
@@ -132,6 +133,7 @@ def run(args) -> int:
 
 def _focal_length(value: str | None):
     """``--focal-length``: None (orthographic), ``"auto"`` or a positive number of pixels."""
+    from photostereo.cli.numbers import plain_number
     from photostereo.errors import PhotostereoError
 
     if value is None or value == "orthographic":
@@ -139,8 +141,8 @@ def _focal_length(value: str | None):
     if value == "auto":
         return value
     try:
-        focal = float(value)
-    except ValueError:
+        focal = plain_number(value, "--focal-length")
+    except PhotostereoError:
         raise PhotostereoError(f"--focal-length: expected a number of pixels, 'auto' or 'orthographic', "
                                f"got {value!r}") from None
     if not 0 < focal < np.inf:

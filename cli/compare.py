@@ -25,12 +25,13 @@ def _model_list(text: str) -> list[str]:
 
 
 def _int_list(text: str, option: str) -> list[int]:
+    from photostereo.cli.numbers import plain_number
     from photostereo.errors import PhotostereoError
 
     try:
-        return [int(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise PhotostereoError(f"{option}: expected comma-separated integers, got {text!r}") from None
+        return [plain_number(v, option, int) for v in text.split(",") if v]
+    except PhotostereoError as exc:
+        raise PhotostereoError(f"{exc} in {text!r}: expected comma-separated integers") from None
 
 
 def register(subparsers) -> None:
@@ -73,13 +74,14 @@ def _checked(option: str, check, value):
 
 def _held_out_choice(text: str):
     """'auto', None ('none') or a 1-based light number, checked before any work."""
+    from photostereo.cli.numbers import plain_number
     from photostereo.errors import PhotostereoError
 
     if text in ("auto", "none"):
         return None if text == "none" else "auto"
     try:
-        return int(text)
-    except ValueError:
+        return plain_number(text, "--held-out", int)
+    except PhotostereoError:
         raise PhotostereoError(f"--held-out: expected a light number, 'auto' or 'none', got {text!r}") from None
 
 

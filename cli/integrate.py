@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from photostereo.cli.main import SUBCOMMANDS
+from photostereo.cli.numbers import number
 from photostereo.cli.progress import warn_integration_parts, warn_integration_unconverged
 from photostereo.errors import PhotostereoError, PhotostereoWarning
 
@@ -41,9 +42,9 @@ def register(subparsers) -> None:
     p.add_argument("--K", metavar="FILE",
                    help="3x3 camera matrix (OpenCV layout, text or .npy) for a perspective camera: depth by "
                         "integrating log-depth (--method lsq or bilateral), mesh vertices back-projected")
-    p.add_argument("--mean-depth", type=float, metavar="D",
+    p.add_argument("--mean-depth", action=number(float), metavar="D",
                    help="with --K: the mean depth over the mask, which the normals cannot tell (default: fx)")
-    p.add_argument("--k", type=float, metavar="K",
+    p.add_argument("--k", action=number(float), metavar="K",
                    help="bilateral: sigmoid sharpness in 1/pixel^2; larger finds smaller jumps (default: 2)")
     p.add_argument("--key", default="Normal_gt", help="variable name in a .mat file (default: %(default)s)")
     p.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="output folder (created)")

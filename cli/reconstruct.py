@@ -8,6 +8,7 @@ from contextlib import ExitStack
 from pathlib import Path
 
 from photostereo.cli.main import SUBCOMMANDS
+from photostereo.cli.numbers import number
 from photostereo.cli.progress import (Progress, warn_integration_parts, warn_integration_unconverged,
                                       warn_mirrored_truth, warn_unconverged)
 
@@ -21,7 +22,7 @@ def add_stack_arguments(parser) -> None:
     parser.add_argument("--intensities", metavar="FILE", help="per-light (and per-channel) intensities file")
     parser.add_argument("--mask", metavar="FILE", help="mask image (white = object)")
     parser.add_argument("--srgb", action="store_true", help="linearise sRGB-encoded 8-bit images")
-    parser.add_argument("--white-level", type=float, metavar="N", default=None,
+    parser.add_argument("--white-level", action=number(float), metavar="N", default=None,
                         help="raw value at which the sensor clips, e.g. 15359 for 14-bit data after a black level "
                              "of 1024 (default: 65535, or the full scale of a 10-16 bit sensor the 16-bit values "
                              "top out at)")
@@ -44,7 +45,7 @@ def register(subparsers) -> None:
     p.add_argument("--K", metavar="FILE",
                    help="3x3 camera matrix (OpenCV layout, text or .npy) for a perspective camera: depth by "
                         "integrating log-depth (--integrator lsq or bilateral), mesh vertices back-projected")
-    p.add_argument("--mean-depth", type=float, metavar="D",
+    p.add_argument("--mean-depth", action=number(float), metavar="D",
                    help="with --K: the mean depth over the mask, which the normals cannot tell (default: fx)")
     p.add_argument("--roughness-mode", choices=("scene", "pixel"),
                    help="rough models: one roughness for the scene or one per pixel (default: scene; auto "
@@ -53,7 +54,7 @@ def register(subparsers) -> None:
                    help="rough models with one roughness for the scene: keep the fitted roughness only where "
                         "the data are evidence of it by auto's rules, else fit at roughness 0 and say why in "
                         "report.json (required, the default), or keep it always (ignored)")
-    p.add_argument("--max-iter", type=int, metavar="N",
+    p.add_argument("--max-iter", action=number(int), metavar="N",
                    help="iteration limit of the rough solvers, auto's and a robust --loss's")
     p.add_argument("--trim", nargs="?", const="0.1,0.5", metavar="DARK,BRIGHT",
                    help="fit each pixel without the darkest and brightest fractions of its observations "
@@ -78,7 +79,7 @@ def register(subparsers) -> None:
     p.add_argument("--memory", metavar="SIZE",
                    help="peak memory of the estimation, e.g. 8G; a stack that does not fit is kept on disk "
                         f"and estimated in bands of rows (default: half the machine's memory, {format_bytes(default_memory_budget())})")
-    p.add_argument("--tile-rows", type=int, metavar="N",
+    p.add_argument("--tile-rows", action=number(int), metavar="N",
                    help="keep the images on disk and estimate in bands of N rows (default: chosen from --memory)")
     p.add_argument("--cache-dir", metavar="DIR",
                    help="where the on-disk image cache of the banded estimation goes (default: inside the "
@@ -139,13 +140,14 @@ def warn_integration_memory(mask_pixels: int, integrator: str, budget: int) -> N
 
 def parse_trim(text: str) -> tuple[float, float]:
     """``--trim DARK,BRIGHT`` as two checked fractions."""
+    from photostereo.cli.numbers import plain_number
     from photostereo.errors import PhotostereoError
     from photostereo.estimate.observations import check_trim
 
     try:
-        values = [float(v) for v in text.split(",")]
-    except ValueError:
-        raise PhotostereoError(f"--trim: expected DARK,BRIGHT fractions such as 0.1,0.5, got {text!r}") from None
+        values = [plain_number(v, "--trim") for v in text.split(",")]
+    except PhotostereoError as exc:
+        raise PhotostereoError(f"{exc} in {text!r}: expected DARK,BRIGHT fractions such as 0.1,0.5") from None
     if len(values) != 2:
         raise PhotostereoError(f"--trim: expected two fractions DARK,BRIGHT, got {text!r}")
     try:

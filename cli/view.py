@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from photostereo.cli.main import SUBCOMMANDS
+from photostereo.cli.numbers import number
 
 DESCRIPTION = """\
 Show a reconstruction in an interactive 3-D window: the mesh with its albedo or
@@ -32,7 +33,7 @@ def register(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("source", metavar="SOURCE", help="OUTDIR, mesh file or normals.npy")
     parser.add_argument("--color", choices=COLORINGS, default=None,
                         help="initial colouring (default: albedo where present, else height)")
-    parser.add_argument("--light", nargs=3, type=float, metavar=("X", "Y", "Z"), default=(0.0, 0.0, 1.0),
+    parser.add_argument("--light", nargs=3, action=number(float), metavar=("X", "Y", "Z"), default=(0.0, 0.0, 1.0),
                         help="direction toward the light, camera frame (x right, y up, z to the camera); "
                              "default 0 0 1")
     parser.add_argument("--shading", choices=SHADINGS, default=None,
@@ -45,12 +46,12 @@ def register(subparsers) -> argparse.ArgumentParser:
                         help="camera direction by name: "
                              + ", ".join(f"{name} (azimuth {az:g}, elevation {el:g})" for name, (az, el) in VIEWS.items())
                              + "; default top")
-    parser.add_argument("--azimuth", type=float, metavar="DEG", default=None,
+    parser.add_argument("--azimuth", action=number(float), metavar="DEG", default=None,
                         help="camera azimuth around the view axis, from +x toward +y (default 0)")
-    parser.add_argument("--elevation", type=float, metavar="DEG", default=None,
+    parser.add_argument("--elevation", action=number(float), metavar="DEG", default=None,
                         help="camera elevation, 90 = straight down the view axis, lower shows the relief "
                              "from the side, where spikes stand out (0..90, default 90)")
-    parser.add_argument("--size", nargs=2, type=int, metavar=("W", "H"), default=None,
+    parser.add_argument("--size", nargs=2, action=number(int), metavar=("W", "H"), default=None,
                         help="image or window size in pixels (default 1280 960 for screenshots, 1024 768 windows)")
     parser.set_defaults(func=run)
     return parser

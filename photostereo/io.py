@@ -46,7 +46,7 @@ from photostereo.stack import FRAMES_CHECKED_FINITE, ImageStack
 __all__ = [
     "DARK_FRACTION", "MAX_LIGHT_CONDITION", "MASK_FILE_NAMES", "check_regular_file", "read_text", "read_image",
     "exif_orientation", "warn_exif_orientation", "full_scale", "iter_images", "read_images", "check_same_format",
-    "read_mask", "number_table", "check_light_directions", "check_light_set", "read_light_directions",
+    "read_mask", "NUMBER", "number_table", "check_light_directions", "check_light_set", "read_light_directions",
     "read_light_intensities", "read_carried_intensities", "expand_intensities", "default_threads", "white_level",
     "check_white_level", "clipped_frames",
     "warn_white_level",

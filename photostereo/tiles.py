@@ -50,6 +50,7 @@ from photostereo.estimate.lambertian import MIN_OBSERVATIONS, observation_noise,
 from photostereo.estimate.observations import stack_unshadowed
 from photostereo.evaluate import check_ground_truth_facing
 from photostereo.io import (
+    NUMBER,
     StackFiles,
     _check_mask_size,
     _FrameAssembly,
@@ -117,13 +118,14 @@ def parse_memory(text: str, name: str = "--memory") -> int:
     >>> parse_memory("8G"), parse_memory("512MiB"), parse_memory("1.5g")
     (8589934592, 536870912, 1610612736)
     """
-    s = str(text).strip().lower().replace(" ", "")
-    number = s.rstrip("abcdefghijklmnopqrstuvwxyz")
-    unit = s[len(number):]
-    try:
-        value = float(number)
-    except ValueError:
-        raise PhotostereoError(f"{name}: cannot read {text!r} as a size (e.g. 8G, 512M)") from None
+    # A plain ASCII number, as a light file's (float() took 1_5 as 15, full-width digits and
+    # surrounding spaces), then its unit, one space between allowed as format_bytes writes it.
+    number = str(text).rstrip("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ")
+    unit = str(text)[len(number):].lower()
+    number = number.removesuffix(" ") if unit else number
+    if NUMBER.fullmatch(number) is None:
+        raise PhotostereoError(f"{name}: cannot read {text!r} as a size (a plain number with a unit, e.g. 8G, 512M)")
+    value = float(number)
     if unit not in UNITS or not np.isfinite(value) or value <= 0:
         raise PhotostereoError(f"{name}: cannot read {text!r} as a positive size (e.g. 8G, 512M)")
     return int(value * UNITS[unit])

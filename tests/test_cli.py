@@ -330,3 +330,73 @@ def test_reconstruct_warns_when_the_normals_fit_the_ground_truth_far_better_mirr
     said = [line for line in capfd.readouterr().err.splitlines() if "negated" in line]
     assert len(said) == 1 and "Normal_gt.mat" in said[0] and "with n_y negated (mean 0.00 deg" in said[0], said
     assert json.loads((out / "report.json").read_text())["errors_deg"]["mean"] > 50
+
+
+STRICT_NUMBER_OPTIONS = [
+    ("reconstruct", "--white-level", 1), ("reconstruct", "--mean-depth", 1), ("reconstruct", "--max-iter", 1),
+    ("reconstruct", "--tile-rows", 1), ("compare", "--white-level", 1), ("integrate", "--mean-depth", 1),
+    ("integrate", "--k", 1), ("view", "--light", 3), ("view", "--azimuth", 1), ("view", "--elevation", 1),
+    ("view", "--size", 2), ("calibrate", "--min-contrast", 1), ("calibrate", "--max-saturated", 1),
+]
+"""Each numeric option of the parsers, and how many numbers it takes."""
+
+REQUIRED = {"reconstruct": ["s", "-o", "o"], "compare": ["s", "-o", "o"], "integrate": ["n.npy", "-o", "o"],
+            "view": ["o"], "calibrate": ["--chrome", "c", "-o", "o"]}
+
+
+def _parsed(command, *words):
+    from photostereo.cli.main import build_parser
+
+    argv = [command, *REQUIRED[command], *words]
+    return build_parser(argv).parse_args(argv)
+
+
+@pytest.mark.parametrize("command,option,count", STRICT_NUMBER_OPTIONS)
+@pytest.mark.parametrize("token", ["1_5", "\uff11\uff15", " 15", "15 "])
+def test_numeric_options_refuse_what_float_and_int_misread(command, option, count, token):
+    """``float`` and ``int`` read ``1_5`` as 15, full-width digits as ASCII ones and ignore
+    surrounding spaces: ``--max-iter 1_5`` ran 15 iterations and ``--k 2_0`` a sharpness of 20,
+    with nothing said. Now one line naming the option and the token, as the files' numbers."""
+    from photostereo.errors import PhotostereoError
+
+    tokens = ["1"] * (count - 1) + [token]
+    with pytest.raises(PhotostereoError, match=rf"^{option}: {token!r} is not an? (number|integer) "):
+        _parsed(command, option, *tokens)
+
+
+@pytest.mark.parametrize("command,option,count", STRICT_NUMBER_OPTIONS)
+def test_numeric_options_keep_their_plain_spellings(command, option, count):
+    kind = int if option in ("--max-iter", "--tile-rows", "--size") else float
+    spellings = ["15", "+15", "-1", "007"] if kind is int else ["15", "0.5", ".5", "5.", "1e-3", "2E+2", "-1", "inf"]
+    for token in spellings:
+        value = getattr(_parsed(command, option, *[token] * count), option.lstrip("-").replace("-", "_"))
+        assert value == ([kind(token)] * count if count > 1 else kind(token))
+        assert all(type(v) is kind for v in (value if count > 1 else [value]))
+
+
+def test_numeric_options_read_by_hand_are_strict_too():
+    """``--trim 0.1,0.0_5`` trimmed a bright fraction of 0.05, ``--budgets 1_0`` ran 10
+    iterations, ``--memory 1_6G`` budgeted 16 GiB: each token of --trim, --budgets,
+    --held-out, --focal-length and --memory is a plain number now, as the options'."""
+    from photostereo.cli.calibrate import _focal_length
+    from photostereo.cli.compare import _held_out_choice, _int_list
+    from photostereo.cli.reconstruct import parse_trim
+    from photostereo.errors import PhotostereoError
+    from photostereo.tiles import parse_memory
+
+    cases = [(parse_trim, "0.1,0.0_5", "--trim"), (parse_trim, "0.1, 0.5", "--trim"),
+             (lambda t: _int_list(t, "--budgets"), "1_0,20", "--budgets"), (_held_out_choice, "1_0", "--held-out"),
+             (_held_out_choice, "\uff13", "--held-out"), (_focal_length, "5_00", "--focal-length"),
+             (parse_memory, "1_6G", "--memory"), (parse_memory, " 8G", "--memory")]
+    for parse, text, option in cases:
+        with pytest.raises(PhotostereoError, match=rf"^{option}: .*{text!r}"):
+            parse(text)
+    assert parse_trim("0.1,0.5") == (0.1, 0.5) and _int_list("1,2,5,", "--budgets") == [1, 2, 5]
+    assert _held_out_choice("3") == 3 and _focal_length("1.2e3") == 1200.0
+    assert parse_memory("6.9 GiB") == int(6.9 * 2**30) and parse_memory("512MiB") == 512 * 2**20
+
+
+def test_a_bad_number_is_one_line_and_exit_2(capsys):
+    assert main(["integrate", "n.npy", "-o", "o", "--method", "bilateral", "--k", "2_0"]) == 2
+    err = capsys.readouterr().err
+    assert err == "photostereo: error: --k: '2_0' is not a number (ASCII digits, e.g. 15, 0.5 or 1e-3)\n"
