@@ -50,13 +50,13 @@ def register(subparsers) -> None:
     p.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="output folder (created)")
     p.add_argument("--models", default=",".join(DEFAULT_MODELS), metavar="M1,M2,...",
                    help=f"comma-separated models from {', '.join(MODELS)} (default: %(default)s)")
-    p.add_argument("--budgets", default=",".join(map(str, DEFAULT_BUDGETS)), metavar="N1,N2,...",
+    p.add_argument("--budgets", metavar="N1,N2,...",
                    help="iteration budgets of the rough models for the speed-accuracy chart; '' for none "
-                        "(default: %(default)s)")
+                        f"(default: {','.join(map(str, DEFAULT_BUDGETS))})")
     p.add_argument("--held-out", default="auto", metavar="N|auto|none",
                    help="1-based light to leave out and predict; auto: the most oblique (default)")
-    p.add_argument("--roughness-mode", default="scene", choices=("scene", "pixel"),
-                   help="rough models: one roughness for the scene or one per pixel (default: %(default)s)")
+    p.add_argument("--roughness-mode", choices=("scene", "pixel"),
+                   help="rough models: one roughness for the scene or one per pixel (default: scene)")
     p.add_argument("--force", action="store_true", help="replace a non-empty OUTDIR")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     p.set_defaults(func=run)
@@ -70,6 +70,38 @@ def _checked(option: str, check, value):
         return check(value)
     except PhotostereoError as exc:
         raise PhotostereoError(f"{option}: {str(exc).partition(': ')[2]}") from None
+
+
+def check_options_apply(models: list[str], roughness_mode: str | None, budgets: list[int] | None) -> None:
+    """Refuse ``--roughness-mode`` or ``--budgets`` (given, not empty) where no model of ``models`` uses it.
+
+    :func:`photostereo.comparison.compare_models` passes each model only the options it
+    takes, so an option that none of them takes was dropped without a word (``--models
+    lambertian --roughness-mode pixel --budgets 1,2`` ran as ``--models lambertian``).
+
+    Parameters
+    ----------
+    models : list of str
+        The models of ``--models``.
+    roughness_mode : str or None
+        ``--roughness-mode``, None where it is not given.
+    budgets : list of int or None
+        ``--budgets`` read, None where it is not given.
+
+    Raises
+    ------
+    PhotostereoError
+        Naming the option and the models.
+    """
+    from photostereo.errors import PhotostereoError
+    from photostereo.estimate import MODELS, options_used
+
+    for option, given, used in (("--roughness-mode", roughness_mode, "roughness_mode"),
+                                ("--budgets", ",".join(map(str, budgets or [])), "max_iter")):
+        if given and not any(options_used(model)[used] for model in models):
+            users = ", ".join(model for model in MODELS if options_used(model)[used])
+            raise PhotostereoError(f"{option} {given}: no model of --models {','.join(models)} takes it (only "
+                                   f"{users} do); leave it out")
 
 
 def _held_out_choice(text: str):
@@ -99,14 +131,16 @@ def run(args) -> int:
     """Run ``photostereo compare``; returns the exit status."""
     from photostereo.cli.progress import Progress, warn_mirrored_truth
     from photostereo.cli.reconstruct import load_described, stack_inputs
-    from photostereo.comparison import check_budgets, check_models, compare_models
+    from photostereo.comparison import DEFAULT_BUDGETS, check_budgets, check_models, compare_models
     from photostereo.io import find_stack_files
     from photostereo.outdir import atomic_directory
 
     out = Path(args.output)
     # Every option is checked before the stack is read or a model fitted.
     models = _checked("--models", check_models, _model_list(args.models))
-    budgets = _checked("--budgets", check_budgets, _int_list(args.budgets, "--budgets"))
+    given_budgets = None if args.budgets is None else _int_list(args.budgets, "--budgets")
+    check_options_apply(models, args.roughness_mode, given_budgets)
+    budgets = _checked("--budgets", check_budgets, DEFAULT_BUDGETS if given_budgets is None else given_budgets)
     held_out_choice = _held_out_choice(args.held_out)
     progress = Progress(quiet=args.quiet)
     start = time.perf_counter()
@@ -117,7 +151,7 @@ def run(args) -> int:
         held_out = _held_out_index(held_out_choice, stack.num_lights)
         with progress.stage("compare", f"comparing {', '.join(models)}"):
             comparison = compare_models(stack, models, held_out=held_out, budgets=budgets,
-                                        estimate_options={"roughness_mode": args.roughness_mode},
+                                        estimate_options={"roughness_mode": args.roughness_mode or "scene"},
                                         progress=lambda text: progress.say(f"  {text}"))
         best = next(run for run in comparison.runs if run.model == comparison.ranking()[0])
         warn_mirrored_truth(stack, best.estimate.normals, f"{best.model}'s normals")

@@ -366,3 +366,29 @@ def test_budgets_rerun_only_the_models_that_iterate(rough_stack):
     c = compare_models(rough_stack, ["lambertian+specular", "oren-nayar"], held_out=None, budgets=(2,))
     assert [(p["model"], p["max_iter"]) for p in c.speed_accuracy] == [
         ("lambertian+specular", None), ("oren-nayar", None), ("oren-nayar", 2)]
+
+
+@pytest.mark.parametrize("models,options,refused", [
+    ("lambertian", ["--roughness-mode", "pixel"], "--roughness-mode pixel"),
+    ("lambertian,auto", ["--roughness-mode", "scene"], "--roughness-mode scene"),
+    ("lambertian,lambertian-robust", ["--budgets", "1,2"], "--budgets 1,2"),
+])
+def test_cli_refuses_an_option_that_no_model_of_the_list_takes(tmp_path, models, options, refused):
+    """``--models lambertian --roughness-mode pixel --budgets 1,2`` ran as ``--models lambertian``:
+    compare_models passes each model only the options it takes, so one that none takes was
+    dropped with nothing said (comparison.json does not record it). Refused now, before the stack is read."""
+    missing = str(tmp_path / "no-such-stack")
+    with pytest.raises(PhotostereoError, match=rf"^{refused}: no model of --models {models} takes it \(only oren-nayar"):
+        cli(["compare", missing, "-o", str(tmp_path / "o"), "--models", models, *options, "--quiet"])
+
+
+def test_cli_keeps_the_options_where_one_model_takes_them(tmp_path):
+    stack_dir = synthetic.write_scene(rough_scene(size=16), tmp_path / "stack")
+    out = tmp_path / "out"
+    assert cli(["compare", str(stack_dir), "-o", str(out), "--models", "lambertian,oren-nayar", "--budgets", "2",
+                "--roughness-mode", "pixel", "--held-out", "none", "--quiet"]) == 0
+    points = json.loads((out / "comparison.json").read_text())["speed_accuracy"]
+    assert [(p["model"], p["max_iter"]) for p in points] == [("lambertian", None), ("oren-nayar", None),
+                                                             ("oren-nayar", 2)]
+    assert cli(["compare", str(stack_dir), "-o", str(tmp_path / "o2"), "--models", "lambertian", "--budgets", "",
+                "--held-out", "none", "--quiet"]) == 0  # '' asks for no budgets: nothing to refuse
