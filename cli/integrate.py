@@ -89,7 +89,12 @@ def _dtype_words(dtype) -> str:
 
 
 def read_mask_file(path, shape: tuple[int, int]) -> np.ndarray:
-    """(H, W) bool mask from an image (white = object) or a .npy file of that shape."""
+    """(H, W) bool mask from an image (white = object) or a .npy file of that shape.
+
+    A .npy mask holds booleans (reconstruct's valid.npy), or numbers of two values, 0 and
+    one other (1, 255): any other array is a map, not a mask (a height.npy, NaN outside, was
+    read as a mask of the whole image), and is refused.
+    """
     from photostereo.io import read_mask, read_npy
 
     path = Path(path)
@@ -98,9 +103,24 @@ def read_mask_file(path, shape: tuple[int, int]) -> np.ndarray:
     mask = read_npy(path, "mask file")
     if mask.shape != tuple(shape):
         raise PhotostereoError(f"{path}: mask shape {mask.shape} differs from the normals' {tuple(shape)}")
+    _check_two_valued(path, mask)
     if not mask.any():
         raise PhotostereoError(f"{path}: mask is empty")
     return mask.astype(bool)
+
+
+def _check_two_valued(path, mask: np.ndarray) -> None:
+    """Refuse a .npy mask that is not booleans or numbers of the values 0 and one other."""
+    if mask.dtype.kind == "b":
+        return
+    if mask.dtype.kind not in "fiu":
+        raise PhotostereoError(f"{path}: expected a mask of booleans, got {_dtype_words(mask.dtype)}")
+    values = np.unique(mask)  # sorted, NaN last
+    if values.size > 2 or (values.size == 2 and values[0] != 0) or not np.isfinite(values).all():
+        shown = ", ".join(f"{v:g}" for v in values[:3]) + (", ..." if values.size > 3 else "")
+        raise PhotostereoError(f"{path}: not a mask: holds {values.size} distinct values ({shown}), a map rather "
+                               "than a mask (height.npy, albedo.npy?); a mask .npy holds booleans, or 0 and one "
+                               "other value (e.g. 1 or 255)")
 
 
 def read_camera_matrix(path) -> np.ndarray:

@@ -198,6 +198,27 @@ class TestCli:
         assert expected in capsys.readouterr().err
         assert not (tmp_path / "out").exists()
 
+    @pytest.mark.parametrize("command", ["integrate", "evaluate"])
+    def test_a_map_given_as_mask_is_refused(self, tmp_path, capsys, command):
+        """``--mask height.npy`` (reconstruct's height map, NaN outside) was read as ``height != 0``:
+        every pixel of the image, NaN counting as inside, with nothing said; evaluate then scored
+        the whole image against the truth. A .npy mask holds booleans or two values now."""
+        import scipy.io
+
+        normals, _, z, mask = cap_normals_files(tmp_path)
+        np.save(tmp_path / "height.npy", np.where(mask, z, np.nan).astype(np.float32))
+        truth = tmp_path / "Normal_gt.mat"
+        scipy.io.savemat(truth, {"Normal_gt": np.nan_to_num(np.load(normals)).astype(np.float64)})
+        where = [truth] if command == "evaluate" else ["-o", tmp_path / "out", "--quiet"]
+        assert self.run(command, normals, *where, "--mask", tmp_path / "height.npy") == 2
+        assert "height.npy: not a mask: holds" in capsys.readouterr().err
+        assert not (tmp_path / "out").exists()
+        for value, dtype in ((1, np.float32), (255, np.uint8), (True, bool)):  # two-valued masks read as before
+            np.save(tmp_path / "two.npy", np.where(mask, value, 0).astype(dtype))
+            out = tmp_path / f"out{value}"
+            assert self.run("integrate", normals, "-o", out, "--mask", tmp_path / "two.npy", "--quiet") == 0
+            np.testing.assert_array_equal(np.isfinite(np.load(out / "height.npy")), mask)
+
 
 # ------------------------------------------------------------------ separate parts
 
