@@ -151,6 +151,19 @@ def _checked_camera_matrix(path, shape) -> np.ndarray:
         raise PhotostereoError(f"{path}: {str(exc).removeprefix('K: ')}") from None
 
 
+def report_frame(pinhole: bool) -> str:
+    """report.json's ``frame``, as reconstruct's: the axes and the units of the height and the mesh.
+
+    :data:`photostereo.conventions.FRAME`, and with ``--K`` (``pinhole``) what the height and
+    the mesh vertices are then (:data:`photostereo.conventions.PINHOLE_HEIGHTS`), whose mean
+    depth this report holds as ``mean_depth``.
+    """
+    from photostereo.conventions import FRAME, PINHOLE_HEIGHTS
+
+    pinhole_text = PINHOLE_HEIGHTS.replace("(integration.extras.mean_depth)", "(mean_depth)")
+    return FRAME + (f"; {pinhole_text}" if pinhole else "")
+
+
 def run(args) -> int:
     from photostereo.cli.progress import Progress
     from photostereo.integrate import PERSPECTIVE_METHODS, camera_frame_height, check_mean_depth, integrate
@@ -211,6 +224,7 @@ def run(args) -> int:
                 "normals": str(args.normals),
                 "mask": None if args.mask is None else str(args.mask),
                 "method": result.method,
+                "frame": report_frame(K is not None),
                 "options": {key: value for key, value in options.items() if value is not None},
                 "K": None if K is None else K.tolist(),
                 "pixels": int(mask.sum()),

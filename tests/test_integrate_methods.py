@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -197,6 +198,22 @@ class TestCli:
         assert self.run("integrate", *argv, "-o", out, "--quiet") == 2
         assert expected in capsys.readouterr().err
         assert not (tmp_path / "out").exists()
+
+    def test_report_says_the_frame_and_units_of_the_height_and_mesh(self, tmp_path):
+        """integrate's report.json said neither the axes nor the units of height.npy and the mesh
+        (reconstruct's has "frame"): with --K the height is camera-frame z in the units of the mean
+        depth, not pixels, and the mesh vertices back-projected points. Now "frame", as reconstruct's."""
+        from photostereo.conventions import FRAME
+
+        K, depth_true, normals, mask, _ = sphere_in_front_of_a_camera()
+        np.save(tmp_path / "normals.npy", np.where(mask[..., None], normals, np.nan))
+        np.savetxt(tmp_path / "K.txt", K)
+        for name, camera in (("ortho", ()), ("pinhole", ("--K", tmp_path / "K.txt"))):
+            assert self.run("integrate", tmp_path / "normals.npy", *camera, "-o", tmp_path / name, "--quiet") == 0
+        ortho, pinhole = (json.loads((tmp_path / name / "report.json").read_text())["frame"]
+                          for name in ("ortho", "pinhole"))
+        assert ortho == FRAME and "heights in pixels along +z" in ortho
+        assert pinhole.startswith(FRAME + "; ") and "units of the mean depth (mean_depth)" in pinhole
 
     @pytest.mark.parametrize("command", ["integrate", "evaluate"])
     def test_a_map_given_as_mask_is_refused(self, tmp_path, capsys, command):
