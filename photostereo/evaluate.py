@@ -13,9 +13,12 @@ __all__ = ["angular_error", "error_statistics", "evaluate_normals", "missing_nor
 
 THRESHOLDS_DEG = (11.25, 30.0, 45.0)
 
-MIRRORS = (("n_x", (-1.0, 1.0, 1.0)), ("n_y", (1.0, -1.0, 1.0)), ("n_x and n_y", (-1.0, -1.0, 1.0)))
-"""The other frames normals are commonly saved in: x to the left, y down (image rows, as in
-OpenCV), both (a half turn about the view), each as the components it negates."""
+MIRRORS = (("n_x", (-1.0, 1.0, 1.0)), ("n_y", (1.0, -1.0, 1.0)), ("n_x and n_y", (-1.0, -1.0, 1.0)),
+           ("n_z", (1.0, 1.0, -1.0)), ("n_y and n_z", (1.0, -1.0, -1.0)), ("n_x and n_z", (-1.0, 1.0, -1.0)),
+           ("n_x, n_y and n_z", (-1.0, -1.0, -1.0)))
+"""The other frames normals are commonly saved in: x to the left, y down (image rows), both (a
+half turn about the view), and each of these with z away from the camera (OpenCV's camera
+frame: y down, z away; all three: inward normals), each as the components it negates."""
 
 MIRROR_RATIO = 0.5
 """A mirrored estimate whose mean error is below this fraction of the estimate's own is
@@ -244,8 +247,9 @@ def mirrored_frame_hint(normals: np.ndarray, normals_gt: np.ndarray, mask: np.nd
     if not means[axis] < MIRROR_RATIO * given:
         return None
     return (f"{what} agree with the ground truth far better with {axis} negated (mean {means[axis]:.2f} deg "
-            f"against {given:.2f} deg): is one of them saved in another frame? Here x points right and y up, "
-            "toward row 0 (README, \"Notation and conventions\"); the figures are as given")
+            f"against {given:.2f} deg): is one of them saved in another frame? Here x points right, y up, "
+            "toward row 0, and z toward the camera (README, \"Notation and conventions\"); the figures are as "
+            "given")
 
 
 def _no_direction(vectors: np.ndarray) -> np.ndarray:

@@ -86,11 +86,16 @@ def test_ground_truth_facing_away_from_the_camera_is_refused(tmp_path, capsys):
         load_stack(folder)
 
 
-@pytest.mark.parametrize("flip, axis", [([1, -1, 1], "n_y"), ([-1, 1, 1], "n_x"), ([-1, -1, 1], "n_x and n_y")])
+@pytest.mark.parametrize("flip, axis", [([1, -1, 1], "n_y"), ([-1, 1, 1], "n_x"), ([-1, -1, 1], "n_x and n_y"),
+                                        ([1, 1, -1], "n_z"), ([1, -1, -1], "n_y and n_z"),
+                                        ([-1, 1, -1], "n_x and n_z"), ([-1, -1, -1], "n_x, n_y and n_z")])
 def test_evaluate_warns_when_the_estimate_fits_far_better_mirrored(tmp_path, capsys, flip, axis):
     """Normals saved in a y-down frame (image rows down, as OpenCV has it) against ground truth
     in this package's y-up frame: before, `evaluate` printed the sphere's mean of 53.7 deg and
-    nothing else; now the same figures with a warning that negating n_y makes them 0 deg."""
+    nothing else; now the same figures with a warning that negating n_y makes them 0 deg.
+    Normals with z away from the camera (OpenCV's camera frame, y down and z away; or inward
+    normals, all three negated) were scored 90 to 180 deg with nothing said, the ground truth so
+    saved being refused: the warning covers them too."""
     from photostereo import synthetic
     from photostereo.cli.main import main
     from photostereo.io import read_normals_mat
