@@ -118,9 +118,15 @@ def _held_out_choice(text: str):
 
 
 def _held_out_index(number, num_lights: int):
+    from photostereo.comparison import HELD_OUT_MIN_LIGHTS
     from photostereo.errors import PhotostereoError
 
-    if number in ("auto", None):
+    if number is None:
+        return number
+    if num_lights < HELD_OUT_MIN_LIGHTS:
+        raise PhotostereoError(f"--held-out {number}: a light is held out of stacks of at least "
+                               f"{HELD_OUT_MIN_LIGHTS} lights, this one has {num_lights}; give --held-out none")
+    if number == "auto":
         return number
     if not 1 <= number <= num_lights:
         raise PhotostereoError(f"--held-out: light {number} is not in 1..{num_lights}")

@@ -25,7 +25,7 @@ from photostereo.stack import ImageStack
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = [
-    "DEFAULT_MODELS", "DEFAULT_BUDGETS", "RANK_DIGITS", "RANK_RULE", "check_models",
+    "DEFAULT_MODELS", "DEFAULT_BUDGETS", "HELD_OUT_MIN_LIGHTS", "RANK_DIGITS", "RANK_RULE", "check_models",
     "check_budgets", "held_out_rms", "ModelRun", "HeldOutLight", "Comparison", "grey_albedo",
     "rms_prediction_error", "drop_light", "default_held_out_light", "compare_models"
 ]
@@ -493,6 +493,10 @@ def compare_models(
     return comparison
 
 
+HELD_OUT_MIN_LIGHTS = 4
+"""Lights a stack needs for one to be held out: the fit without it needs three."""
+
+
 def _checked_held_out(stack: ImageStack, held_out) -> int | None:
     """:func:`compare_models`'s ``held_out`` as a 0-based light index (or None), checked."""
     if held_out == "auto":
@@ -500,8 +504,9 @@ def _checked_held_out(stack: ImageStack, held_out) -> int | None:
     if held_out is not None:
         if not 0 <= int(held_out) < stack.num_lights:
             raise PhotostereoError(f"held_out: light {held_out} is not in 0..{stack.num_lights - 1}")
-        if stack.num_lights < 4:
-            raise PhotostereoError(f"held_out: needs at least 4 lights, the stack has {stack.num_lights}")
+        if stack.num_lights < HELD_OUT_MIN_LIGHTS:
+            raise PhotostereoError(f"held_out: needs at least {HELD_OUT_MIN_LIGHTS} lights, the stack has "
+                                   f"{stack.num_lights}")
         held_out = int(held_out)
     return held_out
 

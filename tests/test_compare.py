@@ -392,3 +392,18 @@ def test_cli_keeps_the_options_where_one_model_takes_them(tmp_path):
                                                              ("oren-nayar", 2)]
     assert cli(["compare", str(stack_dir), "-o", str(tmp_path / "o2"), "--models", "lambertian", "--budgets", "",
                 "--held-out", "none", "--quiet"]) == 0  # '' asks for no budgets: nothing to refuse
+
+
+def test_cli_on_three_lights_says_to_give_held_out_none(tmp_path):
+    """A stack of 3 lights (the fewest a normal needs) under the default ``--held-out auto``
+    stopped with ``held_out: needs at least 4 lights, the stack has 3``: the Python keyword, not
+    the option, and not how to run it. Now the option and ``--held-out none``, which runs."""
+    scene = synthetic.render(synthetic.sphere((16, 16)), synthetic.ring_lights(3, polar_deg=45.0), albedo=0.6)
+    stack_dir = synthetic.write_scene(scene, tmp_path / "stack")
+    for given in ([], ["--held-out", "2"]):
+        with pytest.raises(PhotostereoError, match=r"^--held-out (auto|2): .* at least 4 lights, this one has 3; "
+                                                   r"give --held-out none$"):
+            cli(["compare", str(stack_dir), "-o", str(tmp_path / "o"), "--models", "lambertian", "--budgets", "",
+                 *given, "--quiet"])
+    assert cli(["compare", str(stack_dir), "-o", str(tmp_path / "o"), "--models", "lambertian", "--budgets", "",
+                "--held-out", "none", "--quiet"]) == 0
