@@ -26,7 +26,7 @@ import numpy as np
 
 from photostereo.conventions import check_array, normalize
 from photostereo.errors import PhotostereoError
-from photostereo.mesh import MESH_FORMATS, height_to_mesh, load_mesh
+from photostereo.mesh import MESH_FORMATS, grid_triangles, height_to_mesh, load_mesh
 
 if TYPE_CHECKING:
     import trimesh
@@ -146,6 +146,7 @@ def scene_from_maps(
     maps: dict | None = None,
     source: str = "",
     titles: dict | None = None,
+    points: np.ndarray | None = None,
 ) -> Scene:
     """Build a scene from per-pixel maps.
 
@@ -164,6 +165,9 @@ def scene_from_maps(
         or (H, W, 1) float.
     source : str
     titles : dict, optional
+    points : (H, W, 3) float, optional
+        With ``height``: the camera-frame vertex positions (a pinhole camera's
+        back-projected points, whose z is the height) instead of ``(col, H - 1 - row, height)``.
 
     Returns
     -------
@@ -175,7 +179,7 @@ def scene_from_maps(
         normals = check_array("normals", normals, ("H", "W", 3), dtype_kind="f", dims=dims)
     if height is not None:
         height = check_array("height", height, ("H", "W"), dtype_kind="fiu", dims=dims)
-        mesh = height_to_mesh(height)
+        mesh = height_to_mesh(height, points=points)
     elif normals is not None:
         flat = np.where(np.all(np.isfinite(normals), axis=2), 0.0, np.nan)
         mesh = height_to_mesh(flat)
@@ -231,21 +235,58 @@ def _find_key(data, key):
     return None
 
 
-def _roughness_title(report_path: Path) -> str | None:
+def _read_report(report_path: Path) -> dict:
+    """An OUTDIR's report.json, or {} where there is none or it cannot be read."""
     if not report_path.is_file():
-        return None
+        return {}
     try:
         report = json.loads(report_path.read_text())
     except (OSError, ValueError):
-        return None
+        return {}
+    return report if isinstance(report, dict) else {}
+
+
+def _roughness_title(report: dict) -> str | None:
     unit = _find_key(report, "roughness_unit")
     return f"roughness ({unit})" if isinstance(unit, str) and unit else None
+
+
+def _is_pinhole(report: dict) -> bool:
+    """Whether the report's height was integrated under a pinhole camera (reconstruct or integrate with --K)."""
+    method = report.get("method") or (report.get("integration") or {}).get("method")
+    return isinstance(method, str) and method.startswith("perspective")
+
+
+PINHOLE_MESHES = ("mesh.ply", "mesh.obj", "mesh.glb")
+"""The mesh files whose vertex order is kept as written (an STL's is not, its corners merged on reading)."""
+
+
+def _pinhole_points(folder: Path, height: np.ndarray) -> np.ndarray:
+    """(H, W, 3) camera-frame points of a pinhole reconstruction: its mesh file's vertices.
+
+    Its height.npy is their z alone; on the pixel grid it would draw the surface flattened
+    or stretched by the ratio of the mean depth to the focal length.
+    """
+    mesh_path = next((folder / name for name in PINHOLE_MESHES if (folder / name).is_file()), None)
+    if mesh_path is None:
+        raise PhotostereoError(f"{folder}: the height was integrated under a pinhole camera (report.json), and "
+                               f"its points are in the mesh, but there is no {', '.join(PINHOLE_MESHES)}; view "
+                               "the mesh file itself")
+    vertices = load_mesh(mesh_path).vertices
+    pixels, _ = grid_triangles(np.isfinite(height))
+    if len(vertices) != len(pixels):
+        raise PhotostereoError(f"{mesh_path}: {len(vertices)} vertices, where height.npy meshes {len(pixels)} "
+                               "pixels: not the mesh of this height map")
+    points = np.full((*height.shape, 3), np.nan)
+    points[pixels[:, 0], pixels[:, 1]] = vertices
+    return points
 
 
 def load_outdir(folder, flat: bool = False) -> Scene:
     """Load what ``photostereo reconstruct`` wrote into a folder.
 
-    Uses ``height.npy`` for the mesh (``mesh.ply`` when there is no height map),
+    Uses ``height.npy`` for the mesh (``mesh.ply`` when there is no height map; under a
+    pinhole camera, ``--K``, the back-projected points of its mesh file, whose z the height is),
     ``normals.npy`` for shading, and ``albedo.npy``, ``roughness.npy``,
     ``residual.npy``, ``uncertainty.npy``, ``error.npy`` for colourings where
     present. ``flat`` ignores the height and shows the normal map on a plane.
@@ -264,11 +305,18 @@ def load_outdir(folder, flat: bool = False) -> Scene:
     maps = {name: read_npy(folder / file) for name, file in MAP_FILES.items()
             if name != "height" and (folder / file).is_file()}
     titles = {}
-    roughness_title = _roughness_title(folder / "report.json")
+    report = _read_report(folder / "report.json")
+    roughness_title = _roughness_title(report)
     if roughness_title:
         titles["roughness"] = roughness_title
+    points = None
+    if height is not None and _is_pinhole(report):
+        points = _pinhole_points(folder, height)
+        mean_depth = _find_key(report, "mean_depth")
+        titles["height"] = (f"camera z (mean depth {mean_depth:g})" if isinstance(mean_depth, (int, float))
+                            else "camera z")
     try:
-        return scene_from_maps(height, normals, maps, source=str(folder), titles=titles)
+        return scene_from_maps(height, normals, maps, source=str(folder), titles=titles, points=points)
     except PhotostereoError as exc:
         raise PhotostereoError(f"{folder}: {exc}") from None
 

@@ -301,3 +301,32 @@ def test_cli_oblique_screenshot_differs_from_the_top_view(outdir, tmp_path):
                 "--azimuth", "-90", "--elevation", "20"]) == 0
     difference = np.abs(cv2.imread(str(top)).astype(int) - cv2.imread(str(side)).astype(int)).max(axis=2)
     assert (difference > 30).mean() > 0.1
+
+
+@pytest.mark.parametrize("command", ["integrate", "reconstruct"])
+def test_a_pinhole_outdir_is_shown_with_its_back_projected_points(tmp_path, command):
+    """An OUTDIR integrated under a pinhole camera (--K) holds the camera-frame z as height.npy
+    and the back-projected points in the mesh; the viewer drew height.npy on the pixel grid,
+    x = col and y = H - 1 - row, so that with --mean-depth 0.5 the 112-pixel sphere of the
+    bundled example was a disc 0.03 deep, under the colour bar "height (px)". Now the mesh's points."""
+    from pathlib import Path
+
+    from photostereo.cli.main import main
+    from photostereo.mesh import load_mesh
+
+    example = Path(__file__).resolve().parents[1] / "examples" / "rough_bumpy_sphere"
+    np.savetxt(tmp_path / "K.txt", [[500.0, 0, 56], [0, 500.0, 56], [0, 0, 1]])
+    out = tmp_path / "out"
+    camera = ["--K", str(tmp_path / "K.txt"), "--mean-depth", "0.5", "-o", str(out), "--quiet"]
+    if command == "integrate":
+        assert main(["reconstruct", str(example), "--model", "lambertian", "-o", str(tmp_path / "rec"), "--quiet"]) == 0
+        assert main(["integrate", str(tmp_path / "rec" / "normals.npy"), *camera]) == 0
+    else:
+        assert main(["reconstruct", str(example), "--model", "lambertian", *camera]) == 0
+    scene = load_scene(out)
+    written = load_mesh(out / "mesh.ply")
+    np.testing.assert_allclose(scene.mesh.vertices, written.vertices, rtol=1e-6)
+    assert np.ptp(scene.mesh.vertices[:, 0]) < 0.2 and scene.title("height") == "camera z (mean depth 0.5)"
+    (out / "mesh.ply").rename(out / "elsewhere.ply")
+    with pytest.raises(PhotostereoError, match="pinhole camera .* no mesh.ply"):
+        load_scene(out)
