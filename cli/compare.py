@@ -31,7 +31,8 @@ def _int_list(text: str, option: str) -> list[int]:
     try:
         return [plain_number(v, option, int) for v in text.split(",") if v]
     except PhotostereoError as exc:
-        raise PhotostereoError(f"{exc} in {text!r}: expected comma-separated integers") from None
+        raise PhotostereoError(f"{option}: expected comma-separated integers, got {text!r} "
+                               f"({str(exc).removeprefix(option + ': ')})") from None
 
 
 def register(subparsers) -> None:

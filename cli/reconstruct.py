@@ -147,7 +147,8 @@ def parse_trim(text: str) -> tuple[float, float]:
     try:
         values = [plain_number(v, "--trim") for v in text.split(",")]
     except PhotostereoError as exc:
-        raise PhotostereoError(f"{exc} in {text!r}: expected DARK,BRIGHT fractions such as 0.1,0.5") from None
+        raise PhotostereoError(f"--trim: expected DARK,BRIGHT fractions such as 0.1,0.5, got {text!r} "
+                               f"({str(exc).removeprefix('--trim: ')})") from None
     if len(values) != 2:
         raise PhotostereoError(f"--trim: expected two fractions DARK,BRIGHT, got {text!r}")
     try:
