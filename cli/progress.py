@@ -78,8 +78,12 @@ def warn_unconverged(estimate) -> None:
                       f"(report.json: estimation)", PhotostereoWarning)
 
 
-def warn_integration_parts(integration, method: str) -> None:
-    """Warn when the integrated pixels form separate parts, whose relative heights the normals do not tell."""
+def warn_integration_parts(integration, method: str, section: str = "integration") -> None:
+    """Warn when the integrated pixels form separate parts, whose relative heights the normals do not tell.
+
+    ``section`` is where report.json holds the integration's figures: ``"integration"``
+    (reconstruct's), or ``""`` for integrate's, whose report holds them at the top.
+    """
     import warnings
 
     from photostereo.errors import PhotostereoWarning
@@ -96,12 +100,13 @@ def warn_integration_parts(integration, method: str) -> None:
                   f"{sizes} pixels); the normals do not tell how high they lie relative to one another, so their "
                   f"offsets in the height map and mesh are arbitrary "
                   f"({offsets.get(integration.method, 'each of zero mean height')}; report.json: "
-                  "integration.components)",
+                  f"{section + '.' if section else ''}components)",
                   PhotostereoWarning)
 
 
-def warn_integration_unconverged(integration, method: str) -> None:
-    """Warn when the normal integration stopped short of its tolerance (its height is then off)."""
+def warn_integration_unconverged(integration, method: str, section: str = "integration") -> None:
+    """Warn when the normal integration stopped short of its tolerance (its height is then off); ``section``
+    as :func:`warn_integration_parts`'."""
     import warnings
 
     from photostereo.errors import PhotostereoWarning
@@ -109,7 +114,7 @@ def warn_integration_unconverged(integration, method: str) -> None:
     if integration is not None and getattr(integration, "converged", True) is False:
         tolerance = "" if integration.tolerance is None else f" {integration.tolerance:g}"
         warnings.warn(f"integration ({method}) stopped after {integration.iterations} iterations short of its "
-                      f"tolerance{tolerance}: the height map and mesh may be off (report.json: integration)",
+                      f"tolerance{tolerance}: the height map and mesh may be off (report.json: {section or 'converged, residual'})",
                       PhotostereoWarning)
 
 

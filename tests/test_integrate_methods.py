@@ -215,6 +215,17 @@ class TestCli:
         assert ortho == FRAME and "heights in pixels along +z" in ortho
         assert pinhole.startswith(FRAME + "; ") and "units of the mean depth (mean_depth)" in pinhole
 
+    def test_the_separate_parts_warning_names_integrates_own_report_key(self, tmp_path, capsys):
+        """integrate's warning on separate parts sent the reader to "report.json:
+        integration.components", reconstruct's key; integrate's report has "components" at the top."""
+        normals, mask, sizes = separate_parts_of_a_plane()
+        np.save(tmp_path / "normals.npy", np.where(mask[..., None], normals, np.nan))
+        assert self.run("integrate", tmp_path / "normals.npy", "-o", tmp_path / "out", "--quiet") == 0
+        warning = [line for line in capsys.readouterr().err.splitlines() if "separate parts" in line]
+        assert len(warning) == 1 and warning[0].endswith("report.json: components)"), warning
+        report = json.loads((tmp_path / "out" / "report.json").read_text())
+        assert report["components"] == len(sizes) and "integration" not in report
+
     @pytest.mark.parametrize("command", ["integrate", "evaluate"])
     def test_a_map_given_as_mask_is_refused(self, tmp_path, capsys, command):
         """``--mask height.npy`` (reconstruct's height map, NaN outside) was read as ``height != 0``:
