@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from photostereo.cli.main import SUBCOMMANDS
+from photostereo.cli.numbers import number
 from photostereo.cli.progress import warn_integration_parts, warn_integration_unconverged
 from photostereo.errors import PhotostereoError, PhotostereoWarning
 
@@ -41,9 +42,9 @@ def register(subparsers) -> None:
     p.add_argument("--K", metavar="FILE",
                    help="3x3 camera matrix (OpenCV layout, text or .npy) for a perspective camera: depth by "
                         "integrating log-depth (--method lsq or bilateral), mesh vertices back-projected")
-    p.add_argument("--mean-depth", type=float, metavar="D",
+    p.add_argument("--mean-depth", action=number(float), metavar="D",
                    help="with --K: the mean depth over the mask, which the normals cannot tell (default: fx)")
-    p.add_argument("--k", type=float, metavar="K",
+    p.add_argument("--k", action=number(float), metavar="K",
                    help="bilateral: sigmoid sharpness in 1/pixel^2; larger finds smaller jumps (default: 2)")
     p.add_argument("--key", default="Normal_gt", help="variable name in a .mat file (default: %(default)s)")
     p.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="output folder (created)")
@@ -88,7 +89,12 @@ def _dtype_words(dtype) -> str:
 
 
 def read_mask_file(path, shape: tuple[int, int]) -> np.ndarray:
-    """(H, W) bool mask from an image (white = object) or a .npy file of that shape."""
+    """(H, W) bool mask from an image (white = object) or a .npy file of that shape.
+
+    A .npy mask holds booleans (reconstruct's valid.npy), or numbers of two values, 0 and
+    one other (1, 255): any other array is a map, not a mask (a height.npy, NaN outside, was
+    read as a mask of the whole image), and is refused.
+    """
     from photostereo.io import read_mask, read_npy
 
     path = Path(path)
@@ -97,9 +103,24 @@ def read_mask_file(path, shape: tuple[int, int]) -> np.ndarray:
     mask = read_npy(path, "mask file")
     if mask.shape != tuple(shape):
         raise PhotostereoError(f"{path}: mask shape {mask.shape} differs from the normals' {tuple(shape)}")
+    _check_two_valued(path, mask)
     if not mask.any():
         raise PhotostereoError(f"{path}: mask is empty")
     return mask.astype(bool)
+
+
+def _check_two_valued(path, mask: np.ndarray) -> None:
+    """Refuse a .npy mask that is not booleans or numbers of the values 0 and one other."""
+    if mask.dtype.kind == "b":
+        return
+    if mask.dtype.kind not in "fiu":
+        raise PhotostereoError(f"{path}: expected a mask of booleans, got {_dtype_words(mask.dtype)}")
+    values = np.unique(mask)  # sorted, NaN last
+    if values.size > 2 or (values.size == 2 and values[0] != 0) or not np.isfinite(values).all():
+        shown = ", ".join(f"{v:g}" for v in values[:3]) + (", ..." if values.size > 3 else "")
+        raise PhotostereoError(f"{path}: not a mask: holds {values.size} distinct values ({shown}), a map rather "
+                               "than a mask (height.npy, albedo.npy?); a mask .npy holds booleans, or 0 and one "
+                               "other value (e.g. 1 or 255)")
 
 
 def read_camera_matrix(path) -> np.ndarray:
@@ -128,6 +149,19 @@ def _checked_camera_matrix(path, shape) -> np.ndarray:
         return check_camera_matrix(K, shape)
     except PhotostereoError as exc:
         raise PhotostereoError(f"{path}: {str(exc).removeprefix('K: ')}") from None
+
+
+def report_frame(pinhole: bool) -> str:
+    """report.json's ``frame``, as reconstruct's: the axes and the units of the height and the mesh.
+
+    :data:`photostereo.conventions.FRAME`, and with ``--K`` (``pinhole``) what the height and
+    the mesh vertices are then (:data:`photostereo.conventions.PINHOLE_HEIGHTS`), whose mean
+    depth this report holds as ``mean_depth``.
+    """
+    from photostereo.conventions import FRAME, PINHOLE_HEIGHTS
+
+    pinhole_text = PINHOLE_HEIGHTS.replace("(integration.extras.mean_depth)", "(mean_depth)")
+    return FRAME + (f"; {pinhole_text}" if pinhole else "")
 
 
 def run(args) -> int:
@@ -169,8 +203,8 @@ def run(args) -> int:
                 options["mean_depth"] = args.mean_depth
                 depth, result = integrate(normals, mask, method=args.method, K=K, progress=bar, **options)
                 points, height, result = camera_frame_height(depth, K, result)
-        warn_integration_unconverged(result, args.method)
-        warn_integration_parts(result, args.method)
+        warn_integration_unconverged(result, args.method, section="")  # integrate's report: at the top
+        warn_integration_parts(result, args.method, section="")
         with progress.stage("mesh", "meshing"):
             try:
                 mesh, mesh_skipped = height_to_mesh(height, mask, points=points), None
@@ -190,6 +224,7 @@ def run(args) -> int:
                 "normals": str(args.normals),
                 "mask": None if args.mask is None else str(args.mask),
                 "method": result.method,
+                "frame": report_frame(K is not None),
                 "options": {key: value for key, value in options.items() if value is not None},
                 "K": None if K is None else K.tolist(),
                 "pixels": int(mask.sum()),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -197,6 +198,54 @@ class TestCli:
         assert self.run("integrate", *argv, "-o", out, "--quiet") == 2
         assert expected in capsys.readouterr().err
         assert not (tmp_path / "out").exists()
+
+    def test_report_says_the_frame_and_units_of_the_height_and_mesh(self, tmp_path):
+        """integrate's report.json said neither the axes nor the units of height.npy and the mesh
+        (reconstruct's has "frame"): with --K the height is camera-frame z in the units of the mean
+        depth, not pixels, and the mesh vertices back-projected points. Now "frame", as reconstruct's."""
+        from photostereo.conventions import FRAME
+
+        K, depth_true, normals, mask, _ = sphere_in_front_of_a_camera()
+        np.save(tmp_path / "normals.npy", np.where(mask[..., None], normals, np.nan))
+        np.savetxt(tmp_path / "K.txt", K)
+        for name, camera in (("ortho", ()), ("pinhole", ("--K", tmp_path / "K.txt"))):
+            assert self.run("integrate", tmp_path / "normals.npy", *camera, "-o", tmp_path / name, "--quiet") == 0
+        ortho, pinhole = (json.loads((tmp_path / name / "report.json").read_text())["frame"]
+                          for name in ("ortho", "pinhole"))
+        assert ortho == FRAME and "heights in pixels along +z" in ortho
+        assert pinhole.startswith(FRAME + "; ") and "units of the mean depth (mean_depth)" in pinhole
+
+    def test_the_separate_parts_warning_names_integrates_own_report_key(self, tmp_path, capsys):
+        """integrate's warning on separate parts sent the reader to "report.json:
+        integration.components", reconstruct's key; integrate's report has "components" at the top."""
+        normals, mask, sizes = separate_parts_of_a_plane()
+        np.save(tmp_path / "normals.npy", np.where(mask[..., None], normals, np.nan))
+        assert self.run("integrate", tmp_path / "normals.npy", "-o", tmp_path / "out", "--quiet") == 0
+        warning = [line for line in capsys.readouterr().err.splitlines() if "separate parts" in line]
+        assert len(warning) == 1 and warning[0].endswith("report.json: components)"), warning
+        report = json.loads((tmp_path / "out" / "report.json").read_text())
+        assert report["components"] == len(sizes) and "integration" not in report
+
+    @pytest.mark.parametrize("command", ["integrate", "evaluate"])
+    def test_a_map_given_as_mask_is_refused(self, tmp_path, capsys, command):
+        """``--mask height.npy`` (reconstruct's height map, NaN outside) was read as ``height != 0``:
+        every pixel of the image, NaN counting as inside, with nothing said; evaluate then scored
+        the whole image against the truth. A .npy mask holds booleans or two values now."""
+        import scipy.io
+
+        normals, _, z, mask = cap_normals_files(tmp_path)
+        np.save(tmp_path / "height.npy", np.where(mask, z, np.nan).astype(np.float32))
+        truth = tmp_path / "Normal_gt.mat"
+        scipy.io.savemat(truth, {"Normal_gt": np.nan_to_num(np.load(normals)).astype(np.float64)})
+        where = [truth] if command == "evaluate" else ["-o", tmp_path / "out", "--quiet"]
+        assert self.run(command, normals, *where, "--mask", tmp_path / "height.npy") == 2
+        assert "height.npy: not a mask: holds" in capsys.readouterr().err
+        assert not (tmp_path / "out").exists()
+        for value, dtype in ((1, np.float32), (255, np.uint8), (True, bool)):  # two-valued masks read as before
+            np.save(tmp_path / "two.npy", np.where(mask, value, 0).astype(dtype))
+            out = tmp_path / f"out{value}"
+            assert self.run("integrate", normals, "-o", out, "--mask", tmp_path / "two.npy", "--quiet") == 0
+            np.testing.assert_array_equal(np.isfinite(np.load(out / "height.npy")), mask)
 
 
 # ------------------------------------------------------------------ separate parts
