@@ -155,13 +155,12 @@ def report_frame(pinhole: bool) -> str:
     """report.json's ``frame``, as reconstruct's: the axes and the units of the height and the mesh.
 
     :data:`photostereo.conventions.FRAME`, and with ``--K`` (``pinhole``) what the height and
-    the mesh vertices are then (:data:`photostereo.conventions.PINHOLE_HEIGHTS`), whose mean
+    the mesh vertices are then (:func:`photostereo.conventions.pinhole_heights`), whose mean
     depth this report holds as ``mean_depth``.
     """
-    from photostereo.conventions import FRAME, PINHOLE_HEIGHTS
+    from photostereo.conventions import FRAME, pinhole_heights
 
-    pinhole_text = PINHOLE_HEIGHTS.replace("(integration.extras.mean_depth)", "(mean_depth)")
-    return FRAME + (f"; {pinhole_text}" if pinhole else "")
+    return FRAME + (f"; {pinhole_heights('mean_depth')}" if pinhole else "")
 
 
 def run(args) -> int:

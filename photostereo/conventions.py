@@ -29,7 +29,7 @@ from photostereo.errors import PhotostereoError, PhotostereoWarning
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = [
-    "FRAME", "PINHOLE_HEIGHTS", "VIEW", "BT601_WEIGHTS", "MAD_TO_SD", "UNIT_TOLERANCE", "check_array", "shown",
+    "FRAME", "PINHOLE_HEIGHTS", "pinhole_heights", "VIEW", "BT601_WEIGHTS", "MAD_TO_SD", "UNIT_TOLERANCE", "check_array", "shown",
     "check_type", "check_option", "check_int", "check_number", "check_numbers", "check_path", "check_keywords",
     "check_light_directions", "normalize", "pixel_to_camera_xy", "check_field_of_view",
     "normals_to_gradients", "gradients_to_normals", "normals_to_rgb16", "rgb16_to_normals",
@@ -42,10 +42,32 @@ FRAME = ("orthographic camera, view vector v = (0, 0, 1); x to the right, y up, 
          "surface toward the light; normals unit and outward; heights in pixels along +z")
 """The frame in one line, as ``report.json`` states it."""
 
-PINHOLE_HEIGHTS = ("with a camera matrix K (a pinhole camera), the height is the camera-frame z of the points "
-                   "back-projected through K, the camera at the origin and the surface at z < 0, in the units of "
-                   "the mean depth (integration.extras.mean_depth), and the mesh vertices are those points")
-"""What :data:`FRAME` adds in ``report.json`` where the height was integrated under a pinhole camera."""
+def pinhole_heights(mean_depth_key: str = "integration.extras.mean_depth") -> str:
+    """What :data:`FRAME` adds in a ``report.json`` whose height was integrated under a pinhole camera.
+
+    Parameters
+    ----------
+    mean_depth_key : str
+        Where that report holds the mean depth, the height's unit (``reconstruct``'s
+        report under ``integration.extras``, ``integrate``'s at the top).
+
+    References
+    ----------
+    .. [1] The camera frame of the README, section "Notation and conventions".
+
+    Examples
+    --------
+    >>> from photostereo.conventions import pinhole_heights
+    >>> pinhole_heights("mean_depth").split("units of ")[1][:27]
+    'the mean depth (mean_depth)'
+    """
+    return ("with a camera matrix K (a pinhole camera), the height is the camera-frame z of the points "
+            "back-projected through K, the camera at the origin and the surface at z < 0, in the units of "
+            f"the mean depth ({mean_depth_key}), and the mesh vertices are those points")
+
+
+PINHOLE_HEIGHTS = pinhole_heights()
+"""``reconstruct``'s :func:`pinhole_heights`."""
 
 VIEW = np.array([0.0, 0.0, 1.0])
 """(3,) float64: the orthographic view vector, from the surface toward the camera."""

@@ -486,7 +486,7 @@ def exif_orientation(path) -> int:
     Only headers are read, never the pixels: Pillow's for JPEG and TIFF, the ``eXIf``
     chunk for PNG (:func:`_png_exif`; Pillow would decode a PNG to find one after its
     image data). The DiLiGenT ball's 96 16-bit PNGs take 14 ms in all (37 ms from a cold
-    page cache), of the 2.5 s its loading takes on two cores.
+    page cache), of the 0.78 s its loading took on two cores (both measured 2026-12-18).
 
     References
     ----------
