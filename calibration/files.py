@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from photostereo.encoding import warn_tone_encoding
 from photostereo.errors import PhotostereoError, PhotostereoWarning
 from photostereo.io import (
     check_same_format, check_srgb, find_folder_mask, full_scale, list_folder_images, raw_flags, read_images,
@@ -145,6 +146,7 @@ def read_sphere_images(path, srgb: bool = False) -> SphereImages:
     """
     paths, mask_path = list_images(path)
     warn_exif_orientation(paths, mask_path)
+    warn_tone_encoding(paths[0], srgb)
     raw = read_images(paths)
     first = raw[0]
     check_srgb(first.dtype, srgb, str(paths[0]))

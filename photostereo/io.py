@@ -38,6 +38,7 @@ from photostereo.conventions import (  # UNIT_TOLERANCE stays importable from he
     check_type,
     to_grey,
 )
+from photostereo.encoding import png_chunks_ahead_of_image, warn_tone_encoding
 from photostereo.errors import PhotostereoError, PhotostereoWarning
 from photostereo.outdir import atomic_directory, current_umask  # noqa: F401  (atomic_directory: re-exported)
 from photostereo.stack import FRAMES_CHECKED_FINITE, ImageStack
@@ -463,20 +464,13 @@ def _chunk_in(data: bytes, kind: bytes) -> bytes | None:
 def _png_exif(path: Path) -> bytes | None:
     """A PNG's ``eXIf`` chunk, read without the pixels: the chunks ahead of the image data
     header by header, then the last :data:`PNG_EXIF_TAIL` bytes."""
+    chunks = png_chunks_ahead_of_image(path, (b"eXIf",))
+    if chunks is None or not chunks[1]:
+        return None if chunks is None else chunks[0].get(b"eXIf")
+    if b"eXIf" in chunks[0]:
+        return chunks[0][b"eXIf"]
     with open(path, "rb", buffering=0) as file:
-        if file.read(8) != _PNG_SIGNATURE:
-            return None
-        while True:
-            head = file.read(8)
-            if len(head) < 8:
-                return None
-            length, kind = struct.unpack(">I4s", head)
-            if kind == b"eXIf":
-                return file.read(length)
-            if kind == b"IDAT":
-                break
-            file.seek(length + 4, os.SEEK_CUR)
-        file.seek(max(file.tell(), os.fstat(file.fileno()).st_size - PNG_EXIF_TAIL))
+        file.seek(max(0, os.fstat(file.fileno()).st_size - PNG_EXIF_TAIL))
         return _chunk_in(file.read(), b"eXIf")
 
 
@@ -2767,6 +2761,7 @@ def load_files(files: StackFiles, threads: int | None = None) -> ImageStack:
         # the core that the mask's reading leaves idle, then while the images decode.
         normals_gt = beside.submit(read_normals_mat, files.normals_gt_path) if files.normals_gt_path else None
         warn_exif_orientation(paths, files.mask_path)
+        warn_tone_encoding(paths[0], files.srgb)
         # Read here, not in a decoding thread, whose stderr (a warning's too) is captured as decoder chatter.
         mask = read_mask(files.mask_path) if files.mask_path is not None else None
 
