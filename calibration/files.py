@@ -55,7 +55,7 @@ class SphereImages:
         file's sensor full scale below it (:func:`~photostereo.io.white_level`); None
         for float files.
     srgb : bool
-        The 8-bit images were sRGB-encoded and are linearised.
+        The 8- or 16-bit images were sRGB-encoded and are linearised.
     """
 
     images: np.ndarray
@@ -120,7 +120,7 @@ def list_images(path) -> tuple[list[Path], Path | None]:
 def read_sphere_images(path, srgb: bool = False) -> SphereImages:
     """Read a calibration sphere's images (and mask) from a folder or UW listing.
 
-    ``srgb`` says that 8-bit images are sRGB-encoded, as ``reconstruct --srgb`` reads
+    ``srgb`` says that 8- or 16-bit images are sRGB-encoded, as ``reconstruct --srgb`` reads
     an object's: they are linearised (the flags stay on the raw values). Read as
     linear, such a matte sphere's intensities are pulled toward their mean (lights of
     0.4 to 1 came out 0.80 to 1.18 times their mean, not 0.57 to 1.43: 40% off).
@@ -245,7 +245,7 @@ def calibration_report(cal: Calibration, chrome: SphereImages, matte: SphereImag
             "elongation": "length over width of the highlight on the sky (about 1 for a round light)",
             "matte_residual": "RMS residual of the matte fit over its mean brightness",
             "white_level": "the raw value from which a pixel counts as saturated (null for float files)",
-            "srgb": "the 8-bit images were read as sRGB-encoded and linearised (--srgb)",
+            "srgb": "the 8- or 16-bit images were read as sRGB-encoded and linearised (--srgb)",
             "focal_length_fit": "with --focal-length auto: the focal length fitted on the matte sphere, in "
                                 "pixels (focal_px null: the orthographic model kept); null otherwise",
         },

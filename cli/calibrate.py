@@ -34,7 +34,7 @@ def register(subparsers) -> None:
                              "the chrome images' size) and keeps the orthographic model unless perspective fits "
                              "it clearly better; 'orthographic' (the default) assumes a distant camera")
     p.add_argument("--srgb", action="store_true",
-                   help="the spheres' 8-bit images are sRGB-encoded: linearise them, as reconstruct --srgb "
+                   help="the spheres' 8- or 16-bit images are sRGB-encoded: linearise them, as reconstruct --srgb "
                         "does an object's")
     p.add_argument("--refine-directions", action="store_true",
                    help="refine the directions on the matte sphere too (Lambertian fit)")

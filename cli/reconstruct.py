@@ -21,7 +21,7 @@ def add_stack_arguments(parser) -> None:
                         help="light directions file, or a calibration folder from `photostereo calibrate`")
     parser.add_argument("--intensities", metavar="FILE", help="per-light (and per-channel) intensities file")
     parser.add_argument("--mask", metavar="FILE", help="mask image (white = object)")
-    parser.add_argument("--srgb", action="store_true", help="linearise sRGB-encoded 8-bit images")
+    parser.add_argument("--srgb", action="store_true", help="linearise sRGB-encoded 8- or 16-bit images")
     parser.add_argument("--white-level", action=number(float), metavar="N", default=None,
                         help="raw value at which the sensor clips, e.g. 15359 for 14-bit data after a black level "
                              "of 1024 (default: 65535, or the full scale of a 10-16 bit sensor the 16-bit values "

@@ -291,8 +291,8 @@ def warn_tone_encoding(image_path, srgb: bool) -> None:
     word, what = encoding
     if word == DISPLAY and not srgb:
         fix = ("give --srgb (srgb=True) if it is sRGB, or save linear images (a raw converter's linear output)"
-               if _is_8_bit(image_path) else
-               "--srgb linearises 8-bit images only: save linear images (a raw converter's linear output)")
+               if _is_integer(image_path) else
+               "--srgb linearises 8- and 16-bit images only: save linear images (a raw converter's linear output)")
         warnings.warn(f"{image_path}: its header declares a display tone curve ({what}), but images are read as "
                       f"linear radiance; the normals, albedo and roughness of display-encoded images are wrong: "
                       f"{fix}", PhotostereoWarning, stacklevel=3)
@@ -302,14 +302,14 @@ def warn_tone_encoding(image_path, srgb: bool) -> None:
                       stacklevel=3)
 
 
-def _is_8_bit(path) -> bool:
-    """Whether an image file holds 8-bit samples, by its header: a PNG's IHDR, else Pillow's mode."""
+def _is_integer(path) -> bool:
+    """Whether an image file holds 8- or 16-bit integer samples (not float), by its header: a PNG
+    always does; else Pillow's mode."""
     if Path(path).suffix.lower() == ".png":
-        with open(path, "rb") as file:
-            return file.read(25)[24:25] in (b"", b"\x01", b"\x02", b"\x04", b"\x08")
+        return True
     from PIL import Image
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         with Image.open(path) as image:
-            return image.mode in ("1", "L", "P", "LA", "PA", "RGB", "RGBA", "CMYK", "YCbCr", "LAB", "HSV")
+            return image.mode not in ("F", "I", "RGBF", "RGBAF")

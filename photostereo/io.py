@@ -8,6 +8,7 @@ writer converts out of it. Errors a user can cause raise
 from __future__ import annotations
 
 import contextlib
+import functools
 import io
 import json
 import math
@@ -1413,7 +1414,7 @@ def clipped_frames(images: np.ndarray, intensities: np.ndarray, level: float, dt
     dtype : numpy dtype
         The raw pixel type (integer).
     srgb : bool
-        The frames were sRGB-linearised (8-bit).
+        The frames were sRGB-linearised (8- or 16-bit).
 
     Returns
     -------
@@ -1508,7 +1509,11 @@ def raw_flags(raw: np.ndarray, saturated: np.ndarray | None = None, dark: np.nda
 
 
 def check_srgb(dtype, srgb: bool, name: str) -> None:
-    """Raise when sRGB linearisation is asked for images that are not 8-bit.
+    """Raise when sRGB linearisation is asked for images that are not 8- or 16-bit integers.
+
+    An encoding's code values are fractions of full scale, so 8-bit and 16-bit files
+    (an editor's 16-bit sRGB export) are linearised alike; float images hold radiance
+    already (HDR, EXR, a raw converter's float output).
 
     References
     ----------
@@ -1521,15 +1526,16 @@ def check_srgb(dtype, srgb: bool, name: str) -> None:
     >>> from photostereo.errors import PhotostereoError
     >>> from photostereo.io import check_srgb
     >>> check_srgb(np.uint8, True, "--srgb")
+    >>> check_srgb(np.uint16, True, "--srgb")
     >>> try:
-    ...     check_srgb(np.uint16, True, "--srgb")
+    ...     check_srgb(np.float32, True, "--srgb")
     ... except PhotostereoError as error:
     ...     print(type(error).__name__)
     PhotostereoError
     """
-    if srgb and np.dtype(dtype) != np.uint8:
+    if srgb and np.dtype(dtype) not in (np.uint8, np.uint16):
         raise PhotostereoError(f"srgb (--srgb): {name} is {_depth_words(dtype)} ({np.dtype(dtype)}); sRGB "
-                               "linearisation is for 8-bit encoded images, 16-bit and float ones are read as linear")
+                               "linearisation is for 8- and 16-bit encoded images, float ones are read as linear")
 
 
 def convert_raw(raw: np.ndarray, intensities: np.ndarray, srgb: bool = False, out=None, white: float | None = None):
@@ -1627,7 +1633,7 @@ def _convert_frame(raw, intensities, srgb, mask, frame, saturated, dark, usable)
     raw : (H, W, C) uint8, uint16 or float32
     intensities : (C,) float
     srgb : bool
-        Linearise sRGB-encoded (8-bit) values.
+        Linearise sRGB-encoded (8- or 16-bit) values.
     mask : (H, W) bool
     frame : (H, W, C) float32, C-contiguous
         Written: :func:`convert_raw`'s images.
@@ -1668,7 +1674,7 @@ def _convert_frame(raw, intensities, srgb, mask, frame, saturated, dark, usable)
     scale = full_scale(raw.dtype)
     saturated_at, dark_at = _flag_thresholds(raw.dtype)
     peak = np.zeros(1, dtype=raw.dtype)
-    counts = _load_kernels.convert_frame(raw, _srgb_table() if srgb else None, np.float32(scale), raw.dtype.kind == "f",
+    counts = _load_kernels.convert_frame(raw, _srgb_table(raw.dtype) if srgb else None, np.float32(scale), raw.dtype.kind == "f",
                                          divisor, saturated_at, dark_at, mask, frame, saturated, dark, usable, peak)
     return int(counts[0]), int(counts[1]), int(peak[0]) if raw.dtype.kind in "ui" else 0
 
@@ -1744,9 +1750,15 @@ def flag_frame(raw: np.ndarray, mask: np.ndarray, usable: np.ndarray,
     return int(counts[0]), int(counts[1]), int(peak[0]) if raw.dtype.kind in "ui" else 0
 
 
-def _srgb_table() -> np.ndarray:
-    """(256,) float32: :func:`convert_raw`'s linearised value of each uint8 value."""
-    return srgb_to_linear(np.divide(np.arange(256, dtype=np.uint8), np.float32(255.0), dtype=np.float32))
+@functools.lru_cache(maxsize=2)
+def _srgb_table(dtype) -> np.ndarray:
+    """(256,) or (65536,) float32, read-only: :func:`convert_raw`'s linearised value of each uint8 or
+    uint16 value."""
+    dtype = np.dtype(dtype)
+    table = srgb_to_linear(np.divide(np.arange(int(full_scale(dtype)) + 1, dtype=dtype), np.float32(full_scale(dtype)),
+                                     dtype=np.float32))
+    table.flags.writeable = False
+    return table
 
 
 def check_observations(usable_counts: np.ndarray, dark: int, saturated: int, total: int, name: str) -> None:
@@ -1816,7 +1828,7 @@ def build_stack(
     names : list of str, optional
         What to call each image in error messages.
     srgb : bool
-        Linearise sRGB-encoded 8-bit images.
+        Linearise sRGB-encoded 8- or 16-bit images.
     source : dict, optional
 
     Returns
@@ -2917,7 +2929,7 @@ def load_stack(path, lights=None, intensities=None, mask=None, srgb: bool = Fals
     mask : str or os.PathLike, optional
         A mask image (white = object) in place of the stack's own.
     srgb : bool
-        Linearise sRGB-encoded 8-bit images.
+        Linearise sRGB-encoded 8- or 16-bit images.
 
     Returns
     -------

@@ -12,8 +12,8 @@ RGB, cast shadows) with every compiled path a run can take: the official
 baseline's pass over the observations, the rough models' normal equations,
 model selection, the shape-aware passes, and the lsq and bilateral integrators' multigrid.
 Numba compiles per argument type, so the stack goes through the same loading
-conversions as a stack read from disk, and 8-bit (sRGB too) and float copies of its
-images through the loader's conversion.
+conversions as a stack read from disk, and 8-bit (sRGB too), 16-bit sRGB and float copies of
+its images through the loader's conversion.
 """
 
 from __future__ import annotations
@@ -111,15 +111,15 @@ def warm_up(shape: tuple[int, int] = (40, 40)) -> float:
 
 
 def _warm_loading(scene) -> None:
-    """The loader's conversion of the pixel types a decoder gives besides uint16 (numba compiles
-    one per type): uint8 (sRGB too) and float32, from ``scene``'s 16-bit raw images; and the
-    banded loader's flags of each type (:func:`photostereo.io.flag_frame`)."""
+    """The loader's conversion of the pixel types a decoder gives besides linear uint16 (numba
+    compiles one per type): uint8 (sRGB too), uint16 as sRGB and float32, from ``scene``'s 16-bit
+    raw images; and the banded loader's flags of each type (:func:`photostereo.io.flag_frame`)."""
     import numpy as np
 
     from photostereo.io import build_stack, flag_frame
 
     eight_bit, floats = (scene.raw_images >> 8).astype(np.uint8), (scene.raw_images / 65535.0).astype(np.float32)
-    for images, srgb in ((eight_bit, False), (eight_bit, True), (floats, False)):
+    for images, srgb in ((eight_bit, False), (eight_bit, True), (scene.raw_images, True), (floats, False)):
         build_stack(list(images), scene.light_directions, scene.light_intensities, scene.mask, srgb=srgb)
     for images in (scene.raw_images, eight_bit, floats):
         flag_frame(images[0], scene.mask, np.empty(int(scene.mask.sum()), dtype=bool))

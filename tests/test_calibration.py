@@ -617,11 +617,13 @@ def test_calibrate_command_srgb_encoded_8_bit_spheres(tmp_path, capsys):
         assert angular_errors_deg(read_light_directions(out / "light_directions.txt"), lights).max() < 0.5
         report = json.loads((out / "calibration.json").read_text())
         assert report["chrome"]["srgb"] is report["matte"]["srgb"] is bool(extra)
-    write_folder(tmp_path / "chrome16", chrome, mask, listing=False)  # 16-bit: linear already
-    assert main(["calibrate", "--chrome", str(tmp_path / "chrome16"), "-o", str(tmp_path / "cal16"), "--srgb",
-                 "--quiet"]) == 2
-    err = capsys.readouterr().err
-    assert "srgb (--srgb): " in err and "is 16-bit" in err and err.count("\n") == 1, err
+    # an editor's 16-bit sRGB export: linearised as the 8-bit files are
+    write_folder(tmp_path / "matte16", np.round(encoded(matte).astype(np.float64) * 257).astype(np.uint16), None,
+                 listing=False)
+    assert main(["calibrate", "--chrome", str(tmp_path / "chrome"), "--matte", str(tmp_path / "matte16"),
+                 "-o", str(tmp_path / "cal16"), "--quiet", "--srgb"]) == 0, capsys.readouterr().err
+    error = np.abs(read_light_intensities(tmp_path / "cal16" / "light_intensities.txt", 6) / relative(intensities) - 1)
+    assert error.max() < 0.01, error
 
 
 def test_calibrate_command_perspective(tmp_path):

@@ -169,13 +169,18 @@ def test_linear_images_linearised_again_are_warned(tmp_path):
     assert messages == []
 
 
-def test_sixteen_bit_display_images_are_told_srgb_does_not_serve(tmp_path):
+def test_sixteen_bit_display_images_are_told_of_srgb_and_float_ones_that_it_does_not_serve(tmp_path):
     scene = sy.render(sy.sphere((16, 16)), sy.ring_lights(6), bit_depth=16)
     folder = sy.write_scene(scene, tmp_path / "s16")
     for name in (folder / "filenames.txt").read_text().split():
         with_chunk(folder / name, b"sRGB", b"\x00")
     _, messages = caught_warnings(lambda: load_stack(folder))
-    assert len(messages) == 1 and "--srgb linearises 8-bit images only" in messages[0]
+    assert len(messages) == 1 and "give --srgb (srgb=True)" in messages[0]
+    _, messages = caught_warnings(lambda: load_stack(folder, srgb=True))
+    assert messages == []
+    Image.fromarray(np.full((4, 5), 0.5, np.float32)).save(tmp_path / "f.tif", icc_profile=icc_profile(SRGB_PARA))
+    _, messages = caught_warnings(lambda: warn_tone_encoding(tmp_path / "f.tif", srgb=False))
+    assert len(messages) == 1 and "--srgb linearises 8- and 16-bit images only" in messages[0]
 
 
 def test_banded_loader_and_calibration_warn_too(tmp_path):

@@ -122,7 +122,8 @@ def _frame_outputs(convert, raw, intensities, srgb, mask, mask_arg):
     return out, counts
 
 
-@pytest.mark.parametrize("dtype, srgb", [(np.uint8, False), (np.uint8, True), (np.uint16, False), (np.float32, False)])
+@pytest.mark.parametrize("dtype, srgb", [(np.uint8, False), (np.uint8, True), (np.uint16, False), (np.uint16, True),
+                                         (np.float32, False)])
 @pytest.mark.parametrize("channels", [1, 3])
 def test_the_compiled_conversion_is_numpys_bit_for_bit(dtype, srgb, channels):
     rng = np.random.default_rng(channels)

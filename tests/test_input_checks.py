@@ -405,12 +405,12 @@ def test_an_eight_bit_grey_mask_stored_as_rgb_reads_as_its_float_grey(tmp_path, 
 # --------------------------------------------------------------- 9. bit depth words
 
 
-def test_srgb_is_for_8_bit_and_float_images_have_no_saturation():
+def test_srgb_is_for_integer_images_and_float_images_have_no_saturation():
     scene = small_scene()
     assert scene.raw_images.dtype == np.uint16
-    with pytest.raises(PhotostereoError, match=r"srgb \(--srgb\): image 1 is 16-bit \(uint16\); sRGB"):
-        build_stack(list(scene.raw_images), scene.light_directions, None, scene.mask, srgb=True)
     hdr = [img.astype(np.float32) / 65535 * 3 for img in scene.raw_images]  # linear, up to 3 x "full scale"
+    with pytest.raises(PhotostereoError, match=r"srgb \(--srgb\): image 1 is float \(float32\); sRGB"):
+        build_stack(hdr, scene.light_directions, None, scene.mask, srgb=True)
     assert max(float(img.max()) for img in hdr) > 1.5
     stack = build_stack(hdr, scene.light_directions, None, scene.mask)
     assert not stack.saturated.any()

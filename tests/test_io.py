@@ -165,6 +165,24 @@ def test_generic_folder_csv_with_srgb(tmp_path):
     assert np.all(w < v)  # the sRGB curve lifts mid-tones; undoing it lowers them
 
 
+def test_sixteen_bit_srgb_images_are_linearised(tmp_path):
+    # an editor's 16-bit sRGB export: the curve undone, the values are the linear ones to 16-bit precision
+    scene = small_scene(16, channels=3)
+    linear = scene.raw_images.astype(np.float64) / 65535
+    code = np.where(linear <= 0.0031308, 12.92 * linear, 1.055 * linear ** (1 / 2.4) - 0.055)
+    encoded = np.round(code * 65535).astype(np.uint16)
+    for folder, images in (("linear", scene.raw_images), ("srgb", encoded)):
+        (tmp_path / folder).mkdir()
+        for i, raw in enumerate(images):
+            cv2.imwrite(str(tmp_path / folder / f"{i:02d}.png"), raw[:, :, ::-1])
+        np.savetxt(tmp_path / folder / "lights.csv", scene.light_directions, delimiter=",")
+    expected, read_as_linear = load_folder(tmp_path / "linear"), load_folder(tmp_path / "srgb")
+    got = load_folder(tmp_path / "srgb", srgb=True)
+    assert got.bit_depth == 16
+    assert np.abs(got.images - expected.images).max() < 2e-4
+    assert np.abs(read_as_linear.images - expected.images).max() > 0.1
+
+
 def _uw_ball(tmp_path):
     """``small_scene(8)`` as UW psmImages: ``psmImages/ball/ball.{i}.tga``, its mask and ``lights.txt``,
     and the listing ``psmImages/ball.txt`` of them. Returns the scene, the image lines and the listing."""
