@@ -13,6 +13,8 @@ from photostereo.cli.numbers import number
 from photostereo.cli.progress import warn_integration_parts, warn_integration_unconverged
 from photostereo.errors import PhotostereoError, PhotostereoWarning
 
+MAT_KEY = "Normal_gt"  # the variable of DiLiGenT's Normal_gt.mat
+
 OUTPUT_FILES = {
     "height.npy": "(H, W) float32 height in pixel units along +z (camera frame z with --K), NaN outside",
     "depth.npy": "with --K only: (H, W) float32 depth along the optical axis, NaN outside",
@@ -46,7 +48,8 @@ def register(subparsers) -> None:
                    help="with --K: the mean depth over the mask, which the normals cannot tell (default: fx)")
     p.add_argument("--k", action=number(float), metavar="K",
                    help="bilateral: sigmoid sharpness in 1/pixel^2; larger finds smaller jumps (default: 2)")
-    p.add_argument("--key", default="Normal_gt", help="variable name in a .mat file (default: %(default)s)")
+    # default None: a --key given with a .npy NORMALS is refused, not ignored
+    p.add_argument("--key", default=None, help=f"variable name in a .mat file (default: {MAT_KEY})")
     p.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="output folder (created)")
     p.add_argument("--mesh-format", default="ply", choices=("ply", "obj", "stl", "glb"), help="mesh file type")
     p.add_argument("--force", action="store_true", help="replace a non-empty OUTDIR")
@@ -57,7 +60,7 @@ def register(subparsers) -> None:
 MEAN_DEPTH_NEEDS_K = "--mean-depth: sets the depth of a perspective camera; give --K too"
 
 
-def read_normals_file(path, key: str = "Normal_gt") -> np.ndarray:
+def read_normals_file(path, key: str = MAT_KEY) -> np.ndarray:
     """(H, W, 3) float64 normals from a .npy or .mat file; raises PhotostereoError naming it.
 
     Integers are refused: a normal's components are fractions in [-1, 1], so an integer
@@ -182,9 +185,11 @@ def run(args) -> int:
         if args.K is None:
             raise PhotostereoError(MEAN_DEPTH_NEEDS_K)
         check_mean_depth(args.mean_depth, "--mean-depth")
+    if args.key is not None and Path(args.normals).suffix.lower() != ".mat":
+        raise PhotostereoError(f"--key {args.key}: names a variable of a .mat file; {args.normals} is not one")
     with atomic_directory(out, force=args.force, reads=(args.normals, args.mask, args.K)) as tmp:
         with progress.stage("load", f"loading {args.normals}"):
-            normals = read_normals_file(args.normals, args.key)
+            normals = read_normals_file(args.normals, MAT_KEY if args.key is None else args.key)
             if args.mask is not None:
                 mask = read_mask_file(args.mask, normals.shape[:2])
             else:

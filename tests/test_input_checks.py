@@ -320,6 +320,27 @@ def test_integrate_refuses_options_its_method_ignores_and_names_a_bad_camera_fil
     assert json.loads((tmp_path / "out" / "report.json").read_text())["options"]["k"] == 3.0
 
 
+def test_integrate_refuses_a_key_for_normals_that_are_not_a_mat_file(tmp_path, capsys):
+    """``--key`` names a variable of a .mat file; with a .npy NORMALS it was ignored without a word."""
+    import scipy.io
+
+    normals = np.dstack([np.zeros((24, 20, 2)), np.ones((24, 20))])
+    np.save(tmp_path / "n.npy", normals)
+    assert main(["integrate", str(tmp_path / "n.npy"), "--key", "N", "-o", str(tmp_path / "out"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err == f"photostereo: error: --key N: names a variable of a .mat file; {tmp_path / 'n.npy'} is not one\n"
+    assert not (tmp_path / "out").exists()
+    tilted = normals.copy()
+    tilted[..., 0] = 0.5  # dz/dx = -0.5: tells which variable was integrated
+    scipy.io.savemat(tmp_path / "n.mat", {"N": tilted, "Normal_gt": normals})
+    for key, slope in (("N", -0.5), (None, 0.0)):  # the given variable, else Normal_gt
+        out = tmp_path / f"out{key}"
+        assert main(["integrate", str(tmp_path / "n.mat"), *(["--key", key] if key else []), "-o", str(out),
+                     "--quiet"]) == 0
+        height = np.load(out / "height.npy")
+        assert np.nanmean(np.diff(height, axis=1)) == pytest.approx(slope, abs=1e-3)
+
+
 def test_refining_a_light_far_from_the_chrome_direction_warns():
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from calibration_scenes import render_matte
