@@ -69,6 +69,9 @@ def run(args) -> int:
         raise PhotostereoError(f"--azimuth {view[0]}: must be a finite number of degrees")
     if not 0.0 <= view[1] <= 90.0:
         raise PhotostereoError(f"--elevation {view[1]:g}: must be in 0..90 degrees (90 looks down the view axis)")
+    if args.force and not args.screenshot:
+        raise PhotostereoError("--force: overwrites an existing --screenshot file; without --screenshot "
+                               "there is none to overwrite (the window's s key writes a fresh name)")
     if args.screenshot and Path(args.screenshot).exists() and not args.force:
         raise PhotostereoError(f"--screenshot {args.screenshot}: the file exists; give --force to overwrite it")
     scene = load_scene(args.source)

@@ -259,6 +259,18 @@ def test_a_screenshot_does_not_overwrite_a_file_without_force(outdir, tmp_path):
     assert cv2.imread(str(normals_png)).shape == (64, 96, 3)
 
 
+def test_force_without_a_screenshot_is_refused(outdir, monkeypatch, capsys):
+    """``--force`` only lets ``--screenshot`` overwrite a file; without it, it was ignored without a word."""
+    from photostereo.cli.main import main
+
+    monkeypatch.delenv("DISPLAY", raising=False)  # were it not refused, no window would open
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    assert main(["view", str(outdir), "--force"]) == 2
+    assert capsys.readouterr().err == ("photostereo: error: --force: overwrites an existing --screenshot file; "
+                                       "without --screenshot there is none to overwrite (the window's s key "
+                                       "writes a fresh name)\n")
+
+
 def needle_mesh():
     """A flat square with one needle 30 px high in its middle: hidden from the top, plain from the side."""
     height = np.zeros((H, W), dtype=np.float32)
