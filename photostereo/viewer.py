@@ -790,12 +790,39 @@ class MeshViewer:
         return frame
 
     def save_numbered_screenshot(self) -> Path:
-        """Write ``photostereo_view_NNN.png`` (the next free number) in :attr:`screenshot_dir`."""
+        """Write ``photostereo_view_NNN.png`` (the next free number) in :attr:`screenshot_dir`.
+
+        The name is claimed by creating it exclusively before the frame is written, so nothing
+        already there is replaced: not a file, a link (even a broken one), or the screenshot
+        another viewer took a moment before.
+
+        Returns
+        -------
+        Path
+            The file written.
+
+        Raises
+        ------
+        PhotostereoError
+            When the folder or the file cannot be written; no file is then left behind.
+        """
         number = 1
-        while (self.screenshot_dir / f"photostereo_view_{number:03d}.png").exists():
-            number += 1
-        path = self.screenshot_dir / f"photostereo_view_{number:03d}.png"
-        self.screenshot(path)
+        try:
+            self.screenshot_dir.mkdir(parents=True, exist_ok=True)
+            while True:
+                path = self.screenshot_dir / f"photostereo_view_{number:03d}.png"
+                try:
+                    path.open("xb").close()
+                    break
+                except FileExistsError:
+                    number += 1
+        except OSError as exc:
+            raise PhotostereoError(f"{self.screenshot_dir}: cannot write a screenshot ({exc.strerror})") from None
+        try:
+            self.screenshot(path)
+        except BaseException:
+            path.unlink()  # the empty claim: no screenshot left under its name
+            raise
         self.plotter.add_text(f"saved {path}", position="upper_right", font_size=9, color="white", name="saved")
         return path
 

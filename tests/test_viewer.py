@@ -1,6 +1,7 @@
 """The viewer: scenes from OUTDIR / mesh / normals.npy, headless screenshots, keys, and the CLI."""
 
 import argparse
+import os
 
 import numpy as np
 import pytest
@@ -106,6 +107,8 @@ def test_flat_normal_map_is_shaded_by_its_normals(outdir):
 
 
 def test_keys_switch_colouring_light_and_save_screenshots(outdir, tmp_path):
+    import cv2
+
     view = MeshViewer(load_scene(outdir), off_screen=True, size=SIZE, screenshot_dir=tmp_path)
     try:
         assert view.coloring == "albedo" and view.shading == "normals"
@@ -127,9 +130,22 @@ def test_keys_switch_colouring_light_and_save_screenshots(outdir, tmp_path):
         assert view.press("o")
         np.testing.assert_allclose(view.light_direction, [0, 0, 1])
         assert view.press("n") and view.shading == "mesh"
+        (tmp_path / "photostereo_view_001.png").symlink_to("elsewhere.png")  # broken: exists() is False
         assert view.press("s") and view.press("s")
         saved = sorted(p.name for p in tmp_path.iterdir())
-        assert saved == ["photostereo_view_001.png", "photostereo_view_002.png"]
+        assert saved == ["photostereo_view_001.png", "photostereo_view_002.png", "photostereo_view_003.png"]
+        assert os.readlink(tmp_path / "photostereo_view_001.png") == "elsewhere.png"  # not replaced
+        assert cv2.imread(str(tmp_path / "photostereo_view_003.png")).shape[2] == 3
+        written = view.screenshot
+
+        def full_disk(path):
+            raise PhotostereoError(f"{path}: cannot write screenshot (No space left on device)")
+
+        view.screenshot = full_disk
+        with pytest.raises(PhotostereoError, match="photostereo_view_004.png: cannot write"):
+            view.save_numbered_screenshot()
+        assert not os.path.lexists(tmp_path / "photostereo_view_004.png")  # its empty claim is gone too
+        view.screenshot = written
         view.plotter.camera.zoom(3.0)
         zoomed = view.image()
         assert view.press("r")
