@@ -42,7 +42,7 @@ def run(args) -> int:
     else:
         mask = np.linalg.norm(gt, axis=2) > 0
     check_ground_truth_facing(gt, mask, str(gt_path))
-    stats = evaluate_normals(normals.astype(np.float32), gt, mask)
+    stats = evaluate_normals(normals, gt, mask)
     stats["missing"] = missing_normals(normals, mask)  # in the figures at 90 degrees
     stats["no_truth"] = missing_normals(gt, mask)  # zero-length ground truth: 90 degrees too
     hint = mirrored_frame_hint(normals, gt, mask)

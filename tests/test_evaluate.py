@@ -164,6 +164,28 @@ def test_evaluate_takes_a_npy_mask_as_integrate_does(tmp_path, capsys):
     assert "small.npy" in capsys.readouterr().err
 
 
+def test_evaluate_scores_float64_normals_at_their_own_precision(tmp_path, capsys):
+    """evaluate cast the normals to float32 before scoring: an estimate 1e-7 rad off the truth
+    (5.7e-6 deg about the y axis) was scored with float32 rounding errors of the same size."""
+    from photostereo import synthetic
+    from photostereo.cli.main import main
+    from photostereo.evaluate import evaluate_normals
+    from photostereo.io import read_normals_mat
+
+    scene = synthetic.render(synthetic.sphere((24, 24)), synthetic.ring_lights(6, polar_deg=45.0), albedo=0.6)
+    folder = synthetic.write_scene(scene, tmp_path / "sphere")
+    truth = read_normals_mat(folder / "Normal_gt.mat")
+    mask = np.linalg.norm(truth, axis=2) > 0
+    turn = 1e-7  # radians about the y axis
+    rotation = np.array([[np.cos(turn), 0, np.sin(turn)], [0, 1, 0], [-np.sin(turn), 0, np.cos(turn)]])
+    np.save(tmp_path / "normals.npy", truth @ rotation.T)
+    assert main(["evaluate", str(tmp_path / "normals.npy"), str(folder), "--json"]) == 0
+    mean = json.loads(capsys.readouterr().out)["mean"]
+    n_y = truth[mask][:, 1] / np.linalg.norm(truth[mask], axis=1)
+    assert mean == pytest.approx(np.degrees(turn * np.sqrt(1 - n_y**2)).mean(), rel=1e-6)  # turned about y
+    assert mean == evaluate_normals(truth @ rotation.T, truth, mask)["mean"]
+
+
 def test_ground_truth_facing_away_is_refused_by_the_banded_loader_too(tmp_path, capsys):
     """reconstruct in bands (--tile-rows) reads the ground truth through its own loader, which
     took negated ground truth and reported a mean error of about 180 deg; now exit 2, as the
