@@ -207,8 +207,8 @@ def run(args) -> int:
                 options["mean_depth"] = args.mean_depth
                 depth, result = integrate(normals, mask, method=args.method, K=K, progress=bar, **options)
                 points, height, result = camera_frame_height(depth, K, result)
-        warn_integration_unconverged(result, args.method, section="")  # integrate's report: at the top
-        warn_integration_parts(result, args.method, section="")
+        warn_integration_unconverged(result, args.method, command="integrate")
+        warn_integration_parts(result, args.method, command="integrate")
         with progress.stage("mesh", "meshing"):
             try:
                 mesh, mesh_skipped = height_to_mesh(height, mask, points=points), None

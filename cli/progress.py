@@ -78,11 +78,16 @@ def warn_unconverged(estimate) -> None:
                       f"(report.json: estimation)", PhotostereoWarning)
 
 
-def warn_integration_parts(integration, method: str, section: str = "integration") -> None:
+# Where each command's report.json keeps the integration's figures, for the warnings to name them:
+# reconstruct under "integration", integrate at the top.
+INTEGRATION_KEYS = {"reconstruct": "integration.", "integrate": ""}
+
+
+def warn_integration_parts(integration, method: str, command: str = "reconstruct") -> None:
     """Warn when the integrated pixels form separate parts, whose relative heights the normals do not tell.
 
-    ``section`` is where report.json holds the integration's figures: ``"integration"``
-    (reconstruct's), or ``""`` for integrate's, whose report holds them at the top.
+    ``command`` (a key of :data:`INTEGRATION_KEYS`) says whose report.json the warning sends
+    the reader to.
     """
     import warnings
 
@@ -100,12 +105,12 @@ def warn_integration_parts(integration, method: str, section: str = "integration
                   f"{sizes} pixels); the normals do not tell how high they lie relative to one another, so their "
                   f"offsets in the height map and mesh are arbitrary "
                   f"({offsets.get(integration.method, 'each of zero mean height')}; report.json: "
-                  f"{section + '.' if section else ''}components)",
+                  f"{INTEGRATION_KEYS[command]}components)",
                   PhotostereoWarning)
 
 
-def warn_integration_unconverged(integration, method: str, section: str = "integration") -> None:
-    """Warn when the normal integration stopped short of its tolerance (its height is then off); ``section``
+def warn_integration_unconverged(integration, method: str, command: str = "reconstruct") -> None:
+    """Warn when the normal integration stopped short of its tolerance (its height is then off); ``command``
     as :func:`warn_integration_parts`'."""
     import warnings
 
@@ -114,7 +119,8 @@ def warn_integration_unconverged(integration, method: str, section: str = "integ
     if integration is not None and getattr(integration, "converged", True) is False:
         tolerance = "" if integration.tolerance is None else f" {integration.tolerance:g}"
         warnings.warn(f"integration ({method}) stopped after {integration.iterations} iterations short of its "
-                      f"tolerance{tolerance}: the height map and mesh may be off (report.json: {section or 'converged, residual'})",
+                      f"tolerance{tolerance}: the height map and mesh may be off (report.json: "
+                      f"{INTEGRATION_KEYS[command]}converged, {INTEGRATION_KEYS[command]}residual)",
                       PhotostereoWarning)
 
 

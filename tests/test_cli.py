@@ -236,8 +236,11 @@ def test_an_integration_short_of_its_tolerance_is_warned_about():
     stopped = IntegrationResult(method="lsq", iterations=5, residual=0.2, seconds=0.1, tolerance=1e-8,
                                 converged=False)
     with pytest.warns(PhotostereoWarning, match=r"integration \(lsq\) stopped after 5 iterations short of its "
-                                                 r"tolerance 1e-08: the height map and mesh may be off"):
+                                                 r"tolerance 1e-08: the height map and mesh may be off "
+                                                 r"\(report.json: integration.converged, integration.residual\)$"):
         warn_integration_unconverged(stopped, "lsq")
+    with pytest.warns(PhotostereoWarning, match=r"may be off \(report.json: converged, residual\)$"):
+        warn_integration_unconverged(stopped, "lsq", command="integrate")  # its report: at the top
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         warn_integration_unconverged(IntegrationResult(method="dct", iterations=0, residual=0.2, seconds=0.1,
