@@ -363,8 +363,9 @@ def matte_misfit(grey: np.ndarray, usable: np.ndarray, normals: np.ndarray, dire
         lit = usable[k] & (shading >= min_shading)
         if lit.sum() < 10:
             return np.inf
-        design = np.column_stack([shading[lit], np.ones(int(lit.sum()))])
-        coefficients, inliers = _trimmed_vector(grey[k][lit], design)
-        values = grey[k][lit][inliers]
+        observed = grey[k][lit]
+        design = np.column_stack([shading[lit], np.ones(observed.size)])
+        coefficients, inliers = _trimmed_vector(observed, design)
+        values = observed[inliers]
         misfits.append(np.sqrt(np.mean((values - design[inliers] @ coefficients) ** 2)) / max(values.mean(), 1e-12))
     return float(np.mean(misfits))
