@@ -986,6 +986,13 @@ def trimming_summary(r: dict) -> list[str]:
             + table(["fit", "mean error, deg"], rows))
 
 
+def few_lights_summary(r: dict) -> list[str]:
+    """bench_few_lights' result: its own table (each light count, each method)."""
+    from benchmarks.bench_few_lights import markdown
+
+    return markdown(r).rstrip().splitlines() + [""]
+
+
 def _script_summary(data: dict, name: str, render) -> list[str]:
     """``render`` of a script's result; nothing when it has none, its reason when it skipped."""
     r = _script_result(data, name)
@@ -1015,13 +1022,14 @@ PAGES = {
     "stability": "Stability",
     "calibration": "Light calibration",
     "trimming": "Observation trimming",
+    "few_lights": "Few lights",
     "selection": "Automatic model selection",
     "external": "Benchmark scripts",
 }
 """Detail page (file stem under the results folder): its title, also the top page's heading for it."""
 SCRIPT_PAGES = {"bench_integration": "integration", "bench_depth": "integration", "bench_memory": "scaling",
                 "bench_oren_nayar": "scaling", "bench_calibration": "calibration", "bench_trimming": "trimming",
-                "bench_select": "selection"}
+                "bench_select": "selection", "bench_few_lights": "few_lights"}
 """The detail page that shows each script's result; any other script is shown on ``external.md``."""
 
 
@@ -1084,6 +1092,7 @@ def top_page(data: dict, results_dir: Path, charts_dir: Path, pages_dir: Path, o
         "stability": stability_summary(st) if st and st.get("sweeps") else [],
         "calibration": _script_summary(data, "bench_calibration", calibration_summary),
         "trimming": _script_summary(data, "bench_trimming", trimming_summary),
+        "few_lights": _script_summary(data, "bench_few_lights", few_lights_summary),
     }
     links = {name: f"[{_rel(pages_dir / f'{name}.md', output.parent)}]({_rel(pages_dir / f'{name}.md', output.parent)})"
              for name in PAGES}
