@@ -78,7 +78,7 @@ def run(args) -> int:
     if args.screenshot:
         size = tuple(args.size) if args.size else (1280, 960)
         render_screenshot(scene, args.screenshot, size=size, color=args.color,
-                          light_direction=args.light, shading=args.shading, view=view)
+                          light_direction=args.light, shading=args.shading, view=view, overwrite=args.force)
         if not getattr(args, "quiet", False):
             print(f"wrote {args.screenshot} ({size[0]}x{size[1]})", file=sys.stderr)
         return 0

@@ -775,8 +775,15 @@ class MeshViewer:
         self.plotter.render()  # pyvista's screenshot re-renders only the first frame
         return np.asarray(self.plotter.screenshot(None, return_img=True))[:, :, :3].copy()
 
-    def screenshot(self, path) -> np.ndarray:
-        """Render, write a PNG atomically, and return the frame (H, W, 3) uint8."""
+    def screenshot(self, path, overwrite: bool = True) -> np.ndarray:
+        """Render, write a PNG atomically, and return the frame (H, W, 3) uint8.
+
+        With ``overwrite`` False, nothing of that name is replaced, whatever appeared there
+        while the frame rendered (a file, a link, even a broken one): the finished PNG is
+        linked to its name, which fails where the name is taken, and the error says so.
+        """
+        import tempfile
+
         from photostereo.io import write_image
 
         path = Path(path)
@@ -784,7 +791,17 @@ class MeshViewer:
             raise PhotostereoError(f"{path}: screenshots are written as PNG (.png)")
         frame = self.image()
         try:
-            write_image(path, frame)
+            if overwrite:
+                write_image(path, frame)
+                return frame
+            with tempfile.TemporaryDirectory(dir=path.parent, prefix=f".{path.name}.") as folder:
+                finished = Path(folder) / path.name
+                write_image(finished, frame)
+                try:
+                    os.link(finished, path)
+                except FileExistsError:
+                    raise PhotostereoError(f"{path}: the file exists; give --force (overwrite=True) to overwrite "
+                                           "it") from None
         except OSError as exc:
             raise PhotostereoError(f"{path}: cannot write screenshot ({exc.strerror})") from None
         return frame
@@ -862,7 +879,7 @@ class MeshViewer:
 
 def render_screenshot(source, path=None, size=(800, 600), color: str | None = None,
                       light_direction=(0.0, 0.0, 1.0), shading: str | None = None,
-                      show_help: bool = False, view=(0.0, 90.0)) -> np.ndarray:
+                      show_help: bool = False, view=(0.0, 90.0), overwrite: bool = True) -> np.ndarray:
     """Render a scene off screen (headless) and optionally write it as a PNG.
 
     Parameters
@@ -883,6 +900,9 @@ def render_screenshot(source, path=None, size=(800, 600), color: str | None = No
     view : (float, float) or str
         Camera direction, (azimuth, elevation) in degrees (:meth:`MeshViewer.set_view`),
         or a name of :data:`VIEWS`; default straight down the view axis.
+    overwrite : bool
+        Replace a file already at ``path``; False refuses, whatever appears there while the
+        frame renders (:meth:`MeshViewer.screenshot`).
 
     Returns
     -------
@@ -921,6 +941,6 @@ def render_screenshot(source, path=None, size=(800, 600), color: str | None = No
                         off_screen=True, size=size, show_help=show_help)
     try:
         viewer.set_view(*view)
-        return viewer.screenshot(path) if path is not None else viewer.image()
+        return viewer.screenshot(path, overwrite) if path is not None else viewer.image()
     finally:
         viewer.close()

@@ -275,6 +275,33 @@ def test_a_screenshot_does_not_overwrite_a_file_without_force(outdir, tmp_path):
     assert cv2.imread(str(normals_png)).shape == (64, 96, 3)
 
 
+def test_a_screenshot_never_replaces_what_appears_while_it_renders(outdir, tmp_path, monkeypatch):
+    """The command checked that the file was absent, then rendered for seconds and renamed over
+    the name: a file made meanwhile, or a broken link there all along (``exists()`` is False for
+    one), was replaced without --force."""
+    from photostereo import viewer
+
+    target = tmp_path / "shot.png"
+    rendered = viewer.MeshViewer.image
+
+    def render_then_someone_writes(self):
+        frame = rendered(self)
+        target.write_bytes(b"written meanwhile")
+        return frame
+
+    monkeypatch.setattr(viewer.MeshViewer, "image", render_then_someone_writes)
+    with pytest.raises(PhotostereoError, match="shot.png: the file exists; give --force"):
+        cli(["view", str(outdir), "--screenshot", str(target), "--size", "96", "64"])
+    assert target.read_bytes() == b"written meanwhile"
+    monkeypatch.setattr(viewer.MeshViewer, "image", rendered)
+    link = tmp_path / "link.png"
+    link.symlink_to(tmp_path / "nowhere.png")
+    with pytest.raises(PhotostereoError, match="link.png: the file exists; give --force"):
+        cli(["view", str(outdir), "--screenshot", str(link), "--size", "96", "64"])
+    assert link.is_symlink() and not (tmp_path / "nowhere.png").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["link.png", "shot.png"]  # no temporary left
+
+
 def test_force_without_a_screenshot_is_refused(outdir, monkeypatch, capsys):
     """``--force`` only lets ``--screenshot`` overwrite a file; without it, it was ignored without a word."""
     from photostereo.cli.main import main
