@@ -91,7 +91,7 @@ def tone_encoding(path) -> tuple[str, str] | None:
             return _png_encoding(Path(path))
         if suffix in (".jpg", ".jpeg", ".tif", ".tiff"):
             return _pillow_encoding(Path(path))
-    except (OSError, ValueError, struct.error, zlib.error):  # an unreadable file is the decoder's to report
+    except Exception:  # a header that cannot be read (or a decompression bomb) is the decoder's to report
         return None
     return None
 
@@ -156,7 +156,7 @@ def _png_encoding(path: Path) -> tuple[str, str] | None:
     if b"sRGB" in found:
         return DISPLAY, "an sRGB chunk"
     if b"iCCP" in found:
-        name, _, rest = found[b"iCCP"].partition(b"\x00")
+        rest = found[b"iCCP"].partition(b"\x00")[2]  # after the profile's name
         encoding = _icc_encoding(zlib.decompress(rest[1:]))  # after the compression method byte
         if encoding is not None:
             return encoding
@@ -309,7 +309,10 @@ def _is_integer(path) -> bool:
         return True
     from PIL import Image
 
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        with Image.open(path) as image:
-            return image.mode not in ("F", "I", "RGBF", "RGBAF")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            with Image.open(path) as image:
+                return image.mode not in ("F", "I", "RGBF", "RGBAF")
+    except Exception:  # read by tone_encoding a moment ago; the decoder reports a file gone bad
+        return True
