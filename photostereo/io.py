@@ -505,24 +505,45 @@ def exif_orientation(path) -> int:
     >>> tmp.cleanup()
     """
     suffix = Path(path).suffix.lower()
-    if suffix not in (".jpg", ".jpeg", ".tif", ".tiff", ".png"):
+    if suffix == ".png":
+        header = _png_orientation_header(path)
+        return header if isinstance(header, int) else _orientation_in_exif(header)
+    if suffix not in (".jpg", ".jpeg", ".tif", ".tiff"):
         return 1
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             path = check_regular_file(path, "image file")
-            exif = _png_exif(path) if suffix == ".png" else None
-            if suffix == ".png" and not exif:  # most PNGs: no Pillow to import
-                return 1
             from PIL import Image
 
-            if exif:
-                tags = Image.Exif()
-                tags.load(exif)
-                return int(tags.get(0x0112, 1))
             with Image.open(path) as im:
                 return int(im.getexif().get(0x0112, 1))
     except Exception:  # a file Pillow cannot parse is reported by the decoder
+        return 1
+
+
+def _png_orientation_header(path) -> int | bytes:
+    """A PNG's orientation as far as its header tells without Pillow: 1 where it has no ``eXIf``
+    chunk (or cannot be read; the decoder reports it), else the chunk's bytes
+    (:func:`_orientation_in_exif`). It leaves the warnings filters alone, which are the process's,
+    so it may run in a thread beside other work (:func:`load_files`)."""
+    try:
+        return _png_exif(check_regular_file(path, "image file")) or 1
+    except Exception:
+        return 1
+
+
+def _orientation_in_exif(exif: bytes) -> int:
+    """The orientation tag of raw EXIF bytes (a PNG's ``eXIf`` chunk), by Pillow; 1 where absent or unreadable."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            from PIL import Image
+
+            tags = Image.Exif()
+            tags.load(exif)
+            return int(tags.get(0x0112, 1))
+    except Exception:
         return 1
 
 
@@ -565,7 +586,20 @@ def warn_exif_orientation(image_paths, mask_path=None) -> None:
     >>> tmp.cleanup()
     """
     paths = [image_paths] if isinstance(image_paths, (str, os.PathLike)) else list(image_paths)
-    turned = [(path, tag) for path, tag in ((p, exif_orientation(p)) for p in paths) if tag in EXIF_ORIENTATIONS]
+    _warn_orientations(paths, [None] * len(paths), mask_path)
+
+
+def _png_headers(paths) -> list:
+    """For each path, :func:`_png_orientation_header` of a PNG, None of any other file: what the
+    images' headers tell of their orientation without Pillow, read in a thread while they decode."""
+    return [_png_orientation_header(p) if Path(p).suffix.lower() == ".png" else None for p in paths]
+
+
+def _warn_orientations(paths: list, headers: list, mask_path) -> None:
+    """:func:`warn_exif_orientation` of ``paths``, given :func:`_png_headers` (None: not read yet)."""
+    tags = [exif_orientation(p) if h is None else h if isinstance(h, int) else _orientation_in_exif(h)
+            for p, h in zip(paths, headers)]
+    turned = [(path, tag) for path, tag in zip(paths, tags) if tag in EXIF_ORIENTATIONS]
     if turned:
         count = f"{len(turned)} of {len(paths)} images {'carries' if len(turned) == 1 else 'carry'} one"
         _warn_orientation(*turned[0], f" ({count})" if len(paths) > 1 else "")
@@ -577,7 +611,7 @@ def warn_exif_orientation(image_paths, mask_path=None) -> None:
 def _warn_orientation(path, tag: int, how_many: str) -> None:
     warnings.warn(f"{path}: EXIF orientation {tag} ({EXIF_ORIENTATIONS[tag]} for display) is ignored{how_many}; "
                   "photostereo uses the pixels as stored, in the lights' frame, so a mask drawn on the turned "
-                  "view will not match", PhotostereoWarning, stacklevel=4)
+                  "view will not match", PhotostereoWarning, stacklevel=5)
 
 
 def full_scale(dtype) -> float:
@@ -2772,7 +2806,9 @@ def load_files(files: StackFiles, threads: int | None = None) -> ImageStack:
         # The ground truth (30 ms of MATLAB decompression for the DiLiGenT ball) is read from the start, on
         # the core that the mask's reading leaves idle, then while the images decode.
         normals_gt = beside.submit(read_normals_mat, files.normals_gt_path) if files.normals_gt_path else None
-        warn_exif_orientation(paths, files.mask_path)
+        # Every PNG's header (25 ms of the DiLiGenT ball's load in the main thread) is read there too,
+        # while the images decode; warned of here, after them.
+        headers = beside.submit(_png_headers, paths)
         warn_tone_encoding(paths[0], files.srgb)
         # Read here, not in a decoding thread, whose stderr (a warning's too) is captured as decoder chatter.
         mask = read_mask(files.mask_path) if files.mask_path is not None else None
@@ -2787,6 +2823,7 @@ def load_files(files: StackFiles, threads: int | None = None) -> ImageStack:
         for problem in iter_images(paths, threads, then=assembly.add):
             if problem is not None:
                 raise problem
+        _warn_orientations(paths, headers.result(), files.mask_path)
         return assembly.stack(normals_gt.result() if normals_gt is not None else None)
 
 
