@@ -12,11 +12,10 @@ from pathlib import Path
 
 import numpy as np
 
-from photostereo.encoding import warn_tone_encoding
 from photostereo.errors import PhotostereoError, PhotostereoWarning
 from photostereo.io import (
     check_same_format, check_srgb, find_folder_mask, full_scale, list_folder_images, raw_flags, read_images,
-    number_table, read_mask, read_text, read_uw_listing, srgb_to_linear, warn_exif_orientation, white_level,
+    number_table, read_mask, read_text, read_uw_listing, srgb_to_linear, warn_image_headers, white_level,
     write_image, write_json,
 )
 from photostereo.labels import least_overlapping
@@ -145,8 +144,7 @@ def read_sphere_images(path, srgb: bool = False) -> SphereImages:
     (3, 4, 5, 1) None
     """
     paths, mask_path = list_images(path)
-    warn_exif_orientation(paths, mask_path)
-    warn_tone_encoding(paths[0], srgb)
+    warn_image_headers(paths, mask_path, srgb)
     raw = read_images(paths)
     first = raw[0]
     check_srgb(first.dtype, srgb, str(paths[0]))

@@ -25,7 +25,7 @@ from pathlib import Path
 from photostereo.errors import PhotostereoWarning
 
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
-__all__ = ["LINEAR", "DISPLAY", "tone_encoding", "warn_tone_encoding", "png_chunks_ahead_of_image"]
+__all__ = ["LINEAR", "DISPLAY", "PNG_SIGNATURE", "tone_encoding", "warn_tone_encoding", "png_chunks_ahead_of_image"]
 
 LINEAR = "linear"
 """:func:`tone_encoding`'s word for a file that declares linear values."""
@@ -37,7 +37,8 @@ LINEAR_TOLERANCE = 0.02
 """A tone curve within this of the identity at 1/4, 1/2 and 3/4 of full scale is linear; a
 gamma of 1/2.2 maps 1/2 to 0.73 (sRGB: 0.21 the other way), a gamma of 1.02 to 0.507."""
 
-_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+"""The eight bytes every PNG file starts with."""
 _TRC_TAGS = (b"kTRC", b"gTRC", b"rTRC", b"bTRC")
 _PARAMETERS = {0: 1, 1: 3, 2: 4, 3: 5, 4: 7}
 """The parameters of each ICC ``para`` curve's function type (g, a, b, c, d, e, f)."""
@@ -132,7 +133,7 @@ def png_chunks_ahead_of_image(path, kinds) -> tuple[dict, bool] | None:
     """
     found: dict[bytes, bytes] = {}
     with open(path, "rb", buffering=0) as file:
-        if file.read(8) != _PNG_SIGNATURE:
+        if file.read(8) != PNG_SIGNATURE:
             return None
         while True:
             head = file.read(8)

@@ -39,7 +39,7 @@ from photostereo.conventions import (  # UNIT_TOLERANCE stays importable from he
     check_type,
     to_grey,
 )
-from photostereo.encoding import png_chunks_ahead_of_image, warn_tone_encoding
+from photostereo.encoding import PNG_SIGNATURE, png_chunks_ahead_of_image, warn_tone_encoding
 from photostereo.errors import PhotostereoError, PhotostereoWarning
 from photostereo.outdir import atomic_directory, current_umask  # noqa: F401  (atomic_directory: re-exported)
 from photostereo.stack import FRAMES_CHECKED_FINITE, ImageStack
@@ -47,7 +47,7 @@ from photostereo.stack import FRAMES_CHECKED_FINITE, ImageStack
 # Public: what other modules, the CLI, the tests and users import (README, "Python API").
 __all__ = [
     "DARK_FRACTION", "MAX_LIGHT_CONDITION", "MASK_FILE_NAMES", "check_regular_file", "read_text", "read_image",
-    "exif_orientation", "warn_exif_orientation", "full_scale", "iter_images", "read_images", "check_same_format",
+    "exif_orientation", "warn_exif_orientation", "warn_image_headers", "full_scale", "iter_images", "read_images", "check_same_format",
     "read_mask", "NUMBER", "number_table", "check_light_directions", "check_light_set", "read_light_directions",
     "read_light_intensities", "read_carried_intensities", "expand_intensities", "default_threads", "white_level",
     "check_white_level", "clipped_frames",
@@ -196,7 +196,6 @@ def _first_line(text: str) -> str:
 MAX_DECODED_PIXELS = 2**30
 """OpenCV decodes at most this many pixels per image (its CV_IO_MAX_IMAGE_PIXELS default)."""
 
-_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_SAMPLES = {0: 1, 2: 3, 3: 3, 4: 2, 6: 4}
 """Samples per decoded pixel of each PNG colour type (grey, RGB, palette, grey + alpha, RGBA)."""
 
@@ -204,7 +203,7 @@ _PNG_SAMPLES = {0: 1, 2: 3, 3: 3, 4: 2, 6: 4}
 def _png_header(data: np.ndarray) -> tuple[int, int, int, int] | None:
     """Width, height, bit depth and colour type of a PNG's IHDR; None for another format."""
     head = data[:26].tobytes()
-    if head.startswith(_PNG_SIGNATURE) and head[12:16] == b"IHDR" and len(head) == 26:
+    if head.startswith(PNG_SIGNATURE) and head[12:16] == b"IHDR" and len(head) == 26:
         width, height = struct.unpack(">II", head[16:24])
         return width, height, head[24], head[25]
     return None
@@ -587,6 +586,43 @@ def warn_exif_orientation(image_paths, mask_path=None) -> None:
     """
     paths = [image_paths] if isinstance(image_paths, (str, os.PathLike)) else list(image_paths)
     _warn_orientations(paths, [None] * len(paths), mask_path)
+
+
+def warn_image_headers(image_paths, mask_path=None, srgb: bool = False) -> None:
+    """What a reader of a stack's or a calibration sphere's files says of their headers:
+    :func:`warn_exif_orientation` of the images and the mask, and
+    :func:`photostereo.encoding.warn_tone_encoding` of the first image.
+
+    Parameters
+    ----------
+    image_paths : list of paths
+    mask_path : path, optional
+    srgb : bool
+        Whether the images are read as sRGB-encoded.
+
+    References
+    ----------
+    .. [1] The conventions of the README, section "Notation and conventions" (pixels as
+           stored; images are linear radiance).
+
+    Examples
+    --------
+    >>> import tempfile, warnings
+    >>> from pathlib import Path
+    >>> import numpy as np
+    >>> from photostereo.io import warn_image_headers, write_image
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> write_image(Path(tmp.name) / "a.png", np.zeros((2, 2), np.uint8))
+    >>> with warnings.catch_warnings(record=True) as caught:
+    ...     warnings.simplefilter("always")
+    ...     warn_image_headers([Path(tmp.name) / "a.png"])
+    >>> len(caught)
+    0
+    >>> tmp.cleanup()
+    """
+    paths = list(image_paths)
+    warn_exif_orientation(paths, mask_path)
+    warn_tone_encoding(paths[0], srgb)
 
 
 def _png_headers(paths) -> list:

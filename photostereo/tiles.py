@@ -34,7 +34,6 @@ from pathlib import Path
 
 import numpy as np
 
-from photostereo.encoding import warn_tone_encoding
 from photostereo.errors import PhotostereoError
 from photostereo.estimate import (
     AUTO,
@@ -67,7 +66,7 @@ from photostereo.io import (
     iter_images,
     read_mask,
     read_normals_mat,
-    warn_exif_orientation,
+    warn_image_headers,
     warn_white_level,
     white_level,
 )
@@ -666,8 +665,7 @@ def open_lazy_stack(files: StackFiles, cache_folder, threads: int | None = None,
     """
     paths = [str(p) for p in files.image_paths]
     k = len(paths)
-    warn_exif_orientation(files.image_paths, files.mask_path)
-    warn_tone_encoding(files.image_paths[0], files.srgb)
+    warn_image_headers(files.image_paths, files.mask_path, files.srgb)
     # Read here, not in a decoding thread, whose stderr (a warning's too) is captured as decoder chatter.
     mask = read_mask(files.mask_path) if files.mask_path is not None else None
     fill = _CacheFill(files, cache_folder, mask)
